@@ -1,0 +1,3 @@
+from ankle_ocp.cli import main
+
+raise SystemExit(main())

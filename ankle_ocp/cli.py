@@ -1,0 +1,68 @@
+"""The ``ankle-ocp`` command: one sub-command per stage, each registered by its package.
+
+Each stage package (``identification``, ``trajectories``, ``hil``, ...) has a ``cli`` module with a
+``register(subparsers)`` function, so stages stay independent. Errors become exit codes here and
+nowhere else: :class:`~ankle_ocp.errors.BadInput` → 2, :class:`~ankle_ocp.errors.SolverFailure`
+→ 3, Ctrl-C → 130; no traceback reaches the user.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from ankle_ocp import __version__
+from ankle_ocp.errors import AnkleOcpError
+
+#: modules providing ``register(subparsers)``; order is the order in ``--help``.
+STAGE_MODULES = [
+    "hil.cli_simulate",
+    "identification.cli",
+    "trajectories.cli",
+    "hil.cli",
+    "ankle_ocp.cli_model",
+    "ankle_ocp.cli_workflow",
+]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's own errors are bad input: exit 2
+        self.print_usage(sys.stderr)
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="ankle-ocp", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"ankle-ocp {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for name in STAGE_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:  # a stage not built yet must not break the others
+            if exc.name and name.startswith(exc.name):
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+        return int(rc or 0)
+    except AnkleOcpError as exc:
+        sys.stderr.write(f"ankle-ocp {args.command}: {exc}\n")
+        return exc.exit_code
+    except KeyboardInterrupt:
+        sys.stderr.write(f"ankle-ocp {args.command}: interrupted (motors stopped)\n")
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

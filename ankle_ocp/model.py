@@ -1,0 +1,240 @@
+"""The patient model: two hinge axes (and optionally hinge points), side, and how well they are known.
+
+Mirrors pinocchio's model/data split in spirit: :class:`PatientModel` is the immutable description
+that identification writes and planning reads; computations take it as an argument. It is stored
+as JSON (``schema = "ankle-ocp/model/1"``, interfaces.md) so a clinician can open it.
+
+Axis angles are stored in the *anatomical* frame of a right foot (X anterior, Y up, Z lateral).
+A left foot is the mirror image (Z → −Z): :meth:`PatientModel.ttj_axis_rig` and friends give the
+axes in the rig frame, where the measurements live.
+
+An axis is a line, so T and −T describe the same joint. :func:`canonical_axis` returns the
+representative within 90° of the nominal direction (TTJ (10°, 80°), pointing medially; STJ
+(42°, 20°), anterior-superior-medial) with the elevation angle in [−90°, 90°].
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from dataclasses import dataclass, field, asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ankle_ocp import kinematics as kin
+from ankle_ocp.errors import BadInput
+
+SCHEMA = "ankle-ocp/model/1"
+TTJ_NOMINAL_DEG = (10.0, 80.0)
+STJ_NOMINAL_DEG = (42.0, 20.0)
+SIDES = ("right", "left")
+
+
+def canonical_axis(u: np.ndarray, nominal_deg: tuple[float, float]) -> tuple[np.ndarray, float, float]:
+    """Representative of the line ``±u`` nearest the nominal direction, and its angles in degrees."""
+    u = np.asarray(u, dtype=float)
+    u = u / np.linalg.norm(u)
+    nominal = kin.axis_from_angles(*np.radians(nominal_deg))
+    if float(u @ nominal) < 0:
+        u = -u
+    z, y = kin.angles_from_axis(u)
+    return u, math.degrees(z), math.degrees(y)
+
+
+def axis_angle_between_deg(u: np.ndarray, v: np.ndarray) -> float:
+    """Angle between two *lines* (sign-free), degrees: how far an identified axis is off."""
+    c = abs(float(np.dot(u, v)) / (np.linalg.norm(u) * np.linalg.norm(v)))
+    return math.degrees(math.acos(min(1.0, c)))
+
+
+@dataclass(frozen=True)
+class Positions:
+    """Hinge points (paper eq. 10), mm: ``ab`` in A, ``bc`` in B, ``cP`` in C; ``d_mm`` the bound on L1+L2."""
+
+    ab_mm: tuple[float, float, float]
+    bc_mm: tuple[float, float, float]
+    cP_mm: tuple[float, float, float]
+    d_mm: float = 75.0
+
+    def as_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array(self.ab_mm), np.array(self.bc_mm), np.array(self.cP_mm)
+
+
+@dataclass(frozen=True)
+class PatientModel:
+    """What the toolkit knows about one patient's ankle (see module docstring for frames)."""
+
+    theta_z_deg: float
+    theta_y_deg: float
+    phi_z_deg: float
+    phi_y_deg: float
+    side: str = "right"
+    positions: Positions | None = None
+    ttj_ci95_deg: float | None = None
+    stj_ci95_deg: float | None = None
+    #: everything else the file carries (samples, fit, covariance, metadata) kept verbatim
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.side not in SIDES:
+            raise BadInput(f"side must be one of {SIDES}, got {self.side!r}", where="side")
+
+    # --- axes -------------------------------------------------------------------------------
+    @property
+    def axis_angles_rad(self) -> np.ndarray:
+        return np.radians([self.theta_z_deg, self.theta_y_deg, self.phi_z_deg, self.phi_y_deg])
+
+    def ttj_axis(self) -> np.ndarray:
+        """TTJ unit axis in the anatomical (right-foot) frame."""
+        return kin.axis_from_angles(*np.radians([self.theta_z_deg, self.theta_y_deg]))
+
+    def stj_axis(self) -> np.ndarray:
+        """STJ unit axis in B, anatomical (right-foot) frame."""
+        return kin.axis_from_angles(*np.radians([self.phi_z_deg, self.phi_y_deg]))
+
+    def _to_rig(self, v: np.ndarray) -> np.ndarray:
+        return kin.mirror_z(v) if self.side == "left" else np.asarray(v, dtype=float)
+
+    def ttj_axis_rig(self) -> np.ndarray:
+        """TTJ axis in the rig's frame A (mirrored for a left foot)."""
+        return self._to_rig(self.ttj_axis())
+
+    def stj_axis_rig(self) -> np.ndarray:
+        return self._to_rig(self.stj_axis())
+
+    def positions_rig(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        if self.positions is None:
+            return None
+        return tuple(self._to_rig(v) for v in self.positions.as_arrays())  # type: ignore[return-value]
+
+    # --- kinematics in the rig frame ---------------------------------------------------------
+    def foot_rotation(self, alpha_rad: float, beta_rad: float) -> np.ndarray:
+        return kin.foot_rotation(self.ttj_axis_rig(), self.stj_axis_rig(), alpha_rad, beta_rad)
+
+    def heel_position(self, alpha_rad: float, beta_rad: float) -> np.ndarray:
+        pos = self.positions_rig() or DEFAULT_POSITIONS_RIG
+        return kin.heel_position(self.ttj_axis_rig(), self.stj_axis_rig(), alpha_rad, beta_rad, *pos)
+
+    def clinical_signs(self) -> tuple[float, float]:
+        """Signs (s_df, s_inv) such that dorsiflexion = s_df·α and inversion = s_inv·β.
+
+        Defined by motion (interfaces.md): dorsiflexion raises a point 100 mm anterior of the heel;
+        inversion turns the sole (normal −Y) medially (−Z for a right foot, +Z in the rig frame
+        for a mirrored left foot). Works for any axis sign the data produced.
+        """
+        T, S = self.ttj_axis_rig(), self.stj_axis_rig()
+        toe = np.array([100.0, 0.0, 0.0])
+        s_df = 1.0 if np.cross(T, toe)[1] > 0 else -1.0
+        medial = np.array([0.0, 0.0, -1.0 if self.side == "right" else 1.0])
+        s_inv = 1.0 if float(np.cross(S, [0.0, -1.0, 0.0]) @ medial) > 0 else -1.0
+        return s_df, s_inv
+
+    def joint_from_clinical(self, df_deg: float, inv_deg: float) -> tuple[float, float]:
+        """(α, β) in degrees from dorsiflexion and inversion angles (negative = PF / EV)."""
+        s_df, s_inv = self.clinical_signs()
+        return s_df * df_deg, s_inv * inv_deg
+
+    def clinical_from_joint(self, alpha_deg: float, beta_deg: float) -> tuple[float, float]:
+        s_df, s_inv = self.clinical_signs()
+        return s_df * alpha_deg, s_inv * beta_deg
+
+    # --- file --------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        ttj, tz, ty = canonical_axis(self.ttj_axis(), TTJ_NOMINAL_DEG)
+        stj, pz, py = canonical_axis(self.stj_axis(), STJ_NOMINAL_DEG)
+        d: dict[str, Any] = {"schema": SCHEMA, "side": self.side}
+        d.update({k: v for k, v in self.extra.items() if k in ("patient_id", "date", "rig_id", "software_version")})
+        d["ttj"] = {"theta_z_deg": tz, "theta_y_deg": ty, "axis": ttj.round(9).tolist(), "ci95_deg": self.ttj_ci95_deg}
+        d["stj"] = {"phi_z_deg": pz, "phi_y_deg": py, "axis": stj.round(9).tolist(), "ci95_deg": self.stj_ci95_deg}
+        for key in ("ttj", "stj"):
+            d[key].update(self.extra.get(f"{key}_extra", {}))
+        if self.positions is not None:
+            d["positions"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.positions).items()}
+            d["positions"].update(self.extra.get("positions_extra", {}))
+        for k, v in self.extra.items():
+            if k not in d and not k.endswith("_extra"):
+                d[k] = v
+        return d
+
+    def save(self, path: str | Path, *, force: bool = True) -> None:
+        path = Path(path)
+        if path.exists() and not force:
+            raise BadInput("exists; pass --force to overwrite", file=str(path))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2, default=_json_default) + "\n")
+        tmp.replace(path)
+
+    @classmethod
+    def from_dict(cls, d: Any, *, source: str = "model") -> "PatientModel":
+        def need(obj: Any, key: str, where: str, kind: type | tuple = (int, float)) -> Any:
+            if not isinstance(obj, dict) or key not in obj:
+                raise BadInput(f"missing field {where}{key!r}", file=source, where=f"field {where}{key}")
+            val = obj[key]
+            if kind in ((int, float),) and (isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val)):
+                raise BadInput(f"expected a finite number, got {val!r}", file=source, where=f"field {where}{key}")
+            return val
+
+        if not isinstance(d, dict):
+            raise BadInput("expected a JSON object", file=source)
+        schema = d.get("schema")
+        if schema != SCHEMA:
+            raise BadInput(f"schema is {schema!r}, expected {SCHEMA!r} (a model written by identify)", file=source, where="field schema")
+        side = d.get("side", "right")
+        if side not in SIDES:
+            raise BadInput(f"expected one of {SIDES}, got {side!r}", file=source, where="field side")
+        ttj, stj = d.get("ttj"), d.get("stj")
+        tz, ty = need(ttj, "theta_z_deg", "ttj."), need(ttj, "theta_y_deg", "ttj.")
+        pz, py = need(stj, "phi_z_deg", "stj."), need(stj, "phi_y_deg", "stj.")
+        positions = None
+        if d.get("positions") is not None:
+            p = d["positions"]
+            vecs = []
+            for key in ("ab_mm", "bc_mm", "cP_mm"):
+                v = need(p, key, "positions.", list)
+                if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
+                    raise BadInput(f"expected three finite numbers, got {v!r}", file=source, where=f"field positions.{key}")
+                vecs.append(tuple(float(x) for x in v))
+            positions = Positions(*vecs, d_mm=float(p.get("d_mm", 75.0)))
+        known = {"schema", "side", "ttj", "stj", "positions"}
+        extra = {k: v for k, v in d.items() if k not in known}
+        extra["ttj_extra"] = {k: v for k, v in ttj.items() if k not in ("theta_z_deg", "theta_y_deg", "axis", "ci95_deg")}
+        extra["stj_extra"] = {k: v for k, v in stj.items() if k not in ("phi_z_deg", "phi_y_deg", "axis", "ci95_deg")}
+        if d.get("positions") is not None:
+            extra["positions_extra"] = {k: v for k, v in d["positions"].items() if k not in ("ab_mm", "bc_mm", "cP_mm", "d_mm")}
+        return cls(float(tz), float(ty), float(pz), float(py), side=side, positions=positions,
+                   ttj_ci95_deg=ttj.get("ci95_deg"), stj_ci95_deg=stj.get("ci95_deg"), extra=extra)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "PatientModel":
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise BadInput("no such file", file=str(path)) from None
+        except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+            raise BadInput(f"cannot read model file ({exc.__class__.__name__})", file=str(path)) from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise BadInput(f"not valid JSON ({exc.msg})", file=str(path), where=f"line {exc.lineno}") from None
+        return cls.from_dict(data, source=str(path))
+
+
+#: Hinge points of the paper's simulation model (b = (0,75,0), c = (0,45,0), P at the origin), rig frame.
+DEFAULT_POSITIONS = Positions((0.0, 75.0, 0.0), (0.0, -30.0, 0.0), (0.0, -45.0, 0.0), 75.0)
+DEFAULT_POSITIONS_RIG = DEFAULT_POSITIONS.as_arrays()
+
+
+def today() -> str:
+    return _dt.date.today().isoformat()
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o))
