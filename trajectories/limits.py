@@ -1,0 +1,168 @@
+"""Limits of the gimbal hardware (RIG.toml, interfaces.md "Rig TOML").
+
+Built-in defaults (used when no ``--rig`` file is given, and for any key a file leaves out):
+
+==========================  ====================  =====================================
+field                       default               meaning
+==========================  ====================  =====================================
+``max_velocity_dps``        ``(30, 30)``          peak gimbal speed, outer / inner, °/s
+``max_acceleration_dps2``   ``(60, 60)``          peak gimbal acceleration, °/s²
+``max_jerk_dps3``           ``(300, 300)``        peak gimbal jerk, °/s³
+``range_deg``               ``((-35, 35),)*2``    mechanical range of each gimbal, °
+``control_rate_hz``         ``100``               rate of the plan's samples and the control loop
+==========================  ====================  =====================================
+
+Every value is validated on load: a non-positive (or non-numeric, wrongly shaped, unknown) field
+raises :class:`~ankle_ocp.errors.BadInput` naming the file and the field.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ankle_ocp.errors import BadInput
+
+GIMBALS = ("outer", "inner")
+_FIELDS = ("max_velocity_dps", "max_acceleration_dps2", "max_jerk_dps3", "range_deg", "control_rate_hz")
+
+
+@dataclass
+class RigLimits:
+    """Per-gimbal kinematic limits ``[outer (ψ), inner (θ)]`` and the control rate."""
+
+    max_velocity_dps: tuple[float, float] = (30.0, 30.0)
+    max_acceleration_dps2: tuple[float, float] = (60.0, 60.0)
+    max_jerk_dps3: tuple[float, float] = (300.0, 300.0)
+    range_deg: tuple[tuple[float, float], tuple[float, float]] = ((-35.0, 35.0), (-35.0, 35.0))
+    control_rate_hz: float = 100.0
+
+    # --- convenience -------------------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        """Control period, s."""
+        return 1.0 / float(self.control_rate_hz)
+
+    @property
+    def vmax(self) -> np.ndarray:
+        return np.asarray(self.max_velocity_dps, dtype=float)
+
+    @property
+    def amax(self) -> np.ndarray:
+        return np.asarray(self.max_acceleration_dps2, dtype=float)
+
+    @property
+    def jmax(self) -> np.ndarray:
+        return np.asarray(self.max_jerk_dps3, dtype=float)
+
+    @property
+    def lower_deg(self) -> np.ndarray:
+        return np.array([r[0] for r in self.range_deg], dtype=float)
+
+    @property
+    def upper_deg(self) -> np.ndarray:
+        return np.array([r[1] for r in self.range_deg], dtype=float)
+
+    def scaled(self, factor: float) -> "RigLimits":
+        """Velocity/acceleration/jerk limits multiplied by ``factor`` (a safety margin, e.g. 0.98)."""
+        return replace(
+            self,
+            max_velocity_dps=tuple(float(v) * factor for v in self.max_velocity_dps),
+            max_acceleration_dps2=tuple(float(v) * factor for v in self.max_acceleration_dps2),
+            max_jerk_dps3=tuple(float(v) * factor for v in self.max_jerk_dps3),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "max_velocity_dps": list(self.max_velocity_dps),
+            "max_acceleration_dps2": list(self.max_acceleration_dps2),
+            "max_jerk_dps3": list(self.max_jerk_dps3),
+            "range_deg": [list(r) for r in self.range_deg],
+            "control_rate_hz": self.control_rate_hz,
+        }
+
+    # --- validation / file -------------------------------------------------------------------
+    def validate(self, source: str = "rig") -> "RigLimits":
+        """Check every field; raise BadInput naming ``source`` and the field. Returns self."""
+        for name in ("max_velocity_dps", "max_acceleration_dps2", "max_jerk_dps3"):
+            val = getattr(self, name)
+            pair = _pair(val, source, f"gimbal.{name}")
+            for i, x in enumerate(pair):
+                if x <= 0:
+                    raise BadInput(f"must be positive, got {x:g} ({GIMBALS[i]} gimbal)", file=source,
+                                   where=f"gimbal.{name}[{i}]")
+            setattr(self, name, pair)
+        rng = self.range_deg
+        if not isinstance(rng, (list, tuple)) or len(rng) != 2:
+            raise BadInput(f"expected [[lo, hi], [lo, hi]] (outer, inner), got {rng!r}", file=source,
+                           where="gimbal.range_deg")
+        out = []
+        for i, r in enumerate(rng):
+            lo, hi = _pair(r, source, f"gimbal.range_deg[{i}]")
+            if not lo < 0 < hi:
+                raise BadInput(f"range must contain neutral 0 (lo < 0 < hi), got [{lo:g}, {hi:g}]", file=source,
+                               where=f"gimbal.range_deg[{i}]")
+            if hi - lo <= 0:
+                raise BadInput("range width must be positive", file=source, where=f"gimbal.range_deg[{i}]")
+            out.append((lo, hi))
+        self.range_deg = (out[0], out[1])
+        rate = self.control_rate_hz
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate):
+            raise BadInput(f"expected a number, got {rate!r}", file=source, where="gimbal.control_rate_hz")
+        if rate <= 0:
+            raise BadInput(f"must be positive, got {rate:g}", file=source, where="gimbal.control_rate_hz")
+        self.control_rate_hz = float(rate)
+        return self
+
+    @classmethod
+    def from_dict(cls, d: Any, *, source: str = "rig") -> "RigLimits":
+        """From the ``[gimbal]`` table (or a dict with a ``gimbal`` key); missing keys take defaults."""
+        if not isinstance(d, dict):
+            raise BadInput("expected a table", file=source)
+        if "gimbal" in d:
+            unknown_top = [k for k in d if k != "gimbal"]
+            if unknown_top:
+                raise BadInput(f"unknown key {unknown_top[0]!r} (valid: [gimbal])", file=source, where=unknown_top[0])
+            d = d["gimbal"]
+            if not isinstance(d, dict):
+                raise BadInput("expected a [gimbal] table", file=source, where="gimbal")
+        unknown = [k for k in d if k not in _FIELDS]
+        if unknown:
+            raise BadInput(f"unknown key (valid: {', '.join(_FIELDS)})", file=source, where=f"gimbal.{unknown[0]}")
+        return cls(**d).validate(source)
+
+    @classmethod
+    def load(cls, path: str | Path | None) -> "RigLimits":
+        """Read RIG.toml; ``None`` gives the built-in defaults."""
+        if path is None:
+            return cls()
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise BadInput("no such file", file=str(path)) from None
+        except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+            raise BadInput(f"cannot read rig file ({exc.__class__.__name__})", file=str(path)) from None
+        except tomllib.TOMLDecodeError as exc:
+            raise BadInput(f"not valid TOML ({exc})", file=str(path)) from None
+        return cls.from_dict(data, source=path.name)
+
+
+def _pair(val: Any, source: str, where: str) -> tuple[float, float]:
+    if isinstance(val, (int, float)) and not isinstance(val, bool):
+        val = (val, val)  # one number for both gimbals
+    if not isinstance(val, (list, tuple, np.ndarray)) or len(val) != 2:
+        raise BadInput(f"expected two numbers [outer, inner], got {val!r}", file=source, where=where)
+    out = []
+    for x in val:
+        if isinstance(x, bool) or not isinstance(x, (int, float, np.floating, np.integer)) or not math.isfinite(x):
+            raise BadInput(f"expected finite numbers, got {x!r}", file=source, where=where)
+        out.append(float(x))
+    return out[0], out[1]
+
+
+DEFAULT_LIMITS = RigLimits()
