@@ -1,0 +1,84 @@
+"""Identification patterns: where the gimbals are put to collect samples.
+
+``paper``: outer gimbal at −10, −5, 5, 10°; at each, the inner gimbal at four evenly spaced
+angles from −10° to 10° (16 samples, the paper's physical-rig protocol). ``grid:AMP_DEG:N``: an
+N×N grid over ±AMP on both gimbals. Both are visited in a serpentine order so the rig never
+jumps across the grid. A CSV file with ``psi_deg, theta_deg`` columns is also accepted.
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from ankle_ocp.errors import BadInput
+
+MAX_PATTERN_AMP_DEG = 35.0
+
+
+def _serpentine(psis: np.ndarray, thetas: np.ndarray) -> np.ndarray:
+    rows = []
+    for i, p in enumerate(psis):
+        ts = thetas if i % 2 == 0 else thetas[::-1]
+        rows.extend((p, t) for t in ts)
+    return np.array(rows, float)
+
+
+def paper_pattern() -> np.ndarray:
+    return _serpentine(np.array([-10.0, -5.0, 5.0, 10.0]), np.linspace(-10.0, 10.0, 4))
+
+
+def grid_pattern(amp_deg: float, n: int) -> np.ndarray:
+    return _serpentine(np.linspace(-amp_deg, amp_deg, n), np.linspace(-amp_deg, amp_deg, n))
+
+
+def parse_pattern(spec: str) -> np.ndarray:
+    """(n, 2) array of (ψ, θ) in degrees from ``paper``, ``grid:AMP:N`` or a CSV path."""
+    spec = spec.strip()
+    if spec == "paper":
+        return paper_pattern()
+    if spec.startswith("grid:"):
+        parts = spec.split(":")
+        try:
+            if len(parts) != 3:
+                raise ValueError
+            amp, n = float(parts[1]), int(parts[2])
+        except ValueError:
+            raise BadInput(f"expected grid:AMP_DEG:N (e.g. grid:20:7), got {spec!r}", where="--pattern") from None
+        if not (0 < amp <= MAX_PATTERN_AMP_DEG):
+            raise BadInput(f"grid amplitude must be in (0, {MAX_PATTERN_AMP_DEG:g}] deg, got {amp:g}", where="--pattern")
+        if not (2 <= n <= 200):
+            raise BadInput(f"grid size N must be between 2 and 200, got {n}", where="--pattern")
+        return grid_pattern(amp, n)
+    path = Path(spec)
+    if path.suffix.lower() == ".csv":
+        return read_pattern_csv(path)
+    raise BadInput(f"unknown pattern {spec!r}; expected paper, grid:AMP_DEG:N or a PATTERN.csv", where="--pattern")
+
+
+def read_pattern_csv(path: Path) -> np.ndarray:
+    if not path.exists():
+        raise BadInput("no such file", file=str(path))
+    rows = []
+    with open(path, newline="") as f:
+        reader = csv.reader(line for line in f if line.strip() and not line.lstrip().startswith("#"))
+        header = next(reader, None)
+        if header is None:
+            raise BadInput("empty pattern file", file=str(path))
+        header = [h.strip() for h in header]
+        for c in ("psi_deg", "theta_deg"):
+            if c not in header:
+                raise BadInput(f"missing column {c!r}", file=str(path), where="header")
+        ip, it = header.index("psi_deg"), header.index("theta_deg")
+        for k, r in enumerate(reader, start=2):
+            try:
+                p, t = float(r[ip]), float(r[it])
+            except (ValueError, IndexError):
+                raise BadInput("expected numbers in psi_deg and theta_deg", file=str(path), where=f"row {k}") from None
+            if not (np.isfinite(p) and np.isfinite(t)) or max(abs(p), abs(t)) > MAX_PATTERN_AMP_DEG:
+                raise BadInput(f"pose ({p:g}, {t:g}) deg outside ±{MAX_PATTERN_AMP_DEG:g} deg", file=str(path), where=f"row {k}")
+            rows.append((p, t))
+    if not rows:
+        raise BadInput("no poses in pattern file", file=str(path))
+    return np.array(rows, float)

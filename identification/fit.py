@@ -1,0 +1,301 @@
+"""Identify the TTJ and STJ axes (and hinge points) from a session: the public entry point.
+
+``identify(session)`` → :class:`Identification` (a :class:`~ankle_ocp.model.PatientModel` plus
+fit statistics). Steps:
+
+1. Check that the design can identify the axes at all (≥ 4 samples, both gimbals moved by more
+   than the encoders resolve, a non-singular information matrix); otherwise
+   :class:`~ankle_ocp.errors.Degenerate` (exit 3) says what excitation is missing.
+2. Deterministic global search (the paper used MATLAB GlobalSearch): Ipopt from a small fixed set
+   of anatomically spread starts, each with per-sample α_i, β_i from the closed-chain solution for
+   the start axes; keep the lowest objective. Large sessions are searched on a spread subset and
+   the winner is polished on all samples.
+3. Canonical representative of each axis (interfaces.md), mirrored back for a left foot.
+4. Uncertainty from the Gauss-Newton information matrix and the residual variance
+   (:mod:`identification.information`).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ankle_ocp import kinematics as kin
+from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
+from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis)
+from hil.encoders import EncoderModel
+from hil.twin import ChainError, ClosedChain
+from identification import information as info
+from identification.nlp import bounds, build_solver, pack_parameters
+from identification.residuals import ESTIMATORS
+from identification.session import Session
+
+#: anatomically spread starts (θz, θy, φz, φy) in degrees, right-foot frame; the first is nominal
+STARTS_DEG = (
+    (10.0, 80.0, 42.0, 20.0),
+    (0.0, 70.0, 30.0, 5.0),
+    (20.0, 90.0, 55.0, 35.0),
+    (0.0, 90.0, 55.0, 5.0),
+    (20.0, 70.0, 30.0, 35.0),
+)
+#: above this many samples the global search runs on a spread subset, then polishes on all
+SEARCH_SUBSET = 200
+#: an axis known worse than this (1 σ) is not identified: refuse rather than report it
+MAX_AXIS_SD_DEG = 15.0
+
+
+@dataclass
+class Identification:
+    model: PatientModel
+    sd_deg: dict[str, float]
+    ci95_deg: dict[str, float]
+    rms_rotation_deg: float
+    rms_position_mm: float | None
+    n_samples: int
+    estimator: str
+    solver_status: str
+    solve_time_s: float
+    objective: float
+    alpha_deg: np.ndarray
+    beta_deg: np.ndarray
+    rotation_residual_deg: np.ndarray  # (n,) per-sample orientation misfit
+    position_residual_mm: np.ndarray | None
+    cov_axes_rad2: np.ndarray  # 4×4 covariance of (θz, θy, φz, φy), rig frame
+    starts: list[dict] = field(default_factory=list)
+    lines: dict | None = None
+
+
+def _rig_frame_angles(angles_deg: tuple[float, float, float, float], side: str) -> np.ndarray:
+    """Axis angles (radians) of the rig-frame axes for given anatomical angles."""
+    tz, ty, pz, py = np.radians(angles_deg)
+    T, S = kin.axis_from_angles(tz, ty), kin.axis_from_angles(pz, py)
+    if side == "left":
+        T, S = kin.mirror_z(T), kin.mirror_z(S)
+    return np.array([*kin.angles_from_axis(T), *kin.angles_from_axis(S)])
+
+
+def check_excitation(session: Session, encoders: EncoderModel) -> None:
+    """Refuse designs that cannot identify the axes, saying which excitation is missing."""
+    n = session.n
+    if n < 4:
+        raise Degenerate(f"{session.source}: only {n} sample(s); at least 4 are needed (3 equations per sample, "
+                         f"2 new unknowns per sample plus 4 shared axis angles) and 16 or more are advisable")
+    step = max(encoders.gimbal_step_deg, 0.01)
+    span_psi = float(np.ptp(session.psi_deg))
+    span_theta = float(np.ptp(session.theta_deg))
+    biggest = float(np.max(np.abs(np.column_stack([session.psi_deg, session.theta_deg]))))
+    if biggest < 4 * step or biggest < 1.0:
+        raise Degenerate(f"{session.source}: the gimbals never moved more than {biggest:.3g} deg from neutral, too little "
+                         f"for encoders that resolve {step:.3g} deg (were the angles logged in radians?); "
+                         f"move both gimbals through at least ±5 deg")
+    missing = []
+    if span_psi < 4 * step:
+        missing.append(f"the outer gimbal psi (range {span_psi:.3g} deg)")
+    if span_theta < 4 * step:
+        missing.append(f"the inner gimbal theta (range {span_theta:.3g} deg)")
+    if missing:
+        raise Degenerate(f"{session.source}: no excitation of {' and '.join(missing)}: rotating about one gimbal cannot "
+                         f"separate the two ankle axes; vary both gimbals (e.g. --pattern paper or grid:15:5)")
+
+
+def _initial_joint_angles(ax_rig: np.ndarray, meas_deg: np.ndarray) -> np.ndarray:
+    T, S = kin.axis_from_angles(ax_rig[0], ax_rig[1]), kin.axis_from_angles(ax_rig[2], ax_rig[3])
+    q = np.zeros((len(meas_deg), 2))
+    try:
+        chain = ClosedChain(T, S)
+    except ChainError:
+        return q
+    for i, (psi, theta) in enumerate(meas_deg[:, :2]):
+        try:
+            pose = chain.solve(psi, theta)
+            q[i] = np.radians([pose.alpha_deg, pose.beta_deg])
+        except ChainError:
+            chain.reset()
+    return np.clip(q, -1.5, 1.5)
+
+
+def _initial_lengths(x_ax: np.ndarray, heel: np.ndarray) -> np.ndarray:
+    """Start for ab, bc, cP: a vertical chain above the mean heel point (about the paper's 75 mm)."""
+    P0 = heel.mean(axis=0)
+    return np.concatenate([P0 + [0, 75.0, 0], [0, -30.0, 0], [0, -45.0, 0]])
+
+
+def _solve_once(session_meas: np.ndarray, heel: np.ndarray | None, sigma_rad: np.ndarray, sigma_p: float,
+                d_mm: float, estimator: str, x0: np.ndarray, constrained: bool = True) -> tuple[np.ndarray, float, str, float]:
+    n = len(session_meas)
+    solver, lay = build_solver(n, heel is not None, estimator, constrained)
+    lbx, ubx = bounds(lay)
+    p = pack_parameters(np.radians(session_meas), sigma_rad, heel, sigma_p, d_mm)
+    t0 = time.perf_counter()
+    kw = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx}
+    if getattr(solver, "_lbg", None):
+        kw.update(lbg=solver._lbg, ubg=solver._ubg)
+    sol = solver(**kw)
+    dt = time.perf_counter() - t0
+    status = solver.stats()["return_status"]
+    return np.asarray(sol["x"]).ravel(), float(sol["f"]), status, dt
+
+
+def _x0(ax_rig: np.ndarray, meas_deg: np.ndarray, heel: np.ndarray | None) -> np.ndarray:
+    q = _initial_joint_angles(ax_rig, meas_deg)
+    parts = [ax_rig, q.reshape(-1)]
+    if heel is not None:
+        L = _initial_lengths(ax_rig, heel)
+        parts += [L, [np.linalg.norm(L[3:6]), np.linalg.norm(L[6:9])]]
+    return np.concatenate(parts)
+
+
+def _spread_subset(n: int, k: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n - 1, k).round().astype(int))
+
+
+def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: float = 75.0, side: str = "right",
+             estimator: str = "ml", heel_sigma_mm: float | None = None) -> Identification:
+    """Identify the patient's axes from ``session`` (see module docstring)."""
+    if estimator not in ESTIMATORS:
+        raise BadInput(f"unknown estimator {estimator!r}; expected one of {', '.join(ESTIMATORS)}", where="--estimator")
+    if not (math.isfinite(d_mm) and d_mm > 0):
+        raise BadInput(f"expected a positive distance in mm, got {d_mm:g}", where="--d-mm")
+    enc = encoders or EncoderModel.paper()
+    check_excitation(session, enc)
+    sigma_rad = np.radians(enc.sigma_deg())
+    sigma_p = heel_sigma_mm if heel_sigma_mm is not None else enc.heel_sigma_mm()
+    meas = np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg])
+    heel = session.heel_mm
+    n = session.n
+
+    # --- global search: fixed anatomically spread starts -----------------------------------
+    sub = _spread_subset(n, SEARCH_SUBSET) if n > SEARCH_SUBSET else np.arange(n)
+    tried = []
+    best = None
+    total_time = 0.0
+    for start in STARTS_DEG:
+        ax0 = _rig_frame_angles(start, side)
+        x0 = _x0(ax0, meas[sub], heel[sub] if heel is not None else None)
+        try:
+            x, f, status, dt = _solve_once(meas[sub], heel[sub] if heel is not None else None, sigma_rad, sigma_p,
+                                           d_mm, estimator, x0)
+        except RuntimeError as exc:  # CasADi evaluation errors
+            tried.append({"start_deg": list(start), "status": f"error: {exc}"})
+            continue
+        total_time += dt
+        ok = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+        tried.append({"start_deg": list(start), "status": status, "objective": f})
+        if ok and (best is None or f < best[1] - 1e-9):
+            best = (x, f, status)
+    if best is None:
+        raise SolverFailure(f"{session.source}: Ipopt did not converge from any of {len(STARTS_DEG)} starts "
+                            f"({'; '.join(t['status'] for t in tried)})")
+    x, f, status = best
+    if n > SEARCH_SUBSET:  # polish on all samples from the best subset solution
+        x0 = _x0(x[:4], meas, heel)
+        if heel is not None:
+            x0[-11:] = x[-11:]
+        x, f, status, dt = _solve_once(meas, heel, sigma_rad, sigma_p, d_mm, estimator, x0)
+        total_time += dt
+        if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            raise SolverFailure(f"{session.source}: Ipopt failed polishing the best start on all {n} samples ({status})")
+
+    _, lay = build_solver(n, heel is not None, estimator, True)
+    # --- position bound: did L1 + L2 <= d cut into the fit? ----------------------------------
+    if heel is not None:
+        l1, l2 = x[lay.aux()]
+        if l1 + l2 > d_mm * (1 - 1e-6):
+            xu, fu, stu, _ = _solve_once(meas, heel, sigma_rad, sigma_p, d_mm, estimator, x, constrained=False)
+            L = xu[lay.lengths()]
+            need = float(np.linalg.norm(L[3:6]) + np.linalg.norm(L[6:9]))
+            if need > d_mm * (1 + 1e-4) and fu < f - 1e-3 * max(1.0, abs(f)):
+                raise BadInput(f"--d-mm {d_mm:g} is smaller than the data allow: with the hinge points on the "
+                               f"identified axes the chain needs L1 + L2 >= {need:.2f} mm (infeasible)", where="--d-mm")
+
+    # --- uncertainty --------------------------------------------------------------------
+    p = pack_parameters(np.radians(meas), sigma_rad, heel, sigma_p, d_mm)
+    cv = info.covariance(x, p, lay, estimator, np.radians(meas), sigma_rad)
+    cov_axes = cv["cov"][:4, :4]
+    ut = info.axis_uncertainty((x[0], x[1]), cov_axes[:2, :2])
+    us = info.axis_uncertainty((x[2], x[3]), cov_axes[2:, 2:])
+    if not (np.isfinite(ut.sd_deg) and np.isfinite(us.sd_deg)) or max(ut.sd_deg, us.sd_deg) > MAX_AXIS_SD_DEG \
+            or cv["min_axis_information"] <= 0:
+        worst = "TTJ" if ut.sd_deg >= us.sd_deg else "STJ"
+        raise Degenerate(f"{session.source}: the samples do not determine the {worst} axis (predicted error "
+                         f"{max(ut.sd_deg, us.sd_deg):.3g} deg, 1 sigma): the poses excite too little rotation about it; "
+                         f"use larger excursions of both gimbals (e.g. grid:15:5) or more samples")
+
+    # --- canonical axes, anatomical frame ---------------------------------------------------
+    q = x[lay.joint()].reshape(n, 2)
+    T_rig = kin.axis_from_angles(x[0], x[1])
+    S_rig = kin.axis_from_angles(x[2], x[3])
+    mirror = kin.mirror_z if side == "left" else (lambda v: np.asarray(v, float))
+    T_can, tz, ty = canonical_axis(mirror(T_rig), TTJ_NOMINAL_DEG)
+    S_can, pz, py = canonical_axis(mirror(S_rig), STJ_NOMINAL_DEG)
+    sa = 1.0 if float(mirror(T_can) @ T_rig) > 0 else -1.0  # joint angles follow the axis sign
+    sb = 1.0 if float(mirror(S_can) @ S_rig) > 0 else -1.0
+    alpha_deg, beta_deg = np.degrees(q[:, 0]) * sa, np.degrees(q[:, 1]) * sb
+
+    r = cv["residual"]
+    rot_res = np.zeros(n)
+    Rr = np.zeros((n, 3))
+    for i in range(n):
+        Rp = kin.platform_rotation(*np.radians(meas[i]))
+        Rf = kin.foot_rotation(T_rig, S_rig, q[i, 0], q[i, 1])
+        Rr[i] = kin.rotation_error(Rp, Rf)
+    rot_res = np.degrees(np.linalg.norm(Rr, axis=1))
+    pos_res = None
+    positions = None
+    lines = None
+    if heel is not None:
+        L = x[lay.lengths()]
+        pos_res = np.linalg.norm(r[3 * n:].reshape(n, 3), axis=1) * sigma_p
+        ab, bc, cP = L[0:3], L[3:6], L[6:9]
+        P0 = ab + bc + cP
+        b_pt, c_pt = ab, ab + bc
+        lines = {
+            "ttj_line": {"point_mm": _nearest_on_line(b_pt, T_rig, P0), "direction": T_rig},
+            "stj_line": {"point_mm": _nearest_on_line(c_pt, S_rig, P0), "direction": S_rig},
+            "heel_neutral_mm": P0,
+        }
+        # positions in the anatomical frame (mirrored back for a left foot)
+        lines = {k: ({kk: mirror(vv).round(6).tolist() for kk, vv in v.items()} if isinstance(v, dict)
+                     else mirror(v).round(6).tolist()) for k, v in lines.items()}
+        lines["chain_length_mm"] = float(np.linalg.norm(bc) + np.linalg.norm(cP))
+        positions = Positions(tuple(mirror(ab).round(6)), tuple(mirror(bc).round(6)), tuple(mirror(cP).round(6)), float(d_mm))
+
+    fit = {
+        "n_samples": n,
+        "estimator": estimator,
+        "rms_residual": float(np.sqrt(np.mean(rot_res ** 2))),
+        "rms_residual_unit": "deg (orientation misfit per sample)",
+        "solver_status": status,
+        "solve_time_s": total_time,
+        "objective": f,
+        "chi2": cv["chi2"],
+        "dof": cv["dof"],
+        "residual_variance_ratio": cv["s2"],
+        "weights": {"sigma_deg": enc.sigma_deg().round(6).tolist(), "heel_sigma_mm": sigma_p if heel is not None else None,
+                    "note": "residuals divided by each measurement's resolution: quantisation step/sqrt(12) (+ noise, play)"},
+        "starts": tried,
+    }
+    if pos_res is not None:
+        fit["rms_position_residual_mm"] = float(np.sqrt(np.mean(pos_res ** 2)))
+    extra = {
+        "samples": [{"alpha_deg": round(float(a), 6), "beta_deg": round(float(b), 6), "residual_deg": round(float(e), 6)}
+                    for a, b, e in zip(alpha_deg, beta_deg, rot_res)],
+        "fit": fit,
+        "ttj_extra": {"sd_deg": ut.sd_deg},
+        "stj_extra": {"sd_deg": us.sd_deg},
+        "covariance_axes_deg2": (np.degrees(np.degrees(cov_axes))).round(9).tolist(),
+    }
+    if lines is not None:
+        extra["positions_extra"] = lines
+    model = PatientModel(tz, ty, pz, py, side=side, positions=positions, ttj_ci95_deg=ut.ci95_deg,
+                         stj_ci95_deg=us.ci95_deg, extra=extra)
+    return Identification(model, {"ttj": ut.sd_deg, "stj": us.sd_deg}, {"ttj": ut.ci95_deg, "stj": us.ci95_deg},
+                          fit["rms_residual"], fit.get("rms_position_residual_mm"), n, estimator, status, total_time, f,
+                          alpha_deg, beta_deg, rot_res, pos_res, cov_axes, tried, lines)
+
+
+def _nearest_on_line(point: np.ndarray, direction: np.ndarray, target: np.ndarray) -> np.ndarray:
+    u = direction / np.linalg.norm(direction)
+    return point + u * float((target - point) @ u)

@@ -1,0 +1,176 @@
+"""Session CSV (rig → identify): reading with clear errors, and writing.
+
+Columns (interfaces.md): ``psi_deg, theta_deg, phi_deg`` required; ``px_mm, py_mm, pz_mm`` (heel
+point P in A) and ``t_s`` optional; ``#`` lines are comments. A tired clinician's mistakes are
+caught here with one line naming the file, row and column: misspelled or missing columns, a
+duplicated header, cells that are not numbers, NaN/inf, an empty file, positions on some rows only,
+and angles outside the rig's mechanical range (usually a radians/degrees mix-up).
+"""
+from __future__ import annotations
+
+import csv
+import difflib
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ankle_ocp.errors import BadInput
+
+REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
+POSITION = ("px_mm", "py_mm", "pz_mm")
+OPTIONAL = POSITION + ("t_s",)
+KNOWN = REQUIRED + OPTIONAL
+#: mechanical range of each measured angle (deg): gimbals ±90 (never near gimbal lock in use),
+#: platform yaw ±180 (a full turn is impossible with a foot on it)
+MECHANICAL_RANGE_DEG = {"psi_deg": 60.0, "theta_deg": 60.0, "phi_deg": 90.0}
+
+
+@dataclass
+class Session:
+    """Measured samples: gimbal angles, platform yaw, optionally heel positions and times."""
+
+    psi_deg: np.ndarray
+    theta_deg: np.ndarray
+    phi_deg: np.ndarray
+    heel_mm: np.ndarray | None = None  # (n, 3)
+    t_s: np.ndarray | None = None
+    source: str = "session"
+    comments: list[str] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return int(len(self.psi_deg))
+
+    @property
+    def has_positions(self) -> bool:
+        return self.heel_mm is not None
+
+    def angles_rad(self) -> np.ndarray:
+        """(n, 3) array of (ψ, θ, φ) in radians."""
+        return np.radians(np.column_stack([self.psi_deg, self.theta_deg, self.phi_deg]))
+
+
+def write_session(session: Session, path: str | Path, comments: list[str] | None = None) -> None:
+    """Write a session CSV (comments first, then the header and one row per sample)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols = list(REQUIRED)
+    data = [session.psi_deg, session.theta_deg, session.phi_deg]
+    if session.heel_mm is not None:
+        cols += list(POSITION)
+        data += [session.heel_mm[:, 0], session.heel_mm[:, 1], session.heel_mm[:, 2]]
+    if session.t_s is not None:
+        cols.append("t_s")
+        data.append(session.t_s)
+    with open(path, "w", newline="") as f:
+        for c in comments or session.comments:
+            f.write(f"# {c}\n")
+        w = csv.writer(f)
+        w.writerow(cols)
+        for row in zip(*data):
+            w.writerow([f"{x:.6f}" for x in row])
+
+
+def _suggest(name: str) -> str:
+    close = difflib.get_close_matches(name, KNOWN, n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def read_session(path: str | Path) -> Session:
+    """Read and validate a session CSV; raise :class:`BadInput` naming the row/column at fault."""
+    path = Path(path)
+    src = str(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise BadInput("no such file", file=src) from None
+    except (IsADirectoryError, PermissionError) as exc:
+        raise BadInput(f"cannot read ({exc.__class__.__name__})", file=src) from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise BadInput("not a text CSV file (cannot decode as UTF-8)", file=src) from None
+
+    comments: list[str] = []
+    rows: list[tuple[int, list[str]]] = []
+    for lineno, line in enumerate(io.StringIO(text), start=1):
+        s = line.strip()
+        if not s:
+            continue
+        if s.startswith("#"):
+            comments.append(s[1:].strip())
+            continue
+        rows.append((lineno, next(csv.reader([line]))))
+    if not rows:
+        raise BadInput("empty file: expected a header row with psi_deg, theta_deg, phi_deg and one row per sample", file=src)
+
+    header_line, header = rows[0]
+    header = [h.strip() for h in header]
+    seen: set[str] = set()
+    for h in header:
+        if h in seen:
+            raise BadInput(f"column {h!r} appears twice in the header", file=src, where=f"line {header_line}")
+        seen.add(h)
+        if h not in KNOWN:
+            raise BadInput(f"unknown column {h!r}{_suggest(h)}; expected {', '.join(REQUIRED)} and optionally {', '.join(OPTIONAL)}",
+                           file=src, where=f"line {header_line}")
+    for r in REQUIRED:
+        if r not in header:
+            raise BadInput(f"missing required column {r!r}; the header has {', '.join(header)}", file=src, where=f"line {header_line}")
+    pos_present = [p for p in POSITION if p in header]
+    if pos_present and len(pos_present) != 3:
+        missing = [p for p in POSITION if p not in header]
+        raise BadInput(f"position columns need all of px_mm, py_mm, pz_mm; missing {', '.join(missing)}", file=src, where=f"line {header_line}")
+
+    body = rows[1:]
+    if not body:
+        raise BadInput("no samples after the header", file=src)
+    idx = {h: i for i, h in enumerate(header)}
+    values = {h: [] for h in header}
+    pos_rows = 0
+    for lineno, cells in body:
+        cells = [c.strip() for c in cells]
+        if cells == header:
+            raise BadInput("the header row is repeated (two files pasted together?)", file=src, where=f"line {lineno}")
+        if len(cells) != len(header):
+            raise BadInput(f"expected {len(header)} cells ({', '.join(header)}), found {len(cells)}", file=src, where=f"line {lineno}")
+        row_has_pos = None
+        for h in header:
+            cell = cells[idx[h]]
+            if h in POSITION:
+                has = cell != ""
+                if row_has_pos is None:
+                    row_has_pos = has
+                elif row_has_pos != has:
+                    raise BadInput("px_mm, py_mm, pz_mm must be all given or all empty", file=src, where=f"line {lineno}, column {h}")
+                if not has:
+                    values[h].append(math.nan)
+                    continue
+            try:
+                v = float(cell)
+            except ValueError:
+                raise BadInput(f"expected a number, found {cell!r}", file=src, where=f"line {lineno}, column {h}") from None
+            if not math.isfinite(v):
+                raise BadInput(f"expected a finite number, found {cell!r}", file=src, where=f"line {lineno}, column {h}")
+            lim = MECHANICAL_RANGE_DEG.get(h)
+            if lim is not None and abs(v) > lim:
+                hint = " (a value in radians mixed with degrees? or a raw encoder count?)"
+                raise BadInput(f"{v:g} deg is outside the rig's mechanical range of ±{lim:g} deg{hint}", file=src, where=f"line {lineno}, column {h}")
+            values[h].append(v)
+        if row_has_pos:
+            pos_rows += 1
+    n = len(body)
+    heel = None
+    if pos_present:
+        if 0 < pos_rows < n:
+            first_missing = next(ln for (ln, c), v in zip(body, values["px_mm"]) if math.isnan(v))
+            raise BadInput(f"position columns are filled on {pos_rows} of {n} rows only; give them on every row or on none",
+                           file=src, where=f"line {first_missing}")
+        if pos_rows == n:
+            heel = np.column_stack([values[p] for p in POSITION]).astype(float)
+    t = np.array(values["t_s"], float) if "t_s" in header else None
+    return Session(np.array(values["psi_deg"], float), np.array(values["theta_deg"], float),
+                   np.array(values["phi_deg"], float), heel, t, source=src, comments=comments)
