@@ -1,0 +1,105 @@
+# hil/Makefile -- firmware (ATmega2560, Debian avr-gcc + Arduino core), simavr emulator and the
+# native parser test. Outputs go to hil/build/ (gitignored).
+#   make -C hil firmware    -> build/firmware/ankle_rig.elf/.hex (prints avr-size)
+#   make -C hil emulator    -> firmware + build/emulator/ankle_emu
+#   make -C hil test-parser -> build/test/test_parser (native gcc, hilproto.c)
+# When run as root and the Debian packages are missing, they are installed with apt-get.
+
+HERE := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
+BUILD ?= $(HERE)/build
+ARDUINO_DIR ?= /usr/share/arduino
+CORE_DIR := $(ARDUINO_DIR)/hardware/arduino/avr/cores/arduino
+VARIANT_DIR := $(ARDUINO_DIR)/hardware/arduino/avr/variants/mega
+SKETCH_DIR := $(HERE)/firmware/ankle_rig
+PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev
+
+AVR_CC := avr-gcc
+AVR_CXX := avr-g++
+AVR_SIZE := avr-size
+AVR_OBJCOPY := avr-objcopy
+CC ?= cc
+
+MCU_FLAGS := -mmcu=atmega2560 -DF_CPU=16000000L -DARDUINO=10819 -DARDUINO_AVR_MEGA2560 -DARDUINO_ARCH_AVR
+COMMON := $(MCU_FLAGS) -Os -flto -ffunction-sections -fdata-sections -Wall \
+          -DSERIAL_RX_BUFFER_SIZE=128 -DSERIAL_TX_BUFFER_SIZE=128 \
+          -I$(CORE_DIR) -I$(VARIANT_DIR) -I$(SKETCH_DIR)
+AVR_CFLAGS := $(COMMON) -std=gnu11
+AVR_CXXFLAGS := $(COMMON) -std=gnu++11 -fpermissive -fno-exceptions -fno-threadsafe-statics \
+                -DDECIMAL_DIG=__DECIMAL_DIG__
+AVR_LDFLAGS := $(MCU_FLAGS) -Os -flto -fuse-linker-plugin -Wl,--gc-sections
+
+FW_BUILD := $(BUILD)/firmware
+CORE_C := $(wildcard $(CORE_DIR)/*.c)
+CORE_CPP := $(wildcard $(CORE_DIR)/*.cpp)
+CORE_S := $(wildcard $(CORE_DIR)/*.S)
+CORE_OBJ := $(patsubst $(CORE_DIR)/%,$(FW_BUILD)/core/%.o,$(CORE_C) $(CORE_CPP) $(CORE_S))
+SKETCH_SRC := $(SKETCH_DIR)/ankle_rig.ino $(SKETCH_DIR)/hilproto.c
+SKETCH_HDR := $(wildcard $(SKETCH_DIR)/*.h)
+ELF := $(FW_BUILD)/ankle_rig.elf
+
+EMU_BUILD := $(BUILD)/emulator
+EMU := $(EMU_BUILD)/ankle_emu
+EMU_SRC := $(wildcard $(HERE)/emulator/*.c)
+EMU_HDR := $(wildcard $(HERE)/emulator/*.h)
+EMU_CFLAGS := -O2 -g -Wall -std=gnu11 -I/usr/include/simavr
+EMU_LIBS := -lsimavr -lsimavrparts -lutil -lpthread -lm -lelf
+
+TEST_BIN := $(BUILD)/test/test_parser
+
+.PHONY: all firmware emulator test-parser deps clean
+
+all: emulator test-parser
+
+deps:
+	@missing=""; for p in $(PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then echo "installing:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	  else echo "missing Debian packages:$$missing (run as root or: sudo apt-get install$$missing)" >&2; exit 1; fi; \
+	fi
+
+firmware: deps $(ELF)
+
+$(FW_BUILD)/core/%.c.o: $(CORE_DIR)/%.c | deps
+	@mkdir -p $(dir $@)
+	$(AVR_CC) $(AVR_CFLAGS) -c $< -o $@
+$(FW_BUILD)/core/%.cpp.o: $(CORE_DIR)/%.cpp | deps
+	@mkdir -p $(dir $@)
+	$(AVR_CXX) $(AVR_CXXFLAGS) -c $< -o $@
+$(FW_BUILD)/core/%.S.o: $(CORE_DIR)/%.S | deps
+	@mkdir -p $(dir $@)
+	$(AVR_CC) $(MCU_FLAGS) -x assembler-with-cpp -flto -I$(CORE_DIR) -I$(VARIANT_DIR) -c $< -o $@
+
+$(FW_BUILD)/core.a: $(CORE_OBJ)
+	rm -f $@
+	avr-gcc-ar rcs $@ $^
+
+$(FW_BUILD)/ankle_rig.ino.o: $(SKETCH_DIR)/ankle_rig.ino $(SKETCH_HDR)
+	@mkdir -p $(dir $@)
+	$(AVR_CXX) $(AVR_CXXFLAGS) -x c++ -c $< -o $@
+$(FW_BUILD)/hilproto.c.o: $(SKETCH_DIR)/hilproto.c $(SKETCH_HDR)
+	@mkdir -p $(dir $@)
+	$(AVR_CC) $(AVR_CFLAGS) -c $< -o $@
+
+$(ELF): $(FW_BUILD)/ankle_rig.ino.o $(FW_BUILD)/hilproto.c.o $(FW_BUILD)/core.a
+	$(AVR_CXX) $(AVR_LDFLAGS) -o $@ $(FW_BUILD)/ankle_rig.ino.o $(FW_BUILD)/hilproto.c.o $(FW_BUILD)/core.a -lm
+	$(AVR_OBJCOPY) -O ihex -R .eeprom $@ $(FW_BUILD)/ankle_rig.hex
+	@echo "firmware size (ATmega2560: 262144 B flash, 8192 B RAM; data+bss = static RAM):"
+	@$(AVR_SIZE) -A $@ | awk '/^\.text|^\.data|^\.bss/ {print "  " $$1 " " $$2 " B"}'
+	@$(AVR_SIZE) $@
+
+emulator: firmware $(EMU)
+
+$(EMU): $(EMU_SRC) $(EMU_HDR) | deps
+	@mkdir -p $(dir $@)
+	$(CC) $(EMU_CFLAGS) -o $@ $(EMU_SRC) $(EMU_LIBS)
+
+test-parser: $(TEST_BIN)
+
+$(TEST_BIN): $(HERE)/firmware/test/test_parser.c $(SKETCH_DIR)/hilproto.c $(SKETCH_DIR)/hilproto.h
+	@mkdir -p $(dir $@)
+	$(CC) -O1 -g -Wall -Wextra -std=c99 -fsanitize=address,undefined -fno-omit-frame-pointer \
+	  -I$(SKETCH_DIR) -o $@ $(HERE)/firmware/test/test_parser.c $(SKETCH_DIR)/hilproto.c
+
+clean:
+	rm -rf $(BUILD)

@@ -1,0 +1,528 @@
+/* ankle_rig.ino -- firmware of the gyroscopic ankle rig (Arduino Mega2560 + L298N).
+ *
+ * Two worm-geared DC motors drive the outer (psi) and inner (theta) gimbals; three quadrature
+ * encoders (psi, theta, passive platform yaw phi) are decoded x4 in external-interrupt ISRs.
+ * A 1 kHz control loop (micros()-scheduled in loop()) interpolates the streamed setpoints, runs a
+ * PID position controller per gimbal and enforces all safety checks itself:
+ *   - setpoints outside the position limits or faster than the velocity limit are refused,
+ *   - communication watchdog (200 ms without a valid frame while enabled -> motors off, latched),
+ *   - ESTOP command, patient stop button (normally closed), stall check, hard position limit.
+ * Host protocol: hil/PROTOCOL.md (COBS frames, CRC-16/XMODEM), parser in hilproto.c.
+ * Serial output is never blocking: frames go to a software queue that is drained as
+ * Serial.availableForWrite() allows, so the loop keeps its rate.
+ */
+#include <Arduino.h>
+#include <avr/interrupt.h>
+#include <util/atomic.h>
+#include "pins.h"
+#include "config.h"
+#include "hilproto.h"
+
+/* ---------------- prototypes (no IDE-generated prototypes in this build) ---------------- */
+static void setupEncoders(void);
+static void setupMotors(void);
+static void setMotor(uint8_t axis, int16_t duty);
+static void controlTick(void);
+static void handleFrame(const hp_msg_t *m);
+static void handleSetpoint(const hp_msg_t *m);
+static void sendAck(uint8_t type, uint8_t seq);
+static void sendNack(uint8_t type, uint8_t seq, uint8_t code);
+static void sendHelloReply(uint8_t seq, uint8_t ok);
+static void sendStatus(uint8_t seq);
+static void sendTelemetry(void);
+static uint8_t queueFrame(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len);
+static void serviceTx(void);
+static void serviceRx(void);
+static void latchFault(uint16_t bits);
+static void disableMotors(void);
+static uint8_t stopButtonOpen(void);
+static uint16_t rejectedTotal(void);
+
+/* ---------------- fault bits (same values as hil/rig.py) ---------------- */
+#define FAULT_WATCHDOG    0x0001
+#define FAULT_ESTOP       0x0002
+#define FAULT_STOP_BUTTON 0x0004
+#define FAULT_STALL_PSI   0x0008
+#define FAULT_STALL_THETA 0x0010
+#define FAULT_LIMIT_PSI   0x0020
+#define FAULT_LIMIT_THETA 0x0040
+#define FAULT_ENCODER     0x0080
+
+/* ---------------- encoders ---------------- */
+/* state = (A << 1) | B; forward (A leads): 0 -> 2 -> 3 -> 1 -> 0. 2 = impossible (lost edge). */
+static const int8_t QDEC[16] = {
+    /* old 0 */ 0, -1, +1, 2,
+    /* old 1 */ +1, 0, 2, -1,
+    /* old 2 */ -1, 2, 0, +1,
+    /* old 3 */ 2, +1, -1, 0,
+};
+static volatile int32_t enc_count[3];
+static volatile uint8_t enc_state[3];
+static volatile uint8_t enc_errors[3];
+
+static inline void encStep(uint8_t i, uint8_t s)
+{
+    int8_t d = QDEC[(enc_state[i] << 2) | s];
+    enc_state[i] = s;
+    if (d == 2) {
+        if (enc_errors[i] != 255) enc_errors[i]++;
+    } else {
+        enc_count[i] += d;
+    }
+}
+static inline uint8_t psiState(void)   { uint8_t p = ENC_PSI_PIN;   return ((p >> 3) & 2) | ((p >> 5) & 1); }
+static inline uint8_t thetaState(void) { uint8_t p = ENC_THETA_PIN; return ((p << 1) & 2) | ((p >> 1) & 1); }
+static inline uint8_t phiState(void)   { uint8_t p = ENC_PHI_PIN;   return ((p >> 1) & 2) | ((p >> 3) & 1); }
+
+ISR(INT4_vect) { encStep(0, psiState()); }
+ISR(INT5_vect, ISR_ALIASOF(INT4_vect));
+ISR(INT0_vect) { encStep(1, thetaState()); }
+ISR(INT1_vect, ISR_ALIASOF(INT0_vect));
+ISR(INT2_vect) { encStep(2, phiState()); }
+ISR(INT3_vect, ISR_ALIASOF(INT2_vect));
+
+static void setupEncoders(void)
+{
+    pinMode(PIN_PSI_A, INPUT_PULLUP);
+    pinMode(PIN_PSI_B, INPUT_PULLUP);
+    pinMode(PIN_THETA_A, INPUT_PULLUP);
+    pinMode(PIN_THETA_B, INPUT_PULLUP);
+    pinMode(PIN_PHI_A, INPUT_PULLUP);
+    pinMode(PIN_PHI_B, INPUT_PULLUP);
+    enc_state[0] = psiState();
+    enc_state[1] = thetaState();
+    enc_state[2] = phiState();
+    /* any logical change: ISCn1:0 = 01 */
+    EICRA = _BV(ISC00) | _BV(ISC10) | _BV(ISC20) | _BV(ISC30);
+    EICRB = (EICRB & ~(_BV(ISC41) | _BV(ISC51))) | _BV(ISC40) | _BV(ISC50);
+    EIFR = 0x3F;
+    EIMSK |= 0x3F;
+}
+
+/* ---------------- motors ---------------- */
+static void setupMotors(void)
+{
+    pinMode(PIN_IN1, OUTPUT); pinMode(PIN_IN2, OUTPUT);
+    pinMode(PIN_IN3, OUTPUT); pinMode(PIN_IN4, OUTPUT);
+    digitalWrite(PIN_IN1, LOW); digitalWrite(PIN_IN2, LOW);
+    digitalWrite(PIN_IN3, LOW); digitalWrite(PIN_IN4, LOW);
+    pinMode(PIN_ENA, OUTPUT); pinMode(PIN_ENB, OUTPUT);
+    /* Timers 3/4 are set to phase-correct 8-bit PWM by the core's init(); connect OCnA. */
+    PWM_PSI_OCR = 0;
+    PWM_THETA_OCR = 0;
+    PWM_PSI_TCCR |= _BV(PWM_PSI_COM);
+    PWM_THETA_TCCR |= _BV(PWM_THETA_COM);
+}
+
+static int16_t duty_out[2];
+
+static void setMotor(uint8_t axis, int16_t duty)
+{
+    uint8_t mag;
+    if (duty > DUTY_MAX) duty = DUTY_MAX;
+    if (duty < -DUTY_MAX) duty = -DUTY_MAX;
+    duty_out[axis] = duty;
+    mag = (uint8_t)(duty < 0 ? -duty : duty);
+    if (axis == 0) {
+        /* IN1/IN2 = PA0/PA1 */
+        PORTA = (PORTA & ~0x03) | (duty > 0 ? 0x01 : duty < 0 ? 0x02 : 0x00);
+        PWM_PSI_OCR = mag;
+    } else {
+        PORTA = (PORTA & ~0x0C) | (duty > 0 ? 0x04 : duty < 0 ? 0x08 : 0x00);
+        PWM_THETA_OCR = mag;
+    }
+}
+
+/* ---------------- state ---------------- */
+static hp_parser_t parser;
+static uint16_t fault;            /* latched fault bits */
+static uint8_t enabled;
+static uint8_t hello_ok;
+static uint16_t nack_count, refused_count;
+static uint16_t rx_quiet_ms;      /* ms since the last valid frame */
+static uint32_t loop_count;
+static uint8_t tele_seq;
+static uint16_t tele_period_ms = 1000 / TELEMETRY_RATE_HZ;
+static uint16_t tele_timer;
+static uint8_t tele_due;
+
+typedef struct {
+    int32_t cmd_q8;         /* commanded position, counts x 256 */
+    int32_t ramp_start_q8;
+    int32_t target_q8;      /* latest accepted setpoint */
+    uint16_t ramp_len, ramp_k;
+    float integ;            /* integral term (duty) */
+    float vel;              /* filtered measured velocity, counts/s */
+    int32_t last_count;
+    int32_t stall_ref;
+    uint16_t stall_ms;
+} axis_t;
+static axis_t ax[2];
+
+static uint8_t stopButtonOpen(void) { return (STOP_PINREG >> STOP_BIT) & 1; }
+
+static void disableMotors(void)
+{
+    setMotor(0, 0);
+    setMotor(1, 0);
+    enabled = 0;
+}
+
+static void latchFault(uint16_t bits)
+{
+    fault |= bits;
+    disableMotors();
+}
+
+static uint16_t rejectedTotal(void)
+{
+    return (uint16_t)(parser.cnt.bad_cobs + parser.cnt.truncated + parser.cnt.bad_crc +
+                      parser.cnt.unknown_type + parser.cnt.bad_length + parser.cnt.oversize);
+}
+
+/* ---------------- 1 kHz control tick ---------------- */
+static void controlTick(void)
+{
+    int32_t c[2];
+    uint8_t i;
+    loop_count++;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+        c[0] = enc_count[0];
+        c[1] = enc_count[1];
+    }
+
+    /* safety checks, host independent */
+    if (stopButtonOpen()) latchFault(FAULT_STOP_BUTTON);
+    if (rx_quiet_ms < 60000) rx_quiet_ms++;
+    if (enabled && rx_quiet_ms > WATCHDOG_MS) latchFault(FAULT_WATCHDOG);
+    if (enabled && (c[0] > HARD_LIMIT_COUNTS || c[0] < -HARD_LIMIT_COUNTS)) latchFault(FAULT_LIMIT_PSI);
+    if (enabled && (c[1] > HARD_LIMIT_COUNTS || c[1] < -HARD_LIMIT_COUNTS)) latchFault(FAULT_LIMIT_THETA);
+    if (enabled && (enc_errors[0] || enc_errors[1])) latchFault(FAULT_ENCODER);
+
+    for (i = 0; i < 2; i++) {
+        axis_t *a = &ax[i];
+        float v = (float)(c[i] - a->last_count) * (float)CONTROL_RATE_HZ;
+        a->vel += VEL_FILTER * (v - a->vel);
+        a->last_count = c[i];
+        if (!enabled) {
+            a->integ = 0;
+            a->stall_ms = 0;
+            a->stall_ref = c[i];
+            continue;
+        }
+        /* linear interpolation of the streamed setpoints, rate limited to VMAX */
+        int32_t want = a->target_q8;
+        if (a->ramp_k < a->ramp_len) {
+            a->ramp_k++;
+            want = a->ramp_start_q8 +
+                   (int32_t)(((int64_t)(a->target_q8 - a->ramp_start_q8) * a->ramp_k) / a->ramp_len);
+        }
+        int32_t step = want - a->cmd_q8;
+        const int32_t max_step = ((int32_t)VMAX_COUNTS_S * 256L) / CONTROL_RATE_HZ;
+        if (step > max_step) step = max_step;
+        if (step < -max_step) step = -max_step;
+        a->cmd_q8 += step;
+        float vcmd = (float)step * ((float)CONTROL_RATE_HZ / 256.0f);
+
+        /* PID with feed-forward, output limit and conditional-integration anti-windup */
+        float e = (float)a->cmd_q8 * (1.0f / 256.0f) - (float)c[i];
+        float u_pd = PID_KP * e - PID_KD * a->vel + PID_KFF * vcmd;
+        float u = u_pd + a->integ;
+        uint8_t sat_hi = u > DUTY_MAX, sat_lo = u < -DUTY_MAX;
+        if (!((sat_hi && e > 0) || (sat_lo && e < 0))) {
+            a->integ += PID_KI * e * (1.0f / CONTROL_RATE_HZ);
+            if (a->integ > PID_I_LIMIT) a->integ = PID_I_LIMIT;
+            if (a->integ < -PID_I_LIMIT) a->integ = -PID_I_LIMIT;
+        }
+        u = u_pd + a->integ;
+        if (u > DUTY_MAX) u = DUTY_MAX;
+        if (u < -DUTY_MAX) u = -DUTY_MAX;
+        int16_t d = (int16_t)(u >= 0 ? u + 0.5f : u - 0.5f);
+
+        /* stall: (near) full drive and no encoder motion */
+        if ((d >= STALL_DUTY || d <= -STALL_DUTY) && c[i] == a->stall_ref) {
+            if (++a->stall_ms >= STALL_MS) {
+                latchFault(i == 0 ? FAULT_STALL_PSI : FAULT_STALL_THETA);
+                continue;
+            }
+        } else {
+            a->stall_ms = 0;
+            a->stall_ref = c[i];
+        }
+        setMotor(i, d);
+    }
+    if (!enabled) {
+        setMotor(0, 0);
+        setMotor(1, 0);
+    }
+
+    if (++tele_timer >= tele_period_ms) {
+        tele_timer = 0;
+        tele_due = 1;
+    }
+    /* LED: on while enabled, 2 Hz blink on fault */
+    digitalWrite(PIN_LED, enabled ? HIGH : (fault && (loop_count & 256)) ? HIGH : LOW);
+}
+
+/* ---------------- transmit queue ---------------- */
+#define TXQ_SIZE 256
+static uint8_t txq[TXQ_SIZE];
+static uint16_t txq_head, txq_tail;   /* head = write, tail = read */
+
+static uint16_t txqFree(void) { return (uint16_t)(TXQ_SIZE - 1 - ((txq_head - txq_tail) & (TXQ_SIZE - 1))); }
+
+static uint8_t queueFrame(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len)
+{
+    uint8_t out[HP_MAX_ENCODED + 2];
+    uint8_t n = hp_encode(type, seq, body, len, out, sizeof(out));
+    uint8_t i;
+    if (n == 0 || txqFree() < n) return 0;
+    for (i = 0; i < n; i++) {
+        txq[txq_head] = out[i];
+        txq_head = (txq_head + 1) & (TXQ_SIZE - 1);
+    }
+    return 1;
+}
+
+static void serviceTx(void)
+{
+    int room = Serial.availableForWrite();
+    while (room-- > 0 && txq_tail != txq_head) {
+        Serial.write(txq[txq_tail]);
+        txq_tail = (txq_tail + 1) & (TXQ_SIZE - 1);
+    }
+}
+
+static void sendAck(uint8_t type, uint8_t seq)
+{
+    queueFrame(HP_ACK, seq, &type, 1);
+}
+
+static void sendNack(uint8_t type, uint8_t seq, uint8_t code)
+{
+    uint8_t b[2] = {type, code};
+    nack_count++;
+    queueFrame(HP_NACK, seq, b, 2);
+}
+
+static void sendHelloReply(uint8_t seq, uint8_t ok)
+{
+    uint8_t b[HP_HELLO_REPLY_LEN];
+    b[0] = HP_PROTOCOL_VERSION;
+    b[1] = FW_VERSION_MAJOR; b[2] = FW_VERSION_MINOR; b[3] = FW_VERSION_PATCH;
+    b[4] = ok;
+    hp_put_u16(b + 5, CPR_PSI);
+    hp_put_u16(b + 7, CPR_THETA);
+    hp_put_u16(b + 9, CPR_PHI);
+    hp_put_u16(b + 11, CONTROL_RATE_HZ);
+    hp_put_u16(b + 13, SETPOINT_RATE_HZ);
+    hp_put_u16(b + 15, (uint16_t)(int16_t)LIMIT_MIN_COUNTS);
+    hp_put_u16(b + 17, (uint16_t)(int16_t)LIMIT_MAX_COUNTS);
+    hp_put_u16(b + 19, (uint16_t)(int16_t)LIMIT_MIN_COUNTS);
+    hp_put_u16(b + 21, (uint16_t)(int16_t)LIMIT_MAX_COUNTS);
+    hp_put_u16(b + 23, VMAX_COUNTS_S);
+    hp_put_u16(b + 25, VMAX_COUNTS_S);
+    hp_put_u16(b + 27, (uint16_t)(1000 / tele_period_ms));
+    queueFrame(HP_HELLO_REPLY, seq, b, sizeof(b));
+}
+
+static void sendStatus(uint8_t seq)
+{
+    uint8_t b[HP_STATUS_LEN];
+    hp_put_u16(b + 0, parser.cnt.frames_ok);
+    hp_put_u16(b + 2, parser.cnt.bad_cobs);
+    hp_put_u16(b + 4, parser.cnt.truncated);
+    hp_put_u16(b + 6, parser.cnt.bad_crc);
+    hp_put_u16(b + 8, parser.cnt.unknown_type);
+    hp_put_u16(b + 10, parser.cnt.bad_length);
+    hp_put_u16(b + 12, parser.cnt.oversize);
+    hp_put_u16(b + 14, nack_count);
+    hp_put_u16(b + 16, refused_count);
+    hp_put_u16(b + 18, fault);
+    queueFrame(HP_STATUS, seq, b, sizeof(b));
+}
+
+static void sendTelemetry(void)
+{
+    uint8_t b[HP_TELEMETRY_LEN];
+    int32_t c0, c1, c2;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+        c0 = enc_count[0]; c1 = enc_count[1]; c2 = enc_count[2];
+    }
+    hp_put_u32(b + 0, millis());
+    hp_put_u32(b + 4, loop_count);
+    hp_put_u32(b + 8, (uint32_t)c0);
+    hp_put_u32(b + 12, (uint32_t)c1);
+    hp_put_u32(b + 16, (uint32_t)c2);
+    hp_put_u32(b + 20, (uint32_t)(enabled ? ax[0].cmd_q8 : c0 * 256L));
+    hp_put_u32(b + 24, (uint32_t)(enabled ? ax[1].cmd_q8 : c1 * 256L));
+    hp_put_u16(b + 28, (uint16_t)duty_out[0]);
+    hp_put_u16(b + 30, (uint16_t)duty_out[1]);
+    hp_put_u16(b + 32, fault);
+    b[34] = (enabled ? 1 : 0) | (stopButtonOpen() ? 2 : 0) | (hello_ok ? 4 : 0);
+    hp_put_u16(b + 35, rejectedTotal());
+    if (queueFrame(HP_TELEMETRY, tele_seq, b, sizeof(b)))
+        tele_seq++;
+}
+
+/* ---------------- commands ---------------- */
+static void handleSetpoint(const hp_msg_t *m)
+{
+    int32_t cd[2];
+    uint16_t dur;
+    int32_t tq[2];
+    uint8_t i;
+    cd[0] = (int32_t)hp_get_u32(m->body);
+    cd[1] = (int32_t)hp_get_u32(m->body + 4);
+    dur = hp_get_u16(m->body + 8);
+    if (fault) { refused_count++; sendNack(m->type, m->seq, HP_NACK_FAULT); return; }
+    if (!enabled) { refused_count++; sendNack(m->type, m->seq, HP_NACK_NOT_ENABLED); return; }
+    if (dur == 0) dur = 1000 / SETPOINT_RATE_HZ;
+    if (dur > 60000) { refused_count++; sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
+    for (i = 0; i < 2; i++) {
+        const int32_t cpr = i == 0 ? CPR_PSI : CPR_THETA;
+        if (cd[i] > 18000L || cd[i] < -18000L) { refused_count++; sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
+        /* counts x 256 = cdeg * cpr * 256 / 36000, rounded */
+        int64_t num = (int64_t)cd[i] * cpr * 256;
+        tq[i] = (int32_t)((num >= 0 ? num + 18000 : num - 18000) / 36000);
+        if (tq[i] > LIMIT_MAX_COUNTS * 256L || tq[i] < LIMIT_MIN_COUNTS * 256L) {
+            refused_count++; sendNack(m->type, m->seq, HP_NACK_LIMIT); return;
+        }
+        int32_t stepq = tq[i] - ax[i].target_q8;
+        if (stepq < 0) stepq = -stepq;
+        /* allowed = vmax * 256 * dur / 1000, plus a quarter count for rounding */
+        if ((int64_t)stepq * 1000 > (int64_t)VMAX_COUNTS_S * 256 * dur + 64L * 1000) {
+            refused_count++; sendNack(m->type, m->seq, HP_NACK_VELOCITY); return;
+        }
+    }
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {  /* (the tick runs in loop(), this is belt and braces) */
+        for (i = 0; i < 2; i++) {
+            ax[i].ramp_start_q8 = ax[i].cmd_q8;
+            ax[i].target_q8 = tq[i];
+            ax[i].ramp_len = dur;
+            ax[i].ramp_k = 0;
+        }
+    }
+    sendAck(m->type, m->seq);
+}
+
+static void handleFrame(const hp_msg_t *m)
+{
+    uint8_t i;
+    rx_quiet_ms = 0;
+    switch (m->type) {
+    case HP_HELLO:
+        hello_ok = (m->body[0] == HP_PROTOCOL_VERSION);
+        if (!hello_ok) disableMotors();
+        sendHelloReply(m->seq, hello_ok);
+        break;
+    case HP_ENABLE:
+        if (!hello_ok) { sendNack(m->type, m->seq, HP_NACK_NO_HELLO); break; }
+        if (stopButtonOpen()) { latchFault(FAULT_STOP_BUTTON); sendNack(m->type, m->seq, HP_NACK_BUTTON_OPEN); break; }
+        if (fault) { sendNack(m->type, m->seq, HP_NACK_FAULT); break; }
+        if (!enabled) {
+            ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+                for (i = 0; i < 2; i++) {
+                    int32_t c = enc_count[i];
+                    ax[i].cmd_q8 = ax[i].target_q8 = ax[i].ramp_start_q8 = c * 256L;
+                    ax[i].ramp_len = ax[i].ramp_k = 0;
+                    ax[i].integ = 0;
+                    ax[i].stall_ms = 0;
+                    ax[i].stall_ref = c;
+                }
+                enc_errors[0] = enc_errors[1] = 0;
+            }
+            enabled = 1;
+        }
+        sendAck(m->type, m->seq);
+        break;
+    case HP_DISABLE:
+        disableMotors();
+        sendAck(m->type, m->seq);
+        break;
+    case HP_ZERO:
+        if (enabled) { sendNack(m->type, m->seq, HP_NACK_BUSY); break; }
+        ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+            enc_count[0] = enc_count[1] = enc_count[2] = 0;
+            for (i = 0; i < 2; i++) ax[i].last_count = ax[i].stall_ref = 0;
+        }
+        sendAck(m->type, m->seq);
+        break;
+    case HP_SETPOINT:
+        handleSetpoint(m);
+        break;
+    case HP_ESTOP:
+        latchFault(FAULT_ESTOP);
+        sendAck(m->type, m->seq);
+        break;
+    case HP_CLEAR_FAULT:
+        if (stopButtonOpen()) { fault |= FAULT_STOP_BUTTON; sendNack(m->type, m->seq, HP_NACK_BUTTON_OPEN); break; }
+        fault = 0;
+        enc_errors[0] = enc_errors[1] = enc_errors[2] = 0;
+        sendAck(m->type, m->seq);
+        break;
+    case HP_SET_TELEMETRY_RATE: {
+        uint16_t hz = hp_get_u16(m->body);
+        if (hz < 10 || hz > 200) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); break; }
+        tele_period_ms = (uint16_t)(1000 / hz);
+        sendAck(m->type, m->seq);
+        break;
+    }
+    case HP_HEARTBEAT:
+        sendAck(m->type, m->seq);
+        break;
+    case HP_GET_STATUS:
+        sendStatus(m->seq);
+        break;
+    default:
+        sendNack(m->type, m->seq, HP_NACK_UNKNOWN_TYPE);
+        break;
+    }
+}
+
+static void serviceRx(void)
+{
+    hp_msg_t m;
+    uint8_t reason;
+    uint8_t n = 0;
+    /* bounded work per call so the 1 kHz tick is never starved */
+    while (n++ < 32 && Serial.available() > 0) {
+        int r = hp_feed(&parser, (uint8_t)Serial.read(), &m, &reason);
+        if (r == HP_FRAME) {
+            handleFrame(&m);
+        } else if (r == HP_REJECT && reason == HP_R_UNKNOWN_TYPE) {
+            sendNack(m.type, m.seq, HP_NACK_UNKNOWN_TYPE);  /* CRC was valid: seq is trusted */
+        }
+    }
+}
+
+/* ---------------- Arduino entry points ---------------- */
+static uint32_t next_tick_us;
+
+void setup()
+{
+    disableMotors();
+    setupMotors();
+    pinMode(PIN_STOP, INPUT_PULLUP);
+    pinMode(PIN_LED, OUTPUT);
+    hp_parser_init(&parser);
+    setupEncoders();
+    Serial.begin(HOST_BAUD);
+    next_tick_us = micros();
+}
+
+void loop()
+{
+    uint32_t now = micros();
+    if ((int32_t)(now - next_tick_us) >= 0) {
+        next_tick_us += 1000000UL / CONTROL_RATE_HZ;
+        if ((int32_t)(now - next_tick_us) > 5000) next_tick_us = now;  /* fell far behind */
+        controlTick();
+    }
+    serviceRx();
+    if (tele_due) {
+        tele_due = 0;
+        sendTelemetry();
+    }
+    serviceTx();
+}

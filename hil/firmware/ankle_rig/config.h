@@ -1,0 +1,38 @@
+/* config.h -- tunables of the ankle rig firmware. Units: encoder counts, ms, PWM duty 0..255. */
+#ifndef ANKLE_RIG_CONFIG_H
+#define ANKLE_RIG_CONFIG_H
+
+#define FW_VERSION_MAJOR 0
+#define FW_VERSION_MINOR 1
+#define FW_VERSION_PATCH 0
+
+#define HOST_BAUD 250000UL
+
+#define CPR_PSI    1440     /* 360 pulses x4 per gimbal revolution: 4 counts/deg */
+#define CPR_THETA  1440
+#define CPR_PHI    4096     /* 1024 pulses x4 */
+
+#define CONTROL_RATE_HZ   1000
+#define SETPOINT_RATE_HZ   100   /* nominal host stream rate; SETPOINT duration 0 = 1/rate */
+#define TELEMETRY_RATE_HZ  100   /* default; SET_TELEMETRY_RATE accepts 10..200 */
+
+/* Safety limits (independent of the host). Setpoints outside are refused (NACK). */
+#define LIMIT_MIN_COUNTS  (-160)  /* -40 deg */
+#define LIMIT_MAX_COUNTS  ( 160)  /* +40 deg */
+#define HARD_LIMIT_COUNTS ( 180)  /* |measured| beyond +-45 deg latches a limit fault */
+#define VMAX_COUNTS_S      180    /* 45 deg/s: faster setpoint steps are refused; the
+                                     interpolated command is also rate-limited to this */
+#define WATCHDOG_MS        200    /* no valid frame for this long while enabled -> fault */
+#define STALL_DUTY         200    /* |duty| at or above this ... */
+#define STALL_MS           400    /* ... with no encoder count change for this long -> fault */
+
+/* PID position controller per gimbal (error in counts, output in duty) */
+#define PID_KP        30.0f    /* duty per count */
+#define PID_KI       300.0f    /* duty per count-second */
+#define PID_KD         0.15f   /* duty per (count/s), on the filtered measured velocity */
+#define PID_KFF        1.15f   /* duty per (count/s) of commanded velocity (feed-forward) */
+#define PID_I_LIMIT   120.0f   /* |integral term| limit (duty) */
+#define DUTY_MAX       245     /* output limit */
+#define VEL_FILTER     0.2f    /* first-order filter coefficient of the velocity estimate */
+
+#endif

@@ -1,0 +1,156 @@
+/* hilproto.c -- COBS framing, CRC-16/XMODEM and the receive parser (see hilproto.h). */
+#include "hilproto.h"
+
+uint16_t hp_crc16_update(uint16_t crc, uint8_t byte)
+{
+    uint8_t i;
+    crc ^= (uint16_t)byte << 8;
+    for (i = 0; i < 8; i++)
+        crc = (crc & 0x8000) ? (uint16_t)((crc << 1) ^ 0x1021) : (uint16_t)(crc << 1);
+    return crc;
+}
+
+uint16_t hp_crc16(const uint8_t *data, uint16_t len)
+{
+    uint16_t crc = 0;
+    while (len--)
+        crc = hp_crc16_update(crc, *data++);
+    return crc;
+}
+
+int hp_h2d_body_len(uint8_t type)
+{
+    switch (type) {
+    case HP_HELLO: return 1;
+    case HP_ENABLE: case HP_DISABLE: case HP_ZERO: case HP_ESTOP: case HP_CLEAR_FAULT:
+    case HP_HEARTBEAT: case HP_GET_STATUS: return 0;
+    case HP_SETPOINT: return 10;
+    case HP_SET_TELEMETRY_RATE: return 2;
+    default: return -1;
+    }
+}
+
+void hp_parser_init(hp_parser_t *p)
+{
+    uint8_t *b = (uint8_t *)p;
+    uint16_t i;
+    for (i = 0; i < sizeof(*p); i++)
+        b[i] = 0;
+}
+
+int hp_decode_frame(const uint8_t *enc, uint8_t enc_len, hp_msg_t *msg, uint8_t *reason)
+{
+    uint8_t dec[HP_MAX_ENCODED];
+    uint8_t n = 0, i = 0;
+    int want;
+    uint16_t crc;
+
+    if (enc_len > HP_MAX_ENCODED) { *reason = HP_R_OVERSIZE; return HP_REJECT; }
+    /* COBS decode */
+    while (i < enc_len) {
+        uint8_t code = enc[i++];
+        uint8_t k;
+        if (code == 0 || (uint16_t)i + code - 1 > enc_len) { *reason = HP_R_BAD_COBS; return HP_REJECT; }
+        for (k = 1; k < code; k++)
+            dec[n++] = enc[i++];
+        if (code != 0xFF && i < enc_len)
+            dec[n++] = 0;
+    }
+    if (n < 4) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
+    crc = hp_crc16(dec, (uint16_t)(n - 2));
+    if (((uint16_t)dec[n - 2] << 8 | dec[n - 1]) != crc) { *reason = HP_R_BAD_CRC; return HP_REJECT; }
+    want = hp_h2d_body_len(dec[0]);
+    if (want < 0) {
+        msg->type = dec[0]; msg->seq = dec[1]; msg->len = 0;
+        *reason = HP_R_UNKNOWN_TYPE; return HP_REJECT;
+    }
+    if (n - 4 < want) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
+    if (n - 4 > want) { *reason = HP_R_BAD_LENGTH; return HP_REJECT; }
+    msg->type = dec[0];
+    msg->seq = dec[1];
+    msg->len = (uint8_t)(n - 4);
+    for (i = 0; i < msg->len; i++)
+        msg->body[i] = dec[2 + i];
+    return HP_FRAME;
+}
+
+int hp_feed(hp_parser_t *p, uint8_t byte, hp_msg_t *msg, uint8_t *reason)
+{
+    int r;
+    if (byte != 0) {
+        if (p->len < HP_MAX_ENCODED)
+            p->buf[p->len++] = byte;
+        else
+            p->overflow = 1;
+        return HP_NONE;
+    }
+    /* delimiter: a frame is complete */
+    if (p->overflow) {
+        p->overflow = 0; p->len = 0;
+        p->cnt.oversize++;
+        *reason = HP_R_OVERSIZE;
+        return HP_REJECT;
+    }
+    if (p->len == 0)
+        return HP_NONE;                     /* empty frame: idle / resync, ignored */
+    r = hp_decode_frame(p->buf, p->len, msg, reason);
+    p->len = 0;
+    if (r == HP_FRAME) {
+        p->cnt.frames_ok++;
+        return HP_FRAME;
+    }
+    switch (*reason) {
+    case HP_R_BAD_COBS: p->cnt.bad_cobs++; break;
+    case HP_R_TRUNCATED: p->cnt.truncated++; break;
+    case HP_R_BAD_CRC: p->cnt.bad_crc++; break;
+    case HP_R_UNKNOWN_TYPE: p->cnt.unknown_type++; break;
+    case HP_R_BAD_LENGTH: p->cnt.bad_length++; break;
+    default: p->cnt.oversize++; break;
+    }
+    return HP_REJECT;
+}
+
+uint8_t hp_encode(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len,
+                  uint8_t *out, uint8_t out_size)
+{
+    uint8_t raw[HP_MAX_PAYLOAD];
+    uint8_t n = 0, i, code_pos, code, o;
+    uint16_t crc;
+    if ((uint16_t)len + 4 > HP_MAX_PAYLOAD)
+        return 0;
+    raw[n++] = type;
+    raw[n++] = seq;
+    for (i = 0; i < len; i++)
+        raw[n++] = body[i];
+    crc = hp_crc16(raw, n);
+    raw[n++] = (uint8_t)(crc >> 8);
+    raw[n++] = (uint8_t)crc;
+    /* COBS encode (n < 254, so one code byte per zero plus one) */
+    if ((uint16_t)n + 2 > out_size)
+        return 0;
+    o = 1; code_pos = 0; code = 1;
+    for (i = 0; i < n; i++) {
+        if (raw[i] == 0) {
+            out[code_pos] = code;
+            code_pos = o++;
+            code = 1;
+        } else {
+            out[o++] = raw[i];
+            code++;
+        }
+    }
+    out[code_pos] = code;
+    out[o++] = 0;
+    return o;
+}
+
+void hp_put_u16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
+void hp_put_u32(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); p[2] = (uint8_t)(v >> 16); p[3] = (uint8_t)(v >> 24);
+}
+uint16_t hp_get_u16(const uint8_t *p) { return (uint16_t)(p[0] | (uint16_t)p[1] << 8); }
+uint32_t hp_get_u32(const uint8_t *p)
+{
+    return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
+}

@@ -1,0 +1,128 @@
+/* hilproto.h -- wire protocol of the ankle rig (see hil/PROTOCOL.md).
+ *
+ * Plain C99, no Arduino dependency: compiled into the sketch with avr-gcc and natively with gcc
+ * for the host-side parser test (hil/firmware/test/test_parser.c).
+ *
+ * Frame on the wire:  COBS(payload) 0x00
+ * payload          :  type(u8) seq(u8) body[...] crc16_hi crc16_lo
+ * CRC-16/XMODEM (poly 0x1021, init 0, no reflection, check("123456789") = 0x31C3) over
+ * type, seq and body; appended high byte first. Multi-byte body fields are little-endian.
+ */
+#ifndef HILPROTO_H
+#define HILPROTO_H
+
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define HP_PROTOCOL_VERSION 1
+
+/* Longest encoded frame (without the 0x00 delimiter) the receiver accepts; longer = oversize. */
+#define HP_MAX_ENCODED 64
+/* Longest decoded payload (type + seq + body + crc). */
+#define HP_MAX_PAYLOAD (HP_MAX_ENCODED - 1)
+#define HP_MAX_BODY (HP_MAX_PAYLOAD - 4)
+
+/* Host -> device message types */
+#define HP_HELLO              0x01  /* u8 host_protocol_version */
+#define HP_ENABLE             0x02
+#define HP_DISABLE            0x03
+#define HP_ZERO               0x04
+#define HP_SETPOINT           0x05  /* i32 psi_cdeg, i32 theta_cdeg, u16 duration_ms */
+#define HP_ESTOP              0x06
+#define HP_CLEAR_FAULT        0x07
+#define HP_SET_TELEMETRY_RATE 0x08  /* u16 hz */
+#define HP_HEARTBEAT          0x09
+#define HP_GET_STATUS         0x0A
+
+/* Device -> host message types */
+#define HP_HELLO_REPLY        0x81
+#define HP_ACK                0x82  /* u8 acked_type */
+#define HP_NACK               0x83  /* u8 acked_type, u8 code */
+#define HP_TELEMETRY          0x84
+#define HP_STATUS             0x85
+
+#define HP_HELLO_REPLY_LEN 29
+#define HP_TELEMETRY_LEN   37
+#define HP_STATUS_LEN      20
+
+/* NACK codes */
+#define HP_NACK_BAD_LENGTH    1   /* (not sent: length errors are counted, see below) */
+#define HP_NACK_LIMIT         2   /* setpoint outside the position limits */
+#define HP_NACK_VELOCITY      3   /* setpoint step faster than the velocity limit */
+#define HP_NACK_FAULT         4   /* a fault is latched */
+#define HP_NACK_NOT_ENABLED   5   /* setpoint while motors disabled */
+#define HP_NACK_BUTTON_OPEN   6   /* clear_fault / enable while the stop button is open */
+#define HP_NACK_BAD_VALUE     7   /* argument out of range */
+#define HP_NACK_BUSY          8   /* zero while enabled */
+#define HP_NACK_NO_HELLO      9   /* enable before a HELLO with a matching version */
+#define HP_NACK_UNKNOWN_TYPE 10   /* valid frame, unknown message type */
+
+/* Result of feeding one byte */
+#define HP_NONE   0   /* need more bytes */
+#define HP_FRAME  1   /* a valid frame was decoded into *msg */
+#define HP_REJECT 2   /* a frame was rejected; *reason says why */
+
+/* Rejection reasons (also index of the counters) */
+#define HP_R_BAD_COBS     1  /* a COBS code byte points past the end of the frame */
+#define HP_R_TRUNCATED    2  /* too short: < 4 bytes, or body shorter than its type needs */
+#define HP_R_BAD_CRC      3
+#define HP_R_UNKNOWN_TYPE 4
+#define HP_R_BAD_LENGTH   5  /* body longer than its type allows */
+#define HP_R_OVERSIZE     6  /* more than HP_MAX_ENCODED bytes before the delimiter */
+
+typedef struct {
+    uint8_t type;
+    uint8_t seq;
+    uint8_t len;                 /* body length */
+    uint8_t body[HP_MAX_BODY];
+} hp_msg_t;
+
+typedef struct {
+    uint16_t frames_ok;
+    uint16_t bad_cobs;
+    uint16_t truncated;
+    uint16_t bad_crc;
+    uint16_t unknown_type;
+    uint16_t bad_length;
+    uint16_t oversize;
+} hp_counters_t;
+
+typedef struct {
+    uint8_t buf[HP_MAX_ENCODED];
+    uint8_t len;
+    uint8_t overflow;
+    hp_counters_t cnt;
+} hp_parser_t;
+
+uint16_t hp_crc16(const uint8_t *data, uint16_t len);
+uint16_t hp_crc16_update(uint16_t crc, uint8_t byte);
+
+/* Expected body length of a host->device type, or -1 if the type is unknown. */
+int hp_h2d_body_len(uint8_t type);
+
+void hp_parser_init(hp_parser_t *p);
+/* Feed one received byte. Returns HP_NONE, HP_FRAME (msg filled) or HP_REJECT (*reason set).
+ * Empty frames (two delimiters in a row) are ignored silently. */
+int hp_feed(hp_parser_t *p, uint8_t byte, hp_msg_t *msg, uint8_t *reason);
+/* Decode one complete encoded frame (no delimiter); same checks as hp_feed. Returns HP_FRAME
+ * or HP_REJECT. Does not touch counters. */
+int hp_decode_frame(const uint8_t *enc, uint8_t enc_len, hp_msg_t *msg, uint8_t *reason);
+
+/* Encode type/seq/body into out (COBS + trailing 0x00). Returns bytes written, 0 if it does not
+ * fit. out must have room for len + 4 + len/254 + 2 bytes. */
+uint8_t hp_encode(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len,
+                  uint8_t *out, uint8_t out_size);
+
+/* Little-endian helpers */
+void hp_put_u16(uint8_t *p, uint16_t v);
+void hp_put_u32(uint8_t *p, uint32_t v);
+uint16_t hp_get_u16(const uint8_t *p);
+uint32_t hp_get_u32(const uint8_t *p);
+
+#ifdef __cplusplus
+}
+#endif
+#endif

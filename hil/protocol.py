@@ -1,0 +1,255 @@
+"""Host side of the rig's wire protocol (hil/PROTOCOL.md), mirroring the firmware's C parser
+(hil/firmware/ankle_rig/hilproto.c) check for check, so the shared test vectors
+(hil/test_vectors.json) hold for both.
+
+Frame: ``COBS(type, seq, body..., crc_hi, crc_lo) 0x00``; CRC-16/XMODEM over type+seq+body.
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+from cobs import cobs
+from crc import Calculator, Crc16
+
+PROTOCOL_VERSION = 1
+MAX_ENCODED = 64          # longest encoded frame (without delimiter) a receiver accepts
+MAX_PAYLOAD = MAX_ENCODED - 1
+
+# host -> device
+HELLO = 0x01
+ENABLE = 0x02
+DISABLE = 0x03
+ZERO = 0x04
+SETPOINT = 0x05
+ESTOP = 0x06
+CLEAR_FAULT = 0x07
+SET_TELEMETRY_RATE = 0x08
+HEARTBEAT = 0x09
+GET_STATUS = 0x0A
+# device -> host
+HELLO_REPLY = 0x81
+ACK = 0x82
+NACK = 0x83
+TELEMETRY = 0x84
+STATUS = 0x85
+
+TYPE_NAMES = {
+    HELLO: "HELLO", ENABLE: "ENABLE", DISABLE: "DISABLE", ZERO: "ZERO", SETPOINT: "SETPOINT",
+    ESTOP: "ESTOP", CLEAR_FAULT: "CLEAR_FAULT", SET_TELEMETRY_RATE: "SET_TELEMETRY_RATE",
+    HEARTBEAT: "HEARTBEAT", GET_STATUS: "GET_STATUS", HELLO_REPLY: "HELLO_REPLY", ACK: "ACK",
+    NACK: "NACK", TELEMETRY: "TELEMETRY", STATUS: "STATUS",
+}
+
+#: body length of each host->device type (what the firmware accepts)
+H2D_BODY_LEN = {HELLO: 1, ENABLE: 0, DISABLE: 0, ZERO: 0, SETPOINT: 10, ESTOP: 0, CLEAR_FAULT: 0,
+                SET_TELEMETRY_RATE: 2, HEARTBEAT: 0, GET_STATUS: 0}
+#: body length of each device->host type (what the host accepts)
+D2H_BODY_LEN = {HELLO_REPLY: 29, ACK: 1, NACK: 2, TELEMETRY: 37, STATUS: 20}
+
+NACK_CODES = {
+    1: "bad_length", 2: "limit", 3: "velocity", 4: "fault_latched", 5: "not_enabled",
+    6: "button_open", 7: "bad_value", 8: "busy", 9: "no_hello", 10: "unknown_type",
+}
+NACK_TEXT = {
+    "limit": "setpoint outside the firmware's position limits",
+    "velocity": "setpoint step faster than the firmware's velocity limit",
+    "fault_latched": "a fault is latched (clear it first)",
+    "not_enabled": "motors are not enabled",
+    "button_open": "the patient stop button is open (pressed)",
+    "bad_value": "argument out of range",
+    "busy": "not allowed while the motors are enabled",
+    "no_hello": "no successful HELLO handshake yet",
+    "unknown_type": "message type unknown to the firmware",
+}
+
+#: rejection reasons, same order of checks as the C parser
+REASONS = ("bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length", "oversize")
+
+_CRC = Calculator(Crc16.XMODEM)
+
+
+def crc16(data: bytes) -> int:
+    return _CRC.checksum(bytes(data))
+
+
+@dataclass(frozen=True)
+class Message:
+    type: int
+    seq: int
+    body: bytes = b""
+
+    @property
+    def name(self) -> str:
+        return TYPE_NAMES.get(self.type, f"0x{self.type:02X}")
+
+
+@dataclass(frozen=True)
+class Rejected:
+    reason: str     # one of REASONS
+
+
+def encode(type_: int, seq: int, body: bytes = b"") -> bytes:
+    """Wire bytes of one message (COBS frame including the trailing 0x00)."""
+    raw = bytes([type_ & 0xFF, seq & 0xFF]) + bytes(body)
+    if len(raw) + 2 > MAX_PAYLOAD:
+        raise ValueError(f"payload too long ({len(raw) + 2} > {MAX_PAYLOAD} bytes)")
+    raw += struct.pack(">H", crc16(raw))
+    return cobs.encode(raw) + b"\x00"
+
+
+def decode_frame(enc: bytes, known: dict[int, int] = H2D_BODY_LEN) -> Message | Rejected:
+    """Decode one encoded frame (without its delimiter). ``known`` maps type → body length of
+    the receiving side (H2D_BODY_LEN for the firmware's view, D2H_BODY_LEN for the host's)."""
+    if len(enc) > MAX_ENCODED:
+        return Rejected("oversize")
+    try:
+        dec = cobs.decode(bytes(enc))
+    except cobs.DecodeError:
+        return Rejected("bad_cobs")
+    if len(dec) < 4:
+        return Rejected("truncated")
+    if struct.unpack(">H", dec[-2:])[0] != crc16(dec[:-2]):
+        return Rejected("bad_crc")
+    t, s, body = dec[0], dec[1], dec[2:-2]
+    want = known.get(t)
+    if want is None:
+        return Rejected("unknown_type")
+    if len(body) < want:
+        return Rejected("truncated")
+    if len(body) > want:
+        return Rejected("bad_length")
+    return Message(t, s, bytes(body))
+
+
+class StreamDecoder:
+    """Byte-stream splitter + decoder with the same counters as the firmware's parser."""
+
+    def __init__(self, known: dict[int, int] = D2H_BODY_LEN):
+        self.known = known
+        self.buf = bytearray()
+        self.overflow = False
+        self.counters = {"frames_ok": 0, **{r: 0 for r in REASONS}}
+
+    def feed(self, data: bytes) -> list[Message | Rejected]:
+        out: list[Message | Rejected] = []
+        for b in data:
+            if b != 0:
+                if len(self.buf) < MAX_ENCODED:
+                    self.buf.append(b)
+                else:
+                    self.overflow = True
+                continue
+            if self.overflow:
+                self.overflow = False
+                self.buf.clear()
+                res: Message | Rejected = Rejected("oversize")
+            elif not self.buf:
+                continue
+            else:
+                res = decode_frame(bytes(self.buf), self.known)
+                self.buf.clear()
+            if isinstance(res, Message):
+                self.counters["frames_ok"] += 1
+            else:
+                self.counters[res.reason] += 1
+            out.append(res)
+        return out
+
+
+# ---- message bodies ----------------------------------------------------------------------
+def hello(seq: int, version: int = PROTOCOL_VERSION) -> bytes:
+    return encode(HELLO, seq, bytes([version & 0xFF]))
+
+
+def setpoint(seq: int, psi_cdeg: int, theta_cdeg: int, duration_ms: int) -> bytes:
+    return encode(SETPOINT, seq, struct.pack("<iiH", int(psi_cdeg), int(theta_cdeg),
+                                             int(duration_ms)))
+
+
+def set_telemetry_rate(seq: int, hz: int) -> bytes:
+    return encode(SET_TELEMETRY_RATE, seq, struct.pack("<H", int(hz)))
+
+
+def simple(type_: int, seq: int) -> bytes:
+    return encode(type_, seq, b"")
+
+
+@dataclass(frozen=True)
+class HelloReply:
+    protocol_version: int
+    firmware_version: str
+    version_ok: bool
+    counts_per_rev: tuple[int, int, int]
+    control_rate_hz: int
+    setpoint_rate_hz: int
+    limits_counts: tuple[tuple[int, int], tuple[int, int]]
+    vmax_counts_s: tuple[int, int]
+    telemetry_rate_hz: int
+
+
+_HELLO_FMT = "<BBBBBHHHHHhhhhHHH"
+_TELEM_FMT = "<IIiiiiihhHBH"
+_STATUS_FMT = "<10H"
+assert struct.calcsize(_HELLO_FMT) == D2H_BODY_LEN[HELLO_REPLY]
+assert struct.calcsize(_TELEM_FMT) == D2H_BODY_LEN[TELEMETRY]
+assert struct.calcsize(_STATUS_FMT) == D2H_BODY_LEN[STATUS]
+
+
+def parse_hello_reply(body: bytes) -> HelloReply:
+    v = struct.unpack(_HELLO_FMT, body)
+    return HelloReply(protocol_version=v[0], firmware_version=f"{v[1]}.{v[2]}.{v[3]}",
+                      version_ok=bool(v[4]), counts_per_rev=(v[5], v[6], v[7]),
+                      control_rate_hz=v[8], setpoint_rate_hz=v[9],
+                      limits_counts=((v[10], v[11]), (v[12], v[13])),
+                      vmax_counts_s=(v[14], v[15]), telemetry_rate_hz=v[16])
+
+
+def build_hello_reply(r: HelloReply) -> bytes:
+    maj, mi, pa = (int(x) for x in r.firmware_version.split("."))
+    return struct.pack(_HELLO_FMT, r.protocol_version, maj, mi, pa, int(r.version_ok),
+                       *r.counts_per_rev, r.control_rate_hz, r.setpoint_rate_hz,
+                       r.limits_counts[0][0], r.limits_counts[0][1], r.limits_counts[1][0],
+                       r.limits_counts[1][1], *r.vmax_counts_s, r.telemetry_rate_hz)
+
+
+FLAG_ENABLED = 0x01
+FLAG_BUTTON_OPEN = 0x02
+FLAG_HELLO_OK = 0x04
+
+
+@dataclass(frozen=True)
+class TelemetryFrame:
+    millis: int
+    loop_count: int
+    counts: tuple[int, int, int]
+    cmd_q8: tuple[int, int]       # commanded position, counts × 256
+    duty: tuple[int, int]         # -255..255
+    fault: int
+    flags: int
+    rejected_total: int
+
+
+def parse_telemetry(body: bytes) -> TelemetryFrame:
+    v = struct.unpack(_TELEM_FMT, body)
+    return TelemetryFrame(millis=v[0], loop_count=v[1], counts=(v[2], v[3], v[4]),
+                          cmd_q8=(v[5], v[6]), duty=(v[7], v[8]), fault=v[9], flags=v[10],
+                          rejected_total=v[11])
+
+
+def build_telemetry(t: TelemetryFrame) -> bytes:
+    return struct.pack(_TELEM_FMT, t.millis, t.loop_count, *t.counts, *t.cmd_q8, *t.duty,
+                       t.fault, t.flags, t.rejected_total)
+
+
+STATUS_FIELDS = ("frames_ok", "bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length",
+                 "oversize", "nacks", "setpoints_refused", "fault")
+
+
+def parse_status(body: bytes) -> dict[str, int]:
+    return dict(zip(STATUS_FIELDS, struct.unpack(_STATUS_FMT, body)))
+
+
+def parse_nack(body: bytes) -> tuple[int, str]:
+    """(acked_type, code name)."""
+    return body[0], NACK_CODES.get(body[1], f"code{body[1]}")
