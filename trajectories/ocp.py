@@ -1,0 +1,180 @@
+"""Time-optimal jerk-limited path parameterisation of one rest-to-rest stroke: a CasADi OCP, Ipopt.
+
+Declarative in the spirit of rockit: the path parameter s(t) is a triple integrator with states
+(s, ṡ, s̈) and the path jerk s⃛ as piecewise-constant control on N intervals of equal, free length
+h = T/N; the dynamics are integrated exactly. Minimise T subject to, at every node,
+
+* gimbal velocity     ``q'(s) ṡ``                               ∈ ±v_max
+* gimbal acceleration ``q''(s) ṡ² + q'(s) s̈``                   ∈ ±a_max
+* gimbal jerk         ``q'''(s) ṡ³ + 3 q''(s) ṡ s̈ + q'(s) s⃛``   ∈ ±j_max (both ends of each interval)
+* joint speed         ``(α', β')(s) ṡ``                          ∈ ±cap
+* rest at both ends, ṡ ≥ 0.
+
+The path enters only through Chebyshev coefficients of q', q'', q''' (parameters of the NLP), so a
+single solver per (N, degree) is built once per process and reused by every stroke, every
+exercise and every patient; identical strokes are solved once by the planner, and a re-solve
+(tightened margin) is warm-started from the previous primal-dual solution.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from ankle_ocp.errors import SolverFailure
+from trajectories.bounds import ToppraProfile
+from trajectories.limits import RigLimits
+from trajectories.paths import PathFit
+
+DEFAULT_N = 100
+JERK_REG = 1e-9
+
+
+@dataclass
+class StrokeProfile:
+    """Solution of the OCP: node states and the interval jerks of s(t) (exact cubic in between)."""
+
+    T: float
+    s: np.ndarray
+    sd: np.ndarray
+    sdd: np.ndarray
+    jerk: np.ndarray  #: (N,)
+    iterations: int = 0
+    solve_time_s: float = 0.0
+    warm: dict | None = None
+
+    @property
+    def N(self) -> int:
+        return len(self.jerk)
+
+    def at_times(self, times: np.ndarray, T_target: float | None = None) -> np.ndarray:
+        """s at the given times, with the profile time-stretched to ``T_target`` (≥ T) if given."""
+        times = np.asarray(times, dtype=float)
+        scale = 1.0 if T_target is None else self.T / T_target
+        tau = np.clip(times * scale, 0.0, self.T)
+        h = self.T / self.N
+        k = np.minimum((tau / h).astype(int), self.N - 1)
+        d = tau - k * h
+        return self.s[k] + self.sd[k] * d + self.sdd[k] * d ** 2 / 2 + self.jerk[k] * d ** 3 / 6
+
+
+def _node_function(D: int) -> ca.Function:
+    """Path constraints at one node, scaled to [−1, 1]: velocity, joint speed, acceleration, and jerk
+    with the jerk of the interval before (jb) and after (ja) the node."""
+    nb = D + 1
+    s, v, a, jb, ja = (ca.SX.sym(n) for n in ("s", "v", "a", "jb", "ja"))
+    C1, C2, C3 = ca.SX.sym("C1", 4, nb), ca.SX.sym("C2", 2, nb), ca.SX.sym("C3", 2, nb)
+    lim = ca.SX.sym("lim", 7)  # vmax(2), amax(2), jmax(2), cap
+    x = 2 * s - 1
+    b = [ca.SX(1), x]
+    for _ in range(2, nb):
+        b.append(2 * x * b[-1] - b[-2])
+    B = ca.vertcat(*b[:nb])
+    d1, d2, d3 = ca.mtimes(C1, B), ca.mtimes(C2, B), ca.mtimes(C3, B)
+    q1 = d1[:2]
+    vmax, amax, jmax, cap = lim[0:2], lim[2:4], lim[4:6], lim[6]
+    base = d3 * v ** 3 + 3 * d2 * v * a
+    out = ca.vertcat(
+        q1 * v / vmax,
+        d1[2:] * v / cap,
+        (d2 * v ** 2 + q1 * a) / amax,
+        (base + q1 * jb) / jmax,
+        (base + q1 * ja) / jmax,
+    )
+    return ca.Function("node", [s, v, a, jb, ja, ca.vec(C1), ca.vec(C2), ca.vec(C3), lim], [out])
+
+
+N_NODE_G = 10
+
+
+@lru_cache(maxsize=None)
+def _solver(N: int, D: int) -> tuple[ca.Function, dict]:
+    nb = D + 1
+    w = ca.MX.sym("w", 1 + 3 * (N + 1) + N)
+    T = w[0]
+    s, v, a = w[1:N + 2], w[N + 2:2 * N + 3], w[2 * N + 3:3 * N + 4]
+    j = w[3 * N + 4:]
+    np_ = 8 * nb + 7
+    p = ca.MX.sym("p", np_)
+    c1, c2, c3, lim = p[:4 * nb], p[4 * nb:6 * nb], p[6 * nb:8 * nb], p[8 * nb:]
+    h = T / N
+    # exact triple-integrator steps
+    dyn = ca.vertcat(
+        s[1:] - (s[:-1] + v[:-1] * h + a[:-1] * h ** 2 / 2 + j * h ** 3 / 6),
+        v[1:] - (v[:-1] + a[:-1] * h + j * h ** 2 / 2),
+        a[1:] - (a[:-1] + j * h),
+    )
+    node = _node_function(D).map(N + 1, "serial")
+    jb = ca.vertcat(j[0], j)      # interval before each node (node 0: its own first interval)
+    ja = ca.vertcat(j, j[N - 1])  # interval after each node (node N: the last interval)
+    G = node(s.T, v.T, a.T, jb.T, ja.T, c1, c2, c3, lim)
+    g = ca.vertcat(dyn, ca.vec(G))
+    f = T + JERK_REG * h * ca.sumsqr(j)
+    nlp = {"x": w, "p": p, "f": f, "g": g}
+    opts = {"expand": True, "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": 500,
+            "ipopt.tol": 1e-9, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive"}
+    solver = ca.nlpsol("stroke_ocp", "ipopt", nlp, opts)
+    lbg = np.concatenate([np.zeros(3 * N), -np.ones(N_NODE_G * (N + 1))])
+    ubg = np.concatenate([np.zeros(3 * N), np.ones(N_NODE_G * (N + 1))])
+    lbx = np.concatenate([[1e-3], np.zeros(N + 1), np.zeros(N + 1), -np.inf * np.ones(N + 1), -np.inf * np.ones(N)])
+    ubx = np.concatenate([[1e4], np.ones(N + 1), np.inf * np.ones(N + 1), np.inf * np.ones(N + 1), np.inf * np.ones(N)])
+    # rest-to-rest: s(0) = 0, s(T) = 1, ṡ = s̈ = 0 at both ends
+    for idx, val in ((1, 0.0), (N + 1, 1.0), (N + 2, 0.0), (2 * N + 2, 0.0), (2 * N + 3, 0.0), (3 * N + 3, 0.0)):
+        lbx[idx] = ubx[idx] = val
+    return solver, {"lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
+
+
+def solver_for(N: int, D: int) -> tuple[ca.Function, dict]:
+    """The cached Ipopt solver for N intervals and Chebyshev degree D (built on first use)."""
+    return _solver(int(N), int(D))
+
+
+def _guess_from_toppra(prof: ToppraProfile, N: int, stretch: float = 1.1) -> np.ndarray:
+    T0 = prof.duration * stretch
+    t = np.linspace(0.0, T0, N + 1)
+    s, sd = prof.at_times(t / stretch)
+    sd = sd / stretch
+    h = T0 / N
+    a = np.gradient(sd, h)
+    a[0] = a[-1] = 0.0
+    j = np.diff(a) / h
+    s[0], s[-1], sd[0], sd[-1] = 0.0, 1.0, 0.0, 0.0
+    return np.concatenate([[T0], s, sd, a, j])
+
+
+def solve_stroke(fit: PathFit, limits: RigLimits, speed_cap_dps: float, guess: ToppraProfile | StrokeProfile,
+                 *, N: int = DEFAULT_N, scale: float = 1.0, what: str = "stroke") -> StrokeProfile:
+    """Minimum-time jerk-limited profile of one rest-to-rest stroke (limits multiplied by ``scale``)."""
+    solver, b = solver_for(N, fit.degree)
+    C1 = fit.derivative_coefs(1)
+    C2 = fit.derivative_coefs(2)[:2]
+    C3 = fit.derivative_coefs(3)[:2]
+    p = np.concatenate([C1.ravel(order="F"), C2.ravel(order="F"), C3.ravel(order="F"),
+                        limits.vmax * scale, limits.amax * scale, limits.jmax * scale, [speed_cap_dps * scale]])
+    kw = dict(p=p, **b)
+    if isinstance(guess, StrokeProfile) and guess.warm is not None and guess.N == N:
+        kw.update(guess.warm)
+    else:
+        kw["x0"] = _guess_from_toppra(guess, N) if isinstance(guess, ToppraProfile) else np.concatenate(
+            [[guess.T], guess.s, guess.sd, guess.sdd, guess.jerk])
+    t0 = time.perf_counter()
+    sol = solver(**kw)
+    dt = time.perf_counter() - t0
+    stats = solver.stats()
+    if not stats.get("success", False) and stats.get("return_status") not in ("Solved_To_Acceptable_Level",):
+        raise SolverFailure(f"Ipopt failed on the {what} ({stats.get('return_status')}, "
+                            f"{stats.get('iter_count')} iterations; N={N}, degree {fit.degree})")
+    w = np.asarray(sol["x"]).ravel()
+    T = float(w[0])
+    s = w[1:N + 2]
+    v = w[N + 2:2 * N + 3]
+    a = w[2 * N + 3:3 * N + 4]
+    j = w[3 * N + 4:]
+    warm = {"x0": w, "lam_x0": np.asarray(sol["lam_x"]).ravel(), "lam_g0": np.asarray(sol["lam_g"]).ravel()}
+    if not math.isfinite(T):
+        raise SolverFailure(f"Ipopt returned a non-finite duration for the {what}")
+    return StrokeProfile(T, s, v, a, j, int(stats.get("iter_count", 0)), dt, warm)

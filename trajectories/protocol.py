@@ -1,0 +1,163 @@
+"""Therapy protocol (PROTOCOL.toml, interfaces.md "Protocol TOML"), validated strictly.
+
+Every problem is reported as :class:`~ankle_ocp.errors.BadInput` with one line naming the file and
+the field, e.g. ``protocol.toml: exercise[2].pf_deg: 60 exceeds rom_deg.pf = 50``. Exercises are
+numbered from 1 in the order of the ``[[exercise]]`` tables (as in the plan's segment labels).
+
+Keys
+----
+top level: ``rest_s`` (≥ 0, default 5), ``[rom_deg]`` (df, pf, inv, ev, all > 0, required),
+``[[exercise]]`` (at least one). Per exercise: ``kind`` (dfpf | inev | circumduction), the end
+points of that kind (dfpf: ``df_deg``, ``pf_deg``; inev: ``inv_deg``, ``ev_deg``; circumduction:
+all four), ``reps`` (integer > 0), ``max_speed_dps`` (> 0, cap on each joint's angular speed),
+``hold_s`` (≥ 0, default 0), ``period_s`` (> 0, optional: paced mode, the time of one repetition).
+End points are magnitudes in degrees (≥ 0, and not both zero; > 0 for circumduction), ≤ the ROM.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ankle_ocp.errors import BadInput
+
+KINDS = ("dfpf", "inev", "circumduction")
+END_KEYS = {
+    "dfpf": ("df_deg", "pf_deg"),
+    "inev": ("inv_deg", "ev_deg"),
+    "circumduction": ("df_deg", "pf_deg", "inv_deg", "ev_deg"),
+}
+COMMON_KEYS = ("kind", "reps", "max_speed_dps", "hold_s", "period_s")
+ROM_KEYS = ("df", "pf", "inv", "ev")
+TOP_KEYS = ("rest_s", "rom_deg", "exercise")
+DEFAULT_REST_S = 5.0
+DEFAULT_PROTOCOL = Path(__file__).with_name("default_protocol.toml")
+
+
+@dataclass(frozen=True)
+class Rom:
+    """Patient range of motion, degrees (magnitudes)."""
+
+    df: float
+    pf: float
+    inv: float
+    ev: float
+
+
+@dataclass(frozen=True)
+class Exercise:
+    kind: str
+    index: int  #: 1-based position in the file
+    reps: int
+    max_speed_dps: float
+    hold_s: float = 0.0
+    period_s: float | None = None
+    df_deg: float = 0.0
+    pf_deg: float = 0.0
+    inv_deg: float = 0.0
+    ev_deg: float = 0.0
+
+    @property
+    def label(self) -> str:
+        return f"{self.kind}[{self.index}]"
+
+    @property
+    def field(self) -> str:
+        """Prefix of this exercise's fields in error messages."""
+        return f"exercise[{self.index}]"
+
+
+@dataclass(frozen=True)
+class Protocol:
+    rest_s: float
+    rom: Rom
+    exercises: tuple[Exercise, ...]
+    source: str = "protocol"
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> "Protocol":
+        """Read and validate PROTOCOL.toml (``None``: the built-in default protocol)."""
+        path = DEFAULT_PROTOCOL if path is None else Path(path)
+        src = str(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise BadInput("no such file", file=src) from None
+        except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+            raise BadInput(f"cannot read protocol file ({exc.__class__.__name__})", file=src) from None
+        except tomllib.TOMLDecodeError as exc:
+            raise BadInput(f"not valid TOML ({exc})", file=src) from None
+        return cls.from_dict(data, source=src)
+
+    @classmethod
+    def from_dict(cls, d: Any, *, source: str = "protocol") -> "Protocol":
+        def bad(where: str, msg: str) -> BadInput:
+            return BadInput(msg, file=source, where=where)
+
+        def number(obj: dict, key: str, where: str, *, positive: bool = False) -> float:
+            if key not in obj:
+                raise bad(where, "missing (required)")
+            v = obj[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise bad(where, f"expected a number, got {v!r}")
+            if positive and v <= 0:
+                raise bad(where, f"must be positive, got {v:g}")
+            if not positive and v < 0:
+                raise bad(where, f"must not be negative, got {v:g}")
+            return float(v)
+
+        if not isinstance(d, dict):
+            raise BadInput("expected a TOML table", file=source)
+        for k in d:
+            if k not in TOP_KEYS:
+                raise bad(k, f"unknown key (valid: {', '.join(TOP_KEYS)})")
+        rest_s = number(d, "rest_s", "rest_s") if "rest_s" in d else DEFAULT_REST_S
+        rom_d = d.get("rom_deg")
+        if not isinstance(rom_d, dict):
+            raise bad("rom_deg", "missing [rom_deg] table (df, pf, inv, ev)" if rom_d is None else "expected a table")
+        for k in rom_d:
+            if k not in ROM_KEYS:
+                raise bad(f"rom_deg.{k}", f"unknown key (valid: {', '.join(ROM_KEYS)})")
+        rom = Rom(*(number(rom_d, k, f"rom_deg.{k}", positive=True) for k in ROM_KEYS))
+        exs = d.get("exercise")
+        if exs is None or (isinstance(exs, list) and not exs):
+            raise bad("exercise", "the protocol has no exercises (add at least one [[exercise]] table)")
+        if not isinstance(exs, list) or not all(isinstance(e, dict) for e in exs):
+            raise bad("exercise", "expected [[exercise]] tables")
+        exercises = []
+        for i, e in enumerate(exs, start=1):
+            p = f"exercise[{i}]"
+            kind = e.get("kind")
+            if kind is None:
+                raise bad(f"{p}.kind", f"missing (valid: {', '.join(KINDS)})")
+            if kind not in KINDS:
+                raise bad(f"{p}.kind", f"unknown exercise kind {kind!r} (valid: {', '.join(KINDS)})")
+            valid = COMMON_KEYS + END_KEYS[kind]
+            for k in e:
+                if k not in valid:
+                    raise bad(f"{p}.{k}", f"unknown key for kind {kind!r} (valid: {', '.join(valid)})")
+            reps = e.get("reps")
+            if reps is None:
+                raise bad(f"{p}.reps", "missing (required)")
+            if isinstance(reps, bool) or not isinstance(reps, int):
+                raise bad(f"{p}.reps", f"expected a whole number, got {reps!r}")
+            if reps <= 0:
+                raise bad(f"{p}.reps", f"must be positive, got {reps}")
+            speed = number(e, "max_speed_dps", f"{p}.max_speed_dps", positive=True)
+            hold = number(e, "hold_s", f"{p}.hold_s") if "hold_s" in e else 0.0
+            period = number(e, "period_s", f"{p}.period_s", positive=True) if "period_s" in e else None
+            ends: dict[str, float] = {}
+            for k in END_KEYS[kind]:
+                v = number(e, k, f"{p}.{k}", positive=(kind == "circumduction"))
+                rom_key = k[:-4]
+                limit = getattr(rom, rom_key)
+                if v > limit:
+                    raise bad(f"{p}.{k}", f"{v:g} exceeds rom_deg.{rom_key} = {limit:g}")
+                ends[k] = v
+            if sum(ends.values()) <= 0:
+                raise bad(f"{p}.{END_KEYS[kind][0]}", "the end points are both zero: nothing to move")
+            exercises.append(Exercise(kind=kind, index=i, reps=reps, max_speed_dps=speed, hold_s=hold,
+                                      period_s=period, **ends))
+        return cls(rest_s=rest_s, rom=rom, exercises=tuple(exercises), source=source)
