@@ -145,6 +145,7 @@ class RigStatus:
     bad_cobs: int = 0
     truncated: int = 0
     unknown_type: int = 0
+    bad_length: int = 0
     oversize: int = 0
     nacks: int = 0
     setpoints_refused: int = 0
@@ -232,6 +233,11 @@ class Rig(abc.ABC):
     def status(self) -> RigStatus:
         """Parser counters of the firmware."""
         return RigStatus()
+
+    def drain_telemetry(self) -> list[Telemetry]:
+        """All telemetry samples received since the previous call, oldest first (for logging
+        every sample of a run). Back-ends without a history return the latest sample only."""
+        return [self.telemetry()]
 
     def next_telemetry(self, timeout_s: float = 1.0) -> Telemetry:
         """Wait for a telemetry sample newer than the latest one seen at call time."""

@@ -1,0 +1,205 @@
+"""The real firmware on an emulated ATmega2560 with a simulated plant (hil/emulator/).
+
+``EmulatorRig(sim_axes=(10, 79, 42, 22))`` builds the firmware and the emulator on first use
+(``make -C hil emulator``), starts ``hil/build/emulator/ankle_emu`` as a subprocess, reads the pty
+path from its first stdout line and then talks to the firmware over that pty exactly like
+:class:`~hil.serial_rig.SerialRig` talks to a real board.
+
+Ground truth and test hooks go over the emulator's stdin/stdout control channel
+(hil/emulator/README.md): :meth:`truth` (true gimbal angles, φ, motor voltages, ...),
+:meth:`set_button` (patient stop button), :meth:`block` (jam a gimbal), :meth:`link` (cut the
+serial link both ways).
+"""
+from __future__ import annotations
+
+import os
+import queue
+import select
+import subprocess
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+from hil.rig import FirmwareInfo, RigError
+from hil.serial_rig import SerialRig
+
+HIL_DIR = Path(__file__).resolve().parent
+EMULATOR_BIN = HIL_DIR / "build" / "emulator" / "ankle_emu"
+FIRMWARE_ELF = HIL_DIR / "build" / "firmware" / "ankle_rig.elf"
+DEFAULT_SIM_AXES = (10.0, 79.0, 42.0, 22.0)
+
+_build_lock = threading.Lock()
+_built = False
+
+
+def build_emulator(force: bool = False) -> None:
+    """Run ``make -C hil emulator`` once per process (raises RigError if it fails)."""
+    global _built
+    with _build_lock:
+        if _built and not force:
+            return
+        try:
+            proc = subprocess.run(["make", "-s", "-C", str(HIL_DIR), "emulator"],
+                                  capture_output=True, text=True, timeout=600)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise RigError(f"could not build the emulator (make -C {HIL_DIR} emulator): {exc}")
+        if proc.returncode != 0 or not EMULATOR_BIN.exists() or not FIRMWARE_ELF.exists():
+            tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-15:])
+            raise RigError(f"building the emulator failed (make -C {HIL_DIR} emulator, exit "
+                           f"{proc.returncode}):\n{tail}")
+        _built = True
+
+
+class EmulatorRig(SerialRig):
+    """Rig back-end: firmware under simavr + simulated plant and patient."""
+
+    backend_name = "emulator"
+
+    def __init__(self, sim_axes: Sequence[float] | None = None, backlash_deg: float = 0.0,
+                 speed: float = 1.0, build: bool = True, emulator: str | os.PathLike | None = None,
+                 firmware: str | os.PathLike | None = None, **serial_kwargs):
+        super().__init__(port="", **serial_kwargs)
+        self.sim_axes = tuple(float(x) for x in (sim_axes or DEFAULT_SIM_AXES))
+        if len(self.sim_axes) != 4:
+            raise RigError(f"sim_axes needs 4 angles (TZ, TY, PZ, PY), got {sim_axes!r}")
+        self.backlash_deg = float(backlash_deg)
+        self.speed = float(speed)
+        self.build = build
+        self.emulator_bin = Path(emulator) if emulator else EMULATOR_BIN
+        self.firmware_elf = Path(firmware) if firmware else FIRMWARE_ELF
+        self.proc: subprocess.Popen | None = None
+        self._ctl_lock = threading.Lock()
+        self._lines: queue.Queue[str] = queue.Queue()
+        self._stderr = None
+        self._out_thread: threading.Thread | None = None
+
+    # ---- process -------------------------------------------------------------------------
+    def start(self) -> str:
+        """Start the emulator process (if not running); return the pty path."""
+        if self.proc is not None and self.proc.poll() is None:
+            return self.port
+        if self.build:
+            build_emulator()
+        for p in (self.emulator_bin, self.firmware_elf):
+            if not Path(p).exists():
+                raise RigError(f"{p} does not exist (run make -C {HIL_DIR} emulator)")
+        cmd = [str(self.emulator_bin), str(self.firmware_elf),
+               "--sim-axes", ",".join(f"{a:g}" for a in self.sim_axes),
+               "--backlash-deg", f"{self.backlash_deg:g}", "--speed", f"{self.speed:g}"]
+        self._stderr = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=self._stderr, text=True, bufsize=1)
+        first = ""
+        deadline = time.monotonic() + 10.0
+        while not first.startswith("PTY ") and time.monotonic() < deadline:
+            r, _, _ = select.select([self.proc.stdout], [], [], deadline - time.monotonic())
+            first = self.proc.stdout.readline() if r else ""
+            if not first:
+                break
+        if not first.startswith("PTY "):
+            err = self._stderr_text()
+            self._kill()
+            raise RigError(f"emulator did not start ({' '.join(cmd)}): "
+                           f"{first.strip() or 'no output'} {err}")
+        self.port = first.split(None, 1)[1].strip()
+        self._out_thread = threading.Thread(target=self._out_loop, name="emu-stdout", daemon=True)
+        self._out_thread.start()
+        return self.port
+
+    def _stderr_text(self) -> str:
+        try:
+            self._stderr.seek(0)
+            return self._stderr.read()[-2000:]
+        except Exception:
+            return ""
+
+    def _out_loop(self) -> None:
+        for ln in self.proc.stdout:
+            self._lines.put(ln.rstrip("\n"))
+
+    def connect(self) -> FirmwareInfo:
+        self.start()
+        return super().connect()
+
+    def _kill(self) -> None:
+        if self.proc is None:
+            return
+        try:
+            if self.proc.poll() is None:
+                try:
+                    self.proc.stdin.write("quit\n")
+                    self.proc.stdin.flush()
+                    self.proc.stdin.close()
+                except Exception:
+                    pass
+                try:
+                    self.proc.wait(timeout=2.0)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait(timeout=2.0)
+        finally:
+            self.proc = None
+
+    def close(self) -> None:
+        super().close()
+        self._kill()
+
+    # ---- control channel ----------------------------------------------------------------
+    def _ctl(self, cmd: str, expect: str, timeout: float = 2.0) -> str:
+        if self.proc is None or self.proc.poll() is not None:
+            raise RigError(f"the emulator is not running ({self._stderr_text().strip()})")
+        with self._ctl_lock:
+            while True:  # drop stale lines (e.g. from 'stream')
+                try:
+                    self._lines.get_nowait()
+                except queue.Empty:
+                    break
+            try:
+                self.proc.stdin.write(cmd + "\n")
+                self.proc.stdin.flush()
+            except (BrokenPipeError, OSError) as exc:
+                raise RigError(f"emulator control channel closed: {exc}")
+            deadline = time.monotonic() + timeout
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise RigError(f"emulator did not answer '{cmd}' within {timeout:.1f} s")
+                try:
+                    ln = self._lines.get(timeout=left)
+                except queue.Empty:
+                    continue
+                if ln.startswith("ERR"):
+                    raise RigError(f"emulator refused '{cmd}': {ln}")
+                if ln.startswith(expect):
+                    return ln
+
+    def truth(self) -> dict[str, float | str]:
+        """Ground truth of the plant: t (simulated s), psi, theta, phi, alpha, beta (deg),
+        v_psi, v_theta (V), i_psi, i_theta (A), w_psi, w_theta (gimbal deg/s), duty_psi,
+        duty_theta, enc_psi/theta/phi (counts on the pins), button, link, speed (x real time)."""
+        ln = self._ctl("state", "STATE")
+        out: dict[str, float | str] = {}
+        for tok in ln.split()[1:]:
+            k, _, v = tok.partition("=")
+            try:
+                out[k] = float(v)
+            except ValueError:
+                out[k] = v
+        return out
+
+    def emulator_info(self) -> str:
+        return self._ctl("info", "INFO")
+
+    def set_button(self, open_: bool) -> None:
+        """Patient stop button: ``True`` = open (pressed / wire broken) = stop."""
+        self._ctl(f"button {'open' if open_ else 'closed'}", "OK")
+
+    def block(self, axis: str, on: bool = True) -> None:
+        """Jam the ``psi`` or ``theta`` gimbal mechanically (stall test)."""
+        self._ctl(f"block {axis} {'on' if on else 'off'}", "OK")
+
+    def link(self, up: bool) -> None:
+        """Cut (``False``) or restore the serial link in both directions."""
+        self._ctl(f"link {'up' if up else 'down'}", "OK")
