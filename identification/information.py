@@ -70,12 +70,12 @@ def cone_quantile(cov2: np.ndarray, prob: float = 0.95) -> float:
     if lam[-1] <= 0:
         return 0.0
     a, b = math.sqrt(lam[1]), math.sqrt(max(lam[0], 1e-30 * lam[1]))
-    # P(|x| ≤ r) = (1/2π) ∫ (1 − exp(−r²/(2 ρ(t)²))) dt, ρ² = (cos²t/a² + sin²t/b²)⁻¹
+    # polar coordinates: P(|x| ≤ r) = 1/(2π a b) ∫ ρ(t)² (1 − exp(−r²/(2 ρ(t)²))) dt, ρ² = (cos²t/a² + sin²t/b²)⁻¹
     t = np.linspace(0, 2 * np.pi, 721)[:-1]
     rho2 = 1.0 / (np.cos(t) ** 2 / a ** 2 + np.sin(t) ** 2 / b ** 2)
 
     def cdf(r: float) -> float:
-        return float(np.mean(1.0 - np.exp(-r * r / (2 * rho2))))
+        return float(np.mean(rho2 * (1.0 - np.exp(-r * r / (2 * rho2)))) / (a * b))
 
     lo, hi = 0.0, 10 * a
     for _ in range(80):
@@ -111,7 +111,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     J = J[:, keep]
     n = lay.n
     omega = residual_covariance_blocks(meas_rad, sigma_rad, estimator)
-    # χ² with the residual whitened by its model covariance
+    # χ² with the residual whitened by its model covariance (reported, and used for ML)
     rr = r[:3 * n].reshape(n, 3)
     chi2 = float(sum(ri @ np.linalg.solve(Oi, ri) for ri, Oi in zip(rr, omega)))
     if lay.positions:
@@ -119,19 +119,24 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     m = r.size
     n_par = 4 + 2 * n + (9 - 2 if lay.positions else 0)  # two gauge freedoms of the hinge points
     dof = m - n_par
-    s2 = chi2 / dof if (scale_by_residual and dof > 0) else 1.0
     H = J.T @ J
     w, V = np.linalg.eigh(H)
     tol = w.max() * 1e-12 if w.size else 0.0
     inv_w = np.where(w > tol, 1.0 / np.where(w > tol, w, 1.0), 0.0)
     H_inv = (V * inv_w) @ V.T
     if estimator == "ml":
-        cov = s2 * H_inv
+        s2 = chi2 / dof if (scale_by_residual and dof > 0) else 1.0
+        cov = H_inv
     else:
         Om = np.eye(m)
         for i, Oi in enumerate(omega):
             Om[i * 3:(i + 1) * 3, i * 3:(i + 1) * 3] = Oi
-        cov = s2 * H_inv @ (J.T @ Om @ J) @ H_inv
+        JOJ = J.T @ Om @ J
+        # unbiased scale of Ω from the unweighted residual: E[rᵀr] = s²·tr((I − P)Ω), P the hat matrix
+        expected = float(np.trace(Om) - np.trace(H_inv @ JOJ))
+        s2 = float(r @ r) / expected if (scale_by_residual and expected > 0) else 1.0
+        cov = H_inv @ JOJ @ H_inv
+    cov = s2 * cov
     full = np.zeros((lay.n_x, lay.n_x))
     full[np.ix_(keep, keep)] = cov
     min_eig_axes = float(np.linalg.eigvalsh(np.linalg.pinv(H_inv[:4, :4]))[0]) if np.all(np.isfinite(H_inv[:4, :4])) else 0.0

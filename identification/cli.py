@@ -1,0 +1,43 @@
+"""``ankle-ocp identify``: session CSV → model JSON, with a short human summary."""
+from __future__ import annotations
+
+import argparse
+
+from ankle_ocp.cliutil import non_negative, output_path, positive
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("identify", help="identify the TTJ and STJ axes from a session CSV",
+                       description="Fit the two-hinge ankle model to every sample at once (CasADi + Ipopt) "
+                                   "and write the model JSON with 95%% confidence cones.")
+    p.add_argument("session", help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s])")
+    p.add_argument("--out", required=True, help="model JSON to write")
+    p.add_argument("--d-mm", type=positive, default=75.0,
+                   help="distance medial malleolus to floor: bound on L1 + L2 (default 75 mm)")
+    p.add_argument("--estimator", choices=("ml", "paper"), default="ml",
+                   help="ml: each encoder weighted by its own resolution (default); paper: the paper's "
+                        "equal-weight Frobenius distance")
+    p.add_argument("--side", choices=("right", "left"), default="right", help="which foot is in the rig")
+    p.add_argument("--encoders", choices=("paper", "exact"), default="paper",
+                   help="measurement model for the weights (default: the paper's encoders)")
+    p.add_argument("--noise-deg", type=non_negative, default=0.0, help="extra reading noise to assume (deg)")
+    p.add_argument("--heel-sigma-mm", type=positive, default=None, help="heel-position resolution (default 0.05 mm)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing model file")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.encoders import EncoderModel
+    from identification.fit import identify
+    from identification.session import read_session
+    from identification.report_text import summary
+
+    out = output_path(args.out, args.force)
+    session = read_session(args.session)
+    enc = EncoderModel.paper(noise_deg=args.noise_deg) if args.encoders == "paper" else EncoderModel(None, None, noise_deg=args.noise_deg)
+    result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
+                      heel_sigma_mm=args.heel_sigma_mm)
+    result.model.save(out)
+    print(summary(result, session.source))
+    print(f"wrote {out}")
+    return 0

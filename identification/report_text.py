@@ -1,0 +1,32 @@
+"""The human summary printed by ``identify``: angles with confidence, fit, anatomy."""
+from __future__ import annotations
+
+from ankle_ocp.anatomy import clinical_angles
+from identification.fit import Identification
+
+
+def summary(res: Identification, source: str = "") -> str:
+    m = res.model
+    lines = [f"Identified from {res.n_samples} samples of {source} ({res.estimator} estimator, {res.solver_status}, "
+             f"{res.solve_time_s * 1e3:.0f} ms in Ipopt)"]
+    lines.append(f"  TTJ  theta_z = {m.theta_z_deg:7.2f} deg  theta_y = {m.theta_y_deg:7.2f} deg   "
+                 f"axis within {res.ci95_deg['ttj']:.2f} deg (95%), sd {res.sd_deg['ttj']:.2f} deg")
+    lines.append(f"  STJ  phi_z   = {m.phi_z_deg:7.2f} deg  phi_y   = {m.phi_y_deg:7.2f} deg   "
+                 f"axis within {res.ci95_deg['stj']:.2f} deg (95%), sd {res.sd_deg['stj']:.2f} deg")
+    fit = m.extra["fit"]
+    lines.append(f"  residual RMS {res.rms_rotation_deg:.3f} deg per sample; chi2/dof = {fit['residual_variance_ratio']:.2f} "
+                 f"(1 means the encoders explain the misfit)")
+    if res.rms_position_mm is not None and res.lines:
+        lines.append(f"  heel residual RMS {res.rms_position_mm:.3f} mm; chain length L1+L2 = {res.lines['chain_length_mm']:.2f} mm "
+                     f"(<= d = {m.positions.d_mm:g} mm)")
+        lines.append(f"  TTJ line through {fmt(res.lines['ttj_line']['point_mm'])} mm, STJ line through "
+                     f"{fmt(res.lines['stj_line']['point_mm'])} mm (points nearest the heel)")
+    for ang in clinical_angles(m.ttj_axis(), m.stj_axis()):
+        flag = ang.flag()
+        lines.append(f"  {ang.name:38s} {ang.value_deg:6.1f} deg  (normal {ang.mean_deg:g} +/- {ang.sd_deg:g})"
+                     + (f"  <- {flag}" if flag else ""))
+    return "\n".join(lines)
+
+
+def fmt(v) -> str:
+    return "(" + ", ".join(f"{x:.2f}" for x in v) + ")"

@@ -1,0 +1,26 @@
+import numpy as np
+import pytest
+
+from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
+
+
+@pytest.fixture
+def paper_model() -> PatientModel:
+    return PatientModel(10.0, 79.0, 42.0, 22.0, positions=DEFAULT_POSITIONS)
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
+
+
+def run_cli(args, capsys):
+    """Run the command line in-process; return (exit code, stdout, stderr)."""
+    from ankle_ocp.cli import main
+
+    try:
+        rc = main([str(a) for a in args])
+    except SystemExit as exc:  # argparse errors
+        rc = exc.code
+    out = capsys.readouterr()
+    return rc, out.out, out.err
