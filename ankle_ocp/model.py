@@ -232,6 +232,25 @@ def today() -> str:
     return _dt.date.today().isoformat()
 
 
+def record_metadata(patient_id: str | None = None, rig_id: str | None = None) -> dict[str, str]:
+    """Provenance stored in every model file: pseudonymous patient id, date, rig, software version."""
+    from ankle_ocp import __version__
+
+    return {"patient_id": patient_id or "anonymous", "date": today(), "rig_id": rig_id or "unknown",
+            "software_version": f"ankle-ocp {__version__}"}
+
+
+def check_compatibility(model: PatientModel, *, side: str | None = None, rig_id: str | None = None) -> list[str]:
+    """Warnings (not errors) when a model is used on another side or another rig than it was made for."""
+    warnings = []
+    if side is not None and side != model.side:
+        warnings.append(f"model was identified for the {model.side} foot, but the {side} foot is in the rig")
+    made_on = model.extra.get("rig_id")
+    if rig_id is not None and made_on not in (None, "unknown") and made_on != rig_id:
+        warnings.append(f"model was identified on rig {made_on!r}, this is rig {rig_id!r}")
+    return warnings
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()

@@ -22,11 +22,22 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="measurement model for the weights (default: the paper's encoders)")
     p.add_argument("--noise-deg", type=non_negative, default=0.0, help="extra reading noise to assume (deg)")
     p.add_argument("--heel-sigma-mm", type=positive, default=None, help="heel-position resolution (default 0.05 mm)")
+    p.add_argument("--patient-id", default=None, help="pseudonymous patient id stored in the model (no names)")
+    p.add_argument("--rig-id", default=None, help="id of the rig the session was recorded on (default: from the session comments, else 'unknown')")
     p.add_argument("--force", action="store_true", help="overwrite an existing model file")
     p.set_defaults(func=run)
 
 
+def _rig_from_comments(comments: list[str]) -> str | None:
+    for c in comments:
+        if c.startswith("rig_id:"):
+            return c.split(":", 1)[1].strip()
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    from ankle_ocp.model import record_metadata
+
     from hil.encoders import EncoderModel
     from identification.fit import identify
     from identification.session import read_session
@@ -37,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     enc = EncoderModel.paper(noise_deg=args.noise_deg) if args.encoders == "paper" else EncoderModel(None, None, noise_deg=args.noise_deg)
     result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
                       heel_sigma_mm=args.heel_sigma_mm)
+    result.model.extra.update(record_metadata(args.patient_id, args.rig_id or _rig_from_comments(session.comments)))
     result.model.save(out)
     print(summary(result, session.source))
     print(f"wrote {out}")
