@@ -15,11 +15,13 @@ afterwards, and :func:`minimum_period` finds (by bisection) the shortest feasibl
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from ankle_ocp.errors import SolverFailure
 
@@ -68,15 +70,45 @@ def solve_rep(spec: RepSpec, period_s: float, dt: float) -> np.ndarray | None:
     for i, v in fixed.items():
         lo[i] = hi[i] = v
     prob = osqp.OSQP()
-    prob.setup(P, q, A, lo, hi, verbose=False, eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polishing=True,
-               polish_refine_iter=10)
+    prob.setup(P, q, A, lo, hi, verbose=False, eps_abs=1e-6, eps_rel=1e-6, max_iter=20000, polishing=False)
     res = prob.solve()
     status = str(res.info.status).lower()
     if "infeasible" in status:
         return None
-    if "solved" not in status:
+    if res.x is None or not np.all(np.isfinite(res.x)):
         raise SolverFailure(f"osqp failed on the paced repetition ({res.info.status})")
-    x = np.clip(np.asarray(res.x, dtype=float), 0.0, 1.0)
+    # ADMM is accurate to ~1e-6, too coarse for third differences at 100 Hz: take osqp's active set
+    # and solve the equality-constrained QP exactly (KKT system), adding any violated bound.
+    x = np.asarray(res.x, dtype=float)
+    Ad = A.tocsr()
+    step = np.abs(np.diff(x))
+    act = set(fixed) | {n + int(i) for i in np.nonzero(step > spec.max_step * (1 - 1e-3))[0]}
+    Pfull = (D3.T @ D3).tocsc()
+    for _ in range(20):
+        rows = sorted(act)
+        E = Ad[rows]
+        Ax0 = Ad @ x
+        e = np.where(np.abs(Ax0[rows] - lo[rows]) <= np.abs(Ax0[rows] - hi[rows]), lo[rows], hi[rows])
+        K = sp.bmat([[Pfull, E.T], [E, None]], format="csc")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", spla.MatrixRankWarning)
+            try:
+                sol = spla.spsolve(K, np.concatenate([np.zeros(n), e]))
+            except (RuntimeError, spla.MatrixRankWarning):
+                return None
+        xn = sol[:n]
+        if not np.all(np.isfinite(xn)):
+            break
+        viol = np.nonzero((Ad @ xn < lo - 1e-12) | (Ad @ xn > hi + 1e-12))[0]
+        x = xn
+        if viol.size == 0:
+            break
+        act |= set(int(v) for v in viol)
+    else:
+        raise SolverFailure("paced repetition: active-set refinement of the osqp solution did not converge")
+    if np.any(Ad @ x < lo - 1e-9) or np.any(Ad @ x > hi + 1e-9):
+        return None
+    x = np.clip(x, 0.0, 1.0)
     for i, v in fixed.items():
         x[i] = v
     return x

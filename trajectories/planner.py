@@ -35,6 +35,7 @@ from trajectories.paced import RepSpec, minimum_period, solve_rep
 from trajectories.paths import GimbalMap, LinePath, LoopPath, Path, fit_path
 from trajectories.protocol import Exercise, Protocol
 
+PAD_S = 0.1              #: stillness at neutral at the very start and end of a plan
 MARGIN = 0.002           #: limits are tightened by this fraction in the OCP
 THETA_CLEARANCE_DEG = 80.0  #: |θ| kept below this (gimbal lock at ±90°)
 GIMBAL_NAMES = ("outer gimbal ψ", "inner gimbal θ")
@@ -282,11 +283,14 @@ def plan_protocol(model: PatientModel, protocol: Protocol, limits: RigLimits | N
     planner._protocol_source = protocol.source
     b = _Builder(planner.gmap)
     n_rest = int(round(protocol.rest_s / limits.dt))
+    n_pad = int(round(PAD_S / limits.dt))
+    b.hold(n_pad, "rest")
     exercises = []
     for i, ex in enumerate(protocol.exercises):
         if i > 0:
             b.hold(n_rest, "rest")
         exercises.append(planner.exercise(ex, b))
+    b.hold(n_pad, "rest")
     joint, gim = b.arrays()
     t = np.arange(len(joint)) * limits.dt
     plan = Plan(t, gim, joint, b.labels, limits)
@@ -317,7 +321,8 @@ def summarize(plan: Plan, planner: Planner, protocol: Protocol, exercises: list[
                                    "inv": round(float(max(clin[:, 1].max(), 0)), 3), "ev": round(float(max(-clin[:, 1].min(), 0)) + 0.0, 3)}
         out_ex.append(d)
     pk = checks.peaks(plan.gimbal, L, dt)
-    total_bound = sum(e["toppra_bound_s"] for e in exercises) + protocol.rest_s * max(len(exercises) - 1, 0)
+    total_bound = (sum(e["toppra_bound_s"] for e in exercises) + protocol.rest_s * max(len(exercises) - 1, 0)
+                   + 2 * int(round(PAD_S / dt)) * dt)
     return {
         "duration_s": round(plan.duration, 4),
         "toppra_bound_s": round(total_bound, 4),

@@ -1,0 +1,91 @@
+"""``ankle-ocp plan MODEL.json --protocol PROTOCOL.toml [--rig RIG.toml] --out PLAN.csv [--plot FILE.png] [--force]``."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ankle_ocp.errors import BadInput
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "plan", help="plan jerk-limited, time-optimal therapy motions about the patient's axes",
+        description="Plan a therapy protocol for a patient model: time-optimal jerk-limited gimbal motions "
+                    "about the identified TTJ/STJ axes, sampled at the rig's control rate. Writes PLAN.csv and "
+                    "PLAN.summary.json beside it.")
+    p.add_argument("model", metavar="MODEL.json", help="patient model written by identify")
+    p.add_argument("--protocol", metavar="PROTOCOL.toml", default=None,
+                   help="therapy protocol (default: the built-in 3-exercise protocol)")
+    p.add_argument("--rig", metavar="RIG.toml", default=None, help="gimbal limits (default: built-in limits)")
+    p.add_argument("--out", metavar="PLAN.csv", required=True, help="plan CSV to write")
+    p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the plan (PNG)")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    p.add_argument("--quiet", action="store_true", help="do not print the summary table")
+    p.set_defaults(func=run_plan)
+
+
+def run_plan(args: argparse.Namespace) -> int:
+    from ankle_ocp.model import PatientModel
+    from trajectories.limits import RigLimits
+    from trajectories.planfile import summary_path, write_plan, write_summary
+    from trajectories.planner import plan_protocol
+    from trajectories.protocol import Protocol
+
+    out = Path(args.out)
+    outputs = [out, summary_path(out)] + ([Path(args.plot)] if args.plot else [])
+    if not args.force:
+        for o in outputs:
+            if o.exists():
+                raise BadInput("exists; pass --force to overwrite", file=str(o))
+    if out.suffix.lower() != ".csv":
+        raise BadInput("the plan must be a .csv file", file=str(out), where="--out")
+    if args.plot and Path(args.plot).suffix.lower() != ".png":
+        raise BadInput("the plot must be a .png file", file=args.plot, where="--plot")
+    model = PatientModel.load(args.model)
+    protocol = Protocol.load(args.protocol)
+    limits = RigLimits.load(args.rig)
+    plan = plan_protocol(model, protocol, limits)
+    plan.summary["model"] = str(args.model)
+    plan.summary["rig"] = str(args.rig) if args.rig else "built-in defaults"
+    write_plan(plan, out)
+    write_summary(plan, summary_path(out))
+    if args.plot:
+        from trajectories.plot import plot_plan
+        plot_plan(plan, args.plot, model=model, rom=protocol.rom)
+    if not args.quiet:
+        print_summary(plan.summary, out)
+    return 0
+
+
+def print_summary(s: dict, out: Path) -> None:
+    try:
+        from rich.console import Console
+        from rich.table import Table
+    except ImportError:  # pragma: no cover
+        Console = None
+    rows = []
+    for e in s["exercises"]:
+        pk = e["peak_fraction"]
+        rows.append([e["label"], e["mode"], str(e["reps"]), f"{e['duration_s']:.2f}", f"{e['toppra_bound_s']:.2f}",
+                     f"{e['ratio_to_toppra']:.3f}" if e["ratio_to_toppra"] else "-",
+                     "/".join(f"{x:.0%}" for x in pk["velocity"]), "/".join(f"{x:.0%}" for x in pk["acceleration"]),
+                     "/".join(f"{x:.0%}" for x in pk["jerk"]), f"{pk['joint_speed']:.0%}"])
+    pk = s["peak_fraction"]
+    rows.append(["total", "", "", f"{s['duration_s']:.2f}", f"{s['toppra_bound_s']:.2f}", f"{s['ratio_to_toppra']:.3f}",
+                 "/".join(f"{x:.0%}" for x in pk["velocity"]), "/".join(f"{x:.0%}" for x in pk["acceleration"]),
+                 "/".join(f"{x:.0%}" for x in pk["jerk"]), ""])
+    head = ["exercise", "mode", "reps", "duration s", "toppra bound s", "ratio", "peak vel ψ/θ", "peak acc ψ/θ",
+            "peak jerk ψ/θ", "joint speed/cap"]
+    if Console is None:
+        print("\t".join(head))
+        for r in rows:
+            print("\t".join(r))
+    else:
+        table = Table(title=f"plan {out} ({s['n_samples']} samples at {s['control_rate_hz']:g} Hz, planned in {s['plan_time_s']:.2f} s)")
+        for h in head:
+            table.add_column(h, justify="left" if h in ("exercise", "mode") else "right",
+                             no_wrap=h in ("exercise", "mode"))
+        for r in rows:
+            table.add_row(*r)
+        Console(file=sys.stdout, width=140).print(table)
