@@ -1,0 +1,173 @@
+/* test_parser.c -- native (gcc) harness for the firmware's protocol core hilproto.c.
+ *
+ * Reads commands on stdin, one per line, and answers on stdout (driven by
+ * tests/test_hil_protocol.py against hil/test_vectors.json):
+ *   D <hex>              feed the bytes to a fresh streaming parser; print one line per event,
+ *                        "F <type> <seq> <bodyhex>" or "R <reason>", then
+ *                        "C <frames_ok> <bad_cobs> <truncated> <bad_crc> <unknown_type> <bad_length> <oversize>"
+ *   E <type> <seq> <hex> encode a message, print "W <hex>"
+ *   K <hex>              print "K <crc16 as 4 hex digits>"
+ *   Z <seed> <n> <len>   n random streams of up to len bytes (plus truncated/bit-flipped valid
+ *                        frames); checks invariants; prints "Z ok <frames> <rejects>" or "Z FAIL ..."
+ */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "hilproto.h"
+
+static const char *reason_name(uint8_t r)
+{
+    switch (r) {
+    case HP_R_BAD_COBS: return "bad_cobs";
+    case HP_R_TRUNCATED: return "truncated";
+    case HP_R_BAD_CRC: return "bad_crc";
+    case HP_R_UNKNOWN_TYPE: return "unknown_type";
+    case HP_R_BAD_LENGTH: return "bad_length";
+    case HP_R_OVERSIZE: return "oversize";
+    default: return "?";
+    }
+}
+
+static int unhex(const char *s, uint8_t *out, int max)
+{
+    int n = 0;
+    while (s[0] && s[1] && n < max) {
+        unsigned v;
+        if (sscanf(s, "%2x", &v) != 1) break;
+        out[n++] = (uint8_t)v;
+        s += 2;
+    }
+    return n;
+}
+
+static void puthex(const uint8_t *b, int n)
+{
+    int i;
+    for (i = 0; i < n; i++) printf("%02x", b[i]);
+}
+
+static uint32_t rng = 1;
+static uint32_t rnd(void) { rng = rng * 1664525u + 1013904223u; return rng >> 8; }
+
+static int fuzz(uint32_t seed, int n, int maxlen)
+{
+    hp_parser_t p;
+    hp_msg_t m;
+    uint8_t reason, buf[512];
+    long frames = 0, rejects = 0;
+    int it, i;
+    rng = seed ? seed : 1;
+    hp_parser_init(&p);
+    for (it = 0; it < n; it++) {
+        int len = (int)(rnd() % (unsigned)maxlen) + 1, kind = (int)(rnd() % 4);
+        if (kind == 0) {                       /* random bytes, zero-rich */
+            for (i = 0; i < len; i++) buf[i] = (rnd() % 4 == 0) ? 0 : (uint8_t)rnd();
+        } else {                               /* a valid frame, then truncated or bit-flipped */
+            uint8_t body[16];
+            uint8_t t = (uint8_t)(1 + rnd() % 10);
+            int bl = hp_h2d_body_len(t);
+            for (i = 0; i < 16; i++) body[i] = (uint8_t)rnd();
+            len = hp_encode(t, (uint8_t)rnd(), body, (uint8_t)bl, buf, 96);
+            if (len < 2) { printf("Z FAIL encode\n"); return 1; }
+            if (hp_feed(&p, 0, &m, &reason) == HP_REJECT) rejects++;   /* resync after junk */
+            if (kind == 3) {                                        /* intact: must decode */
+                int got = 0;
+                for (i = 0; i < len; i++) {
+                    int r = hp_feed(&p, buf[i], &m, &reason);
+                    if (r == HP_REJECT) { printf("Z FAIL valid frame rejected (%s)\n", reason_name(reason)); return 1; }
+                    if (r == HP_FRAME) {
+                        got = 1; frames++;
+                        if (m.type != t || m.len != bl || memcmp(m.body, body, (size_t)bl)) { printf("Z FAIL wrong decode\n"); return 1; }
+                    }
+                }
+                if (!got) { printf("Z FAIL valid frame lost\n"); return 1; }
+                continue;
+            }
+            if (kind == 1) {
+                /* drop 1..len-1 bytes before the delimiter: must be rejected */
+                int keep = (int)(rnd() % (unsigned)(len - 1));      /* encoded bytes kept */
+                buf[keep] = 0;
+                len = keep + 1;
+                for (i = 0; i < len; i++) {
+                    int r = hp_feed(&p, buf[i], &m, &reason);
+                    if (r == HP_FRAME) { printf("Z FAIL truncated frame accepted\n"); return 1; }
+                    if (r == HP_REJECT) rejects++;
+                }
+                continue;
+            } else {
+                int bit = (int)(rnd() % (unsigned)((len - 1) * 8));
+                buf[bit / 8] ^= (uint8_t)(1u << (bit % 8));
+                if (buf[bit / 8] == 0) buf[bit / 8] = 0x55;          /* keep the delimiter unique */
+            }
+        }
+        for (i = 0; i < len; i++) {
+            int r = hp_feed(&p, buf[i], &m, &reason);
+            if (r == HP_FRAME) {
+                int want = hp_h2d_body_len(m.type);
+                if (want < 0 || want != m.len) { printf("Z FAIL bad frame type %u len %u\n", m.type, m.len); return 1; }
+                frames++;
+            } else if (r == HP_REJECT) {
+                rejects++;
+            }
+        }
+    }
+    {
+        hp_counters_t *c = &p.cnt;
+        long sum = (long)c->bad_cobs + c->truncated + c->bad_crc + c->unknown_type + c->bad_length + c->oversize;
+        if ((long)(uint16_t)frames != c->frames_ok || (long)(uint16_t)rejects != (uint16_t)sum) {
+            printf("Z FAIL counters frames %ld/%u rejects %ld/%ld\n", frames, c->frames_ok, rejects, sum);
+            return 1;
+        }
+    }
+    printf("Z ok %ld %ld\n", frames, rejects);
+    return 0;
+}
+
+int main(void)
+{
+    static char line[8192];
+    static uint8_t bytes[4096];
+    int fails = 0;
+    while (fgets(line, sizeof(line), stdin)) {
+        char *arg = line + 2;
+        line[strcspn(line, "\r\n")] = 0;
+        if (line[0] == 'D') {
+            hp_parser_t p;
+            hp_msg_t m;
+            uint8_t reason;
+            int n = unhex(arg, bytes, sizeof(bytes)), i;
+            hp_parser_init(&p);
+            for (i = 0; i < n; i++) {
+                int r = hp_feed(&p, bytes[i], &m, &reason);
+                if (r == HP_FRAME) {
+                    printf("F %u %u ", m.type, m.seq);
+                    puthex(m.body, m.len);
+                    printf("\n");
+                } else if (r == HP_REJECT) {
+                    printf("R %s\n", reason_name(reason));
+                }
+            }
+            printf("C %u %u %u %u %u %u %u\n", p.cnt.frames_ok, p.cnt.bad_cobs, p.cnt.truncated,
+                   p.cnt.bad_crc, p.cnt.unknown_type, p.cnt.bad_length, p.cnt.oversize);
+        } else if (line[0] == 'E') {
+            unsigned t, s;
+            char hex[1024] = "";
+            uint8_t body[HP_MAX_BODY + 8], out[HP_MAX_ENCODED + 8];
+            int bl, n;
+            if (sscanf(arg, "%u %u %1023s", &t, &s, hex) < 2) { printf("W ERR\n"); continue; }
+            bl = unhex(hex, body, sizeof(body));
+            n = hp_encode((uint8_t)t, (uint8_t)s, body, (uint8_t)bl, out, sizeof(out));
+            printf("W ");
+            puthex(out, n);
+            printf("\n");
+        } else if (line[0] == 'K') {
+            int n = unhex(arg, bytes, sizeof(bytes));
+            printf("K %04x\n", hp_crc16(bytes, (uint16_t)n));
+        } else if (line[0] == 'Z') {
+            unsigned seed; int n, len;
+            if (sscanf(arg, "%u %d %d", &seed, &n, &len) == 3) fails |= fuzz(seed, n, len);
+        }
+        fflush(stdout);
+    }
+    return fails;
+}

@@ -1,0 +1,212 @@
+"""Wire protocol: the Python codec and the firmware's C parser against the same vectors.
+
+hil/test_vectors.json is shared: every vector is checked here by hil/protocol.py and by
+hil/firmware/ankle_rig/hilproto.c compiled natively with gcc (+ASan/UBSan) into
+hil/build/test/test_parser, plus random and truncated frames through both.
+"""
+from __future__ import annotations
+
+import json
+import random
+import shutil
+import struct
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from hil import protocol as P
+
+ROOT = Path(__file__).resolve().parents[1]
+VECTORS = json.loads((ROOT / "hil" / "test_vectors.json").read_text())
+HARNESS = ROOT / "hil" / "build" / "test" / "test_parser"
+
+
+def _crc_bitwise(data: bytes) -> int:
+    """Independent CRC-16/XMODEM (poly 0x1021, init 0), not the `crc` package."""
+    crc = 0
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+# ---------------------------------------------------------------- Python codec
+def test_crc_check_value():
+    assert P.crc16(b"123456789") == 0x31C3
+    assert _crc_bitwise(b"123456789") == 0x31C3
+
+
+def test_hand_derived_heartbeat_frame():
+    # payload 09 00 + crc(09 00) big-endian; COBS: 02 09 | code for "crc_hi crc_lo" block
+    crc = _crc_bitwise(b"\x09\x00")
+    hi, lo = crc >> 8, crc & 0xFF
+    assert hi and lo  # no zero bytes in the CRC for this payload, so the COBS form is simple
+    expect = bytes([0x02, 0x09, 0x03, hi, lo, 0x00])
+    assert P.encode(P.HEARTBEAT, 0) == expect
+    vec = next(v for v in VECTORS["messages"] if v["name"] == "HEARTBEAT seq 0")
+    assert bytes.fromhex(vec["wire"]) == expect
+
+
+@pytest.mark.parametrize("vec", VECTORS["messages"], ids=lambda v: v["name"])
+def test_python_encode_decode_vectors(vec):
+    wire = bytes.fromhex(vec["wire"])
+    body = bytes.fromhex(vec["body"])
+    assert P.encode(vec["type"], vec["seq"], body) == wire
+    assert wire[-1] == 0 and 0 not in wire[:-1]
+    known = P.H2D_BODY_LEN if vec["dir"] == "h2d" else P.D2H_BODY_LEN
+    msg = P.decode_frame(wire[:-1], known)
+    assert msg == P.Message(vec["type"], vec["seq"], body)
+    f = vec["fields"]
+    if vec["type"] == P.SETPOINT:
+        assert struct.unpack("<iiH", body) == (f["psi_cdeg"], f["theta_cdeg"], f["duration_ms"])
+    if vec["type"] == P.HELLO_REPLY:
+        h = P.parse_hello_reply(body)
+        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.1.0"
+    if vec["type"] == P.TELEMETRY:
+        t = P.parse_telemetry(body)
+        assert t.counts == (40, -20, 1000) and t.duty == (100, -255) and t.fault == 4
+
+
+@pytest.mark.parametrize("vec", VECTORS["invalid"], ids=lambda v: v["name"])
+def test_python_rejects_invalid_vectors(vec):
+    dec = P.StreamDecoder(P.H2D_BODY_LEN)
+    out = dec.feed(bytes.fromhex(vec["wire"]))
+    assert out == [P.Rejected(vec["reason"])]
+    assert dec.counters[vec["reason"]] == 1 and dec.counters["frames_ok"] == 0
+
+
+def test_python_stream_resync():
+    for s in VECTORS["streams"]:
+        dec = P.StreamDecoder(P.H2D_BODY_LEN)
+        got = [f"F {m.type} {m.seq} {m.body.hex()}" if isinstance(m, P.Message) else f"R {m.reason}"
+               for m in dec.feed(bytes.fromhex(s["wire"]))]
+        assert got == s["events"]
+
+
+def test_python_truncations_never_decode():
+    rng = random.Random(1)
+    for _ in range(300):
+        body = bytes(rng.randrange(256) for _ in range(10))
+        wire = P.encode(P.SETPOINT, rng.randrange(256), body)
+        for cut in range(1, len(wire) - 1):
+            r = P.decode_frame(wire[:cut], P.H2D_BODY_LEN)
+            assert isinstance(r, P.Rejected), (wire.hex(), cut)
+
+
+# ---------------------------------------------------------------- C parser (native gcc)
+@pytest.fixture(scope="module")
+def harness():
+    if shutil.which("make") is None or shutil.which("cc") is None:
+        pytest.fail("make and a C compiler are needed to build the native parser test")
+    proc = subprocess.run(["make", "-s", "-C", str(ROOT / "hil"), "test-parser"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return HARNESS
+
+
+def _run(harness, lines: list[str]) -> list[str]:
+    p = subprocess.run([str(harness)], input="\n".join(lines) + "\n", capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-4000:]
+    assert "ERROR: AddressSanitizer" not in p.stderr and "runtime error" not in p.stderr, p.stderr
+    return p.stdout.splitlines()
+
+
+def _events(out: list[str]) -> list[list[str]]:
+    """Split harness output into per-D-command event lists (each ends with a C line)."""
+    groups, cur = [], []
+    for ln in out:
+        cur.append(ln)
+        if ln.startswith("C "):
+            groups.append(cur)
+            cur = []
+    return groups
+
+
+def test_c_crc_and_encoder_match_vectors(harness):
+    msgs = VECTORS["messages"]
+    out = _run(harness, ["K " + b"123456789".hex()] +
+               [f"E {v['type']} {v['seq']} {v['body']}" for v in msgs])
+    assert out[0] == "K 31c3"
+    for v, ln in zip(msgs, out[1:]):
+        assert ln == "W " + v["wire"], v["name"]
+
+
+def test_c_parser_accepts_h2d_vectors(harness):
+    msgs = [v for v in VECTORS["messages"] if v["dir"] == "h2d"]
+    groups = _events(_run(harness, ["D " + v["wire"] for v in msgs]))
+    assert len(groups) == len(msgs)
+    for v, g in zip(msgs, groups):
+        assert g[0] == f"F {v['type']} {v['seq']} {v['body']}", v["name"]
+        assert g[1] == "C 1 0 0 0 0 0 0"
+
+
+def test_c_parser_rejects_d2h_types(harness):
+    msgs = [v for v in VECTORS["messages"] if v["dir"] == "d2h"]
+    for v, g in zip(msgs, _events(_run(harness, ["D " + v["wire"] for v in msgs]))):
+        assert g[0] == "R unknown_type", v["name"]
+
+
+COUNTER_ORDER = ["frames_ok", "bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length",
+                 "oversize"]
+
+
+@pytest.mark.parametrize("vec", VECTORS["invalid"], ids=lambda v: v["name"])
+def test_c_parser_rejects_invalid_vectors(harness, vec):
+    g = _events(_run(harness, ["D " + vec["wire"]]))[0]
+    assert g[0] == "R " + vec["reason"]
+    counts = [0] * 7
+    counts[COUNTER_ORDER.index(vec["reason"])] = 1
+    assert g[1] == "C " + " ".join(map(str, counts))
+
+
+def test_c_parser_stream_resync(harness):
+    for s in VECTORS["streams"]:
+        g = _events(_run(harness, ["D " + s["wire"]]))[0]
+        assert [ln.rstrip() for ln in g[:-1]] == [e.rstrip() for e in s["events"]]
+
+
+def test_c_and_python_agree_on_random_and_truncated_streams(harness):
+    """Random byte soup, truncated and bit-flipped frames: the C parser and the Python decoder
+    give the same events and the same counters."""
+    rng = random.Random(4242)
+    streams = []
+    for _ in range(400):
+        kind = rng.randrange(3)
+        if kind == 0:
+            s = bytes(rng.choice([0, rng.randrange(1, 256)]) for _ in range(rng.randrange(1, 90)))
+        else:
+            t = rng.choice(list(P.H2D_BODY_LEN))
+            w = bytearray(P.encode(t, rng.randrange(256),
+                                   bytes(rng.randrange(256) for _ in range(P.H2D_BODY_LEN[t]))))
+            if kind == 1:
+                w = w[:rng.randrange(1, len(w) - 1)] + b"\x00"
+            else:
+                i = rng.randrange(len(w) - 1)
+                w[i] ^= 1 << rng.randrange(8)
+                if w[i] == 0:
+                    w[i] = 0x55
+            s = bytes(w) + P.encode(P.HEARTBEAT, 1)  # a good frame after each bad one
+        streams.append(s)
+    groups = _events(_run(harness, ["D " + s.hex() for s in streams]))
+    assert len(groups) == len(streams)
+    n_rejected = 0
+    for s, g in zip(streams, groups):
+        dec = P.StreamDecoder(P.H2D_BODY_LEN)
+        py = [f"F {m.type} {m.seq} {m.body.hex()}" if isinstance(m, P.Message) else f"R {m.reason}"
+              for m in dec.feed(s)]
+        c = [ln.rstrip() for ln in g[:-1]]
+        assert c == [x.rstrip() for x in py], s.hex()
+        assert g[-1] == "C " + " ".join(str(dec.counters[k]) for k in COUNTER_ORDER)
+        n_rejected += sum(1 for x in py if x.startswith("R"))
+    assert n_rejected > 300  # the corpus really exercised the rejection paths
+
+
+def test_c_parser_fuzz_invariants(harness):
+    out = _run(harness, ["Z 1 30000 120", "Z 99 30000 30"])
+    for ln in out:
+        assert ln.startswith("Z ok"), ln
+        frames, rejects = map(int, ln.split()[2:])
+        assert frames > 1000 and rejects > 10000
