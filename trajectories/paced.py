@@ -71,7 +71,7 @@ def solve_rep(spec: RepSpec, period_s: float, dt: float) -> np.ndarray | None:
         lo[i] = hi[i] = v
     prob = osqp.OSQP()
     prob.setup(P, q, A, lo, hi, verbose=False, eps_abs=1e-6, eps_rel=1e-6, max_iter=20000, polishing=False)
-    res = prob.solve()
+    res = prob.solve(raise_error=False)
     status = str(res.info.status).lower()
     if "infeasible" in status:
         return None

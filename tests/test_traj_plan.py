@@ -1,0 +1,136 @@
+"""The plan: about the true axes, within every limit and the ROM, at rest at neutral at both ends."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from ankle_ocp.cli import main
+from ankle_ocp.model import PatientModel
+from trajectories.checks import finite_differences
+from trajectories.limits import RigLimits
+from trajectories.planfile import read_plan, summary_path
+from trajectories.protocol import Protocol
+
+AXES = (12.0, 75.0, 38.0, 26.0)  # non-textbook axes
+L = RigLimits()
+
+
+def axis(z_deg, y_deg):  # eq. (1)/(2), written independently of ankle_ocp.kinematics
+    z, y = math.radians(z_deg), math.radians(y_deg)
+    return np.array([math.cos(z) * math.cos(y), math.sin(z), -math.cos(z) * math.sin(y)])
+
+
+@pytest.fixture(scope="module")
+def planned(tmp_path_factory):
+    d = tmp_path_factory.mktemp("plan")
+    PatientModel(*AXES).save(d / "model.json")
+    out = d / "plan.csv"
+    rc = main(["plan", str(d / "model.json"), "--protocol", "trajectories/default_protocol.toml",
+               "--out", str(out), "--plot", str(d / "plan.png"), "--quiet"])
+    assert rc == 0
+    return d, read_plan(out), Protocol.load(None)
+
+
+def off_axis_deg(plan, rows, u):
+    R = Rotation.from_euler("ZXY", np.column_stack([plan.psi_deg, plan.theta_deg, plan.phi_deg])[rows], degrees=True)
+    rv = R.as_rotvec()  # relative rotation from neutral (identity)
+    perp = rv - np.outer(rv @ u, u)
+    return np.degrees(np.linalg.norm(perp, axis=1))
+
+
+def rows_of(plan, prefix):
+    return np.array([s.startswith(prefix) for s in plan.segment])
+
+
+def test_outputs_written(planned):
+    d, plan, _ = planned
+    assert (d / "plan.png").stat().st_size > 10_000
+    s = json.loads(summary_path(d / "plan.csv").read_text())
+    assert [e["label"] for e in s["exercises"]] == ["dfpf[1]", "inev[2]", "circumduction[3]"]
+    assert 1.0 <= s["ratio_to_toppra"] <= 1.10
+    assert "dfpf[1]:rep10" in plan.segment and "rest" in plan.segment and "dfpf[1]:move" in plan.segment
+
+
+def test_dfpf_about_ttj_only(planned):
+    _, plan, _ = planned
+    rows = rows_of(plan, "dfpf[")
+    assert np.all(plan.beta_deg[rows] == 0)
+    assert np.max(np.abs(plan.alpha_deg[rows])) > 10
+    assert off_axis_deg(plan, rows, axis(*AXES[:2])).max() < 0.01
+
+
+def test_inev_about_stj_only(planned):
+    _, plan, _ = planned
+    rows = rows_of(plan, "inev[")
+    assert np.all(plan.alpha_deg[rows] == 0)
+    assert np.max(np.abs(plan.beta_deg[rows])) > 5
+    assert off_axis_deg(plan, rows, axis(*AXES[2:])).max() < 0.01
+
+
+def test_pinocchio_reconstruction(planned):
+    """The foot orientation from a 2-revolute pinocchio chain (T then S) equals the platform's."""
+    pin = pytest.importorskip("pinocchio")
+    _, plan, _ = planned
+    model = pin.Model()
+    j1 = model.addJoint(0, pin.JointModelRevoluteUnaligned(axis(*AXES[:2])), pin.SE3.Identity(), "ttj")
+    model.addJoint(j1, pin.JointModelRevoluteUnaligned(axis(*AXES[2:])), pin.SE3.Identity(), "stj")
+    data = model.createData()
+    idx = np.linspace(0, len(plan) - 1, 400).astype(int)
+    s_df, s_inv = PatientModel(*AXES).clinical_signs()
+    for k in idx:
+        q = np.radians([plan.alpha_deg[k], plan.beta_deg[k]])
+        pin.forwardKinematics(model, data, q)
+        R_foot = data.oMi[2].rotation
+        R_plat = Rotation.from_euler("ZXY", [plan.psi_deg[k], plan.theta_deg[k], plan.phi_deg[k]], degrees=True).as_matrix()
+        err = np.degrees(np.linalg.norm(Rotation.from_matrix(R_foot.T @ R_plat).as_rotvec()))
+        assert err < 0.01, (k, err)
+
+
+def test_every_sample_within_limits(planned):
+    _, plan, proto = planned
+    g = plan.gimbal[:, :2]
+    v, a, j = finite_differences(g, L.dt)
+    assert np.all(np.abs(v) <= L.vmax * 1.01)
+    assert np.all(np.abs(a) <= L.amax * 1.01)
+    assert np.all(np.abs(j) <= L.jmax * 1.01)
+    assert np.all(g >= L.lower_deg) and np.all(g <= L.upper_deg)
+    assert np.allclose(np.diff(plan.t), L.dt)
+    # joint speed cap per exercise
+    for ex in proto.exercises:
+        rows = np.nonzero(rows_of(plan, ex.label))[0]
+        jv = np.diff(plan.joint[rows[0] - 1:rows[-1] + 1], axis=0) / L.dt
+        assert np.abs(jv).max() <= ex.max_speed_dps * 1.01
+
+
+def test_rom_never_exceeded(planned):
+    _, plan, proto = planned
+    s_df, s_inv = PatientModel(*AXES).clinical_signs()
+    df, inv = s_df * plan.alpha_deg, s_inv * plan.beta_deg
+    rom = proto.rom
+    assert df.max() <= rom.df + 1e-9 and -df.min() <= rom.pf + 1e-9
+    assert inv.max() <= rom.inv + 1e-9 and -inv.min() <= rom.ev + 1e-9
+    # each exercise reaches (and does not pass) its own end points
+    ex = proto.exercises[0]
+    rows = rows_of(plan, ex.label)
+    assert df[rows].max() == pytest.approx(ex.df_deg, abs=1e-6) and -df[rows].min() == pytest.approx(ex.pf_deg, abs=1e-6)
+
+
+def test_starts_and_ends_at_rest_at_neutral(planned):
+    _, plan, _ = planned
+    assert plan.t[0] == 0
+    for k in (0, 1, 2, -3, -2, -1):
+        assert np.allclose(plan.gimbal[k], 0, atol=1e-9) and np.allclose(plan.joint[k], 0, atol=1e-9)
+
+
+def test_paced_mode(tmp_path):
+    PatientModel(10, 79, 42, 22).save(tmp_path / "m.json")
+    rc = main(["plan", str(tmp_path / "m.json"), "--protocol", "examples/protocol_paced.toml", "--out",
+               str(tmp_path / "p.csv"), "--quiet"])
+    assert rc == 0
+    plan = read_plan(tmp_path / "p.csv", L, tol=0.01)
+    rep = np.array([s == "dfpf[1]:rep2" for s in plan.segment])
+    assert rep.sum() * L.dt == pytest.approx(8.0, abs=0.011)
