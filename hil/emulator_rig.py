@@ -192,14 +192,22 @@ class EmulatorRig(SerialRig):
     def emulator_info(self) -> str:
         return self._ctl("info", "INFO")
 
-    def set_button(self, open_: bool) -> None:
-        """Patient stop button: ``True`` = open (pressed / wire broken) = stop."""
-        self._ctl(f"button {'open' if open_ else 'closed'}", "OK")
+    @staticmethod
+    def _t_of(ln: str) -> float:
+        for tok in ln.split():
+            if tok.startswith("t="):
+                return float(tok[2:])
+        return float("nan")
 
-    def block(self, axis: str, on: bool = True) -> None:
-        """Jam the ``psi`` or ``theta`` gimbal mechanically (stall test)."""
-        self._ctl(f"block {axis} {'on' if on else 'off'}", "OK")
+    def set_button(self, open_: bool) -> float:
+        """Patient stop button: ``True`` = open (pressed / wire broken) = stop. Returns the
+        simulated time (s) at which it changed."""
+        return self._t_of(self._ctl(f"button {'open' if open_ else 'closed'}", "OK"))
 
-    def link(self, up: bool) -> None:
-        """Cut (``False``) or restore the serial link in both directions."""
-        self._ctl(f"link {'up' if up else 'down'}", "OK")
+    def block(self, axis: str, on: bool = True) -> float:
+        """Jam the ``psi`` or ``theta`` gimbal mechanically (stall test). Returns sim time."""
+        return self._t_of(self._ctl(f"block {axis} {'on' if on else 'off'}", "OK"))
+
+    def link(self, up: bool) -> float:
+        """Cut (``False``) or restore the serial link in both directions. Returns sim time."""
+        return self._t_of(self._ctl(f"link {'up' if up else 'down'}", "OK"))

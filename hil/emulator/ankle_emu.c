@@ -344,18 +344,18 @@ static void command(char *s)
         print_state();
     } else if (!strcmp(a, "button") && n == 2 && (!strcmp(b, "open") || !strcmp(b, "closed"))) {
         set_button(!strcmp(b, "open"));
-        printf("OK button %s\n", b);
+        printf("OK button %s t=%.6f\n", b, sim_time());
     } else if (!strcmp(a, "block") && n >= 2) {
         char c[16] = "on";
         int k = !strcmp(b, "psi") ? 0 : !strcmp(b, "theta") ? 1 : -1;
         sscanf(s, "%*s %*s %15s", c);
         if (k < 0) { printf("ERR block psi|theta on|off\n"); return; }
         mot[k].blocked = !strcmp(c, "on");
-        printf("OK block %s %s\n", b, mot[k].blocked ? "on" : "off");
+        printf("OK block %s %s t=%.6f\n", b, mot[k].blocked ? "on" : "off", sim_time());
     } else if (!strcmp(a, "link") && n == 2) {
         link_up = strcmp(b, "down") != 0;
         if (!link_up) { rxq_len = 0; txq_len = 0; }
-        printf("OK link %s\n", link_up ? "up" : "down");
+        printf("OK link %s t=%.6f\n", link_up ? "up" : "down", sim_time());
     } else if (!strcmp(a, "stream") && n == 2 && sscanf(b, "%lf", &x) == 1) {
         stream_hz = x > 0 ? x : 0;
         stream_next_cycle = avr->cycle;

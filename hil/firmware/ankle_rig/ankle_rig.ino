@@ -390,8 +390,8 @@ static void handleSetpoint(const hp_msg_t *m)
         }
         int32_t stepq = tq[i] - ax[i].target_q8;
         if (stepq < 0) stepq = -stepq;
-        /* allowed = vmax * 256 * dur / 1000, plus a quarter count for rounding */
-        if ((int64_t)stepq * 1000 > (int64_t)VMAX_COUNTS_S * 256 * dur + 64L * 1000) {
+        /* allowed = vmax * 256 * dur / 1000, plus 1/256 count for rounding */
+        if ((int64_t)stepq * 1000 > (int64_t)VMAX_COUNTS_S * 256 * dur + 1000L) {
             refused_count++; sendNack(m->type, m->seq, HP_NACK_VELOCITY); return;
         }
     }

@@ -1,0 +1,366 @@
+"""Hardware-in-the-loop: the real firmware on the simavr emulator with the simulated plant.
+
+The emulator and firmware are built once per session (``make -C hil emulator``); each test starts
+its own emulator process (~50 ms) so faults latched by one test cannot leak into the next.
+Ground truth (true angles, motor voltages) comes from the emulator's control channel, never from
+the firmware's own telemetry.
+"""
+from __future__ import annotations
+
+import math
+import random
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hil import protocol as P
+from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
+from hil.rig import RigRefused, RigVersionMismatch
+
+
+@pytest.fixture(scope="session")
+def emulator_built():
+    build_emulator()
+    return EMULATOR_BIN
+
+
+@pytest.fixture
+def rig(emulator_built):
+    r = EmulatorRig(sim_axes=(10, 79, 42, 22))
+    r.connect()
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+class Heartbeat:
+    """Keep the watchdog fed from a thread (so that it is not what stops the motors)."""
+
+    def __init__(self, rig, period=0.03):
+        self.rig, self.period = rig, period
+        self.stop = threading.Event()
+        self.th = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self.stop.wait(self.period):
+            try:
+                self.rig.heartbeat()
+            except Exception:
+                return
+
+    def __enter__(self):
+        self.th.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.th.join()
+
+
+def _wait_for(pred, timeout, period=0.003):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(period)
+    return None
+
+
+# ------------------------------------------------------------------ emulator plumbing
+def test_kinematics_reference_values(emulator_built):
+    ref = {(-10, -10): (-8.7421, 14.7154, -17.7063), (-10, 10): (10.6629, 5.3908, 13.7476),
+           (10, -10): (-8.9721, -7.6879, -11.9236), (10, 10): (11.7462, -17.4982, 20.6229),
+           (5, 0): (0.1378, -5.6331, 1.5969), (0, -5): (-4.7131, 2.0017, -7.6832)}
+    out = subprocess.run([str(emulator_built), "--selftest-kinematics", "--sim-axes",
+                          "10,79,42,22"], capture_output=True, text=True, timeout=10).stdout
+    rows = [ln.split() for ln in out.splitlines()]
+    assert len(rows) == 6
+    for r in rows:
+        psi, theta, phi, a, b, reach = map(float, r)
+        assert np.allclose((phi, a, b), ref[(psi, theta)], atol=2e-4), r
+        assert reach == 1
+
+
+def test_real_time_pace_and_telemetry_rate(rig):
+    n0 = len(rig.drain_telemetry())
+    t0 = time.monotonic()
+    time.sleep(1.0)
+    tms = rig.drain_telemetry()
+    wall = time.monotonic() - t0
+    rate = len(tms) / wall
+    assert 90 <= rate <= 110, rate
+    fw_dt = tms[-1].t_s - tms[0].t_s
+    assert abs(fw_dt / (tms[-1].host_time_s - tms[0].host_time_s) - 1) < 0.05
+    loops = tms[-1].loop_count - tms[0].loop_count
+    assert 0.98 * 1000 <= loops / fw_dt <= 1.02 * 1000          # 1 kHz control loop
+    assert 0.95 <= rig.truth()["speed"] <= 1.05
+    del n0
+
+
+# ------------------------------------------------------------------ (a) handshake
+def test_handshake_reports_firmware(rig):
+    info = rig.info
+    assert info.protocol_version == P.PROTOCOL_VERSION
+    assert info.firmware_version == "0.1.0"
+    assert info.counts_per_rev == (1440, 1440, 4096)
+    assert info.control_rate_hz == 1000
+    assert info.limit_deg == ((-40.0, 40.0), (-40.0, 40.0))
+    assert info.max_velocity_dps == (45.0, 45.0)
+    assert info.backend.startswith("emulator:/dev/")
+
+
+def test_version_mismatch_is_reported(emulator_built):
+    r = EmulatorRig(protocol_version=2)
+    with pytest.raises(RigVersionMismatch) as ei:
+        r.connect()
+    msg = str(ei.value)
+    assert "firmware 0.1.0 speaks protocol 1" in msg and "host speaks protocol 2" in msg
+    assert r.proc is None  # the emulator was shut down
+
+
+def test_enable_refused_after_mismatched_hello(rig):
+    rig.send_raw(P.hello(77, version=9))
+    time.sleep(0.05)
+    with pytest.raises(RigRefused) as ei:
+        rig.enable()
+    assert ei.value.reason == "no_hello"
+    # a matching HELLO restores it
+    rig.send_raw(P.hello(78))
+    time.sleep(0.05)
+    rig.enable()
+    assert rig.next_telemetry().enabled
+
+
+# ------------------------------------------------------------------ (b-lite) tracking
+def test_sine_tracking(rig):
+    rig.zero()
+    rig.enable()
+    rig.drain_telemetry()
+    f, amp, dt = 0.5, 5.0, 0.01
+    ref_t, ref = [], []
+    t0 = time.monotonic()
+    for k in range(301):
+        t = k * dt
+        p, q = amp * math.sin(2 * math.pi * f * t), -amp * math.sin(2 * math.pi * f * t)
+        rig.send_setpoint(p, q)
+        ref_t.append(time.monotonic())
+        ref.append((p, q))
+        d = t0 + (k + 1) * dt - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+    tms = rig.drain_telemetry()
+    truth = rig.truth()
+    tm = tms[-1]
+    assert not tm.fault and tm.enabled
+    # firmware's own view: measured vs its interpolated command
+    e = np.array([[x.psi_deg - x.psi_cmd_deg, x.theta_deg - x.theta_cmd_deg] for x in tms])
+    rms, peak = np.sqrt((e ** 2).mean(0)), np.abs(e).max(0)
+    assert (rms <= 0.5).all() and (peak <= 1.5).all(), (rms, peak)
+    # end to end: measured vs the host's reference, allowing for a transport delay <= 40 ms
+    ref_t, ref = np.array(ref_t), np.array(ref)
+    ht = np.array([x.host_time_s for x in tms])
+    meas = np.array([[x.psi_deg, x.theta_deg] for x in tms])
+    best = None
+    for lag in np.arange(0.0, 0.041, 0.002):
+        r = np.column_stack([np.interp(ht - lag, ref_t, ref[:, i]) for i in (0, 1)])
+        m = (ht - lag > ref_t[0]) & (ht - lag < ref_t[-1])
+        err = meas[m] - r[m]
+        cand = (np.sqrt((err ** 2).mean(0)).max(), np.abs(err).max(), lag)
+        best = cand if best is None or cand[0] < best[0] else best
+    assert best[0] <= 0.5 and best[1] <= 1.5, best
+    assert meas[:, 0].max() > 4.5 and meas[:, 0].min() < -4.5          # it really moved
+    # telemetry agrees with the plant's ground truth (encoder resolution 0.25 deg / 0.088 deg)
+    tm = rig.next_telemetry()
+    truth = rig.truth()
+    assert abs(tm.psi_deg - truth["psi"]) <= 0.3 and abs(tm.theta_deg - truth["theta"]) <= 0.3
+    assert abs(tm.phi_deg - truth["phi"]) <= 0.15
+
+
+# ------------------------------------------------------------------ (c) host goes silent
+def test_host_silence_stops_motors_within_250ms(rig):
+    rig.zero()
+    rig.enable()
+    rig.send_setpoint(20.0, -15.0, duration_s=2.0, wait=True)     # a long, slow move
+    for _ in range(25):                                          # 0.5 s of valid frames
+        rig.heartbeat()
+        time.sleep(0.02)
+    t_last = time.monotonic()
+    rig.heartbeat()
+    moving = rig.truth()
+    assert abs(moving["v_psi"]) > 1.0 and abs(moving["w_psi"]) > 3.0, moving
+    # now silence; watch the plant's motor voltages
+    stopped = _wait_for(lambda: (lambda s: s if s["v_psi"] == 0 and s["v_theta"] == 0 else None)(
+        rig.truth()), timeout=1.0, period=0.002)
+    t_stop = time.monotonic()
+    assert stopped is not None, "motors still powered 1 s after the host went silent"
+    assert t_stop - t_last <= 0.25, t_stop - t_last
+    assert t_stop - t_last >= 0.15                       # it was the 200 ms watchdog, not luck
+    # the host sees the latched fault in the next telemetry frames (10 ms period + link delay)
+    tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 0.1)
+    assert tm is not None and "watchdog" in tm.fault_names and not tm.enabled
+    time.sleep(0.3)
+    s = rig.truth()
+    assert s["v_psi"] == 0 and s["v_theta"] == 0 and s["w_psi"] == 0 and s["w_theta"] == 0
+    with pytest.raises(RigRefused) as ei:                # latched until CLEAR_FAULT
+        rig.enable()
+    assert ei.value.reason == "fault_latched"
+    rig.clear_fault()
+    rig.enable()
+    assert rig.next_telemetry().fault == 0
+
+
+def test_link_cut_stops_motors(rig):
+    rig.enable()
+    rig.send_setpoint(10.0, 0.0, duration_s=2.0, wait=True)
+    time.sleep(0.2)
+    rig.heartbeat()
+    t_cut = rig.link(False)
+    s = _wait_for(lambda: (lambda s: s if s["v_psi"] == 0 else None)(rig.truth()), 1.0)
+    assert s is not None and s["t"] - t_cut <= 0.25
+
+
+# ------------------------------------------------------------------ (d) bad frames
+def test_corrupted_truncated_random_frames_rejected_counted_no_motion(rig):
+    import json
+    from pathlib import Path
+    vec = json.loads((Path(__file__).resolve().parents[1] / "hil" / "test_vectors.json").read_text())
+    rng = random.Random(7)
+    move = P.setpoint(99, 1000, 1000, 500)                       # +10 deg: must never happen
+    chunks = [bytes.fromhex(v["wire"]) for v in vec["invalid"]]
+    for _ in range(40):
+        w = bytearray(move)
+        kind = rng.randrange(3)
+        if kind == 0:                                            # truncated
+            w = w[:rng.randrange(1, len(w) - 1)] + b"\x00"
+        elif kind == 1:                                          # bit flip
+            i = rng.randrange(len(w) - 1)
+            w[i] ^= 1 << rng.randrange(8)
+            w[i] = w[i] or 0x11
+        else:                                                    # random bytes
+            w = bytes(rng.randrange(1, 256) for _ in range(rng.randrange(2, 70))) + b"\x00"
+        chunks.append(bytes(w))
+    stream = b"".join(chunks)
+    expect = P.StreamDecoder(P.H2D_BODY_LEN)
+    res = expect.feed(stream)
+    assert res and all(isinstance(x, P.Rejected) for x in res)
+
+    rig.zero()
+    rig.enable()
+    before = rig.status()
+    # whole frames only, with valid heartbeats in between (they must survive the garbage)
+    for i, c in enumerate(chunks):
+        rig.send_raw(c)
+        if i % 4 == 3:
+            rig.heartbeat()
+            time.sleep(0.01)
+    for _ in range(5):
+        rig.heartbeat()
+        time.sleep(0.03)
+    after = rig.status()
+    for k in ("bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length", "oversize"):
+        assert getattr(after, k) - getattr(before, k) == expect.counters[k], k
+    total = sum(expect.counters[k] for k in P.REASONS)
+    assert total == len(res) and total >= 50
+    tm = rig.next_telemetry()
+    assert tm.enabled and not tm.fault
+    assert tm.psi_cmd_deg == 0 and tm.theta_cmd_deg == 0
+    s = rig.truth()
+    assert abs(s["psi"]) < 0.2 and abs(s["theta"]) < 0.2, s
+    # the device-to-host type in the vectors got a NACK unknown_type (valid CRC => seq trusted)
+    assert after.nacks > before.nacks
+
+
+# ------------------------------------------------------------------ (e) limits
+def test_setpoints_beyond_limits_or_too_fast_are_refused(rig):
+    rig.zero()
+    rig.enable()
+    with Heartbeat(rig):
+        with pytest.raises(RigRefused) as ei:
+            rig.send_setpoint(45.0, 0.0, duration_s=5.0, wait=True)
+        assert ei.value.reason == "limit"
+        with pytest.raises(RigRefused) as ei:
+            rig.send_setpoint(0.0, -40.5, duration_s=5.0, wait=True)
+        assert ei.value.reason == "limit"
+        with pytest.raises(RigRefused) as ei:                 # 0.5 deg in 10 ms = 50 deg/s
+            rig.send_setpoint(0.5, 0.0, duration_s=0.01, wait=True)
+        assert ei.value.reason == "velocity"
+        with pytest.raises(RigRefused) as ei:                 # 30 deg in 0.5 s = 60 deg/s
+            rig.send_setpoint(30.0, 0.0, duration_s=0.5, wait=True)
+        assert ei.value.reason == "velocity"
+        # a refusal of a streamed (non-waiting) setpoint surfaces on the next call
+        rig.send_setpoint(80.0, 0.0)
+        time.sleep(0.05)
+        with pytest.raises(RigRefused):
+            rig.send_setpoint(0.0, 0.0)
+        time.sleep(0.3)
+        s = rig.truth()
+        assert abs(s["psi"]) < 0.2 and abs(s["theta"]) < 0.2, s    # nothing was followed
+        tm = rig.next_telemetry()
+        assert tm.psi_cmd_deg == 0 and tm.theta_cmd_deg == 0
+        st = rig.status()
+        assert st.setpoints_refused >= 5
+        # legal ones still work: 0.4 deg in 10 ms = 40 deg/s, then a slow move to 3 deg
+        rig.send_setpoint(0.4, 0.0, duration_s=0.01, wait=True)
+        rig.send_setpoint(3.0, -2.0, duration_s=0.5, wait=True)
+        time.sleep(0.9)
+    tm = rig.next_telemetry()
+    assert abs(tm.psi_deg - 3.0) <= 0.3 and abs(tm.theta_deg + 2.0) <= 0.3, tm
+
+
+# ------------------------------------------------------------------ (f) stop button
+def test_stop_button_cuts_motors_within_50ms(rig):
+    rig.zero()
+    rig.enable()
+    rig.send_setpoint(15.0, 10.0, duration_s=1.5, wait=True)
+    with Heartbeat(rig):
+        time.sleep(0.4)
+        moving = rig.truth()
+        assert abs(moving["v_psi"]) > 1.0 and abs(moving["v_theta"]) > 1.0, moving
+        t_open = rig.set_button(True)
+        s = _wait_for(lambda: (lambda s: s if s["v_psi"] == 0 and s["v_theta"] == 0 else None)(
+            rig.truth()), timeout=0.5, period=0.001)
+        assert s is not None, "motors still powered with the stop button open"
+        assert s["t"] - t_open <= 0.05, s["t"] - t_open
+        tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 0.2)
+        assert tm is not None and "stop_button" in tm.fault_names and not tm.enabled
+        with pytest.raises(RigRefused) as ei:                 # cannot clear while open
+            rig.clear_fault()
+        assert ei.value.reason == "button_open"
+        with pytest.raises(RigRefused):
+            rig.enable()
+        time.sleep(0.2)
+        s = rig.truth()
+        assert s["v_psi"] == 0 and s["w_psi"] == 0
+        rig.set_button(False)
+        rig.clear_fault()
+        rig.enable()
+        assert rig.next_telemetry().enabled
+
+
+def test_estop_command(rig):
+    rig.enable()
+    rig.send_setpoint(10.0, 0.0, duration_s=1.0, wait=True)
+    with Heartbeat(rig):
+        time.sleep(0.3)
+        rig.estop()
+        s = _wait_for(lambda: (lambda s: s if s["v_psi"] == 0 else None)(rig.truth()), 0.1)
+        assert s is not None
+        tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 0.1)
+        assert tm is not None and "estop" in tm.fault_names and not tm.enabled
+        with pytest.raises(RigRefused):
+            rig.send_setpoint(tm.psi_deg, 0.0, wait=True)
+
+
+def test_stall_detected(rig):
+    rig.enable()
+    rig.block("psi", True)
+    rig.send_setpoint(5.0, 0.0, duration_s=0.2, wait=True)
+    with Heartbeat(rig):
+        tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 2.0)
+    assert tm is not None and "stall_psi" in tm.fault_names
+    assert rig.truth()["v_psi"] == 0
