@@ -1,0 +1,114 @@
+"""HIL benchmark on the emulator: firmware control-loop rate, telemetry rate, serial bandwidth,
+command latency (setpoint -> telemetry echo, and request -> ACK), emulator speed vs real time.
+
+    .venv/bin/python benchmarks/hil.py [--seconds 4]
+
+Numbers come from the firmware itself (loop counter and millis() in telemetry), the host's
+byte counters and the emulator's own speed meter.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hil import protocol as P  # noqa: E402
+from hil.emulator_rig import EmulatorRig  # noqa: E402
+
+
+def _cpu_s(pid: int) -> float:
+    f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=4.0, help="streaming duration")
+    args = ap.parse_args(argv)
+
+    rows = []
+    with EmulatorRig() as rig:
+        rig.zero()
+        rig.enable()
+        rig.drain_telemetry()
+        rx0, tx0, cpu0, w0 = rig.bytes_rx, rig.bytes_tx, _cpu_s(rig.proc.pid), time.monotonic()
+        t_sim0 = rig.truth()["t"]
+        # stream a 0.5 Hz, 5 deg sine at 100 Hz; measure setpoint -> telemetry echo latency
+        lat_echo = []
+        dt = 0.01
+        n = int(args.seconds / dt)
+        sent = {}
+        t0 = time.monotonic()
+        for k in range(n):
+            p = 5.0 * math.sin(2 * math.pi * 0.5 * k * dt)
+            rig.send_setpoint(p, -p)
+            sent[k] = (time.monotonic(), p)
+            d = t0 + (k + 1) * dt - time.monotonic()
+            if d > 0:
+                time.sleep(d)
+        wall = time.monotonic() - w0
+        tms = rig.drain_telemetry()
+        cpu = _cpu_s(rig.proc.pid) - cpu0
+        t_sim1 = rig.truth()["t"]
+        rx, tx = rig.bytes_rx - rx0, rig.bytes_tx - tx0
+
+        loop_rate = (tms[-1].loop_count - tms[0].loop_count) / (tms[-1].t_s - tms[0].t_s)
+        tele_rate = (len(tms) - 1) / (tms[-1].host_time_s - tms[0].host_time_s)
+        tele_fw_rate = (len(tms) - 1) / (tms[-1].t_s - tms[0].t_s)
+
+        # setpoint -> echo: the firmware's command ramps to a setpoint over 10 ms after it
+        # arrives; find when telemetry's commanded value first reaches each sent value
+        ts = [(x.host_time_s, x.psi_cmd_deg) for x in tms]
+        j = 0
+        for k in range(5, n - 5, 7):
+            t_sent, p = sent[k]
+            prev = sent[k - 1][1]
+            while j < len(ts) and ts[j][0] < t_sent:
+                j += 1
+            for i in range(j, min(j + 10, len(ts))):
+                if abs(ts[i][1] - p) <= abs(p - prev) * 0.05 + 1e-3:
+                    lat_echo.append(ts[i][0] - t_sent)
+                    break
+
+        # request -> ACK round trip (HEARTBEAT with wait) and GET_STATUS
+        rtt = []
+        for _ in range(50):
+            t = time.monotonic()
+            rig._request(P.HEARTBEAT)
+            rtt.append(time.monotonic() - t)
+            time.sleep(0.005)
+        st = rig.status()
+        speed = rig.truth()["speed"]
+
+    baud_cap = 250000 / 10.0
+    rows += [
+        ("control loop rate (firmware loop counter / millis)", f"{loop_rate:8.1f} Hz"),
+        ("telemetry rate (host clock)", f"{tele_rate:8.1f} Hz"),
+        ("telemetry rate (firmware clock)", f"{tele_fw_rate:8.1f} Hz"),
+        ("serial device->host", f"{rx / wall:8.0f} B/s ({100 * rx / wall / baud_cap:4.1f} % of 250 kBd)"),
+        ("serial host->device (100 Hz setpoints)", f"{tx / wall:8.0f} B/s ({100 * tx / wall / baud_cap:4.1f} % of 250 kBd)"),
+        ("setpoint -> telemetry echo, median", f"{1e3 * statistics.median(lat_echo):8.1f} ms"),
+        ("setpoint -> telemetry echo, max", f"{1e3 * max(lat_echo):8.1f} ms"),
+        ("request -> ACK round trip, median", f"{1e3 * statistics.median(rtt):8.2f} ms"),
+        ("request -> ACK round trip, max", f"{1e3 * max(rtt):8.2f} ms"),
+        ("emulator speed (sim time / wall time, streaming)", f"{(t_sim1 - t_sim0) / wall:8.3f} x"),
+        ("emulator speed (its own meter)", f"{speed:8.3f} x"),
+        ("emulator CPU use", f"{100 * cpu / wall:8.1f} % of one core"),
+        ("frames rejected by firmware during run", f"{st.bad_crc + st.bad_cobs + st.truncated + st.unknown_type + st.bad_length + st.oversize:8d}"),
+    ]
+    w = max(len(r[0]) for r in rows)
+    print(f"{'HIL benchmark (emulator)':<{w}}  value")
+    print("-" * (w + 24))
+    for k, v in rows:
+        print(f"{k:<{w}}  {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
