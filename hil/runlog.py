@@ -1,0 +1,220 @@
+"""Run log CSV (run → analysis): writing as the run goes, reading back, and the run's statistics.
+
+Columns (interfaces.md "Run log CSV" requires the first seven)::
+
+    t_s, psi_cmd_deg, theta_cmd_deg, psi_deg, theta_deg, phi_deg, fault,
+    phase, plan_t_s, segment, psi_fw_cmd_deg, theta_fw_cmd_deg, duty_psi, duty_theta,
+    tracking_err_deg, enabled, telemetry_age_s
+
+One row per control period (the rig's stream rate). ``t_s`` is host time since the log was opened;
+``psi_cmd_deg``/``theta_cmd_deg`` the setpoint the host sent in that period; ``psi_deg``,
+``theta_deg``, ``phi_deg`` the latest encoder readings; ``psi_fw_cmd_deg``/``theta_fw_cmd_deg`` the
+firmware's interpolated command in the same telemetry frame; ``tracking_err_deg`` =
+hypot(ψ − ψ_fw, θ − θ_fw) (the servo's tracking error at that instant); ``fault`` the latched fault
+bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan`` or ``stop`` (soft
+stop), with ``plan_t_s``/``segment`` from the plan during ``plan``. Lines starting with ``#`` are
+comments (plan, rig, model, and the end-of-run summary). The file is flushed at least every
+``flush_s`` (0.5 s), so a crash loses at most the last second.
+
+Off-axis analysis (:func:`off_axis`): the foot orientation the encoders saw is
+``R = Rz(ψ)·Rx(θ)·Ry(φ)`` (paper; the foot is strapped to the platform, neutral = identity). For
+samples of a ``dfpf`` segment the intended motion is a rotation about the model's TTJ axis T only,
+for ``inev`` about the STJ axis S only (α held at neutral, so S is in A). Each R is split into a
+twist about the intended axis and a swing about an axis perpendicular to it (swing-twist
+decomposition of the quaternion); the swing angle is the rotation *not* about the intended axis.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from ankle_ocp.errors import BadInput
+
+REQUIRED_COLUMNS = ("t_s", "psi_cmd_deg", "theta_cmd_deg", "psi_deg", "theta_deg", "phi_deg", "fault")
+COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", "theta_fw_cmd_deg",
+                              "duty_psi", "duty_theta", "tracking_err_deg", "enabled", "telemetry_age_s")
+_TEXT = {"phase", "segment"}
+_FMT = {"t_s": "{:.4f}", "plan_t_s": "{:.4f}", "fault": "{:d}", "enabled": "{:d}", "telemetry_age_s": "{:.4f}",
+        "duty_psi": "{:.4f}", "duty_theta": "{:.4f}"}
+#: segment kinds whose intended motion is about one model axis
+SINGLE_AXIS_KINDS = ("dfpf", "inev")
+
+
+class RunLogWriter:
+    """Append rows to a run log, flushing every ``flush_s`` of wall time (and on close)."""
+
+    def __init__(self, path: str | Path, comments: Iterable[str] = (), flush_s: float = 0.5,
+                 clock: Callable[[], float] = time.monotonic):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "w", newline="")
+        for c in comments:
+            self._f.write(f"# {c}\n")
+        self._f.write(",".join(COLUMNS) + "\n")
+        self._f.flush()
+        self.flush_s = flush_s
+        self._clock = clock
+        self._last_flush = time.monotonic()
+        self.rows = 0
+
+    def row(self, values: dict) -> None:
+        cells = []
+        for c in COLUMNS:
+            v = values.get(c)
+            if v is None or (isinstance(v, float) and not math.isfinite(v)):
+                cells.append("")
+            elif c in _TEXT:
+                cells.append(str(v))
+            else:
+                fmt = _FMT.get(c, "{:.5f}")
+                cells.append(fmt.format(int(v) if fmt == "{:d}" else float(v)))
+        self._f.write(",".join(cells) + "\n")
+        self.rows += 1
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_s:
+            self.flush()
+
+    def comment(self, text: str) -> None:
+        for line in str(text).splitlines():
+            self._f.write(f"# {line}\n")
+
+    def flush(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            self._f.close()
+
+    def __enter__(self) -> "RunLogWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass
+class RunLog:
+    """A run log read back: numeric columns as float arrays, text columns as lists."""
+
+    columns: dict
+    comments: list[str]
+
+    def __getitem__(self, key: str):
+        return self.columns[key]
+
+    def __len__(self) -> int:
+        return len(self.columns["t_s"])
+
+
+def read_run_log(path: str | Path) -> RunLog:
+    """Read a run log written by :class:`RunLogWriter` (or any CSV with the required columns)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise BadInput("no such file", file=str(path)) from None
+    comments = [ln[1:].strip() for ln in text.splitlines() if ln.lstrip().startswith("#")]
+    rows = list(csv.reader(ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")))
+    if not rows:
+        raise BadInput("empty run log", file=str(path))
+    header = [h.strip() for h in rows[0]]
+    for c in REQUIRED_COLUMNS:
+        if c not in header:
+            raise BadInput(f"missing column {c!r}", file=str(path), where="header")
+    cols: dict = {h: [] for h in header}
+    for k, r in enumerate(rows[1:], start=2):
+        if len(r) != len(header):
+            raise BadInput(f"expected {len(header)} fields, got {len(r)}", file=str(path), where=f"row {k}")
+        for h, cell in zip(header, r):
+            if h in _TEXT:
+                cols[h].append(cell)
+            else:
+                try:
+                    cols[h].append(float(cell) if cell != "" else math.nan)
+                except ValueError:
+                    raise BadInput(f"not a number: {cell!r}", file=str(path), where=f"row {k}, column {h}") from None
+    out = {h: (v if h in _TEXT else np.array(v, float)) for h, v in cols.items()}
+    return RunLog(out, comments)
+
+
+# --------------------------------------------------------------------------------------------
+# statistics
+# --------------------------------------------------------------------------------------------
+def segment_kind(label: str) -> str:
+    """``dfpf[1]:rep2`` → ``dfpf``; ``rest`` → ``rest``."""
+    return str(label).split("[", 1)[0].split(":", 1)[0]
+
+
+def platform_quaternions(psi_deg: np.ndarray, theta_deg: np.ndarray, phi_deg: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z), shape (n, 4), of ``Rz(ψ)·Rx(θ)·Ry(φ)``."""
+    def q(axis: int, ang_deg: np.ndarray) -> np.ndarray:
+        h = np.radians(np.asarray(ang_deg, float)) / 2
+        out = np.zeros((len(h), 4))
+        out[:, 0] = np.cos(h)
+        out[:, 1 + axis] = np.sin(h)
+        return out
+    return qmul(qmul(q(2, psi_deg), q(0, theta_deg)), q(1, phi_deg))
+
+
+def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a.T
+    bw, bx, by, bz = b.T
+    return np.column_stack([aw * bw - ax * bx - ay * by - az * bz,
+                            aw * bx + ax * bw + ay * bz - az * by,
+                            aw * by - ax * bz + ay * bw + az * bx,
+                            aw * bz + ax * by - ay * bx + az * bw])
+
+
+def swing_twist(quat: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split rotations ``q = swing·twist`` with twist about ``axis``: (twist angle, swing angle), deg.
+
+    The twist angle is signed (right hand about ``axis``); the swing angle (≥ 0) is the rotation
+    about axes perpendicular to ``axis``, i.e. the part of the motion not about the intended axis.
+    """
+    u = np.asarray(axis, float) / np.linalg.norm(axis)
+    w = quat[:, 0]
+    p = quat[:, 1:] @ u
+    norm = np.hypot(w, p)
+    twist = np.degrees(2 * np.arctan2(p, w))
+    twist = (twist + 180.0) % 360.0 - 180.0
+    # |swing.w| = |q · twist| / |twist| = norm  (cos of half the swing angle)
+    swing = np.degrees(2 * np.arccos(np.clip(norm, 0.0, 1.0)))
+    return twist, swing
+
+
+def off_axis(segments: list[str], psi_deg: np.ndarray, theta_deg: np.ndarray, phi_deg: np.ndarray,
+             ttj_axis: np.ndarray, stj_axis: np.ndarray) -> dict[str, dict]:
+    """Per single-axis segment kind: RMS/peak of the rotation not about the intended axis, and the
+    range of the rotation about it (degrees)."""
+    kinds = np.array([segment_kind(s) for s in segments])
+    quat = platform_quaternions(psi_deg, theta_deg, phi_deg)
+    ok = np.isfinite(quat).all(axis=1)
+    out = {}
+    for kind, axis, name in (("dfpf", ttj_axis, "TTJ"), ("inev", stj_axis, "STJ")):
+        sel = (kinds == kind) & ok
+        if not sel.any():
+            continue
+        twist, swing = swing_twist(quat[sel], axis)
+        out[kind] = {"axis": name, "n": int(sel.sum()),
+                     "rms_off_axis_deg": float(np.sqrt(np.mean(swing ** 2))),
+                     "peak_off_axis_deg": float(np.max(swing)),
+                     "about_axis_range_deg": [float(np.min(twist)), float(np.max(twist))]}
+    return out
+
+
+def tracking_stats(err_deg: np.ndarray) -> tuple[float, float]:
+    """(RMS, peak) of the finite entries."""
+    e = np.asarray(err_deg, float)
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return math.nan, math.nan
+    return float(np.sqrt(np.mean(e ** 2))), float(np.max(e))

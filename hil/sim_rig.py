@@ -1,0 +1,659 @@
+"""The in-process digital twin as a :class:`~hil.rig.Rig` back-end (``--rig sim``).
+
+``SimRig(sim_axes=(10, 79, 42, 22))`` simulates what :class:`~hil.emulator_rig.EmulatorRig` runs
+under simavr, without the AVR: per gimbal a DC motor (12 V L298N drive, R, Ke = Kt, inertia,
+viscous and Coulomb friction; the same parameters as hil/emulator/ankle_emu.c) behind a 1:548 worm
+gear that is not back-drivable, optional backlash, and the firmware's 1 kHz loop re-implemented in
+Python with the firmware's integer semantics (hil/firmware/ankle_rig/ankle_rig.ino, config.h):
+
+* streamed setpoints are ramped linearly over ``duration_s`` (default 10 ms) and the interpolated
+  command is rate limited to 45 °/s; PID + velocity feed-forward with conditional-integration
+  anti-windup, output limit ±245/255;
+* refusals (NACK) of setpoints outside ±40° or faster than 45 °/s, while not enabled or while a
+  fault is latched: like the serial back-end, a refused setpoint raises :class:`RigRefused` on the
+  *next* ``send_setpoint`` (or at once with ``wait=True``);
+* latched faults: communication watchdog (no command for 200 ms while enabled), ESTOP, patient stop
+  button, stall (|duty| ≥ 200/255 for 400 ms without an encoder count), hard limit ±45°;
+* encoders ×4 quadrature: 1440 counts/rev on the gimbals, 4096 on the platform; the platform yaw φ
+  comes from the hidden patient's ankle closing the chain (:class:`hil.twin.ClosedChain`).
+
+Time: ``realtime=True`` runs the 1 kHz loop in a background thread against the wall clock (like
+the emulator); ``realtime=False`` advances simulated time only when asked, through :attr:`clock`
+(``rig.clock.sleep_until(t)``, ``rig.clock.now()``) or :meth:`advance`, so tests run much faster
+than real time. Host code that schedules through :func:`hil.executor.rig_clock` works with both.
+
+Test hooks (same names as EmulatorRig where they exist): :meth:`set_button`, :meth:`block`,
+:meth:`link`, :meth:`truth`, and :meth:`at` to run a callback at a simulated time (e.g. press the
+stop button, or :meth:`interrupt` to deliver a Ctrl-C to the main thread).
+"""
+from __future__ import annotations
+
+import _thread
+import collections
+import heapq
+import math
+import threading
+import time
+from typing import Callable, Sequence
+
+from hil.rig import (FAULT_ESTOP, FAULT_LIMIT_PSI, FAULT_LIMIT_THETA, FAULT_STALL_PSI, FAULT_STALL_THETA,
+                     FAULT_STOP_BUTTON, FAULT_WATCHDOG, FirmwareInfo, Rig, RigError, RigRefused, RigStatus,
+                     RigVersionMismatch, Telemetry, fault_names)
+
+PROTOCOL_VERSION = 1
+FIRMWARE_VERSION = "0.1.0-sim"
+DEFAULT_SIM_AXES = (10.0, 79.0, 42.0, 22.0)
+
+# ---- firmware constants (hil/firmware/ankle_rig/config.h) ----------------------------------
+CPR = (1440, 1440, 4096)
+CONTROL_RATE_HZ = 1000
+SETPOINT_RATE_HZ = 100
+TELEMETRY_RATE_HZ = 100
+LIMIT_MIN_COUNTS, LIMIT_MAX_COUNTS = -160, 160
+HARD_LIMIT_COUNTS = 180
+VMAX_COUNTS_S = 180
+WATCHDOG_MS = 200
+STALL_DUTY, STALL_MS = 200, 400
+PID_KP, PID_KI, PID_KD, PID_KFF = 30.0, 300.0, 0.15, 1.15
+PID_I_LIMIT = 120.0
+DUTY_MAX = 245
+VEL_FILTER = 0.2
+MAX_STEP_Q8 = (VMAX_COUNTS_S * 256) // CONTROL_RATE_HZ
+
+# ---- plant (hil/emulator/ankle_emu.c) ---------------------------------------------------------
+VS, DROP, R_OHM, K_T = 12.0, 1.4, 4.0, 12.0 / 628.3
+J_MOTOR, B_VISC, TC_COULOMB, GEAR = 2.0e-6, 1.0e-6, 4.0e-3, 548.0
+PLANT_SUBSTEPS = 4                       #: plant steps per 1 ms control tick (0.25 ms each)
+
+NACK = {"limit": 2, "velocity": 3, "fault_latched": 4, "not_enabled": 5, "button_open": 6,
+        "bad_value": 7, "busy": 8, "no_hello": 9}
+NACK_TEXT = {
+    "limit": "setpoint outside the firmware's position limits",
+    "velocity": "setpoint step faster than the firmware's velocity limit",
+    "fault_latched": "a fault is latched (clear it first)",
+    "not_enabled": "motors are not enabled",
+    "button_open": "the patient stop button is open (pressed)",
+    "bad_value": "argument out of range",
+    "busy": "not allowed while the motors are enabled",
+    "no_hello": "no successful HELLO handshake yet",
+}
+
+
+class SimClock:
+    """Simulated time of a non-real-time :class:`SimRig`: sleeping advances the simulation."""
+
+    realtime = False
+
+    def __init__(self, rig: "SimRig"):
+        self._rig = rig
+
+    def now(self) -> float:
+        return self._rig.sim_time
+
+    def sleep_until(self, t: float) -> None:
+        self._rig.advance_to(t)
+
+    def sleep(self, dt: float) -> None:
+        self._rig.advance_to(self._rig.sim_time + max(0.0, dt))
+
+
+class _Axis:
+    """Firmware state of one gimbal axis (axis_t) and its plant."""
+
+    __slots__ = ("cmd_q8", "ramp_start_q8", "target_q8", "ramp_len", "ramp_k", "integ", "vel",
+                 "last_count", "stall_ref", "stall_ms", "duty",
+                 "w", "th", "q", "blocked", "v")
+
+    def __init__(self):
+        self.cmd_q8 = self.ramp_start_q8 = self.target_q8 = 0
+        self.ramp_len = self.ramp_k = 0
+        self.integ = self.vel = 0.0
+        self.last_count = self.stall_ref = self.stall_ms = 0
+        self.duty = 0
+        self.w = self.th = self.q = 0.0   # motor rad/s, motor rad, gimbal rad
+        self.v = 0.0
+        self.blocked = False
+
+
+class SimRig(Rig):
+    """Rig back-end: the digital twin with motor dynamics and the firmware's semantics."""
+
+    backend_name = "sim"
+
+    def __init__(self, sim_axes: Sequence[float] | None = None, backlash_deg: float = 0.0, seed: int = 0,
+                 realtime: bool = True, side: str = "right", protocol_version: int = PROTOCOL_VERSION,
+                 start_deg: tuple[float, float] = (0.0, 0.0), telemetry_rate_hz: int = TELEMETRY_RATE_HZ,
+                 reply_timeout_s: float = 0.5):
+        from ankle_ocp.model import PatientModel
+        from hil.twin import ClosedChain
+
+        self.sim_axes = tuple(float(x) for x in (sim_axes if sim_axes is not None else DEFAULT_SIM_AXES))
+        if len(self.sim_axes) != 4:
+            raise RigError(f"sim_axes needs 4 angles (TZ, TY, PZ, PY), got {sim_axes!r}")
+        self.backlash_deg = float(backlash_deg)
+        self.seed = int(seed)
+        self.realtime = bool(realtime)
+        self.protocol_version = int(protocol_version)
+        self.reply_timeout_s = reply_timeout_s
+        self.info: FirmwareInfo | None = None
+        self.clock = None if self.realtime else SimClock(self)
+        patient = PatientModel(*self.sim_axes, side=side)
+        self._chain = ClosedChain(patient.ttj_axis_rig(), patient.stj_axis_rig())
+        self._pose = None
+        self._lock = threading.RLock()
+        self._cv = threading.Condition(self._lock)
+        self._ax = (_Axis(), _Axis())
+        for a, s in zip(self._ax, start_deg):
+            a.q = math.radians(s)
+            a.th = a.q * GEAR
+        self._backlash_rad = math.radians(self.backlash_deg)
+        self._offset = [0, 0, 0]              # encoder zero offsets (counts)
+        self._phi = 0.0                       # true platform yaw, rad
+        self._update_phi()
+        self._ticks = 0
+        self._loop_count = 0
+        self.fault = 0
+        self.enabled = False
+        self._hello_ok = False
+        self._connected = False
+        self.button_open = False
+        self.link_up = True
+        self._rx_quiet_ms = 0
+        self._nacks = 0
+        self._refused_count = 0
+        self._frames_ok = 0
+        self._tele_period_ms = max(1, 1000 // int(telemetry_rate_hz))
+        self._tele_timer = 0
+        self._tele_seq = 0
+        self._latest: Telemetry | None = None
+        self._history: collections.deque[Telemetry] = collections.deque(maxlen=20000)
+        self._n_telemetry = 0
+        self._drain_pos = 0
+        self._refused: list[str] = []
+        self._events: list[tuple[float, int, Callable[["SimRig"], None]]] = []
+        self._event_seq = 0
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._wall0 = 0.0
+        self._thread_error: BaseException | None = None
+
+    # ---- time ----------------------------------------------------------------------------
+    @property
+    def sim_time(self) -> float:
+        """Simulated time since construction, s (1 ms resolution)."""
+        return self._ticks / CONTROL_RATE_HZ
+
+    def advance(self, dt_s: float) -> None:
+        """Non-real-time only: run the simulation for ``dt_s`` seconds."""
+        self.advance_to(self.sim_time + dt_s)
+
+    def advance_to(self, t_s: float) -> None:
+        if self.realtime:
+            d = self._wall0 + t_s - time.monotonic()
+            if d > 0:
+                time.sleep(d)
+            return
+        n = int(math.ceil(t_s * CONTROL_RATE_HZ - 1e-6)) - self._ticks
+        for _ in range(max(0, n)):
+            self._tick()
+            self._run_events()
+
+    def step(self, n: int = 1) -> None:
+        """Non-real-time only: run ``n`` control ticks (1 ms each)."""
+        for _ in range(n):
+            self._tick()
+            self._run_events()
+
+    def _host_time(self) -> float:
+        return self._wall0 + self.sim_time if self.realtime else self.sim_time
+
+    def at(self, t_s: float, fn: Callable[["SimRig"], None]) -> None:
+        """Call ``fn(rig)`` once simulated time reaches ``t_s`` (test hook). In real-time mode it
+        runs in the simulation thread; use :meth:`interrupt` to deliver a Ctrl-C to the host."""
+        with self._lock:
+            self._event_seq += 1
+            heapq.heappush(self._events, (float(t_s), self._event_seq, fn))
+
+    def after(self, dt_s: float, fn: Callable[["SimRig"], None]) -> None:
+        self.at(self.sim_time + dt_s, fn)
+
+    def interrupt(self) -> None:
+        """Deliver a KeyboardInterrupt to the host (main thread), as a Ctrl-C would."""
+        if self.realtime:
+            _thread.interrupt_main()
+        else:
+            raise KeyboardInterrupt
+
+    def _run_events(self) -> None:
+        while self._events and self._events[0][0] <= self.sim_time + 1e-9:
+            _, _, fn = heapq.heappop(self._events)
+            fn(self)
+
+    def _rt_loop(self) -> None:
+        dt = 1.0 / CONTROL_RATE_HZ
+        try:
+            while not self._stop.is_set():
+                due = int((time.monotonic() - self._wall0) / dt)
+                n = due - self._ticks
+                if n > 200:                                  # fell far behind: drop time
+                    self._wall0 += (n - 200) * dt
+                    n = 200
+                if n > 0:
+                    with self._lock:
+                        for _ in range(n):
+                            self._tick()
+                            self._run_events()
+                        self._cv.notify_all()
+                time.sleep(0.001)
+        except BaseException as exc:  # noqa: BLE001 - report to the host on its next call
+            self._thread_error = exc
+
+    # ---- the 1 kHz tick: firmware controlTick + plant --------------------------------------
+    def _counts(self, i: int) -> int:
+        step = 2 * math.pi / CPR[i]
+        ang = self._ax[i].q if i < 2 else self._phi
+        return int(math.floor(ang / step + 0.5)) - self._offset[i]
+
+    def _latch(self, bits: int) -> None:
+        self.fault |= bits
+        self._disable_motors()
+
+    def _disable_motors(self) -> None:
+        for a in self._ax:
+            a.duty = 0
+        self.enabled = False
+
+    def _tick(self) -> None:
+        self._ticks += 1
+        self._loop_count = (self._loop_count + 1) & 0xFFFFFFFF
+        c = (self._counts(0), self._counts(1))
+        if self.button_open:
+            self._latch(FAULT_STOP_BUTTON)
+        if self._rx_quiet_ms < 60000:
+            self._rx_quiet_ms += 1
+        if self.enabled and self._rx_quiet_ms > WATCHDOG_MS:
+            self._latch(FAULT_WATCHDOG)
+        if self.enabled and abs(c[0]) > HARD_LIMIT_COUNTS:
+            self._latch(FAULT_LIMIT_PSI)
+        if self.enabled and abs(c[1]) > HARD_LIMIT_COUNTS:
+            self._latch(FAULT_LIMIT_THETA)
+        for i, a in enumerate(self._ax):
+            v = float(c[i] - a.last_count) * CONTROL_RATE_HZ
+            a.vel += VEL_FILTER * (v - a.vel)
+            a.last_count = c[i]
+            if not self.enabled:
+                a.integ = 0.0
+                a.stall_ms = 0
+                a.stall_ref = c[i]
+                a.duty = 0
+                continue
+            want = a.target_q8
+            if a.ramp_k < a.ramp_len:
+                a.ramp_k += 1
+                num = (a.target_q8 - a.ramp_start_q8) * a.ramp_k
+                want = a.ramp_start_q8 + (num // a.ramp_len if num >= 0 else -((-num) // a.ramp_len))
+            step = want - a.cmd_q8
+            step = max(-MAX_STEP_Q8, min(MAX_STEP_Q8, step))
+            a.cmd_q8 += step
+            vcmd = step * (CONTROL_RATE_HZ / 256.0)
+            e = a.cmd_q8 / 256.0 - c[i]
+            u_pd = PID_KP * e - PID_KD * a.vel + PID_KFF * vcmd
+            u = u_pd + a.integ
+            sat_hi, sat_lo = u > DUTY_MAX, u < -DUTY_MAX
+            if not ((sat_hi and e > 0) or (sat_lo and e < 0)):
+                a.integ += PID_KI * e / CONTROL_RATE_HZ
+                a.integ = max(-PID_I_LIMIT, min(PID_I_LIMIT, a.integ))
+            u = max(-DUTY_MAX, min(DUTY_MAX, u_pd + a.integ))
+            d = int(u + 0.5) if u >= 0 else -int(-u + 0.5)
+            if abs(d) >= STALL_DUTY and c[i] == a.stall_ref:
+                a.stall_ms += 1
+                if a.stall_ms >= STALL_MS:
+                    self._latch(FAULT_STALL_PSI if i == 0 else FAULT_STALL_THETA)
+                    continue
+            else:
+                a.stall_ms = 0
+                a.stall_ref = c[i]
+            a.duty = d
+        if not self.enabled:
+            for a in self._ax:
+                a.duty = 0
+        self._plant(1.0 / CONTROL_RATE_HZ)
+        self._tele_timer += 1
+        if self._tele_timer >= self._tele_period_ms:
+            self._tele_timer = 0
+            self._update_phi()
+            self._emit_telemetry()
+
+    def _plant(self, dt_tick: float) -> None:
+        dt = dt_tick / PLANT_SUBSTEPS
+        h = self._backlash_rad / 2
+        for a in self._ax:
+            d = a.duty
+            v = 0.0 if d == 0 else d / 255.0 * (VS - DROP)
+            a.v = v
+            w, th = a.w, a.th
+            for _ in range(PLANT_SUBSTEPS):
+                i_m = 0.0 if d == 0 else (v - K_T * w) / R_OHM     # L/R = 0.375 ms: quasi-static
+                tau = K_T * i_m
+                if a.blocked:
+                    w = 0.0
+                elif not (w == 0.0 and abs(tau) <= TC_COULOMB):
+                    sg = (1.0 if w > 0 else -1.0) if w != 0.0 else (1.0 if tau > 0 else -1.0)
+                    wn = w + (tau - sg * TC_COULOMB - B_VISC * w) / J_MOTOR * dt
+                    if w != 0.0 and wn * w < 0:
+                        wn = 0.0
+                    w = wn
+                th += w * dt
+            a.w, a.th = w, th
+            x = th / GEAR
+            if x - a.q > h:
+                a.q = x - h
+            elif x - a.q < -h:
+                a.q = x + h
+
+    def _update_phi(self) -> None:
+        from hil.twin import ChainError
+        try:
+            self._pose = self._chain.solve(math.degrees(self._ax[0].q), math.degrees(self._ax[1].q))
+            self._phi = math.radians(self._pose.phi_deg)
+        except ChainError:
+            pass                                    # the foot cannot follow: the yaw stays put
+
+    def _emit_telemetry(self) -> None:
+        if not self.link_up or not self._connected:
+            return
+        c = (self._counts(0), self._counts(1), self._counts(2))
+        a0, a1 = self._ax
+        tm = Telemetry(
+            seq=self._tele_seq, t_s=(self._ticks // 1) / 1000.0,
+            psi_deg=c[0] * 360.0 / CPR[0], theta_deg=c[1] * 360.0 / CPR[1], phi_deg=c[2] * 360.0 / CPR[2],
+            psi_cmd_deg=(a0.cmd_q8 if self.enabled else c[0] * 256) / 256.0 * 360.0 / CPR[0],
+            theta_cmd_deg=(a1.cmd_q8 if self.enabled else c[1] * 256) / 256.0 * 360.0 / CPR[1],
+            duty=(a0.duty / 255.0, a1.duty / 255.0), fault=self.fault, enabled=self.enabled,
+            loop_count=self._loop_count, counts=c, host_time_s=self._host_time(),
+            fault_names=fault_names(self.fault))
+        self._tele_seq = (self._tele_seq + 1) & 0xFF
+        self._latest = tm
+        self._history.append(tm)
+        self._n_telemetry += 1
+
+    # ---- host side: link --------------------------------------------------------------------
+    def _check_thread(self) -> None:
+        if self._thread_error is not None:
+            exc, self._thread_error = self._thread_error, None
+            raise RigError(f"the simulation thread failed: {exc!r}")
+
+    def _rx(self, what: str) -> None:
+        """A frame reaches the firmware (or is lost with the link)."""
+        self._check_thread()
+        if not self._connected:
+            raise RigError("sim rig is not connected (call connect() first)")
+        if not self.link_up:
+            raise RigError(f"no reply from the sim rig to {what} within {self.reply_timeout_s:.2f} s "
+                           "(link lost)")
+        self._rx_quiet_ms = 0
+        self._frames_ok += 1
+
+    def _nack(self, what: str, reason: str) -> RigRefused:
+        self._nacks += 1
+        extra = f" (faults: {', '.join(fault_names(self.fault))})" if self.fault else ""
+        return RigRefused(f"rig refused {what}: {reason} -- {NACK_TEXT[reason]}{extra}",
+                          code=NACK[reason], reason=reason)
+
+    def connect(self) -> FirmwareInfo:
+        with self._lock:
+            self._connected = True
+            if self.protocol_version != PROTOCOL_VERSION:
+                self._connected = False
+                raise RigVersionMismatch(
+                    f"protocol version mismatch on sim: firmware {FIRMWARE_VERSION} speaks protocol "
+                    f"{PROTOCOL_VERSION}, this host speaks protocol {self.protocol_version}")
+            self._rx("HELLO")
+            self._hello_ok = True
+            deg = [360.0 / c for c in CPR]
+            self.info = FirmwareInfo(
+                protocol_version=PROTOCOL_VERSION, firmware_version=FIRMWARE_VERSION, counts_per_rev=CPR,
+                control_rate_hz=CONTROL_RATE_HZ, setpoint_rate_hz=SETPOINT_RATE_HZ,
+                limit_deg=((LIMIT_MIN_COUNTS * deg[0], LIMIT_MAX_COUNTS * deg[0]),
+                           (LIMIT_MIN_COUNTS * deg[1], LIMIT_MAX_COUNTS * deg[1])),
+                max_velocity_dps=(VMAX_COUNTS_S * deg[0], VMAX_COUNTS_S * deg[1]),
+                backend="sim" + ("" if self.realtime else ":fast"))
+            self._emit_telemetry()
+        if self.realtime and self._thread is None:
+            self._stop.clear()
+            self._wall0 = time.monotonic() - self.sim_time
+            self._thread = threading.Thread(target=self._rt_loop, name="sim-rig", daemon=True)
+            self._thread.start()
+        return self.info
+
+    def close(self) -> None:
+        with self._lock:
+            if self._connected and self.link_up:
+                self._disable_motors()
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+        self._thread = None
+        with self._lock:
+            self._connected = False
+            self.info = None
+
+    # ---- commands ----------------------------------------------------------------------------
+    def enable(self) -> None:
+        with self._lock:
+            self._refused.clear()
+            self._rx("ENABLE")
+            if not self._hello_ok:
+                raise self._nack("ENABLE", "no_hello")
+            if self.button_open:
+                self._latch(FAULT_STOP_BUTTON)
+                raise self._nack("ENABLE", "button_open")
+            if self.fault:
+                raise self._nack("ENABLE", "fault_latched")
+            if not self.enabled:
+                for i, a in enumerate(self._ax):
+                    c = self._counts(i)
+                    a.cmd_q8 = a.target_q8 = a.ramp_start_q8 = c * 256
+                    a.ramp_len = a.ramp_k = 0
+                    a.integ = 0.0
+                    a.stall_ms = 0
+                    a.stall_ref = c
+                self.enabled = True
+
+    def disable(self) -> None:
+        with self._lock:
+            self._rx("DISABLE")
+            self._disable_motors()
+
+    def zero(self) -> None:
+        with self._lock:
+            self._rx("ZERO")
+            if self.enabled:
+                raise self._nack("ZERO", "busy")
+            for i in range(3):
+                self._offset[i] += self._counts(i)
+            for a in self._ax:
+                a.last_count = a.stall_ref = 0
+
+    def send_setpoint(self, psi_deg: float, theta_deg: float, duration_s: float | None = None,
+                      wait: bool = False) -> None:
+        with self._lock:
+            if self._refused:
+                code = self._refused.pop(0)
+                self._refused.clear()
+                raise RigRefused(f"rig refused a setpoint: {code} -- {NACK_TEXT[code]}", reason=code)
+            dur = 0 if duration_s is None else int(round(duration_s * 1000.0))
+            if not 0 <= dur <= 60000:
+                raise RigError(f"setpoint duration {duration_s} s outside 0..60 s")
+            self._check_thread()
+            if not self._connected:
+                raise RigError("sim rig is not connected (call connect() first)")
+            if not self.link_up:
+                return                                # lost on the wire
+            self._rx_quiet_ms = 0
+            self._frames_ok += 1
+            reason = self._setpoint(int(round(psi_deg * 100.0)), int(round(theta_deg * 100.0)), dur)
+            if reason is not None:
+                self._nacks += 1
+                self._refused_count += 1
+                what = f"SETPOINT ({psi_deg:.2f}, {theta_deg:.2f}) deg"
+                if wait:
+                    extra = f" (faults: {', '.join(fault_names(self.fault))})" if self.fault else ""
+                    raise RigRefused(f"rig refused {what}: {reason} -- {NACK_TEXT[reason]}{extra}",
+                                     code=NACK[reason], reason=reason)
+                self._refused.append(reason)
+
+    def _setpoint(self, cd0: int, cd1: int, dur: int) -> str | None:
+        """handleSetpoint(): None if accepted, else the NACK reason."""
+        if self.fault:
+            return "fault_latched"
+        if not self.enabled:
+            return "not_enabled"
+        if dur == 0:
+            dur = 1000 // SETPOINT_RATE_HZ
+        tq = []
+        for i, cd in enumerate((cd0, cd1)):
+            if abs(cd) > 18000:
+                return "limit"
+            num = cd * CPR[i] * 256
+            q = (num + 18000) // 36000 if num >= 0 else -((-num + 18000) // 36000)
+            if not LIMIT_MIN_COUNTS * 256 <= q <= LIMIT_MAX_COUNTS * 256:
+                return "limit"
+            stepq = abs(q - self._ax[i].target_q8)
+            if stepq * 1000 > VMAX_COUNTS_S * 256 * dur + 64 * 1000:
+                return "velocity"
+            tq.append(q)
+        for a, q in zip(self._ax, tq):
+            a.ramp_start_q8 = a.cmd_q8
+            a.target_q8 = q
+            a.ramp_len = dur
+            a.ramp_k = 0
+        return None
+
+    def telemetry(self, timeout_s: float = 1.0) -> Telemetry:
+        self._check_thread()
+        with self._lock:
+            if self._latest is None:
+                raise RigError("no telemetry from the sim rig (not connected)")
+            return self._latest
+
+    def next_telemetry(self, timeout_s: float = 1.0) -> Telemetry:
+        self._check_thread()
+        if not self.realtime:
+            n0 = self._n_telemetry
+            end = self.sim_time + timeout_s
+            while self._n_telemetry == n0:
+                if self.sim_time >= end:
+                    raise RigError(f"no new telemetry from the sim rig within {timeout_s:.2f} s")
+                self.step()
+            return self._latest
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            n0 = self._n_telemetry
+            while self._n_telemetry == n0:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise RigError(f"no new telemetry from the sim rig within {timeout_s:.2f} s")
+                self._cv.wait(left)
+            return self._latest
+
+    def drain_telemetry(self) -> list[Telemetry]:
+        with self._lock:
+            new = self._n_telemetry - self._drain_pos
+            self._drain_pos = self._n_telemetry
+            if new <= 0:
+                return []
+            hist = list(self._history)
+            return hist[-min(new, len(hist)):]
+
+    def estop(self) -> None:
+        with self._lock:
+            self._rx("ESTOP")
+            self._latch(FAULT_ESTOP)
+
+    def clear_fault(self) -> None:
+        with self._lock:
+            self._rx("CLEAR_FAULT")
+            if self.button_open:
+                self.fault |= FAULT_STOP_BUTTON
+                raise self._nack("CLEAR_FAULT", "button_open")
+            self.fault = 0
+
+    def heartbeat(self) -> None:
+        with self._lock:
+            if self._connected and self.link_up:
+                self._rx_quiet_ms = 0
+                self._frames_ok += 1
+
+    def set_telemetry_rate(self, hz: int) -> None:
+        with self._lock:
+            self._rx(f"SET_TELEMETRY_RATE {hz}")
+            if not 10 <= int(hz) <= 200:
+                raise self._nack(f"SET_TELEMETRY_RATE {hz}", "bad_value")
+            self._tele_period_ms = 1000 // int(hz)
+
+    def status(self) -> RigStatus:
+        with self._lock:
+            self._rx("GET_STATUS")
+            return RigStatus(frames_ok=self._frames_ok, nacks=self._nacks,
+                             setpoints_refused=self._refused_count, fault=self.fault)
+
+    def move_to(self, psi_deg: float, theta_deg: float, speed_dps: float = 20.0,
+                settle_tol_deg: float = 0.5, timeout_s: float = 10.0) -> Telemetry:
+        if self.realtime:
+            return super().move_to(psi_deg, theta_deg, speed_dps, settle_tol_deg, timeout_s)
+        dt = 1.0 / SETPOINT_RATE_HZ
+        tm = self.telemetry()
+        p0, t0 = tm.psi_cmd_deg, tm.theta_cmd_deg
+        dist = max(abs(psi_deg - p0), abs(theta_deg - t0))
+        n = max(1, int(math.ceil(dist / max(speed_dps, 1e-3) / dt)))
+        start = self.sim_time
+        for k in range(1, n + 1):
+            s = k / n
+            self.send_setpoint(p0 + s * (psi_deg - p0), t0 + s * (theta_deg - t0), dt)
+            self.advance_to(start + k * dt)
+        end = self.sim_time + timeout_s
+        while True:
+            tm = self.telemetry()
+            if tm.fault:
+                raise RigError(f"fault while moving to ({psi_deg:.2f}, {theta_deg:.2f}) deg: "
+                               f"{', '.join(tm.fault_names)}")
+            if abs(tm.psi_deg - psi_deg) <= settle_tol_deg and abs(tm.theta_deg - theta_deg) <= settle_tol_deg:
+                return tm
+            if self.sim_time > end:
+                raise RigError(f"did not settle at ({psi_deg:.2f}, {theta_deg:.2f}) deg within "
+                               f"{timeout_s:.1f} s (at {tm.psi_deg:.2f}, {tm.theta_deg:.2f})")
+            self.heartbeat()
+            self.advance(dt)
+
+    # ---- test hooks (ground truth) -------------------------------------------------------------
+    def set_button(self, open_: bool) -> None:
+        """Patient stop button: ``True`` = open (pressed / wire broken) = stop."""
+        with self._lock:
+            self.button_open = bool(open_)
+
+    def block(self, axis: str, on: bool = True) -> None:
+        """Jam the ``psi`` or ``theta`` gimbal mechanically (stall test)."""
+        if axis not in ("psi", "theta"):
+            raise RigError(f"block: axis must be psi or theta, got {axis!r}")
+        with self._lock:
+            self._ax[0 if axis == "psi" else 1].blocked = bool(on)
+
+    def link(self, up: bool) -> None:
+        """Cut (``False``) or restore the link in both directions."""
+        with self._lock:
+            self.link_up = bool(up)
+
+    def truth(self) -> dict[str, float]:
+        """Ground truth: t (simulated s), psi, theta, phi, alpha, beta (deg), w_psi, w_theta (gimbal
+        deg/s), v_psi, v_theta (V), duty_psi, duty_theta, button, link."""
+        with self._lock:
+            self._update_phi()
+            a0, a1 = self._ax
+            pose = self._pose
+            return {"t": self.sim_time, "psi": math.degrees(a0.q), "theta": math.degrees(a1.q),
+                    "phi": math.degrees(self._phi),
+                    "alpha": pose.alpha_deg if pose else 0.0, "beta": pose.beta_deg if pose else 0.0,
+                    "w_psi": math.degrees(a0.w / GEAR), "w_theta": math.degrees(a1.w / GEAR),
+                    "v_psi": a0.v, "v_theta": a1.v, "duty_psi": a0.duty / 255.0, "duty_theta": a1.duty / 255.0,
+                    "button": float(self.button_open), "link": float(self.link_up)}
