@@ -1,0 +1,251 @@
+"""Fisher information and Cramér-Rao bound of the axis directions for a set of gimbal poses.
+
+Measurement model (:class:`hil.encoders.EncoderModel`): at pose i the rig reads ψ_i, θ_i, φ_i,
+each with an independent error of standard deviation σ_ψ, σ_θ, σ_φ (quantisation step/√12 ⊕
+Gaussian noise ⊕ half the backlash, :meth:`EncoderModel.sigma_deg`). The whitened ML residual of
+:func:`identification.residuals.rotation_residual` (``ml``) maps the rotation error back to those
+three readings, so at the true parameters the Fisher information of one sample is ``JᵢᵀJᵢ`` with
+``Jᵢ = ∂rᵢ/∂(axes, αᵢ, βᵢ)`` (3×6).
+
+Each sample brings its own nuisance unknowns αᵢ, βᵢ, so the information about the four axis
+angles is the sum of per-sample Schur complements (exact marginalisation of a block-arrow
+information matrix)::
+
+    Fᵢ = AᵢᵀAᵢ − AᵢᵀBᵢ (BᵢᵀBᵢ)⁻¹ BᵢᵀAᵢ,     Aᵢ = ∂rᵢ/∂axes (3×4),  Bᵢ = ∂rᵢ/∂(αᵢ,βᵢ) (3×2)
+    F = Σᵢ Fᵢ,   Cov(axes) ≥ F⁻¹
+
+The axis-direction error (RMS angle between true and estimated axis, what reference-values.md
+tabulates) is ``sd_T² = C₀₀ + cos²θz·C₁₁`` (tangent plane of T), likewise for S. The same
+symbolic :func:`sample_information` is used numerically here and inside the design NLP
+(:mod:`identification.design`), where the poses are decision variables.
+
+The prior population of axes (:class:`AxisPrior`) is the anatomical spread reported by
+Isman & Inman (1969) for the subtalar axis and Inman (1976) for the talocrural axis; the expected
+bound is taken over a small deterministic cubature set of it (:meth:`AxisPrior.points`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from ankle_ocp.errors import SolverFailure
+from hil.encoders import EncoderModel
+from hil.twin import ChainError, ClosedChain
+from ankle_ocp import kinematics as kin
+from identification.residuals import rotation_residual
+
+
+# --- symbolic per-sample information ------------------------------------------------------------
+
+@lru_cache(maxsize=None)
+def sample_information() -> ca.Function:
+    """``F(axes[4], q[2], meas[3], sigma[3]) → 4×4`` marginal Fisher information of one sample.
+
+    Evaluated at a consistent point (the measured orientation equals the model's), which is where
+    the Cramér-Rao bound is defined; ``meas`` and ``sigma`` in radians.
+    """
+    ax = ca.SX.sym("axes", 4)
+    q = ca.SX.sym("q", 2)
+    meas = ca.SX.sym("meas", 3)
+    sig = ca.SX.sym("sigma", 3)
+    r = rotation_residual("ml")(ax, q, meas, sig)
+    A = ca.jacobian(r, ax)
+    B = ca.jacobian(r, q)
+    BtB = ca.mtimes(B.T, B)
+    BtA = ca.mtimes(B.T, A)
+    det = BtB[0, 0] * BtB[1, 1] - BtB[0, 1] * BtB[1, 0]
+    inv = ca.vertcat(ca.horzcat(BtB[1, 1], -BtB[0, 1]), ca.horzcat(-BtB[1, 0], BtB[0, 0])) / det
+    F = ca.mtimes(A.T, A) - ca.mtimes(BtA.T, ca.mtimes(inv, BtA))
+    F = 0.5 * (F + F.T)
+    return ca.Function("sample_information", [ax, q, meas, sig], [F], ["axes", "q", "meas", "sigma"], ["F"])
+
+
+@lru_cache(maxsize=None)
+def sample_jacobians() -> ca.Function:
+    """``(axes, q, meas, sigma) → (A 3×4, B 3×2)``: per-sample Jacobians of the whitened ML residual."""
+    ax = ca.SX.sym("axes", 4)
+    q = ca.SX.sym("q", 2)
+    meas = ca.SX.sym("meas", 3)
+    sig = ca.SX.sym("sigma", 3)
+    r = rotation_residual("ml")(ax, q, meas, sig)
+    return ca.Function("sample_jacobians", [ax, q, meas, sig], [ca.jacobian(r, ax), ca.jacobian(r, q)])
+
+
+def axis_variances(cov4, axes):
+    """(sd_T², sd_S²) in rad² from the 4×4 covariance of (θz, θy, φz, φy); numpy or CasADi."""
+    m = kin.ops(cov4, axes)
+    return (cov4[0, 0] + m.cos(axes[0]) ** 2 * cov4[1, 1],
+            cov4[2, 2] + m.cos(axes[2]) ** 2 * cov4[3, 3])
+
+
+# --- prior population of axes ---------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class AxisPrior:
+    """Independent Gaussian prior of (θz, θy, φz, φy), degrees, right-foot frame.
+
+    Defaults:
+
+    * STJ: Isman R.E., Inman V.T., "Anthropometric studies of the human foot and ankle",
+      Bull. Prosthet. Res. 10-11:97-129, 1969 — subtalar axis inclined 42° ± 9° to the horizontal
+      (→ φz) and deviated 23° ± 11° medially from the long axis of the foot (→ φy).
+    * TTJ: Inman V.T., "The Joints of the Ankle", Williams & Wilkins, 1976 — talocrural axis
+      82.7° ± 3.7° from the vertical (→ θz = 90° − 82.7° = 7.3° ± 3.7°). Its direction in the
+      transverse plane (θy) is taken as the project's nominal 80° with an assumed ± 6° spread
+      (the reported external rotation of the ankle axis varies by about that much).
+    """
+
+    mean_deg: tuple[float, float, float, float] = (7.3, 80.0, 42.0, 23.0)
+    sd_deg: tuple[float, float, float, float] = (3.7, 6.0, 9.0, 11.0)
+
+    def points(self, kind: str = "cubature") -> tuple[np.ndarray, np.ndarray]:
+        """Deterministic sample set of the prior: (k, 4) axis angles in degrees and weights (sum 1).
+
+        ``cubature``: the third-degree spherical-radial cubature rule (Arasaratnam & Haykin 2009):
+        2d = 8 points at mean ± √d·σ along each prior axis (d = 4: ±2σ), equal weights; exact for
+        polynomials of degree 3. ``cubature+mean`` adds the mean (weight ⅕, the rest ⅒ each,
+        which keeps the nominal patient in the objective). ``mean``: the mean only.
+        """
+        mu, sd = np.asarray(self.mean_deg, float), np.asarray(self.sd_deg, float)
+        if kind == "mean":
+            return mu[None, :], np.ones(1)
+        d = len(mu)
+        pts = []
+        for j in range(d):
+            for s in (1.0, -1.0):
+                p = mu.copy()
+                p[j] += s * math.sqrt(d) * sd[j]
+                pts.append(p)
+        pts = np.array(pts)
+        if kind == "cubature":
+            return pts, np.full(len(pts), 1.0 / len(pts))
+        if kind == "cubature+mean":
+            return np.vstack([mu, pts]), np.concatenate([[0.2], np.full(len(pts), 0.1)])
+        raise ValueError(kind)
+
+
+DEFAULT_PRIOR = AxisPrior()
+
+
+# --- numeric bound ------------------------------------------------------------------------------
+
+def chain_states(axes_deg, pattern_deg: np.ndarray) -> np.ndarray:
+    """(n, 3) true (α, β, φ) in radians at each gimbal pose, by continuation along the pattern."""
+    tz, ty, pz, py = np.radians(axes_deg)
+    chain = ClosedChain(kin.axis_from_angles(tz, ty), kin.axis_from_angles(pz, py))
+    poses = chain.solve_path(pattern_deg[:, 0], pattern_deg[:, 1])
+    return np.radians([[p.alpha_deg, p.beta_deg, p.phi_deg] for p in poses])
+
+
+def information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
+                states: np.ndarray | None = None) -> np.ndarray:
+    """4×4 Fisher information (rad⁻²) of the axis angles for the poses ``pattern_deg`` (n, 2).
+
+    ``states`` (n, 3): true (α, β, φ) in radians if already known, else solved on the closed chain.
+    """
+    enc = encoders or EncoderModel.paper()
+    pattern_deg = np.asarray(pattern_deg, float)
+    n = len(pattern_deg)
+    st = chain_states(axes_deg, pattern_deg) if states is None else np.asarray(states, float)
+    ax = np.radians(axes_deg)
+    meas = np.column_stack([np.radians(pattern_deg), st[:, 2]])
+    sig = np.radians(enc.sigma_deg())
+    return _sum_blocks(np.asarray(sample_information().map(n)(ax, st[:, :2].T, meas.T, sig)), n)
+
+
+def _sum_blocks(Fm: np.ndarray, n: int) -> np.ndarray:
+    return sum(Fm[:, 4 * i:4 * (i + 1)] for i in range(n))
+
+
+@dataclass
+class Bound:
+    """Cramér-Rao bound of one pattern for one patient (degrees)."""
+
+    ttj_sd_deg: float
+    stj_sd_deg: float
+    cov_rad2: np.ndarray  # 4×4 inverse Fisher information
+    n: int
+
+    @property
+    def worst_deg(self) -> float:
+        return max(self.ttj_sd_deg, self.stj_sd_deg)
+
+
+def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None) -> Bound:
+    """Cramér-Rao bound of the TTJ and STJ directions (RMS angle, degrees) for ``pattern_deg``.
+
+    Reproduces reference-values.md: paper pattern at (10, 79, 42, 22) → 1.18°, 0.74°.
+    """
+    enc = encoders or EncoderModel.paper()
+    pattern_deg = np.asarray(pattern_deg, float)
+    n = len(pattern_deg)
+    try:
+        st = chain_states(axes_deg, pattern_deg)
+    except ChainError as exc:
+        raise SolverFailure(f"the pattern is not reachable for axes {tuple(axes_deg)}: {exc}") from None
+    ax = np.radians(axes_deg)
+    F = information(axes_deg, pattern_deg, enc, st)
+    w, V = np.linalg.eigh(F)
+    if w[0] <= w[-1] * 1e-14:
+        return Bound(math.inf, math.inf, np.full((4, 4), np.inf), n)
+    C = (V / w) @ V.T
+    vt, vs = axis_variances(C, ax)
+    return Bound(math.degrees(math.sqrt(vt)), math.degrees(math.sqrt(vs)), C, n)
+
+
+def paper_estimator_sd(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None) -> tuple[float, float]:
+    """Predicted RMS axis error of the paper's equal-weight Frobenius estimator (sandwich covariance)."""
+    from identification.information import residual_covariance_blocks, residual_jacobian
+    from identification.nlp import NlpLayout, pack_parameters
+
+    enc = encoders or EncoderModel.paper()
+    pattern_deg = np.asarray(pattern_deg, float)
+    n = len(pattern_deg)
+    st = chain_states(axes_deg, pattern_deg)
+    ax = np.radians(axes_deg)
+    meas = np.column_stack([np.radians(pattern_deg), st[:, 2]])
+    sig = np.radians(enc.sigma_deg())
+    lay = NlpLayout(n, False)
+    x = np.concatenate([ax, st[:, :2].reshape(-1)])
+    p = pack_parameters(meas, sig, None, 1.0, 75.0)
+    _, J = residual_jacobian(n, False, "paper")(x, p)
+    J = np.asarray(J)
+    Om = np.zeros((3 * n, 3 * n))
+    for i, Oi in enumerate(residual_covariance_blocks(meas, sig, "paper")):
+        Om[3 * i:3 * i + 3, 3 * i:3 * i + 3] = Oi
+    H_inv = np.linalg.pinv(J.T @ J)
+    C = (H_inv @ J.T @ Om @ J @ H_inv)[:4, :4]
+    vt, vs = axis_variances(C, ax)
+    return math.degrees(math.sqrt(vt)), math.degrees(math.sqrt(vs))
+
+
+def expected_crb(pattern_deg: np.ndarray, encoders: EncoderModel | None = None, prior: AxisPrior = DEFAULT_PRIOR,
+                 kind: str = "cubature") -> dict:
+    """Expected bound over the prior's deterministic sample set.
+
+    Returns ``{"ttj_rms_deg", "stj_rms_deg"}`` (root of the prior-averaged variance, the quantity the
+    design minimises), the per-point bounds and how many prior points could not reach the pattern.
+    """
+    pts, w = prior.points(kind)
+    vt = vs = 0.0
+    per = []
+    unreachable = 0
+    wsum = 0.0
+    for p, wk in zip(pts, w):
+        try:
+            b = crb(p, pattern_deg, encoders)
+        except SolverFailure:
+            unreachable += 1
+            continue
+        per.append((tuple(p), b.ttj_sd_deg, b.stj_sd_deg))
+        vt += wk * b.ttj_sd_deg ** 2
+        vs += wk * b.stj_sd_deg ** 2
+        wsum += wk
+    if wsum == 0:
+        raise SolverFailure("the pattern is unreachable for every prior sample of axes")
+    return {"ttj_rms_deg": math.sqrt(vt / wsum), "stj_rms_deg": math.sqrt(vs / wsum), "points": per,
+            "unreachable": unreachable}
