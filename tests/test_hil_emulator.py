@@ -87,19 +87,19 @@ def test_kinematics_reference_values(emulator_built):
 
 
 def test_real_time_pace_and_telemetry_rate(rig):
-    n0 = len(rig.drain_telemetry())
-    t0 = time.monotonic()
+    rig.drain_telemetry()
+    sim0, t0 = rig.truth()["t"], time.monotonic()
     time.sleep(1.0)
     tms = rig.drain_telemetry()
-    wall = time.monotonic() - t0
+    sim1, wall = rig.truth()["t"], time.monotonic() - t0
+    assert 0.95 <= (sim1 - sim0) / wall <= 1.05          # paced to real time
     rate = len(tms) / wall
     assert 90 <= rate <= 110, rate
     fw_dt = tms[-1].t_s - tms[0].t_s
     assert abs(fw_dt / (tms[-1].host_time_s - tms[0].host_time_s) - 1) < 0.05
     loops = tms[-1].loop_count - tms[0].loop_count
     assert 0.98 * 1000 <= loops / fw_dt <= 1.02 * 1000          # 1 kHz control loop
-    assert 0.95 <= rig.truth()["speed"] <= 1.05
-    del n0
+    assert 0.9 <= rig.truth()["speed"] <= 1.1           # the emulator's own meter (0.5 s window)
 
 
 # ------------------------------------------------------------------ (a) handshake
@@ -191,15 +191,18 @@ def test_host_silence_stops_motors_within_250ms(rig):
         time.sleep(0.02)
     t_last = time.monotonic()
     rig.heartbeat()
-    moving = rig.truth()
+    moving = rig.truth()      # same 1 ms emulator poll as the heartbeat: sim time of the last frame
+    t_last_sim = moving["t"]
     assert abs(moving["v_psi"]) > 1.0 and abs(moving["w_psi"]) > 3.0, moving
     # now silence; watch the plant's motor voltages
     stopped = _wait_for(lambda: (lambda s: s if s["v_psi"] == 0 and s["v_theta"] == 0 else None)(
         rig.truth()), timeout=1.0, period=0.002)
     t_stop = time.monotonic()
     assert stopped is not None, "motors still powered 1 s after the host went silent"
-    assert t_stop - t_last <= 0.25, t_stop - t_last
-    assert t_stop - t_last >= 0.15                       # it was the 200 ms watchdog, not luck
+    dt_sim = stopped["t"] - t_last_sim                   # device time, immune to host load
+    assert dt_sim <= 0.25, dt_sim
+    assert dt_sim >= 0.19                                # it was the 200 ms watchdog, not luck
+    assert t_stop - t_last <= 0.5                        # and on the wall clock too (loosely)
     # the host sees the latched fault in the next telemetry frames (10 ms period + link delay)
     tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 0.1)
     assert tm is not None and "watchdog" in tm.fault_names and not tm.enabled

@@ -416,7 +416,7 @@ static avr_cycle_count_t poll_cb(avr_t *a, avr_cycle_count_t when, void *param)
             double d = sim - wall;
             struct timespec ts = {.tv_sec = (time_t)d, .tv_nsec = (long)((d - (time_t)d) * 1e9)};
             nanosleep(&ts, NULL);
-        } else if (wall - sim > 0.05) {               /* fell behind: do not race to catch up */
+        } else if (wall - sim > 0.25) {   /* far behind (host stalled us): do not race to catch up */
             t_wall0 = now;
             cyc0 = avr->cycle;
             lag_resets++;

@@ -226,6 +226,15 @@ static void controlTick(void)
 
         /* PID with feed-forward, output limit and conditional-integration anti-windup */
         float e = (float)a->cmd_q8 * (1.0f / 256.0f) - (float)c[i];
+        if (step == 0 && a->ramp_k >= a->ramp_len && e <= IN_POSITION_COUNTS && e >= -IN_POSITION_COUNTS) {
+            /* at rest and within half a count: the worm gear holds the load unpowered, so drive
+             * nothing (no integrator hunting between two encoder counts) */
+            a->integ = 0;
+            a->stall_ms = 0;
+            a->stall_ref = c[i];
+            setMotor(i, 0);
+            continue;
+        }
         float u_pd = PID_KP * e - PID_KD * a->vel + PID_KFF * vcmd;
         float u = u_pd + a->integ;
         uint8_t sat_hi = u > DUTY_MAX, sat_lo = u < -DUTY_MAX;

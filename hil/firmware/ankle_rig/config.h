@@ -34,5 +34,7 @@
 #define PID_I_LIMIT   120.0f   /* |integral term| limit (duty) */
 #define DUTY_MAX       245     /* output limit */
 #define VEL_FILTER     0.2f    /* first-order filter coefficient of the velocity estimate */
+#define IN_POSITION_COUNTS 0.5f /* command at rest and |error| <= this: motor off, integral reset
+                                   (the worm gear is self-locking, so holding needs no torque) */
 
 #endif
