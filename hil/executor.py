@@ -173,7 +173,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path, *, model=None,
     off-axis report; ``on_sample(k, telemetry)`` is called every period (tests may raise from it);
     ``progress(t_done_s, t_total_s)`` for a progress bar. Raises :class:`RunAborted` (exit 3) after
     a soft stop, or re-raises KeyboardInterrupt after a soft stop."""
-    from trajectories.moves import GimbalState, move_to, soft_stop
+    from trajectories.moves import GimbalState, move_to
 
     g, segments, dt, plan_phi = _plan_arrays(plan)
     n = len(g)
@@ -298,7 +298,8 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path, *, model=None,
                 stop_reason = "interrupted (Ctrl-C)"
 
             if stop_reason is not None:
-                _soft_stop(rig, clock, state, limits, dt, observe, soft_stop, last_tm)
+                state["phase"] = "stop"
+                soft_stop_rig(rig, clock, state["cmd"], limits, dt, observe, last_tm)
             try:
                 rig.disable()
             except RigError:
@@ -341,9 +342,13 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path, *, model=None,
     return report
 
 
-def _soft_stop(rig: Rig, clock, state: dict, limits, dt: float, observe, soft_stop, last_tm) -> None:
-    """Jerk-limited stop from the last commanded state, then hold briefly (best effort)."""
-    state["phase"] = "stop"
+def soft_stop_rig(rig: Rig, clock, cmd, limits, dt: float, observe=None, last_tm: Telemetry | None = None) -> None:
+    """Jerk-limited stop from the commanded state ``cmd`` (GimbalState), then hold briefly.
+
+    Skipped when the firmware already cut the motors (fault latched or disabled) or the link is
+    down; a rig error during the stop e-stops; a second Ctrl-C e-stops and propagates."""
+    from trajectories.moves import soft_stop
+
     tm = last_tm
     try:
         tm = rig.telemetry(timeout_s=0.2)
@@ -354,17 +359,17 @@ def _soft_stop(rig: Rig, clock, state: dict, limits, dt: float, observe, soft_st
     if not getattr(rig, "link_up", True):
         return
     try:
-        cmd = state["cmd"]
         traj = soft_stop(cmd, limits, dt)
         t0 = clock.now()
         for j in range(1, len(traj.pos)):
             clock.sleep_until(t0 + (j - 1) * dt)
             p, th = float(traj.pos[j, 0]), float(traj.pos[j, 1])
             rig.send_setpoint(p, th, dt)
-            try:
-                observe(p, th, None)
-            except _Stop:
-                pass
+            if observe is not None:
+                try:
+                    observe(p, th, None)
+                except _Stop:
+                    pass
         for _ in range(int(round(0.2 / dt))):    # hold at the stop while the servo settles
             clock.sleep(dt)
             rig.heartbeat()

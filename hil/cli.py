@@ -1,0 +1,195 @@
+"""``ankle-ocp run`` (execute a plan on the rig) and ``ankle-ocp acquire`` (identification session).
+
+    ankle-ocp run PLAN.csv --rig sim|emulator|SERIAL_PORT [--sim-axes TZ,TY,PZ,PY] --log LOG.csv
+                  [--model MODEL.json] [--rig-config RIG.toml] [--force]
+    ankle-ocp acquire --rig sim|emulator|SERIAL_PORT [--sim-axes ...] [--pattern paper|grid:AMP:N|PATTERN.csv]
+                      --out SESSION.csv [--rig-config RIG.toml] [--force]
+
+Exit codes: 2 bad input (nothing is moved), 3 the rig failed or a watched condition stopped the
+run (after a soft stop), 130 Ctrl-C (after a soft stop, motors off).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ankle_ocp.cliutil import non_negative, output_path, parse_axes, positive
+from ankle_ocp.errors import BadInput
+
+SIM_SPECS = ("sim", "emulator")
+
+
+def make_rig(spec: str, sim_axes, **kwargs):
+    """Open (not connect) the rig for ``--rig``; tests replace this to inject faults."""
+    from hil.rig import open_rig
+    return open_rig(spec, sim_axes=sim_axes, **kwargs)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rig", required=True, metavar="sim|emulator|SERIAL_PORT",
+                   help="sim: in-process digital twin; emulator: the real firmware on an emulated "
+                        "ATmega2560 with a simulated plant; otherwise a serial port (e.g. /dev/ttyACM0)")
+    p.add_argument("--sim-axes", default=None, metavar="TZ,TY,PZ,PY",
+                   help="hidden patient axes theta_z,theta_y,phi_z,phi_y (deg) for sim/emulator "
+                        "(default 10,79,42,22)")
+    p.add_argument("--backlash-deg", type=non_negative, default=0.0,
+                   help="sim/emulator: backlash of the worm gears (deg, default 0)")
+    p.add_argument("--sim-fast", action="store_true",
+                   help="sim only: run the twin on simulated time, as fast as the computer allows")
+    p.add_argument("--rig-config", metavar="RIG.toml", default=None,
+                   help="gimbal limits (default: built-in limits, interfaces.md)")
+    p.add_argument("--no-zero", action="store_true",
+                   help="keep the firmware's encoder counts (default: zero them at the current pose, "
+                        "which must be the neutral pose)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="execute a plan on the rig (sim, emulator or serial port) and log it",
+                       description="Move jerk-limited to the plan's start, stream the plan at the control rate "
+                                   "and log every period; soft stop on faults, tracking error, lost link or "
+                                   "Ctrl-C. Prints RMS/peak tracking error and the off-axis error of the "
+                                   "measured motion.")
+    p.add_argument("plan", metavar="PLAN.csv", help="plan written by 'ankle-ocp plan'")
+    p.add_argument("--log", required=True, metavar="LOG.csv", help="run log CSV to write")
+    p.add_argument("--model", metavar="MODEL.json", default=None,
+                   help="patient model for the off-axis report (default: the model recorded in "
+                        "PLAN.summary.json, if it can be found)")
+    p.add_argument("--tracking-limit-deg", type=positive, default=3.0,
+                   help="stop when the tracking error exceeds this (deg, default 3)")
+    _common(p)
+    p.set_defaults(func=run_cmd)
+
+    a = sub.add_parser("acquire", help="record an identification session on the rig",
+                       description="Drive the identification pattern stop-and-go (jerk-limited moves), record "
+                                   "the settled encoder readings and write a session CSV for 'identify'.")
+    a.add_argument("--pattern", default="paper", help="paper | grid:AMP_DEG:N | PATTERN.csv (default paper)")
+    a.add_argument("--out", required=True, metavar="SESSION.csv", help="session CSV to write")
+    a.add_argument("--rig-id", default=None, help="id of this rig stored in the session (default: sim, "
+                                                   "emulator or serial:PORT)")
+    a.add_argument("--settle-ms", type=positive, default=150.0,
+                   help="encoders must be steady this long before a sample is taken (default 150 ms)")
+    _common(a)
+    a.set_defaults(func=acquire_cmd)
+
+
+# --------------------------------------------------------------------------------------------
+def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
+    axes = parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None
+    kw: dict = {}
+    if args.rig in SIM_SPECS:
+        kw["backlash_deg"] = args.backlash_deg
+        if args.rig == "sim":
+            kw["realtime"] = not args.sim_fast
+        elif args.sim_fast:
+            raise BadInput("--sim-fast applies to --rig sim only (the emulator runs in real time)", where="--sim-fast")
+    else:
+        if not args.rig.strip():
+            raise BadInput("expected sim, emulator or a serial port", where="--rig")
+        for opt, given in (("--sim-axes", axes is not None), ("--backlash-deg", args.backlash_deg > 0),
+                           ("--sim-fast", args.sim_fast)):
+            if given:
+                raise BadInput(f"{opt} applies to --rig sim or emulator only, not to a serial port", where=opt)
+    return axes, kw
+
+
+def _find_model(plan_path: Path, explicit: str | None):
+    from ankle_ocp.model import PatientModel
+    from trajectories.planfile import summary_path
+
+    if explicit is not None:
+        return PatientModel.load(explicit), explicit
+    sp = summary_path(plan_path)
+    if not sp.exists():
+        return None, None
+    try:
+        recorded = json.loads(sp.read_text()).get("model")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        return None, None
+    if not recorded:
+        return None, None
+    for cand in (Path(recorded), plan_path.parent / recorded, plan_path.parent / Path(recorded).name):
+        if cand.is_file():
+            try:
+                return PatientModel.load(cand), str(cand)
+            except BadInput:
+                return None, None
+    return None, None
+
+
+class _Progress:
+    """A rich progress bar on stderr (only for work longer than a second)."""
+
+    def __init__(self, total: float, label: str, enabled: bool):
+        self._p = None
+        if not enabled:
+            return
+        try:
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+        except ImportError:  # pragma: no cover
+            return
+        self._p = Progress(TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                           TimeRemainingColumn(), console=Console(file=sys.stderr), transient=True)
+        self._task = self._p.add_task(label, total=total)
+
+    def __enter__(self):
+        if self._p is not None:
+            self._p.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self._p is not None:
+            self._p.stop()
+
+    def update(self, done: float, total: float | None = None) -> None:
+        if self._p is not None:
+            self._p.update(self._task, completed=done)
+
+
+def run_cmd(args: argparse.Namespace) -> int:
+    from hil.executor import run_plan
+    from trajectories.limits import RigLimits
+    from trajectories.planfile import read_plan
+
+    axes, kw = _rig_kwargs(args)
+    limits = RigLimits.load(args.rig_config)
+    plan_path = Path(args.plan)
+    plan = read_plan(plan_path, limits)
+    log_path = output_path(args.log, args.force, "--log")
+    if log_path.resolve() == plan_path.resolve():
+        raise BadInput("the log would overwrite the plan", file=str(log_path), where="--log")
+    model, model_src = _find_model(plan_path, args.model)
+    comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
+    if args.rig in SIM_SPECS:
+        comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
+    rig = make_rig(args.rig, axes, **kw)
+    with _Progress(plan.duration, "run", plan.duration > 1.0) as bar:
+        run_plan(rig, plan, limits, log_path, model=model, tracking_limit_deg=args.tracking_limit_deg,
+                 zero=not args.no_zero, comments=comments, progress=lambda d, t: bar.update(d),
+                 plan_source=str(plan_path))
+    if model is None:
+        print("no model given or recorded in the plan summary: off-axis report skipped (use --model)")
+    return 0
+
+
+def acquire_cmd(args: argparse.Namespace) -> int:
+    from hil.acquire import acquire, check_pattern
+    from hil.patterns import parse_pattern
+    from trajectories.limits import RigLimits
+
+    axes, kw = _rig_kwargs(args)
+    limits = RigLimits.load(args.rig_config)
+    pattern = check_pattern(parse_pattern(args.pattern), limits)
+    out = output_path(args.out, args.force)
+    comments = []
+    if args.rig in SIM_SPECS:
+        comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
+    rig = make_rig(args.rig, axes, **kw)
+    with _Progress(len(pattern), "acquire", True) as bar:
+        acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms, zero=not args.no_zero,
+                rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
+                progress=lambda i, n: bar.update(i))
+    return 0
