@@ -1,0 +1,57 @@
+"""``ankle-ocp demo`` (the whole workflow on a synthetic patient) and ``ankle-ocp report FOLDER``."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo", help="the whole workflow on a synthetic patient: acquire, identify, plan, run, report",
+        description="A synthetic patient with non-textbook axes on the simulated rig (default) or the emulated "
+                    "firmware: acquisition, identification, the default protocol planned about the identified "
+                    "axes, execution with tracking, and an HTML report, all in one session folder. No hardware.")
+    p.add_argument("--out", default="demo-output", metavar="DIR", help="session folder to write (default ./demo-output)")
+    p.add_argument("--rig", choices=("sim", "emulator"), default="sim",
+                   help="sim: in-process digital twin (default); emulator: the real firmware under simavr")
+    p.add_argument("--realtime", action="store_true",
+                   help="sim only: pace the simulation to the wall clock (the emulator always runs in real time)")
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--short", dest="short", action="store_true", default=None,
+                        help="shortened protocol: one repetition of each exercise (default when running in real time)")
+    length.add_argument("--full", dest="short", action="store_false",
+                        help="the full default protocol (default on the simulated clock; 3.5 min in real time)")
+    p.add_argument("--force", action="store_true", help="replace the session files of a non-empty DIR")
+    p.set_defaults(func=run_demo)
+
+    r = sub.add_parser(
+        "report", help="self-contained HTML report of a session folder",
+        description="Make one HTML file (pictures embedded, no external resources; opens offline) from a session "
+                    "folder: identified axes with confidence cones in three anatomical views, clinical angles against "
+                    "normal ranges, fit quality, the plan and the run. Missing stages are shown as 'not run yet'.")
+    r.add_argument("folder", metavar="SESSION_FOLDER", help="folder with session.csv, model.json, protocol.toml, plan.csv, run_log.csv")
+    r.add_argument("--out", metavar="FILE.html", default=None, help="report to write (default SESSION_FOLDER/report.html)")
+    r.add_argument("--force", action="store_true", help="overwrite an existing report")
+    r.set_defaults(func=run_report)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from ankle_ocp.errors import BadInput
+    from ankle_ocp.workflow import run_demo as demo
+
+    if args.realtime and args.rig != "sim":
+        raise BadInput("--realtime applies to --rig sim (the emulator always runs in real time)", where="--realtime")
+    demo(args.out, rig=args.rig, force=args.force, realtime=args.realtime, short=args.short)
+    return 0
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ankle_ocp.errors import BadInput
+    from ankle_ocp.report import write_report
+
+    if args.out is not None and Path(args.out).suffix.lower() not in (".html", ".htm"):
+        raise BadInput("the report must be an .html file", file=args.out, where="--out")
+    path = write_report(args.folder, args.out, force=args.force)
+    print(f"wrote {path}")
+    return 0

@@ -1,0 +1,384 @@
+"""The whole clinical workflow in one session folder: acquire → identify → plan → run → report.
+
+Each stage reads what the previous stages left in the folder (:mod:`ankle_ocp.session_folder`) and
+writes its own file there, exactly as the separate commands would (``ankle-ocp acquire``,
+``identify``, ``plan``, ``run``, ``report``), so a session can be continued or redone one stage at a
+time. :func:`run_demo` strings them together for a synthetic patient on the simulated rig (or the
+emulated firmware) — what ``ankle-ocp demo`` and ``make demo`` run.
+
+Where a stage loads the patient model for the rig (plan, run) it checks it against the foot in the
+rig and the rig's id (:func:`ankle_ocp.model.check_compatibility`) and reports the warnings.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from ankle_ocp.errors import BadInput
+from ankle_ocp.session_folder import FILES, SessionFolder
+
+#: the synthetic demo patient: deliberately not the textbook axes (TTJ tilted and externally
+#: rotated, STJ flatter and more medially deviated than average)
+DEMO_AXES = (14.0, 72.0, 35.0, 28.0)
+DEMO_SIDE = "left"
+DEMO_PATIENT_ID = "DEMO-001"
+DEMO_PATTERN = "paper"
+#: the shortened protocol of the real-time demo: every exercise of the default protocol, once
+SHORT_REPS = 1
+SHORT_REST_S = 1.0
+SHORT_HOLD_S = 0.5
+
+
+# --------------------------------------------------------------------------------------------
+# Console and progress (rich, with a plain fallback)
+# --------------------------------------------------------------------------------------------
+class Reporter:
+    """Prints steps and drives rich progress bars; ``quiet`` for tests."""
+
+    def __init__(self, quiet: bool = False, console=None):
+        self.quiet = quiet
+        self.times: list[tuple[str, float]] = []
+        self.console = console
+        if self.console is None and not quiet:
+            from rich.console import Console
+            self.console = Console(highlight=False)
+
+    def print(self, text: str = "", style: str | None = None) -> None:
+        if self.quiet:
+            return
+        self.console.print(text, style=style, markup=False)
+
+    def rule(self, text: str) -> None:
+        if not self.quiet:
+            self.console.rule(text, style="cyan")
+
+    def warn(self, text: str) -> None:
+        self.print(f"warning: {text}", style="bold yellow")
+
+    @contextlib.contextmanager
+    def step(self, title: str, total: float | None = None, unit: str = "") -> Iterator[Callable[[float, float | None], None]]:
+        """A timed step with a progress bar; yields ``update(done, total=None)``."""
+        t0 = time.perf_counter()
+        if self.quiet:
+            yield lambda done, tot=None: None
+            self.times.append((title, time.perf_counter() - t0))
+            return
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
+                                   TimeElapsedColumn)
+        cols = [SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(bar_width=36)]
+        cols += [MofNCompleteColumn()] if unit == "samples" else [TextColumn("{task.fields[detail]}")]
+        cols += [TimeElapsedColumn()]
+        with Progress(*cols, console=self.console, transient=False) as prog:
+            task = prog.add_task(title, total=total, detail="")
+
+            def update(done: float, tot: float | None = None) -> None:
+                kw: dict[str, Any] = {"completed": done}
+                if tot is not None:
+                    kw["total"] = tot
+                if unit == "s":
+                    kw["detail"] = f"{done:6.1f}/{(tot if tot is not None else (prog.tasks[0].total or 0)):.1f} s"
+                prog.update(task, **kw)
+
+            yield update
+            t = prog.tasks[0]
+            if t.total is None:
+                prog.update(task, total=1, completed=1)
+            else:
+                prog.update(task, completed=t.total)
+        self.times.append((title, time.perf_counter() - t0))
+
+
+# --------------------------------------------------------------------------------------------
+# Folder
+# --------------------------------------------------------------------------------------------
+def prepare_folder(out: str | Path, force: bool) -> SessionFolder:
+    """Make/clear the session folder: refuse a non-empty one without ``force``.
+
+    With ``force`` only this toolkit's session files (``FILES``) are removed; anything else the
+    folder holds is left alone.
+    """
+    root = Path(out)
+    if root.exists() and not root.is_dir():
+        raise BadInput("exists and is not a folder", file=str(root), where="--out")
+    if root.exists() and any(root.iterdir()):
+        if not force:
+            raise BadInput("folder is not empty; pass --force to replace its session files", file=str(root), where="--out")
+        for name in FILES.values():
+            for p in (root / name, root / (name + ".tmp")):
+                if p.is_file():
+                    p.unlink()
+    root.mkdir(parents=True, exist_ok=True)
+    return SessionFolder(root)
+
+
+# --------------------------------------------------------------------------------------------
+# Rigs
+# --------------------------------------------------------------------------------------------
+def rig_axes(axes: tuple[float, float, float, float], side: str) -> tuple[float, float, float, float]:
+    """Anatomical axis angles of ``side`` → the same axes in the rig frame (a left foot mirrors Z)."""
+    import numpy as np
+
+    from ankle_ocp import kinematics as kin
+    from ankle_ocp.model import PatientModel
+
+    m = PatientModel(*axes, side=side)
+    out = []
+    for u in (m.ttj_axis_rig(), m.stj_axis_rig()):
+        z, y = kin.angles_from_axis(np.asarray(u))
+        out += [math.degrees(z), math.degrees(y)]
+    return tuple(out)  # type: ignore[return-value]
+
+
+def make_rig(spec: str, axes: tuple[float, float, float, float], side: str, *, realtime: bool = False):
+    """A fresh (unconnected) rig with the hidden patient: ``sim`` or ``emulator``."""
+    if spec == "sim":
+        from hil.sim_rig import SimRig
+        return SimRig(sim_axes=axes, side=side, realtime=realtime)
+    if spec == "emulator":
+        from hil.emulator_rig import EmulatorRig
+        return EmulatorRig(sim_axes=rig_axes(axes, side))  # the emulator's patient is given in the rig frame
+    raise BadInput(f"expected sim or emulator, got {spec!r}", where="--rig")
+
+
+# --------------------------------------------------------------------------------------------
+# Stages
+# --------------------------------------------------------------------------------------------
+def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, comments: list[str] | None = None,
+                  rig_id: str | None = None):
+    from hil.acquire import acquire
+    from hil.patterns import parse_pattern
+
+    poses = parse_pattern(pattern)
+    with rep.step("Acquisition", total=len(poses), unit="samples") as update:
+        session = acquire(rig, poses, folder.path("session"), rig_id=rig_id, comments=comments or [],
+                          pattern_name=pattern, progress=lambda i, n: update(i, n), echo=None)
+    rep.print(f"  recorded {session.n} samples (pattern {pattern}) -> {folder.path('session')}")
+    return session
+
+
+def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_id: str | None,
+                   rig_id: str | None = None):
+    from ankle_ocp.model import record_metadata
+    from identification.fit import identify
+    from identification.report_text import summary
+    from identification.session import read_session
+
+    from ankle_ocp.session_folder import parse_comments
+
+    session = read_session(folder.path("session"))
+    rid = rig_id or parse_comments(session.comments).get("rig_id")
+    with rep.step("Identification") as _:
+        result = identify(session, side=side)
+    result.model.extra.update(record_metadata(patient_id, rid))
+    result.model.save(folder.path("model"))
+    for line in summary(result, FILES["session"]).splitlines():
+        rep.print("  " + line)
+    rep.print(f"  -> {folder.path('model')}")
+    return result
+
+
+def protocol_text(protocol, header: list[str]) -> str:
+    """PROTOCOL.toml text of a :class:`~trajectories.protocol.Protocol` (with ``#`` header lines)."""
+    lines = [f"# {h}" for h in header]
+    lines.append(f"rest_s = {protocol.rest_s:g}")
+    lines += ["", "[rom_deg]"] + [f"{k} = {getattr(protocol.rom, k):g}" for k in ("df", "pf", "inv", "ev")]
+    from trajectories.protocol import END_KEYS
+    for e in protocol.exercises:
+        lines += ["", "[[exercise]]", f'kind = "{e.kind}"']
+        lines += [f"{k} = {getattr(e, k):g}" for k in END_KEYS[e.kind]]
+        lines += [f"reps = {e.reps}", f"max_speed_dps = {e.max_speed_dps:g}", f"hold_s = {e.hold_s:g}"]
+        if e.period_s:
+            lines.append(f"period_s = {e.period_s:g}")
+    return "\n".join(lines) + "\n"
+
+
+def shortened(protocol):
+    """The default protocol cut down for a real-time demo (every exercise kept, once, short rests)."""
+    ex = tuple(dataclasses.replace(e, reps=min(e.reps, SHORT_REPS), hold_s=min(e.hold_s, SHORT_HOLD_S))
+               for e in protocol.exercises)
+    return dataclasses.replace(protocol, rest_s=min(protocol.rest_s, SHORT_REST_S), exercises=ex)
+
+
+def stage_protocol(folder: SessionFolder, rep: Reporter, *, short: bool):
+    from trajectories.protocol import DEFAULT_PROTOCOL, Protocol
+
+    default = Protocol.load(None)
+    if short:
+        p = shortened(default)
+        was = ", ".join(f"{e.label} x{e.reps}" for e in default.exercises)
+        text = protocol_text(p, [f"The default protocol ({DEFAULT_PROTOCOL.name}) shortened for the demo:",
+                                 f"{SHORT_REPS} repetition of each exercise (default: {was}),",
+                                 f"rest {p.rest_s:g} s (default {default.rest_s:g} s), holds at most {SHORT_HOLD_S:g} s."])
+        rep.print(f"  protocol: the default protocol SHORTENED for the demo: {SHORT_REPS} rep of each exercise "
+                  f"(default {was}), rest {p.rest_s:g} s (default {default.rest_s:g} s), holds <= {SHORT_HOLD_S:g} s")
+    else:
+        text = DEFAULT_PROTOCOL.read_text()
+        rep.print(f"  protocol: the full default protocol ({', '.join(f'{e.label} x{e.reps}' for e in default.exercises)})")
+    folder.path("protocol").write_text(text)
+    return Protocol.load(folder.path("protocol"))
+
+
+def _check_model(model, rep: Reporter, side: str | None, rig_id: str | None, stage: str) -> list[str]:
+    from ankle_ocp.model import check_compatibility
+
+    warnings = check_compatibility(model, side=side, rig_id=rig_id)
+    for w in warnings:
+        rep.warn(f"{stage}: {w}")
+    return warnings
+
+
+def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None, rig_id: str | None = None):
+    from ankle_ocp.model import PatientModel
+    from trajectories.limits import RigLimits
+    from trajectories.planfile import summary_path, write_plan, write_summary
+    from trajectories.planner import plan_protocol
+    from trajectories.protocol import Protocol
+
+    model = PatientModel.load(folder.path("model"))
+    _check_model(model, rep, side, rig_id, "plan")
+    protocol = Protocol.load(folder.path("protocol"))
+    limits = RigLimits()
+    with rep.step("Planning"):
+        plan = plan_protocol(model, protocol, limits)
+    plan.summary["model"] = FILES["model"]
+    plan.summary["rig"] = "built-in defaults"
+    write_plan(plan, folder.path("plan"))
+    assert summary_path(folder.path("plan")) == folder.path("plan_summary")
+    write_summary(plan, folder.path("plan_summary"))
+    s = plan.summary
+    rep.print(f"  {len(plan.t)} samples at {limits.control_rate_hz:g} Hz, {plan.duration:.1f} s "
+              f"({s['ratio_to_toppra']:.3f} x the acceleration-limited bound), planned in {s['plan_time_s']:.1f} s "
+              f"-> {folder.path('plan')}")
+    return plan
+
+
+def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = None, rig_id: str | None = None,
+              comments: list[str] | None = None):
+    from ankle_ocp.model import PatientModel
+    from hil.executor import run_plan
+    from trajectories.limits import RigLimits
+    from trajectories.planfile import read_plan
+
+    model = PatientModel.load(folder.path("model"))
+    _check_model(model, rep, side, rig_id, "run")
+    limits = RigLimits()
+    plan = read_plan(folder.path("plan"), limits)
+    head = [f"rig_id: {rig_id}"] if rig_id else []
+    head += list(comments or [])
+    report = None
+    try:
+        with rep.step("Execution", total=plan.duration, unit="s") as update:
+            report = run_plan(rig, plan, limits, folder.path("run_log"), model=model, comments=head,
+                              progress=lambda done, tot: update(done, tot), echo=None, plan_source=FILES["plan"])
+    finally:
+        if report is not None:
+            for line in report.summary_lines():
+                rep.print("  " + line)
+    return report
+
+
+def stage_report(folder: SessionFolder, rep: Reporter, out: str | Path | None = None, force: bool = True) -> Path:
+    from ankle_ocp.report import write_report
+
+    with rep.step("Report"):
+        path = write_report(folder.root, out, force=force)
+    rep.print(f"  -> {path} ({path.stat().st_size / 1e6:.1f} MB, self-contained: open it in any browser, offline)")
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# The demo
+# --------------------------------------------------------------------------------------------
+@dataclass
+class DemoResult:
+    folder: SessionFolder
+    report: Path | None
+    wall_s: float
+    steps: list[tuple[str, float]] = field(default_factory=list)
+    identification: Any = None
+    run: Any = None
+    short_protocol: bool = False
+
+
+def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool = False, realtime: bool = False,
+             short: bool | None = None, axes: tuple[float, float, float, float] = DEMO_AXES, side: str = DEMO_SIDE,
+             patient_id: str = DEMO_PATIENT_ID, pattern: str = DEMO_PATTERN, quiet: bool = False) -> DemoResult:
+    """Synthetic patient → acquisition on the rig → identification → plan → execution → report.
+
+    ``short`` (default: when the rig runs in real time, i.e. the emulator or ``realtime=True``)
+    uses the shortened protocol so the demo stays within two minutes.
+    """
+    from ankle_ocp.model import axis_angle_between_deg, PatientModel
+
+    t_start = time.perf_counter()
+    rep = Reporter(quiet=quiet)
+    if rig not in ("sim", "emulator"):
+        raise BadInput(f"expected sim or emulator, got {rig!r}", where="--rig")
+    live = rig == "emulator" or realtime
+    short = live if short is None else short
+    folder = prepare_folder(out, force)
+    rig_id = rig
+    truth = PatientModel(*axes, side=side)
+
+    rep.rule("ankle-ocp demo")
+    rep.print(f"Synthetic patient {patient_id}, {side} foot; hidden axes (anatomical, right-foot frame):")
+    rep.print(f"  TTJ theta_z = {axes[0]:g} deg, theta_y = {axes[1]:g} deg   STJ phi_z = {axes[2]:g} deg, phi_y = {axes[3]:g} deg"
+              f"   (textbook: 10, 80, 42, 20)")
+    back = {"sim": "the simulated rig (digital twin with motor dynamics and the firmware's logic, in-process)",
+            "emulator": "the real firmware on an emulated ATmega2560 with a simulated plant (simavr)"}[rig]
+    clock = ("in real time" if live else "on a simulated clock (faster than real time; --realtime to pace it)")
+    rep.print(f"Rig: {back}, {clock}.")
+    rep.print(f"Session folder: {folder.root}")
+    sim_comments = [f"patient_id: {patient_id}", f"side: {side}",
+                    f"sim_axes: {','.join(f'{a:g}' for a in axes)} (hidden demo patient, anatomical angles)"]
+
+    if rig == "emulator":
+        from hil.emulator_rig import build_emulator
+        with rep.step("Building firmware + emulator (once)"):
+            build_emulator()
+
+    rep.rule("1. Acquisition")
+    stage_acquire(folder, make_rig(rig, axes, side, realtime=realtime), pattern, rep, comments=sim_comments, rig_id=rig_id)
+
+    rep.rule("2. Identification")
+    ident = stage_identify(folder, rep, side=side, patient_id=patient_id, rig_id=rig_id)
+    m = ident.model
+    e_t = axis_angle_between_deg(m.ttj_axis(), truth.ttj_axis())
+    e_s = axis_angle_between_deg(m.stj_axis(), truth.stj_axis())
+    rep.print(f"  vs the hidden truth: TTJ off by {e_t:.2f} deg (95 % cone {m.ttj_ci95_deg:.2f}), "
+              f"STJ off by {e_s:.2f} deg (95 % cone {m.stj_ci95_deg:.2f})")
+
+    rep.rule("3. Plan (default protocol about the identified axes)")
+    stage_protocol(folder, rep, short=short)
+    stage_plan(folder, rep, side=side, rig_id=rig_id)
+
+    rep.rule("4. Execution with tracking")
+    run_error = None
+    run = None
+    try:
+        run = stage_run(folder, make_rig(rig, axes, side, realtime=realtime), rep, side=side, rig_id=rig_id,
+                        comments=sim_comments)
+    except Exception as exc:  # still write the report (it shows the faults), then fail
+        from ankle_ocp.errors import AnkleOcpError
+        if not isinstance(exc, AnkleOcpError):
+            raise
+        run_error = exc
+        rep.warn(str(exc))
+
+    rep.rule("5. Report")
+    path = stage_report(folder, rep)
+    wall = time.perf_counter() - t_start
+    res = DemoResult(folder, path, wall, rep.times, ident, run, short)
+    rep.rule("done")
+    for title, dt in rep.times:
+        rep.print(f"  {title:38s} {dt:6.1f} s")
+    rep.print(f"  {'total (wall time)':38s} {wall:6.1f} s")
+    rep.print(f"Open the report: {path.resolve()}")
+    if run_error is not None:
+        raise run_error
+    return res
