@@ -48,7 +48,7 @@ def main(argv=None) -> int:
         for k in range(n):
             p = 5.0 * math.sin(2 * math.pi * 0.5 * k * dt)
             rig.send_setpoint(p, -p)
-            sent[k] = (time.monotonic(), p)
+            sent[k] = (time.monotonic(), round(p * 100) / 100)      # what goes on the wire
             d = t0 + (k + 1) * dt - time.monotonic()
             if d > 0:
                 time.sleep(d)
@@ -62,20 +62,27 @@ def main(argv=None) -> int:
         tele_rate = (len(tms) - 1) / (tms[-1].host_time_s - tms[0].host_time_s)
         tele_fw_rate = (len(tms) - 1) / (tms[-1].t_s - tms[0].t_s)
 
-        # setpoint -> echo: the firmware's command ramps to a setpoint over 10 ms after it
-        # arrives; find when telemetry's commanded value first reaches each sent value
-        ts = [(x.host_time_s, x.psi_cmd_deg) for x in tms]
-        j = 0
-        for k in range(5, n - 5, 7):
-            t_sent, p = sent[k]
-            prev = sent[k - 1][1]
-            while j < len(ts) and ts[j][0] < t_sent:
-                j += 1
-            for i in range(j, min(j + 10, len(ts))):
-                if abs(ts[i][1] - p) <= abs(p - prev) * 0.05 + 1e-3:
-                    lat_echo.append(ts[i][0] - t_sent)
+        # setpoint -> echo: isolated small steps from rest; latency until the first telemetry
+        # frame whose commanded value has moved (transport + parse + next 10 ms telemetry slot)
+        rig.send_setpoint(0.0, 0.0, duration_s=0.2, wait=True)
+        for _ in range(10):
+            rig.heartbeat()
+            time.sleep(0.025)
+        for k in range(30):
+            target = 0.2 if k % 2 == 0 else 0.0
+            old = rig.telemetry().psi_cmd_deg
+            rig.drain_telemetry()
+            t_send = time.monotonic()
+            rig.send_setpoint(target, 0.0, duration_s=0.01)
+            deadline = t_send + 0.2
+            while time.monotonic() < deadline:
+                tm = rig.next_telemetry()
+                if abs(tm.psi_cmd_deg - old) > 1e-3:
+                    lat_echo.append(tm.host_time_s - t_send)
                     break
-
+            for _ in range(3):
+                rig.heartbeat()
+                time.sleep(0.013 + 0.003 * (k % 3))
         # request -> ACK round trip (HEARTBEAT with wait) and GET_STATUS
         rtt = []
         for _ in range(50):
@@ -93,8 +100,8 @@ def main(argv=None) -> int:
         ("telemetry rate (firmware clock)", f"{tele_fw_rate:8.1f} Hz"),
         ("serial device->host", f"{rx / wall:8.0f} B/s ({100 * rx / wall / baud_cap:4.1f} % of 250 kBd)"),
         ("serial host->device (100 Hz setpoints)", f"{tx / wall:8.0f} B/s ({100 * tx / wall / baud_cap:4.1f} % of 250 kBd)"),
-        ("setpoint -> telemetry echo, median", f"{1e3 * statistics.median(lat_echo):8.1f} ms"),
-        ("setpoint -> telemetry echo, max", f"{1e3 * max(lat_echo):8.1f} ms"),
+        ("setpoint -> commanded in telemetry (isolated step), median", f"{1e3 * statistics.median(lat_echo):8.1f} ms"),
+        ("setpoint -> commanded in telemetry (isolated step), max", f"{1e3 * max(lat_echo):8.1f} ms"),
         ("request -> ACK round trip, median", f"{1e3 * statistics.median(rtt):8.2f} ms"),
         ("request -> ACK round trip, max", f"{1e3 * max(rtt):8.2f} ms"),
         ("emulator speed (sim time / wall time, streaming)", f"{(t_sim1 - t_sim0) / wall:8.3f} x"),
