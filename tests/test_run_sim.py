@@ -1,0 +1,339 @@
+"""ankle-ocp run on the in-process twin (SimRig on simulated time): completion within tracking
+bounds, soft stop on Ctrl-C / faults / tracking error / lost link, firmware semantics of SimRig,
+and bad input. Fast: the twin runs ~15x faster than real time."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ankle_ocp.model import PatientModel
+from hil.executor import RunAborted, run_plan
+from hil.rig import (FAULT_ESTOP, FAULT_STALL_PSI, FAULT_STOP_BUTTON, FAULT_WATCHDOG, RigError, RigRefused)
+from hil.runlog import REQUIRED_COLUMNS, platform_quaternions, read_run_log, swing_twist
+from hil.sim_rig import SimRig
+from tests.conftest import run_cli
+from trajectories.limits import RigLimits
+from trajectories.planfile import read_plan, summary_path, write_plan, write_summary
+
+AXES = (10.0, 79.0, 42.0, 22.0)
+
+
+@pytest.fixture(scope="module")
+def plan_files(tmp_path_factory):
+    """A short dfpf + inev plan (about 7 s) for the paper's axes, with its model and summary."""
+    from trajectories.planner import plan_protocol
+    from trajectories.protocol import Protocol
+
+    d = tmp_path_factory.mktemp("plan")
+    model = PatientModel(*AXES)
+    model.save(d / "model.json")
+    proto = Protocol.from_dict({"rest_s": 0.3, "rom_deg": {"df": 20, "pf": 50, "inv": 35, "ev": 15},
+                                "exercise": [{"kind": "dfpf", "df_deg": 8, "pf_deg": 10, "reps": 1, "max_speed_dps": 20},
+                                             {"kind": "inev", "inv_deg": 8, "ev_deg": 6, "reps": 1, "max_speed_dps": 20}]})
+    plan = plan_protocol(model, proto, RigLimits())
+    plan.summary["model"] = str(d / "model.json")
+    write_plan(plan, d / "plan.csv")
+    write_summary(plan, summary_path(d / "plan.csv"))
+    return d / "plan.csv", d / "model.json"
+
+
+@pytest.fixture
+def fast_rig(monkeypatch):
+    """Make ``ankle-ocp run --rig sim`` use a non-real-time SimRig; returns the list of rigs made,
+    and a list of (t_s, callback) events to schedule on them."""
+    import hil.cli
+
+    made, events = [], []
+
+    def factory(spec, sim_axes, **kw):
+        assert spec == "sim"
+        kw.pop("realtime", None)
+        rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
+        for t, fn in events:
+            rig.at(t, fn)
+        made.append(rig)
+        return rig
+
+    monkeypatch.setattr(hil.cli, "make_rig", factory)
+    return made, events
+
+
+def test_platform_quaternion_matches_kinematics():
+    from ankle_ocp import kinematics as kin
+
+    q = platform_quaternions(np.array([12.0]), np.array([-7.0]), np.array([5.0]))[0]
+    w, x, y, z = q
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    assert np.allclose(R, kin.platform_rotation(*np.radians([12.0, -7.0, 5.0])), atol=1e-12)
+    # a pure rotation about T has no swing; a rotation about a perpendicular axis is all swing
+    T = PatientModel(*AXES).ttj_axis_rig()
+    qt = np.array([[math.cos(0.1), *(math.sin(0.1) * T)]])
+    tw, sw = swing_twist(qt, T)
+    assert tw[0] == pytest.approx(math.degrees(0.2)) and sw[0] == pytest.approx(0.0, abs=1e-6)
+    perp = np.cross(T, [1.0, 0, 0])
+    perp /= np.linalg.norm(perp)
+    tw, sw = swing_twist(np.array([[math.cos(0.05), *(math.sin(0.05) * perp)]]), T)
+    assert tw[0] == pytest.approx(0.0, abs=1e-9) and sw[0] == pytest.approx(math.degrees(0.1))
+
+
+def test_plan_runs_to_the_end_within_tracking_bounds(plan_files, tmp_path):
+    plan_path, model_path = plan_files
+    limits = RigLimits()
+    plan = read_plan(plan_path, limits)
+    rig = SimRig(sim_axes=AXES, realtime=False)
+    log = tmp_path / "log.csv"
+    rep = run_plan(rig, plan, limits, log, model=PatientModel.load(model_path), echo=None)
+    assert rep.completed and rep.stop_reason is None and rep.n_streamed == len(plan)
+    assert rep.rms_tracking_deg <= 0.3 and rep.peak_tracking_deg <= 1.0
+    assert rep.max_schedule_lag_s < 1e-9                         # simulated clock: exact schedule
+    # the encoders saw motion about the intended axes only (quantisation + servo error)
+    assert set(rep.off_axis) == {"dfpf", "inev"}
+    for kind, d in rep.off_axis.items():
+        assert d["rms_off_axis_deg"] < 0.3 and d["peak_off_axis_deg"] < 1.0, kind
+        assert rep.plan_off_axis[kind]["peak_off_axis_deg"] < 1e-3
+    assert rep.off_axis["dfpf"]["about_axis_range_deg"][1] - rep.off_axis["dfpf"]["about_axis_range_deg"][0] > 15
+    # the log: required columns, one row per period, plan time on an exact grid
+    lg = read_run_log(log)
+    for c in REQUIRED_COLUMNS:
+        assert c in lg.columns
+    plan_rows = np.array([p == "plan" for p in lg["phase"]])
+    assert plan_rows.sum() == len(plan)
+    assert np.allclose(np.diff(lg["t_s"][plan_rows]), plan.dt, atol=1e-9)
+    assert np.allclose(lg["psi_cmd_deg"][plan_rows], plan.psi_deg, atol=1e-4)
+    assert np.nanmax(lg["tracking_err_deg"]) == pytest.approx(rep.peak_tracking_deg, abs=1e-4)
+    assert any("run completed" in c for c in lg.comments)
+    # ends at neutral, motors off
+    tr = rig.truth()
+    assert abs(tr["psi"]) < 0.3 and abs(tr["theta"]) < 0.3 and not rig.enabled
+
+
+def test_wrong_model_shows_off_axis_motion(plan_files, tmp_path):
+    """The plan is made for the paper's axes; a patient with other axes moves off them."""
+    plan_path, model_path = plan_files
+    limits = RigLimits()
+    plan = read_plan(plan_path, limits)
+    rig = SimRig(sim_axes=(20.0, 70.0, 30.0, 10.0), realtime=False)
+    rep = run_plan(rig, plan, limits, tmp_path / "log.csv", model=PatientModel.load(model_path), echo=None)
+    assert rep.completed
+    assert rep.off_axis["dfpf"]["peak_off_axis_deg"] > 1.0       # vs < 0.4 deg for the right patient
+
+
+def test_cli_run_completes_and_guards_the_log(plan_files, tmp_path, capsys, fast_rig):
+    plan_path, _ = plan_files
+    log = tmp_path / "log.csv"
+    rc, out, err = run_cli(["run", plan_path, "--rig", "sim", "--log", log], capsys)
+    assert rc == 0, err
+    assert "run completed" in out and "off-axis dfpf" in out      # model found via the summary
+    size = log.stat().st_size
+    rc, out, err = run_cli(["run", plan_path, "--rig", "sim", "--log", log], capsys)
+    assert rc == 2 and "--force" in err and len(err.strip().splitlines()) == 1
+    assert log.stat().st_size == size                            # recorded data untouched
+    rc, _, err = run_cli(["run", plan_path, "--rig", "sim", "--log", log, "--force"], capsys)
+    assert rc == 0, err
+
+
+def _stop_rows(log):
+    lg = read_run_log(log)
+    phase = np.array(lg["phase"])
+    return lg, phase
+
+
+def test_ctrl_c_soft_stops_keeps_the_log_and_exits_130(plan_files, tmp_path, capsys, fast_rig):
+    plan_path, _ = plan_files
+    made, events = fast_rig
+    events.append((2.0, lambda r: r.interrupt()))               # Ctrl-C two seconds in
+    log = tmp_path / "log.csv"
+    rc, out, err = run_cli(["run", plan_path, "--rig", "sim", "--log", log], capsys)
+    assert rc == 130 and "interrupted" in err
+    lg, phase = _stop_rows(log)
+    assert (phase == "plan").sum() > 100 and (phase == "stop").sum() > 5
+    assert any("interrupted" in c for c in lg.comments)
+    # the stop is jerk-limited from the commanded state: bounded acceleration, ends at rest
+    stop = phase == "stop"
+    last_plan = np.nonzero(phase == "plan")[0][-1]
+    cmd = np.column_stack([lg["psi_cmd_deg"], lg["theta_cmd_deg"]])[last_plan - 2:][: stop.sum() + 3]
+    acc = np.diff(cmd, 2, axis=0) / 0.01 ** 2
+    assert np.abs(acc).max() <= 60 * 1.1
+    assert np.abs(np.diff(cmd[-3:], axis=0)).max() < 1e-3
+    rig = made[0]
+    assert not rig.enabled                                      # motors off
+    assert abs(rig.truth()["w_psi"]) < 1e-6 and abs(rig.truth()["w_theta"]) < 1e-6
+
+
+def test_fault_mid_run_soft_stops_exit_3_with_log(plan_files, tmp_path, capsys, fast_rig):
+    plan_path, _ = plan_files
+    made, events = fast_rig
+    events.append((2.5, lambda r: r.set_button(True)))          # patient presses the stop button
+    log = tmp_path / "log.csv"
+    rc, out, err = run_cli(["run", plan_path, "--rig", "sim", "--log", log], capsys)
+    assert rc == 3
+    assert "stop_button" in err and "soft stop done" in err and len(err.strip().splitlines()) == 1
+    lg, phase = _stop_rows(log)
+    n_plan = (phase == "plan").sum()
+    assert 150 < n_plan < 300
+    assert int(lg["fault"][-1]) & FAULT_STOP_BUTTON
+    assert lg["fault"][phase == "plan"][:100].max() == 0
+    assert "stopped: rig fault latched" in out
+
+
+@pytest.mark.parametrize("hook, words", [
+    (lambda r: r.block("psi"), ("tracking error", "stall")),
+    (lambda r: r.link(False), ("link lost",)),
+])
+def test_watched_conditions_stop_the_run(plan_files, tmp_path, hook, words):
+    plan_path, _ = plan_files
+    limits = RigLimits()
+    plan = read_plan(plan_path, limits)
+    rig = SimRig(sim_axes=AXES, realtime=False)
+    rig.at(1.5, hook)
+    with pytest.raises(RunAborted) as ei:
+        run_plan(rig, plan, limits, tmp_path / "log.csv", echo=None)
+    assert any(w in str(ei.value) for w in words), str(ei.value)
+    assert ei.value.exit_code == 3 and not ei.value.report.completed
+    assert ei.value.report.n_streamed < len(plan)
+
+
+def test_realtime_sim_runs_on_the_wall_clock(tmp_path):
+    """A 1.5 s hand-made plan on the real-time twin (background thread)."""
+    import time
+
+    from trajectories.moves import GimbalState, move_to
+    from trajectories.planfile import PlanData
+
+    limits = RigLimits()
+    a = move_to(GimbalState.at_rest([0, 0]), GimbalState.at_rest([6, -4]), limits).pos
+    b = move_to(GimbalState.at_rest([6, -4]), GimbalState.at_rest([0, 0]), limits).pos
+    g = np.vstack([[[0, 0]] * 3, a, b[1:], [[0, 0]] * 3])
+    n = len(g)
+    plan = PlanData(np.arange(n) * 0.01, g[:, 0], g[:, 1], np.zeros(n), np.zeros(n), np.zeros(n),
+                    ["rest"] * n, 0.01)
+    rig = SimRig(sim_axes=AXES, realtime=True)
+    t0 = time.monotonic()
+    rep = run_plan(rig, plan, limits, tmp_path / "log.csv", echo=None)
+    wall = time.monotonic() - t0
+    assert rep.completed and rep.rms_tracking_deg < 0.3 and rep.peak_tracking_deg < 1.0
+    assert wall >= plan.duration
+    assert rep.max_schedule_lag_s < 0.05
+
+
+# ---- SimRig firmware semantics -----------------------------------------------------------------
+def _rig():
+    rig = SimRig(realtime=False)
+    rig.connect()
+    rig.zero()
+    rig.enable()
+    return rig
+
+
+def test_setpoint_refusals_raise_on_the_next_call_or_at_once():
+    rig = _rig()
+    rig.send_setpoint(41.0, 0.0, 0.5)                        # outside +-40 deg: refused (NACK)
+    with pytest.raises(RigRefused) as ei:
+        rig.send_setpoint(0.0, 0.0)
+    assert ei.value.reason == "limit"
+    with pytest.raises(RigRefused) as ei:
+        rig.send_setpoint(1.0, 0.0, 0.01, wait=True)         # 100 deg/s > 45 deg/s
+    assert ei.value.reason == "velocity"
+    rig.send_setpoint(0.4, 0.0, 0.01, wait=True)             # 40 deg/s is fine
+    rig.advance(0.5)
+    assert rig.telemetry().psi_deg == pytest.approx(0.5, abs=0.25)
+
+
+def test_watchdog_estop_button_zero_and_clear_fault():
+    rig = _rig()
+    with pytest.raises(RigRefused):
+        rig.zero()                                           # busy while enabled
+    rig.advance(0.25)                                        # no frame for 250 ms
+    assert rig.telemetry().fault & FAULT_WATCHDOG and not rig.telemetry().enabled
+    with pytest.raises(RigRefused):
+        rig.enable()                                         # latched
+    rig.clear_fault()
+    rig.enable()
+    rig.estop()
+    rig.advance(0.02)
+    assert rig.telemetry().fault & FAULT_ESTOP
+    rig.set_button(True)
+    rig.advance(0.01)
+    with pytest.raises(RigRefused):
+        rig.clear_fault()                                    # refused while the cause persists
+    rig.set_button(False)
+    rig.clear_fault()
+    rig.enable()
+    rig.link(False)
+    with pytest.raises(RigError):
+        rig.heartbeat() or rig.disable()
+
+
+def test_stall_fault_when_a_gimbal_is_jammed():
+    rig = _rig()
+    rig.block("psi")
+    with pytest.raises(RigRefused, match="fault"):
+        for k in range(100):
+            rig.send_setpoint(min(10.0, 0.3 * k), 0.0)
+            rig.advance(0.01)
+    assert rig.telemetry().fault & FAULT_STALL_PSI
+
+
+def test_motor_dynamics_and_encoder_quantisation():
+    rig = _rig()
+    for k in range(1, 201):                                  # 20 deg/s ramp to 20 deg
+        rig.send_setpoint(0.1 * k, -0.05 * k)
+        rig.advance(0.01)
+    rig.advance(0.5)
+    tm = rig.telemetry()
+    assert tm.psi_deg == pytest.approx(20.0, abs=0.25) and tm.theta_deg == pytest.approx(-10.0, abs=0.25)
+    assert (tm.psi_deg / 0.25).is_integer() and (tm.phi_deg / (360 / 4096)) == pytest.approx(round(tm.phi_deg / (360 / 4096)))
+    tr = rig.truth()
+    from hil.twin import ClosedChain
+    m = PatientModel(*AXES)
+    phi = ClosedChain(m.ttj_axis_rig(), m.stj_axis_rig()).solve(tr["psi"], tr["theta"]).phi_deg
+    assert tm.phi_deg == pytest.approx(phi, abs=360 / 4096)
+
+
+def test_backlash_shows_as_lost_motion():
+    rig = SimRig(realtime=False, backlash_deg=1.0)
+    rig.connect(); rig.zero(); rig.enable()
+    rig.send_setpoint(0.3, 0.0, 0.1)
+    rig.advance(1.0)
+    assert rig.telemetry().psi_deg == pytest.approx(0.25, abs=0.26)   # the gimbal follows its encoder
+    assert abs(rig._ax[0].th / 548 - rig._ax[0].q) <= math.radians(0.5) + 1e-9
+
+
+# ---- bad input: exit 2, nothing moved ------------------------------------------------------------
+def test_bad_inputs_exit_2(plan_files, tmp_path, capsys):
+    plan_path, _ = plan_files
+    log = tmp_path / "log.csv"
+    bad = tmp_path / "bad.csv"
+    lines = plan_path.read_text().splitlines()
+    cells = lines[2].split(",")
+    cells[1] = "x"                                           # a non-number in psi_deg, row 3
+    bad.write_text("\n".join([lines[0], lines[1], ",".join(cells)] + lines[3:]) + "\n")
+    cases = [
+        (["run", tmp_path / "missing.csv", "--rig", "sim", "--log", log], "missing.csv"),
+        (["run", bad, "--rig", "sim", "--log", log], "bad.csv"),
+        (["run", plan_path, "--rig", "sim", "--sim-axes", "10,79,42", "--log", log], "--sim-axes"),
+        (["run", plan_path, "--rig", "sim", "--sim-axes", "10,abc,42,22", "--log", log], "--sim-axes"),
+        (["run", plan_path, "--rig", "/dev/ttyACM9", "--sim-axes", "10,79,42,22", "--log", log], "--sim-axes"),
+        (["run", plan_path, "--rig", "sim", "--log", log, "--rig-config", tmp_path / "nope.toml"], "nope.toml"),
+        (["run", plan_path, "--rig", "sim", "--log", log, "--model", tmp_path / "nope.json"], "nope.json"),
+    ]
+    for args, word in cases:
+        rc, out, err = run_cli(args, capsys)
+        assert rc == 2, (args, err)
+        assert word in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not log.exists()
+    log.write_text("precious\n")
+    rc, _, err = run_cli(["run", plan_path, "--rig", "sim", "--log", log], capsys)
+    assert rc == 2 and "--force" in err and log.read_text() == "precious\n"
+
+
+def test_plan_outside_the_rig_limits_is_bad_input(plan_files, tmp_path, capsys):
+    plan_path, _ = plan_files
+    rig_toml = tmp_path / "rig.toml"
+    rig_toml.write_text("[gimbal]\nrange_deg = [[-3, 3], [-3, 3]]\n")
+    rc, _, err = run_cli(["run", plan_path, "--rig", "sim", "--log", tmp_path / "l.csv", "--rig-config", rig_toml], capsys)
+    assert rc == 2 and "outside the rig range" in err
