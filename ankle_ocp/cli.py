@@ -22,6 +22,7 @@ STAGE_MODULES = [
     "hil.cli",
     "ankle_ocp.cli_model",
     "ankle_ocp.cli_workflow",
+    "identification.cli_design",
 ]
 
 

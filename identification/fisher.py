@@ -65,14 +65,14 @@ def sample_information() -> ca.Function:
 
 
 @lru_cache(maxsize=None)
-def sample_jacobians() -> ca.Function:
-    """``(axes, q, meas, sigma) → (A 3×4, B 3×2)``: per-sample Jacobians of the whitened ML residual."""
+def sample_jacobians(estimator: str = "ml") -> ca.Function:
+    """``(axes, q, meas, sigma) → (A 3×4, B 3×2)``: per-sample Jacobians of a whitened residual."""
     ax = ca.SX.sym("axes", 4)
     q = ca.SX.sym("q", 2)
     meas = ca.SX.sym("meas", 3)
     sig = ca.SX.sym("sigma", 3)
-    r = rotation_residual("ml")(ax, q, meas, sig)
-    return ca.Function("sample_jacobians", [ax, q, meas, sig], [ca.jacobian(r, ax), ca.jacobian(r, q)])
+    r = rotation_residual(estimator)(ax, q, meas, sig)
+    return ca.Function(f"sample_jacobians_{estimator}", [ax, q, meas, sig], [ca.jacobian(r, ax), ca.jacobian(r, q)])
 
 
 def axis_variances(cov4, axes):
@@ -198,10 +198,11 @@ def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None)
 
 
 def paper_estimator_sd(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None) -> tuple[float, float]:
-    """Predicted RMS axis error of the paper's equal-weight Frobenius estimator (sandwich covariance)."""
-    from identification.information import residual_covariance_blocks, residual_jacobian
-    from identification.nlp import NlpLayout, pack_parameters
+    """Predicted RMS axis error of the paper's equal-weight Frobenius estimator (sandwich covariance).
 
+    ``H⁻¹ JᵀΩJ H⁻¹`` with J the Jacobian of the equal-weight residual and Ω the covariance the
+    encoder model implies for it; ≥ the Cramér-Rao bound.
+    """
     enc = encoders or EncoderModel.paper()
     pattern_deg = np.asarray(pattern_deg, float)
     n = len(pattern_deg)
@@ -209,14 +210,16 @@ def paper_estimator_sd(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel
     ax = np.radians(axes_deg)
     meas = np.column_stack([np.radians(pattern_deg), st[:, 2]])
     sig = np.radians(enc.sigma_deg())
-    lay = NlpLayout(n, False)
-    x = np.concatenate([ax, st[:, :2].reshape(-1)])
-    p = pack_parameters(meas, sig, None, 1.0, 75.0)
-    _, J = residual_jacobian(n, False, "paper")(x, p)
-    J = np.asarray(J)
+    A, B = sample_jacobians("paper").map(n)(ax, st[:, :2].T, meas.T, sig)
+    A, B = np.asarray(A), np.asarray(B)
+    J = np.zeros((3 * n, 4 + 2 * n))
+    sr2 = float(np.sum(sig ** 2) / 3)
     Om = np.zeros((3 * n, 3 * n))
-    for i, Oi in enumerate(residual_covariance_blocks(meas, sig, "paper")):
-        Om[3 * i:3 * i + 3, 3 * i:3 * i + 3] = Oi
+    for i in range(n):
+        J[3 * i:3 * i + 3, :4] = A[:, 4 * i:4 * i + 4]
+        J[3 * i:3 * i + 3, 4 + 2 * i:6 + 2 * i] = B[:, 2 * i:2 * i + 2]
+        E = kin.encoder_directions(*meas[i])
+        Om[3 * i:3 * i + 3, 3 * i:3 * i + 3] = E @ np.diag(sig ** 2) @ E.T / sr2
     H_inv = np.linalg.pinv(J.T @ J)
     C = (H_inv @ J.T @ Om @ J @ H_inv)[:4, :4]
     vt, vs = axis_variances(C, ax)

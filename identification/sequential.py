@@ -1,0 +1,102 @@
+"""Sequential design: after a first short acquisition, re-optimise the remaining poses for the estimate.
+
+A one-shot design has to work for the whole prior population (:mod:`identification.design`):
+poses that a strongly deviated subtalar axis cannot reach, or that would bend it past its range,
+are excluded for everybody. After a first pass of a few seconds the patient's axes are known to
+a fraction of a degree, so the rest of the time can be spent where *this* patient's axes are best
+observed. :func:`redesign`:
+
+1. turns the first estimate into a prior (:func:`prior_from_identification`: mean = estimate,
+   sd = its standard deviations, inflated and floored so the design stays robust to the
+   estimation error);
+2. adds the information already collected (``F₀,k`` = Fisher information of the acquired poses
+   for each prior point k) to the design objective, so the new poses complement the old ones;
+3. re-runs the A-optimal design for the remaining time, starting from the last pose.
+
+:func:`run_two_stage` simulates the whole procedure on the digital twin (used by the benchmark
+and the tests).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ankle_ocp.model import PatientModel
+from hil.encoders import EncoderModel
+from identification.design import Design, Rom, _prior_set, design
+from identification.fisher import AxisPrior, information
+from trajectories.limits import RigLimits
+
+#: the first estimate's sd is multiplied by this and floored at MIN_SD_DEG for the new prior
+SD_INFLATION = 2.0
+MIN_SD_DEG = 0.5
+
+
+def _prior(mean_deg, sd_deg, inflation: float = SD_INFLATION, floor: float = MIN_SD_DEG) -> AxisPrior:
+    sd = np.maximum(np.asarray(sd_deg, float) * inflation, floor)
+    return AxisPrior(tuple(float(v) for v in mean_deg), tuple(float(v) for v in sd))
+
+
+def prior_from_identification(ident, inflation: float = SD_INFLATION, floor: float = MIN_SD_DEG) -> AxisPrior:
+    """Prior around an :class:`identification.fit.Identification` (right-foot rig frame)."""
+    m = ident.model
+    sd = np.degrees(np.sqrt(np.clip(np.diag(ident.cov_axes_rad2), 0, None)))
+    return _prior((m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg), sd, inflation, floor)
+
+
+def prior_from_model(model: PatientModel, inflation: float = SD_INFLATION, floor: float = MIN_SD_DEG) -> AxisPrior:
+    """Prior around a saved model (uses ``covariance_axes_deg2`` if the file has it)."""
+    cov = model.extra.get("covariance_axes_deg2")
+    sd = np.sqrt(np.clip(np.diag(np.asarray(cov, float)), 0, None)) if cov is not None else np.full(4, 1.0)
+    return _prior((model.theta_z_deg, model.theta_y_deg, model.phi_z_deg, model.phi_y_deg), sd, inflation, floor)
+
+
+def acquired_information(prior: AxisPrior, done_poses_deg: np.ndarray, encoders: EncoderModel | None = None,
+                         prior_kind: str = "cubature+mean") -> np.ndarray:
+    """F₀ (k, 4, 4): information of the poses already measured, for each point of the prior set."""
+    pts, _ = _prior_set(prior, prior_kind)
+    return np.array([information(p, done_poses_deg, encoders) for p in pts])
+
+
+def redesign(ident, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | None = None,
+             limits: RigLimits | None = None, encoders: EncoderModel | None = None, *,
+             prior_kind: str = "cubature+mean", **kw) -> Design:
+    """Re-optimise the poses of the remaining ``remaining_s`` seconds for the current estimate ``ident``.
+
+    ``done_poses_deg`` (m, 2): the gimbal poses already measured (in order; the new tour starts at
+    the last one). Returns a :class:`~identification.design.Design` of the *new* poses only.
+    """
+    prior = prior_from_identification(ident)
+    done = np.asarray(done_poses_deg, float)
+    F0 = acquired_information(prior, done, encoders, prior_kind)
+    start = tuple(done[-1]) if len(done) else (0.0, 0.0)
+    return design(rom, limits, remaining_s, encoders=encoders, prior=prior, prior_kind=prior_kind, F0=F0,
+                  start_deg=start, **kw)
+
+
+def run_two_stage(truth: PatientModel, first_s: float = 15.0, total_s: float = 60.0, rom: Rom | None = None,
+                  limits: RigLimits | None = None, encoders: EncoderModel | None = None, seed: int = 0,
+                  first: Design | None = None, estimator: str = "ml", **kw) -> dict:
+    """Simulate: robust design for ``first_s`` → identify → redesign for the rest → identify on all samples.
+
+    The second stage starts where the first ended (after its last settle); its time budget is what
+    remains of ``total_s`` and includes the final return to neutral.
+    """
+    from hil.simulate import simulate_session
+    from identification.fit import identify
+    from identification.session import Session
+
+    enc = encoders or EncoderModel.paper()
+    d1 = first or design(rom, limits, first_s, encoders=enc, **kw)
+    s1, _ = simulate_session(truth, d1.poses_deg, enc, seed=seed)
+    id1 = identify(s1, enc, estimator=estimator)
+    used = float(d1.arrival_s[-1]) + float(d1.info["settle_s"])
+    d2 = redesign(id1, d1.poses_deg, total_s - used, rom, limits, enc, **kw)
+    poses = np.vstack([d1.poses_deg, d2.poses_deg])
+    s2, _ = simulate_session(truth, d2.poses_deg, enc, seed=seed + 7919)
+    s_all = Session(np.r_[s1.psi_deg, s2.psi_deg], np.r_[s1.theta_deg, s2.theta_deg], np.r_[s1.phi_deg, s2.phi_deg],
+                    None, source="two-stage")
+    id2 = identify(s_all, enc, estimator=estimator)
+    return {"first": d1, "second": d2, "poses_deg": poses, "first_estimate": id1, "estimate": id2,
+            "planned_total_s": used + d2.total_s}
