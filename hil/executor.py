@@ -293,6 +293,14 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path, *, model=None,
                 stop_reason = str(exc)
             except RigError as exc:
                 stop_reason = str(exc)
+                try:                                   # a NACK may arrive before the fault's telemetry
+                    tm = rig.next_telemetry(timeout_s=0.1)
+                    if tm.fault and "faults:" not in stop_reason:
+                        stop_reason += f" (faults: {', '.join(tm.fault_names)})"
+                    state["phase"] = "stop"
+                    observe(*state["cmd"].position_deg, None)     # log the state at the stop
+                except (_Stop, RigError):
+                    pass
             except KeyboardInterrupt:
                 interrupted = True
                 stop_reason = "interrupted (Ctrl-C)"
