@@ -127,7 +127,7 @@ def _solve_once(session_meas: np.ndarray, heel: np.ndarray | None, sigma_rad: np
     n = len(session_meas)
     solver, lay = build_solver(n, heel is not None, estimator, constrained)
     lbx, ubx = bounds(lay)
-    p = pack_parameters(np.radians(session_meas), sigma_rad, heel, sigma_p, d_mm)
+    p = pack_parameters(np.radians(session_meas), sigma_rad, heel, sigma_p, d_mm, estimator)
     t0 = time.perf_counter()
     kw = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx}
     if getattr(solver, "_lbg", None):
@@ -211,7 +211,7 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
                                f"identified axes the chain needs L1 + L2 >= {need:.2f} mm (infeasible)", where="--d-mm")
 
     # --- uncertainty --------------------------------------------------------------------
-    p = pack_parameters(np.radians(meas), sigma_rad, heel, sigma_p, d_mm)
+    p = pack_parameters(np.radians(meas), sigma_rad, heel, sigma_p, d_mm, estimator)
     cv = info.covariance(x, p, lay, estimator, np.radians(meas), sigma_rad)
     cov_axes = cv["cov"][:4, :4]
     ut = info.axis_uncertainty((x[0], x[1]), cov_axes[:2, :2])
@@ -234,7 +234,6 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     sb = 1.0 if float(mirror(S_can) @ S_rig) > 0 else -1.0
     alpha_deg, beta_deg = np.degrees(q[:, 0]) * sa, np.degrees(q[:, 1]) * sb
 
-    r = cv["residual"]
     rot_res = np.zeros(n)
     Rr = np.zeros((n, 3))
     for i in range(n):
@@ -247,7 +246,7 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     lines = None
     if heel is not None:
         L = x[lay.lengths()]
-        pos_res = np.linalg.norm(r[3 * n:].reshape(n, 3), axis=1) * sigma_p
+        pos_res = np.linalg.norm(cv["residual_pos"], axis=1) * sigma_p
         ab, bc, cP = L[0:3], L[3:6], L[6:9]
         P0 = ab + bc + cP
         b_pt, c_pt = ab, ab + bc

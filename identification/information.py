@@ -102,43 +102,67 @@ def axis_uncertainty(angles_rad: tuple[float, float], cov2: np.ndarray) -> AxisU
 
 def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, meas_rad: np.ndarray,
                sigma_rad: np.ndarray, scale_by_residual: bool = True) -> dict:
-    """Covariance of all unknowns (deg-free, radians and mm), χ², dof and the residual variance."""
-    r, J = residual_jacobian(lay.n, lay.positions, estimator)(x, p)
-    r, J = np.asarray(r).ravel(), np.asarray(J.full() if hasattr(J, "full") else J)
-    keep = np.ones(lay.n_x, bool)
-    if lay.positions:
-        keep[lay.aux()] = False
-    J = J[:, keep]
+    """Covariance of the shared unknowns (axis angles first, then ab, bc, cP), in O(n).
+
+    The Jacobian is block-arrow: sample i's residual r_i depends on the shared s and its own q_i.
+    With Aᵢ = ∂rᵢ/∂s, Bᵢ = ∂rᵢ/∂qᵢ, the nuisance q_i are eliminated exactly by the Schur complement
+    ``S = Σ AᵢᵀAᵢ − AᵢᵀBᵢ(BᵢᵀBᵢ)⁻¹BᵢᵀAᵢ`` (the information about s that survives not knowing the
+    α_i, β_i). ML: ``Cov = ŝ²·S⁻¹``. Paper's estimator: ``Cov = ŝ²·S⁻¹(Σ GᵢΩᵢGᵢᵀ)S⁻¹`` with
+    ``Gᵢ = Aᵢᵀ − AᵢᵀBᵢ(BᵢᵀBᵢ)⁻¹Bᵢᵀ`` and Ωᵢ the residual covariance the encoder model implies;
+    ŝ² is the residual variance, unbiased for either estimator (``E[rᵀr] = s²·tr((I − P)Ω)``).
+    The two gauge freedoms of the hinge points make S singular; its pseudo-inverse gives the
+    (unique) covariance of every estimable quantity, the axes included.
+    """
+    from identification.nlp import _shared_indices
+    from identification.residuals import data_size, sample_residual_jacobians
+
     n = lay.n
-    omega = residual_covariance_blocks(meas_rad, sigma_rad, estimator)
-    # χ² with the residual whitened by its model covariance (reported, and used for ML)
-    rr = r[:3 * n].reshape(n, 3)
-    chi2 = float(sum(ri @ np.linalg.solve(Oi, ri) for ri, Oi in zip(rr, omega)))
+    s_idx = _shared_indices(lay)
+    k = len(s_idx)
+    Dfull = np.asarray(p[6 * n + 5:]).reshape(n, 21).T
+    D = Dfull[: data_size(lay.positions)]
+    Q = x[lay.joint()].reshape(n, 2).T
+    F = sample_residual_jacobians(estimator, lay.positions).map(n, "serial")
+    r_all, Js_all, Jq_all = F(x[s_idx], Q, D, float(p[6 * n + 3]))
+    m = 6 if lay.positions else 3
+    r = np.asarray(r_all).T                                          # (n, m)
+    A = np.asarray(Js_all).reshape(m, n, k).transpose(1, 0, 2)       # (n, m, k)
+    B = np.asarray(Jq_all).reshape(m, n, 2).transpose(1, 0, 2)       # (n, m, 2)
+    Om = np.zeros((n, m, m))
+    Om[:, :3, :3] = np.array(residual_covariance_blocks(meas_rad, sigma_rad, estimator))
     if lay.positions:
-        chi2 += float(r[3 * n:] @ r[3 * n:])
-    m = r.size
-    n_par = 4 + 2 * n + (9 - 2 if lay.positions else 0)  # two gauge freedoms of the hinge points
-    dof = m - n_par
-    H = J.T @ J
-    w, V = np.linalg.eigh(H)
-    tol = w.max() * 1e-12 if w.size else 0.0
-    inv_w = np.where(w > tol, 1.0 / np.where(w > tol, w, 1.0), 0.0)
-    H_inv = (V * inv_w) @ V.T
+        Om[:, 3:, 3:] = np.eye(3)
+    Hqq = np.einsum("nmi,nmj->nij", B, B)
+    Hqq_inv = np.linalg.pinv(Hqq)
+    Hsq = np.einsum("nmi,nmj->nij", A, B)                             # (n, k, 2)
+    C = Hsq @ Hqq_inv                                                 # (n, k, 2)
+    G = A.transpose(0, 2, 1) - C @ B.transpose(0, 2, 1)               # (n, k, m)
+    S = np.einsum("nkm,nmj->kj", G, A)                                # Σ Gᵢ Aᵢ = Schur complement
+    S = 0.5 * (S + S.T)
+    w, V = np.linalg.eigh(S)
+    tol = max(w.max(), 1e-300) * 1e-11
+    good = w > tol
+    S_pinv = (V[:, good] / w[good]) @ V[:, good].T
+    Om_inv = np.linalg.inv(Om)
+    chi2 = float(np.einsum("ni,nij,nj->", r, Om_inv, r))
+    n_par = k + 2 * n - (2 if lay.positions else 0)
+    dof = m * n - n_par
     if estimator == "ml":
         s2 = chi2 / dof if (scale_by_residual and dof > 0) else 1.0
-        cov = H_inv
+        cov = S_pinv
     else:
-        Om = np.eye(m)
-        for i, Oi in enumerate(omega):
-            Om[i * 3:(i + 1) * 3, i * 3:(i + 1) * 3] = Oi
-        JOJ = J.T @ Om @ J
-        # unbiased scale of Ω from the unweighted residual: E[rᵀr] = s²·tr((I − P)Ω), P the hat matrix
-        expected = float(np.trace(Om) - np.trace(H_inv @ JOJ))
-        s2 = float(r @ r) / expected if (scale_by_residual and expected > 0) else 1.0
-        cov = H_inv @ JOJ @ H_inv
+        M = np.einsum("nkm,nml,njl->kj", G, Om, G)
+        cov = S_pinv @ M @ S_pinv
+        tr_P_Om = float(np.einsum("kj,njm,nmk->", S_pinv, G @ Om, G.transpose(0, 2, 1))
+                        + np.einsum("nmi,nij,nlj,nlm->", B, Hqq_inv, B, Om))
+        expected = float(np.trace(Om.sum(axis=0))) - tr_P_Om
+        s2 = float(np.sum(r * r)) / expected if (scale_by_residual and expected > 0) else 1.0
     cov = s2 * cov
-    full = np.zeros((lay.n_x, lay.n_x))
-    full[np.ix_(keep, keep)] = cov
-    min_eig_axes = float(np.linalg.eigvalsh(np.linalg.pinv(H_inv[:4, :4]))[0]) if np.all(np.isfinite(H_inv[:4, :4])) else 0.0
-    return {"cov": full, "chi2": chi2, "dof": dof, "s2": s2, "residual": r, "min_axis_information": min_eig_axes,
-            "rank_deficit": int(np.sum(w <= tol)) - (2 if lay.positions else 0)}
+    ax_cov = S_pinv[:4, :4]
+    try:
+        min_info = float(np.linalg.eigvalsh(np.linalg.inv(ax_cov))[0]) if np.all(np.isfinite(ax_cov)) else 0.0
+    except np.linalg.LinAlgError:
+        min_info = 0.0
+    return {"cov": cov, "chi2": chi2, "dof": dof, "s2": s2, "residual_rot": r[:, :3],
+            "residual_pos": r[:, 3:] if lay.positions else None, "min_axis_information": min_info,
+            "rank_deficit": int(np.sum(~good)) - (2 if lay.positions else 0)}

@@ -20,7 +20,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from identification.residuals import position_residual, rotation_objective
+from identification.residuals import data_size, sample_gradient, sample_hessian, sample_objective, whitening
 
 #: weight of the chain-length regulariser (objective units are ½χ², lengths in mm)
 CHAIN_LENGTH_WEIGHT = 1e-6
@@ -60,29 +60,77 @@ class NlpLayout:
         return slice(4 + 2 * self.n + 9, 4 + 2 * self.n + 11)
 
 
+def _shared_indices(lay: NlpLayout) -> list[int]:
+    """Indices in x of the shared unknowns s (axes, then ab, bc, cP with positions)."""
+    idx = list(range(4))
+    if lay.positions:
+        idx += list(range(lay.lengths().start, lay.lengths().stop))
+    return idx
+
+
+def _structured_hessian(lay: NlpLayout, lam_f: ca.MX, Hss_all: ca.MX, Hsq_all: ca.MX, Hqq_all: ca.MX,
+                        Hg_tail: ca.MX | None) -> ca.MX:
+    """Upper triangle of the block-arrow Hessian of the Lagrangian, assembled from per-sample blocks.
+
+    Shared×shared = Σ_i H_ss,i (+ the constraints' Hessian on ab, bc, cP, l1, l2), shared×own =
+    [H_sq,1 … H_sq,n], own×own = blockdiag(H_qq,i). Built once as an MX with a fixed sparsity, so
+    each Ipopt iteration costs one mapped evaluation of the small per-sample Hessians.
+    """
+    n = lay.n
+    s_idx = _shared_indices(lay)
+    k = len(s_idx)
+    e_idx = s_idx + (list(range(lay.aux().start, lay.aux().stop)) if lay.positions else [])
+    ke = len(e_idx)
+    Hss = ca.reshape(ca.sum2(ca.reshape(Hss_all, k * k, n)), k, k)
+    He = ca.MX(ke, ke)
+    He[:k, :k] = lam_f * Hss
+    if Hg_tail is not None:  # constraints act on (ab, bc, cP, l1, l2) = e[4:]
+        He[4:, 4:] = He[4:, 4:] + Hg_tail
+    rows, cols, picks = [], [], []
+    for j in range(ke):
+        for i in range(j + 1):
+            rows.append(e_idx[i]); cols.append(e_idx[j]); picks.append(i + ke * j)
+    vals = [ca.vec(He)[picks]]
+    for c in range(2 * n):
+        for r in range(k):
+            a, b = s_idx[r], 4 + c
+            rows.append(min(a, b)); cols.append(max(a, b))
+    vals.append(lam_f * ca.vec(Hsq_all))
+    qq_picks = []
+    for i in range(n):
+        for (r, c), lin in (((0, 0), 4 * i), ((0, 1), 4 * i + 2), ((1, 1), 4 * i + 3)):
+            rows.append(4 + 2 * i + r); cols.append(4 + 2 * i + c); qq_picks.append(lin)
+    vals.append(lam_f * ca.vec(Hqq_all)[qq_picks])
+    sp, mapping = ca.Sparsity.triplet(lay.n_x, lay.n_x, rows, cols, False)
+    return ca.MX(sp, ca.vertcat(*vals)[mapping])
+
+
 @lru_cache(maxsize=32)
 def build_solver(n: int, positions: bool, estimator: str, constrained: bool = True) -> tuple[ca.Function, NlpLayout]:
     """The Ipopt solver for n samples (cached: later solves of the same size reuse it).
 
-    Parameters ``p = [meas (3n), sigma (3), P_meas (3n), sigma_p, d]``.
+    Parameters ``p = [meas (3n), sigma (3), P_meas (3n), sigma_p, d]``. The per-sample objective
+    terms and their exact Hessian blocks are mapped over the samples; Ipopt gets the assembled
+    block-arrow Hessian through the ``hess_lag`` option, so the cost of building and of each
+    iteration is linear in n.
     """
     lay = NlpLayout(n, positions)
     x = ca.MX.sym("x", lay.n_x)
-    p = ca.MX.sym("p", 3 * n + 3 + 3 * n + 2)
-    meas = ca.reshape(p[0:3 * n], 3, n)
-    sig = p[3 * n:3 * n + 3]
-    P_meas = ca.reshape(p[3 * n + 3:6 * n + 3], 3, n)
-    sig_p = p[6 * n + 3]
+    p = ca.MX.sym("p", parameter_size(n))
     d = p[6 * n + 4]
-    ax = x[lay.axes()]
-    q = ca.reshape(x[lay.joint()], 2, n)
-    f = ca.sum2(rotation_objective(estimator).map(n, "serial")(ax, q, meas, sig))
+    sig_p = p[6 * n + 3]
+    Dfull = ca.reshape(p[6 * n + 5:], 21, n)  # per-sample data [R_P, W, P]
+    D = Dfull if positions else Dfull[0:18, :]
+    Q = ca.reshape(x[lay.joint()], 2, n)
+    s = ca.vertcat(x[0:4], x[lay.lengths()]) if positions else x[0:4]
+    w = sig_p
+    f = ca.sum2(sample_objective(estimator, positions).map(n, "serial")(s, Q, D, w))
+    gs_all, gq_all = sample_gradient(estimator, positions).map(n, "serial")(s, Q, D, w)
     g, lbg, ubg = [], [], []
     if positions:
         L = x[lay.lengths()]
         l12 = x[lay.aux()]
-        r = position_residual().map(n, "serial")(ax, q, L, P_meas, sig_p)
-        f = f + 0.5 * ca.sumsqr(r) + CHAIN_LENGTH_WEIGHT * (l12[0] + l12[1])
+        f = f + CHAIN_LENGTH_WEIGHT * (l12[0] + l12[1])
         bc, cP = L[3:6], L[6:9]
         g += [ca.sumsqr(bc) - l12[0] ** 2, ca.sumsqr(cP) - l12[1] ** 2]
         lbg += [-ca.inf, -ca.inf]
@@ -91,10 +139,32 @@ def build_solver(n: int, positions: bool, estimator: str, constrained: bool = Tr
             g.append(l12[0] + l12[1] - d)
             lbg.append(-ca.inf)
             ubg.append(0.0)
-    nlp = {"x": x, "p": p, "f": f}
-    if g:
-        nlp["g"] = ca.vertcat(*g)
-    solver = ca.nlpsol(f"identify_{n}_{int(positions)}_{estimator}_{int(constrained)}", "ipopt", nlp, IPOPT_OPTIONS)
+    gv = ca.vertcat(*g) if g else ca.MX(0, 1)
+    # exact gradient assembled from the per-sample gradients
+    grad = ca.MX(lay.n_x, 1)
+    gs = ca.sum2(gs_all)
+    grad[0:4] = gs[0:4]
+    grad[lay.joint()] = ca.vec(gq_all)
+    if positions:
+        grad[lay.lengths()] = gs[4:13]
+        grad[lay.aux()] = CHAIN_LENGTH_WEIGHT * ca.DM.ones(2)
+    grad_f = ca.Function("grad_f", [x, p], [f, grad], ["x", "p"], ["f", "grad_f_x"])
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", gv.numel())
+    Hss_all, Hsq_all, Hqq_all = sample_hessian(estimator, positions).map(n, "serial")(s, Q, D, w)
+    Hg_tail = None
+    if positions:
+        Ls, ls, lg = ca.MX.sym("L", 9), ca.MX.sym("l", 2), ca.MX.sym("lam_g", gv.numel())
+        gs = [ca.sumsqr(Ls[3:6]) - ls[0] ** 2, ca.sumsqr(Ls[6:9]) - ls[1] ** 2] + ([ls[0] + ls[1]] if constrained else [])
+        hg = ca.Function("hess_g", [Ls, ls, lg], [ca.hessian(ca.dot(lg, ca.vertcat(*gs)), ca.vertcat(Ls, ls))[0]])
+        Hg_tail = hg(x[lay.lengths()], x[lay.aux()], lam_g)
+    H = _structured_hessian(lay, lam_f, Hss_all, Hsq_all, Hqq_all, Hg_tail)
+    hess_lag = ca.Function("hess_lag", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+    nlp = {"x": x, "p": p, "f": f, "g": gv}
+    opts = dict(IPOPT_OPTIONS)
+    opts["hess_lag"] = hess_lag
+    opts["grad_f"] = grad_f
+    solver = ca.nlpsol(f"identify_{n}_{int(positions)}_{estimator}_{int(constrained)}", "ipopt", nlp, opts)
     solver._lbg, solver._ubg = lbg, ubg  # type: ignore[attr-defined]
     return solver, lay
 
@@ -112,8 +182,19 @@ def bounds(lay: NlpLayout) -> tuple[np.ndarray, np.ndarray]:
     return lbx, ubx
 
 
+def parameter_size(n: int) -> int:
+    return 6 * n + 5 + 21 * n
+
+
 def pack_parameters(meas_rad: np.ndarray, sigma_rad: np.ndarray, heel_mm: np.ndarray | None,
-                    sigma_p_mm: float, d_mm: float) -> np.ndarray:
+                    sigma_p_mm: float, d_mm: float, estimator: str = "ml") -> np.ndarray:
+    """Parameter vector: raw data first (``[meas (3n), σ (3), P (3n), σ_P, d]``), then each
+    sample's precomputed data ``[vec R_P, vec W, P]`` (see :mod:`identification.residuals`)."""
+    from ankle_ocp import kinematics as kin
+
     n = meas_rad.shape[0]
     P = heel_mm if heel_mm is not None else np.zeros((n, 3))
-    return np.concatenate([meas_rad.reshape(-1), sigma_rad, P.reshape(-1), [sigma_p_mm, d_mm]])
+    Rp = np.array([kin.platform_rotation(*m) for m in meas_rad])  # (n, 3, 3)
+    W = whitening(meas_rad, sigma_rad, estimator)
+    per = np.concatenate([Rp.transpose(0, 2, 1).reshape(n, 9), W.transpose(0, 2, 1).reshape(n, 9), P], axis=1)  # column-major vec
+    return np.concatenate([meas_rad.reshape(-1), sigma_rad, P.reshape(-1), [sigma_p_mm, d_mm], per.reshape(-1)])

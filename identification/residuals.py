@@ -86,3 +86,121 @@ def position_residual() -> ca.Function:
     S = kin.axis_from_angles(ax[2], ax[3])
     pred = kin.heel_position(T, S, q[0], q[1], L[0:3], L[3:6], L[6:9])
     return ca.Function("pos_res", [ax, q, L, P, sp], [(P - pred) / sp])
+
+
+# --- one sample's whole contribution, for the structured (block-arrow) NLP --------------------
+#
+# The unknowns split into *shared* ones s (the four axis angles, plus ab, bc, cP with positions)
+# and each sample's own q_i = (α_i, β_i). Everything that depends on the data only is computed
+# once outside the NLP and passed in as the sample's data vector
+#     d_i = [vec(R_Pi) (9), vec(W_i) (9) [, P_i (3)]]
+# where R_Pi is the measured platform orientation and W_i the whitening matrix of the rotation
+# error: ``W = diag(1/σ)·E⁻¹`` for ``ml`` (reading errors per encoder resolution) and ``I/σ_r`` for
+# ``paper``. That keeps each sample's expression small (no trigonometry of the data, no symbolic
+# 3×3 solve), which is what makes 10,000 samples cheap. ``w`` is the heel σ (mm).
+
+def shared_size(positions: bool) -> int:
+    return 13 if positions else 4
+
+
+def data_size(positions: bool) -> int:
+    return 21 if positions else 18
+
+
+def whitening(meas_rad: "np.ndarray", sigma_rad: "np.ndarray", estimator: str) -> "np.ndarray":
+    """(n, 3, 3) whitening matrices W_i of the rotation error (see the comment above)."""
+    import numpy as np
+
+    n = len(meas_rad)
+    if estimator == "paper":
+        sr = float(np.sqrt(np.sum(np.asarray(sigma_rad) ** 2) / 3))
+        return np.repeat(np.eye(3)[None] / sr, n, axis=0)
+    psi, th, ph = meas_rad[:, 0], meas_rad[:, 1], meas_rad[:, 2]
+    E = np.zeros((n, 3, 3))
+    E[:, 0, 1], E[:, 0, 2] = np.cos(psi), -np.sin(psi) * np.cos(th)
+    E[:, 1, 1], E[:, 1, 2] = np.sin(psi), np.cos(psi) * np.cos(th)
+    E[:, 2, 0], E[:, 2, 2] = 1.0, np.sin(th)
+    return np.linalg.inv(E) / np.asarray(sigma_rad)[None, :, None]
+
+
+def _sample_parts(positions: bool):
+    k = shared_size(positions)
+    s, q = ca.SX.sym("s", k), ca.SX.sym("q", 2)
+    d, w = ca.SX.sym("d", data_size(positions)), ca.SX.sym("w")
+    T = kin.axis_from_angles(s[0], s[1])
+    S = kin.axis_from_angles(s[2], s[3])
+    R_model = kin.foot_rotation(T, S, q[0], q[1])
+    R_meas = ca.reshape(d[0:9], 3, 3)
+    W = ca.reshape(d[9:18], 3, 3)
+    r_rot = ca.mtimes(W, kin.rotation_error(R_meas, R_model))
+    r_pos = None
+    if positions:
+        r_pos = (d[18:21] - kin.heel_position(T, S, q[0], q[1], s[4:7], s[7:10], s[10:13])) / w
+    return s, q, d, w, R_model, R_meas, W, r_rot, r_pos
+
+
+@lru_cache(maxsize=None)
+def sample_residual(estimator: str, positions: bool) -> ca.Function:
+    """``r(s, q, d, w)``: whitened residual of one sample (3 orientation [+ 3 heel] entries).
+
+    The estimator enters only through W in the data vector, so one Function serves both.
+    """
+    s, q, d, w, _, _, _, r_rot, r_pos = _sample_parts(positions)
+    r = ca.vertcat(r_rot, r_pos) if positions else r_rot
+    return ca.Function(f"sample_res_{int(positions)}", [s, q, d, w], [r])
+
+
+@lru_cache(maxsize=None)
+def sample_residual_jacobians(estimator: str, positions: bool) -> ca.Function:
+    """``(r, ∂r/∂s, ∂r/∂q)`` of one sample."""
+    s, q, d, w, _, _, _, r_rot, r_pos = _sample_parts(positions)
+    r = ca.vertcat(r_rot, r_pos) if positions else r_rot
+    return ca.Function(f"sample_res_jac_{int(positions)}", [s, q, d, w],
+                       [r, ca.densify(ca.jacobian(r, s)), ca.densify(ca.jacobian(r, q))])
+
+
+def _objective_residual(estimator: str, positions: bool):
+    """The residual whose ½|·|² is one sample's objective term.
+
+    ``paper``: the nine entries of ``(R_P − R_F)/(√2 σ_r)``, so ½|r|² = ‖R_P − R_F‖_F²/(4σ_r²) (eq. 9);
+    ``ml``: ``W δ``. Plus the heel residual (eq. 11) with positions.
+    """
+    s, q, d, w, R_model, R_meas, W, r_rot, r_pos = _sample_parts(positions)
+    if estimator == "paper":
+        inv_sr = ca.sqrt(ca.sumsqr(W) / 3)  # W = I/σ_r
+        r = ca.vec(R_meas - R_model) * inv_sr / ca.sqrt(2)
+    else:
+        r = r_rot
+    if positions:
+        r = ca.vertcat(r, r_pos)
+    return s, q, d, w, r
+
+
+@lru_cache(maxsize=None)
+def sample_objective(estimator: str, positions: bool) -> ca.Function:
+    """One sample's objective term ½|r|² (see :func:`_objective_residual`)."""
+    s, q, d, w, r = _objective_residual(estimator, positions)
+    return ca.Function(f"sample_obj_{estimator}_{int(positions)}", [s, q, d, w], [0.5 * ca.sumsqr(r)])
+
+
+@lru_cache(maxsize=None)
+def sample_gradient(estimator: str, positions: bool) -> ca.Function:
+    """Exact gradient ``(Jₛᵀr, J_qᵀr)`` of one sample's term."""
+    s, q, d, w, r = _objective_residual(estimator, positions)
+    g = ca.gradient(0.5 * ca.sumsqr(r), ca.vertcat(s, q))  # reverse mode: one sweep
+    k = s.numel()
+    return ca.Function(f"sample_grad_{estimator}_{int(positions)}", [s, q, d, w], [g[:k], g[k:]])
+
+
+@lru_cache(maxsize=None)
+def sample_hessian(estimator: str, positions: bool) -> ca.Function:
+    """Gauss-Newton Hessian blocks ``(JₛᵀJₛ, JₛᵀJ_q, J_qᵀJ_q)`` of one sample's term.
+
+    The objective is a sum of squares whose residuals are at the level of the encoder noise, so
+    the neglected second-order term is tiny and Ipopt converges in the same iterations as with
+    the exact Hessian, at a fraction of the cost per iteration.
+    """
+    s, q, d, w, r = _objective_residual(estimator, positions)
+    Js, Jq = ca.densify(ca.jacobian(r, s)), ca.densify(ca.jacobian(r, q))
+    return ca.Function(f"sample_gn_{estimator}_{int(positions)}", [s, q, d, w],
+                       [ca.mtimes(Js.T, Js), ca.mtimes(Js.T, Jq), ca.mtimes(Jq.T, Jq)])
