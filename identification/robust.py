@@ -140,7 +140,7 @@ def _joint_init(ax_deg, meas_deg: np.ndarray) -> np.ndarray:
 
 def identify_robust(session: Session, encoders: EncoderModel | None = None, *, estimator: str = "ml",
                     loss: str = "huber", scale: float = DEFAULT_SCALE, play: bool = False, side: str = "right",
-                    outlier_threshold: float | None = None):
+                    outlier_threshold: float | None = None, starts_deg=None):
     """Identify the axes with a robust loss and/or backlash offsets; returns an
     :class:`identification.fit.Identification` whose ``model.extra['fit']`` records
     ``estimator``, ``loss``, ``loss_scale``, ``play_deg`` and ``outliers``."""
@@ -175,7 +175,7 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
         stages = ["l2"]
     best, tried, total = None, [], 0.0
     mirror = kin.mirror_z if side == "left" else (lambda v: np.asarray(v, float))
-    for start in STARTS_DEG:
+    for start in (starts_deg or STARTS_DEG):
         T0 = mirror(kin.axis_from_angles(*np.radians(start[:2])))
         S0 = mirror(kin.axis_from_angles(*np.radians(start[2:])))
         ax0 = np.array([*kin.angles_from_axis(T0), *kin.angles_from_axis(S0)])
