@@ -204,11 +204,14 @@ def shortened(protocol):
     return dataclasses.replace(protocol, rest_s=min(protocol.rest_s, SHORT_REST_S), exercises=ex)
 
 
-def stage_protocol(folder: SessionFolder, rep: Reporter, *, short: bool):
+def stage_protocol(folder: SessionFolder, rep: Reporter, *, short: bool, protocol=None):
     from trajectories.protocol import DEFAULT_PROTOCOL, Protocol
 
     default = Protocol.load(None)
-    if short:
+    if protocol is not None:
+        text = protocol_text(protocol, ["Protocol given to the workflow (not the default)."])
+        rep.print(f"  protocol: {', '.join(f'{e.label} x{e.reps}' for e in protocol.exercises)} (given, not the default)")
+    elif short:
         p = shortened(default)
         was = ", ".join(f"{e.label} x{e.reps}" for e in default.exercises)
         text = protocol_text(p, [f"The default protocol ({DEFAULT_PROTOCOL.name}) shortened for the demo:",
@@ -307,11 +310,13 @@ class DemoResult:
 
 def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool = False, realtime: bool = False,
              short: bool | None = None, axes: tuple[float, float, float, float] = DEMO_AXES, side: str = DEMO_SIDE,
-             patient_id: str = DEMO_PATIENT_ID, pattern: str = DEMO_PATTERN, quiet: bool = False) -> DemoResult:
+             patient_id: str = DEMO_PATIENT_ID, pattern: str = DEMO_PATTERN, protocol=None,
+             quiet: bool = False) -> DemoResult:
     """Synthetic patient → acquisition on the rig → identification → plan → execution → report.
 
     ``short`` (default: when the rig runs in real time, i.e. the emulator or ``realtime=True``)
-    uses the shortened protocol so the demo stays within two minutes.
+    uses the shortened protocol so the demo stays within two minutes; ``protocol`` (a
+    :class:`~trajectories.protocol.Protocol`) replaces the default one altogether.
     """
     from ankle_ocp.model import axis_angle_between_deg, PatientModel
 
@@ -354,7 +359,7 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
               f"STJ off by {e_s:.2f} deg (95 % cone {m.stj_ci95_deg:.2f})")
 
     rep.rule("3. Plan (default protocol about the identified axes)")
-    stage_protocol(folder, rep, short=short)
+    stage_protocol(folder, rep, short=short, protocol=protocol)
     stage_plan(folder, rep, side=side, rig_id=rig_id)
 
     rep.rule("4. Execution with tracking")

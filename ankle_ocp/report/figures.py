@@ -49,26 +49,32 @@ def _closed(pts) -> np.ndarray:
     return np.vstack([a, a[:1]])
 
 
-def foot_outline() -> list[np.ndarray]:
-    """Polylines (n×3, X,Y,Z) of a simple right foot and shank."""
+ALL_VIEWS = frozenset({"Sagittal", "Frontal", "Transverse", "Oblique"})
+
+
+def foot_outline() -> list[tuple[np.ndarray, frozenset]]:
+    """Polylines (n×3, X,Y,Z) of a simple right foot and shank, each with the views it is drawn in
+    (a section seen edge-on is left out of that view)."""
     sole_xz = [(-45, 0), (-40, -20), (-20, -27), (40, -24), (110, -36), (165, -42), (200, -30), (214, -10),
                (210, 10), (195, 28), (168, 44), (120, 42), (40, 33), (-20, 29), (-40, 20)]
     sole = _closed([(x, 0.0, z) for x, z in sole_xz])
     profile_xy = [(-45, 0), (-52, 25), (-45, 55), (-32, 100), (-30, 240), (30, 240), (33, 100), (45, 72),
                   (100, 52), (165, 28), (205, 16), (214, 5), (214, 0)]
     profile = np.array([(x, y, 0.0) for x, y in profile_xy], float)
-    lines = [sole, profile]
+    lines = [(sole, ALL_VIEWS), (profile, frozenset({"Sagittal", "Oblique"}))]
     th = np.linspace(0, 2 * np.pi, 49)
     for y in (100.0, 240.0):
-        lines.append(np.column_stack([32 * np.cos(th), np.full_like(th, y), 30 * np.sin(th)]))
+        lines.append((np.column_stack([32 * np.cos(th), np.full_like(th, y), 30 * np.sin(th)]),
+                      frozenset({"Frontal", "Transverse", "Oblique"})))
     for z in (-30.0, 30.0):  # medial/lateral generators of the shank
-        lines.append(np.array([(0, 100, z), (0, 240, z)], float))
+        lines.append((np.array([(0, 100, z), (0, 240, z)], float), frozenset({"Frontal", "Oblique"})))
+    sections = frozenset({"Frontal", "Oblique"})
     # midfoot cross-section (x = 70): sole to dorsum
     cs = [(-26, 0), (-30, 20), (-18, 45), (0, 50), (20, 42), (36, 15), (36, 0)]
-    lines.append(np.array([(70.0, y, z) for z, y in cs], float))
+    lines.append((np.array([(70.0, y, z) for z, y in cs], float), sections))
     # heel cross-section (x = -20)
     hs = [(-27, 0), (-30, 30), (-22, 60), (0, 68), (22, 58), (29, 30), (29, 0)]
-    lines.append(np.array([(-20.0, y, z) for z, y in hs], float))
+    lines.append((np.array([(-20.0, y, z) for z, y in hs], float), sections))
     return lines
 
 
@@ -171,9 +177,9 @@ def axes_figure(axes: list[AxisDrawing], side: str, heel: np.ndarray, title: str
     """Three orthographic anatomical views + an oblique 3-D view. Returns (PNG, cone factor)."""
     plt = _plt()
     k = exaggeration([a.ci95_deg for a in axes])
-    L = 95.0          # half-length of each axis line, mm
-    Lc = 80.0         # cone length, mm
-    outline = [_to_side(p + heel, side) for p in foot_outline()]
+    L = 75.0          # half-length of each axis line, mm
+    Lc = 65.0         # cone length, mm
+    outline = [(_to_side(p + heel, side), vs) for p, vs in foot_outline()]
     mall = {n: _to_side(p + heel, side) for n, p in MALLEOLI.items()}
     scene = []
     for a in axes:
@@ -185,7 +191,9 @@ def axes_figure(axes: list[AxisDrawing], side: str, heel: np.ndarray, title: str
     gs = fig.add_gridspec(2, 2, hspace=0.12, wspace=0.06, left=0.03, right=0.97, top=0.92, bottom=0.07)
     for i, v in enumerate(views(side)):
         ax = fig.add_subplot(gs[i // 2, i % 2])
-        for line in outline:
+        for line, vs in outline:
+            if v.name not in vs:
+                continue
             q = v.project(line)
             ax.plot(q[:, 0], q[:, 1], color=OUTLINE, lw=1.1, zorder=1)
         for n, m in mall.items():
@@ -216,7 +224,7 @@ def axes_figure(axes: list[AxisDrawing], side: str, heel: np.ndarray, title: str
         for s in ax.spines.values():
             s.set_visible(False)
         # frame the foot with margins for the edge words
-        allq = np.vstack([v.project(l) for l in outline] + [v.project(np.array([p - L * u, p + L * u])) for _, p, u in scene])
+        allq = np.vstack([v.project(l) for l, _ in outline] + [v.project(np.array([p - L * u, p + L * u])) for _, p, u in scene])
         lo, hi = allq.min(axis=0), allq.max(axis=0)
         pad = 28
         ax.set_xlim(lo[0] - pad - 15, hi[0] + pad + 15)
@@ -256,8 +264,9 @@ def _oblique(ax, outline, scene, side, k, L, Lc) -> None:
         p = np.atleast_2d(p)
         return p[:, 0], -p[:, 2], p[:, 1]
 
-    for line in outline:
-        ax.plot(*m(line), color=OUTLINE, lw=0.9)
+    for line, vs in outline:
+        if "Oblique" in vs:
+            ax.plot(*m(line), color=OUTLINE, lw=0.9)
     for a, p, u in scene:
         col = AXIS_COLORS[a.key]
         if a.ci95_deg:
@@ -481,8 +490,8 @@ def run_figure(t: np.ndarray, psi_cmd: np.ndarray, theta_cmd: np.ndarray, psi: n
     ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=4, fontsize=8, frameon=False, borderaxespad=0.2)
     ax.grid(alpha=0.3)
     ax = axs[1]
-    ax.plot(t, psi_cmd - psi, color="C2", lw=0.9, label="ψ error (commanded − measured)")
-    ax.plot(t, theta_cmd - theta, color="C3", lw=0.9, label="θ error")
+    ax.plot(t, psi_cmd - psi, color="C2", lw=0.6, alpha=0.85, label="ψ error (commanded − measured)")
+    ax.plot(t, theta_cmd - theta, color="C3", lw=0.6, alpha=0.85, label="θ error")
     ax.axhline(0, color="#444", lw=0.6)
     ax.set_ylabel("tracking error, °")
     ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=4, fontsize=8, frameon=False, borderaxespad=0.2)

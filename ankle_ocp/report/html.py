@@ -74,11 +74,12 @@ def img(png: bytes, alt: str) -> str:
 def table(head: list[str], rows: list[list[str]], cls: str = "", numeric: set[int] | None = None) -> str:
     numeric = numeric or set()
     h = "".join(f"<th>{esc(c)}</th>" for c in head)
+    thead = f"<thead><tr>{h}</tr></thead>" if any(head) else ""
     body = []
     for r in rows:
         body.append("<tr>" + "".join(f'<td class="num">{c}</td>' if i in numeric else f"<td>{c}</td>"
                                      for i, c in enumerate(r)) + "</tr>")
-    return f'<table class="{cls}"><thead><tr>{h}</tr></thead><tbody>{"".join(body)}</tbody></table>'
+    return f'<table class="{cls}">{thead}<tbody>{"".join(body)}</tbody></table>'
 
 
 def not_run(what: str, file: str, how: str) -> str:
@@ -312,14 +313,19 @@ def _fit_section(folder: SessionFolder, model, mdict: dict, session) -> str:
                      + (", well below the 2° the paper reports for its physical rig." if worst < 2 else
                         "; that is coarse: more samples or larger gimbal excursions would narrow it." if worst > 5 else "."))
     if ratio is not None:
-        if ratio < 0.5:
-            words.append(f"χ²/dof = {ratio:.2f}: the misfit is smaller than the encoders' resolution predicts (the confidence "
-                         "cones are, if anything, conservative).")
-        elif ratio <= 2.0:
-            words.append(f"χ²/dof = {ratio:.2f}: the misfit is what the encoders' resolution explains; the two-hinge model fits.")
+        dof = fit.get("dof")
+        pval = None
+        if fit.get("chi2") is not None and dof:
+            from scipy.stats import chi2 as _chi2
+            pval = float(_chi2.sf(float(fit["chi2"]), int(dof)))
+        ptxt = f", p = {pval:.2g}" if pval is not None else ""
+        if (pval is not None and pval < 0.01) or (pval is None and ratio > 2.0):
+            words.append(f"χ²/dof = {ratio:.2f}{ptxt}: more misfit than the encoders' resolution explains (play in the "
+                         "straps or gears, the foot slipping, or a joint that is not a simple hinge); the cones have been "
+                         "widened by it, but check the setup.")
         else:
-            words.append(f"χ²/dof = {ratio:.2f}: more misfit than the encoders explain (play in the straps or gears, the foot "
-                         "slipping, or a joint that is not a simple hinge); the cones are scaled up by it, but check the setup.")
+            words.append(f"χ²/dof = {ratio:.2f}{ptxt}: the misfit is what the encoders' resolution explains, so the "
+                         "two-hinge model fits the data (the cones are scaled by the observed misfit).")
     if words:
         out.append("<p><b>In plain words:</b> " + esc(" ".join(words)) + "</p>")
     res = np.array([s.get("residual_deg", math.nan) for s in samples], float) if samples else np.array([])
@@ -419,7 +425,13 @@ def _run_section(folder: SessionFolder, log, plan) -> str:
         frac = dur / plan.duration if plan.duration > 0 else float("nan")
         rows.append(["plan covered", f"{min(frac, 1.0):.0%} of the {plan.duration:.1f} s plan"])
     for name, e in (("outer gimbal ψ", e_psi), ("inner gimbal θ", e_th)):
-        rows.append([f"tracking error {name}", f"RMS {np.sqrt(np.mean(e ** 2)):.3f}°, max {np.max(np.abs(e)):.3f}°"])
+        rows.append([f"tracking error {name} (setpoint − measured)",
+                     f"RMS {np.sqrt(np.mean(e ** 2)):.3f}°, max {np.max(np.abs(e)):.3f}°"])
+    servo = log.numeric("tracking_err_deg")
+    if servo is not None and np.any(np.isfinite(servo)):
+        sv = servo[np.isfinite(servo)]
+        rows.append(["servo error (vs the firmware's interpolated command)",
+                     f"RMS {np.sqrt(np.mean(sv ** 2)):.3f}°, max {np.max(np.abs(sv)):.3f}°"])
     for k in ("rig_id", "backend", "firmware", "result", "status"):
         if k in meta:
             rows.append([esc(k), esc(meta[k])])
@@ -432,9 +444,18 @@ def _run_section(folder: SessionFolder, log, plan) -> str:
         out.append(table(["from", "to", "fault", "as logged"], ev_rows))
     else:
         out.append('<p><span class="ok">No faults</span> were reported during the run.</p>')
+    summary_lines = [c for c in log.comments if c.startswith(("run ", "tracking error", "off-axis", "faults", "stopped"))]
+    if summary_lines:
+        out.append("<h3>The executor's own summary (comments in <code>run_log.csv</code>)</h3>")
+        out.append("<pre>" + esc("\n".join(summary_lines)) + "</pre>")
     plan_t = plan_phi = None
     if plan is not None:
-        plan_t, plan_phi = plan.t, plan.phi_deg
+        offset = 0.0
+        pt = log.numeric("plan_t_s")
+        if pt is not None and np.any(np.isfinite(pt)):
+            k = int(np.nonzero(np.isfinite(pt))[0][0])
+            offset = float(t[k] - pt[k])  # the approach move comes before the plan's t = 0
+        plan_t, plan_phi = plan.t + offset, plan.phi_deg
     png = figures.run_figure(t, log.psi_cmd_deg, log.theta_cmd_deg, log.psi_deg, log.theta_deg, log.phi_deg, log.fault,
                              plan_t, plan_phi)
     out.append(img(png, "commanded versus measured gimbal angles, tracking error and platform yaw"))

@@ -1,0 +1,119 @@
+"""The whole workflow end to end (issue 5): synthetic patient → acquire → identify → plan → run → report.
+
+``sim`` runs on the simulated clock (seconds); the emulator test runs the real firmware under simavr
+in real time with a very short protocol (its name contains ``emulator``: ``-k 'not emulator'`` skips it;
+about 30 s).
+"""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from ankle_ocp.model import PatientModel, axis_angle_between_deg
+from ankle_ocp.session_folder import FILES, SessionFolder
+from ankle_ocp.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, rig_axes, run_demo
+from tests.conftest import run_cli
+from trajectories.protocol import Exercise, Protocol, Rom
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "session"
+    return run_demo(out, rig="sim", short=True, quiet=True)
+
+
+def test_sim_workflow_writes_every_stage(demo):
+    sf = demo.folder
+    for key in FILES:
+        assert sf.has(key), f"{FILES[key]} missing"
+    assert all(s["present"] for s in sf.stages())
+    assert demo.run.completed and demo.run.fault == 0
+    assert demo.short_protocol
+    assert demo.wall_s < 60
+
+
+def test_sim_workflow_identifies_the_hidden_axes(demo):
+    model = PatientModel.load(demo.folder.path("model"))
+    truth = PatientModel(*DEMO_AXES, side=DEMO_SIDE)
+    assert model.side == DEMO_SIDE
+    for got, want, ci in ((model.ttj_axis(), truth.ttj_axis(), model.ttj_ci95_deg),
+                          (model.stj_axis(), truth.stj_axis(), model.stj_ci95_deg)):
+        err = axis_angle_between_deg(got, want)
+        assert err < max(1.5, ci), (err, ci)
+
+
+def test_sim_workflow_records_provenance(demo):
+    d = json.loads(demo.folder.path("model").read_text())
+    assert d["patient_id"] == "DEMO-001"
+    assert d["side"] == "left"
+    assert d["rig_id"] == "sim"
+    assert d["software_version"].startswith("ankle-ocp ")
+    assert d["date"]
+    session = demo.folder.load_session()
+    assert any(c.startswith("rig_id: sim") for c in session.comments)
+
+
+def test_sim_workflow_plans_the_shortened_default_protocol(demo):
+    proto = demo.folder.load_protocol()
+    default = Protocol.load(None)
+    assert [e.kind for e in proto.exercises] == [e.kind for e in default.exercises]
+    assert all(e.reps == 1 for e in proto.exercises)
+    text = demo.folder.path("protocol").read_text()
+    assert "shortened for the demo" in text
+    plan = demo.folder.load_plan()
+    log = demo.folder.load_run_log()
+    assert len(log) >= len(plan)
+    assert log.fault.max() == 0
+
+
+def test_demo_refuses_a_non_empty_folder_without_force(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("the clinician's notes\n")
+    rc, out, err = run_cli(["demo", "--out", tmp_path], capsys)
+    assert rc == 2
+    assert str(tmp_path) in err and "--force" in err
+    assert len(err.strip().splitlines()) == 1
+    assert (tmp_path / "notes.txt").read_text() == "the clinician's notes\n"
+
+
+def test_force_replaces_only_our_files(tmp_path):
+    (tmp_path / "notes.txt").write_text("keep me\n")
+    (tmp_path / "run_log.csv").write_text("stale\n")
+    (tmp_path / "model.json").write_text("{}\n")
+    sf = prepare_folder(tmp_path, force=True)
+    assert not sf.has("run_log") and not sf.has("model")
+    assert (tmp_path / "notes.txt").read_text() == "keep me\n"
+
+
+def test_demo_rejects_a_file_as_folder(tmp_path, capsys):
+    f = tmp_path / "x"
+    f.write_text("")
+    rc, _, err = run_cli(["demo", "--out", f], capsys)
+    assert rc == 2 and str(f) in err
+
+
+def test_rig_axes_mirror_a_left_foot():
+    assert rig_axes((14, 72, 35, 28), "right") == pytest.approx((14, 72, 35, 28))
+    assert rig_axes((14, 72, 35, 28), "left") == pytest.approx((14, -72, 35, -28))
+
+
+@pytest.mark.timeout(120)
+def test_emulator_workflow_short_protocol(tmp_path):
+    """EMULATOR: the same workflow on the real firmware under simavr (real time, ~30 s)."""
+    from hil.emulator_rig import build_emulator
+
+    build_emulator()  # what tests/test_hil_emulator.py's fixture does: make -C hil emulator, once
+    proto = Protocol(0.0, Rom(20, 50, 35, 15),
+                     (Exercise("dfpf", 1, reps=1, max_speed_dps=20, df_deg=10, pf_deg=10),), "test")
+    res = run_demo(tmp_path / "emu", rig="emulator", pattern="grid:10:3", protocol=proto, quiet=True)
+    sf = res.folder
+    assert all(s["present"] for s in sf.stages())
+    assert res.run.completed and res.run.fault == 0
+    assert res.run.backend.startswith("emulator")
+    model = PatientModel.load(sf.path("model"))
+    truth = PatientModel(*DEMO_AXES, side=DEMO_SIDE)
+    assert axis_angle_between_deg(model.ttj_axis(), truth.ttj_axis()) < max(2.0, model.ttj_ci95_deg)
+    assert axis_angle_between_deg(model.stj_axis(), truth.stj_axis()) < max(2.0, model.stj_ci95_deg)
+    assert json.loads(sf.path("model").read_text())["rig_id"] == "emulator"
+    html = sf.path("report").read_text()
+    assert "emulator" in html and "Not run yet" not in html
