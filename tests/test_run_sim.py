@@ -337,3 +337,28 @@ def test_plan_outside_the_rig_limits_is_bad_input(plan_files, tmp_path, capsys):
     rig_toml.write_text("[gimbal]\nrange_deg = [[-3, 3], [-3, 3]]\n")
     rc, _, err = run_cli(["run", plan_path, "--rig", "sim", "--log", tmp_path / "l.csv", "--rig-config", rig_toml], capsys)
     assert rc == 2 and "outside the rig range" in err
+
+
+def test_real_sigint_on_the_realtime_twin_exit_130(plan_files, tmp_path):
+    """A real Ctrl-C (SIGINT) to ``ankle-ocp run --rig sim`` (wall clock): soft stop, log kept, 130."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    plan_path, _ = plan_files
+    log = tmp_path / "log.csv"
+    p = subprocess.Popen([sys.executable, "-m", "ankle_ocp", "run", str(plan_path), "--rig", "sim", "--log", str(log)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and (not log.exists() or log.read_text().count(",plan,") < 100):
+        time.sleep(0.1)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 130, err
+    assert "interrupted (motors stopped)" in err and "Traceback" not in err
+    lg = read_run_log(log)
+    phase = np.array(lg["phase"])
+    assert (phase == "plan").sum() >= 100 and (phase == "stop").sum() > 5
+    assert np.abs(np.diff(lg["psi_cmd_deg"][phase == "stop"][-3:])).max() < 1e-3   # came to rest
