@@ -141,8 +141,17 @@ class _Progress:
         return self
 
     def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
         if self._p is not None:
             self._p.stop()
+            self._p = None
+
+    def echo(self, line: str) -> None:
+        """Print below the bar: the bar goes away first (end-of-run summaries)."""
+        self.close()
+        print(line)
 
     def update(self, done: float, total: float | None = None) -> None:
         if self._p is not None:
@@ -169,7 +178,7 @@ def run_cmd(args: argparse.Namespace) -> int:
     with _Progress(plan.duration, "run", plan.duration > 1.0) as bar:
         run_plan(rig, plan, limits, log_path, model=model, tracking_limit_deg=args.tracking_limit_deg,
                  zero=not args.no_zero, comments=comments, progress=lambda d, t: bar.update(d),
-                 plan_source=str(plan_path))
+                 echo=bar.echo, plan_source=str(plan_path))
     if model is None:
         print("no model given or recorded in the plan summary: off-axis report skipped (use --model)")
     return 0
@@ -191,5 +200,5 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     with _Progress(len(pattern), "acquire", True) as bar:
         acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms, zero=not args.no_zero,
                 rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
-                progress=lambda i, n: bar.update(i))
+                progress=lambda i, n: bar.update(i), echo=bar.echo)
     return 0
