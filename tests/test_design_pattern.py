@@ -1,0 +1,97 @@
+"""Optimal design: respects ROM and rig range, fits the time, beats the paper's pattern; sequential."""
+import numpy as np
+import pytest
+
+from ankle_ocp.model import PatientModel
+from hil.encoders import EncoderModel
+from hil.patterns import paper_pattern, parse_pattern
+from hil.simulate import simulate_session
+from hil.twin import ClosedChain
+from identification.design import Rom, design, move_time, schedule, write_pattern_csv
+from identification.fisher import DEFAULT_PRIOR, crb
+from identification.fit import identify
+from identification.sequential import redesign
+from trajectories.limits import RigLimits
+
+NOMINAL = DEFAULT_PRIOR.mean_deg
+
+
+def _joint_angles(axes, poses):
+    chain = ClosedChain(PatientModel(*axes).ttj_axis_rig(), PatientModel(*axes).stj_axis_rig())
+    return np.array([[p.alpha_deg, p.beta_deg] for p in chain.solve_path(poses[:, 0], poses[:, 1])])
+
+
+def _check_limits(d, rom, limits, axes=NOMINAL):
+    P = d.poses_deg
+    assert np.all(P >= limits.lower_deg - 1e-6) and np.all(P <= limits.upper_deg + 1e-6)
+    q = _joint_angles(axes, P)
+    s_df, s_inv = PatientModel(*axes).clinical_signs()
+    df, inv = s_df * q[:, 0], s_inv * q[:, 1]
+    tol = 1e-3
+    assert df.max() <= rom.df + tol and -df.min() <= rom.pf + tol
+    assert inv.max() <= rom.inv + tol and -inv.min() <= rom.ev + tol
+
+
+@pytest.fixture(scope="module")
+def nominal_design():
+    return design(Rom(), RigLimits(), 60.0, prior_kind="mean")
+
+
+def test_design_for_known_axes_respects_limits_and_beats_paper_5x(nominal_design, tmp_path):
+    d = nominal_design
+    rom, lim = Rom(), RigLimits()
+    _check_limits(d, rom, lim)
+    assert d.total_s <= 60.0
+    _, total = schedule(d.poses_deg, lim, d.info["settle_s"])
+    assert total == pytest.approx(d.total_s)
+    paper = crb(NOMINAL, paper_pattern())
+    assert paper.ttj_sd_deg / d.nominal_sd_deg["ttj"] >= 5 and paper.stj_sd_deg / d.nominal_sd_deg["stj"] >= 5
+    assert max(d.nominal_sd_deg.values()) <= 0.2
+    # the CSV is what acquire --pattern reads
+    path = write_pattern_csv(d, tmp_path / "p.csv", ["test"])
+    assert np.allclose(parse_pattern(str(path)), d.poses_deg, atol=1e-4)
+    # poses keep the minimum spacing (every sample follows a real move)
+    dist = np.hypot(*(d.poses_deg[:, None, :] - d.poses_deg[None, :, :]).transpose(2, 0, 1))
+    assert dist[np.triu_indices(len(dist), 1)].min() >= d.info["min_spacing_deg"] - 1e-3
+
+
+def test_population_design_respects_limits_and_beats_paper():
+    """Greedy population design (fast): the whole prior can reach every pose; TTJ ≥ 5×, STJ ≥ 3.5×."""
+    rom = Rom(20, 40, 30, 15)
+    d = design(rom, RigLimits(), 60.0, refine=False)
+    _check_limits(d, rom, RigLimits())
+    paper = crb(NOMINAL, paper_pattern())
+    assert paper.ttj_sd_deg / d.nominal_sd_deg["ttj"] >= 5
+    assert paper.stj_sd_deg / d.nominal_sd_deg["stj"] >= 3.5
+    for axes in DEFAULT_PRIOR.points("cubature")[0]:
+        _joint_angles(axes, d.poses_deg)  # reachable (raises ChainError otherwise)
+
+
+def test_tighter_rom_and_rig_range_are_respected():
+    rom = Rom(10, 20, 15, 10)
+    lim = RigLimits(range_deg=((-20, 20), (-15, 15)))
+    d = design(rom, lim, 20.0, prior_kind="mean")
+    _check_limits(d, rom, lim)
+    assert d.total_s <= 20.0
+
+
+def test_move_time_is_ruckig_duration():
+    lim = RigLimits()
+    assert move_time((0, 0), (0, 0), lim) == 0.0
+    assert 1.0 < move_time((0, 0), (10, 0), lim) < 1.1
+    assert move_time((0, 0), (10, 5), lim) == pytest.approx(move_time((0, 0), (10, 0), lim), abs=0.02)
+
+
+def test_sequential_redesign_improves_on_the_first_estimate():
+    truth = PatientModel(10.0, 79.0, 42.0, 22.0)
+    enc = EncoderModel.paper()
+    d1 = design(Rom(), RigLimits(), 15.0, prior_kind="mean", refine=False)
+    s1, _ = simulate_session(truth, d1.poses_deg, enc, seed=3)
+    id1 = identify(s1, enc)
+    d2 = redesign(id1, d1.poses_deg, 30.0, Rom(), RigLimits(), enc, refine=False)
+    assert d2.total_s <= 30.0 and len(d2.poses_deg) >= 10
+    both = np.vstack([d1.poses_deg, d2.poses_deg])
+    b1, b2 = crb(truth_axes := (10.0, 79.0, 42.0, 22.0), d1.poses_deg), crb(truth_axes, both)
+    assert b2.ttj_sd_deg < 0.6 * b1.ttj_sd_deg and b2.stj_sd_deg < 0.6 * b1.stj_sd_deg
+    # the second stage starts where the first ended
+    assert d2.arrival_s[0] == pytest.approx(move_time(d1.poses_deg[-1], d2.poses_deg[0], RigLimits()))
