@@ -19,8 +19,9 @@ def write_report(folder, out: str | Path | None = None, force: bool = False) -> 
     import os
 
     from ankle_ocp.cliutil import output_path
-    from ankle_ocp.session_folder import FILES
+    from ankle_ocp.session_folder import FILES, SessionFolder
 
+    SessionFolder(folder).check_folder()  # before output_path, which would create a missing folder
     target = Path(out) if out is not None else Path(folder) / FILES["report"]
     target = output_path(target, force)
     text = build_report(folder)
