@@ -490,16 +490,21 @@ def run_figure(t: np.ndarray, psi_cmd: np.ndarray, theta_cmd: np.ndarray, psi: n
     ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=4, fontsize=8, frameon=False, borderaxespad=0.2)
     ax.grid(alpha=0.3)
     ax = axs[1]
-    ax.plot(t, psi_cmd - psi, color="C2", lw=0.6, alpha=0.85, label="ψ error (commanded − measured)")
-    ax.plot(t, theta_cmd - theta, color="C3", lw=0.6, alpha=0.85, label="θ error")
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.01
+    win = max(1, int(round(1.0 / dt))) if dt > 0 else 1
+    for name, c, e in (("ψ", "C2", psi_cmd - psi), ("θ", "C3", theta_cmd - theta)):
+        ax.plot(t, e, color=c, lw=0.4, alpha=0.3)
+        if len(e) >= win:  # 1 s moving RMS: readable also over a long run with encoder steps
+            rms = np.sqrt(np.convolve(e ** 2, np.ones(win) / win, mode="same"))
+            ax.plot(t, rms, color=c, lw=1.8, label=f"{name}: 1 s moving RMS of commanded − measured (faint: raw)")
     ax.axhline(0, color="#444", lw=0.6)
     ax.set_ylabel("tracking error, °")
     ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=4, fontsize=8, frameon=False, borderaxespad=0.2)
     ax.grid(alpha=0.3)
     ax = axs[2]
-    ax.plot(t, phi, color="C4", lw=1.0, label="φ measured (passive)")
+    ax.plot(t, phi, color="C4", lw=1.0, label="φ measured (passive)", zorder=2)
     if plan_t is not None and plan_phi is not None:
-        ax.plot(plan_t, plan_phi, color="C4", lw=1.6, alpha=0.35, label="φ predicted by the plan")
+        ax.plot(plan_t, plan_phi, color="#e0a030", lw=4.0, alpha=0.45, label="φ predicted by the plan", zorder=1)
     ax.set_ylabel("platform yaw φ, °")
     ax.set_xlabel("time from the start of the run, s")
     ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=4, fontsize=8, frameon=False, borderaxespad=0.2)
