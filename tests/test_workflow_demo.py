@@ -117,3 +117,26 @@ def test_emulator_workflow_short_protocol(tmp_path):
     assert json.loads(sf.path("model").read_text())["rig_id"] == "emulator"
     html = sf.path("report").read_text()
     assert "emulator" in html and "Not run yet" not in html
+
+
+def test_a_fault_during_the_run_is_logged_and_reported(demo, tmp_path):
+    """The patient presses the stop button mid-run: the run stops (exit 3) and the report shows the fault."""
+    import shutil
+
+    from hil.executor import RunAborted
+    from hil.sim_rig import SimRig
+    from ankle_ocp.report import build_report
+    from ankle_ocp.workflow import Reporter, stage_run
+
+    shutil.copytree(demo.folder.root, tmp_path / "f")
+    sf = SessionFolder(tmp_path / "f")
+    (sf.path("run_log")).unlink()
+    rig = SimRig(sim_axes=DEMO_AXES, side=DEMO_SIDE, realtime=False)
+    rig.at(4.0, lambda r: r.set_button(True))
+    with pytest.raises(RunAborted):
+        stage_run(sf, rig, Reporter(quiet=True), side=DEMO_SIDE, rig_id="sim")
+    log = sf.load_run_log()
+    assert log.fault.max() > 0
+    html = build_report(sf)
+    assert "reported faults" in html and "stop_button" in html
+    assert "plan covered" in html
