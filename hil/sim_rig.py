@@ -116,7 +116,10 @@ class _Axis:
 
 
 class SimRig(Rig):
-    """Rig back-end: the digital twin with motor dynamics and the firmware's semantics."""
+    """Rig back-end: the digital twin with motor dynamics and the firmware's semantics.
+
+    ``seed`` is kept for API compatibility with noise models; the twin itself is deterministic
+    (quantisation, backlash and servo error are its only measurement errors)."""
 
     backend_name = "sim"
 
