@@ -17,6 +17,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimator", choices=("ml", "paper"), default="ml",
                    help="ml: each encoder weighted by its own resolution (default); paper: the paper's "
                         "equal-weight Frobenius distance")
+    p.add_argument("--loss", choices=("l2", "huber", "cauchy"), default="l2",
+                   help="loss on each sample's whitened residual: l2 = least squares (default); huber / cauchy "
+                        "resist outliers (orientation only; identification.robust)")
+    p.add_argument("--loss-scale", type=positive, default=3.0,
+                   help="robust loss scale in whitened units (default 3)")
+    p.add_argument("--play", action="store_true",
+                   help="also estimate per-gimbal backlash offsets that depend on the approach direction "
+                        "(orientation only; identification.robust)")
     p.add_argument("--side", choices=("right", "left"), default="right", help="which foot is in the rig")
     p.add_argument("--encoders", choices=("paper", "exact"), default="paper",
                    help="measurement model for the weights (default: the paper's encoders)")
@@ -46,8 +54,19 @@ def run(args: argparse.Namespace) -> int:
     out = output_path(args.out, args.force)
     session = read_session(args.session)
     enc = EncoderModel.paper(noise_deg=args.noise_deg) if args.encoders == "paper" else EncoderModel(None, None, noise_deg=args.noise_deg)
-    result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
-                      heel_sigma_mm=args.heel_sigma_mm)
+    if getattr(args, "loss", "l2") != "l2" or getattr(args, "play", False):
+        from ankle_ocp.errors import BadInput
+        from identification.robust import identify_robust
+
+        if session.has_positions:
+            raise BadInput("--loss/--play fit the orientation only; the session has heel positions "
+                           "(use --loss l2 without --play, or drop the px_mm, py_mm, pz_mm columns)",
+                           file=str(args.session), where="--loss")
+        result = identify_robust(session, enc, estimator=args.estimator, loss=args.loss, scale=args.loss_scale,
+                                 play=args.play, side=args.side)
+    else:
+        result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
+                          heel_sigma_mm=args.heel_sigma_mm)
     result.model.extra.update(record_metadata(args.patient_id, args.rig_id or _rig_from_comments(session.comments)))
     result.model.save(out)
     print(summary(result, session.source))

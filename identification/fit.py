@@ -264,6 +264,7 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     fit = {
         "n_samples": n,
         "estimator": estimator,
+        "loss": "l2",  # robust losses / backlash offsets: identification.robust.identify_robust
         "rms_residual": float(np.sqrt(np.mean(rot_res ** 2))),
         "rms_residual_unit": "deg (orientation misfit per sample)",
         "solver_status": status,

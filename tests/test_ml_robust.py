@@ -59,3 +59,21 @@ def test_approach_directions():
     s = Session(np.array([0, 5, 5, 2, 2.0]), np.array([1, 1, 4, 4, 0.0]), np.zeros(5), None)
     d = approach_directions(s)
     assert d[:, 0].tolist() == [0, 1, 1, -1, -1] and d[:, 1].tolist() == [1, 1, 1, 1, -1]
+
+
+def test_identify_cli_records_estimator_and_loss(tmp_path, capsys, outlier_session):
+    import json
+
+    from identification.session import write_session
+    from tests.conftest import run_cli
+
+    p = tmp_path / "s.csv"
+    write_session(outlier_session, p)
+    out = tmp_path / "m.json"
+    rc, so, se = run_cli(["identify", p, "--out", out, "--loss", "cauchy", "--estimator", "paper"], capsys)
+    assert rc == 0, se
+    fit = json.loads(out.read_text())["fit"]
+    assert fit["estimator"] == "paper" and fit["loss"] == "cauchy" and fit["outliers"] == [7]
+    rc, so, se = run_cli(["identify", p, "--out", tmp_path / "m2.json"], capsys)
+    fit = json.loads((tmp_path / "m2.json").read_text())["fit"]
+    assert rc == 0 and fit["estimator"] == "ml" and fit["loss"] == "l2"

@@ -1,0 +1,148 @@
+"""Excitation-design benchmark: the paper's pattern, a ±20° grid and optimised designs at equal time.
+
+Every pattern gets the same acquisition budget (default 60 s) on the simulated rig with the
+paper's encoders (1440/1440/4096 counts per rev, servo settling within a count), stop-and-go:
+ruckig jerk-limited moves at the default RIG limits + a settle time of 0.3 s per pose, including
+the return to neutral. For each pattern the table gives the Cramér-Rao bound at the truth and the
+Monte-Carlo RMS axis error of the paper's equal-weight estimator and of the ML estimator
+(``identification.fit.identify``), and how far the pattern goes beyond the patient's ROM
+(default DF 20, PF 40, INV 30, EV 15) for the truth's axes (the designs constrain the ROM for the
+prior's nominal axes (7.3, 80, 42, 23), or for the first estimate in the sequential design).
+
+Rows:
+
+* ``paper (16, as published)`` — the paper's 16 poses once (≈ 20 s);
+* ``paper ×k (60 s)`` — the paper's pattern repeated (serpentine) as often as fits the budget;
+* ``grid ±20° N×N (60 s)`` — the finest ±20° grid whose tour fits the budget;
+* ``design: population prior`` — one-shot A-optimal design over the prior population of axes
+  (``ankle-ocp design``);
+* ``design: sequential`` — population design for the first 15 s, identify, re-optimise the
+  remaining time for that estimate (``identification.sequential``); Monte-Carlo re-runs the
+  whole two-stage procedure per trial (each trial has its own second stage).
+
+Run: ``.venv/bin/python benchmarks/design.py [--trials N] [--quick]``.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import argparse  # noqa: E402
+import math
+import time
+
+import numpy as np
+
+from ankle_ocp.model import PatientModel, axis_angle_between_deg
+from hil.encoders import EncoderModel
+from hil.patterns import paper_pattern
+from hil.simulate import simulate_session
+from hil.twin import ClosedChain
+from identification.design import Rom, design, fill_duration, largest_grid, schedule
+from identification.fisher import crb
+from identification.fit import identify
+from identification.sequential import redesign
+from trajectories.limits import RigLimits
+
+TRUTH_AXES = (10.0, 79.0, 42.0, 22.0)
+TRUTH = PatientModel(*TRUTH_AXES)
+ENC = EncoderModel.paper()
+
+
+def rom_excess(poses: np.ndarray, rom: Rom) -> float:
+    """Largest excursion beyond the ROM (deg, 0 = inside) for the truth's axes."""
+    chain = ClosedChain(TRUTH.ttj_axis_rig(), TRUTH.stj_axis_rig())
+    q = np.array([[p.alpha_deg, p.beta_deg] for p in chain.solve_path(poses[:, 0], poses[:, 1])])
+    s_df, s_inv = TRUTH.clinical_signs()
+    df, inv = s_df * q[:, 0], s_inv * q[:, 1]
+    return float(max(0.0, df.max() - rom.df, -df.min() - rom.pf, inv.max() - rom.inv, -inv.min() - rom.ev))
+
+
+def errors(res) -> tuple[float, float]:
+    m = res.model
+    return (axis_angle_between_deg(m.ttj_axis(), TRUTH.ttj_axis()), axis_angle_between_deg(m.stj_axis(), TRUTH.stj_axis()))
+
+
+def monte_carlo(poses: np.ndarray, trials: int, seed0: int = 100) -> dict:
+    out = {"ml": [], "paper": []}
+    for k in range(trials):
+        s, _ = simulate_session(TRUTH, poses, ENC, seed=seed0 + k)
+        for est in out:
+            out[est].append(errors(identify(s, ENC, estimator=est)))
+    return {k: np.sqrt(np.mean(np.square(v), axis=0)) for k, v in out.items()}
+
+
+def sequential_mc(first, rom, limits, budget, trials, seed0=100):
+    out = {"ml": [], "paper": []}
+    bounds, ns = [], []
+    used = float(first.arrival_s[-1]) + first.info["settle_s"]
+    for k in range(trials):
+        s1, _ = simulate_session(TRUTH, first.poses_deg, ENC, seed=seed0 + k)
+        id1 = identify(s1, ENC)
+        d2 = redesign(id1, first.poses_deg, budget - used, rom, limits, ENC)
+        s2, _ = simulate_session(TRUTH, d2.poses_deg, ENC, seed=seed0 + 5000 + k)
+        from identification.session import Session
+        s = Session(np.r_[s1.psi_deg, s2.psi_deg], np.r_[s1.theta_deg, s2.theta_deg], np.r_[s1.phi_deg, s2.phi_deg], None)
+        poses = np.vstack([first.poses_deg, d2.poses_deg])
+        b = crb(TRUTH_AXES, poses)
+        bounds.append((b.ttj_sd_deg ** 2, b.stj_sd_deg ** 2))
+        ns.append(len(poses))
+        for est in out:
+            out[est].append(errors(identify(s, ENC, estimator=est)))
+    rms = {k: np.sqrt(np.mean(np.square(v), axis=0)) for k, v in out.items()}
+    return rms, np.sqrt(np.mean(bounds, axis=0)), int(np.median(ns)), poses
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--seq-trials", type=int, default=30)
+    ap.add_argument("--duration-s", type=float, default=60.0)
+    ap.add_argument("--quick", action="store_true", help="10 trials, 5 sequential trials")
+    args = ap.parse_args()
+    if args.quick:
+        args.trials, args.seq_trials = 10, 5
+    rom, lim = Rom(), RigLimits()
+    T = args.duration_s
+    t0 = time.perf_counter()
+    d_pop = design(rom, lim, T)
+    t_design = time.perf_counter() - t0
+    d_first = design(rom, lim, 15.0)
+    rows = []
+    pats = [("paper (16, as published)", paper_pattern()),
+            (None, fill_duration(paper_pattern(), lim, T)),
+            (None, largest_grid(20.0, lim, T)),
+            ("design: population prior", d_pop.poses_deg)]
+    for name, P in pats:
+        if name is None:
+            if len(P) % 16 == 0 and np.allclose(P[:16], paper_pattern()):
+                name = f"paper ×{len(P) // 16} ({T:g} s)"
+            else:
+                name = f"grid ±20° {int(round(math.sqrt(len(P))))}×{int(round(math.sqrt(len(P))))} ({T:g} s)"
+        b = crb(TRUTH_AXES, P)
+        mc = monte_carlo(P, args.trials)
+        rows.append((name, len(P), schedule(P, lim)[1], b.ttj_sd_deg, b.stj_sd_deg, mc["paper"], mc["ml"], rom_excess(P, rom)))
+        print(f"  done {name}", flush=True)
+    rms, bnd, n_seq, P_seq = sequential_mc(d_first, rom, lim, T, args.seq_trials)
+    rows.append(("design: sequential (15 s + re-optimised)", n_seq, T, bnd[0], bnd[1], rms["paper"], rms["ml"], rom_excess(P_seq, rom)))
+
+    print(f"\nTruth {TRUTH_AXES}, paper encoders, budget {T:g} s (settle 0.3 s/pose), ROM DF,PF,INV,EV = "
+          f"{rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; {args.trials} trials ({args.seq_trials} for sequential); "
+          f"population design took {t_design:.1f} s\n")
+    print("| pattern | n | time s | CRB TTJ ° | CRB STJ ° | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ | ML/CRB | beyond ROM ° |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    ref = rows[0]
+    for name, n, t, bt, bs, pe, ml, ok in rows:
+        ratio = max(ml[0] / bt, ml[1] / bs)
+        print(f"| {name} | {n} | {t:.1f} | {bt:.3f} | {bs:.3f} | {pe[0]:.3f} | {pe[1]:.3f} | {ml[0]:.3f} | {ml[1]:.3f} "
+              f"| {ratio:.2f} | {ok:.1f} |")
+    print("\nImprovement of the ML RMS error over the published paper pattern (TTJ, STJ):")
+    for name, n, t, bt, bs, pe, ml, ok in rows[1:]:
+        print(f"  {name}: {ref[6][0] / ml[0]:.1f}x, {ref[6][1] / ml[1]:.1f}x  (bound: {ref[3] / bt:.1f}x, {ref[4] / bs:.1f}x)")
+
+
+if __name__ == "__main__":
+    main()
