@@ -493,8 +493,10 @@ def run_figure(t: np.ndarray, psi_cmd: np.ndarray, theta_cmd: np.ndarray, psi: n
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.01
     win = max(1, int(round(1.0 / dt))) if dt > 0 else 1
     for name, c, e in (("ψ", "C2", psi_cmd - psi), ("θ", "C3", theta_cmd - theta)):
-        ax.plot(t, e, color=c, lw=0.4, alpha=0.3)
-        if len(e) >= win:  # 1 s moving RMS: readable also over a long run with encoder steps
+        short = len(e) < win
+        ax.plot(t, e, color=c, lw=1.0 if short else 0.4, alpha=1.0 if short else 0.3,
+                label=f"{name}: commanded − measured" if short else None)
+        if not short:  # 1 s moving RMS: readable also over a long run with encoder steps
             rms = np.sqrt(np.convolve(e ** 2, np.ones(win) / win, mode="same"))
             ax.plot(t, rms, color=c, lw=1.8, label=f"{name}: 1 s moving RMS of commanded − measured (faint: raw)")
     ax.axhline(0, color="#444", lw=0.6)
