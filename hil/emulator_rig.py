@@ -89,8 +89,10 @@ class EmulatorRig(SerialRig):
                "--sim-axes", ",".join(f"{a:g}" for a in self.sim_axes),
                "--backlash-deg", f"{self.backlash_deg:g}", "--speed", f"{self.speed:g}"]
         self._stderr = tempfile.TemporaryFile(mode="w+")
+        # own session: a Ctrl-C at the terminal reaches the host only, which then stops the
+        # motors softly through the (still running) firmware; the emulator exits when stdin closes
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=self._stderr, text=True, bufsize=1)
+                                     stderr=self._stderr, text=True, bufsize=1, start_new_session=True)
         first = ""
         deadline = time.monotonic() + 10.0
         while not first.startswith("PTY ") and time.monotonic() < deadline:
