@@ -152,6 +152,31 @@ class RigStatus:
     fault: int = 0
 
 
+class TelemetryHistory:
+    """Telemetry as it arrives: a bounded history, a running count, and what is new since the
+    last :meth:`drain` (so a run log gets every sample, not just the latest). Not thread-safe by
+    itself: back-ends call it under their own lock."""
+
+    def __init__(self, maxlen: int = 20000):
+        import collections
+
+        self._buf: "collections.deque[Telemetry]" = collections.deque(maxlen=maxlen)
+        self.count = 0
+        self._drained = 0
+
+    def append(self, tm: Telemetry) -> None:
+        self._buf.append(tm)
+        self.count += 1
+
+    def drain(self) -> list[Telemetry]:
+        new = self.count - self._drained
+        self._drained = self.count
+        if new <= 0:
+            return []
+        hist = list(self._buf)
+        return hist[-min(new, len(hist)):]
+
+
 # --------------------------------------------------------------------------------------------
 # The interface
 # --------------------------------------------------------------------------------------------

@@ -12,12 +12,11 @@ thread send one every 50 ms when nothing else was sent (masks a hung main thread
 """
 from __future__ import annotations
 
-import collections
 import threading
 import time
 
 from hil import protocol as P
-from hil.rig import (FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch,
+from hil.rig import (TelemetryHistory, FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch,
                      Telemetry, fault_names)
 
 DEFAULT_BAUD = 250000
@@ -45,9 +44,7 @@ class SerialRig(Rig):
         self._cv = threading.Condition()
         self._replies: dict[int, tuple[float, P.Message]] = {}
         self._latest: Telemetry | None = None
-        self._history: collections.deque[Telemetry] = collections.deque(maxlen=history)
-        self._drain_pos = 0
-        self._n_telemetry = 0
+        self._history = TelemetryHistory(history)
         self._refused: list[str] = []
         self._stop = threading.Event()
         self._reader: threading.Thread | None = None
@@ -234,7 +231,6 @@ class SerialRig(Rig):
         with self._cv:
             self._latest = tm
             self._history.append(tm)
-            self._n_telemetry += 1
             self._cv.notify_all()
 
     def _hb_loop(self) -> None:
@@ -294,8 +290,8 @@ class SerialRig(Rig):
     def next_telemetry(self, timeout_s: float = 1.0) -> Telemetry:
         deadline = time.monotonic() + timeout_s
         with self._cv:
-            n0 = self._n_telemetry
-            while self._n_telemetry == n0:
+            n0 = self._history.count
+            while self._history.count == n0:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise RigError(f"no new telemetry from {self.port} within {timeout_s:.2f} s")
@@ -304,12 +300,7 @@ class SerialRig(Rig):
 
     def drain_telemetry(self) -> list[Telemetry]:
         with self._cv:
-            new = self._n_telemetry - self._drain_pos
-            self._drain_pos = self._n_telemetry
-            if new <= 0:
-                return []
-            hist = list(self._history)
-            return hist[-min(new, len(hist)):]
+            return self._history.drain()
 
     def estop(self) -> None:
         # fire several times without waiting first: the stop must not depend on one frame

@@ -29,14 +29,14 @@ stop button, or :meth:`interrupt` to deliver a Ctrl-C to the main thread).
 from __future__ import annotations
 
 import _thread
-import collections
 import heapq
 import math
 import threading
 import time
 from typing import Callable, Sequence
 
-from hil.rig import (FAULT_ESTOP, FAULT_LIMIT_PSI, FAULT_LIMIT_THETA, FAULT_STALL_PSI, FAULT_STALL_THETA,
+from hil.protocol import NACK_CODES, NACK_TEXT
+from hil.rig import (TelemetryHistory, FAULT_ESTOP, FAULT_LIMIT_PSI, FAULT_LIMIT_THETA, FAULT_STALL_PSI, FAULT_STALL_THETA,
                      FAULT_STOP_BUTTON, FAULT_WATCHDOG, FirmwareInfo, Rig, RigError, RigRefused, RigStatus,
                      RigVersionMismatch, Telemetry, fault_names)
 
@@ -65,18 +65,8 @@ VS, DROP, R_OHM, K_T = 12.0, 1.4, 4.0, 12.0 / 628.3
 J_MOTOR, B_VISC, TC_COULOMB, GEAR = 2.0e-6, 1.0e-6, 4.0e-3, 548.0
 PLANT_SUBSTEPS = 4                       #: plant steps per 1 ms control tick (0.25 ms each)
 
-NACK = {"limit": 2, "velocity": 3, "fault_latched": 4, "not_enabled": 5, "button_open": 6,
-        "bad_value": 7, "busy": 8, "no_hello": 9}
-NACK_TEXT = {
-    "limit": "setpoint outside the firmware's position limits",
-    "velocity": "setpoint step faster than the firmware's velocity limit",
-    "fault_latched": "a fault is latched (clear it first)",
-    "not_enabled": "motors are not enabled",
-    "button_open": "the patient stop button is open (pressed)",
-    "bad_value": "argument out of range",
-    "busy": "not allowed while the motors are enabled",
-    "no_hello": "no successful HELLO handshake yet",
-}
+# NACK reasons and their wording are the firmware's (hil/protocol.py mirrors PROTOCOL.md)
+NACK = {reason: code for code, reason in NACK_CODES.items()}
 
 
 class SimClock:
@@ -169,9 +159,7 @@ class SimRig(Rig):
         self._tele_timer = 0
         self._tele_seq = 0
         self._latest: Telemetry | None = None
-        self._history: collections.deque[Telemetry] = collections.deque(maxlen=20000)
-        self._n_telemetry = 0
-        self._drain_pos = 0
+        self._history = TelemetryHistory(20000)
         self._refused: list[str] = []
         self._events: list[tuple[float, int, Callable[["SimRig"], None]]] = []
         self._event_seq = 0
@@ -378,7 +366,6 @@ class SimRig(Rig):
         self._tele_seq = (self._tele_seq + 1) & 0xFF
         self._latest = tm
         self._history.append(tm)
-        self._n_telemetry += 1
 
     # ---- host side: link --------------------------------------------------------------------
     def _check_thread(self) -> None:
@@ -543,17 +530,17 @@ class SimRig(Rig):
     def next_telemetry(self, timeout_s: float = 1.0) -> Telemetry:
         self._check_thread()
         if not self.realtime:
-            n0 = self._n_telemetry
+            n0 = self._history.count
             end = self.sim_time + timeout_s
-            while self._n_telemetry == n0:
+            while self._history.count == n0:
                 if self.sim_time >= end:
                     raise RigError(f"no new telemetry from the sim rig within {timeout_s:.2f} s")
                 self.step()
             return self._latest
         deadline = time.monotonic() + timeout_s
         with self._cv:
-            n0 = self._n_telemetry
-            while self._n_telemetry == n0:
+            n0 = self._history.count
+            while self._history.count == n0:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise RigError(f"no new telemetry from the sim rig within {timeout_s:.2f} s")
@@ -562,12 +549,7 @@ class SimRig(Rig):
 
     def drain_telemetry(self) -> list[Telemetry]:
         with self._lock:
-            new = self._n_telemetry - self._drain_pos
-            self._drain_pos = self._n_telemetry
-            if new <= 0:
-                return []
-            hist = list(self._history)
-            return hist[-min(new, len(hist)):]
+            return self._history.drain()
 
     def estop(self) -> None:
         with self._lock:
