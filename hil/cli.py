@@ -57,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", metavar="MODEL.json", default=None,
                    help="patient model for the off-axis report (default: the model recorded in "
                         "PLAN.summary.json, if it can be found)")
+    p.add_argument("--side", choices=("right", "left"), default=None,
+                   help="the foot now in the rig: warns when the model was identified for the other one")
+    p.add_argument("--rig-id", default=None, help="id of this rig: warns when the model was identified on another")
     p.add_argument("--tracking-limit-deg", type=positive, default=3.0,
                    help="stop when the tracking error exceeds this (deg, default 3)")
     _common(p)
@@ -171,6 +174,11 @@ def run_cmd(args: argparse.Namespace) -> int:
     if log_path.resolve() == plan_path.resolve():
         raise BadInput("the log would overwrite the plan", file=str(log_path), where="--log")
     model, model_src = _find_model(plan_path, args.model)
+    if model is not None:
+        from ankle_ocp.model import check_compatibility
+
+        for warning in check_compatibility(model, side=args.side, rig_id=args.rig_id):
+            print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)
     comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
     if args.rig in SIM_SPECS:
         comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")

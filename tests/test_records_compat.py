@@ -91,3 +91,21 @@ def test_identify_does_not_overwrite_a_record(folder, capsys):
     rc, _, err = run_cli(["identify", folder / "session.csv", "--out", folder / "model.json"], capsys)
     assert rc == 2 and "--force" in err
     assert (folder / "model.json").read_text() == before
+
+
+def test_run_warns_for_the_other_foot(tmp_path, capsys):
+    """`run --side` with a model identified for the other foot warns before moving."""
+    from ankle_ocp.cli import main
+    from ankle_ocp.model import PatientModel
+
+    model = tmp_path / "m.json"
+    PatientModel(12.0, 75.0, 38.0, 26.0, side="left").save(model)
+    proto = tmp_path / "p.toml"
+    proto.write_text('rest_s = 0.5\n[rom_deg]\ndf = 20\npf = 40\ninv = 30\nev = 15\n'
+                     '[[exercise]]\nkind = "dfpf"\ndf_deg = 3\npf_deg = 3\nreps = 1\nmax_speed_dps = 20\n')
+    plan = tmp_path / "plan.csv"
+    assert main(["plan", str(model), "--protocol", str(proto), "--out", str(plan), "--quiet"]) == 0
+    rc = main(["run", str(plan), "--rig", "sim", "--sim-fast", "--model", str(model), "--side", "right",
+               "--log", str(tmp_path / "log.csv")])
+    err = capsys.readouterr().err
+    assert rc == 0 and "identified for the left foot" in err
