@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ankle_ocp import kinematics as kin
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 from hil.encoders import EncoderModel
 from hil.twin import ClosedChain

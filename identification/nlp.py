@@ -20,7 +20,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from identification.residuals import data_size, sample_gradient, sample_hessian, sample_objective, whitening
+from identification.residuals import sample_gradient, sample_hessian, sample_objective, whitening
 
 #: weight of the chain-length regulariser (objective units are ½χ², lengths in mm)
 CHAIN_LENGTH_WEIGHT = 1e-6

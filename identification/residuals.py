@@ -23,6 +23,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import casadi as ca
+import numpy as np
 
 from ankle_ocp import kinematics as kin
 
@@ -107,15 +108,14 @@ def data_size(positions: bool) -> int:
     return 21 if positions else 18
 
 
-def whitening(meas_rad: "np.ndarray", sigma_rad: "np.ndarray", estimator: str) -> "np.ndarray":
+def whitening(meas_rad: np.ndarray, sigma_rad: np.ndarray, estimator: str) -> np.ndarray:
     """(n, 3, 3) whitening matrices W_i of the rotation error (see the comment above)."""
-    import numpy as np
 
     n = len(meas_rad)
     if estimator == "paper":
         sr = float(np.sqrt(np.sum(np.asarray(sigma_rad) ** 2) / 3))
         return np.repeat(np.eye(3)[None] / sr, n, axis=0)
-    psi, th, ph = meas_rad[:, 0], meas_rad[:, 1], meas_rad[:, 2]
+    psi, th = meas_rad[:, 0], meas_rad[:, 1]
     E = np.zeros((n, 3, 3))
     E[:, 0, 1], E[:, 0, 2] = np.cos(psi), -np.sin(psi) * np.cos(th)
     E[:, 1, 1], E[:, 1, 2] = np.sin(psi), np.cos(psi) * np.cos(th)

@@ -24,3 +24,16 @@ def run_cli(args, capsys):
         rc = exc.code
     out = capsys.readouterr()
     return rc, out.out, out.err
+
+
+@pytest.fixture(scope="session")
+def emulator_built():
+    """Build the firmware and the simavr emulator once per test session (``make -C hil emulator``).
+
+    A build failure fails the emulator tests: they are never skipped, so CI cannot report them as
+    passing without having run the real firmware.
+    """
+    from hil.emulator_rig import EMULATOR_BIN, build_emulator
+
+    build_emulator()
+    return EMULATOR_BIN

@@ -2,30 +2,18 @@
 patient axes), then ``identify``, recovers the hidden axes within 1 deg. Real time (~45 s)."""
 from __future__ import annotations
 
-import subprocess
 import time
-from pathlib import Path
+
 
 import numpy as np
-import pytest
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from identification.session import read_session
 from tests.conftest import run_cli
 
-HIL = Path(__file__).resolve().parents[1] / "hil"
 HIDDEN = (12.0, 75.0, 38.0, 26.0)
 
 
-@pytest.fixture(scope="session")
-def emulator_built():
-    """Build firmware + emulator once per test session (make -C hil emulator)."""
-    proc = subprocess.run(["make", "-s", "-C", str(HIL), "emulator"], capture_output=True, text=True, timeout=600)
-    if proc.returncode != 0 or not (HIL / "build" / "emulator" / "ankle_emu").exists():
-        pytest.skip(f"cannot build the emulator: {(proc.stdout + proc.stderr)[-500:]}")
-    import hil.emulator_rig as er
-    er._built = True
-    return HIL / "build" / "emulator" / "ankle_emu"
 
 
 def test_g_acquire_on_emulator_then_identify_recovers_hidden_axes(emulator_built, tmp_path, capsys):

@@ -17,14 +17,10 @@ import numpy as np
 import pytest
 
 from hil import protocol as P
-from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
+from hil.emulator_rig import EmulatorRig
 from hil.rig import RigRefused, RigVersionMismatch
 
 
-@pytest.fixture(scope="session")
-def emulator_built():
-    build_emulator()
-    return EMULATOR_BIN
 
 
 @pytest.fixture

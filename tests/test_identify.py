@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel, axis_angle_between_deg
+from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from hil.encoders import EncoderModel
 from hil.patterns import parse_pattern
 from hil.simulate import simulate_session

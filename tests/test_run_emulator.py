@@ -3,8 +3,7 @@ simavr (hil/emulator) with RMS tracking error <= 0.5 deg and peak <= 1.5 deg; a 
 mid-run soft-stops with exit 3. Real time: keep these short."""
 from __future__ import annotations
 
-import subprocess
-from pathlib import Path
+
 
 import numpy as np
 import pytest
@@ -15,19 +14,9 @@ from tests.conftest import run_cli
 from trajectories.limits import RigLimits
 from trajectories.planfile import read_plan, summary_path, write_plan, write_summary
 
-HIL = Path(__file__).resolve().parents[1] / "hil"
 HIDDEN = (12.0, 75.0, 38.0, 26.0)
 
 
-@pytest.fixture(scope="session")
-def emulator_built():
-    """Build firmware + emulator once per test session (make -C hil emulator)."""
-    proc = subprocess.run(["make", "-s", "-C", str(HIL), "emulator"], capture_output=True, text=True, timeout=600)
-    if proc.returncode != 0 or not (HIL / "build" / "emulator" / "ankle_emu").exists():
-        pytest.skip(f"cannot build the emulator: {(proc.stdout + proc.stderr)[-500:]}")
-    import hil.emulator_rig as er
-    er._built = True                       # built above: EmulatorRig need not run make again
-    return HIL / "build" / "emulator" / "ankle_emu"
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
+
 import pytest
 
 from ankle_ocp.cli import main
