@@ -134,3 +134,20 @@ def test_paced_mode(tmp_path):
     plan = read_plan(tmp_path / "p.csv", L, tol=0.01)
     rep = np.array([s == "dfpf[1]:rep2" for s in plan.segment])
     assert rep.sum() * L.dt == pytest.approx(8.0, abs=0.011)
+
+
+def test_lopsided_circumduction_warns_and_stays_inside(tmp_path, capsys):
+    from ankle_ocp.cli import main
+    from ankle_ocp.model import PatientModel
+
+    PatientModel(12.0, 75.0, 38.0, 26.0).save(tmp_path / "m.json")
+    (tmp_path / "p.toml").write_text('rest_s = 1\n[rom_deg]\ndf = 20\npf = 50\ninv = 35\nev = 15\n'
+                                     '[[exercise]]\nkind = "circumduction"\ndf_deg = 3\npf_deg = 40\ninv_deg = 10\n'
+                                     'ev_deg = 10\nreps = 1\nmax_speed_dps = 15\n')
+    rc = main(["plan", str(tmp_path / "m.json"), "--protocol", str(tmp_path / "p.toml"), "--out", str(tmp_path / "p.csv"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 0 and "circumduction[1]: reaches PF" in err
+    import json
+    s = json.loads((tmp_path / "p.summary.json").read_text())
+    reached = s["exercises"][0]["clinical_range_deg"]
+    assert reached["pf"] <= 40.0 + 1e-6 and reached["df"] <= 3.0 + 1e-6

@@ -55,6 +55,8 @@ def run_plan(args: argparse.Namespace) -> int:
         plot_plan(plan, args.plot, model=model, rom=protocol.rom)
     if not args.quiet:
         print_summary(plan.summary, out)
+    for w in plan.summary.get("warnings", []):
+        print(f"ankle-ocp plan: warning: {w}", file=sys.stderr)
     return 0
 
 

@@ -309,6 +309,8 @@ def summarize(plan: Plan, planner: Planner, protocol: Protocol, exercises: list[
     L = plan.limits
     dt = L.dt
     caps = {e.label: e.max_speed_dps for e in protocol.exercises}
+    by_label = {e.label: e for e in protocol.exercises}
+    warnings: list[str] = []
     out_ex = []
     for e in exercises:
         sl = slice(max(e["start_index"] - 1, 0), e["start_index"] + e["n_samples"])
@@ -319,6 +321,13 @@ def summarize(plan: Plan, planner: Planner, protocol: Protocol, exercises: list[
         clin = planner.gmap.clinical_of_joint(plan.joint[sl])
         d["clinical_range_deg"] = {"df": round(float(max(clin[:, 0].max(), 0)), 3), "pf": round(float(max(-clin[:, 0].min(), 0)) + 0.0, 3),
                                    "inv": round(float(max(clin[:, 1].max(), 0)), 3), "ev": round(float(max(-clin[:, 1].min(), 0)) + 0.0, 3)}
+        ex = by_label[e["label"]]
+        for key in ("df", "pf", "inv", "ev"):
+            asked = float(getattr(ex, f"{key}_deg"))
+            got = d["clinical_range_deg"][key]
+            if asked > 0 and got < asked - 0.5:  # never beyond: the loop shape can fall short
+                warnings.append(f"{e['label']}: reaches {key.upper()} {got:.1f} deg of the {asked:g} deg asked "
+                                f"(end points too lopsided for one smooth loop; split it into dfpf and inev)")
         out_ex.append(d)
     pk = checks.peaks(plan.gimbal, L, dt)
     total_bound = (sum(e["toppra_bound_s"] for e in exercises) + protocol.rest_s * max(len(exercises) - 1, 0)
@@ -336,4 +345,5 @@ def summarize(plan: Plan, planner: Planner, protocol: Protocol, exercises: list[
         "ocp_solves": planner.ocp_solves,
         "protocol": protocol.source,
         "exercises": out_ex,
+        "warnings": warnings,
     }
