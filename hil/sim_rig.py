@@ -54,6 +54,7 @@ HARD_LIMIT_COUNTS = 180
 VMAX_COUNTS_S = 180
 WATCHDOG_MS = 200
 STALL_DUTY, STALL_MS = 200, 400
+IN_POSITION_COUNTS = 0.5                 #: config.h: command at rest and |error| <= this -> motor off
 PID_KP, PID_KI, PID_KD, PID_KFF = 30.0, 300.0, 0.15, 1.15
 PID_I_LIMIT = 120.0
 DUTY_MAX = 245
@@ -288,6 +289,14 @@ class SimRig(Rig):
             a.cmd_q8 += step
             vcmd = step * (CONTROL_RATE_HZ / 256.0)
             e = a.cmd_q8 / 256.0 - c[i]
+            if step == 0 and a.ramp_k >= a.ramp_len and -IN_POSITION_COUNTS <= e <= IN_POSITION_COUNTS:
+                # as the firmware: at rest within half a count the worm gear holds the load
+                # unpowered, so drive nothing (no integrator hunting between two counts)
+                a.integ = 0.0
+                a.stall_ms = 0
+                a.stall_ref = c[i]
+                a.duty = 0
+                continue
             u_pd = PID_KP * e - PID_KD * a.vel + PID_KFF * vcmd
             u = u_pd + a.integ
             sat_hi, sat_lo = u > DUTY_MAX, u < -DUTY_MAX
