@@ -73,7 +73,7 @@ def test_inev_about_stj_only(planned):
 
 def test_pinocchio_reconstruction(planned):
     """The foot orientation from a 2-revolute pinocchio chain (T then S) equals the platform's."""
-    pin = pytest.importorskip("pinocchio")
+    import pinocchio as pin
     _, plan, _ = planned
     model = pin.Model()
     j1 = model.addJoint(0, pin.JointModelRevoluteUnaligned(axis(*AXES[:2])), pin.SE3.Identity(), "ttj")
