@@ -93,7 +93,7 @@ class _Axis:
 
     __slots__ = ("cmd_q8", "ramp_start_q8", "target_q8", "ramp_len", "ramp_k", "integ", "vel",
                  "last_count", "stall_ref", "stall_ms", "duty",
-                 "w", "th", "q", "blocked", "v")
+                 "w", "th", "q", "blocked", "v", "tc")
 
     def __init__(self):
         self.cmd_q8 = self.ramp_start_q8 = self.target_q8 = 0
@@ -103,18 +103,33 @@ class _Axis:
         self.duty = 0
         self.w = self.th = self.q = 0.0   # motor rad/s, motor rad, gimbal rad
         self.v = 0.0
+        self.tc = TC_COULOMB              # Coulomb friction of this worm gear, N m
         self.blocked = False
 
 
 class SimRig(Rig):
     """Rig back-end: the digital twin with motor dynamics and the firmware's semantics.
 
-    ``seed`` is kept for API compatibility with noise models; the twin itself is deterministic
-    (quantisation, backlash and servo error are its only measurement errors)."""
+    ``seed=None`` (default) is the nominal twin: deterministic, every motor with the nominal
+    parameters. An integer ``seed`` draws the unit-to-unit spread a real rig has, so repeated
+    acquisitions differ the way real ones do (what a Monte-Carlo of the reported uncertainty needs;
+    without it the gimbals rest at exactly the same sub-count positions every run):
+
+    * each worm gear's Coulomb friction, ±15 % uniform about the nominal (units differ, and it
+      sets how far a motor coasts after the firmware switches it off in position);
+    * where each motor sits inside the gear backlash at start: uniform over the play
+      (``backlash_deg`` > 0 only).
+
+    Deliberately *not* drawn: a sub-count start pose. ZERO takes the pose the rig is in as the
+    reference of all three encoders, so a start off neutral is a calibration error of the set-up
+    (the platform yaw, zeroed where the foot then rests, would be off by whole counts), not an
+    acquisition error; ``start_deg`` sets one on purpose.
+
+    Quantisation, backlash and the servo's dead band remain its only measurement errors."""
 
     backend_name = "sim"
 
-    def __init__(self, sim_axes: Sequence[float] | None = None, backlash_deg: float = 0.0, seed: int = 0,
+    def __init__(self, sim_axes: Sequence[float] | None = None, backlash_deg: float = 0.0, seed: int | None = None,
                  realtime: bool = True, side: str = "right", protocol_version: int = PROTOCOL_VERSION,
                  start_deg: tuple[float, float] = (0.0, 0.0), telemetry_rate_hz: int = TELEMETRY_RATE_HZ,
                  reply_timeout_s: float = 0.5):
@@ -125,7 +140,7 @@ class SimRig(Rig):
         if len(self.sim_axes) != 4:
             raise RigError(f"sim_axes needs 4 angles (TZ, TY, PZ, PY), got {sim_axes!r}")
         self.backlash_deg = float(backlash_deg)
-        self.seed = int(seed)
+        self.seed = None if seed is None else int(seed)
         self.realtime = bool(realtime)
         self.protocol_version = int(protocol_version)
         self.reply_timeout_s = reply_timeout_s
@@ -137,10 +152,19 @@ class SimRig(Rig):
         self._lock = threading.RLock()
         self._cv = threading.Condition(self._lock)
         self._ax = (_Axis(), _Axis())
-        for a, s in zip(self._ax, start_deg):
-            a.q = math.radians(s)
-            a.th = a.q * GEAR
         self._backlash_rad = math.radians(self.backlash_deg)
+        if self.seed is None:
+            play_pos, fric = (0.0, 0.0), (1.0, 1.0)
+        else:
+            import numpy as np
+
+            rng = np.random.default_rng(self.seed)
+            fric = tuple(rng.uniform(0.85, 1.15, 2))
+            play_pos = tuple(rng.uniform(-0.5, 0.5, 2) * self._backlash_rad)
+        for a, s, pp, f in zip(self._ax, start_deg, play_pos, fric):
+            a.q = math.radians(s)
+            a.th = (a.q + pp) * GEAR
+            a.tc = TC_COULOMB * f
         self._offset = [0, 0, 0]              # encoder zero offsets (counts)
         self._phi = 0.0                       # true platform yaw, rad
         self._update_phi()
@@ -337,9 +361,9 @@ class SimRig(Rig):
                 tau = K_T * i_m
                 if a.blocked:
                     w = 0.0
-                elif not (w == 0.0 and abs(tau) <= TC_COULOMB):
+                elif not (w == 0.0 and abs(tau) <= a.tc):
                     sg = (1.0 if w > 0 else -1.0) if w != 0.0 else (1.0 if tau > 0 else -1.0)
-                    wn = w + (tau - sg * TC_COULOMB - B_VISC * w) / J_MOTOR * dt
+                    wn = w + (tau - sg * a.tc - B_VISC * w) / J_MOTOR * dt
                     if w != 0.0 and wn * w < 0:
                         wn = 0.0
                     w = wn
