@@ -7,6 +7,20 @@ around the reading: the reading error is uniform with σ = step/√12 (what the 
 reference-values.md assume). Optional extras: Gaussian noise on every reading, gear/strap play
 (backlash: the foot lags the gimbal ring by ±b/2 depending on the direction it was last moved), and
 heel-position noise.
+
+That uniform model is right for :func:`hil.simulate.simulate_session`, which draws the rest
+position uniformly, but not for the rig's firmware: it switches a gimbal's motor off as soon as the
+count is within half a count of the command (``IN_POSITION_COUNTS = 0.5``), so the gimbal rests
+near the *edge* of its count on the side it came from. Read as uniform, that is a bias of about
+±0.4 count following the order of the poses: correlated errors that the fit partly absorbs
+(χ²/dof < 1) while they bias the axes (benchmarks/README.md, "rig acquisition": RMS axis error
+up to 6× the reported sd). ``hil.acquire`` therefore makes every gimbal enter its final count the
+same way (``approach="outward"``: from a pre-pose two counts nearer neutral, a full-speed
+2-count step; from below for count 0), writes ``# servo_rest: edge-outward`` into the session,
+and :meth:`EncoderModel.for_session` picks the matching model: the gimbal rests
+``EDGE_COAST_COUNTS`` past the entry edge (reading − true = d·(½ − coast) counts, d = +1 for a
+count ≥ 0, −1 below), with the small spread ``EDGE_COAST_SD_COUNTS``. The readings are corrected by
+that known offset (:meth:`EncoderModel.rest_offset_deg`) and weighted by the spread.
 """
 from __future__ import annotations
 
@@ -18,6 +32,22 @@ import numpy as np
 GIMBAL_COUNTS_PER_REV = 1440
 PLATFORM_COUNTS_PER_REV = 4096
 
+#: how a session says where its gimbals came to rest (a ``# servo_rest: ...`` comment line)
+REST_KEY = "servo_rest:"
+REST_COMMENT = {
+    "edge-outward": "servo_rest: edge-outward (each gimbal entered its final count moving away from neutral, "
+                    "from below for count 0; the firmware switches the motor off on entering it, so the gimbal "
+                    "rests at that entry edge)",
+    "edge-direct": "servo_rest: edge-direct (each gimbal rests at the edge of its final count on whichever side "
+                   "its last move came from; the side is not recorded)",
+}
+#: firmware rest with the outward approach, measured on the twin (SimRig, friction ±15 %, see
+#: benchmarks/README.md "rig acquisition"): the gimbal coasts this far into its count past the
+#: entry edge after the motor is switched off (mean, and spread as a standard deviation), in counts
+EDGE_COAST_COUNTS = 0.37
+EDGE_COAST_SD_COUNTS = 0.04
+REST_MODELS = ("uniform", "edge-outward")
+
 
 @dataclass(frozen=True)
 class EncoderModel:
@@ -28,6 +58,16 @@ class EncoderModel:
     noise_deg: float = 0.0
     backlash_deg: float = 0.0
     heel_noise_mm: float = 0.0
+    #: where a gimbal rests inside its count: ``uniform`` (anywhere, σ = step/√12) or
+    #: ``edge-outward`` (``edge_coast_counts`` ± ``edge_coast_sd_counts`` past the edge it entered by,
+    #: entering away from neutral; see the module docstring)
+    rest: str = "uniform"
+    edge_coast_counts: float = EDGE_COAST_COUNTS
+    edge_coast_sd_counts: float = EDGE_COAST_SD_COUNTS
+
+    def __post_init__(self) -> None:
+        if self.rest not in REST_MODELS:
+            raise ValueError(f"unknown rest model {self.rest!r}; expected one of {', '.join(REST_MODELS)}")
 
     @classmethod
     def exact(cls) -> "EncoderModel":
@@ -36,6 +76,20 @@ class EncoderModel:
     @classmethod
     def paper(cls, **kw) -> "EncoderModel":
         return cls(GIMBAL_COUNTS_PER_REV, PLATFORM_COUNTS_PER_REV, **kw)
+
+    @classmethod
+    def for_session(cls, comments: list[str] | None, **kw) -> "EncoderModel":
+        """The paper's encoders with the rest model a session's ``# servo_rest: ...`` comment names
+        (``edge-outward`` from ``hil.acquire``'s default approach; anything else, or none, is
+        ``uniform``: simulated sessions, older rig sessions, ``approach="direct"``)."""
+        rest = "uniform"
+        for c in comments or []:
+            c = c.strip()
+            if c.startswith(REST_KEY):
+                word = c[len(REST_KEY):].split()
+                if word and word[0] in REST_MODELS:
+                    rest = word[0]
+        return cls.paper(rest=rest, **kw)
 
     @property
     def gimbal_step_deg(self) -> float:
@@ -52,9 +106,23 @@ class EncoderModel:
         design. Never zero, so residual weights stay finite for exact data.
         """
         q = np.array([self.gimbal_step_deg, self.gimbal_step_deg, self.platform_step_deg]) / math.sqrt(12.0)
+        if self.rest == "edge-outward":
+            q[:2] = self.gimbal_step_deg * self.edge_coast_sd_counts
         play = np.array([self.backlash_deg / 2, self.backlash_deg / 2, 0.0])
         s = np.sqrt(q ** 2 + self.noise_deg ** 2 + play ** 2)
         return np.where(s > 0, s, 1e-4)
+
+    def rest_offset_deg(self, readings_deg: np.ndarray) -> np.ndarray:
+        """Known part of reading − true angle, (n, 3) degrees, for readings (n, 3) (ψ, θ, φ): zero for
+        ``uniform``; for ``edge-outward`` d·(½ − coast)·step on the gimbals (d = +1 for a count ≥ 0,
+        else −1), zero on the platform."""
+        r = np.asarray(readings_deg, float)
+        out = np.zeros_like(r)
+        if self.rest == "edge-outward" and self.gimbal_counts_per_rev:
+            step = self.gimbal_step_deg
+            d = np.where(np.round(r[:, :2] / step) >= 0, 1.0, -1.0)
+            out[:, :2] = d * (0.5 - self.edge_coast_counts) * step
+        return out
 
     def heel_sigma_mm(self) -> float:
         return self.heel_noise_mm if self.heel_noise_mm > 0 else 0.05

@@ -53,7 +53,9 @@ def run(args: argparse.Namespace) -> int:
 
     out = output_path(args.out, args.force)
     session = read_session(args.session)
-    enc = EncoderModel.paper(noise_deg=args.noise_deg) if args.encoders == "paper" else EncoderModel(None, None, noise_deg=args.noise_deg)
+    # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
+    enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
+           else EncoderModel(None, None, noise_deg=args.noise_deg))
     if getattr(args, "loss", "l2") != "l2" or getattr(args, "play", False):
         from ankle_ocp.errors import BadInput
         from identification.robust import identify_robust

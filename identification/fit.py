@@ -158,11 +158,16 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
         raise BadInput(f"unknown estimator {estimator!r}; expected one of {', '.join(ESTIMATORS)}", where="--estimator")
     if not (math.isfinite(d_mm) and d_mm > 0):
         raise BadInput(f"expected a positive distance in mm, got {d_mm:g}", where="--d-mm")
-    enc = encoders or EncoderModel.paper()
+    # default: the paper's encoders with the rest model the session's comments name (an
+    # ``# servo_rest: edge-outward`` line from hil.acquire; simulated sessions: uniform)
+    enc = encoders or EncoderModel.for_session(session.comments)
     check_excitation(session, enc)
     sigma_rad = np.radians(enc.sigma_deg())
     sigma_p = heel_sigma_mm if heel_sigma_mm is not None else enc.heel_sigma_mm()
+    # the readings, less the known part of the reading error (the servo's rest offset in the
+    # count for an edge rest model; zero for the uniform model)
     meas = np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg])
+    meas = meas - enc.rest_offset_deg(meas)
     heel = session.heel_mm
     n = session.n
 
@@ -274,7 +279,11 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
         "dof": cv["dof"],
         "residual_variance_ratio": cv["s2"],
         "weights": {"sigma_deg": enc.sigma_deg().round(6).tolist(), "heel_sigma_mm": sigma_p if heel is not None else None,
-                    "note": "residuals divided by each measurement's resolution: quantisation step/sqrt(12) (+ noise, play)"},
+                    "rest": enc.rest,
+                    "note": ("residuals divided by each measurement's resolution: quantisation step/sqrt(12) (+ noise, play)"
+                             if enc.rest == "uniform" else
+                             "gimbal readings corrected by the servo's rest offset at the entry edge of the count and "
+                             "weighted by its spread; platform: step/sqrt(12) (+ noise, play)")},
         "starts": tried,
     }
     if pos_res is not None:

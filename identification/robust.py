@@ -156,11 +156,12 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
     if session.heel_mm is not None:
         session = Session(session.psi_deg, session.theta_deg, session.phi_deg, None, session.t_s, session.source,
                           session.comments)  # orientation only (positions: use identification.fit)
-    enc = encoders or EncoderModel.paper()
+    enc = encoders or EncoderModel.for_session(session.comments)
     check_excitation(session, enc)
     enc_w = replace(enc, backlash_deg=0.0) if play else enc
     sig = np.radians(enc_w.sigma_deg())
     meas_deg = np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg])
+    meas_deg = meas_deg - enc.rest_offset_deg(meas_deg)     # servo rest offset (edge rest models)
     n = session.n
     dirs = approach_directions(session) if play else np.zeros((n, 2))
     p = np.concatenate([np.radians(meas_deg).reshape(-1), sig, dirs.reshape(-1)])
