@@ -10,6 +10,25 @@ a fault or Ctrl-C loses nothing already recorded; the file starts with ``# rig_i
 Ctrl-C: soft stop from the commanded state, motors off, a ``# stopped: ...`` comment, then
 :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130). At the end
 the rig goes back to neutral and the motors are disabled.
+
+Where the gimbal rests inside its count matters for the reported uncertainty. The firmware switches
+a motor off as soon as the count is within half a count of the command (``IN_POSITION_COUNTS``), so
+a gimbal does not settle uniformly within the count: it stops close to the edge it entered by.
+Measured on the twin (benchmarks/README.md, "rig acquisition"), moving straight to each pose
+(``approach="direct"``) leaves reading errors of ±0.3..0.45 count whose sign follows the order of
+the poses; read as uniform quantisation, they bias the axes by up to 6× the reported sd. The
+default ``approach="outward"`` therefore makes every sample the same kind of sample: each pose is
+snapped to whole counts, and every gimbal that has to move goes first to a pre-pose
+``PRE_COUNTS`` counts nearer neutral (from below for count 0), waits until it is steady, then takes
+one full-speed ruckig step of ``PRE_COUNTS`` counts outward into its count. The motor is then
+cut on entry and the gimbal coasts a consistent distance past the edge (0.37 ± 0.04 count on the
+twin, over ±15 % friction spread and several patterns). The telemetry tells which way each count
+was entered, so a gimbal that ended up entering from the other side is approached again (and
+flagged in a comment if it still does). The session says ``# servo_rest: edge-outward``;
+:meth:`hil.encoders.EncoderModel.for_session` reads it and ``identify`` corrects the readings by
+the known offset and weights the gimbals by the remaining spread. That costs one short extra move
+per pose (about +35..50 % acquisition time: 25 vs 18 s for the paper pattern) and makes the
+reported sd honest while cutting the axis error several-fold.
 """
 from __future__ import annotations
 
@@ -21,6 +40,7 @@ from typing import Callable
 import numpy as np
 
 from ankle_ocp.errors import BadInput
+from hil.encoders import REST_COMMENT
 from hil.executor import RunAborted, rig_clock, soft_stop_rig
 from hil.rig import Rig, RigError, Telemetry
 from identification.session import Session
@@ -28,6 +48,12 @@ from identification.session import Session
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
 DEFAULT_SETTLE_TIMEOUT_S = 3.0
+APPROACHES = ("outward", "direct")
+#: what the session CSV says about where the gimbals rest (identify picks its measurement model by it)
+APPROACH_COMMENT = {"outward": REST_COMMENT["edge-outward"], "direct": REST_COMMENT["edge-direct"]}
+DEFAULT_APPROACH = "outward"
+PRE_COUNTS = 2                        #: outward approach: pre-pose this many counts on the neutral side
+PRE_SETTLE_MS = 40.0                  #: steady time asked of the pre-pose (no sample is taken there)
 
 
 def default_rig_id(rig: Rig) -> str:
@@ -83,7 +109,7 @@ def check_pattern(pattern_deg: np.ndarray, limits, source: str = "--pattern") ->
 def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits=None,
             settle_ms: float = DEFAULT_SETTLE_MS, settle_tol_deg: float = DEFAULT_SETTLE_TOL_DEG,
             settle_timeout_s: float = DEFAULT_SETTLE_TIMEOUT_S, zero: bool = True, rig_id: str | None = None,
-            comments: list[str] | None = None, pattern_name: str = "pattern",
+            comments: list[str] | None = None, pattern_name: str = "pattern", approach: str = DEFAULT_APPROACH,
             on_sample: Callable[[int, Telemetry], None] | None = None,
             progress: Callable[[int, int], None] | None = None,
             echo: Callable[[str], None] | None = print) -> Session:
@@ -92,28 +118,44 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
     from trajectories.limits import RigLimits
     from trajectories.moves import GimbalState, move_to
 
+    if approach not in APPROACHES:
+        raise BadInput(f"unknown approach {approach!r}; expected one of {', '.join(APPROACHES)}", where="--approach")
     limits = limits or RigLimits()
     pattern = check_pattern(pattern_deg, limits)
     dt = limits.dt
     clock = rig_clock(rig)
     rows: list[tuple[float, float, float, float]] = []
     unsettled: list[int] = []
-    state = {"cmd": GimbalState()}
+    off_approach: list[int] = []
+    state = {"cmd": GimbalState(), "counts": None, "dir": [0, 0]}
     writer: _SessionWriter | None = None
     stop_reason: str | None = None
     interrupted = False
 
     with rig:
         rid = rig_id or default_rig_id(rig)
+        cpr = rig.info.counts_per_rev if rig.info else (1440, 1440, 4096)
+        step = (360.0 / cpr[0], 360.0 / cpr[1])
         head = [f"rig_id: {rid}",
                 f"acquired by ankle-ocp acquire on {rig.info.backend if rig.info else '?'}; pattern {pattern_name} "
-                f"({len(pattern)} poses); settle {settle_ms:g} ms within {settle_tol_deg:g} deg"]
+                f"({len(pattern)} poses); settle {settle_ms:g} ms within {settle_tol_deg:g} deg",
+                APPROACH_COMMENT[approach]]
         head += list(comments or [])
         if out_path is not None:
             writer = _SessionWriter(Path(out_path), head)
         t0 = clock.now()
 
+        def observe(tm: Telemetry) -> None:
+            """Track the direction of each gimbal's last count change (how it entered its count)."""
+            last = state["counts"]
+            if last is not None:
+                for i in (0, 1):
+                    if tm.counts[i] != last[i]:
+                        state["dir"][i] = 1 if tm.counts[i] > last[i] else -1
+            state["counts"] = tm.counts
+
         def check(tm: Telemetry) -> None:
+            observe(tm)
             age = clock.now() - tm.host_time_s
             if age > 0.3:
                 raise RigError(f"link lost: no telemetry for {age:.2f} s")
@@ -131,8 +173,8 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                 state["cmd"] = GimbalState(mv.pos[j].copy(), mv.vel[j].copy(), mv.acc[j].copy())
                 check(rig.telemetry())
 
-        def settle(target) -> tuple[Telemetry, bool]:
-            need = max(1, int(math.ceil(settle_ms / 1000.0 / dt)))
+        def settle(target, steady_ms: float = settle_ms) -> tuple[Telemetry, bool]:
+            need = max(1, int(math.ceil(steady_ms / 1000.0 / dt)))
             t_end = clock.now() + settle_timeout_s
             last_counts, steady = None, 0
             tm = rig.telemetry()
@@ -150,6 +192,36 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                 if clock.now() > t_end:
                     return tm, False
 
+        def place(target) -> tuple[Telemetry, bool, bool]:
+            """Put the gimbals at ``target``; returns (settled telemetry, steady, approach as declared)."""
+            if approach == "direct":
+                go(target)
+                tm, ok = settle(target)
+                return tm, ok, True
+            goal_c = [int(round(target[i] / step[i])) for i in (0, 1)]
+            goal = (goal_c[0] * step[0], goal_c[1] * step[1])
+            d = [1 if c >= 0 else -1 for c in goal_c]
+            force = [False, False]
+            for _attempt in range(3):
+                cur = state["counts"]
+                pre = list(goal)
+                moving = [False, False]
+                for i in (0, 1):
+                    here = cur is not None and cur[i] == goal_c[i] and state["dir"][i] == d[i]
+                    if force[i] or not here:
+                        pre[i] = goal[i] - d[i] * PRE_COUNTS * step[i]
+                        moving[i] = True
+                if any(moving):
+                    go(pre)
+                    settle(pre, PRE_SETTLE_MS)
+                go(goal)
+                tm, ok = settle(goal)
+                good = [tm.counts[i] == goal_c[i] and state["dir"][i] == d[i] for i in (0, 1)]
+                if all(good) or not ok:
+                    return tm, ok, all(good)
+                force = [not g for g in good]
+            return tm, ok, False
+
         try:
             try:
                 tm = rig.telemetry()
@@ -163,17 +235,21 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                 rig.heartbeat()
                 tm = rig.telemetry()
                 state["cmd"] = GimbalState.at_rest([tm.psi_deg, tm.theta_deg])
+                state["counts"], state["dir"] = tm.counts, [0, 0]
                 for i, target in enumerate(pattern):
-                    go(target)
-                    tm, ok = settle(target)
+                    tm, ok, as_declared = place(target)
                     if not ok:
                         unsettled.append(i + 1)
+                    if not as_declared:
+                        off_approach.append(i + 1)
                     row = (tm.psi_deg, tm.theta_deg, tm.phi_deg, clock.now() - t0)
                     rows.append(row)
                     if writer is not None:
                         writer.sample(*row)
                         if not ok:
                             writer.comment(f"sample {i + 1} not steady within {settle_timeout_s:g} s")
+                        if not as_declared:
+                            writer.comment(f"sample {i + 1} did not enter its count from the declared side")
                     if on_sample is not None:
                         on_sample(i, tm)
                     if progress is not None:
@@ -204,6 +280,8 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
         msg = f"recorded {len(rows)} of {len(pattern)} samples in {clock.now() - t0:.1f} s"
         if unsettled:
             msg += f" ({len(unsettled)} not steady within {settle_timeout_s:g} s: {unsettled})"
+        if off_approach:
+            msg += f" ({len(off_approach)} not entered from the declared side: {off_approach})"
         echo(msg + (f" -> {out_path}" if out_path is not None else ""))
     if interrupted:
         raise KeyboardInterrupt

@@ -74,6 +74,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                    "emulator or serial:PORT)")
     a.add_argument("--settle-ms", type=positive, default=150.0,
                    help="encoders must be steady this long before a sample is taken (default 150 ms)")
+    a.add_argument("--approach", choices=("outward", "direct"), default="outward",
+                   help="outward (default): every gimbal enters its final count the same way (from a pre-pose "
+                        "two counts nearer neutral), so identify can model where it rests; direct: move straight "
+                        "to each pose (faster, but the rest error then follows the pose order: biased axes)")
     _common(a)
     a.set_defaults(func=acquire_cmd)
 
@@ -207,6 +211,6 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     rig = make_rig(args.rig, axes, **kw)
     with _Progress(len(pattern), "acquire", True) as bar:
         acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms, zero=not args.no_zero,
-                rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
+                rig_id=args.rig_id, comments=comments, pattern_name=args.pattern, approach=args.approach,
                 progress=lambda i, n: bar.update(i), echo=bar.echo)
     return 0
