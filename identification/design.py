@@ -13,17 +13,28 @@ differently, every prior point k carries its own joint angles and platform yaw (
 as decision variables tied to the pose by the closed-chain equation
 ``R(T_k,α)R(S_k,β) = Rz(ψ)Rx(θ)Ry(φ)`` (3 equality constraints each). Constraints:
 
-* patient ROM on the joint angles of the prior's nominal axes: −PF ≤ DF ≤ DF, −EV ≤ INV ≤ INV
-  (clinical signs from :meth:`PatientModel.clinical_signs`), optionally shrunk by a margin;
+* patient ROM on the joint angles, −PF ≤ DF ≤ DF, −EV ≤ INV ≤ INV (clinical signs from
+  :meth:`PatientModel.clinical_signs`), optionally shrunk by a margin. **Safety criterion**
+  (default ``rom_on="all"``): the ROM holds for *every* point of the prior set — the mean and the
+  cubature points at mean ± 2σ along each axis — not just the nominal patient; the device is not
+  back-drivable, so a pose must be within the ROM of any plausible patient it may be used on.
+  ``rom_on="nominal"`` imposes it on the mean only. :func:`population_rom_excess` measures how
+  far beyond the ROM a pattern takes a population drawn from the prior (reported by the CLI);
 * the rig's gimbal range (RIG.toml) on ψ, θ, less a margin;
-* every pose reachable by every prior patient (implied by the chain constraints);
+* every pose reachable by every prior point (implied by the chain constraints);
 * a minimum spacing between poses (default 1.5°, six gimbal counts), so every sample follows a
   real move — re-reading a pose without moving does not give an independent reading on a rig.
 
 The number of poses is chosen so the stop-and-go tour fits the budget: time per pose = ruckig
 move time + settle time; the poses are ordered by a nearest-neighbour tour from neutral improved
 by 2-opt on the exact ruckig move times, ending back at neutral. The initial guess is a greedy
-(sequential A-optimal) selection from a candidate grid of feasible poses.
+(sequential A-optimal) selection from a candidate grid of feasible poses (the closed chain solved
+for the whole grid at once, :func:`chain_batch`); Ipopt then moves each pose within ±3° of it.
+
+With the population prior and this criterion a one-shot design is conservative (a broad prior
+leaves little room inside everybody's ROM), so the default workflow of ``ankle-ocp design`` is
+two-stage: a short safe first pattern, then :mod:`identification.sequential` re-optimises the rest
+for the patient's estimate, whose prior is narrow.
 
 :func:`design` is the entry point (``ankle-ocp design``); :func:`write_pattern_csv` writes the
 ``psi_deg, theta_deg, t_s`` file ``hil.patterns.parse_pattern`` reads.
@@ -33,7 +44,8 @@ from __future__ import annotations
 import csv
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from pathlib import Path
 
 import casadi as ca
@@ -54,6 +66,8 @@ SETTLE_S = 0.3
 MIN_SPACING_DEG = 1.5
 #: default margin kept from the rig's gimbal range, deg
 RANGE_MARGIN_DEG = 1.0
+#: how far (deg, per gimbal) the Ipopt refinement may move each pose from its greedy position
+TRUST_DEG = 3.0
 
 
 # --- patient range of motion -----------------------------------------------------------------
@@ -98,27 +112,37 @@ class Rom:
 # --- jerk-limited move times and the tour ----------------------------------------------------
 
 def move_time(a_deg, b_deg, limits: RigLimits) -> float:
-    """Duration (s) of the time-optimal jerk-limited rest-to-rest move a → b (ruckig, synchronised)."""
-    a, b = np.asarray(a_deg, float), np.asarray(b_deg, float)
-    if np.allclose(a, b, atol=1e-12):
+    """Duration (s) of the time-optimal jerk-limited rest-to-rest move a → b (ruckig, synchronised).
+
+    A rest-to-rest move's duration depends only on the distance per gimbal (the limits are
+    symmetric), so durations are memoised on (|Δψ|, |Δθ|) and the limits.
+    """
+    d = np.abs(np.asarray(b_deg, float) - np.asarray(a_deg, float))
+    if np.all(d <= 1e-12):
         return 0.0
+    return _move_time_cached(round(float(d[0]), 9), round(float(d[1]), 9), tuple(limits.vmax), tuple(limits.amax),
+                             tuple(limits.jmax), float(limits.dt))
+
+
+@lru_cache(maxsize=200_000)
+def _move_time_cached(d0: float, d1: float, vmax: tuple, amax: tuple, jmax: tuple, dt: float) -> float:
     inp = InputParameter(2)
-    inp.current_position = list(a)
+    inp.current_position = [0.0, 0.0]
     inp.current_velocity = [0.0, 0.0]
     inp.current_acceleration = [0.0, 0.0]
-    inp.target_position = list(b)
+    inp.target_position = [d0, d1]
     inp.target_velocity = [0.0, 0.0]
     inp.target_acceleration = [0.0, 0.0]
-    inp.max_velocity = list(limits.vmax)
-    inp.max_acceleration = list(limits.amax)
-    inp.max_jerk = list(limits.jmax)
+    inp.max_velocity = list(vmax)
+    inp.max_acceleration = list(amax)
+    inp.max_jerk = list(jmax)
     inp.synchronization = Synchronization.Time
     traj = _RTraj(2)
     res = Ruckig(2).calculate(inp, traj)
     if res not in (Result.Working, Result.Finished):
-        raise SolverFailure(f"ruckig found no move from {tuple(a)} to {tuple(b)} deg ({res.name})")
+        raise SolverFailure(f"ruckig found no move of ({d0:g}, {d1:g}) deg ({res.name})")
     # the plan is sampled at the control rate: round up to whole periods as trajectories.moves does
-    return math.ceil(float(traj.duration) / limits.dt - 1e-9) * limits.dt
+    return math.ceil(float(traj.duration) / dt - 1e-9) * dt
 
 
 def _time_matrix(pts: np.ndarray, limits: RigLimits) -> np.ndarray:
@@ -182,6 +206,72 @@ def _axes_rad(axes_deg) -> tuple[np.ndarray, np.ndarray]:
     return kin.axis_from_angles(tz, ty), kin.axis_from_angles(pz, py)
 
 
+def _gimbal_long_axis(psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``Rz(ψ)Rx(θ)·e_y`` for arrays of angles (rad): where the gimbals point the foot's long axis."""
+    cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
+    return np.stack([-sp * ct, cp * ct, st], -1)
+
+
+def _rotate(w: np.ndarray, a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotate vectors ``v`` (..., 3) about the unit axis ``w`` by angles ``a`` (...)."""
+    c, s = np.cos(a)[..., None], np.sin(a)[..., None]
+    return v * c + np.cross(w, v) * s + w * (v @ w)[..., None] * (1 - c)
+
+
+def _pk1(w: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Paden-Kahan subproblem 1, vectorised: angle about ``w`` turning each ``u`` into ``v``."""
+    up = u - w * (u @ w)[..., None]
+    vp = v - w * (v @ w)[..., None]
+    return np.arctan2(np.cross(up, vp) @ w, np.sum(up * vp, -1))
+
+
+def chain_batch(axes_deg, poses_deg: np.ndarray, steps: int = 5, min_conditioning: float = 0.05
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Closed chain at many gimbal poses at once (vectorised :class:`hil.twin.ClosedChain`).
+
+    Each pose is reached by continuation along the straight line from neutral in ``steps`` steps,
+    taking at each step the Paden-Kahan branch nearest the previous one (what the twin does on a
+    real move from neutral). Returns states (m, 3) = (α, β, φ) in rad and ``ok`` (m,): False
+    where a step has no solution or the final pose is closer to the branch-merging singularity
+    than ``min_conditioning``. Agrees with the twin to 1e-14 rad (checked in the tests).
+    """
+    T, S = _axes_rad(axes_deg)
+    P = np.radians(np.asarray(poses_deg, float).reshape(-1, 2))
+    ey = np.array([0.0, 1.0, 0.0])
+    c12, cr = float(T @ S), np.cross(T, S)
+    n2 = float(cr @ cr)
+    if n2 < 1e-12:
+        raise ChainError("the two joint axes are parallel: the closed chain is singular")
+    pa = np.zeros(len(P))
+    pb = np.zeros(len(P))
+    ok = np.ones(len(P), bool)
+    wrap = lambda x: (x + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    margin = np.zeros(len(P))
+    for s in np.linspace(1.0 / steps, 1.0, steps):
+        q = _gimbal_long_axis(P[:, 0] * s, P[:, 1] * s)
+        a = (q @ T - c12 * float(ey @ S)) / n2
+        b = (float(ey @ S) - c12 * (q @ T)) / n2
+        g2 = (1.0 - a * a - b * b - 2 * a * b * c12) / n2
+        margin = g2 * n2
+        ok &= (g2 >= -1e-9) & (margin >= 1e-8)
+        g = np.sqrt(np.clip(g2, 0, None))
+        br = []
+        for sg in (1.0, -1.0):
+            z = a[:, None] * T + b[:, None] * S + (sg * g)[:, None] * cr
+            br.append((_pk1(T, z, q), _pk1(S, np.broadcast_to(ey, z.shape), z)))
+        d0 = wrap(br[0][0] - pa) ** 2 + wrap(br[0][1] - pb) ** 2
+        d1 = wrap(br[1][0] - pa) ** 2 + wrap(br[1][1] - pb) ** 2
+        pick = d1 < d0
+        pa, pb = np.where(pick, br[1][0], br[0][0]), np.where(pick, br[1][1], br[0][1])
+    ok &= np.sqrt(np.clip(margin, 0, None)) >= min_conditioning
+    # platform yaw: M = Gᵀ R_foot, φ = atan2(M[0,2], M[0,0]), and G·e_x = Rz(ψ)·e_x
+    gx = np.stack([np.cos(P[:, 0]), np.sin(P[:, 0]), np.zeros(len(P))], -1)
+    rex = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([1.0, 0.0, 0.0], gx.shape)))
+    rez = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([0.0, 0.0, 1.0], gx.shape)))
+    phi = np.arctan2(np.sum(gx * rez, -1), np.sum(gx * rex, -1))
+    return np.stack([pa, pb, phi], -1), ok
+
+
 def _solve_pose(chain: ClosedChain, psi: float, theta: float) -> np.ndarray | None:
     """(α, β, φ) rad at one pose by continuation along a straight line from neutral (None if unreachable)."""
     chain.reset()
@@ -196,36 +286,28 @@ def _solve_pose(chain: ClosedChain, psi: float, theta: float) -> np.ndarray | No
 
 
 def candidate_poses(prior_pts: np.ndarray, rom: Rom, limits: RigLimits, step_deg: float = 1.5,
-                    range_margin_deg: float = RANGE_MARGIN_DEG, rom_margin_deg: float = 0.0
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    range_margin_deg: float = RANGE_MARGIN_DEG, rom_margin_deg: float = 0.0,
+                    rom_on: str = "nominal") -> tuple[np.ndarray, np.ndarray]:
     """Grid of gimbal poses inside the rig range whose nominal joint angles are within the ROM and
     that every prior patient can reach. Returns poses (m, 2) deg and states (k, m, 3) rad."""
     lo = limits.lower_deg + range_margin_deg
     hi = limits.upper_deg - range_margin_deg
     ps = np.arange(math.ceil(lo[0] / step_deg) * step_deg, hi[0] + 1e-9, step_deg)
     ts = np.arange(math.ceil(lo[1] / step_deg) * step_deg, hi[1] + 1e-9, step_deg)
-    chains = [ClosedChain(*_axes_rad(p)) for p in prior_pts]
-    jlo, jhi = rom.joint_box_rad(prior_pts[0], rom_margin_deg)
-    poses, states = [], []
-    for psi in ps:
-        for th in ts:
-            st0 = _solve_pose(chains[0], psi, th)
-            if st0 is None or np.any(st0[:2] < jlo) or np.any(st0[:2] > jhi):
-                continue
-            sts = [st0]
-            for ch in chains[1:]:
-                s = _solve_pose(ch, psi, th)
-                if s is None:
-                    break
-                sts.append(s)
-            if len(sts) != len(chains):
-                continue
-            poses.append((psi, th))
-            states.append(sts)
-    if not poses:
+    grid = np.stack(np.meshgrid(ps, ts, indexing="ij"), -1).reshape(-1, 2)
+    states = []
+    keep = np.ones(len(grid), bool)
+    for j, p in enumerate(prior_pts):
+        st, ok = chain_batch(p, grid)
+        keep &= ok
+        if j == 0 or rom_on == "all":
+            jlo, jhi = rom.joint_box_rad(p, rom_margin_deg)
+            keep &= np.all(st[:, :2] >= jlo, axis=1) & np.all(st[:, :2] <= jhi, axis=1)
+        states.append(st)
+    if not keep.any():
         raise SolverFailure("no gimbal pose is inside both the patient's ROM and the rig's range "
                             "(and reachable for the prior population of axes)")
-    return np.array(poses), np.transpose(np.array(states), (1, 0, 2))
+    return grid[keep], np.array(states)[:, keep]
 
 
 def _greedy(cand: np.ndarray, states: np.ndarray, prior_pts: np.ndarray, w: np.ndarray, n: int,
@@ -262,6 +344,32 @@ def _greedy(cand: np.ndarray, states: np.ndarray, prior_pts: np.ndarray, w: np.n
     return np.array(chosen)
 
 
+@lru_cache(maxsize=None)
+def _fsum(n: int) -> ca.Function:
+    """Sum of n per-sample informations (``sample_information`` mapped, reduced over the samples)."""
+    return sample_information().map("fsum", "serial", n, [0, 3], [0])
+
+
+@lru_cache(maxsize=32)
+def _node_functions(n: int, axis_weights: tuple[float, float], sig: tuple[float, float, float]
+                    ) -> tuple[ca.Function, ca.Function]:
+    """SX functions of one prior node over n poses: the weighted axis variance (deg²) of
+    ``F₀ + Σᵢ F(axes, poseᵢ)`` and the closed-chain residuals (3n)."""
+    P = ca.SX.sym("P", 2, n)
+    Q = ca.SX.sym("Q", 3, n)
+    ax = ca.SX.sym("ax", 4)
+    F0 = ca.SX.sym("F0", 4, 4)
+    F = F0 + _fsum(n)(ax, Q[0:2, :], ca.vertcat(P, Q[2, :]), ca.DM(sig))
+    C = ca.solve(F, ca.SX.eye(4))
+    vt, vs = axis_variances(C, ax)
+    obj = ca.Function("node_obj", [P, Q, ax, F0], [(axis_weights[0] * vt + axis_weights[1] * vs) * (180 / math.pi) ** 2])
+    T, S = kin.axis_from_angles(ax[0], ax[1]), kin.axis_from_angles(ax[2], ax[3])
+    res = [kin.rotation_error(kin.platform_rotation(P[0, i], P[1, i], Q[2, i]), kin.foot_rotation(T, S, Q[0, i], Q[1, i]))
+           for i in range(n)]
+    chain = ca.Function("node_chain", [P, Q, ax], [ca.vertcat(*res)])
+    return obj, chain
+
+
 # --- the design NLP -------------------------------------------------------------------------
 
 @dataclass
@@ -277,56 +385,58 @@ def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.
                    rom: Rom, limits: RigLimits, enc: EncoderModel, *, F0: np.ndarray | None = None,
                    min_spacing_deg: float = MIN_SPACING_DEG, range_margin_deg: float = RANGE_MARGIN_DEG,
                    rom_margin_deg: float = 0.0, max_iter: int = 200,
-                   axis_weights: tuple[float, float] = (1.0, 1.0)) -> PoseOptimum:
+                   axis_weights: tuple[float, float] = (1.0, 1.0), rom_on: str = "nominal",
+                   trust_deg: float | None = TRUST_DEG) -> PoseOptimum:
     """Refine the poses with Ipopt (see module docstring). ``prior_pts[0]`` carries the ROM constraint."""
     n, k = len(init_deg), len(prior_pts)
     sig = np.radians(enc.sigma_deg())
-    P = ca.MX.sym("P", 2, n)
-    Q = [ca.MX.sym(f"Q{j}", 3, n) for j in range(k)]
-    # the closed chain for each prior patient at each pose
-    ax_s, q_s, pose_s = ca.SX.sym("ax", 4), ca.SX.sym("q", 3), ca.SX.sym("pose", 2)
-    T, S = kin.axis_from_angles(ax_s[0], ax_s[1]), kin.axis_from_angles(ax_s[2], ax_s[3])
-    chain_res = kin.rotation_error(kin.platform_rotation(pose_s[0], pose_s[1], q_s[2]),
-                                   kin.foot_rotation(T, S, q_s[0], q_s[1]))
-    chain_f = ca.Function("chain", [ax_s, q_s, pose_s], [chain_res]).map(n)
-    fsum = sample_information().map("fsum", "serial", n, [0, 3], [0])
-    F4 = ca.SX.sym("F", 4, 4)
-    C4 = ca.solve(F4, ca.SX.eye(4))
-    vt, vs = axis_variances(C4, ax_s)
-    var_f = ca.Function("axis_var", [F4, ax_s], [(axis_weights[0] * vt + axis_weights[1] * vs) * (180 / math.pi) ** 2])
+    # one SX function per prior node for the objective and for the chain (built once per n and
+    # cached), glued by a small MX graph of k calls: cheap to build and cheap to differentiate
+    obj_f, chain_f = _node_functions(n, tuple(float(v) for v in axis_weights), tuple(float(v) for v in sig))
+    nx = 2 * n + 3 * n * k
+    xm = ca.MX.sym("x", nx)
+    off = 2 * n
+    P = ca.reshape(xm[0:2 * n], 2, n)
+    Q = [ca.reshape(xm[off + 3 * n * j: off + 3 * n * (j + 1)], 3, n) for j in range(k)]
+    xs = ca.SX.sym("x", nx)  # the same variables in SX, for the constraints (sparse SX Jacobian)
+    Ps = ca.reshape(xs[0:2 * n], 2, n)
+    Qs = [ca.reshape(xs[off + 3 * n * j: off + 3 * n * (j + 1)], 3, n) for j in range(k)]
     J = 0
     g, lbg, ubg = [], [], []
     for j in range(k):
         ax = ca.DM(np.radians(prior_pts[j]))
-        meas = ca.vertcat(P, Q[j][2, :])
-        F = fsum(ax, Q[j][0:2, :], meas, sig)
-        if F0 is not None:
-            F = F + ca.DM(F0[j])
-        J = J + float(w[j]) * var_f(F, ax)
-        g.append(ca.vec(chain_f(ax, Q[j], P)))
+        f0 = ca.DM(F0[j]) if F0 is not None else ca.DM.zeros(4, 4)
+        J = J + float(w[j]) * obj_f(P, Q[j], ax, f0)
+        g.append(chain_f(Ps, Qs[j], ax))
         lbg += [0.0] * (3 * n)
         ubg += [0.0] * (3 * n)
-    # spacing between every pair of poses
+    # spacing between pairs of poses that can meet inside their trust regions (all pairs without one)
     if min_spacing_deg > 0 and n > 1:
         ii, jj = np.triu_indices(n, 1)
-        d = P[:, ii.tolist()] - P[:, jj.tolist()]
+        if trust_deg is not None:
+            dist = np.hypot(*(np.asarray(init_deg)[ii] - np.asarray(init_deg)[jj]).T)
+            near = dist < min_spacing_deg + 2 * math.sqrt(2) * trust_deg + 1e-9
+            ii, jj = ii[near], jj[near]
+        d = Ps[:, ii.tolist()] - Ps[:, jj.tolist()]
         g.append(ca.vec(ca.sum1(d * d)))
         lbg += [math.radians(min_spacing_deg) ** 2] * len(ii)
         ubg += [ca.inf] * len(ii)
-    x = ca.vertcat(ca.vec(P), *[ca.vec(Qj) for Qj in Q])
-    lbx = np.full(x.shape[0], -np.inf)
-    ubx = np.full(x.shape[0], np.inf)
+    lbx = np.full(nx, -np.inf)
+    ubx = np.full(nx, np.inf)
     lo = np.radians(limits.lower_deg + range_margin_deg)
     hi = np.radians(limits.upper_deg - range_margin_deg)
     lbx[0:2 * n] = np.tile(lo, n)
     ubx[0:2 * n] = np.tile(hi, n)
-    jlo, jhi = rom.joint_box_rad(prior_pts[0], rom_margin_deg)
-    off = 2 * n
+    if trust_deg is not None:  # each pose moves at most trust_deg per gimbal from its initial guess
+        p0 = np.radians(np.asarray(init_deg, float)).reshape(-1)
+        lbx[0:2 * n] = np.maximum(lbx[0:2 * n], p0 - math.radians(trust_deg))
+        ubx[0:2 * n] = np.minimum(ubx[0:2 * n], p0 + math.radians(trust_deg))
     for j in range(k):
         blk = slice(off + 3 * n * j, off + 3 * n * (j + 1))
         lb = np.tile([-1.5, -1.5, -1.5], n)
         ub = np.tile([1.5, 1.5, 1.5], n)
-        if j == 0:
+        if j == 0 or rom_on == "all":
+            jlo, jhi = rom.joint_box_rad(prior_pts[j], rom_margin_deg)
             lb = np.tile([jlo[0], jlo[1], -1.5], n)
             ub = np.tile([jhi[0], jhi[1], 1.5], n)
         lbx[blk], ubx[blk] = lb, ub
@@ -335,7 +445,7 @@ def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.
     opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": max_iter,
             "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 5,
             "ipopt.hessian_approximation": "limited-memory", "ipopt.mu_strategy": "adaptive"}
-    solver = ca.nlpsol("design", "ipopt", {"x": x, "f": J, "g": ca.vertcat(*g)}, opts)
+    solver = ca.nlpsol("design", "ipopt", {"x": xm, "f": J, "g": ca.Function("design_g", [xs], [ca.vertcat(*g)])(xm)}, opts)
     t0 = time.perf_counter()
     sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     dt = time.perf_counter() - t0
@@ -396,23 +506,55 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
            settle_s: float = SETTLE_S, min_spacing_deg: float = MIN_SPACING_DEG,
            range_margin_deg: float = RANGE_MARGIN_DEG, rom_margin_deg: float = 0.0, refine: bool = True,
            F0: np.ndarray | None = None, start_deg=(0.0, 0.0), max_poses: int = 400,
-           axis_weights: tuple[float, float] = (1.0, 1.0)) -> Design:
+           axis_weights: tuple[float, float] = (1.0, 1.0), rom_on: str = "all", side: str = "right",
+           progress=None) -> Design:
     """Choose and order the poses of a stop-and-go acquisition that fits ``duration_s``.
 
-    ``F0`` (k, 4, 4): information already gathered, per prior point (sequential design).
+    ``F0`` (k, 4, 4): information already gathered, per prior point (sequential design), for the
+    prior in the right-foot frame (for ``side="left"``: of the mirrored poses, see below).
+
+    Safety criterion (``rom_on``): ``"all"`` (default) — every pose keeps the joint angles inside
+    the ROM for *every* point of the prior set (the mean and the cubature points at mean ± 2σ along
+    each axis), so the ROM holds for the nominal patient and for each 2σ-deviated one;
+    ``"nominal"`` — the ROM is imposed for the prior's mean only (more excitation, but a deviated
+    patient is taken beyond the ROM; :func:`population_rom_excess` measures by how much).
+    Every pose is always reachable (a closed-chain solution exists) for every prior point.
+
+    ``side="left"``: the prior and ROM stay in the right-foot anatomical frame; a left foot at rig
+    pose (ψ, θ) is the mirror image (Z → −Z) of a right foot at (ψ, −θ) with the same anatomical
+    axes, so the design is made for the right foot with the θ range mirrored and its θ negated.
+    ``progress(text)``: called at the start of each step (for a progress display).
     """
+    if side not in ("right", "left"):
+        raise BadInput(f"side must be right or left, got {side!r}", where="--side")
+    if rom_on not in ("all", "nominal"):
+        raise ValueError(rom_on)
     rom = rom or Rom()
     limits = limits or RigLimits()
+    if side == "left":
+        (p_lo, p_hi), (t_lo, t_hi) = limits.range_deg
+        d = design(rom, replace(limits, range_deg=((p_lo, p_hi), (-t_hi, -t_lo))), duration_s, encoders=encoders,
+                   prior=prior, prior_kind=prior_kind, settle_s=settle_s, min_spacing_deg=min_spacing_deg,
+                   range_margin_deg=range_margin_deg, rom_margin_deg=rom_margin_deg, refine=refine, F0=F0,
+                   start_deg=(start_deg[0], -start_deg[1]), max_poses=max_poses, axis_weights=axis_weights,
+                   rom_on=rom_on, side="right", progress=progress)
+        d.poses_deg = d.poses_deg * np.array([1.0, -1.0])
+        d.info["side"] = "left"
+        return d
+    say = progress or (lambda text: None)
     enc = encoders or EncoderModel.paper()
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise BadInput(f"expected a positive duration in seconds, got {duration_s:g}", where="--duration-s")
     if not (math.isfinite(settle_s) and settle_s >= 0):
         raise BadInput(f"expected a settle time >= 0 s, got {settle_s:g}", where="--settle-s")
     t_start = time.perf_counter()
+    say("candidate poses")
     pts, w = _prior_set(prior, prior_kind)
     cand, cstates = candidate_poses(pts, rom, limits, step_deg=min(1.5, max(min_spacing_deg, 0.5)),
-                                    range_margin_deg=range_margin_deg, rom_margin_deg=rom_margin_deg)
+                                    range_margin_deg=range_margin_deg, rom_margin_deg=rom_margin_deg,
+                                    rom_on=rom_on)
     # how many poses fit: size with the (fast) greedy design, then refine that many with Ipopt
+    say("greedy design and tour")
     typical = move_time((0, 0), (3 * max(min_spacing_deg, 1.0), 0), limits) + settle_s
     n = int(max(4, min(max_poses, duration_s // typical)))
     tried = []
@@ -443,9 +585,10 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     sel, poses = fits[n]
     status = "greedy"
     if refine:
+        say(f"Ipopt refinement of {n} poses")
         opt = optimise_poses(cand[sel], cstates[:, sel], pts, w, rom, limits, enc, F0=F0,
                              min_spacing_deg=min_spacing_deg, range_margin_deg=range_margin_deg,
-                             rom_margin_deg=rom_margin_deg, axis_weights=axis_weights)
+                             rom_margin_deg=rom_margin_deg, axis_weights=axis_weights, rom_on=rom_on)
         tried.append({"n": n, "stage": "ipopt", "status": opt.status, "solve_time_s": round(opt.solve_time_s, 2)})
         if math.isfinite(opt.objective_deg2):
             ref = opt.poses_deg
@@ -471,7 +614,35 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
                    "beta": (float(st[:, 1].min()), float(st[:, 1].max()))},
                   {"tried": tried, "status": status, "n_candidates": len(cand), "prior_points": pts.tolist(),
                    "prior_weights": w.tolist(), "settle_s": settle_s, "solve_time_s": time.perf_counter() - t_start,
-                   "rom_deg": [rom.df, rom.pf, rom.inv, rom.ev], "min_spacing_deg": min_spacing_deg})
+                   "rom_deg": [rom.df, rom.pf, rom.inv, rom.ev], "min_spacing_deg": min_spacing_deg,
+                   "rom_on": rom_on, "side": "right"})
+
+
+def rom_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right") -> float:
+    """Largest excursion (deg) beyond the ROM at ``poses_deg`` (rig frame) for a patient with these
+    anatomical axes (0 = inside; inf = some pose unreachable: the rig would force the foot)."""
+    P = np.asarray(poses_deg, float).reshape(-1, 2)
+    if side == "left":
+        P = P * np.array([1.0, -1.0])
+    st, ok = chain_batch(axes_deg, P, min_conditioning=0.0)
+    if not ok.all():
+        return math.inf
+    s_df, s_inv = PatientModel(*axes_deg).clinical_signs()
+    df, inv = s_df * np.degrees(st[:, 0]), s_inv * np.degrees(st[:, 1])
+    return float(max(0.0, df.max() - rom.df, -df.min() - rom.pf, inv.max() - rom.inv, -inv.min() - rom.ev))
+
+
+def population_rom_excess(poses_deg: np.ndarray, rom: Rom, prior: AxisPrior = DEFAULT_PRIOR, n: int = 1000,
+                          seed: int = 0, side: str = "right") -> dict:
+    """How far beyond the ROM the poses take a plausible population: ``n`` patients drawn from the
+    (Gaussian) prior. Returns the fraction inside the ROM, the fraction that cannot reach some pose,
+    and the median / 90th / 95th percentile of the per-patient excess (deg; inf if unreachable)."""
+    rng = np.random.default_rng(seed)
+    pop = np.asarray(prior.mean_deg) + rng.standard_normal((n, 4)) * np.asarray(prior.sd_deg)
+    ex = np.array([rom_excess_deg(a, poses_deg, rom, side) for a in pop])
+    q = lambda p: float(np.quantile(ex, p, method="higher"))  # noqa: E731  (inf-safe order statistic)
+    return {"inside": float(np.mean(ex <= 1e-6)), "unreachable": float(np.mean(~np.isfinite(ex))),
+            "p50_deg": q(0.5), "p90_deg": q(0.9), "p95_deg": q(0.95), "n": n}
 
 
 def write_pattern_csv(d: Design, path: str | Path, header_comments: list[str] | None = None) -> Path:
