@@ -31,9 +31,26 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="minimum distance between two poses in deg (default 1.5)")
     p.add_argument("--prior", choices=("population", "nominal"), default="population",
                    help="population: expected bound over the anatomical prior (default); nominal: its mean only")
+    p.add_argument("--first-s", type=_float, default=15.0,
+                   help="two-stage workflow (default): length in s of the first, population-safe pattern; "
+                        "the rest of --duration-s is designed afterwards with --model/--session (default 15)")
+    p.add_argument("--one-shot", action="store_true",
+                   help="one pattern for the whole --duration-s from the population prior (no second stage)")
     p.add_argument("--model", default=None,
-                   help="MODEL.json of a first identification: design for that estimate and its uncertainty "
-                        "(sequential design) instead of the population prior")
+                   help="MODEL.json identified from the first session: design the remaining --duration-s for "
+                        "that estimate and its uncertainty (sequential design, stage 2)")
+    p.add_argument("--session", default=None,
+                   help="with --model: the first SESSION.csv; its poses' Fisher information is added, so the new "
+                        "poses complement those already measured")
+    p.add_argument("--start-from", choices=("neutral", "last"), default="neutral",
+                   help="with --session: where the second tour starts; acquire returns to neutral after a "
+                        "session (default), 'last' = the first session's last pose")
+    p.add_argument("--side", choices=("right", "left"), default=None,
+                   help="which foot is in the rig (default: the model's side, else right); a left foot's "
+                        "pattern is the mirrored design")
+    p.add_argument("--rom-on", choices=("all", "nominal"), default="all",
+                   help="safety criterion: all = the poses stay inside the ROM for the prior's mean and for each "
+                        "of its mean +-2 sd points (default); nominal = for the mean only")
     p.add_argument("--noise-deg", type=_float, default=0.0, help="extra reading noise to assume (deg)")
     p.add_argument("--backlash-deg", type=_float, default=0.0, help="gimbal play to assume (deg)")
     p.add_argument("--no-refine", action="store_true", help="greedy design only (skip the Ipopt refinement)")
@@ -42,17 +59,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _progress():
+    """A rich spinner on stderr showing the current design step (each can take a second or more)."""
+    import sys
+
+    try:
+        from rich.console import Console
+        from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    except ImportError:  # pragma: no cover
+        return None, None
+    prog = Progress(SpinnerColumn(), TextColumn("design: {task.description}"), TimeElapsedColumn(),
+                    console=Console(file=sys.stderr), transient=True)
+    task = prog.add_task("start", total=None)
+    return prog, (lambda text: prog.update(task, description=text))
+
+
 def run(args: argparse.Namespace) -> int:
+    import sys
+
+    import numpy as np
+
     from hil.encoders import EncoderModel
     from hil.patterns import paper_pattern
-    from identification.design import MIN_SPACING_DEG, SETTLE_S, Rom, design, write_pattern_csv
+    from identification.design import (MIN_SPACING_DEG, SETTLE_S, Rom, design, population_rom_excess,
+                                       rom_excess_deg, write_pattern_csv)
     from identification.fisher import DEFAULT_PRIOR, crb
-    from identification.sequential import prior_from_model
+    from identification.sequential import prior_from_model, redesign_for_prior
     from trajectories.limits import RigLimits
 
     rom = Rom.parse(args.rom)
     if not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise BadInput(f"expected a positive duration in seconds, got {args.duration_s:g}", where="--duration-s")
+    if not (math.isfinite(args.first_s) and args.first_s > 0):
+        raise BadInput(f"expected a positive duration in seconds, got {args.first_s:g}", where="--first-s")
     settle = SETTLE_S if args.settle_s is None else args.settle_s
     if not (math.isfinite(settle) and settle >= 0):
         raise BadInput(f"expected a settle time >= 0 s, got {settle:g}", where="--settle-s")
@@ -62,34 +101,94 @@ def run(args: argparse.Namespace) -> int:
     for name, v in (("--noise-deg", args.noise_deg), ("--backlash-deg", args.backlash_deg)):
         if not (math.isfinite(v) and v >= 0):
             raise BadInput(f"expected a number >= 0, got {v:g}", where=name)
+    if args.session and not args.model:
+        raise BadInput("--session needs --model (the model identified from that session)", where="--session")
     limits = RigLimits.load(args.rig)
-    out = output_path(args.out, args.force)
     enc = EncoderModel.paper(noise_deg=args.noise_deg, backlash_deg=args.backlash_deg)
     prior, kind = DEFAULT_PRIOR, ("cubature+mean" if args.prior == "population" else "mean")
+    model = done = None
     if args.model:
         from ankle_ocp.model import PatientModel
 
-        prior = prior_from_model(PatientModel.load(args.model))
-    d = design(rom, limits, args.duration_s, encoders=enc, prior=prior, prior_kind=kind, settle_s=settle,
-               min_spacing_deg=spacing, refine=not args.no_refine)
+        model = PatientModel.load(args.model)
+        prior = prior_from_model(model)
+    side = args.side or (model.side if model is not None else "right")
+    if model is not None and side != model.side:
+        print(f"warning: {args.model} was identified for the {model.side} foot, designing for the {side} foot",
+              file=sys.stderr)
+    if args.session:
+        from identification.session import read_session
+
+        s1 = read_session(args.session)
+        done = np.column_stack([s1.psi_deg, s1.theta_deg])
+    out = output_path(args.out, args.force)
+    kw = dict(encoders=enc, prior_kind=kind, settle_s=settle, min_spacing_deg=spacing, refine=not args.no_refine,
+              rom_on=args.rom_on)
+    if model is not None:
+        stage, budget = "sequential (stage 2)", args.duration_s
+    elif args.one_shot or args.first_s >= args.duration_s:
+        stage, budget = "one-shot", args.duration_s
+    else:
+        stage, budget = "two-stage, stage 1 of 2", args.first_s
+    prog, say = _progress()
+    try:
+        if prog is not None:
+            prog.start()
+        if model is not None:
+            start = (0.0, 0.0) if args.start_from == "neutral" else None
+            d = redesign_for_prior(prior, done if done is not None else np.empty((0, 2)), budget, rom, limits,
+                                   side=side, progress=say, start_deg=start, **kw)
+        else:
+            d = design(rom, limits, budget, prior=prior, side=side, progress=say, **kw)
+        if say:
+            say("checking the ROM over a population drawn from the prior")
+        pop = population_rom_excess(d.poses_deg, rom, prior, side=side)
+    finally:
+        if prog is not None:
+            prog.stop()
     paper = crb(prior.mean_deg, paper_pattern(), enc)
+    crit = ("inside the ROM for the prior mean and each mean +-2 sd point" if args.rom_on == "all"
+            else "inside the ROM for the prior mean only")
+    nom_excess = rom_excess_deg(prior.mean_deg, d.poses_deg, rom, side)
+    pop_line = (f"ROM check over {pop['n']} patients drawn from the prior: {100 * pop['inside']:.1f} % stay inside, "
+                f"95th percentile excess {pop['p95_deg']:.1f} deg, {100 * pop['unreachable']:.1f} % cannot reach "
+                f"every pose")
     comments = [
-        "ankle-ocp design: A-optimal stop-and-go identification pattern",
-        f"rom_deg DF,PF,INV,EV = {rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; duration budget {args.duration_s:g} s; "
+        f"ankle-ocp design: A-optimal stop-and-go identification pattern ({stage}); side {side}",
+        f"rom_deg DF,PF,INV,EV = {rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; duration budget {budget:g} s; "
         f"settle {settle:g} s; min spacing {spacing:g} deg",
+        f"safety criterion: every pose {crit} (rom_on={args.rom_on}); nominal excess {nom_excess:.2f} deg",
+        pop_line,
         f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = "
         + ",".join(f"{v:.2f}" for v in prior.mean_deg) + " sd = " + ",".join(f"{v:.2f}" for v in prior.sd_deg),
+    ]
+    if args.session:
+        comments.append(f"first session {args.session}: {len(done)} poses, their information included")
+    comments += [
         f"predicted bound (prior RMS): TTJ {d.expected_sd_deg['ttj']:.3f} deg, STJ {d.expected_sd_deg['stj']:.3f} deg; "
         f"nominal axes: TTJ {d.nominal_sd_deg['ttj']:.3f}, STJ {d.nominal_sd_deg['stj']:.3f} deg",
         f"{len(d.poses_deg)} poses, planned total {d.total_s:.2f} s (incl. return to neutral); t_s = planned arrival",
     ]
     write_pattern_csv(d, out, comments)
-    print(f"{len(d.poses_deg)} poses in {d.total_s:.1f} s (budget {args.duration_s:g} s), solver: {d.info['status']}")
-    print(f"predicted axis error (1 sigma, prior RMS): TTJ {d.expected_sd_deg['ttj']:.3f} deg, "
+    print(f"{stage}: {len(d.poses_deg)} poses in {d.total_s:.1f} s (budget {budget:g} s), solver: {d.info['status']}, "
+          f"{d.info['solve_time_s']:.1f} s")
+    what = "all samples (first session + these)" if args.session else "these poses"
+    print(f"predicted axis error (1 sigma, prior RMS) from {what}: TTJ {d.expected_sd_deg['ttj']:.3f} deg, "
           f"STJ {d.expected_sd_deg['stj']:.3f} deg")
     print(f"  nominal patient: TTJ {d.nominal_sd_deg['ttj']:.3f} deg, STJ {d.nominal_sd_deg['stj']:.3f} deg "
           f"(paper pattern: {paper.ttj_sd_deg:.3f}, {paper.stj_sd_deg:.3f} deg)")
     a, b = d.joint_range_deg["alpha"], d.joint_range_deg["beta"]
     print(f"  nominal joint angles: alpha {a[0]:.1f}..{a[1]:.1f} deg, beta {b[0]:.1f}..{b[1]:.1f} deg")
+    print(f"safety: every pose {crit}; {pop_line}")
+    if model is not None and done is None:
+        print("warning: no --session given: the information already collected is not added to this design "
+              "(give the first SESSION.csv with --session)", file=sys.stderr)
     print(f"wrote {out}")
+    if stage.startswith("two-stage"):
+        used = float(d.arrival_s[-1]) + settle
+        rest = args.duration_s - d.total_s
+        print(f"next: ankle-ocp acquire --pattern {out} --out FIRST.csv; ankle-ocp identify FIRST.csv --out MODEL.json; "
+              f"ankle-ocp design --model MODEL.json --session FIRST.csv --duration-s {rest:.1f} --out REST.csv"
+              f"{' --side left' if side == 'left' else ''}  (first pattern ends at {used:.1f} s, "
+              f"back at neutral at {d.total_s:.1f} s)")
     return 0

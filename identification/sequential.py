@@ -67,12 +67,25 @@ def redesign(ident, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | N
     ``done_poses_deg`` (m, 2): the gimbal poses already measured (in order; the new tour starts at
     the last one). Returns a :class:`~identification.design.Design` of the *new* poses only.
     """
-    prior = prior_from_identification(ident)
-    done = np.asarray(done_poses_deg, float)
-    F0 = acquired_information(prior, done, encoders, prior_kind)
-    start = tuple(done[-1]) if len(done) else (0.0, 0.0)
+    return redesign_for_prior(prior_from_identification(ident), done_poses_deg, remaining_s, rom, limits, encoders,
+                              prior_kind=prior_kind, side=ident.model.side, **kw)
+
+
+def redesign_for_prior(prior: AxisPrior, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | None = None,
+                       limits: RigLimits | None = None, encoders: EncoderModel | None = None, *,
+                       prior_kind: str = "cubature+mean", side: str = "right", start_deg=None, **kw) -> Design:
+    """:func:`redesign` for a prior around an estimate (e.g. :func:`prior_from_model`).
+
+    ``done_poses_deg`` are rig-frame gimbal poses; for a left foot they are mirrored (θ → −θ) into
+    the right-foot frame of the prior before their information is computed.
+    """
+    done = np.asarray(done_poses_deg, float).reshape(-1, 2)
+    done_r = done * np.array([1.0, -1.0]) if side == "left" else done
+    F0 = acquired_information(prior, done_r, encoders, prior_kind) if len(done) else None
+    if start_deg is None:
+        start_deg = tuple(done[-1]) if len(done) else (0.0, 0.0)
     return design(rom, limits, remaining_s, encoders=encoders, prior=prior, prior_kind=prior_kind, F0=F0,
-                  start_deg=start, **kw)
+                  start_deg=tuple(start_deg), side=side, **kw)
 
 
 def run_two_stage(truth: PatientModel, first_s: float = 15.0, total_s: float = 60.0, rom: Rom | None = None,

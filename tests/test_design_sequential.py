@@ -1,0 +1,88 @@
+"""Sequential design from the command line, the vectorised closed chain, left foot, safety criterion."""
+import re
+
+import numpy as np
+import pytest
+
+from ankle_ocp.model import PatientModel
+from hil.patterns import parse_pattern
+from hil.twin import ClosedChain
+from identification.design import Rom, chain_batch, design, rom_excess_deg, _solve_pose
+from identification.fisher import DEFAULT_PRIOR
+from trajectories.limits import RigLimits
+from tests.conftest import run_cli
+
+TRUTH = (10.0, 79.0, 42.0, 22.0)
+
+
+def _predicted(so):
+    m = re.search(r"predicted axis error .*?: TTJ ([0-9.]+) deg, STJ ([0-9.]+) deg", so)
+    return float(m.group(1)), float(m.group(2))
+
+
+def test_chain_batch_matches_the_twin():
+    g = np.array([(p, t) for p in np.arange(-33, 34, 5.5) for t in np.arange(-33, 34, 5.5)])
+    for axes in [DEFAULT_PRIOR.mean_deg, (7.3, 80, 42, 45), (14.7, 68, 24, 23)]:
+        st, ok = chain_batch(axes, g)
+        chain = ClosedChain(PatientModel(*axes).ttj_axis_rig(), PatientModel(*axes).stj_axis_rig())
+        for i, (p, t) in enumerate(g):
+            ref = _solve_pose(chain, p, t)
+            assert (ref is None) == (not ok[i])
+            if ref is not None:
+                assert np.allclose(ref, st[i], atol=1e-10)
+
+
+def test_cli_two_stage_adds_the_first_session(tmp_path, capsys):
+    first = tmp_path / "first.csv"
+    rc, so, se = run_cli(["design", "--duration-s", "40", "--first-s", "10", "--no-refine", "--out", first], capsys)
+    assert rc == 0, se
+    assert "stage 1 of 2" in so and "--session" in so and "inside the ROM" in so
+    rest_s = float(re.search(r"--duration-s ([0-9.]+)", so).group(1))
+    assert 29 < rest_s < 31
+    s1 = tmp_path / "s1.csv"
+    assert run_cli(["simulate", "--axes", ",".join(map(str, TRUTH)), "--pattern", first, "--out", s1], capsys)[0] == 0
+    m1 = tmp_path / "m1.json"
+    assert run_cli(["identify", s1, "--out", m1], capsys)[0] == 0
+    # without the session: warned, and the bound is that of the new poses only
+    rc, so_a, se_a = run_cli(["design", "--model", m1, "--duration-s", rest_s, "--no-refine", "--out",
+                              tmp_path / "a.csv"], capsys)
+    assert rc == 0 and "--session" in se_a
+    rc, so_b, se_b = run_cli(["design", "--model", m1, "--session", s1, "--duration-s", rest_s, "--no-refine",
+                              "--out", tmp_path / "b.csv"], capsys)
+    assert rc == 0, se_b
+    assert "sequential" in so_b and "first session" in (tmp_path / "b.csv").read_text()
+    (ta, sa), (tb, sb) = _predicted(so_a), _predicted(so_b)
+    assert tb < ta and sb < sa  # the first session's information is included
+    P = parse_pattern(str(tmp_path / "b.csv"))
+    assert rom_excess_deg(TRUTH, P, Rom()) <= 0.5  # within (or at) the truth's ROM
+    assert len(P) >= 20
+
+
+def test_cli_session_without_model_is_bad_input(tmp_path, capsys):
+    rc, so, se = run_cli(["design", "--session", tmp_path / "x.csv", "--out", tmp_path / "p.csv"], capsys)
+    assert rc == 2 and "--session" in se
+
+
+def test_left_foot_design_is_the_mirror_and_respects_the_rom():
+    rom = Rom()
+    lim = RigLimits(range_deg=((-35, 35), (-30, 25)))  # asymmetric inner gimbal range
+    r = design(rom, lim, 15.0, refine=False, side="right")
+    left = design(rom, lim.__class__(range_deg=((-35, 35), (-25, 30))), 15.0, refine=False, side="left")
+    assert np.allclose(left.poses_deg * [1, -1], r.poses_deg)
+    assert left.expected_sd_deg == pytest.approx(r.expected_sd_deg)
+    m = PatientModel(*DEFAULT_PRIOR.mean_deg, side="left")
+    chain = ClosedChain(m.ttj_axis_rig(), m.stj_axis_rig())
+    q = np.array([[p.alpha_deg, p.beta_deg] for p in chain.solve_path(left.poses_deg[:, 0], left.poses_deg[:, 1])])
+    s_df, s_inv = m.clinical_signs()
+    df, inv = s_df * q[:, 0], s_inv * q[:, 1]
+    assert df.max() <= rom.df + 1e-3 and -df.min() <= rom.pf + 1e-3
+    assert inv.max() <= rom.inv + 1e-3 and -inv.min() <= rom.ev + 1e-3
+    assert rom_excess_deg(DEFAULT_PRIOR.mean_deg, left.poses_deg, rom, side="left") <= 1e-3
+
+
+def test_default_safety_keeps_every_prior_point_inside_the_rom():
+    rom = Rom()
+    d = design(rom, RigLimits(), 15.0, refine=False)
+    assert d.info["rom_on"] == "all"
+    for axes in [DEFAULT_PRIOR.mean_deg, *DEFAULT_PRIOR.points("cubature")[0]]:
+        assert rom_excess_deg(axes, d.poses_deg, rom) <= 1e-3, axes
