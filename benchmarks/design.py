@@ -14,11 +14,19 @@ Rows:
 * ``paper (16, as published)`` — the paper's 16 poses once (≈ 20 s);
 * ``paper ×k (60 s)`` — the paper's pattern repeated (serpentine) as often as fits the budget;
 * ``grid ±20° N×N (60 s)`` — the finest ±20° grid whose tour fits the budget;
-* ``design: population prior`` — one-shot A-optimal design over the prior population of axes
-  (``ankle-ocp design``);
-* ``design: sequential`` — population design for the first 15 s, identify, re-optimise the
-  remaining time for that estimate (``identification.sequential``); Monte-Carlo re-runs the
-  whole two-stage procedure per trial (each trial has its own second stage).
+* ``design one-shot, ROM on all prior points`` — one-shot A-optimal design over the prior
+  population of axes with the default safety criterion (``ankle-ocp design --one-shot``);
+* ``design one-shot, ROM on nominal only`` — the same with the ROM imposed on the prior mean only
+  (``--rom-on nominal``, the previous default);
+* ``design: sequential`` — the default workflow of ``ankle-ocp design``: a safe population design
+  for the first 15 s, identify, re-optimise the remaining time for that estimate with the first
+  session's information added (``identification.sequential``); Monte-Carlo re-runs the whole
+  two-stage procedure per trial (each trial has its own second stage), and its CRB column is the
+  RMS over trials of the bound of the poses *actually used* in that trial.
+
+``ML/CRB`` is the ratio of the ML Monte-Carlo RMS error to the bound, per axis. ``pop. inside``:
+share of 1000 patients drawn from the prior whose joint angles stay inside the ROM at every pose
+(not meaningful for the sequential row, designed for this patient).
 
 Run: ``.venv/bin/python benchmarks/design.py [--trials N] [--quick]``.
 """
@@ -41,7 +49,7 @@ from hil.encoders import EncoderModel
 from hil.patterns import paper_pattern
 from hil.simulate import simulate_session
 from hil.twin import ClosedChain
-from identification.design import Rom, design, fill_duration, largest_grid, schedule
+from identification.design import Rom, design, fill_duration, largest_grid, population_rom_excess, schedule
 from identification.fisher import crb
 from identification.fit import identify
 from identification.sequential import redesign
@@ -77,23 +85,26 @@ def monte_carlo(poses: np.ndarray, trials: int, seed0: int = 100) -> dict:
 
 def sequential_mc(first, rom, limits, budget, trials, seed0=100):
     out = {"ml": [], "paper": []}
-    bounds, ns = [], []
+    bounds, ns, times, excess = [], [], [], []
     used = float(first.arrival_s[-1]) + first.info["settle_s"]
     for k in range(trials):
         s1, _ = simulate_session(TRUTH, first.poses_deg, ENC, seed=seed0 + k)
         id1 = identify(s1, ENC)
+        t0 = time.perf_counter()
         d2 = redesign(id1, first.poses_deg, budget - used, rom, limits, ENC)
+        times.append(time.perf_counter() - t0)
         s2, _ = simulate_session(TRUTH, d2.poses_deg, ENC, seed=seed0 + 5000 + k)
         from identification.session import Session
         s = Session(np.r_[s1.psi_deg, s2.psi_deg], np.r_[s1.theta_deg, s2.theta_deg], np.r_[s1.phi_deg, s2.phi_deg], None)
         poses = np.vstack([first.poses_deg, d2.poses_deg])
+        excess.append(rom_excess(poses, rom))
         b = crb(TRUTH_AXES, poses)
         bounds.append((b.ttj_sd_deg ** 2, b.stj_sd_deg ** 2))
         ns.append(len(poses))
         for est in out:
             out[est].append(errors(identify(s, ENC, estimator=est)))
     rms = {k: np.sqrt(np.mean(np.square(v), axis=0)) for k, v in out.items()}
-    return rms, np.sqrt(np.mean(bounds, axis=0)), int(np.median(ns)), poses
+    return rms, np.sqrt(np.mean(bounds, axis=0)), int(np.median(ns)), poses, float(np.median(times)), max(excess)
 
 
 def main() -> None:
@@ -108,14 +119,20 @@ def main() -> None:
     rom, lim = Rom(), RigLimits()
     T = args.duration_s
     t0 = time.perf_counter()
-    d_pop = design(rom, lim, T)
+    d_pop = design(rom, lim, T, rom_on="all")
     t_design = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    d_nom = design(rom, lim, T, rom_on="nominal")
+    t_design_nom = time.perf_counter() - t0
+    t0 = time.perf_counter()
     d_first = design(rom, lim, 15.0)
+    t_first = time.perf_counter() - t0
     rows = []
     pats = [("paper (16, as published)", paper_pattern()),
             (None, fill_duration(paper_pattern(), lim, T)),
             (None, largest_grid(20.0, lim, T)),
-            ("design: population prior", d_pop.poses_deg)]
+            ("design one-shot, ROM on all prior points", d_pop.poses_deg),
+            ("design one-shot, ROM on nominal only", d_nom.poses_deg)]
     for name, P in pats:
         if name is None:
             if len(P) % 16 == 0 and np.allclose(P[:16], paper_pattern()):
@@ -124,23 +141,27 @@ def main() -> None:
                 name = f"grid ±20° {int(round(math.sqrt(len(P))))}×{int(round(math.sqrt(len(P))))} ({T:g} s)"
         b = crb(TRUTH_AXES, P)
         mc = monte_carlo(P, args.trials)
-        rows.append((name, len(P), schedule(P, lim)[1], b.ttj_sd_deg, b.stj_sd_deg, mc["paper"], mc["ml"], rom_excess(P, rom)))
+        pop = population_rom_excess(P, rom)["inside"]
+        rows.append((name, len(P), schedule(P, lim)[1], b.ttj_sd_deg, b.stj_sd_deg, mc["paper"], mc["ml"], rom_excess(P, rom), pop))
         print(f"  done {name}", flush=True)
-    rms, bnd, n_seq, P_seq = sequential_mc(d_first, rom, lim, T, args.seq_trials)
-    rows.append(("design: sequential (15 s + re-optimised)", n_seq, T, bnd[0], bnd[1], rms["paper"], rms["ml"], rom_excess(P_seq, rom)))
+    rms, bnd, n_seq, P_seq, t_seq, exc = sequential_mc(d_first, rom, lim, T, args.seq_trials)
+    rows.append(("design: sequential (15 s safe + re-optimised)", n_seq, T, bnd[0], bnd[1], rms["paper"], rms["ml"], exc,
+                 math.nan))
 
     print(f"\nTruth {TRUTH_AXES}, paper encoders, budget {T:g} s (settle 0.3 s/pose), ROM DF,PF,INV,EV = "
           f"{rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; {args.trials} trials ({args.seq_trials} for sequential); "
-          f"population design took {t_design:.1f} s\n")
-    print("| pattern | n | time s | CRB TTJ ° | CRB STJ ° | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ | ML/CRB | beyond ROM ° |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          f"design time: one-shot (ROM all) {t_design:.1f} s, one-shot (ROM nominal) {t_design_nom:.1f} s, "
+          f"first stage {t_first:.1f} s, second stage {t_seq:.1f} s (median)\n")
+    print("| pattern | n | time s | CRB TTJ ° | CRB STJ ° | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ "
+          "| ML/CRB TTJ | ML/CRB STJ | beyond ROM ° (truth) | pop. inside |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     ref = rows[0]
-    for name, n, t, bt, bs, pe, ml, ok in rows:
-        ratio = max(ml[0] / bt, ml[1] / bs)
+    for name, n, t, bt, bs, pe, ml, ok, pop in rows:
+        popt = "–" if not math.isfinite(pop) else f"{100 * pop:.0f} %"
         print(f"| {name} | {n} | {t:.1f} | {bt:.3f} | {bs:.3f} | {pe[0]:.3f} | {pe[1]:.3f} | {ml[0]:.3f} | {ml[1]:.3f} "
-              f"| {ratio:.2f} | {ok:.1f} |")
+              f"| {ml[0] / bt:.2f} | {ml[1] / bs:.2f} | {ok:.1f} | {popt} |")
     print("\nImprovement of the ML RMS error over the published paper pattern (TTJ, STJ):")
-    for name, n, t, bt, bs, pe, ml, ok in rows[1:]:
+    for name, n, t, bt, bs, pe, ml, ok, pop in rows[1:]:
         print(f"  {name}: {ref[6][0] / ml[0]:.1f}x, {ref[6][1] / ml[1]:.1f}x  (bound: {ref[3] / bt:.1f}x, {ref[4] / bs:.1f}x)")
 
 
