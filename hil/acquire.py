@@ -25,8 +25,9 @@ cut on entry and the gimbal coasts a consistent distance past the edge (0.37 ± 
 twin, over ±15 % friction spread and several patterns). The telemetry tells which way each count
 was entered, so a gimbal that ended up entering from the other side is approached again (and
 flagged in a comment if it still does). The session says ``# servo_rest: edge-outward``;
-:meth:`hil.encoders.EncoderModel.for_session` reads it and ``identify`` corrects the readings by
-the known offset and weights the gimbals by the remaining spread. That costs one short extra move
+:meth:`hil.encoders.EncoderModel.for_session` reads it and ``identify`` estimates the rest offset
+of each gimbal (the coast differs between the twin, the emulator and a real rig) together with the
+axes, and the spread around it from the residuals, so the reported sd includes both. That costs one short extra move
 per pose (about +35..50 % acquisition time: 25 vs 18 s for the paper pattern) and makes the
 reported sd honest while cutting the axis error several-fold.
 """

@@ -17,10 +17,15 @@ near the *edge* of its count on the side it came from. Read as uniform, that is 
 up to 6× the reported sd). ``hil.acquire`` therefore makes every gimbal enter its final count the
 same way (``approach="outward"``: from a pre-pose two counts nearer neutral, a full-speed
 2-count step; from below for count 0), writes ``# servo_rest: edge-outward`` into the session,
-and :meth:`EncoderModel.for_session` picks the matching model: the gimbal rests
-``EDGE_COAST_COUNTS`` past the entry edge (reading − true = d·(½ − coast) counts, d = +1 for a
-count ≥ 0, −1 below), with the small spread ``EDGE_COAST_SD_COUNTS``. The readings are corrected by
-that known offset (:meth:`EncoderModel.rest_offset_deg`) and weighted by the spread.
+and :meth:`EncoderModel.for_session` picks the matching model: the gimbal rests some coast past
+the entry edge, reading − true = s·δ_g with s = +1 for a count ≥ 0, −1 below
+(:meth:`EncoderModel.rest_signs`) and δ_g = (½ − coast_g)·step. How far it coasts is *not* a
+constant of the firmware: 0.37 ± 0.04 count on the twin (``EDGE_COAST_COUNTS``,
+``EDGE_COAST_SD_COUNTS``), 0.05..0.51 count on the emulator, something else on a real rig. So
+:func:`identification.fit.identify` estimates δ_ψ, δ_θ with the axes (prior: coast uniform over the
+half count past the edge, ``EDGE_COAST_PRIOR_*``) and the spread around it from the residuals; the
+twin's values are only the start and the benchmark's reference. :meth:`EncoderModel.rest_offset_deg`
+(the twin's fixed offset) is still what ``identification.robust`` subtracts.
 """
 from __future__ import annotations
 
@@ -46,6 +51,19 @@ REST_COMMENT = {
 #: entry edge after the motor is switched off (mean, and spread as a standard deviation), in counts
 EDGE_COAST_COUNTS = 0.37
 EDGE_COAST_SD_COUNTS = 0.04
+#: what ``identify`` assumes before it has estimated them (the coast is *not* taken as known: the
+#: emulator's firmware + plant coasts 0.05..0.51 count, a real rig its own): the start of the
+#: per-gimbal rest offset (the twin's coast) and a conservative start of the spread, uniform over
+#: the half count past the entry edge the gimbal can rest in (σ = 0.5/√12 count)
+EDGE_SPREAD_START_COUNTS = 0.5 / math.sqrt(12.0)
+#: prior of the rest offset δ = (½ − coast)·step that ``identify`` estimates per gimbal: the coast
+#: uniform over the half count past the entry edge (mean 0.25 count, sd 0.5/√12 count). The data
+#: pin δ_θ well, δ_ψ only weakly on some patterns, so the prior keeps δ_ψ physical and its
+#: uncertainty (propagated into the axes) bounded
+EDGE_COAST_PRIOR_COUNTS = 0.25
+EDGE_COAST_PRIOR_SD_COUNTS = 0.5 / math.sqrt(12.0)
+#: floor of the estimated spread (a handful of degrees of freedom can make it collapse)
+EDGE_SPREAD_FLOOR_COUNTS = 0.02
 REST_MODELS = ("uniform", "edge-outward")
 
 
@@ -123,6 +141,16 @@ class EncoderModel:
             d = np.where(np.round(r[:, :2] / step) >= 0, 1.0, -1.0)
             out[:, :2] = d * (0.5 - self.edge_coast_counts) * step
         return out
+
+    def rest_signs(self, readings_deg: np.ndarray) -> np.ndarray:
+        """(n, 2) side each gimbal entered its count from, s = ±1: +1 for a count ≥ 0 (entered
+        from below, moving away from neutral or from below for count 0), −1 below; zeros for
+        ``uniform``. The reading error of an ``edge-outward`` gimbal is then s·δ with δ =
+        (½ − coast)·step the same for every sample of that gimbal."""
+        r = np.asarray(readings_deg, float)
+        if self.rest != "edge-outward" or not self.gimbal_counts_per_rev:
+            return np.zeros((len(r), 2))
+        return np.where(np.round(r[:, :2] / self.gimbal_step_deg) >= 0, 1.0, -1.0)
 
     def heel_sigma_mm(self) -> float:
         return self.heel_noise_mm if self.heel_noise_mm > 0 else 0.05

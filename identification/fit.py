@@ -13,6 +13,11 @@ fit statistics). Steps:
 3. Canonical representative of each axis (interfaces.md), mirrored back for a left foot.
 4. Uncertainty from the Gauss-Newton information matrix and the residual variance
    (:mod:`identification.information`).
+
+Sessions that say ``# servo_rest: edge-outward`` (``hil.acquire``'s default) also get the rest
+offset of each gimbal inside its count estimated as two more shared unknowns, with the spread
+around it from the residuals (:class:`_RestFit`; recorded in ``fit.weights.rest``), for either
+estimator. Other sessions are fitted exactly as before.
 """
 from __future__ import annotations
 
@@ -44,6 +49,7 @@ STARTS_DEG = (
 SEARCH_SUBSET = 200
 #: an axis known worse than this (1 σ) is not identified: refuse rather than report it
 MAX_AXIS_SD_DEG = 15.0
+_DEBUG = False   # print the rest-offset iterations
 
 
 @dataclass
@@ -164,10 +170,13 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     check_excitation(session, enc)
     sigma_rad = np.radians(enc.sigma_deg())
     sigma_p = heel_sigma_mm if heel_sigma_mm is not None else enc.heel_sigma_mm()
-    # the readings, less the known part of the reading error (the servo's rest offset in the
-    # count for an edge rest model; zero for the uniform model)
-    meas = np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg])
-    meas = meas - enc.rest_offset_deg(meas)
+    raw = np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg])
+    # edge rest model: the gimbal readings are off by s_i·δ_g (s_i = ±1 the side the count was
+    # entered from, δ_g the rest offset of gimbal g), δ and the spread around it estimated below
+    rest = _RestFit(enc, raw, side) if enc.rest == "edge-outward" and enc.gimbal_counts_per_rev else None
+    if rest is not None:
+        sigma_rad = rest.sigma_rad
+    meas = raw if rest is None else rest.corrected()
     heel = session.heel_mm
     n = session.n
 
@@ -204,6 +213,9 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
             raise SolverFailure(f"{session.source}: Ipopt failed polishing the best start on all {n} samples ({status})")
 
     _, lay = build_solver(n, heel is not None, estimator, True)
+    if rest is not None:
+        x, f, status, meas, sigma_rad, dt = rest.refine(x, heel, sigma_p, d_mm, estimator, lay)
+        total_time += dt
     # --- position bound: did L1 + L2 <= d cut into the fit? ----------------------------------
     if heel is not None:
         l1, l2 = x[lay.aux()]
@@ -217,7 +229,9 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
 
     # --- uncertainty --------------------------------------------------------------------
     p = pack_parameters(np.radians(meas), sigma_rad, heel, sigma_p, d_mm, estimator)
-    cv = info.covariance(x, p, lay, estimator, np.radians(meas), sigma_rad)
+    cv = info.covariance(x, p, lay, estimator, np.radians(meas), sigma_rad,
+                         extra_jac=None if rest is None else rest.jacobian(x, lay, meas, sigma_rad, estimator),
+                         extra_prior=None if rest is None else rest.prior())
     cov_axes = cv["cov"][:4, :4]
     ut = info.axis_uncertainty((x[0], x[1]), cov_axes[:2, :2])
     us = info.axis_uncertainty((x[2], x[3]), cov_axes[2:, 2:])
@@ -278,12 +292,14 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
         "chi2": cv["chi2"],
         "dof": cv["dof"],
         "residual_variance_ratio": cv["s2"],
-        "weights": {"sigma_deg": enc.sigma_deg().round(6).tolist(), "heel_sigma_mm": sigma_p if heel is not None else None,
-                    "rest": enc.rest,
+        "weights": {"sigma_deg": np.degrees(sigma_rad).round(6).tolist(),
+                    "heel_sigma_mm": sigma_p if heel is not None else None,
+                    "rest": {"model": enc.rest} if rest is None else rest.record(cv),
                     "note": ("residuals divided by each measurement's resolution: quantisation step/sqrt(12) (+ noise, play)"
-                             if enc.rest == "uniform" else
-                             "gimbal readings corrected by the servo's rest offset at the entry edge of the count and "
-                             "weighted by its spread; platform: step/sqrt(12) (+ noise, play)")},
+                             if rest is None else
+                             "gimbal readings corrected by s_i*delta_g (s_i = +-1 the side the count was entered from, "
+                             "delta_g = (1/2 - coast) step the rest offset of gimbal g, estimated with the axes) and "
+                             "weighted by the spread estimated from the residuals; platform: step/sqrt(12) (+ noise, play)")},
         "starts": tried,
     }
     if pos_res is not None:
@@ -303,6 +319,150 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     return Identification(model, {"ttj": ut.sd_deg, "stj": us.sd_deg}, {"ttj": ut.ci95_deg, "stj": us.ci95_deg},
                           fit["rms_residual"], fit.get("rms_position_residual_mm"), n, estimator, status, total_time, f,
                           alpha_deg, beta_deg, rot_res, pos_res, cov_axes, tried, lines)
+
+
+class _RestFit:
+    """Per-gimbal servo rest offset of an ``edge-outward`` session, estimated with the axes.
+
+    Each gimbal entered its count from the side s_i = ±1 (:meth:`EncoderModel.rest_signs`) and
+    came to rest ``coast_g`` counts past that edge, so reading − true = s_i·δ_g with
+    δ_g = (½ − coast_g)·step, the same for every sample of gimbal g. δ_ψ, δ_θ are two extra shared
+    unknowns: after the global search on the readings corrected by the start value (the twin's
+    coast), a variable-projection loop alternates a Gauss-Newton step of δ (the α_i, β_i and axes
+    eliminated: the step of the joint problem) with a warm-started re-solve of the main NLP on the
+    corrected readings. The spread of the rest position around the offset is not assumed either:
+    it starts conservative (uniform over the half count past the edge) and is re-estimated each
+    iteration from the gimbal residuals, σ_g² ← σ_g²·Σr²/Σ(1 − h) (h: leverage, so the fitted
+    unknowns' share of the residual is not counted as spread), floored at
+    ``EDGE_SPREAD_FLOOR_COUNTS``; the platform keeps its quantisation σ. The reported covariance
+    marginalises the axes over δ (two more unknowns, two fewer degrees of freedom)."""
+
+    MAX_ITER = 12
+
+    def __init__(self, enc: EncoderModel, raw_deg: np.ndarray, side: str = "right"):
+        from hil.encoders import EDGE_SPREAD_START_COUNTS
+
+        self.enc, self.raw, self.side = enc, raw_deg, side
+        self.step = enc.gimbal_step_deg
+        self.signs = enc.rest_signs(raw_deg)
+        from hil.encoders import EDGE_COAST_PRIOR_COUNTS, EDGE_COAST_PRIOR_SD_COUNTS
+
+        self.prior_delta_counts = 0.5 - EDGE_COAST_PRIOR_COUNTS
+        self.prior_sd_counts = EDGE_COAST_PRIOR_SD_COUNTS
+        self.delta_counts = np.full(2, self.prior_delta_counts)
+        self.extra2 = np.radians(enc.sigma_deg()[:2]) ** 2 - np.radians(self.step * enc.edge_coast_sd_counts) ** 2
+        self.spread_counts = EDGE_SPREAD_START_COUNTS
+        self.iterations = 0
+        self.converged = False
+        self._set_sigma()
+
+    def _set_sigma(self) -> None:
+        s = np.radians(self.enc.sigma_deg())
+        s[:2] = np.sqrt(np.radians(self.step * self.spread_counts) ** 2 + np.maximum(self.extra2, 0.0))
+        self.sigma_rad = s
+
+    def corrected(self) -> np.ndarray:
+        out = self.raw.copy()
+        out[:, :2] -= self.signs * self.delta_counts * self.step
+        return out
+
+    def jacobian(self, x, lay, meas_deg, sigma_rad, estimator) -> np.ndarray:
+        """(n, 3, 2) ∂r_i/∂δ_g with δ in radians (corrected reading = reading − s_i·δ_g)."""
+        n = lay.n
+        Jm = info.measurement_jacobian(estimator).map(n, "serial")(
+            x[:4], x[lay.joint()].reshape(n, 2).T, np.radians(meas_deg).T, sigma_rad)
+        Jm = np.asarray(Jm).reshape(3, n, 3).transpose(1, 0, 2)   # (n, 3 residuals, 3 readings)
+        return -Jm[:, :, :2] * self.signs[:, None, :]
+
+    def prior(self) -> tuple[np.ndarray, np.ndarray]:
+        """(δ − δ₀, sd) of the Gaussian prior on δ, radians (see ``EDGE_COAST_PRIOR_COUNTS``)."""
+        to_rad = math.radians(self.step)
+        return (self.delta_counts - self.prior_delta_counts) * to_rad, np.full(2, self.prior_sd_counts * to_rad)
+
+    def refine(self, x, heel, sigma_p, d_mm, estimator, lay):
+        from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
+
+        total, f, status = 0.0, math.nan, ""
+        meas = self.corrected()
+        k = len(_shared_index_count(lay))
+        for it in range(self.MAX_ITER):
+            p = pack_parameters(np.radians(meas), self.sigma_rad, heel, sigma_p, d_mm, estimator)
+            cv = info.covariance(x, p, lay, estimator, np.radians(meas), self.sigma_rad,
+                                 extra_jac=self.jacobian(x, lay, meas, self.sigma_rad, estimator),
+                                 extra_prior=self.prior())
+            d_step = np.degrees(cv["step_shared"][k:k + 2]) / self.step          # counts
+            # spread from the gimbal residuals, leverage-corrected (ML residual: reading errors / σ)
+            if estimator == "ml":
+                r, h = cv["residual_rot"][:, :2], cv["leverage"][:, :2]
+            else:
+                p_ml = pack_parameters(np.radians(meas), self.sigma_rad, heel, sigma_p, d_mm, "ml")
+                cm = info.covariance(x, p_ml, lay, "ml", np.radians(meas), self.sigma_rad,
+                                     extra_jac=self.jacobian(x, lay, meas, self.sigma_rad, "ml"),
+                                     extra_prior=self.prior())
+                r, h = cm["residual_rot"][:, :2], cm["leverage"][:, :2]
+            ratio = float(np.sum(r ** 2) / max(np.sum(1.0 - h), 1e-9))
+            tot2 = self.sigma_rad[0] ** 2 * ratio - max(self.extra2[0], 0.0)
+            new_spread = max(math.degrees(math.sqrt(max(tot2, 0.0))) / self.step, EDGE_SPREAD_FLOOR_COUNTS)
+            done = np.max(np.abs(d_step)) < 1e-4 and abs(new_spread / self.spread_counts - 1) < 1e-3
+            self.delta_counts = np.clip(self.delta_counts + d_step, -0.5, 0.5)
+            self.spread_counts = new_spread
+            self._set_sigma()
+            self.iterations = it + 1
+            if _DEBUG:
+                print(f"rest it {it}: delta {self.delta_counts.round(4)} step {d_step.round(4)} spread {new_spread:.4f} f {f}")
+            meas = self.corrected()
+            xs, fs, sts, dt = _solve_once(meas, heel, self.sigma_rad, sigma_p, d_mm, estimator, x)
+            total += dt
+            ok = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
+            if sts not in ok:  # warm start failed: the fixed starts again, keep the best
+                warm = (xs, fs, sts) if np.isfinite(fs) else None
+                cand = []
+                for start in STARTS_DEG:
+                    x0 = _x0(_rig_frame_angles(start, self.side), meas, heel)
+                    if heel is not None:
+                        x0[-11:] = x[-11:]
+                    try:
+                        r = _solve_once(meas, heel, self.sigma_rad, sigma_p, d_mm, estimator, x0)
+                    except RuntimeError:
+                        continue
+                    total += r[3]
+                    if r[2] in ok:
+                        cand.append(r[:3])
+                if cand:
+                    xs, fs, sts = min(cand, key=lambda c: c[1])
+                elif warm is not None:  # iteration limit near the optimum: keep it, say so in the status
+                    xs, fs, sts = warm
+                    sts = "Solved_To_Acceptable_Level" if sts == "Maximum_Iterations_Exceeded" else sts
+            if not np.isfinite(fs):
+                raise SolverFailure(f"Ipopt failed re-solving with the estimated servo rest offset ({sts})")
+            x, f, status = xs, fs, sts
+            if done:
+                self.converged = True
+                break
+        return x, f, status, meas, self.sigma_rad, total
+
+    def record(self, cv: dict) -> dict:
+        k = cv["cov"].shape[0] - 2
+        sd = np.degrees(np.sqrt(np.clip(np.diag(cv["cov"])[k:], 0, None))) / self.step
+        return {"model": "edge-outward", "estimated": True,
+                "offset_counts": self.delta_counts.round(4).tolist(),
+                "offset_sd_counts": sd.round(4).tolist(),
+                "coast_counts": (0.5 - self.delta_counts).round(4).tolist(),
+                "spread_sd_counts": round(float(self.spread_counts), 4),
+                "prior_coast_counts": [0.5 - self.prior_delta_counts, round(self.prior_sd_counts, 4)],
+                "spread": "estimated from the gimbal residuals (leverage-corrected), floor "
+                          "EDGE_SPREAD_FLOOR_COUNTS",
+                "entry_side_counts": {"+1": int(np.sum(self.signs[:, 0] > 0) + np.sum(self.signs[:, 1] > 0)),
+                                      "-1": int(np.sum(self.signs < 0))},
+                "iterations": self.iterations, "converged": self.converged,
+                "note": "reading - true = s_i * offset_g (counts), s_i = +1 for a count >= 0 (entered from below), "
+                        "-1 below; coast = 1/2 - offset past the entry edge; (psi, theta)"}
+
+
+def _shared_index_count(lay):
+    from identification.nlp import _shared_indices
+
+    return _shared_indices(lay)
 
 
 def _nearest_on_line(point: np.ndarray, direction: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -100,8 +100,19 @@ def axis_uncertainty(angles_rad: tuple[float, float], cov2: np.ndarray) -> AxisU
                            math.degrees(cone_quantile(C2)), C3)
 
 
+@lru_cache(maxsize=4)
+def measurement_jacobian(estimator: str) -> ca.Function:
+    """``(axes, q, meas, sigma) → ∂r/∂meas`` (3×3) of one sample's whitened orientation residual:
+    how a shift of the readings moves the residual (used for reading offsets estimated as shared
+    unknowns, e.g. the servo's rest offset of :mod:`identification.fit`)."""
+    ax, q, m, sg = ca.SX.sym("a", 4), ca.SX.sym("q", 2), ca.SX.sym("m", 3), ca.SX.sym("s", 3)
+    r = rotation_residual(estimator)(ax, q, m, sg)
+    return ca.Function(f"meas_jac_{estimator}", [ax, q, m, sg], [ca.densify(ca.jacobian(r, m))])
+
+
 def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, meas_rad: np.ndarray,
-               sigma_rad: np.ndarray, scale_by_residual: bool = True) -> dict:
+               sigma_rad: np.ndarray, scale_by_residual: bool = True, extra_jac: np.ndarray | None = None,
+               extra_prior: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Covariance of the shared unknowns (axis angles first, then ab, bc, cP), in O(n).
 
     The Jacobian is block-arrow: sample i's residual r_i depends on the shared s and its own q_i.
@@ -112,6 +123,14 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     ŝ² is the residual variance, unbiased for either estimator (``E[rᵀr] = s²·tr((I − P)Ω)``).
     The two gauge freedoms of the hinge points make S singular; its pseudo-inverse gives the
     (unique) covariance of every estimable quantity, the axes included.
+
+    ``extra_jac`` (n, 3, e): ∂r_i/∂u of the orientation residuals for e further shared unknowns u
+    (appended after the others in ``cov``; e.g. the per-gimbal rest offsets). They count in the
+    degrees of freedom and the axes' covariance is marginalised over them. Also returned: the
+    Gauss-Newton step of the shared unknowns with the α_i, β_i eliminated (``step_shared``) and
+    the leverage of each residual entry (``leverage``, diagonal of the hat matrix, (n, m)), for
+    variance-component estimates. ``extra_prior = (u − u₀, sd)``: a Gaussian prior on those
+    unknowns, counted as e pseudo-observations (information 1/sd², residual (u − u₀)/sd).
     """
     from identification.nlp import _shared_indices
     from identification.residuals import data_size, sample_residual_jacobians
@@ -128,6 +147,11 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     r = np.asarray(r_all).T                                          # (n, m)
     A = np.asarray(Js_all).reshape(m, n, k).transpose(1, 0, 2)       # (n, m, k)
     B = np.asarray(Jq_all).reshape(m, n, 2).transpose(1, 0, 2)       # (n, m, 2)
+    if extra_jac is not None:
+        Ax = np.zeros((n, m, extra_jac.shape[2]))
+        Ax[:, :3, :] = extra_jac
+        A = np.concatenate([A, Ax], axis=2)
+        k += extra_jac.shape[2]
     Om = np.zeros((n, m, m))
     Om[:, :3, :3] = np.array(residual_covariance_blocks(meas_rad, sigma_rad, estimator))
     if lay.positions:
@@ -139,14 +163,25 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     G = A.transpose(0, 2, 1) - C @ B.transpose(0, 2, 1)               # (n, k, m)
     S = np.einsum("nkm,nmj->kj", G, A)                                # Σ Gᵢ Aᵢ = Schur complement
     S = 0.5 * (S + S.T)
+    grad_s = np.einsum("nkm,nm->k", G, r)
+    prior_chi2, n_prior = 0.0, 0
+    if extra_prior is not None:
+        du, psd = (np.asarray(v, float) for v in extra_prior)
+        e = len(du)
+        S[k - e:, k - e:] += np.diag(1.0 / psd ** 2)
+        grad_s[k - e:] += du / psd ** 2
+        prior_chi2, n_prior = float(np.sum((du / psd) ** 2)), e
     w, V = np.linalg.eigh(S)
     tol = max(w.max(), 1e-300) * 1e-11
     good = w > tol
     S_pinv = (V[:, good] / w[good]) @ V[:, good].T
+    step_shared = -S_pinv @ grad_s
+    leverage = (np.einsum("nmi,nij,nmj->nm", B, Hqq_inv, B)
+                + np.einsum("nkm,kj,njm->nm", G, S_pinv, G))
     Om_inv = np.linalg.inv(Om)
-    chi2 = float(np.einsum("ni,nij,nj->", r, Om_inv, r))
+    chi2 = float(np.einsum("ni,nij,nj->", r, Om_inv, r)) + prior_chi2
     n_par = k + 2 * n - (2 if lay.positions else 0)
-    dof = m * n - n_par
+    dof = m * n + n_prior - n_par
     if estimator == "ml":
         s2 = chi2 / dof if (scale_by_residual and dof > 0) else 1.0
         cov = S_pinv
@@ -165,4 +200,5 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
         min_info = 0.0
     return {"cov": cov, "chi2": chi2, "dof": dof, "s2": s2, "residual_rot": r[:, :3],
             "residual_pos": r[:, 3:] if lay.positions else None, "min_axis_information": min_info,
-            "rank_deficit": int(np.sum(~good)) - (2 if lay.positions else 0)}
+            "rank_deficit": int(np.sum(~good)) - (2 if lay.positions else 0),
+            "step_shared": step_shared, "leverage": leverage}

@@ -1,7 +1,9 @@
 """Rig-acquired sessions report an honest uncertainty (issue: χ²/dof 0.36, true STJ error outside the
 95 % cone). Several SimRig acquisitions on the simulated clock, each with its own seed (friction
 spread), hidden axes and sub-count shift of the pattern: the empirical RMS axis error must match
-the mean predicted ``sd_deg`` and most true axes must lie inside the 95 % cones.
+the mean predicted ``sd_deg`` and most true axes must lie inside the 95 % cones. The rest offset
+past the entry edge is estimated per gimbal by ``identify`` (not assumed), so its mean must come
+out near the twin's coast (0.37 count) where the pattern pins it.
 
 Tolerance: with 16 runs the RMS of a 2-D error has a sampling spread of about ±13 % (1 σ), and the
 paper pattern's sd itself is scaled by χ²/dof over only 12 degrees of freedom, so ±35 % is the
@@ -34,7 +36,8 @@ def _run(seed: int, pattern: np.ndarray) -> dict:
     res = identify(s)                                          # the model the session's comments name
     truth = PatientModel(*axes)
     f = res.model.extra["fit"]
-    return {"rest": f["weights"]["rest"], "chi2dof": f["chi2"] / f["dof"], "comments": s.comments,
+    return {"rest": f["weights"]["rest"]["model"], "coast": f["weights"]["rest"].get("coast_counts"),
+            "chi2dof": f["chi2"] / f["dof"], "comments": s.comments,
             "err": (axis_angle_between_deg(res.model.ttj_axis(), truth.ttj_axis()),
                     axis_angle_between_deg(res.model.stj_axis(), truth.stj_axis())),
             "sd": (res.sd_deg["ttj"], res.sd_deg["stj"]), "ci": (res.ci95_deg["ttj"], res.ci95_deg["stj"])}
@@ -46,6 +49,10 @@ def test_rig_acquired_uncertainty_is_calibrated():
     runs = [_run(seed, pattern) for seed in range(RUNS)]
     assert all(REST_COMMENT["edge-outward"] in r["comments"] for r in runs)
     assert all(r["rest"] == "edge-outward" for r in runs)
+    # estimated per gimbal, not assumed: θ is pinned by the data (twin: 0.37); the paper pattern
+    # pins ψ's offset only weakly (sd ≈ 0.14 count), so it stays near the prior (0.25 ± 0.14)
+    coast = np.array([r["coast"] for r in runs]).mean(axis=0)
+    assert abs(coast[1] - 0.37) < 0.08 and 0.1 < coast[0] < 0.5, coast
     err = np.array([r["err"] for r in runs])
     sd = np.array([r["sd"] for r in runs])
     ci = np.array([r["ci"] for r in runs])
@@ -76,4 +83,4 @@ def test_direct_approach_is_recorded_as_such():
     rig = SimRig(realtime=False, seed=1)
     s = acquire(rig, parse_pattern("grid:10:4"), None, echo=None, approach="direct")
     assert REST_COMMENT["edge-direct"] in s.comments
-    assert identify(s).model.extra["fit"]["weights"]["rest"] == "uniform"
+    assert identify(s).model.extra["fit"]["weights"]["rest"] == {"model": "uniform"}
