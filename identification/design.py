@@ -184,14 +184,37 @@ def order_tour(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0)) -
     return np.array(tour[1:-1]) - 1
 
 
+#: extra time at the outward approach's pre-pose, s (hil.acquire waits for a 40 ms steady reading
+#: there; measured on the sim twin, the two legs plus SETTLE_S already cover it)
+PRE_SETTLE_S = 0.0
+
+
+def _pre_pose(p: np.ndarray) -> np.ndarray:
+    """Pre-pose of ``hil.acquire``'s outward approach: PRE_COUNTS counts nearer neutral, per gimbal."""
+    from hil.acquire import PRE_COUNTS
+    from hil.encoders import GIMBAL_COUNTS_PER_REV
+
+    step = 360.0 / GIMBAL_COUNTS_PER_REV
+    c = np.round(np.asarray(p, float) / step)
+    return c * step - np.where(c >= 0, 1.0, -1.0) * PRE_COUNTS * step
+
+
 def schedule(poses_deg: np.ndarray, limits: RigLimits, settle_s: float = SETTLE_S,
-             start_deg=(0.0, 0.0)) -> tuple[np.ndarray, float]:
-    """Planned arrival time at each pose (s) and the total time including the return to neutral."""
+             start_deg=(0.0, 0.0), approach: str = "outward") -> tuple[np.ndarray, float]:
+    """Planned arrival time at each pose (s) and the total time including the return to neutral.
+
+    ``approach`` follows ``hil.acquire``: ``outward`` (its default) first goes to a pre-pose two
+    counts nearer neutral and steps into the count from there, so each pose costs two moves.
+    """
     t = 0.0
     prev = np.asarray(start_deg, float)
     arrive = []
     for p in np.asarray(poses_deg, float):
-        t += move_time(prev, p, limits)
+        if approach == "outward":
+            pre = _pre_pose(p)
+            t += move_time(prev, pre, limits) + PRE_SETTLE_S + move_time(pre, p, limits)
+        else:
+            t += move_time(prev, p, limits)
         arrive.append(t)
         t += settle_s
         prev = p

@@ -11,7 +11,7 @@ def test_design_cli_writes_pattern(tmp_path, capsys):
     rc, so, se = run_cli(["design", "--duration-s", "15", "--prior", "nominal", "--no-refine", "--out", out], capsys)
     assert rc == 0, se
     P = parse_pattern(str(out))
-    assert len(P) >= 8 and np.all(np.abs(P) <= 35)
+    assert len(P) >= 6 and np.all(np.abs(P) <= 35)
     header = [l for l in out.read_text().splitlines() if not l.startswith("#")][0]
     assert header.split(",") == ["psi_deg", "theta_deg", "t_s"]
     assert "predicted axis error" in so

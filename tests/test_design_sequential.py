@@ -38,7 +38,7 @@ def test_cli_two_stage_adds_the_first_session(tmp_path, capsys):
     assert rc == 0, se
     assert "stage 1 of 2" in so and "--session" in so and "inside the ROM" in so
     rest_s = float(re.search(r"--duration-s ([0-9.]+)", so).group(1))
-    assert 29 < rest_s < 31
+    assert 29 < rest_s < 32  # budget minus what the first pattern really takes (at most its 10 s)
     s1 = tmp_path / "s1.csv"
     assert run_cli(["simulate", "--axes", ",".join(map(str, TRUTH)), "--pattern", first, "--out", s1], capsys)[0] == 0
     m1 = tmp_path / "m1.json"
