@@ -21,6 +21,7 @@ estimator. Other sessions are fitted exactly as before.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -49,7 +50,7 @@ STARTS_DEG = (
 SEARCH_SUBSET = 200
 #: an axis known worse than this (1 σ) is not identified: refuse rather than report it
 MAX_AXIS_SD_DEG = 15.0
-_DEBUG = False   # print the rest-offset iterations
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -408,8 +409,8 @@ class _RestFit:
             self.spread_counts = new_spread
             self._set_sigma()
             self.iterations = it + 1
-            if _DEBUG:
-                print(f"rest it {it}: delta {self.delta_counts.round(4)} step {d_step.round(4)} spread {new_spread:.4f} f {f}")
+            log.debug("rest offset iteration %d: delta %s counts, step %s, spread %.4f, f %.6g",
+                      it, self.delta_counts.round(4), d_step.round(4), new_spread, f)
             meas = self.corrected()
             xs, fs, sts, dt = _solve_once(meas, heel, self.sigma_rad, sigma_p, d_mm, estimator, x)
             total += dt
