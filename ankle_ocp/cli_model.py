@@ -20,7 +20,7 @@ def run(args: argparse.Namespace) -> int:
     from ankle_ocp.pinocchio_model import to_urdf
 
     model = PatientModel.load(args.model)
-    out = output_path(args.out, args.force)
+    out = output_path(args.out, args.force, default_name="model.urdf")
     out.write_text(to_urdf(model))
     print(f"wrote {out}")
     return 0

@@ -27,9 +27,17 @@ def parse_axes(text: str, option: str = "--axes") -> tuple[float, float, float, 
     return tuple(vals)  # type: ignore[return-value]
 
 
-def output_path(path: str | Path, force: bool, option: str = "--out") -> Path:
-    """Refuse to overwrite an existing file unless ``--force``: recorded data is never lost."""
+def output_path(path: str | Path, force: bool, option: str = "--out", default_name: str | None = None) -> Path:
+    """Refuse to overwrite an existing file unless ``--force``: recorded data is never lost.
+
+    With ``default_name``, a folder (an existing directory, or a path ending in ``/``) means "the
+    session folder": the stage's standard file name inside it (``session.csv``, ``model.json``,
+    ``plan.csv``, ``run_log.csv``; see :mod:`ankle_ocp.session_folder`).
+    """
     p = Path(path)
+    if default_name and (p.is_dir() or str(path).endswith(("/", "\\"))):
+        p.mkdir(parents=True, exist_ok=True)
+        p = p / default_name
     if p.exists() and not force:
         raise BadInput("already exists; pass --force to overwrite it", file=str(p), where=option)
     if p.exists() and p.is_dir():

@@ -174,7 +174,7 @@ def run_cmd(args: argparse.Namespace) -> int:
     limits = RigLimits.load(args.rig_config)
     plan_path = Path(args.plan)
     plan = read_plan(plan_path, limits)
-    log_path = output_path(args.log, args.force, "--log")
+    log_path = output_path(args.log, args.force, "--log", default_name="run_log.csv")
     if log_path.resolve() == plan_path.resolve():
         raise BadInput("the log would overwrite the plan", file=str(log_path), where="--log")
     model, model_src = _find_model(plan_path, args.model)
@@ -204,7 +204,7 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
     pattern = check_pattern(parse_pattern(args.pattern), limits)
-    out = output_path(args.out, args.force)
+    out = output_path(args.out, args.force, default_name="session.csv")
     comments = []
     if args.rig in SIM_SPECS:
         comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")

@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from identification.session import write_session
 
     axes = parse_axes(args.axes)
-    out = output_path(args.out, args.force)
+    out = output_path(args.out, args.force, default_name="session.csv")
     pattern = parse_pattern(args.pattern)
     kw = dict(noise_deg=args.noise_deg, backlash_deg=args.backlash_deg, heel_noise_mm=args.heel_noise_mm)
     enc = EncoderModel.paper(**kw) if args.encoders == "paper" else EncoderModel(None, None, **kw)

@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from identification.session import read_session
     from identification.report_text import summary
 
-    out = output_path(args.out, args.force)
+    out = output_path(args.out, args.force, default_name="model.json")
     session = read_session(args.session)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"

@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
 
         s1 = read_session(args.session)
         done = np.column_stack([s1.psi_deg, s1.theta_deg])
-    out = output_path(args.out, args.force)
+    out = output_path(args.out, args.force, default_name="pattern.csv")
     kw = dict(encoders=enc, prior_kind=kind, settle_s=settle, min_spacing_deg=spacing, refine=not args.no_refine,
               rom_on=args.rom_on)
     if model is not None:

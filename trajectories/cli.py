@@ -33,6 +33,11 @@ def run_plan(args: argparse.Namespace) -> int:
     from trajectories.protocol import Protocol
 
     out = Path(args.out)
+    folder = None
+    if out.is_dir() or str(args.out).endswith(("/", "\\")):  # a session folder: standard names inside
+        folder = out
+        folder.mkdir(parents=True, exist_ok=True)
+        out = folder / "plan.csv"
     outputs = [out, summary_path(out)] + ([Path(args.plot)] if args.plot else [])
     if not args.force:
         for o in outputs:
@@ -50,6 +55,13 @@ def run_plan(args: argparse.Namespace) -> int:
     plan.summary["rig"] = str(args.rig) if args.rig else "built-in defaults"
     write_plan(plan, out)
     write_summary(plan, summary_path(out))
+    if folder is not None:  # keep the protocol beside the plan, as the report expects
+        from trajectories.protocol import DEFAULT_PROTOCOL
+
+        proto_copy = folder / "protocol.toml"
+        src = Path(args.protocol) if args.protocol else DEFAULT_PROTOCOL
+        if not proto_copy.exists() or (args.force and proto_copy.resolve() != src.resolve()):
+            proto_copy.write_text(src.read_text())
     if args.plot:
         from trajectories.plot import plot_plan
         plot_plan(plan, args.plot, model=model, rom=protocol.rom)
