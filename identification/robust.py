@@ -37,7 +37,7 @@ import numpy as np
 from ankle_ocp import kinematics as kin
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, canonical_axis
-from hil.encoders import EncoderModel
+from hil.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from hil.twin import ChainError, ClosedChain
 from identification.residuals import rotation_residual
 from identification.session import Session
@@ -158,12 +158,20 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
                           session.comments)  # orientation only (positions: use identification.fit)
     enc = encoders or EncoderModel.for_session(session.comments)
     check_excitation(session, enc)
-    enc_w = replace(enc, backlash_deg=0.0) if play else enc
-    sig = np.radians(enc_w.sigma_deg())
     meas_deg = np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg])
-    meas_deg = meas_deg - enc.rest_offset_deg(meas_deg)     # servo rest offset (edge rest models)
     n = session.n
-    dirs = approach_directions(session) if play else np.zeros((n, 2))
+    edge = enc.rest == "edge-outward"
+    if edge:
+        # servo rest of an outward-approach session: reading − true = s·δ per gimbal with s the known
+        # entry side. δ is not assumed (it is the rig's own coast): the play parameters estimate it,
+        # and the gimbals are weighted by the conservative spread (uniform over half a count)
+        play = True
+        enc_w = replace(enc, edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
+        dirs = enc.rest_signs(meas_deg)
+    else:
+        enc_w = replace(enc, backlash_deg=0.0) if play else enc
+        dirs = approach_directions(session) if play else np.zeros((n, 2))
+    sig = np.radians(enc_w.sigma_deg())
     p = np.concatenate([np.radians(meas_deg).reshape(-1), sig, dirs.reshape(-1)])
     nx = 4 + 2 * n + (2 if play else 0)
     lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
