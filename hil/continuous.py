@@ -61,6 +61,17 @@ def sweep_path(poses_deg: np.ndarray, limits: RigLimits | None = None) -> tuple[
     return np.concatenate(ts), np.vstack(ps)
 
 
+def _arrival_times(poses_deg: np.ndarray, limits: RigLimits | None = None) -> np.ndarray:
+    """Times at which :func:`sweep_path` reaches each pose (and finally neutral), from t = 0."""
+    lim = limits or RigLimits()
+    state, t0, out = GimbalState.at_rest((0.0, 0.0)), 0.0, [0.0]
+    for target in list(np.asarray(poses_deg, float)) + [np.zeros(2)]:
+        t0 += move_to(state, GimbalState.at_rest(target), lim).t[-1]
+        out.append(t0)
+        state = GimbalState.at_rest(target)
+    return np.array(out)
+
+
 def simulate_telemetry(truth: PatientModel, poses_deg: np.ndarray, lag_s: float = 0.04,
                        encoders: EncoderModel | None = None, limits: RigLimits | None = None,
                        seed: int = 0) -> tuple[Telemetry, dict]:
@@ -68,6 +79,14 @@ def simulate_telemetry(truth: PatientModel, poses_deg: np.ndarray, lag_s: float 
     enc = encoders or EncoderModel.paper()
     rng = np.random.default_rng(seed)
     t, path = sweep_path(poses_deg, limits)
+    if enc.gimbal_counts_per_rev:
+        # servo tracking: the gimbals reach each pose only within the firmware's dead band (± half a
+        # count, different every run), and move linearly between those errors along the sweep
+        knots = _arrival_times(poses_deg, limits)
+        h = enc.gimbal_step_deg / 2
+        err = rng.uniform(-h, h, (len(knots), 2))
+        err[0] = 0.0  # starts at the zeroed neutral pose
+        path = path + np.column_stack([np.interp(t, knots, err[:, i]) for i in (0, 1)])
     chain = ClosedChain(truth.ttj_axis_rig(), truth.stj_axis_rig())
     poses = chain.solve_path(path[:, 0], path[:, 1])
     phi = np.array([p.phi_deg for p in poses])
