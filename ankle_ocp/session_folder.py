@@ -16,7 +16,6 @@ Any file may be missing (a stage not run yet); :meth:`SessionFolder.stages` says
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 from dataclasses import dataclass, field
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from ankle_ocp.csvtext import read_text, split_rows
 from ankle_ocp.errors import BadInput
 
 FILES = {
@@ -150,21 +150,8 @@ def read_run_log(path: str | Path) -> RunLog:
     """
     path = Path(path)
     src = str(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise BadInput("no such file", file=src) from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise BadInput(f"cannot read run log ({exc.__class__.__name__})", file=src) from None
-    comments, rows = [], []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s:
-            continue
-        if s.startswith("#"):
-            comments.append(s[1:].strip())
-            continue
-        rows.append((lineno, next(csv.reader([line]))))
+    text = read_text(path, "run log")
+    comments, rows = split_rows(text)
     if not rows:
         raise BadInput("empty run log (expected a header row with " + ", ".join(RUN_LOG_REQUIRED) + ")", file=src)
     hline, header = rows[0]

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import csv
 import difflib
-import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ankle_ocp.csvtext import read_text, split_rows
 from ankle_ocp.errors import BadInput
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
@@ -83,27 +83,7 @@ def read_session(path: str | Path) -> Session:
     """Read and validate a session CSV; raise :class:`BadInput` naming the row/column at fault."""
     path = Path(path)
     src = str(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise BadInput("no such file", file=src) from None
-    except (IsADirectoryError, PermissionError) as exc:
-        raise BadInput(f"cannot read ({exc.__class__.__name__})", file=src) from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise BadInput("not a text CSV file (cannot decode as UTF-8)", file=src) from None
-
-    comments: list[str] = []
-    rows: list[tuple[int, list[str]]] = []
-    for lineno, line in enumerate(io.StringIO(text), start=1):
-        s = line.strip()
-        if not s:
-            continue
-        if s.startswith("#"):
-            comments.append(s[1:].strip())
-            continue
-        rows.append((lineno, next(csv.reader([line]))))
+    comments, rows = split_rows(read_text(path, "session CSV"))
     if not rows:
         raise BadInput("empty file: expected a header row with psi_deg, theta_deg, phi_deg and one row per sample", file=src)
 

@@ -1,0 +1,40 @@
+"""Reading the project's CSV files (session, plan, run log) with the same clear errors.
+
+Each stage validates its own columns; what they share is here: a missing or unreadable file is
+bad input naming the file, ``#`` lines are comments, blank lines are skipped, and every row keeps
+its line number so a message can point at it.
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from ankle_ocp.errors import BadInput
+
+
+def read_text(path: str | Path, what: str) -> str:
+    """The file's text (UTF-8, a BOM tolerated); :class:`BadInput` naming the file otherwise."""
+    src = str(path)
+    try:
+        return Path(path).read_bytes().decode("utf-8-sig")
+    except FileNotFoundError:
+        raise BadInput("no such file", file=src) from None
+    except (IsADirectoryError, PermissionError) as exc:
+        raise BadInput(f"cannot read {what} ({exc.__class__.__name__})", file=src) from None
+    except UnicodeDecodeError:
+        raise BadInput(f"not a text CSV file (cannot decode as UTF-8): expected a {what}", file=src) from None
+
+
+def split_rows(text: str) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """``#`` comment lines (without the ``#``) and the CSV rows as (line number, cells)."""
+    comments: list[str] = []
+    rows: list[tuple[int, list[str]]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s:
+            continue
+        if s.startswith("#"):
+            comments.append(s[1:].strip())
+            continue
+        rows.append((lineno, next(csv.reader([line]))))
+    return comments, rows
