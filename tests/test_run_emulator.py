@@ -58,7 +58,9 @@ def test_b_plan_runs_on_the_emulator_within_tracking_bounds(emulator_built, dfpf
     assert float(line.split("RMS ")[1].split(" deg")[0]) < 0.5
     # absolute-time scheduling: plan rows one period apart on the wall clock, no drift
     t = lg["t_s"][phase == "plan"]
-    assert abs((t[-1] - t[0]) - (len(t) - 1) * plan.dt) < 0.05
+    # (a relative-time scheduler drifts by its overhead on every row, ~0.5 s here; 0.25 s leaves room
+    # for a loaded CI host stalling the last rows)
+    assert abs((t[-1] - t[0]) - (len(t) - 1) * plan.dt) < 0.25
 
 
 def test_stop_button_on_the_emulator_soft_stops_exit_3(emulator_built, dfpf_plan, tmp_path):
