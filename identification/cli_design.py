@@ -51,6 +51,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rom-on", choices=("all", "nominal"), default="all",
                    help="safety criterion: all = the poses stay inside the ROM for the prior's mean and for each "
                         "of its mean +-2 sd points (default); nominal = for the mean only")
+    p.add_argument("--rest-model", choices=("edge-outward", "uniform"), default=None,
+                   help="where the gimbals rest inside their counts, for the bound: edge-outward = acquire's default "
+                        "outward approach (reading off by +-delta per gimbal, delta estimated with the axes and "
+                        "marginalised here, plus a spread); uniform = anywhere in the count (simulate, "
+                        "--approach direct). Default: the --session's '# servo_rest:' line, else edge-outward")
+    p.add_argument("--rest-spread-counts", type=_float, default=None,
+                   help="edge-outward: sd of the rest position around its offset, in gimbal counts (default "
+                        "0.144 = uniform over the half count past the entry edge, conservative: the sim twin "
+                        "rests within 0.04, the emulator 0.02-0.21)")
     p.add_argument("--noise-deg", type=_float, default=0.0, help="extra reading noise to assume (deg)")
     p.add_argument("--backlash-deg", type=_float, default=0.0, help="gimbal play to assume (deg)")
     p.add_argument("--no-refine", action="store_true", help="greedy design only (skip the Ipopt refinement)")
@@ -79,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from hil.encoders import EncoderModel
+    from hil.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
     from hil.patterns import paper_pattern
     from identification.design import (MIN_SPACING_DEG, SETTLE_S, Rom, design, population_rom_excess,
                                        rom_excess_deg, write_pattern_csv)
@@ -103,8 +112,10 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput(f"expected a number >= 0, got {v:g}", where=name)
     if args.session and not args.model:
         raise BadInput("--session needs --model (the model identified from that session)", where="--session")
+    spread = EDGE_SPREAD_START_COUNTS if args.rest_spread_counts is None else args.rest_spread_counts
+    if not (math.isfinite(spread) and 0 < spread <= 0.5):
+        raise BadInput(f"expected a spread in (0, 0.5] counts, got {spread:g}", where="--rest-spread-counts")
     limits = RigLimits.load(args.rig)
-    enc = EncoderModel.paper(noise_deg=args.noise_deg, backlash_deg=args.backlash_deg)
     prior, kind = DEFAULT_PRIOR, ("cubature+mean" if args.prior == "population" else "mean")
     model = done = None
     if args.model:
@@ -121,6 +132,13 @@ def run(args: argparse.Namespace) -> int:
 
         s1 = read_session(args.session)
         done = np.column_stack([s1.psi_deg, s1.theta_deg])
+    rest = args.rest_model or (EncoderModel.for_session(s1.comments).rest if args.session else "edge-outward")
+    enc = EncoderModel.paper(noise_deg=args.noise_deg, backlash_deg=args.backlash_deg, rest=rest,
+                             **({"edge_coast_sd_counts": spread} if rest == "edge-outward" else {}))
+    rest_line = ("measurement model: rest_model=edge-outward (acquire --approach outward): gimbal reading off by "
+                 f"s*delta_g (delta_g unknown per gimbal, marginalised) + spread {spread:.3g} counts; platform "
+                 "step/sqrt(12)" if rest == "edge-outward" else
+                 "measurement model: rest_model=uniform: every reading uniform within its count (step/sqrt(12))")
     out = output_path(args.out, args.force, default_name="pattern.csv")
     kw = dict(encoders=enc, prior_kind=kind, settle_s=settle, min_spacing_deg=spacing, refine=not args.no_refine,
               rom_on=args.rom_on)
@@ -158,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
         f"rom_deg DF,PF,INV,EV = {rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; duration budget {budget:g} s; "
         f"settle {settle:g} s; min spacing {spacing:g} deg",
         f"safety criterion: every pose {crit} (rom_on={args.rom_on}); nominal excess {nom_excess:.2f} deg",
+        rest_line,
         pop_line,
         f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = "
         + ",".join(f"{v:.2f}" for v in prior.mean_deg) + " sd = " + ",".join(f"{v:.2f}" for v in prior.sd_deg),
@@ -180,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
     a, b = d.joint_range_deg["alpha"], d.joint_range_deg["beta"]
     print(f"  nominal joint angles: alpha {a[0]:.1f}..{a[1]:.1f} deg, beta {b[0]:.1f}..{b[1]:.1f} deg")
     print(f"safety: every pose {crit}; {pop_line}")
+    print(rest_line)
     if model is not None and done is None:
         print("warning: no --session given: the information already collected is not added to this design "
               "(give the first SESSION.csv with --session)", file=sys.stderr)

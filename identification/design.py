@@ -31,6 +31,13 @@ by 2-opt on the exact ruckig move times, ending back at neutral. The initial gue
 (sequential A-optimal) selection from a candidate grid of feasible poses (the closed chain solved
 for the whole grid at once, :func:`chain_batch`); Ipopt then moves each pose within ±3° of it.
 
+The bound is that of the measurement model ``encoders`` (:mod:`identification.fisher`): uniform
+quantisation, or for ``hil.acquire``'s default outward approach the ``edge-outward`` rest model,
+in which each gimbal reads off by ±δ_g (the side it entered the count from) plus a small spread,
+δ_ψ, δ_θ marginalised as two shared nuisance unknowns (the information matrices are then 6×6 and
+the objective takes the axes' block of their inverse). The entry signs are fixed at the greedy
+poses during the Ipopt refinement; every evaluation afterwards uses each pose's own signs.
+
 With the population prior and this criterion a one-shot design is conservative (a broad prior
 leaves little room inside everybody's ROM), so the default workflow of ``ankle-ocp design`` is
 two-stage: a short safe first pattern, then :mod:`identification.sequential` re-optimises the rest
@@ -57,7 +64,9 @@ from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.model import PatientModel
 from hil.encoders import EncoderModel
 from hil.twin import ChainError, ClosedChain
-from identification.fisher import DEFAULT_PRIOR, AxisPrior, axis_variances, information, sample_information
+from identification.fisher import (DEFAULT_PRIOR, AxisPrior, axis_variances, joint_information, pose_signs,
+                                   rest_prior_information, sample_information, sample_information_rest,
+                                   shared_size)
 from trajectories.limits import RigLimits
 
 #: default settle time at each pose after the jerk-limited move has ended (servo dead band), s
@@ -336,19 +345,28 @@ def candidate_poses(prior_pts: np.ndarray, rom: Rom, limits: RigLimits, step_deg
 def _greedy(cand: np.ndarray, states: np.ndarray, prior_pts: np.ndarray, w: np.ndarray, n: int,
             enc: EncoderModel, F0: np.ndarray | None, min_spacing_deg: float,
             axis_weights: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
-    """Sequential A-optimal selection of n candidates (rank-3 updates), respecting the spacing."""
+    """Sequential A-optimal selection of n candidates (rank-3 updates), respecting the spacing.
+
+    The information is about the shared unknowns (:func:`~identification.fisher.shared_size`: the
+    axis angles, plus the rest offsets δ for an edge-outward rest model, whose prior is in ``F0``
+    or added here); the score is the weighted axis variance of its inverse (δ marginalised)."""
     k, m = len(prior_pts), len(cand)
+    p = shared_size(enc)
     sig = np.radians(enc.sigma_deg())
-    f = sample_information().map(m)
-    Fi = np.empty((k, m, 4, 4))
+    sg = pose_signs(enc, cand).T
+    f = (sample_information() if p == 4 else sample_information_rest()).map(m)
+    Fi = np.empty((k, m, p, p))
     for j, ax in enumerate(prior_pts):
         meas = np.column_stack([np.radians(cand), states[j, :, 2]])
-        Fm = np.asarray(f(np.radians(ax), states[j, :, :2].T, meas.T, sig))
-        Fi[j] = Fm.reshape(4, m, 4).transpose(1, 0, 2)
-    F = np.array([F0[j] if F0 is not None else 1e-6 * np.eye(4) for j in range(k)])
+        args = (np.radians(ax), states[j, :, :2].T, meas.T, sig) + ((sg,) if p == 6 else ())
+        Fm = np.asarray(f(*args))
+        Fi[j] = Fm.reshape(p, m, p).transpose(1, 0, 2)
+    base = rest_prior_information(enc) + 1e-6 * np.eye(p)
+    F = np.array([F0[j] if F0 is not None else base for j in range(k)])
     axr = np.radians(prior_pts)
-    wt = np.stack([np.ones(k), np.cos(axr[:, 0]) ** 2, np.ones(k), np.cos(axr[:, 2]) ** 2], axis=1)
-    wt = wt * np.repeat(np.asarray(axis_weights, float), 2)[None, :]
+    wt = np.zeros((k, p))
+    wt[:, :4] = np.stack([np.ones(k), np.cos(axr[:, 0]) ** 2, np.ones(k), np.cos(axr[:, 2]) ** 2], axis=1)
+    wt[:, :4] *= np.repeat(np.asarray(axis_weights, float), 2)[None, :]
     chosen = []
     ok = np.ones(m, bool)
     for _ in range(n):
@@ -368,24 +386,31 @@ def _greedy(cand: np.ndarray, states: np.ndarray, prior_pts: np.ndarray, w: np.n
 
 
 @lru_cache(maxsize=None)
-def _fsum(n: int) -> ca.Function:
-    """Sum of n per-sample informations (``sample_information`` mapped, reduced over the samples)."""
-    return sample_information().map("fsum", "serial", n, [0, 3], [0])
+def _fsum(n: int, p: int = 4) -> ca.Function:
+    """Sum of n per-sample informations (``sample_information`` mapped, reduced over the samples;
+    p = 6: ``sample_information_rest``, whose entry signs are per sample)."""
+    if p == 4:
+        return sample_information().map("fsum", "serial", n, [0, 3], [0])
+    return sample_information_rest().map("fsum_rest", "serial", n, [0, 3], [0])
 
 
 @lru_cache(maxsize=32)
-def _node_functions(n: int, axis_weights: tuple[float, float], sig: tuple[float, float, float]
+def _node_functions(n: int, axis_weights: tuple[float, float], sig: tuple[float, float, float], p: int = 4
                     ) -> tuple[ca.Function, ca.Function]:
     """SX functions of one prior node over n poses: the weighted axis variance (deg²) of
-    ``F₀ + Σᵢ F(axes, poseᵢ)`` and the closed-chain residuals (3n)."""
+    ``F₀ + Σᵢ F(axes, poseᵢ)`` (p×p; p = 6 with the rest offsets δ, marginalised by taking the
+    axes' block of the inverse; the entry signs are an input, fixed during a solve) and the
+    closed-chain residuals (3n)."""
     P = ca.SX.sym("P", 2, n)
     Q = ca.SX.sym("Q", 3, n)
     ax = ca.SX.sym("ax", 4)
-    F0 = ca.SX.sym("F0", 4, 4)
-    F = F0 + _fsum(n)(ax, Q[0:2, :], ca.vertcat(P, Q[2, :]), ca.DM(sig))
-    C = ca.solve(F, ca.SX.eye(4))
+    F0 = ca.SX.sym("F0", p, p)
+    Sg = ca.SX.sym("signs", 2, n)
+    args = (ax, Q[0:2, :], ca.vertcat(P, Q[2, :]), ca.DM(sig)) + ((Sg,) if p == 6 else ())
+    F = F0 + _fsum(n, p)(*args)
+    C = ca.solve(F, ca.SX.eye(p))
     vt, vs = axis_variances(C, ax)
-    obj = ca.Function("node_obj", [P, Q, ax, F0], [(axis_weights[0] * vt + axis_weights[1] * vs) * (180 / math.pi) ** 2])
+    obj = ca.Function("node_obj", [P, Q, ax, F0, Sg], [(axis_weights[0] * vt + axis_weights[1] * vs) * (180 / math.pi) ** 2])
     T, S = kin.axis_from_angles(ax[0], ax[1]), kin.axis_from_angles(ax[2], ax[3])
     res = [kin.rotation_error(kin.platform_rotation(P[0, i], P[1, i], Q[2, i]), kin.foot_rotation(T, S, Q[0, i], Q[1, i]))
            for i in range(n)]
@@ -413,9 +438,13 @@ def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.
     """Refine the poses with Ipopt (see module docstring). ``prior_pts[0]`` carries the ROM constraint."""
     n, k = len(init_deg), len(prior_pts)
     sig = np.radians(enc.sigma_deg())
+    p = shared_size(enc)
+    # the sides the gimbals enter their counts from, fixed at the initial poses for the solve
+    # (a pose that crosses zero flips them: the result is re-evaluated with its own signs)
+    sg = ca.DM(pose_signs(enc, init_deg).T)
     # one SX function per prior node for the objective and for the chain (built once per n and
     # cached), glued by a small MX graph of k calls: cheap to build and cheap to differentiate
-    obj_f, chain_f = _node_functions(n, tuple(float(v) for v in axis_weights), tuple(float(v) for v in sig))
+    obj_f, chain_f = _node_functions(n, tuple(float(v) for v in axis_weights), tuple(float(v) for v in sig), p)
     nx = 2 * n + 3 * n * k
     xm = ca.MX.sym("x", nx)
     off = 2 * n
@@ -428,8 +457,8 @@ def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.
     g, lbg, ubg = [], [], []
     for j in range(k):
         ax = ca.DM(np.radians(prior_pts[j]))
-        f0 = ca.DM(F0[j]) if F0 is not None else ca.DM.zeros(4, 4)
-        J = J + float(w[j]) * obj_f(P, Q[j], ax, f0)
+        f0 = ca.DM(F0[j]) if F0 is not None else ca.DM(rest_prior_information(enc))
+        J = J + float(w[j]) * obj_f(P, Q[j], ax, f0, sg)
         g.append(chain_f(Ps, Qs[j], ax))
         lbg += [0.0] * (3 * n)
         ubg += [0.0] * (3 * n)
@@ -500,11 +529,11 @@ class Design:
 
 def _evaluate(poses: np.ndarray, prior_pts: np.ndarray, w: np.ndarray, enc: EncoderModel,
               F0: np.ndarray | None = None, axis_weights: tuple[float, float] = (1.0, 1.0)) -> tuple[dict, dict, float]:
-    """(prior-RMS bound, nominal bound, design objective in deg²) of the poses."""
+    """(prior-RMS bound, nominal bound, design objective in deg²) of the poses (δ marginalised)."""
     vt = vs = 0.0
     nom = None
     for j, (ax, wj) in enumerate(zip(prior_pts, w)):
-        F = information(ax, poses, enc) + (F0[j] if F0 is not None else 0)
+        F = joint_information(ax, poses, enc) + (F0[j] if F0 is not None else rest_prior_information(enc))
         C = np.linalg.inv(F)
         t2, s2 = axis_variances(C, np.radians(ax))
         if j == 0:
@@ -533,8 +562,14 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
            progress=None) -> Design:
     """Choose and order the poses of a stop-and-go acquisition that fits ``duration_s``.
 
-    ``F0`` (k, 4, 4): information already gathered, per prior point (sequential design), for the
-    prior in the right-foot frame (for ``side="left"``: of the mirrored poses, see below).
+    ``encoders``: the measurement model the bound assumes (default the paper's encoders with
+    uniform quantisation; ``ankle-ocp design`` defaults to the ``edge-outward`` rest model of
+    ``hil.acquire``'s outward approach, whose per-gimbal rest offsets δ are marginalised).
+
+    ``F0`` (k, p, p): information already gathered about the shared unknowns (p = 4 axis angles,
+    6 with the rest offsets δ, including their prior once: :func:`identification.sequential.
+    acquired_information`), per prior point (sequential design), for the prior in the right-foot
+    frame (for ``side="left"``: of the mirrored poses, see below).
 
     Safety criterion (``rom_on``): ``"all"`` (default) — every pose keeps the joint angles inside
     the ROM for *every* point of the prior set (the mean and the cubature points at mean ± 2σ along
@@ -638,7 +673,8 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
                   {"tried": tried, "status": status, "n_candidates": len(cand), "prior_points": pts.tolist(),
                    "prior_weights": w.tolist(), "settle_s": settle_s, "solve_time_s": time.perf_counter() - t_start,
                    "rom_deg": [rom.df, rom.pf, rom.inv, rom.ev], "min_spacing_deg": min_spacing_deg,
-                   "rom_on": rom_on, "side": "right"})
+                   "rom_on": rom_on, "side": "right", "rest": enc.rest,
+                   "rest_spread_counts": (enc.edge_coast_sd_counts if enc.rest == "edge-outward" else None)})
 
 
 def rom_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right") -> float:

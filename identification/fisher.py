@@ -19,6 +19,23 @@ tabulates) is ``sd_T² = C₀₀ + cos²θz·C₁₁`` (tangent plane of T), lik
 symbolic :func:`sample_information` is used numerically here and inside the design NLP
 (:mod:`identification.design`), where the poses are decision variables.
 
+**Servo rest (``EncoderModel.rest == "edge-outward"``, what ``hil.acquire``'s default outward
+approach produces).** Each gimbal reading is then off by ``sᵢ·δ_g + eᵢ``: sᵢ = ±1 the side the
+count was entered from (:meth:`EncoderModel.rest_signs`, +1 for a count ≥ 0), δ_g the rest offset
+of gimbal g (unknown, the same for every sample; ``identify`` estimates it with the axes, prior
+coast ``EDGE_COAST_PRIOR_COUNTS`` ± ``EDGE_COAST_PRIOR_SD_COUNTS``) and eᵢ the spread around it,
+σ = ``edge_coast_sd_counts``·step (⊕ noise ⊕ play); the platform keeps step/√12. The two δ_g are
+shared nuisance unknowns, so the per-sample blocks are taken over (axes, δ_ψ, δ_θ) (6×6, αᵢ, βᵢ
+eliminated as above), summed, the δ prior added once, and δ eliminated by a second Schur
+complement at the end (:func:`joint_information`, :func:`rest_prior_information`,
+:func:`marginal_information`)::
+
+    G = P_δ + Σᵢ Gᵢ,   Gᵢ = Schur_q([Aᵢ Dᵢ], Bᵢ),   Dᵢ = −∂rᵢ/∂(ψ,θ)·diag(sᵢ)   (3×2)
+    F = G_aa − G_aδ G_δδ⁻¹ G_δa
+
+Without that last step (δ taken as known) the bound would be optimistic. The sequential design
+carries the 6×6 G between the stages, because the first and second sessions share δ.
+
 The prior population of axes (:class:`AxisPrior`) is the anatomical spread reported by
 Isman & Inman (1969) for the subtalar axis and Inman (1976) for the talocrural axis; the expected
 bound is taken over a small deterministic cubature set of it (:meth:`AxisPrior.points`).
@@ -33,13 +50,24 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp.errors import SolverFailure
-from hil.encoders import EncoderModel
+from hil.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EncoderModel
 from hil.twin import ChainError, ClosedChain
 from ankle_ocp import kinematics as kin
 from identification.residuals import rotation_residual
 
 
 # --- symbolic per-sample information ------------------------------------------------------------
+
+def _schur_q(A, B):
+    """``AᵀA − AᵀB(BᵀB)⁻¹BᵀA`` (SX): the information about the shared unknowns (A's columns)
+    that survives not knowing one sample's α, β (B's two columns)."""
+    BtB = ca.mtimes(B.T, B)
+    BtA = ca.mtimes(B.T, A)
+    det = BtB[0, 0] * BtB[1, 1] - BtB[0, 1] * BtB[1, 0]
+    inv = ca.vertcat(ca.horzcat(BtB[1, 1], -BtB[0, 1]), ca.horzcat(-BtB[1, 0], BtB[0, 0])) / det
+    F = ca.mtimes(A.T, A) - ca.mtimes(BtA.T, ca.mtimes(inv, BtA))
+    return 0.5 * (F + F.T)
+
 
 @lru_cache(maxsize=None)
 def sample_information() -> ca.Function:
@@ -53,15 +81,26 @@ def sample_information() -> ca.Function:
     meas = ca.SX.sym("meas", 3)
     sig = ca.SX.sym("sigma", 3)
     r = rotation_residual("ml")(ax, q, meas, sig)
-    A = ca.jacobian(r, ax)
-    B = ca.jacobian(r, q)
-    BtB = ca.mtimes(B.T, B)
-    BtA = ca.mtimes(B.T, A)
-    det = BtB[0, 0] * BtB[1, 1] - BtB[0, 1] * BtB[1, 0]
-    inv = ca.vertcat(ca.horzcat(BtB[1, 1], -BtB[0, 1]), ca.horzcat(-BtB[1, 0], BtB[0, 0])) / det
-    F = ca.mtimes(A.T, A) - ca.mtimes(BtA.T, ca.mtimes(inv, BtA))
-    F = 0.5 * (F + F.T)
+    F = _schur_q(ca.jacobian(r, ax), ca.jacobian(r, q))
     return ca.Function("sample_information", [ax, q, meas, sig], [F], ["axes", "q", "meas", "sigma"], ["F"])
+
+
+@lru_cache(maxsize=None)
+def sample_information_rest() -> ca.Function:
+    """``G(axes[4], q[2], meas[3], sigma[3], signs[2]) → 6×6``: one sample's information about
+    (θz, θy, φz, φy, δ_ψ, δ_θ) with its α, β eliminated, for readings off by ``signs·δ`` on the
+    gimbals (edge-outward servo rest; the corrected reading is reading − s·δ, as in ``identify``)."""
+    ax = ca.SX.sym("axes", 4)
+    q = ca.SX.sym("q", 2)
+    meas = ca.SX.sym("meas", 3)
+    sig = ca.SX.sym("sigma", 3)
+    sgn = ca.SX.sym("signs", 2)
+    r = rotation_residual("ml")(ax, q, meas, sig)
+    Jm = ca.jacobian(r, meas)
+    D = -ca.horzcat(Jm[:, 0] * sgn[0], Jm[:, 1] * sgn[1])
+    G = _schur_q(ca.horzcat(ca.jacobian(r, ax), D), ca.jacobian(r, q))
+    return ca.Function("sample_information_rest", [ax, q, meas, sig, sgn], [G],
+                       ["axes", "q", "meas", "sigma", "signs"], ["G"])
 
 
 @lru_cache(maxsize=None)
@@ -141,24 +180,82 @@ def chain_states(axes_deg, pattern_deg: np.ndarray) -> np.ndarray:
     return np.radians([[p.alpha_deg, p.beta_deg, p.phi_deg] for p in poses])
 
 
-def information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
-                states: np.ndarray | None = None) -> np.ndarray:
-    """4×4 Fisher information (rad⁻²) of the axis angles for the poses ``pattern_deg`` (n, 2).
+def uses_rest_offsets(encoders: EncoderModel) -> bool:
+    """True if the readings carry the per-gimbal rest offsets δ (edge-outward servo rest)."""
+    return encoders.rest == "edge-outward" and bool(encoders.gimbal_counts_per_rev)
 
-    ``states`` (n, 3): true (α, β, φ) in radians if already known, else solved on the closed chain.
-    """
+
+def shared_size(encoders: EncoderModel) -> int:
+    """Size of the shared unknowns the information is about: 4 axis angles (+ δ_ψ, δ_θ if any)."""
+    return 6 if uses_rest_offsets(encoders) else 4
+
+
+def pose_signs(encoders: EncoderModel, poses_deg: np.ndarray) -> np.ndarray:
+    """(n, 2) side s = ±1 each gimbal enters the count of each pose from (zeros for ``uniform``)."""
+    P = np.asarray(poses_deg, float).reshape(-1, 2)
+    return encoders.rest_signs(np.column_stack([P, np.zeros(len(P))]))
+
+
+def joint_information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
+                      states: np.ndarray | None = None) -> np.ndarray:
+    """Data information (rad⁻²) about the shared unknowns (:func:`shared_size`: the axis angles,
+    then δ_ψ, δ_θ for an edge-outward rest model), the α_i, β_i eliminated, no prior on δ."""
     enc = encoders or EncoderModel.paper()
-    pattern_deg = np.asarray(pattern_deg, float)
+    pattern_deg = np.asarray(pattern_deg, float).reshape(-1, 2)
     n = len(pattern_deg)
     st = chain_states(axes_deg, pattern_deg) if states is None else np.asarray(states, float)
     ax = np.radians(axes_deg)
     meas = np.column_stack([np.radians(pattern_deg), st[:, 2]])
     sig = np.radians(enc.sigma_deg())
-    return _sum_blocks(np.asarray(sample_information().map(n)(ax, st[:, :2].T, meas.T, sig)), n)
+    if not uses_rest_offsets(enc):
+        return _sum_blocks(np.asarray(sample_information().map(n)(ax, st[:, :2].T, meas.T, sig)), n, 4)
+    sg = pose_signs(enc, pattern_deg)
+    return _sum_blocks(np.asarray(sample_information_rest().map(n)(ax, st[:, :2].T, meas.T, sig, sg.T)), n, 6)
 
 
-def _sum_blocks(Fm: np.ndarray, n: int) -> np.ndarray:
-    return sum(Fm[:, 4 * i:4 * (i + 1)] for i in range(n))
+def rest_prior_information(encoders: EncoderModel, sd_counts: float | None = EDGE_COAST_PRIOR_SD_COUNTS
+                           ) -> np.ndarray:
+    """Prior information (rad⁻²) on the shared unknowns: 1/sd² on each δ_g (``identify``'s prior on
+    the rest offset: the coast uniform over the half count past the entry edge), zero elsewhere;
+    ``sd_counts=None``: no prior (δ a pure nuisance). All zeros (4×4) without rest offsets."""
+    p = shared_size(encoders)
+    P = np.zeros((p, p))
+    if p == 6 and sd_counts is not None:
+        P[4:, 4:] = np.eye(2) / math.radians(sd_counts * encoders.gimbal_step_deg) ** 2
+    return P
+
+
+def marginal_information(G: np.ndarray) -> np.ndarray:
+    """4×4 information about the axis angles from the information G about (axes[, δ]): the Schur
+    complement ``G_aa − G_aδ G_δδ⁻¹ G_δa`` (δ unknown, eliminated exactly)."""
+    G = np.asarray(G, float)
+    if G.shape[0] == 4:
+        return G
+    F = G[:4, :4] - G[:4, 4:] @ np.linalg.solve(G[4:, 4:], G[4:, :4])
+    return 0.5 * (F + F.T)
+
+
+#: ``rest_prior_sd_counts`` default: identify's prior on the rest offset
+REST_PRIOR = EDGE_COAST_PRIOR_SD_COUNTS
+
+
+def information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
+                states: np.ndarray | None = None, rest_prior_sd_counts: float | None = REST_PRIOR) -> np.ndarray:
+    """4×4 Fisher information (rad⁻²) of the axis angles for the poses ``pattern_deg`` (n, 2).
+
+    ``states`` (n, 3): true (α, β, φ) in radians if already known, else solved on the closed chain.
+    With an edge-outward rest model the per-gimbal rest offsets δ are marginalised (prior sd
+    ``rest_prior_sd_counts`` counts as in ``identify``; ``None``: no prior; ``0``: δ known).
+    """
+    enc = encoders or EncoderModel.paper()
+    G = joint_information(axes_deg, pattern_deg, enc, states)
+    if G.shape[0] == 4 or rest_prior_sd_counts == 0:
+        return G[:4, :4]
+    return marginal_information(G + rest_prior_information(enc, rest_prior_sd_counts))
+
+
+def _sum_blocks(Fm: np.ndarray, n: int, p: int = 4) -> np.ndarray:
+    return Fm.reshape(p, n, p).sum(axis=1)
 
 
 @dataclass
@@ -175,10 +272,13 @@ class Bound:
         return max(self.ttj_sd_deg, self.stj_sd_deg)
 
 
-def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None) -> Bound:
+def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
+        rest_prior_sd_counts: float | None = REST_PRIOR) -> Bound:
     """Cramér-Rao bound of the TTJ and STJ directions (RMS angle, degrees) for ``pattern_deg``.
 
-    Reproduces reference-values.md: paper pattern at (10, 79, 42, 22) → 1.18°, 0.74°.
+    Reproduces reference-values.md: paper pattern at (10, 79, 42, 22) → 1.18°, 0.74° (uniform
+    quantisation). With an edge-outward rest model the rest offsets δ are marginalised (see
+    :func:`information` for ``rest_prior_sd_counts``).
     """
     enc = encoders or EncoderModel.paper()
     pattern_deg = np.asarray(pattern_deg, float)
@@ -188,7 +288,7 @@ def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None)
     except ChainError as exc:
         raise SolverFailure(f"the pattern is not reachable for axes {tuple(axes_deg)}: {exc}") from None
     ax = np.radians(axes_deg)
-    F = information(axes_deg, pattern_deg, enc, st)
+    F = information(axes_deg, pattern_deg, enc, st, rest_prior_sd_counts)
     w, V = np.linalg.eigh(F)
     if w[0] <= w[-1] * 1e-14:
         return Bound(math.inf, math.inf, np.full((4, 4), np.inf), n)
@@ -201,7 +301,8 @@ def paper_estimator_sd(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel
     """Predicted RMS axis error of the paper's equal-weight Frobenius estimator (sandwich covariance).
 
     ``H⁻¹ JᵀΩJ H⁻¹`` with J the Jacobian of the equal-weight residual and Ω the covariance the
-    encoder model implies for it; ≥ the Cramér-Rao bound.
+    encoder model implies for it; ≥ the Cramér-Rao bound. Uniform rest model only (the δ of an
+    edge-outward session are not part of it).
     """
     enc = encoders or EncoderModel.paper()
     pattern_deg = np.asarray(pattern_deg, float)

@@ -25,7 +25,7 @@ import numpy as np
 from ankle_ocp.model import PatientModel
 from hil.encoders import EncoderModel
 from identification.design import Design, Rom, _prior_set, design
-from identification.fisher import AxisPrior, information
+from identification.fisher import AxisPrior, joint_information, rest_prior_information
 from trajectories.limits import RigLimits
 
 #: the first estimate's sd is multiplied by this and floored at MIN_SD_DEG for the new prior
@@ -54,9 +54,13 @@ def prior_from_model(model: PatientModel, inflation: float = SD_INFLATION, floor
 
 def acquired_information(prior: AxisPrior, done_poses_deg: np.ndarray, encoders: EncoderModel | None = None,
                          prior_kind: str = "cubature+mean") -> np.ndarray:
-    """F₀ (k, 4, 4): information of the poses already measured, for each point of the prior set."""
+    """F₀ (k, p, p): information of the poses already measured, for each point of the prior set,
+    about the shared unknowns (p = 4 axis angles; p = 6 with an edge-outward rest model, whose
+    rest offsets δ the two sessions share: the δ prior is included here once and δ is only
+    marginalised at the end of the design, not per stage)."""
+    enc = encoders or EncoderModel.paper()
     pts, _ = _prior_set(prior, prior_kind)
-    return np.array([information(p, done_poses_deg, encoders) for p in pts])
+    return np.array([joint_information(p, done_poses_deg, enc) + rest_prior_information(enc) for p in pts])
 
 
 def redesign(ident, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | None = None,

@@ -38,3 +38,23 @@ def test_design_cli_bad_rig_file(tmp_path, capsys):
     rig.write_text("[gimbal]\nmax_velocity_dps = [0, 30]\n")
     rc, so, se = run_cli(["design", "--rig", rig, "--out", tmp_path / "p.csv"], capsys)
     assert rc == 2 and "max_velocity_dps" in se
+
+
+def test_design_cli_records_the_rest_model(tmp_path, capsys):
+    """Default: acquire's outward approach (edge-outward, δ marginalised); --rest-model uniform on request;
+    the model is in the pattern header and the edge model's bound is the smaller one."""
+    import re
+
+    out = {}
+    for name, extra in (("edge", []), ("uniform", ["--rest-model", "uniform"])):
+        path = tmp_path / f"{name}.csv"
+        rc, so, se = run_cli(["design", "--duration-s", "15", "--prior", "nominal", "--no-refine", "--one-shot",
+                              *extra, "--out", path], capsys)
+        assert rc == 0, se
+        head = [l for l in path.read_text().splitlines() if l.startswith("#")]
+        out[name] = (head, [float(v) for v in re.search(r"TTJ ([0-9.]+) deg, STJ ([0-9.]+) deg", so).groups()])
+    assert any("rest_model=edge-outward" in l and "marginalised" in l for l in out["edge"][0])
+    assert any("rest_model=uniform" in l for l in out["uniform"][0])
+    assert out["edge"][1][0] < out["uniform"][1][0] and out["edge"][1][1] < out["uniform"][1][1]
+    rc, so, se = run_cli(["design", "--rest-spread-counts", "0", "--out", tmp_path / "x.csv"], capsys)
+    assert rc == 2 and "--rest-spread-counts" in se

@@ -39,3 +39,71 @@ def test_prior_points_and_expected_bound():
     assert np.allclose(((pts - DEFAULT_PRIOR.mean_deg) ** 2 * w[:, None]).sum(axis=0), np.square(DEFAULT_PRIOR.sd_deg))
     e = expected_crb(parse_pattern("paper"))
     assert 0.8 < e["ttj_rms_deg"] < 1.6 and e["unreachable"] == 0
+
+
+# --- edge-outward rest model: per-gimbal rest offsets δ marginalised ------------------------------
+
+from ankle_ocp import kinematics as kin  # noqa: E402
+from hil.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EDGE_SPREAD_START_COUNTS  # noqa: E402
+from identification.fisher import chain_states, information, pose_signs  # noqa: E402
+
+
+def _edge(spread=0.04):
+    return EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=spread)
+
+
+@pytest.mark.parametrize("spec", ["paper", "grid:15:5", "grid:20:7"])
+@pytest.mark.parametrize("spread", [0.04, EDGE_SPREAD_START_COUNTS])
+def test_edge_bound_lies_between_delta_known_and_uniform(spec, spread):
+    pat = parse_pattern(spec)
+    enc = _edge(spread)
+    known = crb(AXES, pat, enc, rest_prior_sd_counts=0)
+    marg = crb(AXES, pat, enc)                                   # δ marginalised, identify's prior
+    free = crb(AXES, pat, enc, rest_prior_sd_counts=None)        # δ marginalised, no prior
+    uni = crb(AXES, pat, EncoderModel.paper())
+    for axis in ("ttj_sd_deg", "stj_sd_deg"):
+        k, m, f, u = (getattr(b, axis) for b in (known, marg, free, uni))
+        assert k <= m * (1 + 1e-9) and m <= f * (1 + 1e-9), (axis, k, m, f)
+        assert m < u, (axis, m, u)
+    # marginalising δ costs something: the bound with δ known would be optimistic
+    assert marg.ttj_sd_deg > known.ttj_sd_deg * (1 + 1e-4)
+
+
+def test_edge_bound_matches_finite_difference_fisher_information():
+    """Independent of the residual formulation: readings y(θ) = zxy(R(T,α_i)R(S,β_i)) + (s_i·δ, 0)
+    as an explicit function of all unknowns (axes, δ, every α_i, β_i), its Jacobian by central
+    differences, F = JᵀΣ⁻¹J + prior on δ; the axes' block of F⁻¹ is the bound's covariance."""
+    pat = parse_pattern("grid:15:4")
+    enc = _edge(0.05)
+    n = len(pat)
+    st = chain_states(AXES, pat)
+    sg = pose_signs(enc, pat)
+    sig = np.radians(enc.sigma_deg())
+
+    def readings(x):
+        ax, d, q = x[:4], x[4:6], x[6:].reshape(n, 2)
+        T, S = kin.axis_from_angles(ax[0], ax[1]), kin.axis_from_angles(ax[2], ax[3])
+        y = np.array([kin.zxy_angles(kin.foot_rotation(T, S, a, b)) for a, b in q])
+        y[:, :2] += sg * d
+        return (y / sig).ravel()
+
+    x0 = np.concatenate([np.radians(AXES), np.zeros(2), st[:, :2].ravel()])
+    assert np.allclose(readings(x0).reshape(n, 3) * sig, np.column_stack([np.radians(pat), st[:, 2]]), atol=1e-9)
+    h = 1e-6
+    J = np.column_stack([(readings(x0 + h * e) - readings(x0 - h * e)) / (2 * h) for e in np.eye(len(x0))])
+    F = J.T @ J
+    F[4:6, 4:6] += np.eye(2) / np.radians(EDGE_COAST_PRIOR_SD_COUNTS * enc.gimbal_step_deg) ** 2
+    C = np.linalg.inv(F)[:4, :4]
+    ref = np.linalg.inv(C)
+    got = information(AXES, pat, enc)
+    assert np.allclose(got, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max()), (got, ref)
+    b = crb(AXES, pat, enc)
+    assert np.allclose(b.cov_rad2, C, rtol=1e-5)
+
+
+def test_uniform_model_is_unchanged_by_the_rest_code():
+    pat = parse_pattern("paper")
+    F = information(AXES, pat, EncoderModel.paper())
+    assert F.shape == (4, 4)
+    b = crb(AXES, pat)
+    assert round(b.ttj_sd_deg, 2) == 1.18 and round(b.stj_sd_deg, 2) == 0.74

@@ -43,14 +43,16 @@ def test_cli_two_stage_adds_the_first_session(tmp_path, capsys):
     assert run_cli(["simulate", "--axes", ",".join(map(str, TRUTH)), "--pattern", first, "--out", s1], capsys)[0] == 0
     m1 = tmp_path / "m1.json"
     assert run_cli(["identify", s1, "--out", m1], capsys)[0] == 0
-    # without the session: warned, and the bound is that of the new poses only
-    rc, so_a, se_a = run_cli(["design", "--model", m1, "--duration-s", rest_s, "--no-refine", "--out",
-                              tmp_path / "a.csv"], capsys)
+    # without the session: warned, and the bound is that of the new poses only (same measurement
+    # model as b, which takes it from the simulated session: uniform)
+    rc, so_a, se_a = run_cli(["design", "--model", m1, "--duration-s", rest_s, "--no-refine", "--rest-model",
+                              "uniform", "--out", tmp_path / "a.csv"], capsys)
     assert rc == 0 and "--session" in se_a
     rc, so_b, se_b = run_cli(["design", "--model", m1, "--session", s1, "--duration-s", rest_s, "--no-refine",
                               "--out", tmp_path / "b.csv"], capsys)
     assert rc == 0, se_b
     assert "sequential" in so_b and "first session" in (tmp_path / "b.csv").read_text()
+    assert "rest_model=uniform" in (tmp_path / "b.csv").read_text()
     (ta, sa), (tb, sb) = _predicted(so_a), _predicted(so_b)
     assert tb < ta and sb < sa  # the first session's information is included
     P = parse_pattern(str(tmp_path / "b.csv"))
@@ -86,3 +88,26 @@ def test_default_safety_keeps_every_prior_point_inside_the_rom():
     assert d.info["rom_on"] == "all"
     for axes in [DEFAULT_PRIOR.mean_deg, *DEFAULT_PRIOR.points("cubature")[0]]:
         assert rom_excess_deg(axes, d.poses_deg, rom) <= 1e-3, axes
+
+
+def test_sequential_edge_model_shares_the_rest_offsets_between_stages():
+    """With the edge-outward model F₀ carries (axes, δ) (6×6, δ prior once), so the two stages'
+    information adds up to that of all poses with δ marginalised once (not once per stage)."""
+    from hil.encoders import EncoderModel
+    from identification.fisher import AxisPrior, crb, joint_information
+    from identification.sequential import acquired_information, redesign_for_prior
+
+    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=0.1)
+    done = parse_pattern("grid:12:3")
+    new = parse_pattern("grid:18:3") * [1.0, 0.8]
+    prior = AxisPrior(TRUTH, (0.5, 0.5, 0.5, 0.5))
+    F0 = acquired_information(prior, done, enc, prior_kind="mean")
+    assert F0.shape == (1, 6, 6)
+    C = np.linalg.inv(F0[0] + joint_information(TRUTH, new, enc))[:4, :4]
+    ref = crb(TRUTH, np.vstack([done, new]), enc).cov_rad2
+    assert np.allclose(C, ref, rtol=1e-8)
+    # the redesign runs on it (greedy and the Ipopt refinement with the 6×6 information)
+    d = redesign_for_prior(prior, done, 12.0, Rom(), RigLimits(), enc, prior_kind="mean", start_deg=(0.0, 0.0))
+    assert d.info["rest"] == "edge-outward" and d.total_s <= 12.0
+    b1, b2 = crb(TRUTH, done, enc), crb(TRUTH, np.vstack([done, d.poses_deg]), enc)
+    assert b2.ttj_sd_deg < b1.ttj_sd_deg and b2.stj_sd_deg < b1.stj_sd_deg
