@@ -22,6 +22,12 @@ the emulator); ``realtime=False`` advances simulated time only when asked, throu
 (``rig.clock.sleep_until(t)``, ``rig.clock.now()``) or :meth:`advance`, so tests run much faster
 than real time. Host code that schedules through :func:`hil.executor.rig_clock` works with both.
 
+``platform_lag_s`` (default 0) delays the platform yaw encoder against the gimbal encoders: the
+count in a telemetry frame is that of the yaw the platform had ``platform_lag_s`` earlier (foot and
+platform compliance: the passive platform follows the gimbals late), linearly interpolated between
+the 100 Hz instants the chain is solved at. Settled (stop-and-go) samples do not see it; samples
+taken while moving (``acquire --continuous``) do, and ``identify`` estimates it.
+
 Test hooks (same names as EmulatorRig where they exist): :meth:`set_button`, :meth:`block`,
 :meth:`link`, :meth:`truth`, and :meth:`at` to run a callback at a simulated time (e.g. press the
 stop button, or :meth:`interrupt` to deliver a Ctrl-C to the main thread).
@@ -132,7 +138,9 @@ class SimRig(Rig):
     def __init__(self, sim_axes: Sequence[float] | None = None, backlash_deg: float = 0.0, seed: int | None = None,
                  realtime: bool = True, side: str = "right", protocol_version: int = PROTOCOL_VERSION,
                  start_deg: tuple[float, float] = (0.0, 0.0), telemetry_rate_hz: int = TELEMETRY_RATE_HZ,
-                 reply_timeout_s: float = 0.5):
+                 reply_timeout_s: float = 0.5, platform_lag_s: float = 0.0):
+        import collections
+
         from ankle_ocp.model import PatientModel
         from hil.twin import ClosedChain
 
@@ -140,6 +148,9 @@ class SimRig(Rig):
         if len(self.sim_axes) != 4:
             raise RigError(f"sim_axes needs 4 angles (TZ, TY, PZ, PY), got {sim_axes!r}")
         self.backlash_deg = float(backlash_deg)
+        self.platform_lag_s = float(platform_lag_s)
+        if not (math.isfinite(self.platform_lag_s) and 0.0 <= self.platform_lag_s <= 1.0):
+            raise RigError(f"platform_lag_s must be in [0, 1] s, got {platform_lag_s!r}")
         self.seed = None if seed is None else int(seed)
         self.realtime = bool(realtime)
         self.protocol_version = int(protocol_version)
@@ -168,6 +179,8 @@ class SimRig(Rig):
         self._offset = [0, 0, 0]              # encoder zero offsets (counts)
         self._phi = 0.0                       # true platform yaw, rad
         self._update_phi()
+        self._phi_read = self._phi            # the yaw the platform encoder sees (platform_lag_s late)
+        self._phi_hist: collections.deque = collections.deque()   # (t, yaw) at the solve instants
         self._ticks = 0
         self._loop_count = 0
         self.fault = 0
@@ -267,7 +280,7 @@ class SimRig(Rig):
     # ---- the 1 kHz tick: firmware controlTick + plant --------------------------------------
     def _counts(self, i: int) -> int:
         step = 2 * math.pi / CPR[i]
-        ang = self._ax[i].q if i < 2 else self._phi
+        ang = self._ax[i].q if i < 2 else self._phi_read
         return int(math.floor(ang / step + 0.5)) - self._offset[i]
 
     def _latch(self, bits: int) -> None:
@@ -346,6 +359,7 @@ class SimRig(Rig):
         if self._tele_timer >= self._tele_period_ms:
             self._tele_timer = 0
             self._update_phi()
+            self._delay_phi()
             self._emit_telemetry()
 
     def _plant(self, dt_tick: float) -> None:
@@ -382,6 +396,22 @@ class SimRig(Rig):
             self._phi = math.radians(self._pose.phi_deg)
         except ChainError:
             pass                                    # the foot cannot follow: the yaw stays put
+
+    def _delay_phi(self) -> None:
+        """The platform encoder's yaw: the true yaw ``platform_lag_s`` ago (interpolated)."""
+        if self.platform_lag_s <= 0.0:
+            self._phi_read = self._phi
+            return
+        h, t = self._phi_hist, self.sim_time
+        h.append((t, self._phi))
+        want = t - self.platform_lag_s
+        while len(h) > 2 and h[1][0] <= want:
+            h.popleft()
+        (t0, p0), (t1, p1) = h[0], h[1] if len(h) > 1 else h[0]
+        if want <= t0 or t1 <= t0:
+            self._phi_read = p0
+        else:
+            self._phi_read = p0 + (p1 - p0) * min(1.0, (want - t0) / (t1 - t0))
 
     def _emit_telemetry(self) -> None:
         if not self.link_up or not self._connected:
