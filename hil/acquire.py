@@ -81,9 +81,19 @@ class _SessionWriter:
         except OSError:
             pass
 
-    def sample(self, psi: float, theta: float, phi: float, t: float) -> None:
+    def sample(self, psi: float, theta: float, phi: float, t: float, sync: bool = True) -> None:
+        """Append one row; written through to the disk unless ``sync=False`` (then :meth:`flush`)."""
         self._f.write(f"{psi:.6f},{theta:.6f},{phi:.6f},{t:.6f}\n")
-        self._sync()
+        if sync:
+            self._sync()
+
+    def flush(self, sync: bool = False) -> None:
+        """Hand the rows written so far to the OS (a crash of this process loses none), and to the
+        disk with ``sync``."""
+        if sync:
+            self._sync()
+        else:
+            self._f.flush()
 
     def comment(self, text: str) -> None:
         self._f.write(f"# {text}\n")

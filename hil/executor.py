@@ -19,7 +19,8 @@ Sequence (any :class:`~hil.rig.Rig`: sim, emulator, serial):
 
 At the end: RMS and peak tracking error, and the off-axis error of the motion the encoders saw
 (:func:`hil.runlog.off_axis`) when a model is given. The summary is appended to the log as
-comments and printed through ``echo``.
+comments and printed through ``echo``. ``log_path=None`` keeps no run log (``acquire --continuous``
+streams its sweep through here and records the telemetry in its session instead).
 
 Time goes through a clock (:func:`rig_clock`): the wall clock for real-time back-ends, or the
 simulated clock of a non-real-time :class:`~hil.sim_rig.SimRig`, so the same code runs faster than
@@ -79,13 +80,26 @@ class RunAborted(RigError):
         self.report = report
 
 
+class _NoLog:
+    """Stands in for the run log when none is kept."""
+
+    def row(self, values: dict) -> None:
+        pass
+
+    def comment(self, text: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 class _Stop(Exception):
     """Internal: a watched condition tripped."""
 
 
 @dataclass
 class RunReport:
-    log_path: str
+    log_path: str | None
     backend: str
     completed: bool
     stop_reason: str | None
@@ -121,7 +135,8 @@ class RunReport:
                          f"about {d['axis']} {lo:.1f}..{hi:.1f} deg{plan_txt}")
         if self.fault:
             lines.append(f"faults latched: {', '.join(self.fault_names)}")
-        lines.append(f"log: {self.log_path}")
+        if self.log_path is not None:
+            lines.append(f"log: {self.log_path}")
         return lines
 
 
@@ -163,7 +178,7 @@ def check_plan_fits_rig(g: np.ndarray, dt: float, info, source: str = "plan") ->
                            f"{info.max_velocity_dps[i]:g} deg/s", file=source, where=f"sample {k + 1}, column {name}")
 
 
-def run_plan(rig: Rig, plan, limits, log_path: str | Path, *, model=None,
+def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
              tracking_limit_deg: float = DEFAULT_TRACKING_LIMIT_DEG,
              telemetry_timeout_s: float = DEFAULT_TELEMETRY_TIMEOUT_S, zero: bool = True,
              comments: list[str] | None = None, on_sample: Callable[[int, Telemetry], None] | None = None,
@@ -200,7 +215,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path, *, model=None,
         check_plan_fits_rig(g, dt, info, plan_source)
         head = [f"ankle-ocp run log; plan {plan_source}; rig {backend}; firmware "
                 f"{getattr(info, 'firmware_version', '?')}; dt {dt:g} s"] + list(comments or [])
-        log = RunLogWriter(log_path, head)
+        log = RunLogWriter(log_path, head) if log_path is not None else _NoLog()
         t_log0 = clock.now()
         t_start = t_log0
 
@@ -321,7 +336,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path, *, model=None,
             rms_axes = tuple(float(np.sqrt(np.mean(ea[:, i] ** 2))) if len(ea) else math.nan for i in range(2))
             fault = last_tm.fault if last_tm is not None else 0
             report = RunReport(
-                log_path=str(log_path), backend=backend, completed=stop_reason is None,
+                log_path=None if log_path is None else str(log_path), backend=backend, completed=stop_reason is None,
                 stop_reason=stop_reason, n_plan_samples=n, n_streamed=state["streamed"],
                 plan_duration_s=(n - 1) * dt, run_time_s=t_end - t_start, rms_tracking_deg=rms,
                 peak_tracking_deg=peak, rms_tracking_axes_deg=rms_axes, fault=fault,
@@ -346,7 +361,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path, *, model=None,
         raise KeyboardInterrupt
     if stop_reason is not None:
         raise RunAborted(f"run stopped after {report.n_streamed}/{n} plan samples: {stop_reason}; "
-                         f"soft stop done, motors disabled (log: {log_path})", report)
+                         f"soft stop done, motors disabled" + (f" (log: {log_path})" if log_path else ""), report)
     return report
 
 
