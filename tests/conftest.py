@@ -37,3 +37,25 @@ def emulator_built():
 
     build_emulator()
     return EMULATOR_BIN
+
+
+@pytest.fixture
+def fast_rig(monkeypatch):
+    """Make ``--rig sim`` of ``ankle-ocp run/acquire`` a non-real-time SimRig (simulated clock); returns
+    the list of rigs made and a list of (t_s, callback) events to schedule on each of them."""
+    import hil.cli
+    from hil.sim_rig import SimRig
+
+    made, events = [], []
+
+    def factory(spec, sim_axes, **kw):
+        assert spec == "sim"
+        kw.pop("realtime", None)
+        rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
+        for t, fn in events:
+            rig.at(t, fn)
+        made.append(rig)
+        return rig
+
+    monkeypatch.setattr(hil.cli, "make_rig", factory)
+    return made, events

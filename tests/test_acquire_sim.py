@@ -16,25 +16,6 @@ from tests.conftest import run_cli
 HIDDEN = (12.0, 75.0, 38.0, 26.0)
 
 
-@pytest.fixture
-def fast_rig(monkeypatch):
-    import hil.cli
-
-    made, events = [], []
-
-    def factory(spec, sim_axes, **kw):
-        assert spec == "sim"
-        kw.pop("realtime", None)
-        rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
-        for t, fn in events:
-            rig.at(t, fn)
-        made.append(rig)
-        return rig
-
-    monkeypatch.setattr(hil.cli, "make_rig", factory)
-    return made, events
-
-
 def test_acquire_then_identify_recovers_hidden_axes(tmp_path, capsys, fast_rig):
     from hil.encoders import EncoderModel
     from identification.fit import identify

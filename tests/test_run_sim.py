@@ -39,27 +39,6 @@ def plan_files(tmp_path_factory):
     return d / "plan.csv", d / "model.json"
 
 
-@pytest.fixture
-def fast_rig(monkeypatch):
-    """Make ``ankle-ocp run --rig sim`` use a non-real-time SimRig; returns the list of rigs made,
-    and a list of (t_s, callback) events to schedule on them."""
-    import hil.cli
-
-    made, events = [], []
-
-    def factory(spec, sim_axes, **kw):
-        assert spec == "sim"
-        kw.pop("realtime", None)
-        rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
-        for t, fn in events:
-            rig.at(t, fn)
-        made.append(rig)
-        return rig
-
-    monkeypatch.setattr(hil.cli, "make_rig", factory)
-    return made, events
-
-
 def test_platform_quaternion_matches_kinematics():
     from ankle_ocp import kinematics as kin
 
