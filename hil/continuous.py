@@ -1,75 +1,231 @@
-"""Continuous acquisition: samples recorded while the gimbals move, with the encoder lag handled.
+"""Continuous acquisition: every telemetry row recorded while the gimbals sweep through the poses.
 
 Stop-and-go spends most of its time settling. Recording the 100 Hz telemetry while the rig sweeps
-gives far more samples per minute, but then *when* each reading was taken matters: the gimbal
-encoders and the platform encoder are not latched at the same instant (different ISR / frame
-timing, filtering, or a platform that lags mechanically), so in a telemetry row the platform yaw
-``φ`` belongs to a slightly earlier time than ``ψ, θ``. At 20°/s a 40 ms lag is ~0.8° of yaw
-error — three times the gimbal resolution — and biases the axes.
+gives far more samples per minute; the price is that *when* each reading was taken matters (the
+platform encoder may read the passive platform late), which ``identify`` handles
+(:mod:`identification.continuous`: the lag is estimated and compensated).
 
-Model: the row stamped ``t`` holds ``ψ(t), θ(t)`` and ``φ(t − τ)``. This module
+* :func:`sweep_path` — jerk-limited rest-to-rest ruckig moves neutral → poses → neutral, no
+  settling, sampled at the control rate; :func:`fill_sweep` — the poses forward, back, forward ...
+  as far as the sweep fits a time budget;
+* :func:`acquire_continuous` — ``ankle-ocp acquire --continuous`` on any :class:`~hil.rig.Rig`:
+  the sweep is streamed by the plan executor (:func:`hil.executor.run_plan`: limits, tracking
+  error, faults, link watchdog, soft stop, Ctrl-C), and every telemetry row is written to the
+  session CSV as it arrives, with the rig's telemetry time ``t_s``;
+* :func:`simulate_telemetry` — the same sweep on the digital twin read offline through
+  :class:`~hil.encoders.EncoderModel` with a known platform lag (no motor dynamics).
 
-* :func:`simulate_telemetry` — the digital twin swept along a jerk-limited ruckig path through
-  poses, read at the control rate through :class:`~hil.encoders.EncoderModel` with a known lag τ;
-* :func:`compensate` — ``φ`` interpolated to the gimbal timestamps, ``φ̂(t) = φ_row(t + τ)``;
-* :func:`estimate_lag` — τ by a 1-D bounded search (golden section, then parabolic polish) on the
-  ML objective of the identification of a spread subset of rows: the right τ is the one that makes
-  the rows consistent with *some* two-hinge ankle;
-* :func:`identify_continuous` — estimate τ, compensate, identify all (decimated) rows.
+The estimation itself (``Telemetry``, ``compensate``, ``estimate_lag``, ``identify_continuous``)
+lives in :mod:`identification.continuous` and is re-exported here.
 """
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+import time
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
+from ankle_ocp.errors import BadInput
 from ankle_ocp.model import PatientModel
 from hil.encoders import EncoderModel
 from hil.twin import ClosedChain
+from identification.continuous import (ACQUISITION_KEY, CONTINUOUS, Telemetry, compensate, estimate_lag,
+                                       identify_continuous, lag_objective)
 from identification.session import Session
 from trajectories.limits import RigLimits
 from trajectories.moves import GimbalState, move_to
 
+__all__ = ["ACQUISITION_COMMENT", "Telemetry", "acquire_continuous", "compensate", "estimate_lag", "fill_sweep",
+           "identify_continuous", "lag_objective", "simulate_telemetry", "sweep_path", "sweep_plan"]
 
-@dataclass
-class Telemetry:
-    """Time-stamped encoder telemetry (degrees, seconds)."""
+#: the session comment ``identify`` recognises a continuous session by
+ACQUISITION_COMMENT = (f"{ACQUISITION_KEY} {CONTINUOUS} (every telemetry row recorded while the gimbals sweep "
+                       "jerk-limited through the poses without stopping; t_s is the rig's telemetry clock from the "
+                       "first row; identify estimates the lag of the platform encoder behind the gimbal encoders)")
+#: fsync the session at least this often (s, host time); rows are handed to the OS every period
+SYNC_EVERY_S = 0.5
 
-    t_s: np.ndarray
-    psi_deg: np.ndarray
-    theta_deg: np.ndarray
-    phi_deg: np.ndarray
 
-    def session(self, source: str = "telemetry") -> Session:
-        return Session(self.psi_deg, self.theta_deg, self.phi_deg, None, self.t_s, source=source)
+def _sweep(poses_deg: np.ndarray, limits: RigLimits | None = None):
+    """(t, (ψ, θ), index of the pose each sample moves to (len(poses) = back to neutral), arrivals)."""
+    lim = limits or RigLimits()
+    state = GimbalState.at_rest((0.0, 0.0))
+    ts, ps, tgt, arrive = [np.zeros(1)], [np.zeros((1, 2))], [np.zeros(1, int)], [0.0]
+    t0 = 0.0
+    for k, target in enumerate(list(np.asarray(poses_deg, float)) + [np.zeros(2)]):
+        tr = move_to(state, GimbalState.at_rest(target), lim)
+        ts.append(t0 + tr.t[1:])
+        ps.append(tr.pos[1:])
+        tgt.append(np.full(len(tr.t) - 1, k))
+        t0 += tr.t[-1]
+        arrive.append(t0)
+        state = GimbalState.at_rest(target)
+    return np.concatenate(ts), np.vstack(ps), np.concatenate(tgt), np.array(arrive)
 
 
 def sweep_path(poses_deg: np.ndarray, limits: RigLimits | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Jerk-limited path neutral → poses → neutral (rest-to-rest moves, no settling), sampled at the
     control rate: returns t (N,) and (ψ, θ) (N, 2)."""
-    lim = limits or RigLimits()
-    state = GimbalState.at_rest((0.0, 0.0))
-    ts, ps = [np.zeros(1)], [np.zeros((1, 2))]
-    t0 = 0.0
-    for target in list(np.asarray(poses_deg, float)) + [np.zeros(2)]:
-        tr = move_to(state, GimbalState.at_rest(target), lim)
-        ts.append(t0 + tr.t[1:])
-        ps.append(tr.pos[1:])
-        t0 += tr.t[-1]
-        state = GimbalState.at_rest(target)
-    return np.concatenate(ts), np.vstack(ps)
+    t, path, _, _ = _sweep(poses_deg, limits)
+    return t, path
 
 
 def _arrival_times(poses_deg: np.ndarray, limits: RigLimits | None = None) -> np.ndarray:
     """Times at which :func:`sweep_path` reaches each pose (and finally neutral), from t = 0."""
+    return _sweep(poses_deg, limits)[3]
+
+
+def fill_sweep(poses_deg: np.ndarray, limits: RigLimits | None, duration_s: float) -> np.ndarray:
+    """The poses forward, then back in reverse order, then forward ... (the turning pose once), as
+    many as the sweep through them *and back to neutral* fits in ``duration_s``. :class:`BadInput`
+    when not even the first pose fits."""
     lim = limits or RigLimits()
-    state, t0, out = GimbalState.at_rest((0.0, 0.0)), 0.0, [0.0]
-    for target in list(np.asarray(poses_deg, float)) + [np.zeros(2)]:
-        t0 += move_to(state, GimbalState.at_rest(target), lim).t[-1]
-        out.append(t0)
-        state = GimbalState.at_rest(target)
+    P = np.asarray(poses_deg, float)
+
+    def move_s(a, b) -> float:
+        return float(move_to(GimbalState.at_rest(a), GimbalState.at_rest(b), lim).t[-1])
+
+    out: list[np.ndarray] = []
+    prev, t = np.zeros(2), 0.0
+    for leg in range(100_000):
+        for p in (P if leg % 2 == 0 else P[::-1]):
+            if out and np.allclose(p, out[-1]):
+                continue                                  # the turning pose, not twice
+            t_arrive = t + move_s(prev, p)
+            if t_arrive + move_s(p, (0.0, 0.0)) > duration_s:
+                if not out:
+                    raise BadInput(f"{duration_s:g} s does not fit a sweep to the first pose and back "
+                                   f"({t_arrive + move_s(p, (0.0, 0.0)):.2f} s)", where="--duration-s")
+                return np.array(out)
+            out.append(p)
+            prev, t = p, t_arrive
     return np.array(out)
+
+
+def sweep_plan(poses_deg: np.ndarray, limits: RigLimits | None = None):
+    """The sweep as a :class:`~trajectories.planfile.PlanData` for :func:`hil.executor.run_plan`
+    (segments ``sweep:K`` while moving to pose K, ``sweep:neutral`` on the way back)."""
+    from trajectories.planfile import PlanData
+
+    lim = limits or RigLimits()
+    t, path, tgt, _ = _sweep(poses_deg, lim)
+    n_poses = len(np.asarray(poses_deg))
+    seg = [f"sweep:{k + 1}" if k < n_poses else "sweep:neutral" for k in tgt]
+    z = np.zeros(len(t))
+    return PlanData(t, path[:, 0].copy(), path[:, 1].copy(), z, z.copy(), z.copy(), seg, float(lim.dt))
+
+
+def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, limits: RigLimits | None = None,
+                       duration_s: float | None = None, zero: bool = True, rig_id: str | None = None,
+                       comments: list[str] | None = None, pattern_name: str = "pattern",
+                       tracking_limit_deg: float | None = None,
+                       on_row: Callable[[int, object], None] | None = None,
+                       progress: Callable[[float, float], None] | None = None,
+                       echo: Callable[[str], None] | None = print) -> Session:
+    """Sweep through ``pattern_deg`` ((n, 2) ψ, θ; with ``duration_s`` forward/back/forward as far
+    as fits, :func:`fill_sweep`) without stopping and record every telemetry row.
+
+    The sweep is streamed by :func:`hil.executor.run_plan` (no run log), so the executor's checks
+    and stops apply unchanged. Every telemetry frame the rig delivered while its motors were
+    enabled and no fault was latched (``rig.drain_telemetry()`` each period) becomes a session row
+    ``psi_deg, theta_deg, phi_deg, t_s`` with ``t_s`` the telemetry clock from the first row; rows
+    go to the OS every period and to the disk every :data:`SYNC_EVERY_S`. The file starts with the
+    provenance comments of stop-and-go (``# rig_id:`` ...) and ``# acquisition: continuous``. On a
+    stop: the rows so far stay, ``# stopped after N rows ...: reason``, then
+    :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130).
+    ``on_row(i, telemetry)`` is called for each recorded row.
+    """
+    from hil.acquire import _SessionWriter, check_pattern, default_rig_id
+    from hil.executor import DEFAULT_TRACKING_LIMIT_DEG, RunAborted, check_plan_fits_rig, run_plan
+    from hil.rig import RigError
+
+    lim = limits or RigLimits()
+    pattern = check_pattern(pattern_deg, lim)
+    poses = fill_sweep(pattern, lim, duration_s) if duration_s is not None else pattern
+    plan = sweep_plan(poses, lim)
+    rows: list[tuple[float, float, float, float]] = []
+    st = {"t0": None, "last": None, "synced": time.monotonic()}
+    writer: _SessionWriter | None = None
+
+    if rig.info is None:
+        rig.connect()
+    try:
+        check_plan_fits_rig(np.column_stack([plan.psi_deg, plan.theta_deg]), plan.dt, rig.info, "the sweep")
+        rid = rig_id or default_rig_id(rig)
+        backend = rig.info.backend if rig.info else "?"
+        budget = f"; --duration-s {duration_s:g}" if duration_s is not None else ""
+        head = [f"rig_id: {rid}",
+                f"acquired by ankle-ocp acquire --continuous on {backend}; pattern {pattern_name} ({len(pattern)} "
+                f"poses); sweep through {len(poses)} pose arrivals, {plan.duration:.2f} s planned{budget}",
+                ACQUISITION_COMMENT] + list(comments or [])
+        if out_path is not None:
+            writer = _SessionWriter(Path(out_path), head)
+    except BaseException:
+        rig.close()
+        raise
+
+    def record(tms) -> None:
+        for tm in tms:
+            if not tm.enabled or tm.fault or (st["last"] is not None and tm.t_s <= st["last"]):
+                continue                    # motors off / fault: not part of the sweep; no repeats
+            if st["t0"] is None:
+                st["t0"] = tm.t_s
+            st["last"] = tm.t_s
+            row = (tm.psi_deg, tm.theta_deg, tm.phi_deg, tm.t_s - st["t0"])
+            rows.append(row)
+            if writer is not None:
+                writer.sample(*row, sync=False)
+            if on_row is not None:
+                on_row(len(rows) - 1, tm)
+        if writer is not None:
+            due = time.monotonic() - st["synced"] >= SYNC_EVERY_S
+            writer.flush(sync=due)
+            if due:
+                st["synced"] = time.monotonic()
+
+    stop_reason: str | None = None
+    report = None
+    try:
+        try:
+            report = run_plan(rig, plan, lim, None, zero=zero, echo=None, plan_source="the sweep",
+                              tracking_limit_deg=tracking_limit_deg or DEFAULT_TRACKING_LIMIT_DEG,
+                              on_sample=lambda k, tm: record(rig.drain_telemetry()), progress=progress)
+        except RunAborted as exc:
+            report = exc.report
+            stop_reason = (report.stop_reason if report is not None else None) or str(exc)
+            raise
+        except KeyboardInterrupt:
+            stop_reason = "interrupted (Ctrl-C)"
+            raise
+        except RigError as exc:
+            stop_reason = str(exc)
+            raise
+        finally:
+            try:                                    # what arrived after the last period (or the stop)
+                record(rig.drain_telemetry())
+            except RigError:
+                pass
+            if writer is not None:
+                if stop_reason is not None:
+                    writer.comment(f"stopped after {len(rows)} rows ({rows[-1][3] if rows else 0.0:.2f} s of the "
+                                   f"{plan.duration:.2f} s sweep): {stop_reason}")
+                writer.close()
+    except RunAborted:
+        raise RunAborted(f"continuous acquisition stopped after {len(rows)} rows: {stop_reason}; soft stop done, "
+                         f"motors disabled" + (f"; the rows so far are in {out_path}" if out_path else ""),
+                         report) from None
+
+    arr = np.array(rows, float).reshape(-1, 4)
+    session = Session(arr[:, 0], arr[:, 1], arr[:, 2], None, arr[:, 3], source=str(out_path or "acquire"),
+                      comments=head)
+    if echo is not None:
+        span = arr[-1, 3] if len(arr) else 0.0
+        rate = (len(arr) - 1) / span if span > 0 else 0.0
+        track = f"; tracking RMS {report.rms_tracking_deg:.3f} deg" if report is not None else ""
+        echo(f"recorded {len(rows)} telemetry rows over {span:.1f} s ({rate:.0f} Hz) while sweeping through "
+             f"{len(poses)} pose arrivals{track}" + (f" -> {out_path}" if out_path is not None else ""))
+    return session
 
 
 def simulate_telemetry(truth: PatientModel, poses_deg: np.ndarray, lag_s: float = 0.04,
@@ -78,11 +234,10 @@ def simulate_telemetry(truth: PatientModel, poses_deg: np.ndarray, lag_s: float 
     """Telemetry of a sweep through ``poses_deg`` with the platform reading ``lag_s`` late."""
     enc = encoders or EncoderModel.paper()
     rng = np.random.default_rng(seed)
-    t, path = sweep_path(poses_deg, limits)
+    t, path, _, knots = _sweep(poses_deg, limits)
     if enc.gimbal_counts_per_rev:
         # servo tracking: the gimbals reach each pose only within the firmware's dead band (± half a
         # count, different every run), and move linearly between those errors along the sweep
-        knots = _arrival_times(poses_deg, limits)
         h = enc.gimbal_step_deg / 2
         err = rng.uniform(-h, h, (len(knots), 2))
         err[0] = 0.0  # starts at the zeroed neutral pose
@@ -95,93 +250,3 @@ def simulate_telemetry(truth: PatientModel, poses_deg: np.ndarray, lag_s: float 
     tm = Telemetry(t, readings[:, 0], readings[:, 1], readings[:, 2])
     return tm, {"t_s": t, "psi_deg": path[:, 0], "theta_deg": path[:, 1], "phi_deg": phi,
                 "alpha_deg": np.array([p.alpha_deg for p in poses]), "beta_deg": np.array([p.beta_deg for p in poses])}
-
-
-def compensate(tm: Telemetry, lag_s: float) -> Telemetry:
-    """φ interpolated to the gimbal timestamps (``φ̂(t) = φ_row(t + τ)``); rows whose shifted time
-    falls outside the record are dropped."""
-    t = np.asarray(tm.t_s, float)
-    keep = (t + lag_s >= t[0]) & (t + lag_s <= t[-1])
-    phi = np.interp(t[keep] + lag_s, t, tm.phi_deg)
-    return Telemetry(t[keep], tm.psi_deg[keep], tm.theta_deg[keep], phi)
-
-
-def _moving_subset(tm: Telemetry, k: int, min_speed_dps: float = 2.0) -> np.ndarray:
-    """Indices of up to k rows spread in time, preferring rows taken while moving (where τ matters)."""
-    t = tm.t_s
-    v = np.hypot(np.gradient(tm.psi_deg, t), np.gradient(tm.theta_deg, t))
-    idx = np.flatnonzero(v > min_speed_dps)
-    if len(idx) < 8:
-        idx = np.arange(len(t))
-    return idx[np.unique(np.linspace(0, len(idx) - 1, min(k, len(idx))).round().astype(int))]
-
-
-def lag_objective(tm: Telemetry, lag_s: float, encoders: EncoderModel | None = None, subset: np.ndarray | None = None,
-                  starts_deg=None) -> float:
-    """ML objective (½χ²) of the best two-hinge fit to the rows, after compensating a lag ``lag_s``.
-
-    ``starts_deg``: axis starts for the fit (default: the anatomically spread set)."""
-    from identification.robust import identify_robust
-
-    c = compensate(tm, lag_s)
-    if subset is not None:
-        # map the subset (indices of tm) to compensated rows (same timestamps)
-        keep = np.isin(np.round(c.t_s, 9), np.round(tm.t_s[subset], 9))
-        c = Telemetry(c.t_s[keep], c.psi_deg[keep], c.theta_deg[keep], c.phi_deg[keep])
-    res = identify_robust(c.session("lag search"), encoders, loss="l2", starts_deg=starts_deg)
-    lag_objective.last = res  # type: ignore[attr-defined]
-    return float(res.objective)
-
-
-def estimate_lag(tm: Telemetry, encoders: EncoderModel | None = None, bounds_s: tuple[float, float] = (-0.1, 0.2),
-                 n_rows: int = 120, tol_s: float = 5e-4) -> dict:
-    """τ̂ minimising :func:`lag_objective` on a spread subset of the moving rows (golden section).
-
-    The first evaluation (τ = 0) searches the full set of starts; later ones warm-start from it.
-    """
-    sub = _moving_subset(tm, n_rows)
-    lag_objective(tm, 0.0, encoders, sub)
-    m = lag_objective.last.model  # type: ignore[attr-defined]
-    start = ((m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg),)
-    f = lambda tau: lag_objective(tm, tau, encoders, sub, start)  # noqa: E731
-    a, b = bounds_s
-    # coarse scan first (the objective can have shallow local dips at |τ| ≫ true lag)
-    grid = np.linspace(a, b, 11)
-    vals = [f(x) for x in grid]
-    i = int(np.argmin(vals))
-    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    g = (math.sqrt(5) - 1) / 2
-    c, d = b - g * (b - a), a + g * (b - a)
-    fc, fd = f(c), f(d)
-    evals = len(grid) + 3
-    while b - a > tol_s:
-        if fc < fd:
-            b, d, fd = d, c, fc
-            c = b - g * (b - a)
-            fc = f(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + g * (b - a)
-            fd = f(d)
-        evals += 1
-    tau = 0.5 * (a + b)
-    return {"lag_s": tau, "objective": min(fc, fd), "evaluations": evals, "rows_used": len(sub)}
-
-
-def identify_continuous(tm: Telemetry, encoders: EncoderModel | None = None, *, lag_s: float | None = None,
-                        max_rows: int = 600, estimator: str = "ml") -> dict:
-    """Estimate (unless given) and compensate the lag, then identify on up to ``max_rows`` rows.
-
-    Rows are decimated evenly in time; consecutive 100 Hz rows share most of their quantisation
-    error, so a few hundred spread rows carry nearly all the information.
-    """
-    from identification.robust import identify_robust
-
-    est = estimate_lag(tm, encoders) if lag_s is None else {"lag_s": float(lag_s)}
-    c = compensate(tm, est["lag_s"])
-    idx = np.unique(np.linspace(0, len(c.t_s) - 1, min(max_rows, len(c.t_s))).round().astype(int))
-    s = Session(c.psi_deg[idx], c.theta_deg[idx], c.phi_deg[idx], None, c.t_s[idx], source="continuous")
-    res = identify_robust(s, encoders, loss="l2", estimator=estimator)
-    res.model.extra["fit"]["acquisition"] = {"mode": "continuous", "lag_s": est["lag_s"], "rows": len(idx),
-                                             "lag_estimated": lag_s is None}
-    return {"lag": est, "identification": res, "rows": len(idx)}

@@ -10,7 +10,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("identify", help="identify the TTJ and STJ axes from a session CSV",
                        description="Fit the two-hinge ankle model to every sample at once (CasADi + Ipopt) "
                                    "and write the model JSON with 95%% confidence cones.")
-    p.add_argument("session", help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s])")
+    p.add_argument("session", help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
+                                   "says '# acquisition: continuous' (acquire --continuous) gets the platform "
+                                   "encoder's lag estimated and compensated first")
     p.add_argument("--out", required=True, help="model JSON to write")
     p.add_argument("--d-mm", type=positive, default=75.0,
                    help="distance medial malleolus to floor: bound on L1 + L2 (default 75 mm)")
@@ -47,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from ankle_ocp.model import record_metadata
 
     from hil.encoders import EncoderModel
+    from identification.continuous import CONTINUOUS, acquisition_mode
     from identification.fit import identify
     from identification.session import read_session
     from identification.report_text import summary
@@ -56,7 +59,17 @@ def run(args: argparse.Namespace) -> int:
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
            else EncoderModel(None, None, noise_deg=args.noise_deg))
-    if getattr(args, "loss", "l2") != "l2" or getattr(args, "play", False):
+    if acquisition_mode(session.comments) == CONTINUOUS:
+        # every telemetry row of a sweep (acquire --continuous): platform lag estimated and compensated
+        from ankle_ocp.errors import BadInput
+        from identification.continuous import identify_session
+
+        for opt, given in (("--loss", args.loss != "l2"), ("--play", args.play)):
+            if given:
+                raise BadInput(f"{opt} is not available for a continuous session (its gimbal rest offsets are "
+                               "always estimated, with least squares)", file=str(args.session), where=opt)
+        result = identify_session(session, enc, estimator=args.estimator, side=args.side)
+    elif getattr(args, "loss", "l2") != "l2" or getattr(args, "play", False):
         from ankle_ocp.errors import BadInput
         from identification.robust import identify_robust
 

@@ -16,6 +16,18 @@ def summary(res: Identification, source: str = "") -> str:
     fit = m.extra["fit"]
     lines.append(f"  residual RMS {res.rms_rotation_deg:.3f} deg per sample; chi2/dof = {fit['residual_variance_ratio']:.2f} "
                  f"(1 means the encoders explain the misfit)")
+    acq = fit.get("acquisition") or {}
+    if acq.get("mode") == "continuous":
+        sd = acq.get("lag_sd_s")
+        lag = f"{1e3 * acq['lag_s']:.1f}" + (f" +/- {1e3 * sd:.1f}" if sd is not None else "") + " ms"
+        how = "estimated" if acq.get("lag_estimated") else "given"
+        lines.append(f"  continuous acquisition: platform encoder lag {lag} ({how}, positive = platform late), "
+                     f"compensated; {acq['rows_used']} of {acq['rows_recorded']} rows used")
+        ind = acq.get("independent_rows_sd_deg") or {}
+        rest = acq.get("rest_offset_counts")
+        lines.append("  " + (f"gimbal rest offsets {rest[0]:.2f}, {rest[1]:.2f} counts; " if rest else "")
+                     + f"uncertainty: {acq.get('uncertainty', '?')}"
+                     + (f" (independent rows would say TTJ {ind['ttj']:.2f}, STJ {ind['stj']:.2f} deg)" if ind else ""))
     if res.rms_position_mm is not None and res.lines:
         lines.append(f"  heel residual RMS {res.rms_position_mm:.3f} mm; chain length L1+L2 = {res.lines['chain_length_mm']:.2f} mm "
                      f"(<= d = {m.positions.d_mm:g} mm)")

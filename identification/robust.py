@@ -140,10 +140,15 @@ def _joint_init(ax_deg, meas_deg: np.ndarray) -> np.ndarray:
 
 def identify_robust(session: Session, encoders: EncoderModel | None = None, *, estimator: str = "ml",
                     loss: str = "huber", scale: float = DEFAULT_SCALE, play: bool = False, side: str = "right",
-                    outlier_threshold: float | None = None, starts_deg=None):
+                    outlier_threshold: float | None = None, starts_deg=None, directions=None):
     """Identify the axes with a robust loss and/or backlash offsets; returns an
     :class:`identification.fit.Identification` whose ``model.extra['fit']`` records
-    ``estimator``, ``loss``, ``loss_scale``, ``play_deg`` and ``outliers``."""
+    ``estimator``, ``loss``, ``loss_scale``, ``play_deg`` and ``outliers``.
+
+    ``directions`` ((n, 2), implies ``play``): the known multiplier of each gimbal's offset per
+    sample instead of the approach direction from the order (e.g. ±1 for a gimbal resting at the
+    edge of its count it entered by, 0 while it moves: :mod:`identification.continuous`); the
+    readings keep their full σ."""
     from identification import information as info
     from identification.fit import Identification, check_excitation
 
@@ -168,6 +173,9 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
         play = True
         enc_w = replace(enc, edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
         dirs = enc.rest_signs(meas_deg)
+    elif directions is not None:
+        play, enc_w = True, enc
+        dirs = np.asarray(directions, float).reshape(n, 2)
     else:
         enc_w = replace(enc, backlash_deg=0.0) if play else enc
         dirs = approach_directions(session) if play else np.zeros((n, 2))

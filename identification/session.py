@@ -39,6 +39,7 @@ class Session:
     t_s: np.ndarray | None = None
     source: str = "session"
     comments: list[str] = field(default_factory=list)
+    line_numbers: list[int] | None = None   #: file line of each row (read_session), for messages
 
     @property
     def n(self) -> int:
@@ -153,4 +154,5 @@ def read_session(path: str | Path) -> Session:
             heel = np.column_stack([values[p] for p in POSITION]).astype(float)
     t = np.array(values["t_s"], float) if "t_s" in header else None
     return Session(np.array(values["psi_deg"], float), np.array(values["theta_deg"], float),
-                   np.array(values["phi_deg"], float), heel, t, source=src, comments=comments)
+                   np.array(values["phi_deg"], float), heel, t, source=src, comments=comments,
+                   line_numbers=[ln for ln, _ in body])

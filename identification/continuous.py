@@ -1,0 +1,385 @@
+"""Identification from a continuous session: rows recorded while the gimbals move, lag handled.
+
+A continuous session (``ankle-ocp acquire --continuous``, comment ``# acquisition: continuous``)
+holds every 100 Hz telemetry row of a sweep, stamped with the rig's telemetry clock ``t_s``. Then
+*when* each reading was taken matters: the platform encoder and the gimbal encoders need not be
+latched at the same instant (the passive platform following the gimbals late through foot and
+strap compliance, filtering, frame timing), so in a row the platform yaw ``φ`` belongs to a
+slightly earlier time than ``ψ, θ``. At 20°/s a 40 ms lag is ~0.8° of yaw error — three times the
+gimbal resolution — and biases the axes.
+
+Model: the row stamped ``t`` holds ``ψ(t), θ(t)`` and ``φ(t − τ)``.
+
+* :func:`compensate` — ``φ`` interpolated to the gimbal timestamps, ``φ̂(t) = φ_row(t + τ)``;
+* :func:`estimate_lag` — τ by a coarse scan then a golden-section search on the ML objective of
+  the identification of a spread subset of the moving rows (the right τ is the one that makes the
+  rows consistent with *some* two-hinge ankle), with its sd from the curvature of that objective;
+* :func:`identify_continuous` — estimate τ, compensate, identify a few hundred rows spread evenly
+  in time (consecutive 100 Hz rows share most of their quantisation error, so more rows add little),
+  with the rest offset of gimbals that wait inside a count (:func:`rest_directions`) and an
+  uncertainty that allows for unequal, correlated row errors (:func:`sandwich_covariance`);
+* :func:`identify_session` — the same from a session read from CSV, checked first (``t_s`` present
+  and increasing, enough rows), recording ``fit.acquisition`` in the model.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ankle_ocp import kinematics as kin
+from ankle_ocp.errors import BadInput
+from hil.encoders import EncoderModel
+from identification.session import Session
+
+#: what a session says about how it was acquired (``# acquisition: continuous``)
+ACQUISITION_KEY = "acquisition:"
+CONTINUOUS = "continuous"
+#: fewer rows than this cannot be a continuous session worth a lag estimate (0.5 s at 100 Hz)
+MIN_ROWS = 50
+#: rows identified after the lag is compensated (spread evenly in time)
+DEFAULT_MAX_ROWS = 300
+#: lags searched (s): the platform may also lead (negative)
+LAG_BOUNDS_S = (-0.1, 0.2)
+#: row errors allowed to be correlated up to this many used rows apart (Bartlett window)
+MAX_CORRELATION_LAG = 10
+
+
+#: servo rest while sweeping: a gimbal whose reading stays this long (s) in one count rests at the
+#: edge it entered by (the firmware cuts the motor within half a count of a slow or stopped command)
+REST_RUN_S = 0.25
+#: one that leaves its count this fast moves through it (reading error uniform); log-linear between
+MOVING_RUN_S = 0.0625
+
+
+@dataclass
+class Telemetry:
+    """Time-stamped encoder telemetry (degrees, seconds)."""
+
+    t_s: np.ndarray
+    psi_deg: np.ndarray
+    theta_deg: np.ndarray
+    phi_deg: np.ndarray
+
+    def session(self, source: str = "telemetry") -> Session:
+        return Session(self.psi_deg, self.theta_deg, self.phi_deg, None, self.t_s, source=source)
+
+    def rows(self, idx: np.ndarray) -> "Telemetry":
+        return Telemetry(self.t_s[idx], self.psi_deg[idx], self.theta_deg[idx], self.phi_deg[idx])
+
+
+def acquisition_mode(comments: list[str] | None) -> str:
+    """``continuous`` if a session's comments say ``acquisition: continuous``, else ``stop-and-go``."""
+    for c in comments or []:
+        c = c.strip()
+        if c.startswith(ACQUISITION_KEY):
+            word = c[len(ACQUISITION_KEY):].split()
+            if word and word[0] == CONTINUOUS:
+                return CONTINUOUS
+    return "stop-and-go"
+
+
+def _inside(t: np.ndarray, lag_s: float) -> np.ndarray:
+    """Rows whose shifted time ``t + lag_s`` lies inside the record."""
+    return (t + lag_s >= t[0]) & (t + lag_s <= t[-1])
+
+
+def compensate(tm: Telemetry, lag_s: float) -> Telemetry:
+    """φ interpolated to the gimbal timestamps (``φ̂(t) = φ_row(t + τ)``); rows whose shifted time
+    falls outside the record are dropped."""
+    t = np.asarray(tm.t_s, float)
+    keep = _inside(t, lag_s)
+    phi = np.interp(t[keep] + lag_s, t, tm.phi_deg)
+    return Telemetry(t[keep], tm.psi_deg[keep], tm.theta_deg[keep], phi)
+
+
+def spread_rows(n: int, k: int) -> np.ndarray:
+    """Indices of up to ``k`` of ``n`` rows, evenly spread."""
+    return np.unique(np.linspace(0, n - 1, min(k, n)).round().astype(int))
+
+
+def _moving_subset(tm: Telemetry, k: int, min_speed_dps: float = 2.0) -> np.ndarray:
+    """Indices of up to k rows spread in time, preferring rows taken while moving (where τ matters)."""
+    t = tm.t_s
+    v = np.hypot(np.gradient(tm.psi_deg, t), np.gradient(tm.theta_deg, t))
+    idx = np.flatnonzero(v > min_speed_dps)
+    if len(idx) < 8:
+        idx = np.arange(len(t))
+    return idx[spread_rows(len(idx), k)]
+
+
+def _fit_at_lag(tm: Telemetry, lag_s: float, encoders, subset: np.ndarray | None, starts_deg, side: str,
+                directions: np.ndarray | None = None):
+    from identification.robust import identify_robust
+
+    t = np.asarray(tm.t_s, float)
+    keep = _inside(t, lag_s)
+    sel = np.flatnonzero(keep) if subset is None else np.asarray(subset)[keep[subset]]
+    rows = Telemetry(t[sel], tm.psi_deg[sel], tm.theta_deg[sel], np.interp(t[sel] + lag_s, t, tm.phi_deg))
+    res = identify_robust(rows.session("lag search"), encoders, loss="l2", starts_deg=starts_deg, side=side,
+                          directions=None if directions is None else directions[sel])
+    return res, rows, sel
+
+
+def lag_objective(tm: Telemetry, lag_s: float, encoders=None, subset: np.ndarray | None = None,
+                  starts_deg=None, side: str = "right", directions: np.ndarray | None = None) -> float:
+    """ML objective (½χ²) of the best two-hinge fit to the rows, after compensating a lag ``lag_s``.
+
+    ``starts_deg``: axis starts for the fit (default: the anatomically spread set); ``directions``:
+    the rows' rest-offset multipliers (:func:`rest_directions`), None for no rest offsets."""
+    return float(_fit_at_lag(tm, lag_s, encoders, subset, starts_deg, side, directions)[0].objective)
+
+
+def estimate_lag(tm: Telemetry, encoders=None, bounds_s: tuple[float, float] = LAG_BOUNDS_S,
+                 n_rows: int = 120, tol_s: float = 5e-4, side: str = "right", rest: bool = False) -> dict:
+    """τ̂ minimising :func:`lag_objective` on a spread subset of the moving rows.
+
+    The first evaluation (τ = 0) searches the full set of starts; later ones warm-start from it.
+    A coarse scan over ``bounds_s`` first (the objective can have shallow local dips far from the
+    true lag), then golden section in the best bracket. ``lag_sd_s`` is the curvature sd
+    (objective = ½χ², so var τ ≈ 1/f''), scaled by the residual variance of the fit at τ̂.
+    ``rest``: fit the gimbals' rest offsets too (:func:`rest_directions`; off by default: the
+    moving rows the search uses hardly rest, and on the designed sweep of benchmarks/README.md it
+    biased τ̂ by −1.6 ms).
+    """
+    sub = _moving_subset(tm, n_rows)
+    step = (encoders or EncoderModel.paper()).gimbal_step_deg
+    dirs = rest_directions(tm, step) if rest and step else None
+    m = _fit_at_lag(tm, 0.0, encoders, sub, None, side, dirs)[0].model
+    start = ((m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg),)
+    seen: dict[float, float] = {}
+
+    def f(tau: float) -> float:
+        if tau not in seen:
+            seen[tau] = lag_objective(tm, tau, encoders, sub, start, side, dirs)
+        return seen[tau]
+
+    a, b = bounds_s
+    grid = np.linspace(a, b, 11)
+    vals = [f(x) for x in grid]
+    i = int(np.argmin(vals))
+    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    g = (math.sqrt(5) - 1) / 2
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = f(c), f(d)
+    while b - a > tol_s:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = f(d)
+    tau = 0.5 * (a + b)
+    f0 = f(tau)
+    # sd: the sandwich of the fit at τ̂ with τ as a fifth shared unknown (∂r/∂τ = ∂r/∂φ · dφ/dt)
+    res, rows, sel = _fit_at_lag(tm, tau, encoders, sub, start, side, dirs)
+    d_phi = _phi_rate(tm, rows.t_s + tau)
+    cov, _ = sandwich_covariance(rows, res, encoders, None if dirs is None else dirs[sel],
+                                 extra=_phi_jacobian(rows, res, encoders, None if dirs is None else dirs[sel])
+                                 * d_phi[:, None, None])
+    sd = math.sqrt(cov[4, 4]) if cov[4, 4] > 0 else math.nan
+    return {"lag_s": float(tau), "lag_sd_s": sd, "objective": f0, "evaluations": len(seen), "rows_used": len(sub)}
+
+
+def _phi_rate(tm: Telemetry, t_query: np.ndarray, half_window_s: float = 0.05) -> np.ndarray:
+    """dφ/dt (rad/s) of the recorded platform yaw at ``t_query``, a central difference over ±50 ms
+    (the 100 Hz rows are quantised: a one-row difference is mostly a count step)."""
+    t = np.asarray(tm.t_s, float)
+    hi = np.interp(t_query + half_window_s, t, tm.phi_deg)
+    lo = np.interp(t_query - half_window_s, t, tm.phi_deg)
+    return np.radians(hi - lo) / (2 * half_window_s)
+
+
+def rest_directions(tm: Telemetry, step_deg: float) -> np.ndarray:
+    """(n, 2) multiplier of each gimbal's rest offset per row: s·w with s = ±1 the side the gimbal
+    entered its current count from (0 in the first count: the zeroed start) and w the weight of
+    the edge-rest model, 1 for a count held at least :data:`REST_RUN_S`, 0 for one left within
+    :data:`MOVING_RUN_S`, log-linear between.
+
+    While sweeping, a gimbal that moves slowly or waits (time-synchronised moves, the turning
+    points, a pose that keeps one gimbal still) sits near the entry edge of its count: reading −
+    true ≈ s·δ (δ ≈ +0.3 count on the twin) over many consecutive rows; one that moves fast is read
+    with a uniform quantisation error. ``identify`` estimates δ per gimbal with the axes.
+    """
+    t = np.asarray(tm.t_s, float)
+    n = len(t)
+    out = np.zeros((n, 2))
+    if not step_deg or n < 2:
+        return out
+    span = math.log(REST_RUN_S / MOVING_RUN_S)
+    for g, x in enumerate((tm.psi_deg, tm.theta_deg)):
+        c = np.round(np.asarray(x, float) / step_deg).astype(int)
+        first = np.r_[0, np.flatnonzero(np.diff(c)) + 1]          # first row of each run of one count
+        end = np.r_[first[1:], n]                                 # one past its last row
+        for a, b in zip(first[1:], end[1:]):                      # (not the zeroed start count)
+            held = max(t[min(b, n - 1)] - t[a], 1e-9)             # time in the count
+            w = min(1.0, max(0.0, math.log(held / MOVING_RUN_S) / span))
+            out[a:b, g] = np.sign(c[a] - c[a - 1]) * w
+    return out
+
+
+def _solution(tm: Telemetry, res, encoders, directions: np.ndarray | None):
+    """(x, p) of :func:`identification.robust.identify_robust`'s NLP for the fit ``res`` of rows ``tm``,
+    with the reported representative of each axis and its joint angles (R(T, α)·R(S, β) are the
+    same rotations, so the residuals are the solver's)."""
+    enc = encoders or EncoderModel.paper()
+    m = res.model
+    n = len(tm.t_s)
+    ang = np.array([*kin.angles_from_axis(m.ttj_axis_rig()), *kin.angles_from_axis(m.stj_axis_rig())], float)
+    q = np.radians(np.column_stack([res.alpha_deg, res.beta_deg])).reshape(-1)
+    dirs = np.zeros((n, 2)) if directions is None else np.asarray(directions, float)
+    b = np.radians(m.extra["fit"].get("play_deg") or [0.0, 0.0]) if directions is not None else np.zeros(0)
+    meas = np.radians(np.column_stack([tm.psi_deg, tm.theta_deg, tm.phi_deg]))
+    p = np.concatenate([meas.reshape(-1), np.radians(enc.sigma_deg()), dirs.reshape(-1)])
+    return np.concatenate([ang, q, b]), p
+
+
+def _phi_jacobian(tm: Telemetry, res, encoders, directions: np.ndarray | None) -> np.ndarray:
+    """(n, 3, 1) ∂r_i/∂φ_i (whitened residual per radian of platform reading)."""
+    from identification import information as info
+
+    n = len(tm.t_s)
+    x, p = _solution(tm, res, encoders, directions)
+    meas = p[:3 * n].reshape(n, 3).copy()
+    if directions is not None:
+        meas[:, :2] -= np.asarray(directions, float) * x[-2:]
+    Jm = info.measurement_jacobian(res.estimator).map(n, "serial")(
+        x[:4], x[4:4 + 2 * n].reshape(n, 2).T, meas.T, p[3 * n:3 * n + 3])
+    return np.asarray(Jm).reshape(3, n, 3).transpose(1, 0, 2)[:, :, 2:3]
+
+
+def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | None,
+                        max_lag: int = MAX_CORRELATION_LAG, extra: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Covariance of the rig-frame axis angles that does not assume independent, equal rows.
+
+    The least-squares estimate moves by δx = −(JᵀJ)⁻¹Jᵀε; its axis part is a sum of per-row terms
+    u_i = A_i ε_i (A the axis rows of (JᵀJ)⁻¹Jᵀ; A_i annihilates what row i's own α_i, β_i absorb,
+    so the residual r_i stands in for ε_i). Cov = Σ_i u_i u_iᵀ + Σ_{ℓ=1..L} (1 − ℓ/(L+1)) Σ_i
+    (u_i u_{i+ℓ}ᵀ + u_{i+ℓ} u_iᵀ): heteroscedasticity- and autocorrelation-consistent (Newey-West,
+    Bartlett window over ``max_lag`` rows in time order). ``extra`` (n, 3, k): the residuals'
+    derivatives with respect to k more shared unknowns (e.g. the lag), appended to the fit's.
+    Returns (covariance of the four rig-frame axis angles then the k extras, the four angles).
+    """
+    from identification.robust import _residual_jac
+
+    n = len(tm.t_s)
+    x, p = _solution(tm, res, encoders, directions)
+    r, J = _residual_jac(n, res.estimator, directions is not None)(x, p)
+    r, J = np.asarray(r).ravel(), np.asarray(J)
+    k = 0 if extra is None else extra.shape[2]
+    if k:
+        J = np.hstack([J, np.asarray(extra, float).reshape(3 * n, k)])
+    keep = np.r_[0:4, J.shape[1] - k:J.shape[1]]
+    H = J.T @ J
+    E = np.eye(len(H))[:, keep]
+    try:
+        A = np.linalg.solve(H, E).T @ J.T                       # (4 + k, 3n) influence (H symmetric)
+    except np.linalg.LinAlgError:
+        A = np.linalg.pinv(H)[keep] @ J.T
+    u = np.einsum("kij,ij->ik", A.reshape(len(keep), n, 3), r.reshape(n, 3))   # (n, 4 + k) per-row terms
+    cov = u.T @ u
+    for lag in range(1, min(max_lag, n - 1) + 1):
+        c = u[lag:].T @ u[:-lag]
+        cov += (1 - lag / (max_lag + 1)) * (c + c.T)
+    return cov, x[:4]
+
+
+def _set_uncertainty(res, cov: np.ndarray, ang: np.ndarray) -> None:
+    """Report ``cov`` (rig-frame axis angles ``ang``) as the uncertainty of ``res``."""
+    from identification import information as info
+
+    ut = info.axis_uncertainty((ang[0], ang[1]), cov[:2, :2])
+    us = info.axis_uncertainty((ang[2], ang[3]), cov[2:, 2:])
+    res.sd_deg = {"ttj": ut.sd_deg, "stj": us.sd_deg}
+    res.ci95_deg = {"ttj": ut.ci95_deg, "stj": us.ci95_deg}
+    res.cov_axes_rad2 = cov
+    res.model = m = replace(res.model, ttj_ci95_deg=ut.ci95_deg, stj_ci95_deg=us.ci95_deg)
+    m.extra["ttj_extra"]["sd_deg"], m.extra["stj_extra"]["sd_deg"] = ut.sd_deg, us.sd_deg
+    m.extra["covariance_axes_deg2"] = np.degrees(np.degrees(cov)).round(9).tolist()
+
+
+def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = None,
+                        max_rows: int = DEFAULT_MAX_ROWS, estimator: str = "ml", side: str = "right",
+                        rest: bool = True, uncertainty: str = "sandwich", source: str = "continuous") -> dict:
+    """Estimate (unless given) and compensate the lag, then identify on up to ``max_rows`` rows.
+
+    ``rest``: estimate each gimbal's rest offset on the rows where it rests (:func:`rest_directions`).
+    ``uncertainty``: ``sandwich`` (default, :func:`sandwich_covariance`) or ``independent`` (the
+    Gauss-Newton covariance scaled by χ²/dof, as for stop-and-go samples). Returns
+    ``{"lag": {...}, "identification": Identification, "rows": rows used}``; the model's
+    ``fit.acquisition`` records the mode, the lag (its sd and the search's evaluations when
+    estimated), the rows used and recorded, the rest offsets and how the uncertainty was computed.
+    """
+    from identification.robust import identify_robust
+
+    if uncertainty not in ("sandwich", "independent"):
+        raise ValueError(uncertainty)
+    est = estimate_lag(tm, encoders, side=side) if lag_s is None else {"lag_s": float(lag_s)}
+    c = compensate(tm, est["lag_s"])
+    idx = spread_rows(len(c.t_s), max_rows)
+    used = c.rows(idx)
+    enc = encoders or EncoderModel.paper()
+    dirs = rest_directions(c, enc.gimbal_step_deg)[idx] if rest and enc.gimbal_step_deg else None
+    res = identify_robust(used.session(source), enc, loss="l2", estimator=estimator, side=side, directions=dirs)
+    gn_sd = dict(res.sd_deg)
+    if uncertainty == "sandwich":
+        cov, ang = sandwich_covariance(used, res, enc, dirs)
+        _set_uncertainty(res, cov[:4, :4], ang)
+    fit = res.model.extra["fit"]
+    delta = np.array(fit["play_deg"]) if dirs is not None else None
+    acq = {"mode": CONTINUOUS, "lag_s": round(est["lag_s"], 6), "lag_estimated": lag_s is None,
+           "rows_used": len(used.t_s), "rows_recorded": len(tm.t_s),
+           "row_spacing_s": round(float(np.median(np.diff(used.t_s))), 6) if len(used.t_s) > 1 else None,
+           "rest_offset_counts": None if delta is None else (delta / enc.gimbal_step_deg).round(4).tolist(),
+           "uncertainty": (f"sandwich (Newey-West, Bartlett window {MAX_CORRELATION_LAG} rows)"
+                           if uncertainty == "sandwich" else "independent rows (Gauss-Newton x chi2/dof)"),
+           "independent_rows_sd_deg": {k: round(v, 6) for k, v in gn_sd.items()},
+           "note": "platform yaw phi read lag_s after the gimbals (positive: late), interpolated to the gimbal "
+                   "timestamps; rows_used rows spread evenly in time identified, a gimbal resting at the edge of "
+                   "its count read off by s*rest_offset (s = +-1 its entry side, weighted by how long it held the "
+                   "count); uncertainty from the per-row influence of the residuals, allowing for unequal and "
+                   "serially correlated row errors"}
+    if lag_s is None:
+        acq.update(lag_sd_s=None if not math.isfinite(est["lag_sd_s"]) else round(est["lag_sd_s"], 6),
+                   lag_evaluations=est["evaluations"], lag_search_rows=est["rows_used"])
+    fit["acquisition"] = acq
+    return {"lag": est, "identification": res, "rows": len(used.t_s)}
+
+
+def telemetry_from_session(session: Session) -> Telemetry:
+    """The rows of a continuous session, checked: ``t_s`` present and strictly increasing, at least
+    :data:`MIN_ROWS` rows, no heel positions (orientation only). :class:`BadInput` names the row."""
+    src = session.source
+    if session.t_s is None:
+        raise BadInput("a continuous session (# acquisition: continuous) needs a t_s column (the telemetry time "
+                       "of each row)", file=src, where="header")
+    if session.n < MIN_ROWS:
+        raise BadInput(f"a continuous session needs at least {MIN_ROWS} rows to estimate the platform lag, "
+                       f"found {session.n}", file=src)
+    if session.has_positions:
+        raise BadInput("a continuous session is identified from orientation only; drop the px_mm, py_mm, pz_mm "
+                       "columns", file=src, where="header")
+    t = np.asarray(session.t_s, float)
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        line = session.line_numbers[k] if session.line_numbers is not None else None
+        raise BadInput(f"t_s = {t[k]:g} s does not increase (previous row {t[k - 1]:g} s): the rows of a "
+                       f"continuous session must be in time order", file=src,
+                       where=f"line {line}, column t_s" if line is not None else f"row {k + 1}, column t_s")
+    return Telemetry(t, np.asarray(session.psi_deg, float), np.asarray(session.theta_deg, float),
+                     np.asarray(session.phi_deg, float))
+
+
+def identify_session(session: Session, encoders=None, **kw):
+    """:func:`identify_continuous` on a continuous session read from CSV (checked first); returns
+    the :class:`~identification.fit.Identification` with ``fit.acquisition`` filled in."""
+    from identification.fit import check_excitation
+
+    tm = telemetry_from_session(session)
+    check_excitation(session, encoders or EncoderModel.paper())
+    return identify_continuous(tm, encoders, source=session.source, **kw)["identification"]
