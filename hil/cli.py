@@ -3,7 +3,7 @@
     ankle-ocp run PLAN.csv --rig sim|emulator|SERIAL_PORT [--sim-axes TZ,TY,PZ,PY] --log LOG.csv
                   [--model MODEL.json] [--rig-config RIG.toml] [--force]
     ankle-ocp acquire --rig sim|emulator|SERIAL_PORT [--sim-axes ...] [--pattern paper|grid:AMP:N|PATTERN.csv]
-                      --out SESSION.csv [--rig-config RIG.toml] [--force]
+                      [--continuous [--duration-s T]] --out SESSION.csv [--rig-config RIG.toml] [--force]
 
 Exit codes: 2 bad input (nothing is moved), 3 the rig failed or a watched condition stopped the
 run (after a soft stop), 130 Ctrl-C (after a soft stop, motors off).
@@ -38,6 +38,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="sim/emulator: backlash of the worm gears (deg, default 0)")
     p.add_argument("--sim-fast", action="store_true",
                    help="sim only: run the twin on simulated time, as fast as the computer allows")
+    p.add_argument("--sim-platform-lag-ms", type=non_negative, default=0.0, metavar="MS",
+                   help="sim only: the platform yaw encoder reads the platform this late (foot/platform "
+                        "compliance; default 0)")
     p.add_argument("--rig-config", metavar="RIG.toml", default=None,
                    help="gimbal limits (default: built-in limits, interfaces.md)")
     p.add_argument("--no-zero", action="store_true",
@@ -67,14 +70,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     a = sub.add_parser("acquire", help="record an identification session on the rig",
                        description="Drive the identification pattern stop-and-go (jerk-limited moves), record "
-                                   "the settled encoder readings and write a session CSV for 'identify'.")
+                                   "the settled encoder readings and write a session CSV for 'identify'; or, "
+                                   "with --continuous, sweep through the poses without stopping and record "
+                                   "every telemetry row.")
     a.add_argument("--pattern", default="paper", help="paper | grid:AMP_DEG:N | PATTERN.csv (default paper)")
     a.add_argument("--out", required=True, metavar="SESSION.csv", help="session CSV to write")
     a.add_argument("--rig-id", default=None, help="id of this rig stored in the session (default: sim, "
                                                    "emulator or serial:PORT)")
-    a.add_argument("--settle-ms", type=positive, default=150.0,
-                   help="encoders must be steady this long before a sample is taken (default 150 ms)")
-    a.add_argument("--approach", choices=("outward", "direct"), default="outward",
+    a.add_argument("--continuous", action="store_true",
+                   help="sweep jerk-limited through the poses without stopping and record every telemetry row "
+                        "(100 Hz, with its telemetry time t_s); identify then estimates the platform encoder's lag")
+    a.add_argument("--duration-s", type=positive, default=None, metavar="T",
+                   help="--continuous: sweep forward, back, forward ... through the poses as far as fits T s "
+                        "(default: once through)")
+    a.add_argument("--settle-ms", type=positive, default=None,
+                   help="stop-and-go: encoders must be steady this long before a sample is taken (default 150 ms)")
+    a.add_argument("--approach", choices=("outward", "direct"), default=None,
                    help="outward (default): every gimbal enters its final count the same way (from a pre-pose "
                         "two counts nearer neutral), so identify can model where it rests; direct: move straight "
                         "to each pose (faster, but the rest error then follows the pose order: biased axes)")
@@ -90,13 +101,18 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
         kw["backlash_deg"] = args.backlash_deg
         if args.rig == "sim":
             kw["realtime"] = not args.sim_fast
+            if args.sim_platform_lag_ms > 0:
+                kw["platform_lag_s"] = args.sim_platform_lag_ms / 1000.0
         elif args.sim_fast:
             raise BadInput("--sim-fast applies to --rig sim only (the emulator runs in real time)", where="--sim-fast")
+        elif args.sim_platform_lag_ms > 0:
+            raise BadInput("--sim-platform-lag-ms applies to --rig sim only (the emulator's firmware latches all "
+                           "three encoders together)", where="--sim-platform-lag-ms")
     else:
         if not args.rig.strip():
             raise BadInput("expected sim, emulator or a serial port", where="--rig")
         for opt, given in (("--sim-axes", axes is not None), ("--backlash-deg", args.backlash_deg > 0),
-                           ("--sim-fast", args.sim_fast)):
+                           ("--sim-fast", args.sim_fast), ("--sim-platform-lag-ms", args.sim_platform_lag_ms > 0)):
             if given:
                 raise BadInput(f"{opt} applies to --rig sim or emulator only, not to a serial port", where=opt)
     return axes, kw
@@ -197,20 +213,40 @@ def run_cmd(args: argparse.Namespace) -> int:
 
 
 def acquire_cmd(args: argparse.Namespace) -> int:
-    from hil.acquire import acquire, check_pattern
+    from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
     from hil.patterns import parse_pattern
     from trajectories.limits import RigLimits
 
+    if args.continuous:
+        for opt, given in (("--settle-ms", args.settle_ms is not None), ("--approach", args.approach is not None)):
+            if given:
+                raise BadInput(f"{opt} applies to stop-and-go only, not to --continuous", where=opt)
+    elif args.duration_s is not None:
+        raise BadInput("applies to --continuous only (a stop-and-go pattern for a time budget: "
+                       "ankle-ocp design --duration-s)", where="--duration-s")
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
     pattern = check_pattern(parse_pattern(args.pattern), limits)
+    if args.continuous and args.duration_s is not None:
+        from hil.continuous import fill_sweep
+
+        fill_sweep(pattern, limits, args.duration_s)        # refuse a budget too short before anything moves
     out = output_path(args.out, args.force, default_name="session.csv")
     comments = []
     if args.rig in SIM_SPECS:
-        comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
+        comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
+                        + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else ""))
     rig = make_rig(args.rig, axes, **kw)
+    if args.continuous:
+        from hil.continuous import acquire_continuous
+
+        with _Progress(1.0, "acquire", True) as bar:
+            acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=not args.no_zero,
+                               rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
+                               progress=lambda d, t: bar.update(d / t if t > 0 else 1.0), echo=bar.echo)
+        return 0
     with _Progress(len(pattern), "acquire", True) as bar:
-        acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms, zero=not args.no_zero,
-                rig_id=args.rig_id, comments=comments, pattern_name=args.pattern, approach=args.approach,
-                progress=lambda i, n: bar.update(i), echo=bar.echo)
+        acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms or DEFAULT_SETTLE_MS,
+                zero=not args.no_zero, rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
+                approach=args.approach or DEFAULT_APPROACH, progress=lambda i, n: bar.update(i), echo=bar.echo)
     return 0
