@@ -13,7 +13,7 @@ Model: the row stamped ``t`` holds ``ψ(t), θ(t)`` and ``φ(t − τ)``.
 * :func:`compensate` — ``φ`` interpolated to the gimbal timestamps, ``φ̂(t) = φ_row(t + τ)``;
 * :func:`estimate_lag` — τ by a coarse scan then a golden-section search on the ML objective of
   the identification of a spread subset of the moving rows (the right τ is the one that makes the
-  rows consistent with *some* two-hinge ankle), with its sd from the curvature of that objective;
+  rows consistent with *some* two-hinge ankle), with a local (sandwich) sd;
 * :func:`identify_continuous` — estimate τ, compensate, identify a few hundred rows spread evenly
   in time (consecutive 100 Hz rows share most of their quantisation error, so more rows add little),
   with the rest offset of gimbals that wait inside a count (:func:`rest_directions`) and an
@@ -137,8 +137,9 @@ def estimate_lag(tm: Telemetry, encoders=None, bounds_s: tuple[float, float] = L
 
     The first evaluation (τ = 0) searches the full set of starts; later ones warm-start from it.
     A coarse scan over ``bounds_s`` first (the objective can have shallow local dips far from the
-    true lag), then golden section in the best bracket. ``lag_sd_s`` is the curvature sd
-    (objective = ½χ², so var τ ≈ 1/f''), scaled by the residual variance of the fit at τ̂.
+    true lag), then golden section in the best bracket. ``lag_sd_s``: the sandwich sd
+    (:func:`sandwich_covariance`) of the fit at τ̂ with τ as one more shared unknown; a local
+    figure (benchmarks/README.md: the spread of τ̂ over runs is larger).
     ``rest``: fit the gimbals' rest offsets too (:func:`rest_directions`; off by default: the
     moving rows the search uses hardly rest, and on the designed sweep of benchmarks/README.md it
     biased τ̂ by −1.6 ms).
