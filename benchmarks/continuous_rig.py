@@ -1,0 +1,180 @@
+"""Continuous acquisition on the simulated rig against stop-and-go, at the same time budget.
+
+    .venv/bin/python benchmarks/continuous_rig.py [--runs 10] [--budget-s 60] [--lag-ms 40] [--design PATTERN.csv]
+
+Every run k is a ``SimRig(realtime=False, seed=k, platform_lag_s=lag)`` (simulated clock; the seed
+draws the friction of each worm gear), with the paper's encoders and the platform encoder reading
+``--lag-ms`` late, and the hidden axes and pattern shift of ``benchmarks/rig_acquisition.py`` for
+that seed (nominal (12, 75, 38, 26) + U(±4°) per angle; the pattern shifted by up to ± half a
+count). Rows, each within ``--budget-s`` of acquisition:
+
+a. the paper's method: its 16-pose pattern repeated (serpentine) as often as fits the budget
+   (``identification.design.fill_duration``), stop-and-go (``hil.acquire``), ``--estimator paper``;
+b. the same sessions, ML;
+c. a designed pattern (``ankle-ocp design --duration-s BUDGET --one-shot``, generated once into
+   ``--design``), stop-and-go, ML;
+d. the same designed poses swept continuously forward/back/forward as far as fits the budget
+   (``hil.continuous.acquire_continuous``), every 100 Hz telemetry row recorded; ``identify`` on
+   the continuous session (lag estimated and compensated, rest offsets, sandwich sd);
+e. the sessions of (d) identified with the lag taken as 0 (no compensation), for reference.
+
+Columns: runs (skipped: the hidden foot could not take some pose), simulated acquisition time,
+samples used, per axis the RMS of the true error over runs, the mean reported sd and their ratio
+(1 = honest), the lag estimate (mean ± sd over runs) and the RMS relative to row (a).
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ankle_ocp.model import PatientModel  # noqa: E402
+from benchmarks.rig_acquisition import NOMINAL, axis_errors, shifted, sim_acquire  # noqa: E402
+from hil.encoders import EncoderModel  # noqa: E402
+from hil.patterns import paper_pattern, read_pattern_csv  # noqa: E402
+from hil.sim_rig import SimRig  # noqa: E402
+from trajectories.limits import RigLimits  # noqa: E402
+
+JITTER_DEG = 4.0
+DEFAULT_DESIGN = Path("/tmp/ankle-ocp-benchmarks")
+
+
+def hidden(seed: int) -> tuple[tuple, np.random.Generator]:
+    """The hidden axes of run ``seed`` and the generator for its pattern shift (rig_acquisition's)."""
+    rng = np.random.default_rng(10_000 + seed)
+    return tuple(np.array(NOMINAL) + rng.uniform(-JITTER_DEG, JITTER_DEG, 4)), rng
+
+
+def design_pattern(path: Path | None, budget_s: float) -> Path:
+    """The one-shot design for the budget: ``path`` if given, else generated once into /tmp."""
+    if path is not None:
+        return path
+    out = DEFAULT_DESIGN / f"design-{budget_s:g}s-one-shot.csv"
+    if not out.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        print(f"  generating {out} (ankle-ocp design --one-shot)", file=sys.stderr, flush=True)
+        subprocess.run([sys.executable, "-m", "ankle_ocp", "design", "--duration-s", f"{budget_s:g}", "--one-shot",
+                        "--out", str(out)], check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def stop_and_go(pattern: np.ndarray, seed: int, lag_s: float, estimators: tuple[str, ...]) -> dict:
+    from identification.fit import identify
+
+    axes, rng = hidden(seed)
+    rig = SimRig(sim_axes=axes, realtime=False, seed=seed, platform_lag_s=lag_s)
+    a = sim_acquire(shifted(pattern, rng), seed, axes, rig=rig)
+    if a["unreachable"]:
+        return {"unreachable": True}
+    s = a["session"]
+    enc = EncoderModel.for_session(s.comments)
+    out = {"t_s": a["t_s"], "n": s.n}
+    for est in estimators:
+        res = identify(s, enc, estimator=est)
+        out[est] = {"err": axis_errors(res.model, PatientModel(*axes)), "sd": dict(res.sd_deg)}
+    return out
+
+
+def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> dict:
+    from hil.continuous import acquire_continuous
+    from hil.twin import ChainError
+    from identification.continuous import identify_continuous, telemetry_from_session
+
+    axes, rng = hidden(seed)
+    rig = SimRig(sim_axes=axes, realtime=False, seed=seed, platform_lag_s=lag_s)
+    unreachable = []
+
+    def on_row(i, tm):
+        if i % 20 == 0:                       # can the hidden foot follow? (else the twin's yaw stays put)
+            t = rig.truth()
+            try:
+                rig._chain.solve(t["psi"], t["theta"])
+            except ChainError:
+                unreachable.append(i)
+
+    s = acquire_continuous(rig, shifted(poses, rng), None, duration_s=budget_s, on_row=on_row, echo=None)
+    if unreachable:
+        return {"unreachable": True}
+    tm = telemetry_from_session(s)
+    truth = PatientModel(*axes)
+    out = {"t_s": float(s.t_s[-1]), "n": s.n}
+    for key, lag in (("ml", None), ("raw", 0.0)):
+        r = identify_continuous(tm, lag_s=lag)
+        res, acq = r["identification"], r["identification"].model.extra["fit"]["acquisition"]
+        out[key] = {"err": axis_errors(res.model, truth), "sd": dict(res.sd_deg), "lag_s": acq["lag_s"],
+                    "lag_sd_s": acq.get("lag_sd_s"), "used": acq["rows_used"],
+                    "sd_independent": acq["independent_rows_sd_deg"]}
+    return out
+
+
+def summary(runs: list[dict], key: str) -> dict:
+    ok = [r for r in runs if "unreachable" not in r]
+    out = {"runs": len(ok), "skipped": len(runs) - len(ok), "t_s": float(np.mean([r["t_s"] for r in ok])),
+           "used": float(np.mean([r[key].get("used", r["n"]) for r in ok])), "recorded": float(np.mean([r["n"] for r in ok]))}
+    for ax in ("ttj", "stj"):
+        err = np.array([r[key]["err"][ax] for r in ok])
+        sd = np.array([r[key]["sd"][ax] for r in ok])
+        out[ax] = (float(np.sqrt(np.mean(err ** 2))), float(np.mean(sd)))
+        if "sd_independent" in ok[0][key]:
+            out[ax + "_indep"] = float(np.mean([r[key]["sd_independent"][ax] for r in ok]))
+    if "lag_s" in ok[0][key]:
+        lags = np.array([r[key]["lag_s"] for r in ok])
+        out["lag"] = (float(lags.mean()), float(lags.std(ddof=1)) if len(lags) > 1 else 0.0)
+        sds = [r[key]["lag_sd_s"] for r in ok if r[key]["lag_sd_s"] is not None]
+        out["lag_sd_reported"] = float(np.mean(sds)) if sds else float("nan")
+    return out
+
+
+def main(argv=None) -> int:
+    from identification.design import fill_duration
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--budget-s", type=float, default=60.0)
+    ap.add_argument("--lag-ms", type=float, default=40.0, help="platform encoder lag of the twin (default 40 ms)")
+    ap.add_argument("--design", type=Path, default=None,
+                    help="designed pattern (default: ankle-ocp design --one-shot, generated once into /tmp)")
+    args = ap.parse_args(argv)
+    lim, lag = RigLimits(), args.lag_ms / 1000.0
+    paper = fill_duration(paper_pattern(), lim, args.budget_s)
+    design_path = design_pattern(args.design, args.budget_s)
+    designed = read_pattern_csv(design_path)
+    t0 = time.perf_counter()
+    sg_paper = [stop_and_go(paper, k, lag, ("paper", "ml")) for k in range(args.runs)]
+    sg_design = [stop_and_go(designed, k, lag, ("ml",)) for k in range(args.runs)]
+    cont = [continuous(designed, k, lag, args.budget_s) for k in range(args.runs)]
+    wall = time.perf_counter() - t0
+    rows = [(f"(a) paper ×{len(paper) // 16} stop-and-go, --estimator paper", summary(sg_paper, "paper")),
+            ("(b) same sessions, ML", summary(sg_paper, "ml")),
+            (f"(c) design ({len(designed)} poses) stop-and-go, ML", summary(sg_design, "ml")),
+            ("(d) same poses continuous, ML, lag estimated", summary(cont, "ml")),
+            ("(e) = (d), lag not compensated", summary(cont, "raw"))]
+    ref = rows[0][1]
+    print(f"\nSimRig (realtime=False), paper encoders, platform lag {args.lag_ms:g} ms, budget {args.budget_s:g} s, "
+          f"hidden axes {NOMINAL} ± {JITTER_DEG:g}° per run; design {design_path}; {wall:.0f} s wall\n")
+    print("| acquisition | runs | acq. s | samples used | TTJ RMS ° | TTJ sd ° | ratio | STJ RMS ° | STJ sd ° | ratio "
+          "| lag ms (mean ± sd) | RMS / (a) TTJ, STJ |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, sm in rows:
+        (rt, st), (rs, ss) = sm["ttj"], sm["stj"]
+        used = f"{sm['used']:.0f}" + (f" of {sm['recorded']:.0f}" if sm["recorded"] != sm["used"] else "")
+        lagtxt = f"{1e3 * sm['lag'][0]:.1f} ± {1e3 * sm['lag'][1]:.1f}" if "lag" in sm and sm["lag"][0] else "–"
+        skipped = f" (+{sm['skipped']} skipped)" if sm["skipped"] else ""
+        print(f"| {name} | {sm['runs']}{skipped} | {sm['t_s']:.1f} | {used} | {rt:.3f} | {st:.3f} | {rt / st:.2f} "
+              f"| {rs:.3f} | {ss:.3f} | {rs / ss:.2f} | {lagtxt} | {rt / ref['ttj'][0]:.2f}, {rs / ref['stj'][0]:.2f} |")
+    d = rows[3][1]
+    print(f"\n(d): reported lag sd {1e3 * d['lag_sd_reported']:.2f} ms (mean); independent-rows (Gauss-Newton) sd "
+          f"TTJ {d['ttj_indep']:.3f}°, STJ {d['stj_indep']:.3f}° against the sandwich sd {d['ttj'][1]:.3f}°, "
+          f"{d['stj'][1]:.3f}°")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
