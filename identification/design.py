@@ -650,17 +650,21 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
         tried.append({"n": n, "stage": "ipopt", "status": opt.status, "solve_time_s": round(opt.solve_time_s, 2)})
         if math.isfinite(opt.objective_deg2):
             ref = opt.poses_deg
-            # the refined poses may lie further apart: drop the least useful ones until the tour fits
-            while True:
-                ref_o = ref[order_tour(ref, limits, start_deg)]
-                total = schedule(ref_o, limits, settle_s, start_deg)[1]
-                if total <= duration_s + 1e-9 or len(ref) <= 4:
-                    break
-                costs = [_evaluate(np.delete(ref, i, axis=0), pts, w, enc, F0, axis_weights)[2] for i in range(len(ref))]
-                ref = np.delete(ref, int(np.argmin(costs)), axis=0)
-            greedy_cost = _evaluate(poses, pts, w, enc, F0, axis_weights)[2]
-            if total <= duration_s + 1e-9 and _evaluate(ref_o, pts, w, enc, F0, axis_weights)[2] <= greedy_cost:
-                poses, status = ref_o, opt.status
+            try:
+                # the refined poses may lie further apart: drop the least useful ones until the tour fits
+                while True:
+                    ref_o = ref[order_tour(ref, limits, start_deg)]
+                    total = schedule(ref_o, limits, settle_s, start_deg)[1]
+                    if total <= duration_s + 1e-9 or len(ref) <= 4:
+                        break
+                    costs = [_evaluate(np.delete(ref, i, axis=0), pts, w, enc, F0, axis_weights)[2]
+                             for i in range(len(ref))]
+                    ref = np.delete(ref, int(np.argmin(costs)), axis=0)
+                greedy_cost = _evaluate(poses, pts, w, enc, F0, axis_weights)[2]
+                if total <= duration_s + 1e-9 and _evaluate(ref_o, pts, w, enc, F0, axis_weights)[2] <= greedy_cost:
+                    poses, status = ref_o, opt.status
+            except ChainError as exc:  # a refined pose at the edge of some prior point's reach: keep the greedy
+                tried.append({"n": n, "stage": "ipopt", "status": f"rejected: {exc}"})
     arrive, total = schedule(poses, limits, settle_s, start_deg)
     best = (poses, arrive, total, status)
     poses, arrive, total, status = best
