@@ -1,32 +1,42 @@
 """Excitation-design benchmark: the paper's pattern, a ±20° grid and optimised designs at equal time.
 
-Every pattern gets the same acquisition budget (default 60 s) on the simulated rig with the
-paper's encoders (1440/1440/4096 counts per rev, servo settling within a count), stop-and-go:
-ruckig jerk-limited moves at the default RIG limits + a settle time of 0.3 s per pose, including
-the return to neutral. For each pattern the table gives the Cramér-Rao bound at the truth and the
-Monte-Carlo RMS axis error of the paper's equal-weight estimator and of the ML estimator
-(``identification.fit.identify``), and how far the pattern goes beyond the patient's ROM
-(default DF 20, PF 40, INV 30, EV 15) for the truth's axes (the designs constrain the ROM for the
-prior's nominal axes (7.3, 80, 42, 23), or for the first estimate in the sequential design).
+Every pattern gets the same acquisition budget (default 60 s) of stop-and-go acquisition with the
+paper's encoders (1440/1440/4096 counts per rev): ruckig jerk-limited moves at the default RIG
+limits, ``hil.acquire``'s outward approach (a pre-pose two counts nearer neutral before every pose)
+and a settle time of 0.3 s per pose, including the return to neutral.
 
-Rows:
+Default: **on the simulated rig.** Each run acquires the pattern with ``hil.acquire.acquire`` on
+``hil.sim_rig.SimRig(realtime=False, seed=k)`` (``benchmarks.rig_acquisition.sim_acquire``: the
+seed draws each worm gear's friction; the pattern is shifted by up to ± half a count; the hidden
+axes are the truth (10, 79, 42, 22) + U(±1°) per angle, which makes the platform's quantisation
+errors differ between runs) and identifies the session with the paper's estimator and with ML
+(``identify``, measurement model from the session's ``# servo_rest: edge-outward``: rest offset
+per gimbal estimated with the axes). The bound is the Cramér-Rao bound at each run's hidden axes
+for the poses that run actually acquired, with the twin's measurement model: edge-outward rest,
+rest offsets δ marginalised (prior as identify's), the spread of each gimbal measured from the
+row's true reading errors, platform step/√12; the table gives its RMS over the runs. Rows:
 
-* ``paper (16, as published)`` — the paper's 16 poses once (≈ 20 s);
+* ``paper (16, as published)`` — the paper's 16 poses once;
 * ``paper ×k (60 s)`` — the paper's pattern repeated (serpentine) as often as fits the budget;
 * ``grid ±20° N×N (60 s)`` — the finest ±20° grid whose tour fits the budget;
-* ``design one-shot, ROM on all prior points`` — one-shot A-optimal design over the prior
-  population of axes with the default safety criterion (``ankle-ocp design --one-shot``);
-* ``design one-shot, ROM on nominal only`` — the same with the ROM imposed on the prior mean only
-  (``--rom-on nominal``, the previous default);
-* ``design: sequential`` — the default workflow of ``ankle-ocp design``: a safe population design
-  for the first 15 s, identify, re-optimise the remaining time for that estimate with the first
-  session's information added (``identification.sequential``); Monte-Carlo re-runs the whole
-  two-stage procedure per trial (each trial has its own second stage), and its CRB column is the
-  RMS over trials of the bound of the poses *actually used* in that trial.
+* ``design one-shot, ROM on all prior points`` — ``ankle-ocp design --one-shot`` (its defaults:
+  edge-outward rest model, conservative spread 0.144 count, population prior, ROM on all prior
+  points);
+* ``design one-shot, ROM on nominal only`` — the same with ``--rom-on nominal``;
+* ``design: sequential`` — the default two-stage workflow per run: acquire the safe 15 s first
+  pattern, identify (ML), ``ankle-ocp design --model --session`` for the rest of the budget
+  (second tour from neutral), acquire it on the same rig (not re-zeroed), identify both sessions
+  together.
 
-``ML/CRB`` is the ratio of the ML Monte-Carlo RMS error to the bound, per axis. ``pop. inside``:
-share of 1000 patients drawn from the prior whose joint angles stay inside the ROM at every pose
-(not meaningful for the sequential row, designed for this patient).
+A second table gives the reported sd (RMS/sd, share inside the 95 % cones), χ²/dof, the spread
+identify estimated and the twin's true one; a third the bound under other measurement models
+(δ known, δ without prior, uniform quantisation). ``--save``/``--load`` keep the per-run results.
+
+``--offline``: the earlier table, which isolates the estimator: offline sessions
+(``hil.simulate``) with uniform quantisation (σ = step/√12) and designs for that model.
+
+``--rom-tradeoff``: bounds only, for designs whose ROM is widened by ``--widen`` degrees, against
+how far they go beyond the normal ROM (truth, population): what a given STJ improvement costs.
 
 ``--continuous`` (optional, a separate fast run, ≈ 2 min with ``--trials 20``): instead of the rows
 above, the one-shot design (ROM on all prior points) stop-and-go as reference, and a
@@ -41,7 +51,8 @@ gimbal is off by U(±½ count) (the stop-and-go dead-band model), linear in betw
 columns of that row treat the rows as independent samples; consecutive rows share their
 quantisation (and tracking) errors, so that bound can be optimistic; ML/CRB measures by how much.
 
-Run: ``.venv/bin/python benchmarks/design.py [--trials N] [--quick] [--continuous]``.
+Run: ``.venv/bin/python benchmarks/design.py [--runs N] [--quick] [--offline [--trials N]]
+[--rom-tradeoff] [--continuous]``.
 """
 from __future__ import annotations
 
@@ -54,18 +65,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import argparse  # noqa: E402
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
-from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from hil.encoders import EncoderModel
+from ankle_ocp.model import PatientModel
+from benchmarks.rig_acquisition import axis_errors, rest_spread, shifted, sim_acquire
+from hil.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EDGE_COAST_SD_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
 from hil.patterns import paper_pattern
 from hil.simulate import simulate_session
 from hil.twin import ClosedChain
 from identification.design import Rom, design, fill_duration, largest_grid, population_rom_excess, schedule
-from identification.fisher import crb
+from identification.fisher import REST_PRIOR, crb
 from identification.fit import identify
 from identification.sequential import redesign
+from identification.session import Session
 from trajectories.limits import RigLimits
 
 TRUTH_AXES = (10.0, 79.0, 42.0, 22.0)
@@ -82,9 +96,9 @@ def rom_excess(poses: np.ndarray, rom: Rom) -> float:
     return float(max(0.0, df.max() - rom.df, -df.min() - rom.pf, inv.max() - rom.inv, -inv.min() - rom.ev))
 
 
-def errors(res) -> tuple[float, float]:
-    m = res.model
-    return (axis_angle_between_deg(m.ttj_axis(), TRUTH.ttj_axis()), axis_angle_between_deg(m.stj_axis(), TRUTH.stj_axis()))
+def errors(res, truth: PatientModel = TRUTH) -> tuple[float, float]:
+    e = axis_errors(res.model, truth)
+    return e["ttj"], e["stj"]
 
 
 def monte_carlo(poses: np.ndarray, trials: int, seed0: int = 100) -> dict:
@@ -224,7 +238,6 @@ def sequential_mc(first, rom, limits, budget, trials, seed0=100):
         d2 = redesign(id1, first.poses_deg, budget - used, rom, limits, ENC)
         times.append(time.perf_counter() - t0)
         s2, _ = simulate_session(TRUTH, d2.poses_deg, ENC, seed=seed0 + 5000 + k)
-        from identification.session import Session
         s = Session(np.r_[s1.psi_deg, s2.psi_deg], np.r_[s1.theta_deg, s2.theta_deg], np.r_[s1.phi_deg, s2.phi_deg], None)
         poses = np.vstack([first.poses_deg, d2.poses_deg])
         excess.append(rom_excess(poses, rom))
@@ -237,20 +250,8 @@ def sequential_mc(first, rom, limits, budget, trials, seed0=100):
     return rms, np.sqrt(np.mean(bounds, axis=0)), int(np.median(ns)), poses, float(np.median(times)), max(excess)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=int, default=100)
-    ap.add_argument("--seq-trials", type=int, default=30)
-    ap.add_argument("--duration-s", type=float, default=60.0)
-    ap.add_argument("--quick", action="store_true", help="10 trials, 5 sequential trials")
-    ap.add_argument("--continuous", action="store_true",
-                    help="only the continuous-acquisition comparison (one-shot design stop-and-go vs 100 Hz sweep)")
-    args = ap.parse_args()
-    if args.quick:
-        args.trials, args.seq_trials = 10, 5
-    if args.continuous:
-        continuous_main(args)
-        return
+def offline_main(args) -> None:
+    """The offline table: simulated sessions with uniform quantisation (isolates the estimator)."""
     rom, lim = Rom(), RigLimits()
     T = args.duration_s
     t0 = time.perf_counter()
@@ -298,6 +299,339 @@ def main() -> None:
     print("\nImprovement of the ML RMS error over the published paper pattern (TTJ, STJ):")
     for name, n, t, bt, bs, pe, ml, ok, pop in rows[1:]:
         print(f"  {name}: {ref[6][0] / ml[0]:.1f}x, {ref[6][1] / ml[1]:.1f}x  (bound: {ref[3] / bt:.1f}x, {ref[4] / bs:.1f}x)")
+
+
+
+
+# --- on the simulated rig (default) -------------------------------------------------------------
+
+#: the bound at the truth uses the twin's own rest model: edge-outward, with the spread of each
+#: gimbal measured from the true reading errors of the row's runs themselves (:func:`rig_spread`)
+RIG_SHIFT_COUNTS = 0.5
+#: each run's hidden axes: TRUTH_AXES + U(±RIG_JITTER_DEG) per angle. Without it the platform's
+#: quantisation errors hardly change between runs (acquire snaps the poses to whole counts and the
+#: gimbals rest within a few hundredths of a count, so φ falls at the same place in its count):
+#: measured on the one-shot design over 8 runs, the per-pose mean platform error was 0.19 count
+#: RMS at 0° jitter, 0.11–0.12 at 0.5–1° (0.289/√8 = 0.10 if independent)
+RIG_JITTER_DEG = 1.0
+
+
+@dataclass(frozen=True)
+class TwinEncoders(EncoderModel):
+    """The paper's encoders, edge-outward rest, with a spread per gimbal (counts) instead of one."""
+
+    spread_counts: tuple[float, float] = (EDGE_COAST_SD_COUNTS, EDGE_COAST_SD_COUNTS)
+
+    def sigma_deg(self) -> np.ndarray:
+        s = np.array(super().sigma_deg(), float)
+        s[:2] = self.gimbal_step_deg * np.asarray(self.spread_counts, float)
+        return s
+
+
+def design_encoders() -> EncoderModel:
+    """What ``ankle-ocp design`` assumes by default: edge-outward, conservative spread."""
+    return EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
+
+
+def _identify_all(session, truth: PatientModel) -> dict:
+    """Both estimators on one rig session (measurement model from its ``# servo_rest:`` line)."""
+    out = {}
+    for est in ("ml", "paper"):
+        try:
+            r = identify(session, estimator=est)
+        except Exception as exc:  # noqa: BLE001  (a failed fit is counted, not fatal)
+            out[est] = {"failed": f"{type(exc).__name__}: {exc}"}
+            continue
+        fit = r.model.extra["fit"]
+        out[est] = {"err": list(errors(r, truth)), "sd": [r.sd_deg["ttj"], r.sd_deg["stj"]],
+                    "ci": [r.ci95_deg["ttj"], r.ci95_deg["stj"]], "chi2dof": fit["chi2"] / fit["dof"],
+                    "spread": fit["weights"]["rest"].get("spread_sd_counts")}
+    return out
+
+
+def _acquired(a: dict) -> dict:
+    s = a["session"]
+    delta, spread = rest_spread(a["rest"], s)
+    return {"poses": np.column_stack([s.psi_deg, s.theta_deg]).tolist(), "t_s": a["t_s"],
+            "rest": a["rest"][:, :2].tolist(), "signs": _signs(s).tolist(),
+            "true_delta": delta.tolist(), "true_spread": spread.tolist()}
+
+
+def _signs(session) -> np.ndarray:
+    return EncoderModel.paper(rest="edge-outward").rest_signs(
+        np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg]))
+
+
+def _run_truth(seed: int) -> tuple[np.random.Generator, tuple]:
+    rng = np.random.default_rng(20_000 + seed)
+    return rng, tuple(float(v) for v in np.array(TRUTH_AXES) + rng.uniform(-RIG_JITTER_DEG, RIG_JITTER_DEG, 4))
+
+
+def rig_run(poses: np.ndarray, seed: int) -> dict:
+    """One acquisition of ``poses`` (shifted by up to ± half a count) on ``SimRig(seed=seed)`` with
+    hidden axes near the truth (:data:`RIG_JITTER_DEG`), identified with both estimators."""
+    rng, axes = _run_truth(seed)
+    a = sim_acquire(shifted(poses, rng, RIG_SHIFT_COUNTS), seed, axes)
+    if a["unreachable"]:
+        return {"unreachable": a["unreachable"]}
+    return {"axes": axes, **_acquired(a), **_identify_all(a["session"], PatientModel(*axes))}
+
+
+def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed: int) -> dict:
+    """The default two-stage workflow on one rig: acquire the safe first pattern, identify (ML),
+    ``design --model --session`` for the rest of the budget (start at neutral, as the CLI), acquire
+    that on the same rig (not re-zeroed), identify both sessions together."""
+    from identification.sequential import prior_from_identification, redesign_for_prior
+
+    rng, axes = _run_truth(seed)
+    truth = PatientModel(*axes)
+    a1 = sim_acquire(shifted(first.poses_deg, rng, RIG_SHIFT_COUNTS), seed, axes)
+    s1 = a1["session"]
+    id1 = identify(s1)
+    t0 = time.perf_counter()
+    done = np.column_stack([s1.psi_deg, s1.theta_deg])
+    d2 = redesign_for_prior(prior_from_identification(id1), done, budget_s - first.total_s, rom, limits,
+                            design_encoders(), start_deg=(0.0, 0.0))
+    t_design = time.perf_counter() - t0
+    a2 = sim_acquire(shifted(d2.poses_deg, rng, RIG_SHIFT_COUNTS), seed, None, {"zero": False}, rig=a1["rig"])
+    if a1["unreachable"] or a2["unreachable"]:
+        return {"unreachable": a1["unreachable"] + a2["unreachable"]}
+    s2 = a2["session"]
+    s = Session(np.r_[s1.psi_deg, s2.psi_deg], np.r_[s1.theta_deg, s2.theta_deg], np.r_[s1.phi_deg, s2.phi_deg],
+                None, source="two-stage", comments=list(s1.comments))
+    both = {"session": s, "rest": np.vstack([a1["rest"], a2["rest"]]), "t_s": a1["t_s"] + a2["t_s"]}
+    return {"axes": axes, **_acquired(both), **_identify_all(s, truth), "design_s": t_design, "n_first": s1.n,
+            "first_err": list(errors(id1, truth))}
+
+
+def rig_spread(runs: list[dict]) -> np.ndarray:
+    """Pooled spread (counts) of the rest position around each run's own offset, per gimbal."""
+    ok = [r for r in runs if "unreachable" not in r]
+    return np.sqrt(np.mean([np.square(r["true_spread"]) for r in ok], axis=0))
+
+
+def rig_summary(runs: list[dict]) -> dict:
+    """Bound (RMS over runs of the bound of the poses each run acquired, at its hidden axes, with the
+    twin's rest model and the row's measured spread), Monte-Carlo RMS, mean reported sd, share
+    inside the 95 % cones, per estimator and axis."""
+    ok = [r for r in runs if "unreachable" not in r]
+    enc = TwinEncoders(rest="edge-outward", spread_counts=tuple(float(x) for x in rig_spread(ok)))
+    out = {"runs": len(ok), "skipped": len(runs) - len(ok), "n": int(np.median([len(r["poses"]) for r in ok])),
+           "t_s": float(np.mean([r["t_s"] for r in ok])), "true_spread": rig_spread(ok).tolist(),
+           "true_delta": np.mean([r["true_delta"] for r in ok], axis=0).tolist()}
+    # the bound as identify's model has it (δ prior), and for comparison: δ known, δ without prior,
+    # and the uniform-quantisation model of the offline table
+    variants = {"bound": (enc, REST_PRIOR), "bound_known": (enc, 0), "bound_noprior": (enc, None),
+                "bound_uniform": (ENC, REST_PRIOR)}
+    for key, (e, pr) in variants.items():
+        b2 = []
+        for r in ok:
+            b = crb(r["axes"], np.asarray(r["poses"]), e, rest_prior_sd_counts=pr)
+            b2.append((b.ttj_sd_deg ** 2, b.stj_sd_deg ** 2))
+        out[key] = np.sqrt(np.mean(b2, axis=0))
+    for est in ("ml", "paper"):
+        good = [r[est] for r in ok if "failed" not in r[est]]
+        err, sd, ci = (np.array([g[f] for g in good]) for f in ("err", "sd", "ci"))
+        out[est] = {"failed": len(ok) - len(good), "rms": np.sqrt(np.mean(err ** 2, axis=0)),
+                    "sd": sd.mean(axis=0), "inside": np.mean(err <= ci, axis=0),
+                    "chi2dof": float(np.mean([g["chi2dof"] for g in good])),
+                    "spread": float(np.mean([g["spread"] for g in good if g["spread"] is not None] or [math.nan]))}
+    return out
+
+
+def rig_rows(args, rom: Rom, lim: RigLimits) -> tuple[list, dict]:
+    """The patterns of the rig table and the design times (designs with ``ankle-ocp design``'s defaults)."""
+    T = args.duration_s
+    enc = design_encoders()
+    times = {}
+    t0 = time.perf_counter()
+    d_pop = design(rom, lim, T, encoders=enc, rom_on="all")
+    times["one-shot (ROM all)"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    d_nom = design(rom, lim, T, encoders=enc, rom_on="nominal")
+    times["one-shot (ROM nominal)"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    d_first = design(rom, lim, args.first_s, encoders=enc)
+    times["first stage"] = time.perf_counter() - t0
+    rep = fill_duration(paper_pattern(), lim, T)
+    grid = largest_grid(20.0, lim, T)
+    m = int(round(math.sqrt(len(grid))))
+    pats = [("paper (16, as published)", paper_pattern()),
+            (f"paper ×{len(rep) // 16} ({T:g} s)", rep),
+            (f"grid ±20° {m}×{m} ({T:g} s)", grid),
+            ("design one-shot, ROM on all prior points (`--one-shot`)", d_pop.poses_deg),
+            ("design one-shot, ROM on nominal only (`--one-shot --rom-on nominal`)", d_nom.poses_deg)]
+    return pats, {"first": d_first, "times": times}
+
+
+def rig_main(args) -> None:
+    import json
+
+    rom, lim = Rom(), RigLimits()
+    T = args.duration_s
+    t_start = time.perf_counter()
+    pats, extra = rig_rows(args, rom, lim)
+    first = extra["first"]
+    saved = {}
+    if args.load:
+        saved = json.loads(Path(args.load).read_text())
+    results = {}
+    for name, P in pats:
+        if name in saved:
+            results[name] = saved[name]
+        else:
+            t0 = time.perf_counter()
+            results[name] = {"runs": [rig_run(P, args.seed0 + k) for k in range(args.runs)],
+                             "beyond_rom": rom_excess(P, rom), "pop_inside": population_rom_excess(P, rom)["inside"],
+                             "wall_s": time.perf_counter() - t0}
+        print(f"  done {name} ({results[name]['wall_s']:.0f} s)", flush=True)
+        if args.save:
+            Path(args.save).write_text(json.dumps(results))
+    seq_name = f"design: sequential, {args.first_s:g} s safe + re-optimised (default workflow)"
+    if seq_name in saved:
+        results[seq_name] = saved[seq_name]
+    else:
+        t0 = time.perf_counter()
+        runs = [rig_sequential_run(first, rom, lim, T, args.seed0 + k) for k in range(args.seq_runs)]
+        results[seq_name] = {"runs": runs, "beyond_rom": max(rom_excess(np.asarray(r["poses"]), rom) for r in runs
+                                                              if "unreachable" not in r),
+                             "pop_inside": math.nan, "wall_s": time.perf_counter() - t0}
+    print(f"  done {seq_name} ({results[seq_name]['wall_s']:.0f} s)", flush=True)
+    if args.save:
+        Path(args.save).write_text(json.dumps(results))
+    print_rig_tables(results, args, extra, rom, time.perf_counter() - t_start)
+
+
+def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) -> None:
+    sm = {name: rig_summary(v["runs"]) for name, v in results.items()}
+    seq = [v for k, v in results.items() if k.startswith("design: sequential")][0]["runs"]
+    seq_ok = [r for r in seq if "unreachable" not in r]
+    times = ", ".join(f"{k} {v:.1f} s" for k, v in extra["times"].items())
+    times += f", second stage {np.median([r['design_s'] for r in seq_ok]):.1f} s (median)"
+    nruns = {sm[k]["runs"] for k in sm}
+    print(f"\nTruth {TRUTH_AXES} + U(±{RIG_JITTER_DEG:g}°) per run, SimRig(realtime=False, seed=k) + hil.acquire "
+          f"(outward approach), budget "
+          f"{args.duration_s:g} s, ROM DF,PF,INV,EV = {rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; runs per row "
+          f"{sorted(nruns)}; wall time {wall_s / 60:.0f} min. Designs: ankle-ocp design defaults (edge-outward, spread "
+          f"{EDGE_SPREAD_START_COUNTS:.3f} count); design times: {times}. Bound at the truth: edge-outward, rest "
+          f"offsets marginalised (prior sd {EDGE_COAST_PRIOR_SD_COUNTS:.3f} count as identify), the twin's spread "
+          f"per gimbal measured from each row's runs (second table); platform step/√12.\n")
+    print("| pattern | n | acq s | bound TTJ ° | bound STJ ° | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ "
+          "| paper/bound TTJ | paper/bound STJ | ML/bound TTJ | ML/bound STJ | beyond ROM ° (truth) | pop. inside |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, s in sm.items():
+        b, pe, ml = s["bound"], s["paper"]["rms"], s["ml"]["rms"]
+        pop = results[name]["pop_inside"]
+        popt = "–" if not math.isfinite(pop) else f"{100 * pop:.0f} %"
+        skip = f" (+{s['skipped']} skipped)" if s["skipped"] else ""
+        print(f"| {name}{skip} | {s['n']} | {s['t_s']:.1f} | {b[0]:.3f} | {b[1]:.3f} | {pe[0]:.3f} | {pe[1]:.3f} "
+              f"| {ml[0]:.3f} | {ml[1]:.3f} | {pe[0] / b[0]:.2f} | {pe[1] / b[1]:.2f} | {ml[0] / b[0]:.2f} "
+              f"| {ml[1] / b[1]:.2f} | {results[name]['beyond_rom']:.1f} | {popt} |")
+    print("\nReported uncertainty (mean sd over the runs, RMS/sd, share of true axes inside the 95 % cones), "
+          "χ²/dof, rest spread (counts) estimated by identify (ML) vs the twin's (true, per gimbal), rest "
+          "offset δ (true, counts):\n")
+    print("| pattern | ML sd TTJ | ML sd STJ | RMS/sd TTJ | RMS/sd STJ | in 95 % TTJ | in 95 % STJ | paper sd TTJ "
+          "| paper sd STJ | paper RMS/sd TTJ | paper RMS/sd STJ | χ²/dof ML | spread est. | spread true ψ, θ "
+          "| δ true ψ, θ | failed fits |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, s in sm.items():
+        ml, pe = s["ml"], s["paper"]
+        print(f"| {name} | {ml['sd'][0]:.3f} | {ml['sd'][1]:.3f} | {ml['rms'][0] / ml['sd'][0]:.2f} "
+              f"| {ml['rms'][1] / ml['sd'][1]:.2f} | {100 * ml['inside'][0]:.0f} % | {100 * ml['inside'][1]:.0f} % "
+              f"| {pe['sd'][0]:.3f} | {pe['sd'][1]:.3f} | {pe['rms'][0] / pe['sd'][0]:.2f} "
+              f"| {pe['rms'][1] / pe['sd'][1]:.2f} | {ml['chi2dof']:.2f} | {ml['spread']:.3f} "
+              f"| {s['true_spread'][0]:.3f}, {s['true_spread'][1]:.3f} "
+              f"| {s['true_delta'][0]:.3f}, {s['true_delta'][1]:.3f} | {ml['failed']} / {pe['failed']} |")
+    print("\nThe bound under other measurement models (same poses, same runs): rest offsets δ known, δ "
+          "estimated without a prior, and uniform quantisation (the offline table's model); ML RMS for reference:\n")
+    print("| pattern | δ known TTJ | δ known STJ | δ + prior (table) TTJ | STJ | δ no prior TTJ | STJ "
+          "| uniform TTJ | uniform STJ | ML TTJ | ML STJ |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, s in sm.items():
+        v = [s["bound_known"], s["bound"], s["bound_noprior"], s["bound_uniform"], s["ml"]["rms"]]
+        print(f"| {name} | " + " | ".join(f"{x[0]:.3f} | {x[1]:.3f}" for x in v) + " |")
+    ref = list(sm.values())[0]
+    print("\nImprovement of the ML RMS error over the published paper pattern on the rig (TTJ, STJ; bound in "
+          "brackets):")
+    for name, s in list(sm.items())[1:]:
+        print(f"  {name}: {ref['ml']['rms'][0] / s['ml']['rms'][0]:.1f}x, {ref['ml']['rms'][1] / s['ml']['rms'][1]:.1f}x"
+              f"  ({ref['bound'][0] / s['bound'][0]:.1f}x, {ref['bound'][1] / s['bound'][1]:.1f}x)")
+    n = min(nruns)
+    print(f"\nSampling error of an RMS over {n} runs of a 2-dof error: about ±{100 / math.sqrt(4 * n):.0f} %.")
+
+
+def rom_tradeoff_main(args) -> None:
+    """How much ROM excess buys how much STJ: designs with the ROM widened by ``e`` degrees on each of
+    DF, PF, INV, EV, their bound at the truth (twin's rest model, spread EDGE_COAST_SD_COUNTS) against
+    the paper pattern's, and how far they go beyond the *normal* ROM (truth; population)."""
+    from identification.sequential import redesign_for_prior
+    from identification.fisher import AxisPrior
+
+    rom0, lim, T = Rom(), RigLimits(), args.duration_s
+    enc = TwinEncoders(rest="edge-outward")
+    paper = crb(TRUTH_AXES, paper_pattern(), enc)
+    denc = design_encoders()
+    first = design(rom0, lim, args.first_s, encoders=denc)
+    # sequential with an idealised first estimate: the truth, sd 0.25° (inflated ×2 as the CLI does)
+    est = AxisPrior(TRUTH_AXES, (0.5, 0.5, 0.5, 0.5))
+    print(f"Truth {TRUTH_AXES}; bound at the truth with the twin's rest model (spread {EDGE_COAST_SD_COUNTS} count, "
+          f"δ marginalised); paper pattern (same acquisition): TTJ {paper.ttj_sd_deg:.3f}°, STJ {paper.stj_sd_deg:.3f}°; "
+          f"'beyond' and 'pop.' against the normal ROM {rom0.df:g}/{rom0.pf:g}/{rom0.inv:g}/{rom0.ev:g}\n")
+    print("| design | ROM allowed (DF/PF/INV/EV) | n | bound TTJ ° | bound STJ ° | × paper TTJ | × paper STJ "
+          "| beyond normal ROM ° (truth) | pop. inside normal ROM | pop. 95th pct excess ° (inf: unreachable) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for kind, widen in [("one-shot, ROM on all", e) for e in args.widen] + \
+                       [("one-shot, ROM on nominal", e) for e in args.widen] + \
+                       [("sequential (first estimate = truth ± 0.25°)", e) for e in args.widen]:
+        rom = Rom(rom0.df + widen, rom0.pf + widen, rom0.inv + widen, rom0.ev + widen)
+        if kind.startswith("sequential"):
+            d2 = redesign_for_prior(est, first.poses_deg, T - first.total_s, rom, lim, denc, start_deg=(0.0, 0.0))
+            P = np.vstack([first.poses_deg, d2.poses_deg])
+        else:
+            P = design(rom, lim, T, encoders=denc, rom_on="all" if "all" in kind else "nominal").poses_deg
+        b = crb(TRUTH_AXES, P, enc)
+        pop = population_rom_excess(P, rom0)
+        pop_t = "–" if kind.startswith("sequential") else f"{100 * pop['inside']:.0f} %"
+        p95 = "–" if kind.startswith("sequential") else f"{pop['p95_deg']:.1f}"
+        if not kind.startswith("sequential") and pop["unreachable"] > 0:
+            p95 += f" ({100 * pop['unreachable']:.0f} % cannot reach every pose)"
+        print(f"| {kind} | +{widen:g}° ({rom.df:g}/{rom.pf:g}/{rom.inv:g}/{rom.ev:g}) | {len(P)} | {b.ttj_sd_deg:.3f} "
+              f"| {b.stj_sd_deg:.3f} | {paper.ttj_sd_deg / b.ttj_sd_deg:.1f} | {paper.stj_sd_deg / b.stj_sd_deg:.1f} "
+              f"| {rom_excess(P, rom0):.1f} | {pop_t} | {p95} |", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=100, help="rig Monte-Carlo runs per fixed pattern (default 100)")
+    ap.add_argument("--seq-runs", type=int, default=None, help="rig runs of the sequential row (default --runs)")
+    ap.add_argument("--first-s", type=float, default=15.0, help="first stage of the sequential row, s (default 15)")
+    ap.add_argument("--seed0", type=int, default=0, help="first SimRig seed (default 0)")
+    ap.add_argument("--save", default=None, help="write the per-run results (JSON) after each row")
+    ap.add_argument("--load", default=None, help="reuse the rows of a --save file (only print)")
+    ap.add_argument("--duration-s", type=float, default=60.0)
+    ap.add_argument("--quick", action="store_true", help="10 runs per row (offline: 10 trials, 5 sequential)")
+    ap.add_argument("--offline", action="store_true",
+                    help="the offline table instead: simulated sessions, uniform quantisation (isolates the estimator)")
+    ap.add_argument("--trials", type=int, default=100, help="--offline / --continuous: trials per row")
+    ap.add_argument("--seq-trials", type=int, default=30, help="--offline: trials of the sequential row")
+    ap.add_argument("--continuous", action="store_true",
+                    help="only the continuous-acquisition comparison (one-shot design stop-and-go vs 100 Hz sweep)")
+    ap.add_argument("--rom-tradeoff", action="store_true",
+                    help="bounds only: designs with the ROM widened by --widen degrees vs their excess beyond the ROM")
+    ap.add_argument("--widen", type=float, nargs="+", default=[0.0, 2.5, 5.0, 10.0, 15.0])
+    args = ap.parse_args()
+    if args.quick:
+        args.runs, args.trials, args.seq_trials = 10, 10, 5
+    if args.seq_runs is None:
+        args.seq_runs = args.runs
+    if args.continuous:
+        continuous_main(args)
+    elif args.rom_tradeoff:
+        rom_tradeoff_main(args)
+    elif args.offline:
+        offline_main(args)
+    else:
+        rig_main(args)
 
 
 if __name__ == "__main__":

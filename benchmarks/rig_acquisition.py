@@ -15,7 +15,6 @@ axis error, the mean predicted ``sd_deg``, their ratio, and the fraction of true
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -32,16 +31,13 @@ from hil.sim_rig import SimRig  # noqa: E402
 NOMINAL = (12.0, 75.0, 38.0, 26.0)
 
 
-def one_run(pattern: np.ndarray, seed: int, acquire_kw: dict | None = None, jitter_deg: float = 4.0,
-            encoders=None, shift_counts: float = 0.5) -> dict:
-    from identification.fit import identify
-
-    rng = np.random.default_rng(10_000 + seed)
-    axes = tuple(np.array(NOMINAL) + rng.uniform(-jitter_deg, jitter_deg, 4))
-    # the whole pattern shifted by up to ±shift_counts gimbal counts: where the commands fall
-    # inside the encoder cells changes from run to run (a designed pattern's poses fall anywhere)
-    pattern = pattern + rng.uniform(-shift_counts, shift_counts, 2) * 0.25
-    rig = SimRig(sim_axes=axes, realtime=False, seed=seed)
+def sim_acquire(pattern: np.ndarray, seed: int, axes, acquire_kw: dict | None = None, rig: SimRig | None = None
+                ) -> dict:
+    """One ``hil.acquire.acquire`` of ``pattern`` on ``SimRig(sim_axes=axes, realtime=False, seed=seed)``
+    (or on ``rig``, e.g. a second session on the same rig). Returns the session, the true reading
+    error at each sample (reading − true, counts, (n, 3) ψ, θ, φ), the samples the hidden foot
+    could not take (the twin's yaw then stays put) and the simulated time the acquisition took."""
+    rig = rig if rig is not None else SimRig(sim_axes=axes, realtime=False, seed=seed)
     rest = []
     unreachable = []
 
@@ -56,9 +52,28 @@ def one_run(pattern: np.ndarray, seed: int, acquire_kw: dict | None = None, jitt
         rest.append(((tm.psi_deg - t["psi"]) / 0.25, (tm.theta_deg - t["theta"]) / 0.25,
                      (tm.phi_deg - t["phi"]) / (360 / 4096)))
 
+    t0 = rig.sim_time
     s = acquire(rig, pattern, None, on_sample=on, echo=None, **(acquire_kw or {}))
-    if unreachable:
-        return {"unreachable": unreachable}
+    return {"session": s, "rest": np.array(rest).reshape(-1, 3), "unreachable": unreachable,
+            "t_s": rig.sim_time - t0, "rig": rig}
+
+
+def shifted(pattern: np.ndarray, rng: np.random.Generator, shift_counts: float = 0.5) -> np.ndarray:
+    """The whole pattern shifted by up to ±shift_counts gimbal counts: where the commands fall
+    inside the encoder cells changes from run to run (a designed pattern's poses fall anywhere)."""
+    return pattern + rng.uniform(-shift_counts, shift_counts, 2) * 0.25
+
+
+def one_run(pattern: np.ndarray, seed: int, acquire_kw: dict | None = None, jitter_deg: float = 4.0,
+            encoders=None, shift_counts: float = 0.5) -> dict:
+    from identification.fit import identify
+
+    rng = np.random.default_rng(10_000 + seed)
+    axes = tuple(np.array(NOMINAL) + rng.uniform(-jitter_deg, jitter_deg, 4))
+    a = sim_acquire(shifted(pattern, rng, shift_counts), seed, axes, acquire_kw)
+    if a["unreachable"]:
+        return {"unreachable": a["unreachable"]}
+    s = a["session"]
     if encoders is None:
         from hil.encoders import EncoderModel
         enc = EncoderModel.for_session(s.comments)
@@ -66,12 +81,27 @@ def one_run(pattern: np.ndarray, seed: int, acquire_kw: dict | None = None, jitt
         enc = encoders
     res = identify(s, enc)
     truth = PatientModel(*axes)
-    m = res.model
-    e = {"ttj": axis_angle_between_deg(m.ttj_axis(), truth.ttj_axis()),
-         "stj": axis_angle_between_deg(m.stj_axis(), truth.stj_axis())}
-    fit = m.extra["fit"]
+    e = axis_errors(res.model, truth)
+    fit = res.model.extra["fit"]
     return {"err": e, "sd": dict(res.sd_deg), "ci": dict(res.ci95_deg), "chi2dof": fit["chi2"] / fit["dof"],
-            "rest": np.array(rest), "t_s": rig.sim_time}
+            "rest": a["rest"], "t_s": a["t_s"]}
+
+
+def axis_errors(model: PatientModel, truth: PatientModel) -> dict:
+    """Angle (deg) between the identified and the true TTJ and STJ axes."""
+    return {"ttj": axis_angle_between_deg(model.ttj_axis(), truth.ttj_axis()),
+            "stj": axis_angle_between_deg(model.stj_axis(), truth.stj_axis())}
+
+
+def rest_spread(rest_counts: np.ndarray, session) -> tuple[np.ndarray, np.ndarray]:
+    """True rest offset δ_g and spread around it (counts, per gimbal) of one outward-approach
+    acquisition: mean and sd of s_i·(reading − true) with s_i the entry side of each sample."""
+    from hil.encoders import EncoderModel
+
+    enc = EncoderModel.paper(rest="edge-outward")
+    sg = enc.rest_signs(np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg]))
+    x = sg * rest_counts[:, :2]
+    return x.mean(axis=0), x.std(axis=0, ddof=1)
 
 
 def summarise(runs: list[dict]) -> dict:
