@@ -75,7 +75,8 @@ from hil.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EDGE_COAST_SD_COUNTS, EDGE_
 from hil.patterns import paper_pattern
 from hil.simulate import simulate_session
 from hil.twin import ClosedChain
-from identification.design import Rom, design, fill_duration, largest_grid, population_rom_excess, schedule
+from identification.design import (Rom, design, fill_duration, largest_grid, population_rom_excess, rom_excess_deg,
+                                   schedule)
 from identification.fisher import REST_PRIOR, crb
 from identification.fit import identify
 from identification.sequential import redesign
@@ -493,9 +494,10 @@ def rig_main(args) -> None:
     else:
         t0 = time.perf_counter()
         runs = [rig_sequential_run(first, rom, lim, T, args.seed0 + k) for k in range(args.seq_runs)]
-        results[seq_name] = {"runs": runs, "beyond_rom": max(rom_excess(np.asarray(r["poses"]), rom) for r in runs
-                                                              if "unreachable" not in r),
-                             "pop_inside": math.nan, "wall_s": time.perf_counter() - t0}
+        results[seq_name] = {"runs": runs, "pop_inside": math.nan, "wall_s": time.perf_counter() - t0}
+    # each run's second stage was designed for that run's hidden foot: its ROM excess is for its own axes
+    results[seq_name]["beyond_rom"] = max(rom_excess_deg(r["axes"], np.asarray(r["poses"]), rom)
+                                          for r in results[seq_name]["runs"] if "unreachable" not in r)
     print(f"  done {seq_name} ({results[seq_name]['wall_s']:.0f} s)", flush=True)
     if args.save:
         Path(args.save).write_text(json.dumps(results))
@@ -517,7 +519,8 @@ def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) 
           f"offsets marginalised (prior sd {EDGE_COAST_PRIOR_SD_COUNTS:.3f} count as identify), the twin's spread "
           f"per gimbal measured from each row's runs (second table); platform step/√12.\n")
     print("| pattern | n | acq s | bound TTJ ° | bound STJ ° | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ "
-          "| paper/bound TTJ | paper/bound STJ | ML/bound TTJ | ML/bound STJ | beyond ROM ° (truth) | pop. inside |")
+          "| paper/bound TTJ | paper/bound STJ | ML/bound TTJ | ML/bound STJ | beyond ROM ° (truth; sequential: "
+          "worst run, own axes) | pop. inside |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, s in sm.items():
         b, pe, ml = s["bound"], s["paper"]["rms"], s["ml"]["rms"]
