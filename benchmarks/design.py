@@ -116,27 +116,11 @@ CONT_ROWS = 300
 
 
 def continuous_poses(poses: np.ndarray, limits: RigLimits, budget_s: float) -> np.ndarray:
-    """The design's poses forward, then reversed (serpentine), as many legs as the sweep fits the budget."""
-    from hil.continuous import sweep_path
+    """The design's poses forward, back, forward ... as far as the sweep fits the budget: the same
+    sweep ``ankle-ocp acquire --continuous --duration-s`` drives (:func:`hil.continuous.fill_sweep`)."""
+    from hil.continuous import fill_sweep
 
-    out = np.asarray(poses, float)
-    legs = [out, out[::-1]]
-    k = 1
-    while True:
-        cand = np.vstack([legs[i % 2] for i in range(k + 1)])
-        if sweep_path(cand, limits)[0][-1] > budget_s:
-            break
-        out, k = cand, k + 1
-    # then as many further poses of the next leg as still fit
-    nxt = legs[k % 2]
-    lo, hi = 0, len(nxt)
-    while lo < hi:
-        m = (lo + hi + 1) // 2
-        if sweep_path(np.vstack([out, nxt[:m]]), limits)[0][-1] <= budget_s:
-            lo = m
-        else:
-            hi = m - 1
-    return np.vstack([out, nxt[:lo]])
+    return fill_sweep(poses, limits, budget_s)
 
 
 def continuous_telemetry(poses: np.ndarray, limits: RigLimits, seed: int, lag_s: float = CONT_LAG_S):
