@@ -80,7 +80,7 @@ from identification.design import (Rom, design, fill_duration, largest_grid, pop
 from identification.fisher import REST_PRIOR, crb
 from identification.fit import identify
 from identification.sequential import redesign
-from identification.session import Session
+from identification.session import Session, combine_sessions
 from trajectories.limits import RigLimits
 
 TRUTH_AXES = (10.0, 79.0, 42.0, 22.0)
@@ -382,8 +382,7 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
     if a1["unreachable"] or a2["unreachable"]:
         return {"unreachable": a1["unreachable"] + a2["unreachable"]}
     s2 = a2["session"]
-    s = Session(np.r_[s1.psi_deg, s2.psi_deg], np.r_[s1.theta_deg, s2.theta_deg], np.r_[s1.phi_deg, s2.phi_deg],
-                None, source="two-stage", comments=list(s1.comments))
+    s = combine_sessions([s1, s2], ["first stage", "second stage"])   # a rest-offset pair per stage
     both = {"session": s, "rest": np.vstack([a1["rest"], a2["rest"]]), "t_s": a1["t_s"] + a2["t_s"]}
     return {"axes": axes, **_acquired(both), **_identify_all(s, truth), "design_s": t_design, "n_first": s1.n,
             "first_err": list(errors(id1, truth))}

@@ -10,9 +10,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("identify", help="identify the TTJ and STJ axes from a session CSV",
                        description="Fit the two-hinge ankle model to every sample at once (CasADi + Ipopt) "
                                    "and write the model JSON with 95%% confidence cones.")
-    p.add_argument("session", help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
-                                   "says '# acquisition: continuous' (acquire --continuous) gets the platform "
-                                   "encoder's lag estimated and compensated first")
+    p.add_argument("session", nargs="+",
+                   help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
+                        "says '# acquisition: continuous' (acquire --continuous) gets the platform "
+                        "encoder's lag estimated and compensated first. Several sessions of one foot on one "
+                        "rig (the two stages of a sequential design: FIRST.csv SECOND.csv) are identified "
+                        "together, each with its own gimbal rest offsets")
     p.add_argument("--out", required=True, help="model JSON to write")
     p.add_argument("--d-mm", type=positive, default=75.0,
                    help="distance medial malleolus to floor: bound on L1 + L2 (default 75 mm)")
@@ -51,11 +54,13 @@ def run(args: argparse.Namespace) -> int:
     from hil.encoders import EncoderModel
     from identification.continuous import CONTINUOUS, acquisition_mode
     from identification.fit import identify
-    from identification.session import read_session
+    from identification.session import combine_sessions, read_session
     from identification.report_text import summary
 
     out = output_path(args.out, args.force, default_name="model.json")
-    session = read_session(args.session)
+    names = [str(f) for f in args.session]
+    session = combine_sessions([read_session(f) for f in args.session], names)
+    args.session = " + ".join(names)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
            else EncoderModel(None, None, noise_deg=args.noise_deg))

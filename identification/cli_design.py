@@ -209,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
         rest = args.duration_s - d.total_s
         print(f"next: ankle-ocp acquire --pattern {out} --out FIRST.csv; ankle-ocp identify FIRST.csv --out MODEL.json; "
               f"ankle-ocp design --model MODEL.json --session FIRST.csv --duration-s {rest:.1f} --out REST.csv"
-              f"{' --side left' if side == 'left' else ''}  (first pattern ends at {used:.1f} s, "
+              f"{' --side left' if side == 'left' else ''}; ankle-ocp acquire --pattern REST.csv --out SECOND.csv; "
+              f"ankle-ocp identify FIRST.csv SECOND.csv --out MODEL.json --force  (first pattern ends at {used:.1f} s, "
               f"back at neutral at {d.total_s:.1f} s)")
     return 0

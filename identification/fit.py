@@ -174,7 +174,8 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     raw = np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg])
     # edge rest model: the gimbal readings are off by s_i·δ_g (s_i = ±1 the side the count was
     # entered from, δ_g the rest offset of gimbal g), δ and the spread around it estimated below
-    rest = _RestFit(enc, raw, side) if enc.rest == "edge-outward" and enc.gimbal_counts_per_rev else None
+    rest = (_RestFit(enc, raw, side, session.group) if enc.rest == "edge-outward" and enc.gimbal_counts_per_rev
+            else None)
     if rest is not None:
         sigma_rad = rest.sigma_rad
     meas = raw if rest is None else rest.corrected()
@@ -336,11 +337,15 @@ class _RestFit:
     iteration from the gimbal residuals, σ_g² ← σ_g²·Σr²/Σ(1 − h) (h: leverage, so the fitted
     unknowns' share of the residual is not counted as spread), floored at
     ``EDGE_SPREAD_FLOOR_COUNTS``; the platform keeps its quantisation σ. The reported covariance
-    marginalises the axes over δ (two more unknowns, two fewer degrees of freedom)."""
+    marginalises the axes over δ (two more unknowns, two fewer degrees of freedom). A session combined
+    from several acquisitions (``Session.group``, e.g. the two stages of a sequential design) gets a
+    pair δ_ψ, δ_θ per acquisition: the coast differs between runs of the same rig by more than the
+    spread (measured on the twin: 0.02-0.03 count), so one shared pair would bias the axes and make
+    the reported sd too small."""
 
     MAX_ITER = 12
 
-    def __init__(self, enc: EncoderModel, raw_deg: np.ndarray, side: str = "right"):
+    def __init__(self, enc: EncoderModel, raw_deg: np.ndarray, side: str = "right", group: np.ndarray | None = None):
         from hil.encoders import EDGE_SPREAD_START_COUNTS
 
         self.enc, self.raw, self.side = enc, raw_deg, side
@@ -350,7 +355,9 @@ class _RestFit:
 
         self.prior_delta_counts = 0.5 - EDGE_COAST_PRIOR_COUNTS
         self.prior_sd_counts = EDGE_COAST_PRIOR_SD_COUNTS
-        self.delta_counts = np.full(2, self.prior_delta_counts)
+        self.group = np.zeros(len(raw_deg), int) if group is None else np.asarray(group, int)
+        self.m = int(self.group.max()) + 1                   # acquisitions, each with its own (δ_ψ, δ_θ)
+        self.delta_counts = np.full((self.m, 2), self.prior_delta_counts)
         self.extra2 = np.radians(enc.sigma_deg()[:2]) ** 2 - np.radians(self.step * enc.edge_coast_sd_counts) ** 2
         self.spread_counts = EDGE_SPREAD_START_COUNTS
         self.iterations = 0
@@ -364,21 +371,27 @@ class _RestFit:
 
     def corrected(self) -> np.ndarray:
         out = self.raw.copy()
-        out[:, :2] -= self.signs * self.delta_counts * self.step
+        out[:, :2] -= self.signs * self.delta_counts[self.group] * self.step
         return out
 
     def jacobian(self, x, lay, meas_deg, sigma_rad, estimator) -> np.ndarray:
-        """(n, 3, 2) ∂r_i/∂δ_g with δ in radians (corrected reading = reading − s_i·δ_g)."""
+        """(n, 3, 2m) ∂r_i/∂δ_{a,g} with δ in radians (corrected reading = reading − s_i·δ_{a(i),g};
+        columns 2a, 2a+1 for acquisition a)."""
         n = lay.n
         Jm = info.measurement_jacobian(estimator).map(n, "serial")(
             x[:4], x[lay.joint()].reshape(n, 2).T, np.radians(meas_deg).T, sigma_rad)
         Jm = np.asarray(Jm).reshape(3, n, 3).transpose(1, 0, 2)   # (n, 3 residuals, 3 readings)
-        return -Jm[:, :, :2] * self.signs[:, None, :]
+        J = np.zeros((n, 3, 2 * self.m))
+        for a in range(self.m):
+            rows = self.group == a
+            J[rows, :, 2 * a:2 * a + 2] = -Jm[rows, :, :2] * self.signs[rows, None, :]
+        return J
 
     def prior(self) -> tuple[np.ndarray, np.ndarray]:
         """(δ − δ₀, sd) of the Gaussian prior on δ, radians (see ``EDGE_COAST_PRIOR_COUNTS``)."""
         to_rad = math.radians(self.step)
-        return (self.delta_counts - self.prior_delta_counts) * to_rad, np.full(2, self.prior_sd_counts * to_rad)
+        return ((self.delta_counts - self.prior_delta_counts).ravel() * to_rad,
+                np.full(2 * self.m, self.prior_sd_counts * to_rad))
 
     def refine(self, x, heel, sigma_p, d_mm, estimator, lay):
         from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
@@ -391,7 +404,7 @@ class _RestFit:
             cv = info.covariance(x, p, lay, estimator, np.radians(meas), self.sigma_rad,
                                  extra_jac=self.jacobian(x, lay, meas, self.sigma_rad, estimator),
                                  extra_prior=self.prior())
-            d_step = np.degrees(cv["step_shared"][k:k + 2]) / self.step          # counts
+            d_step = (np.degrees(cv["step_shared"][k:k + 2 * self.m]) / self.step).reshape(self.m, 2)   # counts
             # spread from the gimbal residuals, leverage-corrected (ML residual: reading errors / σ)
             if estimator == "ml":
                 r, h = cv["residual_rot"][:, :2], cv["leverage"][:, :2]
@@ -443,12 +456,17 @@ class _RestFit:
         return x, f, status, meas, self.sigma_rad, total
 
     def record(self, cv: dict) -> dict:
-        k = cv["cov"].shape[0] - 2
-        sd = np.degrees(np.sqrt(np.clip(np.diag(cv["cov"])[k:], 0, None))) / self.step
+        k = cv["cov"].shape[0] - 2 * self.m
+        sd = (np.degrees(np.sqrt(np.clip(np.diag(cv["cov"])[k:], 0, None))) / self.step).reshape(self.m, 2)
+        one = self.m == 1                                   # one acquisition: (ψ, θ); else one pair each
+
+        def out(a: np.ndarray) -> list:
+            return a.round(4).tolist()[0] if one else a.round(4).tolist()
+
         return {"model": "edge-outward", "estimated": True,
-                "offset_counts": self.delta_counts.round(4).tolist(),
-                "offset_sd_counts": sd.round(4).tolist(),
-                "coast_counts": (0.5 - self.delta_counts).round(4).tolist(),
+                "offset_counts": out(self.delta_counts),
+                "offset_sd_counts": out(sd),
+                "coast_counts": out(0.5 - self.delta_counts),
                 "spread_sd_counts": round(float(self.spread_counts), 4),
                 "prior_coast_counts": [0.5 - self.prior_delta_counts, round(self.prior_sd_counts, 4)],
                 "spread": "estimated from the gimbal residuals (leverage-corrected), floor "
@@ -456,8 +474,10 @@ class _RestFit:
                 "entry_side_counts": {"+1": int(np.sum(self.signs[:, 0] > 0) + np.sum(self.signs[:, 1] > 0)),
                                       "-1": int(np.sum(self.signs < 0))},
                 "iterations": self.iterations, "converged": self.converged,
+                "acquisitions": self.m,
                 "note": "reading - true = s_i * offset_g (counts), s_i = +1 for a count >= 0 (entered from below), "
-                        "-1 below; coast = 1/2 - offset past the entry edge; (psi, theta)"}
+                        "-1 below; coast = 1/2 - offset past the entry edge; (psi, theta)"
+                        + ("" if one else ", one pair per combined acquisition, in the order given")}
 
 
 def _shared_index_count(lay):

@@ -40,6 +40,9 @@ class Session:
     source: str = "session"
     comments: list[str] = field(default_factory=list)
     line_numbers: list[int] | None = None   #: file line of each row (read_session), for messages
+    #: index of the acquisition each row came from (:func:`combine_sessions`); ``None``: one acquisition.
+    #: Each acquisition gets its own gimbal rest offsets (the coast differs between runs of the rig).
+    group: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -52,6 +55,48 @@ class Session:
     def angles_rad(self) -> np.ndarray:
         """(n, 3) array of (ψ, θ, φ) in radians."""
         return np.radians(np.column_stack([self.psi_deg, self.theta_deg, self.phi_deg]))
+
+
+def combine_sessions(sessions: list[Session], names: list[str] | None = None) -> Session:
+    """One session from several acquisitions of the same foot on the same rig (the two stages of a
+    sequential design), each row tagged with its acquisition (``group``) so identification can give
+    every acquisition its own rest offsets. Refuses (:class:`BadInput`, naming the file) sessions
+    from different rigs, with different rest models, with heel positions in some only, or
+    continuous ones (identify those one at a time)."""
+    if len(sessions) == 1:
+        return sessions[0]
+    names = names or [s.source for s in sessions]
+
+    def tagged(s: Session, prefix: str) -> list[str]:
+        return [c for c in s.comments if c.startswith(prefix)]
+
+    ref = sessions[0]
+    for s, name in zip(sessions, names):
+        if any(c.startswith("acquisition: continuous") for c in s.comments):
+            raise BadInput("a continuous session cannot be combined with others; identify it on its own", file=name)
+        for prefix, what in (("rig_id:", "rig"), ("servo_rest:", "servo rest model (acquire --approach)")):
+            if [c.split(":", 1)[1].split("(")[0].strip() for c in tagged(s, prefix)] != \
+                    [c.split(":", 1)[1].split("(")[0].strip() for c in tagged(ref, prefix)]:
+                raise BadInput(f"recorded with a different {what} than {names[0]} "
+                               f"({'; '.join(tagged(s, prefix)) or 'none'} vs {'; '.join(tagged(ref, prefix)) or 'none'}); "
+                               "only acquisitions of one foot on one rig can be identified together", file=name)
+        if s.has_positions != ref.has_positions:
+            raise BadInput(f"heel positions in {'this file' if s.has_positions else names[0]} only; give "
+                           "position columns in every session or in none", file=name)
+    t = None
+    if all(s.t_s is not None for s in sessions):
+        parts, t0 = [], 0.0
+        for s in sessions:
+            parts.append(s.t_s - s.t_s[0] + t0)
+            t0 = parts[-1][-1] + 1.0
+        t = np.concatenate(parts)
+    comments = list(ref.comments) + [f"combined: acquisition {k} = {name} ({s.n} rows)"
+                                     for k, (s, name) in enumerate(zip(sessions, names))]
+    return Session(np.concatenate([s.psi_deg for s in sessions]), np.concatenate([s.theta_deg for s in sessions]),
+                   np.concatenate([s.phi_deg for s in sessions]),
+                   np.vstack([s.heel_mm for s in sessions]) if ref.has_positions else None, t,
+                   source=" + ".join(names), comments=comments,
+                   group=np.concatenate([np.full(s.n, k) for k, s in enumerate(sessions)]))
 
 
 def write_session(session: Session, path: str | Path, comments: list[str] | None = None) -> None:
