@@ -188,6 +188,9 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     report = None
     try:
         try:
+            # telemetry buffered before the sweep (an earlier acquisition on the same connection,
+            # e.g. the stop-and-go first stage of a sequential design) is not part of this session
+            rig.drain_telemetry()
             report = run_plan(rig, plan, lim, None, zero=zero, echo=None, plan_source="the sweep",
                               tracking_limit_deg=tracking_limit_deg or DEFAULT_TRACKING_LIMIT_DEG,
                               on_sample=lambda k, tm: record(rig.drain_telemetry()), progress=progress)

@@ -108,6 +108,21 @@ def test_library_acquire_returns_session_and_writes_as_it_goes(tmp_path):
     assert s.n == read_session(out).n > 200 and in_file and in_file[0] >= 190
 
 
+def test_second_acquisition_on_one_connection_records_only_its_own_sweep():
+    """A continuous sweep after a stop-and-go acquisition on the same rig (the sequential design's
+    second stage) must not take in the telemetry buffered during the first one."""
+    from hil.acquire import acquire
+    from hil.continuous import sweep_plan
+
+    rig = SimRig(sim_axes=HIDDEN, realtime=False, platform_lag_s=LAG_S)
+    acquire(rig, parse_pattern("paper")[:4], None, echo=None)
+    assert rig.sim_time > 3.0
+    pat = parse_pattern("grid:10:2")
+    s = acquire_continuous(rig, pat, None, zero=False, echo=None)
+    planned = sweep_plan(pat).duration
+    assert s.t_s[0] == 0.0 and planned - 0.1 <= s.t_s[-1] <= planned + 0.5
+
+
 def _write(path, rows, comments=("acquisition: continuous",)):
     path.write_text("".join(f"# {c}\n" for c in comments) + "psi_deg,theta_deg,phi_deg,t_s\n"
                     + "".join(",".join(f"{x:g}" for x in r) + "\n" for r in rows))
