@@ -14,10 +14,12 @@ Model: the row stamped ``t`` holds ``ψ(t), θ(t)`` and ``φ(t − τ)``.
 * :func:`estimate_lag` — τ by a coarse scan then a golden-section search on the ML objective of
   the identification of a spread subset of the moving rows (the right τ is the one that makes the
   rows consistent with *some* two-hinge ankle), with a local (sandwich) sd;
-* :func:`identify_continuous` — estimate τ, compensate, identify a few hundred rows spread evenly
-  in time (consecutive 100 Hz rows share most of their quantisation error, so more rows add little),
-  with the rest offset of gimbals that wait inside a count (:func:`rest_directions`) and an
-  uncertainty that allows for unequal, correlated row errors (:func:`sandwich_covariance`);
+* :func:`identify_continuous` — estimate τ, compensate, identify every row (the global search on
+  a few hundred spread rows, then one polish on all; consecutive 100 Hz rows share much of their
+  quantisation error, but all 6,000 rows of a minute still give about 1.5× smaller errors than
+  300 of them, benchmarks/README.md), with the rest offset of gimbals that wait inside a count
+  (:func:`rest_directions`) and an uncertainty that allows for unequal, correlated row errors
+  (:func:`sandwich_covariance`, O(n) through :mod:`identification.row_blocks`);
 * :func:`identify_session` — the same from a session read from CSV, checked first (``t_s`` present
   and increasing, enough rows), recording ``fit.acquisition`` in the model.
 """
@@ -38,12 +40,17 @@ ACQUISITION_KEY = "acquisition:"
 CONTINUOUS = "continuous"
 #: fewer rows than this cannot be a continuous session worth a lag estimate (0.5 s at 100 Hz)
 MIN_ROWS = 50
-#: rows identified after the lag is compensated (spread evenly in time)
-DEFAULT_MAX_ROWS = 300
+#: rows identified after the lag is compensated (spread evenly in time): all of a one-minute
+#: session (the row blocks keep the fit and its sandwich O(n); benchmarks/README.md "continuous")
+DEFAULT_MAX_ROWS = 12_000
+#: the global search over the anatomical starts runs on this many spread rows; the winner is then
+#: polished on all the rows used
+SEARCH_ROWS = 300
 #: lags searched (s): the platform may also lead (negative)
 LAG_BOUNDS_S = (-0.1, 0.2)
-#: row errors allowed to be correlated up to this many used rows apart (Bartlett window)
-MAX_CORRELATION_LAG = 10
+#: row errors allowed to be correlated up to this long apart (s; Bartlett window of the sandwich):
+#: a gimbal waiting at a turning point or a pose holds one count, and one rest error, for ~1 s
+CORRELATION_WINDOW_S = 2.0
 
 
 #: servo rest while sweeping: a gimbal whose reading stays this long (s) in one count rests at the
@@ -253,35 +260,41 @@ def _phi_jacobian(tm: Telemetry, res, encoders, directions: np.ndarray | None) -
 
 
 def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | None,
-                        max_lag: int = MAX_CORRELATION_LAG, extra: np.ndarray | None = None
+                        max_lag: int | None = None, extra: np.ndarray | None = None
                         ) -> tuple[np.ndarray, np.ndarray]:
     """Covariance of the rig-frame axis angles that does not assume independent, equal rows.
 
-    The least-squares estimate moves by δx = −(JᵀJ)⁻¹Jᵀε; its axis part is a sum of per-row terms
-    u_i = A_i ε_i (A the axis rows of (JᵀJ)⁻¹Jᵀ; A_i annihilates what row i's own α_i, β_i absorb,
-    so the residual r_i stands in for ε_i). Cov = Σ_i u_i u_iᵀ + Σ_{ℓ=1..L} (1 − ℓ/(L+1)) Σ_i
-    (u_i u_{i+ℓ}ᵀ + u_{i+ℓ} u_iᵀ): heteroscedasticity- and autocorrelation-consistent (Newey-West,
-    Bartlett window over ``max_lag`` rows in time order). ``extra`` (n, 3, k): the residuals'
-    derivatives with respect to k more shared unknowns (e.g. the lag), appended to the fit's.
+    The least-squares estimate moves by δx = −(JᵀJ)⁻¹Jᵀε; its shared part is a sum of per-row terms
+    u_i = S⁻¹J̃_iᵀε_i (:mod:`identification.row_blocks`: J̃_i is row i's sensitivity with what its
+    own α_i, β_i absorb projected out, S = ΣJ̃_iᵀJ̃_i; the residual r_i stands in for ε_i). Cov =
+    Σ_i u_i u_iᵀ + Σ_{ℓ=1..L} (1 − ℓ/(L+1)) Σ_i (u_i u_{i+ℓ}ᵀ + u_{i+ℓ} u_iᵀ): heteroscedasticity- and
+    autocorrelation-consistent (Newey-West, Bartlett window in time order). The window spans
+    :data:`CORRELATION_WINDOW_S` of rows (``max_lag`` rows if given), whatever the row spacing.
+    ``extra`` (n, 3, k): the residuals' derivatives with respect to k more shared unknowns (e.g.
+    the lag), appended to the fit's. O(n) in time and memory (6,000 rows in a fraction of a second).
     Returns (covariance of the four rig-frame axis angles then the k extras, the four angles).
     """
-    from identification.robust import _residual_jac
+    from identification.row_blocks import eliminate_own, row_blocks
 
     n = len(tm.t_s)
     x, p = _solution(tm, res, encoders, directions)
-    r, J = _residual_jac(n, res.estimator, directions is not None)(x, p)
-    r, J = np.asarray(r).ravel(), np.asarray(J)
+    meas, sig = p[:3 * n].reshape(n, 3), p[3 * n:3 * n + 3]
+    r, Js, Jq = row_blocks(x[:4], x[4:4 + 2 * n].reshape(n, 2), meas, sig, res.estimator, directions,
+                           x[4 + 2 * n:] if directions is not None else None)
     k = 0 if extra is None else extra.shape[2]
     if k:
-        J = np.hstack([J, np.asarray(extra, float).reshape(3 * n, k)])
-    keep = np.r_[0:4, J.shape[1] - k:J.shape[1]]
-    H = J.T @ J
-    E = np.eye(len(H))[:, keep]
+        Js = np.concatenate([Js, np.asarray(extra, float).reshape(n, 3, k)], axis=2)
+    Jt = eliminate_own(Js, Jq)
+    S = np.einsum("nip,niq->pq", Jt, Jt)
+    keep = np.r_[0:4, Js.shape[2] - k:Js.shape[2]]
     try:
-        A = np.linalg.solve(H, E).T @ J.T                       # (4 + k, 3n) influence (H symmetric)
+        Si = np.linalg.inv(S)
     except np.linalg.LinAlgError:
-        A = np.linalg.pinv(H)[keep] @ J.T
-    u = np.einsum("kij,ij->ik", A.reshape(len(keep), n, 3), r.reshape(n, 3))   # (n, 4 + k) per-row terms
+        Si = np.linalg.pinv(S)
+    u = np.einsum("np,kp->nk", np.einsum("nip,ni->np", Jt, r), Si[keep])      # (n, 4 + k) per-row terms
+    if max_lag is None:
+        spacing = float(np.median(np.diff(tm.t_s))) if n > 1 else 1.0
+        max_lag = max(1, int(round(CORRELATION_WINDOW_S / max(spacing, 1e-6))))
     cov = u.T @ u
     for lag in range(1, min(max_lag, n - 1) + 1):
         c = u[lag:].T @ u[:-lag]
@@ -325,7 +338,14 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
     used = c.rows(idx)
     enc = encoders or EncoderModel.paper()
     dirs = rest_directions(c, enc.gimbal_step_deg)[idx] if rest and enc.gimbal_step_deg else None
-    res = identify_robust(used.session(source), enc, loss="l2", estimator=estimator, side=side, directions=dirs)
+    starts = None
+    if len(idx) > SEARCH_ROWS:       # global search on spread rows, then one polish on all of them
+        sub = spread_rows(len(idx), SEARCH_ROWS)
+        s0 = identify_robust(used.rows(sub).session(source), enc, loss="l2", estimator=estimator, side=side,
+                             directions=None if dirs is None else dirs[sub]).model
+        starts = ((s0.theta_z_deg, s0.theta_y_deg, s0.phi_z_deg, s0.phi_y_deg),)
+    res = identify_robust(used.session(source), enc, loss="l2", estimator=estimator, side=side, directions=dirs,
+                          starts_deg=starts)
     gn_sd = dict(res.sd_deg)
     if uncertainty == "sandwich":
         cov, ang = sandwich_covariance(used, res, enc, dirs)
@@ -336,7 +356,7 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
            "rows_used": len(used.t_s), "rows_recorded": len(tm.t_s),
            "row_spacing_s": round(float(np.median(np.diff(used.t_s))), 6) if len(used.t_s) > 1 else None,
            "rest_offset_counts": None if delta is None else (delta / enc.gimbal_step_deg).round(4).tolist(),
-           "uncertainty": (f"sandwich (Newey-West, Bartlett window {MAX_CORRELATION_LAG} rows)"
+           "uncertainty": (f"sandwich (Newey-West, Bartlett window {CORRELATION_WINDOW_S:g} s of rows)"
                            if uncertainty == "sandwich" else "independent rows (Gauss-Newton x chi2/dof)"),
            "independent_rows_sd_deg": {k: round(v, 6) for k, v in gn_sd.items()},
            "note": "platform yaw phi read lag_s after the gimbals (positive: late), interpolated to the gimbal "

@@ -40,6 +40,7 @@ from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, cano
 from hil.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from hil.twin import ChainError, ClosedChain
 from identification.residuals import rotation_residual
+from identification.row_blocks import eliminate_own, row_blocks, shared_information
 from identification.session import Session
 
 LOSSES = ("l2", "huber", "cauchy")
@@ -92,21 +93,6 @@ def _solver(n: int, estimator: str, loss: str, c: float, play: bool):
     opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.tol": 1e-10,
             "ipopt.acceptable_tol": 1e-7, "ipopt.max_iter": 500}
     return ca.nlpsol(f"robust_{n}_{estimator}_{loss}_{int(play)}", "ipopt", {"x": x, "p": p, "f": f}, opts)
-
-
-@lru_cache(maxsize=16)
-def _residual_jac(n: int, estimator: str, play: bool):
-    nx = 4 + 2 * n + (2 if play else 0)
-    x = ca.SX.sym("x", nx)
-    p = ca.SX.sym("p", 3 * n + 3 + 2 * n)
-    meas = ca.reshape(p[:3 * n], 3, n)
-    sig = p[3 * n:3 * n + 3]
-    dirs = ca.reshape(p[3 * n + 3:], 2, n)
-    if play:
-        b = x[4 + 2 * n:]
-        meas = meas - ca.vertcat(dirs[0, :] * b[0], dirs[1, :] * b[1], ca.SX.zeros(1, n))
-    r = ca.vec(rotation_residual(estimator).map(n)(x[:4], ca.reshape(x[4:4 + 2 * n], 2, n), meas, sig))
-    return ca.Function("rj", [x, p], [r, ca.jacobian(r, x)])
 
 
 def approach_directions(session: Session, min_step_deg: float = 0.1) -> np.ndarray:
@@ -216,28 +202,26 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
         raise SolverFailure(f"{session.source}: Ipopt did not converge from any of {len(STARTS_DEG)} starts "
                             f"({'; '.join(t['status'] for t in tried)})")
     x, f, status = best
-    # --- uncertainty: IRLS-weighted Gauss-Newton --------------------------------------------
-    r, J = _residual_jac(n, estimator, play)(x, p)
-    r, J = np.asarray(r).ravel(), np.asarray(J)
-    s2 = np.sum(r.reshape(n, 3) ** 2, axis=1)
+    # --- uncertainty: IRLS-weighted Gauss-Newton, each row's α_i, β_i eliminated (O(n)) ----------
+    q_sol = x[4:4 + 2 * n].reshape(n, 2)
+    r, Js, Jq = row_blocks(x[:4], q_sol, np.radians(meas_deg), sig, estimator, dirs if play else None,
+                           x[-2:] if play else None)
+    s2 = np.sum(r ** 2, axis=1)
     w = irls_weight(loss, s2, scale)
     thr = outlier_threshold if outlier_threshold is not None else max(3.0 * scale, 5.0)
     outliers = np.flatnonzero(np.sqrt(s2) > thr)
-    W = np.repeat(w, 3)
-    H = J.T @ (W[:, None] * J)
-    H_inv = np.linalg.pinv(H)
+    Jt = eliminate_own(Js, Jq)
+    S_inv = np.linalg.pinv(shared_information(Jt, w))
     n_eff = float(np.sum(w > 0.5))
     dof = max(3 * n_eff - (4 + 2 * n_eff + (2 if play else 0)), 1.0)
     chi2w = float(np.sum(w * s2 * (w > 0.5)))
     if estimator == "ml":
         scale2 = chi2w / dof
-        cov = scale2 * H_inv
+        cov = scale2 * S_inv
     else:  # sandwich with the encoder-implied residual covariance (as identification.information)
-        Om = np.zeros((3 * n, 3 * n))
-        for i, Oi in enumerate(info.residual_covariance_blocks(np.radians(meas_deg), sig, "paper")):
-            Om[3 * i:3 * i + 3, 3 * i:3 * i + 3] = Oi
-        JW = W[:, None] * J
-        cov = H_inv @ JW.T @ Om @ JW @ H_inv
+        Om = np.array(info.residual_covariance_blocks(np.radians(meas_deg), sig, "paper"))     # (n, 3, 3)
+        mid = np.einsum("n,nip,nij,njq->pq", w ** 2, Jt, Om, Jt)
+        cov = S_inv @ mid @ S_inv
         scale2 = 1.0
     cov_axes = cov[:4, :4]
     ut = info.axis_uncertainty((x[0], x[1]), cov_axes[:2, :2])

@@ -49,7 +49,7 @@ def test_continuous_sim_end_to_end_recovers_axes_and_lag(tmp_path, capsys, fast_
     assert "platform encoder lag" in stdout
     m = PatientModel.load(model)
     acq = json.loads(model.read_text())["fit"]["acquisition"]
-    assert acq["mode"] == "continuous" and acq["rows_recorded"] == s.n and 200 <= acq["rows_used"] <= 400
+    assert acq["mode"] == "continuous" and acq["rows_recorded"] == s.n and s.n - 10 <= acq["rows_used"] <= s.n   # every row (the lag drops a few)
     assert abs(acq["lag_s"] - LAG_S) < 0.004, acq
     assert acq["lag_sd_s"] > 0 and acq["lag_evaluations"] > 10
     e_ttj, e_stj = _errors(m)

@@ -1,0 +1,51 @@
+"""The O(n) per-row elimination (identification.row_blocks) against the dense Gauss-Newton algebra
+it replaces: same shared covariance, same per-row influence, on a small fit with rest offsets."""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from identification.residuals import rotation_residual
+from identification.row_blocks import eliminate_own, row_blocks, shared_information
+
+
+def _dense(ax, q, meas, sig, dirs, b):
+    """Full residual vector and dense Jacobian over [axes, α1, β1, …, b] by CasADi AD."""
+    n = len(meas)
+    x = ca.SX.sym("x", 4 + 2 * n + 2)
+    res = []
+    for i in range(n):
+        m_eff = ca.DM(meas[i]) - ca.vertcat(dirs[i, 0] * x[-2], dirs[i, 1] * x[-1], 0)
+        res.append(rotation_residual("ml")(x[:4], x[4 + 2 * i:6 + 2 * i], m_eff, sig))
+    r = ca.vertcat(*res)
+    f = ca.Function("f", [x], [r, ca.jacobian(r, x)])
+    r, J = f(np.r_[ax, q.ravel(), b])
+    return np.asarray(r).ravel(), np.asarray(J)
+
+
+def test_eliminated_information_equals_dense_inverse_block():
+    rng = np.random.default_rng(3)
+    n = 12
+    ax = np.radians([10.0, 80.0, 42.0, 22.0])
+    q = rng.uniform(-0.3, 0.3, (n, 2))
+    meas = rng.uniform(-0.3, 0.3, (n, 3))
+    sig = np.radians([0.07, 0.07, 0.025])
+    dirs = rng.choice([-1.0, 0.0, 1.0], (n, 2))
+    b = np.radians([0.05, -0.03])
+    r, Js, Jq = row_blocks(ax, q, meas, sig, "ml", dirs, b)
+    r_d, J = _dense(ax, q, meas, sig, dirs, b)
+    assert np.allclose(r.ravel(), r_d, atol=1e-12)
+    keep = np.r_[0:4, 4 + 2 * n:6 + 2 * n]
+    assert np.allclose(Js.reshape(3 * n, 6), J[:, keep], atol=1e-12)
+    H_inv = np.linalg.inv(J.T @ J)
+    w = rng.uniform(0.5, 1.0, n)
+    Jt = eliminate_own(Js, Jq)
+    assert np.allclose(np.linalg.inv(shared_information(Jt)), H_inv[np.ix_(keep, keep)], rtol=1e-8, atol=0)
+    # weighted, and the shared part of the least-squares step as a sum of per-row terms
+    W = np.repeat(w, 3)
+    Hw_inv = np.linalg.inv(J.T @ (W[:, None] * J))
+    S_inv = np.linalg.inv(shared_information(Jt, w))
+    assert np.allclose(S_inv, Hw_inv[np.ix_(keep, keep)], rtol=1e-8, atol=0)
+    step_dense = (Hw_inv @ J.T @ (W * r_d))[keep]
+    step_rows = S_inv @ np.einsum("n,nip,ni->p", w, Jt, r)
+    assert np.allclose(step_rows, step_dense, rtol=1e-7, atol=1e-12)
