@@ -16,7 +16,15 @@ c. a designed pattern (``ankle-ocp design --duration-s BUDGET --one-shot``, gene
 d. the same designed poses swept continuously forward/back/forward as far as fits the budget
    (``hil.continuous.acquire_continuous``), every 100 Hz telemetry row recorded; ``identify`` on
    the continuous session (lag estimated and compensated, rest offsets, sandwich sd);
-e. the sessions of (d) identified with the lag taken as 0 (no compensation), for reference.
+e. the sessions of (d) identified with the lag taken as 0 (no compensation), for reference;
+f. sequential, continuous second stage: the safe 15 s first pattern of ``ankle-ocp design``
+   stop-and-go on the rig, identified (ML); ``design --model --session`` for the rest of the
+   budget (same safety criterion, the prior now the patient's estimate); those poses swept
+   continuously on the same rig for the rest of the budget; ``identify`` on that continuous
+   session alone (the first stage only chooses the poses).
+
+Every continuous fit uses every row (``identification.continuous``: global search on 300 spread
+rows, polished on all). ``--processes`` runs the seeds in parallel (default 2).
 
 Columns: runs (skipped: the hidden foot could not take some pose), simulated acquisition time,
 samples used, per axis the RMS of the true error over runs, the mean reported sd and their ratio
@@ -37,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ankle_ocp.model import PatientModel  # noqa: E402
 from benchmarks.rig_acquisition import NOMINAL, axis_errors, shifted, sim_acquire  # noqa: E402
-from hil.encoders import EncoderModel  # noqa: E402
+from hil.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel  # noqa: E402
 from hil.patterns import paper_pattern, read_pattern_csv  # noqa: E402
 from hil.sim_rig import SimRig  # noqa: E402
 from trajectories.limits import RigLimits  # noqa: E402
@@ -114,6 +122,85 @@ def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> d
     return out
 
 
+def path_rom_excess(poses: np.ndarray, axes, lim: RigLimits) -> float:
+    """Largest excursion (deg) beyond the default ROM of the hidden foot along the whole swept path
+    (every 50 ms of it), not only at the poses: the sweep does not stop at them."""
+    from hil.continuous import sweep_path
+    from identification.design import Rom, rom_excess_deg
+
+    _, path = sweep_path(poses, lim)
+    return rom_excess_deg(axes, path[::5], Rom())
+
+
+def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: float = 15.0) -> dict:
+    """Row (f): safe first stage stop-and-go, redesign for the patient, the rest swept continuously."""
+    from hil.continuous import acquire_continuous, fill_sweep
+    from hil.twin import ChainError
+    from identification.continuous import identify_continuous, telemetry_from_session
+    from identification.design import Rom, design
+    from identification.fit import identify
+    from identification.sequential import prior_from_identification, redesign_for_prior
+
+    lim, rom = RigLimits(), Rom()
+    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)  # design's default
+    first = _first_stage(first_s)
+    axes, rng = hidden(seed)
+    truth = PatientModel(*axes)
+    rig = SimRig(sim_axes=axes, realtime=False, seed=seed, platform_lag_s=lag_s)
+    a1 = sim_acquire(shifted(first, rng), seed, axes, rig=rig)
+    if a1["unreachable"]:
+        return {"unreachable": True}
+    s1 = a1["session"]
+    id1 = identify(s1)
+    rest_s = budget_s - a1["t_s"]
+    d2 = redesign_for_prior(prior_from_identification(id1), np.column_stack([s1.psi_deg, s1.theta_deg]), rest_s,
+                            rom, lim, enc, start_deg=(0.0, 0.0))
+    poses = shifted(d2.poses_deg, rng)
+    unreachable = []
+
+    def on_row(i, tm):
+        if i % 20 == 0:
+            t = rig.truth()
+            try:
+                rig._chain.solve(t["psi"], t["theta"])
+            except ChainError:
+                unreachable.append(i)
+
+    s2 = acquire_continuous(rig, poses, None, duration_s=rest_s, zero=False, on_row=on_row, echo=None)
+    if unreachable:
+        return {"unreachable": True}
+    r = identify_continuous(telemetry_from_session(s2))
+    res, acq = r["identification"], r["identification"].model.extra["fit"]["acquisition"]
+    return {"t_s": a1["t_s"] + float(s2.t_s[-1]), "n": s2.n,
+            "beyond_rom": path_rom_excess(fill_sweep(poses, lim, rest_s), axes, lim),
+            "ml": {"err": axis_errors(res.model, truth), "sd": dict(res.sd_deg), "lag_s": acq["lag_s"],
+                   "lag_sd_s": acq.get("lag_sd_s"), "used": acq["rows_used"],
+                   "sd_independent": acq["independent_rows_sd_deg"]},
+            "first": axis_errors(id1.model, truth)}
+
+
+_FIRST: dict = {}
+
+
+def _first_stage(first_s: float) -> np.ndarray:
+    """The safe first pattern (``ankle-ocp design``'s stage 1), designed once per process."""
+    from identification.design import Rom, design
+
+    if first_s not in _FIRST:
+        enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
+        _FIRST[first_s] = design(Rom(), RigLimits(), first_s, encoders=enc).poses_deg
+    return _FIRST[first_s]
+
+
+def _one_seed(job) -> dict:
+    k, paper, designed, lag, budget = job
+    cont = continuous(designed, k, lag, budget)
+    if "unreachable" not in cont:
+        cont["beyond_rom"] = path_rom_excess(designed, hidden(k)[0], RigLimits())
+    return {"paper": stop_and_go(paper, k, lag, ("paper", "ml")), "design": stop_and_go(designed, k, lag, ("ml",)),
+            "cont": cont, "seq": sequential_continuous(k, lag, budget)}
+
+
 def summary(runs: list[dict], key: str) -> dict:
     ok = [r for r in runs if "unreachable" not in r]
     out = {"runs": len(ok), "skipped": len(runs) - len(ok), "t_s": float(np.mean([r["t_s"] for r in ok])),
@@ -141,21 +228,30 @@ def main(argv=None) -> int:
     ap.add_argument("--lag-ms", type=float, default=40.0, help="platform encoder lag of the twin (default 40 ms)")
     ap.add_argument("--design", type=Path, default=None,
                     help="designed pattern (default: ankle-ocp design --one-shot, generated once into /tmp)")
+    ap.add_argument("--processes", type=int, default=2, help="seeds run in parallel (default 2)")
     args = ap.parse_args(argv)
     lim, lag = RigLimits(), args.lag_ms / 1000.0
     paper = fill_duration(paper_pattern(), lim, args.budget_s)
     design_path = design_pattern(args.design, args.budget_s)
     designed = read_pattern_csv(design_path)
     t0 = time.perf_counter()
-    sg_paper = [stop_and_go(paper, k, lag, ("paper", "ml")) for k in range(args.runs)]
-    sg_design = [stop_and_go(designed, k, lag, ("ml",)) for k in range(args.runs)]
-    cont = [continuous(designed, k, lag, args.budget_s) for k in range(args.runs)]
+    jobs = [(k, paper, designed, lag, args.budget_s) for k in range(args.runs)]
+    if args.processes > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(args.processes) as pool:
+            per_seed = pool.map(_one_seed, jobs, chunksize=1)
+    else:
+        per_seed = [_one_seed(j) for j in jobs]
+    sg_paper, sg_design = [r["paper"] for r in per_seed], [r["design"] for r in per_seed]
+    cont, seq = [r["cont"] for r in per_seed], [r["seq"] for r in per_seed]
     wall = time.perf_counter() - t0
     rows = [(f"(a) paper ×{len(paper) // 16} stop-and-go, --estimator paper", summary(sg_paper, "paper")),
             ("(b) same sessions, ML", summary(sg_paper, "ml")),
             (f"(c) design ({len(designed)} poses) stop-and-go, ML", summary(sg_design, "ml")),
             ("(d) same poses continuous, ML, lag estimated", summary(cont, "ml")),
-            ("(e) = (d), lag not compensated", summary(cont, "raw"))]
+            ("(e) = (d), lag not compensated", summary(cont, "raw")),
+            ("(f) sequential: 15 s safe stop-and-go, re-optimised poses swept continuously, ML", summary(seq, "ml"))]
     ref = rows[0][1]
     print(f"\nSimRig (realtime=False), paper encoders, platform lag {args.lag_ms:g} ms, budget {args.budget_s:g} s, "
           f"hidden axes {NOMINAL} ± {JITTER_DEG:g}° per run; design {design_path}; {wall:.0f} s wall\n")
@@ -169,6 +265,13 @@ def main(argv=None) -> int:
         skipped = f" (+{sm['skipped']} skipped)" if sm["skipped"] else ""
         print(f"| {name} | {sm['runs']}{skipped} | {sm['t_s']:.1f} | {used} | {rt:.3f} | {st:.3f} | {rt / st:.2f} "
               f"| {rs:.3f} | {ss:.3f} | {rs / ss:.2f} | {lagtxt} | {rt / ref['ttj'][0]:.2f}, {rs / ref['stj'][0]:.2f} |")
+    for name, runs in (("(d)", cont), ("(f)", seq)):
+        ex = [r["beyond_rom"] for r in runs if "unreachable" not in r]
+        print(f"{name}: largest excursion beyond the default ROM along the swept path (hidden foot): "
+              f"max {max(ex):.2f}°, mean {np.mean(ex):.2f}° over {len(ex)} runs")
+    fe = np.array([[r["first"]["ttj"], r["first"]["stj"]] for r in seq if "unreachable" not in r])
+    print(f"(f): first-stage estimate RMS TTJ {np.sqrt(np.mean(fe[:, 0] ** 2)):.3f}°, "
+          f"STJ {np.sqrt(np.mean(fe[:, 1] ** 2)):.3f}°")
     d = rows[3][1]
     print(f"\n(d): reported lag sd {1e3 * d['lag_sd_reported']:.2f} ms (mean); independent-rows (Gauss-Newton) sd "
           f"TTJ {d['ttj_indep']:.3f}°, STJ {d['stj_indep']:.3f}° against the sandwich sd {d['ttj'][1]:.3f}°, "

@@ -212,4 +212,12 @@ def run(args: argparse.Namespace) -> int:
               f"{' --side left' if side == 'left' else ''}; ankle-ocp acquire --pattern REST.csv --out SECOND.csv; "
               f"ankle-ocp identify FIRST.csv SECOND.csv --out MODEL.json --force  (first pattern ends at {used:.1f} s, "
               f"back at neutral at {d.total_s:.1f} s)")
+        print(f"  or sweep the second stage continuously (smaller errors, benchmarks/README.md): ankle-ocp acquire "
+              f"--pattern REST.csv --continuous --duration-s {rest:.1f} --out SECOND.csv; ankle-ocp identify "
+              f"SECOND.csv --out MODEL.json --force  (the continuous session is identified on its own)")
+    elif model is not None:
+        print(f"next: ankle-ocp acquire --pattern {out} --out SECOND.csv, then ankle-ocp identify "
+              f"{args.session or 'FIRST.csv'} SECOND.csv --out MODEL.json --force; or sweep it continuously: "
+              f"ankle-ocp acquire --pattern {out} --continuous --duration-s {budget:g} --out SECOND.csv, then "
+              f"ankle-ocp identify SECOND.csv --out MODEL.json --force")
     return 0
