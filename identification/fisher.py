@@ -199,11 +199,20 @@ def pose_signs(encoders: EncoderModel, poses_deg: np.ndarray) -> np.ndarray:
 def joint_information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
                       states: np.ndarray | None = None) -> np.ndarray:
     """Data information (rad⁻²) about the shared unknowns (:func:`shared_size`: the axis angles,
-    then δ_ψ, δ_θ for an edge-outward rest model), the α_i, β_i eliminated, no prior on δ."""
+    then δ_ψ, δ_θ for an edge-outward rest model), the α_i, β_i eliminated, no prior on δ.
+
+    Edge-outward (a rig): a pose visited again is counted once. The servo comes back to rest where
+    it rested before and the platform to the same yaw, so the revisit re-reads the same errors
+    (measured on the twin: correlation 0.98 on the gimbals, 0.78 on the platform, benchmarks/README.md);
+    counting it as an independent sample made the bound of the paper pattern repeated ×2 about
+    1.3× too small. Uniform quantisation (a fresh rest each visit) keeps every sample."""
     enc = encoders or EncoderModel.paper()
     pattern_deg = np.asarray(pattern_deg, float).reshape(-1, 2)
-    n = len(pattern_deg)
     st = chain_states(axes_deg, pattern_deg) if states is None else np.asarray(states, float)
+    if uses_rest_offsets(enc):
+        keep = np.sort(np.unique(np.round(pattern_deg, 6), axis=0, return_index=True)[1])
+        pattern_deg, st = pattern_deg[keep], st[keep]
+    n = len(pattern_deg)
     ax = np.radians(axes_deg)
     meas = np.column_stack([np.radians(pattern_deg), st[:, 2]])
     sig = np.radians(enc.sigma_deg())

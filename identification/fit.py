@@ -230,10 +230,13 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
                                f"identified axes the chain needs L1 + L2 >= {need:.2f} mm (infeasible)", where="--d-mm")
 
     # --- uncertainty --------------------------------------------------------------------
+    # a servo rests where it rested before: a revisited pose of a rig session re-reads the same
+    # errors, so its samples count once (information.covariance ``groups``)
+    groups = info.repeat_groups(raw, session.group) if rest is not None else None
     p = pack_parameters(np.radians(meas), sigma_rad, heel, sigma_p, d_mm, estimator)
     cv = info.covariance(x, p, lay, estimator, np.radians(meas), sigma_rad,
                          extra_jac=None if rest is None else rest.jacobian(x, lay, meas, sigma_rad, estimator),
-                         extra_prior=None if rest is None else rest.prior())
+                         extra_prior=None if rest is None else rest.prior(), groups=groups)
     cov_axes = cv["cov"][:4, :4]
     ut = info.axis_uncertainty((x[0], x[1]), cov_axes[:2, :2])
     us = info.axis_uncertainty((x[2], x[3]), cov_axes[2:, 2:])
@@ -304,6 +307,12 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
                              "weighted by the spread estimated from the residuals; platform: step/sqrt(12) (+ noise, play)")},
         "starts": tried,
     }
+    if groups is not None:
+        n_poses = len(np.unique(groups))
+        fit["revisits"] = {"poses": n_poses, "samples": n,
+                           "note": "samples of one acquisition with identical gimbal readings are revisits of one "
+                                   "pose; their reading errors repeat (the servo rests where it rested before), so "
+                                   "the uncertainty counts each pose once (correlation 1 within a pose)"}
     if pos_res is not None:
         fit["rms_position_residual_mm"] = float(np.sqrt(np.mean(pos_res ** 2)))
     extra = {

@@ -100,6 +100,20 @@ def axis_uncertainty(angles_rad: tuple[float, float], cov2: np.ndarray) -> AxisU
                            math.degrees(cone_quantile(C2)), C3)
 
 
+def _group_index(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(labels, group index of each sample, first sample of each group)."""
+    lab, first, idx = np.unique(np.asarray(groups), return_index=True, return_inverse=True)
+    return lab, idx.ravel(), first
+
+
+def repeat_groups(readings: np.ndarray, acquisition: np.ndarray | None = None) -> np.ndarray:
+    """(n,) group label per sample: samples of one acquisition whose gimbal readings (ψ, θ) are
+    identical are revisits of one pose (a rig reads a revisited pose with the same counts)."""
+    r = np.round(np.asarray(readings, float)[:, :2], 9)
+    a = np.zeros(len(r)) if acquisition is None else np.asarray(acquisition, float)
+    return np.unique(np.column_stack([r, a]), axis=0, return_inverse=True)[1].ravel()
+
+
 @lru_cache(maxsize=4)
 def measurement_jacobian(estimator: str) -> ca.Function:
     """``(axes, q, meas, sigma) → ∂r/∂meas`` (3×3) of one sample's whitened orientation residual:
@@ -112,7 +126,7 @@ def measurement_jacobian(estimator: str) -> ca.Function:
 
 def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, meas_rad: np.ndarray,
                sigma_rad: np.ndarray, scale_by_residual: bool = True, extra_jac: np.ndarray | None = None,
-               extra_prior: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+               extra_prior: tuple[np.ndarray, np.ndarray] | None = None, groups: np.ndarray | None = None) -> dict:
     """Covariance of the shared unknowns (axis angles first, then ab, bc, cP), in O(n).
 
     The Jacobian is block-arrow: sample i's residual r_i depends on the shared s and its own q_i.
@@ -131,6 +145,14 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     the leverage of each residual entry (``leverage``, diagonal of the hat matrix, (n, m)), for
     variance-component estimates. ``extra_prior = (u − u₀, sd)``: a Gaussian prior on those
     unknowns, counted as e pseudo-observations (information 1/sd², residual (u − u₀)/sd).
+
+    ``groups`` (n,) labels: samples with one label are revisits of one pose whose reading errors
+    repeat (a servo comes back to rest where it rested before, the platform to the same yaw:
+    measured correlation 0.98 / 0.78 on the twin, benchmarks/README.md), not independent draws.
+    The estimate is then a sum over groups of m identical terms, and its covariance the sandwich
+    ``S⁻¹(Σ_g (Σ_{i∈g} Gᵢ)Ωᵢ(Σ_{i∈g} Gᵢ)ᵀ + prior)S⁻¹`` (correlation 1 within a group; a
+    conservative figure where the repeats differ a little). Without repeats this is the formula
+    above.
     """
     from identification.nlp import _shared_indices
     from identification.residuals import data_size, sample_residual_jacobians
@@ -182,11 +204,22 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     chi2 = float(np.einsum("ni,nij,nj->", r, Om_inv, r)) + prior_chi2
     n_par = k + 2 * n - (2 if lay.positions else 0)
     dof = m * n + n_prior - n_par
+    repeats = groups is not None and len(np.unique(groups)) < n
+    if repeats or estimator != "ml":      # the sandwich's middle: the variance of the summed scores
+        if repeats:
+            lab, idx, first = _group_index(groups)
+            Gsum = np.zeros((len(lab), k, m))
+            np.add.at(Gsum, idx, G)
+            M = np.einsum("gkm,gml,gjl->kj", Gsum, Om[first], Gsum)
+        else:
+            M = np.einsum("nkm,nml,njl->kj", G, Om, G)
+        if extra_prior is not None:
+            e = len(extra_prior[0])
+            M[k - e:, k - e:] += np.diag(1.0 / np.asarray(extra_prior[1], float) ** 2)
     if estimator == "ml":
         s2 = chi2 / dof if (scale_by_residual and dof > 0) else 1.0
-        cov = S_pinv
+        cov = S_pinv @ M @ S_pinv if repeats else S_pinv
     else:
-        M = np.einsum("nkm,nml,njl->kj", G, Om, G)
         cov = S_pinv @ M @ S_pinv
         tr_P_Om = float(np.einsum("kj,njm,nmk->", S_pinv, G @ Om, G.transpose(0, 2, 1))
                         + np.einsum("nmi,nij,nlj,nlm->", B, Hqq_inv, B, Om))

@@ -99,7 +99,7 @@ def test_sequential_edge_model_shares_the_rest_offsets_between_stages():
 
     enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=0.1)
     done = parse_pattern("grid:12:3")
-    new = parse_pattern("grid:18:3") * [1.0, 0.8]
+    new = parse_pattern("grid:18:3") * [1.0, 0.8] + [0.5, 0.5]   # no pose of the first (a revisit counts once)
     prior = AxisPrior(TRUTH, (0.5, 0.5, 0.5, 0.5))
     F0 = acquired_information(prior, done, enc, prior_kind="mean")
     assert F0.shape == (1, 6, 6)
