@@ -132,8 +132,12 @@ def path_rom_excess(poses: np.ndarray, axes, lim: RigLimits) -> float:
     return rom_excess_deg(axes, path[::5], Rom())
 
 
-def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: float = 15.0) -> dict:
-    """Row (f): safe first stage stop-and-go, redesign for the patient, the rest swept continuously."""
+def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: float = 15.0, hidden_axes=None,
+                          estimators: tuple[str, ...] = ("ml",)) -> dict:
+    """Row (f): safe first stage stop-and-go, redesign for the patient, the rest swept continuously.
+
+    ``hidden_axes`` ((axes, rng) for the pattern shifts): default this benchmark's :func:`hidden`;
+    ``estimators``: the continuous session is identified with each (the lag estimated once, by ML)."""
     from hil.continuous import acquire_continuous, fill_sweep
     from hil.twin import ChainError
     from identification.continuous import identify_continuous, telemetry_from_session
@@ -144,7 +148,7 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
     lim, rom = RigLimits(), Rom()
     enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)  # design's default
     first = _first_stage(first_s)
-    axes, rng = hidden(seed)
+    axes, rng = hidden_axes if hidden_axes is not None else hidden(seed)
     truth = PatientModel(*axes)
     rig = SimRig(sim_axes=axes, realtime=False, seed=seed, platform_lag_s=lag_s)
     a1 = sim_acquire(shifted(first, rng), seed, axes, rig=rig)
@@ -169,14 +173,19 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
     s2 = acquire_continuous(rig, poses, None, duration_s=rest_s, zero=False, on_row=on_row, echo=None)
     if unreachable:
         return {"unreachable": True}
-    r = identify_continuous(telemetry_from_session(s2))
-    res, acq = r["identification"], r["identification"].model.extra["fit"]["acquisition"]
-    return {"t_s": a1["t_s"] + float(s2.t_s[-1]), "n": s2.n,
-            "beyond_rom": path_rom_excess(fill_sweep(poses, lim, rest_s), axes, lim),
-            "ml": {"err": axis_errors(res.model, truth), "sd": dict(res.sd_deg), "lag_s": acq["lag_s"],
-                   "lag_sd_s": acq.get("lag_sd_s"), "used": acq["rows_used"],
-                   "sd_independent": acq["independent_rows_sd_deg"]},
-            "first": axis_errors(id1.model, truth)}
+    tm = telemetry_from_session(s2)
+    out = {"t_s": a1["t_s"] + float(s2.t_s[-1]), "n": s2.n, "axes": axes,
+           "beyond_rom": path_rom_excess(fill_sweep(poses, lim, rest_s), axes, lim),
+           "first": axis_errors(id1.model, truth)}
+    lag = None
+    for est in estimators:
+        r = identify_continuous(tm, lag_s=lag, estimator=est)
+        res, acq = r["identification"], r["identification"].model.extra["fit"]["acquisition"]
+        lag = acq["lag_s"] if lag is None else lag
+        out[est] = {"err": axis_errors(res.model, truth), "sd": dict(res.sd_deg), "lag_s": acq["lag_s"],
+                    "lag_sd_s": acq.get("lag_sd_s"), "used": acq["rows_used"],
+                    "sd_independent": acq["independent_rows_sd_deg"]}
+    return out
 
 
 _FIRST: dict = {}

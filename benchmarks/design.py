@@ -26,7 +26,14 @@ row's true reading errors, platform step/√12; the table gives its RMS over the
 * ``design: sequential`` — the default two-stage workflow per run: acquire the safe 15 s first
   pattern, identify (ML), ``ankle-ocp design --model --session`` for the rest of the budget
   (second tour from neutral), acquire it on the same rig (not re-zeroed), identify both sessions
-  together.
+  together;
+* ``design: sequential, continuous second stage`` (``--cont-runs``, default 30) — the same first
+  stage and redesign, but the second stage's poses swept continuously for the rest of the budget
+  (``acquire --continuous``, every 100 Hz row, the platform encoder reading 40 ms late) and
+  identified on their own (``benchmarks.continuous_rig.sequential_continuous``). It has no bound
+  column: consecutive rows share their errors, and no Cramér-Rao bound of that likelihood is
+  computed here; its reported (sandwich) sd is compared instead, and how far the *path* (not only
+  the poses) goes beyond the ROM.
 
 A second table gives the reported sd (RMS/sd, share inside the 95 % cones), χ²/dof, the spread
 identify estimated and the twin's true one; a third the bound under other measurement models
@@ -465,7 +472,7 @@ def rig_main(args) -> None:
             results[name] = saved[name]
         else:
             t0 = time.perf_counter()
-            results[name] = {"runs": [rig_run(P, args.seed0 + k) for k in range(args.runs)],
+            results[name] = {"runs": _map(rig_run, [(P, args.seed0 + k) for k in range(args.runs)], args.processes),
                              "beyond_rom": rom_excess(P, rom), "pop_inside": population_rom_excess(P, rom)["inside"],
                              "wall_s": time.perf_counter() - t0}
         print(f"  done {name} ({results[name]['wall_s']:.0f} s)", flush=True)
@@ -476,7 +483,8 @@ def rig_main(args) -> None:
         results[seq_name] = saved[seq_name]
     else:
         t0 = time.perf_counter()
-        runs = [rig_sequential_run(first, rom, lim, T, args.seed0 + k) for k in range(args.seq_runs)]
+        runs = _map(rig_sequential_run, [(first, rom, lim, T, args.seed0 + k) for k in range(args.seq_runs)],
+                    args.processes)
         results[seq_name] = {"runs": runs, "pop_inside": math.nan, "wall_s": time.perf_counter() - t0}
     # each run's second stage was designed for that run's hidden foot: its ROM excess is for its own axes
     results[seq_name]["beyond_rom"] = max(rom_excess_deg(r["axes"], np.asarray(r["poses"]), rom)
@@ -484,7 +492,73 @@ def rig_main(args) -> None:
     print(f"  done {seq_name} ({results[seq_name]['wall_s']:.0f} s)", flush=True)
     if args.save:
         Path(args.save).write_text(json.dumps(results))
+    cont = saved.get(CONT_SEQ_NAME)
+    if cont is None and args.cont_runs > 0:
+        t0 = time.perf_counter()
+        cont = {"runs": _map(rig_sequential_continuous_run, [(T, args.first_s, args.seed0 + k)
+                                                             for k in range(args.cont_runs)], args.processes),
+                "wall_s": time.perf_counter() - t0}
+        print(f"  done {CONT_SEQ_NAME} ({cont['wall_s']:.0f} s)", flush=True)
     print_rig_tables(results, args, extra, rom, time.perf_counter() - t_start)
+    if cont is not None:
+        if args.save:
+            Path(args.save).write_text(json.dumps({**results, CONT_SEQ_NAME: cont}, default=float))
+        print_continuous_rows(cont, results, args)
+
+
+CONT_SEQ_NAME = "design: sequential, continuous second stage"
+CONT_LAG_RIG_S = 0.040
+
+
+def rig_sequential_continuous_run(budget_s: float, first_s: float, seed: int) -> dict:
+    """The sequential workflow with its second stage swept continuously, at this benchmark's hidden
+    axes for the seed (truth ± 1°), platform lag 40 ms, both estimators."""
+    from benchmarks.continuous_rig import sequential_continuous
+
+    rng, axes = _run_truth(seed)
+    r = sequential_continuous(seed, CONT_LAG_RIG_S, budget_s, first_s, hidden_axes=(axes, rng),
+                              estimators=("ml", "paper"))
+    if "unreachable" in r:
+        return r
+    for est in ("ml", "paper"):
+        r[est]["err"] = [r[est]["err"]["ttj"], r[est]["err"]["stj"]]
+        r[est]["sd"] = [r[est]["sd"]["ttj"], r[est]["sd"]["stj"]]
+    return r
+
+
+def print_continuous_rows(cont: dict, results: dict, args) -> None:
+    ok = [r for r in cont["runs"] if "unreachable" not in r]
+    ref = rig_summary(results[f"paper ×{len(fill_duration(paper_pattern(), RigLimits(), args.duration_s)) // 16} "
+                              f"({args.duration_s:g} s)"]["runs"])
+    paper16 = rig_summary(list(results.values())[0]["runs"])
+    print(f"\n{CONT_SEQ_NAME}: {len(ok)} runs (+{len(cont['runs']) - len(ok)} skipped), same hidden axes as above, "
+          f"platform lag {1e3 * CONT_LAG_RIG_S:g} ms; no bound (correlated rows): reported sandwich sd instead\n")
+    print("| pattern | acq s | rows | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ | ML sd TTJ | ML sd STJ "
+          "| RMS/sd TTJ | RMS/sd STJ | × paper ×2 (ML) TTJ, STJ | × paper 16 (ML) TTJ, STJ "
+          "| path beyond ROM ° (max, mean) | lag ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    rms = {e: np.sqrt(np.mean(np.square([r[e]["err"] for r in ok]), axis=0)) for e in ("ml", "paper")}
+    sd = np.mean([r["ml"]["sd"] for r in ok], axis=0)
+    ex = [r["beyond_rom"] for r in ok]
+    lags = 1e3 * np.array([r["ml"]["lag_s"] for r in ok])
+    m, pe = rms["ml"], rms["paper"]
+    print(f"| {CONT_SEQ_NAME} | {np.mean([r['t_s'] for r in ok]):.1f} | {np.mean([r['n'] for r in ok]):.0f} "
+          f"| {pe[0]:.3f} | {pe[1]:.3f} | {m[0]:.3f} | {m[1]:.3f} | {sd[0]:.3f} | {sd[1]:.3f} "
+          f"| {m[0] / sd[0]:.2f} | {m[1] / sd[1]:.2f} "
+          f"| {ref['ml']['rms'][0] / m[0]:.1f}, {ref['ml']['rms'][1] / m[1]:.1f} "
+          f"| {paper16['ml']['rms'][0] / m[0]:.1f}, {paper16['ml']['rms'][1] / m[1]:.1f} "
+          f"| {max(ex):.2f}, {np.mean(ex):.2f} | {lags.mean():.1f} ± {lags.std(ddof=1) if len(lags) > 1 else 0:.1f} |")
+    print(f"\nSampling error of an RMS over {len(ok)} runs: about ±{100 / math.sqrt(4 * len(ok)):.0f} %.")
+
+
+def _map(fn, jobs: list[tuple], processes: int) -> list:
+    """``fn(*job)`` for every job, in ``processes`` worker processes (spawned: CasADi and threads)."""
+    if processes <= 1:
+        return [fn(*j) for j in jobs]
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(processes) as pool:
+        return pool.starmap(fn, jobs, chunksize=1)
 
 
 def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) -> None:
@@ -592,6 +666,9 @@ def main() -> None:
     ap.add_argument("--seq-runs", type=int, default=None, help="rig runs of the sequential row (default --runs)")
     ap.add_argument("--first-s", type=float, default=15.0, help="first stage of the sequential row, s (default 15)")
     ap.add_argument("--seed0", type=int, default=0, help="first SimRig seed (default 0)")
+    ap.add_argument("--cont-runs", type=int, default=30,
+                    help="rig runs of the sequential row with a continuous second stage (default 30; 0: skip)")
+    ap.add_argument("--processes", type=int, default=2, help="runs in parallel (default 2)")
     ap.add_argument("--save", default=None, help="write the per-run results (JSON) after each row")
     ap.add_argument("--load", default=None, help="reuse the rows of a --save file (only print)")
     ap.add_argument("--duration-s", type=float, default=60.0)
@@ -607,7 +684,7 @@ def main() -> None:
     ap.add_argument("--widen", type=float, nargs="+", default=[0.0, 2.5, 5.0, 10.0, 15.0])
     args = ap.parse_args()
     if args.quick:
-        args.runs, args.trials, args.seq_trials = 10, 10, 5
+        args.runs, args.trials, args.seq_trials, args.cont_runs = 10, 10, 5, 4
     if args.seq_runs is None:
         args.seq_runs = args.runs
     if args.continuous:
