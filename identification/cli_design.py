@@ -168,6 +168,12 @@ def run(args: argparse.Namespace) -> int:
     crit = ("inside the ROM for the prior mean and each mean +-2 sd point" if args.rom_on == "all"
             else "inside the ROM for the prior mean only")
     nom_excess = rom_excess_deg(prior.mean_deg, d.poses_deg, rom, side)
+    # the ROM holds at the poses; the jerk-limited moves between them bend the joint angles a little
+    # differently, so the swept path (acquire --continuous; the stop-and-go moves are close to it)
+    # is checked too and its excess reported (benchmarks/README.md: at most ~0.4 deg on the twin)
+    from hil.continuous import sweep_path
+
+    path_excess = rom_excess_deg(prior.mean_deg, sweep_path(d.poses_deg, limits)[1][::5], rom, side)
     pop_line = (f"ROM check over {pop['n']} patients drawn from the prior: {100 * pop['inside']:.1f} % stay inside, "
                 f"95th percentile excess {pop['p95_deg']:.1f} deg, {100 * pop['unreachable']:.1f} % cannot reach "
                 f"every pose")
@@ -175,7 +181,8 @@ def run(args: argparse.Namespace) -> int:
         f"ankle-ocp design: A-optimal stop-and-go identification pattern ({stage}); side {side}",
         f"rom_deg DF,PF,INV,EV = {rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; duration budget {budget:g} s; "
         f"settle {settle:g} s; min spacing {spacing:g} deg",
-        f"safety criterion: every pose {crit} (rom_on={args.rom_on}); nominal excess {nom_excess:.2f} deg",
+        f"safety criterion: every pose {crit} (rom_on={args.rom_on}); nominal excess {nom_excess:.2f} deg at the "
+        f"poses, {path_excess:.2f} deg along the path between them",
         rest_line,
         pop_line,
         f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = "
@@ -199,6 +206,10 @@ def run(args: argparse.Namespace) -> int:
     a, b = d.joint_range_deg["alpha"], d.joint_range_deg["beta"]
     print(f"  nominal joint angles: alpha {a[0]:.1f}..{a[1]:.1f} deg, beta {b[0]:.1f}..{b[1]:.1f} deg")
     print(f"safety: every pose {crit}; {pop_line}")
+    print(f"  along the path between the poses (nominal patient): {path_excess:.2f} deg beyond the ROM"
+          + ("  (the moves between the poses bend the joint a little further than the poses do; give a --rom "
+               "that much inside the patient's range where that matters)"
+             if path_excess > 0.05 else ""))
     print(rest_line)
     if model is not None and done is None:
         print("warning: no --session given: the information already collected is not added to this design "

@@ -318,10 +318,13 @@ def _set_uncertainty(res, cov: np.ndarray, ang: np.ndarray) -> None:
 
 def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = None,
                         max_rows: int = DEFAULT_MAX_ROWS, estimator: str = "ml", side: str = "right",
-                        rest: bool = True, uncertainty: str = "sandwich", source: str = "continuous") -> dict:
+                        rest: bool = True, uncertainty: str = "sandwich", source: str = "continuous",
+                        lag_in_covariance: bool = True) -> dict:
     """Estimate (unless given) and compensate the lag, then identify on up to ``max_rows`` rows.
 
     ``rest``: estimate each gimbal's rest offset on the rows where it rests (:func:`rest_directions`).
+    ``lag_in_covariance``: with an estimated lag, the sandwich treats τ as one more shared unknown
+    (the axes' sd then includes what the lag's uncertainty does to them).
     ``uncertainty``: ``sandwich`` (default, :func:`sandwich_covariance`) or ``independent`` (the
     Gauss-Newton covariance scaled by χ²/dof, as for stop-and-go samples). Returns
     ``{"lag": {...}, "identification": Identification, "rows": rows used}``; the model's
@@ -348,7 +351,11 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
                           starts_deg=starts)
     gn_sd = dict(res.sd_deg)
     if uncertainty == "sandwich":
-        cov, ang = sandwich_covariance(used, res, enc, dirs)
+        # an estimated lag is a fifth shared unknown of the same data: the axes' covariance is
+        # marginalised over it (∂r/∂τ = ∂r/∂φ · dφ/dt), not taken at τ̂ as if τ were known
+        extra = (_phi_jacobian(used, res, enc, dirs) * _phi_rate(tm, used.t_s + est["lag_s"])[:, None, None]
+                 if lag_s is None and lag_in_covariance else None)
+        cov, ang = sandwich_covariance(used, res, enc, dirs, extra=extra)
         _set_uncertainty(res, cov[:4, :4], ang)
     fit = res.model.extra["fit"]
     delta = np.array(fit["play_deg"]) if dirs is not None else None
@@ -356,7 +363,9 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
            "rows_used": len(used.t_s), "rows_recorded": len(tm.t_s),
            "row_spacing_s": round(float(np.median(np.diff(used.t_s))), 6) if len(used.t_s) > 1 else None,
            "rest_offset_counts": None if delta is None else (delta / enc.gimbal_step_deg).round(4).tolist(),
-           "uncertainty": (f"sandwich (Newey-West, Bartlett window {CORRELATION_WINDOW_S:g} s of rows)"
+           "uncertainty": (f"sandwich (Newey-West, Bartlett window {CORRELATION_WINDOW_S:g} s of rows"
+                           + ("; marginalised over the estimated lag)" if lag_s is None and lag_in_covariance
+                              else ")")
                            if uncertainty == "sandwich" else "independent rows (Gauss-Newton x chi2/dof)"),
            "independent_rows_sd_deg": {k: round(v, 6) for k, v in gn_sd.items()},
            "note": "platform yaw phi read lag_s after the gimbals (positive: late), interpolated to the gimbal "

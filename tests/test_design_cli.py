@@ -15,6 +15,12 @@ def test_design_cli_writes_pattern(tmp_path, capsys):
     header = [l for l in out.read_text().splitlines() if not l.startswith("#")][0]
     assert header.split(",") == ["psi_deg", "theta_deg", "t_s"]
     assert "predicted axis error" in so
+    # the ROM is checked at the poses and along the moves between them, and both are reported
+    import re
+
+    m = re.search(r"along the path between the poses \(nominal patient\): ([0-9.]+) deg", so)
+    assert m and float(m.group(1)) < 1.0, so
+    assert "deg along the path between them" in out.read_text()
 
 
 @pytest.mark.parametrize("args,field", [
