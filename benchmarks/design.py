@@ -84,7 +84,7 @@ from hil.simulate import simulate_session
 from hil.twin import ClosedChain
 from identification.design import (Rom, design, fill_duration, largest_grid, population_rom_excess, rom_excess_deg,
                                    schedule)
-from identification.fisher import REST_PRIOR, crb
+from identification.fisher import REST_PRIOR, crb, crb_sessions
 from identification.fit import identify
 from identification.sequential import redesign
 from identification.session import Session, combine_sessions
@@ -417,7 +417,11 @@ def rig_summary(runs: list[dict]) -> dict:
     for key, (e, pr) in variants.items():
         b2 = []
         for r in ok:
-            b = crb(r["axes"], np.asarray(r["poses"]), e, rest_prior_sd_counts=pr)
+            P = np.asarray(r["poses"])
+            if "n_first" in r and pr != 0:    # two sessions identified together: a δ pair each
+                b = crb_sessions(r["axes"], [P[:r["n_first"]], P[r["n_first"]:]], e, rest_prior_sd_counts=pr)
+            else:
+                b = crb(r["axes"], P, e, rest_prior_sd_counts=pr)
             b2.append((b.ttj_sd_deg ** 2, b.stj_sd_deg ** 2))
         out[key] = np.sqrt(np.mean(b2, axis=0))
     for est in ("ml", "paper"):

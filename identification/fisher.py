@@ -306,6 +306,28 @@ def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
     return Bound(math.degrees(math.sqrt(vt)), math.degrees(math.sqrt(vs)), C, n)
 
 
+def crb_sessions(axes_deg, patterns_deg: list[np.ndarray], encoders: EncoderModel | None = None,
+                 rest_prior_sd_counts: float | None = REST_PRIOR) -> Bound:
+    """:func:`crb` of several acquisitions identified together (``identify FIRST.csv SECOND.csv``):
+    each has its own rest offsets δ (marginalised per session), so the axes' information is the sum
+    of the sessions' :func:`information`. Without rest offsets this is :func:`crb` of all poses."""
+    enc = encoders or EncoderModel.paper()
+    pats = [np.asarray(p, float).reshape(-1, 2) for p in patterns_deg]
+    if not uses_rest_offsets(enc):
+        return crb(axes_deg, np.vstack(pats), enc, rest_prior_sd_counts)
+    try:
+        F = sum(information(axes_deg, p, enc, None, rest_prior_sd_counts) for p in pats)
+    except ChainError as exc:
+        raise SolverFailure(f"the pattern is not reachable for axes {tuple(axes_deg)}: {exc}") from None
+    w, V = np.linalg.eigh(F)
+    n = sum(len(p) for p in pats)
+    if w[0] <= w[-1] * 1e-14:
+        return Bound(math.inf, math.inf, np.full((4, 4), np.inf), n)
+    C = (V / w) @ V.T
+    vt, vs = axis_variances(C, np.radians(axes_deg))
+    return Bound(math.degrees(math.sqrt(vt)), math.degrees(math.sqrt(vs)), C, n)
+
+
 def paper_estimator_sd(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None) -> tuple[float, float]:
     """Predicted RMS axis error of the paper's equal-weight Frobenius estimator (sandwich covariance).
 

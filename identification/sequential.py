@@ -55,12 +55,23 @@ def prior_from_model(model: PatientModel, inflation: float = SD_INFLATION, floor
 def acquired_information(prior: AxisPrior, done_poses_deg: np.ndarray, encoders: EncoderModel | None = None,
                          prior_kind: str = "cubature+mean") -> np.ndarray:
     """F₀ (k, p, p): information of the poses already measured, for each point of the prior set,
-    about the shared unknowns (p = 4 axis angles; p = 6 with an edge-outward rest model, whose
-    rest offsets δ the two sessions share: the δ prior is included here once and δ is only
-    marginalised at the end of the design, not per stage)."""
+    about the shared unknowns of the *next* session (p = 4 axis angles; p = 6 with an edge-outward
+    rest model). Each session has its own rest offsets δ (``identify FIRST.csv SECOND.csv`` fits a
+    pair per acquisition: the coast differs between runs by more than its spread), so the first
+    session's δ is marginalised here, F₀ = [[F₁, 0], [0, P_δ]] with F₁ its axes' information and
+    P_δ the prior of the second session's δ, which the design marginalises at the end."""
+    from identification.fisher import marginal_information
+
     enc = encoders or EncoderModel.paper()
     pts, _ = _prior_set(prior, prior_kind)
-    return np.array([joint_information(p, done_poses_deg, enc) + rest_prior_information(enc) for p in pts])
+    P = rest_prior_information(enc)
+    out = []
+    for pt in pts:
+        G = joint_information(pt, done_poses_deg, enc) + P
+        F = np.array(P, float)
+        F[:4, :4] = marginal_information(G)
+        out.append(F)
+    return np.array(out)
 
 
 def redesign(ident, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | None = None,

@@ -90,11 +90,13 @@ def test_default_safety_keeps_every_prior_point_inside_the_rom():
         assert rom_excess_deg(axes, d.poses_deg, rom) <= 1e-3, axes
 
 
-def test_sequential_edge_model_shares_the_rest_offsets_between_stages():
-    """With the edge-outward model F₀ carries (axes, δ) (6×6, δ prior once), so the two stages'
-    information adds up to that of all poses with δ marginalised once (not once per stage)."""
+def test_sequential_edge_model_gives_each_stage_its_own_rest_offsets():
+    """With the edge-outward model F₀ carries the first stage's axis information (its δ
+    marginalised) and the prior of the second stage's own δ (6×6), as identify fits a δ pair per
+    acquisition: the two stages' information adds up to the per-session bound (not that of one
+    shared δ: two independent offsets, each with its own prior)."""
     from hil.encoders import EncoderModel
-    from identification.fisher import AxisPrior, crb, joint_information
+    from identification.fisher import AxisPrior, crb, crb_sessions, joint_information
     from identification.sequential import acquired_information, redesign_for_prior
 
     enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=0.1)
@@ -103,9 +105,12 @@ def test_sequential_edge_model_shares_the_rest_offsets_between_stages():
     prior = AxisPrior(TRUTH, (0.5, 0.5, 0.5, 0.5))
     F0 = acquired_information(prior, done, enc, prior_kind="mean")
     assert F0.shape == (1, 6, 6)
-    C = np.linalg.inv(F0[0] + joint_information(TRUTH, new, enc))[:4, :4]
-    ref = crb(TRUTH, np.vstack([done, new]), enc).cov_rad2
-    assert np.allclose(C, ref, rtol=1e-8)
+    G = F0[0] + joint_information(TRUTH, new, enc)
+    C = np.linalg.inv(G[:4, :4] - G[:4, 4:] @ np.linalg.solve(G[4:, 4:], G[4:, :4]))
+    ref = crb_sessions(TRUTH, [done, new], enc)
+    assert np.allclose(C, ref.cov_rad2, rtol=1e-8)
+    shared = crb(TRUTH, np.vstack([done, new]), enc)          # one δ for both: another model
+    assert not np.allclose(ref.cov_rad2, shared.cov_rad2, rtol=1e-3)
     # the redesign runs on it (greedy and the Ipopt refinement with the 6×6 information)
     d = redesign_for_prior(prior, done, 12.0, Rom(), RigLimits(), enc, prior_kind="mean", start_deg=(0.0, 0.0))
     assert d.info["rest"] == "edge-outward" and d.total_s <= 12.0
