@@ -52,6 +52,9 @@ def test_cli_two_stage_adds_the_first_session(tmp_path, capsys):
                               "--out", tmp_path / "b.csv"], capsys)
     assert rc == 0, se_b
     assert "sequential" in so_b and "first session" in (tmp_path / "b.csv").read_text()
+    # both follow-ups are printed: stop-and-go identified with the first session, or swept continuously
+    assert f"identify {s1} SECOND.csv" in so_b and "--continuous --duration-s" in so_b
+    assert "--continuous" in so                                # stage 1 names the continuous option too
     assert "rest_model=uniform" in (tmp_path / "b.csv").read_text()
     (ta, sa), (tb, sb) = _predicted(so_a), _predicted(so_b)
     assert tb < ta and sb < sa  # the first session's information is included
