@@ -78,6 +78,12 @@ def run(args: argparse.Namespace) -> int:
         from ankle_ocp.errors import BadInput
         from identification.robust import identify_robust
 
+        if len(names) > 1:
+            opt = "--loss" if args.loss != "l2" else "--play"
+            raise BadInput(f"{opt} fits one pair of gimbal rest offsets, but {len(names)} sessions need a pair "
+                           "each; identify them together with --loss l2 (no --play), or each on its own",
+                           file=args.session, where=opt)
+
         if session.has_positions:
             raise BadInput("--loss/--play fit the orientation only; the session has heel positions "
                            "(use --loss l2 without --play, or drop the px_mm, py_mm, pz_mm columns)",

@@ -83,6 +83,12 @@ def combine_sessions(sessions: list[Session], names: list[str] | None = None) ->
         if s.has_positions != ref.has_positions:
             raise BadInput(f"heel positions in {'this file' if s.has_positions else names[0]} only; give "
                            "position columns in every session or in none", file=name)
+    for k, (s, name) in enumerate(zip(sessions, names)):
+        for e, name_e in zip(sessions[:k], names[:k]):
+            if s.n == e.n and all(np.array_equal(getattr(s, f), getattr(e, f))
+                                  for f in ("psi_deg", "theta_deg", "phi_deg")):
+                raise BadInput(f"the same acquisition as {name_e} (every reading identical): given twice, it would "
+                               "count its samples twice", file=name)
     t = None
     if all(s.t_s is not None for s in sessions):
         parts, t0 = [], 0.0

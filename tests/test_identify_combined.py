@@ -62,4 +62,11 @@ def test_sessions_that_do_not_belong_together_are_refused(tmp_path, capsys):
     write_session(read_session(a), cont, list(s.comments) + ["acquisition: continuous"])
     rc, _, err = run_cli(["identify", a, cont, "--out", tmp_path / "m.json"], capsys)
     assert rc == 2 and "cont.csv" in err and "continuous" in err, err
+    rc, _, err = run_cli(["identify", a, a, "--out", tmp_path / "m.json"], capsys)    # typed twice
+    assert rc == 2 and "given twice" in err and len(err.strip().splitlines()) == 1, err
+    b = tmp_path / "second.csv"
+    _acquire(b, "grid:10:2", seed=3)
+    for opt in (["--loss", "huber"], ["--play"]):       # robust path: one rest-offset pair only
+        rc, _, err = run_cli(["identify", a, b, *opt, "--out", tmp_path / "m.json"], capsys)
+        assert rc == 2 and opt[0] in err and "a pair each" in err and "Traceback" not in err, err
     assert not (tmp_path / "m.json").exists()
