@@ -21,6 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     length.add_argument("--full", dest="short", action="store_false",
                         help="the full default protocol (default on the simulated clock; 3.5 min in real time)")
     p.add_argument("--force", action="store_true", help="replace the session files of a non-empty DIR")
+    p.add_argument("--continuous", action="store_true",
+                   help="acquire continuously: sweep the pattern for --duration-s and record every telemetry row")
+    p.add_argument("--duration-s", type=float, default=None, metavar="T",
+                   help="with --continuous: sweep for T seconds (default 40)")
     p.set_defaults(func=run_demo)
 
     r = sub.add_parser(
@@ -40,7 +44,18 @@ def run_demo(args: argparse.Namespace) -> int:
 
     if args.realtime and args.rig != "sim":
         raise BadInput("--realtime applies to --rig sim (the emulator always runs in real time)", where="--realtime")
-    demo(args.out, rig=args.rig, force=args.force, realtime=args.realtime, short=args.short)
+    if args.duration_s is not None and not args.continuous:
+        raise BadInput("--duration-s applies to --continuous (stop-and-go takes as long as its pattern)",
+                       where="--duration-s")
+    continuous_s = None
+    if args.continuous:
+        import math
+
+        continuous_s = 40.0 if args.duration_s is None else args.duration_s
+        if not (math.isfinite(continuous_s) and continuous_s > 0):
+            raise BadInput(f"expected a positive duration in seconds, got {continuous_s:g}", where="--duration-s")
+    demo(args.out, rig=args.rig, force=args.force, realtime=args.realtime, short=args.short,
+         continuous_s=continuous_s)
     return 0
 
 

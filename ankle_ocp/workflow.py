@@ -149,11 +149,23 @@ def make_rig(spec: str, axes: tuple[float, float, float, float], side: str, *, r
 # Stages
 # --------------------------------------------------------------------------------------------
 def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, comments: list[str] | None = None,
-                  rig_id: str | None = None):
+                  rig_id: str | None = None, continuous_s: float | None = None):
+    """Stop-and-go acquisition of ``pattern``, or with ``continuous_s`` the pattern swept for that
+    long with every telemetry row recorded (``acquire --continuous --duration-s``)."""
     from hil.acquire import acquire
     from hil.patterns import parse_pattern
 
     poses = parse_pattern(pattern)
+    if continuous_s is not None:
+        from hil.continuous import acquire_continuous
+
+        with rep.step("Acquisition (continuous)", total=continuous_s, unit="s") as update:
+            session = acquire_continuous(rig, poses, folder.path("session"), duration_s=continuous_s, rig_id=rig_id,
+                                         comments=comments or [], pattern_name=pattern,
+                                         progress=lambda t, tot: update(t, tot), echo=None)
+        rep.print(f"  recorded {session.n} telemetry rows over {session.t_s[-1]:.1f} s sweeping pattern {pattern} "
+                  f"-> {folder.path('session')}")
+        return session
     with rep.step("Acquisition", total=len(poses), unit="samples") as update:
         session = acquire(rig, poses, folder.path("session"), rig_id=rig_id, comments=comments or [],
                           pattern_name=pattern, progress=lambda i, n: update(i, n), echo=None)
@@ -170,10 +182,15 @@ def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_i
 
     from ankle_ocp.session_folder import parse_comments
 
+    from identification.continuous import CONTINUOUS, acquisition_mode, identify_session
+
     session = read_session(folder.path("session"))
     rid = rig_id or parse_comments(session.comments).get("rig_id")
     with rep.step("Identification") as _:
-        result = identify(session, side=side)
+        if acquisition_mode(session.comments) == CONTINUOUS:   # lag estimated and compensated, every row
+            result = identify_session(session, side=side)
+        else:
+            result = identify(session, side=side)
     result.model.extra.update(record_metadata(patient_id, rid))
     result.model.save(folder.path("model"))
     for line in summary(result, FILES["session"]).splitlines():
@@ -311,8 +328,11 @@ class DemoResult:
 def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool = False, realtime: bool = False,
              short: bool | None = None, axes: tuple[float, float, float, float] = DEMO_AXES, side: str = DEMO_SIDE,
              patient_id: str = DEMO_PATIENT_ID, pattern: str = DEMO_PATTERN, protocol=None,
-             quiet: bool = False) -> DemoResult:
+             quiet: bool = False, continuous_s: float | None = None) -> DemoResult:
     """Synthetic patient → acquisition on the rig → identification → plan → execution → report.
+
+    ``continuous_s``: acquire continuously (the pattern swept for that long, every telemetry row
+    recorded) instead of stop-and-go.
 
     ``short`` (default: when the rig runs in real time, i.e. the emulator or ``realtime=True``)
     uses the shortened protocol so the demo stays within two minutes; ``protocol`` (a
@@ -348,7 +368,8 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
             build_emulator()
 
     rep.rule("1. Acquisition")
-    stage_acquire(folder, make_rig(rig, axes, side, realtime=realtime), pattern, rep, comments=sim_comments, rig_id=rig_id)
+    stage_acquire(folder, make_rig(rig, axes, side, realtime=realtime), pattern, rep, comments=sim_comments, rig_id=rig_id,
+                  continuous_s=continuous_s)
 
     rep.rule("2. Identification")
     ident = stage_identify(folder, rep, side=side, patient_id=patient_id, rig_id=rig_id)

@@ -140,3 +140,21 @@ def test_a_fault_during_the_run_is_logged_and_reported(demo, tmp_path):
     html = build_report(sf)
     assert "reported faults" in html and "stop_button" in html
     assert "plan covered" in html
+
+
+def test_demo_continuous_acquires_telemetry_and_identifies_from_it(tmp_path, capsys):
+    """``demo --continuous``: the pattern swept for --duration-s, every telemetry row recorded, the
+    model identified from the continuous session (lag estimated), then plan, run and report."""
+    out = tmp_path / "session"
+    proto = Protocol(0.0, Rom(20, 50, 35, 15),
+                     (Exercise("dfpf", 1, reps=1, max_speed_dps=20, df_deg=10, pf_deg=10),), "test")
+    res = run_demo(out, rig="sim", short=True, quiet=True, continuous_s=20.0, protocol=proto)
+    doc = json.loads(res.folder.path("model").read_text())
+    acq = doc["fit"]["acquisition"]
+    assert acq["mode"] == "continuous" and acq["rows_recorded"] > 1500 and acq["lag_estimated"]
+    model, truth = PatientModel.load(res.folder.path("model")), PatientModel(*DEMO_AXES, side=DEMO_SIDE)
+    assert axis_angle_between_deg(model.ttj_axis(), truth.ttj_axis()) < max(3 * model.ttj_ci95_deg, 0.3)
+    assert axis_angle_between_deg(model.stj_axis(), truth.stj_axis()) < max(3 * model.stj_ci95_deg, 0.3)
+    assert res.run.completed and res.folder.has("report")
+    rc, _, err = run_cli(["demo", "--out", tmp_path / "x", "--duration-s", "10"], capsys)
+    assert rc == 2 and "--continuous" in err
