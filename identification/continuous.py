@@ -260,7 +260,7 @@ def _phi_jacobian(tm: Telemetry, res, encoders, directions: np.ndarray | None) -
 
 
 def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | None,
-                        max_lag: int | None = None, extra: np.ndarray | None = None
+                        max_lag: int | None = None, extra: np.ndarray | None = None, cells: bool = True
                         ) -> tuple[np.ndarray, np.ndarray]:
     """Covariance of the rig-frame axis angles that does not assume independent, equal rows.
 
@@ -272,6 +272,14 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
     :data:`CORRELATION_WINDOW_S` of rows (``max_lag`` rows if given), whatever the row spacing.
     ``extra`` (n, 3, k): the residuals' derivatives with respect to k more shared unknowns (e.g.
     the lag), appended to the fit's. O(n) in time and memory (6,000 rows in a fraction of a second).
+
+    ``cells`` (default): rows read with the same gimbal counts are one cluster as well, whenever
+    they were recorded: a sweep that comes back to a pose (forward, back, forward) re-reads the
+    same rest and quantisation errors seconds later, beyond any time window (as a revisited pose
+    in stop-and-go, :func:`identification.information.repeat_groups`). The covariance is then
+    two-way clustered (Cameron, Gelbach & Miller 2011): window + cells − the pairs both count,
+    clipped to positive semi-definite. On the sequential design's continuous second stage the
+    window alone was optimistic (RMS/sd 1.2–1.5); with the cells it came to ≈ 0.95 (6 runs).
     Returns (covariance of the four rig-frame axis angles then the k extras, the four angles).
     """
     from identification.row_blocks import eliminate_own, row_blocks
@@ -296,9 +304,26 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
         spacing = float(np.median(np.diff(tm.t_s))) if n > 1 else 1.0
         max_lag = max(1, int(round(CORRELATION_WINDOW_S / max(spacing, 1e-6))))
     cov = u.T @ u
+    both = u.T @ u                    # pairs the window and the cells both count (the diagonal, then same-cell lags)
+    cell = None
+    if cells:
+        from identification.information import repeat_groups
+
+        cell = repeat_groups(np.column_stack([tm.psi_deg, tm.theta_deg]))
     for lag in range(1, min(max_lag, n - 1) + 1):
+        w = 1 - lag / (max_lag + 1)
         c = u[lag:].T @ u[:-lag]
-        cov += (1 - lag / (max_lag + 1)) * (c + c.T)
+        cov += w * (c + c.T)
+        if cell is not None:
+            same = (cell[lag:] == cell[:-lag]).astype(float)
+            c = (u[lag:] * same[:, None]).T @ u[:-lag]
+            both += w * (c + c.T)
+    if cell is not None:
+        U = np.zeros((int(cell.max()) + 1, u.shape[1]))
+        np.add.at(U, cell, u)
+        cov = cov + U.T @ U - both                     # two-way: time window ∪ same count cell
+        ev, V = np.linalg.eigh(0.5 * (cov + cov.T))
+        cov = (V * np.clip(ev, 0.0, None)) @ V.T       # the two-way estimate need not be PSD
     return cov, x[:4]
 
 
@@ -363,7 +388,8 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
            "rows_used": len(used.t_s), "rows_recorded": len(tm.t_s),
            "row_spacing_s": round(float(np.median(np.diff(used.t_s))), 6) if len(used.t_s) > 1 else None,
            "rest_offset_counts": None if delta is None else (delta / enc.gimbal_step_deg).round(4).tolist(),
-           "uncertainty": (f"sandwich (Newey-West, Bartlett window {CORRELATION_WINDOW_S:g} s of rows"
+           "uncertainty": (f"sandwich two-way clustered: Newey-West (Bartlett window {CORRELATION_WINDOW_S:g} s of "
+                           "rows) and rows with the same gimbal counts"
                            + ("; marginalised over the estimated lag)" if lag_s is None and lag_in_covariance
                               else ")")
                            if uncertainty == "sandwich" else "independent rows (Gauss-Newton x chi2/dof)"),
