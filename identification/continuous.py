@@ -58,6 +58,15 @@ CORRELATION_WINDOW_S = 2.0
 REST_RUN_S = 0.25
 #: one that leaves its count this fast moves through it (reading error uniform); log-linear between
 MOVING_RUN_S = 0.0625
+#: ``identify_continuous`` refits without the rows whose rest weight exceeds this on either gimbal
+#: (their rest error is not the s·δ of the model: on the twin they biased STJ by 0.3-0.5 deg in 2 of
+#: 30 sequential sweeps, benchmarks/README.md "design") ...
+MAX_REST_WEIGHT = 0.5
+#: ... if at least this share of the rows remains (a grid or small-pattern sweep holds one gimbal on
+#: most rows: then every row is used)
+MIN_KEPT_FRACTION = 0.15
+#: ... and if their fit's (independent-rows) sd is at most this multiple of the all-row fit's
+CALM_SD_RATIO = 2.0
 
 
 @dataclass
@@ -344,10 +353,13 @@ def _set_uncertainty(res, cov: np.ndarray, ang: np.ndarray) -> None:
 def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = None,
                         max_rows: int = DEFAULT_MAX_ROWS, estimator: str = "ml", side: str = "right",
                         rest: bool = True, uncertainty: str = "sandwich", source: str = "continuous",
-                        lag_in_covariance: bool = True) -> dict:
+                        lag_in_covariance: bool = True, max_rest_weight: float | None = MAX_REST_WEIGHT) -> dict:
     """Estimate (unless given) and compensate the lag, then identify on up to ``max_rows`` rows.
 
     ``rest``: estimate each gimbal's rest offset on the rows where it rests (:func:`rest_directions`).
+    ``max_rest_weight`` (default :data:`MAX_REST_WEIGHT`; None: keep every row): after the fit on
+    every row, refit from its solution without the rows where a gimbal waits in its count, if at
+    least :data:`MIN_KEPT_FRACTION` of the rows remain (``fit.acquisition.rest_rows_excluded``).
     ``lag_in_covariance``: with an estimated lag, the sandwich treats τ as one more shared unknown
     (the axes' sd then includes what the lag's uncertainty does to them).
     ``uncertainty``: ``sandwich`` (default, :func:`sandwich_covariance`) or ``independent`` (the
@@ -374,6 +386,24 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
         starts = ((s0.theta_z_deg, s0.theta_y_deg, s0.phi_z_deg, s0.phi_y_deg),)
     res = identify_robust(used.session(source), enc, loss="l2", estimator=estimator, side=side, directions=dirs,
                           starts_deg=starts)
+    excluded = 0
+    if dirs is not None and max_rest_weight is not None:
+        # rows where a gimbal waits in its count carry a rest error the s·δ model describes poorly
+        # (the coast differs from pose to pose and repeats on every pass); refit without them,
+        # starting from the all-row solution (a global search on the calm rows alone can fall into
+        # a wrong minimum where they excite little), if enough of them remain
+        calm = np.flatnonzero(np.abs(dirs).max(axis=1) <= max_rest_weight)
+        if len(calm) >= max(MIN_ROWS, MIN_KEPT_FRACTION * len(idx)) and len(calm) < len(idx):
+            m0 = res.model
+            u_calm = used.rows(calm)
+            r_calm = identify_robust(u_calm.session(source), enc, loss="l2", estimator=estimator, side=side,
+                                     directions=dirs[calm],
+                                     starts_deg=((m0.theta_z_deg, m0.theta_y_deg, m0.phi_z_deg, m0.phi_y_deg),))
+            # kept only if the calm rows determine the axes about as well as all rows do (on a sweep
+            # where few rows are calm they do not, and the refit wanders off)
+            if all(r_calm.sd_deg[a] <= CALM_SD_RATIO * res.sd_deg[a] for a in ("ttj", "stj")):
+                excluded = len(idx) - len(calm)
+                idx, used, dirs, res = idx[calm], u_calm, dirs[calm], r_calm
     gn_sd = dict(res.sd_deg)
     if uncertainty == "sandwich":
         # an estimated lag is a fifth shared unknown of the same data: the axes' covariance is
@@ -385,7 +415,7 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
     fit = res.model.extra["fit"]
     delta = np.array(fit["play_deg"]) if dirs is not None else None
     acq = {"mode": CONTINUOUS, "lag_s": round(est["lag_s"], 6), "lag_estimated": lag_s is None,
-           "rows_used": len(used.t_s), "rows_recorded": len(tm.t_s),
+           "rows_used": len(used.t_s), "rows_recorded": len(tm.t_s), "rest_rows_excluded": int(excluded),
            "row_spacing_s": round(float(np.median(np.diff(used.t_s))), 6) if len(used.t_s) > 1 else None,
            "rest_offset_counts": None if delta is None else (delta / enc.gimbal_step_deg).round(4).tolist(),
            "uncertainty": (f"sandwich two-way clustered: Newey-West (Bartlett window {CORRELATION_WINDOW_S:g} s of "
