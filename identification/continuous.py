@@ -58,7 +58,8 @@ CORRELATION_WINDOW_S = 2.0
 REST_RUN_S = 0.25
 #: one that leaves its count this fast moves through it (reading error uniform); log-linear between
 MOVING_RUN_S = 0.0625
-#: ``identify_continuous`` refits without the rows whose rest weight exceeds this on either gimbal
+#: ``identify_continuous(max_rest_weight=MAX_REST_WEIGHT)`` (experimental, off by default) refits
+#: without the rows whose rest weight exceeds this on either gimbal
 #: (their rest error is not the s·δ of the model: on the twin they biased STJ by 0.3-0.5 deg in 2 of
 #: 30 sequential sweeps, benchmarks/README.md "design") ...
 MAX_REST_WEIGHT = 0.5
@@ -353,11 +354,12 @@ def _set_uncertainty(res, cov: np.ndarray, ang: np.ndarray) -> None:
 def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = None,
                         max_rows: int = DEFAULT_MAX_ROWS, estimator: str = "ml", side: str = "right",
                         rest: bool = True, uncertainty: str = "sandwich", source: str = "continuous",
-                        lag_in_covariance: bool = True, max_rest_weight: float | None = MAX_REST_WEIGHT) -> dict:
+                        lag_in_covariance: bool = True, max_rest_weight: float | None = None) -> dict:
     """Estimate (unless given) and compensate the lag, then identify on up to ``max_rows`` rows.
 
     ``rest``: estimate each gimbal's rest offset on the rows where it rests (:func:`rest_directions`).
-    ``max_rest_weight`` (default :data:`MAX_REST_WEIGHT`; None: keep every row): after the fit on
+    ``max_rest_weight`` (experimental, default None = keep every row; :data:`MAX_REST_WEIGHT` = 0.5
+    is what was tried): after the fit on
     every row, refit from its solution without the rows where a gimbal waits in its count, if at
     least :data:`MIN_KEPT_FRACTION` of the rows remain (``fit.acquisition.rest_rows_excluded``).
     ``lag_in_covariance``: with an estimated lag, the sandwich treats τ as one more shared unknown
@@ -396,12 +398,17 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
         if len(calm) >= max(MIN_ROWS, MIN_KEPT_FRACTION * len(idx)) and len(calm) < len(idx):
             m0 = res.model
             u_calm = used.rows(calm)
-            r_calm = identify_robust(u_calm.session(source), enc, loss="l2", estimator=estimator, side=side,
-                                     directions=dirs[calm],
-                                     starts_deg=((m0.theta_z_deg, m0.theta_y_deg, m0.phi_z_deg, m0.phi_y_deg),))
+            from ankle_ocp.errors import SolverFailure
+
+            try:
+                r_calm = identify_robust(u_calm.session(source), enc, loss="l2", estimator=estimator, side=side,
+                                         directions=dirs[calm],
+                                         starts_deg=((m0.theta_z_deg, m0.theta_y_deg, m0.phi_z_deg, m0.phi_y_deg),))
+            except SolverFailure:           # the calm rows alone do not converge: keep the all-row fit
+                r_calm = None
             # kept only if the calm rows determine the axes about as well as all rows do (on a sweep
             # where few rows are calm they do not, and the refit wanders off)
-            if all(r_calm.sd_deg[a] <= CALM_SD_RATIO * res.sd_deg[a] for a in ("ttj", "stj")):
+            if r_calm is not None and all(r_calm.sd_deg[a] <= CALM_SD_RATIO * res.sd_deg[a] for a in ("ttj", "stj")):
                 excluded = len(idx) - len(calm)
                 idx, used, dirs, res = idx[calm], u_calm, dirs[calm], r_calm
     gn_sd = dict(res.sd_deg)

@@ -213,23 +213,23 @@ def test_continuous_on_emulator_lag_near_zero(emulator_built, tmp_path, capsys):
 
 
 def test_resting_rows_can_be_left_out_of_a_continuous_fit(monkeypatch):
-    """``max_rest_weight`` (default 0.5) leaves out the rows where a gimbal waits in its count (refit
-    from the all-row solution) and says how many; None keeps every row; too few calm rows: all used."""
+    """``max_rest_weight`` (experimental, off by default) leaves out the rows where a gimbal waits in
+    its count (refit from the all-row solution) and says how many; too few calm rows: all used."""
     import identification.continuous as cont
     from identification.continuous import identify_continuous, telemetry_from_session
 
     rig = SimRig(sim_axes=HIDDEN, realtime=False, platform_lag_s=LAG_S)
     tm = telemetry_from_session(acquire_continuous(rig, parse_pattern("grid:20:2"), None, duration_s=20, echo=None))
-    few = identify_continuous(tm, lag_s=LAG_S)["identification"]          # 13 % calm rows: too few, all used
+    few = identify_continuous(tm, lag_s=LAG_S, max_rest_weight=0.5)["identification"]   # 13 % calm: too few
     assert few.model.extra["fit"]["acquisition"]["rest_rows_excluded"] == 0
     monkeypatch.setattr(cont, "MIN_KEPT_FRACTION", 0.05)
     full = identify_continuous(tm, lag_s=LAG_S, max_rest_weight=None)["identification"].model.extra["fit"]["acquisition"]
     # 13 % calm rows do not determine the axes (their refit wanders ~30 deg off): the all-row fit stays
-    guarded = identify_continuous(tm, lag_s=LAG_S)["identification"]
+    guarded = identify_continuous(tm, lag_s=LAG_S, max_rest_weight=0.5)["identification"]
     assert guarded.model.extra["fit"]["acquisition"]["rest_rows_excluded"] == 0
     assert max(_errors(guarded.model)) < 0.5
     monkeypatch.setattr(cont, "CALM_SD_RATIO", 1e6)                     # without the guard: it does wander
-    calm = identify_continuous(tm, lag_s=LAG_S)["identification"]
+    calm = identify_continuous(tm, lag_s=LAG_S, max_rest_weight=0.5)["identification"]
     acq = calm.model.extra["fit"]["acquisition"]
     assert full["rest_rows_excluded"] == 0 and acq["rest_rows_excluded"] > 100
     assert acq["rows_used"] + acq["rest_rows_excluded"] == full["rows_used"]
