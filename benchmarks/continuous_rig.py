@@ -125,11 +125,9 @@ def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> d
 def path_rom_excess(poses: np.ndarray, axes, lim: RigLimits) -> float:
     """Largest excursion (deg) beyond the default ROM of the hidden foot along the whole swept path
     (every 50 ms of it), not only at the poses: the sweep does not stop at them."""
-    from hil.continuous import sweep_path
-    from identification.design import Rom, rom_excess_deg
+    from identification.design import Rom, path_rom_excess_deg
 
-    _, path = sweep_path(poses, lim)
-    return rom_excess_deg(axes, path[::5], Rom())
+    return path_rom_excess_deg(poses, lim, Rom(), axes)
 
 
 def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: float = 15.0, hidden_axes=None,
@@ -140,7 +138,7 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
     ``estimators``: the continuous session is identified with each (the lag estimated once, by ML)."""
     from hil.continuous import acquire_continuous, fill_sweep
     from hil.twin import ChainError
-    from identification.continuous import identify_continuous, telemetry_from_session
+    from identification.continuous import MAX_REST_WEIGHT, identify_continuous, telemetry_from_session
     from identification.design import Rom, design
     from identification.fit import identify
     from identification.sequential import prior_from_identification, redesign_for_prior
@@ -179,12 +177,15 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
            "first": axis_errors(id1.model, truth)}
     lag = None
     for est in estimators:
-        r = identify_continuous(tm, lag_s=lag, estimator=est)
+        # "ml-calm": ML with the experimental refit without the resting rows (MAX_REST_WEIGHT)
+        calm = est.endswith("-calm")
+        r = identify_continuous(tm, lag_s=lag, estimator=est.removesuffix("-calm"),
+                                max_rest_weight=MAX_REST_WEIGHT if calm else None)
         res, acq = r["identification"], r["identification"].model.extra["fit"]["acquisition"]
         lag = acq["lag_s"] if lag is None else lag
         out[est] = {"err": axis_errors(res.model, truth), "sd": dict(res.sd_deg), "lag_s": acq["lag_s"],
                     "lag_sd_s": acq.get("lag_sd_s"), "used": acq["rows_used"],
-                    "sd_independent": acq["independent_rows_sd_deg"]}
+                    "excluded": acq["rest_rows_excluded"], "sd_independent": acq["independent_rows_sd_deg"]}
     return out
 
 

@@ -34,7 +34,7 @@ from identification.continuous import (ACQUISITION_KEY, CONTINUOUS, Telemetry, c
                                        identify_continuous, lag_objective)
 from identification.session import Session
 from trajectories.limits import RigLimits
-from trajectories.moves import GimbalState, move_to
+from trajectories.moves import GimbalState, move_to, rest_to_rest_path
 
 __all__ = ["ACQUISITION_COMMENT", "Telemetry", "acquire_continuous", "compensate", "estimate_lag", "fill_sweep",
            "identify_continuous", "lag_objective", "simulate_telemetry", "sweep_path", "sweep_plan"]
@@ -49,19 +49,8 @@ SYNC_EVERY_S = 0.5
 
 def _sweep(poses_deg: np.ndarray, limits: RigLimits | None = None):
     """(t, (ψ, θ), index of the pose each sample moves to (len(poses) = back to neutral), arrivals)."""
-    lim = limits or RigLimits()
-    state = GimbalState.at_rest((0.0, 0.0))
-    ts, ps, tgt, arrive = [np.zeros(1)], [np.zeros((1, 2))], [np.zeros(1, int)], [0.0]
-    t0 = 0.0
-    for k, target in enumerate(list(np.asarray(poses_deg, float)) + [np.zeros(2)]):
-        tr = move_to(state, GimbalState.at_rest(target), lim)
-        ts.append(t0 + tr.t[1:])
-        ps.append(tr.pos[1:])
-        tgt.append(np.full(len(tr.t) - 1, k))
-        t0 += tr.t[-1]
-        arrive.append(t0)
-        state = GimbalState.at_rest(target)
-    return np.concatenate(ts), np.vstack(ps), np.concatenate(tgt), np.array(arrive)
+    return rest_to_rest_path(np.vstack([np.asarray(poses_deg, float).reshape(-1, 2), np.zeros((1, 2))]),
+                             limits or RigLimits())
 
 
 def sweep_path(poses_deg: np.ndarray, limits: RigLimits | None = None) -> tuple[np.ndarray, np.ndarray]:

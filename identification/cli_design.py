@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
 
     from hil.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
     from hil.patterns import paper_pattern
-    from identification.design import (MIN_SPACING_DEG, SETTLE_S, Rom, design, population_rom_excess,
+    from identification.design import (MIN_SPACING_DEG, PATH_ROM_TOL_DEG, SETTLE_S, Rom, design, population_rom_excess,
                                        rom_excess_deg, write_pattern_csv)
     from identification.fisher import DEFAULT_PRIOR, crb
     from identification.sequential import prior_from_model, redesign_for_prior
@@ -168,12 +168,10 @@ def run(args: argparse.Namespace) -> int:
     crit = ("inside the ROM for the prior mean and each mean +-2 sd point" if args.rom_on == "all"
             else "inside the ROM for the prior mean only")
     nom_excess = rom_excess_deg(prior.mean_deg, d.poses_deg, rom, side)
-    # the ROM holds at the poses; the jerk-limited moves between them bend the joint angles a little
-    # differently, so the swept path (acquire --continuous; the stop-and-go moves are close to it)
-    # is checked too and its excess reported (benchmarks/README.md: at most ~0.4 deg on the twin)
-    from hil.continuous import sweep_path
-
-    path_excess = rom_excess_deg(prior.mean_deg, sweep_path(d.poses_deg, limits)[1][::5], rom, side)
+    # design() keeps the jerk-limited path between the poses (the sweep of acquire --continuous and
+    # the stop-and-go route via the pre-poses) inside the ROM too, pulling the poses in when it bulges out
+    path_excess, pulled_in = d.info["path_rom_excess_deg"], d.info["rom_margin_deg"]
+    path_who = "every prior point" if args.rom_on == "all" else "the prior mean"
     pop_line = (f"ROM check over {pop['n']} patients drawn from the prior: {100 * pop['inside']:.1f} % stay inside, "
                 f"95th percentile excess {pop['p95_deg']:.1f} deg, {100 * pop['unreachable']:.1f} % cannot reach "
                 f"every pose")
@@ -182,7 +180,8 @@ def run(args: argparse.Namespace) -> int:
         f"rom_deg DF,PF,INV,EV = {rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; duration budget {budget:g} s; "
         f"settle {settle:g} s; min spacing {spacing:g} deg",
         f"safety criterion: every pose {crit} (rom_on={args.rom_on}); nominal excess {nom_excess:.2f} deg at the "
-        f"poses, {path_excess:.2f} deg along the path between them",
+        f"poses; along the path between them {path_excess:.2f} deg for {path_who} (poses pulled "
+        f"{pulled_in:.2f} deg inside the ROM for it)",
         rest_line,
         pop_line,
         f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = "
@@ -206,10 +205,13 @@ def run(args: argparse.Namespace) -> int:
     a, b = d.joint_range_deg["alpha"], d.joint_range_deg["beta"]
     print(f"  nominal joint angles: alpha {a[0]:.1f}..{a[1]:.1f} deg, beta {b[0]:.1f}..{b[1]:.1f} deg")
     print(f"safety: every pose {crit}; {pop_line}")
-    print(f"  along the path between the poses (nominal patient): {path_excess:.2f} deg beyond the ROM"
-          + ("  (the moves between the poses bend the joint a little further than the poses do; give a --rom "
-               "that much inside the patient's range where that matters)"
-             if path_excess > 0.05 else ""))
+    print(f"  along the path between the poses ({path_who}): {path_excess:.2f} deg beyond the ROM"
+          + (f" (the poses are kept {pulled_in:.2f} deg inside the ROM so that the moves between them stay "
+             "inside too)" if pulled_in > 0 else ""))
+    if path_excess > PATH_ROM_TOL_DEG:
+        print(f"warning: the path between the poses still leaves the ROM by {path_excess:.2f} deg after "
+              f"{len(d.info['path_attempts'])} designs; give a --rom that much inside the patient's range",
+              file=sys.stderr)
     print(rest_line)
     if model is not None and done is None:
         print("warning: no --session given: the information already collected is not added to this design "

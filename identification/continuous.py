@@ -337,6 +337,14 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
     return cov, x[:4]
 
 
+def _axis_sd(cov: np.ndarray, ang: np.ndarray) -> dict[str, float]:
+    """sd (deg) of each axis direction from the covariance of the rig-frame axis angles ``ang``."""
+    from identification import information as info
+
+    return {"ttj": info.axis_uncertainty((ang[0], ang[1]), cov[:2, :2]).sd_deg,
+            "stj": info.axis_uncertainty((ang[2], ang[3]), cov[2:4, 2:4]).sd_deg}
+
+
 def _set_uncertainty(res, cov: np.ndarray, ang: np.ndarray) -> None:
     """Report ``cov`` (rig-frame axis angles ``ang``) as the uncertainty of ``res``."""
     from identification import information as info
@@ -388,6 +396,16 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
         starts = ((s0.theta_z_deg, s0.theta_y_deg, s0.phi_z_deg, s0.phi_y_deg),)
     res = identify_robust(used.session(source), enc, loss="l2", estimator=estimator, side=side, directions=dirs,
                           starts_deg=starts)
+
+    def robust_cov(u: Telemetry, r, dr):
+        """Sandwich covariance (axes + δ) and the axis angles of fit ``r`` on rows ``u``."""
+        # an estimated lag is a fifth shared unknown of the same data: the axes' covariance is
+        # marginalised over it (∂r/∂τ = ∂r/∂φ · dφ/dt), not taken at τ̂ as if τ were known
+        extra = (_phi_jacobian(u, r, enc, dr) * _phi_rate(tm, u.t_s + est["lag_s"])[:, None, None]
+                 if lag_s is None and lag_in_covariance else None)
+        return sandwich_covariance(u, r, enc, dr, extra=extra)
+
+    sandwich = robust_cov(used, res, dirs) if uncertainty == "sandwich" else None
     excluded = 0
     if dirs is not None and max_rest_weight is not None:
         # rows where a gimbal waits in its count carry a rest error the s·δ model describes poorly
@@ -406,18 +424,21 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
                                          starts_deg=((m0.theta_z_deg, m0.theta_y_deg, m0.phi_z_deg, m0.phi_y_deg),))
             except SolverFailure:           # the calm rows alone do not converge: keep the all-row fit
                 r_calm = None
-            # kept only if the calm rows determine the axes about as well as all rows do (on a sweep
-            # where few rows are calm they do not, and the refit wanders off)
-            if r_calm is not None and all(r_calm.sd_deg[a] <= CALM_SD_RATIO * res.sd_deg[a] for a in ("ttj", "stj")):
-                excluded = len(idx) - len(calm)
-                idx, used, dirs, res = idx[calm], u_calm, dirs[calm], r_calm
+            if r_calm is not None:
+                # kept only if the calm rows determine the axes about as well as all rows do (on a
+                # sweep where few rows are calm they do not, and the refit wanders off); compared
+                # sandwich with sandwich: the independent-rows sd shrinks as 1/sqrt(rows) however
+                # strongly the rows are correlated, so it would always favour all rows
+                all_sd = _axis_sd(*(sandwich or robust_cov(used, res, dirs)))
+                calm_cov = robust_cov(u_calm, r_calm, dirs[calm])
+                calm_sd = _axis_sd(*calm_cov)
+                if all(calm_sd[a] <= CALM_SD_RATIO * all_sd[a] for a in ("ttj", "stj")):
+                    excluded = len(idx) - len(calm)
+                    idx, used, dirs, res = idx[calm], u_calm, dirs[calm], r_calm
+                    sandwich = calm_cov if sandwich is not None else None
     gn_sd = dict(res.sd_deg)
-    if uncertainty == "sandwich":
-        # an estimated lag is a fifth shared unknown of the same data: the axes' covariance is
-        # marginalised over it (∂r/∂τ = ∂r/∂φ · dφ/dt), not taken at τ̂ as if τ were known
-        extra = (_phi_jacobian(used, res, enc, dirs) * _phi_rate(tm, used.t_s + est["lag_s"])[:, None, None]
-                 if lag_s is None and lag_in_covariance else None)
-        cov, ang = sandwich_covariance(used, res, enc, dirs, extra=extra)
+    if sandwich is not None:
+        cov, ang = sandwich
         _set_uncertainty(res, cov[:4, :4], ang)
     fit = res.model.extra["fit"]
     delta = np.array(fit["play_deg"]) if dirs is not None else None

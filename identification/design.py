@@ -20,6 +20,12 @@ as decision variables tied to the pose by the closed-chain equation
   back-drivable, so a pose must be within the ROM of any plausible patient it may be used on.
   ``rom_on="nominal"`` imposes it on the mean only. :func:`population_rom_excess` measures how
   far beyond the ROM a pattern takes a population drawn from the prior (reported by the CLI);
+* the ROM along the path between the poses too: the moves are straight lines in (ψ, θ), which the
+  closed chain bends into curves in the joint angles, so between two poses on the ROM boundary the
+  foot can go past it (up to ~0.7° for a 2σ-deviated subtalar axis). :func:`design` checks the
+  whole path, sweep and stop-and-go route, every 50 ms for each prior point the ROM is imposed on,
+  and designs again with the ROM shrunk by the excess until it is within
+  :data:`PATH_ROM_TOL_DEG` (``info["path_attempts"]``);
 * the rig's gimbal range (RIG.toml) on ψ, θ, less a margin;
 * every pose reachable by every prior point (implied by the chain constraints);
 * a minimum spacing between poses (default 1.5°, six gimbal counts), so every sample follows a
@@ -68,6 +74,7 @@ from identification.fisher import (DEFAULT_PRIOR, AxisPrior, axis_variances, joi
                                    rest_prior_information, sample_information, sample_information_rest,
                                    shared_size)
 from trajectories.limits import RigLimits
+from trajectories.moves import rest_to_rest_path
 
 #: default settle time at each pose after the jerk-limited move has ended (servo dead band), s
 SETTLE_S = 0.3
@@ -77,6 +84,11 @@ MIN_SPACING_DEG = 1.5
 RANGE_MARGIN_DEG = 1.0
 #: how far (deg, per gimbal) the Ipopt refinement may move each pose from its greedy position
 TRUST_DEG = 3.0
+#: the path between the poses may leave the ROM by at most this (deg; the joint angles along it are
+#: checked every 50 ms); beyond it :func:`design` pulls the poses in by the excess ...
+PATH_ROM_TOL_DEG = 0.05
+#: ... and designs again, at most this many times in all
+PATH_ROM_ATTEMPTS = 4
 
 
 # --- patient range of motion -----------------------------------------------------------------
@@ -145,7 +157,7 @@ def _move_time_cached(d0: float, d1: float, vmax: tuple, amax: tuple, jmax: tupl
     inp.max_velocity = list(vmax)
     inp.max_acceleration = list(amax)
     inp.max_jerk = list(jmax)
-    inp.synchronization = Synchronization.Time
+    inp.synchronization = Synchronization.Phase      # as trajectories.moves.move_to (same duration)
     traj = _RTraj(2)
     res = Ruckig(2).calculate(inp, traj)
     if res not in (Result.Working, Result.Finished):
@@ -606,8 +618,57 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     if not (math.isfinite(settle_s) and settle_s >= 0):
         raise BadInput(f"expected a settle time >= 0 s, got {settle_s:g}", where="--settle-s")
     t_start = time.perf_counter()
-    say("candidate poses")
     pts, w = _prior_set(prior, prior_kind)
+    # the ROM is imposed at the poses; the jerk-limited path between two poses on the ROM boundary
+    # can bulge beyond it (by up to ~0.4 deg measured on the twin), and the device is not
+    # back-drivable: pull every pose in by the excess found and design again until the path is
+    # inside too (for every prior point the ROM is imposed on)
+    path_pts = pts if rom_on == "all" else pts[:1]
+    margin, attempts = rom_margin_deg, []
+    for attempt in range(PATH_ROM_ATTEMPTS):
+        d = _design_at_margin(rom, limits, duration_s, enc, pts, w, settle_s=settle_s,
+                              min_spacing_deg=min_spacing_deg, range_margin_deg=range_margin_deg,
+                              rom_margin_deg=margin, refine=refine, F0=F0, start_deg=start_deg,
+                              max_poses=max_poses, axis_weights=axis_weights, rom_on=rom_on, say=say)
+        excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=start_deg, approach="both")
+        attempts.append({"rom_margin_deg": round(margin, 3), "path_excess_deg": round(excess, 3),
+                         "n": len(d.poses_deg)})
+        if excess <= PATH_ROM_TOL_DEG or not math.isfinite(excess):
+            break
+        margin += excess + PATH_ROM_TOL_DEG
+        if attempt + 1 < PATH_ROM_ATTEMPTS:
+            say(f"path {excess:.2f} deg beyond the ROM between poses: ROM margin {margin:.2f} deg")
+    d.info.update(solve_time_s=time.perf_counter() - t_start, rom_margin_deg=attempts[-1]["rom_margin_deg"],
+                  path_rom_excess_deg=excess, path_attempts=attempts)
+    return d
+
+
+def path_rom_excess_deg(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, axes_pts, side: str = "right",
+                        start_deg=(0.0, 0.0), every: int = 5, approach: str = "sweep") -> float:
+    """Largest excursion (deg) beyond the ROM along the jerk-limited path start → poses → neutral
+    (:func:`trajectories.moves.rest_to_rest_path`, every ``every``-th control period), for each
+    patient axes in ``axes_pts`` (k, 4) or one (4,); inf if some point of it is unreachable.
+
+    ``approach``: ``sweep`` — straight through the poses (``acquire --continuous``); ``outward`` —
+    ``hil.acquire``'s stop-and-go route, via each pose's pre-pose; ``both`` — the larger."""
+    P = np.asarray(poses_deg, float).reshape(-1, 2)
+    if approach == "both":
+        return max(path_rom_excess_deg(P, limits, rom, axes_pts, side, start_deg, every, a) for a in ("sweep", "outward"))
+    if approach not in ("sweep", "outward"):
+        raise ValueError(approach)
+    via = P if approach == "sweep" else np.stack([np.array([_pre_pose(p), p]) for p in P]).reshape(-1, 2)
+    _, path, _, _ = rest_to_rest_path(np.vstack([via, np.zeros((1, 2))]), limits, start_deg)
+    path = np.vstack([path[::every], via])
+    return max(rom_excess_deg(ax, path, rom, side) for ax in np.atleast_2d(np.asarray(axes_pts, float)))
+
+
+def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, enc: EncoderModel, pts: np.ndarray,
+                      w: np.ndarray, *, settle_s: float, min_spacing_deg: float, range_margin_deg: float,
+                      rom_margin_deg: float, refine: bool, F0: np.ndarray | None, start_deg,
+                      max_poses: int, axis_weights: tuple[float, float], rom_on: str, say) -> Design:
+    """:func:`design` for a right foot with the ROM shrunk by ``rom_margin_deg`` at the poses."""
+    t_start = time.perf_counter()
+    say("candidate poses")
     cand, cstates = candidate_poses(pts, rom, limits, step_deg=min(1.5, max(min_spacing_deg, 0.5)),
                                     range_margin_deg=range_margin_deg, rom_margin_deg=rom_margin_deg,
                                     rom_on=rom_on)

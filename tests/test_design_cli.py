@@ -18,9 +18,9 @@ def test_design_cli_writes_pattern(tmp_path, capsys):
     # the ROM is checked at the poses and along the moves between them, and both are reported
     import re
 
-    m = re.search(r"along the path between the poses \(nominal patient\): ([0-9.]+) deg", so)
-    assert m and float(m.group(1)) < 1.0, so
-    assert "deg along the path between them" in out.read_text()
+    m = re.search(r"along the path between the poses \(every prior point\): ([0-9.]+) deg", so)
+    assert m and float(m.group(1)) <= 0.05, so
+    assert re.search(r"along the path between them [0-9.]+ deg for every prior point", out.read_text())
 
 
 @pytest.mark.parametrize("args,field", [

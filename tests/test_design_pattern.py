@@ -7,7 +7,8 @@ from hil.encoders import EncoderModel
 from hil.patterns import paper_pattern, parse_pattern
 from hil.simulate import simulate_session
 from hil.twin import ClosedChain
-from identification.design import Rom, design, move_time, schedule, write_pattern_csv
+from identification.design import (PATH_ROM_TOL_DEG, Rom, design, move_time, path_rom_excess_deg, rom_excess_deg,
+                                   schedule, write_pattern_csv)
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.fit import identify
 from identification.sequential import redesign
@@ -76,6 +77,25 @@ def test_tighter_rom_and_rig_range_are_respected():
     d = design(rom, lim, 20.0, prior_kind="mean")
     _check_limits(d, rom, lim)
     assert d.total_s <= 20.0
+
+
+def test_path_check_sees_a_bulge_between_poses_inside_the_rom():
+    """Two poses inside the ROM of a patient with a deviated subtalar axis whose straight move
+    between them takes the foot ~0.7 deg past the ROM (found by a search over pose pairs)."""
+    axes, poses = (7.3, 80.0, 60.0, 23.0), np.array([[8.0, -8.0], [-34.0, -2.0]])
+    assert rom_excess_deg(axes, poses, Rom()) == 0.0
+    assert path_rom_excess_deg(poses, RigLimits(), Rom(), axes) > 0.5
+
+
+def test_design_keeps_the_path_between_poses_inside_the_rom():
+    """design() imposes the ROM at the poses and then pulls them in until the jerk-limited path
+    between them stays inside it too, for every prior point (rom_on="all")."""
+    d = design(Rom(), RigLimits(), 15.0)
+    exc = path_rom_excess_deg(d.poses_deg, RigLimits(), Rom(), np.array(d.info["prior_points"]), approach="both")
+    assert exc <= PATH_ROM_TOL_DEG and d.info["path_rom_excess_deg"] == pytest.approx(exc)
+    tries = d.info["path_attempts"]
+    assert tries[-1]["path_excess_deg"] <= PATH_ROM_TOL_DEG and d.info["rom_margin_deg"] == tries[-1]["rom_margin_deg"]
+    assert all(t["path_excess_deg"] > PATH_ROM_TOL_DEG for t in tries[:-1])
 
 
 def test_move_time_is_ruckig_duration():

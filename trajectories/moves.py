@@ -1,6 +1,6 @@
 """Jerk-limited state-to-state moves of the two gimbals with ruckig.
 
-Only ruckig's *time-synchronised state-to-state* calculation is used (one target state, no
+Only ruckig's *synchronised state-to-state* calculation is used (one target state, no
 intermediate waypoints — those need ruckig's cloud service). Three entry points:
 
 * :func:`move_to` — offline: the time-optimal jerk-limited move from any state to a target state,
@@ -121,13 +121,18 @@ def _calculate(inp: InputParameter, dt: float, what: str) -> Trajectory:
 
 
 def move_to(current: GimbalState, target: GimbalState, limits: RigLimits, dt: float | None = None) -> Trajectory:
-    """Time-optimal jerk-limited, time-synchronised move from ``current`` to ``target``, sampled at ``dt``.
+    """Time-optimal jerk-limited move from ``current`` to ``target``, sampled at ``dt``.
 
-    The duration is a whole number of periods (ruckig's discrete duration), so the last sample is
-    ``target`` exactly. Raises :class:`SolverFailure` if ruckig finds no trajectory.
+    Phase-synchronised where ruckig can (always for a rest-to-rest move: the gimbals then move on a
+    straight line in (ψ, θ), in the same time as a merely time-synchronised move, whose curved path
+    bent the joint up to ~0.9° further out between two poses on the ROM boundary); otherwise ruckig
+    falls back to time synchronisation. The duration is a whole number of periods (ruckig's
+    discrete duration), so the last sample is ``target`` exactly. Raises :class:`SolverFailure` if
+    ruckig finds no trajectory.
     """
     dt = limits.dt if dt is None else float(dt)
     inp = _input(current, limits)
+    inp.synchronization = Synchronization.Phase
     inp.target_position = list(target.position_deg)
     inp.target_velocity = list(target.velocity_dps)
     inp.target_acceleration = list(target.acceleration_dps2)
@@ -147,6 +152,27 @@ def soft_stop(current: GimbalState, limits: RigLimits, dt: float | None = None) 
     out.vel[-1] = 0.0
     out.acc[-1] = 0.0
     return out
+
+
+def rest_to_rest_path(points_deg: object, limits: RigLimits, start_deg: object = (0.0, 0.0),
+                      dt: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The jerk-limited path from ``start_deg`` through ``points_deg`` (n, 2), stopping at each:
+    one :func:`move_to` per leg, sampled at ``dt``. This is the path a pattern's poses are visited
+    along (a continuous sweep, and the stop-and-go tour without its settling), so it is what a
+    ROM check between the poses must look at. Returns t (N,), (ψ, θ) (N, 2), the index of the point
+    each sample moves to (N,), and the arrival times (n + 1,, from t = 0 at the start)."""
+    state = GimbalState.at_rest(start_deg)
+    ts, ps, tgt, arrive = [np.zeros(1)], [state.position_deg[None, :]], [np.zeros(1, int)], [0.0]
+    t0 = 0.0
+    for k, target in enumerate(np.asarray(points_deg, float).reshape(-1, 2)):
+        tr = move_to(state, GimbalState.at_rest(target), limits, dt)
+        ts.append(t0 + tr.t[1:])
+        ps.append(tr.pos[1:])
+        tgt.append(np.full(len(tr.t) - 1, k))
+        t0 += tr.t[-1]
+        arrive.append(t0)
+        state = GimbalState.at_rest(target)
+    return np.concatenate(ts), np.vstack(ps), np.concatenate(tgt), np.array(arrive)
 
 
 def move_duration(start_deg: object, end_deg: object, limits: RigLimits) -> float:
