@@ -20,9 +20,9 @@ as decision variables tied to the pose by the closed-chain equation
   back-drivable, so a pose must be within the ROM of any plausible patient it may be used on.
   ``rom_on="nominal"`` imposes it on the mean only. :func:`population_rom_excess` measures how
   far beyond the ROM a pattern takes a population drawn from the prior (reported by the CLI);
-* the ROM along the path between the poses too: the moves are straight lines in (ψ, θ), which the
-  closed chain bends into curves in the joint angles, so between two poses on the ROM boundary the
-  foot can go past it (up to ~0.7° for a 2σ-deviated subtalar axis). :func:`design` checks the
+* the ROM along the path between the poses too: ruckig's time-synchronised moves are curved in
+  (ψ, θ), and the closed chain bends them further in the joint angles, so between two poses on the
+  ROM boundary the foot can go past it (up to ~0.9° for a 2σ-deviated patient). :func:`design` checks the
   whole path, sweep and stop-and-go route, every 50 ms for each prior point the ROM is imposed on,
   and designs again with the ROM shrunk by the excess until it is within
   :data:`PATH_ROM_TOL_DEG` (``info["path_attempts"]``);
@@ -157,7 +157,7 @@ def _move_time_cached(d0: float, d1: float, vmax: tuple, amax: tuple, jmax: tupl
     inp.max_velocity = list(vmax)
     inp.max_acceleration = list(amax)
     inp.max_jerk = list(jmax)
-    inp.synchronization = Synchronization.Phase      # as trajectories.moves.move_to (same duration)
+    inp.synchronization = Synchronization.Time
     traj = _RTraj(2)
     res = Ruckig(2).calculate(inp, traj)
     if res not in (Result.Working, Result.Finished):

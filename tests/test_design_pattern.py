@@ -80,8 +80,9 @@ def test_tighter_rom_and_rig_range_are_respected():
 
 
 def test_path_check_sees_a_bulge_between_poses_inside_the_rom():
-    """Two poses inside the ROM of a patient with a deviated subtalar axis whose straight move
-    between them takes the foot ~0.7 deg past the ROM (found by a search over pose pairs)."""
+    """Two poses inside the ROM of a patient with a deviated subtalar axis (+18 deg, a 2-sd prior
+    point) whose move between them takes the foot ~1.2 deg past the ROM (a straight segment would
+    ~0.7 deg; found by a search over pose pairs)."""
     axes, poses = (7.3, 80.0, 60.0, 23.0), np.array([[8.0, -8.0], [-34.0, -2.0]])
     assert rom_excess_deg(axes, poses, Rom()) == 0.0
     assert path_rom_excess_deg(poses, RigLimits(), Rom(), axes) > 0.5

@@ -62,19 +62,19 @@ def test_move_to_respects_limits_and_ends_at_target(start, target):
         assert within(tr.pos)
 
 
-@pytest.mark.parametrize("a,b", [([0, 0], [20, -10]), ([-25, 5], [3, 28]), ([10, 10], [11, -30])])
-def test_rest_to_rest_move_is_straight_and_as_fast(a, b):
-    """Phase synchronisation: the gimbals stay on the segment a-b (the path design checks against the
-    ROM between poses), in the time of ruckig's time-synchronised move."""
-    tr = move_to(GimbalState.at_rest(a), GimbalState.at_rest(b), L)
-    d = np.subtract(b, a, dtype=float)
-    normal = np.array([-d[1], d[0]]) / np.hypot(*d)
-    assert np.abs((tr.pos - a) @ normal).max() < 1e-6
-    assert tr.t[-1] <= np.ceil(move_duration(a, b, L) / L.dt - 1e-9) * L.dt + 1e-9
-    # the tour helper strings such moves together, stopping at every point
+def test_rest_to_rest_path_strings_moves_together():
+    """The path design checks against the ROM: one time-synchronised move per leg (both gimbals
+    start and stop together, in ruckig's time), stopping at every point."""
+    a, b = [0.0, 0.0], [20.0, -10.0]
     t, pos, target, arrive = rest_to_rest_path([b, a], L, start_deg=a)
-    assert np.allclose(pos[0], a) and np.allclose(pos[-1], a) and len(arrive) == 3
-    assert np.allclose(pos[np.searchsorted(t, arrive[1])], b) and set(target) == {0, 1}
+    assert np.allclose(pos[0], a) and np.allclose(pos[-1], a) and len(arrive) == 3 and set(target) == {0, 1}
+    k = np.searchsorted(t, arrive[1])
+    assert np.allclose(pos[k], b)
+    assert arrive[1] == pytest.approx(np.ceil(move_duration(a, b, L) / L.dt - 1e-9) * L.dt)
+    first = pos[: k + 1]
+    moving = np.abs(np.diff(first, axis=0)) > 1e-9
+    assert moving[0].all() and moving[-1].all()        # both gimbals move from the first to the last period
+    assert within(pos)
 
 
 def test_soft_stop_from_motion_ends_at_rest():

@@ -1,6 +1,6 @@
 """Jerk-limited state-to-state moves of the two gimbals with ruckig.
 
-Only ruckig's *synchronised state-to-state* calculation is used (one target state, no
+Only ruckig's *time-synchronised state-to-state* calculation is used (one target state, no
 intermediate waypoints — those need ruckig's cloud service). Three entry points:
 
 * :func:`move_to` — offline: the time-optimal jerk-limited move from any state to a target state,
@@ -121,18 +121,20 @@ def _calculate(inp: InputParameter, dt: float, what: str) -> Trajectory:
 
 
 def move_to(current: GimbalState, target: GimbalState, limits: RigLimits, dt: float | None = None) -> Trajectory:
-    """Time-optimal jerk-limited move from ``current`` to ``target``, sampled at ``dt``.
+    """Time-optimal jerk-limited, time-synchronised move from ``current`` to ``target``, sampled at ``dt``.
 
-    Phase-synchronised where ruckig can (always for a rest-to-rest move: the gimbals then move on a
-    straight line in (ψ, θ), in the same time as a merely time-synchronised move, whose curved path
-    bent the joint up to ~0.9° further out between two poses on the ROM boundary); otherwise ruckig
-    falls back to time synchronisation. The duration is a whole number of periods (ruckig's
-    discrete duration), so the last sample is ``target`` exactly. Raises :class:`SolverFailure` if
-    ruckig finds no trajectory.
+    Time-synchronised, not phase-synchronised: a phase-synchronised move is a straight line in
+    (ψ, θ), but it scales the shorter gimbal's jerk and acceleration down by the distance ratio, so
+    each gimbal arrives at a pose differently from move to move; on the twin that made the rest
+    position of ``hil.acquire``'s outward approach less repeatable (θ spread 0.047 → 0.064 count on
+    the same 44 poses) and the identified STJ 8-15 % worse (benchmarks/README.md "design"). The
+    path of a time-synchronised move is curved in (ψ, θ); :func:`identification.design.design`
+    keeps it inside the ROM. The duration is a whole number of periods (ruckig's discrete
+    duration), so the last sample is ``target`` exactly. Raises :class:`SolverFailure` if ruckig
+    finds no trajectory.
     """
     dt = limits.dt if dt is None else float(dt)
     inp = _input(current, limits)
-    inp.synchronization = Synchronization.Phase
     inp.target_position = list(target.position_deg)
     inp.target_velocity = list(target.velocity_dps)
     inp.target_acceleration = list(target.acceleration_dps2)
