@@ -177,10 +177,11 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
            "first": axis_errors(id1.model, truth)}
     lag = None
     for est in estimators:
-        # "ml-calm": ML with the experimental refit without the resting rows (MAX_REST_WEIGHT)
-        calm = est.endswith("-calm")
-        r = identify_continuous(tm, lag_s=lag, estimator=est.removesuffix("-calm"),
-                                max_rest_weight=MAX_REST_WEIGHT if calm else None)
+        # "ml", "paper": identify's default (refit without the rows where a gimbal rests);
+        # "ml-all", "paper-all": every row kept
+        every = est.endswith("-all")
+        r = identify_continuous(tm, lag_s=lag, estimator=est.removesuffix("-all"),
+                                max_rest_weight=None if every else MAX_REST_WEIGHT)
         res, acq = r["identification"], r["identification"].model.extra["fit"]["acquisition"]
         lag = acq["lag_s"] if lag is None else lag
         out[est] = {"err": axis_errors(res.model, truth), "sd": dict(res.sd_deg), "lag_s": acq["lag_s"],

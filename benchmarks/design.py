@@ -512,10 +512,10 @@ def rig_main(args) -> None:
 
 CONT_SEQ_NAME = "design: sequential, continuous second stage"
 CONT_LAG_RIG_S = 0.040
-#: the continuous stage is identified by ML, by the paper's estimator, and by ML with the
-#: experimental refit without the resting rows (identify_continuous(max_rest_weight=0.5)), all on
-#: the same telemetry so that the comparison is paired
-CONT_ESTIMATORS = ("ml", "paper", "ml-calm")
+#: the continuous stage is identified by ML as identify does (refit without the rows where a gimbal
+#: rests in its count), by ML and by the paper's estimator on every row, all on the same telemetry
+#: so that the comparison is paired
+CONT_ESTIMATORS = ("ml", "ml-all", "paper-all")
 
 
 def rig_sequential_continuous_run(budget_s: float, first_s: float, seed: int) -> dict:
@@ -541,32 +541,28 @@ def print_continuous_rows(cont: dict, results: dict, args) -> None:
     paper16 = rig_summary(list(results.values())[0]["runs"])
     print(f"\n{CONT_SEQ_NAME}: {len(ok)} runs (+{len(cont['runs']) - len(ok)} skipped), same hidden axes as above, "
           f"platform lag {1e3 * CONT_LAG_RIG_S:g} ms; no bound (correlated rows): reported sandwich sd instead\n")
-    print("| pattern | acq s | rows | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ | ML sd TTJ | ML sd STJ "
+    print("| pattern | acq s | rows used | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ | ML sd TTJ | ML sd STJ "
           "| RMS/sd TTJ | RMS/sd STJ | × paper ×2 (ML) TTJ, STJ | × paper 16 (ML) TTJ, STJ "
           "| path beyond ROM ° (max, mean) | lag ms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    rms = {e: np.sqrt(np.mean(np.square([r[e]["err"] for r in ok]), axis=0)) for e in ("ml", "paper")}
     ex = [r["beyond_rom"] for r in ok]
     lags = 1e3 * np.array([r["ml"]["lag_s"] for r in ok])
-    pe = rms["paper"]
-    variants = [("ml", CONT_SEQ_NAME)]
-    if all("ml-calm" in r for r in ok):
-        variants.append(("ml-calm", "same, ML refitted without the resting rows (experimental)"))
+    pe = np.sqrt(np.mean(np.square([r["paper-all"]["err"] for r in ok]), axis=0))
+    variants = [("ml-all", f"{CONT_SEQ_NAME}, every row"), ("ml", "same, resting rows left out (identify's default)")]
     for est, name in variants:
         m = np.sqrt(np.mean(np.square([r[est]["err"] for r in ok]), axis=0))
         sd = np.mean([r[est]["sd"] for r in ok], axis=0)
-        print(f"| {name} | {np.mean([r['t_s'] for r in ok]):.1f} | {np.mean([r['n'] for r in ok]):.0f} "
-              + (f"| {pe[0]:.3f} | {pe[1]:.3f} " if est == "ml" else "| — | — ")
+        print(f"| {name} | {np.mean([r['t_s'] for r in ok]):.1f} | {np.mean([r[est]['used'] for r in ok]):.0f} "
+              + (f"| {pe[0]:.3f} | {pe[1]:.3f} " if est == "ml-all" else "| — | — ")
               + f"| {m[0]:.3f} | {m[1]:.3f} | {sd[0]:.3f} | {sd[1]:.3f} | {m[0] / sd[0]:.2f} | {m[1] / sd[1]:.2f} "
               f"| {ref['ml']['rms'][0] / m[0]:.1f}, {ref['ml']['rms'][1] / m[1]:.1f} "
               f"| {paper16['ml']['rms'][0] / m[0]:.1f}, {paper16['ml']['rms'][1] / m[1]:.1f} "
               f"| {max(ex):.2f}, {np.mean(ex):.2f} | {lags.mean():.1f} ± {lags.std(ddof=1) if len(lags) > 1 else 0:.1f} |")
-    if len(variants) > 1:
-        refit = sum(r["ml-calm"].get("excluded", 0) > 0 for r in ok)
-        worst = {e: np.max(np.abs([r[e]["err"] for r in ok]), axis=0) for e, _ in variants}
-        print(f"\nThe refit was kept in {refit} of {len(ok)} runs. Worst run, TTJ / STJ °: all rows "
-              f"{worst['ml'][0]:.3f} / {worst['ml'][1]:.3f}, resting rows left out "
-              f"{worst['ml-calm'][0]:.3f} / {worst['ml-calm'][1]:.3f}.")
+    refit = sum(r["ml"].get("excluded", 0) > 0 for r in ok)
+    worst = {e: np.max(np.abs([r[e]["err"] for r in ok]), axis=0) for e, _ in variants}
+    print(f"\nThe rows where a gimbal rests were left out in {refit} of {len(ok)} runs. Worst run, TTJ / STJ °: "
+          f"every row {worst['ml-all'][0]:.3f} / {worst['ml-all'][1]:.3f}, resting rows left out "
+          f"{worst['ml'][0]:.3f} / {worst['ml'][1]:.3f}.")
     print(f"\nSampling error of an RMS over {len(ok)} runs: about ±{100 / math.sqrt(4 * len(ok)):.0f} %.")
 
 

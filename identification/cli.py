@@ -30,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--play", action="store_true",
                    help="also estimate per-gimbal backlash offsets that depend on the approach direction "
                         "(orientation only; identification.robust)")
+    p.add_argument("--all-rows", action="store_true",
+                   help="continuous session: fit every row, also those where a gimbal waits in its count "
+                        "(default: refit without them when enough rows remain and they determine the axes "
+                        "about as well; their rest error is poorly modelled)")
     p.add_argument("--side", choices=("right", "left"), default="right", help="which foot is in the rig")
     p.add_argument("--encoders", choices=("paper", "exact"), default="paper",
                    help="measurement model for the weights (default: the paper's encoders)")
@@ -73,7 +77,13 @@ def run(args: argparse.Namespace) -> int:
             if given:
                 raise BadInput(f"{opt} is not available for a continuous session (its gimbal rest offsets are "
                                "always estimated, with least squares)", file=str(args.session), where=opt)
-        result = identify_session(session, enc, estimator=args.estimator, side=args.side)
+        result = identify_session(session, enc, estimator=args.estimator, side=args.side,
+                                  **({"max_rest_weight": None} if args.all_rows else {}))
+    elif args.all_rows:
+        from ankle_ocp.errors import BadInput
+
+        raise BadInput("--all-rows is for a continuous session (acquire --continuous); a stop-and-go session "
+                       "always uses every sample", file=str(args.session), where="--all-rows")
     elif getattr(args, "loss", "l2") != "l2" or getattr(args, "play", False):
         from ankle_ocp.errors import BadInput
         from identification.robust import identify_robust

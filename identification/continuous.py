@@ -58,10 +58,11 @@ CORRELATION_WINDOW_S = 2.0
 REST_RUN_S = 0.25
 #: one that leaves its count this fast moves through it (reading error uniform); log-linear between
 MOVING_RUN_S = 0.0625
-#: ``identify_continuous(max_rest_weight=MAX_REST_WEIGHT)`` (experimental, off by default) refits
-#: without the rows whose rest weight exceeds this on either gimbal
-#: (their rest error is not the s·δ of the model: on the twin they biased STJ by 0.3-0.5 deg in 2 of
-#: 30 sequential sweeps, benchmarks/README.md "design") ...
+#: ``identify_continuous`` (default ``max_rest_weight=MAX_REST_WEIGHT``) refits without the rows
+#: whose rest weight exceeds this on either gimbal: their rest error is not the s·δ of the model
+#: (the coast differs from pose to pose and repeats on every pass). On the twin they biased STJ by
+#: 0.3-0.5 deg in 2 of 30 sequential sweeps; without them 30 sweeps gave 0.025 / 0.042 deg against
+#: 0.050 / 0.048 with every row (benchmarks/README.md "design") ...
 MAX_REST_WEIGHT = 0.5
 #: ... if at least this share of the rows remains (a grid or small-pattern sweep holds one gimbal on
 #: most rows: then every row is used)
@@ -362,14 +363,15 @@ def _set_uncertainty(res, cov: np.ndarray, ang: np.ndarray) -> None:
 def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = None,
                         max_rows: int = DEFAULT_MAX_ROWS, estimator: str = "ml", side: str = "right",
                         rest: bool = True, uncertainty: str = "sandwich", source: str = "continuous",
-                        lag_in_covariance: bool = True, max_rest_weight: float | None = None) -> dict:
+                        lag_in_covariance: bool = True, max_rest_weight: float | None = MAX_REST_WEIGHT) -> dict:
     """Estimate (unless given) and compensate the lag, then identify on up to ``max_rows`` rows.
 
     ``rest``: estimate each gimbal's rest offset on the rows where it rests (:func:`rest_directions`).
-    ``max_rest_weight`` (experimental, default None = keep every row; :data:`MAX_REST_WEIGHT` = 0.5
-    is what was tried): after the fit on
+    ``max_rest_weight`` (default :data:`MAX_REST_WEIGHT`; None = keep every row): after the fit on
     every row, refit from its solution without the rows where a gimbal waits in its count, if at
-    least :data:`MIN_KEPT_FRACTION` of the rows remain (``fit.acquisition.rest_rows_excluded``).
+    least :data:`MIN_KEPT_FRACTION` of the rows remain and their fit's sandwich sd is at most
+    :data:`CALM_SD_RATIO` × the all-row one (``fit.acquisition.rest_rows_excluded``; 0 = every row
+    kept).
     ``lag_in_covariance``: with an estimated lag, the sandwich treats τ as one more shared unknown
     (the axes' sd then includes what the lag's uncertainty does to them).
     ``uncertainty``: ``sandwich`` (default, :func:`sandwich_covariance`) or ``independent`` (the

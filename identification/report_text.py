@@ -22,7 +22,9 @@ def summary(res: Identification, source: str = "") -> str:
         lag = f"{1e3 * acq['lag_s']:.1f}" + (f" +/- {1e3 * sd:.1f}" if sd is not None else "") + " ms"
         how = "estimated" if acq.get("lag_estimated") else "given"
         lines.append(f"  continuous acquisition: platform encoder lag {lag} ({how}, positive = platform late), "
-                     f"compensated; {acq['rows_used']} of {acq['rows_recorded']} rows used")
+                     f"compensated; {acq['rows_used']} of {acq['rows_recorded']} rows used"
+                     + (f" ({acq['rest_rows_excluded']} where a gimbal waited in its count left out)"
+                        if acq.get("rest_rows_excluded") else ""))
         ind = acq.get("independent_rows_sd_deg") or {}
         rest = acq.get("rest_offset_counts")
         lines.append("  " + (f"gimbal rest offsets {rest[0]:.2f}, {rest[1]:.2f} counts; " if rest else "")

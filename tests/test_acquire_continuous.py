@@ -56,6 +56,12 @@ def test_continuous_sim_end_to_end_recovers_axes_and_lag(tmp_path, capsys, fast_
     # measured 0.13 / 0.02 deg (reported sd 0.15 / 0.08), lag 37.8 ms; Monte-Carlo in benchmarks/README.md
     assert e_ttj < 0.3 and e_stj < 0.2, (e_ttj, e_stj)
     assert m.extra["rig_id"] == "sim"
+    # --all-rows keeps the rows where a gimbal waits in its count (the default may leave them out)
+    rc, stdout, err = run_cli(["identify", out, "--all-rows", "--out", model, "--force"], capsys)
+    assert rc == 0, err
+    every = json.loads(model.read_text())["fit"]["acquisition"]
+    assert every["rest_rows_excluded"] == 0 and every["rows_used"] >= s.n - 10
+    assert max(_errors(PatientModel.load(model))) < 0.3
     # the test has teeth: without the lag compensation the same rows give 0.97 / 0.46 deg
     raw = identify_continuous(telemetry_from_session(s), lag_s=0.0)["identification"].model
     assert _errors(raw)[0] > 0.5 and _errors(raw)[1] > 0.3, _errors(raw)
@@ -213,8 +219,9 @@ def test_continuous_on_emulator_lag_near_zero(emulator_built, tmp_path, capsys):
 
 
 def test_resting_rows_can_be_left_out_of_a_continuous_fit(monkeypatch):
-    """``max_rest_weight`` (experimental, off by default) leaves out the rows where a gimbal waits in
-    its count (refit from the all-row solution) and says how many; too few calm rows: all used."""
+    """``max_rest_weight`` (default 0.5) leaves out the rows where a gimbal waits in its count (refit
+    from the all-row solution) and says how many; too few calm rows, or calm rows that determine the
+    axes much worse (sandwich sd > 2x): every row is used."""
     import identification.continuous as cont
     from identification.continuous import identify_continuous, telemetry_from_session
 

@@ -69,4 +69,6 @@ def test_sessions_that_do_not_belong_together_are_refused(tmp_path, capsys):
     for opt in (["--loss", "huber"], ["--play"]):       # robust path: one rest-offset pair only
         rc, _, err = run_cli(["identify", a, b, *opt, "--out", tmp_path / "m.json"], capsys)
         assert rc == 2 and opt[0] in err and "a pair each" in err and "Traceback" not in err, err
+    rc, _, err = run_cli(["identify", a, "--all-rows", "--out", tmp_path / "m.json"], capsys)   # stop-and-go
+    assert rc == 2 and "--all-rows" in err and "continuous" in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "m.json").exists()
