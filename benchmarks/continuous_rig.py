@@ -65,7 +65,10 @@ def design_pattern(path: Path | None, budget_s: float) -> Path:
     if path is not None:
         return path
     out = DEFAULT_DESIGN / f"design-{budget_s:g}s-one-shot.csv"
-    if not out.exists():
+    import identification.design as design_module
+
+    # a pattern older than the design code is stale (it would not follow the current rules)
+    if not out.exists() or out.stat().st_mtime < Path(design_module.__file__).stat().st_mtime:
         out.parent.mkdir(parents=True, exist_ok=True)
         print(f"  generating {out} (ankle-ocp design --one-shot)", file=sys.stderr, flush=True)
         subprocess.run([sys.executable, "-m", "ankle_ocp", "design", "--duration-s", f"{budget_s:g}", "--one-shot",
