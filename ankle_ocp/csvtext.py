@@ -22,7 +22,7 @@ def read_text(path: str | Path, what: str) -> str:
     except (IsADirectoryError, PermissionError) as exc:
         raise BadInput(f"cannot read {what} ({exc.__class__.__name__})", file=src) from None
     except UnicodeDecodeError:
-        raise BadInput(f"not a text CSV file (cannot decode as UTF-8): expected a {what}", file=src) from None
+        raise BadInput(f"not a text file (cannot decode as UTF-8): expected a {what}", file=src) from None
 
 
 def split_rows(text: str) -> tuple[list[str], list[tuple[int, list[str]]]]:

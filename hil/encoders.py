@@ -82,6 +82,14 @@ class EncoderModel:
     rest: str = "uniform"
     edge_coast_counts: float = EDGE_COAST_COUNTS
     edge_coast_sd_counts: float = EDGE_COAST_SD_COUNTS
+    #: what ``identify`` and the bound assume of each gimbal's coast (ψ, θ) before the session:
+    #: Gaussian prior, mean and sd in counts. Built in: uniform over the half count past the edge
+    #: (``EDGE_COAST_PRIOR_*``); a rig calibrated with ``ankle-ocp calibrate-rest`` has its own
+    #: (``[servo_rest]`` in RIG.toml, :mod:`hil.rest_calibration`)
+    coast_prior_counts: tuple[float, float] = (EDGE_COAST_PRIOR_COUNTS, EDGE_COAST_PRIOR_COUNTS)
+    coast_prior_sd_counts: tuple[float, float] = (EDGE_COAST_PRIOR_SD_COUNTS, EDGE_COAST_PRIOR_SD_COUNTS)
+    #: where that prior comes from (recorded in the model JSON)
+    coast_prior_source: str = "built-in (coast uniform over the half count past the entry edge)"
 
     def __post_init__(self) -> None:
         if self.rest not in REST_MODELS:

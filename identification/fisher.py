@@ -23,7 +23,8 @@ symbolic :func:`sample_information` is used numerically here and inside the desi
 approach produces).** Each gimbal reading is then off by ``sᵢ·δ_g + eᵢ``: sᵢ = ±1 the side the
 count was entered from (:meth:`EncoderModel.rest_signs`, +1 for a count ≥ 0), δ_g the rest offset
 of gimbal g (unknown, the same for every sample; ``identify`` estimates it with the axes, prior
-coast ``EDGE_COAST_PRIOR_COUNTS`` ± ``EDGE_COAST_PRIOR_SD_COUNTS``) and eᵢ the spread around it,
+coast ``EncoderModel.coast_prior_counts`` ± ``coast_prior_sd_counts``: built in, or the rig's
+calibration) and eᵢ the spread around it,
 σ = ``edge_coast_sd_counts``·step (⊕ noise ⊕ play); the platform keeps step/√12. The two δ_g are
 shared nuisance unknowns, so the per-sample blocks are taken over (axes, δ_ψ, δ_θ) (6×6, αᵢ, βᵢ
 eliminated as above), summed, the δ prior added once, and δ eliminated by a second Schur
@@ -50,7 +51,7 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp.errors import SolverFailure
-from hil.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EncoderModel
+from hil.encoders import EncoderModel
 from hil.twin import ChainError, ClosedChain
 from ankle_ocp import kinematics as kin
 from identification.residuals import rotation_residual
@@ -222,15 +223,18 @@ def joint_information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel 
     return _sum_blocks(np.asarray(sample_information_rest().map(n)(ax, st[:, :2].T, meas.T, sig, sg.T)), n, 6)
 
 
-def rest_prior_information(encoders: EncoderModel, sd_counts: float | None = EDGE_COAST_PRIOR_SD_COUNTS
-                           ) -> np.ndarray:
-    """Prior information (rad⁻²) on the shared unknowns: 1/sd² on each δ_g (``identify``'s prior on
-    the rest offset: the coast uniform over the half count past the entry edge), zero elsewhere;
-    ``sd_counts=None``: no prior (δ a pure nuisance). All zeros (4×4) without rest offsets."""
+def rest_prior_information(encoders: EncoderModel, sd_counts: float | str | None = "encoders") -> np.ndarray:
+    """Prior information (rad⁻²) on the shared unknowns: 1/sd² on each δ_g, zero elsewhere.
+
+    ``sd_counts="encoders"``: ``identify``'s prior, the one the encoder model carries
+    (``EncoderModel.coast_prior_sd_counts``: built in, the coast uniform over the half count past the
+    entry edge, or the rig's calibration); a number: that sd for both gimbals; ``None``: no prior
+    (δ a pure nuisance). All zeros (4×4) without rest offsets."""
     p = shared_size(encoders)
     P = np.zeros((p, p))
     if p == 6 and sd_counts is not None:
-        P[4:, 4:] = np.eye(2) / math.radians(sd_counts * encoders.gimbal_step_deg) ** 2
+        sd = encoders.coast_prior_sd_counts if isinstance(sd_counts, str) else (sd_counts, sd_counts)
+        P[4:, 4:] = np.diag(1.0 / np.radians(np.asarray(sd, float) * encoders.gimbal_step_deg) ** 2)
     return P
 
 
@@ -244,12 +248,12 @@ def marginal_information(G: np.ndarray) -> np.ndarray:
     return 0.5 * (F + F.T)
 
 
-#: ``rest_prior_sd_counts`` default: identify's prior on the rest offset
-REST_PRIOR = EDGE_COAST_PRIOR_SD_COUNTS
+#: ``rest_prior_sd_counts`` default: identify's prior on the rest offset, as the encoder model carries it
+REST_PRIOR = "encoders"
 
 
 def information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
-                states: np.ndarray | None = None, rest_prior_sd_counts: float | None = REST_PRIOR) -> np.ndarray:
+                states: np.ndarray | None = None, rest_prior_sd_counts: float | str | None = REST_PRIOR) -> np.ndarray:
     """4×4 Fisher information (rad⁻²) of the axis angles for the poses ``pattern_deg`` (n, 2).
 
     ``states`` (n, 3): true (α, β, φ) in radians if already known, else solved on the closed chain.
@@ -261,6 +265,76 @@ def information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None
     if G.shape[0] == 4 or rest_prior_sd_counts == 0:
         return G[:4, :4]
     return marginal_information(G + rest_prior_information(enc, rest_prior_sd_counts))
+
+
+def _linearised_ml(axes_deg, pattern_deg: np.ndarray, enc: EncoderModel, rest_prior_sd_counts) -> tuple:
+    """(H, JᵀM, k) of ML linearised at the truth: H = JᵀJ + P over (axes, [δ], α_i, β_i) (k shared
+    unknowns first), JᵀM (k + 2n, n, 3) how the readings enter the normal equations."""
+    P = np.asarray(pattern_deg, float).reshape(-1, 2)
+    n = len(P)
+    st = chain_states(axes_deg, P)
+    ax = np.radians(axes_deg)
+    meas = np.column_stack([np.radians(P), st[:, 2]])
+    sig = np.radians(enc.sigma_deg())
+    from identification.information import measurement_jacobian
+
+    A, B = (np.asarray(m).reshape(3, n, -1).transpose(1, 0, 2)
+            for m in sample_jacobians("ml").map(n)(ax, st[:, :2].T, meas.T, sig))
+    M = np.asarray(measurement_jacobian("ml").map(n)(ax, st[:, :2].T, meas.T, sig)).reshape(3, n, 3).transpose(1, 0, 2)
+    k = 6 if uses_rest_offsets(enc) else 4
+    J = np.zeros((3 * n, k + 2 * n))
+    sg = pose_signs(enc, P)
+    for i in range(n):
+        J[3 * i:3 * i + 3, :4] = A[i]
+        if k == 6:
+            J[3 * i:3 * i + 3, 4:6] = -M[i][:, :2] * sg[i]
+        J[3 * i:3 * i + 3, k + 2 * i:k + 2 * i + 2] = B[i]
+    H = J.T @ J
+    if k == 6:
+        H[:6, :6] += rest_prior_information(enc, rest_prior_sd_counts)
+    JM = np.zeros((k + 2 * n, n, 3))
+    for i in range(n):
+        JM[:, i, :] = J[3 * i:3 * i + 3].T @ M[i]
+    return H, JM, k
+
+
+def reading_influence(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
+                      rest_prior_sd_counts: float | str | None = REST_PRIOR) -> np.ndarray:
+    """(4, n, 3) how a fixed error of each reading (ψ, θ, φ of each sample, rad) moves the ML estimate
+    of the axis angles (rad), linearised at the truth: ``−(JᵀJ + P)⁻¹JᵀM``, with every sample's α_i, β_i
+    and (edge-outward) the rest offsets δ estimated too, δ under its prior ``P``.
+
+    Why: the bound is the covariance of *random* reading errors. A rig's errors are partly repeatable
+    (the twin's coast differs from pose to pose but the same way on every run of a pattern); what such
+    a fixed error does to the axes is this map applied to it, a bias the bound does not contain
+    (benchmarks/design.py, "repeatable rest errors"). Applied to random errors of covariance Σ it gives
+    the estimator's own covariance L Σ Lᵀ (no prior variance in it, unlike the Bayesian bound)."""
+    enc = encoders or EncoderModel.paper()
+    H, JM, k = _linearised_ml(axes_deg, pattern_deg, enc, rest_prior_sd_counts)
+    n = JM.shape[1]
+    return -np.linalg.solve(H, JM.reshape(k + 2 * n, 3 * n))[:4].reshape(4, n, 3)
+
+
+def rest_prior_pull(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel,
+                    rest_prior_sd_counts: float | str | None = REST_PRIOR) -> np.ndarray:
+    """(4, 2) how the ML axes (rad) move per radian of (prior mean − true) rest offset δ_ψ, δ_θ,
+    linearised at the truth: the bias of a prior centred off the rig's real coast (zeros without rest
+    offsets). The bound counts the prior's sd as random; a wrong prior mean is the same in every run."""
+    if not uses_rest_offsets(encoders):
+        return np.zeros((4, 2))
+    H, _, _ = _linearised_ml(axes_deg, pattern_deg, encoders, rest_prior_sd_counts)
+    Pd = rest_prior_information(encoders, rest_prior_sd_counts)[4:6, 4:6]
+    g = np.zeros((H.shape[0], 2))
+    g[4:6] = Pd
+    return np.linalg.solve(H, g)[:4]
+
+
+def axis_errors_deg(d_axes_rad: np.ndarray, axes_deg) -> tuple[float, float]:
+    """(TTJ, STJ) angle between the axes and the axes moved by ``d_axes_rad`` (4 angles), degrees,
+    to first order (the tangent-plane norm :func:`axis_variances` uses)."""
+    d = np.asarray(d_axes_rad, float)
+    vt, vs = axis_variances(np.outer(d, d), np.radians(axes_deg))
+    return math.degrees(math.sqrt(max(vt, 0.0))), math.degrees(math.sqrt(max(vs, 0.0)))
 
 
 def _sum_blocks(Fm: np.ndarray, n: int, p: int = 4) -> np.ndarray:
@@ -282,7 +356,7 @@ class Bound:
 
 
 def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
-        rest_prior_sd_counts: float | None = REST_PRIOR) -> Bound:
+        rest_prior_sd_counts: float | str | None = REST_PRIOR) -> Bound:
     """Cramér-Rao bound of the TTJ and STJ directions (RMS angle, degrees) for ``pattern_deg``.
 
     Reproduces reference-values.md: paper pattern at (10, 79, 42, 22) → 1.18°, 0.74° (uniform
@@ -307,7 +381,7 @@ def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
 
 
 def crb_sessions(axes_deg, patterns_deg: list[np.ndarray], encoders: EncoderModel | None = None,
-                 rest_prior_sd_counts: float | None = REST_PRIOR) -> Bound:
+                 rest_prior_sd_counts: float | str | None = REST_PRIOR) -> Bound:
     """:func:`crb` of several acquisitions identified together (``identify FIRST.csv SECOND.csv``):
     each has its own rest offsets δ (marginalised per session), so the axes' information is the sum
     of the sessions' :func:`information`. Without rest offsets this is :func:`crb` of all poses."""

@@ -360,13 +360,13 @@ class _RestFit:
         self.enc, self.raw, self.side = enc, raw_deg, side
         self.step = enc.gimbal_step_deg
         self.signs = enc.rest_signs(raw_deg)
-        from hil.encoders import EDGE_COAST_PRIOR_COUNTS, EDGE_COAST_PRIOR_SD_COUNTS
-
-        self.prior_delta_counts = 0.5 - EDGE_COAST_PRIOR_COUNTS
-        self.prior_sd_counts = EDGE_COAST_PRIOR_SD_COUNTS
+        # prior of each gimbal's coast: built in, or the rig's calibration (calibrate-rest)
+        self.prior_delta_counts = 0.5 - np.asarray(enc.coast_prior_counts, float)
+        self.prior_sd_counts = np.asarray(enc.coast_prior_sd_counts, float)
+        self.enc_prior_source = enc.coast_prior_source
         self.group = np.zeros(len(raw_deg), int) if group is None else np.asarray(group, int)
         self.m = int(self.group.max()) + 1                   # acquisitions, each with its own (δ_ψ, δ_θ)
-        self.delta_counts = np.full((self.m, 2), self.prior_delta_counts)
+        self.delta_counts = np.tile(self.prior_delta_counts, (self.m, 1))
         self.extra2 = np.radians(enc.sigma_deg()[:2]) ** 2 - np.radians(self.step * enc.edge_coast_sd_counts) ** 2
         self.spread_counts = EDGE_SPREAD_START_COUNTS
         self.iterations = 0
@@ -397,10 +397,10 @@ class _RestFit:
         return J
 
     def prior(self) -> tuple[np.ndarray, np.ndarray]:
-        """(δ − δ₀, sd) of the Gaussian prior on δ, radians (see ``EDGE_COAST_PRIOR_COUNTS``)."""
+        """(δ − δ₀, sd) of the Gaussian prior on δ, radians (``EncoderModel.coast_prior_*``)."""
         to_rad = math.radians(self.step)
         return ((self.delta_counts - self.prior_delta_counts).ravel() * to_rad,
-                np.full(2 * self.m, self.prior_sd_counts * to_rad))
+                np.tile(self.prior_sd_counts * to_rad, self.m))
 
     def refine(self, x, heel, sigma_p, d_mm, estimator, lay):
         from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
@@ -477,7 +477,9 @@ class _RestFit:
                 "offset_sd_counts": out(sd),
                 "coast_counts": out(0.5 - self.delta_counts),
                 "spread_sd_counts": round(float(self.spread_counts), 4),
-                "prior_coast_counts": [0.5 - self.prior_delta_counts, round(self.prior_sd_counts, 4)],
+                "prior_coast_counts": {"mean": (0.5 - self.prior_delta_counts).round(4).tolist(),
+                                       "sd": self.prior_sd_counts.round(4).tolist(),
+                                       "source": self.enc_prior_source},
                 "spread": "estimated from the gimbal residuals (leverage-corrected), floor "
                           "EDGE_SPREAD_FLOOR_COUNTS",
                 "entry_side_counts": {"+1": int(np.sum(self.signs[:, 0] > 0) + np.sum(self.signs[:, 1] > 0)),

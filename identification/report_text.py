@@ -30,6 +30,13 @@ def summary(res: Identification, source: str = "") -> str:
         lines.append("  " + (f"gimbal rest offsets {rest[0]:.2f}, {rest[1]:.2f} counts; " if rest else "")
                      + f"uncertainty: {acq.get('uncertainty', '?')}"
                      + (f" (independent rows would say TTJ {ind['ttj']:.2f}, STJ {ind['stj']:.2f} deg)" if ind else ""))
+    rest = (fit.get("weights") or {}).get("rest") or {}
+    pr = rest.get("prior_coast_counts")
+    if rest.get("estimated") and isinstance(pr, dict):
+        coast = rest["coast_counts"] if rest.get("acquisitions", 1) > 1 else [rest["coast_counts"]]
+        lines.append("  gimbal rest coast (psi, theta) " + "; ".join(f"{c[0]:.3f}, {c[1]:.3f}" for c in coast)
+                     + f" counts past the entry edge; prior {pr['mean'][0]:.3f} +/- {pr['sd'][0]:.3f}, "
+                       f"{pr['mean'][1]:.3f} +/- {pr['sd'][1]:.3f} ({pr['source']})")
     if res.rms_position_mm is not None and res.lines:
         lines.append(f"  heel residual RMS {res.rms_position_mm:.3f} mm; chain length L1+L2 = {res.lines['chain_length_mm']:.2f} mm "
                      f"(<= d = {m.positions.d_mm:g} mm)")

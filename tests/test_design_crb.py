@@ -107,3 +107,60 @@ def test_uniform_model_is_unchanged_by_the_rest_code():
     assert F.shape == (4, 4)
     b = crb(AXES, pat)
     assert round(b.ttj_sd_deg, 2) == 1.18 and round(b.stj_sd_deg, 2) == 0.74
+
+
+def test_reading_influence_predicts_what_a_fixed_reading_error_does_to_the_estimate():
+    """The linearised map from a fixed error of the readings to the ML axes (used to tell a rig's
+    repeatable errors, a bias, from the random errors the bound is about) against an actual fit."""
+    from dataclasses import replace as _replace
+
+    from ankle_ocp.model import PatientModel
+    from hil.patterns import parse_pattern
+    from hil.simulate import simulate_session
+    from identification.fisher import axis_errors_deg, reading_influence
+    from identification.fit import identify
+
+    axes = (10.0, 79.0, 42.0, 22.0)
+    P = parse_pattern("grid:18:4")
+    enc = EncoderModel.paper()
+    exact, _ = simulate_session(PatientModel(*axes), P, EncoderModel.exact(), seed=0)
+    e = np.random.default_rng(5).normal(0.0, 0.03, (len(P), 3))            # a fixed error, degrees
+    s = _replace(exact, psi_deg=exact.psi_deg + e[:, 0], theta_deg=exact.theta_deg + e[:, 1],
+                 phi_deg=exact.phi_deg + e[:, 2])
+    L = reading_influence(axes, P, enc)
+    pred = L.reshape(4, -1) @ np.radians(e).ravel()
+    m = identify(s, enc).model
+    got = np.radians([m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg]) - np.radians(axes)
+    assert np.allclose(got, pred, atol=0.03 * np.abs(pred).max() + 1e-6), (np.degrees(got), np.degrees(pred))
+    t, st = axis_errors_deg(pred, axes)
+    assert 0.005 < t < 0.3 and 0.005 < st < 0.3
+
+
+def test_rest_prior_pull_predicts_what_a_shifted_prior_mean_does_to_the_estimate():
+    """A rest-offset prior centred off the rig's real coast biases the axes the same way in every
+    session; :func:`rest_prior_pull` is that bias to first order, checked against identify run with
+    two prior means on the same (noise-free, edge-outward) readings."""
+    from dataclasses import replace as _replace
+
+    from ankle_ocp.model import PatientModel
+    from hil.patterns import parse_pattern
+    from hil.simulate import simulate_session
+    from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
+    from identification.fisher import rest_prior_pull
+    from identification.fit import identify
+
+    axes = (10.0, 79.0, 42.0, 22.0)
+    P = parse_pattern("paper")
+    exact, _ = simulate_session(PatientModel(*axes), P, EncoderModel.exact(), seed=0)
+    # identify's spread estimate hits its floor on exact readings: linearise with the same weights
+    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_FLOOR_COUNTS)
+    s = _replace(exact, comments=["servo_rest: edge-outward"])       # readings exact: the true offset is 0
+    fits = {}
+    for coast in (0.45, 0.35):                                      # prior offset 0.05 and 0.15 count
+        m = identify(s, _replace(enc, coast_prior_counts=(coast, coast))).model
+        fits[coast] = np.radians([m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg])
+    K = rest_prior_pull(axes, P, enc)
+    pred = K @ np.radians(np.array([0.10, 0.10]) * enc.gimbal_step_deg)   # (prior 0.15) - (prior 0.05)
+    got = fits[0.35] - fits[0.45]
+    assert np.degrees(np.abs(pred)).max() > 0.01                     # a bias worth predicting
+    assert np.allclose(got, pred, atol=0.03 * np.abs(pred).max()), (np.degrees(got), np.degrees(pred))
