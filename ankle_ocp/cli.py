@@ -23,7 +23,6 @@ STAGE_MODULES = [
     "ankle_ocp.cli_model",
     "ankle_ocp.cli_workflow",
     "identification.cli_design",
-    "hil.cli_calibrate",
 ]
 
 

@@ -84,8 +84,6 @@ from hil.simulate import simulate_session
 from hil.twin import ClosedChain
 from identification.design import (Rom, design, fill_duration, largest_grid, population_rom_excess, rom_excess_deg,
                                    schedule)
-from hil.rest_calibration import BUILT_IN as BUILT_IN_PRIOR
-from hil.rest_calibration import RestPrior, pool_rest_offsets, rest_estimates_from_record, with_rest_prior
 from identification.fisher import (REST_PRIOR, axis_errors_deg, axis_variances, crb, crb_sessions, reading_influence,
                                    rest_prior_pull)
 from identification.fit import identify
@@ -323,27 +321,24 @@ class TwinEncoders(EncoderModel):
         return s
 
 
-def design_encoders(prior: RestPrior | None = None) -> EncoderModel:
-    """What ``ankle-ocp design [--rig RIG.toml]`` assumes by default: edge-outward, conservative spread,
-    the rig's coast prior (built in for ``None``)."""
-    return with_rest_prior(EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS), prior)
+def design_encoders() -> EncoderModel:
+    """What ``ankle-ocp design`` assumes by default: edge-outward, conservative spread."""
+    return EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
 
 
-def _identify_all(session, truth: PatientModel, prior: RestPrior | None = None) -> dict:
-    """Both estimators on one rig session (measurement model from its ``# servo_rest:`` line, coast
-    prior ``prior`` as ``identify --rig``)."""
+def _identify_all(session, truth: PatientModel) -> dict:
+    """Both estimators on one rig session (measurement model from its ``# servo_rest:`` line)."""
     out = {}
-    enc = with_rest_prior(EncoderModel.for_session(session.comments), prior)
     for est in ("ml", "paper"):
         try:
-            r = identify(session, enc, estimator=est)
+            r = identify(session, estimator=est)
         except Exception as exc:  # noqa: BLE001  (a failed fit is counted, not fatal)
             out[est] = {"failed": f"{type(exc).__name__}: {exc}"}
             continue
         fit = r.model.extra["fit"]
         out[est] = {"err": list(errors(r, truth)), "sd": [r.sd_deg["ttj"], r.sd_deg["stj"]],
                     "ci": [r.ci95_deg["ttj"], r.ci95_deg["stj"]], "chi2dof": fit["chi2"] / fit["dof"],
-                    "spread": fit["weights"]["rest"].get("spread_sd_counts"), "rest": fit["weights"]["rest"]}
+                    "spread": fit["weights"]["rest"].get("spread_sd_counts")}
     return out
 
 
@@ -351,7 +346,7 @@ def _acquired(a: dict) -> dict:
     s = a["session"]
     delta, spread = rest_spread(a["rest"], s)
     return {"poses": np.column_stack([s.psi_deg, s.theta_deg]).tolist(), "t_s": a["t_s"],
-            "rest": a["rest"][:, :2].tolist(), "signs": _signs(s).tolist(),
+            "rest": a["rest"][:, :2].tolist(), "rest_phi": a["rest"][:, 2].tolist(), "signs": _signs(s).tolist(),
             "true_delta": delta.tolist(), "true_spread": spread.tolist()}
 
 
@@ -365,18 +360,17 @@ def _run_truth(seed: int) -> tuple[np.random.Generator, tuple]:
     return rng, tuple(float(v) for v in np.array(TRUTH_AXES) + rng.uniform(-RIG_JITTER_DEG, RIG_JITTER_DEG, 4))
 
 
-def rig_run(poses: np.ndarray, seed: int, prior: RestPrior | None = None) -> dict:
+def rig_run(poses: np.ndarray, seed: int) -> dict:
     """One acquisition of ``poses`` (shifted by up to ± half a count) on ``SimRig(seed=seed)`` with
     hidden axes near the truth (:data:`RIG_JITTER_DEG`), identified with both estimators."""
     rng, axes = _run_truth(seed)
     a = sim_acquire(shifted(poses, rng, RIG_SHIFT_COUNTS), seed, axes)
     if a["unreachable"]:
         return {"unreachable": a["unreachable"]}
-    return {"axes": axes, **_acquired(a), **_identify_all(a["session"], PatientModel(*axes), prior)}
+    return {"axes": axes, **_acquired(a), **_identify_all(a["session"], PatientModel(*axes))}
 
 
-def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed: int,
-                       prior: RestPrior | None = None) -> dict:
+def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed: int) -> dict:
     """The default two-stage workflow on one rig: acquire the safe first pattern, identify (ML),
     ``design --model --session`` for the rest of the budget (start at neutral, as the CLI), acquire
     that on the same rig (not re-zeroed), identify both sessions together."""
@@ -386,11 +380,11 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
     truth = PatientModel(*axes)
     a1 = sim_acquire(shifted(first.poses_deg, rng, RIG_SHIFT_COUNTS), seed, axes)
     s1 = a1["session"]
-    id1 = identify(s1, with_rest_prior(EncoderModel.for_session(s1.comments), prior))
+    id1 = identify(s1)
     t0 = time.perf_counter()
     done = np.column_stack([s1.psi_deg, s1.theta_deg])
     d2 = redesign_for_prior(prior_from_identification(id1), done, budget_s - first.total_s, rom, limits,
-                            design_encoders(prior), start_deg=(0.0, 0.0))
+                            design_encoders(), start_deg=(0.0, 0.0))
     t_design = time.perf_counter() - t0
     a2 = sim_acquire(shifted(d2.poses_deg, rng, RIG_SHIFT_COUNTS), seed, None, {"zero": False}, rig=a1["rig"])
     if a1["unreachable"] or a2["unreachable"]:
@@ -398,7 +392,7 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
     s2 = a2["session"]
     s = combine_sessions([s1, s2], ["first stage", "second stage"])   # a rest-offset pair per stage
     both = {"session": s, "rest": np.vstack([a1["rest"], a2["rest"]]), "t_s": a1["t_s"] + a2["t_s"]}
-    return {"axes": axes, **_acquired(both), **_identify_all(s, truth, prior), "design_s": t_design, "n_first": s1.n,
+    return {"axes": axes, **_acquired(both), **_identify_all(s, truth), "design_s": t_design, "n_first": s1.n,
             "first_err": list(errors(id1, truth))}
 
 
@@ -408,14 +402,12 @@ def rig_spread(runs: list[dict]) -> np.ndarray:
     return np.sqrt(np.mean([np.square(r["true_spread"]) for r in ok], axis=0))
 
 
-def rig_summary(runs: list[dict], prior: RestPrior | None = None) -> dict:
+def rig_summary(runs: list[dict]) -> dict:
     """Bound (RMS over runs of the bound of the poses each run acquired, at its hidden axes, with the
     twin's rest model and the row's measured spread), Monte-Carlo RMS, mean reported sd, share
-    inside the 95 % cones, per estimator and axis. The δ prior of the bound is the one identify used
-    (``prior``: the rig's calibration; built in for ``None``)."""
+    inside the 95 % cones, per estimator and axis."""
     ok = [r for r in runs if "unreachable" not in r]
-    enc = with_rest_prior(TwinEncoders(rest="edge-outward", spread_counts=tuple(float(x) for x in rig_spread(ok))),
-                          prior)
+    enc = TwinEncoders(rest="edge-outward", spread_counts=tuple(float(x) for x in rig_spread(ok)))
     out = {"runs": len(ok), "skipped": len(runs) - len(ok), "n": int(np.median([len(r["poses"]) for r in ok])),
            "t_s": float(np.mean([r["t_s"] for r in ok])), "true_spread": rig_spread(ok).tolist(),
            "true_delta": np.mean([r["true_delta"] for r in ok], axis=0).tolist()}
@@ -445,11 +437,91 @@ def rig_summary(runs: list[dict], prior: RestPrior | None = None) -> dict:
     return out
 
 
-def rig_rows(args, rom: Rom, lim: RigLimits, prior: RestPrior | None = None) -> tuple[list, dict]:
-    """The patterns of the rig table and the design times (designs with ``ankle-ocp design``'s defaults,
-    ``--rig`` with the coast prior ``prior`` if calibrated)."""
+def repeatable_rest(runs: list[dict]) -> dict | None:
+    """ML's error predicted to first order from what the twin's errors really are, for a fixed pattern.
+
+    The bound treats every rest error as random and δ's prior as a random draw. On the twin neither
+    holds exactly: (1) a share of the rest error repeats from run to run at the same pose (the coast
+    depends on the move into the pose, the same on every run of a pattern): each pose's mean over the
+    runs of s·(reading − true) − δ; (2) δ itself is the twin's, the same in every run, while the prior
+    is centred elsewhere (coast 0.25 count). Both are biases, the same in every run, so a
+    row's RMS is ≈ √(random² + bias²) and can sit above or below the bound by more than the sampling
+    error. Linearised ML (:func:`reading_influence`, :func:`rest_prior_pull`, identify's measurement
+    model of each run): random part from the within-pose spread and the platform's step/√12, bias
+    from (1) and (2). ``None`` for patterns that differ between runs (the sequential second stage) and for patterns that
+    revisit a pose (paper ×2: the revisit re-reads correlated errors within the run, not modelled here)."""
+    ok = [r for r in runs if "unreachable" not in r and "failed" not in r["ml"]]
+    if len({len(r["poses"]) for r in ok}) != 1 or "n_first" in ok[0]:
+        return None
+    P0 = np.round(np.asarray(ok[0]["poses"]), 6)
+    if len(np.unique(P0, axis=0)) < len(P0):      # revisits: their errors within a run are correlated too
+        return None
+    E = np.array([np.asarray(r["signs"]) * np.asarray(r["rest"]) - np.asarray(r["true_delta"]) for r in ok])
+    rep_c, within = E.mean(axis=0), E.std(axis=0, ddof=1)      # (n, 2) counts
+    # the platform's error (platform counts), if the runs recorded it; else uniform quantisation assumed
+    has_phi = all("rest_phi" in r for r in ok)
+    if has_phi:
+        Ep = np.array([r["rest_phi"] for r in ok])
+        rep_p, within_p = Ep.mean(axis=0), Ep.std(axis=0, ddof=1)
+    else:
+        rep_p, within_p = np.zeros(E.shape[1]), np.full(E.shape[1], 1.0 / math.sqrt(12.0))
+    base = EncoderModel.paper()
+    step, pstep = base.gimbal_step_deg, base.platform_step_deg
+    prior_delta = 0.5 - np.asarray(base.coast_prior_counts)
+    parts = {"rest": [], "prior": [], "random": [], "predicted": []}
+    for r in ok:
+        enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=r["ml"]["spread"])
+        P, sg = np.asarray(r["poses"]), np.asarray(r["signs"])
+        L = reading_influence(r["axes"], P, enc)                       # (4, n, 3)
+        e = np.zeros((len(P), 3))
+        e[:, :2] = sg * rep_c * step
+        e[:, 2] = rep_p * pstep
+        b_rest = L.reshape(4, -1) @ np.radians(e).ravel()
+        b_prior = rest_prior_pull(r["axes"], P, enc) @ np.radians((prior_delta - np.asarray(r["true_delta"])) * step)
+        sd = np.column_stack([within * step, within_p * pstep])   # (n, 3) deg
+        Ls = L * np.radians(sd)[None]
+        C = np.einsum("anr,bnr->ab", Ls, Ls)
+        b = b_rest + b_prior
+        parts["rest"].append(np.square(axis_errors_deg(b_rest, r["axes"])))
+        parts["prior"].append(np.square(axis_errors_deg(b_prior, r["axes"])))
+        parts["random"].append(np.degrees(np.sqrt(axis_variances(C, np.radians(r["axes"])))) ** 2)
+        parts["predicted"].append(np.degrees(np.sqrt(axis_variances(C + np.outer(b, b), np.radians(r["axes"])))) ** 2)
+    out = {k: np.sqrt(np.mean(v, axis=0)) for k, v in parts.items()}
+    return {**out, "repeat_counts": np.sqrt(np.mean(rep_c ** 2, axis=0)),
+            "within_counts": np.sqrt(np.mean(within ** 2, axis=0)), "has_phi": has_phi,
+            "repeat_phi": float(np.sqrt(np.mean(rep_p ** 2))), "within_phi": float(np.sqrt(np.mean(within_p ** 2)))}
+
+
+def print_repeatable_rest(results: dict) -> None:
+    rows = {name: repeatable_rest(v["runs"]) for name, v in results.items()}
+    print("\nML's error predicted to first order from the twin's actual errors (fixed patterns): the rest error that "
+          "repeats at each pose from run to run (RMS over the poses, counts) and its spread within a pose, the axis "
+          "bias of that repeatable part and of δ's prior mean against the twin's δ, the random part (within-pose "
+          "spread of each reading), and the prediction √(random² + bias²) against ML. Counts of each encoder; runs "
+          "saved before the platform's error was recorded assume it repeats nothing (σ = 1/√12 count):\n")
+    print("| pattern | repeatable ψ, θ, φ | within ψ, θ, φ | bias: repeatable errors TTJ / STJ ° "
+          "| bias: δ prior mean TTJ / STJ ° "
+          "| random TTJ / STJ ° | predicted TTJ / STJ ° | ML RMS TTJ / STJ ° | ML / predicted TTJ, STJ |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, d in rows.items():
+        if d is None:
+            continue
+        s = rig_summary(results[name]["runs"])["ml"]
+        ml, se = s["rms"], s["rms_rel_se"]
+        phi = (f"{d['repeat_phi']:.3f}", f"{d['within_phi']:.3f}") if d["has_phi"] else ("–", "(√1/12)")
+        print(f"| {name} | {d['repeat_counts'][0]:.3f}, {d['repeat_counts'][1]:.3f}, {phi[0]} "
+              f"| {d['within_counts'][0]:.3f}, {d['within_counts'][1]:.3f}, {phi[1]} "
+              f"| {d['rest'][0]:.3f} / {d['rest'][1]:.3f} "
+              f"| {d['prior'][0]:.3f} / {d['prior'][1]:.3f} | {d['random'][0]:.3f} / {d['random'][1]:.3f} "
+              f"| {d['predicted'][0]:.3f} / {d['predicted'][1]:.3f} | {ml[0]:.3f} / {ml[1]:.3f} "
+              f"| {ml[0] / d['predicted'][0]:.2f} ± {se[0] * ml[0] / d['predicted'][0]:.2f}, "
+              f"{ml[1] / d['predicted'][1]:.2f} ± {se[1] * ml[1] / d['predicted'][1]:.2f} |")
+
+
+def rig_rows(args, rom: Rom, lim: RigLimits) -> tuple[list, dict]:
+    """The patterns of the rig table and the design times (designs with ``ankle-ocp design``'s defaults)."""
     T = args.duration_s
-    enc = design_encoders(prior)
+    enc = design_encoders()
     times = {}
     t0 = time.perf_counter()
     d_pop = design(rom, lim, T, encoders=enc, rom_on="all")
@@ -477,50 +549,37 @@ def rig_main(args) -> None:
     rom, lim = Rom(), RigLimits()
     T = args.duration_s
     t_start = time.perf_counter()
+    pats, extra = rig_rows(args, rom, lim)
+    first = extra["first"]
     saved = {}
     if args.load:
         saved = json.loads(Path(args.load).read_text())
-    calib = saved.pop(CALIBRATION_KEY, None)
-    if args.rest_prior == "calibrated" and calib is None:
-        calib = calibrate_rest_prior(args, rom, lim)
-    prior = None
-    if args.rest_prior == "calibrated":
-        prior = RestPrior(tuple(calib["coast_counts"]), tuple(calib["coast_sd_counts"]),
-                          tuple(calib["acquisitions"]), calib["source"])
-        print(f"  rest prior: {calib['summary']}", flush=True)
-    args.prior = prior
-    pats, extra = rig_rows(args, rom, lim, prior)
-    first = extra["first"]
     results = {}
-
-    def save() -> None:
-        if args.save:
-            Path(args.save).write_text(json.dumps({**results, **({CALIBRATION_KEY: calib} if calib else {})},
-                                                  default=float))
     for name, P in pats:
         if name in saved:
             results[name] = saved[name]
         else:
             t0 = time.perf_counter()
-            results[name] = {"runs": _map(rig_run, [(P, args.seed0 + k, prior) for k in range(args.runs)],
-                                          args.processes),
+            results[name] = {"runs": _map(rig_run, [(P, args.seed0 + k) for k in range(args.runs)], args.processes),
                              "beyond_rom": rom_excess(P, rom), "pop_inside": population_rom_excess(P, rom)["inside"],
                              "wall_s": time.perf_counter() - t0}
         print(f"  done {name} ({results[name]['wall_s']:.0f} s)", flush=True)
-        save()
+        if args.save:
+            Path(args.save).write_text(json.dumps(results))
     seq_name = f"design: sequential, {args.first_s:g} s safe + re-optimised (default workflow)"
     if seq_name in saved:
         results[seq_name] = saved[seq_name]
     else:
         t0 = time.perf_counter()
-        runs = _map(rig_sequential_run, [(first, rom, lim, T, args.seed0 + k, prior) for k in range(args.seq_runs)],
+        runs = _map(rig_sequential_run, [(first, rom, lim, T, args.seed0 + k) for k in range(args.seq_runs)],
                     args.processes)
         results[seq_name] = {"runs": runs, "pop_inside": math.nan, "wall_s": time.perf_counter() - t0}
     # each run's second stage was designed for that run's hidden foot: its ROM excess is for its own axes
     results[seq_name]["beyond_rom"] = max(rom_excess_deg(r["axes"], np.asarray(r["poses"]), rom)
                                           for r in results[seq_name]["runs"] if "unreachable" not in r)
     print(f"  done {seq_name} ({results[seq_name]['wall_s']:.0f} s)", flush=True)
-    save()
+    if args.save:
+        Path(args.save).write_text(json.dumps(results))
     cont = saved.get(CONT_SEQ_NAME)
     if cont is None and args.cont_runs > 0:
         t0 = time.perf_counter()
@@ -530,42 +589,12 @@ def rig_main(args) -> None:
         print(f"  done {CONT_SEQ_NAME} ({cont['wall_s']:.0f} s)", flush=True)
     print_rig_tables(results, args, extra, rom, time.perf_counter() - t_start)
     if cont is not None:
-        results[CONT_SEQ_NAME] = cont
-        save()
-        del results[CONT_SEQ_NAME]
+        if args.save:
+            Path(args.save).write_text(json.dumps({**results, CONT_SEQ_NAME: cont}, default=float))
         print_continuous_rows(cont, results, args)
 
 
 CONT_SEQ_NAME = "design: sequential, continuous second stage"
-#: key of the saved rest calibration in a --save file
-CALIBRATION_KEY = "_rest_calibration"
-#: seeds of the calibration runs: apart from the measured runs' (seed0 + k) and hidden axes
-CALIBRATION_SEED0 = 50_000
-
-
-def calibrate_rest_prior(args, rom: Rom, lim: RigLimits) -> dict:
-    """What a clinic does once per rig (``ankle-ocp calibrate-rest``): run the default sequential
-    workflow on ``--calibration-runs`` other patients (seeds ``CALIBRATION_SEED0 + k``, their own hidden
-    axes) with the built-in prior, identify, and pool the rest offsets of both stages of every run."""
-    t0 = time.perf_counter()
-    first = design(rom, lim, args.first_s, encoders=design_encoders())
-    runs = _map(rig_sequential_run, [(first, rom, lim, args.duration_s, CALIBRATION_SEED0 + k)
-                                     for k in range(args.calibration_runs)], args.processes)
-    est = [e for k, r in enumerate(runs) if "unreachable" not in r and "failed" not in r["ml"]
-           for e in rest_estimates_from_record(r["ml"]["rest"], f"calibration run {k}", "twin")]
-    prior, detail = pool_rest_offsets(est)
-    true = np.array([r["true_delta"] for r in runs if "unreachable" not in r])
-    summary = (f"calibrated from {len(est)} acquisitions of {args.calibration_runs} sequential runs (seeds "
-               f"{CALIBRATION_SEED0}+): coast ψ {prior.coast_counts[0]:.3f} ± {prior.coast_sd_counts[0]:.3f}, θ "
-               f"{prior.coast_counts[1]:.3f} ± {prior.coast_sd_counts[1]:.3f} counts ("
-               + ", ".join(f"{g} from {d['used']} acquisitions, between sessions {d['between_sd_counts']:.3f}"
-                           if d["calibrated"] else f"{g} built in: {d['used']} acquisitions pin it"
-                           for g, d in detail.items())
-               + "); the twin's "
-               f"true coast in those runs {0.5 - true[:, 0].mean():.3f}, {0.5 - true[:, 1].mean():.3f}; "
-               f"{time.perf_counter() - t0:.0f} s")
-    return {"coast_counts": list(prior.coast_counts), "coast_sd_counts": list(prior.coast_sd_counts),
-            "acquisitions": list(prior.acquisitions), "source": prior.source, "summary": summary}
 CONT_LAG_RIG_S = 0.040
 #: the continuous stage is identified by ML as identify does (refit without the rows where a gimbal
 #: rests in its count), by ML and by the paper's estimator on every row, all on the same telemetry
@@ -592,8 +621,8 @@ def rig_sequential_continuous_run(budget_s: float, first_s: float, seed: int) ->
 def print_continuous_rows(cont: dict, results: dict, args) -> None:
     ok = [r for r in cont["runs"] if "unreachable" not in r]
     ref = rig_summary(results[f"paper ×{len(fill_duration(paper_pattern(), RigLimits(), args.duration_s)) // 16} "
-                              f"({args.duration_s:g} s)"]["runs"], args.prior)
-    paper16 = rig_summary(list(results.values())[0]["runs"], args.prior)
+                              f"({args.duration_s:g} s)"]["runs"])
+    paper16 = rig_summary(list(results.values())[0]["runs"])
     print(f"\n{CONT_SEQ_NAME}: {len(ok)} runs (+{len(cont['runs']) - len(ok)} skipped), same hidden axes as above, "
           f"platform lag {1e3 * CONT_LAG_RIG_S:g} ms; no bound (correlated rows): reported sandwich sd instead\n")
     print("| pattern | acq s | rows used | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ | ML sd TTJ | ML sd STJ "
@@ -632,21 +661,18 @@ def _map(fn, jobs: list[tuple], processes: int) -> list:
 
 
 def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) -> None:
-    sm = {name: rig_summary(v["runs"], args.prior) for name, v in results.items()}
+    sm = {name: rig_summary(v["runs"]) for name, v in results.items()}
     seq = [v for k, v in results.items() if k.startswith("design: sequential")][0]["runs"]
     seq_ok = [r for r in seq if "unreachable" not in r]
     times = ", ".join(f"{k} {v:.1f} s" for k, v in extra["times"].items())
     times += f", second stage {np.median([r['design_s'] for r in seq_ok]):.1f} s (median)"
-    prior_text = (f"prior sd {EDGE_COAST_PRIOR_SD_COUNTS:.3f} count, built in, as identify" if args.prior is None else
-                  f"the rig's calibrated prior as identify --rig: sd {args.prior.coast_sd_counts[0]:.3f}, "
-                  f"{args.prior.coast_sd_counts[1]:.3f} count")
     nruns = {sm[k]["runs"] for k in sm}
     print(f"\nTruth {TRUTH_AXES} + U(±{RIG_JITTER_DEG:g}°) per run, SimRig(realtime=False, seed=k) + hil.acquire "
           f"(outward approach), budget "
           f"{args.duration_s:g} s, ROM DF,PF,INV,EV = {rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; runs per row "
           f"{sorted(nruns)}; wall time {wall_s / 60:.0f} min. Designs: ankle-ocp design defaults (edge-outward, spread "
           f"{EDGE_SPREAD_START_COUNTS:.3f} count); design times: {times}. Bound at the truth: edge-outward, rest "
-          f"offsets marginalised ({prior_text}), the twin's spread "
+          f"offsets marginalised (prior sd {EDGE_COAST_PRIOR_SD_COUNTS:.3f} count as identify), the twin's spread "
           f"per gimbal measured from each row's runs (second table); platform step/√12.\n")
     print("| pattern | n | acq s | bound TTJ ° | bound STJ ° | paper-est TTJ | paper-est STJ | ML TTJ | ML STJ "
           "| paper/bound TTJ | paper/bound STJ | ML/bound TTJ | ML/bound STJ | beyond ROM ° (truth; sequential: "
@@ -692,71 +718,7 @@ def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) 
               f"  ({ref['bound'][0] / s['bound'][0]:.1f}x, {ref['bound'][1] / s['bound'][1]:.1f}x)")
     n = min(nruns)
     print(f"\nSampling error of an RMS over {n} runs of a 2-dof error: about ±{100 / math.sqrt(4 * n):.0f} %.")
-    print_repeatable_rest(results, args.prior)
-
-
-def repeatable_rest(runs: list[dict], prior: RestPrior | None) -> dict | None:
-    """ML's error predicted to first order from what the twin's errors really are, for a fixed pattern.
-
-    The bound treats every rest error as random and δ's prior as a random draw. On the twin neither
-    holds exactly: (1) a share of the rest error repeats from run to run at the same pose (the coast
-    depends on the move into the pose, the same on every run of a pattern): each pose's mean over the
-    runs of s·(reading − true) − δ; (2) δ itself is the twin's, the same in every run, while the prior
-    is centred elsewhere (built in: coast 0.25 count). Both are biases, the same in every run, so a
-    row's RMS is ≈ √(random² + bias²) and can sit above or below the bound by more than the sampling
-    error. Linearised ML (:func:`reading_influence`, :func:`rest_prior_pull`, identify's measurement
-    model of each run): random part from the within-pose spread and the platform's step/√12, bias
-    from (1) and (2). ``None`` for patterns that differ between runs (the sequential second stage)."""
-    ok = [r for r in runs if "unreachable" not in r and "failed" not in r["ml"]]
-    if len({len(r["poses"]) for r in ok}) != 1 or "n_first" in ok[0]:
-        return None
-    E = np.array([np.asarray(r["signs"]) * np.asarray(r["rest"]) - np.asarray(r["true_delta"]) for r in ok])
-    rep_c, within = E.mean(axis=0), E.std(axis=0, ddof=1)      # (n, 2) counts
-    base = EncoderModel.paper()
-    step, pstep = base.gimbal_step_deg, base.platform_step_deg
-    prior_delta = 0.5 - np.asarray((prior or BUILT_IN_PRIOR).coast_counts)
-    parts = {"rest": [], "prior": [], "random": [], "predicted": []}
-    for r in ok:
-        enc = with_rest_prior(EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=r["ml"]["spread"]), prior)
-        P, sg = np.asarray(r["poses"]), np.asarray(r["signs"])
-        L = reading_influence(r["axes"], P, enc)                       # (4, n, 3)
-        e = np.zeros((len(P), 3))
-        e[:, :2] = sg * rep_c * step
-        b_rest = L.reshape(4, -1) @ np.radians(e).ravel()
-        b_prior = rest_prior_pull(r["axes"], P, enc) @ np.radians((prior_delta - np.asarray(r["true_delta"])) * step)
-        sd = np.column_stack([within * step, np.full(len(P), pstep / math.sqrt(12.0))])   # (n, 3) deg
-        Ls = L * np.radians(sd)[None]
-        C = np.einsum("anr,bnr->ab", Ls, Ls)
-        b = b_rest + b_prior
-        parts["rest"].append(np.square(axis_errors_deg(b_rest, r["axes"])))
-        parts["prior"].append(np.square(axis_errors_deg(b_prior, r["axes"])))
-        parts["random"].append(np.degrees(np.sqrt(axis_variances(C, np.radians(r["axes"])))) ** 2)
-        parts["predicted"].append(np.degrees(np.sqrt(axis_variances(C + np.outer(b, b), np.radians(r["axes"])))) ** 2)
-    out = {k: np.sqrt(np.mean(v, axis=0)) for k, v in parts.items()}
-    return {**out, "repeat_counts": np.sqrt(np.mean(rep_c ** 2, axis=0)),
-            "within_counts": np.sqrt(np.mean(within ** 2, axis=0))}
-
-
-def print_repeatable_rest(results: dict, prior: RestPrior | None) -> None:
-    rows = {name: repeatable_rest(v["runs"], prior) for name, v in results.items()}
-    print("\nML's error predicted to first order from the twin's actual errors (fixed patterns): the rest error that "
-          "repeats at each pose from run to run (RMS over the poses, counts) and its spread within a pose, the axis "
-          "bias of that repeatable part and of δ's prior mean against the twin's δ, the random part (within-pose "
-          "spread, platform step/√12), and the prediction √(random² + bias²) against ML:\n")
-    print("| pattern | repeatable ψ, θ | within ψ, θ | bias: repeatable rest TTJ / STJ ° | bias: δ prior mean TTJ / STJ ° "
-          "| random TTJ / STJ ° | predicted TTJ / STJ ° | ML RMS TTJ / STJ ° | ML / predicted TTJ, STJ |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name, d in rows.items():
-        if d is None:
-            continue
-        s = rig_summary(results[name]["runs"], prior)["ml"]
-        ml, se = s["rms"], s["rms_rel_se"]
-        print(f"| {name} | {d['repeat_counts'][0]:.3f}, {d['repeat_counts'][1]:.3f} "
-              f"| {d['within_counts'][0]:.3f}, {d['within_counts'][1]:.3f} | {d['rest'][0]:.3f} / {d['rest'][1]:.3f} "
-              f"| {d['prior'][0]:.3f} / {d['prior'][1]:.3f} | {d['random'][0]:.3f} / {d['random'][1]:.3f} "
-              f"| {d['predicted'][0]:.3f} / {d['predicted'][1]:.3f} | {ml[0]:.3f} / {ml[1]:.3f} "
-              f"| {ml[0] / d['predicted'][0]:.2f} ± {se[0] * ml[0] / d['predicted'][0]:.2f}, "
-              f"{ml[1] / d['predicted'][1]:.2f} ± {se[1] * ml[1] / d['predicted'][1]:.2f} |")
+    print_repeatable_rest(results)
 
 
 def rom_tradeoff_main(args) -> None:
@@ -811,10 +773,6 @@ def main() -> None:
     ap.add_argument("--save", default=None, help="write the per-run results (JSON) after each row")
     ap.add_argument("--load", default=None, help="reuse the rows of a --save file (only print)")
     ap.add_argument("--duration-s", type=float, default=60.0)
-    ap.add_argument("--rest-prior", choices=("built-in", "calibrated"), default="built-in",
-                    help="coast prior of identify and the designs: built in (identify without --rig), or the rig "
-                         "calibrated first from --calibration-runs other sequential runs (identify --rig)")
-    ap.add_argument("--calibration-runs", type=int, default=10, help="--rest-prior calibrated: runs (default 10)")
     ap.add_argument("--quick", action="store_true", help="10 runs per row (offline: 10 trials, 5 sequential)")
     ap.add_argument("--offline", action="store_true",
                     help="the offline table instead: simulated sessions, uniform quantisation (isolates the estimator)")

@@ -83,9 +83,10 @@ class EncoderModel:
     edge_coast_counts: float = EDGE_COAST_COUNTS
     edge_coast_sd_counts: float = EDGE_COAST_SD_COUNTS
     #: what ``identify`` and the bound assume of each gimbal's coast (ψ, θ) before the session:
-    #: Gaussian prior, mean and sd in counts. Built in: uniform over the half count past the edge
-    #: (``EDGE_COAST_PRIOR_*``); a rig calibrated with ``ankle-ocp calibrate-rest`` has its own
-    #: (``[servo_rest]`` in RIG.toml, :mod:`hil.rest_calibration`)
+    #: Gaussian prior, mean and sd in counts; by default uniform over the half count past the edge
+    #: (``EDGE_COAST_PRIOR_*``). A prior pooled per rig from earlier sessions was tried and did not
+    #: help on the twin (benchmarks/README.md, "design": δ_ψ is not separable from the axes in any
+    #: pattern, and a tight δ_θ prior made the sequential STJ sd over-confident)
     coast_prior_counts: tuple[float, float] = (EDGE_COAST_PRIOR_COUNTS, EDGE_COAST_PRIOR_COUNTS)
     coast_prior_sd_counts: tuple[float, float] = (EDGE_COAST_PRIOR_SD_COUNTS, EDGE_COAST_PRIOR_SD_COUNTS)
     #: where that prior comes from (recorded in the model JSON)

@@ -34,10 +34,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continuous session: fit every row, also those where a gimbal waits in its count "
                         "(default: refit without them when enough rows remain and they determine the axes "
                         "about as well; their rest error is poorly modelled)")
-    p.add_argument("--rig", default=None,
-                   help="RIG.toml of the rig the session was recorded on: its [servo_rest] calibration "
-                        "(ankle-ocp calibrate-rest) is the prior of the gimbal rest offsets (default: built in, "
-                        "the coast anywhere in the half count past the entry edge)")
     p.add_argument("--side", choices=("right", "left"), default="right", help="which foot is in the rig")
     p.add_argument("--encoders", choices=("paper", "exact"), default="paper",
                    help="measurement model for the weights (default: the paper's encoders)")
@@ -72,12 +68,6 @@ def run(args: argparse.Namespace) -> int:
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
            else EncoderModel(None, None, noise_deg=args.noise_deg))
-    if args.rig is not None:
-        from hil.rest_calibration import load_rest_prior, with_rest_prior
-        from trajectories.limits import RigLimits
-
-        RigLimits.load(args.rig)       # the whole file is checked, not only its [servo_rest] table
-        enc = with_rest_prior(enc, load_rest_prior(args.rig))
     if acquisition_mode(session.comments) == CONTINUOUS:
         # every telemetry row of a sweep (acquire --continuous): platform lag estimated and compensated
         from ankle_ocp.errors import BadInput

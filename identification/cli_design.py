@@ -24,9 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "and the rig's range, fitting the time budget with jerk-limited moves.")
     p.add_argument("--rom", default="20,40,30,15",
                    help="patient range of motion DF,PF,INV,EV in degrees (default 20,40,30,15)")
-    p.add_argument("--rig", default=None,
-                   help="RIG.toml with the gimbal limits and, if calibrated (calibrate-rest), the rig's servo "
-                        "rest prior (default: built-in limits and prior)")
+    p.add_argument("--rig", default=None, help="RIG.toml with the gimbal limits (default: built-in limits)")
     p.add_argument("--duration-s", type=_float, default=60.0, help="acquisition time budget in s (default 60)")
     p.add_argument("--settle-s", type=_float, default=None, help="settle time at each pose in s (default 0.3)")
     p.add_argument("--min-spacing-deg", type=_float, default=None,
@@ -135,14 +133,11 @@ def run(args: argparse.Namespace) -> int:
         s1 = read_session(args.session)
         done = np.column_stack([s1.psi_deg, s1.theta_deg])
     rest = args.rest_model or (EncoderModel.for_session(s1.comments).rest if args.session else "edge-outward")
-    from hil.rest_calibration import describe_prior, load_rest_prior, with_rest_prior
-
-    enc = with_rest_prior(EncoderModel.paper(noise_deg=args.noise_deg, backlash_deg=args.backlash_deg, rest=rest,
-                                             **({"edge_coast_sd_counts": spread} if rest == "edge-outward" else {})),
-                          load_rest_prior(args.rig))
+    enc = EncoderModel.paper(noise_deg=args.noise_deg, backlash_deg=args.backlash_deg, rest=rest,
+                             **({"edge_coast_sd_counts": spread} if rest == "edge-outward" else {}))
     rest_line = ("measurement model: rest_model=edge-outward (acquire --approach outward): gimbal reading off by "
-                 f"s*delta_g (delta_g unknown per gimbal, marginalised; {describe_prior(enc)}) + spread "
-                 f"{spread:.3g} counts; platform step/sqrt(12)" if rest == "edge-outward" else
+                 f"s*delta_g (delta_g unknown per gimbal, marginalised) + spread {spread:.3g} counts; platform "
+                 "step/sqrt(12)" if rest == "edge-outward" else
                  "measurement model: rest_model=uniform: every reading uniform within its count (step/sqrt(12))")
     out = output_path(args.out, args.force, default_name="pattern.csv")
     kw = dict(encoders=enc, prior_kind=kind, settle_s=settle, min_spacing_deg=spacing, refine=not args.no_refine,

@@ -23,8 +23,7 @@ symbolic :func:`sample_information` is used numerically here and inside the desi
 approach produces).** Each gimbal reading is then off by ``sᵢ·δ_g + eᵢ``: sᵢ = ±1 the side the
 count was entered from (:meth:`EncoderModel.rest_signs`, +1 for a count ≥ 0), δ_g the rest offset
 of gimbal g (unknown, the same for every sample; ``identify`` estimates it with the axes, prior
-coast ``EncoderModel.coast_prior_counts`` ± ``coast_prior_sd_counts``: built in, or the rig's
-calibration) and eᵢ the spread around it,
+coast ``EncoderModel.coast_prior_counts`` ± ``coast_prior_sd_counts``) and eᵢ the spread around it,
 σ = ``edge_coast_sd_counts``·step (⊕ noise ⊕ play); the platform keeps step/√12. The two δ_g are
 shared nuisance unknowns, so the per-sample blocks are taken over (axes, δ_ψ, δ_θ) (6×6, αᵢ, βᵢ
 eliminated as above), summed, the δ prior added once, and δ eliminated by a second Schur
@@ -227,8 +226,8 @@ def rest_prior_information(encoders: EncoderModel, sd_counts: float | str | None
     """Prior information (rad⁻²) on the shared unknowns: 1/sd² on each δ_g, zero elsewhere.
 
     ``sd_counts="encoders"``: ``identify``'s prior, the one the encoder model carries
-    (``EncoderModel.coast_prior_sd_counts``: built in, the coast uniform over the half count past the
-    entry edge, or the rig's calibration); a number: that sd for both gimbals; ``None``: no prior
+    (``EncoderModel.coast_prior_sd_counts``: by default the coast uniform over the half count past the
+    entry edge); a number: that sd for both gimbals; ``None``: no prior
     (δ a pure nuisance). All zeros (4×4) without rest offsets."""
     p = shared_size(encoders)
     P = np.zeros((p, p))

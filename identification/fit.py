@@ -360,7 +360,7 @@ class _RestFit:
         self.enc, self.raw, self.side = enc, raw_deg, side
         self.step = enc.gimbal_step_deg
         self.signs = enc.rest_signs(raw_deg)
-        # prior of each gimbal's coast: built in, or the rig's calibration (calibrate-rest)
+        # prior of each gimbal's coast (the encoder model's: by default uniform over the half count)
         self.prior_delta_counts = 0.5 - np.asarray(enc.coast_prior_counts, float)
         self.prior_sd_counts = np.asarray(enc.coast_prior_sd_counts, float)
         self.enc_prior_source = enc.coast_prior_source

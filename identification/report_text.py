@@ -34,9 +34,10 @@ def summary(res: Identification, source: str = "") -> str:
     pr = rest.get("prior_coast_counts")
     if rest.get("estimated") and isinstance(pr, dict):
         coast = rest["coast_counts"] if rest.get("acquisitions", 1) > 1 else [rest["coast_counts"]]
-        lines.append("  gimbal rest coast (psi, theta) " + "; ".join(f"{c[0]:.3f}, {c[1]:.3f}" for c in coast)
-                     + f" counts past the entry edge; prior {pr['mean'][0]:.3f} +/- {pr['sd'][0]:.3f}, "
-                       f"{pr['mean'][1]:.3f} +/- {pr['sd'][1]:.3f} ({pr['source']})")
+        lines.append("  gimbal rest: coast (psi, theta) " + "; ".join(f"{c[0]:.2f}, {c[1]:.2f}" for c in coast)
+                     + f" counts past the entry edge, estimated (prior {pr['mean'][0]:.2f} +/- {pr['sd'][0]:.2f}"
+                     + ("" if pr["mean"][0] == pr["mean"][1] and pr["sd"][0] == pr["sd"][1]
+                        else f", {pr['mean'][1]:.2f} +/- {pr['sd'][1]:.2f}") + ")")
     if res.rms_position_mm is not None and res.lines:
         lines.append(f"  heel residual RMS {res.rms_position_mm:.3f} mm; chain length L1+L2 = {res.lines['chain_length_mm']:.2f} mm "
                      f"(<= d = {m.positions.d_mm:g} mm)")

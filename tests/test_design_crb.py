@@ -164,3 +164,24 @@ def test_rest_prior_pull_predicts_what_a_shifted_prior_mean_does_to_the_estimate
     got = fits[0.35] - fits[0.45]
     assert np.degrees(np.abs(pred)).max() > 0.01                     # a bias worth predicting
     assert np.allclose(got, pred, atol=0.03 * np.abs(pred).max()), (np.degrees(got), np.degrees(pred))
+
+
+def test_a_per_gimbal_rest_prior_reaches_the_bound_and_identify():
+    """The coast prior is part of the encoder model (per gimbal): the bound's prior information and
+    identify's recorded prior follow it, and a tighter prior lands between the wide prior and δ known."""
+    import math as _math
+    from dataclasses import replace as _replace
+
+    from hil.patterns import parse_pattern
+    from identification.fisher import crb, rest_prior_information
+
+    enc = EncoderModel.paper(rest="edge-outward")
+    tight = _replace(enc, coast_prior_counts=(0.35, 0.37), coast_prior_sd_counts=(0.03, 0.02))
+    step = _math.radians(enc.gimbal_step_deg)
+    P0, P1 = rest_prior_information(enc), rest_prior_information(tight)
+    assert P0[4, 4] == pytest.approx(1 / (EDGE_COAST_PRIOR_SD_COUNTS * step) ** 2)
+    assert P1[4, 4] == pytest.approx(1 / (0.03 * step) ** 2) and P1[5, 5] == pytest.approx(1 / (0.02 * step) ** 2)
+    pattern = parse_pattern("paper")
+    b0, b1, known = crb(AXES, pattern, enc), crb(AXES, pattern, tight), crb(AXES, pattern, enc, 0)
+    for a in ("ttj_sd_deg", "stj_sd_deg"):
+        assert getattr(known, a) < getattr(b1, a) < getattr(b0, a)

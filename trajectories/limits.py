@@ -123,13 +123,10 @@ class RigLimits:
         """From the ``[gimbal]`` table (or a dict with a ``gimbal`` key); missing keys take defaults."""
         if not isinstance(d, dict):
             raise BadInput("expected a table", file=source)
-        # [servo_rest] is the rig's rest calibration (hil.rest_calibration), not a limit
-        d = {k: v for k, v in d.items() if k != "servo_rest"}
         if "gimbal" in d:
             unknown_top = [k for k in d if k != "gimbal"]
             if unknown_top:
-                raise BadInput(f"unknown key {unknown_top[0]!r} (valid: [gimbal], [servo_rest])", file=source,
-                               where=unknown_top[0])
+                raise BadInput(f"unknown key {unknown_top[0]!r} (valid: [gimbal])", file=source, where=unknown_top[0])
             d = d["gimbal"]
             if not isinstance(d, dict):
                 raise BadInput("expected a [gimbal] table", file=source, where="gimbal")
