@@ -37,7 +37,11 @@ row's true reading errors, platform step/√12; the table gives its RMS over the
 
 A second table gives the reported sd (RMS/sd, share inside the 95 % cones), χ²/dof, the spread
 identify estimated and the twin's true one; a third the bound under other measurement models
-(δ known, δ without prior, uniform quantisation). ``--save``/``--load`` keep the per-run results.
+(δ known, δ without prior, uniform quantisation); a fourth (:func:`repeatable_rest`) ML's RMS
+predicted to first order from the twin's actual errors, the part of them that repeats at each pose
+from run to run and the δ prior's offset from the twin's coast included (fixed patterns without
+revisits). ML/bound carries its sampling error (±, from the spread of the squared errors).
+``--save``/``--load`` keep the per-run results (each sample's true reading errors included).
 
 ``--offline``: the earlier table, which isolates the estimator: offline sessions
 (``hil.simulate``) with uniform quantisation (σ = step/√12) and designs for that model.
