@@ -401,6 +401,53 @@ def crb_sessions(axes_deg, patterns_deg: list[np.ndarray], encoders: EncoderMode
     return Bound(math.degrees(math.sqrt(vt)), math.degrees(math.sqrt(vs)), C, n)
 
 
+def crb_at_rest_offsets(axes_deg, patterns_deg: list[np.ndarray] | np.ndarray, encoders: EncoderModel,
+                        true_offsets_counts, rest_prior_sd_counts: float | str | None = REST_PRIOR) -> Bound:
+    """Bound on the mean squared axis error of identify for a rig whose rest offsets δ are *fixed*
+    (``true_offsets_counts``: (ψ, θ) counts per session, or one pair for all), not drawn from the prior.
+
+    Why a second bound: :func:`crb` and :func:`crb_sessions` marginalise δ over its prior as if each
+    session drew its coast from it (a Bayesian bound: what a design should expect of an unknown rig).
+    A Monte-Carlo of one rig keeps δ fixed, and identify (ML in the readings, δ under its prior)
+    then trades the prior's variance for a bias: the prior pulls δ towards its mean by
+    ``H⁻¹P(μ − δ)``, the same in every run. For any estimator with that bias gradient the Cramér-Rao
+    bound of the covariance is ``H⁻¹ G H⁻¹`` (G the data information over axes and every session's δ,
+    the α_i, β_i eliminated; H = G + P), so its mean squared error is at least
+    ``H⁻¹ G H⁻¹ + b bᵀ``, b that bias; identify attains it to first order. It lies between the bound
+    with δ known (δ at the prior mean) and the Bayesian bound when the prior's sd covers the offset.
+    Uniform quantisation (no δ): the ordinary :func:`crb`."""
+    enc = encoders
+    pats = ([np.asarray(patterns_deg, float).reshape(-1, 2)] if not isinstance(patterns_deg, (list, tuple))
+            else [np.asarray(p, float).reshape(-1, 2) for p in patterns_deg])
+    if not uses_rest_offsets(enc):
+        return crb(axes_deg, np.vstack(pats), enc)
+    m = len(pats)
+    true = np.broadcast_to(np.asarray(true_offsets_counts, float).reshape(-1, 2), (m, 2))
+    k = 4 + 2 * m
+    G = np.zeros((k, k))
+    try:
+        for j, P in enumerate(pats):
+            Gj = joint_information(axes_deg, P, enc)
+            d = slice(4 + 2 * j, 6 + 2 * j)
+            G[:4, :4] += Gj[:4, :4]
+            G[:4, d], G[d, :4], G[d, d] = Gj[:4, 4:], Gj[4:, :4], Gj[4:, 4:]
+    except ChainError as exc:
+        raise SolverFailure(f"the pattern is not reachable for axes {tuple(axes_deg)}: {exc}") from None
+    Pd = rest_prior_information(enc, rest_prior_sd_counts)[4:, 4:]
+    Pm = np.kron(np.eye(m), Pd)
+    H = G.copy()
+    H[4:, 4:] += Pm
+    step = math.radians(enc.gimbal_step_deg)
+    prior_delta = 0.5 - np.asarray(enc.coast_prior_counts, float)
+    g = np.zeros(k)
+    g[4:] = Pm @ ((prior_delta[None, :] - true).ravel() * step)
+    Hi = np.linalg.inv(H)
+    b = (Hi @ g)[:4]
+    C = (Hi @ G @ Hi)[:4, :4] + np.outer(b, b)
+    vt, vs = axis_variances(C, np.radians(axes_deg))
+    return Bound(math.degrees(math.sqrt(vt)), math.degrees(math.sqrt(vs)), C, sum(len(p) for p in pats))
+
+
 def paper_estimator_sd(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None) -> tuple[float, float]:
     """Predicted RMS axis error of the paper's equal-weight Frobenius estimator (sandwich covariance).
 

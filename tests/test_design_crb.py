@@ -185,3 +185,35 @@ def test_a_per_gimbal_rest_prior_reaches_the_bound_and_identify():
     b0, b1, known = crb(AXES, pattern, enc), crb(AXES, pattern, tight), crb(AXES, pattern, enc, 0)
     for a in ("ttj_sd_deg", "stj_sd_deg"):
         assert getattr(known, a) < getattr(b1, a) < getattr(b0, a)
+
+
+def test_bound_at_fixed_rest_offsets_is_the_linearised_estimator_and_sits_between_known_and_bayesian():
+    """The bound for one rig (δ fixed, identify's prior pulling it towards the prior mean): built from
+    the Schur-eliminated information, it must equal the linearised estimator of the full problem
+    (random part L Σ Lᵀ from :func:`reading_influence`, bias from :func:`rest_prior_pull`), and with
+    δ at the prior mean it lies between δ known and the Bayesian (prior-marginalised) bound."""
+    import math as _math
+
+    from identification.fisher import axis_variances, crb_at_rest_offsets, reading_influence, rest_prior_pull
+
+    P = parse_pattern("paper")
+    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=0.02)
+    step = _math.radians(enc.gimbal_step_deg)
+    true = np.array([0.5 - 0.37, 0.5 - 0.30])                        # a rig coasting 0.37 / 0.30 count
+    b = crb_at_rest_offsets(AXES, P, enc, true)
+    L = reading_influence(AXES, P, enc).reshape(4, -1)
+    Sigma = np.diag(np.tile(np.radians(enc.sigma_deg()) ** 2, len(P)))
+    bias = rest_prior_pull(AXES, P, enc) @ ((0.5 - np.array(enc.coast_prior_counts) - true) * step)
+    C = L @ Sigma @ L.T + np.outer(bias, bias)
+    assert np.allclose(b.cov_rad2, C, rtol=1e-6, atol=1e-6 * np.abs(C).max())
+    vt, vs = axis_variances(C, np.radians(AXES))
+    assert b.ttj_sd_deg == pytest.approx(np.degrees(np.sqrt(vt)), rel=1e-6)
+    at_mean = crb_at_rest_offsets(AXES, P, enc, 0.5 - np.array(enc.coast_prior_counts))
+    known, bayes = crb(AXES, P, enc, 0), crb(AXES, P, enc)
+    for a in ("ttj_sd_deg", "stj_sd_deg"):
+        assert getattr(known, a) <= getattr(at_mean, a) * (1 + 1e-9) and getattr(at_mean, a) < getattr(bayes, a)
+    assert b.ttj_sd_deg > at_mean.ttj_sd_deg                         # the prior's pull costs accuracy
+    # two sessions, a δ pair each: with both at the prior mean, between δ known and crb_sessions
+    two = crb_at_rest_offsets(AXES, [P[:8], P[8:]], enc, 0.5 - np.array(enc.coast_prior_counts))
+    from identification.fisher import crb_sessions
+    assert two.ttj_sd_deg < crb_sessions(AXES, [P[:8], P[8:]], enc).ttj_sd_deg
