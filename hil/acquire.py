@@ -21,15 +21,20 @@ default ``approach="outward"`` therefore makes every sample the same kind of sam
 snapped to whole counts, and every gimbal that has to move goes first to a pre-pose
 ``PRE_COUNTS`` counts nearer neutral (from below for count 0), waits until it is steady, then takes
 one full-speed ruckig step of ``PRE_COUNTS`` counts outward into its count. The motor is then
-cut on entry and the gimbal coasts a consistent distance past the edge (0.37 ± 0.04 count on the
-twin, over ±15 % friction spread and several patterns). The telemetry tells which way each count
+cut on entry and the gimbal coasts a consistent distance past the edge (0.25 ± 0.013 count on the
+twin, over ±15 % friction spread and several patterns). The step is 6 counts (1.5°) long because a
+shorter one does not forget where the gimbal sat inside its pre-pose count: with 2 counts the coast
+on the twin was 0.37 ± 0.04 count, most of that spread repeating pose by pose in every run (a bias
+the fit cannot average away, benchmarks/README.md "design"); with 6 it is ±0.011 within a run, on
+the emulator (real firmware) the spread fell from 0.05–0.18 to 0.03–0.09 count. The telemetry tells which way each count
 was entered, so a gimbal that ended up entering from the other side is approached again (and
 flagged in a comment if it still does). The session says ``# servo_rest: edge-outward``;
 :meth:`hil.encoders.EncoderModel.for_session` reads it and ``identify`` estimates the rest offset
 of each gimbal (the coast differs between the twin, the emulator and a real rig) together with the
 axes, and the spread around it from the residuals, so the reported sd includes both. That costs one short extra move
-per pose (about +35..50 % acquisition time: 25 vs 18 s for the paper pattern) and makes the
-reported sd honest while cutting the axis error several-fold.
+per pose (about +50 % acquisition time: 27 vs 18 s for the paper pattern; ``ankle-ocp design``
+counts it in its time budget) and makes the reported sd honest while cutting the axis error
+several-fold.
 """
 from __future__ import annotations
 
@@ -53,7 +58,7 @@ APPROACHES = ("outward", "direct")
 #: what the session CSV says about where the gimbals rest (identify picks its measurement model by it)
 APPROACH_COMMENT = {"outward": REST_COMMENT["edge-outward"], "direct": REST_COMMENT["edge-direct"]}
 DEFAULT_APPROACH = "outward"
-PRE_COUNTS = 2                        #: outward approach: pre-pose this many counts on the neutral side
+PRE_COUNTS = 6                        #: outward approach: pre-pose this many counts on the neutral side
 PRE_SETTLE_MS = 40.0                  #: steady time asked of the pre-pose (no sample is taken there)
 
 

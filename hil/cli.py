@@ -87,7 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="stop-and-go: encoders must be steady this long before a sample is taken (default 150 ms)")
     a.add_argument("--approach", choices=("outward", "direct"), default=None,
                    help="outward (default): every gimbal enters its final count the same way (from a pre-pose "
-                        "two counts nearer neutral), so identify can model where it rests; direct: move straight "
+                        "six counts nearer neutral), so identify can model where it rests; direct: move straight "
                         "to each pose (faster, but the rest error then follows the pose order: biased axes)")
     _common(a)
     a.set_defaults(func=acquire_cmd)

@@ -15,13 +15,14 @@ near the *edge* of its count on the side it came from. Read as uniform, that is 
 ±0.4 count following the order of the poses: correlated errors that the fit partly absorbs
 (χ²/dof < 1) while they bias the axes (benchmarks/README.md, "rig acquisition": RMS axis error
 up to 6× the reported sd). ``hil.acquire`` therefore makes every gimbal enter its final count the
-same way (``approach="outward"``: from a pre-pose two counts nearer neutral, a full-speed
-2-count step; from below for count 0), writes ``# servo_rest: edge-outward`` into the session,
+same way (``approach="outward"``: from a pre-pose six counts nearer neutral, a full-speed
+6-count step; from below for count 0), writes ``# servo_rest: edge-outward`` into the session,
 and :meth:`EncoderModel.for_session` picks the matching model: the gimbal rests some coast past
 the entry edge, reading − true = s·δ_g with s = +1 for a count ≥ 0, −1 below
 (:meth:`EncoderModel.rest_signs`) and δ_g = (½ − coast_g)·step. How far it coasts is *not* a
-constant of the firmware: 0.37 ± 0.04 count on the twin (``EDGE_COAST_COUNTS``,
-``EDGE_COAST_SD_COUNTS``), 0.05..0.51 count on the emulator, something else on a real rig. So
+constant of the firmware: 0.25 ± 0.013 count on the twin with the 6-count final step
+(``EDGE_COAST_COUNTS``, ``EDGE_COAST_SD_COUNTS``; 0.37 ± 0.04 with the earlier 2-count step),
+0.15..0.28 ± 0.03..0.09 count on the emulator, something else on a real rig. So
 :func:`identification.fit.identify` estimates δ_ψ, δ_θ with the axes (prior: coast uniform over the
 half count past the edge, ``EDGE_COAST_PRIOR_*``) and the spread around it from the residuals; the
 twin's values are only the start and the benchmark's reference. :meth:`EncoderModel.rest_offset_deg`
@@ -46,11 +47,14 @@ REST_COMMENT = {
     "edge-direct": "servo_rest: edge-direct (each gimbal rests at the edge of its final count on whichever side "
                    "its last move came from; the side is not recorded)",
 }
-#: firmware rest with the outward approach, measured on the twin (SimRig, friction ±15 %, see
+#: firmware rest with the outward approach (``hil.acquire.PRE_COUNTS`` = 6-count final step),
+#: measured on the twin (SimRig, friction ±15 %, 24 acquisitions of four patterns, see
 #: benchmarks/README.md "rig acquisition"): the gimbal coasts this far into its count past the
-#: entry edge after the motor is switched off (mean, and spread as a standard deviation), in counts
-EDGE_COAST_COUNTS = 0.37
-EDGE_COAST_SD_COUNTS = 0.04
+#: entry edge after the motor is switched off (mean, and spread as a standard deviation), in counts.
+#: That the mean equals the prior's (``EDGE_COAST_PRIOR_COUNTS``) is the twin's luck, not a
+#: calibration: the prior was set before, as the middle of the half count the gimbal can rest in
+EDGE_COAST_COUNTS = 0.25
+EDGE_COAST_SD_COUNTS = 0.013
 #: what ``identify`` assumes before it has estimated them (the coast is *not* taken as known: the
 #: emulator's firmware + plant coasts 0.05..0.51 count, a real rig its own): the start of the
 #: per-gimbal rest offset (the twin's coast) and a conservative start of the spread, uniform over

@@ -3,7 +3,7 @@
 spread), hidden axes and sub-count shift of the pattern: the empirical RMS axis error must match
 the mean predicted ``sd_deg`` and most true axes must lie inside the 95 % cones. The rest offset
 past the entry edge is estimated per gimbal by ``identify`` (not assumed), so its mean must come
-out near the twin's coast (0.37 count) where the pattern pins it.
+out near the twin's coast (0.25 count) where the pattern pins it, with an sd well inside the prior's.
 
 Tolerance: with 16 runs the RMS of a 2-D error has a sampling spread of about ±13 % (1 σ), and the
 paper pattern's sd itself is scaled by χ²/dof over only 12 degrees of freedom, so ±35 % is the
@@ -37,6 +37,7 @@ def _run(seed: int, pattern: np.ndarray) -> dict:
     truth = PatientModel(*axes)
     f = res.model.extra["fit"]
     return {"rest": f["weights"]["rest"]["model"], "coast": f["weights"]["rest"].get("coast_counts"),
+            "coast_sd": f["weights"]["rest"].get("offset_sd_counts"),
             "chi2dof": f["chi2"] / f["dof"], "comments": s.comments,
             "err": (axis_angle_between_deg(res.model.ttj_axis(), truth.ttj_axis()),
                     axis_angle_between_deg(res.model.stj_axis(), truth.stj_axis())),
@@ -49,10 +50,12 @@ def test_rig_acquired_uncertainty_is_calibrated():
     runs = [_run(seed, pattern) for seed in range(RUNS)]
     assert all(REST_COMMENT["edge-outward"] in r["comments"] for r in runs)
     assert all(r["rest"] == "edge-outward" for r in runs)
-    # estimated per gimbal, not assumed: θ is pinned by the data (twin: 0.37); the paper pattern
-    # pins ψ's offset only weakly (sd ≈ 0.14 count), so it stays near the prior (0.25 ± 0.14)
+    # estimated per gimbal, not assumed: θ is pinned by the data (twin: 0.25, sd < 0.06 count, a
+    # fraction of the prior's 0.144); the paper pattern pins ψ's offset only weakly (sd ≈ 0.14
+    # count), so it stays near the prior (0.25 ± 0.14)
     coast = np.array([r["coast"] for r in runs]).mean(axis=0)
-    assert abs(coast[1] - 0.37) < 0.08 and 0.1 < coast[0] < 0.5, coast
+    assert abs(coast[1] - 0.25) < 0.05 and 0.1 < coast[0] < 0.4, coast
+    assert np.mean([r["coast_sd"][1] for r in runs]) < 0.06
     err = np.array([r["err"] for r in runs])
     sd = np.array([r["sd"] for r in runs])
     ci = np.array([r["ci"] for r in runs])
@@ -73,9 +76,9 @@ def test_session_names_its_rest_model():
     assert EncoderModel.for_session([REST_COMMENT["edge-direct"]]).rest == "uniform"
     assert EncoderModel.for_session([]).rest == "uniform"             # simulated and older sessions
     enc = EncoderModel.for_session([REST_COMMENT["edge-outward"]])
-    # a gimbal entering count 8 from below rests 0.37 count past the edge at 7.5: true 7.87 counts
+    # a gimbal entering count 8 from below rests 0.25 count past the edge at 7.5: true 7.75 counts
     off = enc.rest_offset_deg(np.array([[2.0, -2.0, 1.0], [0.0, 0.0, 0.0]]))
-    assert np.allclose(off[:, :2] / 0.25, [[0.13, -0.13], [0.13, 0.13]]) and np.all(off[:, 2] == 0)
+    assert np.allclose(off[:, :2] / 0.25, [[0.25, -0.25], [0.25, 0.25]]) and np.all(off[:, 2] == 0)
     assert enc.sigma_deg()[0] < EncoderModel.paper().sigma_deg()[0] / 5
 
 

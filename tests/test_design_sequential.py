@@ -60,7 +60,7 @@ def test_cli_two_stage_adds_the_first_session(tmp_path, capsys):
     assert tb < ta and sb < sa  # the first session's information is included
     P = parse_pattern(str(tmp_path / "b.csv"))
     assert rom_excess_deg(TRUTH, P, Rom()) <= 0.5  # within (or at) the truth's ROM
-    assert len(P) >= 20
+    assert len(P) >= 15                      # ~30 s of stop-and-go poses, each with its 1.5° final step
 
 
 def test_cli_session_without_model_is_bad_input(tmp_path, capsys):
