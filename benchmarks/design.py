@@ -2,7 +2,7 @@
 
 Every pattern gets the same acquisition budget (default 60 s) of stop-and-go acquisition with the
 paper's encoders (1440/1440/4096 counts per rev): ruckig jerk-limited moves at the default RIG
-limits, ``hil.acquire``'s outward approach (a pre-pose two counts nearer neutral before every pose)
+limits, ``hil.acquire``'s outward approach (a pre-pose six counts nearer neutral before every pose)
 and a settle time of 0.3 s per pose, including the return to neutral.
 
 Default: **on the simulated rig.** Each run acquires the pattern with ``hil.acquire.acquire`` on
@@ -35,9 +35,12 @@ row's true reading errors, platform step/√12; the table gives its RMS over the
   computed here; its reported (sandwich) sd is compared instead, and how far the *path* (not only
   the poses) goes beyond the ROM.
 
-A second table gives the reported sd (RMS/sd, share inside the 95 % cones), χ²/dof, the spread
-identify estimated and the twin's true one; a third the bound under other measurement models
-(δ known, δ without prior, uniform quantisation); a fourth (:func:`repeatable_rest`) ML's RMS
+A second table sets ML against the bound *for this rig* (:func:`identification.fisher.crb_at_rest_offsets`):
+the Monte-Carlo keeps the twin's coast, so δ is fixed at each run's true offsets and identify's prior on
+it is a bias (its pull towards the prior mean), not a random draw as in the main table's bound. A third
+gives the reported sd (RMS/sd, share inside the 95 % cones), χ²/dof, the spread
+identify estimated and the twin's true one; a fourth the bound under other measurement models
+(δ known, δ without prior, uniform quantisation); a fifth (:func:`repeatable_rest`) ML's RMS
 predicted to first order from the twin's actual errors, the part of them that repeats at each pose
 from run to run and the δ prior's offset from the twin's coast included (fixed patterns without
 revisits). ML/bound carries its sampling error (±, from the spread of the squared errors).
@@ -88,7 +91,8 @@ from hil.simulate import simulate_session
 from hil.twin import ClosedChain
 from identification.design import (Rom, design, fill_duration, largest_grid, population_rom_excess, rom_excess_deg,
                                    schedule)
-from identification.fisher import (REST_PRIOR, axis_errors_deg, axis_variances, crb, crb_sessions, reading_influence,
+from identification.fisher import (REST_PRIOR, axis_errors_deg, axis_variances, crb, crb_at_rest_offsets, crb_sessions,
+                                    reading_influence,
                                    rest_prior_pull)
 from identification.fit import identify
 from identification.sequential import redesign
@@ -397,7 +401,8 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
     s = combine_sessions([s1, s2], ["first stage", "second stage"])   # a rest-offset pair per stage
     both = {"session": s, "rest": np.vstack([a1["rest"], a2["rest"]]), "t_s": a1["t_s"] + a2["t_s"]}
     return {"axes": axes, **_acquired(both), **_identify_all(s, truth), "design_s": t_design, "n_first": s1.n,
-            "first_err": list(errors(id1, truth))}
+            "first_err": list(errors(id1, truth)),
+            "true_delta_sessions": [rest_spread(a1["rest"], s1)[0].tolist(), rest_spread(a2["rest"], s2)[0].tolist()]}
 
 
 def rig_spread(runs: list[dict]) -> np.ndarray:
@@ -429,6 +434,19 @@ def rig_summary(runs: list[dict]) -> dict:
                 b = crb(r["axes"], P, e, rest_prior_sd_counts=pr)
             b2.append((b.ttj_sd_deg ** 2, b.stj_sd_deg ** 2))
         out[key] = np.sqrt(np.mean(b2, axis=0))
+    # the bound for this rig: δ fixed at each run's true offsets (the twin's coast), identify's prior
+    # pulling towards its mean (crb_at_rest_offsets: the Monte-Carlo keeps the rig, so the prior's sd
+    # is not a random draw here but a bias, and its variance is traded for it)
+    b2 = []
+    for r in ok:
+        P = np.asarray(r["poses"])
+        if "n_first" in r:
+            pats, true = [P[:r["n_first"]], P[r["n_first"]:]], r.get("true_delta_sessions", [r["true_delta"]] * 2)
+        else:
+            pats, true = P, r["true_delta"]
+        b = crb_at_rest_offsets(r["axes"], pats, enc, true)
+        b2.append((b.ttj_sd_deg ** 2, b.stj_sd_deg ** 2))
+    out["bound_rig"] = np.sqrt(np.mean(b2, axis=0))
     for est in ("ml", "paper"):
         good = [r[est] for r in ok if "failed" not in r[est]]
         err, sd, ci = (np.array([g[f] for g in good]) for f in ("err", "sd", "ci"))
@@ -559,7 +577,13 @@ def rig_main(args) -> None:
     if args.load:
         saved = json.loads(Path(args.load).read_text())
     results = {}
+
+    def wanted(name: str) -> bool:
+        return not args.rows or any(key in name for key in args.rows)
+
     for name, P in pats:
+        if not wanted(name):
+            continue
         if name in saved:
             results[name] = saved[name]
         else:
@@ -571,21 +595,24 @@ def rig_main(args) -> None:
         if args.save:
             Path(args.save).write_text(json.dumps(results))
     seq_name = f"design: sequential, {args.first_s:g} s safe + re-optimised (default workflow)"
-    if seq_name in saved:
+    if not wanted(seq_name):
+        pass
+    elif seq_name in saved:
         results[seq_name] = saved[seq_name]
     else:
         t0 = time.perf_counter()
         runs = _map(rig_sequential_run, [(first, rom, lim, T, args.seed0 + k) for k in range(args.seq_runs)],
                     args.processes)
         results[seq_name] = {"runs": runs, "pop_inside": math.nan, "wall_s": time.perf_counter() - t0}
-    # each run's second stage was designed for that run's hidden foot: its ROM excess is for its own axes
-    results[seq_name]["beyond_rom"] = max(rom_excess_deg(r["axes"], np.asarray(r["poses"]), rom)
-                                          for r in results[seq_name]["runs"] if "unreachable" not in r)
-    print(f"  done {seq_name} ({results[seq_name]['wall_s']:.0f} s)", flush=True)
-    if args.save:
-        Path(args.save).write_text(json.dumps(results))
+    if seq_name in results:
+        # each run's second stage was designed for that run's hidden foot: its ROM excess is for its own axes
+        results[seq_name]["beyond_rom"] = max(rom_excess_deg(r["axes"], np.asarray(r["poses"]), rom)
+                                              for r in results[seq_name]["runs"] if "unreachable" not in r)
+        print(f"  done {seq_name} ({results[seq_name]['wall_s']:.0f} s)", flush=True)
+        if args.save:
+            Path(args.save).write_text(json.dumps(results))
     cont = saved.get(CONT_SEQ_NAME)
-    if cont is None and args.cont_runs > 0:
+    if cont is None and args.cont_runs > 0 and wanted(CONT_SEQ_NAME):
         t0 = time.perf_counter()
         cont = {"runs": _map(rig_sequential_continuous_run, [(T, args.first_s, args.seed0 + k)
                                                              for k in range(args.cont_runs)], args.processes),
@@ -666,10 +693,11 @@ def _map(fn, jobs: list[tuple], processes: int) -> list:
 
 def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) -> None:
     sm = {name: rig_summary(v["runs"]) for name, v in results.items()}
-    seq = [v for k, v in results.items() if k.startswith("design: sequential")][0]["runs"]
-    seq_ok = [r for r in seq if "unreachable" not in r]
+    seq = [v for k, v in results.items() if k.startswith("design: sequential")]
+    seq_ok = [r for r in seq[0]["runs"] if "unreachable" not in r] if seq else []
     times = ", ".join(f"{k} {v:.1f} s" for k, v in extra["times"].items())
-    times += f", second stage {np.median([r['design_s'] for r in seq_ok]):.1f} s (median)"
+    if seq_ok:
+        times += f", second stage {np.median([r['design_s'] for r in seq_ok]):.1f} s (median)"
     nruns = {sm[k]["runs"] for k in sm}
     print(f"\nTruth {TRUTH_AXES} + U(±{RIG_JITTER_DEG:g}°) per run, SimRig(realtime=False, seed=k) + hil.acquire "
           f"(outward approach), budget "
@@ -691,6 +719,16 @@ def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) 
               f"| {ml[0]:.3f} | {ml[1]:.3f} | {pe[0] / b[0]:.2f} | {pe[1] / b[1]:.2f} "
               f"| {ml[0] / b[0]:.2f} ± {se[0] * ml[0] / b[0]:.2f} | {ml[1] / b[1]:.2f} ± {se[1] * ml[1] / b[1]:.2f} "
               f"| {results[name]['beyond_rom']:.1f} | {popt} |")
+    print("\nML against the bound for this rig (`fisher.crb_at_rest_offsets`): δ fixed at each run's true rest "
+          "offsets, as the Monte-Carlo keeps the twin's coast, and identify's prior pulling δ towards its mean (a "
+          "bias, the same in every run; the bound above instead counts the prior's sd as a random draw of the coast):\n")
+    print("| pattern | bound (prior marginalised) TTJ / STJ ° | bound for this rig TTJ / STJ ° | ML TTJ / STJ ° "
+          "| ML / bound for this rig TTJ | STJ |")
+    print("|---|---|---|---|---|---|")
+    for name, s in sm.items():
+        b, br, ml, se = s["bound"], s["bound_rig"], s["ml"]["rms"], s["ml"]["rms_rel_se"]
+        print(f"| {name} | {b[0]:.3f} / {b[1]:.3f} | {br[0]:.3f} / {br[1]:.3f} | {ml[0]:.3f} / {ml[1]:.3f} "
+              f"| {ml[0] / br[0]:.2f} ± {se[0] * ml[0] / br[0]:.2f} | {ml[1] / br[1]:.2f} ± {se[1] * ml[1] / br[1]:.2f} |")
     print("\nReported uncertainty (mean sd over the runs, RMS/sd, share of true axes inside the 95 % cones), "
           "χ²/dof, rest spread (counts) estimated by identify (ML) vs the twin's (true, per gimbal), rest "
           "offset δ (true, counts):\n")
@@ -771,6 +809,9 @@ def main() -> None:
     ap.add_argument("--seq-runs", type=int, default=None, help="rig runs of the sequential row (default --runs)")
     ap.add_argument("--first-s", type=float, default=15.0, help="first stage of the sequential row, s (default 15)")
     ap.add_argument("--seed0", type=int, default=0, help="first SimRig seed (default 0)")
+    ap.add_argument("--rows", action="append", default=[], metavar="TEXT",
+                    help="only the rows whose name contains TEXT (repeatable; e.g. --rows grid --rows nominal "
+                         "--seed0 100: a second, independent set of runs of those rows)")
     ap.add_argument("--cont-runs", type=int, default=30,
                     help="rig runs of the sequential row with a continuous second stage (default 30; 0: skip)")
     ap.add_argument("--processes", type=int, default=2, help="runs in parallel (default 2)")
