@@ -132,7 +132,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     The Jacobian is block-arrow: sample i's residual r_i depends on the shared s and its own q_i.
     With Aᵢ = ∂rᵢ/∂s, Bᵢ = ∂rᵢ/∂qᵢ, the nuisance q_i are eliminated exactly by the Schur complement
     ``S = Σ AᵢᵀAᵢ − AᵢᵀBᵢ(BᵢᵀBᵢ)⁻¹BᵢᵀAᵢ`` (the information about s that survives not knowing the
-    α_i, β_i). ML: ``Cov = ŝ²·S⁻¹``. Paper's estimator: ``Cov = ŝ²·S⁻¹(Σ GᵢΩᵢGᵢᵀ)S⁻¹`` with
+    α_i, β_i). ML: ``Cov = max(1, χ²/dof)·S⁻¹``. Paper's estimator: ``Cov = ŝ²·S⁻¹(Σ GᵢΩᵢGᵢᵀ)S⁻¹`` with
     ``Gᵢ = Aᵢᵀ − AᵢᵀBᵢ(BᵢᵀBᵢ)⁻¹Bᵢᵀ`` and Ωᵢ the residual covariance the encoder model implies;
     ŝ² is the residual variance, unbiased for either estimator (``E[rᵀr] = s²·tr((I − P)Ω)``).
     The two gauge freedoms of the hinge points make S singular; its pseudo-inverse gives the
@@ -217,7 +217,12 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
             e = len(extra_prior[0])
             M[k - e:, k - e:] += np.diag(1.0 / np.asarray(extra_prior[1], float) ** 2)
     if estimator == "ml":
-        s2 = chi2 / dof if (scale_by_residual and dof > 0) else 1.0
+        # scaled up when the data misfit more than the encoder model says (χ²/dof > 1), never down: with
+        # a handful of degrees of freedom χ²/dof < 1 is mostly chance (or a spread estimate on the
+        # safe side), and shrinking the sd by it made the paper pattern's 95 % cones cover 82-91 % on
+        # the twin (the Birge ratio / PDG scale factor convention; benchmarks/README.md "rig acquisition")
+        ratio = chi2 / dof if dof > 0 else 1.0
+        s2 = max(1.0, ratio) if scale_by_residual else 1.0
         cov = S_pinv @ M @ S_pinv if repeats else S_pinv
     else:
         cov = S_pinv @ M @ S_pinv
@@ -225,13 +230,14 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
                         + np.einsum("nmi,nij,nlj,nlm->", B, Hqq_inv, B, Om))
         expected = float(np.trace(Om.sum(axis=0))) - tr_P_Om
         s2 = float(np.sum(r * r)) / expected if (scale_by_residual and expected > 0) else 1.0
+        ratio = s2
     cov = s2 * cov
     ax_cov = S_pinv[:4, :4]
     try:
         min_info = float(np.linalg.eigvalsh(np.linalg.inv(ax_cov))[0]) if np.all(np.isfinite(ax_cov)) else 0.0
     except np.linalg.LinAlgError:
         min_info = 0.0
-    return {"cov": cov, "chi2": chi2, "dof": dof, "s2": s2, "residual_rot": r[:, :3],
+    return {"cov": cov, "chi2": chi2, "dof": dof, "s2": s2, "residual_ratio": ratio, "residual_rot": r[:, :3],
             "residual_pos": r[:, 3:] if lay.positions else None, "min_axis_information": min_info,
             "rank_deficit": int(np.sum(~good)) - (2 if lay.positions else 0),
             "step_shared": step_shared, "leverage": leverage}

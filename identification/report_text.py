@@ -15,7 +15,7 @@ def summary(res: Identification, source: str = "") -> str:
                  f"axis within {res.ci95_deg['stj']:.2f} deg (95%), sd {res.sd_deg['stj']:.2f} deg")
     fit = m.extra["fit"]
     lines.append(f"  residual RMS {res.rms_rotation_deg:.3f} deg per sample; chi2/dof = {fit['residual_variance_ratio']:.2f} "
-                 f"(1 means the encoders explain the misfit)")
+                 f"(1 means the encoders explain the misfit; the sd is scaled by sqrt(chi2/dof) above 1, never below)")
     acq = fit.get("acquisition") or {}
     if acq.get("mode") == "continuous":
         sd = acq.get("lag_sd_s")

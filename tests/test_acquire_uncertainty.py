@@ -50,12 +50,12 @@ def test_rig_acquired_uncertainty_is_calibrated():
     runs = [_run(seed, pattern) for seed in range(RUNS)]
     assert all(REST_COMMENT["edge-outward"] in r["comments"] for r in runs)
     assert all(r["rest"] == "edge-outward" for r in runs)
-    # estimated per gimbal, not assumed: θ is pinned by the data (twin: 0.25, sd < 0.06 count, a
+    # estimated per gimbal, not assumed: θ is pinned by the data (twin: 0.25, sd < 0.08 count, about
     # fraction of the prior's 0.144); the paper pattern pins ψ's offset only weakly (sd ≈ 0.14
     # count), so it stays near the prior (0.25 ± 0.14)
     coast = np.array([r["coast"] for r in runs]).mean(axis=0)
     assert abs(coast[1] - 0.25) < 0.05 and 0.1 < coast[0] < 0.4, coast
-    assert np.mean([r["coast_sd"][1] for r in runs]) < 0.06
+    assert np.mean([r["coast_sd"][1] for r in runs]) < 0.08    # data-driven: about half the prior sd
     err = np.array([r["err"] for r in runs])
     sd = np.array([r["sd"] for r in runs])
     ci = np.array([r["ci"] for r in runs])

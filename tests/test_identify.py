@@ -34,7 +34,9 @@ def test_exact_data_recovers_axes(axes):
     got = (m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg)
     assert np.allclose(got, axes, atol=1e-3), got
     assert res.solver_status == "Solve_Succeeded"
-    assert res.ci95_deg["ttj"] < 1e-3
+    # exact readings: χ²/dof ≈ 0 no longer shrinks the sd, which is then the exact model's floor
+    # σ = 1e-4 deg per reading mapped through the paper pattern (~0.0035 deg cone)
+    assert res.ci95_deg["ttj"] < 0.01
 
 
 @pytest.mark.parametrize("axes", PAPER_CASES)
