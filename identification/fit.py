@@ -344,9 +344,13 @@ class _RestFit:
     eliminated: the step of the joint problem) with a warm-started re-solve of the main NLP on the
     corrected readings. The spread of the rest position around the offset is not assumed either:
     it starts conservative (uniform over the half count past the edge) and is re-estimated each
-    iteration from the gimbal residuals, σ_g² ← σ_g²·Σr²/Σ(1 − h) (h: leverage, so the fitted
-    unknowns' share of the residual is not counted as spread), floored at
-    ``EDGE_SPREAD_FLOOR_COUNTS``; the platform keeps its quantisation σ. The reported covariance
+    iteration from the gimbal residuals by the moment equation E[Σr_g²] = Σr_g², where the
+    expectation accounts for the weights the fit used being wrong (:meth:`spread_from_residuals`;
+    the fitted unknowns' share of the residual is not counted as spread), with a secant step
+    against the re-weighting's feedback, floored at ``EDGE_SPREAD_FLOOR_COUNTS``; the platform keeps
+    its quantisation σ. (The earlier fixed point σ_g² ← σ_g²·Σr²/Σ(1 − h) converged at the rate of
+    the platform's share of the residual, ~0.8 per iteration, and stopped after 12 iterations at
+    0.03 count with the twin's spread at 0.013; now 3-8 iterations.) The reported covariance
     marginalises the axes over δ (two more unknowns, two fewer degrees of freedom). A session combined
     from several acquisitions (``Session.group``, e.g. the two stages of a sequential design) gets a
     pair δ_ψ, δ_θ per acquisition: the coast differs between runs of the same rig by more than the
@@ -403,30 +407,53 @@ class _RestFit:
         return ((self.delta_counts - self.prior_delta_counts).ravel() * to_rad,
                 np.tile(self.prior_sd_counts * to_rad, self.m))
 
+    def spread_from_residuals(self, cv: dict) -> float:
+        """Rest spread (counts) that makes the expected squared gimbal residuals equal the observed.
+
+        With d_g = (v + e_g)/σ_g² the ratio of the true to the assumed error variance of gimbal g
+        (v the spread variance sought, e_g the rest of its error variance, σ_g² what the fit used),
+        ``E[Σ r_g²] = Σ_g a_g·d_g + b`` (:func:`identification.information._residual_expectation`:
+        a_g what gimbal g's errors leave in the gimbal residuals, b the platform's, the heel's and
+        the prior's share), which is linear in v. Returns v in counts², unfloored: negative when
+        the residuals are smaller than the other errors alone explain."""
+        ex = cv["residual_expectation"]
+        T, tp = ex["T"], ex["t_prior"]
+        obs = float(np.sum(cv["residual_rot"][:, :2] ** 2))
+        a = T[:2, :2].sum(axis=0)
+        b = float(T[:2, 2:].sum() + tp[:2].sum())
+        e = np.maximum(self.extra2, 0.0)
+        s2 = self.sigma_rad[:2] ** 2
+        v = (obs - b - float(np.sum(a * e / s2))) / max(float(np.sum(a / s2)), 1e-300)
+        return v * (math.degrees(1.0) / self.step) ** 2
+
     def refine(self, x, heel, sigma_p, d_mm, estimator, lay):
         from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
 
         total, f, status = 0.0, math.nan, ""
         meas = self.corrected()
         k = len(_shared_index_count(lay))
+        prev = None                            # (spread² used, its estimate) of the previous iteration
         for it in range(self.MAX_ITER):
             p = pack_parameters(np.radians(meas), self.sigma_rad, heel, sigma_p, d_mm, estimator)
             cv = info.covariance(x, p, lay, estimator, np.radians(meas), self.sigma_rad,
                                  extra_jac=self.jacobian(x, lay, meas, self.sigma_rad, estimator),
-                                 extra_prior=self.prior())
+                                 extra_prior=self.prior(), variance_terms=estimator == "ml")
             d_step = (np.degrees(cv["step_shared"][k:k + 2 * self.m]) / self.step).reshape(self.m, 2)   # counts
-            # spread from the gimbal residuals, leverage-corrected (ML residual: reading errors / σ)
-            if estimator == "ml":
-                r, h = cv["residual_rot"][:, :2], cv["leverage"][:, :2]
-            else:
+            # the spread from the gimbal residuals (ML residual: reading errors / σ), in one step
+            if estimator != "ml":
                 p_ml = pack_parameters(np.radians(meas), self.sigma_rad, heel, sigma_p, d_mm, "ml")
-                cm = info.covariance(x, p_ml, lay, "ml", np.radians(meas), self.sigma_rad,
+                cv = info.covariance(x, p_ml, lay, "ml", np.radians(meas), self.sigma_rad,
                                      extra_jac=self.jacobian(x, lay, meas, self.sigma_rad, "ml"),
-                                     extra_prior=self.prior())
-                r, h = cm["residual_rot"][:, :2], cm["leverage"][:, :2]
-            ratio = float(np.sum(r ** 2) / max(np.sum(1.0 - h), 1e-9))
-            tot2 = self.sigma_rad[0] ** 2 * ratio - max(self.extra2[0], 0.0)
-            new_spread = max(math.degrees(math.sqrt(max(tot2, 0.0))) / self.step, EDGE_SPREAD_FLOOR_COUNTS)
+                                     extra_prior=self.prior(), variance_terms=True)
+            # the estimate depends on the weights it was made with (slope ~ −0.5 on some twin sessions:
+            # a damped oscillation); a secant step on v ↦ estimate(v) lands on the fixed point
+            v_used, v_est = self.spread_counts ** 2, self.spread_from_residuals(cv)
+            v_next = v_est
+            if prev is not None and abs(v_used - prev[0]) > 1e-12:
+                slope = float(np.clip((v_est - prev[1]) / (v_used - prev[0]), -0.95, 0.8))
+                v_next = v_used + (v_est - v_used) / (1.0 - slope)
+            prev = (v_used, v_est)
+            new_spread = max(math.sqrt(max(v_next, 0.0)), EDGE_SPREAD_FLOOR_COUNTS)
             done = np.max(np.abs(d_step)) < 1e-4 and abs(new_spread / self.spread_counts - 1) < 1e-3
             self.delta_counts = np.clip(self.delta_counts + d_step, -0.5, 0.5)
             self.spread_counts = new_spread

@@ -126,7 +126,8 @@ def measurement_jacobian(estimator: str) -> ca.Function:
 
 def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, meas_rad: np.ndarray,
                sigma_rad: np.ndarray, scale_by_residual: bool = True, extra_jac: np.ndarray | None = None,
-               extra_prior: tuple[np.ndarray, np.ndarray] | None = None, groups: np.ndarray | None = None) -> dict:
+               extra_prior: tuple[np.ndarray, np.ndarray] | None = None, groups: np.ndarray | None = None,
+               variance_terms: bool = False) -> dict:
     """Covariance of the shared unknowns (axis angles first, then ab, bc, cP), in O(n).
 
     The Jacobian is block-arrow: sample i's residual r_i depends on the shared s and its own q_i.
@@ -153,6 +154,10 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     ``S⁻¹(Σ_g (Σ_{i∈g} Gᵢ)Ωᵢ(Σ_{i∈g} Gᵢ)ᵀ + prior)S⁻¹`` (correlation 1 within a group; a
     conservative figure where the repeats differ a little). Without repeats this is the formula
     above.
+
+    ``variance_terms``: also return ``residual_expectation`` (see :func:`_residual_expectation`), what
+    each reading's error variance contributes to the expected squared residuals, for estimating
+    an error variance in one step rather than by a slow fixed-point iteration.
     """
     from identification.nlp import _shared_indices
     from identification.residuals import data_size, sample_residual_jacobians
@@ -200,6 +205,10 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     step_shared = -S_pinv @ grad_s
     leverage = (np.einsum("nmi,nij,nmj->nm", B, Hqq_inv, B)
                 + np.einsum("nkm,kj,njm->nm", G, S_pinv, G))
+    expect = None
+    if variance_terms:
+        P_prior = None if extra_prior is None else np.diag(1.0 / np.asarray(extra_prior[1], float) ** 2)
+        expect = _residual_expectation(B, Hqq_inv, G, S_pinv, P_prior)
     Om_inv = np.linalg.inv(Om)
     chi2 = float(np.einsum("ni,nij,nj->", r, Om_inv, r)) + prior_chi2
     n_par = k + 2 * n - (2 if lay.positions else 0)
@@ -240,4 +249,37 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     return {"cov": cov, "chi2": chi2, "dof": dof, "s2": s2, "residual_ratio": ratio, "residual_rot": r[:, :3],
             "residual_pos": r[:, 3:] if lay.positions else None, "min_axis_information": min_info,
             "rank_deficit": int(np.sum(~good)) - (2 if lay.positions else 0),
-            "step_shared": step_shared, "leverage": leverage}
+            "step_shared": step_shared, "leverage": leverage, "residual_expectation": expect}
+
+
+def _residual_expectation(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pinv: np.ndarray,
+                          P_prior: np.ndarray | None) -> dict:
+    """Expected squared whitened residuals when the readings' true error variances differ from the
+    weights used: ``E[Σᵢ r_ig²] = Σ_c T[g, c]·d_c + t_prior[g]`` with d_c = σ_true,c²/σ_used,c² for
+    residual entry c (linearised model, readings independent, prior pseudo-observations at d = 1).
+
+    Why: a variance component (the gimbals' rest spread) estimated by the fixed point
+    σ² ← σ²·Σr²/Σ(1 − h) converges at the rate of the *other* errors' share of the residual: with
+    the platform's quantisation dominating, ~0.8 per iteration on the twin, so 12 iterations left
+    it 2-3× too large and unconverged. Solving ``E[Σr_g²] = Σr_g²`` for σ_true² with these
+    coefficients (MINQUE / REML's moment equation) is exact for the linear model at the current
+    weights, so two or three re-weightings converge. With all d = 1, Σ_c T[g, c] + t_prior[g]
+    equals Σᵢ(1 − h_ig) (tested).
+
+    r = (I − H)ε with H = P_B + Gᵀ S⁺ G (block-arrow hat matrix), so per sample i
+    ``E[rᵢrᵢᵀ] = QᵢDᵢQᵢ − QᵢDᵢKᵢ − KᵢDᵢQᵢ + Gᵢᵀ S⁺ (Σⱼ GⱼDⱼGⱼᵀ + P) S⁺ Gᵢ`` with
+    Qᵢ = I − Bᵢ(BᵢᵀBᵢ)⁻¹Bᵢᵀ and Kᵢ = GᵢᵀS⁺Gᵢ."""
+    m = B.shape[1]
+    Q = np.eye(m)[None] - np.einsum("nmi,nij,nlj->nml", B, Hqq_inv, B)           # (n, m, m)
+    K = np.einsum("nkg,kj,njc->ngc", G, S_pinv, G)                               # (n, m, m)
+    T = np.einsum("ngc,ngc->gc", Q, Q) - 2.0 * np.einsum("ngc,ncg->gc", Q, K)
+    Mc = np.einsum("nkc,njc->ckj", G, G)                                         # Σᵢ Gᵢ[:, c] Gᵢ[:, c]ᵀ
+    SMS = np.einsum("ab,cbd,de->cae", S_pinv, Mc, S_pinv)                        # S⁺ M_c S⁺
+    T += np.einsum("cab,gba->gc", SMS, Mc)                                       # tr(S⁺M_cS⁺ M_g)
+    t_prior = np.zeros(m)
+    if P_prior is not None:
+        e = P_prior.shape[0]
+        Pf = np.zeros_like(S_pinv)
+        Pf[-e:, -e:] = P_prior
+        t_prior = np.einsum("ab,bd,gda->g", S_pinv @ Pf, S_pinv, Mc)
+    return {"T": T, "t_prior": t_prior}
