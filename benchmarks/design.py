@@ -540,6 +540,85 @@ def print_repeatable_rest(results: dict) -> None:
               f"{ml[1] / d['predicted'][1]:.2f} ± {se[1] * ml[1] / d['predicted'][1]:.2f} |")
 
 
+def linear_check(runs: list[dict]) -> dict | None:
+    """Each run's ML error against its first-order prediction L·e from *that run's* reading errors.
+
+    Why: if ML's axis error equals L·e (L = :func:`reading_influence` at the run's hidden axes, e the
+    twin's true reading errors of the run, the gimbals' corrected by the prior mean offset as identify
+    starts), the estimator is as efficient as the linearised ML, and any gap to the bound lies in the
+    errors themselves: in their variance (the bound takes the platform's as step²/12) or in
+    correlations between the poses (the bound takes them independent). The φ part is split that
+    way: the diagonal Σᵢ Lᵢ²eᵢ² (its mean against Σᵢ Lᵢ²/12) and the cross-pose rest Σ_{i≠j} LᵢLⱼeᵢeⱼ
+    (mean 0 if independent; ± its standard error over the runs). Rows of two sessions are skipped."""
+    ok = [r for r in runs if "unreachable" not in r and "failed" not in r.get("ml", {"failed": 1})
+          and "n_first" not in r and "rest_phi" in r]
+    if not ok:
+        return None
+    base = EncoderModel.paper()
+    step, pstep = math.radians(base.gimbal_step_deg), math.radians(base.platform_step_deg)
+    prior_delta = 0.5 - np.asarray(base.coast_prior_counts)
+    acc = {k: [] for k in ("ml", "lin", "mismatch", "gimbals", "gimbals_model", "phi_diag", "phi_cross",
+                           "phi_model")}
+    for r in ok:
+        ax = np.radians(r["axes"])
+        rest, sg = np.asarray(r["rest"]), np.asarray(r["signs"])
+        e_phi = np.asarray(r["rest_phi"]) * pstep
+        e_g = (rest - sg * prior_delta) * step
+        enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=r["ml"]["spread"])
+        L = reading_influence(r["axes"], np.asarray(r["poses"]) - rest * base.gimbal_step_deg, enc)
+
+        def var(d):     # (TTJ, STJ) squared tangent error of an axis-angle error vector d (rad²)
+            return np.array(axis_variances(np.outer(d, d), ax))
+
+        d_g = np.einsum("anc,nc->a", L[:, :, :2], e_g)
+        d_phi = L[:, :, 2] @ e_phi
+        ml = np.radians(np.asarray(r["ml"]["err"], float)) ** 2
+        acc["ml"].append(ml)
+        acc["lin"].append(var(d_g + d_phi))
+        acc["mismatch"].append(np.abs(np.sqrt(ml) - np.sqrt(var(d_g + d_phi))))
+        acc["gimbals"].append(var(d_g))
+        sp = np.asarray(r["true_spread"]) * step
+        b = np.einsum("anc,nc->a", L[:, :, :2], sg * (np.asarray(r["true_delta"]) - prior_delta) * step)
+        Cg = np.einsum("anc,c,bnc->ab", L[:, :, :2], sp ** 2, L[:, :, :2])
+        acc["gimbals_model"].append(np.array(axis_variances(Cg + np.outer(b, b), ax)))
+        per = np.array([axis_variances(np.outer(L[:, i, 2], L[:, i, 2]), ax) for i in range(L.shape[1])])  # (n, 2)
+        diag = (per * (e_phi ** 2)[:, None]).sum(axis=0)
+        acc["phi_diag"].append(diag)
+        acc["phi_cross"].append(var(d_phi) - diag)
+        acc["phi_model"].append(per.sum(axis=0) * pstep ** 2 / 12)
+    a = {k: np.array(v) for k, v in acc.items()}
+    n = len(ok)
+    rms = {k: np.degrees(np.sqrt(a[k].mean(axis=0))) for k in ("ml", "lin", "gimbals", "gimbals_model", "phi_model")}
+    phi_all = np.concatenate([np.asarray(r["rest_phi"]) for r in ok])
+    return {**rms, "runs": n, "max_mismatch": np.degrees(a["mismatch"].max(axis=0)),
+            "phi_diag": a["phi_diag"].mean(axis=0) / a["phi_model"].mean(axis=0),
+            "phi_cross": a["phi_cross"].mean(axis=0) / a["phi_model"].mean(axis=0),
+            "phi_cross_se": a["phi_cross"].std(axis=0, ddof=1) / math.sqrt(n) / a["phi_model"].mean(axis=0),
+            "phi_sd_counts": float(phi_all.std())}
+
+
+def print_linear_check(results: dict) -> None:
+    print("\nML against its first-order prediction L·e from each run's own reading errors (L: reading_influence at "
+          "the run's hidden axes): if they agree, ML is as good as the linearised estimator and what is left of the "
+          "gap to the bound lies in the twin's errors. Gimbals: their part of L·e against the spread and δ-prior "
+          "bias the bound for this rig has; platform φ: its variance part and its cross-pose part, each relative "
+          "to the bound's step²/12 independent (cross-pose 0 if the poses' errors are independent):\n")
+    print("| pattern | runs | ML RMS TTJ / STJ ° | L·e RMS | max per-run abs(ML − L·e) ° | gimbals' part / bound's ° "
+          "| φ variance part / bound's TTJ, STJ | φ cross-pose part / bound's TTJ, STJ | φ error sd (counts; "
+          "uniform 0.289) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, v in results.items():
+        d = linear_check(v["runs"])
+        if d is None:
+            continue
+        print(f"| {name} | {d['runs']} | {d['ml'][0]:.3f} / {d['ml'][1]:.3f} | {d['lin'][0]:.3f} / {d['lin'][1]:.3f} "
+              f"| {d['max_mismatch'][0]:.4f} / {d['max_mismatch'][1]:.4f} "
+              f"| {d['gimbals'][0]:.3f} / {d['gimbals_model'][0]:.3f}, {d['gimbals'][1]:.3f} / {d['gimbals_model'][1]:.3f} "
+              f"| {d['phi_diag'][0]:.3f}, {d['phi_diag'][1]:.3f} "
+              f"| {d['phi_cross'][0]:+.3f} ± {d['phi_cross_se'][0]:.3f}, {d['phi_cross'][1]:+.3f} ± "
+              f"{d['phi_cross_se'][1]:.3f} | {d['phi_sd_counts']:.3f} |")
+
+
 def rig_rows(args, rom: Rom, lim: RigLimits) -> tuple[list, dict]:
     """The patterns of the rig table and the design times (designs with ``ankle-ocp design``'s defaults)."""
     T = args.duration_s
@@ -761,6 +840,7 @@ def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) 
     n = min(nruns)
     print(f"\nSampling error of an RMS over {n} runs of a 2-dof error: about ±{100 / math.sqrt(4 * n):.0f} %.")
     print_repeatable_rest(results)
+    print_linear_check(results)
 
 
 def rom_tradeoff_main(args) -> None:
