@@ -9,7 +9,7 @@ from ankle_ocp.cliutil import non_negative, output_path, positive
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("identify", help="identify the TTJ and STJ axes from a session CSV",
                        description="Fit the two-hinge ankle model to every sample at once (CasADi + Ipopt) "
-                                   "and write the model JSON with 95%% confidence cones.")
+                                   "and write the model JSON with 95 % confidence cones.")
     p.add_argument("session", nargs="+",
                    help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
                         "says '# acquisition: continuous' (acquire --continuous) gets the platform "
