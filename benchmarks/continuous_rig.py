@@ -72,7 +72,7 @@ def design_pattern(path: Path | None, budget_s: float) -> Path:
         out.parent.mkdir(parents=True, exist_ok=True)
         print(f"  generating {out} (ankle-ocp design --one-shot)", file=sys.stderr, flush=True)
         subprocess.run([sys.executable, "-m", "ankle_ocp", "design", "--duration-s", f"{budget_s:g}", "--one-shot",
-                        "--out", str(out)], check=True, stdout=subprocess.DEVNULL)
+                        "--out", str(out), "--force"], check=True, stdout=subprocess.DEVNULL)
     return out
 
 
