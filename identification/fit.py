@@ -350,7 +350,9 @@ class _RestFit:
     against the re-weighting's feedback, floored at ``EDGE_SPREAD_FLOOR_COUNTS``; the platform keeps
     its quantisation σ. (The earlier fixed point σ_g² ← σ_g²·Σr²/Σ(1 − h) converged at the rate of
     the platform's share of the residual, ~0.8 per iteration, and stopped after 12 iterations at
-    0.03 count with the twin's spread at 0.013; now 3-8 iterations.) The reported covariance
+    0.03 count with the twin's spread at 0.013; now 3-8 iterations.) With the paper's estimator the
+    spread comes from its own residuals, E[rᵀr] = tr((I − P)Ω) (an orthogonal projection), linear in
+    the readings' variances. The reported covariance
     marginalises the axes over δ (two more unknowns, two fewer degrees of freedom). A session combined
     from several acquisitions (``Session.group``, e.g. the two stages of a sequential design) gets a
     pair δ_ψ, δ_θ per acquisition: the coast differs between runs of the same rig by more than the
@@ -358,6 +360,8 @@ class _RestFit:
     the reported sd too small."""
 
     MAX_ITER = 12
+    TOL_DELTA_COUNTS = 1e-3
+    TOL_SPREAD = 1e-2
 
     def __init__(self, enc: EncoderModel, raw_deg: np.ndarray, side: str = "right", group: np.ndarray | None = None):
         from hil.encoders import EDGE_SPREAD_START_COUNTS
@@ -417,14 +421,24 @@ class _RestFit:
         the prior's share), which is linear in v. Returns v in counts², unfloored: negative when
         the residuals are smaller than the other errors alone explain."""
         ex = cv["residual_expectation"]
+        to_counts2 = (math.degrees(1.0) / self.step) ** 2
+        e = np.maximum(self.extra2, 0.0)
+        if "paper_per_variance" in ex:
+            # the paper's estimator: its own residuals, E[Σr²] = Σ_c a_c·σ_c² + heel part (a_c per unit
+            # variance of reading c; gimbal variance v + e_g, platform its quantisation). Estimating the
+            # spread from ML-whitened residuals at the *paper's* solution instead made the loop cycle
+            # (0.02 → 0.89 → 0.62 count on an emulator session)
+            a = ex["paper_per_variance"]
+            v = ((ex["paper_sum_r2"] - ex["paper_other"] - a[2] * self.sigma_rad[2] ** 2 - float(np.sum(a[:2] * e)))
+                 / max(float(np.sum(a[:2])), 1e-300))
+            return v * to_counts2
         T, tp = ex["T"], ex["t_prior"]
         obs = float(np.sum(cv["residual_rot"][:, :2] ** 2))
         a = T[:2, :2].sum(axis=0)
         b = float(T[:2, 2:].sum() + tp[:2].sum())
-        e = np.maximum(self.extra2, 0.0)
         s2 = self.sigma_rad[:2] ** 2
         v = (obs - b - float(np.sum(a * e / s2))) / max(float(np.sum(a / s2)), 1e-300)
-        return v * (math.degrees(1.0) / self.step) ** 2
+        return v * to_counts2
 
     def refine(self, x, heel, sigma_p, d_mm, estimator, lay):
         from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
@@ -437,14 +451,8 @@ class _RestFit:
             p = pack_parameters(np.radians(meas), self.sigma_rad, heel, sigma_p, d_mm, estimator)
             cv = info.covariance(x, p, lay, estimator, np.radians(meas), self.sigma_rad,
                                  extra_jac=self.jacobian(x, lay, meas, self.sigma_rad, estimator),
-                                 extra_prior=self.prior(), variance_terms=estimator == "ml")
+                                 extra_prior=self.prior(), variance_terms=True)
             d_step = (np.degrees(cv["step_shared"][k:k + 2 * self.m]) / self.step).reshape(self.m, 2)   # counts
-            # the spread from the gimbal residuals (ML residual: reading errors / σ), in one step
-            if estimator != "ml":
-                p_ml = pack_parameters(np.radians(meas), self.sigma_rad, heel, sigma_p, d_mm, "ml")
-                cv = info.covariance(x, p_ml, lay, "ml", np.radians(meas), self.sigma_rad,
-                                     extra_jac=self.jacobian(x, lay, meas, self.sigma_rad, "ml"),
-                                     extra_prior=self.prior(), variance_terms=True)
             # the estimate depends on the weights it was made with (slope ~ −0.5 on some twin sessions:
             # a damped oscillation); a secant step on v ↦ estimate(v) lands on the fixed point
             v_used, v_est = self.spread_counts ** 2, self.spread_from_residuals(cv)
@@ -454,7 +462,10 @@ class _RestFit:
                 v_next = v_used + (v_est - v_used) / (1.0 - slope)
             prev = (v_used, v_est)
             new_spread = max(math.sqrt(max(v_next, 0.0)), EDGE_SPREAD_FLOOR_COUNTS)
-            done = np.max(np.abs(d_step)) < 1e-4 and abs(new_spread / self.spread_counts - 1) < 1e-3
+            # converged when δ moves by < 0.001 count (its sd is 0.05-0.14) and the spread by < 1 % (its own
+            # sampling error is tens of per cent): the paper estimator's loop, whose δ and spread are coupled
+            # through the prior's weight, otherwise crept on to 12 iterations on the emulator's sessions
+            done = np.max(np.abs(d_step)) < self.TOL_DELTA_COUNTS and abs(new_spread / self.spread_counts - 1) < self.TOL_SPREAD
             self.delta_counts = np.clip(self.delta_counts + d_step, -0.5, 0.5)
             self.spread_counts = new_spread
             self._set_sigma()

@@ -205,10 +205,33 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     step_shared = -S_pinv @ grad_s
     leverage = (np.einsum("nmi,nij,nmj->nm", B, Hqq_inv, B)
                 + np.einsum("nkm,kj,njm->nm", G, S_pinv, G))
+    def expected_sq(Oblocks: np.ndarray) -> float:
+        """E[rᵀr] of the residual of the unweighted fit when the readings' errors have covariance
+        blocks ``Oblocks`` (n, m, m): tr((I − P)Ω), P the fit's orthogonal projection."""
+        return float(np.trace(Oblocks.sum(axis=0))
+                     - np.einsum("kj,njm,nmk->", S_pinv, G @ Oblocks, G.transpose(0, 2, 1))
+                     - np.einsum("nmi,nij,nlj,nlm->", B, Hqq_inv, B, Oblocks))
+
     expect = None
-    if variance_terms:
+    if variance_terms and estimator == "ml":
         P_prior = None if extra_prior is None else np.diag(1.0 / np.asarray(extra_prior[1], float) ** 2)
         expect = _residual_expectation(B, Hqq_inv, G, S_pinv, P_prior)
+    elif variance_terms:
+        # paper's estimator: an orthogonal projection of its (equal-weight) residual, so
+        # E[rᵀr] = tr((I − P)Ω), linear in each reading's variance; per reading c, Ω_c = the blocks
+        # with that reading's variance alone (others 0), normalised as the fit's are
+        sr2 = float(np.sum(sigma_rad ** 2) / 3)
+        per = []
+        for c in range(3):
+            Oc = np.zeros((n, m, m))
+            for i, (psi, th, ph) in enumerate(meas_rad):
+                E = kin.encoder_directions(psi, th, ph)
+                Oc[i, :3, :3] = np.outer(E[:, c], E[:, c]) / sr2
+            per.append(expected_sq(Oc))
+        heel = np.zeros_like(Om)
+        heel[:, 3:, 3:] = Om[:, 3:, 3:]
+        expect = {"paper_per_variance": np.array(per), "paper_sum_r2": float(np.sum(r * r)),
+                  "paper_other": expected_sq(heel) if lay.positions else 0.0}
     Om_inv = np.linalg.inv(Om)
     chi2 = float(np.einsum("ni,nij,nj->", r, Om_inv, r)) + prior_chi2
     n_par = k + 2 * n - (2 if lay.positions else 0)
@@ -235,9 +258,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
         cov = S_pinv @ M @ S_pinv if repeats else S_pinv
     else:
         cov = S_pinv @ M @ S_pinv
-        tr_P_Om = float(np.einsum("kj,njm,nmk->", S_pinv, G @ Om, G.transpose(0, 2, 1))
-                        + np.einsum("nmi,nij,nlj,nlm->", B, Hqq_inv, B, Om))
-        expected = float(np.trace(Om.sum(axis=0))) - tr_P_Om
+        expected = expected_sq(Om)
         s2 = float(np.sum(r * r)) / expected if (scale_by_residual and expected > 0) else 1.0
         ratio = s2
     cov = s2 * cov

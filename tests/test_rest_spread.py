@@ -5,7 +5,8 @@ residuals. The old fixed point σ² ← σ²·Σr²/Σ(1 − h) converged at ~0.
 (the platform's quantisation dominates the residual) and stopped after 12 iterations 2-3× too
 large; the moment equation E[Σr_g²] = Σr_g² with the expected residual under mismatched weights
 is solved in one step. Checked here: the expectation against a dense hat matrix on random
-block-arrow Jacobians (with a prior), and that identify now converges in a few iterations."""
+block-arrow Jacobians (with a prior), and that identify (ML and the paper's estimator) now converges
+in a few iterations."""
 from __future__ import annotations
 
 import numpy as np
@@ -59,3 +60,8 @@ def test_identify_estimates_the_spread_in_a_few_iterations():
         assert rest["converged"] and rest["iterations"] <= 8, rest
         # below the conservative start (0.144), at or above the floor (0.02); 16 poses leave it noisy
         assert 0.02 <= rest["spread_sd_counts"] < 0.1, rest
+        # the paper's estimator estimates it from its own residuals (E[rᵀr] = tr((I − P)Ω)); from ML-whitened
+        # residuals at its solution the loop cycled on emulator sessions (0.02 → 0.89 → 0.62 count)
+        fit = identify(s, estimator="paper").model.extra["fit"]
+        assert fit["weights"]["rest"]["converged"] and fit["weights"]["rest"]["iterations"] <= 8, fit
+        assert abs(fit["residual_variance_ratio"] - 1.0) < 0.02 or fit["weights"]["rest"]["spread_sd_counts"] == 0.02
