@@ -412,7 +412,7 @@ class _RestFit:
                 np.tile(self.prior_sd_counts * to_rad, self.m))
 
     def spread_from_residuals(self, cv: dict) -> float:
-        """Rest spread (counts) that makes the expected squared gimbal residuals equal the observed.
+        """Rest spread variance (counts²) that makes the expected squared residuals equal the observed.
 
         With d_g = (v + e_g)/σ_g² the ratio of the true to the assumed error variance of gimbal g
         (v the spread variance sought, e_g the rest of its error variance, σ_g² what the fit used),
@@ -519,7 +519,7 @@ class _RestFit:
                 "prior_coast_counts": {"mean": (0.5 - self.prior_delta_counts).round(4).tolist(),
                                        "sd": self.prior_sd_counts.round(4).tolist(),
                                        "source": self.enc_prior_source},
-                "spread": "estimated from the gimbal residuals (leverage-corrected), floor "
+                "spread": "estimated from the residuals (moment equation under the fit's own weights), floor "
                           "EDGE_SPREAD_FLOOR_COUNTS",
                 "entry_side_counts": {"+1": int(np.sum(self.signs[:, 0] > 0) + np.sum(self.signs[:, 1] > 0)),
                                       "-1": int(np.sum(self.signs < 0))},
