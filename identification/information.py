@@ -206,11 +206,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     leverage = (np.einsum("nmi,nij,nmj->nm", B, Hqq_inv, B)
                 + np.einsum("nkm,kj,njm->nm", G, S_pinv, G))
     def expected_sq(Oblocks: np.ndarray) -> float:
-        """E[rᵀr] of the residual of the unweighted fit when the readings' errors have covariance
-        blocks ``Oblocks`` (n, m, m): tr((I − P)Ω), P the fit's orthogonal projection."""
-        return float(np.trace(Oblocks.sum(axis=0))
-                     - np.einsum("kj,njm,nmk->", S_pinv, G @ Oblocks, G.transpose(0, 2, 1))
-                     - np.einsum("nmi,nij,nlj,nlm->", B, Hqq_inv, B, Oblocks))
+        return _expected_squared_residual(B, Hqq_inv, G, S_pinv, Oblocks)
 
     expect = None
     if variance_terms and estimator == "ml":
@@ -271,6 +267,16 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
             "residual_pos": r[:, 3:] if lay.positions else None, "min_axis_information": min_info,
             "rank_deficit": int(np.sum(~good)) - (2 if lay.positions else 0),
             "step_shared": step_shared, "leverage": leverage, "residual_expectation": expect}
+
+
+def _expected_squared_residual(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pinv: np.ndarray,
+                               Oblocks: np.ndarray) -> float:
+    """E[rᵀr] of the residual of an unweighted block-arrow least-squares fit when the readings'
+    errors have covariance blocks ``Oblocks`` (n, m, m): tr((I − P)Ω), P the fit's orthogonal
+    projection (the paper's estimator: its ŝ², and the moment equation of its rest spread)."""
+    return float(np.trace(Oblocks.sum(axis=0))
+                 - np.einsum("kj,njm,nmk->", S_pinv, G @ Oblocks, G.transpose(0, 2, 1))
+                 - np.einsum("nmi,nij,nlj,nlm->", B, Hqq_inv, B, Oblocks))
 
 
 def _residual_expectation(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pinv: np.ndarray,

@@ -15,7 +15,7 @@ from hil.acquire import acquire
 from hil.patterns import paper_pattern
 from hil.sim_rig import SimRig
 from identification.fit import identify
-from identification.information import _residual_expectation
+from identification.information import _expected_squared_residual, _residual_expectation
 
 
 def _blocks(rng, n=7, m=3, k=5, e=2):
@@ -48,6 +48,25 @@ def test_expected_residuals_match_the_dense_hat_matrix():
     assert np.allclose(got, want, rtol=1e-9, atol=1e-12)
     lev = np.array([sum(1.0 - (np.eye(n * m + e) - R)[i * m + g, i * m + g] for i in range(n)) for g in range(m)])
     assert np.allclose(ex["T"].sum(axis=1) + ex["t_prior"], lev)      # all d = 1: Σ(1 − h)
+
+
+def test_expected_squared_residual_of_the_unweighted_fit():
+    """The paper's estimator's moment equation: tr((I − P)Ω) against the dense projection, no prior."""
+    rng = np.random.default_rng(5)
+    n, m, k = 6, 3, 4
+    A, B, _, Hqq_inv, G, _ = _blocks(rng, n, m, k, 0)
+    S_pinv = np.linalg.inv(np.einsum("nkm,nmj->kj", G, A))
+    L = rng.normal(size=(n, m, m))
+    Om = L @ L.transpose(0, 2, 1)                                       # any covariance blocks
+    J = np.zeros((n * m, k + 2 * n))
+    for i in range(n):
+        J[i * m:(i + 1) * m, :k] = A[i]
+        J[i * m:(i + 1) * m, k + 2 * i:k + 2 * i + 2] = B[i]
+    R = np.eye(n * m) - J @ np.linalg.pinv(J.T @ J) @ J.T
+    Od = np.zeros((n * m, n * m))
+    for i in range(n):
+        Od[i * m:(i + 1) * m, i * m:(i + 1) * m] = Om[i]
+    assert np.isclose(_expected_squared_residual(B, Hqq_inv, G, S_pinv, Om), np.trace(R @ Od @ R.T), rtol=1e-9)
 
 
 def test_identify_estimates_the_spread_in_a_few_iterations():
