@@ -43,7 +43,11 @@ identify estimated and the twin's true one; a fourth the bound under other measu
 (δ known, δ without prior, uniform quantisation); a fifth (:func:`repeatable_rest`) ML's RMS
 predicted to first order from the twin's actual errors, the part of them that repeats at each pose
 from run to run and the δ prior's offset from the twin's coast included (fixed patterns without
-revisits). ML/bound carries its sampling error (±, from the spread of the squared errors).
+revisits). ML/bound carries its sampling error (±, from the spread of the squared errors); a sixth
+(:func:`linear_check`) holds each run's ML error against its first-order prediction L·e from the run's
+own reading errors, and a seventh gives ML/bound with a control variate: the linearised estimator's
+error computed under the bound's error model, plus the sampled ML − L·e difference (± a fraction of a
+per cent instead of the plain ratio's ±5–7 %; single-session rows).
 ``--save``/``--load`` keep the per-run results (each sample's true reading errors included).
 
 ``--offline``: the earlier table, which isolates the estimator: offline sessions
@@ -549,7 +553,14 @@ def linear_check(runs: list[dict]) -> dict | None:
     errors themselves: in their variance (the bound takes the platform's as step²/12) or in
     correlations between the poses (the bound takes them independent). The φ part is split that
     way: the diagonal Σᵢ Lᵢ²eᵢ² (its mean against Σᵢ Lᵢ²/12) and the cross-pose rest Σ_{i≠j} LᵢLⱼeᵢeⱼ
-    (mean 0 if independent; ± its standard error over the runs). Rows of two sessions are skipped."""
+    (mean 0 if independent; ± its standard error over the runs). Rows of two sessions are skipped.
+
+    The same pairing gives ML's ratio to the bound *without* the Monte-Carlo's sampling error (a
+    control variate): ML's mean squared error is E[L·e²] + E[ML² − L·e²]; the first term is computed
+    exactly under the bound's own error model (each run's true spread and δ, platform step²/12,
+    independent between poses, a revisit re-reading its pose's errors: ``lin_model``), the second is sampled, and ML² − L·e² varies little from run to run.
+    So ``cv`` answers "does ML attain the bound for errors as the bound assumes them" to ± a fraction of
+    a per cent, and the φ columns say how far the twin's errors were from that assumption in this set."""
     ok = [r for r in runs if "unreachable" not in r and "failed" not in r.get("ml", {"failed": 1})
           and "n_first" not in r and "rest_phi" in r]
     if not ok:
@@ -558,7 +569,7 @@ def linear_check(runs: list[dict]) -> dict | None:
     step, pstep = math.radians(base.gimbal_step_deg), math.radians(base.platform_step_deg)
     prior_delta = 0.5 - np.asarray(base.coast_prior_counts)
     acc = {k: [] for k in ("ml", "lin", "mismatch", "gimbals", "gimbals_model", "phi_diag", "phi_cross",
-                           "phi_model")}
+                           "phi_model", "bound", "lin_model")}
     for r in ok:
         ax = np.radians(r["axes"])
         rest, sg = np.asarray(r["rest"]), np.asarray(r["signs"])
@@ -586,11 +597,30 @@ def linear_check(runs: list[dict]) -> dict | None:
         acc["phi_diag"].append(diag)
         acc["phi_cross"].append(var(d_phi) - diag)
         acc["phi_model"].append(per.sum(axis=0) * pstep ** 2 / 12)
+        # the bound's error model: a revisited pose re-reads its errors (fisher.joint_information
+        # counts it once), so the samples of one pose share them
+        _, grp = np.unique(np.round(np.asarray(r["poses"], float), 6), axis=0, return_inverse=True)
+        Lg = np.zeros((L.shape[0], int(grp.max()) + 1, 3))
+        np.add.at(Lg, (slice(None), grp.ravel()), L)
+        Cg = np.einsum("anc,c,bnc->ab", Lg[:, :, :2], sp ** 2, Lg[:, :, :2])
+        Cphi = Lg[:, :, 2] @ Lg[:, :, 2].T * pstep ** 2 / 12
+        acc["lin_model"].append(np.array(axis_variances(Cg + np.outer(b, b) + Cphi, ax)))
+        twin = TwinEncoders(rest="edge-outward", spread_counts=tuple(float(x) for x in r["true_spread"]))
+        b = crb_at_rest_offsets(r["axes"], np.asarray(r["poses"]), twin, r["true_delta"])
+        acc["bound"].append(np.radians([b.ttj_sd_deg, b.stj_sd_deg]) ** 2)
     a = {k: np.array(v) for k, v in acc.items()}
     n = len(ok)
     rms = {k: np.degrees(np.sqrt(a[k].mean(axis=0))) for k in ("ml", "lin", "gimbals", "gimbals_model", "phi_model")}
     phi_all = np.concatenate([np.asarray(r["rest_phi"]) for r in ok])
-    return {**rms, "runs": n, "max_mismatch": np.degrees(a["mismatch"].max(axis=0)),
+    lin_model = a["lin_model"]
+    excess = a["ml"] - a["lin"]
+    cv = excess.mean(axis=0) + lin_model.mean(axis=0)
+    bound = a["bound"].mean(axis=0)
+    return {**rms, "runs": n,
+            "cv": np.sqrt(cv / bound), "cv_se": 0.5 * excess.std(axis=0, ddof=1) / math.sqrt(n) / cv * np.sqrt(cv / bound),
+            "lin_model": np.sqrt(lin_model.mean(axis=0) / bound),
+            "mc": np.sqrt(a["ml"].mean(axis=0) / bound),
+            "mc_se": 0.5 * a["ml"].std(axis=0, ddof=1) / math.sqrt(n) / a["ml"].mean(axis=0) * np.sqrt(a["ml"].mean(axis=0) / bound), "max_mismatch": np.degrees(a["mismatch"].max(axis=0)),
             "phi_diag": a["phi_diag"].mean(axis=0) / a["phi_model"].mean(axis=0),
             "phi_cross": a["phi_cross"].mean(axis=0) / a["phi_model"].mean(axis=0),
             "phi_cross_se": a["phi_cross"].std(axis=0, ddof=1) / math.sqrt(n) / a["phi_model"].mean(axis=0),
@@ -598,6 +628,7 @@ def linear_check(runs: list[dict]) -> dict | None:
 
 
 def print_linear_check(results: dict) -> None:
+    checks = {name: d for name, v in results.items() if (d := linear_check(v["runs"])) is not None}
     print("\nML against its first-order prediction L·e from each run's own reading errors (L: reading_influence at "
           "the run's hidden axes): if they agree, ML is as good as the linearised estimator and what is left of the "
           "gap to the bound lies in the twin's errors. Gimbals: their part of L·e against the spread and δ-prior "
@@ -607,16 +638,26 @@ def print_linear_check(results: dict) -> None:
           "| φ variance part / bound's TTJ, STJ | φ cross-pose part / bound's TTJ, STJ | φ error sd (counts; "
           "uniform 0.289) |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for name, v in results.items():
-        d = linear_check(v["runs"])
-        if d is None:
-            continue
+    for name, d in checks.items():
         print(f"| {name} | {d['runs']} | {d['ml'][0]:.3f} / {d['ml'][1]:.3f} | {d['lin'][0]:.3f} / {d['lin'][1]:.3f} "
               f"| {d['max_mismatch'][0]:.4f} / {d['max_mismatch'][1]:.4f} "
               f"| {d['gimbals'][0]:.3f} / {d['gimbals_model'][0]:.3f}, {d['gimbals'][1]:.3f} / {d['gimbals_model'][1]:.3f} "
               f"| {d['phi_diag'][0]:.3f}, {d['phi_diag'][1]:.3f} "
               f"| {d['phi_cross'][0]:+.3f} ± {d['phi_cross_se'][0]:.3f}, {d['phi_cross'][1]:+.3f} ± "
               f"{d['phi_cross_se'][1]:.3f} | {d['phi_sd_counts']:.3f} |")
+    print("\nML against the bound for this rig without the Monte-Carlo's sampling error (control variate, "
+          "`linear_check`): ML's mean squared error = E[(L·e)²] under the bound's own error model (computed, not "
+          "sampled) + the sampled mean of ML² − (L·e)², which hardly varies between runs. It answers whether ML "
+          "attains the bound for errors as the bound models them; the plain Monte-Carlo ratio of the same runs "
+          "(per-run bound, each run's true spread) also carries how the twin's errors fell in this run set (the φ "
+          "columns above). Linearised: the linearised estimator with the weights identify used (its estimated "
+          "spread), under the bound's error model: what the estimated weights cost:\n")
+    print("| pattern | runs | ML / bound, control variate TTJ / STJ | Monte-Carlo | linearised, fit's weights |")
+    print("|---|---|---|---|---|")
+    for name, d in checks.items():
+        print(f"| {name} | {d['runs']} | {d['cv'][0]:.3f} ± {d['cv_se'][0]:.3f} / {d['cv'][1]:.3f} ± "
+              f"{d['cv_se'][1]:.3f} | {d['mc'][0]:.2f} ± {d['mc_se'][0]:.2f} / {d['mc'][1]:.2f} ± {d['mc_se'][1]:.2f} "
+              f"| {d['lin_model'][0]:.3f} / {d['lin_model'][1]:.3f} |")
 
 
 def rig_rows(args, rom: Rom, lim: RigLimits) -> tuple[list, dict]:
