@@ -47,7 +47,8 @@ revisits). ML/bound carries its sampling error (±, from the spread of the squar
 (:func:`linear_check`) holds each run's ML error against its first-order prediction L·e from the run's
 own reading errors, and a seventh gives ML/bound with a control variate: the linearised estimator's
 error computed under the bound's error model, plus the sampled ML − L·e difference (± a fraction of a
-per cent instead of the plain ratio's ±5–7 %; single-session rows).
+per cent instead of the plain ratio's ±5–7 %; stop-and-go rows, the sequential one with a δ pair per
+session).
 ``--save``/``--load`` keep the per-run results (each sample's true reading errors included).
 
 ``--offline``: the earlier table, which isolates the estimator: offline sessions
@@ -553,16 +554,18 @@ def linear_check(runs: list[dict]) -> dict | None:
     errors themselves: in their variance (the bound takes the platform's as step²/12) or in
     correlations between the poses (the bound takes them independent). The φ part is split that
     way: the diagonal Σᵢ Lᵢ²eᵢ² (its mean against Σᵢ Lᵢ²/12) and the cross-pose rest Σ_{i≠j} LᵢLⱼeᵢeⱼ
-    (mean 0 if independent; ± its standard error over the runs). Rows of two sessions are skipped.
+    (mean 0 if independent; ± its standard error over the runs). Two sessions identified together (the
+    sequential row): a δ pair each, in L, in the bias and in the bound.
 
     The same pairing gives ML's ratio to the bound *without* the Monte-Carlo's sampling error (a
     control variate): ML's mean squared error is E[L·e²] + E[ML² − L·e²]; the first term is computed
     exactly under the bound's own error model (each run's true spread and δ, platform step²/12,
-    independent between poses, a revisit re-reading its pose's errors: ``lin_model``), the second is sampled, and ML² − L·e² varies little from run to run.
+    independent between poses, a revisit re-reading its pose's errors: ``lin_model``), the second is
+    sampled, and ML² − L·e² varies little from run to run.
     So ``cv`` answers "does ML attain the bound for errors as the bound assumes them" to ± a fraction of
     a per cent, and the φ columns say how far the twin's errors were from that assumption in this set."""
     ok = [r for r in runs if "unreachable" not in r and "failed" not in r.get("ml", {"failed": 1})
-          and "n_first" not in r and "rest_phi" in r]
+          and "rest_phi" in r]
     if not ok:
         return None
     base = EncoderModel.paper()
@@ -576,7 +579,11 @@ def linear_check(runs: list[dict]) -> dict | None:
         e_phi = np.asarray(r["rest_phi"]) * pstep
         e_g = (rest - sg * prior_delta) * step
         enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=r["ml"]["spread"])
-        L = reading_influence(r["axes"], np.asarray(r["poses"]) - rest * base.gimbal_step_deg, enc)
+        P = np.asarray(r["poses"], float)
+        n1 = r.get("n_first", len(P))
+        ses = (np.arange(len(P)) >= n1).astype(int)                      # the session of each sample
+        true_delta = np.asarray(r.get("true_delta_sessions", [r["true_delta"]] * 2), float)
+        L = reading_influence(r["axes"], P - rest * base.gimbal_step_deg, enc, sessions=ses)
 
         def var(d):     # (TTJ, STJ) squared tangent error of an axis-angle error vector d (rad²)
             return np.array(axis_variances(np.outer(d, d), ax))
@@ -589,7 +596,7 @@ def linear_check(runs: list[dict]) -> dict | None:
         acc["mismatch"].append(np.abs(np.sqrt(ml) - np.sqrt(var(d_g + d_phi))))
         acc["gimbals"].append(var(d_g))
         sp = np.asarray(r["true_spread"]) * step
-        b = np.einsum("anc,nc->a", L[:, :, :2], sg * (np.asarray(r["true_delta"]) - prior_delta) * step)
+        b = np.einsum("anc,nc->a", L[:, :, :2], sg * (true_delta[ses] - prior_delta) * step)
         Cg = np.einsum("anc,c,bnc->ab", L[:, :, :2], sp ** 2, L[:, :, :2])
         acc["gimbals_model"].append(np.array(axis_variances(Cg + np.outer(b, b), ax)))
         per = np.array([axis_variances(np.outer(L[:, i, 2], L[:, i, 2]), ax) for i in range(L.shape[1])])  # (n, 2)
@@ -599,14 +606,15 @@ def linear_check(runs: list[dict]) -> dict | None:
         acc["phi_model"].append(per.sum(axis=0) * pstep ** 2 / 12)
         # the bound's error model: a revisited pose re-reads its errors (fisher.joint_information
         # counts it once), so the samples of one pose share them
-        _, grp = np.unique(np.round(np.asarray(r["poses"], float), 6), axis=0, return_inverse=True)
+        _, grp = np.unique(np.column_stack([np.round(P, 6), ses]), axis=0, return_inverse=True)
         Lg = np.zeros((L.shape[0], int(grp.max()) + 1, 3))
         np.add.at(Lg, (slice(None), grp.ravel()), L)
         Cg = np.einsum("anc,c,bnc->ab", Lg[:, :, :2], sp ** 2, Lg[:, :, :2])
         Cphi = Lg[:, :, 2] @ Lg[:, :, 2].T * pstep ** 2 / 12
         acc["lin_model"].append(np.array(axis_variances(Cg + np.outer(b, b) + Cphi, ax)))
         twin = TwinEncoders(rest="edge-outward", spread_counts=tuple(float(x) for x in r["true_spread"]))
-        b = crb_at_rest_offsets(r["axes"], np.asarray(r["poses"]), twin, r["true_delta"])
+        b = crb_at_rest_offsets(r["axes"], [P[:n1], P[n1:]] if n1 < len(P) else P, twin,
+                                true_delta if n1 < len(P) else r["true_delta"])
         acc["bound"].append(np.radians([b.ttj_sd_deg, b.stj_sd_deg]) ** 2)
     a = {k: np.array(v) for k, v in acc.items()}
     n = len(ok)

@@ -266,11 +266,16 @@ def information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None
     return marginal_information(G + rest_prior_information(enc, rest_prior_sd_counts))
 
 
-def _linearised_ml(axes_deg, pattern_deg: np.ndarray, enc: EncoderModel, rest_prior_sd_counts) -> tuple:
-    """(H, JᵀM, k) of ML linearised at the truth: H = JᵀJ + P over (axes, [δ], α_i, β_i) (k shared
-    unknowns first), JᵀM (k + 2n, n, 3) how the readings enter the normal equations."""
+def _linearised_ml(axes_deg, pattern_deg: np.ndarray, enc: EncoderModel, rest_prior_sd_counts,
+                   sessions: np.ndarray | None = None) -> tuple:
+    """(H, JᵀM, k) of ML linearised at the truth: H = JᵀJ + P over (axes, [δ per session], α_i, β_i)
+    (k shared unknowns first), JᵀM (k + 2n, n, 3) how the readings enter the normal equations.
+    ``sessions`` ((n,) 0, 1, ...): the acquisition of each sample, each with its own δ pair and prior
+    (several sessions identified together, as ``identify FIRST.csv SECOND.csv``)."""
     P = np.asarray(pattern_deg, float).reshape(-1, 2)
     n = len(P)
+    ses = np.zeros(n, int) if sessions is None else np.asarray(sessions, int).reshape(n)
+    m = int(ses.max()) + 1
     st = chain_states(axes_deg, P)
     ax = np.radians(axes_deg)
     meas = np.column_stack([np.radians(P), st[:, 2]])
@@ -280,17 +285,20 @@ def _linearised_ml(axes_deg, pattern_deg: np.ndarray, enc: EncoderModel, rest_pr
     A, B = (np.asarray(m).reshape(3, n, -1).transpose(1, 0, 2)
             for m in sample_jacobians("ml").map(n)(ax, st[:, :2].T, meas.T, sig))
     M = np.asarray(measurement_jacobian("ml").map(n)(ax, st[:, :2].T, meas.T, sig)).reshape(3, n, 3).transpose(1, 0, 2)
-    k = 6 if uses_rest_offsets(enc) else 4
+    rest = uses_rest_offsets(enc)
+    k = 4 + 2 * m if rest else 4
     J = np.zeros((3 * n, k + 2 * n))
     sg = pose_signs(enc, P)
     for i in range(n):
         J[3 * i:3 * i + 3, :4] = A[i]
-        if k == 6:
-            J[3 * i:3 * i + 3, 4:6] = -M[i][:, :2] * sg[i]
+        if rest:
+            J[3 * i:3 * i + 3, 4 + 2 * ses[i]:6 + 2 * ses[i]] = -M[i][:, :2] * sg[i]
         J[3 * i:3 * i + 3, k + 2 * i:k + 2 * i + 2] = B[i]
     H = J.T @ J
-    if k == 6:
-        H[:6, :6] += rest_prior_information(enc, rest_prior_sd_counts)
+    if rest:
+        Pd = rest_prior_information(enc, rest_prior_sd_counts)[4:6, 4:6]
+        for j in range(m):
+            H[4 + 2 * j:6 + 2 * j, 4 + 2 * j:6 + 2 * j] += Pd
     JM = np.zeros((k + 2 * n, n, 3))
     for i in range(n):
         JM[:, i, :] = J[3 * i:3 * i + 3].T @ M[i]
@@ -298,7 +306,8 @@ def _linearised_ml(axes_deg, pattern_deg: np.ndarray, enc: EncoderModel, rest_pr
 
 
 def reading_influence(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
-                      rest_prior_sd_counts: float | str | None = REST_PRIOR) -> np.ndarray:
+                      rest_prior_sd_counts: float | str | None = REST_PRIOR, sessions: np.ndarray | None = None
+                      ) -> np.ndarray:
     """(4, n, 3) how a fixed error of each reading (ψ, θ, φ of each sample, rad) moves the ML estimate
     of the axis angles (rad), linearised at the truth: ``−(JᵀJ + P)⁻¹JᵀM``, with every sample's α_i, β_i
     and (edge-outward) the rest offsets δ estimated too, δ under its prior ``P``.
@@ -307,9 +316,10 @@ def reading_influence(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel 
     (the twin's coast differs from pose to pose but the same way on every run of a pattern); what such
     a fixed error does to the axes is this map applied to it, a bias the bound does not contain
     (benchmarks/design.py, "repeatable rest errors"). Applied to random errors of covariance Σ it gives
-    the estimator's own covariance L Σ Lᵀ (no prior variance in it, unlike the Bayesian bound)."""
+    the estimator's own covariance L Σ Lᵀ (no prior variance in it, unlike the Bayesian bound).
+    ``sessions``: the acquisition of each sample when several are identified together (a δ pair each)."""
     enc = encoders or EncoderModel.paper()
-    H, JM, k = _linearised_ml(axes_deg, pattern_deg, enc, rest_prior_sd_counts)
+    H, JM, k = _linearised_ml(axes_deg, pattern_deg, enc, rest_prior_sd_counts, sessions)
     n = JM.shape[1]
     return -np.linalg.solve(H, JM.reshape(k + 2 * n, 3 * n))[:4].reshape(4, n, 3)
 

@@ -217,3 +217,33 @@ def test_bound_at_fixed_rest_offsets_is_the_linearised_estimator_and_sits_betwee
     two = crb_at_rest_offsets(AXES, [P[:8], P[8:]], enc, 0.5 - np.array(enc.coast_prior_counts))
     from identification.fisher import crb_sessions
     assert two.ttj_sd_deg < crb_sessions(AXES, [P[:8], P[8:]], enc).ttj_sd_deg
+
+
+def test_two_session_influence_is_the_bound_for_one_rig_with_a_rest_offset_pair_each():
+    """Several sessions identified together (the sequential design) carry a δ pair each: the reading
+    influence with ``sessions`` must reproduce the bound for this rig of the two patterns (random part
+    L Σ Lᵀ plus the bias of each session's prior pull, written as the reading error s·(δ − μ) it stands
+    for), and differ from the one-session map that shares δ (benchmarks/design.py's control variate
+    relies on both)."""
+    import math as _math
+
+    from identification.fisher import axis_variances, crb_at_rest_offsets, pose_signs, reading_influence
+
+    P = parse_pattern("paper")
+    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=0.03)
+    step = _math.radians(enc.gimbal_step_deg)
+    mu = 0.5 - np.array(enc.coast_prior_counts)
+    true = np.array([[0.5 - 0.37, 0.5 - 0.30], [0.5 - 0.20, 0.5 - 0.33]])   # each session's own coast
+    ses = np.r_[np.zeros(8, int), np.ones(len(P) - 8, int)]
+    L = reading_influence(AXES, P, enc, sessions=ses)
+    sg = np.vstack([pose_signs(enc, P[:8]), pose_signs(enc, P[8:])])
+    err = sg * (true[ses] - mu) * step                                 # the gimbals' reading error per sample
+    bias = np.einsum("anc,nc->a", L[:, :, :2], err)
+    Lf = L.reshape(4, -1)
+    C = Lf @ np.diag(np.tile(np.radians(enc.sigma_deg()) ** 2, len(P))) @ Lf.T + np.outer(bias, bias)
+    b = crb_at_rest_offsets(AXES, [P[:8], P[8:]], enc, true)
+    assert np.allclose(b.cov_rad2, C, rtol=1e-6, atol=1e-6 * np.abs(C).max())
+    vt, vs = axis_variances(C, np.radians(AXES))
+    assert b.stj_sd_deg == pytest.approx(np.degrees(np.sqrt(vs)), rel=1e-6)
+    one = reading_influence(AXES, P, enc)
+    assert not np.allclose(one, L, rtol=1e-3)
