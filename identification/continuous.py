@@ -69,6 +69,10 @@ MAX_REST_WEIGHT = 0.5
 MIN_KEPT_FRACTION = 0.15
 #: ... and if their fit's (independent-rows) sd is at most this multiple of the all-row fit's
 CALM_SD_RATIO = 2.0
+#: a fit that kept more than this share of rows with a gimbal waiting in its count says its sd may be
+#: optimistic: on the twin a one-shot sweep with 86 % such rows (too few calm ones to leave them out)
+#: had a TTJ error 1.40× its reported sd over 20 runs (benchmarks/README.md, continuous_rig row (d))
+RESTING_CAUTION_SHARE = 0.5
 
 
 @dataclass
@@ -439,6 +443,8 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
                     idx, used, dirs, res = idx[calm], u_calm, dirs[calm], r_calm
                     sandwich = calm_cov if sandwich is not None else None
     gn_sd = dict(res.sd_deg)
+    resting = 0 if dirs is None or max_rest_weight is None else int(
+        (np.abs(dirs).max(axis=1) > max_rest_weight).sum())
     if sandwich is not None:
         cov, ang = sandwich
         _set_uncertainty(res, cov[:4, :4], ang)
@@ -446,6 +452,7 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
     delta = np.array(fit["play_deg"]) if dirs is not None else None
     acq = {"mode": CONTINUOUS, "lag_s": round(est["lag_s"], 6), "lag_estimated": lag_s is None,
            "rows_used": len(used.t_s), "rows_recorded": len(tm.t_s), "rest_rows_excluded": int(excluded),
+           "resting_rows_kept": resting,
            "row_spacing_s": round(float(np.median(np.diff(used.t_s))), 6) if len(used.t_s) > 1 else None,
            "rest_offset_counts": None if delta is None else (delta / enc.gimbal_step_deg).round(4).tolist(),
            "uncertainty": (f"sandwich two-way clustered: Newey-West (Bartlett window {CORRELATION_WINDOW_S:g} s of "
@@ -462,6 +469,11 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
     if lag_s is None:
         acq.update(lag_sd_s=None if not math.isfinite(est["lag_sd_s"]) else round(est["lag_sd_s"], 6),
                    lag_evaluations=est["evaluations"], lag_search_rows=est["rows_used"])
+    if uncertainty == "sandwich" and resting > RESTING_CAUTION_SHARE * len(used.t_s):
+        acq["caution"] = (f"{resting} of the {len(used.t_s)} rows used have a gimbal waiting in its count (too few "
+                          "others to leave them out): the sd may be optimistic; on the twin such a sweep's TTJ "
+                          "error was 1.4x its sd (benchmarks/README.md). Prefer the sequential design's second "
+                          "stage, or stop-and-go, for a calibrated sd")
     fit["acquisition"] = acq
     return {"lag": est, "identification": res, "rows": len(used.t_s)}
 

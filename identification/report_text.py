@@ -30,6 +30,8 @@ def summary(res: Identification, source: str = "") -> str:
         lines.append("  " + (f"gimbal rest offsets {rest[0]:.2f}, {rest[1]:.2f} counts; " if rest else "")
                      + f"uncertainty: {acq.get('uncertainty', '?')}"
                      + (f" (independent rows would say TTJ {ind['ttj']:.2f}, STJ {ind['stj']:.2f} deg)" if ind else ""))
+        if acq.get("caution"):
+            lines.append(f"  caution: {acq['caution']}")
     rest = (fit.get("weights") or {}).get("rest") or {}
     pr = rest.get("prior_coast_counts")
     if rest.get("estimated") and isinstance(pr, dict):

@@ -228,7 +228,12 @@ def test_resting_rows_can_be_left_out_of_a_continuous_fit(monkeypatch):
     rig = SimRig(sim_axes=HIDDEN, realtime=False, platform_lag_s=LAG_S)
     tm = telemetry_from_session(acquire_continuous(rig, parse_pattern("grid:20:2"), None, duration_s=20, echo=None))
     few = identify_continuous(tm, lag_s=LAG_S, max_rest_weight=0.5)["identification"]   # 13 % calm: too few
-    assert few.model.extra["fit"]["acquisition"]["rest_rows_excluded"] == 0
+    few_acq = few.model.extra["fit"]["acquisition"]
+    assert few_acq["rest_rows_excluded"] == 0
+    # kept resting rows are said to make the sd doubtful, in the model and in identify's summary
+    assert few_acq["resting_rows_kept"] > 0.8 * few_acq["rows_used"] and "optimistic" in few_acq["caution"]
+    from identification.report_text import summary
+    assert "caution:" in summary(few, "test")
     monkeypatch.setattr(cont, "MIN_KEPT_FRACTION", 0.05)
     full = identify_continuous(tm, lag_s=LAG_S, max_rest_weight=None)["identification"].model.extra["fit"]["acquisition"]
     # 13 % calm rows do not determine the axes (their refit wanders ~30 deg off): the all-row fit stays
@@ -240,4 +245,5 @@ def test_resting_rows_can_be_left_out_of_a_continuous_fit(monkeypatch):
     acq = calm.model.extra["fit"]["acquisition"]
     assert full["rest_rows_excluded"] == 0 and acq["rest_rows_excluded"] > 100
     assert acq["rows_used"] + acq["rest_rows_excluded"] == full["rows_used"]
+    assert acq["resting_rows_kept"] == 0 and "caution" not in acq          # the resting rows were left out
     assert max(_errors(calm.model)) > 1.0
