@@ -213,6 +213,38 @@ def test_host_silence_stops_motors_within_250ms(rig):
     assert rig.next_telemetry().fault == 0
 
 
+def test_emulator_stalled_by_the_os_does_not_fake_a_watchdog(rig):
+    """A stall of the emulator process (a loaded machine deschedules it) must not turn a host gap that
+    is harmless in real time into a silence in the firmware's time. The emulator used to race to
+    catch up on a deficit of up to 250 ms, at ~3.6x real time here: an 80 ms host gap during the race
+    then lasted ~290 ms for the firmware, past its 200 ms watchdog, and acquisitions stopped on a false
+    WATCHDOG fault (emulator sessions and CI, session 8). Both hiccups happen together when the
+    machine is busy; here they are made on purpose."""
+    import os
+    import signal
+
+    rig.zero()
+    rig.enable()
+    for _ in range(3):
+        for _ in range(5):                                     # regular frames, 20 ms apart
+            rig.heartbeat()
+            time.sleep(0.02)
+        os.kill(rig.proc.pid, signal.SIGSTOP)                  # the OS takes the emulator's core away
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.2:                     # the host keeps sending (buffered)
+            rig.heartbeat()
+            time.sleep(0.02)
+        os.kill(rig.proc.pid, signal.SIGCONT)
+        time.sleep(0.08)                                       # then the host hiccups: 80 ms wall
+        rig.heartbeat()
+    for _ in range(10):
+        rig.heartbeat()
+        time.sleep(0.02)
+    tm = rig.next_telemetry()
+    assert tm.fault == 0 and tm.enabled, tm.fault_names
+    rig.disable()
+
+
 def test_link_cut_stops_motors(rig):
     rig.enable()
     rig.send_setpoint(10.0, 0.0, duration_s=2.0, wait=True)

@@ -45,6 +45,7 @@
 #define PLANT_DT_US 50
 #define PLANT_CYCLES (F_CPU / 1000000UL * PLANT_DT_US)
 #define POLL_CYCLES (F_CPU / 1000UL)         /* 1 ms: host I/O + real-time throttle */
+#define MAX_BEHIND_S 0.02                    /* real-time mode: catch up at most this much (s) */
 
 /* ATmega2560 data-space addresses (avr/iomxx0_1.h: _SFR_IO8(x) = x + 0x20) */
 #define A_DDRA   0x21
@@ -416,7 +417,12 @@ static avr_cycle_count_t poll_cb(avr_t *a, avr_cycle_count_t when, void *param)
             double d = sim - wall;
             struct timespec ts = {.tv_sec = (time_t)d, .tv_nsec = (long)((d - (time_t)d) * 1e9)};
             nanosleep(&ts, NULL);
-        } else if (wall - sim > 0.25) {   /* far behind (host stalled us): do not race to catch up */
+        } else if (wall - sim > MAX_BEHIND_S) {
+            /* behind (the OS or the host stalled us): drop the deficit instead of racing to catch up.
+             * Racing runs emulated time several times faster than the wall clock, so the host's
+             * frames, spaced in wall time, arrive far apart in the firmware's time: a 250 ms race
+             * turned 20-40 ms heartbeat spacing into more than the 200 ms communication watchdog,
+             * which latched WATCHDOG and cut the motors mid-acquisition on a loaded machine. */
             t_wall0 = now;
             cyc0 = avr->cycle;
             lag_resets++;
