@@ -613,22 +613,26 @@ def linear_check(runs: list[dict]) -> dict | None:
         Cphi = Lg[:, :, 2] @ Lg[:, :, 2].T * pstep ** 2 / 12
         acc["lin_model"].append(np.array(axis_variances(Cg + np.outer(b, b) + Cphi, ax)))
         twin = TwinEncoders(rest="edge-outward", spread_counts=tuple(float(x) for x in r["true_spread"]))
-        b = crb_at_rest_offsets(r["axes"], [P[:n1], P[n1:]] if n1 < len(P) else P, twin,
-                                true_delta if n1 < len(P) else r["true_delta"])
-        acc["bound"].append(np.radians([b.ttj_sd_deg, b.stj_sd_deg]) ** 2)
+        bnd = crb_at_rest_offsets(r["axes"], [P[:n1], P[n1:]] if n1 < len(P) else P, twin,
+                                  true_delta if n1 < len(P) else r["true_delta"])
+        acc["bound"].append(np.radians([bnd.ttj_sd_deg, bnd.stj_sd_deg]) ** 2)
     a = {k: np.array(v) for k, v in acc.items()}
     n = len(ok)
     rms = {k: np.degrees(np.sqrt(a[k].mean(axis=0))) for k in ("ml", "lin", "gimbals", "gimbals_model", "phi_model")}
     phi_all = np.concatenate([np.asarray(r["rest_phi"]) for r in ok])
-    lin_model = a["lin_model"]
-    excess = a["ml"] - a["lin"]
-    cv = excess.mean(axis=0) + lin_model.mean(axis=0)
     bound = a["bound"].mean(axis=0)
-    return {**rms, "runs": n,
-            "cv": np.sqrt(cv / bound), "cv_se": 0.5 * excess.std(axis=0, ddof=1) / math.sqrt(n) / cv * np.sqrt(cv / bound),
-            "lin_model": np.sqrt(lin_model.mean(axis=0) / bound),
-            "mc": np.sqrt(a["ml"].mean(axis=0) / bound),
-            "mc_se": 0.5 * a["ml"].std(axis=0, ddof=1) / math.sqrt(n) / a["ml"].mean(axis=0) * np.sqrt(a["ml"].mean(axis=0) / bound), "max_mismatch": np.degrees(a["mismatch"].max(axis=0)),
+
+    def rms_ratio(mse: np.ndarray, sampled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """√(mse / bound) and its standard error from the run-to-run spread of the sampled term."""
+        ratio = np.sqrt(mse / bound)
+        return ratio, 0.5 * sampled.std(axis=0, ddof=1) / math.sqrt(n) / mse * ratio
+
+    excess = a["ml"] - a["lin"]                      # sampled; E[(L·e)²] is lin_model, computed
+    cv, cv_se = rms_ratio(excess.mean(axis=0) + a["lin_model"].mean(axis=0), excess)
+    mc, mc_se = rms_ratio(a["ml"].mean(axis=0), a["ml"])
+    return {**rms, "runs": n, "cv": cv, "cv_se": cv_se, "mc": mc, "mc_se": mc_se,
+            "lin_model": np.sqrt(a["lin_model"].mean(axis=0) / bound),
+            "max_mismatch": np.degrees(a["mismatch"].max(axis=0)),
             "phi_diag": a["phi_diag"].mean(axis=0) / a["phi_model"].mean(axis=0),
             "phi_cross": a["phi_cross"].mean(axis=0) / a["phi_model"].mean(axis=0),
             "phi_cross_se": a["phi_cross"].std(axis=0, ddof=1) / math.sqrt(n) / a["phi_model"].mean(axis=0),
