@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from pathlib import Path
 from typing import Callable
 
@@ -70,31 +71,56 @@ def default_rig_id(rig: Rig) -> str:
 
 
 class _SessionWriter:
+    """The session CSV, written row by row while the rig moves.
+
+    Rows go to the OS at once (a crash of this process loses none of them) and to the disk from a
+    background thread. Why not fsync in line: an fsync can take hundreds of milliseconds while the
+    disk is busy (ext4 commits other files' pending data with its journal, e.g. right after a large
+    install), and the control loop waiting for it sends no frame meanwhile; past the firmware's
+    200 ms communication watchdog the motors are cut mid-acquisition. :meth:`close` waits for the
+    last fsync."""
+
     def __init__(self, path: Path, comments: list[str]):
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(path, "w", newline="")
+        self._want = threading.Event()
+        self._closing = False
+        self._syncer = threading.Thread(target=self._sync_loop, name="session-fsync", daemon=True)
+        self._syncer.start()
         for c in comments:
             self._f.write(f"# {c}\n")
         self._f.write("psi_deg,theta_deg,phi_deg,t_s\n")
         self._sync()
 
-    def _sync(self) -> None:
-        self._f.flush()
+    def _fsync(self) -> None:
         try:
             os.fsync(self._f.fileno())
-        except OSError:
+        except (OSError, ValueError):
             pass
 
+    def _sync_loop(self) -> None:
+        while True:
+            self._want.wait()
+            self._want.clear()
+            if self._closing:
+                return
+            self._fsync()
+
+    def _sync(self) -> None:
+        """To the OS now, to the disk soon (the syncer thread)."""
+        self._f.flush()
+        self._want.set()
+
     def sample(self, psi: float, theta: float, phi: float, t: float, sync: bool = True) -> None:
-        """Append one row; written through to the disk unless ``sync=False`` (then :meth:`flush`)."""
+        """Append one row; on its way to the disk unless ``sync=False`` (then :meth:`flush`)."""
         self._f.write(f"{psi:.6f},{theta:.6f},{phi:.6f},{t:.6f}\n")
         if sync:
             self._sync()
 
     def flush(self, sync: bool = False) -> None:
-        """Hand the rows written so far to the OS (a crash of this process loses none), and to the
-        disk with ``sync``."""
+        """Hand the rows written so far to the OS (a crash of this process loses none), and send
+        them on to the disk with ``sync``."""
         if sync:
             self._sync()
         else:
@@ -105,8 +131,15 @@ class _SessionWriter:
         self._sync()
 
     def close(self) -> None:
-        if not self._f.closed:
-            self._f.close()
+        """Flush, wait for the syncer, fsync what is left and close (after the motion, so waiting is safe)."""
+        if self._f.closed:
+            return
+        self._f.flush()
+        self._closing = True
+        self._want.set()
+        self._syncer.join()
+        self._fsync()
+        self._f.close()
 
 
 def check_pattern(pattern_deg: np.ndarray, limits, source: str = "--pattern") -> np.ndarray:

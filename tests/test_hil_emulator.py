@@ -395,3 +395,26 @@ def test_stall_detected(rig):
         tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 2.0)
     assert tm is not None and "stall_psi" in tm.fault_names
     assert rig.truth()["v_psi"] == 0
+
+
+def test_a_slow_disk_does_not_stop_an_acquisition(rig, tmp_path, monkeypatch):
+    """The session file is fsynced after every sample, and an fsync can take hundreds of ms on a busy
+    disk. Waiting for it in the control loop sends no frame meanwhile: past the 200 ms watchdog the
+    firmware cut the motors mid-acquisition (CI, session 8). The fsync now runs beside the loop."""
+    import os as _os
+
+    import hil.acquire as acq
+
+    real = _os.fsync
+    slow = []
+
+    def slow_fsync(fd):
+        slow.append(fd)
+        time.sleep(0.35)                               # a disk busy with someone else's writes
+        real(fd)
+
+    monkeypatch.setattr(acq.os, "fsync", slow_fsync)
+    out = tmp_path / "s.csv"
+    s = acq.acquire(rig, np.array([[5.0, 0.0], [5.0, 5.0], [-5.0, 5.0]]), out, echo=None)
+    assert s.n == 3 and len(slow) >= 3                  # every sample was synced, none stopped the rig
+    assert out.read_text().count("\n") >= 3 + 1 and "stopped" not in out.read_text()
