@@ -2,8 +2,13 @@
 # native parser test. Outputs go to hil/build/ (gitignored).
 #   make -C hil firmware    -> build/firmware/ankle_rig.elf/.hex (prints avr-size)
 #   make -C hil emulator    -> firmware + build/emulator/ankle_emu
-#   make -C hil test-parser -> build/test/test_parser (native gcc, hilproto.c)
+#   make -C hil test-parser -> build/test/test_parser (native gcc, hilproto.c; needs no AVR package)
 # When run as root and the Debian packages are missing, they are installed with apt-get.
+#
+# The build rules list the Arduino core's sources with $(wildcard ...), which make evaluates when it
+# reads this file. On a fresh machine the core appears only when `deps` installs it, so each public
+# target first runs `deps` and then re-reads this file in a sub-make (STAGE=build) that sees the
+# installed files.
 
 HERE := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
 BUILD ?= $(HERE)/build
@@ -48,29 +53,41 @@ TEST_BIN := $(BUILD)/test/test_parser
 
 .PHONY: all firmware emulator test-parser deps clean
 
+ifneq ($(STAGE),build)
+
+all firmware emulator: deps
+	@$(MAKE) --no-print-directory -f $(HERE)/Makefile STAGE=build $@
+
+else
+
 all: emulator test-parser
+firmware: $(ELF)
+emulator: firmware $(EMU)
+
+endif
+
+test-parser: $(TEST_BIN)
 
 deps:
 	@missing=""; for p in $(PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ]; then echo "installing:$$missing"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	    apt-get update -qq || true; DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
 	  else echo "missing Debian packages:$$missing (run as root or: sudo apt-get install$$missing)" >&2; exit 1; fi; \
 	fi
 
-firmware: deps $(ELF)
-
-$(FW_BUILD)/core/%.c.o: $(CORE_DIR)/%.c | deps
+$(FW_BUILD)/core/%.c.o: $(CORE_DIR)/%.c
 	@mkdir -p $(dir $@)
 	$(AVR_CC) $(AVR_CFLAGS) -c $< -o $@
-$(FW_BUILD)/core/%.cpp.o: $(CORE_DIR)/%.cpp | deps
+$(FW_BUILD)/core/%.cpp.o: $(CORE_DIR)/%.cpp
 	@mkdir -p $(dir $@)
 	$(AVR_CXX) $(AVR_CXXFLAGS) -c $< -o $@
-$(FW_BUILD)/core/%.S.o: $(CORE_DIR)/%.S | deps
+$(FW_BUILD)/core/%.S.o: $(CORE_DIR)/%.S
 	@mkdir -p $(dir $@)
 	$(AVR_CC) $(MCU_FLAGS) -x assembler-with-cpp -flto -I$(CORE_DIR) -I$(VARIANT_DIR) -c $< -o $@
 
 $(FW_BUILD)/core.a: $(CORE_OBJ)
+	@test -n "$(CORE_OBJ)" || { echo "no Arduino core sources in $(CORE_DIR) (is arduino-core-avr installed?)" >&2; exit 1; }
 	rm -f $@
 	avr-gcc-ar rcs $@ $^
 
@@ -88,13 +105,9 @@ $(ELF): $(FW_BUILD)/ankle_rig.ino.o $(FW_BUILD)/hilproto.c.o $(FW_BUILD)/core.a
 	@$(AVR_SIZE) -A $@ | awk '/^\.text|^\.data|^\.bss/ {print "  " $$1 " " $$2 " B"}'
 	@$(AVR_SIZE) $@
 
-emulator: firmware $(EMU)
-
-$(EMU): $(EMU_SRC) $(EMU_HDR) | deps
+$(EMU): $(EMU_SRC) $(EMU_HDR)
 	@mkdir -p $(dir $@)
 	$(CC) $(EMU_CFLAGS) -o $@ $(EMU_SRC) $(EMU_LIBS)
-
-test-parser: $(TEST_BIN)
 
 $(TEST_BIN): $(HERE)/firmware/test/test_parser.c $(SKETCH_DIR)/hilproto.c $(SKETCH_DIR)/hilproto.h
 	@mkdir -p $(dir $@)
