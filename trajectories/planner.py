@@ -267,8 +267,9 @@ class Planner:
         res = attempt(ex.period_s)
         if res is None:
             best = minimum_period(lambda p: attempt(p) is not None, ex.period_s, dt)
-            raise BadInput(f"{ex.period_s:g} s is too short for {ex.label} with these rig and speed limits "
-                           f"(minimum feasible ≈ {best:.2f} s)", file=self._protocol_source, where=f"{ex.field}.period_s")
+            hint = f"minimum feasible ≈ {best:g} s" if math.isfinite(best) else "no feasible period found"
+            raise BadInput(f"{ex.period_s:g} s is too short for {ex.label} with these rig and speed limits ({hint})",
+                           file=self._protocol_source, where=f"{ex.field}.period_s")
         return res[0], res[1], rep_bound
 
     _protocol_source = "protocol"
