@@ -1,18 +1,28 @@
-# ankle-ocp: `make demo` and `make test` work from a fresh clone on Debian.
+# ankle-ocp: `make demo` and `make test` work from a fresh clone on Debian, as the first command.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The tested versions of every Python package (pip constraints, from a venv that passed `make test`).
+LOCK := constraints.txt
+LOCK_VENV := build/lock-venv
 
-.PHONY: setup test demo emulator benchmarks clean
+.PHONY: setup check-python test test-latest lock demo emulator benchmarks clean
 
 setup: $(STAMP)
 
-# Re-install only when the project metadata changes (idempotent and fast when done).
-$(STAMP): pyproject.toml
+# One line and no venv when the interpreter is too old (make's own `*** ... Stop.` line).
+PY_VERSION = $(shell $(PY) -c 'import platform; print(platform.python_version())' 2>/dev/null)
+PY_OK = $(shell $(PY) -c 'import sys; print(int(sys.version_info >= (3, 11)))' 2>/dev/null)
+check-python:
+	$(if $(filter 1,$(PY_OK)),@true,$(error ankle-ocp needs Python >= 3.11, but '$(PY)' is $(or $(PY_VERSION),not found); install python3.11 or newer and run e.g. make PY=python3.11 test))
+
+# Re-install only when the project metadata or the lock changes (idempotent and fast when done).
+$(STAMP): pyproject.toml $(LOCK)
+	@$(MAKE) --no-print-directory check-python
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -c $(LOCK) --upgrade pip
+	$(BIN)/pip install -q -c $(LOCK) -e '.[test]'
 	touch $(STAMP)
 
 # Firmware (ATmega2560) and the simavr-based emulator; installs Debian packages when root.
@@ -24,6 +34,22 @@ test: setup emulator
 
 demo: setup
 	$(BIN)/ankle-ocp demo --out demo-output --force
+
+# The newest versions the resolver picks today, in a scratch venv, against the whole test suite.
+test-latest: check-python emulator
+	rm -rf $(LOCK_VENV)
+	$(PY) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/pip install -q --upgrade pip
+	$(LOCK_VENV)/bin/pip install -q -e '.[test]'
+	$(LOCK_VENV)/bin/python -m pytest -q -p no:cacheprovider $(TESTS)
+
+# Refresh the lock: only a venv of the newest versions that passed every test becomes the new lock.
+lock: test-latest
+	{ echo "# Tested versions (pip constraints), written by 'make lock' from a venv that passed 'make test'."; \
+	  echo "# Python $$($(LOCK_VENV)/bin/python -c 'import platform; print(platform.python_version())'), $$(date -u +%Y-%m-%d)"; \
+	  { $(LOCK_VENV)/bin/pip freeze --exclude-editable; $(LOCK_VENV)/bin/pip freeze --all | grep -i '^pip=='; } | sort -f; } > $(LOCK).new
+	mv $(LOCK).new $(LOCK)
+	@echo "wrote $(LOCK); review 'git diff $(LOCK)' and commit it"
 
 benchmarks: setup
 	$(BIN)/python benchmarks/identify.py
