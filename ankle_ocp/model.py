@@ -228,6 +228,16 @@ DEFAULT_POSITIONS = Positions((0.0, 75.0, 0.0), (0.0, -30.0, 0.0), (0.0, -45.0, 
 DEFAULT_POSITIONS_RIG = DEFAULT_POSITIONS.as_arrays()
 
 
+def rig_axes(axes: tuple[float, float, float, float], side: str) -> tuple[float, float, float, float]:
+    """Anatomical axis angles of ``side`` → the same axes in the rig frame (a left foot mirrors Z)."""
+    m = PatientModel(*axes, side=side)
+    out = []
+    for u in (m.ttj_axis_rig(), m.stj_axis_rig()):
+        z, y = kin.angles_from_axis(np.asarray(u))
+        out += [math.degrees(z), math.degrees(y)]
+    return tuple(out)  # type: ignore[return-value]
+
+
 def today() -> str:
     return _dt.date.today().isoformat()
 

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ankle_ocp.csvtext import read_text, split_rows
+from ankle_ocp.formats.csvtext import read_text, split_rows
 from ankle_ocp.errors import BadInput
 
 FILES = {
@@ -80,7 +80,7 @@ class RunLog:
 
     def fault_events(self) -> list[dict[str, Any]]:
         """Contiguous stretches with a fault: start/end time and the fault names."""
-        from hil.rig import fault_names
+        from ankle_ocp.faults import fault_names
 
         events: list[dict[str, Any]] = []
         cur = None
@@ -115,7 +115,7 @@ def parse_comments(comments: list[str]) -> dict[str, str]:
 
 def _fault_value(cell: str, src: str, where: str) -> int:
     """A fault cell → int bits: an integer (decimal or 0x..), or fault names (``stall_psi|estop``)."""
-    from hil.rig import FAULT_NAMES
+    from ankle_ocp.faults import FAULT_NAMES
 
     s = cell.strip()
     if s in ("", "0", "none", "ok", "-", "False", "false"):
@@ -222,7 +222,7 @@ class SessionFolder:
     def load_session(self):
         if not self.has("session"):
             return None
-        from identification.session import read_session
+        from ankle_ocp.formats.session import read_session
         return read_session(self.path("session"))
 
     def load_model(self):
@@ -245,7 +245,7 @@ class SessionFolder:
     def load_plan(self):
         if not self.has("plan"):
             return None
-        from trajectories.planfile import read_plan
+        from ankle_ocp.formats.plan import read_plan
         return read_plan(self.path("plan"))
 
     def load_plan_summary(self) -> dict | None:

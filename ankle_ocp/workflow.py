@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from ankle_ocp.errors import BadInput
+from hil import rig as rigs
 from ankle_ocp.session_folder import FILES, SessionFolder
 
 #: the synthetic demo patient: deliberately not the textbook axes (TTJ tilted and externally
@@ -117,35 +118,6 @@ def prepare_folder(out: str | Path, force: bool) -> SessionFolder:
 
 
 # --------------------------------------------------------------------------------------------
-# Rigs
-# --------------------------------------------------------------------------------------------
-def rig_axes(axes: tuple[float, float, float, float], side: str) -> tuple[float, float, float, float]:
-    """Anatomical axis angles of ``side`` → the same axes in the rig frame (a left foot mirrors Z)."""
-    import numpy as np
-
-    from ankle_ocp import kinematics as kin
-    from ankle_ocp.model import PatientModel
-
-    m = PatientModel(*axes, side=side)
-    out = []
-    for u in (m.ttj_axis_rig(), m.stj_axis_rig()):
-        z, y = kin.angles_from_axis(np.asarray(u))
-        out += [math.degrees(z), math.degrees(y)]
-    return tuple(out)  # type: ignore[return-value]
-
-
-def make_rig(spec: str, axes: tuple[float, float, float, float], side: str, *, realtime: bool = False):
-    """A fresh (unconnected) rig with the hidden patient: ``sim`` or ``emulator``."""
-    if spec == "sim":
-        from hil.sim_rig import SimRig
-        return SimRig(sim_axes=axes, side=side, realtime=realtime)
-    if spec == "emulator":
-        from hil.emulator_rig import EmulatorRig
-        return EmulatorRig(sim_axes=rig_axes(axes, side))  # the emulator's patient is given in the rig frame
-    raise BadInput(f"expected sim or emulator, got {spec!r}", where="--rig")
-
-
-# --------------------------------------------------------------------------------------------
 # Stages
 # --------------------------------------------------------------------------------------------
 def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, comments: list[str] | None = None,
@@ -153,7 +125,7 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
     """Stop-and-go acquisition of ``pattern``, or with ``continuous_s`` the pattern swept for that
     long with every telemetry row recorded (``acquire --continuous --duration-s``)."""
     from hil.acquire import acquire
-    from hil.patterns import parse_pattern
+    from ankle_ocp.formats.pattern import parse_pattern
 
     poses = parse_pattern(pattern)
     if continuous_s is not None:
@@ -178,7 +150,7 @@ def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_i
     from ankle_ocp.model import record_metadata
     from identification.fit import identify
     from identification.report_text import summary
-    from identification.session import read_session
+    from ankle_ocp.formats.session import read_session
 
     from ankle_ocp.session_folder import parse_comments
 
@@ -254,8 +226,8 @@ def _check_model(model, rep: Reporter, side: str | None, rig_id: str | None, sta
 
 def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None, rig_id: str | None = None):
     from ankle_ocp.model import PatientModel
-    from trajectories.limits import RigLimits
-    from trajectories.planfile import summary_path, write_plan, write_summary
+    from ankle_ocp.limits import RigLimits
+    from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
     from trajectories.planner import plan_protocol
     from trajectories.protocol import Protocol
 
@@ -281,8 +253,8 @@ def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = N
               comments: list[str] | None = None):
     from ankle_ocp.model import PatientModel
     from hil.executor import run_plan
-    from trajectories.limits import RigLimits
-    from trajectories.planfile import read_plan
+    from ankle_ocp.limits import RigLimits
+    from ankle_ocp.formats.plan import read_plan
 
     model = PatientModel.load(folder.path("model"))
     _check_model(model, rep, side, rig_id, "run")
@@ -367,8 +339,9 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
         with rep.step("Building firmware + emulator (once)"):
             build_emulator()
 
+    rig_kw = {"realtime": realtime} if rig == "sim" else {}
     rep.rule("1. Acquisition")
-    stage_acquire(folder, make_rig(rig, axes, side, realtime=realtime), pattern, rep, comments=sim_comments, rig_id=rig_id,
+    stage_acquire(folder, rigs.open_rig(rig, axes, side=side, **rig_kw), pattern, rep, comments=sim_comments, rig_id=rig_id,
                   continuous_s=continuous_s)
 
     rep.rule("2. Identification")
@@ -387,7 +360,7 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
     run_error = None
     run = None
     try:
-        run = stage_run(folder, make_rig(rig, axes, side, realtime=realtime), rep, side=side, rig_id=rig_id,
+        run = stage_run(folder, rigs.open_rig(rig, axes, side=side, **rig_kw), rep, side=side, rig_id=rig_id,
                         comments=sim_comments)
     except Exception as exc:  # still write the report (it shows the faults), then fail
         from ankle_ocp.errors import AnkleOcpError

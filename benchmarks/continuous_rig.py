@@ -45,10 +45,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ankle_ocp.model import PatientModel  # noqa: E402
 from benchmarks.rig_acquisition import NOMINAL, axis_errors, shifted, sim_acquire  # noqa: E402
-from hil.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel  # noqa: E402
-from hil.patterns import paper_pattern, read_pattern_csv  # noqa: E402
+from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel  # noqa: E402
+from ankle_ocp.formats.pattern import paper_pattern, read_pattern_csv  # noqa: E402
 from hil.sim_rig import SimRig  # noqa: E402
-from trajectories.limits import RigLimits  # noqa: E402
+from ankle_ocp.limits import RigLimits  # noqa: E402
 
 JITTER_DEG = 4.0
 DEFAULT_DESIGN = Path("/tmp/ankle-ocp-benchmarks")
@@ -95,7 +95,7 @@ def stop_and_go(pattern: np.ndarray, seed: int, lag_s: float, estimators: tuple[
 
 def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> dict:
     from hil.continuous import acquire_continuous
-    from hil.twin import ChainError
+    from ankle_ocp.chain import ChainError, solve_chain
     from identification.continuous import identify_continuous, telemetry_from_session
 
     axes, rng = hidden(seed)
@@ -106,7 +106,7 @@ def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> d
         if i % 20 == 0:                       # can the hidden foot follow? (else the twin's yaw stays put)
             t = rig.truth()
             try:
-                rig._chain.solve(t["psi"], t["theta"])
+                solve_chain(rig._chain, rig._chain_data, t["psi"], t["theta"])
             except ChainError:
                 unreachable.append(i)
 
@@ -128,7 +128,8 @@ def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> d
 def path_rom_excess(poses: np.ndarray, axes, lim: RigLimits) -> float:
     """Largest excursion (deg) beyond the default ROM of the hidden foot along the whole swept path
     (every 50 ms of it), not only at the poses: the sweep does not stop at them."""
-    from identification.design import Rom, path_rom_excess_deg
+    from ankle_ocp.rom import Rom
+    from identification.design import path_rom_excess_deg
 
     return path_rom_excess_deg(poses, lim, Rom(), axes)
 
@@ -140,9 +141,10 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
     ``hidden_axes`` ((axes, rng) for the pattern shifts): default this benchmark's :func:`hidden`;
     ``estimators``: the continuous session is identified with each (the lag estimated once, by ML)."""
     from hil.continuous import acquire_continuous, fill_sweep
-    from hil.twin import ChainError
+    from ankle_ocp.chain import ChainError, solve_chain
     from identification.continuous import MAX_REST_WEIGHT, identify_continuous, telemetry_from_session
-    from identification.design import Rom, design
+    from ankle_ocp.rom import Rom
+    from identification.design import design
     from identification.fit import identify
     from identification.sequential import prior_from_identification, redesign_for_prior
 
@@ -167,7 +169,7 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
         if i % 20 == 0:
             t = rig.truth()
             try:
-                rig._chain.solve(t["psi"], t["theta"])
+                solve_chain(rig._chain, rig._chain_data, t["psi"], t["theta"])
             except ChainError:
                 unreachable.append(i)
 
@@ -198,7 +200,8 @@ _FIRST: dict = {}
 
 def _first_stage(first_s: float) -> np.ndarray:
     """The safe first pattern (``ankle-ocp design``'s stage 1), designed once per process."""
-    from identification.design import Rom, design
+    from ankle_ocp.rom import Rom
+    from identification.design import design
 
     if first_s not in _FIRST:
         enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)

@@ -52,7 +52,7 @@ session).
 ``--save``/``--load`` keep the per-run results (each sample's true reading errors included).
 
 ``--offline``: the earlier table, which isolates the estimator: offline sessions
-(``hil.simulate``) with uniform quantisation (σ = step/√12) and designs for that model.
+(``ankle_ocp.simulate``) with uniform quantisation (σ = step/√12) and designs for that model.
 
 ``--rom-tradeoff``: bounds only, for designs whose ROM is widened by ``--widen`` degrees, against
 how far they go beyond the normal ROM (truth, population): what a given STJ improvement costs.
@@ -90,19 +90,19 @@ import numpy as np
 
 from ankle_ocp.model import PatientModel
 from benchmarks.rig_acquisition import axis_errors, rest_spread, shifted, sim_acquire
-from hil.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EDGE_COAST_SD_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
-from hil.patterns import paper_pattern
-from hil.simulate import simulate_session
-from hil.twin import ClosedChain
-from identification.design import (Rom, design, fill_duration, largest_grid, population_rom_excess, rom_excess_deg,
-                                   schedule)
+from ankle_ocp.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EDGE_COAST_SD_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
+from ankle_ocp.formats.pattern import paper_pattern
+from ankle_ocp.simulate import simulate_session
+from ankle_ocp.chain import ChainModel, solve_path
+from ankle_ocp.rom import Rom
+from identification.design import design, fill_duration, largest_grid, population_rom_excess, rom_excess_deg, schedule
 from identification.fisher import (REST_PRIOR, axis_errors_deg, axis_variances, crb, crb_at_rest_offsets, crb_sessions,
                                     reading_influence,
                                    rest_prior_pull)
 from identification.fit import identify
 from identification.sequential import redesign
-from identification.session import Session, combine_sessions
-from trajectories.limits import RigLimits
+from ankle_ocp.formats.session import Session, combine_sessions
+from ankle_ocp.limits import RigLimits
 
 TRUTH_AXES = (10.0, 79.0, 42.0, 22.0)
 TRUTH = PatientModel(*TRUTH_AXES)
@@ -111,8 +111,8 @@ ENC = EncoderModel.paper()
 
 def rom_excess(poses: np.ndarray, rom: Rom) -> float:
     """Largest excursion beyond the ROM (deg, 0 = inside) for the truth's axes."""
-    chain = ClosedChain(TRUTH.ttj_axis_rig(), TRUTH.stj_axis_rig())
-    q = np.array([[p.alpha_deg, p.beta_deg] for p in chain.solve_path(poses[:, 0], poses[:, 1])])
+    chain = ChainModel.from_patient(TRUTH, with_positions=False)
+    q = np.array([[p.alpha_deg, p.beta_deg] for p in solve_path(chain, poses[:, 0], poses[:, 1])])
     s_df, s_inv = TRUTH.clinical_signs()
     df, inv = s_df * q[:, 0], s_inv * q[:, 1]
     return float(max(0.0, df.max() - rom.df, -df.min() - rom.pf, inv.max() - rom.inv, -inv.min() - rom.ev))
@@ -158,8 +158,8 @@ def continuous_telemetry(poses: np.ndarray, limits: RigLimits, seed: int, lag_s:
     h = ENC.gimbal_step_deg / 2
     off = np.column_stack([np.interp(t, t[knots], rng.uniform(-h, h, len(knots))) for _ in range(2)])
     true = path + off
-    chain = ClosedChain(TRUTH.ttj_axis_rig(), TRUTH.stj_axis_rig())
-    phi = np.array([p.phi_deg for p in chain.solve_path(true[:, 0], true[:, 1])])
+    chain = ChainModel.from_patient(TRUTH, with_positions=False)
+    phi = np.array([p.phi_deg for p in solve_path(chain, true[:, 0], true[:, 1])])
     phi_late = np.interp(t - lag_s, t, phi)
     r = ENC.read(true[:, 0], true[:, 1], phi_late, rng)
     return Telemetry(t, r[:, 0], r[:, 1], r[:, 2]), true

@@ -27,9 +27,9 @@ import scipy.optimize
 import scipy.sparse
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from hil.encoders import EncoderModel
-from hil.patterns import grid_pattern, parse_pattern
-from hil.simulate import simulate_session
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.pattern import grid_pattern, parse_pattern
+from ankle_ocp.simulate import simulate_session
 from identification import information as info
 from identification.fit import _rig_frame_angles, _solve_once, _x0, identify
 from identification.nlp import NlpLayout, bounds, build_solver, pack_parameters

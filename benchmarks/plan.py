@@ -20,13 +20,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ankle_ocp.model import PatientModel  # noqa: E402
-from hil.twin import ClosedChain  # noqa: E402
+from ankle_ocp.chain import ChainData, ChainModel, solve_chain  # noqa: E402
 from trajectories import ocp, paths  # noqa: E402
-from trajectories.checks import finite_differences  # noqa: E402
-from trajectories.limits import RigLimits  # noqa: E402
-from trajectories.moves import GimbalState, move_duration, move_to  # noqa: E402
+from ankle_ocp.checks import finite_differences  # noqa: E402
+from ankle_ocp.limits import RigLimits  # noqa: E402
+from ankle_ocp.moves import GimbalState, move_duration, move_to  # noqa: E402
 from trajectories.planner import Planner, plan_protocol  # noqa: E402
-from trajectories.protocol import Exercise, Protocol, Rom  # noqa: E402
+from ankle_ocp.rom import Rom  # noqa: E402
+from trajectories.protocol import Exercise, Protocol
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 L = RigLimits()
@@ -65,11 +66,11 @@ def naive_off_axis(ex: Exercise, u: np.ndarray) -> tuple[float, float]:
         ends = [(0.0, ex.inv_deg), (0.0, -ex.ev_deg)]
     g = gmap.gimbal(gmap.joint_of_clinical(np.array(ends)))
     tr = move_to(GimbalState.at_rest(g[0, :2]), GimbalState.at_rest(g[1, :2]), L)
-    chain = ClosedChain.from_model(MODEL)
-    chain._prev = tuple(np.radians(gmap.joint_of_clinical(np.array([ends[0]]))[0]))
+    chain = ChainModel.from_patient(MODEL)
+    data = ChainData(*np.radians(gmap.joint_of_clinical(np.array([ends[0]]))[0]))
     Rs = []
     for p, t in tr.pos:
-        pose = chain.solve(p, t)
+        pose = solve_chain(chain, data, p, t)
         Rs.append(MODEL.foot_rotation(math.radians(pose.alpha_deg), math.radians(pose.beta_deg)))
     return off_axis(np.array(Rs), u), tr.duration
 

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg  # noqa: E402
 from hil.acquire import acquire  # noqa: E402
-from hil.patterns import parse_pattern  # noqa: E402
+from ankle_ocp.formats.pattern import parse_pattern  # noqa: E402
 from hil.sim_rig import SimRig  # noqa: E402
 
 NOMINAL = (12.0, 75.0, 38.0, 26.0)
@@ -42,11 +42,11 @@ def sim_acquire(pattern: np.ndarray, seed: int, axes, acquire_kw: dict | None = 
     unreachable = []
 
     def on(i, tm):
-        from hil.twin import ChainError
+        from ankle_ocp.chain import ChainError, solve_chain
 
         t = rig.truth()
         try:                       # can the hidden foot take this pose? if not, the twin's yaw stays put
-            rig._chain.solve(t["psi"], t["theta"])
+            solve_chain(rig._chain, rig._chain_data, t["psi"], t["theta"])
         except ChainError:
             unreachable.append(i)
         rest.append(((tm.psi_deg - t["psi"]) / 0.25, (tm.theta_deg - t["theta"]) / 0.25,
@@ -75,7 +75,7 @@ def one_run(pattern: np.ndarray, seed: int, acquire_kw: dict | None = None, jitt
         return {"unreachable": a["unreachable"]}
     s = a["session"]
     if encoders is None:
-        from hil.encoders import EncoderModel
+        from ankle_ocp.encoders import EncoderModel
         enc = EncoderModel.for_session(s.comments)
     else:
         enc = encoders
@@ -96,7 +96,7 @@ def axis_errors(model: PatientModel, truth: PatientModel) -> dict:
 def rest_spread(rest_counts: np.ndarray, session) -> tuple[np.ndarray, np.ndarray]:
     """True rest offset δ_g and spread around it (counts, per gimbal) of one outward-approach
     acquisition: mean and sd of s_i·(reading − true) with s_i the entry side of each sample."""
-    from hil.encoders import EncoderModel
+    from ankle_ocp.encoders import EncoderModel
 
     enc = EncoderModel.paper(rest="edge-outward")
     sg = enc.rest_signs(np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg]))
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     kw = {} if args.approach is None else {"approach": args.approach}
     enc = None
     if args.model == "uniform":
-        from hil.encoders import EncoderModel
+        from ankle_ocp.encoders import EncoderModel
         enc = EncoderModel.paper()
     print("| pattern | approach | model | runs | acq s | TTJ RMS ° | TTJ sd ° | ratio | in 95 % | STJ RMS ° | STJ sd ° "
           "| ratio | in 95 % | χ²/dof | rest RMS ψ, θ, φ (counts) |")

@@ -1,7 +1,7 @@
 """Identification acquisition on a rig: ``acquire(rig, pattern_deg, out_path)`` → Session.
 
-Stop-and-go over the pattern (``hil.patterns.parse_pattern``): for each pose a ruckig
-jerk-limited move (:func:`trajectories.moves.move_to`, within the rig limits) streamed at the
+Stop-and-go over the pattern (``ankle_ocp.formats.pattern.parse_pattern``): for each pose a ruckig
+jerk-limited move (:func:`ankle_ocp.moves.move_to`, within the rig limits) streamed at the
 control rate, then wait until the encoders are steady (no count change on ψ, θ, φ for
 ``settle_ms``, ψ/θ within ``settle_tol_deg`` of the pose), and record that settled sample
 (ψ, θ, φ, t_s). Each sample is appended to the session CSV and flushed as soon as it is taken, so
@@ -29,7 +29,7 @@ the fit cannot average away, benchmarks/README.md "design"); with 6 it is ±0.01
 the emulator (real firmware) the spread fell from 0.05–0.18 to 0.03–0.09 count. The telemetry tells which way each count
 was entered, so a gimbal that ended up entering from the other side is approached again (and
 flagged in a comment if it still does). The session says ``# servo_rest: edge-outward``;
-:meth:`hil.encoders.EncoderModel.for_session` reads it and ``identify`` estimates the rest offset
+:meth:`ankle_ocp.encoders.EncoderModel.for_session` reads it and ``identify`` estimates the rest offset
 of each gimbal (the coast differs between the twin, the emulator and a real rig) together with the
 axes, and the spread around it from the residuals, so the reported sd includes both. That costs one short extra move
 per pose (about +50 % acquisition time: 27 vs 18 s for the paper pattern; ``ankle-ocp design``
@@ -47,10 +47,10 @@ from typing import Callable
 import numpy as np
 
 from ankle_ocp.errors import BadInput
-from hil.encoders import REST_COMMENT
+from ankle_ocp.encoders import PRE_COUNTS, REST_COMMENT
 from hil.executor import RunAborted, rig_clock, soft_stop_rig
-from hil.rig import Rig, RigError, Telemetry
-from identification.session import Session
+from hil.base import Rig, RigError, Telemetry
+from ankle_ocp.formats.session import Session
 
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
@@ -59,7 +59,6 @@ APPROACHES = ("outward", "direct")
 #: what the session CSV says about where the gimbals rest (identify picks its measurement model by it)
 APPROACH_COMMENT = {"outward": REST_COMMENT["edge-outward"], "direct": REST_COMMENT["edge-direct"]}
 DEFAULT_APPROACH = "outward"
-PRE_COUNTS = 6                        #: outward approach: pre-pose this many counts on the neutral side
 PRE_SETTLE_MS = 40.0                  #: steady time asked of the pre-pose (no sample is taken there)
 
 
@@ -164,8 +163,8 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
             echo: Callable[[str], None] | None = print) -> Session:
     """Drive ``pattern_deg`` ((n, 2) ψ, θ) stop-and-go and return the settled samples (see the
     module docstring). ``on_sample(i, telemetry)`` is called after each recorded sample."""
-    from trajectories.limits import RigLimits
-    from trajectories.moves import GimbalState, move_to
+    from ankle_ocp.limits import RigLimits
+    from ankle_ocp.moves import GimbalState, move_to
 
     if approach not in APPROACHES:
         raise BadInput(f"unknown approach {approach!r}; expected one of {', '.join(APPROACHES)}", where="--approach")

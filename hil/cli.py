@@ -17,15 +17,7 @@ from pathlib import Path
 
 from ankle_ocp.cliutil import non_negative, output_path, parse_axes, positive
 from ankle_ocp.errors import BadInput
-
-SIM_SPECS = ("sim", "emulator")
-
-
-def make_rig(spec: str, sim_axes, **kwargs):
-    """Open (not connect) the rig for ``--rig``; tests replace this to inject faults."""
-    from hil.rig import open_rig
-    return open_rig(spec, sim_axes=sim_axes, **kwargs)
-
+from hil import rig as rigs
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", required=True, metavar="sim|emulator|SERIAL_PORT",
@@ -97,7 +89,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
     axes = parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None
     kw: dict = {}
-    if args.rig in SIM_SPECS:
+    if args.rig in rigs.SIM_SPECS:
         kw["backlash_deg"] = args.backlash_deg
         if args.rig == "sim":
             kw["realtime"] = not args.sim_fast
@@ -120,7 +112,7 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
 
 def _find_model(plan_path: Path, explicit: str | None):
     from ankle_ocp.model import PatientModel
-    from trajectories.planfile import summary_path
+    from ankle_ocp.formats.plan import summary_path
 
     if explicit is not None:
         return PatientModel.load(explicit), explicit
@@ -183,8 +175,8 @@ class _Progress:
 
 def run_cmd(args: argparse.Namespace) -> int:
     from hil.executor import run_plan
-    from trajectories.limits import RigLimits
-    from trajectories.planfile import read_plan
+    from ankle_ocp.limits import RigLimits
+    from ankle_ocp.formats.plan import read_plan
 
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
@@ -200,9 +192,9 @@ def run_cmd(args: argparse.Namespace) -> int:
         for warning in check_compatibility(model, side=args.side, rig_id=args.rig_id):
             print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)
     comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
-    if args.rig in SIM_SPECS:
+    if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
-    rig = make_rig(args.rig, axes, **kw)
+    rig = rigs.open_rig(args.rig, axes, **kw)
     with _Progress(plan.duration, "run", plan.duration > 1.0) as bar:
         run_plan(rig, plan, limits, log_path, model=model, tracking_limit_deg=args.tracking_limit_deg,
                  zero=not args.no_zero, comments=comments, progress=lambda d, t: bar.update(d),
@@ -214,8 +206,8 @@ def run_cmd(args: argparse.Namespace) -> int:
 
 def acquire_cmd(args: argparse.Namespace) -> int:
     from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
-    from hil.patterns import parse_pattern
-    from trajectories.limits import RigLimits
+    from ankle_ocp.formats.pattern import parse_pattern
+    from ankle_ocp.limits import RigLimits
 
     if args.continuous:
         for opt, given in (("--settle-ms", args.settle_ms is not None), ("--approach", args.approach is not None)):
@@ -233,10 +225,10 @@ def acquire_cmd(args: argparse.Namespace) -> int:
         fill_sweep(pattern, limits, args.duration_s)        # refuse a budget too short before anything moves
     out = output_path(args.out, args.force, default_name="session.csv")
     comments = []
-    if args.rig in SIM_SPECS:
+    if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
                         + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else ""))
-    rig = make_rig(args.rig, axes, **kw)
+    rig = rigs.open_rig(args.rig, axes, **kw)
     if args.continuous:
         from hil.continuous import acquire_continuous
 

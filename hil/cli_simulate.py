@@ -28,10 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.encoders import EncoderModel
-    from hil.patterns import parse_pattern
-    from hil.simulate import simulate_session
-    from identification.session import write_session
+    from ankle_ocp.encoders import EncoderModel
+    from ankle_ocp.formats.pattern import parse_pattern
+    from ankle_ocp.simulate import simulate_session
+    from ankle_ocp.formats.session import write_session
 
     axes = parse_axes(args.axes)
     out = output_path(args.out, args.force, default_name="session.csv")

@@ -8,12 +8,12 @@ platform encoder may read the passive platform late), which ``identify`` handles
 * :func:`sweep_path` — jerk-limited rest-to-rest ruckig moves neutral → poses → neutral, no
   settling, sampled at the control rate; :func:`fill_sweep` — the poses forward, back, forward ...
   as far as the sweep fits a time budget;
-* :func:`acquire_continuous` — ``ankle-ocp acquire --continuous`` on any :class:`~hil.rig.Rig`:
+* :func:`acquire_continuous` — ``ankle-ocp acquire --continuous`` on any :class:`~hil.base.Rig`:
   the sweep is streamed by the plan executor (:func:`hil.executor.run_plan`: limits, tracking
   error, faults, link watchdog, soft stop, Ctrl-C), and every telemetry row is written to the
   session CSV as it arrives, with the rig's telemetry time ``t_s``;
 * :func:`simulate_telemetry` — the same sweep on the digital twin read offline through
-  :class:`~hil.encoders.EncoderModel` with a known platform lag (no motor dynamics).
+  :class:`~ankle_ocp.encoders.EncoderModel` with a known platform lag (no motor dynamics).
 
 The estimation itself (``Telemetry``, ``compensate``, ``estimate_lag``, ``identify_continuous``)
 lives in :mod:`identification.continuous` and is re-exported here.
@@ -28,13 +28,13 @@ import numpy as np
 
 from ankle_ocp.errors import BadInput
 from ankle_ocp.model import PatientModel
-from hil.encoders import EncoderModel
-from hil.twin import ClosedChain
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.chain import ChainModel, solve_path
 from identification.continuous import (ACQUISITION_KEY, CONTINUOUS, Telemetry, compensate, estimate_lag,
                                        identify_continuous, lag_objective)
-from identification.session import Session
-from trajectories.limits import RigLimits
-from trajectories.moves import GimbalState, move_to, rest_to_rest_path
+from ankle_ocp.formats.session import Session
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
 
 __all__ = ["ACQUISITION_COMMENT", "Telemetry", "acquire_continuous", "compensate", "estimate_lag", "fill_sweep",
            "identify_continuous", "lag_objective", "simulate_telemetry", "sweep_path", "sweep_plan"]
@@ -93,9 +93,9 @@ def fill_sweep(poses_deg: np.ndarray, limits: RigLimits | None, duration_s: floa
 
 
 def sweep_plan(poses_deg: np.ndarray, limits: RigLimits | None = None):
-    """The sweep as a :class:`~trajectories.planfile.PlanData` for :func:`hil.executor.run_plan`
+    """The sweep as a :class:`~ankle_ocp.formats.plan.PlanData` for :func:`hil.executor.run_plan`
     (segments ``sweep:K`` while moving to pose K, ``sweep:neutral`` on the way back)."""
-    from trajectories.planfile import PlanData
+    from ankle_ocp.formats.plan import PlanData
 
     lim = limits or RigLimits()
     t, path, tgt, _ = _sweep(poses_deg, lim)
@@ -127,7 +127,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     """
     from hil.acquire import _SessionWriter, check_pattern, default_rig_id
     from hil.executor import DEFAULT_TRACKING_LIMIT_DEG, RunAborted, check_plan_fits_rig, run_plan
-    from hil.rig import RigError
+    from hil.base import RigError
 
     lim = limits or RigLimits()
     pattern = check_pattern(pattern_deg, lim)
@@ -234,8 +234,7 @@ def simulate_telemetry(truth: PatientModel, poses_deg: np.ndarray, lag_s: float 
         err = rng.uniform(-h, h, (len(knots), 2))
         err[0] = 0.0  # starts at the zeroed neutral pose
         path = path + np.column_stack([np.interp(t, knots, err[:, i]) for i in (0, 1)])
-    chain = ClosedChain(truth.ttj_axis_rig(), truth.stj_axis_rig())
-    poses = chain.solve_path(path[:, 0], path[:, 1])
+    poses = solve_path(ChainModel.from_patient(truth, with_positions=False), path[:, 0], path[:, 1])
     phi = np.array([p.phi_deg for p in poses])
     phi_late = np.interp(t - lag_s, t, phi)  # what the platform encoder reports in the row stamped t
     readings = enc.read(path[:, 0], path[:, 1], phi_late, rng)

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from hil.rig import FirmwareInfo, RigError
+from hil.base import FirmwareInfo, RigError
 from hil.serial_rig import SerialRig
 
 HIL_DIR = Path(__file__).resolve().parent

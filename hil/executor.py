@@ -1,24 +1,24 @@
 """Run a plan on a rig: ``run_plan(rig, plan, limits, log_path)`` → :class:`RunReport`.
 
-Sequence (any :class:`~hil.rig.Rig`: sim, emulator, serial):
+Sequence (any :class:`~hil.base.Rig`: sim, emulator, serial):
 
 1. handshake (``with rig:`` connects if needed; leaving the block disables, or e-stops after an
    exception, and closes the link), clear a stale fault if possible, zero the encoders at the
    current (neutral) pose if asked, enable;
-2. a ruckig jerk-limited move (:func:`trajectories.moves.move_to`) from where the gimbals are to the
+2. a ruckig jerk-limited move (:func:`ankle_ocp.moves.move_to`) from where the gimbals are to the
    plan's first sample;
 3. stream the plan, one setpoint per control period, scheduled on absolute times
    ``t0 + k·dt`` (no drift), each ramped by the firmware over one period;
-4. every period: log a row (:mod:`hil.runlog`) and watch tracking error (default limit 3°), the
+4. every period: log a row (:mod:`ankle_ocp.formats.runlog`) and watch tracking error (default limit 3°), the
    measured position against the rig range, latched faults, motors still enabled, refused
    setpoints and telemetry age (link health);
 5. on any of these, or Ctrl-C (KeyboardInterrupt): a soft stop — jerk-limited to rest from the
-   current *commanded* state (:func:`trajectories.moves.soft_stop`) — unless the firmware already
+   current *commanded* state (:func:`ankle_ocp.moves.soft_stop`) — unless the firmware already
    cut the motors, then disable; raise :class:`RunAborted` (a RigError: exit 3) with the reason, or
    re-raise the KeyboardInterrupt (exit 130). A second Ctrl-C during the stop e-stops at once.
 
 At the end: RMS and peak tracking error, and the off-axis error of the motion the encoders saw
-(:func:`hil.runlog.off_axis`) when a model is given. The summary is appended to the log as
+(:func:`ankle_ocp.formats.runlog.off_axis`) when a model is given. The summary is appended to the log as
 comments and printed through ``echo``. ``log_path=None`` keeps no run log (``acquire --continuous``
 streams its sweep through here and records the telemetry in its session instead).
 
@@ -37,8 +37,9 @@ from typing import Callable
 import numpy as np
 
 from ankle_ocp.errors import BadInput, SolverFailure
-from hil.rig import Rig, RigError, Telemetry, fault_names
-from hil.runlog import RunLogWriter, off_axis, tracking_stats
+from ankle_ocp.faults import fault_names
+from hil.base import Rig, RigError, Telemetry
+from ankle_ocp.formats.runlog import RunLogWriter, off_axis, tracking_stats
 
 DEFAULT_TRACKING_LIMIT_DEG = 3.0
 DEFAULT_TELEMETRY_TIMEOUT_S = 0.3
@@ -149,7 +150,7 @@ def _plan_arrays(plan) -> tuple[np.ndarray, list[str], float, np.ndarray]:
     if hasattr(plan, "gimbal"):
         g = np.asarray(plan.gimbal, float)
         return g[:, :2], list(plan.segment), float(plan.dt), g[:, 2]
-    raise TypeError("plan must be a trajectories.planfile.PlanData or trajectories.planner.Plan")
+    raise TypeError("plan must be a ankle_ocp.formats.plan.PlanData or trajectories.planner.Plan")
 
 
 def _derivatives(g: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +189,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
     off-axis report; ``on_sample(k, telemetry)`` is called every period (tests may raise from it);
     ``progress(t_done_s, t_total_s)`` for a progress bar. Raises :class:`RunAborted` (exit 3) after
     a soft stop, or re-raises KeyboardInterrupt after a soft stop."""
-    from trajectories.moves import GimbalState, move_to
+    from ankle_ocp.moves import GimbalState, move_to
 
     g, segments, dt, plan_phi = _plan_arrays(plan)
     n = len(g)
@@ -370,7 +371,7 @@ def soft_stop_rig(rig: Rig, clock, cmd, limits, dt: float, observe=None, last_tm
 
     Skipped when the firmware already cut the motors (fault latched or disabled) or the link is
     down; a rig error during the stop e-stops; a second Ctrl-C e-stops and propagates."""
-    from trajectories.moves import soft_stop
+    from ankle_ocp.moves import soft_stop
 
     tm = last_tm
     try:

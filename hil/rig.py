@@ -1,331 +1,34 @@
-"""The rig interface every back-end implements: ``sim``, ``emulator`` and a real serial port.
+"""The one rig factory: :func:`open_rig` turns a ``--rig`` value into a (not yet connected) back-end.
 
-A :class:`Rig` is the host's view of the gimbal device (two driven gimbals ψ, θ and the passive
-platform yaw φ, all measured by encoders on the firmware side). Back-ends:
-
-* ``hil.sim_rig.SimRig``         -- in-process digital twin (no firmware),
-* ``hil.emulator_rig.EmulatorRig`` -- the real firmware on an emulated ATmega2560 (simavr) with a
-  simulated plant, talked to over a pseudo-terminal,
-* ``hil.serial_rig.SerialRig``    -- the real board on a serial port.
-
-Use :func:`open_rig` to pick one from a ``--rig`` string. Typical use::
-
-    from hil.rig import open_rig
-    with open_rig("emulator", sim_axes=(10, 79, 42, 22)) as rig:   # connect() + handshake
-        info = rig.info                       # FirmwareInfo
-        rig.zero(); rig.enable()
-        for psi, theta in plan:                # stream at the control rate (100 Hz)
-            rig.send_setpoint(psi, theta)      # non-blocking; refusals raise on the next call
-            time.sleep(0.01)
-            tm = rig.telemetry()               # latest Telemetry sample
-    # leaving the block disables the motors and closes the connection (also on exceptions)
-
-Conventions (all back-ends):
-
-* Angles are degrees; ψ = outer gimbal (about Z), θ = inner gimbal (about X), φ = platform yaw.
-* :meth:`Rig.send_setpoint` semantics: the firmware ramps its commanded position linearly from
-  where it is now to the new target over ``duration_s`` (default: the stream period
-  ``1/info.setpoint_rate_hz`` = 10 ms), i.e. the host streams samples of a trajectory at the
-  control rate and the firmware interpolates between them at 1 kHz. A setpoint outside the
-  firmware's position limits, or one that would need more than its velocity limit over
-  ``duration_s``, is refused by the firmware (NACK) and never followed.
-* Faults are latched by the firmware (motors off) until :meth:`Rig.clear_fault`.
-* Every failure of the rig (no connection, handshake/version mismatch, a NACK, a fault, a
-  timeout) raises :class:`RigError`, a :class:`ankle_ocp.errors.SolverFailure` (exit code 3),
-  with a message saying what was tried.
+The back-ends (:mod:`hil.sim_rig`, :mod:`hil.emulator_rig`, :mod:`hil.serial_rig`) import only the
+interface in :mod:`hil.base`; this module imports them, so nothing imports back. Used by the
+``run``/``acquire`` commands and the demo workflow alike.
 """
 from __future__ import annotations
 
-import abc
-import math
-import time
-from dataclasses import dataclass, field
 from typing import Sequence
 
-from ankle_ocp.errors import SolverFailure
+from ankle_ocp.model import rig_axes
+from hil.base import Rig
+from hil.emulator_rig import EmulatorRig
+from hil.serial_rig import SerialRig
+from hil.sim_rig import SimRig
 
-# --------------------------------------------------------------------------------------------
-# Fault flags (bit values are part of the wire protocol, see hil/PROTOCOL.md)
-# --------------------------------------------------------------------------------------------
-FAULT_WATCHDOG = 0x0001      #: no valid frame from the host for 200 ms
-FAULT_ESTOP = 0x0002         #: ESTOP command received
-FAULT_STOP_BUTTON = 0x0004   #: patient stop button pressed (input open)
-FAULT_STALL_PSI = 0x0008     #: outer gimbal driven hard without encoder motion
-FAULT_STALL_THETA = 0x0010   #: inner gimbal driven hard without encoder motion
-FAULT_LIMIT_PSI = 0x0020     #: outer gimbal measured beyond its hard position limit
-FAULT_LIMIT_THETA = 0x0040   #: inner gimbal measured beyond its hard position limit
-FAULT_ENCODER = 0x0080       #: impossible quadrature transition seen (lost edges / noise)
-
-FAULT_NAMES: dict[int, str] = {
-    FAULT_WATCHDOG: "watchdog",
-    FAULT_ESTOP: "estop",
-    FAULT_STOP_BUTTON: "stop_button",
-    FAULT_STALL_PSI: "stall_psi",
-    FAULT_STALL_THETA: "stall_theta",
-    FAULT_LIMIT_PSI: "limit_psi",
-    FAULT_LIMIT_THETA: "limit_theta",
-    FAULT_ENCODER: "encoder",
-}
+SIM_SPECS = ("sim", "emulator")
 
 
-def fault_names(flags: int) -> tuple[str, ...]:
-    """Names of the fault bits set in ``flags`` (unknown bits appear as ``bit<N>``)."""
-    out = []
-    for bit in range(16):
-        v = 1 << bit
-        if flags & v:
-            out.append(FAULT_NAMES.get(v, f"bit{bit}"))
-    return tuple(out)
-
-
-class RigError(SolverFailure):
-    """The rig failed or refused (exit code 3). The message says what was tried."""
-
-
-class RigVersionMismatch(RigError):
-    """The firmware speaks a different protocol version than this host."""
-
-
-class RigRefused(RigError):
-    """The firmware answered a command with a NACK (``code``/``reason`` tell why)."""
-
-    def __init__(self, message: str, code: int = 0, reason: str = ""):
-        super().__init__(message)
-        self.code = code
-        self.reason = reason
-
-
-# --------------------------------------------------------------------------------------------
-# Plain data
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class FirmwareInfo:
-    """What the handshake told us about the device."""
-
-    protocol_version: int
-    firmware_version: str                       #: e.g. "0.1.0"
-    counts_per_rev: tuple[int, int, int] = (1440, 1440, 4096)   #: ψ, θ, φ encoders (×4)
-    control_rate_hz: int = 1000                 #: firmware control loop
-    setpoint_rate_hz: int = 100                 #: nominal host stream rate (default ramp 1/rate)
-    limit_deg: tuple[tuple[float, float], tuple[float, float]] = ((-40.0, 40.0), (-40.0, 40.0))
-    max_velocity_dps: tuple[float, float] = (45.0, 45.0)
-    backend: str = ""                           #: "sim", "emulator", "serial:/dev/ttyACM0"
-
-
-@dataclass(frozen=True)
-class Telemetry:
-    """One telemetry sample (the firmware sends these at 100 Hz by default)."""
-
-    seq: int                 #: firmware sequence number of the telemetry frame (wraps at 256)
-    t_s: float               #: firmware clock (millis()/1000)
-    psi_deg: float           #: measured outer gimbal
-    theta_deg: float         #: measured inner gimbal
-    phi_deg: float           #: measured platform yaw (passive)
-    psi_cmd_deg: float       #: commanded (interpolated) outer gimbal at this instant
-    theta_cmd_deg: float     #: commanded (interpolated) inner gimbal
-    duty: tuple[float, float]   #: signed motor drive, -1..1 (ψ, θ)
-    fault: int               #: latched fault bits (see FAULT_*)
-    enabled: bool            #: motors enabled (and no fault)
-    loop_count: int = 0      #: firmware control-loop iterations (1 kHz), wraps at 2**32
-    counts: tuple[int, int, int] = (0, 0, 0)   #: raw encoder counts ψ, θ, φ
-    host_time_s: float = 0.0 #: time.monotonic() when the host received it
-    fault_names: tuple[str, ...] = field(default=())
-
-    def __post_init__(self):
-        if not self.fault_names and self.fault:
-            object.__setattr__(self, "fault_names", fault_names(self.fault))
-
-
-@dataclass(frozen=True)
-class RigStatus:
-    """Counters of the firmware's frame parser (STATUS reply)."""
-
-    frames_ok: int = 0
-    bad_crc: int = 0
-    bad_cobs: int = 0
-    truncated: int = 0
-    unknown_type: int = 0
-    bad_length: int = 0
-    oversize: int = 0
-    nacks: int = 0
-    setpoints_refused: int = 0
-    fault: int = 0
-
-
-class TelemetryHistory:
-    """Telemetry as it arrives: a bounded history, a running count, and what is new since the
-    last :meth:`drain` (so a run log gets every sample, not just the latest). Not thread-safe by
-    itself: back-ends call it under their own lock."""
-
-    def __init__(self, maxlen: int = 20000):
-        import collections
-
-        self._buf: "collections.deque[Telemetry]" = collections.deque(maxlen=maxlen)
-        self.count = 0
-        self._drained = 0
-
-    def append(self, tm: Telemetry) -> None:
-        self._buf.append(tm)
-        self.count += 1
-
-    def drain(self) -> list[Telemetry]:
-        new = self.count - self._drained
-        self._drained = self.count
-        if new <= 0:
-            return []
-        hist = list(self._buf)
-        return hist[-min(new, len(hist)):]
-
-
-# --------------------------------------------------------------------------------------------
-# The interface
-# --------------------------------------------------------------------------------------------
-class Rig(abc.ABC):
-    """Abstract rig. One method per command; all angles in degrees.
-
-    Back-ends implement the abstract methods; the helpers (:meth:`move_to`,
-    :meth:`next_telemetry`, context manager) are shared.
-    """
-
-    #: set by connect()
-    info: FirmwareInfo | None = None
-
-    # ---- lifecycle -------------------------------------------------------------------------
-    @abc.abstractmethod
-    def connect(self) -> FirmwareInfo:
-        """Open the link and do the version handshake; return (and store in ``self.info``) the
-        firmware's description. Raises RigVersionMismatch on a protocol version mismatch."""
-
-    @abc.abstractmethod
-    def close(self) -> None:
-        """Stop the motors (best effort) and release the link. Idempotent."""
-
-    def __enter__(self) -> "Rig":
-        if self.info is None:
-            self.connect()
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        try:
-            if exc_type is not None:
-                self.estop()
-            else:
-                self.disable()
-        except Exception:
-            pass
-        finally:
-            self.close()
-
-    # ---- commands --------------------------------------------------------------------------
-    @abc.abstractmethod
-    def enable(self) -> None:
-        """Enable the motors (the commanded position starts at the measured one). Raises
-        RigRefused while a fault is latched."""
-
-    @abc.abstractmethod
-    def disable(self) -> None:
-        """Motors off (not a fault)."""
-
-    @abc.abstractmethod
-    def zero(self) -> None:
-        """Set all three encoder counts to zero at the current pose (only while disabled)."""
-
-    @abc.abstractmethod
-    def send_setpoint(self, psi_deg: float, theta_deg: float,
-                      duration_s: float | None = None) -> None:
-        """Stream one setpoint (see the module docstring for the ramp semantics). Does not wait;
-        if the firmware refused an earlier setpoint, this raises RigRefused."""
-
-    @abc.abstractmethod
-    def telemetry(self, timeout_s: float = 1.0) -> Telemetry:
-        """Latest telemetry sample (waits up to ``timeout_s`` for the first one)."""
-
-    @abc.abstractmethod
-    def estop(self) -> None:
-        """Emergency stop: motors off, fault latched until clear_fault()."""
-
-    @abc.abstractmethod
-    def clear_fault(self) -> None:
-        """Clear latched faults (refused while the cause persists, e.g. stop button open)."""
-
-    # ---- optional commands (defaults are fine for the in-process sim) ------------------------
-    def heartbeat(self) -> None:
-        """Keep the communication watchdog fed while not streaming setpoints."""
-
-    def set_telemetry_rate(self, hz: int) -> None:
-        """Change the telemetry rate (10..200 Hz)."""
-
-    def status(self) -> RigStatus:
-        """Parser counters of the firmware."""
-        return RigStatus()
-
-    def drain_telemetry(self) -> list[Telemetry]:
-        """All telemetry samples received since the previous call, oldest first (for logging
-        every sample of a run). Back-ends without a history return the latest sample only."""
-        return [self.telemetry()]
-
-    def next_telemetry(self, timeout_s: float = 1.0) -> Telemetry:
-        """Wait for a telemetry sample newer than the latest one seen at call time."""
-        t0 = time.monotonic()
-        last = self.telemetry(timeout_s)
-        while True:
-            tm = self.telemetry(timeout_s)
-            if tm.host_time_s != last.host_time_s or tm.t_s != last.t_s:
-                return tm
-            if time.monotonic() - t0 > timeout_s:
-                raise RigError(f"no new telemetry within {timeout_s:.2f} s")
-            time.sleep(0.001)
-
-    def move_to(self, psi_deg: float, theta_deg: float, speed_dps: float = 20.0,
-                settle_tol_deg: float = 0.5, timeout_s: float = 10.0) -> Telemetry:
-        """Ramp the setpoint from the current command to (psi, theta) at ``speed_dps`` by
-        streaming setpoints at the setpoint rate, then wait until the measured angles are within
-        ``settle_tol_deg``. Motors must be enabled. Returns the final telemetry."""
-        rate = (self.info.setpoint_rate_hz if self.info else 100) or 100
-        dt = 1.0 / rate
-        tm = self.telemetry()
-        p0, t0 = tm.psi_cmd_deg, tm.theta_cmd_deg
-        dist = max(abs(psi_deg - p0), abs(theta_deg - t0))
-        n = max(1, int(math.ceil(dist / max(speed_dps, 1e-3) / dt)))
-        start = time.monotonic()
-        for k in range(1, n + 1):
-            s = k / n
-            self.send_setpoint(p0 + s * (psi_deg - p0), t0 + s * (theta_deg - t0), dt)
-            _sleep_until(start + k * dt)
-        deadline = time.monotonic() + timeout_s
-        while True:
-            tm = self.telemetry()
-            if tm.fault:
-                raise RigError(f"fault while moving to ({psi_deg:.2f}, {theta_deg:.2f}) deg: "
-                               f"{', '.join(tm.fault_names)}")
-            if (abs(tm.psi_deg - psi_deg) <= settle_tol_deg
-                    and abs(tm.theta_deg - theta_deg) <= settle_tol_deg):
-                return tm
-            if time.monotonic() > deadline:
-                raise RigError(f"did not settle at ({psi_deg:.2f}, {theta_deg:.2f}) deg within "
-                               f"{timeout_s:.1f} s (at {tm.psi_deg:.2f}, {tm.theta_deg:.2f})")
-            self.heartbeat()
-            time.sleep(dt)
-
-
-def _sleep_until(t: float) -> None:
-    d = t - time.monotonic()
-    if d > 0:
-        time.sleep(d)
-
-
-# --------------------------------------------------------------------------------------------
-# Factory
-# --------------------------------------------------------------------------------------------
-def open_rig(spec: str, sim_axes: Sequence[float] | None = None, **kwargs) -> Rig:
+def open_rig(spec: str, sim_axes: Sequence[float] | None = None, *, side: str | None = None, **kwargs) -> Rig:
     """Make (not yet connected) a rig from a ``--rig`` value: ``sim``, ``emulator`` or a serial
     port path (``/dev/ttyACM0``, ``COM3``). ``sim_axes`` = (θz, θy, φz, φy) in degrees for the
-    simulated patient (sim and emulator only). Extra keyword arguments go to the back-end."""
+    simulated patient (sim and emulator only), in the rig frame, or with ``side`` the anatomical
+    axes of that foot (the twin mirrors a left foot itself; the emulator is given the rig frame).
+    Extra keyword arguments go to the back-end."""
     if spec == "sim":
-        from hil.sim_rig import SimRig  # written separately; SimRig(sim_axes=..., **kwargs)
+        if side is not None:
+            kwargs["side"] = side
         return SimRig(sim_axes=sim_axes, **kwargs)
     if spec == "emulator":
-        from hil.emulator_rig import EmulatorRig
+        if side is not None and sim_axes is not None:
+            sim_axes = rig_axes(tuple(sim_axes), side)
         return EmulatorRig(sim_axes=sim_axes, **kwargs)
-    from hil.serial_rig import SerialRig
     return SerialRig(spec, **kwargs)

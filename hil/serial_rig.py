@@ -3,7 +3,7 @@
 ``SerialRig("/dev/ttyACM0")`` -- 250000 baud 8N1. A background thread reads and decodes frames:
 telemetry is kept as the latest sample plus a bounded history, replies (ACK/NACK/HELLO_REPLY/
 STATUS) are matched to requests by sequence number. Commands other than ``send_setpoint`` and
-``heartbeat`` wait for their ACK and raise :class:`~hil.rig.RigRefused` on a NACK.
+``heartbeat`` wait for their ACK and raise :class:`~hil.base.RigRefused` on a NACK.
 
 The firmware's communication watchdog (200 ms) is fed by every valid frame. By default nothing is
 sent behind your back: a host that stops streaming (or hangs) lets the firmware stop the motors,
@@ -16,8 +16,8 @@ import threading
 import time
 
 from hil import protocol as P
-from hil.rig import (TelemetryHistory, FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch,
-                     Telemetry, fault_names)
+from ankle_ocp.faults import fault_names
+from hil.base import FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory
 
 DEFAULT_BAUD = 250000
 

@@ -1,4 +1,4 @@
-"""The in-process digital twin as a :class:`~hil.rig.Rig` back-end (``--rig sim``).
+"""The in-process digital twin as a :class:`~hil.base.Rig` back-end (``--rig sim``).
 
 ``SimRig(sim_axes=(10, 79, 42, 22))`` simulates what :class:`~hil.emulator_rig.EmulatorRig` runs
 under simavr, without the AVR: per gimbal a DC motor (12 V L298N drive, R, Ke = Kt, inertia,
@@ -15,7 +15,7 @@ Python with the firmware's integer semantics (hil/firmware/ankle_rig/ankle_rig.i
 * latched faults: communication watchdog (no command for 200 ms while enabled), ESTOP, patient stop
   button, stall (|duty| ≥ 200/255 for 400 ms without an encoder count), hard limit ±45°;
 * encoders ×4 quadrature: 1440 counts/rev on the gimbals, 4096 on the platform; the platform yaw φ
-  comes from the hidden patient's ankle closing the chain (:class:`hil.twin.ClosedChain`).
+  comes from the hidden patient's ankle closing the chain (:func:`ankle_ocp.chain.solve_chain`).
 
 Time: ``realtime=True`` runs the 1 kHz loop in a background thread against the wall clock (like
 the emulator); ``realtime=False`` advances simulated time only when asked, through :attr:`clock`
@@ -35,16 +35,21 @@ stop button, or :meth:`interrupt` to deliver a Ctrl-C to the main thread).
 from __future__ import annotations
 
 import _thread
+import collections
 import heapq
 import math
 import threading
 import time
 from typing import Callable, Sequence
 
+import numpy as np
+
+from ankle_ocp.chain import ChainError, ChainModel, solve_chain
+from ankle_ocp.faults import (FAULT_ESTOP, FAULT_LIMIT_PSI, FAULT_LIMIT_THETA, FAULT_STALL_PSI, FAULT_STALL_THETA,
+                              FAULT_STOP_BUTTON, FAULT_WATCHDOG, fault_names)
+from ankle_ocp.model import PatientModel
+from hil.base import FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory
 from hil.protocol import NACK_CODES, NACK_TEXT
-from hil.rig import (TelemetryHistory, FAULT_ESTOP, FAULT_LIMIT_PSI, FAULT_LIMIT_THETA, FAULT_STALL_PSI, FAULT_STALL_THETA,
-                     FAULT_STOP_BUTTON, FAULT_WATCHDOG, FirmwareInfo, Rig, RigError, RigRefused, RigStatus,
-                     RigVersionMismatch, Telemetry, fault_names)
 
 PROTOCOL_VERSION = 1
 FIRMWARE_VERSION = "0.1.0-sim"
@@ -139,11 +144,6 @@ class SimRig(Rig):
                  realtime: bool = True, side: str = "right", protocol_version: int = PROTOCOL_VERSION,
                  start_deg: tuple[float, float] = (0.0, 0.0), telemetry_rate_hz: int = TELEMETRY_RATE_HZ,
                  reply_timeout_s: float = 0.5, platform_lag_s: float = 0.0):
-        import collections
-
-        from ankle_ocp.model import PatientModel
-        from hil.twin import ClosedChain
-
         self.sim_axes = tuple(float(x) for x in (sim_axes if sim_axes is not None else DEFAULT_SIM_AXES))
         if len(self.sim_axes) != 4:
             raise RigError(f"sim_axes needs 4 angles (TZ, TY, PZ, PY), got {sim_axes!r}")
@@ -158,7 +158,8 @@ class SimRig(Rig):
         self.info: FirmwareInfo | None = None
         self.clock = None if self.realtime else SimClock(self)
         patient = PatientModel(*self.sim_axes, side=side)
-        self._chain = ClosedChain(patient.ttj_axis_rig(), patient.stj_axis_rig())
+        self._chain = ChainModel.from_patient(patient, with_positions=False)
+        self._chain_data = self._chain.create_data()
         self._pose = None
         self._lock = threading.RLock()
         self._cv = threading.Condition(self._lock)
@@ -167,8 +168,6 @@ class SimRig(Rig):
         if self.seed is None:
             play_pos, fric = (0.0, 0.0), (1.0, 1.0)
         else:
-            import numpy as np
-
             rng = np.random.default_rng(self.seed)
             fric = tuple(rng.uniform(0.85, 1.15, 2))
             play_pos = tuple(rng.uniform(-0.5, 0.5, 2) * self._backlash_rad)
@@ -390,9 +389,8 @@ class SimRig(Rig):
                 a.q = x + h
 
     def _update_phi(self) -> None:
-        from hil.twin import ChainError
         try:
-            self._pose = self._chain.solve(math.degrees(self._ax[0].q), math.degrees(self._ax[1].q))
+            self._pose = solve_chain(self._chain, self._chain_data, math.degrees(self._ax[0].q), math.degrees(self._ax[1].q))
             self._phi = math.radians(self._pose.phi_deg)
         except ChainError:
             pass                                    # the foot cannot follow: the yaw stays put

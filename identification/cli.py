@@ -55,10 +55,10 @@ def _rig_from_comments(comments: list[str]) -> str | None:
 def run(args: argparse.Namespace) -> int:
     from ankle_ocp.model import record_metadata
 
-    from hil.encoders import EncoderModel
+    from ankle_ocp.encoders import EncoderModel
     from identification.continuous import CONTINUOUS, acquisition_mode
     from identification.fit import identify
-    from identification.session import combine_sessions, read_session
+    from ankle_ocp.formats.session import combine_sessions, read_session
     from identification.report_text import summary
 
     out = output_path(args.out, args.force, default_name="model.json")

@@ -88,13 +88,13 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from hil.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
-    from hil.patterns import paper_pattern
-    from identification.design import (MIN_SPACING_DEG, PATH_ROM_TOL_DEG, SETTLE_S, Rom, design, population_rom_excess,
-                                       rom_excess_deg, write_pattern_csv)
+    from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
+    from ankle_ocp.formats.pattern import paper_pattern
+    from ankle_ocp.rom import Rom
+    from identification.design import design, MIN_SPACING_DEG, PATH_ROM_TOL_DEG, population_rom_excess, rom_excess_deg, SETTLE_S, write_pattern_csv
     from identification.fisher import DEFAULT_PRIOR, crb
     from identification.sequential import prior_from_model, redesign_for_prior
-    from trajectories.limits import RigLimits
+    from ankle_ocp.limits import RigLimits
 
     rom = Rom.parse(args.rom)
     if not (math.isfinite(args.duration_s) and args.duration_s > 0):
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {args.model} was identified for the {model.side} foot, designing for the {side} foot",
               file=sys.stderr)
     if args.session:
-        from identification.session import read_session
+        from ankle_ocp.formats.session import read_session
 
         s1 = read_session(args.session)
         done = np.column_stack([s1.psi_deg, s1.theta_deg])

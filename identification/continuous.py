@@ -32,8 +32,8 @@ import numpy as np
 
 from ankle_ocp import kinematics as kin
 from ankle_ocp.errors import BadInput
-from hil.encoders import EncoderModel
-from identification.session import Session
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.session import Session
 
 #: what a session says about how it was acquired (``# acquisition: continuous``)
 ACQUISITION_KEY = "acquisition:"

@@ -35,7 +35,7 @@ The number of poses is chosen so the stop-and-go tour fits the budget: time per 
 move time + settle time; the poses are ordered by a nearest-neighbour tour from neutral improved
 by 2-opt on the exact ruckig move times, ending back at neutral. The initial guess is a greedy
 (sequential A-optimal) selection from a candidate grid of feasible poses (the closed chain solved
-for the whole grid at once, :func:`chain_batch`); Ipopt then moves each pose within ±3° of it.
+for the whole grid at once, :func:`ankle_ocp.chain.solve_chains`); Ipopt then moves each pose within ±3° of it.
 
 The bound is that of the measurement model ``encoders`` (:mod:`identification.fisher`): uniform
 quantisation, or for ``hil.acquire``'s default outward approach the ``edge-outward`` rest model,
@@ -50,7 +50,7 @@ two-stage: a short safe first pattern, then :mod:`identification.sequential` re-
 for the patient's estimate, whose prior is narrow.
 
 :func:`design` is the entry point (``ankle-ocp design``); :func:`write_pattern_csv` writes the
-``psi_deg, theta_deg, t_s`` file ``hil.patterns.parse_pattern`` reads.
+``psi_deg, theta_deg, t_s`` file ``ankle_ocp.formats.pattern.parse_pattern`` reads.
 """
 from __future__ import annotations
 
@@ -68,13 +68,14 @@ from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory a
 from ankle_ocp import kinematics as kin
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.model import PatientModel
-from hil.encoders import EncoderModel
-from hil.twin import ChainError, ClosedChain
+from ankle_ocp.rom import Rom
+from ankle_ocp.encoders import EncoderModel, pre_pose
+from ankle_ocp.chain import ChainError, ChainModel, solve_chains, solve_path
 from identification.fisher import (DEFAULT_PRIOR, AxisPrior, axis_variances, joint_information, pose_signs,
                                    rest_prior_information, sample_information, sample_information_rest,
                                    shared_size)
-from trajectories.limits import RigLimits
-from trajectories.moves import rest_to_rest_path
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.moves import rest_to_rest_path
 
 #: default settle time at each pose after the jerk-limited move has ended (servo dead band), s
 SETTLE_S = 0.3
@@ -92,43 +93,6 @@ PATH_ROM_ATTEMPTS = 4
 
 
 # --- patient range of motion -----------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Rom:
-    """Patient range of motion, degrees (all positive): dorsiflexion, plantarflexion, inversion, eversion."""
-
-    df: float = 20.0
-    pf: float = 40.0
-    inv: float = 30.0
-    ev: float = 15.0
-
-    @classmethod
-    def parse(cls, text: str, option: str = "--rom") -> "Rom":
-        parts = [p.strip() for p in str(text).split(",")]
-        names = ("DF", "PF", "INV", "EV")
-        if len(parts) != 4:
-            raise BadInput(f"expected four comma-separated angles DF,PF,INV,EV in degrees (e.g. 20,40,30,15), "
-                           f"got {text!r}", where=option)
-        vals = []
-        for name, p in zip(names, parts):
-            try:
-                v = float(p)
-            except ValueError:
-                raise BadInput(f"{name}: expected a number in degrees, got {p!r}", where=option) from None
-            if not math.isfinite(v) or v <= 0:
-                raise BadInput(f"{name}: expected a positive finite angle in degrees, got {p!r}", where=option)
-            if v > 90:
-                raise BadInput(f"{name} = {v:g} deg is beyond any ankle's range (max 90 deg)", where=option)
-            vals.append(v)
-        return cls(*vals)
-
-    def joint_box_rad(self, nominal_deg, margin_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) bounds on (α, β) in radians for the nominal axes (signs from the clinical convention)."""
-        s_df, s_inv = PatientModel(*nominal_deg).clinical_signs()
-        a = sorted((s_df * (self.df - margin_deg), -s_df * (self.pf - margin_deg)))
-        b = sorted((s_inv * (self.inv - margin_deg), -s_inv * (self.ev - margin_deg)))
-        return np.radians([a[0], b[0]]), np.radians([a[1], b[1]])
-
 
 # --- jerk-limited move times and the tour ----------------------------------------------------
 
@@ -162,7 +126,7 @@ def _move_time_cached(d0: float, d1: float, vmax: tuple, amax: tuple, jmax: tupl
     res = Ruckig(2).calculate(inp, traj)
     if res not in (Result.Working, Result.Finished):
         raise SolverFailure(f"ruckig found no move of ({d0:g}, {d1:g}) deg ({res.name})")
-    # the plan is sampled at the control rate: round up to whole periods as trajectories.moves does
+    # the plan is sampled at the control rate: round up to whole periods as ankle_ocp.moves does
     return math.ceil(float(traj.duration) / dt - 1e-9) * dt
 
 
@@ -210,16 +174,6 @@ def order_tour(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0)) -
 PRE_SETTLE_S = 0.0
 
 
-def _pre_pose(p: np.ndarray) -> np.ndarray:
-    """Pre-pose of ``hil.acquire``'s outward approach: PRE_COUNTS counts nearer neutral, per gimbal."""
-    from hil.acquire import PRE_COUNTS
-    from hil.encoders import GIMBAL_COUNTS_PER_REV
-
-    step = 360.0 / GIMBAL_COUNTS_PER_REV
-    c = np.round(np.asarray(p, float) / step)
-    return c * step - np.where(c >= 0, 1.0, -1.0) * PRE_COUNTS * step
-
-
 def schedule(poses_deg: np.ndarray, limits: RigLimits, settle_s: float = SETTLE_S,
              start_deg=(0.0, 0.0), approach: str = "outward") -> tuple[np.ndarray, float]:
     """Planned arrival time at each pose (s) and the total time including the return to neutral.
@@ -232,7 +186,7 @@ def schedule(poses_deg: np.ndarray, limits: RigLimits, settle_s: float = SETTLE_
     arrive = []
     for p in np.asarray(poses_deg, float):
         if approach == "outward":
-            pre = _pre_pose(p)
+            pre = pre_pose(p)
             t += move_time(prev, pre, limits) + PRE_SETTLE_S + move_time(pre, p, limits)
         else:
             t += move_time(prev, p, limits)
@@ -245,88 +199,14 @@ def schedule(poses_deg: np.ndarray, limits: RigLimits, settle_s: float = SETTLE_
 
 # --- feasibility ----------------------------------------------------------------------------
 
-def _axes_rad(axes_deg) -> tuple[np.ndarray, np.ndarray]:
-    tz, ty, pz, py = np.radians(axes_deg)
-    return kin.axis_from_angles(tz, ty), kin.axis_from_angles(pz, py)
+def _chain(axes_deg) -> ChainModel:
+    """The closed chain of rig-frame axis angles (θz, θy, φz, φy) in degrees."""
+    return ChainModel.from_angles(np.radians(axes_deg))
 
 
-def _gimbal_long_axis(psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """``Rz(ψ)Rx(θ)·e_y`` for arrays of angles (rad): where the gimbals point the foot's long axis."""
-    cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
-    return np.stack([-sp * ct, cp * ct, st], -1)
-
-
-def _rotate(w: np.ndarray, a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotate vectors ``v`` (..., 3) about the unit axis ``w`` by angles ``a`` (...)."""
-    c, s = np.cos(a)[..., None], np.sin(a)[..., None]
-    return v * c + np.cross(w, v) * s + w * (v @ w)[..., None] * (1 - c)
-
-
-def _pk1(w: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Paden-Kahan subproblem 1, vectorised: angle about ``w`` turning each ``u`` into ``v``."""
-    up = u - w * (u @ w)[..., None]
-    vp = v - w * (v @ w)[..., None]
-    return np.arctan2(np.cross(up, vp) @ w, np.sum(up * vp, -1))
-
-
-def chain_batch(axes_deg, poses_deg: np.ndarray, steps: int = 5, min_conditioning: float = 0.05
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Closed chain at many gimbal poses at once (vectorised :class:`hil.twin.ClosedChain`).
-
-    Each pose is reached by continuation along the straight line from neutral in ``steps`` steps,
-    taking at each step the Paden-Kahan branch nearest the previous one (what the twin does on a
-    real move from neutral). Returns states (m, 3) = (α, β, φ) in rad and ``ok`` (m,): False
-    where a step has no solution or the final pose is closer to the branch-merging singularity
-    than ``min_conditioning``. Agrees with the twin to 1e-14 rad (checked in the tests).
-    """
-    T, S = _axes_rad(axes_deg)
-    P = np.radians(np.asarray(poses_deg, float).reshape(-1, 2))
-    ey = np.array([0.0, 1.0, 0.0])
-    c12, cr = float(T @ S), np.cross(T, S)
-    n2 = float(cr @ cr)
-    if n2 < 1e-12:
-        raise ChainError("the two joint axes are parallel: the closed chain is singular")
-    pa = np.zeros(len(P))
-    pb = np.zeros(len(P))
-    ok = np.ones(len(P), bool)
-    wrap = lambda x: (x + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
-    margin = np.zeros(len(P))
-    for s in np.linspace(1.0 / steps, 1.0, steps):
-        q = _gimbal_long_axis(P[:, 0] * s, P[:, 1] * s)
-        a = (q @ T - c12 * float(ey @ S)) / n2
-        b = (float(ey @ S) - c12 * (q @ T)) / n2
-        g2 = (1.0 - a * a - b * b - 2 * a * b * c12) / n2
-        margin = g2 * n2
-        ok &= (g2 >= -1e-9) & (margin >= 1e-8)
-        g = np.sqrt(np.clip(g2, 0, None))
-        br = []
-        for sg in (1.0, -1.0):
-            z = a[:, None] * T + b[:, None] * S + (sg * g)[:, None] * cr
-            br.append((_pk1(T, z, q), _pk1(S, np.broadcast_to(ey, z.shape), z)))
-        d0 = wrap(br[0][0] - pa) ** 2 + wrap(br[0][1] - pb) ** 2
-        d1 = wrap(br[1][0] - pa) ** 2 + wrap(br[1][1] - pb) ** 2
-        pick = d1 < d0
-        pa, pb = np.where(pick, br[1][0], br[0][0]), np.where(pick, br[1][1], br[0][1])
-    ok &= np.sqrt(np.clip(margin, 0, None)) >= min_conditioning
-    # platform yaw: M = Gᵀ R_foot, φ = atan2(M[0,2], M[0,0]), and G·e_x = Rz(ψ)·e_x
-    gx = np.stack([np.cos(P[:, 0]), np.sin(P[:, 0]), np.zeros(len(P))], -1)
-    rex = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([1.0, 0.0, 0.0], gx.shape)))
-    rez = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([0.0, 0.0, 1.0], gx.shape)))
-    phi = np.arctan2(np.sum(gx * rez, -1), np.sum(gx * rex, -1))
-    return np.stack([pa, pb, phi], -1), ok
-
-
-def _solve_pose(chain: ClosedChain, psi: float, theta: float) -> np.ndarray | None:
-    """(α, β, φ) rad at one pose by continuation along a straight line from neutral (None if unreachable)."""
-    chain.reset()
-    try:
-        for s in np.linspace(0.2, 1.0, 5):
-            p = chain.solve(psi * s, theta * s)
-    except ChainError:
-        return None
-    if p.conditioning < 0.05:
-        return None
-    return np.radians([p.alpha_deg, p.beta_deg, p.phi_deg])
+def _chain_states(axes_deg, poses_deg: np.ndarray, min_conditioning: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    P = np.asarray(poses_deg, float).reshape(-1, 2)
+    return solve_chains(_chain(axes_deg), P[:, 0], P[:, 1], min_conditioning=min_conditioning)
 
 
 def candidate_poses(prior_pts: np.ndarray, rom: Rom, limits: RigLimits, step_deg: float = 1.5,
@@ -342,7 +222,7 @@ def candidate_poses(prior_pts: np.ndarray, rom: Rom, limits: RigLimits, step_deg
     states = []
     keep = np.ones(len(grid), bool)
     for j, p in enumerate(prior_pts):
-        st, ok = chain_batch(p, grid)
+        st, ok = _chain_states(p, grid)
         keep &= ok
         if j == 0 or rom_on == "all":
             jlo, jhi = rom.joint_box_rad(p, rom_margin_deg)
@@ -646,7 +526,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
 def path_rom_excess_deg(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, axes_pts, side: str = "right",
                         start_deg=(0.0, 0.0), every: int = 5, approach: str = "sweep") -> float:
     """Largest excursion (deg) beyond the ROM along the jerk-limited path start → poses → neutral
-    (:func:`trajectories.moves.rest_to_rest_path`, every ``every``-th control period), for each
+    (:func:`ankle_ocp.moves.rest_to_rest_path`, every ``every``-th control period), for each
     patient axes in ``axes_pts`` (k, 4) or one (4,); inf if some point of it is unreachable.
 
     ``approach``: ``sweep`` — straight through the poses (``acquire --continuous``); ``outward`` —
@@ -656,7 +536,7 @@ def path_rom_excess_deg(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, axes
         return max(path_rom_excess_deg(P, limits, rom, axes_pts, side, start_deg, every, a) for a in ("sweep", "outward"))
     if approach not in ("sweep", "outward"):
         raise ValueError(approach)
-    via = P if approach == "sweep" else np.stack([np.array([_pre_pose(p), p]) for p in P]).reshape(-1, 2)
+    via = P if approach == "sweep" else np.stack([np.array([pre_pose(p), p]) for p in P]).reshape(-1, 2)
     _, path, _, _ = rest_to_rest_path(np.vstack([via, np.zeros((1, 2))]), limits, start_deg)
     path = np.vstack([path[::every], via])
     return max(rom_excess_deg(ax, path, rom, side) for ax in np.atleast_2d(np.asarray(axes_pts, float)))
@@ -730,8 +610,7 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, enc: Encod
     best = (poses, arrive, total, status)
     poses, arrive, total, status = best
     exp, nom, _ = _evaluate(poses, pts, w, enc, F0, axis_weights)
-    chain = ClosedChain(*_axes_rad(pts[0]))
-    st = np.array([[p.alpha_deg, p.beta_deg] for p in chain.solve_path(poses[:, 0], poses[:, 1])])
+    st = np.array([[p.alpha_deg, p.beta_deg] for p in solve_path(_chain(pts[0]), poses[:, 0], poses[:, 1])])
     return Design(poses, arrive, total, exp, nom,
                   {"alpha": (float(st[:, 0].min()), float(st[:, 0].max())),
                    "beta": (float(st[:, 1].min()), float(st[:, 1].max()))},
@@ -748,7 +627,7 @@ def rom_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right
     P = np.asarray(poses_deg, float).reshape(-1, 2)
     if side == "left":
         P = P * np.array([1.0, -1.0])
-    st, ok = chain_batch(axes_deg, P, min_conditioning=0.0)
+    st, ok = _chain_states(axes_deg, P, min_conditioning=0.0)
     if not ok.all():
         return math.inf
     s_df, s_inv = PatientModel(*axes_deg).clinical_signs()
@@ -770,7 +649,7 @@ def population_rom_excess(poses_deg: np.ndarray, rom: Rom, prior: AxisPrior = DE
 
 
 def write_pattern_csv(d: Design, path: str | Path, header_comments: list[str] | None = None) -> Path:
-    """``psi_deg, theta_deg, t_s`` (planned arrival time), readable by :func:`hil.patterns.parse_pattern`."""
+    """``psi_deg, theta_deg, t_s`` (planned arrival time), readable by :func:`ankle_ocp.formats.pattern.parse_pattern`."""
     path = Path(path)
     with open(path, "w", newline="") as f:
         for c in header_comments or []:
@@ -806,7 +685,7 @@ def fill_duration(pattern_deg: np.ndarray, limits: RigLimits, duration_s: float,
 
 def largest_grid(amp_deg: float, limits: RigLimits, duration_s: float, settle_s: float = SETTLE_S) -> np.ndarray:
     """The finest N×N serpentine grid over ±amp whose stop-and-go tour fits the time."""
-    from hil.patterns import grid_pattern
+    from ankle_ocp.formats.pattern import grid_pattern
 
     best = grid_pattern(amp_deg, 2)
     for m in range(2, 40):

@@ -1,6 +1,6 @@
 """Fisher information and Cramér-Rao bound of the axis directions for a set of gimbal poses.
 
-Measurement model (:class:`hil.encoders.EncoderModel`): at pose i the rig reads ψ_i, θ_i, φ_i,
+Measurement model (:class:`ankle_ocp.encoders.EncoderModel`): at pose i the rig reads ψ_i, θ_i, φ_i,
 each with an independent error of standard deviation σ_ψ, σ_θ, σ_φ (quantisation step/√12 ⊕
 Gaussian noise ⊕ half the backlash, :meth:`EncoderModel.sigma_deg`). The whitened ML residual of
 :func:`identification.residuals.rotation_residual` (``ml``) maps the rotation error back to those
@@ -50,8 +50,8 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp.errors import SolverFailure
-from hil.encoders import EncoderModel
-from hil.twin import ChainError, ClosedChain
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.chain import ChainError, ChainModel, solve_path
 from ankle_ocp import kinematics as kin
 from identification.residuals import rotation_residual
 
@@ -174,9 +174,7 @@ DEFAULT_PRIOR = AxisPrior()
 
 def chain_states(axes_deg, pattern_deg: np.ndarray) -> np.ndarray:
     """(n, 3) true (α, β, φ) in radians at each gimbal pose, by continuation along the pattern."""
-    tz, ty, pz, py = np.radians(axes_deg)
-    chain = ClosedChain(kin.axis_from_angles(tz, ty), kin.axis_from_angles(pz, py))
-    poses = chain.solve_path(pattern_deg[:, 0], pattern_deg[:, 1])
+    poses = solve_path(ChainModel.from_angles(np.radians(axes_deg)), pattern_deg[:, 0], pattern_deg[:, 1])
     return np.radians([[p.alpha_deg, p.beta_deg, p.phi_deg] for p in poses])
 
 

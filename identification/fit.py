@@ -31,12 +31,12 @@ import numpy as np
 from ankle_ocp import kinematics as kin
 from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
 from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis)
-from hil.encoders import EncoderModel
-from hil.twin import ChainError, ClosedChain
+from ankle_ocp.encoders import EDGE_SPREAD_FLOOR_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
+from ankle_ocp.chain import initial_joint_angles
 from identification import information as info
 from identification.nlp import bounds, build_solver, pack_parameters
 from identification.residuals import ESTIMATORS
-from identification.session import Session
+from ankle_ocp.formats.session import Session
 
 #: anatomically spread starts (θz, θy, φz, φy) in degrees, right-foot frame; the first is nominal
 STARTS_DEG = (
@@ -107,22 +107,6 @@ def check_excitation(session: Session, encoders: EncoderModel) -> None:
                          f"separate the two ankle axes; vary both gimbals (e.g. --pattern paper or grid:15:5)")
 
 
-def _initial_joint_angles(ax_rig: np.ndarray, meas_deg: np.ndarray) -> np.ndarray:
-    T, S = kin.axis_from_angles(ax_rig[0], ax_rig[1]), kin.axis_from_angles(ax_rig[2], ax_rig[3])
-    q = np.zeros((len(meas_deg), 2))
-    try:
-        chain = ClosedChain(T, S)
-    except ChainError:
-        return q
-    for i, (psi, theta) in enumerate(meas_deg[:, :2]):
-        try:
-            pose = chain.solve(psi, theta)
-            q[i] = np.radians([pose.alpha_deg, pose.beta_deg])
-        except ChainError:
-            chain.reset()
-    return np.clip(q, -1.5, 1.5)
-
-
 def _initial_lengths(x_ax: np.ndarray, heel: np.ndarray) -> np.ndarray:
     """Start for ab, bc, cP: a vertical chain above the mean heel point (about the paper's 75 mm)."""
     P0 = heel.mean(axis=0)
@@ -146,7 +130,7 @@ def _solve_once(session_meas: np.ndarray, heel: np.ndarray | None, sigma_rad: np
 
 
 def _x0(ax_rig: np.ndarray, meas_deg: np.ndarray, heel: np.ndarray | None) -> np.ndarray:
-    q = _initial_joint_angles(ax_rig, meas_deg)
+    q = initial_joint_angles(ax_rig, meas_deg)
     parts = [ax_rig, q.reshape(-1)]
     if heel is not None:
         L = _initial_lengths(ax_rig, heel)
@@ -364,7 +348,6 @@ class _RestFit:
     TOL_SPREAD = 1e-2
 
     def __init__(self, enc: EncoderModel, raw_deg: np.ndarray, side: str = "right", group: np.ndarray | None = None):
-        from hil.encoders import EDGE_SPREAD_START_COUNTS
 
         self.enc, self.raw, self.side = enc, raw_deg, side
         self.step = enc.gimbal_step_deg
@@ -441,7 +424,6 @@ class _RestFit:
         return v * to_counts2
 
     def refine(self, x, heel, sigma_p, d_mm, estimator, lay):
-        from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
 
         total, f, status = 0.0, math.nan, ""
         meas = self.corrected()

@@ -37,17 +37,17 @@ import numpy as np
 from ankle_ocp import kinematics as kin
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, canonical_axis
-from hil.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
-from hil.twin import ChainError, ClosedChain
+from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
+from ankle_ocp.chain import initial_joint_angles
+from identification import information as info
+from identification.fit import STARTS_DEG, Identification, check_excitation
 from identification.residuals import rotation_residual
 from identification.row_blocks import eliminate_own, row_blocks, shared_information
-from identification.session import Session
+from ankle_ocp.formats.session import Session
 
 LOSSES = ("l2", "huber", "cauchy")
 DEFAULT_SCALE = 3.0
 #: anatomically spread starts (θz, θy, φz, φy), deg (as identification.fit)
-STARTS_DEG = ((10.0, 80.0, 42.0, 20.0), (0.0, 70.0, 30.0, 5.0), (20.0, 90.0, 55.0, 35.0),
-              (0.0, 90.0, 55.0, 5.0), (20.0, 70.0, 30.0, 35.0))
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
@@ -108,22 +108,6 @@ def approach_directions(session: Session, min_step_deg: float = 0.1) -> np.ndarr
     return out
 
 
-def _joint_init(ax_deg, meas_deg: np.ndarray) -> np.ndarray:
-    tz, ty, pz, py = np.radians(ax_deg)
-    q = np.zeros((len(meas_deg), 2))
-    try:
-        chain = ClosedChain(kin.axis_from_angles(tz, ty), kin.axis_from_angles(pz, py))
-    except ChainError:
-        return q
-    for i, (psi, th) in enumerate(meas_deg[:, :2]):
-        try:
-            pose = chain.solve(psi, th)
-            q[i] = np.radians([pose.alpha_deg, pose.beta_deg])
-        except ChainError:
-            chain.reset()
-    return np.clip(q, -1.5, 1.5)
-
-
 def identify_robust(session: Session, encoders: EncoderModel | None = None, *, estimator: str = "ml",
                     loss: str = "huber", scale: float = DEFAULT_SCALE, play: bool = False, side: str = "right",
                     outlier_threshold: float | None = None, starts_deg=None, directions=None):
@@ -135,8 +119,6 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
     sample instead of the approach direction from the order (e.g. ±1 for a gimbal resting at the
     edge of its count it entered by, 0 while it moves: :mod:`identification.continuous`); the
     readings keep their full σ."""
-    from identification import information as info
-    from identification.fit import Identification, check_excitation
 
     if estimator not in ("ml", "paper"):
         raise BadInput(f"unknown estimator {estimator!r}; expected ml or paper", where="--estimator")
@@ -182,7 +164,7 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
         T0 = mirror(kin.axis_from_angles(*np.radians(start[:2])))
         S0 = mirror(kin.axis_from_angles(*np.radians(start[2:])))
         ax0 = np.array([*kin.angles_from_axis(T0), *kin.angles_from_axis(S0)])
-        x = np.concatenate([ax0, _joint_init(np.degrees(ax0), meas_deg).reshape(-1)] + ([np.zeros(2)] if play else []))
+        x = np.concatenate([ax0, initial_joint_angles(ax0, meas_deg).reshape(-1)] + ([np.zeros(2)] if play else []))
         status, f = "", math.inf
         for stage in stages:
             solver = _solver(n, estimator, stage, float(scale), play)

@@ -23,10 +23,11 @@ import math
 import numpy as np
 
 from ankle_ocp.model import PatientModel
-from hil.encoders import EncoderModel
-from identification.design import Design, Rom, _prior_set, design
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.rom import Rom
+from identification.design import _prior_set, Design, design
 from identification.fisher import AxisPrior, joint_information, rest_prior_information
-from trajectories.limits import RigLimits
+from ankle_ocp.limits import RigLimits
 
 #: the first estimate's sd is multiplied by this and floored at MIN_SD_DEG for the new prior
 SD_INFLATION = 2.0
@@ -111,9 +112,9 @@ def run_two_stage(truth: PatientModel, first_s: float = 15.0, total_s: float = 6
     The second stage starts where the first ended (after its last settle); its time budget is what
     remains of ``total_s`` and includes the final return to neutral.
     """
-    from hil.simulate import simulate_session
+    from ankle_ocp.simulate import simulate_session
     from identification.fit import identify
-    from identification.session import Session
+    from ankle_ocp.formats.session import Session
 
     enc = encoders or EncoderModel.paper()
     d1 = first or design(rom, limits, first_s, encoders=enc, **kw)

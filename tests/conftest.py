@@ -43,12 +43,12 @@ def emulator_built():
 def fast_rig(monkeypatch):
     """Make ``--rig sim`` of ``ankle-ocp run/acquire`` a non-real-time SimRig (simulated clock); returns
     the list of rigs made and a list of (t_s, callback) events to schedule on each of them."""
-    import hil.cli
+    from hil import rig as rigs
     from hil.sim_rig import SimRig
 
     made, events = [], []
 
-    def factory(spec, sim_axes, **kw):
+    def factory(spec, sim_axes, **kw):  # the one rig factory, hil.rig.open_rig
         assert spec == "sim"
         kw.pop("realtime", None)
         rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
@@ -57,5 +57,5 @@ def fast_rig(monkeypatch):
         made.append(rig)
         return rig
 
-    monkeypatch.setattr(hil.cli, "make_rig", factory)
+    monkeypatch.setattr(rigs, "open_rig", factory)
     return made, events

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from identification.session import read_session
+from ankle_ocp.formats.session import read_session
 from tests.conftest import run_cli
 
 HIDDEN = (12.0, 75.0, 38.0, 26.0)

@@ -8,16 +8,16 @@ import pytest
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from hil.acquire import acquire
 from hil.executor import RunAborted
-from hil.patterns import parse_pattern
+from ankle_ocp.formats.pattern import parse_pattern
 from hil.sim_rig import SimRig
-from identification.session import read_session
+from ankle_ocp.formats.session import read_session
 from tests.conftest import run_cli
 
 HIDDEN = (12.0, 75.0, 38.0, 26.0)
 
 
 def test_acquire_then_identify_recovers_hidden_axes(tmp_path, capsys, fast_rig):
-    from hil.encoders import EncoderModel
+    from ankle_ocp.encoders import EncoderModel
     from identification.fit import identify
 
     out = tmp_path / "session.csv"

@@ -18,8 +18,8 @@ import numpy as np
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from hil.acquire import acquire
-from hil.encoders import REST_COMMENT, EncoderModel
-from hil.patterns import parse_pattern
+from ankle_ocp.encoders import REST_COMMENT, EncoderModel
+from ankle_ocp.formats.pattern import parse_pattern
 from hil.sim_rig import SimRig
 from identification.fit import identify
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from hil.patterns import parse_pattern
+from ankle_ocp.formats.pattern import parse_pattern
 from tests.conftest import run_cli
 
 

@@ -3,7 +3,7 @@ import numpy as np
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from hil.continuous import compensate, estimate_lag, identify_continuous, simulate_telemetry
-from hil.patterns import parse_pattern
+from ankle_ocp.formats.pattern import parse_pattern
 
 TRUTH = PatientModel(10.0, 79.0, 42.0, 22.0)
 

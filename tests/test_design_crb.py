@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from hil.encoders import EncoderModel
-from hil.patterns import parse_pattern
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.pattern import parse_pattern
 from identification.fisher import DEFAULT_PRIOR, crb, expected_crb, paper_estimator_sd
 
 AXES = (10.0, 79.0, 42.0, 22.0)
@@ -44,7 +44,7 @@ def test_prior_points_and_expected_bound():
 # --- edge-outward rest model: per-gimbal rest offsets δ marginalised ------------------------------
 
 from ankle_ocp import kinematics as kin  # noqa: E402
-from hil.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EDGE_SPREAD_START_COUNTS  # noqa: E402
+from ankle_ocp.encoders import EDGE_COAST_PRIOR_SD_COUNTS, EDGE_SPREAD_START_COUNTS  # noqa: E402
 from identification.fisher import chain_states, information, pose_signs  # noqa: E402
 
 
@@ -115,8 +115,8 @@ def test_reading_influence_predicts_what_a_fixed_reading_error_does_to_the_estim
     from dataclasses import replace as _replace
 
     from ankle_ocp.model import PatientModel
-    from hil.patterns import parse_pattern
-    from hil.simulate import simulate_session
+    from ankle_ocp.formats.pattern import parse_pattern
+    from ankle_ocp.simulate import simulate_session
     from identification.fisher import axis_errors_deg, reading_influence
     from identification.fit import identify
 
@@ -143,9 +143,9 @@ def test_rest_prior_pull_predicts_what_a_shifted_prior_mean_does_to_the_estimate
     from dataclasses import replace as _replace
 
     from ankle_ocp.model import PatientModel
-    from hil.patterns import parse_pattern
-    from hil.simulate import simulate_session
-    from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
+    from ankle_ocp.formats.pattern import parse_pattern
+    from ankle_ocp.simulate import simulate_session
+    from ankle_ocp.encoders import EDGE_SPREAD_FLOOR_COUNTS
     from identification.fisher import rest_prior_pull
     from identification.fit import identify
 
@@ -172,7 +172,7 @@ def test_a_per_gimbal_rest_prior_reaches_the_bound_and_identify():
     import math as _math
     from dataclasses import replace as _replace
 
-    from hil.patterns import parse_pattern
+    from ankle_ocp.formats.pattern import parse_pattern
     from identification.fisher import crb, rest_prior_information
 
     enc = EncoderModel.paper(rest="edge-outward")

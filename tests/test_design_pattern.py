@@ -3,23 +3,23 @@ import numpy as np
 import pytest
 
 from ankle_ocp.model import PatientModel
-from hil.encoders import EncoderModel
-from hil.patterns import paper_pattern, parse_pattern
-from hil.simulate import simulate_session
-from hil.twin import ClosedChain
-from identification.design import (PATH_ROM_TOL_DEG, Rom, design, move_time, path_rom_excess_deg, rom_excess_deg,
-                                   schedule, write_pattern_csv)
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.pattern import paper_pattern, parse_pattern
+from ankle_ocp.simulate import simulate_session
+from ankle_ocp.chain import ChainModel, solve_path
+from ankle_ocp.rom import Rom
+from identification.design import design, move_time, path_rom_excess_deg, PATH_ROM_TOL_DEG, rom_excess_deg, schedule, write_pattern_csv
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.fit import identify
 from identification.sequential import redesign
-from trajectories.limits import RigLimits
+from ankle_ocp.limits import RigLimits
 
 NOMINAL = DEFAULT_PRIOR.mean_deg
 
 
 def _joint_angles(axes, poses):
-    chain = ClosedChain(PatientModel(*axes).ttj_axis_rig(), PatientModel(*axes).stj_axis_rig())
-    return np.array([[p.alpha_deg, p.beta_deg] for p in chain.solve_path(poses[:, 0], poses[:, 1])])
+    chain = ChainModel.from_patient(PatientModel(*axes), with_positions=False)
+    return np.array([[p.alpha_deg, p.beta_deg] for p in solve_path(chain, poses[:, 0], poses[:, 1])])
 
 
 def _check_limits(d, rom, limits, axes=NOMINAL):

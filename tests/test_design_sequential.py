@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 
 from ankle_ocp.model import PatientModel
-from hil.patterns import parse_pattern
-from hil.twin import ClosedChain
-from identification.design import Rom, chain_batch, design, rom_excess_deg, _solve_pose
+from ankle_ocp.formats.pattern import parse_pattern
+from ankle_ocp.chain import ChainError, ChainModel, solve_chain, solve_chains, solve_path
+from ankle_ocp.rom import Rom
+from identification.design import design, rom_excess_deg
 from identification.fisher import DEFAULT_PRIOR
-from trajectories.limits import RigLimits
+from ankle_ocp.limits import RigLimits
 from tests.conftest import run_cli
 
 TRUTH = (10.0, 79.0, 42.0, 22.0)
@@ -20,11 +21,24 @@ def _predicted(so):
     return float(m.group(1)), float(m.group(2))
 
 
-def test_chain_batch_matches_the_twin():
+def _solve_pose(chain: ChainModel, psi: float, theta: float) -> np.ndarray | None:
+    """(α, β, φ) rad at one pose by scalar continuation along a straight line from neutral (None if unreachable)."""
+    data = chain.create_data()
+    try:
+        for s in np.linspace(0.2, 1.0, 5):
+            p = solve_chain(chain, data, psi * s, theta * s)
+    except ChainError:
+        return None
+    if p.conditioning < 0.05:
+        return None
+    return np.radians([p.alpha_deg, p.beta_deg, p.phi_deg])
+
+
+def test_batched_chain_matches_the_scalar_one():
     g = np.array([(p, t) for p in np.arange(-33, 34, 5.5) for t in np.arange(-33, 34, 5.5)])
     for axes in [DEFAULT_PRIOR.mean_deg, (7.3, 80, 42, 45), (14.7, 68, 24, 23)]:
-        st, ok = chain_batch(axes, g)
-        chain = ClosedChain(PatientModel(*axes).ttj_axis_rig(), PatientModel(*axes).stj_axis_rig())
+        chain = ChainModel.from_patient(PatientModel(*axes), with_positions=False)
+        st, ok = solve_chains(chain, g[:, 0], g[:, 1])
         for i, (p, t) in enumerate(g):
             ref = _solve_pose(chain, p, t)
             assert (ref is None) == (not ok[i])
@@ -76,8 +90,8 @@ def test_left_foot_design_is_the_mirror_and_respects_the_rom():
     assert np.allclose(left.poses_deg * [1, -1], r.poses_deg)
     assert left.expected_sd_deg == pytest.approx(r.expected_sd_deg)
     m = PatientModel(*DEFAULT_PRIOR.mean_deg, side="left")
-    chain = ClosedChain(m.ttj_axis_rig(), m.stj_axis_rig())
-    q = np.array([[p.alpha_deg, p.beta_deg] for p in chain.solve_path(left.poses_deg[:, 0], left.poses_deg[:, 1])])
+    chain = ChainModel.from_patient(m, with_positions=False)
+    q = np.array([[p.alpha_deg, p.beta_deg] for p in solve_path(chain, left.poses_deg[:, 0], left.poses_deg[:, 1])])
     s_df, s_inv = m.clinical_signs()
     df, inv = s_df * q[:, 0], s_inv * q[:, 1]
     assert df.max() <= rom.df + 1e-3 and -df.min() <= rom.pf + 1e-3
@@ -98,7 +112,7 @@ def test_sequential_edge_model_gives_each_stage_its_own_rest_offsets():
     marginalised) and the prior of the second stage's own δ (6×6), as identify fits a δ pair per
     acquisition: the two stages' information adds up to the per-session bound (not that of one
     shared δ: two independent offsets, each with its own prior)."""
-    from hil.encoders import EncoderModel
+    from ankle_ocp.encoders import EncoderModel
     from identification.fisher import AxisPrior, crb, crb_sessions, joint_information
     from identification.sequential import acquired_information, redesign_for_prior
 

@@ -18,7 +18,7 @@ import pytest
 
 from hil import protocol as P
 from hil.emulator_rig import EmulatorRig
-from hil.rig import RigRefused, RigVersionMismatch
+from hil.base import RigRefused, RigVersionMismatch
 
 
 

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from hil.encoders import EncoderModel
-from hil.patterns import parse_pattern
-from hil.simulate import simulate_session
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.pattern import parse_pattern
+from ankle_ocp.simulate import simulate_session
 from identification.fit import identify
-from identification.session import Session
+from ankle_ocp.formats.session import Session
 from tests.conftest import run_cli
 
 PAPER_CASES = [(10.0, 79.0, 42.0, 22.0), (10.0, 90.0, 42.0, 30.0)]
@@ -162,10 +162,11 @@ def _sim(tmp_path, capsys, *extra):
 def test_degenerate_psi_zero_refused(tmp_path, capsys):
     sess = tmp_path / "s.csv"
     lines = ["psi_deg,theta_deg,phi_deg"]
-    from hil.twin import ClosedChain
-    chain = ClosedChain.from_model(PatientModel(10, 79, 42, 22))
+    from ankle_ocp.chain import ChainModel, solve_chain
+    chain = ChainModel.from_patient(PatientModel(10, 79, 42, 22))
+    data = chain.create_data()
     for th in np.linspace(-15, 15, 12):
-        lines.append(f"0,{th:.4f},{chain.solve(0, th).phi_deg:.4f}")
+        lines.append(f"0,{th:.4f},{solve_chain(chain, data, 0, th).phi_deg:.4f}")
     sess.write_text("\n".join(lines) + "\n")
     rc, out, err = run_cli(["identify", sess, "--out", tmp_path / "m.json"], capsys)
     assert rc == 3 and "outer gimbal" in err and not (tmp_path / "m.json").exists()

@@ -10,9 +10,9 @@ import numpy as np
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from hil.acquire import acquire
-from hil.patterns import parse_pattern
+from ankle_ocp.formats.pattern import parse_pattern
 from hil.sim_rig import SimRig
-from identification.session import read_session, write_session
+from ankle_ocp.formats.session import read_session, write_session
 from tests.conftest import run_cli
 
 HIDDEN = (12.0, 75.0, 38.0, 26.0)

@@ -6,7 +6,7 @@ import pytest
 from ankle_ocp import kinematics as kin
 from ankle_ocp import pinocchio_model as pm
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
-from hil.twin import ChainError, ClosedChain
+from ankle_ocp.chain import ChainError, ChainModel, solve_chain, solve_path
 from tests.conftest import run_cli
 
 D = np.radians
@@ -27,8 +27,8 @@ def test_axis_vectors_match_reference():
 
 @pytest.mark.parametrize("psi,theta,phi,alpha,beta,heel", REFERENCE)
 def test_closed_chain_reference_values(paper_model, psi, theta, phi, alpha, beta, heel):
-    chain = ClosedChain.from_model(paper_model)
-    pose = chain.solve(psi, theta)
+    chain = ChainModel.from_patient(paper_model)
+    pose = solve_chain(chain, chain.create_data(), psi, theta)
     assert pose.phi_deg == pytest.approx(phi, abs=1e-4)
     assert pose.alpha_deg == pytest.approx(alpha, abs=1e-4)
     assert pose.beta_deg == pytest.approx(beta, abs=1e-4)
@@ -142,17 +142,17 @@ def test_left_foot_is_the_mirror_image():
 
 
 def test_chain_reports_unreachable_and_singular():
-    chain = ClosedChain(kin.axis_from_angles(D(10), D(79)), kin.axis_from_angles(D(42), D(22)))
+    chain = ChainModel(kin.axis_from_angles(D(10), D(79)), kin.axis_from_angles(D(42), D(22)))
     with pytest.raises(ChainError, match="no ankle pose"):
-        chain.solve(0.0, 89.0)  # foot long axis cannot point that way with these axes
+        solve_chain(chain, chain.create_data(), 0.0, 89.0)  # foot long axis cannot point that way with these axes
     with pytest.raises(ChainError, match="parallel"):
-        ClosedChain(np.array([0, 0, 1.0]), np.array([0, 0, -1.0]))
+        ChainModel(np.array([0, 0, 1.0]), np.array([0, 0, -1.0]))
 
 
 def test_chain_continuation_follows_one_branch(paper_model):
-    chain = ClosedChain.from_model(paper_model)
+    chain = ChainModel.from_patient(paper_model)
     path = np.linspace(0, 15, 61)
-    poses = chain.solve_path(path, 0.5 * path)
+    poses = solve_path(chain, path, 0.5 * path)
     alphas = np.array([p.alpha_deg for p in poses])
     assert np.max(np.abs(np.diff(alphas))) < 1.0  # smooth, no branch jump
     assert abs(alphas[0]) < 1e-9

@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from hil.encoders import EncoderModel
-from hil.patterns import parse_pattern
-from hil.simulate import simulate_session
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.pattern import parse_pattern
+from ankle_ocp.simulate import simulate_session
 from identification.robust import approach_directions, identify_robust
-from identification.session import Session
+from ankle_ocp.formats.session import Session
 
 TRUTH = PatientModel(10.0, 79.0, 42.0, 22.0)
 
@@ -64,7 +64,7 @@ def test_approach_directions():
 def test_identify_cli_records_estimator_and_loss(tmp_path, capsys, outlier_session):
     import json
 
-    from identification.session import write_session
+    from ankle_ocp.formats.session import write_session
     from tests.conftest import run_cli
 
     p = tmp_path / "s.csv"

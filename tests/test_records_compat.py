@@ -73,7 +73,8 @@ def test_plan_stage_warns_when_the_model_is_for_another_foot_or_rig(folder, tmp_
     shutil.copy(folder / "model.json", tmp_path / "model.json")
     sf = SessionFolder(tmp_path)
     rep, buf = _reporter()
-    from trajectories.protocol import Exercise, Protocol, Rom
+    from ankle_ocp.rom import Rom
+    from trajectories.protocol import Exercise, Protocol
     proto = Protocol(0.0, Rom(20, 50, 35, 15), (Exercise("dfpf", 1, reps=1, max_speed_dps=20, df_deg=5, pf_deg=5),), "t")
     stage_protocol(sf, rep, short=True, protocol=proto)
     stage_plan(sf, rep, side="right", rig_id="rig-B")

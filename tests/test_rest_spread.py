@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from hil.acquire import acquire
-from hil.patterns import paper_pattern
+from ankle_ocp.formats.pattern import paper_pattern
 from hil.sim_rig import SimRig
 from identification.fit import identify
 from identification.information import _expected_squared_residual, _residual_expectation

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from hil.acquire import acquire
-from hil.encoders import EncoderModel
-from hil.patterns import paper_pattern
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.pattern import paper_pattern
 from hil.sim_rig import SimRig
 from identification.fisher import crb
 from identification.fit import identify

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from ankle_ocp.model import PatientModel
-from hil.runlog import read_run_log, tracking_stats
+from ankle_ocp.formats.runlog import read_run_log, tracking_stats
 from tests.conftest import run_cli
-from trajectories.limits import RigLimits
-from trajectories.planfile import read_plan, summary_path, write_plan, write_summary
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
 
 HIDDEN = (12.0, 75.0, 38.0, 26.0)
 

@@ -10,12 +10,13 @@ import pytest
 
 from ankle_ocp.model import PatientModel
 from hil.executor import RunAborted, run_plan
-from hil.rig import (FAULT_ESTOP, FAULT_STALL_PSI, FAULT_STOP_BUTTON, FAULT_WATCHDOG, RigError, RigRefused)
-from hil.runlog import REQUIRED_COLUMNS, platform_quaternions, read_run_log, swing_twist
+from ankle_ocp.faults import FAULT_ESTOP, FAULT_STALL_PSI, FAULT_STOP_BUTTON, FAULT_WATCHDOG
+from hil.base import RigError, RigRefused
+from ankle_ocp.formats.runlog import REQUIRED_COLUMNS, platform_quaternions, read_run_log, swing_twist
 from hil.sim_rig import SimRig
 from tests.conftest import run_cli
-from trajectories.limits import RigLimits
-from trajectories.planfile import read_plan, summary_path, write_plan, write_summary
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
 
 AXES = (10.0, 79.0, 42.0, 22.0)
 
@@ -180,8 +181,8 @@ def test_realtime_sim_runs_on_the_wall_clock(tmp_path):
     """A 1.5 s hand-made plan on the real-time twin (background thread)."""
     import time
 
-    from trajectories.moves import GimbalState, move_to
-    from trajectories.planfile import PlanData
+    from ankle_ocp.moves import GimbalState, move_to
+    from ankle_ocp.formats.plan import PlanData
 
     limits = RigLimits()
     a = move_to(GimbalState.at_rest([0, 0]), GimbalState.at_rest([6, -4]), limits).pos
@@ -270,9 +271,9 @@ def test_motor_dynamics_and_encoder_quantisation():
     assert tm.psi_deg == pytest.approx(20.0, abs=0.25) and tm.theta_deg == pytest.approx(-10.0, abs=0.25)
     assert (tm.psi_deg / 0.25).is_integer() and (tm.phi_deg / (360 / 4096)) == pytest.approx(round(tm.phi_deg / (360 / 4096)))
     tr = rig.truth()
-    from hil.twin import ClosedChain
+    from ankle_ocp.chain import ChainModel, solve_path
     m = PatientModel(*AXES)
-    phi = ClosedChain(m.ttj_axis_rig(), m.stj_axis_rig()).solve(tr["psi"], tr["theta"]).phi_deg
+    phi = solve_path(ChainModel.from_patient(m, with_positions=False), [tr["psi"]], [tr["theta"]])[0].phi_deg
     assert tm.phi_deg == pytest.approx(phi, abs=360 / 4096)
 
 

@@ -8,8 +8,8 @@ import pytest
 
 from ankle_ocp.cli import main
 from ankle_ocp.model import PatientModel
-from trajectories.limits import RigLimits
-from trajectories.planfile import read_plan
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.formats.plan import read_plan
 
 BASE = """rest_s = 2
 [rom_deg]

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from ankle_ocp.errors import BadInput
-from trajectories.checks import finite_differences
-from trajectories.limits import RigLimits
-from trajectories.moves import GimbalState, OnlineMover, move_duration, move_to, rest_to_rest_path, soft_stop
+from ankle_ocp.checks import finite_differences
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.moves import GimbalState, OnlineMover, move_duration, move_to, rest_to_rest_path, soft_stop
 
 L = RigLimits()
 

@@ -10,9 +10,9 @@ from scipy.spatial.transform import Rotation
 
 from ankle_ocp.cli import main
 from ankle_ocp.model import PatientModel
-from trajectories.checks import finite_differences
-from trajectories.limits import RigLimits
-from trajectories.planfile import read_plan, summary_path
+from ankle_ocp.checks import finite_differences
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.formats.plan import read_plan, summary_path
 from trajectories.protocol import Protocol
 
 AXES = (12.0, 75.0, 38.0, 26.0)  # non-textbook axes

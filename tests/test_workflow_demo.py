@@ -12,9 +12,11 @@ import pytest
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from ankle_ocp.session_folder import FILES, SessionFolder
-from ankle_ocp.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, rig_axes, run_demo
+from ankle_ocp.model import rig_axes
+from ankle_ocp.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, run_demo
 from tests.conftest import run_cli
-from trajectories.protocol import Exercise, Protocol, Rom
+from ankle_ocp.rom import Rom
+from trajectories.protocol import Exercise, Protocol
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ import toppra.algorithm as talgo
 import toppra.constraint as tcon
 
 from ankle_ocp.errors import SolverFailure
-from trajectories.limits import RigLimits
+from ankle_ocp.limits import RigLimits
 from trajectories.paths import PathFit
 
 logging.getLogger("toppra").setLevel(logging.ERROR)

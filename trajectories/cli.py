@@ -27,8 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_plan(args: argparse.Namespace) -> int:
     from ankle_ocp.model import PatientModel
-    from trajectories.limits import RigLimits
-    from trajectories.planfile import summary_path, write_plan, write_summary
+    from ankle_ocp.limits import RigLimits
+    from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
     from trajectories.planner import plan_protocol
     from trajectories.protocol import Protocol
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from ankle_ocp.errors import SolverFailure
 from trajectories.bounds import ToppraProfile
-from trajectories.limits import RigLimits
+from ankle_ocp.limits import RigLimits
 from trajectories.paths import PathFit
 
 DEFAULT_N = 100

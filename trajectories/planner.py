@@ -27,9 +27,10 @@ import numpy as np
 
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.model import PatientModel
-from trajectories import checks
+from ankle_ocp.rom import Rom
+from ankle_ocp import checks
 from trajectories.bounds import toppra_profile
-from trajectories.limits import GIMBALS, RigLimits
+from ankle_ocp.limits import GIMBALS, RigLimits
 from trajectories.ocp import DEFAULT_N, solve_stroke
 from trajectories.paced import RepSpec, minimum_period, solve_rep
 from trajectories.paths import GimbalMap, LinePath, LoopPath, Path, fit_path
@@ -301,7 +302,6 @@ def plan_protocol(model: PatientModel, protocol: Protocol, limits: RigLimits | N
 
 def plan_exercise(model: PatientModel, exercise: Exercise, limits: RigLimits | None = None, rest_s: float = 0.0) -> Plan:
     """Plan a single exercise (convenience for benchmarks and tests)."""
-    from trajectories.protocol import Rom
     rom = Rom(max(exercise.df_deg, 1), max(exercise.pf_deg, 1), max(exercise.inv_deg, 1), max(exercise.ev_deg, 1))
     return plan_protocol(model, Protocol(rest_s, rom, (exercise,), "exercise"), limits)
 

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ankle_ocp.errors import BadInput
+from ankle_ocp.rom import Rom
 
 KINDS = ("dfpf", "inev", "circumduction")
 END_KEYS = {
@@ -34,16 +35,6 @@ ROM_KEYS = ("df", "pf", "inv", "ev")
 TOP_KEYS = ("rest_s", "rom_deg", "exercise")
 DEFAULT_REST_S = 5.0
 DEFAULT_PROTOCOL = Path(__file__).with_name("default_protocol.toml")
-
-
-@dataclass(frozen=True)
-class Rom:
-    """Patient range of motion, degrees (magnitudes)."""
-
-    df: float
-    pf: float
-    inv: float
-    ev: float
 
 
 @dataclass(frozen=True)

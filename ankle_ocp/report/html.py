@@ -377,7 +377,7 @@ def _plan_section(folder: SessionFolder, model, plan, summary: dict | None, prot
         return "\n".join(out)
     lim = (summary or {}).get("limits") or {}
     if not lim:
-        from trajectories.limits import RigLimits
+        from ankle_ocp.limits import RigLimits
         lim = RigLimits().to_dict()
     s = summary or {}
     out.append(f"<h3>Plan (<code>{esc(FILES['plan'])}</code>)</h3>")

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from trajectories.limits import RigLimits
+from ankle_ocp.limits import RigLimits
 
 
 def finite_differences(pos: np.ndarray, dt: float, pad_rest: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

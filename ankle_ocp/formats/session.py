@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ankle_ocp.csvtext import read_text, split_rows
+from ankle_ocp.formats.csvtext import read_text, split_rows
 from ankle_ocp.errors import BadInput
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")

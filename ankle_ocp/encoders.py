@@ -8,7 +8,7 @@ reference-values.md assume). Optional extras: Gaussian noise on every reading, g
 (backlash: the foot lags the gimbal ring by ±b/2 depending on the direction it was last moved), and
 heel-position noise.
 
-That uniform model is right for :func:`hil.simulate.simulate_session`, which draws the rest
+That uniform model is right for :func:`ankle_ocp.simulate.simulate_session`, which draws the rest
 position uniformly, but not for the rig's firmware: it switches a gimbal's motor off as soon as the
 count is within half a count of the command (``IN_POSITION_COUNTS = 0.5``), so the gimbal rests
 near the *edge* of its count on the side it came from. Read as uniform, that is a bias of about
@@ -47,7 +47,7 @@ REST_COMMENT = {
     "edge-direct": "servo_rest: edge-direct (each gimbal rests at the edge of its final count on whichever side "
                    "its last move came from; the side is not recorded)",
 }
-#: firmware rest with the outward approach (``hil.acquire.PRE_COUNTS`` = 6-count final step),
+#: firmware rest with the outward approach (``PRE_COUNTS`` = 6-count final step),
 #: measured on the twin (SimRig, friction ±15 %, 24 acquisitions of four patterns, see
 #: benchmarks/README.md "rig acquisition"): the gimbal coasts this far into its count past the
 #: entry edge after the motor is switched off (mean, and spread as a standard deviation), in counts.
@@ -69,6 +69,17 @@ EDGE_COAST_PRIOR_SD_COUNTS = 0.5 / math.sqrt(12.0)
 #: floor of the estimated spread (a handful of degrees of freedom can make it collapse)
 EDGE_SPREAD_FLOOR_COUNTS = 0.02
 REST_MODELS = ("uniform", "edge-outward")
+#: the outward approach (``hil.acquire``'s default): each gimbal first goes to a pre-pose this many
+#: counts on the neutral side of its final count, then steps outward into it
+PRE_COUNTS = 6
+
+
+def pre_pose(p: np.ndarray) -> np.ndarray:
+    """Pre-pose of the outward approach for gimbal poses ``p`` (..., 2) in degrees: each gimbal
+    ``PRE_COUNTS`` counts nearer neutral than its final count (from below for count 0)."""
+    step = 360.0 / GIMBAL_COUNTS_PER_REV
+    c = np.round(np.asarray(p, float) / step)
+    return c * step - np.where(c >= 0, 1.0, -1.0) * PRE_COUNTS * step
 
 
 @dataclass(frozen=True)

@@ -3,16 +3,16 @@
 :func:`simulate_session` is what ``ankle-ocp simulate`` and the tests use to make session data
 with known truth: it solves the closed chain at each pattern pose (continuation along the
 pattern), adds the servo dead band, play, noise and quantisation of :class:`EncoderModel`, and
-returns a :class:`~identification.session.Session`.
+returns a :class:`~ankle_ocp.formats.session.Session`.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
-from hil.encoders import EncoderModel
-from hil.twin import ClosedChain
-from identification.session import Session
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.chain import ChainModel, solve_path
+from ankle_ocp.formats.session import Session
 
 
 def simulate_session(truth: PatientModel, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
@@ -24,8 +24,7 @@ def simulate_session(truth: PatientModel, pattern_deg: np.ndarray, encoders: Enc
     psi, theta = enc.settle_gimbals(psi_cmd, theta_cmd, rng)
     lag_p, lag_t = enc.play_offsets(psi_cmd, theta_cmd)
     pos = truth.positions_rig() if truth.positions is not None else DEFAULT_POSITIONS.as_arrays()
-    chain = ClosedChain(truth.ttj_axis_rig(), truth.stj_axis_rig(), pos)
-    poses = chain.solve_path(psi + lag_p, theta + lag_t)
+    poses = solve_path(ChainModel(truth.ttj_axis_rig(), truth.stj_axis_rig(), pos), psi + lag_p, theta + lag_t)
     phi = np.array([p.phi_deg for p in poses])
     readings = enc.read(psi, theta, phi, rng)
     heel = None

@@ -23,7 +23,7 @@ from ruckig import (ControlInterface, DurationDiscretization, InputParameter, Ou
                     Synchronization, Trajectory as _RuckigTrajectory)
 
 from ankle_ocp.errors import SolverFailure
-from trajectories.limits import RigLimits
+from ankle_ocp.limits import RigLimits
 
 NDOF = 2
 _OK = (Result.Working, Result.Finished)

@@ -1,0 +1,52 @@
+"""The patient's range of motion (ROM): how far each joint may be taken, in clinical terms."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ankle_ocp.errors import BadInput
+from ankle_ocp.model import PatientModel
+
+
+@dataclass(frozen=True)
+class Rom:
+    """Patient range of motion, degrees (all positive): dorsiflexion, plantarflexion, inversion, eversion.
+
+    The protocol's ``[rom_deg]`` (the plan never exceeds it) and the excitation design's ``--rom``
+    (the poses stay inside it) are both this type. The field defaults are the design's cautious
+    ROM; the protocol always gives all four values (its default file has DF 20, PF 50, INV 35, EV 15).
+    """
+
+    df: float = 20.0
+    pf: float = 40.0
+    inv: float = 30.0
+    ev: float = 15.0
+
+    @classmethod
+    def parse(cls, text: str, option: str = "--rom") -> "Rom":
+        parts = [p.strip() for p in str(text).split(",")]
+        names = ("DF", "PF", "INV", "EV")
+        if len(parts) != 4:
+            raise BadInput(f"expected four comma-separated angles DF,PF,INV,EV in degrees (e.g. 20,40,30,15), "
+                           f"got {text!r}", where=option)
+        vals = []
+        for name, p in zip(names, parts):
+            try:
+                v = float(p)
+            except ValueError:
+                raise BadInput(f"{name}: expected a number in degrees, got {p!r}", where=option) from None
+            if not math.isfinite(v) or v <= 0:
+                raise BadInput(f"{name}: expected a positive finite angle in degrees, got {p!r}", where=option)
+            if v > 90:
+                raise BadInput(f"{name} = {v:g} deg is beyond any ankle's range (max 90 deg)", where=option)
+            vals.append(v)
+        return cls(*vals)
+
+    def joint_box_rad(self, nominal_deg, margin_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) bounds on (α, β) in radians for the nominal axes (signs from the clinical convention)."""
+        s_df, s_inv = PatientModel(*nominal_deg).clinical_signs()
+        a = sorted((s_df * (self.df - margin_deg), -s_df * (self.pf - margin_deg)))
+        b = sorted((s_inv * (self.inv - margin_deg), -s_inv * (self.ev - margin_deg)))
+        return np.radians([a[0], b[0]]), np.radians([a[1], b[1]])
