@@ -1,3 +1,3 @@
-from ankle_ocp.cli import main
+from ankle_ocp.app.cli import main
 
 raise SystemExit(main())

@@ -16,7 +16,7 @@ def rng() -> np.random.Generator:
 
 def run_cli(args, capsys):
     """Run the command line in-process; return (exit code, stdout, stderr)."""
-    from ankle_ocp.cli import main
+    from ankle_ocp.app.cli import main
 
     try:
         rc = main([str(a) for a in args])

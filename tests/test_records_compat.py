@@ -7,9 +7,9 @@ import re
 
 import pytest
 
-from ankle_ocp.report import build_report
-from ankle_ocp.session_folder import SessionFolder
-from ankle_ocp.workflow import Reporter, stage_plan, stage_protocol
+from ankle_ocp.app.report import build_report
+from ankle_ocp.app.session_folder import SessionFolder
+from ankle_ocp.app.workflow import Reporter, stage_plan, stage_protocol
 from tests.conftest import run_cli
 
 
@@ -19,7 +19,7 @@ def folder(tmp_path_factory):
     import contextlib
 
     d = tmp_path_factory.mktemp("records")
-    from ankle_ocp.cli import main
+    from ankle_ocp.app.cli import main
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["simulate", "--axes", "14,72,35,28", "--side", "left", "--out", str(d / "session.csv")]) == 0
         assert main(["identify", str(d / "session.csv"), "--side", "left", "--patient-id", "P-0042",
@@ -96,7 +96,7 @@ def test_identify_does_not_overwrite_a_record(folder, capsys):
 
 def test_run_warns_for_the_other_foot(tmp_path, capsys):
     """`run --side` with a model identified for the other foot warns before moving."""
-    from ankle_ocp.cli import main
+    from ankle_ocp.app.cli import main
     from ankle_ocp.model import PatientModel
 
     model = tmp_path / "m.json"

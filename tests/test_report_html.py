@@ -15,8 +15,8 @@ import pytest
 from ankle_ocp.anatomy import REFERENCES, clinical_angles
 from ankle_ocp.errors import BadInput
 from ankle_ocp.model import PatientModel
-from ankle_ocp.report import build_report, write_report
-from ankle_ocp.workflow import run_demo
+from ankle_ocp.app.report import build_report, write_report
+from ankle_ocp.app.workflow import run_demo
 from tests.conftest import run_cli
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -1,5 +1,5 @@
 """Every stage can write into one session folder by naming the folder as its output."""
-from ankle_ocp.session_folder import SessionFolder
+from ankle_ocp.app.session_folder import SessionFolder
 from tests.conftest import run_cli
 
 

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from ankle_ocp.cli import main
+from ankle_ocp.app.cli import main
 from ankle_ocp.model import PatientModel
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.formats.plan import read_plan

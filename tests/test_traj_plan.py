@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ankle_ocp.cli import main
+from ankle_ocp.app.cli import main
 from ankle_ocp.model import PatientModel
 from ankle_ocp.checks import finite_differences
 from ankle_ocp.limits import RigLimits
@@ -137,7 +137,7 @@ def test_paced_mode(tmp_path):
 
 
 def test_lopsided_circumduction_warns_and_stays_inside(tmp_path, capsys):
-    from ankle_ocp.cli import main
+    from ankle_ocp.app.cli import main
     from ankle_ocp.model import PatientModel
 
     PatientModel(12.0, 75.0, 38.0, 26.0).save(tmp_path / "m.json")

@@ -11,9 +11,9 @@ import json
 import pytest
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from ankle_ocp.session_folder import FILES, SessionFolder
+from ankle_ocp.app.session_folder import FILES, SessionFolder
 from ankle_ocp.model import rig_axes
-from ankle_ocp.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, run_demo
+from ankle_ocp.app.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, run_demo
 from tests.conftest import run_cli
 from ankle_ocp.rom import Rom
 from trajectories.protocol import Exercise, Protocol
@@ -127,8 +127,8 @@ def test_a_fault_during_the_run_is_logged_and_reported(demo, tmp_path):
 
     from hil.executor import RunAborted
     from hil.sim_rig import SimRig
-    from ankle_ocp.report import build_report
-    from ankle_ocp.workflow import Reporter, stage_run
+    from ankle_ocp.app.report import build_report
+    from ankle_ocp.app.workflow import Reporter, stage_run
 
     shutil.copytree(demo.folder.root, tmp_path / "f")
     sf = SessionFolder(tmp_path / "f")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from ankle_ocp.cliutil import non_negative, output_path, parse_axes
+from ankle_ocp.app.cliutil import non_negative, output_path, parse_axes
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 
 

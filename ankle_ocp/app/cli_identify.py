@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from ankle_ocp.cliutil import non_negative, output_path, positive
+from ankle_ocp.app.cliutil import non_negative, output_path, positive
 
 
 def register(sub: argparse._SubParsersAction) -> None:

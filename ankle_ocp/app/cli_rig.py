@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from ankle_ocp.cliutil import non_negative, output_path, parse_axes, positive
+from ankle_ocp.app.cliutil import non_negative, output_path, parse_axes, positive
 from ankle_ocp.errors import BadInput
 from hil import rig as rigs
 

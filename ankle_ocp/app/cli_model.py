@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ankle_ocp.cliutil import output_path
+    from ankle_ocp.app.cliutil import output_path
     from ankle_ocp.model import PatientModel
     from ankle_ocp.pinocchio_model import to_urdf
 

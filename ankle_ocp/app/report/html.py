@@ -18,8 +18,8 @@ import numpy as np
 from ankle_ocp import __version__
 from ankle_ocp.anatomy import REFERENCES, clinical_angles
 from ankle_ocp.errors import BadInput
-from ankle_ocp.report import figures
-from ankle_ocp.session_folder import FILES, SessionFolder, parse_comments
+from ankle_ocp.app.report import figures
+from ankle_ocp.app.session_folder import FILES, SessionFolder, parse_comments
 
 PAPER_REFERENCE = ("Arefi M, Ghasemi R, Sadigh MJ, Javanshir I. Non-invasive determination of ankle rotation "
                    "axes using a robotic gyroscopic mechanism. Journal of Modeling in Engineering "

@@ -1,29 +1,21 @@
-"""The ``ankle-ocp`` command: one sub-command per stage, each registered by its package.
+"""The ``ankle-ocp`` command: identify ankle axes, plan therapy about them, run it on the rig.
 
-Each stage package (``identification``, ``trajectories``, ``hil``, ...) has a ``cli`` module with a
-``register(subparsers)`` function, so stages stay independent. Errors become exit codes here and
-nowhere else: :class:`~ankle_ocp.errors.BadInput` → 2, :class:`~ankle_ocp.errors.SolverFailure`
-→ 3, Ctrl-C → 130; no traceback reaches the user.
+Each sub-command module (``cli_*`` in :mod:`ankle_ocp.app`) has a ``register(subparsers)``
+function; :data:`COMMANDS` lists them in ``--help`` order. Errors
+become exit codes here and nowhere else: :class:`~ankle_ocp.errors.BadInput` → 2,
+:class:`~ankle_ocp.errors.SolverFailure` → 3, Ctrl-C → 130; no traceback reaches the user.
 """
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
 from ankle_ocp import __version__
+from ankle_ocp.app import cli_design, cli_identify, cli_model, cli_plan, cli_rig, cli_simulate, cli_workflow
 from ankle_ocp.errors import AnkleOcpError
 
-#: modules providing ``register(subparsers)``; order is the order in ``--help``.
-STAGE_MODULES = [
-    "hil.cli_simulate",
-    "identification.cli",
-    "trajectories.cli",
-    "hil.cli",
-    "ankle_ocp.cli_model",
-    "ankle_ocp.cli_workflow",
-    "identification.cli_design",
-]
+#: the sub-command modules; order is the order in ``--help``
+COMMANDS = (cli_simulate, cli_identify, cli_plan, cli_rig, cli_model, cli_workflow, cli_design)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -38,13 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ankle-ocp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for name in STAGE_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:  # a stage not built yet must not break the others
-            if exc.name and name.startswith(exc.name):
-                continue
-            raise
+    for module in COMMANDS:
         module.register(sub)
     return parser
 

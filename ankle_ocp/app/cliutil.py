@@ -32,7 +32,7 @@ def output_path(path: str | Path, force: bool, option: str = "--out", default_na
 
     With ``default_name``, a folder (an existing directory, or a path ending in ``/``) means "the
     session folder": the stage's standard file name inside it (``session.csv``, ``model.json``,
-    ``plan.csv``, ``run_log.csv``; see :mod:`ankle_ocp.session_folder`).
+    ``plan.csv``, ``run_log.csv``; see :mod:`ankle_ocp.app.session_folder`).
     """
     p = Path(path)
     if default_name and (p.is_dir() or str(path).endswith(("/", "\\"))):

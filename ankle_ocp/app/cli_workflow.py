@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_demo(args: argparse.Namespace) -> int:
     from ankle_ocp.errors import BadInput
-    from ankle_ocp.workflow import run_demo as demo
+    from ankle_ocp.app.workflow import run_demo as demo
 
     if args.realtime and args.rig != "sim":
         raise BadInput("--realtime applies to --rig sim (the emulator always runs in real time)", where="--realtime")
@@ -63,7 +63,7 @@ def run_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ankle_ocp.errors import BadInput
-    from ankle_ocp.report import write_report
+    from ankle_ocp.app.report import write_report
 
     if args.out is not None and Path(args.out).suffix.lower() not in (".html", ".htm"):
         raise BadInput("the report must be an .html file", file=args.out, where="--out")

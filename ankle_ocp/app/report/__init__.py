@@ -1,8 +1,8 @@
 """The session report: one self-contained HTML file from a session folder.
 
 ``build_report(folder)`` → HTML text; ``write_report(folder, out, force)`` writes it (refusing to
-overwrite without ``force``). Pictures are made in :mod:`ankle_ocp.report.figures`, the page in
-:mod:`ankle_ocp.report.html`. ``ankle-ocp report FOLDER [--out FILE.html] [--force]`` calls these.
+overwrite without ``force``). Pictures are made in :mod:`ankle_ocp.app.report.figures`, the page in
+:mod:`ankle_ocp.app.report.html`. ``ankle-ocp report FOLDER [--out FILE.html] [--force]`` calls these.
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 
 def build_report(folder) -> str:
-    from ankle_ocp.report.html import build_report as _build
+    from ankle_ocp.app.report.html import build_report as _build
     return _build(folder)
 
 
@@ -18,8 +18,8 @@ def write_report(folder, out: str | Path | None = None, force: bool = False) -> 
     """Write the report of ``folder`` to ``out`` (default FOLDER/report.html); return the path."""
     import os
 
-    from ankle_ocp.cliutil import output_path
-    from ankle_ocp.session_folder import FILES, SessionFolder
+    from ankle_ocp.app.cliutil import output_path
+    from ankle_ocp.app.session_folder import FILES, SessionFolder
 
     SessionFolder(folder).check_folder()  # before output_path, which would create a missing folder
     target = Path(out) if out is not None else Path(folder) / FILES["report"]

@@ -1,6 +1,6 @@
 """The whole clinical workflow in one session folder: acquire → identify → plan → run → report.
 
-Each stage reads what the previous stages left in the folder (:mod:`ankle_ocp.session_folder`) and
+Each stage reads what the previous stages left in the folder (:mod:`ankle_ocp.app.session_folder`) and
 writes its own file there, exactly as the separate commands would (``ankle-ocp acquire``,
 ``identify``, ``plan``, ``run``, ``report``), so a session can be continued or redone one stage at a
 time. :func:`run_demo` strings them together for a synthetic patient on the simulated rig (or the
@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterator
 
 from ankle_ocp.errors import BadInput
 from hil import rig as rigs
-from ankle_ocp.session_folder import FILES, SessionFolder
+from ankle_ocp.app.session_folder import FILES, SessionFolder
 
 #: the synthetic demo patient: deliberately not the textbook axes (TTJ tilted and externally
 #: rotated, STJ flatter and more medially deviated than average)
@@ -152,7 +152,7 @@ def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_i
     from identification.report_text import summary
     from ankle_ocp.formats.session import read_session
 
-    from ankle_ocp.session_folder import parse_comments
+    from ankle_ocp.app.session_folder import parse_comments
 
     from identification.continuous import CONTINUOUS, acquisition_mode, identify_session
 
@@ -275,7 +275,7 @@ def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = N
 
 
 def stage_report(folder: SessionFolder, rep: Reporter, out: str | Path | None = None, force: bool = True) -> Path:
-    from ankle_ocp.report import write_report
+    from ankle_ocp.app.report import write_report
 
     with rep.step("Report"):
         path = write_report(folder.root, out, force=force)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from ankle_ocp.cliutil import output_path
+from ankle_ocp.app.cliutil import output_path
 from ankle_ocp.errors import BadInput
 
 
