@@ -5,6 +5,8 @@ column; the run-log reader and the report name them with :func:`fault_names`.
 """
 from __future__ import annotations
 
+
+
 FAULT_WATCHDOG = 0x0001      #: no valid frame from the host for 200 ms
 FAULT_ESTOP = 0x0002         #: ESTOP command received
 FAULT_STOP_BUTTON = 0x0004   #: patient stop button pressed (input open)

@@ -17,13 +17,13 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from dataclasses import dataclass, field, asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ankle_ocp import kinematics as kin
+from ankle_ocp import __version__, kinematics as kin
 from ankle_ocp.errors import BadInput
 
 SCHEMA = "ankle-ocp/model/1"
@@ -244,8 +244,6 @@ def today() -> str:
 
 def record_metadata(patient_id: str | None = None, rig_id: str | None = None) -> dict[str, str]:
     """Provenance stored in every model file: pseudonymous patient id, date, rig, software version."""
-    from ankle_ocp import __version__
-
     return {"patient_id": patient_id or "anonymous", "date": today(), "rig_id": rig_id or "unknown",
             "software_version": f"ankle-ocp {__version__}"}
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
-from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.chain import ChainModel, solve_path
+from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.formats.session import Session
+from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 
 
 def simulate_session(truth: PatientModel, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,

@@ -147,7 +147,8 @@ def continuous_poses(poses: np.ndarray, limits: RigLimits, budget_s: float) -> n
 def continuous_telemetry(poses: np.ndarray, limits: RigLimits, seed: int, lag_s: float = CONT_LAG_S):
     """Telemetry of the sweep through ``poses`` (as ``hil.continuous.simulate_telemetry``), plus a
     servo tracking error of U(±½ count) per gimbal at each pose arrival, linear in between."""
-    from hil.continuous import Telemetry, sweep_path
+    from hil.continuous import sweep_path
+    from identification.continuous import Telemetry
 
     rng = np.random.default_rng(seed)
     t, path = sweep_path(poses, limits)

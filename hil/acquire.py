@@ -46,11 +46,13 @@ from typing import Callable
 
 import numpy as np
 
-from ankle_ocp.errors import BadInput
 from ankle_ocp.encoders import PRE_COUNTS, REST_COMMENT
-from hil.executor import RunAborted, rig_clock, soft_stop_rig
-from hil.base import Rig, RigError, Telemetry
+from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.session import Session
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.moves import GimbalState, move_to
+from hil.base import Rig, RigError, Telemetry
+from hil.executor import RunAborted, rig_clock, soft_stop_rig
 
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
@@ -163,9 +165,6 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
             echo: Callable[[str], None] | None = print) -> Session:
     """Drive ``pattern_deg`` ((n, 2) ψ, θ) stop-and-go and return the settled samples (see the
     module docstring). ``on_sample(i, telemetry)`` is called after each recorded sample."""
-    from ankle_ocp.limits import RigLimits
-    from ankle_ocp.moves import GimbalState, move_to
-
     if approach not in APPROACHES:
         raise BadInput(f"unknown approach {approach!r}; expected one of {', '.join(APPROACHES)}", where="--approach")
     limits = limits or RigLimits()

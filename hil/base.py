@@ -37,6 +37,7 @@ Conventions (all back-ends):
 from __future__ import annotations
 
 import abc
+import collections
 import math
 import time
 from dataclasses import dataclass, field
@@ -125,8 +126,6 @@ class TelemetryHistory:
     itself: back-ends call it under their own lock."""
 
     def __init__(self, maxlen: int = 20000):
-        import collections
-
         self._buf: "collections.deque[Telemetry]" = collections.deque(maxlen=maxlen)
         self.count = 0
         self._drained = 0

@@ -16,7 +16,7 @@ platform encoder may read the passive platform late), which ``identify`` handles
   :class:`~ankle_ocp.encoders.EncoderModel` with a known platform lag (no motor dynamics).
 
 The estimation itself (``Telemetry``, ``compensate``, ``estimate_lag``, ``identify_continuous``)
-lives in :mod:`identification.continuous` and is re-exported here.
+lives in :mod:`identification.continuous`.
 """
 from __future__ import annotations
 
@@ -26,18 +26,18 @@ from typing import Callable
 
 import numpy as np
 
-from ankle_ocp.errors import BadInput
-from ankle_ocp.model import PatientModel
-from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.chain import ChainModel, solve_path
-from identification.continuous import (ACQUISITION_KEY, CONTINUOUS, Telemetry, compensate, estimate_lag,
-                                       identify_continuous, lag_objective)
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.plan import PlanData
 from ankle_ocp.formats.session import Session
 from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
-
-__all__ = ["ACQUISITION_COMMENT", "Telemetry", "acquire_continuous", "compensate", "estimate_lag", "fill_sweep",
-           "identify_continuous", "lag_objective", "simulate_telemetry", "sweep_path", "sweep_plan"]
+from hil.acquire import _SessionWriter, check_pattern, default_rig_id
+from hil.base import RigError
+from hil.executor import DEFAULT_TRACKING_LIMIT_DEG, RunAborted, check_plan_fits_rig, run_plan
+from identification.continuous import ACQUISITION_KEY, CONTINUOUS, Telemetry
 
 #: the session comment ``identify`` recognises a continuous session by
 ACQUISITION_COMMENT = (f"{ACQUISITION_KEY} {CONTINUOUS} (every telemetry row recorded while the gimbals sweep "
@@ -95,8 +95,6 @@ def fill_sweep(poses_deg: np.ndarray, limits: RigLimits | None, duration_s: floa
 def sweep_plan(poses_deg: np.ndarray, limits: RigLimits | None = None):
     """The sweep as a :class:`~ankle_ocp.formats.plan.PlanData` for :func:`hil.executor.run_plan`
     (segments ``sweep:K`` while moving to pose K, ``sweep:neutral`` on the way back)."""
-    from ankle_ocp.formats.plan import PlanData
-
     lim = limits or RigLimits()
     t, path, tgt, _ = _sweep(poses_deg, lim)
     n_poses = len(np.asarray(poses_deg))
@@ -125,10 +123,6 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130).
     ``on_row(i, telemetry)`` is called for each recorded row.
     """
-    from hil.acquire import _SessionWriter, check_pattern, default_rig_id
-    from hil.executor import DEFAULT_TRACKING_LIMIT_DEG, RunAborted, check_plan_fits_rig, run_plan
-    from hil.base import RigError
-
     lim = limits or RigLimits()
     pattern = check_pattern(pattern_deg, lim)
     poses = fill_sweep(pattern, lim, duration_s) if duration_s is not None else pattern

@@ -38,8 +38,9 @@ import numpy as np
 
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.faults import fault_names
-from hil.base import Rig, RigError, Telemetry
 from ankle_ocp.formats.runlog import RunLogWriter, off_axis, tracking_stats
+from ankle_ocp.moves import GimbalState, move_to, soft_stop
+from hil.base import Rig, RigError, Telemetry
 
 DEFAULT_TRACKING_LIMIT_DEG = 3.0
 DEFAULT_TELEMETRY_TIMEOUT_S = 0.3
@@ -189,8 +190,6 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
     off-axis report; ``on_sample(k, telemetry)`` is called every period (tests may raise from it);
     ``progress(t_done_s, t_total_s)`` for a progress bar. Raises :class:`RunAborted` (exit 3) after
     a soft stop, or re-raises KeyboardInterrupt after a soft stop."""
-    from ankle_ocp.moves import GimbalState, move_to
-
     g, segments, dt, plan_phi = _plan_arrays(plan)
     n = len(g)
     if abs(dt - limits.dt) > 1e-6 * limits.dt + 1e-9:
@@ -371,8 +370,6 @@ def soft_stop_rig(rig: Rig, clock, cmd, limits, dt: float, observe=None, last_tm
 
     Skipped when the firmware already cut the motors (fault latched or disabled) or the link is
     down; a rig error during the stop e-stops; a second Ctrl-C e-stops and propagates."""
-    from ankle_ocp.moves import soft_stop
-
     tm = last_tm
     try:
         tm = rig.telemetry(timeout_s=0.2)

@@ -13,13 +13,14 @@ import random
 import struct
 from pathlib import Path
 
+from cobs import cobs
+
 from hil import protocol as P
 
 OUT = Path(__file__).resolve().parent / "test_vectors.json"
 
 
 def _raw_frame(payload_wo_crc: bytes) -> bytes:
-    from cobs import cobs
     return cobs.encode(payload_wo_crc + struct.pack(">H", P.crc16(payload_wo_crc))) + b"\x00"
 
 
@@ -97,7 +98,6 @@ def build() -> dict:
 
 
 def _cobs(b: bytes) -> bytes:
-    from cobs import cobs
     return cobs.encode(b)
 
 

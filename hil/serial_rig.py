@@ -15,8 +15,8 @@ from __future__ import annotations
 import threading
 import time
 
-from hil import protocol as P
 from ankle_ocp.faults import fault_names
+from hil import protocol as P
 from hil.base import FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory
 
 DEFAULT_BAUD = 250000
@@ -59,7 +59,7 @@ class SerialRig(Rig):
 
     # ---- link ----------------------------------------------------------------------------
     def _open(self):
-        import serial  # pyserial
+        import serial  # local import: pyserial, only needed for a real serial port
         try:
             self._ser = serial.Serial(self.port, self.baudrate, timeout=0.02, write_timeout=1.0)
         except (serial.SerialException, OSError) as exc:

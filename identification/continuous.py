@@ -31,9 +31,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ankle_ocp import kinematics as kin
-from ankle_ocp.errors import BadInput
 from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.session import Session
+from identification import information as info
+from identification.fit import check_excitation
+from identification.information import repeat_groups
+from identification.robust import identify_robust
+from identification.row_blocks import eliminate_own, row_blocks
 
 #: what a session says about how it was acquired (``# acquisition: continuous``)
 ACQUISITION_KEY = "acquisition:"
@@ -133,8 +138,6 @@ def _moving_subset(tm: Telemetry, k: int, min_speed_dps: float = 2.0) -> np.ndar
 
 def _fit_at_lag(tm: Telemetry, lag_s: float, encoders, subset: np.ndarray | None, starts_deg, side: str,
                 directions: np.ndarray | None = None):
-    from identification.robust import identify_robust
-
     t = np.asarray(tm.t_s, float)
     keep = _inside(t, lag_s)
     sel = np.flatnonzero(keep) if subset is None else np.asarray(subset)[keep[subset]]
@@ -262,8 +265,6 @@ def _solution(tm: Telemetry, res, encoders, directions: np.ndarray | None):
 
 def _phi_jacobian(tm: Telemetry, res, encoders, directions: np.ndarray | None) -> np.ndarray:
     """(n, 3, 1) ∂r_i/∂φ_i (whitened residual per radian of platform reading)."""
-    from identification import information as info
-
     n = len(tm.t_s)
     x, p = _solution(tm, res, encoders, directions)
     meas = p[:3 * n].reshape(n, 3).copy()
@@ -297,8 +298,6 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
     window alone was optimistic (RMS/sd 1.2–1.5); with the cells it came to ≈ 0.95 (6 runs).
     Returns (covariance of the four rig-frame axis angles then the k extras, the four angles).
     """
-    from identification.row_blocks import eliminate_own, row_blocks
-
     n = len(tm.t_s)
     x, p = _solution(tm, res, encoders, directions)
     meas, sig = p[:3 * n].reshape(n, 3), p[3 * n:3 * n + 3]
@@ -322,8 +321,6 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
     both = u.T @ u                    # pairs the window and the cells both count (the diagonal, then same-cell lags)
     cell = None
     if cells:
-        from identification.information import repeat_groups
-
         cell = repeat_groups(np.column_stack([tm.psi_deg, tm.theta_deg]))
     for lag in range(1, min(max_lag, n - 1) + 1):
         w = 1 - lag / (max_lag + 1)
@@ -344,16 +341,12 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
 
 def _axis_sd(cov: np.ndarray, ang: np.ndarray) -> dict[str, float]:
     """sd (deg) of each axis direction from the covariance of the rig-frame axis angles ``ang``."""
-    from identification import information as info
-
     return {"ttj": info.axis_uncertainty((ang[0], ang[1]), cov[:2, :2]).sd_deg,
             "stj": info.axis_uncertainty((ang[2], ang[3]), cov[2:4, 2:4]).sd_deg}
 
 
 def _set_uncertainty(res, cov: np.ndarray, ang: np.ndarray) -> None:
     """Report ``cov`` (rig-frame axis angles ``ang``) as the uncertainty of ``res``."""
-    from identification import information as info
-
     ut = info.axis_uncertainty((ang[0], ang[1]), cov[:2, :2])
     us = info.axis_uncertainty((ang[2], ang[3]), cov[2:, 2:])
     res.sd_deg = {"ttj": ut.sd_deg, "stj": us.sd_deg}
@@ -384,8 +377,6 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
     ``fit.acquisition`` records the mode, the lag (its sd and the search's evaluations when
     estimated), the rows used and recorded, the rest offsets and how the uncertainty was computed.
     """
-    from identification.robust import identify_robust
-
     if uncertainty not in ("sandwich", "independent"):
         raise ValueError(uncertainty)
     est = estimate_lag(tm, encoders, side=side) if lag_s is None else {"lag_s": float(lag_s)}
@@ -422,7 +413,6 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
         if len(calm) >= max(MIN_ROWS, MIN_KEPT_FRACTION * len(idx)) and len(calm) < len(idx):
             m0 = res.model
             u_calm = used.rows(calm)
-            from ankle_ocp.errors import SolverFailure
 
             try:
                 r_calm = identify_robust(u_calm.session(source), enc, loss="l2", estimator=estimator, side=side,
@@ -506,8 +496,6 @@ def telemetry_from_session(session: Session) -> Telemetry:
 def identify_session(session: Session, encoders=None, **kw):
     """:func:`identify_continuous` on a continuous session read from CSV (checked first); returns
     the :class:`~identification.fit.Identification` with ``fit.acquisition`` filled in."""
-    from identification.fit import check_excitation
-
     tm = telemetry_from_session(session)
     check_excitation(session, encoders or EncoderModel.paper())
     return identify_continuous(tm, encoders, source=session.source, **kw)["identification"]

@@ -66,16 +66,16 @@ import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory as _RTraj
 
 from ankle_ocp import kinematics as kin
-from ankle_ocp.errors import BadInput, SolverFailure
-from ankle_ocp.model import PatientModel
-from ankle_ocp.rom import Rom
-from ankle_ocp.encoders import EncoderModel, pre_pose
 from ankle_ocp.chain import ChainError, ChainModel, solve_chains, solve_path
-from identification.fisher import (DEFAULT_PRIOR, AxisPrior, axis_variances, joint_information, pose_signs,
-                                   rest_prior_information, sample_information, sample_information_rest,
-                                   shared_size)
+from ankle_ocp.encoders import EncoderModel, pre_pose
+from ankle_ocp.errors import BadInput, SolverFailure
+from ankle_ocp.formats.pattern import grid_pattern
 from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import rest_to_rest_path
+from ankle_ocp.rom import Rom
+from identification.fisher import (DEFAULT_PRIOR, AxisPrior, axis_variances, joint_information, pose_signs,
+                                   rest_prior_information, sample_information, sample_information_rest, shared_size)
 
 #: default settle time at each pose after the jerk-limited move has ended (servo dead band), s
 SETTLE_S = 0.3
@@ -685,8 +685,6 @@ def fill_duration(pattern_deg: np.ndarray, limits: RigLimits, duration_s: float,
 
 def largest_grid(amp_deg: float, limits: RigLimits, duration_s: float, settle_s: float = SETTLE_S) -> np.ndarray:
     """The finest N×N serpentine grid over ±amp whose stop-and-go tour fits the time."""
-    from ankle_ocp.formats.pattern import grid_pattern
-
     best = grid_pattern(amp_deg, 2)
     for m in range(2, 40):
         g = grid_pattern(amp_deg, m)

@@ -49,10 +49,11 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ankle_ocp.errors import SolverFailure
-from ankle_ocp.encoders import EncoderModel
-from ankle_ocp.chain import ChainError, ChainModel, solve_path
 from ankle_ocp import kinematics as kin
+from ankle_ocp.chain import ChainError, ChainModel, solve_path
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.errors import SolverFailure
+from identification.information import measurement_jacobian
 from identification.residuals import rotation_residual
 
 
@@ -278,7 +279,6 @@ def _linearised_ml(axes_deg, pattern_deg: np.ndarray, enc: EncoderModel, rest_pr
     ax = np.radians(axes_deg)
     meas = np.column_stack([np.radians(P), st[:, 2]])
     sig = np.radians(enc.sigma_deg())
-    from identification.information import measurement_jacobian
 
     A, B = (np.asarray(m).reshape(3, n, -1).transpose(1, 0, 2)
             for m in sample_jacobians("ml").map(n)(ax, st[:, :2].T, meas.T, sig))

@@ -29,14 +29,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ankle_ocp import kinematics as kin
-from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
-from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis)
-from ankle_ocp.encoders import EDGE_SPREAD_FLOOR_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.chain import initial_joint_angles
-from identification import information as info
-from identification.nlp import bounds, build_solver, pack_parameters
-from identification.residuals import ESTIMATORS
+from ankle_ocp.encoders import EDGE_SPREAD_FLOOR_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
+from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
 from ankle_ocp.formats.session import Session
+from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis
+from identification import information as info
+from identification.nlp import _shared_indices, bounds, build_solver, pack_parameters
+from identification.residuals import ESTIMATORS
 
 #: anatomically spread starts (θz, θy, φz, φy) in degrees, right-foot frame; the first is nominal
 STARTS_DEG = (
@@ -513,8 +513,6 @@ class _RestFit:
 
 
 def _shared_index_count(lay):
-    from identification.nlp import _shared_indices
-
     return _shared_indices(lay)
 
 

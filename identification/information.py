@@ -23,8 +23,8 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp import kinematics as kin
-from identification.nlp import NlpLayout
-from identification.residuals import position_residual, rotation_residual
+from identification.nlp import NlpLayout, _shared_indices
+from identification.residuals import data_size, position_residual, rotation_residual, sample_residual_jacobians
 
 
 @lru_cache(maxsize=32)
@@ -159,9 +159,6 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     each reading's error variance contributes to the expected squared residuals, for estimating
     an error variance in one step rather than by a slow fixed-point iteration.
     """
-    from identification.nlp import _shared_indices
-    from identification.residuals import data_size, sample_residual_jacobians
-
     n = lay.n
     s_idx = _shared_indices(lay)
     k = len(s_idx)

@@ -20,6 +20,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from ankle_ocp import kinematics as kin
 from identification.residuals import sample_gradient, sample_hessian, sample_objective, whitening
 
 #: weight of the chain-length regulariser (objective units are ½χ², lengths in mm)
@@ -190,8 +191,6 @@ def pack_parameters(meas_rad: np.ndarray, sigma_rad: np.ndarray, heel_mm: np.nda
                     sigma_p_mm: float, d_mm: float, estimator: str = "ml") -> np.ndarray:
     """Parameter vector: raw data first (``[meas (3n), σ (3), P (3n), σ_P, d]``), then each
     sample's precomputed data ``[vec R_P, vec W, P]`` (see :mod:`identification.residuals`)."""
-    from ankle_ocp import kinematics as kin
-
     n = meas_rad.shape[0]
     P = heel_mm if heel_mm is not None else np.zeros((n, 3))
     Rp = np.array([kin.platform_rotation(*m) for m in meas_rad])  # (n, 3, 3)

@@ -35,15 +35,15 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp import kinematics as kin
-from ankle_ocp.errors import BadInput, SolverFailure
-from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, canonical_axis
-from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.chain import initial_joint_angles
+from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
+from ankle_ocp.errors import BadInput, SolverFailure
+from ankle_ocp.formats.session import Session
+from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, canonical_axis
 from identification import information as info
 from identification.fit import STARTS_DEG, Identification, check_excitation
 from identification.residuals import rotation_residual
 from identification.row_blocks import eliminate_own, row_blocks, shared_information
-from ankle_ocp.formats.session import Session
 
 LOSSES = ("l2", "huber", "cauchy")
 DEFAULT_SCALE = 3.0

@@ -22,12 +22,15 @@ import math
 
 import numpy as np
 
-from ankle_ocp.model import PatientModel
 from ankle_ocp.encoders import EncoderModel
-from ankle_ocp.rom import Rom
-from identification.design import _prior_set, Design, design
-from identification.fisher import AxisPrior, joint_information, rest_prior_information
+from ankle_ocp.formats.session import Session
 from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel
+from ankle_ocp.rom import Rom
+from ankle_ocp.simulate import simulate_session
+from identification.design import Design, _prior_set, design
+from identification.fisher import AxisPrior, joint_information, marginal_information, rest_prior_information
+from identification.fit import identify
 
 #: the first estimate's sd is multiplied by this and floored at MIN_SD_DEG for the new prior
 SD_INFLATION = 2.0
@@ -61,8 +64,6 @@ def acquired_information(prior: AxisPrior, done_poses_deg: np.ndarray, encoders:
     pair per acquisition: the coast differs between runs by more than its spread), so the first
     session's δ is marginalised here, F₀ = [[F₁, 0], [0, P_δ]] with F₁ its axes' information and
     P_δ the prior of the second session's δ, which the design marginalises at the end."""
-    from identification.fisher import marginal_information
-
     enc = encoders or EncoderModel.paper()
     pts, _ = _prior_set(prior, prior_kind)
     P = rest_prior_information(enc)
@@ -112,10 +113,6 @@ def run_two_stage(truth: PatientModel, first_s: float = 15.0, total_s: float = 6
     The second stage starts where the first ended (after its last settle); its time budget is what
     remains of ``total_s`` and includes the final return to neutral.
     """
-    from ankle_ocp.simulate import simulate_session
-    from identification.fit import identify
-    from ankle_ocp.formats.session import Session
-
     enc = encoders or EncoderModel.paper()
     d1 = first or design(rom, limits, first_s, encoders=enc, **kw)
     s1, _ = simulate_session(truth, d1.poses_deg, enc, seed=seed)

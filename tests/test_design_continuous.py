@@ -2,7 +2,8 @@
 import numpy as np
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from hil.continuous import compensate, estimate_lag, identify_continuous, simulate_telemetry
+from hil.continuous import simulate_telemetry
+from identification.continuous import compensate, estimate_lag, identify_continuous
 from ankle_ocp.formats.pattern import parse_pattern
 
 TRUTH = PatientModel(10.0, 79.0, 42.0, 22.0)

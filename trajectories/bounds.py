@@ -12,7 +12,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-
 import toppra
 import toppra.algorithm as talgo
 import toppra.constraint as tcon

@@ -26,8 +26,8 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp.errors import SolverFailure
-from trajectories.bounds import ToppraProfile
 from ankle_ocp.limits import RigLimits
+from trajectories.bounds import ToppraProfile
 from trajectories.paths import PathFit
 
 DEFAULT_N = 100

@@ -25,12 +25,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ankle_ocp import checks
 from ankle_ocp.errors import BadInput, SolverFailure
+from ankle_ocp.limits import GIMBALS, RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
-from ankle_ocp import checks
 from trajectories.bounds import toppra_profile
-from ankle_ocp.limits import GIMBALS, RigLimits
 from trajectories.ocp import DEFAULT_N, solve_stroke
 from trajectories.paced import RepSpec, minimum_period, solve_rep
 from trajectories.paths import GimbalMap, LinePath, LoopPath, Path, fit_path

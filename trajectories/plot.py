@@ -7,9 +7,9 @@ import numpy as np
 
 
 def plot_plan(plan, path: str | Path, model=None, rom=None) -> None:
-    import matplotlib
+    import matplotlib  # local import: matplotlib is heavy, loaded only to draw
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # local import: matplotlib is heavy, loaded only to draw
 
     L = plan.limits
     t = plan.t

@@ -5,3 +5,5 @@ whole-workflow demo and the HTML report.
 :mod:`ankle_ocp.app.workflow` strings the stages together in one session folder
 (:mod:`ankle_ocp.app.session_folder`), :mod:`ankle_ocp.app.report` renders it.
 """
+
+

@@ -3,9 +3,24 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 from ankle_ocp.app.cliutil import output_path
+from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.pattern import paper_pattern
+from ankle_ocp.formats.session import read_session
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel
+from ankle_ocp.rom import Rom
+from identification.design import (MIN_SPACING_DEG, PATH_ROM_TOL_DEG, SETTLE_S, design, population_rom_excess,
+                                   rom_excess_deg, write_pattern_csv)
+from identification.fisher import DEFAULT_PRIOR, crb
+from identification.sequential import prior_from_model, redesign_for_prior
 
 
 def _float(text: str) -> float:
@@ -70,13 +85,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _progress():
     """A rich spinner on stderr showing the current design step (each can take a second or more)."""
-    import sys
-
-    try:
-        from rich.console import Console
-        from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-    except ImportError:  # pragma: no cover
-        return None, None
     prog = Progress(SpinnerColumn(), TextColumn("design: {task.description}"), TimeElapsedColumn(),
                     console=Console(file=sys.stderr), transient=True)
     task = prog.add_task("start", total=None)
@@ -84,18 +92,6 @@ def _progress():
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
-    import numpy as np
-
-    from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
-    from ankle_ocp.formats.pattern import paper_pattern
-    from ankle_ocp.rom import Rom
-    from identification.design import design, MIN_SPACING_DEG, PATH_ROM_TOL_DEG, population_rom_excess, rom_excess_deg, SETTLE_S, write_pattern_csv
-    from identification.fisher import DEFAULT_PRIOR, crb
-    from identification.sequential import prior_from_model, redesign_for_prior
-    from ankle_ocp.limits import RigLimits
-
     rom = Rom.parse(args.rom)
     if not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise BadInput(f"expected a positive duration in seconds, got {args.duration_s:g}", where="--duration-s")
@@ -119,8 +115,6 @@ def run(args: argparse.Namespace) -> int:
     prior, kind = DEFAULT_PRIOR, ("cubature+mean" if args.prior == "population" else "mean")
     model = done = None
     if args.model:
-        from ankle_ocp.model import PatientModel
-
         model = PatientModel.load(args.model)
         prior = prior_from_model(model)
     side = args.side or (model.side if model is not None else "right")
@@ -128,8 +122,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {args.model} was identified for the {model.side} foot, designing for the {side} foot",
               file=sys.stderr)
     if args.session:
-        from ankle_ocp.formats.session import read_session
-
         s1 = read_session(args.session)
         done = np.column_stack([s1.psi_deg, s1.theta_deg])
     rest = args.rest_model or (EncoderModel.for_session(s1.comments).rest if args.session else "edge-outward")

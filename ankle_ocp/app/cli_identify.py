@@ -4,6 +4,14 @@ from __future__ import annotations
 import argparse
 
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.session import combine_sessions, read_session
+from ankle_ocp.model import record_metadata
+from identification.continuous import CONTINUOUS, acquisition_mode, identify_session
+from identification.fit import identify
+from identification.report_text import summary
+from identification.robust import identify_robust
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -53,14 +61,6 @@ def _rig_from_comments(comments: list[str]) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ankle_ocp.model import record_metadata
-
-    from ankle_ocp.encoders import EncoderModel
-    from identification.continuous import CONTINUOUS, acquisition_mode
-    from identification.fit import identify
-    from ankle_ocp.formats.session import combine_sessions, read_session
-    from identification.report_text import summary
-
     out = output_path(args.out, args.force, default_name="model.json")
     names = [str(f) for f in args.session]
     session = combine_sessions([read_session(f) for f in args.session], names)
@@ -70,8 +70,6 @@ def run(args: argparse.Namespace) -> int:
            else EncoderModel(None, None, noise_deg=args.noise_deg))
     if acquisition_mode(session.comments) == CONTINUOUS:
         # every telemetry row of a sweep (acquire --continuous): platform lag estimated and compensated
-        from ankle_ocp.errors import BadInput
-        from identification.continuous import identify_session
 
         for opt, given in (("--loss", args.loss != "l2"), ("--play", args.play)):
             if given:
@@ -80,14 +78,9 @@ def run(args: argparse.Namespace) -> int:
         result = identify_session(session, enc, estimator=args.estimator, side=args.side,
                                   **({"max_rest_weight": None} if args.all_rows else {}))
     elif args.all_rows:
-        from ankle_ocp.errors import BadInput
-
         raise BadInput("--all-rows is for a continuous session (acquire --continuous); a stop-and-go session "
                        "always uses every sample", file=str(args.session), where="--all-rows")
     elif getattr(args, "loss", "l2") != "l2" or getattr(args, "play", False):
-        from ankle_ocp.errors import BadInput
-        from identification.robust import identify_robust
-
         if len(names) > 1:
             opt = "--loss" if args.loss != "l2" else "--play"
             raise BadInput(f"{opt} fits one pair of gimbal rest offsets, but {len(names)} sessions need a pair "

@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import argparse
 
+from ankle_ocp.app.cliutil import output_path
+from ankle_ocp.model import PatientModel
+from ankle_ocp.pinocchio_model import to_urdf
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export-urdf", help="write the identified ankle chain as a URDF",
@@ -15,10 +19,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ankle_ocp.app.cliutil import output_path
-    from ankle_ocp.model import PatientModel
-    from ankle_ocp.pinocchio_model import to_urdf
-
     model = PatientModel.load(args.model)
     out = output_path(args.out, args.force, default_name="model.urdf")
     out.write_text(to_urdf(model))

@@ -5,7 +5,16 @@ import argparse
 import sys
 from pathlib import Path
 
+from rich.console import Console
+from rich.table import Table
+
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel
+from trajectories.planner import plan_protocol
+from trajectories.plot import plot_plan
+from trajectories.protocol import DEFAULT_PROTOCOL, Protocol
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,12 +35,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_plan(args: argparse.Namespace) -> int:
-    from ankle_ocp.model import PatientModel
-    from ankle_ocp.limits import RigLimits
-    from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
-    from trajectories.planner import plan_protocol
-    from trajectories.protocol import Protocol
-
     out = Path(args.out)
     folder = None
     if out.is_dir() or str(args.out).endswith(("/", "\\")):  # a session folder: standard names inside
@@ -56,14 +59,12 @@ def run_plan(args: argparse.Namespace) -> int:
     write_plan(plan, out)
     write_summary(plan, summary_path(out))
     if folder is not None:  # keep the protocol beside the plan, as the report expects
-        from trajectories.protocol import DEFAULT_PROTOCOL
 
         proto_copy = folder / "protocol.toml"
         src = Path(args.protocol) if args.protocol else DEFAULT_PROTOCOL
         if not proto_copy.exists() or (args.force and proto_copy.resolve() != src.resolve()):
             proto_copy.write_text(src.read_text())
     if args.plot:
-        from trajectories.plot import plot_plan
         plot_plan(plan, args.plot, model=model, rom=protocol.rom)
     if not args.quiet:
         print_summary(plan.summary, out)
@@ -73,11 +74,6 @@ def run_plan(args: argparse.Namespace) -> int:
 
 
 def print_summary(s: dict, out: Path) -> None:
-    try:
-        from rich.console import Console
-        from rich.table import Table
-    except ImportError:  # pragma: no cover
-        Console = None
     rows = []
     for e in s["exercises"]:
         pk = e["peak_fraction"]
@@ -91,15 +87,10 @@ def print_summary(s: dict, out: Path) -> None:
                  "/".join(f"{x:.0%}" for x in pk["jerk"]), ""])
     head = ["exercise", "mode", "reps", "duration s", "toppra bound s", "ratio", "peak vel ψ/θ", "peak acc ψ/θ",
             "peak jerk ψ/θ", "joint speed/cap"]
-    if Console is None:
-        print("\t".join(head))
-        for r in rows:
-            print("\t".join(r))
-    else:
-        table = Table(title=f"plan {out} ({s['n_samples']} samples at {s['control_rate_hz']:g} Hz, planned in {s['plan_time_s']:.2f} s)")
-        for h in head:
-            table.add_column(h, justify="left" if h in ("exercise", "mode") else "right",
-                             no_wrap=h in ("exercise", "mode"))
-        for r in rows:
-            table.add_row(*r)
-        Console(file=sys.stdout, width=140).print(table)
+    table = Table(title=f"plan {out} ({s['n_samples']} samples at {s['control_rate_hz']:g} Hz, planned in {s['plan_time_s']:.2f} s)")
+    for h in head:
+        table.add_column(h, justify="left" if h in ("exercise", "mode") else "right",
+                         no_wrap=h in ("exercise", "mode"))
+    for r in rows:
+        table.add_row(*r)
+    Console(file=sys.stdout, width=140).print(table)

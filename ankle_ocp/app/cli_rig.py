@@ -15,9 +15,19 @@ import json
 import sys
 from pathlib import Path
 
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
 from ankle_ocp.app.cliutil import non_negative, output_path, parse_axes, positive
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.pattern import parse_pattern
+from ankle_ocp.formats.plan import read_plan, summary_path
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel, check_compatibility
 from hil import rig as rigs
+from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
+from hil.continuous import acquire_continuous, fill_sweep
+from hil.executor import run_plan
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", required=True, metavar="sim|emulator|SERIAL_PORT",
@@ -111,9 +121,6 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
 
 
 def _find_model(plan_path: Path, explicit: str | None):
-    from ankle_ocp.model import PatientModel
-    from ankle_ocp.formats.plan import summary_path
-
     if explicit is not None:
         return PatientModel.load(explicit), explicit
     sp = summary_path(plan_path)
@@ -141,11 +148,7 @@ class _Progress:
         self._p = None
         if not enabled:
             return
-        try:
-            from rich.console import Console
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-        except ImportError:  # pragma: no cover
-            return
+
         self._p = Progress(TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
                            TimeRemainingColumn(), console=Console(file=sys.stderr), transient=True)
         self._task = self._p.add_task(label, total=total)
@@ -174,10 +177,6 @@ class _Progress:
 
 
 def run_cmd(args: argparse.Namespace) -> int:
-    from hil.executor import run_plan
-    from ankle_ocp.limits import RigLimits
-    from ankle_ocp.formats.plan import read_plan
-
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
     plan_path = Path(args.plan)
@@ -187,8 +186,6 @@ def run_cmd(args: argparse.Namespace) -> int:
         raise BadInput("the log would overwrite the plan", file=str(log_path), where="--log")
     model, model_src = _find_model(plan_path, args.model)
     if model is not None:
-        from ankle_ocp.model import check_compatibility
-
         for warning in check_compatibility(model, side=args.side, rig_id=args.rig_id):
             print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)
     comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
@@ -205,10 +202,6 @@ def run_cmd(args: argparse.Namespace) -> int:
 
 
 def acquire_cmd(args: argparse.Namespace) -> int:
-    from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
-    from ankle_ocp.formats.pattern import parse_pattern
-    from ankle_ocp.limits import RigLimits
-
     if args.continuous:
         for opt, given in (("--settle-ms", args.settle_ms is not None), ("--approach", args.approach is not None)):
             if given:
@@ -220,8 +213,6 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     limits = RigLimits.load(args.rig_config)
     pattern = check_pattern(parse_pattern(args.pattern), limits)
     if args.continuous and args.duration_s is not None:
-        from hil.continuous import fill_sweep
-
         fill_sweep(pattern, limits, args.duration_s)        # refuse a budget too short before anything moves
     out = output_path(args.out, args.force, default_name="session.csv")
     comments = []
@@ -230,8 +221,6 @@ def acquire_cmd(args: argparse.Namespace) -> int:
                         + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else ""))
     rig = rigs.open_rig(args.rig, axes, **kw)
     if args.continuous:
-        from hil.continuous import acquire_continuous
-
         with _Progress(1.0, "acquire", True) as bar:
             acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=not args.no_zero,
                                rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,

@@ -4,7 +4,11 @@ from __future__ import annotations
 import argparse
 
 from ankle_ocp.app.cliutil import non_negative, output_path, parse_axes
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.pattern import parse_pattern
+from ankle_ocp.formats.session import write_session
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
+from ankle_ocp.simulate import simulate_session
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,11 +32,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ankle_ocp.encoders import EncoderModel
-    from ankle_ocp.formats.pattern import parse_pattern
-    from ankle_ocp.simulate import simulate_session
-    from ankle_ocp.formats.session import write_session
-
     axes = parse_axes(args.axes)
     out = output_path(args.out, args.force, default_name="session.csv")
     pattern = parse_pattern(args.pattern)

@@ -2,6 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import math
+from pathlib import Path
+
+from ankle_ocp.app.report import write_report
+from ankle_ocp.app.workflow import run_demo as demo
+from ankle_ocp.errors import BadInput
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,9 +45,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from ankle_ocp.errors import BadInput
-    from ankle_ocp.app.workflow import run_demo as demo
-
     if args.realtime and args.rig != "sim":
         raise BadInput("--realtime applies to --rig sim (the emulator always runs in real time)", where="--realtime")
     if args.duration_s is not None and not args.continuous:
@@ -49,8 +52,6 @@ def run_demo(args: argparse.Namespace) -> int:
                        where="--duration-s")
     continuous_s = None
     if args.continuous:
-        import math
-
         continuous_s = 40.0 if args.duration_s is None else args.duration_s
         if not (math.isfinite(continuous_s) and continuous_s > 0):
             raise BadInput(f"expected a positive duration in seconds, got {continuous_s:g}", where="--duration-s")
@@ -60,11 +61,6 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from ankle_ocp.errors import BadInput
-    from ankle_ocp.app.report import write_report
-
     if args.out is not None and Path(args.out).suffix.lower() not in (".html", ".htm"):
         raise BadInput("the report must be an .html file", file=args.out, where="--out")
     path = write_report(args.folder, args.out, force=args.force)

@@ -1,6 +1,7 @@
 """Small helpers shared by the sub-commands: parsing axis lists, guarding output files."""
 from __future__ import annotations
 
+import argparse
 import math
 from pathlib import Path
 
@@ -48,8 +49,6 @@ def output_path(path: str | Path, force: bool, option: str = "--out", default_na
 
 
 def positive(value: str) -> float:
-    import argparse
-
     try:
         v = float(value)
     except ValueError:
@@ -60,8 +59,6 @@ def positive(value: str) -> float:
 
 
 def non_negative(value: str) -> float:
-    import argparse
-
     try:
         v = float(value)
     except ValueError:

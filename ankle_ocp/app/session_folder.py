@@ -24,8 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from ankle_ocp.formats.csvtext import read_text, split_rows
 from ankle_ocp.errors import BadInput
+from ankle_ocp.faults import FAULT_NAMES, fault_names
+from ankle_ocp.formats.csvtext import read_text, split_rows
+from ankle_ocp.formats.plan import read_plan
+from ankle_ocp.formats.session import read_session
+from ankle_ocp.model import PatientModel
+from trajectories.protocol import Protocol
 
 FILES = {
     "session": "session.csv",
@@ -80,8 +85,6 @@ class RunLog:
 
     def fault_events(self) -> list[dict[str, Any]]:
         """Contiguous stretches with a fault: start/end time and the fault names."""
-        from ankle_ocp.faults import fault_names
-
         events: list[dict[str, Any]] = []
         cur = None
         for k, f in enumerate(self.fault):
@@ -115,8 +118,6 @@ def parse_comments(comments: list[str]) -> dict[str, str]:
 
 def _fault_value(cell: str, src: str, where: str) -> int:
     """A fault cell → int bits: an integer (decimal or 0x..), or fault names (``stall_psi|estop``)."""
-    from ankle_ocp.faults import FAULT_NAMES
-
     s = cell.strip()
     if s in ("", "0", "none", "ok", "-", "False", "false"):
         return 0
@@ -222,13 +223,11 @@ class SessionFolder:
     def load_session(self):
         if not self.has("session"):
             return None
-        from ankle_ocp.formats.session import read_session
         return read_session(self.path("session"))
 
     def load_model(self):
         if not self.has("model"):
             return None
-        from ankle_ocp.model import PatientModel
         return PatientModel.load(self.path("model"))
 
     def load_model_dict(self) -> dict | None:
@@ -239,13 +238,11 @@ class SessionFolder:
     def load_protocol(self):
         if not self.has("protocol"):
             return None
-        from trajectories.protocol import Protocol
         return Protocol.load(self.path("protocol"))
 
     def load_plan(self):
         if not self.has("plan"):
             return None
-        from ankle_ocp.formats.plan import read_plan
         return read_plan(self.path("plan"))
 
     def load_plan_summary(self) -> dict | None:

@@ -19,9 +19,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from ankle_ocp.errors import BadInput
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+from ankle_ocp.app.report import write_report
+from ankle_ocp.app.session_folder import FILES, SessionFolder, parse_comments
+from ankle_ocp.errors import AnkleOcpError, BadInput
+from ankle_ocp.formats.pattern import parse_pattern
+from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
+from ankle_ocp.formats.session import read_session
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel, axis_angle_between_deg, check_compatibility, record_metadata
 from hil import rig as rigs
-from ankle_ocp.app.session_folder import FILES, SessionFolder
+from hil.acquire import acquire
+from hil.continuous import acquire_continuous
+from hil.emulator_rig import build_emulator
+from hil.executor import run_plan
+from identification.continuous import CONTINUOUS, acquisition_mode, identify_session
+from identification.fit import identify
+from identification.report_text import summary
+from trajectories.planner import plan_protocol
+from trajectories.protocol import DEFAULT_PROTOCOL, END_KEYS, Protocol
 
 #: the synthetic demo patient: deliberately not the textbook axes (TTJ tilted and externally
 #: rotated, STJ flatter and more medially deviated than average)
@@ -46,7 +64,6 @@ class Reporter:
         self.times: list[tuple[str, float]] = []
         self.console = console
         if self.console is None and not quiet:
-            from rich.console import Console
             self.console = Console(highlight=False)
 
     def print(self, text: str = "", style: str | None = None) -> None:
@@ -69,8 +86,6 @@ class Reporter:
             yield lambda done, tot=None: None
             self.times.append((title, time.perf_counter() - t0))
             return
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
-                                   TimeElapsedColumn)
         cols = [SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(bar_width=36)]
         cols += [MofNCompleteColumn()] if unit == "samples" else [TextColumn("{task.fields[detail]}")]
         cols += [TimeElapsedColumn()]
@@ -124,13 +139,8 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
                   rig_id: str | None = None, continuous_s: float | None = None):
     """Stop-and-go acquisition of ``pattern``, or with ``continuous_s`` the pattern swept for that
     long with every telemetry row recorded (``acquire --continuous --duration-s``)."""
-    from hil.acquire import acquire
-    from ankle_ocp.formats.pattern import parse_pattern
-
     poses = parse_pattern(pattern)
     if continuous_s is not None:
-        from hil.continuous import acquire_continuous
-
         with rep.step("Acquisition (continuous)", total=continuous_s, unit="s") as update:
             session = acquire_continuous(rig, poses, folder.path("session"), duration_s=continuous_s, rig_id=rig_id,
                                          comments=comments or [], pattern_name=pattern,
@@ -147,15 +157,6 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
 
 def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_id: str | None,
                    rig_id: str | None = None):
-    from ankle_ocp.model import record_metadata
-    from identification.fit import identify
-    from identification.report_text import summary
-    from ankle_ocp.formats.session import read_session
-
-    from ankle_ocp.app.session_folder import parse_comments
-
-    from identification.continuous import CONTINUOUS, acquisition_mode, identify_session
-
     session = read_session(folder.path("session"))
     rid = rig_id or parse_comments(session.comments).get("rig_id")
     with rep.step("Identification") as _:
@@ -176,7 +177,6 @@ def protocol_text(protocol, header: list[str]) -> str:
     lines = [f"# {h}" for h in header]
     lines.append(f"rest_s = {protocol.rest_s:g}")
     lines += ["", "[rom_deg]"] + [f"{k} = {getattr(protocol.rom, k):g}" for k in ("df", "pf", "inv", "ev")]
-    from trajectories.protocol import END_KEYS
     for e in protocol.exercises:
         lines += ["", "[[exercise]]", f'kind = "{e.kind}"']
         lines += [f"{k} = {getattr(e, k):g}" for k in END_KEYS[e.kind]]
@@ -194,8 +194,6 @@ def shortened(protocol):
 
 
 def stage_protocol(folder: SessionFolder, rep: Reporter, *, short: bool, protocol=None):
-    from trajectories.protocol import DEFAULT_PROTOCOL, Protocol
-
     default = Protocol.load(None)
     if protocol is not None:
         text = protocol_text(protocol, ["Protocol given to the workflow (not the default)."])
@@ -216,8 +214,6 @@ def stage_protocol(folder: SessionFolder, rep: Reporter, *, short: bool, protoco
 
 
 def _check_model(model, rep: Reporter, side: str | None, rig_id: str | None, stage: str) -> list[str]:
-    from ankle_ocp.model import check_compatibility
-
     warnings = check_compatibility(model, side=side, rig_id=rig_id)
     for w in warnings:
         rep.warn(f"{stage}: {w}")
@@ -225,12 +221,6 @@ def _check_model(model, rep: Reporter, side: str | None, rig_id: str | None, sta
 
 
 def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None, rig_id: str | None = None):
-    from ankle_ocp.model import PatientModel
-    from ankle_ocp.limits import RigLimits
-    from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
-    from trajectories.planner import plan_protocol
-    from trajectories.protocol import Protocol
-
     model = PatientModel.load(folder.path("model"))
     _check_model(model, rep, side, rig_id, "plan")
     protocol = Protocol.load(folder.path("protocol"))
@@ -251,11 +241,6 @@ def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None,
 
 def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = None, rig_id: str | None = None,
               comments: list[str] | None = None):
-    from ankle_ocp.model import PatientModel
-    from hil.executor import run_plan
-    from ankle_ocp.limits import RigLimits
-    from ankle_ocp.formats.plan import read_plan
-
     model = PatientModel.load(folder.path("model"))
     _check_model(model, rep, side, rig_id, "run")
     limits = RigLimits()
@@ -275,8 +260,6 @@ def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = N
 
 
 def stage_report(folder: SessionFolder, rep: Reporter, out: str | Path | None = None, force: bool = True) -> Path:
-    from ankle_ocp.app.report import write_report
-
     with rep.step("Report"):
         path = write_report(folder.root, out, force=force)
     rep.print(f"  -> {path} ({path.stat().st_size / 1e6:.1f} MB, self-contained: open it in any browser, offline)")
@@ -310,8 +293,6 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
     uses the shortened protocol so the demo stays within two minutes; ``protocol`` (a
     :class:`~trajectories.protocol.Protocol`) replaces the default one altogether.
     """
-    from ankle_ocp.model import axis_angle_between_deg, PatientModel
-
     t_start = time.perf_counter()
     rep = Reporter(quiet=quiet)
     if rig not in ("sim", "emulator"):
@@ -335,7 +316,6 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
                     f"sim_axes: {','.join(f'{a:g}' for a in axes)} (hidden demo patient, anatomical angles)"]
 
     if rig == "emulator":
-        from hil.emulator_rig import build_emulator
         with rep.step("Building firmware + emulator (once)"):
             build_emulator()
 
@@ -363,7 +343,6 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
         run = stage_run(folder, rigs.open_rig(rig, axes, side=side, **rig_kw), rep, side=side, rig_id=rig_id,
                         comments=sim_comments)
     except Exception as exc:  # still write the report (it shows the faults), then fail
-        from ankle_ocp.errors import AnkleOcpError
         if not isinstance(exc, AnkleOcpError):
             raise
         run_error = exc

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ankle_ocp.errors import BadInput
 from ankle_ocp import checks
+from ankle_ocp.errors import BadInput
 from ankle_ocp.limits import RigLimits
 
 COLUMNS = ("t_s", "psi_deg", "theta_deg", "phi_deg", "alpha_deg", "beta_deg", "segment")

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ankle_ocp.formats.csvtext import read_text, split_rows
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.csvtext import read_text, split_rows
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
 POSITION = ("px_mm", "py_mm", "pz_mm")

@@ -6,21 +6,20 @@ overwrite without ``force``). Pictures are made in :mod:`ankle_ocp.app.report.fi
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+from ankle_ocp.app.cliutil import output_path
+from ankle_ocp.app.report.html import build_report as _build
+from ankle_ocp.app.session_folder import FILES, SessionFolder
 
 
 def build_report(folder) -> str:
-    from ankle_ocp.app.report.html import build_report as _build
     return _build(folder)
 
 
 def write_report(folder, out: str | Path | None = None, force: bool = False) -> Path:
     """Write the report of ``folder`` to ``out`` (default FOLDER/report.html); return the path."""
-    import os
-
-    from ankle_ocp.app.cliutil import output_path
-    from ankle_ocp.app.session_folder import FILES, SessionFolder
-
     SessionFolder(folder).check_folder()  # before output_path, which would create a missing folder
     target = Path(out) if out is not None else Path(folder) / FILES["report"]
     target = output_path(target, force)

@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import ConvexHull
 
 AXIS_COLORS = {"ttj": "#c0392b", "stj": "#1f5fa8"}
 AXIS_NAMES = {"ttj": "TTJ (tibiotalar)", "stj": "STJ (subtalar)"}
@@ -26,9 +27,9 @@ DPI = 100
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # local import: matplotlib is heavy, loaded only to draw
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # local import: matplotlib is heavy, loaded only to draw
     plt.rcParams.update({"font.size": 10, "axes.titlesize": 11, "legend.fontsize": 8.5,
                          "axes.spines.top": False, "axes.spines.right": False})
     return plt
@@ -155,7 +156,6 @@ def exaggeration(ci95: list[float | None], min_visible_deg: float = 4.0, max_dra
 
 
 def _hull(pts2: np.ndarray) -> np.ndarray:
-    from scipy.spatial import ConvexHull
     try:
         h = ConvexHull(pts2)
         return pts2[h.vertices]
@@ -325,7 +325,7 @@ def clinical_figure(rows: list[dict]) -> bytes:
                      loc="left", fontsize=10, color=col)
         ax.tick_params(axis="x", labelsize=8.5)
     axs[-1].set_xlabel("degrees")
-    from matplotlib.patches import Patch
+    from matplotlib.patches import Patch  # local import: matplotlib is heavy, loaded only to draw
     handles = [Patch(color="#d6ecd9", label="range observed in the literature"),
                Patch(color="#9fd3a8", label="mean ± 1 sd"),
                plt.Line2D([], [], marker="o", color="#1f2d3d", ls="none", label="this patient (bar: over the 95 % cone)")]

@@ -14,12 +14,15 @@ import re
 from typing import Any
 
 import numpy as np
+from scipy.stats import chi2 as _chi2
 
-from ankle_ocp import __version__
+from ankle_ocp import __version__, kinematics as kin
 from ankle_ocp.anatomy import REFERENCES, clinical_angles
-from ankle_ocp.errors import BadInput
 from ankle_ocp.app.report import figures
 from ankle_ocp.app.session_folder import FILES, SessionFolder, parse_comments
+from ankle_ocp.errors import BadInput
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import axis_angle_between_deg, check_compatibility
 
 PAPER_REFERENCE = ("Arefi M, Ghasemi R, Sadigh MJ, Javanshir I. Non-invasive determination of ankle rotation "
                    "axes using a robotic gyroscopic mechanism. Journal of Modeling in Engineering "
@@ -120,7 +123,6 @@ def _truth_from_comments(comments: list[str]) -> tuple[tuple[float, ...], str | 
 
 
 def _axis(tz: float, ty: float) -> np.ndarray:
-    from ankle_ocp import kinematics as kin
     return np.asarray(kin.axis_from_angles(math.radians(tz), math.radians(ty)), float)
 
 
@@ -199,7 +201,6 @@ def _axes_section(folder: SessionFolder, model, mdict: dict, truth) -> str:
         head += ["simulated truth", "error"]
         t = truth[0]
         truth_axes = (_axis(t[0], t[1]), _axis(t[2], t[3]))
-    from ankle_ocp.model import axis_angle_between_deg
     for key, name, a, b, ci in (("ttj", "TTJ (tibiotalar)", tz, ty, model.ttj_ci95_deg),
                                 ("stj", "STJ (subtalar)", pz, py, model.stj_ci95_deg)):
         sd = (mdict.get(key) or {}).get("sd_deg")
@@ -316,7 +317,6 @@ def _fit_section(folder: SessionFolder, model, mdict: dict, session) -> str:
         dof = fit.get("dof")
         pval = None
         if fit.get("chi2") is not None and dof:
-            from scipy.stats import chi2 as _chi2
             pval = float(_chi2.sf(float(fit["chi2"]), int(dof)))
         ptxt = f", p = {pval:.2g}" if pval is not None else ""
         if (pval is not None and pval < 0.01) or (pval is None and ratio > 2.0):
@@ -377,7 +377,6 @@ def _plan_section(folder: SessionFolder, model, plan, summary: dict | None, prot
         return "\n".join(out)
     lim = (summary or {}).get("limits") or {}
     if not lim:
-        from ankle_ocp.limits import RigLimits
         lim = RigLimits().to_dict()
     s = summary or {}
     out.append(f"<h3>Plan (<code>{esc(FILES['plan'])}</code>)</h3>")
@@ -470,8 +469,6 @@ def _references() -> str:
 
 def build_report(folder: str | SessionFolder) -> str:
     """The report of a session folder as one self-contained HTML string."""
-    from ankle_ocp.model import check_compatibility
-
     sf = folder if isinstance(folder, SessionFolder) else SessionFolder(folder)
     sf.check_folder()
     session = sf.load_session()
