@@ -35,18 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ankle_ocp.formats.session import REST_MODELS, SessionHeader
+
 GIMBAL_COUNTS_PER_REV = 1440
 PLATFORM_COUNTS_PER_REV = 4096
 
-#: how a session says where its gimbals came to rest (a ``# servo_rest: ...`` comment line)
-REST_KEY = "servo_rest:"
-REST_COMMENT = {
-    "edge-outward": "servo_rest: edge-outward (each gimbal entered its final count moving away from neutral, "
-                    "from below for count 0; the firmware switches the motor off on entering it, so the gimbal "
-                    "rests at that entry edge)",
-    "edge-direct": "servo_rest: edge-direct (each gimbal rests at the edge of its final count on whichever side "
-                   "its last move came from; the side is not recorded)",
-}
 #: firmware rest with the outward approach (``PRE_COUNTS`` = 6-count final step),
 #: measured on the twin (SimRig, friction ±15 %, 24 acquisitions of four patterns, see
 #: benchmarks/README.md "rig acquisition"): the gimbal coasts this far into its count past the
@@ -68,7 +61,6 @@ EDGE_COAST_PRIOR_COUNTS = 0.25
 EDGE_COAST_PRIOR_SD_COUNTS = 0.5 / math.sqrt(12.0)
 #: floor of the estimated spread (a handful of degrees of freedom can make it collapse)
 EDGE_SPREAD_FLOOR_COUNTS = 0.02
-REST_MODELS = ("uniform", "edge-outward")
 #: the outward approach (``hil.acquire``'s default): each gimbal first goes to a pre-pose this many
 #: counts on the neutral side of its final count, then steps outward into it
 PRE_COUNTS = 6
@@ -124,14 +116,7 @@ class EncoderModel:
         """The paper's encoders with the rest model a session's ``# servo_rest: ...`` comment names
         (``edge-outward`` from ``hil.acquire``'s default approach; anything else, or none, is
         ``uniform``: simulated sessions, older rig sessions, ``approach="direct"``)."""
-        rest = "uniform"
-        for c in comments or []:
-            c = c.strip()
-            if c.startswith(REST_KEY):
-                word = c[len(REST_KEY):].split()
-                if word and word[0] in REST_MODELS:
-                    rest = word[0]
-        return cls.paper(rest=rest, **kw)
+        return cls.paper(rest=SessionHeader.parse(comments).servo_rest, **kw)
 
     @property
     def gimbal_step_deg(self) -> float:

@@ -16,7 +16,9 @@ Units are degrees, °/s, °/s², °/s³; index 0 is the outer gimbal (ψ), 1 the
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from ruckig import (ControlInterface, DurationDiscretization, InputParameter, OutputParameter, Result, Ruckig,
@@ -177,15 +179,47 @@ def rest_to_rest_path(points_deg: object, limits: RigLimits, start_deg: object =
     return np.concatenate(ts), np.vstack(ps), np.concatenate(tgt), np.array(arrive)
 
 
-def move_duration(start_deg: object, end_deg: object, limits: RigLimits) -> float:
-    """Exact (continuous) duration of ruckig's rest-to-rest move between two gimbal poses, s."""
-    inp = _input(GimbalState.at_rest(start_deg), limits)
-    inp.target_position = list(_vec2(end_deg))
+def move_duration(start_deg: object, end_deg: object, limits: RigLimits, *, whole_periods: bool = False) -> float:
+    """Duration (s) of ruckig's time-optimal, time-synchronised rest-to-rest move between two
+    gimbal poses: exact (continuous), or with ``whole_periods`` rounded up to whole control periods
+    as a sampled move (:func:`move_to`) takes, memoised (the excitation design asks for thousands).
+
+    A rest-to-rest move's duration depends only on the distance per gimbal (the limits are
+    symmetric), so the memo is keyed on (|Δψ|, |Δθ|) and the limits.
+    """
+    if not whole_periods:
+        return _duration(tuple(_vec2(start_deg)), tuple(_vec2(end_deg)), limits)
+    d = np.abs(_vec2(end_deg) - _vec2(start_deg))
+    if np.all(d <= 1e-12):
+        return 0.0
+    return _whole_periods(round(float(d[0]), 9), round(float(d[1]), 9), tuple(limits.vmax), tuple(limits.amax),
+                          tuple(limits.jmax), float(limits.dt))
+
+
+def _duration(start: tuple, end: tuple, limits) -> float:
+    inp = _input(GimbalState.at_rest(start), limits)
+    inp.target_position = list(end)
     traj = _RuckigTrajectory(NDOF)
     result = Ruckig(NDOF).calculate(inp, traj)
     if result not in _OK:
-        raise SolverFailure(f"ruckig could not compute the gimbal move (result {result.name})")
+        raise SolverFailure(f"ruckig could not compute the gimbal move of ({end[0] - start[0]:g}, "
+                            f"{end[1] - start[1]:g}) deg (result {result.name})")
     return float(traj.duration)
+
+
+@dataclass(frozen=True)
+class _Limits:
+    """The three limits :func:`_input` reads, hashable for the memo."""
+
+    vmax: tuple
+    amax: tuple
+    jmax: tuple
+
+
+@lru_cache(maxsize=200_000)
+def _whole_periods(d0: float, d1: float, vmax: tuple, amax: tuple, jmax: tuple, dt: float) -> float:
+    duration = _duration((0.0, 0.0), (d0, d1), _Limits(vmax, amax, jmax))
+    return math.ceil(duration / dt - 1e-9) * dt
 
 
 class OnlineMover:

@@ -46,9 +46,9 @@ from typing import Callable
 
 import numpy as np
 
-from ankle_ocp.encoders import PRE_COUNTS, REST_COMMENT
+from ankle_ocp.encoders import PRE_COUNTS
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.session import Session
+from ankle_ocp.formats.session import REST_COMMENT, Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import GimbalState, move_to
 from hil.base import Rig, RigError, Telemetry

@@ -29,15 +29,15 @@ import numpy as np
 from ankle_ocp.chain import ChainModel, solve_path
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.plan import PlanData
-from ankle_ocp.formats.session import Session
+from ankle_ocp.formats.plan import Plan
+from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
 from hil.acquire import _SessionWriter, check_pattern, default_rig_id
 from hil.base import RigError
 from hil.executor import DEFAULT_TRACKING_LIMIT_DEG, RunAborted, check_plan_fits_rig, run_plan
-from identification.continuous import ACQUISITION_KEY, CONTINUOUS, Telemetry
+from identification.continuous import Telemetry
 
 #: the session comment ``identify`` recognises a continuous session by
 ACQUISITION_COMMENT = (f"{ACQUISITION_KEY} {CONTINUOUS} (every telemetry row recorded while the gimbals sweep "
@@ -93,14 +93,14 @@ def fill_sweep(poses_deg: np.ndarray, limits: RigLimits | None, duration_s: floa
 
 
 def sweep_plan(poses_deg: np.ndarray, limits: RigLimits | None = None):
-    """The sweep as a :class:`~ankle_ocp.formats.plan.PlanData` for :func:`hil.executor.run_plan`
+    """The sweep as a :class:`~ankle_ocp.formats.plan.Plan` for :func:`hil.executor.run_plan`
     (segments ``sweep:K`` while moving to pose K, ``sweep:neutral`` on the way back)."""
     lim = limits or RigLimits()
     t, path, tgt, _ = _sweep(poses_deg, lim)
     n_poses = len(np.asarray(poses_deg))
     seg = [f"sweep:{k + 1}" if k < n_poses else "sweep:neutral" for k in tgt]
-    z = np.zeros(len(t))
-    return PlanData(t, path[:, 0].copy(), path[:, 1].copy(), z, z.copy(), z.copy(), seg, float(lim.dt))
+    n = len(t)
+    return Plan(t, np.column_stack([path[:, 0], path[:, 1], np.zeros(n)]), np.zeros((n, 2)), seg, float(lim.dt))
 
 
 def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, limits: RigLimits | None = None,

@@ -143,15 +143,11 @@ class RunReport:
 
 
 def _plan_arrays(plan) -> tuple[np.ndarray, list[str], float, np.ndarray]:
-    """(n, 2) ψ, θ; segment labels; dt; plan φ — from a PlanData/Plan or an (n, 2) array."""
-    if hasattr(plan, "psi_deg"):
-        g = np.column_stack([plan.psi_deg, plan.theta_deg])
-        phi = np.asarray(plan.phi_deg, float)
-        return g, list(plan.segment), float(plan.dt), phi
-    if hasattr(plan, "gimbal"):
-        g = np.asarray(plan.gimbal, float)
-        return g[:, :2], list(plan.segment), float(plan.dt), g[:, 2]
-    raise TypeError("plan must be a ankle_ocp.formats.plan.PlanData or trajectories.planner.Plan")
+    """(n, 2) ψ, θ; segment labels; dt; plan φ — of a :class:`~ankle_ocp.formats.plan.Plan`."""
+    if not hasattr(plan, "gimbal"):
+        raise TypeError("plan must be an ankle_ocp.formats.plan.Plan")
+    g = np.asarray(plan.gimbal, float)
+    return g[:, :2], list(plan.segment), float(plan.dt), g[:, 2]
 
 
 def _derivatives(g: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -692,7 +692,8 @@ class SimRig(Rig):
 
     def truth(self) -> dict[str, float]:
         """Ground truth: t (simulated s), psi, theta, phi, alpha, beta (deg), w_psi, w_theta (gimbal
-        deg/s), v_psi, v_theta (V), duty_psi, duty_theta, button, link."""
+        deg/s), v_psi, v_theta (V), duty_psi, duty_theta, button, link, and motor_psi, motor_theta
+        (each motor's angle over the gear ratio, deg: the gimbal lags it inside the backlash)."""
         with self._lock:
             self._update_phi()
             a0, a1 = self._ax
@@ -702,4 +703,5 @@ class SimRig(Rig):
                     "alpha": pose.alpha_deg if pose else 0.0, "beta": pose.beta_deg if pose else 0.0,
                     "w_psi": math.degrees(a0.w / GEAR), "w_theta": math.degrees(a1.w / GEAR),
                     "v_psi": a0.v, "v_theta": a1.v, "duty_psi": a0.duty / 255.0, "duty_theta": a1.duty / 255.0,
-                    "button": float(self.button_open), "link": float(self.link_up)}
+                    "button": float(self.button_open), "link": float(self.link_up),
+                    "motor_psi": math.degrees(a0.th / GEAR), "motor_theta": math.degrees(a1.th / GEAR)}

@@ -33,16 +33,13 @@ import numpy as np
 from ankle_ocp import kinematics as kin
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import BadInput, SolverFailure
-from ankle_ocp.formats.session import Session
+from ankle_ocp.formats.session import CONTINUOUS, Session
 from identification import information as info
 from identification.fit import check_excitation
 from identification.information import repeat_groups
 from identification.robust import identify_robust
 from identification.row_blocks import eliminate_own, row_blocks
 
-#: what a session says about how it was acquired (``# acquisition: continuous``)
-ACQUISITION_KEY = "acquisition:"
-CONTINUOUS = "continuous"
 #: fewer rows than this cannot be a continuous session worth a lag estimate (0.5 s at 100 Hz)
 MIN_ROWS = 50
 #: rows identified after the lag is compensated (spread evenly in time): all of a one-minute
@@ -94,17 +91,6 @@ class Telemetry:
 
     def rows(self, idx: np.ndarray) -> "Telemetry":
         return Telemetry(self.t_s[idx], self.psi_deg[idx], self.theta_deg[idx], self.phi_deg[idx])
-
-
-def acquisition_mode(comments: list[str] | None) -> str:
-    """``continuous`` if a session's comments say ``acquisition: continuous``, else ``stop-and-go``."""
-    for c in comments or []:
-        c = c.strip()
-        if c.startswith(ACQUISITION_KEY):
-            word = c[len(ACQUISITION_KEY):].split()
-            if word and word[0] == CONTINUOUS:
-                return CONTINUOUS
-    return "stop-and-go"
 
 
 def _inside(t: np.ndarray, lag_s: float) -> np.ndarray:

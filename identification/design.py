@@ -49,12 +49,11 @@ leaves little room inside everybody's ROM), so the default workflow of ``ankle-o
 two-stage: a short safe first pattern, then :mod:`identification.sequential` re-optimises the rest
 for the patient's estimate, whose prior is narrow.
 
-:func:`design` is the entry point (``ankle-ocp design``); :func:`write_pattern_csv` writes the
-``psi_deg, theta_deg, t_s`` file ``ankle_ocp.formats.pattern.parse_pattern`` reads.
+:func:`design` is the entry point (``ankle-ocp design``); its poses and arrival times are written
+by :func:`ankle_ocp.formats.pattern.write_pattern_csv` as the file ``acquire --pattern`` reads.
 """
 from __future__ import annotations
 
-import csv
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -63,7 +62,6 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory as _RTraj
 
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import ChainError, ChainModel, solve_chains, solve_path
@@ -72,7 +70,7 @@ from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.pattern import grid_pattern
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
-from ankle_ocp.moves import rest_to_rest_path
+from ankle_ocp.moves import move_duration, rest_to_rest_path
 from ankle_ocp.rom import Rom
 from identification.fisher import (DEFAULT_PRIOR, AxisPrior, axis_variances, joint_information, pose_signs,
                                    rest_prior_information, sample_information, sample_information_rest, shared_size)
@@ -96,46 +94,12 @@ PATH_ROM_ATTEMPTS = 4
 
 # --- jerk-limited move times and the tour ----------------------------------------------------
 
-def move_time(a_deg, b_deg, limits: RigLimits) -> float:
-    """Duration (s) of the time-optimal jerk-limited rest-to-rest move a → b (ruckig, synchronised).
-
-    A rest-to-rest move's duration depends only on the distance per gimbal (the limits are
-    symmetric), so durations are memoised on (|Δψ|, |Δθ|) and the limits.
-    """
-    d = np.abs(np.asarray(b_deg, float) - np.asarray(a_deg, float))
-    if np.all(d <= 1e-12):
-        return 0.0
-    return _move_time_cached(round(float(d[0]), 9), round(float(d[1]), 9), tuple(limits.vmax), tuple(limits.amax),
-                             tuple(limits.jmax), float(limits.dt))
-
-
-@lru_cache(maxsize=200_000)
-def _move_time_cached(d0: float, d1: float, vmax: tuple, amax: tuple, jmax: tuple, dt: float) -> float:
-    inp = InputParameter(2)
-    inp.current_position = [0.0, 0.0]
-    inp.current_velocity = [0.0, 0.0]
-    inp.current_acceleration = [0.0, 0.0]
-    inp.target_position = [d0, d1]
-    inp.target_velocity = [0.0, 0.0]
-    inp.target_acceleration = [0.0, 0.0]
-    inp.max_velocity = list(vmax)
-    inp.max_acceleration = list(amax)
-    inp.max_jerk = list(jmax)
-    inp.synchronization = Synchronization.Time
-    traj = _RTraj(2)
-    res = Ruckig(2).calculate(inp, traj)
-    if res not in (Result.Working, Result.Finished):
-        raise SolverFailure(f"ruckig found no move of ({d0:g}, {d1:g}) deg ({res.name})")
-    # the plan is sampled at the control rate: round up to whole periods as ankle_ocp.moves does
-    return math.ceil(float(traj.duration) / dt - 1e-9) * dt
-
-
 def _time_matrix(pts: np.ndarray, limits: RigLimits) -> np.ndarray:
     n = len(pts)
     M = np.zeros((n, n))
     for i in range(n):
         for j in range(i + 1, n):
-            M[i, j] = M[j, i] = move_time(pts[i], pts[j], limits)
+            M[i, j] = M[j, i] = move_duration(pts[i], pts[j], limits, whole_periods=True)
     return M
 
 
@@ -187,13 +151,14 @@ def schedule(poses_deg: np.ndarray, limits: RigLimits, settle_s: float = SETTLE_
     for p in np.asarray(poses_deg, float):
         if approach == "outward":
             pre = pre_pose(p)
-            t += move_time(prev, pre, limits) + PRE_SETTLE_S + move_time(pre, p, limits)
+            t += (move_duration(prev, pre, limits, whole_periods=True) + PRE_SETTLE_S
+                  + move_duration(pre, p, limits, whole_periods=True))
         else:
-            t += move_time(prev, p, limits)
+            t += move_duration(prev, p, limits, whole_periods=True)
         arrive.append(t)
         t += settle_s
         prev = p
-    t += move_time(prev, start_deg, limits)
+    t += move_duration(prev, start_deg, limits, whole_periods=True)
     return np.array(arrive), t
 
 
@@ -554,7 +519,7 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, enc: Encod
                                     rom_on=rom_on)
     # how many poses fit: size with the (fast) greedy design, then refine that many with Ipopt
     say("greedy design and tour")
-    typical = move_time((0, 0), (3 * max(min_spacing_deg, 1.0), 0), limits) + settle_s
+    typical = move_duration((0, 0), (3 * max(min_spacing_deg, 1.0), 0), limits, whole_periods=True) + settle_s
     n = int(max(4, min(max_poses, duration_s // typical)))
     tried = []
     fits: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -646,19 +611,6 @@ def population_rom_excess(poses_deg: np.ndarray, rom: Rom, prior: AxisPrior = DE
     q = lambda p: float(np.quantile(ex, p, method="higher"))  # noqa: E731  (inf-safe order statistic)
     return {"inside": float(np.mean(ex <= 1e-6)), "unreachable": float(np.mean(~np.isfinite(ex))),
             "p50_deg": q(0.5), "p90_deg": q(0.9), "p95_deg": q(0.95), "n": n}
-
-
-def write_pattern_csv(d: Design, path: str | Path, header_comments: list[str] | None = None) -> Path:
-    """``psi_deg, theta_deg, t_s`` (planned arrival time), readable by :func:`ankle_ocp.formats.pattern.parse_pattern`."""
-    path = Path(path)
-    with open(path, "w", newline="") as f:
-        for c in header_comments or []:
-            f.write(f"# {c}\n")
-        wr = csv.writer(f)
-        wr.writerow(["psi_deg", "theta_deg", "t_s"])
-        for (p, t), ts in zip(d.poses_deg, d.arrival_s):
-            wr.writerow([f"{p:.4f}", f"{t:.4f}", f"{ts:.3f}"])
-    return path
 
 
 # --- patterns at a given acquisition time (for comparisons) -----------------------------------

@@ -399,7 +399,7 @@ class _RestFit:
 
         With d_g = (v + e_g)/σ_g² the ratio of the true to the assumed error variance of gimbal g
         (v the spread variance sought, e_g the rest of its error variance, σ_g² what the fit used),
-        ``E[Σ r_g²] = Σ_g a_g·d_g + b`` (:func:`identification.information._residual_expectation`:
+        ``E[Σ r_g²] = Σ_g a_g·d_g + b`` (:func:`identification.information.residual_expectation`:
         a_g what gimbal g's errors leave in the gimbal residuals, b the platform's, the heel's and
         the prior's share), which is linear in v. Returns v in counts², unfloored: negative when
         the residuals are smaller than the other errors alone explain."""

@@ -155,7 +155,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     conservative figure where the repeats differ a little). Without repeats this is the formula
     above.
 
-    ``variance_terms``: also return ``residual_expectation`` (see :func:`_residual_expectation`), what
+    ``variance_terms``: also return ``residual_expectation`` (see :func:`residual_expectation`), what
     each reading's error variance contributes to the expected squared residuals, for estimating
     an error variance in one step rather than by a slow fixed-point iteration.
     """
@@ -203,12 +203,12 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     leverage = (np.einsum("nmi,nij,nmj->nm", B, Hqq_inv, B)
                 + np.einsum("nkm,kj,njm->nm", G, S_pinv, G))
     def expected_sq(Oblocks: np.ndarray) -> float:
-        return _expected_squared_residual(B, Hqq_inv, G, S_pinv, Oblocks)
+        return expected_squared_residual(B, Hqq_inv, G, S_pinv, Oblocks)
 
     expect = None
     if variance_terms and estimator == "ml":
         P_prior = None if extra_prior is None else np.diag(1.0 / np.asarray(extra_prior[1], float) ** 2)
-        expect = _residual_expectation(B, Hqq_inv, G, S_pinv, P_prior)
+        expect = residual_expectation(B, Hqq_inv, G, S_pinv, P_prior)
     elif variance_terms:
         # paper's estimator: an orthogonal projection of its (equal-weight) residual, so
         # E[rᵀr] = tr((I − P)Ω), linear in each reading's variance; per reading c, Ω_c = the blocks
@@ -266,7 +266,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
             "step_shared": step_shared, "leverage": leverage, "residual_expectation": expect}
 
 
-def _expected_squared_residual(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pinv: np.ndarray,
+def expected_squared_residual(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pinv: np.ndarray,
                                Oblocks: np.ndarray) -> float:
     """E[rᵀr] of the residual of an unweighted block-arrow least-squares fit when the readings'
     errors have covariance blocks ``Oblocks`` (n, m, m): tr((I − P)Ω), P the fit's orthogonal
@@ -276,7 +276,7 @@ def _expected_squared_residual(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray
                  - np.einsum("nmi,nij,nlj,nlm->", B, Hqq_inv, B, Oblocks))
 
 
-def _residual_expectation(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pinv: np.ndarray,
+def residual_expectation(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pinv: np.ndarray,
                           P_prior: np.ndarray | None) -> dict:
     """Expected squared whitened residuals when the readings' true error variances differ from the
     weights used: ``E[Σᵢ r_ig²] = Σ_c T[g, c]·d_c + t_prior[g]`` with d_c = σ_true,c²/σ_used,c² for

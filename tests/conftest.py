@@ -1,7 +1,12 @@
 import numpy as np
 import pytest
 
+from ankle_ocp.app.cli import main
+from ankle_ocp.app.workflow import run_demo
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
+from hil import rig as rigs
+from hil.emulator_rig import EMULATOR_BIN, build_emulator
+from hil.sim_rig import SimRig
 
 
 @pytest.fixture
@@ -16,8 +21,6 @@ def rng() -> np.random.Generator:
 
 def run_cli(args, capsys):
     """Run the command line in-process; return (exit code, stdout, stderr)."""
-    from ankle_ocp.app.cli import main
-
     try:
         rc = main([str(a) for a in args])
     except SystemExit as exc:  # argparse errors
@@ -27,14 +30,18 @@ def run_cli(args, capsys):
 
 
 @pytest.fixture(scope="session")
+def demo(tmp_path_factory):
+    """One ``ankle-ocp demo`` (sim, shortened protocol) for every test that reads a whole session folder."""
+    return run_demo(tmp_path_factory.mktemp("demo") / "session", rig="sim", short=True, quiet=True)
+
+
+@pytest.fixture(scope="session")
 def emulator_built():
     """Build the firmware and the simavr emulator once per test session (``make -C hil emulator``).
 
     A build failure fails the emulator tests: they are never skipped, so CI cannot report them as
     passing without having run the real firmware.
     """
-    from hil.emulator_rig import EMULATOR_BIN, build_emulator
-
     build_emulator()
     return EMULATOR_BIN
 
@@ -43,9 +50,6 @@ def emulator_built():
 def fast_rig(monkeypatch):
     """Make ``--rig sim`` of ``ankle-ocp run/acquire`` a non-real-time SimRig (simulated clock); returns
     the list of rigs made and a list of (t_s, callback) events to schedule on each of them."""
-    from hil import rig as rigs
-    from hil.sim_rig import SimRig
-
     made, events = [], []
 
     def factory(spec, sim_axes, **kw):  # the one rig factory, hil.rig.open_rig

@@ -18,7 +18,8 @@ import numpy as np
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from hil.acquire import acquire
-from ankle_ocp.encoders import REST_COMMENT, EncoderModel
+from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.formats.session import REST_COMMENT
 from ankle_ocp.formats.pattern import parse_pattern
 from hil.sim_rig import SimRig
 from identification.fit import identify

@@ -4,15 +4,16 @@ import pytest
 
 from ankle_ocp.model import PatientModel
 from ankle_ocp.encoders import EncoderModel
-from ankle_ocp.formats.pattern import paper_pattern, parse_pattern
+from ankle_ocp.formats.pattern import paper_pattern, parse_pattern, write_pattern_csv
 from ankle_ocp.simulate import simulate_session
 from ankle_ocp.chain import ChainModel, solve_path
 from ankle_ocp.rom import Rom
-from identification.design import design, move_time, path_rom_excess_deg, PATH_ROM_TOL_DEG, rom_excess_deg, schedule, write_pattern_csv
+from identification.design import design, path_rom_excess_deg, PATH_ROM_TOL_DEG, rom_excess_deg, schedule
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.fit import identify
 from identification.sequential import redesign
 from ankle_ocp.limits import RigLimits
+from ankle_ocp.moves import move_duration
 
 NOMINAL = DEFAULT_PRIOR.mean_deg
 
@@ -51,7 +52,7 @@ def test_design_for_known_axes_respects_limits_and_beats_paper_5x(nominal_design
     assert paper.ttj_sd_deg / d.nominal_sd_deg["ttj"] >= 5 and paper.stj_sd_deg / d.nominal_sd_deg["stj"] >= 4.0
     assert max(d.nominal_sd_deg.values()) <= 0.2
     # the CSV is what acquire --pattern reads
-    path = write_pattern_csv(d, tmp_path / "p.csv", ["test"])
+    path = write_pattern_csv(tmp_path / "p.csv", d.poses_deg, d.arrival_s, ["test"])
     assert np.allclose(parse_pattern(str(path)), d.poses_deg, atol=1e-4)
     # poses keep the minimum spacing (every sample follows a real move)
     dist = np.hypot(*(d.poses_deg[:, None, :] - d.poses_deg[None, :, :]).transpose(2, 0, 1))
@@ -102,9 +103,10 @@ def test_design_keeps_the_path_between_poses_inside_the_rom():
 
 def test_move_time_is_ruckig_duration():
     lim = RigLimits()
-    assert move_time((0, 0), (0, 0), lim) == 0.0
-    assert 1.0 < move_time((0, 0), (10, 0), lim) < 1.1
-    assert move_time((0, 0), (10, 5), lim) == pytest.approx(move_time((0, 0), (10, 0), lim), abs=0.02)
+    assert move_duration((0, 0), (0, 0), lim, whole_periods=True) == 0.0
+    assert 1.0 < move_duration((0, 0), (10, 0), lim, whole_periods=True) < 1.1
+    assert move_duration((0, 0), (10, 5), lim, whole_periods=True) == pytest.approx(
+        move_duration((0, 0), (10, 0), lim, whole_periods=True), abs=0.02)
 
 
 def test_sequential_redesign_improves_on_the_first_estimate():

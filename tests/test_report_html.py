@@ -16,17 +16,14 @@ from ankle_ocp.anatomy import REFERENCES, clinical_angles
 from ankle_ocp.errors import BadInput
 from ankle_ocp.model import PatientModel
 from ankle_ocp.app.report import build_report, write_report
-from ankle_ocp.app.workflow import run_demo
 from tests.conftest import run_cli
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    out = tmp_path_factory.mktemp("rep") / "session"
-    run_demo(out, rig="sim", short=True, quiet=True)
-    return out
+def folder(demo):
+    return demo.folder.root
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""The rest spread's one-step estimate (``identification.information._residual_expectation``).
+"""The rest spread's one-step estimate (``identification.information.residual_expectation``).
 
 identify estimates the spread of a servo's rest position around its offset from the gimbal
 residuals. The old fixed point σ² ← σ²·Σr²/Σ(1 − h) converged at ~0.8 per iteration on the twin
@@ -15,7 +15,7 @@ from hil.acquire import acquire
 from ankle_ocp.formats.pattern import paper_pattern
 from hil.sim_rig import SimRig
 from identification.fit import identify
-from identification.information import _expected_squared_residual, _residual_expectation
+from identification.information import expected_squared_residual, residual_expectation
 
 
 def _blocks(rng, n=7, m=3, k=5, e=2):
@@ -33,7 +33,7 @@ def test_expected_residuals_match_the_dense_hat_matrix():
     rng = np.random.default_rng(3)
     n, m, k, e = 7, 3, 5, 2
     A, B, psd, Hqq_inv, G, S_inv = _blocks(rng, n, m, k, e)
-    ex = _residual_expectation(B, Hqq_inv, G, S_inv, np.diag(1.0 / psd ** 2))
+    ex = residual_expectation(B, Hqq_inv, G, S_inv, np.diag(1.0 / psd ** 2))
     # dense Jacobian of the stacked residuals [samples; prior pseudo-observations] in (s, q_1..q_n)
     J = np.zeros((n * m + e, k + 2 * n))
     for i in range(n):
@@ -66,7 +66,7 @@ def test_expected_squared_residual_of_the_unweighted_fit():
     Od = np.zeros((n * m, n * m))
     for i in range(n):
         Od[i * m:(i + 1) * m, i * m:(i + 1) * m] = Om[i]
-    assert np.isclose(_expected_squared_residual(B, Hqq_inv, G, S_pinv, Om), np.trace(R @ Od @ R.T), rtol=1e-9)
+    assert np.isclose(expected_squared_residual(B, Hqq_inv, G, S_pinv, Om), np.trace(R @ Od @ R.T), rtol=1e-9)
 
 
 def test_identify_estimates_the_spread_in_a_few_iterations():

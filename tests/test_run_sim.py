@@ -182,15 +182,14 @@ def test_realtime_sim_runs_on_the_wall_clock(tmp_path):
     import time
 
     from ankle_ocp.moves import GimbalState, move_to
-    from ankle_ocp.formats.plan import PlanData
+    from ankle_ocp.formats.plan import Plan
 
     limits = RigLimits()
     a = move_to(GimbalState.at_rest([0, 0]), GimbalState.at_rest([6, -4]), limits).pos
     b = move_to(GimbalState.at_rest([6, -4]), GimbalState.at_rest([0, 0]), limits).pos
     g = np.vstack([[[0, 0]] * 3, a, b[1:], [[0, 0]] * 3])
     n = len(g)
-    plan = PlanData(np.arange(n) * 0.01, g[:, 0], g[:, 1], np.zeros(n), np.zeros(n), np.zeros(n),
-                    ["rest"] * n, 0.01)
+    plan = Plan(np.arange(n) * 0.01, np.column_stack([g, np.zeros(n)]), np.zeros((n, 2)), ["rest"] * n, 0.01)
     rig = SimRig(sim_axes=AXES, realtime=True)
     t0 = time.monotonic()
     rep = run_plan(rig, plan, limits, tmp_path / "log.csv", echo=None)
@@ -283,7 +282,8 @@ def test_backlash_shows_as_lost_motion():
     rig.send_setpoint(0.3, 0.0, 0.1)
     rig.advance(1.0)
     assert rig.telemetry().psi_deg == pytest.approx(0.25, abs=0.26)   # the gimbal follows its encoder
-    assert abs(rig._ax[0].th / 548 - rig._ax[0].q) <= math.radians(0.5) + 1e-9
+    tr = rig.truth()
+    assert abs(tr["motor_psi"] - tr["psi"]) <= 0.5 + 1e-7
 
 
 # ---- bad input: exit 2, nothing moved ------------------------------------------------------------

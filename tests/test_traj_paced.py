@@ -8,13 +8,14 @@ import json
 import numpy as np
 import pytest
 
-from ankle_ocp.cli import main
+from ankle_ocp.app.cli import main
 from ankle_ocp.errors import SolverFailure
 from ankle_ocp.model import PatientModel
-from trajectories import checks, paced, planner
-from trajectories.limits import RigLimits
+from ankle_ocp import checks
+from trajectories import paced, planner
+from ankle_ocp.limits import RigLimits
 from trajectories.paced import RepSpec, layout, minimum_period, solve_rep, solve_rep_detailed
-from trajectories.planfile import read_plan, summary_path
+from ankle_ocp.formats.plan import read_plan, summary_path
 
 L = RigLimits()
 DT = L.dt

@@ -19,12 +19,6 @@ from ankle_ocp.rom import Rom
 from trajectories.protocol import Exercise, Protocol
 
 
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo") / "session"
-    return run_demo(out, rig="sim", short=True, quiet=True)
-
-
 def test_sim_workflow_writes_every_stage(demo):
     sf = demo.folder
     for key in FILES:
@@ -32,7 +26,6 @@ def test_sim_workflow_writes_every_stage(demo):
     assert all(s["present"] for s in sf.stages())
     assert demo.run.completed and demo.run.fault == 0
     assert demo.short_protocol
-    assert demo.wall_s > 0          # its size is a benchmark figure (README), not a timed test
 
 
 def test_sim_workflow_identifies_the_hidden_axes(demo):

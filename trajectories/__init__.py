@@ -3,14 +3,14 @@
 Public API:
 
 * :class:`Protocol`, :class:`Exercise` (``trajectories.protocol``) — ``Protocol.load(PROTOCOL.toml)``.
-* :func:`plan_protocol` ``(model, protocol, limits) -> Plan``, :func:`plan_exercise`
+* :func:`plan_protocol` ``(model, protocol, limits) ->`` :class:`ankle_ocp.formats.plan.Plan`, :func:`plan_exercise`
   (``trajectories.planner``).
 
 What a plan is made of and written as lives in the shared domain: the rig limits
 (:class:`ankle_ocp.limits.RigLimits`), the ruckig moves (:mod:`ankle_ocp.moves`) and the plan file
 (:mod:`ankle_ocp.formats.plan`).
 """
-from trajectories.planner import Plan, plan_exercise, plan_protocol
+from trajectories.planner import plan_exercise, plan_protocol
 from trajectories.protocol import Exercise, Protocol
 
-__all__ = ["Exercise", "Plan", "Protocol", "plan_exercise", "plan_protocol"]
+__all__ = ["Exercise", "Protocol", "plan_exercise", "plan_protocol"]

@@ -21,12 +21,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from ankle_ocp import checks
 from ankle_ocp.errors import BadInput, SolverFailure
+from ankle_ocp.formats.plan import Plan
 from ankle_ocp.limits import GIMBALS, RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
@@ -57,26 +58,6 @@ class Stroke:
     def reversed(self) -> "Stroke":
         return Stroke(self.path.reversed(), self.joint[::-1].copy(), self.gimbal[::-1].copy(), self.duration,
                       self.toppra_s, self.ocp_s, 0)
-
-
-@dataclass
-class Plan:
-    """A sampled therapy plan (interfaces.md "Plan CSV") plus its summary."""
-
-    t: np.ndarray
-    gimbal: np.ndarray   #: (n, 3) ψ, θ, φ
-    joint: np.ndarray    #: (n, 2) α, β
-    segment: list[str]
-    limits: RigLimits
-    summary: dict = field(default_factory=dict)
-
-    @property
-    def dt(self) -> float:
-        return self.limits.dt
-
-    @property
-    def duration(self) -> float:
-        return float(self.t[-1])
 
 
 class _Builder:
@@ -295,7 +276,7 @@ def plan_protocol(model: PatientModel, protocol: Protocol, limits: RigLimits | N
     b.hold(n_pad, "rest")
     joint, gim = b.arrays()
     t = np.arange(len(joint)) * limits.dt
-    plan = Plan(t, gim, joint, b.labels, limits)
+    plan = Plan(t, gim, joint, b.labels, limits.dt, limits=limits)
     plan.summary = summarize(plan, planner, protocol, exercises, time.perf_counter() - t0)
     return plan
 
@@ -307,7 +288,7 @@ def plan_exercise(model: PatientModel, exercise: Exercise, limits: RigLimits | N
 
 
 def summarize(plan: Plan, planner: Planner, protocol: Protocol, exercises: list[dict], plan_time_s: float) -> dict:
-    L = plan.limits
+    L = planner.limits
     dt = L.dt
     caps = {e.label: e.max_speed_dps for e in protocol.exercises}
     by_label = {e.label: e for e in protocol.exercises}

@@ -6,19 +6,17 @@ import math
 import sys
 
 import numpy as np
-from rich.console import Console
-from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-from ankle_ocp.app.cliutil import output_path
+from ankle_ocp.app.cliutil import Progress, output_path
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.pattern import paper_pattern
+from ankle_ocp.formats.pattern import paper_pattern, write_pattern_csv
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
 from identification.design import (MIN_SPACING_DEG, PATH_ROM_TOL_DEG, SETTLE_S, design, population_rom_excess,
-                                   rom_excess_deg, write_pattern_csv)
+                                   rom_excess_deg)
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.sequential import prior_from_model, redesign_for_prior
 
@@ -83,14 +81,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _progress():
-    """A rich spinner on stderr showing the current design step (each can take a second or more)."""
-    prog = Progress(SpinnerColumn(), TextColumn("design: {task.description}"), TimeElapsedColumn(),
-                    console=Console(file=sys.stderr), transient=True)
-    task = prog.add_task("start", total=None)
-    return prog, (lambda text: prog.update(task, description=text))
-
-
 def run(args: argparse.Namespace) -> int:
     rom = Rom.parse(args.rom)
     if not (math.isfinite(args.duration_s) and args.duration_s > 0):
@@ -140,22 +130,15 @@ def run(args: argparse.Namespace) -> int:
         stage, budget = "one-shot", args.duration_s
     else:
         stage, budget = "two-stage, stage 1 of 2", args.first_s
-    prog, say = _progress()
-    try:
-        if prog is not None:
-            prog.start()
+    with Progress("design") as bar:   # a spinner showing the current step (each can take a second or more)
         if model is not None:
             start = (0.0, 0.0) if args.start_from == "neutral" else None
             d = redesign_for_prior(prior, done if done is not None else np.empty((0, 2)), budget, rom, limits,
-                                   side=side, progress=say, start_deg=start, **kw)
+                                   side=side, progress=bar.say, start_deg=start, **kw)
         else:
-            d = design(rom, limits, budget, prior=prior, side=side, progress=say, **kw)
-        if say:
-            say("checking the ROM over a population drawn from the prior")
+            d = design(rom, limits, budget, prior=prior, side=side, progress=bar.say, **kw)
+        bar.say("checking the ROM over a population drawn from the prior")
         pop = population_rom_excess(d.poses_deg, rom, prior, side=side)
-    finally:
-        if prog is not None:
-            prog.stop()
     paper = crb(prior.mean_deg, paper_pattern(), enc)
     crit = ("inside the ROM for the prior mean and each mean +-2 sd point" if args.rom_on == "all"
             else "inside the ROM for the prior mean only")
@@ -186,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
         f"nominal axes: TTJ {d.nominal_sd_deg['ttj']:.3f}, STJ {d.nominal_sd_deg['stj']:.3f} deg",
         f"{len(d.poses_deg)} poses, planned total {d.total_s:.2f} s (incl. return to neutral); t_s = planned arrival",
     ]
-    write_pattern_csv(d, out, comments)
+    write_pattern_csv(out, d.poses_deg, d.arrival_s, comments)
     print(f"{stage}: {len(d.poses_deg)} poses in {d.total_s:.1f} s (budget {budget:g} s), solver: {d.info['status']}, "
           f"{d.info['solve_time_s']:.1f} s")
     what = "all samples (first session + these)" if args.session else "these poses"

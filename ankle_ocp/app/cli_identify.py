@@ -6,9 +6,9 @@ import argparse
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.session import combine_sessions, read_session
+from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
 from ankle_ocp.model import record_metadata
-from identification.continuous import CONTINUOUS, acquisition_mode, identify_session
+from identification.continuous import identify_session
 from identification.fit import identify
 from identification.report_text import summary
 from identification.robust import identify_robust
@@ -53,13 +53,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _rig_from_comments(comments: list[str]) -> str | None:
-    for c in comments:
-        if c.startswith("rig_id:"):
-            return c.split(":", 1)[1].strip()
-    return None
-
-
 def run(args: argparse.Namespace) -> int:
     out = output_path(args.out, args.force, default_name="model.json")
     names = [str(f) for f in args.session]
@@ -68,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
            else EncoderModel(None, None, noise_deg=args.noise_deg))
-    if acquisition_mode(session.comments) == CONTINUOUS:
+    if session.header.acquisition == CONTINUOUS:
         # every telemetry row of a sweep (acquire --continuous): platform lag estimated and compensated
 
         for opt, given in (("--loss", args.loss != "l2"), ("--play", args.play)):
@@ -96,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
                           heel_sigma_mm=args.heel_sigma_mm)
-    result.model.extra.update(record_metadata(args.patient_id, args.rig_id or _rig_from_comments(session.comments)))
+    result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
     result.model.save(out)
     print(summary(result, session.source))
     print(f"wrote {out}")

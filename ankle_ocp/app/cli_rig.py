@@ -15,10 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-from ankle_ocp.app.cliutil import non_negative, output_path, parse_axes, positive
+from ankle_ocp.app.cliutil import Progress, non_negative, output_path, parse_axes, positive
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.plan import read_plan, summary_path
@@ -141,41 +138,6 @@ def _find_model(plan_path: Path, explicit: str | None):
     return None, None
 
 
-class _Progress:
-    """A rich progress bar on stderr (only for work longer than a second)."""
-
-    def __init__(self, total: float, label: str, enabled: bool):
-        self._p = None
-        if not enabled:
-            return
-
-        self._p = Progress(TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                           TimeRemainingColumn(), console=Console(file=sys.stderr), transient=True)
-        self._task = self._p.add_task(label, total=total)
-
-    def __enter__(self):
-        if self._p is not None:
-            self._p.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def close(self) -> None:
-        if self._p is not None:
-            self._p.stop()
-            self._p = None
-
-    def echo(self, line: str) -> None:
-        """Print below the bar: the bar goes away first (end-of-run summaries)."""
-        self.close()
-        print(line)
-
-    def update(self, done: float, total: float | None = None) -> None:
-        if self._p is not None:
-            self._p.update(self._task, completed=done)
-
-
 def run_cmd(args: argparse.Namespace) -> int:
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
@@ -192,7 +154,7 @@ def run_cmd(args: argparse.Namespace) -> int:
     if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
     rig = rigs.open_rig(args.rig, axes, **kw)
-    with _Progress(plan.duration, "run", plan.duration > 1.0) as bar:
+    with Progress("run", plan.duration, enabled=plan.duration > 1.0) as bar:
         run_plan(rig, plan, limits, log_path, model=model, tracking_limit_deg=args.tracking_limit_deg,
                  zero=not args.no_zero, comments=comments, progress=lambda d, t: bar.update(d),
                  echo=bar.echo, plan_source=str(plan_path))
@@ -221,12 +183,12 @@ def acquire_cmd(args: argparse.Namespace) -> int:
                         + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else ""))
     rig = rigs.open_rig(args.rig, axes, **kw)
     if args.continuous:
-        with _Progress(1.0, "acquire", True) as bar:
+        with Progress("acquire", 1.0) as bar:
             acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=not args.no_zero,
                                rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
                                progress=lambda d, t: bar.update(d / t if t > 0 else 1.0), echo=bar.echo)
         return 0
-    with _Progress(len(pattern), "acquire", True) as bar:
+    with Progress("acquire", len(pattern)) as bar:
         acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms or DEFAULT_SETTLE_MS,
                 zero=not args.no_zero, rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
                 approach=args.approach or DEFAULT_APPROACH, progress=lambda i, n: bar.update(i), echo=bar.echo)

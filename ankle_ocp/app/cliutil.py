@@ -1,9 +1,14 @@
-"""Small helpers shared by the sub-commands: parsing axis lists, guarding output files."""
+"""Small helpers shared by the sub-commands: parsing axis lists, guarding output files, progress."""
 from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
+
+from rich.console import Console
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress as _RichProgress, SpinnerColumn, TextColumn,
+                           TimeElapsedColumn, TimeRemainingColumn)
 
 from ankle_ocp.errors import BadInput
 
@@ -48,21 +53,89 @@ def output_path(path: str | Path, force: bool, option: str = "--out", default_na
     return p
 
 
-def positive(value: str) -> float:
+def _number(value: str, ok, expected: str) -> float:
     try:
         v = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {value!r}")
+    if not (math.isfinite(v) and ok(v)):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {value!r}")
     return v
+
+
+def positive(value: str) -> float:
+    """argparse type: a finite number > 0."""
+    return _number(value, lambda v: v > 0, "a positive number")
 
 
 def non_negative(value: str) -> float:
-    try:
-        v = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}")
-    return v
+    """argparse type: a finite number >= 0."""
+    return _number(value, lambda v: v >= 0, "a number >= 0")
+
+
+class Progress:
+    """The one progress display of the commands (rich).
+
+    On stderr and gone when done: a bar with the time remaining when the total is known (``run``,
+    ``acquire``), else a spinner showing the current step (:meth:`say`; ``design``). With a
+    ``console`` it is one step of the demo's log, kept on screen: spinner, label, bar, then the
+    count (``unit="samples"``), seconds done of the total (``unit="s"``) and the time taken.
+    Disabled (``enabled=False``) it does nothing, for work shorter than a second.
+    """
+
+    def __init__(self, label: str, total: float | None = None, *, enabled: bool = True, console=None,
+                 unit: str = ""):
+        self._p = None
+        self._unit = unit
+        if not enabled:
+            return
+        if console is not None:
+            cols = [SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(bar_width=36),
+                    MofNCompleteColumn() if unit == "samples" else TextColumn("{task.fields[detail]}"),
+                    TimeElapsedColumn()]
+        elif total is None:
+            cols = [SpinnerColumn(), TextColumn(f"{label}: {{task.description}}"), TimeElapsedColumn()]
+            label = "start"
+        else:
+            cols = [TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeRemainingColumn()]
+        self._p = _RichProgress(*cols, console=console or Console(file=sys.stderr), transient=console is None)
+        self._task = self._p.add_task(label, total=total, detail="")
+
+    def __enter__(self) -> "Progress":
+        if self._p is not None:
+            self._p.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._p is not None:
+            self._p.stop()
+            self._p = None
+
+    def update(self, done: float, total: float | None = None) -> None:
+        if self._p is None:
+            return
+        kw: dict = {"completed": done}
+        if total is not None:
+            kw["total"] = total
+        if self._unit == "s":
+            kw["detail"] = f"{done:6.1f}/{(total if total is not None else (self._p.tasks[0].total or 0)):.1f} s"
+        self._p.update(self._task, **kw)
+
+    def say(self, text: str) -> None:
+        """Show the current step (spinner)."""
+        if self._p is not None:
+            self._p.update(self._task, description=text)
+
+    def finish(self) -> None:
+        """Show the work as complete (a full bar) before the display stops."""
+        if self._p is not None:
+            task = self._p.tasks[0]
+            self._p.update(self._task, total=task.total or 1, completed=task.total or 1)
+
+    def echo(self, line: str) -> None:
+        """Print below the display: it goes away first (end-of-run summaries)."""
+        self.close()
+        print(line)

@@ -20,14 +20,14 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+from ankle_ocp.app.cliutil import Progress
 from ankle_ocp.app.report import write_report
-from ankle_ocp.app.session_folder import FILES, SessionFolder, parse_comments
+from ankle_ocp.app.session_folder import FILES, SessionFolder
 from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
-from ankle_ocp.formats.session import read_session
+from ankle_ocp.formats.session import CONTINUOUS, read_session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, axis_angle_between_deg, check_compatibility, record_metadata
 from hil import rig as rigs
@@ -35,7 +35,7 @@ from hil.acquire import acquire
 from hil.continuous import acquire_continuous
 from hil.emulator_rig import build_emulator
 from hil.executor import run_plan
-from identification.continuous import CONTINUOUS, acquisition_mode, identify_session
+from identification.continuous import identify_session
 from identification.fit import identify
 from identification.report_text import summary
 from trajectories.planner import plan_protocol
@@ -86,26 +86,9 @@ class Reporter:
             yield lambda done, tot=None: None
             self.times.append((title, time.perf_counter() - t0))
             return
-        cols = [SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(bar_width=36)]
-        cols += [MofNCompleteColumn()] if unit == "samples" else [TextColumn("{task.fields[detail]}")]
-        cols += [TimeElapsedColumn()]
-        with Progress(*cols, console=self.console, transient=False) as prog:
-            task = prog.add_task(title, total=total, detail="")
-
-            def update(done: float, tot: float | None = None) -> None:
-                kw: dict[str, Any] = {"completed": done}
-                if tot is not None:
-                    kw["total"] = tot
-                if unit == "s":
-                    kw["detail"] = f"{done:6.1f}/{(tot if tot is not None else (prog.tasks[0].total or 0)):.1f} s"
-                prog.update(task, **kw)
-
-            yield update
-            t = prog.tasks[0]
-            if t.total is None:
-                prog.update(task, total=1, completed=1)
-            else:
-                prog.update(task, completed=t.total)
+        with Progress(title, total, console=self.console, unit=unit) as bar:
+            yield bar.update
+            bar.finish()
         self.times.append((title, time.perf_counter() - t0))
 
 
@@ -158,9 +141,9 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
 def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_id: str | None,
                    rig_id: str | None = None):
     session = read_session(folder.path("session"))
-    rid = rig_id or parse_comments(session.comments).get("rig_id")
+    rid = rig_id or session.header.fields.get("rig_id")
     with rep.step("Identification") as _:
-        if acquisition_mode(session.comments) == CONTINUOUS:   # lag estimated and compensated, every row
+        if session.header.acquisition == CONTINUOUS:   # lag estimated and compensated, every row
             result = identify_session(session, side=side)
         else:
             result = identify(session, side=side)

@@ -7,6 +7,7 @@ its line number so a message can point at it.
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 from ankle_ocp.errors import BadInput
@@ -25,6 +26,18 @@ def read_text(path: str | Path, what: str) -> str:
         raise BadInput(f"not a text file (cannot decode as UTF-8): expected a {what}", file=src) from None
 
 
+def number_cell(cell: str, file: str, where: str) -> float:
+    """A numeric cell → float; :class:`BadInput` naming the file and the line/column otherwise
+    (not a number, or NaN/inf)."""
+    try:
+        v = float(cell)
+    except ValueError:
+        raise BadInput(f"expected a number, found {cell!r}", file=file, where=where) from None
+    if not math.isfinite(v):
+        raise BadInput(f"expected a finite number, found {cell!r}", file=file, where=where)
+    return v
+
+
 def split_rows(text: str) -> tuple[list[str], list[tuple[int, list[str]]]]:
     """``#`` comment lines (without the ``#``) and the CSV rows as (line number, cells)."""
     comments: list[str] = []
@@ -38,3 +51,15 @@ def split_rows(text: str) -> tuple[list[str], list[tuple[int, list[str]]]]:
             continue
         rows.append((lineno, next(csv.reader([line]))))
     return comments, rows
+
+
+def parse_comments(comments: list[str]) -> dict[str, str]:
+    """``# key: value`` comment lines → dict (first occurrence wins)."""
+    out: dict[str, str] = {}
+    for c in comments:
+        if ":" in c:
+            k, v = c.split(":", 1)
+            k = k.strip()
+            if k and " " not in k and k not in out:
+                out[k] = v.strip()
+    return out

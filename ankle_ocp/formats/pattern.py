@@ -3,7 +3,8 @@
 ``paper``: outer gimbal at −10, −5, 5, 10°; at each, the inner gimbal at four evenly spaced
 angles from −10° to 10° (16 samples, the paper's physical-rig protocol). ``grid:AMP_DEG:N``: an
 N×N grid over ±AMP on both gimbals. Both are visited in a serpentine order so the rig never
-jumps across the grid. A CSV file with ``psi_deg, theta_deg`` columns is also accepted.
+jumps across the grid. A CSV file with ``psi_deg, theta_deg`` columns is also accepted
+(:func:`read_pattern_csv`; :func:`write_pattern_csv` writes one, e.g. ``ankle-ocp design``).
 """
 from __future__ import annotations
 
@@ -55,6 +56,21 @@ def parse_pattern(spec: str) -> np.ndarray:
     if path.suffix.lower() == ".csv":
         return read_pattern_csv(path)
     raise BadInput(f"unknown pattern {spec!r}; expected paper, grid:AMP_DEG:N or a PATTERN.csv", where="--pattern")
+
+
+def write_pattern_csv(path: str | Path, poses_deg: np.ndarray, arrival_s: np.ndarray,
+                      comments: list[str] | None = None) -> Path:
+    """``psi_deg, theta_deg, t_s`` (planned arrival time) after ``#`` comments: what
+    :func:`read_pattern_csv` (``acquire --pattern PATTERN.csv``) reads."""
+    path = Path(path)
+    with open(path, "w", newline="") as f:
+        for c in comments or []:
+            f.write(f"# {c}\n")
+        wr = csv.writer(f)
+        wr.writerow(["psi_deg", "theta_deg", "t_s"])
+        for (p, t), ts in zip(np.asarray(poses_deg, float), arrival_s):
+            wr.writerow([f"{p:.4f}", f"{t:.4f}", f"{ts:.3f}"])
+    return path
 
 
 def read_pattern_csv(path: Path) -> np.ndarray:

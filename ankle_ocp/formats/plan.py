@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ankle_ocp import checks
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.csvtext import number_cell
 from ankle_ocp.limits import RigLimits
 
 COLUMNS = ("t_s", "psi_deg", "theta_deg", "phi_deg", "alpha_deg", "beta_deg", "segment")
@@ -54,25 +54,37 @@ def write_summary(plan, path: str | Path) -> None:
 
 
 @dataclass
-class PlanData:
-    """A plan read back from CSV."""
+class Plan:
+    """A sampled therapy plan (interfaces.md "Plan CSV"): made by the planner, written by
+    :func:`write_plan` (its summary by :func:`write_summary`), read back by :func:`read_plan`."""
 
     t: np.ndarray
-    psi_deg: np.ndarray
-    theta_deg: np.ndarray
-    phi_deg: np.ndarray
-    alpha_deg: np.ndarray
-    beta_deg: np.ndarray
+    gimbal: np.ndarray   #: (n, 3) ψ, θ, φ in degrees
+    joint: np.ndarray    #: (n, 2) α, β in degrees
     segment: list[str]
     dt: float
+    summary: dict = field(default_factory=dict)   #: the planner's summary (empty when read back)
+    limits: RigLimits | None = None               #: the limits it was planned for (None when read back)
 
     @property
-    def gimbal(self) -> np.ndarray:
-        return np.column_stack([self.psi_deg, self.theta_deg, self.phi_deg])
+    def psi_deg(self) -> np.ndarray:
+        return self.gimbal[:, 0]
 
     @property
-    def joint(self) -> np.ndarray:
-        return np.column_stack([self.alpha_deg, self.beta_deg])
+    def theta_deg(self) -> np.ndarray:
+        return self.gimbal[:, 1]
+
+    @property
+    def phi_deg(self) -> np.ndarray:
+        return self.gimbal[:, 2]
+
+    @property
+    def alpha_deg(self) -> np.ndarray:
+        return self.joint[:, 0]
+
+    @property
+    def beta_deg(self) -> np.ndarray:
+        return self.joint[:, 1]
 
     @property
     def duration(self) -> float:
@@ -82,7 +94,7 @@ class PlanData:
         return len(self.t)
 
 
-def read_plan(path: str | Path, limits: RigLimits | None = None, *, tol: float = 0.01) -> PlanData:
+def read_plan(path: str | Path, limits: RigLimits | None = None, *, tol: float = 0.01) -> Plan:
     """Read and validate a plan CSV; with ``limits`` also check range, rate and finite-difference limits."""
     path = Path(path)
     src = str(path)
@@ -107,14 +119,7 @@ def read_plan(path: str | Path, limits: RigLimits | None = None, *, tol: float =
         if len(r) != len(header):
             raise BadInput(f"expected {len(header)} fields, got {len(r)}", file=src, where=f"row {line}")
         for c in NUMERIC:
-            cell = r[idx[c]].strip()
-            try:
-                v = float(cell)
-            except ValueError:
-                raise BadInput(f"not a number: {cell!r}", file=src, where=f"row {line}, column {c}") from None
-            if not math.isfinite(v):
-                raise BadInput(f"not a finite number: {cell!r}", file=src, where=f"row {line}, column {c}")
-            data[c].append(v)
+            data[c].append(number_cell(r[idx[c]].strip(), src, f"row {line}, column {c}"))
         seg = r[idx["segment"]].strip()
         if not seg:
             raise BadInput("empty segment label", file=src, where=f"row {line}, column segment")
@@ -133,7 +138,8 @@ def read_plan(path: str | Path, limits: RigLimits | None = None, *, tol: float =
     if bad.size:
         k = int(bad[0])
         raise BadInput(f"not evenly sampled (t = {t[k]:g}, expected {k * dt:g})", file=src, where=f"row {lines[k]}, column t_s")
-    out = PlanData(t, *(np.array(data[c]) for c in NUMERIC[1:]), segment=data["segment"], dt=float(dt))
+    out = Plan(t, np.column_stack([np.array(data[c]) for c in NUMERIC[1:4]]),
+               np.column_stack([np.array(data[c]) for c in NUMERIC[4:]]), data["segment"], float(dt))
     for k, end in ((0, "start"), (n - 1, "end")):
         for c in ("psi_deg", "theta_deg"):
             if abs(data[c][k]) > REST_TOL_DEG:

@@ -1,4 +1,4 @@
-"""Run log CSV (run → analysis): writing as the run goes, reading back, and the run's statistics.
+"""Run log CSV (run → analysis): the one writer (as the run goes), the one reader, and the run's statistics.
 
 Columns (interfaces.md "Run log CSV" requires the first seven)::
 
@@ -25,16 +25,17 @@ decomposition of the quaternion); the swing angle is the rotation *not* about th
 """
 from __future__ import annotations
 
-import csv
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
 from ankle_ocp.errors import BadInput
+from ankle_ocp.faults import FAULT_NAMES, fault_names
+from ankle_ocp.formats.csvtext import number_cell, read_text, split_rows
 
 REQUIRED_COLUMNS = ("t_s", "psi_cmd_deg", "theta_cmd_deg", "psi_deg", "theta_deg", "phi_deg", "fault")
 COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", "theta_fw_cmd_deg",
@@ -103,47 +104,133 @@ class RunLogWriter:
 
 @dataclass
 class RunLog:
-    """A run log read back: numeric columns as float arrays, text columns as lists."""
+    """A run log read back (interfaces.md "Run log CSV"): at least the required columns, validated."""
 
-    columns: dict
-    comments: list[str]
-
-    def __getitem__(self, key: str):
-        return self.columns[key]
+    t_s: np.ndarray
+    psi_cmd_deg: np.ndarray
+    theta_cmd_deg: np.ndarray
+    psi_deg: np.ndarray
+    theta_deg: np.ndarray
+    phi_deg: np.ndarray
+    fault: np.ndarray                     #: int fault bits per row (0 = none)
+    fault_text: list[str]                 #: the fault cell as written
+    columns: dict[str, list[str]] = field(default_factory=dict)  #: every column, raw text
+    comments: list[str] = field(default_factory=list)
+    source: str = "run_log.csv"
 
     def __len__(self) -> int:
-        return len(self.columns["t_s"])
+        return len(self.t_s)
+
+    def __getitem__(self, name: str):
+        """A column by name: the required ones as arrays (``fault`` as int bits), ``phase`` and
+        ``segment`` as text, any other as floats (empty cells NaN)."""
+        if name in REQUIRED_COLUMNS:
+            return getattr(self, name)
+        if name in _TEXT:
+            return self.columns[name]
+        col = self.numeric(name)
+        if col is None:
+            raise KeyError(f"{self.source} has no numeric column {name!r}")
+        return col
+
+    def numeric(self, name: str) -> np.ndarray | None:
+        """An optional column as floats (``None`` if absent or not numeric)."""
+        col = self.columns.get(name)
+        if col is None:
+            return None
+        try:
+            return np.array([float(c) if c.strip() else math.nan for c in col])
+        except ValueError:
+            return None
+
+    def fault_events(self) -> list[dict[str, Any]]:
+        """Contiguous stretches with a fault: start/end time and the fault names."""
+        events: list[dict[str, Any]] = []
+        cur = None
+        for k, f in enumerate(self.fault):
+            if f and (cur is None or cur["bits"] != int(f)):
+                if cur is not None:
+                    events.append(cur)
+                names = fault_names(int(f)) if f > 0 else (self.fault_text[k],)
+                cur = {"start_s": float(self.t_s[k]), "end_s": float(self.t_s[k]), "bits": int(f),
+                       "names": list(names), "text": self.fault_text[k]}
+            elif f and cur is not None:
+                cur["end_s"] = float(self.t_s[k])
+            elif not f and cur is not None:
+                events.append(cur)
+                cur = None
+        if cur is not None:
+            events.append(cur)
+        return events
+
+
+def _fault_value(cell: str, src: str, where: str) -> int:
+    """A fault cell → int bits: an integer (decimal or 0x..), or fault names (``stall_psi|estop``)."""
+    s = cell.strip()
+    if s in ("", "0", "none", "ok", "-", "False", "false"):
+        return 0
+    try:
+        v = int(s, 0)
+    except ValueError:
+        try:
+            fv = float(s)
+        except ValueError:
+            fv = None
+        if fv is not None:
+            if not math.isfinite(fv) or fv < 0 or fv != int(fv):
+                raise BadInput(f"fault must be a non-negative integer or fault names, got {cell!r}", file=src, where=where)
+            return int(fv)
+        by_name = {v: k for k, v in FAULT_NAMES.items()}
+        bits = 0
+        for name in s.replace("+", "|").replace(";", "|").replace(",", "|").replace(" ", "|").split("|"):
+            if not name:
+                continue
+            bits |= by_name.get(name, 0x8000)  # unknown name: still a fault
+        return bits
+    if v < 0:
+        raise BadInput(f"fault must be a non-negative integer, got {cell!r}", file=src, where=where)
+    return v
 
 
 def read_run_log(path: str | Path) -> RunLog:
-    """Read a run log written by :class:`RunLogWriter` (or any CSV with the required columns)."""
+    """Read and validate a run log CSV; raise :class:`BadInput` naming the row/column at fault.
+
+    A truncated last line (the run crashed mid-write) is tolerated and dropped.
+    """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise BadInput("no such file", file=str(path)) from None
-    comments = [ln[1:].strip() for ln in text.splitlines() if ln.lstrip().startswith("#")]
-    rows = list(csv.reader(ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")))
+    src = str(path)
+    text = read_text(path, "run log")
+    comments, rows = split_rows(text)
     if not rows:
-        raise BadInput("empty run log", file=str(path))
-    header = [h.strip() for h in rows[0]]
-    for c in REQUIRED_COLUMNS:
-        if c not in header:
-            raise BadInput(f"missing column {c!r}", file=str(path), where="header")
-    cols: dict = {h: [] for h in header}
-    for k, r in enumerate(rows[1:], start=2):
-        if len(r) != len(header):
-            raise BadInput(f"expected {len(header)} fields, got {len(r)}", file=str(path), where=f"row {k}")
-        for h, cell in zip(header, r):
-            if h in _TEXT:
-                cols[h].append(cell)
-            else:
-                try:
-                    cols[h].append(float(cell) if cell != "" else math.nan)
-                except ValueError:
-                    raise BadInput(f"not a number: {cell!r}", file=str(path), where=f"row {k}, column {h}") from None
-    out = {h: (v if h in _TEXT else np.array(v, float)) for h, v in cols.items()}
-    return RunLog(out, comments)
+        raise BadInput("empty run log (expected a header row with " + ", ".join(REQUIRED_COLUMNS) + ")", file=src)
+    hline, header = rows[0]
+    header = [h.strip() for h in header]
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
+    if missing:
+        raise BadInput(f"missing column {missing[0]!r} (expected at least {', '.join(REQUIRED_COLUMNS)})",
+                       file=src, where=f"line {hline}")
+    body = rows[1:]
+    if body and len(body[-1][1]) != len(header) and text and not text.endswith("\n"):
+        body = body[:-1]  # last line cut off by a crash: at most one sample lost
+    cols: dict[str, list[str]] = {h: [] for h in header}
+    num = {c: [] for c in REQUIRED_COLUMNS if c != "fault"}
+    faults, fault_text = [], []
+    for lineno, cells in body:
+        if len(cells) != len(header):
+            raise BadInput(f"expected {len(header)} fields, got {len(cells)}", file=src, where=f"line {lineno}")
+        for h, c in zip(header, cells):
+            cols[h].append(c.strip())
+        for c in num:
+            num[c].append(number_cell(cells[header.index(c)].strip(), src, f"line {lineno}, column {c}"))
+        cell = cells[header.index("fault")]
+        faults.append(_fault_value(cell, src, f"line {lineno}, column fault"))
+        fault_text.append(cell.strip())
+    t = np.array(num["t_s"], float)
+    if len(t) > 1 and np.any(np.diff(t) < 0):
+        k = int(np.nonzero(np.diff(t) < 0)[0][0]) + 1
+        raise BadInput(f"time goes backwards ({t[k - 1]:g} → {t[k]:g} s)", file=src, where=f"line {body[k][0]}, column t_s")
+    return RunLog(t, *(np.array(num[c], float) for c in REQUIRED_COLUMNS[1:-1]), fault=np.array(faults, dtype=np.int64),
+                  fault_text=fault_text, columns=cols, comments=comments, source=src)
 
 
 # --------------------------------------------------------------------------------------------

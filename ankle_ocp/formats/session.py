@@ -11,13 +11,15 @@ from __future__ import annotations
 import csv
 import difflib
 import math
+import re
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import read_text, split_rows
+from ankle_ocp.formats.csvtext import number_cell, parse_comments, read_text, split_rows
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
 POSITION = ("px_mm", "py_mm", "pz_mm")
@@ -26,6 +28,88 @@ KNOWN = REQUIRED + OPTIONAL
 #: mechanical range of each measured angle (deg): gimbals ±90 (never near gimbal lock in use),
 #: platform yaw ±180 (a full turn is impossible with a foot on it)
 MECHANICAL_RANGE_DEG = {"psi_deg": 60.0, "theta_deg": 60.0, "phi_deg": 90.0}
+
+#: how a session says where its gimbals came to rest (a ``# servo_rest: ...`` comment line)
+REST_KEY = "servo_rest:"
+REST_COMMENT = {
+    "edge-outward": "servo_rest: edge-outward (each gimbal entered its final count moving away from neutral, "
+                    "from below for count 0; the firmware switches the motor off on entering it, so the gimbal "
+                    "rests at that entry edge)",
+    "edge-direct": "servo_rest: edge-direct (each gimbal rests at the edge of its final count on whichever side "
+                   "its last move came from; the side is not recorded)",
+}
+#: where a gimbal rests inside its count, as a measurement model (``EncoderModel.rest``)
+REST_MODELS = ("uniform", "edge-outward")
+#: how a session says how it was acquired (``# acquisition: continuous ...``; none: stop-and-go)
+ACQUISITION_KEY = "acquisition:"
+CONTINUOUS = "continuous"
+STOP_AND_GO = "stop-and-go"
+
+
+@dataclass(frozen=True)
+class SessionHeader:
+    """What a session's ``#`` comment lines say, parsed once (:meth:`parse`; ``Session.header``).
+
+    ``fields``: every ``key: value`` line, first occurrence winning; ``lines``: every such line by
+    key, as written. The typed fields are what the stages act on.
+    """
+
+    fields: dict[str, str]
+    lines: dict[str, tuple[str, ...]]
+    rig_id: str | None = None
+    #: ``continuous`` or ``stop-and-go``
+    acquisition: str = STOP_AND_GO
+    #: rest model of the gimbals (one of REST_MODELS; ``uniform`` unless the session says ``edge-outward``)
+    servo_rest: str = "uniform"
+    #: the simulated patient (``sim_axes: TZ,TY,PZ,PY`` or ``... axes A,B,C,D ... side S``), if recorded
+    sim_axes: tuple[float, float, float, float] | None = None
+    side: str | None = None
+
+    @classmethod
+    def parse(cls, comments: list[str] | None) -> "SessionHeader":
+        comments = [c.strip() for c in comments or []]
+        fields = parse_comments(comments)
+        lines: dict[str, list[str]] = {}
+        for c in comments:
+            if ":" in c:
+                lines.setdefault(c.split(":", 1)[0].strip(), []).append(c)
+        acquisition, rest = STOP_AND_GO, "uniform"
+        for c in comments:
+            if c.startswith(ACQUISITION_KEY) and c[len(ACQUISITION_KEY):].split()[:1] == [CONTINUOUS]:
+                acquisition = CONTINUOUS
+            word = c[len(REST_KEY):].split()[:1] if c.startswith(REST_KEY) else []
+            if word and word[0] in REST_MODELS:
+                rest = word[0]
+        rig_id = next((c.split(":", 1)[1].strip() for c in comments if c.startswith("rig_id:")), None)
+        axes, side = _simulated_patient(fields, comments)
+        return cls(fields, {k: tuple(v) for k, v in lines.items()}, rig_id, acquisition, rest, axes, side)
+
+    def values(self, key: str) -> list[str]:
+        """Every value recorded under ``key``, without a trailing parenthesised note."""
+        return [c.split(":", 1)[1].split("(")[0].strip() for c in self.lines.get(key, ())]
+
+
+def _matches(pattern: str, comments: list[str]) -> list[str]:
+    """The first group of ``pattern`` in each comment line where it occurs, in order."""
+    return [m.group(1) for m in (re.search(pattern, c) for c in comments) if m]
+
+
+def _simulated_patient(fields: dict[str, str], comments: list[str]):
+    text = fields.get("sim_axes")
+    if text is None:
+        text = next(iter(_matches(r"\baxes\s+([-0-9.eE]+(?:,[-0-9.eE]+){3})", comments)), None)
+    axes = None
+    if text is not None:
+        try:
+            vals = tuple(float(v) for v in re.split(r"[,\s]+", text.strip())[:4])
+        except ValueError:
+            vals = ()
+        if len(vals) == 4 and all(math.isfinite(v) for v in vals):
+            axes = vals
+    side = fields.get("side")
+    if side is None:
+        side = (_matches(r"\bside\s+(left|right)\b", comments) or [None])[-1]
+    return axes, side
 
 
 @dataclass
@@ -43,6 +127,11 @@ class Session:
     #: index of the acquisition each row came from (:func:`combine_sessions`); ``None``: one acquisition.
     #: Each acquisition gets its own gimbal rest offsets (the coast differs between runs of the rig).
     group: np.ndarray | None = None
+
+    @cached_property
+    def header(self) -> SessionHeader:
+        """The comment lines, parsed (once)."""
+        return SessionHeader.parse(self.comments)
 
     @property
     def n(self) -> int:
@@ -67,18 +156,15 @@ def combine_sessions(sessions: list[Session], names: list[str] | None = None) ->
         return sessions[0]
     names = names or [s.source for s in sessions]
 
-    def tagged(s: Session, prefix: str) -> list[str]:
-        return [c for c in s.comments if c.startswith(prefix)]
-
     ref = sessions[0]
     for s, name in zip(sessions, names):
-        if any(c.startswith("acquisition: continuous") for c in s.comments):
+        if s.header.acquisition == CONTINUOUS:
             raise BadInput("a continuous session cannot be combined with others; identify it on its own", file=name)
-        for prefix, what in (("rig_id:", "rig"), ("servo_rest:", "servo rest model (acquire --approach)")):
-            if [c.split(":", 1)[1].split("(")[0].strip() for c in tagged(s, prefix)] != \
-                    [c.split(":", 1)[1].split("(")[0].strip() for c in tagged(ref, prefix)]:
+        for key, what in (("rig_id", "rig"), ("servo_rest", "servo rest model (acquire --approach)")):
+            if s.header.values(key) != ref.header.values(key):
                 raise BadInput(f"recorded with a different {what} than {names[0]} "
-                               f"({'; '.join(tagged(s, prefix)) or 'none'} vs {'; '.join(tagged(ref, prefix)) or 'none'}); "
+                               f"({'; '.join(s.header.lines.get(key, ())) or 'none'} vs "
+                               f"{'; '.join(ref.header.lines.get(key, ())) or 'none'}); "
                                "only acquisitions of one foot on one rig can be identified together", file=name)
         if s.has_positions != ref.has_positions:
             raise BadInput(f"heel positions in {'this file' if s.has_positions else names[0]} only; give "
@@ -181,12 +267,7 @@ def read_session(path: str | Path) -> Session:
                 if not has:
                     values[h].append(math.nan)
                     continue
-            try:
-                v = float(cell)
-            except ValueError:
-                raise BadInput(f"expected a number, found {cell!r}", file=src, where=f"line {lineno}, column {h}") from None
-            if not math.isfinite(v):
-                raise BadInput(f"expected a finite number, found {cell!r}", file=src, where=f"line {lineno}, column {h}")
+            v = number_cell(cell, src, f"line {lineno}, column {h}")
             lim = MECHANICAL_RANGE_DEG.get(h)
             if lim is not None and abs(v) > lim:
                 hint = " (a value in radians mixed with degrees? or a raw encoder count?)"

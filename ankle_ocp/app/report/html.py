@@ -10,7 +10,6 @@ import base64
 import datetime as _dt
 import html
 import math
-import re
 from typing import Any
 
 import numpy as np
@@ -19,8 +18,9 @@ from scipy.stats import chi2 as _chi2
 from ankle_ocp import __version__, kinematics as kin
 from ankle_ocp.anatomy import REFERENCES, clinical_angles
 from ankle_ocp.app.report import figures
-from ankle_ocp.app.session_folder import FILES, SessionFolder, parse_comments
+from ankle_ocp.app.session_folder import FILES, SessionFolder
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.csvtext import parse_comments
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import axis_angle_between_deg, check_compatibility
 
@@ -93,35 +93,6 @@ def not_run(what: str, file: str, how: str) -> str:
 # --------------------------------------------------------------------------------------------
 # Data gathered from the folder
 # --------------------------------------------------------------------------------------------
-def _truth_from_comments(comments: list[str]) -> tuple[tuple[float, ...], str | None] | None:
-    """Simulated truth, if the session says so: ``sim_axes: TZ,TY,PZ,PY`` or ``... axes A,B,C,D side S``."""
-    meta = parse_comments(comments)
-    text = None
-    if "sim_axes" in meta:
-        text = meta["sim_axes"]
-    else:
-        for c in comments:
-            m = re.search(r"\baxes\s+([-0-9.eE]+(?:,[-0-9.eE]+){3})", c)
-            if m:
-                text = m.group(1)
-                break
-    if text is None:
-        return None
-    try:
-        vals = tuple(float(v) for v in re.split(r"[,\s]+", text.strip())[:4])
-    except ValueError:
-        return None
-    if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
-        return None
-    side = meta.get("side")
-    if side is None:
-        for c in comments:
-            m = re.search(r"\bside\s+(left|right)\b", c)
-            if m:
-                side = m.group(1)
-    return vals, side
-
-
 def _axis(tz: float, ty: float) -> np.ndarray:
     return np.asarray(kin.axis_from_angles(math.radians(tz), math.radians(ty)), float)
 
@@ -164,7 +135,7 @@ def _clinical_rows(model, truth_axes: tuple[np.ndarray, np.ndarray] | None) -> l
 # Sections
 # --------------------------------------------------------------------------------------------
 def _header(folder: SessionFolder, mdict: dict | None, session, warnings: list[str]) -> str:
-    meta = parse_comments(session.comments) if session is not None else {}
+    meta = session.header.fields if session is not None else {}
     md = mdict or {}
     side = md.get("side") or meta.get("side") or "unknown"
     pid = md.get("patient_id") or meta.get("patient_id") or "anonymous"
@@ -344,7 +315,7 @@ def _fit_section(folder: SessionFolder, model, mdict: dict, session) -> str:
 
 def _acquisition_section(session) -> str:
     out = ['<h2 id="acquisition">Acquisition</h2>']
-    meta = parse_comments(session.comments)
+    meta = session.header.fields
     rows = [["samples", str(session.n)],
             ["outer gimbal ψ range", f"{session.psi_deg.min():.1f}° to {session.psi_deg.max():.1f}°"],
             ["inner gimbal θ range", f"{session.theta_deg.min():.1f}° to {session.theta_deg.max():.1f}°"],
@@ -485,7 +456,8 @@ def build_report(folder: str | SessionFolder) -> str:
     warnings: list[str] = []
     truth = None
     if session is not None:
-        truth = _truth_from_comments(session.comments)
+        h = session.header
+        truth = (h.sim_axes, h.side) if h.sim_axes is not None else None
         if truth is not None and model is not None and truth[1] not in (None, model.side):
             truth = None  # truth given for another side: not comparable
     if model is not None:
