@@ -38,6 +38,21 @@ def number_cell(cell: str, file: str, where: str) -> float:
     return v
 
 
+def header_row(rows: list[tuple[int, list[str]]], required, file: str, what: str, *, at_least: bool = True,
+               row_word: str = "line") -> tuple[int, list[str]]:
+    """The header of ``rows`` (line number, stripped cells): :class:`BadInput` naming the file if
+    there is none or a ``required`` column is missing."""
+    expected = ", ".join(required)
+    if not rows:
+        raise BadInput(f"empty {what} (expected a header row with {expected})", file=file)
+    hline, header = rows[0][0], [h.strip() for h in rows[0][1]]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise BadInput(f"missing column {missing[0]!r} (expected {'at least ' if at_least else ''}{expected})",
+                       file=file, where=f"{row_word} {hline}")
+    return hline, header
+
+
 def split_rows(text: str) -> tuple[list[str], list[tuple[int, list[str]]]]:
     """``#`` comment lines (without the ``#``) and the CSV rows as (line number, cells)."""
     comments: list[str] = []

@@ -9,7 +9,6 @@ neutral (and, given limits, the rig range and the finite-difference limits), rai
 """
 from __future__ import annotations
 
-import csv
 import json
 import os
 from dataclasses import dataclass, field
@@ -19,7 +18,7 @@ import numpy as np
 
 from ankle_ocp import checks
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import number_cell
+from ankle_ocp.formats.csvtext import header_row, number_cell, read_text, split_rows
 from ankle_ocp.limits import RigLimits
 
 COLUMNS = ("t_s", "psi_deg", "theta_deg", "phi_deg", "alpha_deg", "beta_deg", "segment")
@@ -98,21 +97,8 @@ def read_plan(path: str | Path, limits: RigLimits | None = None, *, tol: float =
     """Read and validate a plan CSV; with ``limits`` also check range, rate and finite-difference limits."""
     path = Path(path)
     src = str(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise BadInput("no such file", file=src) from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise BadInput(f"cannot read plan ({exc.__class__.__name__})", file=src) from None
-    rows = [(i, r) for i, r in enumerate(csv.reader(text.splitlines()), start=1)
-            if r and not r[0].lstrip().startswith("#")]
-    if not rows:
-        raise BadInput("empty plan (expected a header row " + ",".join(COLUMNS) + ")", file=src)
-    hline, header = rows[0]
-    header = [h.strip() for h in header]
-    missing = [c for c in COLUMNS if c not in header]
-    if missing:
-        raise BadInput(f"missing column {missing[0]!r} (expected {', '.join(COLUMNS)})", file=src, where=f"row {hline}")
+    _, rows = split_rows(read_text(path, "plan CSV"))
+    _, header = header_row(rows, COLUMNS, src, "plan", at_least=False, row_word="row")
     idx = {c: header.index(c) for c in COLUMNS}
     data = {c: [] for c in COLUMNS}
     for line, r in rows[1:]:

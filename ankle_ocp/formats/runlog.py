@@ -35,7 +35,7 @@ import numpy as np
 
 from ankle_ocp.errors import BadInput
 from ankle_ocp.faults import FAULT_NAMES, fault_names
-from ankle_ocp.formats.csvtext import number_cell, read_text, split_rows
+from ankle_ocp.formats.csvtext import header_row, number_cell, read_text, split_rows
 
 REQUIRED_COLUMNS = ("t_s", "psi_cmd_deg", "theta_cmd_deg", "psi_deg", "theta_deg", "phi_deg", "fault")
 COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", "theta_fw_cmd_deg",
@@ -201,14 +201,7 @@ def read_run_log(path: str | Path) -> RunLog:
     src = str(path)
     text = read_text(path, "run log")
     comments, rows = split_rows(text)
-    if not rows:
-        raise BadInput("empty run log (expected a header row with " + ", ".join(REQUIRED_COLUMNS) + ")", file=src)
-    hline, header = rows[0]
-    header = [h.strip() for h in header]
-    missing = [c for c in REQUIRED_COLUMNS if c not in header]
-    if missing:
-        raise BadInput(f"missing column {missing[0]!r} (expected at least {', '.join(REQUIRED_COLUMNS)})",
-                       file=src, where=f"line {hline}")
+    _, header = header_row(rows, REQUIRED_COLUMNS, src, "run log")
     body = rows[1:]
     if body and len(body[-1][1]) != len(header) and text and not text.endswith("\n"):
         body = body[:-1]  # last line cut off by a crash: at most one sample lost
