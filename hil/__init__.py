@@ -1,0 +1,13 @@
+"""Hardware in the loop: drive a rig (a stage: imports the shared domain, and identification's and
+trajectories' public API, never the reverse).
+
+Public API (import from the modules; ``hil.acquire`` is also the name of a function):
+
+* :func:`hil.rig.open_rig` — the one factory for ``--rig sim|emulator|PORT``; every back-end
+  (:class:`hil.sim_rig.SimRig`, :class:`hil.emulator_rig.EmulatorRig`,
+  :class:`hil.serial_rig.SerialRig`) implements :class:`hil.base.Rig` and imports only ``hil.base``.
+* :func:`hil.executor.run_plan` — stream a plan with watchdogs and a soft stop;
+  :func:`hil.acquire.acquire` — a stop-and-go identification session;
+  :func:`hil.continuous.acquire_continuous` — a continuous sweep.
+* :mod:`hil.protocol` — the wire protocol shared with the firmware (PROTOCOL.md).
+"""
