@@ -71,7 +71,7 @@ def default_rig_id(rig: Rig) -> str:
     return kind if kind in ("sim", "emulator") else backend
 
 
-class _SessionWriter:
+class SessionWriter:
     """The session CSV, written row by row while the rig moves.
 
     Rows go to the OS at once (a crash of this process loses none of them) and to the disk from a
@@ -175,7 +175,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
     unsettled: list[int] = []
     off_approach: list[int] = []
     state = {"cmd": GimbalState(), "counts": None, "dir": [0, 0]}
-    writer: _SessionWriter | None = None
+    writer: SessionWriter | None = None
     stop_reason: str | None = None
     interrupted = False
 
@@ -189,7 +189,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                 APPROACH_COMMENT[approach]]
         head += list(comments or [])
         if out_path is not None:
-            writer = _SessionWriter(Path(out_path), head)
+            writer = SessionWriter(Path(out_path), head)
         t0 = clock.now()
 
         def observe(tm: Telemetry) -> None:

@@ -34,7 +34,7 @@ from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
-from hil.acquire import _SessionWriter, check_pattern, default_rig_id
+from hil.acquire import SessionWriter, check_pattern, default_rig_id
 from hil.base import RigError
 from hil.executor import DEFAULT_TRACKING_LIMIT_DEG, RunAborted, check_plan_fits_rig, run_plan
 from identification.continuous import Telemetry
@@ -129,7 +129,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     plan = sweep_plan(poses, lim)
     rows: list[tuple[float, float, float, float]] = []
     st = {"t0": None, "last": None, "synced": time.monotonic()}
-    writer: _SessionWriter | None = None
+    writer: SessionWriter | None = None
 
     if rig.info is None:
         rig.connect()
@@ -143,7 +143,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
                 f"poses); sweep through {len(poses)} pose arrivals, {plan.duration:.2f} s planned{budget}",
                 ACQUISITION_COMMENT] + list(comments or [])
         if out_path is not None:
-            writer = _SessionWriter(Path(out_path), head)
+            writer = SessionWriter(Path(out_path), head)
     except BaseException:
         rig.close()
         raise

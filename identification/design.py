@@ -402,7 +402,7 @@ def _evaluate(poses: np.ndarray, prior_pts: np.ndarray, w: np.ndarray, enc: Enco
     return {"ttj": math.degrees(math.sqrt(vt / ws)), "stj": math.degrees(math.sqrt(vs / ws))}, nom, obj
 
 
-def _prior_set(prior: AxisPrior, kind: str) -> tuple[np.ndarray, np.ndarray]:
+def prior_set(prior: AxisPrior, kind: str) -> tuple[np.ndarray, np.ndarray]:
     pts, w = prior.points(kind)
     if kind == "cubature":  # the nominal must be in the set (ROM constraint), with weight 0
         pts = np.vstack([np.asarray(prior.mean_deg, float), pts])
@@ -463,7 +463,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     if not (math.isfinite(settle_s) and settle_s >= 0):
         raise BadInput(f"expected a settle time >= 0 s, got {settle_s:g}", where="--settle-s")
     t_start = time.perf_counter()
-    pts, w = _prior_set(prior, prior_kind)
+    pts, w = prior_set(prior, prior_kind)
     # the ROM is imposed at the poses; the jerk-limited path between two poses on the ROM boundary
     # can bulge beyond it (by up to ~0.4 deg measured on the twin), and the device is not
     # back-drivable: pull every pose in by the excess found and design again until the path is

@@ -35,7 +35,7 @@ from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
 from ankle_ocp.formats.session import Session
 from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis
 from identification import information as info
-from identification.nlp import _shared_indices, bounds, build_solver, pack_parameters
+from identification.nlp import bounds, build_solver, pack_parameters, shared_indices
 from identification.residuals import ESTIMATORS
 
 #: anatomically spread starts (θz, θy, φz, φy) in degrees, right-foot frame; the first is nominal
@@ -427,7 +427,7 @@ class _RestFit:
 
         total, f, status = 0.0, math.nan, ""
         meas = self.corrected()
-        k = len(_shared_index_count(lay))
+        k = len(shared_indices(lay))
         prev = None                            # (spread² used, its estimate) of the previous iteration
         for it in range(self.MAX_ITER):
             p = pack_parameters(np.radians(meas), self.sigma_rad, heel, sigma_p, d_mm, estimator)
@@ -510,10 +510,6 @@ class _RestFit:
                 "note": "reading - true = s_i * offset_g (counts), s_i = +1 for a count >= 0 (entered from below), "
                         "-1 below; coast = 1/2 - offset past the entry edge; (psi, theta)"
                         + ("" if one else ", one pair per combined acquisition, in the order given")}
-
-
-def _shared_index_count(lay):
-    return _shared_indices(lay)
 
 
 def _nearest_on_line(point: np.ndarray, direction: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp import kinematics as kin
-from identification.nlp import NlpLayout, _shared_indices
+from identification.nlp import NlpLayout, shared_indices
 from identification.residuals import data_size, position_residual, rotation_residual, sample_residual_jacobians
 
 
@@ -160,7 +160,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     an error variance in one step rather than by a slow fixed-point iteration.
     """
     n = lay.n
-    s_idx = _shared_indices(lay)
+    s_idx = shared_indices(lay)
     k = len(s_idx)
     Dfull = np.asarray(p[6 * n + 5:]).reshape(n, 21).T
     D = Dfull[: data_size(lay.positions)]

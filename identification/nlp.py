@@ -61,7 +61,7 @@ class NlpLayout:
         return slice(4 + 2 * self.n + 9, 4 + 2 * self.n + 11)
 
 
-def _shared_indices(lay: NlpLayout) -> list[int]:
+def shared_indices(lay: NlpLayout) -> list[int]:
     """Indices in x of the shared unknowns s (axes, then ab, bc, cP with positions)."""
     idx = list(range(4))
     if lay.positions:
@@ -78,7 +78,7 @@ def _structured_hessian(lay: NlpLayout, lam_f: ca.MX, Hss_all: ca.MX, Hsq_all: c
     each Ipopt iteration costs one mapped evaluation of the small per-sample Hessians.
     """
     n = lay.n
-    s_idx = _shared_indices(lay)
+    s_idx = shared_indices(lay)
     k = len(s_idx)
     e_idx = s_idx + (list(range(lay.aux().start, lay.aux().stop)) if lay.positions else [])
     ke = len(e_idx)

@@ -28,7 +28,7 @@ from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
 from ankle_ocp.simulate import simulate_session
-from identification.design import Design, _prior_set, design
+from identification.design import Design, design, prior_set
 from identification.fisher import AxisPrior, joint_information, marginal_information, rest_prior_information
 from identification.fit import identify
 
@@ -65,7 +65,7 @@ def acquired_information(prior: AxisPrior, done_poses_deg: np.ndarray, encoders:
     session's δ is marginalised here, F₀ = [[F₁, 0], [0, P_δ]] with F₁ its axes' information and
     P_δ the prior of the second session's δ, which the design marginalises at the end."""
     enc = encoders or EncoderModel.paper()
-    pts, _ = _prior_set(prior, prior_kind)
+    pts, _ = prior_set(prior, prior_kind)
     P = rest_prior_information(enc)
     out = []
     for pt in pts:
