@@ -167,7 +167,7 @@ def continuous_telemetry(poses: np.ndarray, limits: RigLimits, seed: int, lag_s:
 
 
 def _continuous_trial(job):
-    from hil.continuous import identify_continuous
+    from identification.continuous import identify_continuous
 
     poses, seed = job
     tm, _ = continuous_telemetry(poses, RigLimits(), seed)
@@ -180,7 +180,7 @@ def continuous_mc(poses: np.ndarray, limits: RigLimits, budget_s: float, trials:
     from concurrent.futures import ProcessPoolExecutor
     import os
 
-    from hil.continuous import compensate
+    from identification.continuous import compensate
 
     P = continuous_poses(poses, limits, budget_s)
     tm, true = continuous_telemetry(P, limits, seed0)
