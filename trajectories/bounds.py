@@ -12,9 +12,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import toppra
-import toppra.algorithm as talgo
-import toppra.constraint as tcon
 
 from ankle_ocp.errors import SolverFailure
 from ankle_ocp.limits import RigLimits
@@ -42,6 +39,10 @@ class ToppraProfile:
 
 def toppra_profile(fit: PathFit, limits: RigLimits, speed_cap_dps: float, n_grid: int = 200) -> ToppraProfile:
     """TOPP-RA rest-to-rest profile of the fitted path under velocity and acceleration limits."""
+    import toppra  # local import: toppra loads matplotlib (~0.9 s), which every command would pay at start
+    import toppra.algorithm as talgo  # local import: toppra, as above
+    import toppra.constraint as tcon  # local import: toppra, as above
+
     ss = np.linspace(0.0, 1.0, 101)
     way = fit.eval(ss)
     path = toppra.SplineInterpolator(ss, way)

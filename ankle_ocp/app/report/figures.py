@@ -18,7 +18,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
 AXIS_COLORS = {"ttj": "#c0392b", "stj": "#1f5fa8"}
 AXIS_NAMES = {"ttj": "TTJ (tibiotalar)", "stj": "STJ (subtalar)"}
@@ -156,6 +155,7 @@ def exaggeration(ci95: list[float | None], min_visible_deg: float = 4.0, max_dra
 
 
 def _hull(pts2: np.ndarray) -> np.ndarray:
+    from scipy.spatial import ConvexHull  # local import: scipy.spatial takes ~0.13 s to load, for the report only
     try:
         h = ConvexHull(pts2)
         return pts2[h.vertices]

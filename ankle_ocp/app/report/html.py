@@ -13,7 +13,6 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2 as _chi2
 
 from ankle_ocp import __version__, kinematics as kin
 from ankle_ocp.anatomy import REFERENCES, clinical_angles
@@ -288,7 +287,8 @@ def _fit_section(folder: SessionFolder, model, mdict: dict, session) -> str:
         dof = fit.get("dof")
         pval = None
         if fit.get("chi2") is not None and dof:
-            pval = float(_chi2.sf(float(fit["chi2"]), int(dof)))
+            from scipy.stats import chi2  # local import: scipy.stats takes ~0.35 s to load, for this p-value only
+            pval = float(chi2.sf(float(fit["chi2"]), int(dof)))
         ptxt = f", p = {pval:.2g}" if pval is not None else ""
         if (pval is not None and pval < 0.01) or (pval is None and ratio > 2.0):
             words.append(f"χ²/dof = {ratio:.2f}{ptxt}: more misfit than the encoders' resolution explains (play in the "
