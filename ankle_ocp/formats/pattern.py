@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.csvtext import header_row, number_cell, read_text, split_rows
 
 MAX_PATTERN_AMP_DEG = 35.0
 
@@ -74,27 +75,19 @@ def write_pattern_csv(path: str | Path, poses_deg: np.ndarray, arrival_s: np.nda
 
 
 def read_pattern_csv(path: Path) -> np.ndarray:
-    if not path.exists():
-        raise BadInput("no such file", file=str(path))
-    rows = []
-    with open(path, newline="") as f:
-        reader = csv.reader(line for line in f if line.strip() and not line.lstrip().startswith("#"))
-        header = next(reader, None)
-        if header is None:
-            raise BadInput("empty pattern file", file=str(path))
-        header = [h.strip() for h in header]
-        for c in ("psi_deg", "theta_deg"):
-            if c not in header:
-                raise BadInput(f"missing column {c!r}", file=str(path), where="header")
-        ip, it = header.index("psi_deg"), header.index("theta_deg")
-        for k, r in enumerate(reader, start=2):
-            try:
-                p, t = float(r[ip]), float(r[it])
-            except (ValueError, IndexError):
-                raise BadInput("expected numbers in psi_deg and theta_deg", file=str(path), where=f"row {k}") from None
-            if not (np.isfinite(p) and np.isfinite(t)) or max(abs(p), abs(t)) > MAX_PATTERN_AMP_DEG:
-                raise BadInput(f"pose ({p:g}, {t:g}) deg outside ±{MAX_PATTERN_AMP_DEG:g} deg", file=str(path), where=f"row {k}")
-            rows.append((p, t))
-    if not rows:
-        raise BadInput("no poses in pattern file", file=str(path))
-    return np.array(rows, float)
+    """The (ψ, θ) poses (n, 2) of a pattern CSV (``psi_deg``, ``theta_deg``; other columns ignored)."""
+    src = str(path)
+    _, rows = split_rows(read_text(path, "pattern CSV"))
+    _, header = header_row(rows, ("psi_deg", "theta_deg"), src, "pattern file")
+    ip, it = header.index("psi_deg"), header.index("theta_deg")
+    poses = []
+    for line, r in rows[1:]:
+        if len(r) <= max(ip, it):
+            raise BadInput("expected numbers in psi_deg and theta_deg", file=src, where=f"line {line}")
+        p, t = (number_cell(r[i].strip(), src, f"line {line}, column {c}") for i, c in ((ip, "psi_deg"), (it, "theta_deg")))
+        if max(abs(p), abs(t)) > MAX_PATTERN_AMP_DEG:
+            raise BadInput(f"pose ({p:g}, {t:g}) deg outside ±{MAX_PATTERN_AMP_DEG:g} deg", file=src, where=f"line {line}")
+        poses.append((p, t))
+    if not poses:
+        raise BadInput("no poses in pattern file", file=src)
+    return np.array(poses, float)

@@ -1,4 +1,5 @@
-"""Session CSV (rig → identify): reading with clear errors, and writing.
+"""Session CSV (rig → identify): the reader (with clear errors), the writer, and the typed header
+(:class:`SessionHeader`) of its ``#`` comment lines, parsed once.
 
 Columns (interfaces.md): ``psi_deg, theta_deg, phi_deg`` required; ``px_mm, py_mm, pz_mm`` (heel
 point P in A) and ``t_s`` optional; ``#`` lines are comments. A tired clinician's mistakes are
