@@ -17,13 +17,13 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from dataclasses import dataclass, field, asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ankle_ocp import kinematics as kin
+from ankle_ocp import __version__, kinematics as kin
 from ankle_ocp.errors import BadInput
 
 SCHEMA = "ankle-ocp/model/1"
@@ -228,14 +228,22 @@ DEFAULT_POSITIONS = Positions((0.0, 75.0, 0.0), (0.0, -30.0, 0.0), (0.0, -45.0, 
 DEFAULT_POSITIONS_RIG = DEFAULT_POSITIONS.as_arrays()
 
 
+def rig_axes(axes: tuple[float, float, float, float], side: str) -> tuple[float, float, float, float]:
+    """Anatomical axis angles of ``side`` → the same axes in the rig frame (a left foot mirrors Z)."""
+    m = PatientModel(*axes, side=side)
+    out = []
+    for u in (m.ttj_axis_rig(), m.stj_axis_rig()):
+        z, y = kin.angles_from_axis(np.asarray(u))
+        out += [math.degrees(z), math.degrees(y)]
+    return tuple(out)  # type: ignore[return-value]
+
+
 def today() -> str:
     return _dt.date.today().isoformat()
 
 
 def record_metadata(patient_id: str | None = None, rig_id: str | None = None) -> dict[str, str]:
     """Provenance stored in every model file: pseudonymous patient id, date, rig, software version."""
-    from ankle_ocp import __version__
-
     return {"patient_id": patient_id or "anonymous", "date": today(), "rig_id": rig_id or "unknown",
             "software_version": f"ankle-ocp {__version__}"}
 

@@ -29,14 +29,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ankle_ocp import kinematics as kin
+from ankle_ocp.chain import initial_joint_angles
+from ankle_ocp.encoders import EDGE_SPREAD_FLOOR_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
-from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis)
-from hil.encoders import EncoderModel
-from hil.twin import ChainError, ClosedChain
+from ankle_ocp.formats.session import Session
+from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis
 from identification import information as info
-from identification.nlp import bounds, build_solver, pack_parameters
+from identification.nlp import bounds, build_solver, pack_parameters, shared_indices
 from identification.residuals import ESTIMATORS
-from identification.session import Session
 
 #: anatomically spread starts (θz, θy, φz, φy) in degrees, right-foot frame; the first is nominal
 STARTS_DEG = (
@@ -107,22 +107,6 @@ def check_excitation(session: Session, encoders: EncoderModel) -> None:
                          f"separate the two ankle axes; vary both gimbals (e.g. --pattern paper or grid:15:5)")
 
 
-def _initial_joint_angles(ax_rig: np.ndarray, meas_deg: np.ndarray) -> np.ndarray:
-    T, S = kin.axis_from_angles(ax_rig[0], ax_rig[1]), kin.axis_from_angles(ax_rig[2], ax_rig[3])
-    q = np.zeros((len(meas_deg), 2))
-    try:
-        chain = ClosedChain(T, S)
-    except ChainError:
-        return q
-    for i, (psi, theta) in enumerate(meas_deg[:, :2]):
-        try:
-            pose = chain.solve(psi, theta)
-            q[i] = np.radians([pose.alpha_deg, pose.beta_deg])
-        except ChainError:
-            chain.reset()
-    return np.clip(q, -1.5, 1.5)
-
-
 def _initial_lengths(x_ax: np.ndarray, heel: np.ndarray) -> np.ndarray:
     """Start for ab, bc, cP: a vertical chain above the mean heel point (about the paper's 75 mm)."""
     P0 = heel.mean(axis=0)
@@ -146,7 +130,7 @@ def _solve_once(session_meas: np.ndarray, heel: np.ndarray | None, sigma_rad: np
 
 
 def _x0(ax_rig: np.ndarray, meas_deg: np.ndarray, heel: np.ndarray | None) -> np.ndarray:
-    q = _initial_joint_angles(ax_rig, meas_deg)
+    q = initial_joint_angles(ax_rig, meas_deg)
     parts = [ax_rig, q.reshape(-1)]
     if heel is not None:
         L = _initial_lengths(ax_rig, heel)
@@ -364,7 +348,6 @@ class _RestFit:
     TOL_SPREAD = 1e-2
 
     def __init__(self, enc: EncoderModel, raw_deg: np.ndarray, side: str = "right", group: np.ndarray | None = None):
-        from hil.encoders import EDGE_SPREAD_START_COUNTS
 
         self.enc, self.raw, self.side = enc, raw_deg, side
         self.step = enc.gimbal_step_deg
@@ -416,7 +399,7 @@ class _RestFit:
 
         With d_g = (v + e_g)/σ_g² the ratio of the true to the assumed error variance of gimbal g
         (v the spread variance sought, e_g the rest of its error variance, σ_g² what the fit used),
-        ``E[Σ r_g²] = Σ_g a_g·d_g + b`` (:func:`identification.information._residual_expectation`:
+        ``E[Σ r_g²] = Σ_g a_g·d_g + b`` (:func:`identification.information.residual_expectation`:
         a_g what gimbal g's errors leave in the gimbal residuals, b the platform's, the heel's and
         the prior's share), which is linear in v. Returns v in counts², unfloored: negative when
         the residuals are smaller than the other errors alone explain."""
@@ -441,11 +424,10 @@ class _RestFit:
         return v * to_counts2
 
     def refine(self, x, heel, sigma_p, d_mm, estimator, lay):
-        from hil.encoders import EDGE_SPREAD_FLOOR_COUNTS
 
         total, f, status = 0.0, math.nan, ""
         meas = self.corrected()
-        k = len(_shared_index_count(lay))
+        k = len(shared_indices(lay))
         prev = None                            # (spread² used, its estimate) of the previous iteration
         for it in range(self.MAX_ITER):
             p = pack_parameters(np.radians(meas), self.sigma_rad, heel, sigma_p, d_mm, estimator)
@@ -528,12 +510,6 @@ class _RestFit:
                 "note": "reading - true = s_i * offset_g (counts), s_i = +1 for a count >= 0 (entered from below), "
                         "-1 below; coast = 1/2 - offset past the entry edge; (psi, theta)"
                         + ("" if one else ", one pair per combined acquisition, in the order given")}
-
-
-def _shared_index_count(lay):
-    from identification.nlp import _shared_indices
-
-    return _shared_indices(lay)
 
 
 def _nearest_on_line(point: np.ndarray, direction: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from ankle_ocp import kinematics as kin
 from identification.residuals import sample_gradient, sample_hessian, sample_objective, whitening
 
 #: weight of the chain-length regulariser (objective units are ½χ², lengths in mm)
@@ -60,7 +61,7 @@ class NlpLayout:
         return slice(4 + 2 * self.n + 9, 4 + 2 * self.n + 11)
 
 
-def _shared_indices(lay: NlpLayout) -> list[int]:
+def shared_indices(lay: NlpLayout) -> list[int]:
     """Indices in x of the shared unknowns s (axes, then ab, bc, cP with positions)."""
     idx = list(range(4))
     if lay.positions:
@@ -77,7 +78,7 @@ def _structured_hessian(lay: NlpLayout, lam_f: ca.MX, Hss_all: ca.MX, Hsq_all: c
     each Ipopt iteration costs one mapped evaluation of the small per-sample Hessians.
     """
     n = lay.n
-    s_idx = _shared_indices(lay)
+    s_idx = shared_indices(lay)
     k = len(s_idx)
     e_idx = s_idx + (list(range(lay.aux().start, lay.aux().stop)) if lay.positions else [])
     ke = len(e_idx)
@@ -190,8 +191,6 @@ def pack_parameters(meas_rad: np.ndarray, sigma_rad: np.ndarray, heel_mm: np.nda
                     sigma_p_mm: float, d_mm: float, estimator: str = "ml") -> np.ndarray:
     """Parameter vector: raw data first (``[meas (3n), σ (3), P (3n), σ_P, d]``), then each
     sample's precomputed data ``[vec R_P, vec W, P]`` (see :mod:`identification.residuals`)."""
-    from ankle_ocp import kinematics as kin
-
     n = meas_rad.shape[0]
     P = heel_mm if heel_mm is not None else np.zeros((n, 3))
     Rp = np.array([kin.platform_rotation(*m) for m in meas_rad])  # (n, 3, 3)

@@ -7,9 +7,9 @@ import re
 
 import pytest
 
-from ankle_ocp.report import build_report
-from ankle_ocp.session_folder import SessionFolder
-from ankle_ocp.workflow import Reporter, stage_plan, stage_protocol
+from ankle_ocp.app.report import build_report
+from ankle_ocp.app.session_folder import SessionFolder
+from ankle_ocp.app.workflow import Reporter, stage_plan, stage_protocol
 from tests.conftest import run_cli
 
 
@@ -19,7 +19,7 @@ def folder(tmp_path_factory):
     import contextlib
 
     d = tmp_path_factory.mktemp("records")
-    from ankle_ocp.cli import main
+    from ankle_ocp.app.cli import main
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["simulate", "--axes", "14,72,35,28", "--side", "left", "--out", str(d / "session.csv")]) == 0
         assert main(["identify", str(d / "session.csv"), "--side", "left", "--patient-id", "P-0042",
@@ -73,7 +73,8 @@ def test_plan_stage_warns_when_the_model_is_for_another_foot_or_rig(folder, tmp_
     shutil.copy(folder / "model.json", tmp_path / "model.json")
     sf = SessionFolder(tmp_path)
     rep, buf = _reporter()
-    from trajectories.protocol import Exercise, Protocol, Rom
+    from ankle_ocp.rom import Rom
+    from trajectories.protocol import Exercise, Protocol
     proto = Protocol(0.0, Rom(20, 50, 35, 15), (Exercise("dfpf", 1, reps=1, max_speed_dps=20, df_deg=5, pf_deg=5),), "t")
     stage_protocol(sf, rep, short=True, protocol=proto)
     stage_plan(sf, rep, side="right", rig_id="rig-B")
@@ -95,7 +96,7 @@ def test_identify_does_not_overwrite_a_record(folder, capsys):
 
 def test_run_warns_for_the_other_foot(tmp_path, capsys):
     """`run --side` with a model identified for the other foot warns before moving."""
-    from ankle_ocp.cli import main
+    from ankle_ocp.app.cli import main
     from ankle_ocp.model import PatientModel
 
     model = tmp_path / "m.json"

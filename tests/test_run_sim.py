@@ -10,12 +10,13 @@ import pytest
 
 from ankle_ocp.model import PatientModel
 from hil.executor import RunAborted, run_plan
-from hil.rig import (FAULT_ESTOP, FAULT_STALL_PSI, FAULT_STOP_BUTTON, FAULT_WATCHDOG, RigError, RigRefused)
-from hil.runlog import REQUIRED_COLUMNS, platform_quaternions, read_run_log, swing_twist
+from ankle_ocp.faults import FAULT_ESTOP, FAULT_STALL_PSI, FAULT_STOP_BUTTON, FAULT_WATCHDOG
+from hil.base import RigError, RigRefused
+from ankle_ocp.formats.runlog import REQUIRED_COLUMNS, platform_quaternions, read_run_log, swing_twist
 from hil.sim_rig import SimRig
 from tests.conftest import run_cli
-from trajectories.limits import RigLimits
-from trajectories.planfile import read_plan, summary_path, write_plan, write_summary
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
 
 AXES = (10.0, 79.0, 42.0, 22.0)
 
@@ -180,16 +181,15 @@ def test_realtime_sim_runs_on_the_wall_clock(tmp_path):
     """A 1.5 s hand-made plan on the real-time twin (background thread)."""
     import time
 
-    from trajectories.moves import GimbalState, move_to
-    from trajectories.planfile import PlanData
+    from ankle_ocp.moves import GimbalState, move_to
+    from ankle_ocp.formats.plan import Plan
 
     limits = RigLimits()
     a = move_to(GimbalState.at_rest([0, 0]), GimbalState.at_rest([6, -4]), limits).pos
     b = move_to(GimbalState.at_rest([6, -4]), GimbalState.at_rest([0, 0]), limits).pos
     g = np.vstack([[[0, 0]] * 3, a, b[1:], [[0, 0]] * 3])
     n = len(g)
-    plan = PlanData(np.arange(n) * 0.01, g[:, 0], g[:, 1], np.zeros(n), np.zeros(n), np.zeros(n),
-                    ["rest"] * n, 0.01)
+    plan = Plan(np.arange(n) * 0.01, np.column_stack([g, np.zeros(n)]), np.zeros((n, 2)), ["rest"] * n, 0.01)
     rig = SimRig(sim_axes=AXES, realtime=True)
     t0 = time.monotonic()
     rep = run_plan(rig, plan, limits, tmp_path / "log.csv", echo=None)
@@ -270,9 +270,9 @@ def test_motor_dynamics_and_encoder_quantisation():
     assert tm.psi_deg == pytest.approx(20.0, abs=0.25) and tm.theta_deg == pytest.approx(-10.0, abs=0.25)
     assert (tm.psi_deg / 0.25).is_integer() and (tm.phi_deg / (360 / 4096)) == pytest.approx(round(tm.phi_deg / (360 / 4096)))
     tr = rig.truth()
-    from hil.twin import ClosedChain
+    from ankle_ocp.chain import ChainModel, solve_path
     m = PatientModel(*AXES)
-    phi = ClosedChain(m.ttj_axis_rig(), m.stj_axis_rig()).solve(tr["psi"], tr["theta"]).phi_deg
+    phi = solve_path(ChainModel.from_patient(m, with_positions=False), [tr["psi"]], [tr["theta"]])[0].phi_deg
     assert tm.phi_deg == pytest.approx(phi, abs=360 / 4096)
 
 
@@ -282,7 +282,8 @@ def test_backlash_shows_as_lost_motion():
     rig.send_setpoint(0.3, 0.0, 0.1)
     rig.advance(1.0)
     assert rig.telemetry().psi_deg == pytest.approx(0.25, abs=0.26)   # the gimbal follows its encoder
-    assert abs(rig._ax[0].th / 548 - rig._ax[0].q) <= math.radians(0.5) + 1e-9
+    tr = rig.truth()
+    assert abs(tr["motor_psi"] - tr["psi"]) <= 0.5 + 1e-7
 
 
 # ---- bad input: exit 2, nothing moved ------------------------------------------------------------

@@ -11,16 +11,12 @@ import json
 import pytest
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from ankle_ocp.session_folder import FILES, SessionFolder
-from ankle_ocp.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, rig_axes, run_demo
+from ankle_ocp.app.session_folder import FILES, SessionFolder
+from ankle_ocp.model import rig_axes
+from ankle_ocp.app.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, run_demo
 from tests.conftest import run_cli
-from trajectories.protocol import Exercise, Protocol, Rom
-
-
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo") / "session"
-    return run_demo(out, rig="sim", short=True, quiet=True)
+from ankle_ocp.rom import Rom
+from trajectories.protocol import Exercise, Protocol
 
 
 def test_sim_workflow_writes_every_stage(demo):
@@ -30,7 +26,6 @@ def test_sim_workflow_writes_every_stage(demo):
     assert all(s["present"] for s in sf.stages())
     assert demo.run.completed and demo.run.fault == 0
     assert demo.short_protocol
-    assert demo.wall_s > 0          # its size is a benchmark figure (README), not a timed test
 
 
 def test_sim_workflow_identifies_the_hidden_axes(demo):
@@ -125,8 +120,8 @@ def test_a_fault_during_the_run_is_logged_and_reported(demo, tmp_path):
 
     from hil.executor import RunAborted
     from hil.sim_rig import SimRig
-    from ankle_ocp.report import build_report
-    from ankle_ocp.workflow import Reporter, stage_run
+    from ankle_ocp.app.report import build_report
+    from ankle_ocp.app.workflow import Reporter, stage_run
 
     shutil.copytree(demo.folder.root, tmp_path / "f")
     sf = SessionFolder(tmp_path / "f")

@@ -21,15 +21,17 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from ankle_ocp import checks
 from ankle_ocp.errors import BadInput, SolverFailure
+from ankle_ocp.formats.plan import Plan
+from ankle_ocp.limits import GIMBALS, RigLimits
 from ankle_ocp.model import PatientModel
-from trajectories import checks
+from ankle_ocp.rom import Rom
 from trajectories.bounds import toppra_profile
-from trajectories.limits import GIMBALS, RigLimits
 from trajectories.ocp import DEFAULT_N, solve_stroke
 from trajectories.paced import RepSpec, minimum_period, solve_rep
 from trajectories.paths import GimbalMap, LinePath, LoopPath, Path, fit_path
@@ -56,26 +58,6 @@ class Stroke:
     def reversed(self) -> "Stroke":
         return Stroke(self.path.reversed(), self.joint[::-1].copy(), self.gimbal[::-1].copy(), self.duration,
                       self.toppra_s, self.ocp_s, 0)
-
-
-@dataclass
-class Plan:
-    """A sampled therapy plan (interfaces.md "Plan CSV") plus its summary."""
-
-    t: np.ndarray
-    gimbal: np.ndarray   #: (n, 3) ψ, θ, φ
-    joint: np.ndarray    #: (n, 2) α, β
-    segment: list[str]
-    limits: RigLimits
-    summary: dict = field(default_factory=dict)
-
-    @property
-    def dt(self) -> float:
-        return self.limits.dt
-
-    @property
-    def duration(self) -> float:
-        return float(self.t[-1])
 
 
 class _Builder:
@@ -294,20 +276,19 @@ def plan_protocol(model: PatientModel, protocol: Protocol, limits: RigLimits | N
     b.hold(n_pad, "rest")
     joint, gim = b.arrays()
     t = np.arange(len(joint)) * limits.dt
-    plan = Plan(t, gim, joint, b.labels, limits)
+    plan = Plan(t, gim, joint, b.labels, limits.dt, limits=limits)
     plan.summary = summarize(plan, planner, protocol, exercises, time.perf_counter() - t0)
     return plan
 
 
 def plan_exercise(model: PatientModel, exercise: Exercise, limits: RigLimits | None = None, rest_s: float = 0.0) -> Plan:
     """Plan a single exercise (convenience for benchmarks and tests)."""
-    from trajectories.protocol import Rom
     rom = Rom(max(exercise.df_deg, 1), max(exercise.pf_deg, 1), max(exercise.inv_deg, 1), max(exercise.ev_deg, 1))
     return plan_protocol(model, Protocol(rest_s, rom, (exercise,), "exercise"), limits)
 
 
 def summarize(plan: Plan, planner: Planner, protocol: Protocol, exercises: list[dict], plan_time_s: float) -> dict:
-    L = plan.limits
+    L = planner.limits
     dt = L.dt
     caps = {e.label: e.max_speed_dps for e in protocol.exercises}
     by_label = {e.label: e for e in protocol.exercises}

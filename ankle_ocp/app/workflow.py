@@ -1,6 +1,6 @@
 """The whole clinical workflow in one session folder: acquire → identify → plan → run → report.
 
-Each stage reads what the previous stages left in the folder (:mod:`ankle_ocp.session_folder`) and
+Each stage reads what the previous stages left in the folder (:mod:`ankle_ocp.app.session_folder`) and
 writes its own file there, exactly as the separate commands would (``ankle-ocp acquire``,
 ``identify``, ``plan``, ``run``, ``report``), so a session can be continued or redone one stage at a
 time. :func:`run_demo` strings them together for a synthetic patient on the simulated rig (or the
@@ -19,8 +19,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from ankle_ocp.errors import BadInput
-from ankle_ocp.session_folder import FILES, SessionFolder
+from rich.console import Console
+
+from ankle_ocp.app.cliutil import Progress
+from ankle_ocp.app.report import write_report
+from ankle_ocp.app.session_folder import FILES, SessionFolder
+from ankle_ocp.errors import AnkleOcpError, BadInput
+from ankle_ocp.formats.pattern import parse_pattern
+from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
+from ankle_ocp.formats.session import CONTINUOUS, read_session
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel, axis_angle_between_deg, check_compatibility, record_metadata
+from hil import rig as rigs
+from hil.acquire import acquire
+from hil.continuous import acquire_continuous
+from hil.emulator_rig import build_emulator
+from hil.executor import run_plan
+from identification.continuous import identify_session
+from identification.fit import identify
+from identification.report_text import summary
+from trajectories.planner import plan_protocol
+from trajectories.protocol import DEFAULT_PROTOCOL, END_KEYS, Protocol
 
 #: the synthetic demo patient: deliberately not the textbook axes (TTJ tilted and externally
 #: rotated, STJ flatter and more medially deviated than average)
@@ -45,7 +64,6 @@ class Reporter:
         self.times: list[tuple[str, float]] = []
         self.console = console
         if self.console is None and not quiet:
-            from rich.console import Console
             self.console = Console(highlight=False)
 
     def print(self, text: str = "", style: str | None = None) -> None:
@@ -68,28 +86,9 @@ class Reporter:
             yield lambda done, tot=None: None
             self.times.append((title, time.perf_counter() - t0))
             return
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
-                                   TimeElapsedColumn)
-        cols = [SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(bar_width=36)]
-        cols += [MofNCompleteColumn()] if unit == "samples" else [TextColumn("{task.fields[detail]}")]
-        cols += [TimeElapsedColumn()]
-        with Progress(*cols, console=self.console, transient=False) as prog:
-            task = prog.add_task(title, total=total, detail="")
-
-            def update(done: float, tot: float | None = None) -> None:
-                kw: dict[str, Any] = {"completed": done}
-                if tot is not None:
-                    kw["total"] = tot
-                if unit == "s":
-                    kw["detail"] = f"{done:6.1f}/{(tot if tot is not None else (prog.tasks[0].total or 0)):.1f} s"
-                prog.update(task, **kw)
-
-            yield update
-            t = prog.tasks[0]
-            if t.total is None:
-                prog.update(task, total=1, completed=1)
-            else:
-                prog.update(task, completed=t.total)
+        with Progress(title, total, console=self.console, unit=unit) as bar:
+            yield bar.update
+            bar.finish()
         self.times.append((title, time.perf_counter() - t0))
 
 
@@ -117,48 +116,14 @@ def prepare_folder(out: str | Path, force: bool) -> SessionFolder:
 
 
 # --------------------------------------------------------------------------------------------
-# Rigs
-# --------------------------------------------------------------------------------------------
-def rig_axes(axes: tuple[float, float, float, float], side: str) -> tuple[float, float, float, float]:
-    """Anatomical axis angles of ``side`` → the same axes in the rig frame (a left foot mirrors Z)."""
-    import numpy as np
-
-    from ankle_ocp import kinematics as kin
-    from ankle_ocp.model import PatientModel
-
-    m = PatientModel(*axes, side=side)
-    out = []
-    for u in (m.ttj_axis_rig(), m.stj_axis_rig()):
-        z, y = kin.angles_from_axis(np.asarray(u))
-        out += [math.degrees(z), math.degrees(y)]
-    return tuple(out)  # type: ignore[return-value]
-
-
-def make_rig(spec: str, axes: tuple[float, float, float, float], side: str, *, realtime: bool = False):
-    """A fresh (unconnected) rig with the hidden patient: ``sim`` or ``emulator``."""
-    if spec == "sim":
-        from hil.sim_rig import SimRig
-        return SimRig(sim_axes=axes, side=side, realtime=realtime)
-    if spec == "emulator":
-        from hil.emulator_rig import EmulatorRig
-        return EmulatorRig(sim_axes=rig_axes(axes, side))  # the emulator's patient is given in the rig frame
-    raise BadInput(f"expected sim or emulator, got {spec!r}", where="--rig")
-
-
-# --------------------------------------------------------------------------------------------
 # Stages
 # --------------------------------------------------------------------------------------------
 def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, comments: list[str] | None = None,
                   rig_id: str | None = None, continuous_s: float | None = None):
     """Stop-and-go acquisition of ``pattern``, or with ``continuous_s`` the pattern swept for that
     long with every telemetry row recorded (``acquire --continuous --duration-s``)."""
-    from hil.acquire import acquire
-    from hil.patterns import parse_pattern
-
     poses = parse_pattern(pattern)
     if continuous_s is not None:
-        from hil.continuous import acquire_continuous
-
         with rep.step("Acquisition (continuous)", total=continuous_s, unit="s") as update:
             session = acquire_continuous(rig, poses, folder.path("session"), duration_s=continuous_s, rig_id=rig_id,
                                          comments=comments or [], pattern_name=pattern,
@@ -175,19 +140,10 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
 
 def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_id: str | None,
                    rig_id: str | None = None):
-    from ankle_ocp.model import record_metadata
-    from identification.fit import identify
-    from identification.report_text import summary
-    from identification.session import read_session
-
-    from ankle_ocp.session_folder import parse_comments
-
-    from identification.continuous import CONTINUOUS, acquisition_mode, identify_session
-
     session = read_session(folder.path("session"))
-    rid = rig_id or parse_comments(session.comments).get("rig_id")
+    rid = rig_id or session.header.fields.get("rig_id")
     with rep.step("Identification") as _:
-        if acquisition_mode(session.comments) == CONTINUOUS:   # lag estimated and compensated, every row
+        if session.header.acquisition == CONTINUOUS:   # lag estimated and compensated, every row
             result = identify_session(session, side=side)
         else:
             result = identify(session, side=side)
@@ -204,7 +160,6 @@ def protocol_text(protocol, header: list[str]) -> str:
     lines = [f"# {h}" for h in header]
     lines.append(f"rest_s = {protocol.rest_s:g}")
     lines += ["", "[rom_deg]"] + [f"{k} = {getattr(protocol.rom, k):g}" for k in ("df", "pf", "inv", "ev")]
-    from trajectories.protocol import END_KEYS
     for e in protocol.exercises:
         lines += ["", "[[exercise]]", f'kind = "{e.kind}"']
         lines += [f"{k} = {getattr(e, k):g}" for k in END_KEYS[e.kind]]
@@ -222,8 +177,6 @@ def shortened(protocol):
 
 
 def stage_protocol(folder: SessionFolder, rep: Reporter, *, short: bool, protocol=None):
-    from trajectories.protocol import DEFAULT_PROTOCOL, Protocol
-
     default = Protocol.load(None)
     if protocol is not None:
         text = protocol_text(protocol, ["Protocol given to the workflow (not the default)."])
@@ -244,8 +197,6 @@ def stage_protocol(folder: SessionFolder, rep: Reporter, *, short: bool, protoco
 
 
 def _check_model(model, rep: Reporter, side: str | None, rig_id: str | None, stage: str) -> list[str]:
-    from ankle_ocp.model import check_compatibility
-
     warnings = check_compatibility(model, side=side, rig_id=rig_id)
     for w in warnings:
         rep.warn(f"{stage}: {w}")
@@ -253,12 +204,6 @@ def _check_model(model, rep: Reporter, side: str | None, rig_id: str | None, sta
 
 
 def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None, rig_id: str | None = None):
-    from ankle_ocp.model import PatientModel
-    from trajectories.limits import RigLimits
-    from trajectories.planfile import summary_path, write_plan, write_summary
-    from trajectories.planner import plan_protocol
-    from trajectories.protocol import Protocol
-
     model = PatientModel.load(folder.path("model"))
     _check_model(model, rep, side, rig_id, "plan")
     protocol = Protocol.load(folder.path("protocol"))
@@ -279,11 +224,6 @@ def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None,
 
 def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = None, rig_id: str | None = None,
               comments: list[str] | None = None):
-    from ankle_ocp.model import PatientModel
-    from hil.executor import run_plan
-    from trajectories.limits import RigLimits
-    from trajectories.planfile import read_plan
-
     model = PatientModel.load(folder.path("model"))
     _check_model(model, rep, side, rig_id, "run")
     limits = RigLimits()
@@ -303,8 +243,6 @@ def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = N
 
 
 def stage_report(folder: SessionFolder, rep: Reporter, out: str | Path | None = None, force: bool = True) -> Path:
-    from ankle_ocp.report import write_report
-
     with rep.step("Report"):
         path = write_report(folder.root, out, force=force)
     rep.print(f"  -> {path} ({path.stat().st_size / 1e6:.1f} MB, self-contained: open it in any browser, offline)")
@@ -338,8 +276,6 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
     uses the shortened protocol so the demo stays within two minutes; ``protocol`` (a
     :class:`~trajectories.protocol.Protocol`) replaces the default one altogether.
     """
-    from ankle_ocp.model import axis_angle_between_deg, PatientModel
-
     t_start = time.perf_counter()
     rep = Reporter(quiet=quiet)
     if rig not in ("sim", "emulator"):
@@ -363,12 +299,12 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
                     f"sim_axes: {','.join(f'{a:g}' for a in axes)} (hidden demo patient, anatomical angles)"]
 
     if rig == "emulator":
-        from hil.emulator_rig import build_emulator
         with rep.step("Building firmware + emulator (once)"):
             build_emulator()
 
+    rig_kw = {"realtime": realtime} if rig == "sim" else {}
     rep.rule("1. Acquisition")
-    stage_acquire(folder, make_rig(rig, axes, side, realtime=realtime), pattern, rep, comments=sim_comments, rig_id=rig_id,
+    stage_acquire(folder, rigs.open_rig(rig, axes, side=side, **rig_kw), pattern, rep, comments=sim_comments, rig_id=rig_id,
                   continuous_s=continuous_s)
 
     rep.rule("2. Identification")
@@ -387,10 +323,9 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
     run_error = None
     run = None
     try:
-        run = stage_run(folder, make_rig(rig, axes, side, realtime=realtime), rep, side=side, rig_id=rig_id,
+        run = stage_run(folder, rigs.open_rig(rig, axes, side=side, **rig_kw), rep, side=side, rig_id=rig_id,
                         comments=sim_comments)
     except Exception as exc:  # still write the report (it shows the faults), then fail
-        from ankle_ocp.errors import AnkleOcpError
         if not isinstance(exc, AnkleOcpError):
             raise
         run_error = exc

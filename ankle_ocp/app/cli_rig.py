@@ -15,17 +15,16 @@ import json
 import sys
 from pathlib import Path
 
-from ankle_ocp.cliutil import non_negative, output_path, parse_axes, positive
+from ankle_ocp.app.cliutil import Progress, non_negative, output_path, parse_axes, positive
 from ankle_ocp.errors import BadInput
-
-SIM_SPECS = ("sim", "emulator")
-
-
-def make_rig(spec: str, sim_axes, **kwargs):
-    """Open (not connect) the rig for ``--rig``; tests replace this to inject faults."""
-    from hil.rig import open_rig
-    return open_rig(spec, sim_axes=sim_axes, **kwargs)
-
+from ankle_ocp.formats.pattern import parse_pattern
+from ankle_ocp.formats.plan import read_plan, summary_path
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel, check_compatibility
+from hil import rig as rigs
+from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
+from hil.continuous import acquire_continuous, fill_sweep
+from hil.executor import run_plan
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", required=True, metavar="sim|emulator|SERIAL_PORT",
@@ -97,7 +96,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
     axes = parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None
     kw: dict = {}
-    if args.rig in SIM_SPECS:
+    if args.rig in rigs.SIM_SPECS:
         kw["backlash_deg"] = args.backlash_deg
         if args.rig == "sim":
             kw["realtime"] = not args.sim_fast
@@ -119,9 +118,6 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
 
 
 def _find_model(plan_path: Path, explicit: str | None):
-    from ankle_ocp.model import PatientModel
-    from trajectories.planfile import summary_path
-
     if explicit is not None:
         return PatientModel.load(explicit), explicit
     sp = summary_path(plan_path)
@@ -142,50 +138,7 @@ def _find_model(plan_path: Path, explicit: str | None):
     return None, None
 
 
-class _Progress:
-    """A rich progress bar on stderr (only for work longer than a second)."""
-
-    def __init__(self, total: float, label: str, enabled: bool):
-        self._p = None
-        if not enabled:
-            return
-        try:
-            from rich.console import Console
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-        except ImportError:  # pragma: no cover
-            return
-        self._p = Progress(TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                           TimeRemainingColumn(), console=Console(file=sys.stderr), transient=True)
-        self._task = self._p.add_task(label, total=total)
-
-    def __enter__(self):
-        if self._p is not None:
-            self._p.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def close(self) -> None:
-        if self._p is not None:
-            self._p.stop()
-            self._p = None
-
-    def echo(self, line: str) -> None:
-        """Print below the bar: the bar goes away first (end-of-run summaries)."""
-        self.close()
-        print(line)
-
-    def update(self, done: float, total: float | None = None) -> None:
-        if self._p is not None:
-            self._p.update(self._task, completed=done)
-
-
 def run_cmd(args: argparse.Namespace) -> int:
-    from hil.executor import run_plan
-    from trajectories.limits import RigLimits
-    from trajectories.planfile import read_plan
-
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
     plan_path = Path(args.plan)
@@ -195,15 +148,13 @@ def run_cmd(args: argparse.Namespace) -> int:
         raise BadInput("the log would overwrite the plan", file=str(log_path), where="--log")
     model, model_src = _find_model(plan_path, args.model)
     if model is not None:
-        from ankle_ocp.model import check_compatibility
-
         for warning in check_compatibility(model, side=args.side, rig_id=args.rig_id):
             print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)
     comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
-    if args.rig in SIM_SPECS:
+    if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
-    rig = make_rig(args.rig, axes, **kw)
-    with _Progress(plan.duration, "run", plan.duration > 1.0) as bar:
+    rig = rigs.open_rig(args.rig, axes, **kw)
+    with Progress("run", plan.duration, enabled=plan.duration > 1.0) as bar:
         run_plan(rig, plan, limits, log_path, model=model, tracking_limit_deg=args.tracking_limit_deg,
                  zero=not args.no_zero, comments=comments, progress=lambda d, t: bar.update(d),
                  echo=bar.echo, plan_source=str(plan_path))
@@ -213,10 +164,6 @@ def run_cmd(args: argparse.Namespace) -> int:
 
 
 def acquire_cmd(args: argparse.Namespace) -> int:
-    from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
-    from hil.patterns import parse_pattern
-    from trajectories.limits import RigLimits
-
     if args.continuous:
         for opt, given in (("--settle-ms", args.settle_ms is not None), ("--approach", args.approach is not None)):
             if given:
@@ -228,24 +175,20 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     limits = RigLimits.load(args.rig_config)
     pattern = check_pattern(parse_pattern(args.pattern), limits)
     if args.continuous and args.duration_s is not None:
-        from hil.continuous import fill_sweep
-
         fill_sweep(pattern, limits, args.duration_s)        # refuse a budget too short before anything moves
     out = output_path(args.out, args.force, default_name="session.csv")
     comments = []
-    if args.rig in SIM_SPECS:
+    if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
                         + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else ""))
-    rig = make_rig(args.rig, axes, **kw)
+    rig = rigs.open_rig(args.rig, axes, **kw)
     if args.continuous:
-        from hil.continuous import acquire_continuous
-
-        with _Progress(1.0, "acquire", True) as bar:
+        with Progress("acquire", 1.0) as bar:
             acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=not args.no_zero,
                                rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
                                progress=lambda d, t: bar.update(d / t if t > 0 else 1.0), echo=bar.echo)
         return 0
-    with _Progress(len(pattern), "acquire", True) as bar:
+    with Progress("acquire", len(pattern)) as bar:
         acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms or DEFAULT_SETTLE_MS,
                 zero=not args.no_zero, rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
                 approach=args.approach or DEFAULT_APPROACH, progress=lambda i, n: bar.update(i), echo=bar.echo)

@@ -1,0 +1,124 @@
+"""One folder per patient session: every stage's files side by side, read with clear errors.
+
+Layout (fixed names, so ``ankle-ocp report FOLDER`` finds everything)::
+
+    session.csv          acquisition  (rig → identify)        interfaces.md "Session CSV"
+    model.json           identification (identify → plan)      interfaces.md "Model JSON"
+    protocol.toml        therapy design (→ plan)               interfaces.md "Protocol TOML"
+    plan.csv             plan (plan → run)                     interfaces.md "Plan CSV"
+    plan.summary.json    the planner's summary, beside the plan
+    run_log.csv          execution (run → analysis)            interfaces.md "Run log CSV"
+    report.html          ankle-ocp report
+
+Any file may be missing (a stage not run yet); :meth:`SessionFolder.stages` says which. The
+``load_*`` methods return ``None`` for a missing file and raise
+:class:`~ankle_ocp.errors.BadInput` naming the file (and row/field) for a malformed one.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.plan import read_plan
+from ankle_ocp.formats.runlog import RunLog, read_run_log
+from ankle_ocp.formats.session import read_session
+from ankle_ocp.model import PatientModel
+from trajectories.protocol import Protocol
+
+FILES = {
+    "session": "session.csv",
+    "model": "model.json",
+    "protocol": "protocol.toml",
+    "plan": "plan.csv",
+    "plan_summary": "plan.summary.json",
+    "run_log": "run_log.csv",
+    "report": "report.html",
+}
+
+#: (stage title, file key, command that produces it)
+STAGES = (
+    ("Acquisition", "session", "ankle-ocp acquire --rig ... --out session.csv"),
+    ("Identification", "model", "ankle-ocp identify session.csv --out model.json"),
+    ("Protocol", "protocol", "copy or write protocol.toml (default: trajectories/default_protocol.toml)"),
+    ("Plan", "plan", "ankle-ocp plan model.json --protocol protocol.toml --out plan.csv"),
+    ("Run", "run_log", "ankle-ocp run plan.csv --rig ... --log run_log.csv"),
+)
+
+class SessionFolder:
+    """The files of one session (see module docstring)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def path(self, key: str) -> Path:
+        return self.root / FILES[key]
+
+    def has(self, key: str) -> bool:
+        return self.path(key).is_file()
+
+    def check_folder(self) -> None:
+        if not self.root.exists():
+            raise BadInput("no such folder", file=str(self.root))
+        if not self.root.is_dir():
+            raise BadInput("is not a folder (expected a session folder with session.csv, model.json, ...)",
+                           file=str(self.root))
+
+    def stages(self) -> list[dict[str, Any]]:
+        return [{"stage": title, "key": key, "file": FILES[key], "present": self.has(key), "how": how}
+                for title, key, how in STAGES]
+
+    def known_files(self) -> list[Path]:
+        """Files of ours present in the folder (what ``--force`` may replace)."""
+        return [self.path(k) for k in FILES if self.path(k).exists()]
+
+    # --- loaders: None when missing, BadInput naming the file when malformed ---------------
+    def load_session(self):
+        if not self.has("session"):
+            return None
+        return read_session(self.path("session"))
+
+    def load_model(self):
+        if not self.has("model"):
+            return None
+        return PatientModel.load(self.path("model"))
+
+    def load_model_dict(self) -> dict | None:
+        if not self.has("model"):
+            return None
+        return _read_json(self.path("model"))
+
+    def load_protocol(self):
+        if not self.has("protocol"):
+            return None
+        return Protocol.load(self.path("protocol"))
+
+    def load_plan(self):
+        if not self.has("plan"):
+            return None
+        return read_plan(self.path("plan"))
+
+    def load_plan_summary(self) -> dict | None:
+        if not self.has("plan_summary"):
+            return None
+        d = _read_json(self.path("plan_summary"))
+        if not isinstance(d, dict):
+            raise BadInput("expected a JSON object (the planner's summary)", file=str(self.path("plan_summary")))
+        return d
+
+    def load_run_log(self) -> RunLog | None:
+        if not self.has("run_log"):
+            return None
+        return read_run_log(self.path("run_log"))
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BadInput(f"cannot read ({exc.__class__.__name__})", file=str(path)) from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise BadInput(f"not valid JSON ({exc.msg})", file=str(path), where=f"line {exc.lineno}") from None
