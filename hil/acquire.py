@@ -49,7 +49,7 @@ import numpy as np
 from ankle_ocp.errors import BadInput
 from hil.encoders import REST_COMMENT
 from hil.executor import RunAborted, rig_clock, soft_stop_rig
-from hil.rig import Rig, RigError, Telemetry
+from hil.rig import BOUNDS_MARGIN_DEG, Rig, RigError, Telemetry, bounds_for
 from identification.session import Session
 
 DEFAULT_SETTLE_MS = 150.0
@@ -274,11 +274,17 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
         try:
             try:
                 tm = rig.telemetry()
-                if tm.fault:
-                    rig.clear_fault()
-                if zero:
+                if tm.fault or zero:
                     rig.disable()
-                    rig.zero()
+                    with rig.homing():                 # ZERO / CLEAR_FAULT only in the homing state
+                        if tm.fault:
+                            rig.clear_fault()
+                        if zero:
+                            rig.zero()
+                here0 = (0.0, 0.0) if zero else (tm.psi_deg, tm.theta_deg)
+                # session bounds: the pattern's box, the start pose and neutral (where it ends)
+                rig.set_bounds(*bounds_for(np.vstack([pattern, [here0], [(0.0, 0.0)]]), BOUNDS_MARGIN_DEG,
+                                           clip=rig.info.limit_deg if rig.info else None))
                 rig.enable()
                 clock.sleep(2 * dt)
                 rig.heartbeat()

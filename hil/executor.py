@@ -3,8 +3,9 @@
 Sequence (any :class:`~hil.rig.Rig`: sim, emulator, serial):
 
 1. handshake (``with rig:`` connects if needed; leaving the block disables, or e-stops after an
-   exception, and closes the link), clear a stale fault if possible, zero the encoders at the
-   current (neutral) pose if asked, enable;
+   exception, and closes the link), in the homing state: clear a stale fault if possible, zero the
+   encoders at the current (neutral) pose if asked; send the session bounds (the plan's gimbal box
+   and the start pose, + :data:`hil.rig.BOUNDS_MARGIN_DEG`), enable;
 2. a ruckig jerk-limited move (:func:`trajectories.moves.move_to`) from where the gimbals are to the
    plan's first sample;
 3. stream the plan, one setpoint per control period, scheduled on absolute times
@@ -37,7 +38,7 @@ from typing import Callable
 import numpy as np
 
 from ankle_ocp.errors import BadInput, SolverFailure
-from hil.rig import Rig, RigError, Telemetry, fault_names
+from hil.rig import BOUNDS_MARGIN_DEG, Rig, RigError, Telemetry, bounds_for, fault_names
 from hil.runlog import RunLogWriter, off_axis, tracking_stats
 
 DEFAULT_TRACKING_LIMIT_DEG = 3.0
@@ -281,15 +282,21 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
         try:
             try:
                 tm0 = rig.telemetry()
-                if tm0.fault:
-                    try:
-                        rig.clear_fault()
-                    except RigError as exc:
-                        raise RigError(f"a fault is latched on the rig ({', '.join(tm0.fault_names)}) and "
-                                       f"could not be cleared: {exc}") from None
-                if zero:
+                if tm0.fault or zero:
                     rig.disable()
-                    rig.zero()
+                    with rig.homing():                 # ZERO / CLEAR_FAULT only in the homing state
+                        if tm0.fault:
+                            try:
+                                rig.clear_fault()
+                            except RigError as exc:
+                                raise RigError(f"a fault is latched on the rig ({', '.join(tm0.fault_names)}) "
+                                               f"and could not be cleared: {exc}") from None
+                        if zero:
+                            rig.zero()
+                here0 = (0.0, 0.0) if zero else (tm0.psi_deg, tm0.theta_deg)
+                # the firmware enables only inside this session's bounds: the plan's box (+ start)
+                rig.set_bounds(*bounds_for(np.vstack([g, [here0]]), BOUNDS_MARGIN_DEG,
+                                           clip=getattr(info, "limit_deg", None)))
                 rig.enable()
                 clock.sleep(2 * dt)                    # let telemetry catch up with the enable
                 rig.heartbeat()

@@ -37,6 +37,7 @@ Conventions (all back-ends):
 from __future__ import annotations
 
 import abc
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -55,6 +56,8 @@ FAULT_STALL_THETA = 0x0010   #: inner gimbal driven hard without encoder motion
 FAULT_LIMIT_PSI = 0x0020     #: outer gimbal measured beyond its hard position limit
 FAULT_LIMIT_THETA = 0x0040   #: inner gimbal measured beyond its hard position limit
 FAULT_ENCODER = 0x0080       #: impossible quadrature transition seen (lost edges / noise)
+FAULT_BOUNDS_PSI = 0x0100    #: outer gimbal measured outside this session's bounds (SET_BOUNDS)
+FAULT_BOUNDS_THETA = 0x0200  #: inner gimbal measured outside this session's bounds
 
 FAULT_NAMES: dict[int, str] = {
     FAULT_WATCHDOG: "watchdog",
@@ -65,6 +68,8 @@ FAULT_NAMES: dict[int, str] = {
     FAULT_LIMIT_PSI: "limit_psi",
     FAULT_LIMIT_THETA: "limit_theta",
     FAULT_ENCODER: "encoder",
+    FAULT_BOUNDS_PSI: "bounds_psi",
+    FAULT_BOUNDS_THETA: "bounds_theta",
 }
 
 
@@ -109,6 +114,7 @@ class FirmwareInfo:
     setpoint_rate_hz: int = 100                 #: nominal host stream rate (default ramp 1/rate)
     limit_deg: tuple[tuple[float, float], tuple[float, float]] = ((-40.0, 40.0), (-40.0, 40.0))
     max_velocity_dps: tuple[float, float] = (45.0, 45.0)
+    max_acceleration_dps2: tuple[float, float] = (180.0, 180.0)   #: of the firmware's command
     backend: str = ""                           #: "sim", "emulator", "serial:/dev/ttyACM0"
 
 
@@ -150,6 +156,9 @@ class RigStatus:
     nacks: int = 0
     setpoints_refused: int = 0
     fault: int = 0
+    bad_token: int = 0       #: frames refused: not this session's token (a second sender)
+    stale_seq: int = 0       #: frames refused: seq not greater than the last accepted (replay)
+    hello_busy: int = 0      #: HELLOs ignored because the motors were enabled
 
 
 class TelemetryHistory:
@@ -248,6 +257,30 @@ class Rig(abc.ABC):
     def clear_fault(self) -> None:
         """Clear latched faults (refused while the cause persists, e.g. stop button open)."""
 
+    # ---- session (protocol 2) -------------------------------------------------------------
+    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float]) -> None:
+        """This session's gimbal box, once per session and before ENABLE (see :func:`bounds_for`).
+        The firmware refuses one wider than its compiled limits, refuses setpoints outside it and
+        latches a fault if a gimbal is measured outside it."""
+        raise RigError(f"{type(self).__name__} does not support session bounds")
+
+    def home_begin(self) -> None:
+        """Enter the homing state (motors disabled): ZERO and CLEAR_FAULT are accepted only there."""
+        raise RigError(f"{type(self).__name__} does not support the homing state")
+
+    def home_end(self) -> None:
+        """Leave the homing state (ENABLE is refused inside it)."""
+        raise RigError(f"{type(self).__name__} does not support the homing state")
+
+    @contextlib.contextmanager
+    def homing(self):
+        """``with rig.homing(): rig.clear_fault(); rig.zero()`` -- HOME_BEGIN ... HOME_END."""
+        self.home_begin()
+        try:
+            yield self
+        finally:
+            self.home_end()
+
     # ---- optional commands (defaults are fine for the in-process sim) ------------------------
     def heartbeat(self) -> None:
         """Keep the communication watchdog fed while not streaming setpoints."""
@@ -306,6 +339,30 @@ class Rig(abc.ABC):
                                f"{timeout_s:.1f} s (at {tm.psi_deg:.2f}, {tm.theta_deg:.2f})")
             self.heartbeat()
             time.sleep(dt)
+
+
+#: margin the host adds around a plan's / pattern's own gimbal box for SET_BOUNDS
+BOUNDS_MARGIN_DEG = 2.0
+
+
+def bounds_for(gimbal_deg, margin_deg: float = BOUNDS_MARGIN_DEG,
+               clip: Sequence[Sequence[float]] | None = None
+               ) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The session bounds for a motion: the (ψ, θ) box of ``gimbal_deg`` ((n, >=2) degrees: the
+    plan or pattern, plus the poses it starts and ends at) widened by ``margin_deg``, clipped to
+    ``clip`` ((ψ lo, hi), (θ lo, hi), e.g. ``rig.info.limit_deg``). Returns ((ψ lo, hi), (θ lo, hi))."""
+    import numpy as np
+
+    g = np.asarray(gimbal_deg, float).reshape(-1, np.shape(gimbal_deg)[-1] if np.ndim(gimbal_deg) > 1 else 2)
+    if len(g) == 0 or g.shape[1] < 2 or not np.isfinite(g[:, :2]).all():
+        raise RigError("bounds_for needs finite (psi, theta) poses")
+    out = []
+    for i in (0, 1):
+        lo, hi = float(g[:, i].min()) - margin_deg, float(g[:, i].max()) + margin_deg
+        if clip is not None:
+            lo, hi = max(lo, float(clip[i][0])), min(hi, float(clip[i][1]))
+        out.append((lo, hi))
+    return out[0], out[1]
 
 
 def _sleep_until(t: float) -> None:

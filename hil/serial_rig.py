@@ -1,6 +1,9 @@
 """The real rig (or anything speaking hil/PROTOCOL.md) on a serial port, via pyserial.
 
-``SerialRig("/dev/ttyACM0")`` -- 250000 baud 8N1. A background thread reads and decodes frames:
+``SerialRig("/dev/ttyACM0")`` -- 250000 baud 8N1, protocol 2 (hil/PROTOCOL.md). The port is opened
+exclusively (a second opener is refused, naming the process that holds it) and without the DTR
+auto-reset where pyserial can. Every frame carries the session token from the HELLO_REPLY and a
+strictly increasing 32-bit sequence number. A background thread reads and decodes frames:
 telemetry is kept as the latest sample plus a bounded history, replies (ACK/NACK/HELLO_REPLY/
 STATUS) are matched to requests by sequence number. Commands other than ``send_setpoint`` and
 ``heartbeat`` wait for their ACK and raise :class:`~hil.rig.RigRefused` on a NACK.
@@ -12,6 +15,8 @@ thread send one every 50 ms when nothing else was sent (masks a hung main thread
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 import time
 
@@ -56,14 +61,38 @@ class SerialRig(Rig):
         self.frames_tx = 0
         self._cpr = (1440, 1440, 4096)
         self._reader_error: BaseException | None = None
+        self.token = 0                   #: session token from the HELLO_REPLY
+        self.session_no: int | None = None   #: the firmware's session number (tag of its frames)
+        self._taken_over: int | None = None  #: a device frame with another session number
 
     # ---- link ----------------------------------------------------------------------------
     def _open(self):
         import serial  # pyserial
+        ser = serial.Serial()
+        ser.port = self.port
+        ser.baudrate = self.baudrate
+        ser.timeout = 0.02
+        ser.write_timeout = 1.0
+        ser.exclusive = True             # flock(LOCK_EX | LOCK_NB): a second opener is refused
+        ser.dsrdtr = False
+        ser.rtscts = False
+        ser.dtr = False                  # applied at open: no auto-reset of the board where the
+        ser.rts = False                  # USB serial chip honours it (Linux still raises DTR on open)
         try:
-            self._ser = serial.Serial(self.port, self.baudrate, timeout=0.02, write_timeout=1.0)
+            ser.open()
         except (serial.SerialException, OSError) as exc:
+            holder = port_holders(self.port)
+            if holder or "lock" in str(exc).lower() or "busy" in str(exc).lower():
+                raise RigError(f"serial port {self.port} is busy: {holder or 'another process holds it'} "
+                               f"(the rig is driven by one process at a time; close the other one first)")
             raise RigError(f"cannot open serial port {self.port} at {self.baudrate} baud: {exc}")
+        try:                             # also refuse plain open()s of the tty (not for root)
+            import fcntl
+            import termios
+            fcntl.ioctl(ser.fileno(), termios.TIOCEXCL)
+        except (ImportError, OSError, AttributeError, ValueError):
+            pass
+        self._ser = ser
 
     def connect(self) -> FirmwareInfo:
         if self._ser is None:
@@ -72,7 +101,18 @@ class SerialRig(Rig):
         self._reader = threading.Thread(target=self._read_loop, name="rig-reader", daemon=True)
         self._reader.start()
         self._write(b"\x00")                       # terminate any partial frame in the firmware
-        deadline = time.monotonic() + self.connect_timeout_s
+        return self.handshake(self.connect_timeout_s)
+
+    def handshake(self, timeout_s: float | None = None) -> FirmwareInfo:
+        """HELLO on the open link: a new session (new token, seq from 1, bounds and homing
+        cleared in the firmware). The firmware ignores a HELLO while its motors are enabled."""
+        timeout_s = self.connect_timeout_s if timeout_s is None else timeout_s
+        with self._wlock:
+            self._seq = 0
+            self.token = 0
+            self.session_no = None
+            self._taken_over = None
+        deadline = time.monotonic() + timeout_s
         reply = None
         while time.monotonic() < deadline and reply is None:
             # a real board may still be in its bootloader after the port opened (DTR reset)
@@ -80,9 +120,11 @@ class SerialRig(Rig):
             reply = self._wait_reply(seq, 0.3, raise_on_timeout=False)
         if reply is None:
             self.close()
-            raise RigError(f"no HELLO_REPLY from {self.port} within {self.connect_timeout_s:.1f} s "
+            raise RigError(f"no HELLO_REPLY from {self.port} within {timeout_s:.1f} s "
                            f"(tried HELLO protocol {self.protocol_version} at {self.baudrate} baud; "
-                           "is the ankle-rig firmware flashed and the port right?)")
+                           "is the ankle-rig firmware flashed and the port right? A firmware of "
+                           "another protocol version, or one whose motors are enabled by another "
+                           "session, does not answer)")
         if reply.type != P.HELLO_REPLY:
             self.close()
             raise RigError(f"unexpected reply {reply.name} to HELLO from {self.port}")
@@ -94,6 +136,9 @@ class SerialRig(Rig):
                 f"protocol version mismatch on {self.port}: firmware {h.firmware_version} speaks "
                 f"protocol {h.protocol_version}, this host speaks protocol {self.protocol_version}; "
                 "flash the firmware from this checkout (make -C hil firmware) or update the host")
+        with self._wlock:
+            self.token = h.token
+            self.session_no = reply.tag
         cpr = h.counts_per_rev
         self._cpr = cpr
         deg = [360.0 / c for c in cpr]
@@ -104,8 +149,9 @@ class SerialRig(Rig):
             limit_deg=((h.limits_counts[0][0] * deg[0], h.limits_counts[0][1] * deg[0]),
                        (h.limits_counts[1][0] * deg[1], h.limits_counts[1][1] * deg[1])),
             max_velocity_dps=(h.vmax_counts_s[0] * deg[0], h.vmax_counts_s[1] * deg[1]),
+            max_acceleration_dps2=(h.amax_counts_s2[0] * deg[0], h.amax_counts_s2[1] * deg[1]),
             backend=f"{self.backend_name}:{self.port}")
-        if self.auto_heartbeat:
+        if self.auto_heartbeat and self._hb is None:
             self._hb = threading.Thread(target=self._hb_loop, name="rig-heartbeat", daemon=True)
             self._hb.start()
         return self.info
@@ -144,18 +190,33 @@ class SerialRig(Rig):
         """Write raw bytes to the link (tests: corrupted frames, fuzzing)."""
         self._write(bytes(data))
 
-    def _next_seq(self) -> int:
-        with self._wlock:
-            self._seq = (self._seq + 1) & 0xFF
-            return self._seq
-
     def _send(self, type_: int, body: bytes = b"") -> int:
-        seq = self._next_seq()
-        with self._cv:
-            self._replies.pop(seq, None)
-        self._write(P.encode(type_, seq, body))
+        """Encode with the next seq and the session token and write, atomically: the firmware
+        refuses a seq not greater than the last it accepted, so two threads must not reorder."""
+        if self._ser is None:
+            raise RigError(f"rig on {self.port} is not connected")
+        with self._wlock:
+            if self._seq >= P.SEQ_MAX:
+                raise RigError("sequence numbers of this session are used up; reconnect (new HELLO)")
+            self._seq += 1
+            seq = self._seq
+            with self._cv:
+                self._replies.pop(seq, None)
+            data = P.encode(type_, seq, body, 0 if type_ == P.HELLO else self.token)
+            try:
+                self._ser.write(data)
+            except Exception as exc:
+                raise RigError(f"write to {self.port} failed: {exc}")
+            self.bytes_tx += len(data)
+            self._last_tx = time.monotonic()
         self.frames_tx += 1
         return seq
+
+    def _check_session(self) -> None:
+        if self._taken_over is not None:
+            raise RigError(f"the rig on {self.port} started another session (number {self._taken_over}, "
+                           f"ours was {self.session_no}): another sender did a HELLO on the port; "
+                           "this session's frames are refused now (reconnect to start a new one)")
 
     def _wait_reply(self, seq: int, timeout: float, raise_on_timeout: bool = True):
         deadline = time.monotonic() + timeout
@@ -172,9 +233,14 @@ class SerialRig(Rig):
 
     def _request(self, type_: int, body: bytes = b"", what: str = "", retries: int = 1):
         what = what or P.TYPE_NAMES.get(type_, hex(type_))
+        self._check_session()
         for attempt in range(retries + 1):
             seq = self._send(type_, body)
             rep = self._wait_reply(seq, self.reply_timeout_s, raise_on_timeout=attempt == retries)
+            if rep is not None and rep.type in (P.ACK, P.NACK) and rep.body[:1] != bytes([type_]):
+                rep = None                  # a reply to something else with this seq: not ours
+                if attempt == retries:
+                    raise RigError(f"no matching reply to {what} from the rig on {self.port}")
             if rep is not None:
                 break
         if rep.type == P.NACK:
@@ -203,6 +269,9 @@ class SerialRig(Rig):
             for res in self.decoder.feed(data):
                 if isinstance(res, P.Rejected):
                     continue
+                if self.session_no is not None and res.tag != self.session_no:
+                    self._taken_over = res.tag      # another HELLO started a new session
+                    continue
                 if res.type == P.TELEMETRY:
                     self._on_telemetry(res, now)
                 else:
@@ -223,8 +292,8 @@ class SerialRig(Rig):
             seq=msg.seq, t_s=f.millis / 1000.0,
             psi_deg=f.counts[0] * 360.0 / c[0], theta_deg=f.counts[1] * 360.0 / c[1],
             phi_deg=f.counts[2] * 360.0 / c[2],
-            psi_cmd_deg=f.cmd_q8[0] / 256.0 * 360.0 / c[0],
-            theta_cmd_deg=f.cmd_q8[1] / 256.0 * 360.0 / c[1],
+            psi_cmd_deg=f.cmd_q16[0] / 65536.0 * 360.0 / c[0],
+            theta_cmd_deg=f.cmd_q16[1] / 65536.0 * 360.0 / c[1],
             duty=(f.duty[0] / 255.0, f.duty[1] / 255.0), fault=f.fault,
             enabled=bool(f.flags & P.FLAG_ENABLED), loop_count=f.loop_count, counts=f.counts,
             host_time_s=now, fault_names=fault_names(f.fault))
@@ -252,10 +321,24 @@ class SerialRig(Rig):
     def zero(self) -> None:
         self._request(P.ZERO, what="ZERO")
 
+    def home_begin(self) -> None:
+        self._request(P.HOME_BEGIN, what="HOME_BEGIN")
+
+    def home_end(self) -> None:
+        self._request(P.HOME_END, what="HOME_END", retries=2)
+
+    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float]) -> None:
+        """SET_BOUNDS: this session's gimbal box (degrees; rounded outwards to 0.01 deg)."""
+        p, t = bounds_cdeg(psi_deg), bounds_cdeg(theta_deg)
+        self._request(P.SET_BOUNDS, P.bounds_body(p, t),
+                      what=f"SET_BOUNDS psi [{p[0] / 100:g}, {p[1] / 100:g}] theta "
+                           f"[{t[0] / 100:g}, {t[1] / 100:g}] deg")
+
     def send_setpoint(self, psi_deg: float, theta_deg: float,
                       duration_s: float | None = None, wait: bool = False) -> None:
         """Stream one setpoint. ``wait=True`` waits for the firmware's ACK (raises RigRefused on a
         NACK); otherwise a refusal is raised by the next call."""
+        self._check_session()
         if self._refused:
             code = self._refused.pop(0)
             self._refused.clear()
@@ -264,8 +347,7 @@ class SerialRig(Rig):
         dur_ms = 0 if duration_s is None else int(round(duration_s * 1000.0))
         if not 0 <= dur_ms <= 60000:
             raise RigError(f"setpoint duration {duration_s} s outside 0..60 s")
-        body = P.struct.pack("<iiH", int(round(psi_deg * 100.0)), int(round(theta_deg * 100.0)),
-                             dur_ms)
+        body = P.setpoint_body(int(round(psi_deg * 100.0)), int(round(theta_deg * 100.0)), dur_ms)
         if wait:
             self._refused.clear()
             try:
@@ -323,3 +405,64 @@ class SerialRig(Rig):
         if rep.type != P.STATUS:
             raise RigError(f"unexpected reply {rep.name} to GET_STATUS")
         return RigStatus(**P.parse_status(rep.body))
+
+
+def bounds_cdeg(r: tuple[float, float]) -> tuple[int, int]:
+    """(lo, hi) degrees -> centi-degrees rounded outwards (the box never shrinks)."""
+    import math
+    lo, hi = float(r[0]), float(r[1])
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise RigError(f"bounds must be finite, got {r!r}")
+    return int(math.floor(lo * 100.0 + 1e-9)), int(math.ceil(hi * 100.0 - 1e-9))
+
+
+def port_holders(port: str) -> str:
+    """Who holds ``port``: the flock owner from /proc/locks, else the processes with it open
+    (/proc/*/fd); '' if unknown (not Linux, no permission)."""
+    try:
+        real = os.path.realpath(port)
+        st = os.stat(real)
+    except OSError:
+        return ""
+    me = os.getpid()
+
+    def describe(pid: int) -> str:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            cmd = "?"
+        who = "this process" if pid == me else "process"
+        return f"{who} {pid} ({cmd[:120]})"
+
+    pids: list[int] = []
+    try:                                      # flock holders: "1: FLOCK ADVISORY WRITE pid maj:min:ino ..."
+        with open("/proc/locks") as f:
+            for ln in f:
+                parts = ln.split()
+                if len(parts) >= 6 and parts[1] == "FLOCK":
+                    try:
+                        ino = int(parts[5].split(":")[2])
+                        pid = int(parts[4])
+                    except (IndexError, ValueError):
+                        continue
+                    if ino == st.st_ino and pid not in pids:
+                        pids.append(pid)
+    except OSError:
+        pass
+    if pids:
+        return "locked by " + ", ".join(describe(p) for p in pids)
+    found: list[int] = []
+    with contextlib.suppress(OSError):
+        for d in os.listdir("/proc"):
+            if not d.isdigit():
+                continue
+            with contextlib.suppress(OSError):
+                for fd in os.listdir(f"/proc/{d}/fd"):
+                    with contextlib.suppress(OSError):
+                        if os.path.realpath(f"/proc/{d}/fd/{fd}") == real:
+                            found.append(int(d))
+                            break
+    if found:
+        return "open in " + ", ".join(describe(p) for p in found[:5])
+    return ""

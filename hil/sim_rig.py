@@ -6,14 +6,21 @@ viscous and Coulomb friction; the same parameters as hil/emulator/ankle_emu.c) b
 gear that is not back-drivable, optional backlash, and the firmware's 1 kHz loop re-implemented in
 Python with the firmware's integer semantics (hil/firmware/ankle_rig/ankle_rig.ino, config.h):
 
-* streamed setpoints are ramped linearly over ``duration_s`` (default 10 ms) and the interpolated
-  command is rate limited to 45 °/s; PID + velocity feed-forward with conditional-integration
-  anti-windup, output limit ±245/255;
-* refusals (NACK) of setpoints outside ±40° or faster than 45 °/s, while not enabled or while a
-  fault is latched: like the serial back-end, a refused setpoint raises :class:`RigRefused` on the
-  *next* ``send_setpoint`` (or at once with ``wait=True``);
+* streamed setpoints are ramped linearly over ``duration_s`` (default 10 ms) and the command
+  follows that reference limited to 45 °/s and 180 °/s² (:func:`command_step`, the firmware's
+  integer arithmetic bit for bit), braking so as to stay inside the session bounds; PID + velocity
+  feed-forward with conditional-integration anti-windup, output limit ±245/255;
+* the protocol-2 session rules: a session per ``connect`` (token, strictly increasing seq),
+  ENABLE only after :meth:`set_bounds` (once per session, within ±40°) and with the gimbals inside
+  them, ZERO / CLEAR_FAULT only in the homing state (:meth:`home_begin` / :meth:`home_end`), ZERO
+  not after the bounds; :meth:`send_raw` feeds wire frames of a second sender through the same
+  checks (wrong token / stale seq: ignored and counted; a HELLO while enabled: ignored);
+* refusals (NACK) of setpoints outside ±40° or the session bounds or faster than 45 °/s, while not
+  enabled or while a fault is latched: like the serial back-end, a refused setpoint raises
+  :class:`RigRefused` on the *next* ``send_setpoint`` (or at once with ``wait=True``);
 * latched faults: communication watchdog (no command for 200 ms while enabled), ESTOP, patient stop
-  button, stall (|duty| ≥ 200/255 for 400 ms without an encoder count), hard limit ±45°;
+  button, stall (|duty| ≥ 200/255 for 400 ms without an encoder count), hard limit ±45°, measured
+  position outside the session bounds by more than 1°;
 * encoders ×4 quadrature: 1440 counts/rev on the gimbals, 4096 on the platform; the platform yaw φ
   comes from the hidden patient's ankle closing the chain (:class:`hil.twin.ClosedChain`).
 
@@ -41,13 +48,15 @@ import threading
 import time
 from typing import Callable, Sequence
 
+from hil import protocol as P
 from hil.protocol import NACK_CODES, NACK_TEXT
-from hil.rig import (TelemetryHistory, FAULT_ESTOP, FAULT_LIMIT_PSI, FAULT_LIMIT_THETA, FAULT_STALL_PSI, FAULT_STALL_THETA,
+from hil.rig import (TelemetryHistory, FAULT_BOUNDS_PSI, FAULT_BOUNDS_THETA, FAULT_ESTOP, FAULT_LIMIT_PSI,
+                     FAULT_LIMIT_THETA, FAULT_STALL_PSI, FAULT_STALL_THETA,
                      FAULT_STOP_BUTTON, FAULT_WATCHDOG, FirmwareInfo, Rig, RigError, RigRefused, RigStatus,
                      RigVersionMismatch, Telemetry, fault_names)
 
-PROTOCOL_VERSION = 1
-FIRMWARE_VERSION = "0.1.0-sim"
+PROTOCOL_VERSION = P.PROTOCOL_VERSION
+FIRMWARE_VERSION = "0.2.0-sim"
 DEFAULT_SIM_AXES = (10.0, 79.0, 42.0, 22.0)
 
 # ---- firmware constants (hil/firmware/ankle_rig/config.h) ----------------------------------
@@ -58,6 +67,8 @@ TELEMETRY_RATE_HZ = 100
 LIMIT_MIN_COUNTS, LIMIT_MAX_COUNTS = -160, 160
 HARD_LIMIT_COUNTS = 180
 VMAX_COUNTS_S = 180
+AMAX_COUNTS_S2 = 720
+BOUNDS_TOL_COUNTS = 4
 WATCHDOG_MS = 200
 STALL_DUTY, STALL_MS = 200, 400
 IN_POSITION_COUNTS = 0.5                 #: config.h: command at rest and |error| <= this -> motor off
@@ -65,7 +76,40 @@ PID_KP, PID_KI, PID_KD, PID_KFF = 30.0, 300.0, 0.15, 1.15
 PID_I_LIMIT = 120.0
 DUTY_MAX = 245
 VEL_FILTER = 0.2
-MAX_STEP_Q8 = (VMAX_COUNTS_S * 256) // CONTROL_RATE_HZ
+# the command limiter's constants, as the firmware computes them (counts x 65536 per tick)
+VMAX_Q16 = (VMAX_COUNTS_S << 16) // CONTROL_RATE_HZ
+AMAX_Q16 = (AMAX_COUNTS_S2 << 16) // (CONTROL_RATE_HZ * CONTROL_RATE_HZ)
+BRAKE_DIST_CAP = (VMAX_Q16 * VMAX_Q16) // (2 * AMAX_Q16) + 1
+
+
+def brake_speed(dist_q16: int) -> int:
+    """brakeSpeed(): highest speed (counts x 65536 per tick) that stops within dist at AMAX."""
+    if dist_q16 <= 0:
+        return 0
+    return math.isqrt(2 * AMAX_Q16 * min(dist_q16, BRAKE_DIST_CAP))
+
+
+def command_step(cmd_q16: int, vel_q16: int, ref_q8: int, ref_prev_q8: int, lo_q8: int, hi_q8: int
+                 ) -> tuple[int, int]:
+    """One 1 kHz step of the firmware's command limiter: returns (cmd_q16, vel_q16). The
+    command follows the reference with |v| <= VMAX, |a| <= AMAX and brakes for the bounds."""
+    vref = (ref_q8 - ref_prev_q8) * 256
+    err = ref_q8 * 256 - cmd_q16
+    cu = min(brake_speed(abs(err)), abs(err))
+    vd = vref + (-cu if err < 0 else cu)
+    vd = max(-VMAX_Q16, min(VMAX_Q16, vd))
+    lo, hi = lo_q8 * 256, hi_q8 * 256
+    if vd > 0:
+        vd = min(vd, brake_speed(hi - cmd_q16))
+    if vd < 0:
+        vd = max(vd, -brake_speed(cmd_q16 - lo))
+    vel_q16 += max(-AMAX_Q16, min(AMAX_Q16, vd - vel_q16))
+    cmd_q16 += vel_q16
+    if cmd_q16 > hi:
+        cmd_q16, vel_q16 = hi, 0
+    if cmd_q16 < lo:
+        cmd_q16, vel_q16 = lo, 0
+    return cmd_q16, vel_q16
 
 # ---- plant (hil/emulator/ankle_emu.c) ---------------------------------------------------------
 VS, DROP, R_OHM, K_T = 12.0, 1.4, 4.0, 12.0 / 628.3
@@ -97,12 +141,12 @@ class SimClock:
 class _Axis:
     """Firmware state of one gimbal axis (axis_t) and its plant."""
 
-    __slots__ = ("cmd_q8", "ramp_start_q8", "target_q8", "ramp_len", "ramp_k", "integ", "vel",
+    __slots__ = ("cmd_q16", "vel_q16", "ref_prev_q8", "ramp_start_q8", "target_q8", "ramp_len", "ramp_k", "integ", "vel",
                  "last_count", "stall_ref", "stall_ms", "duty",
                  "w", "th", "q", "blocked", "v", "tc")
 
     def __init__(self):
-        self.cmd_q8 = self.ramp_start_q8 = self.target_q8 = 0
+        self.cmd_q16 = self.vel_q16 = self.ref_prev_q8 = self.ramp_start_q8 = self.target_q8 = 0
         self.ramp_len = self.ramp_k = 0
         self.integ = self.vel = 0.0
         self.last_count = self.stall_ref = self.stall_ms = 0
@@ -186,6 +230,16 @@ class SimRig(Rig):
         self.fault = 0
         self.enabled = False
         self._hello_ok = False
+        # protocol-2 session state (the firmware's)
+        self._session = P.Session()
+        self._session_no = 0
+        self._host_seq = 0                    # seq of this host's frames (the legitimate session)
+        self.token = 0
+        self._homing = False
+        self._bounds_set = False
+        self._bnd_q8 = [[0, 0], [0, 0]]
+        self._bad_token = self._stale_seq = self._hello_busy = 0
+        self._raw = P.StreamDecoder(P.H2D_BODY_LEN)
         self._connected = False
         self.button_open = False
         self.link_up = True
@@ -306,6 +360,11 @@ class SimRig(Rig):
             self._latch(FAULT_LIMIT_PSI)
         if self.enabled and abs(c[1]) > HARD_LIMIT_COUNTS:
             self._latch(FAULT_LIMIT_THETA)
+        if self.enabled and self._bounds_set:
+            for i in (0, 1):
+                q = c[i] * 256
+                if q > self._bnd_q8[i][1] + BOUNDS_TOL_COUNTS * 256 or q < self._bnd_q8[i][0] - BOUNDS_TOL_COUNTS * 256:
+                    self._latch(FAULT_BOUNDS_PSI if i == 0 else FAULT_BOUNDS_THETA)
         for i, a in enumerate(self._ax):
             v = float(c[i] - a.last_count) * CONTROL_RATE_HZ
             a.vel += VEL_FILTER * (v - a.vel)
@@ -316,17 +375,17 @@ class SimRig(Rig):
                 a.stall_ref = c[i]
                 a.duty = 0
                 continue
-            want = a.target_q8
+            ref = a.target_q8
             if a.ramp_k < a.ramp_len:
                 a.ramp_k += 1
                 num = (a.target_q8 - a.ramp_start_q8) * a.ramp_k
-                want = a.ramp_start_q8 + (num // a.ramp_len if num >= 0 else -((-num) // a.ramp_len))
-            step = want - a.cmd_q8
-            step = max(-MAX_STEP_Q8, min(MAX_STEP_Q8, step))
-            a.cmd_q8 += step
-            vcmd = step * (CONTROL_RATE_HZ / 256.0)
-            e = a.cmd_q8 / 256.0 - c[i]
-            if step == 0 and a.ramp_k >= a.ramp_len and -IN_POSITION_COUNTS <= e <= IN_POSITION_COUNTS:
+                ref = a.ramp_start_q8 + (num // a.ramp_len if num >= 0 else -((-num) // a.ramp_len))
+            a.cmd_q16, a.vel_q16 = command_step(a.cmd_q16, a.vel_q16, ref, a.ref_prev_q8, *self._bnd_q8[i])
+            a.ref_prev_q8 = ref
+            vcmd = a.vel_q16 * (CONTROL_RATE_HZ / 65536.0)
+            e = a.cmd_q16 / 65536.0 - c[i]
+            if (a.vel_q16 == 0 and a.cmd_q16 == ref * 256 and a.ramp_k >= a.ramp_len
+                    and -IN_POSITION_COUNTS <= e <= IN_POSITION_COUNTS):
                 # as the firmware: at rest within half a count the worm gear holds the load
                 # unpowered, so drive nothing (no integrator hunting between two counts)
                 a.integ = 0.0
@@ -421,8 +480,8 @@ class SimRig(Rig):
         tm = Telemetry(
             seq=self._tele_seq, t_s=(self._ticks // 1) / 1000.0,
             psi_deg=c[0] * 360.0 / CPR[0], theta_deg=c[1] * 360.0 / CPR[1], phi_deg=c[2] * 360.0 / CPR[2],
-            psi_cmd_deg=(a0.cmd_q8 if self.enabled else c[0] * 256) / 256.0 * 360.0 / CPR[0],
-            theta_cmd_deg=(a1.cmd_q8 if self.enabled else c[1] * 256) / 256.0 * 360.0 / CPR[1],
+            psi_cmd_deg=(a0.cmd_q16 if self.enabled else c[0] * 65536) / 65536.0 * 360.0 / CPR[0],
+            theta_cmd_deg=(a1.cmd_q16 if self.enabled else c[1] * 65536) / 65536.0 * 360.0 / CPR[1],
             duty=(a0.duty / 255.0, a1.duty / 255.0), fault=self.fault, enabled=self.enabled,
             loop_count=self._loop_count, counts=c, host_time_s=self._host_time(),
             fault_names=fault_names(self.fault))
@@ -437,15 +496,29 @@ class SimRig(Rig):
             raise RigError(f"the simulation thread failed: {exc!r}")
 
     def _rx(self, what: str) -> None:
-        """A frame reaches the firmware (or is lost with the link)."""
+        """A frame of this host's session reaches the firmware (or is lost with the link): it
+        carries the token and the next seq, so it passes the session checks -- unless another
+        sender's HELLO (:meth:`send_raw`) started a new session meanwhile."""
         self._check_thread()
         if not self._connected:
             raise RigError("sim rig is not connected (call connect() first)")
         if not self.link_up:
             raise RigError(f"no reply from the sim rig to {what} within {self.reply_timeout_s:.2f} s "
                            "(link lost)")
+        self._host_seq += 1
+        verdict = self._session.check(P.Message(0, self._host_seq, b"", self.token))
+        if verdict != "ok":
+            self._count_session(verdict)
+            raise RigError(f"no reply from the sim rig to {what}: the firmware refused the frame ({verdict}; "
+                           f"another sender started a new session on the port)")
         self._rx_quiet_ms = 0
         self._frames_ok += 1
+
+    def _count_session(self, verdict: str) -> None:
+        if verdict == "bad_token":
+            self._bad_token += 1
+        elif verdict == "stale_seq":
+            self._stale_seq += 1
 
     def _nack(self, what: str, reason: str) -> RigRefused:
         self._nacks += 1
@@ -453,16 +526,40 @@ class SimRig(Rig):
         return RigRefused(f"rig refused {what}: {reason} -- {NACK_TEXT[reason]}{extra}",
                           code=NACK[reason], reason=reason)
 
+    def _hello(self, version: int) -> bool | None:
+        """handleHello(): None if ignored (motors enabled), else whether the version matched."""
+        if self.enabled:
+            self._hello_busy += 1
+            return None
+        self._hello_ok = version == PROTOCOL_VERSION
+        self._homing = False
+        self._bounds_set = False
+        self._bnd_q8 = [[0, 0], [0, 0]]
+        if self._hello_ok:
+            import secrets
+            self._session_no += 1
+            self._session.start(secrets.randbits(32) or 1, 0)
+        else:
+            self._session.end()
+        self._rx_quiet_ms = 0
+        return self._hello_ok
+
     def connect(self) -> FirmwareInfo:
         with self._lock:
-            self._connected = True
+            self._check_thread()
             if self.protocol_version != PROTOCOL_VERSION:
-                self._connected = False
                 raise RigVersionMismatch(
                     f"protocol version mismatch on sim: firmware {FIRMWARE_VERSION} speaks protocol "
                     f"{PROTOCOL_VERSION}, this host speaks protocol {self.protocol_version}")
-            self._rx("HELLO")
-            self._hello_ok = True
+            if not self.link_up:
+                raise RigError("no HELLO_REPLY from the sim rig (link lost)")
+            self._connected = True
+            if self._hello(self.protocol_version) is None:
+                self._connected = False
+                raise RigError("no HELLO_REPLY from the sim rig: its motors are enabled by another session")
+            self.token = self._session.token
+            self._host_seq = 0
+            self._frames_ok += 1
             deg = [360.0 / c for c in CPR]
             self.info = FirmwareInfo(
                 protocol_version=PROTOCOL_VERSION, firmware_version=FIRMWARE_VERSION, counts_per_rev=CPR,
@@ -470,6 +567,7 @@ class SimRig(Rig):
                 limit_deg=((LIMIT_MIN_COUNTS * deg[0], LIMIT_MAX_COUNTS * deg[0]),
                            (LIMIT_MIN_COUNTS * deg[1], LIMIT_MAX_COUNTS * deg[1])),
                 max_velocity_dps=(VMAX_COUNTS_S * deg[0], VMAX_COUNTS_S * deg[1]),
+                max_acceleration_dps2=(AMAX_COUNTS_S2 * deg[0], AMAX_COUNTS_S2 * deg[1]),
                 backend="sim" + ("" if self.realtime else ":fast"))
             self._emit_telemetry()
         if self.realtime and self._thread is None:
@@ -481,7 +579,7 @@ class SimRig(Rig):
 
     def close(self) -> None:
         with self._lock:
-            if self._connected and self.link_up:
+            if self._connected and self.link_up and self._session.token == self.token:
                 self._disable_motors()
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
@@ -491,42 +589,168 @@ class SimRig(Rig):
             self._connected = False
             self.info = None
 
-    # ---- commands ----------------------------------------------------------------------------
-    def enable(self) -> None:
-        with self._lock:
-            self._refused.clear()
-            self._rx("ENABLE")
-            if not self._hello_ok:
-                raise self._nack("ENABLE", "no_hello")
-            if self.button_open:
-                self._latch(FAULT_STOP_BUTTON)
-                raise self._nack("ENABLE", "button_open")
-            if self.fault:
-                raise self._nack("ENABLE", "fault_latched")
-            if not self.enabled:
-                for i, a in enumerate(self._ax):
-                    c = self._counts(i)
-                    a.cmd_q8 = a.target_q8 = a.ramp_start_q8 = c * 256
-                    a.ramp_len = a.ramp_k = 0
-                    a.integ = 0.0
-                    a.stall_ms = 0
-                    a.stall_ref = c
-                self.enabled = True
-
-    def disable(self) -> None:
-        with self._lock:
-            self._rx("DISABLE")
+    # ---- the firmware's command handlers (handleFrame): None = ACK, else the NACK reason ------
+    def _handle(self, type_: int, body: bytes = b"") -> str | None:
+        if type_ == P.ENABLE:
+            return self._do_enable()
+        if type_ == P.DISABLE:
             self._disable_motors()
-
-    def zero(self) -> None:
-        with self._lock:
-            self._rx("ZERO")
+            return None
+        if type_ == P.HOME_BEGIN:
             if self.enabled:
-                raise self._nack("ZERO", "busy")
+                return "busy"
+            self._homing = True
+            return None
+        if type_ == P.HOME_END:
+            self._homing = False
+            return None
+        if type_ == P.ZERO:
+            if self.enabled:
+                return "busy"
+            if not self._homing:
+                return "not_homing"
+            if self._bounds_set:
+                return "bounds_set"
             for i in range(3):
                 self._offset[i] += self._counts(i)
             for a in self._ax:
                 a.last_count = a.stall_ref = 0
+            return None
+        if type_ == P.SETPOINT:
+            cd0, cd1, dur = P.struct.unpack("<iiH", body)
+            reason = self._setpoint(cd0, cd1, dur)
+            if reason is not None:
+                self._refused_count += 1
+            return reason
+        if type_ == P.SET_BOUNDS:
+            return self._do_set_bounds(P.struct.unpack("<iiii", body))
+        if type_ == P.ESTOP:
+            self._latch(FAULT_ESTOP)
+            return None
+        if type_ == P.CLEAR_FAULT:
+            if not self._homing:
+                return "not_homing"
+            if self.button_open:
+                self.fault |= FAULT_STOP_BUTTON
+                return "button_open"
+            self.fault = 0
+            return None
+        if type_ == P.SET_TELEMETRY_RATE:
+            hz = P.struct.unpack("<H", body)[0]
+            if not 10 <= hz <= 200:
+                return "bad_value"
+            self._tele_period_ms = 1000 // hz
+            return None
+        if type_ in (P.HEARTBEAT, P.GET_STATUS):
+            return None
+        return "unknown_type"
+
+    def _do_enable(self) -> str | None:
+        if not self._hello_ok:
+            return "no_hello"
+        if self._homing:
+            return "homing"
+        if not self._bounds_set:
+            return "no_bounds"
+        if self.button_open:
+            self._latch(FAULT_STOP_BUTTON)
+            return "button_open"
+        if self.fault:
+            return "fault_latched"
+        if not self.enabled:
+            c = (self._counts(0), self._counts(1))
+            for i in (0, 1):
+                if not self._bnd_q8[i][0] <= c[i] * 256 <= self._bnd_q8[i][1]:
+                    return "limit"
+            for i, a in enumerate(self._ax):
+                a.cmd_q16 = c[i] * 65536
+                a.vel_q16 = 0
+                a.target_q8 = a.ramp_start_q8 = a.ref_prev_q8 = c[i] * 256
+                a.ramp_len = a.ramp_k = 0
+                a.integ = 0.0
+                a.stall_ms = 0
+                a.stall_ref = c[i]
+            self.enabled = True
+        return None
+
+    def _do_set_bounds(self, cd: tuple[int, int, int, int]) -> str | None:
+        if self.enabled:
+            return "busy"
+        if self._bounds_set:
+            return "bounds_set"
+        if any(abs(x) > 18000 for x in cd):
+            return "limit"
+        q = [P.cdeg_to_q8(x, CPR[0] if i < 2 else CPR[1]) for i, x in enumerate(cd)]
+        if cd[0] > cd[1] or cd[2] > cd[3]:
+            return "bad_value"
+        if any(not LIMIT_MIN_COUNTS * 256 <= x <= LIMIT_MAX_COUNTS * 256 for x in q):
+            return "limit"
+        self._bnd_q8 = [[q[0], q[1]], [q[2], q[3]]]
+        self._bounds_set = True
+        return None
+
+    def _command(self, type_: int, body: bytes = b"", what: str = "") -> None:
+        """A request of this host's session: frame in, handler, NACK -> RigRefused."""
+        what = what or P.TYPE_NAMES.get(type_, hex(type_))
+        with self._lock:
+            self._rx(what)
+            reason = self._handle(type_, body)
+            if reason is not None:
+                raise self._nack(what, reason)
+
+    def send_raw(self, data: bytes) -> None:
+        """Wire bytes from another sender on the port (tests): decoded like the firmware's parser
+        and put through the same session checks -- a frame without this session's token or with
+        a stale seq is ignored and counted (an ESTOP is carried out anyway), a HELLO while the
+        motors are enabled is ignored; what passes is carried out (its reply goes nowhere)."""
+        with self._lock:
+            if not self.link_up:
+                return
+            for res in self._raw.feed(bytes(data)):
+                if isinstance(res, P.Rejected):
+                    if res.reason == "unknown_type" and res.header is not None:
+                        v = self._session.check(res.header)
+                        self._count_session(v)
+                        if v == "ok":
+                            self._nacks += 1
+                    continue
+                if res.type == P.HELLO:
+                    self._hello(res.body[0])
+                    continue
+                if res.type == P.ESTOP:
+                    self._latch(FAULT_ESTOP)
+                v = self._session.check(res)
+                if v != "ok":
+                    self._count_session(v)
+                    continue
+                self._rx_quiet_ms = 0
+                self._frames_ok += 1
+                if self._handle(res.type, res.body) is not None:
+                    self._nacks += 1
+
+    # ---- commands ----------------------------------------------------------------------------
+    def enable(self) -> None:
+        with self._lock:
+            self._refused.clear()
+        self._command(P.ENABLE)
+
+    def disable(self) -> None:
+        self._command(P.DISABLE)
+
+    def zero(self) -> None:
+        self._command(P.ZERO)
+
+    def home_begin(self) -> None:
+        self._command(P.HOME_BEGIN)
+
+    def home_end(self) -> None:
+        self._command(P.HOME_END)
+
+    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float]) -> None:
+        from hil.serial_rig import bounds_cdeg
+        p, t = bounds_cdeg(psi_deg), bounds_cdeg(theta_deg)
+        self._command(P.SET_BOUNDS, P.bounds_body(p, t),
+                      what=f"SET_BOUNDS psi [{p[0] / 100:g}, {p[1] / 100:g}] theta [{t[0] / 100:g}, {t[1] / 100:g}] deg")
 
     def send_setpoint(self, psi_deg: float, theta_deg: float, duration_s: float | None = None,
                       wait: bool = False) -> None:
@@ -543,12 +767,11 @@ class SimRig(Rig):
                 raise RigError("sim rig is not connected (call connect() first)")
             if not self.link_up:
                 return                                # lost on the wire
-            self._rx_quiet_ms = 0
-            self._frames_ok += 1
-            reason = self._setpoint(int(round(psi_deg * 100.0)), int(round(theta_deg * 100.0)), dur)
+            self._rx(f"SETPOINT ({psi_deg:.2f}, {theta_deg:.2f}) deg")
+            reason = self._handle(P.SETPOINT, P.setpoint_body(int(round(psi_deg * 100.0)),
+                                                              int(round(theta_deg * 100.0)), dur))
             if reason is not None:
                 self._nacks += 1
-                self._refused_count += 1
                 what = f"SETPOINT ({psi_deg:.2f}, {theta_deg:.2f}) deg"
                 if wait:
                     extra = f" (faults: {', '.join(fault_names(self.fault))})" if self.fault else ""
@@ -568,16 +791,17 @@ class SimRig(Rig):
         for i, cd in enumerate((cd0, cd1)):
             if abs(cd) > 18000:
                 return "limit"
-            num = cd * CPR[i] * 256
-            q = (num + 18000) // 36000 if num >= 0 else -((-num + 18000) // 36000)
+            q = P.cdeg_to_q8(cd, CPR[i])
             if not LIMIT_MIN_COUNTS * 256 <= q <= LIMIT_MAX_COUNTS * 256:
                 return "limit"
+            if not self._bnd_q8[i][0] <= q <= self._bnd_q8[i][1]:
+                return "limit"
             stepq = abs(q - self._ax[i].target_q8)
-            if stepq * 1000 > VMAX_COUNTS_S * 256 * dur + 64 * 1000:
+            if stepq * 1000 > VMAX_COUNTS_S * 256 * dur + 1000:
                 return "velocity"
             tq.append(q)
         for a, q in zip(self._ax, tq):
-            a.ramp_start_q8 = a.cmd_q8
+            a.ramp_start_q8 = a.ref_prev_q8
             a.target_q8 = q
             a.ramp_len = dur
             a.ramp_k = 0
@@ -616,35 +840,30 @@ class SimRig(Rig):
 
     def estop(self) -> None:
         with self._lock:
-            self._rx("ESTOP")
-            self._latch(FAULT_ESTOP)
+            self._latch(FAULT_ESTOP)                  # carried out whatever the session
+        self._command(P.ESTOP)
 
     def clear_fault(self) -> None:
-        with self._lock:
-            self._rx("CLEAR_FAULT")
-            if self.button_open:
-                self.fault |= FAULT_STOP_BUTTON
-                raise self._nack("CLEAR_FAULT", "button_open")
-            self.fault = 0
+        self._command(P.CLEAR_FAULT)
 
     def heartbeat(self) -> None:
         with self._lock:
             if self._connected and self.link_up:
-                self._rx_quiet_ms = 0
-                self._frames_ok += 1
+                try:
+                    self._rx("HEARTBEAT")
+                except RigError:
+                    pass                              # refused (session taken over): not fed
 
     def set_telemetry_rate(self, hz: int) -> None:
-        with self._lock:
-            self._rx(f"SET_TELEMETRY_RATE {hz}")
-            if not 10 <= int(hz) <= 200:
-                raise self._nack(f"SET_TELEMETRY_RATE {hz}", "bad_value")
-            self._tele_period_ms = 1000 // int(hz)
+        self._command(P.SET_TELEMETRY_RATE, P.struct.pack("<H", int(hz)), what=f"SET_TELEMETRY_RATE {hz}")
 
     def status(self) -> RigStatus:
         with self._lock:
             self._rx("GET_STATUS")
             return RigStatus(frames_ok=self._frames_ok, nacks=self._nacks,
-                             setpoints_refused=self._refused_count, fault=self.fault)
+                             setpoints_refused=self._refused_count, fault=self.fault,
+                             bad_token=self._bad_token, stale_seq=self._stale_seq,
+                             hello_busy=self._hello_busy)
 
     def move_to(self, psi_deg: float, theta_deg: float, speed_dps: float = 20.0,
                 settle_tol_deg: float = 0.5, timeout_s: float = 10.0) -> Telemetry:

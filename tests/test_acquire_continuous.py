@@ -184,7 +184,9 @@ def test_sim_platform_lag_delays_the_platform_encoder():
     phis = {}
     for lag, rig in rigs.items():
         with rig:
-            rig.zero()
+            with rig.homing():                  # protocol 2: ZERO in the homing state,
+                rig.zero()
+            rig.set_bounds((-40, 40), (-40, 40))  # bounds before ENABLE
             rig.enable()
             out = []
             for k in range(150):

@@ -18,9 +18,22 @@ import pytest
 
 from hil import protocol as P
 from hil.emulator_rig import EmulatorRig
-from hil.rig import RigRefused, RigVersionMismatch
+from hil.rig import RigError, RigRefused, RigVersionMismatch
 
 
+def arm(rig, psi=(-40.0, 40.0), theta=(-40.0, 40.0), zero=True):
+    """Protocol 2 start of motion: (homing: ZERO), SET_BOUNDS, ENABLE."""
+    if zero:
+        with rig.homing():
+            rig.zero()
+    rig.set_bounds(psi, theta)
+    rig.enable()
+
+
+def clear_and_enable(rig):
+    with rig.homing():                       # CLEAR_FAULT only in the homing state
+        rig.clear_fault()
+    rig.enable()
 
 
 @pytest.fixture
@@ -105,40 +118,44 @@ def test_real_time_pace_and_telemetry_rate(rig):
 def test_handshake_reports_firmware(rig):
     info = rig.info
     assert info.protocol_version == P.PROTOCOL_VERSION
-    assert info.firmware_version == "0.1.0"
+    assert info.firmware_version == "0.2.0"
     assert info.counts_per_rev == (1440, 1440, 4096)
     assert info.control_rate_hz == 1000
     assert info.limit_deg == ((-40.0, 40.0), (-40.0, 40.0))
     assert info.max_velocity_dps == (45.0, 45.0)
+    assert info.max_acceleration_dps2 == (180.0, 180.0)
+    assert rig.token != 0 and rig.session_no == 1
     assert info.backend.startswith("emulator:/dev/")
 
 
 def test_version_mismatch_is_reported(emulator_built):
-    r = EmulatorRig(protocol_version=2)
+    r = EmulatorRig(protocol_version=3)
     with pytest.raises(RigVersionMismatch) as ei:
         r.connect()
     msg = str(ei.value)
-    assert "firmware 0.1.0 speaks protocol 1" in msg and "host speaks protocol 2" in msg
+    assert "firmware 0.2.0 speaks protocol 2" in msg and "host speaks protocol 3" in msg
     assert r.proc is None  # the emulator was shut down
 
 
 def test_enable_refused_after_mismatched_hello(rig):
     rig.send_raw(P.hello(77, version=9))
     time.sleep(0.05)
-    with pytest.raises(RigRefused) as ei:
+    # the mismatched HELLO ended the session: its token is refused (no reply), no motion
+    rig.reply_timeout_s = 0.15
+    with pytest.raises(RigError) as ei:
         rig.enable()
-    assert ei.value.reason == "no_hello"
-    # a matching HELLO restores it
-    rig.send_raw(P.hello(78))
-    time.sleep(0.05)
-    rig.enable()
+    assert "no reply" in str(ei.value)
+    assert not rig.next_telemetry().enabled
+    # a matching HELLO (a new session) restores it
+    rig.handshake()
+    assert rig.session_no == 2
+    arm(rig, zero=False)
     assert rig.next_telemetry().enabled
 
 
 # ------------------------------------------------------------------ (b-lite) tracking
 def test_sine_tracking(rig):
-    rig.zero()
-    rig.enable()
+    arm(rig)
     rig.drain_telemetry()
     f, amp, dt = 0.5, 5.0, 0.01
     ref_t, ref = [], []
@@ -182,8 +199,7 @@ def test_sine_tracking(rig):
 
 # ------------------------------------------------------------------ (c) host goes silent
 def test_host_silence_stops_motors_within_250ms(rig):
-    rig.zero()
-    rig.enable()
+    arm(rig)
     rig.send_setpoint(20.0, -15.0, duration_s=2.0, wait=True)     # a long, slow move
     for _ in range(25):                                          # 0.5 s of valid frames
         rig.heartbeat()
@@ -208,8 +224,10 @@ def test_host_silence_stops_motors_within_250ms(rig):
     with pytest.raises(RigRefused) as ei:                # latched until CLEAR_FAULT
         rig.enable()
     assert ei.value.reason == "fault_latched"
-    rig.clear_fault()
-    rig.enable()
+    with pytest.raises(RigRefused) as ei:                # ... which needs the homing state
+        rig.clear_fault()
+    assert ei.value.reason == "not_homing"
+    clear_and_enable(rig)
     assert rig.next_telemetry().fault == 0
 
 
@@ -223,8 +241,7 @@ def test_emulator_stalled_by_the_os_does_not_fake_a_watchdog(rig):
     import os
     import signal
 
-    rig.zero()
-    rig.enable()
+    arm(rig)
     for _ in range(3):
         for _ in range(5):                                     # regular frames, 20 ms apart
             rig.heartbeat()
@@ -246,7 +263,7 @@ def test_emulator_stalled_by_the_os_does_not_fake_a_watchdog(rig):
 
 
 def test_link_cut_stops_motors(rig):
-    rig.enable()
+    arm(rig, zero=False)
     rig.send_setpoint(10.0, 0.0, duration_s=2.0, wait=True)
     time.sleep(0.2)
     rig.heartbeat()
@@ -280,8 +297,7 @@ def test_corrupted_truncated_random_frames_rejected_counted_no_motion(rig):
     res = expect.feed(stream)
     assert res and all(isinstance(x, P.Rejected) for x in res)
 
-    rig.zero()
-    rig.enable()
+    arm(rig)
     before = rig.status()
     # whole frames only, with valid heartbeats in between (they must survive the garbage)
     for i, c in enumerate(chunks):
@@ -302,14 +318,15 @@ def test_corrupted_truncated_random_frames_rejected_counted_no_motion(rig):
     assert tm.psi_cmd_deg == 0 and tm.theta_cmd_deg == 0
     s = rig.truth()
     assert abs(s["psi"]) < 0.2 and abs(s["theta"]) < 0.2, s
-    # the device-to-host type in the vectors got a NACK unknown_type (valid CRC => seq trusted)
-    assert after.nacks > before.nacks
+    # the device-to-host type in the vectors has a valid CRC but not this session's token: counted
+    # by the session checks, not answered (protocol 2; protocol 1 answered it with a NACK)
+    assert after.nacks == before.nacks
+    assert after.bad_token > before.bad_token
 
 
 # ------------------------------------------------------------------ (e) limits
 def test_setpoints_beyond_limits_or_too_fast_are_refused(rig):
-    rig.zero()
-    rig.enable()
+    arm(rig)
     with Heartbeat(rig):
         with pytest.raises(RigRefused) as ei:
             rig.send_setpoint(45.0, 0.0, duration_s=5.0, wait=True)
@@ -345,8 +362,7 @@ def test_setpoints_beyond_limits_or_too_fast_are_refused(rig):
 
 # ------------------------------------------------------------------ (f) stop button
 def test_stop_button_cuts_motors_within_50ms(rig):
-    rig.zero()
-    rig.enable()
+    arm(rig)
     rig.send_setpoint(15.0, 10.0, duration_s=1.5, wait=True)
     with Heartbeat(rig):
         time.sleep(0.4)
@@ -360,7 +376,8 @@ def test_stop_button_cuts_motors_within_50ms(rig):
         tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 1.0)
         assert tm is not None and "stop_button" in tm.fault_names and not tm.enabled
         with pytest.raises(RigRefused) as ei:                 # cannot clear while open
-            rig.clear_fault()
+            with rig.homing():
+                rig.clear_fault()
         assert ei.value.reason == "button_open"
         with pytest.raises(RigRefused):
             rig.enable()
@@ -368,13 +385,12 @@ def test_stop_button_cuts_motors_within_50ms(rig):
         s = rig.truth()
         assert s["v_psi"] == 0 and s["w_psi"] == 0
         rig.set_button(False)
-        rig.clear_fault()
-        rig.enable()
+        clear_and_enable(rig)
         assert rig.next_telemetry().enabled
 
 
 def test_estop_command(rig):
-    rig.enable()
+    arm(rig, zero=False)
     rig.send_setpoint(10.0, 0.0, duration_s=1.0, wait=True)
     with Heartbeat(rig):
         time.sleep(0.3)
@@ -388,7 +404,7 @@ def test_estop_command(rig):
 
 
 def test_stall_detected(rig):
-    rig.enable()
+    arm(rig, zero=False)
     rig.block("psi", True)
     rig.send_setpoint(5.0, 0.0, duration_s=0.2, wait=True)
     with Heartbeat(rig):

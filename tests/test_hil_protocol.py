@@ -39,34 +39,51 @@ def test_crc_check_value():
 
 
 def test_hand_derived_heartbeat_frame():
-    # payload 09 00 + crc(09 00) big-endian; COBS: 02 09 | code for "crc_hi crc_lo" block
-    crc = _crc_bitwise(b"\x09\x00")
+    # protocol 2 payload: type 09, seq u32 0, tag u32 0, then crc(those 9 bytes) big-endian.
+    # COBS: block "09" ended by the first zero -> 02 09; the 7 further zeros -> 01 each; the
+    # final block "crc_hi crc_lo" (no zero after it) -> 03 hi lo; then the delimiter.
+    crc = _crc_bitwise(b"\x09" + b"\x00" * 8)
     hi, lo = crc >> 8, crc & 0xFF
     assert hi and lo  # no zero bytes in the CRC for this payload, so the COBS form is simple
-    expect = bytes([0x02, 0x09, 0x03, hi, lo, 0x00])
+    expect = bytes([0x02, 0x09] + [0x01] * 7 + [0x03, hi, lo, 0x00])
     assert P.encode(P.HEARTBEAT, 0) == expect
-    vec = next(v for v in VECTORS["messages"] if v["name"] == "HEARTBEAT seq 0")
+    vec = next(v for v in VECTORS["messages"] if v["name"] == "HEARTBEAT seq 0 tag 0")
     assert bytes.fromhex(vec["wire"]) == expect
+
+
+def test_v2_header_layout_by_hand():
+    # seq and tag little-endian u32 right after the type, before the body
+    w = P.encode(P.SETPOINT, 0x01020304, P.setpoint_body(1, 2, 3), 0x0A0B0C0D)
+    from cobs import cobs
+    raw = cobs.decode(w[:-1])
+    assert raw[:9] == bytes([0x05, 4, 3, 2, 1, 0x0D, 0x0C, 0x0B, 0x0A])
+    assert raw[9:-2] == struct.pack("<iiH", 1, 2, 3)
+    assert P.decode_frame(w[:-1]) == P.Message(P.SETPOINT, 0x01020304, raw[9:-2], 0x0A0B0C0D)
+    assert VECTORS["protocol_version"] == P.PROTOCOL_VERSION == 2
 
 
 @pytest.mark.parametrize("vec", VECTORS["messages"], ids=lambda v: v["name"])
 def test_python_encode_decode_vectors(vec):
     wire = bytes.fromhex(vec["wire"])
     body = bytes.fromhex(vec["body"])
-    assert P.encode(vec["type"], vec["seq"], body) == wire
+    assert P.encode(vec["type"], vec["seq"], body, vec["tag"]) == wire
     assert wire[-1] == 0 and 0 not in wire[:-1]
     known = P.H2D_BODY_LEN if vec["dir"] == "h2d" else P.D2H_BODY_LEN
     msg = P.decode_frame(wire[:-1], known)
-    assert msg == P.Message(vec["type"], vec["seq"], body)
+    assert msg == P.Message(vec["type"], vec["seq"], body, vec["tag"])
     f = vec["fields"]
     if vec["type"] == P.SETPOINT:
         assert struct.unpack("<iiH", body) == (f["psi_cdeg"], f["theta_cdeg"], f["duration_ms"])
     if vec["type"] == P.HELLO_REPLY:
         h = P.parse_hello_reply(body)
-        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.1.0"
+        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.2.0"
+        assert h.token == f["token"] == VECTORS["token"] and h.amax_counts_s2 == (720, 720)
     if vec["type"] == P.TELEMETRY:
         t = P.parse_telemetry(body)
         assert t.counts == (40, -20, 1000) and t.duty == (100, -255) and t.fault == 4
+        assert t.cmd_q16 == (40 * 65536, -20 * 65536) and t.session_rejected == 2
+    if vec["type"] == P.SET_BOUNDS:
+        assert struct.unpack("<iiii", body) == (f["psi_min"], f["psi_max"], f["theta_min"], f["theta_max"])
 
 
 @pytest.mark.parametrize("vec", VECTORS["invalid"], ids=lambda v: v["name"])
@@ -80,16 +97,23 @@ def test_python_rejects_invalid_vectors(vec):
 def test_python_stream_resync():
     for s in VECTORS["streams"]:
         dec = P.StreamDecoder(P.H2D_BODY_LEN)
-        got = [f"F {m.type} {m.seq} {m.body.hex()}" if isinstance(m, P.Message) else f"R {m.reason}"
+        got = [f"F {m.type} {m.seq} {m.tag} {m.body.hex()}" if isinstance(m, P.Message) else f"R {m.reason}"
                for m in dec.feed(bytes.fromhex(s["wire"]))]
         assert got == s["events"]
+
+
+@pytest.mark.parametrize("vec", VECTORS["sessions"], ids=lambda v: v["name"])
+def test_python_session_checks(vec):
+    from hil.gen_test_vectors import session_verdicts
+    got = session_verdicts(vec["token"], vec["last_seq"], bytes.fromhex(vec["wire"]))
+    assert got == (vec["verdicts"], vec["last_seq_after"])
 
 
 def test_python_truncations_never_decode():
     rng = random.Random(1)
     for _ in range(300):
         body = bytes(rng.randrange(256) for _ in range(10))
-        wire = P.encode(P.SETPOINT, rng.randrange(256), body)
+        wire = P.encode(P.SETPOINT, rng.randrange(2 ** 32), body, rng.randrange(2 ** 32))
         for cut in range(1, len(wire) - 1):
             r = P.decode_frame(wire[:cut], P.H2D_BODY_LEN)
             assert isinstance(r, P.Rejected), (wire.hex(), cut)
@@ -128,7 +152,7 @@ def _events(out: list[str]) -> list[list[str]]:
 def test_c_crc_and_encoder_match_vectors(harness):
     msgs = VECTORS["messages"]
     out = _run(harness, ["K " + b"123456789".hex()] +
-               [f"E {v['type']} {v['seq']} {v['body']}" for v in msgs])
+               [f"E {v['type']} {v['seq']} {v['tag']} {v['body']}" for v in msgs])
     assert out[0] == "K 31c3"
     for v, ln in zip(msgs, out[1:]):
         assert ln == "W " + v["wire"], v["name"]
@@ -139,7 +163,7 @@ def test_c_parser_accepts_h2d_vectors(harness):
     groups = _events(_run(harness, ["D " + v["wire"] for v in msgs]))
     assert len(groups) == len(msgs)
     for v, g in zip(msgs, groups):
-        assert g[0] == f"F {v['type']} {v['seq']} {v['body']}", v["name"]
+        assert g[0].rstrip() == f"F {v['type']} {v['seq']} {v['tag']} {v['body']}".rstrip(), v["name"]
         assert g[1] == "C 1 0 0 0 0 0 0"
 
 
@@ -168,6 +192,23 @@ def test_c_parser_stream_resync(harness):
         assert [ln.rstrip() for ln in g[:-1]] == [e.rstrip() for e in s["events"]]
 
 
+def test_c_session_checks_match_vectors(harness):
+    """The firmware's hp_session_check on the shared session vectors (token, replay, wrap)."""
+    vecs = VECTORS["sessions"]
+    out = _run(harness, [f"S {v['token']} {v['last_seq']} {v['wire']}" for v in vecs])
+    groups, cur = [], []
+    for ln in out:
+        if ln.startswith("L "):
+            groups.append((cur, int(ln.split()[1])))
+            cur = []
+        else:
+            cur.append(ln)
+    assert len(groups) == len(vecs)
+    for v, (lines, last) in zip(vecs, groups):
+        assert [ln[2:] for ln in lines] == v["verdicts"], v["name"]     # "V ok", "R unknown_type ok"
+        assert last == v["last_seq_after"], v["name"]
+
+
 def test_c_and_python_agree_on_random_and_truncated_streams(harness):
     """Random byte soup, truncated and bit-flipped frames: the C parser and the Python decoder
     give the same events and the same counters."""
@@ -179,8 +220,9 @@ def test_c_and_python_agree_on_random_and_truncated_streams(harness):
             s = bytes(rng.choice([0, rng.randrange(1, 256)]) for _ in range(rng.randrange(1, 90)))
         else:
             t = rng.choice(list(P.H2D_BODY_LEN))
-            w = bytearray(P.encode(t, rng.randrange(256),
-                                   bytes(rng.randrange(256) for _ in range(P.H2D_BODY_LEN[t]))))
+            w = bytearray(P.encode(t, rng.randrange(2 ** 32),
+                                   bytes(rng.randrange(256) for _ in range(P.H2D_BODY_LEN[t])),
+                                   rng.randrange(2 ** 32)))
             if kind == 1:
                 w = w[:rng.randrange(1, len(w) - 1)] + b"\x00"
             else:
@@ -195,7 +237,7 @@ def test_c_and_python_agree_on_random_and_truncated_streams(harness):
     n_rejected = 0
     for s, g in zip(streams, groups):
         dec = P.StreamDecoder(P.H2D_BODY_LEN)
-        py = [f"F {m.type} {m.seq} {m.body.hex()}" if isinstance(m, P.Message) else f"R {m.reason}"
+        py = [f"F {m.type} {m.seq} {m.tag} {m.body.hex()}" if isinstance(m, P.Message) else f"R {m.reason}"
               for m in dec.feed(s)]
         c = [ln.rstrip() for ln in g[:-1]]
         assert c == [x.rstrip() for x in py], s.hex()

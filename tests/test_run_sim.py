@@ -203,11 +203,18 @@ def test_realtime_sim_runs_on_the_wall_clock(tmp_path):
 
 
 # ---- SimRig firmware semantics -----------------------------------------------------------------
+def _arm(rig):
+    """Protocol 2: ZERO in the homing state, session bounds (the compiled +-40 deg), ENABLE."""
+    with rig.homing():
+        rig.zero()
+    rig.set_bounds((-40, 40), (-40, 40))
+    rig.enable()
+
+
 def _rig():
     rig = SimRig(realtime=False)
     rig.connect()
-    rig.zero()
-    rig.enable()
+    _arm(rig)
     return rig
 
 
@@ -233,17 +240,19 @@ def test_watchdog_estop_button_zero_and_clear_fault():
     assert rig.telemetry().fault & FAULT_WATCHDOG and not rig.telemetry().enabled
     with pytest.raises(RigRefused):
         rig.enable()                                         # latched
-    rig.clear_fault()
+    with rig.homing():
+        rig.clear_fault()
     rig.enable()
     rig.estop()
     rig.advance(0.02)
     assert rig.telemetry().fault & FAULT_ESTOP
     rig.set_button(True)
     rig.advance(0.01)
-    with pytest.raises(RigRefused):
+    with pytest.raises(RigRefused), rig.homing():
         rig.clear_fault()                                    # refused while the cause persists
     rig.set_button(False)
-    rig.clear_fault()
+    with rig.homing():
+        rig.clear_fault()
     rig.enable()
     rig.link(False)
     with pytest.raises(RigError):
@@ -278,7 +287,8 @@ def test_motor_dynamics_and_encoder_quantisation():
 
 def test_backlash_shows_as_lost_motion():
     rig = SimRig(realtime=False, backlash_deg=1.0)
-    rig.connect(); rig.zero(); rig.enable()
+    rig.connect()
+    _arm(rig)
     rig.send_setpoint(0.3, 0.0, 0.1)
     rig.advance(1.0)
     assert rig.telemetry().psi_deg == pytest.approx(0.25, abs=0.26)   # the gimbal follows its encoder

@@ -4,9 +4,14 @@
  * encoders (psi, theta, passive platform yaw phi) are decoded x4 in external-interrupt ISRs.
  * A 1 kHz control loop (micros()-scheduled in loop()) interpolates the streamed setpoints, runs a
  * PID position controller per gimbal and enforces all safety checks itself:
- *   - setpoints outside the position limits or faster than the velocity limit are refused,
+ *   - setpoints outside the position limits, outside the session bounds (SET_BOUNDS) or faster
+ *     than the velocity limit are refused; the interpolated command is limited in velocity and
+ *     acceleration and brakes to stay inside the session bounds,
+ *   - frames must carry the session token drawn at HELLO and strictly increasing sequence numbers
+ *     (a second sender on the port is ignored); ZERO / CLEAR_FAULT only in the homing state,
  *   - communication watchdog (200 ms without a valid frame while enabled -> motors off, latched),
- *   - ESTOP command, patient stop button (normally closed), stall check, hard position limit.
+ *   - ESTOP command, patient stop button (normally closed), stall check, hard position limit,
+ *     measured position outside the session bounds.
  * Host protocol: hil/PROTOCOL.md (COBS frames, CRC-16/XMODEM), parser in hilproto.c.
  * Serial output is never blocking: frames go to a software queue that is drained as
  * Serial.availableForWrite() allows, so the loop keeps its rate.
@@ -25,12 +30,18 @@ static void setMotor(uint8_t axis, int16_t duty);
 static void controlTick(void);
 static void handleFrame(const hp_msg_t *m);
 static void handleSetpoint(const hp_msg_t *m);
-static void sendAck(uint8_t type, uint8_t seq);
-static void sendNack(uint8_t type, uint8_t seq, uint8_t code);
-static void sendHelloReply(uint8_t seq, uint8_t ok);
-static void sendStatus(uint8_t seq);
+static uint32_t newToken(void);
+static void handleHello(const hp_msg_t *m);
+static void handleSetBounds(const hp_msg_t *m);
+static void sendAck(uint8_t type, uint32_t seq);
+static void sendNack(uint8_t type, uint32_t seq, uint8_t code);
+static void sendHelloReply(uint32_t seq, uint8_t ok);
+static void sendStatus(uint32_t seq);
 static void sendTelemetry(void);
-static uint8_t queueFrame(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len);
+static uint8_t queueFrame(uint8_t type, uint32_t seq, const uint8_t *body, uint8_t len);
+static int32_t cdegToQ8(int32_t cd, int32_t cpr);
+static uint32_t isqrt32(uint32_t x);
+static int32_t brakeSpeed(int32_t dist_q16);
 static void serviceTx(void);
 static void serviceRx(void);
 static void latchFault(uint16_t bits);
@@ -47,6 +58,8 @@ static uint16_t rejectedTotal(void);
 #define FAULT_LIMIT_PSI   0x0020
 #define FAULT_LIMIT_THETA 0x0040
 #define FAULT_ENCODER     0x0080
+#define FAULT_BOUNDS_PSI  0x0100   /* measured psi outside the session bounds (+ tolerance) */
+#define FAULT_BOUNDS_THETA 0x0200
 
 /* ---------------- encoders ---------------- */
 /* state = (A << 1) | B; forward (A leads): 0 -> 2 -> 3 -> 1 -> 0. 2 = impossible (lost edge). */
@@ -141,14 +154,25 @@ static uint8_t hello_ok;
 static uint16_t nack_count, refused_count;
 static uint16_t rx_quiet_ms;      /* ms since the last valid frame */
 static uint32_t loop_count;
-static uint8_t tele_seq;
+static uint32_t tele_seq;
+
+/* session (protocol 2): token + last accepted seq, homing state, per-session gimbal bounds */
+static hp_session_t session;
+static uint32_t session_no;       /* number of sessions since reset: the tag of device frames */
+static uint32_t entropy;          /* timer / ADC noise, mixed at every received byte */
+static uint8_t homing;
+static uint8_t bounds_set;
+static int32_t bnd_q8[2][2];      /* [axis][0 = min, 1 = max], counts x 256 */
+static uint16_t bad_token_count, stale_seq_count, hello_busy_count;
 static uint16_t tele_period_ms = 1000 / TELEMETRY_RATE_HZ;
 static uint16_t tele_timer;
 static uint8_t tele_due;
 
 typedef struct {
-    int32_t cmd_q8;         /* commanded position, counts x 256 */
-    int32_t ramp_start_q8;
+    int32_t cmd_q16;        /* commanded position, counts x 65536 */
+    int32_t vel_q16;        /* commanded velocity, counts x 65536 per control tick */
+    int32_t ref_prev_q8;    /* interpolated reference at the previous tick */
+    int32_t ramp_start_q8;  /* reference ramp (counts x 256) */
     int32_t target_q8;      /* latest accepted setpoint */
     uint16_t ramp_len, ramp_k;
     float integ;            /* integral term (duty) */
@@ -172,6 +196,40 @@ static void latchFault(uint16_t bits)
 {
     fault |= bits;
     disableMotors();
+}
+
+/* limits of the interpolated command, per control tick, in counts x 65536 (truncated, so the
+ * effective limits are at most the compiled ones: 179.99 counts/s, 717.2 counts/s^2) */
+#define VMAX_Q16 ((int32_t)(((int64_t)VMAX_COUNTS_S << 16) / CONTROL_RATE_HZ))
+#define AMAX_Q16 ((int32_t)(((int64_t)AMAX_COUNTS_S2 << 16) / ((int64_t)CONTROL_RATE_HZ * CONTROL_RATE_HZ)))
+/* beyond this distance the braking speed exceeds VMAX anyway (keeps 2*A*d inside 32 bits) */
+#define BRAKE_DIST_CAP ((int32_t)(((int64_t)VMAX_Q16 * VMAX_Q16) / (2 * AMAX_Q16) + 1))
+
+static uint32_t isqrt32(uint32_t x)
+{
+    uint32_t r = 0, bit = 1UL << 30;
+    while (bit > x) bit >>= 2;
+    while (bit) {
+        if (x >= r + bit) { x -= r + bit; r = (r >> 1) + bit; }
+        else r >>= 1;
+        bit >>= 2;
+    }
+    return r;
+}
+
+/* Highest speed (counts x 65536 per tick) from which the command stops within dist at AMAX. */
+static int32_t brakeSpeed(int32_t dist_q16)
+{
+    if (dist_q16 <= 0) return 0;
+    if (dist_q16 > BRAKE_DIST_CAP) dist_q16 = BRAKE_DIST_CAP;
+    return (int32_t)isqrt32(2UL * (uint32_t)AMAX_Q16 * (uint32_t)dist_q16);
+}
+
+/* centi-degrees -> counts x 256, rounded half away from zero */
+static int32_t cdegToQ8(int32_t cd, int32_t cpr)
+{
+    int64_t num = (int64_t)cd * cpr * 256;
+    return (int32_t)((num >= 0 ? num + 18000 : num - 18000) / 36000);
 }
 
 static uint16_t rejectedTotal(void)
@@ -198,6 +256,13 @@ static void controlTick(void)
     if (enabled && (c[0] > HARD_LIMIT_COUNTS || c[0] < -HARD_LIMIT_COUNTS)) latchFault(FAULT_LIMIT_PSI);
     if (enabled && (c[1] > HARD_LIMIT_COUNTS || c[1] < -HARD_LIMIT_COUNTS)) latchFault(FAULT_LIMIT_THETA);
     if (enabled && (enc_errors[0] || enc_errors[1])) latchFault(FAULT_ENCODER);
+    if (enabled && bounds_set) {
+        for (i = 0; i < 2; i++) {
+            int32_t q = c[i] * 256L;
+            if (q > bnd_q8[i][1] + BOUNDS_TOL_COUNTS * 256L || q < bnd_q8[i][0] - BOUNDS_TOL_COUNTS * 256L)
+                latchFault(i == 0 ? FAULT_BOUNDS_PSI : FAULT_BOUNDS_THETA);
+        }
+    }
 
     for (i = 0; i < 2; i++) {
         axis_t *a = &ax[i];
@@ -210,23 +275,42 @@ static void controlTick(void)
             a->stall_ref = c[i];
             continue;
         }
-        /* linear interpolation of the streamed setpoints, rate limited to VMAX */
-        int32_t want = a->target_q8;
+        /* reference: linear interpolation of the streamed setpoints */
+        int32_t ref = a->target_q8;
         if (a->ramp_k < a->ramp_len) {
             a->ramp_k++;
-            want = a->ramp_start_q8 +
-                   (int32_t)(((int64_t)(a->target_q8 - a->ramp_start_q8) * a->ramp_k) / a->ramp_len);
+            ref = a->ramp_start_q8 +
+                  (int32_t)(((int64_t)(a->target_q8 - a->ramp_start_q8) * a->ramp_k) / a->ramp_len);
         }
-        int32_t step = want - a->cmd_q8;
-        const int32_t max_step = ((int32_t)VMAX_COUNTS_S * 256L) / CONTROL_RATE_HZ;
-        if (step > max_step) step = max_step;
-        if (step < -max_step) step = -max_step;
-        a->cmd_q8 += step;
-        float vcmd = (float)step * ((float)CONTROL_RATE_HZ / 256.0f);
+        /* command: follows the reference with |velocity| <= VMAX and |acceleration| <= AMAX.
+         * Desired velocity = reference velocity + the fastest catch-up that can still stop on the
+         * reference (sqrt(2 A |e|)); then it may not exceed the speed from which the command can
+         * still stop inside the session bounds; then the velocity moves towards it by <= A. */
+        int32_t vref = (ref - a->ref_prev_q8) * 256L;
+        a->ref_prev_q8 = ref;
+        int32_t err = ref * 256L - a->cmd_q16;
+        int32_t aerr = err < 0 ? -err : err;
+        int32_t cu = brakeSpeed(aerr);
+        if (cu > aerr) cu = aerr;
+        int32_t vd = vref + (err < 0 ? -cu : cu);
+        if (vd > VMAX_Q16) vd = VMAX_Q16;
+        if (vd < -VMAX_Q16) vd = -VMAX_Q16;
+        const int32_t lo = bnd_q8[i][0] * 256L, hi = bnd_q8[i][1] * 256L;
+        if (vd > 0) { int32_t b = brakeSpeed(hi - a->cmd_q16); if (vd > b) vd = b; }
+        if (vd < 0) { int32_t b = brakeSpeed(a->cmd_q16 - lo); if (vd < -b) vd = -b; }
+        int32_t dv = vd - a->vel_q16;
+        if (dv > AMAX_Q16) dv = AMAX_Q16;
+        if (dv < -AMAX_Q16) dv = -AMAX_Q16;
+        a->vel_q16 += dv;
+        a->cmd_q16 += a->vel_q16;
+        if (a->cmd_q16 > hi) { a->cmd_q16 = hi; a->vel_q16 = 0; }   /* belt and braces */
+        if (a->cmd_q16 < lo) { a->cmd_q16 = lo; a->vel_q16 = 0; }
+        float vcmd = (float)a->vel_q16 * ((float)CONTROL_RATE_HZ / 65536.0f);
 
         /* PID with feed-forward, output limit and conditional-integration anti-windup */
-        float e = (float)a->cmd_q8 * (1.0f / 256.0f) - (float)c[i];
-        if (step == 0 && a->ramp_k >= a->ramp_len && e <= IN_POSITION_COUNTS && e >= -IN_POSITION_COUNTS) {
+        float e = (float)a->cmd_q16 * (1.0f / 65536.0f) - (float)c[i];
+        if (a->vel_q16 == 0 && a->cmd_q16 == ref * 256L && a->ramp_k >= a->ramp_len &&
+            e <= IN_POSITION_COUNTS && e >= -IN_POSITION_COUNTS) {
             /* at rest and within half a count: the worm gear holds the load unpowered, so drive
              * nothing (no integrator hunting between two encoder counts) */
             a->integ = 0;
@@ -280,10 +364,10 @@ static uint16_t txq_head, txq_tail;   /* head = write, tail = read */
 
 static uint16_t txqFree(void) { return (uint16_t)(TXQ_SIZE - 1 - ((txq_head - txq_tail) & (TXQ_SIZE - 1))); }
 
-static uint8_t queueFrame(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len)
+static uint8_t queueFrame(uint8_t type, uint32_t seq, const uint8_t *body, uint8_t len)
 {
     uint8_t out[HP_MAX_ENCODED + 2];
-    uint8_t n = hp_encode(type, seq, body, len, out, sizeof(out));
+    uint8_t n = hp_encode(type, seq, session_no, body, len, out, sizeof(out));
     uint8_t i;
     if (n == 0 || txqFree() < n) return 0;
     for (i = 0; i < n; i++) {
@@ -302,19 +386,19 @@ static void serviceTx(void)
     }
 }
 
-static void sendAck(uint8_t type, uint8_t seq)
+static void sendAck(uint8_t type, uint32_t seq)
 {
     queueFrame(HP_ACK, seq, &type, 1);
 }
 
-static void sendNack(uint8_t type, uint8_t seq, uint8_t code)
+static void sendNack(uint8_t type, uint32_t seq, uint8_t code)
 {
     uint8_t b[2] = {type, code};
     nack_count++;
     queueFrame(HP_NACK, seq, b, 2);
 }
 
-static void sendHelloReply(uint8_t seq, uint8_t ok)
+static void sendHelloReply(uint32_t seq, uint8_t ok)
 {
     uint8_t b[HP_HELLO_REPLY_LEN];
     b[0] = HP_PROTOCOL_VERSION;
@@ -332,10 +416,13 @@ static void sendHelloReply(uint8_t seq, uint8_t ok)
     hp_put_u16(b + 23, VMAX_COUNTS_S);
     hp_put_u16(b + 25, VMAX_COUNTS_S);
     hp_put_u16(b + 27, (uint16_t)(1000 / tele_period_ms));
+    hp_put_u32(b + 29, ok ? session.token : 0);
+    hp_put_u16(b + 33, AMAX_COUNTS_S2);
+    hp_put_u16(b + 35, AMAX_COUNTS_S2);
     queueFrame(HP_HELLO_REPLY, seq, b, sizeof(b));
 }
 
-static void sendStatus(uint8_t seq)
+static void sendStatus(uint32_t seq)
 {
     uint8_t b[HP_STATUS_LEN];
     hp_put_u16(b + 0, parser.cnt.frames_ok);
@@ -348,6 +435,9 @@ static void sendStatus(uint8_t seq)
     hp_put_u16(b + 14, nack_count);
     hp_put_u16(b + 16, refused_count);
     hp_put_u16(b + 18, fault);
+    hp_put_u16(b + 20, bad_token_count);
+    hp_put_u16(b + 22, stale_seq_count);
+    hp_put_u16(b + 24, hello_busy_count);
     queueFrame(HP_STATUS, seq, b, sizeof(b));
 }
 
@@ -363,13 +453,15 @@ static void sendTelemetry(void)
     hp_put_u32(b + 8, (uint32_t)c0);
     hp_put_u32(b + 12, (uint32_t)c1);
     hp_put_u32(b + 16, (uint32_t)c2);
-    hp_put_u32(b + 20, (uint32_t)(enabled ? ax[0].cmd_q8 : c0 * 256L));
-    hp_put_u32(b + 24, (uint32_t)(enabled ? ax[1].cmd_q8 : c1 * 256L));
+    hp_put_u32(b + 20, (uint32_t)(enabled ? ax[0].cmd_q16 : c0 * 65536L));
+    hp_put_u32(b + 24, (uint32_t)(enabled ? ax[1].cmd_q16 : c1 * 65536L));
     hp_put_u16(b + 28, (uint16_t)duty_out[0]);
     hp_put_u16(b + 30, (uint16_t)duty_out[1]);
     hp_put_u16(b + 32, fault);
-    b[34] = (enabled ? 1 : 0) | (stopButtonOpen() ? 2 : 0) | (hello_ok ? 4 : 0);
+    b[34] = (enabled ? 1 : 0) | (stopButtonOpen() ? 2 : 0) | (hello_ok ? 4 : 0) |
+            (bounds_set ? 8 : 0) | (homing ? 16 : 0);
     hp_put_u16(b + 35, rejectedTotal());
+    hp_put_u16(b + 37, (uint16_t)(bad_token_count + stale_seq_count + hello_busy_count));
     if (queueFrame(HP_TELEMETRY, tele_seq, b, sizeof(b)))
         tele_seq++;
 }
@@ -392,9 +484,9 @@ static void handleSetpoint(const hp_msg_t *m)
         const int32_t cpr = i == 0 ? CPR_PSI : CPR_THETA;
         if (cd[i] > 18000L || cd[i] < -18000L) { refused_count++; sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
         /* counts x 256 = cdeg * cpr * 256 / 36000, rounded */
-        int64_t num = (int64_t)cd[i] * cpr * 256;
-        tq[i] = (int32_t)((num >= 0 ? num + 18000 : num - 18000) / 36000);
-        if (tq[i] > LIMIT_MAX_COUNTS * 256L || tq[i] < LIMIT_MIN_COUNTS * 256L) {
+        tq[i] = cdegToQ8(cd[i], cpr);
+        if (tq[i] > LIMIT_MAX_COUNTS * 256L || tq[i] < LIMIT_MIN_COUNTS * 256L ||
+            tq[i] > bnd_q8[i][1] || tq[i] < bnd_q8[i][0]) {     /* compiled limits, session bounds */
             refused_count++; sendNack(m->type, m->seq, HP_NACK_LIMIT); return;
         }
         int32_t stepq = tq[i] - ax[i].target_q8;
@@ -406,7 +498,7 @@ static void handleSetpoint(const hp_msg_t *m)
     }
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {  /* (the tick runs in loop(), this is belt and braces) */
         for (i = 0; i < 2; i++) {
-            ax[i].ramp_start_q8 = ax[i].cmd_q8;
+            ax[i].ramp_start_q8 = ax[i].ref_prev_q8;   /* the reference continues from where it is */
             ax[i].target_q8 = tq[i];
             ax[i].ramp_len = dur;
             ax[i].ramp_k = 0;
@@ -415,29 +507,92 @@ static void handleSetpoint(const hp_msg_t *m)
     sendAck(m->type, m->seq);
 }
 
+static uint32_t newToken(void)
+{
+    uint32_t t;
+    entropy = hp_mix32(entropy, micros());
+    entropy = hp_mix32(entropy, ((uint32_t)TCNT1 << 16) ^ ((uint32_t)TCNT0 << 8) ^ session_no);
+    t = hp_mix32(entropy, loop_count);
+    return t ? t : 1;                  /* 0 means "no session" */
+}
+
+/* HELLO: starts a session (new token, bounds cleared, homing off) unless the motors are enabled:
+ * a running session is never taken over (the frame is ignored and counted). */
+static void handleHello(const hp_msg_t *m)
+{
+    if (enabled) { hello_busy_count++; return; }
+    hello_ok = (m->body[0] == HP_PROTOCOL_VERSION);
+    homing = 0;
+    bounds_set = 0;
+    for (uint8_t i = 0; i < 2; i++) { bnd_q8[i][0] = bnd_q8[i][1] = 0; }
+    if (hello_ok) {
+        session_no++;
+        hp_session_start(&session, newToken(), m->seq);
+    } else {
+        hp_session_end(&session);    /* frames of the old session are refused from now on */
+    }
+    rx_quiet_ms = 0;
+    sendHelloReply(m->seq, hello_ok);
+}
+
+static void handleSetBounds(const hp_msg_t *m)
+{
+    int32_t cd[4], q[4];
+    uint8_t i;
+    if (enabled) { sendNack(m->type, m->seq, HP_NACK_BUSY); return; }
+    if (bounds_set) { sendNack(m->type, m->seq, HP_NACK_BOUNDS_SET); return; }
+    for (i = 0; i < 4; i++) {
+        cd[i] = (int32_t)hp_get_u32(m->body + 4 * i);
+        if (cd[i] > 18000L || cd[i] < -18000L) { sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
+        q[i] = cdegToQ8(cd[i], i < 2 ? CPR_PSI : CPR_THETA);
+    }
+    if (cd[0] > cd[1] || cd[2] > cd[3]) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
+    for (i = 0; i < 4; i++)            /* never wider than the compiled position limits */
+        if (q[i] < LIMIT_MIN_COUNTS * 256L || q[i] > LIMIT_MAX_COUNTS * 256L) {
+            sendNack(m->type, m->seq, HP_NACK_LIMIT); return;
+        }
+    bnd_q8[0][0] = q[0]; bnd_q8[0][1] = q[1];
+    bnd_q8[1][0] = q[2]; bnd_q8[1][1] = q[3];
+    bounds_set = 1;
+    sendAck(m->type, m->seq);
+}
+
 static void handleFrame(const hp_msg_t *m)
 {
     uint8_t i;
+    int sc;
+    if (m->type == HP_HELLO) { handleHello(m); return; }
+    sc = hp_session_check(&session, m);
+    if (m->type == HP_ESTOP)
+        latchFault(FAULT_ESTOP);       /* a stop is carried out whoever sends it */
+    if (sc != HP_S_OK) {               /* not this session's: ignored, counted, not answered, */
+        if (sc == HP_S_BAD_TOKEN) bad_token_count++;   /* does not feed the watchdog */
+        else stale_seq_count++;
+        return;
+    }
     rx_quiet_ms = 0;
     switch (m->type) {
-    case HP_HELLO:
-        hello_ok = (m->body[0] == HP_PROTOCOL_VERSION);
-        if (!hello_ok) disableMotors();
-        sendHelloReply(m->seq, hello_ok);
-        break;
     case HP_ENABLE:
         if (!hello_ok) { sendNack(m->type, m->seq, HP_NACK_NO_HELLO); break; }
+        if (homing) { sendNack(m->type, m->seq, HP_NACK_HOMING); break; }
+        if (!bounds_set) { sendNack(m->type, m->seq, HP_NACK_NO_BOUNDS); break; }
         if (stopButtonOpen()) { latchFault(FAULT_STOP_BUTTON); sendNack(m->type, m->seq, HP_NACK_BUTTON_OPEN); break; }
         if (fault) { sendNack(m->type, m->seq, HP_NACK_FAULT); break; }
         if (!enabled) {
+            int32_t c[2];
+            ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { c[0] = enc_count[0]; c[1] = enc_count[1]; }
+            for (i = 0; i < 2; i++)    /* the gimbals must be inside the session bounds */
+                if (c[i] * 256L < bnd_q8[i][0] || c[i] * 256L > bnd_q8[i][1]) break;
+            if (i < 2) { sendNack(m->type, m->seq, HP_NACK_LIMIT); break; }
             ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
                 for (i = 0; i < 2; i++) {
-                    int32_t c = enc_count[i];
-                    ax[i].cmd_q8 = ax[i].target_q8 = ax[i].ramp_start_q8 = c * 256L;
+                    ax[i].cmd_q16 = c[i] * 65536L;
+                    ax[i].vel_q16 = 0;
+                    ax[i].target_q8 = ax[i].ramp_start_q8 = ax[i].ref_prev_q8 = c[i] * 256L;
                     ax[i].ramp_len = ax[i].ramp_k = 0;
                     ax[i].integ = 0;
                     ax[i].stall_ms = 0;
-                    ax[i].stall_ref = c;
+                    ax[i].stall_ref = c[i];
                 }
                 enc_errors[0] = enc_errors[1] = 0;
             }
@@ -449,8 +604,20 @@ static void handleFrame(const hp_msg_t *m)
         disableMotors();
         sendAck(m->type, m->seq);
         break;
+    case HP_HOME_BEGIN:
+        if (enabled) { sendNack(m->type, m->seq, HP_NACK_BUSY); break; }
+        homing = 1;
+        sendAck(m->type, m->seq);
+        break;
+    case HP_HOME_END:
+        homing = 0;
+        sendAck(m->type, m->seq);
+        break;
     case HP_ZERO:
         if (enabled) { sendNack(m->type, m->seq, HP_NACK_BUSY); break; }
+        if (!homing) { sendNack(m->type, m->seq, HP_NACK_NOT_HOMING); break; }
+        /* the session bounds are positions in the frame of this zero: no re-zero under them */
+        if (bounds_set) { sendNack(m->type, m->seq, HP_NACK_BOUNDS_SET); break; }
         ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
             enc_count[0] = enc_count[1] = enc_count[2] = 0;
             for (i = 0; i < 2; i++) ax[i].last_count = ax[i].stall_ref = 0;
@@ -460,11 +627,14 @@ static void handleFrame(const hp_msg_t *m)
     case HP_SETPOINT:
         handleSetpoint(m);
         break;
+    case HP_SET_BOUNDS:
+        handleSetBounds(m);
+        break;
     case HP_ESTOP:
-        latchFault(FAULT_ESTOP);
-        sendAck(m->type, m->seq);
+        sendAck(m->type, m->seq);      /* (latched above) */
         break;
     case HP_CLEAR_FAULT:
+        if (!homing) { sendNack(m->type, m->seq, HP_NACK_NOT_HOMING); break; }
         if (stopButtonOpen()) { fault |= FAULT_STOP_BUTTON; sendNack(m->type, m->seq, HP_NACK_BUTTON_OPEN); break; }
         fault = 0;
         enc_errors[0] = enc_errors[1] = enc_errors[2] = 0;
@@ -496,11 +666,18 @@ static void serviceRx(void)
     uint8_t n = 0;
     /* bounded work per call so the 1 kHz tick is never starved */
     while (n++ < 32 && Serial.available() > 0) {
-        int r = hp_feed(&parser, (uint8_t)Serial.read(), &m, &reason);
+        uint8_t byte = (uint8_t)Serial.read();
+        int r;
+        entropy = hp_mix32(entropy, micros() ^ ((uint32_t)byte << 24));   /* arrival jitter */
+        r = hp_feed(&parser, byte, &m, &reason);
         if (r == HP_FRAME) {
             handleFrame(&m);
         } else if (r == HP_REJECT && reason == HP_R_UNKNOWN_TYPE) {
-            sendNack(m.type, m.seq, HP_NACK_UNKNOWN_TYPE);  /* CRC was valid: seq is trusted */
+            /* CRC was valid: answered only if it is this session's (token, fresh seq) */
+            int sc = hp_session_check(&session, &m);
+            if (sc == HP_S_OK) sendNack(m.type, m.seq, HP_NACK_UNKNOWN_TYPE);
+            else if (sc == HP_S_BAD_TOKEN) bad_token_count++;
+            else stale_seq_count++;
         }
     }
 }
@@ -515,6 +692,12 @@ void setup()
     pinMode(PIN_STOP, INPUT_PULLUP);
     pinMode(PIN_LED, OUTPUT);
     hp_parser_init(&parser);
+    hp_session_end(&session);
+    {   /* seed of the session tokens: a floating analog input (noise) and the timers */
+        uint8_t k;
+        for (k = 0; k < 8; k++)
+            entropy = hp_mix32(entropy, ((uint32_t)analogRead(A15) << 16) ^ micros() ^ TCNT0);
+    }
     setupEncoders();
     Serial.begin(HOST_BAUD);
     next_tick_us = micros();

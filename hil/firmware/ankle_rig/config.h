@@ -3,7 +3,7 @@
 #define ANKLE_RIG_CONFIG_H
 
 #define FW_VERSION_MAJOR 0
-#define FW_VERSION_MINOR 1
+#define FW_VERSION_MINOR 2
 #define FW_VERSION_PATCH 0
 
 #define HOST_BAUD 250000UL
@@ -22,6 +22,13 @@
 #define HARD_LIMIT_COUNTS ( 180)  /* |measured| beyond +-45 deg latches a limit fault */
 #define VMAX_COUNTS_S      180    /* 45 deg/s: faster setpoint steps are refused; the
                                      interpolated command is also rate-limited to this */
+#define AMAX_COUNTS_S2     720    /* 180 deg/s^2: acceleration limit of the interpolated (1 kHz)
+                                     command, whatever the host streams (see PROTOCOL.md).
+                                     A patient-safety figure, 3x the planners' default of
+                                     60 deg/s^2 and far under what the motors can do unloaded
+                                     (~2600 deg/s^2 at the gimbal) */
+#define BOUNDS_TOL_COUNTS    4    /* measured position beyond the session bounds (SET_BOUNDS) by
+                                     more than this (1 deg) while enabled -> fault */
 #define WATCHDOG_MS        200    /* no valid frame for this long while enabled -> fault */
 #define STALL_DUTY         200    /* |duty| at or above this ... */
 #define STALL_MS           400    /* ... with no encoder count change for this long -> fault */

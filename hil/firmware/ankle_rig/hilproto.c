@@ -23,8 +23,9 @@ int hp_h2d_body_len(uint8_t type)
     switch (type) {
     case HP_HELLO: return 1;
     case HP_ENABLE: case HP_DISABLE: case HP_ZERO: case HP_ESTOP: case HP_CLEAR_FAULT:
-    case HP_HEARTBEAT: case HP_GET_STATUS: return 0;
+    case HP_HEARTBEAT: case HP_GET_STATUS: case HP_HOME_BEGIN: case HP_HOME_END: return 0;
     case HP_SETPOINT: return 10;
+    case HP_SET_BOUNDS: return 16;
     case HP_SET_TELEMETRY_RATE: return 2;
     default: return -1;
     }
@@ -56,21 +57,20 @@ int hp_decode_frame(const uint8_t *enc, uint8_t enc_len, hp_msg_t *msg, uint8_t 
         if (code != 0xFF && i < enc_len)
             dec[n++] = 0;
     }
-    if (n < 4) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
+    if (n < HP_MIN_PAYLOAD) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
     crc = hp_crc16(dec, (uint16_t)(n - 2));
     if (((uint16_t)dec[n - 2] << 8 | dec[n - 1]) != crc) { *reason = HP_R_BAD_CRC; return HP_REJECT; }
-    want = hp_h2d_body_len(dec[0]);
-    if (want < 0) {
-        msg->type = dec[0]; msg->seq = dec[1]; msg->len = 0;
-        *reason = HP_R_UNKNOWN_TYPE; return HP_REJECT;
-    }
-    if (n - 4 < want) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
-    if (n - 4 > want) { *reason = HP_R_BAD_LENGTH; return HP_REJECT; }
     msg->type = dec[0];
-    msg->seq = dec[1];
-    msg->len = (uint8_t)(n - 4);
+    msg->seq = hp_get_u32(dec + 1);
+    msg->tag = hp_get_u32(dec + 5);
+    msg->len = 0;
+    want = hp_h2d_body_len(dec[0]);
+    if (want < 0) { *reason = HP_R_UNKNOWN_TYPE; return HP_REJECT; }
+    if (n - HP_MIN_PAYLOAD < want) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
+    if (n - HP_MIN_PAYLOAD > want) { *reason = HP_R_BAD_LENGTH; return HP_REJECT; }
+    msg->len = (uint8_t)(n - HP_MIN_PAYLOAD);
     for (i = 0; i < msg->len; i++)
-        msg->body[i] = dec[2 + i];
+        msg->body[i] = dec[HP_HDR_LEN + i];
     return HP_FRAME;
 }
 
@@ -110,16 +110,17 @@ int hp_feed(hp_parser_t *p, uint8_t byte, hp_msg_t *msg, uint8_t *reason)
     return HP_REJECT;
 }
 
-uint8_t hp_encode(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len,
+uint8_t hp_encode(uint8_t type, uint32_t seq, uint32_t tag, const uint8_t *body, uint8_t len,
                   uint8_t *out, uint8_t out_size)
 {
     uint8_t raw[HP_MAX_PAYLOAD];
     uint8_t n = 0, i, code_pos, code, o;
     uint16_t crc;
-    if ((uint16_t)len + 4 > HP_MAX_PAYLOAD)
+    if ((uint16_t)len + HP_MIN_PAYLOAD > HP_MAX_PAYLOAD)
         return 0;
     raw[n++] = type;
-    raw[n++] = seq;
+    hp_put_u32(raw + n, seq); n += 4;
+    hp_put_u32(raw + n, tag); n += 4;
     for (i = 0; i < len; i++)
         raw[n++] = body[i];
     crc = hp_crc16(raw, n);
@@ -153,4 +154,38 @@ uint16_t hp_get_u16(const uint8_t *p) { return (uint16_t)(p[0] | (uint16_t)p[1] 
 uint32_t hp_get_u32(const uint8_t *p)
 {
     return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
+}
+
+void hp_session_start(hp_session_t *s, uint32_t token, uint32_t hello_seq)
+{
+    s->token = token;
+    s->last_seq = hello_seq;
+}
+
+void hp_session_end(hp_session_t *s)
+{
+    s->token = 0;
+    s->last_seq = 0;
+}
+
+int hp_session_check(hp_session_t *s, const hp_msg_t *m)
+{
+    if (s->token == 0 || m->tag != s->token)
+        return HP_S_BAD_TOKEN;
+    /* strictly increasing, no wrap: once last_seq = 0xFFFFFFFF nothing is accepted until the next
+     * HELLO (at 1000 frames/s that is 49 days into a session) */
+    if (m->seq <= s->last_seq)
+        return HP_S_STALE_SEQ;
+    s->last_seq = m->seq;
+    return HP_S_OK;
+}
+
+uint32_t hp_mix32(uint32_t h, uint32_t x)
+{
+    /* murmur3-style finaliser over h ^ x: every input bit affects every output bit */
+    h ^= x;
+    h ^= h >> 16; h *= 0x85EBCA6BUL;
+    h ^= h >> 13; h *= 0xC2B2AE35UL;
+    h ^= h >> 16;
+    return h;
 }

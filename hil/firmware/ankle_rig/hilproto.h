@@ -4,9 +4,11 @@
  * for the host-side parser test (hil/firmware/test/test_parser.c).
  *
  * Frame on the wire:  COBS(payload) 0x00
- * payload          :  type(u8) seq(u8) body[...] crc16_hi crc16_lo
+ * payload          :  type(u8) seq(u32) tag(u32) body[...] crc16_hi crc16_lo   (protocol 2)
  * CRC-16/XMODEM (poly 0x1021, init 0, no reflection, check("123456789") = 0x31C3) over
- * type, seq and body; appended high byte first. Multi-byte body fields are little-endian.
+ * type, seq, tag and body; appended high byte first. seq, tag and the multi-byte body fields
+ * are little-endian. tag = the session token (host -> device; 0 in HELLO) or the session number
+ * (device -> host). The session checks (token, strictly increasing seq) are hp_session_check().
  */
 #ifndef HILPROTO_H
 #define HILPROTO_H
@@ -17,13 +19,15 @@
 extern "C" {
 #endif
 
-#define HP_PROTOCOL_VERSION 1
+#define HP_PROTOCOL_VERSION 2
 
 /* Longest encoded frame (without the 0x00 delimiter) the receiver accepts; longer = oversize. */
 #define HP_MAX_ENCODED 64
-/* Longest decoded payload (type + seq + body + crc). */
+/* Longest decoded payload (type + seq + tag + body + crc). */
 #define HP_MAX_PAYLOAD (HP_MAX_ENCODED - 1)
-#define HP_MAX_BODY (HP_MAX_PAYLOAD - 4)
+#define HP_HDR_LEN 9                       /* type u8, seq u32, tag u32 */
+#define HP_MIN_PAYLOAD (HP_HDR_LEN + 2)    /* header + crc */
+#define HP_MAX_BODY (HP_MAX_PAYLOAD - HP_MIN_PAYLOAD)
 
 /* Host -> device message types */
 #define HP_HELLO              0x01  /* u8 host_protocol_version */
@@ -36,6 +40,9 @@ extern "C" {
 #define HP_SET_TELEMETRY_RATE 0x08  /* u16 hz */
 #define HP_HEARTBEAT          0x09
 #define HP_GET_STATUS         0x0A
+#define HP_SET_BOUNDS         0x0B  /* i32 psi_min, psi_max, theta_min, theta_max (cdeg) */
+#define HP_HOME_BEGIN         0x0C  /* enter the homing state (disabled only) */
+#define HP_HOME_END           0x0D  /* leave it */
 
 /* Device -> host message types */
 #define HP_HELLO_REPLY        0x81
@@ -44,9 +51,9 @@ extern "C" {
 #define HP_TELEMETRY          0x84
 #define HP_STATUS             0x85
 
-#define HP_HELLO_REPLY_LEN 29
-#define HP_TELEMETRY_LEN   37
-#define HP_STATUS_LEN      20
+#define HP_HELLO_REPLY_LEN 37
+#define HP_TELEMETRY_LEN   39
+#define HP_STATUS_LEN      26
 
 /* NACK codes */
 #define HP_NACK_BAD_LENGTH    1   /* (not sent: length errors are counted, see below) */
@@ -56,9 +63,13 @@ extern "C" {
 #define HP_NACK_NOT_ENABLED   5   /* setpoint while motors disabled */
 #define HP_NACK_BUTTON_OPEN   6   /* clear_fault / enable while the stop button is open */
 #define HP_NACK_BAD_VALUE     7   /* argument out of range */
-#define HP_NACK_BUSY          8   /* zero while enabled */
+#define HP_NACK_BUSY          8   /* not allowed while enabled (ZERO, SET_BOUNDS, HOME_BEGIN) */
 #define HP_NACK_NO_HELLO      9   /* enable before a HELLO with a matching version */
 #define HP_NACK_UNKNOWN_TYPE 10   /* valid frame, unknown message type */
+#define HP_NACK_NO_BOUNDS    11   /* ENABLE before SET_BOUNDS in this session */
+#define HP_NACK_BOUNDS_SET   12   /* second SET_BOUNDS, or ZERO after SET_BOUNDS, in a session */
+#define HP_NACK_NOT_HOMING   13   /* ZERO / CLEAR_FAULT outside the homing state */
+#define HP_NACK_HOMING       14   /* ENABLE while in the homing state */
 
 /* Result of feeding one byte */
 #define HP_NONE   0   /* need more bytes */
@@ -75,10 +86,29 @@ extern "C" {
 
 typedef struct {
     uint8_t type;
-    uint8_t seq;
+    uint32_t seq;
+    uint32_t tag;                /* token (host -> device) or session number (device -> host) */
     uint8_t len;                 /* body length */
     uint8_t body[HP_MAX_BODY];
 } hp_msg_t;
+
+/* Session checks of a decoded host frame (after the parser's framing checks) */
+#define HP_S_OK        0   /* token matches, seq greater than the last accepted one */
+#define HP_S_BAD_TOKEN 1   /* no session, or the tag is not this session's token */
+#define HP_S_STALE_SEQ 2   /* seq not greater than the last accepted one (duplicate / replay) */
+
+typedef struct {
+    uint32_t token;              /* 0 = no session */
+    uint32_t last_seq;           /* seq of the last accepted frame (HELLO's seq at the start) */
+} hp_session_t;
+
+/* Start a session: token (non-zero) and the HELLO's seq as the last accepted seq. */
+void hp_session_start(hp_session_t *s, uint32_t token, uint32_t hello_seq);
+void hp_session_end(hp_session_t *s);
+/* Check a non-HELLO frame; on HP_S_OK the frame's seq becomes the last accepted one. */
+int hp_session_check(hp_session_t *s, const hp_msg_t *m);
+/* Mix 32 bits into a hash state (token generation from timer / ADC noise). */
+uint32_t hp_mix32(uint32_t h, uint32_t x);
 
 typedef struct {
     uint16_t frames_ok;
@@ -111,9 +141,9 @@ int hp_feed(hp_parser_t *p, uint8_t byte, hp_msg_t *msg, uint8_t *reason);
  * or HP_REJECT. Does not touch counters. */
 int hp_decode_frame(const uint8_t *enc, uint8_t enc_len, hp_msg_t *msg, uint8_t *reason);
 
-/* Encode type/seq/body into out (COBS + trailing 0x00). Returns bytes written, 0 if it does not
- * fit. out must have room for len + 4 + len/254 + 2 bytes. */
-uint8_t hp_encode(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len,
+/* Encode type/seq/tag/body into out (COBS + trailing 0x00). Returns bytes written, 0 if it does
+ * not fit. out must have room for len + HP_MIN_PAYLOAD + 2 bytes. */
+uint8_t hp_encode(uint8_t type, uint32_t seq, uint32_t tag, const uint8_t *body, uint8_t len,
                   uint8_t *out, uint8_t out_size);
 
 /* Little-endian helpers */

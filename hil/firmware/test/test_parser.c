@@ -3,9 +3,13 @@
  * Reads commands on stdin, one per line, and answers on stdout (driven by
  * tests/test_hil_protocol.py against hil/test_vectors.json):
  *   D <hex>              feed the bytes to a fresh streaming parser; print one line per event,
- *                        "F <type> <seq> <bodyhex>" or "R <reason>", then
+ *                        "F <type> <seq> <tag> <bodyhex>" or "R <reason>", then
  *                        "C <frames_ok> <bad_cobs> <truncated> <bad_crc> <unknown_type> <bad_length> <oversize>"
- *   E <type> <seq> <hex> encode a message, print "W <hex>"
+ *   E <type> <seq> <tag> <hex>  encode a message, print "W <hex>"
+ *   S <token> <last_seq> <hex>  session checks: a session with this token and last accepted seq
+ *                        (token 0 = none); per decoded frame "V hello" (HELLO: not checked),
+ *                        "V ok" / "V bad_token" / "V stale_seq"; a rejected frame "R <reason>"
+ *                        (unknown_type with a valid CRC: "R unknown_type <verdict>")
  *   K <hex>              print "K <crc16 as 4 hex digits>"
  *   Z <seed> <n> <len>   n random streams of up to len bytes (plus truncated/bit-flipped valid
  *                        frames); checks invariants; prints "Z ok <frames> <rejects>" or "Z FAIL ..."
@@ -63,11 +67,11 @@ static int fuzz(uint32_t seed, int n, int maxlen)
         if (kind == 0) {                       /* random bytes, zero-rich */
             for (i = 0; i < len; i++) buf[i] = (rnd() % 4 == 0) ? 0 : (uint8_t)rnd();
         } else {                               /* a valid frame, then truncated or bit-flipped */
-            uint8_t body[16];
-            uint8_t t = (uint8_t)(1 + rnd() % 10);
+            uint8_t body[24];
+            uint8_t t = (uint8_t)(1 + rnd() % 13);
             int bl = hp_h2d_body_len(t);
-            for (i = 0; i < 16; i++) body[i] = (uint8_t)rnd();
-            len = hp_encode(t, (uint8_t)rnd(), body, (uint8_t)bl, buf, 96);
+            for (i = 0; i < 24; i++) body[i] = (uint8_t)rnd();
+            len = hp_encode(t, rnd(), rnd(), body, (uint8_t)bl, buf, 96);
             if (len < 2) { printf("Z FAIL encode\n"); return 1; }
             if (hp_feed(&p, 0, &m, &reason) == HP_REJECT) rejects++;   /* resync after junk */
             if (kind == 3) {                                        /* intact: must decode */
@@ -140,7 +144,7 @@ int main(void)
             for (i = 0; i < n; i++) {
                 int r = hp_feed(&p, bytes[i], &m, &reason);
                 if (r == HP_FRAME) {
-                    printf("F %u %u ", m.type, m.seq);
+                    printf("F %u %lu %lu ", m.type, (unsigned long)m.seq, (unsigned long)m.tag);
                     puthex(m.body, m.len);
                     printf("\n");
                 } else if (r == HP_REJECT) {
@@ -149,14 +153,40 @@ int main(void)
             }
             printf("C %u %u %u %u %u %u %u\n", p.cnt.frames_ok, p.cnt.bad_cobs, p.cnt.truncated,
                    p.cnt.bad_crc, p.cnt.unknown_type, p.cnt.bad_length, p.cnt.oversize);
+        } else if (line[0] == 'S') {
+            hp_parser_t p;
+            hp_session_t ss;
+            hp_msg_t m;
+            uint8_t reason;
+            unsigned long tok, last;
+            char hex[8192] = "";
+            int n, i;
+            static const char *vname[] = {"ok", "bad_token", "stale_seq"};
+            if (sscanf(arg, "%lu %lu %8191s", &tok, &last, hex) < 3) { printf("V ERR\n"); continue; }
+            n = unhex(hex, bytes, sizeof(bytes));
+            hp_parser_init(&p);
+            hp_session_end(&ss);
+            if (tok) hp_session_start(&ss, (uint32_t)tok, (uint32_t)last);
+            for (i = 0; i < n; i++) {
+                int r = hp_feed(&p, bytes[i], &m, &reason);
+                if (r == HP_FRAME) {
+                    if (m.type == HP_HELLO) printf("V hello\n");
+                    else printf("V %s\n", vname[hp_session_check(&ss, &m)]);
+                } else if (r == HP_REJECT) {
+                    if (reason == HP_R_UNKNOWN_TYPE) printf("R unknown_type %s\n", vname[hp_session_check(&ss, &m)]);
+                    else printf("R %s\n", reason_name(reason));
+                }
+            }
+            printf("L %lu\n", (unsigned long)ss.last_seq);
         } else if (line[0] == 'E') {
-            unsigned t, s;
+            unsigned t;
+            unsigned long s, tag;
             char hex[1024] = "";
             uint8_t body[HP_MAX_BODY + 8], out[HP_MAX_ENCODED + 8];
             int bl, n;
-            if (sscanf(arg, "%u %u %1023s", &t, &s, hex) < 2) { printf("W ERR\n"); continue; }
+            if (sscanf(arg, "%u %lu %lu %1023s", &t, &s, &tag, hex) < 3) { printf("W ERR\n"); continue; }
             bl = unhex(hex, body, sizeof(body));
-            n = hp_encode((uint8_t)t, (uint8_t)s, body, (uint8_t)bl, out, sizeof(out));
+            n = hp_encode((uint8_t)t, (uint32_t)s, (uint32_t)tag, body, (uint8_t)bl, out, sizeof(out));
             printf("W ");
             puthex(out, n);
             printf("\n");
