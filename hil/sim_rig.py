@@ -79,14 +79,28 @@ VEL_FILTER = 0.2
 # the command limiter's constants, as the firmware computes them (counts x 65536 per tick)
 VMAX_Q16 = (VMAX_COUNTS_S << 16) // CONTROL_RATE_HZ
 AMAX_Q16 = (AMAX_COUNTS_S2 << 16) // (CONTROL_RATE_HZ * CONTROL_RATE_HZ)
-BRAKE_DIST_CAP = (VMAX_Q16 * VMAX_Q16) // (2 * AMAX_Q16) + 1
+BRAKE_DIST_CAP = (VMAX_Q16 * (VMAX_Q16 + AMAX_Q16)) // (2 * AMAX_Q16) + 1
+
+
+def stop_distance(v: int) -> int:
+    """Distance (counts x 65536) the command covers when it moves at ``v`` this tick and then
+    brakes by AMAX per tick: v + (v - A) + (v - 2A) + ... (positive terms)."""
+    q = v // AMAX_Q16
+    return (q + 1) * v - AMAX_Q16 * q * (q + 1) // 2
 
 
 def brake_speed(dist_q16: int) -> int:
-    """brakeSpeed(): highest speed (counts x 65536 per tick) that stops within dist at AMAX."""
+    """brakeSpeed(): the highest speed (counts x 65536 per tick) with stop_distance(v) <= dist:
+    the discrete-time law (sqrt(2 A d) would overshoot and ring about the target). Start from the
+    closed form of v (v + A) / 2A <= d, (sqrt(8 A d + A^2) - A) / 2, which is at most A/8 too
+    optimistic, and step down."""
     if dist_q16 <= 0:
         return 0
-    return math.isqrt(2 * AMAX_Q16 * min(dist_q16, BRAKE_DIST_CAP))
+    d = min(dist_q16, BRAKE_DIST_CAP)
+    v = (math.isqrt(8 * AMAX_Q16 * d + AMAX_Q16 * AMAX_Q16) - AMAX_Q16) // 2
+    while v > 0 and stop_distance(v) > d:
+        v -= 1
+    return v
 
 
 def command_step(cmd_q16: int, vel_q16: int, ref_q8: int, ref_prev_q8: int, lo_q8: int, hi_q8: int

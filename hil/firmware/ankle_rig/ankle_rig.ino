@@ -202,8 +202,8 @@ static void latchFault(uint16_t bits)
  * effective limits are at most the compiled ones: 179.99 counts/s, 717.2 counts/s^2) */
 #define VMAX_Q16 ((int32_t)(((int64_t)VMAX_COUNTS_S << 16) / CONTROL_RATE_HZ))
 #define AMAX_Q16 ((int32_t)(((int64_t)AMAX_COUNTS_S2 << 16) / ((int64_t)CONTROL_RATE_HZ * CONTROL_RATE_HZ)))
-/* beyond this distance the braking speed exceeds VMAX anyway (keeps 2*A*d inside 32 bits) */
-#define BRAKE_DIST_CAP ((int32_t)(((int64_t)VMAX_Q16 * VMAX_Q16) / (2 * AMAX_Q16) + 1))
+/* beyond this distance the braking speed exceeds VMAX anyway (keeps 8*A*d inside 32 bits) */
+#define BRAKE_DIST_CAP ((int32_t)(((int64_t)VMAX_Q16 * (VMAX_Q16 + AMAX_Q16)) / (2 * AMAX_Q16) + 1))
 
 static uint32_t isqrt32(uint32_t x)
 {
@@ -217,12 +217,25 @@ static uint32_t isqrt32(uint32_t x)
     return r;
 }
 
-/* Highest speed (counts x 65536 per tick) from which the command stops within dist at AMAX. */
+/* Highest speed v (counts x 65536 per tick) whose stop distance -- moving at v this tick, then
+ * braking by AMAX per tick: v + (v - A) + (v - 2A) + ... = (q + 1) v - A q (q + 1) / 2 with
+ * q = v / A -- is at most dist: the discrete-time law (sqrt(2 A d) overshoots and rings about the
+ * target). Starts from the closed form of v (v + A) / 2A <= d, (sqrt(8 A d + A^2) - A) / 2,
+ * which is at most A/8 too optimistic, and steps down (a few steps; one division). */
 static int32_t brakeSpeed(int32_t dist_q16)
 {
+    int32_t v, q, r;
     if (dist_q16 <= 0) return 0;
     if (dist_q16 > BRAKE_DIST_CAP) dist_q16 = BRAKE_DIST_CAP;
-    return (int32_t)isqrt32(2UL * (uint32_t)AMAX_Q16 * (uint32_t)dist_q16);
+    v = ((int32_t)isqrt32(8UL * (uint32_t)AMAX_Q16 * (uint32_t)dist_q16 +
+                          (uint32_t)AMAX_Q16 * AMAX_Q16) - AMAX_Q16) / 2;
+    q = v / AMAX_Q16;
+    r = v - q * AMAX_Q16;
+    while (v > 0 && (q + 1) * v - AMAX_Q16 * (q * (q + 1) / 2) > dist_q16) {
+        v--;
+        if (r == 0) { q--; r = AMAX_Q16 - 1; } else r--;
+    }
+    return v;
 }
 
 /* centi-degrees -> counts x 256, rounded half away from zero */

@@ -1,0 +1,466 @@
+"""The firmware does not trust the host (issue #17, protocol 2): session token, strictly increasing
+seq, per-session gimbal bounds, the acceleration limit of the 1 kHz command, the homing state, the
+exclusive open of the port -- on the real firmware under the emulator, and on SimRig (which models
+the same rules). Figures (measured accelerations, counters) are printed: ``pytest -s`` shows them.
+
+The second sender here opens the emulator's pty with a plain ``os.open`` (no flock), as another
+process that ignores pyserial's lock would; as root, TIOCEXCL does not stop it either.
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hil import protocol as P
+from hil.emulator_rig import EmulatorRig
+from hil.rig import RigError, RigRefused, bounds_for
+from hil.serial_rig import SerialRig
+from hil.sim_rig import AMAX_COUNTS_S2, AMAX_Q16, VMAX_Q16, SimRig, command_step
+
+AMAX_DPS2 = AMAX_COUNTS_S2 * 360.0 / 1440      # 180 deg/s^2, config.h
+
+
+@pytest.fixture
+def rig(emulator_built):
+    r = EmulatorRig(sim_axes=(10, 79, 42, 22))
+    r.connect()
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+class Heartbeat:
+    def __init__(self, rig, period=0.03):
+        self.rig, self.period = rig, period
+        self.stop = threading.Event()
+        self.th = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self.stop.wait(self.period):
+            try:
+                self.rig.heartbeat()
+            except Exception:
+                return
+
+    def __enter__(self):
+        self.th.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.th.join()
+
+
+class Intruder:
+    """Another process's writes on the same port (plain open, no lock)."""
+
+    def __init__(self, port):
+        self.fd = os.open(port, os.O_WRONLY | os.O_NOCTTY)
+
+    def send(self, data: bytes) -> None:
+        os.write(self.fd, data)
+
+    def close(self):
+        os.close(self.fd)
+
+
+def arm(rig, psi=(-40.0, 40.0), theta=(-40.0, 40.0), zero=True):
+    if zero:
+        with rig.homing():
+            rig.zero()
+    rig.set_bounds(psi, theta)
+    rig.enable()
+
+
+def _forged_frames(token_guess: int, seq0: int = 1):
+    """What the issue's intruder sent (SETPOINT +30/-30 deg), without / with a wrong token, and
+    the commands that would have let it take over (ENABLE, HOME_BEGIN, ZERO, CLEAR_FAULT)."""
+    out = []
+    for k, tok in enumerate((0, token_guess)):
+        s = seq0 + 10 * k
+        out += [P.setpoint(s, 3000, -3000, 0, tok), P.setpoint(s + 1, 3000, -3000, 2000, tok),
+                P.simple(P.ENABLE, s + 2, tok), P.simple(P.HOME_BEGIN, s + 3, tok),
+                P.simple(P.ZERO, s + 4, tok), P.simple(P.CLEAR_FAULT, s + 5, tok),
+                P.set_bounds(s + 6, (-4000, 4000), (-4000, 4000), tok), P.simple(P.HEARTBEAT, s + 7, tok)]
+    return out
+
+
+def _cmd_accel(tms):
+    """Peak |second difference| of the firmware's commanded position in its telemetry (deg/s^2),
+    on the firmware's own clock: its control-loop count (1 kHz ticks; millis() steps by 2 ms at
+    times); also the peak commanded velocity (deg/s)."""
+    t = np.array([x.loop_count for x in tms], float) / 1000.0
+    p = np.array([[x.psi_cmd_deg, x.theta_cmd_deg] for x in tms])
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    t, p = t[keep], p[keep]
+    v = np.diff(p, axis=0) / np.diff(t)[:, None]
+    a = np.diff(v, axis=0) / (0.5 * (t[2:] - t[:-2]))[:, None]
+    return np.abs(a).max(0), np.abs(v).max(0)
+
+
+# =============================================================== emulator: the real firmware
+def test_forged_frames_from_a_second_sender_are_refused_and_nothing_moves(rig):
+    arm(rig)
+    intruder = Intruder(rig.port)
+    try:
+        before = rig.status()
+        frames = _forged_frames(random.Random(1).getrandbits(32) or 1)
+        with Heartbeat(rig):
+            for f in frames:
+                intruder.send(f)
+                time.sleep(0.01)
+            time.sleep(0.5)
+            after = rig.status()
+            tm = rig.next_telemetry()
+            s = rig.truth()
+    finally:
+        intruder.close()
+    refused = after.bad_token - before.bad_token
+    print(f"\n[guard] forged frames sent {len(frames)}, refused (bad_token) {refused}; "
+          f"psi {s['psi']:.3f} theta {s['theta']:.3f} deg (true), cmd {tm.psi_cmd_deg:.3f}/{tm.theta_cmd_deg:.3f}")
+    assert refused == len(frames)
+    assert after.nacks == before.nacks                    # not answered
+    assert tm.enabled and not tm.fault and tm.psi_cmd_deg == 0 and tm.theta_cmd_deg == 0
+    assert abs(s["psi"]) < 0.2 and abs(s["theta"]) < 0.2
+    assert after.setpoints_refused == before.setpoints_refused      # never reached the handler
+
+
+def test_forged_heartbeats_do_not_feed_the_watchdog(rig):
+    arm(rig)
+    rig.heartbeat()
+    intruder = Intruder(rig.port)
+    t0 = time.monotonic()
+    try:
+        for k in range(30):                                # 600 ms of a foreign "keep-alive"
+            intruder.send(P.simple(P.HEARTBEAT, 10_000 + k, rig.token ^ 0x1))
+            time.sleep(0.02)
+    finally:
+        intruder.close()
+    tm = rig.next_telemetry()
+    print(f"\n[guard] foreign heartbeats for {time.monotonic() - t0:.2f} s: faults {tm.fault_names}")
+    assert "watchdog" in tm.fault_names and not tm.enabled
+
+
+def test_a_hello_from_a_second_sender_does_not_take_over_a_running_session(rig):
+    arm(rig)
+    intruder = Intruder(rig.port)
+    try:
+        with Heartbeat(rig):
+            intruder.send(b"\x00" + P.hello(1))
+            time.sleep(0.2)
+            st = rig.status()                          # our session still answers
+            tm = rig.next_telemetry()
+    finally:
+        intruder.close()
+    print(f"\n[guard] HELLO while enabled: hello_busy {st.hello_busy}, session still {rig.session_no}")
+    assert st.hello_busy == 1 and tm.enabled and not tm.fault
+    rig.send_setpoint(0.3, 0.0, wait=True)
+
+
+def test_an_estop_is_carried_out_whoever_sends_it(rig):
+    arm(rig)
+    intruder = Intruder(rig.port)
+    try:
+        with Heartbeat(rig):
+            intruder.send(P.simple(P.ESTOP, 1, 0))
+            time.sleep(0.1)
+            tm = rig.next_telemetry()
+    finally:
+        intruder.close()
+    assert "estop" in tm.fault_names and not tm.enabled
+
+
+def test_a_replayed_frame_is_refused(rig):
+    arm(rig)
+    with Heartbeat(rig):
+        body = P.setpoint_body(500, -300, 500)               # +5 / -3 deg over 0.5 s
+        seq = rig._send(P.SETPOINT, body)
+        recorded = P.encode(P.SETPOINT, seq, body, rig.token)  # the exact bytes of that frame
+        time.sleep(0.8)
+        rig.send_setpoint(0.0, 0.0, 0.5, wait=True)            # back to neutral
+        time.sleep(0.8)
+        before = rig.status()
+        rig.send_raw(recorded)                                 # replay (duplicate seq)
+        rig.send_raw(P.encode(P.HEARTBEAT, seq + 1, b"", rig.token))   # an old seq, too
+        time.sleep(0.6)
+        after = rig.status()
+        tm = rig.next_telemetry()
+        s = rig.truth()
+    print(f"\n[guard] replayed frames: stale_seq {after.stale_seq - before.stale_seq}; "
+          f"true psi {s['psi']:.3f} theta {s['theta']:.3f} deg")
+    assert after.stale_seq - before.stale_seq == 2
+    assert tm.psi_cmd_deg == 0 and tm.theta_cmd_deg == 0
+    assert abs(s["psi"]) < 0.2 and abs(s["theta"]) < 0.2
+
+
+def test_setpoints_outside_the_session_bounds_are_refused_and_the_foot_stays_inside(rig):
+    box = ((-5.0, 10.0), (-8.0, 6.0))
+    arm(rig, *box)
+    peak = [0.0, 0.0]
+    refused = []
+    with Heartbeat(rig):
+        with pytest.raises(RigRefused) as ei:
+            rig.send_setpoint(12.0, 0.0, 2.0, wait=True)       # inside +-40, outside the session box
+        assert ei.value.reason == "limit"
+        with pytest.raises(RigRefused) as ei:
+            rig.send_setpoint(0.0, -8.5, 2.0, wait=True)
+        assert ei.value.reason == "limit"
+        # a stream at 30 deg/s that runs on past the box: followed up to the edge, refused beyond
+        for k in range(1, 80):
+            try:
+                rig.send_setpoint(min(0.3 * k, 20.0), min(0.2 * k, 12.0))
+            except RigRefused as exc:                         # limit, then velocity (the step
+                refused.append(exc.reason)                    # from the last accepted target grows)
+            s = rig.truth()
+            peak = [max(peak[0], s["psi"]), max(peak[1], s["theta"])]
+            time.sleep(0.01)
+        time.sleep(0.8)
+        s = rig.truth()
+        peak = [max(peak[0], s["psi"]), max(peak[1], s["theta"])]
+        tm = rig.next_telemetry()
+    print(f"\n[guard] session box psi {box[0]} theta {box[1]} deg: peak true psi {peak[0]:.3f}, theta "
+          f"{peak[1]:.3f} deg; resting at {tm.psi_deg:.2f}/{tm.theta_deg:.2f}; stream refusals seen "
+          f"{len(refused)} ({', '.join(sorted(set(refused)))})")
+    assert refused and refused[0] == "limit" and set(refused) <= {"limit", "velocity"}
+    assert peak[0] <= box[0][1] + 0.3 and peak[1] <= box[1][1] + 0.3     # encoder step 0.25 deg
+    assert tm.psi_cmd_deg <= box[0][1] and tm.theta_cmd_deg <= box[1][1] and not tm.fault
+
+
+def test_enable_refused_with_the_gimbals_outside_the_session_bounds(rig):
+    arm(rig)
+    with Heartbeat(rig):
+        rig.move_to(8.0, 0.0, speed_dps=20.0)
+    rig.disable()
+    rig.handshake()                                       # a new session, the gimbals at psi 8 deg
+    rig.set_bounds((-5.0, 5.0), (-5.0, 5.0))
+    with pytest.raises(RigRefused) as ei:
+        rig.enable()
+    assert ei.value.reason == "limit"
+
+
+def test_a_high_acceleration_stream_is_followed_at_the_compiled_limit(rig):
+    """The issue's case: a plan made with 1e5 deg/s^2 (a ruckig move 0 -> 10 deg), and a worse one:
+    +-40 deg/s reversals every 10 samples (8000 deg/s^2 asked). The firmware's command, measured
+    from its telemetry, accelerates at no more than AMAX (180 deg/s^2)."""
+    from trajectories.limits import RigLimits
+    from trajectories.moves import GimbalState, move_to
+
+    lim = RigLimits(max_velocity_dps=(40.0, 40.0), max_acceleration_dps2=(1e5, 1e5),
+                    max_jerk_dps3=(1e8, 1e8))
+    mv = move_to(GimbalState.at_rest([0.0, 0.0]), GimbalState.at_rest([10.0, -10.0]), lim, 0.01)
+    bang = np.cumsum([0.4 if (k // 10) % 2 == 0 else -0.4 for k in range(120)])  # +-40 deg/s, 100 ms
+    pos = np.vstack([mv.pos[1:], np.repeat(mv.pos[-1:], 60, axis=0),
+                     np.column_stack([10.0 + bang, -10.0 - bang])])
+    asked_v = np.diff(np.vstack([[0, 0], pos]), axis=0) / 0.01
+    asked_a = np.abs(np.diff(asked_v, axis=0)).max() / 0.01
+    arm(rig)
+    rig.drain_telemetry()
+    t0 = time.monotonic()
+    for k, (p, q) in enumerate(pos):
+        rig.send_setpoint(float(p), float(q))
+        d = t0 + (k + 1) * 0.01 - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+    for _ in range(40):
+        rig.heartbeat()
+        time.sleep(0.01)
+    tms = rig.drain_telemetry()
+    assert not tms[-1].fault and tms[-1].enabled
+    acc, vel = _cmd_accel(tms)
+    counts = np.array([x.counts[:2] for x in tms], float) * 0.25
+    print(f"\n[guard] stream asked for {asked_a:.0f} deg/s^2 (peak sample-to-sample); firmware command "
+          f"peak |a| psi {acc[0]:.1f}, theta {acc[1]:.1f} deg/s^2 (limit {AMAX_DPS2:g}); peak |v| "
+          f"{vel[0]:.1f}/{vel[1]:.1f} deg/s; measured span psi {counts[:, 0].min():.2f}..{counts[:, 0].max():.2f} deg")
+    assert asked_a > 5000
+    assert (acc <= AMAX_DPS2 * 1.01).all(), acc
+    assert (acc >= AMAX_DPS2 * 0.9).all(), acc               # it really ran at the limit
+    assert (vel <= 45.0 * 1.01).all()
+
+
+def test_zero_and_clear_fault_only_in_the_homing_state(rig):
+    codes = {}
+    for name, fn in (("zero", rig.zero), ("clear_fault", rig.clear_fault)):
+        with pytest.raises(RigRefused) as ei:
+            fn()
+        codes[name] = ei.value.reason
+    with rig.homing():
+        rig.zero()
+        rig.clear_fault()
+        with pytest.raises(RigRefused) as ei:
+            rig.enable()                                  # no motion while homing
+        codes["enable in homing"] = ei.value.reason
+    rig.set_bounds((-10, 10), (-10, 10))
+    with rig.homing():
+        with pytest.raises(RigRefused) as ei:
+            rig.zero()                                    # the bounds are in this zero's frame
+        codes["zero after bounds"] = ei.value.reason
+    rig.enable()
+    with pytest.raises(RigRefused) as ei:
+        rig.home_begin()
+    codes["home_begin enabled"] = ei.value.reason
+    print(f"\n[guard] refusals: {codes}")
+    assert codes == {"zero": "not_homing", "clear_fault": "not_homing", "enable in homing": "homing",
+                     "zero after bounds": "bounds_set", "home_begin enabled": "busy"}
+
+
+def test_set_bounds_rules(rig):
+    codes = {}
+    with pytest.raises(RigRefused) as ei:
+        rig.enable()
+    codes["enable before bounds"] = ei.value.reason
+    for name, box in (("wider than compiled psi", ((-40.5, 10.0), (-5.0, 5.0))),
+                      ("wider than compiled theta", ((-5.0, 5.0), (-5.0, 41.0))),
+                      ("beyond 180 deg", ((-5.0, 5.0), (-5.0, 250.0))),
+                      ("min > max", ((5.0, -5.0), (-5.0, 5.0)))):
+        with pytest.raises(RigRefused) as ei:
+            rig.set_bounds(*box)
+        codes[name] = ei.value.reason
+    rig.set_bounds((-40.0, 40.0), (-40.0, 40.0))         # exactly the compiled limits: fine
+    with pytest.raises(RigRefused) as ei:
+        rig.set_bounds((-1.0, 1.0), (-1.0, 1.0))
+    codes["second"] = ei.value.reason
+    print(f"\n[guard] SET_BOUNDS refusals: {codes}")
+    assert codes == {"enable before bounds": "no_bounds", "wider than compiled psi": "limit",
+                     "wider than compiled theta": "limit", "beyond 180 deg": "limit",
+                     "min > max": "bad_value", "second": "bounds_set"}
+    rig.enable()
+    assert rig.next_telemetry().enabled
+
+
+def test_exclusive_open_refuses_a_second_opener(rig):
+    other = SerialRig(rig.port, connect_timeout_s=0.5)
+    with pytest.raises(RigError) as ei:
+        other.connect()
+    msg = str(ei.value)
+    print(f"\n[guard] second opener: {msg}")
+    assert "busy" in msg and rig.port in msg and f"this process {os.getpid()}" in msg
+    rig.heartbeat()
+    assert rig.status().bad_token == 0                   # nothing reached the firmware
+
+
+# =============================================================== SimRig: the same rules in Python
+@pytest.fixture
+def sim():
+    r = SimRig(realtime=False)
+    r.connect()
+    yield r
+    r.close()
+
+
+def _hold(sim, t_s):
+    for _ in range(int(round(t_s / 0.02))):
+        sim.heartbeat()
+        sim.advance(0.02)
+
+
+def test_sim_forged_and_replayed_frames_are_refused(sim):
+    arm(sim)
+    body = P.setpoint_body(500, -300, 500)
+    sim.send_setpoint(5.0, -3.0, 0.5)
+    replay = P.encode(P.SETPOINT, sim._host_seq, body, sim.token)
+    _hold(sim, 0.8)
+    sim.send_setpoint(0.0, 0.0, 0.5)
+    _hold(sim, 0.8)
+    forged = _forged_frames(sim.token ^ 0x55)
+    for f in forged:
+        sim.send_raw(f)
+        sim.heartbeat()
+        sim.advance(0.01)
+    sim.send_raw(replay)
+    _hold(sim, 0.6)
+    st = sim.status()
+    tm = sim.telemetry()
+    print(f"\n[guard sim] bad_token {st.bad_token}, stale_seq {st.stale_seq}, cmd {tm.psi_cmd_deg}/{tm.theta_cmd_deg}")
+    assert st.bad_token == len(forged) and st.stale_seq == 1
+    assert tm.enabled and tm.psi_cmd_deg == 0 and tm.theta_cmd_deg == 0 and tm.psi_deg == 0
+    # foreign heartbeats do not feed the watchdog
+    for k in range(30):
+        sim.send_raw(P.simple(P.HEARTBEAT, 10_000 + k, 0))
+        sim.advance(0.01)
+    assert "watchdog" in sim.telemetry().fault_names
+
+
+def test_sim_session_bounds_and_the_bounds_fault(sim):
+    arm(sim, (-5.0, 10.0), (-8.0, 6.0))
+    with pytest.raises(RigRefused) as ei:
+        sim.send_setpoint(12.0, 0.0, 2.0, wait=True)
+    assert ei.value.reason == "limit"
+    sim.move_to(9.0, 5.0, speed_dps=20.0)
+    # the plant pushed out of the box (the firmware cannot have commanded it): fault, motors off
+    sim._ax[0].q = math.radians(11.5)
+    sim._ax[0].th = sim._ax[0].q * 548.0
+    sim.advance(0.01)
+    tm = sim.telemetry()
+    print(f"\n[guard sim] measured psi {tm.psi_deg} deg outside [-5, 10] + 1: {tm.fault_names}")
+    assert "bounds_psi" in tm.fault_names and not tm.enabled
+
+
+def test_sim_high_acceleration_stream_followed_at_the_limit(sim):
+    arm(sim)
+    tms = []
+    x = 0.0
+    for k in range(200):
+        x += 0.4 if (k // 10) % 2 == 0 else -0.4
+        sim.send_setpoint(x, -x)
+        sim.advance(0.01)
+        tms += sim.drain_telemetry()
+    acc, vel = _cmd_accel(tms)
+    print(f"\n[guard sim] +-40 deg/s reversals: command peak |a| {acc[0]:.1f}/{acc[1]:.1f} deg/s^2 "
+          f"(limit {AMAX_DPS2:g}), peak |v| {vel[0]:.1f} deg/s")
+    assert (acc <= AMAX_DPS2 * 1.01).all() and (acc >= AMAX_DPS2 * 0.9).all()
+
+
+def test_sim_homing_and_bounds_rules(sim):
+    codes = {}
+    for name, fn in (("zero", sim.zero), ("clear_fault", sim.clear_fault), ("enable", sim.enable)):
+        with pytest.raises(RigRefused) as ei:
+            fn()
+        codes[name] = ei.value.reason
+    with pytest.raises(RigRefused) as ei:
+        sim.set_bounds((-41.0, 0.0), (0.0, 1.0))
+    codes["wide"] = ei.value.reason
+    sim.set_bounds((-40.0, 40.0), (-40.0, 40.0))
+    with pytest.raises(RigRefused) as ei:
+        sim.set_bounds((-1.0, 1.0), (-1.0, 1.0))
+    codes["second"] = ei.value.reason
+    with pytest.raises(RigRefused) as ei, sim.homing():
+        sim.zero()
+    codes["zero after bounds"] = ei.value.reason
+    assert codes == {"zero": "not_homing", "clear_fault": "not_homing", "enable": "no_bounds",
+                     "wide": "limit", "second": "bounds_set", "zero after bounds": "bounds_set"}
+
+
+def test_command_limiter_properties():
+    """command_step (the firmware's limiter, bit for bit): for random references, |v| <= VMAX,
+    |dv| <= AMAX every tick, never outside the bounds, and at rest on a resting reference."""
+    rng = random.Random(5)
+    lo, hi = -80 * 256, 40 * 256
+    worst_a = clamps = 0
+    for trial in range(40):
+        cmd, vel, ref_prev = 0, 0, 0
+        ref = 0
+        for k in range(6000):
+            if k % rng.choice([5, 10, 50, 200]) == 0 and k < 3000:
+                ref = rng.randint(-120 * 256, 80 * 256)      # steps, some beyond the bounds
+            r = max(lo, min(hi, ref))                         # (the firmware refuses those)
+            c2, v2 = command_step(cmd, vel, r, ref_prev, lo, hi)
+            assert abs(v2) <= VMAX_Q16 and lo * 256 <= c2 <= hi * 256
+            worst_a = max(worst_a, abs(v2 - vel))
+            clamps += c2 in (lo * 256, hi * 256) and v2 == 0 and abs(vel) > AMAX_Q16
+            cmd, vel, ref_prev = c2, v2, r
+        assert vel == 0 and cmd == ref_prev * 256, (trial, cmd, ref_prev * 256, vel)
+    print(f"\n[guard] limiter: worst |dv| {worst_a} of AMAX {AMAX_Q16} (q16/tick^2), hard clamps {clamps}")
+    assert worst_a <= AMAX_Q16 and clamps == 0
+
+
+def test_bounds_for():
+    g = np.array([[1.0, -2.0], [5.0, 3.0], [-4.0, 0.5]])
+    assert bounds_for(g, 2.0) == ((-6.0, 7.0), (-4.0, 5.0))
+    assert bounds_for(g * 10, 2.0, clip=((-40, 40), (-40, 40))) == ((-40.0, 40.0), (-22.0, 32.0))
