@@ -34,7 +34,9 @@ def main(argv=None) -> int:
 
     rows = []
     with EmulatorRig() as rig:
-        rig.zero()
+        with rig.homing():                      # protocol 2: ZERO in the homing state,
+            rig.zero()
+        rig.set_bounds((-10, 10), (-10, 10))    # session bounds before ENABLE
         rig.enable()
         rig.drain_telemetry()
         rx0, tx0, cpu0, w0 = rig.bytes_rx, rig.bytes_tx, _cpu_s(rig.proc.pid), time.monotonic()

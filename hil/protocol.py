@@ -55,7 +55,7 @@ H2D_BODY_LEN = {HELLO: 1, ENABLE: 0, DISABLE: 0, ZERO: 0, SETPOINT: 10, ESTOP: 0
                 SET_TELEMETRY_RATE: 2, HEARTBEAT: 0, GET_STATUS: 0, SET_BOUNDS: 16, HOME_BEGIN: 0,
                 HOME_END: 0}
 #: body length of each device->host type (what the host accepts)
-D2H_BODY_LEN = {HELLO_REPLY: 37, ACK: 1, NACK: 2, TELEMETRY: 39, STATUS: 26}
+D2H_BODY_LEN = {HELLO_REPLY: 37, ACK: 1, NACK: 2, TELEMETRY: 39, STATUS: 28}
 
 NACK_CODES = {
     1: "bad_length", 2: "limit", 3: "velocity", 4: "fault_latched", 5: "not_enabled",
@@ -263,7 +263,7 @@ class HelloReply:
 
 _HELLO_FMT = "<BBBBBHHHHHhhhhHHHIHH"
 _TELEM_FMT = "<IIiiiiihhHBHH"
-_STATUS_FMT = "<13H"
+_STATUS_FMT = "<14H"
 assert struct.calcsize(_HELLO_FMT) == D2H_BODY_LEN[HELLO_REPLY]
 assert struct.calcsize(_TELEM_FMT) == D2H_BODY_LEN[TELEMETRY]
 assert struct.calcsize(_STATUS_FMT) == D2H_BODY_LEN[STATUS]
@@ -322,7 +322,7 @@ def build_telemetry(t: TelemetryFrame) -> bytes:
 
 STATUS_FIELDS = ("frames_ok", "bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length",
                  "oversize", "nacks", "setpoints_refused", "fault", "bad_token", "stale_seq",
-                 "hello_busy")
+                 "hello_busy", "max_tick_us")
 
 
 def parse_status(body: bytes) -> dict[str, int]:

@@ -159,6 +159,7 @@ class RigStatus:
     bad_token: int = 0       #: frames refused: not this session's token (a second sender)
     stale_seq: int = 0       #: frames refused: seq not greater than the last accepted (replay)
     hello_busy: int = 0      #: HELLOs ignored because the motors were enabled
+    max_tick_us: int = 0     #: longest 1 kHz control tick since reset, µs (must stay < 1000)
 
 
 class TelemetryHistory:

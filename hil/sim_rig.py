@@ -79,51 +79,51 @@ VEL_FILTER = 0.2
 # the command limiter's constants, as the firmware computes them (counts x 65536 per tick)
 VMAX_Q16 = (VMAX_COUNTS_S << 16) // CONTROL_RATE_HZ
 AMAX_Q16 = (AMAX_COUNTS_S2 << 16) // (CONTROL_RATE_HZ * CONTROL_RATE_HZ)
-BRAKE_DIST_CAP = (VMAX_Q16 * (VMAX_Q16 + AMAX_Q16)) // (2 * AMAX_Q16) + 1
 
 
 def stop_distance(v: int) -> int:
-    """Distance (counts x 65536) the command covers when it moves at ``v`` this tick and then
-    brakes by AMAX per tick: v + (v - A) + (v - 2A) + ... (positive terms)."""
-    q = v // AMAX_Q16
-    return (q + 1) * v - AMAX_Q16 * q * (q + 1) // 2
-
-
-def brake_speed(dist_q16: int) -> int:
-    """brakeSpeed(): the highest speed (counts x 65536 per tick) with stop_distance(v) <= dist:
-    the discrete-time law (sqrt(2 A d) would overshoot and ring about the target). Start from the
-    closed form of v (v + A) / 2A <= d, (sqrt(8 A d + A^2) - A) / 2, which is at most A/8 too
-    optimistic, and step down."""
-    if dist_q16 <= 0:
+    """stopDist(): distance (counts x 65536) the command covers moving at ``v`` this tick and then
+    braking by AMAX per tick, v + (v - A) + (v - 2A) + ... (positive terms); 0 for v <= 0."""
+    if v <= 0:
         return 0
-    d = min(dist_q16, BRAKE_DIST_CAP)
-    v = (math.isqrt(8 * AMAX_Q16 * d + AMAX_Q16 * AMAX_Q16) - AMAX_Q16) // 2
-    while v > 0 and stop_distance(v) > d:
-        v -= 1
-    return v
+    q = v // AMAX_Q16
+    return (q + 1) * v - AMAX_Q16 * (q * (q + 1) // 2)
 
 
 def command_step(cmd_q16: int, vel_q16: int, ref_q8: int, ref_prev_q8: int, lo_q8: int, hi_q8: int
                  ) -> tuple[int, int]:
-    """One 1 kHz step of the firmware's command limiter: returns (cmd_q16, vel_q16). The
-    command follows the reference with |v| <= VMAX, |a| <= AMAX and brakes for the bounds."""
+    """One 1 kHz step of the firmware's command limiter (controlTick), bit for bit: returns
+    (cmd_q16, vel_q16). The velocity changes by -A, 0 or +A per tick (or lands on the reference),
+    |v| <= VMAX, and the command never passes the bounds (see hil/PROTOCOL.md)."""
+    A = AMAX_Q16
     vref = (ref_q8 - ref_prev_q8) * 256
     err = ref_q8 * 256 - cmd_q16
-    cu = min(brake_speed(abs(err)), abs(err))
-    vd = vref + (-cu if err < 0 else cu)
-    vd = max(-VMAX_Q16, min(VMAX_Q16, vd))
+    sg = -1 if err < 0 else 1
+    e = abs(err)
+    w = sg * (vel_q16 - vref)                     # velocity towards the reference, relative to it
+    wn = w - A
+    if w + A <= e and stop_distance(w + A) <= e:
+        wn = w + A
+    else:
+        if w <= e and stop_distance(w) <= e:
+            wn = w
+        if w - A <= e <= w + A and e > wn and stop_distance(e) <= e:
+            wn = e
+    vd = max(-VMAX_Q16, min(VMAX_Q16, vref + sg * wn))
     lo, hi = lo_q8 * 256, hi_q8 * 256
-    if vd > 0:
-        vd = min(vd, brake_speed(hi - cmd_q16))
-    if vd < 0:
-        vd = max(vd, -brake_speed(cmd_q16 - lo))
-    vel_q16 += max(-AMAX_Q16, min(AMAX_Q16, vd - vel_q16))
-    cmd_q16 += vel_q16
-    if cmd_q16 > hi:
+    v0 = vel_q16
+    if vd > 0 and stop_distance(vd) > hi - cmd_q16:
+        vd = v0 if (v0 < vd and (v0 <= 0 or stop_distance(v0) <= hi - cmd_q16)) else v0 - A
+    elif vd < 0 and stop_distance(-vd) > cmd_q16 - lo:
+        vd = v0 if (v0 > vd and (v0 >= 0 or stop_distance(-v0) <= cmd_q16 - lo)) else v0 + A
+    cmd_q16 += vd
+    vel_q16 = vd
+    if cmd_q16 > hi:                              # belt and braces, as the firmware (never taken)
         cmd_q16, vel_q16 = hi, 0
     if cmd_q16 < lo:
         cmd_q16, vel_q16 = lo, 0
     return cmd_q16, vel_q16
+
 
 # ---- plant (hil/emulator/ankle_emu.c) ---------------------------------------------------------
 VS, DROP, R_OHM, K_T = 12.0, 1.4, 4.0, 12.0 / 628.3

@@ -40,8 +40,7 @@ static void sendStatus(uint32_t seq);
 static void sendTelemetry(void);
 static uint8_t queueFrame(uint8_t type, uint32_t seq, const uint8_t *body, uint8_t len);
 static int32_t cdegToQ8(int32_t cd, int32_t cpr);
-static uint32_t isqrt32(uint32_t x);
-static int32_t brakeSpeed(int32_t dist_q16);
+static uint32_t stopDist(int32_t v);
 static void serviceTx(void);
 static void serviceRx(void);
 static void latchFault(uint16_t bits);
@@ -164,6 +163,7 @@ static uint8_t homing;
 static uint8_t bounds_set;
 static int32_t bnd_q8[2][2];      /* [axis][0 = min, 1 = max], counts x 256 */
 static uint16_t bad_token_count, stale_seq_count, hello_busy_count;
+static uint16_t max_tick_us;      /* longest control tick since reset (STATUS) */
 static uint16_t tele_period_ms = 1000 / TELEMETRY_RATE_HZ;
 static uint16_t tele_timer;
 static uint8_t tele_due;
@@ -175,6 +175,8 @@ typedef struct {
     int32_t ramp_start_q8;  /* reference ramp (counts x 256) */
     int32_t target_q8;      /* latest accepted setpoint */
     uint16_t ramp_len, ramp_k;
+    int32_t ramp_ref;       /* reference on the ramp: start + trunc((target - start) k / len), */
+    int32_t ramp_q, ramp_r, ramp_acc;   /* kept incrementally (no 64-bit division per tick) */
     float integ;            /* integral term (duty) */
     float vel;              /* filtered measured velocity, counts/s */
     int32_t last_count;
@@ -202,47 +204,28 @@ static void latchFault(uint16_t bits)
  * effective limits are at most the compiled ones: 179.99 counts/s, 717.2 counts/s^2) */
 #define VMAX_Q16 ((int32_t)(((int64_t)VMAX_COUNTS_S << 16) / CONTROL_RATE_HZ))
 #define AMAX_Q16 ((int32_t)(((int64_t)AMAX_COUNTS_S2 << 16) / ((int64_t)CONTROL_RATE_HZ * CONTROL_RATE_HZ)))
-/* beyond this distance the braking speed exceeds VMAX anyway (keeps 8*A*d inside 32 bits) */
-#define BRAKE_DIST_CAP ((int32_t)(((int64_t)VMAX_Q16 * (VMAX_Q16 + AMAX_Q16)) / (2 * AMAX_Q16) + 1))
 
-static uint32_t isqrt32(uint32_t x)
+#define AMAX_RECIP ((uint32_t)(65536UL / AMAX_Q16 + 1))   /* v * this >> 16 ~ v / A (v < 2^16) */
+
+/* Stop distance (counts x 65536) when moving at v this tick and then braking by AMAX per tick:
+ * v + (v - A) + (v - 2A) + ... (positive terms) = (q + 1) v - A q (q + 1) / 2, q = v / A;
+ * 0 for v <= 0. No division (AVR): q from a reciprocal, corrected to the exact quotient. */
+static uint32_t stopDist(int32_t v)
 {
-    uint32_t r = 0, bit = 1UL << 30;
-    while (bit > x) bit >>= 2;
-    while (bit) {
-        if (x >= r + bit) { x -= r + bit; r = (r >> 1) + bit; }
-        else r >>= 1;
-        bit >>= 2;
-    }
-    return r;
+    uint16_t u, q;
+    if (v <= 0) return 0;
+    u = (uint16_t)v;                                  /* |v| < 2 VMAX + 2A + 256 < 2^16 */
+    q = (uint16_t)(((uint32_t)u * AMAX_RECIP) >> 16); /* u / A or one more */
+    if ((uint32_t)q * AMAX_Q16 > u) q--;
+    return (uint32_t)(q + 1) * u - (uint32_t)AMAX_Q16 * (((uint32_t)q * (q + 1)) >> 1);
 }
 
-/* Highest speed v (counts x 65536 per tick) whose stop distance -- moving at v this tick, then
- * braking by AMAX per tick: v + (v - A) + (v - 2A) + ... = (q + 1) v - A q (q + 1) / 2 with
- * q = v / A -- is at most dist: the discrete-time law (sqrt(2 A d) overshoots and rings about the
- * target). Starts from the closed form of v (v + A) / 2A <= d, (sqrt(8 A d + A^2) - A) / 2,
- * which is at most A/8 too optimistic, and steps down (a few steps; one division). */
-static int32_t brakeSpeed(int32_t dist_q16)
-{
-    int32_t v, q, r;
-    if (dist_q16 <= 0) return 0;
-    if (dist_q16 > BRAKE_DIST_CAP) dist_q16 = BRAKE_DIST_CAP;
-    v = ((int32_t)isqrt32(8UL * (uint32_t)AMAX_Q16 * (uint32_t)dist_q16 +
-                          (uint32_t)AMAX_Q16 * AMAX_Q16) - AMAX_Q16) / 2;
-    q = v / AMAX_Q16;
-    r = v - q * AMAX_Q16;
-    while (v > 0 && (q + 1) * v - AMAX_Q16 * (q * (q + 1) / 2) > dist_q16) {
-        v--;
-        if (r == 0) { q--; r = AMAX_Q16 - 1; } else r--;
-    }
-    return v;
-}
-
-/* centi-degrees -> counts x 256, rounded half away from zero */
+/* centi-degrees -> counts x 256 = cd * cpr * 256 / 36000, rounded half away from zero; computed
+ * as (cd * cpr * 32 +- 2250) / 4500 (the same quotient, in 32 bits: |cd| <= 18000, cpr <= 3600) */
 static int32_t cdegToQ8(int32_t cd, int32_t cpr)
 {
-    int64_t num = (int64_t)cd * cpr * 256;
-    return (int32_t)((num >= 0 ? num + 18000 : num - 18000) / 36000);
+    int32_t num = cd * cpr * 32;
+    return (num >= 0 ? num + 2250 : num - 2250) / 4500;
 }
 
 static uint16_t rejectedTotal(void)
@@ -292,31 +275,46 @@ static void controlTick(void)
         int32_t ref = a->target_q8;
         if (a->ramp_k < a->ramp_len) {
             a->ramp_k++;
-            ref = a->ramp_start_q8 +
-                  (int32_t)(((int64_t)(a->target_q8 - a->ramp_start_q8) * a->ramp_k) / a->ramp_len);
+            a->ramp_ref += a->ramp_q;
+            a->ramp_acc += a->ramp_r;
+            if (a->ramp_acc >= (int32_t)a->ramp_len) { a->ramp_ref++; a->ramp_acc -= a->ramp_len; }
+            else if (a->ramp_acc <= -(int32_t)a->ramp_len) { a->ramp_ref--; a->ramp_acc += a->ramp_len; }
+            ref = a->ramp_ref;
         }
-        /* command: follows the reference with |velocity| <= VMAX and |acceleration| <= AMAX.
-         * Desired velocity = reference velocity + the fastest catch-up that can still stop on the
-         * reference (sqrt(2 A |e|)); then it may not exceed the speed from which the command can
-         * still stop inside the session bounds; then the velocity moves towards it by <= A. */
+        /* command: follows the reference with |velocity| <= VMAX and |acceleration| <= AMAX, and
+         * never passes the session bounds. Each tick the velocity changes by -A, 0 or +A, or lands
+         * (see PROTOCOL.md, "Acceleration limit"):
+         * 1. catch-up, relative to the reference (assumed to go on at its velocity): of w + A, w
+         *    and e (the velocity that lands on it, if within w +- A) the largest whose stop
+         *    distance fits in the distance e to the reference, else w - A (brake);
+         * 2. |v| <= VMAX;
+         * 3. towards a bound: if the stop distance does not fit before it, the largest of
+         *    v_prev and v_prev -+ A that does (v_prev -+ A always does, by induction). */
         int32_t vref = (ref - a->ref_prev_q8) * 256L;
         a->ref_prev_q8 = ref;
         int32_t err = ref * 256L - a->cmd_q16;
-        int32_t aerr = err < 0 ? -err : err;
-        int32_t cu = brakeSpeed(aerr);
-        if (cu > aerr) cu = aerr;
-        int32_t vd = vref + (err < 0 ? -cu : cu);
+        int8_t sg = err < 0 ? -1 : 1;
+        int32_t ae = err < 0 ? -err : err;
+        int32_t w = sg > 0 ? a->vel_q16 - vref : vref - a->vel_q16;    /* towards the reference */
+        int32_t wn = w - AMAX_Q16;
+        if (w + AMAX_Q16 <= ae && stopDist(w + AMAX_Q16) <= (uint32_t)ae) wn = w + AMAX_Q16;
+        else {
+            if (w <= ae && stopDist(w) <= (uint32_t)ae) wn = w;
+            if (ae >= w - AMAX_Q16 && ae <= w + AMAX_Q16 && ae > wn && stopDist(ae) <= (uint32_t)ae) wn = ae;
+        }
+        int32_t vd = vref + (sg > 0 ? wn : -wn);
         if (vd > VMAX_Q16) vd = VMAX_Q16;
         if (vd < -VMAX_Q16) vd = -VMAX_Q16;
         const int32_t lo = bnd_q8[i][0] * 256L, hi = bnd_q8[i][1] * 256L;
-        if (vd > 0) { int32_t b = brakeSpeed(hi - a->cmd_q16); if (vd > b) vd = b; }
-        if (vd < 0) { int32_t b = brakeSpeed(a->cmd_q16 - lo); if (vd < -b) vd = -b; }
-        int32_t dv = vd - a->vel_q16;
-        if (dv > AMAX_Q16) dv = AMAX_Q16;
-        if (dv < -AMAX_Q16) dv = -AMAX_Q16;
-        a->vel_q16 += dv;
-        a->cmd_q16 += a->vel_q16;
-        if (a->cmd_q16 > hi) { a->cmd_q16 = hi; a->vel_q16 = 0; }   /* belt and braces */
+        const int32_t v0 = a->vel_q16;
+        if (vd > 0 && stopDist(vd) > (uint32_t)(hi - a->cmd_q16)) {
+            vd = (v0 < vd && (v0 <= 0 || stopDist(v0) <= (uint32_t)(hi - a->cmd_q16))) ? v0 : v0 - AMAX_Q16;
+        } else if (vd < 0 && stopDist(-vd) > (uint32_t)(a->cmd_q16 - lo)) {
+            vd = (v0 > vd && (v0 >= 0 || stopDist(-v0) <= (uint32_t)(a->cmd_q16 - lo))) ? v0 : v0 + AMAX_Q16;
+        }
+        a->vel_q16 = vd;
+        a->cmd_q16 += vd;
+        if (a->cmd_q16 > hi) { a->cmd_q16 = hi; a->vel_q16 = 0; }   /* belt and braces (unused) */
         if (a->cmd_q16 < lo) { a->cmd_q16 = lo; a->vel_q16 = 0; }
         float vcmd = (float)a->vel_q16 * ((float)CONTROL_RATE_HZ / 65536.0f);
 
@@ -451,6 +449,7 @@ static void sendStatus(uint32_t seq)
     hp_put_u16(b + 20, bad_token_count);
     hp_put_u16(b + 22, stale_seq_count);
     hp_put_u16(b + 24, hello_busy_count);
+    hp_put_u16(b + 26, max_tick_us);
     queueFrame(HP_STATUS, seq, b, sizeof(b));
 }
 
@@ -505,16 +504,20 @@ static void handleSetpoint(const hp_msg_t *m)
         int32_t stepq = tq[i] - ax[i].target_q8;
         if (stepq < 0) stepq = -stepq;
         /* allowed = vmax * 256 * dur / 1000, plus 1/256 count for rounding */
-        if ((int64_t)stepq * 1000 > (int64_t)VMAX_COUNTS_S * 256 * dur + 1000L) {
+        if ((uint32_t)stepq * 1000UL > (uint32_t)VMAX_COUNTS_S * 256UL * dur + 1000UL) {  /* < 2^32 */
             refused_count++; sendNack(m->type, m->seq, HP_NACK_VELOCITY); return;
         }
     }
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {  /* (the tick runs in loop(), this is belt and braces) */
         for (i = 0; i < 2; i++) {
-            ax[i].ramp_start_q8 = ax[i].ref_prev_q8;   /* the reference continues from where it is */
+            int32_t d = tq[i] - ax[i].ref_prev_q8;
+            ax[i].ramp_start_q8 = ax[i].ramp_ref = ax[i].ref_prev_q8;   /* the reference goes on from where it is */
             ax[i].target_q8 = tq[i];
             ax[i].ramp_len = dur;
             ax[i].ramp_k = 0;
+            ax[i].ramp_q = d / (int32_t)dur;         /* C division truncates: as the closed form */
+            ax[i].ramp_r = d - ax[i].ramp_q * (int32_t)dur;
+            ax[i].ramp_acc = 0;
         }
     }
     sendAck(m->type, m->seq);
@@ -723,6 +726,8 @@ void loop()
         next_tick_us += 1000000UL / CONTROL_RATE_HZ;
         if ((int32_t)(now - next_tick_us) > 5000) next_tick_us = now;  /* fell far behind */
         controlTick();
+        now = micros() - now;
+        if (now > max_tick_us) max_tick_us = (uint16_t)(now > 65535UL ? 65535UL : now);
     }
     serviceRx();
     if (tele_due) {

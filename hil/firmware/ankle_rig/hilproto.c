@@ -1,12 +1,17 @@
 /* hilproto.c -- COBS framing, CRC-16/XMODEM and the receive parser (see hilproto.h). */
 #include "hilproto.h"
 
+/* CRC-16/XMODEM a nibble at a time (16-entry table, 32 bytes): ~6x faster than bit by bit on
+ * the AVR, which matters at 1 kHz (a telemetry frame is ~50 bytes) */
+static const uint16_t crc_nib[16] = {
+    0x0000, 0x1021, 0x2042, 0x3063, 0x4084, 0x50A5, 0x60C6, 0x70E7,
+    0x8108, 0x9129, 0xA14A, 0xB16B, 0xC18C, 0xD1AD, 0xE1CE, 0xF1EF,
+};
+
 uint16_t hp_crc16_update(uint16_t crc, uint8_t byte)
 {
-    uint8_t i;
-    crc ^= (uint16_t)byte << 8;
-    for (i = 0; i < 8; i++)
-        crc = (crc & 0x8000) ? (uint16_t)((crc << 1) ^ 0x1021) : (uint16_t)(crc << 1);
+    crc = (uint16_t)(crc << 4) ^ crc_nib[(crc >> 12) ^ (byte >> 4)];
+    crc = (uint16_t)(crc << 4) ^ crc_nib[(crc >> 12) ^ (byte & 0x0F)];
     return crc;
 }
 

@@ -53,7 +53,7 @@ extern "C" {
 
 #define HP_HELLO_REPLY_LEN 37
 #define HP_TELEMETRY_LEN   39
-#define HP_STATUS_LEN      26
+#define HP_STATUS_LEN      28
 
 /* NACK codes */
 #define HP_NACK_BAD_LENGTH    1   /* (not sent: length errors are counted, see below) */
