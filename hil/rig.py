@@ -13,7 +13,10 @@ Use :func:`open_rig` to pick one from a ``--rig`` string. Typical use::
     from hil.rig import open_rig
     with open_rig("emulator", sim_axes=(10, 79, 42, 22)) as rig:   # connect() + handshake
         info = rig.info                       # FirmwareInfo
-        rig.zero(); rig.enable()
+        with rig.homing():                     # ZERO / CLEAR_FAULT only in the homing state
+            rig.zero()
+        rig.set_bounds(*bounds_for(plan, 2.0)) # this session's gimbal box, once, before ENABLE
+        rig.enable()
         for psi, theta in plan:                # stream at the control rate (100 Hz)
             rig.send_setpoint(psi, theta)      # non-blocking; refusals raise on the next call
             time.sleep(0.01)
@@ -26,9 +29,11 @@ Conventions (all back-ends):
 * :meth:`Rig.send_setpoint` semantics: the firmware ramps its commanded position linearly from
   where it is now to the new target over ``duration_s`` (default: the stream period
   ``1/info.setpoint_rate_hz`` = 10 ms), i.e. the host streams samples of a trajectory at the
-  control rate and the firmware interpolates between them at 1 kHz. A setpoint outside the
-  firmware's position limits, or one that would need more than its velocity limit over
-  ``duration_s``, is refused by the firmware (NACK) and never followed.
+  control rate and the firmware interpolates between them at 1 kHz, its command limited to
+  ``info.max_velocity_dps`` and ``info.max_acceleration_dps2``. A setpoint outside the
+  firmware's position limits or this session's bounds (:meth:`Rig.set_bounds`), or one that
+  would need more than its velocity limit over ``duration_s``, is refused by the firmware (NACK)
+  and never followed (protocol 2, hil/PROTOCOL.md).
 * Faults are latched by the firmware (motors off) until :meth:`Rig.clear_fault`.
 * Every failure of the rig (no connection, handshake/version mismatch, a NACK, a fault, a
   timeout) raises :class:`RigError`, a :class:`ankle_ocp.errors.SolverFailure` (exit code 3),

@@ -164,6 +164,24 @@ def test_a_hello_from_a_second_sender_does_not_take_over_a_running_session(rig):
     rig.send_setpoint(0.3, 0.0, wait=True)
 
 
+def test_a_hello_while_disabled_starts_a_new_session_and_the_host_notices(rig):
+    """Taking over an idle rig is possible (a new session), but the old session's frames are
+    refused from then on and the host says so instead of timing out (residual risk, PROTOCOL.md)."""
+    intruder = Intruder(rig.port)
+    try:
+        intruder.send(b"\x00" + P.hello(1))
+        time.sleep(0.2)
+    finally:
+        intruder.close()
+    with pytest.raises(RigError) as ei:
+        rig.enable()
+    print(f"\n[guard] after a foreign HELLO while disabled: {ei.value}")
+    assert "another session" in str(ei.value)
+    rig.handshake()                                        # ours again (a third session)
+    assert rig.session_no == 3
+    arm(rig, zero=False)
+
+
 def test_an_estop_is_carried_out_whoever_sends_it(rig):
     arm(rig)
     intruder = Intruder(rig.port)
@@ -385,6 +403,20 @@ def test_sim_forged_and_replayed_frames_are_refused(sim):
         sim.send_raw(P.simple(P.HEARTBEAT, 10_000 + k, 0))
         sim.advance(0.01)
     assert "watchdog" in sim.telemetry().fault_names
+
+
+def test_sim_hello_rules(sim):
+    arm(sim)
+    sim.send_raw(P.hello(1))                   # ignored while enabled
+    sim.heartbeat()
+    sim.advance(0.02)
+    assert sim.status().hello_busy == 1 and sim.telemetry().enabled
+    sim.disable()
+    sim.send_raw(P.hello(2))                   # while disabled: a new session, ours is over
+    with pytest.raises(RigError, match="refused the frame"):
+        sim.enable()
+    sim.connect()                              # a new session of ours
+    arm(sim, zero=False)
 
 
 def test_sim_session_bounds_and_the_bounds_fault(sim):
