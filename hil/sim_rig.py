@@ -86,6 +86,8 @@ def stop_distance(v: int) -> int:
     braking by AMAX per tick, v + (v - A) + (v - 2A) + ... (positive terms); 0 for v <= 0."""
     if v <= 0:
         return 0
+    if v > 65535:                     # as the firmware (16-bit arithmetic there): never fits
+        return 0xFFFFFFFF
     q = v // AMAX_Q16
     return (q + 1) * v - AMAX_Q16 * (q * (q + 1) // 2)
 

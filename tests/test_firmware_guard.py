@@ -302,6 +302,34 @@ def test_a_high_acceleration_stream_is_followed_at_the_compiled_limit(rig):
     assert (vel <= 45.0 * 1.01).all()
 
 
+def test_the_issues_run_planned_with_1e5_deg_s2_is_carried_out_at_the_limit(emulator_built):
+    """Issue #17: ``run --rig-config`` with 1e5 deg/s^2 carried out 2,870 deg/s^2. The same kind of
+    plan through the executor now runs with the firmware's command at <= 180 deg/s^2."""
+    from ankle_ocp.model import PatientModel
+    from hil.executor import run_plan
+    from trajectories.limits import RigLimits
+    from trajectories.planner import plan_protocol
+    from trajectories.protocol import Protocol
+
+    axes = (12.0, 75.0, 38.0, 26.0)
+    lim = RigLimits(max_velocity_dps=(30.0, 30.0), max_acceleration_dps2=(1e5, 1e5), max_jerk_dps3=(1e8, 1e8))
+    proto = Protocol.from_dict({"rest_s": 0.3, "rom_deg": {"df": 20, "pf": 50, "inv": 35, "ev": 15},
+                                "exercise": [{"kind": "dfpf", "df_deg": 8, "pf_deg": 10, "reps": 2,
+                                              "max_speed_dps": 30}]})
+    plan = plan_protocol(PatientModel(*axes), proto, lim)
+    g = np.asarray(plan.gimbal, float)[:, :2]
+    asked = np.abs(np.diff(g, n=2, axis=0)).max(0) / 0.01 ** 2
+    r = EmulatorRig(sim_axes=axes)
+    rep = run_plan(r, plan, lim, None, echo=None)
+    tms = [x for x in r.drain_telemetry() if x.enabled]
+    acc, vel = _cmd_accel(tms)
+    print(f"\n[guard] plan asks up to {asked[0]:.0f}/{asked[1]:.0f} deg/s^2 (psi/theta, sample to sample); "
+          f"firmware command peak |a| {acc[0]:.1f}/{acc[1]:.1f} deg/s^2, peak |v| {vel[0]:.1f}/{vel[1]:.1f} deg/s; "
+          f"run completed {rep.completed}, tracking RMS {rep.rms_tracking_deg:.3f} peak {rep.peak_tracking_deg:.3f} deg")
+    assert asked.max() > 1000
+    assert (acc <= AMAX_DPS2 * 1.01).all() and (vel <= 45.0 * 1.01).all()
+
+
 def test_zero_and_clear_fault_only_in_the_homing_state(rig):
     codes = {}
     for name, fn in (("zero", rig.zero), ("clear_fault", rig.clear_fault)):
@@ -496,3 +524,35 @@ def test_bounds_for():
     g = np.array([[1.0, -2.0], [5.0, 3.0], [-4.0, 0.5]])
     assert bounds_for(g, 2.0) == ((-6.0, 7.0), (-4.0, 5.0))
     assert bounds_for(g * 10, 2.0, clip=((-40, 40), (-40, 40))) == ((-40.0, 40.0), (-22.0, 32.0))
+
+
+def test_c_limiter_matches_sim_bit_for_bit():
+    """hp_command_step (hilproto.c, the firmware's limiter, compiled natively) against
+    hil.sim_rig.command_step on 40k ticks of random references: identical every tick."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(["make", "-s", "-C", str(root / "hil"), "test-parser"], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rng = random.Random(11)
+    lines, want = [], []
+    for trial in range(20):
+        lo, hi = sorted(rng.sample(range(-160 * 256, 160 * 256), 2))
+        cmd, vel, ref_prev = (lo + hi) // 2 * 256, 0, (lo + hi) // 2
+        ref = ref_prev
+        for k in range(2000):
+            if k % rng.choice([1, 7, 10, 60, 300]) == 0:
+                ref = rng.randint(lo, hi) if rng.random() < 0.5 else max(lo, min(hi, ref + rng.randint(-300, 300)))
+            lines.append(f"M {cmd} {vel} {ref} {ref_prev} {lo} {hi}")
+            cmd, vel = command_step(cmd, vel, ref, ref_prev, lo, hi)
+            want.append(f"M {cmd} {vel}")
+            ref_prev = ref
+    out = subprocess.run([str(root / "hil" / "build" / "test" / "test_parser")], input="\n".join(lines) + "\n",
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = out.stdout.splitlines()
+    diff = [i for i, (a, b) in enumerate(zip(got, want)) if a != b]
+    print(f"\n[guard] C limiter vs SimRig: {len(want)} ticks, {len(diff)} differ")
+    assert len(got) == len(want) and not diff, (lines[diff[0]], got[diff[0]], want[diff[0]]) if diff else None

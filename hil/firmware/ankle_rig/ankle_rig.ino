@@ -40,7 +40,6 @@ static void sendStatus(uint32_t seq);
 static void sendTelemetry(void);
 static uint8_t queueFrame(uint8_t type, uint32_t seq, const uint8_t *body, uint8_t len);
 static int32_t cdegToQ8(int32_t cd, int32_t cpr);
-static uint32_t stopDist(int32_t v);
 static void serviceTx(void);
 static void serviceRx(void);
 static void latchFault(uint16_t bits);
@@ -200,26 +199,6 @@ static void latchFault(uint16_t bits)
     disableMotors();
 }
 
-/* limits of the interpolated command, per control tick, in counts x 65536 (truncated, so the
- * effective limits are at most the compiled ones: 179.99 counts/s, 717.2 counts/s^2) */
-#define VMAX_Q16 ((int32_t)(((int64_t)VMAX_COUNTS_S << 16) / CONTROL_RATE_HZ))
-#define AMAX_Q16 ((int32_t)(((int64_t)AMAX_COUNTS_S2 << 16) / ((int64_t)CONTROL_RATE_HZ * CONTROL_RATE_HZ)))
-
-#define AMAX_RECIP ((uint32_t)(65536UL / AMAX_Q16 + 1))   /* v * this >> 16 ~ v / A (v < 2^16) */
-
-/* Stop distance (counts x 65536) when moving at v this tick and then braking by AMAX per tick:
- * v + (v - A) + (v - 2A) + ... (positive terms) = (q + 1) v - A q (q + 1) / 2, q = v / A;
- * 0 for v <= 0. No division (AVR): q from a reciprocal, corrected to the exact quotient. */
-static uint32_t stopDist(int32_t v)
-{
-    uint16_t u, q;
-    if (v <= 0) return 0;
-    u = (uint16_t)v;                                  /* |v| < 2 VMAX + 2A + 256 < 2^16 */
-    q = (uint16_t)(((uint32_t)u * AMAX_RECIP) >> 16); /* u / A or one more */
-    if ((uint32_t)q * AMAX_Q16 > u) q--;
-    return (uint32_t)(q + 1) * u - (uint32_t)AMAX_Q16 * (((uint32_t)q * (q + 1)) >> 1);
-}
-
 /* centi-degrees -> counts x 256 = cd * cpr * 256 / 36000, rounded half away from zero; computed
  * as (cd * cpr * 32 +- 2250) / 4500 (the same quotient, in 32 bits: |cd| <= 18000, cpr <= 3600) */
 static int32_t cdegToQ8(int32_t cd, int32_t cpr)
@@ -281,41 +260,10 @@ static void controlTick(void)
             else if (a->ramp_acc <= -(int32_t)a->ramp_len) { a->ramp_ref--; a->ramp_acc += a->ramp_len; }
             ref = a->ramp_ref;
         }
-        /* command: follows the reference with |velocity| <= VMAX and |acceleration| <= AMAX, and
-         * never passes the session bounds. Each tick the velocity changes by -A, 0 or +A, or lands
-         * (see PROTOCOL.md, "Acceleration limit"):
-         * 1. catch-up, relative to the reference (assumed to go on at its velocity): of w + A, w
-         *    and e (the velocity that lands on it, if within w +- A) the largest whose stop
-         *    distance fits in the distance e to the reference, else w - A (brake);
-         * 2. |v| <= VMAX;
-         * 3. towards a bound: if the stop distance does not fit before it, the largest of
-         *    v_prev and v_prev -+ A that does (v_prev -+ A always does, by induction). */
-        int32_t vref = (ref - a->ref_prev_q8) * 256L;
+        /* command: follows the reference with |v| <= VMAX, |a| <= AMAX, inside the session
+         * bounds (hp_command_step in hilproto.c; hil/sim_rig.py command_step, bit for bit) */
+        hp_command_step(&a->cmd_q16, &a->vel_q16, ref, a->ref_prev_q8, bnd_q8[i][0], bnd_q8[i][1]);
         a->ref_prev_q8 = ref;
-        int32_t err = ref * 256L - a->cmd_q16;
-        int8_t sg = err < 0 ? -1 : 1;
-        int32_t ae = err < 0 ? -err : err;
-        int32_t w = sg > 0 ? a->vel_q16 - vref : vref - a->vel_q16;    /* towards the reference */
-        int32_t wn = w - AMAX_Q16;
-        if (w + AMAX_Q16 <= ae && stopDist(w + AMAX_Q16) <= (uint32_t)ae) wn = w + AMAX_Q16;
-        else {
-            if (w <= ae && stopDist(w) <= (uint32_t)ae) wn = w;
-            if (ae >= w - AMAX_Q16 && ae <= w + AMAX_Q16 && ae > wn && stopDist(ae) <= (uint32_t)ae) wn = ae;
-        }
-        int32_t vd = vref + (sg > 0 ? wn : -wn);
-        if (vd > VMAX_Q16) vd = VMAX_Q16;
-        if (vd < -VMAX_Q16) vd = -VMAX_Q16;
-        const int32_t lo = bnd_q8[i][0] * 256L, hi = bnd_q8[i][1] * 256L;
-        const int32_t v0 = a->vel_q16;
-        if (vd > 0 && stopDist(vd) > (uint32_t)(hi - a->cmd_q16)) {
-            vd = (v0 < vd && (v0 <= 0 || stopDist(v0) <= (uint32_t)(hi - a->cmd_q16))) ? v0 : v0 - AMAX_Q16;
-        } else if (vd < 0 && stopDist(-vd) > (uint32_t)(a->cmd_q16 - lo)) {
-            vd = (v0 > vd && (v0 >= 0 || stopDist(-v0) <= (uint32_t)(a->cmd_q16 - lo))) ? v0 : v0 + AMAX_Q16;
-        }
-        a->vel_q16 = vd;
-        a->cmd_q16 += vd;
-        if (a->cmd_q16 > hi) { a->cmd_q16 = hi; a->vel_q16 = 0; }   /* belt and braces (unused) */
-        if (a->cmd_q16 < lo) { a->cmd_q16 = lo; a->vel_q16 = 0; }
         float vcmd = (float)a->vel_q16 * ((float)CONTROL_RATE_HZ / 65536.0f);
 
         /* PID with feed-forward, output limit and conditional-integration anti-windup */

@@ -1,5 +1,6 @@
 /* hilproto.c -- COBS framing, CRC-16/XMODEM and the receive parser (see hilproto.h). */
 #include "hilproto.h"
+#include "config.h"      /* VMAX_COUNTS_S, AMAX_COUNTS_S2, CONTROL_RATE_HZ (hp_command_step) */
 
 /* CRC-16/XMODEM a nibble at a time (16-entry table, 32 bytes): ~6x faster than bit by bit on
  * the AVR, which matters at 1 kHz (a telemetry frame is ~50 bytes) */
@@ -193,4 +194,62 @@ uint32_t hp_mix32(uint32_t h, uint32_t x)
     h ^= h >> 13; h *= 0xC2B2AE35UL;
     h ^= h >> 16;
     return h;
+}
+
+/* ---------------- the command limiter (controlTick; hil/sim_rig.py command_step) ----------------
+ * Limits per control tick in counts x 65536, truncated: the effective limits are at most the
+ * compiled ones (VMAX 11796 = 179.99 counts/s, AMAX 47 = 717.2 counts/s^2 at 180 / 720). */
+#define VMAX_Q16 ((int32_t)(((int64_t)VMAX_COUNTS_S << 16) / CONTROL_RATE_HZ))
+#define AMAX_Q16 ((int32_t)(((int64_t)AMAX_COUNTS_S2 << 16) / ((int64_t)CONTROL_RATE_HZ * CONTROL_RATE_HZ)))
+#define AMAX_RECIP ((uint32_t)(65536UL / AMAX_Q16 + 1))   /* v * this >> 16 ~ v / A (v < 2^16) */
+
+int32_t hp_vmax_q16(void) { return VMAX_Q16; }
+int32_t hp_amax_q16(void) { return AMAX_Q16; }
+
+uint32_t hp_stop_dist(int32_t v)
+{
+    uint16_t u, q;
+    if (v <= 0) return 0;
+    if (v > 65535L) return 0xFFFFFFFFUL;  /* (a reference racing ahead -- |vref| can exceed VMAX
+                                             when a short ramp follows a long one): never fits */
+    u = (uint16_t)v;
+    q = (uint16_t)(((uint32_t)u * AMAX_RECIP) >> 16); /* u / A or one more: no division on the AVR */
+    if ((uint32_t)q * AMAX_Q16 > u) q--;
+    return (uint32_t)(q + 1) * u - (uint32_t)AMAX_Q16 * (((uint32_t)q * (q + 1)) >> 1);
+}
+
+void hp_command_step(int32_t *cmd_q16, int32_t *vel_q16, int32_t ref_q8, int32_t ref_prev_q8,
+                     int32_t lo_q8, int32_t hi_q8)
+{
+    const int32_t A = AMAX_Q16;
+    const int32_t vref = (ref_q8 - ref_prev_q8) * 256L;
+    const int32_t err = ref_q8 * 256L - *cmd_q16;
+    const int8_t sg = err < 0 ? -1 : 1;
+    const int32_t ae = err < 0 ? -err : err;
+    const int32_t v0 = *vel_q16;
+    const int32_t w = sg > 0 ? v0 - vref : vref - v0;   /* towards the reference, relative to it */
+    const int32_t lo = lo_q8 * 256L, hi = hi_q8 * 256L;
+    int32_t wn = w - A, vd;
+    /* 1. catch-up: of w + A, w and the landing velocity ae (if within w +- A), the largest whose
+     *    stop distance fits in the distance to the reference; else brake (w - A) */
+    if (w + A <= ae && hp_stop_dist(w + A) <= (uint32_t)ae) {
+        wn = w + A;
+    } else {
+        if (w <= ae && hp_stop_dist(w) <= (uint32_t)ae) wn = w;
+        if (ae >= w - A && ae <= w + A && ae > wn && hp_stop_dist(ae) <= (uint32_t)ae) wn = ae;
+    }
+    vd = vref + (sg > 0 ? wn : -wn);                   /* within v0 +- A */
+    /* 2. |v| <= VMAX (moves vd towards v0: still within v0 +- A) */
+    if (vd > VMAX_Q16) vd = VMAX_Q16;
+    if (vd < -VMAX_Q16) vd = -VMAX_Q16;
+    /* 3. towards a bound: if the stop distance does not fit before it, the previous velocity if
+     *    that fits, else brake (which fits, by induction from rest at ENABLE) */
+    if (vd > 0 && hp_stop_dist(vd) > (uint32_t)(hi - *cmd_q16))
+        vd = (v0 < vd && (v0 <= 0 || hp_stop_dist(v0) <= (uint32_t)(hi - *cmd_q16))) ? v0 : v0 - A;
+    else if (vd < 0 && hp_stop_dist(-vd) > (uint32_t)(*cmd_q16 - lo))
+        vd = (v0 > vd && (v0 >= 0 || hp_stop_dist(-v0) <= (uint32_t)(*cmd_q16 - lo))) ? v0 : v0 + A;
+    *vel_q16 = vd;
+    *cmd_q16 += vd;
+    if (*cmd_q16 > hi) { *cmd_q16 = hi; *vel_q16 = 0; }   /* belt and braces: never taken */
+    if (*cmd_q16 < lo) { *cmd_q16 = lo; *vel_q16 = 0; }
 }

@@ -146,6 +146,17 @@ int hp_decode_frame(const uint8_t *enc, uint8_t enc_len, hp_msg_t *msg, uint8_t 
 uint8_t hp_encode(uint8_t type, uint32_t seq, uint32_t tag, const uint8_t *body, uint8_t len,
                   uint8_t *out, uint8_t out_size);
 
+/* The command limiter of the 1 kHz loop (see PROTOCOL.md, "Acceleration limit of the command"):
+ * one tick of the commanded position/velocity (counts x 65536, per tick) following the reference
+ * (counts x 256; this tick's and the previous tick's) with |v| <= VMAX, |dv| <= AMAX per tick,
+ * never outside [lo, hi] (counts x 256). hil/sim_rig.py command_step is the same, bit for bit. */
+void hp_command_step(int32_t *cmd_q16, int32_t *vel_q16, int32_t ref_q8, int32_t ref_prev_q8,
+                     int32_t lo_q8, int32_t hi_q8);
+/* Distance moving at v this tick and then braking by AMAX per tick (0 for v <= 0). */
+uint32_t hp_stop_dist(int32_t v);
+int32_t hp_vmax_q16(void);
+int32_t hp_amax_q16(void);
+
 /* Little-endian helpers */
 void hp_put_u16(uint8_t *p, uint16_t v);
 void hp_put_u32(uint8_t *p, uint32_t v);
