@@ -168,6 +168,12 @@ class SerialRig(Rig):
         if self._hb is not None:
             self._hb.join(timeout=1.0)
         if self._ser is not None:
+            try:                         # drop TIOCEXCL (it outlives us if another fd keeps the
+                import fcntl             # tty open, e.g. the emulator's own end of its pty)
+                import termios
+                fcntl.ioctl(self._ser.fileno(), termios.TIOCNXCL)
+            except Exception:
+                pass
             try:
                 self._ser.close()
             except Exception:
