@@ -290,12 +290,17 @@ def test_a_high_acceleration_stream_is_followed_at_the_compiled_limit(rig):
         rig.heartbeat()
         time.sleep(0.01)
     tms = rig.drain_telemetry()
+    st = rig.status()
     assert not tms[-1].fault and tms[-1].enabled
     acc, vel = _cmd_accel(tms)
     counts = np.array([x.counts[:2] for x in tms], float) * 0.25
+    # the limiter's cost: the 1 kHz loop keeps its rate under motion (firmware clock)
+    loop_hz = (tms[-1].loop_count - tms[0].loop_count) / (tms[-1].t_s - tms[0].t_s)
     print(f"\n[guard] stream asked for {asked_a:.0f} deg/s^2 (peak sample-to-sample); firmware command "
           f"peak |a| psi {acc[0]:.1f}, theta {acc[1]:.1f} deg/s^2 (limit {AMAX_DPS2:g}); peak |v| "
-          f"{vel[0]:.1f}/{vel[1]:.1f} deg/s; measured span psi {counts[:, 0].min():.2f}..{counts[:, 0].max():.2f} deg")
+          f"{vel[0]:.1f}/{vel[1]:.1f} deg/s; measured span psi {counts[:, 0].min():.2f}..{counts[:, 0].max():.2f} deg; "
+          f"control loop {loop_hz:.1f} Hz, longest tick {st.max_tick_us} us")
+    assert loop_hz >= 990.0
     assert asked_a > 5000
     assert (acc <= AMAX_DPS2 * 1.01).all(), acc
     assert (acc >= AMAX_DPS2 * 0.9).all(), acc               # it really ran at the limit
