@@ -59,10 +59,24 @@ class Heartbeat:
 
 
 class Intruder:
-    """Another process's writes on the same port (plain open, no lock)."""
+    """Another process's writes on the same port (plain open, no lock). As root TIOCEXCL does not
+    stop the open; as another user it does (EBUSY) -- then the test lifts it for the moment of
+    the open, to exercise the firmware's own checks all the same."""
 
-    def __init__(self, port):
-        self.fd = os.open(port, os.O_WRONLY | os.O_NOCTTY)
+    def __init__(self, port, rig=None):
+        try:
+            self.fd = os.open(port, os.O_WRONLY | os.O_NOCTTY)
+        except OSError as exc:
+            import errno
+            import fcntl
+            import termios
+            if exc.errno != errno.EBUSY or rig is None:
+                raise
+            fcntl.ioctl(rig._ser.fileno(), termios.TIOCNXCL)
+            try:
+                self.fd = os.open(port, os.O_WRONLY | os.O_NOCTTY)
+            finally:
+                fcntl.ioctl(rig._ser.fileno(), termios.TIOCEXCL)
 
     def send(self, data: bytes) -> None:
         os.write(self.fd, data)
@@ -108,7 +122,7 @@ def _cmd_accel(tms):
 # =============================================================== emulator: the real firmware
 def test_forged_frames_from_a_second_sender_are_refused_and_nothing_moves(rig):
     arm(rig)
-    intruder = Intruder(rig.port)
+    intruder = Intruder(rig.port, rig)
     try:
         before = rig.status()
         frames = _forged_frames(random.Random(1).getrandbits(32) or 1)
@@ -135,7 +149,7 @@ def test_forged_frames_from_a_second_sender_are_refused_and_nothing_moves(rig):
 def test_forged_heartbeats_do_not_feed_the_watchdog(rig):
     arm(rig)
     rig.heartbeat()
-    intruder = Intruder(rig.port)
+    intruder = Intruder(rig.port, rig)
     t0 = time.monotonic()
     try:
         for k in range(30):                                # 600 ms of a foreign "keep-alive"
@@ -150,7 +164,7 @@ def test_forged_heartbeats_do_not_feed_the_watchdog(rig):
 
 def test_a_hello_from_a_second_sender_does_not_take_over_a_running_session(rig):
     arm(rig)
-    intruder = Intruder(rig.port)
+    intruder = Intruder(rig.port, rig)
     try:
         with Heartbeat(rig):
             intruder.send(b"\x00" + P.hello(1))
@@ -167,7 +181,7 @@ def test_a_hello_from_a_second_sender_does_not_take_over_a_running_session(rig):
 def test_a_hello_while_disabled_starts_a_new_session_and_the_host_notices(rig):
     """Taking over an idle rig is possible (a new session), but the old session's frames are
     refused from then on and the host says so instead of timing out (residual risk, PROTOCOL.md)."""
-    intruder = Intruder(rig.port)
+    intruder = Intruder(rig.port, rig)
     try:
         intruder.send(b"\x00" + P.hello(1))
         time.sleep(0.2)
@@ -184,7 +198,7 @@ def test_a_hello_while_disabled_starts_a_new_session_and_the_host_notices(rig):
 
 def test_an_estop_is_carried_out_whoever_sends_it(rig):
     arm(rig)
-    intruder = Intruder(rig.port)
+    intruder = Intruder(rig.port, rig)
     try:
         with Heartbeat(rig):
             intruder.send(P.simple(P.ESTOP, 1, 0))
