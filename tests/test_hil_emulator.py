@@ -190,7 +190,12 @@ def test_sine_tracking(rig):
         best = cand if best is None or cand[0] < best[0] else best
     assert best[0] <= 0.5 and best[1] <= 1.5, best
     assert meas[:, 0].max() > 4.5 and meas[:, 0].min() < -4.5          # it really moved
-    # telemetry agrees with the plant's ground truth (encoder resolution 0.25 deg / 0.088 deg)
+    # telemetry agrees with the plant's ground truth (encoder resolution 0.25 deg / 0.088 deg), at
+    # rest: the stream ends at 15.7 deg/s and the command brakes at the firmware's acceleration
+    # limit (protocol 2), so the gimbals still move for ~0.1 s and two samples would differ in time
+    for _ in range(25):
+        rig.heartbeat()
+        time.sleep(0.02)
     tm = rig.next_telemetry()
     truth = rig.truth()
     assert abs(tm.psi_deg - truth["psi"]) <= 0.3 and abs(tm.theta_deg - truth["theta"]) <= 0.3
