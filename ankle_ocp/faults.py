@@ -15,6 +15,8 @@ FAULT_STALL_THETA = 0x0010   #: inner gimbal driven hard without encoder motion
 FAULT_LIMIT_PSI = 0x0020     #: outer gimbal measured beyond its hard position limit
 FAULT_LIMIT_THETA = 0x0040   #: inner gimbal measured beyond its hard position limit
 FAULT_ENCODER = 0x0080       #: impossible quadrature transition seen (lost edges / noise)
+FAULT_BOUNDS_PSI = 0x0100    #: outer gimbal measured outside this session's bounds (SET_BOUNDS)
+FAULT_BOUNDS_THETA = 0x0200  #: inner gimbal measured outside this session's bounds
 
 FAULT_NAMES: dict[int, str] = {
     FAULT_WATCHDOG: "watchdog",
@@ -25,6 +27,8 @@ FAULT_NAMES: dict[int, str] = {
     FAULT_LIMIT_PSI: "limit_psi",
     FAULT_LIMIT_THETA: "limit_theta",
     FAULT_ENCODER: "encoder",
+    FAULT_BOUNDS_PSI: "bounds_psi",
+    FAULT_BOUNDS_THETA: "bounds_theta",
 }
 
 

@@ -13,7 +13,10 @@ Use :func:`open_rig` to pick one from a ``--rig`` string. Typical use::
     from hil.rig import open_rig
     with open_rig("emulator", sim_axes=(10, 79, 42, 22)) as rig:   # connect() + handshake
         info = rig.info                       # FirmwareInfo
-        rig.zero(); rig.enable()
+        with rig.homing():                     # ZERO / CLEAR_FAULT only in the homing state
+            rig.zero()
+        rig.set_bounds(*bounds_for(plan, 2.0)) # this session's gimbal box, once, before ENABLE
+        rig.enable()
         for psi, theta in plan:                # stream at the control rate (100 Hz)
             rig.send_setpoint(psi, theta)      # non-blocking; refusals raise on the next call
             time.sleep(0.01)
@@ -26,9 +29,11 @@ Conventions (all back-ends):
 * :meth:`Rig.send_setpoint` semantics: the firmware ramps its commanded position linearly from
   where it is now to the new target over ``duration_s`` (default: the stream period
   ``1/info.setpoint_rate_hz`` = 10 ms), i.e. the host streams samples of a trajectory at the
-  control rate and the firmware interpolates between them at 1 kHz. A setpoint outside the
-  firmware's position limits, or one that would need more than its velocity limit over
-  ``duration_s``, is refused by the firmware (NACK) and never followed.
+  control rate and the firmware interpolates between them at 1 kHz, its command limited to
+  ``info.max_velocity_dps`` and ``info.max_acceleration_dps2``. A setpoint outside the
+  firmware's position limits or this session's bounds (:meth:`Rig.set_bounds`), or one that
+  would need more than its velocity limit over ``duration_s``, is refused by the firmware (NACK)
+  and never followed (protocol 2, hil/PROTOCOL.md).
 * Faults are latched by the firmware (motors off) until :meth:`Rig.clear_fault`.
 * Every failure of the rig (no connection, handshake/version mismatch, a NACK, a fault, a
   timeout) raises :class:`RigError`, a :class:`ankle_ocp.errors.SolverFailure` (exit code 3),
@@ -38,10 +43,13 @@ from __future__ import annotations
 
 import abc
 import collections
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
+
+import numpy as np
 
 from ankle_ocp.errors import SolverFailure
 from ankle_ocp.faults import fault_names
@@ -77,6 +85,7 @@ class FirmwareInfo:
     setpoint_rate_hz: int = 100                 #: nominal host stream rate (default ramp 1/rate)
     limit_deg: tuple[tuple[float, float], tuple[float, float]] = ((-40.0, 40.0), (-40.0, 40.0))
     max_velocity_dps: tuple[float, float] = (45.0, 45.0)
+    max_acceleration_dps2: tuple[float, float] = (180.0, 180.0)   #: of the firmware's command
     backend: str = ""                           #: "sim", "emulator", "serial:/dev/ttyACM0"
 
 
@@ -118,6 +127,10 @@ class RigStatus:
     nacks: int = 0
     setpoints_refused: int = 0
     fault: int = 0
+    bad_token: int = 0       #: frames refused: not this session's token (a second sender)
+    stale_seq: int = 0       #: frames refused: seq not greater than the last accepted (replay)
+    hello_busy: int = 0      #: HELLOs ignored because the motors were enabled
+    max_tick_us: int = 0     #: longest 1 kHz control tick since reset, µs (must stay < 1000)
 
 
 class TelemetryHistory:
@@ -214,6 +227,30 @@ class Rig(abc.ABC):
     def clear_fault(self) -> None:
         """Clear latched faults (refused while the cause persists, e.g. stop button open)."""
 
+    # ---- session (protocol 2) -------------------------------------------------------------
+    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float]) -> None:
+        """This session's gimbal box, once per session and before ENABLE (see :func:`bounds_for`).
+        The firmware refuses one wider than its compiled limits, refuses setpoints outside it and
+        latches a fault if a gimbal is measured outside it."""
+        raise RigError(f"{type(self).__name__} does not support session bounds")
+
+    def home_begin(self) -> None:
+        """Enter the homing state (motors disabled): ZERO and CLEAR_FAULT are accepted only there."""
+        raise RigError(f"{type(self).__name__} does not support the homing state")
+
+    def home_end(self) -> None:
+        """Leave the homing state (ENABLE is refused inside it)."""
+        raise RigError(f"{type(self).__name__} does not support the homing state")
+
+    @contextlib.contextmanager
+    def homing(self):
+        """``with rig.homing(): rig.clear_fault(); rig.zero()`` -- HOME_BEGIN ... HOME_END."""
+        self.home_begin()
+        try:
+            yield self
+        finally:
+            self.home_end()
+
     # ---- optional commands (defaults are fine for the in-process sim) ------------------------
     def heartbeat(self) -> None:
         """Keep the communication watchdog fed while not streaming setpoints."""
@@ -272,6 +309,36 @@ class Rig(abc.ABC):
                                f"{timeout_s:.1f} s (at {tm.psi_deg:.2f}, {tm.theta_deg:.2f})")
             self.heartbeat()
             time.sleep(dt)
+
+
+#: margin the host adds around a plan's / pattern's own gimbal box for SET_BOUNDS
+BOUNDS_MARGIN_DEG = 2.0
+
+
+def bounds_for(gimbal_deg, margin_deg: float = BOUNDS_MARGIN_DEG,
+               clip: Sequence[Sequence[float]] | None = None
+               ) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The session bounds for a motion: the (ψ, θ) box of ``gimbal_deg`` ((n, >=2) degrees: the
+    plan or pattern, plus the poses it starts and ends at) widened by ``margin_deg``, clipped to
+    ``clip`` ((ψ lo, hi), (θ lo, hi), e.g. ``rig.info.limit_deg``). Returns ((ψ lo, hi), (θ lo, hi))."""
+    g = np.asarray(gimbal_deg, float).reshape(-1, np.shape(gimbal_deg)[-1] if np.ndim(gimbal_deg) > 1 else 2)
+    if len(g) == 0 or g.shape[1] < 2 or not np.isfinite(g[:, :2]).all():
+        raise RigError("bounds_for needs finite (psi, theta) poses")
+    out = []
+    for i in (0, 1):
+        lo, hi = float(g[:, i].min()) - margin_deg, float(g[:, i].max()) + margin_deg
+        if clip is not None:
+            lo, hi = max(lo, float(clip[i][0])), min(hi, float(clip[i][1]))
+        out.append((lo, hi))
+    return out[0], out[1]
+
+
+def bounds_cdeg(r: tuple[float, float]) -> tuple[int, int]:
+    """(lo, hi) degrees -> centi-degrees rounded outwards (the box never shrinks)."""
+    lo, hi = float(r[0]), float(r[1])
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise RigError(f"bounds must be finite, got {r!r}")
+    return int(math.floor(lo * 100.0 + 1e-9)), int(math.ceil(hi * 100.0 - 1e-9))
 
 
 def _sleep_until(t: float) -> None:

@@ -1,12 +1,18 @@
 /* hilproto.c -- COBS framing, CRC-16/XMODEM and the receive parser (see hilproto.h). */
 #include "hilproto.h"
+#include "config.h"      /* VMAX_COUNTS_S, AMAX_COUNTS_S2, CONTROL_RATE_HZ (hp_command_step) */
+
+/* CRC-16/XMODEM a nibble at a time (16-entry table, 32 bytes): ~6x faster than bit by bit on
+ * the AVR, which matters at 1 kHz (a telemetry frame is ~50 bytes) */
+static const uint16_t crc_nib[16] = {
+    0x0000, 0x1021, 0x2042, 0x3063, 0x4084, 0x50A5, 0x60C6, 0x70E7,
+    0x8108, 0x9129, 0xA14A, 0xB16B, 0xC18C, 0xD1AD, 0xE1CE, 0xF1EF,
+};
 
 uint16_t hp_crc16_update(uint16_t crc, uint8_t byte)
 {
-    uint8_t i;
-    crc ^= (uint16_t)byte << 8;
-    for (i = 0; i < 8; i++)
-        crc = (crc & 0x8000) ? (uint16_t)((crc << 1) ^ 0x1021) : (uint16_t)(crc << 1);
+    crc = (uint16_t)(crc << 4) ^ crc_nib[(crc >> 12) ^ (byte >> 4)];
+    crc = (uint16_t)(crc << 4) ^ crc_nib[(crc >> 12) ^ (byte & 0x0F)];
     return crc;
 }
 
@@ -23,8 +29,9 @@ int hp_h2d_body_len(uint8_t type)
     switch (type) {
     case HP_HELLO: return 1;
     case HP_ENABLE: case HP_DISABLE: case HP_ZERO: case HP_ESTOP: case HP_CLEAR_FAULT:
-    case HP_HEARTBEAT: case HP_GET_STATUS: return 0;
+    case HP_HEARTBEAT: case HP_GET_STATUS: case HP_HOME_BEGIN: case HP_HOME_END: return 0;
     case HP_SETPOINT: return 10;
+    case HP_SET_BOUNDS: return 16;
     case HP_SET_TELEMETRY_RATE: return 2;
     default: return -1;
     }
@@ -56,21 +63,20 @@ int hp_decode_frame(const uint8_t *enc, uint8_t enc_len, hp_msg_t *msg, uint8_t 
         if (code != 0xFF && i < enc_len)
             dec[n++] = 0;
     }
-    if (n < 4) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
+    if (n < HP_MIN_PAYLOAD) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
     crc = hp_crc16(dec, (uint16_t)(n - 2));
     if (((uint16_t)dec[n - 2] << 8 | dec[n - 1]) != crc) { *reason = HP_R_BAD_CRC; return HP_REJECT; }
-    want = hp_h2d_body_len(dec[0]);
-    if (want < 0) {
-        msg->type = dec[0]; msg->seq = dec[1]; msg->len = 0;
-        *reason = HP_R_UNKNOWN_TYPE; return HP_REJECT;
-    }
-    if (n - 4 < want) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
-    if (n - 4 > want) { *reason = HP_R_BAD_LENGTH; return HP_REJECT; }
     msg->type = dec[0];
-    msg->seq = dec[1];
-    msg->len = (uint8_t)(n - 4);
+    msg->seq = hp_get_u32(dec + 1);
+    msg->tag = hp_get_u32(dec + 5);
+    msg->len = 0;
+    want = hp_h2d_body_len(dec[0]);
+    if (want < 0) { *reason = HP_R_UNKNOWN_TYPE; return HP_REJECT; }
+    if (n - HP_MIN_PAYLOAD < want) { *reason = HP_R_TRUNCATED; return HP_REJECT; }
+    if (n - HP_MIN_PAYLOAD > want) { *reason = HP_R_BAD_LENGTH; return HP_REJECT; }
+    msg->len = (uint8_t)(n - HP_MIN_PAYLOAD);
     for (i = 0; i < msg->len; i++)
-        msg->body[i] = dec[2 + i];
+        msg->body[i] = dec[HP_HDR_LEN + i];
     return HP_FRAME;
 }
 
@@ -110,16 +116,17 @@ int hp_feed(hp_parser_t *p, uint8_t byte, hp_msg_t *msg, uint8_t *reason)
     return HP_REJECT;
 }
 
-uint8_t hp_encode(uint8_t type, uint8_t seq, const uint8_t *body, uint8_t len,
+uint8_t hp_encode(uint8_t type, uint32_t seq, uint32_t tag, const uint8_t *body, uint8_t len,
                   uint8_t *out, uint8_t out_size)
 {
     uint8_t raw[HP_MAX_PAYLOAD];
     uint8_t n = 0, i, code_pos, code, o;
     uint16_t crc;
-    if ((uint16_t)len + 4 > HP_MAX_PAYLOAD)
+    if ((uint16_t)len + HP_MIN_PAYLOAD > HP_MAX_PAYLOAD)
         return 0;
     raw[n++] = type;
-    raw[n++] = seq;
+    hp_put_u32(raw + n, seq); n += 4;
+    hp_put_u32(raw + n, tag); n += 4;
     for (i = 0; i < len; i++)
         raw[n++] = body[i];
     crc = hp_crc16(raw, n);
@@ -153,4 +160,96 @@ uint16_t hp_get_u16(const uint8_t *p) { return (uint16_t)(p[0] | (uint16_t)p[1] 
 uint32_t hp_get_u32(const uint8_t *p)
 {
     return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
+}
+
+void hp_session_start(hp_session_t *s, uint32_t token, uint32_t hello_seq)
+{
+    s->token = token;
+    s->last_seq = hello_seq;
+}
+
+void hp_session_end(hp_session_t *s)
+{
+    s->token = 0;
+    s->last_seq = 0;
+}
+
+int hp_session_check(hp_session_t *s, const hp_msg_t *m)
+{
+    if (s->token == 0 || m->tag != s->token)
+        return HP_S_BAD_TOKEN;
+    /* strictly increasing, no wrap: once last_seq = 0xFFFFFFFF nothing is accepted until the next
+     * HELLO (at 1000 frames/s that is 49 days into a session) */
+    if (m->seq <= s->last_seq)
+        return HP_S_STALE_SEQ;
+    s->last_seq = m->seq;
+    return HP_S_OK;
+}
+
+uint32_t hp_mix32(uint32_t h, uint32_t x)
+{
+    /* murmur3-style finaliser over h ^ x: every input bit affects every output bit */
+    h ^= x;
+    h ^= h >> 16; h *= 0x85EBCA6BUL;
+    h ^= h >> 13; h *= 0xC2B2AE35UL;
+    h ^= h >> 16;
+    return h;
+}
+
+/* ---------------- the command limiter (controlTick; hil/sim_rig.py command_step) ----------------
+ * Limits per control tick in counts x 65536, truncated: the effective limits are at most the
+ * compiled ones (VMAX 11796 = 179.99 counts/s, AMAX 47 = 717.2 counts/s^2 at 180 / 720). */
+#define VMAX_Q16 ((int32_t)(((int64_t)VMAX_COUNTS_S << 16) / CONTROL_RATE_HZ))
+#define AMAX_Q16 ((int32_t)(((int64_t)AMAX_COUNTS_S2 << 16) / ((int64_t)CONTROL_RATE_HZ * CONTROL_RATE_HZ)))
+#define AMAX_RECIP ((uint32_t)(65536UL / AMAX_Q16 + 1))   /* v * this >> 16 ~ v / A (v < 2^16) */
+
+int32_t hp_vmax_q16(void) { return VMAX_Q16; }
+int32_t hp_amax_q16(void) { return AMAX_Q16; }
+
+uint32_t hp_stop_dist(int32_t v)
+{
+    uint16_t u, q;
+    if (v <= 0) return 0;
+    if (v > 65535L) return 0xFFFFFFFFUL;  /* (a reference racing ahead -- |vref| can exceed VMAX
+                                             when a short ramp follows a long one): never fits */
+    u = (uint16_t)v;
+    q = (uint16_t)(((uint32_t)u * AMAX_RECIP) >> 16); /* u / A or one more: no division on the AVR */
+    if ((uint32_t)q * AMAX_Q16 > u) q--;
+    return (uint32_t)(q + 1) * u - (uint32_t)AMAX_Q16 * (((uint32_t)q * (q + 1)) >> 1);
+}
+
+void hp_command_step(int32_t *cmd_q16, int32_t *vel_q16, int32_t ref_q8, int32_t ref_prev_q8,
+                     int32_t lo_q8, int32_t hi_q8)
+{
+    const int32_t A = AMAX_Q16;
+    const int32_t vref = (ref_q8 - ref_prev_q8) * 256L;
+    const int32_t err = ref_q8 * 256L - *cmd_q16;
+    const int8_t sg = err < 0 ? -1 : 1;
+    const int32_t ae = err < 0 ? -err : err;
+    const int32_t v0 = *vel_q16;
+    const int32_t w = sg > 0 ? v0 - vref : vref - v0;   /* towards the reference, relative to it */
+    const int32_t lo = lo_q8 * 256L, hi = hi_q8 * 256L;
+    int32_t wn = w - A, vd;
+    /* 1. catch-up: of w + A, w and the landing velocity ae (if within w +- A), the largest whose
+     *    stop distance fits in the distance to the reference; else brake (w - A) */
+    if (w + A <= ae && hp_stop_dist(w + A) <= (uint32_t)ae) {
+        wn = w + A;
+    } else {
+        if (w <= ae && hp_stop_dist(w) <= (uint32_t)ae) wn = w;
+        if (ae >= w - A && ae <= w + A && ae > wn && hp_stop_dist(ae) <= (uint32_t)ae) wn = ae;
+    }
+    vd = vref + (sg > 0 ? wn : -wn);                   /* within v0 +- A */
+    /* 2. |v| <= VMAX (moves vd towards v0: still within v0 +- A) */
+    if (vd > VMAX_Q16) vd = VMAX_Q16;
+    if (vd < -VMAX_Q16) vd = -VMAX_Q16;
+    /* 3. towards a bound: if the stop distance does not fit before it, the previous velocity if
+     *    that fits, else brake (which fits, by induction from rest at ENABLE) */
+    if (vd > 0 && hp_stop_dist(vd) > (uint32_t)(hi - *cmd_q16))
+        vd = (v0 < vd && (v0 <= 0 || hp_stop_dist(v0) <= (uint32_t)(hi - *cmd_q16))) ? v0 : v0 - A;
+    else if (vd < 0 && hp_stop_dist(-vd) > (uint32_t)(*cmd_q16 - lo))
+        vd = (v0 > vd && (v0 >= 0 || hp_stop_dist(-v0) <= (uint32_t)(*cmd_q16 - lo))) ? v0 : v0 + A;
+    *vel_q16 = vd;
+    *cmd_q16 += vd;
+    if (*cmd_q16 > hi) { *cmd_q16 = hi; *vel_q16 = 0; }   /* belt and braces: never taken */
+    if (*cmd_q16 < lo) { *cmd_q16 = lo; *vel_q16 = 0; }
 }
