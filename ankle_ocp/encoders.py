@@ -13,20 +13,18 @@ position uniformly, but not for the rig's firmware: it switches a gimbal's motor
 count is within half a count of the command (``IN_POSITION_COUNTS = 0.5``), so the gimbal rests
 near the *edge* of its count on the side it came from. Read as uniform, that is a bias of about
 ±0.4 count following the order of the poses: correlated errors that the fit partly absorbs
-(χ²/dof < 1) while they bias the axes (benchmarks/README.md, "rig acquisition": RMS axis error
-up to 6× the reported sd). ``hil.acquire`` therefore makes every gimbal enter its final count the
+(χ²/dof < 1) while they bias the axes well beyond the reported sd. ``hil.acquire`` therefore makes every gimbal enter its final count the
 same way (``approach="outward"``: from a pre-pose six counts nearer neutral, a full-speed
 6-count step; from below for count 0), writes ``# servo_rest: edge-outward`` into the session,
 and :meth:`EncoderModel.for_session` picks the matching model: the gimbal rests some coast past
 the entry edge, reading − true = s·δ_g with s = +1 for a count ≥ 0, −1 below
 (:meth:`EncoderModel.rest_signs`) and δ_g = (½ − coast_g)·step. How far it coasts is *not* a
-constant of the firmware: 0.25 ± 0.013 count on the twin with the 6-count final step
-(``EDGE_COAST_COUNTS``, ``EDGE_COAST_SD_COUNTS``; 0.37 ± 0.04 with the earlier 2-count step),
-0.15..0.28 ± 0.03..0.09 count on the emulator, something else on a real rig. So
+constant of the firmware: it depends on the rig's friction and the approach, and differs between
+the twin, the emulator and a real rig. So
 :func:`identification.fit.identify` estimates δ_ψ, δ_θ with the axes (prior: coast uniform over the
 half count past the edge, ``EDGE_COAST_PRIOR_*``) and the spread around it from the residuals; the
-twin's values are only the start and the benchmark's reference. :meth:`EncoderModel.rest_offset_deg`
-(the twin's fixed offset) is still what ``identification.robust`` subtracts.
+twin's coast is only the start value. :meth:`EncoderModel.rest_offset_deg` (a fixed offset) is what
+``identification.robust`` subtracts.
 """
 from __future__ import annotations
 
@@ -40,16 +38,13 @@ from ankle_ocp.formats.session import REST_MODELS, SessionHeader
 GIMBAL_COUNTS_PER_REV = 1440
 PLATFORM_COUNTS_PER_REV = 4096
 
-#: firmware rest with the outward approach (``PRE_COUNTS`` = 6-count final step),
-#: measured on the twin (SimRig, friction ±15 %, 24 acquisitions of four patterns, see
-#: benchmarks/README.md "rig acquisition"): the gimbal coasts this far into its count past the
-#: entry edge after the motor is switched off (mean, and spread as a standard deviation), in counts.
-#: That the mean equals the prior's (``EDGE_COAST_PRIOR_COUNTS``) is the twin's luck, not a
-#: calibration: the prior was set before, as the middle of the half count the gimbal can rest in
+#: the twin's coast past the entry edge with the outward approach's 6-count final step
+#: (``PRE_COUNTS``) after the motor is switched off (mean, sd; counts): the start value and the
+#: reference model, not a calibration of any real rig
 EDGE_COAST_COUNTS = 0.25
 EDGE_COAST_SD_COUNTS = 0.013
-#: what ``identify`` assumes before it has estimated them (the coast is *not* taken as known: the
-#: emulator's firmware + plant coasts 0.05..0.51 count, a real rig its own): the start of the
+#: what ``identify`` assumes before it has estimated them (the coast is *not* taken as known: it
+#: differs from rig to rig): the start of the
 #: per-gimbal rest offset (the twin's coast) and a conservative start of the spread, uniform over
 #: the half count past the entry edge the gimbal can rest in (σ = 0.5/√12 count)
 EDGE_SPREAD_START_COUNTS = 0.5 / math.sqrt(12.0)
@@ -91,9 +86,8 @@ class EncoderModel:
     edge_coast_sd_counts: float = EDGE_COAST_SD_COUNTS
     #: what ``identify`` and the bound assume of each gimbal's coast (ψ, θ) before the session:
     #: Gaussian prior, mean and sd in counts; by default uniform over the half count past the edge
-    #: (``EDGE_COAST_PRIOR_*``). A prior pooled per rig from earlier sessions was tried and did not
-    #: help on the twin (benchmarks/README.md, "design": δ_ψ is not separable from the axes in any
-    #: pattern, and a tight δ_θ prior made the sequential STJ sd over-confident)
+    #: (``EDGE_COAST_PRIOR_*``). Kept wide on purpose: the data pin δ_ψ only weakly, and a tight prior
+    #: makes the sd over-confident
     coast_prior_counts: tuple[float, float] = (EDGE_COAST_PRIOR_COUNTS, EDGE_COAST_PRIOR_COUNTS)
     coast_prior_sd_counts: tuple[float, float] = (EDGE_COAST_PRIOR_SD_COUNTS, EDGE_COAST_PRIOR_SD_COUNTS)
     #: where that prior comes from (recorded in the model JSON)

@@ -127,10 +127,8 @@ def move_to(current: GimbalState, target: GimbalState, limits: RigLimits, dt: fl
 
     Time-synchronised, not phase-synchronised: a phase-synchronised move is a straight line in
     (ψ, θ), but it scales the shorter gimbal's jerk and acceleration down by the distance ratio, so
-    each gimbal arrives at a pose differently from move to move; on the twin that made the rest
-    position of ``hil.acquire``'s outward approach less repeatable (θ spread 0.047 → 0.064 count on
-    the same 44 poses) and the identified STJ 8-15 % worse (benchmarks/README.md "design"). The
-    path of a time-synchronised move is curved in (ψ, θ); :func:`identification.design.design`
+    each gimbal arrives at a pose differently from move to move, and that makes the rest position
+    of ``hil.acquire``'s outward approach less repeatable. The path of a time-synchronised move is curved in (ψ, θ); :func:`identification.design.design`
     keeps it inside the ROM. The duration is a whole number of periods (ruckig's discrete
     duration), so the last sample is ``target`` exactly. Raises :class:`SolverFailure` if ruckig
     finds no trajectory.

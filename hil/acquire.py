@@ -14,26 +14,21 @@ the rig goes back to neutral and the motors are disabled.
 Where the gimbal rests inside its count matters for the reported uncertainty. The firmware switches
 a motor off as soon as the count is within half a count of the command (``IN_POSITION_COUNTS``), so
 a gimbal does not settle uniformly within the count: it stops close to the edge it entered by.
-Measured on the twin (benchmarks/README.md, "rig acquisition"), moving straight to each pose
-(``approach="direct"``) leaves reading errors of ±0.3..0.45 count whose sign follows the order of
-the poses; read as uniform quantisation, they bias the axes by up to 6× the reported sd. The
+Moving straight to each pose (``approach="direct"``) leaves reading errors whose sign follows the
+order of the poses; read as uniform quantisation, they bias the axes well beyond the reported sd. The
 default ``approach="outward"`` therefore makes every sample the same kind of sample: each pose is
 snapped to whole counts, and every gimbal that has to move goes first to a pre-pose
 ``PRE_COUNTS`` counts nearer neutral (from below for count 0), waits until it is steady, then takes
 one full-speed ruckig step of ``PRE_COUNTS`` counts outward into its count. The motor is then
-cut on entry and the gimbal coasts a consistent distance past the edge (0.25 ± 0.013 count on the
-twin, over ±15 % friction spread and several patterns). The step is 6 counts (1.5°) long because a
-shorter one does not forget where the gimbal sat inside its pre-pose count: with 2 counts the coast
-on the twin was 0.37 ± 0.04 count, most of that spread repeating pose by pose in every run (a bias
-the fit cannot average away, benchmarks/README.md "design"); with 6 it is ±0.011 within a run, on
-the emulator (real firmware) the spread fell from 0.05–0.18 to 0.03–0.09 count. The telemetry tells which way each count
+cut on entry and the gimbal coasts a consistent distance past the edge. The step is 6 counts (1.5°)
+long because a shorter one does not forget where the gimbal sat inside its pre-pose count, and
+leaves a pose-dependent coast that repeats every run, a bias the fit cannot average away. The telemetry tells which way each count
 was entered, so a gimbal that ended up entering from the other side is approached again (and
 flagged in a comment if it still does). The session says ``# servo_rest: edge-outward``;
 :meth:`ankle_ocp.encoders.EncoderModel.for_session` reads it and ``identify`` estimates the rest offset
 of each gimbal (the coast differs between the twin, the emulator and a real rig) together with the
 axes, and the spread around it from the residuals, so the reported sd includes both. That costs one short extra move
-per pose (about +50 % acquisition time: 27 vs 18 s for the paper pattern; ``ankle-ocp design``
-counts it in its time budget) and makes the reported sd honest while cutting the axis error
+per pose (which ``ankle-ocp design`` counts in its time budget) and makes the reported sd honest while cutting the axis error
 several-fold.
 """
 from __future__ import annotations

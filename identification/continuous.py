@@ -16,9 +16,8 @@ Model: the row stamped ``t`` holds ``ψ(t), θ(t)`` and ``φ(t − τ)``.
   rows consistent with *some* two-hinge ankle), with a local (sandwich) sd;
 * :func:`identify_continuous` — estimate τ, compensate, identify every row (the global search on
   a few hundred spread rows, then one polish on all; consecutive 100 Hz rows share much of their
-  quantisation error, but all 6,000 rows of a minute still give about 1.5× smaller errors than
-  300 of them, benchmarks/README.md), with the rest offset of gimbals that wait inside a count
-  (:func:`rest_directions`) and an uncertainty that allows for unequal, correlated row errors
+  quantisation error, but the extra rows still lower the error, so all are used), with the rest
+  offset of gimbals that wait inside a count (:func:`rest_directions`) and an uncertainty that allows for unequal, correlated row errors
   (:func:`sandwich_covariance`, O(n) through :mod:`identification.row_blocks`);
 * :func:`identify_session` — the same from a session read from CSV, checked first (``t_s`` present
   and increasing, enough rows), recording ``fit.acquisition`` in the model.
@@ -43,7 +42,7 @@ from identification.row_blocks import eliminate_own, row_blocks
 #: fewer rows than this cannot be a continuous session worth a lag estimate (0.5 s at 100 Hz)
 MIN_ROWS = 50
 #: rows identified after the lag is compensated (spread evenly in time): all of a one-minute
-#: session (the row blocks keep the fit and its sandwich O(n); benchmarks/README.md "continuous")
+#: session (the row blocks keep the fit and its sandwich O(n))
 DEFAULT_MAX_ROWS = 12_000
 #: the global search over the anatomical starts runs on this many spread rows; the winner is then
 #: polished on all the rows used
@@ -62,18 +61,16 @@ REST_RUN_S = 0.25
 MOVING_RUN_S = 0.0625
 #: ``identify_continuous`` (default ``max_rest_weight=MAX_REST_WEIGHT``) refits without the rows
 #: whose rest weight exceeds this on either gimbal: their rest error is not the s·δ of the model
-#: (the coast differs from pose to pose and repeats on every pass). On the twin they biased STJ by
-#: 0.3-0.5 deg in 2 of 30 sequential sweeps; without them 30 sweeps gave 0.025 / 0.042 deg against
-#: 0.050 / 0.048 with every row (benchmarks/README.md "design") ...
+#: (the coast differs from pose to pose and repeats on every pass), and such rows can bias the axes
+#: by several reported sd ...
 MAX_REST_WEIGHT = 0.5
 #: ... if at least this share of the rows remains (a grid or small-pattern sweep holds one gimbal on
 #: most rows: then every row is used)
 MIN_KEPT_FRACTION = 0.15
-#: ... and if their fit's (independent-rows) sd is at most this multiple of the all-row fit's
+#: ... and if their fit's sandwich sd is at most this multiple of the all-row fit's
 CALM_SD_RATIO = 2.0
 #: a fit that kept more than this share of rows with a gimbal waiting in its count says its sd may be
-#: optimistic: on the twin a one-shot sweep with 86 % such rows (too few calm ones to leave them out)
-#: had a TTJ error 1.40× its reported sd over 20 runs (benchmarks/README.md, continuous_rig row (d))
+#: optimistic: the s·δ rest model does not capture such rows, and their error aliases into the axes
 RESTING_CAUTION_SHARE = 0.5
 
 
@@ -150,10 +147,9 @@ def estimate_lag(tm: Telemetry, encoders=None, bounds_s: tuple[float, float] = L
     A coarse scan over ``bounds_s`` first (the objective can have shallow local dips far from the
     true lag), then golden section in the best bracket. ``lag_sd_s``: the sandwich sd
     (:func:`sandwich_covariance`) of the fit at τ̂ with τ as one more shared unknown; a local
-    figure (benchmarks/README.md: the spread of τ̂ over runs is larger).
+    figure that understates the lag's true spread.
     ``rest``: fit the gimbals' rest offsets too (:func:`rest_directions`; off by default: the
-    moving rows the search uses hardly rest, and on the designed sweep of benchmarks/README.md it
-    biased τ̂ by −1.6 ms).
+    moving rows the search uses hardly rest, and fitting it there biases τ̂).
     """
     sub = _moving_subset(tm, n_rows)
     step = (encoders or EncoderModel.paper()).gimbal_step_deg
@@ -213,7 +209,7 @@ def rest_directions(tm: Telemetry, step_deg: float) -> np.ndarray:
 
     While sweeping, a gimbal that moves slowly or waits (time-synchronised moves, the turning
     points, a pose that keeps one gimbal still) sits near the entry edge of its count: reading −
-    true ≈ s·δ (δ ≈ +0.3 count on the twin) over many consecutive rows; one that moves fast is read
+    true ≈ s·δ (δ a fraction of a count) over many consecutive rows; one that moves fast is read
     with a uniform quantisation error. ``identify`` estimates δ per gimbal with the axes.
     """
     t = np.asarray(tm.t_s, float)
@@ -280,8 +276,8 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
     same rest and quantisation errors seconds later, beyond any time window (as a revisited pose
     in stop-and-go, :func:`identification.information.repeat_groups`). The covariance is then
     two-way clustered (Cameron, Gelbach & Miller 2011): window + cells − the pairs both count,
-    clipped to positive semi-definite. On the sequential design's continuous second stage the
-    window alone was optimistic (RMS/sd 1.2–1.5); with the cells it came to ≈ 0.95 (6 runs).
+    clipped to positive semi-definite. The time window alone misses these re-reads and understates
+    the sd.
     Returns (covariance of the four rig-frame axis angles then the k extras, the four angles).
     """
     n = len(tm.t_s)
@@ -447,9 +443,9 @@ def identify_continuous(tm: Telemetry, encoders=None, *, lag_s: float | None = N
                    lag_evaluations=est["evaluations"], lag_search_rows=est["rows_used"])
     if uncertainty == "sandwich" and resting > RESTING_CAUTION_SHARE * len(used.t_s):
         acq["caution"] = (f"{resting} of the {len(used.t_s)} rows used have a gimbal waiting in its count (too few "
-                          "others to leave them out): the sd may be optimistic; on the twin such a sweep's TTJ "
-                          "error was 1.4x its sd (benchmarks/README.md). Prefer the sequential design's second "
-                          "stage, or stop-and-go, for a calibrated sd")
+                          "others to leave them out): the rest model does not cover such rows, so the sd may be "
+                          "too small, TTJ most. Prefer the sequential design's second stage, or stop-and-go, for "
+                          "a calibrated sd")
     fit["acquisition"] = acq
     return {"lag": est, "identification": res, "rows": len(used.t_s)}
 

@@ -133,8 +133,8 @@ def order_tour(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0)) -
     return np.array(tour[1:-1]) - 1
 
 
-#: extra time at the outward approach's pre-pose, s (hil.acquire waits for a 40 ms steady reading
-#: there; measured on the sim twin, the two legs plus SETTLE_S already cover it)
+#: extra time at the outward approach's pre-pose, s (the two legs plus SETTLE_S already cover
+#: hil.acquire's 40 ms steady-reading wait)
 PRE_SETTLE_S = 0.0
 
 
@@ -465,7 +465,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     t_start = time.perf_counter()
     pts, w = prior_set(prior, prior_kind)
     # the ROM is imposed at the poses; the jerk-limited path between two poses on the ROM boundary
-    # can bulge beyond it (by up to ~0.4 deg measured on the twin), and the device is not
+    # can bulge beyond it, and the device is not
     # back-drivable: pull every pose in by the excess found and design again until the path is
     # inside too (for every prior point the ROM is imposed on)
     path_pts = pts if rom_on == "all" else pts[:1]

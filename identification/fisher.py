@@ -201,10 +201,8 @@ def joint_information(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel 
     then δ_ψ, δ_θ for an edge-outward rest model), the α_i, β_i eliminated, no prior on δ.
 
     Edge-outward (a rig): a pose visited again is counted once. The servo comes back to rest where
-    it rested before and the platform to the same yaw, so the revisit re-reads the same errors
-    (measured on the twin: correlation 0.98 on the gimbals, 0.78 on the platform, benchmarks/README.md);
-    counting it as an independent sample made the bound of the paper pattern repeated ×2 about
-    1.3× too small. Uniform quantisation (a fresh rest each visit) keeps every sample."""
+    it rested before and the platform to the same yaw, so the revisit re-reads the same errors;
+    counting it as an independent sample would make the bound too small. Uniform quantisation (a fresh rest each visit) keeps every sample."""
     enc = encoders or EncoderModel.paper()
     pattern_deg = np.asarray(pattern_deg, float).reshape(-1, 2)
     st = chain_states(axes_deg, pattern_deg) if states is None else np.asarray(states, float)
@@ -311,9 +309,9 @@ def reading_influence(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel 
     and (edge-outward) the rest offsets δ estimated too, δ under its prior ``P``.
 
     Why: the bound is the covariance of *random* reading errors. A rig's errors are partly repeatable
-    (the twin's coast differs from pose to pose but the same way on every run of a pattern); what such
-    a fixed error does to the axes is this map applied to it, a bias the bound does not contain
-    (benchmarks/design.py, "repeatable rest errors"). Applied to random errors of covariance Σ it gives
+    (a rig's coast can differ from pose to pose but the same way on every run of a pattern); what such
+    a fixed error does to the axes is this map applied to it, a bias the bound does not contain.
+    Applied to random errors of covariance Σ it gives
     the estimator's own covariance L Σ Lᵀ (no prior variance in it, unlike the Bayesian bound).
     ``sessions``: the acquisition of each sample when several are identified together (a δ pair each)."""
     enc = encoders or EncoderModel.paper()

@@ -17,7 +17,7 @@ fit statistics). Steps:
 Sessions that say ``# servo_rest: edge-outward`` (``hil.acquire``'s default) also get the rest
 offset of each gimbal inside its count estimated as two more shared unknowns, with the spread
 around it from the residuals (:class:`_RestFit`; recorded in ``fit.weights.rest``), for either
-estimator. Other sessions are fitted exactly as before.
+estimator. Other sessions use the encoder model's fixed quantisation.
 """
 from __future__ import annotations
 
@@ -332,15 +332,14 @@ class _RestFit:
     expectation accounts for the weights the fit used being wrong (:meth:`spread_from_residuals`;
     the fitted unknowns' share of the residual is not counted as spread), with a secant step
     against the re-weighting's feedback, floored at ``EDGE_SPREAD_FLOOR_COUNTS``; the platform keeps
-    its quantisation σ. (The earlier fixed point σ_g² ← σ_g²·Σr²/Σ(1 − h) converged at the rate of
-    the platform's share of the residual, ~0.8 per iteration, and stopped after 12 iterations at
-    0.03 count with the twin's spread at 0.013; now 3-8 iterations.) With the paper's estimator the
+    its quantisation σ. (A plain fixed point σ_g² ← σ_g²·Σr²/Σ(1 − h) converges only as fast as the
+    platform's share of the residual allows.) With the paper's estimator the
     spread comes from its own residuals, E[rᵀr] = tr((I − P)Ω) (an orthogonal projection), linear in
     the readings' variances. The reported covariance
     marginalises the axes over δ (two more unknowns, two fewer degrees of freedom). A session combined
     from several acquisitions (``Session.group``, e.g. the two stages of a sequential design) gets a
     pair δ_ψ, δ_θ per acquisition: the coast differs between runs of the same rig by more than the
-    spread (measured on the twin: 0.02-0.03 count), so one shared pair would bias the axes and make
+    spread, so one shared pair would bias the axes and make
     the reported sd too small."""
 
     MAX_ITER = 12
@@ -409,8 +408,7 @@ class _RestFit:
         if "paper_per_variance" in ex:
             # the paper's estimator: its own residuals, E[Σr²] = Σ_c a_c·σ_c² + heel part (a_c per unit
             # variance of reading c; gimbal variance v + e_g, platform its quantisation). Estimating the
-            # spread from ML-whitened residuals at the *paper's* solution instead made the loop cycle
-            # (0.02 → 0.89 → 0.62 count on an emulator session)
+            # spread from ML-whitened residuals at the *paper's* solution instead can make the loop cycle
             a = ex["paper_per_variance"]
             v = ((ex["paper_sum_r2"] - ex["paper_other"] - a[2] * self.sigma_rad[2] ** 2 - float(np.sum(a[:2] * e)))
                  / max(float(np.sum(a[:2])), 1e-300))
@@ -435,8 +433,8 @@ class _RestFit:
                                  extra_jac=self.jacobian(x, lay, meas, self.sigma_rad, estimator),
                                  extra_prior=self.prior(), variance_terms=True)
             d_step = (np.degrees(cv["step_shared"][k:k + 2 * self.m]) / self.step).reshape(self.m, 2)   # counts
-            # the estimate depends on the weights it was made with (slope ~ −0.5 on some twin sessions:
-            # a damped oscillation); a secant step on v ↦ estimate(v) lands on the fixed point
+            # the estimate depends on the weights it was made with (the feedback can be strongly
+            # negative: a damped oscillation); a secant step on v ↦ estimate(v) lands on the fixed point
             v_used, v_est = self.spread_counts ** 2, self.spread_from_residuals(cv)
             v_next = v_est
             if prev is not None and abs(v_used - prev[0]) > 1e-12:
@@ -446,7 +444,7 @@ class _RestFit:
             new_spread = max(math.sqrt(max(v_next, 0.0)), EDGE_SPREAD_FLOOR_COUNTS)
             # converged when δ moves by < 0.001 count (its sd is 0.05-0.14) and the spread by < 1 % (its own
             # sampling error is tens of per cent): the paper estimator's loop, whose δ and spread are coupled
-            # through the prior's weight, otherwise crept on to 12 iterations on the emulator's sessions
+            # through the prior's weight, otherwise creeps to the iteration limit
             done = np.max(np.abs(d_step)) < self.TOL_DELTA_COUNTS and abs(new_spread / self.spread_counts - 1) < self.TOL_SPREAD
             self.delta_counts = np.clip(self.delta_counts + d_step, -0.5, 0.5)
             self.spread_counts = new_spread

@@ -148,8 +148,8 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     unknowns, counted as e pseudo-observations (information 1/sd², residual (u − u₀)/sd).
 
     ``groups`` (n,) labels: samples with one label are revisits of one pose whose reading errors
-    repeat (a servo comes back to rest where it rested before, the platform to the same yaw:
-    measured correlation 0.98 / 0.78 on the twin, benchmarks/README.md), not independent draws.
+    repeat (a servo comes back to rest where it rested before, the platform to the same yaw), not
+    independent draws.
     The estimate is then a sum over groups of m identical terms, and its covariance the sandwich
     ``S⁻¹(Σ_g (Σ_{i∈g} Gᵢ)Ωᵢ(Σ_{i∈g} Gᵢ)ᵀ + prior)S⁻¹`` (correlation 1 within a group; a
     conservative figure where the repeats differ a little). Without repeats this is the formula
@@ -244,8 +244,8 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     if estimator == "ml":
         # scaled up when the data misfit more than the encoder model says (χ²/dof > 1), never down: with
         # a handful of degrees of freedom χ²/dof < 1 is mostly chance (or a spread estimate on the
-        # safe side), and shrinking the sd by it made the paper pattern's 95 % cones cover 82-91 % on
-        # the twin (the Birge ratio / PDG scale factor convention; benchmarks/README.md "rig acquisition")
+        # safe side), and shrinking the sd by it would make the cones too narrow (the Birge ratio /
+        # PDG scale-factor convention)
         ratio = chi2 / dof if dof > 0 else 1.0
         s2 = max(1.0, ratio) if scale_by_residual else 1.0
         cov = S_pinv @ M @ S_pinv if repeats else S_pinv
@@ -284,8 +284,7 @@ def residual_expectation(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pi
 
     Why: a variance component (the gimbals' rest spread) estimated by the fixed point
     σ² ← σ²·Σr²/Σ(1 − h) converges at the rate of the *other* errors' share of the residual: with
-    the platform's quantisation dominating, ~0.8 per iteration on the twin, so 12 iterations left
-    it 2-3× too large and unconverged. Solving ``E[Σr_g²] = Σr_g²`` for σ_true² with these
+    the platform's quantisation dominating, so it converges slowly and stops unconverged. Solving ``E[Σr_g²] = Σr_g²`` for σ_true² with these
     coefficients (MINQUE / REML's moment equation) is exact for the linear model at the current
     weights, so two or three re-weightings converge. With all d = 1, Σ_c T[g, c] + t_prior[g]
     equals Σᵢ(1 − h_ig) (tested).

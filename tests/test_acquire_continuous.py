@@ -53,7 +53,7 @@ def test_continuous_sim_end_to_end_recovers_axes_and_lag(tmp_path, capsys, fast_
     assert abs(acq["lag_s"] - LAG_S) < 0.004, acq
     assert acq["lag_sd_s"] > 0 and acq["lag_evaluations"] > 10
     e_ttj, e_stj = _errors(m)
-    # measured 0.13 / 0.02 deg (reported sd 0.15 / 0.08), lag 37.8 ms; Monte-Carlo in benchmarks/README.md
+    # measured 0.13 / 0.02 deg (reported sd 0.15 / 0.08), lag 37.8 ms; Monte-Carlo in docs/notes/continuous-sweep.md
     assert e_ttj < 0.3 and e_stj < 0.2, (e_ttj, e_stj)
     assert m.extra["rig_id"] == "sim"
     # --all-rows keeps the rows where a gimbal waits in its count (the default may leave them out)
@@ -231,7 +231,7 @@ def test_resting_rows_can_be_left_out_of_a_continuous_fit(monkeypatch):
     few_acq = few.model.extra["fit"]["acquisition"]
     assert few_acq["rest_rows_excluded"] == 0
     # kept resting rows are said to make the sd doubtful, in the model and in identify's summary
-    assert few_acq["resting_rows_kept"] > 0.8 * few_acq["rows_used"] and "optimistic" in few_acq["caution"]
+    assert few_acq["resting_rows_kept"] > 0.8 * few_acq["rows_used"] and "sd may be too small" in few_acq["caution"]
     from identification.report_text import summary
     assert "caution:" in summary(few, "test")
     monkeypatch.setattr(cont, "MIN_KEPT_FRACTION", 0.05)

@@ -9,7 +9,7 @@ Tolerance: with 16 runs the RMS of a 2-D error has a sampling spread of about ±
 paper pattern's sd itself is scaled by χ²/dof over only 12 degrees of freedom, so ±35 % is the
 honest band here (the benchmark, 40 runs per pattern, gives 0.8..1.1). For contrast, moving
 straight to each pose and reading it as uniform quantisation (the old behaviour) is far outside it
-on the same runs (benchmarks/README.md, "rig acquisition")."""
+on the same runs (docs/notes/servo-rest.md)."""
 from __future__ import annotations
 
 import time

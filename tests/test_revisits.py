@@ -1,7 +1,6 @@
 """A revisited pose is not a new independent sample on a rig: the servo comes back to rest where it
 rested before, so the readings (and their errors) repeat. The bound and identify's reported
-uncertainty count such a pose once (benchmarks/README.md: paper ×2 on the twin, RMS/sd 1.37 / 1.46
-when the revisits were counted as independent, 0.99 / 1.03 counted once, 70 runs)."""
+uncertainty count such a pose once (the measurements: docs/notes/design-bound.md)."""
 from __future__ import annotations
 
 import numpy as np

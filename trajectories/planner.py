@@ -282,7 +282,7 @@ def plan_protocol(model: PatientModel, protocol: Protocol, limits: RigLimits | N
 
 
 def plan_exercise(model: PatientModel, exercise: Exercise, limits: RigLimits | None = None, rest_s: float = 0.0) -> Plan:
-    """Plan a single exercise (convenience for benchmarks and tests)."""
+    """Plan a single exercise (a convenience for scripts and tests)."""
     rom = Rom(max(exercise.df_deg, 1), max(exercise.pf_deg, 1), max(exercise.inv_deg, 1), max(exercise.ev_deg, 1))
     return plan_protocol(model, Protocol(rest_s, rom, (exercise,), "exercise"), limits)
 

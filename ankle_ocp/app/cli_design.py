@@ -71,8 +71,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "--approach direct). Default: the --session's '# servo_rest:' line, else edge-outward")
     p.add_argument("--rest-spread-counts", type=_float, default=None,
                    help="edge-outward: sd of the rest position around its offset, in gimbal counts (default "
-                        "0.144 = uniform over the half count past the entry edge, conservative: the sim twin "
-                        "rests within 0.04, the emulator 0.02-0.21)")
+                        "0.144 = uniform over the half count past the entry edge, conservative: a rig's "
+                        "spread is unknown before its first session)")
     p.add_argument("--noise-deg", type=_float, default=0.0, help="extra reading noise to assume (deg)")
     p.add_argument("--backlash-deg", type=_float, default=0.0, help="gimbal play to assume (deg)")
     p.add_argument("--no-refine", action="store_true", help="greedy design only (skip the Ipopt refinement)")
@@ -200,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
               f"{' --side left' if side == 'left' else ''}; ankle-ocp acquire --pattern REST.csv --out SECOND.csv; "
               f"ankle-ocp identify FIRST.csv SECOND.csv --out MODEL.json --force  (first pattern ends at {used:.1f} s, "
               f"back at neutral at {d.total_s:.1f} s)")
-        print(f"  or sweep the second stage continuously (smaller errors, benchmarks/README.md): ankle-ocp acquire "
+        print(f"  or sweep the second stage continuously (smaller errors; the sd is less well calibrated): ankle-ocp acquire "
               f"--pattern REST.csv --continuous --duration-s {rest:.1f} --out SECOND.csv; ankle-ocp identify "
               f"SECOND.csv --out MODEL.json --force  (the continuous session is identified on its own)")
     elif model is not None:
