@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import abc
 import collections
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -149,8 +148,8 @@ class TelemetryHistory:
 class Rig(abc.ABC):
     """Abstract rig. One method per command; all angles in degrees.
 
-    Back-ends implement the abstract methods; the helpers (:meth:`move_to`,
-    :meth:`next_telemetry`, context manager) are shared.
+    Back-ends implement the abstract methods; the helpers (:meth:`next_telemetry`, context
+    manager) are shared.
     """
 
     #: set by connect()
@@ -241,40 +240,3 @@ class Rig(abc.ABC):
             if time.monotonic() - t0 > timeout_s:
                 raise RigError(f"no new telemetry within {timeout_s:.2f} s")
             time.sleep(0.001)
-
-    def move_to(self, psi_deg: float, theta_deg: float, speed_dps: float = 20.0,
-                settle_tol_deg: float = 0.5, timeout_s: float = 10.0) -> Telemetry:
-        """Ramp the setpoint from the current command to (psi, theta) at ``speed_dps`` by
-        streaming setpoints at the setpoint rate, then wait until the measured angles are within
-        ``settle_tol_deg``. Motors must be enabled. Returns the final telemetry."""
-        rate = (self.info.setpoint_rate_hz if self.info else 100) or 100
-        dt = 1.0 / rate
-        tm = self.telemetry()
-        p0, t0 = tm.psi_cmd_deg, tm.theta_cmd_deg
-        dist = max(abs(psi_deg - p0), abs(theta_deg - t0))
-        n = max(1, int(math.ceil(dist / max(speed_dps, 1e-3) / dt)))
-        start = time.monotonic()
-        for k in range(1, n + 1):
-            s = k / n
-            self.send_setpoint(p0 + s * (psi_deg - p0), t0 + s * (theta_deg - t0), dt)
-            _sleep_until(start + k * dt)
-        deadline = time.monotonic() + timeout_s
-        while True:
-            tm = self.telemetry()
-            if tm.fault:
-                raise RigError(f"fault while moving to ({psi_deg:.2f}, {theta_deg:.2f}) deg: "
-                               f"{', '.join(tm.fault_names)}")
-            if (abs(tm.psi_deg - psi_deg) <= settle_tol_deg
-                    and abs(tm.theta_deg - theta_deg) <= settle_tol_deg):
-                return tm
-            if time.monotonic() > deadline:
-                raise RigError(f"did not settle at ({psi_deg:.2f}, {theta_deg:.2f}) deg within "
-                               f"{timeout_s:.1f} s (at {tm.psi_deg:.2f}, {tm.theta_deg:.2f})")
-            self.heartbeat()
-            time.sleep(dt)
-
-
-def _sleep_until(t: float) -> None:
-    d = t - time.monotonic()
-    if d > 0:
-        time.sleep(d)

@@ -644,34 +644,6 @@ class SimRig(Rig):
             return RigStatus(frames_ok=self._frames_ok, nacks=self._nacks,
                              setpoints_refused=self._refused_count, fault=self.fault)
 
-    def move_to(self, psi_deg: float, theta_deg: float, speed_dps: float = 20.0,
-                settle_tol_deg: float = 0.5, timeout_s: float = 10.0) -> Telemetry:
-        if self.realtime:
-            return super().move_to(psi_deg, theta_deg, speed_dps, settle_tol_deg, timeout_s)
-        dt = 1.0 / SETPOINT_RATE_HZ
-        tm = self.telemetry()
-        p0, t0 = tm.psi_cmd_deg, tm.theta_cmd_deg
-        dist = max(abs(psi_deg - p0), abs(theta_deg - t0))
-        n = max(1, int(math.ceil(dist / max(speed_dps, 1e-3) / dt)))
-        start = self.sim_time
-        for k in range(1, n + 1):
-            s = k / n
-            self.send_setpoint(p0 + s * (psi_deg - p0), t0 + s * (theta_deg - t0), dt)
-            self.advance_to(start + k * dt)
-        end = self.sim_time + timeout_s
-        while True:
-            tm = self.telemetry()
-            if tm.fault:
-                raise RigError(f"fault while moving to ({psi_deg:.2f}, {theta_deg:.2f}) deg: "
-                               f"{', '.join(tm.fault_names)}")
-            if abs(tm.psi_deg - psi_deg) <= settle_tol_deg and abs(tm.theta_deg - theta_deg) <= settle_tol_deg:
-                return tm
-            if self.sim_time > end:
-                raise RigError(f"did not settle at ({psi_deg:.2f}, {theta_deg:.2f}) deg within "
-                               f"{timeout_s:.1f} s (at {tm.psi_deg:.2f}, {tm.theta_deg:.2f})")
-            self.heartbeat()
-            self.advance(dt)
-
     # ---- test hooks (ground truth) -------------------------------------------------------------
     def set_button(self, open_: bool) -> None:
         """Patient stop button: ``True`` = open (pressed / wire broken) = stop."""

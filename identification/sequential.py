@@ -12,25 +12,17 @@ observed. :func:`redesign`:
 2. adds the information already collected (``F₀,k`` = Fisher information of the acquired poses
    for each prior point k) to the design objective, so the new poses complement the old ones;
 3. re-runs the A-optimal design for the remaining time, starting from the last pose.
-
-:func:`run_two_stage` simulates the whole procedure on the digital twin (used by the benchmark
-and the tests).
 """
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
 from ankle_ocp.encoders import EncoderModel
-from ankle_ocp.formats.session import Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
-from ankle_ocp.simulate import simulate_session
 from identification.design import Design, design, prior_set
 from identification.fisher import AxisPrior, joint_information, marginal_information, rest_prior_information
-from identification.fit import identify
 
 #: the first estimate's sd is multiplied by this and floored at MIN_SD_DEG for the new prior
 SD_INFLATION = 2.0
@@ -103,26 +95,3 @@ def redesign_for_prior(prior: AxisPrior, done_poses_deg: np.ndarray, remaining_s
         start_deg = tuple(done[-1]) if len(done) else (0.0, 0.0)
     return design(rom, limits, remaining_s, encoders=encoders, prior=prior, prior_kind=prior_kind, F0=F0,
                   start_deg=tuple(start_deg), side=side, **kw)
-
-
-def run_two_stage(truth: PatientModel, first_s: float = 15.0, total_s: float = 60.0, rom: Rom | None = None,
-                  limits: RigLimits | None = None, encoders: EncoderModel | None = None, seed: int = 0,
-                  first: Design | None = None, estimator: str = "ml", **kw) -> dict:
-    """Simulate: robust design for ``first_s`` → identify → redesign for the rest → identify on all samples.
-
-    The second stage starts where the first ended (after its last settle); its time budget is what
-    remains of ``total_s`` and includes the final return to neutral.
-    """
-    enc = encoders or EncoderModel.paper()
-    d1 = first or design(rom, limits, first_s, encoders=enc, **kw)
-    s1, _ = simulate_session(truth, d1.poses_deg, enc, seed=seed)
-    id1 = identify(s1, enc, estimator=estimator)
-    used = float(d1.arrival_s[-1]) + float(d1.info["settle_s"])
-    d2 = redesign(id1, d1.poses_deg, total_s - used, rom, limits, enc, **kw)
-    poses = np.vstack([d1.poses_deg, d2.poses_deg])
-    s2, _ = simulate_session(truth, d2.poses_deg, enc, seed=seed + 7919)
-    s_all = Session(np.r_[s1.psi_deg, s2.psi_deg], np.r_[s1.theta_deg, s2.theta_deg], np.r_[s1.phi_deg, s2.phi_deg],
-                    None, source="two-stage")
-    id2 = identify(s_all, enc, estimator=estimator)
-    return {"first": d1, "second": d2, "poses_deg": poses, "first_estimate": id1, "estimate": id2,
-            "planned_total_s": used + d2.total_s}
