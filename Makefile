@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 LOCK := constraints.txt
 LOCK_VENV := build/lock-venv
 
-.PHONY: setup check-python test test-latest lock demo emulator benchmarks clean
+.PHONY: setup check-python test test-latest lock demo emulator benchmarks benchmarks-check clean
 
 setup: $(STAMP)
 
@@ -55,6 +55,10 @@ benchmarks: setup
 	$(BIN)/python benchmarks/identify.py
 	$(BIN)/python benchmarks/plan.py
 	$(BIN)/python benchmarks/hil.py
+
+# The checks of the benchmarks' research-only analysis (benchmarks/research.py); not part of `make test`.
+benchmarks-check: setup
+	$(BIN)/python -m pytest -q -p no:cacheprovider benchmarks/checks
 
 clean:
 	rm -rf $(VENV) build demo-output

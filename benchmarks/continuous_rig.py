@@ -9,7 +9,7 @@ that seed (nominal (12, 75, 38, 26) + U(±4°) per angle; the pattern shifted by
 count). Rows, each within ``--budget-s`` of acquisition:
 
 a. the paper's method: its 16-pose pattern repeated (serpentine) as often as fits the budget
-   (``identification.design.fill_duration``), stop-and-go (``hil.acquire``), ``--estimator paper``;
+   (``benchmarks.research.fill_duration``), stop-and-go (``hil.acquire``), ``--estimator paper``;
 b. the same sessions, ML;
 c. a designed pattern (``ankle-ocp design --duration-s BUDGET --one-shot``, generated once into
    ``--design``), stop-and-go, ML;
@@ -237,7 +237,7 @@ def summary(runs: list[dict], key: str) -> dict:
 
 
 def main(argv=None) -> int:
-    from identification.design import fill_duration
+    from benchmarks.research import fill_duration
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)

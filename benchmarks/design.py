@@ -35,7 +35,7 @@ row's true reading errors, platform step/√12; the table gives its RMS over the
   computed here; its reported (sandwich) sd is compared instead, and how far the *path* (not only
   the poses) goes beyond the ROM.
 
-A second table sets ML against the bound *for this rig* (:func:`identification.fisher.crb_at_rest_offsets`):
+A second table sets ML against the bound *for this rig* (:func:`benchmarks.research.crb_at_rest_offsets`):
 the Monte-Carlo keeps the twin's coast, so δ is fixed at each run's true offsets and identify's prior on
 it is a bias (its pull towards the prior mean), not a random draw as in the main table's bound. A third
 gives the reported sd (RMS/sd, share inside the 95 % cones), χ²/dof, the spread
@@ -95,10 +95,10 @@ from ankle_ocp.formats.pattern import paper_pattern
 from ankle_ocp.simulate import simulate_session
 from ankle_ocp.chain import ChainModel, solve_path
 from ankle_ocp.rom import Rom
-from identification.design import design, fill_duration, largest_grid, population_rom_excess, rom_excess_deg, schedule
-from identification.fisher import (REST_PRIOR, axis_errors_deg, axis_variances, crb, crb_at_rest_offsets, crb_sessions,
-                                    reading_influence,
-                                   rest_prior_pull)
+from identification.design import design, population_rom_excess, rom_excess_deg, schedule
+from identification.fisher import REST_PRIOR, axis_variances, crb
+from benchmarks.research import (axis_errors_deg, crb_at_rest_offsets, crb_sessions, fill_duration, largest_grid,
+                                 reading_influence, rest_prior_pull)
 from identification.fit import identify
 from identification.sequential import redesign
 from ankle_ocp.formats.session import Session, combine_sessions
@@ -852,7 +852,7 @@ def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) 
               f"| {ml[0]:.3f} | {ml[1]:.3f} | {pe[0] / b[0]:.2f} | {pe[1] / b[1]:.2f} "
               f"| {ml[0] / b[0]:.2f} ± {se[0] * ml[0] / b[0]:.2f} | {ml[1] / b[1]:.2f} ± {se[1] * ml[1] / b[1]:.2f} "
               f"| {results[name]['beyond_rom']:.1f} | {popt} |")
-    print("\nML against the bound for this rig (`fisher.crb_at_rest_offsets`): δ fixed at each run's true rest "
+    print("\nML against the bound for this rig (`research.crb_at_rest_offsets`): δ fixed at each run's true rest "
           "offsets, as the Monte-Carlo keeps the twin's coast, and identify's prior pulling δ towards its mean (a "
           "bias, the same in every run; the bound above instead counts the prior's sd as a random draw of the coast):\n")
     print("| pattern | bound (prior marginalised) TTJ / STJ ° | bound for this rig TTJ / STJ ° | ML TTJ / STJ ° "

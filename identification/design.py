@@ -67,7 +67,6 @@ from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import ChainError, ChainModel, solve_chains, solve_path
 from ankle_ocp.encoders import EncoderModel, pre_pose
 from ankle_ocp.errors import BadInput, SolverFailure
-from ankle_ocp.formats.pattern import grid_pattern
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import move_duration, rest_to_rest_path
@@ -611,36 +610,3 @@ def population_rom_excess(poses_deg: np.ndarray, rom: Rom, prior: AxisPrior = DE
     q = lambda p: float(np.quantile(ex, p, method="higher"))  # noqa: E731  (inf-safe order statistic)
     return {"inside": float(np.mean(ex <= 1e-6)), "unreachable": float(np.mean(~np.isfinite(ex))),
             "p50_deg": q(0.5), "p90_deg": q(0.9), "p95_deg": q(0.95), "n": n}
-
-
-# --- patterns at a given acquisition time (for comparisons) -----------------------------------
-
-def fill_duration(pattern_deg: np.ndarray, limits: RigLimits, duration_s: float, settle_s: float = SETTLE_S,
-                  start_deg=(0.0, 0.0)) -> np.ndarray:
-    """Repeat ``pattern_deg`` (a serpentine; every other pass reversed) as often as fits in the time."""
-    pat = np.asarray(pattern_deg, float)
-    out = np.empty((0, 2))
-    k = 0
-    while True:
-        nxt = np.vstack([out, pat if k % 2 == 0 else pat[::-1]])
-        _, total = schedule(nxt, limits, settle_s, start_deg)
-        if total > duration_s:
-            break
-        out = nxt
-        k += 1
-    if len(out) == 0:  # not even one pass: truncate
-        for m in range(len(pat), 0, -1):
-            if schedule(pat[:m], limits, settle_s, start_deg)[1] <= duration_s:
-                return pat[:m]
-    return out
-
-
-def largest_grid(amp_deg: float, limits: RigLimits, duration_s: float, settle_s: float = SETTLE_S) -> np.ndarray:
-    """The finest N×N serpentine grid over ±amp whose stop-and-go tour fits the time."""
-    best = grid_pattern(amp_deg, 2)
-    for m in range(2, 40):
-        g = grid_pattern(amp_deg, m)
-        if schedule(g, limits, settle_s)[1] > duration_s:
-            break
-        best = g
-    return best

@@ -113,7 +113,7 @@ def test_sequential_edge_model_gives_each_stage_its_own_rest_offsets():
     acquisition: the two stages' information adds up to the per-session bound (not that of one
     shared δ: two independent offsets, each with its own prior)."""
     from ankle_ocp.encoders import EncoderModel
-    from identification.fisher import AxisPrior, crb, crb_sessions, joint_information
+    from identification.fisher import AxisPrior, crb, information, joint_information
     from identification.sequential import acquired_information, redesign_for_prior
 
     enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=0.1)
@@ -124,10 +124,10 @@ def test_sequential_edge_model_gives_each_stage_its_own_rest_offsets():
     assert F0.shape == (1, 6, 6)
     G = F0[0] + joint_information(TRUTH, new, enc)
     C = np.linalg.inv(G[:4, :4] - G[:4, 4:] @ np.linalg.solve(G[4:, 4:], G[4:, :4]))
-    ref = crb_sessions(TRUTH, [done, new], enc)
-    assert np.allclose(C, ref.cov_rad2, rtol=1e-8)
+    ref = np.linalg.inv(information(TRUTH, done, enc) + information(TRUTH, new, enc))   # each session's δ marginalised
+    assert np.allclose(C, ref, rtol=1e-8)
     shared = crb(TRUTH, np.vstack([done, new]), enc)          # one δ for both: another model
-    assert not np.allclose(ref.cov_rad2, shared.cov_rad2, rtol=1e-3)
+    assert not np.allclose(ref, shared.cov_rad2, rtol=1e-3)
     # the redesign runs on it (greedy and the Ipopt refinement with the 6×6 information)
     d = redesign_for_prior(prior, done, 12.0, Rom(), RigLimits(), enc, prior_kind="mean", start_deg=(0.0, 0.0))
     assert d.info["rest"] == "edge-outward" and d.total_s <= 12.0
