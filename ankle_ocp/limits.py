@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -66,15 +66,6 @@ class RigLimits:
     @property
     def upper_deg(self) -> np.ndarray:
         return np.array([r[1] for r in self.range_deg], dtype=float)
-
-    def scaled(self, factor: float) -> "RigLimits":
-        """Velocity/acceleration/jerk limits multiplied by ``factor`` (a safety margin, e.g. 0.98)."""
-        return replace(
-            self,
-            max_velocity_dps=tuple(float(v) * factor for v in self.max_velocity_dps),
-            max_acceleration_dps2=tuple(float(v) * factor for v in self.max_acceleration_dps2),
-            max_jerk_dps3=tuple(float(v) * factor for v in self.max_jerk_dps3),
-        )
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -81,11 +81,6 @@ class PatientModel:
         if self.side not in SIDES:
             raise BadInput(f"side must be one of {SIDES}, got {self.side!r}", where="side")
 
-    # --- axes -------------------------------------------------------------------------------
-    @property
-    def axis_angles_rad(self) -> np.ndarray:
-        return np.radians([self.theta_z_deg, self.theta_y_deg, self.phi_z_deg, self.phi_y_deg])
-
     def ttj_axis(self) -> np.ndarray:
         """TTJ unit axis in the anatomical (right-foot) frame."""
         return kin.axis_from_angles(*np.radians([self.theta_z_deg, self.theta_y_deg]))
@@ -135,10 +130,6 @@ class PatientModel:
         """(α, β) in degrees from dorsiflexion and inversion angles (negative = PF / EV)."""
         s_df, s_inv = self.clinical_signs()
         return s_df * df_deg, s_inv * inv_deg
-
-    def clinical_from_joint(self, alpha_deg: float, beta_deg: float) -> tuple[float, float]:
-        s_df, s_inv = self.clinical_signs()
-        return s_df * alpha_deg, s_inv * beta_deg
 
     # --- file --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

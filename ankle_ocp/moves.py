@@ -75,10 +75,6 @@ class Trajectory:
     def __len__(self) -> int:
         return len(self.t)
 
-    @property
-    def final(self) -> GimbalState:
-        return GimbalState(self.pos[-1].copy(), self.vel[-1].copy(), self.acc[-1].copy())
-
 
 def _input(current: GimbalState, limits: RigLimits) -> InputParameter:
     inp = InputParameter(NDOF)
@@ -250,13 +246,6 @@ class OnlineMover:
     def finished(self) -> bool:
         """True once the current target (or stop) has been reached."""
         return self._finished
-
-    def set_state(self, current: GimbalState) -> None:
-        """Re-seed the generator from a measured state (e.g. after a fault or on start)."""
-        self._inp.current_position = list(current.position_deg)
-        self._inp.current_velocity = list(current.velocity_dps)
-        self._inp.current_acceleration = list(current.acceleration_dps2)
-        self._finished = False
 
     def set_target(self, position_deg: object, velocity_dps: object = 0.0, acceleration_dps2: object = 0.0) -> None:
         """Move (time-synchronised, jerk-limited) to a new target state from wherever it is now."""

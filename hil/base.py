@@ -40,7 +40,6 @@ import abc
 import collections
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
 
 from ankle_ocp.errors import SolverFailure
 from ankle_ocp.faults import fault_names

@@ -60,11 +60,6 @@ def sweep_path(poses_deg: np.ndarray, limits: RigLimits | None = None) -> tuple[
     return t, path
 
 
-def _arrival_times(poses_deg: np.ndarray, limits: RigLimits | None = None) -> np.ndarray:
-    """Times at which :func:`sweep_path` reaches each pose (and finally neutral), from t = 0."""
-    return _sweep(poses_deg, limits)[3]
-
-
 def fill_sweep(poses_deg: np.ndarray, limits: RigLimits | None, duration_s: float) -> np.ndarray:
     """The poses forward, then back in reverse order, then forward ... (the turning pose once), as
     many as the sweep through them *and back to neutral* fits in ``duration_s``. :class:`BadInput`

@@ -191,9 +191,6 @@ class EmulatorRig(SerialRig):
                 out[k] = v
         return out
 
-    def emulator_info(self) -> str:
-        return self._ctl("info", "INFO")
-
     @staticmethod
     def _t_of(ln: str) -> float:
         for tok in ln.split():

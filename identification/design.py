@@ -58,7 +58,6 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from pathlib import Path
 
 import casadi as ca
 import numpy as np

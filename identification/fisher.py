@@ -264,10 +264,6 @@ class Bound:
     cov_rad2: np.ndarray  # 4×4 inverse Fisher information
     n: int
 
-    @property
-    def worst_deg(self) -> float:
-        return max(self.ttj_sd_deg, self.stj_sd_deg)
-
 
 def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
         rest_prior_sd_counts: float | str | None = REST_PRIOR) -> Bound:

@@ -24,25 +24,7 @@ import numpy as np
 
 from ankle_ocp import kinematics as kin
 from identification.nlp import NlpLayout, shared_indices
-from identification.residuals import data_size, position_residual, rotation_residual, sample_residual_jacobians
-
-
-@lru_cache(maxsize=32)
-def residual_jacobian(n: int, positions: bool, estimator: str) -> ca.Function:
-    """``(x, p) → (r, J)`` for the stacked whitened residual (aux lengths excluded)."""
-    lay = NlpLayout(n, positions)
-    x = ca.SX.sym("x", lay.n_x)
-    p = ca.SX.sym("p", 6 * n + 5)
-    meas = ca.reshape(p[0:3 * n], 3, n)
-    sig = p[3 * n:3 * n + 3]
-    q = ca.reshape(x[lay.joint()], 2, n)
-    ax = x[lay.axes()]
-    parts = [ca.vec(rotation_residual(estimator).map(n)(ax, q, meas, sig))]
-    if positions:
-        P_meas = ca.reshape(p[3 * n + 3:6 * n + 3], 3, n)
-        parts.append(ca.vec(position_residual().map(n)(ax, q, x[lay.lengths()], P_meas, p[6 * n + 3])))
-    r = ca.vertcat(*parts)
-    return ca.Function("res_jac", [x, p], [r, ca.jacobian(r, x)])
+from identification.residuals import data_size, rotation_residual, sample_residual_jacobians
 
 
 def residual_covariance_blocks(meas_rad: np.ndarray, sigma_rad: np.ndarray, estimator: str) -> list[np.ndarray]:

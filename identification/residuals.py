@@ -55,27 +55,6 @@ def rotation_residual(estimator: str) -> ca.Function:
 
 
 @lru_cache(maxsize=None)
-def rotation_objective(estimator: str) -> ca.Function:
-    """``f(axes, ab, meas, sigma) → scalar``: the term Ipopt minimises for one sample.
-
-    For ``paper`` this is the paper's Frobenius term ``‖R_P − R_F‖_F² / (4σ_r²)``; for ``ml`` it is
-    ``½|r|²`` of :func:`rotation_residual`.
-    """
-    ax = ca.SX.sym("axes", 4)
-    q = ca.SX.sym("alpha_beta", 2)
-    meas = ca.SX.sym("psi_theta_phi", 3)
-    sig = ca.SX.sym("sigma", 3)
-    if estimator == "paper":
-        T = kin.axis_from_angles(ax[0], ax[1])
-        S = kin.axis_from_angles(ax[2], ax[3])
-        D = kin.platform_rotation(meas[0], meas[1], meas[2]) - kin.foot_rotation(T, S, q[0], q[1])
-        f = ca.sumsqr(D) / (4 * ca.sumsqr(sig) / 3)
-    else:
-        f = 0.5 * ca.sumsqr(rotation_residual(estimator)(ax, q, meas, sig))
-    return ca.Function(f"rot_obj_{estimator}", [ax, q, meas, sig], [f])
-
-
-@lru_cache(maxsize=None)
 def position_residual() -> ca.Function:
     """``r(axes, ab, lengths[9], P_meas[3], sigma_p) → 3-vector`` whitened heel residual (eq. 11)."""
     ax = ca.SX.sym("axes", 4)
@@ -137,17 +116,6 @@ def _sample_parts(positions: bool):
     if positions:
         r_pos = (d[18:21] - kin.heel_position(T, S, q[0], q[1], s[4:7], s[7:10], s[10:13])) / w
     return s, q, d, w, R_model, R_meas, W, r_rot, r_pos
-
-
-@lru_cache(maxsize=None)
-def sample_residual(estimator: str, positions: bool) -> ca.Function:
-    """``r(s, q, d, w)``: whitened residual of one sample (3 orientation [+ 3 heel] entries).
-
-    The estimator enters only through W in the data vector, so one Function serves both.
-    """
-    s, q, d, w, _, _, _, r_rot, r_pos = _sample_parts(positions)
-    r = ca.vertcat(r_rot, r_pos) if positions else r_rot
-    return ca.Function(f"sample_res_{int(positions)}", [s, q, d, w], [r])
 
 
 @lru_cache(maxsize=None)

@@ -9,14 +9,9 @@ from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.simulate import simulate_session
 from identification.fit import identify
-from ankle_ocp.formats.session import Session
 from tests.conftest import run_cli
 
 PAPER_CASES = [(10.0, 79.0, 42.0, 22.0), (10.0, 90.0, 42.0, 30.0)]
-
-
-def _without_positions(s: Session) -> Session:
-    return Session(s.psi_deg, s.theta_deg, s.phi_deg, None)
 
 
 def _line_distance(point, direction, target):

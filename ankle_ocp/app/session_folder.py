@@ -69,10 +69,6 @@ class SessionFolder:
         return [{"stage": title, "key": key, "file": FILES[key], "present": self.has(key), "how": how}
                 for title, key, how in STAGES]
 
-    def known_files(self) -> list[Path]:
-        """Files of ours present in the folder (what ``--force`` may replace)."""
-        return [self.path(k) for k in FILES if self.path(k).exists()]
-
     # --- loaders: None when missing, BadInput naming the file when malformed ---------------
     def load_session(self):
         if not self.has("session"):
