@@ -103,7 +103,7 @@ def test_canonical_representative_and_json_round_trip(tmp_path):
     m.save(tmp_path / "m.json")
     d = json.loads((tmp_path / "m.json").read_text())
     assert d["schema"] == "ankle-ocp/model/1" and len(d["samples"]) == s.n
-    assert d["fit"]["n_samples"] == s.n and d["ttj"]["ci95_deg"] > 0 or d["ttj"]["ci95_deg"] >= 0
+    assert d["fit"]["n_samples"] == s.n and d["ttj"]["ci95_deg"] == pytest.approx(m.ttj_ci95_deg)
     m2 = PatientModel.load(tmp_path / "m.json")
     assert m2.theta_y_deg == pytest.approx(m.theta_y_deg) and m2.side == "right"
 

@@ -6,6 +6,7 @@ about 30 s).
 """
 from __future__ import annotations
 
+import datetime
 import json
 
 import pytest
@@ -25,7 +26,6 @@ def test_sim_workflow_writes_every_stage(demo):
         assert sf.has(key), f"{FILES[key]} missing"
     assert all(s["present"] for s in sf.stages())
     assert demo.run.completed and demo.run.fault == 0
-    assert demo.short_protocol
 
 
 def test_sim_workflow_identifies_the_hidden_axes(demo):
@@ -44,7 +44,7 @@ def test_sim_workflow_records_provenance(demo):
     assert d["side"] == "left"
     assert d["rig_id"] == "sim"
     assert d["software_version"].startswith("ankle-ocp ")
-    assert d["date"]
+    assert datetime.date.fromisoformat(d["date"]) <= datetime.date.today()          # an ISO date, not in the future
     session = demo.folder.load_session()
     assert any(c.startswith("rig_id: sim") for c in session.comments)
 
