@@ -75,10 +75,6 @@ class Trajectory:
     def __len__(self) -> int:
         return len(self.t)
 
-    @property
-    def final(self) -> GimbalState:
-        return GimbalState(self.pos[-1].copy(), self.vel[-1].copy(), self.acc[-1].copy())
-
 
 def _input(current: GimbalState, limits: RigLimits) -> InputParameter:
     inp = InputParameter(NDOF)
@@ -127,10 +123,8 @@ def move_to(current: GimbalState, target: GimbalState, limits: RigLimits, dt: fl
 
     Time-synchronised, not phase-synchronised: a phase-synchronised move is a straight line in
     (ψ, θ), but it scales the shorter gimbal's jerk and acceleration down by the distance ratio, so
-    each gimbal arrives at a pose differently from move to move; on the twin that made the rest
-    position of ``hil.acquire``'s outward approach less repeatable (θ spread 0.047 → 0.064 count on
-    the same 44 poses) and the identified STJ 8-15 % worse (benchmarks/README.md "design"). The
-    path of a time-synchronised move is curved in (ψ, θ); :func:`identification.design.design`
+    each gimbal arrives at a pose differently from move to move, and that makes the rest position
+    of ``hil.acquire``'s outward approach less repeatable. The path of a time-synchronised move is curved in (ψ, θ); :func:`identification.design.design`
     keeps it inside the ROM. The duration is a whole number of periods (ruckig's discrete
     duration), so the last sample is ``target`` exactly. Raises :class:`SolverFailure` if ruckig
     finds no trajectory.
@@ -252,13 +246,6 @@ class OnlineMover:
     def finished(self) -> bool:
         """True once the current target (or stop) has been reached."""
         return self._finished
-
-    def set_state(self, current: GimbalState) -> None:
-        """Re-seed the generator from a measured state (e.g. after a fault or on start)."""
-        self._inp.current_position = list(current.position_deg)
-        self._inp.current_velocity = list(current.velocity_dps)
-        self._inp.current_acceleration = list(current.acceleration_dps2)
-        self._finished = False
 
     def set_target(self, position_deg: object, velocity_dps: object = 0.0, acceleration_dps2: object = 0.0) -> None:
         """Move (time-synchronised, jerk-limited) to a new target state from wherever it is now."""

@@ -310,7 +310,6 @@ class Rig(abc.ABC):
             self.heartbeat()
             time.sleep(dt)
 
-
 #: margin the host adds around a plan's / pattern's own gimbal box for SET_BOUNDS
 BOUNDS_MARGIN_DEG = 2.0
 

@@ -24,25 +24,7 @@ import numpy as np
 
 from ankle_ocp import kinematics as kin
 from identification.nlp import NlpLayout, shared_indices
-from identification.residuals import data_size, position_residual, rotation_residual, sample_residual_jacobians
-
-
-@lru_cache(maxsize=32)
-def residual_jacobian(n: int, positions: bool, estimator: str) -> ca.Function:
-    """``(x, p) → (r, J)`` for the stacked whitened residual (aux lengths excluded)."""
-    lay = NlpLayout(n, positions)
-    x = ca.SX.sym("x", lay.n_x)
-    p = ca.SX.sym("p", 6 * n + 5)
-    meas = ca.reshape(p[0:3 * n], 3, n)
-    sig = p[3 * n:3 * n + 3]
-    q = ca.reshape(x[lay.joint()], 2, n)
-    ax = x[lay.axes()]
-    parts = [ca.vec(rotation_residual(estimator).map(n)(ax, q, meas, sig))]
-    if positions:
-        P_meas = ca.reshape(p[3 * n + 3:6 * n + 3], 3, n)
-        parts.append(ca.vec(position_residual().map(n)(ax, q, x[lay.lengths()], P_meas, p[6 * n + 3])))
-    r = ca.vertcat(*parts)
-    return ca.Function("res_jac", [x, p], [r, ca.jacobian(r, x)])
+from identification.residuals import data_size, rotation_residual, sample_residual_jacobians
 
 
 def residual_covariance_blocks(meas_rad: np.ndarray, sigma_rad: np.ndarray, estimator: str) -> list[np.ndarray]:
@@ -148,8 +130,8 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     unknowns, counted as e pseudo-observations (information 1/sd², residual (u − u₀)/sd).
 
     ``groups`` (n,) labels: samples with one label are revisits of one pose whose reading errors
-    repeat (a servo comes back to rest where it rested before, the platform to the same yaw:
-    measured correlation 0.98 / 0.78 on the twin, benchmarks/README.md), not independent draws.
+    repeat (a servo comes back to rest where it rested before, the platform to the same yaw), not
+    independent draws.
     The estimate is then a sum over groups of m identical terms, and its covariance the sandwich
     ``S⁻¹(Σ_g (Σ_{i∈g} Gᵢ)Ωᵢ(Σ_{i∈g} Gᵢ)ᵀ + prior)S⁻¹`` (correlation 1 within a group; a
     conservative figure where the repeats differ a little). Without repeats this is the formula
@@ -244,8 +226,8 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     if estimator == "ml":
         # scaled up when the data misfit more than the encoder model says (χ²/dof > 1), never down: with
         # a handful of degrees of freedom χ²/dof < 1 is mostly chance (or a spread estimate on the
-        # safe side), and shrinking the sd by it made the paper pattern's 95 % cones cover 82-91 % on
-        # the twin (the Birge ratio / PDG scale factor convention; benchmarks/README.md "rig acquisition")
+        # safe side), and shrinking the sd by it would make the cones too narrow (the Birge ratio /
+        # PDG scale-factor convention)
         ratio = chi2 / dof if dof > 0 else 1.0
         s2 = max(1.0, ratio) if scale_by_residual else 1.0
         cov = S_pinv @ M @ S_pinv if repeats else S_pinv
@@ -284,8 +266,7 @@ def residual_expectation(B: np.ndarray, Hqq_inv: np.ndarray, G: np.ndarray, S_pi
 
     Why: a variance component (the gimbals' rest spread) estimated by the fixed point
     σ² ← σ²·Σr²/Σ(1 − h) converges at the rate of the *other* errors' share of the residual: with
-    the platform's quantisation dominating, ~0.8 per iteration on the twin, so 12 iterations left
-    it 2-3× too large and unconverged. Solving ``E[Σr_g²] = Σr_g²`` for σ_true² with these
+    the platform's quantisation dominating, so it converges slowly and stops unconverged. Solving ``E[Σr_g²] = Σr_g²`` for σ_true² with these
     coefficients (MINQUE / REML's moment equation) is exact for the linear model at the current
     weights, so two or three re-weightings converge. With all d = 1, Σ_c T[g, c] + t_prior[g]
     equals Σᵢ(1 − h_ig) (tested).

@@ -9,14 +9,9 @@ from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.simulate import simulate_session
 from identification.fit import identify
-from ankle_ocp.formats.session import Session
 from tests.conftest import run_cli
 
 PAPER_CASES = [(10.0, 79.0, 42.0, 22.0), (10.0, 90.0, 42.0, 30.0)]
-
-
-def _without_positions(s: Session) -> Session:
-    return Session(s.psi_deg, s.theta_deg, s.phi_deg, None)
 
 
 def _line_distance(point, direction, target):
@@ -108,7 +103,7 @@ def test_canonical_representative_and_json_round_trip(tmp_path):
     m.save(tmp_path / "m.json")
     d = json.loads((tmp_path / "m.json").read_text())
     assert d["schema"] == "ankle-ocp/model/1" and len(d["samples"]) == s.n
-    assert d["fit"]["n_samples"] == s.n and d["ttj"]["ci95_deg"] > 0 or d["ttj"]["ci95_deg"] >= 0
+    assert d["fit"]["n_samples"] == s.n and d["ttj"]["ci95_deg"] == pytest.approx(m.ttj_ci95_deg)
     m2 = PatientModel.load(tmp_path / "m.json")
     assert m2.theta_y_deg == pytest.approx(m.theta_y_deg) and m2.side == "right"
 
