@@ -17,7 +17,7 @@ immutable chain (axes in the rig frame, optional hinge points), :class:`ChainDat
 state (the last solved pose), made by ``model.create_data()`` and starting at neutral. Algorithms
 are free functions: :func:`solve_chain` (one pose, continuing from ``data``), :func:`solve_path`
 (a path from neutral), :func:`solve_chains` (many poses at once, vectorised numpy) and
-:func:`initial_joint_angles` (the identification's start). Angles are degrees at the interface
+:func:`initial_joint_angles` (the identification's start, through :func:`solve_chains`). Angles are degrees at the interface
 (gimbal poses and :class:`ChainPose`); :func:`solve_chains` returns radians for the optimisers.
 """
 from __future__ import annotations
@@ -172,22 +172,17 @@ def solve_path(model: ChainModel, psi_deg, theta_deg) -> list[ChainPose]:
 
 def initial_joint_angles(axes_rad, poses_deg: np.ndarray) -> np.ndarray:
     """(n, 2) start for (α, β) in radians at each measured gimbal pose (rows of ``poses_deg``, the
-    first two columns ψ, θ): the chain of rig-frame axes ``axes_rad`` solved by continuation along the
-    rows, restarting from neutral after a pose without solution (which gets 0), clipped to ±1.5 rad;
-    all zeros if the axes are parallel."""
+    first two columns ψ, θ): the chain of rig-frame axes ``axes_rad`` solved at all poses at once
+    (:func:`solve_chains`, each pose reached from neutral); a pose without solution gets 0; clipped
+    to ±1.5 rad; all zeros if the axes are parallel."""
     poses = np.asarray(poses_deg, float)
     q = np.zeros((len(poses), 2))
     try:
         model = ChainModel.from_angles(axes_rad)
     except ChainError:
         return q
-    data = model.create_data()
-    for i, (psi, theta) in enumerate(poses[:, :2]):
-        try:
-            pose = solve_chain(model, data, psi, theta)
-            q[i] = np.radians([pose.alpha_deg, pose.beta_deg])
-        except ChainError:
-            data = model.create_data()
+    states, ok = solve_chains(model, poses[:, 0], poses[:, 1], min_conditioning=0.0)
+    q[ok] = states[ok, :2]
     return np.clip(q, -1.5, 1.5)
 
 

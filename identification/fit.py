@@ -35,6 +35,7 @@ from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
 from ankle_ocp.formats.session import Session
 from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis
 from identification import information as info
+from identification.axes_estimate import algebraic_axes, axis_rotations, platform_rotations, rotation_errors
 from identification.nlp import bounds, build_solver, pack_parameters, shared_indices
 from identification.residuals import ESTIMATORS
 
@@ -50,6 +51,8 @@ STARTS_DEG = (
 SEARCH_SUBSET = 200
 #: an axis known worse than this (1 σ) is not identified: refuse rather than report it
 MAX_AXIS_SD_DEG = 15.0
+#: Ipopt statuses that mean the fit converged
+CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 log = logging.getLogger(__name__)
 
 
@@ -72,6 +75,8 @@ class Identification:
     cov_axes_rad2: np.ndarray  # 4×4 covariance of (θz, θy, φz, φy), rig frame
     starts: list[dict] = field(default_factory=list)
     lines: dict | None = None
+    converged: bool = True
+    status_note: str | None = None
 
 
 def _rig_frame_angles(angles_deg: tuple[float, float, float, float], side: str) -> np.ndarray:
@@ -138,6 +143,28 @@ def _x0(ax_rig: np.ndarray, meas_deg: np.ndarray, heel: np.ndarray | None) -> np
     return np.concatenate(parts)
 
 
+def _anatomical_deg(ax_rig: np.ndarray, side: str) -> list[float]:
+    """Rig-frame axis angles (rad) → right-foot-frame angles (deg), for the record of the starts."""
+    out = []
+    for z, y in (ax_rig[:2], ax_rig[2:4]):
+        u = kin.axis_from_angles(z, y)
+        u = kin.mirror_z(u) if side == "left" else u
+        out += [round(math.degrees(a), 4) for a in kin.angles_from_axis(u)]
+    return out
+
+
+def _starts(meas_deg: np.ndarray, side: str, fallback: bool = False):
+    """The starts of the global search, rig frame (rad). First the closed-form estimate
+    (:func:`identification.axes_estimate.algebraic_axes`, which needs no start) and the nominal
+    axes; the rest of the fixed anatomically spread set only if neither converged (``fallback``)."""
+    if not fallback:
+        yield "closed-form", algebraic_axes(np.radians(meas_deg), side)
+        yield "nominal", _rig_frame_angles(STARTS_DEG[0], side)
+    else:
+        for start in STARTS_DEG[1:]:
+            yield "fixed", _rig_frame_angles(start, side)
+
+
 def _spread_subset(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, k).round().astype(int))
 
@@ -166,27 +193,29 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     heel = session.heel_mm
     n = session.n
 
-    # --- global search: fixed anatomically spread starts -----------------------------------
+    # --- global search: the closed-form estimate, then the fixed anatomically spread starts ----
     sub = _spread_subset(n, SEARCH_SUBSET) if n > SEARCH_SUBSET else np.arange(n)
     tried = []
     best = None
     total_time = 0.0
-    for start in STARTS_DEG:
-        ax0 = _rig_frame_angles(start, side)
-        x0 = _x0(ax0, meas[sub], heel[sub] if heel is not None else None)
-        try:
-            x, f, status, dt = _solve_once(meas[sub], heel[sub] if heel is not None else None, sigma_rad, sigma_p,
-                                           d_mm, estimator, x0)
-        except RuntimeError as exc:  # CasADi evaluation errors
-            tried.append({"start_deg": list(start), "status": f"error: {exc}"})
-            continue
-        total_time += dt
-        ok = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
-        tried.append({"start_deg": list(start), "status": status, "objective": f})
-        if ok and (best is None or f < best[1] - 1e-9):
-            best = (x, f, status)
+    for fallback in (False, True):
+        if fallback and best is not None:
+            break
+        for kind, ax0 in _starts(meas[sub], side, fallback):
+            x0 = _x0(ax0, meas[sub], heel[sub] if heel is not None else None)
+            label = {"kind": kind, "start_deg": _anatomical_deg(ax0, side)}
+            try:
+                x, f, status, dt = _solve_once(meas[sub], heel[sub] if heel is not None else None, sigma_rad, sigma_p,
+                                               d_mm, estimator, x0)
+            except RuntimeError as exc:  # CasADi evaluation errors
+                tried.append({**label, "status": f"error: {exc}"})
+                continue
+            total_time += dt
+            tried.append({**label, "status": status, "objective": f})
+            if status in CONVERGED and (best is None or f < best[1] - 1e-9):
+                best = (x, f, status)
     if best is None:
-        raise SolverFailure(f"{session.source}: Ipopt did not converge from any of {len(STARTS_DEG)} starts "
+        raise SolverFailure(f"{session.source}: Ipopt did not converge from any of {len(tried)} starts "
                             f"({'; '.join(t['status'] for t in tried)})")
     x, f, status = best
     if n > SEARCH_SUBSET:  # polish on all samples from the best subset solution
@@ -195,7 +224,7 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
             x0[-11:] = x[-11:]
         x, f, status, dt = _solve_once(meas, heel, sigma_rad, sigma_p, d_mm, estimator, x0)
         total_time += dt
-        if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+        if status not in CONVERGED:
             raise SolverFailure(f"{session.source}: Ipopt failed polishing the best start on all {n} samples ({status})")
 
     _, lay = build_solver(n, heel is not None, estimator, True)
@@ -226,10 +255,9 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     us = info.axis_uncertainty((x[2], x[3]), cov_axes[2:, 2:])
     if not (np.isfinite(ut.sd_deg) and np.isfinite(us.sd_deg)) or max(ut.sd_deg, us.sd_deg) > MAX_AXIS_SD_DEG \
             or cv["min_axis_information"] <= 0:
-        worst = "TTJ" if ut.sd_deg >= us.sd_deg else "STJ"
-        raise Degenerate(f"{session.source}: the samples do not determine the {worst} axis (predicted error "
-                         f"{max(ut.sd_deg, us.sd_deg):.3g} deg, 1 sigma): the poses excite too little rotation about it; "
-                         f"use larger excursions of both gimbals (e.g. grid:15:5) or more samples")
+        raise Degenerate(_undetermined_message(session.source, x, lay, meas, ut.sd_deg, us.sd_deg))
+
+    converged, status_note = _convergence(status, cv)
 
     # --- canonical axes, anatomical frame ---------------------------------------------------
     q = x[lay.joint()].reshape(n, 2)
@@ -242,12 +270,7 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     sb = 1.0 if float(mirror(S_can) @ S_rig) > 0 else -1.0
     alpha_deg, beta_deg = np.degrees(q[:, 0]) * sa, np.degrees(q[:, 1]) * sb
 
-    rot_res = np.zeros(n)
-    Rr = np.zeros((n, 3))
-    for i in range(n):
-        Rp = kin.platform_rotation(*np.radians(meas[i]))
-        Rf = kin.foot_rotation(T_rig, S_rig, q[i, 0], q[i, 1])
-        Rr[i] = kin.rotation_error(Rp, Rf)
+    Rr = rotation_errors(platform_rotations(np.radians(meas)), axis_rotations(T_rig, q[:, 0]) @ axis_rotations(S_rig, q[:, 1]))
     rot_res = np.degrees(np.linalg.norm(Rr, axis=1))
     pos_res = None
     positions = None
@@ -276,6 +299,8 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
         "rms_residual": float(np.sqrt(np.mean(rot_res ** 2))),
         "rms_residual_unit": "deg (orientation misfit per sample)",
         "solver_status": status,
+        "converged": converged,
+        "status_note": status_note,
         "solve_time_s": total_time,
         "objective": f,
         "chi2": cv["chi2"],
@@ -314,7 +339,7 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
                          stj_ci95_deg=us.ci95_deg, extra=extra)
     return Identification(model, {"ttj": ut.sd_deg, "stj": us.sd_deg}, {"ttj": ut.ci95_deg, "stj": us.ci95_deg},
                           fit["rms_residual"], fit.get("rms_position_residual_mm"), n, estimator, status, total_time, f,
-                          alpha_deg, beta_deg, rot_res, pos_res, cov_axes, tried, lines)
+                          alpha_deg, beta_deg, rot_res, pos_res, cov_axes, tried, lines, converged, status_note)
 
 
 class _RestFit:
@@ -510,6 +535,45 @@ class _RestFit:
                 "note": "reading - true = s_i * offset_g (counts), s_i = +1 for a count >= 0 (entered from below), "
                         "-1 below; coast = 1/2 - offset past the entry edge; (psi, theta)"
                         + ("" if one else ", one pair per combined acquisition, in the order given")}
+
+
+#: a final Gauss-Newton step of the axes smaller than this many of their sd counts as converged
+STEP_TOL_SD = 1e-3
+
+
+def _convergence(status: str, cv: dict) -> tuple[bool, str | None]:
+    """Is the reported point an optimum? Ipopt's own success, or (when Ipopt stopped on another
+    status, e.g. ``Search_Direction_Becomes_Too_Small`` near a non-zero-residual optimum) a
+    Gauss-Newton step of the shared unknowns, α_i and β_i eliminated, below ``STEP_TOL_SD`` of
+    their sd: the first-order conditions hold to well inside the statistical precision."""
+    if status in CONVERGED:
+        return True, None
+    sd = np.sqrt(np.clip(np.diag(cv["cov"])[:4], 1e-300, None))
+    ratio = float(np.max(np.abs(cv["step_shared"][:4]) / sd))
+    if ratio < STEP_TOL_SD:
+        return True, (f"Ipopt stopped with {status}; the point satisfies the optimality conditions to tolerance "
+                      f"(a further Gauss-Newton step would move the axes by {ratio:.1e} of their sd)")
+    return False, (f"NOT CONVERGED: Ipopt stopped with {status}; a further Gauss-Newton step would move the axes by "
+                   f"{ratio:.3g} of their sd, so the reported axes and uncertainty are not those of the optimum")
+
+
+def _undetermined_message(source: str, x: np.ndarray, lay, meas_deg: np.ndarray, sd_ttj: float, sd_stj: float) -> str:
+    """Why the axes are not determined, at the best fit of all starts: which axis, how little the
+    session turned the foot about each joint, and what excursions it used (advice beyond them)."""
+    worst = "TTJ" if not (sd_ttj < sd_stj) else "STJ"
+    sd = max(sd_ttj, sd_stj)
+    q = np.degrees(x[lay.joint()].reshape(-1, 2))
+    span_a, span_b = float(np.ptp(q[:, 0])), float(np.ptp(q[:, 1]))
+    psi, theta = meas_deg[:, 0], meas_deg[:, 1]
+    joint = "subtalar angle beta" if worst == "STJ" else "tibiotalar angle alpha"
+    other = "tibiotalar angle alpha" if worst == "STJ" else "subtalar angle beta"
+    own, oth = (span_b, span_a) if worst == "STJ" else (span_a, span_b)
+    sd_txt = f"{sd:.3g} deg" if np.isfinite(sd) else "unbounded"
+    return (f"{source}: the samples do not determine the {worst} axis (predicted error {sd_txt}, 1 sigma, at the best "
+            f"fit of all starts): the {joint} varied over {own:.3g} deg (the {other} over {oth:.3g} deg) with psi "
+            f"{psi.min():.3g}..{psi.max():.3g} deg and theta {theta.min():.3g}..{theta.max():.3g} deg, too little rotation "
+            f"about that axis for these encoders; use larger excursions of both gimbals than these (as far as the "
+            f"patient's range allows) or many more samples")
 
 
 def _nearest_on_line(point: np.ndarray, direction: np.ndarray, target: np.ndarray) -> np.ndarray:

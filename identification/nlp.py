@@ -20,7 +20,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ankle_ocp import kinematics as kin
+from identification.axes_estimate import platform_rotations
 from identification.residuals import sample_gradient, sample_hessian, sample_objective, whitening
 
 #: weight of the chain-length regulariser (objective units are ½χ², lengths in mm)
@@ -193,7 +193,7 @@ def pack_parameters(meas_rad: np.ndarray, sigma_rad: np.ndarray, heel_mm: np.nda
     sample's precomputed data ``[vec R_P, vec W, P]`` (see :mod:`identification.residuals`)."""
     n = meas_rad.shape[0]
     P = heel_mm if heel_mm is not None else np.zeros((n, 3))
-    Rp = np.array([kin.platform_rotation(*m) for m in meas_rad])  # (n, 3, 3)
+    Rp = platform_rotations(meas_rad)  # (n, 3, 3)
     W = whitening(meas_rad, sigma_rad, estimator)
     per = np.concatenate([Rp.transpose(0, 2, 1).reshape(n, 9), W.transpose(0, 2, 1).reshape(n, 9), P], axis=1)  # column-major vec
     return np.concatenate([meas_rad.reshape(-1), sigma_rad, P.reshape(-1), [sigma_p_mm, d_mm], per.reshape(-1)])

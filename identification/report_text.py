@@ -14,6 +14,8 @@ def summary(res: Identification, source: str = "") -> str:
     lines.append(f"  STJ  phi_z   = {m.phi_z_deg:7.2f} deg  phi_y   = {m.phi_y_deg:7.2f} deg   "
                  f"axis within {res.ci95_deg['stj']:.2f} deg (95%), sd {res.sd_deg['stj']:.2f} deg")
     fit = m.extra["fit"]
+    if getattr(res, "status_note", None):
+        lines.append(f"  solver: {res.status_note}")
     lines.append(f"  residual RMS {res.rms_rotation_deg:.3f} deg per sample; chi2/dof = {fit['residual_variance_ratio']:.2f} "
                  f"(1 means the encoders explain the misfit; the sd is scaled by sqrt(chi2/dof) above 1, never below)")
     acq = fit.get("acquisition") or {}
