@@ -164,7 +164,7 @@ class PatientModel:
             raise BadInput("exists; pass --force to overwrite", file=str(path))
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2, default=_json_default) + "\n")
+        tmp.write_text(_dumps(self.to_dict()) + "\n")
         tmp.replace(path)
 
     @classmethod
@@ -265,3 +265,17 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
     raise TypeError(type(o))
+
+
+def _dumps(d: dict[str, Any]) -> str:
+    """The model JSON, indented, with one line per sample: json's indenting encoder is pure
+    Python (seconds for 100,000 samples), its compact one is C, so the per-sample list is
+    encoded compactly and spliced in. Same content as ``json.dumps(d, indent=2)``."""
+    samples = d.get("samples")
+    if not isinstance(samples, list) or not samples:
+        return json.dumps(d, indent=2, default=_json_default)
+    marker = "\u0000samples\u0000"
+    text = json.dumps({**d, "samples": marker}, indent=2, default=_json_default)
+    enc = json.JSONEncoder(default=_json_default)
+    body = "[\n    " + ",\n    ".join(map(enc.encode, samples)) + "\n  ]"
+    return text.replace(json.dumps(marker), body, 1)

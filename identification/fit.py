@@ -36,7 +36,8 @@ from ankle_ocp.formats.session import Session
 from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Positions, canonical_axis
 from identification import information as info
 from identification.axes_estimate import algebraic_axes, axis_rotations, platform_rotations, rotation_errors
-from identification.nlp import bounds, build_solver, pack_parameters, shared_indices
+from identification.polish import polish
+from identification.nlp import NlpLayout, bounds, build_solver, pack_parameters, shared_indices
 from identification.residuals import ESTIMATORS
 
 #: anatomically spread starts (θz, θy, φz, φy) in degrees, right-foot frame; the first is nominal
@@ -218,7 +219,21 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
         raise SolverFailure(f"{session.source}: Ipopt did not converge from any of {len(tried)} starts "
                             f"({'; '.join(t['status'] for t in tried)})")
     x, f, status = best
-    if n > SEARCH_SUBSET:  # polish on all samples from the best subset solution
+    polish_record = None
+    if n > SEARCH_SUBSET and heel is None:
+        # polish on all rows from the subset's optimum: a block-arrow Levenberg-Marquardt, linear in n
+        t0 = time.perf_counter()
+        p_all = pack_parameters(np.radians(meas), sigma_rad, None, sigma_p, d_mm, estimator)
+        data = np.asarray(p_all[6 * n + 5:]).reshape(n, 21).T[:18]
+        pr = polish(x[:4], initial_joint_angles(x[:4], meas), data, estimator)
+        total_time += time.perf_counter() - t0
+        polish_record = {"rows": n, "search_rows": len(sub), "method": "Levenberg-Marquardt with the joint angles "
+                         "eliminated (identification.polish)", "iterations": pr.iterations, "converged": pr.converged}
+        if pr.converged:
+            x, f = pr.x, pr.objective
+        else:
+            polish_record["note"] = "did not converge; polished with Ipopt instead"
+    if n > SEARCH_SUBSET and (polish_record is None or not polish_record["converged"]):
         x0 = _x0(x[:4], meas, heel)
         if heel is not None:
             x0[-11:] = x[-11:]
@@ -227,7 +242,7 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
         if status not in CONVERGED:
             raise SolverFailure(f"{session.source}: Ipopt failed polishing the best start on all {n} samples ({status})")
 
-    _, lay = build_solver(n, heel is not None, estimator, True)
+    lay = NlpLayout(n, heel is not None)
     if rest is not None:
         x, f, status, meas, sigma_rad, dt = rest.refine(x, heel, sigma_p, d_mm, estimator, lay)
         total_time += dt
@@ -317,6 +332,8 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
                              "weighted by the spread estimated from the residuals; platform: step/sqrt(12) (+ noise, play)")},
         "starts": tried,
     }
+    if polish_record is not None:
+        fit["polish"] = polish_record
     if groups is not None:
         n_poses = len(np.unique(groups))
         fit["revisits"] = {"poses": n_poses, "samples": n,
@@ -326,8 +343,8 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     if pos_res is not None:
         fit["rms_position_residual_mm"] = float(np.sqrt(np.mean(pos_res ** 2)))
     extra = {
-        "samples": [{"alpha_deg": round(float(a), 6), "beta_deg": round(float(b), 6), "residual_deg": round(float(e), 6)}
-                    for a, b, e in zip(alpha_deg, beta_deg, rot_res)],
+        "samples": [{"alpha_deg": a, "beta_deg": b, "residual_deg": e} for a, b, e in
+                    zip(*(np.round(v, 6).tolist() for v in (alpha_deg, beta_deg, rot_res)))],
         "fit": fit,
         "ttj_extra": {"sd_deg": ut.sd_deg},
         "stj_extra": {"sd_deg": us.sd_deg},

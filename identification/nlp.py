@@ -92,16 +92,19 @@ def _structured_hessian(lay: NlpLayout, lam_f: ca.MX, Hss_all: ca.MX, Hsq_all: c
         for i in range(j + 1):
             rows.append(e_idx[i]); cols.append(e_idx[j]); picks.append(i + ke * j)
     vals = [ca.vec(He)[picks]]
-    for c in range(2 * n):
-        for r in range(k):
-            a, b = s_idx[r], 4 + c
-            rows.append(min(a, b)); cols.append(max(a, b))
+    # shared × own, in the column-major order of Hsq_all (k × 2n): entry r + k·c
+    a = np.asarray(s_idx)[None, :]
+    b = 4 + np.arange(2 * n)[:, None]
+    rows_sq, cols_sq = np.minimum(a, b).ravel(), np.maximum(a, b).ravel()
     vals.append(lam_f * ca.vec(Hsq_all))
-    qq_picks = []
-    for i in range(n):
-        for (r, c), lin in (((0, 0), 4 * i), ((0, 1), 4 * i + 2), ((1, 1), 4 * i + 3)):
-            rows.append(4 + 2 * i + r); cols.append(4 + 2 * i + c); qq_picks.append(lin)
-    vals.append(lam_f * ca.vec(Hqq_all)[qq_picks])
+    # own × own: the upper triangle (0,0), (0,1), (1,1) of each sample's 2×2 block
+    base = 4 + 2 * np.arange(n)[:, None]
+    rows_qq = (base + np.array([0, 0, 1])).ravel()
+    cols_qq = (base + np.array([0, 1, 1])).ravel()
+    qq_picks = (4 * np.arange(n)[:, None] + np.array([0, 2, 3])).ravel()
+    vals.append(lam_f * ca.vec(Hqq_all)[qq_picks.tolist()])
+    rows = np.concatenate([rows, rows_sq, rows_qq]).astype(np.int64).tolist()
+    cols = np.concatenate([cols, cols_sq, cols_qq]).astype(np.int64).tolist()
     sp, mapping = ca.Sparsity.triplet(lay.n_x, lay.n_x, rows, cols, False)
     return ca.MX(sp, ca.vertcat(*vals)[mapping])
 

@@ -177,6 +177,21 @@ def _objective_residual(estimator: str, positions: bool):
 
 
 @lru_cache(maxsize=None)
+def sample_objective_residual(estimator: str, positions: bool) -> ca.Function:
+    """The residual whose ½|r|² is one sample's objective term (see :func:`_objective_residual`)."""
+    s, q, d, w, r = _objective_residual(estimator, positions)
+    return ca.Function(f"sample_obj_res_{estimator}_{int(positions)}", [s, q, d, w], [r])
+
+
+@lru_cache(maxsize=None)
+def sample_objective_jacobians(estimator: str, positions: bool) -> ca.Function:
+    """``(r, ∂r/∂s, ∂r/∂q)`` of the residual whose ½|r|² is one sample's objective term."""
+    s, q, d, w, r = _objective_residual(estimator, positions)
+    return ca.Function(f"sample_obj_jac_{estimator}_{int(positions)}", [s, q, d, w],
+                       [r, ca.densify(ca.jacobian(r, s)), ca.densify(ca.jacobian(r, q))])
+
+
+@lru_cache(maxsize=None)
 def sample_objective(estimator: str, positions: bool) -> ca.Function:
     """One sample's objective term ½|r|² (see :func:`_objective_residual`)."""
     s, q, d, w, r = _objective_residual(estimator, positions)
