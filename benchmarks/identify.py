@@ -19,7 +19,11 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import argparse  # noqa: E402
+import os
+import resource
 import statistics
+import subprocess
+import tempfile
 import time
 
 import numpy as np
@@ -29,6 +33,7 @@ import scipy.sparse
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.formats.pattern import grid_pattern, parse_pattern
+from ankle_ocp.formats.session import write_session
 from ankle_ocp.simulate import simulate_session
 from identification import information as info
 from identification.fit import _rig_frame_angles, _solve_once, _x0, identify
@@ -115,10 +120,83 @@ def monte_carlo(pattern: np.ndarray, estimator: str, seeds: int) -> tuple[float,
     return float(np.sqrt(np.mean(np.square(et)))), float(np.sqrt(np.mean(np.square(es))))
 
 
+def whole_command(n: int, workdir: Path) -> tuple[float, float, float, float]:
+    """``ankle-ocp identify`` on an n-row session (uniform ±20° poses) as a subprocess: wall time,
+    peak RSS (MB) and the fit's solve time; then scipy least squares on the same whitened residual
+    from the same off-nominal start, in the same run (the peer the ratio is taken against)."""
+    rng = np.random.default_rng(n)
+    pattern = parse_pattern("paper") if n == 16 else random_poses(n, 20.0, rng)
+    # a large session is simulated as 10,000 distinct poses repeated with fresh noise (the closed
+    # chain per pose is the simulator's, not identify's, cost)
+    base = pattern if n <= 10000 else pattern[:10000]
+    parts, k = [], 0
+    while sum(len(p.psi_deg) for p in parts) < n:
+        parts.append(simulate_session(TRUTH, base, ENC, seed=1 + k)[0])
+        k += 1
+    cat = lambda a: np.concatenate(a)[:n]  # noqa: E731
+    from ankle_ocp.formats.session import Session  # local import: benchmark helper
+    s = Session(cat([p.psi_deg for p in parts]), cat([p.theta_deg for p in parts]), cat([p.phi_deg for p in parts]),
+                None, None, source="benchmark")
+    path, out = workdir / f"s{n}.csv", workdir / f"m{n}.json"
+    write_session(s, path)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "ankle_ocp", "identify", str(path), "--out", str(out), "--force"],
+                   check=True, env=env, stdout=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    import json  # local import: benchmark helper
+    solve = json.loads(out.read_text())["fit"]["solve_time_s"]
+    meas = np.column_stack([s.psi_deg, s.theta_deg, s.phi_deg])
+    t_sp = scipy_fit(meas)
+    return wall, rss_mb, solve, t_sp
+
+
+def scipy_fit(meas: np.ndarray) -> float:
+    """Seconds for scipy least squares (trf, exact sparse Jacobian) on the whitened ML residual of
+    all rows, from the off-nominal start, joint angles from the closed chain."""
+    n = len(meas)
+    sigma = np.radians(ENC.sigma_deg())
+    t0 = time.perf_counter()
+    ax0 = _rig_frame_angles((0.0, 70.0, 30.0, 5.0), "right")
+    x0 = _x0(ax0, meas, None)
+    lay = NlpLayout(n, False)
+    p = pack_parameters(np.radians(meas), sigma, None, 0.05, 75.0, "ml")
+    D = np.asarray(p[6 * n + 5:]).reshape(n, 21).T[:18]
+    F = sample_residual_jacobians("ml", False).map(n, "serial")
+    lbx, ubx = bounds(lay)
+    rows = np.repeat(np.arange(3 * n), 6)
+    cols = (np.column_stack([np.tile(np.arange(4), (n, 1)), 4 + 2 * np.arange(n), 5 + 2 * np.arange(n)])[:, None, :]
+            .repeat(3, axis=1).reshape(-1))
+
+    def fun(x):
+        return np.asarray(F(x[:4], x[4:].reshape(n, 2).T, D, 1.0)[0]).T.ravel()
+
+    def jac(x):
+        _, Js, Jq = F(x[:4], x[4:].reshape(n, 2).T, D, 1.0)
+        vals = np.concatenate([np.asarray(Js).reshape(3, n, 4).transpose(1, 0, 2),
+                               np.asarray(Jq).reshape(3, n, 2).transpose(1, 0, 2)], axis=2).reshape(-1)
+        return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(3 * n, lay.n_x))
+
+    scipy.optimize.least_squares(fun, x0, jac=jac, bounds=(lbx, ubx), method="trf", tr_solver="lsmr", x_scale="jac",
+                                 xtol=1e-12, ftol=1e-12, gtol=1e-10, max_nfev=500)
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer sizes and Monte-Carlo seeds")
+    ap.add_argument("--whole", default="16,1000,10000,100000",
+                    help="session sizes for the whole-command table (comma-separated; '' to skip)")
     args = ap.parse_args()
+    if args.whole:
+        print("Table 0: whole command (read, check, fit, covariance, write) against scipy's fit alone, same run")
+        print(f"{'n':>8} {'command s':>10} {'solve s':>8} {'peak MB':>8} {'scipy fit s':>11} {'command/scipy':>13}")
+        with tempfile.TemporaryDirectory() as tmp:
+            for n in [int(v) for v in args.whole.split(",") if v]:
+                wall, rss, solve, t_sp = whole_command(n, Path(tmp))
+                print(f"{n:>8} {wall:>10.2f} {solve:>8.2f} {rss:>8.0f} {t_sp:>11.2f} {wall / t_sp:>13.2f}", flush=True)
+        print()
     sizes = [16, 100, 1000] if args.quick else [16, 100, 1000, 10000]
     print("Table 1: one solve of the identification NLP (built once), median of repeats")
     print(f"{'n':>7} {'build s':>8} {'ipopt s':>9} {'scipy s':>9} {'scipy/ipopt':>11} {'ipopt s/sample':>15} {'obj ipopt':>10} {'obj scipy':>10}")

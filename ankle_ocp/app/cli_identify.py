@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
 from ankle_ocp.encoders import EncoderModel
@@ -12,6 +13,27 @@ from identification.continuous import identify_session
 from identification.fit import identify
 from identification.report_text import summary
 from identification.robust import identify_robust
+
+
+#: the most rows one identify takes: the fit holds per-row arrays of about 4 KB per row (parameters,
+#: Jacobians, the model's per-sample list), so this keeps a run within 2 GB of memory
+MAX_SESSION_ROWS = 400_000
+
+
+def check_size(path: str) -> None:
+    """Refuse, before reading it, a session with more rows than ``MAX_SESSION_ROWS``."""
+    try:
+        size = os.path.getsize(path)
+    except OSError:
+        return  # the reader reports a missing file
+    if size < 16 * MAX_SESSION_ROWS:  # fewer bytes than the shortest rows could fill
+        return
+    with open(path, "rb") as fh:
+        rows = sum(buf.count(b"\n") for buf in iter(lambda: fh.read(1 << 24), b""))
+    if rows > MAX_SESSION_ROWS + 64:
+        raise BadInput(f"about {rows:,} rows, more than identify takes ({MAX_SESSION_ROWS:,} rows, to stay within 2 GB "
+                       f"of memory); identify a spread subset of the rows (e.g. one row in {-(-rows // MAX_SESSION_ROWS)})",
+                       file=path)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -56,6 +78,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     out = output_path(args.out, args.force, default_name="model.json")
     names = [str(f) for f in args.session]
+    for name in names:
+        check_size(name)
     session = combine_sessions([read_session(f) for f in args.session], names)
     args.session = " + ".join(names)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
