@@ -140,16 +140,19 @@ def whole_command(n: int, workdir: Path) -> tuple[float, float, float, float]:
     path, out = workdir / f"s{n}.csv", workdir / f"m{n}.json"
     write_session(s, path)
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "ankle_ocp", "identify", str(path), "--out", str(out), "--force"],
                    check=True, env=env, stdout=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
-    rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
+    rss_mb = cpu1.ru_maxrss / 1024
     import json  # local import: benchmark helper
     solve = json.loads(out.read_text())["fit"]["solve_time_s"]
     meas = np.column_stack([s.psi_deg, s.theta_deg, s.phi_deg])
     t_sp = scipy_fit(meas)
-    return wall, rss_mb, solve, t_sp
+    return wall, cpu, rss_mb, solve, t_sp
 
 
 def scipy_fit(meas: np.ndarray) -> float:
@@ -157,7 +160,7 @@ def scipy_fit(meas: np.ndarray) -> float:
     all rows, from the off-nominal start, joint angles from the closed chain."""
     n = len(meas)
     sigma = np.radians(ENC.sigma_deg())
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     ax0 = _rig_frame_angles((0.0, 70.0, 30.0, 5.0), "right")
     x0 = _x0(ax0, meas, None)
     lay = NlpLayout(n, False)
@@ -180,7 +183,7 @@ def scipy_fit(meas: np.ndarray) -> float:
 
     scipy.optimize.least_squares(fun, x0, jac=jac, bounds=(lbx, ubx), method="trf", tr_solver="lsmr", x_scale="jac",
                                  xtol=1e-12, ftol=1e-12, gtol=1e-10, max_nfev=500)
-    return time.perf_counter() - t0
+    return time.process_time() - t0
 
 
 def main() -> None:
@@ -191,11 +194,12 @@ def main() -> None:
     args = ap.parse_args()
     if args.whole:
         print("Table 0: whole command (read, check, fit, covariance, write) against scipy's fit alone, same run")
-        print(f"{'n':>8} {'command s':>10} {'solve s':>8} {'peak MB':>8} {'scipy fit s':>11} {'command/scipy':>13}")
+        print("(CPU seconds: the machine is shared, wall time is not the program's; the command's CPU includes Python's start)")
+        print(f"{'n':>8} {'wall s':>8} {'command CPU s':>13} {'solve s':>8} {'peak MB':>8} {'scipy fit CPU s':>15} {'command/scipy':>13}")
         with tempfile.TemporaryDirectory() as tmp:
             for n in [int(v) for v in args.whole.split(",") if v]:
-                wall, rss, solve, t_sp = whole_command(n, Path(tmp))
-                print(f"{n:>8} {wall:>10.2f} {solve:>8.2f} {rss:>8.0f} {t_sp:>11.2f} {wall / t_sp:>13.2f}", flush=True)
+                wall, cpu, rss, solve, t_sp = whole_command(n, Path(tmp))
+                print(f"{n:>8} {wall:>8.2f} {cpu:>13.2f} {solve:>8.2f} {rss:>8.0f} {t_sp:>15.2f} {cpu / t_sp:>13.2f}", flush=True)
         print()
     sizes = [16, 100, 1000] if args.quick else [16, 100, 1000, 10000]
     print("Table 1: one solve of the identification NLP (built once), median of repeats")
