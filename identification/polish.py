@@ -16,7 +16,7 @@ import numpy as np
 from identification.residuals import sample_objective_jacobians, sample_objective_residual
 
 #: converged when no shared unknown moves by more than this many of its (Gauss-Newton) sd
-STEP_TOL_SD = 1e-6
+STEP_TOL_SD = 1e-4
 MAX_ITER = 50
 
 
