@@ -6,10 +6,13 @@ fit statistics). Steps:
 1. Check that the design can identify the axes at all (≥ 4 samples, both gimbals moved by more
    than the encoders resolve, a non-singular information matrix); otherwise
    :class:`~ankle_ocp.errors.Degenerate` (exit 3) says what excitation is missing.
-2. Deterministic global search (the paper used MATLAB GlobalSearch): Ipopt from a small fixed set
-   of anatomically spread starts, each with per-sample α_i, β_i from the closed-chain solution for
-   the start axes; keep the lowest objective. Large sessions are searched on a spread subset and
-   the winner is polished on all samples.
+2. Deterministic global search (the paper used MATLAB GlobalSearch): Ipopt from the closed-form
+   estimate of both axes (:mod:`identification.axes_estimate`, which needs no start in the right
+   basin) and from the nominal axes, each with per-sample α_i, β_i from the closed chain; the fixed
+   anatomically spread starts only if neither converges; the lowest objective wins. Large sessions
+   are searched on a spread subset and the winner polished once on all rows
+   (:mod:`identification.polish`). ``fit.converged`` / ``fit.status_note`` say whether the
+   reported point is an optimum when Ipopt ended on another status.
 3. Canonical representative of each axis (interfaces.md), mirrored back for a left foot.
 4. Uncertainty from the Gauss-Newton information matrix and the residual variance
    (:mod:`identification.information`).
