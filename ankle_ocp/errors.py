@@ -39,3 +39,20 @@ class SolverFailure(AnkleOcpError):
 
 class Degenerate(SolverFailure):
     """The data cannot determine what was asked (missing excitation); exit code 3."""
+
+
+class RecordingFailed(SolverFailure):
+    """A recorded file (session, run log) could not be written, e.g. the disk is full (exit code 3).
+
+    The rows written before the failure are kept, whole; the motion is stopped softly."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP while the rig moves (:func:`hil.faultstop.stop_signals`): handled like
+    Ctrl-C (soft stop, rows kept), then exit 143 for SIGTERM, 3 for SIGHUP."""
+
+    def __init__(self, signum: int, name: str):
+        super().__init__(f"terminated by {name}")
+        self.signum = signum
+        self.name = name
+        self.exit_code = 143 if name == "SIGTERM" else 3

@@ -39,7 +39,6 @@ several-fold.
 from __future__ import annotations
 
 import math
-import os
 import threading
 from pathlib import Path
 from typing import Callable
@@ -48,11 +47,13 @@ import numpy as np
 
 from ankle_ocp.encoders import PRE_COUNTS
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.csvtext import RowFile
 from ankle_ocp.formats.session import REST_COMMENT, Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import GimbalState, move_to
 from hil.base import Rig, RigError, Telemetry
 from hil.executor import RunAborted, rig_clock, soft_stop_rig
+from hil.faultstop import host_side, park, stop_reason as fault_reason, stop_signals
 
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
@@ -74,31 +75,24 @@ def default_rig_id(rig: Rig) -> str:
 class SessionWriter:
     """The session CSV, written row by row while the rig moves.
 
-    Rows go to the OS at once (a crash of this process loses none of them) and to the disk from a
-    background thread. Why not fsync in line: an fsync can take hundreds of milliseconds while the
-    disk is busy (ext4 commits other files' pending data with its journal, e.g. right after a large
-    install), and the control loop waiting for it sends no frame meanwhile; past the firmware's
-    200 ms communication watchdog the motors are cut mid-acquisition. :meth:`close` waits for the
-    last fsync."""
+    Rows go to the OS at once, whole (:class:`~ankle_ocp.formats.csvtext.RowFile`: a crash of this
+    process or a full disk loses none already written, and never leaves half a row), and to the
+    disk from a background thread. Why not fsync in line: an fsync can take hundreds of
+    milliseconds while the disk is busy (ext4 commits other files' pending data with its journal,
+    e.g. right after a large install), and the control loop waiting for it sends no frame
+    meanwhile; past the firmware's 200 ms communication watchdog the motors are cut
+    mid-acquisition. :meth:`close` writes ``# complete: N samples`` and waits for the last fsync.
+    A write that fails raises :class:`~ankle_ocp.errors.RecordingFailed` once (the caller soft-stops)."""
 
     def __init__(self, path: Path, comments: list[str]):
         self.path = path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(path, "w", newline="")
+        self._f = RowFile(path, "session")
         self._want = threading.Event()
         self._closing = False
+        self._f.write("".join(f"# {c}\n" for c in comments) + "psi_deg,theta_deg,phi_deg,t_s\n")
         self._syncer = threading.Thread(target=self._sync_loop, name="session-fsync", daemon=True)
         self._syncer.start()
-        for c in comments:
-            self._f.write(f"# {c}\n")
-        self._f.write("psi_deg,theta_deg,phi_deg,t_s\n")
-        self._sync()
-
-    def _fsync(self) -> None:
-        try:
-            os.fsync(self._f.fileno())
-        except (OSError, ValueError):
-            pass
+        self._want.set()
 
     def _sync_loop(self) -> None:
         while True:
@@ -106,7 +100,7 @@ class SessionWriter:
             self._want.clear()
             if self._closing:
                 return
-            self._fsync()
+            self._f.fsync()
 
     def _sync(self) -> None:
         """To the OS now, to the disk soon (the syncer thread)."""
@@ -115,7 +109,7 @@ class SessionWriter:
 
     def sample(self, psi: float, theta: float, phi: float, t: float, sync: bool = True) -> None:
         """Append one row; on its way to the disk unless ``sync=False`` (then :meth:`flush`)."""
-        self._f.write(f"{psi:.6f},{theta:.6f},{phi:.6f},{t:.6f}\n")
+        self._f.write(f"{psi:.6f},{theta:.6f},{phi:.6f},{t:.6f}\n", now=False, rows=1)
         if sync:
             self._sync()
 
@@ -127,20 +121,23 @@ class SessionWriter:
         else:
             self._f.flush()
 
+    @property
+    def rows(self) -> int:
+        return self._f.rows
+
     def comment(self, text: str) -> None:
-        self._f.write(f"# {text}\n")
-        self._sync()
+        self._f.write(f"# {text}\n", quiet=True)
+        self._want.set()
 
     def close(self) -> None:
-        """Flush, wait for the syncer, fsync what is left and close (after the motion, so waiting is safe)."""
+        """Mark complete, wait for the syncer, fsync what is left and close (after the motion)."""
         if self._f.closed:
             return
-        self._f.flush()
         self._closing = True
         self._want.set()
         self._syncer.join()
-        self._fsync()
-        self._f.close()
+        self._f.flush(quiet=True)
+        self._f.close(f"# complete: {self.rows} samples\n")
 
 
 def check_pattern(pattern_deg: np.ndarray, limits, source: str = "--pattern") -> np.ndarray:
@@ -178,8 +175,9 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
     writer: SessionWriter | None = None
     stop_reason: str | None = None
     interrupted = False
+    cause: BaseException | None = None
 
-    with rig:
+    with stop_signals(), rig:
         rid = rig_id or default_rig_id(rig)
         cpr = rig.info.counts_per_rev if rig.info else (1440, 1440, 4096)
         step = (360.0 / cpr[0], 360.0 / cpr[1])
@@ -305,11 +303,12 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                 rig.disable()
             except RigError as exc:
                 stop_reason = str(exc)
-            except KeyboardInterrupt:
-                interrupted = True
-                stop_reason = "interrupted (Ctrl-C)"
+            except (KeyboardInterrupt, Exception) as exc:   # Ctrl-C, SIGTERM/SIGHUP, disk full, a bug: hil.faultstop
+                interrupted, cause, stop_reason = isinstance(exc, KeyboardInterrupt), exc, fault_reason(exc)
             if stop_reason is not None:
                 soft_stop_rig(rig, clock, state["cmd"], limits, dt)
+                if host_side(cause):
+                    park(rig, clock, limits, dt)
                 try:
                     rig.disable()
                 except RigError:
@@ -331,7 +330,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
             msg += f" ({len(off_approach)} not entered from the declared side: {off_approach})"
         echo(msg + (f" -> {out_path}" if out_path is not None else ""))
     if interrupted:
-        raise KeyboardInterrupt
+        raise cause
     if stop_reason is not None:
         raise RunAborted(f"acquisition stopped after {len(rows)} of {len(pattern)} samples: {stop_reason}; "
                          f"soft stop done, motors disabled"

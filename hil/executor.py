@@ -41,6 +41,7 @@ from ankle_ocp.faults import fault_names
 from ankle_ocp.formats.runlog import RunLogWriter, off_axis, tracking_stats
 from ankle_ocp.moves import GimbalState, move_to, soft_stop
 from hil.base import Rig, RigError, Telemetry
+from hil.faultstop import host_side, park, stop_reason as fault_reason, stop_signals
 
 DEFAULT_TRACKING_LIMIT_DEG = 3.0
 DEFAULT_TELEMETRY_TIMEOUT_S = 0.3
@@ -202,10 +203,11 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
     state = {"phase": "approach", "cmd": GimbalState(), "k": -1, "streamed": 0, "lag": 0.0}
     stop_reason: str | None = None
     interrupted = False
+    cause: BaseException | None = None
     last_tm: Telemetry | None = None
     t_log0 = clock.now()
 
-    with rig:
+    with stop_signals(), rig:
         info = rig.info
         backend = getattr(info, "backend", "") or type(rig).__name__
         check_plan_fits_rig(g, dt, info, plan_source)
@@ -312,13 +314,14 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
                     observe(*state["cmd"].position_deg, None)     # log the state at the stop
                 except (_Stop, RigError):
                     pass
-            except KeyboardInterrupt:
-                interrupted = True
-                stop_reason = "interrupted (Ctrl-C)"
+            except (KeyboardInterrupt, Exception) as exc:   # Ctrl-C, SIGTERM/SIGHUP, disk full, a bug: hil.faultstop
+                interrupted, cause, stop_reason = isinstance(exc, KeyboardInterrupt), exc, fault_reason(exc)
 
             if stop_reason is not None:
                 state["phase"] = "stop"
                 soft_stop_rig(rig, clock, state["cmd"], limits, dt, observe, last_tm)
+                if host_side(cause):
+                    park(rig, clock, limits, dt)
             try:
                 rig.disable()
             except RigError:
@@ -354,7 +357,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
                     echo(line)
 
     if interrupted:
-        raise KeyboardInterrupt
+        raise cause
     if stop_reason is not None:
         raise RunAborted(f"run stopped after {report.n_streamed}/{n} plan samples: {stop_reason}; "
                          f"soft stop done, motors disabled" + (f" (log: {log_path})" if log_path else ""), report)

@@ -3,7 +3,7 @@
 Each sub-command module (``cli_*`` in :mod:`ankle_ocp.app`) has a ``register(subparsers)``
 function; :data:`COMMANDS` lists them in ``--help`` order. Errors
 become exit codes here and nowhere else: :class:`~ankle_ocp.errors.BadInput` → 2,
-:class:`~ankle_ocp.errors.SolverFailure` → 3, Ctrl-C → 130; no traceback reaches the user.
+:class:`~ankle_ocp.errors.SolverFailure` → 3, Ctrl-C → 130, SIGTERM → 143, SIGHUP → 3; no traceback reaches the user.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import sys
 
 from ankle_ocp import __version__
 from ankle_ocp.app import cli_design, cli_identify, cli_model, cli_plan, cli_rig, cli_simulate, cli_workflow
-from ankle_ocp.errors import AnkleOcpError
+from ankle_ocp.errors import AnkleOcpError, Terminated
 
 #: the sub-command modules; order is the order in ``--help``
 COMMANDS = (cli_simulate, cli_identify, cli_plan, cli_rig, cli_model, cli_workflow, cli_design)
@@ -43,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(rc or 0)
     except AnkleOcpError as exc:
         sys.stderr.write(f"ankle-ocp {args.command}: {exc}\n")
+        return exc.exit_code
+    except Terminated as exc:            # SIGTERM / SIGHUP while the rig moved (hil.faultstop)
+        sys.stderr.write(f"ankle-ocp {args.command}: {exc} (soft stop done, motors stopped; rows so far kept)\n")
         return exc.exit_code
     except KeyboardInterrupt:
         sys.stderr.write(f"ankle-ocp {args.command}: interrupted (motors stopped)\n")

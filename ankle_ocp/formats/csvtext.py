@@ -7,10 +7,15 @@ its line number so a message can point at it.
 from __future__ import annotations
 
 import csv
+import errno
 import math
+import os
 from pathlib import Path
 
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import BadInput, RecordingFailed
+
+#: the last line of a session or run log closed properly (README "Interface extensions")
+COMPLETE_KEY = "complete:"
 
 
 def read_text(path: str | Path, what: str) -> str:
@@ -78,3 +83,100 @@ def parse_comments(comments: list[str]) -> dict[str, str]:
             if k and " " not in k and k not in out:
                 out[k] = v.strip()
     return out
+
+
+class RowFile:
+    """A recorded CSV (session, run log) written whole rows at a time.
+
+    :meth:`write` queues text made of whole lines; :meth:`flush` hands it to the OS in one go. If
+    that fails (a full disk, any I/O error) the file is cut back to the last whole line written
+    before, so a row is either there or not; the failure is kept in :attr:`failed`
+    (:class:`~ankle_ocp.errors.RecordingFailed`, raised once unless ``quiet``) and every later
+    write is a no-op. A file nothing could be written to is removed (no empty file is left)."""
+
+    def __init__(self, path: str | Path, what: str):
+        self.path, self.what = Path(path), what
+        self.failed: RecordingFailed | None = None
+        self._pending: list[str] = []
+        self._pending_rows = 0
+        self._size = 0
+        self.rows = 0               #: data rows handed to the OS
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError as exc:
+            raise RecordingFailed(f"cannot create the {what} {self.path} ({exc.strerror or exc})") from None
+
+    def write(self, text: str, now: bool = True, quiet: bool = False, rows: int = 0) -> bool:
+        """Queue ``text`` (whole lines, ``rows`` of them data rows); hand it to the OS at once with
+        ``now``. False once failed."""
+        if self.failed is not None or self._fd is None:
+            return False
+        self._pending.append(text)
+        self._pending_rows += rows
+        return self.flush(quiet) if now else True
+
+    def flush(self, quiet: bool = False) -> bool:
+        if self.failed is not None or self._fd is None:
+            return False
+        data = "".join(self._pending).encode("utf-8")
+        self._pending.clear()
+        n_rows, self._pending_rows = self._pending_rows, 0
+        done = 0
+        try:
+            while done < len(data):
+                k = os.write(self._fd, data[done:])
+                if k <= 0:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                done += k
+        except OSError as exc:
+            try:
+                os.ftruncate(self._fd, self._size)      # no partial row
+            except OSError:
+                pass
+            kept = "nothing was written" if self._size == 0 else "every whole row written before is kept"
+            self.failed = RecordingFailed(f"cannot write the {self.what} {self.path} ({exc.strerror or exc}); {kept}")
+            if self._size == 0:
+                self._discard()
+            if not quiet:
+                raise self.failed from None
+            return False
+        self._size += len(data)
+        self.rows += n_rows
+        return True
+
+    def fsync(self) -> None:
+        try:
+            if self._fd is not None:
+                os.fsync(self._fd)
+        except OSError:
+            pass
+
+    def _discard(self) -> None:
+        try:
+            if self._fd is not None:
+                os.close(self._fd)
+            self._fd = None
+            self.path.unlink()
+        except OSError:
+            pass
+
+    def close(self, marker: str | None = None) -> None:
+        """Write ``marker`` (a final comment line), flush, fsync and close; never raises."""
+        if self._fd is None:
+            return
+        if marker:
+            self.write(marker, now=False, quiet=True)
+        self.flush(quiet=True)
+        if self._fd is None:
+            return
+        self.fsync()
+        try:
+            os.close(self._fd)
+        except OSError:
+            pass
+        self._fd = None
+
+    @property
+    def closed(self) -> bool:
+        return self._fd is None

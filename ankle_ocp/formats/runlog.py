@@ -35,7 +35,7 @@ import numpy as np
 
 from ankle_ocp.errors import BadInput
 from ankle_ocp.faults import FAULT_NAMES, fault_names
-from ankle_ocp.formats.csvtext import header_row, number_cell, read_text, split_rows
+from ankle_ocp.formats.csvtext import RowFile, header_row, number_cell, read_text, split_rows
 
 REQUIRED_COLUMNS = ("t_s", "psi_cmd_deg", "theta_cmd_deg", "psi_deg", "theta_deg", "phi_deg", "fault")
 COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", "theta_fw_cmd_deg",
@@ -48,21 +48,28 @@ SINGLE_AXIS_KINDS = ("dfpf", "inev")
 
 
 class RunLogWriter:
-    """Append rows to a run log, flushing every ``flush_s`` of wall time (and on close)."""
+    """Append rows to a run log, flushing every ``flush_s`` of wall time (and on close).
+
+    Whole rows only (:class:`~ankle_ocp.formats.csvtext.RowFile`): a full disk or any I/O error
+    keeps every row written before it, whole, raises :class:`~ankle_ocp.errors.RecordingFailed`
+    once, and makes later writes no-ops (the run soft-stops meanwhile). :meth:`close` ends the file
+    with ``# complete: N rows`` (README "Interface extensions") and fsyncs it."""
 
     def __init__(self, path: str | Path, comments: Iterable[str] = (), flush_s: float = 0.5,
                  clock: Callable[[], float] = time.monotonic):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "w", newline="")
-        for c in comments:
-            self._f.write(f"# {c}\n")
-        self._f.write(",".join(COLUMNS) + "\n")
-        self._f.flush()
+        self._f = RowFile(self.path, "run log")
+        self._f.write("".join(f"# {c}\n" for c in comments) + ",".join(COLUMNS) + "\n", now=True)
         self.flush_s = flush_s
         self._clock = clock
         self._last_flush = time.monotonic()
-        self.rows = 0
+    @property
+    def rows(self) -> int:
+        return self._f.rows
+
+    @property
+    def failed(self) -> BaseException | None:
+        return self._f.failed
 
     def row(self, values: dict) -> None:
         cells = []
@@ -75,25 +82,23 @@ class RunLogWriter:
             else:
                 fmt = _FMT.get(c, "{:.5f}")
                 cells.append(fmt.format(int(v) if fmt == "{:d}" else float(v)))
-        self._f.write(",".join(cells) + "\n")
-        self.rows += 1
         now = time.monotonic()
-        if now - self._last_flush >= self.flush_s:
-            self.flush()
+        due = now - self._last_flush >= self.flush_s
+        self._f.write(",".join(cells) + "\n", now=due, rows=1)
+        if due:
+            self._last_flush = now
 
     def comment(self, text: str) -> None:
-        for line in str(text).splitlines():
-            self._f.write(f"# {line}\n")
+        self._f.write("".join(f"# {line}\n" for line in str(text).splitlines()), now=False, quiet=True)
 
     def flush(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            self._last_flush = time.monotonic()
+        self._f.flush(quiet=True)
+        self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            self._f.close()
+        """End with ``# complete: N rows``, fsync and close (never raises: the run is over)."""
+        self._f.flush(quiet=True)
+        self._f.close(f"# complete: {self.rows} rows\n")
 
     def __enter__(self) -> "RunLogWriter":
         return self
