@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
 from ankle_ocp.encoders import EncoderModel
@@ -53,10 +54,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+#: fewest samples that can determine the axes (as identification.fit.check_excitation)
+MIN_SAMPLES = 4
+
+
+def _check_whole(session, name: str) -> None:
+    """Warn (stderr) about a session that may not be whole; refuse one that was cut off with fewer
+    samples than identification needs (exit 2, naming the count)."""
+    warns = session.warnings + session.header.completeness(session.n)
+    cut = session.header.stopped is not None or session.header.complete is None
+    if cut and session.n < MIN_SAMPLES and any(c.startswith("acquired by") for c in session.comments):
+        raise BadInput(f"only {session.n} sample(s) recorded before the acquisition was cut off; at least "
+                       f"{MIN_SAMPLES} are needed (16 or more advisable): acquire the session again", file=name)
+    for w in warns:
+        print(f"ankle-ocp identify: warning: {name}: {w}", file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     out = output_path(args.out, args.force, default_name="model.json")
     names = [str(f) for f in args.session]
-    session = combine_sessions([read_session(f) for f in args.session], names)
+    sessions = [read_session(f) for f in args.session]
+    for s, name in zip(sessions, names):
+        _check_whole(s, name)
+    session = combine_sessions(sessions, names)
     args.session = " + ".join(names)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"

@@ -14,6 +14,8 @@ from pathlib import Path
 
 from ankle_ocp.errors import BadInput, RecordingFailed
 
+#: how :class:`RowFile` hands bytes to the OS (a test hook: tests simulate a full disk through it)
+os_write = os.write
 #: the last line of a session or run log closed properly (README "Interface extensions")
 COMPLETE_KEY = "complete:"
 
@@ -125,7 +127,7 @@ class RowFile:
         done = 0
         try:
             while done < len(data):
-                k = os.write(self._fd, data[done:])
+                k = os_write(self._fd, data[done:])
                 if k <= 0:
                     raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
                 done += k

@@ -13,8 +13,9 @@ firmware's interpolated command in the same telemetry frame; ``tracking_err_deg`
 hypot(ψ − ψ_fw, θ − θ_fw) (the servo's tracking error at that instant); ``fault`` the latched fault
 bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan`` or ``stop`` (soft
 stop), with ``plan_t_s``/``segment`` from the plan during ``plan``. Lines starting with ``#`` are
-comments (plan, rig, model, and the end-of-run summary). The file is flushed at least every
-``flush_s`` (0.5 s), so a crash loses at most the last second.
+comments (plan, rig, model, and the end-of-run summary), and a properly closed log ends with
+``# complete: N rows``. Every row goes to the OS whole as it is logged, so a crash of this process
+loses none, and a full disk keeps every row before it (:class:`~ankle_ocp.formats.csvtext.RowFile`).
 
 Off-axis analysis (:func:`off_axis`): the foot orientation the encoders saw is
 ``R = Rz(ψ)·Rx(θ)·Ry(φ)`` (paper; the foot is strapped to the platform, neutral = identity). For
@@ -48,7 +49,8 @@ SINGLE_AXIS_KINDS = ("dfpf", "inev")
 
 
 class RunLogWriter:
-    """Append rows to a run log, flushing every ``flush_s`` of wall time (and on close).
+    """Append rows to a run log, each handed to the OS as it comes (``flush_s`` is kept for callers
+    that pass it; a write per control period costs microseconds).
 
     Whole rows only (:class:`~ankle_ocp.formats.csvtext.RowFile`): a full disk or any I/O error
     keeps every row written before it, whole, raises :class:`~ankle_ocp.errors.RecordingFailed`
@@ -82,11 +84,7 @@ class RunLogWriter:
             else:
                 fmt = _FMT.get(c, "{:.5f}")
                 cells.append(fmt.format(int(v) if fmt == "{:d}" else float(v)))
-        now = time.monotonic()
-        due = now - self._last_flush >= self.flush_s
-        self._f.write(",".join(cells) + "\n", now=due, rows=1)
-        if due:
-            self._last_flush = now
+        self._f.write(",".join(cells) + "\n", now=True, rows=1)   # to the OS at once: one small write
 
     def comment(self, text: str) -> None:
         self._f.write("".join(f"# {line}\n" for line in str(text).splitlines()), now=False, quiet=True)

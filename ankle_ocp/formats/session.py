@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import number_cell, parse_comments, read_text, split_rows
+from ankle_ocp.formats.csvtext import COMPLETE_KEY, number_cell, parse_comments, read_text, split_rows
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
 POSITION = ("px_mm", "py_mm", "pz_mm")
@@ -64,6 +64,10 @@ class SessionHeader:
     #: the simulated patient (``sim_axes: TZ,TY,PZ,PY`` or ``... axes A,B,C,D ... side S``), if recorded
     sim_axes: tuple[float, float, float, float] | None = None
     side: str | None = None
+    #: ``# complete: N samples`` (the writer closed the file properly after N rows), if present
+    complete: int | None = None
+    #: ``# stopped after ...`` (acquire stopped early), as written
+    stopped: str | None = None
 
     @classmethod
     def parse(cls, comments: list[str] | None) -> "SessionHeader":
@@ -82,7 +86,22 @@ class SessionHeader:
                 rest = word[0]
         rig_id = next((c.split(":", 1)[1].strip() for c in comments if c.startswith("rig_id:")), None)
         axes, side = _simulated_patient(fields, comments)
-        return cls(fields, {k: tuple(v) for k, v in lines.items()}, rig_id, acquisition, rest, axes, side)
+        done = _matches(r"^complete:\s*(\d+)\b", comments)
+        stopped = next((c for c in comments if c.startswith("stopped")), None)
+        return cls(fields, {k: tuple(v) for k, v in lines.items()}, rig_id, acquisition, rest, axes, side,
+                    int(done[-1]) if done else None, stopped)
+
+    def completeness(self, n: int) -> list[str]:
+        """Warnings about a recording that may not be whole (README "Interface extensions")."""
+        out = []
+        if self.stopped:
+            out.append(f"the acquisition was stopped early ('# {self.stopped}')")
+        if self.complete is None:
+            out.append("no '# complete: N samples' line at the end: the recording may have been cut off "
+                       "(process killed, disk full) or written by another tool")
+        elif self.complete != n:
+            out.append(f"'# complete: {self.complete} samples' but {n} rows were read")
+        return out
 
     def values(self, key: str) -> list[str]:
         """Every value recorded under ``key``, without a trailing parenthesised note."""
@@ -124,6 +143,8 @@ class Session:
     source: str = "session"
     comments: list[str] = field(default_factory=list)
     line_numbers: list[int] | None = None   #: file line of each row (read_session), for messages
+    #: what the reader tolerated but the user should hear (a trailing partial row skipped)
+    warnings: list[str] = field(default_factory=list)
     #: index of the acquisition each row came from (:func:`combine_sessions`); ``None``: one acquisition.
     #: Each acquisition gets its own gimbal rest offsets (the coast differs between runs of the rig).
     group: np.ndarray | None = None
@@ -205,11 +226,13 @@ def write_session(session: Session, path: str | Path, comments: list[str] | None
         data.append(session.t_s)
     with open(path, "w", newline="") as f:
         for c in comments or session.comments:
-            f.write(f"# {c}\n")
+            if not c.startswith(COMPLETE_KEY):
+                f.write(f"# {c}\n")
         w = csv.writer(f)
         w.writerow(cols)
         for row in zip(*data):
             w.writerow([f"{x:.6f}" for x in row])
+        f.write(f"# {COMPLETE_KEY} {session.n} samples\n")
 
 
 def _suggest(name: str) -> str:
@@ -221,7 +244,8 @@ def read_session(path: str | Path) -> Session:
     """Read and validate a session CSV; raise :class:`BadInput` naming the row/column at fault."""
     path = Path(path)
     src = str(path)
-    comments, rows = split_rows(read_text(path, "session CSV"))
+    text = read_text(path, "session CSV")
+    comments, rows = split_rows(text)
     if not rows:
         raise BadInput("empty file: expected a header row with psi_deg, theta_deg, phi_deg and one row per sample", file=src)
 
@@ -244,6 +268,20 @@ def read_session(path: str | Path) -> Session:
         raise BadInput(f"position columns need all of px_mm, py_mm, pz_mm; missing {', '.join(missing)}", file=src, where=f"line {header_line}")
 
     body = rows[1:]
+    warnings = []
+    text_lines = text.splitlines()
+    if body and not text.endswith(("\n", "\r")) and body[-1][0] == len(text_lines):
+        last_no, last = body[-1]
+        try:
+            if len(last) != len(header):
+                raise BadInput("short")
+            for c in last:
+                if c.strip():
+                    float(c)
+        except (BadInput, ValueError):
+            body = body[:-1]                  # cut off mid-row (a crash or a full disk): the rows before are whole
+            warnings.append(f"line {last_no}: skipped a partial last row ({','.join(last)!r}; the recording was "
+                            "cut off mid-row)")
     if not body:
         raise BadInput("no samples after the header", file=src)
     idx = {h: i for i, h in enumerate(header)}
@@ -287,4 +325,4 @@ def read_session(path: str | Path) -> Session:
     t = np.array(values["t_s"], float) if "t_s" in header else None
     return Session(np.array(values["psi_deg"], float), np.array(values["theta_deg"], float),
                    np.array(values["phi_deg"], float), heel, t, source=src, comments=comments,
-                   line_numbers=[ln for ln, _ in body])
+                   line_numbers=[ln for ln, _ in body], warnings=warnings)
