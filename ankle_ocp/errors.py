@@ -56,3 +56,8 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
         self.name = name
         self.exit_code = 143 if name == "SIGTERM" else 3
+
+
+class Implausible(SolverFailure):
+    """The data parse but cannot be right (encoder counts for degrees, swapped columns): exit code 3,
+    naming the likely cause."""

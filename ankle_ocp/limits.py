@@ -12,8 +12,9 @@ field                       default               meaning
 ``control_rate_hz``         ``100``               rate of the plan's samples and the control loop
 ==========================  ====================  =====================================
 
-Every value is validated on load: a non-positive (or non-numeric, wrongly shaped, unknown) field
-raises :class:`~ankle_ocp.errors.BadInput` naming the file and the field.
+Every value is validated on load: a non-positive (or non-numeric, wrongly shaped, unknown) field,
+or one beyond what is physical (:data:`PHYSICAL`: 120 °/s, 2000 °/s², 50000 °/s³; a range within
+±60°; 10 to 500 Hz), raises :class:`~ankle_ocp.errors.BadInput` naming the file and the field.
 """
 from __future__ import annotations
 
@@ -28,6 +29,12 @@ import numpy as np
 from ankle_ocp.errors import BadInput
 
 GIMBALS = ("outer", "inner")
+#: what is physical for a gimbal of an ankle rig (RigLimits.validate refuses anything beyond):
+#: field → (exclusive lower bound, inclusive upper bound)
+PHYSICAL = {"max_velocity_dps": (0.0, 120.0), "max_acceleration_dps2": (0.0, 2000.0),
+            "max_jerk_dps3": (0.0, 50000.0)}
+MAX_RANGE_DEG = 60.0                  #: no ankle (and no gimbal of the rig) goes further from neutral
+CONTROL_RATE_HZ = (10.0, 500.0)       #: the firmware's control loop cannot run outside this
 _FIELDS = ("max_velocity_dps", "max_acceleration_dps2", "max_jerk_dps3", "range_deg", "control_rate_hz")
 
 
@@ -95,6 +102,9 @@ class RigLimits:
                 if x <= 0:
                     raise BadInput(f"must be positive, got {x:g} ({GIMBALS[i]} gimbal)", file=source,
                                    where=f"gimbal.{name}[{i}]")
+                if x > PHYSICAL[name][1]:
+                    raise BadInput(f"{x:g} is beyond what a gimbal of an ankle rig can do (at most "
+                                   f"{PHYSICAL[name][1]:g}; {GIMBALS[i]} gimbal)", file=source, where=f"gimbal.{name}[{i}]")
             setattr(self, name, pair)
         rng = self.range_deg
         if not isinstance(rng, (list, tuple)) or len(rng) != 2:
@@ -108,6 +118,9 @@ class RigLimits:
                                where=f"gimbal.range_deg[{i}]")
             if hi - lo <= 0:
                 raise BadInput("range width must be positive", file=source, where=f"gimbal.range_deg[{i}]")
+            if max(-lo, hi) > MAX_RANGE_DEG:
+                raise BadInput(f"[{lo:g}, {hi:g}] deg goes beyond ±{MAX_RANGE_DEG:g} deg, further than any ankle "
+                               "or gimbal moves (radians? counts?)", file=source, where=f"gimbal.range_deg[{i}]")
             out.append((lo, hi))
         self.range_deg = (out[0], out[1])
         rate = self.control_rate_hz
@@ -115,6 +128,9 @@ class RigLimits:
             raise BadInput(f"expected a number, got {rate!r}", file=source, where="gimbal.control_rate_hz")
         if rate <= 0:
             raise BadInput(f"must be positive, got {rate:g}", file=source, where="gimbal.control_rate_hz")
+        if not CONTROL_RATE_HZ[0] <= rate <= CONTROL_RATE_HZ[1]:
+            raise BadInput(f"{rate:g} Hz: expected {CONTROL_RATE_HZ[0]:g} to {CONTROL_RATE_HZ[1]:g} Hz (the "
+                           "firmware's control loop)", file=source, where="gimbal.control_rate_hz")
         self.control_rate_hz = float(rate)
         return self
 
@@ -142,7 +158,7 @@ class RigLimits:
             return cls()
         path = Path(path)
         try:
-            data = tomllib.loads(path.read_text())
+            data = tomllib.loads(path.read_bytes().decode("utf-8"))
         except FileNotFoundError:
             raise BadInput("no such file", file=str(path)) from None
         except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:

@@ -12,6 +12,9 @@ points of that kind (dfpf: ``df_deg``, ``pf_deg``; inev: ``inv_deg``, ``ev_deg``
 all four), ``reps`` (integer > 0), ``max_speed_dps`` (> 0, cap on each joint's angular speed),
 ``hold_s`` (≥ 0, default 0), ``period_s`` (> 0, optional: paced mode, the time of one repetition).
 End points are magnitudes in degrees (≥ 0, and not both zero; > 0 for circumduction), ≤ the ROM.
+Everything must also be physical for a therapy session: ROM ≤ 90°, ``reps`` ≤ 1000, times ≤ 600 s,
+``max_speed_dps`` 0.5 to 200, and the whole protocol at most 2 h (estimated before anything is
+planned, so a typo cannot make a plan that fills the memory).
 """
 from __future__ import annotations
 
@@ -34,6 +37,12 @@ COMMON_KEYS = ("kind", "reps", "max_speed_dps", "hold_s", "period_s")
 ROM_KEYS = ("df", "pf", "inv", "ev")
 TOP_KEYS = ("rest_s", "rom_deg", "exercise")
 DEFAULT_REST_S = 5.0
+#: what is physical for a therapy session (beyond: a typo, refused before anything is planned)
+MAX_REPS = 1000
+MAX_TIME_S = 600.0            #: rest_s, hold_s, period_s
+SPEED_DPS = (0.5, 200.0)      #: max_speed_dps
+MAX_ROM_DEG = 90.0            #: no ankle goes further
+MAX_SESSION_S = 2 * 3600.0    #: the whole protocol (estimated before planning; the plan's size follows)
 DEFAULT_PROTOCOL = Path(__file__).with_name("default_protocol.toml")
 
 
@@ -73,7 +82,7 @@ class Protocol:
         path = DEFAULT_PROTOCOL if path is None else Path(path)
         src = str(path)
         try:
-            data = tomllib.loads(path.read_text())
+            data = tomllib.loads(path.read_bytes().decode("utf-8"))
         except FileNotFoundError:
             raise BadInput("no such file", file=src) from None
         except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
@@ -87,7 +96,8 @@ class Protocol:
         def bad(where: str, msg: str) -> BadInput:
             return BadInput(msg, file=source, where=where)
 
-        def number(obj: dict, key: str, where: str, *, positive: bool = False) -> float:
+        def number(obj: dict, key: str, where: str, *, positive: bool = False, lo: float | None = None,
+                   hi: float | None = None, unit: str = "") -> float:
             if key not in obj:
                 raise bad(where, "missing (required)")
             v = obj[key]
@@ -97,6 +107,9 @@ class Protocol:
                 raise bad(where, f"must be positive, got {v:g}")
             if not positive and v < 0:
                 raise bad(where, f"must not be negative, got {v:g}")
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                rng = f"{lo:g} to {hi:g}" if lo is not None else f"at most {hi:g}"
+                raise bad(where, f"{v:g}{unit} is not physical for a therapy session (expected {rng}{unit})")
             return float(v)
 
         if not isinstance(d, dict):
@@ -104,14 +117,14 @@ class Protocol:
         for k in d:
             if k not in TOP_KEYS:
                 raise bad(k, f"unknown key (valid: {', '.join(TOP_KEYS)})")
-        rest_s = number(d, "rest_s", "rest_s") if "rest_s" in d else DEFAULT_REST_S
+        rest_s = number(d, "rest_s", "rest_s", hi=MAX_TIME_S, unit=" s") if "rest_s" in d else DEFAULT_REST_S
         rom_d = d.get("rom_deg")
         if not isinstance(rom_d, dict):
             raise bad("rom_deg", "missing [rom_deg] table (df, pf, inv, ev)" if rom_d is None else "expected a table")
         for k in rom_d:
             if k not in ROM_KEYS:
                 raise bad(f"rom_deg.{k}", f"unknown key (valid: {', '.join(ROM_KEYS)})")
-        rom = Rom(*(number(rom_d, k, f"rom_deg.{k}", positive=True) for k in ROM_KEYS))
+        rom = Rom(*(number(rom_d, k, f"rom_deg.{k}", positive=True, hi=MAX_ROM_DEG, unit=" deg") for k in ROM_KEYS))
         exs = d.get("exercise")
         if exs is None or (isinstance(exs, list) and not exs):
             raise bad("exercise", "the protocol has no exercises (add at least one [[exercise]] table)")
@@ -136,9 +149,13 @@ class Protocol:
                 raise bad(f"{p}.reps", f"expected a whole number, got {reps!r}")
             if reps <= 0:
                 raise bad(f"{p}.reps", f"must be positive, got {reps}")
-            speed = number(e, "max_speed_dps", f"{p}.max_speed_dps", positive=True)
-            hold = number(e, "hold_s", f"{p}.hold_s") if "hold_s" in e else 0.0
-            period = number(e, "period_s", f"{p}.period_s", positive=True) if "period_s" in e else None
+            if reps > MAX_REPS:
+                raise bad(f"{p}.reps", f"{reps} is not physical for a therapy session (expected 1 to {MAX_REPS})")
+            speed = number(e, "max_speed_dps", f"{p}.max_speed_dps", positive=True, lo=SPEED_DPS[0], hi=SPEED_DPS[1],
+                           unit=" deg/s")
+            hold = number(e, "hold_s", f"{p}.hold_s", hi=MAX_TIME_S, unit=" s") if "hold_s" in e else 0.0
+            period = (number(e, "period_s", f"{p}.period_s", positive=True, hi=MAX_TIME_S, unit=" s")
+                      if "period_s" in e else None)
             ends: dict[str, float] = {}
             for k in END_KEYS[kind]:
                 v = number(e, k, f"{p}.{k}", positive=(kind == "circumduction"))
@@ -151,4 +168,13 @@ class Protocol:
                 raise bad(f"{p}.{END_KEYS[kind][0]}", "the end points are both zero: nothing to move")
             exercises.append(Exercise(kind=kind, index=i, reps=reps, max_speed_dps=speed, hold_s=hold,
                                       period_s=period, **ends))
+        total = rest_s * (len(exercises) - 1)
+        for ex in exercises:
+            travel = 2.0 * (ex.df_deg + ex.pf_deg + ex.inv_deg + ex.ev_deg)   # one rep goes out and back, at least
+            per_rep = max(ex.period_s or 0.0, travel / ex.max_speed_dps) + 2.0 * ex.hold_s
+            total += ex.reps * per_rep
+            if total > MAX_SESSION_S:
+                raise bad(f"{ex.field}.reps", f"the protocol would take at least {total / 60:.0f} min by here "
+                                              f"({ex.reps} reps of at least {per_rep:.1f} s); at most "
+                                              f"{MAX_SESSION_S / 60:.0f} min are planned in one session")
         return cls(rest_s=rest_s, rom=rom, exercises=tuple(exercises), source=source)

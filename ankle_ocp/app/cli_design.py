@@ -15,6 +15,10 @@ from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
+
+#: smallest ROM (each direction) an excitation design can work in: at 3 deg the poses leave the
+#: axes undetermined (the predicted variance is not even positive), at 5 deg the design succeeds
+MIN_DESIGN_ROM_DEG = 5.0
 from identification.design import (MIN_SPACING_DEG, PATH_ROM_TOL_DEG, SETTLE_S, design, population_rom_excess,
                                    rom_excess_deg)
 from identification.fisher import DEFAULT_PRIOR, crb
@@ -83,6 +87,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     rom = Rom.parse(args.rom)
+    small = [(n, v) for n, v in zip(("DF", "PF", "INV", "EV"), (rom.df, rom.pf, rom.inv, rom.ev)) if v < MIN_DESIGN_ROM_DEG]
+    if small:
+        raise BadInput(f"{small[0][0]} = {small[0][1]:g} deg: poses inside so small a ROM cannot determine the axes "
+                       f"(at least {MIN_DESIGN_ROM_DEG:g} deg each)", where="--rom")
     if not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise BadInput(f"expected a positive duration in seconds, got {args.duration_s:g}", where="--duration-s")
     if not (math.isfinite(args.first_s) and args.first_s > 0):
@@ -121,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
                  f"s*delta_g (delta_g unknown per gimbal, marginalised) + spread {spread:.3g} counts; platform "
                  "step/sqrt(12)" if rest == "edge-outward" else
                  "measurement model: rest_model=uniform: every reading uniform within its count (step/sqrt(12))")
-    out = output_path(args.out, args.force, default_name="pattern.csv")
+    out = output_path(args.out, args.force, default_name="pattern.csv", kind="pattern")
     kw = dict(encoders=enc, prior_kind=kind, settle_s=settle, min_spacing_deg=spacing, refine=not args.no_refine,
               rom_on=args.rom_on)
     if model is not None:

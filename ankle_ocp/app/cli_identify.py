@@ -6,7 +6,8 @@ import sys
 
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
 from ankle_ocp.encoders import EncoderModel
-from ankle_ocp.errors import BadInput
+from ankle_ocp.anatomy import clinical_angles
+from ankle_ocp.errors import BadInput, Implausible
 from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
 from ankle_ocp.model import record_metadata
 from identification.continuous import identify_session
@@ -51,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--patient-id", default=None, help="pseudonymous patient id stored in the model (no names)")
     p.add_argument("--rig-id", default=None, help="id of the rig the session was recorded on (default: from the session comments, else 'unknown')")
     p.add_argument("--force", action="store_true", help="overwrite an existing model file")
+    p.add_argument("--accept-implausible", action="store_true",
+                   help="write the model even when the misfit or the anatomy says the data cannot be right "
+                        "(default: refuse, exit 3)")
     p.set_defaults(func=run)
 
 
@@ -70,8 +74,40 @@ def _check_whole(session, name: str) -> None:
         print(f"ankle-ocp identify: warning: {name}: {w}", file=sys.stderr)
 
 
+#: chi2/dof above which the data cannot be degrees of this model (good sessions: about 1; heavy
+#: backlash or unmodelled noise: up to about 60)
+MISFIT_REFUSE = 100.0
+#: chi2/dof above which an anatomy far outside the literature means mislabelled columns
+MISFIT_SUSPECT = 10.0
+#: "far outside the literature": beyond its observed range by this many of its sd
+FAR_SD = 2.0
+
+
+def _check_plausible(result, name: str, accept: bool) -> None:
+    """Refuse (exit 3, naming the likely cause) a fit the data cannot be right for; warn loudly
+    about an anatomy far outside the literature."""
+    m = result.model
+    ratio = float((m.extra.get("fit") or {}).get("residual_variance_ratio", 1.0))
+    far = [a for a in clinical_angles(m.ttj_axis(), m.stj_axis())
+           if a.value_deg > a.high_deg + FAR_SD * a.sd_deg or a.value_deg < a.low_deg - FAR_SD * a.sd_deg]
+    far_txt = "; ".join(f"{a.name} {a.value_deg:.1f} deg (literature {a.low_deg:g} to {a.high_deg:g})" for a in far)
+    why = None
+    if ratio > MISFIT_REFUSE:
+        why = (f"the model misfits the data {ratio:.0f}-fold (chi2/dof = {ratio:.0f}, about 1 expected): the angles "
+               "are likely not degrees (raw encoder counts?) or the columns are mislabelled")
+    elif ratio > MISFIT_SUSPECT and far:
+        why = (f"chi2/dof = {ratio:.1f} (about 1 expected) and an anatomy far outside the literature ({far_txt}): "
+               "the columns psi_deg, theta_deg, phi_deg are likely swapped or mislabelled")
+    if why and not accept:
+        raise Implausible(f"{name}: {why}; no model written (--accept-implausible writes it anyway)")
+    if far:
+        print(f"ankle-ocp identify: WARNING: {name}: anatomy far outside the literature: {far_txt}; check the "
+              "session's column labels, the foot side (--side) and the rig", file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
-    out = output_path(args.out, args.force, default_name="model.json")
+    out = output_path(args.out, args.force, default_name="model.json", kind="model JSON",
+                      inputs=args.session)
     names = [str(f) for f in args.session]
     sessions = [read_session(f) for f in args.session]
     for s, name in zip(sessions, names):
@@ -109,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
                           heel_sigma_mm=args.heel_sigma_mm)
+    _check_plausible(result, args.session, args.accept_implausible)
     result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
     result.model.save(out)
     print(summary(result, session.source))

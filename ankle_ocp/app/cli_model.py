@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     model = PatientModel.load(args.model)
-    out = output_path(args.out, args.force, default_name="model.urdf")
+    out = output_path(args.out, args.force, default_name="model.urdf", kind="URDF", inputs=[args.model])
     out.write_text(to_urdf(model))
     print(f"wrote {out}")
     return 0

@@ -26,6 +26,19 @@ from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_patt
 from hil.continuous import acquire_continuous, fill_sweep
 from hil.executor import run_plan
 
+#: a larger tracking limit would switch the check off in effect (the servo is far off its command)
+MAX_TRACKING_LIMIT_DEG = 10.0
+
+
+def tracking_limit(value: str) -> float:
+    """argparse type of --tracking-limit-deg: 0 < limit <= MAX_TRACKING_LIMIT_DEG."""
+    v = positive(value)
+    if v > MAX_TRACKING_LIMIT_DEG:
+        raise argparse.ArgumentTypeError(f"{v:g} deg would switch the tracking check off; expected at most "
+                                         f"{MAX_TRACKING_LIMIT_DEG:g} deg")
+    return v
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", required=True, metavar="sim|emulator|SERIAL_PORT",
                    help="sim: in-process digital twin; emulator: the real firmware on an emulated "
@@ -62,8 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--side", choices=("right", "left"), default=None,
                    help="the foot now in the rig: warns when the model was identified for the other one")
     p.add_argument("--rig-id", default=None, help="id of this rig: warns when the model was identified on another")
-    p.add_argument("--tracking-limit-deg", type=positive, default=3.0,
-                   help="stop when the tracking error exceeds this (deg, default 3)")
+    p.add_argument("--tracking-limit-deg", type=tracking_limit, default=3.0,
+                   help=f"stop when the tracking error exceeds this (deg, default 3, at most {MAX_TRACKING_LIMIT_DEG:g})")
     _common(p)
     p.set_defaults(func=run_cmd)
 
@@ -143,7 +156,8 @@ def run_cmd(args: argparse.Namespace) -> int:
     limits = RigLimits.load(args.rig_config)
     plan_path = Path(args.plan)
     plan = read_plan(plan_path, limits)
-    log_path = output_path(args.log, args.force, "--log", default_name="run_log.csv")
+    log_path = output_path(args.log, args.force, "--log", default_name="run_log.csv", kind="run log",
+                           inputs=[args.plan] + ([args.model] if args.model else []))
     if log_path.resolve() == plan_path.resolve():
         raise BadInput("the log would overwrite the plan", file=str(log_path), where="--log")
     model, model_src = _find_model(plan_path, args.model)
@@ -176,7 +190,8 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     pattern = check_pattern(parse_pattern(args.pattern), limits)
     if args.continuous and args.duration_s is not None:
         fill_sweep(pattern, limits, args.duration_s)        # refuse a budget too short before anything moves
-    out = output_path(args.out, args.force, default_name="session.csv")
+    out = output_path(args.out, args.force, default_name="session.csv", kind="session",
+                      inputs=[args.pattern] if args.pattern.lower().endswith(".csv") else [])
     comments = []
     if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"

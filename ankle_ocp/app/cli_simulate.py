@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     axes = parse_axes(args.axes)
-    out = output_path(args.out, args.force, default_name="session.csv")
+    out = output_path(args.out, args.force, default_name="session.csv", kind="session")
     pattern = parse_pattern(args.pattern)
     kw = dict(noise_deg=args.noise_deg, backlash_deg=args.backlash_deg, heel_noise_mm=args.heel_noise_mm)
     enc = EncoderModel.paper(**kw) if args.encoders == "paper" else EncoderModel(None, None, **kw)

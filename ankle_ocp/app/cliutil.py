@@ -33,8 +33,46 @@ def parse_axes(text: str, option: str = "--axes") -> tuple[float, float, float, 
     return tuple(vals)  # type: ignore[return-value]
 
 
-def output_path(path: str | Path, force: bool, option: str = "--out", default_name: str | None = None) -> Path:
+#: file kinds the overwrite guard recognises (:func:`file_kind`); recorded data is never replaced
+RECORDED = ("session", "run log")
+
+
+def file_kind(path: Path) -> str | None:
+    """What an existing file is, from its first bytes: session, run log, plan, pattern, model JSON,
+    URDF, HTML report; ``None`` if none of these."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(65536).decode("utf-8-sig", errors="replace")
+    except OSError:
+        return None
+    s = head.lstrip()
+    if s.startswith("{"):
+        return "model JSON" if '"ttj"' in head or '"schema"' in head else "JSON file"
+    low = s[:2000].lower()
+    if "<robot" in low:
+        return "URDF"
+    if low.startswith(("<!doctype html", "<html")):
+        return "HTML report"
+    line = next((ln for ln in s.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
+    cols = {c.strip() for c in line.split(",")}
+    if "psi_cmd_deg" in cols:
+        return "run log"
+    if {"alpha_deg", "segment"} <= cols:
+        return "plan"
+    if {"psi_deg", "theta_deg", "phi_deg"} <= cols:
+        return "session"
+    if {"psi_deg", "theta_deg"} <= cols:
+        return "pattern"
+    return None
+
+
+def output_path(path: str | Path, force: bool, option: str = "--out", default_name: str | None = None, *,
+                kind: str | None = None, inputs=()) -> Path:
     """Refuse to overwrite an existing file unless ``--force``: recorded data is never lost.
+
+    Even with ``--force`` an output never replaces an input of the same command (``inputs``), nor a
+    file of another kind than ``kind`` (a recorded session or run log above all): ``--force``
+    replaces only an earlier output of the same kind.
 
     With ``default_name``, a folder (an existing directory, or a path ending in ``/``) means "the
     session folder": the stage's standard file name inside it (``session.csv``, ``model.json``,
@@ -44,10 +82,24 @@ def output_path(path: str | Path, force: bool, option: str = "--out", default_na
     if default_name and (p.is_dir() or str(path).endswith(("/", "\\"))):
         p.mkdir(parents=True, exist_ok=True)
         p = p / default_name
+    for src in inputs:
+        try:
+            same = Path(src).exists() and p.exists() and p.samefile(src)
+        except OSError:
+            same = False
+        if same:
+            raise BadInput(f"is an input of this command ({src}); the output must go to another file",
+                           file=str(p), where=option)
     if p.exists() and not force:
         raise BadInput("already exists; pass --force to overwrite it", file=str(p), where=option)
     if p.exists() and p.is_dir():
         raise BadInput("is a directory, expected a file name", file=str(p), where=option)
+    if p.exists() and kind is not None:
+        found = file_kind(p)
+        if found is not None and found != kind:
+            what = "recorded data, never replaced" if found in RECORDED else f"not a {kind}"
+            raise BadInput(f"is a {found} ({what}): --force replaces only an earlier {kind}; choose another name",
+                           file=str(p), where=option)
     if not p.parent.exists():
         p.parent.mkdir(parents=True, exist_ok=True)
     return p

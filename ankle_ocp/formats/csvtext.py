@@ -24,13 +24,30 @@ def read_text(path: str | Path, what: str) -> str:
     """The file's text (UTF-8, a BOM tolerated); :class:`BadInput` naming the file otherwise."""
     src = str(path)
     try:
-        return Path(path).read_bytes().decode("utf-8-sig")
+        data = Path(path).read_bytes()
     except FileNotFoundError:
         raise BadInput("no such file", file=src) from None
-    except (IsADirectoryError, PermissionError) as exc:
-        raise BadInput(f"cannot read {what} ({exc.__class__.__name__})", file=src) from None
-    except UnicodeDecodeError:
-        raise BadInput(f"not a text file (cannot decode as UTF-8): expected a {what}", file=src) from None
+    except IsADirectoryError:
+        raise BadInput(f"is a directory, expected a {what} file", file=src) from None
+    except OSError as exc:
+        raise BadInput(f"cannot read {what} ({exc.strerror or exc.__class__.__name__})", file=src) from None
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        raise BadInput(f"UTF-16 text: expected a {what} in UTF-8 (save it as 'CSV UTF-8')", file=src)
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise BadInput(f"not UTF-8 text (byte 0x{data[exc.start]:02x} cannot be decoded; Latin-1 or a binary file?): "
+                       f"expected a {what} in UTF-8", file=src, where=f"line {line}") from None
+
+
+def check_separator(header: list[str], file: str, where: str) -> None:
+    """A header separated by ``;`` or tabs (a spreadsheet's export in some locales) is bad input saying so."""
+    if len(header) == 1:
+        for sep, name in ((";", "';'"), ("\t", "tabs")):
+            if sep in header[0]:
+                raise BadInput(f"the columns are separated by {name}, not commas (a spreadsheet export?): save it as "
+                               "CSV with ',' separators and '.' decimals", file=file, where=where)
 
 
 def number_cell(cell: str, file: str, where: str) -> float:
@@ -53,6 +70,7 @@ def header_row(rows: list[tuple[int, list[str]]], required, file: str, what: str
     if not rows:
         raise BadInput(f"empty {what} (expected a header row with {expected})", file=file)
     hline, header = rows[0][0], [h.strip() for h in rows[0][1]]
+    check_separator(header, file, f"{row_word} {hline}")
     missing = [c for c in required if c not in header]
     if missing:
         raise BadInput(f"missing column {missing[0]!r} (expected {'at least ' if at_least else ''}{expected})",

@@ -14,8 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.csvtext import check_separator, read_text, split_rows
 
 MAX_PATTERN_AMP_DEG = 35.0
+MAX_PATTERN_POSES = 40000     #: grid:AMP:200 (the largest grid) has 40000
 
 
 def _serpentine(psis: np.ndarray, thetas: np.ndarray) -> np.ndarray:
@@ -74,27 +76,30 @@ def write_pattern_csv(path: str | Path, poses_deg: np.ndarray, arrival_s: np.nda
 
 
 def read_pattern_csv(path: Path) -> np.ndarray:
-    if not path.exists():
-        raise BadInput("no such file", file=str(path))
+    """``psi_deg, theta_deg`` rows (degrees) of a pattern CSV; :class:`BadInput` naming the file and
+    the row otherwise (also for a directory, UTF-16 or Latin-1 text, ``;`` separators)."""
+    src = str(path)
+    _, lines = split_rows(read_text(path, "pattern CSV"))
+    if not lines:
+        raise BadInput("empty pattern file (expected a header row with psi_deg, theta_deg)", file=src)
+    hline, header = lines[0][0], [h.strip() for h in lines[0][1]]
+    check_separator(header, src, f"row {hline}")
+    for c in ("psi_deg", "theta_deg"):
+        if c not in header:
+            raise BadInput(f"missing column {c!r} (the header has {', '.join(header) or 'nothing'})", file=src,
+                           where="header")
+    ip, it = header.index("psi_deg"), header.index("theta_deg")
     rows = []
-    with open(path, newline="") as f:
-        reader = csv.reader(line for line in f if line.strip() and not line.lstrip().startswith("#"))
-        header = next(reader, None)
-        if header is None:
-            raise BadInput("empty pattern file", file=str(path))
-        header = [h.strip() for h in header]
-        for c in ("psi_deg", "theta_deg"):
-            if c not in header:
-                raise BadInput(f"missing column {c!r}", file=str(path), where="header")
-        ip, it = header.index("psi_deg"), header.index("theta_deg")
-        for k, r in enumerate(reader, start=2):
-            try:
-                p, t = float(r[ip]), float(r[it])
-            except (ValueError, IndexError):
-                raise BadInput("expected numbers in psi_deg and theta_deg", file=str(path), where=f"row {k}") from None
-            if not (np.isfinite(p) and np.isfinite(t)) or max(abs(p), abs(t)) > MAX_PATTERN_AMP_DEG:
-                raise BadInput(f"pose ({p:g}, {t:g}) deg outside ±{MAX_PATTERN_AMP_DEG:g} deg", file=str(path), where=f"row {k}")
-            rows.append((p, t))
+    for k, r in lines[1:]:
+        try:
+            p, t = float(r[ip]), float(r[it])
+        except (ValueError, IndexError):
+            raise BadInput("expected numbers in psi_deg and theta_deg", file=src, where=f"row {k}") from None
+        if not (np.isfinite(p) and np.isfinite(t)) or max(abs(p), abs(t)) > MAX_PATTERN_AMP_DEG:
+            raise BadInput(f"pose ({p:g}, {t:g}) deg outside ±{MAX_PATTERN_AMP_DEG:g} deg", file=src, where=f"row {k}")
+        rows.append((p, t))
     if not rows:
-        raise BadInput("no poses in pattern file", file=str(path))
+        raise BadInput("no poses in pattern file", file=src)
+    if len(rows) > MAX_PATTERN_POSES:
+        raise BadInput(f"{len(rows)} poses: at most {MAX_PATTERN_POSES} are acquired in one session", file=src)
     return np.array(rows, float)

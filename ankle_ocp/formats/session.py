@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import COMPLETE_KEY, number_cell, parse_comments, read_text, split_rows
+from ankle_ocp.formats.csvtext import COMPLETE_KEY, check_separator, number_cell, parse_comments, read_text, split_rows
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
 POSITION = ("px_mm", "py_mm", "pz_mm")
@@ -251,6 +251,7 @@ def read_session(path: str | Path) -> Session:
 
     header_line, header = rows[0]
     header = [h.strip() for h in header]
+    check_separator(header, src, f"line {header_line}")
     seen: set[str] = set()
     for h in header:
         if h in seen:
