@@ -62,16 +62,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 MIN_SAMPLES = 4
 
 
-def _check_whole(session, name: str) -> None:
-    """Warn (stderr) about a session that may not be whole; refuse one that was cut off with fewer
-    samples than identification needs (exit 2, naming the count)."""
+def _check_whole(session, name: str) -> list[str]:
+    """Warnings about a session that may not be whole (printed once the model is written, so that a
+    refusal stays one line); refuse one that was cut off with fewer samples than identification
+    needs (exit 2, naming the count)."""
     warns = session.warnings + session.header.completeness(session.n)
     cut = session.header.stopped is not None or session.header.complete is None
     if cut and session.n < MIN_SAMPLES and any(c.startswith("acquired by") for c in session.comments):
         raise BadInput(f"only {session.n} sample(s) recorded before the acquisition was cut off; at least "
                        f"{MIN_SAMPLES} are needed (16 or more advisable): acquire the session again", file=name)
-    for w in warns:
-        print(f"ankle-ocp identify: warning: {name}: {w}", file=sys.stderr)
+    return [f"ankle-ocp identify: warning: {name}: {w}" for w in warns]
 
 
 #: chi2/dof above which the data cannot be degrees of this model (good sessions: about 1; heavy
@@ -83,7 +83,7 @@ MISFIT_SUSPECT = 10.0
 FAR_SD = 2.0
 
 
-def _check_plausible(result, name: str, accept: bool) -> None:
+def _check_plausible(result, name: str, accept: bool) -> list[str]:
     """Refuse (exit 3, naming the likely cause) a fit the data cannot be right for; warn loudly
     about an anatomy far outside the literature."""
     m = result.model
@@ -101,8 +101,9 @@ def _check_plausible(result, name: str, accept: bool) -> None:
     if why and not accept:
         raise Implausible(f"{name}: {why}; no model written (--accept-implausible writes it anyway)")
     if far:
-        print(f"ankle-ocp identify: WARNING: {name}: anatomy far outside the literature: {far_txt}; check the "
-              "session's column labels, the foot side (--side) and the rig", file=sys.stderr)
+        return [f"ankle-ocp identify: WARNING: {name}: anatomy far outside the literature: {far_txt}; check the "
+                "session's column labels, the foot side (--side) and the rig"]
+    return []
 
 
 def run(args: argparse.Namespace) -> int:
@@ -110,8 +111,7 @@ def run(args: argparse.Namespace) -> int:
                       inputs=args.session)
     names = [str(f) for f in args.session]
     sessions = [read_session(f) for f in args.session]
-    for s, name in zip(sessions, names):
-        _check_whole(s, name)
+    warnings = [w for s, name in zip(sessions, names) for w in _check_whole(s, name)]
     session = combine_sessions(sessions, names)
     args.session = " + ".join(names)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
@@ -145,9 +145,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
                           heel_sigma_mm=args.heel_sigma_mm)
-    _check_plausible(result, args.session, args.accept_implausible)
+    warnings += _check_plausible(result, args.session, args.accept_implausible)
     result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
     result.model.save(out)
+    for w in warnings:
+        print(w, file=sys.stderr)
     print(summary(result, session.source))
     print(f"wrote {out}")
     return 0

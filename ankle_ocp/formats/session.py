@@ -68,6 +68,8 @@ class SessionHeader:
     complete: int | None = None
     #: ``# stopped after ...`` (acquire stopped early), as written
     stopped: str | None = None
+    #: a comment says ankle-ocp wrote the file (acquire, simulate): it should end with ``# complete:``
+    ours: bool = False
 
     @classmethod
     def parse(cls, comments: list[str] | None) -> "SessionHeader":
@@ -89,14 +91,15 @@ class SessionHeader:
         done = _matches(r"^complete:\s*(\d+)\b", comments)
         stopped = next((c for c in comments if c.startswith("stopped")), None)
         return cls(fields, {k: tuple(v) for k, v in lines.items()}, rig_id, acquisition, rest, axes, side,
-                    int(done[-1]) if done else None, stopped)
+                    int(done[-1]) if done else None, stopped, any("ankle-ocp" in c for c in comments))
 
     def completeness(self, n: int) -> list[str]:
-        """Warnings about a recording that may not be whole (README "Interface extensions")."""
+        """Warnings about a recording that may not be whole (README "Interface extensions"): marked
+        stopped, or written by ankle-ocp (a comment says so) without its ``# complete:`` line."""
         out = []
         if self.stopped:
             out.append(f"the acquisition was stopped early ('# {self.stopped}')")
-        if self.complete is None:
+        if self.complete is None and (self.ours or self.stopped):
             out.append("no '# complete: N samples' line at the end: the recording may have been cut off "
                        "(process killed, disk full) or written by another tool")
         elif self.complete != n:
