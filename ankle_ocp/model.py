@@ -197,7 +197,18 @@ class PatientModel:
                 if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
                     raise BadInput(f"expected three finite numbers, got {v!r}", file=source, where=f"field positions.{key}")
                 vecs.append(tuple(float(x) for x in v))
-            positions = Positions(*vecs, d_mm=float(p.get("d_mm", 75.0)))
+            d_mm = p.get("d_mm", 75.0)
+            if isinstance(d_mm, bool) or not isinstance(d_mm, (int, float)) or not (math.isfinite(d_mm) and d_mm > 0):
+                raise BadInput(f"expected a positive number of mm, got {d_mm!r}", file=source, where="field positions.d_mm")
+            positions = Positions(*vecs, d_mm=float(d_mm))
+        for key, val in (("ttj.theta_z_deg", tz), ("stj.phi_z_deg", pz)):
+            if abs(val) > 90:
+                raise BadInput(f"{val:g} deg: the elevation of an axis lies in [-90, 90] deg", file=source, where=f"field {key}")
+        for key, obj in (("ttj", ttj), ("stj", stj)):
+            ci = obj.get("ci95_deg")
+            if ci is not None and (isinstance(ci, bool) or not isinstance(ci, (int, float)) or not math.isfinite(ci) or ci < 0):
+                raise BadInput(f"expected a number of degrees >= 0 or null, got {ci!r}", file=source,
+                               where=f"field {key}.ci95_deg")
         known = {"schema", "side", "ttj", "stj", "positions"}
         extra = {k: v for k, v in d.items() if k not in known}
         extra["ttj_extra"] = {k: v for k, v in ttj.items() if k not in ("theta_z_deg", "theta_y_deg", "axis", "ci95_deg")}
@@ -218,6 +229,8 @@ class PatientModel:
             raise BadInput(f"cannot read model file ({exc.__class__.__name__})", file=str(path)) from None
         try:
             data = json.loads(text)
+        except RecursionError:
+            raise BadInput("not a model JSON (nested too deeply)", file=str(path)) from None
         except json.JSONDecodeError as exc:
             raise BadInput(f"not valid JSON ({exc.msg})", file=str(path), where=f"line {exc.lineno}") from None
         return cls.from_dict(data, source=str(path))
