@@ -390,9 +390,15 @@ def soft_stop_rig(rig: Rig, clock, cmd, limits, dt: float, observe=None, last_tm
                     observe(p, th, None)
                 except _Stop:
                     pass
-        for _ in range(int(round(0.2 / dt))):    # hold at the stop while the servo settles
+        p, th = float(traj.pos[-1, 0]), float(traj.pos[-1, 1])
+        for _ in range(int(round(0.2 / dt))):    # hold at the stop while the servo settles (logged)
             clock.sleep(dt)
             rig.heartbeat()
+            if observe is not None:
+                try:
+                    observe(p, th, None)
+                except _Stop:
+                    pass
     except KeyboardInterrupt:
         rig.estop()
         raise

@@ -123,6 +123,25 @@ def test_disk_full_mid_acquisition_keeps_whole_samples(tmp_path, capsys, fast_ri
     assert len(err.strip().splitlines()) == 1
 
 
+def test_sigterm_mid_acquisition_keeps_the_samples_and_marks_them(tmp_path, capsys, fast_rig):
+    made, events = fast_rig
+    events.append((6.0, lambda r: os.kill(os.getpid(), signal.SIGTERM)))
+    out = tmp_path / "s.csv"
+    rc, _, err = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
+    assert rc == 143 and "SIGTERM" in one_line(err)
+    s = read_session(out)
+    assert 1 <= s.n < 16 and s.header.stopped and "SIGTERM" in s.header.stopped and s.header.complete == s.n
+    rig = made[0]
+    assert not rig.enabled and not rig.fault & FAULT_ESTOP
+    assert abs(rig.truth()["psi"]) < 0.6 and abs(rig.truth()["theta"]) < 0.6     # back at neutral
+
+
+def one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
 def test_acquire_marks_the_session_complete(tmp_path, capsys, fast_rig):
     out = tmp_path / "s.csv"
     rc, _, _ = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
@@ -147,3 +166,29 @@ def test_sigterm_to_a_run_subprocess(plan_files, tmp_path):  # noqa: F811
     assert len(err.strip().splitlines()) == 1 and "SIGTERM" in err and "Traceback" not in err
     assert "stopped: terminated by SIGTERM" in out
     _assert_soft_stop(log, None)
+
+
+def test_sigterm_mid_run_on_the_emulator(plan_files, tmp_path, capsys, emulator_built):  # noqa: F811
+    """The real firmware (simavr): SIGTERM 2.5 s into a run soft-stops it, no e-stop, exit 143."""
+    import threading
+
+    plan_path, _ = plan_files
+    log = tmp_path / "log.csv"
+    timer = threading.Timer(2.5, lambda: os.kill(os.getpid(), signal.SIGTERM))
+    started = {"t": None}
+
+    def arm(path=log):
+        while not (path.exists() and path.stat().st_size > 0):
+            time.sleep(0.02)
+        timer.start()
+
+    watcher = threading.Thread(target=arm, daemon=True)
+    watcher.start()
+    try:
+        rc, out, err = run_cli(["run", plan_path, "--rig", "emulator", "--log", log], capsys)
+    finally:
+        timer.cancel()
+    assert started["t"] is None
+    assert rc == 143 and "SIGTERM" in err and len(err.strip().splitlines()) == 1, err
+    lg, phase = _assert_soft_stop(log, None)
+    assert lg.comments[-1].startswith("complete:")
