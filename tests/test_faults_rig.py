@@ -150,16 +150,15 @@ def test_acquire_marks_the_session_complete(tmp_path, capsys, fast_rig):
 
 
 def test_sigterm_to_a_run_subprocess(plan_files, tmp_path):  # noqa: F811
-    """The real thing: a `run` process on the real-time twin gets SIGTERM two seconds in."""
+    """The real thing: a `run` process on the real-time twin gets SIGTERM 1.5 s into the plan."""
     plan_path, _ = plan_files
     log = tmp_path / "log.csv"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.Popen([sys.executable, "-m", "ankle_ocp", "run", str(plan_path), "--rig", "sim", "--log", str(log)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 60 and not (log.exists() and log.stat().st_size > 0):
+    while time.monotonic() - t0 < 60 and not (log.exists() and log.read_text().count(",plan,") >= 150):
         time.sleep(0.05)
-    time.sleep(2.0)
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 143, err
@@ -174,21 +173,21 @@ def test_sigterm_mid_run_on_the_emulator(plan_files, tmp_path, capsys, emulator_
 
     plan_path, _ = plan_files
     log = tmp_path / "log.csv"
-    timer = threading.Timer(2.5, lambda: os.kill(os.getpid(), signal.SIGTERM))
-    started = {"t": None}
+    stop = threading.Event()
 
-    def arm(path=log):
-        while not (path.exists() and path.stat().st_size > 0):
+    def arm(path=log):              # SIGTERM once 1.5 s of the plan have run (the gimbals are moving)
+        while not stop.is_set():
+            if path.exists() and path.read_text().count(",plan,") >= 150:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
             time.sleep(0.02)
-        timer.start()
 
     watcher = threading.Thread(target=arm, daemon=True)
     watcher.start()
     try:
         rc, out, err = run_cli(["run", plan_path, "--rig", "emulator", "--log", log], capsys)
     finally:
-        timer.cancel()
-    assert started["t"] is None
+        stop.set()
     assert rc == 143 and "SIGTERM" in err and len(err.strip().splitlines()) == 1, err
     lg, phase = _assert_soft_stop(log, None)
     assert lg.comments[-1].startswith("complete:")
