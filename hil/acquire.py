@@ -7,7 +7,8 @@ control rate, then wait until the encoders are steady (no count change on ψ, θ
 (ψ, θ, φ, t_s). Each sample is appended to the session CSV and flushed as soon as it is taken, so
 a fault or Ctrl-C loses nothing already recorded; the file starts with ``# rig_id: ...`` (what
 ``identify`` stores in the model) and other provenance comments. On a fault, a rig error or
-Ctrl-C: soft stop from the commanded state, motors off, a ``# stopped: ...`` comment, then
+Ctrl-C (and SIGTERM/SIGHUP, a full disk, any exception: :mod:`hil.faultstop`, which then also
+returns the rig to neutral): soft stop from the commanded state, motors off, a ``# stopped: ...`` comment, then
 :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130). At the end
 the rig goes back to neutral and the motors are disabled.
 

@@ -16,6 +16,9 @@ Sequence (any :class:`~hil.base.Rig`: sim, emulator, serial):
    current *commanded* state (:func:`ankle_ocp.moves.soft_stop`) — unless the firmware already
    cut the motors, then disable; raise :class:`RunAborted` (a RigError: exit 3) with the reason, or
    re-raise the KeyboardInterrupt (exit 130). A second Ctrl-C during the stop e-stops at once.
+   SIGTERM/SIGHUP, a full disk (the run log's :class:`~ankle_ocp.errors.RecordingFailed`) and any
+   other exception in the loop take the same soft stop (:mod:`hil.faultstop`), then the rig goes
+   back to neutral (the rig itself is fine) before the exception or RunAborted is raised.
 
 At the end: RMS and peak tracking error, and the off-axis error of the motion the encoders saw
 (:func:`ankle_ocp.formats.runlog.off_axis`) when a model is given. The summary is appended to the log as
