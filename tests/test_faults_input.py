@@ -11,6 +11,7 @@ from ankle_ocp.formats.pattern import read_pattern_csv
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
 from tests.conftest import run_cli
+from tests.test_run_sim import plan_files  # noqa: F401  (fixture)
 from trajectories.protocol import Protocol
 
 
@@ -174,7 +175,7 @@ def test_session_semicolons_named(tmp_path):
         read_session(p)
 
 
-def test_force_never_replaces_an_input_or_another_kind(session_text, tmp_path, capsys):
+def test_force_never_replaces_an_input_or_another_kind(session_text, plan_files, tmp_path, capsys):  # noqa: F811
     s = tmp_path / "s.csv"
     s.write_text(session_text)
     rc, _, err = run_cli(["identify", s, "--out", s, "--force"], capsys)
@@ -190,7 +191,9 @@ def test_force_never_replaces_an_input_or_another_kind(session_text, tmp_path, c
     assert rc == 2 and "model JSON" in one_line(err) and other.read_text() == model
     rc, _, err = run_cli(["simulate", "--axes", "10,79,42,22", "--out", tmp_path / "m.json", "--force"], capsys)
     assert rc == 2 and "model JSON" in one_line(err)
-    rc, _, err = run_cli(["run", tmp_path / "nope.csv", "--rig", "sim", "--log", s, "--force"], capsys)
-    assert rc == 2 and s.read_text() == session_text
+    rc, _, err = run_cli(["run", plan_files[0], "--rig", "sim", "--log", s, "--force"], capsys)
+    assert rc == 2 and "session (recorded data" in one_line(err) and s.read_text() == session_text
+    rc, _, err = run_cli(["run", plan_files[0], "--rig", "sim", "--log", plan_files[0], "--force"], capsys)
+    assert rc == 2 and "input" in one_line(err)
     rc, _, _ = run_cli(["identify", s, "--out", tmp_path / "m.json", "--force"], capsys)   # same kind: fine
     assert rc == 0
