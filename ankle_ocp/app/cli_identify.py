@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+import numpy as np
+
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.anatomy import clinical_angles
@@ -74,8 +76,10 @@ def _check_whole(session, name: str) -> list[str]:
     return [f"ankle-ocp identify: warning: {name}: {w}" for w in warns]
 
 
-#: chi2/dof above which the data cannot be degrees of this model (good sessions: about 1; heavy
-#: backlash or unmodelled noise: up to about 60)
+#: chi2/dof of the typical sample (chi2/dof scaled by median/mean squared residual, so that a few
+#: outliers do not count) above which the data cannot be degrees of this model. On the twin: a good
+#: session 0.4, 1 deg backlash 13, 0.3 deg undeclared noise 52; gimbals in counts 190, swapped
+#: column labels 14 to 38 (with an anatomy far outside the literature)
 MISFIT_REFUSE = 100.0
 #: chi2/dof above which an anatomy far outside the literature means mislabelled columns
 MISFIT_SUSPECT = 10.0
@@ -88,15 +92,21 @@ def _check_plausible(result, name: str, accept: bool) -> list[str]:
     about an anatomy far outside the literature."""
     m = result.model
     ratio = float((m.extra.get("fit") or {}).get("residual_variance_ratio", 1.0))
+    res = getattr(result, "rotation_residual_deg", None)
+    res = np.asarray(res if res is not None else [], float)
+    if res.size >= 4 and np.mean(res ** 2) > 0:
+        # the misfit of the typical sample, not of a few outliers (a robust loss handles those)
+        ratio *= float(np.median(res ** 2) / np.mean(res ** 2))
     far = [a for a in clinical_angles(m.ttj_axis(), m.stj_axis())
            if a.value_deg > a.high_deg + FAR_SD * a.sd_deg or a.value_deg < a.low_deg - FAR_SD * a.sd_deg]
     far_txt = "; ".join(f"{a.name} {a.value_deg:.1f} deg (literature {a.low_deg:g} to {a.high_deg:g})" for a in far)
     why = None
     if ratio > MISFIT_REFUSE:
-        why = (f"the model misfits the data {ratio:.0f}-fold (chi2/dof = {ratio:.0f}, about 1 expected): the angles "
+        why = (f"the model misfits every sample {ratio:.0f}-fold (chi2/dof of the typical sample {ratio:.0f}, about 1 "
+               "expected): the angles "
                "are likely not degrees (raw encoder counts?) or the columns are mislabelled")
     elif ratio > MISFIT_SUSPECT and far:
-        why = (f"chi2/dof = {ratio:.1f} (about 1 expected) and an anatomy far outside the literature ({far_txt}): "
+        why = (f"chi2/dof of the typical sample {ratio:.1f} (about 1 expected) and an anatomy far outside the literature ({far_txt}): "
                "the columns psi_deg, theta_deg, phi_deg are likely swapped or mislabelled")
     if why and not accept:
         raise Implausible(f"{name}: {why}; no model written (--accept-implausible writes it anyway)")
