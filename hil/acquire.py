@@ -40,6 +40,7 @@ several-fold.
 from __future__ import annotations
 
 import math
+import os  # noqa: F401  (tests slow down os.fsync through hil.acquire.os; the session's fsync is os.fsync)
 import threading
 from pathlib import Path
 from typing import Callable
