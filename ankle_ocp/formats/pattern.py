@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import check_separator, read_text, split_rows
+from ankle_ocp.formats.csvtext import header_row, number_cell, read_text, split_rows
 
 MAX_PATTERN_AMP_DEG = 35.0
 MAX_PATTERN_POSES = 40000     #: grid:AMP:200 (the largest grid) has 40000
@@ -76,30 +76,23 @@ def write_pattern_csv(path: str | Path, poses_deg: np.ndarray, arrival_s: np.nda
 
 
 def read_pattern_csv(path: Path) -> np.ndarray:
-    """``psi_deg, theta_deg`` rows (degrees) of a pattern CSV; :class:`BadInput` naming the file and
-    the row otherwise (also for a directory, UTF-16 or Latin-1 text, ``;`` separators)."""
+    """The (ψ, θ) poses (n, 2) of a pattern CSV (``psi_deg``, ``theta_deg``; other columns ignored);
+    :class:`BadInput` naming the file and line otherwise (also for a directory, UTF-16 or Latin-1
+    text, ``;`` separators: :mod:`ankle_ocp.formats.csvtext`)."""
     src = str(path)
-    _, lines = split_rows(read_text(path, "pattern CSV"))
-    if not lines:
-        raise BadInput("empty pattern file (expected a header row with psi_deg, theta_deg)", file=src)
-    hline, header = lines[0][0], [h.strip() for h in lines[0][1]]
-    check_separator(header, src, f"row {hline}")
-    for c in ("psi_deg", "theta_deg"):
-        if c not in header:
-            raise BadInput(f"missing column {c!r} (the header has {', '.join(header) or 'nothing'})", file=src,
-                           where="header")
+    _, rows = split_rows(read_text(path, "pattern CSV"))
+    _, header = header_row(rows, ("psi_deg", "theta_deg"), src, "pattern file")
     ip, it = header.index("psi_deg"), header.index("theta_deg")
-    rows = []
-    for k, r in lines[1:]:
-        try:
-            p, t = float(r[ip]), float(r[it])
-        except (ValueError, IndexError):
-            raise BadInput("expected numbers in psi_deg and theta_deg", file=src, where=f"row {k}") from None
-        if not (np.isfinite(p) and np.isfinite(t)) or max(abs(p), abs(t)) > MAX_PATTERN_AMP_DEG:
-            raise BadInput(f"pose ({p:g}, {t:g}) deg outside ±{MAX_PATTERN_AMP_DEG:g} deg", file=src, where=f"row {k}")
-        rows.append((p, t))
-    if not rows:
+    poses = []
+    for line, r in rows[1:]:
+        if len(r) <= max(ip, it):
+            raise BadInput("expected numbers in psi_deg and theta_deg", file=src, where=f"line {line}")
+        p, t = (number_cell(r[i].strip(), src, f"line {line}, column {c}") for i, c in ((ip, "psi_deg"), (it, "theta_deg")))
+        if max(abs(p), abs(t)) > MAX_PATTERN_AMP_DEG:
+            raise BadInput(f"pose ({p:g}, {t:g}) deg outside ±{MAX_PATTERN_AMP_DEG:g} deg", file=src, where=f"line {line}")
+        poses.append((p, t))
+    if not poses:
         raise BadInput("no poses in pattern file", file=src)
-    if len(rows) > MAX_PATTERN_POSES:
-        raise BadInput(f"{len(rows)} poses: at most {MAX_PATTERN_POSES} are acquired in one session", file=src)
-    return np.array(rows, float)
+    if len(poses) > MAX_PATTERN_POSES:
+        raise BadInput(f"{len(poses)} poses: at most {MAX_PATTERN_POSES} are acquired in one session", file=src)
+    return np.array(poses, float)
