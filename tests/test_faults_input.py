@@ -197,3 +197,17 @@ def test_force_never_replaces_an_input_or_another_kind(session_text, plan_files,
     assert rc == 2 and "input" in one_line(err)
     rc, _, _ = run_cli(["identify", s, "--out", tmp_path / "m.json", "--force"], capsys)   # same kind: fine
     assert rc == 0
+
+
+def test_run_log_partial_last_row_skipped_with_a_warning(tmp_path):
+    from ankle_ocp.formats.runlog import RunLogWriter, read_run_log
+    w = RunLogWriter(tmp_path / "l.csv", ["test"])
+    for k in range(3):
+        w.row({"t_s": k * 0.01, "psi_cmd_deg": 0.0, "theta_cmd_deg": 0.0, "psi_deg": 0.0, "theta_deg": 0.0,
+               "phi_deg": 0.0, "fault": 0})
+    w.close()
+    text = (tmp_path / "l.csv").read_text()
+    assert text.splitlines()[-1] == "# complete: 3 rows"
+    (tmp_path / "c.csv").write_text(text.replace("# complete: 3 rows\n", "") + "0.0300,0.0,0.0")
+    lg = read_run_log(tmp_path / "c.csv")
+    assert len(lg) == 3 and lg.warnings and "partial" in lg.warnings[0]

@@ -120,6 +120,8 @@ class RunLog:
     columns: dict[str, list[str]] = field(default_factory=dict)  #: every column, raw text
     comments: list[str] = field(default_factory=list)
     source: str = "run_log.csv"
+    #: what the reader tolerated but the user should hear (a partial last row skipped)
+    warnings: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -198,7 +200,8 @@ def _fault_value(cell: str, src: str, where: str) -> int:
 def read_run_log(path: str | Path) -> RunLog:
     """Read and validate a run log CSV; raise :class:`BadInput` naming the row/column at fault.
 
-    A truncated last line (the run crashed mid-write) is tolerated and dropped.
+    A truncated last line (the run crashed mid-write) is tolerated and dropped, with a warning in
+    ``RunLog.warnings``.
     """
     path = Path(path)
     src = str(path)
@@ -206,7 +209,9 @@ def read_run_log(path: str | Path) -> RunLog:
     comments, rows = split_rows(text)
     _, header = header_row(rows, REQUIRED_COLUMNS, src, "run log")
     body = rows[1:]
+    warnings = []
     if body and len(body[-1][1]) != len(header) and text and not text.endswith("\n"):
+        warnings.append(f"line {body[-1][0]}: skipped a partial last row (the log was cut off mid-row)")
         body = body[:-1]  # last line cut off by a crash: at most one sample lost
     cols: dict[str, list[str]] = {h: [] for h in header}
     num = {c: [] for c in REQUIRED_COLUMNS if c != "fault"}
@@ -226,7 +231,7 @@ def read_run_log(path: str | Path) -> RunLog:
         k = int(np.nonzero(np.diff(t) < 0)[0][0]) + 1
         raise BadInput(f"time goes backwards ({t[k - 1]:g} → {t[k]:g} s)", file=src, where=f"line {body[k][0]}, column t_s")
     return RunLog(t, *(np.array(num[c], float) for c in REQUIRED_COLUMNS[1:-1]), fault=np.array(faults, dtype=np.int64),
-                  fault_text=fault_text, columns=cols, comments=comments, source=src)
+                  fault_text=fault_text, columns=cols, comments=comments, source=src, warnings=warnings)
 
 
 # --------------------------------------------------------------------------------------------
