@@ -142,6 +142,15 @@ def one_line(err: str) -> str:
     return lines[0]
 
 
+def test_acquire_on_a_full_disk_leaves_no_file(tmp_path, capsys, fast_rig, monkeypatch):
+    made, _ = fast_rig
+    _disk_of(monkeypatch, 0, "s.csv")
+    out = tmp_path / "s.csv"
+    rc, _, err = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
+    assert rc == 3 and "nothing was written" in one_line(err) and not out.exists()
+    assert not made[0].enabled                                  # nothing moved
+
+
 def test_acquire_marks_the_session_complete(tmp_path, capsys, fast_rig):
     out = tmp_path / "s.csv"
     rc, _, _ = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
