@@ -17,6 +17,9 @@ Sequence (any :class:`~hil.base.Rig`: sim, emulator, serial):
    current *commanded* state (:func:`ankle_ocp.moves.soft_stop`) — unless the firmware already
    cut the motors, then disable; raise :class:`RunAborted` (a RigError: exit 3) with the reason, or
    re-raise the KeyboardInterrupt (exit 130). A second Ctrl-C during the stop e-stops at once.
+   SIGTERM/SIGHUP, a full disk (the run log's :class:`~ankle_ocp.errors.RecordingFailed`) and any
+   other exception in the loop take the same soft stop (:mod:`hil.faultstop`), then the rig goes
+   back to neutral (the rig itself is fine) before the exception or RunAborted is raised.
 
 At the end: RMS and peak tracking error, and the off-axis error of the motion the encoders saw
 (:func:`ankle_ocp.formats.runlog.off_axis`) when a model is given. The summary is appended to the log as
@@ -42,6 +45,7 @@ from ankle_ocp.faults import fault_names
 from ankle_ocp.formats.runlog import RunLogWriter, off_axis, tracking_stats
 from ankle_ocp.moves import GimbalState, move_to, soft_stop
 from hil.base import BOUNDS_MARGIN_DEG, Rig, RigError, Telemetry, bounds_for
+from hil.faultstop import host_side, park, stop_reason as fault_reason, stop_signals
 
 DEFAULT_TRACKING_LIMIT_DEG = 3.0
 DEFAULT_TELEMETRY_TIMEOUT_S = 0.3
@@ -203,10 +207,11 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
     state = {"phase": "approach", "cmd": GimbalState(), "k": -1, "streamed": 0, "lag": 0.0}
     stop_reason: str | None = None
     interrupted = False
+    cause: BaseException | None = None
     last_tm: Telemetry | None = None
     t_log0 = clock.now()
 
-    with rig:
+    with stop_signals(), rig:
         info = rig.info
         backend = getattr(info, "backend", "") or type(rig).__name__
         check_plan_fits_rig(g, dt, info, plan_source)
@@ -319,13 +324,14 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
                     observe(*state["cmd"].position_deg, None)     # log the state at the stop
                 except (_Stop, RigError):
                     pass
-            except KeyboardInterrupt:
-                interrupted = True
-                stop_reason = "interrupted (Ctrl-C)"
+            except (KeyboardInterrupt, Exception) as exc:   # Ctrl-C, SIGTERM/SIGHUP, disk full, a bug: hil.faultstop
+                interrupted, cause, stop_reason = isinstance(exc, KeyboardInterrupt), exc, fault_reason(exc)
 
             if stop_reason is not None:
                 state["phase"] = "stop"
                 soft_stop_rig(rig, clock, state["cmd"], limits, dt, observe, last_tm)
+                if host_side(cause):
+                    park(rig, clock, limits, dt)
             try:
                 rig.disable()
             except RigError:
@@ -361,7 +367,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
                     echo(line)
 
     if interrupted:
-        raise KeyboardInterrupt
+        raise cause
     if stop_reason is not None:
         raise RunAborted(f"run stopped after {report.n_streamed}/{n} plan samples: {stop_reason}; "
                          f"soft stop done, motors disabled" + (f" (log: {log_path})" if log_path else ""), report)
@@ -394,9 +400,15 @@ def soft_stop_rig(rig: Rig, clock, cmd, limits, dt: float, observe=None, last_tm
                     observe(p, th, None)
                 except _Stop:
                     pass
-        for _ in range(int(round(0.2 / dt))):    # hold at the stop while the servo settles
+        p, th = float(traj.pos[-1, 0]), float(traj.pos[-1, 1])
+        for _ in range(int(round(0.2 / dt))):    # hold at the stop while the servo settles (logged)
             clock.sleep(dt)
             rig.heartbeat()
+            if observe is not None:
+                try:
+                    observe(p, th, None)
+                except _Stop:
+                    pass
     except KeyboardInterrupt:
         rig.estop()
         raise

@@ -3,10 +3,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
+
+import numpy as np
 
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
 from ankle_ocp.encoders import EncoderModel
-from ankle_ocp.errors import BadInput
+from ankle_ocp.anatomy import clinical_angles
+from ankle_ocp.errors import BadInput, Implausible
 from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
 from ankle_ocp.model import record_metadata
 from identification.continuous import identify_session
@@ -72,15 +76,77 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--patient-id", default=None, help="pseudonymous patient id stored in the model (no names)")
     p.add_argument("--rig-id", default=None, help="id of the rig the session was recorded on (default: from the session comments, else 'unknown')")
     p.add_argument("--force", action="store_true", help="overwrite an existing model file")
+    p.add_argument("--accept-implausible", action="store_true",
+                   help="write the model even when the misfit or the anatomy says the data cannot be right "
+                        "(default: refuse, exit 3)")
     p.set_defaults(func=run)
 
 
+#: fewest samples that can determine the axes (as identification.fit.check_excitation)
+MIN_SAMPLES = 4
+
+
+def _check_whole(session, name: str) -> list[str]:
+    """Warnings about a session that may not be whole (printed once the model is written, so that a
+    refusal stays one line); refuse one that was cut off with fewer samples than identification
+    needs (exit 2, naming the count)."""
+    warns = session.warnings + session.header.completeness(session.n)
+    cut = session.header.stopped is not None or session.header.complete is None
+    if cut and session.n < MIN_SAMPLES and any(c.startswith("acquired by") for c in session.comments):
+        raise BadInput(f"only {session.n} sample(s) recorded before the acquisition was cut off; at least "
+                       f"{MIN_SAMPLES} are needed (16 or more advisable): acquire the session again", file=name)
+    return [f"ankle-ocp identify: warning: {name}: {w}" for w in warns]
+
+
+#: chi2/dof of the typical sample (chi2/dof scaled by median/mean squared residual, so that a few
+#: outliers do not count) above which the data cannot be degrees of this model. On the twin: a good
+#: session 0.4, 1 deg backlash 13, 0.3 deg undeclared noise 52; gimbals in counts 190, swapped
+#: column labels 14 to 38 (with an anatomy far outside the literature)
+MISFIT_REFUSE = 100.0
+#: chi2/dof above which an anatomy far outside the literature means mislabelled columns
+MISFIT_SUSPECT = 10.0
+#: "far outside the literature": beyond its observed range by this many of its sd
+FAR_SD = 2.0
+
+
+def _check_plausible(result, name: str, accept: bool) -> list[str]:
+    """Refuse (exit 3, naming the likely cause) a fit the data cannot be right for; warn loudly
+    about an anatomy far outside the literature."""
+    m = result.model
+    ratio = float((m.extra.get("fit") or {}).get("residual_variance_ratio", 1.0))
+    res = getattr(result, "rotation_residual_deg", None)
+    res = np.asarray(res if res is not None else [], float)
+    if res.size >= 4 and np.mean(res ** 2) > 0:
+        # the misfit of the typical sample, not of a few outliers (a robust loss handles those)
+        ratio *= float(np.median(res ** 2) / np.mean(res ** 2))
+    far = [a for a in clinical_angles(m.ttj_axis(), m.stj_axis())
+           if a.value_deg > a.high_deg + FAR_SD * a.sd_deg or a.value_deg < a.low_deg - FAR_SD * a.sd_deg]
+    far_txt = "; ".join(f"{a.name} {a.value_deg:.1f} deg (literature {a.low_deg:g} to {a.high_deg:g})" for a in far)
+    why = None
+    if ratio > MISFIT_REFUSE:
+        why = (f"the model misfits every sample {ratio:.0f}-fold (chi2/dof of the typical sample {ratio:.0f}, about 1 "
+               "expected): the angles "
+               "are likely not degrees (raw encoder counts?) or the columns are mislabelled")
+    elif ratio > MISFIT_SUSPECT and far:
+        why = (f"chi2/dof of the typical sample {ratio:.1f} (about 1 expected) and an anatomy far outside the literature ({far_txt}): "
+               "the columns psi_deg, theta_deg, phi_deg are likely swapped or mislabelled")
+    if why and not accept:
+        raise Implausible(f"{name}: {why}; no model written (--accept-implausible writes it anyway)")
+    if far:
+        return [f"ankle-ocp identify: WARNING: {name}: anatomy far outside the literature: {far_txt}; check the "
+                "session's column labels, the foot side (--side) and the rig"]
+    return []
+
+
 def run(args: argparse.Namespace) -> int:
-    out = output_path(args.out, args.force, default_name="model.json")
+    out = output_path(args.out, args.force, default_name="model.json", kind="model JSON",
+                      inputs=args.session)
     names = [str(f) for f in args.session]
     for name in names:
         check_size(name)
-    session = combine_sessions([read_session(f) for f in args.session], names)
+    sessions = [read_session(f) for f in args.session]
+    warnings = [w for s, name in zip(sessions, names) for w in _check_whole(s, name)]
+    session = combine_sessions(sessions, names)
     args.session = " + ".join(names)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
@@ -113,8 +179,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
                           heel_sigma_mm=args.heel_sigma_mm)
+    warnings += _check_plausible(result, args.session, args.accept_implausible)
     result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
     result.model.save(out)
+    for w in warnings:
+        print(w, file=sys.stderr)
     print(summary(result, session.source))
     print(f"wrote {out}")
     return 0

@@ -17,6 +17,7 @@ from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.csvtext import header_row, number_cell, read_text, split_rows
 
 MAX_PATTERN_AMP_DEG = 35.0
+MAX_PATTERN_POSES = 40000     #: grid:AMP:200 (the largest grid) has 40000
 
 
 def _serpentine(psis: np.ndarray, thetas: np.ndarray) -> np.ndarray:
@@ -75,7 +76,9 @@ def write_pattern_csv(path: str | Path, poses_deg: np.ndarray, arrival_s: np.nda
 
 
 def read_pattern_csv(path: Path) -> np.ndarray:
-    """The (ψ, θ) poses (n, 2) of a pattern CSV (``psi_deg``, ``theta_deg``; other columns ignored)."""
+    """The (ψ, θ) poses (n, 2) of a pattern CSV (``psi_deg``, ``theta_deg``; other columns ignored);
+    :class:`BadInput` naming the file and line otherwise (also for a directory, UTF-16 or Latin-1
+    text, ``;`` separators: :mod:`ankle_ocp.formats.csvtext`)."""
     src = str(path)
     _, rows = split_rows(read_text(path, "pattern CSV"))
     _, header = header_row(rows, ("psi_deg", "theta_deg"), src, "pattern file")
@@ -90,4 +93,6 @@ def read_pattern_csv(path: Path) -> np.ndarray:
         poses.append((p, t))
     if not poses:
         raise BadInput("no poses in pattern file", file=src)
+    if len(poses) > MAX_PATTERN_POSES:
+        raise BadInput(f"{len(poses)} poses: at most {MAX_PATTERN_POSES} are acquired in one session", file=src)
     return np.array(poses, float)

@@ -13,8 +13,9 @@ firmware's interpolated command in the same telemetry frame; ``tracking_err_deg`
 hypot(ψ − ψ_fw, θ − θ_fw) (the servo's tracking error at that instant); ``fault`` the latched fault
 bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan`` or ``stop`` (soft
 stop), with ``plan_t_s``/``segment`` from the plan during ``plan``. Lines starting with ``#`` are
-comments (plan, rig, model, and the end-of-run summary). The file is flushed at least every
-``flush_s`` (0.5 s), so a crash loses at most the last second.
+comments (plan, rig, model, and the end-of-run summary), and a properly closed log ends with
+``# complete: N rows``. Every row goes to the OS whole as it is logged, so a crash of this process
+loses none, and a full disk keeps every row before it (:class:`~ankle_ocp.formats.csvtext.RowFile`).
 
 Off-axis analysis (:func:`off_axis`): the foot orientation the encoders saw is
 ``R = Rz(ψ)·Rx(θ)·Ry(φ)`` (paper; the foot is strapped to the platform, neutral = identity). For
@@ -35,7 +36,7 @@ import numpy as np
 
 from ankle_ocp.errors import BadInput
 from ankle_ocp.faults import FAULT_NAMES, fault_names
-from ankle_ocp.formats.csvtext import header_row, number_cell, read_text, split_rows
+from ankle_ocp.formats.csvtext import RowFile, header_row, number_cell, read_text, split_rows
 
 REQUIRED_COLUMNS = ("t_s", "psi_cmd_deg", "theta_cmd_deg", "psi_deg", "theta_deg", "phi_deg", "fault")
 COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", "theta_fw_cmd_deg",
@@ -48,21 +49,29 @@ SINGLE_AXIS_KINDS = ("dfpf", "inev")
 
 
 class RunLogWriter:
-    """Append rows to a run log, flushing every ``flush_s`` of wall time (and on close)."""
+    """Append rows to a run log, each handed to the OS as it comes (``flush_s`` is kept for callers
+    that pass it; a write per control period costs microseconds).
+
+    Whole rows only (:class:`~ankle_ocp.formats.csvtext.RowFile`): a full disk or any I/O error
+    keeps every row written before it, whole, raises :class:`~ankle_ocp.errors.RecordingFailed`
+    once, and makes later writes no-ops (the run soft-stops meanwhile). :meth:`close` ends the file
+    with ``# complete: N rows`` (README "Interface extensions") and fsyncs it."""
 
     def __init__(self, path: str | Path, comments: Iterable[str] = (), flush_s: float = 0.5,
                  clock: Callable[[], float] = time.monotonic):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "w", newline="")
-        for c in comments:
-            self._f.write(f"# {c}\n")
-        self._f.write(",".join(COLUMNS) + "\n")
-        self._f.flush()
+        self._f = RowFile(self.path, "run log")
+        self._f.write("".join(f"# {c}\n" for c in comments) + ",".join(COLUMNS) + "\n", now=True)
         self.flush_s = flush_s
         self._clock = clock
         self._last_flush = time.monotonic()
-        self.rows = 0
+    @property
+    def rows(self) -> int:
+        return self._f.rows
+
+    @property
+    def failed(self) -> BaseException | None:
+        return self._f.failed
 
     def row(self, values: dict) -> None:
         cells = []
@@ -75,25 +84,19 @@ class RunLogWriter:
             else:
                 fmt = _FMT.get(c, "{:.5f}")
                 cells.append(fmt.format(int(v) if fmt == "{:d}" else float(v)))
-        self._f.write(",".join(cells) + "\n")
-        self.rows += 1
-        now = time.monotonic()
-        if now - self._last_flush >= self.flush_s:
-            self.flush()
+        self._f.write(",".join(cells) + "\n", now=True, rows=1)   # to the OS at once: one small write
 
     def comment(self, text: str) -> None:
-        for line in str(text).splitlines():
-            self._f.write(f"# {line}\n")
+        self._f.write("".join(f"# {line}\n" for line in str(text).splitlines()), now=False, quiet=True)
 
     def flush(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            self._last_flush = time.monotonic()
+        self._f.flush(quiet=True)
+        self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            self._f.close()
+        """End with ``# complete: N rows``, fsync and close (never raises: the run is over)."""
+        self._f.flush(quiet=True)
+        self._f.close(f"# complete: {self.rows} rows\n")
 
     def __enter__(self) -> "RunLogWriter":
         return self
@@ -117,6 +120,8 @@ class RunLog:
     columns: dict[str, list[str]] = field(default_factory=dict)  #: every column, raw text
     comments: list[str] = field(default_factory=list)
     source: str = "run_log.csv"
+    #: what the reader tolerated but the user should hear (a partial last row skipped)
+    warnings: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -195,7 +200,8 @@ def _fault_value(cell: str, src: str, where: str) -> int:
 def read_run_log(path: str | Path) -> RunLog:
     """Read and validate a run log CSV; raise :class:`BadInput` naming the row/column at fault.
 
-    A truncated last line (the run crashed mid-write) is tolerated and dropped.
+    A truncated last line (the run crashed mid-write) is tolerated and dropped, with a warning in
+    ``RunLog.warnings``.
     """
     path = Path(path)
     src = str(path)
@@ -203,7 +209,9 @@ def read_run_log(path: str | Path) -> RunLog:
     comments, rows = split_rows(text)
     _, header = header_row(rows, REQUIRED_COLUMNS, src, "run log")
     body = rows[1:]
+    warnings = []
     if body and len(body[-1][1]) != len(header) and text and not text.endswith("\n"):
+        warnings.append(f"line {body[-1][0]}: skipped a partial last row (the log was cut off mid-row)")
         body = body[:-1]  # last line cut off by a crash: at most one sample lost
     cols: dict[str, list[str]] = {h: [] for h in header}
     num = {c: [] for c in REQUIRED_COLUMNS if c != "fault"}
@@ -223,7 +231,7 @@ def read_run_log(path: str | Path) -> RunLog:
         k = int(np.nonzero(np.diff(t) < 0)[0][0]) + 1
         raise BadInput(f"time goes backwards ({t[k - 1]:g} → {t[k]:g} s)", file=src, where=f"line {body[k][0]}, column t_s")
     return RunLog(t, *(np.array(num[c], float) for c in REQUIRED_COLUMNS[1:-1]), fault=np.array(faults, dtype=np.int64),
-                  fault_text=fault_text, columns=cols, comments=comments, source=src)
+                  fault_text=fault_text, columns=cols, comments=comments, source=src, warnings=warnings)
 
 
 # --------------------------------------------------------------------------------------------
