@@ -5,7 +5,7 @@ from ankle_ocp.app.cli import main
 from ankle_ocp.app.workflow import run_demo
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 from hil import rig as rigs
-from hil.emulator_rig import EMULATOR_BIN, build_emulator
+from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
 from hil.sim_rig import SimRig
 
 
@@ -63,3 +63,14 @@ def fast_rig(monkeypatch):
 
     monkeypatch.setattr(rigs, "open_rig", factory)
     return made, events
+
+
+@pytest.fixture
+def rig(emulator_built):
+    """A connected emulator rig (the real firmware on simavr) with the default patient."""
+    r = EmulatorRig(sim_axes=(10, 79, 42, 22))
+    r.connect()
+    try:
+        yield r
+    finally:
+        r.close()

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 import random
-import threading
 import time
 
 import numpy as np
@@ -19,43 +18,13 @@ import pytest
 
 from hil import protocol as P
 from hil.emulator_rig import EmulatorRig
+from tests.rig_helpers import Heartbeat
 from hil.base import RigError, RigRefused, bounds_for
 from hil.serial_rig import SerialRig
 from hil.sim_rig import AMAX_COUNTS_S2, AMAX_Q16, VMAX_Q16, SimRig, command_step
 
 AMAX_DPS2 = AMAX_COUNTS_S2 * 360.0 / 1440      # 180 deg/s^2, config.h
 
-
-@pytest.fixture
-def rig(emulator_built):
-    r = EmulatorRig(sim_axes=(10, 79, 42, 22))
-    r.connect()
-    try:
-        yield r
-    finally:
-        r.close()
-
-
-class Heartbeat:
-    def __init__(self, rig, period=0.03):
-        self.rig, self.period = rig, period
-        self.stop = threading.Event()
-        self.th = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self.stop.wait(self.period):
-            try:
-                self.rig.heartbeat()
-            except Exception:
-                return
-
-    def __enter__(self):
-        self.th.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.stop.set()
-        self.th.join()
 
 
 class Intruder:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import random
 import subprocess
-import threading
 import time
 
 import numpy as np
@@ -18,6 +17,7 @@ import pytest
 
 from hil import protocol as P
 from hil.emulator_rig import EmulatorRig
+from tests.rig_helpers import Heartbeat
 from hil.base import RigError, RigRefused, RigVersionMismatch
 
 
@@ -35,39 +35,6 @@ def clear_and_enable(rig):
         rig.clear_fault()
     rig.enable()
 
-
-@pytest.fixture
-def rig(emulator_built):
-    r = EmulatorRig(sim_axes=(10, 79, 42, 22))
-    r.connect()
-    try:
-        yield r
-    finally:
-        r.close()
-
-
-class Heartbeat:
-    """Keep the watchdog fed from a thread (so that it is not what stops the motors)."""
-
-    def __init__(self, rig, period=0.03):
-        self.rig, self.period = rig, period
-        self.stop = threading.Event()
-        self.th = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self.stop.wait(self.period):
-            try:
-                self.rig.heartbeat()
-            except Exception:
-                return
-
-    def __enter__(self):
-        self.th.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.stop.set()
-        self.th.join()
 
 
 def _wait_for(pred, timeout, period=0.003):
