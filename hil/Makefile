@@ -3,6 +3,7 @@
 #   make -C hil firmware    -> build/firmware/ankle_rig.elf/.hex (prints avr-size)
 #   make -C hil emulator    -> firmware + build/emulator/ankle_emu
 #   make -C hil test-parser -> build/test/test_parser (native gcc, hilproto.c; needs no AVR package)
+#   make -C hil flash PORT=/dev/ttyACM0 -> firmware, then avrdude onto a Mega2560 (under timeout)
 # When run as root and the Debian packages are missing, they are installed with apt-get.
 #
 # The build rules list the Arduino core's sources with $(wildcard ...), which make evaluates when it
@@ -51,11 +52,33 @@ EMU_LIBS := -lsimavr -lsimavrparts -lutil -lpthread -lm -lelf
 
 TEST_BIN := $(BUILD)/test/test_parser
 
-.PHONY: all firmware emulator test-parser deps clean
+# flash: avrdude through the Mega2560's stk500v2 bootloader ("wiring"), as the Arduino IDE does.
+HEX := $(FW_BUILD)/ankle_rig.hex
+AVRDUDE ?= avrdude
+FLASH_TIMEOUT ?= 60
+AVRDUDE_FLAGS := -p atmega2560 -c wiring -P '$(PORT)' -b 115200 -D -U flash:w:$(HEX):i
+# One line when PORT is unset or absent: the ports that exist and how to pass one. Run before deps
+# and the build (a wrong port fails at once) and again just before avrdude (board unplugged meanwhile).
+FLASH_CHECK_PORT = port='$(PORT)'; \
+	if [ -z "$$port" ] || [ ! -e "$$port" ]; then \
+	  found=""; for p in /dev/ttyACM* /dev/ttyUSB*; do [ -e "$$p" ] && found="$$found $$p"; done; \
+	  [ -n "$$found" ] || found=" none found"; \
+	  if [ -z "$$port" ]; then what="no PORT given"; else what="serial port $$port does not exist"; fi; \
+	  echo "flash: $$what; serial ports here:$$found; pass one as: make -C hil flash PORT=/dev/ttyACM0" >&2; \
+	  exit 1; \
+	fi
+
+.PHONY: all firmware emulator test-parser deps clean flash
 
 ifneq ($(STAGE),build)
 
 all firmware emulator: deps
+	@$(MAKE) --no-print-directory -f $(HERE)/Makefile STAGE=build $@
+
+# flash checks PORT before anything else, then runs deps and the build stage like the targets above.
+flash:
+	@$(FLASH_CHECK_PORT)
+	@$(MAKE) --no-print-directory -f $(HERE)/Makefile deps
 	@$(MAKE) --no-print-directory -f $(HERE)/Makefile STAGE=build $@
 
 else
@@ -63,6 +86,26 @@ else
 all: emulator test-parser
 firmware: $(ELF)
 emulator: firmware $(EMU)
+
+# avrdude is not in PACKAGES (deps is unchanged): installed here when root, else named.
+# timeout: a missing or wrong board must not hang make (exit 124 = TERM, 137 = KILL 5 s later).
+flash: firmware $(HEX)
+	@$(FLASH_CHECK_PORT)
+	@if ! command -v $(AVRDUDE) >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ]; then echo "installing: avrdude"; \
+	    apt-get update -qq || true; DEBIAN_FRONTEND=noninteractive apt-get install -y -qq avrdude || exit 1; \
+	  else echo "flash: avrdude is not installed (run as root or: sudo apt-get install avrdude)" >&2; exit 1; fi; \
+	fi
+	@echo "flashing $(HEX) to $(PORT) (timeout $(FLASH_TIMEOUT) s)"
+	@timeout -k 5 $(FLASH_TIMEOUT) $(AVRDUDE) $(AVRDUDE_FLAGS); rc=$$?; \
+	if [ $$rc = 124 ] || [ $$rc = 137 ]; then \
+	  echo "flash: avrdude timed out after $(FLASH_TIMEOUT) s on $(PORT): wrong port, board not in its bootloader (press RESET, check the cable), or another process holding the port (ankle-ocp run/acquire, a serial monitor; see: fuser $(PORT))" >&2; exit 1; \
+	elif [ $$rc != 0 ]; then \
+	  echo "flash: avrdude failed (exit $$rc) on $(PORT): is it a Mega2560 with its stock bootloader, and no other process on the port?" >&2; exit $$rc; \
+	fi
+
+$(HEX): $(ELF)
+	$(AVR_OBJCOPY) -O ihex -R .eeprom $< $@
 
 endif
 
