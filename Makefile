@@ -43,9 +43,11 @@ test-latest: check-python emulator
 	$(LOCK_VENV)/bin/pip install -q -e '.[test]'
 	$(LOCK_VENV)/bin/python -m pytest -q -p no:cacheprovider $(TESTS)
 
+ifneq ($(and $(filter lock,$(MAKECMDGOALS)),$(TESTS)),)
+$(error make lock writes the lock only after the whole suite passed; run it without TESTS)
+endif
 # Refresh the lock: only a venv of the newest versions that passed every test becomes the new lock.
 lock: test-latest
-	$(if $(TESTS),$(error make lock writes the lock only after the whole suite passed; run it without TESTS))
 	{ echo "# Tested versions (pip constraints), written by 'make lock' from a venv that passed 'make test'."; \
 	  echo "# Python $$($(LOCK_VENV)/bin/python -c 'import platform; print(platform.python_version())'), $$(date -u +%Y-%m-%d)"; \
 	  { $(LOCK_VENV)/bin/pip freeze --exclude-editable; $(LOCK_VENV)/bin/pip freeze --all | grep -i '^pip=='; } | sort -f; } > $(LOCK).new
