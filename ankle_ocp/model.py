@@ -15,6 +15,7 @@ representative within 90° of the nominal direction (TTJ (10°, 80°), pointing 
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -261,6 +262,63 @@ def check_compatibility(model: PatientModel, *, side: str | None = None, rig_id:
     if rig_id is not None and made_on not in (None, "unknown") and made_on != rig_id:
         warnings.append(f"model was identified on rig {made_on!r}, this is rig {rig_id!r}")
     return warnings
+
+
+def model_hash(model: PatientModel) -> str:
+    """sha256 of a canonical serialisation of what moves the foot: the axes (canonical angles,
+    9 decimals), the side and the hinge points. Uncertainty, samples and metadata are left out."""
+    _, tz, ty = canonical_axis(model.ttj_axis(), TTJ_NOMINAL_DEG)
+    _, pz, py = canonical_axis(model.stj_axis(), STJ_NOMINAL_DEG)
+    d: dict[str, Any] = {"side": model.side, "ttj": [round(tz, 9) + 0.0, round(ty, 9) + 0.0],
+                         "stj": [round(pz, 9) + 0.0, round(py, 9) + 0.0], "positions": None}
+    if model.positions is not None:
+        d["positions"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(model.positions).items()}
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"))
+    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
+
+
+#: Plausible canonical axis angles (deg), anatomical frame: the anatomy prior's observed ranges
+#: (anatomy.py: STJ inclination 20.5-68.5, medial deviation 4-47; TTJ 74-94 deg from vertical,
+#: ~6 +- 7 deg transverse rotation) widened by a margin of >= 25 deg on every side.
+PLAUSIBLE_DEG = {"ttj.theta_z_deg": (-30.0, 50.0), "ttj.theta_y_deg": (40.0, 130.0),
+                 "stj.phi_z_deg": (-10.0, 90.0), "stj.phi_y_deg": (-25.0, 75.0)}
+#: TTJ and STJ closer than this (deg) cannot be told apart: the exercises would not separate.
+MIN_AXIS_SEPARATION_DEG = 20.0
+#: A 95% cone wider than this: the axis could be 15 deg off, i.e. an exercise of 30 deg about the
+#: planned axis could move the foot ~8 deg (30·sin 15°) about an unintended one, as large as the
+#: ROM margins the protocols leave; such a model must be re-identified, not exercised.
+MAX_CI95_DEG = 15.0
+
+
+def physical_problem(model: PatientModel) -> str | None:
+    """Why ``model`` is not a physical ankle (one line), or None when it is plausible."""
+    _, tz, ty = canonical_axis(model.ttj_axis(), TTJ_NOMINAL_DEG)
+    _, pz, py = canonical_axis(model.stj_axis(), STJ_NOMINAL_DEG)
+    raw = {"ttj.theta_z_deg": model.theta_z_deg, "ttj.theta_y_deg": model.theta_y_deg,
+           "stj.phi_z_deg": model.phi_z_deg, "stj.phi_y_deg": model.phi_y_deg}
+    canon = {"ttj.theta_z_deg": tz, "ttj.theta_y_deg": ty, "stj.phi_z_deg": pz, "stj.phi_y_deg": py}
+    for key, (lo, hi) in PLAUSIBLE_DEG.items():
+        if abs(raw[key]) > 360.0:
+            return f"field {key} = {raw[key]:g} deg is not an axis angle (|angle| <= 360 deg)"
+        if not lo <= canon[key] <= hi:
+            return (f"field {key} = {canon[key]:.1f} deg is outside the plausible range [{lo:g}, {hi:g}] deg "
+                    "(anatomy prior's range plus a wide margin)")
+    sep = axis_angle_between_deg(model.ttj_axis(), model.stj_axis())
+    if sep < MIN_AXIS_SEPARATION_DEG:
+        return f"TTJ and STJ are {sep:.1f} deg apart (nearly parallel; at least {MIN_AXIS_SEPARATION_DEG:g} deg expected)"
+    for key, ci in (("ttj.ci95_deg", model.ttj_ci95_deg), ("stj.ci95_deg", model.stj_ci95_deg)):
+        if ci is not None and ci > MAX_CI95_DEG:
+            return (f"field {key} = {ci:g} deg: the axis is too uncertain to exercise about "
+                    f"(at most {MAX_CI95_DEG:g} deg; re-identify)")
+    return None
+
+
+def check_physical(model: PatientModel, source: str = "model") -> PatientModel:
+    """``model``, or :class:`BadInput` naming ``source`` when it is not a physical ankle."""
+    problem = physical_problem(model)
+    if problem is not None:
+        raise BadInput(f"not a physical ankle model: {problem}", file=source)
+    return model
 
 
 def _json_default(o: Any) -> Any:

@@ -27,9 +27,9 @@ import numpy as np
 
 from ankle_ocp import checks
 from ankle_ocp.errors import BadInput, SolverFailure
-from ankle_ocp.formats.plan import Plan
+from ankle_ocp.formats.plan import Plan, samples_hash
 from ankle_ocp.limits import GIMBALS, RigLimits
-from ankle_ocp.model import PatientModel
+from ankle_ocp.model import PatientModel, model_hash
 from ankle_ocp.rom import Rom
 from trajectories.bounds import toppra_profile
 from trajectories.ocp import DEFAULT_N, solve_stroke
@@ -322,6 +322,10 @@ def summarize(plan: Plan, planner: Planner, protocol: Protocol, exercises: list[
         "control_rate_hz": L.control_rate_hz,
         "peak_fraction": pk.to_dict(),
         "limits": L.to_dict(),
+        "model_hash": model_hash(planner.model),
+        "side": planner.model.side,
+        "rom_deg": {"df": protocol.rom.df, "pf": protocol.rom.pf, "inv": protocol.rom.inv, "ev": protocol.rom.ev},
+        "plan_samples_hash": samples_hash(plan),
         "gimbals": list(GIMBALS),
         "plan_time_s": round(plan_time_s, 3),
         "ocp_solves": planner.ocp_solves,

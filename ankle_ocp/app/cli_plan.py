@@ -11,7 +11,7 @@ from rich.table import Table
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
 from ankle_ocp.limits import RigLimits
-from ankle_ocp.model import PatientModel
+from ankle_ocp.model import PatientModel, check_physical
 from trajectories.planner import plan_protocol
 from trajectories.plot import plot_plan
 from trajectories.protocol import DEFAULT_PROTOCOL, Protocol
@@ -50,7 +50,7 @@ def run_plan(args: argparse.Namespace) -> int:
         raise BadInput("the plan must be a .csv file", file=str(out), where="--out")
     if args.plot and Path(args.plot).suffix.lower() != ".png":
         raise BadInput("the plot must be a .png file", file=args.plot, where="--plot")
-    model = PatientModel.load(args.model)
+    model = check_physical(PatientModel.load(args.model), str(args.model))
     protocol = Protocol.load(args.protocol)
     limits = RigLimits.load(args.rig)
     plan = plan_protocol(model, protocol, limits)

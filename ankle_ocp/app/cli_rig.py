@@ -15,16 +15,19 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from ankle_ocp.app.cliutil import Progress, non_negative, output_path, parse_axes, positive
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.pattern import parse_pattern
-from ankle_ocp.formats.plan import read_plan, summary_path
+from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
 from ankle_ocp.limits import RigLimits
-from ankle_ocp.model import PatientModel, check_compatibility
+from ankle_ocp.model import PatientModel, check_compatibility, check_physical, model_hash
 from hil import rig as rigs
 from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
 from hil.continuous import acquire_continuous, fill_sweep
 from hil.executor import run_plan
+from trajectories.paths import GimbalMap
 
 #: a larger tracking limit would switch the check off in effect (the servo is far off its command)
 MAX_TRACKING_LIMIT_DEG = 10.0
@@ -151,6 +154,77 @@ def _find_model(plan_path: Path, explicit: str | None):
     return None, None
 
 
+#: how far (deg) the CSV's alpha/beta may be from the joint angles its psi/theta imply, and
+#: beyond the summary's ROM: the CSV's 9 decimals are far finer; an edit of 0.05 deg is not a plan
+JOINT_TOL_DEG = 0.05
+SUMMARY_KEYS = ("plan_samples_hash", "model_hash", "limits", "rom_deg")
+
+
+def _read_summary(plan_path: Path) -> dict:
+    sp = summary_path(plan_path)
+    if not sp.is_file():
+        raise BadInput(f"the plan has no summary {sp.name} (written by 'ankle-ocp plan' beside it): "
+                       "cannot tell which model, ROM and rig it was planned for", file=str(plan_path))
+    try:
+        s = json.loads(sp.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BadInput(f"not the planner's summary JSON ({exc.__class__.__name__})", file=str(sp)) from None
+    if not isinstance(s, dict):
+        raise BadInput("expected a JSON object (the planner's summary)", file=str(sp))
+    missing = [k for k in SUMMARY_KEYS if k not in s]
+    if missing:
+        raise BadInput(f"the summary lacks {', '.join(missing)} (made by an older planner?): re-plan", file=str(sp))
+    return s
+
+
+def check_binding(plan_path: Path, plan: Plan, summary: dict, limits: RigLimits, model: PatientModel | None,
+                  model_src: str | None, rig_src: str) -> None:
+    """Refuse (BadInput, one line) a plan that is not the one planned for this model, ROM and rig."""
+    sp = str(summary_path(plan_path))
+    if samples_hash(plan) != summary["plan_samples_hash"]:
+        raise BadInput(f"the plan's samples do not match plan_samples_hash of {Path(sp).name} "
+                       "(the CSV was edited after planning): re-plan", file=str(plan_path))
+    if summary["limits"] != limits.to_dict():
+        diff = sorted(k for k in set(summary["limits"]) | set(limits.to_dict())
+                      if summary["limits"].get(k) != limits.to_dict().get(k))
+        raise BadInput(f"planned for other rig limits than {rig_src} ({', '.join(diff)} differ): re-plan for this rig",
+                       file=sp, where="field limits")
+    rom = summary["rom_deg"]
+    try:
+        df, pf, inv, ev = (float(rom[k]) for k in ("df", "pf", "inv", "ev"))
+    except (KeyError, TypeError, ValueError):
+        raise BadInput(f"expected df, pf, inv, ev in degrees, got {rom!r}", file=sp, where="field rom_deg") from None
+    a, b = plan.alpha_deg, plan.beta_deg
+    if model is None:
+        s_df = s_inv = None
+        lim_a, lim_b = max(df, pf), max(inv, ev)            # signs unknown: the wider side of each
+        k = int(np.argmax(np.maximum(np.abs(a) - lim_a, np.abs(b) - lim_b)))
+        if abs(a[k]) > lim_a + JOINT_TOL_DEG or abs(b[k]) > lim_b + JOINT_TOL_DEG:
+            raise BadInput(f"joint angles alpha {a[k]:.2f}, beta {b[k]:.2f} deg at t = {plan.t[k]:.2f} s leave the "
+                           f"summary's ROM {rom}", file=str(plan_path))
+        return
+    if summary["model_hash"] != model_hash(model):
+        raise BadInput(f"planned for another model than {model_src} (model_hash {summary['model_hash'][:19]}... "
+                       f"in {Path(sp).name}, {model_hash(model)[:19]}... here): plan for this patient",
+                       file=str(plan_path))
+    implied = GimbalMap(model).gimbal(plan.joint)[:, :2]
+    err = np.abs(implied - plan.gimbal[:, :2])
+    k, i = np.unravel_index(int(np.argmax(err)), err.shape)
+    if err[k, i] > JOINT_TOL_DEG:
+        name = ("psi_deg", "theta_deg")[i]
+        raise BadInput(f"alpha_deg/beta_deg ({a[k]:.3f}, {b[k]:.3f}) disagree with {name} under {model_src}: "
+                       f"{plan.gimbal[k, i]:.3f} deg in the CSV, {implied[k, i]:.3f} deg implied "
+                       f"(tolerance {JOINT_TOL_DEG:g} deg)", file=str(plan_path), where=f"t = {plan.t[k]:.3f} s")
+    s_df, s_inv = model.clinical_signs()
+    clin_a, clin_b = s_df * a, s_inv * b
+    over = np.column_stack([clin_a - df, -clin_a - pf, clin_b - inv, -clin_b - ev])
+    k, i = np.unravel_index(int(np.argmax(over)), over.shape)
+    if over[k, i] > JOINT_TOL_DEG:
+        word, lim = (("DF", df), ("PF", pf), ("INV", inv), ("EV", ev))[i]
+        raise BadInput(f"the joint angles reach {word} {lim + over[k, i]:.2f} deg at t = {plan.t[k]:.2f} s, beyond the "
+                       f"summary's ROM {word} {lim:g} deg", file=str(plan_path))
+
+
 def run_cmd(args: argparse.Namespace) -> int:
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
@@ -160,7 +234,14 @@ def run_cmd(args: argparse.Namespace) -> int:
                            inputs=[args.plan] + ([args.model] if args.model else []))
     if log_path.resolve() == plan_path.resolve():
         raise BadInput("the log would overwrite the plan", file=str(log_path), where="--log")
+    summary = _read_summary(plan_path)
     model, model_src = _find_model(plan_path, args.model)
+    if model is not None:
+        check_physical(model, model_src)
+    else:
+        print("ankle-ocp run: warning: no model given or found (--model): the plan is not checked against "
+              "the patient's model, only its samples hash, rig limits and ROM", file=sys.stderr)
+    check_binding(plan_path, plan, summary, limits, model, model_src, args.rig_config or "the built-in limits")
     if model is not None:
         for warning in check_compatibility(model, side=args.side, rig_id=args.rig_id):
             print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)

@@ -9,6 +9,7 @@ neutral (and, given limits, the rig range and the finite-difference limits), rai
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -39,12 +40,22 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _sample_lines(plan) -> list[str]:
+    t, g, j = plan.t, plan.gimbal + 0.0, plan.joint + 0.0  # + 0.0: no "-0.000"
+    return [f"{t[k]:.6f},{g[k, 0]:.9f},{g[k, 1]:.9f},{g[k, 2]:.9f},{j[k, 0]:.9f},{j[k, 1]:.9f},{plan.segment[k]}"
+            for k in range(len(t))]
+
+
+def samples_hash(plan) -> str:
+    """sha256 of the plan's samples as the writer formats them (6 decimals of t, 9 of every
+    angle, the segment): the same for the planner's plan and for its CSV read back, different
+    as soon as one sample of the CSV is edited (the summary's ``plan_samples_hash``)."""
+    return "sha256:" + hashlib.sha256(("\n".join(_sample_lines(plan)) + "\n").encode()).hexdigest()
+
+
 def write_plan(plan, path: str | Path) -> None:
     """Write the plan CSV (atomically)."""
-    lines = [",".join(COLUMNS)]
-    t, g, j = plan.t, plan.gimbal + 0.0, plan.joint + 0.0  # + 0.0: no "-0.000"
-    for k in range(len(t)):
-        lines.append(f"{t[k]:.6f},{g[k, 0]:.9f},{g[k, 1]:.9f},{g[k, 2]:.9f},{j[k, 0]:.9f},{j[k, 1]:.9f},{plan.segment[k]}")
+    lines = [",".join(COLUMNS)] + _sample_lines(plan)
     _atomic_write(Path(path), "\n".join(lines) + "\n")
 
 
