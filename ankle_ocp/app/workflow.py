@@ -28,7 +28,7 @@ from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
 from ankle_ocp.formats.session import CONTINUOUS, read_session
 from ankle_ocp.limits import RigLimits
-from ankle_ocp.model import PatientModel, axis_angle_between_deg, check_compatibility, record_metadata
+from ankle_ocp.model import PatientModel, axis_angle_between_deg, check_compatibility, check_physical, record_metadata
 from hil import rig as rigs
 from hil.acquire import acquire
 from hil.continuous import acquire_continuous
@@ -203,7 +203,7 @@ def _check_model(model, rep: Reporter, side: str | None, rig_id: str | None, sta
 
 
 def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None, rig_id: str | None = None):
-    model = PatientModel.load(folder.path("model"))
+    model = check_physical(PatientModel.load(folder.path("model")), str(folder.path("model")))
     _check_model(model, rep, side, rig_id, "plan")
     protocol = Protocol.load(folder.path("protocol"))
     limits = RigLimits()
