@@ -26,3 +26,12 @@ class Heartbeat:
     def __exit__(self, *exc):
         self.stop.set()
         self.th.join()
+
+
+def arm(rig, psi=(-40.0, 40.0), theta=(-40.0, 40.0), zero=True):
+    """Protocol 2 start of motion: (homing: ZERO), SET_BOUNDS, ENABLE."""
+    if zero:
+        with rig.homing():
+            rig.zero()
+    rig.set_bounds(psi, theta)
+    rig.enable()

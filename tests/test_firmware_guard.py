@@ -18,7 +18,7 @@ import pytest
 
 from hil import protocol as P
 from hil.emulator_rig import EmulatorRig
-from tests.rig_helpers import Heartbeat
+from tests.rig_helpers import Heartbeat, arm
 from hil.base import RigError, RigRefused, bounds_for
 from hil.serial_rig import SerialRig
 from hil.sim_rig import AMAX_COUNTS_S2, AMAX_Q16, VMAX_Q16, SimRig, command_step
@@ -53,13 +53,6 @@ class Intruder:
     def close(self):
         os.close(self.fd)
 
-
-def arm(rig, psi=(-40.0, 40.0), theta=(-40.0, 40.0), zero=True):
-    if zero:
-        with rig.homing():
-            rig.zero()
-    rig.set_bounds(psi, theta)
-    rig.enable()
 
 
 def _forged_frames(token_guess: int, seq0: int = 1):

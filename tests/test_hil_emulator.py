@@ -17,17 +17,9 @@ import pytest
 
 from hil import protocol as P
 from hil.emulator_rig import EmulatorRig
-from tests.rig_helpers import Heartbeat
+from tests.rig_helpers import Heartbeat, arm
 from hil.base import RigError, RigRefused, RigVersionMismatch
 
-
-def arm(rig, psi=(-40.0, 40.0), theta=(-40.0, 40.0), zero=True):
-    """Protocol 2 start of motion: (homing: ZERO), SET_BOUNDS, ENABLE."""
-    if zero:
-        with rig.homing():
-            rig.zero()
-    rig.set_bounds(psi, theta)
-    rig.enable()
 
 
 def clear_and_enable(rig):
