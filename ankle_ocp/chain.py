@@ -16,7 +16,8 @@ In pinocchio's manner the description and the workspace are separate: :class:`Ch
 immutable chain (axes in the rig frame, optional hinge points), :class:`ChainData` the continuation
 state (the last solved pose), made by ``model.create_data()`` and starting at neutral. Algorithms
 are free functions: :func:`solve_chain` (one pose, continuing from ``data``), :func:`solve_path`
-(a path from neutral), :func:`solve_chains` (many poses at once, vectorised numpy) and
+(a path from neutral), :func:`solve_chains` (many poses at once, vectorised numpy; :func:`solve_chains_batch` for many
+patients too) and
 :func:`initial_joint_angles` (the identification's start, through :func:`solve_chains`). Angles are degrees at the interface
 (gimbal poses and :class:`ChainPose`); :func:`solve_chains` returns radians for the optimisers.
 """
@@ -193,16 +194,17 @@ def _gimbal_long_axis(psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
 
 
 def _rotate(w: np.ndarray, a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotate vectors ``v`` (..., 3) about the unit axis ``w`` by angles ``a`` (...)."""
+    """Rodrigues: rotate vectors ``v`` (..., 3) about the unit axis ``w`` (broadcasting) by angles ``a`` (...)."""
     c, s = np.cos(a)[..., None], np.sin(a)[..., None]
-    return v * c + np.cross(w, v) * s + w * (v @ w)[..., None] * (1 - c)
+    return v * c + np.cross(w, v) * s + w * np.sum(v * w, -1)[..., None] * (1 - c)
 
 
 def _pk1(w: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Paden-Kahan subproblem 1, vectorised: angle about ``w`` turning each ``u`` into ``v``."""
-    up = u - w * (u @ w)[..., None]
-    vp = v - w * (v @ w)[..., None]
-    return np.arctan2(np.cross(up, vp) @ w, np.sum(up * vp, -1))
+    """Paden-Kahan subproblem 1, vectorised: angle about ``w`` turning each ``u`` into ``v``
+    (``w`` (3,) or broadcasting with ``u``, ``v`` (..., 3))."""
+    up = u - w * np.sum(u * w, -1)[..., None]
+    vp = v - w * np.sum(v * w, -1)[..., None]
+    return np.arctan2(np.sum(np.cross(up, vp) * w, -1), np.sum(up * vp, -1))
 
 
 def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_conditioning: float = 0.05
@@ -215,26 +217,41 @@ def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_cond
     where a step has no solution or the final pose is closer to the branch-merging singularity
     than ``min_conditioning``. Agrees with :func:`solve_chain` to 1e-14 rad (checked in the tests).
     """
-    T, S = model.ttj, model.stj
+    states, ok = solve_chains_batch(model.ttj[None], model.stj[None], psi_deg, theta_deg, steps, min_conditioning)
+    return states[0], ok[0]
+
+
+def solve_chains_batch(ttj: np.ndarray, stj: np.ndarray, psi_deg, theta_deg, steps: int = 5,
+                       min_conditioning: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`solve_chains` for k patients at once: unit axes ``ttj``, ``stj`` (k, 3) in the rig
+    frame, the same m gimbal poses for each. Returns states (k, m, 3) rad and ``ok`` (k, m)."""
+    T = np.asarray(ttj, float)[:, None, :]
+    S = np.asarray(stj, float)[:, None, :]
+    if np.any(np.linalg.norm(np.cross(T, S), axis=-1) < 1e-6):
+        raise ChainError("the TTJ and STJ axes are parallel: the closed chain is singular everywhere")
     P = np.radians(np.column_stack([np.asarray(psi_deg, float).reshape(-1), np.asarray(theta_deg, float).reshape(-1)]))
+    k, m = len(T), len(P)
     ey = E_Y
-    c12, cr = float(T @ S), np.cross(T, S)
-    n2 = float(cr @ cr)
-    pa = np.zeros(len(P))
-    pb = np.zeros(len(P))
-    ok = np.ones(len(P), bool)
-    margin = np.zeros(len(P))
+    c12 = np.sum(T * S, -1)                                   # (k, 1)
+    cr = np.cross(T, S)                                       # (k, 1, 3)
+    n2 = np.sum(cr * cr, -1)                                  # (k, 1)
+    sy = np.sum(S * ey, -1)                                   # (k, 1)
+    pa = np.zeros((k, m))
+    pb = np.zeros((k, m))
+    ok = np.ones((k, m), bool)
+    margin = np.zeros((k, m))
     for s in np.linspace(1.0 / steps, 1.0, steps):
-        q = _gimbal_long_axis(P[:, 0] * s, P[:, 1] * s)
-        a = (q @ T - c12 * float(ey @ S)) / n2
-        b = (float(ey @ S) - c12 * (q @ T)) / n2
+        q = _gimbal_long_axis(P[:, 0] * s, P[:, 1] * s)[None]  # (1, m, 3)
+        qt = np.sum(q * T, -1)                                 # (k, m)
+        a = (qt - c12 * sy) / n2
+        b = (sy - c12 * qt) / n2
         g2 = (1.0 - a * a - b * b - 2 * a * b * c12) / n2
         margin = g2 * n2
         ok &= (g2 >= -1e-9) & (margin >= 1e-8)
         g = np.sqrt(np.clip(g2, 0, None))
         br = []
         for sg in (1.0, -1.0):
-            z = a[:, None] * T + b[:, None] * S + (sg * g)[:, None] * cr
+            z = a[..., None] * T + b[..., None] * S + (sg * g)[..., None] * cr
             br.append((_pk1(T, z, q), _pk1(S, np.broadcast_to(ey, z.shape), z)))
         d0 = _wrap_array(br[0][0] - pa) ** 2 + _wrap_array(br[0][1] - pb) ** 2
         d1 = _wrap_array(br[1][0] - pa) ** 2 + _wrap_array(br[1][1] - pb) ** 2
@@ -242,7 +259,7 @@ def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_cond
         pa, pb = np.where(pick, br[1][0], br[0][0]), np.where(pick, br[1][1], br[0][1])
     ok &= np.sqrt(np.clip(margin, 0, None)) >= min_conditioning
     # platform yaw: M = Gᵀ R_foot, φ = atan2(M[0,2], M[0,0]), and G·e_x = Rz(ψ)·e_x
-    gx = np.stack([np.cos(P[:, 0]), np.sin(P[:, 0]), np.zeros(len(P))], -1)
+    gx = np.broadcast_to(np.stack([np.cos(P[:, 0]), np.sin(P[:, 0]), np.zeros(m)], -1), (k, m, 3))
     rex = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([1.0, 0.0, 0.0], gx.shape)))
     rez = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([0.0, 0.0, 1.0], gx.shape)))
     phi = np.arctan2(np.sum(gx * rez, -1), np.sum(gx * rex, -1))

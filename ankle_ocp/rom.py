@@ -15,21 +15,26 @@ class Rom:
     """Patient range of motion, degrees (all positive): dorsiflexion, plantarflexion, inversion, eversion.
 
     The protocol's ``[rom_deg]`` (the plan never exceeds it) and the excitation design's ``--rom``
-    (the poses stay inside it) are both this type. The field defaults are the design's cautious
-    ROM; the protocol always gives all four values (its default file has DF 20, PF 50, INV 35, EV 15).
+    (the poses and the path between them stay inside it) are both this type. ``Rom()`` is the one
+    project default, :data:`DEFAULT_ROM`: the normal adult active range of the AAOS (DF 20, PF 50,
+    INV 35, EV 15), the example range of ``interfaces.md`` and the default protocol's.
     """
 
     df: float = 20.0
-    pf: float = 40.0
-    inv: float = 30.0
+    pf: float = 50.0
+    inv: float = 35.0
     ev: float = 15.0
+
+    def text(self) -> str:
+        """``DF,PF,INV,EV`` as the ``--rom`` option takes it."""
+        return f"{self.df:g},{self.pf:g},{self.inv:g},{self.ev:g}"
 
     @classmethod
     def parse(cls, text: str, option: str = "--rom") -> "Rom":
         parts = [p.strip() for p in str(text).split(",")]
         names = ("DF", "PF", "INV", "EV")
         if len(parts) != 4:
-            raise BadInput(f"expected four comma-separated angles DF,PF,INV,EV in degrees (e.g. 20,40,30,15), "
+            raise BadInput(f"expected four comma-separated angles DF,PF,INV,EV in degrees (e.g. {DEFAULT_ROM.text()}), "
                            f"got {text!r}", where=option)
         vals = []
         for name, p in zip(names, parts):
@@ -50,3 +55,7 @@ class Rom:
         a = sorted((s_df * (self.df - margin_deg), -s_df * (self.pf - margin_deg)))
         b = sorted((s_inv * (self.inv - margin_deg), -s_inv * (self.ev - margin_deg)))
         return np.radians([a[0], b[0]]), np.radians([a[1], b[1]])
+
+
+#: the project's one default ROM (design, plan, protocol, the population envelope, simulate)
+DEFAULT_ROM = Rom()

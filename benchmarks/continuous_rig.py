@@ -129,7 +129,7 @@ def path_rom_excess(poses: np.ndarray, axes, lim: RigLimits) -> float:
     """Largest excursion (deg) beyond the default ROM of the hidden foot along the whole swept path
     (every 50 ms of it), not only at the poses: the sweep does not stop at them."""
     from ankle_ocp.rom import Rom
-    from identification.design import path_rom_excess_deg
+    from identification.path_safety import path_rom_excess_deg
 
     return path_rom_excess_deg(poses, lim, Rom(), axes)
 

@@ -95,7 +95,9 @@ from ankle_ocp.formats.pattern import paper_pattern
 from ankle_ocp.simulate import simulate_session
 from ankle_ocp.chain import ChainModel, solve_path
 from ankle_ocp.rom import Rom
-from identification.design import design, population_rom_excess, rom_excess_deg, schedule
+from identification.design import design
+from identification.path_safety import population_rom_excess, rom_excess_deg
+from identification.tour import schedule
 from identification.fisher import REST_PRIOR, axis_variances, crb
 from benchmarks.research import (axis_errors_deg, crb_at_rest_offsets, crb_sessions, fill_duration, largest_grid,
                                  reading_influence, rest_prior_pull)

@@ -27,7 +27,7 @@ from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import SolverFailure
 from ankle_ocp.formats.pattern import grid_pattern
 from ankle_ocp.limits import RigLimits
-from identification.design import SETTLE_S, schedule
+from identification.tour import SETTLE_S, schedule
 from identification.fisher import (DEFAULT_PRIOR, REST_PRIOR, AxisPrior, Bound, axis_variances, chain_states, crb,
                                    information, joint_information, pose_signs, rest_prior_information,
                                    uses_rest_offsets)

@@ -8,7 +8,10 @@ from ankle_ocp.formats.pattern import paper_pattern, parse_pattern, write_patter
 from ankle_ocp.simulate import simulate_session
 from ankle_ocp.chain import ChainModel, solve_path
 from ankle_ocp.rom import Rom
-from identification.design import design, path_rom_excess_deg, PATH_ROM_TOL_DEG, rom_excess_deg, schedule
+from identification.design import design
+from identification.design_options import PATH_ROM_TOL_DEG
+from identification.path_safety import path_rom_excess_deg, rom_excess_deg
+from identification.tour import schedule
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.fit import identify
 from identification.sequential import redesign
@@ -112,10 +115,11 @@ def test_move_time_is_ruckig_duration():
 def test_sequential_redesign_improves_on_the_first_estimate():
     truth = PatientModel(10.0, 79.0, 42.0, 22.0)
     enc = EncoderModel.paper()
-    d1 = design(Rom(), RigLimits(), 15.0, prior_kind="mean", refine=False)
+    rom = Rom(20, 40, 30, 15)  # tighter than the default: a first stage that leaves room to improve on
+    d1 = design(rom, RigLimits(), 15.0, prior_kind="mean", refine=False)
     s1, _ = simulate_session(truth, d1.poses_deg, enc, seed=3)
     id1 = identify(s1, enc)
-    d2 = redesign(id1, d1.poses_deg, 30.0, Rom(), RigLimits(), enc, refine=False)
+    d2 = redesign(id1, d1.poses_deg, 30.0, rom, RigLimits(), enc, refine=False)
     assert d2.total_s <= 30.0 and len(d2.poses_deg) >= 10
     both = np.vstack([d1.poses_deg, d2.poses_deg])
     b1, b2 = crb(truth_axes := (10.0, 79.0, 42.0, 22.0), d1.poses_deg), crb(truth_axes, both)

@@ -8,7 +8,8 @@ from ankle_ocp.model import PatientModel
 from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.chain import ChainError, ChainModel, solve_chain, solve_chains, solve_path
 from ankle_ocp.rom import Rom
-from identification.design import design, rom_excess_deg
+from identification.design import design
+from identification.path_safety import rom_excess_deg
 from identification.fisher import DEFAULT_PRIOR
 from ankle_ocp.limits import RigLimits
 from tests.conftest import run_cli

@@ -14,13 +14,15 @@ from ankle_ocp.formats.pattern import paper_pattern, write_pattern_csv
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
-from ankle_ocp.rom import Rom
+from ankle_ocp.rom import DEFAULT_ROM, Rom
 
 #: smallest ROM (each direction) an excitation design can work in: at 3 deg the poses leave the
 #: axes undetermined (the predicted variance is not even positive), at 5 deg the design succeeds
 MIN_DESIGN_ROM_DEG = 5.0
-from identification.design import (MIN_SPACING_DEG, PATH_ROM_TOL_DEG, SETTLE_S, design, population_rom_excess,
-                                   rom_excess_deg)
+from identification.design import design
+from identification.design_options import MIN_SPACING_DEG, PATH_ROM_TOL_DEG
+from identification.path_safety import population_rom_excess, rom_excess_deg
+from identification.tour import SETTLE_S
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.sequential import prior_from_model, redesign_for_prior
 
@@ -39,8 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "minimise the expected Cramer-Rao bound of the two axis directions over a prior "
                                    "population of axes (Isman & Inman 1969, Inman 1976), inside the patient's ROM "
                                    "and the rig's range, fitting the time budget with jerk-limited moves.")
-    p.add_argument("--rom", default="20,40,30,15",
-                   help="patient range of motion DF,PF,INV,EV in degrees (default 20,40,30,15)")
+    p.add_argument("--rom", default=DEFAULT_ROM.text(),
+                   help=f"patient range of motion DF,PF,INV,EV in degrees (default {DEFAULT_ROM.text()})")
     p.add_argument("--rig", default=None, help="RIG.toml with the gimbal limits (default: built-in limits)")
     p.add_argument("--duration-s", type=_float, default=60.0, help="acquisition time budget in s (default 60)")
     p.add_argument("--settle-s", type=_float, default=None, help="settle time at each pose in s (default 0.3)")

@@ -1,0 +1,53 @@
+"""What an excitation design is asked for, beyond the ROM, the rig and the time budget: one object."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ankle_ocp.encoders import EncoderModel
+from identification.fisher import DEFAULT_PRIOR, AxisPrior
+from identification.path_safety import PopulationSafety
+from identification.tour import SETTLE_S
+
+#: default minimum distance between two poses in gimbal space, deg
+MIN_SPACING_DEG = 1.5
+#: default margin kept from the rig's gimbal range, deg
+RANGE_MARGIN_DEG = 1.0
+#: how far (deg, per gimbal) the Ipopt refinement may move each pose from its greedy position
+TRUST_DEG = 3.0
+#: the path between the poses may leave the ROM by at most this (deg; the joint angles along it are
+#: checked every 50 ms); beyond it the design pulls the poses in by the excess ...
+PATH_ROM_TOL_DEG = 0.05
+#: ... and designs again, at most this many times in all
+PATH_ROM_ATTEMPTS = 4
+#: with a population-safety rule, at most this many designs in all (each failed check pulls the poses in)
+SAFETY_ATTEMPTS = 6
+
+
+@dataclass(frozen=True)
+class DesignOptions:
+    """Options of :func:`identification.design.design` (see there for what each one means).
+
+    ``encoders``: the measurement model the bound assumes (None: the paper's encoders, uniform);
+    ``prior``/``prior_kind``: the prior population the expected bound is taken over (and its
+    deterministic point set); ``rom_on``: ``all`` imposes the ROM for every prior point, ``nominal``
+    for its mean only; ``safety``: the population-safety rule of a first stage (None: none beyond
+    ``rom_on``); ``F0``: information already gathered, per prior point (sequential design).
+    """
+
+    encoders: EncoderModel | None = None
+    prior: AxisPrior = DEFAULT_PRIOR
+    prior_kind: str = "cubature+mean"
+    settle_s: float = SETTLE_S
+    min_spacing_deg: float = MIN_SPACING_DEG
+    range_margin_deg: float = RANGE_MARGIN_DEG
+    rom_margin_deg: float = 0.0
+    refine: bool = True
+    F0: np.ndarray | None = field(default=None, compare=False)
+    start_deg: tuple[float, float] = (0.0, 0.0)
+    max_poses: int = 400
+    axis_weights: tuple[float, float] = (1.0, 1.0)
+    rom_on: str = "all"
+    side: str = "right"
+    safety: PopulationSafety | None = None

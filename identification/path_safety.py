@@ -1,0 +1,169 @@
+"""Does an excitation pattern keep a foot inside its ROM, at the poses and along the path between them?
+
+The rig is not back-drivable, so a pose, or a point of the jerk-limited move to it, that takes a
+patient's joint past the ROM (or that no foot of theirs can follow: the closed chain has no
+solution) would force the foot. Before any model exists the patient is anyone the prior allows,
+so the checks here run over many patients at once (:func:`ankle_ocp.chain.solve_chains_batch`):
+
+* :func:`joint_excess_deg` — per patient, the largest excursion beyond the ROM over a set of
+  gimbal poses (inf where one is unreachable);
+* :func:`tour_path` — the gimbal path a pattern is executed along (ruckig moves start → poses →
+  neutral: the sweep of ``acquire --continuous``, or the stop-and-go route through each pose's
+  pre-pose), densely sampled;
+* :class:`PopulationSafety` and :func:`population_path_check` — the first design stage's rule:
+  safe along the path for a fraction ``coverage`` (99.9 %) of the prior, established on patients
+  drawn afresh with a one-sided Clopper-Pearson upper bound on the fraction that is not.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import beta as beta_dist
+
+from ankle_ocp import kinematics as kin
+from ankle_ocp.chain import solve_chains_batch
+from ankle_ocp.encoders import pre_pose
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel
+from ankle_ocp.moves import rest_to_rest_path
+from ankle_ocp.rom import Rom
+from identification.fisher import DEFAULT_PRIOR, AxisPrior
+
+#: patient × pose pairs solved per batch (bounds the memory of the batched chain, ~0.3 GB)
+BATCH_PAIRS = 400_000
+
+
+def excess_matrix(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right",
+                  min_conditioning: float = 0.0) -> np.ndarray:
+    """(k, m): how far (deg) each patient (rows of ``axes_deg`` (k, 4), anatomical angles) is taken
+    beyond the ROM at each rig-frame gimbal pose of ``poses_deg`` (m, 2), negative = inside by that
+    much, inf = unreachable there (or closer than ``min_conditioning`` to the singularity)."""
+    A = np.atleast_2d(np.asarray(axes_deg, float))
+    P = np.asarray(poses_deg, float).reshape(-1, 2)
+    if side == "left":  # a left foot at (ψ, θ) is the mirror image of a right foot at (ψ, −θ)
+        P = P * np.array([1.0, -1.0])
+    r = np.radians(A)
+    T = np.asarray(kin.axis_from_angles(r[:, 0], r[:, 1])).reshape(3, -1).T
+    S = np.asarray(kin.axis_from_angles(r[:, 2], r[:, 3])).reshape(3, -1).T
+    signs = np.array([PatientModel(*a).clinical_signs() for a in A]).reshape(-1, 2)
+    out = np.empty((len(A), len(P)))
+    step = max(1, BATCH_PAIRS // max(1, len(P)))
+    for i in range(0, len(A), step):
+        st, ok = solve_chains_batch(T[i:i + step], S[i:i + step], P[:, 0], P[:, 1], min_conditioning=min_conditioning)
+        df = signs[i:i + step, :1] * np.degrees(st[..., 0])
+        inv = signs[i:i + step, 1:] * np.degrees(st[..., 1])
+        ex = np.max(np.stack([df - rom.df, -df - rom.pf, inv - rom.inv, -inv - rom.ev]), axis=0)
+        out[i:i + step] = np.where(ok, ex, math.inf)
+    return out
+
+
+def joint_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right",
+                     min_conditioning: float = 0.0) -> np.ndarray:
+    """Per patient (k,), the largest excursion (deg) beyond the ROM over the poses of
+    :func:`excess_matrix`: 0 = inside everywhere, inf = some pose unreachable."""
+    return np.maximum(excess_matrix(axes_deg, poses_deg, rom, side, min_conditioning).max(axis=1), 0.0)
+
+
+def rom_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right") -> float:
+    """Largest excursion (deg) beyond the ROM at ``poses_deg`` (rig frame) for a patient with these
+    anatomical axes (0 = inside; inf = some pose unreachable: the rig would force the foot)."""
+    return float(joint_excess_deg(np.asarray(axes_deg, float)[None], poses_deg, rom, side)[0])
+
+
+def tour_path(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0), every: int = 5,
+              approach: str = "sweep") -> np.ndarray:
+    """The gimbal path (N, 2) deg along which a pattern is executed: the jerk-limited moves
+    start → poses → neutral (:func:`ankle_ocp.moves.rest_to_rest_path`), every ``every``-th control
+    period, plus the points it stops at.
+
+    ``approach``: ``sweep`` — straight through the poses (``acquire --continuous``); ``outward`` —
+    ``hil.acquire``'s stop-and-go route, via each pose's pre-pose; ``both`` — the two together."""
+    P = np.asarray(poses_deg, float).reshape(-1, 2)
+    if approach == "both":
+        return np.vstack([tour_path(P, limits, start_deg, every, a) for a in ("sweep", "outward")])
+    if approach not in ("sweep", "outward"):
+        raise ValueError(approach)
+    via = P if approach == "sweep" else np.stack([np.array([pre_pose(p), p]) for p in P]).reshape(-1, 2)
+    _, path, _, _ = rest_to_rest_path(np.vstack([via, np.zeros((1, 2))]), limits, start_deg)
+    return np.vstack([path[::every], via])
+
+
+def path_rom_excess_deg(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, axes_pts, side: str = "right",
+                        start_deg=(0.0, 0.0), every: int = 5, approach: str = "sweep") -> float:
+    """Largest excursion (deg) beyond the ROM along :func:`tour_path` for each patient axes in
+    ``axes_pts`` (k, 4) or one (4,); inf if some point of it is unreachable."""
+    path = tour_path(poses_deg, limits, start_deg, every, approach)
+    return float(joint_excess_deg(axes_pts, path, rom, side).max())
+
+
+def sample_patients(prior: AxisPrior, n: int, seed) -> np.ndarray:
+    """``n`` patients' anatomical axis angles (n, 4) deg drawn from the (Gaussian) prior."""
+    rng = np.random.default_rng(seed)
+    return np.asarray(prior.mean_deg) + rng.standard_normal((n, 4)) * np.asarray(prior.sd_deg)
+
+
+def population_rom_excess(poses_deg: np.ndarray, rom: Rom, prior: AxisPrior = DEFAULT_PRIOR, n: int = 1000,
+                          seed: int = 0, side: str = "right") -> dict:
+    """How far beyond the ROM the poses take a plausible population: ``n`` patients drawn from the
+    (Gaussian) prior. Returns the fraction inside the ROM, the fraction that cannot reach some pose,
+    and the median / 90th / 95th percentile of the per-patient excess (deg; inf if unreachable)."""
+    ex = joint_excess_deg(sample_patients(prior, n, seed), poses_deg, rom, side)
+    q = lambda p: float(np.quantile(ex, p, method="higher"))  # noqa: E731  (inf-safe order statistic)
+    return {"inside": float(np.mean(ex <= 1e-6)), "unreachable": float(np.mean(~np.isfinite(ex))),
+            "p50_deg": q(0.5), "p90_deg": q(0.9), "p95_deg": q(0.95), "n": n}
+
+
+def upper_bound(failures: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson upper confidence bound on a fraction seen ``failures`` times in
+    ``n`` draws (0 in n: 1 − (1 − c)^(1/n), ≈ 3/n at 95 %, the rule of three)."""
+    return 1.0 if failures >= n else float(beta_dist.ppf(confidence, failures + 1, n - failures))
+
+
+@dataclass(frozen=True)
+class PopulationSafety:
+    """The first design stage's safety rule: before any model exists, the pattern must keep the foot
+    inside the ROM, and reachable, along its whole path for at least ``coverage`` of the prior.
+
+    The design imposes the ROM at the poses and along the path on ``design_patients`` patients
+    drawn from ``prior`` (every one of them); the result is then checked on ``check_patients``
+    other patients, drawn afresh for each attempt, and accepted when the one-sided Clopper-Pearson
+    upper bound (``confidence``) on the fraction that leaves the ROM or cannot follow the path is
+    at most 1 − ``coverage`` (3,000 draws without a failure: 0.0999 % at 95 %). Deterministic by
+    ``seed``: the design draws and each attempt's check draws are separate streams of it.
+    """
+
+    prior: AxisPrior = DEFAULT_PRIOR
+    coverage: float = 0.999
+    confidence: float = 0.95
+    design_patients: int = 1000
+    check_patients: int = 3000
+    seed: int = 0
+    every: int = 5             #: path sampled every this many control periods
+
+    def design_sample(self) -> np.ndarray:
+        return sample_patients(self.prior, self.design_patients, [self.seed, 0])
+
+    def check_sample(self, attempt: int) -> np.ndarray:
+        return sample_patients(self.prior, self.check_patients, [self.seed, 1 + attempt])
+
+
+def population_path_check(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, patients: np.ndarray,
+                          side: str = "right", start_deg=(0.0, 0.0), every: int = 5,
+                          confidence: float = 0.95) -> dict:
+    """The pattern's path (sweep and stop-and-go route, :func:`tour_path`) checked for every patient
+    in ``patients`` (n, 4): the fraction inside the ROM and reaching every point, the number beyond
+    the ROM and the number that cannot reach some point, the worst excursion of those that can (deg),
+    the 99.9th percentile excursion, and the upper bound on the fraction that is not safe."""
+    path = tour_path(poses_deg, limits, start_deg, every, "both")
+    ex = joint_excess_deg(patients, path, rom, side)
+    n = len(ex)
+    unreachable = int(np.sum(~np.isfinite(ex)))
+    beyond = int(np.sum(np.isfinite(ex) & (ex > 1e-6)))
+    finite = ex[np.isfinite(ex)]
+    return {"n": n, "inside": float((n - beyond - unreachable) / n), "beyond": beyond, "unreachable": unreachable,
+            "worst_deg": float(finite.max()) if len(finite) else math.inf,
+            "p999_deg": float(np.quantile(ex, 0.999, method="higher")),
+            "upper_bound": upper_bound(beyond + unreachable, n, confidence), "confidence": confidence,
+            "path_points": len(path)}
