@@ -188,23 +188,32 @@ def initial_joint_angles(axes_rad, poses_deg: np.ndarray) -> np.ndarray:
 
 
 def _gimbal_long_axis(psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """``Rz(ψ)Rx(θ)·e_y`` for arrays of angles (rad): where the gimbals point the foot's long axis."""
+    """``Rz(ψ)Rx(θ)·e_y`` for arrays of angles (rad), components first (3, ...): where the gimbals
+    point the foot's long axis."""
     cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
-    return np.stack([-sp * ct, cp * ct, st], -1)
+    return np.stack([-sp * ct, cp * ct, st])
+
+
+# vectors below are components first, (3, ...), so that every operation runs on contiguous arrays
+def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
 
 
 def _rotate(w: np.ndarray, a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotate vectors ``v`` (..., 3) about the unit axis ``w`` (broadcasting) by angles ``a`` (...)."""
-    c, s = np.cos(a)[..., None], np.sin(a)[..., None]
-    return v * c + np.cross(w, v) * s + w * np.sum(v * w, -1)[..., None] * (1 - c)
+    """Rodrigues: rotate vectors ``v`` about the unit axes ``w`` by angles ``a`` (broadcasting)."""
+    c, s = np.cos(a), np.sin(a)
+    return v * c + _cross(w, v) * s + w * (_dot(v, w) * (1 - c))
 
 
 def _pk1(w: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Paden-Kahan subproblem 1, vectorised: angle about ``w`` turning each ``u`` into ``v``
-    (``w`` (3,) or broadcasting with ``u``, ``v`` (..., 3))."""
-    up = u - w * np.sum(u * w, -1)[..., None]
-    vp = v - w * np.sum(v * w, -1)[..., None]
-    return np.arctan2(np.sum(np.cross(up, vp) * w, -1), np.sum(up * vp, -1))
+    """Paden-Kahan subproblem 1, vectorised: angle about ``w`` turning each ``u`` into ``v``."""
+    up = u - w * _dot(u, w)
+    vp = v - w * _dot(v, w)
+    return np.arctan2(_dot(_cross(up, vp), w), _dot(up, vp))
 
 
 def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_conditioning: float = 0.05
@@ -222,27 +231,28 @@ def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_cond
 
 
 def solve_chains_batch(ttj: np.ndarray, stj: np.ndarray, psi_deg, theta_deg, steps: int = 5,
-                       min_conditioning: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+                       min_conditioning: float = 0.05, yaw: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """:func:`solve_chains` for k patients at once: unit axes ``ttj``, ``stj`` (k, 3) in the rig
-    frame, the same m gimbal poses for each. Returns states (k, m, 3) rad and ``ok`` (k, m)."""
-    T = np.asarray(ttj, float)[:, None, :]
-    S = np.asarray(stj, float)[:, None, :]
-    if np.any(np.linalg.norm(np.cross(T, S), axis=-1) < 1e-6):
+    frame, the same m gimbal poses for each. Returns states (k, m, 3) rad and ``ok`` (k, m);
+    without ``yaw`` the states are (α, β) only (k, m, 2), which is cheaper."""
+    T = np.asarray(ttj, float).T[:, :, None]                  # (3, k, 1)
+    S = np.asarray(stj, float).T[:, :, None]
+    if np.any(np.linalg.norm(_cross(T, S), axis=0) < 1e-6):
         raise ChainError("the TTJ and STJ axes are parallel: the closed chain is singular everywhere")
     P = np.radians(np.column_stack([np.asarray(psi_deg, float).reshape(-1), np.asarray(theta_deg, float).reshape(-1)]))
-    k, m = len(T), len(P)
-    ey = E_Y
-    c12 = np.sum(T * S, -1)                                   # (k, 1)
-    cr = np.cross(T, S)                                       # (k, 1, 3)
-    n2 = np.sum(cr * cr, -1)                                  # (k, 1)
-    sy = np.sum(S * ey, -1)                                   # (k, 1)
+    k, m = T.shape[1], len(P)
+    ey = E_Y[:, None, None]
+    c12 = _dot(T, S)                                          # (k, 1)
+    cr = _cross(T, S)                                         # (3, k, 1)
+    n2 = _dot(cr, cr)
+    sy = S[1]                                                 # e_y · S
     pa = np.zeros((k, m))
     pb = np.zeros((k, m))
     ok = np.ones((k, m), bool)
     margin = np.zeros((k, m))
     for s in np.linspace(1.0 / steps, 1.0, steps):
-        q = _gimbal_long_axis(P[:, 0] * s, P[:, 1] * s)[None]  # (1, m, 3)
-        qt = np.sum(q * T, -1)                                 # (k, m)
+        q = _gimbal_long_axis(P[:, 0] * s, P[:, 1] * s)[:, None, :]  # (3, 1, m)
+        qt = _dot(q, T)                                        # (k, m)
         a = (qt - c12 * sy) / n2
         b = (sy - c12 * qt) / n2
         g2 = (1.0 - a * a - b * b - 2 * a * b * c12) / n2
@@ -251,18 +261,20 @@ def solve_chains_batch(ttj: np.ndarray, stj: np.ndarray, psi_deg, theta_deg, ste
         g = np.sqrt(np.clip(g2, 0, None))
         br = []
         for sg in (1.0, -1.0):
-            z = a[..., None] * T + b[..., None] * S + (sg * g)[..., None] * cr
-            br.append((_pk1(T, z, q), _pk1(S, np.broadcast_to(ey, z.shape), z)))
+            z = a * T + b * S + (sg * g) * cr                  # (3, k, m)
+            br.append((_pk1(T, z, q), _pk1(S, ey, z)))
         d0 = _wrap_array(br[0][0] - pa) ** 2 + _wrap_array(br[0][1] - pb) ** 2
         d1 = _wrap_array(br[1][0] - pa) ** 2 + _wrap_array(br[1][1] - pb) ** 2
         pick = d1 < d0
         pa, pb = np.where(pick, br[1][0], br[0][0]), np.where(pick, br[1][1], br[0][1])
     ok &= np.sqrt(np.clip(margin, 0, None)) >= min_conditioning
+    if not yaw:
+        return np.stack([pa, pb], -1), ok
     # platform yaw: M = Gᵀ R_foot, φ = atan2(M[0,2], M[0,0]), and G·e_x = Rz(ψ)·e_x
-    gx = np.broadcast_to(np.stack([np.cos(P[:, 0]), np.sin(P[:, 0]), np.zeros(m)], -1), (k, m, 3))
-    rex = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([1.0, 0.0, 0.0], gx.shape)))
-    rez = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([0.0, 0.0, 1.0], gx.shape)))
-    phi = np.arctan2(np.sum(gx * rez, -1), np.sum(gx * rex, -1))
+    gx = np.stack([np.cos(P[:, 0]), np.sin(P[:, 0]), np.zeros(m)])[:, None, :]
+    rex = _rotate(T, pa, _rotate(S, pb, np.array([1.0, 0.0, 0.0])[:, None, None]))
+    rez = _rotate(T, pa, _rotate(S, pb, np.array([0.0, 0.0, 1.0])[:, None, None]))
+    phi = np.arctan2(_dot(gx, rez), _dot(gx, rex))
     return np.stack([pa, pb, phi], -1), ok
 
 

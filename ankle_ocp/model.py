@@ -50,6 +50,17 @@ def axis_angle_between_deg(u: np.ndarray, v: np.ndarray) -> float:
     return math.degrees(math.acos(min(1.0, c)))
 
 
+def clinical_signs_of(ttj_rig: np.ndarray, stj_rig: np.ndarray, side: str = "right") -> np.ndarray:
+    """(k, 2) signs (s_df, s_inv) of :meth:`PatientModel.clinical_signs` for k pairs of rig-frame
+    unit axes (k, 3) at once: dorsiflexion raises a point anterior of the heel, inversion turns the
+    sole (normal −Y) medially."""
+    toe = np.array([100.0, 0.0, 0.0])
+    s_df = np.where(np.cross(ttj_rig, toe)[:, 1] > 0, 1.0, -1.0)
+    medial = np.array([0.0, 0.0, -1.0 if side == "right" else 1.0])
+    s_inv = np.where(np.cross(stj_rig, [0.0, -1.0, 0.0]) @ medial > 0, 1.0, -1.0)
+    return np.column_stack([s_df, s_inv])
+
+
 @dataclass(frozen=True)
 class Positions:
     """Hinge points (paper eq. 10), mm: ``ab`` in A, ``bc`` in B, ``cP`` in C; ``d_mm`` the bound on L1+L2."""
@@ -120,12 +131,8 @@ class PatientModel:
         inversion turns the sole (normal −Y) medially (−Z for a right foot, +Z in the rig frame
         for a mirrored left foot). Works for any axis sign the data produced.
         """
-        T, S = self.ttj_axis_rig(), self.stj_axis_rig()
-        toe = np.array([100.0, 0.0, 0.0])
-        s_df = 1.0 if np.cross(T, toe)[1] > 0 else -1.0
-        medial = np.array([0.0, 0.0, -1.0 if self.side == "right" else 1.0])
-        s_inv = 1.0 if float(np.cross(S, [0.0, -1.0, 0.0]) @ medial) > 0 else -1.0
-        return s_df, s_inv
+        s = clinical_signs_of(self.ttj_axis_rig()[None], self.stj_axis_rig()[None], self.side)[0]
+        return float(s[0]), float(s[1])
 
     def joint_from_clinical(self, df_deg: float, inv_deg: float) -> tuple[float, float]:
         """(α, β) in degrees from dorsiflexion and inversion angles (negative = PF / EV)."""

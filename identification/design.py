@@ -56,9 +56,10 @@ from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import move_duration
 from ankle_ocp.rom import Rom
 from identification.candidates import candidate_poses, chain_of, greedy_select
-from identification.design_options import PATH_ROM_ATTEMPTS, PATH_ROM_TOL_DEG, SAFETY_ATTEMPTS, DesignOptions
+from identification.design_options import (PATH_ROM_ATTEMPTS, PATH_ROM_TOL_DEG, SAFETY_ATTEMPTS,
+                                          SAFETY_MARGIN_STEP_DEG, DesignOptions)
 from identification.fisher import AxisPrior, axis_variances, joint_information, rest_prior_information
-from identification.path_safety import excess_matrix, path_rom_excess_deg, population_path_check
+from identification.path_safety import excess_matrix, path_rom_excess_deg, population_path_check, pull_in_path
 from identification.pose_nlp import optimise_poses
 from identification.tour import order_tour, schedule
 
@@ -155,17 +156,23 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     # imposed on, and every patient of the safety rule's sample)
     safe = o.safety.design_sample() if o.safety is not None else None
     path_pts = pts if o.rom_on == "all" else pts[:1]
-    if safe is not None:
-        path_pts = np.vstack([path_pts, safe])
     tol = PATH_ROM_TOL_DEG if safe is None else 0.0  # the safety rule asks for inside, not nearly inside
-    margin, attempts, check = o.rom_margin_deg, [], None
+    margin, cond, attempts, check = o.rom_margin_deg, (o.safety.min_conditioning if o.safety else 0.0), [], None
     for attempt in range(PATH_ROM_ATTEMPTS if safe is None else SAFETY_ATTEMPTS):
-        d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, safe, say)
+        d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, safe, cond, say)
         excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, approach="both")
+        if safe is not None:
+            excess = max(excess, path_rom_excess_deg(d.poses_deg, limits, rom, safe, start_deg=o.start_deg,
+                                                     every=o.safety.every, approach="both",
+                                                     min_conditioning=max(0.0, cond - 0.05)))
         attempts.append({"rom_margin_deg": round(margin, 3), "path_excess_deg": round(excess, 3),
-                         "n": len(d.poses_deg)})
+                         "n": len(d.poses_deg), **({"min_conditioning": round(cond, 3)} if safe is not None else {})})
         if not math.isfinite(excess):
-            break
+            if safe is None:
+                break
+            cond += 0.05  # some sampled patient cannot follow the path: keep the poses further from that edge
+            say(f"path not reachable for every sampled patient: conditioning {cond:.2f}")
+            continue
         if excess > tol:
             margin += excess + PATH_ROM_TOL_DEG
             say(f"path {excess:.2f} deg beyond the ROM between poses: ROM margin {margin:.2f} deg")
@@ -178,25 +185,30 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
         attempts[-1]["check"] = {k: check[k] for k in ("n", "beyond", "unreachable", "worst_deg", "upper_bound")}
         if check["upper_bound"] <= 1.0 - o.safety.coverage:
             break
-        # pull in by the excursion of the patients that left the ROM (half a degree if they could not follow)
-        margin += min(2.0, check["p999_deg"] if math.isfinite(check["p999_deg"]) else 0.5) + PATH_ROM_TOL_DEG
-        say(f"{check['beyond'] + check['unreachable']} of {check['n']} fresh patients not safe: "
-            f"ROM margin {margin:.2f} deg")
+        # a little further inside the ROM if fresh patients left it, further from the edge of reach if
+        # some could not follow, and design again (small steps: each one costs information)
+        if check["beyond"]:
+            margin += SAFETY_MARGIN_STEP_DEG
+        if check["unreachable"]:
+            cond += 0.05
+        say(f"{check['beyond']} of {check['n']} fresh patients beyond the ROM, {check['unreachable']} cannot follow: "
+            f"ROM margin {margin:.2f} deg, conditioning {cond:.2f}")
     info = dict(solve_time_s=time.perf_counter() - t_start, rom_margin_deg=attempts[-1]["rom_margin_deg"],
                 path_rom_excess_deg=excess, path_attempts=attempts)
     if o.safety is not None:
         info["population_safety"] = dict(
             established=check is not None and check["upper_bound"] <= 1.0 - o.safety.coverage,
             coverage=o.safety.coverage, design_patients=o.safety.design_patients, seed=o.safety.seed,
+            min_conditioning=cond,
             check=check)
     d.info.update(info)
     return d
 
 
 def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignOptions, pts: np.ndarray,
-                      w: np.ndarray, rom_margin_deg: float, safe: np.ndarray | None, say) -> Design:
+                      w: np.ndarray, rom_margin_deg: float, safe: np.ndarray | None, cond: float, say) -> Design:
     """:func:`design` for a right foot with the ROM shrunk by ``rom_margin_deg`` at the poses (also for
-    every patient of ``safe`` (s, 4), when given)."""
+    every patient of ``safe`` (s, 4), when given, each reaching every pose with conditioning ``cond``)."""
     enc = o.encoders or EncoderModel.paper()
     settle_s, min_spacing_deg, range_margin_deg, refine = o.settle_s, o.min_spacing_deg, o.range_margin_deg, o.refine
     F0, start_deg, max_poses, axis_weights, rom_on = o.F0, o.start_deg, o.max_poses, o.axis_weights, o.rom_on
@@ -206,7 +218,7 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
                                     range_margin_deg=range_margin_deg, rom_margin_deg=rom_margin_deg,
                                     rom_on=rom_on)
     if safe is not None:  # inside the ROM (shrunk by the margin) and reachable for every sampled patient
-        keep = _safe_for(safe, cand, rom, rom_margin_deg)
+        keep = _safe_for(safe, cand, rom, rom_margin_deg, cond)
         if not keep.any():
             raise SolverFailure("no gimbal pose is inside the ROM for the whole sampled population "
                                 "(and reachable for it): the ROM is too small for a population-safe design")
@@ -261,15 +273,18 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
                              for i in range(len(ref))]
                     ref = np.delete(ref, int(np.argmin(costs)), axis=0)
                 greedy_cost = _evaluate(poses, pts, w, enc, F0, axis_weights)[2]
-                if safe is not None and not _safe_for(safe, ref_o, rom, rom_margin_deg).all():
+                if safe is not None and not _safe_for(safe, ref_o, rom, rom_margin_deg, cond).all():
                     tried.append({"n": len(ref_o), "stage": "ipopt", "status": "rejected: outside the sampled population's ROM"})
                 elif total <= duration_s + 1e-9 and _evaluate(ref_o, pts, w, enc, F0, axis_weights)[2] <= greedy_cost:
                     poses, status = ref_o, opt.status
             except ChainError as exc:  # a refined pose at the edge of some prior point's reach: keep the greedy
                 tried.append({"n": n, "stage": "ipopt", "status": f"rejected: {exc}"})
+    pulled = None
+    if safe is not None:  # the moves between the poses inside too, for every sampled patient
+        say("pulling in the poses whose moves leave the sampled population's ROM")
+        poses, pulled = pull_in_path(poses, limits, rom, np.vstack([pts if rom_on == "all" else pts[:1], safe]),
+                                     start_deg, o.safety.every, min_conditioning=max(0.0, cond - 0.05))
     arrive, total = schedule(poses, limits, settle_s, start_deg)
-    best = (poses, arrive, total, status)
-    poses, arrive, total, status = best
     exp, nom, _ = _evaluate(poses, pts, w, enc, F0, axis_weights)
     st = np.array([[p.alpha_deg, p.beta_deg] for p in solve_path(chain_of(pts[0]), poses[:, 0], poses[:, 1])])
     return Design(poses, arrive, total, exp, nom,
@@ -278,10 +293,10 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
                   {"tried": tried, "status": status, "n_candidates": len(cand), "prior_points": pts.tolist(),
                    "prior_weights": w.tolist(), "settle_s": settle_s, "solve_time_s": time.perf_counter() - t_start,
                    "rom_deg": [rom.df, rom.pf, rom.inv, rom.ev], "min_spacing_deg": min_spacing_deg,
-                   "rom_on": rom_on, "side": "right", "rest": enc.rest,
+                   "rom_on": rom_on, "side": "right", "rest": enc.rest, "pull_in_rounds": pulled,
                    "rest_spread_counts": (enc.edge_coast_sd_counts if enc.rest == "edge-outward" else None)})
 
 
-def _safe_for(patients: np.ndarray, poses_deg: np.ndarray, rom: Rom, margin_deg: float) -> np.ndarray:
-    """Per pose: inside the ROM less ``margin_deg``, and reachable away from the singularity, for every patient."""
-    return excess_matrix(patients, poses_deg, rom, min_conditioning=0.05).max(axis=0) <= -margin_deg
+def _safe_for(patients: np.ndarray, poses_deg: np.ndarray, rom: Rom, margin_deg: float, cond: float) -> np.ndarray:
+    """Per pose: inside the ROM less ``margin_deg``, and reachable with conditioning ``cond``, for every patient."""
+    return excess_matrix(patients, poses_deg, rom, min_conditioning=cond).max(axis=0) <= -margin_deg

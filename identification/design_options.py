@@ -21,8 +21,10 @@ TRUST_DEG = 3.0
 PATH_ROM_TOL_DEG = 0.05
 #: ... and designs again, at most this many times in all
 PATH_ROM_ATTEMPTS = 4
-#: with a population-safety rule, at most this many designs in all (each failed check pulls the poses in)
-SAFETY_ATTEMPTS = 6
+#: with a population-safety rule, at most this many designs in all; each failed check shrinks the ROM
+#: the sampled patients must stay inside by this much more (deg) when some fresh ones left it
+SAFETY_ATTEMPTS = 8
+SAFETY_MARGIN_STEP_DEG = 0.5
 
 
 @dataclass(frozen=True)

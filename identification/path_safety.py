@@ -20,13 +20,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import beta as beta_dist
 
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import solve_chains_batch
 from ankle_ocp.encoders import pre_pose
 from ankle_ocp.limits import RigLimits
-from ankle_ocp.model import PatientModel
+from ankle_ocp.model import clinical_signs_of
 from ankle_ocp.moves import rest_to_rest_path
 from ankle_ocp.rom import Rom
 from identification.fisher import DEFAULT_PRIOR, AxisPrior
@@ -39,7 +38,9 @@ def excess_matrix(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right"
                   min_conditioning: float = 0.0) -> np.ndarray:
     """(k, m): how far (deg) each patient (rows of ``axes_deg`` (k, 4), anatomical angles) is taken
     beyond the ROM at each rig-frame gimbal pose of ``poses_deg`` (m, 2), negative = inside by that
-    much, inf = unreachable there (or closer than ``min_conditioning`` to the singularity)."""
+    much, inf = unreachable there (or closer than ``min_conditioning`` to the singularity). Each pose
+    is solved on the closed chain's branch nearest neutral (the one a foot moved there from neutral
+    is on, away from the singularity where the two merge)."""
     A = np.atleast_2d(np.asarray(axes_deg, float))
     P = np.asarray(poses_deg, float).reshape(-1, 2)
     if side == "left":  # a left foot at (ψ, θ) is the mirror image of a right foot at (ψ, −θ)
@@ -47,11 +48,12 @@ def excess_matrix(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right"
     r = np.radians(A)
     T = np.asarray(kin.axis_from_angles(r[:, 0], r[:, 1])).reshape(3, -1).T
     S = np.asarray(kin.axis_from_angles(r[:, 2], r[:, 3])).reshape(3, -1).T
-    signs = np.array([PatientModel(*a).clinical_signs() for a in A]).reshape(-1, 2)
+    signs = clinical_signs_of(T, S)  # anatomical = rig frame for the right foot the poses were mirrored to
     out = np.empty((len(A), len(P)))
     step = max(1, BATCH_PAIRS // max(1, len(P)))
     for i in range(0, len(A), step):
-        st, ok = solve_chains_batch(T[i:i + step], S[i:i + step], P[:, 0], P[:, 1], min_conditioning=min_conditioning)
+        st, ok = solve_chains_batch(T[i:i + step], S[i:i + step], P[:, 0], P[:, 1], steps=1,
+                                    min_conditioning=min_conditioning, yaw=False)
         df = signs[i:i + step, :1] * np.degrees(st[..., 0])
         inv = signs[i:i + step, 1:] * np.degrees(st[..., 1])
         ex = np.max(np.stack([df - rom.df, -df - rom.pf, inv - rom.inv, -inv - rom.ev]), axis=0)
@@ -73,29 +75,58 @@ def rom_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right
 
 
 def tour_path(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0), every: int = 5,
-              approach: str = "sweep") -> np.ndarray:
+              approach: str = "sweep", legs: bool = False):
     """The gimbal path (N, 2) deg along which a pattern is executed: the jerk-limited moves
     start → poses → neutral (:func:`ankle_ocp.moves.rest_to_rest_path`), every ``every``-th control
     period, plus the points it stops at.
 
     ``approach``: ``sweep`` — straight through the poses (``acquire --continuous``); ``outward`` —
-    ``hil.acquire``'s stop-and-go route, via each pose's pre-pose; ``both`` — the two together."""
+    ``hil.acquire``'s stop-and-go route, via each pose's pre-pose; ``both`` — the two together.
+    ``legs``: also return, per point, the index of the pose its move goes to (n: the return to neutral)."""
     P = np.asarray(poses_deg, float).reshape(-1, 2)
     if approach == "both":
-        return np.vstack([tour_path(P, limits, start_deg, every, a) for a in ("sweep", "outward")])
+        parts = [tour_path(P, limits, start_deg, every, a, legs=True) for a in ("sweep", "outward")]
+        path, leg = np.vstack([p for p, _ in parts]), np.concatenate([g for _, g in parts])
+        return (path, leg) if legs else path
     if approach not in ("sweep", "outward"):
         raise ValueError(approach)
+    per = 1 if approach == "sweep" else 2
     via = P if approach == "sweep" else np.stack([np.array([pre_pose(p), p]) for p in P]).reshape(-1, 2)
-    _, path, _, _ = rest_to_rest_path(np.vstack([via, np.zeros((1, 2))]), limits, start_deg)
-    return np.vstack([path[::every], via])
+    _, path, tgt, _ = rest_to_rest_path(np.vstack([via, np.zeros((1, 2))]), limits, start_deg)
+    path = np.vstack([path[::every], via])
+    leg = np.concatenate([tgt[::every] // per, np.arange(len(via)) // per])
+    return (path, leg) if legs else path
+
+
+def pull_in_path(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, patients: np.ndarray, start_deg=(0.0, 0.0),
+                 every: int = 5, min_conditioning: float = 0.0, shrink: float = 0.04,
+                 max_iter: int = 30) -> tuple[np.ndarray, int]:
+    """Move the poses whose moves take some patient beyond the ROM (or out of reach) towards neutral,
+    ``shrink`` of their distance at a time, until the whole path (:func:`tour_path`, both routes) is
+    inside for every patient in ``patients``. Both ends of an offending move are pulled in; the
+    order is kept. Returns the poses and the number of rounds (``max_iter`` + 1: not achieved)."""
+    P = np.asarray(poses_deg, float).reshape(-1, 2).copy()
+    for it in range(max_iter + 1):
+        path, leg = tour_path(P, limits, start_deg, every, "both", legs=True)
+        bad = excess_matrix(patients, path, rom, min_conditioning=min_conditioning).max(axis=0) > 0
+        if not bad.any():
+            return P, it
+        if it == max_iter:
+            break
+        hit = np.unique(np.concatenate([leg[bad], leg[bad] - 1]))
+        hit = hit[(hit >= 0) & (hit < len(P))]
+        P[hit] *= 1.0 - shrink
+    return P, max_iter + 1
 
 
 def path_rom_excess_deg(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, axes_pts, side: str = "right",
-                        start_deg=(0.0, 0.0), every: int = 5, approach: str = "sweep") -> float:
+                        start_deg=(0.0, 0.0), every: int = 5, approach: str = "sweep",
+                        min_conditioning: float = 0.0) -> float:
     """Largest excursion (deg) beyond the ROM along :func:`tour_path` for each patient axes in
-    ``axes_pts`` (k, 4) or one (4,); inf if some point of it is unreachable."""
+    ``axes_pts`` (k, 4) or one (4,); inf if some point of it is unreachable (or closer than
+    ``min_conditioning`` to the singularity)."""
     path = tour_path(poses_deg, limits, start_deg, every, approach)
-    return float(joint_excess_deg(axes_pts, path, rom, side).max())
+    return float(joint_excess_deg(axes_pts, path, rom, side, min_conditioning).max())
 
 
 def sample_patients(prior: AxisPrior, n: int, seed) -> np.ndarray:
@@ -118,7 +149,9 @@ def population_rom_excess(poses_deg: np.ndarray, rom: Rom, prior: AxisPrior = DE
 def upper_bound(failures: int, n: int, confidence: float = 0.95) -> float:
     """One-sided Clopper-Pearson upper confidence bound on a fraction seen ``failures`` times in
     ``n`` draws (0 in n: 1 − (1 − c)^(1/n), ≈ 3/n at 95 %, the rule of three)."""
-    return 1.0 if failures >= n else float(beta_dist.ppf(confidence, failures + 1, n - failures))
+    from scipy.stats import beta  # local import: scipy.stats takes a while to load, only this bound needs it
+
+    return 1.0 if failures >= n else float(beta.ppf(confidence, failures + 1, n - failures))
 
 
 @dataclass(frozen=True)
@@ -126,21 +159,26 @@ class PopulationSafety:
     """The first design stage's safety rule: before any model exists, the pattern must keep the foot
     inside the ROM, and reachable, along its whole path for at least ``coverage`` of the prior.
 
-    The design imposes the ROM at the poses and along the path on ``design_patients`` patients
-    drawn from ``prior`` (every one of them); the result is then checked on ``check_patients``
-    other patients, drawn afresh for each attempt, and accepted when the one-sided Clopper-Pearson
-    upper bound (``confidence``) on the fraction that leaves the ROM or cannot follow the path is
-    at most 1 − ``coverage`` (3,000 draws without a failure: 0.0999 % at 95 %). Deterministic by
-    ``seed``: the design draws and each attempt's check draws are separate streams of it.
+    The design imposes the ROM and reach at the poses and along the path on every one of
+    ``design_patients`` patients drawn from ``prior``; the result is then checked on
+    ``check_patients`` other patients, drawn afresh for each attempt, and accepted when the
+    one-sided Clopper-Pearson upper bound (``confidence``) on the fraction that leaves the ROM or
+    cannot follow the path is at most 1 − ``coverage`` (in 10,000 draws: at most 3 failures, bound
+    0.078 %; none in 3,000 would do too, the rule of three). A failed check shrinks the ROM and
+    the reach for the sampled patients a little and designs again. Deterministic by ``seed``: the
+    design draws and each attempt's check draws are separate streams of it.
     """
 
     prior: AxisPrior = DEFAULT_PRIOR
     coverage: float = 0.999
     confidence: float = 0.95
-    design_patients: int = 1000
-    check_patients: int = 3000
+    design_patients: int = 3000
+    check_patients: int = 10000
     seed: int = 0
     every: int = 5             #: path sampled every this many control periods
+    #: the sampled patients must reach every pose at least this far from the singularity where the
+    #: chain's two branches merge (and the path 0.05 less); raised by 0.05 whenever fresh patients cannot follow
+    min_conditioning: float = 0.05
 
     def design_sample(self) -> np.ndarray:
         return sample_patients(self.prior, self.design_patients, [self.seed, 0])

@@ -9,7 +9,7 @@ import numpy as np
 
 from ankle_ocp.app.cliutil import Progress, output_path
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.pattern import paper_pattern, write_pattern_csv
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
@@ -21,7 +21,7 @@ from ankle_ocp.rom import DEFAULT_ROM, Rom
 MIN_DESIGN_ROM_DEG = 5.0
 from identification.design import design
 from identification.design_options import MIN_SPACING_DEG, PATH_ROM_TOL_DEG
-from identification.path_safety import population_rom_excess, rom_excess_deg
+from identification.path_safety import PopulationSafety, population_rom_excess, rom_excess_deg
 from identification.tour import SETTLE_S
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.sequential import prior_from_model, redesign_for_prior
@@ -140,15 +140,22 @@ def run(args: argparse.Namespace) -> int:
         stage, budget = "one-shot", args.duration_s
     else:
         stage, budget = "two-stage, stage 1 of 2", args.first_s
+    # before any model exists the patient is anyone the population prior allows: the pattern must be
+    # safe along its path for 99.9 % of it, whatever --prior the bound is averaged over
+    safety = PopulationSafety() if model is None and args.rom_on == "all" else None
     with Progress("design") as bar:   # a spinner showing the current step (each can take a second or more)
         if model is not None:
             start = (0.0, 0.0) if args.start_from == "neutral" else None
             d = redesign_for_prior(prior, done if done is not None else np.empty((0, 2)), budget, rom, limits,
                                    side=side, progress=bar.say, start_deg=start, **kw)
         else:
-            d = design(rom, limits, budget, prior=prior, side=side, progress=bar.say, **kw)
+            d = design(rom, limits, budget, prior=prior, side=side, progress=bar.say, safety=safety, **kw)
         bar.say("checking the ROM over a population drawn from the prior")
         pop = population_rom_excess(d.poses_deg, rom, prior, side=side)
+    safety_line = _safety_line(d.info.get("population_safety"))
+    if safety is not None and not d.info["population_safety"]["established"]:
+        raise SolverFailure(f"no {budget:g} s pattern was shown safe for {100 * safety.coverage:g} % of the prior "
+                            f"within {len(d.info['path_attempts'])} designs ({safety_line}); nothing written")
     paper = crb(prior.mean_deg, paper_pattern(), enc)
     crit = ("inside the ROM for the prior mean and each mean +-2 sd point" if args.rom_on == "all"
             else "inside the ROM for the prior mean only")
@@ -169,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
         f"{pulled_in:.2f} deg inside the ROM for it)",
         rest_line,
         pop_line,
+        *([safety_line] if safety_line else []),
         f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = "
         + ",".join(f"{v:.2f}" for v in prior.mean_deg) + " sd = " + ",".join(f"{v:.2f}" for v in prior.sd_deg),
     ]
@@ -190,6 +198,8 @@ def run(args: argparse.Namespace) -> int:
     a, b = d.joint_range_deg["alpha"], d.joint_range_deg["beta"]
     print(f"  nominal joint angles: alpha {a[0]:.1f}..{a[1]:.1f} deg, beta {b[0]:.1f}..{b[1]:.1f} deg")
     print(f"safety: every pose {crit}; {pop_line}")
+    if safety_line:
+        print(f"  {safety_line}")
     print(f"  along the path between the poses ({path_who}): {path_excess:.2f} deg beyond the ROM"
           + (f" (the poses are kept {pulled_in:.2f} deg inside the ROM so that the moves between them stay "
              "inside too)" if pulled_in > 0 else ""))
@@ -219,3 +229,17 @@ def run(args: argparse.Namespace) -> int:
               f"ankle-ocp acquire --pattern {out} --continuous --duration-s {budget:g} --out SECOND.csv, then "
               f"ankle-ocp identify SECOND.csv --out MODEL.json --force")
     return 0
+
+
+def _safety_line(info: dict | None) -> str:
+    """The first stage's population-safety figures in one line ('' without the rule)."""
+    if not info or info.get("check") is None:
+        return ""
+    c = info["check"]
+    return (f"population safety along the path (sweep and stop-and-go route, {c['path_points']} points): "
+            f"{c['n']} fresh patients drawn from the prior (the design used {info['design_patients']} others, "
+            f"seed {info['seed']}): {100 * c['inside']:.2f} % inside the ROM and reaching every point "
+            f"({c['beyond']} beyond, {c['unreachable']} cannot follow; worst excursion {c['worst_deg']:.2f} deg); "
+            f"unsafe fraction at most {100 * c['upper_bound']:.3f} % ({100 * c['confidence']:g} % Clopper-Pearson "
+            f"upper bound): {100 * info['coverage']:g} % safe "
+            + ("established" if info["established"] else "NOT established"))
