@@ -51,7 +51,7 @@ import numpy as np
 
 from ankle_ocp.chain import ChainError, solve_path
 from ankle_ocp.encoders import EncoderModel
-from ankle_ocp.errors import BadInput, SolverFailure
+from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import move_duration
 from ankle_ocp.rom import Rom
@@ -59,7 +59,8 @@ from identification.candidates import candidate_poses, chain_of, greedy_select
 from identification.design_options import (PATH_ROM_ATTEMPTS, PATH_ROM_TOL_DEG, SAFETY_ATTEMPTS,
                                           SAFETY_MARGIN_STEP_DEG, DesignOptions)
 from identification.fisher import AxisPrior, axis_variances, joint_information, rest_prior_information
-from identification.path_safety import excess_matrix, path_rom_excess_deg, population_path_check, pull_in_path
+from identification.path_safety import (PULL_IN_ROUNDS, excess_matrix, path_rom_excess_deg, population_path_check,
+                                       pull_in_path)
 from identification.pose_nlp import optimise_poses
 from identification.tour import order_tour, schedule
 
@@ -85,11 +86,14 @@ def _evaluate(poses: np.ndarray, prior_pts: np.ndarray, w: np.ndarray, enc: Enco
         C = np.linalg.inv(F)
         t2, s2 = axis_variances(C, np.radians(ax))
         if j == 0:
-            nom = {"ttj": math.degrees(math.sqrt(t2)), "stj": math.degrees(math.sqrt(s2))}
+            nom = {"ttj": math.degrees(math.sqrt(t2)) if t2 > 0 else math.inf,
+                   "stj": math.degrees(math.sqrt(s2)) if s2 > 0 else math.inf}
         vt += wj * t2
         vs += wj * s2
     ws = float(np.sum(w))
     obj = math.degrees(math.degrees(axis_weights[0] * vt + axis_weights[1] * vs))
+    if not (vt > 0 and vs > 0):  # the information is (numerically) singular: these poses do not determine the axes
+        return {"ttj": math.inf, "stj": math.inf}, nom, math.inf
     return {"ttj": math.degrees(math.sqrt(vt / ws)), "stj": math.degrees(math.sqrt(vs / ws))}, nom, obj
 
 
@@ -161,7 +165,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     for attempt in range(PATH_ROM_ATTEMPTS if safe is None else SAFETY_ATTEMPTS):
         d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, safe, cond, say)
         excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, approach="both")
-        if safe is not None:
+        if safe is not None and d.info["pull_in_rounds"] > PULL_IN_ROUNDS:  # else the pull-in showed it inside
             excess = max(excess, path_rom_excess_deg(d.poses_deg, limits, rom, safe, start_deg=o.start_deg,
                                                      every=o.safety.every, approach="both",
                                                      min_conditioning=max(0.0, cond - 0.05)))
@@ -286,6 +290,9 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
                                      start_deg, o.safety.every, min_conditioning=max(0.0, cond - 0.05))
     arrive, total = schedule(poses, limits, settle_s, start_deg)
     exp, nom, _ = _evaluate(poses, pts, w, enc, F0, axis_weights)
+    if not math.isfinite(exp["ttj"]):
+        raise Degenerate(f"the {len(poses)} poses that fit inside the ROM{' for the sampled population' if safe is not None else ''} "
+                         "cannot determine the axes (singular information): the ROM is too small for this design")
     st = np.array([[p.alpha_deg, p.beta_deg] for p in solve_path(chain_of(pts[0]), poses[:, 0], poses[:, 1])])
     return Design(poses, arrive, total, exp, nom,
                   {"alpha": (float(st[:, 0].min()), float(st[:, 0].max())),

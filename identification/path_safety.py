@@ -30,6 +30,8 @@ from ankle_ocp.moves import rest_to_rest_path
 from ankle_ocp.rom import Rom
 from identification.fisher import DEFAULT_PRIOR, AxisPrior
 
+#: at most this many rounds of :func:`pull_in_path`
+PULL_IN_ROUNDS = 30
 #: patient × pose pairs solved per batch (bounds the memory of the batched chain, ~0.3 GB)
 BATCH_PAIRS = 400_000
 
@@ -100,7 +102,7 @@ def tour_path(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0), ev
 
 def pull_in_path(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, patients: np.ndarray, start_deg=(0.0, 0.0),
                  every: int = 5, min_conditioning: float = 0.0, shrink: float = 0.04,
-                 max_iter: int = 30) -> tuple[np.ndarray, int]:
+                 max_iter: int = PULL_IN_ROUNDS) -> tuple[np.ndarray, int]:
     """Move the poses whose moves take some patient beyond the ROM (or out of reach) towards neutral,
     ``shrink`` of their distance at a time, until the whole path (:func:`tour_path`, both routes) is
     inside for every patient in ``patients``. Both ends of an offending move are pulled in; the

@@ -21,6 +21,7 @@ from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
+from identification.candidates import chain_states
 from identification.design import Design, design, prior_set
 from identification.fisher import AxisPrior, joint_information, marginal_information, rest_prior_information
 
@@ -60,8 +61,11 @@ def acquired_information(prior: AxisPrior, done_poses_deg: np.ndarray, encoders:
     pts, _ = prior_set(prior, prior_kind)
     P = rest_prior_information(enc)
     out = []
+    done = np.asarray(done_poses_deg, float).reshape(-1, 2)
     for pt in pts:
-        G = joint_information(pt, done_poses_deg, enc) + P
+        # a measured pose this prior point cannot reach says it is not the patient: it adds nothing there
+        reach = chain_states(pt, done, min_conditioning=0.0)[1]
+        G = (joint_information(pt, done[reach], enc) if reach.any() else 0.0) + P
         F = np.array(P, float)
         F[:4, :4] = marginal_information(G)
         out.append(F)

@@ -21,6 +21,10 @@ def test_design_cli_writes_pattern(tmp_path, capsys):
     m = re.search(r"along the path between the poses \(every prior point\): ([0-9.]+) deg", so)
     assert m and float(m.group(1)) <= 0.05, so
     assert re.search(r"along the path between them [0-9.]+ deg for every prior point", out.read_text())
+    # the first stage's population rule: shown on fresh patients, with its bound, in the output and the header
+    m = re.search(r"unsafe fraction at most ([0-9.]+) % \(95 % Clopper-Pearson upper bound\): 99.9 % safe established", so)
+    assert m and float(m.group(1)) <= 0.1, so
+    assert "population safety along the path" in out.read_text()
 
 
 @pytest.mark.parametrize("args,field", [
@@ -54,8 +58,9 @@ def test_design_cli_records_the_rest_model(tmp_path, capsys):
     out = {}
     for name, extra in (("edge", []), ("uniform", ["--rest-model", "uniform"])):
         path = tmp_path / f"{name}.csv"
+        # --rom-on nominal: the rest model's effect on the bound, without the population rule's small poses
         rc, so, se = run_cli(["design", "--duration-s", "15", "--prior", "nominal", "--no-refine", "--one-shot",
-                              *extra, "--out", path], capsys)
+                              "--rom-on", "nominal", *extra, "--out", path], capsys)
         assert rc == 0, se
         head = [l for l in path.read_text().splitlines() if l.startswith("#")]
         out[name] = (head, [float(v) for v in re.search(r"TTJ ([0-9.]+) deg, STJ ([0-9.]+) deg", so).groups()])

@@ -14,6 +14,7 @@ from identification.design import design
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.path_safety import (PopulationSafety, excess_matrix, population_path_check, sample_patients,
                                         tour_path, upper_bound)
+from tests.conftest import run_cli
 from trajectories.protocol import Protocol
 
 #: the checking population's seed: neither the design's draws ([0, 0]) nor its own checks ([0, 1 + attempt])
@@ -77,6 +78,18 @@ def test_first_stage_is_safe_along_the_path_for_the_population(first_stage):
     path = tour_path(d.poses_deg, lim, approach="both")
     gap = np.hypot(*(path[None, :, :] - d.poses_deg[:, None, :]).transpose(2, 0, 1)).min(axis=1)
     assert gap.max() < 1e-9 and np.abs(path).max() <= 35
-    # and the pattern still identifies the nominal patient
-    assert max(crb(DEFAULT_PRIOR.mean_deg, d.poses_deg).ttj_sd_deg, crb(DEFAULT_PRIOR.mean_deg, d.poses_deg).stj_sd_deg) < 2.0
+    # and it still tells the nominal patient's axes better than the prior does (the second stage starts from that)
+    mu, sd = np.radians(DEFAULT_PRIOR.mean_deg), np.asarray(DEFAULT_PRIOR.sd_deg)
+    b = crb(DEFAULT_PRIOR.mean_deg, d.poses_deg, EncoderModel.paper(rest="edge-outward"))  # the design's model
+    assert b.ttj_sd_deg < 0.5 * math.hypot(sd[0], math.cos(mu[0]) * sd[1])
+    assert b.stj_sd_deg < 0.5 * math.hypot(sd[2], math.cos(mu[2]) * sd[3])
 
+
+
+def test_first_stage_that_cannot_be_shown_safe_is_refused(tmp_path, capsys):
+    """A ROM too small for any pose to be safe for the sampled population: exit 3, one line, nothing written."""
+    out = tmp_path / "p.csv"
+    rc, so, se = run_cli(["design", "--rom", "5,5,5,5", "--duration-s", "10", "--no-refine", "--out", out], capsys)
+    lines = [l for l in se.strip().splitlines() if l.strip()]
+    assert rc == 3 and len(lines) == 1 and "ROM" in lines[0] and "Traceback" not in se, se
+    assert not out.exists()

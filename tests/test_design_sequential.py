@@ -49,7 +49,10 @@ def test_batched_chain_matches_the_scalar_one():
 
 def test_cli_two_stage_adds_the_first_session(tmp_path, capsys):
     first = tmp_path / "first.csv"
-    rc, so, se = run_cli(["design", "--duration-s", "40", "--first-s", "10", "--no-refine", "--out", first], capsys)
+    # --rom-on nominal: a first stage that a 10 s simulated session identifies (the population-safe one is
+    # tested in test_design_safety); the point here is the second stage built on the first session
+    rc, so, se = run_cli(["design", "--duration-s", "40", "--first-s", "10", "--no-refine", "--rom-on", "nominal",
+                          "--out", first], capsys)
     assert rc == 0, se
     assert "stage 1 of 2" in so and "--session" in so and "inside the ROM" in so
     rest_s = float(re.search(r"--duration-s ([0-9.]+)", so).group(1))
