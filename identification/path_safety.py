@@ -165,8 +165,8 @@ class PopulationSafety:
     ``design_patients`` patients drawn from ``prior``; the result is then checked on
     ``check_patients`` other patients, drawn afresh for each attempt, and accepted when the
     one-sided Clopper-Pearson upper bound (``confidence``) on the fraction that leaves the ROM or
-    cannot follow the path is at most 1 − ``coverage`` (in 10,000 draws: at most 3 failures, bound
-    0.078 %; none in 3,000 would do too, the rule of three). A failed check shrinks the ROM and
+    cannot follow the path is at most 1 − ``coverage`` (in 10,000 draws: at most 4 failures, bound
+    0.092 %; none in 3,000 would do too, the rule of three). A failed check shrinks the ROM and
     the reach for the sampled patients a little and designs again. Deterministic by ``seed``: the
     design draws and each attempt's check draws are separate streams of it.
     """

@@ -31,7 +31,7 @@ def test_clopper_pearson_bound_is_the_rule_of_three_without_failures():
     ub = upper_bound(0, 3000)
     assert (1 - ub) ** 3000 == pytest.approx(0.05)       # exact one-sided 95 % bound
     assert ub == pytest.approx(3 / 3000, rel=0.01) and ub <= 0.001
-    assert upper_bound(1, 3000) > 0.001 and upper_bound(3, 10_000) < 0.001 < upper_bound(5, 10_000)
+    assert upper_bound(1, 3000) > 0.001 and upper_bound(4, 10_000) < 0.001 < upper_bound(5, 10_000)
 
 
 def test_batched_excess_matches_the_scalar_chain():
