@@ -108,13 +108,22 @@ def pull_in_path(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, patients: n
     inside for every patient in ``patients``. Both ends of an offending move are pulled in; the
     order is kept. Returns the poses and the number of rounds (``max_iter`` + 1: not achieved)."""
     P = np.asarray(poses_deg, float).reshape(-1, 2).copy()
+    everyone = np.atleast_2d(np.asarray(patients, float))
+    active = everyone  # after the first round only those within 2 deg of the ROM anywhere, until all pass
     for it in range(max_iter + 1):
         path, leg = tour_path(P, limits, start_deg, every, "both", legs=True)
-        bad = excess_matrix(patients, path, rom, min_conditioning=min_conditioning).max(axis=0) > 0
+        M = excess_matrix(active, path, rom, min_conditioning=min_conditioning)
+        bad = M.max(axis=0) > 0
+        if not bad.any() and active is not everyone:  # the others must pass too before it counts
+            active = everyone
+            M = excess_matrix(active, path, rom, min_conditioning=min_conditioning)
+            bad = M.max(axis=0) > 0
         if not bad.any():
             return P, it
         if it == max_iter:
             break
+        if active is everyone:
+            active = everyone[M.max(axis=1) > -2.0]
         hit = np.unique(np.concatenate([leg[bad], leg[bad] - 1]))
         hit = hit[(hit >= 0) & (hit < len(P))]
         P[hit] *= 1.0 - shrink
