@@ -46,7 +46,11 @@ class Rom:
 
     def joint_box_rad(self, nominal_deg, margin_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) bounds on (α, β) in radians for the nominal axes (signs from the clinical convention)."""
-        s_df, s_inv = PatientModel(*nominal_deg).clinical_signs()
+        return self.joint_limits_rad(PatientModel(*nominal_deg), margin_deg)
+
+    def joint_limits_rad(self, model: PatientModel, margin_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) bounds on (α, β) in radians for this patient's axes and side (its clinical signs)."""
+        s_df, s_inv = model.clinical_signs()
         a = sorted((s_df * (self.df - margin_deg), -s_df * (self.pf - margin_deg)))
         b = sorted((s_inv * (self.inv - margin_deg), -s_inv * (self.ev - margin_deg)))
         return np.radians([a[0], b[0]]), np.radians([a[1], b[1]])
