@@ -187,6 +187,23 @@ def zxy_angles(R: Any) -> tuple[Any, Any, Any]:
     return psi, theta, phi
 
 
+def xyz_body_angles(R: np.ndarray) -> tuple[float, float, float]:
+    """Decompose ``R = Rx(a)·Ry(b)·Rz(c)`` (body-fixed x-y-z, OpenSim's frame orientation) → (a, b, c)."""
+    R = np.asarray(R, float)
+    return (float(np.arctan2(-R[1, 2], R[2, 2])), float(np.arcsin(np.clip(R[0, 2], -1.0, 1.0))),
+            float(np.arctan2(-R[0, 1], R[0, 0])))
+
+
+def z_onto(axis: np.ndarray) -> np.ndarray:
+    """The shortest rotation taking +Z onto the unit ``axis`` (numpy): a joint frame whose Z is the axis."""
+    u = np.asarray(axis, float) / np.linalg.norm(axis)
+    n = np.cross([0.0, 0.0, 1.0], u)
+    s = float(np.linalg.norm(n))
+    if s < 1e-12:
+        return np.eye(3) if u[2] > 0 else np.diag([1.0, -1.0, -1.0])
+    return rot_axis(n / s, float(np.arctan2(s, u[2])))
+
+
 def foot_rotation(T: Any, S: Any, alpha: Any, beta: Any) -> Any:
     """Orientation of the foot (link C) in A: ``R(T, α)·R(S, β)`` (paper eq. 5)."""
     m = ops(T, S, alpha, beta)

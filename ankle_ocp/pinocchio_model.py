@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from ankle_ocp import kinematics as kin
 from ankle_ocp.model import DEFAULT_POSITIONS_RIG, PatientModel
 from ankle_ocp.rom import Rom
 from ankle_ocp.segments import BODY_MASS_KG, FOOT_LENGTH_M, Segment, foot_segment, talus_segment
@@ -66,11 +67,6 @@ def _xyz(v: np.ndarray) -> str:
     return " ".join(f"{x + 0.0:.12g}" for x in v)
 
 
-def _z_to(axis: np.ndarray) -> np.ndarray:
-    """A rotation taking +Z onto ``axis`` (the shortest one)."""
-    return pin.Quaternion.FromTwoVectors(np.array([0.0, 0.0, 1.0]), np.asarray(axis, float)).matrix()
-
-
 #: URDF forms: ``rpy`` puts each axis into the joint's origin rotation with ``<axis xyz="0 0 1"/>``
 #: (every URDF consumer reads that alike); ``axis`` writes the unit axis in ``<axis>`` directly
 #: (the frames stay aligned with A; some tools, e.g. roboticstoolbox, mishandle such axes)
@@ -98,7 +94,7 @@ def to_urdf(model: PatientModel, rom: Rom, *, form: str = "rpy", name: str = "an
     lo, hi = rom.joint_limits_rad(model)
     s_df, s_inv = model.clinical_signs()
     # frame of each link relative to A at q = 0: identity in the axis form, +Z onto the axis in the rpy form
-    R1, R2 = (_z_to(T), _z_to(S)) if form == "rpy" else (np.eye(3), np.eye(3))
+    R1, R2 = (kin.z_onto(T), kin.z_onto(S)) if form == "rpy" else (np.eye(3), np.eye(3))
     foot, talus = foot_segment(body_mass_kg, foot_length_m), talus_segment(body_mass_kg, foot_length_m)
 
     def joint(n: str, parent: str, child: str, xyz: np.ndarray, R_rel: np.ndarray, axis: np.ndarray, k: int,

@@ -39,7 +39,7 @@ RECORDED = ("session", "run log")
 
 def file_kind(path: Path) -> str | None:
     """What an existing file is, from its first bytes: session, run log, plan, pattern, model JSON,
-    URDF, HTML report; ``None`` if none of these."""
+    URDF, OpenSim model or motion, HTML report; ``None`` if none of these."""
     try:
         with open(path, "rb") as f:
             head = f.read(65536).decode("utf-8-sig", errors="replace")
@@ -51,6 +51,10 @@ def file_kind(path: Path) -> str | None:
     low = s[:2000].lower()
     if "<robot" in low:
         return "URDF"
+    if "<opensimdocument" in low:
+        return "OpenSim model"
+    if "\nendheader" in low:
+        return "OpenSim motion"
     if low.startswith(("<!doctype html", "<html")):
         return "HTML report"
     line = next((ln for ln in s.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
