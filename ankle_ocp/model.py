@@ -4,9 +4,10 @@ Mirrors pinocchio's model/data split in spirit: :class:`PatientModel` is the imm
 that identification writes and planning reads; computations take it as an argument. It is stored
 as JSON (``schema = "ankle-ocp/model/1"``, interfaces.md) so a clinician can open it.
 
-Axis angles are stored in the *anatomical* frame of a right foot (X anterior, Y up, Z lateral).
-A left foot is the mirror image (Z → −Z): :meth:`PatientModel.ttj_axis_rig` and friends give the
-axes in the rig frame, where the measurements live.
+Axis angles are stored in the *anatomical* frame of a right foot (X anterior, Y up, Z lateral;
+the ISB frame of Wu et al. 2002), named in the file's ``frame`` field. A left foot is the mirror
+image (Z → −Z; ``frame.mirrored``): :meth:`PatientModel.ttj_axis_rig` and friends give the axes in
+the rig frame, where the measurements live. The file's JSON Schema is :data:`SCHEMA_FILE`.
 
 An axis is a line, so T and −T describe the same joint. :func:`canonical_axis` returns the
 representative within 90° of the nominal direction (TTJ (10°, 80°), pointing medially; STJ
@@ -31,6 +32,20 @@ SCHEMA = "ankle-ocp/model/1"
 TTJ_NOMINAL_DEG = (10.0, 80.0)
 STJ_NOMINAL_DEG = (42.0, 20.0)
 SIDES = ("right", "left")
+#: the published JSON Schema of the model file (``schema`` = :data:`SCHEMA`)
+SCHEMA_FILE = Path(__file__).with_name("formats") / "model.schema.json"
+FRAME_CONVENTION = "ISB (Wu et al. 2002)"
+FRAME_AXES = "X anterior, Y superior, Z lateral (right-foot anatomical)"
+
+
+def frame_field(side: str) -> dict[str, Any]:
+    """The model file's ``frame``: the ISB right-foot anatomical frame; a left foot is stored mirrored (z → −z)."""
+    return {"convention": FRAME_CONVENTION, "axes": FRAME_AXES, "mirrored": side == "left"}
+
+
+#: what reading a model without ``frame`` (written before the field existed) tells the user
+NO_FRAME_NOTE = ("no 'frame' field (a model from an older ankle-ocp): read in the ISB right-foot anatomical frame, "
+                 "a left foot mirrored into it, as every model is")
 
 
 def canonical_axis(u: np.ndarray, nominal_deg: tuple[float, float]) -> tuple[np.ndarray, float, float]:
@@ -77,6 +92,8 @@ class PatientModel:
     stj_ci95_deg: float | None = None
     #: everything else the file carries (samples, fit, covariance, metadata) kept verbatim
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
+    #: what reading the file tolerated and the user should hear (e.g. :data:`NO_FRAME_NOTE`)
+    notes: tuple[str, ...] = field(default=(), compare=False)
 
     def __post_init__(self) -> None:
         if self.side not in SIDES:
@@ -136,7 +153,7 @@ class PatientModel:
     def to_dict(self) -> dict[str, Any]:
         ttj, tz, ty = canonical_axis(self.ttj_axis(), TTJ_NOMINAL_DEG)
         stj, pz, py = canonical_axis(self.stj_axis(), STJ_NOMINAL_DEG)
-        d: dict[str, Any] = {"schema": SCHEMA, "side": self.side}
+        d: dict[str, Any] = {"schema": SCHEMA, "side": self.side, "frame": frame_field(self.side)}
         d.update({k: v for k, v in self.extra.items() if k in ("patient_id", "date", "rig_id", "software_version")})
         d["ttj"] = {"theta_z_deg": tz, "theta_y_deg": ty, "axis": ttj.round(9).tolist(), "ci95_deg": self.ttj_ci95_deg}
         d["stj"] = {"phi_z_deg": pz, "phi_y_deg": py, "axis": stj.round(9).tolist(), "ci95_deg": self.stj_ci95_deg}
@@ -177,6 +194,13 @@ class PatientModel:
         side = d.get("side", "right")
         if side not in SIDES:
             raise BadInput(f"expected one of {SIDES}, got {side!r}", file=source, where="field side")
+        notes = ()
+        frame = d.get("frame")
+        if frame is None:
+            notes = (NO_FRAME_NOTE,)
+        elif not isinstance(frame, dict) or any(frame.get(k) != v for k, v in frame_field(side).items()):
+            raise BadInput(f"expected {json.dumps(frame_field(side))} for a {side} foot (side), got "
+                           f"{json.dumps(frame)[:200]}", file=source, where="field frame")
         ttj, stj = d.get("ttj"), d.get("stj")
         tz, ty = need(ttj, "theta_z_deg", "ttj."), need(ttj, "theta_y_deg", "ttj.")
         pz, py = need(stj, "phi_z_deg", "stj."), need(stj, "phi_y_deg", "stj.")
@@ -201,14 +225,14 @@ class PatientModel:
             if ci is not None and (isinstance(ci, bool) or not isinstance(ci, (int, float)) or not math.isfinite(ci) or ci < 0):
                 raise BadInput(f"expected a number of degrees >= 0 or null, got {ci!r}", file=source,
                                where=f"field {key}.ci95_deg")
-        known = {"schema", "side", "ttj", "stj", "positions"}
+        known = {"schema", "side", "frame", "ttj", "stj", "positions"}
         extra = {k: v for k, v in d.items() if k not in known}
         extra["ttj_extra"] = {k: v for k, v in ttj.items() if k not in ("theta_z_deg", "theta_y_deg", "axis", "ci95_deg")}
         extra["stj_extra"] = {k: v for k, v in stj.items() if k not in ("phi_z_deg", "phi_y_deg", "axis", "ci95_deg")}
         if d.get("positions") is not None:
             extra["positions_extra"] = {k: v for k, v in d["positions"].items() if k not in ("ab_mm", "bc_mm", "cP_mm", "d_mm")}
         return cls(float(tz), float(ty), float(pz), float(py), side=side, positions=positions,
-                   ttj_ci95_deg=ttj.get("ci95_deg"), stj_ci95_deg=stj.get("ci95_deg"), extra=extra)
+                   ttj_ci95_deg=ttj.get("ci95_deg"), stj_ci95_deg=stj.get("ci95_deg"), extra=extra, notes=notes)
 
     @classmethod
     def load(cls, path: str | Path) -> "PatientModel":

@@ -16,6 +16,7 @@ from ankle_ocp.app.session_folder import FILES, SessionFolder
 from ankle_ocp.model import rig_axes
 from ankle_ocp.app.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, run_demo
 from tests.conftest import run_cli
+from tests.test_model_schema import schema_errors
 from ankle_ocp.rom import Rom
 from trajectories.protocol import Exercise, Protocol
 
@@ -153,3 +154,8 @@ def test_demo_continuous_acquires_telemetry_and_identifies_from_it(tmp_path, cap
     assert res.run.completed and res.folder.has("report")
     rc, _, err = run_cli(["demo", "--out", tmp_path / "x", "--duration-s", "10"], capsys)
     assert rc == 2 and "--continuous" in err
+
+
+def test_sim_workflow_model_matches_the_published_schema(demo):
+    d = json.loads(demo.folder.path("model").read_text())
+    assert schema_errors(d) == [] and d["frame"]["mirrored"] == (d["side"] == "left")

@@ -68,6 +68,8 @@ def load_inputs(args: argparse.Namespace) -> tuple[PatientModel, Rom, str]:
 
 
 def warn_defaults(args: argparse.Namespace, model: PatientModel) -> None:
+    for note in model.notes:
+        print(f"ankle-ocp {args.command}: note: {note}", file=sys.stderr)
     if model.positions is None:
         print(f"ankle-ocp {args.command}: {NO_POSITIONS_WARNING}", file=sys.stderr)
 

@@ -24,8 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-deg", type=non_negative, default=0.0, help="Gaussian noise on each reading (deg)")
     p.add_argument("--backlash-deg", type=non_negative, default=0.0, help="play between gimbal ring and foot (deg)")
     p.add_argument("--heel-noise-mm", type=non_negative, default=0.0, help="Gaussian noise on heel positions (mm)")
-    p.add_argument("--side", choices=("right", "left"), default="right")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--side", choices=("right", "left"), default="right",
+                   help="which foot the simulated patient puts in the rig (default right; --axes are anatomical)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated noise, for a reproducible session (default 0)")
     p.add_argument("--out", required=True, help="session CSV to write")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
     p.set_defaults(func=run)
