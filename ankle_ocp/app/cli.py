@@ -8,6 +8,8 @@ become exit codes here and nowhere else: :class:`~ankle_ocp.errors.BadInput` →
 from __future__ import annotations
 
 import argparse
+import difflib
+import re
 import sys
 
 from ankle_ocp import __version__
@@ -18,15 +20,36 @@ from ankle_ocp.errors import AnkleOcpError, Terminated
 COMMANDS = (cli_simulate, cli_identify, cli_plan, cli_rig, cli_model, cli_workflow, cli_design)
 
 
+#: what ``ankle-ocp --help`` opens with: the clinic's workflow, one command per step
+WORKFLOW = """\
+Identify a patient's ankle axes on the rig, plan therapy about them, run it. The workflow:
+  1. ankle-ocp acquire --rig /dev/ttyACM0 --out DIR/    record the foot's poses (or: simulate ... --out DIR/)
+  2. ankle-ocp identify DIR                              the ankle's two axes   -> DIR/model.json
+  3. ankle-ocp plan DIR                                  therapy about them     -> DIR/plan.csv
+  4. ankle-ocp run DIR --rig /dev/ttyACM0                on the rig             -> DIR/run_log.csv
+  5. ankle-ocp report DIR                                one page for the file  -> DIR/report.html
+DIR is the patient's session folder; 'ankle-ocp demo' runs all five on the digital twin."""
+
+
+def did_you_mean(message: str) -> str:
+    """argparse's "invalid choice: 'identfy' (choose from ...)" with the nearest valid choice appended."""
+    m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+    if not m:
+        return message
+    near = difflib.get_close_matches(m.group(1), re.findall(r"'([^']*)'", m.group(2)), n=1, cutoff=0.6)
+    return f"{message}; did you mean {near[0]!r}?" if near else message
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse's own errors are bad input: exit 2
+        message = did_you_mean(message)
         self.print_usage(sys.stderr)
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="ankle-ocp", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="ankle-ocp", description=WORKFLOW, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"ankle-ocp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True

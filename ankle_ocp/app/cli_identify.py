@@ -8,6 +8,7 @@ import sys
 import numpy as np
 
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
+from ankle_ocp.app.session_folder import default_output, standard_input
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.anatomy import clinical_angles
 from ankle_ocp.errors import BadInput, Implausible
@@ -45,12 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Fit the two-hinge ankle model to every sample at once (CasADi + Ipopt) "
                                    "and write the model JSON with 95 % confidence cones.")
     p.add_argument("session", nargs="+",
-                   help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
+                   help="session CSV or session folder (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
                         "says '# acquisition: continuous' (acquire --continuous) gets the platform "
                         "encoder's lag estimated and compensated first. Several sessions of one foot on one "
                         "rig (the two stages of a sequential design: FIRST.csv SECOND.csv) are identified "
                         "together, each with its own gimbal rest offsets")
-    p.add_argument("--out", required=True, help="model JSON to write")
+    p.add_argument("--out", help="model JSON to write (default with a session folder: its model.json)")
     p.add_argument("--d-mm", type=positive, default=75.0,
                    help="distance medial malleolus to floor: bound on L1 + L2 (default 75 mm)")
     p.add_argument("--estimator", choices=("ml", "paper"), default="ml",
@@ -139,7 +140,9 @@ def _check_plausible(result, name: str, accept: bool) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    out = output_path(args.out, args.force, default_name="model.json", kind="model JSON",
+    given = args.session
+    args.session = [standard_input(f, "session") for f in given]
+    out = output_path(default_output(args.out, given), args.force, default_name="model.json", kind="model JSON",
                       inputs=args.session)
     names = [str(f) for f in args.session]
     for name in names:

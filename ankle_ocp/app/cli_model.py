@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.app.cliutil import file_kind, output_path, positive
-from ankle_ocp.app.session_folder import FILES
+from ankle_ocp.app.session_folder import FILES, folder_protocol, standard_input
 from ankle_ocp.chain import ChainModel, solve_chains
 from ankle_ocp.formats.opensim import clinical_motion, mot_text, to_osim
 from ankle_ocp.formats.plan import read_plan
@@ -56,12 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def load_inputs(args: argparse.Namespace) -> tuple[PatientModel, Rom, str]:
     """The model (a file, or a session folder's model.json) and the ROM (see the options' help)."""
-    src = Path(args.model)
-    protocol = args.protocol
-    if src.is_dir():
-        if protocol is None and (src / FILES["protocol"]).is_file():
-            protocol = src / FILES["protocol"]
-        src = src / FILES["model"]
+    src, protocol = standard_input(args.model, "model"), folder_protocol(args.model, args.protocol)
     model = PatientModel.load(src)
     rom = Rom.parse(args.rom) if args.rom else Protocol.load(protocol or DEFAULT_PROTOCOL).rom
     return model, rom, str(src)

@@ -8,6 +8,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from ankle_ocp.app.session_folder import default_output, folder_protocol, standard_input
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
 from ankle_ocp.limits import RigLimits
@@ -23,11 +24,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Plan a therapy protocol for a patient model: time-optimal jerk-limited gimbal motions "
                     "about the identified TTJ/STJ axes, sampled at the rig's control rate. Writes PLAN.csv and "
                     "PLAN.summary.json beside it.")
-    p.add_argument("model", metavar="MODEL.json", help="patient model written by identify")
+    p.add_argument("model", metavar="MODEL.json", help="patient model written by identify, or a session folder")
     p.add_argument("--protocol", metavar="PROTOCOL.toml", default=None,
                    help="therapy protocol (default: the built-in 3-exercise protocol)")
     p.add_argument("--rig", metavar="RIG.toml", default=None, help="gimbal limits (default: built-in limits)")
-    p.add_argument("--out", metavar="PLAN.csv", required=True, help="plan CSV to write")
+    p.add_argument("--out", metavar="PLAN.csv", help="plan CSV to write (default with a session folder: its plan.csv)")
     p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the plan (PNG)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.add_argument("--quiet", action="store_true", help="do not print the summary table")
@@ -35,6 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_plan(args: argparse.Namespace) -> int:
+    given = Path(args.model)
+    args.model = str(standard_input(given, "model"))
+    args.protocol = folder_protocol(given, args.protocol)
+    args.out = default_output(args.out, [given])
     out = Path(args.out)
     folder = None
     if out.is_dir() or str(args.out).endswith(("/", "\\")):  # a session folder: standard names inside

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ankle_ocp.app.cliutil import Progress, non_negative, output_path, parse_axes, positive
+from ankle_ocp.app.cliutil import Progress, check_port, non_negative, output_path, parse_axes, positive
+from ankle_ocp.app.session_folder import default_output, standard_input
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
@@ -70,8 +71,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "and log every period; soft stop on faults, tracking error, lost link or "
                                    "Ctrl-C. Prints RMS/peak tracking error and the off-axis error of the "
                                    "measured motion.")
-    p.add_argument("plan", metavar="PLAN.csv", help="plan written by 'ankle-ocp plan'")
-    p.add_argument("--log", required=True, metavar="LOG.csv", help="run log CSV to write")
+    p.add_argument("plan", metavar="PLAN.csv", help="plan written by 'ankle-ocp plan', or a session folder")
+    p.add_argument("--log", metavar="LOG.csv", help="run log CSV to write (default with a session folder: its "
+                                                      "run_log.csv)")
     p.add_argument("--model", metavar="MODEL.json", default=None,
                    help="patient model for the off-axis report (default: the model recorded in "
                         "PLAN.summary.json, if it can be found)")
@@ -130,6 +132,7 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
                            ("--sim-fast", args.sim_fast), ("--sim-platform-lag-ms", args.sim_platform_lag_ms > 0)):
             if given:
                 raise BadInput(f"{opt} applies to --rig sim or emulator only, not to a serial port", where=opt)
+        check_port(args.rig)
     return axes, kw
 
 
@@ -228,6 +231,9 @@ def check_binding(plan_path: Path, plan: Plan, summary: dict, limits: RigLimits,
 def run_cmd(args: argparse.Namespace) -> int:
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
+    given = args.plan
+    args.plan = str(standard_input(given, "plan"))
+    args.log = default_output(args.log, [given], "--log")
     plan_path = Path(args.plan)
     plan = read_plan(plan_path, limits)
     log_path = output_path(args.log, args.force, "--log", default_name="run_log.csv", kind="run log",

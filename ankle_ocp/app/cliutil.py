@@ -35,6 +35,10 @@ def parse_axes(text: str, option: str = "--axes") -> tuple[float, float, float, 
 
 #: file kinds the overwrite guard recognises (:func:`file_kind`); recorded data is never replaced
 RECORDED = ("session", "run log")
+#: the name endings each kind of output is written under (another needs ``--force``)
+EXTENSIONS = {"session": (".csv",), "run log": (".csv",), "plan": (".csv",), "pattern": (".csv",),
+              "model JSON": (".json",), "URDF": (".urdf",), "OpenSim model": (".osim",),
+              "OpenSim motion": (".mot",), "HTML report": (".html", ".htm")}
 
 
 def file_kind(path: Path) -> str | None:
@@ -74,7 +78,8 @@ def output_path(path: str | Path, force: bool, option: str = "--out", default_na
                 kind: str | None = None, inputs=()) -> Path:
     """Refuse to overwrite an existing file unless ``--force``: recorded data is never lost.
 
-    Even with ``--force`` an output never replaces an input of the same command (``inputs``), nor a
+    An output named with another ending than its kind's (:data:`EXTENSIONS`: ``--out model.csv`` for a
+    model JSON) is refused unless ``--force``. Even with ``--force`` an output never replaces an input of the same command (``inputs``), nor a
     file of another kind than ``kind`` (a recorded session or run log above all): ``--force``
     replaces only an earlier output of the same kind.
 
@@ -86,6 +91,9 @@ def output_path(path: str | Path, force: bool, option: str = "--out", default_na
     if default_name and (p.is_dir() or str(path).endswith(("/", "\\"))):
         p.mkdir(parents=True, exist_ok=True)
         p = p / default_name
+    if kind in EXTENSIONS and p.suffix.lower() not in EXTENSIONS[kind] and not force:
+        raise BadInput(f"this writes a {kind}; expected a name ending in {' or '.join(EXTENSIONS[kind])} "
+                       "(pass --force to use this name anyway)", file=str(p), where=option)
     for src in inputs:
         try:
             same = Path(src).exists() and p.exists() and p.samefile(src)
@@ -107,6 +115,24 @@ def output_path(path: str | Path, force: bool, option: str = "--out", default_na
     if not p.parent.exists():
         p.parent.mkdir(parents=True, exist_ok=True)
     return p
+
+
+def serial_ports() -> list[str]:
+    """The serial ports this computer has now (pyserial's list_ports), e.g. ``/dev/ttyACM0``."""
+    from serial.tools import list_ports  # local import: pyserial's port scan, needed only for a missing --rig port
+
+    return sorted(p.device for p in list_ports.comports())
+
+
+def check_port(spec: str, option: str = "--rig") -> None:
+    """A serial port path that does not exist: one line listing the ports that do. (Windows ``COMn``
+    and pyserial URLs such as ``socket://`` are left to the serial back-end.)"""
+    if "://" in spec or spec.upper().startswith("COM") or Path(spec).exists():
+        return
+    ports = serial_ports()
+    have = f"the serial ports here are: {', '.join(ports)}" if ports else \
+        "no serial port is present (is the board plugged in and powered?)"
+    raise BadInput(f"no such serial port {spec!r}; {have}; or use sim or emulator", where=option)
 
 
 def _number(value: str, ok, expected: str) -> float:

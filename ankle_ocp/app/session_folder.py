@@ -46,6 +46,37 @@ STAGES = (
     ("Run", "run_log", "ankle-ocp run plan.csv --rig ... --log run_log.csv"),
 )
 
+def standard_input(path: str | Path, key: str) -> Path:
+    """A command's input file, or a session folder meaning its standard file (``FILES[key]``)."""
+    p = Path(path)
+    if not p.is_dir():
+        return p
+    f = p / FILES[key]
+    if not f.is_file():
+        how = next((h for _, k, h in STAGES if k == key), "")
+        raise BadInput(f"is a folder without {FILES[key]}" + (f" (made by: {how})" if how else ""), file=str(p))
+    return f
+
+
+def folder_protocol(given: str | Path, protocol: str | None) -> str | None:
+    """``--protocol`` as given, else the session folder's ``protocol.toml`` when ``given`` is a folder
+    that has one, else ``None`` (the default protocol)."""
+    if protocol is None and Path(given).is_dir() and (Path(given) / FILES["protocol"]).is_file():
+        return str(Path(given) / FILES["protocol"])
+    return protocol
+
+
+def default_output(given: str | None, inputs, option: str = "--out") -> str:
+    """``given``, or the session folder among ``inputs`` when the output was left out."""
+    if given is not None:
+        return given
+    folders = [Path(i) for i in inputs if Path(i).is_dir()]
+    if len(folders) == 1:
+        return str(folders[0]) + "/"
+    raise BadInput("is required (or give a session folder as the input: its standard file names are used)",
+                   where=option)
+
+
 class SessionFolder:
     """The files of one session (see module docstring)."""
 

@@ -7,6 +7,7 @@ its line number so a message can point at it.
 from __future__ import annotations
 
 import csv
+import difflib
 import errno
 import math
 import os
@@ -73,7 +74,9 @@ def header_row(rows: list[tuple[int, list[str]]], required, file: str, what: str
     check_separator(header, file, f"{row_word} {hline}")
     missing = [c for c in required if c not in header]
     if missing:
-        raise BadInput(f"missing column {missing[0]!r} (expected {'at least ' if at_least else ''}{expected})",
+        near = difflib.get_close_matches(missing[0], [h for h in header if h not in required], n=1, cutoff=0.6)
+        hint = f"; is {near[0]!r} meant to be {missing[0]!r}?" if near else ""
+        raise BadInput(f"missing column {missing[0]!r} (expected {'at least ' if at_least else ''}{expected}){hint}",
                        file=file, where=f"{row_word} {hline}")
     return hline, header
 

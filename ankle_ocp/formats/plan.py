@@ -41,7 +41,9 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def _sample_lines(plan) -> list[str]:
-    t, g, j = plan.t, plan.gimbal + 0.0, plan.joint + 0.0  # + 0.0: no "-0.000"
+    # rounded first, then + 0.0: a tiny negative (-1e-12) is written "0.000000000", not "-0.000000000",
+    # which would read back as 0 and no longer match the summary's hash
+    t, g, j = plan.t, np.round(plan.gimbal, 9) + 0.0, np.round(plan.joint, 9) + 0.0
     return [f"{t[k]:.6f},{g[k, 0]:.9f},{g[k, 1]:.9f},{g[k, 2]:.9f},{j[k, 0]:.9f},{j[k, 1]:.9f},{plan.segment[k]}"
             for k in range(len(t))]
 
