@@ -4,14 +4,16 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
-from ankle_ocp.app.cliutil import non_negative, output_path, positive
+from ankle_ocp.app.cliutil import file_kind, non_negative, output_path, positive
 from ankle_ocp.app.session_folder import default_output, standard_input
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.anatomy import clinical_angles
 from ankle_ocp.errors import BadInput, Implausible
+from ankle_ocp.formats.runlog import read_run_log, run_log_session
 from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
 from ankle_ocp.model import record_metadata
 from identification.continuous import identify_session
@@ -46,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Fit the two-hinge ankle model to every sample at once (CasADi + Ipopt) "
                                    "and write the model JSON with 95 % confidence cones.")
     p.add_argument("session", nargs="+",
-                   help="session CSV or session folder (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
+                   help="session CSV, run log of 'ankle-ocp run' (its measured angles, as a continuous session) or session folder (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
                         "says '# acquisition: continuous' (acquire --continuous) gets the platform "
                         "encoder's lag estimated and compensated first. Several sessions of one foot on one "
                         "rig (the two stages of a sequential design: FIRST.csv SECOND.csv) are identified "
@@ -147,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
     names = [str(f) for f in args.session]
     for name in names:
         check_size(name)
-    sessions = [read_session(f) for f in args.session]
+    sessions = [run_log_session(read_run_log(f)) if file_kind(Path(f)) == "run log" else read_session(f)
+                for f in args.session]
     warnings = [w for s, name in zip(sessions, names) for w in _check_whole(s, name)]
     session = combine_sessions(sessions, names)
     args.session = " + ".join(names)

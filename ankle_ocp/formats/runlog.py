@@ -36,7 +36,8 @@ import numpy as np
 
 from ankle_ocp.errors import BadInput
 from ankle_ocp.faults import FAULT_NAMES, fault_names
-from ankle_ocp.formats.csvtext import RowFile, header_row, number_cell, read_text, split_rows
+from ankle_ocp.formats.csvtext import COMPLETE_KEY, RowFile, header_row, number_cell, read_text, split_rows
+from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session
 
 REQUIRED_COLUMNS = ("t_s", "psi_cmd_deg", "theta_cmd_deg", "psi_deg", "theta_deg", "phi_deg", "fault")
 COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", "theta_fw_cmd_deg",
@@ -232,6 +233,25 @@ def read_run_log(path: str | Path) -> RunLog:
         raise BadInput(f"time goes backwards ({t[k - 1]:g} → {t[k]:g} s)", file=src, where=f"line {body[k][0]}, column t_s")
     return RunLog(t, *(np.array(num[c], float) for c in REQUIRED_COLUMNS[1:-1]), fault=np.array(faults, dtype=np.int64),
                   fault_text=fault_text, columns=cols, comments=comments, source=src, warnings=warnings)
+
+
+#: the ``# acquisition:`` line of a run log read as a session
+RUN_LOG_ACQUISITION = (f"{ACQUISITION_KEY} {CONTINUOUS} (the rows of a therapy run log: the gimbal and platform "
+                       "encoders at every control period while the plan ran)")
+
+
+def run_log_session(log: RunLog) -> Session:
+    """The run's measured ψ, θ, φ (and times) as a continuous session, so that every therapy run can
+    refine the model: the same readings a continuous acquisition records. Rows with a fault are left
+    out (the rig was stopping); the run log's comments are kept."""
+    ok = log.fault == 0
+    if int(ok.sum()) < 4:
+        raise BadInput(f"{int(ok.sum())} rows without a fault: too few to identify from", file=log.source)
+    comments = [c for c in log.comments if not c.startswith(COMPLETE_KEY)] + [RUN_LOG_ACQUISITION]
+    if any(c.startswith(COMPLETE_KEY) for c in log.comments):   # a whole log: so is the session made of it
+        comments.append(f"{COMPLETE_KEY} {int(ok.sum())} samples")
+    return Session(log.psi_deg[ok], log.theta_deg[ok], log.phi_deg[ok], t_s=log.t_s[ok], source=log.source,
+                   comments=comments, warnings=list(log.warnings))
 
 
 # --------------------------------------------------------------------------------------------

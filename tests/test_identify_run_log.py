@@ -1,0 +1,40 @@
+"""identify accepts a therapy run log: its measured ψ, θ, φ are a continuous session, so every run
+can refine the model (Tsoi et al. 2011 refine a biaxial ankle model online during rehabilitation)."""
+import json
+
+from ankle_ocp.model import PatientModel, axis_angle_between_deg
+from tests.conftest import run_cli
+
+TRUTH = (12.0, 75.0, 38.0, 26.0)
+PROTOCOL = ('rest_s = 0.1\n[rom_deg]\ndf = 20\npf = 40\ninv = 30\nev = 15\n'
+            '[[exercise]]\nkind = "circumduction"\ndf_deg = 12\npf_deg = 15\ninv_deg = 12\nev_deg = 10\n'
+            'reps = 1\nmax_speed_dps = 45\n')
+
+
+def test_identify_from_a_run_log_recovers_the_axes(tmp_path, capsys, fast_rig):
+    d = tmp_path / "s"
+    start = PatientModel(10.0, 79.0, 42.0, 22.0)                 # the model the therapy was planned with
+    start.save(d / "model.json")
+    (d / "protocol.toml").write_text(PROTOCOL)
+    rc, _, err = run_cli(["plan", d, "--quiet"], capsys)
+    assert rc == 0, err
+    rc, _, err = run_cli(["run", d, "--rig", "sim", "--sim-axes", ",".join(map(str, TRUTH))], capsys)
+    assert rc == 0, err
+    rc, out, err = run_cli(["identify", d / "run_log.csv", "--out", tmp_path / "refined.json"], capsys)
+    assert rc == 0, err
+    assert "continuous" in out
+    refined = PatientModel.load(tmp_path / "refined.json")
+    truth = PatientModel(*TRUTH)
+    for got, want, was in ((refined.ttj_axis(), truth.ttj_axis(), start.ttj_axis()),
+                           (refined.stj_axis(), truth.stj_axis(), start.stj_axis())):
+        assert axis_angle_between_deg(got, want) < 0.5 * axis_angle_between_deg(was, want)
+    d2 = json.loads((tmp_path / "refined.json").read_text())
+    assert d2["fit"]["n_samples"] > 100
+
+
+def test_a_run_log_with_faults_only_is_refused(tmp_path, capsys):
+    log = tmp_path / "run.csv"
+    log.write_text("t_s,psi_cmd_deg,theta_cmd_deg,psi_deg,theta_deg,phi_deg,fault\n"
+                   + "".join(f"{k * 0.01:.2f},0,0,0,0,0,4\n" for k in range(10)))
+    rc, _, err = run_cli(["identify", log, "--out", tmp_path / "m.json"], capsys)
+    assert rc == 2 and "0 rows without a fault" in err and len(err.strip().splitlines()) == 1
