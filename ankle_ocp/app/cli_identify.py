@@ -12,10 +12,11 @@ from ankle_ocp.app.cliutil import file_kind, non_negative, output_path, positive
 from ankle_ocp.app.session_folder import default_output, standard_input
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.anatomy import clinical_angles
-from ankle_ocp.errors import BadInput, Implausible
+from ankle_ocp.errors import AnkleOcpError, BadInput, Implausible
 from ankle_ocp.formats.runlog import read_run_log, run_log_session
 from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
-from ankle_ocp.model import record_metadata
+from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, axis_angle_between_deg, canonical_axis,
+                             record_metadata)
 from identification.continuous import identify_session
 from identification.fit import identify
 from identification.report_text import summary
@@ -141,6 +142,21 @@ def _check_plausible(result, name: str, accept: bool) -> list[str]:
     return []
 
 
+def _session_axes(combined, fit_alone, name: str, n: int) -> dict:
+    """One combined session identified on its own: its axes, cones and angle to the combined axes."""
+    entry: dict = {"source": name, "n_samples": n}
+    try:
+        alone = fit_alone().model
+    except AnkleOcpError as exc:       # too few or too poor samples alone: say so, keep the combined model
+        return {**entry, "error": str(exc)}
+    for key, u, v, ci in (("ttj", alone.ttj_axis(), combined.ttj_axis(), alone.ttj_ci95_deg),
+                          ("stj", alone.stj_axis(), combined.stj_axis(), alone.stj_ci95_deg)):
+        z, y = ("theta_z_deg", "theta_y_deg") if key == "ttj" else ("phi_z_deg", "phi_y_deg")
+        _, cz, cy = canonical_axis(u, TTJ_NOMINAL_DEG if key == "ttj" else STJ_NOMINAL_DEG)
+        entry[key] = {z: cz, y: cy, "ci95_deg": ci, "to_combined_deg": axis_angle_between_deg(u, v)}
+    return entry
+
+
 def run(args: argparse.Namespace) -> int:
     given = args.session
     args.session = [standard_input(f, "session") for f in given]
@@ -185,6 +201,12 @@ def run(args: argparse.Namespace) -> int:
     else:
         result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
                           heel_sigma_mm=args.heel_sigma_mm)
+        if len(sessions) > 1:   # how the axes and their cones moved from session to session (the report shows it)
+            result.model.extra["sessions"] = [
+                _session_axes(result.model, lambda s=s: identify(s, enc, d_mm=args.d_mm, side=args.side,
+                                                                 estimator=args.estimator,
+                                                                 heel_sigma_mm=args.heel_sigma_mm), name, s.n)
+                for s, name in zip(sessions, names)]
     warnings += _check_plausible(result, args.session, args.accept_implausible)
     result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
     result.model.save(out)

@@ -182,6 +182,7 @@ def _axes_section(folder: SessionFolder, model, mdict: dict, truth) -> str:
             r += [f"{t[0]:g}°, {t[1]:g}°", num(err, 2, "°")]
         rows.append(r)
     out.append(table(head, rows, numeric={1, 2, 3, 4, 6}))
+    out += _per_session(mdict, model)
     out.append('<p class="note">Angles as in the paper (eqs. 1-2), in the anatomical frame of a right foot (X anterior, '
                "Y up, Z lateral; a left foot is mirrored into it). θz, φz: angle of the axis above the transverse (X-Z) "
                "plane; θy, φy: angle of its transverse projection from the foot's long axis. The cone half-angle is the "
@@ -217,6 +218,36 @@ def _axes_section(folder: SessionFolder, model, mdict: dict, truth) -> str:
                + (f"The confidence cones are drawn {k} times wider than they are so that they can be seen." if k > 1 else "")
                + " Dashed: the typical axis direction from the literature, for comparison.</p>")
     return "\n".join(out), truth_axes
+
+
+def _per_session(mdict: dict, model) -> list[str]:
+    """With several sessions identified together: each one's own axes and cones beside the combined ones."""
+    entries = mdict.get("sessions")
+    if not isinstance(entries, list) or not entries:
+        return []
+    head = ["session", "samples", "TTJ (θz, θy)", "TTJ cone", "TTJ to combined", "STJ (φz, φy)", "STJ cone",
+            "STJ to combined"]
+    rows = []
+    for e in entries:
+        if not isinstance(e, dict):
+            continue
+        if "error" in e or not isinstance(e.get("ttj"), dict) or not isinstance(e.get("stj"), dict):
+            rows.append([esc(e.get("source", "?")), esc(e.get("n_samples", "")),
+                         f"not identifiable alone: {esc(e.get('error', 'no axes'))}", "", "", "", "", ""])
+            continue
+        t, s = e["ttj"], e["stj"]
+        rows.append([esc(e.get("source", "?")), esc(e.get("n_samples", "")),
+                     f"{num(t.get('theta_z_deg'), 2, '°')}, {num(t.get('theta_y_deg'), 2, '°')}",
+                     num(t.get("ci95_deg"), 2, "°"), num(t.get("to_combined_deg"), 2, "°"),
+                     f"{num(s.get('phi_z_deg'), 2, '°')}, {num(s.get('phi_y_deg'), 2, '°')}",
+                     num(s.get("ci95_deg"), 2, "°"), num(s.get("to_combined_deg"), 2, "°")])
+    rows.append(["combined", esc((mdict.get("fit") or {}).get("n_samples", "")),
+                 f"{num(model.theta_z_deg, 2, '°')}, {num(model.theta_y_deg, 2, '°')}", num(model.ttj_ci95_deg, 2, "°"),
+                 "", f"{num(model.phi_z_deg, 2, '°')}, {num(model.phi_y_deg, 2, '°')}", num(model.stj_ci95_deg, 2, "°"),
+                 ""])
+    return ['<h3 id="per-session">Session by session</h3>', table(head, rows, numeric={1, 3, 4, 6, 7}),
+            '<p class="note">Each session identified on its own, in the order given to identify, then all together: '
+            "how the axes and their 95 % cones moved from session to session.</p>"]
 
 
 def _clinical_section(model, truth_axes) -> str:
