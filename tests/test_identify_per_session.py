@@ -5,6 +5,7 @@ import json
 from ankle_ocp.app.report import build_report
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from tests.conftest import run_cli
+from tests.test_model_schema import schema_errors
 
 HIDDEN = "12,75,38,26"
 
@@ -19,6 +20,8 @@ def test_combined_sessions_record_and_report_each_sessions_axes(tmp_path, capsys
     rc, _, err = run_cli(["identify", a, b, "--out", d / "model.json"], capsys)
     assert rc == 0, err
     doc = json.loads((d / "model.json").read_text())
+    assert schema_errors(doc) == []
+    assert schema_errors({**doc, "sessions": [{"source": "a.csv"}]})          # n_samples missing
     combined = PatientModel.load(d / "model.json")
     assert [e["source"] for e in doc["sessions"]] == [str(a), str(b)]
     assert [e["n_samples"] for e in doc["sessions"]] == [16, 16]
