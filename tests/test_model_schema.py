@@ -13,6 +13,8 @@ from ankle_ocp.errors import BadInput
 from ankle_ocp.model import NO_FRAME_NOTE, SCHEMA_FILE, PatientModel
 from tests.conftest import run_cli
 
+SHORT_PROTOCOL = ('rest_s = 0.2\n[rom_deg]\ndf = 20\npf = 40\ninv = 30\nev = 15\n[[exercise]]\n'
+                  'kind = "dfpf"\ndf_deg = 3\npf_deg = 3\nreps = 1\nmax_speed_dps = 20\n')
 VALIDATOR = jsonschema.Draft202012Validator(json.loads(SCHEMA_FILE.read_text()))
 
 
@@ -90,5 +92,9 @@ def test_a_model_without_frame_still_reads_with_a_note_and_is_upgraded(identifie
     assert model == PatientModel.from_dict(identified["left"])
     rc, _, err = run_cli(["export-urdf", tmp_path / "old.json", "--out", tmp_path / "old.urdf"], capsys)
     assert rc == 0 and "no 'frame' field" in err
+    (tmp_path / "p.toml").write_text(SHORT_PROTOCOL)
+    rc, _, err = run_cli(["plan", tmp_path / "old.json", "--protocol", tmp_path / "p.toml", "--out",
+                          tmp_path / "p.csv", "--quiet"], capsys)
+    assert rc == 0 and "no 'frame' field" in err, err
     model.save(tmp_path / "new.json")
     assert json.loads((tmp_path / "new.json").read_text())["frame"]["mirrored"] is True

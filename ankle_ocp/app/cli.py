@@ -36,7 +36,8 @@ def did_you_mean(message: str) -> str:
     m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
     if not m:
         return message
-    near = difflib.get_close_matches(m.group(1), re.findall(r"'([^']*)'", m.group(2)), n=1, cutoff=0.6)
+    choices = [c.strip().strip("'") for c in m.group(2).split(",")]     # quoted or not, by Python version
+    near = difflib.get_close_matches(m.group(1), choices, n=1, cutoff=0.6)
     return f"{message}; did you mean {near[0]!r}?" if near else message
 
 

@@ -56,6 +56,8 @@ def run_plan(args: argparse.Namespace) -> int:
     if args.plot and Path(args.plot).suffix.lower() != ".png":
         raise BadInput("the plot must be a .png file", file=args.plot, where="--plot")
     model = check_physical(PatientModel.load(args.model), str(args.model))
+    for note in model.notes:
+        print(f"ankle-ocp plan: note: {args.model}: {note}", file=sys.stderr)
     protocol = Protocol.load(args.protocol)
     limits = RigLimits.load(args.rig)
     plan = plan_protocol(model, protocol, limits)
