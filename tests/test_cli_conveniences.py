@@ -63,6 +63,8 @@ def test_a_session_folder_is_accepted_where_its_file_is_meant(tmp_path, capsys, 
     assert rc == 2 and "without model.json" in err and "identify" in err
     rc, _, err = run_cli(["identify", d / "session.csv"], capsys)
     assert rc == 2 and "--out" in err and "is required" in err
+    rc, _, err = run_cli(["design", "--model", empty, "--out", tmp_path / "p.csv"], capsys)
+    assert rc == 2 and "without model.json" in err
 
 
 def test_an_output_named_for_another_kind_is_refused_unless_forced(tmp_path, capsys):

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 
 from ankle_ocp.app.cliutil import Progress, output_path
+from ankle_ocp.app.session_folder import standard_input
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.pattern import paper_pattern, write_pattern_csv
@@ -54,10 +55,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--one-shot", action="store_true",
                    help="one pattern for the whole --duration-s from the population prior (no second stage)")
     p.add_argument("--model", default=None,
-                   help="MODEL.json identified from the first session: design the remaining --duration-s for "
+                   help="MODEL.json (or a session folder) identified from the first session: design the remaining --duration-s for "
                         "that estimate and its uncertainty (sequential design, stage 2)")
     p.add_argument("--session", default=None,
-                   help="with --model: the first SESSION.csv; its poses' Fisher information is added, so the new "
+                   help="with --model: the first SESSION.csv (or its session folder); its poses' Fisher information is added, so the new "
                         "poses complement those already measured")
     p.add_argument("--start-from", choices=("neutral", "last"), default="neutral",
                    help="with --session: where the second tour starts; acquire returns to neutral after a "
@@ -104,6 +105,10 @@ def run(args: argparse.Namespace) -> int:
     for name, v in (("--noise-deg", args.noise_deg), ("--backlash-deg", args.backlash_deg)):
         if not (math.isfinite(v) and v >= 0):
             raise BadInput(f"expected a number >= 0, got {v:g}", where=name)
+    if args.model:
+        args.model = str(standard_input(args.model, "model"))        # a session folder: its model.json
+    if args.session:
+        args.session = str(standard_input(args.session, "session"))
     if args.session and not args.model:
         raise BadInput("--session needs --model (the model identified from that session)", where="--session")
     spread = EDGE_SPREAD_START_COUNTS if args.rest_spread_counts is None else args.rest_spread_counts
