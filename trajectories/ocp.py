@@ -24,6 +24,7 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
+from casadi.tools import entry, struct_symMX
 
 from ankle_ocp.errors import SolverFailure
 from ankle_ocp.limits import RigLimits
@@ -92,15 +93,24 @@ N_NODE_G = 10
 
 
 @lru_cache(maxsize=None)
-def _solver(N: int, D: int) -> tuple[ca.Function, dict]:
+def _variables(N: int) -> struct_symMX:
+    """The decision variables by name: duration, node states and interval jerks of s(t)."""
+    return struct_symMX([entry("T"), entry("s", shape=N + 1), entry("sd", shape=N + 1), entry("sdd", shape=N + 1),
+                         entry("jerk", shape=N)])
+
+
+@lru_cache(maxsize=None)
+def _parameters(D: int) -> struct_symMX:
+    """The parameters by name: Chebyshev coefficients of the path's first three derivatives, and the limits."""
     nb = D + 1
-    w = ca.MX.sym("w", 1 + 3 * (N + 1) + N)
-    T = w[0]
-    s, v, a = w[1:N + 2], w[N + 2:2 * N + 3], w[2 * N + 3:3 * N + 4]
-    j = w[3 * N + 4:]
-    np_ = 8 * nb + 7
-    p = ca.MX.sym("p", np_)
-    c1, c2, c3, lim = p[:4 * nb], p[4 * nb:6 * nb], p[6 * nb:8 * nb], p[8 * nb:]
+    return struct_symMX([entry("C1", shape=4 * nb), entry("C2", shape=2 * nb), entry("C3", shape=2 * nb),
+                         entry("vmax", shape=2), entry("amax", shape=2), entry("jmax", shape=2), entry("cap")])
+
+
+@lru_cache(maxsize=None)
+def _solver(N: int, D: int) -> tuple[ca.Function, dict]:
+    w, p = _variables(N), _parameters(D)
+    T, s, v, a, j = w["T"], w["s"], w["sd"], w["sdd"], w["jerk"]
     h = T / N
     # exact triple-integrator steps
     dyn = ca.vertcat(
@@ -111,21 +121,24 @@ def _solver(N: int, D: int) -> tuple[ca.Function, dict]:
     node = _node_function(D).map(N + 1, "serial")
     jb = ca.vertcat(j[0], j)      # interval before each node (node 0: its own first interval)
     ja = ca.vertcat(j, j[N - 1])  # interval after each node (node N: the last interval)
-    G = node(s.T, v.T, a.T, jb.T, ja.T, c1, c2, c3, lim)
+    lim = ca.vertcat(p["vmax"], p["amax"], p["jmax"], p["cap"])
+    G = node(s.T, v.T, a.T, jb.T, ja.T, p["C1"], p["C2"], p["C3"], lim)
     g = ca.vertcat(dyn, ca.vec(G))
     f = T + JERK_REG * h * ca.sumsqr(j)
-    nlp = {"x": w, "p": p, "f": f, "g": g}
+    nlp = {"x": w.cat, "p": p.cat, "f": f, "g": g}
     opts = {"expand": True, "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": 500,
             "ipopt.tol": 1e-9, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive"}
     solver = ca.nlpsol("stroke_ocp", "ipopt", nlp, opts)
     lbg = np.concatenate([np.zeros(3 * N), -np.ones(N_NODE_G * (N + 1))])
     ubg = np.concatenate([np.zeros(3 * N), np.ones(N_NODE_G * (N + 1))])
-    lbx = np.concatenate([[1e-3], np.zeros(N + 1), np.zeros(N + 1), -np.inf * np.ones(N + 1), -np.inf * np.ones(N)])
-    ubx = np.concatenate([[1e4], np.ones(N + 1), np.inf * np.ones(N + 1), np.inf * np.ones(N + 1), np.inf * np.ones(N)])
+    lbx, ubx = w(-np.inf), w(np.inf)
+    lbx["T"], ubx["T"] = 1e-3, 1e4
+    lbx["s"], ubx["s"] = 0.0, 1.0
+    lbx["sd"] = 0.0  # ṡ ≥ 0
     # rest-to-rest: s(0) = 0, s(T) = 1, ṡ = s̈ = 0 at both ends
-    for idx, val in ((1, 0.0), (N + 1, 1.0), (N + 2, 0.0), (2 * N + 2, 0.0), (2 * N + 3, 0.0), (3 * N + 3, 0.0)):
-        lbx[idx] = ubx[idx] = val
-    return solver, {"lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
+    for name, k, val in (("s", 0, 0.0), ("s", N, 1.0), ("sd", 0, 0.0), ("sd", N, 0.0), ("sdd", 0, 0.0), ("sdd", N, 0.0)):
+        lbx[name, k] = ubx[name, k] = val
+    return solver, {"lbx": np.asarray(lbx.cat).ravel(), "ubx": np.asarray(ubx.cat).ravel(), "lbg": lbg, "ubg": ubg}
 
 
 def solver_for(N: int, D: int) -> tuple[ca.Function, dict]:
@@ -143,24 +156,34 @@ def _guess_from_toppra(prof: ToppraProfile, N: int, stretch: float = 1.1) -> np.
     a[0] = a[-1] = 0.0
     j = np.diff(a) / h
     s[0], s[-1], sd[0], sd[-1] = 0.0, 1.0, 0.0, 0.0
-    return np.concatenate([[T0], s, sd, a, j])
+    return _pack(N, T=T0, s=s, sd=sd, sdd=a, jerk=j)
+
+
+def _pack(N: int, **values) -> np.ndarray:
+    """The flat decision vector from its named parts."""
+    x = _variables(N)(0)
+    for name, value in values.items():
+        x[name] = value
+    return np.asarray(x.cat).ravel()
 
 
 def solve_stroke(fit: PathFit, limits: RigLimits, speed_cap_dps: float, guess: ToppraProfile | StrokeProfile,
                  *, N: int = DEFAULT_N, scale: float = 1.0, what: str = "stroke") -> StrokeProfile:
     """Minimum-time jerk-limited profile of one rest-to-rest stroke (limits multiplied by ``scale``)."""
     solver, b = solver_for(N, fit.degree)
-    C1 = fit.derivative_coefs(1)
-    C2 = fit.derivative_coefs(2)[:2]
-    C3 = fit.derivative_coefs(3)[:2]
-    p = np.concatenate([C1.ravel(order="F"), C2.ravel(order="F"), C3.ravel(order="F"),
-                        limits.vmax * scale, limits.amax * scale, limits.jmax * scale, [speed_cap_dps * scale]])
+    p = _parameters(fit.degree)(0)
+    p["C1"] = fit.derivative_coefs(1).ravel(order="F")
+    p["C2"] = fit.derivative_coefs(2)[:2].ravel(order="F")
+    p["C3"] = fit.derivative_coefs(3)[:2].ravel(order="F")
+    p["vmax"], p["amax"], p["jmax"] = limits.vmax * scale, limits.amax * scale, limits.jmax * scale
+    p["cap"] = speed_cap_dps * scale
+    p = np.asarray(p.cat).ravel()
     kw = dict(p=p, **b)
     if isinstance(guess, StrokeProfile) and guess.warm is not None and guess.N == N:
         kw.update(guess.warm)
     else:
-        kw["x0"] = _guess_from_toppra(guess, N) if isinstance(guess, ToppraProfile) else np.concatenate(
-            [[guess.T], guess.s, guess.sd, guess.sdd, guess.jerk])
+        kw["x0"] = _guess_from_toppra(guess, N) if isinstance(guess, ToppraProfile) else _pack(
+            N, T=guess.T, s=guess.s, sd=guess.sd, sdd=guess.sdd, jerk=guess.jerk)
     t0 = time.perf_counter()
     sol = solver(**kw)
     dt = time.perf_counter() - t0
@@ -169,11 +192,9 @@ def solve_stroke(fit: PathFit, limits: RigLimits, speed_cap_dps: float, guess: T
         raise SolverFailure(f"Ipopt failed on the {what} ({stats.get('return_status')}, "
                             f"{stats.get('iter_count')} iterations; N={N}, degree {fit.degree})")
     w = np.asarray(sol["x"]).ravel()
-    T = float(w[0])
-    s = w[1:N + 2]
-    v = w[N + 2:2 * N + 3]
-    a = w[2 * N + 3:3 * N + 4]
-    j = w[3 * N + 4:]
+    x = _variables(N)(w)
+    T, s, v, a, j = (np.asarray(x[k]).ravel() for k in ("T", "s", "sd", "sdd", "jerk"))
+    T = float(T[0])
     warm = {"x0": w, "lam_x0": np.asarray(sol["lam_x"]).ravel(), "lam_g0": np.asarray(sol["lam_g"]).ravel()}
     if not math.isfinite(T):
         raise SolverFailure(f"Ipopt returned a non-finite duration for the {what}")
