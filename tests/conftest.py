@@ -6,7 +6,7 @@ from ankle_ocp.app.workflow import run_demo
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 from hil import rig as rigs
 from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
-from hil.sim_rig import SimRig
+from tests.rig_helpers import fast_sim_factory
 
 
 @pytest.fixture
@@ -51,16 +51,7 @@ def fast_rig(monkeypatch):
     """Make ``--rig sim`` of ``ankle-ocp run/acquire`` a non-real-time SimRig (simulated clock); returns
     the list of rigs made and a list of (t_s, callback) events to schedule on each of them."""
     made, events = [], []
-
-    def factory(spec, sim_axes, **kw):  # the one rig factory, hil.rig.open_rig
-        assert spec == "sim"
-        kw.pop("realtime", None)
-        rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
-        for t, fn in events:
-            rig.at(t, fn)
-        made.append(rig)
-        return rig
-
+    factory = fast_sim_factory(made, events)
     monkeypatch.setattr(rigs, "open_rig", factory)
     return made, events
 

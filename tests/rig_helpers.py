@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import threading
 
+from hil.sim_rig import SimRig
+
 
 class Heartbeat:
     """Keep the watchdog fed from a thread (so that it is not what stops the motors)."""
@@ -35,3 +37,18 @@ def arm(rig, psi=(-40.0, 40.0), theta=(-40.0, 40.0), zero=True):
             rig.zero()
     rig.set_bounds(psi, theta)
     rig.enable()
+
+
+def fast_sim_factory(made: list, events: list):
+    """The one rig factory (``hil.rig.open_rig``) replaced for ``--rig sim``: a non-real-time SimRig
+    (simulated clock), each made rig appended to ``made`` with the (t_s, callback) ``events`` scheduled."""
+    def factory(spec, sim_axes, **kw):
+        assert spec == "sim"
+        kw.pop("realtime", None)
+        rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
+        for t, fn in events:
+            rig.at(t, fn)
+        made.append(rig)
+        return rig
+
+    return factory

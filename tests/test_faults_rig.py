@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -200,3 +201,54 @@ def test_sigterm_mid_run_on_the_emulator(plan_files, tmp_path, capsys, emulator_
     assert rc == 143 and "SIGTERM" in err and len(err.strip().splitlines()) == 1, err
     lg, phase = _assert_soft_stop(log, None)
     assert lg.comments[-1].startswith("complete:")
+
+
+def _on_a_real_full_disk(tmp_path: Path, size: str, args: list[str]) -> tuple[subprocess.CompletedProcess, Path]:
+    """Run ``ankle-ocp ARGS`` (``--rig sim``, simulated clock) with the folder ``DISK`` (written as that
+    word in ARGS) a real tmpfs of ``size`` in a mount namespace of its own; what it wrote is copied to
+    the returned folder. Root mounts directly; another user maps itself to root in a user namespace."""
+    if shutil.which("unshare") is None:
+        pytest.skip("util-linux unshare is not installed")
+    ns = ["unshare", "--mount"] + ([] if os.geteuid() == 0 else ["--map-root-user"])
+    probe = subprocess.run(ns + ["sh", "-c", "mount -t tmpfs -o size=4k tmpfs /mnt"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {probe.stderr.decode().strip()}")
+    disk, kept = tmp_path / "disk", tmp_path / "kept"
+    disk.mkdir()
+    kept.mkdir()
+    script = ('mount -t tmpfs -o size="$1" tmpfs "$2" || exit 99; shift 3; "$@"; rc=$?; '
+              'cp -a "$0"/. "$KEPT"/ 2>/dev/null; exit $rc')
+    argv = [str(disk) if a == "DISK" else str(a).replace("DISK/", f"{disk}/") for a in args]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), KEPT=str(kept))
+    proc = subprocess.run(ns + ["sh", "-c", script, str(disk), size, str(disk), "--",
+                                sys.executable, "-m", "tests.sim_cli", *argv],
+                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    assert proc.returncode != 99, proc.stderr
+    return proc, kept
+
+
+def test_run_on_a_real_full_tmpfs_soft_stops_and_keeps_whole_rows(plan_files, tmp_path):  # noqa: F811
+    """The issue's case on a real file system: a 64 KiB tmpfs fills up while `run` writes its log."""
+    plan_path, _ = plan_files
+    proc, kept = _on_a_real_full_disk(tmp_path, "64k", ["run", plan_path, "--rig", "sim", "--log", "DISK/log.csv"])
+    err = proc.stderr
+    assert proc.returncode == 3 and "No space left on device" in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1 and "soft stop done" in err
+    text = (kept / "log.csv").read_text()
+    assert text.endswith("\n") and 48 * 1024 < len(text) <= 64 * 1024       # whole rows, the disk's worth
+    lg = read_run_log(kept / "log.csv")
+    assert len(lg) > 100 and (np.array(lg["phase"]) == "plan").sum() > 100
+
+
+def test_acquire_on_a_real_full_tmpfs_keeps_whole_samples(tmp_path):
+    """A one-page (4 KiB) tmpfs fills up during a 100-pose acquisition: every row written is whole and
+    `identify` reads them (or says why it cannot), never a cut-off last row."""
+    proc, kept = _on_a_real_full_disk(tmp_path, "4k", ["acquire", "--rig", "sim", "--pattern", "grid:15:10",
+                                                       "--out", "DISK/s.csv"])
+    err = proc.stderr
+    assert proc.returncode == 3 and "No space left on device" in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1
+    text = (kept / "s.csv").read_text()
+    assert text.endswith("\n") and len(text) <= 4096
+    s = read_session(kept / "s.csv")
+    assert 20 <= s.n < 100 and s.warnings == []
