@@ -137,6 +137,17 @@ def test_run_log_without_samples(folder, tmp_path):
     assert "no samples" in txt
 
 
+def test_a_cut_off_run_log_is_said_in_the_report(folder, tmp_path):
+    """A log cut off mid-row (power lost while writing) is read without its partial row, and the
+    report says so instead of hiding what the reader skipped."""
+    part = tmp_path / "cut"
+    shutil.copytree(folder, part)
+    text = (part / "run_log.csv").read_text()
+    (part / "run_log.csv").write_text(text[:len(text) // 2].rsplit("\n", 1)[0] + "\n2.75,-8.2")
+    txt = text_of(build_report(part))
+    assert "run_log.csv: line" in txt and "partial last row" in txt
+
+
 def test_faults_are_reported(folder, tmp_path):
     part = tmp_path / "f"
     shutil.copytree(folder, part)

@@ -467,6 +467,8 @@ def build_report(folder: str | SessionFolder) -> str:
             for w in check_compatibility(model, side=meta.get("side"), rig_id=meta.get("rig_id")):
                 warnings.append(f"{what}: {w}")
 
+    for source, what in ((session, FILES["session"]), (log, FILES["run_log"])):
+        warnings.extend(f"{what}: {w}" for w in (source.warnings if source is not None else []))
     parts = [_header(sf, mdict, session, warnings)]
     if session is not None:
         parts.append(_acquisition_section(session))
