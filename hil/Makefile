@@ -17,7 +17,7 @@ ARDUINO_DIR ?= /usr/share/arduino
 CORE_DIR := $(ARDUINO_DIR)/hardware/arduino/avr/cores/arduino
 VARIANT_DIR := $(ARDUINO_DIR)/hardware/arduino/avr/variants/mega
 SKETCH_DIR := $(HERE)/firmware/ankle_rig
-PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev
+PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev arduino-builder
 
 AVR_CC := avr-gcc
 AVR_CXX := avr-g++
@@ -27,7 +27,6 @@ CC ?= cc
 
 MCU_FLAGS := -mmcu=atmega2560 -DF_CPU=16000000L -DARDUINO=10819 -DARDUINO_AVR_MEGA2560 -DARDUINO_ARCH_AVR
 COMMON := $(MCU_FLAGS) -Os -flto -ffunction-sections -fdata-sections -Wall \
-          -DSERIAL_RX_BUFFER_SIZE=128 -DSERIAL_TX_BUFFER_SIZE=128 \
           -I$(CORE_DIR) -I$(VARIANT_DIR) -I$(SKETCH_DIR)
 AVR_CFLAGS := $(COMMON) -std=gnu11
 AVR_CXXFLAGS := $(COMMON) -std=gnu++11 -fpermissive -fno-exceptions -fno-threadsafe-statics \
@@ -39,7 +38,7 @@ CORE_C := $(wildcard $(CORE_DIR)/*.c)
 CORE_CPP := $(wildcard $(CORE_DIR)/*.cpp)
 CORE_S := $(wildcard $(CORE_DIR)/*.S)
 CORE_OBJ := $(patsubst $(CORE_DIR)/%,$(FW_BUILD)/core/%.o,$(CORE_C) $(CORE_CPP) $(CORE_S))
-SKETCH_SRC := $(SKETCH_DIR)/ankle_rig.ino $(SKETCH_DIR)/hilproto.c
+SKETCH_SRC := $(SKETCH_DIR)/ankle_rig.ino $(SKETCH_DIR)/hilproto.c $(SKETCH_DIR)/uart0.c
 SKETCH_HDR := $(wildcard $(SKETCH_DIR)/*.h)
 ELF := $(FW_BUILD)/ankle_rig.elf
 
@@ -68,11 +67,21 @@ FLASH_CHECK_PORT = port='$(PORT)'; \
 	  exit 1; \
 	fi
 
-.PHONY: all firmware emulator test-parser deps clean flash
+.PHONY: all firmware emulator test-parser deps clean flash arduino-build
+
+# arduino-build: the sketch built as the Arduino IDE builds it, by Debian's arduino-builder (its own
+# core build; the sketch's 128-byte serial rings are in uart0.c, so they do not depend on it).
+# DECIMAL_DIG: Debian 12's core (WString.cpp) uses it without defining it; the IDE needs the same flag.
+ARDUINO_BUILDER ?= arduino-builder
+AB_BUILD := $(BUILD)/arduino-builder
+AB_ELF := $(AB_BUILD)/ankle_rig.ino.elf
+AB_FLAGS := -compile -quiet -hardware /usr/share/arduino-builder -hardware $(ARDUINO_DIR)/hardware \
+            -tools /usr/share/arduino-builder -fqbn arduino:avr:mega:cpu=atmega2560 -build-path $(AB_BUILD) \
+            -prefs=compiler.cpp.extra_flags=-DDECIMAL_DIG=__DECIMAL_DIG__
 
 ifneq ($(STAGE),build)
 
-all firmware emulator: deps
+all firmware emulator arduino-build: deps
 	@$(MAKE) --no-print-directory -f $(HERE)/Makefile STAGE=build $@
 
 # flash checks PORT before anything else, then runs deps and the build stage like the targets above.
@@ -86,6 +95,11 @@ else
 all: emulator test-parser
 firmware: $(ELF)
 emulator: firmware $(EMU)
+arduino-build: $(AB_ELF)
+
+$(AB_ELF): $(SKETCH_SRC) $(SKETCH_HDR)
+	@mkdir -p $(AB_BUILD)
+	$(ARDUINO_BUILDER) $(AB_FLAGS) $(SKETCH_DIR)/ankle_rig.ino
 
 # avrdude is not in PACKAGES (deps is unchanged): installed here when root, else named.
 # timeout: a missing or wrong board must not hang make (exit 124 = TERM, 137 = KILL 5 s later).
@@ -137,12 +151,13 @@ $(FW_BUILD)/core.a: $(CORE_OBJ)
 $(FW_BUILD)/ankle_rig.ino.o: $(SKETCH_DIR)/ankle_rig.ino $(SKETCH_HDR)
 	@mkdir -p $(dir $@)
 	$(AVR_CXX) $(AVR_CXXFLAGS) -x c++ -c $< -o $@
-$(FW_BUILD)/hilproto.c.o: $(SKETCH_DIR)/hilproto.c $(SKETCH_HDR)
+$(FW_BUILD)/%.c.o: $(SKETCH_DIR)/%.c $(SKETCH_HDR)
 	@mkdir -p $(dir $@)
 	$(AVR_CC) $(AVR_CFLAGS) -c $< -o $@
 
-$(ELF): $(FW_BUILD)/ankle_rig.ino.o $(FW_BUILD)/hilproto.c.o $(FW_BUILD)/core.a
-	$(AVR_CXX) $(AVR_LDFLAGS) -o $@ $(FW_BUILD)/ankle_rig.ino.o $(FW_BUILD)/hilproto.c.o $(FW_BUILD)/core.a -lm
+SKETCH_OBJ := $(FW_BUILD)/ankle_rig.ino.o $(FW_BUILD)/hilproto.c.o $(FW_BUILD)/uart0.c.o
+$(ELF): $(SKETCH_OBJ) $(FW_BUILD)/core.a
+	$(AVR_CXX) $(AVR_LDFLAGS) -o $@ $(SKETCH_OBJ) $(FW_BUILD)/core.a -lm
 	$(AVR_OBJCOPY) -O ihex -R .eeprom $@ $(FW_BUILD)/ankle_rig.hex
 	@echo "firmware size (ATmega2560: 262144 B flash, 8192 B RAM; data+bss = static RAM):"
 	@$(AVR_SIZE) -A $@ | awk '/^\.text|^\.data|^\.bss/ {print "  " $$1 " " $$2 " B"}'

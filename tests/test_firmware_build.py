@@ -10,6 +10,10 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
+from hil.emulator_rig import EmulatorRig
+from hil.protocol import PROTOCOL_VERSION
+from tests.rig_helpers import Heartbeat, arm
+
 HIL = Path(__file__).resolve().parents[1] / "hil"
 SYSTEM_ARDUINO = Path("/usr/share/arduino")
 
@@ -43,3 +47,26 @@ def test_core_source_list_is_read_after_deps():
     out = proc.stdout
     assert "dpkg -s" in out and "STAGE=build" in out
     assert out.index("dpkg -s") < out.index("STAGE=build")
+
+
+def test_the_arduino_ide_build_has_the_tested_serial_rings_and_runs(emulator_built):
+    """Built as Arduino users build it (Debian's arduino-builder, the IDE's builder, with its own core
+    build): the sketch keeps its own 128-byte serial rings (uart0.c, not the core's 64-byte
+    HardwareSerial), and that firmware answers the handshake and follows a move on the emulator."""
+    proc = subprocess.run(["make", "-C", str(HIL), "arduino-build"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    elf = HIL / "build" / "arduino-builder" / "ankle_rig.ino.elf"
+    syms = subprocess.run(["avr-nm", "-S", "-C", str(elf)], capture_output=True, text=True, check=True).stdout
+    sizes = {ln.split()[3].split(".")[0]: int(ln.split()[1], 16) for ln in syms.splitlines() if len(ln.split()) == 4}
+    assert sizes.get("rx_buf") == 128 and sizes.get("tx_buf") == 128, sizes
+    assert not any("HardwareSerial" in ln or ln.endswith(" Serial") for ln in syms.splitlines())
+    rig = EmulatorRig(sim_axes=(10, 79, 42, 22), firmware=elf)
+    info = rig.connect()
+    try:
+        assert info.protocol_version == PROTOCOL_VERSION
+        arm(rig, psi=(-12.0, 12.0), theta=(-12.0, 12.0))
+        with Heartbeat(rig):
+            tm = rig.move_to(8.0, -6.0, speed_dps=20.0)
+        assert abs(tm.psi_deg - 8.0) <= 0.5 and abs(tm.theta_deg + 6.0) <= 0.5 and not tm.fault   # move_to settles to 0.5°
+    finally:
+        rig.close()

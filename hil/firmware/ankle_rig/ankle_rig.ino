@@ -13,8 +13,8 @@
  *   - ESTOP command, patient stop button (normally closed), stall check, hard position limit,
  *     measured position outside the session bounds.
  * Host protocol: hil/PROTOCOL.md (COBS frames, CRC-16/XMODEM), parser in hilproto.c.
- * Serial output is never blocking: frames go to a software queue that is drained as
- * Serial.availableForWrite() allows, so the loop keeps its rate.
+ * Serial output is never blocking: frames go to a software queue that is drained into the UART's
+ * transmit ring as it has room (uart0.c, its own 128-byte rings), so the loop keeps its rate.
  */
 #include <Arduino.h>
 #include <avr/interrupt.h>
@@ -22,6 +22,7 @@
 #include "pins.h"
 #include "config.h"
 #include "hilproto.h"
+#include "uart0.h"
 
 /* ---------------- prototypes (no IDE-generated prototypes in this build) ---------------- */
 static void setupEncoders(void);
@@ -338,9 +339,9 @@ static uint8_t queueFrame(uint8_t type, uint32_t seq, const uint8_t *body, uint8
 
 static void serviceTx(void)
 {
-    int room = Serial.availableForWrite();
+    uint8_t room = uart0_room();
     while (room-- > 0 && txq_tail != txq_head) {
-        Serial.write(txq[txq_tail]);
+        uart0_write(txq[txq_tail]);
         txq_tail = (txq_tail + 1) & (TXQ_SIZE - 1);
     }
 }
@@ -629,8 +630,8 @@ static void serviceRx(void)
     uint8_t reason;
     uint8_t n = 0;
     /* bounded work per call so the 1 kHz tick is never starved */
-    while (n++ < 32 && Serial.available() > 0) {
-        uint8_t byte = (uint8_t)Serial.read();
+    while (n++ < 32 && uart0_available() > 0) {
+        uint8_t byte = uart0_read();
         int r;
         entropy = hp_mix32(entropy, micros() ^ ((uint32_t)byte << 24));   /* arrival jitter */
         r = hp_feed(&parser, byte, &m, &reason);
@@ -663,7 +664,7 @@ void setup()
             entropy = hp_mix32(entropy, ((uint32_t)analogRead(A15) << 16) ^ micros() ^ TCNT0);
     }
     setupEncoders();
-    Serial.begin(HOST_BAUD);
+    uart0_begin(HOST_BAUD);
     next_tick_us = micros();
 }
 
