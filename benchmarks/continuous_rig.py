@@ -106,7 +106,7 @@ def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> d
         if i % 20 == 0:                       # can the hidden foot follow? (else the twin's yaw stays put)
             t = rig.truth()
             try:
-                solve_chain(rig._chain, rig._chain_data, t["psi"], t["theta"])
+                solve_chain(rig.plant.chain, rig.plant.chain_data, t["psi"], t["theta"])
             except ChainError:
                 unreachable.append(i)
 
@@ -169,7 +169,7 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
         if i % 20 == 0:
             t = rig.truth()
             try:
-                solve_chain(rig._chain, rig._chain_data, t["psi"], t["theta"])
+                solve_chain(rig.plant.chain, rig.plant.chain_data, t["psi"], t["theta"])
             except ChainError:
                 unreachable.append(i)
 

@@ -46,7 +46,7 @@ def sim_acquire(pattern: np.ndarray, seed: int, axes, acquire_kw: dict | None = 
 
         t = rig.truth()
         try:                       # can the hidden foot take this pose? if not, the twin's yaw stays put
-            solve_chain(rig._chain, rig._chain_data, t["psi"], t["theta"])
+            solve_chain(rig.plant.chain, rig.plant.chain_data, t["psi"], t["theta"])
         except ChainError:
             unreachable.append(i)
         rest.append(((tm.psi_deg - t["psi"]) / 0.25, (tm.theta_deg - t["theta"]) / 0.25,

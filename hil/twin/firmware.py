@@ -1,0 +1,448 @@
+"""The rig firmware (hil/firmware/ankle_rig/ankle_rig.ino, config.h) re-implemented in Python
+with its integer semantics, for the twin.
+
+* streamed setpoints are ramped linearly over their duration (default 10 ms) and the command
+  follows that reference limited to 45 °/s and 180 °/s² (:func:`command_step`, the firmware's
+  integer arithmetic bit for bit), braking so as to stay inside the session bounds; PID + velocity
+  feed-forward with conditional-integration anti-windup, output limit ±245/255;
+* the protocol-2 session rules: a session per HELLO (token, strictly increasing seq), ENABLE only
+  after SET_BOUNDS (once per session, within ±40°) and with the gimbals inside them, ZERO /
+  CLEAR_FAULT only in the homing state, ZERO not after the bounds; frames of another sender go
+  through the same checks (:meth:`Firmware.receive_wire`);
+* refusals (NACK reasons) of setpoints outside ±40° or the session bounds or faster than 45 °/s,
+  while not enabled or while a fault is latched;
+* latched faults: communication watchdog (no frame for 200 ms while enabled), ESTOP, patient stop
+  button, stall (|duty| ≥ 200/255 for 400 ms without an encoder count), hard limit ±45°, measured
+  position outside the session bounds by more than 1°.
+
+The constants are config.h's; tests/test_twin_constants.py parses the C sources and fails when
+one of them differs from the value here. The encoders are read through ``read_counts`` (the
+plant's absolute counts); ZERO keeps an offset, as the firmware resets its counters.
+"""
+from __future__ import annotations
+
+import secrets
+from typing import Callable
+
+from ankle_ocp.faults import (FAULT_BOUNDS_PSI, FAULT_BOUNDS_THETA, FAULT_ESTOP, FAULT_LIMIT_PSI, FAULT_LIMIT_THETA,
+                              FAULT_STALL_PSI, FAULT_STALL_THETA, FAULT_STOP_BUTTON, FAULT_WATCHDOG, fault_names)
+from hil import protocol as P
+from hil.base import Telemetry
+from hil.protocol import NACK_CODES
+
+PROTOCOL_VERSION = P.PROTOCOL_VERSION
+FIRMWARE_VERSION = "0.2.0-sim"
+
+# ---- config.h -------------------------------------------------------------------------------
+CPR = (1440, 1440, 4096)                 #: CPR_PSI, CPR_THETA, CPR_PHI
+CONTROL_RATE_HZ = 1000
+SETPOINT_RATE_HZ = 100
+TELEMETRY_RATE_HZ = 100
+LIMIT_MIN_COUNTS, LIMIT_MAX_COUNTS = -160, 160
+HARD_LIMIT_COUNTS = 180
+VMAX_COUNTS_S = 180
+AMAX_COUNTS_S2 = 720
+BOUNDS_TOL_COUNTS = 4
+WATCHDOG_MS = 200
+STALL_DUTY, STALL_MS = 200, 400
+IN_POSITION_COUNTS = 0.5                 #: command at rest and |error| <= this -> motor off
+PID_KP, PID_KI, PID_KD, PID_KFF = 30.0, 300.0, 0.15, 1.15
+PID_I_LIMIT = 120.0
+DUTY_MAX = 245
+VEL_FILTER = 0.2
+# ---- ankle_rig.ino: the telemetry rates SET_TELEMETRY_RATE accepts, and the largest |cdeg| -----
+TELEMETRY_RATE_MIN_HZ, TELEMETRY_RATE_MAX_HZ = 10, 200
+MAX_ABS_CDEG = 18000
+# the command limiter's constants, as the firmware computes them (counts x 65536 per tick)
+VMAX_Q16 = (VMAX_COUNTS_S << 16) // CONTROL_RATE_HZ
+AMAX_Q16 = (AMAX_COUNTS_S2 << 16) // (CONTROL_RATE_HZ * CONTROL_RATE_HZ)
+
+#: NACK reason -> code (hil/protocol.py mirrors PROTOCOL.md)
+NACK = {reason: code for code, reason in NACK_CODES.items()}
+
+
+def stop_distance(v: int) -> int:
+    """stopDist(): distance (counts x 65536) the command covers moving at ``v`` this tick and then
+    braking by AMAX per tick, v + (v - A) + (v - 2A) + ... (positive terms); 0 for v <= 0."""
+    if v <= 0:
+        return 0
+    if v > 65535:                     # as the firmware (16-bit arithmetic there): never fits
+        return 0xFFFFFFFF
+    q = v // AMAX_Q16
+    return (q + 1) * v - AMAX_Q16 * (q * (q + 1) // 2)
+
+
+def command_step(cmd_q16: int, vel_q16: int, ref_q8: int, ref_prev_q8: int, lo_q8: int, hi_q8: int
+                 ) -> tuple[int, int]:
+    """One 1 kHz step of the firmware's command limiter (controlTick), bit for bit: returns
+    (cmd_q16, vel_q16). The velocity changes by -A, 0 or +A per tick (or lands on the reference),
+    |v| <= VMAX, and the command never passes the bounds (see hil/PROTOCOL.md)."""
+    A = AMAX_Q16
+    vref = (ref_q8 - ref_prev_q8) * 256
+    err = ref_q8 * 256 - cmd_q16
+    sg = -1 if err < 0 else 1
+    e = abs(err)
+    w = sg * (vel_q16 - vref)                     # velocity towards the reference, relative to it
+    wn = w - A
+    if w + A <= e and stop_distance(w + A) <= e:
+        wn = w + A
+    else:
+        if w <= e and stop_distance(w) <= e:
+            wn = w
+        if w - A <= e <= w + A and e > wn and stop_distance(e) <= e:
+            wn = e
+    vd = max(-VMAX_Q16, min(VMAX_Q16, vref + sg * wn))
+    lo, hi = lo_q8 * 256, hi_q8 * 256
+    v0 = vel_q16
+    if vd > 0 and stop_distance(vd) > hi - cmd_q16:
+        vd = v0 if (v0 < vd and (v0 <= 0 or stop_distance(v0) <= hi - cmd_q16)) else v0 - A
+    elif vd < 0 and stop_distance(-vd) > cmd_q16 - lo:
+        vd = v0 if (v0 > vd and (v0 >= 0 or stop_distance(-v0) <= cmd_q16 - lo)) else v0 + A
+    cmd_q16 += vd
+    vel_q16 = vd
+    if cmd_q16 > hi:                              # belt and braces, as the firmware (never taken)
+        cmd_q16, vel_q16 = hi, 0
+    if cmd_q16 < lo:
+        cmd_q16, vel_q16 = lo, 0
+    return cmd_q16, vel_q16
+
+
+class AxisState:
+    """The firmware's state of one gimbal axis (axis_t), and the duty it drives the motor with."""
+
+    __slots__ = ("cmd_q16", "vel_q16", "ref_prev_q8", "ramp_start_q8", "target_q8", "ramp_len", "ramp_k", "integ",
+                 "vel", "last_count", "stall_ref", "stall_ms", "duty")
+
+    def __init__(self):
+        self.cmd_q16 = self.vel_q16 = self.ref_prev_q8 = self.ramp_start_q8 = self.target_q8 = 0
+        self.ramp_len = self.ramp_k = 0
+        self.integ = self.vel = 0.0
+        self.last_count = self.stall_ref = self.stall_ms = 0
+        self.duty = 0
+
+    def hold(self, count: int) -> None:
+        """Motor off at ``count``: no integral, no stall timing."""
+        self.integ = 0.0
+        self.stall_ms = 0
+        self.stall_ref = count
+        self.duty = 0
+
+
+class Firmware:
+    """The firmware's state and handlers. ``read_counts(i)`` gives encoder ``i``'s absolute count
+    (ψ, θ, φ); the firmware reports it relative to the last ZERO. Handlers return None for an ACK
+    or the NACK reason; counters are the STATUS reply's."""
+
+    def __init__(self, read_counts: Callable[[int], int]):
+        self._read = read_counts
+        self.axes = (AxisState(), AxisState())
+        self.offset = [0, 0, 0]               # encoder zero offsets (counts)
+        self.millis = 0
+        self.loop_count = 0
+        self.fault = 0
+        self.enabled = False
+        self.hello_ok = False
+        self.session = P.Session()
+        self.session_no = 0
+        self.homing = False
+        self.bounds_set = False
+        self.bnd_q8 = [[0, 0], [0, 0]]
+        self.bad_token = self.stale_seq = self.hello_busy = 0
+        self.wire = P.StreamDecoder(P.H2D_BODY_LEN)
+        self.button_open = False              # the stop button input (open = pressed or cut)
+        self.rx_quiet_ms = 0
+        self.nacks = 0
+        self.refused_count = 0
+        self.frames_ok = 0
+        self.tele_period_ms = max(1, 1000 // TELEMETRY_RATE_HZ)
+        self.tele_timer = 0
+        self.tele_seq = 0
+
+    def count(self, i: int) -> int:
+        return self._read(i) - self.offset[i]
+
+    # ---- faults and motors -----------------------------------------------------------------
+    def latch(self, bits: int) -> None:
+        self.fault |= bits
+        self.disable_motors()
+
+    def disable_motors(self) -> None:
+        for a in self.axes:
+            a.duty = 0
+        self.enabled = False
+
+    # ---- frames in ----------------------------------------------------------------------------
+    def accept(self, msg: P.Message) -> str:
+        """The session check of one frame (hp_session_check): 'ok' feeds the watchdog and counts
+        the frame; a refused frame is counted as bad_token / stale_seq."""
+        verdict = self.session.check(msg)
+        if verdict != "ok":
+            self.count_refused(verdict)
+        else:
+            self.rx_quiet_ms = 0
+            self.frames_ok += 1
+        return verdict
+
+    def count_refused(self, verdict: str) -> None:
+        if verdict == "bad_token":
+            self.bad_token += 1
+        elif verdict == "stale_seq":
+            self.stale_seq += 1
+
+    def receive_wire(self, data: bytes) -> None:
+        """Wire bytes from the port (serviceRx + handleFrame; replies go nowhere): a frame without
+        this session's token or with a stale seq is ignored and counted (an ESTOP is carried out
+        anyway), a HELLO while the motors are enabled is ignored; what passes is carried out."""
+        for res in self.wire.feed(bytes(data)):
+            if isinstance(res, P.Rejected):
+                if res.reason == "unknown_type" and res.header is not None:
+                    verdict = self.session.check(res.header)
+                    self.count_refused(verdict)
+                    if verdict == "ok":
+                        self.nacks += 1
+                continue
+            if res.type == P.HELLO:
+                self.hello(res.body[0])
+                continue
+            if res.type == P.ESTOP:
+                self.latch(FAULT_ESTOP)
+            if self.accept(res) != "ok":
+                continue
+            if self.handle(res.type, res.body) is not None:
+                self.nacks += 1
+
+    def hello(self, version: int) -> bool | None:
+        """handleHello(): None if ignored (motors enabled), else whether the version matched."""
+        if self.enabled:
+            self.hello_busy += 1
+            return None
+        self.hello_ok = version == PROTOCOL_VERSION
+        self.homing = False
+        self.bounds_set = False
+        self.bnd_q8 = [[0, 0], [0, 0]]
+        if self.hello_ok:
+            self.session_no += 1
+            self.session.start(secrets.randbits(32) or 1, 0)
+        else:
+            self.session.end()
+        self.rx_quiet_ms = 0
+        return self.hello_ok
+
+    # ---- the command handlers (handleFrame): None = ACK, else the NACK reason -----------------
+    def handle(self, type_: int, body: bytes = b"") -> str | None:
+        if type_ == P.ENABLE:
+            return self._enable()
+        if type_ == P.DISABLE:
+            self.disable_motors()
+            return None
+        if type_ == P.HOME_BEGIN:
+            if self.enabled:
+                return "busy"
+            self.homing = True
+            return None
+        if type_ == P.HOME_END:
+            self.homing = False
+            return None
+        if type_ == P.ZERO:
+            if self.enabled:
+                return "busy"
+            if not self.homing:
+                return "not_homing"
+            if self.bounds_set:
+                return "bounds_set"
+            for i in range(3):
+                self.offset[i] += self.count(i)
+            for a in self.axes:
+                a.last_count = a.stall_ref = 0
+            return None
+        if type_ == P.SETPOINT:
+            cd0, cd1, dur = P.struct.unpack("<iiH", body)
+            reason = self._setpoint(cd0, cd1, dur)
+            if reason is not None:
+                self.refused_count += 1
+            return reason
+        if type_ == P.SET_BOUNDS:
+            return self._set_bounds(P.struct.unpack("<iiii", body))
+        if type_ == P.ESTOP:
+            self.latch(FAULT_ESTOP)
+            return None
+        if type_ == P.CLEAR_FAULT:
+            if not self.homing:
+                return "not_homing"
+            if self.button_open:
+                self.fault |= FAULT_STOP_BUTTON
+                return "button_open"
+            self.fault = 0
+            return None
+        if type_ == P.SET_TELEMETRY_RATE:
+            hz = P.struct.unpack("<H", body)[0]
+            if not TELEMETRY_RATE_MIN_HZ <= hz <= TELEMETRY_RATE_MAX_HZ:
+                return "bad_value"
+            self.tele_period_ms = 1000 // hz
+            return None
+        if type_ in (P.HEARTBEAT, P.GET_STATUS):
+            return None
+        return "unknown_type"
+
+    def _enable(self) -> str | None:
+        if not self.hello_ok:
+            return "no_hello"
+        if self.homing:
+            return "homing"
+        if not self.bounds_set:
+            return "no_bounds"
+        if self.button_open:
+            self.latch(FAULT_STOP_BUTTON)
+            return "button_open"
+        if self.fault:
+            return "fault_latched"
+        if not self.enabled:
+            c = (self.count(0), self.count(1))
+            for i in (0, 1):
+                if not self.bnd_q8[i][0] <= c[i] * 256 <= self.bnd_q8[i][1]:
+                    return "limit"
+            for i, a in enumerate(self.axes):
+                a.cmd_q16 = c[i] * 65536
+                a.vel_q16 = 0
+                a.target_q8 = a.ramp_start_q8 = a.ref_prev_q8 = c[i] * 256
+                a.ramp_len = a.ramp_k = 0
+                a.integ = 0.0
+                a.stall_ms = 0
+                a.stall_ref = c[i]
+            self.enabled = True
+        return None
+
+    def _set_bounds(self, cd: tuple[int, int, int, int]) -> str | None:
+        if self.enabled:
+            return "busy"
+        if self.bounds_set:
+            return "bounds_set"
+        if any(abs(x) > MAX_ABS_CDEG for x in cd):
+            return "limit"
+        q = [P.cdeg_to_q8(x, CPR[0] if i < 2 else CPR[1]) for i, x in enumerate(cd)]
+        if cd[0] > cd[1] or cd[2] > cd[3]:
+            return "bad_value"
+        if any(not LIMIT_MIN_COUNTS * 256 <= x <= LIMIT_MAX_COUNTS * 256 for x in q):
+            return "limit"
+        self.bnd_q8 = [[q[0], q[1]], [q[2], q[3]]]
+        self.bounds_set = True
+        return None
+
+    def _setpoint(self, cd0: int, cd1: int, dur: int) -> str | None:
+        """handleSetpoint(): None if accepted, else the NACK reason."""
+        if self.fault:
+            return "fault_latched"
+        if not self.enabled:
+            return "not_enabled"
+        if dur == 0:
+            dur = 1000 // SETPOINT_RATE_HZ
+        tq = []
+        for i, cd in enumerate((cd0, cd1)):
+            if abs(cd) > MAX_ABS_CDEG:
+                return "limit"
+            q = P.cdeg_to_q8(cd, CPR[i])
+            if not LIMIT_MIN_COUNTS * 256 <= q <= LIMIT_MAX_COUNTS * 256:
+                return "limit"
+            if not self.bnd_q8[i][0] <= q <= self.bnd_q8[i][1]:
+                return "limit"
+            stepq = abs(q - self.axes[i].target_q8)
+            if stepq * 1000 > VMAX_COUNTS_S * 256 * dur + 1000:
+                return "velocity"
+            tq.append(q)
+        for a, q in zip(self.axes, tq):
+            a.ramp_start_q8 = a.ref_prev_q8
+            a.target_q8 = q
+            a.ramp_len = dur
+            a.ramp_k = 0
+        return None
+
+    # ---- the 1 kHz control tick (controlTick) -------------------------------------------------
+    def control_tick(self) -> bool:
+        """One control tick: safety checks, the command limiter and the PID per axis (each
+        axis's ``duty`` is what the motor gets until the next tick). Returns whether a
+        telemetry frame is due after this tick."""
+        self.millis += 1
+        self.loop_count = (self.loop_count + 1) & 0xFFFFFFFF
+        c = (self.count(0), self.count(1))
+        if self.button_open:
+            self.latch(FAULT_STOP_BUTTON)
+        if self.rx_quiet_ms < 60000:
+            self.rx_quiet_ms += 1
+        if self.enabled and self.rx_quiet_ms > WATCHDOG_MS:
+            self.latch(FAULT_WATCHDOG)
+        if self.enabled and abs(c[0]) > HARD_LIMIT_COUNTS:
+            self.latch(FAULT_LIMIT_PSI)
+        if self.enabled and abs(c[1]) > HARD_LIMIT_COUNTS:
+            self.latch(FAULT_LIMIT_THETA)
+        if self.enabled and self.bounds_set:
+            for i in (0, 1):
+                q = c[i] * 256
+                if q > self.bnd_q8[i][1] + BOUNDS_TOL_COUNTS * 256 or q < self.bnd_q8[i][0] - BOUNDS_TOL_COUNTS * 256:
+                    self.latch(FAULT_BOUNDS_PSI if i == 0 else FAULT_BOUNDS_THETA)
+        for i, a in enumerate(self.axes):
+            v = float(c[i] - a.last_count) * CONTROL_RATE_HZ
+            a.vel += VEL_FILTER * (v - a.vel)
+            a.last_count = c[i]
+            if not self.enabled:
+                a.hold(c[i])
+                continue
+            ref = a.target_q8
+            if a.ramp_k < a.ramp_len:
+                a.ramp_k += 1
+                num = (a.target_q8 - a.ramp_start_q8) * a.ramp_k
+                ref = a.ramp_start_q8 + (num // a.ramp_len if num >= 0 else -((-num) // a.ramp_len))
+            a.cmd_q16, a.vel_q16 = command_step(a.cmd_q16, a.vel_q16, ref, a.ref_prev_q8, *self.bnd_q8[i])
+            a.ref_prev_q8 = ref
+            vcmd = a.vel_q16 * (CONTROL_RATE_HZ / 65536.0)
+            e = a.cmd_q16 / 65536.0 - c[i]
+            if (a.vel_q16 == 0 and a.cmd_q16 == ref * 256 and a.ramp_k >= a.ramp_len
+                    and -IN_POSITION_COUNTS <= e <= IN_POSITION_COUNTS):
+                # at rest within half a count the worm gear holds the load unpowered, so drive
+                # nothing (no integrator hunting between two counts)
+                a.hold(c[i])
+                continue
+            u_pd = PID_KP * e - PID_KD * a.vel + PID_KFF * vcmd
+            u = u_pd + a.integ
+            sat_hi, sat_lo = u > DUTY_MAX, u < -DUTY_MAX
+            if not ((sat_hi and e > 0) or (sat_lo and e < 0)):
+                a.integ += PID_KI * e / CONTROL_RATE_HZ
+                a.integ = max(-PID_I_LIMIT, min(PID_I_LIMIT, a.integ))
+            u = max(-DUTY_MAX, min(DUTY_MAX, u_pd + a.integ))
+            d = int(u + 0.5) if u >= 0 else -int(-u + 0.5)
+            if abs(d) >= STALL_DUTY and c[i] == a.stall_ref:
+                a.stall_ms += 1
+                if a.stall_ms >= STALL_MS:
+                    self.latch(FAULT_STALL_PSI if i == 0 else FAULT_STALL_THETA)
+                    continue
+            else:
+                a.stall_ms = 0
+                a.stall_ref = c[i]
+            a.duty = d
+        if not self.enabled:
+            for a in self.axes:
+                a.duty = 0
+        self.tele_timer += 1
+        if self.tele_timer >= self.tele_period_ms:
+            self.tele_timer = 0
+            return True
+        return False
+
+    @property
+    def duties(self) -> tuple[int, int]:
+        return self.axes[0].duty, self.axes[1].duty
+
+    # ---- frames out -----------------------------------------------------------------------------
+    def telemetry(self, host_time_s: float) -> Telemetry:
+        """The TELEMETRY frame of now, as the host decodes it (``host_time_s``: when it arrives)."""
+        c = (self.count(0), self.count(1), self.count(2))
+        a0, a1 = self.axes
+        tm = Telemetry(
+            seq=self.tele_seq, t_s=self.millis / 1000.0,
+            psi_deg=c[0] * 360.0 / CPR[0], theta_deg=c[1] * 360.0 / CPR[1], phi_deg=c[2] * 360.0 / CPR[2],
+            psi_cmd_deg=(a0.cmd_q16 if self.enabled else c[0] * 65536) / 65536.0 * 360.0 / CPR[0],
+            theta_cmd_deg=(a1.cmd_q16 if self.enabled else c[1] * 65536) / 65536.0 * 360.0 / CPR[1],
+            duty=(a0.duty / 255.0, a1.duty / 255.0), fault=self.fault, enabled=self.enabled,
+            loop_count=self.loop_count, counts=c, host_time_s=host_time_s,
+            fault_names=fault_names(self.fault))
+        self.tele_seq = (self.tele_seq + 1) & 0xFF
+        return tm
