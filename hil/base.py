@@ -71,6 +71,11 @@ class RigRefused(RigError):
         self.reason = reason
 
 
+#: the simulated back-ends' hidden patient when none is given: (θz, θy, φz, φy) deg, rig frame
+#: (the emulator's plant has the same default, hil/emulator/ankle_emu.c)
+DEFAULT_SIM_AXES = (10.0, 79.0, 42.0, 22.0)
+
+
 # --------------------------------------------------------------------------------------------
 # Plain data
 # --------------------------------------------------------------------------------------------

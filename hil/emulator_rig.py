@@ -22,13 +22,12 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from hil.base import FirmwareInfo, RigError
+from hil.base import DEFAULT_SIM_AXES, FirmwareInfo, RigError
 from hil.serial_rig import SerialRig
 
 HIL_DIR = Path(__file__).resolve().parent
 EMULATOR_BIN = HIL_DIR / "build" / "emulator" / "ankle_emu"
 FIRMWARE_ELF = HIL_DIR / "build" / "firmware" / "ankle_rig.elf"
-DEFAULT_SIM_AXES = (10.0, 79.0, 42.0, 22.0)
 
 _build_lock = threading.Lock()
 _built = False

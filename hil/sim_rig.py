@@ -34,7 +34,7 @@ from typing import Callable, Sequence
 
 from ankle_ocp.faults import FAULT_ESTOP, fault_names
 from ankle_ocp.model import PatientModel
-from hil.base import (FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory,
+from hil.base import (DEFAULT_SIM_AXES, FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory,
                       bounds_cdeg)
 from hil import protocol as P
 from hil.protocol import NACK_TEXT
@@ -45,7 +45,6 @@ from hil.twin.plant import GEAR, Plant
 
 PROTOCOL_VERSION = F.PROTOCOL_VERSION
 FIRMWARE_VERSION = F.FIRMWARE_VERSION
-DEFAULT_SIM_AXES = (10.0, 79.0, 42.0, 22.0)
 
 
 class SimRig(Rig):
@@ -304,7 +303,7 @@ class SimRig(Rig):
                 self._refused.clear()
                 raise RigRefused(f"rig refused a setpoint: {code} -- {NACK_TEXT[code]}", reason=code)
             dur = 0 if duration_s is None else int(round(duration_s * 1000.0))
-            if not 0 <= dur <= 60000:
+            if not 0 <= dur <= F.SETPOINT_MAX_MS:
                 raise RigError(f"setpoint duration {duration_s} s outside 0..60 s")
             self._check_thread()
             if not self._connected:

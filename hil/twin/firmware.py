@@ -50,8 +50,8 @@ PID_KP, PID_KI, PID_KD, PID_KFF = 30.0, 300.0, 0.15, 1.15
 PID_I_LIMIT = 120.0
 DUTY_MAX = 245
 VEL_FILTER = 0.2
-# ---- ankle_rig.ino: the telemetry rates SET_TELEMETRY_RATE accepts, and the largest |cdeg| -----
-TELEMETRY_RATE_MIN_HZ, TELEMETRY_RATE_MAX_HZ = 10, 200
+TELEMETRY_MIN_HZ, TELEMETRY_MAX_HZ = 10, 200
+SETPOINT_MAX_MS = 60000
 MAX_ABS_CDEG = 18000
 # the command limiter's constants, as the firmware computes them (counts x 65536 per tick)
 VMAX_Q16 = (VMAX_COUNTS_S << 16) // CONTROL_RATE_HZ
@@ -276,7 +276,7 @@ class Firmware:
             return None
         if type_ == P.SET_TELEMETRY_RATE:
             hz = P.struct.unpack("<H", body)[0]
-            if not TELEMETRY_RATE_MIN_HZ <= hz <= TELEMETRY_RATE_MAX_HZ:
+            if not TELEMETRY_MIN_HZ <= hz <= TELEMETRY_MAX_HZ:
                 return "bad_value"
             self.tele_period_ms = 1000 // hz
             return None
@@ -336,6 +336,8 @@ class Firmware:
             return "not_enabled"
         if dur == 0:
             dur = 1000 // SETPOINT_RATE_HZ
+        if dur > SETPOINT_MAX_MS:
+            return "bad_value"
         tq = []
         for i, cd in enumerate((cd0, cd1)):
             if abs(cd) > MAX_ABS_CDEG:

@@ -47,7 +47,7 @@ static void disableMotors(void);
 static uint8_t stopButtonOpen(void);
 static uint16_t rejectedTotal(void);
 
-/* ---------------- fault bits (same values as hil/rig.py) ---------------- */
+/* ---------------- fault bits (same values as ankle_ocp/faults.py; tests/test_twin_constants.py) ---------------- */
 #define FAULT_WATCHDOG    0x0001
 #define FAULT_ESTOP       0x0002
 #define FAULT_STOP_BUTTON 0x0004
@@ -439,10 +439,10 @@ static void handleSetpoint(const hp_msg_t *m)
     if (fault) { refused_count++; sendNack(m->type, m->seq, HP_NACK_FAULT); return; }
     if (!enabled) { refused_count++; sendNack(m->type, m->seq, HP_NACK_NOT_ENABLED); return; }
     if (dur == 0) dur = 1000 / SETPOINT_RATE_HZ;
-    if (dur > 60000) { refused_count++; sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
+    if (dur > SETPOINT_MAX_MS) { refused_count++; sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
     for (i = 0; i < 2; i++) {
         const int32_t cpr = i == 0 ? CPR_PSI : CPR_THETA;
-        if (cd[i] > 18000L || cd[i] < -18000L) { refused_count++; sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
+        if (cd[i] > MAX_ABS_CDEG || cd[i] < -MAX_ABS_CDEG) { refused_count++; sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
         /* counts x 256 = cdeg * cpr * 256 / 36000, rounded */
         tq[i] = cdegToQ8(cd[i], cpr);
         if (tq[i] > LIMIT_MAX_COUNTS * 256L || tq[i] < LIMIT_MIN_COUNTS * 256L ||
@@ -507,7 +507,7 @@ static void handleSetBounds(const hp_msg_t *m)
     if (bounds_set) { sendNack(m->type, m->seq, HP_NACK_BOUNDS_SET); return; }
     for (i = 0; i < 4; i++) {
         cd[i] = (int32_t)hp_get_u32(m->body + 4 * i);
-        if (cd[i] > 18000L || cd[i] < -18000L) { sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
+        if (cd[i] > MAX_ABS_CDEG || cd[i] < -MAX_ABS_CDEG) { sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
         q[i] = cdegToQ8(cd[i], i < 2 ? CPR_PSI : CPR_THETA);
     }
     if (cd[0] > cd[1] || cd[2] > cd[3]) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
@@ -606,7 +606,7 @@ static void handleFrame(const hp_msg_t *m)
         break;
     case HP_SET_TELEMETRY_RATE: {
         uint16_t hz = hp_get_u16(m->body);
-        if (hz < 10 || hz > 200) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); break; }
+        if (hz < TELEMETRY_MIN_HZ || hz > TELEMETRY_MAX_HZ) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); break; }
         tele_period_ms = (uint16_t)(1000 / hz);
         sendAck(m->type, m->seq);
         break;

@@ -14,7 +14,11 @@
 
 #define CONTROL_RATE_HZ   1000
 #define SETPOINT_RATE_HZ   100   /* nominal host stream rate; SETPOINT duration 0 = 1/rate */
-#define TELEMETRY_RATE_HZ  100   /* default; SET_TELEMETRY_RATE accepts 10..200 */
+#define TELEMETRY_RATE_HZ  100   /* default; SET_TELEMETRY_RATE accepts MIN..MAX below */
+#define TELEMETRY_MIN_HZ    10
+#define TELEMETRY_MAX_HZ   200
+#define SETPOINT_MAX_MS  60000   /* longest SETPOINT duration (NACK bad_value beyond) */
+#define MAX_ABS_CDEG     18000   /* |angle| in SETPOINT / SET_BOUNDS beyond 180 deg: NACK limit */
 
 /* Safety limits (independent of the host). Setpoints outside are refused (NACK). */
 #define LIMIT_MIN_COUNTS  (-160)  /* -40 deg */

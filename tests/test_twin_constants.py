@@ -1,0 +1,145 @@
+"""The firmware's constants, read from its C sources, against every Python copy of them.
+
+The twin (hil/twin/firmware.py, hil/twin/plant.py), the host's defaults (hil/base.FirmwareInfo,
+hil/serial_rig), the wire protocol (hil/protocol.py) and the fault flags (ankle_ocp/faults.py)
+restate what hil/firmware and hil/emulator define. Each test parses the C text and fails when a
+value differs, or when the C side gains a constant that has no Python counterpart here.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from ankle_ocp import faults
+from hil import protocol as P
+from hil.base import DEFAULT_SIM_AXES, FirmwareInfo
+from hil.serial_rig import DEFAULT_BAUD
+from hil.twin import firmware as F
+from hil.twin import plant
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG_H = ROOT / "hil/firmware/ankle_rig/config.h"
+SKETCH = ROOT / "hil/firmware/ankle_rig/ankle_rig.ino"
+HILPROTO_H = ROOT / "hil/firmware/ankle_rig/hilproto.h"
+EMULATOR = ROOT / "hil/emulator/ankle_emu.c"
+PROTOCOL_MD = ROOT / "hil/PROTOCOL.md"
+
+_NUMBER = re.compile(r"^[-+*/(). 0-9eExXa-fA-F]+$")
+
+
+def c_value(text: str) -> int | float:
+    """A C constant expression of numbers (suffixes U, L, f dropped), evaluated."""
+    expr = re.sub(r"/\*.*?\*/", "", text).strip()
+    expr = re.sub(r"(?<![xX0-9a-fA-F])(\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)[uUlLfF]+\b", r"\1", expr)
+    expr = re.sub(r"\b(0[xX][0-9a-fA-F]+)[uUlL]+\b", r"\1", expr)
+    assert _NUMBER.match(expr), f"not a plain number expression: {text!r}"
+    return eval(expr, {"__builtins__": {}})  # noqa: S307 - digits and operators only (checked above)
+
+
+def c_defines(path: Path, prefix: str = "") -> dict[str, int | float]:
+    """``#define NAME value`` lines of a C file (names starting with ``prefix``; valued ones only)."""
+    out = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        m = re.match(r"\s*#define\s+(\w+)\s+(.+)$", line)
+        if m and m.group(1).startswith(prefix):
+            value = re.sub(r"/\*.*?(\*/|$)", "", m.group(2)).strip()
+            try:
+                out[m.group(1)] = c_value(value)
+            except AssertionError:          # a macro of names (e.g. HP_MAX_ENCODED - 1), an include guard
+                pass
+    return out
+
+
+def test_every_config_h_constant_has_the_twins_value():
+    c = c_defines(CONFIG_H)
+    major, minor, patch = (int(x) for x in F.FIRMWARE_VERSION.split("-")[0].split("."))
+    python = {
+        "FW_VERSION_MAJOR": major, "FW_VERSION_MINOR": minor, "FW_VERSION_PATCH": patch,
+        "HOST_BAUD": DEFAULT_BAUD,
+        "CPR_PSI": F.CPR[0], "CPR_THETA": F.CPR[1], "CPR_PHI": F.CPR[2],
+        "CONTROL_RATE_HZ": F.CONTROL_RATE_HZ, "SETPOINT_RATE_HZ": F.SETPOINT_RATE_HZ,
+        "TELEMETRY_RATE_HZ": F.TELEMETRY_RATE_HZ, "TELEMETRY_MIN_HZ": F.TELEMETRY_MIN_HZ,
+        "TELEMETRY_MAX_HZ": F.TELEMETRY_MAX_HZ, "SETPOINT_MAX_MS": F.SETPOINT_MAX_MS,
+        "MAX_ABS_CDEG": F.MAX_ABS_CDEG,
+        "LIMIT_MIN_COUNTS": F.LIMIT_MIN_COUNTS, "LIMIT_MAX_COUNTS": F.LIMIT_MAX_COUNTS,
+        "HARD_LIMIT_COUNTS": F.HARD_LIMIT_COUNTS, "VMAX_COUNTS_S": F.VMAX_COUNTS_S,
+        "AMAX_COUNTS_S2": F.AMAX_COUNTS_S2, "BOUNDS_TOL_COUNTS": F.BOUNDS_TOL_COUNTS,
+        "WATCHDOG_MS": F.WATCHDOG_MS, "STALL_DUTY": F.STALL_DUTY, "STALL_MS": F.STALL_MS,
+        "PID_KP": F.PID_KP, "PID_KI": F.PID_KI, "PID_KD": F.PID_KD, "PID_KFF": F.PID_KFF,
+        "PID_I_LIMIT": F.PID_I_LIMIT, "DUTY_MAX": F.DUTY_MAX, "VEL_FILTER": F.VEL_FILTER,
+        "IN_POSITION_COUNTS": F.IN_POSITION_COUNTS,
+    }
+    assert set(c) - {"ANKLE_RIG_CONFIG_H"} == set(python), \
+        f"config.h and the twin name different constants: {sorted(set(c) ^ set(python) - {'ANKLE_RIG_CONFIG_H'})}"
+    wrong = {k: (c[k], v) for k, v in python.items() if c[k] != v}
+    assert not wrong, f"config.h (C, Python) values differ: {wrong}"
+
+
+def test_the_hosts_firmware_defaults_are_config_h():
+    """FirmwareInfo's defaults (what a host assumes before the handshake) are the compiled ones."""
+    c = c_defines(CONFIG_H)
+    info = FirmwareInfo(protocol_version=P.PROTOCOL_VERSION, firmware_version="?")
+    deg = 360.0 / c["CPR_PSI"]
+    assert info.counts_per_rev == (c["CPR_PSI"], c["CPR_THETA"], c["CPR_PHI"])
+    assert (info.control_rate_hz, info.setpoint_rate_hz) == (c["CONTROL_RATE_HZ"], c["SETPOINT_RATE_HZ"])
+    assert info.limit_deg == ((c["LIMIT_MIN_COUNTS"] * deg, c["LIMIT_MAX_COUNTS"] * deg),) * 2
+    assert info.max_velocity_dps == (c["VMAX_COUNTS_S"] * deg,) * 2
+    assert info.max_acceleration_dps2 == (c["AMAX_COUNTS_S2"] * deg,) * 2
+
+
+def test_fault_bits_agree_in_the_firmware_faults_py_and_protocol_md():
+    c = c_defines(SKETCH, "FAULT_")
+    py = {k: v for k, v in vars(faults).items() if k.startswith("FAULT_") and isinstance(v, int)}
+    assert c == py, f"fault bits differ: C {c}, ankle_ocp/faults.py {py}"
+    assert faults.FAULT_NAMES == {v: k[len("FAULT_"):].lower() for k, v in c.items()}
+    table = dict(re.findall(r"^\| (0x[0-9A-Fa-f]{4}) \| (\w+)\s*\|", PROTOCOL_MD.read_text(encoding="utf-8"), re.M))
+    assert {int(k, 16): v for k, v in table.items()} == faults.FAULT_NAMES, "PROTOCOL.md's fault table differs"
+
+
+def test_wire_constants_agree_with_hilproto_h():
+    c = c_defines(HILPROTO_H, "HP_")
+    assert c["HP_PROTOCOL_VERSION"] == P.PROTOCOL_VERSION == F.PROTOCOL_VERSION
+    assert (c["HP_MAX_ENCODED"], c["HP_HDR_LEN"]) == (P.MAX_ENCODED, P.HDR_LEN)
+    types = {k[3:]: v for k, v in c.items() if k[3:] in P.TYPE_NAMES.values()}
+    assert types == {name: t for t, name in P.TYPE_NAMES.items()}
+    lengths = {k[3:-4]: v for k, v in c.items() if k.endswith("_LEN") and k != "HP_HDR_LEN"}
+    assert lengths == {P.TYPE_NAMES[t]: n for t, n in P.D2H_BODY_LEN.items() if P.TYPE_NAMES[t] + "_LEN" in
+                       {k[3:] for k in c}}
+    alias = {"fault": "fault_latched"}
+    nack = {v: alias.get(k[len("HP_NACK_"):].lower(), k[len("HP_NACK_"):].lower())
+            for k, v in c.items() if k.startswith("HP_NACK_")}
+    assert nack == P.NACK_CODES
+    reasons = {v: k[len("HP_R_"):].lower() for k, v in c.items() if k.startswith("HP_R_")}
+    assert reasons == dict(enumerate(P.REASONS, 1))
+    verdicts = {v: k[len("HP_S_"):].lower() for k, v in c.items() if k.startswith("HP_S_")}
+    assert verdicts == dict(enumerate(P.SESSION_VERDICTS))
+
+
+def _emulator_motor() -> dict[str, float]:
+    text = EMULATOR.read_text(encoding="utf-8")
+    body = re.search(r"static const motor_par_t MOTOR = \{(.*?)\};", text, re.S).group(1)
+    return {k: c_value(v) for k, v in re.findall(r"\.(\w+)\s*=\s*([^,]+?)\s*(?:,|/\*|$)", body, re.M)}
+
+
+def test_the_twins_plant_is_the_emulators():
+    m = _emulator_motor()
+    python = {"vs": plant.VS, "drop": plant.DROP, "R": plant.R_OHM, "K": plant.K_T, "J": plant.J_MOTOR,
+              "b": plant.B_VISC, "tc": plant.TC_COULOMB, "N": plant.GEAR}
+    assert set(m) - {"L"} == set(python), f"motor parameters: emulator {sorted(m)}, twin {sorted(python)}"
+    assert {k: m[k] for k in python} == pytest.approx(python, rel=0, abs=0)
+    text = EMULATOR.read_text(encoding="utf-8")
+    cpr = [int(x) for x in re.findall(r"\{'[A-Z]', \d+, \d+, (\d+)\}", text)]
+    assert tuple(cpr) == F.CPR, "encoder resolutions of the emulator's plant"
+    axes = re.search(r"double axes\[4\] = \{([^}]*)\}", text).group(1)
+    assert tuple(float(x) for x in axes.split(",")) == DEFAULT_SIM_AXES
+
+
+def test_the_parser_reads_what_it_claims():
+    """The parser itself: expressions, suffixes, comments (so a silent misread cannot pass)."""
+    assert c_value("( 160)") == 160 and c_value("(-160)") == -160 and c_value("250000UL") == 250000
+    assert c_value("0.15f") == 0.15 and c_value("12.0 / 628.3") == 12.0 / 628.3 and c_value("0x0200") == 0x200
+    assert c_defines(CONFIG_H)["LIMIT_MIN_COUNTS"] == -160
+    with pytest.raises(AssertionError):
+        c_value("HP_MAX_ENCODED - 1")
