@@ -15,7 +15,8 @@ branches merge so that α, β are not locally determined) a :class:`ChainError` 
 In pinocchio's manner the description and the workspace are separate: :class:`ChainModel` is the
 immutable chain (axes in the rig frame, optional hinge points), :class:`ChainData` the continuation
 state (the last solved pose), made by ``model.create_data()`` and starting at neutral. Algorithms
-are free functions: :func:`solve_chain` (one pose, continuing from ``data``), :func:`solve_path`
+are free functions: :func:`solve_chain` (one pose, continuing from ``data``), :func:`joint_jacobian`
+(how the joints turn with the gimbals there), :func:`solve_path`
 (a path from neutral), :func:`solve_chains` (many poses at once, vectorised numpy) and
 :func:`initial_joint_angles` (the identification's start, through :func:`solve_chains`). Angles are degrees at the interface
 (gimbal poses and :class:`ChainPose`); :func:`solve_chains` returns radians for the optimisers.
@@ -162,6 +163,22 @@ def solve_chain(model: ChainModel, data: ChainData, psi_deg: float, theta_deg: f
         heel = tuple(float(x) for x in kin.heel_position(model.ttj, model.stj, alpha, beta, *model.positions))
     return ChainPose(psi_deg, theta_deg, math.degrees(phi), math.degrees(alpha), math.degrees(beta),
                      heel, conditioning=math.sqrt(max(margin, 0.0)))
+
+
+def joint_jacobian(model: ChainModel, pose: ChainPose) -> np.ndarray:
+    """∂(α, β)/∂(ψ, θ) at a solved pose, (2, 2) rad per rad: how the joints turn per gimbal turn.
+
+    Differentiating ``R(T,α)R(S,β)·e_y = u(ψ,θ)``: ``(T×u) dα + (R(T,α)S × u) dβ = (e_z×u) dψ +
+    (Rz(ψ)e_x × u) dθ``, three equations (all ⊥ u) for two unknowns, solved by least squares. Its
+    transpose maps joint moments to gimbal torques (virtual work; the platform yaw is free). It grows
+    without bound towards the branch-merging singularity, where the foot stops following.
+    """
+    psi, theta, alpha = math.radians(pose.psi_deg), math.radians(pose.theta_deg), math.radians(pose.alpha_deg)
+    u = kin.gimbal_rotation(psi, theta) @ E_Y
+    s_now = kin.rot_axis(model.ttj, alpha) @ model.stj
+    A = np.column_stack([np.cross(model.ttj, u), np.cross(s_now, u)])
+    B = np.column_stack([np.cross([0.0, 0.0, 1.0], u), np.cross([math.cos(psi), math.sin(psi), 0.0], u)])
+    return np.linalg.lstsq(A, B, rcond=None)[0]
 
 
 def solve_path(model: ChainModel, psi_deg, theta_deg) -> list[ChainPose]:

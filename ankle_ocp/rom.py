@@ -44,9 +44,15 @@ class Rom:
             vals.append(v)
         return cls(*vals)
 
-    def joint_box_rad(self, nominal_deg, margin_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) bounds on (α, β) in radians for the nominal axes (signs from the clinical convention)."""
-        s_df, s_inv = PatientModel(*nominal_deg).clinical_signs()
+    def joint_limits_deg(self, model: PatientModel, margin_deg: float = 0.0
+                         ) -> tuple[tuple[float, float], tuple[float, float]]:
+        """((lo, hi) of α, (lo, hi) of β) in degrees for ``model`` (signs from the clinical convention)."""
+        s_df, s_inv = model.clinical_signs()
         a = sorted((s_df * (self.df - margin_deg), -s_df * (self.pf - margin_deg)))
         b = sorted((s_inv * (self.inv - margin_deg), -s_inv * (self.ev - margin_deg)))
+        return (a[0], a[1]), (b[0], b[1])
+
+    def joint_box_rad(self, nominal_deg, margin_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) bounds on (α, β) in radians for the nominal axes (signs from the clinical convention)."""
+        a, b = self.joint_limits_deg(PatientModel(*nominal_deg), margin_deg)
         return np.radians([a[0], b[0]]), np.radians([a[1], b[1]])

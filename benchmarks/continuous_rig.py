@@ -93,25 +93,27 @@ def stop_and_go(pattern: np.ndarray, seed: int, lag_s: float, estimators: tuple[
     return out
 
 
-def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> dict:
+def _sweep(rig: SimRig, poses: np.ndarray, **kw):
+    """``acquire_continuous`` on ``rig``; None where the hidden foot could not take a pose (the
+    twin's gimbal stalled against it and the sweep stopped)."""
     from hil.continuous import acquire_continuous
-    from ankle_ocp.chain import ChainError, solve_chain
+    from hil.executor import RunAborted
+
+    try:
+        return acquire_continuous(rig, poses, None, echo=None, **kw)
+    except RunAborted:
+        if not rig.truth()["stopped"]:
+            raise
+        return None
+
+
+def continuous(poses: np.ndarray, seed: int, lag_s: float, budget_s: float) -> dict:
     from identification.continuous import identify_continuous, telemetry_from_session
 
     axes, rng = hidden(seed)
     rig = SimRig(sim_axes=axes, realtime=False, seed=seed, platform_lag_s=lag_s)
-    unreachable = []
-
-    def on_row(i, tm):
-        if i % 20 == 0:                       # can the hidden foot follow? (else the twin's yaw stays put)
-            t = rig.truth()
-            try:
-                solve_chain(rig.plant.chain, rig.plant.chain_data, t["psi"], t["theta"])
-            except ChainError:
-                unreachable.append(i)
-
-    s = acquire_continuous(rig, shifted(poses, rng), None, duration_s=budget_s, on_row=on_row, echo=None)
-    if unreachable:
+    s = _sweep(rig, shifted(poses, rng), duration_s=budget_s)
+    if s is None:
         return {"unreachable": True}
     tm = telemetry_from_session(s)
     truth = PatientModel(*axes)
@@ -140,8 +142,7 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
 
     ``hidden_axes`` ((axes, rng) for the pattern shifts): default this benchmark's :func:`hidden`;
     ``estimators``: the continuous session is identified with each (the lag estimated once, by ML)."""
-    from hil.continuous import acquire_continuous, fill_sweep
-    from ankle_ocp.chain import ChainError, solve_chain
+    from hil.continuous import fill_sweep
     from identification.continuous import MAX_REST_WEIGHT, identify_continuous, telemetry_from_session
     from ankle_ocp.rom import Rom
     from identification.design import design
@@ -163,18 +164,8 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
     d2 = redesign_for_prior(prior_from_identification(id1), np.column_stack([s1.psi_deg, s1.theta_deg]), rest_s,
                             rom, lim, enc, start_deg=(0.0, 0.0))
     poses = shifted(d2.poses_deg, rng)
-    unreachable = []
-
-    def on_row(i, tm):
-        if i % 20 == 0:
-            t = rig.truth()
-            try:
-                solve_chain(rig.plant.chain, rig.plant.chain_data, t["psi"], t["theta"])
-            except ChainError:
-                unreachable.append(i)
-
-    s2 = acquire_continuous(rig, poses, None, duration_s=rest_s, zero=False, on_row=on_row, echo=None)
-    if unreachable:
+    s2 = _sweep(rig, poses, duration_s=rest_s, zero=False)
+    if s2 is None:
         return {"unreachable": True}
     tm = telemetry_from_session(s2)
     out = {"t_s": a1["t_s"] + float(s2.t_s[-1]), "n": s2.n, "axes": axes,

@@ -393,6 +393,8 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
     rng, axes = _run_truth(seed)
     truth = PatientModel(*axes)
     a1 = sim_acquire(shifted(first.poses_deg, rng, RIG_SHIFT_COUNTS), seed, axes)
+    if a1["unreachable"]:
+        return {"unreachable": a1["unreachable"]}
     s1 = a1["session"]
     id1 = identify(s1)
     t0 = time.perf_counter()
@@ -401,8 +403,8 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
                             design_encoders(), start_deg=(0.0, 0.0))
     t_design = time.perf_counter() - t0
     a2 = sim_acquire(shifted(d2.poses_deg, rng, RIG_SHIFT_COUNTS), seed, None, {"zero": False}, rig=a1["rig"])
-    if a1["unreachable"] or a2["unreachable"]:
-        return {"unreachable": a1["unreachable"] + a2["unreachable"]}
+    if a2["unreachable"]:
+        return {"unreachable": a2["unreachable"]}
     s2 = a2["session"]
     s = combine_sessions([s1, s2], ["first stage", "second stage"])   # a rest-offset pair per stage
     both = {"session": s, "rest": np.vstack([a1["rest"], a2["rest"]]), "t_s": a1["t_s"] + a2["t_s"]}

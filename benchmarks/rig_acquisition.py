@@ -7,7 +7,7 @@ Each run: a SimRig on the simulated clock (``realtime=False``) with its own ``se
 spread), its own hidden axes (nominal (12, 75, 38, 26) plus uniform ±4° on each angle) and the
 pattern shifted as a whole by up to ± half a gimbal count, ``hil.acquire.acquire`` over it, then ``identify`` with the
 measurement model the session's comments name. Runs in which the hidden foot cannot take some pose
-(the twin then leaves the platform yaw where it was: inconsistent data, not a measurement-model
+(the twin's gimbal then stalls against the foot and the acquisition stops: not a measurement-model
 question) are left out and counted as skipped. Reported per axis: the empirical RMS of the true
 axis error, the mean predicted ``sd_deg``, their ratio, and the fraction of true axes inside the
 95 % cones; also the mean χ²/dof and the true rest error of the gimbals (reading − true, counts).
@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg  # noqa: E402
 from hil.acquire import acquire  # noqa: E402
+from hil.executor import RunAborted  # noqa: E402
 from ankle_ocp.formats.pattern import parse_pattern  # noqa: E402
 from hil.sim_rig import SimRig  # noqa: E402
 
@@ -35,26 +36,26 @@ def sim_acquire(pattern: np.ndarray, seed: int, axes, acquire_kw: dict | None = 
                 ) -> dict:
     """One ``hil.acquire.acquire`` of ``pattern`` on ``SimRig(sim_axes=axes, realtime=False, seed=seed)``
     (or on ``rig``, e.g. a second session on the same rig). Returns the session, the true reading
-    error at each sample (reading − true, counts, (n, 3) ψ, θ, φ), the samples the hidden foot
-    could not take (the twin's yaw then stays put) and the simulated time the acquisition took."""
+    error at each sample (reading − true, counts, (n, 3) ψ, θ, φ), the pose the hidden foot could not
+    take (``unreachable``: its index, the acquisition stopped there on a stall; else empty; the
+    session is then None) and the simulated time the acquisition took."""
     rig = rig if rig is not None else SimRig(sim_axes=axes, realtime=False, seed=seed)
     rest = []
-    unreachable = []
 
     def on(i, tm):
-        from ankle_ocp.chain import ChainError, solve_chain
-
         t = rig.truth()
-        try:                       # can the hidden foot take this pose? if not, the twin's yaw stays put
-            solve_chain(rig.plant.chain, rig.plant.chain_data, t["psi"], t["theta"])
-        except ChainError:
-            unreachable.append(i)
         rest.append(((tm.psi_deg - t["psi"]) / 0.25, (tm.theta_deg - t["theta"]) / 0.25,
                      (tm.phi_deg - t["phi"]) / (360 / 4096)))
 
     t0 = rig.sim_time
-    s = acquire(rig, pattern, None, on_sample=on, echo=None, **(acquire_kw or {}))
-    return {"session": s, "rest": np.array(rest).reshape(-1, 3), "unreachable": unreachable,
+    try:
+        s = acquire(rig, pattern, None, on_sample=on, echo=None, **(acquire_kw or {}))
+    except RunAborted:
+        if not rig.truth()["stopped"]:        # stopped for another reason than the foot: a real failure
+            raise
+        return {"session": None, "rest": np.array(rest).reshape(-1, 3), "unreachable": [len(rest)],
+                "t_s": rig.sim_time - t0, "rig": rig}
+    return {"session": s, "rest": np.array(rest).reshape(-1, 3), "unreachable": [],
             "t_s": rig.sim_time - t0, "rig": rig}
 
 

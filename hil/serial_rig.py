@@ -19,6 +19,7 @@ import contextlib
 import os
 import threading
 import time
+from typing import Callable
 
 from ankle_ocp.faults import fault_names
 from hil import protocol as P
@@ -183,10 +184,13 @@ class SerialRig(Rig):
         self._ser = None
         self.info = None
 
-    def _write(self, data: bytes) -> None:
+    def _write(self, data: bytes | Callable[[], bytes]) -> None:
+        """Write ``data`` to the port under the write lock; a callable makes the bytes inside the
+        lock (a frame whose seq must not be overtaken by another thread's)."""
         if self._ser is None:
             raise RigError(f"rig on {self.port} is not connected")
         with self._wlock:
+            data = data() if callable(data) else data
             try:
                 self._ser.write(data)
             except Exception as exc:
@@ -201,24 +205,20 @@ class SerialRig(Rig):
     def _send(self, type_: int, body: bytes = b"") -> int:
         """Encode with the next seq and the session token and write, atomically: the firmware
         refuses a seq not greater than the last it accepted, so two threads must not reorder."""
-        if self._ser is None:
-            raise RigError(f"rig on {self.port} is not connected")
-        with self._wlock:
+        sent = []
+
+        def frame() -> bytes:
             if self._seq >= P.SEQ_MAX:
                 raise RigError("sequence numbers of this session are used up; reconnect (new HELLO)")
             self._seq += 1
-            seq = self._seq
+            sent.append(self._seq)
             with self._cv:
-                self._replies.pop(seq, None)
-            data = P.encode(type_, seq, body, 0 if type_ == P.HELLO else self.token)
-            try:
-                self._ser.write(data)
-            except Exception as exc:
-                raise RigError(f"write to {self.port} failed: {exc}")
-            self.bytes_tx += len(data)
-            self._last_tx = time.monotonic()
+                self._replies.pop(self._seq, None)
+            return P.encode(type_, self._seq, body, 0 if type_ == P.HELLO else self.token)
+
+        self._write(frame)
         self.frames_tx += 1
-        return seq
+        return sent[0]
 
     def _check_session(self) -> None:
         if self._taken_over is not None:

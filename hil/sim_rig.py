@@ -34,6 +34,7 @@ from typing import Callable, Sequence
 
 from ankle_ocp.faults import FAULT_ESTOP, fault_names
 from ankle_ocp.model import PatientModel
+from ankle_ocp.rom import Rom
 from hil.base import (DEFAULT_SIM_AXES, FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory,
                       bounds_cdeg)
 from hil import protocol as P
@@ -69,6 +70,11 @@ class SimRig(Rig):
     settled (stop-and-go) samples do not see it; samples taken while moving (``acquire
     --continuous``) do, and ``identify`` estimates it.
 
+    ``foot_rom`` (a :class:`~ankle_ocp.rom.Rom`) is the hidden foot's range of motion: beyond it
+    the foot resists, steeply, until the motors stall (see :mod:`hil.twin.plant`). ``None``
+    (default) models no ROM. Either way a pose the foot cannot take at all stops the gimbals, and
+    the firmware's stall check then latches ``stall_psi`` / ``stall_theta`` as it would on the rig.
+
     Quantisation, backlash and the servo's dead band remain its only measurement errors."""
 
     backend_name = "sim"
@@ -76,7 +82,7 @@ class SimRig(Rig):
     def __init__(self, sim_axes: Sequence[float] | None = None, backlash_deg: float = 0.0, seed: int | None = None,
                  realtime: bool = True, side: str = "right", protocol_version: int = PROTOCOL_VERSION,
                  start_deg: tuple[float, float] = (0.0, 0.0), telemetry_rate_hz: int = F.TELEMETRY_RATE_HZ,
-                 reply_timeout_s: float = 0.5, platform_lag_s: float = 0.0):
+                 reply_timeout_s: float = 0.5, platform_lag_s: float = 0.0, foot_rom: Rom | None = None):
         self.sim_axes = tuple(float(x) for x in (sim_axes if sim_axes is not None else DEFAULT_SIM_AXES))
         if len(self.sim_axes) != 4:
             raise RigError(f"sim_axes needs 4 angles (TZ, TY, PZ, PY), got {sim_axes!r}")
@@ -90,7 +96,7 @@ class SimRig(Rig):
         self.reply_timeout_s = reply_timeout_s
         self.info: FirmwareInfo | None = None
         self.plant = Plant(PatientModel(*self.sim_axes, side=side), F.CPR, self.backlash_deg, self.seed,
-                           start_deg, self.platform_lag_s)
+                           start_deg, self.platform_lag_s, foot_rom)
         self.firmware = F.Firmware(self.plant.count)
         self.firmware.tele_period_ms = max(1, 1000 // int(telemetry_rate_hz))
         self._ax = self.plant.gimbals
@@ -426,8 +432,10 @@ class SimRig(Rig):
 
     def truth(self) -> dict[str, float]:
         """Ground truth: t (simulated s), psi, theta, phi, alpha, beta (deg), w_psi, w_theta (gimbal
-        deg/s), v_psi, v_theta (V), duty_psi, duty_theta, button, link, and motor_psi, motor_theta
-        (each motor's angle over the gear ratio, deg: the gimbal lags it inside the backlash)."""
+        deg/s), v_psi, v_theta (V), duty_psi, duty_theta, button, link, motor_psi, motor_theta
+        (each motor's angle over the gear ratio, deg: the gimbal lags it inside the backlash),
+        m_alpha, m_beta (the foot's passive moments, N m), load_psi, load_theta (their torque on
+        the gimbals, N m) and stopped (ticks a gimbal was held back at a pose the foot cannot take)."""
         with self._lock:
             self.plant.update_pose()
             a0, a1 = self._ax
@@ -439,4 +447,7 @@ class SimRig(Rig):
                     "w_psi": math.degrees(a0.w / GEAR), "w_theta": math.degrees(a1.w / GEAR),
                     "v_psi": a0.v, "v_theta": a1.v, "duty_psi": d0 / 255.0, "duty_theta": d1 / 255.0,
                     "button": float(self.button_open), "link": float(self.link_up),
-                    "motor_psi": math.degrees(a0.th / GEAR), "motor_theta": math.degrees(a1.th / GEAR)}
+                    "motor_psi": math.degrees(a0.th / GEAR), "motor_theta": math.degrees(a1.th / GEAR),
+                    "m_alpha": self.plant.moment_nm[0], "m_beta": self.plant.moment_nm[1],
+                    "load_psi": self.plant.load_nm[0], "load_theta": self.plant.load_nm[1],
+                    "stopped": float(self.plant.stopped)}

@@ -2,7 +2,7 @@
 
     ankle-ocp run PLAN.csv --rig sim|emulator|SERIAL_PORT [--sim-axes TZ,TY,PZ,PY] --log LOG.csv
                   [--model MODEL.json] [--rig-config RIG.toml] [--force]
-    ankle-ocp acquire --rig sim|emulator|SERIAL_PORT [--sim-axes ...] [--pattern paper|grid:AMP:N|PATTERN.csv]
+    ankle-ocp acquire --rig sim|emulator|SERIAL_PORT [--sim-axes ...] [--sim-rom DF,PF,INV,EV] [--pattern paper|grid:AMP:N|PATTERN.csv]
                       [--continuous [--duration-s T]] --out SESSION.csv [--rig-config RIG.toml] [--force]
 
 Exit codes: 2 bad input (nothing is moved), 3 the rig failed or a watched condition stopped the
@@ -23,6 +23,7 @@ from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_compatibility, check_physical, model_hash
+from ankle_ocp.rom import Rom
 from hil import rig as rigs
 from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
 from hil.continuous import acquire_continuous, fill_sweep
@@ -56,6 +57,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-platform-lag-ms", type=non_negative, default=0.0, metavar="MS",
                    help="sim only: the platform yaw encoder reads the platform this late (foot/platform "
                         "compliance; default 0)")
+    p.add_argument("--sim-rom", default=None, metavar="DF,PF,INV,EV",
+                   help="sim only: the hidden foot's range of motion (deg); beyond it the twin's foot resists "
+                        "steeply until the motors stall (default: no ROM modelled)")
     p.add_argument("--rig-config", metavar="RIG.toml", default=None,
                    help="gimbal limits (default: built-in limits, interfaces.md)")
     p.add_argument("--no-zero", action="store_true",
@@ -118,6 +122,11 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
             kw["realtime"] = not args.sim_fast
             if args.sim_platform_lag_ms > 0:
                 kw["platform_lag_s"] = args.sim_platform_lag_ms / 1000.0
+            if args.sim_rom is not None:
+                kw["foot_rom"] = Rom.parse(args.sim_rom, "--sim-rom")
+        elif args.sim_rom is not None:
+            raise BadInput("--sim-rom applies to --rig sim only (the emulator's plant models no foot resistance)",
+                           where="--sim-rom")
         elif args.sim_fast:
             raise BadInput("--sim-fast applies to --rig sim only (the emulator runs in real time)", where="--sim-fast")
         elif args.sim_platform_lag_ms > 0:
@@ -127,7 +136,8 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
         if not args.rig.strip():
             raise BadInput("expected sim, emulator or a serial port", where="--rig")
         for opt, given in (("--sim-axes", axes is not None), ("--backlash-deg", args.backlash_deg > 0),
-                           ("--sim-fast", args.sim_fast), ("--sim-platform-lag-ms", args.sim_platform_lag_ms > 0)):
+                           ("--sim-fast", args.sim_fast), ("--sim-platform-lag-ms", args.sim_platform_lag_ms > 0),
+                           ("--sim-rom", args.sim_rom is not None)):
             if given:
                 raise BadInput(f"{opt} applies to --rig sim or emulator only, not to a serial port", where=opt)
     return axes, kw
@@ -247,7 +257,8 @@ def run_cmd(args: argparse.Namespace) -> int:
             print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)
     comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
     if args.rig in rigs.SIM_SPECS:
-        comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
+        comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
+                        + (f"; foot ROM {args.sim_rom} deg (DF,PF,INV,EV)" if args.sim_rom else ""))
     rig = rigs.open_rig(args.rig, axes, **kw)
     with Progress("run", plan.duration, enabled=plan.duration > 1.0) as bar:
         run_plan(rig, plan, limits, log_path, model=model, tracking_limit_deg=args.tracking_limit_deg,
@@ -276,7 +287,8 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     comments = []
     if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
-                        + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else ""))
+                        + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else "")
+                        + (f"; foot ROM {args.sim_rom} deg (DF,PF,INV,EV)" if args.sim_rom else ""))
     rig = rigs.open_rig(args.rig, axes, **kw)
     if args.continuous:
         with Progress("acquire", 1.0) as bar:

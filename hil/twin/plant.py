@@ -4,7 +4,21 @@ Per gimbal a DC motor (12 V L298N drive, R, Ke = Kt, inertia, viscous and Coulom
 parameters of hil/emulator/ankle_emu.c) behind a 1:548 worm gear that is not back-drivable, with
 optional backlash; encoders ×4 quadrature (1440 counts/rev on the gimbals, 4096 on the platform).
 The platform yaw φ is passive: the hidden patient's ankle closes the chain
-(:func:`ankle_ocp.chain.solve_chain`), solved at the instants the firmware reports telemetry.
+(:func:`ankle_ocp.chain.solve_chain`), solved at the instants the firmware reports telemetry, and
+at every tick while the foot is near the end of its range or near a pose it cannot take.
+
+The foot resists (what the real rig would feel, and why the twin models it): a strapped foot taken
+past its range of motion is held by its passive tissues, whose moment grows roughly exponentially
+with the excess (here ``FOOT_M0_NM·(exp(x/FOOT_X0_DEG) − 1)`` per joint, zero inside the ROM: about
+6 N·m 2° beyond, 50 N·m 4° beyond). The rig has no force sensor and its worm gears are not
+back-drivable, so the patient cannot push back: the motors drive the foot on until the tissues'
+moment, mapped to the gimbals through the chain (:func:`ankle_ocp.chain.joint_jacobian`), exceeds
+what motor and worm can deliver (about 10 N·m at a gimbal at full drive), and then stall with the
+foot a few degrees past its ROM, held there by the self-locking gear. The firmware's stall check
+(≥ 200/255 drive for 400 ms without a count) is then the only thing that cuts the motors. A pose
+the foot cannot take at all (no solution of the chain: its long axis cannot point that way) is a
+rigid stop: the gimbal that would enter it does not move, and the motor stalls against it.
+``foot_rom=None`` models no ROM (the unreachable poses still stop the gimbals).
 
 ``platform_lag_s`` delays the platform yaw encoder against the gimbal encoders (foot and platform
 compliance: the passive platform follows the gimbals late), linearly interpolated between the
@@ -18,13 +32,29 @@ from typing import Sequence
 
 import numpy as np
 
-from ankle_ocp.chain import ChainError, ChainModel, ChainPose, solve_chain
+from ankle_ocp.chain import ChainError, ChainModel, ChainPose, joint_jacobian, solve_chain
 from ankle_ocp.model import PatientModel
+from ankle_ocp.rom import Rom
 
 # ---- hil/emulator/ankle_emu.c (MOTOR) -----------------------------------------------------------
 VS, DROP, R_OHM, K_T = 12.0, 1.4, 4.0, 12.0 / 628.3
 J_MOTOR, B_VISC, TC_COULOMB, GEAR = 2.0e-6, 1.0e-6, 4.0e-3, 548.0
 PLANT_SUBSTEPS = 4                       #: plant steps per 1 ms control tick (0.25 ms each)
+#: forward efficiency of the worm gears under load (a self-locking worm has less than 0.5)
+WORM_EFFICIENCY = 0.4
+
+# ---- the foot -----------------------------------------------------------------------------------
+FOOT_M0_NM = 1.0                         #: scale of the passive joint moment beyond the ROM, N m
+FOOT_X0_DEG = 1.0                        #: ... which grows e-fold per this many degrees of excess
+WATCH_ROM_DEG = 3.0                      #: solve the chain every tick within this of the ROM's edge
+WATCH_CONDITIONING = 0.3                 #: ... or this close to where the foot stops following
+
+
+def passive_moment(excess_deg: float) -> float:
+    """The tissues' moment (N m, ≥ 0) against a joint ``excess_deg`` beyond its ROM."""
+    if excess_deg <= 0.0:
+        return 0.0
+    return FOOT_M0_NM * math.expm1(min(excess_deg, 60.0) / FOOT_X0_DEG)
 
 
 class Gimbal:
@@ -48,12 +78,20 @@ class Plant:
     play at start. ``start_deg`` = the gimbals' (ψ, θ) at start."""
 
     def __init__(self, patient: PatientModel, cpr: Sequence[int], backlash_deg: float = 0.0, seed: int | None = None,
-                 start_deg: tuple[float, float] = (0.0, 0.0), platform_lag_s: float = 0.0):
+                 start_deg: tuple[float, float] = (0.0, 0.0), platform_lag_s: float = 0.0, foot_rom: Rom | None = None):
         self.cpr = tuple(int(c) for c in cpr)
         self.platform_lag_s = float(platform_lag_s)
         self.chain = ChainModel.from_patient(patient, with_positions=False)
         self.chain_data = self.chain.create_data()
         self.pose: ChainPose | None = None
+        self.foot_rom = foot_rom
+        #: the ROM as joint limits, degrees: ((lo, hi) of α, (lo, hi) of β)
+        self._box = None if foot_rom is None else foot_rom.joint_limits_deg(patient)
+        self.load_nm = (0.0, 0.0)             # the foot's torque on the gimbals (resisting), N m
+        self.moment_nm = (0.0, 0.0)           # the tissues' moment on the joints (α, β), N m
+        self.stopped = 0                      # ticks a gimbal was held back at a pose the foot cannot take
+        self._watch = True
+        self._good: tuple[tuple[float, float], ...] | None = None   # (th, q) of each gimbal at the last solved pose
         self.gimbals = (Gimbal(), Gimbal())
         self.backlash_rad = math.radians(float(backlash_deg))
         if seed is None:
@@ -67,7 +105,7 @@ class Plant:
             g.th = (g.q + pp) * GEAR
             g.tc = TC_COULOMB * f
         self.phi = 0.0                        # true platform yaw, rad
-        self.update_pose()
+        self.follow()
         self.phi_read = self.phi              # the yaw the platform encoder sees (platform_lag_s late)
         self._phi_hist: collections.deque = collections.deque()   # (t, yaw) at the solve instants
 
@@ -83,15 +121,25 @@ class Plant:
         """Drive both motors at ``duties`` (of 255) for one control tick."""
         dt = dt_tick / PLANT_SUBSTEPS
         h = self.backlash_rad / 2
-        for a, d in zip(self.gimbals, duties):
+        for a, d, load_g in zip(self.gimbals, duties, self.load_nm):
             v = 0.0 if d == 0 else d / 255.0 * (VS - DROP)
             a.v = v
             w, th = a.w, a.th
+            load = load_g / (GEAR * WORM_EFFICIENCY)             # at the motor, while it drives the load
             for _ in range(PLANT_SUBSTEPS):
                 i_m = 0.0 if d == 0 else (v - K_T * w) / R_OHM     # L/R = 0.375 ms: quasi-static
                 tau = K_T * i_m
                 if a.blocked:
                     w = 0.0
+                elif load != 0.0:
+                    # the worm cannot be back-driven: the load only resists the motor, never turns it
+                    sg = (1.0 if w > 0 else -1.0) if w != 0.0 else (1.0 if tau > 0 else -1.0)
+                    drive = tau + (load if load * sg < 0 else 0.0)
+                    if not (w == 0.0 and drive * sg <= a.tc):
+                        wn = w + (drive - sg * a.tc - B_VISC * w) / J_MOTOR * dt
+                        if w != 0.0 and wn * w < 0:
+                            wn = 0.0
+                        w = wn
                 elif not (w == 0.0 and abs(tau) <= a.tc):
                     sg = (1.0 if w > 0 else -1.0) if w != 0.0 else (1.0 if tau > 0 else -1.0)
                     wn = w + (tau - sg * a.tc - B_VISC * w) / J_MOTOR * dt
@@ -105,21 +153,70 @@ class Plant:
                 a.q = x - h
             elif x - a.q < -h:
                 a.q = x + h
+        if self._watch:
+            self.follow()
 
     # ---- the foot on the closed chain ----------------------------------------------------------
-    def update_pose(self) -> None:
-        """Solve the chain at the gimbals' pose: the foot's (α, β) and the platform yaw."""
+    def update_pose(self) -> bool:
+        """Solve the chain at the gimbals' pose: the foot's (α, β) and the platform yaw, and the
+        foot's resistance there. False (nothing changed) where the foot cannot take that pose."""
+        g0, g1 = self.gimbals
+        if self._good is not None and self._good[0][1] == g0.q and self._good[1][1] == g1.q:
+            return True                               # not moved since the last solve
         try:
-            self.pose = solve_chain(self.chain, self.chain_data, math.degrees(self.gimbals[0].q),
-                                    math.degrees(self.gimbals[1].q))
-            self.phi = math.radians(self.pose.phi_deg)
+            pose = solve_chain(self.chain, self.chain_data, math.degrees(g0.q), math.degrees(g1.q))
         except ChainError:
-            pass                                    # the foot cannot follow: the yaw stays put
+            return False
+        self.pose = pose
+        self.phi = math.radians(pose.phi_deg)
+        self._good = ((g0.th, g0.q), (g1.th, g1.q))
+        self._resist(pose)
+        return True
+
+    def _resist(self, pose: ChainPose) -> None:
+        """The tissues' moments at ``pose``, their torque on the gimbals, and whether the next
+        ticks must watch the foot (near the ROM's edge, or near a pose it cannot take)."""
+        watch = pose.conditioning < WATCH_CONDITIONING
+        moment = [0.0, 0.0]
+        if self._box is not None:
+            for k, (x, (lo, hi)) in enumerate(zip((pose.alpha_deg, pose.beta_deg), self._box)):
+                watch = watch or x > hi - WATCH_ROM_DEG or x < lo + WATCH_ROM_DEG
+                moment[k] = passive_moment(lo - x) - passive_moment(x - hi)
+        self._watch = watch
+        self.moment_nm = (moment[0], moment[1])
+        if moment[0] == 0.0 and moment[1] == 0.0:
+            self.load_nm = (0.0, 0.0)
+        else:                                     # virtual work: gimbal torques = Jᵀ · joint moments
+            tq = joint_jacobian(self.chain, pose).T @ np.array(moment)
+            self.load_nm = (float(tq[0]), float(tq[1]))
+
+    def follow(self) -> None:
+        """The foot after a motion: solved where the gimbals are; where it cannot take that pose,
+        the gimbal that moved into it is held back where the foot last was (a rigid stop, its
+        motor halted), or both are if either alone would still be out of reach."""
+        if self.update_pose() or self._good is None:
+            return
+        self.stopped += 1
+        self._watch = True
+        g = self.gimbals
+        moved = [(g[i].th, g[i].q) for i in (0, 1)]
+        for hold in ((1,), (0,), (0, 1)):
+            for i in hold:
+                g[i].th, g[i].q = self._good[i]
+            if self.update_pose():
+                for i in hold:
+                    g[i].w = 0.0
+                return
+            for i in hold:
+                g[i].th, g[i].q = moved[i]
+        for i in (0, 1):                               # (not reached: the last good pose solves)
+            g[i].th, g[i].q = self._good[i]
+            g[i].w = 0.0
 
     def sample(self, t: float) -> None:
-        """At a telemetry instant ``t`` (simulated s): solve the chain and move the platform
-        encoder's yaw on (the true yaw ``platform_lag_s`` ago, interpolated)."""
-        self.update_pose()
+        """At a telemetry instant ``t`` (simulated s): the foot follows (see :meth:`follow`) and
+        the platform encoder's yaw moves on (the true yaw ``platform_lag_s`` ago, interpolated)."""
+        self.follow()
         if self.platform_lag_s <= 0.0:
             self.phi_read = self.phi
             return
