@@ -5,7 +5,8 @@ Public API (import from the modules; ``hil.acquire`` is also the name of a funct
 
 * :func:`hil.rig.open_rig` — the one factory for ``--rig sim|emulator|PORT``; every back-end
   (:class:`hil.sim_rig.SimRig`, :class:`hil.emulator_rig.EmulatorRig`,
-  :class:`hil.serial_rig.SerialRig`) implements :class:`hil.base.Rig` and imports only ``hil.base``.
+  :class:`hil.serial_rig.SerialRig`) implements :class:`hil.base.Rig` and imports only ``hil.base``
+  (the twin also its parts in :mod:`hil.twin`: firmware, plant, clock).
 * :func:`hil.executor.run_plan` — stream a plan with watchdogs and a soft stop;
   :func:`hil.acquire.acquire` — a stop-and-go identification session;
   :func:`hil.continuous.acquire_continuous` — a continuous sweep.
