@@ -91,7 +91,8 @@ def to_urdf(model: PatientModel, rom: Rom, *, form: str = "rpy", name: str = "an
     if form not in URDF_FORMS:
         raise ValueError(f"form must be one of {URDF_FORMS}, got {form!r}")
     T, S, ab, bc, cP = _chain_vectors(model)
-    lo, hi = rom.joint_limits_rad(model)
+    (a_lo, a_hi), (b_lo, b_hi) = rom.joint_limits_deg(model)
+    lo, hi = np.radians([a_lo, b_lo]), np.radians([a_hi, b_hi])
     s_df, s_inv = model.clinical_signs()
     # frame of each link relative to A at q = 0: identity in the axis form, +Z onto the axis in the rpy form
     R1, R2 = (kin.z_onto(T), kin.z_onto(S)) if form == "rpy" else (np.eye(3), np.eye(3))
