@@ -10,6 +10,10 @@ Layout (fixed names, so ``ankle-ocp report FOLDER`` finds everything)::
     run_log.csv          execution (run → analysis)            interfaces.md "Run log CSV"
     report.html          ankle-ocp report
 
+``ankle-ocp session`` (the two-stage designed acquisition) adds ``pattern_first.csv``,
+``session_first.csv``, ``model_first.json``, ``pattern_second.csv`` and ``session_second.csv``;
+its ``model.json`` is the joint fit of both sessions.
+
 Any file may be missing (a stage not run yet); :meth:`SessionFolder.stages` says which. The
 ``load_*`` methods return ``None`` for a missing file and raise
 :class:`~ankle_ocp.errors.BadInput` naming the file (and row/field) for a malformed one.
@@ -35,6 +39,11 @@ FILES = {
     "plan_summary": "plan.summary.json",
     "run_log": "run_log.csv",
     "report": "report.html",
+    "pattern_first": "pattern_first.csv",
+    "session_first": "session_first.csv",
+    "model_first": "model_first.json",
+    "pattern_second": "pattern_second.csv",
+    "session_second": "session_second.csv",
 }
 
 #: (stage title, file key, command that produces it)
