@@ -87,6 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-refine", action="store_true", help="greedy design only (skip the Ipopt refinement)")
     p.add_argument("--out", required=True, help="PATTERN.csv to write (psi_deg, theta_deg, t_s)")
     p.add_argument("--force", action="store_true", help="overwrite an existing pattern file")
+    p.add_argument("--no-next", action="store_true", help=argparse.SUPPRESS)   # ankle-ocp session: it runs the next steps
     p.set_defaults(func=run)
 
 
@@ -219,17 +220,20 @@ def run(args: argparse.Namespace) -> int:
         print("warning: no --session given: the information already collected is not added to this design "
               "(give the first SESSION.csv with --session)", file=sys.stderr)
     print(f"wrote {out}")
-    if stage.startswith("two-stage"):
+    if args.no_next:
+        pass
+    elif stage.startswith("two-stage"):
         used = float(d.arrival_s[-1]) + settle
         rest = args.duration_s - d.total_s
-        print(f"next: ankle-ocp acquire --pattern {out} --out FIRST.csv; ankle-ocp identify FIRST.csv --out MODEL.json; "
-              f"ankle-ocp design --model MODEL.json --session FIRST.csv --duration-s {rest:.1f} --out REST.csv"
-              f"{' --side left' if side == 'left' else ''}; ankle-ocp acquire --pattern REST.csv --out SECOND.csv; "
-              f"ankle-ocp identify FIRST.csv SECOND.csv --out MODEL.json --force  (first pattern ends at {used:.1f} s, "
-              f"back at neutral at {d.total_s:.1f} s)")
-        print(f"  or sweep the second stage continuously (smaller errors; the sd is less well calibrated): ankle-ocp acquire "
-              f"--pattern REST.csv --continuous --duration-s {rest:.1f} --out SECOND.csv; ankle-ocp identify "
-              f"SECOND.csv --out MODEL.json --force  (the continuous session is identified on its own)")
+        opts = (f" --rom {rom.text()}" if rom != DEFAULT_ROM else "") + f" --duration-s {args.duration_s:g}" \
+            + f" --first-s {args.first_s:g}" + (" --side left" if side == "left" else "") \
+            + (f" --rig-config {args.rig}" if args.rig else "")
+        print(f"next, in one step (this design, both acquisitions, the second design and the joint identification, "
+              f"into one session folder): ankle-ocp session --rig SERIAL_PORT{opts} --out DIR  (this pattern ends at "
+              f"{used:.1f} s, back at neutral at {d.total_s:.1f} s; {rest:.1f} s remain for the second stage)")
+        print(f"  a continuous second stage (smaller errors; the sd is less well calibrated) is by hand: after the "
+              f"session's stage 4, ankle-ocp acquire --pattern DIR/pattern_second.csv --continuous --duration-s "
+              f"{rest:.1f} --out SECOND.csv; ankle-ocp identify SECOND.csv --out MODEL.json  (identified on its own)")
     elif model is not None:
         print(f"next: ankle-ocp acquire --pattern {out} --out SECOND.csv, then ankle-ocp identify "
               f"{args.session or 'FIRST.csv'} SECOND.csv --out MODEL.json --force; or sweep it continuously: "

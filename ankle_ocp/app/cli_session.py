@@ -154,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     cli_rig._rig_kwargs(inner.parse_args(["acquire", *rig_words, "--out", str(paths["session_first"])]))
     folder.mkdir(parents=True, exist_ok=True)
     force = ["--force"] if args.force else []
-    common = ["--rom", args.rom, "--side", args.side] + (["--rig", args.rig_config] if args.rig_config else []) \
+    common = ["--rom", args.rom, "--side", args.side, "--no-next"] + (["--rig", args.rig_config] if args.rig_config else []) \
         + (["--no-refine"] if args.no_refine else [])
     ident = ["--side", args.side] + (["--patient-id", args.patient_id] if args.patient_id else []) \
         + (["--rig-id", args.rig_id] if args.rig_id else [])

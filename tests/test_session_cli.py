@@ -1,0 +1,107 @@
+"""``ankle-ocp session`` on the twin (simulated clock): the two-stage designed acquisition in one step
+recovers the hidden axes; a stop in the second acquisition keeps what was written and names the
+command that continues; bad input is refused before anything moves."""
+from __future__ import annotations
+
+import contextlib
+import io
+import shlex
+import shutil
+
+import pytest
+
+from ankle_ocp.app.cli import main
+from ankle_ocp.formats.session import read_session
+from ankle_ocp.model import PatientModel, axis_angle_between_deg
+from hil import rig as rigs
+from tests.conftest import run_cli
+from tests.rig_helpers import fast_sim_factory
+
+HIDDEN = (14.0, 75.0, 38.0, 26.0)
+#: short enough for a test, long enough that the first session determines both axes
+BASE = ["session", "--rig", "sim", "--sim-axes", ",".join(map(str, HIDDEN)), "--duration-s", "30", "--first-s", "15",
+        "--no-refine"]
+FIRST_STAGES = ("pattern_first.csv", "session_first.csv", "model_first.json", "pattern_second.csv")
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory):
+    """One whole session on the twin: (folder, exit code, stdout, stderr, rigs made)."""
+    folder = tmp_path_factory.mktemp("session") / "DIR"
+    made: list = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rigs, "open_rig", fast_sim_factory(made, []))
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            rc = main([*BASE, "--out", str(folder)])
+    return folder, rc, out.getvalue(), err.getvalue(), made
+
+
+def test_session_writes_both_sessions_patterns_and_a_model_near_the_truth(full):
+    folder, rc, out, err, made = full
+    assert rc == 0, err
+    for name in (*FIRST_STAGES, "session_second.csv", "model.json"):
+        assert (folder / name).is_file(), name
+    for k in range(1, 7):
+        assert f"session: stage {k}/6" in out
+    assert len(made) == 2 and all(not r.enabled for r in made)        # both acquisitions ended motors off
+    m = PatientModel.load(folder / "model.json")
+    assert len(m.extra["sessions"]) == 2                                 # the joint fit of both sessions
+    truth = PatientModel(*HIDDEN)
+    ttj = axis_angle_between_deg(m.ttj_axis(), truth.ttj_axis())
+    stj = axis_angle_between_deg(m.stj_axis(), truth.stj_axis())
+    assert ttj < 1.0 and ttj <= m.ttj_ci95_deg, (ttj, m.ttj_ci95_deg)
+    assert stj <= m.stj_ci95_deg, (stj, m.stj_ci95_deg)
+    first = PatientModel.load(folder / "model_first.json")
+    assert m.stj_ci95_deg < first.stj_ci95_deg                          # the second stage narrowed the cone
+
+
+def test_stop_in_second_acquisition_keeps_first_session_and_names_resume(full, tmp_path, capsys, fast_rig):
+    src = full[0]
+    folder = tmp_path / "DIR"
+    folder.mkdir()
+    for name in FIRST_STAGES:
+        shutil.copy(src / name, folder / name)
+    before = {n: (folder / n).read_bytes() for n in FIRST_STAGES}
+    made, events = fast_rig
+    events.append((3.0, lambda r: r.set_button(True)))                  # the stop button, 3 s into the acquisition
+    rc, out, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)
+    assert rc == 3, err
+    line = err.strip()
+    assert len(line.splitlines()) == 1, err
+    assert "stage 5/6 (second acquisition)" in line and "stop_button" in line
+    assert "session_first.csv" in line and "model_first.json" in line
+    assert all((folder / n).read_bytes() == b for n, b in before.items())      # nothing written before is touched
+    cut = read_session(folder / "session_second.csv")
+    assert 1 <= cut.n and cut.header.stopped is not None
+    assert not (folder / "model.json").exists()
+    assert "stage 1/6 first design (population-safe): using" in out and len(made) == 1
+    # the command it names continues: the cut-off session is kept aside, the second one acquired again
+    events.clear()
+    resume = shlex.split(line.split("continue with: ", 1)[1])
+    assert resume[:2] == ["ankle-ocp", "session"] and "--resume" in resume
+    rc, out, err = run_cli(resume[1:], capsys)
+    assert rc == 0, err
+    assert (folder / "session_second.stopped-1.csv").read_bytes().count(b"\n") > 0
+    assert read_session(folder / "session_second.csv").header.stopped is None
+    assert len(PatientModel.load(folder / "model.json").extra["sessions"]) == 2
+
+
+def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):
+    folder = tmp_path / "DIR"
+    cases = [
+        (["--sim-axes", "1,2"], "--sim-axes"),
+        (["--rom", "20,abc,15,15"], "--rom"),
+        (["--first-s", "40"], "--first-s"),
+        (["--duration-s", "-1"], "--duration-s"),
+    ]
+    for extra, word in cases:
+        rc, _, err = run_cli([*BASE, "--out", folder, *extra], capsys)
+        assert rc == 2, (extra, err)
+        assert word in err and len(err.strip().splitlines()) == 1, err
+    assert not folder.exists() and not fast_rig[0]                        # nothing written, no rig opened
+    folder.mkdir()
+    (folder / "session_first.csv").write_text("# precious\npsi_deg,theta_deg,phi_deg\n1,2,3\n")
+    rc, _, err = run_cli([*BASE, "--out", folder], capsys)
+    assert rc == 2 and "--resume" in err and "session_first.csv" in err
+    assert (folder / "session_first.csv").read_text().startswith("# precious")
