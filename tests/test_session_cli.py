@@ -37,7 +37,7 @@ def full(tmp_path_factory):
     return folder, rc, out.getvalue(), err.getvalue(), made
 
 
-def test_session_writes_both_sessions_patterns_and_a_model_near_the_truth(full):
+def test_session_writes_both_sessions_patterns_and_a_model_near_the_truth(full, capsys):
     folder, rc, out, err, made = full
     assert rc == 0, err
     for name in (*FIRST_STAGES, "session_second.csv", "model.json"):
@@ -54,6 +54,9 @@ def test_session_writes_both_sessions_patterns_and_a_model_near_the_truth(full):
     assert stj <= m.stj_ci95_deg, (stj, m.stj_ci95_deg)
     first = PatientModel.load(folder / "model_first.json")
     assert m.stj_ci95_deg < first.stj_ci95_deg                          # the second stage narrowed the cone
+    rc, _, err = run_cli(["report", folder], capsys)                     # the report reads both sessions
+    assert rc == 0, err
+    assert "session_first.csv + session_second.csv" in (folder / "report.html").read_text()
 
 
 def test_stop_in_second_acquisition_keeps_first_session_and_names_resume(full, tmp_path, capsys, fast_rig):
@@ -85,6 +88,25 @@ def test_stop_in_second_acquisition_keeps_first_session_and_names_resume(full, t
     assert (folder / "session_second.stopped-1.csv").read_bytes().count(b"\n") > 0
     assert read_session(folder / "session_second.csv").header.stopped is None
     assert len(PatientModel.load(folder / "model.json").extra["sessions"]) == 2
+
+
+def test_force_keeps_recorded_sessions_and_ctrl_c_names_the_stage(full, tmp_path, capsys, fast_rig):
+    folder = tmp_path / "DIR"
+    folder.mkdir()
+    for name in (*FIRST_STAGES, "session_second.csv"):
+        shutil.copy(full[0] / name, folder / name)
+    made, events = fast_rig
+    events.append((2.0, lambda r: r.interrupt()))                        # Ctrl-C 2 s into the first acquisition
+    rc, out, err = run_cli([*BASE, "--out", folder, "--force"], capsys)
+    assert rc == 130, err
+    line = err.strip()
+    assert len(line.splitlines()) == 1 and "stage 2/6 (first acquisition)" in line and "interrupted" in line, err
+    assert "--resume" in line and "pattern_first.csv" in line
+    assert "stage 1/6 first design (population-safe) ->" in out and "is kept; kept as session_first.earlier-1.csv" in out
+    # --force replaced the pattern (designed again) but kept both recorded sessions, under new names or untouched
+    assert (folder / "session_first.earlier-1.csv").read_bytes() == (full[0] / "session_first.csv").read_bytes()
+    assert (folder / "session_second.csv").read_bytes() == (full[0] / "session_second.csv").read_bytes()
+    assert read_session(folder / "session_first.csv").n >= 1 and not made[0].enabled
 
 
 def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):

@@ -87,7 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="gimbal limits (default: built-in limits, interfaces.md)")
     p.add_argument("--no-zero", action="store_true",
                    help="keep the firmware's encoder counts (default: zero them at the neutral pose before each acquisition)")
-    p.add_argument("--force", action="store_true", help="replace the session's earlier files of the same kind")
+    p.add_argument("--force", action="store_true",
+                   help="start afresh in a DIR that holds an earlier session: its patterns and models are replaced, "
+                        "its recorded sessions kept under new names (session_*.earlier-N.csv)")
     p.set_defaults(func=run, session_parser=p)
 
 
@@ -122,9 +124,10 @@ def _whole(path: Path) -> bool:
     return h.stopped is None and h.complete is not None
 
 
-def _set_aside(path: Path) -> Path:
+def _set_aside(path: Path, tag: str) -> Path:
+    """Rename a recorded session out of the way (``NAME.TAG-N.csv``), never deleting it."""
     n = 1
-    while (aside := path.with_name(f"{path.stem}.stopped-{n}{path.suffix}")).exists():
+    while (aside := path.with_name(f"{path.stem}.{tag}-{n}{path.suffix}")).exists():
         n += 1
     path.rename(aside)
     return aside
@@ -145,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     present = [p.name for p in paths.values() if p.exists()]
     if present and not (args.resume or args.force):
         raise BadInput(f"already holds {', '.join(present)}: --resume continues that session, --force replaces "
-                       "its files (recorded sessions are never replaced)", file=str(folder), where="--out")
+                       "its patterns and models (recorded sessions are kept under new names)", file=str(folder), where="--out")
     rig_words = ["--rig", args.rig] + (["--sim-axes", args.sim_axes] if args.sim_axes else []) \
         + (["--backlash-deg", str(args.backlash_deg)] if args.backlash_deg else []) \
         + (["--sim-fast"] if args.sim_fast else []) + (["--rig-config", args.rig_config] if args.rig_config else []) \
@@ -171,14 +174,18 @@ def run(args: argparse.Namespace) -> int:
     resume = " ".join(shlex.quote(w) for w in ["ankle-ocp", "session", *_given_options(args), "--resume"])
     for k, (key, title, out_key) in enumerate(STAGES, 1):
         out = paths[out_key]
-        if args.resume and out.exists():
-            if not out_key.startswith("session") or _whole(out):
+        recorded = key.startswith("acquire")
+        if out.exists():
+            if args.resume and (not recorded or _whole(out)):
                 print(f"session: stage {k}/6 {title}: using {out}")
                 continue
-            print(f"session: stage {k}/6 {title}: {out.name} was cut off; kept as {_set_aside(out).name}")
+            if recorded:                                # recorded data is never replaced, even with --force
+                aside = _set_aside(out, "stopped" if args.resume else "earlier")
+                print(f"session: stage {k}/6 {title}: {out.name} {'was cut off' if args.resume else 'is kept'}; "
+                      f"kept as {aside.name}")
         print(f"session: stage {k}/6 {title} -> {out}")
         sys.stdout.flush()
-        ns = inner.parse_args(argv[key] + ["--out", str(out)] + force)
+        ns = inner.parse_args(argv[key] + ["--out", str(out)] + ([] if recorded else force))
         written = [q.name for q in paths.values() if q.exists()]
         try:
             ns.func(ns)
@@ -188,7 +195,13 @@ def run(args: argparse.Namespace) -> int:
                 raise                                   # nothing written yet: the stage's own message and code
             code = getattr(exc, "exit_code", 130)
             what = str(exc) or "interrupted (motors stopped)"
+            how = resume
+            if code == 3 and not key.startswith("acquire"):
+                # a refused fit or design: resuming would refuse the same data again
+                by_hand = [w for w in ["ankle-ocp", *argv[key], "--out", str(out)] if w != "--no-next"]
+                how = (f"{' '.join(shlex.quote(w) for w in by_hand)} (with other options; resuming alone repeats "
+                       f"the refusal), then {resume}")
             raise StageStopped(f"stopped at stage {k}/6 ({title}): {what}; kept in {folder}: {', '.join(kept)}; "
-                               f"continue with: {resume}", code) from None
+                               f"continue with: {how}", code) from None
     print(f"session: done: {folder} holds both sessions, both patterns and model.json (ankle-ocp plan {folder})")
     return 0

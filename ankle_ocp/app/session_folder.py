@@ -12,7 +12,8 @@ Layout (fixed names, so ``ankle-ocp report FOLDER`` finds everything)::
 
 ``ankle-ocp session`` (the two-stage designed acquisition) adds ``pattern_first.csv``,
 ``session_first.csv``, ``model_first.json``, ``pattern_second.csv`` and ``session_second.csv``;
-its ``model.json`` is the joint fit of both sessions.
+its ``model.json`` is the joint fit of both sessions, and without a ``session.csv`` the two
+sessions stand for it (:meth:`SessionFolder.session_files`).
 
 Any file may be missing (a stage not run yet); :meth:`SessionFolder.stages` says which. The
 ``load_*`` methods return ``None`` for a missing file and raise
@@ -27,7 +28,7 @@ from typing import Any
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import read_plan
 from ankle_ocp.formats.runlog import RunLog, read_run_log
-from ankle_ocp.formats.session import read_session
+from ankle_ocp.formats.session import combine_sessions, read_session
 from ankle_ocp.model import PatientModel
 from trajectories.protocol import Protocol
 
@@ -105,15 +106,26 @@ class SessionFolder:
             raise BadInput("is not a folder (expected a session folder with session.csv, model.json, ...)",
                            file=str(self.root))
 
+    def session_files(self) -> list[Path]:
+        """The acquisition's files: ``session.csv``, else the two sessions of ``ankle-ocp session``."""
+        if self.has("session"):
+            return [self.path("session")]
+        return [self.path(k) for k in ("session_first", "session_second") if self.has(k)]
+
     def stages(self) -> list[dict[str, Any]]:
-        return [{"stage": title, "key": key, "file": FILES[key], "present": self.has(key), "how": how}
-                for title, key, how in STAGES]
+        out = []
+        for title, key, how in STAGES:
+            files = self.session_files() if key == "session" else [self.path(key)] * self.has(key)
+            out.append({"stage": title, "key": key, "file": " + ".join(p.name for p in files) or FILES[key],
+                        "present": bool(files), "how": how})
+        return out
 
     # --- loaders: None when missing, BadInput naming the file when malformed ---------------
     def load_session(self):
-        if not self.has("session"):
+        files = self.session_files()
+        if not files:
             return None
-        return read_session(self.path("session"))
+        return combine_sessions([read_session(p) for p in files], [str(p) for p in files])
 
     def load_model(self):
         if not self.has("model"):
