@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 import shlex
 import shutil
 
@@ -107,6 +108,20 @@ def test_force_keeps_recorded_sessions_and_ctrl_c_names_the_stage(full, tmp_path
     assert (folder / "session_first.earlier-1.csv").read_bytes() == (full[0] / "session_first.csv").read_bytes()
     assert (folder / "session_second.csv").read_bytes() == (full[0] / "session_second.csv").read_bytes()
     assert read_session(folder / "session_first.csv").n >= 1 and not made[0].enabled
+
+
+def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsys, fast_rig):
+    folder = tmp_path / "DIR"
+    folder.mkdir()
+    for name in FIRST_STAGES:
+        shutil.copy(full[0] / name, folder / name)
+    p2 = folder / "pattern_second.csv"
+    text, n = re.subn(r"along the path between them \S+ deg", "along the path between them inf deg", p2.read_text())
+    assert n == 1
+    p2.write_text(text)                   # as design writes it when a pose is unreachable for some prior point
+    rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)
+    assert rc == 3 and "stage 5/6 (second acquisition)" in err and "leaves the ROM by inf deg" in err, err
+    assert not fast_rig[0] and not (folder / "session_second.csv").exists()     # the rig was not even opened
 
 
 def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):

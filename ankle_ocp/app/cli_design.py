@@ -231,9 +231,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"next, in one step (this design, both acquisitions, the second design and the joint identification, "
               f"into one session folder): ankle-ocp session --rig SERIAL_PORT{opts} --out DIR  (this pattern ends at "
               f"{used:.1f} s, back at neutral at {d.total_s:.1f} s; {rest:.1f} s remain for the second stage)")
-        print(f"  a continuous second stage (smaller errors; the sd is less well calibrated) is by hand: after the "
-              f"session's stage 4, ankle-ocp acquire --pattern DIR/pattern_second.csv --continuous --duration-s "
-              f"{rest:.1f} --out SECOND.csv; ankle-ocp identify SECOND.csv --out MODEL.json  (identified on its own)")
+        print(f"  a continuous second stage (smaller errors; the sd is less well calibrated) is by hand: ankle-ocp acquire "
+              f"--pattern {out} --out FIRST.csv; ankle-ocp identify FIRST.csv --out MODEL.json; ankle-ocp design --model "
+              f"MODEL.json --session FIRST.csv --duration-s {rest:.1f} --out REST.csv; ankle-ocp acquire --pattern "
+              f"REST.csv --continuous --duration-s {rest:.1f} --out SECOND.csv; ankle-ocp identify SECOND.csv --out "
+              "MODEL.json --force  (identified on its own)")
     elif model is not None:
         print(f"next: ankle-ocp acquire --pattern {out} --out SECOND.csv, then ankle-ocp identify "
               f"{args.session or 'FIRST.csv'} SECOND.csv --out MODEL.json --force; or sweep it continuously: "

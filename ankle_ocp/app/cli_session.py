@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import shlex
 import sys
 from pathlib import Path
@@ -21,9 +22,10 @@ from pathlib import Path
 from ankle_ocp.app import cli_design, cli_identify, cli_rig
 from ankle_ocp.app.cliutil import non_negative
 from ankle_ocp.app.session_folder import FILES
-from ankle_ocp.errors import AnkleOcpError, BadInput
+from ankle_ocp.errors import AnkleOcpError, BadInput, SolverFailure
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.rom import DEFAULT_ROM, Rom
+from identification.design_options import PATH_ROM_TOL_DEG
 
 #: (key, title, file key of its output); the order they run in
 STAGES = (
@@ -133,6 +135,24 @@ def _set_aside(path: Path, tag: str) -> Path:
     return aside
 
 
+def check_path_excess(pattern: Path) -> None:
+    """Refuse (exit 3) to drive a designed pattern whose header does not say that its path stays in
+    the ROM: ``design`` only warns about it, and here no one reads the warning before the rig moves."""
+    try:
+        header = [ln for ln in pattern.read_text().splitlines() if ln.startswith("#")]
+    except (OSError, UnicodeDecodeError):
+        header = []
+    found = [m.group(1) for ln in header if (m := re.search(r"along the path between them (\S+) deg", ln))]
+    if not found:
+        raise SolverFailure(f"{pattern}: its header does not give the path's excess beyond the ROM (not a pattern "
+                            "of 'ankle-ocp design'?); not driven")
+    excess = float(found[-1])
+    if not excess <= PATH_ROM_TOL_DEG:
+        raise SolverFailure(f"{pattern}: the path between its poses leaves the ROM by {excess:.2f} deg for a patient "
+                            f"the design's prior allows (at most {PATH_ROM_TOL_DEG:g} deg); not driven: design it "
+                            "again with a --rom inside the patient's range or a longer first stage")
+
+
 def run(args: argparse.Namespace) -> int:
     Rom.parse(args.rom)                                  # bad input before anything is written or moved
     for name, v in (("--duration-s", args.duration_s), ("--first-s", args.first_s)):
@@ -188,6 +208,8 @@ def run(args: argparse.Namespace) -> int:
         ns = inner.parse_args(argv[key] + ["--out", str(out)] + ([] if recorded else force))
         written = [q.name for q in paths.values() if q.exists()]
         try:
+            if recorded:
+                check_path_excess(Path(ns.pattern))
             ns.func(ns)
         except (AnkleOcpError, KeyboardInterrupt) as exc:
             kept = [q.name for q in paths.values() if q.exists()]
