@@ -122,6 +122,8 @@ def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsy
     rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)
     assert rc == 3 and "stage 5/6 (second acquisition)" in err and "leaves the ROM by inf deg" in err, err
     assert not fast_rig[0] and not (folder / "session_second.csv").exists()     # the rig was not even opened
+    how = err.split("continue with: ", 1)[1]
+    assert how.startswith("ankle-ocp design ") and "pattern_second.csv --force" in how and "--resume" in how, how
 
 
 def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):

@@ -135,6 +135,10 @@ def _set_aside(path: Path, tag: str) -> Path:
     return aside
 
 
+class PathUnsafe(SolverFailure):
+    """A designed pattern not driven: its path is not shown to stay inside the ROM (exit 3)."""
+
+
 def check_path_excess(pattern: Path) -> None:
     """Refuse (exit 3) to drive a designed pattern whose header does not say that its path stays in
     the ROM: ``design`` only warns about it, and here no one reads the warning before the rig moves."""
@@ -144,11 +148,11 @@ def check_path_excess(pattern: Path) -> None:
         header = []
     found = [m.group(1) for ln in header if (m := re.search(r"along the path between them (\S+) deg", ln))]
     if not found:
-        raise SolverFailure(f"{pattern}: its header does not give the path's excess beyond the ROM (not a pattern "
+        raise PathUnsafe(f"{pattern}: its header does not give the path's excess beyond the ROM (not a pattern "
                             "of 'ankle-ocp design'?); not driven")
     excess = float(found[-1])
     if not excess <= PATH_ROM_TOL_DEG:
-        raise SolverFailure(f"{pattern}: the path between its poses leaves the ROM by {excess:.2f} deg for a patient "
+        raise PathUnsafe(f"{pattern}: the path between its poses leaves the ROM by {excess:.2f} deg for a patient "
                             f"the design's prior allows (at most {PATH_ROM_TOL_DEG:g} deg); not driven: design it "
                             "again with a --rom inside the patient's range or a longer first stage")
 
@@ -218,10 +222,12 @@ def run(args: argparse.Namespace) -> int:
             code = getattr(exc, "exit_code", 130)
             what = str(exc) or "interrupted (motors stopped)"
             how = resume
-            if code == 3 and not key.startswith("acquire"):
-                # a refused fit or design: resuming would refuse the same data again
-                by_hand = [w for w in ["ankle-ocp", *argv[key], "--out", str(out)] if w != "--no-next"]
-                how = (f"{' '.join(shlex.quote(w) for w in by_hand)} (with other options; resuming alone repeats "
+            redo = STAGES[k - 2] if isinstance(exc, PathUnsafe) else STAGES[k - 1] if code == 3 and not recorded else None
+            if redo is not None:
+                # a refused fit or design, or a pattern not driven: resuming alone would refuse it again
+                by_hand = [w for w in ["ankle-ocp", *argv[redo[0]], "--out", str(paths[redo[2]]), "--force"]
+                           if w != "--no-next"]
+                how = (f"{' '.join(shlex.quote(w) for w in by_hand)} with other options (resuming alone repeats "
                        f"the refusal), then {resume}")
             raise StageStopped(f"stopped at stage {k}/6 ({title}): {what}; kept in {folder}: {', '.join(kept)}; "
                                f"continue with: {how}", code) from None
