@@ -21,7 +21,7 @@ from pathlib import Path
 
 from ankle_ocp.app import cli_design, cli_identify, cli_rig
 from ankle_ocp.app.cliutil import non_negative
-from ankle_ocp.app.session_folder import FILES
+from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES
 from ankle_ocp.errors import AnkleOcpError, BadInput, SolverFailure
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.rom import DEFAULT_ROM, Rom
@@ -168,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     folder = Path(args.out)
     if folder.exists() and not folder.is_dir():
         raise BadInput("is not a folder (expected the session folder to write)", file=str(folder), where="--out")
-    paths = {f: folder / FILES[f] for _, _, f in STAGES}
+    paths = {f: folder / {**FILES, **TWO_STAGE_FILES}[f] for _, _, f in STAGES}
     present = [p.name for p in paths.values() if p.exists()]
     if present and not (args.resume or args.force):
         raise BadInput(f"already holds {', '.join(present)}: --resume continues that session, --force replaces "

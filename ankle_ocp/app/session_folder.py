@@ -40,6 +40,10 @@ FILES = {
     "plan_summary": "plan.summary.json",
     "run_log": "run_log.csv",
     "report": "report.html",
+}
+
+#: the two-stage designed acquisition of ``ankle-ocp session`` (its ``model.json`` is FILES["model"])
+TWO_STAGE_FILES = {
     "pattern_first": "pattern_first.csv",
     "session_first": "session_first.csv",
     "model_first": "model_first.json",
@@ -94,7 +98,7 @@ class SessionFolder:
         self.root = Path(root)
 
     def path(self, key: str) -> Path:
-        return self.root / FILES[key]
+        return self.root / (FILES.get(key) or TWO_STAGE_FILES[key])
 
     def has(self, key: str) -> bool:
         return self.path(key).is_file()
