@@ -124,6 +124,9 @@ def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsy
     assert not fast_rig[0] and not (folder / "session_second.csv").exists()     # the rig was not even opened
     how = err.split("continue with: ", 1)[1]
     assert how.startswith("ankle-ocp design ") and "pattern_second.csv --force" in how and "--resume" in how, how
+    p2.write_text(text.replace("along the path between them inf deg", "along the path between them"))
+    rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)    # a header that does not say: refused too
+    assert rc == 3 and "does not give the path's excess" in err and not fast_rig[0], err
 
 
 def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):

@@ -147,14 +147,15 @@ def check_path_excess(pattern: Path) -> None:
     except (OSError, UnicodeDecodeError):
         header = []
     found = [m.group(1) for ln in header if (m := re.search(r"along the path between them (\S+) deg", ln))]
-    if not found:
+    try:
+        excess = float(found[-1])
+    except (IndexError, ValueError):
         raise PathUnsafe(f"{pattern}: its header does not give the path's excess beyond the ROM (not a pattern "
-                            "of 'ankle-ocp design'?); not driven")
-    excess = float(found[-1])
+                         "of 'ankle-ocp design'?); not driven") from None
     if not excess <= PATH_ROM_TOL_DEG:
         raise PathUnsafe(f"{pattern}: the path between its poses leaves the ROM by {excess:.2f} deg for a patient "
-                            f"the design's prior allows (at most {PATH_ROM_TOL_DEG:g} deg); not driven: design it "
-                            "again with a --rom inside the patient's range or a longer first stage")
+                         f"the design's prior allows (at most {PATH_ROM_TOL_DEG:g} deg); not driven: design it "
+                         "again with a --rom inside the patient's range or a longer first stage")
 
 
 def run(args: argparse.Namespace) -> int:
