@@ -129,6 +129,23 @@ def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsy
     assert rc == 3 and "does not give the path's excess" in err and not fast_rig[0], err
 
 
+def test_a_refused_stage_names_its_own_command(full, tmp_path, capsys, fast_rig):
+    folder = tmp_path / "DIR"
+    folder.mkdir()
+    shutil.copy(full[0] / "pattern_first.csv", folder / "pattern_first.csv")
+    # a whole first session of 4 poses 1 deg apart: a model with 14 deg sd, for which stage 2 finds no reachable pattern
+    rc, _, err = run_cli(["simulate", "--axes", ",".join(map(str, HIDDEN)), "--pattern", "grid:1:2",
+                          "--out", folder / "session_first.csv"], capsys)
+    assert rc == 0, err
+    rc, out, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)
+    line = err.strip().splitlines()[-1]
+    assert rc == 3 and line.startswith("ankle-ocp session: stopped at stage 4/6 (second design"), err
+    assert "stage 2/6 first acquisition: using" in out and not fast_rig[0]          # the whole session was reused
+    how = line.split("continue with: ", 1)[1]
+    assert how.startswith("ankle-ocp design ") and "--model" in how and "--resume" in how, how
+    assert (folder / "model_first.json").is_file() and not (folder / "pattern_second.csv").exists()
+
+
 def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):
     folder = tmp_path / "DIR"
     cases = [
