@@ -11,11 +11,12 @@ import argparse
 import sys
 
 from ankle_ocp import __version__
-from ankle_ocp.app import cli_design, cli_identify, cli_model, cli_plan, cli_rig, cli_simulate, cli_workflow
+from ankle_ocp.app import (cli_design, cli_identify, cli_model, cli_plan, cli_rig, cli_simulate, cli_study,
+                           cli_workflow)
 from ankle_ocp.errors import AnkleOcpError, Terminated
 
 #: the sub-command modules; order is the order in ``--help``
-COMMANDS = (cli_simulate, cli_identify, cli_plan, cli_rig, cli_model, cli_workflow, cli_design)
+COMMANDS = (cli_simulate, cli_identify, cli_plan, cli_rig, cli_model, cli_workflow, cli_design, cli_study)
 
 
 class _Parser(argparse.ArgumentParser):
