@@ -8,6 +8,8 @@ import sys
 import numpy as np
 
 from ankle_ocp.app.cliutil import non_negative, output_path, positive
+from ankle_ocp.app.study import engine
+from ankle_ocp.app.study.batch import run_batch
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.anatomy import clinical_angles
 from ankle_ocp.errors import BadInput, Implausible
@@ -44,13 +46,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("identify", help="identify the TTJ and STJ axes from a session CSV",
                        description="Fit the two-hinge ankle model to every sample at once (CasADi + Ipopt) "
                                    "and write the model JSON with 95 % confidence cones.")
-    p.add_argument("session", nargs="+",
+    p.add_argument("session", nargs="*",
                    help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
                         "says '# acquisition: continuous' (acquire --continuous) gets the platform "
                         "encoder's lag estimated and compensated first. Several sessions of one foot on one "
                         "rig (the two stages of a sequential design: FIRST.csv SECOND.csv) are identified "
                         "together, each with its own gimbal rest offsets")
-    p.add_argument("--out", required=True, help="model JSON to write")
+    p.add_argument("--out", required=True, help="model JSON to write (with --batch: the output folder)")
+    p.add_argument("--batch", default=None, metavar="FOLDER_OR_GLOB",
+                   help="identify every session CSV in FOLDER (recursively) or matching GLOB, one model each, "
+                        "on Dask; writes DIR/models/ and DIR/identify.csv (a failed session is a row of the table)")
+    engine.add_options(p)
     p.add_argument("--d-mm", type=positive, default=75.0,
                    help="distance medial malleolus to floor: bound on L1 + L2 (default 75 mm)")
     p.add_argument("--estimator", choices=("ml", "paper"), default="ml",
@@ -139,6 +145,20 @@ def _check_plausible(result, name: str, accept: bool) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.batch is not None:
+        return run_batch(args, identify_file)
+    result, session, warnings, out = identify_file(args)
+    for w in warnings:
+        print(w, file=sys.stderr)
+    print(summary(result, session.source))
+    print(f"wrote {out}")
+    return 0
+
+
+def identify_file(args: argparse.Namespace):
+    """Identify ``args.session`` and write the model: (identification, session, warnings, model path)."""
+    if not args.session:
+        raise BadInput("expected one or more session CSV files (or --batch FOLDER_OR_GLOB)", where="session")
     out = output_path(args.out, args.force, default_name="model.json", kind="model JSON",
                       inputs=args.session)
     names = [str(f) for f in args.session]
@@ -182,8 +202,4 @@ def run(args: argparse.Namespace) -> int:
     warnings += _check_plausible(result, args.session, args.accept_implausible)
     result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
     result.model.save(out)
-    for w in warnings:
-        print(w, file=sys.stderr)
-    print(summary(result, session.source))
-    print(f"wrote {out}")
-    return 0
+    return result, session, warnings, out

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from ankle_ocp.app.study import engine
 from ankle_ocp.app.study.run import run_study
 from ankle_ocp.app.study.spec import MAX_PATIENTS, load_study
 
@@ -17,15 +18,6 @@ def _count(text: str) -> int:
     return v
 
 
-def add_engine_options(p: argparse.ArgumentParser) -> None:
-    """``--workers`` and ``--scheduler``: where the tasks run (study, identify --batch)."""
-    p.add_argument("--workers", type=_count, default=2,
-                   help="worker processes of the local Dask cluster (default 2; ignored with --scheduler)")
-    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                   help="run on this Dask cluster instead (started with dask scheduler / dask worker, every worker "
-                        "in the same locked environment)")
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("study", help="Monte-Carlo study of acquisition arms (and therapy) over a population of patients",
                        description="Draw patients from a prior, acquire each arm on the digital twin, identify, "
@@ -35,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("study", help="STUDY.toml (see examples/study.toml)")
     p.add_argument("--out", required=True, help="output folder (created; resumed when it holds this study's rows)")
     p.add_argument("--patients", type=_count, default=None, help="number of patients (default: the study's)")
-    add_engine_options(p)
+    engine.add_options(p)
     p.set_defaults(func=run)
 
 
@@ -43,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     if args.patients is not None:
         study = study.with_patients(args.patients)
-    res = run_study(study, args.out, workers=args.workers, scheduler=args.scheduler)
+    res = run_study(study, args.out, workers=engine.check_workers(args.workers), scheduler=args.scheduler)
     failed = sum(bool(r.get("error")) for r in res["rows"])
     print(f"{len(res['rows'])} rows ({failed} failed) -> {res['table']}, {res['summary']}")
     return 0

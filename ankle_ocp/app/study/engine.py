@@ -53,8 +53,7 @@ def read_rows(rows_dir: Path, keys: Iterable[str]) -> dict[str, dict]:
 
 def open_client(workers: int = 2, scheduler: str | None = None, processes: bool = True):
     """A client of the cluster at ``scheduler`` (tcp://HOST:PORT), or of a new LocalCluster."""
-    # local import: dask.distributed is heavy (~1 s), needed only by study and identify --batch
-    from distributed import Client, LocalCluster
+    from distributed import Client, LocalCluster  # local import: dask is heavy (~1 s), only study/batch use it
 
     if scheduler:
         try:
@@ -94,8 +93,7 @@ def run_tasks(fn: Callable[..., dict], jobs: list[tuple[str, tuple]], rows_dir: 
     done = read_rows(rows, keys) if rows is not None else {}
     todo = [(k, a) for k, a in jobs if k not in done]
     if todo:
-        # local import: dask.distributed is heavy (~1 s), needed only by study and identify --batch
-        from distributed import as_completed
+        from distributed import as_completed  # local import: dask is heavy (~1 s), only study/batch use it
 
         own = client is None
         client = client or open_client(workers, scheduler, processes)
@@ -122,3 +120,18 @@ def run_tasks(fn: Callable[..., dict], jobs: list[tuple[str, tuple]], rows_dir: 
             if own:
                 close_client(client)
     return [done[k] for k in keys]
+
+
+def add_options(p) -> None:
+    """``--workers`` and ``--scheduler`` of the commands that run on the engine (study, identify --batch)."""
+    p.add_argument("--workers", type=int, default=2,
+                   help="worker processes of the local Dask cluster (default 2; ignored with --scheduler)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run on this Dask cluster instead (dask scheduler / dask worker, every worker in the same "
+                        "locked environment)")
+
+
+def check_workers(n: int) -> int:
+    if not 1 <= n <= 512:
+        raise BadInput(f"expected 1 to 512 worker processes, got {n}", where="--workers")
+    return n

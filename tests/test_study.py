@@ -1,0 +1,99 @@
+"""ankle-ocp study and identify --batch on the Dask engine: a tiny study, resume, bad TOML, a bad session."""
+import csv
+import io
+
+import pytest
+
+from ankle_ocp.app.study.run import run_study
+from ankle_ocp.app.study.spec import parse_study
+from ankle_ocp.app.study.tasks import draw_patient
+from tests.conftest import run_cli
+
+#: two cheap arms (2×2 and 3×3 grids, acquired on the twin's simulated clock): a few seconds per task
+TINY = {"study": {"patients": 2, "seed": 7, "reference": "narrow"},
+        "patients": {"prior": "anatomical", "left_fraction": 0.5},
+        "arm": [{"name": "narrow", "pattern": "grid:10:2"}, {"name": "wide", "pattern": "grid:15:3"}]}
+
+
+def _table(path):
+    return list(csv.DictReader(io.StringIO(path.read_text())))
+
+
+def test_tiny_study_rows_summary_and_resume(tmp_path):
+    study = parse_study(TINY, "tiny.toml")
+    res = run_study(study, tmp_path / "out", workers=1, processes=False, progress=False)
+    rows = _table(res["table"])
+    assert [(r["patient"], r["arm"]) for r in rows] == [("0", "narrow"), ("0", "wide"), ("1", "narrow"), ("1", "wide")]
+    for r in rows:
+        assert r["error"] == ""
+        truth = draw_patient(study, int(r["patient"]))
+        assert r["side"] == truth.side and r["seed"] == "7"
+        # a real identification: errors of a fraction of a degree, consistent with the reported cones
+        for k in ("ttj", "stj"):
+            assert 0 < float(r[f"{k}_err_deg"]) < 3 * float(r[f"{k}_sd_deg"]) + 0.05
+            assert float(r[f"{k}_ci95_deg"]) > float(r[f"{k}_sd_deg"])
+    assert {r["side"] for r in rows} <= {"left", "right"}
+    # the wider grid excites the axes more: smaller reported sd for every patient
+    for p in ("0", "1"):
+        sd = {r["arm"]: float(r["ttj_sd_deg"]) for r in rows if r["patient"] == p}
+        assert sd["wide"] < sd["narrow"]
+    html = res["summary"].read_text()
+    assert "Improvement over narrow" in html and "data:image/png;base64" in html
+
+    # resume: a lost row is recomputed, the others are read back; the table is byte-identical
+    first = res["table"].read_bytes()
+    lost = sorted((tmp_path / "out" / "rows").glob("*-p000001-narrow-*.json"))
+    assert len(lost) == 1
+    kept = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "out" / "rows").glob("*.json") if p != lost[0]}
+    lost[0].unlink()
+    res2 = run_study(study, tmp_path / "out", workers=1, processes=False, progress=False)
+    assert res2["table"].read_bytes() == first
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "out" / "rows").glob("*.json")
+            if p.name in kept} == kept
+    assert lost[0].exists()
+
+
+@pytest.mark.parametrize("text,expect", [
+    ("[study]\npatients = 0\n[[arm]]\npattern = 'paper'\n", "study.patients: expected a value from 1"),
+    ("[study]\npatients = 2\n", "arm: the study has no acquisition arms"),
+    ("[[arm]]\npattern = 'spiral'\n", "arm[1].pattern: expected one of paper"),
+    ("[[arm]]\npattern = 'grid:20:x'\n", "arm[1].pattern: expected grid:AMP_DEG:N"),
+    ("[patients]\nrom_deg = [20, 40]\n[[arm]]\npattern = 'paper'\n", "patients.rom_deg: expected a list of 4"),
+    ("[patients]\nprior = 'gaussian'\n[[arm]]\npattern = 'paper'\n", "patients.prior: expected one of anatomical"),
+    ("[[arm]]\npattern = 'paper'\n[[arm]]\npattern = 'paper'\n", "two arms are named 'paper'"),
+    ("[study]\nreference = 'x'\n[[arm]]\npattern = 'paper'\n", "study.reference: no arm is named 'x'"),
+    ("[rig]\nbacklash = 1\n[[arm]]\npattern = 'paper'\n", "rig.backlash: unknown key"),
+    ("[protocol]\nfile = 'nope.toml'\n[[arm]]\npattern = 'paper'\n", "nope.toml: no such file"),
+    ("[study\n", "not valid TOML"),
+])
+def test_bad_study_toml_is_one_line_exit_2(tmp_path, capsys, text, expect):
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    rc, out, err = run_cli(["study", p, "--out", tmp_path / "o"], capsys)
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert expect in lines[0] and (str(p) in lines[0] or "nope.toml" in expect), lines[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_identify_batch_reports_a_bad_session_and_identifies_the_rest(tmp_path, capsys):
+    cohort = tmp_path / "cohort"
+    cohort.mkdir()
+    for i, axes in enumerate(("10,79,42,22", "14,72,35,28")):
+        rc, _, err = run_cli(["simulate", "--axes", axes, "--pattern", "grid:12:4", "--seed", i,
+                              "--out", cohort / f"p{i}.csv"], capsys)
+        assert rc == 0, err
+    (cohort / "bad.csv").write_text("psi_deg,theta_deg,phi_deg\n1,2,abc\n")
+    rc, out, err = run_cli(["identify", "--batch", cohort, "--out", tmp_path / "ids", "--workers", "1"], capsys)
+    assert rc == 3, err
+    rows = {r["session"].rsplit("/", 1)[-1]: r for r in _table(tmp_path / "ids" / "identify.csv")}
+    assert set(rows) == {"bad.csv", "p0.csv", "p1.csv"}
+    assert rows["bad.csv"]["status"] == "BadInput" and rows["bad.csv"]["exit_code"] == "2"
+    assert "line 2, column phi_deg" in rows["bad.csv"]["error"]
+    for name, (tz, pz) in (("p0.csv", (10, 42)), ("p1.csv", (14, 35))):
+        r = rows[name]
+        assert r["status"] == "ok" and (tmp_path / "ids" / "models" / f"{name[:-4]}.model.json").exists()
+        assert abs(float(r["theta_z_deg"]) - tz) < 1.5 and abs(float(r["phi_z_deg"]) - pz) < 1.5
+    assert "2 of 3 sessions identified" in out
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "bad.csv: line 2" in lines[0] and "Traceback" not in err, err
