@@ -176,8 +176,7 @@ def _continuous_trial(job):
 
 
 def continuous_mc(poses: np.ndarray, limits: RigLimits, budget_s: float, trials: int, rom: Rom, seed0: int = 100) -> dict:
-    """Monte-Carlo of the continuous row; the trials run in a process pool (one per CPU)."""
-    from concurrent.futures import ProcessPoolExecutor
+    """Monte-Carlo of the continuous row; the trials run on the study engine (a worker per CPU)."""
     import os
 
     from identification.continuous import compensate
@@ -189,8 +188,8 @@ def continuous_mc(poses: np.ndarray, limits: RigLimits, budget_s: float, trials:
     used = np.interp(c.t_s[idx], tm.t_s, true[:, 0]), np.interp(c.t_s[idx], tm.t_s, true[:, 1])
     b_used = crb(TRUTH_AXES, np.column_stack(used))
     b_all = crb(TRUTH_AXES, true)
-    with ProcessPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, trials))) as ex:
-        res = list(ex.map(_continuous_trial, [(P, seed0 + k) for k in range(trials)]))
+    res = _map(_continuous_trial, [((P, seed0 + k),) for k in range(trials)],
+               max(1, min(os.cpu_count() or 1, trials)))
     lags = np.array([r[0] for r in res])
     err = np.array([r[1] for r in res])
     return {"poses": P, "duration_s": float(tm.t_s[-1]), "rows_recorded": len(tm.t_s), "rows_used": res[0][2],
@@ -721,7 +720,8 @@ def rig_main(args) -> None:
             results[name] = saved[name]
         else:
             t0 = time.perf_counter()
-            results[name] = {"runs": _map(rig_run, [(P, args.seed0 + k) for k in range(args.runs)], args.processes),
+            results[name] = {"runs": _map(rig_run, [(P, args.seed0 + k) for k in range(args.runs)], args.processes,
+                                         args.scheduler),
                              "beyond_rom": rom_excess(P, rom), "pop_inside": population_rom_excess(P, rom)["inside"],
                              "wall_s": time.perf_counter() - t0}
         print(f"  done {name} ({results[name]['wall_s']:.0f} s)", flush=True)
@@ -735,7 +735,7 @@ def rig_main(args) -> None:
     else:
         t0 = time.perf_counter()
         runs = _map(rig_sequential_run, [(first, rom, lim, T, args.seed0 + k) for k in range(args.seq_runs)],
-                    args.processes)
+                    args.processes, args.scheduler)
         results[seq_name] = {"runs": runs, "pop_inside": math.nan, "wall_s": time.perf_counter() - t0}
     if seq_name in results:
         # each run's second stage was designed for that run's hidden foot: its ROM excess is for its own axes
@@ -748,7 +748,8 @@ def rig_main(args) -> None:
     if cont is None and args.cont_runs > 0 and wanted(CONT_SEQ_NAME):
         t0 = time.perf_counter()
         cont = {"runs": _map(rig_sequential_continuous_run, [(T, args.first_s, args.seed0 + k)
-                                                             for k in range(args.cont_runs)], args.processes),
+                                                             for k in range(args.cont_runs)], args.processes,
+                             args.scheduler),
                 "wall_s": time.perf_counter() - t0}
         print(f"  done {CONT_SEQ_NAME} ({cont['wall_s']:.0f} s)", flush=True)
     print_rig_tables(results, args, extra, rom, time.perf_counter() - t_start)
@@ -814,14 +815,20 @@ def print_continuous_rows(cont: dict, results: dict, args) -> None:
     print(f"\nSampling error of an RMS over {len(ok)} runs: about ±{100 / math.sqrt(4 * len(ok)):.0f} %.")
 
 
-def _map(fn, jobs: list[tuple], processes: int) -> list:
-    """``fn(*job)`` for every job, in ``processes`` worker processes (spawned: CasADi and threads)."""
-    if processes <= 1:
+def _map(fn, jobs: list[tuple], processes: int, scheduler: str | None = None) -> list:
+    """``fn(*job)`` for every job, on the study engine (``ankle_ocp.app.study.engine``: a Dask
+    LocalCluster of ``processes`` single-threaded workers, or the cluster at ``scheduler``)."""
+    if processes <= 1 and scheduler is None:
         return [fn(*j) for j in jobs]
-    import multiprocessing as mp
+    import os
 
-    with mp.get_context("spawn").Pool(processes) as pool:
-        return pool.starmap(fn, jobs, chunksize=1)
+    from ankle_ocp.app.study import engine
+
+    # the workers unpickle this script's functions, which import benchmarks.*: the repository on their path
+    repo = str(Path(__file__).resolve().parent.parent)
+    os.environ["PYTHONPATH"] = os.pathsep.join([repo] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return engine.run_tasks(fn, [(f"{fn.__name__}-{i}", tuple(j)) for i, j in enumerate(jobs)], None,
+                            workers=processes, scheduler=scheduler, label=fn.__name__)
 
 
 def print_rig_tables(results: dict, args, extra: dict, rom: Rom, wall_s: float) -> None:
@@ -948,7 +955,9 @@ def main() -> None:
                          "--seed0 100: a second, independent set of runs of those rows)")
     ap.add_argument("--cont-runs", type=int, default=30,
                     help="rig runs of the sequential row with a continuous second stage (default 30; 0: skip)")
-    ap.add_argument("--processes", type=int, default=2, help="runs in parallel (default 2)")
+    ap.add_argument("--processes", type=int, default=2,
+                    help="Dask worker processes of the local cluster (default 2; 1: a plain loop)")
+    ap.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="run on this Dask cluster instead")
     ap.add_argument("--save", default=None, help="write the per-run results (JSON) after each row")
     ap.add_argument("--load", default=None, help="reuse the rows of a --save file (only print)")
     ap.add_argument("--duration-s", type=float, default=60.0)

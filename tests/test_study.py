@@ -97,3 +97,43 @@ def test_identify_batch_reports_a_bad_session_and_identifies_the_rest(tmp_path, 
     assert "2 of 3 sessions identified" in out
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "bad.csv: line 2" in lines[0] and "Traceback" not in err, err
+
+
+def test_a_worker_killed_mid_study_costs_only_its_task(tmp_path):
+    """SIGKILL one of two worker processes while it runs a task: the study still ends with every row
+    exactly once, none failed (byte-identity with a fresh run: benchmarks/study.py)."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from ankle_ocp.app.study import engine
+
+    study = parse_study({**TINY, "study": {"patients": 3, "seed": 7}, "arm": [TINY["arm"][0]]}, "kill.toml")
+    client = engine.open_client(2)
+    pids = client.run(os.getpid)
+    killed = []
+
+    def kill_a_busy_worker():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not killed:
+            busy = [w for w, tasks in client.processing().items() if tasks]
+            if busy:
+                time.sleep(0.5)                       # well inside the task (several seconds)
+                os.kill(pids[busy[0]], signal.SIGKILL)
+                killed.append(busy[0])
+            time.sleep(0.05)
+
+    th = threading.Thread(target=kill_a_busy_worker, daemon=True)
+    th.start()
+    try:
+        res = run_study(study, tmp_path / "killed", client=client, progress=False)
+    finally:
+        th.join(timeout=5)
+        engine.close_client(client)
+    assert killed
+    files = sorted(p.name for p in (tmp_path / "killed" / "rows").glob("*.json"))
+    assert len(files) == 3 and all(not r["error"] for r in res["rows"])
+    assert [r["patient"] for r in _table(res["table"])] == ["0", "1", "2"]
+    for r in res["rows"]:
+        assert r["ttj_err_deg"] < 3 * r["ttj_sd_deg"] + 0.05 and r["stj_err_deg"] < 3 * r["stj_sd_deg"] + 0.05

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -60,8 +61,10 @@ def open_client(workers: int = 2, scheduler: str | None = None, processes: bool 
             return Client(scheduler, timeout="20s")
         except (OSError, TimeoutError, ValueError) as exc:
             raise BadInput(f"cannot reach the Dask scheduler ({type(exc).__name__}: {exc})", where="--scheduler") from None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes, dashboard_address=None,
-                           silence_logs=logging.ERROR)
+    with warnings.catch_warnings():   # "port 8787 in use" (another cluster's dashboard): no dashboard here anyway
+        warnings.simplefilter("ignore", UserWarning)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes, dashboard_address=None,
+                               silence_logs=logging.ERROR)
     client = Client(cluster)
     client._owned_cluster = cluster      # closed with the client (close_client)
     return client
