@@ -137,3 +137,18 @@ def test_a_worker_killed_mid_study_costs_only_its_task(tmp_path):
     assert [r["patient"] for r in _table(res["table"])] == ["0", "1", "2"]
     for r in res["rows"]:
         assert r["ttj_err_deg"] < 3 * r["ttj_sd_deg"] + 0.05 and r["stj_err_deg"] < 3 * r["stj_sd_deg"] + 0.05
+
+
+def test_therapy_planned_from_the_estimate_and_run_on_the_true_ankle(tmp_path):
+    from ankle_ocp.app.study.spec import load_study
+    from ankle_ocp.app.study.tasks import run_task
+
+    (tmp_path / "short.toml").write_text("rest_s = 1\n[rom_deg]\ndf = 20\npf = 40\ninv = 30\nev = 15\n[[exercise]]\n"
+                                         "kind = 'dfpf'\ndf_deg = 10\npf_deg = 20\nreps = 1\nmax_speed_dps = 20\n")
+    (tmp_path / "s.toml").write_text("[patients]\nprior = 'fixed'\n[[arm]]\npattern = 'grid:12:3'\n"
+                                     "[protocol]\nfile = 'short.toml'\n")
+    row = run_task(load_study(tmp_path / "s.toml"), 0, "grid:12:3")["row"]
+    assert row["error"] == ""
+    assert 3 < row["plan_s"] < 20 and row["run_completed"] and "run_stop" not in row
+    assert row["plan_rom_excess_deg"] < 0.5                 # a 1 deg-accurate model keeps the true ankle in its ROM
+    assert 0 < row["rms_tracking_deg"] <= row["peak_tracking_deg"] < 2
