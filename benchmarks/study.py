@@ -4,7 +4,7 @@ One small study (``--patients`` patients × the paper's pattern and a 3×3 ±15�
 acquisition on the twin's simulated clock and identification) is run
 
 1. in a plain loop in this process (``run_task`` called directly: the peer);
-2. on a LocalCluster of 1 and of 2 worker processes (``run_study``): throughput (tasks/s), overhead
+2. on a LocalCluster of 1 and of 2 worker processes (``engine.run_tasks``): throughput (tasks/s), overhead
    per task against the plain loop, and whether the table is byte-identical to the loop's;
 3. by the CLI in a subprocess killed with SIGKILL after a few rows, then run again (resume): table
    byte-identical to a fresh run, no row written twice;
@@ -21,8 +21,13 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import os  # noqa: E402
+
+# one BLAS thread here too, as dask's nanny gives every worker: the plain loop then computes the same bits
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
 import argparse  # noqa: E402
-import os
 import shutil
 import signal
 import subprocess
@@ -62,6 +67,8 @@ def plain_loop(study) -> tuple[str, float, list[float]]:
 
 
 def on_cluster(study, out: Path, workers: int) -> dict:
+    """The engine alone (``engine.run_tasks``, rows written as they finish; the HTML summary, the same
+    work whoever ran the tasks, left out of the clock)."""
     c0 = time.perf_counter()
     client = engine.open_client(workers)
     # workers import the task module before the clock starts (the plain loop has it imported too)
@@ -69,12 +76,12 @@ def on_cluster(study, out: Path, workers: int) -> dict:
     start_s = time.perf_counter() - c0
     try:
         t0 = time.perf_counter()
-        res = run_study(study, out, client=client, progress=False)
+        res = engine.run_tasks(run_task, study_jobs(study), out / "rows", client=client, progress=False)
         wall = time.perf_counter() - t0
     finally:
         engine.close_client(client)
-    return {"table": res["table"].read_text(), "wall": wall, "start": start_s,
-            "task_s": [m.get("task_s", 0.0) for m in res["meta"]]}
+    return {"table": table_text([r["row"] for r in res]), "wall": wall, "start": start_s,
+            "task_s": [r["meta"]["task_s"] for r in res]}
 
 
 def killed_and_resumed(toml: Path, out: Path, after_rows: int) -> dict:
@@ -136,16 +143,17 @@ def main() -> None:
     runs = {w: on_cluster(study, tmp / f"w{w}", w) for w in (1, 2)}
     ref2, loop2_s, _ = plain_loop(study)       # the loop again: the machine's load drifts
     loop_mean = 0.5 * (loop_s + loop2_s)
-    print("\n| run | wall s | tasks/s | overhead vs plain loop | mean task s (in the task) | table identical to the loop |")
-    print("|---|---|---|---|---|---|")
-    print(f"| plain loop (twice, mean) | {loop_mean:.1f} | {n / loop_mean:.3f} | – | {sum(loop_tasks) / n:.2f} "
+    print("\n| run | wall s | tasks/s | wall / plain loop | engine overhead per task (wall − Σ task s / workers) "
+          "| mean task s (timed in the task) | table identical to the loop |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| plain loop (twice, mean) | {loop_mean:.1f} | {n / loop_mean:.3f} | 1 | – | {sum(loop_tasks) / n:.2f} "
           f"| {'yes' if ref2 == ref else 'NO'} (second loop) |")
     for w, r in runs.items():
-        over = r["wall"] / loop_mean - 1
+        mean_task = sum(r["task_s"]) / n
+        per_task = (r["wall"] - sum(r["task_s"]) / w) / n
         print(f"| LocalCluster, {w} worker{'s' if w > 1 else ''} (+{r['start']:.1f} s start) | {r['wall']:.1f} "
-              f"| {n / r['wall']:.3f} | {100 * over:+.1f} % (wall − Σ task in workers: "
-              f"{(r['wall'] - sum(r['task_s']) / w) / n:+.3f} s/task) | {sum(r['task_s']) / n:.2f} "
-              f"| {'yes' if r['table'] == ref else 'NO'} |")
+              f"| {n / r['wall']:.3f} | {r['wall'] / loop_mean:.2f} | {per_task:+.3f} s ({100 * per_task / mean_task:+.1f} %) "
+              f"| {mean_task:.2f} | {'yes' if r['table'] == ref else 'NO'} |")
     if args.skip_kill:
         return
     rk = killed_and_resumed(toml, tmp / "resumed", after_rows=max(2, n // 3))
