@@ -17,6 +17,7 @@ from typing import Callable
 
 from ankle_ocp.app.cliutil import file_kind
 from ankle_ocp.app.study import engine
+from ankle_ocp.app.study.engine import one_line
 from ankle_ocp.app.study.summary import table_text
 from ankle_ocp.errors import AnkleOcpError, BadInput
 
@@ -53,7 +54,7 @@ def identify_task(identify_file: Callable, options: dict, session: str, model_ou
                    stj_ci95_deg=float(result.ci95_deg["stj"]), n_samples=int(result.n_samples),
                    chi2_dof=float((m.extra.get("fit") or {}).get("residual_variance_ratio", float("nan"))),
                    warnings=" | ".join(warnings))
-    row["error"] = row["error"].replace("\n", " ")[:500]
+    row["error"] = one_line(row["error"])
     return {"row": row}
 
 
@@ -66,7 +67,7 @@ def _key(path: Path, options: dict) -> str:
 
 def _failed(key: str, args: tuple, exc: BaseException) -> dict:
     return {"row": {"session": args[2], "model": "", "status": "failed", "exit_code": 1,
-                    "error": f"task failed on the cluster: {type(exc).__name__}: {exc}"[:500]}}
+                    "error": one_line(f"task failed on the cluster: {type(exc).__name__}: {exc}")}}
 
 
 def run_batch(args: argparse.Namespace, identify_file: Callable) -> int:

@@ -23,6 +23,11 @@ from ankle_ocp.errors import BadInput
 RETRIES = 2
 
 
+def one_line(text: str, limit: int = 500) -> str:
+    """A message as one table cell: whitespace runs (newlines too) collapsed, at most ``limit`` characters."""
+    return " ".join(str(text).split())[:limit]
+
+
 def write_row(rows_dir: Path, key: str, result: dict) -> None:
     """``rows_dir/key.json`` whole or not at all (a crash never leaves half a row)."""
     path = rows_dir / f"{key}.json"

@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 from ankle_ocp.app.study import engine
+from ankle_ocp.app.study.engine import one_line
 from ankle_ocp.app.study.spec import Study
 from ankle_ocp.app.study.summary import write_outputs
 from ankle_ocp.app.study.tasks import run_task, study_jobs
@@ -40,8 +41,8 @@ def prepare(out: str | Path, study: Study) -> Path:
 
 def _failed(key: str, args: tuple, exc: BaseException) -> dict:
     study, patient, arm = args
-    return {"key": key, "row": {"patient": patient, "arm": arm, "seed": study.seed,
-                                "error": f"task failed on the cluster: {type(exc).__name__}: {exc}"[:500]}, "meta": {}}
+    why = one_line(f"task failed on the cluster: {type(exc).__name__}: {exc}")
+    return {"key": key, "row": {"patient": patient, "arm": arm, "seed": study.seed, "error": why}, "meta": {}}
 
 
 def run_study(study: Study, out: str | Path, *, workers: int = 2, scheduler: str | None = None,

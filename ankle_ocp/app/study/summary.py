@@ -109,9 +109,11 @@ def _figure(rows: list[dict], arms: list[str]) -> bytes:
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.6))
     for ax, k, name in zip(axs, ("ttj", "stj"), ("TTJ", "STJ")):
         data = [_f([r for r in rows if r["arm"] == a and not r.get("error")], f"{k}_err_deg") for a in arms]
-        ax.boxplot(data, showfliers=True)
+        data = [d[np.isfinite(d) & (d > 0)] for d in data]
+        ax.boxplot([d if len(d) else [math.nan] for d in data], showfliers=True)
         ax.set_xticks(range(1, len(arms) + 1), arms)
-        ax.set_yscale("log")
+        if any(len(d) for d in data):
+            ax.set_yscale("log")
         ax.set_ylabel(f"{name} axis error (deg)")
         ax.set_title(f"{name}: angle between identified and true axis")
         ax.tick_params(axis="x", labelrotation=20)

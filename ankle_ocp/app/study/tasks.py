@@ -23,6 +23,7 @@ from ankle_ocp.formats.session import combine_sessions
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from ankle_ocp.rom import Rom
+from ankle_ocp.app.study.engine import one_line
 from ankle_ocp.app.study.spec import Arm, Study
 from hil.acquire import acquire
 from hil.continuous import acquire_continuous
@@ -189,7 +190,7 @@ def run_task(study: Study, patient: int, arm_name: str) -> dict:
         if study.protocol is not None and arm_name in study.protocol_arms:
             row.update(_therapy(study, p, ident.model))
     except Exception as exc:  # noqa: BLE001  (a failed patient is a row of the table, never the end of the study)
-        row["error"] = f"{type(exc).__name__}: {exc}".replace("\n", " ")[:500]
+        row["error"] = one_line(f"{type(exc).__name__}: {exc}")
     return {"key": task_key(study, patient, arm_name), "row": row, "meta": {"task_s": time.perf_counter() - t0}}
 
 
