@@ -74,6 +74,7 @@ def run_batch(args: argparse.Namespace, identify_file: Callable) -> int:
     """Identify every session of ``args.batch`` into the folder ``args.out``; exit 3 if any failed."""
     if args.session:
         raise BadInput("give either session files or --batch, not both", where="--batch")
+    workers = engine.check_workers(args.workers)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput("is a file; with --batch, --out is the output folder", file=str(out), where="--out")
@@ -88,7 +89,7 @@ def run_batch(args: argparse.Namespace, identify_file: Callable) -> int:
         names[stem] = names.get(stem, 0) + 1
         name = stem if names[stem] == 1 else f"{stem}_{names[stem]}"
         jobs.append((_key(s, options), (identify_file, options, str(s), str(models / f"{name}.model.json"))))
-    res = engine.run_tasks(identify_task, jobs, out / "rows", workers=engine.check_workers(args.workers),
+    res = engine.run_tasks(identify_task, jobs, out / "rows", workers=workers,
                            scheduler=args.scheduler, label="identify", failed=_failed)
     rows = [r["row"] for r in res]
     table = out / "identify.csv"
