@@ -109,7 +109,9 @@ def test_a_worker_killed_mid_study_costs_only_its_task(tmp_path):
 
     from ankle_ocp.app.study import engine
 
-    study = parse_study({**TINY, "study": {"patients": 3, "seed": 7}, "arm": [TINY["arm"][0]]}, "kill.toml")
+    # a 3×3 grid: 4 poses (TINY's narrow arm) leave some patients' axes undetermined (23 deg off for patient 2)
+    study = parse_study({**TINY, "study": {"patients": 3, "seed": 7}, "arm": [{"name": "g", "pattern": "grid:10:3"}]},
+                        "kill.toml")
     client = engine.open_client(2)
     pids = client.run(os.getpid)
     killed = []
