@@ -87,6 +87,7 @@ class FirmwareInfo:
     max_velocity_dps: tuple[float, float] = (45.0, 45.0)
     max_acceleration_dps2: tuple[float, float] = (180.0, 180.0)   #: of the firmware's command
     backend: str = ""                           #: "sim", "emulator", "serial:/dev/ttyACM0"
+    session: int = 0                            #: this session's number (sessions since the board's reset)
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,7 @@ class Telemetry:
     counts: tuple[int, int, int] = (0, 0, 0)   #: raw encoder counts ψ, θ, φ
     host_time_s: float = 0.0 #: time.monotonic() when the host received it
     fault_names: tuple[str, ...] = field(default=())
+    zeroed: bool = False     #: a ZERO was accepted since the board's last reset (else the counts are the power-up ones)
 
     def __post_init__(self):
         if not self.fault_names and self.fault:
@@ -174,6 +176,11 @@ class Rig(abc.ABC):
     def connect(self) -> FirmwareInfo:
         """Open the link and do the version handshake; return (and store in ``self.info``) the
         firmware's description. Raises RigVersionMismatch on a protocol version mismatch."""
+
+    def handshake(self) -> FirmwareInfo:
+        """A new session on an open link (a new HELLO: new token, bounds and homing cleared in the
+        firmware; ignored while the motors are enabled). Back-ends with a link override it."""
+        return self.connect()
 
     @abc.abstractmethod
     def close(self) -> None:

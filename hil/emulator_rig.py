@@ -8,7 +8,8 @@ path from its first stdout line and then talks to the firmware over that pty exa
 Ground truth and test hooks go over the emulator's stdin/stdout control channel
 (hil/emulator/README.md): :meth:`truth` (true gimbal angles, φ, motor voltages, ...),
 :meth:`set_button` (patient stop button), :meth:`block` (jam a gimbal), :meth:`link` (cut the
-serial link both ways).
+serial link both ways). ``start_deg`` powers the board up with the gimbals there (the firmware's
+counts start at 0 wherever the plant stands, as after a reset of a real board).
 """
 from __future__ import annotations
 
@@ -59,13 +60,15 @@ class EmulatorRig(SerialRig):
 
     def __init__(self, sim_axes: Sequence[float] | None = None, backlash_deg: float = 0.0,
                  speed: float = 1.0, build: bool = True, emulator: str | os.PathLike | None = None,
-                 firmware: str | os.PathLike | None = None, **serial_kwargs):
+                 firmware: str | os.PathLike | None = None, start_deg: Sequence[float] = (0.0, 0.0),
+                 **serial_kwargs):
         super().__init__(port="", **serial_kwargs)
         self.sim_axes = tuple(float(x) for x in (sim_axes or DEFAULT_SIM_AXES))
         if len(self.sim_axes) != 4:
             raise RigError(f"sim_axes needs 4 angles (TZ, TY, PZ, PY), got {sim_axes!r}")
         self.backlash_deg = float(backlash_deg)
         self.speed = float(speed)
+        self.start_deg = (float(start_deg[0]), float(start_deg[1]))   #: the plant's pose at power-up (counts 0 there)
         self.build = build
         self.emulator_bin = Path(emulator) if emulator else EMULATOR_BIN
         self.firmware_elf = Path(firmware) if firmware else FIRMWARE_ELF
@@ -87,7 +90,8 @@ class EmulatorRig(SerialRig):
                 raise RigError(f"{p} does not exist (run make -C {HIL_DIR} emulator)")
         cmd = [str(self.emulator_bin), str(self.firmware_elf),
                "--sim-axes", ",".join(f"{a:g}" for a in self.sim_axes),
-               "--backlash-deg", f"{self.backlash_deg:g}", "--speed", f"{self.speed:g}"]
+               "--backlash-deg", f"{self.backlash_deg:g}", "--speed", f"{self.speed:g}",
+               "--start-deg", f"{self.start_deg[0]!r},{self.start_deg[1]!r}"]
         self._stderr = tempfile.TemporaryFile(mode="w+")
         # own session: a Ctrl-C at the terminal reaches the host only, which then stops the
         # motors softly through the (still running) firmware; the emulator exits when stdin closes

@@ -57,7 +57,7 @@ def build() -> dict:
     add("NACK SETPOINT limit", "d2h", P.NACK, 42, bytes([P.SETPOINT, 2]), {"code": "limit"}, tag=3)
     add("NACK ZERO not_homing", "d2h", P.NACK, 43, bytes([P.ZERO, 13]), {"code": "not_homing"}, tag=3)
     tf = P.TelemetryFrame(123456, 123450, (40, -20, 1000), (40 * 65536, -20 * 65536), (100, -255),
-                          0x0004, 0x03 | P.FLAG_BOUNDS_SET, 7, 2)
+                          0x0004, 0x03 | P.FLAG_BOUNDS_SET | P.FLAG_ZEROED, 7, 2)
     add("TELEMETRY", "d2h", P.TELEMETRY, 200000, P.build_telemetry(tf), tag=3)
     add("STATUS", "d2h", P.STATUS, 9, struct.pack("<14H", 100, 1, 2, 3, 4, 5, 6, 7, 8, 0x0001, 9, 10, 11, 412),
         tag=3)

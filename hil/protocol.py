@@ -293,6 +293,7 @@ FLAG_BUTTON_OPEN = 0x02
 FLAG_HELLO_OK = 0x04
 FLAG_BOUNDS_SET = 0x08
 FLAG_HOMING = 0x10
+FLAG_ZEROED = 0x20        #: a ZERO was accepted since the last reset (cleared only by a reset)
 
 
 @dataclass(frozen=True)

@@ -151,7 +151,7 @@ class SerialRig(Rig):
                        (h.limits_counts[1][0] * deg[1], h.limits_counts[1][1] * deg[1])),
             max_velocity_dps=(h.vmax_counts_s[0] * deg[0], h.vmax_counts_s[1] * deg[1]),
             max_acceleration_dps2=(h.amax_counts_s2[0] * deg[0], h.amax_counts_s2[1] * deg[1]),
-            backend=f"{self.backend_name}:{self.port}")
+            backend=f"{self.backend_name}:{self.port}", session=reply.tag)
         if self.auto_heartbeat and self._hb is None:
             self._hb = threading.Thread(target=self._hb_loop, name="rig-heartbeat", daemon=True)
             self._hb.start()
@@ -304,7 +304,7 @@ class SerialRig(Rig):
             theta_cmd_deg=f.cmd_q16[1] / 65536.0 * 360.0 / c[1],
             duty=(f.duty[0] / 255.0, f.duty[1] / 255.0), fault=f.fault,
             enabled=bool(f.flags & P.FLAG_ENABLED), loop_count=f.loop_count, counts=f.counts,
-            host_time_s=now, fault_names=fault_names(f.fault))
+            host_time_s=now, fault_names=fault_names(f.fault), zeroed=bool(f.flags & P.FLAG_ZEROED))
         with self._cv:
             self._latest = tm
             self._history.append(tm)

@@ -239,7 +239,9 @@ class SimRig(Rig):
         self._offset = [0, 0, 0]              # encoder zero offsets (counts)
         self._phi = 0.0                       # true platform yaw, rad
         self._update_phi()
+        self._zeroed = False                  # a ZERO since power-up (telemetry flag)
         self._phi_read = self._phi            # the yaw the platform encoder sees (platform_lag_s late)
+        self._offset = [self._counts(i) for i in range(3)]   # counts start at 0 at power-up, as the firmware's
         self._phi_hist: collections.deque = collections.deque()   # (t, yaw) at the solve instants
         self._ticks = 0
         self._loop_count = 0
@@ -499,7 +501,7 @@ class SimRig(Rig):
             theta_cmd_deg=(a1.cmd_q16 if self.enabled else c[1] * 65536) / 65536.0 * 360.0 / CPR[1],
             duty=(a0.duty / 255.0, a1.duty / 255.0), fault=self.fault, enabled=self.enabled,
             loop_count=self._loop_count, counts=c, host_time_s=self._host_time(),
-            fault_names=fault_names(self.fault))
+            fault_names=fault_names(self.fault), zeroed=self._zeroed)
         self._tele_seq = (self._tele_seq + 1) & 0xFF
         self._latest = tm
         self._history.append(tm)
@@ -582,7 +584,7 @@ class SimRig(Rig):
                            (LIMIT_MIN_COUNTS * deg[1], LIMIT_MAX_COUNTS * deg[1])),
                 max_velocity_dps=(VMAX_COUNTS_S * deg[0], VMAX_COUNTS_S * deg[1]),
                 max_acceleration_dps2=(AMAX_COUNTS_S2 * deg[0], AMAX_COUNTS_S2 * deg[1]),
-                backend="sim" + ("" if self.realtime else ":fast"))
+                backend="sim" + ("" if self.realtime else ":fast"), session=self._session_no)
             self._emit_telemetry()
         if self.realtime and self._thread is None:
             self._stop.clear()
@@ -629,6 +631,7 @@ class SimRig(Rig):
                 self._offset[i] += self._counts(i)
             for a in self._ax:
                 a.last_count = a.stall_ref = 0
+            self._zeroed = True
             return None
         if type_ == P.SETPOINT:
             cd0, cd1, dur = P.struct.unpack("<iiH", body)

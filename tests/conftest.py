@@ -6,7 +6,25 @@ from ankle_ocp.app.workflow import run_demo
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 from hil import rig as rigs
 from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
+from hil.homing import STATE_DIR_ENV, ZeroStore, home
 from hil.sim_rig import SimRig
+
+
+@pytest.fixture(scope="session", autouse=True)
+def rig_state_dir(tmp_path_factory):
+    """Every test keeps the host's rig records (confirmed zero, last pose) in a temporary directory."""
+    with pytest.MonkeyPatch.context() as mp:
+        path = tmp_path_factory.mktemp("rig-state")
+        mp.setenv(STATE_DIR_ENV, str(path))
+        yield path
+
+
+def home_sim(rig, rig_id: str = "sim") -> None:
+    """Home a SimRig that stands at its true neutral (the operator's confirmation given), then close it."""
+    try:
+        home(rig, ZeroStore(), rig_id, lambda text: True, forget=True, echo=None)   # a new twin: no past pose
+    finally:
+        rig.close()
 
 
 @pytest.fixture
@@ -48,14 +66,15 @@ def emulator_built():
 
 @pytest.fixture
 def fast_rig(monkeypatch):
-    """Make ``--rig sim`` of ``ankle-ocp run/acquire`` a non-real-time SimRig (simulated clock); returns
-    the list of rigs made and a list of (t_s, callback) events to schedule on each of them."""
+    """Make ``--rig sim`` of ``ankle-ocp run/acquire`` a non-real-time SimRig (simulated clock), homed at
+    its true neutral (``ankle-ocp home``'s procedure); returns the list of rigs made and a list of (t_s, callback) events to schedule on each of them."""
     made, events = [], []
 
     def factory(spec, sim_axes, **kw):  # the one rig factory, hil.rig.open_rig
         assert spec == "sim"
         kw.pop("realtime", None)
         rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
+        home_sim(rig)                  # the twin is made at its true neutral: homed as an operator would
         for t, fn in events:
             rig.at(t, fn)
         made.append(rig)

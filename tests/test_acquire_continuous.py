@@ -203,7 +203,7 @@ def test_continuous_on_emulator_lag_near_zero(emulator_built, tmp_path, capsys):
     """Real firmware under simavr (real time, ~8 s of sweep): all three encoders are latched in the same
     loop, so the estimated lag is ~0; the axes come out sensibly."""
     out, model = tmp_path / "session.csv", tmp_path / "model.json"
-    rc, stdout, err = run_cli(["acquire", "--rig", "emulator", "--sim-axes", ",".join(map(str, HIDDEN)),
+    rc, stdout, err = run_cli(["acquire", "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
                                "--pattern", "grid:15:3", "--continuous", "--duration-s", 8, "--out", out], capsys)
     assert rc == 0, err
     s = read_session(out)

@@ -163,7 +163,8 @@ def test_sigterm_to_a_run_subprocess(plan_files, tmp_path):  # noqa: F811
     plan_path, _ = plan_files
     log = tmp_path / "log.csv"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen([sys.executable, "-m", "ankle_ocp", "run", str(plan_path), "--rig", "sim", "--log", str(log)],
+    p = subprocess.Popen([sys.executable, "-m", "ankle_ocp", "run", str(plan_path), "--rig", "sim", "--home", "--confirm",
+                          "--log", str(log)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 60 and not (log.exists() and log.read_text().count(",plan,") >= 150):
@@ -194,7 +195,7 @@ def test_sigterm_mid_run_on_the_emulator(plan_files, tmp_path, capsys, emulator_
     watcher = threading.Thread(target=arm, daemon=True)
     watcher.start()
     try:
-        rc, out, err = run_cli(["run", plan_path, "--rig", "emulator", "--log", log], capsys)
+        rc, out, err = run_cli(["run", plan_path, "--rig", "emulator", "--home", "--confirm", "--log", log], capsys)
     finally:
         stop.set()
     assert rc == 143 and "SIGTERM" in err and len(err.strip().splitlines()) == 1, err

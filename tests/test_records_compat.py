@@ -106,7 +106,7 @@ def test_run_warns_for_the_other_foot(tmp_path, capsys):
                      '[[exercise]]\nkind = "dfpf"\ndf_deg = 3\npf_deg = 3\nreps = 1\nmax_speed_dps = 20\n')
     plan = tmp_path / "plan.csv"
     assert main(["plan", str(model), "--protocol", str(proto), "--out", str(plan), "--quiet"]) == 0
-    rc = main(["run", str(plan), "--rig", "sim", "--sim-fast", "--model", str(model), "--side", "right",
+    rc = main(["run", str(plan), "--rig", "sim", "--home", "--confirm", "--sim-fast", "--model", str(model), "--side", "right",
                "--log", str(tmp_path / "log.csv")])
     err = capsys.readouterr().err
     assert rc == 0 and "identified for the left foot" in err

@@ -40,7 +40,7 @@ def dfpf_plan(tmp_path_factory):
 
 def test_b_plan_runs_on_the_emulator_within_tracking_bounds(emulator_built, dfpf_plan, tmp_path, capsys):
     log = tmp_path / "log.csv"
-    rc, out, err = run_cli(["run", dfpf_plan, "--rig", "emulator", "--sim-axes", ",".join(map(str, HIDDEN)),
+    rc, out, err = run_cli(["run", dfpf_plan, "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
                             "--log", log], capsys)
     assert rc == 0, err
     print(out)

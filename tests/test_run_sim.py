@@ -341,7 +341,8 @@ def test_real_sigint_on_the_realtime_twin_exit_130(plan_files, tmp_path):
 
     plan_path, _ = plan_files
     log = tmp_path / "log.csv"
-    p = subprocess.Popen([sys.executable, "-m", "ankle_ocp", "run", str(plan_path), "--rig", "sim", "--log", str(log)],
+    p = subprocess.Popen([sys.executable, "-m", "ankle_ocp", "run", str(plan_path), "--rig", "sim", "--home", "--confirm",
+                          "--log", str(log)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 30

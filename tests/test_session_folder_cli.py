@@ -5,7 +5,7 @@ from tests.conftest import run_cli
 
 def test_stages_write_standard_names_into_a_folder(tmp_path, capsys):
     d = tmp_path / "patient-007"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--sim-fast", "--sim-axes", "12,75,38,26", "--out", f"{d}/"], capsys)
+    rc, _, err = run_cli(["acquire", "--rig", "sim", "--home", "--confirm", "--sim-fast", "--sim-axes", "12,75,38,26", "--out", f"{d}/"], capsys)
     assert rc == 0, err
     rc, _, err = run_cli(["identify", d / "session.csv", "--out", d], capsys)
     assert rc == 0, err
@@ -14,7 +14,7 @@ def test_stages_write_standard_names_into_a_folder(tmp_path, capsys):
                      '[[exercise]]\nkind = "dfpf"\ndf_deg = 3\npf_deg = 3\nreps = 1\nmax_speed_dps = 20\n')
     rc, _, err = run_cli(["plan", d / "model.json", "--protocol", proto, "--out", d, "--quiet"], capsys)
     assert rc == 0, err
-    rc, _, err = run_cli(["run", d / "plan.csv", "--rig", "sim", "--sim-fast", "--sim-axes", "12,75,38,26", "--log", d], capsys)
+    rc, _, err = run_cli(["run", d / "plan.csv", "--rig", "sim", "--home", "--confirm", "--sim-fast", "--sim-axes", "12,75,38,26", "--log", d], capsys)
     assert rc == 0, err
     for name in ("session.csv", "model.json", "protocol.toml", "plan.csv", "plan.summary.json", "run_log.csv"):
         assert (d / name).exists(), name

@@ -1,12 +1,14 @@
-"""``ankle-ocp run`` (execute a plan on the rig) and ``ankle-ocp acquire`` (identification session).
+"""``ankle-ocp run`` (execute a plan on the rig), ``ankle-ocp acquire`` (identification session) and
+``ankle-ocp home`` (confirm neutral and zero the encoders: the only command that zeros).
 
     ankle-ocp run PLAN.csv --rig sim|emulator|SERIAL_PORT [--sim-axes TZ,TY,PZ,PY] --log LOG.csv
-                  [--model MODEL.json] [--rig-config RIG.toml] [--force]
+                  [--model MODEL.json] [--rig-config RIG.toml] [--home [--confirm]] [--force]
     ankle-ocp acquire --rig sim|emulator|SERIAL_PORT [--sim-axes ...] [--pattern paper|grid:AMP:N|PATTERN.csv]
-                      [--continuous [--duration-s T]] --out SESSION.csv [--rig-config RIG.toml] [--force]
+                      [--continuous [--duration-s T]] --out SESSION.csv [--rig-config RIG.toml] [--home] [--force]
+    ankle-ocp home --rig sim|emulator|SERIAL_PORT [--rig-id ID] [--jog DPSI,DTHETA] [--confirm] [--forget]
 
-Exit codes: 2 bad input (nothing is moved), 3 the rig failed or a watched condition stopped the
-run (after a soft stop), 130 Ctrl-C (after a soft stop, motors off).
+Exit codes: 2 bad input or a zero the host cannot vouch for (nothing is moved), 3 the rig failed or a
+watched condition stopped the run (after a soft stop), 130 Ctrl-C (after a soft stop, motors off).
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from hil import rig as rigs
 from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
 from hil.continuous import acquire_continuous, fill_sweep
 from hil.executor import run_plan
+from hil.homing import JOG_MAX_DEG, JOG_SPEED_DPS, STATE_DIR_ENV, ZeroStore, home, zero_checked
 from trajectories.paths import GimbalMap
 
 #: a larger tracking limit would switch the check off in effect (the servo is far off its command)
@@ -42,7 +45,7 @@ def tracking_limit(value: str) -> float:
     return v
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _rig_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", required=True, metavar="sim|emulator|SERIAL_PORT",
                    help="sim: in-process digital twin; emulator: the real firmware on an emulated "
                         "ATmega2560 with a simulated plant; otherwise a serial port (e.g. /dev/ttyACM0)")
@@ -56,15 +59,65 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-platform-lag-ms", type=non_negative, default=0.0, metavar="MS",
                    help="sim only: the platform yaw encoder reads the platform this late (foot/platform "
                         "compliance; default 0)")
+    p.add_argument("--state-dir", metavar="DIR", default=None,
+                   help=f"where the host keeps each rig's confirmed zero and last pose (default ${STATE_DIR_ENV}, "
+                        "else $XDG_STATE_HOME/ankle-ocp, else ~/.local/state/ankle-ocp)")
+    p.add_argument("--confirm", action="store_true",
+                   help="the operator confirms on the command line that the foot is strapped at neutral "
+                        "(default: asked at the terminal)")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    _rig_options(p)
     p.add_argument("--rig-config", metavar="RIG.toml", default=None,
                    help="gimbal limits (default: built-in limits, interfaces.md)")
-    p.add_argument("--no-zero", action="store_true",
-                   help="keep the firmware's encoder counts (default: zero them at the current pose, "
-                        "which must be the neutral pose)")
+    p.add_argument("--home", action="store_true",
+                   help="home first, in this connection (the procedure of 'ankle-ocp home', without --jog): "
+                        "needed where every connection is a fresh board (--rig sim or emulator, a Mega2560 "
+                        "that resets when the port opens)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
 
+HOME_HELP = """\
+Make the rig's encoder zero one the host can vouch for. The encoders count from wherever the rig stood
+at ZERO, and a reset of the board (port opened with DTR, brown-out, power return) restarts them there;
+the worm gears hold the pose meanwhile. 'run' and 'acquire' never zero: they refuse (exit 2) unless the
+host's record of this rig (--state-dir, one file per --rig-id) says the counts are still those of the
+last confirmed zero.
+
+Procedure, with the foot strapped:
+  1. 'ankle-ocp home --rig PORT' shows the reading and what the host knows: the pose it saw last, and
+     whether the board was reset or used by another program since.
+  2. If the host can tell where the rig stands (the frame of the last confirmed zero, or the last pose
+     it saw before a reset), that pose must be neutral: psi, theta within +-0.5 deg and the platform
+     phi within +-1 deg. Otherwise nothing is zeroed and the command says which --jog DPSI,DTHETA
+     brings it back (at most 15 deg per call, 5 deg/s, motors off afterwards); --forget drops the
+     host's last pose (the zero then rests on the operator alone).
+  3. The operator checks neutral by eye: sole flat on the platform, shank perpendicular to it, foot
+     pointing straight ahead; and types 'neutral' at the prompt (or gives --confirm).
+  4. ZERO is sent inside the firmware's homing state (HOME_BEGIN ... HOME_END, motors off, a latched
+     fault cleared there), the reading checked to be 0 with the firmware's "zeroed since reset" flag
+     set, and the confirmed zero recorded with the firmware's session number and uptime.
+Every later run/acquire checks at connect: no reset (session counter and uptime only go up, the
+zeroed flag still set), no session of another program in between, and the reading equal to the pose
+stored at the end of the previous run/acquire/home (psi, theta within 0.3 deg, phi 0.5 deg).
+"""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
+    h = sub.add_parser("home", help="confirm neutral with the foot strapped and zero the rig's encoders there",
+                       description=HOME_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    h.add_argument("--rig-id", default=None, help="id of this rig (default: sim, emulator or serial:PORT); "
+                                                  "the host keeps one record per id")
+    h.add_argument("--jog", default=None, metavar="DPSI,DTHETA",
+                   help=f"first move the gimbals by this much (deg, each at most {JOG_MAX_DEG:g}) at "
+                        f"{JOG_SPEED_DPS:g} deg/s, e.g. back to neutral as the last refusal said")
+    h.add_argument("--forget", action="store_true",
+                   help="drop the host's last pose of this rig (e.g. it was moved with the power off): only the "
+                        "operator's confirmation then vouches for neutral")
+    _rig_options(h)
+    h.set_defaults(func=home_cmd)
+
     p = sub.add_parser("run", help="execute a plan on the rig (sim, emulator or serial port) and log it",
                        description="Move jerk-limited to the plan's start, stream the plan at the control rate "
                                    "and log every period; soft stop on faults, tracking error, lost link or "
@@ -248,10 +301,12 @@ def run_cmd(args: argparse.Namespace) -> int:
     comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
     if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
+    confirm = _home_first(args)
     rig = rigs.open_rig(args.rig, axes, **kw)
-    with Progress("run", plan.duration, enabled=plan.duration > 1.0) as bar:
+    with zero_checked(rig, ZeroStore(args.state_dir), _rig_id(args), "run", **_homing(args, confirm)), \
+            Progress("run", plan.duration, enabled=plan.duration > 1.0) as bar:
         run_plan(rig, plan, limits, log_path, model=model, tracking_limit_deg=args.tracking_limit_deg,
-                 zero=not args.no_zero, comments=comments, progress=lambda d, t: bar.update(d),
+                 zero=False, comments=comments, progress=lambda d, t: bar.update(d),
                  echo=bar.echo, plan_source=str(plan_path))
     if model is None:
         print("no model given or recorded in the plan summary: off-axis report skipped (use --model)")
@@ -277,15 +332,76 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
                         + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else ""))
+    confirm = _home_first(args)
     rig = rigs.open_rig(args.rig, axes, **kw)
-    if args.continuous:
-        with Progress("acquire", 1.0) as bar:
-            acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=not args.no_zero,
-                               rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
-                               progress=lambda d, t: bar.update(d / t if t > 0 else 1.0), echo=bar.echo)
-        return 0
-    with Progress("acquire", len(pattern)) as bar:
-        acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms or DEFAULT_SETTLE_MS,
-                zero=not args.no_zero, rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
-                approach=args.approach or DEFAULT_APPROACH, progress=lambda i, n: bar.update(i), echo=bar.echo)
+    with zero_checked(rig, ZeroStore(args.state_dir), _rig_id(args), "acquire", **_homing(args, confirm)):
+        if args.continuous:
+            with Progress("acquire", 1.0) as bar:
+                acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=False,
+                                   rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
+                                   progress=lambda d, t: bar.update(d / t if t > 0 else 1.0), echo=bar.echo)
+            return 0
+        with Progress("acquire", len(pattern)) as bar:
+            acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms or DEFAULT_SETTLE_MS,
+                    zero=False, rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
+                    approach=args.approach or DEFAULT_APPROACH, progress=lambda i, n: bar.update(i), echo=bar.echo)
+    return 0
+
+
+def _rig_id(args: argparse.Namespace) -> str:
+    """--rig-id, else what hil.acquire.default_rig_id gives once connected: sim, emulator or serial:PORT."""
+    if args.rig_id:
+        return args.rig_id
+    return args.rig if args.rig in rigs.SIM_SPECS else f"serial:{args.rig}"
+
+
+def _homing(args: argparse.Namespace, confirm) -> dict:
+    """zero_checked's homing options. Every --rig sim|emulator is a new simulated board made at its
+    true neutral: it has no past pose (forget) and is homed in the same connection (--home)."""
+    if args.rig in rigs.SIM_SPECS:
+        return {"home_first": confirm, "forget": True,
+                "hint": f"add --home (each --rig {args.rig} is a new simulated board, homed in its own connection)"}
+    return {"home_first": confirm, "hint": f"run `ankle-ocp home --rig {args.rig}` first"}
+
+
+def _home_first(args: argparse.Namespace):
+    """run/acquire --home: the operator's confirmation for homing first; None without --home."""
+    if args.home:
+        return _confirmer(args)
+    if args.confirm:
+        raise BadInput("confirms neutral for homing: give it with --home (or to 'ankle-ocp home')", where="--confirm")
+    return None
+
+
+def _confirmer(args: argparse.Namespace):
+    """The operator's confirmation of neutral: --confirm, else a typed answer at the terminal."""
+    if args.confirm:
+        def given(text: str) -> bool:
+            print(f"{text} -- confirmed by --confirm")
+            return True
+        return given
+    if not sys.stdin.isatty():
+        raise BadInput("no terminal to confirm neutral at: check the foot, then give --confirm", where="--confirm")
+
+    def ask(text: str) -> bool:
+        print(text)
+        return input("Type 'neutral' to zero here (anything else stops): ").strip().lower() == "neutral"
+    return ask
+
+
+def home_cmd(args: argparse.Namespace) -> int:
+    axes, kw = _rig_kwargs(args)
+    jog = None
+    if args.jog is not None:
+        try:
+            jog = tuple(float(x) for x in args.jog.split(","))
+        except ValueError:
+            raise BadInput(f"expected DPSI,DTHETA in degrees, got {args.jog!r}", where="--jog") from None
+    confirm = _confirmer(args)
+    rig = rigs.open_rig(args.rig, axes, **kw)
+    try:
+        home(rig, ZeroStore(args.state_dir), _rig_id(args), confirm, jog=jog, forget=args.forget,
+             hint=f"ankle-ocp home --rig {args.rig}")
+    finally:
+        rig.close()
     return 0

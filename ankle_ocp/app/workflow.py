@@ -34,6 +34,7 @@ from hil.acquire import acquire
 from hil.continuous import acquire_continuous
 from hil.emulator_rig import build_emulator
 from hil.executor import run_plan
+from hil.homing import ZeroStore, zero_checked
 from identification.continuous import identify_session
 from identification.fit import identify
 from identification.report_text import summary
@@ -117,21 +118,30 @@ def prepare_folder(out: str | Path, force: bool) -> SessionFolder:
 # --------------------------------------------------------------------------------------------
 # Stages
 # --------------------------------------------------------------------------------------------
+def homed(rig, rig_id: str | None, by: str):
+    """The demo's rigs are newly made simulated boards whose foot is strapped at its true neutral:
+    each is homed as ``run/acquire --home --confirm`` would (no past pose), then its zero checked
+    and, after the motion, its last pose stored (:func:`hil.homing.zero_checked`)."""
+    return zero_checked(rig, ZeroStore(), rig_id or "sim", by, home_first=lambda text: True, forget=True,
+                        hint="home the simulated rig first", echo=None)
+
+
 def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, comments: list[str] | None = None,
                   rig_id: str | None = None, continuous_s: float | None = None):
     """Stop-and-go acquisition of ``pattern``, or with ``continuous_s`` the pattern swept for that
-    long with every telemetry row recorded (``acquire --continuous --duration-s``)."""
+    long with every telemetry row recorded (``acquire --continuous --duration-s``), on a new
+    simulated board homed first (:func:`homed`)."""
     poses = parse_pattern(pattern)
     if continuous_s is not None:
-        with rep.step("Acquisition (continuous)", total=continuous_s, unit="s") as update:
-            session = acquire_continuous(rig, poses, folder.path("session"), duration_s=continuous_s, rig_id=rig_id,
+        with homed(rig, rig_id, "acquire"), rep.step("Acquisition (continuous)", total=continuous_s, unit="s") as update:
+            session = acquire_continuous(rig, poses, folder.path("session"), duration_s=continuous_s, rig_id=rig_id, zero=False,
                                          comments=comments or [], pattern_name=pattern,
                                          progress=lambda t, tot: update(t, tot), echo=None)
         rep.print(f"  recorded {session.n} telemetry rows over {session.t_s[-1]:.1f} s sweeping pattern {pattern} "
                   f"-> {folder.path('session')}")
         return session
-    with rep.step("Acquisition", total=len(poses), unit="samples") as update:
-        session = acquire(rig, poses, folder.path("session"), rig_id=rig_id, comments=comments or [],
+    with homed(rig, rig_id, "acquire"), rep.step("Acquisition", total=len(poses), unit="samples") as update:
+        session = acquire(rig, poses, folder.path("session"), rig_id=rig_id, zero=False, comments=comments or [],
                           pattern_name=pattern, progress=lambda i, n: update(i, n), echo=None)
     rep.print(f"  recorded {session.n} samples (pattern {pattern}) -> {folder.path('session')}")
     return session
@@ -231,8 +241,8 @@ def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = N
     head += list(comments or [])
     report = None
     try:
-        with rep.step("Execution", total=plan.duration, unit="s") as update:
-            report = run_plan(rig, plan, limits, folder.path("run_log"), model=model, comments=head,
+        with homed(rig, rig_id, "run"), rep.step("Execution", total=plan.duration, unit="s") as update:
+            report = run_plan(rig, plan, limits, folder.path("run_log"), model=model, comments=head, zero=False,
                               progress=lambda done, tot: update(done, tot), echo=None, plan_source=FILES["plan"])
     finally:
         if report is not None:

@@ -451,7 +451,7 @@ static void parse_axes(const char *s, double ax[4])
 static void usage(void)
 {
     fprintf(stderr, "usage: ankle_emu FIRMWARE.elf [--sim-axes TZ,TY,PZ,PY] [--backlash-deg B] "
-                    "[--speed X (0 = free run)]\n       ankle_emu --selftest-kinematics [--sim-axes ...]\n");
+                    "[--speed X (0 = free run)] [--start-deg PSI,THETA]\n       ankle_emu --selftest-kinematics [--sim-axes ...]\n");
     exit(2);
 }
 
@@ -459,6 +459,7 @@ int main(int argc, char **argv)
 {
     const char *elf = NULL;
     double axes[4] = {10, 79, 42, 22};
+    double start_deg[2] = {0, 0};     /* where the plant stands at power-up (the firmware counts from 0 there) */
     int selftest = 0, i;
     elf_firmware_t fw;
     struct termios tio;
@@ -467,11 +468,19 @@ int main(int argc, char **argv)
         if (!strcmp(argv[i], "--sim-axes") && i + 1 < argc) parse_axes(argv[++i], axes);
         else if (!strcmp(argv[i], "--backlash-deg") && i + 1 < argc) backlash_rad = atof(argv[++i]) * M_PI / 180;
         else if (!strcmp(argv[i], "--speed") && i + 1 < argc) speed_target = atof(argv[++i]);
+        else if (!strcmp(argv[i], "--start-deg") && i + 1 < argc) {
+            if (sscanf(argv[++i], "%lf,%lf", &start_deg[0], &start_deg[1]) != 2) usage();
+        }
         else if (!strcmp(argv[i], "--selftest-kinematics")) selftest = 1;
         else if (argv[i][0] == '-') usage();
         else elf = argv[i];
     }
     ankle_init(&ankle, axes[0], axes[1], axes[2], axes[3]);
+    for (i = 0; i < 2; i++) {
+        mot[i].q = start_deg[i] * M_PI / 180;
+        mot[i].th = mot[i].q * MOTOR.N;
+    }
+    phi_true = ankle_phi(&ankle, mot[0].q, mot[1].q);
     if (selftest) {
         /* one line per pose, each solved from the neutral pose: psi theta phi alpha beta (deg) */
         const double poses[][2] = {{-10, -10}, {-10, 10}, {10, -10}, {10, 10}, {5, 0}, {0, -5}};
@@ -529,8 +538,8 @@ int main(int argc, char **argv)
             enc[i].port = E[i].port; enc[i].bit_a = E[i].a; enc[i].bit_b = E[i].b; enc[i].cpr = E[i].cpr;
             enc[i].a = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(E[i].port), E[i].a);
             enc[i].b = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(E[i].port), E[i].b);
-            enc[i].emitted = 0;
-            enc_put(&enc[i]);
+            enc[i].emitted = (long)floor((i < 2 ? mot[i].q : phi_true) / (2 * M_PI) * enc[i].cpr + 0.5);
+            enc_put(&enc[i]);                        /* the pins' state at power-up: no edges to count */
         }
         for (i = 0; i < 6; i++) avr_extint_set_strict_lvl_trig(avr, i, 0);   /* trap 1 */
     }

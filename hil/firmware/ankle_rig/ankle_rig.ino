@@ -160,6 +160,7 @@ static uint32_t session_no;       /* number of sessions since reset: the tag of 
 static uint32_t entropy;          /* timer / ADC noise, mixed at every received byte */
 static uint8_t homing;
 static uint8_t bounds_set;
+static uint8_t zeroed;            /* a ZERO was accepted since reset: the counts are not the power-up ones */
 static int32_t bnd_q8[2][2];      /* [axis][0 = min, 1 = max], counts x 256 */
 static uint16_t bad_token_count, stale_seq_count, hello_busy_count;
 static uint16_t max_tick_us;      /* longest control tick since reset (STATUS) */
@@ -419,7 +420,7 @@ static void sendTelemetry(void)
     hp_put_u16(b + 30, (uint16_t)duty_out[1]);
     hp_put_u16(b + 32, fault);
     b[34] = (enabled ? 1 : 0) | (stopButtonOpen() ? 2 : 0) | (hello_ok ? 4 : 0) |
-            (bounds_set ? 8 : 0) | (homing ? 16 : 0);
+            (bounds_set ? 8 : 0) | (homing ? 16 : 0) | (zeroed ? 32 : 0);
     hp_put_u16(b + 35, rejectedTotal());
     hp_put_u16(b + 37, (uint16_t)(bad_token_count + stale_seq_count + hello_busy_count));
     if (queueFrame(HP_TELEMETRY, tele_seq, b, sizeof(b)))
@@ -586,6 +587,7 @@ static void handleFrame(const hp_msg_t *m)
             enc_count[0] = enc_count[1] = enc_count[2] = 0;
             for (i = 0; i < 2; i++) ax[i].last_count = ax[i].stall_ref = 0;
         }
+        zeroed = 1;                    /* cleared only by a reset (the host detects a reset by it) */
         sendAck(m->type, m->seq);
         break;
     case HP_SETPOINT:
