@@ -201,8 +201,9 @@ class ZeroGuard:
                 self.store.save(self.rig_id, prev)
             return
         fresh = rig_clock(rig).now() - tm.host_time_s <= FRESH_S
-        _record(self.store, self.rig_id, rig, self.session, tm, _reading(tm), fresh and tm.zeroed, self.by,
-                note=None if fresh else f"the host lost sight of the rig at the end of {self.by}", prev=prev)
+        note = (None if fresh and tm.zeroed else f"the host lost sight of the rig at the end of {self.by}" if not fresh
+                else f"the board was reset during {self.by} (its zeroed flag cleared)")
+        _record(self.store, self.rig_id, rig, self.session, tm, _reading(tm), note is None, self.by, note=note, prev=prev)
 
 
 def check_zero(rig: Rig, store: ZeroStore, rig_id: str, by: str, hint: str = "run `ankle-ocp home` first") -> ZeroGuard:

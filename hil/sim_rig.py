@@ -195,7 +195,8 @@ class SimRig(Rig):
     Deliberately *not* drawn: a sub-count start pose. ZERO takes the pose the rig is in as the
     reference of all three encoders, so a start off neutral is a calibration error of the set-up
     (the platform yaw, zeroed where the foot then rests, would be off by whole counts), not an
-    acquisition error; ``start_deg`` sets one on purpose.
+    acquisition error; ``start_deg`` sets one on purpose (the counts start at 0 wherever the twin
+    is made, as the firmware's do at power-up: a twin made where another stood is that rig reset).
 
     Quantisation, backlash and the servo's dead band remain its only measurement errors."""
 

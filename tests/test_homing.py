@@ -8,6 +8,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import run_cli
+from tests.test_run_sim import plan_files  # noqa: F401  (fixture)
+from ankle_ocp.formats.plan import read_plan
+from ankle_ocp.formats.runlog import read_run_log
 from ankle_ocp.limits import RigLimits
 from hil import rig as rigs
 from hil.continuous import sweep_plan
@@ -73,32 +76,38 @@ def test_home_zeros_a_twin_at_neutral_and_run_then_passes(store):
     rig.close()
 
 
-def test_off_neutral_start_is_refused_before_any_motion_then_runs_after_home_at_true_neutral(store):
-    """The issue's case: the rig stands 12 deg off neutral and the board restarts there (DTR, power)."""
+def test_off_neutral_start_is_refused_before_any_motion_then_runs_after_home_at_true_neutral(
+        store, plan_files, tmp_path, capsys, monkeypatch):  # noqa: F811
+    """The issue's case: the rig stands 12 deg off neutral and the board restarts there (DTR, power):
+    `run` is refused before anything moves; `home` refuses to zero there, jogs back, and the plan runs."""
     a = homed_twin(store)
     leave_at(a, 12.0, 0.0, store)                      # a stop left it 12 deg off neutral
     b = power_cycle(a)
     assert abs(b.truth()["psi"] - 12.0) < 0.3
-    with pytest.raises(NotHomed) as ei:
-        with zero_checked(b, store, "rig-1", "run", hint="run `ankle-ocp home` first", echo=None):
-            run_plan(b, PLAN, LIMITS, None, zero=False, echo=None)
-    msg = str(ei.value)
-    assert "reset" in msg and "run `ankle-ocp home` first" in msg and "nothing was moved" in msg
+    monkeypatch.setattr(rigs, "open_rig", lambda spec, sim_axes, **kw: b)    # this very board, not a new twin
+    run = ["run", plan_files[0], "--rig", "sim", "--rig-id", "rig-1", "--state-dir", store.root]
+    rc, _, err = run_cli(run + ["--log", tmp_path / "l1.csv"], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "reset" in err and "home" in err and "nothing was moved" in err
     assert b.truth()["t"] < 0.1 and abs(b.truth()["psi"] - 12.0) < 0.3 and not b.enabled   # not moved
+    assert not (tmp_path / "l1.csv").exists()
     # home refuses to zero here: from the pose the host saw last, it stands 12 deg off neutral
-    with pytest.raises(NotHomed, match=r"psi 12\.\d\d.*--jog -12\.\d\d,") as ei:
+    with pytest.raises(NotHomed, match=r"psi 12\.\d\d.*--jog -12\.\d\d,"):
         home(b, store, "rig-1", YES, echo=None)
     assert not b.telemetry().zeroed
     home(b, store, "rig-1", YES, jog=(-12.0, 0.0), echo=None)
     b.close()
+    err_psi = b.truth()["psi"] - b.telemetry().psi_deg
     print(f"sim: zeroed at true psi {b.truth()['psi']:.3f}, theta {b.truth()['theta']:.3f} deg")
     assert abs(b.truth()["psi"]) < NEUTRAL_TOL_DEG[0] and abs(b.truth()["theta"]) < NEUTRAL_TOL_DEG[1]   # true neutral
-    seen = []
-    with zero_checked(b, store, "rig-1", "run", echo=None):
-        rep = run_plan(b, PLAN, LIMITS, None, zero=False, echo=None, on_sample=lambda k, tm: seen.append(b.truth()["psi"]))
-    assert rep.completed
-    print(f"true psi during the run after homing: {min(seen):.2f} .. {max(seen):.2f} deg (plan -5 .. 6 deg)")
-    assert -5.6 < min(seen) and max(seen) < 6.6
+    rc, out, err = run_cli(run + ["--log", tmp_path / "l2.csv"], capsys)
+    assert rc == 0, err
+    plan_psi = read_plan(plan_files[0], LIMITS).psi_deg
+    true_psi = np.asarray(read_run_log(tmp_path / "l2.csv")["psi_deg"], float) + err_psi   # counts off by the homing error
+    print(f"after homing: true psi {true_psi.min():.2f} .. {true_psi.max():.2f} deg, "
+          f"plan {plan_psi.min():.2f} .. {plan_psi.max():.2f} deg")
+    assert plan_psi.min() - 1.0 < true_psi.min() and true_psi.max() < plan_psi.max() + 1.0
+    assert abs(b.truth()["psi"] - err_psi - b.telemetry().psi_deg) < 0.3
 
 
 def test_a_reset_between_home_and_run_is_refused(store):

@@ -29,7 +29,8 @@ from hil import rig as rigs
 from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
 from hil.continuous import acquire_continuous, fill_sweep
 from hil.executor import run_plan
-from hil.homing import JOG_MAX_DEG, JOG_SPEED_DPS, STATE_DIR_ENV, ZeroStore, home, zero_checked
+from hil.homing import (JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV, ZeroStore, home,
+                        zero_checked)
 from trajectories.paths import GimbalMap
 
 #: a larger tracking limit would switch the check off in effect (the servo is far off its command)
@@ -78,7 +79,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
 
-HOME_HELP = """\
+HOME_HELP = f"""\
 Make the rig's encoder zero one the host can vouch for. The encoders count from wherever the rig stood
 at ZERO, and a reset of the board (port opened with DTR, brown-out, power return) restarts them there;
 the worm gears hold the pose meanwhile. 'run' and 'acquire' never zero: they refuse (exit 2) unless the
@@ -89,9 +90,9 @@ Procedure, with the foot strapped:
   1. 'ankle-ocp home --rig PORT' shows the reading and what the host knows: the pose it saw last, and
      whether the board was reset or used by another program since.
   2. If the host can tell where the rig stands (the frame of the last confirmed zero, or the last pose
-     it saw before a reset), that pose must be neutral: psi, theta within +-0.5 deg and the platform
-     phi within +-1 deg. Otherwise nothing is zeroed and the command says which --jog DPSI,DTHETA
-     brings it back (at most 15 deg per call, 5 deg/s, motors off afterwards); --forget drops the
+     it saw before a reset), that pose must be neutral: psi, theta within +-{NEUTRAL_TOL_DEG[0]:g} deg and the platform
+     phi within +-{NEUTRAL_TOL_DEG[2]:g} deg. Otherwise nothing is zeroed and the command says which --jog DPSI,DTHETA
+     brings it back (at most {JOG_MAX_DEG:g} deg per call, {JOG_SPEED_DPS:g} deg/s, motors off afterwards); --forget drops the
      host's last pose (the zero then rests on the operator alone).
   3. The operator checks neutral by eye: sole flat on the platform, shank perpendicular to it, foot
      pointing straight ahead; and types 'neutral' at the prompt (or gives --confirm).
@@ -100,7 +101,7 @@ Procedure, with the foot strapped:
      set, and the confirmed zero recorded with the firmware's session number and uptime.
 Every later run/acquire checks at connect: no reset (session counter and uptime only go up, the
 zeroed flag still set), no session of another program in between, and the reading equal to the pose
-stored at the end of the previous run/acquire/home (psi, theta within 0.3 deg, phi 0.5 deg).
+stored at the end of the previous run/acquire/home (psi, theta within {POSE_TOL_DEG[0]:g} deg, phi {POSE_TOL_DEG[2]:g} deg).
 """
 
 
