@@ -386,7 +386,10 @@ def _confirmer(args: argparse.Namespace):
 
     def ask(text: str) -> bool:
         print(text)
-        return input("Type 'neutral' to zero here (anything else stops): ").strip().lower() == "neutral"
+        try:
+            return input("Type 'neutral' to zero here (anything else stops): ").strip().lower() == "neutral"
+        except EOFError:
+            return False
     return ask
 
 
@@ -405,4 +408,6 @@ def home_cmd(args: argparse.Namespace) -> int:
              hint=f"ankle-ocp home --rig {args.rig}")
     finally:
         rig.close()
+    if args.rig in rigs.SIM_SPECS:
+        print(f"note: each --rig {args.rig} is a new simulated board; to run on a homed one use run/acquire --home")
     return 0
