@@ -342,15 +342,16 @@ def home(rig: Rig, store: ZeroStore, rig_id: str, confirm: Callable[[str], bool]
 @contextlib.contextmanager
 def zero_checked(rig: Rig, store: ZeroStore, rig_id: str, by: str, *,
                  home_first: Callable[[str], bool] | None = None, forget: bool = False,
-                 hint: str = "run `ankle-ocp home` first", echo: Callable[[str], None] | None = print):
+                 hint: str = "run `ankle-ocp home` first", home_hint: str = "ankle-ocp home",
+                 echo: Callable[[str], None] | None = print):
     """``with zero_checked(rig, store, rig_id, "run"): run_plan(rig, ..., zero=False)``: the one
     check before the motion (:func:`check_zero`; after :func:`home` in the same connection when
-    ``home_first`` is the operator's confirmation, ``forget`` as there) and the one record after it,
+    ``home_first`` is the operator's confirmation, ``forget`` and ``home_hint`` as there) and the one record after it,
     however it ends.
     The rig is closed on the way out (and on a refusal, before anything moved)."""
     try:
         if home_first is not None:
-            home(rig, store, rig_id, home_first, forget=forget, echo=echo)
+            home(rig, store, rig_id, home_first, forget=forget, hint=home_hint, echo=echo)
         guard = check_zero(rig, store, rig_id, by, hint)
     except BaseException:
         rig.close()

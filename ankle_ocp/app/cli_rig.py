@@ -362,7 +362,8 @@ def _homing(args: argparse.Namespace, confirm) -> dict:
     if args.rig in rigs.SIM_SPECS:
         return {"home_first": confirm, "forget": True,
                 "hint": f"add --home (each --rig {args.rig} is a new simulated board, homed in its own connection)"}
-    return {"home_first": confirm, "hint": f"run `ankle-ocp home --rig {args.rig}` first"}
+    return {"home_first": confirm, "hint": f"run `ankle-ocp home --rig {args.rig}` first",
+            "home_hint": f"ankle-ocp home --rig {args.rig}"}
 
 
 def _home_first(args: argparse.Namespace):
