@@ -136,7 +136,8 @@ class Firmware:
     def __init__(self, read_counts: Callable[[int], int]):
         self._read = read_counts
         self.axes = (AxisState(), AxisState())
-        self.offset = [0, 0, 0]               # encoder zero offsets (counts)
+        self.offset = [read_counts(i) for i in range(3)]   # counts start at 0 at power-up, as the firmware's
+        self.zeroed = False                   # a ZERO since power-up (TELEMETRY flag)
         self.millis = 0
         self.loop_count = 0
         self.fault = 0
@@ -254,6 +255,7 @@ class Firmware:
                 self.offset[i] += self.count(i)
             for a in self.axes:
                 a.last_count = a.stall_ref = 0
+            self.zeroed = True
             return None
         if type_ == P.SETPOINT:
             cd0, cd1, dur = P.struct.unpack("<iiH", body)
@@ -445,6 +447,6 @@ class Firmware:
             theta_cmd_deg=(a1.cmd_q16 if self.enabled else c[1] * 65536) / 65536.0 * 360.0 / CPR[1],
             duty=(a0.duty / 255.0, a1.duty / 255.0), fault=self.fault, enabled=self.enabled,
             loop_count=self.loop_count, counts=c, host_time_s=host_time_s,
-            fault_names=fault_names(self.fault))
+            fault_names=fault_names(self.fault), zeroed=self.zeroed)
         self.tele_seq = (self.tele_seq + 1) & 0xFF
         return tm
