@@ -217,3 +217,38 @@ def test_reader_loads_or_says_bad_input(seeds, tmp_path, kind):
     if where != tmp_path:
         shutil.rmtree(where, ignore_errors=True)
     assert loaded > 0 and bad > 0, (loaded, bad)
+
+
+def _outcome(path: Path):
+    try:
+        s = read_session(path)
+    except BadInput as exc:
+        return ("bad", str(exc).replace(str(path.parent), "")), []
+    return ("ok", s.psi_deg.tolist(), s.theta_deg.tolist(), s.phi_deg.tolist(),
+            None if s.heel_mm is None else s.heel_mm.tolist(), None if s.t_s is None else s.t_s.tolist(),
+            s.comments, list(s.line_numbers)), s.warnings
+
+
+def test_session_array_path_reads_as_the_row_path(seeds, tmp_path):
+    """A plain session is parsed as one array; with a form feed after its last line (a line break
+    for Python, a blank line here) it is read row by row. On mutated sessions both give the same
+    samples, comments and line numbers, or the same one-line message (the row path names the row
+    and field)."""
+    rng = random.Random("session-array-path")
+    seed = seeds["session"].read_bytes()
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    fast, slow = tmp_path / "a" / "s.csv", tmp_path / "b" / "s.csv"
+    compared = loaded = 0
+    for case in range(400):
+        data = _mutate_bytes(rng, seed) if case % 2 else seed.replace(b"\n", b"\n# a comment\n", rng.randrange(3))
+        if not data.endswith(b"\n"):
+            data += b"\n"
+        fast.write_bytes(data)
+        slow.write_bytes(data + b"\x0c\n")
+        a, _ = _outcome(fast)
+        b, _ = _outcome(slow)
+        compared += 1
+        loaded += a[0] == "ok"
+        assert a == b, (case, data[:300])
+    assert compared > 300 and loaded > 20, (compared, loaded)

@@ -10,7 +10,10 @@ import csv
 import errno
 import math
 import os
+import re
 from pathlib import Path
+
+import numpy as np
 
 from ankle_ocp.errors import BadInput, RecordingFailed
 
@@ -91,6 +94,55 @@ def split_rows(text: str) -> tuple[list[str], list[tuple[int, list[str]]]]:
             continue
         rows.append((lineno, next(csv.reader([line]))))
     return comments, rows
+
+
+#: line breaks of ``str.splitlines`` other than ``\n``: a text with any of them is read row by row
+_OTHER_LINE_BREAKS = "\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"
+#: the start of a line that may be blank or a comment (whitespace or ``#`` first)
+_ODD_LINE = re.compile(r"\n(?=[#\s])")
+
+
+def numeric_table(text: str) -> tuple[list[str], tuple[int, list[str]], list[int], np.ndarray] | None:
+    """The common case of :func:`split_rows` parsed as one array: ``#`` comments, the header (line
+    number, cells), the line number of each data row, and the rows as an (n, columns) float array,
+    parsed by numpy's C reader. ``None`` when anything is unusual (a cell that is not a finite
+    number, a row of another length, quotes, no final newline, no data row): the caller then
+    reads row by row, which names the row and field at fault."""
+    if "\r\n" in text:
+        text = text.replace("\r\n", "\n")
+    if not text.endswith("\n") or any(c in text for c in _OTHER_LINE_BREAKS):
+        return None
+    lines = text.split("\n")
+    lines.pop()                                   # the empty piece after the final newline
+    # lines that may be blank or comments (few): their indices, by counting newlines up to each
+    odd = [0] if not lines[0] or lines[0][0] == "#" or lines[0][0].isspace() else []
+    pos, line = 0, 0
+    for m in _ODD_LINE.finditer(text):
+        line += text.count("\n", pos, m.start() + 1)
+        pos = m.start() + 1
+        odd.append(line)
+    comments: list[str] = []
+    skip: list[int] = []
+    for i in odd:
+        s = lines[i].strip()
+        if not s or s.startswith("#"):
+            skip.append(i)
+            if s:
+                comments.append(s[1:].strip())
+    keep = np.delete(np.arange(len(lines)), skip)
+    if len(keep) < 2:
+        return None
+    head, body = int(keep[0]), keep[1:]
+    last = int(body[-1])
+    rows = lines[head + 1:last + 1] if last - head == len(body) else [lines[i] for i in body.tolist()]
+    try:
+        values = np.loadtxt(rows, delimiter=",", comments=None, dtype=float, ndmin=2)
+    except ValueError:
+        return None
+    header = next(csv.reader([lines[head]]))
+    if values.shape != (len(rows), len(header)) or not np.all(np.isfinite(values)):
+        return None
+    return comments, (head + 1, header), (body + 1).tolist(), values
 
 
 def parse_comments(comments: list[str]) -> dict[str, str]:

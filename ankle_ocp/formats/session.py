@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import COMPLETE_KEY, check_separator, number_cell, parse_comments, read_text, split_rows
+from ankle_ocp.formats.csvtext import (COMPLETE_KEY, check_separator, number_cell, numeric_table, parse_comments, read_text,
+                                       split_rows)
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
 POSITION = ("px_mm", "py_mm", "pz_mm")
@@ -245,16 +246,28 @@ def _suggest(name: str) -> str:
 
 
 def read_session(path: str | Path) -> Session:
-    """Read and validate a session CSV; raise :class:`BadInput` naming the row/column at fault."""
+    """Read and validate a session CSV; raise :class:`BadInput` naming the row/column at fault.
+
+    A well-formed file is parsed as one array (:func:`~ankle_ocp.formats.csvtext.numeric_table`);
+    anything else is read row by row, so the message names the first row and column at fault."""
     path = Path(path)
     src = str(path)
     text = read_text(path, "session CSV")
-    comments, rows = split_rows(text)
-    if not rows:
-        raise BadInput("empty file: expected a header row with psi_deg, theta_deg, phi_deg and one row per sample", file=src)
+    table = numeric_table(text)
+    if table is not None:
+        comments, (header_line, header), line_numbers, values = table
+        header = [h.strip() for h in header]
+        _check_header(header, header_line, src)
+        cols = {h: values[:, i] for i, h in enumerate(header)}
+        if all(np.all(np.abs(cols[h]) <= lim) for h, lim in MECHANICAL_RANGE_DEG.items()):
+            heel = np.column_stack([cols[p] for p in POSITION]) if POSITION[0] in cols else None
+            return Session(cols["psi_deg"].copy(), cols["theta_deg"].copy(), cols["phi_deg"].copy(), heel,
+                           cols["t_s"].copy() if "t_s" in cols else None, source=src, comments=comments,
+                           line_numbers=line_numbers)
+    return _read_rows(text, src)
 
-    header_line, header = rows[0]
-    header = [h.strip() for h in header]
+
+def _check_header(header: list[str], header_line: int, src: str) -> None:
     check_separator(header, src, f"line {header_line}")
     seen: set[str] = set()
     for h in header:
@@ -271,6 +284,18 @@ def read_session(path: str | Path) -> Session:
     if pos_present and len(pos_present) != 3:
         missing = [p for p in POSITION if p not in header]
         raise BadInput(f"position columns need all of px_mm, py_mm, pz_mm; missing {', '.join(missing)}", file=src, where=f"line {header_line}")
+
+
+def _read_rows(text: str, src: str) -> Session:
+    """The row-by-row reader: every check, with the line and column of the first failure."""
+    comments, rows = split_rows(text)
+    if not rows:
+        raise BadInput("empty file: expected a header row with psi_deg, theta_deg, phi_deg and one row per sample", file=src)
+
+    header_line, header = rows[0]
+    header = [h.strip() for h in header]
+    _check_header(header, header_line, src)
+    pos_present = [p for p in POSITION if p in header]
 
     body = rows[1:]
     warnings = []
