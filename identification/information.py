@@ -24,7 +24,8 @@ import numpy as np
 
 from ankle_ocp import kinematics as kin
 from identification.nlp import NlpLayout, shared_indices
-from identification.residuals import data_size, rotation_residual, sample_residual_jacobians
+from identification.residuals import (data_matrices, data_size, orientation_blocks, rotation_residual,
+                                      sample_residual_jacobians)
 
 
 def residual_covariance_blocks(meas_rad: np.ndarray, sigma_rad: np.ndarray, estimator: str) -> list[np.ndarray]:
@@ -147,12 +148,15 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     Dfull = np.asarray(p[6 * n + 5:]).reshape(n, 21).T
     D = Dfull[: data_size(lay.positions)]
     Q = x[lay.joint()].reshape(n, 2).T
-    F = sample_residual_jacobians(estimator, lay.positions).map(n, "serial")
-    r_all, Js_all, Jq_all = F(x[s_idx], Q, D, float(p[6 * n + 3]))
     m = 6 if lay.positions else 3
-    r = np.asarray(r_all).T                                          # (n, m)
-    A = np.asarray(Js_all).reshape(m, n, k).transpose(1, 0, 2)       # (n, m, k)
-    B = np.asarray(Jq_all).reshape(m, n, 2).transpose(1, 0, 2)       # (n, m, 2)
+    if lay.positions:
+        F = sample_residual_jacobians(estimator, lay.positions).map(n, "serial")
+        r_all, Js_all, Jq_all = F(x[s_idx], Q, D, float(p[6 * n + 3]))
+        r = np.asarray(r_all).T                                          # (n, m)
+        A = np.asarray(Js_all).reshape(m, n, k).transpose(1, 0, 2)       # (n, m, k)
+        B = np.asarray(Jq_all).reshape(m, n, 2).transpose(1, 0, 2)       # (n, m, 2)
+    else:
+        r, A, B = orientation_blocks(x[:4], Q.T, *data_matrices(D), estimator)
     if extra_jac is not None:
         Ax = np.zeros((n, m, extra_jac.shape[2]))
         Ax[:, :3, :] = extra_jac

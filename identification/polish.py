@@ -2,7 +2,7 @@
 
 The global search runs on a spread subset; its optimum is then refined on every row. The
 objective is the same sum of squares Ipopt minimises (:func:`identification.residuals.
-sample_objective_jacobians`), and its Jacobian is block-arrow (each row depends on the shared
+orientation_blocks`, in closed form), and its Jacobian is block-arrow (each row depends on the shared
 axis angles and on its own α_i, β_i), so each step is a 4×4 Schur-complement solve plus n
 independent 2×2 solves, all as arrays: linear in n with a small constant, where a sparse
 interior-point solve of all 2n + 4 unknowns repeats the search's work. Orientation-only sessions.
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from identification.residuals import sample_objective_jacobians, sample_objective_residual
+from identification.residuals import data_matrices, orientation_blocks
 
 #: converged when no shared unknown moves by more than this many of its (Gauss-Newton) sd
 STEP_TOL_SD = 1e-4
@@ -32,18 +32,11 @@ def polish(axes_rad: np.ndarray, q0: np.ndarray, data: np.ndarray, estimator: st
     """Minimise Σ ½|r_i(s, q_i)|² from ``axes_rad`` (4,) and ``q0`` (n, 2); ``data`` the (18, n)
     per-sample data of :func:`identification.nlp.pack_parameters`. Joint angles stay within ±π/2
     (the NLP's bounds): a step that leaves them is rejected as one that does not descend."""
-    n = len(q0)
-    F = sample_objective_jacobians(estimator, False).map(n, "serial")
-    Fr = sample_objective_residual(estimator, False).map(n, "serial")
+    R_meas, W = data_matrices(np.asarray(data, float))
     s, q = np.asarray(axes_rad, float).copy(), np.asarray(q0, float).copy()
 
-    def evaluate(s, q, jac=True):
-        if not jac:
-            return np.asarray(Fr(s, q.T, data, 1.0)).T, None, None
-        r, Js, Jq = F(s, q.T, data, 1.0)
-        r = np.asarray(r)                                   # (m, n)
-        m = r.shape[0]
-        return r.T, np.asarray(Js).reshape(m, n, 4).transpose(1, 0, 2), np.asarray(Jq).reshape(m, n, 2).transpose(1, 0, 2)
+    def evaluate(s, q):
+        return orientation_blocks(s, q, R_meas, W, estimator, objective=True)
 
     r, A, B = evaluate(s, q)
     f = 0.5 * float(np.sum(r * r))
@@ -67,7 +60,7 @@ def polish(axes_rad: np.ndarray, q0: np.ndarray, data: np.ndarray, estimator: st
             q_new = q + dq
             ok = np.all(np.abs(q_new) < np.pi / 2)
             if ok:
-                r_new, _, _ = evaluate(s + ds, q_new, jac=False)
+                r_new, A_new, B_new = evaluate(s + ds, q_new)
                 f_new = 0.5 * float(np.sum(r_new * r_new))
             if ok and f_new <= f:
                 break
@@ -75,10 +68,9 @@ def polish(axes_rad: np.ndarray, q0: np.ndarray, data: np.ndarray, estimator: st
             if lam > 1e10:
                 return PolishResult(np.concatenate([s, q.ravel()]), f, it, False)
         sd = np.sqrt(np.clip(np.diag(np.linalg.pinv(S)), 1e-300, None))
-        s, q, f = s + ds, q_new, f_new
+        s, q, f, r, A, B = s + ds, q_new, f_new, r_new, A_new, B_new
         lam = max(lam / 10, 1e-12)
         if np.max(np.abs(ds) / sd) < STEP_TOL_SD:
             converged = True
             break
-        r, A, B = evaluate(s, q)
     return PolishResult(np.concatenate([s, q.ravel()]), f, it, converged)

@@ -68,6 +68,63 @@ def position_residual() -> ca.Function:
     return ca.Function("pos_res", [ax, q, L, P, sp], [(P - pred) / sp])
 
 
+def _axis_with_derivatives(z: float, y: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``axis_from_angles(z, y)`` and its derivatives by z and by y (each perpendicular to it)."""
+    cz, sz, cy, sy = np.cos(z), np.sin(z), np.cos(y), np.sin(y)
+    return (np.array([cz * cy, sz, -cz * sy]), np.array([-sz * cy, cz, sz * sy]), np.array([-cz * sy, 0.0, -cz * cy]))
+
+
+def _rotations(u: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    a = np.asarray(angle, float)[:, None, None]
+    return np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K)
+
+
+def data_matrices(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R_meas, W), each (n, 3, 3), from the per-sample data (≥ 18, n) of :func:`identification.nlp.pack_parameters`."""
+    n = D.shape[1]
+    return (D[0:9].T.reshape(n, 3, 3).transpose(0, 2, 1), D[9:18].T.reshape(n, 3, 3).transpose(0, 2, 1))
+
+
+def orientation_blocks(axes_rad: np.ndarray, q: np.ndarray, R_meas: np.ndarray, W: np.ndarray, estimator: str,
+                       objective: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals and Jacobian blocks of every row of an orientation-only fit, as arrays.
+
+    The same residuals as the CasADi functions of this module (``objective=False``: the whitened
+    rotation error ``W·δ`` of :func:`sample_residual_jacobians`; ``True``: the residual whose ½|r|²
+    is the objective, :func:`sample_objective_jacobians`), with their exact Jacobians in closed
+    form: every derivative of the model orientation ``R_F = R(T, α)R(S, β)`` is a small rotation
+    ``dR_F = [ω]×R_F`` (ω = T for α, R(T, α)S for β, ``sin α·dT + (1 − cos α)·T×dT`` for a change
+    dT of the axis), and ``dδ = −½(tr E·I − Eᵀ)ω`` with ``E = R_meas·R_Fᵀ``. ``axes_rad`` (4,),
+    ``q`` (n, 2), ``R_meas`` and ``W`` (n, 3, 3). Returns r (n, m), ∂r/∂axes (n, m, 4), ∂r/∂q (n, m, 2)."""
+    T, dTz, dTy = _axis_with_derivatives(axes_rad[0], axes_rad[1])
+    S, dSz, dSy = _axis_with_derivatives(axes_rad[2], axes_rad[3])
+    a, b = q[:, 0], q[:, 1]
+    RT = _rotations(T, a)
+    RF = RT @ _rotations(S, b)
+    n = len(q)
+    om = np.empty((n, 3, 6))                                          # ω of θz, θy, φz, φy, α, β
+    for k, dT in ((0, dTz), (1, dTy)):
+        om[:, :, k] = np.sin(a)[:, None] * dT + (1.0 - np.cos(a))[:, None] * np.cross(T, dT)
+    for k, dS in ((2, dSz), (3, dSy)):
+        om[:, :, k] = np.einsum("nij,nj->ni", RT, np.sin(b)[:, None] * dS + (1.0 - np.cos(b))[:, None] * np.cross(S, dS))
+    om[:, :, 4] = T
+    om[:, :, 5] = RT @ S
+    if objective and estimator == "paper":
+        c = np.sqrt(np.einsum("nij,nij->n", W, W) / 3.0) / np.sqrt(2.0)  # W = I/σ_r
+        r = c[:, None] * (R_meas - RF).transpose(0, 2, 1).reshape(n, 9)  # column-major vec, as CasADi's
+        cols = RF.transpose(0, 2, 1)                                    # (n, column j, 3)
+        J = -c[:, None, None] * np.cross(om.transpose(0, 2, 1)[:, :, None, :], cols[:, None, :, :]).reshape(n, 6, 9)
+        J = J.transpose(0, 2, 1)
+    else:
+        E = R_meas @ RF.transpose(0, 2, 1)
+        delta = 0.5 * np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], axis=1)
+        M = 0.5 * (E.transpose(0, 2, 1) - np.trace(E, axis1=1, axis2=2)[:, None, None] * np.eye(3))
+        r = np.einsum("nij,nj->ni", W, delta)
+        J = W @ M @ om
+    return r, J[:, :, :4], J[:, :, 4:]
+
+
 # --- one sample's whole contribution, for the structured (block-arrow) NLP --------------------
 #
 # The unknowns split into *shared* ones s (the four axis angles, plus ab, bc, cP with positions)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from identification.residuals import rotation_residual
+from identification.nlp import pack_parameters
+from identification.residuals import (data_matrices, orientation_blocks, rotation_residual, sample_objective_jacobians,
+                                      sample_residual_jacobians)
 from identification.row_blocks import eliminate_own, row_blocks, shared_information
 
 
@@ -49,3 +51,25 @@ def test_eliminated_information_equals_dense_inverse_block():
     step_dense = (Hw_inv @ J.T @ (W * r_d))[keep]
     step_rows = S_inv @ np.einsum("n,nip,ni->p", w, Jt, r)
     assert np.allclose(step_rows, step_dense, rtol=1e-7, atol=1e-12)
+
+
+def test_closed_form_blocks_equal_casadi_derivatives():
+    """identification.residuals.orientation_blocks (closed-form Jacobians, as arrays) against
+    CasADi's automatic derivatives of the same residuals, both estimators, both residual forms, at
+    random axes away from the truth and random joint angles (so the residuals are not small)."""
+    rng = np.random.default_rng(11)
+    n = 9
+    meas = np.radians(rng.uniform(-25.0, 25.0, (n, 3)))
+    sig = np.radians([0.2, 0.2, 0.07])
+    for est in ("ml", "paper"):
+        D = np.asarray(pack_parameters(meas, sig, None, 0.05, 75.0, est)[6 * n + 5:]).reshape(n, 21).T[:18]
+        ax = np.radians([10.0, 79.0, 42.0, 22.0]) + rng.normal(0.0, 0.2, 4)
+        q = rng.uniform(-0.6, 0.6, (n, 2))
+        for objective, f in ((False, sample_residual_jacobians(est, False)), (True, sample_objective_jacobians(est, False))):
+            r, Js, Jq = orientation_blocks(ax, q, *data_matrices(D), est, objective=objective)
+            r0, a0, b0 = f.map(n)(ax, q.T, D, 1.0)
+            m = r.shape[1]
+            assert m == (9 if objective and est == "paper" else 3)
+            np.testing.assert_allclose(r, np.asarray(r0).T, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(Js, np.asarray(a0).reshape(m, n, 4).transpose(1, 0, 2), rtol=0, atol=1e-9)
+            np.testing.assert_allclose(Jq, np.asarray(b0).reshape(m, n, 2).transpose(1, 0, 2), rtol=0, atol=1e-9)

@@ -30,11 +30,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import clarabel
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
 
 from ankle_ocp.errors import SolverFailure
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 #: Accepted KKT residuals (see :meth:`PacedQP.kkt`): an answer beyond any of these is not an optimum.
 KKT_TOL = {"primal": 1e-7, "dual": 1e-7, "gap": 1e-8, "jerk": 1e-3}
@@ -136,6 +139,7 @@ class PacedQP:
 
 def build_qp(spec: RepSpec, n: int, n_move: int, fixed: dict[int, float], x_bounds: bool) -> PacedQP:
     """The scaled QP (module docstring) for the ``layout``; ``x_bounds``: include 0 ≤ x ≤ 1."""
+    import scipy.sparse as sp  # local import: scipy.sparse takes ~0.3 s to load (numpy.f2py with it), every command would pay it
     N = float(n_move)
     isfix = np.zeros(n, dtype=bool)
     xfix = np.zeros(n)
@@ -192,6 +196,8 @@ ATTEMPTS = ({}, _LOOSE, {**_LOOSE, "max_step_fraction": 0.9}, {**_LOOSE, "static
 
 
 def _clarabel(qp: PacedQP, extra: dict) -> tuple[np.ndarray, np.ndarray, str, int]:
+    import clarabel  # local import: clarabel and scipy.sparse load in ~0.3 s, only the planner's QP needs them
+    import scipy.sparse as sp  # local import: scipy.sparse, as in build_qp
     st = clarabel.DefaultSettings()
     st.verbose = False
     st.max_iter = 100

@@ -5,7 +5,6 @@ import argparse
 
 from ankle_ocp.app.cliutil import output_path
 from ankle_ocp.model import PatientModel
-from ankle_ocp.pinocchio_model import to_urdf
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,6 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ankle_ocp.pinocchio_model import to_urdf  # local import: pinocchio takes ~0.15 s to load, only this command needs it
     model = PatientModel.load(args.model)
     out = output_path(args.out, args.force, default_name="model.urdf", kind="URDF", inputs=[args.model])
     out.write_text(to_urdf(model))
