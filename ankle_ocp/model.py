@@ -339,5 +339,9 @@ def _dumps(d: dict[str, Any]) -> str:
     marker = "\u0000samples\u0000"
     text = json.dumps({**d, "samples": marker}, indent=2, default=_json_default)
     enc = json.JSONEncoder(default=_json_default)
-    body = "[\n    " + ",\n    ".join(map(enc.encode, samples)) + "\n  ]"
+    compact = enc.encode(samples)                 # "[{...}, {...}]" in one call of the C encoder
+    if compact.count("}, {") == len(samples) - 1 and all(isinstance(s, dict) for s in samples):
+        body = "[\n    " + compact[1:-1].replace("}, {", "},\n    {") + "\n  ]"
+    else:                                         # a "}, {" inside a value: one sample at a time
+        body = "[\n    " + ",\n    ".join(map(enc.encode, samples)) + "\n  ]"
     return text.replace(json.dumps(marker), body, 1)

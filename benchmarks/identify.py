@@ -19,6 +19,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import argparse  # noqa: E402
+import json
 import os
 import resource
 import statistics
@@ -33,11 +34,11 @@ import scipy.sparse
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.formats.pattern import grid_pattern, parse_pattern
-from ankle_ocp.formats.session import write_session
+from ankle_ocp.formats.session import Session, write_session
 from ankle_ocp.simulate import simulate_session
 from identification import information as info
-from identification.fit import _rig_frame_angles, _solve_once, _x0, identify
-from identification.nlp import NlpLayout, bounds, build_solver, pack_parameters
+from identification.fit import rig_frame_angles, _solve_once, _x0, identify
+from identification.nlp import NlpLayout, bounds, build_solver, pack_parameters, sample_data
 from identification.residuals import sample_residual_jacobians
 
 TRUTH = PatientModel(10.0, 79.0, 42.0, 22.0)
@@ -54,7 +55,7 @@ def time_solvers(n: int, repeats: int) -> tuple[float, float, float, float, floa
     s, _ = simulate_session(TRUTH, pattern, ENC, seed=1)
     meas = np.column_stack([s.psi_deg, s.theta_deg, s.phi_deg])
     sigma = np.radians(ENC.sigma_deg())
-    ax0 = _rig_frame_angles((0.0, 70.0, 30.0, 5.0), "right")  # an off-nominal start
+    ax0 = rig_frame_angles((0.0, 70.0, 30.0, 5.0), "right")  # an off-nominal start
     x0 = _x0(ax0, meas, None)
     t_build = time.perf_counter()
     build_solver(n, False, "ml", True)
@@ -65,7 +66,7 @@ def time_solvers(n: int, repeats: int) -> tuple[float, float, float, float, floa
         ipopt_times.append(dt)
     lay = NlpLayout(n, False)
     p = pack_parameters(np.radians(meas), sigma, None, 0.05, 75.0, "ml")
-    D = np.asarray(p[6 * n + 5:]).reshape(n, 21).T[:18]
+    D = sample_data(p, n)[:18]
     F = sample_residual_jacobians("ml", False).map(n, "serial")
     lbx, ubx = bounds(lay)
     # sparsity of the block-arrow Jacobian: rows 3i..3i+2 depend on the 4 axes and on q_i
@@ -120,39 +121,47 @@ def monte_carlo(pattern: np.ndarray, estimator: str, seeds: int) -> tuple[float,
     return float(np.sqrt(np.mean(np.square(et)))), float(np.sqrt(np.mean(np.square(es))))
 
 
-def whole_command(n: int, workdir: Path) -> tuple[float, float, float, float]:
-    """``ankle-ocp identify`` on an n-row session (uniform ±20° poses) as a subprocess: wall time,
-    peak RSS (MB) and the fit's solve time; then scipy least squares on the same whitened residual
-    from the same off-nominal start, in the same run (the peer the ratio is taken against)."""
+def _session_file(n: int, workdir: Path) -> tuple[Path, np.ndarray]:
+    """An n-row session CSV (uniform ±20° poses, the paper's encoders) and its readings (deg). A
+    large session repeats up to ten 10,000-pose acquisitions with fresh noise (the simulator's
+    closed chain per pose is not identify's cost)."""
     rng = np.random.default_rng(n)
-    pattern = parse_pattern("paper") if n == 16 else random_poses(n, 20.0, rng)
-    # a large session is simulated as 10,000 distinct poses repeated with fresh noise (the closed
-    # chain per pose is the simulator's, not identify's, cost)
-    base = pattern if n <= 10000 else pattern[:10000]
-    parts, k = [], 0
-    while sum(len(p.psi_deg) for p in parts) < n:
-        parts.append(simulate_session(TRUTH, base, ENC, seed=1 + k)[0])
-        k += 1
-    cat = lambda a: np.concatenate(a)[:n]  # noqa: E731
-    from ankle_ocp.formats.session import Session  # local import: benchmark helper
-    s = Session(cat([p.psi_deg for p in parts]), cat([p.theta_deg for p in parts]), cat([p.phi_deg for p in parts]),
-                None, None, source="benchmark")
-    path, out = workdir / f"s{n}.csv", workdir / f"m{n}.json"
+    pattern = parse_pattern("paper") if n == 16 else random_poses(min(n, 10000), 20.0, rng)
+    parts = [simulate_session(TRUTH, pattern, ENC, seed=1 + k)[0] for k in range(min(-(-n // len(pattern)), 10))]
+    reps = -(-n // sum(p.n for p in parts))
+    cat = lambda f: np.tile(np.concatenate([getattr(p, f) for p in parts]), reps)[:n]  # noqa: E731
+    s = Session(cat("psi_deg"), cat("theta_deg"), cat("phi_deg"), None, None, source="benchmark")
+    path = workdir / f"s{n}.csv"
     write_session(s, path)
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+    return path, np.column_stack([s.psi_deg, s.theta_deg, s.phi_deg])
+
+
+def _run(cmd: list[str], env: dict) -> tuple[float, float, float]:
+    """Wall s, CPU s (user + system) and peak RSS (MB) of a subprocess."""
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "ankle_ocp", "identify", str(path), "--out", str(out), "--force"],
-                   check=True, env=env, stdout=subprocess.DEVNULL)
+    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
-    rss_mb = cpu1.ru_maxrss / 1024
-    import json  # local import: benchmark helper
-    solve = json.loads(out.read_text())["fit"]["solve_time_s"]
-    meas = np.column_stack([s.psi_deg, s.theta_deg, s.phi_deg])
-    t_sp = scipy_fit(meas)
-    return wall, cpu, rss_mb, solve, t_sp
+    return wall, cpu, cpu1.ru_maxrss / 1024
+
+
+def whole_command(n: int, workdir: Path, with_scipy: bool) -> dict:
+    """``ankle-ocp identify`` on an n-row session as a subprocess (wall, CPU, peak RSS: the
+    largest so far, ru_maxrss of the children; sizes run in increasing order), and in the same
+    run the peer: a Python that imports numpy and ``numpy.loadtxt``-s the same file; optionally
+    scipy least squares on the same whitened residual."""
+    path, meas = _session_file(n, workdir)
+    out = workdir / f"m{n}.json"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}  # a user's bytecode cache
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
+    wall, cpu, rss = _run([sys.executable, "-m", "ankle_ocp", "identify", str(path), "--out", str(out), "--force"], env)
+    peer_wall, peer_cpu, _ = _run([sys.executable, "-c", "import sys, numpy; numpy.loadtxt(sys.argv[1], delimiter=',', "
+                                   "skiprows=1, comments='#')", str(path)], env)
+    fit = json.loads(out.read_text())["fit"]
+    return {"wall": wall, "cpu": cpu, "rss": rss, "solve": fit["solve_time_s"], "peer_wall": peer_wall,
+            "peer_cpu": peer_cpu, "scipy": scipy_fit(meas) if with_scipy else None}
 
 
 def scipy_fit(meas: np.ndarray) -> float:
@@ -161,11 +170,11 @@ def scipy_fit(meas: np.ndarray) -> float:
     n = len(meas)
     sigma = np.radians(ENC.sigma_deg())
     t0 = time.process_time()
-    ax0 = _rig_frame_angles((0.0, 70.0, 30.0, 5.0), "right")
+    ax0 = rig_frame_angles((0.0, 70.0, 30.0, 5.0), "right")
     x0 = _x0(ax0, meas, None)
     lay = NlpLayout(n, False)
     p = pack_parameters(np.radians(meas), sigma, None, 0.05, 75.0, "ml")
-    D = np.asarray(p[6 * n + 5:]).reshape(n, 21).T[:18]
+    D = sample_data(p, n)[:18]
     F = sample_residual_jacobians("ml", False).map(n, "serial")
     lbx, ubx = bounds(lay)
     rows = np.repeat(np.arange(3 * n), 6)
@@ -189,18 +198,29 @@ def scipy_fit(meas: np.ndarray) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer sizes and Monte-Carlo seeds")
-    ap.add_argument("--whole", default="16,1000,10000,100000",
+    ap.add_argument("--whole", default="16,1000,10000,100000,1000000",
                     help="session sizes for the whole-command table (comma-separated; '' to skip)")
+    ap.add_argument("--scipy-max", type=int, default=10000, help="largest n of the whole-command table also fitted with scipy")
+    ap.add_argument("--whole-only", action="store_true", help="only the whole-command table")
     args = ap.parse_args()
     if args.whole:
-        print("Table 0: whole command (read, check, fit, covariance, write) against scipy's fit alone, same run")
-        print("(CPU seconds: the machine is shared, wall time is not the program's; the command's CPU includes Python's start)")
-        print(f"{'n':>8} {'wall s':>8} {'command CPU s':>13} {'solve s':>8} {'peak MB':>8} {'scipy fit CPU s':>15} {'command/scipy':>13}")
+        print("Table 0: whole command (read, check, fit, covariance, write) against a peer in the same run: python + numpy")
+        print("loadtxt of the same file; CPU = user + system of the process; scipy: least squares fit alone (CPU s)")
+        print(f"{'n':>8} {'wall s':>7} {'CPU s':>6} {'peak MB':>8} {'fit s':>6} {'peer wall s':>11} {'peer CPU s':>10} "
+              f"{'wall/peer':>9} {'CPU/peer':>8} {'scipy CPU s':>11}")
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
+        _run([sys.executable, "-m", "ankle_ocp", "--help"], env)          # bytecode cache warm, as on a user's machine
         with tempfile.TemporaryDirectory() as tmp:
-            for n in [int(v) for v in args.whole.split(",") if v]:
-                wall, cpu, rss, solve, t_sp = whole_command(n, Path(tmp))
-                print(f"{n:>8} {wall:>8.2f} {cpu:>13.2f} {solve:>8.2f} {rss:>8.0f} {t_sp:>15.2f} {cpu / t_sp:>13.2f}", flush=True)
+            for n in sorted(int(v) for v in args.whole.split(",") if v):
+                r = whole_command(n, Path(tmp), n <= args.scipy_max)
+                sc = f"{r['scipy']:>11.2f}" if r["scipy"] is not None else f"{'-':>11}"
+                print(f"{n:>8} {r['wall']:>7.2f} {r['cpu']:>6.2f} {r['rss']:>8.0f} {r['solve']:>6.2f} {r['peer_wall']:>11.2f} "
+                      f"{r['peer_cpu']:>10.2f} {r['wall'] / r['peer_wall']:>9.2f} {r['cpu'] / r['peer_cpu']:>8.2f} {sc}",
+                      flush=True)
         print()
+        if args.whole_only:
+            return
     sizes = [16, 100, 1000] if args.quick else [16, 100, 1000, 10000]
     print("Table 1: one solve of the identification NLP (built once), median of repeats")
     print(f"{'n':>7} {'build s':>8} {'ipopt s':>9} {'scipy s':>9} {'scipy/ipopt':>11} {'ipopt s/sample':>15} {'obj ipopt':>10} {'obj scipy':>10}")

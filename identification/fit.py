@@ -40,7 +40,7 @@ from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, Posi
 from identification import information as info
 from identification.axes_estimate import algebraic_axes, axis_rotations, platform_rotations, rotation_errors
 from identification.polish import polish
-from identification.nlp import NlpLayout, bounds, build_solver, pack_parameters, shared_indices
+from identification.nlp import NlpLayout, bounds, build_solver, pack_parameters, sample_data, shared_indices
 from identification.residuals import ESTIMATORS
 
 #: anatomically spread starts (θz, θy, φz, φy) in degrees, right-foot frame; the first is nominal
@@ -83,7 +83,7 @@ class Identification:
     status_note: str | None = None
 
 
-def _rig_frame_angles(angles_deg: tuple[float, float, float, float], side: str) -> np.ndarray:
+def rig_frame_angles(angles_deg: tuple[float, float, float, float], side: str) -> np.ndarray:
     """Axis angles (radians) of the rig-frame axes for given anatomical angles."""
     tz, ty, pz, py = np.radians(angles_deg)
     T, S = kin.axis_from_angles(tz, ty), kin.axis_from_angles(pz, py)
@@ -147,7 +147,7 @@ def _x0(ax_rig: np.ndarray, meas_deg: np.ndarray, heel: np.ndarray | None) -> np
     return np.concatenate(parts)
 
 
-def _anatomical_deg(ax_rig: np.ndarray, side: str) -> list[float]:
+def anatomical_deg(ax_rig: np.ndarray, side: str) -> list[float]:
     """Rig-frame axis angles (rad) → right-foot-frame angles (deg), for the record of the starts."""
     out = []
     for z, y in (ax_rig[:2], ax_rig[2:4]):
@@ -157,25 +157,48 @@ def _anatomical_deg(ax_rig: np.ndarray, side: str) -> list[float]:
     return out
 
 
-def _starts(meas_deg: np.ndarray, side: str, fallback: bool = False):
+def search_starts(meas_deg: np.ndarray, side: str, fallback: bool = False):
     """The starts of the global search, rig frame (rad). First the closed-form estimate
     (:func:`identification.axes_estimate.algebraic_axes`, which needs no start) and the nominal
     axes; the rest of the fixed anatomically spread set only if neither converged (``fallback``)."""
     if not fallback:
         yield "closed-form", algebraic_axes(np.radians(meas_deg), side)
-        yield "nominal", _rig_frame_angles(STARTS_DEG[0], side)
+        yield "nominal", rig_frame_angles(STARTS_DEG[0], side)
     else:
         for start in STARTS_DEG[1:]:
-            yield "fixed", _rig_frame_angles(start, side)
+            yield "fixed", rig_frame_angles(start, side)
 
 
-def _spread_subset(n: int, k: int) -> np.ndarray:
+def spread_subset(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, k).round().astype(int))
+
+
+@dataclass
+class _Problem:
+    """What every solve of one identification shares: the readings (deg; rest-corrected), heel
+    points, weights and options."""
+
+    source: str
+    meas: np.ndarray
+    heel: np.ndarray | None
+    sigma_rad: np.ndarray
+    sigma_p: float
+    d_mm: float
+    estimator: str
+    side: str
+
+    def solve(self, x0: np.ndarray, rows: np.ndarray | None = None, constrained: bool = True):
+        """One Ipopt solve on all rows or on ``rows``: (x, objective, status, seconds)."""
+        meas = self.meas if rows is None else self.meas[rows]
+        heel = self.heel if rows is None or self.heel is None else self.heel[rows]
+        return _solve_once(meas, heel, self.sigma_rad, self.sigma_p, self.d_mm, self.estimator, x0, constrained)
 
 
 def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: float = 75.0, side: str = "right",
              estimator: str = "ml", heel_sigma_mm: float | None = None) -> Identification:
-    """Identify the patient's axes from ``session`` (see module docstring)."""
+    """Identify the patient's axes from ``session`` (see module docstring): check the excitation,
+    search on a spread subset, fit every row, estimate the rest offsets, check the chain length,
+    then the uncertainty and the model."""
     if estimator not in ESTIMATORS:
         raise BadInput(f"unknown estimator {estimator!r}; expected one of {', '.join(ESTIMATORS)}", where="--estimator")
     if not (math.isfinite(d_mm) and d_mm > 0):
@@ -184,86 +207,33 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     # ``# servo_rest: edge-outward`` line from hil.acquire; simulated sessions: uniform)
     enc = encoders or EncoderModel.for_session(session.comments)
     check_excitation(session, enc)
-    sigma_rad = np.radians(enc.sigma_deg())
-    sigma_p = heel_sigma_mm if heel_sigma_mm is not None else enc.heel_sigma_mm()
     raw = np.column_stack([session.psi_deg, session.theta_deg, session.phi_deg])
     # edge rest model: the gimbal readings are off by s_i·δ_g (s_i = ±1 the side the count was
     # entered from, δ_g the rest offset of gimbal g), δ and the spread around it estimated below
     rest = (_RestFit(enc, raw, side, session.group) if enc.rest == "edge-outward" and enc.gimbal_counts_per_rev
             else None)
-    if rest is not None:
-        sigma_rad = rest.sigma_rad
-    meas = raw if rest is None else rest.corrected()
-    heel = session.heel_mm
+    prob = _Problem(session.source, raw if rest is None else rest.corrected(), session.heel_mm,
+                    np.radians(enc.sigma_deg()) if rest is None else rest.sigma_rad,
+                    heel_sigma_mm if heel_sigma_mm is not None else enc.heel_sigma_mm(), d_mm, estimator, side)
     n = session.n
-
-    # --- global search: the closed-form estimate, then the fixed anatomically spread starts ----
-    sub = _spread_subset(n, SEARCH_SUBSET) if n > SEARCH_SUBSET else np.arange(n)
-    tried = []
-    best = None
-    total_time = 0.0
-    for fallback in (False, True):
-        if fallback and best is not None:
-            break
-        for kind, ax0 in _starts(meas[sub], side, fallback):
-            x0 = _x0(ax0, meas[sub], heel[sub] if heel is not None else None)
-            label = {"kind": kind, "start_deg": _anatomical_deg(ax0, side)}
-            try:
-                x, f, status, dt = _solve_once(meas[sub], heel[sub] if heel is not None else None, sigma_rad, sigma_p,
-                                               d_mm, estimator, x0)
-            except RuntimeError as exc:  # CasADi evaluation errors
-                tried.append({**label, "status": f"error: {exc}"})
-                continue
-            total_time += dt
-            tried.append({**label, "status": status, "objective": f})
-            if status in CONVERGED and (best is None or f < best[1] - 1e-9):
-                best = (x, f, status)
-    if best is None:
-        raise SolverFailure(f"{session.source}: Ipopt did not converge from any of {len(tried)} starts "
-                            f"({'; '.join(t['status'] for t in tried)})")
-    x, f, status = best
+    sub = spread_subset(n, SEARCH_SUBSET) if n > SEARCH_SUBSET else np.arange(n)
+    x, f, status, tried, total_time = _global_search(prob, sub)
     polish_record = None
-    if n > SEARCH_SUBSET and heel is None:
-        # polish on all rows from the subset's optimum: a block-arrow Levenberg-Marquardt, linear in n
-        t0 = time.perf_counter()
-        p_all = pack_parameters(np.radians(meas), sigma_rad, None, sigma_p, d_mm, estimator)
-        data = np.asarray(p_all[6 * n + 5:]).reshape(n, 21).T[:18]
-        pr = polish(x[:4], initial_joint_angles(x[:4], meas), data, estimator)
-        total_time += time.perf_counter() - t0
-        polish_record = {"rows": n, "search_rows": len(sub), "method": "Levenberg-Marquardt with the joint angles "
-                         "eliminated (identification.polish)", "iterations": pr.iterations, "converged": pr.converged}
-        if pr.converged:
-            x, f = pr.x, pr.objective
-        else:
-            polish_record["note"] = "did not converge; polished with Ipopt instead"
-    if n > SEARCH_SUBSET and (polish_record is None or not polish_record["converged"]):
-        x0 = _x0(x[:4], meas, heel)
-        if heel is not None:
-            x0[-11:] = x[-11:]
-        x, f, status, dt = _solve_once(meas, heel, sigma_rad, sigma_p, d_mm, estimator, x0)
+    if n > SEARCH_SUBSET:
+        x, f, status, polish_record, dt = _fit_all_rows(prob, x, f, status, len(sub))
         total_time += dt
-        if status not in CONVERGED:
-            raise SolverFailure(f"{session.source}: Ipopt failed polishing the best start on all {n} samples ({status})")
-
-    lay = NlpLayout(n, heel is not None)
+    lay = NlpLayout(n, prob.heel is not None)
     if rest is not None:
-        x, f, status, meas, sigma_rad, dt = rest.refine(x, heel, sigma_p, d_mm, estimator, lay)
+        x, f, status, prob.meas, prob.sigma_rad, dt = rest.refine(x, prob.heel, prob.sigma_p, d_mm, estimator, lay)
         total_time += dt
-    # --- position bound: did L1 + L2 <= d cut into the fit? ----------------------------------
-    if heel is not None:
-        l1, l2 = x[lay.aux()]
-        if l1 + l2 > d_mm * (1 - 1e-6):
-            xu, fu, stu, _ = _solve_once(meas, heel, sigma_rad, sigma_p, d_mm, estimator, x, constrained=False)
-            L = xu[lay.lengths()]
-            need = float(np.linalg.norm(L[3:6]) + np.linalg.norm(L[6:9]))
-            if need > d_mm * (1 + 1e-4) and fu < f - 1e-3 * max(1.0, abs(f)):
-                raise BadInput(f"--d-mm {d_mm:g} is smaller than the data allow: with the hinge points on the "
-                               f"identified axes the chain needs L1 + L2 >= {need:.2f} mm (infeasible)", where="--d-mm")
+    if prob.heel is not None:
+        _check_chain_length(prob, x, f, lay)
 
     # --- uncertainty --------------------------------------------------------------------
     # a servo rests where it rested before: a revisited pose of a rig session re-reads the same
     # errors, so its samples count once (information.covariance ``groups``)
     groups = info.repeat_groups(raw, session.group) if rest is not None else None
+    meas, heel, sigma_rad, sigma_p = prob.meas, prob.heel, prob.sigma_rad, prob.sigma_p
     p = pack_parameters(np.radians(meas), sigma_rad, heel, sigma_p, d_mm, estimator)
     cv = info.covariance(x, p, lay, estimator, np.radians(meas), sigma_rad,
                          extra_jac=None if rest is None else rest.jacobian(x, lay, meas, sigma_rad, estimator),
@@ -274,10 +244,86 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     if not (np.isfinite(ut.sd_deg) and np.isfinite(us.sd_deg)) or max(ut.sd_deg, us.sd_deg) > MAX_AXIS_SD_DEG \
             or cv["min_axis_information"] <= 0:
         raise Degenerate(_undetermined_message(session.source, x, lay, meas, ut.sd_deg, us.sd_deg))
-
     converged, status_note = _convergence(status, cv)
+    return _report(prob, enc, rest, x, f, status, lay, cv, ut, us, total_time, tried, polish_record, groups,
+                   converged, status_note)
 
-    # --- canonical axes, anatomical frame ---------------------------------------------------
+
+def _global_search(prob: _Problem, sub: np.ndarray) -> tuple[np.ndarray, float, str, list[dict], float]:
+    """Ipopt on the rows ``sub`` from each start of :func:`search_starts` (the fixed set only if
+    neither the closed-form nor the nominal start converged); the lowest converged objective wins.
+    Returns (x, objective, status, the record of every start, seconds)."""
+    heel = prob.heel[sub] if prob.heel is not None else None
+    tried: list[dict] = []
+    best = None
+    total_time = 0.0
+    for fallback in (False, True):
+        if fallback and best is not None:
+            break
+        for kind, ax0 in search_starts(prob.meas[sub], prob.side, fallback):
+            label = {"kind": kind, "start_deg": anatomical_deg(ax0, prob.side)}
+            try:
+                x, f, status, dt = prob.solve(_x0(ax0, prob.meas[sub], heel), sub)
+            except RuntimeError as exc:  # CasADi evaluation errors
+                tried.append({**label, "status": f"error: {exc}"})
+                continue
+            total_time += dt
+            tried.append({**label, "status": status, "objective": f})
+            if status in CONVERGED and (best is None or f < best[1] - 1e-9):
+                best = (x, f, status)
+    if best is None:
+        raise SolverFailure(f"{prob.source}: Ipopt did not converge from any of {len(tried)} starts "
+                            f"({'; '.join(t['status'] for t in tried)})")
+    return (*best, tried, total_time)
+
+
+def _fit_all_rows(prob: _Problem, x: np.ndarray, f: float, status: str, search_rows: int):
+    """From the subset's optimum to every row: the block-arrow Levenberg-Marquardt polish
+    (orientation only; linear in n), else (positions, or no convergence) one Ipopt solve.
+    Returns (x, objective, status, the polish record or None, seconds)."""
+    meas, heel = prob.meas, prob.heel
+    n = len(meas)
+    total_time, record = 0.0, None
+    if heel is None:
+        t0 = time.perf_counter()
+        p_all = pack_parameters(np.radians(meas), prob.sigma_rad, None, prob.sigma_p, prob.d_mm, prob.estimator)
+        data = sample_data(p_all, n)[:18]
+        pr = polish(x[:4], initial_joint_angles(x[:4], meas), data, prob.estimator)
+        total_time += time.perf_counter() - t0
+        record = {"rows": n, "search_rows": search_rows, "method": "Levenberg-Marquardt with the joint angles "
+                  "eliminated (identification.polish)", "iterations": pr.iterations, "converged": pr.converged}
+        if pr.converged:
+            return pr.x, pr.objective, status, record, total_time
+        record["note"] = "did not converge; polished with Ipopt instead"
+    x0 = _x0(x[:4], meas, heel)
+    if heel is not None:
+        x0[-11:] = x[-11:]
+    x, f, status, dt = prob.solve(x0)
+    total_time += dt
+    if status not in CONVERGED:
+        raise SolverFailure(f"{prob.source}: Ipopt failed polishing the best start on all {n} samples ({status})")
+    return x, f, status, record, total_time
+
+
+def _check_chain_length(prob: _Problem, x: np.ndarray, f: float, lay: NlpLayout) -> None:
+    """Did the bound L1 + L2 ≤ d cut into the fit? Refuse (``--d-mm``) when the data need a longer chain."""
+    l1, l2 = x[lay.aux()]
+    if l1 + l2 > prob.d_mm * (1 - 1e-6):
+        xu, fu, _, _ = prob.solve(x, constrained=False)
+        L = xu[lay.lengths()]
+        need = float(np.linalg.norm(L[3:6]) + np.linalg.norm(L[6:9]))
+        if need > prob.d_mm * (1 + 1e-4) and fu < f - 1e-3 * max(1.0, abs(f)):
+            raise BadInput(f"--d-mm {prob.d_mm:g} is smaller than the data allow: with the hinge points on the "
+                           f"identified axes the chain needs L1 + L2 >= {need:.2f} mm (infeasible)", where="--d-mm")
+
+
+def _report(prob: _Problem, enc: EncoderModel, rest, x, f, status, lay, cv, ut, us, total_time, tried, polish_record,
+            groups, converged, status_note) -> Identification:
+    """The model (canonical axes, anatomical frame, hinge lines) and the record of the fit."""
+    meas, heel, sigma_rad, sigma_p, d_mm = prob.meas, prob.heel, prob.sigma_rad, prob.sigma_p, prob.d_mm
+    estimator, side = prob.estimator, prob.side
+    n = lay.n
+    cov_axes = cv["cov"][:4, :4]
     q = x[lay.joint()].reshape(n, 2)
     T_rig = kin.axis_from_angles(x[0], x[1])
     S_rig = kin.axis_from_angles(x[2], x[3])
@@ -501,11 +547,12 @@ class _RestFit:
             xs, fs, sts, dt = _solve_once(meas, heel, self.sigma_rad, sigma_p, d_mm, estimator, x)
             total += dt
             ok = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
-            if sts not in ok:  # warm start failed: the fixed starts again, keep the best
+            if sts not in ok:  # warm start failed: every start of the global search again, keep the best
                 warm = (xs, fs, sts) if np.isfinite(fs) else None
                 cand = []
-                for start in STARTS_DEG:
-                    x0 = _x0(_rig_frame_angles(start, self.side), meas, heel)
+                rows = spread_subset(len(meas), SEARCH_SUBSET) if len(meas) > SEARCH_SUBSET else np.arange(len(meas))
+                for _, ax0 in (*search_starts(meas[rows], self.side), *search_starts(meas[rows], self.side, True)):
+                    x0 = _x0(ax0, meas, heel)
                     if heel is not None:
                         x0[-11:] = x[-11:]
                     try:

@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp import kinematics as kin
-from identification.nlp import NlpLayout, shared_indices
+from identification.nlp import NlpLayout, sample_data, shared_indices
 from identification.residuals import (data_matrices, data_size, orientation_blocks, rotation_residual,
                                       sample_residual_jacobians)
 
@@ -145,7 +145,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     n = lay.n
     s_idx = shared_indices(lay)
     k = len(s_idx)
-    Dfull = np.asarray(p[6 * n + 5:]).reshape(n, 21).T
+    Dfull = sample_data(p, n)
     D = Dfull[: data_size(lay.positions)]
     Q = x[lay.joint()].reshape(n, 2).T
     m = 6 if lay.positions else 3

@@ -1,6 +1,9 @@
 """The identification NLP: one CasADi problem over all samples, solved by Ipopt.
 
-Decision variables ``x = [θz, θy, φz, φy, α_1, β_1, …, α_n, β_n (, ab, bc, cP, l1, l2)]``. The
+Named decision variables (:func:`decision_struct`, CasADi's ``casadi.tools`` structures):
+``axes`` = (θz, θy, φz, φy), ``q`` = (α_i, β_i) per sample (one column each), and with positions
+``lengths`` = (ab, bc, cP), ``aux`` = (l1, l2); the parameters likewise (:func:`parameter_struct`).
+:class:`NlpLayout` is the same layout as index ranges for the numeric side. The
 four axis angles are shared by every sample, which is why the samples must be fitted together
 (paper §2-1). The per-sample terms come from :mod:`identification.residuals` through
 ``Function.map``, so building the problem costs the same for 16 or 10,000 samples and Ipopt sees
@@ -19,6 +22,7 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
+from casadi.tools import entry, struct_MX, struct_symMX
 
 from identification.axes_estimate import platform_rotations
 from identification.residuals import sample_gradient, sample_hessian, sample_objective, whitening
@@ -59,6 +63,29 @@ class NlpLayout:
 
     def aux(self) -> slice:
         return slice(4 + 2 * self.n + 9, 4 + 2 * self.n + 11)
+
+
+def decision_struct(n: int, positions: bool):
+    """The decision variables by name: ``axes`` (4), ``q`` (2 × n: α_i, β_i in column i), and with
+    positions ``lengths`` (9: ab, bc, cP) and ``aux`` (2: l1, l2). Its ``.cat`` is the vector x,
+    laid out as :class:`NlpLayout`."""
+    entries = [entry("axes", shape=4), entry("q", shape=(2, n))]
+    if positions:
+        entries += [entry("lengths", shape=9), entry("aux", shape=2)]
+    return struct_symMX(entries)
+
+
+def parameter_struct(n: int):
+    """The parameters by name, in the order of :func:`pack_parameters`: ``meas`` (3 × n, rad),
+    ``sigma`` (3), ``heel`` (3 × n, mm), ``sigma_p``, ``d``, and ``data`` (21 × n: each sample's
+    ``[vec R_P, vec W, P]``)."""
+    return struct_symMX([entry("meas", shape=(3, n)), entry("sigma", shape=3), entry("heel", shape=(3, n)),
+                         entry("sigma_p"), entry("d"), entry("data", shape=(21, n))])
+
+
+def sample_data(p: np.ndarray, n: int) -> np.ndarray:
+    """The per-sample data block (21, n) of a packed parameter vector (:func:`pack_parameters`)."""
+    return np.asarray(p[6 * n + 5:]).reshape(n, 21).T
 
 
 def shared_indices(lay: NlpLayout) -> list[int]:
@@ -113,29 +140,26 @@ def _structured_hessian(lay: NlpLayout, lam_f: ca.MX, Hss_all: ca.MX, Hsq_all: c
 def build_solver(n: int, positions: bool, estimator: str, constrained: bool = True) -> tuple[ca.Function, NlpLayout]:
     """The Ipopt solver for n samples (cached: later solves of the same size reuse it).
 
-    Parameters ``p = [meas (3n), sigma (3), P_meas (3n), sigma_p, d]``. The per-sample objective
+    Parameters: :func:`parameter_struct`. The per-sample objective
     terms and their exact Hessian blocks are mapped over the samples; Ipopt gets the assembled
     block-arrow Hessian through the ``hess_lag`` option, so the cost of building and of each
     iteration is linear in n.
     """
     lay = NlpLayout(n, positions)
-    x = ca.MX.sym("x", lay.n_x)
-    p = ca.MX.sym("p", parameter_size(n))
-    d = p[6 * n + 4]
-    sig_p = p[6 * n + 3]
-    Dfull = ca.reshape(p[6 * n + 5:], 21, n)  # per-sample data [R_P, W, P]
-    D = Dfull if positions else Dfull[0:18, :]
-    Q = ca.reshape(x[lay.joint()], 2, n)
-    s = ca.vertcat(x[0:4], x[lay.lengths()]) if positions else x[0:4]
-    w = sig_p
+    X, P = decision_struct(n, positions), parameter_struct(n)
+    x, p = X.cat, P.cat
+    d = P["d"]
+    D = P["data"] if positions else P["data"][0:18, :]  # per-sample data [R_P, W, P]
+    Q = X["q"]
+    s = ca.vertcat(X["axes"], X["lengths"]) if positions else X["axes"]
+    w = P["sigma_p"]
     f = ca.sum2(sample_objective(estimator, positions).map(n, "serial")(s, Q, D, w))
     gs_all, gq_all = sample_gradient(estimator, positions).map(n, "serial")(s, Q, D, w)
     g, lbg, ubg = [], [], []
     if positions:
-        L = x[lay.lengths()]
-        l12 = x[lay.aux()]
+        l12 = X["aux"]
         f = f + CHAIN_LENGTH_WEIGHT * (l12[0] + l12[1])
-        bc, cP = L[3:6], L[6:9]
+        bc, cP = X["lengths"][3:6], X["lengths"][6:9]
         g += [ca.sumsqr(bc) - l12[0] ** 2, ca.sumsqr(cP) - l12[1] ** 2]
         lbg += [-ca.inf, -ca.inf]
         ubg += [0.0, 0.0]
@@ -144,14 +168,12 @@ def build_solver(n: int, positions: bool, estimator: str, constrained: bool = Tr
             lbg.append(-ca.inf)
             ubg.append(0.0)
     gv = ca.vertcat(*g) if g else ca.MX(0, 1)
-    # exact gradient assembled from the per-sample gradients
-    grad = ca.MX(lay.n_x, 1)
+    # exact gradient assembled from the per-sample gradients, entry by entry
     gs = ca.sum2(gs_all)
-    grad[0:4] = gs[0:4]
-    grad[lay.joint()] = ca.vec(gq_all)
+    parts = [entry("axes", expr=gs[0:4]), entry("q", expr=gq_all)]
     if positions:
-        grad[lay.lengths()] = gs[4:13]
-        grad[lay.aux()] = CHAIN_LENGTH_WEIGHT * ca.DM.ones(2)
+        parts += [entry("lengths", expr=gs[4:13]), entry("aux", expr=CHAIN_LENGTH_WEIGHT * ca.DM.ones(2))]
+    grad = struct_MX(parts).cat
     grad_f = ca.Function("grad_f", [x, p], [f, grad], ["x", "p"], ["f", "grad_f_x"])
     lam_f = ca.MX.sym("lam_f")
     lam_g = ca.MX.sym("lam_g", gv.numel())
@@ -161,7 +183,7 @@ def build_solver(n: int, positions: bool, estimator: str, constrained: bool = Tr
         Ls, ls, lg = ca.MX.sym("L", 9), ca.MX.sym("l", 2), ca.MX.sym("lam_g", gv.numel())
         gs = [ca.sumsqr(Ls[3:6]) - ls[0] ** 2, ca.sumsqr(Ls[6:9]) - ls[1] ** 2] + ([ls[0] + ls[1]] if constrained else [])
         hg = ca.Function("hess_g", [Ls, ls, lg], [ca.hessian(ca.dot(lg, ca.vertcat(*gs)), ca.vertcat(Ls, ls))[0]])
-        Hg_tail = hg(x[lay.lengths()], x[lay.aux()], lam_g)
+        Hg_tail = hg(X["lengths"], X["aux"], lam_g)
     H = _structured_hessian(lay, lam_f, Hss_all, Hsq_all, Hqq_all, Hg_tail)
     hess_lag = ca.Function("hess_lag", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     nlp = {"x": x, "p": p, "f": f, "g": gv}
@@ -187,7 +209,7 @@ def bounds(lay: NlpLayout) -> tuple[np.ndarray, np.ndarray]:
 
 
 def parameter_size(n: int) -> int:
-    return 6 * n + 5 + 21 * n
+    return 6 * n + 5 + 21 * n  # parameter_struct(n).size
 
 
 def pack_parameters(meas_rad: np.ndarray, sigma_rad: np.ndarray, heel_mm: np.ndarray | None,

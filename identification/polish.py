@@ -28,6 +28,13 @@ class PolishResult:
     converged: bool
 
 
+def _inverse_2x2(M: np.ndarray) -> np.ndarray:
+    """Inverses of a stack (n, 2, 2) of invertible matrices, in closed form."""
+    a, b, c, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1]
+    out = np.stack([d, -b, -c, a], axis=1).reshape(-1, 2, 2)
+    return out / (a * d - b * c)[:, None, None]
+
+
 def polish(axes_rad: np.ndarray, q0: np.ndarray, data: np.ndarray, estimator: str) -> PolishResult:
     """Minimise Σ ½|r_i(s, q_i)|² from ``axes_rad`` (4,) and ``q0`` (n, 2); ``data`` the (18, n)
     per-sample data of :func:`identification.nlp.pack_parameters`. Joint angles stay within ±π/2
@@ -44,19 +51,21 @@ def polish(axes_rad: np.ndarray, q0: np.ndarray, data: np.ndarray, estimator: st
     converged = False
     it = 0
     for it in range(1, MAX_ITER + 1):
-        Hqq = np.einsum("nmi,nmj->nij", B, B)
-        Hsq = np.einsum("nmi,nmj->nij", A, B)
-        Hss = np.einsum("nmi,nmj->ij", A, A)
-        gq = np.einsum("nmi,nm->ni", B, r)
-        gs = np.einsum("nmi,nm->i", A, r)
+        Bt = B.transpose(0, 2, 1)
+        Hqq = Bt @ B                                         # (n, 2, 2)
+        Hsq = A.transpose(0, 2, 1) @ B                       # (n, 4, 2)
+        A2 = A.reshape(-1, 4)
+        Hss = A2.T @ A2
+        gq = (Bt @ r[:, :, None])[:, :, 0]                   # (n, 2)
+        gs = A2.T @ r.reshape(-1)
         while True:
-            D = Hqq + lam * (Hqq * np.eye(2) + 1e-12 * np.eye(2))
-            Dinv = np.linalg.inv(D)
+            Dinv = _inverse_2x2(Hqq + lam * (Hqq * np.eye(2) + 1e-12 * np.eye(2)))
             C = Hsq @ Dinv                                   # (n, 4, 2)
-            S = Hss + lam * np.diag(np.diag(Hss)) - np.einsum("nij,nkj->ik", C, Hsq)
-            rhs = -(gs - np.einsum("nij,nj->i", C, gq))
+            Cw = C.transpose(1, 0, 2).reshape(4, -1)         # (4, 2n): Σ_i over the rows as one product
+            S = Hss + lam * np.diag(np.diag(Hss)) - Cw @ Hsq.transpose(1, 0, 2).reshape(4, -1).T
+            rhs = -(gs - Cw @ gq.reshape(-1))
             ds = np.linalg.solve(S, rhs)
-            dq = -np.einsum("nij,nj->ni", Dinv, gq + np.einsum("nki,k->ni", Hsq, ds))
+            dq = -(Dinv @ (gq + (Hsq.transpose(0, 2, 1) @ ds))[:, :, None])[:, :, 0]
             q_new = q + dq
             ok = np.all(np.abs(q_new) < np.pi / 2)
             if ok:

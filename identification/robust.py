@@ -41,13 +41,13 @@ from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.session import Session
 from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, canonical_axis
 from identification import information as info
-from identification.fit import STARTS_DEG, Identification, check_excitation
+from identification.fit import (SEARCH_SUBSET, Identification, anatomical_deg, check_excitation, rig_frame_angles,
+                                search_starts, spread_subset)
 from identification.residuals import rotation_residual
 from identification.row_blocks import eliminate_own, row_blocks, shared_information
 
 LOSSES = ("l2", "huber", "cauchy")
 DEFAULT_SCALE = 3.0
-#: anatomically spread starts (θz, θy, φz, φy), deg (as identification.fit)
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
@@ -160,28 +160,33 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
         stages = ["l2"]
     best, tried, total = None, [], 0.0
     mirror = kin.mirror_z if side == "left" else (lambda v: np.asarray(v, float))
-    for start in (starts_deg or STARTS_DEG):
-        T0 = mirror(kin.axis_from_angles(*np.radians(start[:2])))
-        S0 = mirror(kin.axis_from_angles(*np.radians(start[2:])))
-        ax0 = np.array([*kin.angles_from_axis(T0), *kin.angles_from_axis(S0)])
-        x = np.concatenate([ax0, initial_joint_angles(ax0, meas_deg).reshape(-1)] + ([np.zeros(2)] if play else []))
-        status, f = "", math.inf
-        for stage in stages:
-            solver = _solver(n, estimator, stage, float(scale), play)
-            t0 = time.perf_counter()
-            try:
-                sol = solver(x0=x, p=p, lbx=lbx, ubx=ubx)
-            except RuntimeError as exc:
-                status = f"error: {exc}"
-                break
-            total += time.perf_counter() - t0
-            status = solver.stats()["return_status"]
-            x, f = np.asarray(sol["x"]).ravel(), float(sol["f"])
-        tried.append({"start_deg": list(start), "status": status, "objective": f})
-        if status in _OK and (best is None or f < best[1] - 1e-9):
-            best = (x, f, status)
+    if starts_deg is not None:
+        groups = [[("given", rig_frame_angles(st, side)) for st in starts_deg]]
+    else:  # identification.fit's: the closed-form estimate and the nominal axes, the fixed set if neither converges
+        rows = spread_subset(n, SEARCH_SUBSET) if n > SEARCH_SUBSET else np.arange(n)
+        groups = [search_starts(meas_deg[rows], side), search_starts(meas_deg[rows], side, fallback=True)]
+    for group in groups:
+        if best is not None:
+            break
+        for kind, ax0 in group:
+            x = np.concatenate([ax0, initial_joint_angles(ax0, meas_deg).reshape(-1)] + ([np.zeros(2)] if play else []))
+            status, f = "", math.inf
+            for stage in stages:
+                solver = _solver(n, estimator, stage, float(scale), play)
+                t0 = time.perf_counter()
+                try:
+                    sol = solver(x0=x, p=p, lbx=lbx, ubx=ubx)
+                except RuntimeError as exc:
+                    status = f"error: {exc}"
+                    break
+                total += time.perf_counter() - t0
+                status = solver.stats()["return_status"]
+                x, f = np.asarray(sol["x"]).ravel(), float(sol["f"])
+            tried.append({"kind": kind, "start_deg": anatomical_deg(ax0, side), "status": status, "objective": f})
+            if status in _OK and (best is None or f < best[1] - 1e-9):
+                best = (x, f, status)
     if best is None:
-        raise SolverFailure(f"{session.source}: Ipopt did not converge from any of {len(STARTS_DEG)} starts "
+        raise SolverFailure(f"{session.source}: Ipopt did not converge from any of {len(tried)} starts "
                             f"({'; '.join(t['status'] for t in tried)})")
     x, f, status = best
     # --- uncertainty: IRLS-weighted Gauss-Newton, each row's α_i, β_i eliminated (O(n)) ----------

@@ -20,7 +20,7 @@ from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from ankle_ocp.simulate import simulate_session
 from identification import information as info
-from identification.fit import MAX_AXIS_SD_DEG, _rig_frame_angles, identify
+from identification.fit import MAX_AXIS_SD_DEG, rig_frame_angles, identify
 from identification.nlp import pack_parameters
 from identification.residuals import sample_residual_jacobians
 
@@ -53,10 +53,10 @@ def _reference(session, side: str, truth: PatientModel):
             J[3 * i:3 * i + 3, 4 + 2 * i:6 + 2 * i] = Jq[i]
         return J
 
-    truth_rig = np.array([*_rig_frame_angles((truth.theta_z_deg, truth.theta_y_deg, truth.phi_z_deg,
+    truth_rig = np.array([*rig_frame_angles((truth.theta_z_deg, truth.theta_y_deg, truth.phi_z_deg,
                                                truth.phi_y_deg), side)])
     best = None
-    for ax0 in [truth_rig] + [_rig_frame_angles(s, side) for s in REFERENCE_STARTS_DEG]:
+    for ax0 in [truth_rig] + [rig_frame_angles(s, side) for s in REFERENCE_STARTS_DEG]:
         x0 = np.concatenate([ax0, initial_joint_angles(ax0, meas_deg).ravel()])
         r = scipy.optimize.least_squares(lambda x: ev(x)[0], x0, jac=jac, method="trf", x_scale="jac",
                                          xtol=1e-12, ftol=1e-12, gtol=1e-10, max_nfev=300)

@@ -19,9 +19,9 @@ from identification.report_text import summary
 from identification.robust import identify_robust
 
 
-#: the most rows one identify takes: the fit holds per-row arrays of about 4 KB per row (parameters,
-#: Jacobians, the model's per-sample list), so this keeps a run within 2 GB of memory
-MAX_SESSION_ROWS = 400_000
+#: the most rows one identify takes: the fit holds per-row arrays of about 1.5 KB per row (parameters,
+#: Jacobian blocks, the model's per-sample list), so this keeps a run within 2 GB of memory
+MAX_SESSION_ROWS = 1_000_000
 
 
 def check_size(path: str) -> None:
