@@ -7,7 +7,10 @@ start, in the same run. Table 2: Monte-Carlo RMS axis error of the ML and the pa
 against the Cramér-Rao bound (ML residual Jacobian at the truth, σ = encoder step/√12) for the
 paper's pattern and ±20° grids.
 
-Run: ``.venv/bin/python benchmarks/identify.py [--quick]``.
+Table 0: the whole ``identify`` command (start, read, fit, write) at 16 … 1,000,000 rows as a subprocess:
+wall, CPU and peak RSS, against a Python that numpy-loadtxt-s the same file, in the same run.
+
+Run: ``.venv/bin/python benchmarks/identify.py [--quick] [--whole-only] [--whole 16,1000,...]``.
 """
 from __future__ import annotations
 

@@ -223,9 +223,14 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
         x, f, status, polish_record, dt = _fit_all_rows(prob, x, f, status, len(sub))
         total_time += dt
     lay = NlpLayout(n, prob.heel is not None)
+    refit = None
     if rest is not None:
-        x, f, status, prob.meas, prob.sigma_rad, dt = rest.refine(x, prob.heel, prob.sigma_p, d_mm, estimator, lay)
+        x, f, refit_status, prob.meas, prob.sigma_rad, dt = rest.refine(x, prob.heel, prob.sigma_p, d_mm, estimator, lay)
         total_time += dt
+        if refit_status is None:    # the last refit was the Levenberg-Marquardt polish, not Ipopt
+            refit = "Levenberg-Marquardt (identification.polish)"
+        else:
+            status = refit_status
     if prob.heel is not None:
         _check_chain_length(prob, x, f, lay)
 
@@ -244,7 +249,7 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
     if not (np.isfinite(ut.sd_deg) and np.isfinite(us.sd_deg)) or max(ut.sd_deg, us.sd_deg) > MAX_AXIS_SD_DEG \
             or cv["min_axis_information"] <= 0:
         raise Degenerate(_undetermined_message(session.source, x, lay, meas, ut.sd_deg, us.sd_deg))
-    converged, status_note = _convergence(status, cv)
+    converged, status_note = _convergence(status, cv, refit)
     return _report(prob, enc, rest, x, f, status, lay, cv, ut, us, total_time, tried, polish_record, groups,
                    converged, status_note)
 
@@ -416,8 +421,9 @@ class _RestFit:
     δ_g = (½ − coast_g)·step, the same for every sample of gimbal g. δ_ψ, δ_θ are two extra shared
     unknowns: after the global search on the readings corrected by the start value (the twin's
     coast), a variable-projection loop alternates a Gauss-Newton step of δ (the α_i, β_i and axes
-    eliminated: the step of the joint problem) with a warm-started re-solve of the main NLP on the
-    corrected readings. The spread of the rest position around the offset is not assumed either:
+    eliminated: the step of the joint problem) with a re-fit of the main problem on the corrected
+    readings (orientation only: the Levenberg-Marquardt polish from the last optimum, a few cheap
+    steps; with heel points, or if that does not converge, a warm-started Ipopt solve). The spread of the rest position around the offset is not assumed either:
     it starts conservative (uniform over the half count past the edge) and is re-estimated each
     iteration from the gimbal residuals by the moment equation E[Σr_g²] = Σr_g², where the
     expectation accounts for the weights the fit used being wrong (:meth:`spread_from_residuals`;
@@ -544,6 +550,17 @@ class _RestFit:
             log.debug("rest offset iteration %d: delta %s counts, step %s, spread %.4f, f %.6g",
                       it, self.delta_counts.round(4), d_step.round(4), new_spread, f)
             meas = self.corrected()
+            if heel is None:  # orientation only: Levenberg-Marquardt from the last optimum, 1-3 cheap steps
+                t0 = time.perf_counter()
+                p = pack_parameters(np.radians(meas), self.sigma_rad, None, sigma_p, d_mm, estimator)
+                pr = polish(x[:4], x[lay.joint()].reshape(-1, 2), sample_data(p, lay.n)[:18], estimator)
+                total += time.perf_counter() - t0
+                if pr.converged:
+                    x, f, status = pr.x, pr.objective, None
+                    if done:
+                        self.converged = True
+                        break
+                    continue
             xs, fs, sts, dt = _solve_once(meas, heel, self.sigma_rad, sigma_p, d_mm, estimator, x)
             total += dt
             ok = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
@@ -606,15 +623,20 @@ class _RestFit:
 STEP_TOL_SD = 1e-3
 
 
-def _convergence(status: str, cv: dict) -> tuple[bool, str | None]:
+def _convergence(status: str, cv: dict, refit: str | None = None) -> tuple[bool, str | None]:
     """Is the reported point an optimum? Ipopt's own success, or (when Ipopt stopped on another
-    status, e.g. ``Search_Direction_Becomes_Too_Small`` near a non-zero-residual optimum) a
-    Gauss-Newton step of the shared unknowns, α_i and β_i eliminated, below ``STEP_TOL_SD`` of
-    their sd: the first-order conditions hold to well inside the statistical precision."""
-    if status in CONVERGED:
-        return True, None
+    status, e.g. ``Search_Direction_Becomes_Too_Small`` near a non-zero-residual optimum, or when
+    the last refit was ``refit``, not Ipopt) a Gauss-Newton step of the shared unknowns, α_i and
+    β_i eliminated, below ``STEP_TOL_SD`` of their sd: the first-order conditions hold to well
+    inside the statistical precision."""
     sd = np.sqrt(np.clip(np.diag(cv["cov"])[:4], 1e-300, None))
     ratio = float(np.max(np.abs(cv["step_shared"][:4]) / sd))
+    if refit is not None:
+        ok = ratio < STEP_TOL_SD
+        return ok, (f"{'' if ok else 'NOT CONVERGED: '}last refit with the rest offsets by {refit} (the search: "
+                    f"Ipopt {status}); a further Gauss-Newton step would move the axes by {ratio:.1e} of their sd")
+    if status in CONVERGED:
+        return True, None
     if ratio < STEP_TOL_SD:
         return True, (f"Ipopt stopped with {status}; the point satisfies the optimality conditions to tolerance "
                       f"(a further Gauss-Newton step would move the axes by {ratio:.1e} of their sd)")
