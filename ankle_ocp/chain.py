@@ -15,8 +15,10 @@ branches merge so that α, β are not locally determined) a :class:`ChainError` 
 In pinocchio's manner the description and the workspace are separate: :class:`ChainModel` is the
 immutable chain (axes in the rig frame, optional hinge points), :class:`ChainData` the continuation
 state (the last solved pose), made by ``model.create_data()`` and starting at neutral. Algorithms
-are free functions: :func:`solve_chain` (one pose, continuing from ``data``), :func:`solve_path`
-(a path from neutral), :func:`solve_chains` (many poses at once, vectorised numpy) and
+are free functions: :func:`solve_chain` (one pose, continuing from ``data``), :func:`joint_jacobian`
+(how the joints turn with the gimbals there), :func:`solve_path`
+(a path from neutral), :func:`solve_chains` (many poses at once, vectorised numpy; :func:`solve_chains_batch` for many
+patients too) and
 :func:`initial_joint_angles` (the identification's start, through :func:`solve_chains`). Angles are degrees at the interface
 (gimbal poses and :class:`ChainPose`); :func:`solve_chains` returns radians for the optimisers.
 """
@@ -164,6 +166,22 @@ def solve_chain(model: ChainModel, data: ChainData, psi_deg: float, theta_deg: f
                      heel, conditioning=math.sqrt(max(margin, 0.0)))
 
 
+def joint_jacobian(model: ChainModel, pose: ChainPose) -> np.ndarray:
+    """∂(α, β)/∂(ψ, θ) at a solved pose, (2, 2) rad per rad: how the joints turn per gimbal turn.
+
+    Differentiating ``R(T,α)R(S,β)·e_y = u(ψ,θ)``: ``(T×u) dα + (R(T,α)S × u) dβ = (e_z×u) dψ +
+    (Rz(ψ)e_x × u) dθ``, three equations (all ⊥ u) for two unknowns, solved by least squares. Its
+    transpose maps joint moments to gimbal torques (virtual work; the platform yaw is free). It grows
+    without bound towards the branch-merging singularity, where the foot stops following.
+    """
+    psi, theta, alpha = math.radians(pose.psi_deg), math.radians(pose.theta_deg), math.radians(pose.alpha_deg)
+    u = kin.gimbal_rotation(psi, theta) @ E_Y
+    s_now = kin.rot_axis(model.ttj, alpha) @ model.stj
+    A = np.column_stack([np.cross(model.ttj, u), np.cross(s_now, u)])
+    B = np.column_stack([np.cross([0.0, 0.0, 1.0], u), np.cross([math.cos(psi), math.sin(psi), 0.0], u)])
+    return np.linalg.lstsq(A, B, rcond=None)[0]
+
+
 def solve_path(model: ChainModel, psi_deg, theta_deg) -> list[ChainPose]:
     """Solve a sequence of gimbal poses by continuation from neutral."""
     data = model.create_data()
@@ -187,22 +205,32 @@ def initial_joint_angles(axes_rad, poses_deg: np.ndarray) -> np.ndarray:
 
 
 def _gimbal_long_axis(psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """``Rz(ψ)Rx(θ)·e_y`` for arrays of angles (rad): where the gimbals point the foot's long axis."""
+    """``Rz(ψ)Rx(θ)·e_y`` for arrays of angles (rad), components first (3, ...): where the gimbals
+    point the foot's long axis."""
     cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
-    return np.stack([-sp * ct, cp * ct, st], -1)
+    return np.stack([-sp * ct, cp * ct, st])
+
+
+# vectors below are components first, (3, ...), so that every operation runs on contiguous arrays
+def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
 
 
 def _rotate(w: np.ndarray, a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotate vectors ``v`` (..., 3) about the unit axis ``w`` by angles ``a`` (...)."""
-    c, s = np.cos(a)[..., None], np.sin(a)[..., None]
-    return v * c + np.cross(w, v) * s + w * (v @ w)[..., None] * (1 - c)
+    """Rodrigues: rotate vectors ``v`` about the unit axes ``w`` by angles ``a`` (broadcasting)."""
+    c, s = np.cos(a), np.sin(a)
+    return v * c + _cross(w, v) * s + w * (_dot(v, w) * (1 - c))
 
 
 def _pk1(w: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Paden-Kahan subproblem 1, vectorised: angle about ``w`` turning each ``u`` into ``v``."""
-    up = u - w * (u @ w)[..., None]
-    vp = v - w * (v @ w)[..., None]
-    return np.arctan2(np.cross(up, vp) @ w, np.sum(up * vp, -1))
+    up = u - w * _dot(u, w)
+    vp = v - w * _dot(v, w)
+    return np.arctan2(_dot(_cross(up, vp), w), _dot(up, vp))
 
 
 def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_conditioning: float = 0.05
@@ -215,37 +243,55 @@ def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_cond
     where a step has no solution or the final pose is closer to the branch-merging singularity
     than ``min_conditioning``. Agrees with :func:`solve_chain` to 1e-14 rad (checked in the tests).
     """
-    T, S = model.ttj, model.stj
+    states, ok = solve_chains_batch(model.ttj[None], model.stj[None], psi_deg, theta_deg, steps, min_conditioning)
+    return states[0], ok[0]
+
+
+def solve_chains_batch(ttj: np.ndarray, stj: np.ndarray, psi_deg, theta_deg, steps: int = 5,
+                       min_conditioning: float = 0.05, yaw: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`solve_chains` for k patients at once: unit axes ``ttj``, ``stj`` (k, 3) in the rig
+    frame, the same m gimbal poses for each. Returns states (k, m, 3) rad and ``ok`` (k, m);
+    without ``yaw`` the states are (α, β) only (k, m, 2), which is cheaper."""
+    T = np.asarray(ttj, float).T[:, :, None]                  # (3, k, 1)
+    S = np.asarray(stj, float).T[:, :, None]
+    if np.any(np.linalg.norm(_cross(T, S), axis=0) < 1e-6):
+        raise ChainError("the TTJ and STJ axes are parallel: the closed chain is singular everywhere")
     P = np.radians(np.column_stack([np.asarray(psi_deg, float).reshape(-1), np.asarray(theta_deg, float).reshape(-1)]))
-    ey = E_Y
-    c12, cr = float(T @ S), np.cross(T, S)
-    n2 = float(cr @ cr)
-    pa = np.zeros(len(P))
-    pb = np.zeros(len(P))
-    ok = np.ones(len(P), bool)
-    margin = np.zeros(len(P))
+    k, m = T.shape[1], len(P)
+    ey = E_Y[:, None, None]
+    c12 = _dot(T, S)                                          # (k, 1)
+    cr = _cross(T, S)                                         # (3, k, 1)
+    n2 = _dot(cr, cr)
+    sy = S[1]                                                 # e_y · S
+    pa = np.zeros((k, m))
+    pb = np.zeros((k, m))
+    ok = np.ones((k, m), bool)
+    margin = np.zeros((k, m))
     for s in np.linspace(1.0 / steps, 1.0, steps):
-        q = _gimbal_long_axis(P[:, 0] * s, P[:, 1] * s)
-        a = (q @ T - c12 * float(ey @ S)) / n2
-        b = (float(ey @ S) - c12 * (q @ T)) / n2
+        q = _gimbal_long_axis(P[:, 0] * s, P[:, 1] * s)[:, None, :]  # (3, 1, m)
+        qt = _dot(q, T)                                        # (k, m)
+        a = (qt - c12 * sy) / n2
+        b = (sy - c12 * qt) / n2
         g2 = (1.0 - a * a - b * b - 2 * a * b * c12) / n2
         margin = g2 * n2
         ok &= (g2 >= -1e-9) & (margin >= 1e-8)
         g = np.sqrt(np.clip(g2, 0, None))
         br = []
         for sg in (1.0, -1.0):
-            z = a[:, None] * T + b[:, None] * S + (sg * g)[:, None] * cr
-            br.append((_pk1(T, z, q), _pk1(S, np.broadcast_to(ey, z.shape), z)))
+            z = a * T + b * S + (sg * g) * cr                  # (3, k, m)
+            br.append((_pk1(T, z, q), _pk1(S, ey, z)))
         d0 = _wrap_array(br[0][0] - pa) ** 2 + _wrap_array(br[0][1] - pb) ** 2
         d1 = _wrap_array(br[1][0] - pa) ** 2 + _wrap_array(br[1][1] - pb) ** 2
         pick = d1 < d0
         pa, pb = np.where(pick, br[1][0], br[0][0]), np.where(pick, br[1][1], br[0][1])
     ok &= np.sqrt(np.clip(margin, 0, None)) >= min_conditioning
+    if not yaw:
+        return np.stack([pa, pb], -1), ok
     # platform yaw: M = Gᵀ R_foot, φ = atan2(M[0,2], M[0,0]), and G·e_x = Rz(ψ)·e_x
-    gx = np.stack([np.cos(P[:, 0]), np.sin(P[:, 0]), np.zeros(len(P))], -1)
-    rex = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([1.0, 0.0, 0.0], gx.shape)))
-    rez = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([0.0, 0.0, 1.0], gx.shape)))
-    phi = np.arctan2(np.sum(gx * rez, -1), np.sum(gx * rex, -1))
+    gx = np.stack([np.cos(P[:, 0]), np.sin(P[:, 0]), np.zeros(m)])[:, None, :]
+    rex = _rotate(T, pa, _rotate(S, pb, np.array([1.0, 0.0, 0.0])[:, None, None]))
+    rez = _rotate(T, pa, _rotate(S, pb, np.array([0.0, 0.0, 1.0])[:, None, None]))
+    phi = np.arctan2(_dot(gx, rez), _dot(gx, rex))
     return np.stack([pa, pb, phi], -1), ok
 
 

@@ -95,7 +95,9 @@ from ankle_ocp.formats.pattern import paper_pattern
 from ankle_ocp.simulate import simulate_session
 from ankle_ocp.chain import ChainModel, solve_path
 from ankle_ocp.rom import Rom
-from identification.design import design, population_rom_excess, rom_excess_deg, schedule
+from identification.design import design
+from identification.path_safety import population_rom_excess, rom_excess_deg
+from identification.tour import schedule
 from identification.fisher import REST_PRIOR, axis_variances, crb
 from benchmarks.research import (axis_errors_deg, crb_at_rest_offsets, crb_sessions, fill_duration, largest_grid,
                                  reading_influence, rest_prior_pull)
@@ -392,6 +394,8 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
     rng, axes = _run_truth(seed)
     truth = PatientModel(*axes)
     a1 = sim_acquire(shifted(first.poses_deg, rng, RIG_SHIFT_COUNTS), seed, axes)
+    if a1["unreachable"]:
+        return {"unreachable": a1["unreachable"]}
     s1 = a1["session"]
     id1 = identify(s1)
     t0 = time.perf_counter()
@@ -400,8 +404,8 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
                             design_encoders(), start_deg=(0.0, 0.0))
     t_design = time.perf_counter() - t0
     a2 = sim_acquire(shifted(d2.poses_deg, rng, RIG_SHIFT_COUNTS), seed, None, {"zero": False}, rig=a1["rig"])
-    if a1["unreachable"] or a2["unreachable"]:
-        return {"unreachable": a1["unreachable"] + a2["unreachable"]}
+    if a2["unreachable"]:
+        return {"unreachable": a2["unreachable"]}
     s2 = a2["session"]
     s = combine_sessions([s1, s2], ["first stage", "second stage"])   # a rest-offset pair per stage
     both = {"session": s, "rest": np.vstack([a1["rest"], a2["rest"]]), "t_s": a1["t_s"] + a2["t_s"]}

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import threading
 
+from hil.homing import ZeroStore, home
+from hil.sim_rig import SimRig
+
 
 class Heartbeat:
     """Keep the watchdog fed from a thread (so that it is not what stops the motors)."""
@@ -35,3 +38,27 @@ def arm(rig, psi=(-40.0, 40.0), theta=(-40.0, 40.0), zero=True):
             rig.zero()
     rig.set_bounds(psi, theta)
     rig.enable()
+
+
+def home_sim(rig, rig_id: str = "sim") -> None:
+    """Home a SimRig that stands at its true neutral (the operator's confirmation given), then close it."""
+    try:
+        home(rig, ZeroStore(), rig_id, lambda text: True, forget=True, echo=None)   # a new twin: no past pose
+    finally:
+        rig.close()
+
+
+def fast_sim_factory(made: list, events: list):
+    """The one rig factory (``hil.rig.open_rig``) replaced for ``--rig sim``: a non-real-time SimRig
+    (simulated clock) homed at its true neutral, each made rig appended to ``made`` with the (t_s, callback) ``events`` scheduled."""
+    def factory(spec, sim_axes, **kw):
+        assert spec == "sim"
+        kw.pop("realtime", None)
+        rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
+        home_sim(rig)                  # the twin is made at its true neutral: homed as an operator would
+        for t, fn in events:
+            rig.at(t, fn)
+        made.append(rig)
+        return rig
+
+    return factory

@@ -4,26 +4,30 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
-from ankle_ocp.app.cliutil import non_negative, output_path, positive
+from ankle_ocp.app.cliutil import file_kind, non_negative, output_path, positive
 from ankle_ocp.app.study import engine
 from ankle_ocp.app.study.batch import run_batch
+from ankle_ocp.app.session_folder import default_output, standard_input
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.anatomy import clinical_angles
-from ankle_ocp.errors import BadInput, Implausible
+from ankle_ocp.errors import AnkleOcpError, BadInput, Implausible
+from ankle_ocp.formats.runlog import read_run_log, run_log_session
 from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
-from ankle_ocp.model import record_metadata
+from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, axis_angle_between_deg, canonical_axis,
+                             record_metadata)
 from identification.continuous import identify_session
 from identification.fit import identify
 from identification.report_text import summary
 from identification.robust import identify_robust
 
 
-#: the most rows one identify takes: the fit holds per-row arrays of about 4 KB per row (parameters,
-#: Jacobians, the model's per-sample list), so this keeps a run within 2 GB of memory
-MAX_SESSION_ROWS = 400_000
+#: the most rows one identify takes: the fit holds per-row arrays of about 1.5 KB per row (parameters,
+#: Jacobian blocks, the model's per-sample list), so this keeps a run within 2 GB of memory
+MAX_SESSION_ROWS = 1_000_000
 
 
 def check_size(path: str) -> None:
@@ -47,12 +51,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Fit the two-hinge ankle model to every sample at once (CasADi + Ipopt) "
                                    "and write the model JSON with 95 % confidence cones.")
     p.add_argument("session", nargs="*",
-                   help="session CSV (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
+                   help="session CSV, run log of 'ankle-ocp run' (its measured angles, as a continuous session) or session folder (psi_deg, theta_deg, phi_deg[, px_mm, py_mm, pz_mm][, t_s]); one that "
                         "says '# acquisition: continuous' (acquire --continuous) gets the platform "
                         "encoder's lag estimated and compensated first. Several sessions of one foot on one "
                         "rig (the two stages of a sequential design: FIRST.csv SECOND.csv) are identified "
                         "together, each with its own gimbal rest offsets")
-    p.add_argument("--out", required=True, help="model JSON to write (with --batch: the output folder)")
+    p.add_argument("--out", help="model JSON to write (default with a session folder: its model.json; with --batch: "
+                                 "the output folder)")
     p.add_argument("--batch", default=None, metavar="FOLDER_OR_GLOB",
                    help="identify every session CSV in FOLDER (recursively) or matching GLOB, one model each, "
                         "on Dask; writes DIR/models/ and DIR/identify.csv (a failed session is a row of the table)")
@@ -144,6 +149,21 @@ def _check_plausible(result, name: str, accept: bool) -> list[str]:
     return []
 
 
+def _session_axes(combined, fit_alone, name: str, n: int) -> dict:
+    """One combined session identified on its own: its axes, cones and angle to the combined axes."""
+    entry: dict = {"source": name, "n_samples": n}
+    try:
+        alone = fit_alone().model
+    except AnkleOcpError as exc:       # too few or too poor samples alone: say so, keep the combined model
+        return {**entry, "error": str(exc)}
+    for key, u, v, ci in (("ttj", alone.ttj_axis(), combined.ttj_axis(), alone.ttj_ci95_deg),
+                          ("stj", alone.stj_axis(), combined.stj_axis(), alone.stj_ci95_deg)):
+        z, y = ("theta_z_deg", "theta_y_deg") if key == "ttj" else ("phi_z_deg", "phi_y_deg")
+        _, cz, cy = canonical_axis(u, TTJ_NOMINAL_DEG if key == "ttj" else STJ_NOMINAL_DEG)
+        entry[key] = {z: cz, y: cy, "ci95_deg": ci, "to_combined_deg": axis_angle_between_deg(u, v)}
+    return entry
+
+
 def run(args: argparse.Namespace) -> int:
     if args.batch is not None:
         return run_batch(args, identify_file)
@@ -159,12 +179,15 @@ def identify_file(args: argparse.Namespace):
     """Identify ``args.session`` and write the model: (identification, session, warnings, model path)."""
     if not args.session:
         raise BadInput("expected one or more session CSV files (or --batch FOLDER_OR_GLOB)", where="session")
-    out = output_path(args.out, args.force, default_name="model.json", kind="model JSON",
+    given = args.session
+    args.session = [standard_input(f, "session") for f in given]
+    out = output_path(default_output(args.out, given), args.force, default_name="model.json", kind="model JSON",
                       inputs=args.session)
     names = [str(f) for f in args.session]
     for name in names:
         check_size(name)
-    sessions = [read_session(f) for f in args.session]
+    sessions = [run_log_session(read_run_log(f)) if file_kind(Path(f)) == "run log" else read_session(f)
+                for f in args.session]
     warnings = [w for s, name in zip(sessions, names) for w in _check_whole(s, name)]
     session = combine_sessions(sessions, names)
     args.session = " + ".join(names)
@@ -199,6 +222,12 @@ def identify_file(args: argparse.Namespace):
     else:
         result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
                           heel_sigma_mm=args.heel_sigma_mm)
+        if len(sessions) > 1:   # how the axes and their cones moved from session to session (the report shows it)
+            result.model.extra["sessions"] = [
+                _session_axes(result.model, lambda s=s: identify(s, enc, d_mm=args.d_mm, side=args.side,
+                                                                 estimator=args.estimator,
+                                                                 heel_sigma_mm=args.heel_sigma_mm), name, s.n)
+                for s, name in zip(sessions, names)]
     warnings += _check_plausible(result, args.session, args.accept_implausible)
     result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
     result.model.save(out)

@@ -75,6 +75,8 @@ def run_batch(args: argparse.Namespace, identify_file: Callable) -> int:
     if args.session:
         raise BadInput("give either session files or --batch, not both", where="--batch")
     workers = engine.check_workers(args.workers)
+    if not args.out:
+        raise BadInput("--batch needs --out DIR (the output folder)", where="--out")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput("is a file; with --batch, --out is the output folder", file=str(out), where="--out")

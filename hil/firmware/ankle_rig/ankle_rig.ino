@@ -13,8 +13,8 @@
  *   - ESTOP command, patient stop button (normally closed), stall check, hard position limit,
  *     measured position outside the session bounds.
  * Host protocol: hil/PROTOCOL.md (COBS frames, CRC-16/XMODEM), parser in hilproto.c.
- * Serial output is never blocking: frames go to a software queue that is drained as
- * Serial.availableForWrite() allows, so the loop keeps its rate.
+ * Serial output is never blocking: frames go to a software queue that is drained into the UART's
+ * transmit ring as it has room (uart0.c, its own 128-byte rings), so the loop keeps its rate.
  */
 #include <Arduino.h>
 #include <avr/interrupt.h>
@@ -22,6 +22,7 @@
 #include "pins.h"
 #include "config.h"
 #include "hilproto.h"
+#include "uart0.h"
 
 /* ---------------- prototypes (no IDE-generated prototypes in this build) ---------------- */
 static void setupEncoders(void);
@@ -47,7 +48,7 @@ static void disableMotors(void);
 static uint8_t stopButtonOpen(void);
 static uint16_t rejectedTotal(void);
 
-/* ---------------- fault bits (same values as hil/rig.py) ---------------- */
+/* ---------------- fault bits (same values as ankle_ocp/faults.py; tests/test_twin_constants.py) ---------------- */
 #define FAULT_WATCHDOG    0x0001
 #define FAULT_ESTOP       0x0002
 #define FAULT_STOP_BUTTON 0x0004
@@ -160,6 +161,7 @@ static uint32_t session_no;       /* number of sessions since reset: the tag of 
 static uint32_t entropy;          /* timer / ADC noise, mixed at every received byte */
 static uint8_t homing;
 static uint8_t bounds_set;
+static uint8_t zeroed;            /* a ZERO was accepted since reset: the counts are not the power-up ones */
 static int32_t bnd_q8[2][2];      /* [axis][0 = min, 1 = max], counts x 256 */
 static uint16_t bad_token_count, stale_seq_count, hello_busy_count;
 static uint16_t max_tick_us;      /* longest control tick since reset (STATUS) */
@@ -338,9 +340,9 @@ static uint8_t queueFrame(uint8_t type, uint32_t seq, const uint8_t *body, uint8
 
 static void serviceTx(void)
 {
-    int room = Serial.availableForWrite();
+    uint8_t room = uart0_room();
     while (room-- > 0 && txq_tail != txq_head) {
-        Serial.write(txq[txq_tail]);
+        uart0_write(txq[txq_tail]);
         txq_tail = (txq_tail + 1) & (TXQ_SIZE - 1);
     }
 }
@@ -419,7 +421,7 @@ static void sendTelemetry(void)
     hp_put_u16(b + 30, (uint16_t)duty_out[1]);
     hp_put_u16(b + 32, fault);
     b[34] = (enabled ? 1 : 0) | (stopButtonOpen() ? 2 : 0) | (hello_ok ? 4 : 0) |
-            (bounds_set ? 8 : 0) | (homing ? 16 : 0);
+            (bounds_set ? 8 : 0) | (homing ? 16 : 0) | (zeroed ? 32 : 0);
     hp_put_u16(b + 35, rejectedTotal());
     hp_put_u16(b + 37, (uint16_t)(bad_token_count + stale_seq_count + hello_busy_count));
     if (queueFrame(HP_TELEMETRY, tele_seq, b, sizeof(b)))
@@ -439,10 +441,10 @@ static void handleSetpoint(const hp_msg_t *m)
     if (fault) { refused_count++; sendNack(m->type, m->seq, HP_NACK_FAULT); return; }
     if (!enabled) { refused_count++; sendNack(m->type, m->seq, HP_NACK_NOT_ENABLED); return; }
     if (dur == 0) dur = 1000 / SETPOINT_RATE_HZ;
-    if (dur > 60000) { refused_count++; sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
+    if (dur > SETPOINT_MAX_MS) { refused_count++; sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
     for (i = 0; i < 2; i++) {
         const int32_t cpr = i == 0 ? CPR_PSI : CPR_THETA;
-        if (cd[i] > 18000L || cd[i] < -18000L) { refused_count++; sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
+        if (cd[i] > MAX_ABS_CDEG || cd[i] < -MAX_ABS_CDEG) { refused_count++; sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
         /* counts x 256 = cdeg * cpr * 256 / 36000, rounded */
         tq[i] = cdegToQ8(cd[i], cpr);
         if (tq[i] > LIMIT_MAX_COUNTS * 256L || tq[i] < LIMIT_MIN_COUNTS * 256L ||
@@ -507,7 +509,7 @@ static void handleSetBounds(const hp_msg_t *m)
     if (bounds_set) { sendNack(m->type, m->seq, HP_NACK_BOUNDS_SET); return; }
     for (i = 0; i < 4; i++) {
         cd[i] = (int32_t)hp_get_u32(m->body + 4 * i);
-        if (cd[i] > 18000L || cd[i] < -18000L) { sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
+        if (cd[i] > MAX_ABS_CDEG || cd[i] < -MAX_ABS_CDEG) { sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
         q[i] = cdegToQ8(cd[i], i < 2 ? CPR_PSI : CPR_THETA);
     }
     if (cd[0] > cd[1] || cd[2] > cd[3]) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
@@ -586,6 +588,7 @@ static void handleFrame(const hp_msg_t *m)
             enc_count[0] = enc_count[1] = enc_count[2] = 0;
             for (i = 0; i < 2; i++) ax[i].last_count = ax[i].stall_ref = 0;
         }
+        zeroed = 1;                    /* cleared only by a reset (the host detects a reset by it) */
         sendAck(m->type, m->seq);
         break;
     case HP_SETPOINT:
@@ -606,7 +609,7 @@ static void handleFrame(const hp_msg_t *m)
         break;
     case HP_SET_TELEMETRY_RATE: {
         uint16_t hz = hp_get_u16(m->body);
-        if (hz < 10 || hz > 200) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); break; }
+        if (hz < TELEMETRY_MIN_HZ || hz > TELEMETRY_MAX_HZ) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); break; }
         tele_period_ms = (uint16_t)(1000 / hz);
         sendAck(m->type, m->seq);
         break;
@@ -629,8 +632,8 @@ static void serviceRx(void)
     uint8_t reason;
     uint8_t n = 0;
     /* bounded work per call so the 1 kHz tick is never starved */
-    while (n++ < 32 && Serial.available() > 0) {
-        uint8_t byte = (uint8_t)Serial.read();
+    while (n++ < 32 && uart0_available() > 0) {
+        uint8_t byte = uart0_read();
         int r;
         entropy = hp_mix32(entropy, micros() ^ ((uint32_t)byte << 24));   /* arrival jitter */
         r = hp_feed(&parser, byte, &m, &reason);
@@ -663,7 +666,7 @@ void setup()
             entropy = hp_mix32(entropy, ((uint32_t)analogRead(A15) << 16) ^ micros() ^ TCNT0);
     }
     setupEncoders();
-    Serial.begin(HOST_BAUD);
+    uart0_begin(HOST_BAUD);
     next_tick_us = micros();
 }
 
