@@ -9,10 +9,10 @@ from ankle_ocp.app.study.spec import parse_study
 from ankle_ocp.app.study.tasks import draw_patient
 from tests.conftest import run_cli
 
-#: two cheap arms (2×2 and 3×3 grids, acquired on the twin's simulated clock): a few seconds per task
+#: two cheap arms (3×3 grids of ±10° and ±15°, acquired on the twin's simulated clock): a few seconds per task
 TINY = {"study": {"patients": 2, "seed": 7, "reference": "narrow"},
         "patients": {"prior": "anatomical", "left_fraction": 0.5},
-        "arm": [{"name": "narrow", "pattern": "grid:10:2"}, {"name": "wide", "pattern": "grid:15:3"}]}
+        "arm": [{"name": "narrow", "pattern": "grid:10:3"}, {"name": "wide", "pattern": "grid:15:3"}]}
 
 
 def _table(path):
@@ -109,8 +109,8 @@ def test_a_worker_killed_mid_study_costs_only_its_task(tmp_path):
 
     from ankle_ocp.app.study import engine
 
-    # a 3×3 grid: 4 poses (TINY's narrow arm) leave some patients' axes undetermined (seed 7, patient 2: 23 deg off)
-    study = parse_study({**TINY, "study": {"patients": 2, "seed": 7}, "arm": [{"name": "g", "pattern": "grid:10:3"}]},
+    # one 3×3 grid (4 poses leave the axes undetermined: identify refuses them)
+    study = parse_study({**TINY, "study": {"patients": 2, "seed": 7}, "arm": [TINY["arm"][0]]},
                         "kill.toml")
     client = engine.open_client(2)
     pids = client.run(os.getpid)

@@ -30,7 +30,8 @@ from hil.continuous import acquire_continuous
 from hil.executor import RunAborted, run_plan
 from hil.sim_rig import SimRig
 from identification.continuous import identify_session
-from identification.design import design, rom_excess_deg
+from identification.design import design
+from identification.path_safety import rom_excess_deg
 from identification.fisher import DEFAULT_PRIOR
 from identification.fit import identify
 from identification.sequential import prior_from_identification, redesign_for_prior
