@@ -64,7 +64,8 @@ class SimRig(Rig):
     Deliberately *not* drawn: a sub-count start pose. ZERO takes the pose the rig is in as the
     reference of all three encoders, so a start off neutral is a calibration error of the set-up
     (the platform yaw, zeroed where the foot then rests, would be off by whole counts), not an
-    acquisition error; ``start_deg`` sets one on purpose.
+    acquisition error; ``start_deg`` sets one on purpose (the counts start at 0 wherever the twin
+    is made, as the firmware's do at power-up: a twin made where another stood is that rig reset).
 
     ``platform_lag_s`` (default 0) delays the platform yaw encoder (see :mod:`hil.twin.plant`):
     settled (stop-and-go) samples do not see it; samples taken while moving (``acquire
@@ -263,7 +264,7 @@ class SimRig(Rig):
                            (F.LIMIT_MIN_COUNTS * deg[1], F.LIMIT_MAX_COUNTS * deg[1])),
                 max_velocity_dps=(F.VMAX_COUNTS_S * deg[0], F.VMAX_COUNTS_S * deg[1]),
                 max_acceleration_dps2=(F.AMAX_COUNTS_S2 * deg[0], F.AMAX_COUNTS_S2 * deg[1]),
-                backend="sim" + ("" if self.realtime else ":fast"))
+                backend="sim" + ("" if self.realtime else ":fast"), session=self.firmware.session_no)
             self._emit_telemetry()
         if self.realtime and not self._driver.running:
             self._driver.start()

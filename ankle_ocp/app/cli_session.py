@@ -87,8 +87,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sim-fast", action="store_true", help="sim only: run the twin on simulated time")
     p.add_argument("--rig-config", metavar="RIG.toml", default=None,
                    help="gimbal limits (default: built-in limits, interfaces.md)")
-    p.add_argument("--no-zero", action="store_true",
-                   help="keep the firmware's encoder counts (default: zero them at the neutral pose before each acquisition)")
+    p.add_argument("--home", action="store_true",
+                   help="home before each acquisition, in its connection (as 'acquire --home'): needed where every "
+                        "connection is a fresh board (--rig sim or emulator, a Mega2560 that resets when the port opens)")
+    p.add_argument("--confirm", action="store_true",
+                   help="with --home: the operator confirms on the command line that the foot is strapped at neutral")
+    p.add_argument("--state-dir", metavar="DIR", default=None,
+                   help="where the host keeps each rig's confirmed zero and last pose (as 'acquire --state-dir')")
     p.add_argument("--force", action="store_true",
                    help="start afresh in a DIR that holds an earlier session: its patterns and models are replaced, "
                         "its recorded sessions kept under new names (session_*.earlier-N.csv)")
@@ -166,6 +171,8 @@ def run(args: argparse.Namespace) -> int:
     if args.first_s >= args.duration_s:
         raise BadInput(f"the first stage ({args.first_s:g} s) must be shorter than the whole --duration-s "
                        f"({args.duration_s:g} s): the second stage gets the rest", where="--first-s")
+    if args.confirm and not args.home:
+        raise BadInput("confirms neutral for homing: give it with --home", where="--confirm")
     folder = Path(args.out)
     if folder.exists() and not folder.is_dir():
         raise BadInput("is not a folder (expected the session folder to write)", file=str(folder), where="--out")
@@ -177,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
     rig_words = ["--rig", args.rig] + (["--sim-axes", args.sim_axes] if args.sim_axes else []) \
         + (["--backlash-deg", str(args.backlash_deg)] if args.backlash_deg else []) \
         + (["--sim-fast"] if args.sim_fast else []) + (["--rig-config", args.rig_config] if args.rig_config else []) \
-        + (["--no-zero"] if args.no_zero else []) + (["--rig-id", args.rig_id] if args.rig_id else [])
+        + (["--home"] if args.home else []) + (["--confirm"] if args.confirm else []) \
+        + (["--state-dir", args.state_dir] if args.state_dir else []) + (["--rig-id", args.rig_id] if args.rig_id else [])
     inner = _inner_parser()
     cli_rig._rig_kwargs(inner.parse_args(["acquire", *rig_words, "--out", str(paths["session_first"])]))
     folder.mkdir(parents=True, exist_ok=True)
