@@ -11,6 +11,7 @@ import shutil
 
 import pytest
 
+from ankle_ocp.app import cli_identify
 from ankle_ocp.app.cli import main
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
@@ -144,6 +145,21 @@ def test_a_refused_stage_names_its_own_command(full, tmp_path, capsys, fast_rig)
     how = line.split("continue with: ", 1)[1]
     assert how.startswith("ankle-ocp design ") and "--model" in how and "--resume" in how, how
     assert (folder / "model_first.json").is_file() and not (folder / "pattern_second.csv").exists()
+
+
+def test_the_zero_check_of_acquire_applies_and_home_passes_through(full, tmp_path, capsys):
+    folder = tmp_path / "DIR"
+    folder.mkdir()
+    shutil.copy(full[0] / "pattern_first.csv", folder / "pattern_first.csv")
+    args = [*BASE, "--sim-fast", "--out", folder, "--resume"]
+    rc, _, err = run_cli(args, capsys)                                   # a fresh twin: no confirmed zero
+    assert rc == 2 and "stopped at stage 2/6 (first acquisition)" in err and "--home" in err, err
+    assert not (folder / "session_first.csv").exists()
+    with pytest.MonkeyPatch.context() as mp:                             # Ctrl-C after the first acquisition
+        mp.setattr(cli_identify, "run", lambda a: (_ for _ in ()).throw(KeyboardInterrupt()))
+        rc, out, err = run_cli([*args, "--home", "--confirm"], capsys)
+    assert rc == 130 and "stopped at stage 3/6" in err, err
+    assert read_session(folder / "session_first.csv").header.stopped is None     # homed, acquired whole, kept
 
 
 def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):
