@@ -21,6 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: The population prior of the axes, (θz, θy, φz, φy) in degrees, right-foot frame (mean, sd): the
+#: STJ from Isman & Inman 1969 (42 ± 9, 23 ± 11), the TTJ's inclination from Inman 1976 (7.3 ± 3.7)
+#: and its transverse direction the nominal 80° with an assumed ± 6° spread. The excitation design
+#: and the run-time population envelope both take their plausible patients from it.
+AXIS_PRIOR_MEAN_DEG = (7.3, 80.0, 42.0, 23.0)
+AXIS_PRIOR_SD_DEG = (3.7, 6.0, 9.0, 11.0)
+
 REFERENCES = {
     "isman1969": "Isman RE, Inman VT. Anthropometric studies of the human foot and ankle. "
                  "Bulletin of Prosthetics Research 1969;10(11):97-129.",

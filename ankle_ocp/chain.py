@@ -17,7 +17,8 @@ immutable chain (axes in the rig frame, optional hinge points), :class:`ChainDat
 state (the last solved pose), made by ``model.create_data()`` and starting at neutral. Algorithms
 are free functions: :func:`solve_chain` (one pose, continuing from ``data``), :func:`solve_path`
 (a path from neutral), :func:`solve_chains` (many poses at once, vectorised numpy) and
-:func:`initial_joint_angles` (the identification's start, through :func:`solve_chains`). Angles are degrees at the interface
+:func:`initial_joint_angles` (the identification's start, through :func:`solve_chains`) and
+:func:`decompose_orientations` (a measured platform orientation split about the two axes). Angles are degrees at the interface
 (gimbal poses and :class:`ChainPose`); :func:`solve_chains` returns radians for the optimisers.
 """
 from __future__ import annotations
@@ -192,17 +193,25 @@ def _gimbal_long_axis(psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return np.stack([-sp * ct, cp * ct, st], -1)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (..., 3) arrays, the same arithmetic at a fraction of its call overhead
+    (which dominates for the few vectors of one control tick)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack(np.broadcast_arrays(a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), -1)
+
+
 def _rotate(w: np.ndarray, a: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rodrigues: rotate vectors ``v`` (..., 3) about the unit axis ``w`` by angles ``a`` (...)."""
     c, s = np.cos(a)[..., None], np.sin(a)[..., None]
-    return v * c + np.cross(w, v) * s + w * (v @ w)[..., None] * (1 - c)
+    return v * c + _cross(w, v) * s + w * (v @ w)[..., None] * (1 - c)
 
 
 def _pk1(w: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Paden-Kahan subproblem 1, vectorised: angle about ``w`` turning each ``u`` into ``v``."""
     up = u - w * (u @ w)[..., None]
     vp = v - w * (v @ w)[..., None]
-    return np.arctan2(np.cross(up, vp) @ w, np.sum(up * vp, -1))
+    return np.arctan2(_cross(up, vp) @ w, np.sum(up * vp, -1))
 
 
 def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_conditioning: float = 0.05
@@ -247,6 +256,34 @@ def solve_chains(model: ChainModel, psi_deg, theta_deg, steps: int = 5, min_cond
     rez = _rotate(T, pa, _rotate(S, pb, np.broadcast_to([0.0, 0.0, 1.0], gx.shape)))
     phi = np.arctan2(np.sum(gx * rez, -1), np.sum(gx * rex, -1))
     return np.stack([pa, pb, phi], -1), ok
+
+
+def decompose_orientations(model: ChainModel, psi_deg, theta_deg, phi_deg) -> tuple[np.ndarray, np.ndarray]:
+    """The joint angles of measured platform orientations (vectorised): each ``Rz(ψ)Rx(θ)Ry(φ)``
+    written as ``R(T,α)·R(S,β)`` about the model's axes.
+
+    The foot is strapped to the platform, so the three encoders give its orientation exactly and
+    no continuation is needed: ``R·S = R(T,α)·S`` fixes α, then ``R(T,−α)·R = R(S,β)`` fixes β.
+    Returns (m, 2) (α, β) in rad and the residual (m,) in rad: how far the orientation is from
+    any pose these axes allow (0 for the true axes; it grows with the model's axis error)."""
+    P = np.radians(np.column_stack([np.ravel(np.asarray(x, float)) for x in (psi_deg, theta_deg, phi_deg)]))
+    T, S = model.ttj, model.stj
+
+    (cp, ct, cf), (sp, st, sf) = np.cos(P).T, np.sin(P).T
+    R = np.stack([np.stack([cp * cf - sp * st * sf, -sp * ct, cp * sf + sp * st * cf], -1),
+                  np.stack([sp * cf + cp * st * sf, cp * ct, sp * sf - cp * st * cf], -1),
+                  np.stack([-ct * sf, st, ct * cf], -1)], -2)          # Rz(ψ)·Rx(θ)·Ry(φ), (m, 3, 3)
+    x = _cross(S, T)
+    x /= np.linalg.norm(x)                                 # a vector perpendicular to S
+    rs, rx = R @ S, R @ x
+    alpha = _pk1(T, np.broadcast_to(S, rs.shape), rs)
+    y = _rotate(T, -alpha, rx)
+    beta = _pk1(S, np.broadcast_to(x, y.shape), y)
+    fit_s = _rotate(T, alpha, np.broadcast_to(S, rs.shape))
+    fit_x = _rotate(T, alpha, _rotate(S, beta, np.broadcast_to(x, y.shape)))
+    cos_s = np.clip(np.sum(fit_s * rs, -1), -1.0, 1.0)
+    cos_x = np.clip(np.sum(fit_x * rx, -1), -1.0, 1.0)
+    return np.column_stack([alpha, beta]), np.maximum(np.arccos(cos_s), np.arccos(cos_x))
 
 
 def _wrap_array(x: np.ndarray) -> np.ndarray:

@@ -6,11 +6,13 @@ control rate, then wait until the encoders are steady (no count change on ψ, θ
 ``settle_ms``, ψ/θ within ``settle_tol_deg`` of the pose), and record that settled sample
 (ψ, θ, φ, t_s). Each sample is appended to the session CSV and flushed as soon as it is taken, so
 a fault or Ctrl-C loses nothing already recorded; the file starts with ``# rig_id: ...`` (what
-``identify`` stores in the model) and other provenance comments. On a fault, a rig error or
-Ctrl-C (and SIGTERM/SIGHUP, a full disk, any exception: :mod:`hil.faultstop`, which then also
-returns the rig to neutral): soft stop from the commanded state, motors off, a ``# stopped: ...`` comment, then
-:class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130). At the end
-the rig goes back to neutral and the motors are disabled.
+``identify`` stores in the model) and other provenance comments. Every tick goes through the one
+streaming loop (:mod:`hil.stream`: link, fault and motor checks, and the joint-space ``envelope``
+on every setpoint and measured pose). On a stop of any cause (a tripped check, a rig error,
+Ctrl-C, SIGTERM/SIGHUP, a full disk, any exception): :func:`hil.faultstop.stop_and_park` (soft
+stop, then slowly back to neutral when the rig is healthy), motors off, a ``# stopped: ...``
+comment, then :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit
+130). At the end the rig goes back to neutral and the motors are disabled.
 
 Where the gimbal rests inside its count matters for the reported uncertainty. The firmware switches
 a motor off as soon as the count is within half a count of the command (``IN_POSITION_COUNTS``), so
@@ -43,14 +45,16 @@ from typing import Callable
 import numpy as np
 
 from ankle_ocp.encoders import PRE_COUNTS
+from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.csvtext import RowFile
 from ankle_ocp.formats.session import REST_COMMENT, Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import GimbalState, move_to
-from hil.base import BOUNDS_MARGIN_DEG, Rig, RigError, Telemetry, bounds_for
-from hil.executor import RunAborted, rig_clock, soft_stop_rig
-from hil.faultstop import host_side, park, stop_reason as fault_reason, stop_signals
+from hil.base import Rig, RigError, Telemetry
+from hil.executor import RunAborted
+from hil.faultstop import stop_and_park, stop_reason as fault_reason, stop_signals
+from hil.stream import Stream, StreamInput, StreamOutput, rig_clock, start_motion
 
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
@@ -150,15 +154,115 @@ def check_pattern(pattern_deg: np.ndarray, limits, source: str = "--pattern") ->
     return p
 
 
+class _Placer:
+    """Puts the gimbals at a pose through the stream and waits until they are steady."""
+
+    def __init__(self, stream: Stream, inp: StreamInput, out: StreamOutput, step, approach: str,
+                 settle_ms: float, settle_tol_deg: float, settle_timeout_s: float):
+        self.stream, self.inp, self.out, self.step, self.approach = stream, inp, out, step, approach
+        self.settle_ms, self.tol, self.timeout = settle_ms, settle_tol_deg, settle_timeout_s
+        self.counts = None
+        self.dir = [0, 0]
+
+    def start(self, tm: Telemetry) -> None:
+        self.out.cmd = GimbalState.at_rest([tm.psi_deg, tm.theta_deg])
+        self.counts, self.dir = tm.counts, [0, 0]
+
+    def _tick_done(self, _k=None) -> None:
+        """After each tick: how each gimbal entered its count; a tripped check stops (RigError)."""
+        tm = self.out.telemetry
+        if self.counts is not None:
+            for i in (0, 1):
+                if tm.counts[i] != self.counts[i]:
+                    self.dir[i] = 1 if tm.counts[i] > self.counts[i] else -1
+        self.counts = tm.counts
+        if self.out.stop is not None:
+            raise RigError(self.out.stop)
+
+    def go(self, target) -> None:
+        inp, out = self.inp, self.out
+        mv = move_to(out.cmd, GimbalState.at_rest(target), inp.limits, self.stream.dt)
+        inp.phase = "move"
+        if not self.stream.follow(inp, out, mv.pos[1:], mv.vel[1:], mv.acc[1:], self.stream.clock.now(),
+                                  each=self._tick_done):
+            raise RigError(out.stop)
+
+    def settle(self, target, steady_ms: float | None = None) -> tuple[Telemetry, bool]:
+        inp, out, clock = self.inp, self.out, self.stream.clock
+        need = max(1, int(math.ceil((steady_ms or self.settle_ms) / 1000.0 / self.stream.dt)))
+        t_end = clock.now() + self.timeout
+        last_counts, steady = None, 0
+        inp.phase, inp.target, inp.at, inp.wait_s = "settle", None, None, self.stream.dt
+        while True:
+            self.stream.update(inp, out)
+            self._tick_done()
+            tm = out.telemetry
+            close = abs(tm.psi_deg - target[0]) <= self.tol and abs(tm.theta_deg - target[1]) <= self.tol
+            steady = steady + 1 if (tm.counts == last_counts and close) else 0
+            last_counts = tm.counts
+            if steady >= need:
+                return tm, True
+            if clock.now() > t_end:
+                return tm, False
+
+    def place(self, target) -> tuple[Telemetry, bool, bool]:
+        """Put the gimbals at ``target``; returns (settled telemetry, steady, approach as declared)."""
+        if self.approach == "direct":
+            self.go(target)
+            tm, ok = self.settle(target)
+            return tm, ok, True
+        step = self.step
+        goal_c = [int(round(target[i] / step[i])) for i in (0, 1)]
+        goal = (goal_c[0] * step[0], goal_c[1] * step[1])
+        d = [1 if c >= 0 else -1 for c in goal_c]
+        force = [False, False]
+        for _attempt in range(3):
+            cur = self.counts
+            pre = list(goal)
+            moving = [False, False]
+            for i in (0, 1):
+                here = cur is not None and cur[i] == goal_c[i] and self.dir[i] == d[i]
+                if force[i] or not here:
+                    pre[i] = goal[i] - d[i] * PRE_COUNTS * step[i]
+                    moving[i] = True
+            if any(moving):
+                self.go(pre)
+                self.settle(pre, PRE_SETTLE_MS)
+            self.go(goal)
+            tm, ok = self.settle(goal)
+            good = [tm.counts[i] == goal_c[i] and self.dir[i] == d[i] for i in (0, 1)]
+            if all(good) or not ok:
+                return tm, ok, all(good)
+            force = [not g for g in good]
+        return tm, ok, False
+
+
+def _session_head(rig: Rig, rig_id: str | None, pattern_name: str, n: int, settle_ms: float, settle_tol_deg: float,
+                  approach: str, envelope: Envelope | None, comments: list[str] | None) -> list[str]:
+    return ([f"rig_id: {rig_id or default_rig_id(rig)}",
+             f"acquired by ankle-ocp acquire on {rig.info.backend if rig.info else '?'}; pattern {pattern_name} "
+             f"({n} poses); settle {settle_ms:g} ms within {settle_tol_deg:g} deg",
+             APPROACH_COMMENT[approach], envelope_comment(envelope)] + list(comments or []))
+
+
+def envelope_comment(envelope: Envelope | None) -> str:
+    """The session / run-log comment saying which joint-space envelope guarded the motion."""
+    if envelope is None:
+        return "envelope: none (no ROM given: only the rig range and the firmware's limits guard the motion)"
+    return f"envelope: {envelope.describe()}"
+
+
 def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits=None,
             settle_ms: float = DEFAULT_SETTLE_MS, settle_tol_deg: float = DEFAULT_SETTLE_TOL_DEG,
             settle_timeout_s: float = DEFAULT_SETTLE_TIMEOUT_S, zero: bool = True, rig_id: str | None = None,
             comments: list[str] | None = None, pattern_name: str = "pattern", approach: str = DEFAULT_APPROACH,
+            envelope: Envelope | None = None,
             on_sample: Callable[[int, Telemetry], None] | None = None,
             progress: Callable[[int, int], None] | None = None,
             echo: Callable[[str], None] | None = print) -> Session:
     """Drive ``pattern_deg`` ((n, 2) ψ, θ) stop-and-go and return the settled samples (see the
-    module docstring). ``on_sample(i, telemetry)`` is called after each recorded sample."""
+    module docstring). ``envelope`` (e.g. :class:`~ankle_ocp.envelope.PopulationEnvelope`) checks
+    every setpoint and measured pose; ``on_sample(i, telemetry)`` is called after each sample."""
     if approach not in APPROACHES:
         raise BadInput(f"unknown approach {approach!r}; expected one of {', '.join(APPROACHES)}", where="--approach")
     limits = limits or RigLimits()
@@ -168,124 +272,31 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
     rows: list[tuple[float, float, float, float]] = []
     unsettled: list[int] = []
     off_approach: list[int] = []
-    state = {"cmd": GimbalState(), "counts": None, "dir": [0, 0]}
     writer: SessionWriter | None = None
     stop_reason: str | None = None
     interrupted = False
     cause: BaseException | None = None
+    inp = StreamInput(limits, envelope, tracking_limit_deg=None, check_range=False)
+    out = StreamOutput()
 
     with stop_signals(), rig:
-        rid = rig_id or default_rig_id(rig)
         cpr = rig.info.counts_per_rev if rig.info else (1440, 1440, 4096)
-        step = (360.0 / cpr[0], 360.0 / cpr[1])
-        head = [f"rig_id: {rid}",
-                f"acquired by ankle-ocp acquire on {rig.info.backend if rig.info else '?'}; pattern {pattern_name} "
-                f"({len(pattern)} poses); settle {settle_ms:g} ms within {settle_tol_deg:g} deg",
-                APPROACH_COMMENT[approach]]
-        head += list(comments or [])
+        head = _session_head(rig, rig_id, pattern_name, len(pattern), settle_ms, settle_tol_deg, approach, envelope,
+                             comments)
         if out_path is not None:
             writer = SessionWriter(Path(out_path), head)
         t0 = clock.now()
-
-        def observe(tm: Telemetry) -> None:
-            """Track the direction of each gimbal's last count change (how it entered its count)."""
-            last = state["counts"]
-            if last is not None:
-                for i in (0, 1):
-                    if tm.counts[i] != last[i]:
-                        state["dir"][i] = 1 if tm.counts[i] > last[i] else -1
-            state["counts"] = tm.counts
-
-        def check(tm: Telemetry) -> None:
-            observe(tm)
-            age = clock.now() - tm.host_time_s
-            if age > 0.3:
-                raise RigError(f"link lost: no telemetry for {age:.2f} s")
-            if tm.fault:
-                raise RigError(f"rig fault latched: {', '.join(tm.fault_names)} (motors cut by the firmware)")
-            if not tm.enabled:
-                raise RigError("the motors were disabled by the rig")
-
-        def go(target) -> None:
-            mv = move_to(state["cmd"], GimbalState.at_rest(target), limits, dt)
-            t_begin = clock.now()
-            for j in range(1, len(mv.pos)):
-                clock.sleep_until(t_begin + (j - 1) * dt)
-                rig.send_setpoint(float(mv.pos[j, 0]), float(mv.pos[j, 1]), dt)
-                state["cmd"] = GimbalState(mv.pos[j].copy(), mv.vel[j].copy(), mv.acc[j].copy())
-                check(rig.telemetry())
-
-        def settle(target, steady_ms: float = settle_ms) -> tuple[Telemetry, bool]:
-            need = max(1, int(math.ceil(steady_ms / 1000.0 / dt)))
-            t_end = clock.now() + settle_timeout_s
-            last_counts, steady = None, 0
-            tm = rig.telemetry()
-            while True:
-                clock.sleep(dt)
-                rig.heartbeat()
-                tm = rig.telemetry()
-                check(tm)
-                close = (abs(tm.psi_deg - target[0]) <= settle_tol_deg
-                         and abs(tm.theta_deg - target[1]) <= settle_tol_deg)
-                steady = steady + 1 if (tm.counts == last_counts and close) else 0
-                last_counts = tm.counts
-                if steady >= need:
-                    return tm, True
-                if clock.now() > t_end:
-                    return tm, False
-
-        def place(target) -> tuple[Telemetry, bool, bool]:
-            """Put the gimbals at ``target``; returns (settled telemetry, steady, approach as declared)."""
-            if approach == "direct":
-                go(target)
-                tm, ok = settle(target)
-                return tm, ok, True
-            goal_c = [int(round(target[i] / step[i])) for i in (0, 1)]
-            goal = (goal_c[0] * step[0], goal_c[1] * step[1])
-            d = [1 if c >= 0 else -1 for c in goal_c]
-            force = [False, False]
-            for _attempt in range(3):
-                cur = state["counts"]
-                pre = list(goal)
-                moving = [False, False]
-                for i in (0, 1):
-                    here = cur is not None and cur[i] == goal_c[i] and state["dir"][i] == d[i]
-                    if force[i] or not here:
-                        pre[i] = goal[i] - d[i] * PRE_COUNTS * step[i]
-                        moving[i] = True
-                if any(moving):
-                    go(pre)
-                    settle(pre, PRE_SETTLE_MS)
-                go(goal)
-                tm, ok = settle(goal)
-                good = [tm.counts[i] == goal_c[i] and state["dir"][i] == d[i] for i in (0, 1)]
-                if all(good) or not ok:
-                    return tm, ok, all(good)
-                force = [not g for g in good]
-            return tm, ok, False
-
+        stream = Stream(rig, clock, None, dt)
+        placer = _Placer(stream, inp, out, (360.0 / cpr[0], 360.0 / cpr[1]), approach, settle_ms, settle_tol_deg,
+                         settle_timeout_s)
         try:
             try:
-                tm = rig.telemetry()
-                if tm.fault or zero:
-                    rig.disable()
-                    with rig.homing():                 # ZERO / CLEAR_FAULT only in the homing state
-                        if tm.fault:
-                            rig.clear_fault()
-                        if zero:
-                            rig.zero()
-                here0 = (0.0, 0.0) if zero else (tm.psi_deg, tm.theta_deg)
                 # session bounds: the pattern's box, the start pose and neutral (where it ends)
-                rig.set_bounds(*bounds_for(np.vstack([pattern, [here0], [(0.0, 0.0)]]), BOUNDS_MARGIN_DEG,
-                                           clip=rig.info.limit_deg if rig.info else None))
-                rig.enable()
-                clock.sleep(2 * dt)
-                rig.heartbeat()
-                tm = rig.telemetry()
-                state["cmd"] = GimbalState.at_rest([tm.psi_deg, tm.theta_deg])
-                state["counts"], state["dir"] = tm.counts, [0, 0]
+                tm = start_motion(rig, clock, dt, zero, np.vstack([pattern, [(0.0, 0.0)]]))
+                out.telemetry = tm
+                placer.start(tm)
                 for i, target in enumerate(pattern):
-                    tm, ok, as_declared = place(target)
+                    tm, ok, as_declared = placer.place(target)
                     if not ok:
                         unsettled.append(i + 1)
                     if not as_declared:
@@ -302,16 +313,16 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                         on_sample(i, tm)
                     if progress is not None:
                         progress(i + 1, len(pattern))
-                go((0.0, 0.0))
+                placer.go((0.0, 0.0))
                 rig.disable()
             except RigError as exc:
                 stop_reason = str(exc)
             except (KeyboardInterrupt, Exception) as exc:   # Ctrl-C, SIGTERM/SIGHUP, disk full, a bug: hil.faultstop
                 interrupted, cause, stop_reason = isinstance(exc, KeyboardInterrupt), exc, fault_reason(exc)
             if stop_reason is not None:
-                soft_stop_rig(rig, clock, state["cmd"], limits, dt)
-                if host_side(cause):
-                    park(rig, clock, limits, dt)
+                after = stop_and_park(stream, inp, out)
+                if writer is not None:
+                    writer.comment(f"after the stop: {after}")
                 try:
                     rig.disable()
                 except RigError:

@@ -28,15 +28,17 @@ import numpy as np
 
 from ankle_ocp.chain import ChainModel, solve_path
 from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan
 from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
-from hil.acquire import SessionWriter, check_pattern, default_rig_id
+from hil.acquire import SessionWriter, check_pattern, default_rig_id, envelope_comment
 from hil.base import RigError
-from hil.executor import DEFAULT_TRACKING_LIMIT_DEG, RunAborted, check_plan_fits_rig, run_plan
+from hil.executor import RunAborted, check_plan_fits_rig, run_plan
+from hil.stream import DEFAULT_TRACKING_LIMIT_DEG
 from identification.continuous import Telemetry
 
 #: the session comment ``identify`` recognises a continuous session by
@@ -101,15 +103,15 @@ def sweep_plan(poses_deg: np.ndarray, limits: RigLimits | None = None):
 def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, limits: RigLimits | None = None,
                        duration_s: float | None = None, zero: bool = True, rig_id: str | None = None,
                        comments: list[str] | None = None, pattern_name: str = "pattern",
-                       tracking_limit_deg: float | None = None,
+                       tracking_limit_deg: float | None = None, envelope: Envelope | None = None,
                        on_row: Callable[[int, object], None] | None = None,
                        progress: Callable[[float, float], None] | None = None,
                        echo: Callable[[str], None] | None = print) -> Session:
     """Sweep through ``pattern_deg`` ((n, 2) ψ, θ; with ``duration_s`` forward/back/forward as far
     as fits, :func:`fill_sweep`) without stopping and record every telemetry row.
 
-    The sweep is streamed by :func:`hil.executor.run_plan` (no run log), so the executor's checks
-    and stops apply unchanged. Every telemetry frame the rig delivered while its motors were
+    The sweep is streamed by :func:`hil.executor.run_plan` (no run log) through the one streaming
+    loop, so its checks (``envelope`` too) and its stop path apply unchanged. Every telemetry frame the rig delivered while its motors were
     enabled and no fault was latched (``rig.drain_telemetry()`` each period) becomes a session row
     ``psi_deg, theta_deg, phi_deg, t_s`` with ``t_s`` the telemetry clock from the first row; rows
     go to the OS every period and to the disk every :data:`SYNC_EVERY_S`. The file starts with the
@@ -136,7 +138,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
         head = [f"rig_id: {rid}",
                 f"acquired by ankle-ocp acquire --continuous on {backend}; pattern {pattern_name} ({len(pattern)} "
                 f"poses); sweep through {len(poses)} pose arrivals, {plan.duration:.2f} s planned{budget}",
-                ACQUISITION_COMMENT] + list(comments or [])
+                ACQUISITION_COMMENT, envelope_comment(envelope)] + list(comments or [])
         if out_path is not None:
             writer = SessionWriter(Path(out_path), head)
     except BaseException:
@@ -169,7 +171,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
             # telemetry buffered before the sweep (an earlier acquisition on the same connection,
             # e.g. the stop-and-go first stage of a sequential design) is not part of this session
             rig.drain_telemetry()
-            report = run_plan(rig, plan, lim, None, zero=zero, echo=None, plan_source="the sweep",
+            report = run_plan(rig, plan, lim, None, zero=zero, echo=None, plan_source="the sweep", envelope=envelope,
                               tracking_limit_deg=tracking_limit_deg or DEFAULT_TRACKING_LIMIT_DEG,
                               on_sample=lambda k, tm: record(rig.drain_telemetry()), progress=progress)
         except RunAborted as exc:

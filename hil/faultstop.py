@@ -1,22 +1,29 @@
-"""The one path every fault takes while the rig moves (``run`` and ``acquire``).
+"""The one path every stop takes while the rig moves (``run``, ``acquire``, the continuous sweep).
 
 * :func:`stop_signals`: while the rig moves, SIGTERM and SIGHUP raise
   :class:`~ankle_ocp.errors.Terminated` (a KeyboardInterrupt) in the main thread, so a ``kill`` or
   a closed terminal is handled like Ctrl-C: soft stop, rows kept, a summary, one line.
 * :func:`stop_reason`: the one-line reason for any exception caught in a motion loop (an I/O
   error such as a full disk, a bug), so the loop soft-stops instead of e-stopping.
-* :func:`host_side`: whether the stop was the host's doing (a signal, an I/O error, a bug): the
-  rig itself is fine, so after the soft stop it may be taken back to neutral (:func:`park`).
+* :func:`stop_and_park`: whatever the cause (a watched condition, an envelope breach, Ctrl-C, a
+  signal, an I/O error, a bug), a jerk-limited soft stop from the commanded state
+  (:func:`soft_stop`), then a slow jerk-limited return to neutral (:func:`park`) when it is safe:
+  the motors still on, no fault latched, the link up. After an e-stop, a rig fault or a lost link
+  the firmware has cut the motors and they stay off. Both moves go through the one streaming loop
+  (:mod:`hil.stream`) and are logged as ``stop`` and ``park`` rows; a second Ctrl-C e-stops.
 """
 from __future__ import annotations
 
 import signal
 import threading
 from contextlib import contextmanager
+from dataclasses import replace
+from typing import Callable
 
-from ankle_ocp.errors import AnkleOcpError, Terminated
-from ankle_ocp.moves import GimbalState, move_to
+from ankle_ocp.errors import AnkleOcpError, SolverFailure, Terminated
+from ankle_ocp.moves import GimbalState, move_to, soft_stop as soft_stop_move
 from hil.base import RigError
+from hil.stream import Stream, StreamInput, StreamOutput
 
 SIGNALS = tuple(s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None)
 
@@ -52,42 +59,103 @@ def stop_reason(exc: BaseException) -> str:
     return f"internal error ({type(exc).__name__}: {exc})"
 
 
-def host_side(exc: BaseException | None) -> bool:
-    """A stop caused by the host (signal, I/O error, bug), not by the rig or the patient."""
-    if exc is None or isinstance(exc, RigError):
-        return False
-    if isinstance(exc, KeyboardInterrupt):
-        return isinstance(exc, Terminated)      # Ctrl-C: the clinician stopped it where it is
-    return isinstance(exc, Exception)
+#: the return to neutral after a stop is this slow (deg/s per gimbal), whatever the plan's limits
+PARK_SPEED_DPS = 10.0
+#: hold this long at the end of the soft stop and of the park while the servo settles (logged)
+HOLD_S = 0.2
 
 
-def park(rig, clock, limits, dt: float) -> bool:
-    """After a soft stop: move jerk-limited back to neutral, if the rig is healthy (motors on, no
-    fault, link up). A rig error on the way e-stops. Returns whether the rig reached neutral."""
+def _healthy(stream: Stream, out: StreamOutput, inp: StreamInput) -> bool:
+    """Motors on, no fault, link up: the rig may still be moved by the host."""
+    rig = stream.rig
+    tm = out.telemetry
     try:
         tm = rig.telemetry(timeout_s=0.2)
     except RigError:
+        pass
+    if tm is not None and (tm.fault or not tm.enabled):
         return False
-    if tm.fault or not tm.enabled or not getattr(rig, "link_up", True):
-        return False
+    return bool(getattr(rig, "link_up", True))
+
+
+def _hold(stream: Stream, inp: StreamInput, out: StreamOutput) -> None:
+    inp.target, inp.at, inp.wait_s = None, None, stream.dt or inp.limits.dt
+    for _ in range(int(round(HOLD_S / inp.wait_s))):
+        stream.update(inp, out)
+    inp.wait_s = 0.0
+
+
+def _guarded(stream: Stream, move: Callable[[], bool]) -> bool:
+    """Run a stop move: a second Ctrl-C e-stops and propagates; a rig error e-stops."""
     try:
-        here = GimbalState.at_rest([tm.psi_cmd_deg, tm.theta_cmd_deg])
-        mv = move_to(here, GimbalState.at_rest([0.0, 0.0]), limits, dt)
-        t0 = clock.now()
-        for j in range(1, len(mv.pos)):
-            clock.sleep_until(t0 + (j - 1) * dt)
-            rig.send_setpoint(float(mv.pos[j, 0]), float(mv.pos[j, 1]), dt)
-            rig.telemetry()
-        for _ in range(int(round(0.2 / dt))):
-            clock.sleep(dt)
-            rig.heartbeat()
-        return True
+        return move()
     except KeyboardInterrupt:
-        rig.estop()
+        stream.rig.estop()
         raise
-    except (RigError, AnkleOcpError):
+    except (RigError, SolverFailure, AnkleOcpError):
         try:
-            rig.estop()
+            stream.rig.estop()
         except RigError:
             pass
         return False
+
+
+def soft_stop(stream: Stream, inp: StreamInput, out: StreamOutput) -> bool:
+    """Jerk-limited to rest from the commanded state ``out.cmd``, then hold briefly (``stop`` rows).
+    Skipped (False) when the firmware already cut the motors or the link is down."""
+    if not _healthy(stream, out, inp):
+        return False
+
+    def move() -> bool:
+        traj = soft_stop_move(out.cmd, inp.limits, stream.dt)
+        inp.phase, inp.checks, inp.plan_k, inp.segment = "stop", False, None, ""
+        stream.follow(inp, out, traj.pos[1:], traj.vel[1:], traj.acc[1:], stream.clock.now())
+        _hold(stream, inp, out)
+        return True
+
+    return _guarded(stream, move)
+
+
+def park(stream: Stream, inp: StreamInput, out: StreamOutput) -> bool:
+    """Slowly back to neutral (``park`` rows) if the rig is healthy; abandoned (motors left to the
+    caller to disable) as soon as a fault is latched, the motors go off or the link is lost.
+    Returns whether the rig reached neutral."""
+    if not _healthy(stream, out, inp):
+        return False
+    lim = inp.limits
+    slow = replace(lim, max_velocity_dps=tuple(min(v, PARK_SPEED_DPS) for v in lim.max_velocity_dps))
+
+    def move() -> bool:
+        tm = stream.rig.telemetry(timeout_s=0.2)
+        here = GimbalState.at_rest([tm.psi_cmd_deg, tm.theta_cmd_deg])
+        mv = move_to(here, GimbalState.at_rest([0.0, 0.0]), slow, stream.dt)
+        inp.phase, inp.checks, inp.plan_k, inp.segment = "park", False, None, ""
+        healthy = [True]
+
+        def watch(_k) -> None:
+            t = out.telemetry
+            if t is None or t.fault or not t.enabled or out.age_s > inp.telemetry_timeout_s:
+                healthy[0] = False
+                raise _ParkAbandoned
+
+        try:
+            stream.follow(inp, out, mv.pos[1:], mv.vel[1:], mv.acc[1:], stream.clock.now(), each=watch)
+            _hold(stream, inp, out)
+        except _ParkAbandoned:
+            pass
+        return healthy[0]
+
+    return _guarded(stream, move)
+
+
+class _ParkAbandoned(Exception):
+    """Internal: the rig stopped being healthy during the park."""
+
+
+def stop_and_park(stream: Stream, inp: StreamInput, out: StreamOutput) -> str:
+    """The one soft-stop path (module docstring). Returns what became of the rig, for the summary."""
+    if not soft_stop(stream, inp, out):
+        return "motors cut by the rig (no soft stop, left where it stopped)"
+    if park(stream, inp, out):
+        return "soft stop, then back to neutral"
+    return "soft stop; not back at neutral (the rig was no longer healthy)"

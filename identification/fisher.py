@@ -49,6 +49,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from ankle_ocp.anatomy import AXIS_PRIOR_MEAN_DEG, AXIS_PRIOR_SD_DEG
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import ChainError, ChainModel, solve_path
 from ankle_ocp.encoders import EncoderModel
@@ -127,8 +128,8 @@ class AxisPrior:
       (the reported external rotation of the ankle axis varies by about that much).
     """
 
-    mean_deg: tuple[float, float, float, float] = (7.3, 80.0, 42.0, 23.0)
-    sd_deg: tuple[float, float, float, float] = (3.7, 6.0, 9.0, 11.0)
+    mean_deg: tuple[float, float, float, float] = AXIS_PRIOR_MEAN_DEG
+    sd_deg: tuple[float, float, float, float] = AXIS_PRIOR_SD_DEG
 
     def points(self, kind: str = "cubature") -> tuple[np.ndarray, np.ndarray]:
         """Deterministic sample set of the prior: (k, 4) axis angles in degrees and weights (sum 1).

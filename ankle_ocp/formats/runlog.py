@@ -11,9 +11,10 @@ One row per control period (the rig's stream rate). ``t_s`` is host time since t
 ``theta_deg``, ``phi_deg`` the latest encoder readings; ``psi_fw_cmd_deg``/``theta_fw_cmd_deg`` the
 firmware's interpolated command in the same telemetry frame; ``tracking_err_deg`` =
 hypot(ψ − ψ_fw, θ − θ_fw) (the servo's tracking error at that instant); ``fault`` the latched fault
-bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan`` or ``stop`` (soft
-stop), with ``plan_t_s``/``segment`` from the plan during ``plan``. Lines starting with ``#`` are
-comments (plan, rig, model, and the end-of-run summary), and a properly closed log ends with
+bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan``, ``stop`` (soft
+stop) or ``park`` (the slow return to neutral after a stop), with ``plan_t_s``/``segment`` from
+the plan during ``plan``. Lines starting with ``#`` are comments (plan, rig, model, the envelope
+used, and the end-of-run summary), and a properly closed log ends with
 ``# complete: N rows``. Every row goes to the OS whole as it is logged, so a crash of this process
 loses none, and a full disk keeps every row before it (:class:`~ankle_ocp.formats.csvtext.RowFile`).
 

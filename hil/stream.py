@@ -1,0 +1,255 @@
+"""The one streaming loop every motion of the rig goes through (``run``, ``acquire``, the
+continuous sweep, the soft stop and the return to neutral), in the manner of ruckig's
+``update(input, output)``: a plain :class:`StreamInput` (limits, checks, envelope, and this tick's
+setpoint), a :class:`StreamOutput` (last telemetry, commanded state, tracking error, stop reason)
+and one :meth:`Stream.update` per control tick, which
+
+1. waits for the tick (an absolute time, so a stream does not drift, or one period),
+2. sends the setpoint (or a heartbeat when there is none),
+3. reads the telemetry and writes one run-log row (when a log is kept),
+4. runs every check: telemetry age (link), latched fault, motors enabled, tracking error, the
+   measured position against the rig range, and the joint-space envelope
+   (:mod:`ankle_ocp.envelope`) on the measured pose; the first that trips sets ``out.stop``.
+
+:meth:`Stream.follow` streams a whole trajectory through :meth:`update`, and checks its setpoints
+against the envelope once, vectorised, before the first is sent: a setpoint past the envelope is
+never sent, the stream stops at the sample before it. Time goes through a clock
+(:func:`rig_clock`): the wall clock, or the simulated clock of a non-real-time sim rig.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ankle_ocp.envelope import Envelope, Excess
+from ankle_ocp.limits import RigLimits
+from ankle_ocp.moves import GimbalState
+from hil.base import BOUNDS_MARGIN_DEG, Rig, RigError, Telemetry, bounds_for
+
+DEFAULT_TRACKING_LIMIT_DEG = 3.0
+DEFAULT_TELEMETRY_TIMEOUT_S = 0.3
+#: measured angles may exceed the rig range by this much before the stream is stopped
+RANGE_MARGIN_DEG = 2.0
+
+
+class WallClock:
+    """Real time (time.monotonic)."""
+
+    realtime = True
+
+    @staticmethod
+    def now() -> float:
+        return time.monotonic()
+
+    @staticmethod
+    def sleep_until(t: float) -> None:
+        d = t - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+
+    @staticmethod
+    def sleep(dt: float) -> None:
+        if dt > 0:
+            time.sleep(dt)
+
+
+def rig_clock(rig: Rig):
+    """The clock the host should schedule on: the rig's own (simulated) clock if it has one."""
+    return getattr(rig, "clock", None) or WallClock()
+
+
+@dataclass
+class StreamInput:
+    """What one tick needs. The limits and checks stay; the driver sets the tick's fields."""
+
+    limits: RigLimits
+    envelope: Envelope | None = None
+    tracking_limit_deg: float | None = DEFAULT_TRACKING_LIMIT_DEG    #: None: not checked
+    telemetry_timeout_s: float = DEFAULT_TELEMETRY_TIMEOUT_S
+    check_range: bool = True                 #: measured ψ, θ inside the rig range + RANGE_MARGIN_DEG
+    checks: bool = True                      #: False while stopping / parking (rows logged, no stop)
+    # this tick
+    at: float | None = None                  #: send at this clock time, else after ``wait_s``
+    wait_s: float = 0.0
+    target: GimbalState | None = None        #: the setpoint; None: heartbeat only
+    phase: str = "plan"                      #: run-log phase: approach, plan, stop, park, move, settle
+    plan_k: int | None = None
+    segment: str = ""
+
+
+@dataclass
+class StreamOutput:
+    """What the last tick left: the driver reads it, :meth:`Stream.update` writes it."""
+
+    cmd: GimbalState = field(default_factory=GimbalState)   #: last commanded state
+    telemetry: Telemetry | None = None
+    tracking_err_deg: float = math.nan
+    age_s: float = 0.0
+    stop: str | None = None                  #: why the stream must stop (the first check that tripped)
+    breach: Excess | None = None             #: the envelope breach, when that was the reason
+    peak: Excess | None = None               #: the largest measured envelope excess (how far the foot got)
+    peak_setpoint: Excess | None = None      #: the largest excess of the setpoints checked
+    lag_s: float = 0.0                       #: largest lateness of a tick against its schedule
+    ticks: int = 0
+
+
+class _NoLog:
+    """Stands in for the run log when none is kept."""
+
+    def row(self, values: dict) -> None:
+        pass
+
+    def comment(self, text: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class Stream:
+    """The loop's fixed parts: the rig, its clock, the run log (or none) and its time origin."""
+
+    def __init__(self, rig: Rig, clock=None, log=None, dt: float | None = None):
+        self.rig = rig
+        self.clock = clock or rig_clock(rig)
+        self.log = log if log is not None else _NoLog()
+        self.t0 = self.clock.now()
+        self.dt = dt
+
+    def now(self) -> float:
+        """Seconds since the stream's time origin (the run log's ``t_s``)."""
+        return self.clock.now() - self.t0
+
+    def _breach(self, out: StreamOutput, ex: Excess, inp: StreamInput) -> None:
+        plan_t = f", plan t {inp.plan_k * self.dt:.2f} s" if inp.plan_k is not None and self.dt else ""
+        out.breach = ex
+        out.stop = ex.line(f"at t = {self.now():.2f} s ({inp.phase}{plan_t})")
+
+    def update(self, inp: StreamInput, out: StreamOutput) -> None:
+        """One control tick (see the module docstring); sets ``out.stop`` when a check trips."""
+        clock, rig = self.clock, self.rig
+        if inp.at is not None:
+            clock.sleep_until(inp.at)
+            out.lag_s = max(out.lag_s, clock.now() - inp.at)
+        elif inp.wait_s > 0:
+            clock.sleep(inp.wait_s)
+        dt = self.dt or inp.limits.dt
+        if inp.target is not None:
+            p, th = (float(x) for x in inp.target.position_deg)
+            rig.send_setpoint(p, th, dt)
+            out.cmd = inp.target
+        else:
+            rig.heartbeat()
+        self.observe(inp, out)
+
+    def observe(self, inp: StreamInput, out: StreamOutput) -> None:
+        """Read the telemetry, log one row and run the checks (the second half of a tick)."""
+        clock, rig = self.clock, self.rig
+        dt = self.dt or inp.limits.dt
+        tm = rig.telemetry(timeout_s=1.0)
+        out.telemetry, out.ticks = tm, out.ticks + 1
+        out.age_s = clock.now() - tm.host_time_s
+        e_p, e_t = tm.psi_deg - tm.psi_cmd_deg, tm.theta_deg - tm.theta_cmd_deg
+        out.tracking_err_deg = math.hypot(e_p, e_t) if tm.enabled else math.nan
+        cmd = out.cmd.position_deg
+        self.log.row({"t_s": self.now(), "psi_cmd_deg": cmd[0], "theta_cmd_deg": cmd[1],
+                      "psi_deg": tm.psi_deg, "theta_deg": tm.theta_deg, "phi_deg": tm.phi_deg, "fault": tm.fault,
+                      "phase": inp.phase, "plan_t_s": inp.plan_k * dt if inp.plan_k is not None else None,
+                      "segment": inp.segment, "psi_fw_cmd_deg": tm.psi_cmd_deg, "theta_fw_cmd_deg": tm.theta_cmd_deg,
+                      "duty_psi": tm.duty[0], "duty_theta": tm.duty[1], "tracking_err_deg": out.tracking_err_deg,
+                      "enabled": int(tm.enabled), "telemetry_age_s": out.age_s})
+        ex = None
+        if inp.envelope is not None:         # every tick, stop and park too: the figures
+            ex = inp.envelope.measured([tm.psi_deg], [tm.theta_deg], [tm.phi_deg])
+            if out.peak is None or ex.past_deg > out.peak.past_deg:
+                out.peak = ex
+        if inp.checks and out.stop is None:
+            out.stop = self._check(inp, out, tm)
+            if out.stop is None and ex is not None and ex.breached:
+                self._breach(out, ex, inp)
+
+    def _check(self, inp: StreamInput, out: StreamOutput, tm: Telemetry) -> str | None:
+        if out.age_s > inp.telemetry_timeout_s:
+            return f"link lost: no telemetry for {out.age_s:.2f} s (limit {inp.telemetry_timeout_s:.2f} s)"
+        if tm.fault:
+            return f"rig fault latched: {', '.join(tm.fault_names)} (motors cut by the firmware)"
+        if not tm.enabled:
+            return "the motors were disabled by the rig"
+        err, lim = out.tracking_err_deg, inp.tracking_limit_deg
+        if lim is not None and err > lim:
+            return (f"tracking error {err:.2f} deg exceeds {lim:g} deg (psi {tm.psi_deg:.2f} vs "
+                    f"{tm.psi_cmd_deg:.2f}, theta {tm.theta_deg:.2f} vs {tm.theta_cmd_deg:.2f})")
+        if inp.check_range:
+            lo, hi = inp.limits.lower_deg, inp.limits.upper_deg
+            for i, (name, x) in enumerate((("psi", tm.psi_deg), ("theta", tm.theta_deg))):
+                if not lo[i] - RANGE_MARGIN_DEG <= x <= hi[i] + RANGE_MARGIN_DEG:
+                    return f"{name} measured at {x:.2f} deg, outside the rig range [{lo[i]:g}, {hi[i]:g}] deg"
+        return None
+
+    def check_setpoints(self, inp: StreamInput, out: StreamOutput, pos: np.ndarray) -> Excess | None:
+        """The first setpoint of ``pos`` ((n, 2) ψ, θ) past the envelope, or None (figures to
+        ``out.peak``). One vectorised call for a whole trajectory or plan."""
+        if inp.envelope is None or not inp.checks or len(pos) == 0:
+            return None
+        ex = inp.envelope.setpoints(pos[:, 0], pos[:, 1])
+        if ex.what != "unreachable" and (out.peak_setpoint is None or ex.past_deg > out.peak_setpoint.past_deg):
+            out.peak_setpoint = ex
+        return ex if ex.breached else None
+
+    def follow(self, inp: StreamInput, out: StreamOutput, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray,
+               t_begin: float, *, plan_offset: int | None = None, segments: list[str] | None = None,
+               each: Callable[[int | None], None] | None = None) -> bool:
+        """Stream the samples ``pos`` (with their velocity and acceleration) at ``t_begin + j·dt``,
+        one :meth:`update` each, after checking them all against the envelope at once: a breach
+        streams the samples before it, then stops (the one past it is never sent). ``plan_offset``:
+        the samples are plan samples from that index (logged with their plan time and segment).
+        ``each(k)`` runs after every tick. Returns False as soon as ``out.stop`` is set."""
+        dt = self.dt or inp.limits.dt
+        breach = self.check_setpoints(inp, out, pos)
+        n_ok = len(pos) if breach is None else breach.index
+        for j in range(n_ok):
+            k = plan_offset + j if plan_offset is not None else None
+            inp.at, inp.plan_k = t_begin + j * dt, k
+            inp.segment = segments[k] if segments is not None and k is not None else ""
+            inp.target = GimbalState(pos[j].copy(), vel[j].copy(), acc[j].copy())
+            self.update(inp, out)
+            if each is not None:
+                each(k)
+            if out.stop is not None:
+                return False
+        inp.at = None
+        if breach is not None and out.stop is None:
+            inp.plan_k = plan_offset + n_ok if plan_offset is not None else None
+            self._breach(out, breach, inp)
+        return out.stop is None
+
+
+def start_motion(rig: Rig, clock, dt: float, zero: bool, poses_deg: np.ndarray) -> Telemetry:
+    """The start of every motion: in the homing state clear a stale fault (if possible) and zero
+    the encoders at the current (neutral) pose if asked; send the session bounds (the box of
+    ``poses_deg`` and the start pose + :data:`hil.base.BOUNDS_MARGIN_DEG`); enable. Returns the
+    telemetry once the motors are on."""
+    tm0 = rig.telemetry()
+    if tm0.fault or zero:
+        rig.disable()
+        with rig.homing():                 # ZERO / CLEAR_FAULT only in the homing state
+            if tm0.fault:
+                try:
+                    rig.clear_fault()
+                except RigError as exc:
+                    raise RigError(f"a fault is latched on the rig ({', '.join(tm0.fault_names)}) "
+                                   f"and could not be cleared: {exc}") from None
+            if zero:
+                rig.zero()
+    here0 = (0.0, 0.0) if zero else (tm0.psi_deg, tm0.theta_deg)
+    # the firmware enables only inside this session's bounds
+    rig.set_bounds(*bounds_for(np.vstack([np.asarray(poses_deg, float)[:, :2], [here0]]), BOUNDS_MARGIN_DEG,
+                               clip=getattr(rig.info, "limit_deg", None)))
+    rig.enable()
+    clock.sleep(2 * dt)                    # let telemetry catch up with the enable
+    rig.heartbeat()
+    return rig.telemetry()
