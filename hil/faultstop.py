@@ -126,8 +126,7 @@ def park(stream: Stream, inp: StreamInput, out: StreamOutput) -> bool:
     slow = replace(lim, max_velocity_dps=tuple(min(v, PARK_SPEED_DPS) for v in lim.max_velocity_dps))
 
     def move() -> bool:
-        tm = stream.rig.telemetry(timeout_s=0.2)
-        here = GimbalState.at_rest([tm.psi_cmd_deg, tm.theta_cmd_deg])
+        here = GimbalState.at_rest(out.cmd.position_deg)     # where the soft stop left the command
         mv = move_to(here, GimbalState.at_rest([0.0, 0.0]), slow, stream.dt)
         inp.phase, inp.checks, inp.plan_k, inp.segment = "park", False, None, ""
         healthy = [True]

@@ -919,6 +919,13 @@ class SimRig(Rig):
         with self._lock:
             self._ax[0 if axis == "psi" else 1].blocked = bool(on)
 
+    def shift_encoder(self, axis: str, deg: float) -> None:
+        """Offset one encoder's reading by ``deg`` (a slipped coupling: the telemetry is off, the
+        mechanism is not; on ``phi`` nothing the servo uses changes)."""
+        i = ("psi", "theta", "phi").index(axis)
+        with self._lock:
+            self._offset[i] -= int(round(deg / 360.0 * CPR[i]))
+
     def link(self, up: bool) -> None:
         """Cut (``False``) or restore the link in both directions."""
         with self._lock:

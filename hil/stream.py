@@ -27,7 +27,8 @@ import numpy as np
 
 from ankle_ocp.envelope import Envelope, Excess
 from ankle_ocp.limits import RigLimits
-from ankle_ocp.moves import GimbalState
+from ankle_ocp.errors import AnkleOcpError
+from ankle_ocp.moves import GimbalState, soft_stop as soft_stop_move
 from hil.base import BOUNDS_MARGIN_DEG, Rig, RigError, Telemetry, bounds_for
 
 DEFAULT_TRACKING_LIMIT_DEG = 3.0
@@ -200,17 +201,34 @@ class Stream:
             out.peak_setpoint = ex
         return ex if ex.breached else None
 
+    def _stop_ahead(self, inp: StreamInput, out: StreamOutput, pos, vel, acc, k_breach: int) -> int:
+        """How many samples to send before a breach at ``k_breach`` so that the soft stop from the
+        last one sent keeps its setpoints inside the ROM itself (the margin is left to the servo's
+        error and the measurement); searched back in 50 ms steps."""
+        step = max(1, int(round(0.05 / (self.dt or inp.limits.dt))))
+        for k in range(k_breach, -1, -step):
+            state = out.cmd if k == 0 else GimbalState(pos[k - 1], vel[k - 1], acc[k - 1])
+            try:
+                stop = soft_stop_move(state, inp.limits, self.dt)
+            except AnkleOcpError:
+                continue
+            if inp.envelope.setpoints(stop.pos[:, 0], stop.pos[:, 1]).past_deg <= 0.0:
+                return k
+        return 0
+
     def follow(self, inp: StreamInput, out: StreamOutput, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray,
                t_begin: float, *, plan_offset: int | None = None, segments: list[str] | None = None,
                each: Callable[[int | None], None] | None = None) -> bool:
         """Stream the samples ``pos`` (with their velocity and acceleration) at ``t_begin + j·dt``,
-        one :meth:`update` each, after checking them all against the envelope at once: a breach
-        streams the samples before it, then stops (the one past it is never sent). ``plan_offset``:
+        one :meth:`update` each, after checking them all against the envelope at once: before a
+        breach the stream stops early enough that the soft stop, too, stays inside the envelope
+        (the setpoint past it is never sent). ``plan_offset``:
         the samples are plan samples from that index (logged with their plan time and segment).
-        ``each(k)`` runs after every tick. Returns False as soon as ``out.stop`` is set."""
+        ``each(k)`` runs after every tick. With ``inp.checks``, returns False as soon as ``out.stop``
+        is set; without (a stop or park move), streams every sample."""
         dt = self.dt or inp.limits.dt
         breach = self.check_setpoints(inp, out, pos)
-        n_ok = len(pos) if breach is None else breach.index
+        n_ok = len(pos) if breach is None else self._stop_ahead(inp, out, pos, vel, acc, breach.index)
         for j in range(n_ok):
             k = plan_offset + j if plan_offset is not None else None
             inp.at, inp.plan_k = t_begin + j * dt, k
@@ -219,7 +237,7 @@ class Stream:
             self.update(inp, out)
             if each is not None:
                 each(k)
-            if out.stop is not None:
+            if inp.checks and out.stop is not None:
                 return False
         inp.at = None
         if breach is not None and out.stop is None:

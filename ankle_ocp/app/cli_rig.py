@@ -18,11 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.app.cliutil import Progress, non_negative, output_path, parse_axes, positive
+from ankle_ocp.envelope import Envelope, ModelEnvelope, PopulationEnvelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_compatibility, check_physical, model_hash
+from ankle_ocp.moves import rest_to_rest_path
+from ankle_ocp.rom import Rom
 from hil import rig as rigs
 from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
 from hil.continuous import acquire_continuous, fill_sweep
@@ -100,6 +103,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default: once through)")
     a.add_argument("--settle-ms", type=positive, default=None,
                    help="stop-and-go: encoders must be steady this long before a sample is taken (default 150 ms)")
+    a.add_argument("--rom", default=None, metavar="DF,PF,INV,EV",
+                   help="the patient's range of motion (deg): every setpoint and measured pose is kept inside it "
+                        "for every plausible pair of axes (the population envelope; no model exists yet); "
+                        "without it only the rig range and the firmware's limits guard the motion")
+    a.add_argument("--side", choices=("right", "left"), default="right", help="the foot in the rig (default right)")
     a.add_argument("--approach", choices=("outward", "direct"), default=None,
                    help="outward (default): every gimbal enters its final count the same way (from a pre-pose "
                         "six counts nearer neutral), so identify can model where it rests; direct: move straight "
@@ -225,6 +233,22 @@ def check_binding(plan_path: Path, plan: Plan, summary: dict, limits: RigLimits,
                        f"summary's ROM {word} {lim:g} deg", file=str(plan_path))
 
 
+def check_envelope(envelope: Envelope, psi, theta, t, source: str, what: str = "t") -> None:
+    """Refuse (BadInput, one line, nothing moved) a path whose setpoints leave the envelope: the
+    same check the streaming loop makes, once, on every sample up front."""
+    ex = envelope.setpoints(psi, theta)
+    if ex.breached:
+        raise BadInput(ex.line(f"at {what} = {t[ex.index]:.2f} s") + "; nothing was moved", file=source)
+
+
+def _run_envelope(model: PatientModel | None, summary: dict, side: str | None) -> Envelope:
+    """The run's envelope: about the model's axes, or the population's when no model is known."""
+    rom = Rom(*(float(summary["rom_deg"][k]) for k in ("df", "pf", "inv", "ev")))
+    if model is not None:
+        return ModelEnvelope(model, rom)
+    return PopulationEnvelope(rom, side or "right")
+
+
 def run_cmd(args: argparse.Namespace) -> int:
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
@@ -245,12 +269,15 @@ def run_cmd(args: argparse.Namespace) -> int:
     if model is not None:
         for warning in check_compatibility(model, side=args.side, rig_id=args.rig_id):
             print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)
+    envelope = _run_envelope(model, summary, args.side)
+    check_envelope(envelope, plan.psi_deg, plan.theta_deg, plan.t, str(plan_path), "plan t")
     comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
     if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg")
     rig = rigs.open_rig(args.rig, axes, **kw)
     with Progress("run", plan.duration, enabled=plan.duration > 1.0) as bar:
-        run_plan(rig, plan, limits, log_path, model=model, tracking_limit_deg=args.tracking_limit_deg,
+        run_plan(rig, plan, limits, log_path, model=model, envelope=envelope,
+                 tracking_limit_deg=args.tracking_limit_deg,
                  zero=not args.no_zero, comments=comments, progress=lambda d, t: bar.update(d),
                  echo=bar.echo, plan_source=str(plan_path))
     if model is None:
@@ -269,8 +296,14 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     axes, kw = _rig_kwargs(args)
     limits = RigLimits.load(args.rig_config)
     pattern = check_pattern(parse_pattern(args.pattern), limits)
+    poses = pattern
     if args.continuous and args.duration_s is not None:
-        fill_sweep(pattern, limits, args.duration_s)        # refuse a budget too short before anything moves
+        poses = fill_sweep(pattern, limits, args.duration_s)   # refuse a budget too short before anything moves
+    envelope = PopulationEnvelope(Rom.parse(args.rom), args.side) if args.rom is not None else None
+    if envelope is not None:
+        t, path, _, _ = rest_to_rest_path(np.vstack([poses, [(0.0, 0.0)]]), limits)
+        check_envelope(envelope, path[:, 0], path[:, 1], t, f"--pattern {args.pattern}",
+                       "t (the path through the poses)")
     out = output_path(args.out, args.force, default_name="session.csv", kind="session",
                       inputs=[args.pattern] if args.pattern.lower().endswith(".csv") else [])
     comments = []
@@ -281,11 +314,13 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     if args.continuous:
         with Progress("acquire", 1.0) as bar:
             acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=not args.no_zero,
+                               envelope=envelope,
                                rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
                                progress=lambda d, t: bar.update(d / t if t > 0 else 1.0), echo=bar.echo)
         return 0
     with Progress("acquire", len(pattern)) as bar:
         acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms or DEFAULT_SETTLE_MS,
                 zero=not args.no_zero, rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
-                approach=args.approach or DEFAULT_APPROACH, progress=lambda i, n: bar.update(i), echo=bar.echo)
+                approach=args.approach or DEFAULT_APPROACH, envelope=envelope, progress=lambda i, n: bar.update(i),
+                echo=bar.echo)
     return 0
