@@ -227,8 +227,11 @@ class Stream:
         ``each(k)`` runs after every tick. With ``inp.checks``, returns False as soon as ``out.stop``
         is set; without (a stop or park move), streams every sample."""
         dt = self.dt or inp.limits.dt
+        t_check = self.clock.now()
         breach = self.check_setpoints(inp, out, pos)
         n_ok = len(pos) if breach is None else self._stop_ahead(inp, out, pos, vel, acc, breach.index)
+        t_begin += self.clock.now() - t_check      # on the wall clock the check's time delays the start, so
+        #                                            the first samples are not sent late in a burst
         for j in range(n_ok):
             k = plan_offset + j if plan_offset is not None else None
             inp.at, inp.plan_k = t_begin + j * dt, k

@@ -122,7 +122,7 @@ def _stop_rows(log):
     return lg, phase
 
 
-def test_ctrl_c_soft_stops_keeps_the_log_and_exits_130(plan_files, tmp_path, capsys, fast_rig):
+def test_ctrl_c_soft_stops_parks_keeps_the_log_and_exits_130(plan_files, tmp_path, capsys, fast_rig):
     plan_path, _ = plan_files
     made, events = fast_rig
     events.append((2.0, lambda r: r.interrupt()))               # Ctrl-C two seconds in
@@ -139,9 +139,16 @@ def test_ctrl_c_soft_stops_keeps_the_log_and_exits_130(plan_files, tmp_path, cap
     acc = np.diff(cmd, 2, axis=0) / 0.01 ** 2
     assert np.abs(acc).max() <= 60 * 1.1
     assert np.abs(np.diff(cmd[-3:], axis=0)).max() < 1e-3
+    # then slowly back to neutral, logged as park rows after the stop rows (Ctrl-C included)
+    park = phase == "park"
+    assert park.sum() > 20 and np.nonzero(park)[0][0] > np.nonzero(stop)[0][-1]
+    pcmd = np.column_stack([lg["psi_cmd_deg"], lg["theta_cmd_deg"]])[park]
+    assert np.abs(np.diff(pcmd, axis=0)).max() / 0.01 <= 10.0 + 1e-6 and np.abs(pcmd[-1]).max() < 1e-6
+    assert any("after the stop: soft stop, then back to neutral" in c for c in lg.comments)
     rig = made[0]
     assert not rig.enabled                                      # motors off
     assert abs(rig.truth()["w_psi"]) < 1e-6 and abs(rig.truth()["w_theta"]) < 1e-6
+    assert abs(rig.truth()["psi"]) < 0.3 and abs(rig.truth()["theta"]) < 0.3
 
 
 def test_fault_mid_run_soft_stops_exit_3_with_log(plan_files, tmp_path, capsys, fast_rig):
