@@ -19,6 +19,7 @@ from ankle_ocp.rom import Rom
 from hil.acquire import acquire
 from hil.executor import RunAborted, run_plan
 from hil.sim_rig import SimRig
+from tests.conftest import run_cli
 
 AXES = (10.0, 79.0, 42.0, 22.0)
 #: a tight ROM, so that an edit of the plan by x1.5 leaves it
@@ -146,6 +147,20 @@ def test_acquire_with_the_population_envelope_stops_on_a_pose_beyond_a_plausible
     tr = rig.truth()
     assert abs(tr["psi"]) < 0.3 and abs(tr["theta"]) < 0.3 and not rig.enabled
     print(f"population envelope: bound {env.bound_deg:.2f} deg + margin {env.margin_deg:.2f} deg")
+
+
+def test_acquire_cli_states_the_envelope_and_refuses_a_path_past_it(tmp_path, capsys, fast_rig):
+    ok, bad = tmp_path / "ok.csv", tmp_path / "bad.csv"
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--rom", "20,40,30,15",
+                            "--out", ok], capsys)
+    assert rc == 0, err
+    assert "# envelope: population" in ok.read_text()
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "paper", "--rom", "20,40,30,15",
+                            "--out", bad], capsys)
+    assert rc == 2 and "joint-space envelope" in err and "nothing was moved" in err, err
+    assert len(err.strip().splitlines()) == 1 and not bad.exists()
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--out", bad], capsys)
+    assert rc == 0 and "# envelope: none" in bad.read_text()
 
 
 def test_breach_during_run_on_the_emulator_soft_stops_and_parks_exit_3(emulator_built, plans, tmp_path):

@@ -108,6 +108,8 @@ def test_cli_run_completes_and_guards_the_log(plan_files, tmp_path, capsys, fast
     rc, out, err = run_cli(["run", plan_path, "--rig", "sim", "--log", log], capsys)
     assert rc == 0, err
     assert "run completed" in out and "off-axis dfpf" in out      # model found via the summary
+    assert "joint-space envelope: model" in out and "closest to the envelope (measured)" in out
+    assert "# envelope: model" in log.read_text()
     size = log.stat().st_size
     rc, out, err = run_cli(["run", plan_path, "--rig", "sim", "--log", log], capsys)
     assert rc == 2 and "--force" in err and len(err.strip().splitlines()) == 1

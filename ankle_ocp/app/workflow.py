@@ -23,6 +23,7 @@ from rich.console import Console
 from ankle_ocp.app.cliutil import Progress
 from ankle_ocp.app.report import write_report
 from ankle_ocp.app.session_folder import FILES, SessionFolder
+from ankle_ocp.envelope import ModelEnvelope
 from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
@@ -233,6 +234,7 @@ def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = N
     try:
         with rep.step("Execution", total=plan.duration, unit="s") as update:
             report = run_plan(rig, plan, limits, folder.path("run_log"), model=model, comments=head,
+                              envelope=ModelEnvelope(model, Protocol.load(folder.path("protocol")).rom),
                               progress=lambda done, tot: update(done, tot), echo=None, plan_source=FILES["plan"])
     finally:
         if report is not None:
