@@ -65,7 +65,7 @@ PARK_SPEED_DPS = 10.0
 HOLD_S = 0.2
 
 
-def _healthy(stream: Stream, out: StreamOutput, inp: StreamInput) -> bool:
+def _healthy(stream: Stream, out: StreamOutput) -> bool:
     """Motors on, no fault, link up: the rig may still be moved by the host."""
     rig = stream.rig
     tm = out.telemetry
@@ -103,7 +103,7 @@ def _guarded(stream: Stream, move: Callable[[], bool]) -> bool:
 def soft_stop(stream: Stream, inp: StreamInput, out: StreamOutput) -> bool:
     """Jerk-limited to rest from the commanded state ``out.cmd``, then hold briefly (``stop`` rows).
     Skipped (False) when the firmware already cut the motors or the link is down."""
-    if not _healthy(stream, out, inp):
+    if not _healthy(stream, out):
         return False
 
     def move() -> bool:
@@ -120,7 +120,7 @@ def park(stream: Stream, inp: StreamInput, out: StreamOutput) -> bool:
     """Slowly back to neutral (``park`` rows) if the rig is healthy; abandoned (motors left to the
     caller to disable) as soon as a fault is latched, the motors go off or the link is lost.
     Returns whether the rig reached neutral."""
-    if not _healthy(stream, out, inp):
+    if not _healthy(stream, out):
         return False
     lim = inp.limits
     slow = replace(lim, max_velocity_dps=tuple(min(v, PARK_SPEED_DPS) for v in lim.max_velocity_dps))
@@ -154,7 +154,7 @@ class _ParkAbandoned(Exception):
 def stop_and_park(stream: Stream, inp: StreamInput, out: StreamOutput) -> str:
     """The one soft-stop path (module docstring). Returns what became of the rig, for the summary."""
     if not soft_stop(stream, inp, out):
-        return "motors cut by the rig (no soft stop, left where it stopped)"
+        return "no soft stop: the motors were already off (cut by the rig, or not on yet), left where it stood"
     if park(stream, inp, out):
         return "soft stop, then back to neutral"
     return "soft stop; not back at neutral (the rig was no longer healthy)"

@@ -27,7 +27,7 @@ Python with the firmware's integer semantics (hil/firmware/ankle_rig/ankle_rig.i
 Time: ``realtime=True`` runs the 1 kHz loop in a background thread against the wall clock (like
 the emulator); ``realtime=False`` advances simulated time only when asked, through :attr:`clock`
 (``rig.clock.sleep_until(t)``, ``rig.clock.now()``) or :meth:`advance`, so tests run much faster
-than real time. Host code that schedules through :func:`hil.executor.rig_clock` works with both.
+than real time. Host code that schedules through :func:`hil.stream.rig_clock` works with both.
 
 ``platform_lag_s`` (default 0) delays the platform yaw encoder against the gimbal encoders: the
 count in a telemetry frame is that of the yaw the platform had ``platform_lag_s`` earlier (foot and

@@ -264,7 +264,8 @@ def run_cmd(args: argparse.Namespace) -> int:
         check_physical(model, model_src)
     else:
         print("ankle-ocp run: warning: no model given or found (--model): the plan is not checked against "
-              "the patient's model, only its samples hash, rig limits and ROM", file=sys.stderr)
+              "the patient's model, only its samples hash, rig limits and ROM; at run time the population envelope "
+              "guards the joints", file=sys.stderr)
     check_binding(plan_path, plan, summary, limits, model, model_src, args.rig_config or "the built-in limits")
     if model is not None:
         for warning in check_compatibility(model, side=args.side, rig_id=args.rig_id):
