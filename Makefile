@@ -58,6 +58,7 @@ benchmarks: setup
 	$(BIN)/python benchmarks/identify.py
 	$(BIN)/python benchmarks/plan.py
 	$(BIN)/python benchmarks/hil.py
+	$(BIN)/python benchmarks/envelope.py
 
 # The checks of the benchmarks' research-only analysis (benchmarks/research.py); not part of `make test`.
 benchmarks-check: setup

@@ -204,17 +204,26 @@ class Stream:
     def _stop_ahead(self, inp: StreamInput, out: StreamOutput, pos, vel, acc, k_breach: int) -> int:
         """How many samples to send before a breach at ``k_breach`` so that the soft stop from the
         last one sent keeps its setpoints inside the ROM itself (the margin is left to the servo's
-        error and the measurement); searched back in 50 ms steps."""
-        step = max(1, int(round(0.05 / (self.dt or inp.limits.dt))))
-        for k in range(k_breach, -1, -step):
+        error and the measurement): a bisection (a later stop goes further), a heartbeat between
+        its steps so that the firmware's watchdog stays fed."""
+
+        def stop_inside(k: int) -> bool:
+            self.rig.heartbeat()
             state = out.cmd if k == 0 else GimbalState(pos[k - 1], vel[k - 1], acc[k - 1])
             try:
                 stop = soft_stop_move(state, inp.limits, self.dt)
             except AnkleOcpError:
-                continue
-            if inp.envelope.setpoints(stop.pos[:, 0], stop.pos[:, 1]).past_deg <= 0.0:
-                return k
-        return 0
+                return False
+            return inp.envelope.setpoints(stop.pos[:, 0], stop.pos[:, 1]).past_deg <= 0.0
+
+        lo, hi = 0, k_breach                     # stop_inside(lo) is assumed (or nothing better exists)
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if stop_inside(mid):
+                lo = mid
+            else:
+                hi = mid - 1
+        return lo
 
     def follow(self, inp: StreamInput, out: StreamOutput, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray,
                t_begin: float, *, plan_offset: int | None = None, segments: list[str] | None = None,
