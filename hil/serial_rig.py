@@ -19,6 +19,7 @@ import contextlib
 import os
 import threading
 import time
+from typing import Callable
 
 from ankle_ocp.faults import fault_names
 from hil import protocol as P
@@ -151,7 +152,7 @@ class SerialRig(Rig):
                        (h.limits_counts[1][0] * deg[1], h.limits_counts[1][1] * deg[1])),
             max_velocity_dps=(h.vmax_counts_s[0] * deg[0], h.vmax_counts_s[1] * deg[1]),
             max_acceleration_dps2=(h.amax_counts_s2[0] * deg[0], h.amax_counts_s2[1] * deg[1]),
-            backend=f"{self.backend_name}:{self.port}")
+            backend=f"{self.backend_name}:{self.port}", session=reply.tag)
         if self.auto_heartbeat and self._hb is None:
             self._hb = threading.Thread(target=self._hb_loop, name="rig-heartbeat", daemon=True)
             self._hb.start()
@@ -183,10 +184,13 @@ class SerialRig(Rig):
         self._ser = None
         self.info = None
 
-    def _write(self, data: bytes) -> None:
+    def _write(self, data: bytes | Callable[[], bytes]) -> None:
+        """Write ``data`` to the port under the write lock; a callable makes the bytes inside the
+        lock (a frame whose seq must not be overtaken by another thread's)."""
         if self._ser is None:
             raise RigError(f"rig on {self.port} is not connected")
         with self._wlock:
+            data = data() if callable(data) else data
             try:
                 self._ser.write(data)
             except Exception as exc:
@@ -201,24 +205,20 @@ class SerialRig(Rig):
     def _send(self, type_: int, body: bytes = b"") -> int:
         """Encode with the next seq and the session token and write, atomically: the firmware
         refuses a seq not greater than the last it accepted, so two threads must not reorder."""
-        if self._ser is None:
-            raise RigError(f"rig on {self.port} is not connected")
-        with self._wlock:
+        sent = []
+
+        def frame() -> bytes:
             if self._seq >= P.SEQ_MAX:
                 raise RigError("sequence numbers of this session are used up; reconnect (new HELLO)")
             self._seq += 1
-            seq = self._seq
+            sent.append(self._seq)
             with self._cv:
-                self._replies.pop(seq, None)
-            data = P.encode(type_, seq, body, 0 if type_ == P.HELLO else self.token)
-            try:
-                self._ser.write(data)
-            except Exception as exc:
-                raise RigError(f"write to {self.port} failed: {exc}")
-            self.bytes_tx += len(data)
-            self._last_tx = time.monotonic()
+                self._replies.pop(self._seq, None)
+            return P.encode(type_, self._seq, body, 0 if type_ == P.HELLO else self.token)
+
+        self._write(frame)
         self.frames_tx += 1
-        return seq
+        return sent[0]
 
     def _check_session(self) -> None:
         if self._taken_over is not None:
@@ -304,7 +304,7 @@ class SerialRig(Rig):
             theta_cmd_deg=f.cmd_q16[1] / 65536.0 * 360.0 / c[1],
             duty=(f.duty[0] / 255.0, f.duty[1] / 255.0), fault=f.fault,
             enabled=bool(f.flags & P.FLAG_ENABLED), loop_count=f.loop_count, counts=f.counts,
-            host_time_s=now, fault_names=fault_names(f.fault))
+            host_time_s=now, fault_names=fault_names(f.fault), zeroed=bool(f.flags & P.FLAG_ZEROED))
         with self._cv:
             self._latest = tm
             self._history.append(tm)

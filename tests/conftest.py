@@ -6,7 +6,17 @@ from ankle_ocp.app.workflow import run_demo
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 from hil import rig as rigs
 from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
-from hil.sim_rig import SimRig
+from hil.homing import STATE_DIR_ENV
+from tests.rig_helpers import fast_sim_factory
+
+
+@pytest.fixture(scope="session", autouse=True)
+def rig_state_dir(tmp_path_factory):
+    """Every test keeps the host's rig records (confirmed zero, last pose) in a temporary directory."""
+    with pytest.MonkeyPatch.context() as mp:
+        path = tmp_path_factory.mktemp("rig-state")
+        mp.setenv(STATE_DIR_ENV, str(path))
+        yield path
 
 
 @pytest.fixture
@@ -48,19 +58,10 @@ def emulator_built():
 
 @pytest.fixture
 def fast_rig(monkeypatch):
-    """Make ``--rig sim`` of ``ankle-ocp run/acquire`` a non-real-time SimRig (simulated clock); returns
-    the list of rigs made and a list of (t_s, callback) events to schedule on each of them."""
+    """Make ``--rig sim`` of ``ankle-ocp run/acquire`` a non-real-time SimRig (simulated clock), homed at
+    its true neutral (``ankle-ocp home``'s procedure); returns the list of rigs made and a list of (t_s, callback) events to schedule on each of them."""
     made, events = [], []
-
-    def factory(spec, sim_axes, **kw):  # the one rig factory, hil.rig.open_rig
-        assert spec == "sim"
-        kw.pop("realtime", None)
-        rig = SimRig(sim_axes=sim_axes, realtime=False, **kw)
-        for t, fn in events:
-            rig.at(t, fn)
-        made.append(rig)
-        return rig
-
+    factory = fast_sim_factory(made, events)
     monkeypatch.setattr(rigs, "open_rig", factory)
     return made, events
 

@@ -8,19 +8,22 @@ import sys
 import numpy as np
 
 from ankle_ocp.app.cliutil import Progress, output_path
+from ankle_ocp.app.session_folder import standard_input
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.pattern import paper_pattern, write_pattern_csv
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
-from ankle_ocp.rom import Rom
+from ankle_ocp.rom import DEFAULT_ROM, Rom
 
 #: smallest ROM (each direction) an excitation design can work in: at 3 deg the poses leave the
 #: axes undetermined (the predicted variance is not even positive), at 5 deg the design succeeds
 MIN_DESIGN_ROM_DEG = 5.0
-from identification.design import (MIN_SPACING_DEG, PATH_ROM_TOL_DEG, SETTLE_S, design, population_rom_excess,
-                                   rom_excess_deg)
+from identification.design import design
+from identification.design_options import MIN_SPACING_DEG, PATH_ROM_TOL_DEG
+from identification.path_safety import PopulationSafety, population_rom_excess, rom_excess_deg
+from identification.tour import SETTLE_S
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.sequential import prior_from_model, redesign_for_prior
 
@@ -39,8 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "minimise the expected Cramer-Rao bound of the two axis directions over a prior "
                                    "population of axes (Isman & Inman 1969, Inman 1976), inside the patient's ROM "
                                    "and the rig's range, fitting the time budget with jerk-limited moves.")
-    p.add_argument("--rom", default="20,40,30,15",
-                   help="patient range of motion DF,PF,INV,EV in degrees (default 20,40,30,15)")
+    p.add_argument("--rom", default=DEFAULT_ROM.text(),
+                   help=f"patient range of motion DF,PF,INV,EV in degrees (default {DEFAULT_ROM.text()})")
     p.add_argument("--rig", default=None, help="RIG.toml with the gimbal limits (default: built-in limits)")
     p.add_argument("--duration-s", type=_float, default=60.0, help="acquisition time budget in s (default 60)")
     p.add_argument("--settle-s", type=_float, default=None, help="settle time at each pose in s (default 0.3)")
@@ -54,10 +57,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--one-shot", action="store_true",
                    help="one pattern for the whole --duration-s from the population prior (no second stage)")
     p.add_argument("--model", default=None,
-                   help="MODEL.json identified from the first session: design the remaining --duration-s for "
+                   help="MODEL.json (or a session folder) identified from the first session: design the remaining --duration-s for "
                         "that estimate and its uncertainty (sequential design, stage 2)")
     p.add_argument("--session", default=None,
-                   help="with --model: the first SESSION.csv; its poses' Fisher information is added, so the new "
+                   help="with --model: the first SESSION.csv (or its session folder); its poses' Fisher information is added, so the new "
                         "poses complement those already measured")
     p.add_argument("--start-from", choices=("neutral", "last"), default="neutral",
                    help="with --session: where the second tour starts; acquire returns to neutral after a "
@@ -67,7 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "pattern is the mirrored design")
     p.add_argument("--rom-on", choices=("all", "nominal"), default="all",
                    help="safety criterion: all = the poses stay inside the ROM for the prior's mean and for each "
-                        "of its mean +-2 sd points (default); nominal = for the mean only")
+                        "of its mean +-2 sd points (default), and without --model the population rule: poses and path "
+                        "inside the ROM and reachable for at least 99.9 %% of the prior, shown on fresh patients; "
+                        "nominal = for the mean only (no population rule)")
     p.add_argument("--rest-model", choices=("edge-outward", "uniform"), default=None,
                    help="where the gimbals rest inside their counts, for the bound: edge-outward = acquire's default "
                         "outward approach (reading off by +-delta per gimbal, delta estimated with the axes and "
@@ -104,6 +109,10 @@ def run(args: argparse.Namespace) -> int:
     for name, v in (("--noise-deg", args.noise_deg), ("--backlash-deg", args.backlash_deg)):
         if not (math.isfinite(v) and v >= 0):
             raise BadInput(f"expected a number >= 0, got {v:g}", where=name)
+    if args.model:
+        args.model = str(standard_input(args.model, "model"))        # a session folder: its model.json
+    if args.session:
+        args.session = str(standard_input(args.session, "session"))
     if args.session and not args.model:
         raise BadInput("--session needs --model (the model identified from that session)", where="--session")
     spread = EDGE_SPREAD_START_COUNTS if args.rest_spread_counts is None else args.rest_spread_counts
@@ -138,15 +147,22 @@ def run(args: argparse.Namespace) -> int:
         stage, budget = "one-shot", args.duration_s
     else:
         stage, budget = "two-stage, stage 1 of 2", args.first_s
+    # before any model exists the patient is anyone the population prior allows: the pattern must be
+    # safe along its path for 99.9 % of it, whatever --prior the bound is averaged over
+    safety = PopulationSafety() if model is None and args.rom_on == "all" else None
     with Progress("design") as bar:   # a spinner showing the current step (each can take a second or more)
         if model is not None:
             start = (0.0, 0.0) if args.start_from == "neutral" else None
             d = redesign_for_prior(prior, done if done is not None else np.empty((0, 2)), budget, rom, limits,
                                    side=side, progress=bar.say, start_deg=start, **kw)
         else:
-            d = design(rom, limits, budget, prior=prior, side=side, progress=bar.say, **kw)
+            d = design(rom, limits, budget, prior=prior, side=side, progress=bar.say, safety=safety, **kw)
         bar.say("checking the ROM over a population drawn from the prior")
         pop = population_rom_excess(d.poses_deg, rom, prior, side=side)
+    safety_line = _safety_line(d.info.get("population_safety"))
+    if safety is not None and not d.info["population_safety"]["established"]:
+        raise SolverFailure(f"no {budget:g} s pattern was shown safe for {100 * safety.coverage:g} % of the prior "
+                            f"within {len(d.info['path_attempts'])} designs ({safety_line}); nothing written")
     paper = crb(prior.mean_deg, paper_pattern(), enc)
     crit = ("inside the ROM for the prior mean and each mean +-2 sd point" if args.rom_on == "all"
             else "inside the ROM for the prior mean only")
@@ -167,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
         f"{pulled_in:.2f} deg inside the ROM for it)",
         rest_line,
         pop_line,
+        *([safety_line] if safety_line else []),
         f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = "
         + ",".join(f"{v:.2f}" for v in prior.mean_deg) + " sd = " + ",".join(f"{v:.2f}" for v in prior.sd_deg),
     ]
@@ -188,6 +205,8 @@ def run(args: argparse.Namespace) -> int:
     a, b = d.joint_range_deg["alpha"], d.joint_range_deg["beta"]
     print(f"  nominal joint angles: alpha {a[0]:.1f}..{a[1]:.1f} deg, beta {b[0]:.1f}..{b[1]:.1f} deg")
     print(f"safety: every pose {crit}; {pop_line}")
+    if safety_line:
+        print(f"  {safety_line}")
     print(f"  along the path between the poses ({path_who}): {path_excess:.2f} deg beyond the ROM"
           + (f" (the poses are kept {pulled_in:.2f} deg inside the ROM so that the moves between them stay "
              "inside too)" if pulled_in > 0 else ""))
@@ -217,3 +236,17 @@ def run(args: argparse.Namespace) -> int:
               f"ankle-ocp acquire --pattern {out} --continuous --duration-s {budget:g} --out SECOND.csv, then "
               f"ankle-ocp identify SECOND.csv --out MODEL.json --force")
     return 0
+
+
+def _safety_line(info: dict | None) -> str:
+    """The first stage's population-safety figures in one line ('' without the rule)."""
+    if not info or info.get("check") is None:
+        return ""
+    c = info["check"]
+    return (f"population safety along the path (sweep and stop-and-go route, {c['path_points']} points): "
+            f"{c['n']} fresh patients drawn from the prior (the design used {info['design_patients']} others, "
+            f"seed {info['seed']}): {100 * c['inside']:.2f} % inside the ROM and reaching every point "
+            f"({c['beyond']} beyond, {c['unreachable']} cannot follow; worst excursion {c['worst_deg']:.2f} deg); "
+            f"unsafe fraction at most {100 * c['upper_bound']:.3f} % ({100 * c['confidence']:g} % Clopper-Pearson "
+            f"upper bound): {100 * info['coverage']:g} % safe "
+            + ("established" if info["established"] else "NOT established"))
