@@ -61,7 +61,8 @@ def test_decomposition_is_the_chain_and_the_envelopes_figures():
     ab, res = decompose_orientations(chain, P[:, 0], P[:, 1], np.degrees(states[:, 2]))
     assert ok.all() and np.abs(ab - states[:, :2]).max() < 1e-9 and res.max() < 1e-6
     env = ModelEnvelope(model, Rom())
-    assert env.margin_deg == pytest.approx(1.0 + 40.0 * np.sin(np.radians(3.0)))
+    r = Rom()
+    assert env.margin_deg == pytest.approx(1.0 + max(r.df, r.pf, r.inv, r.ev) * np.sin(np.radians(3.0)))
     pop = PopulationEnvelope(Rom())
     print(f"model envelope margin {env.margin_deg:.2f} deg; population bound {pop.bound_deg:.2f} deg "
           f"(+{pop.margin_deg:.2f}) for ROM {Rom()}: {pop.which}")
@@ -125,7 +126,7 @@ def test_telemetry_only_breach_stops(plans, tmp_path):
 
 
 def test_acquire_with_the_population_envelope_stops_on_a_pose_beyond_a_plausible_patients_rom(tmp_path):
-    rom = Rom()                                                   # DF 20, PF 40, INV 30, EV 15
+    rom = Rom(20.0, 40.0, 30.0, 15.0)
     pose = np.array([10.0, 10.0])                                 # a corner of the paper pattern
     # some plausible patient of the prior would be taken past the ROM there (EV of the mean patient)
     worst = max(ModelEnvelope(m, rom, tolerance_deg=0.0).setpoints([pose[0]], [pose[1]]).past_deg
