@@ -19,7 +19,8 @@ are free functions: :func:`solve_chain` (one pose, continuing from ``data``), :f
 (how the joints turn with the gimbals there), :func:`solve_path`
 (a path from neutral), :func:`solve_chains` (many poses at once, vectorised numpy; :func:`solve_chains_batch` for many
 patients too) and
-:func:`initial_joint_angles` (the identification's start, through :func:`solve_chains`). Angles are degrees at the interface
+:func:`initial_joint_angles` (the identification's start, through :func:`solve_chains`) and
+:func:`decompose_orientations` (a measured platform orientation split about the two axes). Angles are degrees at the interface
 (gimbal poses and :class:`ChainPose`); :func:`solve_chains` returns radians for the optimisers.
 """
 from __future__ import annotations
@@ -293,6 +294,36 @@ def solve_chains_batch(ttj: np.ndarray, stj: np.ndarray, psi_deg, theta_deg, ste
     rez = _rotate(T, pa, _rotate(S, pb, np.array([0.0, 0.0, 1.0])[:, None, None]))
     phi = np.arctan2(_dot(gx, rez), _dot(gx, rex))
     return np.stack([pa, pb, phi], -1), ok
+
+
+def decompose_orientations(model: ChainModel, psi_deg, theta_deg, phi_deg) -> tuple[np.ndarray, np.ndarray]:
+    """The joint angles of measured platform orientations (vectorised): each ``Rz(ψ)Rx(θ)Ry(φ)``
+    written as ``R(T,α)·R(S,β)`` about the model's axes.
+
+    The foot is strapped to the platform, so the three encoders give its orientation exactly and
+    no continuation is needed: ``R·S = R(T,α)·S`` fixes α, then ``R(T,−α)·R = R(S,β)`` fixes β.
+    Returns (m, 2) (α, β) in rad and the residual (m,) in rad: how far the orientation is from
+    any pose these axes allow (0 for the true axes; it grows with the model's axis error)."""
+    (cp, ct, cf), (sp, st, sf) = (f(np.radians(np.stack([np.ravel(np.asarray(x, float))
+                                                         for x in (psi_deg, theta_deg, phi_deg)])))
+                                  for f in (np.cos, np.sin))
+    rows = ((cp * cf - sp * st * sf, -sp * ct, cp * sf + sp * st * cf),
+            (sp * cf + cp * st * sf, cp * ct, sp * sf - cp * st * cf),
+            (-ct * sf, st, ct * cf))                       # Rz(ψ)·Rx(θ)·Ry(φ), row by row
+
+    def platform(v: np.ndarray) -> np.ndarray:             # R·v for every pose, (3, m)
+        return np.stack([r[0] * v[0] + r[1] * v[1] + r[2] * v[2] for r in rows])
+
+    T, S = model.ttj[:, None], model.stj[:, None]
+    x = _cross(S, T)
+    x = x / np.linalg.norm(x)                              # a vector perpendicular to S
+    rs, rx = platform(S), platform(x)
+    alpha = _pk1(T, S, rs)
+    beta = _pk1(S, x, _rotate(T, -alpha, rx))
+    fit_s = _rotate(T, alpha, S)
+    fit_x = _rotate(T, alpha, _rotate(S, beta, x))
+    cos_s, cos_x = (np.clip(_dot(a, b), -1.0, 1.0) for a, b in ((fit_s, rs), (fit_x, rx)))
+    return np.column_stack([alpha, beta]), np.maximum(np.arccos(cos_s), np.arccos(cos_x))
 
 
 def _wrap_array(x: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ kept as it arrives. :meth:`send_raw` feeds wire frames of a second sender to the
 Time: ``realtime=True`` runs the 1 kHz loop in a background thread against the wall clock (like
 the emulator); ``realtime=False`` advances simulated time only when asked, through :attr:`clock`
 (``rig.clock.sleep_until(t)``, ``rig.clock.now()``) or :meth:`advance`, so tests run much faster
-than real time. Host code that schedules through :func:`hil.executor.rig_clock` works with both.
+than real time. Host code that schedules through :func:`hil.stream.rig_clock` works with both.
 
 Test hooks (same names as EmulatorRig where they exist): :meth:`set_button`, :meth:`block`,
 :meth:`link`, :meth:`truth`, and :meth:`at` to run a callback at a simulated time (e.g. press the
@@ -425,6 +425,13 @@ class SimRig(Rig):
             raise RigError(f"block: axis must be psi or theta, got {axis!r}")
         with self._lock:
             self._ax[0 if axis == "psi" else 1].blocked = bool(on)
+
+    def shift_encoder(self, axis: str, deg: float) -> None:
+        """Offset one encoder's reading by ``deg`` (a slipped coupling: the telemetry is off, the
+        mechanism is not; on ``phi`` nothing the servo uses changes)."""
+        i = ("psi", "theta", "phi").index(axis)
+        with self._lock:
+            self.firmware.offset[i] -= int(round(deg / 360.0 * F.CPR[i]))
 
     def link(self, up: bool) -> None:
         """Cut (``False``) or restore the link in both directions."""
