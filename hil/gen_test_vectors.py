@@ -1,7 +1,7 @@
 """Regenerate hil/test_vectors.json (``python -m hil.gen_test_vectors``).
 
 The vectors pin the wire format: every message type -> exact bytes, and invalid frames with the
-reason the receiver must give. They are checked by tests/test_hil_protocol.py against BOTH the
+reason the receiver must give. They are checked by tests/hil/test_protocol.py against BOTH the
 Python codec (hil/protocol.py) and the firmware's C parser compiled natively
 (hil/firmware/test/test_parser.c + hil/firmware/ankle_rig/hilproto.c). One vector
 (HEARTBEAT seq 0) is also derived by hand in the test, so the file is not only self-consistent.

@@ -7,7 +7,11 @@ from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 from hil import rig as rigs
 from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
 from hil.homing import STATE_DIR_ENV
-from tests.rig_helpers import fast_sim_factory
+from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
+from ankle_ocp.limits import RigLimits
+from tests.helpers import fast_sim_factory
+from trajectories.planner import plan_protocol
+from trajectories.protocol import Protocol
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -75,3 +79,19 @@ def rig(emulator_built):
         yield r
     finally:
         r.close()
+
+
+@pytest.fixture(scope="module")
+def plan_files(tmp_path_factory):
+    """A short dfpf + inev plan (about 7 s) for the paper's axes, with its model and summary."""
+    d = tmp_path_factory.mktemp("plan")
+    model = PatientModel(10.0, 79.0, 42.0, 22.0)
+    model.save(d / "model.json")
+    proto = Protocol.from_dict({"rest_s": 0.3, "rom_deg": {"df": 20, "pf": 50, "inv": 35, "ev": 15},
+                                "exercise": [{"kind": "dfpf", "df_deg": 8, "pf_deg": 10, "reps": 1, "max_speed_dps": 20},
+                                             {"kind": "inev", "inv_deg": 8, "ev_deg": 6, "reps": 1, "max_speed_dps": 20}]})
+    plan = plan_protocol(model, proto, RigLimits())
+    plan.summary["model"] = str(d / "model.json")
+    write_plan(plan, d / "plan.csv")
+    write_summary(plan, summary_path(d / "plan.csv"))
+    return d / "plan.csv", d / "model.json"

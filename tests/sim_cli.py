@@ -6,7 +6,7 @@ import sys
 
 from ankle_ocp.app.cli import main
 from hil import rig as rigs
-from tests.rig_helpers import fast_sim_factory
+from tests.helpers import fast_sim_factory
 
 if __name__ == "__main__":
     rigs.open_rig = fast_sim_factory([], [])

@@ -15,7 +15,7 @@ with its integer semantics, for the twin.
   button, stall (|duty| ≥ 200/255 for 400 ms without an encoder count), hard limit ±45°, measured
   position outside the session bounds by more than 1°.
 
-The constants are config.h's; tests/test_twin_constants.py parses the C sources and fails when
+The constants are config.h's; tests/hil/test_twin_constants.py parses the C sources and fails when
 one of them differs from the value here. The encoders are read through ``read_counts`` (the
 plant's absolute counts); ZERO keeps an offset, as the firmware resets its counters.
 """

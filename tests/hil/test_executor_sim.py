@@ -21,25 +21,6 @@ from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_su
 AXES = (10.0, 79.0, 42.0, 22.0)
 
 
-@pytest.fixture(scope="module")
-def plan_files(tmp_path_factory):
-    """A short dfpf + inev plan (about 7 s) for the paper's axes, with its model and summary."""
-    from trajectories.planner import plan_protocol
-    from trajectories.protocol import Protocol
-
-    d = tmp_path_factory.mktemp("plan")
-    model = PatientModel(*AXES)
-    model.save(d / "model.json")
-    proto = Protocol.from_dict({"rest_s": 0.3, "rom_deg": {"df": 20, "pf": 50, "inv": 35, "ev": 15},
-                                "exercise": [{"kind": "dfpf", "df_deg": 8, "pf_deg": 10, "reps": 1, "max_speed_dps": 20},
-                                             {"kind": "inev", "inv_deg": 8, "ev_deg": 6, "reps": 1, "max_speed_dps": 20}]})
-    plan = plan_protocol(model, proto, RigLimits())
-    plan.summary["model"] = str(d / "model.json")
-    write_plan(plan, d / "plan.csv")
-    write_summary(plan, summary_path(d / "plan.csv"))
-    return d / "plan.csv", d / "model.json"
-
-
 def test_platform_quaternion_matches_kinematics():
     from ankle_ocp import kinematics as kin
 

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from tests.conftest import run_cli
-from tests.test_run_sim import plan_files  # noqa: F401  (fixture)
 from ankle_ocp.formats.plan import read_plan
 from ankle_ocp.formats.runlog import read_run_log
 from ankle_ocp.limits import RigLimits

@@ -12,9 +12,9 @@ from pathlib import Path
 
 from hil.emulator_rig import EmulatorRig
 from hil.protocol import PROTOCOL_VERSION
-from tests.rig_helpers import Heartbeat, arm
+from tests.helpers import Heartbeat, arm
 
-HIL = Path(__file__).resolve().parents[1] / "hil"
+HIL = Path(__file__).resolve().parents[2] / "hil"
 SYSTEM_ARDUINO = Path("/usr/share/arduino")
 
 

@@ -19,7 +19,7 @@ from hil.serial_rig import DEFAULT_BAUD
 from hil.twin import firmware as F
 from hil.twin import plant
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG_H = ROOT / "hil/firmware/ankle_rig/config.h"
 SKETCH = ROOT / "hil/firmware/ankle_rig/ankle_rig.ino"
 HILPROTO_H = ROOT / "hil/firmware/ankle_rig/hilproto.h"

@@ -12,14 +12,10 @@ import pytest
 from ankle_ocp.errors import BadInput
 from ankle_ocp.model import NO_FRAME_NOTE, SCHEMA_FILE, PatientModel
 from tests.conftest import run_cli
+from tests.helpers import schema_errors
 
 SHORT_PROTOCOL = ('rest_s = 0.2\n[rom_deg]\ndf = 20\npf = 40\ninv = 30\nev = 15\n[[exercise]]\n'
                   'kind = "dfpf"\ndf_deg = 3\npf_deg = 3\nreps = 1\nmax_speed_dps = 20\n')
-VALIDATOR = jsonschema.Draft202012Validator(json.loads(SCHEMA_FILE.read_text()))
-
-
-def schema_errors(d) -> list[str]:
-    return [e.message for e in VALIDATOR.iter_errors(d)]
 
 
 def test_the_schema_is_a_valid_draft_2020_12_schema():

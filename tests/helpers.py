@@ -1,8 +1,12 @@
-"""Helpers shared by the emulator tests."""
+"""Helpers shared by the tests: a heartbeat thread, arming, the fast sim-rig factory, the model schema."""
 from __future__ import annotations
 
+import json
 import threading
 
+import jsonschema
+
+from ankle_ocp.model import SCHEMA_FILE
 from hil.homing import ZeroStore, home
 from hil.sim_rig import SimRig
 
@@ -62,3 +66,11 @@ def fast_sim_factory(made: list, events: list):
         return rig
 
     return factory
+
+
+_VALIDATOR = jsonschema.Draft202012Validator(json.loads(SCHEMA_FILE.read_text()))
+
+
+def schema_errors(d) -> list[str]:
+    """What the published model JSON Schema finds wrong with the model dict ``d`` (empty: valid)."""
+    return [e.message for e in _VALIDATOR.iter_errors(d)]

@@ -5,7 +5,7 @@ import json
 from ankle_ocp.app.report import build_report
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from tests.conftest import run_cli
-from tests.test_model_schema import schema_errors
+from tests.helpers import schema_errors
 
 HIDDEN = "12,75,38,26"
 

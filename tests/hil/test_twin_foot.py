@@ -18,7 +18,6 @@ from hil.executor import RunAborted
 from hil.sim_rig import SimRig
 from hil.twin.plant import passive_moment
 from tests.conftest import run_cli
-from tests.test_run_sim import plan_files  # noqa: F401  (the short dfpf + inev plan, PF 10 deg)
 
 UNREACHABLE = (0.0, 35.0)           #: no foot with the default axes points its long axis there
 ROM = Rom(20.0, 50.0, 35.0, 15.0)   #: the protocol's default ROM, as the hidden foot's own

@@ -28,7 +28,7 @@ from ankle_ocp.simulate import simulate_session
 from ankle_ocp.formats.session import write_session
 from trajectories.protocol import Protocol
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CASES = 700          # per reader: bytes and values together
 TOKENS = ["", " ", "nan", "inf", "-inf", "1e308", "-1e308", "1e-320", "0", "-0", "99999999999999999999999",
           "abc", "1,2", '"', "#", ";", "\x00", "\u00e9", "psi_deg", "1e", "--1", "0x10", "True", "[]", "{}"]

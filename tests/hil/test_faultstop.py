@@ -21,9 +21,8 @@ from ankle_ocp.formats import csvtext
 from ankle_ocp.formats.runlog import read_run_log
 from ankle_ocp.formats.session import read_session
 from tests.conftest import run_cli
-from tests.test_run_sim import plan_files  # noqa: F401  (fixture)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _disk_of(monkeypatch, budget: int, name: str, after_header: bool = False):

@@ -17,7 +17,7 @@ import pytest
 
 from hil import protocol as P
 from hil.emulator_rig import EmulatorRig
-from tests.rig_helpers import Heartbeat, arm
+from tests.helpers import Heartbeat, arm
 from hil.base import RigError, RigRefused, RigVersionMismatch
 
 
@@ -240,7 +240,7 @@ def test_link_cut_stops_motors(rig):
 def test_corrupted_truncated_random_frames_rejected_counted_no_motion(rig):
     import json
     from pathlib import Path
-    vec = json.loads((Path(__file__).resolve().parents[1] / "hil" / "test_vectors.json").read_text())
+    vec = json.loads((Path(__file__).resolve().parents[2] / "hil" / "test_vectors.json").read_text())
     rng = random.Random(7)
     move = P.setpoint(99, 1000, 1000, 500)                       # +10 deg: must never happen
     chunks = [bytes.fromhex(v["wire"]) for v in vec["invalid"]]

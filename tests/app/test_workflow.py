@@ -16,7 +16,7 @@ from ankle_ocp.app.session_folder import FILES, SessionFolder
 from ankle_ocp.model import rig_axes
 from ankle_ocp.app.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, run_demo
 from tests.conftest import run_cli
-from tests.test_model_schema import schema_errors
+from tests.helpers import schema_errors
 from ankle_ocp.rom import Rom
 from trajectories.protocol import Exercise, Protocol
 
@@ -98,7 +98,7 @@ def test_emulator_workflow_short_protocol(tmp_path):
     """EMULATOR: the same workflow on the real firmware under simavr (real time, ~30 s)."""
     from hil.emulator_rig import build_emulator
 
-    build_emulator()  # what tests/test_hil_emulator.py's fixture does: make -C hil emulator, once
+    build_emulator()  # what tests/hil/test_emulator_rig.py's fixture does: make -C hil emulator, once
     proto = Protocol(0.0, Rom(20, 50, 35, 15),
                      (Exercise("dfpf", 1, reps=1, max_speed_dps=20, df_deg=10, pf_deg=10),), "test")
     res = run_demo(tmp_path / "emu", rig="emulator", pattern="grid:10:3", protocol=proto, quiet=True)

@@ -17,7 +17,7 @@ from ankle_ocp.formats.session import read_session
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from hil import rig as rigs
 from tests.conftest import run_cli
-from tests.rig_helpers import fast_sim_factory
+from tests.helpers import fast_sim_factory
 
 HIDDEN = (14.0, 75.0, 38.0, 26.0)
 #: short enough for a test, long enough that the first session determines both axes

@@ -11,7 +11,7 @@ import subprocess
 import time
 from pathlib import Path
 
-HIL = Path(__file__).resolve().parents[1] / "hil"
+HIL = Path(__file__).resolve().parents[2] / "hil"
 
 
 def _fake_avrdude(tmp_path: Path) -> tuple[dict, Path]:

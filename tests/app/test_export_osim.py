@@ -5,6 +5,8 @@ frames: translation, then a body-fixed x-y-z rotation; a PinJoint turns about th
 compared with the project's kinematics; with the ``opensim`` package installed, OpenSim itself too.
 """
 import importlib.util
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -76,15 +78,17 @@ def test_osim_places_the_heel_as_the_project_does(tmp_path, capsys, side, rng):
     text = (tmp_path / "m.osim").read_text()
     assert "Wu et al. 2002" in text and f"a {side} foot" in text and "de Leva" in text
     if importlib.util.find_spec("opensim") is not None:   # the optional extra: OpenSim's own reading
-        import opensim  # local import: optional extra, checked only where installed
-
-        m = opensim.Model(str(tmp_path / "m.osim"))
-        state = m.initSystem()
-        m.getCoordinateSet().get(0).setValue(state, np.radians(10))
-        m.realizePosition(state)
-        loc = m.getMarkerSet().get("heel").getLocationInGround(state)
-        assert np.allclose([loc.get(i) * 1000 for i in range(3)], model.heel_position(np.radians(10 * s_df), 0),
-                           atol=1e-8)
+        # in a process of its own: opensim's wheel bundles another CasADi, which clashes with this one
+        script = ("import math, sys, opensim\n"
+                  "m = opensim.Model(sys.argv[1]); st = m.initSystem()\n"
+                  "m.getCoordinateSet().get(0).setValue(st, math.radians(10)); m.realizePosition(st)\n"
+                  "loc = m.getMarkerSet().get('heel').getLocationInGround(st)\n"
+                  "print(*(loc.get(i) * 1000 for i in range(3)))\n")
+        proc = subprocess.run([sys.executable, "-c", script, str(tmp_path / "m.osim")], capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        heel = [float(v) for v in proc.stdout.split()[-3:]]
+        assert np.allclose(heel, model.heel_position(np.radians(10 * s_df), 0), atol=1e-8)
 
 
 def smooth_joint_path(n=201, dt=0.01):

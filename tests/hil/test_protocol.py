@@ -17,7 +17,7 @@ import pytest
 
 from hil import protocol as P
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 VECTORS = json.loads((ROOT / "hil" / "test_vectors.json").read_text())
 HARNESS = ROOT / "hil" / "build" / "test" / "test_parser"
 

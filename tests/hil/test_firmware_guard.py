@@ -18,7 +18,7 @@ import pytest
 
 from hil import protocol as P
 from hil.emulator_rig import EmulatorRig
-from tests.rig_helpers import Heartbeat, arm
+from tests.helpers import Heartbeat, arm
 from hil.base import RigError, RigRefused, bounds_for
 from hil.serial_rig import SerialRig
 from hil.sim_rig import AMAX_COUNTS_S2, AMAX_Q16, VMAX_Q16, SimRig, command_step
@@ -436,8 +436,8 @@ def test_sim_session_bounds_and_the_bounds_fault(sim):
     assert ei.value.reason == "limit"
     sim.move_to(9.0, 5.0, speed_dps=20.0)
     # the plant pushed out of the box (the firmware cannot have commanded it): fault, motors off
-    sim._ax[0].q = math.radians(11.5)
-    sim._ax[0].th = sim._ax[0].q * 548.0
+    sim.plant.gimbals[0].q = math.radians(11.5)
+    sim.plant.gimbals[0].th = sim.plant.gimbals[0].q * 548.0
     sim.advance(0.01)
     tm = sim.telemetry()
     print(f"\n[guard sim] measured psi {tm.psi_deg} deg outside [-5, 10] + 1: {tm.fault_names}")
@@ -514,7 +514,7 @@ def test_c_limiter_matches_sim_bit_for_bit():
     import subprocess
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     proc = subprocess.run(["make", "-s", "-C", str(root / "hil"), "test-parser"], capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -11,7 +11,6 @@ from ankle_ocp.formats.pattern import read_pattern_csv
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
 from tests.conftest import run_cli
-from tests.test_run_sim import plan_files  # noqa: F401  (fixture)
 from trajectories.protocol import Protocol
 
 
