@@ -59,8 +59,8 @@ from identification.candidates import candidate_poses, chain_of, greedy_select
 from identification.design_options import (PATH_ROM_ATTEMPTS, PATH_ROM_TOL_DEG, SAFETY_ATTEMPTS,
                                           SAFETY_MARGIN_STEP_DEG, DesignOptions)
 from identification.fisher import AxisPrior, axis_variances, joint_information, rest_prior_information
-from identification.path_safety import (PULL_IN_ROUNDS, excess_matrix, path_rom_excess_deg, population_path_check,
-                                       pull_in_path)
+from identification.path_safety import (PULL_IN_ROUNDS, PopulationSafety, excess_matrix, path_rom_excess_deg,
+                                       population_path_check, pull_in_path)
 from identification.pose_nlp import optimise_poses
 from identification.tour import order_tour, schedule
 
@@ -126,7 +126,9 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     :class:`~identification.path_safety.PopulationSafety`) adds the first stage's rule: the path
     inside the ROM and reachable for at least its ``coverage`` of its prior, established with a
     confidence bound (``info["population_safety"]``). Every pose is always reachable (a
-    closed-chain solution exists) for every prior point.
+    closed-chain solution exists) for every prior point; without ``safety`` (a sequential design) so
+    is the whole path: when a prior point cannot follow it, the poses are kept further from the edge
+    of reach and the moves pulled in, design after design, else :class:`SolverFailure`.
 
     ``side="left"``: the prior and ROM stay in the right-foot anatomical frame; a left foot at rig
     pose (ψ, θ) is the mirror image (Z → −Z) of a right foot at (ψ, −θ) with the same anatomical
@@ -162,20 +164,23 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     path_pts = pts if o.rom_on == "all" else pts[:1]
     tol = PATH_ROM_TOL_DEG if safe is None else 0.0  # the safety rule asks for inside, not nearly inside
     margin, cond, attempts, check = o.rom_margin_deg, (o.safety.min_conditioning if o.safety else 0.0), [], None
+    # without a safety rule (sequential design) the prior points are guarded the same way once one of
+    # them cannot follow the path: poses reachable with a growing conditioning, offending moves pulled in
+    guard = safe
     for attempt in range(PATH_ROM_ATTEMPTS if safe is None else SAFETY_ATTEMPTS):
-        d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, safe, cond, say)
+        d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, guard, cond, say)
         excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, approach="both")
         if safe is not None and d.info["pull_in_rounds"] > PULL_IN_ROUNDS:  # else the pull-in showed it inside
             excess = max(excess, path_rom_excess_deg(d.poses_deg, limits, rom, safe, start_deg=o.start_deg,
                                                      every=o.safety.every, approach="both",
                                                      min_conditioning=max(0.0, cond - 0.05)))
         attempts.append({"rom_margin_deg": round(margin, 3), "path_excess_deg": round(excess, 3),
-                         "n": len(d.poses_deg), **({"min_conditioning": round(cond, 3)} if safe is not None else {})})
+                         "n": len(d.poses_deg), **({"min_conditioning": round(cond, 3)} if guard is not None else {})})
         if not math.isfinite(excess):
-            if safe is None:
-                break
-            cond += 0.05  # some sampled patient cannot follow the path: keep the poses further from that edge
-            say(f"path not reachable for every sampled patient: conditioning {cond:.2f}")
+            guard = path_pts if guard is None else guard
+            cond += 0.05  # some patient cannot follow the path: keep the poses further from that edge
+            say(f"path not reachable for every {'sampled patient' if safe is not None else 'prior point'}: "
+                f"conditioning {cond:.2f}")
             continue
         if excess > tol:
             margin += excess + PATH_ROM_TOL_DEG
@@ -205,6 +210,11 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
             coverage=o.safety.coverage, design_patients=o.safety.design_patients, seed=o.safety.seed,
             min_conditioning=cond,
             check=check)
+    elif not math.isfinite(excess):  # never hand out a path that a patient the estimate allows cannot follow
+        raise SolverFailure(f"no {duration_s:g} s pattern whose path every point of the estimate's prior can follow "
+                            f"({len(path_pts)} points) within {len(attempts)} designs, the poses kept up to "
+                            f"conditioning {cond:.2f} from the edge of reach; nothing written: a longer first stage "
+                            "narrows the estimate")
     d.info.update(info)
     return d
 
@@ -212,7 +222,9 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
 def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignOptions, pts: np.ndarray,
                       w: np.ndarray, rom_margin_deg: float, safe: np.ndarray | None, cond: float, say) -> Design:
     """:func:`design` for a right foot with the ROM shrunk by ``rom_margin_deg`` at the poses (also for
-    every patient of ``safe`` (s, 4), when given, each reaching every pose with conditioning ``cond``)."""
+    every patient of ``safe`` (s, 4), when given, each reaching every pose with conditioning ``cond`` and
+    the moves between them pulled in until each follows them inside the ROM: the safety rule's sample,
+    or a sequential design's prior points)."""
     enc = o.encoders or EncoderModel.paper()
     settle_s, min_spacing_deg, range_margin_deg, refine = o.settle_s, o.min_spacing_deg, o.range_margin_deg, o.refine
     F0, start_deg, max_poses, axis_weights, rom_on = o.F0, o.start_deg, o.max_poses, o.axis_weights, o.rom_on
@@ -221,11 +233,12 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
     cand, cstates = candidate_poses(pts, rom, limits, step_deg=min(1.5, max(min_spacing_deg, 0.5)),
                                     range_margin_deg=range_margin_deg, rom_margin_deg=rom_margin_deg,
                                     rom_on=rom_on)
-    if safe is not None:  # inside the ROM (shrunk by the margin) and reachable for every sampled patient
+    who = "the sampled population" if o.safety is not None else "every point of the estimate's prior"
+    if safe is not None:  # inside the ROM (shrunk by the margin) and reachable for every guarded patient
         keep = _safe_for(safe, cand, rom, rom_margin_deg, cond)
         if not keep.any():
-            raise SolverFailure("no gimbal pose is inside the ROM for the whole sampled population "
-                                "(and reachable for it): the ROM is too small for a population-safe design")
+            raise SolverFailure(f"no gimbal pose is inside the ROM for {who} (and reachable for it with "
+                                f"conditioning {cond:.2f}): the ROM is too small for a design safe for it")
         cand, cstates = cand[keep], cstates[:, keep]
     # how many poses fit: size with the (fast) greedy design, then refine that many with Ipopt
     say("greedy design and tour")
@@ -278,20 +291,22 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
                     ref = np.delete(ref, int(np.argmin(costs)), axis=0)
                 greedy_cost = _evaluate(poses, pts, w, enc, F0, axis_weights)[2]
                 if safe is not None and not _safe_for(safe, ref_o, rom, rom_margin_deg, cond).all():
-                    tried.append({"n": len(ref_o), "stage": "ipopt", "status": "rejected: outside the sampled population's ROM"})
+                    tried.append({"n": len(ref_o), "stage": "ipopt", "status": f"rejected: outside the ROM of {who}"})
                 elif total <= duration_s + 1e-9 and _evaluate(ref_o, pts, w, enc, F0, axis_weights)[2] <= greedy_cost:
                     poses, status = ref_o, opt.status
             except ChainError as exc:  # a refined pose at the edge of some prior point's reach: keep the greedy
                 tried.append({"n": n, "stage": "ipopt", "status": f"rejected: {exc}"})
     pulled = None
-    if safe is not None:  # the moves between the poses inside too, for every sampled patient
-        say("pulling in the poses whose moves leave the sampled population's ROM")
-        poses, pulled = pull_in_path(poses, limits, rom, np.vstack([pts if rom_on == "all" else pts[:1], safe]),
-                                     start_deg, o.safety.every, min_conditioning=max(0.0, cond - 0.05))
+    if safe is not None:  # the moves between the poses inside too, for every guarded patient
+        say(f"pulling in the poses whose moves leave the ROM of {who}")
+        guarded = np.vstack([pts if rom_on == "all" else pts[:1], safe]) if o.safety is not None else safe
+        poses, pulled = pull_in_path(poses, limits, rom, guarded, start_deg,
+                                     o.safety.every if o.safety is not None else PopulationSafety.every,
+                                     min_conditioning=max(0.0, cond - 0.05))
     arrive, total = schedule(poses, limits, settle_s, start_deg)
     exp, nom, _ = _evaluate(poses, pts, w, enc, F0, axis_weights)
     if not math.isfinite(exp["ttj"]):
-        raise Degenerate(f"the {len(poses)} poses that fit inside the ROM{' for the sampled population' if safe is not None else ''} "
+        raise Degenerate(f"the {len(poses)} poses that fit inside the ROM{' for ' + who if safe is not None else ''} "
                          "cannot determine the axes (singular information): the ROM is too small for this design")
     st = np.array([[p.alpha_deg, p.beta_deg] for p in solve_path(chain_of(pts[0]), poses[:, 0], poses[:, 1])])
     return Design(poses, arrive, total, exp, nom,

@@ -137,3 +137,47 @@ def test_sequential_edge_model_gives_each_stage_its_own_rest_offsets():
     assert d.info["rest"] == "edge-outward" and d.total_s <= 12.0
     b1, b2 = crb(TRUTH, done, enc), crb(TRUTH, np.vstack([done, d.poses_deg]), enc)
     assert b2.ttj_sd_deg < b1.ttj_sd_deg and b2.stj_sd_deg < b1.stj_sd_deg
+
+
+#: a first estimate on the twin with hidden axes 14,75,38,26 (``ankle-ocp session`` at its defaults):
+#: its prior (sd inflated as prior_from_model does) and the 9 poses of the first, population-safe pattern
+FIRST_PRIOR = ((13.417, 75.566, 36.786, 30.351), (1.666, 2.278, 3.808, 16.258))
+FIRST_POSES = [(-1.5, 1.5), (-4.5, 3.0), (-5.5, 2.75), (-8.25, 1.5), (-11.5, 3.0), (9.0, -4.5), (7.5, -4.5),
+               (1.5, -3.0), (0.0, -3.0)]
+
+
+def _second_stage(budget_s: float, refine: bool):
+    from ankle_ocp.encoders import EncoderModel
+    from identification.fisher import AxisPrior
+    from identification.sequential import redesign_for_prior
+    return redesign_for_prior(AxisPrior(*FIRST_PRIOR), np.array(FIRST_POSES), budget_s, Rom(), RigLimits(),
+                              EncoderModel.paper(rest="edge-outward"), refine=refine)
+
+
+@pytest.mark.parametrize("budget_s,refine", [(20.0, False), (10.0, True)])
+def test_sequential_design_keeps_the_path_reachable_for_every_prior_point(budget_s, refine):
+    """A second stage whose naive poses some point of the estimate's prior cannot follow along the path
+    (the first design's ``inf``) is designed again with the poses kept from the edge of reach, until
+    every prior point follows the whole path inside the ROM."""
+    from identification.design import prior_set
+    from identification.design_options import PATH_ROM_TOL_DEG
+    from identification.fisher import AxisPrior
+    from identification.path_safety import path_rom_excess_deg
+    d = _second_stage(budget_s, refine)
+    tries = d.info["path_attempts"]
+    assert any(t["path_excess_deg"] == np.inf for t in tries), tries     # the naive design was unreachable
+    assert tries[-1]["min_conditioning"] >= 0.05, tries
+    pts, _ = prior_set(AxisPrior(*FIRST_PRIOR), "cubature+mean")
+    excess = path_rom_excess_deg(d.poses_deg, RigLimits(), Rom(), pts, start_deg=FIRST_POSES[-1], approach="both")
+    assert np.isfinite(excess) and excess <= PATH_ROM_TOL_DEG, excess
+    assert d.info["path_rom_excess_deg"] == pytest.approx(excess)
+    assert len(d.poses_deg) >= 4 and d.total_s <= budget_s + 1e-9
+
+
+def test_sequential_design_that_cannot_be_made_reachable_is_refused(monkeypatch):
+    """Out of designs while a prior point still cannot follow the path: a SolverFailure naming why, no pattern."""
+    from ankle_ocp.errors import SolverFailure
+    from identification import design as design_module
+    monkeypatch.setattr(design_module, "PATH_ROM_ATTEMPTS", 2)           # the second design is still unreachable
+    with pytest.raises(SolverFailure, match="every point of the estimate's prior can follow"):
+        _second_stage(20.0, False)

@@ -130,6 +130,20 @@ def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsy
     assert rc == 3 and "does not give the path's excess" in err and not fast_rig[0], err
 
 
+def test_second_stage_at_the_default_budget_is_reachable_and_driven(full, tmp_path, capsys, fast_rig):
+    """At the default 60 s / 15 s the naive second design has poses some patient of the first estimate
+    cannot follow; designed again away from the edge of reach, it is driven and the session completes."""
+    folder = tmp_path / "DIR"
+    folder.mkdir()
+    for name in FIRST_STAGES[:3]:                                        # the first stage is the same at 15 s
+        shutil.copy(full[0] / name, folder / name)
+    default = [a for a in BASE if a not in ("--duration-s", "30", "--no-refine")]   # the defaults, Ipopt too
+    rc, out, err = run_cli([*default, "--out", folder, "--resume"], capsys)
+    assert rc == 0, err
+    assert "budget 45 s" in out and "along the path between them 0.00 deg" in (folder / "pattern_second.csv").read_text()
+    assert len(PatientModel.load(folder / "model.json").extra["sessions"]) == 2 and len(fast_rig[0]) == 1
+
+
 def test_a_refused_stage_names_its_own_command(full, tmp_path, capsys, fast_rig):
     folder = tmp_path / "DIR"
     folder.mkdir()
