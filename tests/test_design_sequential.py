@@ -55,7 +55,7 @@ def test_cli_two_stage_adds_the_first_session(tmp_path, capsys):
                           "--out", first], capsys)
     assert rc == 0, se
     assert "stage 1 of 2" in so and "--session" in so and "inside the ROM" in so
-    rest_s = float(re.search(r"--duration-s ([0-9.]+)", so).group(1))
+    rest_s = float(re.search(r"design --model MODEL.json --session FIRST.csv --duration-s ([0-9.]+)", so).group(1))
     assert 29 < rest_s < 32  # budget minus what the first pattern really takes (at most its 10 s)
     s1 = tmp_path / "s1.csv"
     assert run_cli(["simulate", "--axes", ",".join(map(str, TRUTH)), "--pattern", first, "--out", s1], capsys)[0] == 0
