@@ -96,9 +96,9 @@ class RunReport:
         lines.append(f"joint-space envelope: {self.envelope or 'none'}")
         pk = self.envelope_peak
         if pk:
+            where = (f"{pk['past_deg']:.2f} deg past" if pk["past_deg"] > 0 else f"{-pk['past_deg']:.2f} deg inside")
             lines.append(f"closest to the envelope (measured): {pk['what']} {pk['value_deg']:.2f} deg, "
-                         f"{pk['past_deg']:+.2f} deg past its limit {pk['limit_deg']:.2f} deg (margin "
-                         f"{pk['margin_deg']:.2f} deg)")
+                         f"{where} its limit {pk['limit_deg']:.2f} deg (margin {pk['margin_deg']:.2f} deg)")
         if self.after_stop:
             lines.append(f"after the stop: {self.after_stop}")
         if self.fault:
