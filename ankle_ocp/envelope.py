@@ -8,32 +8,35 @@ telemetry pose): the patient's ROM in the joints' own terms, plus a margin.
   clinical signs. The margin is :data:`TOLERANCE_DEG` (encoder counts, servo dead band) plus the
   model's uncertainty: a 95 % axis cone of c degrees can move a joint read about the model's axis
   by up to sin(c) of the rotation, taken at the largest ROM angle.
-* :class:`PopulationEnvelope` (no model yet: ``acquire``, the first design stage): the foot's
-  rotation from neutral is bounded by the smallest rotation at which any plausible pair of axes
-  (the anatomy prior's mean and its ±2 sd cubature points, :mod:`ankle_ocp.anatomy`) reaches the
-  edge of the ROM; margin :data:`TOLERANCE_DEG`.
+* :class:`PopulationEnvelope` (no model yet: ``acquire``, the first design stage): the ROM of each
+  plausible patient (the anatomy prior's mean and its ±2 sd cubature points,
+  :mod:`ankle_ocp.anatomy`, the set the first design stage keeps inside the ROM), their joint
+  angles solved from the commanded and from the measured gimbal angles (one batched chain,
+  :func:`ankle_ocp.chain.solve_chains_batch`); margin :data:`TOLERANCE_DEG`.
 
+Commands get no margin beyond :data:`SETPOINT_TOLERANCE_DEG`: the servo's error and the encoders
+come on top of a command, so a command already at ROM + margin would take the foot past it.
 Both take arrays (a whole trajectory or plan at once, or the rows of one control tick) and return
-the worst :class:`Excess`; ``excess.breached`` when it is past the limit by more than the margin
+the worst :class:`Excess`; ``excess.breached`` when it is past the limit by more than its margin
 (the first such sample of the batch).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
-
 import numpy as np
 
 from ankle_ocp.anatomy import AXIS_PRIOR_MEAN_DEG, AXIS_PRIOR_SD_DEG
-from ankle_ocp.chain import ChainModel, decompose_orientations, solve_chains
-from ankle_ocp.formats.runlog import platform_quaternions
+from ankle_ocp.chain import ChainModel, decompose_orientations, solve_chains, solve_chains_batch
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
 
 #: measurement tolerance of the joint angles of a correctly followed pose (deg): gimbal counts of
 #: 0.25°, the platform's 0.09°, the servo's dead band and a small tracking error
 TOLERANCE_DEG = 1.0
+#: commanded joint angles may pass the ROM by this much only (the planner's and the design's
+#: numerical tolerance): the margin above is for what the servo and the encoders add to a command
+SETPOINT_TOLERANCE_DEG = 0.1
 JOINTS = ("DF", "PF", "INV", "EV")
 
 
@@ -41,13 +44,13 @@ JOINTS = ("DF", "PF", "INV", "EV")
 class Excess:
     """The worst sample of a batch: ``value_deg`` of ``what`` against ``limit_deg`` (+ margin)."""
 
-    what: str                 #: DF, PF, INV, EV, "rotation" (population) or "unreachable"
+    what: str                 #: DF, PF, INV, EV or "unreachable"
     value_deg: float
     limit_deg: float
     margin_deg: float
     measured: bool            #: telemetry (True) or setpoint (False)
     index: int                #: row of the batch
-    detail: str = ""
+    detail: str = ""          #: which plausible patient (population), or why unreachable
 
     @property
     def past_deg(self) -> float:
@@ -63,12 +66,9 @@ class Excess:
         src = "measured" if self.measured else "setpoint"
         if self.what == "unreachable":
             return f"joint-space envelope: {src} {when}: {self.detail}"
-        if self.what == "rotation":
-            return (f"joint-space envelope: {src} foot rotation {self.value_deg:.2f} deg from neutral {when}, "
-                    f"{self.past_deg:.2f} deg past the population bound {self.limit_deg:.2f} deg "
-                    f"(margin {self.margin_deg:.2f} deg; {self.detail})")
-        return (f"joint-space envelope: {src} {self.what} {self.value_deg:.2f} deg {when}, {self.past_deg:.2f} deg past "
-                f"the ROM {self.what} {self.limit_deg:g} deg (margin {self.margin_deg:.2f} deg)")
+        who = f" for {self.detail}" if self.detail else ""
+        return (f"joint-space envelope: {src} {self.what} {self.value_deg:.2f} deg{who} {when}, {self.past_deg:.2f} deg "
+                f"past the ROM {self.what} {self.limit_deg:g} deg (margin {self.margin_deg:.2f} deg)")
 
 
 def _worst(past: np.ndarray, margin: float) -> int:
@@ -100,16 +100,18 @@ class ModelEnvelope:
         cone = f"95% cones up to {self.cone_deg:.2f} deg" if self.cone_deg is not None else "no 95% cones in the model"
         return (f"model (joint angles about the model's TTJ/STJ), ROM DF {self.rom.df:g} / PF {self.rom.pf:g} / "
                 f"INV {self.rom.inv:g} / EV {self.rom.ev:g} deg, margin {self.margin_deg:.2f} deg = "
-                f"{self.tolerance_deg:g} tolerance + {self.uncertainty_deg:.2f} model uncertainty ({cone})")
+                f"{self.tolerance_deg:g} tolerance + {self.uncertainty_deg:.2f} model uncertainty ({cone}) measured, "
+                f"{SETPOINT_TOLERANCE_DEG:.2f} deg commanded")
 
     def _excess(self, ab_rad: np.ndarray, measured: bool) -> Excess:
         s_df, s_inv = self.signs
         a, b = np.degrees(ab_rad[:, 0]) * s_df, np.degrees(ab_rad[:, 1]) * s_inv
         clinical = np.column_stack([a, -a, b, -b])                    # DF, PF, INV, EV reached
         past = clinical - np.asarray(_rom_tuple(self.rom))
-        k = _worst(past.max(1), self.margin_deg)
+        margin = self.margin_deg if measured else SETPOINT_TOLERANCE_DEG
+        k = _worst(past.max(1), margin)
         j = int(np.argmax(past[k]))
-        return Excess(JOINTS[j], float(clinical[k, j]), _rom_tuple(self.rom)[j], self.margin_deg, measured, k)
+        return Excess(JOINTS[j], float(clinical[k, j]), _rom_tuple(self.rom)[j], margin, measured, k)
 
     def setpoints(self, psi_deg, theta_deg) -> Excess:
         """The worst of the commanded gimbal poses (the joint angles the chain forces)."""
@@ -117,7 +119,7 @@ class ModelEnvelope:
         states, ok = solve_chains(self.chain, psi, theta, min_conditioning=0.0)
         if not ok.all():
             k = int(np.argmin(ok))
-            return Excess("unreachable", math.inf, 0.0, self.margin_deg, False, k,
+            return Excess("unreachable", math.inf, 0.0, SETPOINT_TOLERANCE_DEG, False, k,
                           f"no ankle pose of the model reaches psi {psi[k]:.2f}, theta {theta[k]:.2f} deg")
         return self._excess(states[:, :2], False)
 
@@ -135,67 +137,53 @@ def prior_points(side: str = "right") -> list[PatientModel]:
     return [PatientModel(*p, side=side) for p in pts]
 
 
-def _foot_rotation_deg(model: PatientModel, alpha_rad: np.ndarray, beta_rad: np.ndarray) -> np.ndarray:
-    """Rotation angle from neutral of ``R(T,α)·R(S,β)`` (quaternion product, scalar part)."""
-    c = float(model.ttj_axis_rig() @ model.stj_axis_rig())
-    w = np.cos(alpha_rad / 2) * np.cos(beta_rad / 2) - np.sin(alpha_rad / 2) * np.sin(beta_rad / 2) * c
-    return 2.0 * np.degrees(np.arccos(np.clip(np.abs(w), 0.0, 1.0)))
-
-
-@lru_cache(maxsize=16)
-def population_bound(rom: tuple[float, float, float, float], side: str = "right") -> tuple[float, str]:
-    """(bound, which): the smallest foot rotation from neutral (deg) at which a plausible patient's
-    joint reaches the ROM's edge (sampled densely along the edge of the (α, β) box), and a phrase
-    saying which joint and patient set it."""
-    df, pf, inv, ev = rom
-    s = np.linspace(0.0, 1.0, 361)
-    edges = {"DF": (np.full_like(s, df), -ev + (inv + ev) * s), "PF": (np.full_like(s, -pf), -ev + (inv + ev) * s),
-             "INV": (-pf + (df + pf) * s, np.full_like(s, inv)), "EV": (-pf + (df + pf) * s, np.full_like(s, -ev))}
-    best, which = math.inf, ""
-    for m in prior_points(side):
-        s_df, s_inv = m.clinical_signs()
-        for joint, (dfv, invv) in edges.items():
-            r = float(_foot_rotation_deg(m, np.radians(s_df * dfv), np.radians(s_inv * invv)).min())
-            if r < best:
-                axes = ",".join(f"{v:.1f}" for v in (m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg))
-                best, which = r, f"beyond it the plausible axes {axes} reach {joint} {dict(zip(JOINTS, rom))[joint]:g} deg"
-    return best, which
-
-
 class PopulationEnvelope:
-    """The foot's rotation from neutral, bounded for every plausible patient (module docstring)."""
+    """The ROM of every plausible patient at the gimbal angles (module docstring)."""
 
     kind = "population"
 
     def __init__(self, rom: Rom, side: str = "right", tolerance_deg: float = TOLERANCE_DEG):
         self.rom, self.side = rom, side
-        self.bound_deg, self.which = population_bound(_rom_tuple(rom), side)
+        self.points = prior_points(side)
+        chains = [ChainModel.from_patient(m, with_positions=False) for m in self.points]
+        self.ttj, self.stj = np.array([c.ttj for c in chains]), np.array([c.stj for c in chains])
+        self.signs = np.array([m.clinical_signs() for m in self.points], float)     # (k, 2)
         self.margin_deg = tolerance_deg
-        self.chains = [(m, ChainModel.from_patient(m, with_positions=False)) for m in prior_points(side)]
 
     def describe(self) -> str:
-        return (f"population (no model: the foot's rotation from neutral at most {self.bound_deg:.2f} deg, the "
-                f"smallest at which a plausible patient of the anatomy prior (mean and +-2 sd points, {self.side} "
-                f"foot) reaches the ROM DF {self.rom.df:g} / PF {self.rom.pf:g} / INV {self.rom.inv:g} / "
-                f"EV {self.rom.ev:g} deg), margin {self.margin_deg:.2f} deg")
+        return (f"population (no model: the joint angles of each plausible patient of the anatomy prior, its mean "
+                f"and +-2 sd points, {self.side} foot, at the commanded and the measured gimbal angles), ROM "
+                f"DF {self.rom.df:g} / PF {self.rom.pf:g} / INV {self.rom.inv:g} / EV {self.rom.ev:g} deg, margin "
+                f"{self.margin_deg:.2f} deg measured, {SETPOINT_TOLERANCE_DEG:.2f} deg commanded")
 
-    def _excess(self, rot_deg: np.ndarray, measured: bool) -> Excess:
-        k = _worst(rot_deg - self.bound_deg, self.margin_deg)
-        return Excess("rotation", float(rot_deg[k]), self.bound_deg, self.margin_deg, measured, k, self.which)
+    def _axes(self, p: int) -> str:
+        m = self.points[p]
+        return ",".join(f"{v:.1f}" for v in (m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg))
+
+    def _excess(self, psi_deg, theta_deg, measured: bool) -> Excess:
+        psi, theta = np.ravel(np.asarray(psi_deg, float)), np.ravel(np.asarray(theta_deg, float))
+        margin = self.margin_deg if measured else SETPOINT_TOLERANCE_DEG
+        st, ok = solve_chains_batch(self.ttj, self.stj, psi, theta, steps=1, min_conditioning=0.0, yaw=False)
+        a, b = np.degrees(st[..., 0]) * self.signs[:, :1], np.degrees(st[..., 1]) * self.signs[:, 1:]
+        clinical = np.stack([a, -a, b, -b], axis=-1)                          # (k, m, 4) DF, PF, INV, EV
+        past = np.where(ok[..., None], clinical - np.asarray(_rom_tuple(self.rom)), math.inf)
+        n = _worst(past.max(axis=(0, 2)), margin)
+        p, j = np.unravel_index(int(np.argmax(past[:, n])), past[:, n].shape)
+        if not ok[p, n]:
+            return Excess("unreachable", math.inf, 0.0, margin, measured, n,
+                          f"the plausible patient {self._axes(p)} has no ankle pose at psi {psi[n]:.2f}, "
+                          f"theta {theta[n]:.2f} deg")
+        return Excess(JOINTS[j], float(clinical[p, n, j]), _rom_tuple(self.rom)[j], margin, measured, n,
+                      f"the plausible patient {self._axes(p)}")
 
     def setpoints(self, psi_deg, theta_deg) -> Excess:
-        """The largest foot rotation any plausible patient's chain makes of the commanded poses."""
-        psi, theta = np.ravel(np.asarray(psi_deg, float)), np.ravel(np.asarray(theta_deg, float))
-        rot = np.zeros(len(psi))
-        for m, chain in self.chains:
-            states, ok = solve_chains(chain, psi, theta, min_conditioning=0.0)
-            r = _foot_rotation_deg(m, states[:, 0], states[:, 1])
-            rot = np.maximum(rot, np.where(ok, r, math.inf))
-        return self._excess(rot, False)
+        """The worst joint angle any plausible patient's chain takes at the commanded poses."""
+        return self._excess(psi_deg, theta_deg, False)
 
     def measured(self, psi_deg, theta_deg, phi_deg) -> Excess:
-        q = platform_quaternions(*(np.ravel(np.asarray(x, float)) for x in (psi_deg, theta_deg, phi_deg)))
-        return self._excess(2.0 * np.degrees(np.arccos(np.clip(np.abs(q[:, 0]), 0.0, 1.0))), True)
+        """The same at the measured gimbal angles (the platform yaw cannot be checked without a
+        model: it differs by up to tens of degrees between plausible patients)."""
+        return self._excess(psi_deg, theta_deg, True)
 
 
 Envelope = ModelEnvelope | PopulationEnvelope

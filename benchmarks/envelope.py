@@ -55,6 +55,8 @@ def figures() -> None:
     from trajectories.planner import plan_protocol
     from trajectories.protocol import Protocol
     from ankle_ocp.formats.plan import Plan
+    from ankle_ocp.formats.pattern import parse_pattern
+    from ankle_ocp.moves import rest_to_rest_path
 
     rom = Rom(df=14.0, pf=12.0, inv=10.0, ev=10.0)
     proto = Protocol.from_dict({"rest_s": 0.3, "rom_deg": {"df": rom.df, "pf": rom.pf, "inv": rom.inv, "ev": rom.ev},
@@ -63,7 +65,7 @@ def figures() -> None:
     model, limits = PatientModel(*AXES), RigLimits()
     plan = plan_protocol(model, proto, limits)
     print("\n| case | stop | foot's largest excess over the ROM (measured) | margin |\n|---|---|---|---|")
-    for scale in (1.3, 1.5, 2.0):
+    for scale in (1.25, 1.3, 1.5, 2.0):
         t = np.arange(0.0, plan.t[-1] * scale + 1e-9, plan.dt)
         g = np.column_stack([np.interp(t / scale, plan.t, plan.gimbal[:, i]) * scale for i in range(3)])
         edited = Plan(t, g, np.zeros((len(t), 2)), ["plan"] * len(t), plan.dt)
@@ -76,9 +78,15 @@ def figures() -> None:
         pk = rep.envelope_peak
         print(f"| plan x{scale:g} (slowed x{scale:g}) | {stop} | {pk['what']} {pk['past_deg']:+.2f} deg | "
               f"{pk['margin_deg']:.2f} deg |")
-    for r in (Rom(), Rom(20, 50, 35, 15), Rom(15, 30, 20, 10)):
-        p = PopulationEnvelope(r)
-        print(f"population bound for ROM {r.df:g}/{r.pf:g}/{r.inv:g}/{r.ev:g}: {p.bound_deg:.2f} deg ({p.which})")
+    print("\n| pattern | ROM | worst plausible patient at a pose | past the ROM | acquire (its path) |\n|---|---|---|---|---|")
+    for name in ("paper", "grid:5:3", "grid:8:3", "grid:10:5"):
+        for r in (Rom(), Rom(20, 40, 30, 15), Rom(15, 30, 20, 10)):
+            _, path, _, _ = rest_to_rest_path(np.vstack([parse_pattern(name), [(0.0, 0.0)]]), limits)
+            env = PopulationEnvelope(r)
+            w = max((env.setpoints([p], [t]) for p, t in parse_pattern(name)[:, :2]), key=lambda e: e.past_deg)
+            refused = env.setpoints(path[:, 0], path[:, 1]).breached
+            print(f"| {name} | {r.text()} | {w.detail.replace('the plausible patient ', '')} {w.what} "
+                  f"{w.value_deg:.2f} deg | {w.past_deg:+.2f} deg | {'refused' if refused else 'driven'} |")
 
 
 def main() -> None:

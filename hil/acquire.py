@@ -248,7 +248,7 @@ def _session_head(rig: Rig, rig_id: str | None, pattern_name: str, n: int, settl
 def envelope_comment(envelope: Envelope | None) -> str:
     """The session / run-log comment saying which joint-space envelope guarded the motion."""
     if envelope is None:
-        return "envelope: none (no ROM given: only the rig range and the firmware's limits guard the motion)"
+        return "envelope: none (no patient on the rig: only the rig range and the firmware's limits guard the motion)"
     return f"envelope: {envelope.describe()}"
 
 

@@ -163,9 +163,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--settle-ms", type=positive, default=None,
                    help="stop-and-go: encoders must be steady this long before a sample is taken (default 150 ms)")
     a.add_argument("--rom", default=None, metavar="DF,PF,INV,EV",
-                   help="the patient's range of motion (deg): every setpoint and measured pose is kept inside it "
-                        "for every plausible pair of axes (the population envelope; no model exists yet); "
-                        "without it only the rig range and the firmware's limits guard the motion")
+                   help=f"the patient's range of motion (deg, default {Rom().text()}): the path and every setpoint "
+                        "and measured pose are kept inside it for every plausible pair of axes (the population "
+                        "envelope), or about the axes of --model")
+    a.add_argument("--model", default=None, metavar="MODEL.json",
+                   help="a model of this patient from an earlier session: the envelope is then the ROM about its "
+                        "axes (with its uncertainty) instead of the population's")
+    a.add_argument("--no-envelope", action="store_true",
+                   help="only with no patient on the rig (a bench test, a phantom foot): no joint-space envelope; "
+                        "the rig range and the firmware's limits still apply, and the session says so")
     a.add_argument("--side", choices=("right", "left"), default="right", help="the foot in the rig (default right)")
     a.add_argument("--approach", choices=("outward", "direct"), default=None,
                    help="outward (default): every gimbal enters its final count the same way (from a pre-pose "
@@ -299,12 +305,37 @@ def check_binding(plan_path: Path, plan: Plan, summary: dict, limits: RigLimits,
                        f"summary's ROM {word} {lim:g} deg", file=str(plan_path))
 
 
-def check_envelope(envelope: Envelope, psi, theta, t, source: str, what: str = "t") -> None:
+def check_envelope(envelope: Envelope, psi, theta, t, source: str, what: str = "t", hint: str = "") -> None:
     """Refuse (BadInput, one line, nothing moved) a path whose setpoints leave the envelope: the
     same check the streaming loop makes, once, on every sample up front."""
     ex = envelope.setpoints(psi, theta)
     if ex.breached:
-        raise BadInput(ex.line(f"at {what} = {t[ex.index]:.2f} s") + "; nothing was moved", file=source)
+        raise BadInput(ex.line(f"at {what} = {t[ex.index]:.2f} s") + "; nothing was moved" + hint, file=source)
+
+
+ACQUIRE_HINT = ("; a pattern designed for this ROM keeps every plausible patient inside it (ankle-ocp session, or "
+                "ankle-ocp design --rom DF,PF,INV,EV), or give the ROM measured on this patient (--rom) or a model of "
+                "this patient (--model)")
+
+
+def _acquire_envelope(args: argparse.Namespace) -> Envelope | None:
+    """acquire's envelope: always one unless --no-envelope (no patient on the rig) says otherwise:
+    about --model's axes, else the population's, with --rom or the project's default ROM."""
+    if args.no_envelope:
+        if args.rom is not None or args.model is not None:
+            raise BadInput("--no-envelope is for a rig with no patient; it cannot be combined with --rom or --model",
+                           where="--no-envelope")
+        print("ankle-ocp acquire: --no-envelope: no joint-space envelope guards this motion (only the rig range "
+              "and the firmware's limits); never use it with a patient's foot in the rig")
+        return None
+    rom = Rom.parse(args.rom, "--rom") if args.rom is not None else Rom()
+    if args.model is None:
+        return PopulationEnvelope(rom, args.side)
+    model = PatientModel.load(args.model)
+    check_physical(model, args.model)
+    if model.side != args.side:
+        raise BadInput(f"the model is of a {model.side} foot, --side is {args.side}", file=args.model)
+    return ModelEnvelope(model, rom)
 
 
 def _run_envelope(model: PatientModel | None, summary: dict, side: str | None) -> Envelope:
@@ -372,11 +403,11 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     poses = pattern
     if args.continuous and args.duration_s is not None:
         poses = fill_sweep(pattern, limits, args.duration_s)   # refuse a budget too short before anything moves
-    envelope = PopulationEnvelope(Rom.parse(args.rom), args.side) if args.rom is not None else None
+    envelope = _acquire_envelope(args)
     if envelope is not None:
         t, path, _, _ = rest_to_rest_path(np.vstack([poses, [(0.0, 0.0)]]), limits)
         check_envelope(envelope, path[:, 0], path[:, 1], t, f"--pattern {args.pattern}",
-                       "t (the path through the poses)")
+                       "t (the path through the poses)", hint=ACQUIRE_HINT)
     out = output_path(args.out, args.force, default_name="session.csv", kind="session",
                       inputs=[args.pattern] if args.pattern.lower().endswith(".csv") else [])
     comments = []

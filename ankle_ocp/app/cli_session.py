@@ -197,11 +197,13 @@ def run(args: argparse.Namespace) -> int:
     p = {k: str(v) for k, v in paths.items()}
     argv = {
         "design1": ["design", *common, "--duration-s", str(args.duration_s), "--first-s", str(args.first_s)],
-        "acquire1": ["acquire", *rig_words, "--pattern", p["pattern_first"]],
+        # the joint-space envelope of each acquisition: the population's, then about the first model's axes
+        "acquire1": ["acquire", *rig_words, "--pattern", p["pattern_first"], "--rom", args.rom, "--side", args.side],
         "identify1": ["identify", p["session_first"], *ident],
         "design2": ["design", *common, "--model", p["model_first"], "--session", p["session_first"],
                     "--duration-s", str(args.duration_s - args.first_s)],
-        "acquire2": ["acquire", *rig_words, "--pattern", p["pattern_second"]],
+        "acquire2": ["acquire", *rig_words, "--pattern", p["pattern_second"], "--rom", args.rom, "--side", args.side,
+                     "--model", p["model_first"]],
         "identify2": ["identify", p["session_first"], p["session_second"], *ident],
     }
     resume = " ".join(shlex.quote(w) for w in ["ankle-ocp", "session", *_given_options(args), "--resume"])

@@ -145,6 +145,9 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
         session = acquire(rig, poses, folder.path("session"), rig_id=rig_id, zero=False, comments=comments or [],
                           pattern_name=pattern, progress=lambda i, n: update(i, n), echo=None)
     rep.print(f"  recorded {session.n} samples (pattern {pattern}) -> {folder.path('session')}")
+    rep.print("  no joint-space envelope here: the twin's patient is synthetic. With a patient's foot `ankle-ocp "
+              "acquire` keeps every plausible patient inside the ROM and refuses the paper's pattern; "
+              "`ankle-ocp session` acquires a designed one")
     return session
 
 

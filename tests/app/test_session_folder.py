@@ -5,7 +5,7 @@ from tests.conftest import run_cli
 
 def test_stages_write_standard_names_into_a_folder(tmp_path, capsys):
     d = tmp_path / "patient-007"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--home", "--confirm", "--sim-fast", "--sim-axes", "12,75,38,26", "--out", f"{d}/"], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--home", "--confirm", "--sim-fast", "--sim-axes", "12,75,38,26", "--out", f"{d}/"], capsys)
     assert rc == 0, err
     rc, _, err = run_cli(["identify", d / "session.csv", "--out", d], capsys)
     assert rc == 0, err

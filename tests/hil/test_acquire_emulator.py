@@ -19,7 +19,7 @@ HIDDEN = (12.0, 75.0, 38.0, 26.0)
 def test_g_acquire_on_emulator_then_identify_recovers_hidden_axes(emulator_built, tmp_path, capsys):
     out = tmp_path / "session.csv"
     t0 = time.monotonic()
-    rc, stdout, err = run_cli(["acquire", "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
+    rc, stdout, err = run_cli(["acquire", "--no-envelope", "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
                                "--pattern", "grid:20:6", "--out", out], capsys)
     took = time.monotonic() - t0
     assert rc == 0, err

@@ -21,7 +21,7 @@ def test_acquire_then_identify_recovers_hidden_axes(tmp_path, capsys, fast_rig):
     from identification.fit import identify
 
     out = tmp_path / "session.csv"
-    rc, stdout, err = run_cli(["acquire", "--rig", "sim", "--sim-axes", ",".join(map(str, HIDDEN)),
+    rc, stdout, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--sim-axes", ",".join(map(str, HIDDEN)),
                                "--pattern", "grid:20:6", "--out", out], capsys)
     assert rc == 0, err
     assert "recorded 36 of 36 samples" in stdout
@@ -64,7 +64,7 @@ def test_ctrl_c_mid_acquisition_exit_130_samples_kept(tmp_path, capsys, fast_rig
     made, events = fast_rig
     events.append((5.0, lambda r: r.interrupt()))
     out = tmp_path / "s.csv"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--out", out], capsys)
     assert rc == 130 and "interrupted" in err
     s = read_session(out)
     assert 1 <= s.n < 16
@@ -76,10 +76,10 @@ def test_acquire_bad_inputs_exit_2(tmp_path, capsys, fast_rig):
     pat = tmp_path / "pat.csv"
     pat.write_text("psi_deg,theta_deg\n0,0\n34,0\n")
     cases = [
-        (["acquire", "--rig", "sim", "--pattern", "grid:abc", "--out", out], "--pattern"),
-        (["acquire", "--rig", "sim", "--pattern", tmp_path / "none.csv", "--out", out], "none.csv"),
-        (["acquire", "--rig", "sim", "--sim-axes", "1,2", "--out", out], "--sim-axes"),
-        (["acquire", "--rig", "sim", "--pattern", pat, "--out", out, "--rig-config", tmp_path / "r.toml"], "outside the rig range"),
+        (["acquire", "--no-envelope", "--rig", "sim", "--pattern", "grid:abc", "--out", out], "--pattern"),
+        (["acquire", "--no-envelope", "--rig", "sim", "--pattern", tmp_path / "none.csv", "--out", out], "none.csv"),
+        (["acquire", "--no-envelope", "--rig", "sim", "--sim-axes", "1,2", "--out", out], "--sim-axes"),
+        (["acquire", "--no-envelope", "--rig", "sim", "--pattern", pat, "--out", out, "--rig-config", tmp_path / "r.toml"], "outside the rig range"),
     ]
     (tmp_path / "r.toml").write_text("[gimbal]\nrange_deg = [[-30, 30], [-30, 30]]\n")
     for args, word in cases:
@@ -88,5 +88,5 @@ def test_acquire_bad_inputs_exit_2(tmp_path, capsys, fast_rig):
         assert word in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists() and not fast_rig[0]              # nothing was opened or written
     out.write_text("# precious\npsi_deg,theta_deg,phi_deg\n1,2,3\n")
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--out", out], capsys)
     assert rc == 2 and "--force" in err and "precious" in out.read_text()

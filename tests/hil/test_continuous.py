@@ -28,7 +28,7 @@ def test_continuous_sim_end_to_end_recovers_axes_and_lag(tmp_path, capsys, fast_
     from identification.continuous import identify_continuous, telemetry_from_session
 
     out, model = tmp_path / "session.csv", tmp_path / "model.json"
-    rc, stdout, err = run_cli(["acquire", "--rig", "sim", "--sim-axes", ",".join(map(str, HIDDEN)),
+    rc, stdout, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--sim-axes", ",".join(map(str, HIDDEN)),
                                "--sim-platform-lag-ms", 1000 * LAG_S, "--pattern", "grid:15:5", "--continuous",
                                "--duration-s", 40, "--out", out], capsys)
     assert rc == 0, err
@@ -71,7 +71,7 @@ def test_fault_mid_sweep_keeps_rows_exit_3(tmp_path, capsys, fast_rig):
     made, events = fast_rig
     events.append((6.0, lambda r: r.set_button(True)))
     out = tmp_path / "s.csv"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--pattern", "paper", "--continuous", "--out", out], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--pattern", "paper", "--continuous", "--out", out], capsys)
     assert rc == 3 and "stop_button" in err and str(out) in err
     assert len(err.strip().splitlines()) == 1
     s = read_session(out)                                    # a valid, partial session
@@ -86,7 +86,7 @@ def test_ctrl_c_mid_sweep_exit_130_rows_kept(tmp_path, capsys, fast_rig):
     made, events = fast_rig
     events.append((4.0, lambda r: r.interrupt()))
     out = tmp_path / "s.csv"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--continuous", "--out", out], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--continuous", "--out", out], capsys)
     assert rc == 130 and "interrupted" in err
     s = read_session(out)
     assert s.n >= 300 and any("interrupted" in c for c in s.comments if c.startswith("stopped after"))
@@ -169,10 +169,10 @@ def test_acquire_continuous_bad_options_exit_2(tmp_path, capsys, fast_rig):
         (["--continuous", "--pattern", "grid:15:3", "--rig-config", tmp_path / "r.toml"], "outside the rig range"),
     ]
     for extra, word in cases:
-        rc, _, err = run_cli(["acquire", "--rig", "sim", "--out", out, *extra], capsys)
+        rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--out", out, *extra], capsys)
         assert rc == 2, (extra, err)
         assert word in err and len(err.strip().splitlines()) == 1, err
-    rc, _, err = run_cli(["acquire", "--rig", "emulator", "--sim-platform-lag-ms", "40", "--continuous",
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "emulator", "--sim-platform-lag-ms", "40", "--continuous",
                           "--out", out], capsys)
     assert rc == 2 and "--sim-platform-lag-ms" in err
     assert not out.exists() and not fast_rig[0]                          # nothing opened or written
@@ -203,7 +203,7 @@ def test_continuous_on_emulator_lag_near_zero(emulator_built, tmp_path, capsys):
     """Real firmware under simavr (real time, ~8 s of sweep): all three encoders are latched in the same
     loop, so the estimated lag is ~0; the axes come out sensibly."""
     out, model = tmp_path / "session.csv", tmp_path / "model.json"
-    rc, stdout, err = run_cli(["acquire", "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
+    rc, stdout, err = run_cli(["acquire", "--no-envelope", "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
                                "--pattern", "grid:15:3", "--continuous", "--duration-s", 8, "--out", out], capsys)
     assert rc == 0, err
     s = read_session(out)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ankle_ocp.chain import ChainModel, decompose_orientations, solve_chains
-from ankle_ocp.envelope import ModelEnvelope, PopulationEnvelope, prior_points
+from ankle_ocp.envelope import SETPOINT_TOLERANCE_DEG, ModelEnvelope, PopulationEnvelope, prior_points
 from ankle_ocp.formats.plan import Plan
 from ankle_ocp.formats.runlog import read_run_log
 from ankle_ocp.formats.session import read_session
@@ -37,11 +37,16 @@ def plans():
                                 "exercise": [{"kind": "dfpf", "df_deg": 8, "pf_deg": 10, "reps": 1,
                                               "max_speed_dps": 20}]})
     plan = plan_protocol(PatientModel(*AXES), proto, RigLimits())
-    t = np.arange(0.0, plan.t[-1] * 1.5 + 1e-9, plan.dt)
-    g = np.column_stack([np.interp(t / 1.5, plan.t, plan.gimbal[:, i]) * 1.5 for i in range(3)])
-    j = np.column_stack([np.interp(t / 1.5, plan.t, plan.joint[:, i]) for i in range(2)])   # the old columns
-    seg = [plan.segment[min(int(round(x / 1.5 / plan.dt)), len(plan.t) - 1)] for x in t]
-    return plan, Plan(t, g, j, seg, plan.dt)
+    return plan, edited_plan(plan, 1.5)
+
+
+def edited_plan(plan: Plan, f: float) -> Plan:
+    """``plan`` edited smoothly: angles and time scaled by ``f`` (speeds unchanged)."""
+    t = np.arange(0.0, plan.t[-1] * f + 1e-9, plan.dt)
+    g = np.column_stack([np.interp(t / f, plan.t, plan.gimbal[:, i]) * f for i in range(3)])
+    j = np.column_stack([np.interp(t / f, plan.t, plan.joint[:, i]) for i in range(2)])   # the old columns
+    seg = [plan.segment[min(int(round(x / f / plan.dt)), len(plan.t) - 1)] for x in t]
+    return Plan(t, g, j, seg, plan.dt)
 
 
 def _figures(rep, label):
@@ -64,9 +69,16 @@ def test_decomposition_is_the_chain_and_the_envelopes_figures():
     r = Rom()
     assert env.margin_deg == pytest.approx(1.0 + max(r.df, r.pf, r.inv, r.ev) * np.sin(np.radians(3.0)))
     pop = PopulationEnvelope(Rom())
-    print(f"model envelope margin {env.margin_deg:.2f} deg; population bound {pop.bound_deg:.2f} deg "
-          f"(+{pop.margin_deg:.2f}) for ROM {Rom()}: {pop.which}")
-    assert 5.0 < pop.bound_deg < 15.0 and "population" in pop.describe() and "model" in env.describe()
+    assert "population" in pop.describe() and "model" in env.describe()
+    # the batched population check is the worst of the plausible patients' own chains, pose by pose
+    poses = np.random.default_rng(4).uniform(-12, 12, (40, 2))
+    each = [ModelEnvelope(m, Rom(), tolerance_deg=0.0) for m in prior_points()]
+    for p, t in poses:
+        worst = max(e.setpoints([p], [t]).past_deg for e in each)
+        assert pop.setpoints([p], [t]).past_deg == pytest.approx(worst, abs=1e-9)
+        assert pop.measured([p], [t], [0.0]).past_deg == pytest.approx(worst, abs=1e-9)
+    print(f"model envelope margin {env.margin_deg:.2f} deg; population margin {pop.margin_deg:.2f} deg measured, "
+          f"both {SETPOINT_TOLERANCE_DEG:.2f} deg commanded")
 
 
 def test_edited_plan_is_stopped_by_the_envelope_at_run_time(plans, tmp_path):
@@ -106,6 +118,25 @@ def test_edited_plan_is_stopped_by_the_envelope_at_run_time(plans, tmp_path):
     assert any("joint-space envelope" in c and "stopped" in c for c in lg.comments)
 
 
+@pytest.mark.parametrize("f", [1.25, 1.3, 2.0])
+def test_an_edited_plan_never_takes_the_foot_past_rom_plus_margin(plans, tmp_path, f):
+    """Whatever the edit, the foot stops before it passes the ROM by more than the margin: a
+    command may pass the ROM by SETPOINT_TOLERANCE_DEG only, so the servo's error has the margin."""
+    plan, _ = plans
+    edited = edited_plan(plan, f)
+    model, limits = PatientModel(*AXES), RigLimits()
+    env = ModelEnvelope(model, ROM)
+    rig = SimRig(sim_axes=AXES, realtime=False)
+    with pytest.raises(RunAborted) as ei:
+        run_plan(rig, edited, limits, tmp_path / "log.csv", model=model, envelope=env, echo=None)
+    assert ei.value.exit_code == 3 and "joint-space envelope" in str(ei.value)
+    pk = _figures(ei.value.report, f"edited plan x{f:g}, sim")
+    assert pk["past_deg"] <= env.margin_deg
+    lg = read_run_log(tmp_path / "log.csv")
+    cmd = np.column_stack([lg["psi_cmd_deg"], lg["theta_cmd_deg"]])
+    assert env.setpoints(cmd[:, 0], cmd[:, 1]).past_deg <= SETPOINT_TOLERANCE_DEG
+
+
 def test_telemetry_only_breach_stops(plans, tmp_path):
     """Setpoints inside the ROM, the measured pose not: the platform encoder slips by 15 deg mid-run
     (the servo does not use it), and the measured orientation leaves the envelope."""
@@ -139,7 +170,7 @@ def test_acquire_with_the_population_envelope_stops_on_a_pose_beyond_a_plausible
     with pytest.raises(RunAborted) as ei:
         acquire(rig, np.array([[3.0, 0.0], [0.0, 3.0], pose]), out, envelope=env, echo=None)
     msg = str(ei.value)
-    assert ei.value.exit_code == 3 and "population bound" in msg and "\n" not in msg, msg
+    assert ei.value.exit_code == 3 and "for the plausible patient" in msg and "\n" not in msg, msg
     s = read_session(out)
     assert s.n == 2                                               # the samples before the stop are kept
     text = out.read_text()
@@ -147,7 +178,7 @@ def test_acquire_with_the_population_envelope_stops_on_a_pose_beyond_a_plausible
     assert "after the stop: soft stop, then back to neutral" in text
     tr = rig.truth()
     assert abs(tr["psi"]) < 0.3 and abs(tr["theta"]) < 0.3 and not rig.enabled
-    print(f"population envelope: bound {env.bound_deg:.2f} deg + margin {env.margin_deg:.2f} deg")
+    print(msg)
 
 
 def test_acquire_cli_states_the_envelope_and_refuses_a_path_past_it(tmp_path, capsys, fast_rig):
@@ -155,13 +186,29 @@ def test_acquire_cli_states_the_envelope_and_refuses_a_path_past_it(tmp_path, ca
     rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--rom", "20,40,30,15",
                             "--out", ok], capsys)
     assert rc == 0, err
-    assert "# envelope: population" in ok.read_text()
-    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "paper", "--rom", "20,40,30,15",
-                            "--out", bad], capsys)
-    assert rc == 2 and "joint-space envelope" in err and "nothing was moved" in err, err
+    assert "# envelope: population" in ok.read_text() and "PF 40 /" in ok.read_text()
+    # always on: without --rom the project's default ROM, and the paper's pattern is refused (it takes
+    # plausible patients far past a normal ROM), with what to do instead
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "paper", "--out", bad], capsys)
+    assert rc == 2 and "joint-space envelope" in err and "nothing was moved" in err and "ankle-ocp session" in err, err
     assert len(err.strip().splitlines()) == 1 and not bad.exists()
-    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--out", bad], capsys)
-    assert rc == 0 and "# envelope: none" in bad.read_text()
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--out", ok, "--force"], capsys)
+    assert rc == 0 and "# envelope: population" in ok.read_text() and "PF 50 /" in ok.read_text(), err
+    # a model of this patient: the envelope about its axes
+    model = tmp_path / "m.json"
+    PatientModel(*AXES, ttj_ci95_deg=1.0, stj_ci95_deg=2.0).save(model)
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--model", model, "--out", ok,
+                            "--force"], capsys)
+    assert rc == 0 and "# envelope: model" in ok.read_text(), err
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--model", model, "--side", "left",
+                            "--out", bad], capsys)
+    assert rc == 2 and "right foot" in err and not bad.exists(), err
+    # no patient on the rig: said in the session and on stderr; not with a ROM
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "paper", "--no-envelope", "--out", bad], capsys)
+    assert rc == 0 and "# envelope: none (--no-envelope" in bad.read_text() and "never use it with a patient" in out
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--no-envelope", "--rom", "20,40,30,15", "--out", bad,
+                            "--force"], capsys)
+    assert rc == 2 and "--no-envelope" in err, err
 
 
 def test_breach_during_run_on_the_emulator_soft_stops_and_parks_exit_3(emulator_built, plans, tmp_path):
@@ -181,10 +228,11 @@ def test_breach_during_run_on_the_emulator_soft_stops_and_parks_exit_3(emulator_
     lg = read_run_log(log)
     phase = np.array(lg["phase"])
     assert (phase == "stop").sum() > 5 and (phase == "park").sum() > 20
-    # what the host commanded (plan, soft stop and park) never left the ROM + margin; the measured
-    # excess (printed above) also carries the real-time servo's lag, which the load of the host sets
+    # what the host commanded (plan, soft stop and park) stayed inside the ROM (to the setpoint
+    # tolerance), and the foot, measured by the real firmware's encoders, within ROM + margin
     cmd = np.column_stack([lg["psi_cmd_deg"], lg["theta_cmd_deg"]])
     assert not env.setpoints(cmd[:, 0], cmd[:, 1]).breached
+    assert ei.value.report.envelope_peak["past_deg"] <= env.margin_deg
     park = cmd[phase == "park"]
     assert np.abs(np.diff(park, axis=0)).max() / edited.dt <= 10.0 + 1e-6 and np.abs(park[-1]).max() < 1e-6
     assert lg["fault"].max() == 0 and lg["enabled"][phase == "park"].min() == 1

@@ -111,7 +111,7 @@ def test_disk_full_mid_acquisition_keeps_whole_samples(tmp_path, capsys, fast_ri
     made, _ = fast_rig
     out = tmp_path / "s.csv"
     _disk_of(monkeypatch, 2 * 40 + 17, "s.csv", after_header=True)      # room for 2 rows and a bit
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--out", out], capsys)
     assert rc == 3 and "No space left on device" in err and len(err.strip().splitlines()) == 1
     text = out.read_text()
     assert text.endswith("\n")
@@ -127,7 +127,7 @@ def test_sigterm_mid_acquisition_keeps_the_samples_and_marks_them(tmp_path, caps
     made, events = fast_rig
     events.append((6.0, lambda r: os.kill(os.getpid(), signal.SIGTERM)))
     out = tmp_path / "s.csv"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--out", out], capsys)
     assert rc == 143 and "SIGTERM" in one_line(err)
     s = read_session(out)
     assert 1 <= s.n < 16 and s.header.stopped and "SIGTERM" in s.header.stopped and s.header.complete == s.n
@@ -146,14 +146,14 @@ def test_acquire_on_a_full_disk_leaves_no_file(tmp_path, capsys, fast_rig, monke
     made, _ = fast_rig
     _disk_of(monkeypatch, 0, "s.csv")
     out = tmp_path / "s.csv"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--out", out], capsys)
     assert rc == 3 and "nothing was written" in one_line(err) and not out.exists()
     assert not made[0].enabled                                  # nothing moved
 
 
 def test_acquire_marks_the_session_complete(tmp_path, capsys, fast_rig):
     out = tmp_path / "s.csv"
-    rc, _, _ = run_cli(["acquire", "--rig", "sim", "--out", out], capsys)
+    rc, _, _ = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--out", out], capsys)
     assert rc == 0
     assert out.read_text().splitlines()[-1] == "# complete: 16 samples"
 
@@ -243,7 +243,7 @@ def test_run_on_a_real_full_tmpfs_soft_stops_and_keeps_whole_rows(plan_files, tm
 def test_acquire_on_a_real_full_tmpfs_keeps_whole_samples(tmp_path):
     """A one-page (4 KiB) tmpfs fills up during a 100-pose acquisition: every row written is whole and
     `identify` reads them (or says why it cannot), never a cut-off last row."""
-    proc, kept = _on_a_real_full_disk(tmp_path, "4k", ["acquire", "--rig", "sim", "--pattern", "grid:15:10",
+    proc, kept = _on_a_real_full_disk(tmp_path, "4k", ["acquire", "--no-envelope", "--rig", "sim", "--pattern", "grid:15:10",
                                                        "--out", "DISK/s.csv"])
     err = proc.stderr
     assert proc.returncode == 3 and "No space left on device" in err and "Traceback" not in err, err

@@ -182,17 +182,17 @@ def test_cli_home_and_run_refusal(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(rigs, "open_rig", factory)
     state = tmp_path / "state"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--confirm", "--out", tmp_path / "s.csv"], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--confirm", "--out", tmp_path / "s.csv"], capsys)
     assert rc == 2 and "--confirm" in err and "--home" in err
     rc, out, err = run_cli(["home", "--rig", "sim", "--sim-fast", "--state-dir", state, "--confirm"], capsys)
     assert rc == 0 and "homed" in out and "confirmed by --confirm" in out, err
     rc, _, err = run_cli(["home", "--rig", "sim", "--sim-fast", "--state-dir", state, "--jog", "20,0", "--confirm"], capsys)
     assert rc == 2 and "--jog" in err and len(err.strip().splitlines()) == 1
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--sim-fast", "--state-dir", state, "--out", tmp_path / "s.csv"],
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--sim-fast", "--state-dir", state, "--out", tmp_path / "s.csv"],
                          capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "add --home" in err and "nothing was moved" in err
     assert not made[-1].enabled and made[-1].truth()["t"] < 0.1 and not (tmp_path / "s.csv").exists()
-    rc, out, err = run_cli(["acquire", "--rig", "sim", "--sim-fast", "--state-dir", state, "--home", "--confirm",
+    rc, out, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--sim-fast", "--state-dir", state, "--home", "--confirm",
                             "--pattern", "grid:5:2", "--out", tmp_path / "s.csv"], capsys)
     assert rc == 0, err
     assert json.loads((state / "rig-sim.json").read_text())["last"]["by"] == "acquire"

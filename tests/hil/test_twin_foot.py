@@ -75,7 +75,7 @@ def test_an_unreachable_pose_stalls_the_gimbal_and_acquire_stops_exit_3(tmp_path
     pat = tmp_path / "pattern.csv"
     pat.write_text("psi_deg,theta_deg\n5,5\n0,-5\n0,35\n3,3\n")
     out = tmp_path / "s.csv"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--pattern", pat, "--out", out], capsys)
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--pattern", pat, "--out", out], capsys)
     assert rc == 3 and len(err.strip().splitlines()) == 1 and "stall_theta" in err, err
     s = read_session(out)                                   # the two samples before it, kept
     assert s.n == 2 and s.header.stopped and "stall_theta" in s.header.stopped
@@ -132,7 +132,7 @@ def test_sim_rom_is_bad_input_off_the_sim(tmp_path, capsys, fast_rig):
     out = tmp_path / "s.csv"
     for args, word in ((["--rig", "emulator", "--sim-rom", "20,50,35,15"], "--sim-rom"),
                        (["--rig", "sim", "--sim-rom", "20,50,35"], "--sim-rom")):
-        rc, _, err = run_cli(["acquire", *args, "--out", out], capsys)
+        rc, _, err = run_cli(["acquire", "--no-envelope", *args, "--out", out], capsys)
         assert rc == 2 and word in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists() and not fast_rig[0]
 
@@ -141,7 +141,7 @@ def test_sim_rom_on_the_command_line_stops_the_acquisition(tmp_path, capsys, fas
     pat = tmp_path / "pattern.csv"
     pat.write_text(f"psi_deg,theta_deg\n5,5\n{BEYOND_EV[0]:g},{BEYOND_EV[1]:g}\n")
     out = tmp_path / "s.csv"
-    rc, _, err = run_cli(["acquire", "--rig", "sim", "--sim-rom", "20,50,35,15", "--pattern", pat, "--out", out],
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--sim-rom", "20,50,35,15", "--pattern", pat, "--out", out],
                          capsys)
     assert rc == 3 and "stall_theta" in err, err
     s = read_session(out)
