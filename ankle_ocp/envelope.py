@@ -37,6 +37,17 @@ TOLERANCE_DEG = 1.0
 #: commanded joint angles may pass the ROM by this much only (the planner's and the design's
 #: numerical tolerance): the margin above is for what the servo and the encoders add to a command
 SETPOINT_TOLERANCE_DEG = 0.1
+#: the population envelope judges a pose by its most favourable version within these (deg): a
+#: reading within one encoder count (quantisation and the servo's in-position band), a command
+#: within half a count (an acquisition places each pose on the count grid); at the edge of a wide
+#: prior a joint can move several degrees per gimbal degree
+READING_TOL_DEG = 0.25
+COMMAND_TOL_DEG = 0.125
+
+
+def _box(tol: float) -> tuple[tuple[float, float], ...]:
+    """The reading itself first, then the corners and edge midpoints of the ±tol box."""
+    return tuple((dp, dt) for dp in (0.0, tol, -tol) for dt in (0.0, tol, -tol))
 JOINTS = ("DF", "PF", "INV", "EV")
 
 
@@ -129,10 +140,10 @@ class ModelEnvelope:
         return self._excess(ab, True)
 
 
-def prior_points(side: str = "right") -> list[PatientModel]:
-    """The plausible patients: the prior's mean and its ±2 sd cubature points (the same set the
-    excitation design keeps inside the ROM by default)."""
-    mu, sd = np.asarray(AXIS_PRIOR_MEAN_DEG, float), np.asarray(AXIS_PRIOR_SD_DEG, float)
+def prior_points(side: str = "right", mean_deg=AXIS_PRIOR_MEAN_DEG, sd_deg=AXIS_PRIOR_SD_DEG) -> list[PatientModel]:
+    """The plausible patients: a prior's mean and its ±2 sd cubature points (anatomical angles; the
+    same set the excitation design keeps inside the ROM by default). Default: the anatomy prior."""
+    mu, sd = np.asarray(mean_deg, float), np.asarray(sd_deg, float)
     pts = [mu] + [mu + s * 2.0 * sd[j] * np.eye(4)[j] for j in range(4) for s in (1.0, -1.0)]
     return [PatientModel(*p, side=side) for p in pts]
 
@@ -142,16 +153,17 @@ class PopulationEnvelope:
 
     kind = "population"
 
-    def __init__(self, rom: Rom, side: str = "right", tolerance_deg: float = TOLERANCE_DEG):
-        self.rom, self.side = rom, side
-        self.points = prior_points(side)
+    def __init__(self, rom: Rom, side: str = "right", tolerance_deg: float = TOLERANCE_DEG, *,
+                 mean_deg=AXIS_PRIOR_MEAN_DEG, sd_deg=AXIS_PRIOR_SD_DEG, prior: str = "the anatomy prior"):
+        self.rom, self.side, self.prior = rom, side, prior
+        self.points = prior_points(side, mean_deg, sd_deg)
         chains = [ChainModel.from_patient(m, with_positions=False) for m in self.points]
         self.ttj, self.stj = np.array([c.ttj for c in chains]), np.array([c.stj for c in chains])
         self.signs = np.array([m.clinical_signs() for m in self.points], float)     # (k, 2)
         self.margin_deg = tolerance_deg
 
     def describe(self) -> str:
-        return (f"population (no model: the joint angles of each plausible patient of the anatomy prior, its mean "
+        return (f"population (the joint angles of each plausible patient of {self.prior}, its mean "
                 f"and +-2 sd points, {self.side} foot, at the commanded and the measured gimbal angles), ROM "
                 f"DF {self.rom.df:g} / PF {self.rom.pf:g} / INV {self.rom.inv:g} / EV {self.rom.ev:g} deg, margin "
                 f"{self.margin_deg:.2f} deg measured, {SETPOINT_TOLERANCE_DEG:.2f} deg commanded")
@@ -163,11 +175,27 @@ class PopulationEnvelope:
     def _excess(self, psi_deg, theta_deg, measured: bool) -> Excess:
         psi, theta = np.ravel(np.asarray(psi_deg, float)), np.ravel(np.asarray(theta_deg, float))
         margin = self.margin_deg if measured else SETPOINT_TOLERANCE_DEG
-        st, ok = solve_chains_batch(self.ttj, self.stj, psi, theta, steps=1, min_conditioning=0.0, yaw=False)
-        a, b = np.degrees(st[..., 0]) * self.signs[:, :1], np.degrees(st[..., 1]) * self.signs[:, 1:]
-        clinical = np.stack([a, -a, b, -b], axis=-1)                          # (k, m, 4) DF, PF, INV, EV
-        past = np.where(ok[..., None], clinical - np.asarray(_rom_tuple(self.rom)), math.inf)
-        n = _worst(past.max(axis=(0, 2)), margin)
+        rom = np.asarray(_rom_tuple(self.rom))
+        best = None                     # per sample, the most favourable reading (measured) or command
+        tol = READING_TOL_DEG if measured else COMMAND_TOL_DEG
+        for dp, dt in _box(tol):
+            st, ok = solve_chains_batch(self.ttj, self.stj, psi + dp, theta + dt, steps=1, min_conditioning=0.0,
+                                        yaw=False)
+            a, b = np.degrees(st[..., 0]) * self.signs[:, :1], np.degrees(st[..., 1]) * self.signs[:, 1:]
+            clinical = np.stack([a, -a, b, -b], axis=-1)                          # (k, m, 4) DF, PF, INV, EV
+            past = np.where(ok[..., None], clinical - rom, math.inf)
+            worst = past.max(axis=(0, 2))
+            if best is None:
+                best = [worst, clinical, past, ok]
+                if not np.any(worst > margin):
+                    break                   # inside as commanded or read: the box cannot matter
+            else:
+                take = worst < best[0]
+                best[0] = np.where(take, worst, best[0])
+                for i, x in ((1, clinical), (2, past), (3, ok)):
+                    best[i][:, take] = x[:, take]
+        worst, clinical, past, ok = best
+        n = _worst(worst, margin)
         p, j = np.unravel_index(int(np.argmax(past[:, n])), past[:, n].shape)
         if not ok[p, n]:
             return Excess("unreachable", math.inf, 0.0, margin, measured, n,
@@ -177,12 +205,15 @@ class PopulationEnvelope:
                       f"the plausible patient {self._axes(p)}")
 
     def setpoints(self, psi_deg, theta_deg) -> Excess:
-        """The worst joint angle any plausible patient's chain takes at the commanded poses."""
+        """The worst joint angle any plausible patient's chain takes at the commanded poses (each
+        at its most favourable within :data:`COMMAND_TOL_DEG`)."""
         return self._excess(psi_deg, theta_deg, False)
 
     def measured(self, psi_deg, theta_deg, phi_deg) -> Excess:
-        """The same at the measured gimbal angles (the platform yaw cannot be checked without a
-        model: it differs by up to tens of degrees between plausible patients)."""
+        """The same at the measured gimbal angles, read as favourably as their last count allows
+        (:data:`READING_TOL_DEG`: at the edge of a wide prior a joint can move several degrees per
+        gimbal degree). The platform yaw cannot be checked without a model: it differs by up to
+        tens of degrees between plausible patients."""
         return self._excess(psi_deg, theta_deg, True)
 
 

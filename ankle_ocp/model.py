@@ -321,8 +321,9 @@ MIN_AXIS_SEPARATION_DEG = 20.0
 MAX_CI95_DEG = 15.0
 
 
-def physical_problem(model: PatientModel) -> str | None:
-    """Why ``model`` is not a physical ankle (one line), or None when it is plausible."""
+def physical_problem(model: PatientModel, exercise: bool = True) -> str | None:
+    """Why ``model`` is not a physical ankle (one line), or None when it is plausible. Without
+    ``exercise`` (a model that only bounds an acquisition) wide cones are allowed."""
     _, tz, ty = canonical_axis(model.ttj_axis(), TTJ_NOMINAL_DEG)
     _, pz, py = canonical_axis(model.stj_axis(), STJ_NOMINAL_DEG)
     raw = {"ttj.theta_z_deg": model.theta_z_deg, "ttj.theta_y_deg": model.theta_y_deg,
@@ -338,15 +339,15 @@ def physical_problem(model: PatientModel) -> str | None:
     if sep < MIN_AXIS_SEPARATION_DEG:
         return f"TTJ and STJ are {sep:.1f} deg apart (nearly parallel; at least {MIN_AXIS_SEPARATION_DEG:g} deg expected)"
     for key, ci in (("ttj.ci95_deg", model.ttj_ci95_deg), ("stj.ci95_deg", model.stj_ci95_deg)):
-        if ci is not None and ci > MAX_CI95_DEG:
+        if exercise and ci is not None and ci > MAX_CI95_DEG:
             return (f"field {key} = {ci:g} deg: the axis is too uncertain to exercise about "
                     f"(at most {MAX_CI95_DEG:g} deg; re-identify)")
     return None
 
 
-def check_physical(model: PatientModel, source: str = "model") -> PatientModel:
+def check_physical(model: PatientModel, source: str = "model", exercise: bool = True) -> PatientModel:
     """``model``, or :class:`BadInput` naming ``source`` when it is not a physical ankle."""
-    problem = physical_problem(model)
+    problem = physical_problem(model, exercise)
     if problem is not None:
         raise BadInput(f"not a physical ankle model: {problem}", file=source)
     return model

@@ -169,7 +169,8 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     guard = safe
     for attempt in range(PATH_ROM_ATTEMPTS if safe is None else SAFETY_ATTEMPTS):
         d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, guard, cond, say)
-        excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, approach="both")
+        # the prior points at every control period: the run-time envelope checks each setpoint the rig is sent
+        excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, every=1, approach="both")
         if safe is not None and d.info["pull_in_rounds"] > PULL_IN_ROUNDS:  # else the pull-in showed it inside
             excess = max(excess, path_rom_excess_deg(d.poses_deg, limits, rom, safe, start_deg=o.start_deg,
                                                      every=o.safety.every, approach="both",

@@ -27,7 +27,6 @@ from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_compatibility, check_physical, model_hash
-from ankle_ocp.moves import rest_to_rest_path
 from ankle_ocp.rom import Rom
 from hil import rig as rigs
 from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
@@ -35,6 +34,7 @@ from hil.continuous import acquire_continuous, fill_sweep
 from hil.executor import run_plan
 from hil.homing import (JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV, ZeroStore, home,
                         zero_checked)
+from identification.path_safety import tour_path
 from trajectories.paths import GimbalMap
 
 #: a larger tracking limit would switch the check off in effect (the servo is far off its command)
@@ -168,7 +168,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "envelope), or about the axes of --model")
     a.add_argument("--model", default=None, metavar="MODEL.json",
                    help="a model of this patient from an earlier session: the envelope is then the ROM about its "
-                        "axes (with its uncertainty) instead of the population's")
+                        "axes, the measured poses with a margin for its uncertainty, instead of the population's")
     a.add_argument("--no-envelope", action="store_true",
                    help="only with no patient on the rig (a bench test, a phantom foot): no joint-space envelope; "
                         "the rig range and the firmware's limits still apply, and the session says so")
@@ -331,8 +331,7 @@ def _acquire_envelope(args: argparse.Namespace) -> Envelope | None:
     rom = Rom.parse(args.rom, "--rom") if args.rom is not None else Rom()
     if args.model is None:
         return PopulationEnvelope(rom, args.side)
-    model = PatientModel.load(args.model)
-    check_physical(model, args.model)
+    model = check_physical(PatientModel.load(args.model), args.model, exercise=False)
     if model.side != args.side:
         raise BadInput(f"the model is of a {model.side} foot, --side is {args.side}", file=args.model)
     return ModelEnvelope(model, rom)
@@ -404,10 +403,13 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     if args.continuous and args.duration_s is not None:
         poses = fill_sweep(pattern, limits, args.duration_s)   # refuse a budget too short before anything moves
     envelope = _acquire_envelope(args)
-    if envelope is not None:
-        t, path, _, _ = rest_to_rest_path(np.vstack([poses, [(0.0, 0.0)]]), limits)
+    if envelope is not None:    # the route acquire streams (via the pre-poses when outward), every control period
+        route = "outward" if not args.continuous and (args.approach or DEFAULT_APPROACH) == "outward" else "sweep"
+        path = tour_path(poses, limits, every=1, approach=route)
+        t = np.arange(len(path)) * limits.dt
         check_envelope(envelope, path[:, 0], path[:, 1], t, f"--pattern {args.pattern}",
-                       "t (the path through the poses)", hint=ACQUIRE_HINT)
+                       f"t (the {'route via the pre-poses' if route == 'outward' else 'path through the poses'})",
+                       hint=ACQUIRE_HINT)
     out = output_path(args.out, args.force, default_name="session.csv", kind="session",
                       inputs=[args.pattern] if args.pattern.lower().endswith(".csv") else [])
     comments = []

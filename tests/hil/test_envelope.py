@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from ankle_ocp.chain import ChainModel, decompose_orientations, solve_chains
-from ankle_ocp.envelope import SETPOINT_TOLERANCE_DEG, ModelEnvelope, PopulationEnvelope, prior_points
+from ankle_ocp.envelope import (COMMAND_TOL_DEG, READING_TOL_DEG, SETPOINT_TOLERANCE_DEG, ModelEnvelope,
+                                PopulationEnvelope, _box, prior_points)
 from ankle_ocp.formats.plan import Plan
 from ankle_ocp.formats.runlog import read_run_log
 from ankle_ocp.formats.session import read_session
@@ -75,8 +76,11 @@ def test_decomposition_is_the_chain_and_the_envelopes_figures():
     each = [ModelEnvelope(m, Rom(), tolerance_deg=0.0) for m in prior_points()]
     for p, t in poses:
         worst = max(e.setpoints([p], [t]).past_deg for e in each)
-        assert pop.setpoints([p], [t]).past_deg == pytest.approx(worst, abs=1e-9)
-        assert pop.measured([p], [t], [0.0]).past_deg == pytest.approx(worst, abs=1e-9)
+        # judged by its most favourable version within half a count (command) or one count (reading)
+        for tol, got in ((COMMAND_TOL_DEG, pop.setpoints([p], [t])), (READING_TOL_DEG, pop.measured([p], [t], [0.0]))):
+            limit = SETPOINT_TOLERANCE_DEG if tol == COMMAND_TOL_DEG else pop.margin_deg
+            box = [max(e.setpoints([p + dp], [t + dt]).past_deg for e in each) for dp, dt in _box(tol)]
+            assert got.past_deg == pytest.approx(worst if worst <= limit else min(box), abs=1e-9)
     print(f"model envelope margin {env.margin_deg:.2f} deg; population margin {pop.margin_deg:.2f} deg measured, "
           f"both {SETPOINT_TOLERANCE_DEG:.2f} deg commanded")
 
@@ -205,7 +209,7 @@ def test_acquire_cli_states_the_envelope_and_refuses_a_path_past_it(tmp_path, ca
     assert rc == 2 and "right foot" in err and not bad.exists(), err
     # no patient on the rig: said in the session and on stderr; not with a ROM
     rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "paper", "--no-envelope", "--out", bad], capsys)
-    assert rc == 0 and "# envelope: none (--no-envelope" in bad.read_text() and "never use it with a patient" in out
+    assert rc == 0 and "# envelope: none (no patient on the rig" in bad.read_text() and "never use it with a patient" in out
     rc, out, err = run_cli(["acquire", "--rig", "sim", "--no-envelope", "--rom", "20,40,30,15", "--out", bad,
                             "--force"], capsys)
     assert rc == 2 and "--no-envelope" in err, err
