@@ -1,6 +1,7 @@
 /* ankle_emu.c -- the rig firmware on an emulated ATmega2560 (simavr) with a simulated plant.
  *
  *   ankle_emu FIRMWARE.elf [--sim-axes TZ,TY,PZ,PY] [--backlash-deg B] [--speed X]
+ *             [--start-deg PSI,THETA] [--foot-rom DF,PF,INV,EV [--side right|left]]
  *   ankle_emu --selftest-kinematics [--sim-axes ...]
  *
  * stdout line 1:  "PTY /dev/pts/N"  -- UART0 of the AVR, open it with pyserial (raw, any baud).
@@ -14,6 +15,12 @@
  * the motor; the gimbal moves only when the motor turns), optional backlash, encoders 1440
  * counts/rev x4. The platform yaw phi follows from the patient's ankle closing the chain
  * (kinematics.c) and drives a 4096 counts/rev encoder.
+ *
+ * The foot (--foot-rom): beyond its range of motion the tissues' passive moment
+ * FOOT_M0_NM (exp(x / FOOT_X0_DEG) - 1) per joint (x = degrees past the ROM; the twin's law,
+ * hil/twin/plant.py) reaches the gimbals through the chain's Jacobian (virtual work, central
+ * differences of the joint angles in the gimbal angles) and the worm gear, which it cannot
+ * back-drive: it only resists the motor turning into it (forward efficiency eta).
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -69,17 +76,25 @@ typedef struct {
     double b;           /* viscous, N m s/rad */
     double tc;          /* Coulomb friction (worm gear), N m */
     double N;           /* gear ratio */
+    double eta;         /* forward efficiency of the worm driving a load (self-locking: < 0.5) */
 } motor_par_t;
 
 static const motor_par_t MOTOR = {
     .vs = 12.0, .drop = 1.4, .R = 4.0, .L = 1.5e-3, .K = 12.0 / 628.3,  /* 6000 rpm no-load @ 12 V */
-    .J = 2.0e-6, .b = 1.0e-6, .tc = 4.0e-3, .N = 548.0,
+    .J = 2.0e-6, .b = 1.0e-6, .tc = 4.0e-3, .N = 548.0, .eta = 0.4,
 };
+
+/* the foot beyond its ROM (hil/twin/plant.py: the same constants and law) */
+#define FOOT_M0_NM          1.0     /* scale of the passive joint moment beyond the ROM, N m */
+#define FOOT_X0_DEG         1.0     /* ... which grows e-fold per this many degrees of excess */
+#define FOOT_EXCESS_MAX_DEG 60.0    /* the excess is capped here in the law (no overflow) */
+#define JAC_FD_RAD          1e-6    /* step of the Jacobian's central differences, rad */
 
 typedef struct {
     double i, w, th;    /* current A, motor speed rad/s, motor angle rad */
     double q;           /* gimbal angle after backlash, rad */
     double v;           /* applied average terminal voltage, V */
+    double load;        /* the foot's torque on this gimbal, N m (resisting only, see motor_step) */
     double duty;        /* signed duty seen at the driver, -1..1 */
     int blocked;        /* mechanically jammed (test hook) */
 } motor_t;
@@ -97,6 +112,9 @@ static motor_t mot[2];
 static encoder_t enc[3];
 static ankle_t ankle;
 static double phi_true;
+static int foot_on;                   /* --foot-rom given */
+static double foot_box[2][2];         /* (lo, hi) of alpha, beta (deg): the ROM as joint limits */
+static double foot_m[2];              /* the tissues' moment on the joints (alpha, beta), N m */
 static double backlash_rad;
 static int button_open;
 static avr_irq_t *stop_irq;
@@ -217,12 +235,18 @@ static void motor_step(motor_t *m, double duty, int in_a, int in_b, double dt)
     tau = p->K * m->i;
     if (m->blocked) {
         m->w = 0;
-    } else if (!(m->w == 0.0 && fabs(tau) <= p->tc)) {     /* else static friction holds */
+    } else {
         double sg = m->w != 0.0 ? (m->w > 0 ? 1.0 : -1.0) : (tau > 0 ? 1.0 : -1.0);
-        acc = (tau - sg * p->tc - p->b * m->w) / p->J;
-        wn = m->w + acc * dt;
-        if (m->w != 0.0 && wn * m->w < 0) wn = 0.0;          /* stops at zero, then re-decides */
-        m->w = wn;
+        /* the foot's load at the motor while the worm drives it; the worm cannot be back-driven,
+         * so the load only resists a motor turning into it and never turns it */
+        double load = m->load / (p->N * p->eta);
+        double drive = tau + (load * sg < 0 ? load : 0.0);
+        if (!(m->w == 0.0 && drive * sg <= p->tc)) {        /* else static friction holds */
+            acc = (drive - sg * p->tc - p->b * m->w) / p->J;
+            wn = m->w + acc * dt;
+            if (m->w != 0.0 && wn * m->w < 0) wn = 0.0;      /* stops at zero, then re-decides */
+            m->w = wn;
+        }
     }
     m->th += m->w * dt;
     {
@@ -232,6 +256,59 @@ static void motor_step(motor_t *m, double duty, int in_a, int in_b, double dt)
         if (in - m->q > h) m->q = in - h;
         else if (in - m->q < -h) m->q = in + h;
     }
+}
+
+/* the tissues' moment (N m, >= 0) against a joint excess_deg beyond its ROM */
+static double passive_moment(double excess_deg)
+{
+    if (excess_deg <= 0.0) return 0.0;
+    return FOOT_M0_NM * expm1(fmin(excess_deg, FOOT_EXCESS_MAX_DEG) / FOOT_X0_DEG);
+}
+
+/* the joint angles (deg) at gimbal angles (psi, theta) rad, solved from the current pose */
+static void joints_at(double psi, double theta, double out[2])
+{
+    ankle_t a = ankle;
+    ankle_phi(&a, psi, theta);
+    out[0] = a.alpha * 180 / M_PI;
+    out[1] = a.beta * 180 / M_PI;
+}
+
+/* after the chain is solved: the tissues' moments at (alpha, beta), and their torque on the
+ * gimbals, tau = J^T m with J = d(alpha, beta)/d(psi, theta) by central differences */
+static void foot_resist(void)
+{
+    double x[2] = {ankle.alpha * 180 / M_PI, ankle.beta * 180 / M_PI}, jac[2][2];
+    int k, j;
+    for (k = 0; k < 2; k++)
+        foot_m[k] = passive_moment(foot_box[k][0] - x[k]) - passive_moment(x[k] - foot_box[k][1]);
+    if (foot_m[0] == 0.0 && foot_m[1] == 0.0) {
+        mot[0].load = mot[1].load = 0.0;
+        return;
+    }
+    for (j = 0; j < 2; j++) {
+        double hi[2], lo[2], dq[2] = {0, 0};
+        dq[j] = JAC_FD_RAD;
+        joints_at(mot[0].q + dq[0], mot[1].q + dq[1], hi);
+        joints_at(mot[0].q - dq[0], mot[1].q - dq[1], lo);
+        for (k = 0; k < 2; k++) jac[k][j] = (hi[k] - lo[k]) * (M_PI / 180) / (2 * JAC_FD_RAD);
+    }
+    for (j = 0; j < 2; j++) mot[j].load = jac[0][j] * foot_m[0] + jac[1][j] * foot_m[1];
+}
+
+/* the ROM (DF, PF, INV, EV, deg) as joint limits of this patient, with the twin's clinical signs
+ * (ankle_ocp.model.clinical_signs_of, Rom.joint_limits_deg): dorsiflexion = s_df alpha raises a
+ * point anterior of the heel, inversion = s_inv beta turns the sole (normal -Y) medially (-Z for
+ * a right foot, +Z in the rig frame for a left one) */
+static void foot_init(const double rom[4], int left)
+{
+    const double *T = ankle.T, *S = ankle.S;
+    double s_df = T[2] * 100.0 > 0 ? 1.0 : -1.0;               /* (T x [100, 0, 0])_y */
+    double s_inv = (left ? -S[0] : S[0]) > 0 ? 1.0 : -1.0;    /* (S x -e_y) . medial */
+    double a0 = s_df * rom[0], a1 = -s_df * rom[1], b0 = s_inv * rom[2], b1 = -s_inv * rom[3];
+    foot_box[0][0] = fmin(a0, a1); foot_box[0][1] = fmax(a0, a1);
+    foot_box[1][0] = fmin(b0, b1); foot_box[1][1] = fmax(b0, b1);
+    foot_on = 1;
 }
 
 static avr_cycle_count_t plant_cb(avr_t *a, avr_cycle_count_t when, void *param)
@@ -247,6 +324,7 @@ static avr_cycle_count_t plant_cb(avr_t *a, avr_cycle_count_t when, void *param)
     if (++kin_div >= 5) {                       /* 4 kHz is plenty for the passive yaw */
         kin_div = 0;
         phi_true = ankle_phi(&ankle, mot[0].q, mot[1].q);
+        if (foot_on) foot_resist();
     }
     enc_track(&enc[0], mot[0].q);
     enc_track(&enc[1], mot[1].q);
@@ -319,14 +397,15 @@ static void print_state(void)
     printf("STATE t=%.6f psi=%.5f theta=%.5f phi=%.5f alpha=%.5f beta=%.5f "
            "v_psi=%.4f v_theta=%.4f i_psi=%.4f i_theta=%.4f w_psi=%.4f w_theta=%.4f "
            "duty_psi=%.4f duty_theta=%.4f enc_psi=%ld enc_theta=%ld enc_phi=%ld "
-           "button=%s link=%s reachable=%d speed=%.4f tx_dropped=%lu\n",
+           "button=%s link=%s reachable=%d m_alpha=%.4f m_beta=%.4f load_psi=%.4f load_theta=%.4f "
+           "speed=%.4f tx_dropped=%lu\n",
            sim_time(), mot[0].q * 180 / M_PI, mot[1].q * 180 / M_PI, phi_true * 180 / M_PI,
            ankle.alpha * 180 / M_PI, ankle.beta * 180 / M_PI,
            mot[0].v, mot[1].v, mot[0].i, mot[1].i,
            mot[0].w / MOTOR.N * 180 / M_PI, mot[1].w / MOTOR.N * 180 / M_PI,
            mot[0].duty, mot[1].duty, enc[0].emitted, enc[1].emitted, enc[2].emitted,
            button_open ? "open" : "closed", link_up ? "up" : "down", ankle.reachable,
-           speed_meas, tx_dropped);
+           foot_m[0], foot_m[1], mot[0].load, mot[1].load, speed_meas, tx_dropped);
 }
 
 static void set_button(int open)
@@ -363,13 +442,18 @@ static void command(char *s)
         printf("OK stream %g\n", stream_hz);
     } else if (!strcmp(a, "info")) {
         printf("INFO pty=%s f_cpu=%lu plant_dt_us=%d vs=%.2f drop=%.2f R=%.3f L=%.5f K=%.5f J=%.3g "
-               "b=%.3g tc=%.4f N=%.0f backlash_deg=%.4f axes=%.4f,%.4f,%.4f,%.4f speed_target=%.3f\n",
+               "b=%.3g tc=%.4f N=%.0f eta=%.3f backlash_deg=%.4f axes=%.4f,%.4f,%.4f,%.4f speed_target=%.3f "
+               "foot_box=",
                pty_name, F_CPU, PLANT_DT_US, MOTOR.vs, MOTOR.drop, MOTOR.R, MOTOR.L, MOTOR.K,
-               MOTOR.J, MOTOR.b, MOTOR.tc, MOTOR.N, backlash_rad * 180 / M_PI,
+               MOTOR.J, MOTOR.b, MOTOR.tc, MOTOR.N, MOTOR.eta, backlash_rad * 180 / M_PI,
                atan2(ankle.T[1], hypot(ankle.T[0], ankle.T[2])) * 180 / M_PI,
                atan2(-ankle.T[2], ankle.T[0]) * 180 / M_PI,
                atan2(ankle.S[1], hypot(ankle.S[0], ankle.S[2])) * 180 / M_PI,
                atan2(-ankle.S[2], ankle.S[0]) * 180 / M_PI, speed_target);
+        if (foot_on)       /* (lo, hi) of alpha, then of beta, deg */
+            printf("%.4f,%.4f,%.4f,%.4f\n", foot_box[0][0], foot_box[0][1], foot_box[1][0], foot_box[1][1]);
+        else
+            printf("none\n");
     } else if (!strcmp(a, "quit")) {
         printf("OK quit\n");
         quit_req = 1;
@@ -451,8 +535,23 @@ static void parse_axes(const char *s, double ax[4])
 static void usage(void)
 {
     fprintf(stderr, "usage: ankle_emu FIRMWARE.elf [--sim-axes TZ,TY,PZ,PY] [--backlash-deg B] "
-                    "[--speed X (0 = free run)] [--start-deg PSI,THETA]\n       ankle_emu --selftest-kinematics [--sim-axes ...]\n");
+                    "[--speed X (0 = free run)] [--start-deg PSI,THETA] [--foot-rom DF,PF,INV,EV] [--side right|left]\n"
+                    "       ankle_emu --selftest-kinematics [--sim-axes ...]\n");
     exit(2);
+}
+
+static void parse_rom(const char *s, double rom[4])
+{
+    int k;
+    if (sscanf(s, "%lf,%lf,%lf,%lf", &rom[0], &rom[1], &rom[2], &rom[3]) != 4) {
+        fprintf(stderr, "ankle_emu: --foot-rom wants DF,PF,INV,EV in degrees, got '%s'\n", s);
+        exit(2);
+    }
+    for (k = 0; k < 4; k++)
+        if (!(rom[k] > 0 && rom[k] <= 90)) {
+            fprintf(stderr, "ankle_emu: --foot-rom angles must be in (0, 90] degrees, got '%s'\n", s);
+            exit(2);
+        }
 }
 
 int main(int argc, char **argv)
@@ -460,7 +559,8 @@ int main(int argc, char **argv)
     const char *elf = NULL;
     double axes[4] = {10, 79, 42, 22};
     double start_deg[2] = {0, 0};     /* where the plant stands at power-up (the firmware counts from 0 there) */
-    int selftest = 0, i;
+    double rom[4];
+    int selftest = 0, i, with_rom = 0, left = 0;
     elf_firmware_t fw;
     struct termios tio;
 
@@ -470,6 +570,12 @@ int main(int argc, char **argv)
         else if (!strcmp(argv[i], "--speed") && i + 1 < argc) speed_target = atof(argv[++i]);
         else if (!strcmp(argv[i], "--start-deg") && i + 1 < argc) {
             if (sscanf(argv[++i], "%lf,%lf", &start_deg[0], &start_deg[1]) != 2) usage();
+        }
+        else if (!strcmp(argv[i], "--foot-rom") && i + 1 < argc) { parse_rom(argv[++i], rom); with_rom = 1; }
+        else if (!strcmp(argv[i], "--side") && i + 1 < argc) {
+            i++;
+            if (strcmp(argv[i], "right") && strcmp(argv[i], "left")) usage();
+            left = !strcmp(argv[i], "left");
         }
         else if (!strcmp(argv[i], "--selftest-kinematics")) selftest = 1;
         else if (argv[i][0] == '-') usage();
@@ -481,6 +587,10 @@ int main(int argc, char **argv)
         mot[i].th = mot[i].q * MOTOR.N;
     }
     phi_true = ankle_phi(&ankle, mot[0].q, mot[1].q);
+    if (with_rom) {
+        foot_init(rom, left);
+        foot_resist();
+    }
     if (selftest) {
         /* one line per pose, each solved from the neutral pose: psi theta phi alpha beta (deg) */
         const double poses[][2] = {{-10, -10}, {-10, 10}, {10, -10}, {10, 10}, {5, 0}, {0, -5}};

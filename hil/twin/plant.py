@@ -46,6 +46,7 @@ WORM_EFFICIENCY = 0.4
 # ---- the foot -----------------------------------------------------------------------------------
 FOOT_M0_NM = 1.0                         #: scale of the passive joint moment beyond the ROM, N m
 FOOT_X0_DEG = 1.0                        #: ... which grows e-fold per this many degrees of excess
+FOOT_EXCESS_MAX_DEG = 60.0               #: the excess is capped here in the law (no overflow)
 WATCH_ROM_DEG = 3.0                      #: solve the chain every tick within this of the ROM's edge
 WATCH_CONDITIONING = 0.3                 #: ... or this close to where the foot stops following
 
@@ -54,7 +55,7 @@ def passive_moment(excess_deg: float) -> float:
     """The tissues' moment (N m, ≥ 0) against a joint ``excess_deg`` beyond its ROM."""
     if excess_deg <= 0.0:
         return 0.0
-    return FOOT_M0_NM * math.expm1(min(excess_deg, 60.0) / FOOT_X0_DEG)
+    return FOOT_M0_NM * math.expm1(min(excess_deg, FOOT_EXCESS_MAX_DEG) / FOOT_X0_DEG)
 
 
 class Gimbal:

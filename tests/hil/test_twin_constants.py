@@ -1,6 +1,6 @@
 """The firmware's constants, read from its C sources, against every Python copy of them.
 
-The twin (hil/twin/firmware.py, hil/twin/plant.py), the host's defaults (hil/base.FirmwareInfo,
+The twin (hil/twin/firmware.py, hil/twin/plant.py: motor, worm gear, the foot), the host's defaults (hil/base.FirmwareInfo,
 hil/serial_rig), the wire protocol (hil/protocol.py) and the fault flags (ankle_ocp/faults.py)
 restate what hil/firmware and hil/emulator define. Each test parses the C text and fails when a
 value differs, or when the C side gains a constant that has no Python counterpart here.
@@ -126,7 +126,7 @@ def _emulator_motor() -> dict[str, float]:
 def test_the_twins_plant_is_the_emulators():
     m = _emulator_motor()
     python = {"vs": plant.VS, "drop": plant.DROP, "R": plant.R_OHM, "K": plant.K_T, "J": plant.J_MOTOR,
-              "b": plant.B_VISC, "tc": plant.TC_COULOMB, "N": plant.GEAR}
+              "b": plant.B_VISC, "tc": plant.TC_COULOMB, "N": plant.GEAR, "eta": plant.WORM_EFFICIENCY}
     assert set(m) - {"L"} == set(python), f"motor parameters: emulator {sorted(m)}, twin {sorted(python)}"
     assert {k: m[k] for k in python} == pytest.approx(python, rel=0, abs=0)
     text = EMULATOR.read_text(encoding="utf-8")
@@ -134,6 +134,14 @@ def test_the_twins_plant_is_the_emulators():
     assert tuple(cpr) == F.CPR, "encoder resolutions of the emulator's plant"
     axes = re.search(r"double axes\[4\] = \{([^}]*)\}", text).group(1)
     assert tuple(float(x) for x in axes.split(",")) == DEFAULT_SIM_AXES
+
+
+def test_the_emulators_foot_is_the_twins():
+    """The foot's passive moment beyond the ROM (``--foot-rom``): the same law and constants."""
+    c = c_defines(EMULATOR, "FOOT_")
+    python = {"FOOT_M0_NM": plant.FOOT_M0_NM, "FOOT_X0_DEG": plant.FOOT_X0_DEG,
+              "FOOT_EXCESS_MAX_DEG": plant.FOOT_EXCESS_MAX_DEG}
+    assert c == python, f"the foot's constants differ: emulator {c}, twin {python}"
 
 
 def test_the_parser_reads_what_it_claims():
