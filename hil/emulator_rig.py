@@ -10,6 +10,11 @@ Ground truth and test hooks go over the emulator's stdin/stdout control channel
 :meth:`set_button` (patient stop button), :meth:`block` (jam a gimbal), :meth:`link` (cut the
 serial link both ways). ``start_deg`` powers the board up with the gimbals there (the firmware's
 counts start at 0 wherever the plant stands, as after a reset of a real board).
+
+``foot_rom`` (a :class:`~ankle_ocp.rom.Rom`) is the hidden foot's range of motion, as for
+:class:`~hil.sim_rig.SimRig`: beyond it the emulator's foot resists with the twin's passive moment
+through the chain and the worm gears until the motors stall; ``side`` is the foot in the rig (it
+sets which way is inversion and dorsiflexion). ``None`` (default) models no ROM.
 """
 from __future__ import annotations
 
@@ -23,6 +28,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from ankle_ocp.model import SIDES
+from ankle_ocp.rom import Rom
 from hil.base import DEFAULT_SIM_AXES, FirmwareInfo, RigError
 from hil.serial_rig import SerialRig
 
@@ -60,7 +67,7 @@ class EmulatorRig(SerialRig):
     def __init__(self, sim_axes: Sequence[float] | None = None, backlash_deg: float = 0.0,
                  speed: float = 1.0, build: bool = True, emulator: str | os.PathLike | None = None,
                  firmware: str | os.PathLike | None = None, start_deg: Sequence[float] = (0.0, 0.0),
-                 **serial_kwargs):
+                 foot_rom: Rom | None = None, side: str = "right", **serial_kwargs):
         super().__init__(port="", **serial_kwargs)
         self.sim_axes = tuple(float(x) for x in (sim_axes or DEFAULT_SIM_AXES))
         if len(self.sim_axes) != 4:
@@ -68,6 +75,10 @@ class EmulatorRig(SerialRig):
         self.backlash_deg = float(backlash_deg)
         self.speed = float(speed)
         self.start_deg = (float(start_deg[0]), float(start_deg[1]))   #: the plant's pose at power-up (counts 0 there)
+        if side not in SIDES:
+            raise RigError(f"side must be one of {SIDES}, got {side!r}")
+        self.foot_rom = foot_rom        #: the hidden foot's ROM (None: no foot resistance modelled)
+        self.side = side
         self.build = build
         self.emulator_bin = Path(emulator) if emulator else EMULATOR_BIN
         self.firmware_elf = Path(firmware) if firmware else FIRMWARE_ELF
@@ -91,6 +102,9 @@ class EmulatorRig(SerialRig):
                "--sim-axes", ",".join(f"{a:g}" for a in self.sim_axes),
                "--backlash-deg", f"{self.backlash_deg:g}", "--speed", f"{self.speed:g}",
                "--start-deg", f"{self.start_deg[0]!r},{self.start_deg[1]!r}"]
+        if self.foot_rom is not None:
+            r = self.foot_rom
+            cmd += ["--foot-rom", f"{r.df!r},{r.pf!r},{r.inv!r},{r.ev!r}", "--side", self.side]
         self._stderr = tempfile.TemporaryFile(mode="w+")
         # own session: a Ctrl-C at the terminal reaches the host only, which then stops the
         # motors softly through the (still running) firmware; the emulator exits when stdin closes
@@ -183,7 +197,9 @@ class EmulatorRig(SerialRig):
     def truth(self) -> dict[str, float | str]:
         """Ground truth of the plant: t (simulated s), psi, theta, phi, alpha, beta (deg),
         v_psi, v_theta (V), i_psi, i_theta (A), w_psi, w_theta (gimbal deg/s), duty_psi,
-        duty_theta, enc_psi/theta/phi (counts on the pins), button, link, speed (x real time)."""
+        duty_theta, enc_psi/theta/phi (counts on the pins), button, link, reachable, m_alpha, m_beta
+        (the foot's passive moments, N m), load_psi, load_theta (their torque on the gimbals, N m),
+        speed (x real time)."""
         ln = self._ctl("state", "STATE")
         out: dict[str, float | str] = {}
         for tok in ln.split()[1:]:

@@ -28,7 +28,9 @@ def open_rig(spec: str, sim_axes: Sequence[float] | None = None, *, side: str | 
             kwargs["side"] = side
         return SimRig(sim_axes=sim_axes, **kwargs)
     if spec == "emulator":
-        if side is not None and sim_axes is not None:
-            sim_axes = rig_axes(tuple(sim_axes), side)
+        if side is not None:
+            kwargs["side"] = side
+            if sim_axes is not None:
+                sim_axes = rig_axes(tuple(sim_axes), side)
         return EmulatorRig(sim_axes=sim_axes, **kwargs)
     return SerialRig(spec, **kwargs)

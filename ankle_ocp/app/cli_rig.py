@@ -65,7 +65,7 @@ def _rig_options(p: argparse.ArgumentParser) -> None:
                    help="sim only: the platform yaw encoder reads the platform this late (foot/platform "
                         "compliance; default 0)")
     p.add_argument("--sim-rom", default=None, metavar="DF,PF,INV,EV",
-                   help="sim only: the hidden foot's range of motion (deg); beyond it the twin's foot resists "
+                   help="sim/emulator: the hidden foot's range of motion (deg); beyond it the simulated foot resists "
                         "steeply until the motors stall (default: no ROM modelled)")
     p.add_argument("--state-dir", metavar="DIR", default=None,
                    help=f"where the host keeps each rig's confirmed zero and last pose (default ${STATE_DIR_ENV}, "
@@ -187,15 +187,12 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
     kw: dict = {}
     if args.rig in rigs.SIM_SPECS:
         kw["backlash_deg"] = args.backlash_deg
+        if args.sim_rom is not None:
+            kw["foot_rom"] = Rom.parse(args.sim_rom, "--sim-rom")
         if args.rig == "sim":
             kw["realtime"] = not args.sim_fast
             if args.sim_platform_lag_ms > 0:
                 kw["platform_lag_s"] = args.sim_platform_lag_ms / 1000.0
-            if args.sim_rom is not None:
-                kw["foot_rom"] = Rom.parse(args.sim_rom, "--sim-rom")
-        elif args.sim_rom is not None:
-            raise BadInput("--sim-rom applies to --rig sim only (the emulator's plant models no foot resistance)",
-                           where="--sim-rom")
         elif args.sim_fast:
             raise BadInput("--sim-fast applies to --rig sim only (the emulator runs in real time)", where="--sim-fast")
         elif args.sim_platform_lag_ms > 0:
