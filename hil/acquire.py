@@ -53,7 +53,7 @@ from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import GimbalState, move_to
 from hil.base import Rig, RigError, Telemetry
 from hil.executor import RunAborted
-from hil.faultstop import stop_and_park, stop_reason as fault_reason, stop_signals
+from hil.faultstop import stop_and_park, stop_reason as fault_reason, stop_signals, with_latched_faults
 from hil.stream import Stream, StreamInput, StreamOutput, rig_clock, start_motion
 
 DEFAULT_SETTLE_MS = 150.0
@@ -316,7 +316,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                 placer.go((0.0, 0.0))
                 rig.disable()
             except RigError as exc:
-                stop_reason = str(exc)
+                stop_reason = with_latched_faults(str(exc), rig)
             except (KeyboardInterrupt, Exception) as exc:   # Ctrl-C, SIGTERM/SIGHUP, disk full, a bug: hil.faultstop
                 interrupted, cause, stop_reason = isinstance(exc, KeyboardInterrupt), exc, fault_reason(exc)
             if stop_reason is not None:

@@ -59,6 +59,18 @@ def stop_reason(exc: BaseException) -> str:
     return f"internal error ({type(exc).__name__}: {exc})"
 
 
+def with_latched_faults(reason: str, rig) -> str:
+    """``reason`` naming the faults the rig has latched: a refused setpoint (``fault_latched``)
+    may reach the host before the telemetry that says which fault cut the motors."""
+    if "faults:" in reason:
+        return reason
+    try:
+        tm = rig.next_telemetry(timeout_s=0.1)
+    except RigError:
+        return reason
+    return reason + (f" (faults: {', '.join(tm.fault_names)})" if tm.fault else "")
+
+
 #: the return to neutral after a stop is this slow (deg/s per gimbal), whatever the plan's limits
 PARK_SPEED_DPS = 10.0
 #: hold this long at the end of the soft stop and of the park while the servo settles (logged)
