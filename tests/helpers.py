@@ -1,4 +1,4 @@
-"""Helpers shared by the tests: a heartbeat thread, arming, the fast sim-rig factory, the model schema."""
+"""Helpers shared by the tests: a heartbeat thread, arming, the twin's truth, the fast sim-rig factory, the model schema."""
 from __future__ import annotations
 
 import json
@@ -50,6 +50,18 @@ def home_sim(rig, rig_id: str = "sim") -> None:
         home(rig, ZeroStore(), rig_id, lambda text: True, forget=True, echo=None)   # a new twin: no past pose
     finally:
         rig.close()
+
+
+def track_truth(rig: SimRig, every_s: float = 0.005) -> list[dict]:
+    """The twin's plant truth every ``every_s`` of simulated time, into the list returned."""
+    seen: list[dict] = []
+
+    def look(r: SimRig) -> None:
+        seen.append(r.truth())
+        r.after(every_s, look)
+
+    rig.at(0.0, look)
+    return seen
 
 
 def fast_sim_factory(made: list, events: list):

@@ -18,6 +18,7 @@ from hil.executor import RunAborted
 from hil.sim_rig import SimRig
 from hil.twin.plant import passive_moment
 from tests.conftest import run_cli
+from tests.helpers import track_truth
 
 UNREACHABLE = (0.0, 35.0)           #: no foot with the default axes points its long axis there
 ROM = Rom(20.0, 50.0, 35.0, 15.0)   #: the protocol's default ROM, as the hidden foot's own
@@ -26,18 +27,6 @@ BEYOND_EV = (0.0, -20.0)            #: eversion 29 deg with the default axes: 14
 
 def _chain():
     return ChainModel.from_patient(PatientModel(*DEFAULT_SIM_AXES), with_positions=False)
-
-
-def _track(rig: SimRig, every_s: float = 0.005) -> list[dict]:
-    """The plant's truth every ``every_s`` of simulated time."""
-    seen: list[dict] = []
-
-    def look(r: SimRig) -> None:
-        seen.append(r.truth())
-        r.after(every_s, look)
-
-    rig.at(0.0, look)
-    return seen
 
 
 def test_the_cases_are_what_they_claim():
@@ -88,7 +77,7 @@ def test_an_unreachable_pose_stalls_the_gimbal_and_acquire_stops_exit_3(tmp_path
 
 def test_the_gimbals_never_enter_a_pose_the_foot_cannot_take():
     rig = SimRig(realtime=False)
-    seen = _track(rig)
+    seen = track_truth(rig)
     with pytest.raises(RunAborted, match="stall_theta"):
         acquire(rig, np.array([(5.0, 5.0), (10.0, 31.0), (0.0, 0.0)]), None, echo=None)
     psi, theta = np.array([[t["psi"] for t in seen], [t["theta"] for t in seen]])
@@ -99,7 +88,7 @@ def test_the_gimbals_never_enter_a_pose_the_foot_cannot_take():
 
 def test_beyond_the_rom_the_foot_resists_until_the_motor_stalls():
     rig = SimRig(realtime=False, foot_rom=ROM)
-    seen = _track(rig)
+    seen = track_truth(rig)
     with pytest.raises(RunAborted, match="stall_theta") as ei:
         acquire(rig, np.array([(5.0, 5.0), (0.0, -5.0), BEYOND_EV, (3.0, 3.0)]), None, echo=None)
     assert "after 2 of 4 samples" in str(ei.value)
@@ -120,7 +109,7 @@ def test_inside_the_rom_the_foot_changes_nothing():
     runs = []
     for rom in (None, ROM):
         rig = SimRig(realtime=False, seed=4, foot_rom=rom)
-        seen = _track(rig)
+        seen = track_truth(rig)
         s = acquire(rig, pattern, None, echo=None)
         runs.append((np.column_stack([s.psi_deg, s.theta_deg, s.phi_deg, s.t_s]), seen))
     assert np.array_equal(runs[0][0], runs[1][0])
@@ -128,10 +117,11 @@ def test_inside_the_rom_the_foot_changes_nothing():
     assert max(-t["beta"] for t in runs[1][1]) > 12.0        # it did come within the watch band of EV 15
 
 
-def test_sim_rom_is_bad_input_off_the_sim(tmp_path, capsys, fast_rig):
+def test_sim_rom_is_bad_input_off_the_simulated_rigs(tmp_path, capsys, fast_rig):
     out = tmp_path / "s.csv"
-    for args, word in ((["--rig", "emulator", "--sim-rom", "20,50,35,15"], "--sim-rom"),
-                       (["--rig", "sim", "--sim-rom", "20,50,35"], "--sim-rom")):
+    for args, word in ((["--rig", "/dev/ttyACM0", "--sim-rom", "20,50,35,15"], "sim or emulator only"),
+                       (["--rig", "sim", "--sim-rom", "20,50,35"], "--sim-rom"),
+                       (["--rig", "emulator", "--sim-rom", "20,50,0,15"], "--sim-rom")):
         rc, _, err = run_cli(["acquire", "--no-envelope", *args, "--out", out], capsys)
         assert rc == 2 and word in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists() and not fast_rig[0]

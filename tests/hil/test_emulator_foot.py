@@ -1,0 +1,126 @@
+"""The emulator's foot (``ankle_emu --foot-rom``): the twin's passive moment beyond the ROM, on the
+gimbals through the chain and the worm gears, and the real firmware driving against it: with the
+host's envelope off, a pose far past the ROM is stopped by the firmware's stall fault with the foot
+a few degrees past its ROM, and ``acquire`` exits 3 (hazard H14 of docs/safety.md)."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ankle_ocp.formats.session import read_session
+from ankle_ocp.model import PatientModel, rig_axes
+from ankle_ocp.rom import Rom
+from hil import rig as rigs
+from hil.acquire import acquire
+from hil.base import DEFAULT_SIM_AXES, RigError
+from hil.emulator_rig import EmulatorRig
+from hil.executor import RunAborted
+from hil.sim_rig import SimRig
+from hil.twin.plant import Plant
+from tests.conftest import run_cli
+from tests.helpers import track_truth
+
+ROM = Rom(20.0, 50.0, 35.0, 15.0)                 #: the protocol's default ROM, as the hidden foot's own
+PATTERN = ((5.0, 5.0), (0.0, -5.0), (0.0, -20.0), (3.0, 3.0))   #: the third: EV 29 deg, 14 past EV 15
+
+
+@pytest.mark.parametrize("axes, side, start", [
+    (DEFAULT_SIM_AXES, "right", (0.0, -12.0)),     # eversion only
+    (DEFAULT_SIM_AXES, "right", (15.0, 9.0)),      # past dorsiflexion
+    (DEFAULT_SIM_AXES, "right", (-18.0, -10.0)),   # far past eversion, both gimbals loaded
+    ((12.0, 75.0, 38.0, 26.0), "left", (14.0, -6.0)),
+    ((12.0, 75.0, 38.0, 26.0), "left", (-5.0, 10.0)),
+])
+def test_the_emulators_foot_resists_as_the_twins(emulator_built, axes, side, start):
+    """Standing still past the ROM (``--start-deg``): the joints, the ROM's joint limits (clinical
+    signs of either foot), the passive moments and their torque on the gimbals are the twin's."""
+    twin = Plant(PatientModel(*axes, side=side), (1440, 1440, 4096), start_deg=start, foot_rom=ROM)
+    rig = EmulatorRig(sim_axes=rig_axes(axes, side), start_deg=start, foot_rom=ROM, side=side)
+    try:
+        rig.start()
+        t = rig.truth()
+        box = rig._ctl("info", "INFO").split("foot_box=")[1]
+    finally:
+        rig.close()
+    assert [float(x) for x in box.split(",")] == [v for lim in twin._box for v in lim]
+    emu = [t["alpha"], t["beta"], t["m_alpha"], t["m_beta"], t["load_psi"], t["load_theta"]]
+    ref = [twin.pose.alpha_deg, twin.pose.beta_deg, *twin.moment_nm, *twin.load_nm]
+    assert max(abs(x) for x in ref[2:]) > 4.0                    # a case past the ROM, loaded
+    assert emu == pytest.approx(ref, rel=2e-4, abs=2e-4), (emu, ref)
+
+
+class _Watch:
+    """The truth of every emulator the factory makes, every ``every_s`` of wall time, from a thread,
+    until the emulator closes."""
+
+    def __init__(self, every_s: float = 0.005):
+        self.every_s, self.seen, self.rigs = every_s, [], []
+        self._open = rigs.open_rig
+        self._threads: list[threading.Thread] = []
+
+    def factory(self, spec, sim_axes=None, **kw):
+        rig = self._open(spec, sim_axes, **kw)
+        rig.start()
+        self.rigs.append(rig)
+        th = threading.Thread(target=self._poll, args=(rig,), daemon=True)
+        th.start()
+        self._threads.append(th)
+        return rig
+
+    def _poll(self, rig: EmulatorRig) -> None:
+        while True:
+            time.sleep(self.every_s)
+            try:
+                self.seen.append(rig.truth())
+            except RigError:                               # closed
+                return
+
+    def join(self) -> None:
+        for th in self._threads:
+            th.join(timeout=5.0)
+
+
+def _figures(seen: list[dict]) -> tuple[float, float, float]:
+    """The largest eversion (deg; β < 0 is eversion for this foot), passive moment and torque on
+    the θ gimbal (N m) seen."""
+    return (max(-t["beta"] for t in seen), max(abs(t["m_beta"]) for t in seen),
+            max(abs(t["load_theta"]) for t in seen))
+
+
+def test_past_the_rom_the_real_firmware_stalls_and_acquire_exits_3(emulator_built, tmp_path, capsys, monkeypatch):
+    """``acquire --no-envelope --rig emulator --sim-rom``: only the firmware and the foot remain.
+    The same acquisition on the twin gives the figures to compare with."""
+    watch = _Watch()
+    monkeypatch.setattr(rigs, "open_rig", watch.factory)
+    pat = tmp_path / "pattern.csv"
+    pat.write_text("psi_deg,theta_deg\n" + "".join(f"{p:g},{q:g}\n" for p, q in PATTERN))
+    out = tmp_path / "s.csv"
+    rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "emulator", "--home", "--confirm",
+                          "--sim-rom", ROM.text(), "--pattern", pat, "--out", out], capsys)
+    watch.join()
+    assert rc == 3 and len(err.strip().splitlines()) == 1 and "stall_theta" in err, err
+    s = read_session(out)                                  # the two samples before it, kept
+    assert s.n == 2 and s.header.stopped and "stall_theta" in s.header.stopped
+    assert any(f"foot ROM {ROM.text()}" in c for c in s.comments)
+    assert np.allclose(s.theta_deg, [5.0, -5.0], atol=0.25)
+    ev, moment, load = _figures(watch.seen)
+    last = watch.seen[-1]                                  # where the worm gear holds it, motors off
+    held = -last["beta"]
+
+    twin = SimRig(realtime=False, foot_rom=ROM)
+    tseen = track_truth(twin)
+    with pytest.raises(RunAborted, match="stall_theta"):
+        acquire(twin, np.array(PATTERN), None, echo=None)
+    t_ev, t_moment, t_load = _figures(tseen)
+    print(f"\n[foot] EV 29 deg commanded against a ROM of EV {ROM.ev:g}, host envelope off:"
+          f"\n  emulator (real firmware): EV {ev:.2f} deg ({ev - ROM.ev:.2f} past), passive moment {moment:.2f} N m, "
+          f"{load:.2f} N m on the theta gimbal; held at EV {held:.2f} deg with the motors off; {err.strip()}"
+          f"\n  twin:                     EV {t_ev:.2f} deg ({t_ev - ROM.ev:.2f} past), passive moment {t_moment:.2f} N m, "
+          f"{t_load:.2f} N m on the theta gimbal")
+    assert last["duty_theta"] == 0.0 and last["duty_psi"] == 0.0 and last["i_theta"] == 0.0
+    assert ROM.ev + 0.5 < ev < ROM.ev + 4.0 and 3.0 < moment < 60.0 and load > 5.0
+    assert abs(held - ev) < 0.5                            # not back-driven by the foot
+    assert abs(ev - t_ev) < 1.0 and abs(moment - t_moment) < 0.5 * t_moment
