@@ -109,6 +109,8 @@ def test_past_the_rom_the_real_firmware_stalls_and_acquire_exits_3(emulator_buil
     ev, moment, load = _figures(watch.seen)
     last = watch.seen[-1]                                  # where the worm gear holds it, motors off
     held = -last["beta"]
+    stalled = next(t["t"] for t in watch.seen if t["m_beta"] != 0.0 and t["w_theta"] == 0.0)
+    cut = next(t["t"] for t in watch.seen if t["t"] > stalled and t["duty_theta"] == 0.0)
 
     twin = SimRig(realtime=False, foot_rom=ROM)
     tseen = track_truth(twin)
@@ -117,10 +119,12 @@ def test_past_the_rom_the_real_firmware_stalls_and_acquire_exits_3(emulator_buil
     t_ev, t_moment, t_load = _figures(tseen)
     print(f"\n[foot] EV 29 deg commanded against a ROM of EV {ROM.ev:g}, host envelope off:"
           f"\n  emulator (real firmware): EV {ev:.2f} deg ({ev - ROM.ev:.2f} past), passive moment {moment:.2f} N m, "
-          f"{load:.2f} N m on the theta gimbal; held at EV {held:.2f} deg with the motors off; {err.strip()}"
+          f"{load:.2f} N m on the theta gimbal; motor stalled at t {stalled:.3f} s, cut by the firmware "
+          f"{cut - stalled:.3f} s later; held at EV {held:.2f} deg with the motors off; {err.strip()}"
           f"\n  twin:                     EV {t_ev:.2f} deg ({t_ev - ROM.ev:.2f} past), passive moment {t_moment:.2f} N m, "
           f"{t_load:.2f} N m on the theta gimbal")
     assert last["duty_theta"] == 0.0 and last["duty_psi"] == 0.0 and last["i_theta"] == 0.0
     assert ROM.ev + 0.5 < ev < ROM.ev + 4.0 and 3.0 < moment < 60.0 and load > 5.0
     assert abs(held - ev) < 0.5                            # not back-driven by the foot
+    assert 0.3 < cut - stalled < 0.6                       # the firmware's stall check: 400 ms without a count
     assert abs(ev - t_ev) < 1.0 and abs(moment - t_moment) < 0.5 * t_moment
