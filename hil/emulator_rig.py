@@ -167,7 +167,8 @@ class EmulatorRig(SerialRig):
 
     # ---- control channel ----------------------------------------------------------------
     def _ctl(self, cmd: str, expect: str, timeout: float = 2.0) -> str:
-        if self.proc is None or self.proc.poll() is not None:
+        proc = self.proc                    # (another thread may close the rig meanwhile)
+        if proc is None or proc.poll() is not None:
             raise RigError(f"the emulator is not running ({self._stderr_text().strip()})")
         with self._ctl_lock:
             while True:  # drop stale lines (e.g. from 'stream')
@@ -176,9 +177,9 @@ class EmulatorRig(SerialRig):
                 except queue.Empty:
                     break
             try:
-                self.proc.stdin.write(cmd + "\n")
-                self.proc.stdin.flush()
-            except (BrokenPipeError, OSError) as exc:
+                proc.stdin.write(cmd + "\n")
+                proc.stdin.flush()
+            except (BrokenPipeError, OSError, ValueError) as exc:      # ValueError: stdin closed by close()
                 raise RigError(f"emulator control channel closed: {exc}")
             deadline = time.monotonic() + timeout
             while True:

@@ -128,3 +128,27 @@ def test_past_the_rom_the_real_firmware_stalls_and_acquire_exits_3(emulator_buil
     assert abs(held - ev) < 0.5                            # not back-driven by the foot
     assert 0.3 < cut - stalled < 0.6                       # the firmware's stall check: 400 ms without a count
     assert abs(ev - t_ev) < 1.0 and abs(moment - t_moment) < 0.5 * t_moment
+
+
+def test_a_run_past_the_foots_rom_on_the_real_firmware_stops_exit_3(emulator_built, plan_files, tmp_path, capsys,
+                                                                    monkeypatch):
+    """``run``: the plan takes the foot to PF 10 deg (planned for a ROM of PF 50, so the host's
+    envelope lets it pass); this foot's own ROM ends at PF 4. Whatever comes first, the host's
+    tracking check or the firmware's stall, stops it softly, exit 3, with the log kept."""
+    plan_path, _ = plan_files
+    watch = _Watch()
+    monkeypatch.setattr(rigs, "open_rig", watch.factory)
+    log = tmp_path / "log.csv"
+    rc, _, err = run_cli(["run", plan_path, "--rig", "emulator", "--home", "--confirm", "--sim-rom", "20,4,35,15",
+                          "--log", log], capsys)
+    watch.join()
+    pf = max(t["alpha"] for t in watch.seen)              # PF = +α for this foot (s_df = -1)
+    moment = max(abs(t["m_alpha"]) for t in watch.seen)
+    last = watch.seen[-1]
+    said = [ln[2:] for ln in log.read_text().splitlines() if ln.startswith(("# after the stop", "# faults latched"))]
+    print(f"\n[foot] run to PF 10 deg against a foot ROM of PF 4 (real firmware): peak PF {pf:.2f} deg "
+          f"({pf - 4.0:.2f} past), passive moment {moment:.2f} N m; at the end PF {last['alpha']:.2f} deg, "
+          f"{last['m_alpha']:.2f} N m; {err.strip()}; log: {'; '.join(said)}")
+    assert rc == 3 and len(err.strip().splitlines()) == 1 and ("tracking" in err or "stall" in err), err
+    assert "stopped" in log.read_text() and said
+    assert 4.0 < pf < 7.0 and last["duty_psi"] == last["duty_theta"] == 0.0
