@@ -22,10 +22,11 @@ tour and its times (:mod:`identification.tour`), the ROM checks over the poses a
   ROM boundary the foot can go past it. :func:`design` checks the whole path, sweep and stop-and-go
   route, every 50 ms, and designs again with the ROM shrunk by the excess until it is within
   :data:`~identification.design_options.PATH_ROM_TOL_DEG` (``info["path_attempts"]``);
-* with a :class:`~identification.path_safety.PopulationSafety` rule (the first stage, before any
-  model exists): the poses and the path inside the ROM, and reachable, for every one of its
-  sampled patients, and then for at least 99.9 % of the prior as established on patients drawn
-  afresh (Clopper-Pearson); a check that fails pulls the poses in and designs again;
+* with a :class:`~identification.path_safety.PopulationSafety` rule (the first stage over the
+  anatomy prior, the sequential stage over the patients its estimate allows): the poses and the
+  path inside the ROM, and reachable, for every one of its sampled patients, and then for at
+  least 99.9 % of its prior as established on patients drawn afresh (Clopper-Pearson); a check
+  that fails pulls the poses in and designs again, and a rule not met refuses the design;
 * the rig's gimbal range (RIG.toml) on ψ, θ, less a margin; every pose reachable by every prior
   point; a minimum spacing between poses (default 1.5°, six gimbal counts), so every sample
   follows a real move.
@@ -125,7 +126,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     set; ``"nominal"`` for the prior's mean only. ``safety`` (a
     :class:`~identification.path_safety.PopulationSafety`) adds the first stage's rule: the path
     inside the ROM and reachable for at least its ``coverage`` of its prior, established with a
-    confidence bound (``info["population_safety"]``). Every pose is always reachable (a
+    confidence bound (``info["population_safety"]``), else :class:`SolverFailure`. Every pose is always reachable (a
     closed-chain solution exists) for every prior point; without ``safety`` (a sequential design) so
     is the whole path: when a prior point cannot follow it, the poses are kept further from the edge
     of reach and the moves pulled in, design after design, else :class:`SolverFailure`.
@@ -161,6 +162,12 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     # found and design again until the path is inside too (for every prior point the ROM is
     # imposed on, and every patient of the safety rule's sample)
     safe = o.safety.design_sample() if o.safety is not None else None
+    if safe is not None:  # a path that starts beyond the ROM cannot be pulled inside: say so at once
+        out = int(np.sum(excess_matrix(safe, np.array([o.start_deg]), rom).max(axis=1) > 0.0))
+        if out:
+            raise SolverFailure(f"the tour starts at ({o.start_deg[0]:.2f}, {o.start_deg[1]:.2f}) deg, beyond the ROM "
+                                f"or out of reach for {out} of {len(safe)} patients sampled from "
+                                f"{o.safety.population}: no path from there is safe for them; start from neutral")
     path_pts = pts if o.rom_on == "all" else pts[:1]
     tol = PATH_ROM_TOL_DEG if safe is None else 0.0  # the safety rule asks for inside, not nearly inside
     margin, cond, attempts, check = o.rom_margin_deg, (o.safety.min_conditioning if o.safety else 0.0), [], None
@@ -208,8 +215,15 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
         info["population_safety"] = dict(
             established=check is not None and check["upper_bound"] <= 1.0 - o.safety.coverage,
             coverage=o.safety.coverage, design_patients=o.safety.design_patients, seed=o.safety.seed,
-            min_conditioning=cond,
+            min_conditioning=cond, population=o.safety.population, prior_mean_deg=list(o.safety.prior.mean_deg),
+            prior_sd_deg=list(o.safety.prior.sd_deg),
             check=check)
+        if not info["population_safety"]["established"]:  # never hand out a pattern the rule did not accept
+            last = (f"last check: {check['beyond']} of {check['n']} fresh patients beyond the ROM, "
+                    f"{check['unreachable']} cannot follow, unsafe at most {100 * check['upper_bound']:.3f} %"
+                    if check is not None else f"no design inside the ROM, path excess {excess:.2f} deg")
+            raise SolverFailure(f"no {duration_s:g} s pattern was shown safe for {100 * o.safety.coverage:g} % of "
+                                f"{o.safety.population} within {len(attempts)} designs ({last}); nothing written")
     elif not math.isfinite(excess):  # never hand out a path that a patient the estimate allows cannot follow
         raise SolverFailure(f"no {duration_s:g} s pattern whose path every point of the estimate's prior can follow "
                             f"({len(path_pts)} points) within {len(attempts)} designs, the poses kept up to "

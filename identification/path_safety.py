@@ -10,9 +10,10 @@ so the checks here run over many patients at once (:func:`ankle_ocp.chain.solve_
 * :func:`tour_path` — the gimbal path a pattern is executed along (ruckig moves start → poses →
   neutral: the sweep of ``acquire --continuous``, or the stop-and-go route through each pose's
   pre-pose), densely sampled;
-* :class:`PopulationSafety` and :func:`population_path_check` — the first design stage's rule:
-  safe along the path for a fraction ``coverage`` (99.9 %) of the prior, established on patients
-  drawn afresh with a one-sided Clopper-Pearson upper bound on the fraction that is not.
+* :class:`PopulationSafety` and :func:`population_path_check` — the design's population rule:
+  safe along the path for a fraction ``coverage`` (99.9 %) of a prior (the anatomy's in the first
+  stage, the estimate's in the second), established on patients drawn afresh with a one-sided
+  Clopper-Pearson upper bound on the fraction that is not.
 """
 from __future__ import annotations
 
@@ -167,8 +168,9 @@ def upper_bound(failures: int, n: int, confidence: float = 0.95) -> float:
 
 @dataclass(frozen=True)
 class PopulationSafety:
-    """The first design stage's safety rule: before any model exists, the pattern must keep the foot
-    inside the ROM, and reachable, along its whole path for at least ``coverage`` of the prior.
+    """The design's population safety rule: the pattern must keep the foot inside the ROM, and
+    reachable, along its whole path for at least ``coverage`` of the prior (before any model exists
+    the anatomy's; after a first estimate, the patients that estimate allows).
 
     The design imposes the ROM and reach at the poses and along the path on every one of
     ``design_patients`` patients drawn from ``prior``; the result is then checked on
@@ -177,7 +179,9 @@ class PopulationSafety:
     cannot follow the path is at most 1 − ``coverage`` (in 10,000 draws: at most 4 failures, bound
     0.092 %; none in 3,000 would do too, the rule of three). A failed check shrinks the ROM and
     the reach for the sampled patients a little and designs again. Deterministic by ``seed``: the
-    design draws and each attempt's check draws are separate streams of it.
+    design draws and each attempt's check draws are separate streams of it. ``population`` names
+    the prior in messages and the pattern's header (the first stage's anatomy prior; the second
+    stage's estimate, :func:`identification.sequential.estimate_safety`).
     """
 
     prior: AxisPrior = DEFAULT_PRIOR
@@ -190,6 +194,7 @@ class PopulationSafety:
     #: the sampled patients must reach every pose at least this far from the singularity where the
     #: chain's two branches merge (and the path 0.05 less); raised by 0.05 whenever fresh patients cannot follow
     min_conditioning: float = 0.05
+    population: str = "the prior"
 
     def design_sample(self) -> np.ndarray:
         return sample_patients(self.prior, self.design_patients, [self.seed, 0])

@@ -11,7 +11,10 @@ observed. :func:`redesign`:
    estimation error);
 2. adds the information already collected (``F₀,k`` = Fisher information of the acquired poses
    for each prior point k) to the design objective, so the new poses complement the old ones;
-3. re-runs the A-optimal design for the remaining time, starting from the last pose.
+3. re-runs the A-optimal design for the remaining time, starting from the last pose, with the
+   population rule of the first stage (:class:`~identification.path_safety.PopulationSafety`) over
+   the patients the estimate allows (:func:`estimate_safety`): the path inside the ROM and
+   reachable for 99.9 % of them, shown on fresh draws, else no pattern.
 """
 from __future__ import annotations
 
@@ -23,7 +26,9 @@ from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
 from identification.candidates import chain_states
 from identification.design import Design, design, prior_set
-from identification.fisher import AxisPrior, joint_information, marginal_information, rest_prior_information
+from identification.fisher import (DEFAULT_PRIOR, AxisPrior, joint_information, marginal_information,
+                                   rest_prior_information)
+from identification.path_safety import PopulationSafety
 
 #: the first estimate's sd is multiplied by this and floored at MIN_SD_DEG for the new prior
 SD_INFLATION = 2.0
@@ -47,6 +52,33 @@ def prior_from_model(model: PatientModel, inflation: float = SD_INFLATION, floor
     cov = model.extra.get("covariance_axes_deg2")
     sd = np.sqrt(np.clip(np.diag(np.asarray(cov, float)), 0, None)) if cov is not None else np.full(4, 1.0)
     return _prior((model.theta_z_deg, model.theta_y_deg, model.phi_z_deg, model.phi_y_deg), sd, inflation, floor)
+
+
+def estimate_population(prior: AxisPrior, anatomy: AxisPrior = DEFAULT_PRIOR) -> AxisPrior:
+    """The patients an estimate allows: its prior (mean = estimate, inflated sd) times the anatomy
+    prior the patient comes from, axis by axis (the Gaussian posterior of a tempered likelihood).
+    After a short first stage one axis angle may be known worse than the anatomy knows it (φy: sd
+    16° against 11°); the estimate's prior alone then puts a few % of its draws where no foot is,
+    at the chain's singularity, unable to follow even a 1.5° move from neutral."""
+    v, va = np.square(prior.sd_deg), np.square(anatomy.sd_deg)
+    var = 1.0 / (1.0 / v + 1.0 / va)
+    mean = var * (np.asarray(prior.mean_deg) / v + np.asarray(anatomy.mean_deg) / va)
+    return AxisPrior(tuple(float(x) for x in mean), tuple(float(x) for x in np.sqrt(var)))
+
+
+#: the sequential stage's population rule: patients sampled for the design, fresh ones for each check
+#: (a design stream separate from the first stage's), see :class:`PopulationSafety`
+ESTIMATE_DESIGN_PATIENTS = 3000
+ESTIMATE_CHECK_PATIENTS = 10000
+ESTIMATE_SEED = 1
+
+
+def estimate_safety(prior: AxisPrior) -> PopulationSafety:
+    """The first stage's population rule over the patients the estimate behind ``prior`` allows
+    (:func:`estimate_population`)."""
+    return PopulationSafety(prior=estimate_population(prior), design_patients=ESTIMATE_DESIGN_PATIENTS,
+                            check_patients=ESTIMATE_CHECK_PATIENTS, seed=ESTIMATE_SEED,
+                            population="the patients the estimate allows")
 
 
 def acquired_information(prior: AxisPrior, done_poses_deg: np.ndarray, encoders: EncoderModel | None = None,
@@ -86,16 +118,21 @@ def redesign(ident, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | N
 
 def redesign_for_prior(prior: AxisPrior, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | None = None,
                        limits: RigLimits | None = None, encoders: EncoderModel | None = None, *,
-                       prior_kind: str = "cubature+mean", side: str = "right", start_deg=None, **kw) -> Design:
+                       prior_kind: str = "cubature+mean", side: str = "right", start_deg=None,
+                       safe: bool = True, **kw) -> Design:
     """:func:`redesign` for a prior around an estimate (e.g. :func:`prior_from_model`).
 
     ``done_poses_deg`` are rig-frame gimbal poses; for a left foot they are mirrored (θ → −θ) into
-    the right-foot frame of the prior before their information is computed.
+    the right-foot frame of the prior before their information is computed. ``safe``: the
+    population rule of :func:`estimate_safety` (a ``safety=`` keyword replaces it); False: the
+    ROM and reach for the prior's points only. A rule not met raises :class:`SolverFailure`.
     """
     done = np.asarray(done_poses_deg, float).reshape(-1, 2)
     done_r = done * np.array([1.0, -1.0]) if side == "left" else done
     F0 = acquired_information(prior, done_r, encoders, prior_kind) if len(done) else None
     if start_deg is None:
         start_deg = tuple(done[-1]) if len(done) else (0.0, 0.0)
+    if safe:
+        kw.setdefault("safety", estimate_safety(prior))
     return design(rom, limits, remaining_s, encoders=encoders, prior=prior, prior_kind=prior_kind, F0=F0,
                   start_deg=tuple(start_deg), side=side, **kw)

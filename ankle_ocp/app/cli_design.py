@@ -10,7 +10,7 @@ import numpy as np
 from ankle_ocp.app.cliutil import Progress, output_path
 from ankle_ocp.app.session_folder import standard_input
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
-from ankle_ocp.errors import BadInput, SolverFailure
+from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.pattern import paper_pattern, write_pattern_csv
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
@@ -25,7 +25,7 @@ from identification.design_options import MIN_SPACING_DEG, PATH_ROM_TOL_DEG
 from identification.path_safety import PopulationSafety, population_rom_excess, rom_excess_deg
 from identification.tour import SETTLE_S
 from identification.fisher import DEFAULT_PRIOR, crb
-from identification.sequential import prior_from_model, redesign_for_prior
+from identification.sequential import estimate_population, prior_from_model, redesign_for_prior
 
 
 def _float(text: str) -> float:
@@ -148,22 +148,24 @@ def run(args: argparse.Namespace) -> int:
         stage, budget = "one-shot", args.duration_s
     else:
         stage, budget = "two-stage, stage 1 of 2", args.first_s
-    # before any model exists the patient is anyone the population prior allows: the pattern must be
-    # safe along its path for 99.9 % of it, whatever --prior the bound is averaged over
-    safety = PopulationSafety() if model is None and args.rom_on == "all" else None
+    # the pattern must be safe along its path for 99.9 % of the patients it may meet, whatever --prior
+    # the bound is averaged over: before any model exists anyone the population prior allows, after
+    # it anyone the estimate allows (design refuses, exit 3, when that is not shown)
     with Progress("design") as bar:   # a spinner showing the current step (each can take a second or more)
         if model is not None:
             start = (0.0, 0.0) if args.start_from == "neutral" else None
             d = redesign_for_prior(prior, done if done is not None else np.empty((0, 2)), budget, rom, limits,
-                                   side=side, progress=bar.say, start_deg=start, **kw)
+                                   side=side, progress=bar.say, start_deg=start, safe=args.rom_on == "all", **kw)
         else:
+            safety = PopulationSafety() if args.rom_on == "all" else None
             d = design(rom, limits, budget, prior=prior, side=side, progress=bar.say, safety=safety, **kw)
-        bar.say("checking the ROM over a population drawn from the prior")
-        pop = population_rom_excess(d.poses_deg, rom, prior, side=side)
+        # the poses over the population the design was made safe for (with a model: the patients the
+        # estimate allows, see estimate_population; its prior alone holds some no pattern can move)
+        population, who = (estimate_population(prior), "the patients the estimate allows") if model is not None \
+            else (prior, "the prior")
+        bar.say(f"checking the ROM over a population drawn from {who}")
+        pop = population_rom_excess(d.poses_deg, rom, population, side=side)
     safety_line = _safety_line(d.info.get("population_safety"))
-    if safety is not None and not d.info["population_safety"]["established"]:
-        raise SolverFailure(f"no {budget:g} s pattern was shown safe for {100 * safety.coverage:g} % of the prior "
-                            f"within {len(d.info['path_attempts'])} designs ({safety_line}); nothing written")
     paper = crb(prior.mean_deg, paper_pattern(), enc)
     crit = ("inside the ROM for the prior mean and each mean +-2 sd point" if args.rom_on == "all"
             else "inside the ROM for the prior mean only")
@@ -172,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     # the stop-and-go route via the pre-poses) inside the ROM too, pulling the poses in when it bulges out
     path_excess, pulled_in = d.info["path_rom_excess_deg"], d.info["rom_margin_deg"]
     path_who = "every prior point" if args.rom_on == "all" else "the prior mean"
-    pop_line = (f"ROM check over {pop['n']} patients drawn from the prior: {100 * pop['inside']:.1f} % stay inside, "
+    pop_line = (f"ROM check over {pop['n']} patients drawn from {who}: {100 * pop['inside']:.1f} % stay inside, "
                 f"95th percentile excess {pop['p95_deg']:.1f} deg, {100 * pop['unreachable']:.1f} % cannot reach "
                 f"every pose")
     comments = [
@@ -185,8 +187,8 @@ def run(args: argparse.Namespace) -> int:
         rest_line,
         pop_line,
         *([safety_line] if safety_line else []),
-        f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = "
-        + ",".join(f"{v:.2f}" for v in prior.mean_deg) + " sd = " + ",".join(f"{v:.2f}" for v in prior.sd_deg),
+        f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = {_degs(prior.mean_deg)} "
+        f"sd = {_degs(prior.sd_deg)}",
     ]
     if args.session:
         comments.append(f"first session {args.session}: {len(done)} poses, their information included")
@@ -245,14 +247,19 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _safety_line(info: dict | None) -> str:
-    """The first stage's population-safety figures in one line ('' without the rule)."""
+    """The population-safety figures in one line ('' without the rule)."""
     if not info or info.get("check") is None:
         return ""
     c = info["check"]
     return (f"population safety along the path (sweep and stop-and-go route, {c['path_points']} points): "
-            f"{c['n']} fresh patients drawn from the prior (the design used {info['design_patients']} others, "
+            f"{c['n']} fresh patients drawn from {info['population']} (the design used {info['design_patients']} others, "
             f"seed {info['seed']}): {100 * c['inside']:.2f} % inside the ROM and reaching every point "
             f"({c['beyond']} beyond, {c['unreachable']} cannot follow; worst excursion {c['worst_deg']:.2f} deg); "
             f"unsafe fraction at most {100 * c['upper_bound']:.3f} % ({100 * c['confidence']:g} % Clopper-Pearson "
             f"upper bound): {100 * info['coverage']:g} % safe "
-            + ("established" if info["established"] else "NOT established"))
+            + ("established" if info["established"] else "NOT established")
+            + f"; that population: mean (tz,ty,pz,py) = {_degs(info['prior_mean_deg'])} sd = {_degs(info['prior_sd_deg'])}")
+
+
+def _degs(values) -> str:
+    return ",".join(f"{v:.2f}" for v in values)

@@ -146,7 +146,8 @@ class PathUnsafe(SolverFailure):
 
 def check_path_excess(pattern: Path) -> None:
     """Refuse (exit 3) to drive a designed pattern whose header does not say that its path stays in
-    the ROM: ``design`` only warns about it, and here no one reads the warning before the rig moves."""
+    the ROM, and is safe for 99.9 % of the population it was designed for: ``design`` only warns
+    about the first, and here no one reads the warning before the rig moves."""
     try:
         header = [ln for ln in pattern.read_text().splitlines() if ln.startswith("#")]
     except (OSError, UnicodeDecodeError):
@@ -161,6 +162,9 @@ def check_path_excess(pattern: Path) -> None:
         raise PathUnsafe(f"{pattern}: the path between its poses leaves the ROM by {excess:.2f} deg for a patient "
                          f"the design's prior allows (at most {PATH_ROM_TOL_DEG:g} deg); not driven: design it "
                          "again with a --rom inside the patient's range or a longer first stage")
+    if not any(re.search(r"\): 99\.9 % safe established", ln) for ln in header):
+        raise PathUnsafe(f"{pattern}: its header does not show the path safe for 99.9 % of the patients it may meet "
+                         "(design's population-safety line); not driven")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -130,6 +130,22 @@ def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsy
     assert rc == 3 and "does not give the path's excess" in err and not fast_rig[0], err
 
 
+def test_a_pattern_not_shown_safe_for_its_population_is_not_driven(full, tmp_path, capsys, fast_rig):
+    """The second pattern's header must say the population rule was established over the patients the
+    estimate allows (design refuses otherwise; an edited or foreign pattern may not say so)."""
+    folder = tmp_path / "DIR"
+    folder.mkdir()
+    for name in FIRST_STAGES:
+        shutil.copy(full[0] / name, folder / name)
+    p2 = folder / "pattern_second.csv"
+    text = p2.read_text()
+    assert "fresh patients drawn from the patients the estimate allows" in text and "99.9 % safe established" in text
+    p2.write_text(text.replace("99.9 % safe established", "99.9 % safe NOT established"))
+    rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)
+    assert rc == 3 and "stage 5/6 (second acquisition)" in err and "safe for 99.9 % of the patients" in err, err
+    assert not fast_rig[0] and not (folder / "session_second.csv").exists()     # the rig was not even opened
+
+
 def test_second_stage_at_the_default_budget_is_reachable_and_driven(full, tmp_path, capsys, fast_rig):
     """At the default 60 s / 15 s the naive second design has poses some patient of the first estimate
     cannot follow; designed again away from the edge of reach, it is driven and the session completes."""

@@ -119,7 +119,9 @@ def test_sequential_redesign_improves_on_the_first_estimate():
     d1 = design(rom, RigLimits(), 15.0, prior_kind="mean", refine=False)
     s1, _ = simulate_session(truth, d1.poses_deg, enc, seed=3)
     id1 = identify(s1, enc)
-    d2 = redesign(id1, d1.poses_deg, 30.0, rom, RigLimits(), enc, refine=False)
+    # without the population rule, as its first stage (prior mean only): that ends at a pose on the ROM of
+    # the mean patient, beyond it for many the estimate allows, which the rule refuses to start from
+    d2 = redesign(id1, d1.poses_deg, 30.0, rom, RigLimits(), enc, refine=False, safe=False)
     assert d2.total_s <= 30.0 and len(d2.poses_deg) >= 10
     both = np.vstack([d1.poses_deg, d2.poses_deg])
     b1, b2 = crb(truth_axes := (10.0, 79.0, 42.0, 22.0), d1.poses_deg), crb(truth_axes, both)

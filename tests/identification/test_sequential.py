@@ -146,24 +146,25 @@ FIRST_POSES = [(-1.5, 1.5), (-4.5, 3.0), (-5.5, 2.75), (-8.25, 1.5), (-11.5, 3.0
                (1.5, -3.0), (0.0, -3.0)]
 
 
-def _second_stage(budget_s: float, refine: bool):
+def _second_stage(budget_s: float, refine: bool, safe: bool = True):
     from ankle_ocp.encoders import EncoderModel
     from identification.fisher import AxisPrior
     from identification.sequential import redesign_for_prior
     return redesign_for_prior(AxisPrior(*FIRST_PRIOR), np.array(FIRST_POSES), budget_s, Rom(), RigLimits(),
-                              EncoderModel.paper(rest="edge-outward"), refine=refine)
+                              EncoderModel.paper(rest="edge-outward"), refine=refine, safe=safe)
 
 
 @pytest.mark.parametrize("budget_s,refine", [(20.0, False), (10.0, True)])
 def test_sequential_design_keeps_the_path_reachable_for_every_prior_point(budget_s, refine):
-    """A second stage whose naive poses some point of the estimate's prior cannot follow along the path
-    (the first design's ``inf``) is designed again with the poses kept from the edge of reach, until
-    every prior point follows the whole path inside the ROM."""
+    """Without the population rule (``safe=False``, as with ``--rom-on nominal``), a second stage whose
+    naive poses some point of the estimate's prior cannot follow along the path (the first design's
+    ``inf``) is designed again with the poses kept from the edge of reach, until every prior point
+    follows the whole path inside the ROM."""
     from identification.design import prior_set
     from identification.design_options import PATH_ROM_TOL_DEG
     from identification.fisher import AxisPrior
     from identification.path_safety import path_rom_excess_deg
-    d = _second_stage(budget_s, refine)
+    d = _second_stage(budget_s, refine, safe=False)
     tries = d.info["path_attempts"]
     assert any(t["path_excess_deg"] == np.inf for t in tries), tries     # the naive design was unreachable
     assert tries[-1]["min_conditioning"] >= 0.05, tries
@@ -180,4 +181,91 @@ def test_sequential_design_that_cannot_be_made_reachable_is_refused(monkeypatch)
     from identification import design as design_module
     monkeypatch.setattr(design_module, "PATH_ROM_ATTEMPTS", 2)           # the second design is still unreachable
     with pytest.raises(SolverFailure, match="every point of the estimate's prior can follow"):
-        _second_stage(20.0, False)
+        _second_stage(20.0, False, safe=False)
+
+
+#: the patients a test checks the second stage on: a stream the design never drew from (it uses seed 1)
+FRESH_SEED = [2026, 99]
+
+
+def _fresh_path_figures(poses, n=1000):
+    """(% safe, number beyond the ROM by more than PATH_ROM_TOL_DEG, number unreachable, worst excursion)
+    of ``n`` fresh patients the estimate allows, along the whole path (sweep and stop-and-go route)."""
+    from identification.design_options import PATH_ROM_TOL_DEG
+    from identification.fisher import AxisPrior
+    from identification.path_safety import joint_excess_deg, sample_patients, tour_path
+    from identification.sequential import estimate_population
+    patients = sample_patients(estimate_population(AxisPrior(*FIRST_PRIOR)), n, FRESH_SEED)
+    ex = joint_excess_deg(patients, tour_path(poses, RigLimits(), FIRST_POSES[-1], approach="both"), Rom())
+    unreachable = int(np.sum(~np.isfinite(ex)))
+    beyond = int(np.sum(np.isfinite(ex) & (ex > PATH_ROM_TOL_DEG)))
+    worst = float(ex[np.isfinite(ex)].max())
+    return 100.0 * (n - beyond - unreachable) / n, beyond, unreachable, worst
+
+
+def test_second_stage_is_safe_along_the_path_for_the_patients_the_estimate_allows():
+    """The second stage imposes the first stage's population rule over the estimate (mean = estimate,
+    inflated sd, times the anatomy prior): on 1,000 patients drawn afresh from it, the path stays
+    within PATH_ROM_TOL_DEG of the ROM and reachable for >= 99.9 %; the rule's own check (10,000
+    others) bounds the unsafe fraction at <= 0.1 %."""
+    d = _second_stage(20.0, False)
+    info = d.info["population_safety"]
+    assert info["established"] and info["check"]["upper_bound"] <= 0.001, info
+    assert info["check"]["n"] == 10000 and info["population"] == "the patients the estimate allows"
+    safe, beyond, unreachable, worst = _fresh_path_figures(d.poses_deg)
+    print(f"\nsecond stage ({len(d.poses_deg)} poses, population rule) on 1000 fresh patients the estimate allows: "
+          f"{safe:.1f} % safe along the path, {beyond} beyond the ROM, {unreachable} unreachable, "
+          f"worst excursion {worst:.2f} deg")
+    assert safe >= 99.9 and len(d.poses_deg) >= 4 and d.total_s <= 20.0 + 1e-9
+
+
+def test_the_estimates_prior_alone_holds_patients_no_pattern_can_move():
+    """Why the rule's population is the estimate times the anatomy prior: after the default 15 s first
+    stage φy is known to 8° (sd 16° once inflated, wider than the anatomy's 11°), and of the estimate's
+    prior alone more than 1 % cannot follow even a 1.5° move from neutral (the closed chain has no
+    solution there): no pattern could be safe for 99.9 % of it. Times the anatomy prior, almost none."""
+    from identification.fisher import AxisPrior
+    from identification.path_safety import joint_excess_deg, sample_patients
+    from identification.sequential import estimate_population
+    near = np.array([[1.5, 0.0], [0.0, 1.5], [-1.5, 0.0], [0.0, -1.5]])
+    prior = AxisPrior(*FIRST_PRIOR)
+    alone = np.isinf(joint_excess_deg(sample_patients(prior, 2000, FRESH_SEED), near, Rom())).mean()
+    both = estimate_population(prior)
+    held = np.isinf(joint_excess_deg(sample_patients(both, 2000, FRESH_SEED), near, Rom())).mean()
+    print(f"\ncannot follow a 1.5 deg move from neutral: {100 * alone:.2f} % of the estimate's prior, "
+          f"{100 * held:.2f} % of it times the anatomy prior (phi_y sd {prior.sd_deg[3]:.1f} -> {both.sd_deg[3]:.1f} deg)")
+    assert alone > 0.01 and held < 0.001
+    assert both.sd_deg[3] < min(prior.sd_deg[3], DEFAULT_PRIOR.sd_deg[3])      # narrower than either
+    assert min(prior.mean_deg[3], DEFAULT_PRIOR.mean_deg[3]) < both.mean_deg[3] < max(prior.mean_deg[3],
+                                                                                      DEFAULT_PRIOR.mean_deg[3])
+
+
+def test_second_stage_not_shown_safe_is_refused_and_nothing_written(tmp_path, capsys, monkeypatch):
+    """``design --model``: when the fresh patients cannot bound the unsafe fraction at 0.1 % (here:
+    500 per check, whose bound is 0.6 % even without a failure, and one design), exit 3, one line,
+    no pattern."""
+    from identification import design as design_module
+    from identification import sequential
+    monkeypatch.setattr(sequential, "ESTIMATE_CHECK_PATIENTS", 500)
+    monkeypatch.setattr(design_module, "SAFETY_ATTEMPTS", 1)
+    mean, sd = FIRST_PRIOR
+    model = tmp_path / "m.json"
+    PatientModel(*mean, extra={"covariance_axes_deg2": np.diag(np.square(np.asarray(sd) / 2)).tolist()}).save(model)
+    out = tmp_path / "p2.csv"
+    rc, so, se = run_cli(["design", "--model", model, "--duration-s", "20", "--no-refine", "--out", out], capsys)
+    lines = [ln for ln in se.strip().splitlines() if ln.strip()]
+    assert rc == 3 and len(lines) == 1 and "Traceback" not in se, se
+    assert "shown safe for 99.9 % of the patients the estimate allows" in lines[0] and "nothing written" in lines[0]
+    assert not out.exists()
+
+
+def test_second_stage_from_a_pose_beyond_the_rom_is_refused_at_once():
+    """With the population rule, a tour that would start where the ROM is already passed for some of the
+    sampled patients (a first stage ending on the mean patient's ROM edge, ``--start-from last``) is
+    refused before any design: no pull-in can bring its start inside."""
+    from ankle_ocp.errors import SolverFailure
+    from identification.fisher import AxisPrior
+    from identification.sequential import redesign_for_prior
+    with pytest.raises(SolverFailure, match=r"starts at \(-27.00, -6.00\) deg, beyond the ROM or out of reach for"):
+        redesign_for_prior(AxisPrior(*FIRST_PRIOR), np.array(FIRST_POSES), 20.0, Rom(20, 40, 30, 15), RigLimits(),
+                           start_deg=(-27.0, -6.0), refine=False)
