@@ -6,7 +6,9 @@ Every run k is a ``SimRig(realtime=False, seed=k, platform_lag_s=lag)`` (simulat
 draws the friction of each worm gear), with the paper's encoders and the platform encoder reading
 ``--lag-ms`` late, and the hidden axes and pattern shift of ``benchmarks/rig_acquisition.py`` for
 that seed (nominal (12, 75, 38, 26) + U(±4°) per angle; the pattern shifted by up to ± half a
-count). Rows, each within ``--budget-s`` of acquisition:
+count). The redesigned second stages are made without the population rule (``safe=False``, as
+measured before it; ``benchmarks/design_safety.py`` measures the rule). Rows, each within
+``--budget-s`` of acquisition:
 
 a. the paper's method: its 16-pose pattern repeated (serpentine) as often as fits the budget
    (``benchmarks.research.fill_duration``), stop-and-go (``hil.acquire``), ``--estimator paper``;
@@ -162,7 +164,7 @@ def sequential_continuous(seed: int, lag_s: float, budget_s: float, first_s: flo
     id1 = identify(s1)
     rest_s = budget_s - a1["t_s"]
     d2 = redesign_for_prior(prior_from_identification(id1), np.column_stack([s1.psi_deg, s1.theta_deg]), rest_s,
-                            rom, lim, enc, start_deg=(0.0, 0.0))
+                            rom, lim, enc, start_deg=(0.0, 0.0), safe=False)
     poses = shifted(d2.poses_deg, rng)
     s2 = _sweep(rig, poses, duration_s=rest_s, zero=False)
     if s2 is None:

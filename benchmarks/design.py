@@ -70,6 +70,10 @@ gimbal is off by U(±½ count) (the stop-and-go dead-band model), linear in betw
 columns of that row treat the rows as independent samples; consecutive rows share their
 quantisation (and tracking) errors, so that bound can be optimistic; ML/CRB measures by how much.
 
+The second stages here are designed without the population rule of ``ankle-ocp design --model``
+(``safe=False``: the designs these rows were measured with); ``benchmarks/design_safety.py``
+measures the rule and its price.
+
 Run: ``.venv/bin/python benchmarks/design.py [--runs N] [--quick] [--offline [--trials N]]
 [--rom-tradeoff] [--continuous]``.
 """
@@ -243,7 +247,7 @@ def sequential_mc(first, rom, limits, budget, trials, seed0=100):
         s1, _ = simulate_session(TRUTH, first.poses_deg, ENC, seed=seed0 + k)
         id1 = identify(s1, ENC)
         t0 = time.perf_counter()
-        d2 = redesign(id1, first.poses_deg, budget - used, rom, limits, ENC)
+        d2 = redesign(id1, first.poses_deg, budget - used, rom, limits, ENC, safe=False)
         times.append(time.perf_counter() - t0)
         s2, _ = simulate_session(TRUTH, d2.poses_deg, ENC, seed=seed0 + 5000 + k)
         s = Session(np.r_[s1.psi_deg, s2.psi_deg], np.r_[s1.theta_deg, s2.theta_deg], np.r_[s1.phi_deg, s2.phi_deg], None)
@@ -401,7 +405,7 @@ def rig_sequential_run(first, rom: Rom, limits: RigLimits, budget_s: float, seed
     t0 = time.perf_counter()
     done = np.column_stack([s1.psi_deg, s1.theta_deg])
     d2 = redesign_for_prior(prior_from_identification(id1), done, budget_s - first.total_s, rom, limits,
-                            design_encoders(), start_deg=(0.0, 0.0))
+                            design_encoders(), start_deg=(0.0, 0.0), safe=False)
     t_design = time.perf_counter() - t0
     a2 = sim_acquire(shifted(d2.poses_deg, rng, RIG_SHIFT_COUNTS), seed, None, {"zero": False}, rig=a1["rig"])
     if a2["unreachable"]:
@@ -933,7 +937,7 @@ def rom_tradeoff_main(args) -> None:
                        [("sequential (first estimate = truth ± 0.25°)", e) for e in args.widen]:
         rom = Rom(rom0.df + widen, rom0.pf + widen, rom0.inv + widen, rom0.ev + widen)
         if kind.startswith("sequential"):
-            d2 = redesign_for_prior(est, first.poses_deg, T - first.total_s, rom, lim, denc, start_deg=(0.0, 0.0))
+            d2 = redesign_for_prior(est, first.poses_deg, T - first.total_s, rom, lim, denc, start_deg=(0.0, 0.0), safe=False)
             P = np.vstack([first.poses_deg, d2.poses_deg])
         else:
             P = design(rom, lim, T, encoders=denc, rom_on="all" if "all" in kind else "nominal").poses_deg
