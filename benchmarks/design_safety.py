@@ -11,7 +11,15 @@ every prior point) designed two ways:
 
 Each pattern is then checked on ``--patients`` (default 10,000) patients drawn from the prior with
 a seed neither design used, at the poses only (what ``design`` printed before) and along the
-whole path (sweep and stop-and-go route, every 50 ms). Run: ``python benchmarks/design_safety.py``.
+whole path (sweep and stop-and-go route, every 50 ms).
+
+The second stage (``design --model --session``, 45 s from neutral, default ROM) after the new
+first stage acquired on the twin (hidden axes 14, 75, 38, 26, ``SimRig`` seed 0) and identified:
+``old`` — the ROM and reach for the estimate's prior points only (``safe=False``); ``new`` — the
+population rule over the patients the estimate allows
+(:func:`identification.sequential.estimate_safety`: its prior times the anatomy prior). Both are
+checked on fresh patients of that population and of the estimate's prior alone.
+Run: ``python benchmarks/design_safety.py``.
 """
 from __future__ import annotations
 
@@ -19,6 +27,8 @@ import argparse
 import time
 from pathlib import Path
 import sys
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -29,17 +39,46 @@ from identification.design import design  # noqa: E402
 from identification.fisher import DEFAULT_PRIOR  # noqa: E402
 from identification.path_safety import (PopulationSafety, joint_excess_deg, population_path_check,  # noqa: E402
                                         sample_patients)
+from identification.fit import identify  # noqa: E402
+from identification.sequential import estimate_population, prior_from_identification, redesign_for_prior  # noqa: E402
+from hil.acquire import acquire  # noqa: E402
+from hil.sim_rig import SimRig  # noqa: E402
+
+#: the twin of the second-stage rows (the default ``ankle-ocp session`` of docs/safety.md H25)
+HIDDEN = (14.0, 75.0, 38.0, 26.0)
 
 
 def row(name: str, rom: Rom, limits: RigLimits, budget_s: float, safety, patients) -> dict:
     t0 = time.perf_counter()
     d = design(rom, limits, budget_s, encoders=EncoderModel.paper(rest="edge-outward"), safety=safety)
-    wall = time.perf_counter() - t0
+    return figures(name, rom, limits, d, time.perf_counter() - t0, patients)
+
+
+def figures(name: str, rom: Rom, limits: RigLimits, d, wall: float, patients) -> dict:
     at_poses = joint_excess_deg(patients, d.poses_deg, rom)
     c = population_path_check(d.poses_deg, limits, rom, patients)
     return {"name": name, "rom": f"{rom.df:g}/{rom.pf:g}/{rom.inv:g}/{rom.ev:g}", "n": len(d.poses_deg),
             "ttj": d.expected_sd_deg["ttj"], "stj": d.expected_sd_deg["stj"],
-            "poses_out": 100 * float((at_poses > 1e-6).mean()), "path": c, "design_s": wall}
+            "poses_out": 100 * float((at_poses > 1e-6).mean()), "path": c, "design_s": wall, "design": d}
+
+
+def second_stage(first, limits: RigLimits, budget_s: float, n: int, seed: int) -> list[tuple[str, dict]]:
+    """The second stage after ``first`` acquired on the twin, without and with the population rule, each
+    checked on fresh patients the estimate allows and on fresh patients of the estimate's prior alone."""
+    enc = EncoderModel.paper(rest="edge-outward")
+    s1 = acquire(SimRig(sim_axes=HIDDEN, realtime=False, seed=0), first.poses_deg, None, echo=None)
+    prior = prior_from_identification(identify(s1, EncoderModel.for_session(s1.comments)))
+    done = np.column_stack([s1.psi_deg, s1.theta_deg])
+    pops = {"estimate x anatomy": sample_patients(estimate_population(prior), n, [seed, 98]),
+            "estimate's prior alone": sample_patients(prior, n, [seed, 97])}
+    out = []
+    for name, safe in (("old", False), ("new", True)):
+        t0 = time.perf_counter()
+        d = redesign_for_prior(prior, done, budget_s, Rom(), limits, enc, start_deg=(0.0, 0.0), safe=safe)
+        wall = time.perf_counter() - t0
+        out += [(who, figures(name, Rom(), limits, d, wall, P)) for who, P in pops.items()]
+        print(f"  second stage {name}: {wall:.1f} s", file=sys.stderr, flush=True)
+    return out
 
 
 def main() -> None:
@@ -47,6 +86,7 @@ def main() -> None:
     ap.add_argument("--patients", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=2026, help="seed of the checking population (not the designs')")
     ap.add_argument("--budget-s", type=float, default=15.0)
+    ap.add_argument("--second-s", type=float, default=45.0, help="the second stage's budget (default 45)")
     args = ap.parse_args()
     limits = RigLimits()
     patients = sample_patients(DEFAULT_PRIOR, args.patients, [args.seed, 99])
@@ -71,6 +111,20 @@ def main() -> None:
         print(f"  ROM {old['rom']}: unsafe {100 * uo:.2f} % -> {100 * un:.3f} % "
               f"({uo / max(un, 1.0 / args.patients):.0f}x fewer), sd TTJ x{new['ttj'] / old['ttj']:.2f}, "
               f"STJ x{new['stj'] / old['stj']:.2f}")
+    second = second_stage(rows[1]["design"], limits, args.second_s, args.patients, args.seed)
+    print(f"\nsecond design stage ({args.second_s:g} s, ROM {second[0][1]['rom']}, twin {HIDDEN}), checked on "
+          f"{args.patients} fresh patients of each population\n")
+    print("| rule | checked on | poses | prior-RMS sd TTJ / STJ (deg) | beyond ROM at a pose | safe along the path | "
+          "beyond | cannot follow | worst excursion (deg) | 95 % upper bound unsafe | design (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for who, r in second:
+        c = r["path"]
+        print(f"| {r['name']} | {who} | {r['n']} | {r['ttj']:.3f} / {r['stj']:.3f} | {r['poses_out']:.2f} % | "
+              f"{100 * c['inside']:.2f} % | {c['beyond']} | {c['unreachable']} | {c['worst_deg']:.2f} | "
+              f"{100 * c['upper_bound']:.3f} % | {r['design_s']:.1f} |")
+    old2, new2 = second[0][1], second[2][1]
+    print(f"\nsecond stage new / old: design time x{new2['design_s'] / old2['design_s']:.2f}, "
+          f"sd TTJ x{new2['ttj'] / old2['ttj']:.2f}, STJ x{new2['stj'] / old2['stj']:.2f}")
 
 
 if __name__ == "__main__":
