@@ -937,7 +937,8 @@ def rom_tradeoff_main(args) -> None:
                        [("sequential (first estimate = truth ± 0.25°)", e) for e in args.widen]:
         rom = Rom(rom0.df + widen, rom0.pf + widen, rom0.inv + widen, rom0.ev + widen)
         if kind.startswith("sequential"):
-            d2 = redesign_for_prior(est, first.poses_deg, T - first.total_s, rom, lim, denc, start_deg=(0.0, 0.0), safe=False)
+            d2 = redesign_for_prior(est, first.poses_deg, T - first.total_s, rom, lim, denc, start_deg=(0.0, 0.0),
+                                    safe=False)
             P = np.vstack([first.poses_deg, d2.poses_deg])
         else:
             P = design(rom, lim, T, encoders=denc, rom_on="all" if "all" in kind else "nominal").poses_deg

@@ -126,10 +126,11 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     set; ``"nominal"`` for the prior's mean only. ``safety`` (a
     :class:`~identification.path_safety.PopulationSafety`) adds the first stage's rule: the path
     inside the ROM and reachable for at least its ``coverage`` of its prior, established with a
-    confidence bound (``info["population_safety"]``), else :class:`SolverFailure`. Every pose is always reachable (a
-    closed-chain solution exists) for every prior point; without ``safety`` (a sequential design) so
-    is the whole path: when a prior point cannot follow it, the poses are kept further from the edge
-    of reach and the moves pulled in, design after design, else :class:`SolverFailure`.
+    confidence bound (``info["population_safety"]``), else :class:`SolverFailure`. Every pose is
+    always reachable (a closed-chain solution exists) for every prior point; without ``safety`` (a
+    sequential design with ``safe=False``) so is the whole path: when a prior point cannot follow
+    it, the poses are kept further from the edge of reach and the moves pulled in, design after
+    design, else :class:`SolverFailure`.
 
     ``side="left"``: the prior and ROM stay in the right-foot anatomical frame; a left foot at rig
     pose (ψ, θ) is the mirror image (Z → −Z) of a right foot at (ψ, −θ) with the same anatomical
@@ -171,8 +172,8 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     path_pts = pts if o.rom_on == "all" else pts[:1]
     tol = PATH_ROM_TOL_DEG if safe is None else 0.0  # the safety rule asks for inside, not nearly inside
     margin, cond, attempts, check = o.rom_margin_deg, (o.safety.min_conditioning if o.safety else 0.0), [], None
-    # without a safety rule (sequential design) the prior points are guarded the same way once one of
-    # them cannot follow the path: poses reachable with a growing conditioning, offending moves pulled in
+    # without a safety rule (a sequential design with safe=False) the prior points are guarded the same way once
+    # one of them cannot follow the path: poses reachable with a growing conditioning, offending moves pulled in
     guard = safe
     for attempt in range(PATH_ROM_ATTEMPTS if safe is None else SAFETY_ATTEMPTS):
         d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, guard, cond, say)
@@ -238,7 +239,7 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
     """:func:`design` for a right foot with the ROM shrunk by ``rom_margin_deg`` at the poses (also for
     every patient of ``safe`` (s, 4), when given, each reaching every pose with conditioning ``cond`` and
     the moves between them pulled in until each follows them inside the ROM: the safety rule's sample,
-    or a sequential design's prior points)."""
+    or, without a rule, a sequential design's prior points)."""
     enc = o.encoders or EncoderModel.paper()
     settle_s, min_spacing_deg, range_margin_deg, refine = o.settle_s, o.min_spacing_deg, o.range_margin_deg, o.refine
     F0, start_deg, max_poses, axis_weights, rom_on = o.F0, o.start_deg, o.max_poses, o.axis_weights, o.rom_on

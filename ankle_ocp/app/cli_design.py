@@ -252,13 +252,15 @@ def _safety_line(info: dict | None) -> str:
         return ""
     c = info["check"]
     return (f"population safety along the path (sweep and stop-and-go route, {c['path_points']} points): "
-            f"{c['n']} fresh patients drawn from {info['population']} (the design used {info['design_patients']} others, "
+            f"{c['n']} fresh patients drawn from {info['population']} "
+            f"(the design used {info['design_patients']} others, "
             f"seed {info['seed']}): {100 * c['inside']:.2f} % inside the ROM and reaching every point "
             f"({c['beyond']} beyond, {c['unreachable']} cannot follow; worst excursion {c['worst_deg']:.2f} deg); "
             f"unsafe fraction at most {100 * c['upper_bound']:.3f} % ({100 * c['confidence']:g} % Clopper-Pearson "
             f"upper bound): {100 * info['coverage']:g} % safe "
             + ("established" if info["established"] else "NOT established")
-            + f"; that population: mean (tz,ty,pz,py) = {_degs(info['prior_mean_deg'])} sd = {_degs(info['prior_sd_deg'])}")
+            + f"; that population: mean (tz,ty,pz,py) = {_degs(info['prior_mean_deg'])} "
+              f"sd = {_degs(info['prior_sd_deg'])}")
 
 
 def _degs(values) -> str:

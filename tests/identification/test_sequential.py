@@ -233,7 +233,8 @@ def test_the_estimates_prior_alone_holds_patients_no_pattern_can_move():
     both = estimate_population(prior)
     held = np.isinf(joint_excess_deg(sample_patients(both, 2000, FRESH_SEED), near, Rom())).mean()
     print(f"\ncannot follow a 1.5 deg move from neutral: {100 * alone:.2f} % of the estimate's prior, "
-          f"{100 * held:.2f} % of it times the anatomy prior (phi_y sd {prior.sd_deg[3]:.1f} -> {both.sd_deg[3]:.1f} deg)")
+          f"{100 * held:.2f} % of it times the anatomy prior "
+          f"(phi_y sd {prior.sd_deg[3]:.1f} -> {both.sd_deg[3]:.1f} deg)")
     assert alone > 0.01 and held < 0.001
     assert both.sd_deg[3] < min(prior.sd_deg[3], DEFAULT_PRIOR.sd_deg[3])      # narrower than either
     assert min(prior.mean_deg[3], DEFAULT_PRIOR.mean_deg[3]) < both.mean_deg[3] < max(prior.mean_deg[3],
