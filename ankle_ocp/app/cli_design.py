@@ -70,8 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "pattern is the mirrored design")
     p.add_argument("--rom-on", choices=("all", "nominal"), default="all",
                    help="safety criterion: all = the poses stay inside the ROM for the prior's mean and for each "
-                        "of its mean +-2 sd points (default), and without --model the population rule: poses and path "
-                        "inside the ROM and reachable for at least 99.9 %% of the prior, shown on fresh patients; "
+                        "of its mean +-2 sd points (default), and the population rule: poses and path inside the ROM "
+                        "and reachable for at least 99.9 %% of the prior (with --model: of the patients the estimate "
+                        "allows, its prior times the anatomy prior), shown on fresh patients; "
                         "nominal = for the mean only (no population rule)")
     p.add_argument("--rest-model", choices=("edge-outward", "uniform"), default=None,
                    help="where the gimbals rest inside their counts, for the bound: edge-outward = acquire's default "

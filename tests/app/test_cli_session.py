@@ -156,7 +156,9 @@ def test_second_stage_at_the_default_budget_is_reachable_and_driven(full, tmp_pa
     default = [a for a in BASE if a not in ("--duration-s", "30", "--no-refine")]   # the defaults, Ipopt too
     rc, out, err = run_cli([*default, "--out", folder, "--resume"], capsys)
     assert rc == 0, err
-    assert "budget 45 s" in out and "along the path between them 0.00 deg" in (folder / "pattern_second.csv").read_text()
+    header = (folder / "pattern_second.csv").read_text()
+    assert "budget 45 s" in out and "along the path between them 0.00 deg" in header
+    assert "drawn from the patients the estimate allows" in header and "99.9 % safe established" in header
     assert len(PatientModel.load(folder / "model.json").extra["sessions"]) == 2 and len(fast_rig[0]) == 1
 
 
