@@ -61,43 +61,12 @@ EDGE_SPREAD_FLOOR_COUNTS = 0.02
 PRE_COUNTS = 6
 
 
-def entry_sides(counts, mirrored: bool = False) -> np.ndarray:
-    """The side each gimbal enters its count from on the outward approach, +1 from below, −1 from
-    above: away from neutral, count 0 from below. ``mirrored``: the poses are a left foot's written
-    in the right-foot frame (θ → −θ), where the rig's count 0 of θ is entered from above."""
-    c = np.asarray(counts, float)
-    d = np.where(c >= 0, 1.0, -1.0)
-    if mirrored:
-        d[..., 1] = np.where(c[..., 1] > 0, 1.0, -1.0)
-    return d
-
-
-def pre_pose(p: np.ndarray, mirrored: bool = False) -> np.ndarray:
+def pre_pose(p: np.ndarray) -> np.ndarray:
     """Pre-pose of the outward approach for gimbal poses ``p`` (..., 2) in degrees: each gimbal
-    ``PRE_COUNTS`` counts nearer neutral than its final count (:func:`entry_sides`)."""
+    ``PRE_COUNTS`` counts nearer neutral than its final count (from below for count 0)."""
     step = 360.0 / GIMBAL_COUNTS_PER_REV
     c = np.round(np.asarray(p, float) / step)
-    return c * step - entry_sides(c, mirrored) * PRE_COUNTS * step
-
-
-def outward_route(poses_deg: np.ndarray, mirrored: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """The points the outward stop-and-go acquisition stops at, in order, when every move lands
-    on its count (``hil.acquire`` drives this): each pose on the count grid, entered from
-    :func:`entry_sides` via its pre-pose, except a gimbal already in that count from that side,
-    which stays. Returns the points (m, 2) deg and, for each, the index of its pose."""
-    step = 360.0 / GIMBAL_COUNTS_PER_REV
-    counts, dirs, via, index = None, np.zeros(2), [], []
-    for k, p in enumerate(np.asarray(poses_deg, float).reshape(-1, 2)):
-        c = np.round(p / step)
-        d = entry_sides(c, mirrored)
-        here = (counts == c) & (dirs == d) if counts is not None else np.zeros(2, bool)
-        if not here.all():
-            via.append(np.where(here, c, c - d * PRE_COUNTS) * step)
-            index.append(k)
-        via.append(c * step)
-        index.append(k)
-        counts, dirs = c, d
-    return np.array(via).reshape(-1, 2), np.array(index, int)
+    return c * step - np.where(c >= 0, 1.0, -1.0) * PRE_COUNTS * step
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from typing import Callable
 
 import numpy as np
 
-from ankle_ocp.encoders import PRE_COUNTS, entry_sides
+from ankle_ocp.encoders import PRE_COUNTS
 from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.csvtext import RowFile
@@ -214,7 +214,7 @@ class _Placer:
         step = self.step
         goal_c = [int(round(target[i] / step[i])) for i in (0, 1)]
         goal = (goal_c[0] * step[0], goal_c[1] * step[1])
-        d = [int(x) for x in entry_sides(goal_c)]        # the rule outward_route (design) assumes
+        d = [1 if c >= 0 else -1 for c in goal_c]
         force = [False, False]
         for _attempt in range(3):
             cur = self.counts

@@ -147,8 +147,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     if o.side == "left":
         (p_lo, p_hi), (t_lo, t_hi) = limits.range_deg
         d = design(rom, replace(limits, range_deg=((p_lo, p_hi), (-t_hi, -t_lo))), duration_s,
-                   replace(o, side="right", mirrored=True, start_deg=(o.start_deg[0], -o.start_deg[1])),
-                   progress=progress)
+                   replace(o, side="right", start_deg=(o.start_deg[0], -o.start_deg[1])), progress=progress)
         d.poses_deg = d.poses_deg * np.array([1.0, -1.0])
         d.info["side"] = "left"
         return d
@@ -179,11 +178,10 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     for attempt in range(PATH_ROM_ATTEMPTS if safe is None else SAFETY_ATTEMPTS):
         d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, guard, cond, say)
         # the prior points at every control period: the run-time envelope checks each setpoint the rig is sent
-        excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, every=1, approach="both",
-                                     mirrored=o.mirrored)
+        excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, every=1, approach="both")
         if safe is not None and d.info["pull_in_rounds"] > PULL_IN_ROUNDS:  # else the pull-in showed it inside
             excess = max(excess, path_rom_excess_deg(d.poses_deg, limits, rom, safe, start_deg=o.start_deg,
-                                                     every=o.safety.every, approach="both", mirrored=o.mirrored,
+                                                     every=o.safety.every, approach="both",
                                                      min_conditioning=max(0.0, cond - 0.05)))
         attempts.append({"rom_margin_deg": round(margin, 3), "path_excess_deg": round(excess, 3),
                          "n": len(d.poses_deg), **({"min_conditioning": round(cond, 3)} if guard is not None else {})})
@@ -201,8 +199,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
             break
         say(f"checking the path on {o.safety.check_patients} fresh patients")
         check = population_path_check(d.poses_deg, limits, rom, o.safety.check_sample(attempt),
-                                      start_deg=o.start_deg, every=o.safety.every, confidence=o.safety.confidence,
-                                      mirrored=o.mirrored)
+                                      start_deg=o.start_deg, every=o.safety.every, confidence=o.safety.confidence)
         attempts[-1]["check"] = {k: check[k] for k in ("n", "beyond", "unreachable", "worst_deg", "upper_bound")}
         if check["upper_bound"] <= 1.0 - o.safety.coverage:
             break
@@ -321,7 +318,7 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
         guarded = np.vstack([pts if rom_on == "all" else pts[:1], safe]) if o.safety is not None else safe
         poses, pulled = pull_in_path(poses, limits, rom, guarded, start_deg,
                                      o.safety.every if o.safety is not None else PopulationSafety.every,
-                                     min_conditioning=max(0.0, cond - 0.05), mirrored=o.mirrored)
+                                     min_conditioning=max(0.0, cond - 0.05))
     arrive, total = schedule(poses, limits, settle_s, start_deg)
     exp, nom, _ = _evaluate(poses, pts, w, enc, F0, axis_weights)
     if not math.isfinite(exp["ttj"]):

@@ -179,7 +179,7 @@ def test_sequential_design_that_cannot_be_made_reachable_is_refused(monkeypatch)
     """Out of designs while a prior point still cannot follow the path: a SolverFailure naming why, no pattern."""
     from ankle_ocp.errors import SolverFailure
     from identification import design as design_module
-    monkeypatch.setattr(design_module, "PATH_ROM_ATTEMPTS", 1)           # the naive design is unreachable
+    monkeypatch.setattr(design_module, "PATH_ROM_ATTEMPTS", 2)           # the second design is still unreachable
     with pytest.raises(SolverFailure, match="every point of the estimate's prior can follow"):
         _second_stage(20.0, False, safe=False)
 
