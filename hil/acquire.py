@@ -274,6 +274,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
     off_approach: list[int] = []
     writer: SessionWriter | None = None
     stop_reason: str | None = None
+    after = ""
     interrupted = False
     cause: BaseException | None = None
     inp = StreamInput(limits, envelope, tracking_limit_deg=None, check_range=False)
@@ -346,7 +347,8 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
     if interrupted:
         raise cause
     if stop_reason is not None:
+        parked = ", back at neutral" if after.endswith("back to neutral") else ""
         raise RunAborted(f"acquisition stopped after {len(rows)} of {len(pattern)} samples: {stop_reason}; "
-                         f"soft stop done, motors disabled"
+                         f"soft stop done{parked}, motors disabled"
                          + (f"; the samples so far are in {out_path}" if out_path is not None else ""))
     return session

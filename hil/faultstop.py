@@ -9,8 +9,11 @@
   signal, an I/O error, a bug), a jerk-limited soft stop from the commanded state
   (:func:`soft_stop`), then a slow jerk-limited return to neutral (:func:`park`) when it is safe:
   the motors still on, no fault latched, the link up. After an e-stop, a rig fault or a lost link
-  the firmware has cut the motors and they stay off. Both moves go through the one streaming loop
-  (:mod:`hil.stream`) and are logged as ``stop`` and ``park`` rows; a second Ctrl-C e-stops.
+  the firmware has cut the motors and they stay off, with one exception (:func:`relieve`): a stall
+  alone (the foot, or the mechanism, resisting) leaves the foot loaded past where it gave way, so
+  the host clears it in the homing state and parks slowly from the measured pose, away from the
+  resistance. The moves go through the one streaming loop (:mod:`hil.stream`) and are logged as
+  ``stop`` and ``park`` rows; a second Ctrl-C e-stops.
 """
 from __future__ import annotations
 
@@ -163,10 +166,49 @@ class _ParkAbandoned(Exception):
     """Internal: the rig stopped being healthy during the park."""
 
 
+def relieve(stream: Stream, inp: StreamInput, out: StreamOutput) -> str | None:
+    """After a stall and nothing else (:data:`RELIEVABLE_FAULTS`, link up): clear it in the homing
+    state, enable (inside the session's bounds, which hold neutral) and park slowly from the
+    measured pose. Returns what it did, or None when the rig must stay as it is."""
+    rig = stream.rig
+    try:
+        tm = rig.telemetry(timeout_s=0.2)
+    except RigError:
+        return None
+    if not tm.fault or not set(tm.fault_names) <= RELIEVABLE_FAULTS or not getattr(rig, "link_up", True):
+        return None
+    names = ", ".join(tm.fault_names)
+
+    def move() -> bool:
+        rig.disable()
+        with rig.homing():                   # CLEAR_FAULT only in the homing state
+            rig.clear_fault()
+        rig.enable()                         # inside the session's bounds, which hold neutral
+        stream.clock.sleep(2 * (stream.dt or inp.limits.dt))
+        rig.heartbeat()
+        here = rig.telemetry()
+        out.cmd = GimbalState.at_rest([here.psi_deg, here.theta_deg])   # the servo holds the measured pose
+        return park(stream, inp, out)
+
+    if _guarded(stream, move):
+        return f"{names} cleared in the homing state (the foot relieved), then slowly back to neutral"
+    return f"{names}: the foot could not be relieved (a second fault), left where it stood"
+
+
+#: the only faults after which the host moves the rig again (:func:`relieve`)
+RELIEVABLE_FAULTS = frozenset({"stall_psi", "stall_theta"})
+
+
 def stop_and_park(stream: Stream, inp: StreamInput, out: StreamOutput) -> str:
     """The one soft-stop path (module docstring). Returns what became of the rig, for the summary."""
     if not soft_stop(stream, inp, out):
+        relieved = relieve(stream, inp, out)
+        if relieved is not None:
+            return f"no soft stop (the motors were cut by the rig); {relieved}"
         return "no soft stop: the motors were already off (cut by the rig, or not on yet), left where it stood"
     if park(stream, inp, out):
         return "soft stop, then back to neutral"
+    relieved = relieve(stream, inp, out)
+    if relieved is not None:
+        return f"soft stop; {relieved}"
     return "soft stop; not back at neutral (the rig was no longer healthy)"

@@ -107,10 +107,15 @@ def test_past_the_rom_the_real_firmware_stalls_and_acquire_exits_3(emulator_buil
     assert any(f"foot ROM {ROM.text()}" in c for c in s.comments)
     assert np.allclose(s.theta_deg, [5.0, -5.0], atol=0.25)
     ev, moment, load = _figures(watch.seen)
-    last = watch.seen[-1]                                  # where the worm gear holds it, motors off
-    held = -last["beta"]
     stalled = next(t["t"] for t in watch.seen if t["m_beta"] != 0.0 and t["w_theta"] == 0.0)
     cut = next(t["t"] for t in watch.seen if t["t"] > stalled and t["duty_theta"] == 0.0)
+    off = [t for t in watch.seen if t["t"] >= cut]
+    off = off[:next((i for i, t in enumerate(off) if t["duty_theta"] != 0.0), len(off))]
+    held = -off[-1]["beta"]                                # where the worm gear holds it, motors off
+    last = watch.seen[-1]                                  # then cleared in the homing state and parked
+    assert "stall_theta cleared in the homing state (the foot relieved), then slowly back to neutral" in \
+        out.read_text() and "back at neutral" in err, err
+    assert abs(last["beta"]) < 0.5 and abs(last["alpha"]) < 0.5 and last["m_beta"] == 0.0
 
     twin = SimRig(realtime=False, foot_rom=ROM)
     tseen = track_truth(twin)
@@ -120,7 +125,8 @@ def test_past_the_rom_the_real_firmware_stalls_and_acquire_exits_3(emulator_buil
     print(f"\n[foot] EV 29 deg commanded against a ROM of EV {ROM.ev:g}, host envelope off:"
           f"\n  emulator (real firmware): EV {ev:.2f} deg ({ev - ROM.ev:.2f} past), passive moment {moment:.2f} N m, "
           f"{load:.2f} N m on the theta gimbal; motor stalled at t {stalled:.3f} s, cut by the firmware "
-          f"{cut - stalled:.3f} s later; held at EV {held:.2f} deg with the motors off; {err.strip()}"
+          f"{cut - stalled:.3f} s later; held at EV {held:.2f} deg with the motors off, then relieved: at the end "
+          f"EV {-last['beta']:.2f} deg, {last['m_beta']:.2f} N m; {err.strip()}"
           f"\n  twin:                     EV {t_ev:.2f} deg ({t_ev - ROM.ev:.2f} past), passive moment {t_moment:.2f} N m, "
           f"{t_load:.2f} N m on the theta gimbal")
     assert last["duty_theta"] == 0.0 and last["duty_psi"] == 0.0 and last["i_theta"] == 0.0
@@ -152,3 +158,5 @@ def test_a_run_past_the_foots_rom_on_the_real_firmware_stops_exit_3(emulator_bui
     assert rc == 3 and len(err.strip().splitlines()) == 1 and ("tracking" in err or "stall" in err), err
     assert "stopped" in log.read_text() and said
     assert 4.0 < pf < 7.0 and last["duty_psi"] == last["duty_theta"] == 0.0
+    if "stall" in " ".join(said):                         # a stall: cleared and parked, the foot relieved
+        assert "back to neutral" in " ".join(said) and last["m_alpha"] == 0.0 and abs(last["alpha"]) < 0.5, said

@@ -98,6 +98,9 @@ def test_beyond_the_rom_the_foot_resists_until_the_motor_stalls():
     print(f"\n[foot] commanded EV 29 deg against a ROM of 15: stopped at EV {ev:.2f} deg, "
           f"passive moment {moment:.1f} N m, {load:.1f} N m on the theta gimbal, then stall_theta")
     assert 15.5 < ev < 19.0 and 3.0 < moment < 60.0 and load > 5.0
+    assert "back at neutral" in str(ei.value)               # the stall cleared in the homing state, parked
+    end = seen[-1]
+    assert abs(end["beta"]) < 0.5 and end["m_beta"] == 0.0 and not rig.enabled
     # without the ROM the same pose is reached and recorded: the stiffness is what stopped it
     free = SimRig(realtime=False)
     s = acquire(free, np.array([(5.0, 5.0), (0.0, -5.0), BEYOND_EV]), None, echo=None)
