@@ -61,12 +61,32 @@ EDGE_SPREAD_FLOOR_COUNTS = 0.02
 PRE_COUNTS = 6
 
 
-def pre_pose(p: np.ndarray) -> np.ndarray:
+def entry_sides(counts, mirrored: bool = False) -> np.ndarray:
+    """The side each gimbal enters its count from on the outward approach, s = +1 from below, −1
+    from above: away from neutral, count 0 from below. ``mirrored``: the counts are a left foot's
+    written in the right-foot frame (θ → −θ), where the rig's θ count 0 is entered from above."""
+    c = np.asarray(counts, float)
+    s = np.where(c >= 0, 1.0, -1.0)
+    if mirrored:
+        s[..., 1] = np.where(c[..., 1] > 0, 1.0, -1.0)
+    return s
+
+
+def pre_pose(p: np.ndarray, mirrored: bool = False) -> np.ndarray:
     """Pre-pose of the outward approach for gimbal poses ``p`` (..., 2) in degrees: each gimbal
-    ``PRE_COUNTS`` counts nearer neutral than its final count (from below for count 0)."""
+    ``PRE_COUNTS`` counts nearer neutral than its final count (:func:`entry_sides`)."""
     step = 360.0 / GIMBAL_COUNTS_PER_REV
     c = np.round(np.asarray(p, float) / step)
-    return c * step - np.where(c >= 0, 1.0, -1.0) * PRE_COUNTS * step
+    return c * step - entry_sides(c, mirrored) * PRE_COUNTS * step
+
+
+def outward_route(poses_deg: np.ndarray, mirrored: bool = False) -> np.ndarray:
+    """The points the outward stop-and-go acquisition stops at, in order (``hil.acquire`` drives
+    exactly these, and ``design`` checks and times them): for each pose its pre-pose (both
+    gimbals), then the pose on the count grid. (2n, 2) degrees."""
+    P = np.asarray(poses_deg, float).reshape(-1, 2)
+    step = 360.0 / GIMBAL_COUNTS_PER_REV
+    return np.stack([pre_pose(P, mirrored), np.round(P / step) * step], axis=1).reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -92,6 +112,9 @@ class EncoderModel:
     coast_prior_sd_counts: tuple[float, float] = (EDGE_COAST_PRIOR_SD_COUNTS, EDGE_COAST_PRIOR_SD_COUNTS)
     #: where that prior comes from (recorded in the model JSON)
     coast_prior_source: str = "built-in (coast uniform over the half count past the entry edge)"
+    #: the readings are a left foot's in the right-foot frame (θ → −θ; ``design`` works there): the
+    #: entry side of the θ count 0 is mirrored with them (:func:`entry_sides`)
+    mirrored: bool = False
 
     def __post_init__(self) -> None:
         if self.rest not in REST_MODELS:
@@ -135,25 +158,23 @@ class EncoderModel:
 
     def rest_offset_deg(self, readings_deg: np.ndarray) -> np.ndarray:
         """Known part of reading − true angle, (n, 3) degrees, for readings (n, 3) (ψ, θ, φ): zero for
-        ``uniform``; for ``edge-outward`` d·(½ − coast)·step on the gimbals (d = +1 for a count ≥ 0,
-        else −1), zero on the platform."""
+        ``uniform``; for ``edge-outward`` s·(½ − coast)·step on the gimbals (:meth:`rest_signs`),
+        zero on the platform."""
         r = np.asarray(readings_deg, float)
         out = np.zeros_like(r)
         if self.rest == "edge-outward" and self.gimbal_counts_per_rev:
             step = self.gimbal_step_deg
-            d = np.where(np.round(r[:, :2] / step) >= 0, 1.0, -1.0)
-            out[:, :2] = d * (0.5 - self.edge_coast_counts) * step
+            out[:, :2] = self.rest_signs(r) * (0.5 - self.edge_coast_counts) * step
         return out
 
     def rest_signs(self, readings_deg: np.ndarray) -> np.ndarray:
-        """(n, 2) side each gimbal entered its count from, s = ±1: +1 for a count ≥ 0 (entered
-        from below, moving away from neutral or from below for count 0), −1 below; zeros for
-        ``uniform``. The reading error of an ``edge-outward`` gimbal is then s·δ with δ =
+        """(n, 2) side each gimbal entered its count from, s = ±1 (:func:`entry_sides`: +1 for a
+        count ≥ 0, entered from below, −1 below); zeros for ``uniform``. The reading error of an ``edge-outward`` gimbal is then s·δ with δ =
         (½ − coast)·step the same for every sample of that gimbal."""
         r = np.asarray(readings_deg, float)
         if self.rest != "edge-outward" or not self.gimbal_counts_per_rev:
             return np.zeros((len(r), 2))
-        return np.where(np.round(r[:, :2] / self.gimbal_step_deg) >= 0, 1.0, -1.0)
+        return entry_sides(np.round(r[:, :2] / self.gimbal_step_deg), self.mirrored)
 
     def heel_sigma_mm(self) -> float:
         return self.heel_noise_mm if self.heel_noise_mm > 0 else 0.05

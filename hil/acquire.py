@@ -20,14 +20,16 @@ a gimbal does not settle uniformly within the count: it stops close to the edge 
 Moving straight to each pose (``approach="direct"``) leaves reading errors whose sign follows the
 order of the poses; read as uniform quantisation, they bias the axes well beyond the reported sd. The
 default ``approach="outward"`` therefore makes every sample the same kind of sample: each pose is
-snapped to whole counts, and every gimbal that has to move goes first to a pre-pose
-``PRE_COUNTS`` counts nearer neutral (from below for count 0), waits until it is steady, then takes
-one full-speed ruckig step of ``PRE_COUNTS`` counts outward into its count. The motor is then
+snapped to whole counts, and both gimbals go first to a pre-pose ``PRE_COUNTS`` counts nearer
+neutral (from below for count 0; :func:`ankle_ocp.encoders.outward_route`, the route ``design``
+checks against the ROM and times), wait until they are steady, then take one full-speed ruckig
+step of ``PRE_COUNTS`` counts outward into their count. The motor is then
 cut on entry and the gimbal coasts a consistent distance past the edge. The step is 6 counts (1.5°)
 long because a shorter one does not forget where the gimbal sat inside its pre-pose count, and
 leaves a pose-dependent coast that repeats every run, a bias the fit cannot average away. The telemetry tells which way each count
-was entered, so a gimbal that ended up entering from the other side is approached again (and
-flagged in a comment if it still does). The session says ``# servo_rest: edge-outward``;
+was entered, so a pose whose gimbal ended up entering from the other side is approached again the
+same way, via the same pre-pose (flagged in a comment if it still does): acquire never stops
+anywhere but on the designed route. The session says ``# servo_rest: edge-outward``;
 :meth:`ankle_ocp.encoders.EncoderModel.for_session` reads it and ``identify`` estimates the rest offset
 of each gimbal (the coast differs between the twin, the emulator and a real rig) together with the
 axes, and the spread around it from the residuals, so the reported sd includes both. That costs one short extra move
@@ -44,7 +46,7 @@ from typing import Callable
 
 import numpy as np
 
-from ankle_ocp.encoders import PRE_COUNTS
+from ankle_ocp.encoders import PRE_COUNTS, entry_sides
 from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.csvtext import RowFile
@@ -214,26 +216,18 @@ class _Placer:
         step = self.step
         goal_c = [int(round(target[i] / step[i])) for i in (0, 1)]
         goal = (goal_c[0] * step[0], goal_c[1] * step[1])
-        d = [1 if c >= 0 else -1 for c in goal_c]
-        force = [False, False]
+        d = [int(s) for s in entry_sides(goal_c)]
+        # both gimbals via the pre-pose, the route design checked and timed (outward_route); a gimbal
+        # that entered its count from the wrong side is approached again the same way
+        pre = [goal[i] - d[i] * PRE_COUNTS * step[i] for i in (0, 1)]
         for _attempt in range(3):
-            cur = self.counts
-            pre = list(goal)
-            moving = [False, False]
-            for i in (0, 1):
-                here = cur is not None and cur[i] == goal_c[i] and self.dir[i] == d[i]
-                if force[i] or not here:
-                    pre[i] = goal[i] - d[i] * PRE_COUNTS * step[i]
-                    moving[i] = True
-            if any(moving):
-                self.go(pre)
-                self.settle(pre, PRE_SETTLE_MS)
+            self.go(pre)
+            self.settle(pre, PRE_SETTLE_MS)
             self.go(goal)
             tm, ok = self.settle(goal)
-            good = [tm.counts[i] == goal_c[i] and self.dir[i] == d[i] for i in (0, 1)]
-            if all(good) or not ok:
-                return tm, ok, all(good)
-            force = [not g for g in good]
+            good = all(tm.counts[i] == goal_c[i] and self.dir[i] == d[i] for i in (0, 1))
+            if good or not ok:
+                return tm, ok, good
         return tm, ok, False
 
 

@@ -147,7 +147,8 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     if o.side == "left":
         (p_lo, p_hi), (t_lo, t_hi) = limits.range_deg
         d = design(rom, replace(limits, range_deg=((p_lo, p_hi), (-t_hi, -t_lo))), duration_s,
-                   replace(o, side="right", start_deg=(o.start_deg[0], -o.start_deg[1])), progress=progress)
+                   replace(o, side="right", mirrored=True, start_deg=(o.start_deg[0], -o.start_deg[1])),
+                   progress=progress)
         d.poses_deg = d.poses_deg * np.array([1.0, -1.0])
         d.info["side"] = "left"
         return d
@@ -178,10 +179,11 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     for attempt in range(PATH_ROM_ATTEMPTS if safe is None else SAFETY_ATTEMPTS):
         d = _design_at_margin(rom, limits, duration_s, o, pts, w, margin, guard, cond, say)
         # the prior points at every control period: the run-time envelope checks each setpoint the rig is sent
-        excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, every=1, approach="both")
+        excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, every=1, approach="both",
+                                     mirrored=o.mirrored)
         if safe is not None and d.info["pull_in_rounds"] > PULL_IN_ROUNDS:  # else the pull-in showed it inside
             excess = max(excess, path_rom_excess_deg(d.poses_deg, limits, rom, safe, start_deg=o.start_deg,
-                                                     every=o.safety.every, approach="both",
+                                                     every=o.safety.every, approach="both", mirrored=o.mirrored,
                                                      min_conditioning=max(0.0, cond - 0.05)))
         attempts.append({"rom_margin_deg": round(margin, 3), "path_excess_deg": round(excess, 3),
                          "n": len(d.poses_deg), **({"min_conditioning": round(cond, 3)} if guard is not None else {})})
@@ -199,7 +201,8 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
             break
         say(f"checking the path on {o.safety.check_patients} fresh patients")
         check = population_path_check(d.poses_deg, limits, rom, o.safety.check_sample(attempt),
-                                      start_deg=o.start_deg, every=o.safety.every, confidence=o.safety.confidence)
+                                      start_deg=o.start_deg, every=o.safety.every, confidence=o.safety.confidence,
+                                      mirrored=o.mirrored)
         attempts[-1]["check"] = {k: check[k] for k in ("n", "beyond", "unreachable", "worst_deg", "upper_bound")}
         if check["upper_bound"] <= 1.0 - o.safety.coverage:
             break
@@ -241,7 +244,7 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
     every patient of ``safe`` (s, 4), when given, each reaching every pose with conditioning ``cond`` and
     the moves between them pulled in until each follows them inside the ROM: the safety rule's sample,
     or, without a rule, a sequential design's prior points)."""
-    enc = o.encoders or EncoderModel.paper()
+    enc = replace(o.encoders or EncoderModel.paper(), mirrored=o.mirrored)
     settle_s, min_spacing_deg, range_margin_deg, refine = o.settle_s, o.min_spacing_deg, o.range_margin_deg, o.refine
     F0, start_deg, max_poses, axis_weights, rom_on = o.F0, o.start_deg, o.max_poses, o.axis_weights, o.rom_on
     t_start = time.perf_counter()
@@ -266,7 +269,7 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
         sel = greedy_select(cand, cstates, pts, w, n, enc, F0, min_spacing_deg, axis_weights)
         n_sel = len(sel)  # the feasible region may not hold n poses at this spacing
         poses = cand[sel][order_tour(cand[sel], limits, start_deg)]
-        total = schedule(poses, limits, settle_s, start_deg)[1]
+        total = schedule(poses, limits, settle_s, start_deg, mirrored=o.mirrored)[1]
         tried.append({"n": n_sel, "total_s": round(total, 3), "stage": "greedy"})
         if total <= duration_s + 1e-9:
             fits[n_sel] = (sel, poses)
@@ -299,7 +302,7 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
                 # the refined poses may lie further apart: drop the least useful ones until the tour fits
                 while True:
                     ref_o = ref[order_tour(ref, limits, start_deg)]
-                    total = schedule(ref_o, limits, settle_s, start_deg)[1]
+                    total = schedule(ref_o, limits, settle_s, start_deg, mirrored=o.mirrored)[1]
                     if total <= duration_s + 1e-9 or len(ref) <= 4:
                         break
                     costs = [_evaluate(np.delete(ref, i, axis=0), pts, w, enc, F0, axis_weights)[2]
@@ -318,8 +321,8 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
         guarded = np.vstack([pts if rom_on == "all" else pts[:1], safe]) if o.safety is not None else safe
         poses, pulled = pull_in_path(poses, limits, rom, guarded, start_deg,
                                      o.safety.every if o.safety is not None else PopulationSafety.every,
-                                     min_conditioning=max(0.0, cond - 0.05))
-    arrive, total = schedule(poses, limits, settle_s, start_deg)
+                                     min_conditioning=max(0.0, cond - 0.05), mirrored=o.mirrored)
+    arrive, total = schedule(poses, limits, settle_s, start_deg, mirrored=o.mirrored)
     exp, nom, _ = _evaluate(poses, pts, w, enc, F0, axis_weights)
     if not math.isfinite(exp["ttj"]):
         raise Degenerate(f"the {len(poses)} poses that fit inside the ROM{' for ' + who if safe is not None else ''} "

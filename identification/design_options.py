@@ -52,4 +52,7 @@ class DesignOptions:
     axis_weights: tuple[float, float] = (1.0, 1.0)
     rom_on: str = "all"
     side: str = "right"
+    #: set by ``design`` itself: a left foot designed in the right-foot frame (its route's count-0 rule
+    #: and rest signs mirrored with it, :func:`ankle_ocp.encoders.entry_sides`)
+    mirrored: bool = False
     safety: PopulationSafety | None = None

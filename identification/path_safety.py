@@ -24,7 +24,7 @@ import numpy as np
 
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import solve_chains_batch
-from ankle_ocp.encoders import pre_pose
+from ankle_ocp.encoders import outward_route
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import clinical_signs_of
 from ankle_ocp.moves import rest_to_rest_path
@@ -78,23 +78,25 @@ def rom_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right
 
 
 def tour_path(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0), every: int = 5,
-              approach: str = "sweep", legs: bool = False):
+              approach: str = "sweep", legs: bool = False, mirrored: bool = False):
     """The gimbal path (N, 2) deg along which a pattern is executed: the jerk-limited moves
     start → poses → neutral (:func:`ankle_ocp.moves.rest_to_rest_path`), every ``every``-th control
     period, plus the points it stops at.
 
     ``approach``: ``sweep`` — straight through the poses (``acquire --continuous``); ``outward`` —
-    ``hil.acquire``'s stop-and-go route, via each pose's pre-pose; ``both`` — the two together.
+    ``hil.acquire``'s stop-and-go route (:func:`ankle_ocp.encoders.outward_route`: each pose's
+    pre-pose, then the pose on the count grid); ``both`` — the two together. ``mirrored``: a left
+    foot's poses in the right-foot frame (the route's count-0 rule mirrored with them).
     ``legs``: also return, per point, the index of the pose its move goes to (n: the return to neutral)."""
     P = np.asarray(poses_deg, float).reshape(-1, 2)
     if approach == "both":
-        parts = [tour_path(P, limits, start_deg, every, a, legs=True) for a in ("sweep", "outward")]
+        parts = [tour_path(P, limits, start_deg, every, a, legs=True, mirrored=mirrored) for a in ("sweep", "outward")]
         path, leg = np.vstack([p for p, _ in parts]), np.concatenate([g for _, g in parts])
         return (path, leg) if legs else path
     if approach not in ("sweep", "outward"):
         raise ValueError(approach)
     per = 1 if approach == "sweep" else 2
-    via = P if approach == "sweep" else np.stack([np.array([pre_pose(p), p]) for p in P]).reshape(-1, 2)
+    via = P if approach == "sweep" else outward_route(P, mirrored)
     _, path, tgt, _ = rest_to_rest_path(np.vstack([via, np.zeros((1, 2))]), limits, start_deg)
     path = np.vstack([path[::every], via])
     leg = np.concatenate([tgt[::every] // per, np.arange(len(via)) // per])
@@ -103,7 +105,7 @@ def tour_path(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0), ev
 
 def pull_in_path(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, patients: np.ndarray, start_deg=(0.0, 0.0),
                  every: int = 5, min_conditioning: float = 0.0, shrink: float = 0.04,
-                 max_iter: int = PULL_IN_ROUNDS) -> tuple[np.ndarray, int]:
+                 max_iter: int = PULL_IN_ROUNDS, mirrored: bool = False) -> tuple[np.ndarray, int]:
     """Move the poses whose moves take some patient beyond the ROM (or out of reach) towards neutral,
     ``shrink`` of their distance at a time, until the whole path (:func:`tour_path`, both routes) is
     inside for every patient in ``patients``. Both ends of an offending move are pulled in; the
@@ -112,7 +114,7 @@ def pull_in_path(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, patients: n
     everyone = np.atleast_2d(np.asarray(patients, float))
     active = everyone  # after the first round only those within 2 deg of the ROM anywhere, until all pass
     for it in range(max_iter + 1):
-        path, leg = tour_path(P, limits, start_deg, every, "both", legs=True)
+        path, leg = tour_path(P, limits, start_deg, every, "both", legs=True, mirrored=mirrored)
         M = excess_matrix(active, path, rom, min_conditioning=min_conditioning)
         bad = M.max(axis=0) > 0
         if not bad.any() and active is not everyone:  # the others must pass too before it counts
@@ -133,11 +135,11 @@ def pull_in_path(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, patients: n
 
 def path_rom_excess_deg(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, axes_pts, side: str = "right",
                         start_deg=(0.0, 0.0), every: int = 5, approach: str = "sweep",
-                        min_conditioning: float = 0.0) -> float:
+                        min_conditioning: float = 0.0, mirrored: bool = False) -> float:
     """Largest excursion (deg) beyond the ROM along :func:`tour_path` for each patient axes in
     ``axes_pts`` (k, 4) or one (4,); inf if some point of it is unreachable (or closer than
     ``min_conditioning`` to the singularity)."""
-    path = tour_path(poses_deg, limits, start_deg, every, approach)
+    path = tour_path(poses_deg, limits, start_deg, every, approach, mirrored=mirrored)
     return float(joint_excess_deg(axes_pts, path, rom, side, min_conditioning).max())
 
 
@@ -205,12 +207,12 @@ class PopulationSafety:
 
 def population_path_check(poses_deg: np.ndarray, limits: RigLimits, rom: Rom, patients: np.ndarray,
                           side: str = "right", start_deg=(0.0, 0.0), every: int = 5,
-                          confidence: float = 0.95) -> dict:
+                          confidence: float = 0.95, mirrored: bool = False) -> dict:
     """The pattern's path (sweep and stop-and-go route, :func:`tour_path`) checked for every patient
     in ``patients`` (n, 4): the fraction inside the ROM and reaching every point, the number beyond
     the ROM and the number that cannot reach some point, the worst excursion of those that can (deg),
     the 99.9th percentile excursion, and the upper bound on the fraction that is not safe."""
-    path = tour_path(poses_deg, limits, start_deg, every, "both")
+    path = tour_path(poses_deg, limits, start_deg, every, "both", mirrored=mirrored)
     ex = joint_excess_deg(patients, path, rom, side)
     n = len(ex)
     unreachable = int(np.sum(~np.isfinite(ex)))

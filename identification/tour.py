@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ankle_ocp.encoders import pre_pose
+from ankle_ocp.encoders import outward_route
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import move_duration
 
@@ -59,18 +59,21 @@ def order_tour(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0)) -
 
 
 def schedule(poses_deg: np.ndarray, limits: RigLimits, settle_s: float = SETTLE_S,
-             start_deg=(0.0, 0.0), approach: str = "outward") -> tuple[np.ndarray, float]:
+             start_deg=(0.0, 0.0), approach: str = "outward", mirrored: bool = False) -> tuple[np.ndarray, float]:
     """Planned arrival time at each pose (s) and the total time including the return to neutral.
 
-    ``approach`` follows ``hil.acquire``: ``outward`` (its default) first goes to a pre-pose two
-    counts nearer neutral and steps into the count from there, so each pose costs two moves.
+    ``approach`` follows ``hil.acquire``: ``outward`` (its default) drives
+    :func:`ankle_ocp.encoders.outward_route` (each pose's pre-pose, then the pose on the count grid:
+    two moves per pose; ``mirrored`` for a left foot in the right-foot frame); ``direct`` one move.
     """
+    P = np.asarray(poses_deg, float).reshape(-1, 2)
+    via = outward_route(P, mirrored).reshape(-1, 2, 2) if approach == "outward" else None
     t = 0.0
     prev = np.asarray(start_deg, float)
     arrive = []
-    for p in np.asarray(poses_deg, float):
-        if approach == "outward":
-            pre = pre_pose(p)
+    for k, p in enumerate(P):
+        if via is not None:
+            pre, p = via[k]
             t += (move_duration(prev, pre, limits, whole_periods=True) + PRE_SETTLE_S
                   + move_duration(pre, p, limits, whole_periods=True))
         else:

@@ -12,6 +12,10 @@ from ankle_ocp.formats.session import read_session
 from tests.conftest import run_cli
 
 HIDDEN = (12.0, 75.0, 38.0, 26.0)
+#: every pose and pre-pose of it within this patient's reach: grid:20:6 puts (20, 20) at the edge of
+#: it (conditioning < 0.05), where the emulator's plant, which has no rigid stop (docs/safety.md
+#: H14), can leave the chain's branch and read the platform 60 deg off
+PATTERN = "grid:18:6"
 
 
 
@@ -20,7 +24,7 @@ def test_g_acquire_on_emulator_then_identify_recovers_hidden_axes(emulator_built
     out = tmp_path / "session.csv"
     t0 = time.monotonic()
     rc, stdout, err = run_cli(["acquire", "--no-envelope", "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
-                               "--pattern", "grid:20:6", "--out", out], capsys)
+                               "--pattern", PATTERN, "--out", out], capsys)
     took = time.monotonic() - t0
     assert rc == 0, err
     assert "recorded 36 of 36 samples" in stdout
