@@ -35,6 +35,7 @@ from hil.executor import run_plan
 from hil.homing import (JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV, ZeroStore, home,
                         zero_checked)
 from identification.path_safety import tour_path
+from identification.sequential import SD_INFLATION, prior_from_model
 from trajectories.paths import GimbalMap
 
 #: a larger tracking limit would switch the check off in effect (the servo is far off its command)
@@ -56,7 +57,8 @@ def _rig_options(p: argparse.ArgumentParser) -> None:
                         "ATmega2560 with a simulated plant; otherwise a serial port (e.g. /dev/ttyACM0)")
     p.add_argument("--sim-axes", default=None, metavar="TZ,TY,PZ,PY",
                    help="hidden patient axes theta_z,theta_y,phi_z,phi_y (deg) for sim/emulator "
-                        "(default 10,79,42,22)")
+                        "(default 10,79,42,22): the anatomical axes of the --side foot (a left foot is mirrored "
+                        "into the rig)")
     p.add_argument("--backlash-deg", type=non_negative, default=0.0,
                    help="sim/emulator: backlash of the worm gears (deg, default 0)")
     p.add_argument("--sim-fast", action="store_true",
@@ -187,6 +189,8 @@ def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
     kw: dict = {}
     if args.rig in rigs.SIM_SPECS:
         kw["backlash_deg"] = args.backlash_deg
+        if getattr(args, "side", None) is not None:   # --sim-axes are then that foot's anatomical axes
+            kw["side"] = args.side
         if args.sim_rom is not None:
             kw["foot_rom"] = Rom.parse(args.sim_rom, "--sim-rom")
         if args.rig == "sim":
@@ -317,7 +321,9 @@ ACQUIRE_HINT = ("; a pattern designed for this ROM keeps every plausible patient
 
 def _acquire_envelope(args: argparse.Namespace) -> Envelope | None:
     """acquire's envelope: always one unless --no-envelope (no patient on the rig) says otherwise:
-    about --model's axes, else the population's, with --rom or the project's default ROM."""
+    with --model the patients its estimate allows (as the second design stage: each of them inside
+    the ROM), about its axes if it has no covariance, else the population's; --rom or the
+    project's default ROM."""
     if args.no_envelope:
         if args.rom is not None or args.model is not None:
             raise BadInput("--no-envelope is for a rig with no patient; it cannot be combined with --rom or --model",
@@ -331,7 +337,13 @@ def _acquire_envelope(args: argparse.Namespace) -> Envelope | None:
     model = check_physical(PatientModel.load(args.model), args.model, exercise=False)
     if model.side != args.side:
         raise BadInput(f"the model is of a {model.side} foot, --side is {args.side}", file=args.model)
-    return ModelEnvelope(model, rom)
+    if model.extra.get("covariance_axes_deg2") is None:     # cones only: the ROM about its axes, cones as margin
+        return ModelEnvelope(model, rom)
+    # the patients the model's estimate allows: the prior the second design keeps inside the ROM
+    prior = prior_from_model(model)
+    return PopulationEnvelope(rom, args.side, mean_deg=prior.mean_deg, sd_deg=prior.sd_deg,
+                              prior=f"the estimate of {Path(args.model).name} (sd x{SD_INFLATION:g}, the prior "
+                                    "'design --model' keeps inside the ROM)")
 
 
 def _run_envelope(model: PatientModel | None, summary: dict, side: str | None) -> Envelope:

@@ -201,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     p = {k: str(v) for k, v in paths.items()}
     argv = {
         "design1": ["design", *common, "--duration-s", str(args.duration_s), "--first-s", str(args.first_s)],
-        # the joint-space envelope of each acquisition: the population's, then about the first model's axes
+        # the joint-space envelope of each acquisition: the population's, then the patients the first model allows
         "acquire1": ["acquire", *rig_words, "--pattern", p["pattern_first"], "--rom", args.rom, "--side", args.side],
         "identify1": ["identify", p["session_first"], *ident],
         "design2": ["design", *common, "--model", p["model_first"], "--session", p["session_first"],

@@ -90,3 +90,20 @@ def test_acquire_bad_inputs_exit_2(tmp_path, capsys, fast_rig):
     out.write_text("# precious\npsi_deg,theta_deg,phi_deg\n1,2,3\n")
     rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--out", out], capsys)
     assert rc == 2 and "--force" in err and "precious" in out.read_text()
+
+
+def test_the_twins_patient_is_the_foot_given_by_side(tmp_path, capsys, fast_rig):
+    """``acquire --side left --sim-axes A``: the twin holds a left foot with the anatomical axes A
+    (mirrored into the rig), the patient ``ankle-ocp session --side left`` and the demo mean. A right
+    foot was simulated before, and the left-foot fit found the mirror image of A."""
+    out, model = tmp_path / "s.csv", tmp_path / "m.json"
+    axes = (14.0, 72.0, 35.0, 28.0)
+    rc, _, err = run_cli(["acquire", "--rig", "sim", "--sim-axes", "14,72,35,28", "--side", "left",
+                          "--pattern", "grid:5:3", "--out", out], capsys)
+    assert rc == 0, err
+    rc, _, err = run_cli(["identify", out, "--side", "left", "--out", model], capsys)
+    assert rc == 0, err
+    m, truth = PatientModel.load(model), PatientModel(*axes, side="left")
+    assert axis_angle_between_deg(m.ttj_axis(), truth.ttj_axis()) < max(1.0, m.ttj_ci95_deg)
+    assert axis_angle_between_deg(m.stj_axis(), truth.stj_axis()) < max(1.0, m.stj_ci95_deg)
+    assert abs(m.phi_y_deg - axes[3]) < 10.0 and abs(m.theta_z_deg - axes[0]) < 3.0   # not the mirror image

@@ -204,6 +204,15 @@ def test_acquire_cli_states_the_envelope_and_refuses_a_path_past_it(tmp_path, ca
     rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--model", model, "--out", ok,
                             "--force"], capsys)
     assert rc == 0 and "# envelope: model" in ok.read_text(), err
+    # a model with its covariance (what identify writes): every patient its estimate allows, the
+    # second design's prior points (mean and +-2 sd of the sd inflated x2)
+    cov = tmp_path / "cov.json"
+    PatientModel(*AXES, ttj_ci95_deg=1.0, stj_ci95_deg=2.0,
+                 extra={"covariance_axes_deg2": np.diag([0.25, 0.25, 1.0, 1.0]).tolist()}).save(cov)
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--model", cov, "--out", ok,
+                            "--force"], capsys)
+    assert rc == 0 and "# envelope: population (the joint angles of each plausible patient of the estimate of cov.json" \
+        in ok.read_text(), err
     rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--model", model, "--side", "left",
                             "--out", bad], capsys)
     assert rc == 2 and "right foot" in err and not bad.exists(), err
