@@ -10,7 +10,7 @@ import numpy as np
 from ankle_ocp.app.cliutil import Progress, output_path
 from ankle_ocp.app.session_folder import standard_input
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.pattern import paper_pattern, write_pattern_csv
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.limits import RigLimits
@@ -167,7 +167,11 @@ def run(args: argparse.Namespace) -> int:
         bar.say(f"checking the ROM over a population drawn from {who}")
         pop = population_rom_excess(d.poses_deg, rom, population, side=side)
     safety_line = _safety_line(d.info.get("population_safety"))
-    paper = crb(prior.mean_deg, paper_pattern(), enc)
+    try:                                # the published pattern, for comparison: some feet cannot follow it
+        paper = crb(prior.mean_deg, paper_pattern(), enc)
+        paper_text = f"paper pattern: {paper.ttj_sd_deg:.3f}, {paper.stj_sd_deg:.3f} deg"
+    except SolverFailure:
+        paper_text = "the paper pattern is not reachable for these axes"
     crit = ("inside the ROM for the prior mean and each mean +-2 sd point" if args.rom_on == "all"
             else "inside the ROM for the prior mean only")
     nom_excess = rom_excess_deg(prior.mean_deg, d.poses_deg, rom, side)
@@ -205,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"predicted axis error (1 sigma, prior RMS) from {what}: TTJ {d.expected_sd_deg['ttj']:.3f} deg, "
           f"STJ {d.expected_sd_deg['stj']:.3f} deg")
     print(f"  nominal patient: TTJ {d.nominal_sd_deg['ttj']:.3f} deg, STJ {d.nominal_sd_deg['stj']:.3f} deg "
-          f"(paper pattern: {paper.ttj_sd_deg:.3f}, {paper.stj_sd_deg:.3f} deg)")
+          f"({paper_text})")
     a, b = d.joint_range_deg["alpha"], d.joint_range_deg["beta"]
     print(f"  nominal joint angles: alpha {a[0]:.1f}..{a[1]:.1f} deg, beta {b[0]:.1f}..{b[1]:.1f} deg")
     print(f"safety: every pose {crit}; {pop_line}")

@@ -69,3 +69,19 @@ def test_design_cli_records_the_rest_model(tmp_path, capsys):
     assert out["edge"][1][0] < out["uniform"][1][0] and out["edge"][1][1] < out["uniform"][1][1]
     rc, so, se = run_cli(["design", "--rest-spread-counts", "0", "--out", tmp_path / "x.csv"], capsys)
     assert rc == 2 and "--rest-spread-counts" in se
+
+
+def test_second_design_for_a_foot_that_cannot_follow_the_paper_pattern(tmp_path, capsys):
+    """A first model whose foot cannot reach the paper pattern's (5, 10) (STJ φz 56°, φy 36°, a
+    patient 1.4 sd from the anatomy mean): the second design is made and written; the comparison
+    with the paper pattern says it is not reachable (it stopped the whole session before)."""
+    from ankle_ocp.model import PatientModel
+    model = tmp_path / "first.json"
+    cov = np.diag([0.37, 0.09, 0.57, 3.06])
+    PatientModel(11.61, 73.64, 56.14, 35.76, ttj_ci95_deg=1.31, stj_ci95_deg=2.40,
+                 extra={"covariance_axes_deg2": cov.tolist()}).save(model)
+    out = tmp_path / "second.csv"
+    rc, stdout, err = run_cli(["design", "--model", model, "--duration-s", "10", "--no-refine", "--out", out], capsys)
+    assert rc == 0, err
+    assert "the paper pattern is not reachable for these axes" in stdout and out.exists()
+    assert "99.9 % safe established" in out.read_text()
