@@ -8,14 +8,17 @@ from pathlib import Path
 from ankle_ocp.app.report import write_report
 from ankle_ocp.app.workflow import run_demo as demo
 from ankle_ocp.errors import BadInput
+from ankle_ocp.formats.pattern import parse_pattern
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="the whole workflow on a synthetic patient: acquire, identify, plan, run, report",
         description="A synthetic patient with non-textbook axes on the simulated rig (default) or the emulated "
-                    "firmware: acquisition, identification, the default protocol planned about the identified "
-                    "axes, execution with tracking, and an HTML report, all in one session folder. No hardware.")
+                    "firmware: the designed two-stage acquisition and identification ('ankle-ocp session', each "
+                    "acquisition inside its joint-space envelope), the default protocol planned about the "
+                    "identified axes, execution with tracking, and an HTML report, all in one session folder. "
+                    "No hardware.")
     p.add_argument("--out", default="demo-output", metavar="DIR", help="session folder to write (default ./demo-output)")
     p.add_argument("--rig", choices=("sim", "emulator"), default="sim",
                    help="sim: in-process digital twin (default); emulator: the real firmware under simavr")
@@ -27,10 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     length.add_argument("--full", dest="short", action="store_false",
                         help="the full default protocol (default on the simulated clock; 3.5 min in real time)")
     p.add_argument("--force", action="store_true", help="replace the session files of a non-empty DIR")
+    p.add_argument("--pattern", default=None, metavar="paper|grid:AMP:N|PATTERN.csv",
+                   help="acquire this one pattern without a joint-space envelope (the twin's synthetic patient "
+                        "allows it) instead of the designed two-stage session (default)")
     p.add_argument("--continuous", action="store_true",
                    help="acquire continuously: sweep the pattern for --duration-s and record every telemetry row")
     p.add_argument("--duration-s", type=float, default=None, metavar="T",
-                   help="with --continuous: sweep for T seconds (default 40)")
+                   help="with --continuous: sweep for T seconds (default 40) through --pattern (default paper)")
     p.set_defaults(func=run_demo)
 
     r = sub.add_parser(
@@ -55,8 +61,10 @@ def run_demo(args: argparse.Namespace) -> int:
         continuous_s = 40.0 if args.duration_s is None else args.duration_s
         if not (math.isfinite(continuous_s) and continuous_s > 0):
             raise BadInput(f"expected a positive duration in seconds, got {continuous_s:g}", where="--duration-s")
+    if args.pattern is not None:
+        parse_pattern(args.pattern)                     # bad input before the folder is touched
     demo(args.out, rig=args.rig, force=args.force, realtime=args.realtime, short=args.short,
-         continuous_s=continuous_s)
+         continuous_s=continuous_s, pattern=args.pattern)
     return 0
 
 

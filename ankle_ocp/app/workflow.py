@@ -4,15 +4,20 @@ Each stage reads what the previous stages left in the folder (:mod:`ankle_ocp.ap
 writes its own file there, exactly as the separate commands would (``ankle-ocp acquire``,
 ``identify``, ``plan``, ``run``, ``report``), so a session can be continued or redone one stage at a
 time. :func:`run_demo` strings them together for a synthetic patient on the simulated rig (or the
-emulated firmware) — what ``ankle-ocp demo`` and ``make demo`` run.
+emulated firmware) — what ``ankle-ocp demo`` and ``make demo`` run: by default the acquisition a
+patient would get, ``ankle-ocp session`` (designed, two stages, each guarded by its joint-space
+envelope), then plan, run and report.
 
 Where a stage loads the patient model for the rig (plan, run) it checks it against the foot in the
 rig and the rig's id (:func:`ankle_ocp.model.check_compatibility`) and reports the warnings.
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
+import io
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,9 +25,10 @@ from typing import Any, Callable, Iterator
 
 from rich.console import Console
 
+from ankle_ocp.app import cli_session
 from ankle_ocp.app.cliutil import Progress
 from ankle_ocp.app.report import write_report
-from ankle_ocp.app.session_folder import FILES, SessionFolder
+from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES, SessionFolder
 from ankle_ocp.envelope import ModelEnvelope
 from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.pattern import parse_pattern
@@ -47,6 +53,7 @@ from trajectories.protocol import DEFAULT_PROTOCOL, END_KEYS, Protocol
 DEMO_AXES = (14.0, 72.0, 35.0, 28.0)
 DEMO_SIDE = "left"
 DEMO_PATIENT_ID = "DEMO-001"
+#: the pattern of ``demo --continuous`` and of a demo given a pattern (acquired without an envelope)
 DEMO_PATTERN = "paper"
 #: the shortened protocol of the real-time demo: every exercise of the default protocol, once
 SHORT_REPS = 1
@@ -82,14 +89,20 @@ class Reporter:
     @contextlib.contextmanager
     def step(self, title: str, total: float | None = None, unit: str = "") -> Iterator[Callable[[float, float | None], None]]:
         """A timed step with a progress bar; yields ``update(done, total=None)``."""
+        with self.timed(title):
+            if self.quiet:
+                yield lambda done, tot=None: None
+                return
+            with Progress(title, total, console=self.console, unit=unit) as bar:
+                yield bar.update
+                bar.finish()
+
+    @contextlib.contextmanager
+    def timed(self, title: str) -> Iterator[None]:
+        """A timed step without a bar (for steps that print their own lines; silenced when quiet)."""
         t0 = time.perf_counter()
-        if self.quiet:
-            yield lambda done, tot=None: None
-            self.times.append((title, time.perf_counter() - t0))
-            return
-        with Progress(title, total, console=self.console, unit=unit) as bar:
-            yield bar.update
-            bar.finish()
+        with contextlib.redirect_stdout(io.StringIO()) if self.quiet else contextlib.nullcontext():
+            yield
         self.times.append((title, time.perf_counter() - t0))
 
 
@@ -99,8 +112,8 @@ class Reporter:
 def prepare_folder(out: str | Path, force: bool) -> SessionFolder:
     """Make/clear the session folder: refuse a non-empty one without ``force``.
 
-    With ``force`` only this toolkit's session files (``FILES``) are removed; anything else the
-    folder holds is left alone.
+    With ``force`` only this toolkit's session files (``FILES``, ``TWO_STAGE_FILES``) are removed;
+    anything else the folder holds is left alone.
     """
     root = Path(out)
     if root.exists() and not root.is_dir():
@@ -108,7 +121,7 @@ def prepare_folder(out: str | Path, force: bool) -> SessionFolder:
     if root.exists() and any(root.iterdir()):
         if not force:
             raise BadInput("folder is not empty; pass --force to replace its session files", file=str(root), where="--out")
-        for name in FILES.values():
+        for name in [*FILES.values(), *TWO_STAGE_FILES.values()]:
             for p in (root / name, root / (name + ".tmp")):
                 if p.is_file():
                     p.unlink()
@@ -149,6 +162,27 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
               "acquire` keeps every plausible patient inside the ROM and refuses the paper's pattern; "
               "`ankle-ocp session` acquires a designed one")
     return session
+
+
+def stage_session(folder: SessionFolder, rig: str, axes, rep: Reporter, *, side: str, patient_id: str | None,
+                  rig_id: str, realtime: bool = False) -> PatientModel:
+    """The designed two-stage acquisition and its identification, as ``ankle-ocp session`` runs them
+    (it is called with the words a clinician would type): a first pattern safe for 99.9 % of the
+    population, acquired inside the population envelope; its model; a second pattern for that
+    model, acquired inside the model's envelope; the joint fit into ``model.json``. Each
+    acquisition is a new simulated board homed at the foot's true neutral (``--home --confirm``),
+    its zero kept in a state folder of its own for the demo."""
+    parser = argparse.ArgumentParser(prog="ankle-ocp")
+    cli_session.register(parser.add_subparsers())
+    with tempfile.TemporaryDirectory(prefix="ankle-ocp-demo-rig-") as state:
+        argv = ["session", "--out", str(folder.root), "--rig", rig, "--sim-axes", ",".join(f"{a:g}" for a in axes),
+                "--side", side, "--rig-id", rig_id, "--home", "--confirm", "--state-dir", state, "--force"] \
+            + (["--patient-id", patient_id] if patient_id else []) + (["--sim-fast"] if rig == "sim" and not realtime else [])
+        rep.print("  $ ankle-ocp " + " ".join(argv).replace(state, "STATE_DIR"))
+        ns = parser.parse_args(argv)
+        with rep.timed("Designed acquisition + identification"):
+            ns.func(ns)
+    return PatientModel.load(folder.path("model"))
 
 
 def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_id: str | None,
@@ -279,12 +313,14 @@ class DemoResult:
 
 def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool = False, realtime: bool = False,
              short: bool | None = None, axes: tuple[float, float, float, float] = DEMO_AXES, side: str = DEMO_SIDE,
-             patient_id: str = DEMO_PATIENT_ID, pattern: str = DEMO_PATTERN, protocol=None,
+             patient_id: str = DEMO_PATIENT_ID, pattern: str | None = None, protocol=None,
              quiet: bool = False, continuous_s: float | None = None) -> DemoResult:
     """Synthetic patient → acquisition on the rig → identification → plan → execution → report.
 
-    ``continuous_s``: acquire continuously (the pattern swept for that long, every telemetry row
-    recorded) instead of stop-and-go.
+    The acquisition is the designed two-stage ``ankle-ocp session`` (:func:`stage_session`), unless
+    ``pattern`` is given or ``continuous_s`` (the pattern, default ``DEMO_PATTERN``, swept for that
+    long, every telemetry row recorded): one pattern acquired without an envelope, which only the
+    twin's synthetic patient allows.
 
     ``short`` (default: when the rig runs in real time, i.e. the emulator or ``realtime=True``)
     uses the shortened protocol so the demo stays within two minutes; ``protocol`` (a
@@ -317,13 +353,18 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
             build_emulator()
 
     rig_kw = {"realtime": realtime} if rig == "sim" else {}
-    rep.rule("1. Acquisition")
-    stage_acquire(folder, rigs.open_rig(rig, axes, side=side, **rig_kw), pattern, rep, comments=sim_comments, rig_id=rig_id,
-                  continuous_s=continuous_s)
-
-    rep.rule("2. Identification")
-    ident = stage_identify(folder, rep, side=side, patient_id=patient_id, rig_id=rig_id)
-    m = ident.model
+    if pattern is None and continuous_s is None:
+        rep.rule("1-2. Designed acquisition and identification (ankle-ocp session, two stages)")
+        ident = None
+        m = stage_session(folder, rig, axes, rep, side=side, patient_id=patient_id, rig_id=rig_id, realtime=realtime)
+        rep.print(f"  -> {', '.join(p.name for p in folder.session_files())}, {folder.path('model').name}")
+    else:
+        rep.rule("1. Acquisition")
+        stage_acquire(folder, rigs.open_rig(rig, axes, side=side, **rig_kw), pattern or DEMO_PATTERN, rep,
+                      comments=sim_comments, rig_id=rig_id, continuous_s=continuous_s)
+        rep.rule("2. Identification")
+        ident = stage_identify(folder, rep, side=side, patient_id=patient_id, rig_id=rig_id)
+        m = ident.model
     e_t = axis_angle_between_deg(m.ttj_axis(), truth.ttj_axis())
     e_s = axis_angle_between_deg(m.stj_axis(), truth.stj_axis())
     rep.print(f"  vs the hidden truth: TTJ off by {e_t:.2f} deg (95 % cone {m.ttj_ci95_deg:.2f}), "

@@ -73,7 +73,7 @@ def test_numbers_match_the_model_json(folder, report):
             assert f"{v:.2f}°" in txt, (key, v)
     assert f"{d['fit']['rms_residual']:.3f}°" in txt
     assert f"{d['fit']['residual_variance_ratio']:.2f}" in txt
-    assert f"{d['fit']['n_samples']} of {d['fit']['n_samples']} in session.csv" in txt
+    assert f"{d['fit']['n_samples']} of {d['fit']['n_samples']} in session_first.csv + session_second.csv" in txt
     for k in ("patient_id", "rig_id", "software_version", "date"):
         assert d[k] in txt
     model = PatientModel.from_dict(d)
@@ -117,7 +117,7 @@ def test_report_to_another_file(folder, tmp_path, capsys):
 def test_missing_stages_are_not_run_yet(folder, tmp_path):
     part = tmp_path / "partial"
     part.mkdir()
-    for name in ("session.csv", "model.json"):
+    for name in ("session_first.csv", "session_second.csv", "model.json"):     # the demo's designed session
         shutil.copy(folder / name, part / name)
     txt = text_of(build_report(part))
     assert txt.count("Not run yet") == 2  # plan and run

@@ -12,7 +12,8 @@ import json
 import pytest
 
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
-from ankle_ocp.app.session_folder import FILES, SessionFolder
+from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES, SessionFolder
+from ankle_ocp.formats.session import read_session
 from ankle_ocp.model import rig_axes
 from ankle_ocp.app.workflow import DEMO_AXES, DEMO_SIDE, prepare_folder, run_demo
 from tests.conftest import run_cli
@@ -24,9 +25,27 @@ from trajectories.protocol import Exercise, Protocol
 def test_sim_workflow_writes_every_stage(demo):
     sf = demo.folder
     for key in FILES:
-        assert sf.has(key), f"{FILES[key]} missing"
+        if key != "session":                  # the designed session: its two sessions stand for it
+            assert sf.has(key), f"{FILES[key]} missing"
+    for key in TWO_STAGE_FILES:
+        assert sf.has(key), f"{TWO_STAGE_FILES[key]} missing"
+    assert [p.name for p in sf.session_files()] == ["session_first.csv", "session_second.csv"]
     assert all(s["present"] for s in sf.stages())
     assert demo.run.completed and demo.run.fault == 0
+
+
+def test_the_demo_acquires_a_designed_pattern_inside_the_envelopes(demo):
+    """make demo acquires what a patient would get (docs/safety.md H6): the population-safe first
+    pattern inside the population envelope, the second inside the envelope of the patients the
+    first model allows."""
+    sf = demo.folder
+    heads = [[c for c in read_session(sf.path(k)).comments if c.startswith("envelope: ")]
+             for k in ("session_first", "session_second")]
+    assert heads[0] and heads[0][0].startswith("envelope: population") and "left foot" in heads[0][0]
+    # the second: every patient the first model's estimate allows (the second design's prior points)
+    assert heads[1] and heads[1][0].startswith("envelope: population") and "the estimate of model_first.json" in heads[1][0]
+    for k in ("pattern_first", "pattern_second"):
+        assert "99.9 % safe established" in sf.path(k).read_text()
 
 
 def test_sim_workflow_identifies_the_hidden_axes(demo):

@@ -291,7 +291,8 @@ def _fit_section(folder: SessionFolder, model, mdict: dict, session) -> str:
     if ratio is None and fit.get("chi2") is not None and fit.get("dof"):
         ratio = fit["chi2"] / fit["dof"]
     rows = [
-        ["samples used", f"{fit.get('n_samples', len(samples))}" + (f" of {n_rows} in session.csv" if n_rows is not None else "")],
+        ["samples used", f"{fit.get('n_samples', len(samples))}"
+         + (f" of {n_rows} in {' + '.join(p.name for p in folder.session_files())}" if n_rows is not None else "")],
         ["estimator / solver", esc(f"{fit.get('estimator', '–')} / Ipopt {fit.get('solver_status', '–')}")],
         ["solve time", num(fit.get("solve_time_s"), 2, " s")],
         ["orientation residual, RMS per sample", num(fit.get("rms_residual"), 3, "°")],
