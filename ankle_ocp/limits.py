@@ -19,7 +19,7 @@ or one beyond what is physical (:data:`PHYSICAL`: 120 °/s, 2000 °/s², 50000 �
 from __future__ import annotations
 
 import math
-import tomllib
+from ankle_ocp.formats.tomltext import read_toml
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -148,15 +148,7 @@ class RigLimits:
         if path is None:
             return cls()
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_bytes().decode("utf-8"))
-        except FileNotFoundError:
-            raise BadInput("no such file", file=str(path)) from None
-        except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-            raise BadInput(f"cannot read rig file ({exc.__class__.__name__})", file=str(path)) from None
-        except tomllib.TOMLDecodeError as exc:
-            raise BadInput(f"not valid TOML ({exc})", file=str(path)) from None
-        return cls.from_dict(data, source=path.name)
+        return cls.from_dict(read_toml(path, "rig"), source=path.name)
 
 
 def _pair(val: Any, source: str, where: str) -> tuple[float, float]:

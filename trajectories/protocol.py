@@ -19,7 +19,7 @@ planned, so a typo cannot make a plan that fills the memory).
 from __future__ import annotations
 
 import math
-import tomllib
+from ankle_ocp.formats.tomltext import read_toml
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -80,16 +80,7 @@ class Protocol:
     def load(cls, path: str | Path | None = None) -> "Protocol":
         """Read and validate PROTOCOL.toml (``None``: the built-in default protocol)."""
         path = DEFAULT_PROTOCOL if path is None else Path(path)
-        src = str(path)
-        try:
-            data = tomllib.loads(path.read_bytes().decode("utf-8"))
-        except FileNotFoundError:
-            raise BadInput("no such file", file=src) from None
-        except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-            raise BadInput(f"cannot read protocol file ({exc.__class__.__name__})", file=src) from None
-        except tomllib.TOMLDecodeError as exc:
-            raise BadInput(f"not valid TOML ({exc})", file=src) from None
-        return cls.from_dict(data, source=src)
+        return cls.from_dict(read_toml(path, "protocol"), source=str(path))
 
     @classmethod
     def from_dict(cls, d: Any, *, source: str = "protocol") -> "Protocol":

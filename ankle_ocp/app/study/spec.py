@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
+from ankle_ocp.formats.tomltext import read_toml
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -201,12 +201,4 @@ def parse_study(d: Any, source: str = "study", base: Path | None = None) -> Stud
 def load_study(path: str | Path) -> Study:
     """Read and validate STUDY.toml (a protocol ``file`` is relative to the study file)."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise BadInput("no such file", file=str(p)) from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise BadInput(f"cannot read study file ({exc.__class__.__name__})", file=str(p)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"not valid TOML ({exc})", file=str(p)) from None
-    return parse_study(data, str(p), p.parent)
+    return parse_study(read_toml(p, "study"), str(p), p.parent)
