@@ -45,6 +45,7 @@ import numpy as np
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from ankle_ocp.app.study.engine import run_tasks  # noqa: E402
 from ankle_ocp.model import PatientModel  # noqa: E402
 from benchmarks.rig_acquisition import NOMINAL, axis_errors, shifted, sim_acquire  # noqa: E402
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel  # noqa: E402
@@ -238,7 +239,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lag-ms", type=float, default=40.0, help="platform encoder lag of the twin (default 40 ms)")
     ap.add_argument("--design", type=Path, default=None,
                     help="designed pattern (default: ankle-ocp design --one-shot, generated once into /tmp)")
-    ap.add_argument("--processes", type=int, default=2, help="seeds run in parallel (default 2)")
+    ap.add_argument("--processes", type=int, default=2,
+                    help="seeds run in parallel on a local Dask cluster of this many workers (default 2)")
+    ap.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="run the seeds on this Dask cluster")
     args = ap.parse_args(argv)
     lim, lag = RigLimits(), args.lag_ms / 1000.0
     paper = fill_duration(paper_pattern(), lim, args.budget_s)
@@ -246,11 +249,9 @@ def main(argv=None) -> int:
     designed = read_pattern_csv(design_path)
     t0 = time.perf_counter()
     jobs = [(k, paper, designed, lag, args.budget_s) for k in range(args.runs)]
-    if args.processes > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(args.processes) as pool:
-            per_seed = pool.map(_one_seed, jobs, chunksize=1)
+    if args.processes > 1 or args.scheduler:           # the project's engine (dask), not a pool of our own
+        per_seed = run_tasks(_one_seed, [(f"seed-{j[0]}", (j,)) for j in jobs], None, workers=args.processes,
+                             scheduler=args.scheduler, label="seeds")
     else:
         per_seed = [_one_seed(j) for j in jobs]
     sg_paper, sg_design = [r["paper"] for r in per_seed], [r["design"] for r in per_seed]
