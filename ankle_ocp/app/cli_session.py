@@ -167,6 +167,34 @@ def check_path_excess(pattern: Path) -> None:
                          "(design's population-safety line); not driven")
 
 
+def check_resumed(paths: dict[str, Path], args: argparse.Namespace) -> None:
+    """``--resume`` continues the session it finds: refuse (exit 2) when a pattern already in the
+    folder was designed for another foot, ROM or time budget than this call's options say."""
+    rom = Rom.parse(args.rom)
+    want = {"pattern_first": args.first_s, "pattern_second": args.duration_s - args.first_s}
+    for key, budget in want.items():
+        path = paths[key]
+        if not path.exists():
+            continue
+        try:
+            head = " ".join(ln for ln in path.read_text().splitlines() if ln.startswith("#"))
+        except (OSError, UnicodeDecodeError):
+            continue                                     # the stage itself reports an unreadable file
+        side = re.search(r"; side (right|left)\b", head)
+        r = re.search(r"rom_deg DF,PF,INV,EV = ([-\d.,]+); duration budget ([-\d.]+) s", head)
+        found = []
+        if side and side.group(1) != args.side:
+            found.append(f"the {side.group(1)} foot (--side {args.side})")
+        if r and tuple(float(x) for x in r.group(1).split(",")) != (rom.df, rom.pf, rom.inv, rom.ev):
+            found.append(f"ROM {r.group(1)} (--rom {args.rom})")
+        if r and not math.isclose(float(r.group(2)), budget, abs_tol=1e-6):
+            found.append(f"a {float(r.group(2)):g} s budget (this call: {budget:g} s)")
+        if found:
+            raise BadInput(f"was designed for {' and '.join(found)}: --resume continues the session in the folder "
+                           "with the options it was started with; give those, or --force to start afresh",
+                           file=str(path), where="--resume")
+
+
 def run(args: argparse.Namespace) -> int:
     Rom.parse(args.rom)                                  # bad input before anything is written or moved
     for name, v in (("--duration-s", args.duration_s), ("--first-s", args.first_s)):
@@ -185,6 +213,8 @@ def run(args: argparse.Namespace) -> int:
     if present and not (args.resume or args.force):
         raise BadInput(f"already holds {', '.join(present)}: --resume continues that session, --force replaces "
                        "its patterns and models (recorded sessions are kept under new names)", file=str(folder), where="--out")
+    if args.resume:
+        check_resumed(paths, args)
     rig_words = ["--rig", args.rig] + (["--sim-axes", args.sim_axes] if args.sim_axes else []) \
         + (["--backlash-deg", str(args.backlash_deg)] if args.backlash_deg else []) \
         + (["--sim-fast"] if args.sim_fast else []) + (["--rig-config", args.rig_config] if args.rig_config else []) \

@@ -212,3 +212,19 @@ def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):
     rc, _, err = run_cli([*BASE, "--out", folder], capsys)
     assert rc == 2 and "--resume" in err and "session_first.csv" in err
     assert (folder / "session_first.csv").read_text().startswith("# precious")
+
+
+def test_resume_with_other_options_than_the_folders_patterns_is_refused(full, tmp_path, capsys):
+    """--resume continues the session it finds: other --side, --rom or budgets than its patterns were
+    designed for are refused (exit 2, one line naming the pattern), nothing moved or written."""
+    folder = tmp_path / "DIR"
+    shutil.copytree(full[0], folder)
+    (folder / "session_second.csv").unlink()
+    before = sorted(p.name for p in folder.iterdir())
+    for extra, what in ((["--side", "left"], "left"), (["--rom", "20,40,30,15"], "ROM 20,50,35,15"),
+                        (["--first-s", "10"], "a 15 s budget")):
+        args = [a for a in BASE if a not in ("--first-s", "15")] + (["--first-s", "15"] if "--first-s" not in extra else [])
+        rc, _, err = run_cli([*args, *extra, "--out", folder, "--resume"], capsys)
+        assert rc == 2 and "pattern_first.csv" in err and what in err and "--resume" in err, err
+        assert len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in folder.iterdir()) == before
