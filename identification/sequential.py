@@ -124,15 +124,19 @@ def redesign_for_prior(prior: AxisPrior, done_poses_deg: np.ndarray, remaining_s
 
     ``done_poses_deg`` are rig-frame gimbal poses; for a left foot they are mirrored (θ → −θ) into
     the right-foot frame of the prior before their information is computed. ``safe``: the
-    population rule of :func:`estimate_safety` (a ``safety=`` keyword replaces it); False: the
-    ROM and reach for the prior's points only. A rule not met raises :class:`SolverFailure`.
+    population rule of :func:`estimate_safety` (a ``safety=`` keyword replaces it), and the design
+    made for the patients the estimate allows (:func:`estimate_population`, the rule's population:
+    its points are the ones kept inside the ROM along the route and averaged over); False: the ROM
+    and reach for the points of ``prior`` itself. A rule not met raises :class:`SolverFailure`.
     """
     done = np.asarray(done_poses_deg, float).reshape(-1, 2)
     done_r = done * np.array([1.0, -1.0]) if side == "left" else done
+    if safe:
+        kw.setdefault("safety", estimate_safety(prior))
+        # after a short first stage the estimate's prior alone puts points where no foot is (φy ± 50°)
+        prior = estimate_population(prior)
     F0 = acquired_information(prior, done_r, encoders, prior_kind) if len(done) else None
     if start_deg is None:
         start_deg = tuple(done[-1]) if len(done) else (0.0, 0.0)
-    if safe:
-        kw.setdefault("safety", estimate_safety(prior))
     return design(rom, limits, remaining_s, encoders=encoders, prior=prior, prior_kind=prior_kind, F0=F0,
                   start_deg=tuple(start_deg), side=side, **kw)

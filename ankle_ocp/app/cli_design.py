@@ -167,6 +167,10 @@ def run(args: argparse.Namespace) -> int:
         bar.say(f"checking the ROM over a population drawn from {who}")
         pop = population_rom_excess(d.poses_deg, rom, population, side=side)
     safety_line = _safety_line(d.info.get("population_safety"))
+    # with the rule the second stage is designed for the patients the estimate allows (redesign_for_prior)
+    designed_for, prior_name = prior, ("model " + args.model if args.model else args.prior)
+    if model is not None and args.rom_on == "all":
+        designed_for, prior_name = estimate_population(prior), f"the patients model {args.model} allows (its prior x the anatomy prior)"
     try:                                # the published pattern, for comparison: some feet cannot follow it
         paper = crb(prior.mean_deg, paper_pattern(), enc)
         paper_text = f"paper pattern: {paper.ttj_sd_deg:.3f}, {paper.stj_sd_deg:.3f} deg"
@@ -192,8 +196,7 @@ def run(args: argparse.Namespace) -> int:
         rest_line,
         pop_line,
         *([safety_line] if safety_line else []),
-        f"prior: {'model ' + args.model if args.model else args.prior} mean (tz,ty,pz,py) = {_degs(prior.mean_deg)} "
-        f"sd = {_degs(prior.sd_deg)}",
+        f"prior: {prior_name} mean (tz,ty,pz,py) = {_degs(designed_for.mean_deg)} sd = {_degs(designed_for.sd_deg)}",
     ]
     if args.session:
         comments.append(f"first session {args.session}: {len(done)} poses, their information included")

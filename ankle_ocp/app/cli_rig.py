@@ -35,7 +35,7 @@ from hil.executor import run_plan
 from hil.homing import (JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV, ZeroStore, home,
                         zero_checked)
 from identification.path_safety import tour_path
-from identification.sequential import SD_INFLATION, prior_from_model
+from identification.sequential import SD_INFLATION, estimate_population, prior_from_model
 from trajectories.paths import GimbalMap
 
 #: a larger tracking limit would switch the check off in effect (the servo is far off its command)
@@ -339,11 +339,11 @@ def _acquire_envelope(args: argparse.Namespace) -> Envelope | None:
         raise BadInput(f"the model is of a {model.side} foot, --side is {args.side}", file=args.model)
     if model.extra.get("covariance_axes_deg2") is None:     # cones only: the ROM about its axes, cones as margin
         return ModelEnvelope(model, rom)
-    # the patients the model's estimate allows: the prior the second design keeps inside the ROM
-    prior = prior_from_model(model)
-    return PopulationEnvelope(rom, args.side, mean_deg=prior.mean_deg, sd_deg=prior.sd_deg,
-                              prior=f"the estimate of {Path(args.model).name} (sd x{SD_INFLATION:g}, the prior "
-                                    "'design --model' keeps inside the ROM)")
+    # the patients the model's estimate allows: the points the second design keeps inside the ROM
+    allowed = estimate_population(prior_from_model(model))
+    return PopulationEnvelope(rom, args.side, mean_deg=allowed.mean_deg, sd_deg=allowed.sd_deg,
+                              prior=f"the estimate of {Path(args.model).name} times the anatomy prior (the estimate's "
+                                    f"sd x{SD_INFLATION:g}: the patients 'design --model' keeps inside the ROM)")
 
 
 def _run_envelope(model: PatientModel | None, summary: dict, side: str | None) -> Envelope:

@@ -43,7 +43,7 @@ def test_the_demo_acquires_a_designed_pattern_inside_the_envelopes(demo):
              for k in ("session_first", "session_second")]
     assert heads[0] and heads[0][0].startswith("envelope: population") and "left foot" in heads[0][0]
     # the second: every patient the first model's estimate allows (the second design's prior points)
-    assert heads[1] and heads[1][0].startswith("envelope: population") and "the estimate of model_first.json" in heads[1][0]
+    assert heads[1] and heads[1][0].startswith("envelope: population") and "the estimate of model_first.json times the anatomy prior" in heads[1][0]
     for k in ("pattern_first", "pattern_second"):
         assert "99.9 % safe established" in sf.path(k).read_text()
 

@@ -211,7 +211,7 @@ def test_acquire_cli_states_the_envelope_and_refuses_a_path_past_it(tmp_path, ca
                  extra={"covariance_axes_deg2": np.diag([0.25, 0.25, 1.0, 1.0]).tolist()}).save(cov)
     rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--model", cov, "--out", ok,
                             "--force"], capsys)
-    assert rc == 0 and "# envelope: population (the joint angles of each plausible patient of the estimate of cov.json" \
+    assert rc == 0 and "# envelope: population (the joint angles of each plausible patient of the estimate of cov.json times the anatomy prior" \
         in ok.read_text(), err
     rc, out, err = run_cli(["acquire", "--rig", "sim", "--pattern", "grid:3:2", "--model", model, "--side", "left",
                             "--out", bad], capsys)
