@@ -11,7 +11,8 @@ every prior point) designed two ways:
 
 Each pattern is then checked on ``--patients`` (default 10,000) patients drawn from the prior with
 a seed neither design used, at the poses only (what ``design`` printed before) and along the
-whole path (sweep and stop-and-go route, every 50 ms).
+whole path (the sweep, and the stop-and-go route ``acquire`` drives, ``outward_route``) at every control
+period (10 ms: every setpoint the rig is sent; the design's own check samples it every 50 ms).
 
 The second stage (``design --model --session``, 45 s from neutral, default ROM) after the new
 first stage acquired on the twin (hidden axes 14, 75, 38, 26, ``SimRig`` seed 0) and identified:
@@ -33,6 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ankle_ocp.encoders import EncoderModel  # noqa: E402
+from ankle_ocp.errors import SolverFailure  # noqa: E402
 from ankle_ocp.limits import RigLimits  # noqa: E402
 from ankle_ocp.rom import Rom  # noqa: E402
 from identification.design import design  # noqa: E402
@@ -56,7 +58,7 @@ def row(name: str, rom: Rom, limits: RigLimits, budget_s: float, safety, patient
 
 def figures(name: str, rom: Rom, limits: RigLimits, d, wall: float, patients) -> dict:
     at_poses = joint_excess_deg(patients, d.poses_deg, rom)
-    c = population_path_check(d.poses_deg, limits, rom, patients)
+    c = population_path_check(d.poses_deg, limits, rom, patients, every=1)   # every setpoint the rig is sent
     return {"name": name, "rom": f"{rom.df:g}/{rom.pf:g}/{rom.inv:g}/{rom.ev:g}", "n": len(d.poses_deg),
             "ttj": d.expected_sd_deg["ttj"], "stj": d.expected_sd_deg["stj"],
             "poses_out": 100 * float((at_poses > 1e-6).mean()), "path": c, "design_s": wall, "design": d}
@@ -74,7 +76,12 @@ def second_stage(first, limits: RigLimits, budget_s: float, n: int, seed: int) -
     out = []
     for name, safe in (("old", False), ("new", True)):
         t0 = time.perf_counter()
-        d = redesign_for_prior(prior, done, budget_s, Rom(), limits, enc, start_deg=(0.0, 0.0), safe=safe)
+        try:
+            d = redesign_for_prior(prior, done, budget_s, Rom(), limits, enc, start_deg=(0.0, 0.0), safe=safe)
+        except SolverFailure as exc:                 # refused: a row that says so
+            out += [(who, {"name": name, "refused": str(exc), "design_s": time.perf_counter() - t0}) for who in pops]
+            print(f"  second stage {name}: refused ({exc})", file=sys.stderr, flush=True)
+            continue
         wall = time.perf_counter() - t0
         out += [(who, figures(name, Rom(), limits, d, wall, P)) for who, P in pops.items()]
         print(f"  second stage {name}: {wall:.1f} s", file=sys.stderr, flush=True)
@@ -112,17 +119,22 @@ def main() -> None:
               f"({uo / max(un, 1.0 / args.patients):.0f}x fewer), sd TTJ x{new['ttj'] / old['ttj']:.2f}, "
               f"STJ x{new['stj'] / old['stj']:.2f}")
     second = second_stage(rows[1]["design"], limits, args.second_s, args.patients, args.seed)
-    print(f"\nsecond design stage ({args.second_s:g} s, ROM {second[0][1]['rom']}, twin {HIDDEN}), checked on "
+    print(f"\nsecond design stage ({args.second_s:g} s, ROM {Rom().text()}, twin {HIDDEN}), checked on "
           f"{args.patients} fresh patients of each population\n")
     print("| rule | checked on | poses | prior-RMS sd TTJ / STJ (deg) | beyond ROM at a pose | safe along the path | "
           "beyond | cannot follow | worst excursion (deg) | 95 % upper bound unsafe | design (s) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for who, r in second:
+        if "refused" in r:
+            print(f"| {r['name']} | {who} | refused: {r['refused']} | | | | | | | | {r['design_s']:.1f} |")
+            continue
         c = r["path"]
         print(f"| {r['name']} | {who} | {r['n']} | {r['ttj']:.3f} / {r['stj']:.3f} | {r['poses_out']:.2f} % | "
               f"{100 * c['inside']:.2f} % | {c['beyond']} | {c['unreachable']} | {c['worst_deg']:.2f} | "
               f"{100 * c['upper_bound']:.3f} % | {r['design_s']:.1f} |")
     old2, new2 = second[0][1], second[2][1]
+    if "refused" in old2 or "refused" in new2:
+        return
     print(f"\nsecond stage new / old: design time x{new2['design_s'] / old2['design_s']:.2f}, "
           f"sd TTJ x{new2['ttj'] / old2['ttj']:.2f}, STJ x{new2['stj'] / old2['stj']:.2f}")
 
