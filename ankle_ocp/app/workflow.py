@@ -169,7 +169,8 @@ def stage_session(folder: SessionFolder, rig: str, axes, rep: Reporter, *, side:
     """The designed two-stage acquisition and its identification, as ``ankle-ocp session`` runs them
     (it is called with the words a clinician would type): a first pattern safe for 99.9 % of the
     population, acquired inside the population envelope; its model; a second pattern for that
-    model, acquired inside the model's envelope; the joint fit into ``model.json``. Each
+    model, acquired inside the envelope of the patients the model allows; the joint fit into
+    ``model.json``. Each
     acquisition is a new simulated board homed at the foot's true neutral (``--home --confirm``),
     its zero kept in a state folder of its own for the demo."""
     parser = argparse.ArgumentParser(prog="ankle-ocp")
