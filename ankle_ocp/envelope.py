@@ -114,9 +114,12 @@ class ModelEnvelope:
                 f"{self.tolerance_deg:g} tolerance + {self.uncertainty_deg:.2f} model uncertainty ({cone}) measured, "
                 f"{SETPOINT_TOLERANCE_DEG:.2f} deg commanded")
 
-    def _excess(self, ab_rad: np.ndarray, measured: bool) -> Excess:
+    def _clinical(self, ab_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s_df, s_inv = self.signs
-        a, b = np.degrees(ab_rad[:, 0]) * s_df, np.degrees(ab_rad[:, 1]) * s_inv
+        return np.degrees(ab_rad[:, 0]) * s_df, np.degrees(ab_rad[:, 1]) * s_inv
+
+    def _excess(self, ab_rad: np.ndarray, measured: bool) -> Excess:
+        a, b = self._clinical(ab_rad)
         clinical = np.column_stack([a, -a, b, -b])                    # DF, PF, INV, EV reached
         past = clinical - np.asarray(_rom_tuple(self.rom))
         margin = self.margin_deg if measured else SETPOINT_TOLERANCE_DEG
@@ -138,6 +141,11 @@ class ModelEnvelope:
         """The worst of the measured poses (orientation split about the model's axes)."""
         ab, _ = decompose_orientations(self.chain, psi_deg, theta_deg, phi_deg)
         return self._excess(ab, True)
+
+    def joint_angles(self, psi_deg, theta_deg, phi_deg) -> np.ndarray:
+        """(m, 2) measured joint angles about the model's axes in degrees, DF and INV positive."""
+        ab, _ = decompose_orientations(self.chain, psi_deg, theta_deg, phi_deg)
+        return np.column_stack(self._clinical(ab))
 
 
 def prior_points(side: str = "right", mean_deg=AXIS_PRIOR_MEAN_DEG, sd_deg=AXIS_PRIOR_SD_DEG) -> list[PatientModel]:

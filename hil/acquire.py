@@ -56,7 +56,7 @@ from ankle_ocp.moves import GimbalState, move_to
 from hil.base import Rig, RigError, Telemetry
 from hil.executor import RunAborted
 from hil.faultstop import stop_and_park, stop_reason as fault_reason, stop_signals, with_latched_faults
-from hil.stream import Stream, StreamInput, StreamOutput, rig_clock, start_motion
+from hil.stream import Controls, OperatorStop, Stream, StreamInput, StreamOutput, rig_clock, start_motion
 
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
@@ -253,10 +253,12 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
             envelope: Envelope | None = None,
             on_sample: Callable[[int, Telemetry], None] | None = None,
             progress: Callable[[int, int], None] | None = None,
-            echo: Callable[[str], None] | None = print) -> Session:
+            echo: Callable[[str], None] | None = print, controls: Controls | None = None) -> Session:
     """Drive ``pattern_deg`` ((n, 2) ψ, θ) stop-and-go and return the settled samples (see the
     module docstring). ``envelope`` (e.g. :class:`~ankle_ocp.envelope.PopulationEnvelope`) checks
-    every setpoint and measured pose; ``on_sample(i, telemetry)`` is called after each sample."""
+    every setpoint and measured pose; ``on_sample(i, telemetry)`` is called after each sample;
+    ``controls``: a stop request and a telemetry observer (:class:`hil.stream.Controls`; after an
+    operator's stop the :class:`~hil.stream.OperatorStop` carries the samples so far as ``partial``)."""
     if approach not in APPROACHES:
         raise BadInput(f"unknown approach {approach!r}; expected one of {', '.join(APPROACHES)}", where="--approach")
     limits = limits or RigLimits()
@@ -281,7 +283,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
         if out_path is not None:
             writer = SessionWriter(Path(out_path), head)
         t0 = clock.now()
-        stream = Stream(rig, clock, None, dt)
+        stream = Stream(rig, clock, None, dt, controls)
         placer = _Placer(stream, inp, out, (360.0 / cpr[0], 360.0 / cpr[1]), approach, settle_ms, settle_tol_deg,
                          settle_timeout_s)
         try:
@@ -339,6 +341,8 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
             msg += f" ({len(off_approach)} not entered from the declared side: {off_approach})"
         echo(msg + (f" -> {out_path}" if out_path is not None else ""))
     if interrupted:
+        if isinstance(cause, OperatorStop):
+            cause.partial = session
         raise cause
     if stop_reason is not None:
         parked = ", back at neutral" if after.endswith("back to neutral") else ""

@@ -38,7 +38,8 @@ from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
 from hil.acquire import SessionWriter, check_pattern, default_rig_id, envelope_comment
 from hil.base import RigError
 from hil.executor import RunAborted, check_plan_fits_rig, run_plan
-from hil.stream import DEFAULT_TRACKING_LIMIT_DEG
+from hil.faultstop import stop_reason as fault_reason
+from hil.stream import DEFAULT_TRACKING_LIMIT_DEG, Controls
 from identification.continuous import Telemetry
 
 #: the session comment ``identify`` recognises a continuous session by
@@ -106,7 +107,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
                        tracking_limit_deg: float | None = None, envelope: Envelope | None = None,
                        on_row: Callable[[int, object], None] | None = None,
                        progress: Callable[[float, float], None] | None = None,
-                       echo: Callable[[str], None] | None = print) -> Session:
+                       echo: Callable[[str], None] | None = print, controls: Controls | None = None) -> Session:
     """Sweep through ``pattern_deg`` ((n, 2) ψ, θ; with ``duration_s`` forward/back/forward as far
     as fits, :func:`fill_sweep`) without stopping and record every telemetry row.
 
@@ -118,7 +119,8 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     provenance comments of stop-and-go (``# rig_id:`` ...) and ``# acquisition: continuous``. On a
     stop: the rows so far stay, ``# stopped after N rows ...: reason``, then
     :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130).
-    ``on_row(i, telemetry)`` is called for each recorded row.
+    ``on_row(i, telemetry)`` is called for each recorded row; ``controls``: a stop request and a
+    telemetry observer (:class:`hil.stream.Controls`).
     """
     lim = limits or RigLimits()
     pattern = check_pattern(pattern_deg, lim)
@@ -173,13 +175,14 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
             rig.drain_telemetry()
             report = run_plan(rig, plan, lim, None, zero=zero, echo=None, plan_source="the sweep", envelope=envelope,
                               tracking_limit_deg=tracking_limit_deg or DEFAULT_TRACKING_LIMIT_DEG,
-                              on_sample=lambda k, tm: record(rig.drain_telemetry()), progress=progress)
+                              on_sample=lambda k, tm: record(rig.drain_telemetry()), progress=progress,
+                              controls=controls)
         except RunAborted as exc:
             report = exc.report
             stop_reason = (report.stop_reason if report is not None else None) or str(exc)
             raise
-        except KeyboardInterrupt:
-            stop_reason = "interrupted (Ctrl-C)"
+        except KeyboardInterrupt as exc:
+            stop_reason = fault_reason(exc)
             raise
         except RigError as exc:
             stop_reason = str(exc)

@@ -42,8 +42,8 @@ from ankle_ocp.formats.runlog import RunLogWriter, off_axis, tracking_stats
 from ankle_ocp.moves import GimbalState, move_to
 from hil.base import Rig, RigError, Telemetry
 from hil.faultstop import stop_and_park, stop_reason as fault_reason, stop_signals
-from hil.stream import (DEFAULT_TELEMETRY_TIMEOUT_S, DEFAULT_TRACKING_LIMIT_DEG, Stream, StreamInput, StreamOutput,
-                        rig_clock, start_motion)
+from hil.stream import (DEFAULT_TELEMETRY_TIMEOUT_S, DEFAULT_TRACKING_LIMIT_DEG, Controls, OperatorStop, Stream,
+                        StreamInput, StreamOutput, rig_clock, start_motion)
 
 
 class RunAborted(RigError):
@@ -244,12 +244,15 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
              telemetry_timeout_s: float = DEFAULT_TELEMETRY_TIMEOUT_S, zero: bool = True,
              comments: list[str] | None = None, on_sample: Callable[[int, Telemetry], None] | None = None,
              progress: Callable[[float, float], None] | None = None,
-             echo: Callable[[str], None] | None = print, plan_source: str = "plan") -> RunReport:
+             echo: Callable[[str], None] | None = print, plan_source: str = "plan",
+             controls: Controls | None = None) -> RunReport:
     """Execute ``plan`` on ``rig`` (see module docstring). ``model`` (PatientModel) enables the
     off-axis report; ``envelope`` the joint-space ROM check on every setpoint and measured pose;
     ``on_sample(k, telemetry)`` is called every period (tests may raise from it);
-    ``progress(t_done_s, t_total_s)`` for a progress bar. Raises :class:`RunAborted` (exit 3) after
-    a soft stop, or re-raises KeyboardInterrupt after a soft stop."""
+    ``progress(t_done_s, t_total_s)`` for a progress bar; ``controls`` a stop request and a
+    telemetry observer (:class:`hil.stream.Controls`). Raises :class:`RunAborted` (exit 3) after
+    a soft stop, or re-raises KeyboardInterrupt (an :class:`~hil.stream.OperatorStop` with the
+    report as its ``partial``) after a soft stop."""
     g, segments, dt, plan_phi = _plan_arrays(plan)
     n = len(g)
     if abs(dt - limits.dt) > 1e-6 * limits.dt + 1e-9:
@@ -269,7 +272,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
                 f"{getattr(info, 'firmware_version', '?')}; dt {dt:g} s"] + list(comments or [])
         head.append(f"envelope: {envelope.describe() if envelope is not None else 'none'}")
         log = RunLogWriter(log_path, head) if log_path is not None else None
-        stream = Stream(rig, clock, log, dt)
+        stream = Stream(rig, clock, log, dt, controls)
         t_start = clock.now()
         try:
             try:
@@ -300,6 +303,8 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
                     echo(line)
 
     if interrupted:
+        if isinstance(cause, OperatorStop):
+            cause.partial = report
         raise cause
     if stop_reason is not None:
         parked = "back at neutral" if after_stop.endswith("back to neutral") else "not back at neutral"

@@ -4,7 +4,8 @@
   :class:`~ankle_ocp.errors.Terminated` (a KeyboardInterrupt) in the main thread, so a ``kill`` or
   a closed terminal is handled like Ctrl-C: soft stop, rows kept, a summary, one line.
 * :func:`stop_reason`: the one-line reason for any exception caught in a motion loop (an I/O
-  error such as a full disk, a bug), so the loop soft-stops instead of e-stopping.
+  error such as a full disk, a bug, the operator's stop request), so the loop soft-stops instead
+  of e-stopping.
 * :func:`stop_and_park`: whatever the cause (a watched condition, an envelope breach, Ctrl-C, a
   signal, an I/O error, a bug), a jerk-limited soft stop from the commanded state
   (:func:`soft_stop`), then a slow jerk-limited return to neutral (:func:`park`) when it is safe:
@@ -26,7 +27,7 @@ from typing import Callable
 from ankle_ocp.errors import AnkleOcpError, SolverFailure, Terminated
 from ankle_ocp.moves import GimbalState, move_to, soft_stop as soft_stop_move
 from hil.base import RigError
-from hil.stream import Stream, StreamInput, StreamOutput
+from hil.stream import OPERATOR_STOP, OperatorStop, Stream, StreamInput, StreamOutput
 
 SIGNALS = tuple(s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None)
 
@@ -51,6 +52,8 @@ def stop_signals():
 
 def stop_reason(exc: BaseException) -> str:
     """One line saying why a motion loop stopped on ``exc``."""
+    if isinstance(exc, OperatorStop):
+        return OPERATOR_STOP
     if isinstance(exc, Terminated):
         return f"{exc} (soft stop)"
     if isinstance(exc, KeyboardInterrupt):

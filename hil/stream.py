@@ -15,17 +15,25 @@ and one :meth:`Stream.update` per control tick, which
 against the envelope once, vectorised, before the first is sent: a setpoint past the envelope is
 never sent, the stream stops at the sample before it. Time goes through a clock
 (:func:`rig_clock`): the wall clock, or the simulated clock of a non-real-time sim rig.
+
+A front end that runs the motion in a worker thread (a console) gives the stream
+:class:`Controls`: a stop request (a :class:`threading.Event`), checked at every tick that runs
+the checks, which raises :class:`OperatorStop` in the loop thread, so that every motion loop
+answers it exactly as it answers Ctrl-C (soft stop, park, the log or session closed with the
+reason :data:`OPERATOR_STOP`); and a telemetry observer, called with each tick's
+:class:`TickRow` in the loop thread.
 """
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from ankle_ocp.envelope import Envelope, Excess
+from ankle_ocp.envelope import Envelope, Excess, ModelEnvelope
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.errors import AnkleOcpError
 from ankle_ocp.moves import GimbalState, soft_stop as soft_stop_move
@@ -98,6 +106,60 @@ class StreamOutput:
     ticks: int = 0
 
 
+#: the stop reason of a stop asked from outside the loop (the operator's stop on a console)
+OPERATOR_STOP = "stopped by operator"
+
+
+class OperatorStop(KeyboardInterrupt):
+    """A stop request seen by the loop: a KeyboardInterrupt, so every motion loop answers it as
+    Ctrl-C. ``partial`` is what the motion got done (a driver sets it before it re-raises)."""
+
+    partial = None
+
+    def __str__(self) -> str:
+        return OPERATOR_STOP
+
+
+@dataclass(frozen=True)
+class TickRow:
+    """One control tick as a front end sees it: the measured and commanded pose, the joint angles
+    about the model's axes (only with a model envelope), how far inside the envelope, the faults."""
+
+    t_s: float
+    phase: str                               #: approach, plan, move, settle, stop, park
+    psi_deg: float
+    theta_deg: float
+    phi_deg: float
+    psi_cmd_deg: float
+    theta_cmd_deg: float
+    tracking_err_deg: float                  #: nan while the motors are off
+    enabled: bool
+    fault: int
+    fault_names: tuple[str, ...]
+    df_deg: float | None = None              #: DF (+) / PF (-) about the model's TTJ, when known
+    inv_deg: float | None = None             #: INV (+) / EV (-) about the model's STJ, when known
+    envelope_limit: str | None = None        #: the nearest limit: DF, PF, INV, EV, or None (no envelope)
+    envelope_inside_deg: float | None = None  #: how far inside that limit (negative: past it)
+    stop: str | None = None                  #: why the stream stops, from this tick on
+
+
+@dataclass(frozen=True)
+class Controls:
+    """What a front end hands a motion from outside the loop.
+
+    ``stop``: set from any thread; the loop raises :class:`OperatorStop` at the next tick that runs
+    the checks (not during the stop and park moves). ``observer(row)``: called with each tick's
+    :class:`TickRow` in the loop thread, after the checks; it must return at once (a console puts
+    the row into a bounded queue and drops it when the queue is full) and must not raise (an
+    exception stops the motion softly, as any error in the loop does)."""
+
+    stop: threading.Event | None = None
+    observer: Callable[[TickRow], None] | None = None
+
+
+NO_CONTROLS = Controls()
+
+
 class _NoLog:
     """Stands in for the run log when none is kept."""
 
@@ -114,12 +176,13 @@ class _NoLog:
 class Stream:
     """The loop's fixed parts: the rig, its clock, the run log (or none) and its time origin."""
 
-    def __init__(self, rig: Rig, clock=None, log=None, dt: float | None = None):
+    def __init__(self, rig: Rig, clock=None, log=None, dt: float | None = None, controls: Controls | None = None):
         self.rig = rig
         self.clock = clock or rig_clock(rig)
         self.log = log if log is not None else _NoLog()
         self.t0 = self.clock.now()
         self.dt = dt
+        self.controls = controls or NO_CONTROLS
 
     def now(self) -> float:
         """Seconds since the stream's time origin (the run log's ``t_s``)."""
@@ -133,6 +196,9 @@ class Stream:
     def update(self, inp: StreamInput, out: StreamOutput) -> None:
         """One control tick (see the module docstring); sets ``out.stop`` when a check trips."""
         clock, rig = self.clock, self.rig
+        stop = self.controls.stop
+        if inp.checks and stop is not None and stop.is_set():
+            raise OperatorStop
         if inp.at is not None:
             clock.sleep_until(inp.at)
             out.lag_s = max(out.lag_s, clock.now() - inp.at)
@@ -172,6 +238,18 @@ class Stream:
             out.stop = self._check(inp, out, tm)
             if out.stop is None and ex is not None and ex.breached:
                 self._breach(out, ex, inp)
+        if self.controls.observer is not None:
+            self.controls.observer(self._row(inp, out, tm, ex))
+
+    def _row(self, inp: StreamInput, out: StreamOutput, tm: Telemetry, ex: Excess | None) -> TickRow:
+        df = inv = None
+        if isinstance(inp.envelope, ModelEnvelope):
+            df, inv = (float(x) for x in inp.envelope.joint_angles([tm.psi_deg], [tm.theta_deg], [tm.phi_deg])[0])
+        known = ex is not None and ex.what != "unreachable"
+        cmd = out.cmd.position_deg
+        return TickRow(self.now(), inp.phase, tm.psi_deg, tm.theta_deg, tm.phi_deg, float(cmd[0]), float(cmd[1]),
+                       out.tracking_err_deg, bool(tm.enabled), int(tm.fault), tuple(tm.fault_names), df, inv,
+                       ex.what if ex is not None else None, -ex.past_deg if known else None, out.stop)
 
     def _check(self, inp: StreamInput, out: StreamOutput, tm: Telemetry) -> str | None:
         if out.age_s > inp.telemetry_timeout_s:
