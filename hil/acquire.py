@@ -39,8 +39,6 @@ several-fold.
 from __future__ import annotations
 
 import math
-import os  # noqa: F401  (tests slow down os.fsync through hil.acquire.os; the session's fsync is os.fsync)
-import threading
 from pathlib import Path
 from typing import Callable
 
@@ -49,8 +47,7 @@ import numpy as np
 from ankle_ocp.encoders import PRE_COUNTS, entry_sides
 from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import RowFile
-from ankle_ocp.formats.session import REST_COMMENT, Session
+from ankle_ocp.formats.session import REST_COMMENT, Session, SessionWriter
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import GimbalState, move_to
 from hil.base import Rig, RigError, Telemetry
@@ -73,74 +70,6 @@ def default_rig_id(rig: Rig) -> str:
     backend = getattr(rig.info, "backend", "") or type(rig).__name__
     kind = backend.split(":", 1)[0]
     return kind if kind in ("sim", "emulator") else backend
-
-
-class SessionWriter:
-    """The session CSV, written row by row while the rig moves.
-
-    Rows go to the OS at once, whole (:class:`~ankle_ocp.formats.csvtext.RowFile`: a crash of this
-    process or a full disk loses none already written, and never leaves half a row), and to the
-    disk from a background thread. Why not fsync in line: an fsync can take hundreds of
-    milliseconds while the disk is busy (ext4 commits other files' pending data with its journal,
-    e.g. right after a large install), and the control loop waiting for it sends no frame
-    meanwhile; past the firmware's 200 ms communication watchdog the motors are cut
-    mid-acquisition. :meth:`close` writes ``# complete: N samples`` and waits for the last fsync.
-    A write that fails raises :class:`~ankle_ocp.errors.RecordingFailed` once (the caller soft-stops)."""
-
-    def __init__(self, path: Path, comments: list[str]):
-        self.path = path
-        self._f = RowFile(path, "session")
-        self._want = threading.Event()
-        self._closing = False
-        self._f.write("".join(f"# {c}\n" for c in comments) + "psi_deg,theta_deg,phi_deg,t_s\n")
-        self._syncer = threading.Thread(target=self._sync_loop, name="session-fsync", daemon=True)
-        self._syncer.start()
-        self._want.set()
-
-    def _sync_loop(self) -> None:
-        while True:
-            self._want.wait()
-            self._want.clear()
-            if self._closing:
-                return
-            self._f.fsync()
-
-    def _sync(self) -> None:
-        """To the OS now, to the disk soon (the syncer thread)."""
-        self._f.flush()
-        self._want.set()
-
-    def sample(self, psi: float, theta: float, phi: float, t: float, sync: bool = True) -> None:
-        """Append one row; on its way to the disk unless ``sync=False`` (then :meth:`flush`)."""
-        self._f.write(f"{psi:.6f},{theta:.6f},{phi:.6f},{t:.6f}\n", now=False, rows=1)
-        if sync:
-            self._sync()
-
-    def flush(self, sync: bool = False) -> None:
-        """Hand the rows written so far to the OS (a crash of this process loses none), and send
-        them on to the disk with ``sync``."""
-        if sync:
-            self._sync()
-        else:
-            self._f.flush()
-
-    @property
-    def rows(self) -> int:
-        return self._f.rows
-
-    def comment(self, text: str) -> None:
-        self._f.write(f"# {text}\n", quiet=True)
-        self._want.set()
-
-    def close(self) -> None:
-        """Mark complete, wait for the syncer, fsync what is left and close (after the motion)."""
-        if self._f.closed:
-            return
-        self._closing = True
-        self._want.set()
-        self._syncer.join()
-        self._f.flush(quiet=True)
-        self._f.close(f"# complete: {self.rows} samples\n")
 
 
 def check_pattern(pattern_deg: np.ndarray, limits, source: str = "--pattern") -> np.ndarray:
@@ -348,5 +277,6 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
         parked = ", back at neutral" if after.endswith("back to neutral") else ""
         raise RunAborted(f"acquisition stopped after {len(rows)} of {len(pattern)} samples: {stop_reason}; "
                          f"soft stop done{parked}, motors disabled"
-                         + (f"; the samples so far are in {out_path}" if out_path is not None else ""))
+                         + (f"; the samples so far are in {out_path}" if out_path is not None else ""),
+                         reason=stop_reason)
     return session

@@ -31,11 +31,11 @@ from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan
-from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session
+from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session, SessionWriter
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
-from hil.acquire import SessionWriter, check_pattern, default_rig_id, envelope_comment
+from hil.acquire import check_pattern, default_rig_id, envelope_comment
 from hil.base import RigError
 from hil.executor import RunAborted, check_plan_fits_rig, run_plan
 from hil.faultstop import stop_reason as fault_reason
@@ -200,7 +200,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     except RunAborted:
         raise RunAborted(f"continuous acquisition stopped after {len(rows)} rows: {stop_reason}; soft stop done, "
                          f"motors disabled" + (f"; the rows so far are in {out_path}" if out_path else ""),
-                         report) from None
+                         report, reason=stop_reason) from None
 
     arr = np.array(rows, float).reshape(-1, 4)
     session = Session(arr[:, 0], arr[:, 1], arr[:, 2], None, arr[:, 3], source=str(out_path or "acquire"),

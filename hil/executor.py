@@ -47,11 +47,13 @@ from hil.stream import (DEFAULT_TELEMETRY_TIMEOUT_S, DEFAULT_TRACKING_LIMIT_DEG,
 
 
 class RunAborted(RigError):
-    """The run was stopped early (soft stop done, motors off); ``report`` has what happened."""
+    """The run was stopped early (soft stop done, motors off); ``report`` has what happened,
+    ``reason`` why (the first check that tripped, the rig's error)."""
 
-    def __init__(self, message: str, report: "RunReport | None" = None):
+    def __init__(self, message: str, report: "RunReport | None" = None, reason: str | None = None):
         super().__init__(message)
         self.report = report
+        self.reason = reason if reason is not None else (report.stop_reason if report is not None else None)
 
 
 @dataclass
@@ -307,8 +309,12 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
             cause.partial = report
         raise cause
     if stop_reason is not None:
-        parked = "back at neutral" if after_stop.endswith("back to neutral") else "not back at neutral"
-        raise RunAborted(f"run stopped after {report.n_streamed}/{n} plan samples: {stop_reason}; "
-                         f"soft stop done, {parked}, motors disabled" + (f" (log: {log_path})" if log_path else ""),
-                         report)
+        raise RunAborted(stop_message(report), report)
     return report
+
+
+def stop_message(report: RunReport) -> str:
+    """The one line saying how far a stopped run got, why, and what became of the rig."""
+    parked = "back at neutral" if report.after_stop.endswith("back to neutral") else "not back at neutral"
+    return (f"run stopped after {report.n_streamed}/{report.n_plan_samples} plan samples: {report.stop_reason}; "
+            f"soft stop done, {parked}, motors disabled" + (f" (log: {report.log_path})" if report.log_path else ""))

@@ -1,4 +1,5 @@
-"""Session CSV (rig → identify): the reader (with clear errors), the writer, and the typed header
+"""Session CSV (rig → identify): the reader (with clear errors), the writers (:func:`write_session`
+for a whole session, :class:`SessionWriter` row by row while the rig moves), and the typed header
 (:class:`SessionHeader`) of its ``#`` comment lines, parsed once.
 
 Columns (interfaces.md): ``psi_deg, theta_deg, phi_deg`` required; ``px_mm, py_mm, pz_mm`` (heel
@@ -13,6 +14,7 @@ import csv
 import difflib
 import math
 import re
+import threading
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -20,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import (COMPLETE_KEY, check_separator, number_cell, numeric_table, parse_comments, read_text,
-                                       split_rows)
+from ankle_ocp.formats.csvtext import (COMPLETE_KEY, RowFile, check_separator, number_cell, numeric_table, parse_comments,
+                                       read_text, split_rows)
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
 POSITION = ("px_mm", "py_mm", "pz_mm")
@@ -104,7 +106,7 @@ class SessionHeader:
         if self.complete is None and (self.ours or self.stopped):
             out.append("no '# complete: N samples' line at the end: the recording may have been cut off "
                        "(process killed, disk full) or written by another tool")
-        elif self.complete != n:
+        elif self.complete is not None and self.complete != n:
             out.append(f"'# complete: {self.complete} samples' but {n} rows were read")
         return out
 
@@ -238,6 +240,74 @@ def write_session(session: Session, path: str | Path, comments: list[str] | None
         for row in zip(*data):
             w.writerow([f"{x:.6f}" for x in row])
         f.write(f"# {COMPLETE_KEY} {session.n} samples\n")
+
+
+class SessionWriter:
+    """The session CSV, written row by row while the rig moves.
+
+    Rows go to the OS at once, whole (:class:`~ankle_ocp.formats.csvtext.RowFile`: a crash of this
+    process or a full disk loses none already written, and never leaves half a row), and to the
+    disk from a background thread. Why not fsync in line: an fsync can take hundreds of
+    milliseconds while the disk is busy (ext4 commits other files' pending data with its journal,
+    e.g. right after a large install), and the control loop waiting for it sends no frame
+    meanwhile; past the firmware's 200 ms communication watchdog the motors are cut
+    mid-acquisition. :meth:`close` writes ``# complete: N samples`` and waits for the last fsync.
+    A write that fails raises :class:`~ankle_ocp.errors.RecordingFailed` once (the caller soft-stops)."""
+
+    def __init__(self, path: Path, comments: list[str]):
+        self.path = path
+        self._f = RowFile(path, "session")
+        self._want = threading.Event()
+        self._closing = False
+        self._f.write("".join(f"# {c}\n" for c in comments) + "psi_deg,theta_deg,phi_deg,t_s\n")
+        self._syncer = threading.Thread(target=self._sync_loop, name="session-fsync", daemon=True)
+        self._syncer.start()
+        self._want.set()
+
+    def _sync_loop(self) -> None:
+        while True:
+            self._want.wait()
+            self._want.clear()
+            if self._closing:
+                return
+            self._f.fsync()
+
+    def _sync(self) -> None:
+        """To the OS now, to the disk soon (the syncer thread)."""
+        self._f.flush()
+        self._want.set()
+
+    def sample(self, psi: float, theta: float, phi: float, t: float, sync: bool = True) -> None:
+        """Append one row; on its way to the disk unless ``sync=False`` (then :meth:`flush`)."""
+        self._f.write(f"{psi:.6f},{theta:.6f},{phi:.6f},{t:.6f}\n", now=False, rows=1)
+        if sync:
+            self._sync()
+
+    def flush(self, sync: bool = False) -> None:
+        """Hand the rows written so far to the OS (a crash of this process loses none), and send
+        them on to the disk with ``sync``."""
+        if sync:
+            self._sync()
+        else:
+            self._f.flush()
+
+    @property
+    def rows(self) -> int:
+        return self._f.rows
+
+    def comment(self, text: str) -> None:
+        self._f.write(f"# {text}\n", quiet=True)
+        self._want.set()
+
+    def close(self) -> None:
+        """Mark complete, wait for the syncer, fsync what is left and close (after the motion)."""
+        if self._f.closed:
+            return
+        self._closing = True
+        self._want.set()
+        self._syncer.join()
+        self._f.flush(quiet=True)
+        self._f.close(f"# {COMPLETE_KEY} {self.rows} samples\n")
 
 
 def _suggest(name: str) -> str:

@@ -393,7 +393,7 @@ def test_a_slow_disk_does_not_stop_an_acquisition(rig, tmp_path, monkeypatch):
         time.sleep(0.35)                               # a disk busy with someone else's writes
         real(fd)
 
-    monkeypatch.setattr(acq.os, "fsync", slow_fsync)
+    monkeypatch.setattr(_os, "fsync", slow_fsync)
     out = tmp_path / "s.csv"
     s = acq.acquire(rig, np.array([[5.0, 0.0], [5.0, 5.0], [-5.0, 5.0]]), out, echo=None)
     assert s.n == 3 and len(slow) >= 3                  # every sample was synced, none stopped the rig
