@@ -242,7 +242,7 @@ def continuous_main(args) -> None:
 def sequential_mc(first, rom, limits, budget, trials, seed0=100):
     out = {"ml": [], "paper": []}
     bounds, ns, times, excess = [], [], [], []
-    used = float(first.arrival_s[-1]) + first.info["settle_s"]
+    used = float(first.arrival_s[-1]) + first.info.settle_s
     for k in range(trials):
         s1, _ = simulate_session(TRUTH, first.poses_deg, ENC, seed=seed0 + k)
         id1 = identify(s1, ENC)

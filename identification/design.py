@@ -21,7 +21,7 @@ tour and its times (:mod:`identification.tour`), the ROM checks over the poses a
   (ψ, θ), and the closed chain bends them further in the joint angles, so between two poses on the
   ROM boundary the foot can go past it. :func:`design` checks the whole path, sweep and stop-and-go
   route, every 50 ms, and designs again with the ROM shrunk by the excess until it is within
-  :data:`~identification.design_options.PATH_ROM_TOL_DEG` (``info["path_attempts"]``);
+  :data:`~identification.design_options.PATH_ROM_TOL_DEG` (``info.path_attempts``);
 * with a :class:`~identification.path_safety.PopulationSafety` rule (the first stage over the
   anatomy prior, the sequential stage over the patients its estimate allows): the poses and the
   path inside the ROM, and reachable, for every one of its sampled patients, and then for at
@@ -67,6 +67,46 @@ from identification.tour import order_tour, schedule
 
 
 @dataclass
+class SafetyResult:
+    """What the population rule (:class:`~identification.path_safety.PopulationSafety`) found."""
+
+    established: bool                     #: the path safe for ``coverage`` of ``population``, shown on fresh patients
+    coverage: float
+    design_patients: int
+    seed: int
+    min_conditioning: float
+    population: str
+    prior_mean_deg: list[float]
+    prior_sd_deg: list[float]
+    check: dict | None                    #: the last check (:func:`~identification.path_safety.population_path_check`)
+
+
+@dataclass
+class DesignInfo:
+    """How a design was made: the solver, the prior set, the ROM criterion and what it took to keep
+    the path inside the ROM (and, with a population rule, its result)."""
+
+    status: str                           #: greedy, or the refinement's Ipopt status
+    tried: list[dict]                     #: every greedy and Ipopt attempt of the last design
+    n_candidates: int
+    prior_points: list                    #: the prior set the bound is averaged over (right-foot frame)
+    prior_weights: list
+    settle_s: float
+    min_spacing_deg: float
+    rom_deg: list[float]
+    rom_on: str
+    side: str
+    rest: str                             #: the measurement model's rest model
+    rest_spread_counts: float | None
+    pull_in_rounds: int | None            #: rounds of the path pull-in (with guarded patients)
+    solve_time_s: float
+    rom_margin_deg: float = 0.0           #: how far the poses were pulled inside the ROM for the path
+    path_rom_excess_deg: float = math.nan  #: beyond the ROM along the path (inf: a point cannot follow it)
+    path_attempts: list[dict] = field(default_factory=list)
+    population_safety: SafetyResult | None = None
+
+
+@dataclass
 class Design:
     poses_deg: np.ndarray                 # (n, 2) in visiting order
     arrival_s: np.ndarray                 # planned arrival time at each pose
@@ -74,7 +114,7 @@ class Design:
     expected_sd_deg: dict[str, float]     # prior-averaged bound (root mean variance)
     nominal_sd_deg: dict[str, float]      # bound for the prior's nominal axes
     joint_range_deg: dict[str, tuple[float, float]]  # nominal α, β reached
-    info: dict = field(default_factory=dict)
+    info: DesignInfo
 
 
 def _evaluate(poses: np.ndarray, prior_pts: np.ndarray, w: np.ndarray, enc: EncoderModel,
@@ -126,7 +166,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
     set; ``"nominal"`` for the prior's mean only. ``safety`` (a
     :class:`~identification.path_safety.PopulationSafety`) adds the first stage's rule: the path
     inside the ROM and reachable for at least its ``coverage`` of its prior, established with a
-    confidence bound (``info["population_safety"]``), else :class:`SolverFailure`. Every pose is
+    confidence bound (``info.population_safety``), else :class:`SolverFailure`. Every pose is
     always reachable (a closed-chain solution exists) for every prior point; without ``safety`` (a
     sequential design with ``safe=False``) so is the whole path: when a prior point cannot follow
     it, the poses are kept further from the edge of reach and the moves pulled in, design after
@@ -150,7 +190,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
                    replace(o, side="right", mirrored=True, start_deg=(o.start_deg[0], -o.start_deg[1])),
                    progress=progress)
         d.poses_deg = d.poses_deg * np.array([1.0, -1.0])
-        d.info["side"] = "left"
+        d.info.side = "left"
         return d
     say = progress or (lambda text: None)
     if not (math.isfinite(duration_s) and duration_s > 0):
@@ -181,7 +221,7 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
         # the prior points at every control period: the run-time envelope checks each setpoint the rig is sent
         excess = path_rom_excess_deg(d.poses_deg, limits, rom, path_pts, start_deg=o.start_deg, every=1, approach="both",
                                      mirrored=o.mirrored)
-        if safe is not None and d.info["pull_in_rounds"] > PULL_IN_ROUNDS:  # else the pull-in showed it inside
+        if safe is not None and d.info.pull_in_rounds > PULL_IN_ROUNDS:  # else the pull-in showed it inside
             excess = max(excess, path_rom_excess_deg(d.poses_deg, limits, rom, safe, start_deg=o.start_deg,
                                                      every=o.safety.every, approach="both", mirrored=o.mirrored,
                                                      min_conditioning=max(0.0, cond - 0.05)))
@@ -214,16 +254,16 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
             cond += 0.05
         say(f"{check['beyond']} of {check['n']} fresh patients beyond the ROM, {check['unreachable']} cannot follow: "
             f"ROM margin {margin:.2f} deg, conditioning {cond:.2f}")
-    info = dict(solve_time_s=time.perf_counter() - t_start, rom_margin_deg=attempts[-1]["rom_margin_deg"],
-                path_rom_excess_deg=excess, path_attempts=attempts)
+    d.info = replace(d.info, solve_time_s=time.perf_counter() - t_start, rom_margin_deg=attempts[-1]["rom_margin_deg"],
+                     path_rom_excess_deg=excess, path_attempts=attempts)
     if o.safety is not None:
-        info["population_safety"] = dict(
+        d.info.population_safety = SafetyResult(
             established=check is not None and check["upper_bound"] <= 1.0 - o.safety.coverage,
             coverage=o.safety.coverage, design_patients=o.safety.design_patients, seed=o.safety.seed,
             min_conditioning=cond, population=o.safety.population, prior_mean_deg=list(o.safety.prior.mean_deg),
             prior_sd_deg=list(o.safety.prior.sd_deg),
             check=check)
-        if not info["population_safety"]["established"]:  # never hand out a pattern the rule did not accept
+        if not d.info.population_safety.established:  # never hand out a pattern the rule did not accept
             last = (f"last check: {check['beyond']} of {check['n']} fresh patients beyond the ROM, "
                     f"{check['unreachable']} cannot follow, unsafe at most {100 * check['upper_bound']:.3f} %"
                     if check is not None else f"no design inside the ROM, path excess {excess:.2f} deg")
@@ -234,7 +274,6 @@ def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: 
                             f"({len(path_pts)} points) within {len(attempts)} designs, the poses kept up to "
                             f"conditioning {cond:.2f} from the edge of reach; nothing written: a longer first stage "
                             "narrows the estimate")
-    d.info.update(info)
     return d
 
 
@@ -331,11 +370,11 @@ def _design_at_margin(rom: Rom, limits: RigLimits, duration_s: float, o: DesignO
     return Design(poses, arrive, total, exp, nom,
                   {"alpha": (float(st[:, 0].min()), float(st[:, 0].max())),
                    "beta": (float(st[:, 1].min()), float(st[:, 1].max()))},
-                  {"tried": tried, "status": status, "n_candidates": len(cand), "prior_points": pts.tolist(),
-                   "prior_weights": w.tolist(), "settle_s": settle_s, "solve_time_s": time.perf_counter() - t_start,
-                   "rom_deg": [rom.df, rom.pf, rom.inv, rom.ev], "min_spacing_deg": min_spacing_deg,
-                   "rom_on": rom_on, "side": "right", "rest": enc.rest, "pull_in_rounds": pulled,
-                   "rest_spread_counts": (enc.edge_coast_sd_counts if enc.rest == "edge-outward" else None)})
+                  DesignInfo(status=status, tried=tried, n_candidates=len(cand), prior_points=pts.tolist(),
+                             prior_weights=w.tolist(), settle_s=settle_s, min_spacing_deg=min_spacing_deg,
+                             rom_deg=[rom.df, rom.pf, rom.inv, rom.ev], rom_on=rom_on, side="right", rest=enc.rest,
+                             rest_spread_counts=(enc.edge_coast_sd_counts if enc.rest == "edge-outward" else None),
+                             pull_in_rounds=pulled, solve_time_s=time.perf_counter() - t_start))
 
 
 def _safe_for(patients: np.ndarray, poses_deg: np.ndarray, rom: Rom, margin_deg: float, cond: float) -> np.ndarray:

@@ -5,7 +5,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from identification.fisher import DEFAULT_PRIOR, AxisPrior
 from identification.path_safety import PopulationSafety
 from identification.tour import SETTLE_S
@@ -27,18 +27,25 @@ SAFETY_ATTEMPTS = 8
 SAFETY_MARGIN_STEP_DEG = 0.5
 
 
+#: the measurement model ``ankle-ocp design`` assumes: acquire's outward approach (edge-outward rest,
+#: the conservative spread of a rig whose spread is not known yet)
+DESIGN_ENCODERS = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
+
+
 @dataclass(frozen=True)
 class DesignOptions:
-    """Options of :func:`identification.design.design` (see there for what each one means).
+    """Options of :func:`identification.design.design` (see there for what each one means); the
+    defaults are ``ankle-ocp design``'s.
 
-    ``encoders``: the measurement model the bound assumes (None: the paper's encoders, uniform);
-    ``prior``/``prior_kind``: the prior population the expected bound is taken over (and its
-    deterministic point set); ``rom_on``: ``all`` imposes the ROM for every prior point, ``nominal``
-    for its mean only; ``safety``: the population-safety rule of a first stage (None: none beyond
+    ``encoders``: the measurement model the bound assumes (default :data:`DESIGN_ENCODERS`; None:
+    the paper's encoders, uniform); ``prior``/``prior_kind``: the prior population the expected
+    bound is taken over (and its deterministic point set); ``rom_on``: ``all`` imposes the ROM for
+    every prior point, ``nominal`` for its mean only (and then no population rule); ``safety``: the
+    population-safety rule (default the first stage's over the anatomy prior; None: none beyond
     ``rom_on``); ``F0``: information already gathered, per prior point (sequential design).
     """
 
-    encoders: EncoderModel | None = None
+    encoders: EncoderModel | None = DESIGN_ENCODERS
     prior: AxisPrior = DEFAULT_PRIOR
     prior_kind: str = "cubature+mean"
     settle_s: float = SETTLE_S
@@ -55,4 +62,8 @@ class DesignOptions:
     #: set by ``design`` itself: a left foot designed in the right-foot frame (its route's count-0 rule
     #: and rest signs mirrored with it, :func:`ankle_ocp.encoders.entry_sides`)
     mirrored: bool = False
-    safety: PopulationSafety | None = None
+    safety: PopulationSafety | None = PopulationSafety()
+
+    def __post_init__(self) -> None:
+        if self.rom_on == "nominal":         # the ROM for the prior's mean only: no population rule
+            object.__setattr__(self, "safety", None)

@@ -131,8 +131,8 @@ def redesign_for_prior(prior: AxisPrior, done_poses_deg: np.ndarray, remaining_s
     """
     done = np.asarray(done_poses_deg, float).reshape(-1, 2)
     done_r = done * np.array([1.0, -1.0]) if side == "left" else done
+    kw.setdefault("safety", estimate_safety(prior) if safe else None)
     if safe:
-        kw.setdefault("safety", estimate_safety(prior))
         # after a short first stage the estimate's prior alone puts points where no foot is (φy ± 50°)
         prior = estimate_population(prior)
     F0 = acquired_information(prior, done_r, encoders, prior_kind) if len(done) else None

@@ -1,49 +1,16 @@
-"""``ankle-ocp identify``: session CSV → model JSON, with a short human summary."""
+"""``ankle-ocp identify``: session CSV → model JSON, with a short human summary (the options as an
+:class:`~ankle_ocp.app.pipeline.IdentifyRequest`, its result as printed lines)."""
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-from pathlib import Path
+from dataclasses import fields, replace
 
-import numpy as np
-
-from ankle_ocp.app.cliutil import file_kind, non_negative, output_path, positive
+from ankle_ocp.app.cliutil import non_negative, positive
+from ankle_ocp.app.pipeline import IdentifyRequest, IdentifyResult, identify
 from ankle_ocp.app.study import engine
 from ankle_ocp.app.study.batch import run_batch
-from ankle_ocp.app.session_folder import default_output, standard_input
-from ankle_ocp.encoders import EncoderModel
-from ankle_ocp.anatomy import clinical_angles
-from ankle_ocp.errors import AnkleOcpError, BadInput, Implausible
-from ankle_ocp.formats.runlog import read_run_log, run_log_session
-from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
-from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, axis_angle_between_deg, canonical_axis,
-                             record_metadata)
-from identification.continuous import identify_session
-from identification.fit import identify
 from identification.report_text import summary
-from identification.robust import identify_robust
-
-
-#: the most rows one identify takes: the fit holds per-row arrays of about 1.5 KB per row (parameters,
-#: Jacobian blocks, the model's per-sample list), so this keeps a run within 2 GB of memory
-MAX_SESSION_ROWS = 1_000_000
-
-
-def check_size(path: str) -> None:
-    """Refuse, before reading it, a session with more rows than ``MAX_SESSION_ROWS``."""
-    try:
-        size = os.path.getsize(path)
-    except OSError:
-        return  # the reader reports a missing file
-    if size < 16 * MAX_SESSION_ROWS:  # fewer bytes than the shortest rows could fill
-        return
-    with open(path, "rb") as fh:
-        rows = sum(buf.count(b"\n") for buf in iter(lambda: fh.read(1 << 24), b""))
-    if rows > MAX_SESSION_ROWS + 64:
-        raise BadInput(f"about {rows:,} rows, more than identify takes ({MAX_SESSION_ROWS:,} rows, to stay within 2 GB "
-                       f"of memory); identify a spread subset of the rows (e.g. one row in {-(-rows // MAX_SESSION_ROWS)})",
-                       file=path)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -93,142 +60,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-#: fewest samples that can determine the axes (as identification.fit.check_excitation)
-MIN_SAMPLES = 4
+def request(args: argparse.Namespace) -> IdentifyRequest:
+    """The options as an identification request."""
+    return IdentifyRequest(tuple(args.session), args.out, d_mm=args.d_mm, estimator=args.estimator, loss=args.loss,
+                           loss_scale=args.loss_scale, play=args.play, all_rows=args.all_rows, side=args.side,
+                           encoders=args.encoders, noise_deg=args.noise_deg, heel_sigma_mm=args.heel_sigma_mm,
+                           patient_id=args.patient_id, rig_id=args.rig_id, force=args.force,
+                           accept_implausible=args.accept_implausible)
 
 
-def _check_whole(session, name: str) -> list[str]:
-    """Warnings about a session that may not be whole (printed once the model is written, so that a
-    refusal stays one line); refuse one that was cut off with fewer samples than identification
-    needs (exit 2, naming the count)."""
-    warns = session.warnings + session.header.completeness(session.n)
-    cut = session.header.stopped is not None or session.header.complete is None
-    if cut and session.n < MIN_SAMPLES and any(c.startswith("acquired by") for c in session.comments):
-        raise BadInput(f"only {session.n} sample(s) recorded before the acquisition was cut off; at least "
-                       f"{MIN_SAMPLES} are needed (16 or more advisable): acquire the session again", file=name)
-    return [f"ankle-ocp identify: warning: {name}: {w}" for w in warns]
+#: the option of each field of an IdentifyRequest (how a request is typed: the session's hints)
+FLAGS = {"d_mm": "--d-mm", "estimator": "--estimator", "loss": "--loss", "loss_scale": "--loss-scale", "play": "--play",
+         "all_rows": "--all-rows", "side": "--side", "encoders": "--encoders", "noise_deg": "--noise-deg",
+         "heel_sigma_mm": "--heel-sigma-mm", "patient_id": "--patient-id", "rig_id": "--rig-id",
+         "accept_implausible": "--accept-implausible"}
 
 
-#: chi2/dof of the typical sample (chi2/dof scaled by median/mean squared residual, so that a few
-#: outliers do not count) above which the data cannot be degrees of this model. On the twin: a good
-#: session 0.4, 1 deg backlash 13, 0.3 deg undeclared noise 52; gimbals in counts 190, swapped
-#: column labels 14 to 38 (with an anatomy far outside the literature)
-MISFIT_REFUSE = 100.0
-#: chi2/dof above which an anatomy far outside the literature means mislabelled columns
-MISFIT_SUSPECT = 10.0
-#: "far outside the literature": beyond its observed range by this many of its sd
-FAR_SD = 2.0
-
-
-def _check_plausible(result, name: str, accept: bool) -> list[str]:
-    """Refuse (exit 3, naming the likely cause) a fit the data cannot be right for; warn loudly
-    about an anatomy far outside the literature."""
-    m = result.model
-    ratio = float((m.extra.get("fit") or {}).get("residual_variance_ratio", 1.0))
-    res = getattr(result, "rotation_residual_deg", None)
-    res = np.asarray(res if res is not None else [], float)
-    if res.size >= 4 and np.mean(res ** 2) > 0:
-        # the misfit of the typical sample, not of a few outliers (a robust loss handles those)
-        ratio *= float(np.median(res ** 2) / np.mean(res ** 2))
-    far = [a for a in clinical_angles(m.ttj_axis(), m.stj_axis())
-           if a.value_deg > a.high_deg + FAR_SD * a.sd_deg or a.value_deg < a.low_deg - FAR_SD * a.sd_deg]
-    far_txt = "; ".join(f"{a.name} {a.value_deg:.1f} deg (literature {a.low_deg:g} to {a.high_deg:g})" for a in far)
-    why = None
-    if ratio > MISFIT_REFUSE:
-        why = (f"the model misfits every sample {ratio:.0f}-fold (chi2/dof of the typical sample {ratio:.0f}, about 1 "
-               "expected): the angles "
-               "are likely not degrees (raw encoder counts?) or the columns are mislabelled")
-    elif ratio > MISFIT_SUSPECT and far:
-        why = (f"chi2/dof of the typical sample {ratio:.1f} (about 1 expected) and an anatomy far outside the literature ({far_txt}): "
-               "the columns psi_deg, theta_deg, phi_deg are likely swapped or mislabelled")
-    if why and not accept:
-        raise Implausible(f"{name}: {why}; no model written (--accept-implausible writes it anyway)")
-    if far:
-        return [f"ankle-ocp identify: WARNING: {name}: anatomy far outside the literature: {far_txt}; check the "
-                "session's column labels, the foot side (--side) and the rig"]
-    return []
-
-
-def _session_axes(combined, fit_alone, name: str, n: int) -> dict:
-    """One combined session identified on its own: its axes, cones and angle to the combined axes."""
-    entry: dict = {"source": name, "n_samples": n}
-    try:
-        alone = fit_alone().model
-    except AnkleOcpError as exc:       # too few or too poor samples alone: say so, keep the combined model
-        return {**entry, "error": str(exc)}
-    for key, u, v, ci in (("ttj", alone.ttj_axis(), combined.ttj_axis(), alone.ttj_ci95_deg),
-                          ("stj", alone.stj_axis(), combined.stj_axis(), alone.stj_ci95_deg)):
-        z, y = ("theta_z_deg", "theta_y_deg") if key == "ttj" else ("phi_z_deg", "phi_y_deg")
-        _, cz, cy = canonical_axis(u, TTJ_NOMINAL_DEG if key == "ttj" else STJ_NOMINAL_DEG)
-        entry[key] = {z: cz, y: cy, "ci95_deg": ci, "to_combined_deg": axis_angle_between_deg(u, v)}
-    return entry
+def words(req: IdentifyRequest) -> list[str]:
+    """The command line that makes ``req`` (its options that differ from the defaults)."""
+    out = ["identify", *map(str, req.sessions)]
+    for f in fields(IdentifyRequest):
+        v = getattr(req, f.name)
+        if f.name in FLAGS and v != f.default:
+            out += [FLAGS[f.name]] if isinstance(v, bool) else [FLAGS[f.name], f"{v:g}" if isinstance(v, float) else str(v)]
+    return out + ["--out", str(req.out)]
 
 
 def run(args: argparse.Namespace) -> int:
     if args.batch is not None:
-        return run_batch(args, identify_file)
-    result, session, warnings, out = identify_file(args)
-    for w in warnings:
-        print(w, file=sys.stderr)
-    print(summary(result, session.source))
-    print(f"wrote {out}")
+        return run_batch(args, replace(request(args), sessions=()))
+    res = identify(request(args))
+    print_result(res)
     return 0
 
 
-def identify_file(args: argparse.Namespace):
-    """Identify ``args.session`` and write the model: (identification, session, warnings, model path)."""
-    if not args.session:
-        raise BadInput("expected one or more session CSV files (or --batch FOLDER_OR_GLOB)", where="session")
-    given = args.session
-    args.session = [standard_input(f, "session") for f in given]
-    out = output_path(default_output(args.out, given), args.force, default_name="model.json", kind="model JSON",
-                      inputs=args.session)
-    names = [str(f) for f in args.session]
-    for name in names:
-        check_size(name)
-    sessions = [run_log_session(read_run_log(f)) if file_kind(Path(f)) == "run log" else read_session(f)
-                for f in args.session]
-    warnings = [w for s, name in zip(sessions, names) for w in _check_whole(s, name)]
-    session = combine_sessions(sessions, names)
-    args.session = " + ".join(names)
-    # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
-    enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
-           else EncoderModel(None, None, noise_deg=args.noise_deg))
-    if session.header.acquisition == CONTINUOUS:
-        # every telemetry row of a sweep (acquire --continuous): platform lag estimated and compensated
-
-        for opt, given in (("--loss", args.loss != "l2"), ("--play", args.play)):
-            if given:
-                raise BadInput(f"{opt} is not available for a continuous session (its gimbal rest offsets are "
-                               "always estimated, with least squares)", file=str(args.session), where=opt)
-        result = identify_session(session, enc, estimator=args.estimator, side=args.side,
-                                  **({"max_rest_weight": None} if args.all_rows else {}))
-    elif args.all_rows:
-        raise BadInput("--all-rows is for a continuous session (acquire --continuous); a stop-and-go session "
-                       "always uses every sample", file=str(args.session), where="--all-rows")
-    elif getattr(args, "loss", "l2") != "l2" or getattr(args, "play", False):
-        if len(names) > 1:
-            opt = "--loss" if args.loss != "l2" else "--play"
-            raise BadInput(f"{opt} fits one pair of gimbal rest offsets, but {len(names)} sessions need a pair "
-                           "each; identify them together with --loss l2 (no --play), or each on its own",
-                           file=args.session, where=opt)
-
-        if session.has_positions:
-            raise BadInput("--loss/--play fit the orientation only; the session has heel positions "
-                           "(use --loss l2 without --play, or drop the px_mm, py_mm, pz_mm columns)",
-                           file=str(args.session), where="--loss")
-        result = identify_robust(session, enc, estimator=args.estimator, loss=args.loss, scale=args.loss_scale,
-                                 play=args.play, side=args.side)
-    else:
-        result = identify(session, enc, d_mm=args.d_mm, side=args.side, estimator=args.estimator,
-                          heel_sigma_mm=args.heel_sigma_mm)
-        if len(sessions) > 1:   # how the axes and their cones moved from session to session (the report shows it)
-            result.model.extra["sessions"] = [
-                _session_axes(result.model, lambda s=s: identify(s, enc, d_mm=args.d_mm, side=args.side,
-                                                                 estimator=args.estimator,
-                                                                 heel_sigma_mm=args.heel_sigma_mm), name, s.n)
-                for s, name in zip(sessions, names)]
-    warnings += _check_plausible(result, args.session, args.accept_implausible)
-    result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
-    result.model.save(out)
-    return result, session, warnings, out
+def print_result(res: IdentifyResult) -> None:
+    """The warnings about the data (stderr), the identification's summary and the file written."""
+    for w in res.warnings:
+        print(f"ankle-ocp identify: {w}", file=sys.stderr)
+    print(summary(res.identification, res.session.source))
+    print(f"wrote {res.path}")

@@ -1,4 +1,5 @@
-"""``ankle-ocp plan MODEL.json --protocol PROTOCOL.toml [--rig RIG.toml] --out PLAN.csv [--plot FILE.png] [--force]``."""
+"""``ankle-ocp plan MODEL.json --protocol PROTOCOL.toml [--rig-config RIG.toml] --out PLAN.csv [--plot FILE.png] [--force]``:
+the options as a :class:`~ankle_ocp.app.pipeline.PlanRequest`, its result as the summary table."""
 from __future__ import annotations
 
 import argparse
@@ -8,14 +9,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from ankle_ocp.app.session_folder import default_output, folder_protocol, standard_input
-from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
-from ankle_ocp.limits import RigLimits
-from ankle_ocp.model import PatientModel, check_physical
-from trajectories.planner import plan_protocol
-from trajectories.plot import plot_plan
-from trajectories.protocol import DEFAULT_PROTOCOL, Protocol
+from ankle_ocp.app.cliutil import old_rig_spelling, refuse_old_rig_spelling
+from ankle_ocp.app.pipeline import Controls, PlanRequest, plan
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,7 +22,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("model", metavar="MODEL.json", help="patient model written by identify, or a session folder")
     p.add_argument("--protocol", metavar="PROTOCOL.toml", default=None,
                    help="therapy protocol (default: the built-in 3-exercise protocol)")
-    p.add_argument("--rig", metavar="RIG.toml", default=None, help="gimbal limits (default: built-in limits)")
+    p.add_argument("--rig-config", metavar="RIG.toml", default=None,
+                   help="gimbal limits (default: built-in limits, docs/formats.md#rig-toml)")
+    old_rig_spelling(p)
     p.add_argument("--out", metavar="PLAN.csv", help="plan CSV to write (default with a session folder: its plan.csv)")
     p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the plan (PNG)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
@@ -36,47 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_plan(args: argparse.Namespace) -> int:
-    given = Path(args.model)
-    args.model = str(standard_input(given, "model"))
-    args.protocol = folder_protocol(given, args.protocol)
-    args.out = default_output(args.out, [given])
-    out = Path(args.out)
-    folder = None
-    if out.is_dir() or str(args.out).endswith(("/", "\\")):  # a session folder: standard names inside
-        folder = out
-        folder.mkdir(parents=True, exist_ok=True)
-        out = folder / "plan.csv"
-    outputs = [out, summary_path(out)] + ([Path(args.plot)] if args.plot else [])
-    if not args.force:
-        for o in outputs:
-            if o.exists():
-                raise BadInput("exists; pass --force to overwrite", file=str(o))
-    if out.suffix.lower() != ".csv":
-        raise BadInput("the plan must be a .csv file", file=str(out), where="--out")
-    if args.plot and Path(args.plot).suffix.lower() != ".png":
-        raise BadInput("the plot must be a .png file", file=args.plot, where="--plot")
-    model = check_physical(PatientModel.load(args.model), str(args.model))
-    for note in model.notes:
-        print(f"ankle-ocp plan: note: {args.model}: {note}", file=sys.stderr)
-    protocol = Protocol.load(args.protocol)
-    limits = RigLimits.load(args.rig)
-    plan = plan_protocol(model, protocol, limits)
-    plan.summary["model"] = str(args.model)
-    plan.summary["rig"] = str(args.rig) if args.rig else "built-in defaults"
-    write_plan(plan, out)
-    write_summary(plan, summary_path(out))
-    if folder is not None:  # keep the protocol beside the plan, as the report expects
-
-        proto_copy = folder / "protocol.toml"
-        src = Path(args.protocol) if args.protocol else DEFAULT_PROTOCOL
-        if not proto_copy.exists() or (args.force and proto_copy.resolve() != src.resolve()):
-            proto_copy.write_text(src.read_text())
-    if args.plot:
-        plot_plan(plan, args.plot, model=model, rom=protocol.rom)
+    refuse_old_rig_spelling(args, "plan")
+    res = plan(PlanRequest(args.model, args.out, args.protocol, args.rig_config, args.plot, args.force,
+                           Controls(warn=lambda w: print(f"ankle-ocp plan: {w}", file=sys.stderr))))
     if not args.quiet:
-        print_summary(plan.summary, out)
-    for w in plan.summary.get("warnings", []):
-        print(f"ankle-ocp plan: warning: {w}", file=sys.stderr)
+        print_summary(res.plan.summary, res.path)
     return 0
 
 

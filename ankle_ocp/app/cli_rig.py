@@ -13,42 +13,25 @@ watched condition stopped the run (after a soft stop), 130 Ctrl-C (after a soft 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from pathlib import Path
+from dataclasses import replace
 
-import numpy as np
-
-from ankle_ocp.app.cliutil import Progress, check_port, non_negative, output_path, parse_axes, positive
-from ankle_ocp.app.session_folder import default_output, standard_input
-from ankle_ocp.envelope import Envelope, ModelEnvelope, PopulationEnvelope
+from ankle_ocp.app.cliutil import Display, non_negative, parse_axes, positive
+from ankle_ocp.app.pipeline import (AcquireRequest, Controls, HomeRequest, Outcome, RigSpec, RunRequest, acquire,
+                                    home, run)
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.pattern import parse_pattern
-from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
-from ankle_ocp.limits import RigLimits
-from ankle_ocp.model import PatientModel, check_compatibility, check_physical, model_hash
 from ankle_ocp.rom import Rom
-from hil import rig as rigs
-from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
-from hil.continuous import acquire_continuous, fill_sweep
-from hil.executor import run_plan
-from hil.homing import (JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV, ZeroStore, home,
-                        zero_checked)
-from identification.path_safety import tour_path
-from identification.sequential import SD_INFLATION, estimate_population, prior_from_model
-from trajectories.paths import GimbalMap
-
-#: a larger tracking limit would switch the check off in effect (the servo is far off its command)
-MAX_TRACKING_LIMIT_DEG = 10.0
+from hil.executor import RunAborted
+from hil.homing import JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV
+from ankle_ocp.app.pipeline.runs import MAX_TRACKING_LIMIT_DEG
 
 
 def tracking_limit(value: str) -> float:
-    """argparse type of --tracking-limit-deg: 0 < limit <= MAX_TRACKING_LIMIT_DEG."""
-    v = positive(value)
-    if v > MAX_TRACKING_LIMIT_DEG:
-        raise argparse.ArgumentTypeError(f"{v:g} deg would switch the tracking check off; expected at most "
-                                         f"{MAX_TRACKING_LIMIT_DEG:g} deg")
-    return v
+    """argparse type of --tracking-limit-deg: a number (its range is the pipeline's to check)."""
+    try:
+        return float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of degrees, got {value!r}") from None
 
 
 def _rig_options(p: argparse.ArgumentParser) -> None:
@@ -66,6 +49,9 @@ def _rig_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-platform-lag-ms", type=non_negative, default=0.0, metavar="MS",
                    help="sim only: the platform yaw encoder reads the platform this late (foot/platform "
                         "compliance; default 0)")
+    p.add_argument("--sim-seed", type=int, default=None, metavar="N",
+                   help="sim only: the twin's unit-to-unit spread (its worm gears' friction drawn from this seed; "
+                        "default: the nominal twin)")
     p.add_argument("--sim-rom", default=None, metavar="DF,PF,INV,EV",
                    help="sim/emulator: the hidden foot's range of motion (deg); beyond it the simulated foot resists "
                         "steeply until the motors stall (default: no ROM modelled)")
@@ -80,7 +66,7 @@ def _rig_options(p: argparse.ArgumentParser) -> None:
 def _common(p: argparse.ArgumentParser) -> None:
     _rig_options(p)
     p.add_argument("--rig-config", metavar="RIG.toml", default=None,
-                   help="gimbal limits (default: built-in limits, interfaces.md)")
+                   help="gimbal limits (default: built-in limits, docs/formats.md#rig-toml)")
     p.add_argument("--home", action="store_true",
                    help="home first, in this connection (the procedure of 'ankle-ocp home', without --jog): "
                         "needed where every connection is a fresh board (--rig sim or emulator, a Mega2560 "
@@ -184,293 +170,47 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-def _rig_kwargs(args: argparse.Namespace) -> tuple[tuple | None, dict]:
-    axes = parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None
-    kw: dict = {}
-    if args.rig in rigs.SIM_SPECS:
-        kw["backlash_deg"] = args.backlash_deg
-        if getattr(args, "side", None) is not None:   # --sim-axes are then that foot's anatomical axes
-            kw["side"] = args.side
-        if args.sim_rom is not None:
-            kw["foot_rom"] = Rom.parse(args.sim_rom, "--sim-rom")
-        if args.rig == "sim":
-            kw["realtime"] = not args.sim_fast
-            if args.sim_platform_lag_ms > 0:
-                kw["platform_lag_s"] = args.sim_platform_lag_ms / 1000.0
-        elif args.sim_fast:
-            raise BadInput("--sim-fast applies to --rig sim only (the emulator runs in real time)", where="--sim-fast")
-        elif args.sim_platform_lag_ms > 0:
-            raise BadInput("--sim-platform-lag-ms applies to --rig sim only (the emulator's firmware latches all "
-                           "three encoders together)", where="--sim-platform-lag-ms")
-    else:
-        if not args.rig.strip():
-            raise BadInput("expected sim, emulator or a serial port", where="--rig")
-        for opt, given in (("--sim-axes", axes is not None), ("--backlash-deg", args.backlash_deg > 0),
-                           ("--sim-fast", args.sim_fast), ("--sim-platform-lag-ms", args.sim_platform_lag_ms > 0),
-                           ("--sim-rom", args.sim_rom is not None)):
-            if given:
-                raise BadInput(f"{opt} applies to --rig sim or emulator only, not to a serial port", where=opt)
-        check_port(args.rig)
-    return axes, kw
-
-
-def _find_model(plan_path: Path, explicit: str | None):
-    if explicit is not None:
-        return PatientModel.load(explicit), explicit
-    sp = summary_path(plan_path)
-    if not sp.exists():
-        return None, None
-    try:
-        recorded = json.loads(sp.read_text()).get("model")
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-        return None, None
-    if not recorded:
-        return None, None
-    for cand in (Path(recorded), plan_path.parent / recorded, plan_path.parent / Path(recorded).name):
-        if cand.is_file():
-            try:
-                return PatientModel.load(cand), str(cand)
-            except BadInput:
-                return None, None
-    return None, None
-
-
-#: how far (deg) the CSV's alpha/beta may be from the joint angles its psi/theta imply, and
-#: beyond the summary's ROM: the CSV's 9 decimals are far finer; an edit of 0.05 deg is not a plan
-JOINT_TOL_DEG = 0.05
-SUMMARY_KEYS = ("plan_samples_hash", "model_hash", "limits", "rom_deg")
-
-
-def _read_summary(plan_path: Path) -> dict:
-    sp = summary_path(plan_path)
-    if not sp.is_file():
-        raise BadInput(f"the plan has no summary {sp.name} (written by 'ankle-ocp plan' beside it): "
-                       "cannot tell which model, ROM and rig it was planned for", file=str(plan_path))
-    try:
-        s = json.loads(sp.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BadInput(f"not the planner's summary JSON ({exc.__class__.__name__})", file=str(sp)) from None
-    if not isinstance(s, dict):
-        raise BadInput("expected a JSON object (the planner's summary)", file=str(sp))
-    missing = [k for k in SUMMARY_KEYS if k not in s]
-    if missing:
-        raise BadInput(f"the summary lacks {', '.join(missing)} (made by an older planner?): re-plan", file=str(sp))
-    return s
-
-
-def check_binding(plan_path: Path, plan: Plan, summary: dict, limits: RigLimits, model: PatientModel | None,
-                  model_src: str | None, rig_src: str) -> None:
-    """Refuse (BadInput, one line) a plan that is not the one planned for this model, ROM and rig."""
-    sp = str(summary_path(plan_path))
-    if samples_hash(plan) != summary["plan_samples_hash"]:
-        raise BadInput(f"the plan's samples do not match plan_samples_hash of {Path(sp).name} "
-                       "(the CSV was edited after planning): re-plan", file=str(plan_path))
-    if summary["limits"] != limits.to_dict():
-        diff = sorted(k for k in set(summary["limits"]) | set(limits.to_dict())
-                      if summary["limits"].get(k) != limits.to_dict().get(k))
-        raise BadInput(f"planned for other rig limits than {rig_src} ({', '.join(diff)} differ): re-plan for this rig",
-                       file=sp, where="field limits")
-    rom = summary["rom_deg"]
-    try:
-        df, pf, inv, ev = (float(rom[k]) for k in ("df", "pf", "inv", "ev"))
-    except (KeyError, TypeError, ValueError):
-        raise BadInput(f"expected df, pf, inv, ev in degrees, got {rom!r}", file=sp, where="field rom_deg") from None
-    a, b = plan.alpha_deg, plan.beta_deg
-    if model is None:
-        s_df = s_inv = None
-        lim_a, lim_b = max(df, pf), max(inv, ev)            # signs unknown: the wider side of each
-        k = int(np.argmax(np.maximum(np.abs(a) - lim_a, np.abs(b) - lim_b)))
-        if abs(a[k]) > lim_a + JOINT_TOL_DEG or abs(b[k]) > lim_b + JOINT_TOL_DEG:
-            raise BadInput(f"joint angles alpha {a[k]:.2f}, beta {b[k]:.2f} deg at t = {plan.t[k]:.2f} s leave the "
-                           f"summary's ROM {rom}", file=str(plan_path))
-        return
-    if summary["model_hash"] != model_hash(model):
-        raise BadInput(f"planned for another model than {model_src} (model_hash {summary['model_hash'][:19]}... "
-                       f"in {Path(sp).name}, {model_hash(model)[:19]}... here): plan for this patient",
-                       file=str(plan_path))
-    implied = GimbalMap(model).gimbal(plan.joint)[:, :2]
-    err = np.abs(implied - plan.gimbal[:, :2])
-    k, i = np.unravel_index(int(np.argmax(err)), err.shape)
-    if err[k, i] > JOINT_TOL_DEG:
-        name = ("psi_deg", "theta_deg")[i]
-        raise BadInput(f"alpha_deg/beta_deg ({a[k]:.3f}, {b[k]:.3f}) disagree with {name} under {model_src}: "
-                       f"{plan.gimbal[k, i]:.3f} deg in the CSV, {implied[k, i]:.3f} deg implied "
-                       f"(tolerance {JOINT_TOL_DEG:g} deg)", file=str(plan_path), where=f"t = {plan.t[k]:.3f} s")
-    s_df, s_inv = model.clinical_signs()
-    clin_a, clin_b = s_df * a, s_inv * b
-    over = np.column_stack([clin_a - df, -clin_a - pf, clin_b - inv, -clin_b - ev])
-    k, i = np.unravel_index(int(np.argmax(over)), over.shape)
-    if over[k, i] > JOINT_TOL_DEG:
-        word, lim = (("DF", df), ("PF", pf), ("INV", inv), ("EV", ev))[i]
-        raise BadInput(f"the joint angles reach {word} {lim + over[k, i]:.2f} deg at t = {plan.t[k]:.2f} s, beyond the "
-                       f"summary's ROM {word} {lim:g} deg", file=str(plan_path))
-
-
-def check_envelope(envelope: Envelope, psi, theta, t, source: str, what: str = "t", hint: str = "") -> None:
-    """Refuse (BadInput, one line, nothing moved) a path whose setpoints leave the envelope: the
-    same check the streaming loop makes, once, on every sample up front."""
-    ex = envelope.setpoints(psi, theta)
-    if ex.breached:
-        raise BadInput(ex.line(f"at {what} = {t[ex.index]:.2f} s") + "; nothing was moved" + hint, file=source)
-
-
-ACQUIRE_HINT = ("; a pattern designed for this ROM keeps every plausible patient inside it (ankle-ocp session, or "
-                "ankle-ocp design --rom DF,PF,INV,EV), or give the ROM measured on this patient (--rom) or a model of "
-                "this patient (--model)")
-
-
-def _acquire_envelope(args: argparse.Namespace) -> Envelope | None:
-    """acquire's envelope: always one unless --no-envelope (no patient on the rig) says otherwise:
-    with --model the patients its estimate allows (as the second design stage: each of them inside
-    the ROM), about its axes if it has no covariance, else the population's; --rom or the
-    project's default ROM."""
-    if args.no_envelope:
-        if args.rom is not None or args.model is not None:
-            raise BadInput("--no-envelope is for a rig with no patient; it cannot be combined with --rom or --model",
-                           where="--no-envelope")
-        print("ankle-ocp acquire: --no-envelope: no joint-space envelope guards this motion (only the rig range "
-              "and the firmware's limits); never use it with a patient's foot in the rig")
-        return None
-    rom = Rom.parse(args.rom, "--rom") if args.rom is not None else Rom()
-    if args.model is None:
-        return PopulationEnvelope(rom, args.side)
-    model = check_physical(PatientModel.load(args.model), args.model, exercise=False)
-    if model.side != args.side:
-        raise BadInput(f"the model is of a {model.side} foot, --side is {args.side}", file=args.model)
-    if model.extra.get("covariance_axes_deg2") is None:     # cones only: the ROM about its axes, cones as margin
-        return ModelEnvelope(model, rom)
-    # the patients the model's estimate allows: the points the second design keeps inside the ROM
-    allowed = estimate_population(prior_from_model(model))
-    return PopulationEnvelope(rom, args.side, mean_deg=allowed.mean_deg, sd_deg=allowed.sd_deg,
-                              prior=f"the estimate of {Path(args.model).name} times the anatomy prior (the estimate's "
-                                    f"sd x{SD_INFLATION:g}: the patients 'design --model' keeps inside the ROM)")
-
-
-def _run_envelope(model: PatientModel | None, summary: dict, side: str | None) -> Envelope:
-    """The run's envelope: about the model's axes, or the population's when no model is known."""
-    rom = Rom(*(float(summary["rom_deg"][k]) for k in ("df", "pf", "inv", "ev")))
-    if model is not None:
-        return ModelEnvelope(model, rom)
-    return PopulationEnvelope(rom, side or "right")
+def rig_spec(args: argparse.Namespace, home_first=None) -> RigSpec:
+    """The rig options as a rig specification (``home_first``: the operator's confirmation when the
+    rig is homed in the command's own connection)."""
+    return RigSpec(args.rig, parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None,
+                   getattr(args, "side", None), args.backlash_deg, args.sim_fast, args.sim_platform_lag_ms,
+                   Rom.parse(args.sim_rom, "--sim-rom") if args.sim_rom is not None else None, args.sim_seed,
+                   getattr(args, "rig_config", None), args.state_dir, getattr(args, "rig_id", None), home_first)
 
 
 def run_cmd(args: argparse.Namespace) -> int:
-    axes, kw = _rig_kwargs(args)
-    limits = RigLimits.load(args.rig_config)
-    given = args.plan
-    args.plan = str(standard_input(given, "plan"))
-    args.log = default_output(args.log, [given], "--log")
-    plan_path = Path(args.plan)
-    plan = read_plan(plan_path, limits)
-    log_path = output_path(args.log, args.force, "--log", default_name="run_log.csv", kind="run log",
-                           inputs=[args.plan] + ([args.model] if args.model else []))
-    if log_path.resolve() == plan_path.resolve():
-        raise BadInput("the log would overwrite the plan", file=str(log_path), where="--log")
-    summary = _read_summary(plan_path)
-    model, model_src = _find_model(plan_path, args.model)
-    if model is not None:
-        check_physical(model, model_src)
-    else:
-        print("ankle-ocp run: warning: no model given or found (--model): the plan is not checked against "
-              "the patient's model, only its samples hash, rig limits and ROM; at run time the population envelope "
-              "guards the joints", file=sys.stderr)
-    check_binding(plan_path, plan, summary, limits, model, model_src, args.rig_config or "the built-in limits")
-    if model is not None:
-        for warning in check_compatibility(model, side=args.side, rig_id=args.rig_id):
-            print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)
-    envelope = _run_envelope(model, summary, args.side)
-    check_envelope(envelope, plan.psi_deg, plan.theta_deg, plan.t, str(plan_path), "plan t")
-    comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
-    if args.rig in rigs.SIM_SPECS:
-        comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
-                        + (f"; foot ROM {args.sim_rom} deg (DF,PF,INV,EV)" if args.sim_rom else ""))
-    confirm = _home_first(args)
-    rig = rigs.open_rig(args.rig, axes, **kw)
-    with zero_checked(rig, ZeroStore(args.state_dir), _rig_id(args), "run", **_homing(args, confirm)), \
-            Progress("run", plan.duration, enabled=plan.duration > 1.0) as bar:
-        run_plan(rig, plan, limits, log_path, model=model, envelope=envelope,
-                 tracking_limit_deg=args.tracking_limit_deg,
-                 zero=False, comments=comments, progress=lambda d, t: bar.update(d),
-                 echo=bar.echo, plan_source=str(plan_path))
-    if model is None:
-        print("no model given or recorded in the plan summary: off-axis report skipped (use --model)")
+    spec = rig_spec(args, _home_first(args))
+    req = RunRequest(args.plan, spec, args.log, args.model, args.tracking_limit_deg, args.force)
+    with Display("run") as shown:
+        res = run(replace(req, controls=Controls(**shown.callbacks())))
+    if res.outcome is not Outcome.COMPLETED:
+        raise RunAborted(res.message, res.report)
     return 0
 
 
 def acquire_cmd(args: argparse.Namespace) -> int:
-    if args.continuous:
-        for opt, given in (("--settle-ms", args.settle_ms is not None), ("--approach", args.approach is not None)):
-            if given:
-                raise BadInput(f"{opt} applies to stop-and-go only, not to --continuous", where=opt)
-    elif args.duration_s is not None:
-        raise BadInput("applies to --continuous only (a stop-and-go pattern for a time budget: "
-                       "ankle-ocp design --duration-s)", where="--duration-s")
-    axes, kw = _rig_kwargs(args)
-    limits = RigLimits.load(args.rig_config)
-    pattern = check_pattern(parse_pattern(args.pattern), limits)
-    poses = pattern
-    if args.continuous and args.duration_s is not None:
-        poses = fill_sweep(pattern, limits, args.duration_s)   # refuse a budget too short before anything moves
-    envelope = _acquire_envelope(args)
-    if envelope is not None:    # the route acquire streams (via the pre-poses when outward), every control period
-        route = "outward" if not args.continuous and (args.approach or DEFAULT_APPROACH) == "outward" else "sweep"
-        path = tour_path(poses, limits, every=1, approach=route)
-        t = np.arange(len(path)) * limits.dt
-        check_envelope(envelope, path[:, 0], path[:, 1], t, f"--pattern {args.pattern}",
-                       f"t (the {'route via the pre-poses' if route == 'outward' else 'path through the poses'})",
-                       hint=ACQUIRE_HINT)
-    out = output_path(args.out, args.force, default_name="session.csv", kind="session",
-                      inputs=[args.pattern] if args.pattern.lower().endswith(".csv") else [])
-    comments = []
-    if args.rig in rigs.SIM_SPECS:
-        comments.append(f"sim_axes: {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
-                        + (f"; platform lag {args.sim_platform_lag_ms:g} ms" if args.sim_platform_lag_ms else "")
-                        + (f"; foot ROM {args.sim_rom} deg (DF,PF,INV,EV)" if args.sim_rom else ""))
-    confirm = _home_first(args)
-    rig = rigs.open_rig(args.rig, axes, **kw)
-    with zero_checked(rig, ZeroStore(args.state_dir), _rig_id(args), "acquire", **_homing(args, confirm)):
-        if args.continuous:
-            with Progress("acquire", 1.0) as bar:
-                acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=False,
-                                   envelope=envelope,
-                                   rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
-                                   progress=lambda d, t: bar.update(d / t if t > 0 else 1.0), echo=bar.echo)
-            return 0
-        with Progress("acquire", len(pattern)) as bar:
-            acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms or DEFAULT_SETTLE_MS,
-                    zero=False, rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
-                    approach=args.approach or DEFAULT_APPROACH, envelope=envelope,
-                    progress=lambda i, n: bar.update(i), echo=bar.echo)
+    spec = rig_spec(args, _home_first(args))
+    req = AcquireRequest(spec, args.out, args.pattern, Rom.parse(args.rom, "--rom") if args.rom is not None else None,
+                         args.model, not args.no_envelope, args.continuous, args.duration_s, args.settle_ms,
+                         args.approach, force=args.force)
+    with Display("acquire") as shown:
+        res = acquire(replace(req, controls=Controls(**shown.callbacks())))
+    if res.outcome is not Outcome.COMPLETED:
+        raise RunAborted(res.message)
     return 0
-
-
-def _rig_id(args: argparse.Namespace) -> str:
-    """--rig-id, else what hil.acquire.default_rig_id gives once connected: sim, emulator or serial:PORT."""
-    if args.rig_id:
-        return args.rig_id
-    return args.rig if args.rig in rigs.SIM_SPECS else f"serial:{args.rig}"
-
-
-def _homing(args: argparse.Namespace, confirm) -> dict:
-    """zero_checked's homing options. Every --rig sim|emulator is a new simulated board made at its
-    true neutral: it has no past pose (forget) and is homed in the same connection (--home)."""
-    if args.rig in rigs.SIM_SPECS:
-        return {"home_first": confirm, "forget": True,
-                "hint": f"add --home (each --rig {args.rig} is a new simulated board, homed in its own connection)"}
-    return {"home_first": confirm, "hint": f"run `ankle-ocp home --rig {args.rig}` first",
-            "home_hint": f"ankle-ocp home --rig {args.rig}"}
 
 
 def _home_first(args: argparse.Namespace):
     """run/acquire --home: the operator's confirmation for homing first; None without --home."""
     if args.home:
-        return _confirmer(args)
+        return confirmer(args)
     if args.confirm:
         raise BadInput("confirms neutral for homing: give it with --home (or to 'ankle-ocp home')", where="--confirm")
     return None
 
 
-def _confirmer(args: argparse.Namespace):
+def confirmer(args: argparse.Namespace):
     """The operator's confirmation of neutral: --confirm, else a typed answer at the terminal."""
     if args.confirm:
         def given(text: str) -> bool:
@@ -490,20 +230,15 @@ def _confirmer(args: argparse.Namespace):
 
 
 def home_cmd(args: argparse.Namespace) -> int:
-    axes, kw = _rig_kwargs(args)
+    spec = rig_spec(args)
     jog = None
     if args.jog is not None:
         try:
             jog = tuple(float(x) for x in args.jog.split(","))
         except ValueError:
             raise BadInput(f"expected DPSI,DTHETA in degrees, got {args.jog!r}", where="--jog") from None
-    confirm = _confirmer(args)
-    rig = rigs.open_rig(args.rig, axes, **kw)
-    try:
-        home(rig, ZeroStore(args.state_dir), _rig_id(args), confirm, jog=jog, forget=args.forget,
-             hint=f"ankle-ocp home --rig {args.rig}")
-    finally:
-        rig.close()
-    if args.rig in rigs.SIM_SPECS:
+    spec.check()
+    home(HomeRequest(spec, confirmer(args), jog, args.forget, Controls(echo=print)))
+    if spec.simulated:
         print(f"note: each --rig {args.rig} is a new simulated board; to run on a homed one use run/acquire --home")
     return 0

@@ -3,9 +3,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
-
-from ankle_ocp.app.report import write_report
+from ankle_ocp.app.pipeline import ReportRequest, report
 from ankle_ocp.app.workflow import run_demo as demo
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.pattern import parse_pattern
@@ -69,8 +67,5 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    if args.out is not None and Path(args.out).suffix.lower() not in (".html", ".htm"):
-        raise BadInput("the report must be an .html file", file=args.out, where="--out")
-    path = write_report(args.folder, args.out, force=args.force)
-    print(f"wrote {path}")
+    print(f"wrote {report(ReportRequest(args.folder, args.out, args.force)).path}")
     return 0

@@ -135,6 +135,19 @@ def check_port(spec: str, option: str = "--rig") -> None:
     raise BadInput(f"no such serial port {spec!r}; {have}; or use sim or emulator", where=option)
 
 
+def old_rig_spelling(p: argparse.ArgumentParser) -> None:
+    """A command that reads RIG.toml as ``--rig-config`` keeps ``--rig`` (its old spelling) only to
+    refuse it with a hint: ``--rig`` is the rig back-end in every command."""
+    p.add_argument("--rig", dest="old_rig", default=None, help=argparse.SUPPRESS)
+
+
+def refuse_old_rig_spelling(args: argparse.Namespace, command: str) -> None:
+    """The hint for ``--rig RIG.toml`` (exit 2, one line)."""
+    if getattr(args, "old_rig", None) is not None:
+        raise BadInput(f"is the rig back-end (sim, emulator or a serial port) in every command, and '{command}' "
+                       f"drives no rig: give the gimbal limits RIG.toml as --rig-config {args.old_rig}", where="--rig")
+
+
 def _number(value: str, ok, expected: str) -> float:
     try:
         v = float(value)
@@ -221,3 +234,49 @@ class Progress:
         """Print below the display: it goes away first (end-of-run summaries)."""
         self.close()
         print(line)
+
+
+class Display:
+    """A command's front end of the pipeline's :class:`~ankle_ocp.app.pipeline.Controls`: a
+    progress bar (:meth:`progress`, in the fraction done) or a spinner (:meth:`step`) started by the
+    first report and gone before the next line is printed (:meth:`echo`), so that lines and bars of
+    several stages follow each other (:meth:`callbacks`); ``warn`` lines go to stderr with the
+    command's name."""
+
+    def __init__(self, command: str, label: str | None = None):
+        self.command, self.label = command, label or command
+        self._bar: Progress | None = None
+
+    def progress(self, done: float, total: float) -> None:
+        if self._bar is None:
+            self._bar = Progress(self.label, 1.0).__enter__()
+        self._bar.update(done / total if total > 0 else 1.0)
+
+    def step(self, text: str) -> None:
+        if self._bar is None:
+            self._bar = Progress(self.label).__enter__()
+        self._bar.say(text)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def echo(self, line: str) -> None:
+        self.close()
+        print(line)
+        sys.stdout.flush()
+
+    def warn(self, line: str) -> None:
+        self.close()
+        print(f"ankle-ocp {self.command}: {line}", file=sys.stderr)
+
+    def callbacks(self) -> dict:
+        """The callbacks of a pipeline Controls: ``Controls(**display.callbacks())``."""
+        return {"progress": self.progress, "step": self.step, "echo": self.echo, "warn": self.warn}
+
+    def __enter__(self) -> "Display":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

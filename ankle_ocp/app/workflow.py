@@ -13,39 +13,30 @@ rig and the rig's id (:func:`ankle_ocp.model.check_compatibility`) and reports t
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import io
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from rich.console import Console
 
-from ankle_ocp.app import cli_session
 from ankle_ocp.app.cliutil import Progress
-from ankle_ocp.app.report import write_report
+from ankle_ocp.app.pipeline import acquisitions, identifications, plans, reports, runs, sessions
+from ankle_ocp.app.pipeline import (AcquireRequest, Controls, IdentifyRequest, Outcome, PlanRequest, ReportRequest,
+                                    RigSpec, RunRequest, SessionRequest)
+from ankle_ocp.app.pipeline.common import fmt_axes
 from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES, SessionFolder
-from ankle_ocp.envelope import ModelEnvelope
 from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.pattern import parse_pattern
-from ankle_ocp.formats.plan import read_plan, summary_path, write_plan, write_summary
-from ankle_ocp.formats.session import CONTINUOUS, read_session
-from ankle_ocp.limits import RigLimits
-from ankle_ocp.model import PatientModel, axis_angle_between_deg, check_compatibility, check_physical, record_metadata
+from ankle_ocp.model import PatientModel, axis_angle_between_deg, check_compatibility, check_physical
 from hil import rig as rigs
-from hil.acquire import acquire
-from hil.continuous import acquire_continuous
 from hil.emulator_rig import build_emulator
-from hil.executor import run_plan
-from hil.homing import ZeroStore, zero_checked
-from identification.continuous import identify_session
-from identification.fit import identify
+from hil.executor import RunAborted
 from identification.report_text import summary
-from trajectories.planner import plan_protocol
 from trajectories.protocol import DEFAULT_PROTOCOL, END_KEYS, Protocol
 
 #: the synthetic demo patient: deliberately not the textbook axes (TTJ tilted and externally
@@ -130,33 +121,34 @@ def prepare_folder(out: str | Path, force: bool) -> SessionFolder:
 
 
 # --------------------------------------------------------------------------------------------
-# Stages
+# Stages: each the pipeline's own (ankle_ocp.app.pipeline), with the demo's rigs and lines
 # --------------------------------------------------------------------------------------------
-def homed(rig, rig_id: str | None, by: str):
+def demo_rig(rig, rig_id: str | None) -> RigSpec:
     """The demo's rigs are newly made simulated boards whose foot is strapped at its true neutral:
     each is homed as ``run/acquire --home --confirm`` would (no past pose), then its zero checked
-    and, after the motion, its last pose stored (:func:`hil.homing.zero_checked`)."""
-    return zero_checked(rig, ZeroStore(), rig_id or "sim", by, home_first=lambda text: True, forget=True,
-                        hint="home the simulated rig first", echo=None)
+    and, after the motion, its last pose stored."""
+    return RigSpec(rig_id if rig_id in rigs.SIM_SPECS else "sim", rig_id=rig_id or "sim", home_first=lambda text: True)
 
 
 def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, comments: list[str] | None = None,
                   rig_id: str | None = None, continuous_s: float | None = None):
     """Stop-and-go acquisition of ``pattern``, or with ``continuous_s`` the pattern swept for that
     long with every telemetry row recorded (``acquire --continuous --duration-s``), on a new
-    simulated board homed first (:func:`homed`)."""
-    poses = parse_pattern(pattern)
+    simulated board homed first, without an envelope (the twin's patient is synthetic)."""
+    req = AcquireRequest(demo_rig(rig, rig_id), folder.path("session"), pattern, envelope=False,
+                         continuous=continuous_s is not None, duration_s=continuous_s, force=True,
+                         comments=tuple(comments or []))
+    title, total, unit = (("Acquisition (continuous)", continuous_s, "s") if continuous_s is not None
+                          else ("Acquisition", len(parse_pattern(pattern)), "samples"))
+    with rep.step(title, total=total, unit=unit) as update:
+        res = acquisitions.acquire(replace(req, controls=Controls(progress=lambda d, t: update(d, t))), rig=rig)
+    if res.outcome is not Outcome.COMPLETED:
+        raise RunAborted(res.message)
+    session = res.session
     if continuous_s is not None:
-        with homed(rig, rig_id, "acquire"), rep.step("Acquisition (continuous)", total=continuous_s, unit="s") as update:
-            session = acquire_continuous(rig, poses, folder.path("session"), duration_s=continuous_s, rig_id=rig_id, zero=False,
-                                         comments=comments or [], pattern_name=pattern,
-                                         progress=lambda t, tot: update(t, tot), echo=None)
         rep.print(f"  recorded {session.n} telemetry rows over {session.t_s[-1]:.1f} s sweeping pattern {pattern} "
                   f"-> {folder.path('session')}")
         return session
-    with homed(rig, rig_id, "acquire"), rep.step("Acquisition", total=len(poses), unit="samples") as update:
-        session = acquire(rig, poses, folder.path("session"), rig_id=rig_id, zero=False, comments=comments or [],
-                          pattern_name=pattern, progress=lambda i, n: update(i, n), echo=None)
     rep.print(f"  recorded {session.n} samples (pattern {pattern}) -> {folder.path('session')}")
     rep.print("  no joint-space envelope here: the twin's patient is synthetic. With a patient's foot `ankle-ocp "
               "acquire` keeps every plausible patient inside the ROM and refuses the paper's pattern; "
@@ -166,41 +158,47 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
 
 def stage_session(folder: SessionFolder, rig: str, axes, rep: Reporter, *, side: str, patient_id: str | None,
                   rig_id: str, realtime: bool = False) -> PatientModel:
-    """The designed two-stage acquisition and its identification, as ``ankle-ocp session`` runs them
-    (it is called with the words a clinician would type): a first pattern safe for 99.9 % of the
-    population, acquired inside the population envelope; its model; a second pattern for that
-    model, acquired inside the envelope of the patients the model allows; the joint fit into
-    ``model.json``. Each
-    acquisition is a new simulated board homed at the foot's true neutral (``--home --confirm``),
-    its zero kept in a state folder of its own for the demo."""
-    parser = argparse.ArgumentParser(prog="ankle-ocp")
-    cli_session.register(parser.add_subparsers())
+    """The designed two-stage acquisition and its identification, the session pipeline of
+    ``ankle-ocp session`` (the command it stands for is printed): a first pattern safe for 99.9 %
+    of the population, acquired inside the population envelope; its model; a second pattern for
+    that model, acquired inside the envelope of the patients the model allows; the joint fit into
+    ``model.json``. Each acquisition is a new simulated board homed at the foot's true neutral
+    (``--home --confirm``), its zero kept in a state folder of its own for the demo."""
+    fast = rig == "sim" and not realtime
     with tempfile.TemporaryDirectory(prefix="ankle-ocp-demo-rig-") as state:
-        argv = ["session", "--out", str(folder.root), "--rig", rig, "--sim-axes", ",".join(f"{a:g}" for a in axes),
-                "--side", side, "--rig-id", rig_id, "--home", "--confirm", "--state-dir", state, "--force"] \
-            + (["--patient-id", patient_id] if patient_id else []) + (["--sim-fast"] if rig == "sim" and not realtime else [])
-        rep.print("  $ ankle-ocp " + " ".join(argv).replace(state, "STATE_DIR"))
-        ns = parser.parse_args(argv)
+        spec = RigSpec(rig, tuple(axes), side, sim_fast=fast, state_dir=state, rig_id=rig_id,
+                       home_first=lambda text: True)
+        rep.print(f"  $ ankle-ocp session --out {folder.root} --rig {rig} --sim-axes {fmt_axes(axes)} --side {side} "
+                  f"--rig-id {rig_id} --home --confirm --state-dir STATE_DIR --force"
+                  + (f" --patient-id {patient_id}" if patient_id else "") + (" --sim-fast" if fast else ""))
+        req = SessionRequest(folder.root, spec, patient_id=patient_id, force=True,
+                             controls=Controls(echo=lambda line: rep.print("  " + line) if line.startswith("session:")
+                                               else None))
         with rep.timed("Designed acquisition + identification"):
-            ns.func(ns)
+            res = sessions.session(req)
+    if res.stop is not None:
+        raise StageFailed(f"the session stopped at stage {res.stop.index}/6 ({res.stop.stage.title}): "
+                          f"{res.stop.reason}", res.stop.exit_code)
     return PatientModel.load(folder.path("model"))
+
+
+class StageFailed(AnkleOcpError):
+    """A stage of the demo stopped (its cause's exit code)."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 def stage_identify(folder: SessionFolder, rep: Reporter, *, side: str, patient_id: str | None,
                    rig_id: str | None = None):
-    session = read_session(folder.path("session"))
-    rid = rig_id or session.header.fields.get("rig_id")
     with rep.step("Identification") as _:
-        if session.header.acquisition == CONTINUOUS:   # lag estimated and compensated, every row
-            result = identify_session(session, side=side)
-        else:
-            result = identify(session, side=side)
-    result.model.extra.update(record_metadata(patient_id, rid))
-    result.model.save(folder.path("model"))
-    for line in summary(result, FILES["session"]).splitlines():
+        res = identifications.identify(IdentifyRequest((folder.path("session"),), folder.path("model"), side=side,
+                                                       patient_id=patient_id, rig_id=rig_id, force=True))
+    for line in summary(res.identification, FILES["session"]).splitlines():
         rep.print("  " + line)
     rep.print(f"  -> {folder.path('model')}")
-    return result
+    return res.identification
 
 
 def protocol_text(protocol, header: list[str]) -> str:
@@ -254,17 +252,10 @@ def _check_model(model, rep: Reporter, side: str | None, rig_id: str | None, sta
 def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None, rig_id: str | None = None):
     model = check_physical(PatientModel.load(folder.path("model")), str(folder.path("model")))
     _check_model(model, rep, side, rig_id, "plan")
-    protocol = Protocol.load(folder.path("protocol"))
-    limits = RigLimits()
     with rep.step("Planning"):
-        plan = plan_protocol(model, protocol, limits)
-    plan.summary["model"] = FILES["model"]
-    plan.summary["rig"] = "built-in defaults"
-    write_plan(plan, folder.path("plan"))
-    assert summary_path(folder.path("plan")) == folder.path("plan_summary")
-    write_summary(plan, folder.path("plan_summary"))
-    s = plan.summary
-    rep.print(f"  {len(plan.t)} samples at {limits.control_rate_hz:g} Hz, {plan.duration:.1f} s "
+        res = plans.plan(PlanRequest(folder.root, folder.path("plan"), folder.path("protocol"), force=True))
+    plan, s = res.plan, res.plan.summary
+    rep.print(f"  {len(plan.t)} samples at {1 / plan.dt:g} Hz, {plan.duration:.1f} s "
               f"({s['ratio_to_toppra']:.3f} x the acceleration-limited bound), planned in {s['plan_time_s']:.1f} s "
               f"-> {folder.path('plan')}")
     return plan
@@ -272,28 +263,26 @@ def stage_plan(folder: SessionFolder, rep: Reporter, *, side: str | None = None,
 
 def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = None, rig_id: str | None = None,
               comments: list[str] | None = None):
-    model = PatientModel.load(folder.path("model"))
-    _check_model(model, rep, side, rig_id, "run")
-    limits = RigLimits()
-    plan = read_plan(folder.path("plan"), limits)
-    head = [f"rig_id: {rig_id}"] if rig_id else []
-    head += list(comments or [])
-    report = None
-    try:
-        with homed(rig, rig_id, "run"), rep.step("Execution", total=plan.duration, unit="s") as update:
-            report = run_plan(rig, plan, limits, folder.path("run_log"), model=model, comments=head, zero=False,
-                              envelope=ModelEnvelope(model, Protocol.load(folder.path("protocol")).rom),
-                              progress=lambda done, tot: update(done, tot), echo=None, plan_source=FILES["plan"])
-    finally:
-        if report is not None:
-            for line in report.summary_lines():
-                rep.print("  " + line)
-    return report
+    """The plan run on ``rig`` (a new simulated board, homed first), the model's envelope guarding it;
+    a stop raises :class:`~hil.executor.RunAborted` after the report's lines are shown."""
+    spec = replace(demo_rig(rig, rig_id), side=side)
+    head = ([f"rig_id: {rig_id}"] if rig_id else []) + list(comments or [])
+    req = RunRequest(folder.path("plan"), spec, folder.path("run_log"), str(folder.path("model")), force=True)
+    with rep.step("Execution", total=1.0, unit="s") as update:
+        res = runs.run(replace(req, controls=Controls(progress=lambda done, tot: update(done, tot),
+                                                      warn=lambda w: rep.warn(f"run: {w.removeprefix('warning: ')}"))),
+                       rig=rig, comments=tuple(head))
+    if res.report is not None:
+        for line in res.report.summary_lines():
+            rep.print("  " + line)
+    if res.outcome is not Outcome.COMPLETED:
+        raise RunAborted(res.message, res.report)
+    return res.report
 
 
 def stage_report(folder: SessionFolder, rep: Reporter, out: str | Path | None = None, force: bool = True) -> Path:
     with rep.step("Report"):
-        path = write_report(folder.root, out, force=force)
+        path = reports.report(ReportRequest(folder.root, out, force)).path
     rep.print(f"  -> {path} ({path.stat().st_size / 1e6:.1f} MB, self-contained: open it in any browser, offline)")
     return path
 

@@ -46,8 +46,13 @@ def test_design_cli_bad_input(tmp_path, capsys, args, field):
 def test_design_cli_bad_rig_file(tmp_path, capsys):
     rig = tmp_path / "rig.toml"
     rig.write_text("[gimbal]\nmax_velocity_dps = [0, 30]\n")
-    rc, so, se = run_cli(["design", "--rig", rig, "--out", tmp_path / "p.csv"], capsys)
+    rc, so, se = run_cli(["design", "--rig-config", rig, "--out", tmp_path / "p.csv"], capsys)
     assert rc == 2 and "max_velocity_dps" in se
+    # --rig is the back-end in every command: the old spelling of RIG.toml is refused with a hint
+    rc, so, se = run_cli(["design", "--rig", rig, "--out", tmp_path / "p.csv"], capsys)
+    lines = se.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and f"--rig-config {rig}" in lines[0] and "back-end" in lines[0], se
+    assert not (tmp_path / "p.csv").exists()
 
 
 def test_design_cli_records_the_rest_model(tmp_path, capsys):

@@ -40,7 +40,7 @@ def run(tmp_path, model, protocol_text, *extra, rig_text=None):
     args = ["plan", str(model), "--protocol", str(proto), "--out", str(tmp_path / "plan.csv"), "--quiet", "--force"]
     if rig_text is not None:
         (tmp_path / "rig.toml").write_text(rig_text)
-        args += ["--rig", str(tmp_path / "rig.toml")]
+        args += ["--rig-config", str(tmp_path / "rig.toml")]
     return main(args + list(extra))
 
 

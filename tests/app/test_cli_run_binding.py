@@ -51,7 +51,7 @@ def bound(tmp_path_factory):
 @pytest.fixture
 def moved(monkeypatch):
     """Records every rig opened by ``run`` (a refusal must open none)."""
-    from ankle_ocp.app import cli_rig
+    from hil import rig as rigs
 
     opened = []
 
@@ -59,7 +59,7 @@ def moved(monkeypatch):
         opened.append(a)
         raise AssertionError("a rig was opened")
 
-    monkeypatch.setattr(cli_rig.rigs, "open_rig", no_rig)
+    monkeypatch.setattr(rigs, "open_rig", no_rig)
     return opened
 
 

@@ -11,7 +11,7 @@ import shutil
 
 import pytest
 
-from ankle_ocp.app import cli_identify
+from ankle_ocp.app.pipeline import identifications
 from ankle_ocp.app.cli import main
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
@@ -117,7 +117,7 @@ def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsy
     for name in FIRST_STAGES:
         shutil.copy(full[0] / name, folder / name)
     p2 = folder / "pattern_second.csv"
-    text, n = re.subn(r"along the path between them \S+ deg", "along the path between them inf deg", p2.read_text())
+    text, n = re.subn(r"path_rom_excess_deg: \S+", "path_rom_excess_deg: inf", p2.read_text())
     assert n == 1
     p2.write_text(text)                   # as design writes it when a pose is unreachable for some prior point
     rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)
@@ -125,7 +125,7 @@ def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsy
     assert not fast_rig[0] and not (folder / "session_second.csv").exists()     # the rig was not even opened
     how = err.split("continue with: ", 1)[1]
     assert how.startswith("ankle-ocp design ") and "pattern_second.csv --force" in how and "--resume" in how, how
-    p2.write_text(text.replace("along the path between them inf deg", "along the path between them"))
+    p2.write_text(text.replace("path_rom_excess_deg: inf", "path_rom_excess: inf"))
     rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)    # a header that does not say: refused too
     assert rc == 3 and "does not give the path's excess" in err and not fast_rig[0], err
 
@@ -140,7 +140,8 @@ def test_a_pattern_not_shown_safe_for_its_population_is_not_driven(full, tmp_pat
     p2 = folder / "pattern_second.csv"
     text = p2.read_text()
     assert "fresh patients drawn from the patients the estimate allows" in text and "99.9 % safe established" in text
-    p2.write_text(text.replace("99.9 % safe established", "99.9 % safe NOT established"))
+    assert "population_safety: established" in text
+    p2.write_text(text.replace("population_safety: established", "population_safety: not established"))
     rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)
     assert rc == 3 and "stage 5/6 (second acquisition)" in err and "safe for 99.9 % of the patients" in err, err
     assert not fast_rig[0] and not (folder / "session_second.csv").exists()     # the rig was not even opened
@@ -188,7 +189,7 @@ def test_the_zero_check_of_acquire_applies_and_home_passes_through(full, tmp_pat
     assert rc == 2 and "stopped at stage 2/6 (first acquisition)" in err and "--home" in err, err
     assert not (folder / "session_first.csv").exists()
     with pytest.MonkeyPatch.context() as mp:                             # Ctrl-C after the first acquisition
-        mp.setattr(cli_identify, "run", lambda a: (_ for _ in ()).throw(KeyboardInterrupt()))
+        mp.setattr(identifications, "identify", lambda req: (_ for _ in ()).throw(KeyboardInterrupt()))
         rc, out, err = run_cli([*args, "--home", "--confirm"], capsys)
     assert rc == 130 and "stopped at stage 3/6" in err, err
     assert read_session(folder / "session_first.csv").header.stopped is None     # homed, acquired whole, kept

@@ -18,6 +18,9 @@ from identification.sequential import redesign
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import move_duration
 
+#: the design these tests are about: the paper's (uniform) encoders, no population rule
+UNGUARDED = dict(encoders=None, safety=None)
+
 NOMINAL = DEFAULT_PRIOR.mean_deg
 
 
@@ -39,7 +42,7 @@ def _check_limits(d, rom, limits, axes=NOMINAL):
 
 @pytest.fixture(scope="module")
 def nominal_design():
-    return design(Rom(), RigLimits(), 60.0, prior_kind="mean")
+    return design(Rom(), RigLimits(), 60.0, prior_kind="mean", **UNGUARDED)
 
 
 def test_design_for_known_axes_respects_limits_and_beats_paper_5x(nominal_design, tmp_path):
@@ -47,7 +50,7 @@ def test_design_for_known_axes_respects_limits_and_beats_paper_5x(nominal_design
     rom, lim = Rom(), RigLimits()
     _check_limits(d, rom, lim)
     assert d.total_s <= 60.0
-    _, total = schedule(d.poses_deg, lim, d.info["settle_s"])
+    _, total = schedule(d.poses_deg, lim, d.info.settle_s)
     assert total == pytest.approx(d.total_s)
     paper = crb(NOMINAL, paper_pattern())
     # issue 6 asks 5x on both; with the outward approach's real time cost (a 6-count final step per
@@ -59,7 +62,7 @@ def test_design_for_known_axes_respects_limits_and_beats_paper_5x(nominal_design
     assert np.allclose(parse_pattern(str(path)), d.poses_deg, atol=1e-4)
     # poses keep the minimum spacing (every sample follows a real move)
     dist = np.hypot(*(d.poses_deg[:, None, :] - d.poses_deg[None, :, :]).transpose(2, 0, 1))
-    assert dist[np.triu_indices(len(dist), 1)].min() >= d.info["min_spacing_deg"] - 1e-3
+    assert dist[np.triu_indices(len(dist), 1)].min() >= d.info.min_spacing_deg - 1e-3
 
 
 def test_population_design_respects_limits_and_beats_paper():
@@ -67,7 +70,7 @@ def test_population_design_respects_limits_and_beats_paper():
     pose; TTJ ≥ 5×, STJ ≥ 3.5× (the default, safer criterion rom_on="all" is checked in
     test_design_sequential)."""
     rom = Rom(20, 40, 30, 15)
-    d = design(rom, RigLimits(), 60.0, refine=False, rom_on="nominal")
+    d = design(rom, RigLimits(), 60.0, refine=False, rom_on="nominal", **UNGUARDED)
     _check_limits(d, rom, RigLimits())
     paper = crb(NOMINAL, paper_pattern())
     assert paper.ttj_sd_deg / d.nominal_sd_deg["ttj"] >= 5
@@ -79,7 +82,7 @@ def test_population_design_respects_limits_and_beats_paper():
 def test_tighter_rom_and_rig_range_are_respected():
     rom = Rom(10, 20, 15, 10)
     lim = RigLimits(range_deg=((-20, 20), (-15, 15)))
-    d = design(rom, lim, 20.0, prior_kind="mean")
+    d = design(rom, lim, 20.0, prior_kind="mean", **UNGUARDED)
     _check_limits(d, rom, lim)
     assert d.total_s <= 20.0
 
@@ -96,11 +99,11 @@ def test_path_check_sees_a_bulge_between_poses_inside_the_rom():
 def test_design_keeps_the_path_between_poses_inside_the_rom():
     """design() imposes the ROM at the poses and then pulls them in until the jerk-limited path
     between them stays inside it too, for every prior point (rom_on="all")."""
-    d = design(Rom(), RigLimits(), 15.0)
-    exc = path_rom_excess_deg(d.poses_deg, RigLimits(), Rom(), np.array(d.info["prior_points"]), approach="both")
-    assert exc <= PATH_ROM_TOL_DEG and d.info["path_rom_excess_deg"] == pytest.approx(exc)
-    tries = d.info["path_attempts"]
-    assert tries[-1]["path_excess_deg"] <= PATH_ROM_TOL_DEG and d.info["rom_margin_deg"] == tries[-1]["rom_margin_deg"]
+    d = design(Rom(), RigLimits(), 15.0, **UNGUARDED)
+    exc = path_rom_excess_deg(d.poses_deg, RigLimits(), Rom(), np.array(d.info.prior_points), approach="both")
+    assert exc <= PATH_ROM_TOL_DEG and d.info.path_rom_excess_deg == pytest.approx(exc)
+    tries = d.info.path_attempts
+    assert tries[-1]["path_excess_deg"] <= PATH_ROM_TOL_DEG and d.info.rom_margin_deg == tries[-1]["rom_margin_deg"]
     assert all(t["path_excess_deg"] > PATH_ROM_TOL_DEG for t in tries[:-1])
 
 
@@ -116,7 +119,7 @@ def test_sequential_redesign_improves_on_the_first_estimate():
     truth = PatientModel(10.0, 79.0, 42.0, 22.0)
     enc = EncoderModel.paper()
     rom = Rom(20, 40, 30, 15)  # tighter than the default: a first stage that leaves room to improve on
-    d1 = design(rom, RigLimits(), 15.0, prior_kind="mean", refine=False)
+    d1 = design(rom, RigLimits(), 15.0, prior_kind="mean", refine=False, **UNGUARDED)
     s1, _ = simulate_session(truth, d1.poses_deg, enc, seed=3)
     id1 = identify(s1, enc)
     # without the population rule, as its first stage (prior mean only): that ends at a pose on the ROM of

@@ -64,8 +64,8 @@ def first_stage():
 
 def test_first_stage_is_safe_along_the_path_for_the_population(first_stage):
     d, lim = first_stage, RigLimits()
-    info = d.info["population_safety"]
-    assert info["established"] and info["check"]["upper_bound"] <= 0.001
+    info = d.info.population_safety
+    assert info.established and info.check["upper_bound"] <= 0.001
     patients = sample_patients(DEFAULT_PRIOR, 1000, CHECK_SEED)
     c = population_path_check(d.poses_deg, lim, DEFAULT_ROM, patients)
     print(f"\nfirst stage ({len(d.poses_deg)} poses) on 1000 fresh prior patients along the path "

@@ -14,6 +14,9 @@ from identification.fisher import DEFAULT_PRIOR
 from ankle_ocp.limits import RigLimits
 from tests.conftest import run_cli
 
+#: the design these tests are about: the paper's (uniform) encoders, no population rule
+UNGUARDED = dict(encoders=None, safety=None)
+
 TRUTH = (10.0, 79.0, 42.0, 22.0)
 
 
@@ -89,8 +92,8 @@ def test_cli_session_without_model_is_bad_input(tmp_path, capsys):
 def test_left_foot_design_is_the_mirror_and_respects_the_rom():
     rom = Rom()
     lim = RigLimits(range_deg=((-35, 35), (-30, 25)))  # asymmetric inner gimbal range
-    r = design(rom, lim, 15.0, refine=False, side="right")
-    left = design(rom, lim.__class__(range_deg=((-35, 35), (-25, 30))), 15.0, refine=False, side="left")
+    r = design(rom, lim, 15.0, refine=False, side="right", **UNGUARDED)
+    left = design(rom, lim.__class__(range_deg=((-35, 35), (-25, 30))), 15.0, refine=False, side="left", **UNGUARDED)
     assert np.allclose(left.poses_deg * [1, -1], r.poses_deg)
     assert left.expected_sd_deg == pytest.approx(r.expected_sd_deg)
     m = PatientModel(*DEFAULT_PRIOR.mean_deg, side="left")
@@ -105,8 +108,8 @@ def test_left_foot_design_is_the_mirror_and_respects_the_rom():
 
 def test_default_safety_keeps_every_prior_point_inside_the_rom():
     rom = Rom()
-    d = design(rom, RigLimits(), 15.0, refine=False)
-    assert d.info["rom_on"] == "all"
+    d = design(rom, RigLimits(), 15.0, refine=False, **UNGUARDED)
+    assert d.info.rom_on == "all"
     for axes in [DEFAULT_PRIOR.mean_deg, *DEFAULT_PRIOR.points("cubature")[0]]:
         assert rom_excess_deg(axes, d.poses_deg, rom) <= 1e-3, axes
 
@@ -134,7 +137,7 @@ def test_sequential_edge_model_gives_each_stage_its_own_rest_offsets():
     assert not np.allclose(ref, shared.cov_rad2, rtol=1e-3)
     # the redesign runs on it (greedy and the Ipopt refinement with the 6×6 information)
     d = redesign_for_prior(prior, done, 12.0, Rom(), RigLimits(), enc, prior_kind="mean", start_deg=(0.0, 0.0))
-    assert d.info["rest"] == "edge-outward" and d.total_s <= 12.0
+    assert d.info.rest == "edge-outward" and d.total_s <= 12.0
     b1, b2 = crb(TRUTH, done, enc), crb(TRUTH, np.vstack([done, d.poses_deg]), enc)
     assert b2.ttj_sd_deg < b1.ttj_sd_deg and b2.stj_sd_deg < b1.stj_sd_deg
 
@@ -165,13 +168,13 @@ def test_sequential_design_keeps_the_path_reachable_for_every_prior_point(budget
     from identification.fisher import AxisPrior
     from identification.path_safety import path_rom_excess_deg
     d = _second_stage(budget_s, refine, safe=False)
-    tries = d.info["path_attempts"]
+    tries = d.info.path_attempts
     assert any(t["path_excess_deg"] == np.inf for t in tries), tries     # the naive design was unreachable
     assert tries[-1]["min_conditioning"] >= 0.05, tries
     pts, _ = prior_set(AxisPrior(*FIRST_PRIOR), "cubature+mean")
     excess = path_rom_excess_deg(d.poses_deg, RigLimits(), Rom(), pts, start_deg=FIRST_POSES[-1], approach="both")
     assert np.isfinite(excess) and excess <= PATH_ROM_TOL_DEG, excess
-    assert d.info["path_rom_excess_deg"] == pytest.approx(excess)
+    assert d.info.path_rom_excess_deg == pytest.approx(excess)
     assert len(d.poses_deg) >= 4 and d.total_s <= budget_s + 1e-9
 
 
@@ -209,9 +212,9 @@ def test_second_stage_is_safe_along_the_path_for_the_patients_the_estimate_allow
     within PATH_ROM_TOL_DEG of the ROM and reachable for >= 99.9 %; the rule's own check (10,000
     others) bounds the unsafe fraction at <= 0.1 %."""
     d = _second_stage(20.0, False)
-    info = d.info["population_safety"]
-    assert info["established"] and info["check"]["upper_bound"] <= 0.001, info
-    assert info["check"]["n"] == 10000 and info["population"] == "the patients the estimate allows"
+    info = d.info.population_safety
+    assert info.established and info.check["upper_bound"] <= 0.001, info
+    assert info.check["n"] == 10000 and info.population == "the patients the estimate allows"
     safe, beyond, unreachable, worst = _fresh_path_figures(d.poses_deg)
     print(f"\nsecond stage ({len(d.poses_deg)} poses, population rule) on 1000 fresh patients the estimate allows: "
           f"{safe:.1f} % safe along the path, {beyond} beyond the ROM, {unreachable} unreachable, "

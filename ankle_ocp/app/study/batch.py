@@ -8,21 +8,22 @@ the other sessions go on.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import glob
 import hashlib
 import json
 import sys
 from pathlib import Path
-from typing import Callable
 
 from ankle_ocp.app.cliutil import file_kind
+from ankle_ocp.app.pipeline import IdentifyRequest, identify
 from ankle_ocp.app.study import engine
 from ankle_ocp.app.study.engine import one_line
 from ankle_ocp.app.study.summary import table_text
 from ankle_ocp.errors import AnkleOcpError, BadInput
 
-#: options of ``identify`` that are not the fit's (never passed on to each session's identify)
-_NOT_FIT = ("batch", "out", "workers", "scheduler", "func", "command", "session", "force")
+#: fields of an identification request that are not the fit's (not in a session's task key)
+_NOT_FIT = ("sessions", "out", "force", "write", "controls")
 
 
 def find_sessions(spec: str) -> list[Path]:
@@ -36,24 +37,23 @@ def find_sessions(spec: str) -> list[Path]:
     return sessions
 
 
-def identify_task(identify_file: Callable, options: dict, session: str, model_out: str) -> dict:
+def identify_task(template: IdentifyRequest, session: str, model_out: str) -> dict:
     """One session: identify and write its model; a failure becomes the row's status and message."""
-    ns = argparse.Namespace(**options, session=[session], out=model_out, force=True)
     row: dict = {"session": session, "model": "", "status": "ok", "exit_code": 0, "error": ""}
     try:
-        result, _, warnings, out = identify_file(ns)
+        res = identify(dataclasses.replace(template, sessions=(session,), out=model_out, force=True))
     except AnkleOcpError as exc:
         row.update(status=type(exc).__name__, exit_code=exc.exit_code, error=str(exc))
     except Exception as exc:  # noqa: BLE001  (one bad session never stops the cohort)
         row.update(status="failed", exit_code=1, error=f"{type(exc).__name__}: {exc}")
     else:
-        m = result.model
-        row.update(model=str(out), theta_z_deg=m.theta_z_deg, theta_y_deg=m.theta_y_deg, phi_z_deg=m.phi_z_deg,
+        result, m = res.identification, res.model
+        row.update(model=str(res.path), theta_z_deg=m.theta_z_deg, theta_y_deg=m.theta_y_deg, phi_z_deg=m.phi_z_deg,
                    phi_y_deg=m.phi_y_deg, ttj_sd_deg=float(result.sd_deg["ttj"]),
                    stj_sd_deg=float(result.sd_deg["stj"]), ttj_ci95_deg=float(result.ci95_deg["ttj"]),
                    stj_ci95_deg=float(result.ci95_deg["stj"]), n_samples=int(result.n_samples),
                    chi2_dof=float((m.extra.get("fit") or {}).get("residual_variance_ratio", float("nan"))),
-                   warnings=" | ".join(warnings))
+                   warnings=" | ".join(res.warnings))
     row["error"] = one_line(row["error"])
     return {"row": row}
 
@@ -66,12 +66,13 @@ def _key(path: Path, options: dict) -> str:
 
 
 def _failed(key: str, args: tuple, exc: BaseException) -> dict:
-    return {"row": {"session": args[2], "model": "", "status": "failed", "exit_code": 1,
+    return {"row": {"session": args[1], "model": "", "status": "failed", "exit_code": 1,
                     "error": one_line(f"task failed on the cluster: {type(exc).__name__}: {exc}")}}
 
 
-def run_batch(args: argparse.Namespace, identify_file: Callable) -> int:
-    """Identify every session of ``args.batch`` into the folder ``args.out``; exit 3 if any failed."""
+def run_batch(args: argparse.Namespace, template: IdentifyRequest) -> int:
+    """Identify every session of ``args.batch`` into the folder ``args.out``, each with the options
+    of ``template``; exit 3 if any failed."""
     if args.session:
         raise BadInput("give either session files or --batch, not both", where="--batch")
     workers = engine.check_workers(args.workers)
@@ -81,7 +82,8 @@ def run_batch(args: argparse.Namespace, identify_file: Callable) -> int:
     if out.exists() and not out.is_dir():
         raise BadInput("is a file; with --batch, --out is the output folder", file=str(out), where="--out")
     sessions = find_sessions(args.batch)
-    options = {k: v for k, v in vars(args).items() if k not in _NOT_FIT}
+    options = {f.name: getattr(template, f.name) for f in dataclasses.fields(IdentifyRequest)
+               if f.name not in _NOT_FIT}
     models = out / "models"
     models.mkdir(parents=True, exist_ok=True)
     names: dict[str, int] = {}
@@ -90,7 +92,7 @@ def run_batch(args: argparse.Namespace, identify_file: Callable) -> int:
         stem = s.stem if s.stem != "session" else f"{s.parent.name}_{s.stem}"
         names[stem] = names.get(stem, 0) + 1
         name = stem if names[stem] == 1 else f"{stem}_{names[stem]}"
-        jobs.append((_key(s, options), (identify_file, options, str(s), str(models / f"{name}.model.json"))))
+        jobs.append((_key(s, options), (template, str(s), str(models / f"{name}.model.json"))))
     res = engine.run_tasks(identify_task, jobs, out / "rows", workers=workers,
                            scheduler=args.scheduler, label="identify", failed=_failed)
     rows = [r["row"] for r in res]

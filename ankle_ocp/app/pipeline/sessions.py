@@ -1,0 +1,318 @@
+"""The designed acquisition in one step, into one session folder: a loop over stage requests.
+
+:func:`session` runs the stages of a :class:`SessionPlan` one after the other, each the pipeline's
+own stage (:func:`~ankle_ocp.app.pipeline.designs.design`, :func:`~ankle_ocp.app.pipeline.acquisitions.
+acquire`, :func:`~ankle_ocp.app.pipeline.identifications.identify`) given its request, so its checks are
+the same as on its own. The plan is asked for the next stage after each one (a stopping rule may
+decide from the results so far); :class:`TwoStage` is the two-stage design of ``ankle-ocp
+session``: a first pattern safe for 99.9 % of the population prior, its acquisition inside the
+population envelope and its model; a second pattern designed for that model and the poses already
+measured, its acquisition inside the envelope of the patients the model allows; the joint fit.
+
+A stage that stops keeps every file written: the result says which stage, why, the exit code of
+its cause, and which stage must be redone with other options before the session can continue
+(``resume``: each stage whose file is there and whole is reused; a cut-off recording is kept under
+a new name and acquired again; recorded data is never replaced, ``force`` included).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+from ankle_ocp.app.pipeline import acquisitions, designs, identifications
+from ankle_ocp.app.pipeline.acquisitions import AcquireRequest, AcquireResult, PathUnsafe
+from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec
+from ankle_ocp.app.pipeline.designs import DesignRequest
+from ankle_ocp.app.pipeline.identifications import IdentifyRequest
+from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES
+from ankle_ocp.errors import AnkleOcpError, BadInput
+from ankle_ocp.formats.pattern import read_pattern
+from ankle_ocp.formats.session import read_session
+from ankle_ocp.model import PatientModel
+from ankle_ocp.rom import DEFAULT_ROM, Rom
+from hil.stream import OperatorStop
+
+
+@dataclass(frozen=True)
+class SessionRequest:
+    """A designed session on ``rig`` (its ``side`` is the foot in the rig) into the folder ``out``:
+    ``duration_s`` of acquisition in all, ``first_s`` of it the population-safe first stage, the
+    patterns kept inside ``rom``. ``resume`` continues a stopped session in the folder, ``force``
+    starts afresh (recorded sessions kept under new names)."""
+
+    out: str | Path
+    rig: RigSpec
+    rom: Rom = DEFAULT_ROM
+    duration_s: float = 60.0
+    first_s: float = 15.0
+    patient_id: str | None = None
+    refine: bool = True
+    resume: bool = False
+    force: bool = False
+    controls: Controls = QUIET
+
+    @property
+    def side(self) -> str:
+        return self.rig.side or "right"
+
+    def check(self) -> None:
+        for name, v in (("--duration-s", self.duration_s), ("--first-s", self.first_s)):
+            if not (math.isfinite(v) and v > 0):
+                raise BadInput(f"expected a positive duration in seconds, got {v:g}", where=name)
+        if self.first_s >= self.duration_s:
+            raise BadInput(f"the first stage ({self.first_s:g} s) must be shorter than the whole --duration-s "
+                           f"({self.duration_s:g} s): the second stage gets the rest", where="--first-s")
+        folder = Path(self.out)
+        if folder.exists() and not folder.is_dir():
+            raise BadInput("is not a folder (expected the session folder to write)", file=str(folder), where="--out")
+        self.rig.check()
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One step of a session: its key, its title, the folder file it writes and its request."""
+
+    key: str
+    title: str
+    output: str                               #: a key of FILES / TWO_STAGE_FILES
+    request: DesignRequest | AcquireRequest | IdentifyRequest
+
+    @property
+    def recorded(self) -> bool:
+        """It records data on the rig (never replaced)."""
+        return isinstance(self.request, AcquireRequest)
+
+
+class SessionPlan(Protocol):
+    """The stages of a session: :meth:`next_stage` after the results so far (None: done)."""
+
+    total: int | None
+
+    def next_stage(self, done: list["StageResult"]) -> Stage | None: ...
+
+
+def folder_path(folder: Path, key: str) -> Path:
+    return folder / {**FILES, **TWO_STAGE_FILES}[key]
+
+
+class TwoStage:
+    """The two-stage designed acquisition of ``ankle-ocp session`` (module docstring)."""
+
+    total = 6
+
+    def __init__(self, req: SessionRequest):
+        f, p = Path(req.out), lambda key: str(folder_path(Path(req.out), key))
+        d = dict(rom=req.rom, rig_config=req.rig.config, side=req.side, refine=req.refine, force=req.force)
+        ident = dict(side=req.side, patient_id=req.patient_id, rig_id=req.rig.rig_id, force=req.force)
+        # the joint-space envelope of each acquisition: the population's, then the patients the first model allows
+        acq = dict(rig=req.rig, rom=req.rom, designed_only=True)
+        self.folder = f
+        self.stages = (
+            Stage("design1", "first design (population-safe)", "pattern_first",
+                  DesignRequest(p("pattern_first"), duration_s=req.duration_s, first_s=req.first_s, **d)),
+            Stage("acquire1", "first acquisition", "session_first",
+                  AcquireRequest(out=p("session_first"), pattern=p("pattern_first"), **acq)),
+            Stage("identify1", "identification of the first session", "model_first",
+                  IdentifyRequest((p("session_first"),), p("model_first"), **ident)),
+            Stage("design2", "second design (for that model and session)", "pattern_second",
+                  DesignRequest(p("pattern_second"), model=p("model_first"), session=p("session_first"),
+                                duration_s=req.duration_s - req.first_s, **d)),
+            Stage("acquire2", "second acquisition", "session_second",
+                  AcquireRequest(out=p("session_second"), pattern=p("pattern_second"), model=p("model_first"), **acq)),
+            Stage("identify2", "joint identification of both sessions", "model",
+                  IdentifyRequest((p("session_first"), p("session_second")), p("model"), **ident)),
+        )
+
+    def next_stage(self, done: list["StageResult"]) -> Stage | None:
+        return self.stages[len(done)] if len(done) < len(self.stages) else None
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """A stage done: its result (None when a file already there was used), and a recording of the
+    folder set aside (kept under a new name) before it ran."""
+
+    stage: Stage
+    result: Any
+    path: Path
+    set_aside: Path | None = None
+
+    @property
+    def reused(self) -> bool:
+        return self.result is None
+
+
+@dataclass(frozen=True)
+class SessionStop:
+    """Where and why a session stopped: stage ``index`` (1-based), its cause's ``exit_code`` (2 bad
+    input, 3 stopped or refused, 130 Ctrl-C), the files ``kept`` in the folder and, when continuing
+    alone would repeat the refusal, the stage to redo with other options (``redo``)."""
+
+    index: int
+    stage: Stage
+    outcome: Outcome
+    reason: str
+    exit_code: int
+    kept: tuple[str, ...]
+    redo: Stage | None = None
+
+
+@dataclass(frozen=True)
+class SessionResult:
+    """The session folder, how the session ended, every stage done, and the joint model."""
+
+    request: SessionRequest
+    folder: Path
+    outcome: Outcome
+    stages: tuple[StageResult, ...]
+    stop: SessionStop | None = None
+
+    @property
+    def model_path(self) -> Path:
+        return folder_path(self.folder, "model")
+
+    @property
+    def model(self) -> PatientModel | None:
+        return PatientModel.load(self.model_path) if self.outcome is Outcome.COMPLETED else None
+
+    @property
+    def identification(self):
+        """The last identification run here (the joint fit when the session completed)."""
+        ids = [s.result.identification for s in self.stages
+               if s.result is not None and hasattr(s.result, "identification")]
+        return ids[-1] if ids else None
+
+    @property
+    def acquisitions(self) -> tuple[AcquireResult, ...]:
+        return tuple(s.result for s in self.stages if isinstance(s.result, AcquireResult))
+
+    @property
+    def files(self) -> tuple[Path, ...]:
+        return tuple(s.path for s in self.stages if s.path.exists())
+
+
+def whole(path: Path) -> bool:
+    """A session file that the acquisition closed properly (not stopped, not cut off)."""
+    try:
+        h = read_session(path).header
+    except BadInput:
+        return False
+    return h.stopped is None and h.complete is not None
+
+
+def set_aside(path: Path, tag: str) -> Path:
+    """Rename a recorded session out of the way (``NAME.TAG-N.csv``), never deleting it."""
+    n = 1
+    while (aside := path.with_name(f"{path.stem}.{tag}-{n}{path.suffix}")).exists():
+        n += 1
+    path.rename(aside)
+    return aside
+
+
+def check_resumed(req: SessionRequest, stages: tuple[Stage, ...]) -> None:
+    """``resume`` continues the session it finds: refuse (exit 2) when a pattern already in the
+    folder was designed for another foot, ROM or time budget than the request says (its header
+    fields; a pattern without them is left to the session's check before it is driven)."""
+    for stage in stages:
+        path = folder_path(Path(req.out), stage.output)
+        if not isinstance(stage.request, DesignRequest) or not path.exists():
+            continue
+        try:
+            h = read_pattern(path).header
+        except BadInput:
+            continue                                     # the stage itself reports an unreadable file
+        budget = stage.request.budget_s
+        found = []
+        if h.side is not None and h.side != req.side:
+            found.append(f"the {h.side} foot (--side {req.side})")
+        if h.rom is not None and h.rom != req.rom:
+            found.append(f"ROM {h.rom.text()} (--rom {req.rom.text()})")
+        if h.budget_s is not None and not math.isclose(h.budget_s, budget, abs_tol=1e-6):
+            found.append(f"a {h.budget_s:g} s budget (this call: {budget:g} s)")
+        if found:
+            raise BadInput(f"was designed for {' and '.join(found)}: --resume continues the session in the folder "
+                           "with the options it was started with; give those, or --force to start afresh",
+                           file=str(path), where="--resume")
+
+
+def _run(request, controls: Controls):
+    """One stage's own pipeline function, with the session's controls."""
+    request = replace(request, controls=controls)
+    if isinstance(request, DesignRequest):
+        return designs.design(request)
+    if isinstance(request, AcquireRequest):
+        return acquisitions.acquire(request)
+    return identifications.identify(request)
+
+
+def session(req: SessionRequest, plan: SessionPlan | None = None) -> SessionResult:
+    """Run the stages of ``plan`` (default :class:`TwoStage`) into ``req.out`` (module docstring).
+    Bad input is refused before anything is written or moved; a stop of a stage after something
+    was written is the result's ``stop``; before that its cause is raised as it is."""
+    req.check()
+    plan = plan or TwoStage(req)
+    stages = getattr(plan, "stages", ())
+    folder, ctl = Path(req.out), req.controls
+    paths = [folder_path(folder, s.output) for s in stages]
+    present = [p.name for p in paths if p.exists()]
+    if present and not (req.resume or req.force):
+        raise BadInput(f"already holds {', '.join(present)}: --resume continues that session, --force replaces "
+                       "its patterns and models (recorded sessions are kept under new names)", file=str(folder),
+                       where="--out")
+    if req.resume:
+        check_resumed(req, stages)
+    folder.mkdir(parents=True, exist_ok=True)
+    total = f"/{plan.total}" if plan.total else ""
+    done: list[StageResult] = []
+    while (stage := plan.next_stage(done)) is not None:
+        k = len(done) + 1
+        out = folder_path(folder, stage.output)
+        aside = None
+        if out.exists():
+            if req.resume and (not stage.recorded or whole(out)):
+                ctl.say(f"session: stage {k}{total} {stage.title}: using {out}")
+                done.append(StageResult(stage, None, out))
+                continue
+            if stage.recorded:                          # recorded data is never replaced, even with --force
+                aside = set_aside(out, "stopped" if req.resume else "earlier")
+                ctl.say(f"session: stage {k}{total} {stage.title}: {out.name} "
+                        f"{'was cut off' if req.resume else 'is kept'}; kept as {aside.name}")
+        ctl.say(f"session: stage {k}{total} {stage.title} -> {out}")
+        written = [p.name for p in paths if p.exists()]
+        try:
+            ctl.check_stop()
+            result = _run(stage.request, ctl)
+        except (AnkleOcpError, KeyboardInterrupt) as exc:
+            kept = tuple(p.name for p in paths if p.exists())
+            if not kept and not written and not isinstance(exc, OperatorStop):
+                raise                                   # nothing written yet: the stage's own message and code
+            stop = _stopped(k, stage, exc, kept, done, stages)
+            return SessionResult(req, folder, stop.outcome, tuple(done), stop)
+        done.append(StageResult(stage, result, out, aside))
+        if ctl.result is not None:
+            ctl.result(result)
+        if isinstance(result, AcquireResult) and result.outcome is not Outcome.COMPLETED:
+            stop = SessionStop(k, stage, result.outcome, result.message or result.outcome.value, 3,
+                               tuple(p.name for p in paths if p.exists()))
+            return SessionResult(req, folder, stop.outcome, tuple(done), stop)
+    return SessionResult(req, folder, Outcome.COMPLETED, tuple(done))
+
+
+def _stopped(k: int, stage: Stage, exc: BaseException, kept: tuple[str, ...], done: list[StageResult],
+             stages: tuple[Stage, ...]) -> SessionStop:
+    """What a stage's exception means for the session: its code, and the stage to redo (a refused
+    fit or design, or a pattern not driven: continuing alone would refuse it again)."""
+    if isinstance(exc, OperatorStop):
+        outcome, code = Outcome.OPERATOR, 3
+    elif isinstance(exc, KeyboardInterrupt):
+        outcome, code = Outcome.INTERRUPTED, getattr(exc, "exit_code", 130)
+    else:
+        outcome, code = Outcome.REFUSED, exc.exit_code
+    redo = None
+    if isinstance(exc, PathUnsafe) and k >= 2:
+        redo = stages[k - 2] if stages else done[-1].stage
+    elif code == 3 and not stage.recorded and outcome is Outcome.REFUSED:
+        redo = stage
+    return SessionStop(k, stage, outcome, str(exc) or "interrupted (motors stopped)", code, kept, redo)
