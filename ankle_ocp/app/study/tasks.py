@@ -1,40 +1,43 @@
 """The pure per-task functions of a study: one patient × one acquisition arm, on the digital twin.
 
-A task's result depends only on its arguments (the frozen :class:`~.spec.Study`, the patient index
-and the arm's name): every random draw comes from a generator seeded by (study seed, patient, arm),
-the twin runs on its simulated clock, and wall-clock times go to ``meta``, not into the row. So a
-row is the same whichever worker computes it and in which order. What is expensive and shared
-(the designed patterns of a given ROM and budget; the planner's and identification's CasADi
-solvers, cached in their own modules) is built once per worker process, on first use.
+Every arm is the product's pipeline (:mod:`ankle_ocp.app.pipeline`) on the twin of the patient's
+ankle, on simulated time: the ``two-stage`` arm is ``ankle-ocp session`` itself (the population-safe
+first design, both acquisitions inside their envelopes, the second design with its rule, the joint
+fit), the others one acquisition of their pattern (the ``one-shot`` and ``continuous`` arms the
+pattern of ``ankle-ocp design --one-shot``) and its identification. A task's result depends only
+on its arguments (the frozen :class:`~.spec.Study`, the patient index and the arm's name): every
+random draw comes from a generator seeded by (study seed, patient, arm), the twin runs on its
+simulated clock, and wall-clock times go to ``meta``, not into the row. So a row is the same
+whichever worker computes it and in which order. What is expensive and shared (the designed
+patterns of a given ROM and budget; the planner's and identification's CasADi solvers, cached in
+their own modules) is built once per worker process, on first use.
 """
 from __future__ import annotations
 
 import math
+import tempfile
 import time
 import zlib
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
-from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
+from ankle_ocp.app.pipeline import (AcquireRequest, DesignRequest, IdentifyRequest, RigSpec, SessionRequest, acquire,
+                                    design, identify, session)
+from ankle_ocp.app.pipeline.sessions import folder_path
+from ankle_ocp.app.study.engine import one_line
+from ankle_ocp.app.study.spec import Arm, Study
+from ankle_ocp.errors import AnkleOcpError
 from ankle_ocp.formats.pattern import paper_pattern, parse_pattern
-from ankle_ocp.formats.session import combine_sessions
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from ankle_ocp.rom import Rom
-from ankle_ocp.app.study.engine import one_line
-from ankle_ocp.app.study.spec import Arm, Study
-from hil.acquire import acquire
-from hil.continuous import acquire_continuous
 from hil.executor import RunAborted, run_plan
 from hil.sim_rig import SimRig
-from identification.continuous import identify_session
-from identification.design import design
-from identification.path_safety import rom_excess_deg
 from identification.fisher import DEFAULT_PRIOR
-from identification.fit import identify
-from identification.sequential import prior_from_identification, redesign_for_prior
+from identification.path_safety import rom_excess_deg
 from trajectories.planner import plan_protocol
 
 #: gimbal step (deg) of the paper's encoders: the pattern shift is drawn in counts
@@ -73,22 +76,34 @@ def draw_patient(study: Study, index: int) -> Patient:
     return Patient(index, tuple(float(a) for a in axes), side, Rom(*(float(r) for r in rom)), rig_seed, backlash)
 
 
-def design_encoders() -> EncoderModel:
-    """What ``ankle-ocp design`` assumes by default: edge-outward rest, its conservative spread."""
-    return EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
-
-
 @lru_cache(maxsize=64)
 def designed_poses(rom: Rom, budget_s: float, rom_on: str, side: str) -> np.ndarray:
-    """``ankle-ocp design``'s pattern for this ROM and budget (population prior): built once per worker."""
-    d = design(rom, RigLimits(), budget_s, encoders=design_encoders(), rom_on=rom_on, side=side)
+    """``ankle-ocp design --one-shot``'s pattern for this ROM and budget: built once per worker."""
+    d = design(DesignRequest(rom=rom, duration_s=budget_s, one_shot=True, rom_on=rom_on, side=side)).design
     d.poses_deg.setflags(write=False)
     return d.poses_deg
 
 
 @lru_cache(maxsize=64)
-def _first_stage(rom: Rom, first_s: float, side: str):
-    return design(rom, RigLimits(), first_s, encoders=design_encoders(), side=side)
+def first_pattern(rom: Rom, budget_s: float, first_s: float, side: str) -> str:
+    """The session's first pattern (pattern_first.csv) for this ROM, budget and foot, as its text:
+    designed once per worker, then given to each patient's session, which uses it (``resume``) as
+    it would had it designed it itself (the design is deterministic)."""
+    with tempfile.TemporaryDirectory(prefix="ankle-ocp-study-") as d:
+        out = Path(d) / "pattern_first.csv"
+        design(DesignRequest(out, rom=rom, duration_s=budget_s, first_s=first_s, side=side))
+        return out.read_text()
+
+
+class ArmStopped(AnkleOcpError):
+    """A patient's session stopped (its row's error)."""
+
+
+def twin(p: Patient, state_dir: str) -> RigSpec:
+    """The patient's twin as the pipeline opens it: the hidden foot, its rig's friction drawn from
+    the patient's seed, simulated time, homed at its true neutral in each connection."""
+    return RigSpec("sim", p.axes_deg, p.side, p.backlash_deg, sim_fast=True, sim_seed=p.rig_seed, state_dir=state_dir,
+                   rig_id="sim", home_first=lambda text: True)
 
 
 def _rig(p: Patient) -> SimRig:
@@ -113,40 +128,44 @@ def _errors(ident, p: Patient) -> dict:
         out[f"{k}_sd_deg"] = float(ident.sd_deg[k])
         out[f"{k}_ci95_deg"] = float(ident.ci95_deg[k])
         out[f"{k}_inside_cone"] = bool(err <= ident.ci95_deg[k])
-    out["identified_axes_deg"] = ";".join(f"{v:.4f}" for v in (m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg))
+    out["identified_axes_deg"] = ";".join(repr(float(v)) for v in (m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg))
     return out
 
 
-def _acquire_arm(study: Study, arm: Arm, p: Patient, rng: np.random.Generator):
+def _session_arm(study: Study, arm: Arm, p: Patient, work: Path):
+    """The ``two-stage`` arm: ``ankle-ocp session`` on the patient's twin."""
+    folder = work / "session"
+    folder.mkdir()
+    folder_path(folder, "pattern_first").write_text(first_pattern(p.rom, study.budget_s, arm.first_s, p.side))
+    res = session(SessionRequest(folder, twin(p, str(work / "state")), p.rom, study.budget_s, arm.first_s,
+                                 resume=True))
+    if res.stop is not None:
+        raise ArmStopped(f"the session stopped at stage {res.stop.index}/6 ({res.stop.stage.title}): {res.stop.reason}")
+    acq = res.acquisitions
+    poses = np.vstack([np.column_stack([a.session.psi_deg, a.session.theta_deg]) for a in acq])
+    stopped = next((a.session.header.stopped for a in acq if a.session.header.stopped), None)
+    return res.identification, poses, sum(a.duration_s for a in acq), stopped
+
+
+def _acquire_arm(study: Study, arm: Arm, p: Patient, rng: np.random.Generator, work: Path):
     """Acquire and identify one arm; returns (identification, rig-frame poses acquired, acquisition s, notes)."""
-    enc_of = EncoderModel.for_session
-    rig = _rig(p)
-    t0 = rig.sim_time
     if arm.pattern == "two-stage":
-        first = _first_stage(p.rom, arm.first_s, p.side)
-        s1 = acquire(rig, _shifted(first.poses_deg, rng, study.shift_counts), None, echo=None)
-        id1 = identify(s1, enc_of(s1.comments), side=p.side)
-        done = np.column_stack([s1.psi_deg, s1.theta_deg])
-        d2 = redesign_for_prior(prior_from_identification(id1), done, study.budget_s - first.total_s, p.rom,
-                                RigLimits(), design_encoders(), side=p.side, start_deg=(0.0, 0.0))
-        s2 = acquire(rig, _shifted(d2.poses_deg, rng, study.shift_counts), None, echo=None, zero=False)
-        s = combine_sessions([s1, s2], ["first stage", "second stage"])   # a rest-offset pair per stage
-        ident = identify(s, enc_of(s.comments), side=p.side)
-    elif arm.pattern == "continuous":
+        return _session_arm(study, arm, p, work)
+    if arm.pattern in ("one-shot", "continuous"):
         poses = designed_poses(p.rom, study.budget_s, arm.rom_on, p.side)
-        s = acquire_continuous(rig, _shifted(poses, rng, study.shift_counts), None, duration_s=study.budget_s,
-                               echo=None)
-        ident = identify_session(s, enc_of(s.comments), side=p.side)
+    elif arm.pattern == "paper":
+        poses = paper_pattern()
     else:
-        if arm.pattern == "paper":
-            poses = paper_pattern()
-        elif arm.pattern == "one-shot":
-            poses = designed_poses(p.rom, study.budget_s, arm.rom_on, p.side)
-        else:
-            poses = parse_pattern(arm.pattern)
-        s = acquire(rig, _shifted(poses, rng, study.shift_counts), None, echo=None)
-        ident = identify(s, enc_of(s.comments), side=p.side)
-    return ident, np.column_stack([s.psi_deg, s.theta_deg]), rig.sim_time - t0, s.header.stopped
+        poses = parse_pattern(arm.pattern)
+    # the whole pattern shifted (where its commands fall in the encoder cells differs from patient to patient)
+    cont = arm.pattern == "continuous"
+    a = acquire(AcquireRequest(twin(p, str(work / "state")), None, _shifted(poses, rng, study.shift_counts),
+                               envelope=False, continuous=cont, duration_s=study.budget_s if cont else None))
+    if a.message is not None:
+        raise RunAborted(a.message)
+    s = a.session
+    ident = identify(IdentifyRequest((s,), side=p.side, write=False)).identification
+    return ident, np.column_stack([s.psi_deg, s.theta_deg]), a.duration_s, s.header.stopped
 
 
 def _therapy(study: Study, p: Patient, model: PatientModel) -> dict:
@@ -185,7 +204,9 @@ def run_task(study: Study, patient: int, arm_name: str) -> dict:
                  "rom_deg": ";".join(f"{v:g}" for v in (p.rom.df, p.rom.pf, p.rom.inv, p.rom.ev)),
                  "rig_seed": p.rig_seed, "backlash_deg": p.backlash_deg, "error": ""}
     try:
-        ident, poses, acq_s, stopped = _acquire_arm(study, arm, p, _rng(study, patient, 1, zlib.crc32(arm_name.encode())))
+        with tempfile.TemporaryDirectory(prefix="ankle-ocp-study-") as work:
+            ident, poses, acq_s, stopped = _acquire_arm(study, arm, p, _rng(study, patient, 1,
+                                                                           zlib.crc32(arm_name.encode())), Path(work))
         row.update(acq_s=float(acq_s), acq_stopped=stopped or "", n_poses=int(len(poses)),
                    acq_rom_excess_deg=rom_excess_deg(p.axes_deg, poses, p.rom, p.side), **_errors(ident, p))
         if study.protocol is not None and arm_name in study.protocol_arms:
