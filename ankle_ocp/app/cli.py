@@ -1,7 +1,7 @@
 """The ``ankle-ocp`` command: identify ankle axes, plan therapy about them, run it on the rig.
 
-Each sub-command module (``cli_*`` in :mod:`ankle_ocp.app`) has a ``register(subparsers)``
-function; :data:`COMMANDS` lists them in ``--help`` order. Errors
+Each sub-command module (``cli_*`` in :mod:`ankle_ocp.app`) has ``register(subparsers)``
+functions; :data:`COMMANDS` lists them in ``--help`` order (the clinician's workflow first). Errors
 become exit codes here and nowhere else: :class:`~ankle_ocp.errors.BadInput` → 2,
 :class:`~ankle_ocp.errors.SolverFailure` → 3, Ctrl-C → 130, SIGTERM → 143, SIGHUP → 3; no traceback reaches the user.
 """
@@ -17,19 +17,24 @@ from ankle_ocp.app import (cli_design, cli_identify, cli_model, cli_plan, cli_ri
                            cli_study, cli_workflow)
 from ankle_ocp.errors import AnkleOcpError, Terminated
 
-#: the sub-command modules; order is the order in ``--help``
-COMMANDS = (cli_simulate, cli_identify, cli_plan, cli_rig, cli_session, cli_model, cli_workflow, cli_design, cli_study)
+#: the sub-commands' registrations, in ``--help`` order: the clinician's workflow first
+COMMANDS = (cli_rig.register_home, cli_session.register, cli_plan.register, cli_rig.register_run,
+            cli_workflow.register_report, cli_workflow.register_demo, cli_rig.register_acquire, cli_identify.register,
+            cli_design.register, cli_simulate.register, cli_model.register, cli_study.register)
 
 
 #: what ``ankle-ocp --help`` opens with: the clinic's workflow, one command per step
 WORKFLOW = """\
-Identify a patient's ankle axes on the rig, plan therapy about them, run it. The workflow:
-  1. ankle-ocp acquire --rig /dev/ttyACM0 --out DIR/    record the foot's poses (or: simulate ... --out DIR/)
-  2. ankle-ocp identify DIR                              the ankle's two axes   -> DIR/model.json
-  3. ankle-ocp plan DIR                                  therapy about them     -> DIR/plan.csv
-  4. ankle-ocp run DIR --rig /dev/ttyACM0                on the rig             -> DIR/run_log.csv
-  5. ankle-ocp report DIR                                one page for the file  -> DIR/report.html
-DIR is the patient's session folder; 'ankle-ocp demo' runs all five on the digital twin."""
+Identify a patient's ankle axes on the rig, plan therapy about them, run it. The workflow, with the
+foot strapped at neutral, into the patient's session folder DIR:
+  1. ankle-ocp home --rig /dev/ttyACM0                confirm neutral, zero the rig's encoders
+  2. ankle-ocp session --rig /dev/ttyACM0 --out DIR   designed acquisition, two stages -> DIR/model.json
+  3. ankle-ocp plan DIR                               therapy about the ankle's axes   -> DIR/plan.csv
+  4. ankle-ocp run DIR --rig /dev/ttyACM0             on the rig                       -> DIR/run_log.csv
+  5. ankle-ocp report DIR                             one page for the file            -> DIR/report.html
+On the digital twin: --rig sim; add --confirm to home, --sim-fast --home --confirm to session and run
+(each --rig sim is a new simulated board, homed in its own connection, on simulated time).
+'ankle-ocp demo' runs all five on a synthetic patient."""
 
 
 def did_you_mean(message: str) -> str:
@@ -55,8 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ankle-ocp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for module in COMMANDS:
-        module.register(sub)
+    for register in COMMANDS:
+        register(sub)
     return parser
 
 

@@ -101,6 +101,11 @@ stored at the end of the previous run/acquire/home (psi, theta within {POSE_TOL_
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    for reg in (register_home, register_run, register_acquire):
+        reg(sub)
+
+
+def register_home(sub: argparse._SubParsersAction) -> None:
     h = sub.add_parser("home", help="confirm neutral with the foot strapped and zero the rig's encoders there",
                        description=HOME_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     h.add_argument("--rig-id", default=None, help="id of this rig (default: sim, emulator or serial:PORT); "
@@ -114,6 +119,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _rig_options(h)
     h.set_defaults(func=home_cmd)
 
+
+def register_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="execute a plan on the rig (sim, emulator or serial port) and log it",
                        description="Move jerk-limited to the plan's start, stream the plan at the control rate "
                                    "and log every period; soft stop on faults, tracking error, lost link or "
@@ -133,6 +140,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(p)
     p.set_defaults(func=run_cmd)
 
+
+def register_acquire(sub: argparse._SubParsersAction) -> None:
     a = sub.add_parser("acquire", help="record an identification session on the rig",
                        description="Drive the identification pattern stop-and-go (jerk-limited moves), record "
                                    "the settled encoder readings and write a session CSV for 'identify'; or, "

@@ -10,6 +10,11 @@ from ankle_ocp.formats.pattern import parse_pattern
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    register_demo(sub)
+    register_report(sub)
+
+
+def register_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="the whole workflow on a synthetic patient: acquire, identify, plan, run, report",
         description="A synthetic patient with non-textbook axes on the simulated rig (default) or the emulated "
@@ -37,6 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --continuous: sweep for T seconds (default 40) through --pattern (default paper)")
     p.set_defaults(func=run_demo)
 
+
+def register_report(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser(
         "report", help="self-contained HTML report of a session folder",
         description="Make one HTML file (pictures embedded, no external resources; opens offline) from a session "

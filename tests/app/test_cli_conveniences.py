@@ -31,7 +31,7 @@ def test_help_opens_with_the_five_step_workflow(capsys):
     assert rc == 0
     body = out.split("\n\n")[1].splitlines()                      # right after the usage line
     steps = [ln.split()[2] for ln in body if ln.strip()[:2] in {f"{k}." for k in range(1, 6)}]
-    assert steps == ["acquire", "identify", "plan", "run", "report"]
+    assert steps == ["home", "session", "plan", "run", "report"]
     assert "registered" not in out
 
 
