@@ -1,10 +1,12 @@
 """Errors that the command line turns into exit codes.
 
-The command line promises (interfaces.md): exit 2 for bad input with one line naming the file and
+The command line promises (docs/formats.md): exit 2 for bad input with one line naming the file and
 the row, column or field at fault; exit 3 when a solver or the rig failed; 130 when interrupted.
 Library code raises these instead of printing, so the API stays usable from Python.
 """
 from __future__ import annotations
+
+import math
 
 
 class AnkleOcpError(Exception):
@@ -61,3 +63,26 @@ class Terminated(KeyboardInterrupt):
 class Implausible(SolverFailure):
     """The data parse but cannot be right (encoder counts for degrees, swapped columns): exit code 3,
     naming the likely cause."""
+
+
+def shown(value) -> str:
+    """A value read from a JSON or TOML file, as a message quotes it back: as the file spells it
+    (null, true, false, numbers, quoted text, lists) and a non-finite number in words, never a
+    Python repr (None, True, nan)."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "not-a-number"
+        return ("infinity" if value > 0 else "minus infinity") if math.isinf(value) else f"{value:g}"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(shown(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {shown(v)}" for k, v in value.items()) + "}"
+    return f"a {type(value).__name__}"

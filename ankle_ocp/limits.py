@@ -1,4 +1,4 @@
-"""Limits of the gimbal hardware (RIG.toml, interfaces.md "Rig TOML").
+"""Limits of the gimbal hardware (RIG.toml, docs/formats.md#rig-toml).
 
 Built-in defaults (used when no ``--rig`` file is given, and for any key a file leaves out):
 
@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import BadInput, shown
 
 GIMBALS = ("outer", "inner")
 #: what is physical for a gimbal of an ankle rig (RigLimits.validate refuses anything beyond):
@@ -91,7 +91,7 @@ class RigLimits:
             pair = _pair(val, source, f"gimbal.{name}")
             for i, x in enumerate(pair):
                 if x <= 0:
-                    raise BadInput(f"must be positive, got {x:g} ({GIMBALS[i]} gimbal)", file=source,
+                    raise BadInput(f"must be positive, got {shown(x)} ({GIMBALS[i]} gimbal)", file=source,
                                    where=f"gimbal.{name}[{i}]")
                 if x > PHYSICAL[name][1]:
                     raise BadInput(f"{x:g} is beyond what a gimbal of an ankle rig can do (at most "
@@ -99,7 +99,7 @@ class RigLimits:
             setattr(self, name, pair)
         rng = self.range_deg
         if not isinstance(rng, (list, tuple)) or len(rng) != 2:
-            raise BadInput(f"expected [[lo, hi], [lo, hi]] (outer, inner), got {rng!r}", file=source,
+            raise BadInput(f"expected [[lo, hi], [lo, hi]] (outer, inner), got {shown(rng)}", file=source,
                            where="gimbal.range_deg")
         out = []
         for i, r in enumerate(rng):
@@ -116,9 +116,9 @@ class RigLimits:
         self.range_deg = (out[0], out[1])
         rate = self.control_rate_hz
         if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate):
-            raise BadInput(f"expected a number, got {rate!r}", file=source, where="gimbal.control_rate_hz")
+            raise BadInput(f"expected a number, got {shown(rate)}", file=source, where="gimbal.control_rate_hz")
         if rate <= 0:
-            raise BadInput(f"must be positive, got {rate:g}", file=source, where="gimbal.control_rate_hz")
+            raise BadInput(f"must be positive, got {shown(rate)}", file=source, where="gimbal.control_rate_hz")
         if not CONTROL_RATE_HZ[0] <= rate <= CONTROL_RATE_HZ[1]:
             raise BadInput(f"{rate:g} Hz: expected {CONTROL_RATE_HZ[0]:g} to {CONTROL_RATE_HZ[1]:g} Hz (the "
                            "firmware's control loop)", file=source, where="gimbal.control_rate_hz")
@@ -155,11 +155,11 @@ def _pair(val: Any, source: str, where: str) -> tuple[float, float]:
     if isinstance(val, (int, float)) and not isinstance(val, bool):
         val = (val, val)  # one number for both gimbals
     if not isinstance(val, (list, tuple, np.ndarray)) or len(val) != 2:
-        raise BadInput(f"expected two numbers [outer, inner], got {val!r}", file=source, where=where)
+        raise BadInput(f"expected two numbers [outer, inner], got {shown(val)}", file=source, where=where)
     out = []
     for x in val:
         if isinstance(x, bool) or not isinstance(x, (int, float, np.floating, np.integer)) or not math.isfinite(x):
-            raise BadInput(f"expected finite numbers, got {x!r}", file=source, where=where)
+            raise BadInput(f"expected finite numbers, got {shown(x)}", file=source, where=where)
         out.append(float(x))
     return out[0], out[1]
 

@@ -2,7 +2,7 @@
 
 Mirrors pinocchio's model/data split in spirit: :class:`PatientModel` is the immutable description
 that identification writes and planning reads; computations take it as an argument. It is stored
-as JSON (``schema = "ankle-ocp/model/1"``, interfaces.md) so a clinician can open it.
+as JSON (``schema = "ankle-ocp/model/1"``, docs/formats.md#model-json) so a clinician can open it.
 
 Axis angles are stored in the *anatomical* frame of a right foot (X anterior, Y up, Z lateral;
 the ISB frame of Wu et al. 2002), named in the file's ``frame`` field. A left foot is the mirror
@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ankle_ocp import __version__, kinematics as kin
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import BadInput, shown
 
 SCHEMA = "ankle-ocp/model/1"
 TTJ_NOMINAL_DEG = (10.0, 80.0)
@@ -144,7 +144,7 @@ class PatientModel:
     def clinical_signs(self) -> tuple[float, float]:
         """Signs (s_df, s_inv) such that dorsiflexion = s_df·α and inversion = s_inv·β.
 
-        Defined by motion (interfaces.md): dorsiflexion raises a point 100 mm anterior of the heel;
+        Defined by motion (docs/formats.md#frames): dorsiflexion raises a point 100 mm anterior of the heel;
         inversion turns the sole (normal −Y) medially (−Z for a right foot, +Z in the rig frame
         for a mirrored left foot). Works for any axis sign the data produced.
         """
@@ -190,17 +190,17 @@ class PatientModel:
                 raise BadInput(f"missing field {where}{key!r}", file=source, where=f"field {where}{key}")
             val = obj[key]
             if kind in ((int, float),) and (isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val)):
-                raise BadInput(f"expected a finite number, got {val!r}", file=source, where=f"field {where}{key}")
+                raise BadInput(f"expected a finite number, got {shown(val)}", file=source, where=f"field {where}{key}")
             return val
 
         if not isinstance(d, dict):
             raise BadInput("expected a JSON object", file=source)
         schema = d.get("schema")
         if schema != SCHEMA:
-            raise BadInput(f"schema is {schema!r}, expected {SCHEMA!r} (a model written by identify)", file=source, where="field schema")
+            raise BadInput(f"schema is {shown(schema)}, expected {SCHEMA!r} (a model written by identify)", file=source, where="field schema")
         side = d.get("side", "right")
         if side not in SIDES:
-            raise BadInput(f"expected one of {SIDES}, got {side!r}", file=source, where="field side")
+            raise BadInput(f"expected one of {SIDES}, got {shown(side)}", file=source, where="field side")
         notes = ()
         frame = d.get("frame")
         if frame is None:
@@ -218,11 +218,11 @@ class PatientModel:
             for key in ("ab_mm", "bc_mm", "cP_mm"):
                 v = need(p, key, "positions.", list)
                 if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
-                    raise BadInput(f"expected three finite numbers, got {v!r}", file=source, where=f"field positions.{key}")
+                    raise BadInput(f"expected three finite numbers, got {shown(v)}", file=source, where=f"field positions.{key}")
                 vecs.append(tuple(float(x) for x in v))
             d_mm = p.get("d_mm", 75.0)
             if isinstance(d_mm, bool) or not isinstance(d_mm, (int, float)) or not (math.isfinite(d_mm) and d_mm > 0):
-                raise BadInput(f"expected a positive number of mm, got {d_mm!r}", file=source, where="field positions.d_mm")
+                raise BadInput(f"expected a positive number of mm, got {shown(d_mm)}", file=source, where="field positions.d_mm")
             positions = Positions(*vecs, d_mm=float(d_mm))
         for key, val in (("ttj.theta_z_deg", tz), ("stj.phi_z_deg", pz)):
             if abs(val) > 90:
@@ -230,7 +230,7 @@ class PatientModel:
         for key, obj in (("ttj", ttj), ("stj", stj)):
             ci = obj.get("ci95_deg")
             if ci is not None and (isinstance(ci, bool) or not isinstance(ci, (int, float)) or not math.isfinite(ci) or ci < 0):
-                raise BadInput(f"expected a number of degrees >= 0 or null, got {ci!r}", file=source,
+                raise BadInput(f"expected a number of degrees >= 0 or null, got {shown(ci)}", file=source,
                                where=f"field {key}.ci95_deg")
         known = {"schema", "side", "frame", "ttj", "stj", "positions"}
         extra = {k: v for k, v in d.items() if k not in known}

@@ -1,4 +1,4 @@
-"""Therapy protocol (PROTOCOL.toml, interfaces.md "Protocol TOML"), validated strictly.
+"""Therapy protocol (PROTOCOL.toml, docs/formats.md#protocol-toml), validated strictly.
 
 Every problem is reported as :class:`~ankle_ocp.errors.BadInput` with one line naming the file and
 the field, e.g. ``protocol.toml: exercise[2].pf_deg: 60 exceeds rom_deg.pf = 50``. Exercises are
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import BadInput, shown
 from ankle_ocp.rom import Rom
 
 KINDS = ("dfpf", "inev", "circumduction")
@@ -93,11 +93,11 @@ class Protocol:
                 raise bad(where, "missing (required)")
             v = obj[key]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise bad(where, f"expected a number, got {v!r}")
+                raise bad(where, f"expected a number, got {shown(v)}")
             if positive and v <= 0:
-                raise bad(where, f"must be positive, got {v:g}")
+                raise bad(where, f"must be positive, got {shown(v)}")
             if not positive and v < 0:
-                raise bad(where, f"must not be negative, got {v:g}")
+                raise bad(where, f"must not be negative, got {shown(v)}")
             if (lo is not None and v < lo) or (hi is not None and v > hi):
                 rng = f"{lo:g} to {hi:g}" if lo is not None else f"at most {hi:g}"
                 raise bad(where, f"{v:g}{unit} is not physical for a therapy session (expected {rng}{unit})")
@@ -128,7 +128,7 @@ class Protocol:
             if kind is None:
                 raise bad(f"{p}.kind", f"missing (valid: {', '.join(KINDS)})")
             if kind not in KINDS:
-                raise bad(f"{p}.kind", f"unknown exercise kind {kind!r} (valid: {', '.join(KINDS)})")
+                raise bad(f"{p}.kind", f"unknown exercise kind {shown(kind)} (valid: {', '.join(KINDS)})")
             valid = COMMON_KEYS + END_KEYS[kind]
             for k in e:
                 if k not in valid:
@@ -137,7 +137,7 @@ class Protocol:
             if reps is None:
                 raise bad(f"{p}.reps", "missing (required)")
             if isinstance(reps, bool) or not isinstance(reps, int):
-                raise bad(f"{p}.reps", f"expected a whole number, got {reps!r}")
+                raise bad(f"{p}.reps", f"expected a whole number, got {shown(reps)}")
             if reps <= 0:
                 raise bad(f"{p}.reps", f"must be positive, got {reps}")
             if reps > MAX_REPS:

@@ -1,7 +1,8 @@
 """Issue #18: a fuzz test over every reader. Random byte mutations of valid files and random field
 values (seeded, deterministic; thousands of cases in a few seconds): each case either loads or
 raises the project's bad-input error (:class:`ankle_ocp.errors.BadInput`, exit 2), never
-anything else (no traceback can reach a clinician)."""
+anything else (no traceback can reach a clinician); and no message, nor a warning of a session
+that loads, shows Python's spelling of a value or an object (None, nan, True, a repr)."""
 from __future__ import annotations
 
 import copy
@@ -9,6 +10,7 @@ import json
 import math
 import os
 import random
+import re
 import shutil
 import tempfile
 import tomllib
@@ -177,6 +179,19 @@ READERS = {
     "rig": RigLimits.load,
 }
 TREES = {"model": json.dumps, "protocol": _toml, "rig": _toml}
+#: Python's own spelling of a value or an object; what the file said is quoted ('...') and left out
+LEAKS = re.compile(r"\bNone\b|\bnan\b|\binf\b|\bTrue\b|\bFalse\b|object at 0x|Traceback|array\(|np\.float|float64\(|<class ")
+
+
+def leaked(message: str) -> str | None:
+    """The Python repr a user-facing message shows, if any (quoted text, the file's own, aside)."""
+    m = LEAKS.search(re.sub(r"'[^']*'", "''", message))
+    return m.group(0) if m else None
+
+
+def _warnings(kind: str, loaded) -> list[str]:
+    """What a session that loads says to its user: the reader's warnings and the completeness ones."""
+    return loaded.warnings + loaded.header.completeness(loaded.n) if kind == "session" else []
 
 
 @pytest.mark.parametrize("kind", list(READERS))
@@ -206,12 +221,15 @@ def test_reader_loads_or_says_bad_input(seeds, tmp_path, kind):
             data = _mutate_bytes(rng, seed)
         target.write_bytes(data)
         try:
-            reader(target)
+            got = reader(target)
             loaded += 1
+            for w in _warnings(kind, got):
+                assert not leaked(w), (kind, case, data[:200], w)
         except BadInput as exc:
             bad += 1
             msg = str(exc)
             assert "\n" not in msg.strip() and msg, (kind, case, data[:200], msg)
+            assert not leaked(msg), (kind, case, data[:200], msg)
         except Exception as exc:                                 # pragma: no cover - the test's point
             pytest.fail(f"{kind} case {case}: {type(exc).__name__}: {exc}\n{data[:400]!r}")
     if where != tmp_path:
@@ -252,3 +270,19 @@ def test_session_array_path_reads_as_the_row_path(seeds, tmp_path):
         loaded += a[0] == "ok"
         assert a == b, (case, data[:300])
     assert compared > 300 and loaded > 20, (compared, loaded)
+
+
+def test_a_plain_csv_from_another_tool_is_not_called_incomplete(tmp_path):
+    """A three-column CSV with no '#' lines (another tool's export) says nothing about completeness;
+    one of ankle-ocp's own without its '# complete:' line does, and a wrong count is named."""
+    s, _ = simulate_session(PatientModel(10, 79, 42, 22), paper_pattern())
+    rows = "\n".join(f"{a:.6f},{b:.6f},{c:.6f}" for a, b, c in zip(s.psi_deg, s.theta_deg, s.phi_deg))
+    plain = tmp_path / "other.csv"
+    plain.write_text("psi_deg,theta_deg,phi_deg\n" + rows + "\n")
+    got = read_session(plain)
+    assert got.n == 16 and got.header.completeness(got.n) == []
+    ours = tmp_path / "ours.csv"
+    ours.write_text("# acquired by ankle-ocp acquire on sim\npsi_deg,theta_deg,phi_deg\n" + rows + "\n")
+    assert ["no '# complete: N samples' line" in w for w in read_session(ours).header.completeness(16)] == [True]
+    ours.write_text("# acquired by ankle-ocp acquire on sim\npsi_deg,theta_deg,phi_deg\n" + rows + "\n# complete: 17 samples\n")
+    assert read_session(ours).header.completeness(16) == ["'# complete: 17 samples' but 16 rows were read"]

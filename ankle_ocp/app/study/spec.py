@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import BadInput, shown
 from ankle_ocp.formats.pattern import parse_pattern
 from trajectories.protocol import Protocol
 
@@ -87,7 +87,7 @@ def _num(t: dict, key: str, where: str, src: str, default, *, lo: float = -math.
     v = t[key]
     ok = isinstance(v, int) if integer else isinstance(v, (int, float))
     if isinstance(v, bool) or not ok or not math.isfinite(v):
-        raise _bad(src, where, f"expected {'an integer' if integer else 'a number'}, got {v!r}")
+        raise _bad(src, where, f"expected {'an integer' if integer else 'a number'}, got {shown(v)}")
     if not lo <= v <= hi:
         raise _bad(src, where, f"expected a value from {lo:g} to {hi:g}, got {v:g}")
     return int(v) if integer else float(v)
@@ -98,7 +98,7 @@ def _nums(t: dict, key: str, where: str, src: str, default, n: int, *, lo: float
         return default
     v = t[key]
     if not isinstance(v, list) or len(v) != n:
-        raise _bad(src, where, f"expected a list of {n} numbers, got {v!r}")
+        raise _bad(src, where, f"expected a list of {n} numbers, got {shown(v)}")
     return tuple(_num({"x": x}, "x", where, src, None, lo=lo, hi=hi) for x in v)
 
 
@@ -108,7 +108,7 @@ def _text(t: dict, key: str, where: str, src: str, default, choices: tuple[str, 
     v = t[key]
     if not isinstance(v, str) or (choices and v not in choices):
         want = f"one of {', '.join(choices)}" if choices else "a string"
-        raise _bad(src, where, f"expected {want}, got {v!r}")
+        raise _bad(src, where, f"expected {want}, got {shown(v)}")
     return v
 
 
@@ -160,7 +160,7 @@ def parse_study(d: Any, source: str = "study", base: Path | None = None) -> Stud
         raise _bad(src, "study.reference", f"no arm is named {reference!r} (arms: {', '.join(names)})")
     friction = rg.get("friction_spread", True)
     if not isinstance(friction, bool):
-        raise _bad(src, "rig.friction_spread", f"expected true or false, got {friction!r}")
+        raise _bad(src, "rig.friction_spread", f"expected true or false, got {shown(friction)}")
     backlash = _nums(rg, "backlash_deg", "rig.backlash_deg", src, (0.0, 0.0), 2, lo=0.0, hi=2.0)
     if backlash[0] > backlash[1]:
         raise _bad(src, "rig.backlash_deg", f"expected [low, high] with low <= high, got {list(backlash)}")
@@ -179,7 +179,7 @@ def parse_study(d: Any, source: str = "study", base: Path | None = None) -> Stud
         protocol = Protocol.load(path)
         p_arms = pt.get("arms", names)
         if not isinstance(p_arms, list) or any(a not in names for a in p_arms):
-            raise _bad(src, "protocol.arms", f"expected a list of arm names among {', '.join(names)}, got {p_arms!r}")
+            raise _bad(src, "protocol.arms", f"expected a list of arm names among {', '.join(names)}, got {shown(p_arms)}")
         p_arms = tuple(p_arms)
     return Study(
         source=src,
