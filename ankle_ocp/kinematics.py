@@ -2,7 +2,7 @@
 
 Every formula below is a plain function of its arguments; the *backend* (numpy or CasADi) is chosen
 from the argument types, so the identification NLP, the planner's OCP and the numeric simulator all
-use the very same lines. Conventions (interfaces.md, paper eqs. 1-5 and Fig. 7):
+use the very same lines. Conventions (docs/formats.md#frames, paper eqs. 1-5 and Fig. 7):
 
 * Frame A (tibia): X anterior, Y up, Z lateral for a right foot.
 * TTJ axis in A: ``T = [cos θz cos θy, sin θz, −cos θz sin θy]`` (eq. 1); STJ axis in B likewise (eq. 2).

@@ -17,7 +17,7 @@ class Rom:
     The protocol's ``[rom_deg]`` (the plan never exceeds it) and the excitation design's ``--rom``
     (the poses and the path between them stay inside it) are both this type. ``Rom()`` is the one
     project default, :data:`DEFAULT_ROM`: the normal adult active range of the AAOS (DF 20, PF 50,
-    INV 35, EV 15), the example range of ``interfaces.md`` and the default protocol's.
+    INV 35, EV 15), the example range of docs/formats.md#protocol-toml and the default protocol's.
     """
 
     df: float = 20.0

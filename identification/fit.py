@@ -13,7 +13,7 @@ fit statistics). Steps:
    are searched on a spread subset and the winner polished once on all rows
    (:mod:`identification.polish`). ``fit.converged`` / ``fit.status_note`` say whether the
    reported point is an optimum when Ipopt ended on another status.
-3. Canonical representative of each axis (interfaces.md), mirrored back for a left foot.
+3. Canonical representative of each axis (docs/formats.md#frames), mirrored back for a left foot.
 4. Uncertainty from the Gauss-Newton information matrix and the residual variance
    (:mod:`identification.information`).
 

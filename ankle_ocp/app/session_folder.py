@@ -2,12 +2,12 @@
 
 Layout (fixed names, so ``ankle-ocp report FOLDER`` finds everything)::
 
-    session.csv          acquisition  (rig → identify)        interfaces.md "Session CSV"
-    model.json           identification (identify → plan)      interfaces.md "Model JSON"
-    protocol.toml        therapy design (→ plan)               interfaces.md "Protocol TOML"
-    plan.csv             plan (plan → run)                     interfaces.md "Plan CSV"
+    session.csv          acquisition  (rig → identify)        docs/formats.md#session-csv
+    model.json           identification (identify → plan)      docs/formats.md#model-json
+    protocol.toml        therapy design (→ plan)               docs/formats.md#protocol-toml
+    plan.csv             plan (plan → run)                     docs/formats.md#plan-csv
     plan.summary.json    the planner's summary, beside the plan
-    run_log.csv          execution (run → analysis)            interfaces.md "Run log CSV"
+    run_log.csv          execution (run → analysis)            docs/formats.md#run-log
     report.html          ankle-ocp report
 
 ``ankle-ocp session`` (the two-stage designed acquisition) adds ``pattern_first.csv``,

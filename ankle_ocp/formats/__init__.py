@@ -1,4 +1,4 @@
-"""The project's files, each with its one reader and one writer side by side (interfaces.md):
+"""The project's files, each with its one reader and one writer side by side (docs/formats.md):
 :mod:`~ankle_ocp.formats.session` (session CSV and its ``#`` header), :mod:`~ankle_ocp.formats.pattern`,
 :mod:`~ankle_ocp.formats.plan` (plan CSV and summary JSON), :mod:`~ankle_ocp.formats.runlog`; what
 they share (rows, comments, number cells, headers) is :mod:`~ankle_ocp.formats.csvtext`; the TOML

@@ -1,4 +1,4 @@
-"""Plan CSV (interfaces.md "Plan CSV") and its summary JSON: writing, and validated reading.
+"""Plan CSV (docs/formats.md#plan-csv) and its summary JSON (docs/formats.md#plan-summary): writing, and validated reading.
 
 Columns ``t_s, psi_deg, theta_deg, phi_deg, alpha_deg, beta_deg, segment``; angles are written
 with 9 decimals so that third differences (jerk) of the file are faithful to the plan. Lines
@@ -67,7 +67,7 @@ def write_summary(plan, path: str | Path) -> None:
 
 @dataclass
 class Plan:
-    """A sampled therapy plan (interfaces.md "Plan CSV"): made by the planner, written by
+    """A sampled therapy plan (docs/formats.md#plan-csv): made by the planner, written by
     :func:`write_plan` (its summary by :func:`write_summary`), read back by :func:`read_plan`."""
 
     t: np.ndarray

@@ -1,6 +1,6 @@
 """Run log CSV (run → analysis): the one writer (as the run goes), the one reader, and the run's statistics.
 
-Columns (interfaces.md "Run log CSV" requires the first seven)::
+Columns (docs/formats.md#run-log; the first seven are required)::
 
     t_s, psi_cmd_deg, theta_cmd_deg, psi_deg, theta_deg, phi_deg, fault,
     phase, plan_t_s, segment, psi_fw_cmd_deg, theta_fw_cmd_deg, duty_psi, duty_theta,
@@ -109,7 +109,7 @@ class RunLogWriter:
 
 @dataclass
 class RunLog:
-    """A run log read back (interfaces.md "Run log CSV"): at least the required columns, validated."""
+    """A run log read back (docs/formats.md#run-log): at least the required columns, validated."""
 
     t_s: np.ndarray
     psi_cmd_deg: np.ndarray

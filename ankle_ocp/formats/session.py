@@ -2,7 +2,7 @@
 for a whole session, :class:`SessionWriter` row by row while the rig moves), and the typed header
 (:class:`SessionHeader`) of its ``#`` comment lines, parsed once.
 
-Columns (interfaces.md): ``psi_deg, theta_deg, phi_deg`` required; ``px_mm, py_mm, pz_mm`` (heel
+Columns (docs/formats.md#session-csv): ``psi_deg, theta_deg, phi_deg`` required; ``px_mm, py_mm, pz_mm`` (heel
 point P in A) and ``t_s`` optional; ``#`` lines are comments. A tired clinician's mistakes are
 caught here with one line naming the file, row and column: misspelled or missing columns, a
 duplicated header, cells that are not numbers, NaN/inf, an empty file, positions on some rows only,
