@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "compare with the truth (and plan and run a protocol), one task per patient x arm "
                                    "on Dask; writes DIR/study.csv (a row per patient and arm) and DIR/summary.html. "
                                    "Re-running into the same DIR resumes: finished rows are kept.")
-    p.add_argument("study", help="STUDY.toml (see examples/study.toml)")
+    p.add_argument("study", help="STUDY.toml (docs/formats.md#study-toml; an example: examples/study.toml)")
     p.add_argument("--out", required=True, help="output folder (created; resumed when it holds this study's rows)")
     p.add_argument("--patients", type=_count, default=None, help="number of patients (default: the study's)")
     engine.add_options(p)

@@ -132,3 +132,13 @@ def test_read_plan_rejects_malformed(tmp_path, content, where):
     p.write_text(content)
     with pytest.raises(BadInput, match=where):
         read_plan(p)
+
+
+def test_rig_toml_is_rig_config_and_the_old_spelling_gets_a_hint(tmp_path, model, capsys):
+    proto = tmp_path / "protocol.toml"
+    proto.write_text(BASE + DFPF)
+    rc = main(["plan", str(model), "--protocol", str(proto), "--rig", str(tmp_path / "rig.toml"),
+               "--out", str(tmp_path / "plan.csv"), "--quiet"])
+    err = one_line(capsys)
+    assert rc == 2 and f"--rig-config {tmp_path / 'rig.toml'}" in err and "back-end" in err
+    assert not (tmp_path / "plan.csv").exists()

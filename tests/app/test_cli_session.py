@@ -13,6 +13,7 @@ import pytest
 
 from ankle_ocp.app.pipeline import identifications
 from ankle_ocp.app.cli import main
+from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.formats.session import read_session
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from hil import rig as rigs
@@ -128,6 +129,11 @@ def test_a_pattern_whose_path_leaves_the_rom_is_not_driven(full, tmp_path, capsy
     p2.write_text(text.replace("path_rom_excess_deg: inf", "path_rom_excess: inf"))
     rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)    # a header that does not say: refused too
     assert rc == 3 and "does not give the path's excess" in err and not fast_rig[0], err
+    # an older or hand-written pattern without the fields: the session refuses it, acquire still reads it
+    p2.write_text("".join(ln + "\n" for ln in text.splitlines() if not re.match(r"# [a-z_]+: ", ln)))
+    rc, _, err = run_cli([*BASE, "--out", folder, "--resume"], capsys)
+    assert rc == 3 and "does not give the path's excess" in err and len(err.strip().splitlines()) == 1, err
+    assert len(parse_pattern(str(p2))) == len(parse_pattern(str(full[0] / "pattern_second.csv")))
 
 
 def test_a_pattern_not_shown_safe_for_its_population_is_not_driven(full, tmp_path, capsys, fast_rig):

@@ -1,4 +1,4 @@
-"""STUDY.toml: who the patients are, which acquisition arms they get, what therapy they do.
+"""STUDY.toml (docs/formats.md#study-toml): who the patients are, which acquisition arms they get, what therapy they do.
 
 Every problem is a :class:`~ankle_ocp.errors.BadInput` naming the file and the field (exit 2).
 A study is frozen (hashable): its hash keys the rows already written, so a resumed run never mixes
