@@ -33,9 +33,10 @@ from ankle_ocp import kinematics as kin
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.session import CONTINUOUS, Session
-from identification import information as info
+from identification import information as info, robust
 from identification.fit import check_excitation
 from identification.information import repeat_groups
+from identification.layout import layout
 from identification.robust import identify_robust
 from identification.row_blocks import eliminate_own, row_blocks
 
@@ -241,19 +242,29 @@ def _solution(tm: Telemetry, res, encoders, directions: np.ndarray | None):
     dirs = np.zeros((n, 2)) if directions is None else np.asarray(directions, float)
     b = np.radians(m.extra["fit"].get("play_deg") or [0.0, 0.0]) if directions is not None else np.zeros(0)
     meas = np.radians(np.column_stack([tm.psi_deg, tm.theta_deg, tm.phi_deg]))
-    p = np.concatenate([meas.reshape(-1), np.radians(enc.sigma_deg()), dirs.reshape(-1)])
-    return np.concatenate([ang, q, b]), p
+    lay = layout(robust.decision_entries, n, directions is not None)
+    x = np.empty(lay.size)
+    x[lay["axes"]], x[lay["q"]] = ang, q
+    if "play" in lay:
+        x[lay["play"]] = b
+    return x, robust.pack(n, meas, np.radians(enc.sigma_deg()), dirs)
+
+
+def _parts(n: int, x: np.ndarray, p: np.ndarray, directions) -> tuple:
+    """(axes, q (n, 2), play or None, meas (n, 3), sigma) of :func:`_solution`'s vectors."""
+    lay, par = layout(robust.decision_entries, n, directions is not None), layout(robust.parameter_entries, n)
+    return (x[lay["axes"]], x[lay["q"]].reshape(n, 2), x[lay["play"]] if "play" in lay else None,
+            p[par["meas"]].reshape(n, 3), p[par["sigma"]])
 
 
 def _phi_jacobian(tm: Telemetry, res, encoders, directions: np.ndarray | None) -> np.ndarray:
     """(n, 3, 1) ∂r_i/∂φ_i (whitened residual per radian of platform reading)."""
     n = len(tm.t_s)
-    x, p = _solution(tm, res, encoders, directions)
-    meas = p[:3 * n].reshape(n, 3).copy()
+    axes, q, play, meas, sig = _parts(n, *_solution(tm, res, encoders, directions), directions)
+    meas = meas.copy()
     if directions is not None:
-        meas[:, :2] -= np.asarray(directions, float) * x[-2:]
-    Jm = info.measurement_jacobian(res.estimator).map(n, "serial")(
-        x[:4], x[4:4 + 2 * n].reshape(n, 2).T, meas.T, p[3 * n:3 * n + 3])
+        meas[:, :2] -= np.asarray(directions, float) * play
+    Jm = info.measurement_jacobian(res.estimator).map(n, "serial")(axes, q.T, meas.T, sig)
     return np.asarray(Jm).reshape(3, n, 3).transpose(1, 0, 2)[:, :, 2:3]
 
 
@@ -281,10 +292,8 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
     Returns (covariance of the four rig-frame axis angles then the k extras, the four angles).
     """
     n = len(tm.t_s)
-    x, p = _solution(tm, res, encoders, directions)
-    meas, sig = p[:3 * n].reshape(n, 3), p[3 * n:3 * n + 3]
-    r, Js, Jq = row_blocks(x[:4], x[4:4 + 2 * n].reshape(n, 2), meas, sig, res.estimator, directions,
-                           x[4 + 2 * n:] if directions is not None else None)
+    axes, q, play, meas, sig = _parts(n, *_solution(tm, res, encoders, directions), directions)
+    r, Js, Jq = row_blocks(axes, q, meas, sig, res.estimator, directions, play)
     k = 0 if extra is None else extra.shape[2]
     if k:
         Js = np.concatenate([Js, np.asarray(extra, float).reshape(n, 3, k)], axis=2)
@@ -318,7 +327,7 @@ def sandwich_covariance(tm: Telemetry, res, encoders, directions: np.ndarray | N
         cov = cov + U.T @ U - both                     # two-way: time window ∪ same count cell
         ev, V = np.linalg.eigh(0.5 * (cov + cov.T))
         cov = (V * np.clip(ev, 0.0, None)) @ V.T       # the two-way estimate need not be PSD
-    return cov, x[:4]
+    return cov, axes
 
 
 def _axis_sd(cov: np.ndarray, ang: np.ndarray) -> dict[str, float]:

@@ -476,7 +476,7 @@ class _RestFit:
         columns 2a, 2a+1 for acquisition a)."""
         n = lay.n
         Jm = info.measurement_jacobian(estimator).map(n, "serial")(
-            x[:4], x[lay.joint()].reshape(n, 2).T, np.radians(meas_deg).T, sigma_rad)
+            x[lay.axes()], x[lay.joint()].reshape(n, 2).T, np.radians(meas_deg).T, sigma_rad)
         Jm = np.asarray(Jm).reshape(3, n, 3).transpose(1, 0, 2)   # (n, 3 residuals, 3 readings)
         J = np.zeros((n, 3, 2 * self.m))
         for a in range(self.m):
@@ -553,7 +553,7 @@ class _RestFit:
             if heel is None:  # orientation only: Levenberg-Marquardt from the last optimum, 1-3 cheap steps
                 t0 = time.perf_counter()
                 p = pack_parameters(np.radians(meas), self.sigma_rad, None, sigma_p, d_mm, estimator)
-                pr = polish(x[:4], x[lay.joint()].reshape(-1, 2), sample_data(p, lay.n)[:18], estimator)
+                pr = polish(x[lay.axes()], x[lay.joint()].reshape(-1, 2), sample_data(p, lay.n)[:18], estimator)
                 total += time.perf_counter() - t0
                 if pr.converged:
                     x, f, status = pr.x, pr.objective, None

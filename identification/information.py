@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp import kinematics as kin
-from identification.nlp import NlpLayout, sample_data, shared_indices
+from identification.nlp import NlpLayout, parameter_span, sample_data, shared_indices
 from identification.residuals import (data_matrices, data_size, orientation_blocks, rotation_residual,
                                       sample_residual_jacobians)
 
@@ -151,7 +151,7 @@ def covariance(x: np.ndarray, p: np.ndarray, lay: NlpLayout, estimator: str, mea
     m = 6 if lay.positions else 3
     if lay.positions:
         F = sample_residual_jacobians(estimator, lay.positions).map(n, "serial")
-        r_all, Js_all, Jq_all = F(x[s_idx], Q, D, float(p[6 * n + 3]))
+        r_all, Js_all, Jq_all = F(x[s_idx], Q, D, float(p[parameter_span(n, "sigma_p")][0]))
         r = np.asarray(r_all).T                                          # (n, m)
         A = np.asarray(Js_all).reshape(m, n, k).transpose(1, 0, 2)       # (n, m, k)
         B = np.asarray(Jq_all).reshape(m, n, 2).transpose(1, 0, 2)       # (n, m, 2)

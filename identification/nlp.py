@@ -1,9 +1,10 @@
 """The identification NLP: one CasADi problem over all samples, solved by Ipopt.
 
-Named decision variables (:func:`decision_struct`, CasADi's ``casadi.tools`` structures):
+Named decision variables (:func:`decision_entries`, CasADi's ``casadi.tools`` structures):
 ``axes`` = (θz, θy, φz, φy), ``q`` = (α_i, β_i) per sample (one column each), and with positions
-``lengths`` = (ab, bc, cP), ``aux`` = (l1, l2); the parameters likewise (:func:`parameter_struct`).
-:class:`NlpLayout` is the same layout as index ranges for the numeric side. The
+``lengths`` = (ab, bc, cP), ``aux`` = (l1, l2); the parameters likewise (:func:`parameter_entries`).
+The symbolic side is ``struct_symMX`` of these entries, the numeric side their index ranges
+(:class:`NlpLayout`, :func:`parameter_span`: :mod:`identification.layout`). The
 four axis angles are shared by every sample, which is why the samples must be fitted together
 (paper §2-1). The per-sample terms come from :mod:`identification.residuals` through
 ``Function.map``, so building the problem costs the same for 16 or 10,000 samples and Ipopt sees
@@ -25,6 +26,7 @@ import numpy as np
 from casadi.tools import entry, struct_MX, struct_symMX
 
 from identification.axes_estimate import platform_rotations
+from identification.layout import layout
 from identification.residuals import sample_gradient, sample_hessian, sample_objective, whitening
 
 #: weight of the chain-length regulariser (objective units are ½χ², lengths in mm)
@@ -41,51 +43,70 @@ IPOPT_OPTIONS = {
 }
 
 
+def decision_entries(n: int, positions: bool) -> list:
+    """The decision variables by name: ``axes`` (4), ``q`` (2 × n: α_i, β_i in column i), and with
+    positions ``lengths`` (9: ab, bc, cP) and ``aux`` (2: l1, l2)."""
+    entries = [entry("axes", shape=4), entry("q", shape=(2, n))]
+    if positions:
+        entries += [entry("lengths", shape=9), entry("aux", shape=2)]
+    return entries
+
+
+def parameter_entries(n: int) -> list:
+    """The parameters by name: ``meas`` (3 × n, rad), ``sigma`` (3), ``heel`` (3 × n, mm),
+    ``sigma_p``, ``d``, and ``data`` (21 × n: each sample's ``[vec R_P, vec W, P]``)."""
+    return [entry("meas", shape=(3, n)), entry("sigma", shape=3), entry("heel", shape=(3, n)),
+            entry("sigma_p"), entry("d"), entry("data", shape=(21, n))]
+
+
 @dataclass(frozen=True)
 class NlpLayout:
-    """Where each unknown lives in the decision vector."""
+    """Where each unknown lives in the decision vector: the index ranges of :func:`decision_entries`."""
 
     n: int
     positions: bool
 
     @property
+    def _lay(self):
+        return layout(decision_entries, self.n, self.positions)
+
+    @property
     def n_x(self) -> int:
-        return 4 + 2 * self.n + (11 if self.positions else 0)
+        return self._lay.size
 
     def axes(self) -> slice:
-        return slice(0, 4)
+        return self._lay["axes"]
 
     def joint(self) -> slice:
-        return slice(4, 4 + 2 * self.n)
+        return self._lay["q"]
 
     def lengths(self) -> slice:
-        return slice(4 + 2 * self.n, 4 + 2 * self.n + 9)
+        return self._lay["lengths"]
 
     def aux(self) -> slice:
-        return slice(4 + 2 * self.n + 9, 4 + 2 * self.n + 11)
+        return self._lay["aux"]
 
 
 def decision_struct(n: int, positions: bool):
-    """The decision variables by name: ``axes`` (4), ``q`` (2 × n: α_i, β_i in column i), and with
-    positions ``lengths`` (9: ab, bc, cP) and ``aux`` (2: l1, l2). Its ``.cat`` is the vector x,
-    laid out as :class:`NlpLayout`."""
-    entries = [entry("axes", shape=4), entry("q", shape=(2, n))]
-    if positions:
-        entries += [entry("lengths", shape=9), entry("aux", shape=2)]
-    return struct_symMX(entries)
+    """The decision variables (:func:`decision_entries`) as a ``struct_symMX``; its ``.cat`` is
+    the vector x, laid out as :class:`NlpLayout`."""
+    return struct_symMX(decision_entries(n, positions))
 
 
 def parameter_struct(n: int):
-    """The parameters by name, in the order of :func:`pack_parameters`: ``meas`` (3 × n, rad),
-    ``sigma`` (3), ``heel`` (3 × n, mm), ``sigma_p``, ``d``, and ``data`` (21 × n: each sample's
-    ``[vec R_P, vec W, P]``)."""
-    return struct_symMX([entry("meas", shape=(3, n)), entry("sigma", shape=3), entry("heel", shape=(3, n)),
-                         entry("sigma_p"), entry("d"), entry("data", shape=(21, n))])
+    """The parameters (:func:`parameter_entries`) as a ``struct_symMX``, laid out as the vector of
+    :func:`pack_parameters`."""
+    return struct_symMX(parameter_entries(n))
+
+
+def parameter_span(n: int, name: str) -> slice:
+    """Where the parameter ``name`` lives in the packed vector of n samples."""
+    return layout(parameter_entries, n)[name]
 
 
 def sample_data(p: np.ndarray, n: int) -> np.ndarray:
     """The per-sample data block (21, n) of a packed parameter vector (:func:`pack_parameters`)."""
-    return np.asarray(p[6 * n + 5:]).reshape(n, 21).T
+    return np.asarray(p[parameter_span(n, "data")]).reshape(n, 21).T
 
 
 def shared_indices(lay: NlpLayout) -> list[int]:
@@ -121,11 +142,12 @@ def _structured_hessian(lay: NlpLayout, lam_f: ca.MX, Hss_all: ca.MX, Hsq_all: c
     vals = [ca.vec(He)[picks]]
     # shared × own, in the column-major order of Hsq_all (k × 2n): entry r + k·c
     a = np.asarray(s_idx)[None, :]
-    b = 4 + np.arange(2 * n)[:, None]
+    q = lay.joint()
+    b = np.arange(q.start, q.stop)[:, None]
     rows_sq, cols_sq = np.minimum(a, b).ravel(), np.maximum(a, b).ravel()
     vals.append(lam_f * ca.vec(Hsq_all))
     # own × own: the upper triangle (0,0), (0,1), (1,1) of each sample's 2×2 block
-    base = 4 + 2 * np.arange(n)[:, None]
+    base = q.start + 2 * np.arange(n)[:, None]
     rows_qq = (base + np.array([0, 0, 1])).ravel()
     cols_qq = (base + np.array([0, 1, 1])).ravel()
     qq_picks = (4 * np.arange(n)[:, None] + np.array([0, 2, 3])).ravel()
@@ -199,8 +221,8 @@ def bounds(lay: NlpLayout) -> tuple[np.ndarray, np.ndarray]:
     """Box bounds: axis elevations within ±90°, joint angles within ±90°, lengths free, l ≥ 0."""
     lbx = np.full(lay.n_x, -np.inf)
     ubx = np.full(lay.n_x, np.inf)
-    lbx[0] = lbx[2] = -np.pi / 2
-    ubx[0] = ubx[2] = np.pi / 2
+    lbx[lay.axes()][[0, 2]] = -np.pi / 2      # the elevations θz, φz
+    ubx[lay.axes()][[0, 2]] = np.pi / 2
     lbx[lay.joint()] = -np.pi / 2
     ubx[lay.joint()] = np.pi / 2
     if lay.positions:
@@ -209,7 +231,7 @@ def bounds(lay: NlpLayout) -> tuple[np.ndarray, np.ndarray]:
 
 
 def parameter_size(n: int) -> int:
-    return 6 * n + 5 + 21 * n  # parameter_struct(n).size
+    return layout(parameter_entries, n).size
 
 
 def pack_parameters(meas_rad: np.ndarray, sigma_rad: np.ndarray, heel_mm: np.ndarray | None,
@@ -221,4 +243,9 @@ def pack_parameters(meas_rad: np.ndarray, sigma_rad: np.ndarray, heel_mm: np.nda
     Rp = platform_rotations(meas_rad)  # (n, 3, 3)
     W = whitening(meas_rad, sigma_rad, estimator)
     per = np.concatenate([Rp.transpose(0, 2, 1).reshape(n, 9), W.transpose(0, 2, 1).reshape(n, 9), P], axis=1)  # column-major vec
-    return np.concatenate([meas_rad.reshape(-1), sigma_rad, P.reshape(-1), [sigma_p_mm, d_mm], per.reshape(-1)])
+    lay = layout(parameter_entries, n)
+    p = np.empty(lay.size)
+    for name, value in (("meas", meas_rad), ("sigma", sigma_rad), ("heel", P), ("sigma_p", sigma_p_mm), ("d", d_mm),
+                        ("data", per)):
+        p[lay[name]] = np.ravel(value)      # (n, k) row by row: the column-major vec of the (k, n) entry
+    return p

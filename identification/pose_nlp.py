@@ -15,12 +15,14 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
+from casadi.tools import entry, struct_symMX, struct_symSX
 
 from ankle_ocp import kinematics as kin
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.rom import Rom
 from identification.design_options import MIN_SPACING_DEG, RANGE_MARGIN_DEG, TRUST_DEG
+from identification.layout import layout
 from identification.fisher import (axis_variances, pose_signs, rest_prior_information, sample_information,
                                    sample_information_rest, shared_size)
 
@@ -67,6 +69,12 @@ class PoseOptimum:
     solve_time_s: float
 
 
+def decision_entries(n: int, k: int) -> list:
+    """The refinement's unknowns: ``poses`` (2 × n: ψ_i, θ_i) and, per prior point j, the chain's
+    ``states`` (3 × n: α, β, φ at each pose)."""
+    return [entry("poses", shape=(2, n)), entry("states", shape=(3, n), repeat=k)]
+
+
 def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.ndarray, w: np.ndarray,
                    rom: Rom, limits: RigLimits, enc: EncoderModel, *, F0: np.ndarray | None = None,
                    min_spacing_deg: float = MIN_SPACING_DEG, range_margin_deg: float = RANGE_MARGIN_DEG,
@@ -83,14 +91,12 @@ def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.
     # one SX function per prior node for the objective and for the chain (built once per n and
     # cached), glued by a small MX graph of k calls: cheap to build and cheap to differentiate
     obj_f, chain_f = _node_functions(n, tuple(float(v) for v in axis_weights), tuple(float(v) for v in sig), p)
-    nx = 2 * n + 3 * n * k
-    xm = ca.MX.sym("x", nx)
-    off = 2 * n
-    P = ca.reshape(xm[0:2 * n], 2, n)
-    Q = [ca.reshape(xm[off + 3 * n * j: off + 3 * n * (j + 1)], 3, n) for j in range(k)]
-    xs = ca.SX.sym("x", nx)  # the same variables in SX, for the constraints (sparse SX Jacobian)
-    Ps = ca.reshape(xs[0:2 * n], 2, n)
-    Qs = [ca.reshape(xs[off + 3 * n * j: off + 3 * n * (j + 1)], 3, n) for j in range(k)]
+    entries = decision_entries(n, k)
+    X, Xs = struct_symMX(entries), struct_symSX(entries)  # the same variables in SX for the constraints (sparse SX Jacobian)
+    lay = layout(decision_entries, n, k)
+    xm, xs = X.cat, Xs.cat
+    P, Q = X["poses"], [X["states", j] for j in range(k)]
+    Ps, Qs = Xs["poses"], [Xs["states", j] for j in range(k)]
     J = 0
     g, lbg, ubg = [], [], []
     for j in range(k):
@@ -111,18 +117,19 @@ def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.
         g.append(ca.vec(ca.sum1(d * d)))
         lbg += [math.radians(min_spacing_deg) ** 2] * len(ii)
         ubg += [ca.inf] * len(ii)
-    lbx = np.full(nx, -np.inf)
-    ubx = np.full(nx, np.inf)
+    lbx = np.full(lay.size, -np.inf)
+    ubx = np.full(lay.size, np.inf)
     lo = np.radians(limits.lower_deg + range_margin_deg)
     hi = np.radians(limits.upper_deg - range_margin_deg)
-    lbx[0:2 * n] = np.tile(lo, n)
-    ubx[0:2 * n] = np.tile(hi, n)
+    poses = lay["poses"]
+    lbx[poses] = np.tile(lo, n)
+    ubx[poses] = np.tile(hi, n)
     if trust_deg is not None:  # each pose moves at most trust_deg per gimbal from its initial guess
         p0 = np.radians(np.asarray(init_deg, float)).reshape(-1)
-        lbx[0:2 * n] = np.maximum(lbx[0:2 * n], p0 - math.radians(trust_deg))
-        ubx[0:2 * n] = np.minimum(ubx[0:2 * n], p0 + math.radians(trust_deg))
+        lbx[poses] = np.maximum(lbx[poses], p0 - math.radians(trust_deg))
+        ubx[poses] = np.minimum(ubx[poses], p0 + math.radians(trust_deg))
     for j in range(k):
-        blk = slice(off + 3 * n * j, off + 3 * n * (j + 1))
+        blk = lay["states", j]
         lb = np.tile([-1.5, -1.5, -1.5], n)
         ub = np.tile([1.5, 1.5, 1.5], n)
         if j == 0 or rom_on == "all":
@@ -130,7 +137,10 @@ def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.
             lb = np.tile([jlo[0], jlo[1], -1.5], n)
             ub = np.tile([jhi[0], jhi[1], 1.5], n)
         lbx[blk], ubx[blk] = lb, ub
-    x0 = np.concatenate([np.radians(init_deg).reshape(-1)] + [init_states[j].reshape(-1) for j in range(k)])
+    x0 = np.empty(lay.size)
+    x0[poses] = np.radians(init_deg).reshape(-1)
+    for j in range(k):
+        x0[lay["states", j]] = init_states[j].reshape(-1)
     x0 = np.clip(x0, lbx, ubx)
     opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": max_iter,
             "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 5,
@@ -141,12 +151,13 @@ def optimise_poses(init_deg: np.ndarray, init_states: np.ndarray, prior_pts: np.
     dt = time.perf_counter() - t0
     status = solver.stats()["return_status"]
     xs = np.asarray(sol["x"]).ravel()
-    poses = np.degrees(xs[:2 * n].reshape(n, 2))
-    states = np.array([xs[off + 3 * n * j: off + 3 * n * (j + 1)].reshape(n, 3) for j in range(k)])
+    found = np.degrees(xs[poses].reshape(n, 2))
+    states = np.array([xs[lay["states", j]].reshape(n, 3) for j in range(k)])
     gv = np.asarray(sol["g"]).ravel()
-    viol = max(float(np.max(np.abs(gv[:3 * n * k]))) if k else 0.0,
-               float(np.max(np.r_[0.0, np.asarray(lbg[3 * n * k:]) - gv[3 * n * k:]])))
+    n_chain = 3 * n * k                   # the chain constraints come first, 3 per pose and prior point
+    viol = max(float(np.max(np.abs(gv[:n_chain]))) if k else 0.0,
+               float(np.max(np.r_[0.0, np.asarray(lbg[n_chain:]) - gv[n_chain:]])))
     ok = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level") or (viol < 1e-8 and status == "Maximum_Iterations_Exceeded")
     if not ok:
         return PoseOptimum(init_deg, init_states, math.inf, status, dt)
-    return PoseOptimum(poses, states, float(sol["f"]), status, dt)
+    return PoseOptimum(found, states, float(sol["f"]), status, dt)

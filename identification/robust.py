@@ -33,6 +33,7 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
+from casadi.tools import entry, struct_symMX
 
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import initial_joint_angles
@@ -41,6 +42,7 @@ from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.session import Session
 from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, canonical_axis
 from identification import information as info
+from identification.layout import layout
 from identification.fit import (SEARCH_SUBSET, Identification, anatomical_deg, check_excitation, rig_frame_angles,
                                 search_starts, spread_subset)
 from identification.residuals import rotation_residual
@@ -74,17 +76,34 @@ def irls_weight(loss: str, s2: np.ndarray, c: float) -> np.ndarray:
     return 1.0 / (1 + s2 / c ** 2)
 
 
+def decision_entries(n: int, play: bool) -> list:
+    """The robust fit's unknowns: ``axes`` (4), ``q`` (2 × n: α_i, β_i), with ``play`` the two
+    per-gimbal offsets ``play``."""
+    return [entry("axes", shape=4), entry("q", shape=(2, n))] + ([entry("play", shape=2)] if play else [])
+
+
+def parameter_entries(n: int) -> list:
+    """Its parameters: ``meas`` (3 × n, rad), ``sigma`` (3), ``dirs`` (2 × n: each gimbal's offset multiplier)."""
+    return [entry("meas", shape=(3, n)), entry("sigma", shape=3), entry("dirs", shape=(2, n))]
+
+
+def pack(n: int, meas_rad: np.ndarray, sigma_rad: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """The parameter vector of :func:`parameter_entries` ((n, k) arrays row by row)."""
+    lay = layout(parameter_entries, n)
+    p = np.empty(lay.size)
+    for name, value in (("meas", meas_rad), ("sigma", sigma_rad), ("dirs", dirs)):
+        p[lay[name]] = np.ravel(value)
+    return p
+
+
 @lru_cache(maxsize=16)
 def _solver(n: int, estimator: str, loss: str, c: float, play: bool):
-    nx = 4 + 2 * n + (2 if play else 0)
-    x = ca.MX.sym("x", nx)
-    p = ca.MX.sym("p", 3 * n + 3 + 2 * n)
-    meas = ca.reshape(p[:3 * n], 3, n)
-    sig = p[3 * n:3 * n + 3]
-    dirs = ca.reshape(p[3 * n + 3:], 2, n)
-    ax, q = x[:4], ca.reshape(x[4:4 + 2 * n], 2, n)
+    X, P = struct_symMX(decision_entries(n, play)), struct_symMX(parameter_entries(n))
+    x, p = X.cat, P.cat
+    meas, sig, dirs = P["meas"], P["sigma"], P["dirs"]
+    ax, q = X["axes"], X["q"]
     if play:
-        b = x[4 + 2 * n:]
+        b = X["play"]
         meas = meas - ca.vertcat(dirs[0, :] * b[0], dirs[1, :] * b[1], ca.MX.zeros(1, n))
     s_ax, s_q, s_m, s_sig = ca.SX.sym("a", 4), ca.SX.sym("q", 2), ca.SX.sym("m", 3), ca.SX.sym("s", 3)
     r = rotation_residual(estimator)(s_ax, s_q, s_m, s_sig)
@@ -148,13 +167,14 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
         enc_w = replace(enc, backlash_deg=0.0) if play else enc
         dirs = approach_directions(session) if play else np.zeros((n, 2))
     sig = np.radians(enc_w.sigma_deg())
-    p = np.concatenate([np.radians(meas_deg).reshape(-1), sig, dirs.reshape(-1)])
-    nx = 4 + 2 * n + (2 if play else 0)
-    lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
-    lbx[[0, 2]], ubx[[0, 2]] = -np.pi / 2, np.pi / 2
-    lbx[4:4 + 2 * n], ubx[4:4 + 2 * n] = -np.pi / 2, np.pi / 2
+    p = pack(n, np.radians(meas_deg), sig, dirs)
+    lay = layout(decision_entries, n, play)
+    axes, qs = lay["axes"], lay["q"]
+    lbx, ubx = np.full(lay.size, -np.inf), np.full(lay.size, np.inf)
+    lbx[axes][[0, 2]], ubx[axes][[0, 2]] = -np.pi / 2, np.pi / 2     # the elevations θz, φz
+    lbx[qs], ubx[qs] = -np.pi / 2, np.pi / 2
     if play:
-        lbx[-2:], ubx[-2:] = -math.radians(5), math.radians(5)
+        lbx[lay["play"]], ubx[lay["play"]] = -math.radians(5), math.radians(5)
     stages = ["huber", loss] if loss != "huber" else ["huber"]
     if loss == "l2":
         stages = ["l2"]
@@ -169,7 +189,8 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
         if best is not None:
             break
         for kind, ax0 in group:
-            x = np.concatenate([ax0, initial_joint_angles(ax0, meas_deg).reshape(-1)] + ([np.zeros(2)] if play else []))
+            x = np.zeros(lay.size)
+            x[axes], x[qs] = ax0, initial_joint_angles(ax0, meas_deg).reshape(-1)
             status, f = "", math.inf
             for stage in stages:
                 solver = _solver(n, estimator, stage, float(scale), play)
@@ -190,9 +211,9 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
                             f"({'; '.join(t['status'] for t in tried)})")
     x, f, status = best
     # --- uncertainty: IRLS-weighted Gauss-Newton, each row's α_i, β_i eliminated (O(n)) ----------
-    q_sol = x[4:4 + 2 * n].reshape(n, 2)
-    r, Js, Jq = row_blocks(x[:4], q_sol, np.radians(meas_deg), sig, estimator, dirs if play else None,
-                           x[-2:] if play else None)
+    b_sol = x[lay["play"]] if play else None
+    q_sol = x[qs].reshape(n, 2)
+    r, Js, Jq = row_blocks(x[axes], q_sol, np.radians(meas_deg), sig, estimator, dirs if play else None, b_sol)
     s2 = np.sum(r ** 2, axis=1)
     w = irls_weight(loss, s2, scale)
     thr = outlier_threshold if outlier_threshold is not None else max(3.0 * scale, 5.0)
@@ -214,7 +235,7 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
     ut = info.axis_uncertainty((x[0], x[1]), cov_axes[:2, :2])
     us = info.axis_uncertainty((x[2], x[3]), cov_axes[2:, 2:])
     # --- canonical axes --------------------------------------------------------------------
-    q = x[4:4 + 2 * n].reshape(n, 2)
+    q = q_sol
     T_rig, S_rig = kin.axis_from_angles(x[0], x[1]), kin.axis_from_angles(x[2], x[3])
     T_can, tz, ty = canonical_axis(mirror(T_rig), TTJ_NOMINAL_DEG)
     S_can, pz, py = canonical_axis(mirror(S_rig), STJ_NOMINAL_DEG)
@@ -224,8 +245,8 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
     meas_eff = np.radians(meas_deg).copy()
     play_deg = [0.0, 0.0]
     if play:
-        play_deg = np.degrees(x[-2:]).tolist()
-        meas_eff[:, :2] -= dirs * x[-2:]
+        play_deg = np.degrees(b_sol).tolist()
+        meas_eff[:, :2] -= dirs * b_sol
     rot_res = np.array([math.degrees(np.linalg.norm(kin.rotation_error(kin.platform_rotation(*meas_eff[i]),
                                                                          kin.foot_rotation(T_rig, S_rig, *q[i]))))
                         for i in range(n)])

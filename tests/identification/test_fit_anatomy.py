@@ -111,9 +111,9 @@ def test_identify_over_the_anatomical_range():
 
 
 def test_a_session_beyond_the_memory_bound_is_refused_up_front(tmp_path, monkeypatch, capsys):
-    from ankle_ocp.app import cli_identify
+    from ankle_ocp.app.pipeline import identifications
     from tests.conftest import run_cli
-    monkeypatch.setattr(cli_identify, "MAX_SESSION_ROWS", 100)
+    monkeypatch.setattr(identifications, "MAX_SESSION_ROWS", 100)
     path = tmp_path / "big.csv"
     path.write_text("psi_deg,theta_deg,phi_deg\n" + "1.000000,2.000000,3.000000\n" * 5000)
     rc, out, err = run_cli(["identify", path, "--out", tmp_path / "m.json"], capsys)

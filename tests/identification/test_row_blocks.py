@@ -5,7 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from identification.nlp import pack_parameters
+from identification.nlp import pack_parameters, sample_data
 from identification.residuals import (data_matrices, orientation_blocks, rotation_residual, sample_objective_jacobians,
                                       sample_residual_jacobians)
 from identification.row_blocks import eliminate_own, row_blocks, shared_information
@@ -62,7 +62,7 @@ def test_closed_form_blocks_equal_casadi_derivatives():
     meas = np.radians(rng.uniform(-25.0, 25.0, (n, 3)))
     sig = np.radians([0.2, 0.2, 0.07])
     for est in ("ml", "paper"):
-        D = np.asarray(pack_parameters(meas, sig, None, 0.05, 75.0, est)[6 * n + 5:]).reshape(n, 21).T[:18]
+        D = sample_data(pack_parameters(meas, sig, None, 0.05, 75.0, est), n)[:18]
         ax = np.radians([10.0, 79.0, 42.0, 22.0]) + rng.normal(0.0, 0.2, 4)
         q = rng.uniform(-0.6, 0.6, (n, 2))
         for objective, f in ((False, sample_residual_jacobians(est, False)), (True, sample_objective_jacobians(est, False))):
