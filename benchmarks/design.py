@@ -70,12 +70,18 @@ gimbal is off by U(±½ count) (the stop-and-go dead-band model), linear in betw
 columns of that row treat the rows as independent samples; consecutive rows share their
 quantisation (and tracking) errors, so that bound can be optimistic; ML/CRB measures by how much.
 
-The second stages here are designed without the population rule of ``ankle-ocp design --model``
-(``safe=False``: the designs these rows were measured with); ``benchmarks/design_safety.py``
-measures the rule and its price.
+The designed rows above are unguarded designs (``safety=None``, and the second stages
+``safe=False``: the designs these rows were measured with, before the population rule was the
+default of ``ankle-ocp design``); ``benchmarks/design_safety.py`` measures the rule and its price.
+
+``--product``: the product itself at the same seeds and hidden axes: ``ankle-ocp design --one-shot``
+with its defaults (the population rule) acquired as the rows above, and the whole ``ankle-ocp
+session`` pipeline (population-safe first stage, both acquisitions inside their envelopes, the
+second stage designed with its rule, the joint fit) on ``SimRig(seed=k)`` through
+:mod:`ankle_ocp.app.pipeline` (no pattern shift: the session acquires the designed poses).
 
 Run: ``.venv/bin/python benchmarks/design.py [--runs N] [--quick] [--offline [--trials N]]
-[--rom-tradeoff] [--continuous]``.
+[--rom-tradeoff] [--continuous] [--product]``.
 """
 from __future__ import annotations
 
@@ -686,13 +692,13 @@ def rig_rows(args, rom: Rom, lim: RigLimits) -> tuple[list, dict]:
     enc = design_encoders()
     times = {}
     t0 = time.perf_counter()
-    d_pop = design(rom, lim, T, encoders=enc, rom_on="all")
+    d_pop = design(rom, lim, T, encoders=enc, rom_on="all", safety=None)
     times["one-shot (ROM all)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     d_nom = design(rom, lim, T, encoders=enc, rom_on="nominal")
     times["one-shot (ROM nominal)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    d_first = design(rom, lim, args.first_s, encoders=enc)
+    d_first = design(rom, lim, args.first_s, encoders=enc, safety=None)
     times["first stage"] = time.perf_counter() - t0
     rep = fill_duration(paper_pattern(), lim, T)
     grid = largest_grid(20.0, lim, T)
@@ -953,6 +959,83 @@ def rom_tradeoff_main(args) -> None:
               f"| {rom_excess(P, rom0):.1f} | {pop_t} | {p95} |", flush=True)
 
 
+def product_session_run(budget_s: float, first_s: float, seed: int) -> dict:
+    """One ``ankle-ocp session`` (the product's pipeline) on ``SimRig(seed=seed)`` with this seed's
+    hidden axes: ML errors against them, reported sd and cones, samples, acquisition time."""
+    import tempfile
+
+    from ankle_ocp.app.pipeline import RigSpec, SessionRequest, session
+
+    rng, axes = _run_truth(seed)
+    with tempfile.TemporaryDirectory(prefix="bench-session-") as d:
+        spec = RigSpec("sim", axes, "right", sim_fast=True, sim_seed=seed, state_dir=f"{d}/state",
+                       home_first=lambda text: True)
+        res = session(SessionRequest(f"{d}/DIR", spec, Rom(), budget_s, first_s))
+        if res.stop is not None:
+            return {"axes": axes, "stopped": f"stage {res.stop.index}: {res.stop.reason}"}
+        ident = res.identification
+        poses = np.vstack([np.column_stack([a.session.psi_deg, a.session.theta_deg]) for a in res.acquisitions])
+        return {"axes": axes, "err": list(errors(ident, PatientModel(*axes))),
+                "sd": [ident.sd_deg["ttj"], ident.sd_deg["stj"]], "ci": [ident.ci95_deg["ttj"], ident.ci95_deg["stj"]],
+                "n": int(ident.n_samples), "acq_s": sum(a.duration_s for a in res.acquisitions),
+                "beyond_rom": rom_excess_deg(axes, poses, Rom())}
+
+
+def product_main(args) -> None:
+    """The product's one-shot design and its session at this benchmark's seeds (``--product``)."""
+    import json
+
+    from ankle_ocp.app.pipeline import DesignRequest, design as product_design
+
+    rom, T = Rom(), args.duration_s
+    saved = json.loads(Path(args.load).read_text()) if args.load else {}
+    t0 = time.perf_counter()
+    one = product_design(DesignRequest(rom=rom, duration_s=T, one_shot=True)).design.poses_deg
+    name = "ankle-ocp design --one-shot (its defaults: the population rule)"
+    results = {name: saved.get(name) or {"runs": _map(rig_run, [(one, args.seed0 + k) for k in range(args.runs)],
+                                                      args.processes, args.scheduler),
+                                         "beyond_rom": rom_excess(one, rom),
+                                         "pop_inside": population_rom_excess(one, rom)["inside"]}}
+    print(f"  done {name} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    seq = "ankle-ocp session (the product pipeline)"
+    results[seq] = saved.get(seq) or {"runs": _map(product_session_run, [(T, args.first_s, args.seed0 + k)
+                                                                         for k in range(args.seq_runs)],
+                                                   args.processes, args.scheduler)}
+    print(f"  done {seq} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if args.save:
+        Path(args.save).write_text(json.dumps(results, default=float))
+    print(f"\nThe product at seeds {args.seed0}-{args.seed0 + args.runs - 1}, truth {TRUTH_AXES} ± {RIG_JITTER_DEG:g}°, "
+          f"{T:g} s, ROM {rom.text()} (ML):\n")
+    print("| pattern | runs (stopped) | n | acq s | ML TTJ ° | ML STJ ° | ML sd TTJ / STJ ° | RMS/sd TTJ / STJ "
+          "| in 95 % cone TTJ / STJ | beyond ROM ° (truth, worst) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for label, r in results.items():
+        runs = r["runs"]
+        rig_row = any("ml" in x for x in runs)          # a pattern acquired as the rows above, else a session
+        ok = [x for x in runs if "err" in (x["ml"] if rig_row and "ml" in x else x)]
+        if not ok:
+            why = next((x["ml"].get("failed") if "ml" in x else x.get("stopped", "") for x in runs), "")
+            print(f"| {label} | 0 ({len(runs)}: {why.split(':')[0]}) | | | | | | | | |", flush=True)
+            continue
+        if rig_row:
+            err, sd, ci = (np.array([x["ml"][k] for x in ok]) for k in ("err", "sd", "ci"))
+            n, acq, beyond = np.mean([len(x["poses"]) for x in ok]), np.mean([x["t_s"] for x in ok]), r["beyond_rom"]
+        else:
+            err, sd, ci = (np.array([x[k] for x in ok]) for k in ("err", "sd", "ci"))
+            n, acq = np.mean([x["n"] for x in ok]), np.mean([x["acq_s"] for x in ok])
+            beyond = max(x["beyond_rom"] for x in ok)
+        rms, sdr = np.sqrt(np.mean(err ** 2, axis=0)), np.sqrt(np.mean(sd ** 2, axis=0))
+        inside = np.mean(err <= ci, axis=0)
+        print(f"| {label} | {len(ok)} ({len(runs) - len(ok)}) | {n:.0f} | {acq:.1f} | {rms[0]:.3f} | {rms[1]:.3f} "
+              f"| {sdr[0]:.3f} / {sdr[1]:.3f} | {rms[0] / sdr[0]:.2f} / {rms[1] / sdr[1]:.2f} "
+              f"| {100 * inside[0]:.0f} / {100 * inside[1]:.0f} % | {beyond:.2f} |", flush=True)
+    for label, r in results.items():
+        for x in r["runs"]:
+            why = x.get("stopped") or (x.get("ml") or {}).get("failed") or ""
+            if why:
+                print(f"  {label}: {why[:300]}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=100, help="rig Monte-Carlo runs per fixed pattern (default 100)")
@@ -980,12 +1063,16 @@ def main() -> None:
     ap.add_argument("--rom-tradeoff", action="store_true",
                     help="bounds only: designs with the ROM widened by --widen degrees vs their excess beyond the ROM")
     ap.add_argument("--widen", type=float, nargs="+", default=[0.0, 2.5, 5.0, 10.0, 15.0])
+    ap.add_argument("--product", action="store_true",
+                    help="the product at the same seeds: design --one-shot's defaults, and the ankle-ocp session pipeline")
     args = ap.parse_args()
     if args.quick:
         args.runs, args.trials, args.seq_trials, args.cont_runs = 10, 10, 5, 4
     if args.seq_runs is None:
         args.seq_runs = args.runs
-    if args.continuous:
+    if args.product:
+        product_main(args)
+    elif args.continuous:
         continuous_main(args)
     elif args.rom_tradeoff:
         rom_tradeoff_main(args)
