@@ -47,7 +47,7 @@ import numpy as np
 from ankle_ocp.encoders import PRE_COUNTS, entry_sides
 from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.session import REST_COMMENT, Session, SessionWriter
+from ankle_ocp.formats.session import ACQUIRED_BY, REST_COMMENT, Session, SessionWriter
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import GimbalState, move_to
 from hil.base import Rig, RigError, Telemetry
@@ -163,7 +163,7 @@ class _Placer:
 def _session_head(rig: Rig, rig_id: str | None, pattern_name: str, n: int, settle_ms: float, settle_tol_deg: float,
                   approach: str, envelope: Envelope | None, comments: list[str] | None) -> list[str]:
     return ([f"rig_id: {rig_id or default_rig_id(rig)}",
-             f"acquired by ankle-ocp acquire on {rig.info.backend if rig.info else '?'}; pattern {pattern_name} "
+             f"{ACQUIRED_BY}ankle-ocp acquire on {rig.info.backend if rig.info else '?'}; pattern {pattern_name} "
              f"({n} poses); settle {settle_ms:g} ms within {settle_tol_deg:g} deg",
              APPROACH_COMMENT[approach], envelope_comment(envelope)] + list(comments or []))
 

@@ -31,7 +31,7 @@ from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan
-from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session, SessionWriter
+from ankle_ocp.formats.session import ACQUIRED_BY, ACQUISITION_KEY, CONTINUOUS, Session, SessionWriter
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
@@ -138,7 +138,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
         backend = rig.info.backend if rig.info else "?"
         budget = f"; --duration-s {duration_s:g}" if duration_s is not None else ""
         head = [f"rig_id: {rid}",
-                f"acquired by ankle-ocp acquire --continuous on {backend}; pattern {pattern_name} ({len(pattern)} "
+                f"{ACQUIRED_BY}ankle-ocp acquire --continuous on {backend}; pattern {pattern_name} ({len(pattern)} "
                 f"poses); sweep through {len(poses)} pose arrivals, {plan.duration:.2f} s planned{budget}",
                 ACQUISITION_COMMENT, envelope_comment(envelope)] + list(comments or [])
         if out_path is not None:

@@ -44,6 +44,8 @@ REST_COMMENT = {
 }
 #: where a gimbal rests inside its count, as a measurement model (``EncoderModel.rest``)
 REST_MODELS = ("uniform", "edge-outward")
+#: how a session recorded on a rig begins (``# acquired by ankle-ocp acquire on ...``)
+ACQUIRED_BY = "acquired by "
 #: how a session says how it was acquired (``# acquisition: continuous ...``; none: stop-and-go)
 ACQUISITION_KEY = "acquisition:"
 CONTINUOUS = "continuous"
@@ -74,6 +76,8 @@ class SessionHeader:
     stopped: str | None = None
     #: a comment says ankle-ocp wrote the file (acquire, simulate): it should end with ``# complete:``
     ours: bool = False
+    #: recorded on a rig (``# acquired by ...``, written by acquire), not simulated or made by hand
+    acquired: bool = False
 
     @classmethod
     def parse(cls, comments: list[str] | None) -> "SessionHeader":
@@ -95,7 +99,8 @@ class SessionHeader:
         done = _matches(r"^complete:\s*(\d+)\b", comments)
         stopped = next((c for c in comments if c.startswith("stopped")), None)
         return cls(fields, {k: tuple(v) for k, v in lines.items()}, rig_id, acquisition, rest, axes, side,
-                    int(done[-1]) if done else None, stopped, any("ankle-ocp" in c for c in comments))
+                    int(done[-1]) if done else None, stopped, any("ankle-ocp" in c for c in comments),
+                    any(c.startswith(ACQUIRED_BY) for c in comments))
 
     def completeness(self, n: int) -> list[str]:
         """Warnings about a recording that may not be whole (README "Interface extensions"): marked

@@ -23,7 +23,7 @@ from ankle_ocp.errors import AnkleOcpError, BadInput, Implausible
 from ankle_ocp.formats.runlog import read_run_log, run_log_session
 from ankle_ocp.formats.session import CONTINUOUS, Session, combine_sessions, read_session
 from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, axis_angle_between_deg, canonical_axis,
-                             record_metadata)
+                             model_hash, record_metadata)
 from identification.continuous import identify_session
 from identification.fit import identify as fit
 from identification.robust import identify_robust
@@ -89,6 +89,10 @@ class IdentifyResult:
         return self.identification.model
 
     @property
+    def model_hash(self) -> str:
+        return model_hash(self.model)
+
+    @property
     def files(self) -> tuple[Path, ...]:
         return (self.path,) if self.path is not None else ()
 
@@ -115,7 +119,7 @@ def _check_whole(session: Session, name: str) -> list[str]:
     needs (exit 2, naming the count)."""
     warns = session.warnings + session.header.completeness(session.n)
     cut = session.header.stopped is not None or session.header.complete is None
-    if cut and session.n < MIN_SAMPLES and any(c.startswith("acquired by") for c in session.comments):
+    if cut and session.n < MIN_SAMPLES and session.header.acquired:
         raise BadInput(f"only {session.n} sample(s) recorded before the acquisition was cut off; at least "
                        f"{MIN_SAMPLES} are needed (16 or more advisable): acquire the session again", file=name)
     return [f"warning: {name}: {w}" for w in warns]
