@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 LOCK := constraints.txt
 LOCK_VENV := build/lock-venv
 
-.PHONY: setup check-python test test-latest lock demo emulator benchmarks benchmarks-check clean
+.PHONY: setup check-python test test-fast test-latest lock demo emulator benchmarks benchmarks-check clean
 
 setup: $(STAMP)
 
@@ -31,6 +31,10 @@ emulator:
 
 test: setup emulator
 	$(BIN)/python -m pytest -q
+
+# The everyday loop: everything but the real-time emulator tests and the few long fits (a few minutes).
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not emulator and not slow"
 
 demo: setup
 	$(BIN)/ankle-ocp demo --out demo-output --force

@@ -14,6 +14,25 @@ from trajectories.planner import plan_protocol
 from trajectories.protocol import Protocol
 
 
+#: tests slower than a few seconds that do not run the emulator (``make test-fast`` leaves them out)
+SLOW = {
+    "tests/hil/test_continuous.py::test_continuous_sim_end_to_end_recovers_axes_and_lag",
+    "tests/hil/test_continuous.py::test_resting_rows_can_be_left_out_of_a_continuous_fit",
+    "tests/hil/test_acquire_uncertainty.py::test_rig_acquired_uncertainty_is_calibrated",
+    "tests/identification/test_fit_anatomy.py::test_identify_over_the_anatomical_range",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark every test that runs the real firmware under simavr (it asks for ``emulator_built``,
+    directly or through another fixture) ``emulator``, and the long ones of ``SLOW`` ``slow``."""
+    for item in items:
+        if "emulator_built" in item.fixturenames:
+            item.add_marker(pytest.mark.emulator)
+        if item.nodeid.split("[")[0] in SLOW:
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def rig_state_dir(tmp_path_factory):
     """Every test keeps the host's rig records (confirmed zero, last pose) in a temporary directory."""

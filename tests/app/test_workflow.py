@@ -113,11 +113,8 @@ def test_rig_axes_mirror_a_left_foot():
 
 
 @pytest.mark.timeout(120)
-def test_emulator_workflow_short_protocol(tmp_path):
-    """EMULATOR: the same workflow on the real firmware under simavr (real time, ~30 s)."""
-    from hil.emulator_rig import build_emulator
-
-    build_emulator()  # what tests/hil/test_emulator_rig.py's fixture does: make -C hil emulator, once
+def test_emulator_workflow_short_protocol(emulator_built, tmp_path):
+    """The same workflow on the real firmware under simavr (real time, ~30 s)."""
     proto = Protocol(0.0, Rom(20, 50, 35, 15),
                      (Exercise("dfpf", 1, reps=1, max_speed_dps=20, df_deg=10, pf_deg=10),), "test")
     res = run_demo(tmp_path / "emu", rig="emulator", pattern="grid:10:3", protocol=proto, quiet=True)
