@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 LOCK := constraints.txt
 LOCK_VENV := build/lock-venv
 
-.PHONY: setup check-python test test-fast test-latest lock demo emulator benchmarks benchmarks-check clean
+.PHONY: setup check-python test test-fast test-latest docs lock demo emulator benchmarks benchmarks-check clean
 
 setup: $(STAMP)
 
@@ -35,6 +35,10 @@ test: setup emulator
 # The everyday loop: everything but the real-time emulator tests and the few long fits (a few minutes).
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not emulator and not slow"
+
+# The command reference, generated from the parsers (a test checks it is current).
+docs: setup
+	$(BIN)/python -m ankle_ocp.app.reference > docs/commands.md
 
 demo: setup
 	$(BIN)/ankle-ocp demo --out demo-output --force
