@@ -20,6 +20,9 @@ SLOW = {
     "tests/hil/test_continuous.py::test_resting_rows_can_be_left_out_of_a_continuous_fit",
     "tests/hil/test_acquire_uncertainty.py::test_rig_acquired_uncertainty_is_calibrated",
     "tests/identification/test_fit_anatomy.py::test_identify_over_the_anatomical_range",
+    "tests/app/test_help_workflow.py::test_the_help_workflow_typed_on_the_twin_succeeds",
+    "tests/app/test_study.py::test_the_two_stage_arm_is_the_session_a_clinician_runs",
+    "tests/app/test_pipeline.py::test_the_librarys_defaults_are_the_commands",
 }
 
 
