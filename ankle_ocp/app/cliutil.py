@@ -11,6 +11,7 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress as _RichProgr
                            TimeElapsedColumn, TimeRemainingColumn)
 
 from ankle_ocp.errors import BadInput
+from ankle_ocp.rom import Rom
 
 
 def parse_axes(text: str, option: str = "--axes") -> tuple[float, float, float, float]:
@@ -221,3 +222,19 @@ class Progress:
         """Print below the display: it goes away first (end-of-run summaries)."""
         self.close()
         print(line)
+
+
+def add_db_option(p: argparse.ArgumentParser) -> None:
+    """``--db URL``: the patient record (any SQLAlchemy URL, or an SQLite file path)."""
+    p.add_argument("--db", metavar="URL", default=None,
+                   help="the patient record: an SQLAlchemy URL (postgresql://user@host:5432/clinic for a clinic's "
+                        "server) or an SQLite file (default $ANKLE_OCP_DB, else record.sqlite in the state folder "
+                        "of 'ankle-ocp home')")
+
+
+def rom_arg(text: str) -> Rom:
+    """argparse type: ``DF,PF,INV,EV`` in degrees → :class:`~ankle_ocp.rom.Rom`."""
+    try:
+        return Rom.parse(text)
+    except BadInput as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--rom: ")) from None

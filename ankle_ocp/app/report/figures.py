@@ -34,6 +34,11 @@ def _plt():
     return plt
 
 
+def pyplot():
+    """matplotlib.pyplot on the Agg back-end, with the report's style (loaded on first use)."""
+    return _plt()
+
+
 def png_bytes(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)

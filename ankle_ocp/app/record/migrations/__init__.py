@@ -1,0 +1,1 @@
+"""Alembic migrations of the patient record (env.py; versions/ holds one file per schema revision)."""

@@ -1,0 +1,1 @@
+"""The schema revisions of the patient record, oldest first (0001 the first schema)."""
