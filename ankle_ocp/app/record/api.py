@@ -43,8 +43,9 @@ from ankle_ocp.rom import Rom
 #: a pseudonymous id: 2-32 letters, digits, '-' or '_', starting with a letter or digit, with at least one digit
 PID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{1,31}$")
 MAX_NOTES = 2000
-#: the session folder's files the record keeps (every other file is left where it is)
-KEPT_FILES = tuple(FILES.values()) + tuple(TWO_STAGE_FILES.values())
+#: the session folder's files the record keeps (every other file is left where it is; the report is
+#: made again from these by ``ankle-ocp report``)
+KEPT_FILES = tuple(f for k, f in FILES.items() if k != "report") + tuple(TWO_STAGE_FILES.values())
 SESSION_NAMES = (FILES["session"], TWO_STAGE_FILES["session_first"], TWO_STAGE_FILES["session_second"])
 MODEL_NAMES = (FILES["model"], TWO_STAGE_FILES["model_first"])
 #: joint angles of a plan may pass the record's ROM by this much (deg): the CSV's rounding, as run's own check
@@ -86,6 +87,13 @@ def _actor() -> str:
     except (KeyError, OSError):
         user = "?"
     return f"{user}@{socket.gethostname()}"[:128]
+
+
+def _measured_at(visit_date: dt.datetime) -> dt.datetime:
+    """When a visit's ROM was measured: the visit's time; a visit of today known only by its date
+    (midnight) was measured now, after anything entered earlier today."""
+    now = _now()
+    return max(visit_date, now) if visit_date.date() == now.date() else visit_date
 
 
 def _rom_of(row) -> Rom:
@@ -492,8 +500,22 @@ class Record:
         if FILES["run_log"] in present:
             facts[FILES["run_log"]] = _run_facts(root / FILES["run_log"], models.get(FILES["model"]), plan_rom)
         when = _utc(date) if date else self._folder_date(root, models)
+
+        def registered(s: Session) -> dict[str, str]:
+            p = self._patient(s, pid)
+            v = s.execute(select(Visit).where(Visit.patient_id == p.id, Visit.digest == digest)).scalar()
+            if v is None:
+                return {}
+            have = dict(s.execute(select(VisitFile.name, VisitFile.sha256).where(VisitFile.visit_id == v.id)).all())
+            for n in present:
+                if n in have and have[n] != shas[n]:
+                    raise BadInput(f"{n} differs from the {n} registered for visit {v.number} (recorded files are "
+                                   "never replaced): register the changed folder under another name", file=str(root))
+            return have
+        have_before = self._read(registered)             # refused before anything is stored
         for n in present:                                # the bytes first: the rows will point at them
-            self.store.put(blobs[n])
+            if have_before.get(n) != shas[n]:
+                self.store.put(blobs[n])
 
         def tx(s: Session) -> Registration:
             p = self._patient(s, pid)
@@ -512,7 +534,7 @@ class Record:
                     reg.already.append(n)
                     continue
                 if n in have:
-                    raise BadInput(f"{n} differs from the {n} registered for visit {v.number} (files of a visit are "
+                    raise BadInput(f"{n} differs from the {n} registered for visit {v.number} (recorded files are "
                                    "never replaced): register the changed folder under another name", file=str(root))
                 self._file(s, shas[n], len(blobs[n]))
                 s.add(VisitFile(visit_id=v.id, name=n, sha256=shas[n]))
@@ -522,7 +544,7 @@ class Record:
                 RomMeasure.inv == rom.inv, RomMeasure.ev == rom.ev)).first() is not None
             if rom is not None and not same:
                 s.add(RomMeasure(patient_id=p.id, visit_id=v.id, df=rom.df, pf=rom.pf, inv=rom.inv, ev=rom.ev,
-                                 measured_at=v.date, source="visit"))
+                                 measured_at=_measured_at(_utc(v.date)), source="visit"))
             plan_id = None
             for n in reg.added:
                 base = {"patient_id": p.id, "visit_id": v.id, "created_at": _now()}

@@ -25,7 +25,7 @@ from typing import Callable, TypeVar
 
 from sqlalchemy import create_engine, event, inspect, text
 from sqlalchemy.engine import URL, Engine, make_url
-from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModuleError, OperationalError
 
 from ankle_ocp.app.record.schema import HEAD
 from ankle_ocp.errors import AnkleOcpError, BadInput, RecordingFailed
@@ -120,6 +120,14 @@ def _create_file(path: Path) -> None:
 
 
 def make_engine(loc: Location) -> Engine:
+    try:
+        return _engine(loc)
+    except (NoSuchModuleError, ImportError) as exc:
+        raise BadInput(f"no database driver for {loc.url.drivername!r} here ({exc.__class__.__name__}); the record "
+                       "speaks SQLite and PostgreSQL (postgresql://user@host:5432/db)", where=loc.shown) from None
+
+
+def _engine(loc: Location) -> Engine:
     if loc.sqlite_file is not None:
         _create_file(loc.sqlite_file)
         engine = create_engine(loc.url, connect_args={"timeout": BUSY_TIMEOUT_S})

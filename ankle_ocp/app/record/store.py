@@ -91,6 +91,8 @@ class FileStore:
         if target.is_file():
             return sha
         tmpdir = self.root / "tmp"
+        if not self.root.is_dir():
+            self._mkdir(self.root)              # the store itself 0700, not only its leaves
         self._mkdir(tmpdir)
         self._mkdir(target.parent)
         tmp = tmpdir / f"{os.getpid()}-{os.urandom(6).hex()}"
