@@ -15,6 +15,7 @@
 """
 from __future__ import annotations
 
+import errno
 import os
 import re
 import sqlite3
@@ -111,10 +112,10 @@ def _create_file(path: Path) -> None:
             os.close(fd)
     except FileExistsError:
         pass
-    except PermissionError:
-        raise BadInput("cannot create the record's database here (permission denied; is the folder read-only?)",
-                       file=str(path)) from None
     except OSError as exc:
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise BadInput(f"cannot create the record's database here ({exc.strerror}: the folder is read-only or "
+                           "not this user's)", file=str(path)) from None
         raise RecordingFailed(f"cannot create the record's database {path} ({exc.strerror or exc}); "
                               "nothing was recorded") from None
 
@@ -144,7 +145,7 @@ def explain(exc: BaseException, loc: Location) -> AnkleOcpError:
     low = msg.lower()
     if loc.sqlite_file is not None:
         f = str(loc.sqlite_file)
-        if "readonly" in low or "read-only" in low:
+        if "readonly" in low or "read-only" in low or _read_only(loc.sqlite_file):
             return BadInput("the record's database is read-only (its folder or file cannot be written; check "
                             "the permissions and the mount)", file=f)
         if "unable to open" in low:
@@ -167,6 +168,17 @@ def explain(exc: BaseException, loc: Location) -> AnkleOcpError:
         return RecordingFailed(f"the database server is out of space ({msg}); nothing of this command was "
                                "recorded, every earlier record is kept")
     return RecordingFailed(f"the record's database {loc.shown} failed: {msg}")
+
+
+def _read_only(path: Path) -> bool:
+    """The database's folder (or the file) cannot be written: a read-only mount or permissions."""
+    folder = path.parent
+    try:
+        if os.statvfs(folder).f_flag & os.ST_RDONLY:
+            return True
+    except OSError:
+        return False
+    return not os.access(folder, os.W_OK) or (path.exists() and not os.access(path, os.W_OK))
 
 
 def _transient(exc: BaseException) -> bool:

@@ -77,10 +77,10 @@ class FileStore:
     def _mkdir(self, path: Path) -> None:
         try:
             path.mkdir(mode=0o700, parents=True, exist_ok=True)
-        except PermissionError:
-            raise BadInput("cannot create the record's file store here (permission denied; is the folder "
-                           "read-only?)", file=str(path)) from None
         except OSError as exc:
+            if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise BadInput(f"cannot create the record's file store here ({exc.strerror}: the folder is read-only "
+                               "or not this user's)", file=str(path)) from None
             raise RecordingFailed(f"cannot create the record's file store {path} ({exc.strerror or exc}); "
                                   "nothing was recorded") from None
 
@@ -98,10 +98,10 @@ class FileStore:
         tmp = tmpdir / f"{os.getpid()}-{os.urandom(6).hex()}"
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        except PermissionError:
-            raise BadInput("cannot write the record's file store (permission denied; is the folder read-only?)",
-                           file=str(self.root)) from None
         except OSError as exc:
+            if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise BadInput(f"cannot write the record's file store ({exc.strerror}: the folder is read-only or "
+                               "not this user's)", file=str(self.root)) from None
             raise RecordingFailed(f"cannot write the record's file store {self.root} ({exc.strerror or exc}); "
                                   "nothing was recorded; every earlier record is kept") from None
         try:

@@ -105,15 +105,16 @@ def rec(db_url, tmp_path):
     r.close()
 
 
-def make_visit(demo_folder: Path, dest: Path, k: int, patient_id: str | None = None) -> Path:
+def make_visit(demo_folder: Path, dest: Path, k: int, patient_id: str | None = None, unique_log: bool = False) -> Path:
     """A copy of the demo's session folder as visit ``k`` (its acquisitions differ by a comment line,
-    so the record sees another visit; optionally the model's patient id rewritten)."""
+    so the record sees another visit; optionally the model's patient id rewritten, and the run log
+    made unique too, so that the visit's bytes are not already in the store)."""
     import json
     dest.mkdir(parents=True)
     for f in Path(demo_folder).iterdir():
         if f.is_file():
             shutil.copy2(f, dest / f.name)
-    for name in ("session_first.csv", "session_second.csv"):
+    for name in ("session_first.csv", "session_second.csv") + (("run_log.csv",) if unique_log else ()):
         p = dest / name
         p.write_text(f"# visit: {k}\n" + p.read_text())
     if patient_id is not None:
