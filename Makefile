@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 LOCK := constraints.txt
 LOCK_VENV := build/lock-venv
 
-.PHONY: setup check-python test test-latest lock demo emulator benchmarks benchmarks-check clean
+.PHONY: setup check-python test test-latest lock demo emulator postgres benchmarks benchmarks-check clean
 
 setup: $(STAMP)
 
@@ -29,7 +29,22 @@ $(STAMP): pyproject.toml $(LOCK)
 emulator:
 	$(MAKE) -C hil emulator
 
-test: setup emulator
+# Debian's PostgreSQL server programs for the record's tests (they initdb and start a throw-away
+# server of their own; no cluster is created or started here). Installed when root; otherwise those
+# tests are skipped, saying why.
+PG_PACKAGES := postgresql
+postgres:
+	@if ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ]; then echo "installing: $(PG_PACKAGES) (no cluster: the tests start their own server)"; \
+	    mkdir -p /etc/postgresql-common/createcluster.d; \
+	    echo "create_main_cluster = false" > /etc/postgresql-common/createcluster.d/ankle-ocp-tests.conf; \
+	    apt-get update -qq || true; \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(PG_PACKAGES) \
+	      || echo "could not install $(PG_PACKAGES): the record's PostgreSQL tests will be skipped" >&2; \
+	  else echo "PostgreSQL server programs not installed: the record's PostgreSQL tests will be skipped (as root, or: sudo apt-get install $(PG_PACKAGES))" >&2; fi; \
+	fi
+
+test: setup emulator postgres
 	$(BIN)/python -m pytest -q
 
 demo: setup
