@@ -292,6 +292,81 @@ def _run_facts(log_path: Path, model: PatientModel | None, rom: Rom | None) -> d
     return facts
 
 
+def _folder_date(root: Path, models: dict[str, PatientModel]) -> dt.datetime:
+    """When a visit took place: its model's date, else the time of its first session file."""
+    m = models.get(FILES["model"]) or next(iter(models.values()), None)
+    d = m.extra.get("date") if m is not None else None
+    if isinstance(d, str):
+        try:
+            return dt.datetime.fromisoformat(d).replace(tzinfo=dt.timezone.utc)
+        except ValueError:
+            pass
+    first = next((root / n for n in SESSION_NAMES + MODEL_NAMES if (root / n).is_file()), root)
+    return dt.datetime.fromtimestamp(first.stat().st_mtime, dt.timezone.utc)
+
+
+@dataclass
+class FolderContents:
+    """A session folder read and checked for one patient, nothing stored yet (:func:`read_folder`)."""
+
+    pid: str
+    root: Path
+    present: list[str]                  #: the kept files found, by name
+    blobs: dict[str, bytes]
+    shas: dict[str, str]
+    digest: str                         #: the visit's identity: sha256 of its acquisition files (or model)
+    facts: dict[str, dict]              #: the rows' figures, per file
+    when: dt.datetime
+
+
+def read_folder(folder: str | Path, patient: "PatientInfo", rom: Rom | None = None,
+                date: dt.datetime | None = None) -> FolderContents:
+    """Read every kept file of ``folder`` with the formats' readers and compute its rows' figures;
+    refuse (BadInput) a folder of another patient or foot, an edited plan, a malformed file."""
+    pid = patient.pid
+    root = Path(folder)
+    if not root.is_dir():
+        raise BadInput("no such session folder" if not root.exists() else "is not a folder", file=str(root))
+    present = [n for n in KEPT_FILES if (root / n).is_file()]
+    origin = [n for n in present if n in SESSION_NAMES] or [n for n in present if n in MODEL_NAMES]
+    if not origin:
+        raise BadInput(f"no session CSV or model JSON here ({', '.join(SESSION_NAMES + MODEL_NAMES)}): "
+                       "not a session folder", file=str(root))
+    # read and check everything before anything is stored
+    blobs = {n: (root / n).read_bytes() for n in present}
+    shas = {n: sha256_bytes(b) for n, b in blobs.items()}
+    digest = sha256_bytes("\n".join(f"{n} {shas[n]}" for n in sorted(origin)).encode())
+    use_rom = rom or patient.rom
+    facts: dict[str, dict] = {}
+    models: dict[str, PatientModel] = {}
+    for n in present:
+        if n in SESSION_NAMES:
+            facts[n] = _acquisition_facts(root / n, use_rom, patient.side)
+        elif n in MODEL_NAMES:
+            m, f = _model_facts(root / n)
+            if m.side != patient.side:
+                raise BadInput(f"is a model of a {m.side} foot; patient {pid} is recorded with the {patient.side} "
+                               "foot: not registered", file=str(root / n))
+            mid = m.extra.get("patient_id")
+            if isinstance(mid, str) and mid and mid != pid:
+                raise BadInput(f"is the model of patient {mid!r}, not of {pid!r}: not registered",
+                               file=str(root / n))
+            f["accepted"] = n == FILES["model"] and physical_problem(m) is None
+            models[n], facts[n] = m, f
+    plan_rom = None
+    if FILES["plan"] in present:
+        _, _, pf = _plan_facts(root / FILES["plan"])
+        facts[FILES["plan"]] = pf
+        plan_rom = Rom(pf["rom_df"], pf["rom_pf"], pf["rom_inv"], pf["rom_ev"])
+        if FILES["model"] in models and pf["model_hash"] != facts[FILES["model"]]["model_hash"]:
+            raise BadInput(f"the plan was made for another model than {FILES['model']} of this folder "
+                           "(model_hash differs): not registered", file=str(root / FILES["plan"]))
+    if FILES["run_log"] in present:
+        facts[FILES["run_log"]] = _run_facts(root / FILES["run_log"], models.get(FILES["model"]), plan_rom)
+    when = _utc(date) if date else _folder_date(root, models)
+    return FolderContents(pid, root, present, blobs, shas, digest, facts, when)
+
+
 # --------------------------------------------------------------------------------------------------
 # The record
 # --------------------------------------------------------------------------------------------------
@@ -459,47 +534,14 @@ class Record:
         ``rom``: the ROM measured at this visit (else the patient's current one is used for the
         envelope figures)."""
         check_pid(pid)
-        root = Path(folder)
-        if not root.is_dir():
-            raise BadInput("no such session folder" if not root.exists() else "is not a folder", file=str(root))
-        present = [n for n in KEPT_FILES if (root / n).is_file()]
-        origin = [n for n in present if n in SESSION_NAMES] or [n for n in present if n in MODEL_NAMES]
-        if not origin:
-            raise BadInput(f"no session CSV or model JSON here ({', '.join(SESSION_NAMES + MODEL_NAMES)}): "
-                           "not a session folder", file=str(root))
         patient = self.patient(pid)
-        # read and check everything before anything is stored
-        blobs = {n: (root / n).read_bytes() for n in present}
-        shas = {n: sha256_bytes(b) for n, b in blobs.items()}
-        digest = sha256_bytes("\n".join(f"{n} {shas[n]}" for n in sorted(origin)).encode())
-        use_rom = rom or patient.rom
-        facts: dict[str, dict] = {}
-        models: dict[str, PatientModel] = {}
-        for n in present:
-            if n in SESSION_NAMES:
-                facts[n] = _acquisition_facts(root / n, use_rom, patient.side)
-            elif n in MODEL_NAMES:
-                m, f = _model_facts(root / n)
-                if m.side != patient.side:
-                    raise BadInput(f"is a model of a {m.side} foot; patient {pid} is recorded with the {patient.side} "
-                                   "foot: not registered", file=str(root / n))
-                mid = m.extra.get("patient_id")
-                if isinstance(mid, str) and mid and mid != pid:
-                    raise BadInput(f"is the model of patient {mid!r}, not of {pid!r}: not registered",
-                                   file=str(root / n))
-                f["accepted"] = n == FILES["model"] and physical_problem(m) is None
-                models[n], facts[n] = m, f
-        plan_rom = None
-        if FILES["plan"] in present:
-            _, _, pf = _plan_facts(root / FILES["plan"])
-            facts[FILES["plan"]] = pf
-            plan_rom = Rom(pf["rom_df"], pf["rom_pf"], pf["rom_inv"], pf["rom_ev"])
-            if FILES["model"] in models and pf["model_hash"] != facts[FILES["model"]]["model_hash"]:
-                raise BadInput(f"the plan was made for another model than {FILES['model']} of this folder "
-                               "(model_hash differs): not registered", file=str(root / FILES["plan"]))
-        if FILES["run_log"] in present:
-            facts[FILES["run_log"]] = _run_facts(root / FILES["run_log"], models.get(FILES["model"]), plan_rom)
-        when = _utc(date) if date else self._folder_date(root, models)
+        return self.register_contents(read_folder(folder, patient, rom, date), rom)
+
+    def register_contents(self, c: "FolderContents", rom: Rom | None = None) -> Registration:
+        """Store the files of ``c`` (read and checked by :func:`read_folder`) and write its rows in
+        one transaction with its audit entry."""
+        pid, root, present, blobs, shas, digest, facts, when = (c.pid, c.root, c.present, c.blobs, c.shas, c.digest,
+                                                                c.facts, c.when)
 
         def registered(s: Session) -> dict[str, str]:
             p = self._patient(s, pid)
@@ -571,18 +613,6 @@ class Record:
                         files={n: shas[n] for n in reg.added}, rom=rom.text() if rom else None)
             return reg
         return self._write(tx)
-
-    @staticmethod
-    def _folder_date(root: Path, models: dict[str, PatientModel]) -> dt.datetime:
-        m = models.get(FILES["model"]) or next(iter(models.values()), None)
-        d = m.extra.get("date") if m is not None else None
-        if isinstance(d, str):
-            try:
-                return dt.datetime.fromisoformat(d).replace(tzinfo=dt.timezone.utc)
-            except ValueError:
-                pass
-        first = next((root / n for n in SESSION_NAMES + MODEL_NAMES if (root / n).is_file()), root)
-        return dt.datetime.fromtimestamp(first.stat().st_mtime, dt.timezone.utc)
 
     # --- the guard ---------------------------------------------------------------------------------
     def guard_run(self, pid: str, plan_path: str | Path, model: PatientModel, model_named: bool = False) -> GuardResult:
