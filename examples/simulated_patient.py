@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PID = "P0029"
 SIDE = "right"
 AXES = "12,77,40,25"                   # the twin's hidden axes (deg): the same foot every week
-FIRST = (8.0, 22.0, 12.0, 6.0)         # ROM at the first visit (DF, PF, INV, EV), after an ankle sprain
-LAST = (18.0, 42.0, 28.0, 14.0)        # at the eighth
+FIRST = (12.0, 30.0, 18.0, 9.0)        # ROM at the first visit (DF, PF, INV, EV), after an ankle sprain
+LAST = (20.0, 46.0, 32.0, 15.0)         # at the eighth
 
 
 def rom_at(k: int, n: int) -> tuple[float, ...]:
