@@ -77,8 +77,10 @@ def populate(rec, patients: int, visits: int) -> float:
         buf: dict[str, list] = {t: [] for t in cols}
 
         def flush(force=False):
+            if not force and len(buf["visit_files"]) < CHUNK:      # the largest; all together, parents first
+                return
             for t, rows in buf.items():
-                if rows and (force or len(rows) >= CHUNK):
+                if rows:
                     cur.executemany(sql[t], rows)
                     rows.clear()
         vid, prev = 0, GENESIS

@@ -3,7 +3,7 @@ patient record, and its progress page: the evidence picture of issue 29.
 
 Each visit on the digital twin, as a clinic would do it: the ROM measured that day (here: the
 twin's foot ROM, 1-2 deg beyond what is entered, improving week by week), ``ankle-ocp session``
-inside that ROM, a protocol whose targets are 80 % of it, ``plan``, ``run`` (the twin's foot
+inside that ROM, a protocol whose targets are 80 % of it (capped within the rig's reach), ``plan``, ``run`` (the twin's foot
 resists beyond its ROM), then the folder registered as the visit with that ROM and date;
 finally ``ankle-ocp progress`` and, with Debian's chromium, a PNG of the page.
 
@@ -36,10 +36,15 @@ def rom_at(k: int, n: int) -> tuple[float, ...]:
     return tuple(round(a + (b - a) * g, 1) for a, b in zip(FIRST, LAST))
 
 
+#: the exercises' end points stop here whatever the ROM (DF, PF, INV, EV; deg): the rig's ±35° gimbal range
+TARGET_CAP = (16.0, 32.0, 24.0, 12.0)
+
+
 def protocol(rom: tuple[float, ...], reps: int) -> str:
     df, pf, inv, ev = rom
-    t = lambda x: round(0.8 * x, 1)   # noqa: E731  (targets 80 % of the ROM)
-    return f"""# visit protocol: targets 80 % of the ROM measured today
+    cap = dict(zip(("df", "pf", "inv", "ev"), TARGET_CAP))
+    t = lambda x, k: round(min(0.8 * x, cap[k]), 1)   # noqa: E731  (targets 80 % of the ROM, capped)
+    return f"""# visit protocol: targets 80 % of the ROM measured today (at most {TARGET_CAP} deg)
 rest_s = 2
 
 [rom_deg]
@@ -50,16 +55,16 @@ ev = {ev}
 
 [[exercise]]
 kind = "dfpf"
-df_deg = {t(df)}
-pf_deg = {t(pf)}
+df_deg = {t(df, "df")}
+pf_deg = {t(pf, "pf")}
 reps = {reps}
 max_speed_dps = 15
 hold_s = 1
 
 [[exercise]]
 kind = "inev"
-inv_deg = {t(inv)}
-ev_deg = {t(ev)}
+inv_deg = {t(inv, "inv")}
+ev_deg = {t(ev, "ev")}
 reps = {reps}
 max_speed_dps = 12
 hold_s = 1

@@ -23,12 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="The record's database and its file store: 'import' registers session folders "
                                    "(or a colleague's export), 'export' writes one patient's archive, 'check' hashes "
                                    "every stored file and reports the schema version.")
-    ds = p.add_subparsers(dest="db_command", metavar="import|export|check", parser_class=type(p))
+    ds = p.add_subparsers(dest="db_command", metavar="import|export|check", parser_class=type(p),
+                          help="what to do with the record")
     ds.required = True
     i = ds.add_parser("import", help="register session folders (or a patient export) in the record",
                       description="Register each session folder as a visit of a patient (again: only what is new in it; "
                                   "nothing is ever registered twice), or import an archive written by 'db export'.")
-    i.add_argument("paths", nargs="+", metavar="DIR|ARCHIVE")
+    i.add_argument("paths", nargs="+", metavar="DIR|ARCHIVE", help="session folders, or archives of 'db export'")
     i.add_argument("--patient", default=None, metavar="ID",
                    help="the patient the folders belong to (default: the patient_id in each folder's model.json)")
     i.add_argument("--rom", type=rom_arg, default=None, metavar="DF,PF,INV,EV",
@@ -39,8 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e = ds.add_parser("export", help="write one patient's archive (every visit and file) for another record",
                       description="One .tar.gz with the patient, its visits, ROMs and every stored file, to be imported "
                                   "with 'ankle-ocp db import FILE' into another record.")
-    e.add_argument("pid", metavar="ID")
-    e.add_argument("--out", required=True, metavar="FILE.tar.gz")
+    e.add_argument("pid", metavar="ID", help="the patient's pseudonymous id")
+    e.add_argument("--out", required=True, metavar="FILE.tar.gz", help="the archive to write")
     e.add_argument("--force", action="store_true", help="replace an earlier export of that name")
     e.set_defaults(func=export_cmd)
     c = ds.add_parser("check", help="hash every stored file; the schema version; the audit chain",

@@ -13,7 +13,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "pseudonymous id (never a name), the foot, the ROM measured at intake and at visits; "
                                    "'show' gives the visits with the ROM, the axes and their cones, the dose and the "
                                    "tracking of each.")
-    ps = p.add_subparsers(dest="patient_command", metavar="add|list|show|rom", parser_class=type(p))
+    ps = p.add_subparsers(dest="patient_command", metavar="add|list|show|rom", parser_class=type(p),
+                          help="what to do with the patients")
     ps.required = True
     a = ps.add_parser("add", help="add a patient", description="Add a patient under a pseudonymous id.")
     a.add_argument("pid", metavar="ID", help="pseudonymous id: 2-32 letters, digits, '-' or '_', with a digit (e.g. P0042)")
@@ -28,13 +29,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     sh = ps.add_parser("show", help="one patient's visits, ROM and axes over time",
                        description="One patient: the ROM in force, the latest accepted model, and per visit the ROM, "
                                    "the axes with their 95 % cones, the dose and the tracking.")
-    sh.add_argument("pid", metavar="ID")
+    sh.add_argument("pid", metavar="ID", help="the patient's pseudonymous id")
     sh.set_defaults(func=show_cmd)
     r = ps.add_parser("rom", help="enter the ROM measured on the patient today (or at a visit)",
                       description="Enter a measured ROM. The newest one is the patient's current ROM: run refuses "
                                   "plans wider than it, plan --patient plans inside it.")
-    r.add_argument("pid", metavar="ID")
-    r.add_argument("rom", type=rom_arg, metavar="DF,PF,INV,EV")
+    r.add_argument("pid", metavar="ID", help="the patient's pseudonymous id")
+    r.add_argument("rom", type=rom_arg, metavar="DF,PF,INV,EV", help="the ROM measured, degrees")
     r.add_argument("--visit", type=int, default=None, metavar="N", help="measured at visit N (default: today)")
     r.set_defaults(func=rom_cmd)
     for q in (a, ls, sh, r):

@@ -13,8 +13,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="ROM, axes with their 95 % cones, therapy dose (repetitions, minutes) and tracking "
                                    "quality over the patient's visits in the record, as plots in one self-contained "
                                    "HTML file (opens offline).")
-    p.add_argument("pid", metavar="ID")
-    p.add_argument("--out", required=True, metavar="FILE.html")
+    p.add_argument("pid", metavar="ID", help="the patient's pseudonymous id")
+    p.add_argument("--out", required=True, metavar="FILE.html", help="the page to write")
     p.add_argument("--force", action="store_true", help="overwrite an earlier progress page")
     add_db_option(p)
     p.set_defaults(func=run)
