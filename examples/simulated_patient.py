@@ -83,7 +83,7 @@ def screenshot(html: Path, png: Path) -> bool:
         print("no chromium here (apt-get install chromium): no PNG made")
         return False
     subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-                    "--window-size=1240,3600", f"--screenshot={png}", html.resolve().as_uri()],
+                    "--window-size=1240,1800", f"--screenshot={png}", html.resolve().as_uri()],
                    check=True, capture_output=True, timeout=120)
     return png.is_file()
 
@@ -99,9 +99,9 @@ def main() -> None:
     env = dict(os.environ, ANKLE_OCP_STATE_DIR=str(out / "rig-state"), ANKLE_OCP_DB=str(out / "record.sqlite"),
                OPENBLAS_NUM_THREADS="1")
     first = rom_at(1, args.visits)
-    ankle("patient", "add", PID, "--side", SIDE, "--rom", ",".join(map(str, first)),
-          "--notes", "simulated: lateral ankle sprain, weekly visits", env=env)
     start = dt.date(2026, 10, 5)
+    ankle("patient", "add", PID, "--side", SIDE, "--rom", ",".join(map(str, first)), "--date", str(start),
+          "--notes", "simulated: lateral ankle sprain, weekly visits", env=env)
     for k in range(1, args.visits + 1):
         rom = rom_at(k, args.visits)
         foot = ",".join(f"{x + 1.5:g}" for x in rom)        # the twin's true ROM, a little beyond the measured

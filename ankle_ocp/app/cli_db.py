@@ -2,20 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 from pathlib import Path
 
-from ankle_ocp.app.cliutil import add_db_option, output_path, rom_arg
+from ankle_ocp.app.cliutil import add_db_option, date_arg, output_path, rom_arg
 from ankle_ocp.app.session_folder import SessionFolder
 from ankle_ocp.errors import BadInput, SolverFailure
-
-
-def _date(text: str) -> dt.datetime:
-    try:
-        d = dt.datetime.fromisoformat(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD (or YYYY-MM-DDTHH:MM), got {text!r}") from None
-    return d if d.tzinfo else d.replace(tzinfo=dt.timezone.utc)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the patient the folders belong to (default: the patient_id in each folder's model.json)")
     i.add_argument("--rom", type=rom_arg, default=None, metavar="DF,PF,INV,EV",
                    help="the ROM measured at this visit (degrees)")
-    i.add_argument("--date", type=_date, default=None, metavar="YYYY-MM-DD",
+    i.add_argument("--date", type=date_arg, default=None, metavar="YYYY-MM-DD",
                    help="when the visit took place (default: the model's date, else the session file's time)")
     i.set_defaults(func=import_cmd)
     e = ds.add_parser("export", help="write one patient's archive (every visit and file) for another record",

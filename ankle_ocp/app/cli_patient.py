@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from ankle_ocp.app.cliutil import add_db_option, rom_arg
+from ankle_ocp.app.cliutil import add_db_option, date_arg, rom_arg
 from ankle_ocp.model import SIDES
 
 
@@ -22,6 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--rom", type=rom_arg, default=None, metavar="DF,PF,INV,EV",
                    help="the ROM measured at intake, degrees (the record's ROM guards every plan and run)")
     a.add_argument("--notes", default="", help="clinical notes, without names or other identifying details")
+    a.add_argument("--date", type=date_arg, default=None, metavar="YYYY-MM-DD",
+                   help="when the intake ROM was measured (default: now)")
     a.set_defaults(func=add_cmd)
     ls = ps.add_parser("list", help="list the patients", description="The patients of the record, with their visits.")
     ls.add_argument("--contains", default=None, metavar="TEXT", help="only ids containing TEXT")
@@ -53,7 +55,7 @@ def _rom_text(rom) -> str:
 
 def add_cmd(args: argparse.Namespace) -> int:
     with _open(args) as rec:
-        p = rec.add_patient(args.pid, args.side, args.notes, args.rom)
+        p = rec.add_patient(args.pid, args.side, args.notes, args.rom, args.date)
         print(f"added patient {p.pid} ({p.side} foot), ROM {_rom_text(p.rom)} deg; record {rec.loc.shown}")
     return 0
 
@@ -91,7 +93,7 @@ def show_cmd(args: argparse.Namespace) -> int:
     if not visits:
         print("no visits yet (ankle-ocp db import DIR --patient ID registers a session folder)")
         return 0
-    print(f"{'visit':>5} {'date':<10}  {'ROM DF/PF/INV/EV':<17} {'TTJ tz, ty (cone)':<22} {'STJ pz, py (cone)':<22} "
+    print(f"{'visit':>5} {'date':<10}  {'ROM DF/PF/INV/EV':<19} {'TTJ tz, ty (cone)':<22} {'STJ pz, py (cone)':<22} "
           f"{'reps':>4} {'min':>5} {'track RMS/peak':>14} {'to envelope':>11}  runs")
     for v in visits:
         rom = "-" if v.rom is None else f"{v.rom.df:g}/{v.rom.pf:g}/{v.rom.inv:g}/{v.rom.ev:g}"
@@ -104,7 +106,7 @@ def show_cmd(args: argparse.Namespace) -> int:
         track = "-" if v.rms_tracking_deg is None else f"{v.rms_tracking_deg:.2f}/{v.peak_tracking_deg:.2f}"
         near = "-" if v.closest_past_deg is None else f"{-v.closest_past_deg:.2f} in" if v.closest_past_deg <= 0 \
             else f"{v.closest_past_deg:.2f} PAST"
-        print(f"{v.number:>5} {v.date:%Y-%m-%d}  {rom:<17} {ttj:<22} {stj:<22} {v.reps:>4} {v.exercise_min:>5.1f} "
+        print(f"{v.number:>5} {v.date:%Y-%m-%d}  {rom:<19} {ttj:<22} {stj:<22} {v.reps:>4} {v.exercise_min:>5.1f} "
               f"{track:>14} {near:>11}  {', '.join(v.outcomes) or '-'}")
     return 0
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import datetime
 import math
 import sys
 from pathlib import Path
@@ -238,3 +239,12 @@ def rom_arg(text: str) -> Rom:
         return Rom.parse(text)
     except BadInput as exc:
         raise argparse.ArgumentTypeError(str(exc).removeprefix("--rom: ")) from None
+
+
+def date_arg(text: str) -> datetime.datetime:
+    """argparse type: ``YYYY-MM-DD`` (or ``YYYY-MM-DDTHH:MM``), UTC unless it says otherwise."""
+    try:
+        d = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD (or YYYY-MM-DDTHH:MM), got {text!r}") from None
+    return d if d.tzinfo else d.replace(tzinfo=datetime.timezone.utc)

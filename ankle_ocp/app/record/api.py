@@ -433,7 +433,9 @@ class Record:
             s.add(StoredFile(sha256=sha, size=size, created_at=_now()))
 
     # --- patients ----------------------------------------------------------------------------------
-    def add_patient(self, pid: str, side: str, notes: str = "", rom: Rom | None = None) -> PatientInfo:
+    def add_patient(self, pid: str, side: str, notes: str = "", rom: Rom | None = None,
+                    when: dt.datetime | None = None) -> PatientInfo:
+        """A new patient; ``rom``: measured at intake, at ``when`` (default now)."""
         check_pid(pid)
         check_side(side)
         if len(notes) > MAX_NOTES:
@@ -448,7 +450,7 @@ class Record:
             s.flush()
             if rom is not None:
                 s.add(RomMeasure(patient_id=p.id, visit_id=None, df=rom.df, pf=rom.pf, inv=rom.inv, ev=rom.ev,
-                                 measured_at=_now(), source="intake"))
+                                 measured_at=_utc(when) if when else _now(), source="intake"))
             self._audit(s, "patient add", pid, side=side, rom=rom.text() if rom else None)
         self._write(tx)
         return self.patient(pid)

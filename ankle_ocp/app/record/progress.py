@@ -1,9 +1,9 @@
 """``ankle-ocp progress ID``: one self-contained HTML page of a patient's course over the visits.
 
-Plots (matplotlib, embedded as PNG like the session report, no external resource): the ROM in
-force at each visit (DF, PF, INV, EV), the four axis angles with their 95 % cones as bands, the
-therapy dose (repetitions done, minutes of exercise) and the run quality (tracking RMS and peak,
-the closest the foot came to the envelope's limit). Then a table of the visits, each figure
+One picture (matplotlib, embedded as PNG like the session report, no external resource) of six
+panels: the ROM in force at each visit (DF, PF, INV, EV), the therapy dose (repetitions done,
+minutes of exercise), the four axis angles with their 95 % cones as bands, the tracking RMS and
+peak, the closest the foot came to the envelope's limit. Then a table of the visits, each figure
 traceable to the files of the record (visit folder, model hash).
 """
 from __future__ import annotations
@@ -25,78 +25,83 @@ def _x(visits: list[VisitRow]) -> tuple[np.ndarray, list[str]]:
     return np.array([v.number for v in visits], float), [f"{v.number}\n{v.date:%d %b}" for v in visits]
 
 
-def rom_figure(visits: list[VisitRow]) -> bytes:
-    plt = figures.pyplot()
-    fig, ax = plt.subplots(figsize=(7.2, 3.4), constrained_layout=True)
-    x, labels = _x(visits)
+def _rom_panel(ax, visits, x) -> None:
     for k, attr in (("DF", "df"), ("PF", "pf"), ("INV", "inv"), ("EV", "ev")):
         y = np.array([getattr(v.rom, attr) if v.rom is not None else math.nan for v in visits])
         ax.plot(x, y, "o-", color=ROM_COLORS[k], label=k)
-    ax.set_xticks(x, labels)
     ax.set_ylabel("range of motion (deg)")
     ax.set_title("Range of motion at each visit")
-    ax.legend(ncol=4, loc="upper left")
+    ax.legend(ncol=4, loc="lower right")
     ax.set_ylim(bottom=0)
-    ax.grid(alpha=.3)
-    return figures.png_bytes(fig)
 
 
-def axes_figure(visits: list[VisitRow]) -> bytes:
-    plt = figures.pyplot()
-    fig, axs = plt.subplots(1, 2, figsize=(9.6, 3.4), constrained_layout=True)
-    x, labels = _x(visits)
-    names = (("TTJ (tibiotalar)", 0, ("θz elevation", "θy azimuth"), figures.AXIS_COLORS["ttj"]),
-             ("STJ (subtalar)", 1, ("φz elevation", "φy azimuth"), figures.AXIS_COLORS["stj"]))
-    for ax, (title, j, angle_names, color) in zip(axs, names):
-        for k, (label, style) in enumerate(zip(angle_names, ("o-", "s--"))):
-            y = np.array([v.model.angles_deg[2 * j + k] if v.model else math.nan for v in visits])
-            c = np.array([(v.model.ci95_deg[j] or math.nan) if v.model else math.nan for v in visits])
-            ax.plot(x, y, style, color=color, alpha=1.0 if k == 0 else .7, label=label)
-            ax.fill_between(x, y - c, y + c, color=color, alpha=.12 if k == 0 else .07, linewidth=0)
-        ax.set_xticks(x, labels)
-        ax.set_title(f"{title}: angles, band = 95 % cone")
-        ax.set_ylabel("deg")
-        ax.legend(loc="best")
-        ax.grid(alpha=.3)
-    return figures.png_bytes(fig)
-
-
-def dose_figure(visits: list[VisitRow]) -> bytes:
-    plt = figures.pyplot()
-    fig, ax = plt.subplots(figsize=(7.2, 3.2), constrained_layout=True)
-    x, labels = _x(visits)
-    ax.bar(x - .18, [v.reps for v in visits], width=.36, color="#5b7fa6", label="repetitions done")
+def _dose_panel(ax, visits, x) -> None:
+    reps, mins = [v.reps for v in visits], [v.exercise_min for v in visits]
+    ax.bar(x - .18, reps, width=.36, color="#5b7fa6", label="repetitions done")
     ax.set_ylabel("repetitions")
+    ax.set_ylim(0, 1.45 * max(max(reps), 1))
     ax2 = ax.twinx()
-    ax2.bar(x + .18, [v.exercise_min for v in visits], width=.36, color="#9bbf6a", label="minutes of exercise")
+    ax2.bar(x + .18, mins, width=.36, color="#9bbf6a", label="minutes of exercise")
     ax2.set_ylabel("minutes")
-    ax.set_xticks(x, labels)
+    ax2.set_ylim(0, 1.45 * max(max(mins), 0.1))
+    ax2.spines["right"].set_visible(True)
     ax.set_title("Therapy dose per visit")
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, loc="upper left")
-    return figures.png_bytes(fig)
+    ax.legend(h1 + h2, l1 + l2, loc="upper center", ncol=2)
 
 
-def quality_figure(visits: list[VisitRow]) -> bytes:
-    plt = figures.pyplot()
-    fig, axs = plt.subplots(1, 2, figsize=(9.6, 3.2), constrained_layout=True)
-    x, labels = _x(visits)
+def _axis_panel(ax, visits, x, j: int) -> None:
+    key = ("ttj", "stj")[j]
+    names = (("θz elevation", "θy azimuth"), ("φz elevation", "φy azimuth"))[j]
+    color = figures.AXIS_COLORS[key]
+    for k, (label, style) in enumerate(zip(names, ("o-", "s--"))):
+        y = np.array([v.model.angles_deg[2 * j + k] if v.model else math.nan for v in visits])
+        c = np.array([(v.model.ci95_deg[j] or math.nan) if v.model else math.nan for v in visits])
+        mean = float(np.nanmean(y)) if np.isfinite(y).any() else math.nan
+        ax.plot(x, y - mean, style, color=color, alpha=1.0 if k == 0 else .7, label=f"{label} (mean {mean:.2f}°)")
+        ax.fill_between(x, y - mean - c, y - mean + c, color=color, alpha=.12 if k == 0 else .07, linewidth=0)
+    ax.axhline(0, color="#8a8f98", lw=.8)
+    ax.set_title(f"{figures.AXIS_NAMES[key]}: each angle about its mean, band = 95 % cone")
+    ax.set_ylabel("deg from the mean")
+    ax.legend(loc="upper right", fontsize=8)
+
+
+def _tracking_panel(ax, visits, x) -> None:
     rms = np.array([v.rms_tracking_deg if v.rms_tracking_deg is not None else math.nan for v in visits])
     peak = np.array([v.peak_tracking_deg if v.peak_tracking_deg is not None else math.nan for v in visits])
-    axs[0].plot(x, rms, "o-", color="#34495e", label="RMS")
-    axs[0].plot(x, peak, "^--", color="#7f8c8d", label="peak")
-    axs[0].set_title("Tracking error of the runs")
-    axs[0].set_ylabel("deg")
-    axs[0].legend()
+    ax.plot(x, rms, "o-", color="#34495e", label="RMS")
+    ax.plot(x, peak, "^--", color="#7f8c8d", label="peak")
+    ax.set_title("Tracking error of the runs")
+    ax.set_ylabel("deg")
+    ax.set_ylim(bottom=0)
+    ax.legend()
+
+
+def _envelope_panel(ax, visits, x) -> None:
     near = np.array([-v.closest_past_deg if v.closest_past_deg is not None else math.nan for v in visits])
-    axs[1].bar(x, near, color=["#1e7d32" if not (n < 0) else "#b03a2e" for n in near])
-    axs[1].axhline(0, color="#b03a2e", lw=1)
-    axs[1].set_title("Closest approach to the ROM limit (measured)")
-    axs[1].set_ylabel("deg inside the limit")
-    for ax in axs:
-        ax.set_xticks(x, labels)
+    ax.bar(x, near, color=["#b03a2e" if n < 0 else "#1e7d32" for n in near])
+    ax.axhline(0, color="#b03a2e", lw=1)
+    ax.set_title("Closest approach to the ROM limit in the runs (measured)")
+    ax.set_ylabel("deg inside the limit")
+
+
+def course_figure(visits: list[VisitRow]) -> bytes:
+    """The six panels of the page in one picture (one figure: drawing is most of the command's time)."""
+    plt = figures.pyplot()
+    fig, axs = plt.subplots(3, 2, figsize=(11.4, 10.2))
+    fig.subplots_adjust(left=.065, right=.935, top=.965, bottom=.06, hspace=.55, wspace=.32)
+    x, labels = _x(visits)
+    _rom_panel(axs[0, 0], visits, x)
+    _dose_panel(axs[0, 1], visits, x)
+    _axis_panel(axs[1, 0], visits, x, 0)
+    _axis_panel(axs[1, 1], visits, x, 1)
+    _tracking_panel(axs[2, 0], visits, x)
+    _envelope_panel(axs[2, 1], visits, x)
+    for ax in axs.flat:
+        ax.set_xticks(x, labels, fontsize=7.5 if len(x) > 6 else 9)
         ax.grid(alpha=.3)
+        ax.set_xlabel("visit")
     return figures.png_bytes(fig)
 
 
@@ -117,14 +122,14 @@ def build_progress(patient: PatientInfo, visits: list[VisitRow], record: str) ->
         parts.append('<div class="notrun">No visits in the record yet: <code>ankle-ocp db import DIR --patient '
                      f"{esc(patient.pid)}</code> registers a session folder.</div>")
     else:
-        parts += ['<h2 id="rom">1. Range of motion</h2>', img(rom_figure(visits), "range of motion per visit"),
-                  '<h2 id="axes">2. Ankle axes</h2>', img(axes_figure(visits), "axis angles per visit with 95 % cones"),
-                  '<p class="note">Angles as in the session report: θz, φz elevation above the transverse plane; θy, φy '
-                  "azimuth of the transverse projection from the foot's long axis (right-foot anatomical frame). The "
-                  "band is the 95 % cone half-angle of each axis.</p>",
-                  '<h2 id="dose">3. Therapy dose</h2>', img(dose_figure(visits), "repetitions and minutes per visit"),
-                  '<h2 id="quality">4. Run quality</h2>', img(quality_figure(visits), "tracking error and envelope"),
-                  '<h2 id="visits">5. Visits</h2>', _visit_table(visits)]
+        parts += ['<h2 id="course">1. The course of therapy</h2>',
+                  img(course_figure(visits), "range of motion, dose, axes with cones, tracking and the envelope per visit"),
+                  '<p class="note">Top: the ROM measured at each visit and the therapy done (repetitions, minutes of '
+                  "exercise). Middle: the identified axes, angles as in the session report (θz, φz elevation above the "
+                  "transverse plane; θy, φy azimuth of the transverse projection from the foot's long axis; right-foot "
+                  "anatomical frame), each drawn about its mean over the visits (the mean in the legend), the band the 95 % cone half-angle. Bottom: how well the rig followed the plans, "
+                  "and how close the foot came to the ROM limit of the run's envelope (measured).</p>",
+                  '<h2 id="visits">2. Visits</h2>', _visit_table(visits)]
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>ankle-ocp progress: {esc(patient.pid)}</title><style>{CSS}</style></head><body><main>\n"
             + "\n".join(parts) + "\n</main></body></html>\n")
