@@ -234,7 +234,9 @@ def main() -> None:
         print(f"| register a visit: whole `db import` of one folder in-process | {statistics.median(fulls) * 1000:.0f} ms | | |")
         print(f"| plain read of the visit's 10 files (bytes only) | {plain_read * 1000:.2f} ms | | |")
         print(f"| database size per visit | {size / n_visits / 1024:.2f} KiB | | |")
-        print(f"\nstore after the registrations: {store.files} files, {len(store.bad)} not matching their sha256")
+        print(f"\nload average during the timings (1, 5, 15 min): {', '.join(f'{x:.1f}' for x in os.getloadavg())} "
+              f"on {os.cpu_count()} cores")
+        print(f"store after the registrations: {store.files} files, {len(store.bad)} not matching their sha256")
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)

@@ -100,3 +100,27 @@ def test_commands_without_the_record_do_not_load_sqlalchemy():
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('sqlalchemy', 'alembic', 'psycopg')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_db_check_finds_a_damaged_file_and_a_forged_audit(db, db_url, demo, tmp_path, capsys, backend):
+    run_cli(["patient", "add", "DEMO-001", "--side", "left", *db], capsys)
+    v = make_visit(demo.folder.root, tmp_path / "v", 1)
+    assert run_cli(["db", "import", v, *db], capsys)[0] == 0
+    from ankle_ocp.app.record import open_record
+    rec = open_record(db_url)
+    victim = rec.visits("DEMO-001")[0].model.sha256
+    path = rec.store.path(victim)
+    path.chmod(0o600)
+    path.write_bytes(path.read_bytes().replace(b"theta", b"THETA", 1))   # a stored model altered on disk
+    rc, out, err = run_cli(["db", "check", *db], capsys)
+    _one_line(rc, err, code=3)
+    assert f"1 damaged file(s) ({victim[:12]}" in err and "1 do not" in out
+    path.write_bytes(path.read_bytes().replace(b"THETA", b"theta", 1))
+    assert run_cli(["db", "check", *db], capsys)[0] == 0
+    with rec.engine.begin() as conn:                                       # an entry added past the chain
+        conn.exec_driver_sql("INSERT INTO audit (at, actor, action, patient, detail, prev_hash, hash) VALUES "
+                             "('2026-01-01 00:00:00', 'x@y', 'register', 'DEMO-001', '{}', 'forged', 'forged')")
+    rc, out, err = run_cli(["db", "check", *db], capsys)
+    _one_line(rc, err, code=3)
+    assert "the audit chain broken at entry" in err
+    rec.close()
