@@ -221,7 +221,7 @@ def main() -> None:
               f"{t_peer * 1000:.0f} ms | | 1 |")
         print(f"| `patient show`: the queries | {t_show * 1000:.1f} ms | <= 200 ms | {t_show / t_peer:.3f} |")
         print(f"| `progress`: the queries | {t_progress_q * 1000:.1f} ms | <= 200 ms | {t_progress_q / t_peer:.3f} |")
-        print(f"| `progress`: queries + four plots + the HTML | {t_progress * 1000:.0f} ms | | {t_progress / t_peer:.2f} |")
+        print(f"| `progress`: queries + the six-panel picture + the HTML | {t_progress * 1000:.0f} ms | | {t_progress / t_peer:.2f} |")
         print(f"| `ankle-ocp patient show ID` (whole command, median of 3) | {t_cmd_show:.2f} s | <= 2 s | "
               f"{t_cmd_show / t_peer:.2f} |")
         print(f"| `ankle-ocp progress ID --out` (whole command) | {t_cmd_progress:.2f} s | <= 2 s | "

@@ -1,6 +1,6 @@
 """``ankle-ocp progress ID``: one self-contained HTML page of a patient's course over the visits.
 
-One picture (matplotlib, embedded as PNG like the session report, no external resource) of six
+One picture (matplotlib, embedded as an SVG data URI, no external resource, like the report's PNGs) of six
 panels: the ROM in force at each visit (DF, PF, INV, EV), the therapy dose (repetitions done,
 minutes of exercise), the four axis angles with their 95 % cones as bands, the tracking RMS and
 peak, the closest the foot came to the envelope's limit. Then a table of the visits, each figure
@@ -8,7 +8,9 @@ traceable to the files of the record (visit folder, model hash).
 """
 from __future__ import annotations
 
+import base64
 import datetime as dt
+import io
 import math
 
 import numpy as np
@@ -16,7 +18,7 @@ import numpy as np
 from ankle_ocp import __version__
 from ankle_ocp.app.record.api import PatientInfo, VisitRow
 from ankle_ocp.app.report import figures
-from ankle_ocp.app.report.html import CSS, esc, img, num, table
+from ankle_ocp.app.report.html import CSS, esc, num, table
 
 ROM_COLORS = {"DF": "#c0392b", "PF": "#e67e22", "INV": "#1f5fa8", "EV": "#16a085"}
 
@@ -87,7 +89,7 @@ def _envelope_panel(ax, visits, x) -> None:
 
 
 def course_figure(visits: list[VisitRow]) -> bytes:
-    """The six panels of the page in one picture (one figure: drawing is most of the command's time)."""
+    """The six panels of the page in one SVG picture (one figure: drawing is most of the command's time)."""
     plt = figures.pyplot()
     fig, axs = plt.subplots(3, 2, figsize=(11.4, 10.2))
     fig.subplots_adjust(left=.065, right=.935, top=.965, bottom=.06, hspace=.55, wspace=.32)
@@ -102,7 +104,11 @@ def course_figure(visits: list[VisitRow]) -> bytes:
         ax.set_xticks(x, labels, fontsize=7.5 if len(x) > 6 else 9)
         ax.grid(alpha=.3)
         ax.set_xlabel("visit")
-    return figures.png_bytes(fig)
+    buf = io.BytesIO()
+    with plt.rc_context({"svg.fonttype": "none"}):          # text as text: half the time of a PNG, sharp at any zoom
+        fig.savefig(buf, format="svg")
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def build_progress(patient: PatientInfo, visits: list[VisitRow], record: str) -> str:
@@ -122,8 +128,10 @@ def build_progress(patient: PatientInfo, visits: list[VisitRow], record: str) ->
         parts.append('<div class="notrun">No visits in the record yet: <code>ankle-ocp db import DIR --patient '
                      f"{esc(patient.pid)}</code> registers a session folder.</div>")
     else:
+        svg = base64.b64encode(course_figure(visits)).decode("ascii")
         parts += ['<h2 id="course">1. The course of therapy</h2>',
-                  img(course_figure(visits), "range of motion, dose, axes with cones, tracking and the envelope per visit"),
+                  f'<img alt="range of motion, dose, axes with cones, tracking and the envelope per visit" '
+                  f'src="data:image/svg+xml;base64,{svg}">',
                   '<p class="note">Top: the ROM measured at each visit and the therapy done (repetitions, minutes of '
                   "exercise). Middle: the identified axes, angles as in the session report (θz, φz elevation above the "
                   "transverse plane; θy, φy azimuth of the transverse projection from the foot's long axis; right-foot "

@@ -51,7 +51,7 @@ def test_a_clinics_day_through_the_commands(db, demo, tmp_path, capsys):
     rc, out, err = run_cli(["progress", "DEMO-001", "--out", page, *db], capsys)
     assert rc == 0 and page.is_file(), err
     html = page.read_text()
-    assert html.count("data:image/png;base64,") == 1 and "<script" not in html and "http" not in html.split("<style>")[0]
+    assert html.count("data:image/svg+xml;base64,") == 1 and "<script" not in html and "http" not in html.split("<style>")[0]
     assert "DEMO-001" in html and "16/32/21/11" in html
     rc, out, err = run_cli(["progress", "DEMO-001", "--out", page, *db], capsys)
     _one_line(rc, err)                                                       # no overwrite without --force
