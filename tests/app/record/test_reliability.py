@@ -36,6 +36,7 @@ def _visits(demo, tmp_path: Path, n: int, start: int = 1, tag: str = "v", unique
     return [make_visit(demo.folder.root, tmp_path / f"{tag}{k}", k, unique_log=unique_log) for k in range(start, start + n)]
 
 
+@pytest.mark.slow
 def test_two_processes_registering_at_once_lose_nothing(rec, db_url, demo, tmp_path):
     rec.add_patient(PID, "left", rom=Rom(20, 50, 35, 15))
     a, b = _visits(demo, tmp_path, 4, 1, "a"), _visits(demo, tmp_path, 4, 5, "b")
@@ -53,6 +54,7 @@ def test_two_processes_registering_at_once_lose_nothing(rec, db_url, demo, tmp_p
     assert c.ok and c.audit_entries == 1 + 8 and c.unreferenced == 0
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_points_of_a_registration_leaves_the_record_consistent(rec, db_url, demo, tmp_path, backend):
     """Each round starts a registering process and kills it (SIGKILL) at a random time between its
     ``ready`` and the time a whole registration takes; then `db check`, and the visit must be in
@@ -161,6 +163,7 @@ def _cli() -> str:
     return f"{sys.executable} -m ankle_ocp"
 
 
+@pytest.mark.slow
 def test_on_a_real_full_tmpfs_the_import_that_does_not_fit_is_one_line(tmp_path, demo):
     """The state folder on a 1.5 MB tmpfs: visits are imported until one does not fit; that one
     fails with one line (exit 3) and `db check` finds every earlier visit whole."""
@@ -189,6 +192,7 @@ def test_on_a_real_full_tmpfs_the_import_that_does_not_fit_is_one_line(tmp_path,
     rec.close()
 
 
+@pytest.mark.slow
 def test_a_read_only_record_folder_is_one_line_and_changes_nothing(tmp_path, demo):
     ns = _namespace()
     folder = _visits(demo, tmp_path, 1)[0]
