@@ -20,6 +20,7 @@ import hashlib
 import json
 import os
 import shutil
+import sqlite3
 import statistics
 import subprocess
 import sys
@@ -154,23 +155,35 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--patients", type=int, default=10_000)
     ap.add_argument("--visits", type=int, default=50)
-    ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
-    ap.add_argument("--keep", action="store_true", help="keep the work folder")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="work folder (default: a temporary one); a populated one is used again")
+    ap.add_argument("--keep", action="store_true", help="keep the work folder (to time again without populating)")
     args = ap.parse_args()
     work = args.out or Path(tempfile.mkdtemp(prefix="ankle-ocp-record-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     os.environ["ANKLE_OCP_STATE_DIR"] = str(work / "rig-state")
     db = work / "state" / "record.sqlite"
     try:
-        print(f"making one real session folder (ankle-ocp demo on the twin) in {work} ...", flush=True)
-        demo = run_demo(work / "demo", rig="sim", short=False, quiet=True).folder.root
+        print(f"one real session folder (ankle-ocp demo on the twin, made once) in {work} ...", flush=True)
+        demo = work / "demo"
+        if not (demo / FILES["run_log"]).is_file():
+            demo = run_demo(demo, rig="sim", short=False, quiet=True).folder.root
         rec = open_record(str(db))
-        took = populate(rec, args.patients, args.visits)
-        rec.engine.dispose()
         n_visits = args.patients * args.visits
+        with rec.engine.connect() as conn:
+            have = conn.exec_driver_sql("SELECT COUNT(*) FROM visits").scalar()
+        if have == 0:
+            took = populate(rec, args.patients, args.visits)
+            print(f"populated {args.patients:,} patients x {args.visits} visits in {took:.0f} s", flush=True)
+        elif have < n_visits:
+            raise SystemExit(f"{db} holds {have} visits, not {n_visits}: use another --out")
+        else:
+            print(f"reusing {db} ({have:,} visits; the registrations of an earlier run come on top)", flush=True)
+        rec.engine.dispose()
+        with sqlite3.connect(db) as c:                  # the WAL folded in: the size is the database's
+            c.execute("PRAGMA wal_checkpoint(TRUNCATE)")
         size = sum(p.stat().st_size for p in db.parent.glob("record.sqlite*"))
-        print(f"populated {args.patients:,} patients x {args.visits} visits in {took:.0f} s; "
-              f"database {size / 2**20:.0f} MiB = {size / n_visits / 1024:.2f} KiB per visit", flush=True)
+        print(f"database {size / 2**20:.0f} MiB = {size / n_visits / 1024:.2f} KiB per visit", flush=True)
         rec = open_record(str(db))
         pid = f"P{args.patients // 2:05d}"
         # the peer's 50 folders: real session folders of the same kind (the demo's, each visit its own copy)
@@ -194,14 +207,16 @@ def main() -> None:
         # registering a visit: a real session folder (the demo's, default protocol) for a patient of the
         # populated record, through the API; first the folder read and checked (the formats' readers),
         # then the record's part (store + one transaction), as the pipeline does with what it made
-        rec.add_patient("DEMO-001", "left", rom=Rom(20, 50, 35, 15))
+        if not rec.patients("DEMO-001"):
+            rec.add_patient("DEMO-001", "left", rom=Rom(20, 50, 35, 15))
         info = rec.patient("DEMO-001")
         regs, reads, fulls = [], [], []
+        tag = time.time_ns()
         for k in range(5):
-            f = work / "reg" / f"v{k}"
+            f = work / "reg" / f"v{tag}-{k}"
             shutil.copytree(demo, f)
             for n in ("session_first.csv", "session_second.csv", "run_log.csv"):
-                (f / n).write_text(f"# visit: {k}\n" + (f / n).read_text())
+                (f / n).write_text(f"# visit: {tag}-{k}\n" + (f / n).read_text())
             t = time.perf_counter()
             c = read_folder(f, info)
             t1 = time.perf_counter()
