@@ -13,14 +13,15 @@ import re
 import sys
 
 from ankle_ocp import __version__
-from ankle_ocp.app import (cli_design, cli_identify, cli_model, cli_plan, cli_rig, cli_session, cli_simulate,
-                           cli_study, cli_workflow)
+from ankle_ocp.app import (cli_db, cli_design, cli_identify, cli_model, cli_patient, cli_plan, cli_progress, cli_rig,
+                           cli_session, cli_simulate, cli_study, cli_workflow)
 from ankle_ocp.errors import AnkleOcpError, Terminated
 
 #: the sub-commands' registrations, in ``--help`` order: the clinician's workflow first
 COMMANDS = (cli_rig.register_home, cli_session.register, cli_plan.register, cli_rig.register_run,
             cli_workflow.register_report, cli_workflow.register_demo, cli_rig.register_acquire, cli_identify.register,
-            cli_design.register, cli_simulate.register, cli_model.register, cli_study.register)
+            cli_design.register, cli_simulate.register, cli_model.register, cli_study.register,
+            cli_patient.register, cli_progress.register, cli_db.register)
 
 
 #: what ``ankle-ocp --help`` opens with: the clinic's workflow, one command per step

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import datetime
 import math
 import sys
 from pathlib import Path
@@ -11,6 +12,7 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress as _RichProgr
                            TimeElapsedColumn, TimeRemainingColumn)
 
 from ankle_ocp.errors import BadInput
+from ankle_ocp.rom import Rom
 
 
 def parse_axes(text: str, option: str = "--axes") -> tuple[float, float, float, float]:
@@ -280,3 +282,28 @@ class Display:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def add_db_option(p: argparse.ArgumentParser) -> None:
+    """``--db URL``: the patient record (any SQLAlchemy URL, or an SQLite file path)."""
+    p.add_argument("--db", metavar="URL", default=None,
+                   help="the patient record: an SQLAlchemy URL (postgresql://user@host:5432/clinic for a clinic's "
+                        "server) or an SQLite file (default $ANKLE_OCP_DB, else record.sqlite in the state folder "
+                        "of 'ankle-ocp home')")
+
+
+def rom_arg(text: str) -> Rom:
+    """argparse type: ``DF,PF,INV,EV`` in degrees → :class:`~ankle_ocp.rom.Rom`."""
+    try:
+        return Rom.parse(text)
+    except BadInput as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--rom: ")) from None
+
+
+def date_arg(text: str) -> datetime.datetime:
+    """argparse type: ``YYYY-MM-DD`` (or ``YYYY-MM-DDTHH:MM``), UTC unless it says otherwise."""
+    try:
+        d = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD (or YYYY-MM-DDTHH:MM), got {text!r}") from None
+    return d if d.tzinfo else d.replace(tzinfo=datetime.timezone.utc)
