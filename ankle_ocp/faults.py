@@ -17,6 +17,10 @@ FAULT_LIMIT_THETA = 0x0040   #: inner gimbal measured beyond its hard position l
 FAULT_ENCODER = 0x0080       #: impossible quadrature transition seen (lost edges / noise)
 FAULT_BOUNDS_PSI = 0x0100    #: outer gimbal measured outside this session's bounds (SET_BOUNDS)
 FAULT_BOUNDS_THETA = 0x0200  #: inner gimbal measured outside this session's bounds
+FAULT_OVERLOAD_PSI = 0x0400  #: outer gimbal's motor held at its current limit: backed off, then latched
+FAULT_OVERLOAD_THETA = 0x0800  #: inner gimbal's motor held at its current limit: backed off, then latched
+FAULT_SENSE_PSI = 0x1000     #: outer motor's current sense saturated, read nothing while driving, or a current while off
+FAULT_SENSE_THETA = 0x2000   #: the same for the inner motor
 
 FAULT_NAMES: dict[int, str] = {
     FAULT_WATCHDOG: "watchdog",
@@ -29,6 +33,10 @@ FAULT_NAMES: dict[int, str] = {
     FAULT_ENCODER: "encoder",
     FAULT_BOUNDS_PSI: "bounds_psi",
     FAULT_BOUNDS_THETA: "bounds_theta",
+    FAULT_OVERLOAD_PSI: "overload_psi",
+    FAULT_OVERLOAD_THETA: "overload_theta",
+    FAULT_SENSE_PSI: "sense_psi",
+    FAULT_SENSE_THETA: "sense_theta",
 }
 
 

@@ -167,7 +167,7 @@ $(EMU): $(EMU_SRC) $(EMU_HDR)
 	@mkdir -p $(dir $@)
 	$(CC) $(EMU_CFLAGS) -o $@ $(EMU_SRC) $(EMU_LIBS)
 
-$(TEST_BIN): $(HERE)/firmware/test/test_parser.c $(SKETCH_DIR)/hilproto.c $(SKETCH_DIR)/hilproto.h
+$(TEST_BIN): $(HERE)/firmware/test/test_parser.c $(SKETCH_DIR)/hilproto.c $(SKETCH_DIR)/hilproto.h $(SKETCH_DIR)/config.h
 	@mkdir -p $(dir $@)
 	$(CC) -O1 -g -Wall -Wextra -std=c99 -fsanitize=address,undefined -fno-omit-frame-pointer \
 	  -I$(SKETCH_DIR) -o $@ $(HERE)/firmware/test/test_parser.c $(SKETCH_DIR)/hilproto.c

@@ -47,7 +47,7 @@ import contextlib
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -93,6 +93,7 @@ class FirmwareInfo:
     max_acceleration_dps2: tuple[float, float] = (180.0, 180.0)   #: of the firmware's command
     backend: str = ""                           #: "sim", "emulator", "serial:/dev/ttyACM0"
     session: int = 0                            #: this session's number (sessions since the board's reset)
+    current_ceiling_a: float = 1.5              #: the highest per-session current limit the firmware accepts
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,8 @@ class Telemetry:
     host_time_s: float = 0.0 #: time.monotonic() when the host received it
     fault_names: tuple[str, ...] = field(default=())
     zeroed: bool = False     #: a ZERO was accepted since the board's last reset (else the counts are the power-up ones)
+    current_a: tuple[float, float] = (0.0, 0.0)   #: each motor's current (the firmware's estimate, A, ≥ 0)
+    backoff: bool = False    #: the firmware is backing a gimbal off after an overload (then latches it)
 
     def __post_init__(self):
         if not self.fault_names and self.fault:
@@ -137,7 +140,8 @@ class RigStatus:
     bad_token: int = 0       #: frames refused: not this session's token (a second sender)
     stale_seq: int = 0       #: frames refused: seq not greater than the last accepted (replay)
     hello_busy: int = 0      #: HELLOs ignored because the motors were enabled
-    max_tick_us: int = 0     #: longest 1 kHz control tick since reset, µs (must stay < 1000)
+    max_tick_us: int = 0     #: longest 1 kHz control tick since reset, µs, interrupts included
+    mean_tick_us: int = 0    #: mean control tick over the last 1024 ticks, µs (the loop's budget is 1000)
 
 
 class TelemetryHistory:
@@ -240,10 +244,13 @@ class Rig(abc.ABC):
         """Clear latched faults (refused while the cause persists, e.g. stop button open)."""
 
     # ---- session (protocol 2) -------------------------------------------------------------
-    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float]) -> None:
-        """This session's gimbal box, once per session and before ENABLE (see :func:`bounds_for`).
-        The firmware refuses one wider than its compiled limits, refuses setpoints outside it and
-        latches a fault if a gimbal is measured outside it."""
+    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float],
+                   current_limit_a: Sequence[float] | None = None) -> None:
+        """This session's gimbal box and each motor's current limit (A, default
+        :data:`DEFAULT_CURRENT_LIMIT_A`), once per session and before ENABLE (see
+        :func:`bounds_for`). The firmware refuses a box wider than its compiled limits or a limit
+        above its ceiling, refuses setpoints outside the box, latches a fault if a gimbal is
+        measured outside it, and backs a gimbal off when its motor is held at the limit."""
         raise RigError(f"{type(self).__name__} does not support session bounds")
 
     def home_begin(self) -> None:
@@ -324,6 +331,27 @@ class Rig(abc.ABC):
 
 #: margin the host adds around a plan's / pattern's own gimbal box for SET_BOUNDS
 BOUNDS_MARGIN_DEG = 2.0
+#: each motor's current limit the host sends with the bounds unless told otherwise (A): the
+#: free-motion current (friction, inertia, the servo's transients) stays below it with margin,
+#: a foot resisting past its ROM does not (docs/safety.md H29, benchmarks/current.py)
+DEFAULT_CURRENT_LIMIT_A = 0.8
+
+
+def limit_ma(current_limit_a: Sequence[float] | float | None) -> tuple[int, int]:
+    """Current limits (A; one for both motors, a pair, or None for the default) as SET_BOUNDS's
+    mA. A limit that is not a positive finite number is refused here (RigError); one above the
+    firmware's ceiling is refused by the firmware."""
+    v = DEFAULT_CURRENT_LIMIT_A if current_limit_a is None else current_limit_a
+    pair = (v, v) if np.ndim(v) == 0 else tuple(v)
+    if len(pair) != 2:
+        raise RigError(f"current limit: one value or one per motor (psi, theta), got {current_limit_a!r}")
+    out = []
+    for x in pair:
+        x = float(x)
+        if not (math.isfinite(x) and x > 0):
+            raise RigError(f"current limit must be a positive number of amperes, got {x!r}")
+        out.append(min(65535, int(round(x * 1000.0))))
+    return out[0], out[1]
 
 
 def bounds_for(gimbal_deg, margin_deg: float = BOUNDS_MARGIN_DEG,
@@ -342,6 +370,26 @@ def bounds_for(gimbal_deg, margin_deg: float = BOUNDS_MARGIN_DEG,
             lo, hi = max(lo, float(clip[i][0])), min(hi, float(clip[i][1]))
         out.append((lo, hi))
     return out[0], out[1]
+
+
+#: ENABLE calibrates the current sense on the last 32 ms at rest: right after the motors stopped it
+#: is refused (NACK sense) until they have been off that long; the host retries for this long
+CALIBRATION_WAIT_S = 0.15
+
+
+def wait_calibrated(enable: Callable[[], None], sleep: Callable[[float], None]) -> None:
+    """``enable()``, retried for up to :data:`CALIBRATION_WAIT_S` while the firmware refuses it
+    with ``sense`` (the reading at rest not yet taken); a sense still out of range then raises."""
+    waited = 0.0
+    while True:
+        try:
+            enable()
+            return
+        except RigRefused as exc:
+            if exc.reason != "sense" or waited >= CALIBRATION_WAIT_S:
+                raise
+        sleep(0.02)
+        waited += 0.02
 
 
 def bounds_cdeg(r: tuple[float, float]) -> tuple[int, int]:

@@ -5,8 +5,11 @@ reason the receiver must give. They are checked by tests/hil/test_protocol.py ag
 Python codec (hil/protocol.py) and the firmware's C parser compiled natively
 (hil/firmware/test/test_parser.c + hil/firmware/ankle_rig/hilproto.c). One vector
 (HEARTBEAT seq 0) is also derived by hand in the test, so the file is not only self-consistent.
-Protocol 2: every frame has a u32 seq and a u32 tag (session token / session number); the
-``sessions`` vectors pin the session checks (token, strictly increasing seq).
+Protocol 2 and 3: every frame has a u32 seq and a u32 tag (session token / session number); the
+``sessions`` vectors pin the session checks (token, strictly increasing seq). Protocol 3 adds the
+current limits to SET_BOUNDS and the motor currents to TELEMETRY; the ``current`` vectors pin the
+1 kHz current sensing (hp_current_step: filters, calibration, limiter, back-off trip, sense faults)
+tick by tick, checked against hil.twin.firmware.current_step and the C harness.
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ from pathlib import Path
 from cobs import cobs
 
 from hil import protocol as P
+from hil.twin import firmware as F
 
 OUT = Path(__file__).resolve().parent / "test_vectors.json"
 
@@ -33,8 +37,8 @@ def build() -> dict:
         msgs.append({"name": name, "dir": direction, "type": t, "seq": seq, "tag": tag, "body": body.hex(),
                      "wire": P.encode(t, seq, body, tag).hex(), "fields": fields or {}})
 
-    add("HELLO v2", "h2d", P.HELLO, 1, bytes([2]), {"version": 2}, tag=0)
-    add("HELLO v3 (mismatch)", "h2d", P.HELLO, 2, bytes([3]), {"version": 3}, tag=0)
+    add("HELLO v3", "h2d", P.HELLO, 1, bytes([3]), {"version": 3}, tag=0)
+    add("HELLO v2 (mismatch)", "h2d", P.HELLO, 2, bytes([2]), {"version": 2}, tag=0)
     for t in (P.ENABLE, P.DISABLE, P.ZERO, P.ESTOP, P.CLEAR_FAULT, P.HEARTBEAT, P.GET_STATUS,
               P.HOME_BEGIN, P.HOME_END):
         add(P.TYPE_NAMES[t], "h2d", t, 0x10 + t, b"")
@@ -47,19 +51,22 @@ def build() -> dict:
     add("SETPOINT -40/+40 deg 2 s", "h2d", P.SETPOINT, 70000, struct.pack("<iiH", -4000, 4000, 2000),
         {"psi_cdeg": -4000, "theta_cdeg": 4000, "duration_ms": 2000})
     add("SET_TELEMETRY_RATE 50", "h2d", P.SET_TELEMETRY_RATE, 7, struct.pack("<H", 50), {"hz": 50})
-    add("SET_BOUNDS psi [-20, 15], theta [-10.5, 12.25] deg", "h2d", P.SET_BOUNDS, 8,
-        P.bounds_body((-2000, 1500), (-1050, 1225)),
-        {"psi_min": -2000, "psi_max": 1500, "theta_min": -1050, "theta_max": 1225})
-    hr = P.HelloReply(2, "0.2.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
-                      (180, 180), 100, TOKEN, (720, 720))
+    add("SET_BOUNDS psi [-20, 15], theta [-10.5, 12.25] deg, 0.8 / 1.2 A", "h2d", P.SET_BOUNDS, 8,
+        P.bounds_body((-2000, 1500), (-1050, 1225), (800, 1200)),
+        {"psi_min": -2000, "psi_max": 1500, "theta_min": -1050, "theta_max": 1225, "limit_psi_ma": 800,
+         "limit_theta_ma": 1200})
+    hr = P.HelloReply(3, "0.3.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
+                      (180, 180), 100, TOKEN, (720, 720), 1500)
     add("HELLO_REPLY", "d2h", P.HELLO_REPLY, 1, P.build_hello_reply(hr), {"token": TOKEN}, tag=3)
     add("ACK ENABLE", "d2h", P.ACK, 0x12, bytes([P.ENABLE]), tag=3)
     add("NACK SETPOINT limit", "d2h", P.NACK, 42, bytes([P.SETPOINT, 2]), {"code": "limit"}, tag=3)
     add("NACK ZERO not_homing", "d2h", P.NACK, 43, bytes([P.ZERO, 13]), {"code": "not_homing"}, tag=3)
+    add("NACK ENABLE sense", "d2h", P.NACK, 44, bytes([P.ENABLE, 15]), {"code": "sense"}, tag=3)
+    add("NACK SETPOINT backoff", "d2h", P.NACK, 45, bytes([P.SETPOINT, 16]), {"code": "backoff"}, tag=3)
     tf = P.TelemetryFrame(123456, 123450, (40, -20, 1000), (40 * 65536, -20 * 65536), (100, -255),
-                          0x0004, 0x03 | P.FLAG_BOUNDS_SET | P.FLAG_ZEROED, 7, 2)
+                          0x0004, 0x03 | P.FLAG_BOUNDS_SET | P.FLAG_ZEROED | P.FLAG_BACKOFF, 7, 2, (812, 95))
     add("TELEMETRY", "d2h", P.TELEMETRY, 200000, P.build_telemetry(tf), tag=3)
-    add("STATUS", "d2h", P.STATUS, 9, struct.pack("<14H", 100, 1, 2, 3, 4, 5, 6, 7, 8, 0x0001, 9, 10, 11, 412),
+    add("STATUS", "d2h", P.STATUS, 9, struct.pack("<15H", 100, 1, 2, 3, 4, 5, 6, 7, 8, 0x0001, 9, 10, 11, 412, 263),
         tag=3)
 
     inv = []
@@ -133,7 +140,94 @@ def build() -> dict:
          ["unknown_type ok", "unknown_type stale_seq", "unknown_type bad_token"], 2)
     return {"protocol_version": P.PROTOCOL_VERSION, "crc": "CRC-16/XMODEM (check 0x31C3)",
             "max_encoded": P.MAX_ENCODED, "token": TOKEN, "messages": msgs, "invalid": inv,
-            "streams": streams, "sessions": sessions}
+            "streams": streams, "sessions": sessions, "current": current_vectors(), "pid": pid_vectors()}
+
+
+def pid_outputs(ticks: list[str]) -> list[str]:
+    """What hil.twin.firmware's pid_velocity / pid_step say, in the C harness's P lines."""
+    vel16 = integ = 0
+    out = []
+    for t in ticks:
+        dc, e, v, cap = (int(x) for x in t.split(","))
+        vel16 = F.pid_velocity(vel16, dc)
+        dm, integ = F.pid_step(vel16, integ, e, v, cap)
+        out.append(f"P {dm} {vel16} {integ}")
+    return out
+
+
+def pid_vectors() -> list[dict]:
+    """The servo from rest on scripted errors: a step (proportional, saturation and the held
+    integral), a ramp with feed-forward, the current limiter's cap, an error far past the clamp."""
+    cases = []
+
+    def case(name, ticks):
+        cases.append({"name": name, "ticks": ticks, "expect": pid_outputs(ticks)})
+
+    q = 65536
+    case("a 3-count step held 200 ms", [f"0,{3 * q},0,245"] * 200)
+    case("a half-count error: the integral winds", [f"0,{q // 2},0,245"] * 300 + [f"0,{-q // 2},0,245"] * 300)
+    ramp = []
+    for k in range(400):       # the command moves at 20 counts/s, the gimbal a count behind, counting
+        ramp.append(f"{1 if k % 50 == 0 else 0},{q + (k % 50) * q // 50},{20 * q // 1000},245")
+    case("a ramp: feed-forward, velocity, error", ramp)
+    case("held at a cap of 60: no wind-up", [f"0,{10 * q},0,60"] * 150 + [f"0,{10 * q},0,245"] * 50)
+    case("an error far past the clamp (500 counts), then back", [f"0,{500 * q},0,245"] * 20 + [f"-8,{-500 * q},0,245"] * 20)
+    return cases
+
+
+def _tick(raw: int, duty: int, demand: int | None = None, still: int = 1, enabled: int = 1, n: int = 4) -> str:
+    """One tick of the current vectors: n samples of ``raw`` each, the duty applied, the demand."""
+    return f"{raw * n},{n},{duty},{duty if demand is None else demand},{still},{enabled}"
+
+
+def _raw_for(motor_ma: float, duty: int, offset_lsb: int = 2) -> int:
+    """The reading (LSB) of a motor current at a duty: the bridge current through 0.5 ohm, 2.56 V."""
+    return offset_lsb + int(round(motor_ma * abs(duty) / 255.0 / F.SENSE_MA_PER_LSB))
+
+
+def current_outputs(limit_ma: int, ticks: list[str]) -> list[str]:
+    """What hil.twin.firmware's current_step says, in the C harness's I / C lines."""
+    s = F.CurrentState()
+    out = []
+    for t in ticks:
+        if t == "cal":
+            out.append(f"C {F.NACK[F.current_calibrate(s)] if F.current_calibrate(s) else 0}")
+            continue
+        rs, n, dp, dm, still, en = (int(x) for x in t.split(","))
+        ev = F.current_step(s, rs, n, dp, dm, bool(still), bool(en), limit_ma)
+        out.append("I " + " ".join(str(v) for v in (s.i, s.d_rc, s.d, s.cal, s.off, s.raw, s.cap,
+                                                  s.over_ms, s.low_ms, s.sat_ms, s.idle_ms, s.rest_ms, ev,
+                                                  F.current_ma(s))))
+    return out
+
+
+def current_vectors() -> list[dict]:
+    """Scripted ticks of one motor's current sensing (calibration, steady drive, the limiter and
+    its trip, the sense faults) and the state after each, per hil.twin.firmware.current_step."""
+    rest = [_tick(2, 0, still=1, enabled=0)] * 40
+    cases = []
+
+    def case(name, limit, ticks):
+        cases.append({"name": name, "limit_ma": limit, "ticks": ticks, "expect": current_outputs(limit, ticks)})
+
+    case("at rest, calibrated, then 600 mA at duty 128", 800, rest + ["cal"] + [_tick(2, 0)] * 3
+         + [_tick(_raw_for(600, 128), 128, still=0)] * 60)
+    case("calibration refused: not at rest for 32 ms", 800, rest[:20] + ["cal"])
+    case("calibration refused: a moving gimbal resets the rest", 800, rest[:30] + [_tick(2, 0, still=0, enabled=0)]
+         + rest[:20] + ["cal"])
+    case("calibration refused: 60 mA at rest (offset out of range)", 800,
+         [_tick(12, 0, enabled=0)] * 40 + ["cal"])
+    case("over the limit: the cap falls, held back 40 ms -> trip", 500, rest + ["cal"]
+         + [_tick(_raw_for(1000, 200), 200, 230, still=0)] * 50)
+    case("a transient over the limit shorter than 40 ms: no trip", 500, rest + ["cal"]
+         + [_tick(_raw_for(900, 200), 200, still=0)] * 12 + [_tick(_raw_for(300, 120), 120, still=0)] * 60)
+    case("saturated sense: fault after 5 ms", 800, rest + ["cal"] + [_tick(1023, 150, still=0)] * 8)
+    case("a broken wire: driven at 150, reads nothing: fault after 200 ms", 800, rest + ["cal"]
+         + [_tick(2, 150, still=0)] * 205)
+    case("a current while the motor is off: fault after 32 ms", 800, rest + ["cal"] + [_tick(22, 0)] * 40)
+    case("3, 5 and no samples in a tick", 800, rest + ["cal"] + [_tick(50, 150, n=3, still=0), _tick(50, 150, n=5, still=0),
+                                                             _tick(50, 150, n=0, still=0)] * 4)
+    return cases
 
 
 TOKEN = 0x5EC2E7A1        #: the session token of the vectors

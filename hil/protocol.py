@@ -2,7 +2,7 @@
 (hil/firmware/ankle_rig/hilproto.c) check for check, so the shared test vectors
 (hil/test_vectors.json) hold for both.
 
-Frame (protocol 2): ``COBS(type, seq:u32, tag:u32, body..., crc_hi, crc_lo) 0x00``; CRC-16/XMODEM
+Frame (protocol 2 and 3): ``COBS(type, seq:u32, tag:u32, body..., crc_hi, crc_lo) 0x00``; CRC-16/XMODEM
 over type+seq+tag+body. ``tag`` is the session token (host → device, 0 in HELLO) or the session
 number (device → host). :class:`Session` mirrors the firmware's session checks (hp_session_check).
 """
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from cobs import cobs
 from crc import Calculator, Crc16
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MAX_ENCODED = 64          # longest encoded frame (without delimiter) a receiver accepts
 MAX_PAYLOAD = MAX_ENCODED - 1
 HDR_LEN = 9               # type u8, seq u32, tag u32
@@ -52,15 +52,15 @@ TYPE_NAMES = {
 
 #: body length of each host->device type (what the firmware accepts)
 H2D_BODY_LEN = {HELLO: 1, ENABLE: 0, DISABLE: 0, ZERO: 0, SETPOINT: 10, ESTOP: 0, CLEAR_FAULT: 0,
-                SET_TELEMETRY_RATE: 2, HEARTBEAT: 0, GET_STATUS: 0, SET_BOUNDS: 16, HOME_BEGIN: 0,
+                SET_TELEMETRY_RATE: 2, HEARTBEAT: 0, GET_STATUS: 0, SET_BOUNDS: 20, HOME_BEGIN: 0,
                 HOME_END: 0}
 #: body length of each device->host type (what the host accepts)
-D2H_BODY_LEN = {HELLO_REPLY: 37, ACK: 1, NACK: 2, TELEMETRY: 39, STATUS: 28}
+D2H_BODY_LEN = {HELLO_REPLY: 39, ACK: 1, NACK: 2, TELEMETRY: 43, STATUS: 30}
 
 NACK_CODES = {
     1: "bad_length", 2: "limit", 3: "velocity", 4: "fault_latched", 5: "not_enabled",
     6: "button_open", 7: "bad_value", 8: "busy", 9: "no_hello", 10: "unknown_type",
-    11: "no_bounds", 12: "bounds_set", 13: "not_homing", 14: "homing",
+    11: "no_bounds", 12: "bounds_set", 13: "not_homing", 14: "homing", 15: "sense", 16: "backoff",
 }
 NACK_TEXT = {
     "limit": "outside the firmware's position limits or this session's bounds",
@@ -76,6 +76,9 @@ NACK_TEXT = {
     "bounds_set": "the session bounds are already set (once per session; no ZERO after them)",
     "not_homing": "only in the homing state (HOME_BEGIN ... HOME_END, motors disabled)",
     "homing": "not while in the homing state (HOME_END first)",
+    "sense": "a motor-current sense reads out of its range at rest (motors off, gimbals still for 32 ms): "
+             "a broken or shorted sense wire, or a gimbal still moving",
+    "backoff": "the firmware is backing a gimbal off after an overload (the current limit held)",
 }
 
 #: session checks of a decoded host frame, in this order (firmware hp_session_check)
@@ -220,15 +223,16 @@ def setpoint(seq: int, psi_cdeg: int, theta_cdeg: int, duration_ms: int, token: 
     return encode(SETPOINT, seq, setpoint_body(psi_cdeg, theta_cdeg, duration_ms), token)
 
 
-def bounds_body(psi_cdeg: tuple[int, int], theta_cdeg: tuple[int, int]) -> bytes:
-    """SET_BOUNDS body: i32 psi_min, psi_max, theta_min, theta_max (centi-degrees)."""
-    return struct.pack("<iiii", int(psi_cdeg[0]), int(psi_cdeg[1]), int(theta_cdeg[0]),
-                       int(theta_cdeg[1]))
+def bounds_body(psi_cdeg: tuple[int, int], theta_cdeg: tuple[int, int], current_limit_ma: tuple[int, int]) -> bytes:
+    """SET_BOUNDS body: i32 psi_min, psi_max, theta_min, theta_max (centi-degrees), u16 current
+    limit of the psi and the theta motor (mA)."""
+    return struct.pack("<iiiiHH", int(psi_cdeg[0]), int(psi_cdeg[1]), int(theta_cdeg[0]),
+                       int(theta_cdeg[1]), int(current_limit_ma[0]), int(current_limit_ma[1]))
 
 
 def set_bounds(seq: int, psi_cdeg: tuple[int, int], theta_cdeg: tuple[int, int],
-               token: int = 0) -> bytes:
-    return encode(SET_BOUNDS, seq, bounds_body(psi_cdeg, theta_cdeg), token)
+               current_limit_ma: tuple[int, int], token: int = 0) -> bytes:
+    return encode(SET_BOUNDS, seq, bounds_body(psi_cdeg, theta_cdeg, current_limit_ma), token)
 
 
 def set_telemetry_rate(seq: int, hz: int, token: int = 0) -> bytes:
@@ -259,11 +263,12 @@ class HelloReply:
     telemetry_rate_hz: int
     token: int = 0                          #: session token (0 if version_ok is false)
     amax_counts_s2: tuple[int, int] = (0, 0)
+    current_ceiling_ma: int = 0             #: the highest current limit SET_BOUNDS accepts
 
 
-_HELLO_FMT = "<BBBBBHHHHHhhhhHHHIHH"
-_TELEM_FMT = "<IIiiiiihhHBHH"
-_STATUS_FMT = "<14H"
+_HELLO_FMT = "<BBBBBHHHHHhhhhHHHIHHH"
+_TELEM_FMT = "<IIiiiiihhHBHHHH"
+_STATUS_FMT = "<15H"
 assert struct.calcsize(_HELLO_FMT) == D2H_BODY_LEN[HELLO_REPLY]
 assert struct.calcsize(_TELEM_FMT) == D2H_BODY_LEN[TELEMETRY]
 assert struct.calcsize(_STATUS_FMT) == D2H_BODY_LEN[STATUS]
@@ -276,7 +281,7 @@ def parse_hello_reply(body: bytes) -> HelloReply:
                       control_rate_hz=v[8], setpoint_rate_hz=v[9],
                       limits_counts=((v[10], v[11]), (v[12], v[13])),
                       vmax_counts_s=(v[14], v[15]), telemetry_rate_hz=v[16], token=v[17],
-                      amax_counts_s2=(v[18], v[19]))
+                      amax_counts_s2=(v[18], v[19]), current_ceiling_ma=v[20])
 
 
 def build_hello_reply(r: HelloReply) -> bytes:
@@ -285,7 +290,7 @@ def build_hello_reply(r: HelloReply) -> bytes:
                        *r.counts_per_rev, r.control_rate_hz, r.setpoint_rate_hz,
                        r.limits_counts[0][0], r.limits_counts[0][1], r.limits_counts[1][0],
                        r.limits_counts[1][1], *r.vmax_counts_s, r.telemetry_rate_hz, r.token,
-                       *r.amax_counts_s2)
+                       *r.amax_counts_s2, r.current_ceiling_ma)
 
 
 FLAG_ENABLED = 0x01
@@ -294,6 +299,7 @@ FLAG_HELLO_OK = 0x04
 FLAG_BOUNDS_SET = 0x08
 FLAG_HOMING = 0x10
 FLAG_ZEROED = 0x20        #: a ZERO was accepted since the last reset (cleared only by a reset)
+FLAG_BACKOFF = 0x40       #: the firmware is backing a gimbal off after an overload (then latches it)
 
 
 @dataclass(frozen=True)
@@ -307,23 +313,24 @@ class TelemetryFrame:
     flags: int
     rejected_total: int
     session_rejected: int = 0     # frames refused by the session checks (token, seq, HELLO busy)
+    current_ma: tuple[int, int] = (0, 0)   # each motor's current (the firmware's estimate), mA
 
 
 def parse_telemetry(body: bytes) -> TelemetryFrame:
     v = struct.unpack(_TELEM_FMT, body)
     return TelemetryFrame(millis=v[0], loop_count=v[1], counts=(v[2], v[3], v[4]),
                           cmd_q16=(v[5], v[6]), duty=(v[7], v[8]), fault=v[9], flags=v[10],
-                          rejected_total=v[11], session_rejected=v[12])
+                          rejected_total=v[11], session_rejected=v[12], current_ma=(v[13], v[14]))
 
 
 def build_telemetry(t: TelemetryFrame) -> bytes:
     return struct.pack(_TELEM_FMT, t.millis, t.loop_count, *t.counts, *t.cmd_q16, *t.duty,
-                       t.fault, t.flags, t.rejected_total, t.session_rejected)
+                       t.fault, t.flags, t.rejected_total, t.session_rejected, *t.current_ma)
 
 
 STATUS_FIELDS = ("frames_ok", "bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length",
                  "oversize", "nacks", "setpoints_refused", "fault", "bad_token", "stale_seq",
-                 "hello_busy", "max_tick_us")
+                 "hello_busy", "max_tick_us", "mean_tick_us")
 
 
 def parse_status(body: bytes) -> dict[str, int]:

@@ -1,6 +1,6 @@
 """The real rig (or anything speaking hil/PROTOCOL.md) on a serial port, via pyserial.
 
-``SerialRig("/dev/ttyACM0")`` -- 250000 baud 8N1, protocol 2 (hil/PROTOCOL.md). The port is opened
+``SerialRig("/dev/ttyACM0")`` -- 250000 baud 8N1, protocol 3 (hil/PROTOCOL.md). The port is opened
 exclusively (a second opener is refused, naming the process that holds it) and without the DTR
 auto-reset where pyserial can. Every frame carries the session token from the HELLO_REPLY and a
 strictly increasing 32-bit sequence number. A background thread reads and decodes frames:
@@ -19,12 +19,12 @@ import contextlib
 import os
 import threading
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 from ankle_ocp.faults import fault_names
 from hil import protocol as P
 from hil.base import (FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory,
-                      bounds_cdeg)
+                      bounds_cdeg, limit_ma, wait_calibrated)
 
 DEFAULT_BAUD = 250000
 
@@ -152,7 +152,8 @@ class SerialRig(Rig):
                        (h.limits_counts[1][0] * deg[1], h.limits_counts[1][1] * deg[1])),
             max_velocity_dps=(h.vmax_counts_s[0] * deg[0], h.vmax_counts_s[1] * deg[1]),
             max_acceleration_dps2=(h.amax_counts_s2[0] * deg[0], h.amax_counts_s2[1] * deg[1]),
-            backend=f"{self.backend_name}:{self.port}", session=reply.tag)
+            backend=f"{self.backend_name}:{self.port}", session=reply.tag,
+            current_ceiling_a=h.current_ceiling_ma / 1000.0)
         if self.auto_heartbeat and self._hb is None:
             self._hb = threading.Thread(target=self._hb_loop, name="rig-heartbeat", daemon=True)
             self._hb.start()
@@ -304,7 +305,8 @@ class SerialRig(Rig):
             theta_cmd_deg=f.cmd_q16[1] / 65536.0 * 360.0 / c[1],
             duty=(f.duty[0] / 255.0, f.duty[1] / 255.0), fault=f.fault,
             enabled=bool(f.flags & P.FLAG_ENABLED), loop_count=f.loop_count, counts=f.counts,
-            host_time_s=now, fault_names=fault_names(f.fault), zeroed=bool(f.flags & P.FLAG_ZEROED))
+            host_time_s=now, fault_names=fault_names(f.fault), zeroed=bool(f.flags & P.FLAG_ZEROED),
+            current_a=(f.current_ma[0] / 1000.0, f.current_ma[1] / 1000.0), backoff=bool(f.flags & P.FLAG_BACKOFF))
         with self._cv:
             self._latest = tm
             self._history.append(tm)
@@ -321,7 +323,7 @@ class SerialRig(Rig):
     # ---- commands -----------------------------------------------------------------------
     def enable(self) -> None:
         self._refused.clear()
-        self._request(P.ENABLE, what="ENABLE")
+        wait_calibrated(lambda: self._request(P.ENABLE, what="ENABLE"), time.sleep)
 
     def disable(self) -> None:
         self._request(P.DISABLE, what="DISABLE", retries=2)
@@ -335,12 +337,15 @@ class SerialRig(Rig):
     def home_end(self) -> None:
         self._request(P.HOME_END, what="HOME_END", retries=2)
 
-    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float]) -> None:
-        """SET_BOUNDS: this session's gimbal box (degrees; rounded outwards to 0.01 deg)."""
-        p, t = bounds_cdeg(psi_deg), bounds_cdeg(theta_deg)
-        self._request(P.SET_BOUNDS, P.bounds_body(p, t),
+    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float],
+                   current_limit_a: Sequence[float] | float | None = None) -> None:
+        """SET_BOUNDS: this session's gimbal box (degrees; rounded outwards to 0.01 deg) and each
+        motor's current limit (A; default hil.base.DEFAULT_CURRENT_LIMIT_A)."""
+        p, t, lim = bounds_cdeg(psi_deg), bounds_cdeg(theta_deg), limit_ma(current_limit_a)
+        self._request(P.SET_BOUNDS, P.bounds_body(p, t, lim),
                       what=f"SET_BOUNDS psi [{p[0] / 100:g}, {p[1] / 100:g}] theta "
-                           f"[{t[0] / 100:g}, {t[1] / 100:g}] deg")
+                           f"[{t[0] / 100:g}, {t[1] / 100:g}] deg, current limits {lim[0] / 1000:g} / "
+                           f"{lim[1] / 1000:g} A")
 
     def send_setpoint(self, psi_deg: float, theta_deg: float,
                       duration_s: float | None = None, wait: bool = False) -> None:

@@ -36,7 +36,7 @@ from ankle_ocp.faults import FAULT_ESTOP, fault_names
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
 from hil.base import (DEFAULT_SIM_AXES, FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory,
-                      bounds_cdeg)
+                      bounds_cdeg, limit_ma, wait_calibrated)
 from hil import protocol as P
 from hil.protocol import NACK_TEXT
 from hil.twin.clock import Clock, HostClock, WallClockDriver
@@ -98,7 +98,7 @@ class SimRig(Rig):
         self.info: FirmwareInfo | None = None
         self.plant = Plant(PatientModel(*self.sim_axes, side=side), F.CPR, self.backlash_deg, self.seed,
                            start_deg, self.platform_lag_s, foot_rom)
-        self.firmware = F.Firmware(self.plant.count)
+        self.firmware = F.Firmware(self.plant.count, lambda i: self.plant.gimbals[i].adc)
         self.firmware.tele_period_ms = max(1, 1000 // int(telemetry_rate_hz))
         self._ax = self.plant.gimbals
         self._clock = Clock(F.CONTROL_RATE_HZ)
@@ -264,7 +264,8 @@ class SimRig(Rig):
                            (F.LIMIT_MIN_COUNTS * deg[1], F.LIMIT_MAX_COUNTS * deg[1])),
                 max_velocity_dps=(F.VMAX_COUNTS_S * deg[0], F.VMAX_COUNTS_S * deg[1]),
                 max_acceleration_dps2=(F.AMAX_COUNTS_S2 * deg[0], F.AMAX_COUNTS_S2 * deg[1]),
-                backend="sim" + ("" if self.realtime else ":fast"), session=self.firmware.session_no)
+                backend="sim" + ("" if self.realtime else ":fast"), session=self.firmware.session_no,
+                current_ceiling_a=F.CURRENT_CEILING_MA / 1000.0)
             self._emit_telemetry()
         if self.realtime and not self._driver.running:
             self._driver.start()
@@ -283,7 +284,7 @@ class SimRig(Rig):
     def enable(self) -> None:
         with self._lock:
             self._refused.clear()
-        self._command(P.ENABLE)
+        wait_calibrated(lambda: self._command(P.ENABLE), self.clock.sleep if self.clock else time.sleep)
 
     def disable(self) -> None:
         self._command(P.DISABLE)
@@ -297,10 +298,12 @@ class SimRig(Rig):
     def home_end(self) -> None:
         self._command(P.HOME_END)
 
-    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float]) -> None:
-        p, t = bounds_cdeg(psi_deg), bounds_cdeg(theta_deg)
-        self._command(P.SET_BOUNDS, P.bounds_body(p, t),
-                      what=f"SET_BOUNDS psi [{p[0] / 100:g}, {p[1] / 100:g}] theta [{t[0] / 100:g}, {t[1] / 100:g}] deg")
+    def set_bounds(self, psi_deg: tuple[float, float], theta_deg: tuple[float, float],
+                   current_limit_a: Sequence[float] | float | None = None) -> None:
+        p, t, lim = bounds_cdeg(psi_deg), bounds_cdeg(theta_deg), limit_ma(current_limit_a)
+        self._command(P.SET_BOUNDS, P.bounds_body(p, t, lim),
+                      what=f"SET_BOUNDS psi [{p[0] / 100:g}, {p[1] / 100:g}] theta [{t[0] / 100:g}, {t[1] / 100:g}] deg, "
+                           f"current limits {lim[0] / 1000:g} / {lim[1] / 1000:g} A")
 
     def send_setpoint(self, psi_deg: float, theta_deg: float, duration_s: float | None = None,
                       wait: bool = False) -> None:
@@ -433,6 +436,15 @@ class SimRig(Rig):
         with self._lock:
             self.firmware.offset[i] -= int(round(deg / 360.0 * F.CPR[i]))
 
+    def sense(self, axis: str, mode: str = "ok", gain: float = 1.0) -> None:
+        """The current sense of the ``psi`` or ``theta`` motor: ``ok``, ``open`` (a broken wire:
+        reads 0), ``short`` (full scale); ``gain`` < 1 a sense that under-reads (test hook)."""
+        if axis not in ("psi", "theta") or mode not in ("ok", "open", "short"):
+            raise RigError(f"sense: psi|theta ok|open|short, got {axis!r} {mode!r}")
+        with self._lock:
+            g = self._ax[0 if axis == "psi" else 1]
+            g.sense, g.sense_gain = mode, float(gain)
+
     def link(self, up: bool) -> None:
         """Cut (``False``) or restore the link in both directions."""
         with self._lock:
@@ -443,7 +455,8 @@ class SimRig(Rig):
         deg/s), v_psi, v_theta (V), duty_psi, duty_theta, button, link, motor_psi, motor_theta
         (each motor's angle over the gear ratio, deg: the gimbal lags it inside the backlash),
         m_alpha, m_beta (the foot's passive moments, N m), load_psi, load_theta (their torque on
-        the gimbals, N m) and stopped (ticks a gimbal was held back at a pose the foot cannot take)."""
+        the gimbals, N m), i_psi, i_theta (motor currents, A), backoff (the firmware backing a
+        gimbal off) and stopped (ticks a gimbal was held back at a pose the foot cannot take)."""
         with self._lock:
             self.plant.update_pose()
             a0, a1 = self._ax
@@ -458,4 +471,5 @@ class SimRig(Rig):
                     "motor_psi": math.degrees(a0.th / GEAR), "motor_theta": math.degrees(a1.th / GEAR),
                     "m_alpha": self.plant.moment_nm[0], "m_beta": self.plant.moment_nm[1],
                     "load_psi": self.plant.load_nm[0], "load_theta": self.plant.load_nm[1],
+                    "i_psi": a0.i, "i_theta": a1.i, "backoff": float(self.firmware.backing_off),
                     "stopped": float(self.plant.stopped)}

@@ -6,21 +6,25 @@
  *
  * stdout line 1:  "PTY /dev/pts/N"  -- UART0 of the AVR, open it with pyserial (raw, any baud).
  * Then stdin/stdout is a line-oriented control channel to the ground truth (hil/emulator/README.md):
- *   state | button open|closed | block psi|theta on|off | link up|down | stream HZ | info | quit
+ *   state | button open|closed | block psi|theta on|off | link up|down | sense psi|theta ok|open|short|gain G
+ *   | stream HZ | info | quit
  * The emulator exits when stdin reaches EOF (the host went away).
  *
  * Plant per driven gimbal: L298N average voltage from the PWM duty (timer COM bits + OCR, or the
  * pin level when the timer is disconnected) and the IN pins, a DC motor (R, L, Ke = Kt, J,
- * viscous + Coulomb friction), a 1:548 worm gear that is not back-drivable (no load torque reaches
- * the motor; the gimbal moves only when the motor turns), optional backlash, encoders 1440
- * counts/rev x4. The platform yaw phi follows from the patient's ankle closing the chain
- * (kinematics.c) and drives a 4096 counts/rev encoder.
+ * viscous + Coulomb friction), a 1:548 worm gear that is not back-drivable (the gimbal moves only
+ * when the motor turns; the gear's friction grows with the load it carries), optional backlash,
+ * encoders 1440 counts/rev x4. The platform yaw phi follows from the patient's ankle closing the
+ * chain (kinematics.c) and drives a 4096 counts/rev encoder. Each bridge's current flows through
+ * its 0.5 ohm sense resistor while the bridge conducts; the RC filter's output feeds the ADC
+ * (A0 psi, A1 theta) through simavr's ADC inputs (millivolts).
  *
  * The foot (--foot-rom): beyond its range of motion the tissues' passive moment
  * FOOT_M0_NM (exp(x / FOOT_X0_DEG) - 1) per joint (x = degrees past the ROM; the twin's law,
  * hil/twin/plant.py) reaches the gimbals through the chain's Jacobian (virtual work, central
  * differences of the joint angles in the gimbal angles) and the worm gear, which it cannot
- * back-drive: it only resists the motor turning into it (forward efficiency eta).
+ * back-drive: turning into it the motor delivers the load over the forward efficiency eta, backing
+ * away from it the self-locking gear still needs load (1/eta - 2) of the motor.
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -45,6 +49,7 @@
 #include <avr_uart.h>
 #include <avr_ioport.h>
 #include <avr_extint.h>
+#include <avr_adc.h>
 
 #include "kinematics.h"
 
@@ -84,6 +89,15 @@ static const motor_par_t MOTOR = {
     .J = 2.0e-6, .b = 1.0e-6, .tc = 4.0e-3, .N = 548.0, .eta = 0.4,
 };
 
+/* the current sense (hil/firmware/WIRING.md section 8; hil/twin/plant.py: the same constants) */
+typedef struct {
+    double r;           /* sense resistor, ohm: in series with the bridge while it conducts */
+    double rc;          /* RC filter into A0/A1, s */
+    double vref_mv;     /* the ADC's internal reference (REFS1:0 = 11), mV */
+} sense_par_t;
+
+static const sense_par_t SENSE = {.r = 0.5, .rc = 4.7e3 * 470e-9, .vref_mv = 2560};
+
 /* the foot beyond its ROM (hil/twin/plant.py: the same constants and law) */
 #define FOOT_M0_NM          1.0     /* scale of the passive joint moment beyond the ROM, N m */
 #define FOOT_X0_DEG         1.0     /* ... which grows e-fold per this many degrees of excess */
@@ -97,6 +111,11 @@ typedef struct {
     double load;        /* the foot's torque on this gimbal, N m (resisting only, see motor_step) */
     double duty;        /* signed duty seen at the driver, -1..1 */
     int blocked;        /* mechanically jammed (test hook) */
+    double sense_mv;    /* the RC filter's output, mV */
+    int sense_mode;     /* test hook: 0 ok, 1 open (a broken wire reads 0), 2 short (full scale) */
+    double sense_gain;  /* test hook: a sense that reads this fraction */
+    uint32_t adc_mv;    /* what the ADC input last got */
+    avr_irq_t *adc_irq;
 } motor_t;
 
 typedef struct {
@@ -228,8 +247,8 @@ static void motor_step(motor_t *m, double duty, int in_a, int in_b, double dt)
     m->v = duty * dir * (p->vs - (dir != 0 ? p->drop : 0));
     if (!connected) {
         m->i = 0;                                   /* driver off: motor open (coasting) */
-    } else {
-        double di = (m->v - p->R * m->i - p->K * m->w) / p->L;
+    } else {                                        /* the sense resistor while the bridge conducts */
+        double di = (m->v - (p->R + SENSE.r * duty) * m->i - p->K * m->w) / p->L;
         m->i += di * dt;                            /* L/R = 0.375 ms >> dt = 50 us */
     }
     tau = p->K * m->i;
@@ -237,15 +256,26 @@ static void motor_step(motor_t *m, double duty, int in_a, int in_b, double dt)
         m->w = 0;
     } else {
         double sg = m->w != 0.0 ? (m->w > 0 ? 1.0 : -1.0) : (tau > 0 ? 1.0 : -1.0);
-        /* the foot's load at the motor while the worm drives it; the worm cannot be back-driven,
-         * so the load only resists a motor turning into it and never turns it */
-        double load = m->load / (p->N * p->eta);
-        double drive = tau + (load * sg < 0 ? load : 0.0);
-        if (!(m->w == 0.0 && drive * sg <= p->tc)) {        /* else static friction holds */
-            acc = (drive - sg * p->tc - p->b * m->w) / p->J;
+        /* the foot's load at the motor; the worm cannot be back-driven and its friction grows with
+         * the load: into the foot (against its push) the load over eta, away from it load (1/eta - 2) */
+        double lm = fabs(m->load) / p->N, push = m->load > 0 ? 1.0 : -1.0;
+        double res = p->tc + (sg != push ? lm / p->eta : lm * (1.0 / p->eta - 2.0));
+        if (!(m->w == 0.0 && fabs(tau) <= res)) {           /* else the self-locking gear holds */
+            acc = (tau - sg * res - p->b * m->w) / p->J;
             wn = m->w + acc * dt;
             if (m->w != 0.0 && wn * m->w < 0) wn = 0.0;      /* stops at zero, then re-decides */
             m->w = wn;
+        }
+    }
+    {   /* the sense: |i| through the resistor |duty| of the time, the RC filter, the ADC input (mV) */
+        double in_mv = SENSE.r * duty * fabs(m->i) * 1000.0;
+        uint32_t mv;
+        m->sense_mv += (in_mv - m->sense_mv) * (dt / SENSE.rc);
+        mv = m->sense_mode == 1 ? 0 : m->sense_mode == 2 ? (uint32_t)SENSE.vref_mv
+                                                         : (uint32_t)lround(m->sense_mv * m->sense_gain);
+        if (mv != m->adc_mv && m->adc_irq) {
+            m->adc_mv = mv;
+            avr_raise_irq(m->adc_irq, mv);
         }
     }
     m->th += m->w * dt;
@@ -398,14 +428,14 @@ static void print_state(void)
            "v_psi=%.4f v_theta=%.4f i_psi=%.4f i_theta=%.4f w_psi=%.4f w_theta=%.4f "
            "duty_psi=%.4f duty_theta=%.4f enc_psi=%ld enc_theta=%ld enc_phi=%ld "
            "button=%s link=%s reachable=%d m_alpha=%.4f m_beta=%.4f load_psi=%.4f load_theta=%.4f "
-           "speed=%.4f tx_dropped=%lu\n",
+           "sense_psi=%.3f sense_theta=%.3f speed=%.4f tx_dropped=%lu\n",
            sim_time(), mot[0].q * 180 / M_PI, mot[1].q * 180 / M_PI, phi_true * 180 / M_PI,
            ankle.alpha * 180 / M_PI, ankle.beta * 180 / M_PI,
            mot[0].v, mot[1].v, mot[0].i, mot[1].i,
            mot[0].w / MOTOR.N * 180 / M_PI, mot[1].w / MOTOR.N * 180 / M_PI,
            mot[0].duty, mot[1].duty, enc[0].emitted, enc[1].emitted, enc[2].emitted,
            button_open ? "open" : "closed", link_up ? "up" : "down", ankle.reachable,
-           foot_m[0], foot_m[1], mot[0].load, mot[1].load, speed_meas, tx_dropped);
+           foot_m[0], foot_m[1], mot[0].load, mot[1].load, mot[0].sense_mv, mot[1].sense_mv, speed_meas, tx_dropped);
 }
 
 static void set_button(int open)
@@ -432,6 +462,16 @@ static void command(char *s)
         if (k < 0) { printf("ERR block psi|theta on|off\n"); return; }
         mot[k].blocked = !strcmp(c, "on");
         printf("OK block %s %s t=%.6f\n", b, mot[k].blocked ? "on" : "off", sim_time());
+    } else if (!strcmp(a, "sense") && n >= 2) {
+        char c[16] = "";
+        int k = !strcmp(b, "psi") ? 0 : !strcmp(b, "theta") ? 1 : -1;
+        sscanf(s, "%*s %*s %15s %lf", c, &x);
+        if (k < 0 || (strcmp(c, "ok") && strcmp(c, "open") && strcmp(c, "short") && strcmp(c, "gain"))) {
+            printf("ERR sense psi|theta ok|open|short|gain G\n"); return;
+        }
+        if (!strcmp(c, "gain")) mot[k].sense_gain = x;
+        else { mot[k].sense_mode = !strcmp(c, "open") ? 1 : !strcmp(c, "short") ? 2 : 0; mot[k].sense_gain = 1.0; }
+        printf("OK sense %s %s t=%.6f\n", b, c, sim_time());
     } else if (!strcmp(a, "link") && n == 2) {
         link_up = strcmp(b, "down") != 0;
         if (!link_up) { rxq_len = 0; txq_len = 0; }
@@ -442,10 +482,11 @@ static void command(char *s)
         printf("OK stream %g\n", stream_hz);
     } else if (!strcmp(a, "info")) {
         printf("INFO pty=%s f_cpu=%lu plant_dt_us=%d vs=%.2f drop=%.2f R=%.3f L=%.5f K=%.5f J=%.3g "
-               "b=%.3g tc=%.4f N=%.0f eta=%.3f backlash_deg=%.4f axes=%.4f,%.4f,%.4f,%.4f speed_target=%.3f "
-               "foot_box=",
+               "b=%.3g tc=%.4f N=%.0f eta=%.3f r_sense=%.3f rc=%.5f vref_mv=%.0f backlash_deg=%.4f "
+               "axes=%.4f,%.4f,%.4f,%.4f speed_target=%.3f foot_box=",
                pty_name, F_CPU, PLANT_DT_US, MOTOR.vs, MOTOR.drop, MOTOR.R, MOTOR.L, MOTOR.K,
-               MOTOR.J, MOTOR.b, MOTOR.tc, MOTOR.N, MOTOR.eta, backlash_rad * 180 / M_PI,
+               MOTOR.J, MOTOR.b, MOTOR.tc, MOTOR.N, MOTOR.eta, SENSE.r, SENSE.rc, SENSE.vref_mv,
+               backlash_rad * 180 / M_PI,
                atan2(ankle.T[1], hypot(ankle.T[0], ankle.T[2])) * 180 / M_PI,
                atan2(-ankle.T[2], ankle.T[0]) * 180 / M_PI,
                atan2(ankle.S[1], hypot(ankle.S[0], ankle.S[2])) * 180 / M_PI,
@@ -655,6 +696,12 @@ int main(int argc, char **argv)
     }
     stop_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('C'), 7);
     set_button(0);
+    for (i = 0; i < 2; i++) {                        /* current senses: A0 (psi), A1 (theta) */
+        mot[i].sense_gain = 1.0;
+        mot[i].adc_irq = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC0 + i);
+        avr_raise_irq(mot[i].adc_irq, 0);
+    }
+    avr->avcc = avr->vcc = 5000;                     /* (the firmware uses the internal 2.56 V reference) */
 
     avr_cycle_timer_register(avr, PLANT_CYCLES, plant_cb, NULL);
     avr_cycle_timer_register(avr, POLL_CYCLES, poll_cb, NULL);

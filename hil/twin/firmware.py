@@ -4,7 +4,8 @@ with its integer semantics, for the twin.
 * streamed setpoints are ramped linearly over their duration (default 10 ms) and the command
   follows that reference limited to 45 °/s and 180 °/s² (:func:`command_step`, the firmware's
   integer arithmetic bit for bit), braking so as to stay inside the session bounds; PID + velocity
-  feed-forward with conditional-integration anti-windup, output limit ±245/255;
+  feed-forward with conditional-integration anti-windup, output limit ±245/255 (:func:`pid_step`,
+  the firmware's fixed point bit for bit);
 * the protocol-2 session rules: a session per HELLO (token, strictly increasing seq), ENABLE only
   after SET_BOUNDS (once per session, within ±40°) and with the gimbals inside them, ZERO /
   CLEAR_FAULT only in the homing state, ZERO not after the bounds; frames of another sender go
@@ -13,11 +14,15 @@ with its integer semantics, for the twin.
   while not enabled or while a fault is latched;
 * latched faults: communication watchdog (no frame for 200 ms while enabled), ESTOP, patient stop
   button, stall (|duty| ≥ 200/255 for 400 ms without an encoder count), hard limit ±45°, measured
-  position outside the session bounds by more than 1°.
+  position outside the session bounds by more than 1°;
+* motor-current sensing (:func:`current_step`, the firmware's integer arithmetic bit for bit): the
+  offset calibrated at ENABLE, the session's current limit (SET_BOUNDS) capping the drive, the
+  back-off when it held for 40 ms and then ``overload``, and the ``sense`` faults.
 
 The constants are config.h's; tests/hil/test_twin_constants.py parses the C sources and fails when
 one of them differs from the value here. The encoders are read through ``read_counts`` (the
-plant's absolute counts); ZERO keeps an offset, as the firmware resets its counters.
+plant's absolute counts); ZERO keeps an offset, as the firmware resets its counters. The current
+sense is read through ``read_sense`` (the ADC samples of the last tick per motor: sum, count).
 """
 from __future__ import annotations
 
@@ -25,13 +30,14 @@ import secrets
 from typing import Callable
 
 from ankle_ocp.faults import (FAULT_BOUNDS_PSI, FAULT_BOUNDS_THETA, FAULT_ESTOP, FAULT_LIMIT_PSI, FAULT_LIMIT_THETA,
+                              FAULT_OVERLOAD_PSI, FAULT_OVERLOAD_THETA, FAULT_SENSE_PSI, FAULT_SENSE_THETA,
                               FAULT_STALL_PSI, FAULT_STALL_THETA, FAULT_STOP_BUTTON, FAULT_WATCHDOG, fault_names)
 from hil import protocol as P
 from hil.base import Telemetry
 from hil.protocol import NACK_CODES
 
 PROTOCOL_VERSION = P.PROTOCOL_VERSION
-FIRMWARE_VERSION = "0.2.0-sim"
+FIRMWARE_VERSION = "0.3.0-sim"
 
 # ---- config.h -------------------------------------------------------------------------------
 CPR = (1440, 1440, 4096)                 #: CPR_PSI, CPR_THETA, CPR_PHI
@@ -53,6 +59,37 @@ VEL_FILTER = 0.2
 TELEMETRY_MIN_HZ, TELEMETRY_MAX_HZ = 10, 200
 SETPOINT_MAX_MS = 60000
 MAX_ABS_CDEG = 18000
+# current sensing (config.h)
+SENSE_MA_PER_LSB = 5
+CURRENT_CEILING_MA = 1500
+CURRENT_DUTY_MIN = 32
+CURRENT_FILTER_SHIFT = 2
+CAP_DOWN, CAP_UP = 3, 1
+OVERLOAD_MS = 40
+BACKOFF_COUNTS_S = 20
+BACKOFF_MIN_COUNTS = 12
+BACKOFF_MAX_MS = 3000
+SENSE_SETTLE_MS, SENSE_CAL_MS = 10, 32
+SENSE_OFFSET_MAX_LSB = 10
+SENSE_CHECK_DUTY, SENSE_MIN_MA, SENSE_LOW_MS = 100, 60, 200
+SENSE_SAT_LSB, SENSE_SAT_MS = 1020, 5
+SENSE_IDLE_MAX_MA = 50
+BACKOFF_Q8 = BACKOFF_COUNTS_S * 256 // CONTROL_RATE_HZ     #: per tick, as the firmware computes it
+#: hp_current_step's result bits
+I_OVER, I_TRIP, I_SENSE = 1, 2, 4
+_RECIP = (0, 0, 32768, 21845, 16384, 13107, 10923, 9362, 8192)          #: 65536 // n
+_I_SCALE = SENSE_MA_PER_LSB * 255 * 32 // 16    #: motor mA = i * this / max(d, _D_MIN)
+_D_MIN = CURRENT_DUTY_MIN * 32
+_I_IDLE_MAX = SENSE_IDLE_MAX_MA * 16 // SENSE_MA_PER_LSB
+# the servo's fixed-point coefficients, as hilproto.c derives them from the gains
+KP_Q4 = int(PID_KP * 16.0 + 0.5)
+KI_Q8 = int(PID_KI / CONTROL_RATE_HZ * 256.0 + 0.5)
+KD_Q10 = int(PID_KD * 16.0 * 1024.0 + 0.5)
+KFF_Q7 = int(PID_KFF * CONTROL_RATE_HZ * 256.0 / 65536.0 * 128.0 + 0.5)
+VF_Q10 = int(VEL_FILTER * 1024.0 + 0.5)
+I_MAX_Q16 = int(PID_I_LIMIT * 65536.0)
+E_MAX_Q16 = 64 * 65536
+IN_POSITION_Q16 = int(IN_POSITION_COUNTS * 65536.0)
 # the command limiter's constants, as the firmware computes them (counts x 65536 per tick)
 VMAX_Q16 = (VMAX_COUNTS_S << 16) // CONTROL_RATE_HZ
 AMAX_Q16 = (AMAX_COUNTS_S2 << 16) // (CONTROL_RATE_HZ * CONTROL_RATE_HZ)
@@ -107,25 +144,146 @@ def command_step(cmd_q16: int, vel_q16: int, ref_q8: int, ref_prev_q8: int, lo_q
     return cmd_q16, vel_q16
 
 
+class CurrentState:
+    """hp_current_t: one motor's current sensing and limiter (see :func:`current_step`); 16-bit
+    fixed point as the firmware: currents in LSB × 16, duties × 32."""
+
+    __slots__ = ("i", "d_rc", "d", "raw", "cal", "off", "cap", "over_ms", "low_ms", "sat_ms", "idle_ms", "rest_ms")
+
+    def __init__(self):
+        self.i = self.d_rc = self.d = self.raw = self.cal = self.off = 0
+        self.cap = DUTY_MAX
+        self.over_ms = self.low_ms = self.sat_ms = self.idle_ms = self.rest_ms = 0
+
+
+def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: int, still: bool, enabled: bool,
+                 limit_ma: int) -> int:
+    """hp_current_step, bit for bit: one tick of a motor's current sensing. The mean of the last
+    tick's ADC samples, the filtered bridge current and |duty| (the same filter after the RC's
+    lag: the motor current is their ratio), the calibration at rest, the limiter's duty cap
+    (over the limit it falls, then rises back), and the events: I_OVER, I_TRIP (the cap held the
+    drive back for OVERLOAD_MS), I_SENSE (saturated, nothing while driving, a current while off)."""
+    ev = 0
+    ad = -duty_prev if duty_prev < 0 else duty_prev
+    am = -demand if demand < 0 else demand
+    n = min(n, 8)
+    raw = s.raw
+    if n:
+        raw = raw_sum << 4 if n == 1 else (raw_sum * _RECIP[n]) >> 12
+        if raw_sum >= n * SENSE_SAT_LSB:
+            s.sat_ms = min(s.sat_ms + 1, 60000)
+        else:
+            s.sat_ms = 0
+        s.raw = raw
+    if s.sat_ms >= SENSE_SAT_MS:
+        ev |= I_SENSE
+    if duty_prev == 0 and still:
+        s.rest_ms = min(s.rest_ms + 1, 60000)
+    else:
+        s.rest_ms = 0
+    if s.rest_ms == SENSE_SETTLE_MS:
+        s.cal = raw
+    elif s.rest_ms > SENSE_SETTLE_MS:
+        s.cal += (raw - s.cal) >> 3
+    x = raw - s.off if raw > s.off else 0
+    i = s.i + ((x - s.i) >> CURRENT_FILTER_SHIFT)
+    d_rc = s.d_rc + ((((ad << 5) - s.d_rc) * 3) >> 3)
+    df = s.d + ((d_rc - s.d) >> CURRENT_FILTER_SHIFT)
+    s.i, s.d_rc, s.d = i, d_rc, df
+    if not enabled:
+        s.cap = DUTY_MAX
+        s.over_ms = s.low_ms = s.idle_ms = 0
+        return ev
+    d = df if df > _D_MIN else _D_MIN
+    i_scaled = i * _I_SCALE
+    over = i_scaled > limit_ma * d
+    cap = s.cap
+    if over:
+        if cap > ad:
+            cap = ad
+        cap = max(0, cap - CAP_DOWN)
+        ev |= I_OVER
+    elif cap < DUTY_MAX:
+        cap = min(DUTY_MAX, cap + CAP_UP)
+    s.cap = cap
+    if over or (cap < DUTY_MAX and am > cap):
+        s.over_ms = min(s.over_ms + 1, 60000)
+        if s.over_ms >= OVERLOAD_MS:
+            ev |= I_TRIP
+    else:
+        s.over_ms = 0
+    if ad >= SENSE_CHECK_DUTY and i_scaled < SENSE_MIN_MA * d:
+        s.low_ms = min(s.low_ms + 1, 60000)
+    else:
+        s.low_ms = 0
+    if s.low_ms >= SENSE_LOW_MS:
+        ev |= I_SENSE
+    if duty_prev == 0:
+        s.idle_ms = min(s.idle_ms + 1, 60000)
+    else:
+        s.idle_ms = 0
+    if s.idle_ms >= SENSE_CAL_MS and i > _I_IDLE_MAX:
+        ev |= I_SENSE
+    return ev
+
+
+def current_calibrate(s: CurrentState) -> str | None:
+    """hp_current_calibrate (ENABLE): None, or the NACK reason ``sense``."""
+    if s.rest_ms < SENSE_CAL_MS or s.cal > SENSE_OFFSET_MAX_LSB * 16:
+        return "sense"
+    s.off = s.cal
+    s.i = s.d_rc = s.d = 0
+    s.cap = DUTY_MAX
+    s.over_ms = s.low_ms = s.idle_ms = 0
+    return None
+
+
+def current_ma(s: CurrentState) -> int:
+    """hp_current_ma: the motor-current estimate (telemetry), mA (truncated as C's division)."""
+    return min(65535, s.i * _I_SCALE // (s.d if s.d > _D_MIN else _D_MIN))
+
+
+def pid_velocity(vel16: int, dc: int) -> int:
+    """hp_pid_velocity: the filtered measured velocity (counts/s × 16) after a count change dc."""
+    dc = max(-8, min(8, dc))
+    return vel16 + (((dc * 16 * CONTROL_RATE_HZ) - vel16) * VF_Q10 >> 10)
+
+
+def pid_step(vel16: int, integ: int, e_q16: int, vcmd_q16: int, cap: int) -> tuple[int, int]:
+    """hp_pid_step, bit for bit: (demand in duty, the new integral ×65536) for the error e_q16
+    (counts ×65536) and the command velocity (counts ×65536 per tick); anti-windup at ±cap."""
+    e = max(-E_MAX_Q16, min(E_MAX_Q16, e_q16))
+    u_pd = ((e * KP_Q4) >> 12) - ((vel16 * KD_Q10) >> 10) + ((vcmd_q16 * KFF_Q7) >> 7)
+    u = u_pd + (integ >> 8)
+    lim = cap << 8
+    if not ((u > lim and e > 0) or (u < -lim and e < 0)):
+        integ = max(-I_MAX_Q16, min(I_MAX_Q16, integ + ((e * KI_Q8) >> 8)))
+    u = max(-DUTY_MAX * 256, min(DUTY_MAX * 256, u_pd + (integ >> 8)))
+    return ((u + 128) >> 8 if u >= 0 else -((-u + 128) >> 8)), integ
+
+
 class AxisState:
     """The firmware's state of one gimbal axis (axis_t), and the duty it drives the motor with."""
 
     __slots__ = ("cmd_q16", "vel_q16", "ref_prev_q8", "ramp_start_q8", "target_q8", "ramp_len", "ramp_k", "integ",
-                 "vel", "last_count", "stall_ref", "stall_ms", "duty")
+                 "vel16", "last_count", "stall_ref", "stall_ms", "duty", "cur", "demand")
 
     def __init__(self):
         self.cmd_q16 = self.vel_q16 = self.ref_prev_q8 = self.ramp_start_q8 = self.target_q8 = 0
         self.ramp_len = self.ramp_k = 0
-        self.integ = self.vel = 0.0
+        self.integ = self.vel16 = 0            # hp_pid_t: integral (duty x 65536), velocity (counts/s x 16)
         self.last_count = self.stall_ref = self.stall_ms = 0
         self.duty = 0
+        self.cur = CurrentState()
+        self.demand = 0
 
     def hold(self, count: int) -> None:
         """Motor off at ``count``: no integral, no stall timing."""
-        self.integ = 0.0
+        self.integ = 0
         self.stall_ms = 0
         self.stall_ref = count
         self.duty = 0
+        self.demand = 0
 
 
 class Firmware:
@@ -133,8 +291,17 @@ class Firmware:
     (ψ, θ, φ); the firmware reports it relative to the last ZERO. Handlers return None for an ACK
     or the NACK reason; counters are the STATUS reply's."""
 
-    def __init__(self, read_counts: Callable[[int], int]):
+    def __init__(self, read_counts: Callable[[int], int],
+                 read_sense: Callable[[int], tuple[int, int]] | None = None):
         self._read = read_counts
+        self._sense = read_sense or (lambda i: (0, 4))
+        self.ilim_ma = [0, 0]                 # this session's current limits (SET_BOUNDS)
+        self.bo_axis = -1                     # backing off this gimbal after an overload (-1: no)
+        self.bo_dir = 0
+        self.bo_ref_q8 = [0, 0]
+        self.bo_c0 = 0
+        self.bo_ms = 0
+        self.overloads = 0                    # back-offs started since power-up (the tests count them)
         self.axes = (AxisState(), AxisState())
         self.offset = [read_counts(i) for i in range(3)]   # counts start at 0 at power-up, as the firmware's
         self.zeroed = False                   # a ZERO since power-up (TELEMETRY flag)
@@ -170,7 +337,9 @@ class Firmware:
     def disable_motors(self) -> None:
         for a in self.axes:
             a.duty = 0
+            a.demand = 0
         self.enabled = False
+        self.bo_axis = -1
 
     # ---- frames in ----------------------------------------------------------------------------
     def accept(self, msg: P.Message) -> str:
@@ -221,6 +390,7 @@ class Firmware:
         self.homing = False
         self.bounds_set = False
         self.bnd_q8 = [[0, 0], [0, 0]]
+        self.ilim_ma = [0, 0]
         if self.hello_ok:
             self.session_no += 1
             self.session.start(secrets.randbits(32) or 1, 0)
@@ -264,7 +434,8 @@ class Firmware:
                 self.refused_count += 1
             return reason
         if type_ == P.SET_BOUNDS:
-            return self._set_bounds(P.struct.unpack("<iiii", body))
+            v = P.struct.unpack("<iiiiHH", body)
+            return self._set_bounds(v[:4], v[4:])
         if type_ == P.ESTOP:
             self.latch(FAULT_ESTOP)
             return None
@@ -303,18 +474,21 @@ class Firmware:
             for i in (0, 1):
                 if not self.bnd_q8[i][0] <= c[i] * 256 <= self.bnd_q8[i][1]:
                     return "limit"
+            if current_calibrate(self.axes[0].cur) or current_calibrate(self.axes[1].cur):
+                return "sense"
             for i, a in enumerate(self.axes):
                 a.cmd_q16 = c[i] * 65536
                 a.vel_q16 = 0
                 a.target_q8 = a.ramp_start_q8 = a.ref_prev_q8 = c[i] * 256
                 a.ramp_len = a.ramp_k = 0
-                a.integ = 0.0
+                a.integ = 0
                 a.stall_ms = 0
                 a.stall_ref = c[i]
+                a.demand = 0
             self.enabled = True
         return None
 
-    def _set_bounds(self, cd: tuple[int, int, int, int]) -> str | None:
+    def _set_bounds(self, cd: tuple[int, int, int, int], lim: tuple[int, int]) -> str | None:
         if self.enabled:
             return "busy"
         if self.bounds_set:
@@ -324,9 +498,14 @@ class Firmware:
         q = [P.cdeg_to_q8(x, CPR[0] if i < 2 else CPR[1]) for i, x in enumerate(cd)]
         if cd[0] > cd[1] or cd[2] > cd[3]:
             return "bad_value"
+        if any(x == 0 for x in lim):
+            return "bad_value"
+        if any(x > CURRENT_CEILING_MA for x in lim):
+            return "limit"
         if any(not LIMIT_MIN_COUNTS * 256 <= x <= LIMIT_MAX_COUNTS * 256 for x in q):
             return "limit"
         self.bnd_q8 = [[q[0], q[1]], [q[2], q[3]]]
+        self.ilim_ma = [int(lim[0]), int(lim[1])]
         self.bounds_set = True
         return None
 
@@ -336,6 +515,8 @@ class Firmware:
             return "fault_latched"
         if not self.enabled:
             return "not_enabled"
+        if self.bo_axis >= 0:
+            return "backoff"
         if dur == 0:
             dur = 1000 // SETPOINT_RATE_HZ
         if dur > SETPOINT_MAX_MS:
@@ -368,11 +549,17 @@ class Firmware:
         self.millis += 1
         self.loop_count = (self.loop_count + 1) & 0xFFFFFFFF
         c = (self.count(0), self.count(1))
+        ev = [0, 0]
+        for i, a in enumerate(self.axes):      # current sensing: the samples taken during the last tick
+            raw_sum, n = self._sense(i)
+            ev[i] = current_step(a.cur, raw_sum, n, a.duty, a.demand, c[i] == a.last_count, self.enabled,
+                                 self.ilim_ma[i])
         if self.button_open:
             self.latch(FAULT_STOP_BUTTON)
         if self.rx_quiet_ms < 60000:
             self.rx_quiet_ms += 1
-        if self.enabled and self.rx_quiet_ms > WATCHDOG_MS:
+        # (the back-off is the firmware's own bounded motion: it does not wait for the host)
+        if self.enabled and self.bo_axis < 0 and self.rx_quiet_ms > WATCHDOG_MS:
             self.latch(FAULT_WATCHDOG)
         if self.enabled and abs(c[0]) > HARD_LIMIT_COUNTS:
             self.latch(FAULT_LIMIT_PSI)
@@ -383,36 +570,47 @@ class Firmware:
                 q = c[i] * 256
                 if q > self.bnd_q8[i][1] + BOUNDS_TOL_COUNTS * 256 or q < self.bnd_q8[i][0] - BOUNDS_TOL_COUNTS * 256:
                     self.latch(FAULT_BOUNDS_PSI if i == 0 else FAULT_BOUNDS_THETA)
+        if self.enabled:
+            for i in (0, 1):
+                if ev[i] & I_SENSE:
+                    self.latch(FAULT_SENSE_PSI if i == 0 else FAULT_SENSE_THETA)
+        if self.enabled and self.bo_axis < 0:
+            for i in (0, 1):
+                if ev[i] & I_TRIP:
+                    self._start_backoff(i, c)
+                    break
+        elif self.enabled:                      # backing off: done once far enough back and under the limit
+            back = (c[self.bo_axis] - self.bo_c0) * -self.bo_dir
+            self.bo_ms += 1
+            if self.bo_ms >= BACKOFF_MAX_MS or (back >= BACKOFF_MIN_COUNTS and not ev[self.bo_axis] & I_OVER):
+                self.latch(FAULT_OVERLOAD_PSI if self.bo_axis == 0 else FAULT_OVERLOAD_THETA)
         for i, a in enumerate(self.axes):
-            v = float(c[i] - a.last_count) * CONTROL_RATE_HZ
-            a.vel += VEL_FILTER * (v - a.vel)
+            a.vel16 = pid_velocity(a.vel16, c[i] - a.last_count)
             a.last_count = c[i]
             if not self.enabled:
                 a.hold(c[i])
                 continue
             ref = a.target_q8
-            if a.ramp_k < a.ramp_len:
+            if self.bo_axis >= 0:
+                if self.bo_axis == i:
+                    self.bo_ref_q8[i] -= self.bo_dir * BACKOFF_Q8
+                ref = self.bo_ref_q8[i]
+            elif a.ramp_k < a.ramp_len:
                 a.ramp_k += 1
                 num = (a.target_q8 - a.ramp_start_q8) * a.ramp_k
                 ref = a.ramp_start_q8 + (num // a.ramp_len if num >= 0 else -((-num) // a.ramp_len))
             a.cmd_q16, a.vel_q16 = command_step(a.cmd_q16, a.vel_q16, ref, a.ref_prev_q8, *self.bnd_q8[i])
             a.ref_prev_q8 = ref
-            vcmd = a.vel_q16 * (CONTROL_RATE_HZ / 65536.0)
-            e = a.cmd_q16 / 65536.0 - c[i]
-            if (a.vel_q16 == 0 and a.cmd_q16 == ref * 256 and a.ramp_k >= a.ramp_len
-                    and -IN_POSITION_COUNTS <= e <= IN_POSITION_COUNTS):
+            e = a.cmd_q16 - c[i] * 65536
+            if (a.vel_q16 == 0 and a.cmd_q16 == ref * 256 and a.ramp_k >= a.ramp_len and self.bo_axis < 0
+                    and -IN_POSITION_Q16 <= e <= IN_POSITION_Q16):
                 # at rest within half a count the worm gear holds the load unpowered, so drive
                 # nothing (no integrator hunting between two counts)
                 a.hold(c[i])
                 continue
-            u_pd = PID_KP * e - PID_KD * a.vel + PID_KFF * vcmd
-            u = u_pd + a.integ
-            sat_hi, sat_lo = u > DUTY_MAX, u < -DUTY_MAX
-            if not ((sat_hi and e > 0) or (sat_lo and e < 0)):
-                a.integ += PID_KI * e / CONTROL_RATE_HZ
-                a.integ = max(-PID_I_LIMIT, min(PID_I_LIMIT, a.integ))
-            u = max(-DUTY_MAX, min(DUTY_MAX, u_pd + a.integ))
-            d = int(u + 0.5) if u >= 0 else -int(-u + 0.5)
+            cap = a.cur.cap                    # the anti-windup limit: the current limiter's cap
+            a.demand, a.integ = pid_step(a.vel16, a.integ, e, a.vel_q16, cap)
+            d = max(-cap, min(cap, a.demand))
             if abs(d) >= STALL_DUTY and c[i] == a.stall_ref:
                 a.stall_ms += 1
                 if a.stall_ms >= STALL_MS:
@@ -431,6 +629,25 @@ class Firmware:
             return True
         return False
 
+    def _start_backoff(self, i: int, c: tuple[int, int]) -> None:
+        """startBackoff(): gimbal ``i`` reverses from where it is, the other holds its command."""
+        j = i ^ 1
+        self.bo_axis = i
+        self.bo_dir = 1 if self.axes[i].duty >= 0 else -1
+        a = self.axes[i]
+        a.cmd_q16, a.vel_q16, a.integ = c[i] * 65536, 0, 0     # stop pushing: the command where the gimbal is
+        a.ref_prev_q8 = self.bo_ref_q8[i] = c[i] * 256
+        self.bo_ref_q8[j] = (self.axes[j].cmd_q16 + 128) >> 8
+        self.bo_c0 = c[i]
+        self.bo_ms = 0
+        a.cur.cap = DUTY_MAX
+        a.cur.over_ms = 0
+        self.overloads += 1
+
+    @property
+    def backing_off(self) -> bool:
+        return self.bo_axis >= 0
+
     @property
     def duties(self) -> tuple[int, int]:
         return self.axes[0].duty, self.axes[1].duty
@@ -447,6 +664,7 @@ class Firmware:
             theta_cmd_deg=(a1.cmd_q16 if self.enabled else c[1] * 65536) / 65536.0 * 360.0 / CPR[1],
             duty=(a0.duty / 255.0, a1.duty / 255.0), fault=self.fault, enabled=self.enabled,
             loop_count=self.loop_count, counts=c, host_time_s=host_time_s,
-            fault_names=fault_names(self.fault), zeroed=self.zeroed)
+            fault_names=fault_names(self.fault), zeroed=self.zeroed,
+            current_a=(current_ma(a0.cur) / 1000.0, current_ma(a1.cur) / 1000.0), backoff=self.backing_off)
         self.tele_seq = (self.tele_seq + 1) & 0xFF
         return tm

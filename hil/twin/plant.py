@@ -3,6 +3,14 @@
 Per gimbal a DC motor (12 V L298N drive, R, Ke = Kt, inertia, viscous and Coulomb friction; the
 parameters of hil/emulator/ankle_emu.c) behind a 1:548 worm gear that is not back-drivable, with
 optional backlash; encoders ×4 quadrature (1440 counts/rev on the gimbals, 4096 on the platform).
+
+Each bridge's current flows through its 0.5 Ω sense resistor while the bridge conducts (|duty| of
+the time, in this average model), through the RC filter (2.2 ms) into the ADC (2.56 V reference,
+4 samples per motor per tick): what the firmware's current sensing reads (hil/firmware/WIRING.md
+§8). The worm gear's friction grows with the load it carries: driving into the foot the motor
+delivers the load over the forward efficiency η (0.4); backing away from it, the self-locking
+gear still needs load·(1/η − 2) of the motor (the load helps, the friction it causes resists), so
+the current while backing off falls as the foot unloads.
 The platform yaw φ is passive: the hidden patient's ankle closes the chain
 (:func:`ankle_ocp.chain.solve_chain`), solved at the instants the firmware reports telemetry, and
 at every tick while the foot is near the end of its range or near a pose it cannot take.
@@ -42,6 +50,14 @@ J_MOTOR, B_VISC, TC_COULOMB, GEAR = 2.0e-6, 1.0e-6, 4.0e-3, 548.0
 PLANT_SUBSTEPS = 4                       #: plant steps per 1 ms control tick (0.25 ms each)
 #: forward efficiency of the worm gears under load (a self-locking worm has less than 0.5)
 WORM_EFFICIENCY = 0.4
+#: backing away from a load the worm still needs this fraction of it at the motor (its friction
+#: grows with the load: 1/η − 1 of it, less the load itself, which now helps)
+WORM_BACK = 1.0 / WORM_EFFICIENCY - 2.0
+# ---- the current sense (hil/emulator/ankle_emu.c SENSE; WIRING.md §8) -------------------------------
+R_SENSE_OHM = 0.5                        #: in series with the bridge while it conducts
+SENSE_RC_S = 4.7e3 * 470e-9              #: the RC filter into A0/A1 (2.2 ms)
+ADC_VREF_MV = 2560                       #: the ADC's internal reference
+ADC_MAX = 1023
 
 # ---- the foot -----------------------------------------------------------------------------------
 FOOT_M0_NM = 1.0                         #: scale of the passive joint moment beyond the ROM, N m
@@ -49,6 +65,16 @@ FOOT_X0_DEG = 1.0                        #: ... which grows e-fold per this many
 FOOT_EXCESS_MAX_DEG = 60.0               #: the excess is capped here in the law (no overflow)
 WATCH_ROM_DEG = 3.0                      #: solve the chain every tick within this of the ROM's edge
 WATCH_CONDITIONING = 0.3                 #: ... or this close to where the foot stops following
+
+
+def adc_reading(mv: float, sense: str = "ok") -> int:
+    """One ADC sample of the sense voltage (mV), as simavr converts it: whole millivolts scaled
+    by 1023/Vref, clipped to 10 bits; a broken wire reads 0 (the 1 MΩ bleed), a short full scale."""
+    if sense == "open":
+        return 0
+    if sense == "short":
+        return ADC_MAX
+    return min(ADC_MAX, int(round(mv)) * ADC_MAX // ADC_VREF_MV)
 
 
 def passive_moment(excess_deg: float) -> float:
@@ -62,11 +88,16 @@ class Gimbal:
     """One driven gimbal: its motor (rad/s, rad, V), the gimbal angle after the backlash (rad),
     this unit's worm-gear Coulomb friction (N m at the motor) and a jam (test hook)."""
 
-    __slots__ = ("w", "th", "q", "blocked", "v", "tc")
+    __slots__ = ("w", "th", "q", "blocked", "v", "tc", "i", "sense_mv", "sense", "sense_gain", "adc")
 
     def __init__(self):
         self.w = self.th = self.q = 0.0   # motor rad/s, motor rad, gimbal rad
         self.v = 0.0
+        self.i = 0.0                      # motor current, A (signed)
+        self.sense_mv = 0.0               # the RC filter's output, mV
+        self.sense = "ok"                 # test hook: "ok", "open" (a broken wire), "short" (full scale)
+        self.sense_gain = 1.0             # test hook: a sense that reads this fraction of the current
+        self.adc = (0, PLANT_SUBSTEPS)    # the last tick's ADC samples: (sum, count)
         self.tc = TC_COULOMB
         self.blocked = False
 
@@ -119,36 +150,40 @@ class Plant:
 
     # ---- motors, worm gears, backlash ------------------------------------------------------------
     def step(self, duties: tuple[int, int], dt_tick: float) -> None:
-        """Drive both motors at ``duties`` (of 255) for one control tick."""
+        """Drive both motors at ``duties`` (of 255) for one control tick; the current sense's ADC
+        samples of the tick are left in each gimbal's ``adc``."""
         dt = dt_tick / PLANT_SUBSTEPS
         h = self.backlash_rad / 2
+        k_rc = dt / SENSE_RC_S
         for a, d, load_g in zip(self.gimbals, duties, self.load_nm):
+            frac = abs(d) / 255.0
             v = 0.0 if d == 0 else d / 255.0 * (VS - DROP)
+            r = R_OHM + R_SENSE_OHM * frac                       # the sense resistor while conducting
             a.v = v
             w, th = a.w, a.th
-            load = load_g / (GEAR * WORM_EFFICIENCY)             # at the motor, while it drives the load
+            # the foot's load at the motor (magnitude) and the way it pushes; the worm's friction grows with it
+            lm = abs(load_g) / GEAR
+            push = 1.0 if load_g > 0 else -1.0
+            adc_sum = 0
             for _ in range(PLANT_SUBSTEPS):
-                i_m = 0.0 if d == 0 else (v - K_T * w) / R_OHM     # L/R = 0.375 ms: quasi-static
+                i_m = 0.0 if d == 0 else (v - K_T * w) / r          # L/R = 0.375 ms: quasi-static
                 tau = K_T * i_m
                 if a.blocked:
                     w = 0.0
-                elif load != 0.0:
-                    # the worm cannot be back-driven: the load only resists the motor, never turns it
+                else:
                     sg = (1.0 if w > 0 else -1.0) if w != 0.0 else (1.0 if tau > 0 else -1.0)
-                    drive = tau + (load if load * sg < 0 else 0.0)
-                    if not (w == 0.0 and drive * sg <= a.tc):
-                        wn = w + (drive - sg * a.tc - B_VISC * w) / J_MOTOR * dt
+                    # into the foot (against its push) the load over η; away from it the net friction
+                    res = a.tc + (lm / WORM_EFFICIENCY if sg != push else lm * WORM_BACK)
+                    if not (w == 0.0 and abs(tau) <= res):           # else the self-locking gear holds
+                        wn = w + (tau - sg * res - B_VISC * w) / J_MOTOR * dt
                         if w != 0.0 and wn * w < 0:
                             wn = 0.0
                         w = wn
-                elif not (w == 0.0 and abs(tau) <= a.tc):
-                    sg = (1.0 if w > 0 else -1.0) if w != 0.0 else (1.0 if tau > 0 else -1.0)
-                    wn = w + (tau - sg * a.tc - B_VISC * w) / J_MOTOR * dt
-                    if w != 0.0 and wn * w < 0:
-                        wn = 0.0
-                    w = wn
                 th += w * dt
-            a.w, a.th = w, th
+                a.sense_mv += (R_SENSE_OHM * frac * abs(i_m) * 1000.0 - a.sense_mv) * k_rc
+                adc_sum += adc_reading(a.sense_mv * a.sense_gain, a.sense)
+            a.w, a.th, a.i = w, th, i_m
+            a.adc = (adc_sum, PLANT_SUBSTEPS)
             x = th / GEAR
             if x - a.q > h:
                 a.q = x - h

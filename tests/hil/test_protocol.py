@@ -59,7 +59,7 @@ def test_v2_header_layout_by_hand():
     assert raw[:9] == bytes([0x05, 4, 3, 2, 1, 0x0D, 0x0C, 0x0B, 0x0A])
     assert raw[9:-2] == struct.pack("<iiH", 1, 2, 3)
     assert P.decode_frame(w[:-1]) == P.Message(P.SETPOINT, 0x01020304, raw[9:-2], 0x0A0B0C0D)
-    assert VECTORS["protocol_version"] == P.PROTOCOL_VERSION == 2
+    assert VECTORS["protocol_version"] == P.PROTOCOL_VERSION == 3
 
 
 @pytest.mark.parametrize("vec", VECTORS["messages"], ids=lambda v: v["name"])
@@ -76,14 +76,18 @@ def test_python_encode_decode_vectors(vec):
         assert struct.unpack("<iiH", body) == (f["psi_cdeg"], f["theta_cdeg"], f["duration_ms"])
     if vec["type"] == P.HELLO_REPLY:
         h = P.parse_hello_reply(body)
-        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.2.0"
+        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.3.0"
         assert h.token == f["token"] == VECTORS["token"] and h.amax_counts_s2 == (720, 720)
+        assert h.current_ceiling_ma == 1500 and body[37:39] == bytes([0xDC, 0x05])     # u16 LE at 37
     if vec["type"] == P.TELEMETRY:
         t = P.parse_telemetry(body)
         assert t.counts == (40, -20, 1000) and t.duty == (100, -255) and t.fault == 4
         assert t.cmd_q16 == (40 * 65536, -20 * 65536) and t.session_rejected == 2
+        assert t.current_ma == (812, 95) and body[39:43] == struct.pack("<HH", 812, 95)
+        assert t.flags & P.FLAG_BACKOFF and body[34] & 0x40
     if vec["type"] == P.SET_BOUNDS:
-        assert struct.unpack("<iiii", body) == (f["psi_min"], f["psi_max"], f["theta_min"], f["theta_max"])
+        assert struct.unpack("<iiiiHH", body) == (f["psi_min"], f["psi_max"], f["theta_min"], f["theta_max"],
+                                                  f["limit_psi_ma"], f["limit_theta_ma"])
 
 
 @pytest.mark.parametrize("vec", VECTORS["invalid"], ids=lambda v: v["name"])
@@ -107,6 +111,31 @@ def test_python_session_checks(vec):
     from hil.gen_test_vectors import session_verdicts
     got = session_verdicts(vec["token"], vec["last_seq"], bytes.fromhex(vec["wire"]))
     assert got == (vec["verdicts"], vec["last_seq_after"])
+
+
+@pytest.mark.parametrize("vec", VECTORS["current"], ids=lambda v: v["name"])
+def test_python_current_sensing_matches_vectors(vec):
+    """hil.twin.firmware.current_step (the twin's mirror) tick by tick against the shared vectors."""
+    from hil.gen_test_vectors import current_outputs
+    assert current_outputs(vec["limit_ma"], vec["ticks"]) == vec["expect"]
+
+
+def test_current_vectors_say_what_their_names_claim():
+    """The vectors are not only self-consistent: the figures a reader can check by hand."""
+    by = {v["name"].split(":")[0]: v for v in VECTORS["current"]}
+    steady = by["at rest, calibrated, then 600 mA at duty 128"]["expect"][-1].split()
+    assert abs(int(steady[-1]) - 600) <= 10              # the motor current, not the bridge's 301 mA
+    drive = [x.split() for x in by["over the limit"]["expect"] if x.startswith("I")][40:]
+    first = next(k for k, x in enumerate(drive) if int(x[13]) & 2)
+    assert 39 <= first <= 44 and abs(int(drive[-1][14]) - 1000) <= 20      # 40 ms held back, then the trip
+    assert not any(int(x.split()[13]) & 2 for x in by["a transient over the limit shorter than 40 ms"]["expect"]
+                   if x.startswith("I"))
+    for name, after in (("saturated sense", 5), ("a broken wire", 200), ("a current while the motor is off", 32)):
+        ev = [int(x.split()[13]) for x in by[name]["expect"] if x.startswith("I")][40:]
+        assert ev.index(next(e for e in ev if e & 4)) == after - 1, name
+    for name in ("calibration refused", ):
+        assert all(v["expect"][-1] == "C 15" for k, v in by.items() if k.startswith(name))
+    assert by["at rest, calibrated, then 600 mA at duty 128"]["expect"][40] == "C 0"
 
 
 def test_python_truncations_never_decode():
@@ -207,6 +236,70 @@ def test_c_session_checks_match_vectors(harness):
     for v, (lines, last) in zip(vecs, groups):
         assert [ln[2:] for ln in lines] == v["verdicts"], v["name"]     # "V ok", "R unknown_type ok"
         assert last == v["last_seq_after"], v["name"]
+
+
+def test_c_current_sensing_matches_vectors(harness):
+    """The firmware's hp_current_step (native build) on the same ticks: the same state, bit for bit."""
+    vecs = VECTORS["current"]
+    out = _run(harness, [f"I {v['limit_ma']} " + " ".join(v["ticks"]) for v in vecs])
+    k = 0
+    for v in vecs:
+        got = out[k:k + len(v["expect"])]
+        k += len(v["expect"])
+        assert got == v["expect"], v["name"]
+    assert k == len(out)
+
+
+@pytest.mark.parametrize("vec", VECTORS["pid"], ids=lambda v: v["name"])
+def test_python_servo_matches_vectors(vec):
+    from hil.gen_test_vectors import pid_outputs
+    assert pid_outputs(vec["ticks"]) == vec["expect"]
+
+
+def test_servo_vectors_say_what_their_names_claim():
+    by = {v["name"]: v for v in VECTORS["pid"]}
+    step = [int(x.split()[1]) for x in by["a 3-count step held 200 ms"]["expect"]]
+    assert step[0] == round(30 * 3 + 0.3 * 3) and step[-1] == 90 + 120   # KP 30 duty/count, KI 0.3 a tick up to 120
+    cap = [x.split() for x in by["held at a cap of 60: no wind-up"]["expect"]]
+    assert int(cap[149][2]) == int(cap[10][2])                    # the integral held while at the cap
+    far = [int(x.split()[1]) for x in by["an error far past the clamp (500 counts), then back"]["expect"]]
+    assert far[19] == 245 and far[-1] == -245
+
+
+def test_c_servo_matches_vectors(harness):
+    """The firmware's hp_pid_step (native build): the same demand, velocity and integral, bit for bit."""
+    vecs = VECTORS["pid"]
+    out = _run(harness, ["P " + " ".join(v["ticks"]) for v in vecs])
+    k = 0
+    for v in vecs:
+        assert out[k:k + len(v["expect"])] == v["expect"], v["name"]
+        k += len(v["expect"])
+
+
+def test_c_and_python_current_sensing_agree_on_random_ticks(harness):
+    """Random readings, duties and demands (the limiter's every branch): C and Python agree."""
+    from hil.gen_test_vectors import current_outputs
+    rng = random.Random(28)
+    runs = []
+    for _ in range(40):
+        ticks = ["cal"] if rng.random() < 0.1 else []
+        for _ in range(rng.randrange(50, 400)):
+            if rng.random() < 0.02:
+                ticks.append("cal")
+                continue
+            n = rng.choice([0, 3, 4, 4, 4, 5, 8])
+            raw = rng.choice([0, 2, rng.randrange(1024), 1023])
+            duty = rng.choice([0, rng.randrange(-245, 246)])
+            ticks.append(f"{raw * n},{n},{duty},{duty + rng.randrange(-40, 41)},{rng.randrange(2)},{int(rng.random() < 0.8)}")
+        runs.append((rng.choice([1, 300, 800, 1500]), ticks))
+    out = _run(harness, [f"I {lim} " + " ".join(t) for lim, t in runs])
+    k, events = 0, 0
+    for lim, ticks in runs:
+        want = current_outputs(lim, ticks)
+        assert out[k:k + len(want)] == want
+        k += len(want)
+        events += sum(1 for w in want if w.startswith("I") and int(w.split()[13]))
+    assert events > 100
 
 
 def test_c_and_python_agree_on_random_and_truncated_streams(harness):

@@ -70,11 +70,38 @@ def test_every_config_h_constant_has_the_twins_value():
         "PID_KP": F.PID_KP, "PID_KI": F.PID_KI, "PID_KD": F.PID_KD, "PID_KFF": F.PID_KFF,
         "PID_I_LIMIT": F.PID_I_LIMIT, "DUTY_MAX": F.DUTY_MAX, "VEL_FILTER": F.VEL_FILTER,
         "IN_POSITION_COUNTS": F.IN_POSITION_COUNTS,
+        "SENSE_MA_PER_LSB": F.SENSE_MA_PER_LSB, "CURRENT_CEILING_MA": F.CURRENT_CEILING_MA,
+        "CURRENT_DUTY_MIN": F.CURRENT_DUTY_MIN, "CURRENT_FILTER_SHIFT": F.CURRENT_FILTER_SHIFT,
+        "CAP_DOWN": F.CAP_DOWN, "CAP_UP": F.CAP_UP, "OVERLOAD_MS": F.OVERLOAD_MS,
+        "BACKOFF_COUNTS_S": F.BACKOFF_COUNTS_S, "BACKOFF_MIN_COUNTS": F.BACKOFF_MIN_COUNTS,
+        "BACKOFF_MAX_MS": F.BACKOFF_MAX_MS, "SENSE_SETTLE_MS": F.SENSE_SETTLE_MS, "SENSE_CAL_MS": F.SENSE_CAL_MS,
+        "SENSE_OFFSET_MAX_LSB": F.SENSE_OFFSET_MAX_LSB, "SENSE_CHECK_DUTY": F.SENSE_CHECK_DUTY,
+        "SENSE_MIN_MA": F.SENSE_MIN_MA, "SENSE_LOW_MS": F.SENSE_LOW_MS, "SENSE_SAT_LSB": F.SENSE_SAT_LSB,
+        "SENSE_SAT_MS": F.SENSE_SAT_MS, "SENSE_IDLE_MAX_MA": F.SENSE_IDLE_MAX_MA,
     }
     assert set(c) - {"ANKLE_RIG_CONFIG_H"} == set(python), \
         f"config.h and the twin name different constants: {sorted(set(c) ^ set(python) - {'ANKLE_RIG_CONFIG_H'})}"
     wrong = {k: (c[k], v) for k, v in python.items() if c[k] != v}
     assert not wrong, f"config.h (C, Python) values differ: {wrong}"
+
+
+def test_the_current_sense_is_one_circuit_in_the_firmware_the_twin_and_the_emulator():
+    """The firmware's mA per ADC count is what the plants' sense resistor and ADC reference give,
+    the twin's plant has the emulator's sense circuit, and the host's default limit is under the
+    compiled ceiling (WIRING.md section 8)."""
+    c = c_defines(CONFIG_H)
+    text = EMULATOR.read_text(encoding="utf-8")
+    body = re.search(r"static const sense_par_t SENSE = \{(.*?)\};", text, re.S).group(1)
+    sense = {k: c_value(v) for k, v in re.findall(r"\.(\w+)\s*=\s*([^,]+?)\s*(?:,|$)", body, re.M)}
+    assert sense == {"r": plant.R_SENSE_OHM, "rc": plant.SENSE_RC_S, "vref_mv": plant.ADC_VREF_MV}
+    assert c["SENSE_MA_PER_LSB"] == plant.ADC_VREF_MV / 1024 / plant.R_SENSE_OHM
+    # full scale is beyond what the bridge can draw (a stall at full drive): saturation means a fault
+    assert c["SENSE_SAT_LSB"] * c["SENSE_MA_PER_LSB"] > plant.VS / (plant.R_OHM + plant.R_SENSE_OHM) * 1000
+    from hil.base import DEFAULT_CURRENT_LIMIT_A
+    assert 0 < DEFAULT_CURRENT_LIMIT_A * 1000 <= c["CURRENT_CEILING_MA"]
+    # the servo's fixed-point coefficients are the gains (hilproto.c derives them as the twin does)
+    assert F.KP_Q4 / 16 == c["PID_KP"] and abs(F.KI_Q8 / 256 * 1000 - c["PID_KI"]) < 0.01 * c["PID_KI"]
+    assert abs(F.KD_Q10 / 16 / 1024 - c["PID_KD"]) < 1e-3 and abs(F.VF_Q10 / 1024 - c["VEL_FILTER"]) < 1e-3
 
 
 def test_the_hosts_firmware_defaults_are_config_h():
@@ -127,6 +154,7 @@ def test_the_twins_plant_is_the_emulators():
     m = _emulator_motor()
     python = {"vs": plant.VS, "drop": plant.DROP, "R": plant.R_OHM, "K": plant.K_T, "J": plant.J_MOTOR,
               "b": plant.B_VISC, "tc": plant.TC_COULOMB, "N": plant.GEAR, "eta": plant.WORM_EFFICIENCY}
+    assert plant.WORM_BACK == 1 / m["eta"] - 2 > 0       # self-locking: backing away still needs the motor
     assert set(m) - {"L"} == set(python), f"motor parameters: emulator {sorted(m)}, twin {sorted(python)}"
     assert {k: m[k] for k in python} == pytest.approx(python, rel=0, abs=0)
     text = EMULATOR.read_text(encoding="utf-8")

@@ -11,7 +11,11 @@
  *     (a second sender on the port is ignored); ZERO / CLEAR_FAULT only in the homing state,
  *   - communication watchdog (200 ms without a valid frame while enabled -> motors off, latched),
  *   - ESTOP command, patient stop button (normally closed), stall check, hard position limit,
- *     measured position outside the session bounds.
+ *     measured position outside the session bounds,
+ *   - each motor's current (L298N SENSE -> RC -> A0/A1, sampled by the ADC's interrupt, filtered
+ *     every tick): calibrated at ENABLE, limited to the session's current limit (the drive is capped),
+ *     and held back that long -> the firmware backs the gimbal off slowly, then latches overload;
+ *     a sense that saturates, reads nothing while driving or a current while off latches sense.
  * Host protocol: hil/PROTOCOL.md (COBS frames, CRC-16/XMODEM), parser in hilproto.c.
  * Serial output is never blocking: frames go to a software queue that is drained into the UART's
  * transmit ring as it has room (uart0.c, its own 128-byte rings), so the loop keeps its rate.
@@ -47,6 +51,8 @@ static void latchFault(uint16_t bits);
 static void disableMotors(void);
 static uint8_t stopButtonOpen(void);
 static uint16_t rejectedTotal(void);
+static void setupAdc(void);
+static void startBackoff(uint8_t axis, const int32_t c[2]);
 
 /* ---------------- fault bits (same values as ankle_ocp/faults.py; tests/test_twin_constants.py) ---------------- */
 #define FAULT_WATCHDOG    0x0001
@@ -59,6 +65,10 @@ static uint16_t rejectedTotal(void);
 #define FAULT_ENCODER     0x0080
 #define FAULT_BOUNDS_PSI  0x0100   /* measured psi outside the session bounds (+ tolerance) */
 #define FAULT_BOUNDS_THETA 0x0200
+#define FAULT_OVERLOAD_PSI 0x0400  /* the current limit held for OVERLOAD_MS: backed off, then latched */
+#define FAULT_OVERLOAD_THETA 0x0800
+#define FAULT_SENSE_PSI   0x1000   /* the psi current sense saturates, reads nothing while driving, or a current while off */
+#define FAULT_SENSE_THETA 0x2000
 
 /* ---------------- encoders ---------------- */
 /* state = (A << 1) | B; forward (A leads): 0 -> 2 -> 3 -> 1 -> 0. 2 = impossible (lost edge). */
@@ -145,6 +155,33 @@ static void setMotor(uint8_t axis, int16_t duty)
     }
 }
 
+/* ---------------- current sensing: A0 (psi), A1 (theta), alternately, interrupt-driven ---------------- */
+static volatile uint16_t adc_sum[2];
+static volatile uint8_t adc_n[2];
+static volatile uint8_t adc_ch;
+
+/* internal 2.56 V reference, prescaler 128 (125 kHz, 104 us a conversion): ~4.8 kHz per channel */
+#define ADMUX_SENSE (_BV(REFS1) | _BV(REFS0))
+ISR(ADC_vect)
+{
+    uint16_t v = ADC;
+    uint8_t ch = adc_ch;
+    if (adc_n[ch] < 8) { adc_sum[ch] += v; adc_n[ch]++; }
+    ch ^= 1;
+    adc_ch = ch;
+    ADMUX = ADMUX_SENSE | ch;          /* the next conversion is on the other channel */
+    ADCSRA |= _BV(ADSC);
+}
+
+static void setupAdc(void)
+{
+    ADCSRB &= ~_BV(MUX5);
+    DIDR0 |= 0x03;                     /* no digital input buffers on A0/A1 */
+    adc_ch = 0;
+    ADMUX = ADMUX_SENSE;
+    ADCSRA = _BV(ADEN) | _BV(ADIE) | _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0) | _BV(ADSC);
+}
+
 /* ---------------- state ---------------- */
 static hp_parser_t parser;
 static uint16_t fault;            /* latched fault bits */
@@ -163,8 +200,18 @@ static uint8_t homing;
 static uint8_t bounds_set;
 static uint8_t zeroed;            /* a ZERO was accepted since reset: the counts are not the power-up ones */
 static int32_t bnd_q8[2][2];      /* [axis][0 = min, 1 = max], counts x 256 */
+static uint16_t ilim_ma[2];       /* this session's current limits (SET_BOUNDS), mA */
+/* back-off after an overload: that gimbal's reference reverses slowly, the other's holds */
+static int8_t bo_axis = -1;       /* -1: not backing off */
+static int8_t bo_dir;             /* the direction the motor pushed the load (its duty's sign) */
+static int32_t bo_ref_q8[2];
+static int32_t bo_c0;             /* the measured count where it started */
+static uint16_t bo_ms;
 static uint16_t bad_token_count, stale_seq_count, hello_busy_count;
 static uint16_t max_tick_us;      /* longest control tick since reset (STATUS) */
+static uint32_t tick_sum_us;      /* ticks' time over the current window of 1024 ticks ... */
+static uint16_t tick_n;
+static uint16_t mean_tick_us;     /* ... and the mean of the last full window (STATUS) */
 static uint16_t tele_period_ms = 1000 / TELEMETRY_RATE_HZ;
 static uint16_t tele_timer;
 static uint8_t tele_due;
@@ -178,11 +225,12 @@ typedef struct {
     uint16_t ramp_len, ramp_k;
     int32_t ramp_ref;       /* reference on the ramp: start + trunc((target - start) k / len), */
     int32_t ramp_q, ramp_r, ramp_acc;   /* kept incrementally (no 64-bit division per tick) */
-    float integ;            /* integral term (duty) */
-    float vel;              /* filtered measured velocity, counts/s */
+    hp_pid_t pid;           /* the servo's velocity filter and integral (hp_pid_step) */
     int32_t last_count;
     int32_t stall_ref;
     uint16_t stall_ms;
+    hp_current_t cur;       /* current sensing and limiter (hp_current_step) */
+    int16_t demand;         /* the PID's demand of the last tick, before the current cap */
 } axis_t;
 static axis_t ax[2];
 
@@ -193,6 +241,8 @@ static void disableMotors(void)
     setMotor(0, 0);
     setMotor(1, 0);
     enabled = 0;
+    bo_axis = -1;
+    ax[0].demand = ax[1].demand = 0;
 }
 
 static void latchFault(uint16_t bits)
@@ -216,20 +266,45 @@ static uint16_t rejectedTotal(void)
 }
 
 /* ---------------- 1 kHz control tick ---------------- */
+static void startBackoff(uint8_t axis, const int32_t c[2])
+{
+    uint8_t j = axis ^ 1;
+    bo_axis = (int8_t)axis;
+    bo_dir = duty_out[axis] >= 0 ? 1 : -1;
+    axis_t *a = &ax[axis];
+    /* stop pushing: the command where the gimbal is (it ran ahead into the load), then reverse */
+    a->cmd_q16 = c[axis] * 65536L;
+    a->vel_q16 = 0;
+    a->pid.integ = 0;
+    a->ref_prev_q8 = bo_ref_q8[axis] = c[axis] * 256L;
+    bo_ref_q8[j] = (ax[j].cmd_q16 + 128) >> 8;   /* the other gimbal holds */
+    bo_c0 = c[axis];
+    bo_ms = 0;
+    a->cur.cap = DUTY_MAX;             /* the reverse drive is not held back by the forward overload */
+    a->cur.over_ms = 0;
+}
+
 static void controlTick(void)
 {
     int32_t c[2];
-    uint8_t i;
+    uint16_t rs[2];
+    uint8_t rn[2];
+    uint8_t i, ev[2];
     loop_count++;
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
         c[0] = enc_count[0];
         c[1] = enc_count[1];
+        for (i = 0; i < 2; i++) { rs[i] = adc_sum[i]; rn[i] = adc_n[i]; adc_sum[i] = 0; adc_n[i] = 0; }
     }
+    for (i = 0; i < 2; i++)            /* current sensing: the samples taken during the last tick */
+        ev[i] = hp_current_step(&ax[i].cur, rs[i], rn[i], duty_out[i], ax[i].demand, c[i] == ax[i].last_count,
+                                enabled, ilim_ma[i]);
 
     /* safety checks, host independent */
     if (stopButtonOpen()) latchFault(FAULT_STOP_BUTTON);
     if (rx_quiet_ms < 60000) rx_quiet_ms++;
-    if (enabled && rx_quiet_ms > WATCHDOG_MS) latchFault(FAULT_WATCHDOG);
+    /* (the back-off is the firmware's own bounded motion: it does not wait for the host) */
+    if (enabled && bo_axis < 0 && rx_quiet_ms > WATCHDOG_MS) latchFault(FAULT_WATCHDOG);
     if (enabled && (c[0] > HARD_LIMIT_COUNTS || c[0] < -HARD_LIMIT_COUNTS)) latchFault(FAULT_LIMIT_PSI);
     if (enabled && (c[1] > HARD_LIMIT_COUNTS || c[1] < -HARD_LIMIT_COUNTS)) latchFault(FAULT_LIMIT_THETA);
     if (enabled && (enc_errors[0] || enc_errors[1])) latchFault(FAULT_ENCODER);
@@ -240,21 +315,35 @@ static void controlTick(void)
                 latchFault(i == 0 ? FAULT_BOUNDS_PSI : FAULT_BOUNDS_THETA);
         }
     }
+    if (enabled) {
+        for (i = 0; i < 2; i++)
+            if (ev[i] & HP_I_SENSE) latchFault(i == 0 ? FAULT_SENSE_PSI : FAULT_SENSE_THETA);
+    }
+    if (enabled && bo_axis < 0) {
+        for (i = 0; i < 2; i++)
+            if (ev[i] & HP_I_TRIP) { startBackoff(i, c); break; }
+    } else if (enabled) {              /* backing off: done once moved back far enough and under the limit */
+        int32_t back = (c[bo_axis] - bo_c0) * -bo_dir;
+        if (++bo_ms >= BACKOFF_MAX_MS || (back >= BACKOFF_MIN_COUNTS && !(ev[bo_axis] & HP_I_OVER)))
+            latchFault(bo_axis == 0 ? FAULT_OVERLOAD_PSI : FAULT_OVERLOAD_THETA);
+    }
 
     for (i = 0; i < 2; i++) {
         axis_t *a = &ax[i];
-        float v = (float)(c[i] - a->last_count) * (float)CONTROL_RATE_HZ;
-        a->vel += VEL_FILTER * (v - a->vel);
+        hp_pid_velocity(&a->pid, c[i] - a->last_count);
         a->last_count = c[i];
         if (!enabled) {
-            a->integ = 0;
+            a->pid.integ = 0;
             a->stall_ms = 0;
             a->stall_ref = c[i];
             continue;
         }
-        /* reference: linear interpolation of the streamed setpoints */
+        /* reference: linear interpolation of the streamed setpoints (backing off: the firmware's own) */
         int32_t ref = a->target_q8;
-        if (a->ramp_k < a->ramp_len) {
+        if (bo_axis >= 0) {
+            if (bo_axis == (int8_t)i) bo_ref_q8[i] -= bo_dir * (int32_t)(BACKOFF_COUNTS_S * 256L / CONTROL_RATE_HZ);
+            ref = bo_ref_q8[i];
+        } else if (a->ramp_k < a->ramp_len) {
             a->ramp_k++;
             a->ramp_ref += a->ramp_q;
             a->ramp_acc += a->ramp_r;
@@ -266,32 +355,25 @@ static void controlTick(void)
          * bounds (hp_command_step in hilproto.c; hil/sim_rig.py command_step, bit for bit) */
         hp_command_step(&a->cmd_q16, &a->vel_q16, ref, a->ref_prev_q8, bnd_q8[i][0], bnd_q8[i][1]);
         a->ref_prev_q8 = ref;
-        float vcmd = (float)a->vel_q16 * ((float)CONTROL_RATE_HZ / 65536.0f);
 
         /* PID with feed-forward, output limit and conditional-integration anti-windup */
-        float e = (float)a->cmd_q16 * (1.0f / 65536.0f) - (float)c[i];
-        if (a->vel_q16 == 0 && a->cmd_q16 == ref * 256L && a->ramp_k >= a->ramp_len &&
-            e <= IN_POSITION_COUNTS && e >= -IN_POSITION_COUNTS) {
+        int32_t e = a->cmd_q16 - c[i] * 65536L;
+        if (a->vel_q16 == 0 && a->cmd_q16 == ref * 256L && a->ramp_k >= a->ramp_len && bo_axis < 0 &&
+            e <= (int32_t)(IN_POSITION_COUNTS * 65536.0f) && e >= -(int32_t)(IN_POSITION_COUNTS * 65536.0f)) {
             /* at rest and within half a count: the worm gear holds the load unpowered, so drive
              * nothing (no integrator hunting between two encoder counts) */
-            a->integ = 0;
+            a->pid.integ = 0;
             a->stall_ms = 0;
             a->stall_ref = c[i];
+            a->demand = 0;
             setMotor(i, 0);
             continue;
         }
-        float u_pd = PID_KP * e - PID_KD * a->vel + PID_KFF * vcmd;
-        float u = u_pd + a->integ;
-        uint8_t sat_hi = u > DUTY_MAX, sat_lo = u < -DUTY_MAX;
-        if (!((sat_hi && e > 0) || (sat_lo && e < 0))) {
-            a->integ += PID_KI * e * (1.0f / CONTROL_RATE_HZ);
-            if (a->integ > PID_I_LIMIT) a->integ = PID_I_LIMIT;
-            if (a->integ < -PID_I_LIMIT) a->integ = -PID_I_LIMIT;
-        }
-        u = u_pd + a->integ;
-        if (u > DUTY_MAX) u = DUTY_MAX;
-        if (u < -DUTY_MAX) u = -DUTY_MAX;
-        int16_t d = (int16_t)(u >= 0 ? u + 0.5f : u - 0.5f);
+        /* the servo; its anti-windup limit is the current limiter's cap (DUTY_MAX unless it holds back) */
+        a->demand = hp_pid_step(&a->pid, e, a->vel_q16, a->cur.cap);
+        int16_t d = a->demand;
+        if (d > a->cur.cap) d = a->cur.cap;
+        if (d < -a->cur.cap) d = -a->cur.cap;
 
         /* stall: (near) full drive and no encoder motion */
         if ((d >= STALL_DUTY || d <= -STALL_DUTY) && c[i] == a->stall_ref) {
@@ -380,6 +462,7 @@ static void sendHelloReply(uint32_t seq, uint8_t ok)
     hp_put_u32(b + 29, ok ? session.token : 0);
     hp_put_u16(b + 33, AMAX_COUNTS_S2);
     hp_put_u16(b + 35, AMAX_COUNTS_S2);
+    hp_put_u16(b + 37, CURRENT_CEILING_MA);
     queueFrame(HP_HELLO_REPLY, seq, b, sizeof(b));
 }
 
@@ -400,6 +483,7 @@ static void sendStatus(uint32_t seq)
     hp_put_u16(b + 22, stale_seq_count);
     hp_put_u16(b + 24, hello_busy_count);
     hp_put_u16(b + 26, max_tick_us);
+    hp_put_u16(b + 28, mean_tick_us);
     queueFrame(HP_STATUS, seq, b, sizeof(b));
 }
 
@@ -421,9 +505,11 @@ static void sendTelemetry(void)
     hp_put_u16(b + 30, (uint16_t)duty_out[1]);
     hp_put_u16(b + 32, fault);
     b[34] = (enabled ? 1 : 0) | (stopButtonOpen() ? 2 : 0) | (hello_ok ? 4 : 0) |
-            (bounds_set ? 8 : 0) | (homing ? 16 : 0) | (zeroed ? 32 : 0);
+            (bounds_set ? 8 : 0) | (homing ? 16 : 0) | (zeroed ? 32 : 0) | (bo_axis >= 0 ? 64 : 0);
     hp_put_u16(b + 35, rejectedTotal());
     hp_put_u16(b + 37, (uint16_t)(bad_token_count + stale_seq_count + hello_busy_count));
+    hp_put_u16(b + 39, hp_current_ma(&ax[0].cur));
+    hp_put_u16(b + 41, hp_current_ma(&ax[1].cur));
     if (queueFrame(HP_TELEMETRY, tele_seq, b, sizeof(b)))
         tele_seq++;
 }
@@ -440,6 +526,7 @@ static void handleSetpoint(const hp_msg_t *m)
     dur = hp_get_u16(m->body + 8);
     if (fault) { refused_count++; sendNack(m->type, m->seq, HP_NACK_FAULT); return; }
     if (!enabled) { refused_count++; sendNack(m->type, m->seq, HP_NACK_NOT_ENABLED); return; }
+    if (bo_axis >= 0) { refused_count++; sendNack(m->type, m->seq, HP_NACK_BACKOFF); return; }
     if (dur == 0) dur = 1000 / SETPOINT_RATE_HZ;
     if (dur > SETPOINT_MAX_MS) { refused_count++; sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
     for (i = 0; i < 2; i++) {
@@ -490,7 +577,7 @@ static void handleHello(const hp_msg_t *m)
     hello_ok = (m->body[0] == HP_PROTOCOL_VERSION);
     homing = 0;
     bounds_set = 0;
-    for (uint8_t i = 0; i < 2; i++) { bnd_q8[i][0] = bnd_q8[i][1] = 0; }
+    for (uint8_t i = 0; i < 2; i++) { bnd_q8[i][0] = bnd_q8[i][1] = 0; ilim_ma[i] = 0; }
     if (hello_ok) {
         session_no++;
         hp_session_start(&session, newToken(), m->seq);
@@ -504,6 +591,7 @@ static void handleHello(const hp_msg_t *m)
 static void handleSetBounds(const hp_msg_t *m)
 {
     int32_t cd[4], q[4];
+    uint16_t lim[2];
     uint8_t i;
     if (enabled) { sendNack(m->type, m->seq, HP_NACK_BUSY); return; }
     if (bounds_set) { sendNack(m->type, m->seq, HP_NACK_BOUNDS_SET); return; }
@@ -513,12 +601,18 @@ static void handleSetBounds(const hp_msg_t *m)
         q[i] = cdegToQ8(cd[i], i < 2 ? CPR_PSI : CPR_THETA);
     }
     if (cd[0] > cd[1] || cd[2] > cd[3]) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
+    for (i = 0; i < 2; i++) {          /* the session's current limits: positive, never above the ceiling */
+        lim[i] = hp_get_u16(m->body + 16 + 2 * i);
+        if (lim[i] == 0) { sendNack(m->type, m->seq, HP_NACK_BAD_VALUE); return; }
+        if (lim[i] > CURRENT_CEILING_MA) { sendNack(m->type, m->seq, HP_NACK_LIMIT); return; }
+    }
     for (i = 0; i < 4; i++)            /* never wider than the compiled position limits */
         if (q[i] < LIMIT_MIN_COUNTS * 256L || q[i] > LIMIT_MAX_COUNTS * 256L) {
             sendNack(m->type, m->seq, HP_NACK_LIMIT); return;
         }
     bnd_q8[0][0] = q[0]; bnd_q8[0][1] = q[1];
     bnd_q8[1][0] = q[2]; bnd_q8[1][1] = q[3];
+    ilim_ma[0] = lim[0]; ilim_ma[1] = lim[1];
     bounds_set = 1;
     sendAck(m->type, m->seq);
 }
@@ -550,15 +644,20 @@ static void handleFrame(const hp_msg_t *m)
             for (i = 0; i < 2; i++)    /* the gimbals must be inside the session bounds */
                 if (c[i] * 256L < bnd_q8[i][0] || c[i] * 256L > bnd_q8[i][1]) break;
             if (i < 2) { sendNack(m->type, m->seq, HP_NACK_LIMIT); break; }
+            /* the current sense's offset at rest (motors off, gimbals still): in range, or refused */
+            if (hp_current_calibrate(&ax[0].cur) || hp_current_calibrate(&ax[1].cur)) {
+                sendNack(m->type, m->seq, HP_NACK_SENSE); break;
+            }
             ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
                 for (i = 0; i < 2; i++) {
                     ax[i].cmd_q16 = c[i] * 65536L;
                     ax[i].vel_q16 = 0;
                     ax[i].target_q8 = ax[i].ramp_start_q8 = ax[i].ref_prev_q8 = c[i] * 256L;
                     ax[i].ramp_len = ax[i].ramp_k = 0;
-                    ax[i].integ = 0;
+                    ax[i].pid.integ = 0;
                     ax[i].stall_ms = 0;
                     ax[i].stall_ref = c[i];
+                    ax[i].demand = 0;
                 }
                 enc_errors[0] = enc_errors[1] = 0;
             }
@@ -666,6 +765,8 @@ void setup()
             entropy = hp_mix32(entropy, ((uint32_t)analogRead(A15) << 16) ^ micros() ^ TCNT0);
     }
     setupEncoders();
+    for (uint8_t i = 0; i < 2; i++) hp_current_init(&ax[i].cur);
+    setupAdc();
     uart0_begin(HOST_BAUD);
     next_tick_us = micros();
 }
@@ -679,6 +780,8 @@ void loop()
         controlTick();
         now = micros() - now;
         if (now > max_tick_us) max_tick_us = (uint16_t)(now > 65535UL ? 65535UL : now);
+        tick_sum_us += now;
+        if (++tick_n >= 1024) { mean_tick_us = (uint16_t)(tick_sum_us >> 10); tick_sum_us = 0; tick_n = 0; }
     }
     serviceRx();
     if (tele_due) {

@@ -3,7 +3,7 @@
 #define ANKLE_RIG_CONFIG_H
 
 #define FW_VERSION_MAJOR 0
-#define FW_VERSION_MINOR 2
+#define FW_VERSION_MINOR 3
 #define FW_VERSION_PATCH 0
 
 #define HOST_BAUD 250000UL
@@ -47,5 +47,29 @@
 #define VEL_FILTER     0.2f    /* first-order filter coefficient of the velocity estimate */
 #define IN_POSITION_COUNTS 0.5f /* command at rest and |error| <= this: motor off, integral reset
                                    (the worm gear is self-locking, so holding needs no torque) */
+
+
+/* Motor-current sensing (WIRING.md section 8): each L298N bridge's SENSE pin to GND through a
+ * 0.5 ohm resistor, an RC filter (4.7 kOhm, 470 nF) into A0 (psi) / A1 (theta), the ADC on its
+ * internal 2.56 V reference, sampled alternately ~4.8 kHz per channel. See PROTOCOL.md "Current limit". */
+#define SENSE_MA_PER_LSB        5   /* 2560 mV / 1024 LSB / 0.5 ohm */
+#define CURRENT_CEILING_MA   1500   /* SET_BOUNDS refuses a current limit above this (NACK limit) */
+#define CURRENT_DUTY_MIN       32   /* motor current = bridge current / max(|duty|, this)/255 */
+#define CURRENT_FILTER_SHIFT    2   /* both filtered by x += (new - x) >> this every ms (3.5 ms) */
+#define CAP_DOWN                3   /* over the limit the limiter's duty cap falls this much per ms, */
+#define CAP_UP                  1   /* ... under it rises this much per ms (up to DUTY_MAX) */
+#define OVERLOAD_MS            40   /* the limiter holding the drive back this long -> back-off */
+#define BACKOFF_COUNTS_S       20   /* back-off: that gimbal's command reverses at 5 deg/s ... */
+#define BACKOFF_MIN_COUNTS     12   /* ... for at least 3 deg measured and until under the limit, */
+#define BACKOFF_MAX_MS       3000   /* ... at most this long; then overload latched, motors off */
+#define SENSE_SETTLE_MS        10   /* motors off and the gimbal still this long: the RC has settled */
+#define SENSE_CAL_MS           32   /* ... this long (the offset averaged since SETTLE): ENABLE may calibrate */
+#define SENSE_OFFSET_MAX_LSB   10   /* the reading at rest may be at most 50 mA (else NACK sense) */
+#define SENSE_CHECK_DUTY      100   /* driven at |duty| >= this, a motor draws its friction current */
+#define SENSE_MIN_MA           60   /* (~200 mA); reading less than this ... */
+#define SENSE_LOW_MS          200   /* ... for this long: sense fault (a broken wire) */
+#define SENSE_SAT_LSB        1020   /* every sample at full scale (5.1 A) ... */
+#define SENSE_SAT_MS            5   /* ... this long: sense fault (a short, wrong wiring) */
+#define SENSE_IDLE_MAX_MA      50   /* off for SENSE_CAL_MS, a motor reading more: sense fault */
 
 #endif

@@ -1,6 +1,7 @@
-/* hilproto.c -- COBS framing, CRC-16/XMODEM and the receive parser (see hilproto.h). */
+/* hilproto.c -- COBS framing, CRC-16/XMODEM and the receive parser, the command limiter and the
+ * current sensing of the 1 kHz loop (see hilproto.h). */
 #include "hilproto.h"
-#include "config.h"      /* VMAX_COUNTS_S, AMAX_COUNTS_S2, CONTROL_RATE_HZ (hp_command_step) */
+#include "config.h"      /* limits, rates and the current-sense constants */
 
 /* CRC-16/XMODEM a nibble at a time (16-entry table, 32 bytes): ~6x faster than bit by bit on
  * the AVR, which matters at 1 kHz (a telemetry frame is ~50 bytes) */
@@ -31,7 +32,7 @@ int hp_h2d_body_len(uint8_t type)
     case HP_ENABLE: case HP_DISABLE: case HP_ZERO: case HP_ESTOP: case HP_CLEAR_FAULT:
     case HP_HEARTBEAT: case HP_GET_STATUS: case HP_HOME_BEGIN: case HP_HOME_END: return 0;
     case HP_SETPOINT: return 10;
-    case HP_SET_BOUNDS: return 16;
+    case HP_SET_BOUNDS: return 20;
     case HP_SET_TELEMETRY_RATE: return 2;
     default: return -1;
     }
@@ -252,4 +253,151 @@ void hp_command_step(int32_t *cmd_q16, int32_t *vel_q16, int32_t ref_q8, int32_t
     *cmd_q16 += vd;
     if (*cmd_q16 > hi) { *cmd_q16 = hi; *vel_q16 = 0; }   /* belt and braces: never taken */
     if (*cmd_q16 < lo) { *cmd_q16 = lo; *vel_q16 = 0; }
+}
+
+/* ---------------- motor-current sensing (controlTick; hil/twin/firmware.py current_step) ----------------
+ * All integer, counts of ms: the same in the firmware and in its Python mirror, bit for bit. */
+static const uint16_t RECIP[9] = {0, 0, 32768U, 21845U, 16384U, 13107U, 10923U, 9362U, 8192U};   /* 65536 / n */
+/* motor current (mA) = i x I_SCALE / max(d, D_MIN): i/16 LSB x SENSE_MA_PER_LSB over the duty d/32/255 */
+#define I_SCALE ((int32_t)SENSE_MA_PER_LSB * 255 * 32 / 16)
+#define D_MIN ((int16_t)(CURRENT_DUTY_MIN * 32))
+#define I_IDLE_MAX ((int16_t)(SENSE_IDLE_MAX_MA * 16 / SENSE_MA_PER_LSB))
+
+void hp_current_init(hp_current_t *s)
+{
+    uint8_t *b = (uint8_t *)s;
+    uint16_t i;
+    for (i = 0; i < sizeof(*s); i++)
+        b[i] = 0;
+    s->cap = DUTY_MAX;
+}
+
+uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t duty_prev, int16_t demand,
+                        uint8_t still, uint8_t enabled, uint16_t limit_ma)
+{
+    uint8_t ev = 0, over;
+    int16_t x, d, cap = s->cap, i = s->i, d_rc = s->d_rc, df = s->d;
+    int16_t ad = duty_prev < 0 ? -duty_prev : duty_prev;
+    int16_t am = demand < 0 ? -demand : demand;
+    uint16_t raw = s->raw, rest = s->rest_ms;
+    int32_t i_scaled;
+    if (n > 8) n = 8;
+    if (n) {                               /* the mean of the tick's samples, LSB x 16 */
+        raw = n == 1 ? raw_sum << 4 : (uint16_t)(((uint32_t)raw_sum * RECIP[n]) >> 12);
+        if (raw_sum >= (uint16_t)n * SENSE_SAT_LSB) {          /* at full scale: a short, wrong wiring */
+            if (s->sat_ms < 60000) s->sat_ms++;
+        } else {
+            s->sat_ms = 0;
+        }
+        s->raw = raw;
+    }
+    if (s->sat_ms >= SENSE_SAT_MS) ev |= HP_I_SENSE;
+    /* the reading at rest (motors off, gimbal still, the RC filter settled): ENABLE's offset */
+    if (duty_prev == 0 && still) {
+        if (rest < 60000) rest++;
+    } else {
+        rest = 0;
+    }
+    s->rest_ms = rest;
+    if (rest == SENSE_SETTLE_MS) s->cal = raw;
+    else if (rest > SENSE_SETTLE_MS) s->cal += ((int16_t)(raw - s->cal)) >> 3;
+    /* filtered bridge current and |duty|, the same digital filter after the RC's lag */
+    x = raw > s->off ? (int16_t)(raw - s->off) : 0;
+    i += (int16_t)(x - i) >> CURRENT_FILTER_SHIFT;
+    d_rc += (int16_t)(((int16_t)(ad << 5) - d_rc) * 3) >> 3;
+    df += (int16_t)(d_rc - df) >> CURRENT_FILTER_SHIFT;
+    s->i = i;
+    s->d_rc = d_rc;
+    s->d = df;
+    if (!enabled) {
+        s->cap = DUTY_MAX;
+        s->over_ms = s->low_ms = s->idle_ms = 0;
+        return ev;
+    }
+    d = df > D_MIN ? df : D_MIN;
+    i_scaled = (int32_t)i * I_SCALE;
+    /* the limiter: motor current = bridge current / duty above the limit -> cap the drive */
+    over = i_scaled > (int32_t)limit_ma * d;
+    if (over) {
+        if (cap > ad) cap = ad;
+        cap -= CAP_DOWN;
+        if (cap < 0) cap = 0;
+        ev |= HP_I_OVER;
+    } else if (cap < DUTY_MAX) {
+        cap += CAP_UP;
+        if (cap > DUTY_MAX) cap = DUTY_MAX;
+    }
+    s->cap = cap;
+    if (over || (cap < DUTY_MAX && am > cap)) {
+        if (s->over_ms < 60000) s->over_ms++;
+        if (s->over_ms >= OVERLOAD_MS) ev |= HP_I_TRIP;
+    } else {
+        s->over_ms = 0;
+    }
+    /* driven hard, a motor draws at least its friction current: reading less, a broken wire */
+    if (ad >= SENSE_CHECK_DUTY && i_scaled < (int32_t)SENSE_MIN_MA * d) {
+        if (s->low_ms < 60000) s->low_ms++;
+    } else {
+        s->low_ms = 0;
+    }
+    if (s->low_ms >= SENSE_LOW_MS) ev |= HP_I_SENSE;
+    /* off, a motor draws nothing: reading a current, a stuck driver or a sense wire held up */
+    if (duty_prev == 0) {
+        if (s->idle_ms < 60000) s->idle_ms++;
+    } else {
+        s->idle_ms = 0;
+    }
+    if (s->idle_ms >= SENSE_CAL_MS && i > I_IDLE_MAX) ev |= HP_I_SENSE;
+    return ev;
+}
+
+uint8_t hp_current_calibrate(hp_current_t *s)
+{
+    if (s->rest_ms < SENSE_CAL_MS || s->cal > SENSE_OFFSET_MAX_LSB * 16)
+        return HP_NACK_SENSE;
+    s->off = s->cal;
+    s->i = s->d_rc = s->d = 0;
+    s->cap = DUTY_MAX;
+    s->over_ms = s->low_ms = s->idle_ms = 0;
+    return 0;
+}
+
+uint16_t hp_current_ma(const hp_current_t *s)
+{
+    int32_t ma = (int32_t)s->i * I_SCALE / (s->d > D_MIN ? s->d : D_MIN);
+    return (uint16_t)(ma > 65535L ? 65535L : ma);
+}
+
+/* ---------------- the servo (controlTick; hil/twin/firmware.py pid_step) ----------------
+ * u (duty x 256) = KP e + I - KD v + KFF vcmd, from config.h's gains: e (counts x 65536, clamped
+ * to +-64 counts: the output saturates long before), v filtered counts/s x 16. */
+#define HP_KP_Q4   ((int32_t)(PID_KP * 16.0f + 0.5f))                                  /* >> 12 */
+#define HP_KI_Q8   ((int32_t)(PID_KI / CONTROL_RATE_HZ * 256.0f + 0.5f))               /* >> 8, integ x 65536 */
+#define HP_KD_Q10  ((int32_t)(PID_KD * 16.0f * 1024.0f + 0.5f))                        /* >> 10 */
+#define HP_KFF_Q7  ((int32_t)(PID_KFF * CONTROL_RATE_HZ * 256.0f / 65536.0f * 128.0f + 0.5f))   /* >> 7 */
+#define HP_VF_Q10  ((int32_t)(VEL_FILTER * 1024.0f + 0.5f))
+#define HP_I_MAX   ((int32_t)(PID_I_LIMIT * 65536.0f))
+#define HP_E_MAX   (64L * 65536L)
+
+void hp_pid_velocity(hp_pid_t *p, int32_t dc)
+{
+    if (dc > 8) dc = 8;
+    if (dc < -8) dc = -8;
+    p->vel16 += ((dc * (16L * CONTROL_RATE_HZ) - p->vel16) * HP_VF_Q10) >> 10;
+}
+
+int16_t hp_pid_step(hp_pid_t *p, int32_t e_q16, int32_t vcmd_q16, int16_t cap)
+{
+    int32_t e = e_q16 > HP_E_MAX ? HP_E_MAX : e_q16 < -HP_E_MAX ? -HP_E_MAX : e_q16;
+    int32_t u_pd = ((e * HP_KP_Q4) >> 12) - ((p->vel16 * HP_KD_Q10) >> 10) + ((vcmd_q16 * HP_KFF_Q7) >> 7);
+    int32_t u = u_pd + (p->integ >> 8), lim = (int32_t)cap << 8;
+    if (!((u > lim && e > 0) || (u < -lim && e < 0))) {
+        p->integ += (e * HP_KI_Q8) >> 8;
+        if (p->integ > HP_I_MAX) p->integ = HP_I_MAX;
+        if (p->integ < -HP_I_MAX) p->integ = -HP_I_MAX;
+    }
+    u = u_pd + (p->integ >> 8);
+    if (u > DUTY_MAX * 256L) u = DUTY_MAX * 256L;
+    if (u < -DUTY_MAX * 256L) u = -DUTY_MAX * 256L;
+    return (int16_t)(u >= 0 ? (u + 128) >> 8 : -((-u + 128) >> 8));
 }

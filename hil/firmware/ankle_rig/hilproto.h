@@ -19,7 +19,7 @@
 extern "C" {
 #endif
 
-#define HP_PROTOCOL_VERSION 2
+#define HP_PROTOCOL_VERSION 3
 
 /* Longest encoded frame (without the 0x00 delimiter) the receiver accepts; longer = oversize. */
 #define HP_MAX_ENCODED 64
@@ -40,7 +40,8 @@ extern "C" {
 #define HP_SET_TELEMETRY_RATE 0x08  /* u16 hz */
 #define HP_HEARTBEAT          0x09
 #define HP_GET_STATUS         0x0A
-#define HP_SET_BOUNDS         0x0B  /* i32 psi_min, psi_max, theta_min, theta_max (cdeg) */
+#define HP_SET_BOUNDS         0x0B  /* i32 psi_min, psi_max, theta_min, theta_max (cdeg),
+                                       u16 current_limit_psi, current_limit_theta (mA) */
 #define HP_HOME_BEGIN         0x0C  /* enter the homing state (disabled only) */
 #define HP_HOME_END           0x0D  /* leave it */
 
@@ -51,9 +52,9 @@ extern "C" {
 #define HP_TELEMETRY          0x84
 #define HP_STATUS             0x85
 
-#define HP_HELLO_REPLY_LEN 37
-#define HP_TELEMETRY_LEN   39
-#define HP_STATUS_LEN      28
+#define HP_HELLO_REPLY_LEN 39
+#define HP_TELEMETRY_LEN   43
+#define HP_STATUS_LEN      30
 
 /* NACK codes */
 #define HP_NACK_BAD_LENGTH    1   /* (not sent: length errors are counted, see below) */
@@ -70,6 +71,9 @@ extern "C" {
 #define HP_NACK_BOUNDS_SET   12   /* second SET_BOUNDS, or ZERO after SET_BOUNDS, in a session */
 #define HP_NACK_NOT_HOMING   13   /* ZERO / CLEAR_FAULT outside the homing state */
 #define HP_NACK_HOMING       14   /* ENABLE while in the homing state */
+#define HP_NACK_SENSE        15   /* ENABLE: a current sense reads out of range at rest, or the
+                                     motors were not off and the gimbals still for SENSE_CAL_MS */
+#define HP_NACK_BACKOFF      16   /* SETPOINT while the firmware backs a gimbal off (overload) */
 
 /* Result of feeding one byte */
 #define HP_NONE   0   /* need more bytes */
@@ -156,6 +160,54 @@ void hp_command_step(int32_t *cmd_q16, int32_t *vel_q16, int32_t ref_q8, int32_t
 uint32_t hp_stop_dist(int32_t v);
 int32_t hp_vmax_q16(void);
 int32_t hp_amax_q16(void);
+
+/* Motor-current sensing, one gimbal per tick (see PROTOCOL.md, "Current limit"): the ADC samples
+ * of the last tick (raw_sum of n 10-bit readings of the filtered SENSE voltage), the duty applied
+ * during them (duty_prev) and the PID's demand for this tick; returns HP_I_* bits and leaves the
+ * duty cap of the current limiter in s->cap. hil/twin/firmware.py current_step is the same, bit for
+ * bit (shared vectors). The bridge current is the motor current while the bridge conducts, so the
+ * motor current is estimated as the filtered bridge current over the equally filtered |duty|. */
+#define HP_I_OVER  1   /* the motor-current estimate is above the limit this tick */
+#define HP_I_TRIP  2   /* the limiter held the drive back for OVERLOAD_MS: back off */
+#define HP_I_SENSE 4   /* the sense reads at full scale, or nothing while the motor drives, or a
+                          current while the motor is off: a broken or shorted sense wire */
+typedef struct {             /* (16-bit fixed point: the AVR's tick budget) */
+    int16_t i;           /* filtered bridge current above the offset, LSB x 16 (5/16 mA) */
+    int16_t d_rc;        /* |duty| x 32 through the RC filter's lag ... */
+    int16_t d;           /* ... and through the current's digital filter */
+    uint16_t raw;        /* the last tick's mean reading, LSB x 16 */
+    uint16_t cal;        /* the reading at rest (motors off, gimbals still), LSB x 16 */
+    uint16_t off;        /* the offset taken at ENABLE, LSB x 16 */
+    int16_t cap;         /* duty cap of the current limiter (DUTY_MAX when it is not holding back) */
+    uint16_t over_ms;    /* consecutive ms the limiter held the drive back */
+    uint16_t low_ms, sat_ms, idle_ms, rest_ms;
+} hp_current_t;
+
+void hp_current_init(hp_current_t *s);
+/* One tick. demand: the PID's demand of the previous tick (before the cap); still: the gimbal's
+ * count did not change this tick; enabled: the motors may be driven (else only the filters and
+ * the calibration run). */
+uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t duty_prev, int16_t demand,
+                        uint8_t still, uint8_t enabled, uint16_t limit_ma);
+/* ENABLE's calibration: 0 if the reading at rest is in range and was taken long enough (the
+ * offset is then the one used), else HP_NACK_SENSE. */
+uint8_t hp_current_calibrate(hp_current_t *s);
+/* The motor-current estimate, mA (telemetry). */
+uint16_t hp_current_ma(const hp_current_t *s);
+
+/* The servo of one gimbal (PID with velocity feed-forward, conditional-integration anti-windup),
+ * in integer fixed point (the AVR's soft floats cost ~200 us an axis): the config.h gains as
+ * coefficients (HP_K* in hilproto.c), the output in duty. hil/twin/firmware.py pid_step, bit for bit. */
+typedef struct {
+    int32_t vel16;       /* filtered measured velocity, counts/s x 16 */
+    int32_t integ;       /* integral term, duty x 65536 */
+} hp_pid_t;
+/* Every tick, enabled or not: the measured count changed by dc since the last tick. */
+void hp_pid_velocity(hp_pid_t *p, int32_t dc);
+/* The demand (duty, |.| <= DUTY_MAX) for the error e_q16 = command - measured (counts x 65536) and
+ * the command's velocity (counts x 65536 per tick); the integral winds only while the output is
+ * not held at +-cap (the current limiter's cap, DUTY_MAX when it does not hold back) in e's way. */
+int16_t hp_pid_step(hp_pid_t *p, int32_t e_q16, int32_t vcmd_q16, int16_t cap);
 
 /* Little-endian helpers */
 void hp_put_u16(uint8_t *p, uint16_t v);

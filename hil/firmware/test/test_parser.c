@@ -12,9 +12,17 @@
  *                        "V ok" / "V bad_token" / "V stale_seq"; a rejected frame "R <reason>"
  *                        (unknown_type with a valid CRC: "R unknown_type <verdict>")
  *   K <hex>              print "K <crc16 as 4 hex digits>"
+ *   I <limit_ma> <tick> <tick> ...  one motor's current sensing from hp_current_init: each tick
+ *                        "raw_sum,n,duty_prev,demand,still,enabled" runs hp_current_step and prints
+ *                        "I <i> <d_rc> <d> <cal> <off> <raw> <cap> <over_ms> <low_ms>
+ *                        <sat_ms> <idle_ms> <rest_ms> <events> <current_ma>"; "cal" runs
+ *                        hp_current_calibrate and prints "C <nack code, 0 = ok>"
+ *   P <tick> <tick> ...  one gimbal's servo from rest: each tick "dc,e_q16,vcmd_q16,cap" runs
+ *                        hp_pid_velocity(dc) then hp_pid_step and prints "P <demand> <vel16> <integ>"
  *   Z <seed> <n> <len>   n random streams of up to len bytes (plus truncated/bit-flipped valid
  *                        frames); checks invariants; prints "Z ok <frames> <rejects>" or "Z FAIL ..."
  */
+#define _POSIX_C_SOURCE 200809L   /* strtok_r */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -130,7 +138,7 @@ static int fuzz(uint32_t seed, int n, int maxlen)
 
 int main(void)
 {
-    static char line[8192];
+    static char line[65536];
     static uint8_t bytes[4096];
     int fails = 0;
     while (fgets(line, sizeof(line), stdin)) {
@@ -198,6 +206,39 @@ int main(void)
             printf("W ");
             puthex(out, n);
             printf("\n");
+        } else if (line[0] == 'I') {
+            hp_current_t cs;
+            unsigned lim;
+            char *tok, *save = NULL;
+            if (sscanf(arg, "%u", &lim) != 1) { printf("I ERR\n"); continue; }
+            hp_current_init(&cs);
+            tok = strtok_r(arg, " ", &save);            /* the limit */
+            while ((tok = strtok_r(NULL, " ", &save)) != NULL) {
+                unsigned rs, n, still, en;
+                int dp, dm;
+                if (!strcmp(tok, "cal")) { printf("C %u\n", hp_current_calibrate(&cs)); continue; }
+                if (sscanf(tok, "%u,%u,%d,%d,%u,%u", &rs, &n, &dp, &dm, &still, &en) != 6) { printf("I ERR %s\n", tok); break; }
+                {
+                    uint8_t ev = hp_current_step(&cs, (uint16_t)rs, (uint8_t)n, (int16_t)dp, (int16_t)dm,
+                                                 (uint8_t)still, (uint8_t)en, (uint16_t)lim);
+                    printf("I %d %d %d %u %u %u %d %u %u %u %u %u %u %u\n", cs.i, cs.d_rc, cs.d, cs.cal, cs.off,
+                           cs.raw, cs.cap, cs.over_ms,
+                           cs.low_ms, cs.sat_ms, cs.idle_ms, cs.rest_ms, ev, hp_current_ma(&cs));
+                }
+            }
+        } else if (line[0] == 'P') {
+            hp_pid_t ps = {0, 0};
+            char *tok, *save = NULL;
+            for (tok = strtok_r(arg, " ", &save); tok != NULL; tok = strtok_r(NULL, " ", &save)) {
+                long dc, e, v;
+                int cap;
+                if (sscanf(tok, "%ld,%ld,%ld,%d", &dc, &e, &v, &cap) != 4) { printf("P ERR %s\n", tok); break; }
+                hp_pid_velocity(&ps, (int32_t)dc);
+                {
+                    int16_t dm = hp_pid_step(&ps, (int32_t)e, (int32_t)v, (int16_t)cap);
+                    printf("P %d %ld %ld\n", dm, (long)ps.vel16, (long)ps.integ);
+                }
+            }
         } else if (line[0] == 'K') {
             int n = unhex(arg, bytes, sizeof(bytes));
             printf("K %04x\n", hp_crc16(bytes, (uint16_t)n));
