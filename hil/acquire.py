@@ -42,7 +42,7 @@ import math
 import os  # noqa: F401  (tests slow down os.fsync through hil.acquire.os; the session's fsync is os.fsync)
 import threading
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -53,10 +53,11 @@ from ankle_ocp.formats.csvtext import RowFile
 from ankle_ocp.formats.session import REST_COMMENT, Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import GimbalState, move_to
-from hil.base import Rig, RigError, Telemetry
-from hil.executor import RunAborted
-from hil.faultstop import stop_and_park, stop_reason as fault_reason, stop_signals, with_latched_faults
-from hil.stream import Controls, OperatorStop, Stream, StreamInput, StreamOutput, rig_clock, start_motion
+from ankle_ocp.consistency import ModelConsistency
+from hil.base import Rig, RigError, Telemetry, limit_ma
+from hil.executor import RunAborted, limit_comment
+from hil.faultstop import rig_error_reason, stop_and_park, stop_reason as fault_reason, stop_signals
+from hil.stream import Controls, OperatorStop, Stream, StreamConfig, StreamInput, StreamOutput, rig_clock, start_motion
 
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
@@ -183,7 +184,7 @@ class _Placer:
 
     def go(self, target) -> None:
         inp, out = self.inp, self.out
-        mv = move_to(out.cmd, GimbalState.at_rest(target), inp.limits, self.stream.dt)
+        mv = move_to(out.cmd, GimbalState.at_rest(target), self.stream.config.limits, self.stream.dt)
         inp.phase = "move"
         if not self.stream.follow(inp, out, mv.pos[1:], mv.vel[1:], mv.acc[1:], self.stream.clock.now(),
                                   each=self._tick_done):
@@ -253,10 +254,14 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
             envelope: Envelope | None = None,
             on_sample: Callable[[int, Telemetry], None] | None = None,
             progress: Callable[[int, int], None] | None = None,
-            echo: Callable[[str], None] | None = print, controls: Controls | None = None) -> Session:
+            echo: Callable[[str], None] | None = print, controls: Controls | None = None,
+            consistency: ModelConsistency | None = None, current_limit_a: Sequence[float] | float | None = None
+            ) -> Session:
     """Drive ``pattern_deg`` ((n, 2) ψ, θ) stop-and-go and return the settled samples (see the
     module docstring). ``envelope`` (e.g. :class:`~ankle_ocp.envelope.PopulationEnvelope`) checks
-    every setpoint and measured pose; ``on_sample(i, telemetry)`` is called after each sample;
+    every setpoint and measured pose; ``consistency`` whether the foot moves as a model of it
+    predicts; ``current_limit_a`` each motor's limit sent with the bounds (default
+    :data:`hil.base.DEFAULT_CURRENT_LIMIT_A`); ``on_sample(i, telemetry)`` is called after each sample;
     ``controls``: a stop request and a telemetry observer (:class:`hil.stream.Controls`; after an
     operator's stop the :class:`~hil.stream.OperatorStop` carries the samples so far as ``partial``)."""
     if approach not in APPROACHES:
@@ -273,23 +278,24 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
     after = ""
     interrupted = False
     cause: BaseException | None = None
-    inp = StreamInput(limits, envelope, tracking_limit_deg=None, check_range=False)
-    out = StreamOutput()
+    cfg = StreamConfig(limits, envelope, tracking_limit_deg=None, check_range=False, consistency=consistency,
+                       current_limit_a=tuple(x / 1000.0 for x in limit_ma(current_limit_a)))
+    inp, out = StreamInput(), StreamOutput()
 
     with stop_signals(), rig:
         cpr = rig.info.counts_per_rev if rig.info else (1440, 1440, 4096)
         head = _session_head(rig, rig_id, pattern_name, len(pattern), settle_ms, settle_tol_deg, approach, envelope,
-                             comments)
+                             comments) + [limit_comment(cfg)]
         if out_path is not None:
             writer = SessionWriter(Path(out_path), head)
         t0 = clock.now()
-        stream = Stream(rig, clock, None, dt, controls)
+        stream = Stream(rig, cfg, clock, None, dt, controls)
         placer = _Placer(stream, inp, out, (360.0 / cpr[0], 360.0 / cpr[1]), approach, settle_ms, settle_tol_deg,
                          settle_timeout_s)
         try:
             try:
                 # session bounds: the pattern's box, the start pose and neutral (where it ends)
-                tm = start_motion(rig, clock, dt, zero, np.vstack([pattern, [(0.0, 0.0)]]))
+                tm = start_motion(rig, clock, dt, zero, np.vstack([pattern, [(0.0, 0.0)]]), cfg.current_limit_a)
                 out.telemetry = tm
                 placer.start(tm)
                 for i, target in enumerate(pattern):
@@ -313,7 +319,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                 placer.go((0.0, 0.0))
                 rig.disable()
             except RigError as exc:
-                stop_reason = with_latched_faults(str(exc), rig)
+                stop_reason = rig_error_reason(stream, inp, out, exc)
             except (KeyboardInterrupt, Exception) as exc:   # Ctrl-C, SIGTERM/SIGHUP, disk full, a bug: hil.faultstop
                 interrupted, cause, stop_reason = isinstance(exc, KeyboardInterrupt), exc, fault_reason(exc)
             if stop_reason is not None:

@@ -7,8 +7,8 @@ path from its first stdout line and then talks to the firmware over that pty exa
 
 Ground truth and test hooks go over the emulator's stdin/stdout control channel
 (hil/emulator/README.md): :meth:`truth` (true gimbal angles, φ, motor voltages, ...),
-:meth:`set_button` (patient stop button), :meth:`block` (jam a gimbal), :meth:`link` (cut the
-serial link both ways). ``start_deg`` powers the board up with the gimbals there (the firmware's
+:meth:`set_button` (patient stop button), :meth:`block` (jam a gimbal), :meth:`sense` (a broken,
+shorted or under-reading current sense), :meth:`link` (cut the serial link both ways). ``start_deg`` powers the board up with the gimbals there (the firmware's
 counts start at 0 wherever the plant stands, as after a reset of a real board).
 
 ``foot_rom`` (a :class:`~ankle_ocp.rom.Rom`) is the hidden foot's range of motion, as for
@@ -226,6 +226,17 @@ class EmulatorRig(SerialRig):
     def block(self, axis: str, on: bool = True) -> float:
         """Jam the ``psi`` or ``theta`` gimbal mechanically (stall test). Returns sim time."""
         return self._t_of(self._ctl(f"block {axis} {'on' if on else 'off'}", "OK"))
+
+    def sense(self, axis: str, mode: str = "ok", gain: float = 1.0) -> float:
+        """The current sense of the ``psi`` or ``theta`` motor: ``ok``, ``open`` (a broken wire:
+        reads 0), ``short`` (full scale); ``gain`` != 1 a sense that reads that fraction (test
+        hook, as :meth:`hil.sim_rig.SimRig.sense`). Returns sim time."""
+        if axis not in ("psi", "theta") or mode not in ("ok", "open", "short"):
+            raise RigError(f"sense: psi|theta ok|open|short, got {axis!r} {mode!r}")
+        t = self._t_of(self._ctl(f"sense {axis} {mode}", "OK"))
+        if gain != 1.0:
+            t = self._t_of(self._ctl(f"sense {axis} gain {float(gain)!r}", "OK"))
+        return t
 
     def link(self, up: bool) -> float:
         """Cut (``False``) or restore the serial link in both directions. Returns sim time."""

@@ -10,11 +10,13 @@ loop (:mod:`hil.stream`):
    plan's first sample;
 3. stream the plan, one setpoint per control period, scheduled on absolute times
    ``t0 + k·dt`` (no drift), each ramped by the firmware over one period;
-4. every period: log a row (:mod:`ankle_ocp.formats.runlog`) and run the stream's checks (tracking
-   error, default limit 3°; the measured position against the rig range; latched faults; motors
+4. every period: log a row (:mod:`ankle_ocp.formats.runlog`, each motor's current included) and
+   run the stream's checks (tracking error, default limit 3°; the measured position against the
+   rig range; the firmware backing a gimbal off at its current limit; latched faults; motors
    enabled; telemetry age) and, with an ``envelope`` (:mod:`ankle_ocp.envelope`), the joint-space
    ROM on every setpoint (the approach and the plan checked before they are streamed) and on
-   every measured pose;
+   every measured pose, and with a ``consistency`` check (:mod:`ankle_ocp.consistency`) whether
+   the foot moves as the model predicts;
 5. on any of these, a refused setpoint, Ctrl-C, SIGTERM/SIGHUP, a full disk or any other exception:
    :func:`hil.faultstop.stop_and_park` (soft stop, then slowly back to neutral when the rig is
    healthy, both logged), then :class:`RunAborted` (a RigError: exit 3) with the reason, or the
@@ -31,7 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -40,10 +42,11 @@ from ankle_ocp.errors import BadInput
 from ankle_ocp.faults import fault_names
 from ankle_ocp.formats.runlog import RunLogWriter, off_axis, tracking_stats
 from ankle_ocp.moves import GimbalState, move_to
-from hil.base import Rig, RigError, Telemetry
-from hil.faultstop import stop_and_park, stop_reason as fault_reason, stop_signals
+from ankle_ocp.consistency import ModelConsistency
+from hil.base import Rig, RigError, Telemetry, limit_ma
+from hil.faultstop import rig_error_reason, stop_and_park, stop_reason as fault_reason, stop_signals
 from hil.stream import (DEFAULT_TELEMETRY_TIMEOUT_S, DEFAULT_TRACKING_LIMIT_DEG, Controls, OperatorStop, Stream,
-                        StreamInput, StreamOutput, rig_clock, start_motion)
+                        StreamConfig, StreamInput, StreamOutput, rig_clock, start_motion)
 
 
 class RunAborted(RigError):
@@ -76,6 +79,9 @@ class RunReport:
     envelope: str = ""                      #: which joint-space envelope was used ("" = none)
     envelope_peak: dict = field(default_factory=dict)  #: the largest measured excess (how far the foot got)
     after_stop: str = ""                    #: what became of the rig after a stop
+    current_limit_a: tuple[float, float] = (0.0, 0.0)   #: each motor's limit this session
+    peak_current_a: tuple[float, float] = (0.0, 0.0)    #: the highest each motor's current reached
+    consistency: str = ""                   #: the model-consistency check used ("" = none)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -99,6 +105,11 @@ class RunReport:
             where = (f"{pk['past_deg']:.2f} deg past" if pk["past_deg"] > 0 else f"{-pk['past_deg']:.2f} deg inside")
             lines.append(f"closest to the envelope (measured): {pk['what']} {pk['value_deg']:.2f} deg, "
                          f"{where} its limit {pk['limit_deg']:.2f} deg (margin {pk['margin_deg']:.2f} deg)")
+        lim, pk = self.current_limit_a, self.peak_current_a
+        lines.append(f"motor current: peak psi {pk[0]:.2f} A, theta {pk[1]:.2f} A (current limit {lim[0]:.2f} / "
+                     f"{lim[1]:.2f} A)")
+        if self.consistency:
+            lines.append(f"model consistency: {self.consistency}")
         if self.after_stop:
             lines.append(f"after the stop: {self.after_stop}")
         if self.fault:
@@ -144,6 +155,12 @@ def check_plan_fits_rig(g: np.ndarray, dt: float, info, source: str = "plan") ->
 
 
 
+def limit_comment(config: StreamConfig) -> str:
+    """The run log's / session's comment naming this session's current limits."""
+    lim = config.current_limit_a
+    return f"current limit: psi {lim[0]:.2f} A, theta {lim[1]:.2f} A (the firmware backs a gimbal off above it)"
+
+
 def excess_dict(ex: Excess | None) -> dict:
     """An envelope excess as plain numbers (the report, the figures in the tests)."""
     if ex is None:
@@ -160,30 +177,17 @@ class _RunStats:
     err_axes: list = field(default_factory=list)
     meas_rows: list = field(default_factory=list)   # plan phase: (segment, psi, theta, phi)
     streamed: int = 0
+    peak_current: list = field(default_factory=lambda: [0.0, 0.0])
 
     def collect(self, out: StreamOutput, k: int | None, segments: list[str]) -> None:
         tm = out.telemetry
+        self.peak_current = [max(p, c) for p, c in zip(self.peak_current, tm.current_a)]
         if tm.enabled:
             self.errs.append(out.tracking_err_deg)
             self.err_axes.append((tm.psi_deg - tm.psi_cmd_deg, tm.theta_deg - tm.theta_cmd_deg))
         if k is not None:
             self.streamed = k + 1
             self.meas_rows.append((segments[k], tm.psi_deg, tm.theta_deg, tm.phi_deg))
-
-
-def _rig_error_reason(stream: Stream, inp: StreamInput, out: StreamOutput, exc: RigError) -> str:
-    """The reason of a rig error (a NACK may arrive before the fault's telemetry), and a logged
-    row of the state at the stop."""
-    reason = str(exc)
-    try:
-        tm = stream.rig.next_telemetry(timeout_s=0.1)
-        if tm.fault and "faults:" not in reason:
-            reason += f" (faults: {', '.join(tm.fault_names)})"
-        inp.phase, inp.checks, inp.plan_k, inp.segment = "stop", False, None, ""
-        stream.observe(inp, out)
-    except RigError:
-        pass
-    return reason
 
 
 def _stream_plan(stream: Stream, inp: StreamInput, out: StreamOutput, g: np.ndarray, segments: list[str],
@@ -206,7 +210,7 @@ def _stream_plan(stream: Stream, inp: StreamInput, out: StreamOutput, g: np.ndar
 
     inp.phase = "approach"
     if np.max(np.abs(here.position_deg - g[0])) > 1e-3:
-        mv = move_to(here, GimbalState.at_rest(g[0]), inp.limits, dt)
+        mv = move_to(here, GimbalState.at_rest(g[0]), stream.config.limits, dt)
         if not stream.follow(inp, out, mv.pos[1:], mv.vel[1:], mv.acc[1:], t_next, each=each):
             return False
         t_next += (len(mv.pos) - 1) * dt
@@ -217,7 +221,7 @@ def _stream_plan(stream: Stream, inp: StreamInput, out: StreamOutput, g: np.ndar
 
 def _report(stats: _RunStats, out: StreamOutput, *, log_path, backend: str, stop_reason: str | None, n: int,
             dt: float, run_time_s: float, interrupted: bool, envelope: Envelope | None, after_stop: str,
-            model, g: np.ndarray, plan_phi: np.ndarray) -> RunReport:
+            model, g: np.ndarray, plan_phi: np.ndarray, config: StreamConfig) -> RunReport:
     rms, peak = tracking_stats(np.array(stats.errs, float))
     ea = np.array(stats.err_axes, float).reshape(-1, 2)
     rms_axes = tuple(float(np.sqrt(np.mean(ea[:, i] ** 2))) if len(ea) else math.nan for i in range(2))
@@ -228,7 +232,9 @@ def _report(stats: _RunStats, out: StreamOutput, *, log_path, backend: str, stop
         run_time_s=run_time_s, rms_tracking_deg=rms, peak_tracking_deg=peak, rms_tracking_axes_deg=rms_axes,
         fault=fault, fault_names=fault_names(fault), interrupted=interrupted, max_schedule_lag_s=out.lag_s,
         envelope=envelope.describe() if envelope is not None else "", envelope_peak=excess_dict(out.peak),
-        after_stop=after_stop)
+        after_stop=after_stop, current_limit_a=tuple(config.current_limit_a),
+        peak_current_a=tuple(stats.peak_current),
+        consistency=config.consistency.describe() if config.consistency is not None else "")
     if model is not None and stats.meas_rows:
         T, S = model.ttj_axis_rig(), model.stj_axis_rig()
         segs = [r[0] for r in stats.meas_rows]
@@ -245,12 +251,15 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
              comments: list[str] | None = None, on_sample: Callable[[int, Telemetry], None] | None = None,
              progress: Callable[[float, float], None] | None = None,
              echo: Callable[[str], None] | None = print, plan_source: str = "plan",
-             controls: Controls | None = None) -> RunReport:
+             controls: Controls | None = None, consistency: ModelConsistency | None = None,
+             current_limit_a: Sequence[float] | float | None = None) -> RunReport:
     """Execute ``plan`` on ``rig`` (see module docstring). ``model`` (PatientModel) enables the
     off-axis report; ``envelope`` the joint-space ROM check on every setpoint and measured pose;
     ``on_sample(k, telemetry)`` is called every period (tests may raise from it);
     ``progress(t_done_s, t_total_s)`` for a progress bar; ``controls`` a stop request and a
-    telemetry observer (:class:`hil.stream.Controls`). Raises :class:`RunAborted` (exit 3) after
+    telemetry observer (:class:`hil.stream.Controls`); ``consistency`` the check that the foot
+    moves as the model predicts; ``current_limit_a`` each motor's limit sent with the bounds
+    (default :data:`hil.base.DEFAULT_CURRENT_LIMIT_A`). Raises :class:`RunAborted` (exit 3) after
     a soft stop, or re-raises KeyboardInterrupt (an :class:`~hil.stream.OperatorStop` with the
     report as its ``partial``) after a soft stop."""
     g, segments, dt, plan_phi = _plan_arrays(plan)
@@ -259,7 +268,9 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
         raise BadInput(f"sampled at {1 / dt:g} Hz, the rig runs at {limits.control_rate_hz:g} Hz",
                        file=plan_source, where="column t_s")
     clock = rig_clock(rig)
-    inp = StreamInput(limits, envelope, tracking_limit_deg, telemetry_timeout_s)
+    cfg = StreamConfig(limits, envelope, tracking_limit_deg, telemetry_timeout_s, consistency=consistency,
+                       current_limit_a=tuple(x / 1000.0 for x in limit_ma(current_limit_a)))
+    inp = StreamInput()
     out, stats = StreamOutput(), _RunStats()
     stop_reason: str | None = None
     interrupted, cause, after_stop = False, None, ""
@@ -271,17 +282,20 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
         head = [f"ankle-ocp run log; plan {plan_source}; rig {backend}; firmware "
                 f"{getattr(info, 'firmware_version', '?')}; dt {dt:g} s"] + list(comments or [])
         head.append(f"envelope: {envelope.describe() if envelope is not None else 'none'}")
+        head.append(limit_comment(cfg))
+        if consistency is not None:
+            head.append(f"model consistency: {consistency.describe()}")
         log = RunLogWriter(log_path, head) if log_path is not None else None
-        stream = Stream(rig, clock, log, dt, controls)
+        stream = Stream(rig, cfg, clock, log, dt, controls)
         t_start = clock.now()
         try:
             try:
-                out.telemetry = start_motion(rig, clock, dt, zero, g)
+                out.telemetry = start_motion(rig, clock, dt, zero, g, cfg.current_limit_a)
                 t_start = clock.now()
                 if not _stream_plan(stream, inp, out, g, segments, stats, on_sample, progress):
                     stop_reason = out.stop
             except RigError as exc:
-                stop_reason = _rig_error_reason(stream, inp, out, exc)
+                stop_reason = rig_error_reason(stream, inp, out, exc)
             except (KeyboardInterrupt, Exception) as exc:   # Ctrl-C, SIGTERM/SIGHUP, disk full, a bug: hil.faultstop
                 interrupted, cause, stop_reason = isinstance(exc, KeyboardInterrupt), exc, fault_reason(exc)
             if stop_reason is not None:
@@ -294,7 +308,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
         finally:
             report = _report(stats, out, log_path=log_path, backend=backend, stop_reason=stop_reason, n=n, dt=dt,
                              run_time_s=clock.now() - t_start, interrupted=interrupted, envelope=envelope,
-                             after_stop=after_stop, model=model, g=g, plan_phi=plan_phi)
+                             after_stop=after_stop, model=model, g=g, plan_phi=plan_phi, config=cfg)
             for line in report.summary_lines():
                 stream.log.comment(line)
             stream.log.close()

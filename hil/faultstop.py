@@ -11,10 +11,15 @@
   (:func:`soft_stop`), then a slow jerk-limited return to neutral (:func:`park`) when it is safe:
   the motors still on, no fault latched, the link up. After an e-stop, a rig fault or a lost link
   the firmware has cut the motors and they stay off, with one exception (:func:`relieve`): a stall
-  alone (the foot, or the mechanism, resisting) leaves the foot loaded past where it gave way, so
-  the host clears it in the homing state and parks slowly from the measured pose, away from the
-  resistance. The moves go through the one streaming loop (:mod:`hil.stream`) and are logged as
-  ``stop`` and ``park`` rows; a second Ctrl-C e-stops.
+  or an overload alone (the foot, or the mechanism, resisting) leaves the foot loaded past where it
+  gave way, so the host lets the firmware's back-off finish, clears the fault in the homing state
+  and parks slowly from the measured pose, away from the resistance. After a breach (the foot seen
+  past the envelope, a foot that does not move as the model predicts, a back-off: the stream's
+  ``out.breach_t``) nothing new is tried on the foot: the stop is the quickest the firmware's
+  acceleration limit allows, and the park first retraces the commanded path back to before the
+  trouble began (where the foot has been), then goes to neutral. The moves go through the one
+  streaming loop (:mod:`hil.stream`) and are logged as ``stop`` and ``park`` rows; a second
+  Ctrl-C e-stops.
 """
 from __future__ import annotations
 
@@ -23,6 +28,8 @@ import threading
 from contextlib import contextmanager
 from dataclasses import replace
 from typing import Callable
+
+import numpy as np
 
 from ankle_ocp.errors import AnkleOcpError, SolverFailure, Terminated
 from ankle_ocp.moves import GimbalState, move_to, soft_stop as soft_stop_move
@@ -65,42 +72,110 @@ def stop_reason(exc: BaseException) -> str:
     return f"internal error ({type(exc).__name__}: {exc})"
 
 
-def with_latched_faults(reason: str, rig) -> str:
-    """``reason`` naming the faults the rig has latched: a refused setpoint (``fault_latched``)
-    may reach the host before the telemetry that says which fault cut the motors."""
-    if "faults:" in reason:
-        return reason
+def rig_error_reason(stream: Stream, inp: StreamInput, out: StreamOutput, exc: RigError) -> str:
+    """The one line of a rig error in a motion loop: the faults it latched (a NACK may reach the
+    host before the telemetry that names them), or the back-off's line when the firmware refused
+    a setpoint because it backs a gimbal off; a ``stop`` row of the state is logged."""
+    reason = str(exc)
     try:
-        tm = rig.next_telemetry(timeout_s=0.1)
+        tm = stream.rig.next_telemetry(timeout_s=0.1)
+        if tm.backoff or any(n.startswith("overload") for n in tm.fault_names) or "backoff --" in reason:
+            if out.breach_t is None:
+                out.breach_t = stream.clock.now() - 1.0
+            if "backed off" not in reason:
+                reason = stream.backoff_line(out, tm)
+        elif tm.fault and "faults:" not in reason:
+            reason += f" (faults: {', '.join(tm.fault_names)})"
+        inp.phase, inp.plan_k, inp.segment = "stop", None, ""
+        stream.unchecked().observe(inp, out)
     except RigError:
-        return reason
-    return reason + (f" (faults: {', '.join(tm.fault_names)})" if tm.fault else "")
+        pass
+    return reason
 
 
 #: the return to neutral after a stop is this slow (deg/s per gimbal), whatever the plan's limits
 PARK_SPEED_DPS = 10.0
+#: ... and the retrace after a breach starts and ends at this acceleration (deg/s²)
+RETRACE_ACCEL_DPS2 = 20.0
+#: the retrace goes back to this long before the trouble began (s)
+RETRACE_BEFORE_S = 0.5
 #: hold this long at the end of the soft stop and of the park while the servo settles (logged)
 HOLD_S = 0.2
+#: the firmware's back-off lasts at most BACKOFF_MAX_MS (3 s); the host waits this long for it
+BACKOFF_WAIT_S = 4.0
 
 
 def _healthy(stream: Stream, out: StreamOutput) -> bool:
-    """Motors on, no fault, link up: the rig may still be moved by the host."""
+    """Motors on, no fault, not backing off, link up: the rig may still be moved by the host."""
     rig = stream.rig
     tm = out.telemetry
     try:
         tm = rig.telemetry(timeout_s=0.2)
     except RigError:
         pass
-    if tm is not None and (tm.fault or not tm.enabled):
+    if tm is not None and (tm.fault or not tm.enabled or tm.backoff):
         return False
     return bool(getattr(rig, "link_up", True))
 
 
 def _hold(stream: Stream, inp: StreamInput, out: StreamOutput) -> None:
-    inp.target, inp.at, inp.wait_s = None, None, stream.dt or inp.limits.dt
+    inp.target, inp.at, inp.wait_s = None, None, stream.dt
     for _ in range(int(round(HOLD_S / inp.wait_s))):
         stream.update(inp, out)
     inp.wait_s = 0.0
+
+
+def wait_backoff(stream: Stream, inp: StreamInput, out: StreamOutput) -> None:
+    """While the firmware backs a gimbal off: heartbeats and logged rows until it is done (it then
+    latches the overload and cuts the motors) or BACKOFF_WAIT_S have passed."""
+    inp.phase, inp.plan_k, inp.segment, inp.target, inp.at, inp.wait_s = "stop", None, "", None, None, stream.dt
+    quiet = stream.unchecked()
+    t_end = stream.clock.now() + BACKOFF_WAIT_S
+    try:
+        while stream.clock.now() < t_end:
+            quiet.update(inp, out)
+            if not out.telemetry.backoff:
+                return
+    except RigError:
+        pass
+    finally:
+        inp.wait_s = 0.0
+
+
+def quick_limits(stream: Stream):
+    """The plan's limits with the firmware's acceleration limit (and a jerk to reach it in 10 ms):
+    the stop after a breach, as short as the firmware allows."""
+    lim = stream.config.limits
+    amax = tuple(getattr(stream.rig.info, "max_acceleration_dps2", None) or lim.max_acceleration_dps2)
+    return replace(lim, max_acceleration_dps2=amax, max_jerk_dps3=tuple(a / stream.dt for a in amax))
+
+
+def retrace_path(out: StreamOutput, here, since: float, dt: float) -> np.ndarray:
+    """(n, 2) ψ, θ: from ``here`` back along the commanded trail (``out.trail``) to the setpoint
+    sent RETRACE_BEFORE_S before ``since`` (clock time), at PARK_SPEED_DPS with RETRACE_ACCEL_DPS2
+    at both ends, from and to rest; starting at the trail's point nearest ``here``."""
+    pts = [(p, th) for (t, p, th) in out.trail if t >= since - RETRACE_BEFORE_S]
+    if len(pts) < 2:
+        return np.asarray([here], float)
+    back = np.asarray(pts[::-1], float)
+    j = int(np.argmin(np.hypot(*(back - np.asarray(here, float)).T)))
+    poly = np.vstack([np.asarray(here, float), back[j:]])
+    seg = np.hypot(*np.diff(poly, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    length = s[-1]
+    if length < 1e-6:
+        return np.asarray([here], float)
+    v, a = PARK_SPEED_DPS, RETRACE_ACCEL_DPS2
+    t_a = min(v / a, np.sqrt(length / a))
+    v_top = a * t_a
+    t_c = max(0.0, (length - a * t_a ** 2) / v_top)
+    total = 2 * t_a + t_c
+    t = np.arange(0.0, total + dt, dt)
+    dist = np.where(t < t_a, 0.5 * a * t ** 2,
+                    np.where(t < t_a + t_c, 0.5 * a * t_a ** 2 + v_top * (t - t_a),
+                             length - 0.5 * a * np.clip(total - t, 0.0, None) ** 2))
+    dist = np.clip(dist, 0.0, length)
+    return np.column_stack([np.interp(dist, s, poly[:, 0]), np.interp(dist, s, poly[:, 1])])
 
 
 def _guarded(stream: Stream, move: Callable[[], bool]) -> bool:
@@ -119,16 +194,19 @@ def _guarded(stream: Stream, move: Callable[[], bool]) -> bool:
 
 
 def soft_stop(stream: Stream, inp: StreamInput, out: StreamOutput) -> bool:
-    """Jerk-limited to rest from the commanded state ``out.cmd``, then hold briefly (``stop`` rows).
-    Skipped (False) when the firmware already cut the motors or the link is down."""
+    """Jerk-limited to rest from the commanded state ``out.cmd`` (after a breach, at the
+    firmware's acceleration limit), then hold briefly (``stop`` rows). Skipped (False) when the
+    firmware already cut the motors, backs a gimbal off, or the link is down."""
     if not _healthy(stream, out):
         return False
+    quiet = stream.unchecked()
 
     def move() -> bool:
-        traj = soft_stop_move(out.cmd, inp.limits, stream.dt)
-        inp.phase, inp.checks, inp.plan_k, inp.segment = "stop", False, None, ""
-        stream.follow(inp, out, traj.pos[1:], traj.vel[1:], traj.acc[1:], stream.clock.now())
-        _hold(stream, inp, out)
+        limits = quick_limits(stream) if out.breach_t is not None else stream.config.limits
+        traj = soft_stop_move(out.cmd, limits, stream.dt)
+        inp.phase, inp.plan_k, inp.segment = "stop", None, ""
+        quiet.follow(inp, out, traj.pos[1:], traj.vel[1:], traj.acc[1:], stream.clock.now())
+        _hold(quiet, inp, out)
         return True
 
     return _guarded(stream, move)
@@ -140,24 +218,33 @@ def park(stream: Stream, inp: StreamInput, out: StreamOutput) -> bool:
     Returns whether the rig reached neutral."""
     if not _healthy(stream, out):
         return False
-    lim = inp.limits
+    lim = stream.config.limits
     slow = replace(lim, max_velocity_dps=tuple(min(v, PARK_SPEED_DPS) for v in lim.max_velocity_dps))
+    quiet = stream.unchecked()
 
     def move() -> bool:
-        here = GimbalState.at_rest(out.cmd.position_deg)     # where the soft stop left the command
-        mv = move_to(here, GimbalState.at_rest([0.0, 0.0]), slow, stream.dt)
-        inp.phase, inp.checks, inp.plan_k, inp.segment = "park", False, None, ""
+        start = out.cmd.position_deg                          # where the soft stop left the command
+        path = np.empty((0, 2))
+        if out.breach_t is not None:                          # back the way the foot came first
+            path = retrace_path(out, start, out.breach_t, stream.dt)[1:]
+            if len(path):
+                start = path[-1]
+        mv = move_to(GimbalState.at_rest(start), GimbalState.at_rest([0.0, 0.0]), slow, stream.dt)
+        pos = np.vstack([path, mv.pos[1:]])
+        zeros = np.zeros((len(path), 2))
+        vel, acc = np.vstack([zeros, mv.vel[1:]]), np.vstack([zeros, mv.acc[1:]])
+        inp.phase, inp.plan_k, inp.segment = "park", None, ""
         healthy = [True]
 
         def watch(_k) -> None:
             t = out.telemetry
-            if t is None or t.fault or not t.enabled or out.age_s > inp.telemetry_timeout_s:
+            if t is None or t.fault or not t.enabled or t.backoff or out.age_s > stream.config.telemetry_timeout_s:
                 healthy[0] = False
                 raise _ParkAbandoned
 
         try:
-            stream.follow(inp, out, mv.pos[1:], mv.vel[1:], mv.acc[1:], stream.clock.now(), each=watch)
-            _hold(stream, inp, out)
+            quiet.follow(inp, out, pos, vel, acc, stream.clock.now(), each=watch)
+            _hold(quiet, inp, out)
         except _ParkAbandoned:
             pass
         return healthy[0]
@@ -170,12 +257,16 @@ class _ParkAbandoned(Exception):
 
 
 def relieve(stream: Stream, inp: StreamInput, out: StreamOutput) -> str | None:
-    """After a stall and nothing else (:data:`RELIEVABLE_FAULTS`, link up): clear it in the homing
-    state, enable (inside the session's bounds, which hold neutral) and park slowly from the
-    measured pose. Returns what it did, or None when the rig must stay as it is."""
+    """After a stall or an overload and nothing else (:data:`RELIEVABLE_FAULTS`, link up; a
+    back-off in progress first finishes): clear it in the homing state, enable (inside the
+    session's bounds, which hold neutral) and park slowly from the measured pose. Returns what it
+    did, or None when the rig must stay as it is."""
     rig = stream.rig
     try:
         tm = rig.telemetry(timeout_s=0.2)
+        if tm.backoff:
+            wait_backoff(stream, inp, out)
+            tm = rig.next_telemetry(timeout_s=0.2)
     except RigError:
         return None
     if not tm.fault or not set(tm.fault_names) <= RELIEVABLE_FAULTS or not getattr(rig, "link_up", True):
@@ -187,7 +278,7 @@ def relieve(stream: Stream, inp: StreamInput, out: StreamOutput) -> str | None:
         with rig.homing():                   # CLEAR_FAULT only in the homing state
             rig.clear_fault()
         rig.enable()                         # inside the session's bounds, which hold neutral
-        stream.clock.sleep(2 * (stream.dt or inp.limits.dt))
+        stream.clock.sleep(2 * stream.dt)
         rig.heartbeat()
         here = rig.telemetry()
         out.cmd = GimbalState.at_rest([here.psi_deg, here.theta_deg])   # the servo holds the measured pose
@@ -199,7 +290,7 @@ def relieve(stream: Stream, inp: StreamInput, out: StreamOutput) -> str | None:
 
 
 #: the only faults after which the host moves the rig again (:func:`relieve`)
-RELIEVABLE_FAULTS = frozenset({"stall_psi", "stall_theta"})
+RELIEVABLE_FAULTS = frozenset({"stall_psi", "stall_theta", "overload_psi", "overload_theta"})
 
 
 def stop_and_park(stream: Stream, inp: StreamInput, out: StreamOutput) -> str:

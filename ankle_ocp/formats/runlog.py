@@ -4,14 +4,15 @@ Columns (interfaces.md "Run log CSV" requires the first seven)::
 
     t_s, psi_cmd_deg, theta_cmd_deg, psi_deg, theta_deg, phi_deg, fault,
     phase, plan_t_s, segment, psi_fw_cmd_deg, theta_fw_cmd_deg, duty_psi, duty_theta,
-    tracking_err_deg, enabled, telemetry_age_s
+    tracking_err_deg, enabled, telemetry_age_s, current_psi_a, current_theta_a
 
 One row per control period (the rig's stream rate). ``t_s`` is host time since the log was opened;
 ``psi_cmd_deg``/``theta_cmd_deg`` the setpoint the host sent in that period; ``psi_deg``,
 ``theta_deg``, ``phi_deg`` the latest encoder readings; ``psi_fw_cmd_deg``/``theta_fw_cmd_deg`` the
 firmware's interpolated command in the same telemetry frame; ``tracking_err_deg`` =
-hypot(ψ − ψ_fw, θ − θ_fw) (the servo's tracking error at that instant); ``fault`` the latched fault
-bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan``, ``stop`` (soft
+hypot(ψ − ψ_fw, θ − θ_fw) (the servo's tracking error at that instant); ``current_psi_a``,
+``current_theta_a`` each motor's current as the firmware measured it (A, ≥ 0; empty in a log
+written before protocol 3, which the reader accepts); ``fault`` the latched fault bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan``, ``stop`` (soft
 stop) or ``park`` (the slow return to neutral after a stop), with ``plan_t_s``/``segment`` from
 the plan during ``plan``. Lines starting with ``#`` are comments (plan, rig, model, the envelope
 used, and the end-of-run summary), and a properly closed log ends with
@@ -42,10 +43,11 @@ from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session
 
 REQUIRED_COLUMNS = ("t_s", "psi_cmd_deg", "theta_cmd_deg", "psi_deg", "theta_deg", "phi_deg", "fault")
 COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", "theta_fw_cmd_deg",
-                              "duty_psi", "duty_theta", "tracking_err_deg", "enabled", "telemetry_age_s")
+                              "duty_psi", "duty_theta", "tracking_err_deg", "enabled", "telemetry_age_s",
+                              "current_psi_a", "current_theta_a")
 _TEXT = {"phase", "segment"}
 _FMT = {"t_s": "{:.4f}", "plan_t_s": "{:.4f}", "fault": "{:d}", "enabled": "{:d}", "telemetry_age_s": "{:.4f}",
-        "duty_psi": "{:.4f}", "duty_theta": "{:.4f}"}
+        "duty_psi": "{:.4f}", "duty_theta": "{:.4f}", "current_psi_a": "{:.3f}", "current_theta_a": "{:.3f}"}
 #: segment kinds whose intended motion is about one model axis
 SINGLE_AXIS_KINDS = ("dfpf", "inev")
 

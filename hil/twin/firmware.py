@@ -71,7 +71,7 @@ BACKOFF_MIN_COUNTS = 12
 BACKOFF_MAX_MS = 3000
 SENSE_SETTLE_MS, SENSE_CAL_MS = 10, 32
 SENSE_OFFSET_MAX_LSB = 10
-SENSE_CHECK_DUTY, SENSE_MIN_MA, SENSE_LOW_MS = 100, 60, 200
+SENSE_CHECK_DUTY, SENSE_MIN_MA, SENSE_LOW_MS = 60, 60, 200
 SENSE_SAT_LSB, SENSE_SAT_MS = 1020, 5
 SENSE_IDLE_MAX_MA = 50
 BACKOFF_Q8 = BACKOFF_COUNTS_S * 256 // CONTROL_RATE_HZ     #: per tick, as the firmware computes it
@@ -212,10 +212,11 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
             ev |= I_TRIP
     else:
         s.over_ms = 0
-    if ad >= SENSE_CHECK_DUTY and i_scaled < SENSE_MIN_MA * d:
-        s.low_ms = min(s.low_ms + 1, 60000)
-    else:
-        s.low_ms = 0
+    if ad >= SENSE_CHECK_DUTY:                  # the ms driven reading nothing, less those reading a current
+        if i_scaled < SENSE_MIN_MA * d:
+            s.low_ms = min(s.low_ms + 1, 60000)
+        elif s.low_ms:
+            s.low_ms -= 1
     if s.low_ms >= SENSE_LOW_MS:
         ev |= I_SENSE
     if duty_prev == 0:
@@ -302,6 +303,8 @@ class Firmware:
         self.bo_c0 = 0
         self.bo_ms = 0
         self.overloads = 0                    # back-offs started since power-up (the tests count them)
+        self.peak_ma = [0, 0]                 # the highest motor-current estimate of each motor while enabled
+        self.over_ms = 0                      # ms either motor was over its limit (the limiter engaged)
         self.axes = (AxisState(), AxisState())
         self.offset = [read_counts(i) for i in range(3)]   # counts start at 0 at power-up, as the firmware's
         self.zeroed = False                   # a ZERO since power-up (TELEMETRY flag)
@@ -554,6 +557,10 @@ class Firmware:
             raw_sum, n = self._sense(i)
             ev[i] = current_step(a.cur, raw_sum, n, a.duty, a.demand, c[i] == a.last_count, self.enabled,
                                  self.ilim_ma[i])
+            if self.enabled:
+                self.peak_ma[i] = max(self.peak_ma[i], current_ma(a.cur))
+        if ev[0] & I_OVER or ev[1] & I_OVER:
+            self.over_ms += 1
         if self.button_open:
             self.latch(FAULT_STOP_BUTTON)
         if self.rx_quiet_ms < 60000:

@@ -1,7 +1,8 @@
 """The emulator's foot (``ankle_emu --foot-rom``): the twin's passive moment beyond the ROM, on the
 gimbals through the chain and the worm gears, and the real firmware driving against it: with the
-host's envelope off, a pose far past the ROM is stopped by the firmware's stall fault with the foot
-a few degrees past its ROM, and ``acquire`` exits 3 (hazard H14 of docs/safety.md)."""
+host's envelope off, a pose far past the ROM is stopped by the firmware's current limit (back-off,
+then overload) with the foot under 2 degrees past its ROM, and ``acquire`` exits 3 (hazards H14
+and H29 of docs/safety.md)."""
 from __future__ import annotations
 
 import threading
@@ -90,9 +91,11 @@ def _figures(seen: list[dict]) -> tuple[float, float, float]:
             max(abs(t["load_theta"]) for t in seen))
 
 
-def test_past_the_rom_the_real_firmware_stalls_and_acquire_exits_3(emulator_built, tmp_path, capsys, monkeypatch):
-    """``acquire --no-envelope --rig emulator --sim-rom``: only the firmware and the foot remain.
-    The same acquisition on the twin gives the figures to compare with."""
+def test_past_the_rom_the_real_firmware_backs_off_at_the_current_limit_and_acquire_exits_3(emulator_built, tmp_path,
+                                                                                           capsys, monkeypatch):
+    """``acquire --no-envelope --rig emulator --sim-rom``: only the firmware and the foot remain;
+    the current limit (through simavr's ADC) stops it. The same acquisition on the twin gives the
+    figures to compare with."""
     watch = _Watch()
     monkeypatch.setattr(rigs, "open_rig", watch.factory)
     pat = tmp_path / "pattern.csv"
@@ -101,38 +104,36 @@ def test_past_the_rom_the_real_firmware_stalls_and_acquire_exits_3(emulator_buil
     rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "emulator", "--home", "--confirm",
                           "--sim-rom", ROM.text(), "--pattern", pat, "--out", out], capsys)
     watch.join()
-    assert rc == 3 and len(err.strip().splitlines()) == 1 and "stall_theta" in err, err
+    assert rc == 3 and len(err.strip().splitlines()) == 1 and "backed off the theta gimbal" in err, err
     s = read_session(out)                                  # the two samples before it, kept
-    assert s.n == 2 and s.header.stopped and "stall_theta" in s.header.stopped
+    assert s.n == 2 and s.header.stopped and "backed off the theta gimbal" in s.header.stopped
     assert any(f"foot ROM {ROM.text()}" in c for c in s.comments)
     assert np.allclose(s.theta_deg, [5.0, -5.0], atol=0.25)
     ev, moment, load = _figures(watch.seen)
-    stalled = next(t["t"] for t in watch.seen if t["m_beta"] != 0.0 and t["w_theta"] == 0.0)
-    cut = next(t["t"] for t in watch.seen if t["t"] > stalled and t["duty_theta"] == 0.0)
-    off = [t for t in watch.seen if t["t"] >= cut]
-    off = off[:next((i for i, t in enumerate(off) if t["duty_theta"] != 0.0), len(off))]
-    held = -off[-1]["beta"]                                # where the worm gear holds it, motors off
+    k_peak = int(np.argmax([-t["beta"] for t in watch.seen]))
+    # the back-off: the first instant after the peak that the θ motor drives away from the foot (β up)
+    k_back = next(k for k in range(k_peak, len(watch.seen)) if watch.seen[k]["duty_theta"] > 0.05)
+    unloaded = next((watch.seen[k] for k in range(k_back, len(watch.seen)) if watch.seen[k]["duty_theta"] == 0.0),
+                    watch.seen[-1])                        # where the firmware's back-off ended (motors off)
     last = watch.seen[-1]                                  # then cleared in the homing state and parked
-    assert "stall_theta cleared in the homing state (the foot relieved), then slowly back to neutral" in \
+    assert "overload_theta cleared in the homing state (the foot relieved), then slowly back to neutral" in \
         out.read_text() and "back at neutral" in err, err
     assert abs(last["beta"]) < 0.5 and abs(last["alpha"]) < 0.5 and last["m_beta"] == 0.0
 
     twin = SimRig(realtime=False, foot_rom=ROM)
     tseen = track_truth(twin)
-    with pytest.raises(RunAborted, match="stall_theta"):
+    with pytest.raises(RunAborted, match="backed off the theta gimbal"):
         acquire(twin, np.array(PATTERN), None, echo=None)
     t_ev, t_moment, t_load = _figures(tseen)
-    print(f"\n[foot] EV 29 deg commanded against a ROM of EV {ROM.ev:g}, host envelope off:"
+    print(f"\n[foot] EV 29 deg commanded against a ROM of EV {ROM.ev:g}, host envelope off, current limit 0.8 A:"
           f"\n  emulator (real firmware): EV {ev:.2f} deg ({ev - ROM.ev:.2f} past), passive moment {moment:.2f} N m, "
-          f"{load:.2f} N m on the theta gimbal; motor stalled at t {stalled:.3f} s, cut by the firmware "
-          f"{cut - stalled:.3f} s later; held at EV {held:.2f} deg with the motors off, then relieved: at the end "
-          f"EV {-last['beta']:.2f} deg, {last['m_beta']:.2f} N m; {err.strip()}"
+          f"{load:.2f} N m on the theta gimbal; backed off to EV {-unloaded['beta']:.2f} deg, "
+          f"{abs(unloaded['m_beta']):.2f} N m; at the end EV {-last['beta']:.2f} deg, {last['m_beta']:.2f} N m; {err.strip()}"
           f"\n  twin:                     EV {t_ev:.2f} deg ({t_ev - ROM.ev:.2f} past), passive moment {t_moment:.2f} N m, "
           f"{t_load:.2f} N m on the theta gimbal")
     assert last["duty_theta"] == 0.0 and last["duty_psi"] == 0.0 and last["i_theta"] == 0.0
-    assert ROM.ev + 0.5 < ev < ROM.ev + 4.0 and 3.0 < moment < 60.0 and load > 5.0
-    assert abs(held - ev) < 0.5                            # not back-driven by the foot
-    assert 0.3 < cut - stalled < 0.6                       # the firmware's stall check: 400 ms without a count
+    assert ROM.ev + 0.5 < ev < ROM.ev + 2.0 and 1.0 < moment < 6.0
+    assert abs(unloaded["m_beta"]) < 0.2 * moment          # the back-off unloads the foot
     assert abs(ev - t_ev) < 1.0 and abs(moment - t_moment) < 0.5 * t_moment
 
 
@@ -140,7 +141,8 @@ def test_a_run_past_the_foots_rom_on_the_real_firmware_stops_exit_3(emulator_bui
                                                                     monkeypatch):
     """``run``: the plan takes the foot to PF 10 deg (planned for a ROM of PF 50, so the host's
     envelope lets it pass); this foot's own ROM ends at PF 4. Whatever comes first, the host's
-    tracking check or the firmware's stall, stops it softly, exit 3, with the log kept."""
+    tracking check or the firmware's back-off at its current limit, stops it softly, exit 3, with
+    the log kept."""
     plan_path, _ = plan_files
     watch = _Watch()
     monkeypatch.setattr(rigs, "open_rig", watch.factory)
@@ -155,8 +157,8 @@ def test_a_run_past_the_foots_rom_on_the_real_firmware_stops_exit_3(emulator_bui
     print(f"\n[foot] run to PF 10 deg against a foot ROM of PF 4 (real firmware): peak PF {pf:.2f} deg "
           f"({pf - 4.0:.2f} past), passive moment {moment:.2f} N m; at the end PF {last['alpha']:.2f} deg, "
           f"{last['m_alpha']:.2f} N m; {err.strip()}; log: {'; '.join(said)}")
-    assert rc == 3 and len(err.strip().splitlines()) == 1 and ("tracking" in err or "stall" in err), err
+    assert rc == 3 and len(err.strip().splitlines()) == 1 and ("tracking" in err or "backed off" in err), err
     assert "stopped" in log.read_text() and said
     assert 4.0 < pf < 7.0 and last["duty_psi"] == last["duty_theta"] == 0.0
-    if "stall" in " ".join(said):                         # a stall: cleared and parked, the foot relieved
+    if "overload" in " ".join(said):                      # backed off: cleared and parked, the foot relieved
         assert "back to neutral" in " ".join(said) and last["m_alpha"] == 0.0 and abs(last["alpha"]) < 0.5, said

@@ -77,7 +77,7 @@ def test_real_time_pace_and_telemetry_rate(rig):
 def test_handshake_reports_firmware(rig):
     info = rig.info
     assert info.protocol_version == P.PROTOCOL_VERSION
-    assert info.firmware_version == "0.2.0"
+    assert info.firmware_version == "0.3.0" and info.current_ceiling_a == 1.5
     assert info.counts_per_rev == (1440, 1440, 4096)
     assert info.control_rate_hz == 1000
     assert info.limit_deg == ((-40.0, 40.0), (-40.0, 40.0))
@@ -88,11 +88,11 @@ def test_handshake_reports_firmware(rig):
 
 
 def test_version_mismatch_is_reported(emulator_built):
-    r = EmulatorRig(protocol_version=3)
+    r = EmulatorRig(protocol_version=2)               # a protocol-2 host (the HELLO is the same)
     with pytest.raises(RigVersionMismatch) as ei:
         r.connect()
     msg = str(ei.value)
-    assert "firmware 0.2.0 speaks protocol 2" in msg and "host speaks protocol 3" in msg
+    assert "firmware 0.3.0 speaks protocol 3" in msg and "host speaks protocol 2" in msg
     assert r.proc is None  # the emulator was shut down
 
 
@@ -367,14 +367,54 @@ def test_estop_command(rig):
             rig.send_setpoint(tm.psi_deg, 0.0, wait=True)
 
 
-def test_stall_detected(rig):
+def test_a_jam_is_backed_off_to_overload_and_an_under_reading_sense_leaves_it_to_the_stall_check(rig):
+    """The real firmware, a jammed psi gimbal: its motor draws the stall current, the current limit
+    holds, the firmware backs off (telemetry flag, setpoints refused) and latches overload_psi;
+    with a sense reading a third of the current the limit is never reached and the stall check
+    (400 ms without a count at full drive) cuts it."""
     arm(rig, zero=False)
     rig.block("psi", True)
     rig.send_setpoint(5.0, 0.0, duration_s=0.2, wait=True)
+    seen = []
     with Heartbeat(rig):
-        tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 2.0)
-    assert tm is not None and "stall_psi" in tm.fault_names
+        tm = _wait_for(lambda: (lambda t: seen.append(t) or (t if t.fault else None))(rig.next_telemetry()), 5.0)
+    assert tm is not None and tm.fault_names == ("overload_psi",), tm
+    assert any(t.backoff for t in seen) and max(t.current_a[0] for t in seen) > 0.8
     assert rig.truth()["v_psi"] == 0
+    with rig.homing():
+        rig.clear_fault()
+    rig.handshake()                                         # a new session: new bounds and limits
+    arm(rig, zero=False)
+    rig.sense("psi", gain=0.3)
+    rig.send_setpoint(5.0, 0.0, duration_s=0.2, wait=True)
+    with Heartbeat(rig):
+        tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 3.0)
+    assert tm is not None and tm.fault_names == ("stall_psi",), tm
+
+
+def test_a_broken_or_shorted_current_sense_is_a_fault_and_refuses_enable(rig):
+    """Bad input of the sense (the real firmware): a broken wire while the motor drives latches
+    sense_theta; a short (full scale) at rest makes ENABLE refuse (NACK sense), and while enabled
+    latches sense_psi within milliseconds."""
+    arm(rig, zero=False)
+    rig.sense("theta", "open")
+    with Heartbeat(rig):
+        rig.send_setpoint(0.0, 8.0, duration_s=0.4, wait=True)
+        tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 2.0)
+    assert tm is not None and tm.fault_names == ("sense_theta",), tm
+    rig.sense("theta", "ok")
+    rig.sense("psi", "short")
+    with rig.homing():
+        rig.clear_fault()
+    with pytest.raises(RigRefused, match="sense"):
+        rig.enable()
+    rig.sense("psi", "ok")
+    time.sleep(0.1)
+    rig.enable()                                            # calibrated once the reading is back at rest
+    t_short = rig.sense("psi", "short")
+    with Heartbeat(rig):
+        tm = _wait_for(lambda: (lambda t: t if t.fault else None)(rig.next_telemetry()), 1.0)
+    assert tm is not None and "sense_psi" in tm.fault_names and tm.t_s - t_short < 0.05, (tm, t_short)
 
 
 def test_a_slow_disk_does_not_stop_an_acquisition(rig, tmp_path, monkeypatch):

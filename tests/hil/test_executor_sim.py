@@ -151,7 +151,7 @@ def test_fault_mid_run_soft_stops_exit_3_with_log(plan_files, tmp_path, capsys, 
 
 
 @pytest.mark.parametrize("hook, words", [
-    (lambda r: r.block("psi"), ("tracking error", "stall")),
+    (lambda r: r.block("psi"), ("backed off the psi gimbal",)),
     (lambda r: r.link(False), ("link lost",)),
 ])
 def test_watched_conditions_stop_the_run(plan_files, tmp_path, hook, words):
@@ -249,14 +249,26 @@ def test_watchdog_estop_button_zero_and_clear_fault():
         rig.heartbeat() or rig.disable()
 
 
-def test_stall_fault_when_a_gimbal_is_jammed():
+def test_a_jammed_gimbal_is_backed_off_then_overload_and_with_an_under_reading_sense_the_stall_check_stops_it():
+    """A jam draws the stall current: the current limit holds, the firmware backs off and latches
+    overload_psi (before the stall check's 400 ms). A sense reading a third of the current never
+    reaches the limit: the stall check behind it still cuts the motor."""
     rig = _rig()
     rig.block("psi")
-    with pytest.raises(RigRefused, match="fault"):
+    with pytest.raises(RigRefused, match="backoff|fault"):
         for k in range(100):
             rig.send_setpoint(min(10.0, 0.3 * k), 0.0)
             rig.advance(0.01)
-    assert rig.telemetry().fault & FAULT_STALL_PSI
+    rig.advance(3.5)                                       # the back-off, at most 3 s
+    assert rig.telemetry().fault_names == ("overload_psi",) and rig.firmware.overloads == 1
+    rig = _rig()
+    rig.block("psi")
+    rig.sense("psi", gain=0.3)
+    with pytest.raises(RigRefused, match="fault"):
+        for k in range(150):
+            rig.send_setpoint(min(10.0, 0.3 * k), 0.0)
+            rig.advance(0.01)
+    assert rig.telemetry().fault & FAULT_STALL_PSI and rig.firmware.overloads == 0
 
 
 def test_motor_dynamics_and_encoder_quantisation():

@@ -64,7 +64,7 @@ def _forged_frames(token_guess: int, seq0: int = 1):
         out += [P.setpoint(s, 3000, -3000, 0, tok), P.setpoint(s + 1, 3000, -3000, 2000, tok),
                 P.simple(P.ENABLE, s + 2, tok), P.simple(P.HOME_BEGIN, s + 3, tok),
                 P.simple(P.ZERO, s + 4, tok), P.simple(P.CLEAR_FAULT, s + 5, tok),
-                P.set_bounds(s + 6, (-4000, 4000), (-4000, 4000), tok), P.simple(P.HEARTBEAT, s + 7, tok)]
+                P.set_bounds(s + 6, (-4000, 4000), (-4000, 4000), (1500, 1500), tok), P.simple(P.HEARTBEAT, s + 7, tok)]
     return out
 
 
@@ -350,14 +350,22 @@ def test_set_bounds_rules(rig):
         with pytest.raises(RigRefused) as ei:
             rig.set_bounds(*box)
         codes[name] = ei.value.reason
-    rig.set_bounds((-40.0, 40.0), (-40.0, 40.0))         # exactly the compiled limits: fine
+    for name, lim in (("current limit above the ceiling", (1.6, 0.8)), ("current limit 0 mA", (0.8, 0.0004))):
+        with pytest.raises(RigRefused) as ei:
+            rig.set_bounds((-5.0, 5.0), (-5.0, 5.0), current_limit_a=lim)
+        codes[name] = ei.value.reason
+    for lim in (-0.5, 0.0, float("nan")):                 # the host refuses a non-positive limit itself
+        with pytest.raises(RigError, match="positive number of amperes"):
+            rig.set_bounds((-5.0, 5.0), (-5.0, 5.0), current_limit_a=lim)
+    rig.set_bounds((-40.0, 40.0), (-40.0, 40.0), current_limit_a=rig.info.current_ceiling_a)   # the compiled limits: fine
     with pytest.raises(RigRefused) as ei:
         rig.set_bounds((-1.0, 1.0), (-1.0, 1.0))
     codes["second"] = ei.value.reason
     print(f"\n[guard] SET_BOUNDS refusals: {codes}")
     assert codes == {"enable before bounds": "no_bounds", "wider than compiled psi": "limit",
                      "wider than compiled theta": "limit", "beyond 180 deg": "limit",
-                     "min > max": "bad_value", "second": "bounds_set"}
+                     "min > max": "bad_value", "current limit above the ceiling": "limit",
+                     "current limit 0 mA": "bad_value", "second": "bounds_set"}
     rig.enable()
     assert rig.next_telemetry().enabled
 
@@ -468,6 +476,10 @@ def test_sim_homing_and_bounds_rules(sim):
     with pytest.raises(RigRefused) as ei:
         sim.set_bounds((-41.0, 0.0), (0.0, 1.0))
     codes["wide"] = ei.value.reason
+    for name, lim in (("current above the ceiling", 1.51), ("current 0 mA", 0.0004)):
+        with pytest.raises(RigRefused) as ei:
+            sim.set_bounds((-4.0, 4.0), (-4.0, 4.0), current_limit_a=lim)
+        codes[name] = ei.value.reason
     sim.set_bounds((-40.0, 40.0), (-40.0, 40.0))
     with pytest.raises(RigRefused) as ei:
         sim.set_bounds((-1.0, 1.0), (-1.0, 1.0))
@@ -476,7 +488,8 @@ def test_sim_homing_and_bounds_rules(sim):
         sim.zero()
     codes["zero after bounds"] = ei.value.reason
     assert codes == {"zero": "not_homing", "clear_fault": "not_homing", "enable": "no_bounds",
-                     "wide": "limit", "second": "bounds_set", "zero after bounds": "bounds_set"}
+                     "wide": "limit", "current above the ceiling": "limit", "current 0 mA": "bad_value",
+                     "second": "bounds_set", "zero after bounds": "bounds_set"}
 
 
 def test_command_limiter_properties():

@@ -1,6 +1,7 @@
 """The twin's foot: a pose the foot cannot take, and one beyond its range of motion, stop the
-motion with the firmware's stall fault (never a recorded sample at a frozen platform yaw), and
-``acquire`` then stops softly with the samples so far kept (hazard H14 of docs/safety.md)."""
+motion at the firmware's current limit (back-off, then overload; never a recorded sample at a
+frozen platform yaw), and ``acquire`` then stops softly with the samples so far kept (hazards H14
+and H29 of docs/safety.md)."""
 from __future__ import annotations
 
 import math
@@ -65,20 +66,21 @@ def test_an_unreachable_pose_stalls_the_gimbal_and_acquire_stops_exit_3(tmp_path
     pat.write_text("psi_deg,theta_deg\n5,5\n0,-5\n0,35\n3,3\n")
     out = tmp_path / "s.csv"
     rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--pattern", pat, "--out", out], capsys)
-    assert rc == 3 and len(err.strip().splitlines()) == 1 and "stall_theta" in err, err
+    assert rc == 3 and len(err.strip().splitlines()) == 1 and "backed off the theta gimbal" in err, err
     s = read_session(out)                                   # the two samples before it, kept
-    assert s.n == 2 and s.header.stopped and "stall_theta" in s.header.stopped
+    assert s.n == 2 and s.header.stopped and "backed off the theta gimbal" in s.header.stopped
     assert np.allclose(s.theta_deg, [5.0, -5.0], atol=0.25)
     t = made[0].truth()
-    print(f"\n[foot] unreachable (0, 35) deg: gimbal held at theta {t['theta']:.2f} deg, "
-          f"{t['stopped']:.0f} ticks held back, then stall_theta")
-    assert t["stopped"] > 0 and t["theta"] < 28.0 and t["duty_theta"] == 0.0 and not made[0].enabled
+    print(f"\n[foot] unreachable (0, 35) deg: {t['stopped']:.0f} ticks held back, then the back-off "
+          f"(overload_theta), parked: theta {t['theta']:.2f} deg")
+    assert t["stopped"] > 0 and made[0].firmware.overloads == 1 and t["duty_theta"] == 0.0 and not made[0].enabled
+    assert "back at neutral" in err and abs(t["theta"]) < 0.5
 
 
 def test_the_gimbals_never_enter_a_pose_the_foot_cannot_take():
     rig = SimRig(realtime=False)
     seen = track_truth(rig)
-    with pytest.raises(RunAborted, match="stall_theta"):
+    with pytest.raises(RunAborted, match="backed off the theta gimbal"):
         acquire(rig, np.array([(5.0, 5.0), (10.0, 31.0), (0.0, 0.0)]), None, echo=None)
     psi, theta = np.array([[t["psi"] for t in seen], [t["theta"] for t in seen]])
     _, ok = solve_chains(_chain(), psi, theta, steps=40, min_conditioning=0.0)
@@ -86,19 +88,22 @@ def test_the_gimbals_never_enter_a_pose_the_foot_cannot_take():
     assert ok.all() and theta.max() > 20.0
 
 
-def test_beyond_the_rom_the_foot_resists_until_the_motor_stalls():
+def test_beyond_the_rom_the_foot_resists_until_the_current_limit_backs_it_off():
     rig = SimRig(realtime=False, foot_rom=ROM)
     seen = track_truth(rig)
-    with pytest.raises(RunAborted, match="stall_theta") as ei:
+    with pytest.raises(RunAborted, match="backed off the theta gimbal") as ei:
         acquire(rig, np.array([(5.0, 5.0), (0.0, -5.0), BEYOND_EV, (3.0, 3.0)]), None, echo=None)
     assert "after 2 of 4 samples" in str(ei.value)
     ev = max(-t["beta"] for t in seen)                        # β < 0 is eversion for this foot
     moment = max(abs(t["m_beta"]) for t in seen)
     load = max(abs(t["load_theta"]) for t in seen)
+    backoff = [t for t in seen if t["backoff"]]
     print(f"\n[foot] commanded EV 29 deg against a ROM of 15: stopped at EV {ev:.2f} deg, "
-          f"passive moment {moment:.1f} N m, {load:.1f} N m on the theta gimbal, then stall_theta")
-    assert 15.5 < ev < 19.0 and 3.0 < moment < 60.0 and load > 5.0
-    assert "back at neutral" in str(ei.value)               # the stall cleared in the homing state, parked
+          f"passive moment {moment:.1f} N m, {load:.1f} N m on the theta gimbal, backed off to EV "
+          f"{-backoff[-1]['beta']:.2f} deg / {abs(backoff[-1]['m_beta']):.2f} N m, then overload_theta")
+    assert 15.5 < ev < 17.0 and 1.0 < moment < 6.0 and load > 1.5
+    assert abs(backoff[-1]["m_beta"]) < 0.1 * moment          # the back-off unloaded the foot
+    assert "back at neutral" in str(ei.value)               # the overload cleared in the homing state, parked
     end = seen[-1]
     assert abs(end["beta"]) < 0.5 and end["m_beta"] == 0.0 and not rig.enabled
     # without the ROM the same pose is reached and recorded: the stiffness is what stopped it
@@ -136,7 +141,7 @@ def test_sim_rom_on_the_command_line_stops_the_acquisition(tmp_path, capsys, fas
     out = tmp_path / "s.csv"
     rc, _, err = run_cli(["acquire", "--no-envelope", "--rig", "sim", "--sim-rom", "20,50,35,15", "--pattern", pat, "--out", out],
                          capsys)
-    assert rc == 3 and "stall_theta" in err, err
+    assert rc == 3 and "backed off the theta gimbal" in err, err
     s = read_session(out)
     assert s.n == 1 and s.header.stopped and any("foot ROM 20,50,35,15" in c for c in s.comments)
     assert math.isclose(s.theta_deg[0], 5.0, abs_tol=0.25)
@@ -144,7 +149,8 @@ def test_sim_rom_on_the_command_line_stops_the_acquisition(tmp_path, capsys, fas
 
 def test_a_run_past_the_foots_rom_stops_exit_3_with_the_log(plan_files, tmp_path, capsys, fast_rig):  # noqa: F811
     """The plan takes the foot to PF 10 deg; this foot's own ROM ends at PF 4: the run stops
-    softly (the host's tracking check or the firmware's stall, whichever comes first)."""
+    softly (the host's tracking check or the firmware's back-off at the current limit, whichever
+    comes first)."""
     plan_path, _ = plan_files
     made, events = fast_rig
     pf: list[float] = []
@@ -157,7 +163,7 @@ def test_a_run_past_the_foots_rom_stops_exit_3_with_the_log(plan_files, tmp_path
     log = tmp_path / "log.csv"
     rc, _, err = run_cli(["run", plan_path, "--rig", "sim", "--sim-rom", "20,4,35,15", "--log", log], capsys)
     print(f"\n[foot] run against PF 4: peak PF {max(pf):.2f} deg; {err.strip()}")
-    assert rc == 3 and len(err.strip().splitlines()) == 1 and ("tracking" in err or "stall" in err), err
+    assert rc == 3 and len(err.strip().splitlines()) == 1 and ("tracking" in err or "backed off" in err), err
     assert not made[0].enabled and "stopped" in log.read_text()
     assert 4.0 < max(pf) < 7.0
     pf.clear()

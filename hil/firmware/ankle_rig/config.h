@@ -65,9 +65,9 @@
 #define SENSE_SETTLE_MS        10   /* motors off and the gimbal still this long: the RC has settled */
 #define SENSE_CAL_MS           32   /* ... this long (the offset averaged since SETTLE): ENABLE may calibrate */
 #define SENSE_OFFSET_MAX_LSB   10   /* the reading at rest may be at most 50 mA (else NACK sense) */
-#define SENSE_CHECK_DUTY      100   /* driven at |duty| >= this, a motor draws its friction current */
-#define SENSE_MIN_MA           60   /* (~200 mA); reading less than this ... */
-#define SENSE_LOW_MS          200   /* ... for this long: sense fault (a broken wire) */
+#define SENSE_CHECK_DUTY       60   /* driven at |duty| >= this (past the ~20/255 dead band), a motor */
+#define SENSE_MIN_MA           60   /* draws its friction current (~200 mA); reading less than this ... */
+#define SENSE_LOW_MS          200   /* ... for this many driven ms more than reading more: sense fault */
 #define SENSE_SAT_LSB        1020   /* every sample at full scale (5.1 A) ... */
 #define SENSE_SAT_MS            5   /* ... this long: sense fault (a short, wrong wiring) */
 #define SENSE_IDLE_MAX_MA      50   /* off for SENSE_CAL_MS, a motor reading more: sense fault */

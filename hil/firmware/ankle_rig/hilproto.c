@@ -334,11 +334,14 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
     } else {
         s->over_ms = 0;
     }
-    /* driven hard, a motor draws at least its friction current: reading less, a broken wire */
-    if (ad >= SENSE_CHECK_DUTY && i_scaled < (int32_t)SENSE_MIN_MA * d) {
-        if (s->low_ms < 60000) s->low_ms++;
-    } else {
-        s->low_ms = 0;
+    /* driven, a motor draws at least its friction current: the ms driven reading less, less those
+     * reading more (a broken wire reads nothing whenever it is driven, however briefly) */
+    if (ad >= SENSE_CHECK_DUTY) {
+        if (i_scaled < (int32_t)SENSE_MIN_MA * d) {
+            if (s->low_ms < 60000) s->low_ms++;
+        } else if (s->low_ms) {
+            s->low_ms--;
+        }
     }
     if (s->low_ms >= SENSE_LOW_MS) ev |= HP_I_SENSE;
     /* off, a motor draws nothing: reading a current, a stuck driver or a sense wire held up */
