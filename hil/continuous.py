@@ -107,7 +107,8 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
                        tracking_limit_deg: float | None = None, envelope: Envelope | None = None,
                        on_row: Callable[[int, object], None] | None = None,
                        progress: Callable[[float, float], None] | None = None,
-                       echo: Callable[[str], None] | None = print, controls: Controls | None = None) -> Session:
+                       echo: Callable[[str], None] | None = print, controls: Controls | None = None,
+                       current_limit_a=None) -> Session:
     """Sweep through ``pattern_deg`` ((n, 2) ψ, θ; with ``duration_s`` forward/back/forward as far
     as fits, :func:`fill_sweep`) without stopping and record every telemetry row.
 
@@ -120,7 +121,8 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     stop: the rows so far stay, ``# stopped after N rows ...: reason``, then
     :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130).
     ``on_row(i, telemetry)`` is called for each recorded row; ``controls``: a stop request and a
-    telemetry observer (:class:`hil.stream.Controls`).
+    telemetry observer (:class:`hil.stream.Controls`); ``current_limit_a`` each motor's limit sent
+    with the bounds (default :data:`hil.base.DEFAULT_CURRENT_LIMIT_A`).
     """
     lim = limits or RigLimits()
     pattern = check_pattern(pattern_deg, lim)
@@ -176,7 +178,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
             report = run_plan(rig, plan, lim, None, zero=zero, echo=None, plan_source="the sweep", envelope=envelope,
                               tracking_limit_deg=tracking_limit_deg or DEFAULT_TRACKING_LIMIT_DEG,
                               on_sample=lambda k, tm: record(rig.drain_telemetry()), progress=progress,
-                              controls=controls)
+                              controls=controls, current_limit_a=current_limit_a)
         except RunAborted as exc:
             report = exc.report
             stop_reason = (report.stop_reason if report is not None else None) or str(exc)

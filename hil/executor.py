@@ -40,7 +40,7 @@ import numpy as np
 from ankle_ocp.envelope import Envelope, Excess
 from ankle_ocp.errors import BadInput
 from ankle_ocp.faults import fault_names
-from ankle_ocp.formats.runlog import RunLogWriter, off_axis, tracking_stats
+from ankle_ocp.formats.runlog import RunLogWriter, current_limit_comment, off_axis, tracking_stats
 from ankle_ocp.moves import GimbalState, move_to
 from ankle_ocp.consistency import ModelConsistency
 from hil.base import Rig, RigError, Telemetry, limit_ma
@@ -157,8 +157,7 @@ def check_plan_fits_rig(g: np.ndarray, dt: float, info, source: str = "plan") ->
 
 def limit_comment(config: StreamConfig) -> str:
     """The run log's / session's comment naming this session's current limits."""
-    lim = config.current_limit_a
-    return f"current limit: psi {lim[0]:.2f} A, theta {lim[1]:.2f} A (the firmware backs a gimbal off above it)"
+    return current_limit_comment(config.current_limit_a)
 
 
 def excess_dict(ex: Excess | None) -> dict:

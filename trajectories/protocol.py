@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from ankle_ocp.formats.tomltext import read_toml
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -75,6 +76,17 @@ class Protocol:
     rom: Rom
     exercises: tuple[Exercise, ...]
     source: str = "protocol"
+
+    def with_rom(self, rom: Rom, source: str) -> "Protocol":
+        """This protocol with another ROM (a clinician's accepted measurement, ``source``): refused
+        (BadInput) when an exercise goes further than it allows."""
+        for ex in self.exercises:
+            for key in END_KEYS[ex.kind]:
+                v, limit = getattr(ex, key), getattr(rom, key[:-4])
+                if v > limit:
+                    raise BadInput(f"{v:g} exceeds the accepted ROM {key[:-4].upper()} {limit:g} deg of {source}",
+                                   file=self.source, where=f"{ex.field}.{key}")
+        return dataclasses.replace(self, rom=rom)
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> "Protocol":

@@ -11,6 +11,7 @@ from rich.table import Table
 from ankle_ocp.app.session_folder import default_output, folder_protocol, standard_input
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
+from ankle_ocp.formats.rom_assessment import accepted_rom, read_assessment
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_physical
 from trajectories.planner import plan_protocol
@@ -28,6 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", metavar="PROTOCOL.toml", default=None,
                    help="therapy protocol (default: the built-in 3-exercise protocol)")
     p.add_argument("--rig", metavar="RIG.toml", default=None, help="gimbal limits (default: built-in limits)")
+    p.add_argument("--rom-from", metavar="ROM.json", default=None,
+                   help="the patient's passive ROM measured by 'ankle-ocp rom' and accepted by a clinician: it "
+                        "replaces the protocol's rom_deg (where measured)")
     p.add_argument("--out", metavar="PLAN.csv", help="plan CSV to write (default with a session folder: its plan.csv)")
     p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the plan (PNG)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
@@ -59,10 +63,15 @@ def run_plan(args: argparse.Namespace) -> int:
     for note in model.notes:
         print(f"ankle-ocp plan: note: {args.model}: {note}", file=sys.stderr)
     protocol = Protocol.load(args.protocol)
+    if args.rom_from is not None:
+        protocol = protocol.with_rom(accepted_rom(read_assessment(args.rom_from), protocol.rom, args.rom_from),
+                                     args.rom_from)
     limits = RigLimits.load(args.rig)
     plan = plan_protocol(model, protocol, limits)
     plan.summary["model"] = str(args.model)
     plan.summary["rig"] = str(args.rig) if args.rig else "built-in defaults"
+    if args.rom_from is not None:
+        plan.summary["rom_from"] = str(args.rom_from)
     write_plan(plan, out)
     write_summary(plan, summary_path(out))
     if folder is not None:  # keep the protocol beside the plan, as the report expects

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -28,7 +29,9 @@ from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_compatibility, check_physical, model_hash
 from ankle_ocp.rom import Rom
+from ankle_ocp.consistency import ModelConsistency
 from hil import rig as rigs
+from hil.base import DEFAULT_CURRENT_LIMIT_A, FirmwareInfo
 from hil.acquire import DEFAULT_APPROACH, DEFAULT_SETTLE_MS, acquire, check_pattern
 from hil.continuous import acquire_continuous, fill_sweep
 from hil.executor import run_plan
@@ -48,6 +51,21 @@ def tracking_limit(value: str) -> float:
     if v > MAX_TRACKING_LIMIT_DEG:
         raise argparse.ArgumentTypeError(f"{v:g} deg would switch the tracking check off; expected at most "
                                          f"{MAX_TRACKING_LIMIT_DEG:g} deg")
+    return v
+
+
+def current_limit(value: str) -> float:
+    """argparse type of --current-limit-a: a positive number of amperes, at most the compiled ceiling."""
+    try:
+        v = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a current in amperes, got {value!r}") from None
+    ceiling = FirmwareInfo(0, "").current_ceiling_a
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive current in amperes, got {value!r}")
+    if v > ceiling:
+        raise argparse.ArgumentTypeError(f"{v:g} A is above the firmware's ceiling of {ceiling:g} A "
+                                         "(CURRENT_CEILING_MA in hil/firmware/ankle_rig/config.h)")
     return v
 
 
@@ -85,6 +103,10 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="home first, in this connection (the procedure of 'ankle-ocp home', without --jog): "
                         "needed where every connection is a fresh board (--rig sim or emulator, a Mega2560 "
                         "that resets when the port opens)")
+    p.add_argument("--current-limit-a", type=current_limit, default=None, metavar="A",
+                   help=f"each motor's current limit this session (A, default {DEFAULT_CURRENT_LIMIT_A:g}; at most the "
+                        f"firmware's ceiling {FirmwareInfo(0, '').current_ceiling_a:g}): a motor held at it is backed "
+                        "off by the firmware and the motion stops")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
 
@@ -380,6 +402,9 @@ def run_cmd(args: argparse.Namespace) -> int:
             print(f"ankle-ocp run: warning: {warning}", file=sys.stderr)
     envelope = _run_envelope(model, summary, args.side)
     check_envelope(envelope, plan.psi_deg, plan.theta_deg, plan.t, str(plan_path), "plan t")
+    if args.rig in rigs.SIM_SPECS and args.side is None and model is not None:
+        kw["side"] = model.side            # the simulated foot is the plan's model's foot unless --side says
+    consistency = ModelConsistency(model, Path(model_src).name) if model is not None else None
     comments = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
     if args.rig in rigs.SIM_SPECS:
         comments.append(f"sim_axes {args.sim_axes or 'default'}; backlash {args.backlash_deg:g} deg"
@@ -388,8 +413,8 @@ def run_cmd(args: argparse.Namespace) -> int:
     rig = rigs.open_rig(args.rig, axes, **kw)
     with zero_checked(rig, ZeroStore(args.state_dir), _rig_id(args), "run", **_homing(args, confirm)), \
             Progress("run", plan.duration, enabled=plan.duration > 1.0) as bar:
-        run_plan(rig, plan, limits, log_path, model=model, envelope=envelope,
-                 tracking_limit_deg=args.tracking_limit_deg,
+        run_plan(rig, plan, limits, log_path, model=model, envelope=envelope, consistency=consistency,
+                 tracking_limit_deg=args.tracking_limit_deg, current_limit_a=args.current_limit_a,
                  zero=False, comments=comments, progress=lambda d, t: bar.update(d),
                  echo=bar.echo, plan_source=str(plan_path))
     if model is None:
@@ -432,7 +457,7 @@ def acquire_cmd(args: argparse.Namespace) -> int:
         if args.continuous:
             with Progress("acquire", 1.0) as bar:
                 acquire_continuous(rig, pattern, out, limits=limits, duration_s=args.duration_s, zero=False,
-                                   envelope=envelope,
+                                   envelope=envelope, current_limit_a=args.current_limit_a,
                                    rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
                                    progress=lambda d, t: bar.update(d / t if t > 0 else 1.0), echo=bar.echo)
             return 0
@@ -440,7 +465,7 @@ def acquire_cmd(args: argparse.Namespace) -> int:
             acquire(rig, pattern, out, limits=limits, settle_ms=args.settle_ms or DEFAULT_SETTLE_MS,
                     zero=False, rig_id=args.rig_id, comments=comments, pattern_name=args.pattern,
                     approach=args.approach or DEFAULT_APPROACH, envelope=envelope,
-                    progress=lambda i, n: bar.update(i), echo=bar.echo)
+                    current_limit_a=args.current_limit_a, progress=lambda i, n: bar.update(i), echo=bar.echo)
     return 0
 
 

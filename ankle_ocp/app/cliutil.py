@@ -38,7 +38,7 @@ RECORDED = ("session", "run log")
 #: the name endings each kind of output is written under (another needs ``--force``)
 EXTENSIONS = {"session": (".csv",), "run log": (".csv",), "plan": (".csv",), "pattern": (".csv",),
               "model JSON": (".json",), "URDF": (".urdf",), "OpenSim model": (".osim",),
-              "OpenSim motion": (".mot",), "HTML report": (".html", ".htm")}
+              "OpenSim motion": (".mot",), "HTML report": (".html", ".htm"), "rom assessment": (".json",)}
 
 
 def file_kind(path: Path) -> str | None:
@@ -51,6 +51,8 @@ def file_kind(path: Path) -> str | None:
         return None
     s = head.lstrip()
     if s.startswith("{"):
+        if '"ankle-ocp rom assessment"' in head:
+            return "rom assessment"
         return "model JSON" if '"ttj"' in head or '"schema"' in head else "JSON file"
     low = s[:2000].lower()
     if "<robot" in low:

@@ -40,6 +40,7 @@ from hil import rig as rigs
 from hil.acquire import acquire
 from hil.continuous import acquire_continuous
 from hil.emulator_rig import build_emulator
+from ankle_ocp.consistency import ModelConsistency
 from hil.executor import run_plan
 from hil.homing import ZeroStore, zero_checked
 from identification.continuous import identify_session
@@ -283,6 +284,7 @@ def stage_run(folder: SessionFolder, rig, rep: Reporter, *, side: str | None = N
         with homed(rig, rig_id, "run"), rep.step("Execution", total=plan.duration, unit="s") as update:
             report = run_plan(rig, plan, limits, folder.path("run_log"), model=model, comments=head, zero=False,
                               envelope=ModelEnvelope(model, Protocol.load(folder.path("protocol")).rom),
+                              consistency=ModelConsistency(model, FILES["model"]),
                               progress=lambda done, tot: update(done, tot), echo=None, plan_source=FILES["plan"])
     finally:
         if report is not None:

@@ -52,6 +52,28 @@ _FMT = {"t_s": "{:.4f}", "plan_t_s": "{:.4f}", "fault": "{:d}", "enabled": "{:d}
 SINGLE_AXIS_KINDS = ("dfpf", "inev")
 
 
+#: the run log's (and the session's) comment with this session's current limits
+CURRENT_LIMIT_KEY = "current limit:"
+
+
+def current_limit_comment(limit_a) -> str:
+    """``current limit: psi 0.80 A, theta 0.80 A (...)``: the limits sent with the bounds."""
+    return (f"{CURRENT_LIMIT_KEY} psi {float(limit_a[0]):.2f} A, theta {float(limit_a[1]):.2f} A (the firmware backs a "
+            "gimbal off above it)")
+
+
+def current_limit_a(comments) -> tuple[float, float] | None:
+    """The limits of :func:`current_limit_comment` in a log's comments, or None (an older log)."""
+    for c in comments:
+        if c.startswith(CURRENT_LIMIT_KEY):
+            try:
+                words = c[len(CURRENT_LIMIT_KEY):].replace(",", " ").split()
+                return float(words[words.index("psi") + 1]), float(words[words.index("theta") + 1])
+            except (ValueError, IndexError):
+                return None
+    return None
+
+
 class RunLogWriter:
     """Append rows to a run log, each handed to the OS as it comes (``flush_s`` is kept for callers
     that pass it; a write per control period costs microseconds).

@@ -7,6 +7,8 @@ from __future__ import annotations
 import base64
 import html as htmllib
 import json
+
+import numpy as np
 import re
 import shutil
 
@@ -97,6 +99,19 @@ def test_plan_and_run_numbers(folder, report):
         assert e["label"] in txt
     assert "tracking error outer gimbal ψ" in txt and "RMS" in txt
     assert "plan covered" in txt and "100%" in txt
+
+
+def test_the_run_section_gives_the_motor_currents_against_the_limit(folder, report):
+    """The run log's currents and the session's limit: the peak in the text, the figure with it."""
+    from ankle_ocp.formats.runlog import current_limit_a, read_run_log
+    log = read_run_log(folder / "run_log.csv")
+    cur = np.column_stack([log["current_psi_a"], log["current_theta_a"]])
+    lim = current_limit_a(log.comments)
+    assert lim == (0.8, 0.8) and 0.05 < np.nanmax(cur) < 0.8     # a free motion: under the limit, not nothing
+    txt = text_of(report)
+    pk = np.nanmax(cur, axis=0)
+    assert f"Motor current: peak ψ {pk[0]:.2f} A, θ {pk[1]:.2f} A against the limits 0.80 / 0.80 A" in txt
+    assert "motor current" in report                       # the figure's alt text: the current panel drawn
 
 
 def test_report_command_refuses_to_overwrite(folder, capsys):

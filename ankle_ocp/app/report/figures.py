@@ -462,9 +462,15 @@ def plan_figure(t: np.ndarray, gimbal: np.ndarray, joint: np.ndarray, segment: l
 # --------------------------------------------------------------------------------------------
 def run_figure(t: np.ndarray, psi_cmd: np.ndarray, theta_cmd: np.ndarray, psi: np.ndarray, theta: np.ndarray,
                phi: np.ndarray, fault: np.ndarray, plan_t: np.ndarray | None = None,
-               plan_phi: np.ndarray | None = None) -> bytes:
+               plan_phi: np.ndarray | None = None, current: np.ndarray | None = None,
+               current_limit: tuple[float, float] | None = None) -> bytes:
+    """Commanded and measured gimbal angles, tracking error, platform yaw, and with ``current``
+    ((n, 2) A, ψ and θ motors) each motor's current against this session's limit."""
     plt = _plt()
-    fig, axs = plt.subplots(3, 1, figsize=(12, 8.6), sharex=True, gridspec_kw={"height_ratios": [2.2, 1.4, 1.2]})
+    with_current = current is not None and np.isfinite(current).any()
+    rows, heights = (4, [2.2, 1.4, 1.2, 1.2]) if with_current else (3, [2.2, 1.4, 1.2])
+    fig, axs = plt.subplots(rows, 1, figsize=(12, 8.6 + (2.2 if with_current else 0.0)), sharex=True,
+                            gridspec_kw={"height_ratios": heights})
     spans = []
     if len(t):
         f = fault != 0
@@ -508,9 +514,20 @@ def run_figure(t: np.ndarray, psi_cmd: np.ndarray, theta_cmd: np.ndarray, psi: n
     if plan_t is not None and plan_phi is not None:
         ax.plot(plan_t, plan_phi, color="#e0a030", lw=4.0, alpha=0.45, label="φ predicted by the plan", zorder=1)
     ax.set_ylabel("platform yaw φ, °")
-    ax.set_xlabel("time from the start of the run, s")
     ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=4, fontsize=8, frameon=False, borderaxespad=0.2)
     ax.grid(alpha=0.3)
+    if with_current:
+        ax = axs[3]
+        for i, (name, c) in enumerate((("ψ", "C2"), ("θ", "C3"))):
+            ax.plot(t, current[:, i], color=c, lw=0.9, label=f"{name} motor current")
+            if current_limit is not None:
+                ax.axhline(current_limit[i], color=c, lw=1.2, ls=":",
+                           label=f"{name} current limit {current_limit[i]:.2f} A (the firmware backs off above it)")
+        ax.set_ylabel("motor current, A")
+        ax.set_ylim(bottom=0.0)
+        ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=4, fontsize=8, frameon=False, borderaxespad=0.2)
+        ax.grid(alpha=0.3)
+    axs[-1].set_xlabel("time from the start of the run, s")
     if spans:
         fig.suptitle("red bands: rig reported a fault", fontsize=9.5, color="#c0392b", y=0.995)
     fig.tight_layout(rect=(0, 0, 1, 0.985))

@@ -20,6 +20,7 @@ from ankle_ocp.app.report import figures
 from ankle_ocp.app.session_folder import FILES, SessionFolder
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.csvtext import parse_comments
+from ankle_ocp.formats.runlog import current_limit_a
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import axis_angle_between_deg, check_compatibility
 
@@ -446,7 +447,7 @@ def _run_section(folder: SessionFolder, log, plan) -> str:
         out.append(table(["from", "to", "fault", "as logged"], ev_rows))
     else:
         out.append('<p><span class="ok">No faults</span> were reported during the run.</p>')
-    summary_lines = [c for c in log.comments if c.startswith(("run ", "tracking error", "off-axis", "faults", "stopped"))]
+    summary_lines = [c for c in log.comments if c.startswith(("run ", "tracking error", "off-axis", "faults", "stopped", "motor current", "model consistency", "after the stop"))]
     if summary_lines:
         out.append("<h3>The executor's own summary (comments in <code>run_log.csv</code>)</h3>")
         out.append("<pre>" + esc("\n".join(summary_lines)) + "</pre>")
@@ -458,9 +459,18 @@ def _run_section(folder: SessionFolder, log, plan) -> str:
             k = int(np.nonzero(np.isfinite(pt))[0][0])
             offset = float(t[k] - pt[k])  # the approach move comes before the plan's t = 0
         plan_t, plan_phi = plan.t + offset, plan.phi_deg
+    cur = [log.numeric(c) for c in ("current_psi_a", "current_theta_a")]
+    current = np.column_stack(cur) if all(c is not None for c in cur) else None
+    limit = current_limit_a(log.comments)
+    if current is not None and np.isfinite(current).any():
+        pk = np.nanmax(current, axis=0)
+        rows_c = f"peak ψ {pk[0]:.2f} A, θ {pk[1]:.2f} A"
+        if limit is not None:
+            rows_c += f" against the limits {limit[0]:.2f} / {limit[1]:.2f} A"
+        out.append(f"<p>Motor current: {esc(rows_c)}.</p>")
     png = figures.run_figure(t, log.psi_cmd_deg, log.theta_cmd_deg, log.psi_deg, log.theta_deg, log.phi_deg, log.fault,
-                             plan_t, plan_phi)
-    out.append(img(png, "commanded versus measured gimbal angles, tracking error and platform yaw"))
+                             plan_t, plan_phi, current=current, current_limit=limit)
+    out.append(img(png, "commanded versus measured gimbal angles, tracking error, platform yaw and motor current"))
     return "\n".join(out)
 
 
