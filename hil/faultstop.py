@@ -153,12 +153,15 @@ def quick_limits(stream: Stream):
 def retrace_path(out: StreamOutput, here, since: float, dt: float) -> np.ndarray:
     """(n, 2) ψ, θ: from ``here`` back along the commanded trail (``out.trail``) to the setpoint
     sent RETRACE_BEFORE_S before ``since`` (clock time), at PARK_SPEED_DPS with RETRACE_ACCEL_DPS2
-    at both ends, from and to rest; starting at the trail's point nearest ``here``."""
-    pts = [(p, th) for (t, p, th) in out.trail if t >= since - RETRACE_BEFORE_S]
+    at both ends, from and to rest; joining the trail at its point nearest ``here`` among those sent
+    before ``since`` (never one nearer the trouble: the command ran ahead of the foot)."""
+    pts = [(t, p, th) for (t, p, th) in out.trail if t >= since - RETRACE_BEFORE_S]
     if len(pts) < 2:
         return np.asarray([here], float)
-    back = np.asarray(pts[::-1], float)
-    j = int(np.argmin(np.hypot(*(back - np.asarray(here, float)).T)))
+    back = np.asarray([(p, th) for _, p, th in pts[::-1]], float)
+    before = np.asarray([t <= since for t, _, _ in pts[::-1]])   # where the foot was before the trouble
+    d = np.where(before, np.hypot(*(back - np.asarray(here, float)).T), np.inf)
+    j = int(np.argmin(d)) if before.any() else len(back) - 1
     poly = np.vstack([np.asarray(here, float), back[j:]])
     seg = np.hypot(*np.diff(poly, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])

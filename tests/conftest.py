@@ -33,6 +33,60 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
 
 
+#: current-limit trips (back-off, sense fault) per test, gathered over the whole run: one in a test
+#: not marked ``trips`` is a false trip (free motion tripped the limit), reported and failed
+TRIPS: dict[str, list[str]] = {}
+
+
+@pytest.fixture(autouse=True)
+def count_current_limit_trips(request, monkeypatch):
+    """Record every back-off and sense fault of the twin's firmware, and every one the host sees in
+    a serial rig's telemetry (the real firmware under the emulator), against the running test."""
+    from hil.serial_rig import SerialRig
+    from hil.twin import firmware as twin_fw
+    seen: list[str] = []
+    start, latch, on_tm = twin_fw.Firmware._start_backoff, twin_fw.Firmware.latch, SerialRig._on_telemetry
+
+    def start_backoff(self, i, c):
+        seen.append(f"twin back-off {('psi', 'theta')[i]}")
+        return start(self, i, c)
+
+    def latch_fault(self, bits):
+        if bits & 0x3000:
+            seen.append("twin sense fault")
+        return latch(self, bits)
+
+    def on_telemetry(self, msg, now):
+        on_tm(self, msg, now)
+        tm = self._latest
+        was = getattr(self, "_trip_seen", False)
+        trip = tm is not None and (tm.backoff or bool(tm.fault & 0x3C00))
+        if trip and not was:
+            seen.append(f"firmware {'back-off' if tm.backoff else ', '.join(tm.fault_names)}")
+        self._trip_seen = trip
+
+    monkeypatch.setattr(twin_fw.Firmware, "_start_backoff", start_backoff)
+    monkeypatch.setattr(twin_fw.Firmware, "latch", latch_fault)
+    monkeypatch.setattr(SerialRig, "_on_telemetry", on_telemetry)
+    yield
+    if seen:
+        TRIPS[request.node.nodeid + ("" if request.node.get_closest_marker("trips") is None else " [trips]")] = seen
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    expected = {k: v for k, v in TRIPS.items() if k.endswith("[trips]")}
+    false = {k: v for k, v in TRIPS.items() if not k.endswith("[trips]")}
+    terminalreporter.write_line(f"current-limit trips: {sum(map(len, expected.values()))} in {len(expected)} tests meant "
+                                f"to meet resistance; false trips (free motion): {sum(map(len, false.values()))}")
+    for k, v in false.items():
+        terminalreporter.write_line(f"  FALSE TRIP in {k}: {', '.join(v)}")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if any(not k.endswith("[trips]") for k in TRIPS) and exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
 @pytest.fixture(scope="session", autouse=True)
 def rig_state_dir(tmp_path_factory):
     """Every test keeps the host's rig records (confirmed zero, last pose) in a temporary directory."""

@@ -91,6 +91,7 @@ def _figures(seen: list[dict]) -> tuple[float, float, float]:
             max(abs(t["load_theta"]) for t in seen))
 
 
+@pytest.mark.trips
 def test_past_the_rom_the_real_firmware_backs_off_at_the_current_limit_and_acquire_exits_3(emulator_built, tmp_path,
                                                                                            capsys, monkeypatch):
     """``acquire --no-envelope --rig emulator --sim-rom``: only the firmware and the foot remain;
@@ -137,6 +138,7 @@ def test_past_the_rom_the_real_firmware_backs_off_at_the_current_limit_and_acqui
     assert abs(ev - t_ev) < 1.0 and abs(moment - t_moment) < 0.5 * t_moment
 
 
+@pytest.mark.trips
 def test_a_run_past_the_foots_rom_on_the_real_firmware_stops_exit_3(emulator_built, plan_files, tmp_path, capsys,
                                                                     monkeypatch):
     """``run``: the plan takes the foot to PF 10 deg (planned for a ROM of PF 50, so the host's

@@ -367,6 +367,7 @@ def test_estop_command(rig):
             rig.send_setpoint(tm.psi_deg, 0.0, wait=True)
 
 
+@pytest.mark.trips
 def test_a_jam_is_backed_off_to_overload_and_an_under_reading_sense_leaves_it_to_the_stall_check(rig):
     """The real firmware, a jammed psi gimbal: its motor draws the stall current, the current limit
     holds, the firmware backs off (telemetry flag, setpoints refused) and latches overload_psi;
@@ -392,6 +393,7 @@ def test_a_jam_is_backed_off_to_overload_and_an_under_reading_sense_leaves_it_to
     assert tm is not None and tm.fault_names == ("stall_psi",), tm
 
 
+@pytest.mark.trips
 def test_a_broken_or_shorted_current_sense_is_a_fault_and_refuses_enable(rig):
     """Bad input of the sense (the real firmware): a broken wire while the motor drives latches
     sense_theta; a short (full scale) at rest makes ENABLE refuse (NACK sense), and while enabled

@@ -150,6 +150,7 @@ def test_fault_mid_run_soft_stops_exit_3_with_log(plan_files, tmp_path, capsys, 
     assert "stopped: rig fault latched" in out
 
 
+@pytest.mark.trips
 @pytest.mark.parametrize("hook, words", [
     (lambda r: r.block("psi"), ("backed off the psi gimbal",)),
     (lambda r: r.link(False), ("link lost",)),
@@ -249,6 +250,7 @@ def test_watchdog_estop_button_zero_and_clear_fault():
         rig.heartbeat() or rig.disable()
 
 
+@pytest.mark.trips
 def test_a_jammed_gimbal_is_backed_off_then_overload_and_with_an_under_reading_sense_the_stall_check_stops_it():
     """A jam draws the stall current: the current limit holds, the firmware backs off and latches
     overload_psi (before the stall check's 400 ms). A sense reading a third of the current never

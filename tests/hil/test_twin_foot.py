@@ -60,6 +60,7 @@ def test_passive_moment_rises_to_tens_of_newton_metres_over_a_few_degrees():
     assert 5.0 < passive_moment(2.0) < 8.0 and 30.0 < passive_moment(4.0) < 60.0
 
 
+@pytest.mark.trips
 def test_an_unreachable_pose_stalls_the_gimbal_and_acquire_stops_exit_3(tmp_path, capsys, fast_rig):
     made, _ = fast_rig
     pat = tmp_path / "pattern.csv"
@@ -77,6 +78,7 @@ def test_an_unreachable_pose_stalls_the_gimbal_and_acquire_stops_exit_3(tmp_path
     assert "back at neutral" in err and abs(t["theta"]) < 0.5
 
 
+@pytest.mark.trips
 def test_the_gimbals_never_enter_a_pose_the_foot_cannot_take():
     rig = SimRig(realtime=False)
     seen = track_truth(rig)
@@ -88,6 +90,7 @@ def test_the_gimbals_never_enter_a_pose_the_foot_cannot_take():
     assert ok.all() and theta.max() > 20.0
 
 
+@pytest.mark.trips
 def test_beyond_the_rom_the_foot_resists_until_the_current_limit_backs_it_off():
     rig = SimRig(realtime=False, foot_rom=ROM)
     seen = track_truth(rig)
@@ -135,6 +138,7 @@ def test_sim_rom_is_bad_input_off_the_simulated_rigs(tmp_path, capsys, fast_rig)
     assert not out.exists() and not fast_rig[0]
 
 
+@pytest.mark.trips
 def test_sim_rom_on_the_command_line_stops_the_acquisition(tmp_path, capsys, fast_rig):
     pat = tmp_path / "pattern.csv"
     pat.write_text(f"psi_deg,theta_deg\n5,5\n{BEYOND_EV[0]:g},{BEYOND_EV[1]:g}\n")
@@ -147,6 +151,7 @@ def test_sim_rom_on_the_command_line_stops_the_acquisition(tmp_path, capsys, fas
     assert math.isclose(s.theta_deg[0], 5.0, abs_tol=0.25)
 
 
+@pytest.mark.trips
 def test_a_run_past_the_foots_rom_stops_exit_3_with_the_log(plan_files, tmp_path, capsys, fast_rig):  # noqa: F811
     """The plan takes the foot to PF 10 deg; this foot's own ROM ends at PF 4: the run stops
     softly (the host's tracking check or the firmware's back-off at the current limit, whichever
