@@ -1,5 +1,6 @@
-"""HIL benchmark on the emulator: firmware control-loop rate, telemetry rate, serial bandwidth,
-command latency (setpoint -> telemetry echo, and request -> ACK), emulator speed vs real time.
+"""HIL benchmark on the emulator: firmware control-loop rate and tick time, flash and RAM use,
+telemetry rate, serial bandwidth, command latency (setpoint -> telemetry echo, and request -> ACK),
+emulator speed vs real time.
 
     .venv/bin/python benchmarks/hil.py [--seconds 4]
 
@@ -12,6 +13,7 @@ import argparse
 import math
 import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -19,12 +21,19 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hil import protocol as P  # noqa: E402
-from hil.emulator_rig import EmulatorRig  # noqa: E402
+from hil.emulator_rig import FIRMWARE_ELF, EmulatorRig  # noqa: E402
 
 
 def _cpu_s(pid: int) -> float:
     f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _avr_size() -> tuple[int, int, int]:
+    """(.text, .data, .bss) bytes of the built firmware (avr-size)."""
+    out = subprocess.run(["avr-size", str(FIRMWARE_ELF)], capture_output=True, text=True, check=True).stdout
+    text, data, bss = (int(x) for x in out.splitlines()[1].split()[:3])
+    return text, data, bss
 
 
 def main(argv=None) -> int:
@@ -55,6 +64,7 @@ def main(argv=None) -> int:
             if d > 0:
                 time.sleep(d)
         wall = time.monotonic() - w0
+        moving = rig.status()                   # the tick times while streaming the sine
         tms = rig.drain_telemetry()
         cpu = _cpu_s(rig.proc.pid) - cpu0
         t_sim1 = rig.truth()["t"]
@@ -94,10 +104,16 @@ def main(argv=None) -> int:
             time.sleep(0.005)
         st = rig.status()
         speed = rig.truth()["speed"]
+        tick_moving = (moving.mean_tick_us, moving.max_tick_us)
 
     baud_cap = 250000 / 10.0
+    size = _avr_size()
     rows += [
         ("control loop rate (firmware loop counter / millis)", f"{loop_rate:8.1f} Hz"),
+        ("control tick while streaming, mean of 1024 (STATUS mean_tick_us)", f"{tick_moving[0]:8d} us"),
+        ("longest control tick since reset (STATUS max_tick_us)", f"{tick_moving[1]:8d} us"),
+        ("firmware flash (.text + .data, avr-size)", f"{size[0] + size[1]:8d} B of 262144"),
+        ("firmware static RAM (.data + .bss)", f"{size[1] + size[2]:8d} B of 8192"),
         ("telemetry rate (host clock)", f"{tele_rate:8.1f} Hz"),
         ("telemetry rate (firmware clock)", f"{tele_fw_rate:8.1f} Hz"),
         ("serial device->host", f"{rx / wall:8.0f} B/s ({100 * rx / wall / baud_cap:4.1f} % of 250 kBd)"),

@@ -238,6 +238,11 @@ class EmulatorRig(SerialRig):
             t = self._t_of(self._ctl(f"sense {axis} gain {float(gain)!r}", "OK"))
         return t
 
+    def load(self, axis: str, torque_nm: float) -> float:
+        """A constant torque on the ``psi`` or ``theta`` gimbal (a known weight, N m; as
+        :meth:`hil.sim_rig.SimRig.load`). Returns sim time."""
+        return self._t_of(self._ctl(f"load {axis} {float(torque_nm)!r}", "OK"))
+
     def link(self, up: bool) -> float:
         """Cut (``False``) or restore the serial link in both directions. Returns sim time."""
         return self._t_of(self._ctl(f"link {'up' if up else 'down'}", "OK"))

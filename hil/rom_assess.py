@@ -51,6 +51,9 @@ MARGIN_A = 0.1
 WINDOW_S = 0.2
 BASELINE_S = 2.0
 LEAD_S = 0.5
+#: ... and never under the friction current of a moving motor (Coulomb 4 mN m / Kt): a gimbal that
+#: barely moves draws nothing between its steps, then a whole step's burst
+FREE_FLOOR_A = 0.2
 #: the hard cap of each direction when none is given (deg): past any normal adult's passive range
 DEFAULT_CAP = Rom(35.0, 60.0, 45.0, 30.0)
 
@@ -181,7 +184,7 @@ def _one_direction(stream: Stream, inp: StreamInput, out: StreamOutput, model: P
         base = [m for c, m in zip(seen, means) if now - LEAD_S - BASELINE_S <= c[1] < now - LEAD_S and c[0] >= 0.5]
         if not base:
             return
-        free = np.max(base, axis=0)
+        free = np.maximum(np.max(base, axis=0), FREE_FLOOR_A)
         recent = means[-1]
         if np.max(recent - free) > margin_a:
             lag = (len(seen[-win:]) - 1) / 2                # the window's mean lags by half of it

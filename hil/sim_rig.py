@@ -445,6 +445,14 @@ class SimRig(Rig):
             g = self._ax[0 if axis == "psi" else 1]
             g.sense, g.sense_gain = mode, float(gain)
 
+    def load(self, axis: str, torque_nm: float) -> None:
+        """A constant torque on the ``psi`` or ``theta`` gimbal (a known weight for the bring-up
+        check, :func:`hil.bringup.current_check`; N m, positive pushing towards increasing angle)."""
+        if axis not in ("psi", "theta"):
+            raise RigError(f"load: axis must be psi or theta, got {axis!r}")
+        with self._lock:
+            self._ax[0 if axis == "psi" else 1].ext_nm = float(torque_nm)
+
     def link(self, up: bool) -> None:
         """Cut (``False``) or restore the link in both directions."""
         with self._lock:

@@ -7,7 +7,7 @@
  * stdout line 1:  "PTY /dev/pts/N"  -- UART0 of the AVR, open it with pyserial (raw, any baud).
  * Then stdin/stdout is a line-oriented control channel to the ground truth (hil/emulator/README.md):
  *   state | button open|closed | block psi|theta on|off | link up|down | sense psi|theta ok|open|short|gain G
- *   | stream HZ | info | quit
+ *   | load psi|theta NM | stream HZ | info | quit
  * The emulator exits when stdin reaches EOF (the host went away).
  *
  * Plant per driven gimbal: L298N average voltage from the PWM duty (timer COM bits + OCR, or the
@@ -109,6 +109,7 @@ typedef struct {
     double q;           /* gimbal angle after backlash, rad */
     double v;           /* applied average terminal voltage, V */
     double load;        /* the foot's torque on this gimbal, N m (resisting only, see motor_step) */
+    double ext;         /* test hook: a constant torque on the gimbal (a known weight), N m */
     double duty;        /* signed duty seen at the driver, -1..1 */
     int blocked;        /* mechanically jammed (test hook) */
     double sense_mv;    /* the RC filter's output, mV */
@@ -258,7 +259,8 @@ static void motor_step(motor_t *m, double duty, int in_a, int in_b, double dt)
         double sg = m->w != 0.0 ? (m->w > 0 ? 1.0 : -1.0) : (tau > 0 ? 1.0 : -1.0);
         /* the foot's load at the motor; the worm cannot be back-driven and its friction grows with
          * the load: into the foot (against its push) the load over eta, away from it load (1/eta - 2) */
-        double lm = fabs(m->load) / p->N, push = m->load > 0 ? 1.0 : -1.0;
+        double tl = m->load + m->ext;                       /* the foot's and a weight's */
+        double lm = fabs(tl) / p->N, push = tl > 0 ? 1.0 : -1.0;
         double res = p->tc + (sg != push ? lm / p->eta : lm * (1.0 / p->eta - 2.0));
         if (!(m->w == 0.0 && fabs(tau) <= res)) {           /* else the self-locking gear holds */
             acc = (tau - sg * res - p->b * m->w) / p->J;
@@ -462,6 +464,11 @@ static void command(char *s)
         if (k < 0) { printf("ERR block psi|theta on|off\n"); return; }
         mot[k].blocked = !strcmp(c, "on");
         printf("OK block %s %s t=%.6f\n", b, mot[k].blocked ? "on" : "off", sim_time());
+    } else if (!strcmp(a, "load") && n >= 2) {
+        int k = !strcmp(b, "psi") ? 0 : !strcmp(b, "theta") ? 1 : -1;
+        if (k < 0 || sscanf(s, "%*s %*s %lf", &x) != 1) { printf("ERR load psi|theta NM\n"); return; }
+        mot[k].ext = x;
+        printf("OK load %s %g t=%.6f\n", b, x, sim_time());
     } else if (!strcmp(a, "sense") && n >= 2) {
         char c[16] = "";
         int k = !strcmp(b, "psi") ? 0 : !strcmp(b, "theta") ? 1 : -1;

@@ -88,7 +88,7 @@ class Gimbal:
     """One driven gimbal: its motor (rad/s, rad, V), the gimbal angle after the backlash (rad),
     this unit's worm-gear Coulomb friction (N m at the motor) and a jam (test hook)."""
 
-    __slots__ = ("w", "th", "q", "blocked", "v", "tc", "i", "sense_mv", "sense", "sense_gain", "adc")
+    __slots__ = ("w", "th", "q", "blocked", "v", "tc", "i", "sense_mv", "sense", "sense_gain", "adc", "ext_nm")
 
     def __init__(self):
         self.w = self.th = self.q = 0.0   # motor rad/s, motor rad, gimbal rad
@@ -98,6 +98,7 @@ class Gimbal:
         self.sense = "ok"                 # test hook: "ok", "open" (a broken wire), "short" (full scale)
         self.sense_gain = 1.0             # test hook: a sense that reads this fraction of the current
         self.adc = (0, PLANT_SUBSTEPS)    # the last tick's ADC samples: (sum, count)
+        self.ext_nm = 0.0                 # test hook: a constant torque on the gimbal (a weight), N m
         self.tc = TC_COULOMB
         self.blocked = False
 
@@ -161,7 +162,9 @@ class Plant:
             r = R_OHM + R_SENSE_OHM * frac                       # the sense resistor while conducting
             a.v = v
             w, th = a.w, a.th
-            # the foot's load at the motor (magnitude) and the way it pushes; the worm's friction grows with it
+            # the load at the motor (magnitude) and the way it pushes (the foot's and a weight's); the
+            # worm's friction grows with it
+            load_g = load_g + a.ext_nm
             lm = abs(load_g) / GEAR
             push = 1.0 if load_g > 0 else -1.0
             adc_sum = 0

@@ -18,6 +18,8 @@
  *                                                    closed = LOW = run, open/broken = HIGH = STOP
  *  Status LED                       13      PB7      on = enabled, blinking = fault
  *  Host link                      0/1       PE0/PE1  USART0 (USB), 250000 baud 8N1
+ *  Current sense psi (L298N SENSE A) A0     PF0      ADC0: SENSE A -> 0.5 ohm to GND; 4.7 kOhm + 470 nF
+ *  Current sense theta (SENSE B)     A1     PF1      ADC1: RC into the pin, 1 MOhm bleed (WIRING.md section 8)
  *
  * Encoders: gimbal encoders 360 pulses/rev on the gimbal shaft (after the 1:548 worm gear),
  * platform encoder 1024 pulses/rev; all decoded x4 in the INTn ISRs from PINE/PIND.
@@ -45,6 +47,8 @@
 
 #define PIN_STOP    30
 #define PIN_LED     13
+#define PIN_SENSE_PSI   A0    /* ADC0, the ADC's interrupt reads it (ankle_rig.ino setupAdc), 2.56 V reference */
+#define PIN_SENSE_THETA A1    /* ADC1 */
 
 /* Direct register access used by the ISRs and the 1 kHz loop */
 #define ENC_PSI_PIN    PINE   /* A = bit 4, B = bit 5 */
