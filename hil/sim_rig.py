@@ -88,6 +88,7 @@ class SimRig(Rig):
         if len(self.sim_axes) != 4:
             raise RigError(f"sim_axes needs 4 angles (TZ, TY, PZ, PY), got {sim_axes!r}")
         self.backlash_deg = float(backlash_deg)
+        self.side = side                      #: the simulated foot
         self.platform_lag_s = float(platform_lag_s)
         if not (math.isfinite(self.platform_lag_s) and 0.0 <= self.platform_lag_s <= 1.0):
             raise RigError(f"platform_lag_s must be in [0, 1] s, got {platform_lag_s!r}")

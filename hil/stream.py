@@ -176,6 +176,8 @@ class TickRow:
     envelope_limit: str | None = None        #: the nearest limit: DF, PF, INV, EV, or None (no envelope)
     envelope_inside_deg: float | None = None  #: how far inside that limit (negative: past it)
     stop: str | None = None                  #: why the stream stops, from this tick on
+    current_a: tuple[float, float] = (math.nan, math.nan)   #: each motor's current (the firmware's), A
+    backoff: bool = False                    #: the firmware is backing a gimbal off
 
 
 @dataclass(frozen=True)
@@ -342,7 +344,8 @@ class Stream:
         cmd = out.cmd.position_deg
         return TickRow(self.now(), inp.phase, tm.psi_deg, tm.theta_deg, tm.phi_deg, float(cmd[0]), float(cmd[1]),
                        out.tracking_err_deg, bool(tm.enabled), int(tm.fault), tuple(tm.fault_names), df, inv,
-                       ex.what if ex is not None else None, -ex.past_deg if known else None, out.stop)
+                       ex.what if ex is not None else None, -ex.past_deg if known else None, out.stop,
+                       tuple(tm.current_a), bool(tm.backoff))
 
     def _check(self, out: StreamOutput, tm: Telemetry) -> str | None:
         cfg = self.config

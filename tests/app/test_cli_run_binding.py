@@ -13,6 +13,7 @@ from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path, 
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, model_hash
 from tests.conftest import run_cli
+from trajectories.protocol import Protocol
 
 AXES = (10.0, 79.0, 42.0, 22.0)
 OTHER = (14.0, 75.0, 36.0, 28.0)
@@ -188,3 +189,24 @@ def test_non_physical_model_is_refused_by_plan_and_run(bound, tmp_path, capsys, 
     rc, _, err = run_cli(["run", p, "--rig", "sim", "--model", bad, "--log", tmp_path / "l.csv"], capsys)
     _refused(rc, err, name, needle)
     assert not moved
+
+
+def test_the_twin_simulates_the_plans_foot_unless_side_is_given(tmp_path, capsys, fast_rig):
+    """A left foot's plan: the twin's foot is the model's left foot (it simulated a right foot
+    before, whatever the plan); --side still says otherwise."""
+    from trajectories.planner import plan_protocol  # noqa: PLC0415
+    model = PatientModel(9.0, 76.0, 55.0, 20.0, side="left")
+    model.save(tmp_path / "model.json")
+    proto = Protocol.from_dict({"rest_s": 0.3, "rom_deg": {"df": 20, "pf": 50, "inv": 35, "ev": 15},
+                                "exercise": [{"kind": "dfpf", "df_deg": 5, "pf_deg": 5, "reps": 1, "max_speed_dps": 20}]})
+    plan = plan_protocol(model, proto, RigLimits())
+    plan.summary["model"] = str(tmp_path / "model.json")
+    write_plan(plan, tmp_path / "plan.csv")
+    write_summary(plan, summary_path(tmp_path / "plan.csv"))
+    made, _ = fast_rig
+    rc, _, err = run_cli(["run", tmp_path / "plan.csv", "--rig", "sim", "--sim-axes", "9,76,55,20", "--log",
+                          tmp_path / "log.csv"], capsys)
+    assert rc == 0 and made[-1].side == "left", err
+    rc, _, err = run_cli(["run", tmp_path / "plan.csv", "--rig", "sim", "--sim-axes", "9,76,55,20", "--side", "right",
+                          "--log", tmp_path / "log2.csv"], capsys)
+    assert made[-1].side == "right" and "the right foot is in the rig" in err, err

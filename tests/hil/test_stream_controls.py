@@ -83,6 +83,9 @@ def test_stop_request_from_another_thread_soft_stops_a_run_and_the_observer_sees
     assert max(r.df_deg for r in plan_rows) == pytest.approx(8.0, abs=1.0)
     assert all(r.envelope_inside_deg > 0 for r in plan_rows)
     assert all(r.fault == 0 and r.stop is None for r in plan_rows)
+    # each motor's current, as the run log has it: a moving motor draws its friction current
+    assert np.allclose([r.current_a[0] for r in rows], lg["current_psi_a"], atol=1e-3)
+    assert max(max(r.current_a) for r in plan_rows) > 0.1 and not any(r.backoff for r in rows)
 
 
 def test_stop_request_soft_stops_an_acquisition_and_closes_its_session(tmp_path):
