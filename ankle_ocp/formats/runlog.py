@@ -208,8 +208,9 @@ def _fault_value(cell: str, src: str, where: str) -> int:
         except ValueError:
             fv = None
         if fv is not None:
-            if not math.isfinite(fv) or fv < 0 or fv != int(fv):
-                raise BadInput(f"fault must be a non-negative integer or fault names, got {cell!r}", file=src, where=where)
+            if not math.isfinite(fv) or fv < 0 or fv != int(fv) or fv > 0xFFFF:
+                raise BadInput(f"fault must be the firmware's 16 fault bits (0 to 0xFFFF) or fault names, got {cell!r}",
+                               file=src, where=where)
             return int(fv)
         by_name = {v: k for k, v in FAULT_NAMES.items()}
         bits = 0
@@ -218,8 +219,8 @@ def _fault_value(cell: str, src: str, where: str) -> int:
                 continue
             bits |= by_name.get(name, 0x8000)  # unknown name: still a fault
         return bits
-    if v < 0:
-        raise BadInput(f"fault must be a non-negative integer, got {cell!r}", file=src, where=where)
+    if v < 0 or v > 0xFFFF:
+        raise BadInput(f"fault must be the firmware's 16 fault bits (0 to 0xFFFF), got {cell!r}", file=src, where=where)
     return v
 
 

@@ -13,7 +13,9 @@ PROTOCOL = ('rest_s = 0.1\n[rom_deg]\ndf = 20\npf = 40\ninv = 30\nev = 15\n'
 
 def test_identify_from_a_run_log_recovers_the_axes(tmp_path, capsys, fast_rig):
     d = tmp_path / "s"
-    start = PatientModel(10.0, 79.0, 42.0, 22.0)                 # the model the therapy was planned with
+    # the model the therapy was planned with, 4.4 / 5.0 deg off the truth: its cones say so (a model off
+    # by more than its cones is stopped by the run's model check, docs/safety.md H30)
+    start = PatientModel(10.0, 79.0, 42.0, 22.0, ttj_ci95_deg=5.0, stj_ci95_deg=6.0)
     start.save(d / "model.json")
     (d / "protocol.toml").write_text(PROTOCOL)
     rc, _, err = run_cli(["plan", d, "--quiet"], capsys)
