@@ -333,7 +333,7 @@ class Rig(abc.ABC):
 BOUNDS_MARGIN_DEG = 2.0
 #: each motor's current limit the host sends with the bounds unless told otherwise (A): the
 #: free-motion current (friction, inertia, the servo's transients) stays below it with margin,
-#: a foot resisting past its ROM does not (docs/safety.md H29, benchmarks/current.py)
+#: a foot resisting past its ROM does not (docs/safety.md H30, benchmarks/current_limit.py)
 DEFAULT_CURRENT_LIMIT_A = 0.8
 
 

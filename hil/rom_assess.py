@@ -36,7 +36,8 @@ from hil.base import Rig, RigError, limit_ma
 from ankle_ocp.moves import GimbalState
 from hil.executor import RunAborted
 from hil.faultstop import rig_error_reason, stop_and_park, stop_reason as fault_reason, stop_signals
-from hil.stream import Stream, StreamConfig, StreamInput, StreamOutput, rig_clock, start_motion
+from hil.stream import (Controls, OperatorStop, Stream, StreamConfig, StreamInput, StreamOutput, rig_clock,
+                        start_motion)
 from trajectories.paths import GimbalMap
 
 DIRECTIONS = ("DF", "PF", "INV", "EV")
@@ -123,10 +124,12 @@ def direction_path(model: PatientModel, name: str, cap_deg: float, limits: RigLi
 def assess_rom(rig: Rig, model: PatientModel, *, model_name: str = "the model", limits: RigLimits | None = None,
                cap: Rom = DEFAULT_CAP, directions=DIRECTIONS, speed_dps: float = SPEED_DPS,
                margin_a: float = MARGIN_A, current_limit_a=None, zero: bool = False,
-               echo: Callable[[str], None] | None = print) -> RomAssessment:
+               echo: Callable[[str], None] | None = print, controls: Controls | None = None) -> RomAssessment:
     """Measure the passive ROM of the foot on ``rig`` about ``model``'s axes (module docstring).
     Raises :class:`~hil.executor.RunAborted` (exit 3) when a stop other than the foot's own
-    resistance ends a direction (after the soft stop and, where safe, the return to neutral)."""
+    resistance ends a direction (after the soft stop and, where safe, the return to neutral);
+    Ctrl-C, a signal or ``controls``' stop request: the same soft stop, then the KeyboardInterrupt
+    (an :class:`~hil.stream.OperatorStop` carries the directions done as ``partial``)."""
     limits = limits or RigLimits()
     dt = limits.dt
     caps = {"DF": cap.df, "PF": cap.pf, "INV": cap.inv, "EV": cap.ev}
@@ -137,14 +140,18 @@ def assess_rom(rig: Rig, model: PatientModel, *, model_name: str = "the model", 
     clock = rig_clock(rig)
     results: list[Direction] = []
     with stop_signals(), rig:
-        stream = Stream(rig, cfg, clock, None, dt)
+        stream = Stream(rig, cfg, clock, None, dt, controls)
         inp, out = StreamInput(), StreamOutput()
         everything = np.vstack([p[1] for p in paths.values()] + [np.zeros((1, 2))])
         out.telemetry = start_motion(rig, clock, dt, zero, everything, cfg.current_limit_a)
         for d in directions:
             x, g = paths[d]
-            res = _one_direction(stream, inp, out, model, d, min(caps[d], float(x[-1])), x, g, margin_a,
-                                 "cap" if x[-1] >= caps[d] - 1e-6 else "the rig range")
+            try:
+                res = _one_direction(stream, inp, out, model, d, min(caps[d], float(x[-1])), x, g, margin_a,
+                                     "cap" if x[-1] >= caps[d] - 1e-6 else "the rig range")
+            except OperatorStop as exc:
+                exc.partial = RomAssessment(results, model_name, model.side, speed_dps, margin_a, cfg.current_limit_a)
+                raise
             results.append(res)
             if echo is not None:
                 echo(res.text())
@@ -211,6 +218,8 @@ def _one_direction(stream: Stream, inp: StreamInput, out: StreamOutput, model: P
     except (KeyboardInterrupt, Exception) as exc:           # Ctrl-C, a signal, a bug: the one stop path
         out.stop = fault_reason(exc)
         after = stop_and_park(stream, inp, out)
+        if isinstance(exc, KeyboardInterrupt):
+            raise
         raise RunAborted(f"rom assessment stopped in {name}: {out.stop}; {after}") from exc
     if done:
         res.stopped_by = end

@@ -5,7 +5,7 @@ into its real range of motion is stopped by the firmware's current limit alone, 
 motion in free space never trips it (``false_trips`` below, counted over the suite by
 tests/conftest.py, and a long simulated therapy). The host's model check stops the issue's wrong
 foot within about a second, and no stop or park after a breach takes the foot further past the
-ROM than the stop's quickest brake (docs/safety.md H29, H30)."""
+ROM than the stop's quickest brake (docs/safety.md H30, H31)."""
 from __future__ import annotations
 
 import math
@@ -93,7 +93,7 @@ def test_the_current_limit_alone_stops_a_motion_into_the_real_rom_on_the_twin(ca
           f"{ei.value.report.after_stop}")
     assert f["excess"] <= 2.0
     # the limit's equivalent, and the drive's inertia (J N^2 = 0.6 kg m^2 at a gimbal) stopped by the
-    # foot from 15-22 deg/s: measured up to 1.2 N m more (docs/safety.md H29)
+    # foot from 15-22 deg/s: measured up to 1.2 N m more (docs/safety.md H30)
     assert f["moment"] <= m_eq + 1.5
     assert f["after"] < 0.25 * f["moment"]          # the back-off unloads the foot
     assert "back to neutral" in ei.value.report.after_stop   # the rig's neutral: where it was zeroed

@@ -2,7 +2,7 @@
 gimbals through the chain and the worm gears, and the real firmware driving against it: with the
 host's envelope off, a pose far past the ROM is stopped by the firmware's current limit (back-off,
 then overload) with the foot under 2 degrees past its ROM, and ``acquire`` exits 3 (hazards H14
-and H29 of docs/safety.md)."""
+and H30 of docs/safety.md)."""
 from __future__ import annotations
 
 import threading

@@ -1,7 +1,7 @@
 """The twin's foot: a pose the foot cannot take, and one beyond its range of motion, stop the
 motion at the firmware's current limit (back-off, then overload; never a recorded sample at a
 frozen platform yaw), and ``acquire`` then stops softly with the samples so far kept (hazards H14
-and H29 of docs/safety.md)."""
+and H30 of docs/safety.md)."""
 from __future__ import annotations
 
 import math
