@@ -209,7 +209,7 @@ def _fault_value(cell: str, src: str, where: str) -> int:
             fv = None
         if fv is not None:
             if not math.isfinite(fv) or fv < 0 or fv != int(fv) or fv > 0xFFFF:
-                raise BadInput(f"fault must be the firmware's 16 fault bits (0 to 0xFFFF) or fault names, got {cell!r}",
+                raise BadInput(f"fault must be the 16 fault bits of the firmware (0 to 0xFFFF) or fault names, got {cell!r}",
                                file=src, where=where)
             return int(fv)
         by_name = {v: k for k, v in FAULT_NAMES.items()}
@@ -220,7 +220,7 @@ def _fault_value(cell: str, src: str, where: str) -> int:
             bits |= by_name.get(name, 0x8000)  # unknown name: still a fault
         return bits
     if v < 0 or v > 0xFFFF:
-        raise BadInput(f"fault must be the firmware's 16 fault bits (0 to 0xFFFF), got {cell!r}", file=src, where=where)
+        raise BadInput(f"fault must be the 16 fault bits of the firmware (0 to 0xFFFF), got {cell!r}", file=src, where=where)
     return v
 
 
