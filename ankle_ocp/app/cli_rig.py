@@ -21,6 +21,7 @@ from ankle_ocp.app.pipeline import (AcquireRequest, Controls, HomeRequest, Outco
                                     home, run)
 from ankle_ocp.errors import BadInput
 from ankle_ocp.rom import Rom
+from hil.base import DEFAULT_CURRENT_LIMIT_A, FirmwareInfo
 from hil.executor import RunAborted
 from hil.homing import JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV
 from ankle_ocp.app.pipeline.runs import MAX_TRACKING_LIMIT_DEG
@@ -71,6 +72,10 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="home first, in this connection (the procedure of 'ankle-ocp home', without --jog): "
                         "needed where every connection is a fresh board (--rig sim or emulator, a Mega2560 "
                         "that resets when the port opens)")
+    p.add_argument("--current-limit-a", type=float, default=None, metavar="A",
+                   help=f"each motor's current limit this session (A, default {DEFAULT_CURRENT_LIMIT_A:g}; at most the "
+                        f"firmware's ceiling {FirmwareInfo(0, '').current_ceiling_a:g}): a motor held at it is backed "
+                        "off by the firmware and the motion stops")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
 
@@ -133,7 +138,8 @@ def register_run(sub: argparse._SubParsersAction) -> None:
                    help="patient model for the off-axis report (default: the model recorded in "
                         "PLAN.summary.json, if it can be found)")
     p.add_argument("--side", choices=("right", "left"), default=None,
-                   help="the foot now in the rig: warns when the model was identified for the other one")
+                   help="the foot now in the rig: warns when the model was identified for the other one "
+                        "(sim/emulator: the simulated foot, default the model's)")
     p.add_argument("--rig-id", default=None, help="id of this rig: warns when the model was identified on another")
     p.add_argument("--tracking-limit-deg", type=tracking_limit, default=3.0,
                    help=f"stop when the tracking error exceeds this (deg, default 3, at most {MAX_TRACKING_LIMIT_DEG:g})")
@@ -190,7 +196,7 @@ def rig_spec(args: argparse.Namespace, home_first=None) -> RigSpec:
 
 def run_cmd(args: argparse.Namespace) -> int:
     spec = rig_spec(args, _home_first(args))
-    req = RunRequest(args.plan, spec, args.log, args.model, args.tracking_limit_deg, args.force)
+    req = RunRequest(args.plan, spec, args.log, args.model, args.tracking_limit_deg, args.current_limit_a, args.force)
     with Display("run") as shown:
         res = run(replace(req, controls=Controls(**shown.callbacks())))
     if res.outcome is not Outcome.COMPLETED:
@@ -202,7 +208,7 @@ def acquire_cmd(args: argparse.Namespace) -> int:
     spec = rig_spec(args, _home_first(args))
     req = AcquireRequest(spec, args.out, args.pattern, Rom.parse(args.rom, "--rom") if args.rom is not None else None,
                          args.model, not args.no_envelope, args.continuous, args.duration_s, args.settle_ms,
-                         args.approach, force=args.force)
+                         args.approach, current_limit_a=args.current_limit_a, force=args.force)
     with Display("acquire") as shown:
         res = acquire(replace(req, controls=Controls(**shown.callbacks())))
     if res.outcome is not Outcome.COMPLETED:

@@ -4,14 +4,15 @@ Columns (docs/formats.md#run-log; the first seven are required)::
 
     t_s, psi_cmd_deg, theta_cmd_deg, psi_deg, theta_deg, phi_deg, fault,
     phase, plan_t_s, segment, psi_fw_cmd_deg, theta_fw_cmd_deg, duty_psi, duty_theta,
-    tracking_err_deg, enabled, telemetry_age_s
+    tracking_err_deg, enabled, telemetry_age_s, current_psi_a, current_theta_a
 
 One row per control period (the rig's stream rate). ``t_s`` is host time since the log was opened;
 ``psi_cmd_deg``/``theta_cmd_deg`` the setpoint the host sent in that period; ``psi_deg``,
 ``theta_deg``, ``phi_deg`` the latest encoder readings; ``psi_fw_cmd_deg``/``theta_fw_cmd_deg`` the
 firmware's interpolated command in the same telemetry frame; ``tracking_err_deg`` =
-hypot(ψ − ψ_fw, θ − θ_fw) (the servo's tracking error at that instant); ``fault`` the latched fault
-bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan``, ``stop`` (soft
+hypot(ψ − ψ_fw, θ − θ_fw) (the servo's tracking error at that instant); ``current_psi_a``,
+``current_theta_a`` each motor's current as the firmware measured it (A, ≥ 0; empty in a log
+written before protocol 3, which the reader accepts); ``fault`` the latched fault bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan``, ``stop`` (soft
 stop) or ``park`` (the slow return to neutral after a stop), with ``plan_t_s``/``segment`` from
 the plan during ``plan``. Lines starting with ``#`` are comments (plan, rig, model, the envelope
 used, and the end-of-run summary), and a properly closed log ends with
@@ -42,12 +43,35 @@ from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session
 
 REQUIRED_COLUMNS = ("t_s", "psi_cmd_deg", "theta_cmd_deg", "psi_deg", "theta_deg", "phi_deg", "fault")
 COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", "theta_fw_cmd_deg",
-                              "duty_psi", "duty_theta", "tracking_err_deg", "enabled", "telemetry_age_s")
+                              "duty_psi", "duty_theta", "tracking_err_deg", "enabled", "telemetry_age_s",
+                              "current_psi_a", "current_theta_a")
 _TEXT = {"phase", "segment"}
 _FMT = {"t_s": "{:.4f}", "plan_t_s": "{:.4f}", "fault": "{:d}", "enabled": "{:d}", "telemetry_age_s": "{:.4f}",
-        "duty_psi": "{:.4f}", "duty_theta": "{:.4f}"}
+        "duty_psi": "{:.4f}", "duty_theta": "{:.4f}", "current_psi_a": "{:.3f}", "current_theta_a": "{:.3f}"}
 #: segment kinds whose intended motion is about one model axis
 SINGLE_AXIS_KINDS = ("dfpf", "inev")
+
+
+#: the run log's (and the session's) comment with this session's current limits
+CURRENT_LIMIT_KEY = "current limit:"
+
+
+def current_limit_comment(limit_a) -> str:
+    """``current limit: psi 0.80 A, theta 0.80 A (...)``: the limits sent with the bounds."""
+    return (f"{CURRENT_LIMIT_KEY} psi {float(limit_a[0]):.2f} A, theta {float(limit_a[1]):.2f} A (the firmware backs a "
+            "gimbal off above it)")
+
+
+def current_limit_a(comments) -> tuple[float, float] | None:
+    """The limits of :func:`current_limit_comment` in a log's comments, or None (an older log)."""
+    for c in comments:
+        if c.startswith(CURRENT_LIMIT_KEY):
+            try:
+                words = c[len(CURRENT_LIMIT_KEY):].replace(",", " ").split()
+                return float(words[words.index("psi") + 1]), float(words[words.index("theta") + 1])
+            except (ValueError, IndexError):
+                return None
+    return None
 
 
 class RunLogWriter:
@@ -184,8 +208,9 @@ def _fault_value(cell: str, src: str, where: str) -> int:
         except ValueError:
             fv = None
         if fv is not None:
-            if not math.isfinite(fv) or fv < 0 or fv != int(fv):
-                raise BadInput(f"fault must be a non-negative integer or fault names, got {cell!r}", file=src, where=where)
+            if not math.isfinite(fv) or fv < 0 or fv != int(fv) or fv > 0xFFFF:
+                raise BadInput(f"fault must be the 16 fault bits of the firmware (0 to 0xFFFF) or fault names, got {cell!r}",
+                               file=src, where=where)
             return int(fv)
         by_name = {v: k for k, v in FAULT_NAMES.items()}
         bits = 0
@@ -194,8 +219,8 @@ def _fault_value(cell: str, src: str, where: str) -> int:
                 continue
             bits |= by_name.get(name, 0x8000)  # unknown name: still a fault
         return bits
-    if v < 0:
-        raise BadInput(f"fault must be a non-negative integer, got {cell!r}", file=src, where=where)
+    if v < 0 or v > 0xFFFF:
+        raise BadInput(f"fault must be the 16 fault bits of the firmware (0 to 0xFFFF), got {cell!r}", file=src, where=where)
     return v
 
 

@@ -4,6 +4,7 @@ opened by :func:`connected`)."""
 from __future__ import annotations
 
 import contextlib
+import math
 import threading
 from dataclasses import dataclass
 from enum import Enum
@@ -15,7 +16,7 @@ from ankle_ocp.errors import BadInput
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.rom import Rom
 from hil import rig as rigs
-from hil.base import Rig
+from hil.base import FirmwareInfo, Rig
 from hil.homing import ZeroStore, zero_checked
 from hil.stream import Controls as StreamControls, OperatorStop, TickRow
 
@@ -168,6 +169,18 @@ class RigSpec:
                             "connection)"}
         return {"home_first": self.home_first, "hint": f"run `ankle-ocp home --rig {self.backend}` first",
                 "home_hint": f"ankle-ocp home --rig {self.backend}"}
+
+
+def check_current_limit(value: float | None) -> None:
+    """Refuse (BadInput naming --current-limit-a) a limit that is not positive or above the ceiling."""
+    if value is None:
+        return
+    ceiling = FirmwareInfo(0, "").current_ceiling_a
+    if not (math.isfinite(value) and value > 0):
+        raise BadInput(f"expected a positive current in amperes, got {value:g}", where="--current-limit-a")
+    if value > ceiling:
+        raise BadInput(f"{value:g} A is above the firmware's ceiling of {ceiling:g} A (CURRENT_CEILING_MA in "
+                       "hil/firmware/ankle_rig/config.h)", where="--current-limit-a")
 
 
 @contextlib.contextmanager

@@ -9,6 +9,7 @@ from ankle_ocp.app.pipeline.common import QUIET, Controls
 from ankle_ocp.app.session_folder import default_output, folder_protocol, standard_input
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan, samples_hash, summary_path, write_plan, write_summary
+from ankle_ocp.formats.rom_assessment import accepted_rom, read_assessment
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_physical, model_hash
 from trajectories.planner import plan_protocol
@@ -21,13 +22,15 @@ class PlanRequest:
     """What to plan: ``protocol`` (PROTOCOL.toml; None: a session folder's protocol.toml, else the
     built-in protocol) for ``model`` (MODEL.json or a session folder) on the rig of ``rig_config``
     (RIG.toml; None: built-in limits) into ``out`` (PLAN.csv or a folder; None: the model's session
-    folder); ``plot``: also a PNG of the plan."""
+    folder); ``plot``: also a PNG of the plan; ``rom_from``: an accepted rom assessment
+    (``ankle-ocp rom``) whose measured directions replace the protocol's ROM."""
 
     model: str | Path
     out: str | Path | None = None
     protocol: str | Path | None = None
     rig_config: str | None = None
     plot: str | None = None
+    rom_from: str | Path | None = None
     force: bool = False
     controls: Controls = QUIET
 
@@ -80,10 +83,15 @@ def plan(req: PlanRequest) -> PlanResult:
     for note in model.notes:
         ctl.warning(f"note: {model_path}: {note}")
     protocol = Protocol.load(protocol_path)
+    if req.rom_from is not None:
+        src = str(req.rom_from)
+        protocol = protocol.with_rom(accepted_rom(read_assessment(src), protocol.rom, src), src)
     limits = RigLimits.load(req.rig_config)
     p = plan_protocol(model, protocol, limits)
     p.summary["model"] = model_path
     p.summary["rig"] = str(req.rig_config) if req.rig_config else "built-in defaults"
+    if req.rom_from is not None:
+        p.summary["rom_from"] = str(req.rom_from)
     write_plan(p, out)
     write_summary(p, summary_path(out))
     files = [out, summary_path(out)]
