@@ -20,7 +20,7 @@ from ankle_ocp.errors import BadInput, RecordingFailed
 
 #: how :class:`RowFile` hands bytes to the OS (a test hook: tests simulate a full disk through it)
 os_write = os.write
-#: the last line of a session or run log closed properly (README "Interface extensions")
+#: the last line of a session or run log closed properly (docs/formats.md#all-csv-files)
 COMPLETE_KEY = "complete:"
 
 

@@ -81,7 +81,7 @@ class RunLogWriter:
     Whole rows only (:class:`~ankle_ocp.formats.csvtext.RowFile`): a full disk or any I/O error
     keeps every row written before it, whole, raises :class:`~ankle_ocp.errors.RecordingFailed`
     once, and makes later writes no-ops (the run soft-stops meanwhile). :meth:`close` ends the file
-    with ``# complete: N rows`` (README "Interface extensions") and fsyncs it."""
+    with ``# complete: N rows`` (docs/formats.md#all-csv-files) and fsyncs it."""
 
     def __init__(self, path: str | Path, comments: Iterable[str] = (), flush_s: float = 0.5,
                  clock: Callable[[], float] = time.monotonic):

@@ -103,7 +103,7 @@ class SessionHeader:
                     any(c.startswith(ACQUIRED_BY) for c in comments))
 
     def completeness(self, n: int) -> list[str]:
-        """Warnings about a recording that may not be whole (README "Interface extensions"): marked
+        """Warnings about a recording that may not be whole (docs/formats.md#all-csv-files): marked
         stopped, or written by ankle-ocp (a comment says so) without its ``# complete:`` line."""
         out = []
         if self.stopped:
