@@ -15,7 +15,8 @@ bits; ``phase`` is ``approach`` (jerk-limited move to the plan's start), ``plan`
 stop) or ``park`` (the slow return to neutral after a stop), with ``plan_t_s``/``segment`` from
 the plan during ``plan``. Lines starting with ``#`` are comments (plan, rig, model, the envelope
 used, and the end-of-run summary), and a properly closed log ends with
-``# complete: N rows``. Every row goes to the OS whole as it is logged, so a crash of this process
+``# complete: N rows``; the writer's ``# started: <UTC time>`` (ISO 8601) says when the log was
+opened (another run's log has another start; an edited log keeps its own). Every row goes to the OS whole as it is logged, so a crash of this process
 loses none, and a full disk keeps every row before it (:class:`~ankle_ocp.formats.csvtext.RowFile`).
 
 Off-axis analysis (:func:`off_axis`): the foot orientation the encoders saw is
@@ -27,6 +28,7 @@ decomposition of the quaternion); the swing angle is the rotation *not* about th
 """
 from __future__ import annotations
 
+import datetime as dt
 import math
 import time
 from dataclasses import dataclass, field
@@ -46,6 +48,8 @@ COLUMNS = REQUIRED_COLUMNS + ("phase", "plan_t_s", "segment", "psi_fw_cmd_deg", 
 _TEXT = {"phase", "segment"}
 _FMT = {"t_s": "{:.4f}", "plan_t_s": "{:.4f}", "fault": "{:d}", "enabled": "{:d}", "telemetry_age_s": "{:.4f}",
         "duty_psi": "{:.4f}", "duty_theta": "{:.4f}"}
+#: ``# started: <UTC time, ISO 8601>``: when the writer opened the log
+STARTED_KEY = "started:"
 #: segment kinds whose intended motion is about one model axis
 SINGLE_AXIS_KINDS = ("dfpf", "inev")
 
@@ -63,7 +67,9 @@ class RunLogWriter:
                  clock: Callable[[], float] = time.monotonic):
         self.path = Path(path)
         self._f = RowFile(self.path, "run log")
-        self._f.write("".join(f"# {c}\n" for c in comments) + ",".join(COLUMNS) + "\n", now=True)
+        started = dt.datetime.now(dt.timezone.utc).isoformat(timespec="microseconds")
+        self._f.write("".join(f"# {c}\n" for c in [*comments, f"{STARTED_KEY} {started}"]) + ",".join(COLUMNS) + "\n",
+                      now=True)
         self.flush_s = flush_s
         self._clock = clock
         self._last_flush = time.monotonic()
@@ -127,6 +133,18 @@ class RunLog:
 
     def __len__(self) -> int:
         return len(self.t_s)
+
+    @property
+    def started(self) -> dt.datetime | None:
+        """When the writer opened the log (its ``started:`` comment); None for a log without one."""
+        for c in self.comments:
+            if c.startswith(STARTED_KEY):
+                try:
+                    t = dt.datetime.fromisoformat(c[len(STARTED_KEY):].strip())
+                except ValueError:
+                    return None
+                return t if t.tzinfo else t.replace(tzinfo=dt.timezone.utc)
+        return None
 
     def __getitem__(self, name: str):
         """A column by name: the required ones as arrays (``fault`` as int bits), ``phase`` and

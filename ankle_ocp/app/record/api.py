@@ -43,11 +43,15 @@ from ankle_ocp.rom import Rom
 #: a pseudonymous id: 2-32 letters, digits, '-' or '_', starting with a letter or digit, with at least one digit
 PID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{1,31}$")
 MAX_NOTES = 2000
-#: the session folder's files the record keeps (every other file is left where it is; the report is
-#: made again from these by ``ankle-ocp report``)
-KEPT_FILES = tuple(f for k, f in FILES.items() if k != "report") + tuple(TWO_STAGE_FILES.values())
+#: the session folder's files the record keeps (every other file is left where it is)
+KEPT_FILES = tuple(FILES.values()) + tuple(TWO_STAGE_FILES.values())
 SESSION_NAMES = (FILES["session"], TWO_STAGE_FILES["session_first"], TWO_STAGE_FILES["session_second"])
 MODEL_NAMES = (FILES["model"], TWO_STAGE_FILES["model_first"])
+PLAN, SUMMARY, PROTOCOL, RUN_LOG, REPORT = (FILES[k] for k in ("plan", "plan_summary", "protocol", "run_log", "report"))
+#: recorded on the rig, or what a recording was made from: a changed one is an edit, refused (a file made
+#: again, a model, protocol, plan or report, is the next version of its name; a run log another run's
+#: when its start differs)
+FIXED_NAMES = SESSION_NAMES + (TWO_STAGE_FILES["pattern_first"], TWO_STAGE_FILES["pattern_second"])
 #: joint angles of a plan may pass the record's ROM by this much (deg): the CSV's rounding, as run's own check
 JOINT_TOL_DEG = 0.05
 REP = re.compile(r":rep\d+$")
@@ -140,13 +144,25 @@ class Registration:
     new_visit: bool
     added: list[str] = field(default_factory=list)
     already: list[str] = field(default_factory=list)
+    versions: dict[str, int] = field(default_factory=dict)   #: the version each added name got
 
     def line(self) -> str:
         if not self.added:
             return (f"patient {self.pid}: already registered as visit {self.visit} "
                     f"({', '.join(self.already) or 'no files'}); nothing added")
         what = "new visit" if self.new_visit else "visit"
-        return f"patient {self.pid}: {what} {self.visit}: registered {', '.join(self.added)}"
+        names = [n if self.versions.get(n, 1) == 1 else f"{n} (version {self.versions[n]})" for n in self.added]
+        return f"patient {self.pid}: {what} {self.visit}: registered {', '.join(names)}"
+
+
+@dataclass(frozen=True)
+class FileVersion:
+    """One version of a visit's file in the store."""
+
+    name: str
+    version: int
+    sha256: str
+    added_at: dt.datetime
 
 
 @dataclass(frozen=True)
@@ -167,6 +183,7 @@ class VisitRow:
     peak_tracking_deg: float | None
     closest_past_deg: float | None                  #: the closest any run came to the envelope (< 0 inside)
     outcomes: tuple[str, ...]
+    reports: tuple[FileVersion, ...] = ()           #: every version of the visit's report, the latest last
 
 
 @dataclass(frozen=True)
@@ -285,6 +302,7 @@ def _run_facts(log_path: Path, model: PatientModel | None, rom: Rom | None) -> d
     reason = next((c.split("stopped:", 1)[1].strip().split(" (")[0] for c in lg.comments
                    if c.startswith("run stopped:")), None)
     facts: dict[str, Any] = {"outcome": outcome, "stop_reason": reason, "reps_done": max(reps, 0),
+                             "started_at": lg.started,
                              "exercise_s": float(in_plan.sum()) * dt_s,
                              "rms_tracking_deg": _finite(rms), "peak_tracking_deg": _finite(peak)}
     if model is not None and rom is not None and len(lg):
@@ -320,20 +338,29 @@ class FolderContents:
 
 
 def read_folder(folder: str | Path, patient: "PatientInfo", rom: Rom | None = None,
-                date: dt.datetime | None = None) -> FolderContents:
+                date: dt.datetime | None = None, files: dict[str, Path] | None = None,
+                names: tuple[str, ...] = KEPT_FILES) -> FolderContents:
     """Read every kept file of ``folder`` with the formats' readers and compute its rows' figures;
-    refuse (BadInput) a folder of another patient or foot, an edited plan, a malformed file."""
+    refuse (BadInput) a folder of another patient or foot, an edited plan, a malformed file.
+    ``files``: a file made elsewhere that stands for the folder's file of that name (a report
+    written with ``--out``); ``names``: only these of the folder's files (the acquisition and its
+    models, say, before a plan is made)."""
     pid = patient.pid
     root = Path(folder)
     if not root.is_dir():
         raise BadInput("no such session folder" if not root.exists() else "is not a folder", file=str(root))
-    present = [n for n in KEPT_FILES if (root / n).is_file()]
+    paths = {n: root / n for n in names if n in KEPT_FILES and (root / n).is_file()}
+    for n, f in (files or {}).items():
+        if n not in KEPT_FILES:
+            raise ValueError(f"not a file of a session folder: {n!r}")
+        paths[n] = Path(f)
+    present = [n for n in KEPT_FILES if n in paths]
     origin = [n for n in present if n in SESSION_NAMES] or [n for n in present if n in MODEL_NAMES]
     if not origin:
         raise BadInput(f"no session CSV or model JSON here ({', '.join(SESSION_NAMES + MODEL_NAMES)}): "
                        "not a session folder", file=str(root))
     # read and check everything before anything is stored
-    blobs = {n: (root / n).read_bytes() for n in present}
+    blobs = {n: paths[n].read_bytes() for n in present}
     shas = {n: sha256_bytes(b) for n, b in blobs.items()}
     digest = sha256_bytes("\n".join(f"{n} {shas[n]}" for n in sorted(origin)).encode())
     use_rom = rom or patient.rom
@@ -341,28 +368,28 @@ def read_folder(folder: str | Path, patient: "PatientInfo", rom: Rom | None = No
     models: dict[str, PatientModel] = {}
     for n in present:
         if n in SESSION_NAMES:
-            facts[n] = _acquisition_facts(root / n, use_rom, patient.side)
+            facts[n] = _acquisition_facts(paths[n], use_rom, patient.side)
         elif n in MODEL_NAMES:
-            m, f = _model_facts(root / n)
+            m, f = _model_facts(paths[n])
             if m.side != patient.side:
                 raise BadInput(f"is a model of a {m.side} foot; patient {pid} is recorded with the {patient.side} "
-                               "foot: not registered", file=str(root / n))
+                               "foot: not registered", file=str(paths[n]))
             mid = m.extra.get("patient_id")
             if isinstance(mid, str) and mid and mid != pid:
                 raise BadInput(f"is the model of patient {mid!r}, not of {pid!r}: not registered",
-                               file=str(root / n))
+                               file=str(paths[n]))
             f["accepted"] = n == FILES["model"] and physical_problem(m) is None
             models[n], facts[n] = m, f
     plan_rom = None
-    if FILES["plan"] in present:
-        _, _, pf = _plan_facts(root / FILES["plan"])
-        facts[FILES["plan"]] = pf
+    if PLAN in present:
+        _, _, pf = _plan_facts(paths[PLAN])
+        facts[PLAN] = pf
         plan_rom = Rom(pf["rom_df"], pf["rom_pf"], pf["rom_inv"], pf["rom_ev"])
         if FILES["model"] in models and pf["model_hash"] != facts[FILES["model"]]["model_hash"]:
             raise BadInput(f"the plan was made for another model than {FILES['model']} of this folder "
-                           "(model_hash differs): not registered", file=str(root / FILES["plan"]))
-    if FILES["run_log"] in present:
-        facts[FILES["run_log"]] = _run_facts(root / FILES["run_log"], models.get(FILES["model"]), plan_rom)
+                           "(model_hash differs): not registered", file=str(paths[PLAN]))
+    if RUN_LOG in present:
+        facts[RUN_LOG] = _run_facts(paths[RUN_LOG], models.get(FILES["model"]), plan_rom)
     when = _utc(date) if date else _folder_date(root, models)
     return FolderContents(pid, root, present, blobs, shas, digest, facts, when)
 
@@ -523,96 +550,195 @@ class Record:
         check_pid(pid)
         return self._read(lambda s: self._latest_model(s, self._patient(s, pid)))
 
+    def identification(self, pid: str, model: PatientModel) -> ModelRef | None:
+        """This patient's latest identification of ``model`` (by its model hash); None if the record has none."""
+        check_pid(pid)
+        mhash = model_hash(model)
+
+        def tx(s: Session) -> ModelRef | None:
+            p = self._patient(s, pid)
+            row = s.execute(select(Identification, Visit.number).join(Visit, Visit.id == Identification.visit_id)
+                            .where(Identification.patient_id == p.id, Identification.model_hash == mhash)
+                            .order_by(Identification.id.desc()).limit(1)).first()
+            return self._ref(row[0], row[1]) if row else None
+        return self._read(tx)
+
     def model_path(self, ref: ModelRef) -> Path:
         return self.store.path(ref.sha256)
 
     # --- registration ------------------------------------------------------------------------------
     def register_session_folder(self, pid: str, folder: str | Path, rom: Rom | None = None,
-                                date: dt.datetime | None = None) -> Registration:
+                                date: dt.datetime | None = None, files: dict[str, Path] | None = None,
+                                names: tuple[str, ...] = KEPT_FILES) -> Registration:
         """Register a session folder as one visit of ``pid`` (again: only what is new in it).
 
         The folder's acquisition files (or, without any, its model) identify the visit; every kept
         file (:data:`KEPT_FILES`) is stored; its sessions, models, plan and run log become rows.
         ``rom``: the ROM measured at this visit (else the patient's current one is used for the
-        envelope figures)."""
+        envelope figures); ``files``: files made elsewhere standing for the folder's (see
+        :func:`read_folder`); ``names``: only these of the folder's files."""
         check_pid(pid)
         patient = self.patient(pid)
-        return self.register_contents(read_folder(folder, patient, rom, date), rom)
+        return self.register_contents(read_folder(folder, patient, rom, date, files, names), rom)
 
     def register_contents(self, c: "FolderContents", rom: Rom | None = None) -> Registration:
         """Store the files of ``c`` (read and checked by :func:`read_folder`) and write its rows in
         one transaction with its audit entry."""
-        pid, root, present, blobs, shas, digest, facts, when = (c.pid, c.root, c.present, c.blobs, c.shas, c.digest,
-                                                                c.facts, c.when)
+        def find(s: Session, p: Patient) -> Visit | None:
+            return s.execute(select(Visit).where(Visit.patient_id == p.id, Visit.digest == c.digest)).scalar()
 
-        def registered(s: Session) -> dict[str, str]:
-            p = self._patient(s, pid)
-            v = s.execute(select(Visit).where(Visit.patient_id == p.id, Visit.digest == digest)).scalar()
+        def make(s: Session, p: Patient) -> Visit:
+            number = (s.execute(select(func.max(Visit.number)).where(Visit.patient_id == p.id)).scalar() or 0) + 1
+            v = Visit(patient_id=p.id, number=number, date=c.when, folder=str(c.root.resolve()), digest=c.digest,
+                      created_at=_now())
+            s.add(v)
+            s.flush()
+            return v
+        return self._register(c.pid, find, make, {n: c.blobs[n] for n in c.present}, c.facts, str(c.root),
+                              "register", rom=rom, folder=str(c.root.resolve()))
+
+    def register_plan(self, pid: str, plan_path: str | Path, protocol: str | Path | None = None) -> Registration:
+        """Register a plan made for ``pid`` (with its summary and ``protocol``) as a plan of the visit
+        that identified its model (by the summary's model hash, checked against the CSV's samples)."""
+        check_pid(pid)
+        plan_path = Path(plan_path)
+        _, _, pf = _plan_facts(plan_path)
+        blobs = {PLAN: plan_path.read_bytes(), SUMMARY: summary_path(plan_path).read_bytes()}
+        if protocol is not None:
+            blobs[PROTOCOL] = Path(protocol).read_bytes()
+
+        def find(s: Session, p: Patient) -> Visit:
+            v = s.execute(select(Visit).join(Identification, Identification.visit_id == Visit.id)
+                          .where(Identification.patient_id == p.id, Identification.model_hash == pf["model_hash"])
+                          .order_by(Identification.id.desc()).limit(1)).scalar()
             if v is None:
-                return {}
-            have = dict(s.execute(select(VisitFile.name, VisitFile.sha256).where(VisitFile.visit_id == v.id)).all())
-            for n in present:
-                if n in have and have[n] != shas[n]:
-                    raise BadInput(f"{n} differs from the {n} registered for visit {v.number} (recorded files are "
-                                   "never replaced): register the changed folder under another name", file=str(root))
-            return have
-        have_before = self._read(registered)             # refused before anything is stored
-        for n in present:                                # the bytes first: the rows will point at them
-            if have_before.get(n) != shas[n]:
-                self.store.put(blobs[n])
+                raise BadInput(f"the plan's model is not one of patient {pid}'s identifications in the record "
+                               f"(register its session folder: 'ankle-ocp db import DIR --patient {pid}')",
+                               file=str(plan_path))
+            return v
+        return self._register(pid, find, None, blobs, {PLAN: pf}, str(plan_path), "plan")
+
+    def register_run(self, pid: str, plan_id: int, log_path: str | Path, model: PatientModel | None,
+                     rom: Rom | None) -> Registration:
+        """Register the log of a run of the registered plan ``plan_id`` (``guard_run``'s) as a run of
+        that plan's visit; its closest approach computed against ``rom`` (the ROM that guarded it)
+        about ``model``'s axes. A log made again (another run) is the next version of run_log.csv."""
+        check_pid(pid)
+        log_path = Path(log_path)
+        facts = {RUN_LOG: _run_facts(log_path, model, rom)}
+
+        def find(s: Session, p: Patient) -> Visit:
+            plan = s.get(PlanRecord, plan_id)
+            if plan is None or plan.patient_id != p.id:
+                raise BadInput(f"plan {plan_id} is not a plan of patient {pid} in the record", file=str(log_path))
+            return s.get(Visit, plan.visit_id)
+        return self._register(pid, find, None, {RUN_LOG: log_path.read_bytes()}, facts, str(log_path), "run",
+                              plan_id=plan_id, new_run=True)
+
+    def _versions(self, s: Session, v: Visit) -> dict[str, list[tuple[int, str]]]:
+        """Every version of every file of visit ``v``: name -> [(version, sha256)], oldest first."""
+        out: dict[str, list[tuple[int, str]]] = {}
+        for name, version, sha in s.execute(select(VisitFile.name, VisitFile.version, VisitFile.sha256)
+                                            .where(VisitFile.visit_id == v.id)
+                                            .order_by(VisitFile.name, VisitFile.version)).all():
+            out.setdefault(name, []).append((version, sha))
+        return out
+
+    def _placement(self, s: Session, v: Visit, shas: dict[str, str], facts: dict[str, dict], where: str,
+                   new_run: bool) -> tuple[dict[str, int], list[str]]:
+        """(the names of ``shas`` new to visit ``v`` -> their version, the names already there);
+        refuse (BadInput) a changed recording: a session or pattern, or a run log with its start."""
+        have = self._versions(s, v)
+        add: dict[str, int] = {}
+        already: list[str] = []
+        for n, sha in shas.items():
+            vers = have.get(n, [])
+            if any(x == sha for _, x in vers):
+                already.append(n)
+                continue
+            if vers and (n in FIXED_NAMES or (n == RUN_LOG and not new_run and
+                                              not self._another_run(s, v, [x for _, x in vers], facts.get(n, {})))):
+                why = "; a log made by another run has a start of its own" if n == RUN_LOG else ""
+                raise BadInput(f"{n} differs from the {n} registered for visit {v.number} (recorded files are never "
+                               f"replaced{why}): register the changed folder under another name", file=where)
+            add[n] = vers[-1][0] + 1 if vers else 1
+        return add, already
+
+    @staticmethod
+    def _another_run(s: Session, v: Visit, shas: list[str], facts: dict) -> bool:
+        """A changed run log is another run when it and every registered one carry a start, all different."""
+        started = facts.get("started_at")
+        if started is None:
+            return False
+        earlier = s.execute(select(RunRecord.started_at).where(RunRecord.visit_id == v.id,
+                                                               RunRecord.log_sha256.in_(shas))).scalars().all()
+        return bool(earlier) and all(t is not None and _utc(t) != _utc(started) for t in earlier)
+
+    def _register(self, pid: str, find: Callable[[Session, Patient], Visit | None],
+                  make: Callable[[Session, Patient], Visit] | None, blobs: dict[str, bytes], facts: dict[str, dict],
+                  where: str, action: str, rom: Rom | None = None, plan_id: int | None = None, new_run: bool = False,
+                  **detail) -> Registration:
+        """Store ``blobs`` (file name in the session folder -> bytes) and add them with their rows to the
+        visit ``find`` gives (``make`` makes it when there is none), in one transaction with its audit
+        entry; refusals come before anything is stored."""
+        shas = {n: sha256_bytes(b) for n, b in blobs.items()}
+
+        def visit(s: Session, p: Patient) -> Visit | None:
+            v = find(s, p)
+            if v is None and make is None:
+                raise BadInput(f"no visit of patient {pid} to register this in", file=where)
+            return v
+
+        def planned(s: Session) -> dict[str, int] | None:
+            v = visit(s, self._patient(s, pid))
+            return None if v is None else self._placement(s, v, shas, facts, where, new_run)[0]
+        todo = self._read(planned)                       # refused before anything is stored
+        for n in (blobs if todo is None else todo):      # the bytes first: the rows will point at them
+            self.store.put(blobs[n])
 
         def tx(s: Session) -> Registration:
             p = self._patient(s, pid)
-            v = s.execute(select(Visit).where(Visit.patient_id == p.id, Visit.digest == digest)).scalar()
+            v = visit(s, p)
             new = v is None
             if new:
-                number = (s.execute(select(func.max(Visit.number)).where(Visit.patient_id == p.id)).scalar() or 0) + 1
-                v = Visit(patient_id=p.id, number=number, date=when, folder=str(root.resolve()), digest=digest,
-                          created_at=_now())
-                s.add(v)
-                s.flush()
-            have = dict(s.execute(select(VisitFile.name, VisitFile.sha256).where(VisitFile.visit_id == v.id)).all())
-            reg = Registration(pid, v.number, new)
-            for n in present:
-                if have.get(n) == shas[n]:
-                    reg.already.append(n)
-                    continue
-                if n in have:
-                    raise BadInput(f"{n} differs from the {n} registered for visit {v.number} (recorded files are "
-                                   "never replaced): register the changed folder under another name", file=str(root))
-                self._file(s, shas[n], len(blobs[n]))
-                s.add(VisitFile(visit_id=v.id, name=n, sha256=shas[n]))
-                reg.added.append(n)
+                v = make(s, p)
+            add, already = self._placement(s, v, shas, facts, where, new_run)
+            reg = Registration(pid, v.number, new, list(add), already, dict(add))
             same = rom is not None and s.execute(select(RomMeasure.id).where(
                 RomMeasure.visit_id == v.id, RomMeasure.df == rom.df, RomMeasure.pf == rom.pf,
                 RomMeasure.inv == rom.inv, RomMeasure.ev == rom.ev)).first() is not None
             if rom is not None and not same:
                 s.add(RomMeasure(patient_id=p.id, visit_id=v.id, df=rom.df, pf=rom.pf, inv=rom.inv, ev=rom.ev,
                                  measured_at=_measured_at(_utc(v.date)), source="visit"))
-            plan_id = None
-            for n in reg.added:
-                base = {"patient_id": p.id, "visit_id": v.id, "created_at": _now()}
+            if not add and (rom is None or same):
+                return reg
+            now = _now()
+            base = {"patient_id": p.id, "visit_id": v.id, "created_at": now}
+            run_plan = plan_id
+            for n, version in add.items():
+                self._file(s, shas[n], len(blobs[n]))
+                s.add(VisitFile(visit_id=v.id, name=n, version=version, sha256=shas[n], added_at=now))
+            s.flush()                                    # the files first: the rows below refer to them
+            for n in add:
                 if n in SESSION_NAMES:
                     s.add(Acquisition(**base, session_sha256=shas[n], name=n, **facts[n]))
                 elif n in MODEL_NAMES:
                     s.add(Identification(**base, model_sha256=shas[n], name=n, **facts[n]))
-                elif n == FILES["plan"]:
-                    sp = summary_path(root / n).name
-                    rec = PlanRecord(**base, plan_sha256=shas[n], summary_sha256=shas[sp],
-                                     protocol_sha256=shas.get(FILES["protocol"]), **facts[n])
+                elif n == PLAN:
+                    rec = PlanRecord(**base, plan_sha256=shas[n], summary_sha256=shas[SUMMARY],
+                                     protocol_sha256=shas.get(PROTOCOL), **facts[n])
                     s.add(rec)
                     s.flush()
-                    plan_id = rec.id
-            if FILES["run_log"] in reg.added:
-                if plan_id is None and FILES["plan"] in present:
-                    plan_id = s.execute(select(PlanRecord.id).where(PlanRecord.visit_id == v.id,
-                                                                    PlanRecord.plan_sha256 == shas[FILES["plan"]])).scalar()
-                s.add(RunRecord(patient_id=p.id, visit_id=v.id, created_at=_now(), plan_id=plan_id,
-                                log_sha256=shas[FILES["run_log"]], **facts[FILES["run_log"]]))
-            if not reg.added and (rom is None or same):
-                return reg
-            self._audit(s, "register", pid, visit=v.number, folder=str(root.resolve()),
-                        files={n: shas[n] for n in reg.added}, rom=rom.text() if rom else None)
+                    run_plan = run_plan or rec.id
+            if RUN_LOG in add:
+                if run_plan is None and PLAN in shas:
+                    run_plan = s.execute(select(PlanRecord.id).where(PlanRecord.visit_id == v.id,
+                                                                     PlanRecord.plan_sha256 == shas[PLAN])
+                                         .order_by(PlanRecord.id.desc()).limit(1)).scalar()
+                s.add(RunRecord(**base, plan_id=run_plan, log_sha256=shas[RUN_LOG], **facts[RUN_LOG]))
+            later = {n: k for n, k in add.items() if k > 1}
+            self._audit(s, action, pid, visit=v.number, files={n: shas[n] for n in add}, rom=rom.text() if rom else None,
+                        **({"versions": later} if later else {}), **detail)
             return reg
         return self._write(tx)
 
@@ -715,6 +841,12 @@ class Record:
             acq = s.execute(select(Acquisition.visit_id, func.count(Acquisition.id), func.sum(Acquisition.n_samples))
                             .where(Acquisition.patient_id == p.id).group_by(Acquisition.visit_id)).all()
             runs = s.execute(select(RunRecord).where(RunRecord.patient_id == p.id)).scalars().all()
+            reports = s.execute(select(VisitFile).join(Visit, Visit.id == VisitFile.visit_id)
+                                .where(Visit.patient_id == p.id, VisitFile.name == REPORT)
+                                .order_by(VisitFile.version)).scalars().all()
+            reports_by: dict[int, list[FileVersion]] = {}
+            for f in reports:
+                reports_by.setdefault(f.visit_id, []).append(FileVersion(f.name, f.version, f.sha256, _utc(f.added_at)))
             acq_by = {a[0]: (int(a[1]), int(a[2] or 0)) for a in acq}
             number = {v.id: v.number for v in vs}
             model_by = {i.visit_id: self._ref(i, number.get(i.visit_id, 0)) for i in ids}
@@ -736,7 +868,7 @@ class Record:
                                     model_by.get(v.id), n_acq, n_samples, len(rr), sum(r.reps_done for r in rr),
                                     sum(r.exercise_s for r in rr) / 60.0, max(rms) if rms else None,
                                     max(peak) if peak else None, max(past) if past else None,
-                                    tuple(r.outcome for r in rr)))
+                                    tuple(r.outcome for r in rr), tuple(reports_by.get(v.id, ()))))
             return out
         return self._read(tx)
 
@@ -791,26 +923,33 @@ class Record:
         def tx(s: Session):
             p = self._patient(s, pid)
             vs = s.execute(select(Visit).where(Visit.patient_id == p.id).order_by(Visit.number)).scalars().all()
-            files = {v.id: dict(s.execute(select(VisitFile.name, VisitFile.sha256)
-                                          .where(VisitFile.visit_id == v.id)).all()) for v in vs}
+            versions = {v.id: s.execute(select(VisitFile).where(VisitFile.visit_id == v.id)
+                                        .order_by(VisitFile.added_at, VisitFile.name, VisitFile.version)).scalars().all()
+                        for v in vs}
+            files = {k: {f.name: f.sha256 for f in sorted(fs, key=lambda f: f.version)} for k, fs in versions.items()}
             roms = s.execute(select(RomMeasure).where(RomMeasure.patient_id == p.id)
                              .order_by(RomMeasure.measured_at, RomMeasure.id)).scalars().all()
             number = {v.id: v.number for v in vs}
             return {"patient": {"pid": p.pid, "side": p.side, "notes": p.notes, "created_at": _utc(p.created_at).isoformat()},
                     "visits": [{"number": v.number, "date": _utc(v.date).isoformat(), "folder": v.folder,
-                                "files": files[v.id]} for v in vs],
+                                "files": files[v.id],
+                                "versions": [{"name": f.name, "version": f.version, "sha256": f.sha256,
+                                              "added_at": _utc(f.added_at).isoformat()} for f in versions[v.id]]}
+                               for v in vs],
                     "roms": [{"visit": number.get(r.visit_id), "rom": _rom_of(r).text(), "source": r.source,
                               "measured_at": _utc(r.measured_at).isoformat()} for r in roms]}
         data = self._read(tx)
         blobs = {}
         for v in data["visits"]:
-            for sha in v["files"].values():
-                blobs[sha] = self.store.read(sha)
+            for f in v["versions"]:
+                blobs[f["sha256"]] = self.store.read(f["sha256"])
         return data, blobs
 
-    def import_patient(self, data: dict, folder_of: Callable[[dict], Path]) -> list[Registration]:
-        """Add an exported patient: the patient (if new here), each visit from its files (``folder_of``
-        lays a visit's files out as a session folder), the ROMs. Visits already here are said, not doubled."""
+    def import_patient(self, data: dict, folder_of: Callable[[dict, dict[str, str]], Path]) -> list[Registration]:
+        """Add an exported patient: the patient (if new here), each visit from its files in the order
+        they were registered (``folder_of(visit, files)`` lays the files, name -> sha256, out as a
+        session folder; each registration of the exporting record is one such folder, so every
+        version of a file comes in as the same version), the ROMs. Visits already here are said, not doubled."""
         pt = data["patient"]
         pid = check_pid(pt["pid"])
         try:
@@ -832,9 +971,29 @@ class Record:
         for v in data["visits"]:
             vr = roms_by_visit.get(v["number"], [])
             rom = Rom.parse(vr[-1]["rom"]) if vr else None
-            out.append(self.register_session_folder(pid, folder_of(v), rom=rom,
-                                                    date=dt.datetime.fromisoformat(v["date"])))
+            date = dt.datetime.fromisoformat(v["date"])
+            regs = [self.register_session_folder(pid, folder_of(v, files), rom=rom, date=date)
+                    for files in registrations(v)]
+            out.append(Registration(pid, regs[0].visit, regs[0].new_visit,
+                                    [n for r in regs for n in r.added], regs[-1].already,
+                                    {n: k for r in regs for n, k in r.versions.items()}))
         return out
+
+
+def registrations(visit: dict) -> list[dict[str, str]]:
+    """An exported visit's files as its registrations, in order: the folder after each (name -> sha256);
+    an export without versions is one registration of its files."""
+    versions = visit.get("versions")
+    if not versions:
+        return [dict(visit["files"])]
+    steps: dict[str, dict[str, str]] = {}
+    for f in sorted(versions, key=lambda f: (f["added_at"], f["version"])):
+        steps.setdefault(f["added_at"], {})[f["name"]] = f["sha256"]
+    out, now = [], {}
+    for step in steps.values():
+        now = {**now, **step}
+        out.append(dict(now))
+    return out
 
 
 def open_record(url: str | None = None, store: str | None = None) -> Record:

@@ -1,7 +1,7 @@
 """``db export`` / ``db import`` of one patient: a tar.gz a colleague's record can import.
 
 Members: ``ankle-ocp-patient.json`` (format, the exporting schema revision, the patient, its visits
-with their files by name and sha256, its ROMs) and ``files/<sha256>`` for every file. Reading
+with their files by name and sha256 and every version of each with when it was added, its ROMs) and ``files/<sha256>`` for every file. Reading
 takes only those members, by name (nothing is extracted to a path the archive chooses), and
 checks every file's bytes against its sha256 before anything is registered.
 """
@@ -63,7 +63,8 @@ def import_archive(rec: Record, path: Path) -> list[Registration]:
                            file=str(path), where=INDEX)
         blobs: dict[str, bytes] = {}
         for v in data.get("visits", []):
-            for name, sha in v.get("files", {}).items():
+            entries = [(f.get("name"), f.get("sha256")) for f in v.get("versions") or [] if isinstance(f, dict)]
+            for name, sha in list(v.get("files", {}).items()) + entries:
                 if not HEX.match(str(sha)) or "/" in name or "\\" in name or name in (".", ".."):
                     raise BadInput(f"visit {v.get('number')}: bad file entry {name!r}", file=str(path), where=INDEX)
                 if sha not in blobs:
@@ -76,10 +77,12 @@ def import_archive(rec: Record, path: Path) -> list[Registration]:
                         raise BadInput(f"visit {v.get('number')}: {name}: its bytes do not match its sha256 (a damaged "
                                        "or edited archive): nothing imported", file=str(path))
     with tempfile.TemporaryDirectory(prefix="ankle-ocp-import-") as tmp:
-        def folder_of(v: dict) -> Path:
-            d = Path(tmp) / f"visit-{int(v['number']):04d}"
+        steps = iter(range(1 << 30))
+
+        def folder_of(v: dict, files: dict[str, str]) -> Path:
+            d = Path(tmp) / f"visit-{int(v['number']):04d}-{next(steps)}"
             d.mkdir()
-            for name, sha in v["files"].items():
+            for name, sha in files.items():
                 (d / name).write_bytes(blobs[sha])
             return d
         try:

@@ -5,7 +5,7 @@ sha256; the bytes live in the content-addressed store, :mod:`ankle_ocp.app.recor
 
     patients ─< visits ─< acquisitions, identifications, plans, runs     (each also keyed by patient)
     patients ─< roms (the ROM measured at intake or at a visit)
-    visits ─< visit_files >─ files                                      (every file of a session folder)
+    visits ─< visit_files >─ files                  (every file of a session folder, every version of it)
     audit (append-only, hash-chained: what was done when, by whom)
 
 The migrations under ``migrations/versions/`` create and change these tables; a test checks that
@@ -20,7 +20,7 @@ from sqlalchemy import (BigInteger, Boolean, DateTime, Float, ForeignKey, Index,
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 #: the Alembic revision these models describe (the newest migration)
-HEAD = "0002"
+HEAD = "0003"
 SHA = String(64)           #: a sha256 in hex
 HASH = String(71)          #: ``sha256:<hex>`` (model_hash, plan_samples_hash)
 
@@ -64,10 +64,15 @@ class StoredFile(Base):
 
 
 class VisitFile(Base):
+    """A file of a visit by its name in the session folder; a file made again (a plan re-planned, a
+    report made again, a second run's log) is the next ``version`` of that name, the earlier kept."""
+
     __tablename__ = "visit_files"
     visit_id: Mapped[int] = mapped_column(ForeignKey("visits.id"), primary_key=True)
     name: Mapped[str] = mapped_column(String(255), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)     #: 1, 2, ... per name; the latest is the visit's
     sha256: Mapped[str] = mapped_column(ForeignKey("files.sha256"), index=True)
+    added_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
 
 
 class RomMeasure(Base):
@@ -147,6 +152,7 @@ class RunRecord(Base):
     visit_id: Mapped[int] = mapped_column(ForeignKey("visits.id"), index=True)
     plan_id: Mapped[int | None] = mapped_column(ForeignKey("plans.id"))
     log_sha256: Mapped[str] = mapped_column(ForeignKey("files.sha256"))
+    started_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))   #: the log's ``started``
     outcome: Mapped[str] = mapped_column(String(16))                  #: completed, stopped, cut off
     stop_reason: Mapped[str | None] = mapped_column(Text)
     reps_done: Mapped[int] = mapped_column(Integer)

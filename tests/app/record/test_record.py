@@ -50,7 +50,7 @@ def test_a_session_folder_is_one_visit_registered_once(rec, demo, tmp_path):
     (v1 / "run_log.csv").unlink()                                # registered after the session, before the run
     r = rec.register_session_folder("DEMO-001", v1)
     assert r.new_visit and r.visit == 1 and {"model.json", "plan.csv", "session_first.csv"} <= set(r.added)
-    assert "report.html" not in r.added and "run_log.csv" not in r.added
+    assert "report.html" in r.added and "run_log.csv" not in r.added
     again = rec.register_session_folder("DEMO-001", v1)
     assert not again.added and again.visit == 1 and "already registered as visit 1" in again.line()
     moved = tmp_path / "moved"
@@ -62,6 +62,7 @@ def test_a_session_folder_is_one_visit_registered_once(rec, demo, tmp_path):
     (v1 / "run_log.csv").write_bytes(log + b"# edited\n")      # recorded data is never replaced
     with pytest.raises(BadInput, match="run_log.csv differs from the run_log.csv registered for visit 1"):
         rec.register_session_folder("DEMO-001", v1)
+    (v1 / "run_log.csv").write_bytes(log)
     rows = rec.visits("DEMO-001")
     assert len(rows) == 1
     v = rows[0]
@@ -74,7 +75,39 @@ def test_a_session_folder_is_one_visit_registered_once(rec, demo, tmp_path):
     assert rec.latest_model("DEMO-001").sha256 == v.model.sha256
     assert rec.store.read(v.model.sha256) == (v1 / "model.json").read_bytes()     # traceable to its bytes
     c = rec.check()
-    assert c.ok and c.files == 10 and c.unreferenced == 0 and c.audit_entries == 3 and c.revision == HEAD
+    assert c.ok and c.files == 11 and c.unreferenced == 0 and c.audit_entries == 3 and c.revision == HEAD
+
+
+def test_a_file_made_again_is_a_new_version_and_an_edited_recording_is_refused(rec, demo, tmp_path):
+    """A report or plan made again is the next version of its name, the earlier kept; a second run's
+    log (its own start) is another run; an edited session, pattern or run log is refused."""
+    rec.add_patient("DEMO-001", "left", rom=Rom(20, 50, 35, 15))
+    v1 = make_visit(demo.folder.root, tmp_path / "v1", 1)
+    first = rec.register_session_folder("DEMO-001", v1)
+    old_report = (v1 / "report.html").read_bytes()
+    (v1 / "report.html").write_bytes(old_report.replace(b"</body>", b"<p>made again</p></body>"))
+    r = rec.register_session_folder("DEMO-001", v1)
+    assert r.added == ["report.html"] and r.versions == {"report.html": 2} and "report.html (version 2)" in r.line()
+    reports = rec.visits("DEMO-001")[0].reports
+    assert [f.version for f in reports] == [1, 2] and rec.store.read(reports[0].sha256) == old_report
+    log = (v1 / "run_log.csv").read_text()
+    started = next(ln for ln in log.splitlines() if ln.startswith("# started: "))
+    (v1 / "run_log.csv").write_text(log.replace(started, "# started: 2031-01-01T10:00:00.000000+00:00"))
+    r = rec.register_session_folder("DEMO-001", v1)                        # another run of the same plan
+    assert r.added == ["run_log.csv"] and r.versions == {"run_log.csv": 2}
+    v = rec.visits("DEMO-001")[0]
+    assert v.runs == 2 and v.outcomes == ("completed", "completed") and v.reps == 6
+    for name, edit in (("run_log.csv", lambda t: t + "# edited\n"), ("session_first.csv", None),
+                       ("pattern_first.csv", lambda t: t.replace("\n", "\n# edited\n", 1))):
+        text = (v1 / name).read_text()
+        if edit is None:
+            continue                                     # a changed session is another visit (its identity)
+        (v1 / name).write_text(edit(text))
+        with pytest.raises(BadInput, match=f"{name} differs from the {name} registered for visit 1"):
+            rec.register_session_folder("DEMO-001", v1)
+        (v1 / name).write_text(text)
+    c = rec.check()
+    assert c.ok and c.files == len(first.added) + 2 and c.unreferenced == 0
 
 
 def test_registration_refuses_another_patients_or_foots_files_and_records_nothing(rec, demo, tmp_path):
@@ -122,8 +155,11 @@ def test_export_then_import_into_another_record_is_the_same_patient(rec, demo, t
     for k in (1, 2):
         rec.register_session_folder("DEMO-001", make_visit(demo.folder.root, tmp_path / f"v{k}", k),
                                     rom=Rom(14 + k, 40, 30, 12))
+    report = tmp_path / "v2" / "report.html"
+    report.write_text(report.read_text().replace("</body>", "<p>made again</p></body>"))
+    assert rec.register_session_folder("DEMO-001", tmp_path / "v2").versions == {"report.html": 2}
     out = tmp_path / "p.tar.gz"
-    assert write_archive(rec, "DEMO-001", out) == (2, 12)
+    assert write_archive(rec, "DEMO-001", out) == (2, 14)            # 11 files, the second visit's sessions, a report
     assert stat.S_IMODE(out.stat().st_mode) == 0o600
     other = open_record(str(tmp_path / "other" / "record.sqlite"))
     regs = import_archive(other, out)
@@ -131,6 +167,8 @@ def test_export_then_import_into_another_record_is_the_same_patient(rec, demo, t
     a, b = rec.visits("DEMO-001"), other.visits("DEMO-001")
     assert [(v.number, v.date, v.rom, v.model.model_hash, v.reps) for v in a] == \
         [(v.number, v.date, v.rom, v.model.model_hash, v.reps) for v in b]
+    assert [[(f.version, f.sha256) for f in v.reports] for v in a] == [[(f.version, f.sha256) for f in v.reports] for v in b]
+    assert [f.version for f in b[1].reports] == [1, 2]              # every version came along, in order
     assert other.patient("DEMO-001").notes == "week 1" and other.current_rom("DEMO-001") == rec.current_rom("DEMO-001")
     assert not any(r.added for r in import_archive(other, out))      # again: said, not doubled
     assert other.check().ok
