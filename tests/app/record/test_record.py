@@ -257,6 +257,29 @@ def test_a_database_of_the_first_schema_is_migrated_keeping_every_row(tmp_path):
     rec.close()
 
 
+def test_a_database_of_the_second_schema_gets_file_versions_keeping_every_row(tmp_path):
+    """The fixture of revision 0002 (tests/app/record/data/): each visit file becomes version 1, added
+    when its visit was registered; a file made again after the upgrade is version 2."""
+    db = tmp_path / "record.sqlite"
+    shutil.copy(FIXTURES / "record-schema-0002.sqlite", db)
+    shutil.copytree(FIXTURES / "record-schema-0001-store", tmp_path / "store")
+    with sqlite3.connect(db) as c:
+        files = c.execute("SELECT visit_id, name, sha256 FROM visit_files ORDER BY visit_id, name").fetchall()
+        created = dict(c.execute("SELECT id, created_at FROM visits").fetchall())
+    rec = open_record(str(db))
+    assert rec.migrated_from == "0002" and rec.revision() == HEAD
+    assert (tmp_path / "record.sqlite.schema-0002.bak").is_file()
+    with rec.engine.connect() as conn:
+        after = conn.exec_driver_sql("SELECT visit_id, name, sha256, version, added_at FROM visit_files "
+                                     "ORDER BY visit_id, name").fetchall()
+    assert [tuple(r[:3]) for r in after] == files and {r[3] for r in after} == {1}
+    assert all(str(r[4])[:19] == str(created[r[0]])[:19] for r in after)
+    c = rec.check()
+    assert c.ok and c.audit_entries == 4 and c.unreferenced == 0
+    assert [v.runs for v in rec.visits("P0001")] == [0, 1]
+    rec.close()
+
+
 def test_the_first_schema_migrates_on_postgresql(pg_server, tmp_path):
     """The same upgrade on the server: a database at revision 0001 with rows, then the newest schema."""
     from alembic import command
