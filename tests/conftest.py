@@ -23,6 +23,7 @@ SLOW = {
     "tests/app/test_help_workflow.py::test_the_help_workflow_typed_on_the_twin_succeeds",
     "tests/app/test_study.py::test_the_two_stage_arm_is_the_session_a_clinician_runs",
     "tests/app/test_pipeline.py::test_the_librarys_defaults_are_the_commands",
+    "tests/app/record/test_record_pipeline.py::test_the_clinics_day_on_the_twin",
 }
 
 

@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ls.set_defaults(func=list_cmd)
     sh = ps.add_parser("show", help="one patient's visits, ROM and axes over time",
                        description="One patient: the ROM in force, the latest accepted model, and per visit the ROM, "
-                                   "the axes with their 95 % cones, the dose and the tracking.")
+                                   "the axes with their 95 % cones, the dose and the tracking; then every report kept "
+                                   "in the record (each version, where it is in the store).")
     sh.add_argument("pid", metavar="ID", help="the patient's pseudonymous id")
     sh.set_defaults(func=show_cmd)
     r = ps.add_parser("rom", help="enter the ROM measured on the patient today (or at a visit)",
@@ -81,6 +82,7 @@ def show_cmd(args: argparse.Namespace) -> int:
         p = rec.patient(args.pid)
         visits = rec.visits(args.pid)
         latest = rec.latest_model(args.pid)
+        store = rec.store
     print(f"patient {p.pid}, {p.side} foot; in the record since {p.created_at:%Y-%m-%d}; {p.visits} visit(s)")
     if p.notes:
         print(f"notes: {p.notes}")
@@ -108,6 +110,13 @@ def show_cmd(args: argparse.Namespace) -> int:
             else f"{v.closest_past_deg:.2f} PAST"
         print(f"{v.number:>5} {v.date:%Y-%m-%d}  {rom:<19} {ttj:<22} {stj:<22} {v.reps:>4} {v.exercise_min:>5.1f} "
               f"{track:>14} {near:>11}  {', '.join(v.outcomes) or '-'}")
+    reported = [v for v in visits if v.reports]
+    print("reports (kept in the record's store; the latest of each visit first):" if reported else
+          f"no reports in the record yet ('ankle-ocp report DIR --patient {p.pid}' keeps one)")
+    for v in reported:
+        for f in reversed(v.reports):
+            print(f"  visit {v.number}: {f.name} version {f.version}{' (latest)' if f is v.reports[-1] else ''}, "
+                  f"{f.added_at:%Y-%m-%d %H:%M} UTC: {store.path(f.sha256)}")
     return 0
 
 

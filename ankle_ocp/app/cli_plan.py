@@ -9,7 +9,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from ankle_ocp.app.cliutil import old_rig_spelling, refuse_old_rig_spelling
+from ankle_ocp.app.cliutil import add_patient_option, old_rig_spelling, patient_ref, refuse_old_rig_spelling, said_recorded
 from ankle_ocp.app.pipeline import Controls, PlanRequest, plan
 
 
@@ -29,16 +29,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the plan (PNG)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.add_argument("--quiet", action="store_true", help="do not print the summary table")
+    add_patient_option(p, "the plan (planned inside the patient's current ROM in the record, not the protocol's)")
     p.set_defaults(func=run_plan)
 
 
 def run_plan(args: argparse.Namespace) -> int:
     refuse_old_rig_spelling(args, "plan")
+    patient = patient_ref(args)
     res = plan(PlanRequest(args.model, args.out, args.protocol, args.rig_config, args.plot, args.force,
-                           Controls(warn=lambda w: print(f"ankle-ocp plan: {w}", file=sys.stderr))))
+                           Controls(warn=lambda w: print(f"ankle-ocp plan: {w}", file=sys.stderr),
+                                    echo=None if args.quiet else print), patient))
     if not args.quiet:
         print_summary(res.plan.summary, res.path)
-    return 0
+    return said_recorded("plan", res.recorded)
 
 
 def print_summary(s: dict, out: Path) -> None:

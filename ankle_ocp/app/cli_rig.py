@@ -16,7 +16,8 @@ import argparse
 import sys
 from dataclasses import replace
 
-from ankle_ocp.app.cliutil import Display, non_negative, parse_axes, positive
+from ankle_ocp.app.cliutil import (Display, add_patient_option, non_negative, parse_axes, patient_ref, positive,
+                                   said_recorded)
 from ankle_ocp.app.pipeline import (AcquireRequest, Controls, HomeRequest, Outcome, RigSpec, RunRequest, acquire,
                                     home, run)
 from ankle_ocp.errors import BadInput
@@ -138,6 +139,9 @@ def register_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tracking-limit-deg", type=tracking_limit, default=3.0,
                    help=f"stop when the tracking error exceeds this (deg, default 3, at most {MAX_TRACKING_LIMIT_DEG:g})")
     _common(p)
+    add_patient_option(p, "the run's log (the plan refused, before the rig opens, unless the record allows it: "
+                          "this patient's plan, for the patient's latest model or the one named with --model, "
+                          "inside the patient's current ROM in the record, the ROM the run is then guarded with)")
     p.set_defaults(func=run_cmd)
 
 
@@ -190,12 +194,14 @@ def rig_spec(args: argparse.Namespace, home_first=None) -> RigSpec:
 
 def run_cmd(args: argparse.Namespace) -> int:
     spec = rig_spec(args, _home_first(args))
-    req = RunRequest(args.plan, spec, args.log, args.model, args.tracking_limit_deg, args.force)
+    req = RunRequest(args.plan, spec, args.log, args.model, args.tracking_limit_deg, args.force,
+                     patient=patient_ref(args))
     with Display("run") as shown:
         res = run(replace(req, controls=Controls(**shown.callbacks())))
+    rc = said_recorded("run", res.recorded)
     if res.outcome is not Outcome.COMPLETED:
         raise RunAborted(res.message, res.report)
-    return 0
+    return rc
 
 
 def acquire_cmd(args: argparse.Namespace) -> int:

@@ -16,7 +16,7 @@ from dataclasses import replace
 
 from ankle_ocp.app import cli_design, cli_identify
 from ankle_ocp.app.cli_rig import confirmer
-from ankle_ocp.app.cliutil import Display, non_negative, parse_axes
+from ankle_ocp.app.cliutil import Display, add_patient_option, non_negative, parse_axes, patient_ref, said_recorded
 from ankle_ocp.app.pipeline import (Controls, DesignRequest, DesignResult, IdentifyResult, RigSpec, SessionRequest,
                                     session)
 from ankle_ocp.errors import AnkleOcpError, BadInput
@@ -58,7 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"acquisition time budget of both stages together, in s (default {S.duration_s:g})")
     p.add_argument("--first-s", type=_float, default=S.first_s,
                    help=f"of it, the first, population-safe stage, in s (default {S.first_s:g})")
-    p.add_argument("--side", choices=("right", "left"), default="right", help="which foot is in the rig (default right)")
+    p.add_argument("--side", choices=("right", "left"), default=None,
+                   help="which foot is in the rig (default: the patient's in the record with --patient, else right)")
     p.add_argument("--patient-id", default=None, help="pseudonymous patient id stored in the model (no names)")
     p.add_argument("--rig-id", default=None, help="id of this rig stored in the sessions and the model")
     p.add_argument("--no-refine", action="store_true", help="design: greedy only (skip the Ipopt refinement)")
@@ -86,6 +87,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true",
                    help="start afresh in a DIR that holds an earlier session: its patterns and models are replaced, "
                         "its recorded sessions kept under new names (session_*.earlier-N.csv)")
+    add_patient_option(p, "the session (its foot, its id in the models and the ROM the acquisitions keep inside "
+                          "from the record)")
     p.set_defaults(func=run, session_parser=p)
 
 
@@ -112,7 +115,7 @@ def request(args: argparse.Namespace) -> SessionRequest:
                   config=args.rig_config, state_dir=args.state_dir, rig_id=args.rig_id,
                   home_first=confirmer(args) if args.home else None)
     return SessionRequest(args.out, rig, rom, args.duration_s, args.first_s, args.patient_id, not args.no_refine,
-                          args.resume, args.force)
+                          args.resume, args.force, patient=patient_ref(args))
 
 
 def show(result) -> None:
@@ -136,7 +139,9 @@ def run(args: argparse.Namespace) -> int:
             cmd = cli_design.words if isinstance(stop.redo.request, DesignRequest) else cli_identify.words
             by_hand = " ".join(shlex.quote(w) for w in ["ankle-ocp", *cmd(stop.redo.request), "--force"])
             how = f"{by_hand} with other options (resuming alone repeats the refusal), then {resume}"
+        if req.patient is not None:
+            how += f" (the session is registered for patient {req.patient.pid} when it completes)"
         raise StageStopped(f"stopped at stage {stop.index}/6 ({stop.stage.title}): {stop.reason}; kept in "
                            f"{res.folder}: {', '.join(stop.kept)}; continue with: {how}", stop.exit_code)
     print(f"session: done: {res.folder} holds both sessions, both patterns and model.json (ankle-ocp plan {res.folder})")
-    return 0
+    return said_recorded("session", res.recorded)

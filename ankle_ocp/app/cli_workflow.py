@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from ankle_ocp.app.cliutil import add_patient_option, patient_ref, said_recorded
 from ankle_ocp.app.pipeline import ReportRequest, report
 from ankle_ocp.app.workflow import run_demo as demo
 from ankle_ocp.errors import BadInput
@@ -52,6 +53,7 @@ def register_report(sub: argparse._SubParsersAction) -> None:
     r.add_argument("folder", metavar="SESSION_FOLDER", help="folder with session.csv, model.json, protocol.toml, plan.csv, run_log.csv")
     r.add_argument("--out", metavar="FILE.html", default=None, help="report to write (default SESSION_FOLDER/report.html)")
     r.add_argument("--force", action="store_true", help="overwrite an existing report")
+    add_patient_option(r, "the report (kept in the record's store, a report made again as its next version)")
     r.set_defaults(func=run_report)
 
 
@@ -74,5 +76,6 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    print(f"wrote {report(ReportRequest(args.folder, args.out, args.force)).path}")
-    return 0
+    res = report(ReportRequest(args.folder, args.out, args.force, patient=patient_ref(args)))
+    print(f"wrote {res.path}")
+    return said_recorded("report", res.recorded)

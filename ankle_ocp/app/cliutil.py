@@ -292,6 +292,35 @@ def add_db_option(p: argparse.ArgumentParser) -> None:
                         "of 'ankle-ocp home')")
 
 
+def add_patient_option(p: argparse.ArgumentParser, what: str) -> None:
+    """``--patient ID`` (and ``--db URL``): the stage works for a patient of the record and registers ``what``."""
+    p.add_argument("--patient", metavar="ID", default=None,
+                   help=f"the patient's pseudonymous id in the record: checked before anything moves, and {what} "
+                        "registered as the patient's visit (ankle-ocp patient add makes one)")
+    add_db_option(p)
+
+
+def patient_ref(args: argparse.Namespace):
+    """``--patient``/``--db`` as the pipeline's :class:`~ankle_ocp.app.pipeline.PatientRef` (None without ``--patient``)."""
+    from ankle_ocp.app.pipeline.records import PatientRef, RecordRef  # local import: the pipeline, only for a command that runs a stage
+    if args.patient is None:
+        if args.db is not None:
+            raise BadInput("names the patient record: give the patient with --patient ID", where="--db")
+        return None
+    return PatientRef(args.patient, RecordRef(args.db))
+
+
+def said_recorded(command: str, recorded) -> int:
+    """A stage's registration as one line (stdout; a failure on stderr); the exit code it calls for."""
+    if recorded is None:
+        return 0
+    if recorded.ok:
+        print(recorded.line())
+        return 0
+    sys.stderr.write(f"ankle-ocp {command}: {recorded.line()}\n")
+    return recorded.exit_code or 3
+
+
 def rom_arg(text: str) -> Rom:
     """argparse type: ``DF,PF,INV,EV`` in degrees → :class:`~ankle_ocp.rom.Rom`."""
     try:

@@ -8,6 +8,8 @@ or stops it from another thread: :func:`home`, :func:`design`, :func:`acquire`, 
 Requests are validated here, once; bad input is a :class:`~ankle_ocp.errors.BadInput` naming the
 field (exit 2) before anything is written or moved. A motion that stops (a check, the rig, the
 operator's stop request) is the result's ``outcome``; Ctrl-C propagates as KeyboardInterrupt.
+A request's ``patient`` (:class:`PatientRef`) brings in the patient record: its guard before a
+motion, its ROM for a plan, and the registration of what the stage made (the result's ``recorded``).
 """
 from ankle_ocp.app.pipeline.acquisitions import AcquireRequest, AcquireResult, PathUnsafe, acquire, check_drivable
 from ankle_ocp.app.pipeline.common import Controls, Outcome, RigSpec, connected
@@ -15,13 +17,14 @@ from ankle_ocp.app.pipeline.designs import DesignRequest, DesignResult, design
 from ankle_ocp.app.pipeline.homing import HomeRequest, home
 from ankle_ocp.app.pipeline.identifications import IdentifyRequest, IdentifyResult, identify
 from ankle_ocp.app.pipeline.plans import PlanRequest, PlanResult, plan
+from ankle_ocp.app.pipeline.records import PatientRef, RecordRef, Recorded
 from ankle_ocp.app.pipeline.reports import ReportRequest, ReportResult, report
 from ankle_ocp.app.pipeline.runs import RunRequest, RunResult, run
 from ankle_ocp.app.pipeline.sessions import (SessionPlan, SessionRequest, SessionResult, SessionStop, Stage,
                                             StageResult, TwoStage, session)
 
 __all__ = ["AcquireRequest", "AcquireResult", "Controls", "DesignRequest", "DesignResult", "HomeRequest",
-           "IdentifyRequest", "IdentifyResult", "Outcome", "PathUnsafe", "PlanRequest", "PlanResult", "ReportRequest",
-           "ReportResult", "RigSpec", "RunRequest", "RunResult", "SessionPlan", "SessionRequest", "SessionResult",
+           "IdentifyRequest", "IdentifyResult", "Outcome", "PathUnsafe", "PatientRef", "PlanRequest", "PlanResult",
+           "RecordRef", "Recorded", "ReportRequest", "ReportResult", "RigSpec", "RunRequest", "RunResult", "SessionPlan", "SessionRequest", "SessionResult",
            "SessionStop", "Stage", "StageResult", "TwoStage", "acquire", "check_drivable", "connected", "design",
            "home", "identify", "plan", "report", "run", "session"]

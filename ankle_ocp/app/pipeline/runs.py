@@ -5,6 +5,12 @@
 (tracking, off-axis motion, how close the foot came to the envelope). Before the rig is opened
 the plan is checked against its summary: the samples' hash, the rig limits, the model it was
 planned for and the ROM (:func:`check_binding`), and every setpoint against the envelope.
+
+With a ``patient`` the record guards the run first (:meth:`Record.guard_run`, before the rig is
+opened): the plan must be registered for this patient, for the patient's latest accepted model (an
+older one of the patient's only when ``model`` names it), and no wider than the patient's current
+ROM in the record, whatever the summary says; the run-time envelope is then that ROM about the
+model's axes, and the run's log is registered as a run of the plan's visit, however the run ended.
 """
 from __future__ import annotations
 
@@ -18,6 +24,7 @@ import numpy as np
 from ankle_ocp.app.cliutil import output_path
 from ankle_ocp.app.pipeline.acquisitions import check_envelope
 from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, connected
+from ankle_ocp.app.pipeline.records import PatientRef, Recorded, register, with_record
 from ankle_ocp.app.session_folder import default_output, standard_input
 from ankle_ocp.envelope import Envelope, ModelEnvelope, PopulationEnvelope
 from ankle_ocp.errors import BadInput
@@ -42,7 +49,8 @@ SUMMARY_KEYS = ("plan_samples_hash", "model_hash", "limits", "rom_deg")
 class RunRequest:
     """What to run: ``plan`` (PLAN.csv of ``ankle-ocp plan``, or a session folder) on ``rig`` (its
     ``side`` and ``rig_id`` are checked against the model's), logged to ``log`` (None: the session
-    folder's run_log.csv); ``model``: MODEL.json (default: the one recorded in the plan's summary)."""
+    folder's run_log.csv); ``model``: MODEL.json (default: the one recorded in the plan's summary);
+    ``patient``: the record guards the run and keeps its log (module docstring)."""
 
     plan: str | Path
     rig: RigSpec
@@ -51,6 +59,7 @@ class RunRequest:
     tracking_limit_deg: float = DEFAULT_TRACKING_LIMIT_DEG
     force: bool = False
     controls: Controls = QUIET
+    patient: PatientRef | None = None
 
 
 @dataclass(frozen=True)
@@ -67,6 +76,8 @@ class RunResult:
     plan_hash: str
     envelope: str
     message: str | None = None                #: the one line of a stop
+    rom: Rom | None = None                    #: the ROM the run was guarded with (the record's, with a patient)
+    recorded: Recorded | None = None          #: with a patient: the run's registration (or why it failed)
 
     @property
     def stop_reason(self) -> str | None:
@@ -195,30 +206,53 @@ def run(req: RunRequest, *, rig: Rig | None = None, comments: tuple[str, ...] = 
     model, model_src = find_model(plan_path, req.model)
     if model is not None:
         check_physical(model, model_src)
+    elif req.patient is not None:
+        raise BadInput(f"the plan's model was not found beside it: give --model MODEL.json, the model it was planned "
+                       f"for (patient {req.patient.pid}'s record checks it): nothing was moved", file=str(plan_path))
     else:
         ctl.warning("warning: no model given or found (--model): the plan is not checked against the patient's "
                     "model, only its samples hash, rig limits and ROM; at run time the population envelope guards "
                     "the joints")
+    guard = None
+    if req.patient is not None:      # the record first: its ROM and its patient, whatever the summary says
+        guard = with_record(req.patient, lambda rec: rec.guard_run(req.patient.pid, plan_path, model,
+                                                                   model_named=req.model is not None))
     check_binding(plan_path, plan, summary, limits, model, model_src, spec.config or "the built-in limits")
     if model is not None:
         for warning in check_compatibility(model, side=spec.side, rig_id=spec.rig_id):
             ctl.warning(f"warning: {warning}")
-    envelope = run_envelope(model, summary, spec.side)
+    envelope = ModelEnvelope(model, guard.rom) if guard is not None else run_envelope(model, summary, spec.side)
     check_envelope(envelope, plan.psi_deg, plan.theta_deg, plan.t, str(plan_path), "plan t")
     head = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
     head += [c for c in (spec.sim_comment(" "),) if c] + list(comments)
+    if guard is not None:
+        head.append(f"patient: {req.patient.pid}; ROM {guard.rom.text()} deg (DF,PF,INV,EV) from the record")
+
+    def recorded() -> Recorded | None:
+        if guard is None or not log_path.exists():
+            return None
+        return register(req.patient, "the run", log_path.parent,
+                        lambda rec: rec.register_run(req.patient.pid, guard.plan_id, log_path, model, guard.rom))
+
     outcome, report, message = Outcome.COMPLETED, None, None
-    with connected(spec, "run", ctl.echo, rig) as r:
-        try:
-            report = run_plan(r, plan, limits, log_path, model=model, envelope=envelope,
-                              tracking_limit_deg=req.tracking_limit_deg, zero=False, comments=head,
-                              progress=ctl.progress, echo=ctl.echo, plan_source=str(plan_path), controls=ctl.stream)
-        except RunAborted as exc:
-            outcome, report, message = Outcome.STOPPED, exc.report, str(exc)
-        except OperatorStop as exc:
-            outcome, report = Outcome.OPERATOR, exc.partial
-            message = stop_message(report)
+    try:
+        with connected(spec, "run", ctl.echo, rig) as r:
+            try:
+                report = run_plan(r, plan, limits, log_path, model=model, envelope=envelope,
+                                  tracking_limit_deg=req.tracking_limit_deg, zero=False, comments=head,
+                                  progress=ctl.progress, echo=ctl.echo, plan_source=str(plan_path),
+                                  controls=ctl.stream)
+            except RunAborted as exc:
+                outcome, report, message = Outcome.STOPPED, exc.report, str(exc)
+            except OperatorStop as exc:
+                outcome, report = Outcome.OPERATOR, exc.partial
+                message = stop_message(report)
+    except KeyboardInterrupt:          # Ctrl-C or a signal, motors stopped: the log goes into the record first
+        rec = recorded()
+        if rec is not None:
+            ctl.warning(rec.line())
+        raise
     if model is None:
         ctl.say("no model given or recorded in the plan summary: off-axis report skipped (use --model)")
     return RunResult(req, outcome, report, log_path, plan_path, model_src, model_hash(model) if model else None,
-                     samples_hash(plan), envelope.describe(), message)
+                     samples_hash(plan), envelope.describe(), message, guard.rom if guard else None, recorded())

@@ -13,6 +13,11 @@ A stage that stops keeps every file written: the result says which stage, why, t
 its cause, and which stage must be redone with other options before the session can continue
 (``resume``: each stage whose file is there and whole is reused; a cut-off recording is kept under
 a new name and acquired again; recorded data is never replaced, ``force`` included).
+
+With a ``patient`` the record decides the foot (the rig's ``side``), the patient id stored in the
+models and the ROM the acquisitions are kept inside (the record's current ROM, narrowed by
+``rom``), before anything moves; a session that completes is registered as a visit of the
+patient (the result's ``recorded``); one that stopped is not (``resume`` completes it, and then it is).
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ from ankle_ocp.app.pipeline.acquisitions import AcquireRequest, AcquireResult, P
 from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec
 from ankle_ocp.app.pipeline.designs import DesignRequest
 from ankle_ocp.app.pipeline.identifications import IdentifyRequest
+from ankle_ocp.app.pipeline.records import PatientRef, Recorded, narrower, register, with_record
 from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES
 from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.pattern import read_pattern
@@ -40,7 +46,8 @@ class SessionRequest:
     """A designed session on ``rig`` (its ``side`` is the foot in the rig) into the folder ``out``:
     ``duration_s`` of acquisition in all, ``first_s`` of it the population-safe first stage, the
     patterns kept inside ``rom``. ``resume`` continues a stopped session in the folder, ``force``
-    starts afresh (recorded sessions kept under new names)."""
+    starts afresh (recorded sessions kept under new names); ``patient``: the record's foot and ROM,
+    the session registered (module docstring)."""
 
     out: str | Path
     rig: RigSpec
@@ -52,6 +59,7 @@ class SessionRequest:
     resume: bool = False
     force: bool = False
     controls: Controls = QUIET
+    patient: PatientRef | None = None
 
     @property
     def side(self) -> str:
@@ -168,6 +176,7 @@ class SessionResult:
     outcome: Outcome
     stages: tuple[StageResult, ...]
     stop: SessionStop | None = None
+    recorded: Recorded | None = None          #: with a patient, a completed session's registration
 
     @property
     def model_path(self) -> Path:
@@ -252,6 +261,8 @@ def session(req: SessionRequest, plan: SessionPlan | None = None) -> SessionResu
     Bad input is refused before anything is written or moved; a stop of a stage after something
     was written is the result's ``stop``; before that its cause is raised as it is."""
     req.check()
+    if req.patient is not None:
+        req = for_patient(req)
     plan = plan or TwoStage(req)
     stages = getattr(plan, "stages", ())
     folder, ctl = Path(req.out), req.controls
@@ -297,7 +308,34 @@ def session(req: SessionRequest, plan: SessionPlan | None = None) -> SessionResu
             stop = SessionStop(k, stage, result.outcome, result.message or result.outcome.value, 3,
                                tuple(p.name for p in paths if p.exists()))
             return SessionResult(req, folder, stop.outcome, tuple(done), stop)
-    return SessionResult(req, folder, Outcome.COMPLETED, tuple(done))
+    recorded = None
+    if req.patient is not None:
+        recorded = register(req.patient, "the session", folder,
+                            lambda rec: rec.register_session_folder(req.patient.pid, folder))
+    return SessionResult(req, folder, Outcome.COMPLETED, tuple(done), recorded=recorded)
+
+
+def for_patient(req: SessionRequest) -> SessionRequest:
+    """``req`` for its patient in the record: the record's foot (another ``side`` refused), its id in
+    the models (another ``patient_id`` refused), the acquisitions inside the record's current ROM
+    (narrowed by ``req.rom``; without a ROM in the record, ``req.rom``)."""
+    pid = req.patient.pid
+    info = with_record(req.patient, lambda rec: rec.patient(pid))
+    if req.rig.side is not None and req.rig.side != info.side:
+        raise BadInput(f"patient {pid} is recorded with the {info.side} foot, not the {req.rig.side} one: nothing was "
+                       "moved", where="--side")
+    if req.patient_id is not None and req.patient_id != pid:
+        raise BadInput(f"is {req.patient_id!r}, but the session is for patient {pid} (--patient): give one of them",
+                       where="--patient-id")
+    rom = req.rom if info.rom is None else narrower(info.rom, req.rom)
+    ctl = req.controls
+    if info.rom is None:
+        ctl.warning(f"warning: patient {pid} has no ROM in the record: the acquisitions are kept inside ROM "
+                    f"{rom.text()} deg (DF,PF,INV,EV); 'ankle-ocp patient rom {pid} DF,PF,INV,EV' enters it")
+    else:
+        ctl.say(f"session: patient {pid}, {info.side} foot: acquisitions inside ROM {rom.text()} deg (DF,PF,INV,EV), "
+                "the record's" + ("" if rom == info.rom else " narrowed by --rom"))
+    return replace(req, rig=replace(req.rig, side=info.side), rom=rom, patient_id=pid)
 
 
 def _stopped(k: int, stage: Stage, exc: BaseException, kept: tuple[str, ...], done: list[StageResult],

@@ -724,12 +724,12 @@ class Record:
                     s.add(Acquisition(**base, session_sha256=shas[n], name=n, **facts[n]))
                 elif n in MODEL_NAMES:
                     s.add(Identification(**base, model_sha256=shas[n], name=n, **facts[n]))
-                elif n == PLAN:
-                    rec = PlanRecord(**base, plan_sha256=shas[n], summary_sha256=shas[SUMMARY],
-                                     protocol_sha256=shas.get(PROTOCOL), **facts[n])
-                    s.add(rec)
-                    s.flush()
-                    run_plan = run_plan or rec.id
+            if PLAN in shas and (PLAN in add or SUMMARY in add):     # a plan is its samples with its summary
+                rec = PlanRecord(**base, plan_sha256=shas[PLAN], summary_sha256=shas[SUMMARY],
+                                 protocol_sha256=shas.get(PROTOCOL), **facts[PLAN])
+                s.add(rec)
+                s.flush()
+                run_plan = run_plan or rec.id
             if RUN_LOG in add:
                 if run_plan is None and PLAN in shas:
                     run_plan = s.execute(select(PlanRecord.id).where(PlanRecord.visit_id == v.id,
@@ -761,7 +761,7 @@ class Record:
         def tx(s: Session) -> GuardResult:
             p = self._patient(s, pid)
             rows = s.execute(select(PlanRecord, Patient.pid).join(Patient, Patient.id == PlanRecord.patient_id)
-                             .where(PlanRecord.plan_hash == phash)).all()
+                             .where(PlanRecord.plan_hash == phash).order_by(PlanRecord.id)).all()
             mine = [r for r, owner in rows if owner == pid]
             if not mine:
                 others = sorted({owner for _, owner in rows})

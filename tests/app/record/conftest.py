@@ -105,6 +105,16 @@ def rec(db_url, tmp_path):
     r.close()
 
 
+@pytest.fixture
+def visit(rec, demo, tmp_path):
+    """The demo's folder registered as visit 1 of DEMO-001 (left foot), ROM 20/50/35/15 in the record."""
+    from ankle_ocp.rom import Rom
+    rec.add_patient("DEMO-001", "left", rom=Rom(20, 50, 35, 15))
+    v = make_visit(demo.folder.root, tmp_path / "v1", 1)
+    rec.register_session_folder("DEMO-001", v)
+    return v
+
+
 def make_visit(demo_folder: Path, dest: Path, k: int, patient_id: str | None = None, unique_log: bool = False) -> Path:
     """A copy of the demo's session folder as visit ``k`` (its acquisitions differ by a comment line,
     so the record sees another visit; optionally the model's patient id rewritten, and the run log

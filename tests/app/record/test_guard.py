@@ -32,14 +32,6 @@ def _replan(folder: Path, capsys, **changes) -> None:
     assert rc == 0, err
 
 
-@pytest.fixture
-def visit(rec, demo, tmp_path):
-    rec.add_patient(PID, "left", rom=Rom(20, 50, 35, 15))
-    v = make_visit(demo.folder.root, tmp_path / "v1", 1)
-    rec.register_session_folder(PID, v)
-    return v
-
-
 def test_a_plan_of_this_patient_inside_the_record_rom_is_allowed_with_the_records_rom(rec, visit):
     g = rec.guard_run(PID, visit / "plan.csv", PatientModel.load(visit / "model.json"))
     assert g.rom == Rom(20, 50, 35, 15) and g.model.name == "model.json" and g.model.visit == 1
@@ -59,13 +51,19 @@ def test_a_plan_made_for_another_patient_is_refused(rec, visit, demo, tmp_path, 
         rec.guard_run(PID, loose / "plan.csv", model)
 
 
-def test_a_plan_for_an_older_model_is_refused_unless_the_model_is_named(rec, visit, demo, tmp_path, capsys):
+def second_visit(rec, demo, tmp_path, capsys) -> Path:
+    """Visit 2 of DEMO-001: the axes identified again (TTJ elevation +0.4 deg), planned, registered."""
     v2 = make_visit(demo.folder.root, tmp_path / "v2", 2)
     m = json.loads((v2 / "model.json").read_text())
-    m["ttj"]["theta_z_deg"] += 0.4                          # the patient's axes identified again
+    m["ttj"]["theta_z_deg"] += 0.4
     (v2 / "model.json").write_text(json.dumps(m, indent=1))
     _replan(v2, capsys)
     rec.register_session_folder(PID, v2)
+    return v2
+
+
+def test_a_plan_for_an_older_model_is_refused_unless_the_model_is_named(rec, visit, demo, tmp_path, capsys):
+    v2 = second_visit(rec, demo, tmp_path, capsys)
     old = PatientModel.load(visit / "model.json")
     with pytest.raises(BadInput, match=r"is not patient DEMO-001's latest accepted one \(model.json of visit 2\)"):
         rec.guard_run(PID, visit / "plan.csv", old)
