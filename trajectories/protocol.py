@@ -19,12 +19,12 @@ planned, so a typo cannot make a plan that fills the memory).
 from __future__ import annotations
 
 import math
-from ankle_ocp.formats.tomltext import read_toml
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from ankle_ocp.errors import BadInput, shown
+from ankle_ocp.formats.tomltext import read_toml, write_toml
 from ankle_ocp.rom import Rom
 
 KINDS = ("dfpf", "inev", "circumduction")
@@ -169,3 +169,35 @@ class Protocol:
                                               f"({ex.reps} reps of at least {per_rep:.1f} s); at most "
                                               f"{MAX_SESSION_S / 60:.0f} min are planned in one session")
         return cls(rest_s=rest_s, rom=rom, exercises=tuple(exercises), source=source)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The protocol as PROTOCOL.toml's tables (:meth:`from_dict` reads it back equal)."""
+        exercises = []
+        for e in self.exercises:
+            d: dict[str, Any] = {"kind": e.kind, **{k: getattr(e, k) for k in END_KEYS[e.kind]}, "reps": e.reps,
+                                 "max_speed_dps": e.max_speed_dps, "hold_s": e.hold_s}
+            if e.period_s is not None:
+                d["period_s"] = e.period_s
+            exercises.append(d)
+        return {"rest_s": self.rest_s, "rom_deg": {k: getattr(self.rom, k) for k in ROM_KEYS}, "exercise": exercises}
+
+    def within(self, rom: Rom) -> tuple["Protocol", list[str]]:
+        """This protocol for a patient whose ROM is ``rom``: ``[rom_deg]`` replaced by it and every end
+        point beyond it brought to it; (the protocol, one line per end point so brought in)."""
+        notes, exercises = [], []
+        for e in self.exercises:
+            ends = {}
+            for k in END_KEYS[e.kind]:
+                limit = getattr(rom, k[:-4])
+                if getattr(e, k) > limit:
+                    notes.append(f"{e.field}.{k} {getattr(e, k):g} deg is beyond the patient's ROM "
+                                 f"{k[:-4].upper()} {limit:g} deg: planned to {limit:g} deg")
+                    ends[k] = limit
+            exercises.append(replace(e, **ends))
+        return replace(self, rom=rom, exercises=tuple(exercises)), notes
+
+
+def write_protocol(protocol: Protocol, path: str | Path, comments: tuple[str, ...] = ()) -> Path:
+    """Write ``protocol`` as PROTOCOL.toml (``comments`` first): :meth:`Protocol.load` reads it back equal."""
+    return write_toml(path, protocol.to_dict(), comments)
+

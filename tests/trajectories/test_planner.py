@@ -151,3 +151,27 @@ def test_lopsided_circumduction_warns_and_stays_inside(tmp_path, capsys):
     s = json.loads((tmp_path / "p.summary.json").read_text())
     reached = s["exercises"][0]["clinical_range_deg"]
     assert reached["pf"] <= 40.0 + 1e-6 and reached["df"] <= 3.0 + 1e-6
+
+
+def test_a_protocol_within_a_patients_rom_is_written_and_read_back_equal(tmp_path):
+    """``Protocol.within``: the ROM replaced, only the end points beyond it brought to it (each said);
+    ``write_protocol`` writes what ``Protocol.load`` reads back equal (paced and held exercises included)."""
+    from dataclasses import replace
+
+    from ankle_ocp.rom import Rom
+    from trajectories.protocol import write_protocol
+
+    given = Protocol.load()
+    paced = replace(given.exercises[0], period_s=4.5)
+    given = replace(given, exercises=(paced,) + given.exercises[1:])
+    rom = Rom(12, 40, 18, 9.5)
+    within, notes = given.within(rom)
+    assert within.rom == rom and len(notes) == 4
+    assert "exercise[1].df_deg 15 deg is beyond the patient's ROM DF 12 deg: planned to 12 deg" in notes
+    ends = [(e.df_deg, e.pf_deg, e.inv_deg, e.ev_deg) for e in within.exercises]
+    assert ends == [(12, 30, 0, 0), (0, 0, 18, 9.5), (10, 20, 15, 9.5)]      # PF 30 < 40 and the rest left as written
+    assert [e.reps for e in within.exercises] == [e.reps for e in given.exercises]
+    path = write_protocol(within, tmp_path / "protocol.toml", ("for patient P0042",))
+    back = Protocol.load(path)
+    assert replace(back, source=within.source) == within and path.read_text().startswith("# for patient P0042\n")
+    assert given.within(given.rom) == (given, [])
