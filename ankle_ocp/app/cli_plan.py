@@ -1,4 +1,5 @@
-"""``ankle-ocp plan MODEL.json --protocol PROTOCOL.toml [--rig-config RIG.toml] --out PLAN.csv [--plot FILE.png] [--force]``:
+"""``ankle-ocp plan MODEL.json --protocol PROTOCOL.toml [--rig-config RIG.toml] [--rom-from ROM.json]
+--out PLAN.csv [--plot FILE.png] [--force]``:
 the options as a :class:`~ankle_ocp.app.pipeline.PlanRequest`, its result as the summary table."""
 from __future__ import annotations
 
@@ -25,6 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rig-config", metavar="RIG.toml", default=None,
                    help="gimbal limits (default: built-in limits, docs/formats.md#rig-toml)")
     old_rig_spelling(p)
+    p.add_argument("--rom-from", metavar="ROM.json", default=None,
+                   help="the patient's passive ROM measured by 'ankle-ocp rom' and accepted by a clinician: it "
+                        "replaces the protocol's rom_deg (where measured)")
     p.add_argument("--out", metavar="PLAN.csv", help="plan CSV to write (default with a session folder: its plan.csv)")
     p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the plan (PNG)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
@@ -35,10 +39,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_plan(args: argparse.Namespace) -> int:
     refuse_old_rig_spelling(args, "plan")
-    patient = patient_ref(args)
-    res = plan(PlanRequest(args.model, args.out, args.protocol, args.rig_config, args.plot, args.force,
-                           Controls(warn=lambda w: print(f"ankle-ocp plan: {w}", file=sys.stderr),
-                                    echo=None if args.quiet else print), patient))
+    res = plan(PlanRequest(args.model, args.out, args.protocol, args.rig_config, args.plot, rom_from=args.rom_from,
+                           force=args.force,
+                           controls=Controls(warn=lambda w: print(f"ankle-ocp plan: {w}", file=sys.stderr),
+                                             echo=None if args.quiet else print),
+                           patient=patient_ref(args)))
     if not args.quiet:
         print_summary(res.plan.summary, res.path)
     return said_recorded("plan", res.recorded)

@@ -127,3 +127,27 @@ def test_the_acquisition_refuses_what_it_cannot_drive_before_the_rig_opens(tmp_p
             acquire(req)
         assert getattr(exc.value, "exit_code", None) == 2, exc.value
     assert not (tmp_path / "s.csv").exists()
+
+
+def test_a_stop_requested_during_the_rom_assessment_returns_to_neutral_and_writes_nothing(tmp_path):
+    """The rom stage answers the console's stop as Ctrl-C: soft stop, back to neutral, no file; the
+    result keeps the directions done."""
+    from ankle_ocp.app.pipeline import RomRequest, rom
+    from ankle_ocp.model import PatientModel
+
+    PatientModel(*AXES).save(tmp_path / "model.json")
+    stop, rows = threading.Event(), []
+
+    def observe(row):
+        rows.append(row)
+        if row.inv_deg is not None and row.inv_deg < -3.0:
+            stop.set()                   # a few degrees into eversion, the second direction
+
+    res = rom(RomRequest(tmp_path / "model.json", twin(sim_rom=Rom(15.0, 30.0, 30.0, 12.0)), directions=("DF", "EV"),
+                         controls=Controls(stop=stop, observer=observe)))
+    assert res.outcome is Outcome.OPERATOR and "stopped by operator" in res.message
+    assert not res.path.exists() and res.files == ()
+    done = res.assessment.directions
+    assert [d.name for d in done] == ["DF"] and done[0].stopped_by == "resistance" and abs(done[0].onset_deg - 15) < 1
+    end = rows[-1]
+    assert end.phase == "park" and abs(end.psi_deg) < 0.5 and abs(end.theta_deg) < 0.5

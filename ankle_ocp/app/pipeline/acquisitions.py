@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.app.cliutil import output_path
-from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, connected
+from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, check_current_limit, connected
 from ankle_ocp.app.pipeline.designs import DESIGNED_BY, SAFE_COVERAGE
 from ankle_ocp.envelope import Envelope, ModelEnvelope, PopulationEnvelope
 from ankle_ocp.errors import BadInput, SolverFailure
@@ -62,6 +62,7 @@ class AcquireRequest:
     duration_s: float | None = None           #: continuous: sweep back and forth for this long
     settle_ms: float | None = None            #: stop-and-go (default 150 ms)
     approach: str | None = None               #: stop-and-go: outward (default) | direct
+    current_limit_a: float | None = None      #: each motor's current limit (None: the host's default)
     designed_only: bool = False
     force: bool = False
     comments: tuple[str, ...] = ()
@@ -87,6 +88,7 @@ class AcquireRequest:
         if not self.envelope and (self.rom is not None or self.model is not None):
             raise BadInput("--no-envelope is for a rig with no patient; it cannot be combined with --rom or --model",
                            where="--no-envelope")
+        check_current_limit(self.current_limit_a)
         self.rig.check()
 
 
@@ -205,14 +207,16 @@ def acquire(req: AcquireRequest, *, rig: Rig | None = None) -> AcquireResult:
         try:
             if req.continuous:
                 session = acquire_continuous(guard_rig, pattern, out, limits=limits, duration_s=req.duration_s,
-                                             zero=False, envelope=envelope, rig_id=req.rig.rig_id, comments=comments,
+                                             zero=False, envelope=envelope, current_limit_a=req.current_limit_a,
+                                             rig_id=req.rig.rig_id, comments=comments,
                                              pattern_name=req.pattern_name, progress=ctl.progress, echo=ctl.echo,
                                              controls=ctl.stream)
             else:
                 session = acquire_stop_and_go(
                     guard_rig, pattern, out, limits=limits, settle_ms=req.settle_ms or DEFAULT_SETTLE_MS, zero=False,
                     rig_id=req.rig.rig_id, comments=comments, pattern_name=req.pattern_name,
-                    approach=req.approach or DEFAULT_APPROACH, envelope=envelope, progress=ctl.progress,
+                    approach=req.approach or DEFAULT_APPROACH, envelope=envelope,
+                    current_limit_a=req.current_limit_a, progress=ctl.progress,
                     echo=ctl.echo, controls=ctl.stream)
         except RunAborted as exc:
             outcome, message, reason = Outcome.STOPPED, str(exc), exc.reason

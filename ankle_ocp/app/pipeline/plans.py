@@ -20,6 +20,7 @@ from ankle_ocp.app.pipeline.sessions import set_aside
 from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES, default_output, folder_protocol, standard_input
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan, samples_hash, summary_path, write_plan, write_summary
+from ankle_ocp.formats.rom_assessment import accepted_rom, read_assessment
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_physical, model_hash
 from ankle_ocp.rom import Rom
@@ -36,14 +37,16 @@ class PlanRequest:
     """What to plan: ``protocol`` (PROTOCOL.toml; None: a session folder's protocol.toml, else the
     built-in protocol) for ``model`` (MODEL.json or a session folder) on the rig of ``rig_config``
     (RIG.toml; None: built-in limits) into ``out`` (PLAN.csv or a folder; None: the model's session
-    folder); ``plot``: also a PNG of the plan; ``patient``: the ROM from the record, the plan
-    registered (module docstring)."""
+    folder); ``plot``: also a PNG of the plan; ``rom_from``: an accepted rom assessment
+    (``ankle-ocp rom``) whose measured directions replace the protocol's ROM; ``patient``: the ROM
+    from the record, the plan registered (module docstring)."""
 
     model: str | Path
     out: str | Path | None = None
     protocol: str | Path | None = None
     rig_config: str | None = None
     plot: str | None = None
+    rom_from: str | Path | None = None
     force: bool = False
     controls: Controls = QUIET
     patient: PatientRef | None = None
@@ -100,6 +103,12 @@ def plan(req: PlanRequest) -> PlanResult:
     protocol = Protocol.load(protocol_path)
     src = Path(protocol_path) if protocol_path else DEFAULT_PROTOCOL
     given, src_kept = protocol, False
+    if req.rom_from is not None:
+        if req.patient is not None:
+            raise BadInput(f"with a patient the ROM is the record's current ROM (register the accepted assessment "
+                           f"in patient {req.patient.pid}'s record instead)", where="--rom-from")
+        rom_src = str(req.rom_from)
+        protocol = protocol.with_rom(accepted_rom(read_assessment(rom_src), protocol.rom, rom_src), rom_src)
     if req.patient is not None:
         protocol, src_kept = for_patient(req.patient, model, model_path, protocol, src, ctl)
     changed = protocol.to_dict() != given.to_dict()
@@ -111,6 +120,8 @@ def plan(req: PlanRequest) -> PlanResult:
     p = plan_protocol(model, protocol, limits)
     p.summary["model"] = model_path
     p.summary["rig"] = str(req.rig_config) if req.rig_config else "built-in defaults"
+    if req.rom_from is not None:
+        p.summary["rom_from"] = str(req.rom_from)
     write_plan(p, out)
     write_summary(p, summary_path(out))
     files = [out, summary_path(out)]
@@ -121,8 +132,9 @@ def plan(req: PlanRequest) -> PlanResult:
             if proto_copy.exists() and proto_copy.resolve() == src.resolve() and not src_kept:
                 src = set_aside(proto_copy, "given")     # the clinician's file (not in the record) is kept beside
                 files.append(src)
-            write_protocol(protocol, proto_copy, (f"the protocol of {src.name} for patient {req.patient.pid}: "
-                                                  f"[rom_deg] is the patient's current ROM in the record",))
+            why = (f"for patient {req.patient.pid}: [rom_deg] is the patient's current ROM in the record"
+                   if req.patient is not None else f"[rom_deg] is the accepted ROM of {req.rom_from}")
+            write_protocol(protocol, proto_copy, (f"the protocol of {src.name} {why}",))
             files.append(proto_copy)
         elif not proto_copy.exists() or (req.force and proto_copy.resolve() != src.resolve()):
             proto_copy.write_text(src.read_text())
