@@ -6,7 +6,7 @@ record).
 
 The population is written straight into the record's tables with bulk inserts (the same schema,
 migrated by the record itself; every visit with its ROM, two acquisitions, two identifications,
-a plan, a run, ten files and an audit entry, each file row a distinct sha256), since registering
+a plan, a run, eleven files (a report among them) and an audit entry, each file row a distinct sha256), since registering
 500,000 real session folders one by one would take days; the visits the script times are real
 session folders, registered through the API. The store holds only those real folders' files.
 
@@ -41,7 +41,7 @@ from ankle_ocp.formats.runlog import read_run_log, tracking_stats  # noqa: E402
 from ankle_ocp.model import PatientModel  # noqa: E402
 from ankle_ocp.rom import Rom  # noqa: E402
 
-NAMES = [FILES[k] for k in ("model", "protocol", "plan", "plan_summary", "run_log")] + list(TWO_STAGE_FILES.values())
+NAMES = [FILES[k] for k in ("model", "protocol", "plan", "plan_summary", "run_log", "report")] + list(TWO_STAGE_FILES.values())
 CHUNK = 20_000
 
 
@@ -56,7 +56,7 @@ def populate(rec, patients: int, visits: int) -> float:
     cols = {"patients": "id, pid, side, notes, created_at",
             "visits": "id, patient_id, number, date, folder, digest, created_at",
             "files": "sha256, size, created_at",
-            "visit_files": "visit_id, name, sha256",
+            "visit_files": "visit_id, name, version, sha256, added_at",
             "roms": "patient_id, visit_id, df, pf, inv, ev, measured_at, source",
             "acquisitions": "patient_id, visit_id, session_sha256, name, n_samples, outcome, stop_reason, closest_what, "
                             "closest_value_deg, closest_past_deg, closest_margin_deg, created_at",
@@ -65,7 +65,7 @@ def populate(rec, patients: int, visits: int) -> float:
                                "covariance_json, n_samples, accepted, created_at",
             "plans": "id, patient_id, visit_id, plan_sha256, summary_sha256, protocol_sha256, plan_hash, model_hash, "
                      "rom_df, rom_pf, rom_inv, rom_ev, duration_s, reps, created_at",
-            "runs": "patient_id, visit_id, plan_id, log_sha256, outcome, stop_reason, reps_done, exercise_s, "
+            "runs": "patient_id, visit_id, plan_id, log_sha256, started_at, outcome, stop_reason, reps_done, exercise_s, "
                     "rms_tracking_deg, peak_tracking_deg, closest_what, closest_value_deg, closest_past_deg, "
                     "closest_margin_deg, created_at",
             "audit": "at, actor, action, patient, detail, prev_hash, hash"}
@@ -94,7 +94,7 @@ def populate(rec, patients: int, visits: int) -> float:
                 shas = {n: _sha(pid, k, n) for n in NAMES}
                 buf["visits"].append((vid, p, k, at, f"/clinic/{pid}/visit-{k:02d}", _sha(pid, k), at))
                 buf["files"].extend((s, 20_000, at) for s in shas.values())
-                buf["visit_files"].extend((vid, n, s) for n, s in shas.items())
+                buf["visit_files"].extend((vid, n, 1, s, at) for n, s in shas.items())
                 g = k / visits
                 buf["roms"].append((p, vid, 10 + 8 * g, 25 + 20 * g, 15 + 15 * g, 8 + 6 * g, at, "visit"))
                 for n in ("session_first.csv", "session_second.csv"):
@@ -106,7 +106,7 @@ def populate(rec, patients: int, visits: int) -> float:
                 buf["plans"].append((vid, p, vid, shas["plan.csv"], shas["plan.summary.json"], shas["protocol.toml"],
                                      "sha256:" + _sha("plan", pid, k), mh, 10 + 8 * g, 25 + 20 * g, 15 + 15 * g,
                                      8 + 6 * g, 213.5, 25, at))
-                buf["runs"].append((p, vid, vid, shas["run_log.csv"], "completed", None, 25, 202.4, 0.11, 0.35,
+                buf["runs"].append((p, vid, vid, shas["run_log.csv"], at, "completed", None, 25, 202.4, 0.11, 0.35,
                                     "EV", 10.1, -4.9, 4.3, at))
                 detail = json.dumps({"visit": k})
                 h = chain_hash(prev, at, "bench@host", "register", pid, detail)
@@ -222,7 +222,7 @@ def main() -> None:
             t1 = time.perf_counter()
             r = rec.register_contents(c)
             t2 = time.perf_counter()
-            assert r.new_visit and len(r.added) == 10
+            assert r.new_visit and len(r.added) == len(NAMES)
             reads.append(t1 - t)
             regs.append(t2 - t1)
             fulls.append(t2 - t)
@@ -243,11 +243,11 @@ def main() -> None:
               f"{t_cmd_progress / t_peer:.2f} |")
         print(f"| `ankle-ocp --version` (Python and the CLI's start alone) | {t_cmd_help:.2f} s | | |")
         print(f"| register a visit: store + transaction (median of 5) | {statistics.median(regs) * 1000:.1f} ms | "
-              f"<= 50 ms | {statistics.median(regs) / plain_read:.1f} x reading its 10 files |")
+              f"<= 50 ms | {statistics.median(regs) / plain_read:.1f} x reading its {len(NAMES)} files |")
         print(f"| register a visit: reading and checking its files first (`db import`) | "
               f"{statistics.median(reads) * 1000:.0f} ms | | |")
         print(f"| register a visit: whole `db import` of one folder in-process | {statistics.median(fulls) * 1000:.0f} ms | | |")
-        print(f"| plain read of the visit's 10 files (bytes only) | {plain_read * 1000:.2f} ms | | |")
+        print(f"| plain read of the visit's {len(NAMES)} files (bytes only) | {plain_read * 1000:.2f} ms | | |")
         print(f"| database size per visit | {size / n_visits / 1024:.2f} KiB | | |")
         print(f"\nload average during the timings (1, 5, 15 min): {', '.join(f'{x:.1f}' for x in os.getloadavg())} "
               f"on {os.cpu_count()} cores")

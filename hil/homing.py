@@ -32,10 +32,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ankle_ocp.errors import BadInput
+from ankle_ocp.state import state_dir
 from hil.base import BOUNDS_MARGIN_DEG, Rig, RigError, Telemetry, bounds_for
 from hil.executor import rig_clock
 
-STATE_DIR_ENV = "ANKLE_OCP_STATE_DIR"
 STATE_FORMAT = "ankle-ocp rig zero state 1"
 #: the reading may differ from the last pose the host saw by this much (ψ, θ, φ; deg): just over
 #: one gimbal count (0.25 deg, the servo rests within a count); the passive platform a few counts
@@ -55,14 +55,6 @@ NAMES = ("psi", "theta", "phi")
 
 class NotHomed(BadInput):
     """The rig's zero cannot be vouched for (exit code 2): run ``ankle-ocp home`` first."""
-
-
-def state_dir() -> Path:
-    """$ANKLE_OCP_STATE_DIR, else $XDG_STATE_HOME/ankle-ocp, else ~/.local/state/ankle-ocp."""
-    if os.environ.get(STATE_DIR_ENV):
-        return Path(os.environ[STATE_DIR_ENV])
-    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
-    return Path(base) / "ankle-ocp"
 
 
 def _now() -> str:

@@ -6,7 +6,7 @@ from ankle_ocp.app.workflow import run_demo
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 from hil import rig as rigs
 from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
-from hil.homing import STATE_DIR_ENV
+from ankle_ocp.state import STATE_DIR_ENV
 from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
 from ankle_ocp.limits import RigLimits
 from tests.helpers import fast_sim_factory

@@ -1,7 +1,9 @@
 """The ``ankle-ocp`` command: identify ankle axes, plan therapy about them, run it on the rig.
 
 Each sub-command module (``cli_*`` in :mod:`ankle_ocp.app`) has ``register(subparsers)``
-functions; :data:`COMMANDS` lists them in ``--help`` order (the clinician's workflow first). Errors
+functions; :data:`COMMANDS` lists them in ``--help`` order (the clinician's workflow first). A
+command imports only its own module (``ankle-ocp progress`` none of the pipeline's: a command's
+start is Python, argparse and what it uses); ``--help`` and an unknown command import them all. Errors
 become exit codes here and nowhere else: :class:`~ankle_ocp.errors.BadInput` → 2,
 :class:`~ankle_ocp.errors.SolverFailure` → 3, Ctrl-C → 130, SIGTERM → 143, SIGHUP → 3; no traceback reaches the user.
 """
@@ -9,19 +11,24 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import importlib
 import re
 import sys
 
 from ankle_ocp import __version__
-from ankle_ocp.app import (cli_db, cli_design, cli_identify, cli_model, cli_patient, cli_plan, cli_progress, cli_rig,
-                           cli_rom, cli_session, cli_simulate, cli_study, cli_workflow)
 from ankle_ocp.errors import AnkleOcpError, Terminated
 
-#: the sub-commands' registrations, in ``--help`` order: the clinician's workflow first
-COMMANDS = (cli_rig.register_home, cli_session.register, cli_plan.register, cli_rig.register_run,
-            cli_workflow.register_report, cli_rom.register, cli_workflow.register_demo, cli_rig.register_acquire,
-            cli_identify.register, cli_design.register, cli_simulate.register, cli_model.register, cli_study.register,
-            cli_patient.register, cli_progress.register, cli_db.register)
+#: the sub-commands in ``--help`` order, the clinician's workflow first: (module of ankle_ocp.app, its
+#: registration function, the commands it registers); a test checks each registers exactly those
+COMMANDS = (("cli_rig", "register_home", ("home",)), ("cli_session", "register", ("session",)),
+            ("cli_plan", "register", ("plan",)), ("cli_rig", "register_run", ("run",)),
+            ("cli_workflow", "register_report", ("report",)), ("cli_rom", "register", ("rom",)),
+            ("cli_workflow", "register_demo", ("demo",)), ("cli_rig", "register_acquire", ("acquire",)),
+            ("cli_identify", "register", ("identify",)), ("cli_design", "register", ("design",)),
+            ("cli_simulate", "register", ("simulate",)), ("cli_model", "register", ("export-urdf", "export-osim")),
+            ("cli_study", "register", ("study",)), ("cli_patient", "register", ("patient",)),
+            ("cli_progress", "register", ("progress",)), ("cli_db", "register", ("db",)))
+NAMES = tuple(name for _, _, names in COMMANDS for name in names)
 
 
 #: what ``ankle-ocp --help`` opens with: the clinic's workflow, one command per step
@@ -58,18 +65,29 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command line: every command, or only the command ``only`` (the one being run; ``""``:
+    none, for ``--version``), whose module alone is then imported."""
     parser = _Parser(prog="ankle-ocp", description=WORKFLOW, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"ankle-ocp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for register in COMMANDS:
-        register(sub)
+    for module, register, names in COMMANDS:
+        if only is None or only in names:
+            getattr(importlib.import_module(f"ankle_ocp.app.{module}"), register)(sub)
     return parser
 
 
+def chosen(argv: list[str]) -> str | None:
+    """The command ``argv`` runs, when it names one (``""`` for ``--version`` alone); None: build them all."""
+    if argv and argv[0] in NAMES:
+        return argv[0]
+    return "" if argv[:1] == ["--version"] else None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(chosen(argv))
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)

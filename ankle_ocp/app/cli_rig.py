@@ -24,7 +24,8 @@ from ankle_ocp.errors import BadInput
 from ankle_ocp.rom import Rom
 from hil.base import DEFAULT_CURRENT_LIMIT_A, FirmwareInfo
 from hil.executor import RunAborted
-from hil.homing import JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV
+from ankle_ocp.state import STATE_DIR_ENV
+from hil.homing import JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG
 from ankle_ocp.app.pipeline.runs import MAX_TRACKING_LIMIT_DEG
 
 

@@ -7,10 +7,6 @@ import math
 import sys
 from pathlib import Path
 
-from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress as _RichProgress, SpinnerColumn, TextColumn,
-                           TimeElapsedColumn, TimeRemainingColumn)
-
 from ankle_ocp.errors import BadInput
 from ankle_ocp.rom import Rom
 
@@ -188,6 +184,9 @@ class Progress:
         self._unit = unit
         if not enabled:
             return
+        from rich.console import Console  # local import: rich's display, loaded only by a command that shows one
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress as RichProgress,  # local import: as above
+                                   SpinnerColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn)
         if console is not None:
             cols = [SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(bar_width=36),
                     MofNCompleteColumn() if unit == "samples" else TextColumn("{task.fields[detail]}"),
@@ -197,7 +196,7 @@ class Progress:
             label = "start"
         else:
             cols = [TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeRemainingColumn()]
-        self._p = _RichProgress(*cols, console=console or Console(file=sys.stderr), transient=console is None)
+        self._p = RichProgress(*cols, console=console or Console(file=sys.stderr), transient=console is None)
         self._task = self._p.add_task(label, total=total, detail="")
 
     def __enter__(self) -> "Progress":

@@ -693,8 +693,7 @@ class Record:
             v = visit(s, self._patient(s, pid))
             return None if v is None else self._placement(s, v, shas, facts, where, new_run)[0]
         todo = self._read(planned)                       # refused before anything is stored
-        for n in (blobs if todo is None else todo):      # the bytes first: the rows will point at them
-            self.store.put(blobs[n])
+        self.store.put_many((shas[n], blobs[n]) for n in (blobs if todo is None else todo))   # the bytes first
 
         def tx(s: Session) -> Registration:
             p = self._patient(s, pid)

@@ -2,7 +2,7 @@
 
 * Where: ``--db URL`` (any SQLAlchemy URL; ``postgresql://`` uses psycopg 3), else
   ``$ANKLE_OCP_DB``, else the SQLite file ``record.sqlite`` in the host's state folder (the folder
-  ``ankle-ocp home`` keeps the rigs' zeros in, :func:`hil.homing.state_dir`). A plain path means
+  ``ankle-ocp home`` keeps the rigs' zeros in, :func:`ankle_ocp.state.state_dir`). A plain path means
   an SQLite file there.
 * SQLite: WAL (readers never wait for a writer), ``busy_timeout``, foreign keys on, synchronous
   FULL, and every write transaction ``BEGIN IMMEDIATE`` so two writers queue instead of failing
@@ -30,7 +30,7 @@ from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModu
 
 from ankle_ocp.app.record.schema import HEAD
 from ankle_ocp.errors import AnkleOcpError, BadInput, RecordingFailed
-from hil.homing import state_dir
+from ankle_ocp.state import state_dir
 
 DB_ENV = "ANKLE_OCP_DB"
 STORE_ENV = "ANKLE_OCP_STORE"

@@ -90,8 +90,9 @@ def _envelope_panel(ax, visits, x) -> None:
 
 def course_figure(visits: list[VisitRow]) -> bytes:
     """The six panels of the page in one SVG picture (one figure: drawing is most of the command's time)."""
-    plt = figures.pyplot()
-    fig, axs = plt.subplots(3, 2, figsize=(11.4, 10.2))
+    import matplotlib  # local import: matplotlib is heavy, loaded only to draw
+    fig = figures.figure(figsize=(11.4, 10.2))
+    axs = fig.subplots(3, 2)
     fig.subplots_adjust(left=.065, right=.935, top=.965, bottom=.06, hspace=.55, wspace=.32)
     x, labels = _x(visits)
     _rom_panel(axs[0, 0], visits, x)
@@ -105,9 +106,8 @@ def course_figure(visits: list[VisitRow]) -> bytes:
         ax.grid(alpha=.3)
         ax.set_xlabel("visit")
     buf = io.BytesIO()
-    with plt.rc_context({"svg.fonttype": "none"}):          # text as text: half the time of a PNG, sharp at any zoom
+    with matplotlib.rc_context({"svg.fonttype": "none"}):   # text as text: half the time of a PNG, sharp at any zoom
         fig.savefig(buf, format="svg")
-    plt.close(fig)
     return buf.getvalue()
 
 

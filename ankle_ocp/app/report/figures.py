@@ -25,13 +25,25 @@ OUTLINE = "#8a8f98"
 DPI = 100
 
 
+STYLE = {"font.size": 10, "axes.titlesize": 11, "legend.fontsize": 8.5, "axes.spines.top": False,
+         "axes.spines.right": False}
+
+
 def _plt():
     import matplotlib  # local import: matplotlib is heavy, loaded only to draw
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # local import: matplotlib is heavy, loaded only to draw
-    plt.rcParams.update({"font.size": 10, "axes.titlesize": 11, "legend.fontsize": 8.5,
-                         "axes.spines.top": False, "axes.spines.right": False})
+    plt.rcParams.update(STYLE)
     return plt
+
+
+def figure(**kw):
+    """A matplotlib Figure in the report's style without pyplot (its import and figure manager are
+    more than a page that saves one picture needs): ``fig.subplots``, then ``fig.savefig``."""
+    import matplotlib  # local import: matplotlib is heavy, loaded only to draw
+    from matplotlib.figure import Figure  # local import: matplotlib is heavy, loaded only to draw
+    matplotlib.rcParams.update(STYLE)
+    return Figure(**kw)
 
 
 def pyplot():

@@ -2,6 +2,7 @@
 exit 2 for bad input, never a traceback), and that the other commands do not load SQLAlchemy."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -101,6 +102,32 @@ def test_commands_without_the_record_do_not_load_sqlalchemy():
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('sqlalchemy', 'alembic', 'psycopg')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_a_command_imports_only_its_own_module(db, tmp_path):
+    """cli.COMMANDS says which module registers which commands (each registers exactly those, in
+    --help order); running 'progress' or 'patient show' loads neither the pipeline, nor the rig's
+    code, nor the planner's solvers, nor rich (their start is Python, SQLAlchemy and what they draw)."""
+    from ankle_ocp.app.cli import COMMANDS, NAMES, build_parser
+    from ankle_ocp.app.reference import _subcommands
+    assert [name for name, _ in _subcommands(build_parser())] == list(NAMES)
+    for module, register, names in COMMANDS:
+        assert [name for name, _ in _subcommands(build_parser(names[0]))] == list(names), module
+    code = ("import sys; from ankle_ocp.app.cli import main; rc = main(sys.argv[1:]); "
+            "print(rc, sorted({m.split('.')[0] if m.split('.')[0] != 'ankle_ocp' else '.'.join(m.split('.')[:3]) "
+            "for m in sys.modules}))")
+    env = dict(os.environ, ANKLE_OCP_STORE=str(tmp_path / "state" / "store"))
+    run = lambda *args: subprocess.run([sys.executable, "-c", code, *map(str, args), *db], capture_output=True,  # noqa: E731
+                                       text=True, cwd=ROOT, env=env, check=True).stdout.strip().splitlines()[-1]
+    run("patient", "add", "P0001", "--side", "left")
+    for args in (["patient", "show", "P0001"], ["progress", "P0001", "--out", tmp_path / "p.html"]):
+        rc, loaded = run(*args).split(" ", 1)
+        assert rc == "0" and "'sqlalchemy'" in loaded, loaded
+        for heavy in ("ankle_ocp.app.pipeline", "hil", "toppra", "ruckig", "pinocchio", "rich",
+                      "dask", "identification", "scipy", "alembic"):
+            assert f"'{heavy}'" not in loaded, (args, heavy)
+    out = subprocess.run([sys.executable, "-m", "ankle_ocp", "--version"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and out.stdout.startswith("ankle-ocp ")
 
 
 def test_db_check_finds_a_damaged_file_and_a_forged_audit(db, db_url, demo, tmp_path, capsys, backend):

@@ -165,14 +165,20 @@ def _cli() -> str:
 
 @pytest.mark.slow
 def test_on_a_real_full_tmpfs_the_import_that_does_not_fit_is_one_line(tmp_path, demo):
-    """The state folder on a 1.5 MB tmpfs: visits are imported until one does not fit; that one
-    fails with one line (exit 3) and `db check` finds every earlier visit whole."""
+    """The state folder on a tmpfs with room for the first visit and half of the next's own files
+    (its sessions and run log; the rest is stored once) beside the database: visits are imported
+    until one does not fit; that one fails with one line (exit 3) and `db check` finds every earlier
+    visit whole."""
+    from ankle_ocp.app.record.api import KEPT_FILES
     ns = _namespace()
     folders = _visits(demo, tmp_path, 4, unique_log=True)
+    first = sum((folders[0] / n).stat().st_size for n in KEPT_FILES if (folders[0] / n).is_file())
+    own = sum((folders[0] / n).stat().st_size for n in ("session_first.csv", "session_second.csv", "run_log.csv"))
+    size_k = (first + 3 * own // 2 + 400_000) // 1024
     disk, kept = tmp_path / "disk", tmp_path / "kept"
     disk.mkdir()
     kept.mkdir()
-    script = (f'mount -t tmpfs -o size=1536k tmpfs {disk} || exit 99; export ANKLE_OCP_STATE_DIR={disk}; '
+    script = (f'mount -t tmpfs -o size={size_k}k tmpfs {disk} || exit 99; export ANKLE_OCP_STATE_DIR={disk}; '
               f'{_cli()} patient add {PID} --side left --rom 20,50,35,15 || exit 98; '
               + "".join(f'{_cli()} db import {f} --patient {PID} > {kept}/out{k} 2> {kept}/err{k}; echo $? > {kept}/rc{k}; '
                         for k, f in enumerate(folders))
