@@ -7,10 +7,6 @@ import math
 import sys
 from pathlib import Path
 
-from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress as _RichProgress, SpinnerColumn, TextColumn,
-                           TimeElapsedColumn, TimeRemainingColumn)
-
 from ankle_ocp.errors import BadInput
 from ankle_ocp.rom import Rom
 
@@ -188,6 +184,9 @@ class Progress:
         self._unit = unit
         if not enabled:
             return
+        from rich.console import Console  # local import: rich's display, loaded only by a command that shows one
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress as RichProgress,  # local import: as above
+                                   SpinnerColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn)
         if console is not None:
             cols = [SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(bar_width=36),
                     MofNCompleteColumn() if unit == "samples" else TextColumn("{task.fields[detail]}"),
@@ -197,7 +196,7 @@ class Progress:
             label = "start"
         else:
             cols = [TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeRemainingColumn()]
-        self._p = _RichProgress(*cols, console=console or Console(file=sys.stderr), transient=console is None)
+        self._p = RichProgress(*cols, console=console or Console(file=sys.stderr), transient=console is None)
         self._task = self._p.add_task(label, total=total, detail="")
 
     def __enter__(self) -> "Progress":
@@ -292,6 +291,35 @@ def add_db_option(p: argparse.ArgumentParser) -> None:
                    help="the patient record: an SQLAlchemy URL (postgresql://user@host:5432/clinic for a clinic's "
                         "server) or an SQLite file (default $ANKLE_OCP_DB, else record.sqlite in the state folder "
                         "of 'ankle-ocp home')")
+
+
+def add_patient_option(p: argparse.ArgumentParser, what: str) -> None:
+    """``--patient ID`` (and ``--db URL``): the stage works for a patient of the record and registers ``what``."""
+    p.add_argument("--patient", metavar="ID", default=None,
+                   help=f"the patient's pseudonymous id in the record: checked before anything moves, and {what} "
+                        "registered as the patient's visit (ankle-ocp patient add makes one)")
+    add_db_option(p)
+
+
+def patient_ref(args: argparse.Namespace):
+    """``--patient``/``--db`` as the pipeline's :class:`~ankle_ocp.app.pipeline.PatientRef` (None without ``--patient``)."""
+    from ankle_ocp.app.pipeline.records import PatientRef, RecordRef  # local import: the pipeline, only for a command that runs a stage
+    if args.patient is None:
+        if args.db is not None:
+            raise BadInput("names the patient record: give the patient with --patient ID", where="--db")
+        return None
+    return PatientRef(args.patient, RecordRef(args.db))
+
+
+def said_recorded(command: str, recorded) -> int:
+    """A stage's registration as one line (stdout; a failure on stderr); the exit code it calls for."""
+    if recorded is None:
+        return 0
+    if recorded.ok:
+        print(recorded.line())
+        return 0
+    sys.stderr.write(f"ankle-ocp {command}: {recorded.line()}\n")
+    return recorded.exit_code or 3
 
 
 def rom_arg(text: str) -> Rom:
