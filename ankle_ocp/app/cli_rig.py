@@ -66,6 +66,14 @@ def _rig_options(p: argparse.ArgumentParser) -> None:
                         "(default: asked at the terminal)")
 
 
+def add_current_limit_option(p: argparse.ArgumentParser) -> None:
+    """--current-limit-a: each motor's current limit while this command drives the rig."""
+    p.add_argument("--current-limit-a", type=float, default=None, metavar="A",
+                   help=f"each motor's current limit this session (A, default {DEFAULT_CURRENT_LIMIT_A:g}; at most the "
+                        f"firmware's ceiling {FirmwareInfo(0, '').current_ceiling_a:g}): a motor held at it is backed "
+                        "off by the firmware and the motion stops")
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     _rig_options(p)
     p.add_argument("--rig-config", metavar="RIG.toml", default=None,
@@ -74,10 +82,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="home first, in this connection (the procedure of 'ankle-ocp home', without --jog): "
                         "needed where every connection is a fresh board (--rig sim or emulator, a Mega2560 "
                         "that resets when the port opens)")
-    p.add_argument("--current-limit-a", type=float, default=None, metavar="A",
-                   help=f"each motor's current limit this session (A, default {DEFAULT_CURRENT_LIMIT_A:g}; at most the "
-                        f"firmware's ceiling {FirmwareInfo(0, '').current_ceiling_a:g}): a motor held at it is backed "
-                        "off by the firmware and the motion stops")
+    add_current_limit_option(p)
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
 

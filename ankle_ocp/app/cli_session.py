@@ -15,7 +15,7 @@ import shlex
 from dataclasses import replace
 
 from ankle_ocp.app import cli_design, cli_identify
-from ankle_ocp.app.cli_rig import confirmer
+from ankle_ocp.app.cli_rig import add_current_limit_option, confirmer
 from ankle_ocp.app.cliutil import Display, add_patient_option, non_negative, parse_axes, patient_ref, said_recorded
 from ankle_ocp.app.pipeline import (Controls, DesignRequest, DesignResult, IdentifyResult, RigSpec, SessionRequest,
                                     session)
@@ -87,6 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true",
                    help="start afresh in a DIR that holds an earlier session: its patterns and models are replaced, "
                         "its recorded sessions kept under new names (session_*.earlier-N.csv)")
+    add_current_limit_option(p)
     add_patient_option(p, "the session (its foot, its id in the models and the ROM the acquisitions keep inside "
                           "from the record)")
     p.set_defaults(func=run, session_parser=p)
@@ -115,7 +116,8 @@ def request(args: argparse.Namespace) -> SessionRequest:
                   config=args.rig_config, state_dir=args.state_dir, rig_id=args.rig_id,
                   home_first=confirmer(args) if args.home else None)
     return SessionRequest(args.out, rig, rom, args.duration_s, args.first_s, args.patient_id, not args.no_refine,
-                          args.resume, args.force, patient=patient_ref(args))
+                          args.resume, args.force, patient=patient_ref(args),
+                          current_limit_a=args.current_limit_a)
 
 
 def show(result) -> None:

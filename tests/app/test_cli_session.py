@@ -208,6 +208,8 @@ def test_session_bad_input_exit_2_names_the_field(tmp_path, capsys, fast_rig):
         (["--rom", "20,abc,15,15"], "--rom"),
         (["--first-s", "40"], "--first-s"),
         (["--duration-s", "-1"], "--duration-s"),
+        (["--current-limit-a", "0"], "--current-limit-a"),
+        (["--current-limit-a", "9"], "--current-limit-a"),
     ]
     for extra, word in cases:
         rc, _, err = run_cli([*BASE, "--out", folder, *extra], capsys)
@@ -235,3 +237,13 @@ def test_resume_with_other_options_than_the_folders_patterns_is_refused(full, tm
         assert rc == 2 and "pattern_first.csv" in err and what in err and "--resume" in err, err
         assert len(err.strip().splitlines()) == 1
     assert sorted(p.name for p in folder.iterdir()) == before
+
+
+def test_the_session_limits_the_current_of_both_acquisitions():
+    from ankle_ocp.app.cli import build_parser
+    from ankle_ocp.app.cli_session import request
+    from ankle_ocp.app.pipeline import AcquireRequest
+    from ankle_ocp.app.pipeline.sessions import TwoStage
+    args = build_parser("session").parse_args([*BASE, "--out", "DIR", "--current-limit-a", "0.9"])
+    acquisitions = [s.request for s in TwoStage(request(args)).stages if isinstance(s.request, AcquireRequest)]
+    assert [a.current_limit_a for a in acquisitions] == [0.9, 0.9]

@@ -28,7 +28,7 @@ from typing import Any, Protocol
 
 from ankle_ocp.app.pipeline import acquisitions, designs, identifications
 from ankle_ocp.app.pipeline.acquisitions import AcquireRequest, AcquireResult, PathUnsafe
-from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec
+from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, check_current_limit
 from ankle_ocp.app.pipeline.designs import DesignRequest
 from ankle_ocp.app.pipeline.identifications import IdentifyRequest
 from ankle_ocp.app.pipeline.records import PatientRef, Recorded, narrower, register, with_record
@@ -47,7 +47,8 @@ class SessionRequest:
     ``duration_s`` of acquisition in all, ``first_s`` of it the population-safe first stage, the
     patterns kept inside ``rom``. ``resume`` continues a stopped session in the folder, ``force``
     starts afresh (recorded sessions kept under new names); ``patient``: the record's foot and ROM,
-    the session registered (module docstring)."""
+    the session registered (module docstring); ``current_limit_a`` each motor's current limit in both
+    acquisitions (None: the host's default)."""
 
     out: str | Path
     rig: RigSpec
@@ -60,6 +61,7 @@ class SessionRequest:
     force: bool = False
     controls: Controls = QUIET
     patient: PatientRef | None = None
+    current_limit_a: float | None = None      #: each motor's current limit in the acquisitions (None: the host's default)
 
     @property
     def side(self) -> str:
@@ -75,6 +77,7 @@ class SessionRequest:
         folder = Path(self.out)
         if folder.exists() and not folder.is_dir():
             raise BadInput("is not a folder (expected the session folder to write)", file=str(folder), where="--out")
+        check_current_limit(self.current_limit_a)
         self.rig.check()
 
 
@@ -115,7 +118,7 @@ class TwoStage:
         d = dict(rom=req.rom, rig_config=req.rig.config, side=req.side, refine=req.refine, force=req.force)
         ident = dict(side=req.side, patient_id=req.patient_id, rig_id=req.rig.rig_id, force=req.force)
         # the joint-space envelope of each acquisition: the population's, then the patients the first model allows
-        acq = dict(rig=req.rig, rom=req.rom, designed_only=True)
+        acq = dict(rig=req.rig, rom=req.rom, designed_only=True, current_limit_a=req.current_limit_a)
         self.folder = f
         self.stages = (
             Stage("design1", "first design (population-safe)", "pattern_first",
