@@ -24,6 +24,9 @@ SLOW = {
     "tests/app/test_study.py::test_the_two_stage_arm_is_the_session_a_clinician_runs",
     "tests/app/test_pipeline.py::test_the_librarys_defaults_are_the_commands",
     "tests/app/record/test_record_pipeline.py::test_the_clinics_day_on_the_twin",
+    "tests/hil/test_current_limit.py::test_free_motion_never_trips_the_limit_over_a_long_therapy",
+    "tests/app/test_cli_run_binding.py::test_edited_plan_is_refused_before_anything_moves",
+    "tests/hil/test_rom_assess.py::test_the_measured_rom_is_within_a_degree_of_the_feet_and_each_direction_ends_unloaded_at_neutral",
 }
 
 
