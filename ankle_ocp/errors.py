@@ -22,6 +22,7 @@ class BadInput(AnkleOcpError):
     exit_code = 2
 
     def __init__(self, message: str, *, file: str | None = None, where: str | None = None):
+        self.file, self.where = file, where      #: the file and field at fault, for a front end to point at
         parts = []
         if file:
             parts.append(str(file))

@@ -58,6 +58,10 @@ class RigError(SolverFailure):
     """The rig failed or refused (exit code 3). The message says what was tried."""
 
 
+class RigBusy(RigError):
+    """The rig's link is held by another process (the port lock): one driver at a time."""
+
+
 class RigVersionMismatch(RigError):
     """The firmware speaks a different protocol version than this host."""
 

@@ -23,8 +23,8 @@ from typing import Callable
 
 from ankle_ocp.faults import fault_names
 from hil import protocol as P
-from hil.base import (FirmwareInfo, Rig, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry, TelemetryHistory,
-                      bounds_cdeg)
+from hil.base import (FirmwareInfo, Rig, RigBusy, RigError, RigRefused, RigStatus, RigVersionMismatch, Telemetry,
+                      TelemetryHistory, bounds_cdeg)
 
 DEFAULT_BAUD = 250000
 
@@ -85,7 +85,7 @@ class SerialRig(Rig):
         except (serial.SerialException, OSError) as exc:
             holder = port_holders(self.port)
             if holder or "lock" in str(exc).lower() or "busy" in str(exc).lower():
-                raise RigError(f"serial port {self.port} is busy: {holder or 'another process holds it'} "
+                raise RigBusy(f"serial port {self.port} is busy: {holder or 'another process holds it'} "
                                f"(the rig is driven by one process at a time; close the other one first)")
             raise RigError(f"cannot open serial port {self.port} at {self.baudrate} baud: {exc}")
         try:                             # also refuse plain open()s of the tty (not for root)

@@ -13,12 +13,13 @@ import re
 import sys
 
 from ankle_ocp import __version__
-from ankle_ocp.app import (cli_design, cli_identify, cli_model, cli_plan, cli_rig, cli_session, cli_simulate,
-                           cli_study, cli_workflow)
+from ankle_ocp.app import (cli_design, cli_identify, cli_model, cli_plan, cli_rig, cli_serve, cli_session,
+                           cli_simulate, cli_study, cli_workflow)
 from ankle_ocp.errors import AnkleOcpError, Terminated
 
 #: the sub-command modules; order is the order in ``--help``
-COMMANDS = (cli_simulate, cli_identify, cli_plan, cli_rig, cli_session, cli_model, cli_workflow, cli_design, cli_study)
+COMMANDS = (cli_simulate, cli_identify, cli_plan, cli_rig, cli_session, cli_model, cli_workflow, cli_design, cli_study,
+            cli_serve)
 
 
 #: what ``ankle-ocp --help`` opens with: the clinic's workflow, one command per step

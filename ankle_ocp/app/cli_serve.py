@@ -1,0 +1,95 @@
+"""``ankle-ocp serve [--db URL] [--rig sim|emulator|PORT] [--bind 127.0.0.1:8765]``: the clinic console.
+
+Binds loopback by default (no login: only this computer reaches it). Any other address needs the
+login token printed at start (as notebook servers do); every request without it is refused.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import socket
+import sys
+from pathlib import Path
+
+from ankle_ocp.app.cliutil import check_port, parse_axes
+from ankle_ocp.app.console.security import DEFAULT_BIND, is_loopback, new_token, parse_bind
+from ankle_ocp.errors import BadInput
+from hil import rig as rigs
+from hil.homing import STATE_DIR_ENV
+
+DEFAULT_STORE = "console-store"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="the clinic console in the browser: patients, the live foot, a stop on screen",
+                       description=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rig", default="sim", metavar="sim|emulator|SERIAL_PORT",
+                   help="sim: the digital twin in real time (default); emulator: the real firmware on an emulated "
+                        "ATmega2560; otherwise a serial port (e.g. /dev/ttyACM0)")
+    p.add_argument("--bind", default=DEFAULT_BIND, metavar="HOST:PORT",
+                   help=f"where to listen (default {DEFAULT_BIND}: this computer only; another address needs the "
+                        "login token printed at start; port 0 picks a free one)")
+    p.add_argument("--db", default=None, metavar="URL", help="the patient record's database (once the record is in "
+                                                             "this build; until then --store holds the patients)")
+    p.add_argument("--store", default=DEFAULT_STORE, metavar="DIR",
+                   help=f"the folder of patients and their visits' session folders (default ./{DEFAULT_STORE})")
+    p.add_argument("--state-dir", default=None, metavar="DIR",
+                   help=f"the host's rig state (confirmed zero, last pose), shared with run/acquire/home "
+                        f"(default ${STATE_DIR_ENV}, else $XDG_STATE_HOME/ankle-ocp)")
+    p.add_argument("--sim-axes", default=None, metavar="TZ,TY,PZ,PY",
+                   help="sim/emulator: the hidden patient's anatomical axes (deg; default 10,79,42,22)")
+    p.set_defaults(func=serve_cmd)
+
+
+def serve_cmd(args: argparse.Namespace) -> int:
+    host, port = parse_bind(args.bind)
+    if args.db is not None:
+        raise BadInput("the patient record is not part of this build yet; the console keeps patients in --store",
+                       where="--db")
+    axes = parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None
+    if args.rig not in rigs.SIM_SPECS:
+        if axes is not None:
+            raise BadInput("applies to --rig sim or emulator only, not to a serial port", where="--sim-axes")
+        check_port(args.rig)
+    from ankle_ocp.app.console.server import Console, ConsoleConfig, RigSpec, build_app  # local import: web stack
+    loopback = is_loopback(host)
+    sock = _listen(host, port)
+    config = ConsoleConfig(host=host, port=sock.getsockname()[1], rig=RigSpec(args.rig, axes, state_dir=args.state_dir),
+                           store=Path(args.store), token=new_token(), login_required=not loopback)
+    console = Console(config)
+    app = build_app(console)
+    shown = f"[{host}]" if ":" in host else host
+    url = f"http://{shown}:{config.port}/"
+    if loopback:
+        print(f"ankle-ocp serve: the console is at {url} (this computer only; rig {args.rig}; store {args.store})",
+              flush=True)
+    else:
+        print(f"ankle-ocp serve: the console is at {url}login?token={config.token}\n"
+              f"  listening on {host}: every page needs this token (give it once per browser); rig {args.rig}",
+              flush=True)
+    _run(app, sock)
+    return 0
+
+
+def _listen(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise BadInput(f"cannot listen on {host}:{port} ({exc.strerror}): another program uses it, or the address "
+                       "is not this computer's", where="--bind") from None
+    sock.listen(64)
+    sock.set_inheritable(True)
+    return sock
+
+
+def _run(app, sock: socket.socket) -> None:
+    import uvicorn  # local import: the ASGI server, needed by this command only
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
+    config = uvicorn.Config(app, log_level="warning", access_log=False, ws="websockets-sansio", lifespan="on",
+                            timeout_graceful_shutdown=3)
+    uvicorn.Server(config).run(sockets=[sock])
+
