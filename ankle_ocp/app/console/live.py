@@ -36,7 +36,8 @@ def row_dict(row: TickRow) -> dict:
 class Viewer:
     """One browser's WebSocket: a bounded queue of messages, oldest dropped when full."""
 
-    def __init__(self, maxsize: int = VIEWER_QUEUE):
+    def __init__(self, maxsize: int = VIEWER_QUEUE, session=None, tab: str = ""):
+        self.session, self.tab = session, tab      #: whose page it is (the state it is sent depends on it)
         self.queue: asyncio.Queue = asyncio.Queue(maxsize)
         self.dropped = 0
 

@@ -88,11 +88,16 @@ class Console:
                 "motion": m.public() if m else None,
                 "viewers": len(self.fanout.viewers), "dropped_rows": self.fanout.dropped}
 
+    def push_state(self) -> None:
+        """The state to every page, each with whether it controls the rig (in the event loop's thread)."""
+        for v in list(self.fanout.viewers):
+            v.offer(self.state(v.session, v.tab))
+
     def _changed(self, motion) -> None:
         """From the worker thread: the motion's new state to every page."""
         loop = self.loop
         if loop is not None and not loop.is_closed():
-            loop.call_soon_threadsafe(self.fanout.broadcast, {"type": "motion", "motion": motion.public()})
+            loop.call_soon_threadsafe(self.push_state)
 
     def render(self, name: str, request: Request, status: int = 200, **ctx) -> HTMLResponse:
         session: Session = request.scope["console_session"]
@@ -241,7 +246,7 @@ def _visit_context(c: Console, pid: str, n: int) -> dict:
     if (folder / "model.json").is_file():
         try:
             m = PatientModel.load(folder / "model.json")
-            model = {"ttj": [round(float(x), 5) for x in m.ttj_axis_rig], "stj": [round(float(x), 5) for x in m.stj_axis_rig],
+            model = {"ttj": [round(float(x), 5) for x in m.ttj_axis_rig()], "stj": [round(float(x), 5) for x in m.stj_axis_rig()],
                      "signs": list(m.clinical_signs()), "side": m.side}
         except AnkleOcpError as exc:
             model = {"error": str(exc)}
@@ -353,6 +358,7 @@ def build_app(console: Console) -> Starlette:
         s = _session(request)
         client = request.client.host if request.client else "?"
         c.lease.take(s.sid, tab, f"page {tab[:4]} ({client})", moving=c.runner.active)
+        c.push_state()
         return JSONResponse(c.state(s, tab))
 
     async def api_release(request: Request):
@@ -361,6 +367,7 @@ def build_app(console: Console) -> Starlette:
         if c.runner.active:
             raise LeaseRefused("the rig is moving: stop it first, then release control")
         c.lease.release(_session(request).sid, tab)
+        c.push_state()
         return JSONResponse(c.state(_session(request), tab))
 
     async def api_stop(request: Request):
@@ -521,7 +528,7 @@ def build_app(console: Console) -> Starlette:
         viewer = None
         sender = None
         if not heartbeat_only:
-            viewer = Viewer()
+            viewer = Viewer(session=session, tab=tab)
             c.fanout.viewers.add(viewer)
             viewer.offer(c.state(session, tab))
 

@@ -192,7 +192,10 @@ bus.addEventListener('motion', (e) => {
   const mine = state && state.you_control;
   p.hidden = !(m.prompt && mine);
   if (m.prompt) $('prompt-text').textContent = m.prompt.split('. With the foot strapped')[0];
-  if (!m.active && !m.prompt) for (const c of document.querySelectorAll('.neutral-check')) c.checked = false;
+  if (!m.prompt) {                           // each confirmation starts unticked
+    for (const c of document.querySelectorAll('.neutral-check')) c.checked = false;
+    $('confirm-neutral').disabled = true;
+  }
 });
 for (const c of document.querySelectorAll('.neutral-check')) c.addEventListener('change', () => {
   $('confirm-neutral').disabled = ![...document.querySelectorAll('.neutral-check')].every((x) => x.checked);
@@ -322,4 +325,5 @@ $('save-protocol').addEventListener('click', async () => {
 });
 addExercise({kind: 'dfpf', df_deg: Math.min(10, V.rom.df), pf_deg: Math.min(15, V.rom.pf), reps: 2, max_speed_dps: 20, hold_s: 0.5});
 if (hasModel) edited();
+if (state) { controls(); bus.dispatchEvent(new CustomEvent('motion', {detail: state.motion})); }
 window.__visitReady = true;
