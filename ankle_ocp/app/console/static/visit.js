@@ -16,7 +16,7 @@ renderer.setPixelRatio(1);
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0xf4f6f8);
 const camera = new THREE.PerspectiveCamera(40, canvas.width / canvas.height, 0.01, 10);
-camera.position.set(0.55, 0.42, 0.75);
+camera.position.set(0.42, 0.34, 0.6);
 const orbit = new OrbitControls(camera, canvas);
 orbit.target.set(0.02, 0.06, 0);
 orbit.update();
@@ -84,20 +84,22 @@ const shank = new THREE.Mesh(new THREE.CylinderGeometry(0.03, 0.036, 0.3, 24), m
 shank.position.set(ANKLE.x, ANKLE.y + 0.16, 0);
 scene.add(shank);
 
-function axisLine(color) {
-  const g = new THREE.BufferGeometry().setFromPoints([new THREE.Vector3(), new THREE.Vector3()]);
-  const line = new THREE.Line(g, new THREE.LineBasicMaterial({color, linewidth: 3}));
-  const tip = new THREE.Mesh(new THREE.ConeGeometry(0.008, 0.025, 12), new THREE.MeshBasicMaterial({color}));
+function axisLine(color) {                 // a rod with an arrow head: lines are one pixel wide in WebGL
+  const m = new THREE.MeshStandardMaterial({color, emissive: color, emissiveIntensity: 0.35});
+  const line = new THREE.Mesh(new THREE.CylinderGeometry(0.004, 0.004, 1, 10), m);
+  const tip = new THREE.Mesh(new THREE.ConeGeometry(0.012, 0.035, 14), m);
   scene.add(line, tip);
   return {line, tip, color};
 }
 const ttjLine = axisLine(0xdc2626), stjLine = axisLine(0x7c3aed);
-function setAxis(a, origin, dir, len = 0.17) {
+function setAxis(a, origin, dir, len = 0.24) {
   const d = dir.clone().normalize();
-  const p0 = origin.clone().addScaledVector(d, -len), p1 = origin.clone().addScaledVector(d, len);
-  a.line.geometry.setFromPoints([p0, p1]);
-  a.tip.position.copy(p1);
-  a.tip.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), d);
+  const up = new THREE.Vector3(0, 1, 0);
+  a.line.position.copy(origin);
+  a.line.scale.set(1, 2 * len, 1);
+  a.line.quaternion.setFromUnitVectors(up, d);
+  a.tip.position.copy(origin.clone().addScaledVector(d, len));
+  a.tip.quaternion.setFromUnitVectors(up, d);
 }
 const hasModel = V.model && !V.model.error;
 const T = hasModel ? new THREE.Vector3(...V.model.ttj) : new THREE.Vector3(0, 0, 1);
@@ -274,8 +276,8 @@ function markField(field) {
 const pj = new uPlot({width: 900, height: 190, title: 'Preview: joint angles about the patient\'s axes (deg)',
   scales: {x: {time: false}}, axes: [{label: 's'}, {label: 'deg'}],
   series: [{label: 't'}, {label: 'DF (+) / PF (−)', stroke: '#2563eb', width: 2}, {label: 'INV (+) / EV (−)', stroke: '#7c3aed', width: 2},
-           {label: `ROM DF ${V.rom.df}° / PF ${V.rom.pf}°`, stroke: '#dc2626', dash: [6, 4]}, {label: '', stroke: '#dc2626', dash: [6, 4]},
-           {label: `ROM INV ${V.rom.inv}° / EV ${V.rom.ev}°`, stroke: '#f59e0b', dash: [3, 3]}, {label: '', stroke: '#f59e0b', dash: [3, 3]}]},
+           {label: `DF limit ${V.rom.df}°`, stroke: '#dc2626', dash: [6, 4]}, {label: `PF limit ${V.rom.pf}°`, stroke: '#dc2626', dash: [6, 4]},
+           {label: `INV limit ${V.rom.inv}°`, stroke: '#f59e0b', dash: [3, 3]}, {label: `EV limit ${V.rom.ev}°`, stroke: '#f59e0b', dash: [3, 3]}]},
   [[0], [null], [null], [null], [null], [null], [null]], $('preview-joint'));
 const pg = new uPlot({width: 900, height: 160, title: 'Preview: gimbal angles (deg)', scales: {x: {time: false}},
   axes: [{label: 's'}, {label: 'deg'}],
