@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 LOCK := constraints.txt
 LOCK_VENV := build/lock-venv
 
-.PHONY: setup check-python test test-fast test-latest lock demo emulator benchmarks benchmarks-check clean
+.PHONY: setup check-python test test-fast test-latest lock demo emulator browser benchmarks benchmarks-check clean
 
 setup: $(STAMP)
 
@@ -29,12 +29,20 @@ $(STAMP): pyproject.toml $(LOCK)
 emulator:
 	$(MAKE) -C hil emulator
 
-test: setup emulator
+# Debian's chromium for the console's browser tests (Playwright drives it; no browser download): installed
+# when root, else one line names the package (the browser tests are then skipped, never passed).
+browser:
+	@if [ -x /usr/bin/chromium ]; then true; \
+	elif [ "$$(id -u)" = 0 ]; then echo "installing: chromium"; \
+	  apt-get update -qq || true; DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
+	else echo "missing Debian package: chromium (sudo apt-get install chromium); the browser tests will be skipped" >&2; fi
+
+test: setup emulator browser
 	$(BIN)/python -m pytest -q
 
-# The everyday loop: everything but the real-time emulator tests and the few long fits (a few minutes).
+# The everyday loop: everything but the real-time emulator tests, the few long fits and the browser tests.
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not emulator and not slow"
+	$(BIN)/python -m pytest -q -m "not emulator and not slow and not browser"
 
 demo: setup
 	$(BIN)/ankle-ocp demo --out demo-output --force
