@@ -56,6 +56,7 @@ class Motion:
     stop_reason: str | None = None
     stop_requested_at: float | None = None      #: time.time() when the stop was asked
     soft_stop_began_at: float | None = None     #: time.time() of the first soft-stop tick
+    deadman_silence_s: float | None = None      #: how long the heartbeat had been missing when the dead-man tripped
     result: dict = field(default_factory=dict)
     ticks: int = 0
 
@@ -65,7 +66,7 @@ class Motion:
 
     def public(self) -> dict:
         d = {k: getattr(self, k) for k in ("id", "kind", "what", "state", "started", "message", "advice", "prompt",
-                                            "stop_source", "stop_reason", "stop_requested_at", "soft_stop_began_at",
+                                            "stop_source", "stop_reason", "stop_requested_at", "soft_stop_began_at", "deadman_silence_s",
                                             "result", "ticks")}
         d["active"] = self.active
         return d
@@ -196,6 +197,8 @@ class MotionRunner:
     def _watch(self, m: Motion, stop: threading.Event) -> None:
         """The dead-man rule while ``m`` lasts (also while it waits for the page's confirmation)."""
         while m.active:
-            if not stop.is_set() and self.lease.silence_s() > DEADMAN_S:
+            silence = self.lease.silence_s()
+            if not stop.is_set() and silence > DEADMAN_S:
+                m.deadman_silence_s = silence
                 self.request_stop("dead-man")
             time.sleep(WATCH_S)

@@ -507,12 +507,14 @@ def build_app(console: Console) -> Starlette:
                 entry.update(outcome="stopped" if rep is not None else "refused", stop_reason=str(exc),
                              n_streamed=getattr(rep, "n_streamed", None))
                 raise
+            except BaseException:
+                entry.setdefault("outcome", "failed")
+                raise
+            else:
+                entry.update(outcome="completed", stop_reason=None, n_streamed=report.n_streamed)
             finally:
-                if log_path.exists() or "outcome" in entry:
-                    entry.setdefault("outcome", "failed")
+                if log_path.exists() or entry.get("outcome") != "failed":
                     c.store.add_run(pid, n, entry)
-            entry.update(outcome="completed", stop_reason=None, n_streamed=report.n_streamed)
-            c.store.add_run(pid, n, entry)
             return {"message": report.summary_lines()[0], "report": report.to_dict()}
         return _start("run", f"run of visit {n} of {pid} ({log_path.name})", work)
 

@@ -99,8 +99,7 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     _start_run(page)
     row_now = page.evaluate("window.__lastRow")
     assert row_now["phase"] in ("approach", "plan") and row_now["df_deg"] is not None
-    page.wait_for_timeout(1500)
-    shot(page, "visit-live")
+    page.wait_for_timeout(1000)
     page.click("#stop")
     m = _wait(page, lambda: (lambda m: m if m.get("state") == "stopped" else None)(_motion(page)), 30, "the stop")
     latency_ms = (m["soft_stop_began_at"] - page.evaluate("window.__stopClickedAt")) * 1000
@@ -128,13 +127,17 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
 
     # the dead-man: the controlling tab closes mid-run
     _start_run(page)
-    page.wait_for_timeout(500)
+    page.wait_for_timeout(1500)
+    shot(page, "visit-live")                   # (a full-page screenshot takes seconds: not before the stop)
     t_close = time.time()
     page.close()
     m = _wait(other, lambda: (lambda m: m if m.get("state") == "stopped" else None)(_motion(other)), 30, "the dead-man")
     deadman_ms = (m["soft_stop_began_at"] - t_close) * 1000
     assert m["stop_source"] == "dead-man" and m["stop_reason"].startswith("dead-man")
-    assert 500 <= deadman_ms < 800, f"dead-man stop began {deadman_ms:.0f} ms after the tab closed"
+    silence_ms = m["deadman_silence_s"] * 1000
+    assert 500 < silence_ms < 600, f"the dead-man tripped after {silence_ms:.0f} ms without a heartbeat"
+    assert 0 < m["soft_stop_began_at"] - m["stop_requested_at"] < 0.1
+    assert deadman_ms < 2000, f"dead-man stop began {deadman_ms:.0f} ms after the tab was asked to close"
     runs = json.loads((server.store / "P0042" / "visit-1" / "runs.json").read_text())
     assert runs[-1]["stop_reason"] == "dead-man"
     assert read_run_log(server.store / "P0042" / "visit-1" / runs[-1]["log"])["phase"][-1] == "park"
@@ -142,6 +145,6 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     other.wait_for_function("window.__visitReady === true")
     shot(other, "visit-after-deadman")
     assert not errors, errors
-    print(f"\nconsole browser test (twin): stop latency {latency_ms:.0f} ms, dead-man {deadman_ms:.0f} ms after the "
-          f"tab closed, preview {preview_s:.2f} s, whole test {time.monotonic() - t_all:.1f} s")
+    print(f"\nconsole browser test (twin): stop latency {latency_ms:.0f} ms, dead-man tripped after {silence_ms:.0f} ms "
+          f"without a heartbeat, soft stop {deadman_ms:.0f} ms after page.close(), preview {preview_s:.2f} s, whole test {time.monotonic() - t_all:.1f} s")
     ctx.close()
