@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 LOCK := constraints.txt
 LOCK_VENV := build/lock-venv
 
-.PHONY: setup check-python test test-fast test-latest lock demo emulator browser benchmarks benchmarks-check clean
+.PHONY: setup check-python test test-fast test-latest docs lock demo emulator browser benchmarks benchmarks-check clean
 
 setup: $(STAMP)
 
@@ -43,6 +43,10 @@ test: setup emulator browser
 # The everyday loop: everything but the real-time emulator tests, the few long fits and the browser tests.
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not emulator and not slow and not browser"
+
+# The command reference, generated from the parsers (a test checks it is current).
+docs: setup
+	$(BIN)/python -m ankle_ocp.app.reference > docs/commands.md
 
 demo: setup
 	$(BIN)/ankle-ocp demo --out demo-output --force
