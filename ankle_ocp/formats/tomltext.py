@@ -13,10 +13,19 @@ def read_toml(path: str | Path, kind: str) -> dict[str, Any]:
     """``path`` parsed; ``kind`` ("rig", "protocol", "study") names the file in the messages."""
     src = str(path)
     try:
-        return tomllib.loads(Path(path).read_bytes().decode("utf-8"))
+        return parse_toml(Path(path).read_bytes(), src, kind)
     except FileNotFoundError:
         raise BadInput("no such file", file=src) from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+    except (IsADirectoryError, PermissionError) as exc:
         raise BadInput(f"cannot read {kind} file ({exc.__class__.__name__})", file=src) from None
+
+
+def parse_toml(data: bytes, source: str, kind: str) -> dict[str, Any]:
+    """The bytes of a TOML file (one kept in the patient record's store, say) parsed; ``source``
+    names it in the messages."""
+    try:
+        return tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise BadInput(f"cannot read {kind} file ({exc.__class__.__name__})", file=source) from None
     except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"not valid TOML ({exc})", file=src) from None
+        raise BadInput(f"not valid TOML ({exc})", file=source) from None

@@ -28,8 +28,8 @@ from sqlalchemy.orm import Session
 
 from ankle_ocp.app.record import db as dbm
 from ankle_ocp.app.record.chain import GENESIS, chain_hash
-from ankle_ocp.app.record.schema import (Acquisition, Audit, Identification, Patient, PlanRecord, RomMeasure,
-                                         RunRecord, StoredFile, Visit, VisitFile)
+from ankle_ocp.app.record.schema import (Acquisition, Audit, Identification, Patient, PlanRecord, ProtocolRecord,
+                                         RomMeasure, RunRecord, StoredFile, Visit, VisitFile)
 from ankle_ocp.app.record.store import FileStore, sha256_bytes
 from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES
 from ankle_ocp.envelope import ModelEnvelope, PopulationEnvelope
@@ -37,11 +37,16 @@ from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import read_plan, samples_hash, summary_path
 from ankle_ocp.formats.runlog import read_run_log, tracking_stats
 from ankle_ocp.formats.session import read_session
+from ankle_ocp.formats.tomltext import parse_toml
 from ankle_ocp.model import SIDES, PatientModel, model_hash, physical_problem
 from ankle_ocp.rom import Rom
+from trajectories.protocol import Protocol
 
 #: a pseudonymous id: 2-32 letters, digits, '-' or '_', starting with a letter or digit, with at least one digit
 PID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{1,31}$")
+#: a saved protocol's name: letters, digits, '-' or '_', at most 40
+PROTOCOL_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,39}$")
+MAX_PROTOCOL_BYTES = 64 * 1024
 MAX_NOTES = 2000
 #: the session folder's files the record keeps (every other file is left where it is; the report is
 #: made again from these by ``ankle-ocp report``)
@@ -186,6 +191,31 @@ class CheckReport:
     @property
     def ok(self) -> bool:
         return not self.missing and not self.bad and self.audit_break is None and self.integrity == "ok"
+
+
+@dataclass(frozen=True)
+class ProtocolRef:
+    """A saved protocol of a patient: the newest version of its name."""
+
+    name: str
+    sha256: str
+    created_at: dt.datetime
+    versions: int
+
+
+@dataclass(frozen=True)
+class RunRow:
+    """One run of a visit, as the record has it (figures from its log's rows)."""
+
+    log_name: str | None                #: the log's name in the visit's files
+    log_sha256: str
+    outcome: str                        #: completed, stopped, cut off
+    stop_reason: str | None
+    reps_done: int
+    exercise_s: float
+    rms_tracking_deg: float | None
+    closest_past_deg: float | None
+    created_at: dt.datetime
 
 
 @dataclass(frozen=True)
@@ -526,6 +556,106 @@ class Record:
     def model_path(self, ref: ModelRef) -> Path:
         return self.store.path(ref.sha256)
 
+    # --- saved protocols -----------------------------------------------------------------------------
+    def save_protocol(self, pid: str, name: str, text: str) -> ProtocolRef:
+        """Save PROTOCOL.toml ``text`` as the patient's protocol ``name`` (a new version of it if the
+        name is taken). Refused (BadInput naming the field, nothing stored) unless it is a valid
+        protocol whose ROM and every target lie inside the patient's current ROM in the record."""
+        check_pid(pid)
+        if not PROTOCOL_NAME.match(str(name)):
+            raise BadInput(f"expected a name of letters, digits, '-' or '_' (at most 40), got {name!r}",
+                           where="protocol name")
+        data = text.encode("utf-8")
+        if len(data) > MAX_PROTOCOL_BYTES:
+            raise BadInput(f"at most {MAX_PROTOCOL_BYTES // 1024} KiB, got {len(data) // 1024} KiB", where="protocol")
+        source = f"protocol {name}"
+        d = parse_toml(data, source, "protocol")
+        Protocol.from_dict(d, source=source)                      # valid on its own terms
+        rom = self.current_rom(pid)
+        if rom is None:
+            raise BadInput(f"patient {pid} has no ROM in the record: enter the measured ROM first; nothing saved",
+                           where="rom_deg")
+        own = d.get("rom_deg", {})
+        for k, w in (("df", "DF"), ("pf", "PF"), ("inv", "INV"), ("ev", "EV")):
+            if float(own[k]) > getattr(rom, k) + 1e-9:
+                raise BadInput(f"{own[k]:g} is wider than patient {pid}'s current ROM in the record ({w} "
+                               f"{getattr(rom, k):g} deg): nothing saved", file=source, where=f"rom_deg.{k}")
+        # every target inside the record's ROM: the protocol's own check, with the record's ROM
+        Protocol.from_dict({**d, "rom_deg": {"df": rom.df, "pf": rom.pf, "inv": rom.inv, "ev": rom.ev}}, source=source)
+        return self._add_protocol(pid, name, data, rom)
+
+    def _add_protocol(self, pid: str, name: str, data: bytes, rom: Rom | None) -> ProtocolRef:
+        """Store ``data`` and its row (``rom``: the ROM it was checked against, which must still be the
+        patient's current one; None: an imported version, checked when it was first saved)."""
+        sha = self.store.put(data)
+
+        def tx(s: Session) -> None:
+            p = self._patient(s, pid)
+            if rom is not None and self._current_rom(s, p) != rom:
+                raise BadInput(f"patient {pid}'s ROM was changed meanwhile: check the protocol against it and save "
+                               "again; nothing saved", where="rom_deg")
+            self._file(s, sha, len(data))
+            s.flush()                                             # the file's row before the row that refers to it
+            s.add(ProtocolRecord(patient_id=p.id, name=name, sha256=sha, created_at=_now()))
+            self._audit(s, "protocol save" if rom is not None else "protocol import", pid, name=name, sha256=sha)
+        self._write(tx)
+        return next(r for r in self.protocols(pid) if r.name == name)
+
+    def protocols(self, pid: str) -> list[ProtocolRef]:
+        """The patient's saved protocols by name (each its newest version)."""
+        check_pid(pid)
+
+        def tx(s: Session) -> list[ProtocolRef]:
+            p = self._patient(s, pid)
+            rows = s.execute(select(ProtocolRecord).where(ProtocolRecord.patient_id == p.id)
+                             .order_by(ProtocolRecord.name, ProtocolRecord.id)).scalars().all()
+            by: dict[str, list[ProtocolRecord]] = {}
+            for r in rows:
+                by.setdefault(r.name, []).append(r)
+            return [ProtocolRef(n, v[-1].sha256, _utc(v[-1].created_at), len(v)) for n, v in by.items()]
+        return self._read(tx)
+
+    def protocol_path(self, pid: str, name: str) -> Path:
+        """The stored PROTOCOL.toml of the patient's protocol ``name`` (its newest version)."""
+        ref = next((r for r in self.protocols(pid) if r.name == name), None)
+        if ref is None:
+            raise BadInput(f"patient {pid} has no saved protocol {name!r}", where="protocol name")
+        return self.store.path(ref.sha256)
+
+    # --- a visit's files and runs ---------------------------------------------------------------------
+    def visit_files(self, pid: str, number: int) -> dict[str, str]:
+        """The files of visit ``number`` of ``pid``: name → sha256 (the bytes at :meth:`file_path`)."""
+        check_pid(pid)
+
+        def tx(s: Session) -> dict[str, str]:
+            v = self._visit(s, self._patient(s, pid), number)
+            return dict(s.execute(select(VisitFile.name, VisitFile.sha256).where(VisitFile.visit_id == v.id)
+                                  .order_by(VisitFile.name)).all())
+        return self._read(tx)
+
+    def file_path(self, sha: str) -> Path:
+        """Where the store keeps the file of this sha256."""
+        return self.store.path(sha)
+
+    def visit_runs(self, pid: str, number: int) -> list[RunRow]:
+        """The runs of visit ``number`` of ``pid``, oldest first."""
+        check_pid(pid)
+
+        def tx(s: Session) -> list[RunRow]:
+            v = self._visit(s, self._patient(s, pid), number)
+            names = {sha: n for n, sha in s.execute(select(VisitFile.name, VisitFile.sha256)
+                                                    .where(VisitFile.visit_id == v.id)).all()}
+            rows = s.execute(select(RunRecord).where(RunRecord.visit_id == v.id).order_by(RunRecord.id)).scalars().all()
+            return [RunRow(names.get(r.log_sha256), r.log_sha256, r.outcome, r.stop_reason, r.reps_done, r.exercise_s,
+                           r.rms_tracking_deg, r.closest_past_deg, _utc(r.created_at)) for r in rows]
+        return self._read(tx)
+
+    def _visit(self, s: Session, p: Patient, number: int) -> Visit:
+        v = s.execute(select(Visit).where(Visit.patient_id == p.id, Visit.number == int(number))).scalar()
+        if v is None:
+            raise BadInput(f"patient {p.pid} has no visit {number} in the record", where="visit")
+        return v
+
     # --- registration ------------------------------------------------------------------------------
     def register_session_folder(self, pid: str, folder: str | Path, rom: Rom | None = None,
                                 date: dt.datetime | None = None) -> Registration:
@@ -758,7 +888,8 @@ class Record:
         def tx(s: Session):
             refs = set(s.execute(select(StoredFile.sha256)).scalars().all())
             for col in (VisitFile.sha256, Acquisition.session_sha256, Identification.model_sha256,
-                        PlanRecord.plan_sha256, PlanRecord.summary_sha256, PlanRecord.protocol_sha256, RunRecord.log_sha256):
+                        PlanRecord.plan_sha256, PlanRecord.summary_sha256, PlanRecord.protocol_sha256, RunRecord.log_sha256,
+                        ProtocolRecord.sha256):
                 refs |= {x for x in s.execute(select(col).distinct()).scalars().all() if x}
             prev, broken, n = GENESIS, None, 0
             for a in s.execute(select(Audit).order_by(Audit.id)).scalars():
@@ -796,21 +927,30 @@ class Record:
             roms = s.execute(select(RomMeasure).where(RomMeasure.patient_id == p.id)
                              .order_by(RomMeasure.measured_at, RomMeasure.id)).scalars().all()
             number = {v.id: v.number for v in vs}
+            protos = s.execute(select(ProtocolRecord).where(ProtocolRecord.patient_id == p.id)
+                               .order_by(ProtocolRecord.id)).scalars().all()
             return {"patient": {"pid": p.pid, "side": p.side, "notes": p.notes, "created_at": _utc(p.created_at).isoformat()},
                     "visits": [{"number": v.number, "date": _utc(v.date).isoformat(), "folder": v.folder,
                                 "files": files[v.id]} for v in vs],
                     "roms": [{"visit": number.get(r.visit_id), "rom": _rom_of(r).text(), "source": r.source,
-                              "measured_at": _utc(r.measured_at).isoformat()} for r in roms]}
+                              "measured_at": _utc(r.measured_at).isoformat()} for r in roms],
+                    "protocols": [{"name": r.name, "sha256": r.sha256, "created_at": _utc(r.created_at).isoformat()}
+                                  for r in protos]}
         data = self._read(tx)
         blobs = {}
         for v in data["visits"]:
             for sha in v["files"].values():
                 blobs[sha] = self.store.read(sha)
+        for r in data["protocols"]:
+            blobs[r["sha256"]] = self.store.read(r["sha256"])
         return data, blobs
 
-    def import_patient(self, data: dict, folder_of: Callable[[dict], Path]) -> list[Registration]:
+    def import_patient(self, data: dict, folder_of: Callable[[dict], Path],
+                       blob_of: Callable[[str], bytes] | None = None) -> list[Registration]:
         """Add an exported patient: the patient (if new here), each visit from its files (``folder_of``
-        lays a visit's files out as a session folder), the ROMs. Visits already here are said, not doubled."""
+        lays a visit's files out as a session folder), the ROMs, the saved protocols (their bytes from
+        ``blob_of``, each checked against the ROM as when saved). Visits and protocols already here are
+        said, not doubled."""
         pt = data["patient"]
         pid = check_pid(pt["pid"])
         try:
@@ -834,6 +974,18 @@ class Record:
             rom = Rom.parse(vr[-1]["rom"]) if vr else None
             out.append(self.register_session_folder(pid, folder_of(v), rom=rom,
                                                     date=dt.datetime.fromisoformat(v["date"])))
+        if blob_of is not None:
+            have_protocols = set(self._read(lambda s: s.execute(
+                select(ProtocolRecord.name, ProtocolRecord.sha256).join(Patient, Patient.id == ProtocolRecord.patient_id)
+                .where(Patient.pid == pid)).all()))
+            for r in data.get("protocols", []):
+                if (r["name"], r["sha256"]) in have_protocols:
+                    continue
+                name, blob = r["name"], blob_of(r["sha256"])
+                if not PROTOCOL_NAME.match(str(name)):
+                    raise BadInput(f"protocol {name!r}: not a protocol name", where="protocols")
+                Protocol.from_dict(parse_toml(blob, f"protocol {name}", "protocol"), source=f"protocol {name}")
+                self._add_protocol(pid, name, blob, None)
         return out
 
 

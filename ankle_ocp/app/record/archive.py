@@ -1,7 +1,7 @@
 """``db export`` / ``db import`` of one patient: a tar.gz a colleague's record can import.
 
 Members: ``ankle-ocp-patient.json`` (format, the exporting schema revision, the patient, its visits
-with their files by name and sha256, its ROMs) and ``files/<sha256>`` for every file. Reading
+with their files by name and sha256, its ROMs, its saved protocols) and ``files/<sha256>`` for every file. Reading
 takes only those members, by name (nothing is extracted to a path the archive chooses), and
 checks every file's bytes against its sha256 before anything is registered.
 """
@@ -75,6 +75,18 @@ def import_archive(rec: Record, path: Path) -> list[Registration]:
                     if sha256_bytes(blobs[sha]) != sha:
                         raise BadInput(f"visit {v.get('number')}: {name}: its bytes do not match its sha256 (a damaged "
                                        "or edited archive): nothing imported", file=str(path))
+        for r in data.get("protocols", []):
+            sha = str(r.get("sha256")) if isinstance(r, dict) else ""
+            if not HEX.match(sha):
+                raise BadInput(f"protocol {r!r}: bad entry", file=str(path), where=INDEX)
+            if sha not in blobs:
+                try:
+                    blobs[sha] = tar.extractfile(tar.getmember(f"files/{sha}")).read()
+                except (KeyError, AttributeError):
+                    raise BadInput(f"protocol {r.get('name')!r} (files/{sha[:12]}...) is missing", file=str(path)) from None
+                if sha256_bytes(blobs[sha]) != sha:
+                    raise BadInput(f"protocol {r.get('name')!r}: its bytes do not match its sha256 (a damaged or edited "
+                                   "archive): nothing imported", file=str(path))
     with tempfile.TemporaryDirectory(prefix="ankle-ocp-import-") as tmp:
         def folder_of(v: dict) -> Path:
             d = Path(tmp) / f"visit-{int(v['number']):04d}"
@@ -83,6 +95,6 @@ def import_archive(rec: Record, path: Path) -> list[Registration]:
                 (d / name).write_bytes(blobs[sha])
             return d
         try:
-            return rec.import_patient(data, folder_of)
+            return rec.import_patient(data, folder_of, blobs.__getitem__)
         except (KeyError, TypeError, ValueError) as exc:
             raise BadInput(f"malformed export ({exc.__class__.__name__}: {exc})", file=str(path), where=INDEX) from None

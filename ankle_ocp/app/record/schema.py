@@ -5,6 +5,7 @@ sha256; the bytes live in the content-addressed store, :mod:`ankle_ocp.app.recor
 
     patients ─< visits ─< acquisitions, identifications, plans, runs     (each also keyed by patient)
     patients ─< roms (the ROM measured at intake or at a visit)
+    patients ─< protocols (the patient's saved therapy protocols, by name; every version kept)
     visits ─< visit_files >─ files                                      (every file of a session folder)
     audit (append-only, hash-chained: what was done when, by whom)
 
@@ -20,7 +21,7 @@ from sqlalchemy import (BigInteger, Boolean, DateTime, Float, ForeignKey, Index,
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 #: the Alembic revision these models describe (the newest migration)
-HEAD = "0002"
+HEAD = "0003"
 SHA = String(64)           #: a sha256 in hex
 HASH = String(71)          #: ``sha256:<hex>`` (model_hash, plan_samples_hash)
 
@@ -157,6 +158,18 @@ class RunRecord(Base):
     closest_value_deg: Mapped[float | None] = mapped_column(Float)
     closest_past_deg: Mapped[float | None] = mapped_column(Float)
     closest_margin_deg: Mapped[float | None] = mapped_column(Float)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
+
+
+class ProtocolRecord(Base):
+    """A therapy protocol saved for a patient (PROTOCOL.toml in the store); the newest of a name is
+    the one in use, earlier ones are kept."""
+
+    __tablename__ = "protocols"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), index=True)
+    name: Mapped[str] = mapped_column(String(40))
+    sha256: Mapped[str] = mapped_column(ForeignKey("files.sha256"))
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from ankle_ocp.app.record.schema import HEAD
 from tests.app.record.conftest import make_visit
 from tests.conftest import run_cli
 
@@ -61,7 +62,7 @@ def test_a_clinics_day_through_the_commands(db, demo, tmp_path, capsys):
     rc, out, err = run_cli(["db", "import", out_tar, "--db", str(tmp_path / "colleague" / "record.sqlite")], capsys)
     assert rc == 0 and out.count("new visit") == 2, err
     rc, out, err = run_cli(["db", "check", *db], capsys)
-    assert rc == 0 and "record ok" in out and "schema revision 0002" in out and "chain unbroken" in out, out + err
+    assert rc == 0 and "record ok" in out and f"schema revision {HEAD}" in out and "chain unbroken" in out, out + err
 
 
 def test_bad_input_is_one_line(db, demo, tmp_path, capsys):

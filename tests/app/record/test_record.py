@@ -267,3 +267,60 @@ def test_a_file_that_is_not_a_record_is_refused(tmp_path):
     junk.write_bytes(b"not a database at all" * 100)
     with pytest.raises(BadInput, match="not an SQLite database"):
         open_record(str(junk))
+
+
+PUMPS = """rest_s = 1
+[rom_deg]
+df = {df}
+pf = 40
+inv = 30
+ev = 15
+
+[[exercise]]
+kind = "dfpf"
+df_deg = {target}
+pf_deg = 20
+reps = 2
+max_speed_dps = 20
+"""
+
+
+def test_saved_protocols_belong_to_the_patient_and_stay_inside_the_records_rom(rec, tmp_path):
+    rec.add_patient("P0042", "right", rom=Rom(20, 40, 30, 15))
+    rec.add_patient("P0043", "left", rom=Rom(25, 40, 30, 15))
+    rec.add_patient("P0044", "left")                                     # no ROM entered yet
+    ref = rec.save_protocol("P0042", "pumps", PUMPS.format(df=20, target=12))
+    assert (ref.name, ref.versions) == ("pumps", 1)
+    assert "df_deg = 12" in rec.protocol_path("P0042", "pumps").read_text()
+    for text, where, why in ((PUMPS.format(df=20, target=25), "exercise[1].df_deg", "25 exceeds rom_deg.df = 20"),
+                             (PUMPS.format(df=30, target=12), "rom_deg.df", "wider than patient P0042's current ROM"),
+                             (PUMPS.format(df=20, target="'ten'"), "exercise[1].df_deg", "expected a number"),
+                             ("rest_s = [", None, "not valid TOML")):
+        with pytest.raises(BadInput, match=why) as ei:
+            rec.save_protocol("P0042", "pumps", text)
+        assert getattr(ei.value, "where", None) == where
+    with pytest.raises(BadInput, match="has no ROM in the record"):
+        rec.save_protocol("P0044", "pumps", PUMPS.format(df=20, target=12))
+    with pytest.raises(BadInput, match="expected a name"):
+        rec.save_protocol("P0042", "../x", PUMPS.format(df=20, target=12))
+    assert [(r.name, r.versions) for r in rec.protocols("P0042")] == [("pumps", 1)]   # nothing saved by the refusals
+    assert rec.protocols("P0043") == [] and rec.protocols("P0044") == []
+    # a narrower ROM measured later: a protocol beyond it can no longer be saved; a new version within it can
+    rec.record_rom("P0042", Rom(10, 40, 30, 15))
+    with pytest.raises(BadInput, match="12 exceeds rom_deg.df = 10"):
+        rec.save_protocol("P0042", "pumps", PUMPS.format(df=10, target=12))
+    second = rec.save_protocol("P0042", "pumps", PUMPS.format(df=10, target=8))
+    assert second.versions == 2 and second.sha256 != ref.sha256
+    assert "df_deg = 8" in rec.protocol_path("P0042", "pumps").read_text()
+    with pytest.raises(BadInput, match="no saved protocol 'other'"):
+        rec.protocol_path("P0042", "other")
+    assert rec.check().ok and rec.check().unreferenced == 0
+    out = tmp_path / "p.tar.gz"
+    write_archive(rec, "P0042", out)
+    other = open_record(str(tmp_path / "other" / "record.sqlite"))
+    import_archive(other, out)
+    assert [(r.name, r.sha256) for r in other.protocols("P0042")] == [("pumps", second.sha256)]
+    assert other.protocols("P0042")[0].versions == 2
+    import_archive(other, out)                                            # again: not doubled
+    assert other.protocols("P0042")[0].versions == 2
+    other.close()
