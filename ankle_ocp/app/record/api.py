@@ -713,6 +713,7 @@ class Record:
                 self._file(s, shas[n], len(blobs[n]))
                 s.add(VisitFile(visit_id=v.id, name=n, sha256=shas[n]))
                 reg.added.append(n)
+            s.flush()                                    # the files' rows before the rows that refer to them
             same = rom is not None and s.execute(select(RomMeasure.id).where(
                 RomMeasure.visit_id == v.id, RomMeasure.df == rom.df, RomMeasure.pf == rom.pf,
                 RomMeasure.inv == rom.inv, RomMeasure.ev == rom.ev)).first() is not None

@@ -44,6 +44,11 @@ MIGRATIONS = Path(__file__).with_name("migrations")
 T = TypeVar("T")
 
 
+class Unreachable(BadInput):
+    """The record's database cannot be reached now (its server down or unknown, its file cannot be
+    opened): exit 2 on the command line; a front end that stays up says so and tries again later."""
+
+
 @dataclass(frozen=True)
 class Location:
     url: URL
@@ -149,7 +154,7 @@ def explain(exc: BaseException, loc: Location) -> AnkleOcpError:
             return BadInput("the record's database is read-only (its folder or file cannot be written; check "
                             "the permissions and the mount)", file=f)
         if "unable to open" in low:
-            return BadInput("cannot open the record's database (does its folder exist and may this user write "
+            return Unreachable("cannot open the record's database (does its folder exist and may this user write "
                             "it?)", file=f)
         if "disk is full" in low or "disk i/o" in low or "no space" in low:
             return RecordingFailed(f"cannot write the record's database {f} (database or disk is full); "
@@ -162,7 +167,7 @@ def explain(exc: BaseException, loc: Location) -> AnkleOcpError:
         return RecordingFailed(f"the record's database {f} failed: {msg}")
     if isinstance(exc, OperationalError) and ("connect" in low or "resolve" in low or "timeout" in low
                                               or "refused" in low or "translate host" in low):
-        return BadInput(f"cannot reach the database server at host {loc.url.host or 'localhost'}, port "
+        return Unreachable(f"cannot reach the database server at host {loc.url.host or 'localhost'}, port "
                         f"{loc.url.port or 5432} ({msg})", where=loc.shown)
     if "no space" in low or "disk full" in low:
         return RecordingFailed(f"the database server is out of space ({msg}); nothing of this command was "

@@ -7,6 +7,7 @@ skipped with the reason, never passed.
 """
 from __future__ import annotations
 
+import contextlib
 import glob
 import itertools
 import os
@@ -35,9 +36,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="session")
-def pg_server():
-    """(host, port) of a PostgreSQL server of this test session, or a skip saying why there is none."""
+@contextlib.contextmanager
+def postgres_server():
+    """(host, port) of a new PostgreSQL server in a temporary folder, stopped and removed on the way
+    out; a skip saying why when none can be started."""
     bindir = _bindir()
     if bindir is None:
         pytest.skip("PostgreSQL server programs not found (Debian: apt-get install postgresql; make test installs it as root)")
@@ -72,6 +74,13 @@ def pg_server():
             subprocess.run(as_user + [str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop"],
                            capture_output=True)
         shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def pg_server():
+    """(host, port) of a PostgreSQL server of this test session, or a skip saying why there is none."""
+    with postgres_server() as server:
+        yield server
 
 
 def new_pg_database(server) -> str:

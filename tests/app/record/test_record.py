@@ -324,3 +324,15 @@ def test_saved_protocols_belong_to_the_patient_and_stay_inside_the_records_rom(r
     import_archive(other, out)                                            # again: not doubled
     assert other.protocols("P0042")[0].versions == 2
     other.close()
+
+
+def test_a_folder_with_only_a_model_is_one_visit(rec, tmp_path):
+    """A visit that reuses an earlier model (no acquisition): its model is its identity."""
+    rec.add_patient("P0042", "right", rom=Rom(20, 40, 30, 15))
+    folder = tmp_path / "v"
+    folder.mkdir()
+    PatientModel(10.0, 79.0, 42.0, 22.0, side="right").save(folder / "model.json")
+    r = rec.register_session_folder("P0042", folder)
+    assert r.new_visit and r.added == ["model.json"]
+    assert rec.latest_model("P0042").visit == 1 and rec.visit_files("P0042", 1).keys() == {"model.json"}
+    assert rec.check().ok
