@@ -1,7 +1,9 @@
 """``ankle-ocp serve [--db URL] [--rig sim|emulator|PORT] [--bind 127.0.0.1:8765]``: the clinic console.
 
-Binds loopback by default (no login: only this computer reaches it). Any other address needs the
-login token printed at start (as notebook servers do); every request without it is refused.
+The patients, their visits, runs, files and progress come from the patient record (--db, as the
+record's commands); the visits being made keep their session folders in --work until the record
+has them. Binds loopback by default (no login: only this computer reaches it). Any other address
+needs the login token printed at start (as notebook servers do); every request without it is refused.
 """
 from __future__ import annotations
 
@@ -11,13 +13,14 @@ import socket
 import sys
 from pathlib import Path
 
-from ankle_ocp.app.cliutil import check_port, parse_axes
+from ankle_ocp.app.cliutil import add_db_option, parse_axes
 from ankle_ocp.app.console.security import DEFAULT_BIND, is_loopback, new_token, parse_bind
+from ankle_ocp.app.pipeline import RigSpec
 from ankle_ocp.errors import BadInput
-from hil import rig as rigs
-from hil.homing import STATE_DIR_ENV
+from hil.homing import STATE_DIR_ENV, state_dir
 
-DEFAULT_STORE = "console-store"
+#: the visits' session folders, in the state folder unless --work says otherwise
+WORK_NAME = "console"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,13 +32,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bind", default=DEFAULT_BIND, metavar="HOST:PORT",
                    help=f"where to listen (default {DEFAULT_BIND}: this computer only; another address needs the "
                         "login token printed at start; port 0 picks a free one)")
-    p.add_argument("--db", default=None, metavar="URL", help="the patient record's database (once the record is in "
-                                                             "this build; until then --store holds the patients)")
-    p.add_argument("--store", default=DEFAULT_STORE, metavar="DIR",
-                   help=f"the folder of patients and their visits' session folders (default ./{DEFAULT_STORE})")
+    add_db_option(p)
+    p.add_argument("--work", default=None, metavar="DIR",
+                   help=f"the session folders of the visits being made (default: {WORK_NAME}/ in the state folder)")
     p.add_argument("--state-dir", default=None, metavar="DIR",
                    help=f"the host's rig state (confirmed zero, last pose), shared with run/acquire/home "
                         f"(default ${STATE_DIR_ENV}, else $XDG_STATE_HOME/ankle-ocp)")
+    p.add_argument("--rig-config", metavar="RIG.toml", default=None,
+                   help="gimbal limits (default: built-in limits, docs/formats.md#rig-toml)")
     p.add_argument("--sim-axes", default=None, metavar="TZ,TY,PZ,PY",
                    help="sim/emulator: the hidden patient's anatomical axes (deg; default 10,79,42,22)")
     p.set_defaults(func=serve_cmd)
@@ -43,30 +47,35 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def serve_cmd(args: argparse.Namespace) -> int:
     host, port = parse_bind(args.bind)
-    if args.db is not None:
-        raise BadInput("the patient record is not part of this build yet; the console keeps patients in --store",
-                       where="--db")
     axes = parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None
-    if args.rig not in rigs.SIM_SPECS:
-        if axes is not None:
-            raise BadInput("applies to --rig sim or emulator only, not to a serial port", where="--sim-axes")
-        check_port(args.rig)
-    from ankle_ocp.app.console.server import Console, ConsoleConfig, RigSpec, build_app  # local import: web stack
+    rig = RigSpec(args.rig, axes, config=args.rig_config, state_dir=args.state_dir)
+    absent = None
+    try:
+        rig.check()                                       # a bad --rig or --sim-axes before anything listens
+    except BadInput as exc:
+        if exc.where != "--rig" or rig.simulated:
+            raise
+        absent = str(exc)                                 # a port not there yet: the pages say so until it is
+    rig.limits()                                          # and a bad RIG.toml
+    work = Path(args.work) if args.work else Path(args.state_dir or state_dir()) / WORK_NAME
+    from ankle_ocp.app.console.server import Console, ConsoleConfig, build_app  # local import: the web stack and the record
     loopback = is_loopback(host)
     sock = _listen(host, port)
-    config = ConsoleConfig(host=host, port=sock.getsockname()[1], rig=RigSpec(args.rig, axes, state_dir=args.state_dir),
-                           store=Path(args.store), token=new_token(), login_required=not loopback)
+    config = ConsoleConfig(host=host, port=sock.getsockname()[1], rig=rig, work=work, token=new_token(),
+                           login_required=not loopback, db=args.db)
     console = Console(config)
     app = build_app(console)
     shown = f"[{host}]" if ":" in host else host
     url = f"http://{shown}:{config.port}/"
     if loopback:
-        print(f"ankle-ocp serve: the console is at {url} (this computer only; rig {args.rig}; store {args.store})",
+        print(f"ankle-ocp serve: the console is at {url} (this computer only; rig {args.rig}; visits in {work})",
               flush=True)
     else:
         print(f"ankle-ocp serve: the console is at {url}login?token={config.token}\n"
               f"  listening on {host}: every page needs this token (give it once per browser); rig {args.rig}",
               flush=True)
+    if absent:
+        print(f"ankle-ocp serve: the rig is absent for now: {absent}", file=sys.stderr, flush=True)
     _run(app, sock)
     return 0
 

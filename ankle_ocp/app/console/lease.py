@@ -4,7 +4,9 @@ A page (one browser tab: a page id given when the page was served, within a cook
 the lease; every other page watches read-only and sees who holds it since when. The holder's page
 sends a heartbeat (:meth:`Lease.beat`); :meth:`Lease.silence_s` is how long it has been quiet, which
 the dead-man rule compares with :data:`DEADMAN_S` while anything moves. A lease whose page has been
-silent for :data:`LAPSE_S` while nothing moves lapses, so a closed tab does not keep the rig.
+silent for :data:`LAPSE_S` while nothing moves lapses, so a closed tab does not keep the rig; a
+page of the same browser session (the page reloaded) takes it over once the holder's heartbeat has
+been silent for :data:`DEADMAN_S`, nothing moving.
 """
 from __future__ import annotations
 
@@ -52,6 +54,9 @@ class Lease:
             if self._lapsed(moving):
                 self._holder = None
             h = self._holder
+            if (h is not None and h.sid == sid and h.tab != tab and not moving
+                    and self._clock() - self._beat > DEADMAN_S):
+                h = self._holder = None                   # the same browser's reloaded page: its old page is gone
             if h is not None and (h.sid, h.tab) != (sid, tab):
                 raise LeaseRefused(f"the rig is controlled by {h.who} since {h.since:%H:%M:%S}")
             if h is None:

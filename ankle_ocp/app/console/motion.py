@@ -1,35 +1,52 @@
 """One motion at a time, in a worker thread, with the page's stop button and the dead-man rule.
 
 :meth:`MotionRunner.start` runs ``work(controls, prompt)`` in a thread: ``controls`` is the
-streaming loop's :class:`hil.stream.Controls` (a stop event; an observer that feeds the live view
-and notes when the soft stop began), ``prompt(text)`` asks the controlling page a yes/no question
-(the neutral confirmation) and waits for the answer. While the motion lasts a watchdog thread sets
-the stop event when the controlling page's heartbeat has been missing for
+pipeline's :class:`~ankle_ocp.app.pipeline.Controls` (the stop event and the telemetry observer
+that reach the streaming loop, progress, step and echo callbacks that the pages show),
+``prompt(text)`` asks the controlling page a yes/no question (the neutral confirmation) and waits
+for the answer. ``work`` calls one stage of the pipeline and returns what the page shows, its
+``outcome`` an :class:`~ankle_ocp.app.pipeline.Outcome`. While the motion lasts a watchdog thread
+sets the stop event when the controlling page's heartbeat has been missing for
 :data:`~ankle_ocp.app.console.lease.DEADMAN_S` (tab closed, laptop asleep, network gone): the same
 soft stop and park as the stop button and Ctrl-C.
+
+A rig that cannot be driven is said as one of :data:`RIG_PROBLEMS` with what to do (home, check the
+rig again), from the rig's own exception types.
 """
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import threading
 import time
-import traceback
 from dataclasses import dataclass, field
 from typing import Callable
 
 from ankle_ocp.app.console.lease import DEADMAN_S, Lease
 from ankle_ocp.app.console.live import Fanout
+from ankle_ocp.app.pipeline import Controls, Outcome
 from ankle_ocp.errors import BadInput
-from hil.base import RigBusy, RigError
-from hil.executor import RunAborted
+from hil.base import RigBusy, RigError, RigRefused
 from hil.homing import NotHomed
-from hil.stream import OPERATOR_STOP, Controls, OperatorStop, TickRow
+from hil.stream import OPERATOR_STOP, OperatorStop, TickRow
+
+log = logging.getLogger("ankle_ocp.console")
 
 #: how often the dead-man watchdog looks at the heartbeat (s)
 WATCH_S = 0.02
 #: the neutral confirmation waits this long for the page (s), then counts as not confirmed
 PROMPT_S = 300.0
+#: the lines of a stage's echo kept for the page
+KEEP_LINES = 40
 DEADMAN_REASON = f"dead-man: no heartbeat from the controlling page for {DEADMAN_S:g} s"
+#: what the page says about a rig that cannot be driven, and what it offers
+RIG_PROBLEMS = {
+    "busy": "the rig is driven by another program (the port lock): wait for it to finish or stop it there, then "
+            "Check the rig",
+    "absent": "the rig does not answer: check its cable and its power, then Check the rig (reconnect)",
+    "faulted": "the rig reports a fault: check the rig and the foot (release the stop button), then Home",
+    "not homed": "the rig's zero is not confirmed: Home (confirm neutral), then try again",
+}
 
 
 class MotionBusy(Exception):
@@ -40,19 +57,38 @@ def _now() -> str:
     return dt.datetime.now().astimezone().isoformat(timespec="seconds")
 
 
+def rig_problem(exc: BaseException) -> str | None:
+    """Which of :data:`RIG_PROBLEMS` an exception of a stage means (None: not the rig's)."""
+    if isinstance(exc, RigBusy):
+        return "busy"
+    if isinstance(exc, NotHomed):
+        return "not homed"
+    if isinstance(exc, RigRefused):
+        return "faulted"
+    if isinstance(exc, RigError):
+        return "absent"
+    if isinstance(exc, BadInput) and exc.where == "--rig":      # no such serial port (unplugged)
+        return "absent"
+    return None
+
+
 @dataclass
 class Motion:
     """What the pages show about the current or last motion (times are wall-clock seconds)."""
 
     id: int
-    kind: str                                   #: home, run
-    what: str                                   #: one line: "run of plan.csv (visit 2 of P0042)"
+    kind: str                                   #: home, session, run, check
+    what: str                                   #: one line: "run of visit 2 of P0042"
     state: str = "starting"                     #: starting, waiting, moving, stopping, done, stopped, failed, refused
     started: str = field(default_factory=_now)
     message: str = ""
-    advice: str = ""                            #: what to do next (home, reconnect, ...)
+    advice: str = ""                            #: what to do next (home, check the rig, ...)
+    rig_problem: str | None = None              #: busy, absent, faulted, not homed
     prompt: str | None = None                   #: the question the controlling page must answer
-    stop_source: str | None = None              #: button, dead-man
+    step: str = ""                              #: the stage's current step (a session's stage, a design's step)
+    progress: tuple[float, float] | None = None  #: (done, total) of the current step
+    lines: list[str] = field(default_factory=list)
+    stop_source: str | None = None              #: button, dead-man, server shutdown
     stop_reason: str | None = None
     stop_requested_at: float | None = None      #: time.time() when the stop was asked
     soft_stop_began_at: float | None = None     #: time.time() of the first soft-stop tick
@@ -65,9 +101,11 @@ class Motion:
         return self.state in ("starting", "waiting", "moving", "stopping")
 
     def public(self) -> dict:
-        d = {k: getattr(self, k) for k in ("id", "kind", "what", "state", "started", "message", "advice", "prompt",
-                                            "stop_source", "stop_reason", "stop_requested_at", "soft_stop_began_at", "deadman_silence_s",
-                                            "result", "ticks")}
+        d = {k: getattr(self, k) for k in ("id", "kind", "what", "state", "started", "message", "advice", "rig_problem",
+                                            "prompt", "step", "progress", "stop_source", "stop_reason",
+                                            "stop_requested_at", "soft_stop_began_at", "deadman_silence_s", "result",
+                                            "ticks")}
+        d["lines"] = self.lines[-8:]
         d["active"] = self.active
         return d
 
@@ -134,15 +172,37 @@ class MotionRunner:
         return True
 
     # --- the worker ----------------------------------------------------------------------------
-    def _observer(self, m: Motion) -> Callable[[TickRow], None]:
+    def _controls(self, m: Motion) -> Controls:
         fan = self.fanout.observe
+        last = [0.0]
 
         def observe(row: TickRow) -> None:
             m.ticks += 1
             if row.phase == "stop" and m.soft_stop_began_at is None:
                 m.soft_stop_began_at = time.time()
             fan(row)
-        return observe
+
+        def changed(force: bool = False) -> None:          # at most 5 state pushes a second from progress
+            now = time.monotonic()
+            if force or now - last[0] > 0.2:
+                last[0] = now
+                self.on_change(m)
+
+        def progress(done: float, total: float) -> None:
+            m.progress = (float(done), float(total))
+            changed()
+
+        def step(text: str) -> None:
+            m.step = text
+            changed(True)
+
+        def echo(line: str) -> None:
+            m.lines = (m.lines + [line])[-KEEP_LINES:]
+            if line.startswith("session: stage"):
+                m.step, m.progress = line.removeprefix("session: ").split(" -> ")[0], None
+            changed(True)
+
+        return Controls(stop=self._stop, observer=observe, progress=progress, step=step, echo=echo, warn=echo)
 
     def _prompt(self, m: Motion) -> Callable[[str], bool]:
         def ask(text: str) -> bool:
@@ -158,38 +218,45 @@ class MotionRunner:
             return self._yes and not self._stop.is_set()
         return ask
 
+    def _stopped(self, m: Motion, detail: str | None = None) -> None:
+        m.state = "stopped"
+        m.stop_reason = DEADMAN_REASON if m.stop_source == "dead-man" else OPERATOR_STOP
+        m.message = f"{m.stop_reason}; soft stop done, back at neutral" + (f" ({detail})" if detail else "")
+
     def _run(self, m: Motion, work) -> None:
-        controls = Controls(stop=self._stop, observer=self._observer(m))
         m.state = "moving"
         self.on_change(m)
         try:
-            m.result = work(controls, self._prompt(m)) or {}
-            m.state, m.message = "done", m.result.get("message", "done")
-        except OperatorStop as exc:
-            m.state = "stopped"
-            m.stop_reason = DEADMAN_REASON if m.stop_source == "dead-man" else OPERATOR_STOP
-            partial = getattr(exc, "partial", None)
-            m.result = {"report": partial.to_dict()} if hasattr(partial, "to_dict") else {}
-            m.message = f"stopped: {m.stop_reason}; soft stop done, back at neutral"
-        except RunAborted as exc:
-            m.state, m.stop_reason, m.message = "stopped", str(exc), str(exc)
-            m.result = {"report": exc.report.to_dict()} if exc.report is not None else {}
-            m.advice = "check the rig and the foot, then home before the next run"
-        except NotHomed as exc:
-            m.state, m.message, m.advice = "refused", str(exc), "home the rig (Home), then try again"
-        except KeyboardInterrupt as exc:         # a stop while homing asked for confirmation
+            m.result = work(self._controls(m), self._prompt(m)) or {}
+            outcome = m.result.get("outcome", Outcome.COMPLETED)
+            message = m.result.get("message")
+            if outcome is Outcome.COMPLETED:
+                m.state, m.message = "done", message or "done"
+            elif outcome is Outcome.OPERATOR:
+                self._stopped(m, m.result.get("detail"))
+            elif outcome in (Outcome.STOPPED, Outcome.INTERRUPTED):
+                m.state, m.stop_reason, m.message = "stopped", message, message or outcome.value
+                m.rig_problem = m.result.get("rig_problem")
+                m.advice = (RIG_PROBLEMS[m.rig_problem] if m.rig_problem else
+                            "check the rig and the foot, then home before the next motion")
+            else:
+                m.state, m.message = "refused", message or outcome.value
+            m.advice = m.result.get("advice", m.advice)
+        except OperatorStop:
+            self._stopped(m)
+        except KeyboardInterrupt as exc:          # a stop while homing asked for confirmation
             m.state, m.message = "stopped", str(exc) or "interrupted"
-        except BadInput as exc:
-            m.state, m.message = "refused", str(exc)
-        except RigBusy as exc:
-            m.state, m.message = "failed", str(exc)
-            m.advice = "the rig is driven by another program: wait for it or stop it there, then try again"
-        except RigError as exc:
-            m.state, m.message = "failed", str(exc)
-            m.advice = "check the cable and the power of the rig, then Reconnect (try again)"
-        except Exception as exc:                 # a bug: one line on the page, the trace on the server
-            traceback.print_exc()
-            m.state, m.message = "failed", f"internal error: {exc.__class__.__name__}: {exc}"
+        except (BadInput, RigError) as exc:
+            if self._stop.is_set() and m.stop_source is not None:     # a refusal the stop caused (the confirmation withdrawn)
+                self._stopped(m, str(exc))
+                return
+            problem = rig_problem(exc)
+            m.state = "refused" if isinstance(exc, BadInput) else "failed"
+            m.message, m.rig_problem = str(exc), problem
+            m.advice = RIG_PROBLEMS.get(problem, "") if problem else ""
+        except Exception as exc:                 # a bug: one line on the page, the trace in the server's log
+            log.exception("the console's %s failed", m.kind)
+            m.state, m.message = "failed", f"internal error ({exc.__class__.__name__}); the details are in the server's log"
         finally:
             m.prompt = None
             self.on_change(m)

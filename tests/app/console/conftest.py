@@ -1,6 +1,7 @@
-"""Fixtures of the console's tests: a console server in a subprocess (``ankle-ocp serve``), a
-patient with a visit whose model is the twin's hidden patient, and Debian's chromium driven by
-Playwright (skipped, never passed, when no browser can start)."""
+"""Fixtures of the console's tests: a console server in a subprocess (``ankle-ocp serve``) with its
+record (SQLite) and folder of visits in the test's folder, a visit whose model is the twin's
+hidden patient, and Debian's chromium driven by Playwright (skipped, never passed, when no browser
+can start)."""
 from __future__ import annotations
 
 import os
@@ -23,8 +24,13 @@ SHOTS = Path(__file__).resolve().parents[3] / "build" / "console-screenshots"
 
 
 class Server:
-    def __init__(self, proc: subprocess.Popen, url: str, store: Path, state: Path, err: Path):
-        self.proc, self.url, self.store, self.state, self.err = proc, url, store, state, err
+    def __init__(self, proc: subprocess.Popen, url: str, work: Path, state: Path, db: str, err: Path):
+        self.proc, self.url, self.work, self.state, self.db, self.err = proc, url, work, state, db, err
+
+    def record(self):
+        """The server's record, opened from the test (SQLite in WAL: both may use it at once)."""
+        from ankle_ocp.app.record import open_record
+        return open_record(self.db)
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -36,10 +42,12 @@ class Server:
                 self.proc.wait(10)
 
 
-def start_server(tmp: Path, rig: str = "sim", bind: str = "127.0.0.1:0", extra: list[str] | None = None) -> Server:
-    store, state = tmp / "store", tmp / "state"
+def start_server(tmp: Path, rig: str = "sim", bind: str = "127.0.0.1:0", extra: list[str] | None = None,
+                 db: str | None = None) -> Server:
+    work, state = tmp / "work", tmp / "state"
+    db = db or str(tmp / "record" / "record.sqlite")
     out, err = tmp / "serve.out", tmp / "serve.err"
-    cmd = [sys.executable, "-m", "ankle_ocp", "serve", "--rig", rig, "--bind", bind, "--store", str(store),
+    cmd = [sys.executable, "-m", "ankle_ocp", "serve", "--rig", rig, "--bind", bind, "--db", db, "--work", str(work),
            "--state-dir", str(state)] + list(extra or [])
     proc = subprocess.Popen(cmd, stdout=open(out, "w"), stderr=open(err, "w"), start_new_session=True)
     deadline = time.monotonic() + 60
@@ -47,7 +55,7 @@ def start_server(tmp: Path, rig: str = "sim", bind: str = "127.0.0.1:0", extra: 
         text = out.read_text()
         if "http://" in text:
             url = text.split("http://", 1)[1].split()[0]
-            return Server(proc, "http://" + url.split("/", 1)[0] + "/", store, state, err)
+            return Server(proc, "http://" + url.split("/", 1)[0] + "/", work, state, db, err)
         if proc.poll() is not None:
             break
         time.sleep(0.1)
@@ -62,10 +70,12 @@ def server(tmp_path):
     s.stop()
 
 
-def write_visit_model(store: Path, pid: str, visit: int, side: str = "right") -> Path:
-    """The visit's model.json, as ``ankle-ocp session --out STORE/PID/visit-N`` would leave it."""
-    p = store / pid / f"visit-{visit}" / "model.json"
-    PatientModel(*AXES, side=side).save(p)
+def write_visit_model(work: Path, pid: str, visit: int, side: str = "right") -> Path:
+    """Visit ``visit``'s model.json in the console's folder of visits, as the designed session
+    (``ankle-ocp session --out WORK/PID/visit-N``) would leave it: the twin's hidden patient."""
+    p = work / pid / f"visit-{visit}" / "model.json"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    PatientModel(*AXES, side=side, extra={"patient_id": pid}).save(p)
     return p
 
 
@@ -89,10 +99,13 @@ def chromium():
     pw.stop()
 
 
-def shot(page, name: str) -> Path:
-    """A full-page screenshot for a person to look at (build/console-screenshots/NAME.png)."""
+def shot(page, name: str, full_page: bool = True) -> Path:
+    """A screenshot for a person to look at (build/console-screenshots/NAME.png): the whole page,
+    or (``full_page=False``, while the live view redraws 20 times a second and a whole-page shot
+    would not settle) what the screen shows at the top of the page."""
     SHOTS.mkdir(parents=True, exist_ok=True)
     path = SHOTS / f"{name}.png"
-    page.screenshot(path=str(path), full_page=True)
+    page.evaluate("window.scrollTo(0, 0)")           # the sticky header and stop bar where a person sees them
+    page.screenshot(path=str(path), full_page=full_page, timeout=60000)
     return path
 

@@ -1,23 +1,25 @@
-"""The console in a real browser (Debian's chromium through Playwright): add a patient, design a
-protocol with its preview, plan it, run it on the twin with the live view updating, stop it from
-the page, the dead-man stop when the controlling tab closes, a second tab refused control.
-Screenshots of each page go to build/console-screenshots/."""
+"""The console in a real browser (Debian's chromium through Playwright) on the twin: add a patient,
+home, the designed session with the live view updating, a protocol designed with its preview,
+planned and run, the stop pressed mid-run (the log ends with park rows, the record holds the run
+with its stop reason), a second tab refused control, the dead-man stop when the controlling tab
+closes. Screenshots of each page go to build/console-screenshots/."""
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
 import pytest
 
 from ankle_ocp.formats.runlog import read_run_log
-from tests.app.console.conftest import shot, write_visit_model
+from hil.stream import OPERATOR_STOP
+from tests.app.console.conftest import shot
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 
 def _motion(page) -> dict:
-    return page.evaluate("fetch('/api/state').then(r => r.json())")["motion"] or {}
+    """The console's current motion, asked with the page's cookies (not in the page: it may be reloading)."""
+    return page.request.get(page.url.split("/patients")[0] + "/api/state").json()["motion"] or {}
 
 
 def _wait(page, predicate, timeout_s: float, what: str):
@@ -30,46 +32,86 @@ def _wait(page, predicate, timeout_s: float, what: str):
     raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
 
 
-def _confirm_neutral(page) -> None:
-    page.wait_for_selector("#prompt:not([hidden])", timeout=30000)
+def _ended(page, timeout_s: float, what: str) -> dict:
+    return _wait(page, lambda: (lambda m: m if m.get("id") and not m.get("active") else None)(_motion(page)),
+                 timeout_s, what)
+
+
+def _confirm_neutral(page, timeout_s: float = 60) -> None:
+    page.wait_for_selector("#prompt:not([hidden])", timeout=timeout_s * 1000)
     assert page.is_disabled("#confirm-neutral")              # not before the three checks
     for box in page.query_selector_all(".neutral-check"):
         box.check()
     page.click("#confirm-neutral")
+    page.wait_for_selector("#prompt", state="hidden", timeout=30000)
 
 
-def _start_run(page) -> None:
+def _start_run(page, ticks: int = 150) -> None:
+    seen = page.evaluate("window.__ticksSeen || 0")
     page.click("#run")
     _confirm_neutral(page)                                   # a simulated board is new at each connection
-    _wait(page, lambda: page.evaluate("window.__ticksSeen || 0") > 150, 60, "the live view to update")
+    _wait(page, lambda: page.evaluate("window.__ticksSeen || 0") > seen + ticks, 60, "the live view to update")
+
+
+def _press_stop(page) -> float:
+    """A mouse click on the stop bar's button, as a hand makes it (no waiting for the page to be
+    idle: a busy page must still be stoppable); the time of the click."""
+    box = page.locator("#stop").bounding_box()
+    t = time.time()
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    return t
+
+
+def _take_control(page) -> None:
+    page.click("#take")
+    page.wait_for_function("document.getElementById('lease').textContent === 'you control the rig'")
 
 
 def test_console_in_the_browser_on_the_twin(server, chromium):
     t_all = time.monotonic()
-    ctx = chromium.new_context(viewport={"width": 1280, "height": 900})
+    ctx = chromium.new_context(viewport={"width": 1280, "height": 1100})
     page = ctx.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(server.url + "patients")
-    # add a patient: a name is refused, a code is taken
-    page.fill("input[name=pid]", "Jane")
+    # add a patient: a name is refused, a code is taken (with the ROM measured today)
+    page.fill("input[name=pid]", "JaneDoe")
     page.fill("input[name=df]", "20"), page.fill("input[name=pf]", "40")
     page.fill("input[name=inv]", "30"), page.fill("input[name=ev]", "15")
     page.click("#add-patient button[type=submit]")
-    assert "never a name" in page.inner_text("#add-error")
+    assert "looks like a name" in page.inner_text("#add-error")
     page.fill("input[name=pid]", "P0042")
     page.click("#add-patient button[type=submit]")
     page.wait_for_url("**/patients/P0042")
-    page.goto(server.url + "patients")
-    shot(page, "patients")
-    page.click("text=P0042")
     page.click("#new-visit")
     page.wait_for_url("**/patients/P0042/visits/1")
-    write_visit_model(server.store, "P0042", 1)
-    page.reload()
     page.wait_for_function("window.__visitReady === true")
-    page.click("#take")
-    page.wait_for_function("document.getElementById('lease').textContent === 'you control the rig'")
+    _take_control(page)
+
+    # home: the neutral confirmation as guided steps
+    page.click("#home")
+    _confirm_neutral(page)
+    m = _ended(page, 60, "the homing")
+    assert m["kind"] == "home" and m["state"] == "done", m
+
+    # the designed session on the twin, the live view updating during the acquisitions
+    page.fill("#session-s", "30")
+    page.fill("#first-s", "15")
+    t_session = time.monotonic()
+    page.click("#session")
+    _confirm_neutral(page, 180)                               # the first acquisition's board
+    _wait(page, lambda: page.evaluate("window.__ticksSeen || 0") > 300, 120, "the live view during the acquisition")
+    shot(page, "visit-session", full_page=False)
+    _confirm_neutral(page, 180)                               # the second acquisition's board
+    m = _ended(page, 300, "the designed session")
+    session_s = time.monotonic() - t_session
+    assert m["kind"] == "session" and m["state"] == "done" and "new visit 1: registered" in m["message"], m
+    page.wait_for_selector("#design", timeout=30000)          # the page reloaded: the model, the designer
+    page.wait_for_function("window.__visitReady === true")
+    with server.record() as rec:
+        row = rec.visits("P0042")[0]
+        assert row.acquisitions == 2 and row.model is not None
+    assert "TTJ (DF/PF)" in page.inner_text("#model-card")
 
     # protocol design: a target beyond the recorded ROM is named and cannot be saved
     row = "#exercises tbody tr:nth-child(1)"
@@ -78,7 +120,7 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     assert page.is_disabled("#save-protocol")
     assert "bad" in page.get_attribute(f"{row} [data-k=df_deg]", "class")
     page.fill(f"{row} [data-k=df_deg]", "abc")
-    page.wait_for_function("document.getElementById('design-error').textContent.includes(\"expected a number, got 'abc'\")")
+    page.wait_for_function("document.getElementById('design-error').textContent.includes(\"expected a number, found 'abc'\")")
     page.fill(f"{row} [data-k=df_deg]", "12")
     page.fill(f"{row} [data-k=pf_deg]", "20")
     page.fill(f"{row} [data-k=reps]", "4")
@@ -87,34 +129,45 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     page.wait_for_function("document.getElementById('preview-line').textContent.startsWith('Duration')")
     preview_s = time.monotonic() - t_edit
     assert not page.is_disabled("#save-protocol")
+    page.locator("#design").scroll_into_view_if_needed()
     shot(page, "protocol-preview")
     page.fill("#protocol-name", "pumps")
     page.click("#save-protocol")
     page.wait_for_function("document.getElementById('save-line').textContent === 'saved as pumps'")
-    assert (server.store / "P0042" / "protocols" / "pumps.toml").is_file()
+    with server.record() as rec:
+        assert [p.name for p in rec.protocols("P0042")] == ["pumps"]
     page.click("#plan")
-    page.wait_for_function("document.getElementById('plan-line').textContent.startsWith('Planned pumps')")
+    _wait(page, lambda: page.inner_text("#plan-line").startswith(("Planned pumps", "the ", "this ", "no ", "expected")),
+          120, "the plan")
+    assert page.inner_text("#plan-line").startswith("Planned pumps"), page.inner_text("#plan-line")
 
-    # run on the twin, the live view updating, then the stop button mid-run
+    # run, the live view updating, then the stop button mid-run
     _start_run(page)
     row_now = page.evaluate("window.__lastRow")
     assert row_now["phase"] in ("approach", "plan") and row_now["df_deg"] is not None
     page.wait_for_timeout(1000)
-    page.click("#stop")
-    m = _wait(page, lambda: (lambda m: m if m.get("state") == "stopped" else None)(_motion(page)), 30, "the stop")
-    latency_ms = (m["soft_stop_began_at"] - page.evaluate("window.__stopClickedAt")) * 1000
+    assert _motion(page)["state"] == "moving", _motion(page)
+    t_click = _press_stop(page)
+    m = _ended(page, 30, "the stop")
+    latency_ms = (m["soft_stop_began_at"] - t_click) * 1000
+    handler_ms = (m["soft_stop_began_at"] - page.evaluate("window.__stopClickedAt")) * 1000
+    assert m["state"] == "stopped" and m["stop_source"] == "button"
     page.wait_for_function("document.getElementById('motion-line').textContent.includes('stopped by operator')")
+    page.wait_for_function("window.__filesRefreshed >= 1")
+    assert "stopped by operator" in page.inner_text("#runs")
     shot(page, "visit-stopped")
     assert 0 < latency_ms < 100, f"stop acted on {latency_ms:.0f} ms after the click"
-    runs = json.loads((server.store / "P0042" / "visit-1" / "runs.json").read_text())
-    assert runs[-1]["outcome"] == "stopped" and runs[-1]["stop_reason"] == "stopped by operator"
-    lg = read_run_log(server.store / "P0042" / "visit-1" / runs[-1]["log"])
+    with server.record() as rec:
+        runs = rec.visit_runs("P0042", 1)
+    assert [(r.log_name, r.outcome, r.stop_reason) for r in runs] == [("run_log.csv", "stopped", OPERATOR_STOP)]
+    lg = read_run_log(server.work / "P0042" / "visit-1" / "run_log.csv")
     phase = np.array(lg["phase"])
     assert phase[-1] == "park" and (phase == "stop").sum() > 3 and (phase == "park").sum() > 10
     assert any("stopped: stopped by operator" in c for c in lg.comments)
 
     # a second tab watches: its take-control is refused and it is told who holds the rig
     other = ctx.new_page()
+    other.on("pageerror", lambda e: errors.append(str(e)))
     other.goto(page.url)
     other.wait_for_function("window.__visitReady === true")
     other.wait_for_function("document.getElementById('lease-line').textContent.startsWith('Watching')")
@@ -128,23 +181,29 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     # the dead-man: the controlling tab closes mid-run
     _start_run(page)
     page.wait_for_timeout(1500)
-    shot(page, "visit-live")                   # (a full-page screenshot takes seconds: not before the stop)
+    shot(page, "visit-live", full_page=False)
     t_close = time.time()
     page.close()
-    m = _wait(other, lambda: (lambda m: m if m.get("state") == "stopped" else None)(_motion(other)), 30, "the dead-man")
+    m = _ended(other, 30, "the dead-man")
     deadman_ms = (m["soft_stop_began_at"] - t_close) * 1000
-    assert m["stop_source"] == "dead-man" and m["stop_reason"].startswith("dead-man")
+    assert m["stop_source"] == "dead-man" and m["stop_reason"].startswith("dead-man"), m
     silence_ms = m["deadman_silence_s"] * 1000
     assert 500 < silence_ms < 600, f"the dead-man tripped after {silence_ms:.0f} ms without a heartbeat"
     assert 0 < m["soft_stop_began_at"] - m["stop_requested_at"] < 0.1
     assert deadman_ms < 2000, f"dead-man stop began {deadman_ms:.0f} ms after the tab was asked to close"
-    runs = json.loads((server.store / "P0042" / "visit-1" / "runs.json").read_text())
-    assert runs[-1]["stop_reason"] == "dead-man"
-    assert read_run_log(server.store / "P0042" / "visit-1" / runs[-1]["log"])["phase"][-1] == "park"
+    assert m["result"]["log"] == "run_log-2.csv"
+    assert read_run_log(server.work / "P0042" / "visit-1" / "run_log-2.csv")["phase"][-1] == "park"
     other.reload()
     other.wait_for_function("window.__visitReady === true")
     shot(other, "visit-after-deadman")
+    other.goto(server.url + "patients/P0042")
+    other.wait_for_selector("#progress img")
+    shot(other, "patient")
+    other.goto(server.url + "patients")
+    shot(other, "patients")
     assert not errors, errors
-    print(f"\nconsole browser test (twin): stop latency {latency_ms:.0f} ms, dead-man tripped after {silence_ms:.0f} ms "
-          f"without a heartbeat, soft stop {deadman_ms:.0f} ms after page.close(), preview {preview_s:.2f} s, whole test {time.monotonic() - t_all:.1f} s")
+    print(f"\nconsole browser test (twin): stop latency {latency_ms:.0f} ms from the click ({handler_ms:.0f} ms from the "
+          f"page's click handler), dead-man tripped after {silence_ms:.0f} ms "
+          f"without a heartbeat, soft stop {deadman_ms:.0f} ms after page.close(), preview {preview_s:.2f} s, "
+          f"designed session {session_s:.1f} s, whole test {time.monotonic() - t_all:.1f} s")
     ctx.close()

@@ -1,53 +1,64 @@
 """The console's stop button and dead-man on the real firmware (the emulator), in the browser."""
 from __future__ import annotations
 
-import json
 import time
 
 import pytest
 
-from ankle_ocp.app.console.adapter import plan_visit, save_protocol
-from ankle_ocp.app.console.store import ConsoleStore
+from ankle_ocp.app.pipeline import PlanRequest, plan
+from ankle_ocp.app.record import open_record
+from ankle_ocp.app.workflow import protocol_text
 from ankle_ocp.formats.runlog import read_run_log
 from ankle_ocp.rom import Rom
+from hil.stream import OPERATOR_STOP
 from tests.app.console.conftest import shot, start_server, write_visit_model
-from tests.app.console.test_browser import _motion, _start_run, _wait
+from tests.app.console.test_browser import _ended, _motion, _press_stop, _start_run, _take_control
 from trajectories.protocol import Protocol
 
-pytestmark = [pytest.mark.browser, pytest.mark.slow,
-              pytest.mark.xfail(reason="under investigation: the stop bar was not visible when clicked (the run had ended or failed)", strict=False)]
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 PROTOCOL = {"rest_s": 1.0, "rom_deg": {"df": 20, "pf": 40, "inv": 30, "ev": 15},
             "exercise": [{"kind": "dfpf", "df_deg": 12, "pf_deg": 20, "reps": 4, "max_speed_dps": 20}]}
 
 
+def prepare(tmp_path, pid: str = "P0007"):
+    """A patient of the record with an open visit: its model (the emulator's hidden patient), a saved
+    protocol and its plan, as the console's visit page leaves them."""
+    db = str(tmp_path / "record" / "record.sqlite")
+    with open_record(db) as rec:
+        rec.add_patient(pid, "right", rom=Rom(20, 40, 30, 15))
+        folder = write_visit_model(tmp_path / "work", pid, 1).parent
+        rec.save_protocol(pid, "pumps", protocol_text(Protocol.from_dict(PROTOCOL), ["test"]))
+        plan(PlanRequest(folder, out=str(folder) + "/", protocol=rec.protocol_path(pid, "pumps")))
+    return db, folder
+
+
 def test_stop_and_dead_man_on_the_emulator(tmp_path, chromium, emulator_built):
-    store = ConsoleStore(tmp_path / "store")
-    store.ensure()
-    store.add_patient("P0007", "right", Rom(20, 40, 30, 15))
-    store.new_visit("P0007")
-    folder = store.visit_dir("P0007", 1)
-    write_visit_model(store.root, "P0007", 1)
-    save_protocol(Protocol.from_dict(PROTOCOL), store.protocol_path("P0007", "pumps"), ["test"])
-    plan_visit(folder / "model.json", store.protocol_path("P0007", "pumps"), folder)
-    server = start_server(tmp_path, rig="emulator")
-    ctx = chromium.new_context(viewport={"width": 1280, "height": 900})
+    db, folder = prepare(tmp_path)
+    server = start_server(tmp_path, rig="emulator", db=db)
+    ctx = chromium.new_context(viewport={"width": 1280, "height": 1100})
     try:
         page = ctx.new_page()
         page.goto(server.url + "patients/P0007/visits/1")
         page.wait_for_function("window.__visitReady === true")
-        page.click("#take")
-        page.wait_for_function("document.getElementById('lease').textContent === 'you control the rig'")
+        _take_control(page)
         _start_run(page)
         page.wait_for_timeout(1000)
-        page.click("#stop")
-        m = _wait(page, lambda: (lambda m: m if m.get("state") == "stopped" else None)(_motion(page)), 60, "the stop")
-        latency_ms = (m["soft_stop_began_at"] - page.evaluate("window.__stopClickedAt")) * 1000
-        assert 0 < latency_ms < 100, f"stop acted on {latency_ms:.0f} ms after the click"
-        runs = json.loads((folder / "runs.json").read_text())
-        lg = read_run_log(folder / runs[-1]["log"])
-        assert runs[-1]["stop_reason"] == "stopped by operator" and lg["phase"][-1] == "park"
-        assert "emulator" in lg.comments[0]
+        assert _motion(page)["state"] == "moving", _motion(page)
+        t_click = _press_stop(page)
+        m = _ended(page, 60, "the stop")
+        latency_ms = (m["soft_stop_began_at"] - t_click) * 1000
+        handler_ms = (m["soft_stop_began_at"] - page.evaluate("window.__stopClickedAt")) * 1000
+        assert m["state"] == "stopped" and m["stop_source"] == "button", m
+        parts = (f"handler {handler_ms:.0f} ms before the soft stop; the stop asked {1000 * (m['stop_requested_at'] - t_click):.0f} "
+                 f"ms after the click, the soft stop {1000 * (m['soft_stop_began_at'] - m['stop_requested_at']):.0f} ms after that")
+        assert 0 < latency_ms < 100, f"stop acted on {latency_ms:.0f} ms after the click ({parts})"
+        lg = read_run_log(folder / "run_log.csv")
+        assert lg["phase"][-1] == "park" and "emulator" in lg.comments[0]
+        with server.record() as rec:
+            runs = rec.visit_runs("P0007", 1)
+        assert [(r.outcome, r.stop_reason) for r in runs] == [("stopped", OPERATOR_STOP)]
+        page.wait_for_function("window.__filesRefreshed >= 1")
         shot(page, "emulator-stopped")
         # the dead-man: a second page watches while the controlling one closes mid-run
         other = ctx.new_page()
@@ -57,14 +68,14 @@ def test_stop_and_dead_man_on_the_emulator(tmp_path, chromium, emulator_built):
         page.wait_for_timeout(500)
         t_close = time.time()
         page.close()
-        m = _wait(other, lambda: (lambda m: m if m.get("state") == "stopped" else None)(_motion(other)), 60, "dead-man")
+        m = _ended(other, 60, "the dead-man")
         deadman_ms = (m["soft_stop_began_at"] - t_close) * 1000
         silence_ms = m["deadman_silence_s"] * 1000
         assert m["stop_source"] == "dead-man" and 500 < silence_ms < 600 and deadman_ms < 2000, (silence_ms, deadman_ms)
-        runs = json.loads((folder / "runs.json").read_text())
-        assert runs[-1]["stop_reason"] == "dead-man"
-        assert read_run_log(folder / runs[-1]["log"])["phase"][-1] == "park"
-        print(f"\nconsole browser test (emulator): stop latency {latency_ms:.0f} ms, dead-man after {silence_ms:.0f} ms without "
+        assert m["result"]["log"] == "run_log-2.csv"
+        assert read_run_log(folder / "run_log-2.csv")["phase"][-1] == "park"
+        print(f"\nconsole browser test (emulator): stop latency {latency_ms:.0f} ms from the click ({handler_ms:.0f} ms "
+              f"from the page's click handler), dead-man after {silence_ms:.0f} ms without "
               f"a heartbeat, {deadman_ms:.0f} ms after page.close()")
     finally:
         ctx.close()

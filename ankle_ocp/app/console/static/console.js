@@ -51,16 +51,23 @@ function showMotion(m) {
   bus.dispatchEvent(new CustomEvent('motion', {detail: m}));
 }
 
-document.getElementById('stop').addEventListener('click', async () => {
+// The stop acts on the press (not the release): over the open WebSocket at once, and by POST too
+// (whichever arrives first stops; stopping is never refused).
+let live = null;
+async function stop() {
   const clicked = Date.now();
   window.__stopClickedAt = clicked / 1000;
+  if (live && live.readyState === 1) live.send('stop');
   document.getElementById('stopbar-text').textContent = 'stopping…';
   const r = await post('/api/stop', {clicked_at: clicked / 1000});
   window.__stopAnswer = r.data;
-});
+}
+const stopButton = document.getElementById('stop');
+stopButton.addEventListener('pointerdown', (e) => { if (e.button === 0) stop(); });
+stopButton.addEventListener('keydown', (e) => { if (e.key === 'Enter' || e.key === ' ') stop(); });
 
 function connect() {
-  const ws = new WebSocket(`${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws?tab=${tab}`);
+  const ws = live = new WebSocket(`${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws?tab=${tab}`);
   ws.onmessage = (ev) => {
     const msg = JSON.parse(ev.data);
     if (msg.type === 'state') showState(msg);
@@ -74,4 +81,4 @@ function connect() {
     setTimeout(connect, 1000);
   };
 }
-connect();
+if (tab) connect();

@@ -11,7 +11,7 @@ let planId = V.plan_id;
 
 // ---------------------------------------------------------------- 3-D: frame A, X anterior, Y up, Z lateral
 const canvas = $('foot3d');
-const renderer = new THREE.WebGLRenderer({canvas, antialias: true, preserveDrawingBuffer: true});
+const renderer = new THREE.WebGLRenderer({canvas, antialias: false, preserveDrawingBuffer: true});   // (software GL here: no MSAA)
 renderer.setPixelRatio(1);
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0xf4f6f8);
@@ -101,7 +101,7 @@ function setAxis(a, origin, dir, len = 0.24) {
   a.tip.position.copy(origin.clone().addScaledVector(d, len));
   a.tip.quaternion.setFromUnitVectors(up, d);
 }
-const hasModel = V.model && !V.model.error;
+const hasModel = !!(V.model && !V.model.error);   // (three.js hides an object only for visible === false)
 const T = hasModel ? new THREE.Vector3(...V.model.ttj) : new THREE.Vector3(0, 0, 1);
 const S0 = hasModel ? new THREE.Vector3(...V.model.stj) : new THREE.Vector3(1, 0.7, 0.3);
 const sDF = hasModel ? V.model.signs[0] : 1;
@@ -128,35 +128,29 @@ orbit.addEventListener('change', () => renderer.render(scene, camera));
 // ---------------------------------------------------------------- strip charts (last 20 s)
 const WINDOW_S = 20;
 const rows = {t: [], df: [], inv: [], psi: [], theta: []};
+const ROM = V.rom || {df: NaN, pf: NaN, inv: NaN, ev: NaN};   // no ROM in the record: no limit lines
 function chart(el, label, up, down, upName, downName) {
-  const opts = {width: 520, height: 170, title: label, legend: {show: true},
-    scales: {x: {time: false}, y: {range: [-(down + 5), up + 5]}},
+  const opts = {width: 520, height: 170, title: label, legend: {show: true, live: false},
+    scales: {x: {time: false}, y: Number.isFinite(up) ? {range: [-(down + 5), up + 5]} : {}},
     axes: [{label: 's'}, {label: 'deg'}],
     series: [{label: 't'}, {label: label.split(' ')[0], stroke: '#2563eb', width: 2},
              {label: `${upName} ${up}°`, stroke: '#dc2626', dash: [6, 4], width: 1.5},
              {label: `${downName} ${down}°`, stroke: '#dc2626', dash: [6, 4], width: 1.5}]};
   return new uPlot(opts, [[0], [null], [up], [-down]], el);
 }
-const cDF = chart($('chart-df'), 'DF (+) / PF (−) about the TTJ', V.rom.df, V.rom.pf, 'DF limit', 'PF limit');
-const cIN = chart($('chart-inv'), 'INV (+) / EV (−) about the STJ', V.rom.inv, V.rom.ev, 'INV limit', 'EV limit');
+const cDF = chart($('chart-df'), 'DF (+) / PF (−) about the TTJ', ROM.df, ROM.pf, 'DF limit', 'PF limit');
+const cIN = chart($('chart-inv'), 'INV (+) / EV (−) about the STJ', ROM.inv, ROM.ev, 'INV limit', 'EV limit');
 function redraw() {
   const n = rows.t.length;
   const up = (v) => Array(n).fill(v);
-  cDF.setData([rows.t, rows.df, up(V.rom.df), up(-V.rom.pf)]);
-  cIN.setData([rows.t, rows.inv, up(V.rom.inv), up(-V.rom.ev)]);
+  cDF.setData([rows.t, rows.df, up(ROM.df), up(-ROM.pf)]);
+  cIN.setData([rows.t, rows.inv, up(ROM.inv), up(-ROM.ev)]);
 }
-let lastT = null, ticksSeen = 0;
-bus.addEventListener('ticks', (e) => {
-  for (const r of e.detail) {
-    if (lastT !== null && r.t_s < lastT - 1) for (const k in rows) rows[k].length = 0;   // a new motion
-    lastT = r.t_s;
-    rows.t.push(r.t_s); rows.df.push(r.df_deg); rows.inv.push(r.inv_deg); rows.psi.push(r.psi_deg); rows.theta.push(r.theta_deg);
-  }
-  ticksSeen += e.detail.length;
-  window.__ticksSeen = ticksSeen;
-  while (rows.t.length && rows.t[0] < lastT - WINDOW_S) for (const k in rows) rows[k].shift();
-  const r = e.detail[e.detail.length - 1];
-  window.__lastRow = r;
+let lastT = null, ticksSeen = 0, drawing = false;
+function draw() {
+  drawing = false;
+  const r = window.__lastRow;
+  $('charts-note').hidden = r.df_deg !== null && r.df_deg !== undefined;
   pose(r.psi_deg, r.theta_deg, r.phi_deg, r.df_deg);
   redraw();
   const f = (x) => x === null || x === undefined ? '—' : `${x.toFixed(1)}°`;
@@ -166,30 +160,64 @@ bus.addEventListener('ticks', (e) => {
   $('r-joint').textContent = `${f(r.df_deg)} / ${f(r.inv_deg)}`;
   $('r-margin').textContent = r.envelope_limit ? `${r.envelope_limit}: ${f(r.envelope_inside_deg)} inside` : '—';
   $('r-margin').className = r.envelope_inside_deg !== null && r.envelope_inside_deg < 2 ? 'warn' : '';
+}
+bus.addEventListener('ticks', (e) => {
+  for (const r of e.detail) {
+    if (lastT !== null && r.t_s < lastT - 1) for (const k in rows) rows[k].length = 0;   // a new motion
+    lastT = r.t_s;
+    rows.t.push(r.t_s); rows.df.push(r.df_deg); rows.inv.push(r.inv_deg); rows.psi.push(r.psi_deg); rows.theta.push(r.theta_deg);
+  }
+  ticksSeen += e.detail.length;
+  window.__ticksSeen = ticksSeen;
+  while (rows.t.length && rows.t[0] < lastT - WINDOW_S) for (const k in rows) rows[k].shift();
+  window.__lastRow = e.detail[e.detail.length - 1];
+  if (!drawing) { drawing = true; requestAnimationFrame(draw); }   // one drawing per frame the browser can give
 });
 
-// ---------------------------------------------------------------- control: lease, home, run
+// ---------------------------------------------------------------- control: lease, home, session, run
+const on = (id, ev, fn) => { const el = $(id); if (el) el.addEventListener(ev, fn); };
+const set = (id, k, v) => { const el = $(id); if (el) el[k] = v; };
+const PROBLEM_TITLES = {busy: 'The rig is busy.', absent: 'The rig is absent.', faulted: 'The rig is faulted.',
+                        'not homed': 'The rig is not homed.'};
 function controls() {
   const s = state;
-  if (!s) return;
+  if (!s || !V.open) return;
   const mine = s.you_control, moving = s.motion && s.motion.active;
   $('take').hidden = mine;
   $('release').hidden = !mine;
   $('take').disabled = !!s.lease && !mine;
   $('home').disabled = !mine || moving;
-  $('run').disabled = !mine || moving || !planId;
+  $('check').disabled = !mine || moving;
+  set('problem-home', 'disabled', !mine || moving);
+  set('problem-check', 'disabled', !mine || moving);
+  set('session', 'disabled', !mine || moving || !V.rom);
+  set('run', 'disabled', !mine || moving || !planId);
+  set('plan', 'disabled', !mine || moving || !($('plan-protocol') && $('plan-protocol').options.length));
   $('lease-line').textContent = mine ? 'This page controls the rig. Other pages watch.' :
       s.lease ? `Watching: ${s.lease.who} controls the rig since ${s.lease.since.slice(11, 19)}.` :
       'Nobody controls the rig: take control to home or run.';
 }
 bus.addEventListener('state', controls);
+let reloadAfter = null;
 bus.addEventListener('motion', (e) => {
   const m = e.detail;
   controls();
-  if (!m) return;
+  if (!m || !V.open) return;
   $('motion-line').textContent = `${m.what}: ${m.state}${m.message ? ' — ' + m.message : ''}`;
   $('motion-line').className = 'status ' + m.state;
-  $('motion-advice').textContent = m.advice || '';
+  $('motion-advice').textContent = m.rig_problem ? '' : (m.advice || '');
+  $('motion-step').textContent = m.active ? (m.step || '') : '';
+  const bar = $('motion-progress');
+  bar.hidden = !(m.active && m.progress && m.progress[1] > 0);
+  if (!bar.hidden) { bar.max = m.progress[1]; bar.value = m.progress[0]; }
+  $('motion-progress-text').textContent = bar.hidden ? '' :
+      `${m.progress[0].toFixed(0)} of ${m.progress[1].toFixed(0)}${m.kind === 'run' ? ' s' : ''}`;
+  const prob = $('rig-problem');
+  prob.hidden = !m.rig_problem || m.active;
+  if (m.rig_problem) {
+    $('rig-problem-title').textContent = PROBLEM_TITLES[m.rig_problem] || 'The rig cannot be driven.';
+    $('rig-problem-text').textContent = m.advice || '';
+  }
   const p = $('prompt');
   const mine = state && state.you_control;
   p.hidden = !(m.prompt && mine);
@@ -198,40 +226,79 @@ bus.addEventListener('motion', (e) => {
     for (const c of document.querySelectorAll('.neutral-check')) c.checked = false;
     $('confirm-neutral').disabled = true;
   }
+  // a finished session or run changes what the record holds: show it (once, when this page started it)
+  if (!m.active && reloadAfter === m.id) {
+    reloadAfter = null;
+    if (m.kind === 'session') {                                            // the model, the designer: a new page
+      sessionStorage.setItem('ankle-retake', '1');                         // which takes control again
+      setTimeout(() => location.reload(), 300);
+    }
+    else refreshFiles();                                                   // keep the live view of the run on screen
+  }
 });
 for (const c of document.querySelectorAll('.neutral-check')) c.addEventListener('change', () => {
   $('confirm-neutral').disabled = ![...document.querySelectorAll('.neutral-check')].every((x) => x.checked);
 });
-$('confirm-neutral').addEventListener('click', () => post('/api/answer', {yes: true}));
-$('cancel-neutral').addEventListener('click', () => post('/api/answer', {yes: false}));
-$('take').addEventListener('click', async () => {
+on('confirm-neutral', 'click', () => post('/api/answer', {yes: true}));
+on('cancel-neutral', 'click', () => post('/api/answer', {yes: false}));
+on('take', 'click', async () => {
   const r = await post('/api/lease');
   if (!r.ok) $('lease-line').textContent = r.data.error;
   else window.dispatchEvent(new Event('leased'));
 });
-$('release').addEventListener('click', async () => {
+on('release', 'click', async () => {
   const r = await post('/api/lease/release');
   if (!r.ok) $('lease-line').textContent = r.data.error;
 });
-$('home').addEventListener('click', async () => {
+async function home() {
   const r = await post('/api/home', {pid: V.pid});
   if (!r.ok) $('motion-line').textContent = r.data.error;
+}
+async function check() {
+  const r = await post('/api/check', {});
+  if (!r.ok) $('motion-line').textContent = r.data.error;
+}
+on('home', 'click', home);
+on('problem-home', 'click', home);
+on('check', 'click', check);
+on('problem-check', 'click', check);
+on('session', 'click', async () => {
+  $('session-error').textContent = '';
+  const r = await post('/api/session', {pid: V.pid, visit: V.visit, duration_s: $('session-s').value,
+                                        first_s: $('first-s').value, resume: $('session').textContent.startsWith('Continue')});
+  if (!r.ok) $('session-error').textContent = r.data.error;
+  else reloadAfter = r.data.motion.id;
 });
-$('run').addEventListener('click', async () => {
+async function refreshFiles() {
+  const r = await fetch(location.href);
+  const doc = new DOMParser().parseFromString(await r.text(), 'text/html');
+  const fresh = doc.getElementById('files-card');
+  if (fresh) $('files-card').innerHTML = fresh.innerHTML;
+  window.__filesRefreshed = (window.__filesRefreshed || 0) + 1;
+}
+on('run', 'click', async () => {
   $('run-error').textContent = '';
   const r = await post('/api/run', {pid: V.pid, visit: V.visit, plan_id: planId});
-  if (!r.ok) $('run-error').textContent = r.data.error;
+  if (!r.ok) {
+    $('run-error').textContent = r.data.error;
+    if (r.data.plan_id) {                   // a stale page: now it shows the current plan (and runs that one only if asked again)
+      planId = r.data.plan_id;
+      $('plan-line').textContent = `The visit's current plan: ${planId.slice(7, 19)}… (planned since this page was loaded).`;
+      controls();
+    }
+  } else reloadAfter = r.data.motion.id;
 });
-$('plan').addEventListener('click', async () => {
+on('plan', 'click', async () => {
   $('plan-line').textContent = 'planning…';
   const r = await post('/api/plan', {pid: V.pid, visit: V.visit, name: $('plan-protocol').value});
   if (!r.ok) { $('plan-line').textContent = r.data.error; return; }
   planId = r.data.plan_id;
-  $('plan-line').textContent = `Planned ${$('plan-protocol').value}: ${r.data.duration_s.toFixed(1)} s (${planId.slice(7, 19)}…).`;
+  $('plan-line').textContent = `Planned ${r.data.protocol}: ${r.data.duration_s.toFixed(1)} s (${planId.slice(7, 19)}…).`;
   controls();
 });
 
 // ---------------------------------------------------------------- protocol designer and preview
+if ($('design')) {
 const KIND_FIELDS = {dfpf: ['df_deg', 'pf_deg'], inev: ['inv_deg', 'ev_deg'], circumduction: ['df_deg', 'pf_deg', 'inv_deg', 'ev_deg']};
 const ALL = ['df_deg', 'pf_deg', 'inv_deg', 'ev_deg'];
 const body = document.querySelector('#exercises tbody');
@@ -274,12 +341,12 @@ function markField(field) {
   } else if (field === 'rest_s') $('rest_s').classList.add('bad');
 }
 const pj = new uPlot({width: 900, height: 190, title: 'Preview: joint angles about the patient\'s axes (deg)',
-  scales: {x: {time: false}}, axes: [{label: 's'}, {label: 'deg'}],
+  legend: {live: false}, scales: {x: {time: false}}, axes: [{label: 's'}, {label: 'deg'}],
   series: [{label: 't'}, {label: 'DF (+) / PF (−)', stroke: '#2563eb', width: 2}, {label: 'INV (+) / EV (−)', stroke: '#7c3aed', width: 2},
            {label: `DF limit ${V.rom.df}°`, stroke: '#dc2626', dash: [6, 4]}, {label: `PF limit ${V.rom.pf}°`, stroke: '#dc2626', dash: [6, 4]},
            {label: `INV limit ${V.rom.inv}°`, stroke: '#f59e0b', dash: [3, 3]}, {label: `EV limit ${V.rom.ev}°`, stroke: '#f59e0b', dash: [3, 3]}]},
   [[0], [null], [null], [null], [null], [null], [null]], $('preview-joint'));
-const pg = new uPlot({width: 900, height: 160, title: 'Preview: gimbal angles (deg)', scales: {x: {time: false}},
+const pg = new uPlot({width: 900, height: 160, title: 'Preview: gimbal angles (deg)', legend: {live: false}, scales: {x: {time: false}},
   axes: [{label: 's'}, {label: 'deg'}],
   series: [{label: 't'}, {label: 'outer ψ', stroke: '#3b82f6', width: 2}, {label: 'inner θ', stroke: '#10b981', width: 2}]},
   [[0], [null], [null]], $('preview-gimbal'));
@@ -327,5 +394,14 @@ $('save-protocol').addEventListener('click', async () => {
 });
 addExercise({kind: 'dfpf', df_deg: Math.min(10, V.rom.df), pf_deg: Math.min(15, V.rom.pf), reps: 2, max_speed_dps: 20, hold_s: 0.5});
 if (hasModel) edited();
+}
 if (state) { controls(); bus.dispatchEvent(new CustomEvent('motion', {detail: state.motion})); }
+async function retake() {                  // after this page reloaded itself: control again, once the old page is gone
+  for (let i = 0; i < 20; i++) {
+    const r = await post('/api/lease');
+    if (r.ok) return;
+    await new Promise((ok) => setTimeout(ok, 250));
+  }
+}
+if (V.open && sessionStorage.getItem('ankle-retake')) { sessionStorage.removeItem('ankle-retake'); retake(); }
 window.__visitReady = true;

@@ -1,0 +1,205 @@
+"""The console as a front end of the pipeline and the record, through its ASGI app (no browser):
+the designed session, the plan and the run are the pipeline's stages with the console's controls
+(the stop, the live view) and what they make is in the record; a rig that is busy, absent or
+faulted is named with what to do; an unreachable database is one line, never a trace."""
+from __future__ import annotations
+
+import os
+import re
+import time
+
+import pytest
+from starlette.testclient import TestClient
+
+import hil.rig
+from ankle_ocp.app.console.server import build_app
+from ankle_ocp.app.pipeline import RigSpec
+from ankle_ocp.formats.runlog import read_run_log
+from ankle_ocp.rom import Rom
+from hil.sim_rig import SimRig
+from hil.stream import OPERATOR_STOP
+from tests.app.console.conftest import AXES
+from tests.app.console.test_security import PORT, ROM, _page, _post, make_console, open_visit
+
+PROTOCOL = {"rest_s": "1", "exercise": [{"kind": "dfpf", "df_deg": "10", "pf_deg": "12", "reps": "3",
+                                         "max_speed_dps": "20"}]}
+
+
+class Page:
+    """One page of the console in a test: its CSRF token and page id, and the heartbeat a page's
+    worker would send (the dead-man rule is always on)."""
+
+    def __init__(self, console, client, path):
+        self.c, self.client = console, client
+        self.csrf, self.tab = _page(client, path)
+
+    def post(self, path, **body):
+        self.beat()                                  # (a planning or a save took the test longer than 0.5 s)
+        return _post(self.client, path, self.csrf, {"tab": self.tab, **body})
+
+    def beat(self):
+        h = self.c.lease.holder(moving=self.c.runner.active)
+        if h is not None:
+            self.c.lease.beat(h.sid, self.tab)
+
+    def follow(self, timeout_s=300.0, stop_after_ticks=None, answer=True) -> dict:
+        """The motion to its end: the heartbeat sent, the neutral confirmation answered, the stop
+        pressed after ``stop_after_ticks`` ticks; its last state."""
+        deadline, stopped = time.monotonic() + timeout_s, False
+        while time.monotonic() < deadline:
+            self.beat()
+            m = self.client.get("/api/state").json()["motion"]
+            if m["prompt"]:
+                self.post("/api/answer", yes=answer)
+            if stop_after_ticks is not None and not stopped and m["ticks"] > stop_after_ticks:
+                self.post("/api/stop", clicked_at=time.time())
+                stopped = True
+            if not m["active"]:
+                return m
+            time.sleep(0.05)
+        raise AssertionError(f"the motion did not end in {timeout_s:g} s")
+
+
+def fast_console(tmp_path, **kw):
+    """A console on the twin in simulated time (a test's rig; the command line's runs in real time)."""
+    return make_console(tmp_path, rig=RigSpec("sim", AXES, sim_fast=True, state_dir=str(tmp_path / "state")), **kw)
+
+
+@pytest.mark.slow
+def test_the_visit_is_the_pipelines_session_plan_and_run_and_the_record_holds_it(tmp_path):
+    c = fast_console(tmp_path)
+    client = TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False)
+    with client:
+        rec = c.record()
+        n = open_visit(c, model=False)
+        page = Page(c, client, f"/patients/P0001/visits/{n}")
+        assert page.post("/api/lease").status_code == 200
+        assert page.post("/api/plan", pid="P0001", visit=n, name="p1").status_code == 400     # no protocol, no model
+        r = page.post("/api/session", pid="P0001", visit=n, duration_s="30", first_s="15")
+        assert r.status_code == 200, r.text
+        m = page.follow()
+        assert m["state"] == "done" and "new visit 1: registered" in m["message"], m
+        assert c.fanout.observed > 1000                        # the live view saw the acquisitions' ticks
+        row = rec.visits("P0001")[0]
+        assert row.acquisitions == 2 and row.model is not None and max(row.model.ci95_deg) < 3.0
+        assert {"session_first.csv", "session_second.csv", "model.json"} <= set(rec.visit_files("P0001", 1))
+        html = client.get(f"/patients/P0001/visits/{n}").text
+        assert "TTJ (DF/PF)" in html and 'href="/files/P0001/1/model.json"' in html and 'id="design"' in html
+        # a protocol of the record, planned by the pipeline, run with the stop pressed, then run whole
+        assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=PROTOCOL).status_code == 200
+        r = page.post("/api/plan", pid="P0001", visit=n, name="pumps")
+        assert r.status_code == 200, r.text
+        plan_id = r.json()["plan_id"]
+        assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
+        m = page.follow(stop_after_ticks=300)
+        assert m["state"] == "stopped" and m["stop_source"] == "button" and m["stop_reason"] == OPERATOR_STOP, m
+        assert m["soft_stop_began_at"] >= m["stop_requested_at"]
+        runs = rec.visit_runs("P0001", 1)
+        assert [(r.log_name, r.outcome, r.stop_reason) for r in runs] == [("run_log.csv", "stopped", OPERATOR_STOP)]
+        log = read_run_log(c.work.folder("P0001", n) / "run_log.csv")
+        assert log["phase"][-1] == "park" and "stop" in set(log["phase"])
+        assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
+        m = page.follow()
+        assert m["state"] == "done" and m["result"]["log"] == "run_log-2.csv", m
+        assert "kept in the console's folder" in m["advice"]
+        html = client.get(f"/patients/P0001/visits/{n}").text
+        assert "run_log-2.csv" in re.search(r'id="unrecorded">(.*?)</p>', html, re.S).group(1)
+        assert client.get("/files/P0001/1/run_log.csv").text.startswith("#")
+        report = client.get("/reports/P0001/1")
+        assert report.status_code == 200 and "<html" in report.text.lower()
+        patient = client.get("/patients/P0001").text
+        assert "data:image/svg+xml;base64," in patient and "Visit 1" in patient
+        assert "Progress" in client.get("/patients/P0001/progress").text
+
+
+def _check(c, client, timeout_s=60.0) -> dict:
+    """Check the rig (reconnect) from a page, which then lets go of the rig."""
+    page = Page(c, client, "/patients")
+    assert page.post("/api/lease").status_code == 200
+    r = page.post("/api/check")
+    assert r.status_code == 200, r.text
+    m = page.follow(timeout_s)
+    assert page.post("/api/lease/release").status_code == 200
+    return m
+
+
+def test_a_busy_absent_or_faulted_rig_is_named_with_what_to_do(tmp_path, monkeypatch):
+    import serial
+    # busy: another program holds the serial port (the port lock of every serial back-end)
+    master, slave = os.openpty()
+    port = os.ttyname(slave)
+    holder = serial.Serial(port, exclusive=True)
+    try:
+        c = make_console(tmp_path / "busy", rig=RigSpec(port, state_dir=str(tmp_path / "state")))
+        with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}") as client:
+            m = _check(c, client)
+            assert m["state"] == "failed" and m["rig_problem"] == "busy" and "busy" in m["message"], m
+            assert f"this process {os.getpid()}" in m["message"] and "Check the rig" in m["advice"]
+            open_visit(c, model=False)
+            page = Page(c, client, "/patients/P0001/visits/1")
+            assert page.post("/api/lease").status_code == 200
+            assert page.post("/api/home", pid="P0001").status_code == 200
+            m = page.follow()
+            assert m["kind"] == "home" and m["rig_problem"] == "busy", m                  # homing is refused the same way, nothing moved
+    finally:
+        holder.close()
+        os.close(master)
+        os.close(slave)
+    # absent: the board unplugged (no such port)
+    c = make_console(tmp_path / "absent", rig=RigSpec("/dev/ttyACM-unplugged", state_dir=str(tmp_path / "state")))
+    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}") as client:
+        m = _check(c, client)
+        assert m["state"] == "refused" and m["rig_problem"] == "absent" and "no such serial port" in m["message"], m
+        assert "cable" in m["advice"] and "Check the rig" in m["advice"]
+    # faulted: the patient's stop button is pressed on the rig
+
+    def pressed(spec, sim_axes=None, **kw):
+        r = SimRig(sim_axes=sim_axes, **kw)
+        r.set_button(True)
+        return r
+    monkeypatch.setattr(hil.rig, "open_rig", pressed)
+    c = fast_console(tmp_path / "faulted")
+    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}") as client:
+        m = _check(c, client)
+        assert m["state"] == "stopped" and m["rig_problem"] == "faulted" and "stop_button" in m["message"], m
+        assert "Home" in m["advice"]
+        n = open_visit(c)
+        page = Page(c, client, f"/patients/P0001/visits/{n}")
+        assert page.post("/api/lease").status_code == 200
+        assert page.post("/api/home", pid="P0001").status_code == 200
+        m = page.follow()
+        assert m["kind"] == "home" and m["state"] == "failed" and m["rig_problem"] == "faulted" and "button_open" in m["message"], m
+        html = client.get(f"/patients/P0001/visits/{n}").text
+        assert 'id="rig-problem"' in html and 'id="problem-home"' in html and 'id="problem-check"' in html
+
+
+def test_an_unreachable_database_is_one_line_and_no_trace(tmp_path):
+    from tests.app.record.conftest import _free_port, new_pg_database, postgres_server
+    # a server that is not there (a wrong --db, the clinic's server down when the console starts)
+    c = make_console(tmp_path / "none", db=f"postgresql://postgres@127.0.0.1:{_free_port()}/clinic")
+    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False) as client:
+        for path in ("/patients", "/patients/P0001"):
+            r = client.get(path)
+            assert r.status_code == 503 and "cannot reach the database server at host 127.0.0.1" in r.text, path
+            assert "Traceback" not in r.text and "sqlalchemy" not in r.text.lower() and "File \"" not in r.text
+            assert r.text.count('class="error"') == 1
+        r = client.get("/api/state")
+        assert r.status_code == 200                           # the rig's state needs no database: the stop stays
+    # the database goes away while the console is up
+    with postgres_server() as server:
+        url = new_pg_database(server)
+        c = make_console(tmp_path / "pg", db=url)
+        client = TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False)
+        client.__enter__()
+        c.record().add_patient("P0001", "right", rom=ROM)
+        assert "P0001" in client.get("/patients").text
+        csrf, _ = _page(client, "/patients")
+    try:                                                      # the server is stopped now
+        r = client.get("/patients")
+        assert r.status_code == 503 and "cannot reach the database server" in r.text and "Traceback" not in r.text
+        assert "The patient record cannot be reached" in r.text and r.text.count('class="error"') == 1
+        r = _post(client, "/api/protocol", csrf, {"pid": "P0001", "name": "p", "protocol": PROTOCOL})
+        assert r.status_code == 503 and "cannot reach the database server" in r.json()["error"]
+        assert "Traceback" not in r.text
+    finally:
+        client.__exit__(None, None, None)
