@@ -36,7 +36,7 @@ DB_ENV = "ANKLE_OCP_DB"
 STORE_ENV = "ANKLE_OCP_STORE"
 DEFAULT_NAME = "record.sqlite"
 #: every schema revision this version knows, oldest first (the migrations' ids)
-REVISIONS = ("0001", "0002", "0003")
+REVISIONS = ("0001", "0002", "0004")
 BUSY_TIMEOUT_S = 30.0
 #: the advisory lock PostgreSQL writers queue on (any constant; "ankle" on a phone keypad)
 PG_LOCK = 26553

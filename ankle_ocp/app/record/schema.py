@@ -21,7 +21,7 @@ from sqlalchemy import (BigInteger, Boolean, DateTime, Float, ForeignKey, Index,
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 #: the Alembic revision these models describe (the newest migration)
-HEAD = "0003"
+HEAD = "0004"
 SHA = String(64)           #: a sha256 in hex
 HASH = String(71)          #: ``sha256:<hex>`` (model_hash, plan_samples_hash)
 

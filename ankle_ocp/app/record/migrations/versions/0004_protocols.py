@@ -1,13 +1,13 @@
 """The patients' saved therapy protocols (``protocols``: patient, name, the PROTOCOL.toml's sha256
 in the store, when saved; every version kept, the newest of a name in use).
 
-Revision ID: 0003
-Revises: 0002
+Revision ID: 0004
+Revises: 0002 (0003 once the versioned visit files of issue 29 are on this branch)
 """
 from alembic import op
 import sqlalchemy as sa
 
-revision = "0003"
+revision = "0004"
 down_revision = "0002"
 branch_labels = None
 depends_on = None
