@@ -14,13 +14,13 @@ import sys
 
 from ankle_ocp import __version__
 from ankle_ocp.app import (cli_db, cli_design, cli_identify, cli_model, cli_patient, cli_plan, cli_progress, cli_rig,
-                           cli_serve, cli_session, cli_simulate, cli_study, cli_workflow)
+                           cli_rom, cli_serve, cli_session, cli_simulate, cli_study, cli_workflow)
 from ankle_ocp.errors import AnkleOcpError, Terminated
 
 #: the sub-commands' registrations, in ``--help`` order: the clinician's workflow first
 COMMANDS = (cli_rig.register_home, cli_session.register, cli_plan.register, cli_rig.register_run,
-            cli_workflow.register_report, cli_workflow.register_demo, cli_rig.register_acquire, cli_identify.register,
-            cli_design.register, cli_simulate.register, cli_model.register, cli_study.register,
+            cli_workflow.register_report, cli_rom.register, cli_workflow.register_demo, cli_rig.register_acquire,
+            cli_identify.register, cli_design.register, cli_simulate.register, cli_model.register, cli_study.register,
             cli_patient.register, cli_progress.register, cli_db.register, cli_serve.register)
 
 
@@ -33,6 +33,8 @@ foot strapped at neutral, into the patient's session folder DIR:
   3. ankle-ocp plan DIR                               therapy about the ankle's axes   -> DIR/plan.csv
   4. ankle-ocp run DIR --rig /dev/ttyACM0             on the rig                       -> DIR/run_log.csv
   5. ankle-ocp report DIR                             one page for the file            -> DIR/report.html
+Between 2 and 3, if the ROM is to be measured: ankle-ocp rom DIR --rig /dev/ttyACM0 (end-feel), then a
+clinician's rom --accept, then plan DIR --rom-from DIR/rom_assessment.json.
 On the digital twin: --rig sim; add --confirm to home, --sim-fast --home --confirm to session and run
 (each --rig sim is a new simulated board, homed in its own connection, on simulated time).
 'ankle-ocp demo' runs all five on a synthetic patient."""

@@ -10,15 +10,16 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from ankle_ocp.app.cliutil import output_path
 from ankle_ocp.app.pipeline.acquisitions import check_envelope
-from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, connected
+from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, check_current_limit, connected
 from ankle_ocp.app.session_folder import default_output, standard_input
+from ankle_ocp.consistency import ModelConsistency
 from ankle_ocp.envelope import Envelope, ModelEnvelope, PopulationEnvelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
@@ -42,13 +43,16 @@ SUMMARY_KEYS = ("plan_samples_hash", "model_hash", "limits", "rom_deg")
 class RunRequest:
     """What to run: ``plan`` (PLAN.csv of ``ankle-ocp plan``, or a session folder) on ``rig`` (its
     ``side`` and ``rig_id`` are checked against the model's), logged to ``log`` (None: the session
-    folder's run_log.csv); ``model``: MODEL.json (default: the one recorded in the plan's summary)."""
+    folder's run_log.csv); ``model``: MODEL.json (default: the one recorded in the plan's summary);
+    ``current_limit_a``: each motor's current limit this session (None: the host's default). On the
+    twin or the emulator the simulated foot is the model's side unless ``rig.side`` says otherwise."""
 
     plan: str | Path
     rig: RigSpec
     log: str | Path | None = None
     model: str | None = None
     tracking_limit_deg: float = DEFAULT_TRACKING_LIMIT_DEG
+    current_limit_a: float | None = None
     force: bool = False
     controls: Controls = QUIET
 
@@ -182,6 +186,7 @@ def run(req: RunRequest, *, rig: Rig | None = None, comments: tuple[str, ...] = 
     if v > MAX_TRACKING_LIMIT_DEG:
         raise BadInput(f"{v:g} deg would switch the tracking check off; expected at most {MAX_TRACKING_LIMIT_DEG:g} deg",
                        where="--tracking-limit-deg")
+    check_current_limit(req.current_limit_a)
     spec.check()
     limits = spec.limits()
     plan_path = standard_input(req.plan, "plan")
@@ -207,11 +212,15 @@ def run(req: RunRequest, *, rig: Rig | None = None, comments: tuple[str, ...] = 
     check_envelope(envelope, plan.psi_deg, plan.theta_deg, plan.t, str(plan_path), "plan t")
     head = [f"model {model_src}" if model_src else "model: none (no off-axis report)"]
     head += [c for c in (spec.sim_comment(" "),) if c] + list(comments)
+    if spec.simulated and spec.side is None and model is not None:
+        spec = replace(spec, side=model.side)     # the simulated foot is the plan's model's foot
+    consistency = ModelConsistency(model, Path(model_src).name) if model is not None else None
     outcome, report, message = Outcome.COMPLETED, None, None
     with connected(spec, "run", ctl.echo, rig) as r:
         try:
-            report = run_plan(r, plan, limits, log_path, model=model, envelope=envelope,
-                              tracking_limit_deg=req.tracking_limit_deg, zero=False, comments=head,
+            report = run_plan(r, plan, limits, log_path, model=model, envelope=envelope, consistency=consistency,
+                              tracking_limit_deg=req.tracking_limit_deg, current_limit_a=req.current_limit_a,
+                              zero=False, comments=head,
                               progress=ctl.progress, echo=ctl.echo, plan_source=str(plan_path), controls=ctl.stream)
         except RunAborted as exc:
             outcome, report, message = Outcome.STOPPED, exc.report, str(exc)
