@@ -203,3 +203,65 @@ def test_an_unreachable_database_is_one_line_and_no_trace(tmp_path):
         assert "Traceback" not in r.text
     finally:
         client.__exit__(None, None, None)
+
+
+def test_the_console_and_a_command_line_run_cannot_drive_one_rig(tmp_path, emulator_built):
+    """One serial rig (the real firmware under simavr, on its pseudo-terminal): while the console
+    runs a plan, ``ankle-ocp run`` on the same port is refused (the port lock), and while the command
+    line runs, the console is told the rig is busy; both keep the rig's zero in one state folder."""
+    import subprocess
+    import sys
+    from hil.emulator_rig import EmulatorRig
+    emu = EmulatorRig(build=False)
+    port = emu.start()
+    state = tmp_path / "state"
+    try:
+        c = make_console(tmp_path, rig=RigSpec(port, state_dir=str(state)))
+        with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}") as client:
+            n = open_visit(c)
+            page = Page(c, client, f"/patients/P0001/visits/{n}")
+            assert page.post("/api/lease").status_code == 200
+            assert page.post("/api/home", pid="P0001").status_code == 200
+            m = page.follow(60)
+            assert m["kind"] == "home" and m["state"] == "done", m
+            assert len(list(state.glob("*.json"))) == 1                # the confirmed zero, where `run` looks for it
+            assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=PROTOCOL).status_code == 200
+            r = page.post("/api/plan", pid="P0001", visit=n, name="pumps")
+            plan_id = r.json()["plan_id"]
+            folder = c.work.folder("P0001", n)
+            cli = [sys.executable, "-m", "ankle_ocp", "run", str(folder / "plan.csv"), "--rig", port,
+                   "--state-dir", str(state), "--log", str(tmp_path / "cli_log.csv")]
+            # the console drives: the command line is refused, nothing it logs
+            assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
+            deadline = time.monotonic() + 60
+            while client.get("/api/state").json()["motion"]["ticks"] < 100 and time.monotonic() < deadline:
+                page.beat()
+                time.sleep(0.05)
+
+            def beat_while(proc):
+                while proc.poll() is None:
+                    page.beat()
+                    time.sleep(0.05)
+            proc = subprocess.Popen(cli, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            beat_while(proc)
+            out, err = proc.communicate()
+            assert proc.returncode == 3 and "busy" in err and port in err and "Traceback" not in err, (out, err)
+            assert not (tmp_path / "cli_log.csv").exists() or "plan" not in (tmp_path / "cli_log.csv").read_text()
+            m = page.follow(120)
+            assert m["state"] == "done", m                             # the console's run was not disturbed
+            # the command line drives: the console is told the rig is busy
+            proc = subprocess.Popen(cli + ["--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            try:
+                deadline = time.monotonic() + 60
+                while (not (tmp_path / "cli_log.csv").exists() or (tmp_path / "cli_log.csv").stat().st_size < 2000) \
+                        and time.monotonic() < deadline and proc.poll() is None:
+                    time.sleep(0.1)
+                assert proc.poll() is None, proc.communicate()
+                assert page.post("/api/check").status_code == 200
+                m = page.follow(30)
+                assert m["kind"] == "check" and m["rig_problem"] == "busy" and "busy" in m["message"], m
+            finally:
+                out, err = proc.communicate(timeout=120)
+            assert proc.returncode == 0, err
+    finally:
+        emu.close()
