@@ -5,15 +5,10 @@ import time
 
 import pytest
 
-from ankle_ocp.app.pipeline import PlanRequest, plan
-from ankle_ocp.app.record import open_record
-from ankle_ocp.app.workflow import protocol_text
 from ankle_ocp.formats.runlog import read_run_log
-from ankle_ocp.rom import Rom
 from hil.stream import OPERATOR_STOP
-from tests.app.console.conftest import shot, start_server, write_visit_model
+from tests.app.console.conftest import prepare_visit, shot, start_server
 from tests.app.console.test_browser import _ended, _motion, _press_stop, _start_run, _take_control
-from trajectories.protocol import Protocol
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -21,20 +16,8 @@ PROTOCOL = {"rest_s": 1.0, "rom_deg": {"df": 20, "pf": 40, "inv": 30, "ev": 15},
             "exercise": [{"kind": "dfpf", "df_deg": 12, "pf_deg": 20, "reps": 4, "max_speed_dps": 20}]}
 
 
-def prepare(tmp_path, pid: str = "P0007"):
-    """A patient of the record with an open visit: its model (the emulator's hidden patient), a saved
-    protocol and its plan, as the console's visit page leaves them."""
-    db = str(tmp_path / "record" / "record.sqlite")
-    with open_record(db) as rec:
-        rec.add_patient(pid, "right", rom=Rom(20, 40, 30, 15))
-        folder = write_visit_model(tmp_path / "work", pid, 1).parent
-        rec.save_protocol(pid, "pumps", protocol_text(Protocol.from_dict(PROTOCOL), ["test"]))
-        plan(PlanRequest(folder, out=str(folder) + "/", protocol=rec.protocol_path(pid, "pumps")))
-    return db, folder
-
-
 def test_stop_and_dead_man_on_the_emulator(tmp_path, chromium, emulator_built):
-    db, folder = prepare(tmp_path)
+    db, folder = prepare_visit(tmp_path, PROTOCOL)
     server = start_server(tmp_path, rig="emulator", db=db)
     ctx = chromium.new_context(viewport={"width": 1280, "height": 1100})
     try:

@@ -201,6 +201,8 @@ def test_an_unreachable_database_is_one_line_and_no_trace(tmp_path):
         r = _post(client, "/api/protocol", csrf, {"pid": "P0001", "name": "p", "protocol": PROTOCOL})
         assert r.status_code == 503 and "cannot reach the database server" in r.json()["error"]
         assert "Traceback" not in r.text
+        r = _post(client, "/api/stop", csrf, {})                  # the stop needs no database
+        assert r.status_code == 200 and r.json()["stopping"] is False
     finally:
         client.__exit__(None, None, None)
 
