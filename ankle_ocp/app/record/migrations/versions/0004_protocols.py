@@ -2,13 +2,13 @@
 in the store, when saved; every version kept, the newest of a name in use).
 
 Revision ID: 0004
-Revises: 0002 (0003 once the versioned visit files of issue 29 are on this branch)
+Revises: 0003 (the versioned visit files)
 """
 from alembic import op
 import sqlalchemy as sa
 
 revision = "0004"
-down_revision = "0002"
+down_revision = "0003"
 branch_labels = None
 depends_on = None
 
