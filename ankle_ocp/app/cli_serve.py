@@ -17,7 +17,7 @@ from ankle_ocp.app.cliutil import add_db_option, parse_axes
 from ankle_ocp.app.console.security import DEFAULT_BIND, is_loopback, new_token, parse_bind
 from ankle_ocp.app.pipeline import RigSpec
 from ankle_ocp.errors import BadInput
-from hil.homing import STATE_DIR_ENV, state_dir
+from ankle_ocp.state import STATE_DIR_ENV, state_dir
 
 #: the visits' session folders, in the state folder unless --work says otherwise
 WORK_NAME = "console"
