@@ -118,10 +118,7 @@ class Console:
 
     def db_sync(self, fn, *args):
         """``fn(record, *args)``; the record's 'cannot be reached' as :class:`DatabaseDown`."""
-        try:
-            return fn(self.record(), *args)
-        except (Unreachable, RecordingFailed) as exc:
-            raise DatabaseDown(str(exc)) from None
+        return _reaching_record(lambda: fn(self.record(), *args))
 
     async def db(self, fn, *args):
         """``fn(record, *args)`` in a worker thread: the event loop (the live view) never waits for the database."""
@@ -158,7 +155,11 @@ class Console:
                                                   login_required=self.config.login_required, **ctx)
         return HTMLResponse(html, status)
 
-    # --- the rig for a patient ----------------------------------------------------------------
+    # --- the patient and the rig for a patient -----------------------------------------------
+    def patient_ref(self, pid: str) -> pipeline.PatientRef:
+        """The patient in the console's record, for the pipeline's stages (the record guards and registers)."""
+        return pipeline.PatientRef(pid, pipeline.RecordRef(self.config.db, self.config.db_store))
+
     def rig_for(self, side: str, prompt) -> RigSpec:
         """The console's rig with the patient's foot; a simulated board (new at every connection)
         is homed in the motion's own connection, with the neutral confirmation asked on the page."""
@@ -379,7 +380,7 @@ def _visit_context(c: Console, rec: Record, pid: str, n: int) -> dict:
     runs = rec.visit_runs(pid, n) if row is not None else []
     model_path = (folder / FILES["model"]) if folder is not None and (folder / FILES["model"]).is_file() else (
         rec.file_path(files[FILES["model"]]) if FILES["model"] in files else None)
-    recorded = set(files.values())
+    recorded = set(files.values()) | {r.log_sha256 for r in runs}     # a later run is a version of run_log.csv
     unrecorded = [p.name for p in c.work.run_logs(folder)] if folder is not None else []
     unrecorded = [name for name in unrecorded if sha256_file(folder / name) not in recorded]
     session_files = [f for f in ("pattern_first.csv", "session_first.csv", "model_first.json", "pattern_second.csv",
@@ -395,22 +396,26 @@ def _visit_context(c: Console, rec: Record, pid: str, n: int) -> dict:
             "rom": None if rom is None else {"df": rom.df, "pf": rom.pf, "inv": rom.inv, "ev": rom.ev}}
 
 
-def _register(c: Console, pid: str, n: int) -> str:
-    """Register visit ``n``'s folder in the record (as ``ankle-ocp db import`` does): the line to show."""
-    folder = c.work.folder(pid, n)
-    reg = c.db_sync(lambda rec: rec.register_session_folder(pid, folder))
-    if reg.visit != n:                       # a command registered another visit meanwhile: keep the record's number
-        c.work.renumber(pid, n, reg.visit)
-    return reg.line()
+def _recorded(c: Console, pid: str, n: int, recorded: pipeline.Recorded | None) -> dict:
+    """What a stage's registration in the record did (the pipeline's ``recorded``), for the page in one
+    line: ``registered`` when it did, ``advice`` (why not; the files stay in the visit's folder) when
+    it did not. A new visit the record numbered otherwise renames the console's folder to its number."""
+    if recorded is None:
+        return {}
+    if not recorded.ok:
+        return {"advice": f"{recorded.line()} (they are in the console's folder of the visit)"}
+    reg = recorded.registration
+    if reg.new_visit and reg.visit != n and c.work.folder(pid, n) is not None:
+        c.work.renumber(pid, n, reg.visit)  # a command registered another visit meanwhile: the record's number
+    return {"registered": recorded.line()}
 
 
-def _register_quietly(c: Console, pid: str, n: int) -> tuple[str, str | None]:
-    """:func:`_register`, its refusal or an unreachable record said in one line, never raised: the
-    motion is done and its files are kept in the visit's folder either way."""
+def _reaching_record(fn, *args):
+    """``fn(*args)`` (a pipeline stage); the record's 'cannot be reached' as :class:`DatabaseDown`."""
     try:
-        return _register(c, pid, n), None
-    except (BadInput, DatabaseDown) as exc:
-        return "", f"not registered in the record: {exc}; the files are kept in the console's folder of the visit"
+        return fn(*args)
+    except (Unreachable, RecordingFailed) as exc:
+        raise DatabaseDown(str(exc)) from None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -676,17 +681,17 @@ def build_app(console: Console) -> Starlette:
         resume = bool(data.get("resume"))
 
         def work(controls, prompt):
-            req = pipeline.SessionRequest(folder, c.rig_for(p.side, prompt), p.rom, duration, first, patient_id=p.pid,
-                                          resume=resume, controls=controls)
+            req = pipeline.SessionRequest(folder, c.rig_for(p.side, prompt), p.rom, duration, first, resume=resume,
+                                          controls=controls, patient=c.patient_ref(p.pid))
             res = pipeline.session(req)
             if res.outcome is not Outcome.COMPLETED:
                 s = res.stop
                 where = f"at stage {s.index}/6 ({s.stage.title}); kept: {', '.join(s.kept)}"
                 return {"outcome": res.outcome, "stage": s.stage.key, "detail": where,
                         "message": f"stopped {where}: {s.reason}; Continue the session resumes it"}
-            line, problem = _register_quietly(c, p.pid, n)
-            return {"outcome": Outcome.COMPLETED, "registered": line, "advice": problem or "",
-                    "message": f"session done: model.json identified; {line or problem}"}
+            said = _recorded(c, p.pid, n, res.recorded)
+            return {"outcome": Outcome.COMPLETED, **said,
+                    "message": f"session done: model.json identified; {res.recorded.line()}"}
         return _start("session", f"designed session of visit {n} of {p.pid}", work)
 
     async def api_preview(request: Request):
@@ -732,10 +737,11 @@ def build_app(console: Console) -> Starlette:
         proto = await c.db(lambda rec: rec.protocol_path(p.pid, name))
         _model_of(folder)
         req = pipeline.PlanRequest(folder, out=str(folder) + "/", protocol=proto, rig_config=c.config.rig.config,
-                                   force=True)
-        res = await asyncio.to_thread(pipeline.plan, req)
+                                   force=True, patient=c.patient_ref(p.pid))
+        res = await asyncio.to_thread(_reaching_record, pipeline.plan, req)
         log.info("visit %d of %s planned (%s)", n, p.pid, name)
-        return JSONResponse({"plan_id": res.plan_hash, "duration_s": round(res.plan.duration, 2), "protocol": name})
+        return JSONResponse({"plan_id": res.plan_hash, "duration_s": round(res.plan.duration, 2), "protocol": name,
+                             "recorded": res.recorded.line(), "recorded_ok": res.recorded.ok})
 
     async def api_run(request: Request):
         data = await _json(request)
@@ -751,21 +757,16 @@ def build_app(console: Console) -> Starlette:
         log_path = c.work.next_log(folder)
 
         def work(controls, prompt):
-            res = pipeline.run(pipeline.RunRequest(folder, c.rig_for(p.side, prompt), log_path, controls=controls))
+            # the record's guard (the plan is this patient's, for the latest accepted model, within the
+            # record's current ROM) refuses before the rig is opened: the page shows why, nothing moved
+            res = pipeline.run(pipeline.RunRequest(folder, c.rig_for(p.side, prompt), log_path, controls=controls,
+                                                   patient=c.patient_ref(p.pid)))
             out = {"outcome": res.outcome, "log": log_path.name, "plan_id": plan_id,
                    "message": res.message or (res.report.summary_lines()[0] if res.report else res.outcome.value),
-                   "report": res.report.to_dict() if res.report is not None else None}
+                   "report": res.report.to_dict() if res.report is not None else None,
+                   **_recorded(c, p.pid, n, res.recorded)}
             if res.report is not None and res.report.fault:
                 out["rig_problem"] = "faulted"
-            if log_path.name != FILES["run_log"]:
-                if log_path.exists():     # the record keeps a visit folder's run_log.csv: a later run stays here
-                    out["advice"] = (f"{log_path.name} is kept in the console's folder of the visit: the record "
-                                     f"registers one run per visit folder ({FILES['run_log']}) for now")
-            elif log_path.exists():
-                line, problem = _register_quietly(c, p.pid, n)
-                out["registered"] = line
-                if problem:
-                    out["advice"] = problem
             return out
         return _start("run", f"run of visit {n} of {p.pid} ({log_path.name})", work)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from ankle_ocp.app.pipeline import PlanRequest, plan
+from ankle_ocp.app.pipeline import PatientRef, PlanRequest, RecordRef, plan
 from ankle_ocp.app.workflow import protocol_text
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
@@ -117,13 +117,17 @@ def shot(page, name: str, full_page: bool = True) -> Path:
 def prepare_visit(tmp: Path, protocol: dict, pid: str = "P0007", name: str = "pumps") -> tuple[str, Path]:
     """A patient of a new record (in ``tmp/record``) with an open visit in ``tmp/work``: its model
     (the twin's and the emulator's hidden patient), a saved protocol and its plan, as the console's
-    visit page leaves them. Returns (the record's URL, the visit's folder)."""
+    visit page leaves them (the model registered as visit 1, the plan registered for the patient).
+    Returns (the record's URL, the visit's folder)."""
     from ankle_ocp.app.record import open_record  # local import: SQLAlchemy, only for the tests that need a record
     db = str(tmp / "record" / "record.sqlite")
     with open_record(db) as rec:
         r = protocol["rom_deg"]
         rec.add_patient(pid, "right", rom=Rom(r["df"], r["pf"], r["inv"], r["ev"]))
         folder = write_visit_model(tmp / "work", pid, 1).parent
+        rec.register_session_folder(pid, folder)
         rec.save_protocol(pid, name, protocol_text(Protocol.from_dict(protocol), ["test"]))
-        plan(PlanRequest(folder, out=str(folder) + "/", protocol=rec.protocol_path(pid, name)))
+        proto = rec.protocol_path(pid, name)
+    res = plan(PlanRequest(folder, out=str(folder) + "/", protocol=proto, patient=PatientRef(pid, RecordRef(db))))
+    assert res.recorded is not None and res.recorded.ok, res.recorded
     return db, folder

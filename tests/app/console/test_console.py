@@ -5,7 +5,6 @@ faulted is named with what to do; an unreachable database is one line, never a t
 from __future__ import annotations
 
 import os
-import re
 import time
 
 import pytest
@@ -101,15 +100,43 @@ def test_the_visit_is_the_pipelines_session_plan_and_run_and_the_record_holds_it
         assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
         m = page.follow()
         assert m["state"] == "done" and m["result"]["log"] == "run_log-2.csv", m
-        assert "kept in the console's folder" in m["advice"]
+        assert m["result"]["registered"] == "patient P0001: visit 1: registered run_log.csv (version 2)", m
+        runs = rec.visit_runs("P0001", 1)
+        assert [(r.outcome, r.stop_reason) for r in runs] == [("stopped", OPERATOR_STOP), ("completed", None)]
         html = client.get(f"/patients/P0001/visits/{n}").text
-        assert "run_log-2.csv" in re.search(r'id="unrecorded">(.*?)</p>', html, re.S).group(1)
+        assert 'id="unrecorded"' not in html                   # both runs are in the record
         assert client.get("/files/P0001/1/run_log.csv").text.startswith("#")
         report = client.get("/reports/P0001/1")
         assert report.status_code == 200 and "<html" in report.text.lower()
         patient = client.get("/patients/P0001").text
         assert "data:image/svg+xml;base64," in patient and "Visit 1" in patient
         assert "Progress" in client.get("/patients/P0001/progress").text
+
+
+def test_a_rom_narrowed_in_the_record_after_planning_refuses_the_run_before_the_rig_opens(tmp_path):
+    c = fast_console(tmp_path)
+    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False) as client:
+        rec = c.record()
+        n = open_visit(c)
+        page = Page(c, client, f"/patients/P0001/visits/{n}")
+        assert page.post("/api/lease").status_code == 200
+        assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=PROTOCOL).status_code == 200
+        r = page.post("/api/plan", pid="P0001", visit=n, name="pumps")
+        assert r.status_code == 200 and r.json()["recorded_ok"], r.text
+        assert "registered plan.csv" in r.json()["recorded"], r.text
+        # the ROM measured again, narrower than the plan's (DF 20 when planned), after the page planned
+        rec.record_rom("P0001", Rom(8, 40, 30, 15))
+        r = page.post("/api/run", pid="P0001", visit=n, plan_id=r.json()["plan_id"])
+        assert r.status_code == 200, r.text
+        m = page.follow(60, answer=False)
+        assert m["kind"] == "run" and m["state"] == "refused", m
+        assert ("DF 20 deg is wider than patient P0001's current ROM in the record (DF 8 deg" in m["message"]
+                and "nothing was moved" in m["message"]), m
+        assert m["ticks"] == 0 and c.fanout.observed == 0 and m["prompt"] is None   # the rig was never opened
+        assert not list(c.work.folder("P0001", n).glob("run_log*")) and rec.visit_runs("P0001", n) == []
+        # the page shows the refusal as its motion line (the state every page is sent)
+        state = client.get("/api/state").json()
+        assert state["motion"]["state"] == "refused" and "current ROM in the record" in state["motion"]["message"]
 
 
 def _check(c, client, timeout_s=60.0) -> dict:

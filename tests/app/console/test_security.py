@@ -40,13 +40,14 @@ def _client(tmp_path, host="127.0.0.1", login_required=False, **kw):
 
 
 def open_visit(console: Console, pid: str = "P0001", rom: Rom | None = ROM, model: bool = True) -> int:
-    """A patient in the record with an open visit on the console (its model: the twin's patient)."""
+    """A patient in the record with an open visit on the console; with ``model`` the visit's model
+    (the twin's patient) is identified and registered, as the designed session leaves it."""
     rec = console.record()
     if not any(p.pid == pid for p in rec.patients()):
         rec.add_patient(pid, "right", rom=rom)
     n = console.work.new(pid, [v.number for v in rec.visits(pid)])
     if model:
-        write_visit_model(console.work.root, pid, n)
+        rec.register_session_folder(pid, write_visit_model(console.work.root, pid, n).parent)
     return n
 
 

@@ -205,7 +205,8 @@ bus.addEventListener('motion', (e) => {
   if (!m || !V.open) return;
   $('motion-line').textContent = `${m.what}: ${m.state}${m.message ? ' — ' + m.message : ''}`;
   $('motion-line').className = 'status ' + m.state;
-  $('motion-advice').textContent = m.rig_problem ? '' : (m.advice || '');
+  // what to do next, else what the record registered (one line each, from the pipeline's result)
+  $('motion-advice').textContent = m.rig_problem ? '' : (m.advice || (m.result && m.result.registered) || '');
   $('motion-step').textContent = m.active ? (m.step || '') : '';
   const bar = $('motion-progress');
   bar.hidden = !(m.active && m.progress && m.progress[1] > 0);
@@ -293,7 +294,8 @@ on('plan', 'click', async () => {
   const r = await post('/api/plan', {pid: V.pid, visit: V.visit, name: $('plan-protocol').value});
   if (!r.ok) { $('plan-line').textContent = r.data.error; return; }
   planId = r.data.plan_id;
-  $('plan-line').textContent = `Planned ${r.data.protocol}: ${r.data.duration_s.toFixed(1)} s (${planId.slice(7, 19)}…).`;
+  $('plan-line').textContent = `Planned ${r.data.protocol}: ${r.data.duration_s.toFixed(1)} s (${planId.slice(7, 19)}…). ` +
+      (r.data.recorded_ok ? `Record: ${r.data.recorded}.` : r.data.recorded);
   controls();
 });
 
