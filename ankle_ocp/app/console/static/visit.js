@@ -206,7 +206,9 @@ bus.addEventListener('motion', (e) => {
   $('motion-line').textContent = `${m.what}: ${m.state}${m.message ? ' — ' + m.message : ''}`;
   $('motion-line').className = 'status ' + m.state;
   // what to do next, else what the record registered (one line each, from the pipeline's result)
-  $('motion-advice').textContent = m.rig_problem ? '' : (m.advice || (m.result && m.result.registered) || '');
+  const registered = m.result && m.result.registered && !(m.message || '').includes(m.result.registered) ?
+      m.result.registered : '';
+  $('motion-advice').textContent = m.rig_problem ? '' : (m.advice || registered);
   $('motion-step').textContent = m.active ? (m.step || '') : '';
   const bar = $('motion-progress');
   bar.hidden = !(m.active && m.progress && m.progress[1] > 0);
