@@ -41,7 +41,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 from ankle_ocp.app import pipeline
 from ankle_ocp.app.console.lease import Lease, LeaseRefused
 from ankle_ocp.app.console.live import Fanout, Viewer
-from ankle_ocp.app.console.motion import MotionBusy, MotionRunner
+from ankle_ocp.app.console.motion import MotionBusy, MotionRunner, rig_problem
 from ankle_ocp.app.console.preview import preview
 from ankle_ocp.app.console.security import (COOKIE, CSRF_FIELD, CSRF_HEADER, Session, Sessions, host_allowed,
                                             host_names, origin_allowed, safe_file)
@@ -77,6 +77,12 @@ class ConsoleConfig:
     login_required: bool
     db: str | None = None            #: the record's URL (None: $ANKLE_OCP_DB, else SQLite in the state folder)
     db_store: str | None = None      #: the record's file store (None: the record's default)
+
+
+#: what a page offers after a run the record (or the pipeline's checks) refused before the rig opened
+RUN_REFUSED = ("Nothing was moved. Plan again on this page: the plan is made inside the patient's current ROM in the "
+               "record, from this visit's model (use the patient's latest model when the record has a newer one)")
+RECORD_DOWN = "Nothing was moved: a run needs the patient record (check --db and the database server), then Run again"
 
 
 class DatabaseDown(Exception):
@@ -759,8 +765,14 @@ def build_app(console: Console) -> Starlette:
         def work(controls, prompt):
             # the record's guard (the plan is this patient's, for the latest accepted model, within the
             # record's current ROM) refuses before the rig is opened: the page shows why, nothing moved
-            res = pipeline.run(pipeline.RunRequest(folder, c.rig_for(p.side, prompt), log_path, controls=controls,
-                                                   patient=c.patient_ref(p.pid)))
+            try:
+                res = pipeline.run(pipeline.RunRequest(folder, c.rig_for(p.side, prompt), log_path, controls=controls,
+                                                       patient=c.patient_ref(p.pid)))
+            except BadInput as exc:
+                if rig_problem(exc) is not None:
+                    raise                                 # the rig's: named with what to do by the motion
+                return {"outcome": Outcome.REFUSED, "message": str(exc), "plan_id": plan_id,
+                        "advice": RECORD_DOWN if isinstance(exc, Unreachable) else RUN_REFUSED}
             out = {"outcome": res.outcome, "log": log_path.name, "plan_id": plan_id,
                    "message": res.message or (res.report.summary_lines()[0] if res.report else res.outcome.value),
                    "report": res.report.to_dict() if res.report is not None else None,

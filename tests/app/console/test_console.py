@@ -14,6 +14,7 @@ import hil.rig
 from ankle_ocp.app.console.server import build_app
 from ankle_ocp.app.pipeline import RigSpec
 from ankle_ocp.formats.runlog import read_run_log
+from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
 from hil.sim_rig import SimRig
 from hil.stream import OPERATOR_STOP
@@ -131,12 +132,49 @@ def test_a_rom_narrowed_in_the_record_after_planning_refuses_the_run_before_the_
         m = page.follow(60, answer=False)
         assert m["kind"] == "run" and m["state"] == "refused", m
         assert ("DF 20 deg is wider than patient P0001's current ROM in the record (DF 8 deg" in m["message"]
-                and "nothing was moved" in m["message"]), m
+                and "nothing was moved" in m["message"] and m["advice"].startswith("Nothing was moved. Plan again")), m
         assert m["ticks"] == 0 and c.fanout.observed == 0 and m["prompt"] is None   # the rig was never opened
         assert not list(c.work.folder("P0001", n).glob("run_log*")) and rec.visit_runs("P0001", n) == []
         # the page shows the refusal as its motion line (the state every page is sent)
         state = client.get("/api/state").json()
         assert state["motion"]["state"] == "refused" and "current ROM in the record" in state["motion"]["message"]
+
+
+def _refused_run(c, page, rec, pid, n, plan_id) -> str:
+    """Run from the page, refused by the record before the rig opens: its message (nothing moved)."""
+    observed = c.fanout.observed
+    r = page.post("/api/run", pid=pid, visit=n, plan_id=plan_id)
+    assert r.status_code == 200, r.text
+    m = page.follow(60, answer=False)
+    assert m["kind"] == "run" and m["state"] == "refused" and m["advice"].startswith("Nothing was moved. Plan again"), m
+    assert m["ticks"] == 0 and c.fanout.observed == observed and m["prompt"] is None   # the rig was never opened
+    assert not list(c.work.folder(pid, n).glob("run_log*")) and not any(v.runs for v in rec.visits(pid))
+    return m["message"]
+
+
+def test_another_patients_plan_and_an_older_models_plan_are_refused_by_the_record(tmp_path):
+    c = fast_console(tmp_path)
+    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False) as client:
+        rec = c.record()
+        n = open_visit(c)
+        page = Page(c, client, f"/patients/P0001/visits/{n}")
+        assert page.post("/api/lease").status_code == 200
+        assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=PROTOCOL).status_code == 200
+        plan_id = page.post("/api/plan", pid="P0001", visit=n, name="pumps").json()["plan_id"]
+        # P0001's plan, model and summary copied into a visit of P0002 (the same foot and ROM)
+        m2 = open_visit(c, "P0002", model=False)
+        for name in ("plan.csv", "plan.summary.json", "model.json"):
+            (c.work.folder("P0002", m2) / name).write_bytes((c.work.folder("P0001", n) / name).read_bytes())
+        why = _refused_run(c, page, rec, "P0002", m2, plan_id)
+        assert "this plan was made for patient P0001, not for P0002" in why, why
+        # a later visit of P0001 identified another model: the plan of visit 1 is for an older model
+        n2 = c.work.new("P0001", [v.number for v in rec.visits("P0001")])
+        later = c.work.folder("P0001", n2)
+        PatientModel(AXES[0] + 1.5, AXES[1], AXES[2], AXES[3], side="right", extra={"patient_id": "P0001"}).save(
+            later / "model.json")
+        assert rec.register_session_folder("P0001", later).visit == n2
+        why = _refused_run(c, page, rec, "P0001", n, plan_id)
+        assert f"is not patient P0001's latest accepted one (model.json of visit {n2})" in why, why
 
 
 def _check(c, client, timeout_s=60.0) -> dict:
