@@ -114,30 +114,16 @@ def test_the_visit_is_the_pipelines_session_plan_and_run_and_the_record_holds_it
         assert "Progress" in client.get("/patients/P0001/progress").text
 
 
-def test_a_rom_narrowed_in_the_record_after_planning_refuses_the_run_before_the_rig_opens(tmp_path):
-    c = fast_console(tmp_path)
-    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False) as client:
-        rec = c.record()
-        n = open_visit(c)
-        page = Page(c, client, f"/patients/P0001/visits/{n}")
-        assert page.post("/api/lease").status_code == 200
-        assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=PROTOCOL).status_code == 200
-        r = page.post("/api/plan", pid="P0001", visit=n, name="pumps")
-        assert r.status_code == 200 and r.json()["recorded_ok"], r.text
-        assert "registered plan.csv" in r.json()["recorded"], r.text
-        # the ROM measured again, narrower than the plan's (DF 20 when planned), after the page planned
-        rec.record_rom("P0001", Rom(8, 40, 30, 15))
-        r = page.post("/api/run", pid="P0001", visit=n, plan_id=r.json()["plan_id"])
-        assert r.status_code == 200, r.text
-        m = page.follow(60, answer=False)
-        assert m["kind"] == "run" and m["state"] == "refused", m
-        assert ("DF 20 deg is wider than patient P0001's current ROM in the record (DF 8 deg" in m["message"]
-                and "nothing was moved" in m["message"] and m["advice"].startswith("Nothing was moved. Plan again")), m
-        assert m["ticks"] == 0 and c.fanout.observed == 0 and m["prompt"] is None   # the rig was never opened
-        assert not list(c.work.folder("P0001", n).glob("run_log*")) and rec.visit_runs("P0001", n) == []
-        # the page shows the refusal as its motion line (the state every page is sent)
-        state = client.get("/api/state").json()
-        assert state["motion"]["state"] == "refused" and "current ROM in the record" in state["motion"]["message"]
+def _planned_visit(c, client):
+    """A visit of P0001 with its model in the record, planned from the page (registered): (page, visit, plan id)."""
+    n = open_visit(c)
+    page = Page(c, client, f"/patients/P0001/visits/{n}")
+    assert page.post("/api/lease").status_code == 200
+    assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=PROTOCOL).status_code == 200
+    r = page.post("/api/plan", pid="P0001", visit=n, name="pumps")
+    assert r.status_code == 200 and r.json()["recorded_ok"], r.text
+    assert "registered plan.csv" in r.json()["recorded"], r.text
+    return page, n, r.json()["plan_id"]
 
 
 def _refused_run(c, page, rec, pid, n, plan_id) -> str:
@@ -152,15 +138,27 @@ def _refused_run(c, page, rec, pid, n, plan_id) -> str:
     return m["message"]
 
 
+def test_a_rom_narrowed_in_the_record_after_planning_refuses_the_run_before_the_rig_opens(tmp_path):
+    c = fast_console(tmp_path)
+    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False) as client:
+        rec = c.record()
+        page, n, plan_id = _planned_visit(c, client)
+        # the ROM measured again, narrower than the plan's (DF 20 when planned), after the page planned
+        rec.record_rom("P0001", Rom(8, 40, 30, 15))
+        why = _refused_run(c, page, rec, "P0001", n, plan_id)
+        assert ("DF 20 deg is wider than patient P0001's current ROM in the record (DF 8 deg" in why
+                and "nothing was moved" in why), why
+        assert c.fanout.observed == 0 and rec.visit_runs("P0001", n) == []
+        # the page shows the refusal as its motion line (the state every page is sent)
+        state = client.get("/api/state").json()
+        assert state["motion"]["state"] == "refused" and "current ROM in the record" in state["motion"]["message"]
+
+
 def test_another_patients_plan_and_an_older_models_plan_are_refused_by_the_record(tmp_path):
     c = fast_console(tmp_path)
     with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False) as client:
         rec = c.record()
-        n = open_visit(c)
-        page = Page(c, client, f"/patients/P0001/visits/{n}")
-        assert page.post("/api/lease").status_code == 200
-        assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=PROTOCOL).status_code == 200
-        plan_id = page.post("/api/plan", pid="P0001", visit=n, name="pumps").json()["plan_id"]
+        page, n, plan_id = _planned_visit(c, client)
         # P0001's plan, model and summary copied into a visit of P0002 (the same foot and ROM)
         m2 = open_visit(c, "P0002", model=False)
         for name in ("plan.csv", "plan.summary.json", "model.json"):
