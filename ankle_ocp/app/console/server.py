@@ -409,7 +409,7 @@ def _recorded(c: Console, pid: str, n: int, recorded: pipeline.Recorded | None) 
     if recorded is None:
         return {}
     if not recorded.ok:
-        return {"advice": f"{recorded.line()} (they are in the console's folder of the visit)"}
+        return {"advice": recorded.line()}
     reg = recorded.registration
     if reg.new_visit and reg.visit != n and c.work.folder(pid, n) is not None:
         c.work.renumber(pid, n, reg.visit)  # a command registered another visit meanwhile: the record's number

@@ -5,8 +5,9 @@
                               run_log.csv and later runs' run_log-<k>.csv
 
 A visit's number is the record's: a new visit takes the next number after the record's visits and
-the folders here. The pipeline's stages write into the folder; the record registers it (its
-session, plan and first run) and is where the pages read patients, visits, runs and files from.
+the folders here. The pipeline's stages write into the folder and, given the patient, register what
+they made in the record (the session, the plan, each run's log as a version of run_log.csv), which
+is where the pages read patients, visits, runs and files from.
 Only the pseudonymous id names a folder.
 """
 from __future__ import annotations

@@ -175,6 +175,28 @@ def test_another_patients_plan_and_an_older_models_plan_are_refused_by_the_recor
         assert f"is not patient P0001's latest accepted one (model.json of visit {n2})" in why, why
 
 
+def test_a_run_the_record_cannot_register_is_kept_and_said_in_one_line(tmp_path, monkeypatch):
+    from ankle_ocp.app.record.api import Record
+    from ankle_ocp.app.record.db import Unreachable
+    c = fast_console(tmp_path)
+    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False) as client:
+        rec = c.record()
+        page, n, plan_id = _planned_visit(c, client)
+
+        def gone(self, *a, **k):
+            raise Unreachable("cannot reach the database server at host db.clinic, port 5432")
+        monkeypatch.setattr(Record, "register_run", gone)     # the record goes away during the run
+        assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
+        m = page.follow()
+        assert m["state"] == "done" and "registered" not in m["result"], m           # the run itself stands
+        assert m["advice"].startswith("the run not registered for patient P0001: cannot reach the database server"), m
+        assert "ankle-ocp db import" in m["advice"] and "\n" not in m["advice"], m
+        assert len(read_run_log(c.work.folder("P0001", n) / "run_log.csv")["phase"]) > 1000     # the whole run kept
+        assert rec.visit_runs("P0001", n) == []
+        html = client.get(f"/patients/P0001/visits/{n}").text
+        assert 'id="unrecorded"' in html and "run_log.csv" in html                   # listed as not in the record
+
+
 def _check(c, client, timeout_s=60.0) -> dict:
     """Check the rig (reconnect) from a page, which then lets go of the rig."""
     page = Page(c, client, "/patients")
