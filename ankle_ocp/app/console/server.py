@@ -412,7 +412,10 @@ def _recorded(c: Console, pid: str, n: int, recorded: pipeline.Recorded | None) 
         return {"advice": recorded.line()}
     reg = recorded.registration
     if reg.new_visit and reg.visit != n and c.work.folder(pid, n) is not None:
-        c.work.renumber(pid, n, reg.visit)  # a command registered another visit meanwhile: the record's number
+        try:                                # a command registered another visit meanwhile: the record's number
+            c.work.renumber(pid, n, reg.visit)
+        except BadInput as exc:             # registered all the same: the folder keeps its number here
+            return {"registered": recorded.line(), "advice": f"{recorded.line()}; {exc}"}
     return {"registered": recorded.line()}
 
 

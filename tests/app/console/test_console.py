@@ -197,6 +197,23 @@ def test_a_run_the_record_cannot_register_is_kept_and_said_in_one_line(tmp_path,
         assert 'id="unrecorded"' in html and "run_log.csv" in html                   # listed as not in the record
 
 
+def test_a_visit_the_record_numbered_otherwise_takes_its_number_or_says_why_not(tmp_path):
+    from ankle_ocp.app.console.server import _recorded
+    from ankle_ocp.app.pipeline import Recorded
+    from ankle_ocp.app.record.api import Registration
+    c = make_console(tmp_path)
+    c.work.ensure()
+    for n in (1, 3):
+        (c.work.root / "P0001" / f"visit-{n}").mkdir(parents=True)
+    said = _recorded(c, "P0001", 3, Recorded(Registration("P0001", 2, True, ["model.json"])))
+    assert said == {"registered": "patient P0001: new visit 2: registered model.json"} and c.work.numbers("P0001") == [1, 2]
+    said = _recorded(c, "P0001", 2, Recorded(Registration("P0001", 1, True, ["model.json"])))   # visit-1 is here
+    assert said["registered"].endswith("new visit 1: registered model.json") and c.work.numbers("P0001") == [1, 2]
+    assert "already has a folder of that number" in said["advice"], said
+    said = _recorded(c, "P0001", 2, Recorded(None, "the session not registered for patient P0001: gone", 3))
+    assert said == {"advice": "the session not registered for patient P0001: gone"}
+
+
 def _check(c, client, timeout_s=60.0) -> dict:
     """Check the rig (reconnect) from a page, which then lets go of the rig."""
     page = Page(c, client, "/patients")
