@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 LOCK := constraints.txt
 LOCK_VENV := build/lock-venv
 
-.PHONY: setup check-python test test-fast test-latest docs lock demo emulator postgres benchmarks benchmarks-check clean
+.PHONY: setup check-python test test-fast test-latest docs lock demo emulator postgres browser benchmarks benchmarks-check clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,15 @@ $(STAMP): pyproject.toml $(LOCK)
 emulator:
 	$(MAKE) -C hil emulator
 
+# Debian's chromium for the console's browser tests (Playwright drives it; no browser download): installed
+# when root, else one line names the package (the browser tests are then skipped, never passed).
+browser:
+	@if [ -x /usr/bin/chromium ]; then true; \
+	elif [ "$$(id -u)" = 0 ]; then echo "installing: chromium"; \
+	  apt-get update -qq || true; DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
+	else echo "missing Debian package: chromium (sudo apt-get install chromium); the browser tests will be skipped" >&2; fi
+
+
 # Debian's PostgreSQL server programs for the record's tests (they initdb and start a throw-away
 # server of their own; no cluster is created or started here). Installed when root; otherwise those
 # tests are skipped, saying why.
@@ -44,12 +53,13 @@ postgres:
 	  else echo "PostgreSQL server programs not installed: the record's PostgreSQL tests will be skipped (as root, or: sudo apt-get install $(PG_PACKAGES))" >&2; fi; \
 	fi
 
-test: setup emulator postgres
+
+test: setup emulator postgres browser
 	$(BIN)/python -m pytest -q
 
-# The everyday loop: everything but the real-time emulator tests and the few long fits (a few minutes).
+# The everyday loop: everything but the real-time emulator tests, the few long fits and the browser tests.
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not emulator and not slow"
+	$(BIN)/python -m pytest -q -m "not emulator and not slow and not browser"
 
 # The command reference, generated from the parsers (a test checks it is current).
 docs: setup

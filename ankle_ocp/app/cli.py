@@ -27,7 +27,8 @@ COMMANDS = (("cli_rig", "register_home", ("home",)), ("cli_session", "register",
             ("cli_identify", "register", ("identify",)), ("cli_design", "register", ("design",)),
             ("cli_simulate", "register", ("simulate",)), ("cli_model", "register", ("export-urdf", "export-osim")),
             ("cli_study", "register", ("study",)), ("cli_patient", "register", ("patient",)),
-            ("cli_progress", "register", ("progress",)), ("cli_db", "register", ("db",)))
+            ("cli_progress", "register", ("progress",)), ("cli_db", "register", ("db",)),
+            ("cli_serve", "register", ("serve",)))
 NAMES = tuple(name for _, _, names in COMMANDS for name in names)
 
 
