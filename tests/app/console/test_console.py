@@ -21,6 +21,18 @@ from hil.stream import OPERATOR_STOP
 from tests.app.console.conftest import AXES
 from tests.app.console.test_security import PORT, ROM, _page, _post, make_console, open_visit
 
+
+
+@pytest.fixture(autouse=True)
+def patient_heartbeat(monkeypatch):
+    """The dead-man's window widened to 5 s here: a test's heartbeat loop shares the process with the
+    twin running in simulated time, so on a loaded machine a 0.5 s silence can be the test's own; the
+    dead-man itself is tested with a real page (test_browser.py, test_browser_emulator.py)."""
+    from ankle_ocp.app.console import lease, motion
+    monkeypatch.setattr(lease, "DEADMAN_S", 5.0)
+    monkeypatch.setattr(motion, "DEADMAN_S", 5.0)
+
+
 PROTOCOL = {"rest_s": "1", "exercise": [{"kind": "dfpf", "df_deg": "10", "pf_deg": "12", "reps": "3",
                                          "max_speed_dps": "20"}]}
 
@@ -91,7 +103,7 @@ def test_the_visit_is_the_pipelines_session_plan_and_run_and_the_record_holds_it
         assert r.status_code == 200, r.text
         plan_id = r.json()["plan_id"]
         assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
-        m = page.follow(stop_after_ticks=300)
+        m = page.follow(stop_after_ticks=100)
         assert m["state"] == "stopped" and m["stop_source"] == "button" and m["stop_reason"] == OPERATOR_STOP, m
         assert m["soft_stop_began_at"] >= m["stop_requested_at"]
         runs = rec.visit_runs("P0001", 1)
@@ -188,7 +200,7 @@ def test_a_run_the_record_cannot_register_is_kept_and_said_in_one_line(tmp_path,
         monkeypatch.setattr(Record, "register_run", gone)     # the record goes away during the run
         assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
         m = page.follow()
-        assert m["state"] == "done" and "registered" not in m["result"], m           # the run itself stands
+        assert m["state"] == "done" and "registered" not in m["result"], (m["stop_reason"], m)   # the run itself stands
         assert m["advice"].startswith("the run not registered for patient P0001: cannot reach the database server"), m
         assert "ankle-ocp db import" in m["advice"] and "\n" not in m["advice"], m
         assert len(read_run_log(c.work.folder("P0001", n) / "run_log.csv")["phase"]) > 1000     # the whole run kept
