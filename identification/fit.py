@@ -41,6 +41,7 @@ from identification import information as info
 from identification.axes_estimate import algebraic_axes, axis_rotations, platform_rotations, rotation_errors
 from identification.polish import polish
 from identification.nlp import NlpLayout, bounds, build_solver, pack_parameters, sample_data, shared_indices
+from identification.refinement import Refinement
 from identification.residuals import ESTIMATORS
 
 #: anatomically spread starts (θz, θy, φz, φy) in degrees, right-foot frame; the first is nominal
@@ -81,6 +82,8 @@ class Identification:
     lines: dict | None = None
     converged: bool = True
     status_note: str | None = None
+    #: a refit with more data: its verdict against the model it refines (identification.refinement)
+    refinement: Refinement | None = None
 
 
 def rig_frame_angles(angles_deg: tuple[float, float, float, float], side: str) -> np.ndarray:
@@ -322,6 +325,20 @@ def _check_chain_length(prob: _Problem, x: np.ndarray, f: float, lay: NlpLayout)
                            f"identified axes the chain needs L1 + L2 >= {need:.2f} mm (infeasible)", where="--d-mm")
 
 
+def canonical_angles(ax_rig: np.ndarray, q: np.ndarray, side: str) -> tuple[tuple[float, float, float, float],
+                                                                               np.ndarray, np.ndarray]:
+    """The reported representative of each axis (anatomical frame, interfaces.md) of the rig-frame
+    angles ``ax_rig`` (rad), and the joint angles ``q`` (n, 2, rad) in degrees with its sign."""
+    mirror = kin.mirror_z if side == "left" else (lambda v: np.asarray(v, float))
+    T_rig, S_rig = kin.axis_from_angles(ax_rig[0], ax_rig[1]), kin.axis_from_angles(ax_rig[2], ax_rig[3])
+    T_can, tz, ty = canonical_axis(mirror(T_rig), TTJ_NOMINAL_DEG)
+    S_can, pz, py = canonical_axis(mirror(S_rig), STJ_NOMINAL_DEG)
+    sa = 1.0 if float(mirror(T_can) @ T_rig) > 0 else -1.0  # joint angles follow the axis sign
+    sb = 1.0 if float(mirror(S_can) @ S_rig) > 0 else -1.0
+    q = np.asarray(q, float).reshape(-1, 2)
+    return (tz, ty, pz, py), np.degrees(q[:, 0]) * sa, np.degrees(q[:, 1]) * sb
+
+
 def _report(prob: _Problem, enc: EncoderModel, rest, x, f, status, lay, cv, ut, us, total_time, tried, polish_record,
             groups, converged, status_note) -> Identification:
     """The model (canonical axes, anatomical frame, hinge lines) and the record of the fit."""
@@ -333,11 +350,7 @@ def _report(prob: _Problem, enc: EncoderModel, rest, x, f, status, lay, cv, ut, 
     T_rig = kin.axis_from_angles(x[0], x[1])
     S_rig = kin.axis_from_angles(x[2], x[3])
     mirror = kin.mirror_z if side == "left" else (lambda v: np.asarray(v, float))
-    T_can, tz, ty = canonical_axis(mirror(T_rig), TTJ_NOMINAL_DEG)
-    S_can, pz, py = canonical_axis(mirror(S_rig), STJ_NOMINAL_DEG)
-    sa = 1.0 if float(mirror(T_can) @ T_rig) > 0 else -1.0  # joint angles follow the axis sign
-    sb = 1.0 if float(mirror(S_can) @ S_rig) > 0 else -1.0
-    alpha_deg, beta_deg = np.degrees(q[:, 0]) * sa, np.degrees(q[:, 1]) * sb
+    (tz, ty, pz, py), alpha_deg, beta_deg = canonical_angles(x[:4], q, side)
 
     Rr = rotation_errors(platform_rotations(np.radians(meas)), axis_rotations(T_rig, q[:, 0]) @ axis_rotations(S_rig, q[:, 1]))
     rot_res = np.degrees(np.linalg.norm(Rr, axis=1))

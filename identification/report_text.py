@@ -34,6 +34,19 @@ def summary(res: Identification, source: str = "") -> str:
                      + (f" (independent rows would say TTJ {ind['ttj']:.2f}, STJ {ind['stj']:.2f} deg)" if ind else ""))
         if acq.get("caution"):
             lines.append(f"  caution: {acq['caution']}")
+    for a in fit.get("acquisitions") or []:       # a joint fit of several records (identification.combined)
+        lag = (f", platform lag {1e3 * a['lag_s']:.1f}" + (f" +/- {1e3 * a['lag_sd_s']:.1f}" if a.get("lag_sd_s") else "")
+               + " ms (estimated)") if a.get("lag_estimated") else ""
+        lines.append(f"  {a['mode']} {a['source']}: {a['rows_used']} of {a['rows_recorded']} rows"
+                     + (" (its distinct readings)" if a["mode"] == "continuous" and a["rows_used"] < a["rows_recorded"]
+                        else "") + f", gimbal rest offsets {a['rest_offset_counts'][0]:.2f}, "
+                     f"{a['rest_offset_counts'][1]:.2f} counts{lag}")
+    ref = m.extra.get("refinement")
+    if ref:
+        lines.append(f"  refinement of {ref.get('previous', 'the previous model')}: {ref['verdict'].upper()} ("
+                     + "; ".join(f"{k.upper()} moved {v['moved_deg']:.3f} deg, within {v['allowed_deg']:.3f}"
+                                 f"{'' if v['within'] else ' NOT'}; cone {v['previous_cone_deg']:.3f} -> {v['cone_deg']:.3f}"
+                                 for k, v in ref["axes"].items()) + ")")
     rest = (fit.get("weights") or {}).get("rest") or {}
     pr = rest.get("prior_coast_counts")
     if rest.get("estimated") and isinstance(pr, dict):

@@ -39,10 +39,10 @@ from ankle_ocp.chain import initial_joint_angles
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.session import Session
-from ankle_ocp.model import STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, canonical_axis
+from ankle_ocp.model import PatientModel
 from identification import information as info
-from identification.fit import (SEARCH_SUBSET, Identification, anatomical_deg, check_excitation, rig_frame_angles,
-                                search_starts, spread_subset)
+from identification.fit import (SEARCH_SUBSET, Identification, anatomical_deg, canonical_angles, check_excitation,
+                                rig_frame_angles, search_starts, spread_subset)
 from identification.residuals import rotation_residual
 from identification.row_blocks import eliminate_own, row_blocks, shared_information
 
@@ -159,7 +159,6 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
     if loss == "l2":
         stages = ["l2"]
     best, tried, total = None, [], 0.0
-    mirror = kin.mirror_z if side == "left" else (lambda v: np.asarray(v, float))
     if starts_deg is not None:
         groups = [[("given", rig_frame_angles(st, side)) for st in starts_deg]]
     else:  # identification.fit's: the closed-form estimate and the nominal axes, the fixed set if neither converges
@@ -216,11 +215,7 @@ def identify_robust(session: Session, encoders: EncoderModel | None = None, *, e
     # --- canonical axes --------------------------------------------------------------------
     q = x[4:4 + 2 * n].reshape(n, 2)
     T_rig, S_rig = kin.axis_from_angles(x[0], x[1]), kin.axis_from_angles(x[2], x[3])
-    T_can, tz, ty = canonical_axis(mirror(T_rig), TTJ_NOMINAL_DEG)
-    S_can, pz, py = canonical_axis(mirror(S_rig), STJ_NOMINAL_DEG)
-    sa = 1.0 if float(mirror(T_can) @ T_rig) > 0 else -1.0
-    sb = 1.0 if float(mirror(S_can) @ S_rig) > 0 else -1.0
-    alpha_deg, beta_deg = np.degrees(q[:, 0]) * sa, np.degrees(q[:, 1]) * sb
+    (tz, ty, pz, py), alpha_deg, beta_deg = canonical_angles(x[:4], q, side)
     meas_eff = np.radians(meas_deg).copy()
     play_deg = [0.0, 0.0]
     if play:

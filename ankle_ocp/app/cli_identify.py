@@ -17,10 +17,12 @@ from ankle_ocp.anatomy import clinical_angles
 from ankle_ocp.errors import AnkleOcpError, BadInput, Implausible
 from ankle_ocp.formats.runlog import read_run_log, run_log_session
 from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
-from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, axis_angle_between_deg, canonical_axis,
+from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, axis_angle_between_deg, canonical_axis,
                              record_metadata)
+from identification.combined import identify_combined
 from identification.continuous import identify_session
 from identification.fit import identify
+from identification.refinement import refinement
 from identification.report_text import summary
 from identification.robust import identify_robust
 
@@ -79,6 +81,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continuous session: fit every row, also those where a gimbal waits in its count "
                         "(default: refit without them when enough rows remain and they determine the axes "
                         "about as well; their rest error is poorly modelled)")
+    p.add_argument("--previous", default=None, metavar="MODEL.json",
+                   help="the model these data refine (e.g. the patient's last accepted one): the refit's verdict "
+                        "against it (accepted / disagrees / not better, on each axis' change against its cone) is "
+                        "written into the model (default with sessions and a run log: the sessions' fit alone)")
     p.add_argument("--side", choices=("right", "left"), default="right", help="which foot is in the rig")
     p.add_argument("--encoders", choices=("paper", "exact"), default="paper",
                    help="measurement model for the weights (default: the paper's encoders)")
@@ -186,15 +192,26 @@ def identify_file(args: argparse.Namespace):
     names = [str(f) for f in args.session]
     for name in names:
         check_size(name)
-    sessions = [run_log_session(read_run_log(f)) if file_kind(Path(f)) == "run log" else read_session(f)
-                for f in args.session]
+    logs = [file_kind(Path(f)) == "run log" for f in args.session]
+    sessions = [run_log_session(read_run_log(f)) if log else read_session(f) for f, log in zip(args.session, logs)]
     warnings = [w for s, name in zip(sessions, names) for w in _check_whole(s, name)]
-    session = combine_sessions(sessions, names)
+    previous = PatientModel.load(standard_input(args.previous, "model")) if args.previous else None
+    # a therapy run's log, or a continuous record beside other sessions: one joint fit of them all
+    joint = any(logs) or (len(sessions) > 1 and any(s.header.acquisition == CONTINUOUS for s in sessions))
+    session = sessions[0] if joint else combine_sessions(sessions, names)
     args.session = " + ".join(names)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
            else EncoderModel(None, None, noise_deg=args.noise_deg))
-    if session.header.acquisition == CONTINUOUS:
+    if joint:
+        for opt, given in (("--loss", args.loss != "l2"), ("--play", args.play)):
+            if given:
+                raise BadInput(f"{opt} is not available for a run log or a continuous record identified with other "
+                               "sessions (their gimbal rest offsets are always estimated, with least squares)",
+                               file=str(args.session), where=opt)
+        result = identify_combined(sessions, names, enc, side=args.side, estimator=args.estimator,
+                                   all_rows=args.all_rows)
+    elif session.header.acquisition == CONTINUOUS:
         # every telemetry row of a sweep (acquire --continuous): platform lag estimated and compensated
 
         for opt, given in (("--loss", args.loss != "l2"), ("--play", args.play)):
@@ -228,6 +245,14 @@ def identify_file(args: argparse.Namespace):
                                                                  estimator=args.estimator,
                                                                  heel_sigma_mm=args.heel_sigma_mm), name, s.n)
                 for s, name in zip(sessions, names)]
+    if previous is not None:   # nested: the previous model came from the sessions given here too
+        result.refinement = refinement(previous, result.model, nested=not all(logs))
+        result.model.extra["refinement"] = {**result.refinement.to_dict(), "previous": str(args.previous)}
+    if result.refinement is not None and result.refinement.disagrees:
+        moved = "; ".join(f"{c.axis.upper()} moved {c.moved_deg:.2f} deg (cone of the change {c.allowed_deg:.2f} deg)"
+                          for c in result.refinement.changes if not c.within)
+        warnings.append(f"ankle-ocp identify: WARNING: {args.session}: the data disagree with the model they refine "
+                        f"({moved}): check the strapping, the foot (--side) and the rig before using this model")
     warnings += _check_plausible(result, args.session, args.accept_implausible)
     result.model.extra.update(record_metadata(args.patient_id, args.rig_id or session.header.rig_id))
     result.model.save(out)

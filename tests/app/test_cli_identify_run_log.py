@@ -2,8 +2,12 @@
 can refine the model (Tsoi et al. 2011 refine a biaxial ankle model online during rehabilitation)."""
 import json
 
+from ankle_ocp.formats.pattern import parse_pattern
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
+from hil.acquire import acquire
+from hil.sim_rig import SimRig
 from tests.conftest import run_cli
+from tests.helpers import schema_errors
 
 TRUTH = (12.0, 75.0, 38.0, 26.0)
 PROTOCOL = ('rest_s = 0.1\n[rom_deg]\ndf = 20\npf = 40\ninv = 30\nev = 15\n'
@@ -38,3 +42,32 @@ def test_a_run_log_with_faults_only_is_refused(tmp_path, capsys):
                    + "".join(f"{k * 0.01:.2f},0,0,0,0,0,4\n" for k in range(10)))
     rc, _, err = run_cli(["identify", log, "--out", tmp_path / "m.json"], capsys)
     assert rc == 2 and "0 rows without a fault" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_run_log_is_identified_with_the_sessions_and_its_refinement_judged(tmp_path, capsys, fast_rig):
+    d = tmp_path / "s"
+    acquire(SimRig(sim_axes=TRUTH, realtime=False), parse_pattern("grid:12:4"), d / "session.csv", echo=None)
+    rc, _, err = run_cli(["identify", d], capsys)
+    assert rc == 0, err
+    (d / "protocol.toml").write_text(PROTOCOL)
+    assert run_cli(["plan", d, "--quiet"], capsys)[0] == 0
+    rc, _, err = run_cli(["run", d, "--rig", "sim", "--sim-axes", ",".join(map(str, TRUTH))], capsys)
+    assert rc == 0, err
+    rc, out, err = run_cli(["identify", d / "session.csv", d / "run_log.csv", "--out", tmp_path / "refined.json"], capsys)
+    assert rc == 0, err
+    doc = json.loads((tmp_path / "refined.json").read_text())
+    assert [a["mode"] for a in doc["fit"]["acquisitions"]] == ["stop-and-go", "continuous"]
+    assert doc["refinement"]["verdict"] == "accepted" and "ACCEPTED" in out
+    assert schema_errors(doc) == []
+    # the model it refines given by hand, with an STJ axis far from these data: flagged, not silently accepted
+    wrong = PatientModel.load(d / "model.json")
+    wrong = PatientModel(wrong.theta_z_deg, wrong.theta_y_deg, wrong.phi_z_deg + 6.0, wrong.phi_y_deg,
+                         ttj_ci95_deg=0.3, stj_ci95_deg=0.5)
+    wrong.save(tmp_path / "wrong.json")
+    rc, out, err = run_cli(["identify", d / "session.csv", d / "run_log.csv", "--previous", tmp_path / "wrong.json",
+                            "--out", tmp_path / "flagged.json"], capsys)
+    assert rc == 0, err
+    assert "disagree" in err and json.loads((tmp_path / "flagged.json").read_text())["refinement"]["disagrees"] is True
+    rc, _, err = run_cli(["identify", d / "session.csv", d / "run_log.csv", "--loss", "huber", "--out",
+                          tmp_path / "x.json"], capsys)
+    assert rc == 2 and "--loss" in err and len(err.strip().splitlines()) == 1
