@@ -93,9 +93,6 @@ def _axes_errors(model_path: Path, axes, side: str) -> dict:
         out[f"{k}_err"], out[f"{k}_ci95"] = e, float(ci)
         out[f"{k}_inside"] = bool(e <= ci)
     out["worst"] = max(out["ttj_err"], out["stj_err"])
-    session = m.extra.get("session") or {}
-    if session:                                   # what a session that decides its own stages reports
-        out["stopped_because"] = session.get("stopped_because")
     return out
 
 
@@ -117,33 +114,35 @@ def _cells(psi, theta, phi) -> np.ndarray:
 
 
 def _bound(axes, side: str, sessions: list[Path], run_log: Path | None = None) -> dict:
-    """CRB (deg) at the hidden axes of the acquired sessions (+ the run log's distinct cells)."""
+    """CRB (deg) at the hidden axes of what was acquired: the stop-and-go sessions' poses (a δ pair
+    each, marginalised under identify's prior), plus the distinct encoder cells of every continuous
+    record (sweeps, the run log) under uniform quantisation, each counted once."""
     from ankle_ocp.chain import ChainModel, decompose_orientations
     from ankle_ocp.encoders import EncoderModel
     from ankle_ocp.formats.runlog import read_run_log
-    from ankle_ocp.formats.session import read_session
+    from ankle_ocp.formats.session import CONTINUOUS, read_session
     from benchmarks.research import crb_sessions
     from identification.fisher import axis_variances, information
 
     rig = _rig_axes_deg(axes, side)
-    enc = EncoderModel.paper(rest="edge-outward")
-    pats = [np.column_stack([s.psi_deg, s.theta_deg]) for s in map(read_session, sessions)]
-    F = np.zeros((4, 4))
-    if pats:
-        b = crb_sessions(rig, pats, enc)
-        if run_log is None:
-            return {"crb_ttj": b.ttj_sd_deg, "crb_stj": b.stj_sd_deg, "crb_worst": max(b.ttj_sd_deg, b.stj_sd_deg)}
-        F = np.linalg.inv(b.cov_rad2)
-    log = read_run_log(run_log)
-    ok = log.fault == 0
-    cells = _cells(log.psi_deg[ok], log.theta_deg[ok], log.phi_deg[ok])
-    q, _ = decompose_orientations(ChainModel.from_angles(np.radians(rig)), cells[:, 0], cells[:, 1], cells[:, 2])
-    states = np.column_stack([q, np.radians(cells[:, 2])])
-    F = F + information(rig, cells[:, :2], EncoderModel.paper(), states)
-    C = np.linalg.inv(F)
-    vt, vs = axis_variances(C, np.radians(rig))
+    read = [read_session(p) for p in sessions]
+    pats = [np.column_stack([s.psi_deg, s.theta_deg]) for s in read if s.header.acquisition != CONTINUOUS]
+    rows = [np.column_stack([s.psi_deg, s.theta_deg, s.phi_deg]) for s in read if s.header.acquisition == CONTINUOUS]
+    if run_log is not None:
+        log = read_run_log(run_log)
+        ok = log.fault == 0
+        rows.append(np.column_stack([log.psi_deg[ok], log.theta_deg[ok], log.phi_deg[ok]]))
+    F = np.linalg.inv(crb_sessions(rig, pats, EncoderModel.paper(rest="edge-outward")).cov_rad2) if pats \
+        else np.zeros((4, 4))
+    n_cells = 0
+    for r in rows:
+        cells = _cells(r[:, 0], r[:, 1], r[:, 2])
+        n_cells += len(cells)
+        q, _ = decompose_orientations(ChainModel.from_angles(np.radians(rig)), cells[:, 0], cells[:, 1], cells[:, 2])
+        F = F + information(rig, cells[:, :2], EncoderModel.paper(), np.column_stack([q, np.radians(cells[:, 2])]))
+    vt, vs = axis_variances(np.linalg.inv(F), np.radians(rig))
     t, s = math.degrees(math.sqrt(vt)), math.degrees(math.sqrt(vs))
-    return {"crb_ttj": t, "crb_stj": s, "crb_worst": max(t, s), "run_cells": int(len(cells))}
+    return {"crb_ttj": t, "crb_stj": s, "crb_worst": max(t, s), "cells": n_cells}
 
 
 def _acquisitions(folder: Path) -> list[Path]:
@@ -162,7 +161,70 @@ def _acq_seconds(sessions: list[Path]) -> float:
     return total
 
 
-def one_patient(patient: dict, rig: str, workdir: str, therapy: bool) -> dict:
+def staged_session(folder: Path, rig_args: list[str], side: str, log: Path, budget_s: float = 60.0) -> tuple[int, str]:
+    """The session as a loop over stages (:func:`identification.stages.next_stage`): the product's
+    ``design`` for the population-safe first stage, then each next stage designed by that function
+    and every acquisition and identification by the product's commands (``acquire --model`` inside
+    the envelope of the patients the last model allows; ``identify`` of all sessions so far).
+    Writes ``pattern_K.csv``, ``session_K.csv``, ``model_K.json``, ``model.json`` and
+    ``stages.json`` (each stage's decision and the stop reason). Returns (exit code, last stderr line)."""
+    from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
+    from ankle_ocp.formats.pattern import write_pattern_csv
+    from ankle_ocp.formats.session import CONTINUOUS, read_session
+    from ankle_ocp.limits import RigLimits
+    from ankle_ocp.model import PatientModel
+    from ankle_ocp.rom import Rom
+    from identification.sequential import prior_from_model
+    from identification.stages import StageKind, StagePolicy, next_stage
+
+    folder.mkdir(parents=True, exist_ok=True)
+    pol = StagePolicy()
+    pattern = folder / "pattern_1.csv"
+    rc, _, err = _cli(["design", "--duration-s", f"{budget_s:g}", "--first-s", f"{pol.first_s:g}", "--side", side,
+                       "--no-next", "--out", str(pattern), "--force"], log)
+    if rc:
+        return rc, err
+    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
+    spent, k, model_path, record = pol.first_s, 1, None, []
+    kind = StageKind.STOP_AND_GO
+    while True:
+        sess = folder / f"session_{k}.csv"
+        rc, _, err = _cli(["acquire", *rig_args, "--pattern", str(pattern), "--out", str(sess), "--force"]
+                          + (["--continuous"] if kind is StageKind.CONTINUOUS else [])
+                          + (["--model", str(model_path)] if model_path else []), log)
+        if rc:
+            return rc, f"stage {k} acquisition: {err}"
+        model_path = folder / f"model_{k}.json"
+        rc, _, err = _cli(["identify", *(str(folder / f"session_{j}.csv") for j in range(1, k + 1)), "--side", side,
+                           "--out", str(model_path), "--force"], log)
+        if rc:
+            return rc, f"stage {k} identification: {err}"
+        model = PatientModel.load(model_path)
+        done = [read_session(folder / f"session_{j}.csv") for j in range(1, k + 1)]
+        poses = np.vstack([np.column_stack([s.psi_deg, s.theta_deg]) for s in done
+                           if s.header.acquisition != CONTINUOUS])
+        try:
+            nxt = next_stage(prior_from_model(model), {"ttj": model.ttj_ci95_deg, "stj": model.stj_ci95_deg}, poses,
+                             budget_s - spent, k + 1, Rom(), RigLimits(), enc, side=side, policy=pol)
+        except Exception as exc:                                         # noqa: BLE001 (a refused design: say so)
+            record.append({"index": k + 1, "refused": one_line(str(exc), 200)})
+            nxt = None
+        if nxt is not None:
+            record.append(nxt.record())
+        if nxt is None or not nxt.proceed:
+            break
+        k, kind, spent = k + 1, nxt.kind, spent + nxt.budget_s
+        pattern = folder / f"pattern_{k}.csv"
+        write_pattern_csv(pattern, nxt.poses_deg, nxt.arrival_s, [f"stage {k} of a staged session ({kind.value}), "
+                                                                   f"budget {nxt.budget_s:g} s; side {side}"])
+    (folder / "model.json").write_bytes(model_path.read_bytes())
+    stop = record[-1].get("stop") if record else None
+    (folder / "stages.json").write_text(json.dumps({"stages": record, "stopped_because": stop or "design refused",
+                                                     "budget_s": budget_s, "spent_s": spent}, indent=1))
+    return 0, ""
+
+
+def one_patient(patient: dict, rig: str, workdir: str, therapy: bool, staged: bool = False) -> dict:
     """Session (and therapy run, and its refinement) of one patient; a failed command is a row that says so."""
     folder = Path(workdir) / patient["key"]
     folder.mkdir(parents=True, exist_ok=True)
@@ -173,8 +235,14 @@ def one_patient(patient: dict, rig: str, workdir: str, therapy: bool) -> dict:
                 "--state-dir", str(folder / "state")] + (["--sim-fast"] if rig == "sim" else [])
     row = {**patient, "rig": rig}
     sess = folder / "session"
-    rc, wall, err = _cli(["session", *rig_args, "--out", str(sess), "--force"], log)
-    row["session_wall_s"] = wall
+    t0 = time.perf_counter()
+    if staged:
+        rc, err = staged_session(sess, rig_args, side, log)
+    else:
+        rc, _, err = _cli(["session", *rig_args, "--out", str(sess), "--force"], log)
+    row["session_wall_s"] = time.perf_counter() - t0
+    if (sess / "stages.json").exists():
+        row["stages_record"] = json.loads((sess / "stages.json").read_text())
     if rc != 0 or not (sess / "model.json").exists():
         row["session_failed"] = one_line(f"exit {rc}: {err}")
         return row
@@ -183,6 +251,8 @@ def one_patient(patient: dict, rig: str, workdir: str, therapy: bool) -> dict:
                                                 if ln and not ln.startswith("#")) - len(acq)),
                acq_s=_acq_seconds(acq))
     row["session"] = {**_axes_errors(sess / "model.json", axes, side), **_bound(axes, side, acq)}
+    if "stages_record" in row:
+        row["session"]["stopped_because"] = row["stages_record"]["stopped_because"]
     if not therapy:
         return row
     rc, wall_p, err = _cli(["plan", str(sess), "--force"], log)
@@ -307,6 +377,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT")
     ap.add_argument("--out", type=Path, default=Path("/tmp/accuracy"), help="work folder (rows kept: resumes)")
     ap.add_argument("--only", default=None, help="comma-separated patient keys (e.g. tail0,draw9)")
+    ap.add_argument("--staged", action="store_true",
+                    help="the session as a loop over stages (identification.stages), each acquisition and "
+                         "identification by the product's commands, instead of ankle-ocp session")
     args = ap.parse_args(argv)
     pop = population(args.patients, args.seed)
     if args.only:
@@ -314,7 +387,7 @@ def main(argv=None) -> int:
         pop = [p for p in pop if p["key"] in keep]
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    jobs = [(p["key"], (p, args.rig, str(args.out), not args.no_therapy)) for p in pop]
+    jobs = [(p["key"], (p, args.rig, str(args.out), not args.no_therapy, args.staged)) for p in pop]
     rows = run_tasks(one_patient, jobs, args.out / "rows", workers=args.workers, scheduler=args.scheduler,
                      label="patients")
     print_table(rows, time.perf_counter() - t0, args)
