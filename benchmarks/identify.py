@@ -10,6 +10,11 @@ paper's pattern and ±20° grids.
 Table 0: the whole ``identify`` command (start, read, fit, write) at 16 … 1,000,000 rows as a subprocess:
 wall, CPU and peak RSS, against a Python that numpy-loadtxt-s the same file, in the same run.
 
+Table R (``--run-log``): a therapy run's log (the default protocol on the twin, about 21,000 rows)
+identified alone and with the patient's stop-and-go session (``identification.combined``), and the
+same rows as a continuous session alone through the sweep's estimator (``identification.continuous``,
+the route a run log took before), each the whole command as a subprocess, beside the numpy peer.
+
 Run: ``.venv/bin/python benchmarks/identify.py [--quick] [--whole-only] [--whole 16,1000,...]``.
 """
 from __future__ import annotations
@@ -198,14 +203,63 @@ def scipy_fit(meas: np.ndarray) -> float:
     return time.process_time() - t0
 
 
+def run_log_rows(workdir: Path) -> list[tuple[str, list[str], Path]]:
+    """The twin's session and run-log files for Table R: (row name, identify arguments, file to loadtxt)."""
+    from ankle_ocp.formats.runlog import read_run_log, run_log_session
+    from ankle_ocp.limits import RigLimits
+    from hil.acquire import acquire
+    from hil.executor import run_plan
+    from hil.sim_rig import SimRig
+    from trajectories.planner import plan_protocol
+    from trajectories.protocol import Protocol
+
+    axes = (TRUTH.theta_z_deg, TRUTH.theta_y_deg, TRUTH.phi_z_deg, TRUTH.phi_y_deg)
+    session = workdir / "session.csv"
+    s = acquire(SimRig(sim_axes=axes, realtime=False), parse_pattern("grid:12:5"), session, echo=None)
+    model = identify(s, EncoderModel.for_session(s.comments)).model
+    log = workdir / "run_log.csv"
+    run_plan(SimRig(sim_axes=axes, realtime=False), plan_protocol(model, Protocol.load()), RigLimits(), log,
+             model=model, echo=None)
+    cont = workdir / "run_as_continuous_session.csv"
+    write_session(run_log_session(read_run_log(log)), cont)
+    return [("run log alone", [str(log)], log, "3, 4, 5"), ("session + run log", [str(session), str(log)], log, "3, 4, 5"),
+            ("the run's rows as a continuous session (sweep estimator)", [str(cont)], cont, "0, 1, 2")]
+
+
+def run_log_table(workdir: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
+    rows = run_log_rows(workdir)
+    n = sum(1 for ln in rows[0][2].read_text().splitlines() if ln and not ln.startswith("#")) - 1
+    print(f"Table R: a therapy run's log ({n} rows, default protocol on the twin), the whole identify command")
+    print("| identify | rows used | wall s | CPU s | fit s | peer (numpy loadtxt of the log) wall / CPU s | CPU / peer |")
+    print("|---|---|---|---|---|---|---|")
+    for name, args, path, cols in rows:
+        out = workdir / "m.json"
+        wall, cpu, _ = _run([sys.executable, "-m", "ankle_ocp", "identify", *args, "--out", str(out), "--force"], env)
+        lines = path.read_text().splitlines()
+        head = next(i for i, ln in enumerate(lines) if not ln.startswith("#")) + 1      # the comments and the header
+        pw, pc, _ = _run([sys.executable, "-c", "import sys, numpy; numpy.loadtxt(sys.argv[1], delimiter=',', "
+                          f"skiprows={head}, comments='#', usecols=({cols}))", str(path)], env)
+        fit = json.loads(out.read_text())["fit"]
+        print(f"| {name} | {fit['n_samples']} | {wall:.2f} | {cpu:.2f} | {fit['solve_time_s']:.2f} | {pw:.2f} / {pc:.2f} "
+              f"| {cpu / pc:.1f} |", flush=True)
+    print()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--run-log", action="store_true", help="only Table R (a therapy run's log)")
     ap.add_argument("--quick", action="store_true", help="fewer sizes and Monte-Carlo seeds")
     ap.add_argument("--whole", default="16,1000,10000,100000,1000000",
                     help="session sizes for the whole-command table (comma-separated; '' to skip)")
     ap.add_argument("--scipy-max", type=int, default=10000, help="largest n of the whole-command table also fitted with scipy")
     ap.add_argument("--whole-only", action="store_true", help="only the whole-command table")
     args = ap.parse_args()
+    if args.run_log:
+        with tempfile.TemporaryDirectory() as tmp:
+            run_log_table(Path(tmp))
+        return
     if args.whole:
         print("Table 0: whole command (read, check, fit, covariance, write) against a peer in the same run: python + numpy")
         print("loadtxt of the same file; CPU = user + system of the process; scipy: least squares fit alone (CPU s)")
