@@ -161,66 +161,65 @@ def _acq_seconds(sessions: list[Path]) -> float:
     return total
 
 
+class _Failed(Exception):
+    """A command of the staged session failed: (exit code, what)."""
+
+
 def staged_session(folder: Path, rig_args: list[str], side: str, log: Path, budget_s: float = 60.0) -> tuple[int, str]:
-    """The session as a loop over stages (:func:`identification.stages.next_stage`): the product's
-    ``design`` for the population-safe first stage, then each next stage designed by that function
-    and every acquisition and identification by the product's commands (``acquire --model`` inside
-    the envelope of the patients the last model allows; ``identify`` of all sessions so far).
-    Writes ``pattern_K.csv``, ``session_K.csv``, ``model_K.json``, ``model.json`` and
-    ``stages.json`` (each stage's decision and the stop reason). Returns (exit code, last stderr line)."""
+    """The session as a loop over stages (:func:`identification.stages.run_session`): the product's
+    ``design`` for the population-safe first stage, each next stage designed by
+    :func:`identification.stages.next_stage`, every acquisition and identification by the product's
+    commands (``acquire --model`` inside the envelope of the patients the last model allows;
+    ``identify`` of all sessions so far). Writes ``pattern_K.csv``, ``session_K.csv``,
+    ``model_K.json``, ``model.json`` and ``stages.json`` (each stage's decision and the stop
+    reason). Returns (exit code, last stderr line)."""
     from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
     from ankle_ocp.formats.pattern import write_pattern_csv
-    from ankle_ocp.formats.session import CONTINUOUS, read_session
+    from ankle_ocp.formats.session import read_session
     from ankle_ocp.limits import RigLimits
     from ankle_ocp.model import PatientModel
     from ankle_ocp.rom import Rom
-    from identification.sequential import prior_from_model
-    from identification.stages import StageKind, StagePolicy, next_stage
+    from identification.stages import StageKind, StagePolicy, run_session
 
     folder.mkdir(parents=True, exist_ok=True)
     pol = StagePolicy()
-    pattern = folder / "pattern_1.csv"
-    rc, _, err = _cli(["design", "--duration-s", f"{budget_s:g}", "--first-s", f"{pol.first_s:g}", "--side", side,
-                       "--no-next", "--out", str(pattern), "--force"], log)
-    if rc:
-        return rc, err
-    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
-    spent, k, model_path, record = pol.first_s, 1, None, []
-    kind = StageKind.STOP_AND_GO
-    while True:
-        sess = folder / f"session_{k}.csv"
-        rc, _, err = _cli(["acquire", *rig_args, "--pattern", str(pattern), "--out", str(sess), "--force"]
-                          + (["--continuous"] if kind is StageKind.CONTINUOUS else [])
-                          + (["--model", str(model_path)] if model_path else []), log)
+    models: list[Path] = []
+
+    def cli(args: list[str], what: str) -> None:
+        rc, _, err = _cli(args, log)
         if rc:
-            return rc, f"stage {k} acquisition: {err}"
-        model_path = folder / f"model_{k}.json"
-        rc, _, err = _cli(["identify", *(str(folder / f"session_{j}.csv") for j in range(1, k + 1)), "--side", side,
-                           "--out", str(model_path), "--force"], log)
-        if rc:
-            return rc, f"stage {k} identification: {err}"
-        model = PatientModel.load(model_path)
-        done = [read_session(folder / f"session_{j}.csv") for j in range(1, k + 1)]
-        poses = np.vstack([np.column_stack([s.psi_deg, s.theta_deg]) for s in done
-                           if s.header.acquisition != CONTINUOUS])
-        try:
-            nxt = next_stage(prior_from_model(model), {"ttj": model.ttj_ci95_deg, "stj": model.stj_ci95_deg}, poses,
-                             budget_s - spent, k + 1, Rom(), RigLimits(), enc, side=side, policy=pol)
-        except Exception as exc:                                         # noqa: BLE001 (a refused design: say so)
-            record.append({"index": k + 1, "refused": one_line(str(exc), 200)})
-            nxt = None
-        if nxt is not None:
-            record.append(nxt.record())
-        if nxt is None or not nxt.proceed:
-            break
-        k, kind, spent = k + 1, nxt.kind, spent + nxt.budget_s
+            raise _Failed(rc, f"{what}: {err}")
+
+    def acquire(k: int, kind, stage):
         pattern = folder / f"pattern_{k}.csv"
-        write_pattern_csv(pattern, nxt.poses_deg, nxt.arrival_s, [f"stage {k} of a staged session ({kind.value}), "
-                                                                   f"budget {nxt.budget_s:g} s; side {side}"])
-    (folder / "model.json").write_bytes(model_path.read_bytes())
-    stop = record[-1].get("stop") if record else None
-    (folder / "stages.json").write_text(json.dumps({"stages": record, "stopped_because": stop or "design refused",
-                                                     "budget_s": budget_s, "spent_s": spent}, indent=1))
+        if stage is None:
+            cli(["design", "--duration-s", f"{budget_s:g}", "--first-s", f"{pol.first_s:g}", "--side", side,
+                 "--no-next", "--out", str(pattern), "--force"], "first design")
+        else:
+            write_pattern_csv(pattern, stage.poses_deg, stage.arrival_s,
+                              [f"stage {k} of a staged session ({kind.value}), budget {stage.budget_s:g} s; side {side}"])
+        out = folder / f"session_{k}.csv"
+        cli(["acquire", *rig_args, "--pattern", str(pattern), "--out", str(out), "--force"]
+            + (["--continuous"] if kind is StageKind.CONTINUOUS else []) + (["--model", str(models[-1])] if models else []),
+            f"stage {k} acquisition")
+        return read_session(out)
+
+    def identify(sessions):
+        k = len(sessions)
+        out = folder / f"model_{k}.json"
+        cli(["identify", *(str(folder / f"session_{j}.csv") for j in range(1, k + 1)), "--side", side, "--out", str(out),
+             "--force"], f"stage {k} identification")
+        models.append(out)
+        return PatientModel.load(out)
+
+    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
+    try:
+        outcome = run_session(acquire, identify, budget_s=budget_s, rom=Rom(), limits=RigLimits(), encoders=enc,
+                              side=side, policy=pol)
+    except _Failed as exc:
+        return exc.args
+    (folder / "model.json").write_bytes(models[-1].read_bytes())
+    (folder / "stages.json").write_text(json.dumps({**outcome.record(), "budget_s": budget_s}, indent=1))
     return 0, ""
 
 

@@ -27,19 +27,24 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Callable
 
 import numpy as np
 
 from ankle_ocp.chain import ChainError
 from ankle_ocp.encoders import EncoderModel
+from ankle_ocp.errors import SolverFailure
+from ankle_ocp.formats.session import CONTINUOUS, Session
 from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import move_duration, rest_to_rest_path
 from ankle_ocp.rom import Rom
 from identification.candidates import chain_states
 from identification.design import Design, prior_set
 from identification.fisher import AxisPrior, axis_variances, information
 from identification.path_safety import population_path_check, sample_patients
-from identification.sequential import acquired_information, estimate_population, estimate_safety, redesign_for_prior
+from identification.sequential import (acquired_information, estimate_population, estimate_safety, prior_from_model,
+                                       redesign_for_prior)
 
 #: the session stops when both 95 % cones are within this (deg)
 TARGET_CONE_DEG = 0.2
@@ -48,6 +53,7 @@ TARGET_CONE_DEG = 0.2
 class StopReason(str, Enum):
     TARGET = "target reached"       #: both 95 % cones within the target
     BUDGET = "budget spent"         #: too little of the acquisition budget left for another stage
+    REFUSED = "next stage refused"  #: no next stage was shown safe for the patients the estimate allows
 
 
 class StageKind(str, Enum):
@@ -209,3 +215,48 @@ def next_stage(prior: AxisPrior, cones_deg: dict, done_poses_deg: np.ndarray, re
         return NextStage(index, None, StageKind.STOP_AND_GO, budget, d.poses_deg, d.arrival_s, d, sng, swp, cones, check)
     return NextStage(index, None, StageKind.CONTINUOUS, budget, passes, _arrivals(passes, lim), d, swp, sng, cones,
                      check)
+
+
+@dataclass(frozen=True)
+class SessionOutcome:
+    """A staged session's end: its model, why it stopped, and each stage's decision."""
+
+    model: PatientModel
+    stopped_because: StopReason
+    stages: tuple[dict, ...]        #: :meth:`NextStage.record` of every decision after the first stage
+    spent_s: float                  #: acquisition budget used
+
+    def record(self) -> dict:
+        return {"stopped_because": self.stopped_because.value, "spent_s": round(self.spent_s, 3),
+                "stages": list(self.stages)}
+
+
+def run_session(acquire: Callable[[int, StageKind, NextStage | None], Session],
+                identify: Callable[[list[Session]], PatientModel], *, budget_s: float, rom: Rom | None = None,
+                limits: RigLimits | None = None, encoders: EncoderModel | None = None, side: str = "right",
+                policy: StagePolicy | None = None, progress=None) -> SessionOutcome:
+    """The session's loop: acquire the first (population-safe) stage, identify, and while
+    :func:`next_stage` proceeds, acquire and identify again. ``acquire(index, kind, stage)`` drives
+    a stage (``stage`` None for the first: the caller's population-safe design,
+    :func:`identification.design.design` with :class:`~identification.path_safety.PopulationSafety`)
+    and returns its session; ``identify(sessions)`` fits every session so far. A next stage whose design the
+    population rule refuses ends the session with the model so far (:attr:`StopReason.REFUSED`)."""
+    pol = policy or StagePolicy()
+    sessions = [acquire(1, StageKind.STOP_AND_GO, None)]
+    model = identify(sessions)
+    spent, records = pol.first_s, []
+    while True:
+        done = [np.column_stack([x.psi_deg, x.theta_deg]) for x in sessions if x.header.acquisition != CONTINUOUS]
+        try:
+            nxt = next_stage(prior_from_model(model), {"ttj": model.ttj_ci95_deg, "stj": model.stj_ci95_deg},
+                             np.vstack(done), budget_s - spent, len(sessions) + 1, rom, limits, encoders, side=side,
+                             policy=pol, progress=progress)
+        except SolverFailure as exc:
+            records.append({"index": len(sessions) + 1, "stop": StopReason.REFUSED.value, "refused": str(exc)})
+            return SessionOutcome(model, StopReason.REFUSED, tuple(records), spent)
+        records.append(nxt.record())
+        if not nxt.proceed:
+            return SessionOutcome(model, nxt.stop, tuple(records), spent)
+        sessions.append(acquire(nxt.index, nxt.kind, nxt))
+        spent += nxt.budget_s
+        model = identify(sessions)

@@ -26,8 +26,6 @@ def test_the_session_stops_at_the_target_or_when_the_budget_is_spent():
     assert r.stop is StopReason.TARGET and not r.proceed and r.poses_deg is None
     r = next_stage(NARROW, {"ttj": 0.3, "stj": 0.9}, DONE, 5.0, 4, Rom(), lim, ENC)
     assert r.stop is StopReason.BUDGET and r.record()["stop"] == "budget spent"
-    r = next_stage(NARROW, {"ttj": 0.12, "stj": 0.19}, DONE, 30.0, 4, policy=StagePolicy(target_cone_deg=0.1))
-    assert r.stop is None or r.stop is StopReason.BUDGET
 
 
 def test_sweep_passes_are_whole_and_fit_the_budget():
@@ -65,3 +63,30 @@ def test_a_wide_estimate_gets_an_intermediate_stop_and_go_stage():
     r = next_stage(wide, {"ttj": 2.2, "stj": 9.0}, DONE, 45.0, 2, Rom(), RigLimits(), ENC)
     assert r.kind is StageKind.STOP_AND_GO and r.budget_s == StagePolicy().stage_s
     assert r.design.info["population_safety"]["established"]
+
+
+def test_the_session_loop_stops_at_the_target_and_says_why():
+    """run_session with a stand-in rig: each stage's 'session' narrows the cones tenfold."""
+    from ankle_ocp.formats.session import Session
+    from ankle_ocp.model import PatientModel
+    from identification.stages import run_session
+
+    calls = []
+
+    def acquire(k, kind, stage):
+        calls.append((k, kind, stage))
+        return Session(np.array([1.0, 2.0]), np.array([1.0, -1.0]), np.zeros(2), source=f"s{k}")
+
+    def identify(sessions):
+        c = 2.0 / 10 ** len(sessions)
+        return PatientModel(12.0, 75.0, 38.0, 26.0, ttj_ci95_deg=c, stj_ci95_deg=c,
+                            extra={"covariance_axes_deg2": (np.eye(4) * (c / 2.45) ** 2).tolist()})
+
+    # after the first stage the cones are 0.2 deg: the target (0.2) is met at once
+    out = run_session(acquire, identify, budget_s=60.0)
+    assert out.stopped_because is StopReason.TARGET and len(calls) == 1 and out.spent_s == StagePolicy().first_s
+    assert out.record()["stopped_because"] == "target reached" and out.record()["stages"][0]["stop"] == "target reached"
+    # a budget no longer than the first stage: spent
+    calls.clear()
+    out = run_session(acquire, identify, budget_s=20.0, policy=StagePolicy(target_cone_deg=0.01))
+    assert out.stopped_because is StopReason.BUDGET and len(calls) == 1
