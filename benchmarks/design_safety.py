@@ -20,7 +20,13 @@ first stage acquired on the twin (hidden axes 14, 75, 38, 26, ``SimRig`` seed 0)
 population rule over the patients the estimate allows
 (:func:`identification.sequential.estimate_safety`: its prior times the anatomy prior). Both are
 checked on fresh patients of that population and of the estimate's prior alone.
-Run: ``python benchmarks/design_safety.py``.
+The later stages of a staged session (``identification.stages``, ``--staged``): after the first
+stage acquired on the same twin, each next stage ``next_stage`` proposes for the rest of a 60 s
+budget (15 s stop-and-go while a cone is wide, then a continuous sweep in whole passes or
+stop-and-go), acquired and identified with the sessions before it, until a continuous one; each
+checked at every control period on fresh patients of the population its estimate allows, a
+sweep's reverse legs included.
+Run: ``python benchmarks/design_safety.py [--staged]``.
 """
 from __future__ import annotations
 
@@ -88,14 +94,69 @@ def second_stage(first, limits: RigLimits, budget_s: float, n: int, seed: int) -
     return out
 
 
+def later_stages(first, limits: RigLimits, n: int, seed: int) -> list[dict]:
+    """Stages 2, 3, 4 (``next_stage`` each time, for the rest of 60 s, until a continuous one) of a
+    staged session on the twin, each checked on ``n`` fresh patients of its own population."""
+    from ankle_ocp.formats.session import combine_sessions
+    from identification.stages import StageKind, next_stage
+
+    enc = EncoderModel.paper(rest="edge-outward")
+    rig = SimRig(sim_axes=HIDDEN, realtime=False, seed=0)
+    sessions = [acquire(rig, first.poses_deg, None, echo=None)]
+    out, spent = [], 15.0
+    for k in (2, 3, 4):
+        both = combine_sessions(sessions) if len(sessions) > 1 else sessions[0]
+        ident = identify(both, EncoderModel.for_session(both.comments))
+        prior = prior_from_identification(ident)
+        done = np.vstack([np.column_stack([x.psi_deg, x.theta_deg]) for x in sessions])
+        t0 = time.perf_counter()
+        nxt = next_stage(prior, ident.ci95_deg, done, 60.0 - spent, k, Rom(), limits, enc)
+        wall = time.perf_counter() - t0
+        if not nxt.proceed:
+            out.append({"name": f"stage {k}", "refused": f"stopped: {nxt.stop.value}", "design_s": wall})
+            break
+        P = sample_patients(estimate_population(prior), n, [seed, 90 + k])
+        c = population_path_check(nxt.poses_deg, limits, Rom(), P, every=1)
+        out.append({"name": f"stage {k} ({nxt.kind.value}, {nxt.budget_s:g} s)", "n": len(nxt.poses_deg),
+                    "ttj": nxt.predicted_sd_deg["ttj"], "stj": nxt.predicted_sd_deg["stj"],
+                    "poses_out": 100 * float((joint_excess_deg(P, nxt.poses_deg, Rom()) > 1e-6).mean()),
+                    "path": c, "design_s": wall, "cones": dict(ident.ci95_deg)})
+        print(f"  {out[-1]['name']}: {wall:.1f} s", file=sys.stderr, flush=True)
+        if nxt.kind is StageKind.CONTINUOUS:
+            break
+        sessions.append(acquire(rig, nxt.poses_deg, None, zero=False, echo=None))
+        spent += nxt.budget_s
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--staged", action="store_true", help="only the later stages of a staged session")
     ap.add_argument("--patients", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=2026, help="seed of the checking population (not the designs')")
     ap.add_argument("--budget-s", type=float, default=15.0)
     ap.add_argument("--second-s", type=float, default=45.0, help="the second stage's budget (default 45)")
     args = ap.parse_args()
     limits = RigLimits()
+    if args.staged:
+        first = design(Rom(), limits, args.budget_s, encoders=EncoderModel.paper(rest="edge-outward"),
+                       safety=PopulationSafety())
+        rows = later_stages(first, limits, args.patients, args.seed)
+        print(f"\nlater stages of a staged session (60 s, ROM {Rom().text()}, twin {HIDDEN}), each checked at every "
+              f"control period on {args.patients} fresh patients of the population its estimate allows\n")
+        print("| stage | decided on cones TTJ / STJ ° | poses driven | predicted sd TTJ / STJ (deg) | beyond ROM at a pose | "
+              "safe along the path | beyond | cannot follow | worst excursion (deg) | 95 % upper bound unsafe | "
+              "design (s) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            if "refused" in r:
+                print(f"| {r['name']} | {r['refused']} | | | | | | | | | {r['design_s']:.1f} |")
+                continue
+            c = r["path"]
+            print(f"| {r['name']} | {r['cones']['ttj']:.3f} / {r['cones']['stj']:.3f} | {r['n']} | {r['ttj']:.3f} / "
+                  f"{r['stj']:.3f} | {r['poses_out']:.2f} % | {100 * c['inside']:.2f} % | {c['beyond']} | "
+                  f"{c['unreachable']} | {c['worst_deg']:.2f} | {100 * c['upper_bound']:.3f} % | {r['design_s']:.1f} |")
+        return
     patients = sample_patients(DEFAULT_PRIOR, args.patients, [args.seed, 99])
     rows = []
     for rom in (Rom(), Rom(20, 40, 30, 15)):
