@@ -93,6 +93,9 @@ def _axes_errors(model_path: Path, axes, side: str) -> dict:
         out[f"{k}_err"], out[f"{k}_ci95"] = e, float(ci)
         out[f"{k}_inside"] = bool(e <= ci)
     out["worst"] = max(out["ttj_err"], out["stj_err"])
+    alt = (m.extra.get("fit") or {}).get("sandwich_ci95_deg")
+    if alt:                                       # the residual sandwich identify records beside its cones
+        out.update(ttj_sandwich=float(alt["ttj"]), stj_sandwich=float(alt["stj"]))
     return out
 
 
@@ -341,6 +344,13 @@ def print_table(rows: list[dict], wall_s: float, args) -> None:
         why = [r["session"].get("stopped_because") for r in ok if r["session"].get("stopped_because")]
         if why:
             print("session stopped because: " + ", ".join(f"{w} {why.count(w)}" for w in sorted(set(why))))
+    for stage in ("session", "run"):
+        alt = [r[stage] for r in rows if stage in r and "ttj_sandwich" in r[stage]]
+        if alt:
+            inside = [d[f"{a}_err"] <= d[f"{a}_sandwich"] for d in alt for a in ("ttj", "stj")]
+            lo, hi = clopper_pearson(sum(inside), len(inside))
+            print(f"{stage}: the residual sandwich's cones (fit.sandwich_ci95_deg) hold the truth for "
+                  f"{100 * np.mean(inside):.1f} % ({100 * lo:.1f}–{100 * hi:.1f}) of {len(inside)} axes")
     for stage, target in (("session", TARGET_P95_SESSION), ("run", TARGET_P95_RUN)):
         s = summarise(rows, stage)
         if s is not None:

@@ -53,6 +53,8 @@ MAX_ITER = 60
 SEARCH_ROWS = 300
 #: lags (s) a record's platform may read late (positive) or early; beyond them the fit is refused
 LAG_LIMIT_S = 0.2
+#: the sandwich recorded beside the covariance: rows of a continuous record this close in time (s) correlated
+SANDWICH_WINDOW_S = 1.0
 #: sd (gimbal counts) of where a gimbal that waited in its count rests, about the rest model's s·w·δ
 EPISODE_SD_COUNTS = EDGE_SPREAD_START_COUNTS
 RESTING_SIGMA = False
@@ -374,11 +376,28 @@ def _covariance(prob: _Joint, s: np.ndarray, q: np.ndarray) -> dict:
     Xp = X[prob.prior_idx] / prob.prior_sd[:, None]
     cov = np.einsum("gkm,gjm->kj", Us, Us) + Xp.T @ Xp
     pr = prob.prior(s)
+    # the same with each row's residual for its error (a sandwich): rows of a continuous record
+    # correlated within SANDWICH_WINDOW_S (Bartlett weights), a stop-and-go pose's revisits summed
+    u = np.einsum("nkm,nm->nk", U, r)
+    us = np.zeros((base, len(glob)))
+    np.add.at(us, label, u)
+    sand = us.T @ us + Xp.T @ Xp                         # the priors as they are (their residuals: one draw each)
+    for k, rec in enumerate(prob.records):
+        if not rec.continuous:
+            continue
+        rows = np.flatnonzero(prob.rec == k)
+        t, uk = rec.t_s, u[rows]
+        for lag in range(1, len(rows)):
+            w = 1.0 - (t[lag:] - t[:-lag]) / SANDWICH_WINDOW_S
+            if not np.any(w > 0):
+                break
+            c = (uk[lag:] * np.clip(w, 0, None)[:, None]).T @ uk[:-lag]
+            sand += c + c.T
     chi2 = float(np.sum(r * r) + np.sum(pr * pr))
     dof = 3 * prob.n + len(pr) - (2 * prob.n + prob.p)
     ratio = chi2 / dof if dof > 0 else 1.0
     Sa = X[:4, :4]
-    return {"cov": max(1.0, ratio) * cov, "chi2": chi2, "dof": dof, "ratio": ratio, "residual": r,
+    return {"cov": max(1.0, ratio) * cov, "sandwich": sand, "chi2": chi2, "dof": dof, "ratio": ratio, "residual": r,
             "min_axis_information": float(np.linalg.eigvalsh(np.linalg.inv(Sa))[0]) if np.all(np.isfinite(Sa)) else 0.0}
 
 
@@ -468,6 +487,8 @@ def _report(prob: _Joint, s, q, f, cv, ut, us, side, estimator, names, iters, se
            "sd_scale": round(math.sqrt(max(1.0, cv["ratio"])), 4), "acquisitions": acquisitions,
            "start": {"from": start.model.extra["fit"].get("method", "identification.fit.identify"),
                      "n_samples": start.n_samples},
+           "sandwich_ci95_deg": {k: round(info.axis_uncertainty(ang, cv["sandwich"][sl, sl]).ci95_deg, 6)
+                                 for k, ang, sl in (("ttj", (s[0], s[1]), slice(0, 2)), ("stj", (s[2], s[3]), slice(2, 4)))},
            "uncertainty": "Gauss-Newton covariance of the shared unknowns (axes, each record's rest offsets and lag), "
                           "alpha and beta eliminated; a revisited stop-and-go pose counted once; scaled by chi2/dof "
                           "above 1"}
