@@ -103,3 +103,17 @@ def test_every_row_or_the_distinct_readings_agree(patient):
     # the duplicates add no information, only weight: the axes agree well inside the cones
     assert axis_angle_between_deg(a.model.ttj_axis(), b.model.ttj_axis()) < a.ci95_deg["ttj"]
     assert axis_angle_between_deg(a.model.stj_axis(), b.model.stj_axis()) < a.ci95_deg["stj"]
+
+
+def test_a_sweep_with_the_stop_and_go_sessions_before_it(patient):
+    """A staged session's continuous last stage is identified with the stop-and-go stages before it."""
+    from hil.continuous import acquire_continuous
+
+    s1, _, _ = patient
+    rig = SimRig(sim_axes=HIDDEN, realtime=False, seed=3)
+    sweep = acquire_continuous(rig, parse_pattern("grid:10:3"), None, duration_s=12.0, echo=None)
+    res = identify_combined([s1, sweep])
+    e = _errors(res.model, PatientModel(*HIDDEN))
+    assert e[0] <= res.ci95_deg["ttj"] and e[1] <= res.ci95_deg["stj"], (e, res.ci95_deg)
+    acq = res.model.extra["fit"]["acquisitions"]
+    assert acq[1]["mode"] == "continuous" and acq[1]["lag_estimated"] and abs(acq[1]["lag_s"]) < 0.01
