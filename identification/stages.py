@@ -15,9 +15,9 @@ carries more information than the one before could have. :func:`next_stage` deci
 * otherwise a **final stage** with the whole remaining budget, swept continuously
   (:func:`sweep_passes`: forward and back through the designed poses, every 100 Hz row recorded)
   when its predicted bound (:func:`sweep_bound`) is below the stop-and-go design's, else
-  stop-and-go. A sweep is driven only if its passes (the reverse legs included) pass the same
-  population rule as the design (:func:`identification.path_safety.population_path_check` on
-  fresh patients the estimate allows); else the stage is stop-and-go.
+  stop-and-go. A sweep is driven only if every move of its passes is a move of the designed sweep
+  or that move backwards, sample by sample (:func:`retrace`): then it drives no point the design's
+  population rule did not check; else the stage is stop-and-go.
 
 All results are typed (:class:`NextStage`, :class:`StopReason`, :class:`StageKind`), for the
 session's loop and its record.
@@ -37,14 +37,12 @@ from ankle_ocp.errors import SolverFailure
 from ankle_ocp.formats.session import CONTINUOUS, Session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
-from ankle_ocp.moves import move_duration, rest_to_rest_path
+from ankle_ocp.moves import GimbalState, move_duration, move_to, rest_to_rest_path
 from ankle_ocp.rom import Rom
 from identification.candidates import chain_states
 from identification.design import Design, prior_set
 from identification.fisher import AxisPrior, axis_variances, information
-from identification.path_safety import population_path_check, sample_patients
-from identification.sequential import (acquired_information, estimate_population, estimate_safety, prior_from_model,
-                                       redesign_for_prior)
+from identification.sequential import acquired_information, estimate_population, prior_from_model, redesign_for_prior
 
 #: the session stops when both 95 % cones are within this (deg)
 TARGET_CONE_DEG = 0.2
@@ -89,7 +87,7 @@ class NextStage:
     predicted_sd_deg: dict | None = None         #: prior-RMS bound after this stage (this kind)
     alternative_sd_deg: dict | None = None       #: the same for the other kind, where compared
     cones_deg: dict | None = None                #: the estimate's 95 % cones it was decided on
-    sweep_check: dict | None = None              #: the passes' population check (continuous)
+    sweep_check: dict | None = None              #: the passes against the designed path (:func:`retrace`)
 
     @property
     def proceed(self) -> bool:
@@ -102,8 +100,7 @@ class NextStage:
                 "poses": 0 if self.poses_deg is None else int(len(self.poses_deg)),
                 "predicted_sd_deg": self.predicted_sd_deg, "alternative_sd_deg": self.alternative_sd_deg,
                 "cones_deg": self.cones_deg,
-                "sweep_check": None if self.sweep_check is None else
-                {k: self.sweep_check[k] for k in ("n", "beyond", "unreachable", "upper_bound")}}
+                "sweep_check": self.sweep_check}
 
 
 def sweep_passes(poses_deg: np.ndarray, limits: RigLimits, duration_s: float) -> np.ndarray:
@@ -121,6 +118,34 @@ def sweep_passes(poses_deg: np.ndarray, limits: RigLimits, duration_s: float) ->
             break
         out.append(leg)
     return np.vstack(out)
+
+
+#: a move of the passes retraces a designed move when no sample of it is further than this (deg) from that move's
+RETRACE_TOL_DEG = 1e-6
+
+
+def retrace(passes: np.ndarray, poses_deg: np.ndarray, limits: RigLimits) -> dict:
+    """Is the sweep through ``passes`` (from neutral, back to neutral) made only of the moves of
+    the designed sweep through ``poses_deg`` (neutral, the poses in order, neutral), each forward
+    or backward? Checked sample by sample at the control period: a time-synchronised rest-to-rest
+    move backwards passes through the same points (ruckig's profiles are symmetric), so such a
+    sweep drives no point the design's path checks did not see. Returns ``retraces``, the moves
+    compared and the largest deviation (deg)."""
+    P = np.vstack([[0.0, 0.0], np.asarray(poses_deg, float).reshape(-1, 2), [0.0, 0.0]])
+    designed = {(tuple(a), tuple(b)) for a, b in zip(P[:-1], P[1:])}
+    Q = np.vstack([[0.0, 0.0], np.asarray(passes, float).reshape(-1, 2), [0.0, 0.0]])
+    worst, legs = 0.0, 0
+    for a, b in zip(Q[:-1], Q[1:]):
+        key = (tuple(a), tuple(b))
+        if key in designed:
+            continue
+        if (key[1], key[0]) not in designed:
+            return {"retraces": False, "moves": legs, "max_deviation_deg": math.inf}
+        fwd = move_to(GimbalState.at_rest(b), GimbalState.at_rest(a), limits).pos
+        back = move_to(GimbalState.at_rest(a), GimbalState.at_rest(b), limits).pos[::-1]
+        dev = float(np.abs(fwd - back).max()) if len(fwd) == len(back) else math.inf
+        worst, legs = max(worst, dev), legs + 1
+    return {"retraces": worst <= RETRACE_TOL_DEG, "moves": legs, "max_deviation_deg": worst}
 
 
 def _arrivals(poses: np.ndarray, limits: RigLimits) -> np.ndarray:
@@ -205,13 +230,10 @@ def next_stage(prior: AxisPrior, cones_deg: dict, done_poses_deg: np.ndarray, re
     swp = sweep_bound(passes * mirror, lim, population, F0)
     if not (swp["ttj"] ** 2 + swp["stj"] ** 2 < sng["ttj"] ** 2 + sng["stj"] ** 2):
         return NextStage(index, None, StageKind.STOP_AND_GO, budget, d.poses_deg, d.arrival_s, d, sng, swp, cones)
-    # the passes' reverse legs: the same population rule as the design, on patients it has not seen
-    safety = design_kw.get("safety") or estimate_safety(prior)
-    say(f"checking the sweep's passes on {safety.check_patients} fresh patients")
-    fresh = sample_patients(safety.prior, safety.check_patients, [safety.seed, 97, index])
-    check = population_path_check(passes * mirror, lim, rom or Rom(), fresh, every=safety.every,
-                                  confidence=safety.confidence, mirrored=side == "left")
-    if check["upper_bound"] > 1.0 - safety.coverage:
+    # the passes drive nothing the design's population rule did not check: every move is one of its
+    # sweep's moves, or that move backwards (which retraces it)
+    check = retrace(passes, d.poses_deg, lim)
+    if not check["retraces"]:
         return NextStage(index, None, StageKind.STOP_AND_GO, budget, d.poses_deg, d.arrival_s, d, sng, swp, cones, check)
     return NextStage(index, None, StageKind.CONTINUOUS, budget, passes, _arrivals(passes, lim), d, swp, sng, cones,
                      check)

@@ -12,7 +12,7 @@ from ankle_ocp.rom import Rom
 from identification.fisher import AxisPrior
 from identification.path_safety import population_path_check, sample_patients
 from identification.sequential import estimate_population
-from identification.stages import StageKind, StagePolicy, StopReason, next_stage, sweep_passes
+from identification.stages import StageKind, StagePolicy, StopReason, next_stage, retrace, sweep_passes
 
 ENC = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
 #: an estimate after a few stages (deg): its prior (sd x2) as prior_from_model makes it
@@ -38,7 +38,11 @@ def test_sweep_passes_are_whole_and_fit_the_budget():
     legs = np.vstack([[0.0, 0.0], out, [0.0, 0.0]])
     assert sum(move_duration(a, b, lim, whole_periods=True) for a, b in zip(legs[:-1], legs[1:])) <= 30.0
     assert np.array_equal(sweep_passes(P, lim, 1.0), P)  # too short for more: the one designed pass
-
+    # every move of the passes is a designed move or that move backwards, which retraces it
+    r = retrace(out, P, lim)
+    assert r["retraces"] and r["moves"] >= 3 and r["max_deviation_deg"] < 1e-9
+    assert not retrace(np.vstack([P, P[:1]]), P, lim)["retraces"]       # the last pose straight back to the first
+    assert not retrace(P[[0, 2, 1, 3]], P, lim)["retraces"]
 
 @pytest.mark.slow
 def test_a_continuous_final_stage_is_safe_along_every_pass_for_the_patients_the_estimate_allows():
@@ -49,7 +53,7 @@ def test_a_continuous_final_stage_is_safe_along_every_pass_for_the_patients_the_
     # chosen because it carries more: its predicted bound below the stop-and-go design's
     assert r.predicted_sd_deg["stj"] < r.alternative_sd_deg["stj"]
     assert len(r.poses_deg) > len(r.design.poses_deg) and len(r.arrival_s) == len(r.poses_deg)
-    assert r.sweep_check["upper_bound"] <= 0.001
+    assert r.sweep_check["retraces"] and r.sweep_check["moves"] > 0 and r.sweep_check["max_deviation_deg"] < 1e-9
     # the passes (reverse legs included), every control period, on 2,000 patients of that population
     # that neither the design nor its check saw
     fresh = sample_patients(estimate_population(NARROW), 2000, [2026, 31])
