@@ -482,7 +482,7 @@ def _report(prob: _Joint, s, q, f, cv, ut, us, side, estimator, names, iters, se
     fit = {"n_samples": prob.n, "estimator": estimator, "loss": "l2", "method": "joint Levenberg-Marquardt over "
            "every record's rows, alpha and beta eliminated (identification.combined)",
            "rms_residual": float(np.sqrt(np.mean(rot_res ** 2))), "rms_residual_unit": "deg (orientation misfit per sample)",
-           "solver_status": "Solve_Succeeded", "converged": True, "iterations": iters, "solve_time_s": seconds,
+           "solver_status": "converged (Levenberg-Marquardt)", "converged": True, "iterations": iters, "solve_time_s": seconds,
            "objective": f, "chi2": cv["chi2"], "dof": cv["dof"], "residual_variance_ratio": cv["ratio"],
            "sd_scale": round(math.sqrt(max(1.0, cv["ratio"])), 4), "acquisitions": acquisitions,
            "start": {"from": start.model.extra["fit"].get("method", "identification.fit.identify"),
@@ -498,5 +498,5 @@ def _report(prob: _Joint, s, q, f, cv, ut, us, side, estimator, names, iters, se
              "covariance_axes_deg2": np.degrees(np.degrees(cov[:4, :4])).round(9).tolist()}
     model = PatientModel(tz, ty, pz, py, side=side, ttj_ci95_deg=ut.ci95_deg, stj_ci95_deg=us.ci95_deg, extra=extra)
     return Identification(model, {"ttj": ut.sd_deg, "stj": us.sd_deg}, {"ttj": ut.ci95_deg, "stj": us.ci95_deg},
-                          fit["rms_residual"], None, prob.n, estimator, "Solve_Succeeded", seconds, f, alpha, beta,
+                          fit["rms_residual"], None, prob.n, estimator, fit["solver_status"], seconds, f, alpha, beta,
                           rot_res, None, cov[:4, :4], [], None, True, None)

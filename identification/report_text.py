@@ -7,8 +7,9 @@ from identification.fit import Identification
 
 def summary(res: Identification, source: str = "") -> str:
     m = res.model
+    joint = bool(res.model.extra.get("fit", {}).get("acquisitions"))
     lines = [f"Identified from {res.n_samples} samples of {source} ({res.estimator} estimator, {res.solver_status}, "
-             f"{res.solve_time_s * 1e3:.0f} ms in Ipopt)"]
+             f"{res.solve_time_s * 1e3:.0f} ms {'for the joint fit' if joint else 'in Ipopt'})"]
     lines.append(f"  TTJ  theta_z = {m.theta_z_deg:7.2f} deg  theta_y = {m.theta_y_deg:7.2f} deg   "
                  f"axis within {res.ci95_deg['ttj']:.2f} deg (95%), sd {res.sd_deg['ttj']:.2f} deg")
     lines.append(f"  STJ  phi_z   = {m.phi_z_deg:7.2f} deg  phi_y   = {m.phi_y_deg:7.2f} deg   "

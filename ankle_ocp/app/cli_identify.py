@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import replace
 import sys
 from pathlib import Path
 
@@ -198,7 +199,7 @@ def identify_file(args: argparse.Namespace):
     previous = PatientModel.load(standard_input(args.previous, "model")) if args.previous else None
     # a therapy run's log, or a continuous record beside other sessions: one joint fit of them all
     joint = any(logs) or (len(sessions) > 1 and any(s.header.acquisition == CONTINUOUS for s in sessions))
-    session = sessions[0] if joint else combine_sessions(sessions, names)
+    session = replace(sessions[0], source=" + ".join(names)) if joint else combine_sessions(sessions, names)
     args.session = " + ".join(names)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=args.noise_deg) if args.encoders == "paper"
