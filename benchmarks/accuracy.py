@@ -268,7 +268,7 @@ def one_patient(patient: dict, rig: str, workdir: str, therapy: bool, staged: bo
         return row
     out = sess / "model_run.json"
     rc, wall_i, err = _cli(["identify", *map(str, acq), str(sess / "run_log.csv"), "--side", side, "--out", str(out),
-                            "--force"], log)
+                            "--previous", str(sess / "model.json"), "--force"], log)
     mode = "sessions + run log"
     if rc == 2:                                    # identify refuses to combine them: the run log alone
         mode = f"run log alone ({one_line(err, 120)})"
