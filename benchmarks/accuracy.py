@@ -344,6 +344,10 @@ def print_table(rows: list[dict], wall_s: float, args) -> None:
         why = [r["session"].get("stopped_because") for r in ok if r["session"].get("stopped_because")]
         if why:
             print("session stopped because: " + ", ".join(f"{w} {why.count(w)}" for w in sorted(set(why))))
+    verdicts = [r["run"]["refinement"]["verdict"] for r in rows if "refinement" in r.get("run", {})]
+    if verdicts:
+        print("refinement of the session's model by the run: "
+              + ", ".join(f"{v} {verdicts.count(v)}" for v in sorted(set(verdicts))))
     for stage in ("session", "run"):
         alt = [r[stage] for r in rows if stage in r and "ttj_sandwich" in r[stage]]
         if alt:
