@@ -93,9 +93,9 @@ def _axes_errors(model_path: Path, axes, side: str) -> dict:
         out[f"{k}_err"], out[f"{k}_ci95"] = e, float(ci)
         out[f"{k}_inside"] = bool(e <= ci)
     out["worst"] = max(out["ttj_err"], out["stj_err"])
-    alt = (m.extra.get("fit") or {}).get("sandwich_ci95_deg")
-    if alt:                                       # the residual sandwich identify records beside its cones
-        out.update(ttj_sandwich=float(alt["ttj"]), stj_sandwich=float(alt["stj"]))
+    alt = (m.extra.get("fit") or {}).get("gauss_newton_ci95_deg")
+    if alt:                                       # the model's own cones a joint fit records beside the sandwich's
+        out.update(ttj_alt=float(alt["ttj"]), stj_alt=float(alt["stj"]))
     return out
 
 
@@ -349,12 +349,12 @@ def print_table(rows: list[dict], wall_s: float, args) -> None:
         print("refinement of the session's model by the run: "
               + ", ".join(f"{v} {verdicts.count(v)}" for v in sorted(set(verdicts))))
     for stage in ("session", "run"):
-        alt = [r[stage] for r in rows if stage in r and "ttj_sandwich" in r[stage]]
+        alt = [r[stage] for r in rows if stage in r and "ttj_alt" in r[stage]]
         if alt:
-            inside = [d[f"{a}_err"] <= d[f"{a}_sandwich"] for d in alt for a in ("ttj", "stj")]
+            inside = [d[f"{a}_err"] <= d[f"{a}_alt"] for d in alt for a in ("ttj", "stj")]
             lo, hi = clopper_pearson(sum(inside), len(inside))
-            print(f"{stage}: the residual sandwich's cones (fit.sandwich_ci95_deg) hold the truth for "
-                  f"{100 * np.mean(inside):.1f} % ({100 * lo:.1f}–{100 * hi:.1f}) of {len(inside)} axes")
+            print(f"{stage}: the model's own cones of the joint fits (fit.gauss_newton_ci95_deg, every row independent) "
+                  f"hold the truth for {100 * np.mean(inside):.1f} % ({100 * lo:.1f}–{100 * hi:.1f}) of {len(inside)} axes")
     for stage, target in (("session", TARGET_P95_SESSION), ("run", TARGET_P95_RUN)):
         s = summarise(rows, stage)
         if s is not None:

@@ -15,8 +15,9 @@ the model. :func:`identify_combined` fits one model to all of them:
 * **fit**: the start is the stop-and-go fit (else a search on a spread subset of the rows), then a
   Levenberg-Marquardt over every row with each row's α, β eliminated (block-arrow, O(n)), shared
   unknowns the axes, every record's δ and τ;
-* **uncertainty**: the Gauss-Newton covariance of the shared unknowns (α, β eliminated), each
-  revisited stop-and-go pose counted once (its errors repeat), scaled up by χ²/dof above 1.
+* **uncertainty**: a sandwich of the rows' scores with their residuals (:func:`_covariance`): a
+  continuous record's rows correlated within a second, a revisited stop-and-go pose's samples
+  summed; the model's own (every row independent) is recorded beside it.
 
 With stop-and-go sessions among the records, the result carries the verdict of
 :func:`identification.refinement.refinement` against their fit alone (the model the run refines).
@@ -53,7 +54,7 @@ MAX_ITER = 60
 SEARCH_ROWS = 300
 #: lags (s) a record's platform may read late (positive) or early; beyond them the fit is refused
 LAG_LIMIT_S = 0.2
-#: the sandwich recorded beside the covariance: rows of a continuous record this close in time (s) correlated
+#: the reported covariance (a sandwich): rows of a continuous record this close in time (s) correlated
 SANDWICH_WINDOW_S = 1.0
 #: sd (gimbal counts) of where a gimbal that waited in its count rests, about the rest model's s·w·δ
 EPISODE_SD_COUNTS = EDGE_SPREAD_START_COUNTS
@@ -354,9 +355,18 @@ def _solve(prob: _Joint, s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def _covariance(prob: _Joint, s: np.ndarray, q: np.ndarray) -> dict:
-    """Gauss-Newton covariance of the global shared unknowns (axes, δ, τ; q and the rest episodes
-    eliminated): each stop-and-go pose once (its revisits repeat its errors, correlation 1), every
-    other row independent, the priors once; scaled up by χ²/dof when above 1."""
+    """Covariance of the global shared unknowns (axes, δ, τ; q and the rest episodes eliminated).
+
+    ``cov`` (reported): the sandwich S⁻¹(Σ u uᵀ)S⁻¹ of each row's score with its residual for its
+    error, a stop-and-go pose's revisits summed (they re-read its errors), the rows of a continuous
+    record correlated within :data:`SANDWICH_WINDOW_S` (Bartlett weights, Newey-West), the priors
+    as they are. ``gauss_newton``: the model's own, every row independent with its reading sd
+    (scaled up by χ²/dof above 1). Along a sweep the quantisation errors of successive readings are
+    not independent (a path crossing count after count reads them in a pattern that averages out
+    faster than independent draws would), and the model's covariance is too wide for it: over the
+    accuracy benchmark's patients its cones held the truth for 100 % with a median error of a
+    quarter of the cone; the sandwich sees that correlation in the residuals
+    (docs/notes/accuracy.md)."""
     r, Js, Jq = prob.blocks(s, q)
     S, g, C, Dinv, gq, Hsq = _normal_equations(prob, s, r, Js, Jq)
     glob = np.arange(prob.n_glob)
@@ -397,7 +407,9 @@ def _covariance(prob: _Joint, s: np.ndarray, q: np.ndarray) -> dict:
     dof = 3 * prob.n + len(pr) - (2 * prob.n + prob.p)
     ratio = chi2 / dof if dof > 0 else 1.0
     Sa = X[:4, :4]
-    return {"cov": max(1.0, ratio) * cov, "sandwich": sand, "chi2": chi2, "dof": dof, "ratio": ratio, "residual": r,
+    ev, V = np.linalg.eigh(0.5 * (sand + sand.T))
+    sand = (V * np.clip(ev, 0.0, None)) @ V.T                # a time window on uneven rows need not be PSD
+    return {"cov": sand, "gauss_newton": max(1.0, ratio) * cov, "chi2": chi2, "dof": dof, "ratio": ratio, "residual": r,
             "min_axis_information": float(np.linalg.eigvalsh(np.linalg.inv(Sa))[0]) if np.all(np.isfinite(Sa)) else 0.0}
 
 
@@ -487,11 +499,13 @@ def _report(prob: _Joint, s, q, f, cv, ut, us, side, estimator, names, iters, se
            "sd_scale": round(math.sqrt(max(1.0, cv["ratio"])), 4), "acquisitions": acquisitions,
            "start": {"from": start.model.extra["fit"].get("method", "identification.fit.identify"),
                      "n_samples": start.n_samples},
-           "sandwich_ci95_deg": {k: round(info.axis_uncertainty(ang, cv["sandwich"][sl, sl]).ci95_deg, 6)
-                                 for k, ang, sl in (("ttj", (s[0], s[1]), slice(0, 2)), ("stj", (s[2], s[3]), slice(2, 4)))},
-           "uncertainty": "Gauss-Newton covariance of the shared unknowns (axes, each record's rest offsets and lag), "
-                          "alpha and beta eliminated; a revisited stop-and-go pose counted once; scaled by chi2/dof "
-                          "above 1"}
+           "gauss_newton_ci95_deg": {k: round(info.axis_uncertainty(ang, cv["gauss_newton"][sl, sl]).ci95_deg, 6)
+                                     for k, ang, sl in (("ttj", (s[0], s[1]), slice(0, 2)),
+                                                        ("stj", (s[2], s[3]), slice(2, 4)))},
+           "uncertainty": f"sandwich of the rows' scores with their residuals (shared unknowns: axes, each record's rest "
+                          f"offsets and lag; alpha, beta and the waits eliminated): a continuous record's rows correlated "
+                          f"within {SANDWICH_WINDOW_S:g} s (Bartlett), a revisited stop-and-go pose's samples summed; "
+                          f"gauss_newton_ci95_deg: the model's own, every row independent"}
     extra = {"samples": [{"alpha_deg": a, "beta_deg": b, "residual_deg": e} for a, b, e in
                          zip(*(np.round(v, 6).tolist() for v in (alpha, beta, rot_res)))],
              "fit": fit, "ttj_extra": {"sd_deg": ut.sd_deg}, "stj_extra": {"sd_deg": us.sd_deg},
