@@ -10,11 +10,14 @@ the model. :func:`identify_combined` fits one model to all of them:
   a slow or resting foot is read in the same three encoder counts row after row and pass after
   pass, and a reading repeated is the same equation again (its own α, β take the same value), not
   new information. Those rows get the sweep's rest model (a gimbal waiting in its count reads
-  s·w·δ off, :func:`identification.continuous.rest_directions`, a δ pair per record), uniform
-  quantisation otherwise, and a platform lag τ per record (φ read at t + τ);
+  s·w·δ off, :func:`identification.continuous.rest_directions`, a δ pair per record under the coast
+  prior), each wait its own offset about it (:func:`rest_episodes`: the waits' rests differ by a
+  tenth of a count, and one δ for all lets the difference alias into the axes), uniform
+  quantisation sd, and a platform lag τ per record (φ read at t + τ);
 * **fit**: the start is the stop-and-go fit (else a search on a spread subset of the rows), then a
   Levenberg-Marquardt over every row with each row's α, β eliminated (block-arrow, O(n)), shared
-  unknowns the axes, every record's δ and τ;
+  unknowns the axes, every record's δ and τ and every wait's offset (a sparse LU of the normal
+  equations);
 * **uncertainty**: a sandwich of the rows' scores with their residuals (:func:`_covariance`): a
   continuous record's rows correlated within a second, a revisited stop-and-go pose's samples
   summed; the model's own (every row independent) is recorded beside it.
@@ -33,7 +36,7 @@ import casadi as ca
 import numpy as np
 
 from ankle_ocp.chain import ChainModel, decompose_orientations
-from ankle_ocp.encoders import EDGE_SPREAD_FLOOR_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
+from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
 from ankle_ocp.formats.session import CONTINUOUS, Session, combine_sessions
 from ankle_ocp.model import PatientModel
@@ -58,7 +61,6 @@ LAG_LIMIT_S = 0.2
 SANDWICH_WINDOW_S = 1.0
 #: sd (gimbal counts) of where a gimbal that waited in its count rests, about the rest model's s·w·δ
 EPISODE_SD_COUNTS = EDGE_SPREAD_START_COUNTS
-RESTING_SIGMA = False
 
 
 def distinct_rows(psi_deg, theta_deg, phi_deg, directions: np.ndarray, encoders: EncoderModel) -> np.ndarray:
@@ -158,13 +160,10 @@ def _continuous_record(session: Session, name: str, enc0: EncoderModel, all_rows
     idx = np.arange(len(tm.t_s)) if all_rows else distinct_rows(tm.psi_deg, tm.theta_deg, tm.phi_deg, dirs, enc)
     meas = np.column_stack([tm.psi_deg, tm.theta_deg, tm.phi_deg])[idx]
     w = np.abs(dirs[idx])
-    # a gimbal waiting in its count rests where it came to rest: its reading error is the episode's own
-    # offset (common to the episode's rows), not a fresh quantisation error per row
+    # a gimbal waiting in its count reads one error for the whole wait: the wait's own offset (shared by
+    # its rows, about the rest model's s·w·δ), on top of the readings' quantisation sd
     sig_u = np.radians(enc.sigma_deg())
-    floor = math.radians(step_deg * EDGE_SPREAD_FLOOR_COUNTS)
     sigma = np.tile(sig_u, (len(idx), 1))
-    if RESTING_SIGMA:
-        sigma[:, :2] = np.sqrt(((1.0 - w) * sig_u[:2]) ** 2 + floor ** 2)
     ep = np.column_stack([rest_episodes(np.round(np.asarray(x, float) / step_deg), np.abs(dirs[:, g]))[idx]
                           for g, x in enumerate((tm.psi_deg, tm.theta_deg))])
     episode = np.full_like(ep, -1)
