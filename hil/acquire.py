@@ -39,24 +39,22 @@ several-fold.
 from __future__ import annotations
 
 import math
-import os  # noqa: F401  (tests slow down os.fsync through hil.acquire.os; the session's fsync is os.fsync)
-import threading
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
 from ankle_ocp.encoders import PRE_COUNTS, entry_sides
 from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import RowFile
-from ankle_ocp.formats.session import REST_COMMENT, Session
+from ankle_ocp.formats.session import ACQUIRED_BY, REST_COMMENT, Session, SessionWriter
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.moves import GimbalState, move_to
-from hil.base import Rig, RigError, Telemetry
-from hil.executor import RunAborted
-from hil.faultstop import stop_and_park, stop_reason as fault_reason, stop_signals, with_latched_faults
-from hil.stream import Controls, OperatorStop, Stream, StreamInput, StreamOutput, rig_clock, start_motion
+from ankle_ocp.consistency import ModelConsistency
+from hil.base import Rig, RigError, Telemetry, limit_ma
+from hil.executor import RunAborted, limit_comment
+from hil.faultstop import rig_error_reason, stop_and_park, stop_reason as fault_reason, stop_signals
+from hil.stream import Controls, OperatorStop, Stream, StreamConfig, StreamInput, StreamOutput, rig_clock, start_motion
 
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
@@ -73,74 +71,6 @@ def default_rig_id(rig: Rig) -> str:
     backend = getattr(rig.info, "backend", "") or type(rig).__name__
     kind = backend.split(":", 1)[0]
     return kind if kind in ("sim", "emulator") else backend
-
-
-class SessionWriter:
-    """The session CSV, written row by row while the rig moves.
-
-    Rows go to the OS at once, whole (:class:`~ankle_ocp.formats.csvtext.RowFile`: a crash of this
-    process or a full disk loses none already written, and never leaves half a row), and to the
-    disk from a background thread. Why not fsync in line: an fsync can take hundreds of
-    milliseconds while the disk is busy (ext4 commits other files' pending data with its journal,
-    e.g. right after a large install), and the control loop waiting for it sends no frame
-    meanwhile; past the firmware's 200 ms communication watchdog the motors are cut
-    mid-acquisition. :meth:`close` writes ``# complete: N samples`` and waits for the last fsync.
-    A write that fails raises :class:`~ankle_ocp.errors.RecordingFailed` once (the caller soft-stops)."""
-
-    def __init__(self, path: Path, comments: list[str]):
-        self.path = path
-        self._f = RowFile(path, "session")
-        self._want = threading.Event()
-        self._closing = False
-        self._f.write("".join(f"# {c}\n" for c in comments) + "psi_deg,theta_deg,phi_deg,t_s\n")
-        self._syncer = threading.Thread(target=self._sync_loop, name="session-fsync", daemon=True)
-        self._syncer.start()
-        self._want.set()
-
-    def _sync_loop(self) -> None:
-        while True:
-            self._want.wait()
-            self._want.clear()
-            if self._closing:
-                return
-            self._f.fsync()
-
-    def _sync(self) -> None:
-        """To the OS now, to the disk soon (the syncer thread)."""
-        self._f.flush()
-        self._want.set()
-
-    def sample(self, psi: float, theta: float, phi: float, t: float, sync: bool = True) -> None:
-        """Append one row; on its way to the disk unless ``sync=False`` (then :meth:`flush`)."""
-        self._f.write(f"{psi:.6f},{theta:.6f},{phi:.6f},{t:.6f}\n", now=False, rows=1)
-        if sync:
-            self._sync()
-
-    def flush(self, sync: bool = False) -> None:
-        """Hand the rows written so far to the OS (a crash of this process loses none), and send
-        them on to the disk with ``sync``."""
-        if sync:
-            self._sync()
-        else:
-            self._f.flush()
-
-    @property
-    def rows(self) -> int:
-        return self._f.rows
-
-    def comment(self, text: str) -> None:
-        self._f.write(f"# {text}\n", quiet=True)
-        self._want.set()
-
-    def close(self) -> None:
-        """Mark complete, wait for the syncer, fsync what is left and close (after the motion)."""
-        if self._f.closed:
-            return
-        self._closing = True
-        self._want.set()
-        self._syncer.join()
-        self._f.flush(quiet=True)
-        self._f.close(f"# complete: {self.rows} samples\n")
 
 
 def check_pattern(pattern_deg: np.ndarray, limits, source: str = "--pattern") -> np.ndarray:
@@ -183,7 +113,7 @@ class _Placer:
 
     def go(self, target) -> None:
         inp, out = self.inp, self.out
-        mv = move_to(out.cmd, GimbalState.at_rest(target), inp.limits, self.stream.dt)
+        mv = move_to(out.cmd, GimbalState.at_rest(target), self.stream.config.limits, self.stream.dt)
         inp.phase = "move"
         if not self.stream.follow(inp, out, mv.pos[1:], mv.vel[1:], mv.acc[1:], self.stream.clock.now(),
                                   each=self._tick_done):
@@ -234,7 +164,7 @@ class _Placer:
 def _session_head(rig: Rig, rig_id: str | None, pattern_name: str, n: int, settle_ms: float, settle_tol_deg: float,
                   approach: str, envelope: Envelope | None, comments: list[str] | None) -> list[str]:
     return ([f"rig_id: {rig_id or default_rig_id(rig)}",
-             f"acquired by ankle-ocp acquire on {rig.info.backend if rig.info else '?'}; pattern {pattern_name} "
+             f"{ACQUIRED_BY}ankle-ocp acquire on {rig.info.backend if rig.info else '?'}; pattern {pattern_name} "
              f"({n} poses); settle {settle_ms:g} ms within {settle_tol_deg:g} deg",
              APPROACH_COMMENT[approach], envelope_comment(envelope)] + list(comments or []))
 
@@ -253,10 +183,14 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
             envelope: Envelope | None = None,
             on_sample: Callable[[int, Telemetry], None] | None = None,
             progress: Callable[[int, int], None] | None = None,
-            echo: Callable[[str], None] | None = print, controls: Controls | None = None) -> Session:
+            echo: Callable[[str], None] | None = print, controls: Controls | None = None,
+            consistency: ModelConsistency | None = None, current_limit_a: Sequence[float] | float | None = None
+            ) -> Session:
     """Drive ``pattern_deg`` ((n, 2) ψ, θ) stop-and-go and return the settled samples (see the
     module docstring). ``envelope`` (e.g. :class:`~ankle_ocp.envelope.PopulationEnvelope`) checks
-    every setpoint and measured pose; ``on_sample(i, telemetry)`` is called after each sample;
+    every setpoint and measured pose; ``consistency`` whether the foot moves as a model of it
+    predicts; ``current_limit_a`` each motor's limit sent with the bounds (default
+    :data:`hil.base.DEFAULT_CURRENT_LIMIT_A`); ``on_sample(i, telemetry)`` is called after each sample;
     ``controls``: a stop request and a telemetry observer (:class:`hil.stream.Controls`; after an
     operator's stop the :class:`~hil.stream.OperatorStop` carries the samples so far as ``partial``)."""
     if approach not in APPROACHES:
@@ -273,23 +207,24 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
     after = ""
     interrupted = False
     cause: BaseException | None = None
-    inp = StreamInput(limits, envelope, tracking_limit_deg=None, check_range=False)
-    out = StreamOutput()
+    cfg = StreamConfig(limits, envelope, tracking_limit_deg=None, check_range=False, consistency=consistency,
+                       current_limit_a=tuple(x / 1000.0 for x in limit_ma(current_limit_a)))
+    inp, out = StreamInput(), StreamOutput()
 
     with stop_signals(), rig:
         cpr = rig.info.counts_per_rev if rig.info else (1440, 1440, 4096)
         head = _session_head(rig, rig_id, pattern_name, len(pattern), settle_ms, settle_tol_deg, approach, envelope,
-                             comments)
+                             comments) + [limit_comment(cfg)]
         if out_path is not None:
             writer = SessionWriter(Path(out_path), head)
         t0 = clock.now()
-        stream = Stream(rig, clock, None, dt, controls)
+        stream = Stream(rig, cfg, clock, None, dt, controls)
         placer = _Placer(stream, inp, out, (360.0 / cpr[0], 360.0 / cpr[1]), approach, settle_ms, settle_tol_deg,
                          settle_timeout_s)
         try:
             try:
                 # session bounds: the pattern's box, the start pose and neutral (where it ends)
-                tm = start_motion(rig, clock, dt, zero, np.vstack([pattern, [(0.0, 0.0)]]))
+                tm = start_motion(rig, clock, dt, zero, np.vstack([pattern, [(0.0, 0.0)]]), cfg.current_limit_a)
                 out.telemetry = tm
                 placer.start(tm)
                 for i, target in enumerate(pattern):
@@ -313,7 +248,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                 placer.go((0.0, 0.0))
                 rig.disable()
             except RigError as exc:
-                stop_reason = with_latched_faults(str(exc), rig)
+                stop_reason = rig_error_reason(stream, inp, out, exc)
             except (KeyboardInterrupt, Exception) as exc:   # Ctrl-C, SIGTERM/SIGHUP, disk full, a bug: hil.faultstop
                 interrupted, cause, stop_reason = isinstance(exc, KeyboardInterrupt), exc, fault_reason(exc)
             if stop_reason is not None:
@@ -348,5 +283,6 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
         parked = ", back at neutral" if after.endswith("back to neutral") else ""
         raise RunAborted(f"acquisition stopped after {len(rows)} of {len(pattern)} samples: {stop_reason}; "
                          f"soft stop done{parked}, motors disabled"
-                         + (f"; the samples so far are in {out_path}" if out_path is not None else ""))
+                         + (f"; the samples so far are in {out_path}" if out_path is not None else ""),
+                         reason=stop_reason)
     return session

@@ -31,11 +31,11 @@ from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.envelope import Envelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan
-from ankle_ocp.formats.session import ACQUISITION_KEY, CONTINUOUS, Session
+from ankle_ocp.formats.session import ACQUIRED_BY, ACQUISITION_KEY, CONTINUOUS, Session, SessionWriter
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import GimbalState, move_to, rest_to_rest_path
-from hil.acquire import SessionWriter, check_pattern, default_rig_id, envelope_comment
+from hil.acquire import check_pattern, default_rig_id, envelope_comment
 from hil.base import RigError
 from hil.executor import RunAborted, check_plan_fits_rig, run_plan
 from hil.faultstop import stop_reason as fault_reason
@@ -107,7 +107,8 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
                        tracking_limit_deg: float | None = None, envelope: Envelope | None = None,
                        on_row: Callable[[int, object], None] | None = None,
                        progress: Callable[[float, float], None] | None = None,
-                       echo: Callable[[str], None] | None = print, controls: Controls | None = None) -> Session:
+                       echo: Callable[[str], None] | None = print, controls: Controls | None = None,
+                       current_limit_a=None) -> Session:
     """Sweep through ``pattern_deg`` ((n, 2) ψ, θ; with ``duration_s`` forward/back/forward as far
     as fits, :func:`fill_sweep`) without stopping and record every telemetry row.
 
@@ -120,7 +121,8 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     stop: the rows so far stay, ``# stopped after N rows ...: reason``, then
     :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130).
     ``on_row(i, telemetry)`` is called for each recorded row; ``controls``: a stop request and a
-    telemetry observer (:class:`hil.stream.Controls`).
+    telemetry observer (:class:`hil.stream.Controls`); ``current_limit_a`` each motor's limit sent
+    with the bounds (default :data:`hil.base.DEFAULT_CURRENT_LIMIT_A`).
     """
     lim = limits or RigLimits()
     pattern = check_pattern(pattern_deg, lim)
@@ -138,7 +140,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
         backend = rig.info.backend if rig.info else "?"
         budget = f"; --duration-s {duration_s:g}" if duration_s is not None else ""
         head = [f"rig_id: {rid}",
-                f"acquired by ankle-ocp acquire --continuous on {backend}; pattern {pattern_name} ({len(pattern)} "
+                f"{ACQUIRED_BY}ankle-ocp acquire --continuous on {backend}; pattern {pattern_name} ({len(pattern)} "
                 f"poses); sweep through {len(poses)} pose arrivals, {plan.duration:.2f} s planned{budget}",
                 ACQUISITION_COMMENT, envelope_comment(envelope)] + list(comments or [])
         if out_path is not None:
@@ -176,7 +178,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
             report = run_plan(rig, plan, lim, None, zero=zero, echo=None, plan_source="the sweep", envelope=envelope,
                               tracking_limit_deg=tracking_limit_deg or DEFAULT_TRACKING_LIMIT_DEG,
                               on_sample=lambda k, tm: record(rig.drain_telemetry()), progress=progress,
-                              controls=controls)
+                              controls=controls, current_limit_a=current_limit_a)
         except RunAborted as exc:
             report = exc.report
             stop_reason = (report.stop_reason if report is not None else None) or str(exc)
@@ -200,7 +202,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     except RunAborted:
         raise RunAborted(f"continuous acquisition stopped after {len(rows)} rows: {stop_reason}; soft stop done, "
                          f"motors disabled" + (f"; the rows so far are in {out_path}" if out_path else ""),
-                         report) from None
+                         report, reason=stop_reason) from None
 
     arr = np.array(rows, float).reshape(-1, 4)
     session = Session(arr[:, 0], arr[:, 1], arr[:, 2], None, arr[:, 3], source=str(out_path or "acquire"),

@@ -3,15 +3,18 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
-
-from ankle_ocp.app.report import write_report
+from ankle_ocp.app.pipeline import ReportRequest, report
 from ankle_ocp.app.workflow import run_demo as demo
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.pattern import parse_pattern
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    register_demo(sub)
+    register_report(sub)
+
+
+def register_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="the whole workflow on a synthetic patient: acquire, identify, plan, run, report",
         description="A synthetic patient with non-textbook axes on the simulated rig (default) or the emulated "
@@ -39,6 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --continuous: sweep for T seconds (default 40) through --pattern (default paper)")
     p.set_defaults(func=run_demo)
 
+
+def register_report(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser(
         "report", help="self-contained HTML report of a session folder",
         description="Make one HTML file (pictures embedded, no external resources; opens offline) from a session "
@@ -69,8 +74,5 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    if args.out is not None and Path(args.out).suffix.lower() not in (".html", ".htm"):
-        raise BadInput("the report must be an .html file", file=args.out, where="--out")
-    path = write_report(args.folder, args.out, force=args.force)
-    print(f"wrote {path}")
+    print(f"wrote {report(ReportRequest(args.folder, args.out, args.force)).path}")
     return 0

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import datetime
 import math
 import sys
 from pathlib import Path
@@ -11,6 +12,7 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress as _RichProgr
                            TimeElapsedColumn, TimeRemainingColumn)
 
 from ankle_ocp.errors import BadInput
+from ankle_ocp.rom import Rom
 
 
 def parse_axes(text: str, option: str = "--axes") -> tuple[float, float, float, float]:
@@ -38,7 +40,7 @@ RECORDED = ("session", "run log")
 #: the name endings each kind of output is written under (another needs ``--force``)
 EXTENSIONS = {"session": (".csv",), "run log": (".csv",), "plan": (".csv",), "pattern": (".csv",),
               "model JSON": (".json",), "URDF": (".urdf",), "OpenSim model": (".osim",),
-              "OpenSim motion": (".mot",), "HTML report": (".html", ".htm")}
+              "OpenSim motion": (".mot",), "HTML report": (".html", ".htm"), "rom assessment": (".json",)}
 
 
 def file_kind(path: Path) -> str | None:
@@ -51,6 +53,8 @@ def file_kind(path: Path) -> str | None:
         return None
     s = head.lstrip()
     if s.startswith("{"):
+        if '"ankle-ocp rom assessment"' in head:
+            return "rom assessment"
         return "model JSON" if '"ttj"' in head or '"schema"' in head else "JSON file"
     low = s[:2000].lower()
     if "<robot" in low:
@@ -133,6 +137,19 @@ def check_port(spec: str, option: str = "--rig") -> None:
     have = f"the serial ports here are: {', '.join(ports)}" if ports else \
         "no serial port is present (is the board plugged in and powered?)"
     raise BadInput(f"no such serial port {spec!r}; {have}; or use sim or emulator", where=option)
+
+
+def old_rig_spelling(p: argparse.ArgumentParser) -> None:
+    """A command that reads RIG.toml as ``--rig-config`` keeps ``--rig`` (its old spelling) only to
+    refuse it with a hint: ``--rig`` is the rig back-end in every command."""
+    p.add_argument("--rig", dest="old_rig", default=None, help=argparse.SUPPRESS)
+
+
+def refuse_old_rig_spelling(args: argparse.Namespace, command: str) -> None:
+    """The hint for ``--rig RIG.toml`` (exit 2, one line)."""
+    if getattr(args, "old_rig", None) is not None:
+        raise BadInput(f"is the rig back-end (sim, emulator or a serial port) in every command, and '{command}' "
+                       f"drives no rig: give the gimbal limits RIG.toml as --rig-config {args.old_rig}", where="--rig")
 
 
 def _number(value: str, ok, expected: str) -> float:
@@ -221,3 +238,74 @@ class Progress:
         """Print below the display: it goes away first (end-of-run summaries)."""
         self.close()
         print(line)
+
+
+class Display:
+    """A command's front end of the pipeline's :class:`~ankle_ocp.app.pipeline.Controls`: a
+    progress bar (:meth:`progress`, in the fraction done) or a spinner (:meth:`step`) started by the
+    first report and gone before the next line is printed (:meth:`echo`), so that lines and bars of
+    several stages follow each other (:meth:`callbacks`); ``warn`` lines go to stderr with the
+    command's name."""
+
+    def __init__(self, command: str, label: str | None = None):
+        self.command, self.label = command, label or command
+        self._bar: Progress | None = None
+
+    def progress(self, done: float, total: float) -> None:
+        if self._bar is None:
+            self._bar = Progress(self.label, 1.0).__enter__()
+        self._bar.update(done / total if total > 0 else 1.0)
+
+    def step(self, text: str) -> None:
+        if self._bar is None:
+            self._bar = Progress(self.label).__enter__()
+        self._bar.say(text)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def echo(self, line: str) -> None:
+        self.close()
+        print(line)
+        sys.stdout.flush()
+
+    def warn(self, line: str) -> None:
+        self.close()
+        print(f"ankle-ocp {self.command}: {line}", file=sys.stderr)
+
+    def callbacks(self) -> dict:
+        """The callbacks of a pipeline Controls: ``Controls(**display.callbacks())``."""
+        return {"progress": self.progress, "step": self.step, "echo": self.echo, "warn": self.warn}
+
+    def __enter__(self) -> "Display":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def add_db_option(p: argparse.ArgumentParser) -> None:
+    """``--db URL``: the patient record (any SQLAlchemy URL, or an SQLite file path)."""
+    p.add_argument("--db", metavar="URL", default=None,
+                   help="the patient record: an SQLAlchemy URL (postgresql://user@host:5432/clinic for a clinic's "
+                        "server) or an SQLite file (default $ANKLE_OCP_DB, else record.sqlite in the state folder "
+                        "of 'ankle-ocp home')")
+
+
+def rom_arg(text: str) -> Rom:
+    """argparse type: ``DF,PF,INV,EV`` in degrees → :class:`~ankle_ocp.rom.Rom`."""
+    try:
+        return Rom.parse(text)
+    except BadInput as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--rom: ")) from None
+
+
+def date_arg(text: str) -> datetime.datetime:
+    """argparse type: ``YYYY-MM-DD`` (or ``YYYY-MM-DDTHH:MM``), UTC unless it says otherwise."""
+    try:
+        d = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD (or YYYY-MM-DDTHH:MM), got {text!r}") from None
+    return d if d.tzinfo else d.replace(tzinfo=datetime.timezone.utc)

@@ -1,7 +1,8 @@
-"""Session CSV (rig → identify): the reader (with clear errors), the writer, and the typed header
+"""Session CSV (rig → identify): the reader (with clear errors), the writers (:func:`write_session`
+for a whole session, :class:`SessionWriter` row by row while the rig moves), and the typed header
 (:class:`SessionHeader`) of its ``#`` comment lines, parsed once.
 
-Columns (interfaces.md): ``psi_deg, theta_deg, phi_deg`` required; ``px_mm, py_mm, pz_mm`` (heel
+Columns (docs/formats.md#session-csv): ``psi_deg, theta_deg, phi_deg`` required; ``px_mm, py_mm, pz_mm`` (heel
 point P in A) and ``t_s`` optional; ``#`` lines are comments. A tired clinician's mistakes are
 caught here with one line naming the file, row and column: misspelled or missing columns, a
 duplicated header, cells that are not numbers, NaN/inf, an empty file, positions on some rows only,
@@ -13,6 +14,7 @@ import csv
 import difflib
 import math
 import re
+import threading
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -20,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.errors import BadInput
-from ankle_ocp.formats.csvtext import (COMPLETE_KEY, check_separator, number_cell, numeric_table, parse_comments, read_text,
-                                       split_rows)
+from ankle_ocp.formats.csvtext import (COMPLETE_KEY, RowFile, check_separator, number_cell, numeric_table, parse_comments,
+                                       read_text, split_rows)
 
 REQUIRED = ("psi_deg", "theta_deg", "phi_deg")
 POSITION = ("px_mm", "py_mm", "pz_mm")
@@ -42,6 +44,8 @@ REST_COMMENT = {
 }
 #: where a gimbal rests inside its count, as a measurement model (``EncoderModel.rest``)
 REST_MODELS = ("uniform", "edge-outward")
+#: how a session recorded on a rig begins (``# acquired by ankle-ocp acquire on ...``)
+ACQUIRED_BY = "acquired by "
 #: how a session says how it was acquired (``# acquisition: continuous ...``; none: stop-and-go)
 ACQUISITION_KEY = "acquisition:"
 CONTINUOUS = "continuous"
@@ -72,6 +76,8 @@ class SessionHeader:
     stopped: str | None = None
     #: a comment says ankle-ocp wrote the file (acquire, simulate): it should end with ``# complete:``
     ours: bool = False
+    #: recorded on a rig (``# acquired by ...``, written by acquire), not simulated or made by hand
+    acquired: bool = False
 
     @classmethod
     def parse(cls, comments: list[str] | None) -> "SessionHeader":
@@ -93,10 +99,11 @@ class SessionHeader:
         done = _matches(r"^complete:\s*(\d+)\b", comments)
         stopped = next((c for c in comments if c.startswith("stopped")), None)
         return cls(fields, {k: tuple(v) for k, v in lines.items()}, rig_id, acquisition, rest, axes, side,
-                    int(done[-1]) if done else None, stopped, any("ankle-ocp" in c for c in comments))
+                    int(done[-1]) if done else None, stopped, any("ankle-ocp" in c for c in comments),
+                    any(c.startswith(ACQUIRED_BY) for c in comments))
 
     def completeness(self, n: int) -> list[str]:
-        """Warnings about a recording that may not be whole (README "Interface extensions"): marked
+        """Warnings about a recording that may not be whole (docs/formats.md#all-csv-files): marked
         stopped, or written by ankle-ocp (a comment says so) without its ``# complete:`` line."""
         out = []
         if self.stopped:
@@ -104,7 +111,7 @@ class SessionHeader:
         if self.complete is None and (self.ours or self.stopped):
             out.append("no '# complete: N samples' line at the end: the recording may have been cut off "
                        "(process killed, disk full) or written by another tool")
-        elif self.complete != n:
+        elif self.complete is not None and self.complete != n:
             out.append(f"'# complete: {self.complete} samples' but {n} rows were read")
         return out
 
@@ -238,6 +245,74 @@ def write_session(session: Session, path: str | Path, comments: list[str] | None
         for row in zip(*data):
             w.writerow([f"{x:.6f}" for x in row])
         f.write(f"# {COMPLETE_KEY} {session.n} samples\n")
+
+
+class SessionWriter:
+    """The session CSV, written row by row while the rig moves.
+
+    Rows go to the OS at once, whole (:class:`~ankle_ocp.formats.csvtext.RowFile`: a crash of this
+    process or a full disk loses none already written, and never leaves half a row), and to the
+    disk from a background thread. Why not fsync in line: an fsync can take hundreds of
+    milliseconds while the disk is busy (ext4 commits other files' pending data with its journal,
+    e.g. right after a large install), and the control loop waiting for it sends no frame
+    meanwhile; past the firmware's 200 ms communication watchdog the motors are cut
+    mid-acquisition. :meth:`close` writes ``# complete: N samples`` and waits for the last fsync.
+    A write that fails raises :class:`~ankle_ocp.errors.RecordingFailed` once (the caller soft-stops)."""
+
+    def __init__(self, path: Path, comments: list[str]):
+        self.path = path
+        self._f = RowFile(path, "session")
+        self._want = threading.Event()
+        self._closing = False
+        self._f.write("".join(f"# {c}\n" for c in comments) + "psi_deg,theta_deg,phi_deg,t_s\n")
+        self._syncer = threading.Thread(target=self._sync_loop, name="session-fsync", daemon=True)
+        self._syncer.start()
+        self._want.set()
+
+    def _sync_loop(self) -> None:
+        while True:
+            self._want.wait()
+            self._want.clear()
+            if self._closing:
+                return
+            self._f.fsync()
+
+    def _sync(self) -> None:
+        """To the OS now, to the disk soon (the syncer thread)."""
+        self._f.flush()
+        self._want.set()
+
+    def sample(self, psi: float, theta: float, phi: float, t: float, sync: bool = True) -> None:
+        """Append one row; on its way to the disk unless ``sync=False`` (then :meth:`flush`)."""
+        self._f.write(f"{psi:.6f},{theta:.6f},{phi:.6f},{t:.6f}\n", now=False, rows=1)
+        if sync:
+            self._sync()
+
+    def flush(self, sync: bool = False) -> None:
+        """Hand the rows written so far to the OS (a crash of this process loses none), and send
+        them on to the disk with ``sync``."""
+        if sync:
+            self._sync()
+        else:
+            self._f.flush()
+
+    @property
+    def rows(self) -> int:
+        return self._f.rows
+
+    def comment(self, text: str) -> None:
+        self._f.write(f"# {text}\n", quiet=True)
+        self._want.set()
+
+    def close(self) -> None:
+        """Mark complete, wait for the syncer, fsync what is left and close (after the motion)."""
+        if self._f.closed:
+            return
+        self._closing = True
+        self._want.set()
+        self._syncer.join()
+        self._f.flush(quiet=True)
+        self._f.close(f"# {COMPLETE_KEY} {self.rows} samples\n")
 
 
 def _suggest(name: str) -> str:

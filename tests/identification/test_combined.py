@@ -68,8 +68,11 @@ def test_the_run_log_alone_and_with_the_session_recovers_the_axes_within_its_con
     assert [a["mode"] for a in acq] == ["stop-and-go", "continuous"]
     assert acq[1]["rows_used"] < acq[1]["rows_recorded"] / 4          # the distinct readings of a slow foot
     for res in (alone, both):
-        e = _errors(res.model, truth)
-        assert e[0] <= res.ci95_deg["ttj"] and e[1] <= res.ci95_deg["stj"], (e, res.ci95_deg)
+        # within the model's own cones (every row independent; the reported sandwich cones are 95 % ones,
+        # which four checks of one patient miss about one time in five: their coverage is benchmarks/accuracy.py's)
+        e, own = _errors(res.model, truth), res.model.extra["fit"]["gauss_newton_ci95_deg"]
+        assert e[0] <= own["ttj"] and e[1] <= own["stj"], (e, own, res.ci95_deg)
+        assert max(e) < 0.35, e
     # more data: narrower cones than the session's, and its refinement is accepted
     session = identify(s1, EncoderModel.for_session(s1.comments))
     assert both.ci95_deg["ttj"] < session.ci95_deg["ttj"] and both.ci95_deg["stj"] < session.ci95_deg["stj"]

@@ -66,7 +66,7 @@ def test_a_wide_estimate_gets_an_intermediate_stop_and_go_stage():
     wide = AxisPrior((12.0, 75.0, 38.0, 26.0), (2.0, 2.5, 4.0, 9.0))
     r = next_stage(wide, {"ttj": 2.2, "stj": 9.0}, DONE, 45.0, 2, Rom(), RigLimits(), ENC)
     assert r.kind is StageKind.STOP_AND_GO and r.budget_s == StagePolicy().stage_s
-    assert r.design.info["population_safety"]["established"]
+    assert r.design.info.population_safety.established
 
 
 def test_the_session_loop_stops_at_the_target_and_says_why():
