@@ -164,65 +164,22 @@ def _acq_seconds(sessions: list[Path]) -> float:
     return total
 
 
-class _Failed(Exception):
-    """A command of the staged session failed: (exit code, what)."""
+def staged_session(folder: Path, rig: str, axes, side: str, state: Path) -> tuple[int, str]:
+    """``ankle-ocp session --staged`` (the pipeline's :class:`~ankle_ocp.app.pipeline.sessions.Staged`),
+    called in-process for its typed stop reason and decisions, written to ``stages.json`` here.
+    Returns (exit code, the stop's reason)."""
+    from ankle_ocp.app.pipeline import Outcome, RigSpec, SessionRequest, session
+    from ankle_ocp.errors import AnkleOcpError
 
-
-def staged_session(folder: Path, rig_args: list[str], side: str, log: Path, budget_s: float = 60.0) -> tuple[int, str]:
-    """The session as a loop over stages (:func:`identification.stages.run_session`): the product's
-    ``design`` for the population-safe first stage, each next stage designed by
-    :func:`identification.stages.next_stage`, every acquisition and identification by the product's
-    commands (``acquire --model`` inside the envelope of the patients the last model allows;
-    ``identify`` of all sessions so far). Writes ``pattern_K.csv``, ``session_K.csv``,
-    ``model_K.json``, ``model.json`` and ``stages.json`` (each stage's decision and the stop
-    reason). Returns (exit code, last stderr line)."""
-    from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
-    from ankle_ocp.formats.pattern import write_pattern_csv
-    from ankle_ocp.formats.session import read_session
-    from ankle_ocp.limits import RigLimits
-    from ankle_ocp.model import PatientModel
-    from ankle_ocp.rom import Rom
-    from identification.stages import StageKind, StagePolicy, run_session
-
-    folder.mkdir(parents=True, exist_ok=True)
-    pol = StagePolicy()
-    models: list[Path] = []
-
-    def cli(args: list[str], what: str) -> None:
-        rc, _, err = _cli(args, log)
-        if rc:
-            raise _Failed(rc, f"{what}: {err}")
-
-    def acquire(k: int, kind, stage):
-        pattern = folder / f"pattern_{k}.csv"
-        if stage is None:
-            cli(["design", "--duration-s", f"{budget_s:g}", "--first-s", f"{pol.first_s:g}", "--side", side,
-                 "--no-next", "--out", str(pattern), "--force"], "first design")
-        else:
-            write_pattern_csv(pattern, stage.poses_deg, stage.arrival_s,
-                              [f"stage {k} of a staged session ({kind.value}), budget {stage.budget_s:g} s; side {side}"])
-        out = folder / f"session_{k}.csv"
-        cli(["acquire", *rig_args, "--pattern", str(pattern), "--out", str(out), "--force"]
-            + (["--continuous"] if kind is StageKind.CONTINUOUS else []) + (["--model", str(models[-1])] if models else []),
-            f"stage {k} acquisition")
-        return read_session(out)
-
-    def identify(sessions):
-        k = len(sessions)
-        out = folder / f"model_{k}.json"
-        cli(["identify", *(str(folder / f"session_{j}.csv") for j in range(1, k + 1)), "--side", side, "--out", str(out),
-             "--force"], f"stage {k} identification")
-        models.append(out)
-        return PatientModel.load(out)
-
-    enc = EncoderModel.paper(rest="edge-outward", edge_coast_sd_counts=EDGE_SPREAD_START_COUNTS)
+    spec = RigSpec(rig, tuple(axes), side, sim_fast=rig == "sim", state_dir=str(state), home_first=lambda text: True)
     try:
-        outcome = run_session(acquire, identify, budget_s=budget_s, rom=Rom(), limits=RigLimits(), encoders=enc,
-                              side=side, policy=pol)
-    except _Failed as exc:
-        return exc.args
-    (folder / "model.json").write_bytes(models[-1].read_bytes())
-    (folder / "stages.json").write_text(json.dumps({**outcome.record(), "budget_s": budget_s}, indent=1))
+        res = session(SessionRequest(folder, spec, force=True, staged=True))
+    except AnkleOcpError as exc:
+        return exc.exit_code, str(exc)
+    if res.outcome is not Outcome.COMPLETED:
+        return res.stop.exit_code, res.stop.reason
+    (folder / "stages.json").write_text(json.dumps({"stopped_because": res.stopped_because.value,
+                                                    "stages": list(res.decisions)}, indent=1))
     return 0, ""
 
 
@@ -239,7 +196,7 @@ def one_patient(patient: dict, rig: str, workdir: str, therapy: bool, staged: bo
     sess = folder / "session"
     t0 = time.perf_counter()
     if staged:
-        rc, err = staged_session(sess, rig_args, side, log)
+        rc, err = staged_session(sess, rig, axes, side, folder / "state")
     else:
         rc, _, err = _cli(["session", *rig_args, "--out", str(sess), "--force"], log)
     row["session_wall_s"] = time.perf_counter() - t0
@@ -391,8 +348,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("/tmp/accuracy"), help="work folder (rows kept: resumes)")
     ap.add_argument("--only", default=None, help="comma-separated patient keys (e.g. tail0,draw9)")
     ap.add_argument("--staged", action="store_true",
-                    help="the session as a loop over stages (identification.stages), each acquisition and "
-                         "identification by the product's commands, instead of ankle-ocp session")
+                    help="ankle-ocp session --staged (as many stages as pay, identification.stages) instead of "
+                         "the two-stage ankle-ocp session")
     args = ap.parse_args(argv)
     pop = population(args.patients, args.seed)
     if args.only:

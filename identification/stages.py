@@ -20,23 +20,20 @@ carries more information than the one before could have. :func:`next_stage` deci
   population rule did not check; else the stage is stop-and-go.
 
 All results are typed (:class:`NextStage`, :class:`StopReason`, :class:`StageKind`), for the
-session's loop and its record.
+session's loop (``ankle_ocp.app.pipeline.sessions.Staged``, which drives each stage with the
+product's own design, acquisition and identification) and its record.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable
-
 import numpy as np
 
 from ankle_ocp.chain import ChainError
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import SolverFailure
-from ankle_ocp.formats.session import CONTINUOUS, Session
 from ankle_ocp.limits import RigLimits
-from ankle_ocp.model import PatientModel
 from ankle_ocp.moves import GimbalState, move_duration, move_to, rest_to_rest_path
 from ankle_ocp.rom import Rom
 from identification.candidates import chain_states
@@ -110,10 +107,10 @@ def sweep_passes(poses_deg: np.ndarray, limits: RigLimits, duration_s: float) ->
     reverse of its first move). At least one pass."""
     P = np.asarray(poses_deg, float).reshape(-1, 2)
     legs = [P] + [P[::-1][1:] if k % 2 else P[1:] for k in range(1, 1000)]
-    out, t = [P], _sweep_time(P, limits)
+    out, t = [P], sweep_time(P, limits)
     for leg in legs[1:]:
         cand = np.vstack(out + [leg])
-        t = _sweep_time(cand, limits)
+        t = sweep_time(cand, limits)
         if t > duration_s:
             break
         out.append(leg)
@@ -154,7 +151,8 @@ def _arrivals(poses: np.ndarray, limits: RigLimits) -> np.ndarray:
     return np.cumsum([move_duration(a, b, limits, whole_periods=True) for a, b in zip(pts[:-1], pts[1:])])
 
 
-def _sweep_time(poses: np.ndarray, limits: RigLimits) -> float:
+def sweep_time(poses: np.ndarray, limits: RigLimits) -> float:
+    """The sweep's time (s) from neutral through ``poses`` and back to neutral."""
     pts = np.vstack([[0.0, 0.0], poses, [0.0, 0.0]])
     return float(sum(move_duration(a, b, limits, whole_periods=True) for a, b in zip(pts[:-1], pts[1:])))
 
@@ -195,6 +193,17 @@ def sweep_bound(poses_deg: np.ndarray, limits: RigLimits, prior: AxisPrior, F0: 
     return {"ttj": math.degrees(math.sqrt(vt / ws)), "stj": math.degrees(math.sqrt(vs / ws))}
 
 
+def stop_reason(cones_deg: dict, remaining_s: float, policy: StagePolicy | None = None) -> StopReason | None:
+    """Why the session stops now (both 95 % cones within the target, or too little budget left for
+    a stage), or None: it goes on."""
+    pol = policy or StagePolicy()
+    if max(float(v) for v in cones_deg.values()) <= pol.target_cone_deg:
+        return StopReason.TARGET
+    if remaining_s < pol.min_stage_s:
+        return StopReason.BUDGET
+    return None
+
+
 def next_stage(prior: AxisPrior, cones_deg: dict, done_poses_deg: np.ndarray, remaining_s: float, index: int,
                rom: Rom | None = None, limits: RigLimits | None = None, encoders: EncoderModel | None = None, *,
                side: str = "right", policy: StagePolicy | None = None, progress=None, **design_kw) -> NextStage:
@@ -206,10 +215,8 @@ def next_stage(prior: AxisPrior, cones_deg: dict, done_poses_deg: np.ndarray, re
     pol = policy or StagePolicy()
     lim = limits or RigLimits()
     cones = {k: float(v) for k, v in cones_deg.items()}
-    if max(cones.values()) <= pol.target_cone_deg:
-        return NextStage(index, StopReason.TARGET, cones_deg=cones)
-    if remaining_s < pol.min_stage_s:
-        return NextStage(index, StopReason.BUDGET, cones_deg=cones)
+    if (why := stop_reason(cones, remaining_s, pol)) is not None:
+        return NextStage(index, why, cones_deg=cones)
     wide = max(cones.values()) > pol.sweep_cone_deg
     room = remaining_s >= pol.stage_s + pol.min_stage_s
     budget = pol.stage_s if (wide and room) else remaining_s
@@ -237,48 +244,3 @@ def next_stage(prior: AxisPrior, cones_deg: dict, done_poses_deg: np.ndarray, re
         return NextStage(index, None, StageKind.STOP_AND_GO, budget, d.poses_deg, d.arrival_s, d, sng, swp, cones, check)
     return NextStage(index, None, StageKind.CONTINUOUS, budget, passes, _arrivals(passes, lim), d, swp, sng, cones,
                      check)
-
-
-@dataclass(frozen=True)
-class SessionOutcome:
-    """A staged session's end: its model, why it stopped, and each stage's decision."""
-
-    model: PatientModel
-    stopped_because: StopReason
-    stages: tuple[dict, ...]        #: :meth:`NextStage.record` of every decision after the first stage
-    spent_s: float                  #: acquisition budget used
-
-    def record(self) -> dict:
-        return {"stopped_because": self.stopped_because.value, "spent_s": round(self.spent_s, 3),
-                "stages": list(self.stages)}
-
-
-def run_session(acquire: Callable[[int, StageKind, NextStage | None], Session],
-                identify: Callable[[list[Session]], PatientModel], *, budget_s: float, rom: Rom | None = None,
-                limits: RigLimits | None = None, encoders: EncoderModel | None = None, side: str = "right",
-                policy: StagePolicy | None = None, progress=None) -> SessionOutcome:
-    """The session's loop: acquire the first (population-safe) stage, identify, and while
-    :func:`next_stage` proceeds, acquire and identify again. ``acquire(index, kind, stage)`` drives
-    a stage (``stage`` None for the first: the caller's population-safe design,
-    :func:`identification.design.design` with :class:`~identification.path_safety.PopulationSafety`)
-    and returns its session; ``identify(sessions)`` fits every session so far. A next stage whose design the
-    population rule refuses ends the session with the model so far (:attr:`StopReason.REFUSED`)."""
-    pol = policy or StagePolicy()
-    sessions = [acquire(1, StageKind.STOP_AND_GO, None)]
-    model = identify(sessions)
-    spent, records = pol.first_s, []
-    while True:
-        done = [np.column_stack([x.psi_deg, x.theta_deg]) for x in sessions if x.header.acquisition != CONTINUOUS]
-        try:
-            nxt = next_stage(prior_from_model(model), {"ttj": model.ttj_ci95_deg, "stj": model.stj_ci95_deg},
-                             np.vstack(done), budget_s - spent, len(sessions) + 1, rom, limits, encoders, side=side,
-                             policy=pol, progress=progress)
-        except SolverFailure as exc:
-            records.append({"index": len(sessions) + 1, "stop": StopReason.REFUSED.value, "refused": str(exc)})
-            return SessionOutcome(model, StopReason.REFUSED, tuple(records), spent)
-        records.append(nxt.record())
-        if not nxt.proceed:
-            return SessionOutcome(model, nxt.stop, tuple(records), spent)
-        sessions.append(acquire(nxt.index, nxt.kind, nxt))
-        spent += nxt.budget_s
-        model = identify(sessions)

@@ -1,4 +1,5 @@
-"""``ankle-ocp session``: the designed two-stage acquisition in one step, into one session folder.
+"""``ankle-ocp session``: the designed acquisition in one step (two stages, or ``--staged`` as many as
+pay), into one session folder.
 
     ankle-ocp session --rig sim|emulator|SERIAL_PORT --out DIR [--rom DF,PF,INV,EV] [--duration-s T]
                       [--first-s T1] [--side right|left] [--resume] [--force] ...
@@ -19,7 +20,9 @@ from ankle_ocp.app.cli_rig import confirmer
 from ankle_ocp.app.cliutil import Display, non_negative, parse_axes
 from ankle_ocp.app.pipeline import (Controls, DesignRequest, DesignResult, IdentifyResult, RigSpec, SessionRequest,
                                     session)
+from ankle_ocp.app.pipeline.designs import NextStageResult
 from ankle_ocp.errors import AnkleOcpError, BadInput
+from identification.stages import StopReason
 from ankle_ocp.rom import DEFAULT_ROM, Rom
 
 S = SessionRequest(out=".", rig=RigSpec())
@@ -59,6 +62,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--first-s", type=_float, default=S.first_s,
                    help=f"of it, the first, population-safe stage, in s (default {S.first_s:g})")
     p.add_argument("--side", choices=("right", "left"), default="right", help="which foot is in the rig (default right)")
+    p.add_argument("--staged", action="store_true",
+                   help="keep going while it pays: after the first stage, each next stage designed for the patients "
+                        "the estimate so far allows (stop-and-go while a cone is wide, a continuous sweep at the end "
+                        "when it carries more), until both 95 %% cones are within --target-cone-deg or the budget is "
+                        "spent (later stages: pattern_3.csv, session_3.csv, model_2.json ...; the last fit model.json)")
+    p.add_argument("--target-cone-deg", type=_float, default=S.target_cone_deg,
+                   help=f"with --staged: stop when both 95 %% cones are within this (default {S.target_cone_deg:g} deg)")
     p.add_argument("--patient-id", default=None, help="pseudonymous patient id stored in the model (no names)")
     p.add_argument("--rig-id", default=None, help="id of this rig stored in the sessions and the model")
     p.add_argument("--no-refine", action="store_true", help="design: greedy only (skip the Ipopt refinement)")
@@ -112,7 +122,7 @@ def request(args: argparse.Namespace) -> SessionRequest:
                   config=args.rig_config, state_dir=args.state_dir, rig_id=args.rig_id,
                   home_first=confirmer(args) if args.home else None)
     return SessionRequest(args.out, rig, rom, args.duration_s, args.first_s, args.patient_id, not args.no_refine,
-                          args.resume, args.force)
+                          args.resume, args.force, staged=args.staged, target_cone_deg=args.target_cone_deg)
 
 
 def show(result) -> None:
@@ -121,6 +131,25 @@ def show(result) -> None:
         cli_design.print_result(result)
     elif isinstance(result, IdentifyResult):
         cli_identify.print_result(result)
+    elif isinstance(result, NextStageResult):
+        n = result.next
+        if n.proceed:
+            sd = n.predicted_sd_deg
+            print(f"stage {n.index}: {n.kind.value}, {n.budget_s:g} s, {len(n.poses_deg)} poses; predicted bound TTJ "
+                  f"{sd['ttj']:.3f}, STJ {sd['stj']:.3f} deg; wrote {result.path}")
+        else:
+            print(f"stage {n.index}: none: {n.stop.value}" + (f" ({result.refused})" if result.refused else ""))
+
+
+def _why(res) -> str:
+    """The figures behind a staged session's stop reason."""
+    m, req = res.model, res.request
+    cones = f"95 % cones TTJ {m.ttj_ci95_deg:.3f}, STJ {m.stj_ci95_deg:.3f} deg"
+    if res.stopped_because is StopReason.TARGET:
+        return f"{cones}, both within {req.target_cone_deg:g} deg"
+    if res.stopped_because is StopReason.BUDGET:
+        return f"{cones}; too little of the {req.duration_s:g} s left for another stage"
+    return f"{cones}; " + next((d["refused"] for d in res.decisions if d.get("refused")), "")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -129,14 +158,21 @@ def run(args: argparse.Namespace) -> int:
         res = session(replace(req, controls=Controls(**shown.callbacks(), result=show)))
     stop = res.stop
     if stop is not None:
-        resume = " ".join(shlex.quote(w) for w in ["ankle-ocp", "session", *_given_options(args), "--resume"])
+        again = "--force" if req.staged else "--resume"    # a staged session's stages depend on its fits: afresh
+        resume = " ".join(shlex.quote(w) for w in ["ankle-ocp", "session", *_given_options(args), again])
         how = resume
         if stop.redo is not None:
             # a refused fit or design, or a pattern not driven: resuming alone would refuse it again
             cmd = cli_design.words if isinstance(stop.redo.request, DesignRequest) else cli_identify.words
             by_hand = " ".join(shlex.quote(w) for w in ["ankle-ocp", *cmd(stop.redo.request), "--force"])
             how = f"{by_hand} with other options (resuming alone repeats the refusal), then {resume}"
-        raise StageStopped(f"stopped at stage {stop.index}/6 ({stop.stage.title}): {stop.reason}; kept in "
+        total = "" if req.staged else "/6"
+        raise StageStopped(f"stopped at stage {stop.index}{total} ({stop.stage.title}): {stop.reason}; kept in "
                            f"{res.folder}: {', '.join(stop.kept)}; continue with: {how}", stop.exit_code)
+    if req.staged:
+        n = len(res.acquisitions) + sum(s.reused and s.stage.recorded for s in res.stages)
+        print(f"session: done after {n} stage(s): {res.stopped_because.value} ({_why(res)}); {res.folder} holds "
+              f"every stage's files and model.json (ankle-ocp plan {res.folder})")
+        return 0
     print(f"session: done: {res.folder} holds both sessions, both patterns and model.json (ankle-ocp plan {res.folder})")
     return 0

@@ -69,28 +69,9 @@ def test_a_wide_estimate_gets_an_intermediate_stop_and_go_stage():
     assert r.design.info.population_safety.established
 
 
-def test_the_session_loop_stops_at_the_target_and_says_why():
-    """run_session with a stand-in rig: each stage's 'session' narrows the cones tenfold."""
-    from ankle_ocp.formats.session import Session
-    from ankle_ocp.model import PatientModel
-    from identification.stages import run_session
-
-    calls = []
-
-    def acquire(k, kind, stage):
-        calls.append((k, kind, stage))
-        return Session(np.array([1.0, 2.0]), np.array([1.0, -1.0]), np.zeros(2), source=f"s{k}")
-
-    def identify(sessions):
-        c = 2.0 / 10 ** len(sessions)
-        return PatientModel(12.0, 75.0, 38.0, 26.0, ttj_ci95_deg=c, stj_ci95_deg=c,
-                            extra={"covariance_axes_deg2": (np.eye(4) * (c / 2.45) ** 2).tolist()})
-
-    # after the first stage the cones are 0.2 deg: the target (0.2) is met at once
-    out = run_session(acquire, identify, budget_s=60.0)
-    assert out.stopped_because is StopReason.TARGET and len(calls) == 1 and out.spent_s == StagePolicy().first_s
-    assert out.record()["stopped_because"] == "target reached" and out.record()["stages"][0]["stop"] == "target reached"
-    # a budget no longer than the first stage: spent
-    calls.clear()
-    out = run_session(acquire, identify, budget_s=20.0, policy=StagePolicy(target_cone_deg=0.01))
-    assert out.stopped_because is StopReason.BUDGET and len(calls) == 1
+def test_the_stopping_rule_says_why():
+    from identification.stages import stop_reason
+    assert stop_reason({"ttj": 0.2, "stj": 0.19}, 45.0) is StopReason.TARGET
+    assert stop_reason({"ttj": 0.21, "stj": 0.1}, 45.0) is None
+    assert stop_reason({"ttj": 0.5, "stj": 0.5}, StagePolicy().min_stage_s - 0.1) is StopReason.BUDGET
+    assert stop_reason({"ttj": 0.5, "stj": 0.5}, 45.0, StagePolicy(target_cone_deg=0.6)) is StopReason.TARGET

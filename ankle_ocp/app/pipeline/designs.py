@@ -21,7 +21,7 @@ from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.pattern import ESTABLISHED, NO_RULE, NOT_ESTABLISHED, PatternHeader, paper_pattern, \
     write_pattern_csv
-from ankle_ocp.formats.session import read_session
+from ankle_ocp.formats.session import CONTINUOUS, read_session
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import DEFAULT_ROM, Rom
@@ -30,6 +30,7 @@ from identification.design_options import MIN_SPACING_DEG, PATH_ROM_TOL_DEG
 from identification.fisher import DEFAULT_PRIOR, crb
 from identification.path_safety import PopulationSafety, population_rom_excess, rom_excess_deg
 from identification.sequential import estimate_population, prior_from_model, redesign_for_prior
+from identification.stages import NextStage, StagePolicy, StopReason, next_stage, sweep_time
 from identification.tour import SETTLE_S
 
 #: smallest ROM (each direction) an excitation design can work in: at 3 deg the poses leave the
@@ -164,6 +165,27 @@ def safety_line(info: SafetyResult | None) -> str:
               f"sd = {_degs(info.prior_sd_deg)}")
 
 
+def pattern_header(d: Design, *, stage: str, side: str, rom: Rom, budget_s: float, settle_s: float,
+                   min_spacing_deg: float, rom_on: str, rest: str, nominal_excess_deg: float,
+                   poses_deg: np.ndarray | None = None, total_s: float | None = None,
+                   predicted_sd_deg: dict | None = None) -> PatternHeader:
+    """The header fields of a pattern of design ``d`` (``poses_deg``/``total_s``/``predicted_sd_deg``:
+    what is driven and its bound, when not the design's stop-and-go poses: a sweep's passes)."""
+    sd = d.expected_sd_deg if predicted_sd_deg is None else predicted_sd_deg
+    rule = d.info.population_safety
+    return PatternHeader(
+        designed_by=DESIGNED_BY, stage=stage, side=side, rom=rom, budget_s=float(budget_s), settle_s=settle_s,
+        min_spacing_deg=min_spacing_deg, rom_on=rom_on, nominal_excess_deg=float(nominal_excess_deg),
+        path_rom_excess_deg=float(d.info.path_rom_excess_deg), rom_margin_deg=float(d.info.rom_margin_deg),
+        population_safety=NO_RULE if rule is None else ESTABLISHED if rule.established else NOT_ESTABLISHED,
+        safe_coverage=None if rule is None else float(rule.coverage),
+        unsafe_upper_bound=None if rule is None or rule.check is None else float(rule.check["upper_bound"]),
+        safe_population=None if rule is None else rule.population, rest_model=rest,
+        predicted_sd_deg=(float(sd["ttj"]), float(sd["stj"])),
+        n_poses=len(d.poses_deg if poses_deg is None else poses_deg),
+        total_s=float(d.total_s if total_s is None else total_s))
+
+
 def design(req: DesignRequest) -> DesignResult:
     """Design the pattern of ``req`` and write it (see the module docstring). Raises BadInput (exit
     2) for a request that cannot be designed, SolverFailure (exit 3) when no pattern meets the rule."""
@@ -234,16 +256,9 @@ def design(req: DesignRequest) -> DesignResult:
                 f"95th percentile excess {pop['p95_deg']:.1f} deg, {100 * pop['unreachable']:.1f} % cannot reach "
                 f"every pose")
     s_line = safety_line(rule)
-    header = PatternHeader(
-        designed_by=DESIGNED_BY, stage=stage, side=side, rom=rom, budget_s=float(budget), settle_s=req.settle_s,
-        min_spacing_deg=req.min_spacing_deg, rom_on=req.rom_on, nominal_excess_deg=float(nom_excess),
-        path_rom_excess_deg=float(path_excess), rom_margin_deg=float(pulled_in),
-        population_safety=NO_RULE if rule is None else ESTABLISHED if rule.established else NOT_ESTABLISHED,
-        safe_coverage=None if rule is None else float(rule.coverage),
-        unsafe_upper_bound=None if rule is None or rule.check is None else float(rule.check["upper_bound"]),
-        safe_population=None if rule is None else rule.population, rest_model=rest,
-        predicted_sd_deg=(float(d.expected_sd_deg["ttj"]), float(d.expected_sd_deg["stj"])),
-        n_poses=len(d.poses_deg), total_s=float(d.total_s))
+    header = pattern_header(d, stage=stage, side=side, rom=rom, budget_s=budget, settle_s=req.settle_s,
+                            min_spacing_deg=req.min_spacing_deg, rom_on=req.rom_on, rest=rest,
+                            nominal_excess_deg=nom_excess)
     comments = [
         f"ankle-ocp design: A-optimal stop-and-go identification pattern ({stage}); side {side}",
         f"rom_deg DF,PF,INV,EV = {rom.df:g},{rom.pf:g},{rom.inv:g},{rom.ev:g}; duration budget {budget:g} s; "
@@ -274,3 +289,83 @@ def design(req: DesignRequest) -> DesignResult:
                         "(give the first SESSION.csv with --session)")
     return DesignResult(req, out, d, header, side, model_path, 0 if done is None else len(done), crit, path_who,
                         pop_line, s_line, rest_line, paper_sd, tuple(warnings), (out,) if out is not None else ())
+
+
+@dataclass(frozen=True)
+class NextStageRequest:
+    """A later stage of a staged session (``pipeline.sessions.Staged``): designed by
+    :func:`identification.stages.next_stage` for the patients ``model`` allows (the population rule,
+    as a second stage's), with the information of the stop-and-go ``sessions`` acquired so far and
+    ``remaining_s`` of the budget; its pattern (a sweep's passes when continuous) written to ``out``."""
+
+    out: str | Path
+    model: str | Path
+    sessions: tuple[str | Path, ...]
+    remaining_s: float
+    index: int
+    rom: Rom = DEFAULT_ROM
+    rig_config: str | None = None
+    side: str = "right"
+    policy: StagePolicy = StagePolicy()
+    refine: bool = True
+    force: bool = False
+    controls: Controls = QUIET
+
+
+@dataclass(frozen=True)
+class NextStageResult:
+    """The decision (:class:`identification.stages.NextStage`: stop and why, or the stage's kind,
+    poses and predicted bound), the pattern written (None when the session stops) and, when the
+    next design was refused by the population rule, why."""
+
+    request: NextStageRequest
+    path: Path | None
+    next: NextStage
+    refused: str | None = None
+
+    @property
+    def files(self) -> tuple[Path, ...]:
+        return (self.path,) if self.path is not None else ()
+
+
+def design_next_stage(req: NextStageRequest) -> NextStageResult:
+    """Decide and design the next stage of a staged session (see :class:`NextStageRequest`); a design
+    the population rule refuses is the result's ``refused`` (the session ends with the model so far)."""
+    ctl = req.controls
+    model = PatientModel.load(standard_input(req.model, "model"))
+    sessions = [read_session(standard_input(s, "session")) for s in req.sessions]
+    done = [np.column_stack([x.psi_deg, x.theta_deg]) for x in sessions if x.header.acquisition != CONTINUOUS]
+    rest = EncoderModel.for_session(sessions[0].comments).rest if sessions else "edge-outward"
+    enc = EncoderModel.paper(rest=rest, **({"edge_coast_sd_counts": EDGE_SPREAD_START_COUNTS}
+                                           if rest == "edge-outward" else {}))
+    limits = RigLimits.load(req.rig_config)
+    cones = {"ttj": model.ttj_ci95_deg, "stj": model.stj_ci95_deg}
+    try:
+        nxt = next_stage(prior_from_model(model), cones, np.vstack(done) if done else np.empty((0, 2)),
+                         req.remaining_s, req.index, req.rom, limits, enc, side=req.side, policy=req.policy,
+                         progress=ctl.step, refine=req.refine)
+    except SolverFailure as exc:
+        return NextStageResult(req, None, NextStage(req.index, StopReason.REFUSED, cones_deg=cones), str(exc))
+    if not nxt.proceed:
+        return NextStageResult(req, None, nxt)
+    d = nxt.design
+    stage = f"staged (stage {req.index}, {nxt.kind.value})"
+    header = pattern_header(d, stage=stage, side=req.side, rom=req.rom, budget_s=nxt.budget_s, settle_s=SETTLE_S,
+                            min_spacing_deg=MIN_SPACING_DEG, rom_on="all", rest=rest,
+                            nominal_excess_deg=rom_excess_deg(prior_from_model(model).mean_deg, d.poses_deg,
+                                                              req.rom, req.side),
+                            poses_deg=nxt.poses_deg, total_s=sweep_time(nxt.poses_deg, limits),
+                            predicted_sd_deg=nxt.predicted_sd_deg)
+    sd = nxt.predicted_sd_deg
+    comments = [f"ankle-ocp design: stage {req.index} of a staged session ({nxt.kind.value}); side {req.side}",
+                f"designed for the patients model {req.model} allows (its 95 % cones TTJ {cones['ttj']:.3f}, "
+                f"STJ {cones['stj']:.3f} deg), {len(np.vstack(done)) if done else 0} stop-and-go poses' "
+                f"information included; budget {nxt.budget_s:g} s",
+                *([s_line] if (s_line := safety_line(d.info.population_safety)) else []),
+                f"predicted bound (prior RMS): TTJ {sd['ttj']:.3f} deg, STJ {sd['stj']:.3f} deg"]
+    if nxt.sweep_check is not None:
+        comments.append(f"the sweep's passes retrace the designed moves ({nxt.sweep_check['moves']} moves backwards, "
+                        f"largest deviation {nxt.sweep_check['max_deviation_deg']:.2g} deg)")
+    out = output_path(req.out, req.force, default_name="pattern.csv", kind="pattern")
+    write_pattern_csv(out, nxt.poses_deg, nxt.arrival_s, comments, header)
+    return NextStageResult(req, out, nxt)

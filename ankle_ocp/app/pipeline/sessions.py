@@ -8,6 +8,11 @@ decide from the results so far); :class:`TwoStage` is the two-stage design of ``
 session``: a first pattern safe for 99.9 % of the population prior, its acquisition inside the
 population envelope and its model; a second pattern designed for that model and the poses already
 measured, its acquisition inside the envelope of the patients the model allows; the joint fit.
+:class:`Staged` (``ankle-ocp session --staged``) keeps going while it pays: after the same first
+stage, each next stage is decided and designed by :func:`identification.stages.next_stage` for the
+patients the estimate so far allows (the same population rule as a second stage's; a sweep only
+when its passes retrace the designed moves), until both 95 % cones are within the target or the
+budget is spent; the result says which (:class:`~identification.stages.StopReason`).
 
 A stage that stops keeps every file written: the result says which stage, why, the exit code of
 its cause, and which stage must be redone with other options before the session can continue
@@ -24,7 +29,7 @@ from typing import Any, Protocol
 from ankle_ocp.app.pipeline import acquisitions, designs, identifications
 from ankle_ocp.app.pipeline.acquisitions import AcquireRequest, AcquireResult, PathUnsafe
 from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec
-from ankle_ocp.app.pipeline.designs import DesignRequest
+from ankle_ocp.app.pipeline.designs import DesignRequest, NextStageRequest, NextStageResult
 from ankle_ocp.app.pipeline.identifications import IdentifyRequest
 from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES
 from ankle_ocp.errors import AnkleOcpError, BadInput
@@ -33,6 +38,7 @@ from ankle_ocp.formats.session import read_session
 from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import DEFAULT_ROM, Rom
 from hil.stream import OperatorStop
+from identification.stages import TARGET_CONE_DEG, StageKind, StagePolicy, StopReason
 
 
 @dataclass(frozen=True)
@@ -51,6 +57,8 @@ class SessionRequest:
     refine: bool = True
     resume: bool = False
     force: bool = False
+    staged: bool = False                      #: :class:`Staged` instead of :class:`TwoStage`
+    target_cone_deg: float = TARGET_CONE_DEG  #: staged: stop when both 95 % cones are within this
     controls: Controls = QUIET
 
     @property
@@ -64,6 +72,12 @@ class SessionRequest:
         if self.first_s >= self.duration_s:
             raise BadInput(f"the first stage ({self.first_s:g} s) must be shorter than the whole --duration-s "
                            f"({self.duration_s:g} s): the second stage gets the rest", where="--first-s")
+        if not (math.isfinite(self.target_cone_deg) and self.target_cone_deg > 0):
+            raise BadInput(f"expected a positive cone in degrees, got {self.target_cone_deg:g}",
+                           where="--target-cone-deg")
+        if self.staged and self.resume:
+            raise BadInput("a staged session is not resumed (its stages depend on the fits so far): start it "
+                           "afresh with --force (recorded sessions are kept under new names)", where="--resume")
         folder = Path(self.out)
         if folder.exists() and not folder.is_dir():
             raise BadInput("is not a folder (expected the session folder to write)", file=str(folder), where="--out")
@@ -77,7 +91,7 @@ class Stage:
     key: str
     title: str
     output: str                               #: a key of FILES / TWO_STAGE_FILES
-    request: DesignRequest | AcquireRequest | IdentifyRequest
+    request: DesignRequest | NextStageRequest | AcquireRequest | IdentifyRequest
 
     @property
     def recorded(self) -> bool:
@@ -94,7 +108,12 @@ class SessionPlan(Protocol):
 
 
 def folder_path(folder: Path, key: str) -> Path:
-    return folder / {**FILES, **TWO_STAGE_FILES}[key]
+    """The file of ``key``: a key of FILES / TWO_STAGE_FILES, or a later stage's (``pattern_3``,
+    ``session_3``, ``model_2`` ...: its name with .csv, models .json)."""
+    known = {**FILES, **TWO_STAGE_FILES}
+    if key in known:
+        return folder / known[key]
+    return folder / (f"{key}.json" if key.startswith("model") else f"{key}.csv")
 
 
 class TwoStage:
@@ -127,6 +146,72 @@ class TwoStage:
 
     def next_stage(self, done: list["StageResult"]) -> Stage | None:
         return self.stages[len(done)] if len(done) < len(self.stages) else None
+
+    #: two stages spend the whole budget
+    stopped_because = StopReason.BUDGET
+    decisions: tuple = ()
+
+
+class Staged:
+    """The session as a loop over stages (module docstring): :class:`TwoStage`'s first three stages,
+    then per stage K a decision and design (:class:`~ankle_ocp.app.pipeline.designs.NextStageRequest`),
+    its acquisition (continuous for a sweep) inside the envelope of the patients the last model
+    allows, and the fit of every session so far; at the stop a joint fit of all into model.json.
+    ``stopped_because`` and ``decisions`` (each decision's record) say how it ended."""
+
+    total = None
+
+    def __init__(self, req: SessionRequest, policy: StagePolicy | None = None):
+        self.req = req
+        self.policy = policy or StagePolicy(target_cone_deg=req.target_cone_deg, first_s=req.first_s)
+        self.stages = TwoStage(req).stages[:3]
+        self.folder = Path(req.out)
+        self.stopped_because: StopReason | None = None
+        self.decisions: list[dict] = []
+        self.refused: str | None = None
+        self._ident = dict(side=req.side, patient_id=req.patient_id, rig_id=req.rig.rig_id, force=req.force)
+
+    def _file(self, kind: str, k: int) -> str:
+        """The folder key of stage ``k``'s pattern, session or model (the first two stages' usual names)."""
+        if k <= 2 and kind != "model":
+            return f"{kind}_{'first' if k == 1 else 'second'}"
+        return "model_first" if k == 1 else f"{kind}_{k}"
+
+    def _sessions(self, done: list["StageResult"]) -> tuple[str, ...]:
+        return tuple(str(s.path) for s in done if s.stage.recorded)
+
+    def _spent(self, done: list["StageResult"]) -> float:
+        nxt = [s.result.next.budget_s for s in done if isinstance(s.result, NextStageResult)]
+        return self.req.first_s + float(sum(nxt))
+
+    def next_stage(self, done: list["StageResult"]) -> Stage | None:
+        if len(done) < len(self.stages):
+            return self.stages[len(done)]
+        last, k = done[-1], sum(s.stage.recorded for s in done) + 1
+        p = lambda key: str(folder_path(self.folder, key))  # noqa: E731
+        if last.stage.key == "identify_final":
+            return None
+        if isinstance(last.stage.request, IdentifyRequest):
+            return Stage(f"design{k}", f"acquisition {k}: decision and design", self._file("pattern", k),
+                         NextStageRequest(p(self._file("pattern", k)), str(last.path), self._sessions(done),
+                                          self.req.duration_s - self._spent(done), k, rom=self.req.rom,
+                                          rig_config=self.req.rig.config, side=self.req.side, policy=self.policy,
+                                          refine=self.req.refine, force=self.req.force))
+        if isinstance(last.result, NextStageResult):
+            nxt = last.result.next
+            self.decisions.append({**nxt.record(), **({"refused": last.result.refused} if last.result.refused else {})})
+            if not nxt.proceed:
+                self.stopped_because, self.refused = nxt.stop, last.result.refused
+                return Stage("identify_final", f"joint identification of all {k - 1} acquisitions", "model",
+                             IdentifyRequest(self._sessions(done), p("model"), **self._ident))
+            model = [s for s in done if isinstance(s.stage.request, IdentifyRequest)][-1].path
+            return Stage(f"acquire{k}", f"acquisition {k} ({nxt.kind.value})", self._file("session", k),
+                         AcquireRequest(rig=self.req.rig, out=p(self._file("session", k)), pattern=str(last.path),
+                                        rom=self.req.rom, model=str(model), designed_only=True,
+                                        continuous=nxt.kind is StageKind.CONTINUOUS))
+        # an acquisition: the fit of every session so far
+        return Stage(f"identify{k - 1}", f"identification of acquisitions 1-{k - 1}", self._file("model", k - 1),
+                     IdentifyRequest(self._sessions(done), p(self._file("model", k - 1)), **self._ident))
 
 
 @dataclass(frozen=True)
@@ -168,6 +253,8 @@ class SessionResult:
     outcome: Outcome
     stages: tuple[StageResult, ...]
     stop: SessionStop | None = None
+    stopped_because: StopReason | None = None    #: a completed session: why it did not go on
+    decisions: tuple[dict, ...] = ()             #: a staged session: each next-stage decision's record
 
     @property
     def model_path(self) -> Path:
@@ -242,6 +329,8 @@ def _run(request, controls: Controls):
     request = replace(request, controls=controls)
     if isinstance(request, DesignRequest):
         return designs.design(request)
+    if isinstance(request, NextStageRequest):
+        return designs.design_next_stage(request)
     if isinstance(request, AcquireRequest):
         return acquisitions.acquire(request)
     return identifications.identify(request)
@@ -252,10 +341,14 @@ def session(req: SessionRequest, plan: SessionPlan | None = None) -> SessionResu
     Bad input is refused before anything is written or moved; a stop of a stage after something
     was written is the result's ``stop``; before that its cause is raised as it is."""
     req.check()
-    plan = plan or TwoStage(req)
-    stages = getattr(plan, "stages", ())
+    plan = plan or (Staged(req) if req.staged else TwoStage(req))
+    stages = tuple(getattr(plan, "stages", ()))
     folder, ctl = Path(req.out), req.controls
     paths = [folder_path(folder, s.output) for s in stages]
+    if req.staged:          # its later stages' files too (the names it may write)
+        paths += [folder_path(folder, f"{kind}_{k}") for k in range(3, 12) for kind in ("pattern", "session", "model")]
+        paths += [folder_path(folder, k) for k in ("pattern_second", "session_second", "model_2", "model")]
+        paths = list(dict.fromkeys(paths))
     present = [p.name for p in paths if p.exists()]
     if present and not (req.resume or req.force):
         raise BadInput(f"already holds {', '.join(present)}: --resume continues that session, --force replaces "
@@ -297,7 +390,8 @@ def session(req: SessionRequest, plan: SessionPlan | None = None) -> SessionResu
             stop = SessionStop(k, stage, result.outcome, result.message or result.outcome.value, 3,
                                tuple(p.name for p in paths if p.exists()))
             return SessionResult(req, folder, stop.outcome, tuple(done), stop)
-    return SessionResult(req, folder, Outcome.COMPLETED, tuple(done))
+    return SessionResult(req, folder, Outcome.COMPLETED, tuple(done), stopped_because=plan.stopped_because,
+                         decisions=tuple(plan.decisions))
 
 
 def _stopped(k: int, stage: Stage, exc: BaseException, kept: tuple[str, ...], done: list[StageResult],

@@ -1,0 +1,59 @@
+"""``ankle-ocp session --staged``: stages while they pay, each designed for the patients the
+estimate so far allows and gated as a second stage is, and a stop that says why (typed)."""
+from __future__ import annotations
+
+from ankle_ocp.app.pipeline import Outcome, RigSpec, SessionRequest, session
+from ankle_ocp.formats.pattern import read_pattern
+from ankle_ocp.formats.session import CONTINUOUS, read_session
+from ankle_ocp.model import PatientModel, axis_angle_between_deg
+from identification.design_options import PATH_ROM_TOL_DEG
+from identification.stages import StopReason
+from tests.conftest import run_cli
+
+#: the demo's patient: a left foot far from the population mean (two stages leave its STJ cone wide)
+AXES = (14.0, 72.0, 35.0, 28.0)
+
+
+def twin() -> RigSpec:
+    return RigSpec("sim", AXES, "left", sim_fast=True, home_first=lambda text: True)
+
+
+def test_a_staged_session_goes_on_while_the_cones_are_wide_and_stops_at_the_target(tmp_path):
+    folder = tmp_path / "DIR"
+    res = session(SessionRequest(folder, twin(), staged=True))
+    assert res.outcome is Outcome.COMPLETED and res.stopped_because is StopReason.TARGET
+    assert len(res.acquisitions) > 2, [s.stage.key for s in res.stages]
+    after_two = PatientModel.load(folder / "model_2.json")
+    assert max(after_two.ttj_ci95_deg, after_two.stj_ci95_deg) > 0.2        # two stages were not enough
+    # every later pattern is gated as a second stage is: path inside the ROM, the population rule established
+    later = [s for s in res.stages if s.stage.key.startswith("design") and s.stage.key != "design1"]
+    driven = [s.result.path for s in later if s.result.path is not None]
+    assert len(driven) == len(res.acquisitions) - 1
+    for path in driven:
+        h = read_pattern(path).header
+        assert h.established and h.safe_coverage >= 0.999 and h.path_rom_excess_deg <= PATH_ROM_TOL_DEG, path
+        assert h.safe_population == "the patients the estimate allows"
+    assert res.decisions[-1]["stop"] == StopReason.TARGET.value
+    kinds = [read_session(a.path).header.acquisition for a in res.acquisitions]
+    assert kinds[-1] == CONTINUOUS and CONTINUOUS not in kinds[:2]     # the sweep at the end, where it paid
+    m, truth = res.model, PatientModel(*AXES, side="left")
+    assert m.ttj_ci95_deg <= 0.2 and m.stj_ci95_deg <= 0.2
+    e = (axis_angle_between_deg(m.ttj_axis(), truth.ttj_axis()), axis_angle_between_deg(m.stj_axis(), truth.stj_axis()))
+    assert e[0] <= m.ttj_ci95_deg and e[1] <= m.stj_ci95_deg, (e, m.ttj_ci95_deg, m.stj_ci95_deg, kinds)
+
+
+def test_the_command_says_why_a_staged_session_stopped(tmp_path, capsys):
+    base = ["session", "--rig", "sim", "--sim-fast", "--home", "--confirm", "--sim-axes", ",".join(map(str, AXES)),
+            "--side", "left", "--staged"]
+    # 5 s left after the first stage: too little for another (at least 8 s)
+    rc, out, err = run_cli(base + ["--duration-s", "20", "--out", tmp_path / "A"], capsys)
+    assert rc == 0, err
+    assert "done after 1 stage(s): budget spent" in out and (tmp_path / "A" / "model.json").exists()
+    # a target the first stage already meets
+    rc, out, err = run_cli(base + ["--target-cone-deg", "90", "--out", tmp_path / "B"], capsys)
+    assert rc == 0, err
+    assert "done after 1 stage(s): target reached" in out and "both within 90 deg" in out
+    rc, out, err = run_cli(base + ["--target-cone-deg", "0", "--out", tmp_path / "C"], capsys)
+    assert rc == 2 and "--target-cone-deg" in err and not (tmp_path / "C").exists()
+    rc, out, err = run_cli(base + ["--resume", "--out", tmp_path / "B"], capsys)
+    assert rc == 2 and "--resume" in err and "--force" in err
