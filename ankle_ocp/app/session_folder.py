@@ -28,7 +28,7 @@ from typing import Any
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import read_plan
 from ankle_ocp.formats.runlog import RunLog, read_run_log
-from ankle_ocp.formats.session import combine_sessions, read_session
+from ankle_ocp.formats.session import CONTINUOUS, combine_sessions, read_session
 from ankle_ocp.model import PatientModel
 from trajectories.protocol import Protocol
 
@@ -111,10 +111,12 @@ class SessionFolder:
                            file=str(self.root))
 
     def session_files(self) -> list[Path]:
-        """The acquisition's files: ``session.csv``, else the two sessions of ``ankle-ocp session``."""
+        """The acquisition's files: ``session.csv``, else the sessions of ``ankle-ocp session`` (two, or
+        with ``--staged`` also ``session_3.csv`` ... in order)."""
         if self.has("session"):
             return [self.path("session")]
-        return [self.path(k) for k in ("session_first", "session_second") if self.has(k)]
+        later = sorted((p for p in self.root.glob("session_*.csv") if p.stem[8:].isdigit()), key=lambda p: int(p.stem[8:]))
+        return [self.path(k) for k in ("session_first", "session_second") if self.has(k)] + later
 
     def stages(self) -> list[dict[str, Any]]:
         out = []
@@ -126,10 +128,15 @@ class SessionFolder:
 
     # --- loaders: None when missing, BadInput naming the file when malformed ---------------
     def load_session(self):
+        """The folder's acquisitions as one session (a staged session's: its stop-and-go ones, the
+        sweep is in the model's joint fit)."""
         files = self.session_files()
         if not files:
             return None
-        return combine_sessions([read_session(p) for p in files], [str(p) for p in files])
+        loaded = [(read_session(p), str(p)) for p in files]
+        if len(loaded) > 1:
+            loaded = [(s, n) for s, n in loaded if s.header.acquisition != CONTINUOUS] or loaded[:1]
+        return combine_sessions([s for s, _ in loaded], [n for _, n in loaded])
 
     def load_model(self):
         if not self.has("model"):
