@@ -6,7 +6,7 @@ from ankle_ocp.app.workflow import run_demo
 from ankle_ocp.model import DEFAULT_POSITIONS, PatientModel
 from hil import rig as rigs
 from hil.emulator_rig import EMULATOR_BIN, EmulatorRig, build_emulator
-from hil.homing import STATE_DIR_ENV
+from ankle_ocp.state import STATE_DIR_ENV
 from ankle_ocp.formats.plan import summary_path, write_plan, write_summary
 from ankle_ocp.limits import RigLimits
 from tests.helpers import fast_sim_factory
@@ -23,6 +23,7 @@ SLOW = {
     "tests/app/test_help_workflow.py::test_the_help_workflow_typed_on_the_twin_succeeds",
     "tests/app/test_study.py::test_the_two_stage_arm_is_the_session_a_clinician_runs",
     "tests/app/test_pipeline.py::test_the_librarys_defaults_are_the_commands",
+    "tests/app/record/test_record_pipeline.py::test_the_clinics_day_on_the_twin",
 }
 
 

@@ -16,14 +16,16 @@ import argparse
 import sys
 from dataclasses import replace
 
-from ankle_ocp.app.cliutil import Display, non_negative, parse_axes, positive
+from ankle_ocp.app.cliutil import (Display, add_patient_option, non_negative, parse_axes, patient_ref, positive,
+                                   said_recorded)
 from ankle_ocp.app.pipeline import (AcquireRequest, Controls, HomeRequest, Outcome, RigSpec, RunRequest, acquire,
                                     home, run)
 from ankle_ocp.errors import BadInput
 from ankle_ocp.rom import Rom
 from hil.base import DEFAULT_CURRENT_LIMIT_A, FirmwareInfo
 from hil.executor import RunAborted
-from hil.homing import JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG, STATE_DIR_ENV
+from ankle_ocp.state import STATE_DIR_ENV
+from hil.homing import JOG_MAX_DEG, JOG_SPEED_DPS, NEUTRAL_TOL_DEG, POSE_TOL_DEG
 from ankle_ocp.app.pipeline.runs import MAX_TRACKING_LIMIT_DEG
 
 
@@ -144,6 +146,9 @@ def register_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tracking-limit-deg", type=tracking_limit, default=3.0,
                    help=f"stop when the tracking error exceeds this (deg, default 3, at most {MAX_TRACKING_LIMIT_DEG:g})")
     _common(p)
+    add_patient_option(p, "the run's log (the plan refused, before the rig opens, unless the record allows it: "
+                          "this patient's plan, for the patient's latest model or the one named with --model, "
+                          "inside the patient's current ROM in the record, the ROM the run is then guarded with)")
     p.set_defaults(func=run_cmd)
 
 
@@ -196,12 +201,14 @@ def rig_spec(args: argparse.Namespace, home_first=None) -> RigSpec:
 
 def run_cmd(args: argparse.Namespace) -> int:
     spec = rig_spec(args, _home_first(args))
-    req = RunRequest(args.plan, spec, args.log, args.model, args.tracking_limit_deg, args.current_limit_a, args.force)
+    req = RunRequest(args.plan, spec, args.log, args.model, args.tracking_limit_deg, args.current_limit_a, args.force,
+                     patient=patient_ref(args))
     with Display("run") as shown:
         res = run(replace(req, controls=Controls(**shown.callbacks())))
+    rc = said_recorded("run", res.recorded)
     if res.outcome is not Outcome.COMPLETED:
         raise RunAborted(res.message, res.report)
-    return 0
+    return rc
 
 
 def acquire_cmd(args: argparse.Namespace) -> int:
