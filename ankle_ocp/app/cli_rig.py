@@ -206,6 +206,17 @@ def run_cmd(args: argparse.Namespace) -> int:
     with Display("run") as shown:
         res = run(replace(req, controls=Controls(**shown.callbacks())))
     rc = said_recorded("run", res.recorded)
+    if res.refine_error:
+        print(f"ankle-ocp run: warning: {res.refine_error}", file=sys.stderr)
+    if res.refinement is not None:
+        ref = res.refinement.refinement
+        for w in res.refinement.warnings:
+            print(f"ankle-ocp run: {w}", file=sys.stderr)
+        m = res.refinement.model
+        print(f"run: refined model {res.refinement.path}: {ref.verdict.value} (95 % cones TTJ {m.ttj_ci95_deg:.3f}, "
+              f"STJ {m.stj_ci95_deg:.3f} deg); " + ("the patient's next model" if ref.accepted else
+                                                   "kept and flagged, not used: the model stays the one this run used"))
+        rc = max(rc, said_recorded("run", res.refined))
     if res.outcome is not Outcome.COMPLETED:
         raise RunAborted(res.message, res.report)
     return rc

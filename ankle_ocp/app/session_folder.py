@@ -40,6 +40,7 @@ FILES = {
     "plan_summary": "plan.summary.json",
     "run_log": "run_log.csv",
     "report": "report.html",
+    "model_refined": "model_refined.json",       #: a therapy run's refinement of the model (its verdict inside)
 }
 
 #: the two-stage designed acquisition of ``ankle-ocp session`` (its ``model.json`` is FILES["model"])

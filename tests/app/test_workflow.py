@@ -25,7 +25,8 @@ from trajectories.protocol import Exercise, Protocol
 def test_sim_workflow_writes_every_stage(demo):
     sf = demo.folder
     for key in FILES:
-        if key != "session":                  # the designed session: its two sessions stand for it
+        # the designed session: its two sessions stand for session.csv; a run refines the model only for a patient
+        if key not in ("session", "model_refined"):
             assert sf.has(key), f"{FILES[key]} missing"
     for key in TWO_STAGE_FILES:
         assert sf.has(key), f"{TWO_STAGE_FILES[key]} missing"

@@ -269,7 +269,8 @@ def identify(req: IdentifyRequest) -> IdentifyResult:
     if previous is not None:   # nested: the previous model came from the sessions given here too
         result.refinement = refinement(previous, result.model, nested=not all(logs))
         shown_as = "the previous model" if isinstance(req.previous, PatientModel) else str(req.previous)
-        result.model.extra["refinement"] = {**result.refinement.to_dict(), "previous": shown_as}
+        result.model.extra["refinement"] = {**result.refinement.to_dict(), "previous": shown_as,
+                                            "previous_model_hash": model_hash(previous)}
     warnings += _disagreement(result, source)
     warnings += _check_plausible(result, source, req.accept_implausible)
     result.model.extra.update(record_metadata(req.patient_id, req.rig_id or session.header.rig_id))

@@ -80,6 +80,8 @@ def plan(req: PlanRequest) -> PlanResult:
     ctl = req.controls
     given = Path(req.model)
     model_path = str(standard_input(given, "model"))
+    if req.patient is not None and given.is_dir():
+        model_path = latest_in_folder(req.patient, given, model_path, ctl)
     protocol_path = folder_protocol(given, None if req.protocol is None else str(req.protocol))
     out_text = default_output(None if req.out is None else str(req.out), [given])
     out = Path(out_text)
@@ -149,6 +151,19 @@ def plan(req: PlanRequest) -> PlanResult:
         recorded = register(req.patient, "the plan", out.parent,
                             lambda rec: rec.register_plan(req.patient.pid, out, proto_copy))
     return PlanResult(req, p, out, summary_path(out), model, model_path, protocol, tuple(files), recorded)
+
+
+def latest_in_folder(patient: PatientRef, folder: Path, default: str, ctl: Controls) -> str:
+    """With a patient and a session folder: its run's refinement (model_refined.json) when the record
+    holds it as the patient's latest accepted model, else ``default`` (the folder's model.json)."""
+    refined = folder / FILES["model_refined"]
+    if not refined.is_file():
+        return default
+    latest = with_record(patient, lambda rec: rec.latest_model(patient.pid))
+    if latest is None or latest.model_hash != model_hash(PatientModel.load(refined)):
+        return default
+    ctl.say(f"plan: patient {patient.pid}: from {refined}, the latest accepted model (the last run's refinement)")
+    return str(refined)
 
 
 def for_patient(patient: PatientRef, model: PatientModel, model_path: str, protocol: Protocol, src: Path,

@@ -25,10 +25,11 @@ from ankle_ocp.app.cliutil import output_path
 from ankle_ocp.app.pipeline.acquisitions import check_envelope
 from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, check_current_limit, connected
 from ankle_ocp.app.pipeline.records import PatientRef, Recorded, register, with_record
-from ankle_ocp.app.session_folder import default_output, standard_input
+from ankle_ocp.app.pipeline.identifications import IdentifyRequest, IdentifyResult, identify
+from ankle_ocp.app.session_folder import FILES, SessionFolder, default_output, standard_input
 from ankle_ocp.consistency import ModelConsistency
 from ankle_ocp.envelope import Envelope, ModelEnvelope, PopulationEnvelope
-from ankle_ocp.errors import BadInput
+from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_compatibility, check_physical, model_hash
@@ -82,6 +83,11 @@ class RunResult:
     message: str | None = None                #: the one line of a stop
     rom: Rom | None = None                    #: the ROM the run was guarded with (the record's, with a patient)
     recorded: Recorded | None = None          #: with a patient: the run's registration (or why it failed)
+    #: with a patient, a completed run: the log identified with the visit's sessions (its typed verdict
+    #: against the run's model, ``refinement.refinement``) and its registration as the next model
+    refinement: IdentifyResult | None = None
+    refined: Recorded | None = None
+    refine_error: str | None = None           #: why the run's data could not refine the model
 
     @property
     def stop_reason(self) -> str | None:
@@ -262,5 +268,26 @@ def run(req: RunRequest, *, rig: Rig | None = None, comments: tuple[str, ...] = 
         raise
     if model is None:
         ctl.say("no model given or recorded in the plan summary: off-axis report skipped (use --model)")
+    rec = recorded()
+    refined: tuple = (None, None, None)
+    if guard is not None and outcome is Outcome.COMPLETED and rec is not None and rec.ok:
+        refined = refine_after_run(req, guard.plan_id, log_path, model, ctl)
     return RunResult(req, outcome, report, log_path, plan_path, model_src, model_hash(model) if model else None,
-                     samples_hash(plan), envelope.describe(), message, guard.rom if guard else None, recorded())
+                     samples_hash(plan), envelope.describe(), message, guard.rom if guard else None, rec, *refined)
+
+
+def refine_after_run(req: RunRequest, plan_id: int, log_path: Path, model: PatientModel, ctl: Controls):
+    """Every run refines the model: the run's log identified together with the sessions of its folder,
+    judged against the model it ran with (``identification.refinement``), written as
+    model_refined.json and registered in the record: the patient's next model when 'accepted', kept
+    and flagged otherwise (the record's rule). Returns (identification, registration, error)."""
+    folder = log_path.parent
+    out = folder / FILES["model_refined"]
+    try:
+        sessions = SessionFolder(folder).session_files()
+        res = identify(IdentifyRequest((*sessions, log_path), out, side=model.side, previous=model,
+                                       patient_id=req.patient.pid, force=True, controls=ctl))
+    except AnkleOcpError as exc:       # the run and its registration stand; say why there is no refinement
+        return None, None, f"the run's data did not refine the model: {exc}"
+    return res, register(req.patient, "the refinement", folder,
+                         lambda rec: rec.register_refinement(req.patient.pid, plan_id, out)), None

@@ -46,7 +46,8 @@ MAX_NOTES = 2000
 #: the session folder's files the record keeps (every other file is left where it is)
 KEPT_FILES = tuple(FILES.values()) + tuple(TWO_STAGE_FILES.values())
 SESSION_NAMES = (FILES["session"], TWO_STAGE_FILES["session_first"], TWO_STAGE_FILES["session_second"])
-MODEL_NAMES = (FILES["model"], TWO_STAGE_FILES["model_first"])
+MODEL_NAMES = (FILES["model"], TWO_STAGE_FILES["model_first"], FILES["model_refined"])
+REFINED = FILES["model_refined"]
 PLAN, SUMMARY, PROTOCOL, RUN_LOG, REPORT = (FILES[k] for k in ("plan", "plan_summary", "protocol", "run_log", "report"))
 #: recorded on the rig, or what a recording was made from: a changed one is an edit, refused (a file made
 #: again, a model, protocol, plan or report, is the next version of its name; a run log another run's
@@ -184,6 +185,8 @@ class VisitRow:
     closest_past_deg: float | None                  #: the closest any run came to the envelope (< 0 inside)
     outcomes: tuple[str, ...]
     reports: tuple[FileVersion, ...] = ()           #: every version of the visit's report, the latest last
+    #: the verdicts of the visit's run refinements, in order (accepted: the visit's model; else flagged, not used)
+    refinements: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -240,6 +243,26 @@ def _closest(ex) -> dict:
         return {"closest_what": ex.what}
     return {"closest_what": ex.what, "closest_value_deg": float(ex.value_deg),
             "closest_past_deg": float(ex.past_deg), "closest_margin_deg": float(ex.margin_deg)}
+
+
+def accepted_model(name: str, model: PatientModel) -> bool:
+    """Whether a visit's model becomes the patient's model: the session's joint fit (model.json), or a
+    therapy run's refinement (model_refined.json) whose verdict against the model it refines is
+    'accepted' (one the data disagree with is kept, flagged, and not used); never an unphysical one."""
+    if physical_problem(model) is not None:
+        return False
+    if name == REFINED:
+        ref = model.extra.get("refinement")
+        return isinstance(ref, dict) and ref.get("accepted") is True
+    return name == FILES["model"]
+
+
+def refinement_flag(model: PatientModel) -> str | None:
+    """A refinement's verdict when it is not accepted ('disagrees', 'not better'), else None."""
+    ref = model.extra.get("refinement")
+    if isinstance(ref, dict) and ref.get("accepted") is not True and isinstance(ref.get("verdict"), str):
+        return ref["verdict"]
+    return None
 
 
 def _model_facts(path: Path) -> tuple[PatientModel, dict]:
@@ -378,18 +401,24 @@ def read_folder(folder: str | Path, patient: "PatientInfo", rom: Rom | None = No
             if isinstance(mid, str) and mid and mid != pid:
                 raise BadInput(f"is the model of patient {mid!r}, not of {pid!r}: not registered",
                                file=str(paths[n]))
-            f["accepted"] = n == FILES["model"] and physical_problem(m) is None
+            f["accepted"] = accepted_model(n, m)
             models[n], facts[n] = m, f
-    plan_rom = None
+    plan_rom, planned_for = None, []
     if PLAN in present:
         _, _, pf = _plan_facts(paths[PLAN])
         facts[PLAN] = pf
         plan_rom = Rom(pf["rom_df"], pf["rom_pf"], pf["rom_inv"], pf["rom_ev"])
-        if FILES["model"] in models and pf["model_hash"] != facts[FILES["model"]]["model_hash"]:
+        # the plan is of the folder's model.json, or of a run's refinement (model_refined.json), or of
+        # the model that refinement refined (the plan the run that made it ran)
+        planned_for = [n for n in (FILES["model"], REFINED) if n in models and pf["model_hash"] == facts[n]["model_hash"]]
+        refined_from = (models[REFINED].extra.get("refinement") or {}).get("previous_model_hash") \
+            if REFINED in models else None
+        if FILES["model"] in models and not planned_for and pf["model_hash"] != refined_from:
             raise BadInput(f"the plan was made for another model than {FILES['model']} of this folder "
                            "(model_hash differs): not registered", file=str(paths[PLAN]))
     if RUN_LOG in present:
-        facts[RUN_LOG] = _run_facts(paths[RUN_LOG], models.get(FILES["model"]), plan_rom)
+        run_model = models.get(planned_for[0]) if PLAN in present and planned_for else models.get(FILES["model"])
+        facts[RUN_LOG] = _run_facts(paths[RUN_LOG], run_model, plan_rom)
     when = _utc(date) if date else _folder_date(root, models)
     return FolderContents(pid, root, present, blobs, shas, digest, facts, when)
 
@@ -635,6 +664,29 @@ class Record:
         return self._register(pid, find, None, {RUN_LOG: log_path.read_bytes()}, facts, str(log_path), "run",
                               plan_id=plan_id, new_run=True)
 
+    def register_refinement(self, pid: str, plan_id: int, model_path: str | Path) -> Registration:
+        """Register a therapy run's refinement of the model (``model_refined.json``, written by
+        identify of the visit's sessions and the run's log) in the visit of the plan ``plan_id``
+        (``guard_run``'s): the patient's next model when its verdict is 'accepted'; kept, flagged, and
+        not the latest accepted model when the data disagree (or it is no better). Each run's
+        refinement is the next version of the name."""
+        check_pid(pid)
+        model_path = Path(model_path)
+        m, f = _model_facts(model_path)
+        info = self.patient(pid)
+        if m.side != info.side:
+            raise BadInput(f"is a model of a {m.side} foot; patient {pid} is recorded with the {info.side} foot: not "
+                           "registered", file=str(model_path))
+        f["accepted"] = accepted_model(REFINED, m)
+
+        def find(s: Session, p: Patient) -> Visit:
+            plan = s.get(PlanRecord, plan_id)
+            if plan is None or plan.patient_id != p.id:
+                raise BadInput(f"plan {plan_id} is not a plan of patient {pid} in the record", file=str(model_path))
+            return s.get(Visit, plan.visit_id)
+        return self._register(pid, find, None, {REFINED: model_path.read_bytes()}, {REFINED: f}, str(model_path),
+                              "refinement", verdict=(m.extra.get("refinement") or {}).get("verdict"))
+
     def _versions(self, s: Session, v: Visit) -> dict[str, list[tuple[int, str]]]:
         """Every version of every file of visit ``v``: name -> [(version, sha256)], oldest first."""
         out: dict[str, list[tuple[int, str]]] = {}
@@ -837,6 +889,13 @@ class Record:
             ids = s.execute(select(Identification).where(Identification.patient_id == p.id,
                                                          Identification.accepted.is_(True))
                             .order_by(Identification.id)).scalars().all()
+            refined = s.execute(select(Identification).where(Identification.patient_id == p.id,
+                                                             Identification.name == REFINED)
+                                .order_by(Identification.id)).scalars().all()
+            refined_by: dict[int, list[str]] = {}
+            for i in refined:
+                refined_by.setdefault(i.visit_id, []).append(
+                    "accepted" if i.accepted else self._refinement_verdict(i.model_sha256))
             acq = s.execute(select(Acquisition.visit_id, func.count(Acquisition.id), func.sum(Acquisition.n_samples))
                             .where(Acquisition.patient_id == p.id).group_by(Acquisition.visit_id)).all()
             runs = s.execute(select(RunRecord).where(RunRecord.patient_id == p.id)).scalars().all()
@@ -867,9 +926,17 @@ class Record:
                                     model_by.get(v.id), n_acq, n_samples, len(rr), sum(r.reps_done for r in rr),
                                     sum(r.exercise_s for r in rr) / 60.0, max(rms) if rms else None,
                                     max(peak) if peak else None, max(past) if past else None,
-                                    tuple(r.outcome for r in rr), tuple(reports_by.get(v.id, ()))))
+                                    tuple(r.outcome for r in rr), tuple(reports_by.get(v.id, ())),
+                                    tuple(refined_by.get(v.id, ()))))
             return out
         return self._read(tx)
+
+    def _refinement_verdict(self, sha: str) -> str:
+        """A refinement not accepted: its verdict, read from the stored model ('flagged' if unreadable)."""
+        try:
+            return refinement_flag(PatientModel.load(self.store.path(sha))) or "flagged"
+        except (BadInput, OSError):
+            return "flagged"
 
     def audit(self, pid: str | None = None, limit: int = 50) -> list[dict]:
         def tx(s: Session):

@@ -157,6 +157,16 @@ def _visit_table(visits: list[VisitRow]) -> str:
                      esc(v.acquisitions), esc(v.reps), num(v.exercise_min, 1),
                      num(v.rms_tracking_deg, 3, "°"), num(None if v.closest_past_deg is None else -v.closest_past_deg, 2, "°"),
                      esc(", ".join(v.outcomes) or "-"),
+                     _refinements(v.refinements),
                      f"<code>{esc(m.model_hash[7:19]) if m else '-'}</code>"])
     return table(["visit", "date", "ROM DF/PF/INV/EV", "TTJ θz, θy", "cone", "STJ φz, φy", "cone", "acq.", "reps",
-                  "min", "tracking RMS", "inside limit", "runs", "model hash"], rows, numeric={4, 6, 8, 9, 10, 11})
+                  "min", "tracking RMS", "inside limit", "runs", "run refinements", "model hash"], rows,
+                 numeric={4, 6, 8, 9, 10, 11})
+
+
+def _refinements(verdicts: tuple[str, ...]) -> str:
+    """Each run's refinement of the model: accepted (the visit's model), or flagged for the clinician."""
+    if not verdicts:
+        return "-"
+    return ", ".join(esc(v) if v == "accepted" else f'<strong class="flag">{esc(v)}: flagged, not used</strong>'
+                     for v in verdicts)

@@ -14,6 +14,7 @@ import pytest
 
 from ankle_ocp.app.record import store as store_mod
 from ankle_ocp.formats.runlog import read_run_log
+from ankle_ocp.model import PatientModel, model_hash
 from ankle_ocp.rom import Rom
 from hil import rig as rigs
 from tests.app.record.conftest import make_visit
@@ -195,13 +196,20 @@ def test_the_clinics_day_on_the_twin(db, tmp_path, capsys):
     assert f"patient {pid}: visit 1: registered plan.csv, plan.summary.json, protocol.toml" in out
     out, err = ok("run", day, *TWIN, "--patient", pid)
     assert f"patient {pid}: visit 1: registered run_log.csv" in out
+    # every run refines the model: the run's log with the visit's sessions, accepted as the next model
+    assert f"refined model {day / 'model_refined.json'}: accepted" in out, out
+    assert f"patient {pid}: visit 1: registered model_refined.json" in out
     out, _ = ok("report", day, "--patient", pid)
     assert f"patient {pid}: visit 1: registered report.html" in out
     ok("patient", "rom", pid, "14,30,20,10")                       # measured narrower the next hour
     rc, out, err = run_cli(["run", day, *TWIN, "--patient", pid, "--force", *db], capsys)
-    assert rc == 2 and "wider than patient P0042's current ROM in the record (DF 14 deg" in err
-    out, err = ok("plan", day, "--patient", pid, "--force", "--quiet")
+    # the plan is of the session's model, older than the run's accepted refinement (and wider than the ROM)
+    assert rc == 2 and "latest accepted one (model_refined.json of visit 1): re-plan from it" in err, err
+    out, err = ok("plan", day, "--patient", pid, "--force")
+    assert f"from {day / 'model_refined.json'}, the latest accepted model" in out + err
     assert "registered plan.csv (version 2)" in out and "protocol.toml (version 2)" in out
+    assert json.loads((day / "plan.summary.json").read_text())["model_hash"] == model_hash(
+        PatientModel.load(day / "model_refined.json"))
     out, err = ok("run", day, *TWIN, "--patient", pid, "--force")
     assert "registered run_log.csv (version 2)" in out
     out, _ = ok("report", day, "--patient", pid, "--force")
