@@ -5,7 +5,8 @@
 
 The product's own path, one patient per task on the project's engine
 (:func:`ankle_ocp.app.study.engine.run_tasks`, Dask): ``ankle-ocp session --rig sim --sim-fast``
-(the nominal twin, simulated time; ``--rig emulator``: the real firmware under simavr, real time),
+(``--staged``: ``ankle-ocp session --staged``, called in-process for its typed stop reason; the nominal twin,
+simulated time; ``--rig emulator``: the real firmware under simavr, real time),
 60 s budget, default ROM, the patient's hidden axes and foot; then the first therapy run of the
 default protocol (``ankle-ocp plan DIR``, ``ankle-ocp run DIR``) and ``ankle-ocp identify`` of the
 run log together with the sessions (where ``identify`` refuses to combine them, of the run log
