@@ -20,9 +20,10 @@ def twin() -> RigSpec:
 
 def test_a_staged_session_goes_on_while_the_cones_are_wide_and_stops_at_the_target(tmp_path):
     folder = tmp_path / "DIR"
-    res = session(SessionRequest(folder, twin(), staged=True))
+    res = session(SessionRequest(folder, twin(), staged=True, current_limit_a=0.75))
     assert res.outcome is Outcome.COMPLETED and res.stopped_because is StopReason.TARGET
     assert len(res.acquisitions) > 2, [s.stage.key for s in res.stages]
+    assert {a.request.current_limit_a for a in res.acquisitions} == {0.75}         # every stage's acquisition
     after_two = PatientModel.load(folder / "model_2.json")
     assert max(after_two.ttj_ci95_deg, after_two.stj_ci95_deg) > 0.2        # two stages were not enough
     # every later pattern is gated as a second stage is: path inside the ROM, the population rule established
