@@ -52,6 +52,12 @@ TWO_STAGE_FILES = {
     "session_second": "session_second.csv",
 }
 
+#: a staged session's later stages (``ankle-ocp session --staged``): the most stages it makes, and
+#: the names of their files (pattern_K.csv, session_K.csv for K >= 3; model_K.json for K >= 2)
+MAX_STAGES = 24
+STAGED_FILES = {**{f"{kind}_{k}": f"{kind}_{k}.csv" for k in range(3, MAX_STAGES + 1) for kind in ("pattern", "session")},
+                **{f"model_{k}": f"model_{k}.json" for k in range(2, MAX_STAGES + 1)}}
+
 #: (stage title, file key, command that produces it)
 STAGES = (
     ("Acquisition", "session", "ankle-ocp acquire --rig ... --out session.csv"),

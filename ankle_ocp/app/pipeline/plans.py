@@ -17,7 +17,7 @@ from ankle_ocp.app.pipeline.common import QUIET, Controls
 from ankle_ocp.app.pipeline.records import (PatientRef, Recorded, check_model_is_patients, record_rom, register,
                                             with_record)
 from ankle_ocp.app.pipeline.sessions import set_aside
-from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES, default_output, folder_protocol, standard_input
+from ankle_ocp.app.session_folder import FILES, STAGED_FILES, TWO_STAGE_FILES, default_output, folder_protocol, standard_input
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan, samples_hash, summary_path, write_plan, write_summary
 from ankle_ocp.formats.rom_assessment import accepted_rom, read_assessment
@@ -29,7 +29,7 @@ from trajectories.plot import plot_plan
 from trajectories.protocol import DEFAULT_PROTOCOL, Protocol, write_protocol
 
 #: a session folder's acquisition and its models: what the record must know before a plan is made from them
-IDENTIFIED = (FILES["session"], FILES["model"]) + tuple(TWO_STAGE_FILES.values())
+IDENTIFIED = (FILES["session"], FILES["model"]) + tuple(TWO_STAGE_FILES.values()) + tuple(STAGED_FILES.values())
 
 
 @dataclass(frozen=True)

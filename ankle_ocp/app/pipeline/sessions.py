@@ -37,7 +37,7 @@ from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, che
 from ankle_ocp.app.pipeline.designs import DesignRequest, NextStageRequest, NextStageResult
 from ankle_ocp.app.pipeline.identifications import IdentifyRequest
 from ankle_ocp.app.pipeline.records import PatientRef, Recorded, narrower, register, with_record
-from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES
+from ankle_ocp.app.session_folder import FILES, MAX_STAGES, STAGED_FILES, TWO_STAGE_FILES
 from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.pattern import read_pattern
 from ankle_ocp.formats.session import read_session
@@ -85,10 +85,10 @@ class SessionRequest:
         if not (math.isfinite(self.target_cone_deg) and self.target_cone_deg > 0):
             raise BadInput(f"expected a positive cone in degrees, got {self.target_cone_deg:g}",
                            where="--target-cone-deg")
-        if self.staged and self.patient is not None:
-            raise BadInput("a staged session is not registered in the record yet (its later stages' files, "
-                           "session_3.csv ..., are not among the record's): run it without --patient and import "
-                           "its folder by hand, or run the two-stage session", where="--staged")
+        most = 1 + (self.duration_s - self.first_s) / StagePolicy().min_stage_s
+        if self.staged and most > MAX_STAGES:   # the folder's file names (which the record keeps) end there
+            raise BadInput(f"a staged session of {self.duration_s:g} s may make {math.floor(most)} stages, more than "
+                           f"the {MAX_STAGES} it names files for: give a shorter --duration-s", where="--duration-s")
         if self.staged and self.resume:
             raise BadInput("a staged session is not resumed (its stages depend on the fits so far): start it "
                            "afresh with --force (recorded sessions are kept under new names)", where="--resume")
@@ -365,8 +365,8 @@ def session(req: SessionRequest, plan: SessionPlan | None = None) -> SessionResu
     folder, ctl = Path(req.out), req.controls
     paths = [folder_path(folder, s.output) for s in stages]
     if req.staged:          # its later stages' files too (the names it may write)
-        paths += [folder_path(folder, f"{kind}_{k}") for k in range(3, 12) for kind in ("pattern", "session", "model")]
-        paths += [folder_path(folder, k) for k in ("pattern_second", "session_second", "model_2", "model")]
+        paths += [folder_path(folder, k) for k in STAGED_FILES]
+        paths += [folder_path(folder, k) for k in ("pattern_second", "session_second", "model")]
         paths = list(dict.fromkeys(paths))
     present = [p.name for p in paths if p.exists()]
     if present and not (req.resume or req.force):

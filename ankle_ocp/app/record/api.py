@@ -31,7 +31,7 @@ from ankle_ocp.app.record.chain import GENESIS, chain_hash
 from ankle_ocp.app.record.schema import (Acquisition, Audit, Identification, Patient, PlanRecord, RomMeasure,
                                          RunRecord, StoredFile, Visit, VisitFile)
 from ankle_ocp.app.record.store import FileStore, sha256_bytes
-from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES
+from ankle_ocp.app.session_folder import FILES, STAGED_FILES, TWO_STAGE_FILES
 from ankle_ocp.envelope import ModelEnvelope, PopulationEnvelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import read_plan, samples_hash, summary_path
@@ -44,15 +44,18 @@ from ankle_ocp.rom import Rom
 PID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{1,31}$")
 MAX_NOTES = 2000
 #: the session folder's files the record keeps (every other file is left where it is)
-KEPT_FILES = tuple(FILES.values()) + tuple(TWO_STAGE_FILES.values())
-SESSION_NAMES = (FILES["session"], TWO_STAGE_FILES["session_first"], TWO_STAGE_FILES["session_second"])
-MODEL_NAMES = (FILES["model"], TWO_STAGE_FILES["model_first"], FILES["model_refined"])
+KEPT_FILES = tuple(FILES.values()) + tuple(TWO_STAGE_FILES.values()) + tuple(STAGED_FILES.values())
+STAGED_SESSIONS = tuple(n for k, n in STAGED_FILES.items() if k.startswith("session"))
+SESSION_NAMES = (FILES["session"], TWO_STAGE_FILES["session_first"], TWO_STAGE_FILES["session_second"]) + STAGED_SESSIONS
+MODEL_NAMES = ((FILES["model"], TWO_STAGE_FILES["model_first"], FILES["model_refined"])
+               + tuple(n for k, n in STAGED_FILES.items() if k.startswith("model")))
 REFINED = FILES["model_refined"]
 PLAN, SUMMARY, PROTOCOL, RUN_LOG, REPORT = (FILES[k] for k in ("plan", "plan_summary", "protocol", "run_log", "report"))
 #: recorded on the rig, or what a recording was made from: a changed one is an edit, refused (a file made
 #: again, a model, protocol, plan or report, is the next version of its name; a run log another run's
 #: when its start differs)
-FIXED_NAMES = SESSION_NAMES + (TWO_STAGE_FILES["pattern_first"], TWO_STAGE_FILES["pattern_second"])
+FIXED_NAMES = SESSION_NAMES + (TWO_STAGE_FILES["pattern_first"], TWO_STAGE_FILES["pattern_second"]) + tuple(
+    n for k, n in STAGED_FILES.items() if k.startswith("pattern"))
 #: joint angles of a plan may pass the record's ROM by this much (deg): the CSV's rounding, as run's own check
 JOINT_TOL_DEG = 0.05
 REP = re.compile(r":rep\d+$")

@@ -41,3 +41,27 @@ def test_only_an_accepted_refinement_becomes_the_patients_model_and_a_disagreein
     assert "accepted" in build_progress(rec.patient(PID), rec.visits(PID), "test")
     # the folder, read again (report, db import), accepts the plan of the model the refinement refined
     assert rec.register_session_folder(PID, visit).visit == 1
+
+
+def test_a_staged_session_with_a_patient_is_registered_with_every_stage(db_url, tmp_path, monkeypatch, capsys):
+    from ankle_ocp.app.record import open_record
+    from tests.conftest import run_cli
+
+    monkeypatch.setenv("ANKLE_OCP_STORE", str(tmp_path / "state" / "store"))
+    db = ["--db", db_url]
+    rc, out, err = run_cli(["patient", "add", "P7", "--side", "left", "--rom", "20,50,35,15", *db], capsys)
+    assert rc == 0, err
+    day = tmp_path / "day"
+    rc, out, err = run_cli(["session", "--rig", "sim", "--sim-fast", "--home", "--confirm", "--sim-axes",
+                            "14,72,35,28", "--staged", "--patient", "P7", "--out", day, *db], capsys)
+    assert rc == 0, err
+    assert "target reached" in out and (day / "session_3.csv").is_file()
+    rec = open_record(db_url, store=str(tmp_path / "state" / "store"))
+    try:
+        reg = rec.register_session_folder("P7", day)        # all there already: the session registered every stage
+        assert reg.visit == 1 and not reg.added
+        assert {"session_3.csv", "pattern_3.csv", "model_2.json", "model.json"} <= set(reg.already)
+        assert rec.latest_model("P7").name == "model.json"
+        assert rec.visits("P7")[0].acquisitions == len(list(day.glob("session_*.csv")))
+    finally:
+        rec.close()
