@@ -7,8 +7,9 @@ from identification.fit import Identification
 
 def summary(res: Identification, source: str = "") -> str:
     m = res.model
+    joint = bool(res.model.extra.get("fit", {}).get("acquisitions"))
     lines = [f"Identified from {res.n_samples} samples of {source} ({res.estimator} estimator, {res.solver_status}, "
-             f"{res.solve_time_s * 1e3:.0f} ms in Ipopt)"]
+             f"{res.solve_time_s * 1e3:.0f} ms {'for the joint fit' if joint else 'in Ipopt'})"]
     lines.append(f"  TTJ  theta_z = {m.theta_z_deg:7.2f} deg  theta_y = {m.theta_y_deg:7.2f} deg   "
                  f"axis within {res.ci95_deg['ttj']:.2f} deg (95%), sd {res.sd_deg['ttj']:.2f} deg")
     lines.append(f"  STJ  phi_z   = {m.phi_z_deg:7.2f} deg  phi_y   = {m.phi_y_deg:7.2f} deg   "
@@ -34,6 +35,19 @@ def summary(res: Identification, source: str = "") -> str:
                      + (f" (independent rows would say TTJ {ind['ttj']:.2f}, STJ {ind['stj']:.2f} deg)" if ind else ""))
         if acq.get("caution"):
             lines.append(f"  caution: {acq['caution']}")
+    for a in fit.get("acquisitions") or []:       # a joint fit of several records (identification.combined)
+        lag = (f", platform lag {1e3 * a['lag_s']:.1f}" + (f" +/- {1e3 * a['lag_sd_s']:.1f}" if a.get("lag_sd_s") else "")
+               + " ms (estimated)") if a.get("lag_estimated") else ""
+        lines.append(f"  {a['mode']} {a['source']}: {a['rows_used']} of {a['rows_recorded']} rows"
+                     + (" (its distinct readings)" if a["mode"] == "continuous" and a["rows_used"] < a["rows_recorded"]
+                        else "") + f", gimbal rest offsets {a['rest_offset_counts'][0]:.2f}, "
+                     f"{a['rest_offset_counts'][1]:.2f} counts{lag}")
+    ref = m.extra.get("refinement")
+    if ref:
+        lines.append(f"  refinement of {ref.get('previous', 'the previous model')}: {ref['verdict'].upper()} ("
+                     + "; ".join(f"{k.upper()} moved {v['moved_deg']:.3f} deg, within {v['allowed_deg']:.3f}"
+                                 f"{'' if v['within'] else ' NOT'}; cone {v['previous_cone_deg']:.3f} -> {v['cone_deg']:.3f}"
+                                 for k, v in ref["axes"].items()) + ")")
     rest = (fit.get("weights") or {}).get("rest") or {}
     pr = rest.get("prior_coast_counts")
     if rest.get("estimated") and isinstance(pr, dict):

@@ -46,6 +46,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continuous session: fit every row, also those where a gimbal waits in its count "
                         "(default: refit without them when enough rows remain and they determine the axes "
                         "about as well; their rest error is poorly modelled)")
+    p.add_argument("--previous", default=None, metavar="MODEL.json",
+                   help="the model these data refine (e.g. the patient's last accepted one): the refit's verdict "
+                        "against it (accepted / disagrees / not better, on each axis' change against its cone) is "
+                        "written into the model (default with sessions and a run log: the sessions' fit alone)")
     p.add_argument("--side", choices=("right", "left"), default="right", help="which foot is in the rig")
     p.add_argument("--encoders", choices=("paper", "exact"), default="paper",
                    help="measurement model for the weights (default: the paper's encoders)")
@@ -66,14 +70,14 @@ def request(args: argparse.Namespace) -> IdentifyRequest:
                            loss_scale=args.loss_scale, play=args.play, all_rows=args.all_rows, side=args.side,
                            encoders=args.encoders, noise_deg=args.noise_deg, heel_sigma_mm=args.heel_sigma_mm,
                            patient_id=args.patient_id, rig_id=args.rig_id, force=args.force,
-                           accept_implausible=args.accept_implausible)
+                           accept_implausible=args.accept_implausible, previous=args.previous)
 
 
 #: the option of each field of an IdentifyRequest (how a request is typed: the session's hints)
 FLAGS = {"d_mm": "--d-mm", "estimator": "--estimator", "loss": "--loss", "loss_scale": "--loss-scale", "play": "--play",
          "all_rows": "--all-rows", "side": "--side", "encoders": "--encoders", "noise_deg": "--noise-deg",
          "heel_sigma_mm": "--heel-sigma-mm", "patient_id": "--patient-id", "rig_id": "--rig-id",
-         "accept_implausible": "--accept-implausible"}
+         "accept_implausible": "--accept-implausible", "previous": "--previous"}
 
 
 def words(req: IdentifyRequest) -> list[str]:

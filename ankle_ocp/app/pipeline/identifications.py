@@ -4,11 +4,16 @@
 already in memory) and returns an :class:`IdentifyResult`: the identification (axes, their
 covariance and cones), the model written, and the warnings about the data. A fit the data cannot
 be right for is refused (:class:`~ankle_ocp.errors.Implausible`, exit 3) unless accepted.
+
+A therapy run's log, or a continuous record beside other sessions, is identified jointly with the
+sessions (identification.combined). With ``previous`` (the model these data refine) the result
+carries the typed verdict (identification.refinement: accepted / disagrees / not better), written
+into the model as its 'refinement' and warned about when the data disagree.
 """
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,12 +25,14 @@ from ankle_ocp.app.pipeline.common import QUIET, Controls
 from ankle_ocp.app.session_folder import default_output, standard_input
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import AnkleOcpError, BadInput, Implausible
-from ankle_ocp.formats.runlog import read_run_log, run_log_session
+from ankle_ocp.formats.runlog import RUN_LOG_ACQUISITION, read_run_log, run_log_session
 from ankle_ocp.formats.session import CONTINUOUS, Session, combine_sessions, read_session
 from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, axis_angle_between_deg, canonical_axis,
                              model_hash, record_metadata)
+from identification.combined import identify_combined
 from identification.continuous import identify_session
 from identification.fit import identify as fit
+from identification.refinement import Refinement, refinement
 from identification.robust import identify_robust
 
 #: the most rows one identify takes: the fit holds per-row arrays of about 1.5 KB per row (parameters,
@@ -67,6 +74,7 @@ class IdentifyRequest:
     rig_id: str | None = None
     force: bool = False
     accept_implausible: bool = False
+    previous: str | Path | PatientModel | None = None   #: the model these data refine (its verdict is the result's)
     write: bool = True                       #: False: nothing is written (``out`` ignored)
     controls: Controls = QUIET
 
@@ -83,6 +91,11 @@ class IdentifyResult:
     path: Path | None
     warnings: tuple[str, ...]
     source: str                              #: the session names, ' + ' between them
+
+    @property
+    def refinement(self) -> Refinement | None:
+        """The verdict against ``request.previous`` (None without one)."""
+        return self.identification.refinement
 
     @property
     def model(self) -> PatientModel:
@@ -169,12 +182,26 @@ def _session_axes(combined, fit_alone, name: str, n: int) -> dict:
     return entry
 
 
-def _load(item) -> tuple[Session, str]:
+def _load(item) -> tuple[Session, str, bool]:
+    """The session, its name and whether it is a therapy run's log."""
     if isinstance(item, Session):
-        return item, item.source
+        return item, item.source, RUN_LOG_ACQUISITION in item.comments
     name = str(item)
     check_size(name)
-    return (run_log_session(read_run_log(item)) if file_kind(Path(item)) == "run log" else read_session(item)), name
+    if file_kind(Path(item)) == "run log":
+        return run_log_session(read_run_log(item)), name, True
+    return read_session(item), name, False
+
+
+def _disagreement(result, source: str) -> list[str]:
+    """The warning when the data disagree with the model they refine (its typed verdict)."""
+    ref = result.refinement
+    if ref is None or not ref.disagrees:
+        return []
+    moved = "; ".join(f"{c.axis.upper()} moved {c.moved_deg:.2f} deg (cone of the change {c.allowed_deg:.2f} deg)"
+                      for c in ref.changes if not c.within)
+    return [f"WARNING: {source}: the data disagree with the model they refine ({moved}): check the strapping, the "
+            "foot (--side) and the rig before using this model"]
 
 
 def identify(req: IdentifyRequest) -> IdentifyResult:
@@ -189,14 +216,26 @@ def identify(req: IdentifyRequest) -> IdentifyResult:
                           default_name="model.json", kind="model JSON",
                           inputs=[s for s in resolved if not isinstance(s, Session)])
     loaded = [_load(s) for s in resolved]
-    sessions, names = [s for s, _ in loaded], [n for _, n in loaded]
+    sessions, names, logs = [s for s, _, _ in loaded], [n for _, n, _ in loaded], [g for _, _, g in loaded]
     warnings = [w for s, name in zip(sessions, names) for w in _check_whole(s, name)]
-    session = combine_sessions(sessions, names)
+    previous = req.previous
+    if previous is not None and not isinstance(previous, PatientModel):
+        previous = PatientModel.load(standard_input(previous, "model"))
+    # a therapy run's log, or a continuous record beside other sessions: one joint fit of them all
+    joint = any(logs) or (len(sessions) > 1 and any(s.header.acquisition == CONTINUOUS for s in sessions))
     source = " + ".join(names)
+    session = replace(sessions[0], source=source) if joint else combine_sessions(sessions, names)
     # the paper's encoders with the rest model the session names (``# servo_rest: ...``, written by acquire)
     enc = (EncoderModel.for_session(session.comments, noise_deg=req.noise_deg) if req.encoders == "paper"
            else EncoderModel(None, None, noise_deg=req.noise_deg))
-    if session.header.acquisition == CONTINUOUS:
+    if joint:
+        for opt, given in (("--loss", req.loss != "l2"), ("--play", req.play)):
+            if given:
+                raise BadInput(f"{opt} is not available for a run log or a continuous record identified with other "
+                               "sessions (their gimbal rest offsets are always estimated, with least squares)",
+                               file=source, where=opt)
+        result = identify_combined(sessions, names, enc, side=req.side, estimator=req.estimator, all_rows=req.all_rows)
+    elif session.header.acquisition == CONTINUOUS:
         # every telemetry row of a sweep (acquire --continuous): platform lag estimated and compensated
         for opt, given in (("--loss", req.loss != "l2"), ("--play", req.play)):
             if given:
@@ -227,6 +266,12 @@ def identify(req: IdentifyRequest) -> IdentifyResult:
         if len(sessions) > 1:   # how the axes and their cones moved from session to session (the report shows it)
             result.model.extra["sessions"] = [_session_axes(result.model, lambda s=s: alone(s), name, s.n)
                                               for s, name in zip(sessions, names)]
+    if previous is not None:   # nested: the previous model came from the sessions given here too
+        result.refinement = refinement(previous, result.model, nested=not all(logs))
+        shown_as = "the previous model" if isinstance(req.previous, PatientModel) else str(req.previous)
+        result.model.extra["refinement"] = {**result.refinement.to_dict(), "previous": shown_as,
+                                            "previous_model_hash": model_hash(previous)}
+    warnings += _disagreement(result, source)
     warnings += _check_plausible(result, source, req.accept_implausible)
     result.model.extra.update(record_metadata(req.patient_id, req.rig_id or session.header.rig_id))
     if out is not None:

@@ -17,7 +17,7 @@ from ankle_ocp.app.pipeline.common import QUIET, Controls
 from ankle_ocp.app.pipeline.records import (PatientRef, Recorded, check_model_is_patients, record_rom, register,
                                             with_record)
 from ankle_ocp.app.pipeline.sessions import set_aside
-from ankle_ocp.app.session_folder import FILES, TWO_STAGE_FILES, default_output, folder_protocol, standard_input
+from ankle_ocp.app.session_folder import FILES, STAGED_FILES, TWO_STAGE_FILES, default_output, folder_protocol, standard_input
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import Plan, samples_hash, summary_path, write_plan, write_summary
 from ankle_ocp.formats.rom_assessment import accepted_rom, read_assessment
@@ -29,7 +29,7 @@ from trajectories.plot import plot_plan
 from trajectories.protocol import DEFAULT_PROTOCOL, Protocol, write_protocol
 
 #: a session folder's acquisition and its models: what the record must know before a plan is made from them
-IDENTIFIED = (FILES["session"], FILES["model"]) + tuple(TWO_STAGE_FILES.values())
+IDENTIFIED = (FILES["session"], FILES["model"]) + tuple(TWO_STAGE_FILES.values()) + tuple(STAGED_FILES.values())
 
 
 @dataclass(frozen=True)
@@ -80,6 +80,8 @@ def plan(req: PlanRequest) -> PlanResult:
     ctl = req.controls
     given = Path(req.model)
     model_path = str(standard_input(given, "model"))
+    if req.patient is not None and given.is_dir():
+        model_path = latest_in_folder(req.patient, given, model_path, ctl)
     protocol_path = folder_protocol(given, None if req.protocol is None else str(req.protocol))
     out_text = default_output(None if req.out is None else str(req.out), [given])
     out = Path(out_text)
@@ -149,6 +151,19 @@ def plan(req: PlanRequest) -> PlanResult:
         recorded = register(req.patient, "the plan", out.parent,
                             lambda rec: rec.register_plan(req.patient.pid, out, proto_copy))
     return PlanResult(req, p, out, summary_path(out), model, model_path, protocol, tuple(files), recorded)
+
+
+def latest_in_folder(patient: PatientRef, folder: Path, default: str, ctl: Controls) -> str:
+    """With a patient and a session folder: its run's refinement (model_refined.json) when the record
+    holds it as the patient's latest accepted model, else ``default`` (the folder's model.json)."""
+    refined = folder / FILES["model_refined"]
+    if not refined.is_file():
+        return default
+    latest = with_record(patient, lambda rec: rec.latest_model(patient.pid))
+    if latest is None or latest.model_hash != model_hash(PatientModel.load(refined)):
+        return default
+    ctl.say(f"plan: patient {patient.pid}: from {refined}, the latest accepted model (the last run's refinement)")
+    return str(refined)
 
 
 def for_patient(patient: PatientRef, model: PatientModel, model_path: str, protocol: Protocol, src: Path,
