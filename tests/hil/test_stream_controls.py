@@ -50,8 +50,9 @@ def test_stop_request_from_another_thread_soft_stops_a_run_and_the_observer_sees
 
     def observer(row: TickRow) -> None:
         rows.append(row)
-        if row.phase == "plan" and len(rows) > 200:
+        if row.phase == "plan" and len(rows) > 200 and not started.is_set():
             started.set()
+            stop.wait(5)                            # the twin on simulated time waits for the press
 
     log = tmp_path / "log.csv"
     t, box = _in_thread(lambda: run_plan(rig, plan, limits, log, model=model, echo=None,
