@@ -57,9 +57,10 @@ postgres:
 test: setup emulator postgres browser
 	$(BIN)/python -m pytest -q
 
-# The everyday loop: everything but the real-time emulator tests, the few long fits and the browser tests.
+# The everyday loop: everything but the real-time emulator tests, the few long fits and the browser tests,
+# on every core (pytest-xdist; a test file stays on one worker, so its module fixtures are made once).
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not emulator and not slow and not browser"
+	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not emulator and not slow and not browser"
 
 # The command reference, generated from the parsers (a test checks it is current).
 docs: setup

@@ -77,10 +77,17 @@ def count_current_limit_trips(request, monkeypatch):
     monkeypatch.setattr(SerialRig, "_on_telemetry", on_telemetry)
     yield
     if seen:
-        TRIPS[request.node.nodeid + ("" if request.node.get_closest_marker("trips") is None else " [trips]")] = seen
+        meant = request.node.get_closest_marker("trips") is not None
+        TRIPS[request.node.nodeid + (" [trips]" if meant else "")] = seen
+        if not meant:       # failed here too: under pytest-xdist (make test-fast) each worker has its own TRIPS
+            pytest.fail(f"false current-limit trip in free motion: {', '.join(seen)}")
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if getattr(config.option, "numprocesses", None):
+        terminalreporter.write_line("current-limit trips: counted in each pytest-xdist worker (a false trip fails its "
+                                    "test); the totals are counted by a run without -n (make test)")
+        return
     expected = {k: v for k, v in TRIPS.items() if k.endswith("[trips]")}
     false = {k: v for k, v in TRIPS.items() if not k.endswith("[trips]")}
     terminalreporter.write_line(f"current-limit trips: {sum(map(len, expected.values()))} in {len(expected)} tests meant "
