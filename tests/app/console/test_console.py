@@ -102,8 +102,18 @@ def test_the_visit_is_the_pipelines_session_plan_and_run_and_the_record_holds_it
         r = page.post("/api/plan", pid="P0001", visit=n, name="pumps")
         assert r.status_code == 200, r.text
         plan_id = r.json()["plan_id"]
+        observe, plan_rows = c.fanout.observe, [0]
+
+        def held(row):          # the twin on simulated time waits at the plan's 100th tick for the press
+            observe(row)
+            if row.phase == "plan":
+                plan_rows[0] += 1
+                if plan_rows[0] == 100:
+                    c.runner._stop.wait(10)
+        c.fanout.observe = held
         assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
         m = page.follow(stop_after_ticks=100)
+        c.fanout.observe = observe
         assert m["state"] == "stopped" and m["stop_source"] == "button" and m["stop_reason"] == OPERATOR_STOP, m
         assert m["soft_stop_began_at"] >= m["stop_requested_at"]
         runs = rec.visit_runs("P0001", 1)
