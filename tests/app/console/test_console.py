@@ -54,18 +54,14 @@ class Page:
         if h is not None:
             self.c.lease.beat(h.sid, self.tab)
 
-    def follow(self, timeout_s=300.0, stop_after_ticks=None, answer=True) -> dict:
-        """The motion to its end: the heartbeat sent, the neutral confirmation answered, the stop
-        pressed after ``stop_after_ticks`` ticks; its last state."""
-        deadline, stopped = time.monotonic() + timeout_s, False
+    def follow(self, timeout_s=300.0, answer=True) -> dict:
+        """The motion to its end: the heartbeat sent, the neutral confirmation answered; its last state."""
+        deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self.beat()
             m = self.client.get("/api/state").json()["motion"]
             if m["prompt"]:
                 self.post("/api/answer", yes=answer)
-            if stop_after_ticks is not None and not stopped and m["ticks"] > stop_after_ticks:
-                self.post("/api/stop", clicked_at=time.time())
-                stopped = True
             if not m["active"]:
                 return m
             time.sleep(0.05)
@@ -104,15 +100,15 @@ def test_the_visit_is_the_pipelines_session_plan_and_run_and_the_record_holds_it
         plan_id = r.json()["plan_id"]
         observe, plan_rows = c.fanout.observe, [0]
 
-        def held(row):          # the twin on simulated time waits at the plan's 100th tick for the press
-            observe(row)
+        def pressed(row):       # the stop button at the plan's 100th tick (the twin on simulated time is over
+            observe(row)        # in under a second: a press from the test's own loop could land after its end)
             if row.phase == "plan":
                 plan_rows[0] += 1
                 if plan_rows[0] == 100:
-                    c.runner._stop.wait(10)
-        c.fanout.observe = held
+                    c.runner.request_stop("button")
+        c.fanout.observe = pressed
         assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
-        m = page.follow(stop_after_ticks=100)
+        m = page.follow()
         c.fanout.observe = observe
         assert m["state"] == "stopped" and m["stop_source"] == "button" and m["stop_reason"] == OPERATOR_STOP, m
         assert m["soft_stop_began_at"] >= m["stop_requested_at"]
