@@ -215,6 +215,8 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
         cpr = rig.info.counts_per_rev if rig.info else (1440, 1440, 4096)
         head = _session_head(rig, rig_id, pattern_name, len(pattern), settle_ms, settle_tol_deg, approach, envelope,
                              comments) + [limit_comment(cfg)]
+        if consistency is not None:
+            head.append(f"model consistency: {consistency.describe()}")
         if out_path is not None:
             writer = SessionWriter(Path(out_path), head)
         t0 = clock.now()

@@ -108,7 +108,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
                        on_row: Callable[[int, object], None] | None = None,
                        progress: Callable[[float, float], None] | None = None,
                        echo: Callable[[str], None] | None = print, controls: Controls | None = None,
-                       current_limit_a=None) -> Session:
+                       current_limit_a=None, consistency=None) -> Session:
     """Sweep through ``pattern_deg`` ((n, 2) ψ, θ; with ``duration_s`` forward/back/forward as far
     as fits, :func:`fill_sweep`) without stopping and record every telemetry row.
 
@@ -122,7 +122,8 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
     :class:`~hil.executor.RunAborted` (exit 3) or the KeyboardInterrupt again (exit 130).
     ``on_row(i, telemetry)`` is called for each recorded row; ``controls``: a stop request and a
     telemetry observer (:class:`hil.stream.Controls`); ``current_limit_a`` each motor's limit sent
-    with the bounds (default :data:`hil.base.DEFAULT_CURRENT_LIMIT_A`).
+    with the bounds (default :data:`hil.base.DEFAULT_CURRENT_LIMIT_A`); ``consistency`` whether the
+    foot moves as a model of it predicts (:class:`~ankle_ocp.consistency.ModelConsistency`).
     """
     lim = limits or RigLimits()
     pattern = check_pattern(pattern_deg, lim)
@@ -143,6 +144,8 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
                 f"{ACQUIRED_BY}ankle-ocp acquire --continuous on {backend}; pattern {pattern_name} ({len(pattern)} "
                 f"poses); sweep through {len(poses)} pose arrivals, {plan.duration:.2f} s planned{budget}",
                 ACQUISITION_COMMENT, envelope_comment(envelope)] + list(comments or [])
+        if consistency is not None:
+            head.append(f"model consistency: {consistency.describe()}")
         if out_path is not None:
             writer = SessionWriter(Path(out_path), head)
     except BaseException:
@@ -178,7 +181,7 @@ def acquire_continuous(rig, pattern_deg, out_path: str | Path | None = None, *, 
             report = run_plan(rig, plan, lim, None, zero=zero, echo=None, plan_source="the sweep", envelope=envelope,
                               tracking_limit_deg=tracking_limit_deg or DEFAULT_TRACKING_LIMIT_DEG,
                               on_sample=lambda k, tm: record(rig.drain_telemetry()), progress=progress,
-                              controls=controls, current_limit_a=current_limit_a)
+                              controls=controls, current_limit_a=current_limit_a, consistency=consistency)
         except RunAborted as exc:
             report = exc.report
             stop_reason = (report.stop_reason if report is not None else None) or str(exc)

@@ -13,6 +13,7 @@ from ankle_ocp.app.pipeline import (AcquireRequest, Controls, DesignRequest, Out
 from ankle_ocp.formats.pattern import ESTABLISHED, PatternHeader, read_pattern, write_pattern_csv
 from ankle_ocp.formats.runlog import read_run_log
 from ankle_ocp.formats.session import read_session
+from ankle_ocp.model import PatientModel, rig_axes
 from ankle_ocp.rom import DEFAULT_ROM, Rom
 from hil.stream import OPERATOR_STOP
 from identification.design import design as design_poses
@@ -151,3 +152,26 @@ def test_a_stop_requested_during_the_rom_assessment_returns_to_neutral_and_write
     assert [d.name for d in done] == ["DF"] and done[0].stopped_by == "resistance" and abs(done[0].onset_deg - 15) < 1
     end = rows[-1]
     assert end.phase == "park" and abs(end.psi_deg) < 0.5 and abs(end.theta_deg) < 0.5
+
+
+@pytest.mark.parametrize("wrong", ["another patient's", "the mirrored foot"])
+@pytest.mark.parametrize("continuous", [False, True])
+def test_acquire_with_a_wrong_model_is_stopped_by_the_model_check(tmp_path, capsys, fast_rig, wrong, continuous):
+    """``acquire --model`` checks that the foot moves as the model predicts: this patient's model
+    (its cones) acquires to the end; another patient's, or the model of the mirrored foot (the
+    other foot's axes in the rig), is stopped with one line and the samples so far are kept."""
+    rom = ["--rom", "20,50,35,25", "--pattern", "grid:8:3"] + (["--continuous"] if continuous else [])
+    own, bad = tmp_path / "own.json", tmp_path / "wrong.json"
+    PatientModel(*AXES, ttj_ci95_deg=1.0, stj_ci95_deg=2.0).save(own)
+    axes = (14.0, 72.0, 35.0, 28.0) if wrong == "another patient's" else rig_axes(AXES, "left")
+    PatientModel(*axes, ttj_ci95_deg=1.0, stj_ci95_deg=2.0).save(bad)
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--model", own, "--out", tmp_path / "own.csv"] + rom, capsys)
+    assert rc == 0, err
+    assert "# model consistency: the platform yaw against own.json's chain" in (tmp_path / "own.csv").read_text()
+    rc, out, err = run_cli(["acquire", "--rig", "sim", "--model", bad, "--out", tmp_path / "bad.csv"] + rom, capsys)
+    assert rc == 3, err
+    assert len(err.strip().splitlines()) == 1 and "the foot does not move as model wrong.json predicts" in err, err
+    text = (tmp_path / "bad.csv").read_text()
+    assert "stopped after" in text and "the foot does not move as model wrong.json predicts" in text
+    rig = fast_rig[0][-1]
+    assert not rig.enabled and abs(rig.truth()["psi"]) < 0.5 and abs(rig.truth()["theta"]) < 0.5

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from ankle_ocp.app.cliutil import output_path
-from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, check_current_limit, connected
+from ankle_ocp.app.pipeline.common import (QUIET, Controls, Outcome, RigSpec, check_current_limit, connected,
+                                          consistency_for)
 from ankle_ocp.app.pipeline.designs import DESIGNED_BY, SAFE_COVERAGE
 from ankle_ocp.envelope import Envelope, ModelEnvelope, PopulationEnvelope
 from ankle_ocp.errors import BadInput, SolverFailure
@@ -144,19 +145,27 @@ def check_envelope(envelope: Envelope, psi, theta, t, source: str, what: str = "
         raise BadInput(ex.line(f"at {what} = {t[ex.index]:.2f} s") + "; nothing was moved" + hint, file=source)
 
 
-def envelope_for(req: AcquireRequest) -> Envelope | None:
-    """The acquisition's envelope: none only when the request says no patient is on the rig; with a
-    model the patients its estimate allows (as the second design stage: each of them inside the
-    ROM), about its axes if it has no covariance; else the population's."""
+def model_for(req: AcquireRequest) -> PatientModel | None:
+    """The request's model (None without one), loaded and checked physical, of the foot in the rig."""
+    if req.model is None:
+        return None
+    model = check_physical(PatientModel.load(req.model), req.model, exercise=False)
+    side = req.rig.side or "right"
+    if model.side != side:
+        raise BadInput(f"the model is of a {model.side} foot, --side is {side}", file=req.model)
+    return model
+
+
+def envelope_for(req: AcquireRequest, model: PatientModel | None) -> Envelope | None:
+    """The acquisition's envelope: none only when the request says no patient is on the rig; with
+    ``model`` (the request's) the patients its estimate allows (as the second design stage: each of
+    them inside the ROM), about its axes if it has no covariance; else the population's."""
     if not req.envelope:
         return None
     rom = req.rom if req.rom is not None else Rom()
     side = req.rig.side or "right"
-    if req.model is None:
+    if model is None:
         return PopulationEnvelope(rom, side)
-    model = check_physical(PatientModel.load(req.model), req.model, exercise=False)
-    if model.side != side:
-        raise BadInput(f"the model is of a {model.side} foot, --side is {side}", file=req.model)
     if model.extra.get("covariance_axes_deg2") is None:     # cones only: the ROM about its axes, cones as margin
         return ModelEnvelope(model, rom)
     # the patients the model's estimate allows: the points the second design keeps inside the ROM
@@ -183,7 +192,9 @@ def acquire(req: AcquireRequest, *, rig: Rig | None = None) -> AcquireResult:
     route_poses = pattern
     if req.continuous and req.duration_s is not None:
         route_poses = fill_sweep(pattern, limits, req.duration_s)   # a budget too short: refused before anything moves
-    envelope = envelope_for(req)
+    model = model_for(req)
+    envelope = envelope_for(req, model)
+    consistency = consistency_for(model, req.model)      # the foot moves as the model predicts, or a stop
     if envelope is None:
         ctl.say(NO_ENVELOPE_NOTE)
     else:    # the route acquire streams (via the pre-poses when outward), every control period
@@ -207,7 +218,8 @@ def acquire(req: AcquireRequest, *, rig: Rig | None = None) -> AcquireResult:
         try:
             if req.continuous:
                 session = acquire_continuous(guard_rig, pattern, out, limits=limits, duration_s=req.duration_s,
-                                             zero=False, envelope=envelope, current_limit_a=req.current_limit_a,
+                                             zero=False, envelope=envelope, consistency=consistency,
+                                             current_limit_a=req.current_limit_a,
                                              rig_id=req.rig.rig_id, comments=comments,
                                              pattern_name=req.pattern_name, progress=ctl.progress, echo=ctl.echo,
                                              controls=ctl.stream)
@@ -215,7 +227,7 @@ def acquire(req: AcquireRequest, *, rig: Rig | None = None) -> AcquireResult:
                 session = acquire_stop_and_go(
                     guard_rig, pattern, out, limits=limits, settle_ms=req.settle_ms or DEFAULT_SETTLE_MS, zero=False,
                     rig_id=req.rig.rig_id, comments=comments, pattern_name=req.pattern_name,
-                    approach=req.approach or DEFAULT_APPROACH, envelope=envelope,
+                    approach=req.approach or DEFAULT_APPROACH, envelope=envelope, consistency=consistency,
                     current_limit_a=req.current_limit_a, progress=ctl.progress,
                     echo=ctl.echo, controls=ctl.stream)
         except RunAborted as exc:

@@ -12,8 +12,10 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from ankle_ocp.app.cliutil import check_port
+from ankle_ocp.consistency import ModelConsistency
 from ankle_ocp.errors import BadInput
 from ankle_ocp.limits import RigLimits
+from ankle_ocp.model import PatientModel
 from ankle_ocp.rom import Rom
 from hil import rig as rigs
 from hil.base import FirmwareInfo, Rig
@@ -181,6 +183,14 @@ def check_current_limit(value: float | None) -> None:
     if value > ceiling:
         raise BadInput(f"{value:g} A is above the firmware's ceiling of {ceiling:g} A (CURRENT_CEILING_MA in "
                        "hil/firmware/ankle_rig/config.h)", where="--current-limit-a")
+
+
+def consistency_for(model: PatientModel | None, source: str | Path | None) -> ModelConsistency | None:
+    """The host's check that the foot moves as ``model`` (loaded from ``source``) predicts, its
+    tolerance the model's own 95 % cones: the one check a run and an acquisition with a model make."""
+    if model is None:
+        return None
+    return ModelConsistency(model, Path(source).name if source is not None else "the model")
 
 
 @contextlib.contextmanager

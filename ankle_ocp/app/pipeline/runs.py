@@ -23,11 +23,11 @@ import numpy as np
 
 from ankle_ocp.app.cliutil import output_path
 from ankle_ocp.app.pipeline.acquisitions import check_envelope
-from ankle_ocp.app.pipeline.common import QUIET, Controls, Outcome, RigSpec, check_current_limit, connected
+from ankle_ocp.app.pipeline.common import (QUIET, Controls, Outcome, RigSpec, check_current_limit, connected,
+                                          consistency_for)
 from ankle_ocp.app.pipeline.records import PatientRef, Recorded, register, with_record
 from ankle_ocp.app.pipeline.identifications import IdentifyRequest, IdentifyResult, identify
 from ankle_ocp.app.session_folder import FILES, SessionFolder, default_output, standard_input
-from ankle_ocp.consistency import ModelConsistency
 from ankle_ocp.envelope import Envelope, ModelEnvelope, PopulationEnvelope
 from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
@@ -240,7 +240,7 @@ def run(req: RunRequest, *, rig: Rig | None = None, comments: tuple[str, ...] = 
         head.append(f"patient: {req.patient.pid}; ROM {guard.rom.text()} deg (DF,PF,INV,EV) from the record")
     if spec.simulated and spec.side is None and model is not None:
         spec = replace(spec, side=model.side)     # the simulated foot is the plan's model's foot
-    consistency = ModelConsistency(model, Path(model_src).name) if model is not None else None
+    consistency = consistency_for(model, model_src)
 
     def recorded() -> Recorded | None:
         if guard is None or not log_path.exists():
