@@ -94,7 +94,7 @@ def limit_alone(emulator: bool) -> None:
     print("\nThe current limit alone (envelope and model check off), the short therapy (DF/PF, IN/EV to the "
           f"default protocol's amplitudes), limit {DEFAULT_CURRENT_LIMIT_A:g} A:")
     print(f"{'case':34s} {'rig':9s} {'stopped by':26s} {'run s':>8s} {'past ROM deg':>12s} {'peak N m':>9s} "
-          f"{'limit eq N m':>12s} {'after back-off':>14s}")
+          f"{'limit eq N m':>12s} {'peak/eq':>7s} {'after back-off':>14s}")
     for name, axes, side, model, foot, start in CASES:
         plan = plan_protocol(model, SHORT, RigLimits())
         for kind in (("twin", "emulator") if emulator else ("twin",)):
@@ -131,7 +131,7 @@ def limit_alone(emulator: bool) -> None:
                 eq = _limit_moment(axes, side, seen[k]["psi"], seen[k]["theta"], joint, 0 if "psi" in why else 1)
             end = seen[-1]
             print(f"{name:34s} {kind:9s} {why:26s} {t_stop:8.2f} {ex.max():12.2f} {moment:9.2f} {eq:12.2f} "
-                  f"{max(abs(end['m_alpha']), abs(end['m_beta'])):11.2f} N m")
+                  f"{moment / eq:7.2f} {max(abs(end['m_alpha']), abs(end['m_beta'])):11.2f} N m")
 
 
 def _look(rig, seen):

@@ -193,11 +193,12 @@ def current_outputs(limit_ma: int, ticks: list[str]) -> list[str]:
         if t == "cal":
             out.append(f"C {F.NACK[F.current_calibrate(s)] if F.current_calibrate(s) else 0}")
             continue
-        rs, n, dp, dm, still, en = (int(x) for x in t.split(","))
-        ev = F.current_step(s, rs, n, dp, dm, bool(still), bool(en), limit_ma)
+        rs, n, dp, dm, still, en, *vc = (int(x) for x in t.split(","))
+        ev = F.current_step(s, rs, n, dp, dm, bool(still), bool(en), limit_ma, vc[0] if vc else 0)
         out.append("I " + " ".join(str(v) for v in (s.i, s.d_rc, s.d, s.cal, s.off, s.raw, s.cap,
                                                   s.over_ms, s.low_ms, s.sat_ms, s.idle_ms, s.rest_ms, ev,
-                                                  F.current_ma(s))))
+                                                  F.current_ma(s), s.es, s.still_ms, s.move_ms, s.lim, s.brk, s.vs,
+                                                  s.calm_ms)))
     return out
 
 
@@ -221,6 +222,23 @@ def current_vectors() -> list[dict]:
          + [_tick(_raw_for(1000, 200), 200, 230, still=0)] * 50)
     case("a transient over the limit shorter than 40 ms: no trip", 500, rest + ["cal"]
          + [_tick(_raw_for(900, 200), 200, still=0)] * 12 + [_tick(_raw_for(300, 120), 120, still=0)] * 60)
+    # the brake: a current rising 10 mA a ms from 300 (a gimbal driving into the foot) is capped
+    # before it reaches the limit, and halted there (the foot holds it) it trips; steady at 600 mA, or rising 1 mA a
+    # ms, it is not capped
+    def onset(ma):             # a drive starting at duty 160: the sense through the RC filter (3/8 a ms)
+        return [_tick(2 + round((_raw_for(ma, 160) - 2) * (1 - (5 / 8) ** (k + 1))), 160, still=0) for k in range(60)]
+
+    case("the brake, rising: 10 mA/ms towards 800, the cap falls before the limit", 800, rest + ["cal"] + onset(300)
+         + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) for k in range(40)]
+         + [_tick(_raw_for(700, 160), 160, still=1)] * 70)
+    case("the brake, steady: at 600 mA, or rising 1 mA/ms, is not braked", 800, rest + ["cal"] + onset(600)
+         + [_tick(_raw_for(600 + k, 160), 160, still=0) for k in range(100)])
+    case("the brake, accelerating: the same rise while the command accelerates at 180 deg/s^2, not braked", 800,
+         rest + ["cal"] + [t + f",{47 * k}" for k, t in enumerate(onset(300))]
+         + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) + f",{47 * (60 + k)}" for k in range(40)])
+    case("the brake, breaking free: rising 10 mA/ms, the gimbal still, then moving: not braked", 800,
+         rest + ["cal"] + [_tick(_raw_for(10 * k, 160), 160, still=1) for k in range(60)]
+         + [_tick(_raw_for(600 - 10 * k, 160), 160, still=int(k % 4 != 0)) for k in range(40)])
     case("saturated sense: fault after 5 ms", 800, rest + ["cal"] + [_tick(1023, 150, still=0)] * 8)
     case("a broken wire: driven at 150, reads nothing: fault after 200 ms", 800, rest + ["cal"]
          + [_tick(2, 150, still=0)] * 205)

@@ -65,6 +65,9 @@ CURRENT_CEILING_MA = 1500
 CURRENT_DUTY_MIN = 32
 CURRENT_FILTER_SHIFT = 2
 CAP_DOWN, CAP_UP = 3, 1
+BRAKE_FROM_8THS, BRAKE_SLOW_SHIFT, BRAKE_LEAD, BRAKE_DOWN, BRAKE_UP = 3, 4, 4, 16, 4
+BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL_Q16 = 60, 50, 600
+HALT_MS = 20
 OVERLOAD_MS = 40
 BACKOFF_COUNTS_S = 20
 BACKOFF_MIN_COUNTS = 12
@@ -148,21 +151,24 @@ class CurrentState:
     """hp_current_t: one motor's current sensing and limiter (see :func:`current_step`); 16-bit
     fixed point as the firmware: currents in LSB × 16, duties × 32."""
 
-    __slots__ = ("i", "d_rc", "d", "raw", "cal", "off", "cap", "over_ms", "low_ms", "sat_ms", "idle_ms", "rest_ms")
+    __slots__ = ("i", "d_rc", "d", "raw", "cal", "off", "cap", "lim", "brk", "es", "still_ms", "move_ms", "vs",
+                 "calm_ms", "over_ms", "low_ms", "sat_ms", "idle_ms", "rest_ms")
 
     def __init__(self):
-        self.i = self.d_rc = self.d = self.raw = self.cal = self.off = 0
-        self.cap = DUTY_MAX
+        self.i = self.d_rc = self.d = self.raw = self.cal = self.off = self.es = self.still_ms = self.move_ms = 0
+        self.vs = self.calm_ms = 0
+        self.cap = self.lim = self.brk = DUTY_MAX
         self.over_ms = self.low_ms = self.sat_ms = self.idle_ms = self.rest_ms = 0
 
 
 def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: int, still: bool, enabled: bool,
-                 limit_ma: int) -> int:
+                 limit_ma: int, vcmd: int = 0) -> int:
     """hp_current_step, bit for bit: one tick of a motor's current sensing. The mean of the last
     tick's ADC samples, the filtered bridge current and |duty| (the same filter after the RC's
     lag: the motor current is their ratio), the calibration at rest, the limiter's duty cap
-    (over the limit it falls, then rises back), and the events: I_OVER, I_TRIP (the cap held the
-    drive back for OVERLOAD_MS), I_SENSE (saturated, nothing while driving, a current while off)."""
+    (over the limit it falls, and faster where the brake predicts the limit: a moving gimbal above
+    BRAKE_FROM_8THS/8 of it, rising fast; then rises back), and the events: I_OVER, I_TRIP (the cap held the drive
+    back for OVERLOAD_MS), I_SENSE (saturated, nothing while driving, a current while off)."""
     ev = 0
     ad = -duty_prev if duty_prev < 0 else duty_prev
     am = -demand if demand < 0 else demand
@@ -181,6 +187,11 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
         s.rest_ms = min(s.rest_ms + 1, 60000)
     else:
         s.rest_ms = 0
+    s.still_ms = min(s.still_ms + 1, 60000) if still else 0     # moving: a count at most BRAKE_STILL_MS apart
+    s.move_ms = 0 if s.still_ms > BRAKE_STILL_MS else min(s.move_ms + 1, 60000)
+    vcmd = -vcmd if vcmd < 0 else vcmd                  # the command accelerating: its current rises too
+    s.vs += (vcmd - s.vs) >> BRAKE_SLOW_SHIFT
+    s.calm_ms = 0 if vcmd - s.vs > BRAKE_ACCEL_Q16 else min(s.calm_ms + 1, 60000)
     if s.rest_ms == SENSE_SETTLE_MS:
         s.cal = raw
     elif s.rest_ms > SENSE_SETTLE_MS:
@@ -191,22 +202,32 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
     df = s.d + ((d_rc - s.d) >> CURRENT_FILTER_SHIFT)
     s.i, s.d_rc, s.d = i, d_rc, df
     if not enabled:
-        s.cap = DUTY_MAX
+        s.cap = s.lim = s.brk = DUTY_MAX
+        s.es = 0
         s.over_ms = s.low_ms = s.idle_ms = 0
         return ev
     d = df if df > _D_MIN else _D_MIN
     i_scaled = i * _I_SCALE
-    over = i_scaled > limit_ma * d
-    cap = s.cap
+    ld = limit_ma * d
+    e = i_scaled - ld                           # the margin to the limit, and the brake's prediction of it
+    s.es += (e - s.es) >> BRAKE_SLOW_SHIFT
+    over = e > 0
+    brake = (not over and s.move_ms >= BRAKE_MOVING_MS and s.calm_ms >= BRAKE_MOVING_MS
+             and s.es * 8 > -ld * (8 - BRAKE_FROM_8THS)
+             and e + BRAKE_LEAD * (e - s.es) > 0)
+    lim, brk = s.lim, s.brk
     if over:
-        if cap > ad:
-            cap = ad
-        cap = max(0, cap - CAP_DOWN)
+        lim = max(0, min(lim, ad) - CAP_DOWN)
         ev |= I_OVER
-    elif cap < DUTY_MAX:
-        cap = min(DUTY_MAX, cap + CAP_UP)
-    s.cap = cap
-    if over or (cap < DUTY_MAX and am > cap):
+    elif lim < DUTY_MAX:
+        lim = min(DUTY_MAX, lim + CAP_UP)
+    if brake:                                   # the brake's own cap, back soon after a false alarm
+        brk = max(0, min(brk, ad) - BRAKE_DOWN)
+    elif brk < DUTY_MAX:
+        brk = min(DUTY_MAX, brk + BRAKE_UP)
+    s.lim, s.brk = lim, brk
+    s.cap = cap = min(lim, brk)
+    if over or (cap < DUTY_MAX and am > cap and s.still_ms >= HALT_MS):    # held back: over, or halted
         s.over_ms = min(s.over_ms + 1, 60000)
         if s.over_ms >= OVERLOAD_MS:
             ev |= I_TRIP
@@ -233,8 +254,8 @@ def current_calibrate(s: CurrentState) -> str | None:
     if s.rest_ms < SENSE_CAL_MS or s.cal > SENSE_OFFSET_MAX_LSB * 16:
         return "sense"
     s.off = s.cal
-    s.i = s.d_rc = s.d = 0
-    s.cap = DUTY_MAX
+    s.i = s.d_rc = s.d = s.es = 0
+    s.cap = s.lim = s.brk = DUTY_MAX
     s.over_ms = s.low_ms = s.idle_ms = 0
     return None
 
@@ -556,7 +577,7 @@ class Firmware:
         for i, a in enumerate(self.axes):      # current sensing: the samples taken during the last tick
             raw_sum, n = self._sense(i)
             ev[i] = current_step(a.cur, raw_sum, n, a.duty, a.demand, c[i] == a.last_count, self.enabled,
-                                 self.ilim_ma[i])
+                                 self.ilim_ma[i], a.vel_q16)
             if self.enabled:
                 self.peak_ma[i] = max(self.peak_ma[i], current_ma(a.cur))
         if ev[0] & I_OVER or ev[1] & I_OVER:
@@ -647,7 +668,7 @@ class Firmware:
         self.bo_ref_q8[j] = (self.axes[j].cmd_q16 + 128) >> 8
         self.bo_c0 = c[i]
         self.bo_ms = 0
-        a.cur.cap = DUTY_MAX
+        a.cur.cap = a.cur.lim = a.cur.brk = DUTY_MAX
         a.cur.over_ms = 0
         self.overloads += 1
 

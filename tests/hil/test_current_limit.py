@@ -92,9 +92,9 @@ def test_the_current_limit_alone_stops_a_motion_into_the_real_rom_on_the_twin(ca
           f"(the limit's equivalent there {m_eq:.2f} N m), {f['after']:.2f} N m after the back-off; "
           f"{ei.value.report.after_stop}")
     assert f["excess"] <= 2.0
-    # the limit's equivalent, and the drive's inertia (J N^2 = 0.6 kg m^2 at a gimbal) stopped by the
-    # foot from 15-22 deg/s: measured up to 1.2 N m more (docs/safety.md H30)
-    assert f["moment"] <= m_eq + 1.5
+    # under the limit's equivalent: the firmware's brake caps the drive before the current reaches
+    # the limit, so the drive's inertia does not carry the foot past it (docs/safety.md H30)
+    assert f["moment"] < m_eq
     assert f["after"] < 0.25 * f["moment"]          # the back-off unloads the foot
     assert "back to neutral" in ei.value.report.after_stop   # the rig's neutral: where it was zeroed
     assert abs(f["end"]["psi"] - start[0]) < 0.5 and abs(f["end"]["theta"] - start[1]) < 0.5
@@ -191,5 +191,8 @@ def test_the_current_limit_alone_stops_it_on_the_real_firmware(emulator_built, c
     print(f"\n[limit] emulator, {case}: {f['excess']:.2f} deg past the ROM, peak moment {f['moment']:.2f} N m (the "
           f"limit's equivalent there {m_eq:.2f} N m); {ei.value.report.after_stop}; at the end "
           f"{max(abs(end['m_alpha']), abs(end['m_beta'])):.2f} N m")
-    assert f["excess"] <= 2.0 and f["moment"] <= m_eq + 1.5
+    # the brake holds the peak near the limit's equivalent on the real firmware too: measured 0.50-1.13
+    # of it over runs in these two cases, 1.44-1.50 before it (benchmarks/README.md "current limit";
+    # the twin's stays under it)
+    assert f["excess"] <= 2.0 and f["moment"] <= 1.3 * m_eq
     assert "back to neutral" in ei.value.report.after_stop and end["m_alpha"] == end["m_beta"] == 0.0

@@ -124,12 +124,21 @@ def test_current_vectors_say_what_their_names_claim():
     """The vectors are not only self-consistent: the figures a reader can check by hand."""
     by = {v["name"].split(":")[0]: v for v in VECTORS["current"]}
     steady = by["at rest, calibrated, then 600 mA at duty 128"]["expect"][-1].split()
-    assert abs(int(steady[-1]) - 600) <= 10              # the motor current, not the bridge's 301 mA
+    assert abs(int(steady[14]) - 600) <= 10              # the motor current, not the bridge's 301 mA
     drive = [x.split() for x in by["over the limit"]["expect"] if x.startswith("I")][40:]
     first = next(k for k, x in enumerate(drive) if int(x[13]) & 2)
     assert 39 <= first <= 44 and abs(int(drive[-1][14]) - 1000) <= 20      # 40 ms held back, then the trip
     assert not any(int(x.split()[13]) & 2 for x in by["a transient over the limit shorter than 40 ms"]["expect"]
                    if x.startswith("I"))
+    # the brake: a current rising 10 mA/ms caps the drive while still under 500 mA of the 800 mA limit,
+    # never over it; steady at 600 mA or rising 1 mA/ms it does not
+    rise = [x.split() for x in by["the brake, rising"]["expect"] if x.startswith("I")][40 + 60:]
+    braked = next(x for x in rise if int(x[7]) < 245)
+    assert 400 < int(braked[14]) < 500 and not any(int(x[13]) & 1 for x in rise)
+    trip = next(k for k, x in enumerate(rise) if int(x[13]) & 2)      # halted 20 ms, then held back 40 ms
+    assert trip == 40 + (20 - 1) + (40 - 1)
+    for name in ("the brake, steady", "the brake, breaking free", "the brake, accelerating"):
+        assert all(int(x.split()[7]) == 245 for x in by[name]["expect"] if x.startswith("I")), name
     for name, after in (("saturated sense", 5), ("a broken wire", 200), ("a current while the motor is off", 32)):
         ev = [int(x.split()[13]) for x in by[name]["expect"] if x.startswith("I")][40:]
         assert ev.index(next(e for e in ev if e & 4)) == after - 1, name

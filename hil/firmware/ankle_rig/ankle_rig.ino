@@ -280,7 +280,7 @@ static void startBackoff(uint8_t axis, const int32_t c[2])
     bo_ref_q8[j] = (ax[j].cmd_q16 + 128) >> 8;   /* the other gimbal holds */
     bo_c0 = c[axis];
     bo_ms = 0;
-    a->cur.cap = DUTY_MAX;             /* the reverse drive is not held back by the forward overload */
+    a->cur.cap = a->cur.lim = a->cur.brk = DUTY_MAX;   /* the reverse drive is not held back by the forward overload */
     a->cur.over_ms = 0;
 }
 
@@ -298,7 +298,7 @@ static void controlTick(void)
     }
     for (i = 0; i < 2; i++)            /* current sensing: the samples taken during the last tick */
         ev[i] = hp_current_step(&ax[i].cur, rs[i], rn[i], duty_out[i], ax[i].demand, c[i] == ax[i].last_count,
-                                enabled, ilim_ma[i]);
+                                enabled, ilim_ma[i], ax[i].vel_q16);
 
     /* safety checks, host independent */
     if (stopButtonOpen()) latchFault(FAULT_STOP_BUTTON);

@@ -58,7 +58,20 @@
 #define CURRENT_FILTER_SHIFT    2   /* both filtered by x += (new - x) >> this every ms (3.5 ms) */
 #define CAP_DOWN                3   /* over the limit the limiter's duty cap falls this much per ms, */
 #define CAP_UP                  1   /* ... under it rises this much per ms (up to DUTY_MAX) */
-#define OVERLOAD_MS            40   /* the limiter holding the drive back this long -> back-off */
+/* The brake (PROTOCOL.md "Current limit" step 2): a gimbal driven into the foot sees its current
+ * rise steeply, and the drive's inertia would carry the foot past the limit's moment; the brake
+ * caps the drive before the limit. The margin e to the limit, also filtered slower (es): */
+#define BRAKE_FROM_8THS         3   /* es above 3/8 of the limit, */
+#define BRAKE_SLOW_SHIFT        4   /* es += (e - es) >> this every ms (15.5 ms), */
+#define BRAKE_LEAD              4   /* e + this x (e - es) > 0 (the margin ~48 ms ahead at a steady rise), */
+#define BRAKE_STILL_MS         60   /* the gimbal moving (a count at most this many ms apart) ... */
+#define BRAKE_MOVING_MS        50   /* ... this long (a motor breaking free from rest is not braked), */
+#define BRAKE_ACCEL_Q16       600   /* ... and its command not accelerating (|v| over its es-like filter by */
+                                    /* more than this, counts x 65536 a tick: a steady 150 deg/s^2) as long: */
+#define BRAKE_DOWN             16   /* the brake's cap falls this much per ms, */
+#define BRAKE_UP                4   /* ... and rises back this much per ms once not braking */
+#define HALT_MS                20   /* held back: over the limit, or demanding more than the cap with no count this long, */
+#define OVERLOAD_MS            40   /* ... this long -> back-off */
 #define BACKOFF_COUNTS_S       20   /* back-off: that gimbal's command reverses at 5 deg/s ... */
 #define BACKOFF_MIN_COUNTS     12   /* ... for at least 3 deg measured and until under the limit, */
 #define BACKOFF_MAX_MS       3000   /* ... at most this long; then overload latched, motors off */

@@ -269,18 +269,18 @@ void hp_current_init(hp_current_t *s)
     uint16_t i;
     for (i = 0; i < sizeof(*s); i++)
         b[i] = 0;
-    s->cap = DUTY_MAX;
+    s->cap = s->lim = s->brk = DUTY_MAX;
 }
 
 uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t duty_prev, int16_t demand,
-                        uint8_t still, uint8_t enabled, uint16_t limit_ma)
+                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t vcmd)
 {
-    uint8_t ev = 0, over;
-    int16_t x, d, cap = s->cap, i = s->i, d_rc = s->d_rc, df = s->d;
+    uint8_t ev = 0, over, brake;
+    int16_t x, d, lim = s->lim, brk = s->brk, i = s->i, d_rc = s->d_rc, df = s->d;
     int16_t ad = duty_prev < 0 ? -duty_prev : duty_prev;
     int16_t am = demand < 0 ? -demand : demand;
     uint16_t raw = s->raw, rest = s->rest_ms;
-    int32_t i_scaled;
+    int32_t i_scaled, ld, e;
     if (n > 8) n = 8;
     if (n) {                               /* the mean of the tick's samples, LSB x 16 */
         raw = n == 1 ? raw_sum << 4 : (uint16_t)(((uint32_t)raw_sum * RECIP[n]) >> 12);
@@ -299,6 +299,16 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
         rest = 0;
     }
     s->rest_ms = rest;
+    /* moving: a count at most BRAKE_STILL_MS apart, for move_ms */
+    if (!still) s->still_ms = 0;
+    else if (s->still_ms < 60000) s->still_ms++;
+    if (s->still_ms > BRAKE_STILL_MS) s->move_ms = 0;
+    else if (s->move_ms < 60000) s->move_ms++;
+    /* the command accelerating (|v| ahead of its own slower filter): its current rises too */
+    if (vcmd < 0) vcmd = -vcmd;
+    s->vs += (vcmd - s->vs) >> BRAKE_SLOW_SHIFT;
+    if (vcmd - s->vs > BRAKE_ACCEL_Q16) s->calm_ms = 0;
+    else if (s->calm_ms < 60000) s->calm_ms++;
     if (rest == SENSE_SETTLE_MS) s->cal = raw;
     else if (rest > SENSE_SETTLE_MS) s->cal += ((int16_t)(raw - s->cal)) >> 3;
     /* filtered bridge current and |duty|, the same digital filter after the RC's lag */
@@ -310,25 +320,46 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
     s->d_rc = d_rc;
     s->d = df;
     if (!enabled) {
-        s->cap = DUTY_MAX;
+        s->cap = s->lim = s->brk = DUTY_MAX;
+        s->es = 0;
         s->over_ms = s->low_ms = s->idle_ms = 0;
         return ev;
     }
     d = df > D_MIN ? df : D_MIN;
     i_scaled = (int32_t)i * I_SCALE;
-    /* the limiter: motor current = bridge current / duty above the limit -> cap the drive */
-    over = i_scaled > (int32_t)limit_ma * d;
+    ld = (int32_t)limit_ma * d;
+    /* the limiter: motor current = bridge current / duty above the limit -> cap the drive; the
+     * brake: a moving gimbal whose smoothed margin es says above BRAKE_FROM_8THS/8 of it (the servo's
+     * count steps swing the current +-0.3 A), the margin e predicted BRAKE_LEAD x (e - es) ahead */
+    e = i_scaled - ld;
+    s->es += (e - s->es) >> BRAKE_SLOW_SHIFT;
+    over = e > 0;
+    brake = !over && s->move_ms >= BRAKE_MOVING_MS && s->calm_ms >= BRAKE_MOVING_MS
+            && s->es * 8 > -ld * (8 - BRAKE_FROM_8THS)
+            && e + BRAKE_LEAD * (e - s->es) > 0;
     if (over) {
-        if (cap > ad) cap = ad;
-        cap -= CAP_DOWN;
-        if (cap < 0) cap = 0;
+        if (lim > ad) lim = ad;
+        lim -= CAP_DOWN;
+        if (lim < 0) lim = 0;
         ev |= HP_I_OVER;
-    } else if (cap < DUTY_MAX) {
-        cap += CAP_UP;
-        if (cap > DUTY_MAX) cap = DUTY_MAX;
+    } else if (lim < DUTY_MAX) {
+        lim += CAP_UP;
+        if (lim > DUTY_MAX) lim = DUTY_MAX;
     }
-    s->cap = cap;
-    if (over || (cap < DUTY_MAX && am > cap)) {
+    if (brake) {                           /* the brake's own cap: back within ~60 ms of a false alarm */
+        if (brk > ad) brk = ad;
+        brk -= BRAKE_DOWN;
+        if (brk < 0) brk = 0;
+    } else if (brk < DUTY_MAX) {
+        brk += BRAKE_UP;
+        if (brk > DUTY_MAX) brk = DUTY_MAX;
+    }
+    s->lim = lim;
+    s->brk = brk;
+    s->cap = lim < brk ? lim : brk;
+    /* held back: over the limit, or the servo demanding more than the cap of a gimbal halted
+     * HALT_MS (a moving one was only slowed: a false alarm of the brake in free motion does not trip) */
+    if (over || (s->cap < DUTY_MAX && am > s->cap && s->still_ms >= HALT_MS)) {
         if (s->over_ms < 60000) s->over_ms++;
         if (s->over_ms >= OVERLOAD_MS) ev |= HP_I_TRIP;
     } else {
@@ -360,7 +391,8 @@ uint8_t hp_current_calibrate(hp_current_t *s)
         return HP_NACK_SENSE;
     s->off = s->cal;
     s->i = s->d_rc = s->d = 0;
-    s->cap = DUTY_MAX;
+    s->es = 0;
+    s->cap = s->lim = s->brk = DUTY_MAX;
     s->over_ms = s->low_ms = s->idle_ms = 0;
     return 0;
 }

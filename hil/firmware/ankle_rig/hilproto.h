@@ -166,7 +166,9 @@ int32_t hp_amax_q16(void);
  * during them (duty_prev) and the PID's demand for this tick; returns HP_I_* bits and leaves the
  * duty cap of the current limiter in s->cap. hil/twin/firmware.py current_step is the same, bit for
  * bit (shared vectors). The bridge current is the motor current while the bridge conducts, so the
- * motor current is estimated as the filtered bridge current over the equally filtered |duty|. */
+ * motor current is estimated as the filtered bridge current over the equally filtered |duty|.
+ * The brake caps the drive too, before the limit, where the current rises fast towards it (a gimbal
+ * driving into the foot: the drive's inertia would carry the foot on past the limit's moment). */
 #define HP_I_OVER  1   /* the motor-current estimate is above the limit this tick */
 #define HP_I_TRIP  2   /* the limiter held the drive back for OVERLOAD_MS: back off */
 #define HP_I_SENSE 4   /* the sense reads at full scale, or nothing while the motor drives, or a
@@ -178,7 +180,14 @@ typedef struct {             /* (16-bit fixed point: the AVR's tick budget) */
     uint16_t raw;        /* the last tick's mean reading, LSB x 16 */
     uint16_t cal;        /* the reading at rest (motors off, gimbals still), LSB x 16 */
     uint16_t off;        /* the offset taken at ENABLE, LSB x 16 */
-    int16_t cap;         /* duty cap of the current limiter (DUTY_MAX when it is not holding back) */
+    int16_t cap;         /* duty cap of the drive: the lower of the limiter's and the brake's */
+    int16_t lim;         /* duty cap of the current limiter (DUTY_MAX when it is not holding back) */
+    int16_t brk;         /* duty cap of the brake (DUTY_MAX when it is not braking) */
+    int32_t es;          /* the margin i x I_SCALE - limit x d through the brake's slower filter */
+    uint16_t still_ms;   /* ms since the gimbal's count last changed */
+    uint16_t move_ms;    /* ms the gimbal has been moving (no BRAKE_STILL_MS without a count) */
+    int32_t vs;          /* |commanded velocity| through the brake's slower filter */
+    uint16_t calm_ms;    /* ms the command has not been accelerating */
     uint16_t over_ms;    /* consecutive ms the limiter held the drive back */
     uint16_t low_ms, sat_ms, idle_ms, rest_ms;
 } hp_current_t;
@@ -186,9 +195,10 @@ typedef struct {             /* (16-bit fixed point: the AVR's tick budget) */
 void hp_current_init(hp_current_t *s);
 /* One tick. demand: the PID's demand of the previous tick (before the cap); still: the gimbal's
  * count did not change this tick; enabled: the motors may be driven (else only the filters and
- * the calibration run). */
+ * the calibration run); vcmd: the command's velocity of the previous tick (counts x 65536 per
+ * tick: an accelerating command draws a rising current, not braked). */
 uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t duty_prev, int16_t demand,
-                        uint8_t still, uint8_t enabled, uint16_t limit_ma);
+                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t vcmd);
 /* ENABLE's calibration: 0 if the reading at rest is in range and was taken long enough (the
  * offset is then the one used), else HP_NACK_SENSE. */
 uint8_t hp_current_calibrate(hp_current_t *s);
