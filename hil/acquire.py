@@ -54,7 +54,8 @@ from ankle_ocp.consistency import ModelConsistency
 from hil.base import Rig, RigError, Telemetry, limit_ma
 from hil.executor import RunAborted, limit_comment
 from hil.faultstop import rig_error_reason, stop_and_park, stop_reason as fault_reason, stop_signals
-from hil.stream import Controls, OperatorStop, Stream, StreamConfig, StreamInput, StreamOutput, rig_clock, start_motion
+from hil.stream import (Controls, OperatorStop, Stream, StreamConfig, StreamInput, StreamOutput, quiet_gc, rig_clock,
+                        start_motion)
 
 DEFAULT_SETTLE_MS = 150.0
 DEFAULT_SETTLE_TOL_DEG = 0.3          #: a little more than one gimbal count (0.25°)
@@ -211,7 +212,7 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                        current_limit_a=tuple(x / 1000.0 for x in limit_ma(current_limit_a)))
     inp, out = StreamInput(), StreamOutput()
 
-    with stop_signals(), rig:
+    with stop_signals(), quiet_gc(), rig:
         cpr = rig.info.counts_per_rev if rig.info else (1440, 1440, 4096)
         head = _session_head(rig, rig_id, pattern_name, len(pattern), settle_ms, settle_tol_deg, approach, envelope,
                              comments) + [limit_comment(cfg)]

@@ -46,7 +46,7 @@ from ankle_ocp.consistency import ModelConsistency
 from hil.base import Rig, RigError, Telemetry, limit_ma
 from hil.faultstop import rig_error_reason, stop_and_park, stop_reason as fault_reason, stop_signals
 from hil.stream import (DEFAULT_TELEMETRY_TIMEOUT_S, DEFAULT_TRACKING_LIMIT_DEG, Controls, OperatorStop, Stream,
-                        StreamConfig, StreamInput, StreamOutput, rig_clock, start_motion)
+                        StreamConfig, StreamInput, StreamOutput, quiet_gc, rig_clock, start_motion)
 
 
 class RunAborted(RigError):
@@ -276,7 +276,7 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
     stop_reason: str | None = None
     interrupted, cause, after_stop = False, None, ""
 
-    with stop_signals(), rig:
+    with stop_signals(), quiet_gc(), rig:
         info = rig.info
         backend = getattr(info, "backend", "") or type(rig).__name__
         check_plan_fits_rig(g, dt, info, plan_source)

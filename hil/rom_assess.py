@@ -37,7 +37,7 @@ from ankle_ocp.moves import GimbalState
 from hil.executor import RunAborted
 from hil.faultstop import rig_error_reason, stop_and_park, stop_reason as fault_reason, stop_signals
 from hil.stream import (Controls, OperatorStop, Stream, StreamConfig, StreamInput, StreamOutput, rig_clock,
-                        start_motion)
+                        quiet_gc, start_motion)
 from trajectories.paths import GimbalMap
 
 DIRECTIONS = ("DF", "PF", "INV", "EV")
@@ -139,7 +139,7 @@ def assess_rom(rig: Rig, model: PatientModel, *, model_name: str = "the model", 
                        current_limit_a=tuple(x / 1000.0 for x in limit_ma(current_limit_a)))
     clock = rig_clock(rig)
     results: list[Direction] = []
-    with stop_signals(), rig:
+    with stop_signals(), quiet_gc(), rig:
         stream = Stream(rig, cfg, clock, None, dt, controls)
         inp, out = StreamInput(), StreamOutput()
         everything = np.vstack([p[1] for p in paths.values()] + [np.zeros((1, 2))])

@@ -43,7 +43,9 @@ from typing import Callable
 import numpy as np
 
 import collections
+import contextlib
 import copy
+import gc
 from dataclasses import replace
 
 from ankle_ocp.consistency import HOLD_S as CONSISTENCY_HOLD_S, ModelConsistency, YawCheck
@@ -83,6 +85,30 @@ class WallClock:
     def sleep(dt: float) -> None:
         if dt > 0:
             time.sleep(dt)
+
+
+_gc_lock = threading.Lock()
+_gc_frozen = 0
+
+
+@contextlib.contextmanager
+def quiet_gc():
+    """While the rig moves: every object that exists now is moved out of the cyclic collector's
+    reach (:func:`gc.freeze`), so a full collection walks only what the motion itself made. In a
+    large process (the console, a test run) a full collection otherwise holds the interpreter for
+    100-300 ms, past the firmware's 200 ms communication watchdog. Nests; unfreezes at the end."""
+    global _gc_frozen
+    with _gc_lock:
+        if _gc_frozen == 0:
+            gc.freeze()
+        _gc_frozen += 1
+    try:
+        yield
+    finally:
+        with _gc_lock:
+            _gc_frozen -= 1
+            if _gc_frozen == 0:
+                gc.unfreeze()
 
 
 def rig_clock(rig: Rig):

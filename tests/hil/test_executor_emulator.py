@@ -3,6 +3,9 @@ simavr (hil/emulator) with RMS tracking error <= 0.5 deg and peak <= 1.5 deg; a 
 mid-run soft-stops with exit 3. Real time: keep these short."""
 from __future__ import annotations
 
+import gc
+import time
+
 
 
 import numpy as np
@@ -82,3 +85,64 @@ def test_stop_button_on_the_emulator_soft_stops_exit_3(emulator_built, dfpf_plan
     assert 120 < rep.n_streamed < 200
     lg = read_run_log(tmp_path / "log.csv")
     assert int(lg["fault"][-1]) & 0x0004
+
+
+class _Node:
+    __slots__ = ("a", "b")
+
+
+def _many_objects(at_least_s: float) -> tuple[list, float]:
+    """Objects enough that one full collection of the cyclic garbage collector holds this process
+    for at least ``at_least_s`` (a large process: the console, the whole test suite), and that time."""
+    keep: list = []
+    prev = None
+    while True:
+        for _ in range(1_000_000):
+            x = _Node()
+            x.a, x.b = prev, [prev]
+            prev = x
+            keep.append(x)
+        t = time.perf_counter()
+        gc.collect()
+        took = time.perf_counter() - t
+        if took >= at_least_s or len(keep) >= 20_000_000:
+            return keep, took
+
+
+@pytest.mark.parametrize("frozen", [True, False], ids=["quiet_gc", "without"])
+def test_a_full_garbage_collection_mid_run_does_not_trip_the_firmware_watchdog(emulator_built, dfpf_plan, tmp_path,
+                                                                             monkeypatch, frozen):
+    """A full collection in a large host process pauses the interpreter longer than the firmware's
+    200 ms watchdog; while the rig moves the run's objects are all the collector walks. Without that
+    (the control) the same collection mid-run cuts the motors."""
+    import contextlib
+    import hil.executor
+    from hil.emulator_rig import EmulatorRig
+    from hil.executor import RunAborted, run_plan
+
+    keep, took = _many_objects(0.35)
+    assert took >= 0.35, f"{len(keep)} objects: a full collection took only {took:.3f} s"
+    if not frozen:
+        monkeypatch.setattr(hil.executor, "quiet_gc", contextlib.nullcontext)
+    limits = RigLimits()
+    plan = read_plan(dfpf_plan, limits)
+    pauses = []
+
+    def collect(k, tm):
+        if k == 150:
+            t = time.perf_counter()
+            gc.collect()
+            pauses.append(time.perf_counter() - t)
+
+    rig = EmulatorRig(sim_axes=HIDDEN, build=False)
+    if frozen:
+        report = run_plan(rig, plan, limits, tmp_path / "log.csv", on_sample=collect, echo=None)
+        assert report.completed and not report.fault, report.stop_reason
+        assert pauses and pauses[0] < 0.05, pauses
+        assert gc.get_freeze_count() == 0                   # unfrozen after the run
+    else:
+        with pytest.raises(RunAborted) as ei:
+            run_plan(rig, plan, limits, tmp_path / "log.csv", on_sample=collect, echo=None)
+        assert pauses and pauses[0] > 0.3, pauses
+        assert "watchdog" in str(ei.value) or "link lost" in str(ei.value), str(ei.value)
+    del keep

@@ -4,6 +4,7 @@ the designed session, the plan and the run are the pipeline's stages with the co
 faulted is named with what to do; an unreachable database is one line, never a trace."""
 from __future__ import annotations
 
+import json
 import os
 import time
 
@@ -370,7 +371,7 @@ def test_the_console_and_a_command_line_run_cannot_drive_one_rig(tmp_path, emula
             assert proc.returncode == 3 and "busy" in err and port in err and "Traceback" not in err, (out, err)
             assert not (tmp_path / "cli_log.csv").exists() or "plan" not in (tmp_path / "cli_log.csv").read_text()
             m = page.follow(120)
-            assert m["state"] == "done", m                             # the console's run was not disturbed
+            assert m["state"] == "done", json.dumps(m)                 # the console's run was not disturbed
             # the command line drives: the console is told the rig is busy
             proc = subprocess.Popen(cli + ["--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             try:
