@@ -4,10 +4,14 @@ The patients, their visits, runs, files and progress come from the patient recor
 record's commands); the visits being made keep their session folders in --work until the record
 has them. Binds loopback by default (no login: only this computer reaches it). Any other address
 needs the login token printed at start (as notebook servers do); every request without it is refused.
+Beyond loopback the console is served over HTTPS (--tls-cert, --tls-key: the certificate must name
+the --bind address), so the token and the patients' pages never cross the network in clear; plain
+HTTP there only with --insecure-http.
 """
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import socket
 import sys
@@ -42,11 +46,43 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="gimbal limits (default: built-in limits, docs/formats.md#rig-toml)")
     p.add_argument("--sim-axes", default=None, metavar="TZ,TY,PZ,PY",
                    help="sim/emulator: the hidden patient's anatomical axes (deg; default 10,79,42,22)")
+    p.add_argument("--tls-cert", default=None, metavar="CERT.pem",
+                   help="serve HTTPS with this certificate (PEM; it must name the --bind address); with --tls-key")
+    p.add_argument("--tls-key", default=None, metavar="KEY.pem", help="the certificate's private key (PEM)")
+    p.add_argument("--insecure-http", action="store_true",
+                   help="beyond loopback, serve plain HTTP anyway (the token and the pages travel in clear: only on "
+                        "a network no one else can reach)")
     p.set_defaults(func=serve_cmd)
+
+
+def tls_files(cert: str | None, key: str | None) -> tuple[str, str] | None:
+    """(cert, key) that load as a certificate and its key, None for neither; one line naming the file."""
+    import ssl  # local import: needed only to check the files
+    if cert is None and key is None:
+        return None
+    if cert is None or key is None:
+        raise BadInput("give both the certificate and its key", where="--tls-key" if cert else "--tls-cert")
+    for path, option in ((cert, "--tls-cert"), (key, "--tls-key")):
+        if not Path(path).is_file():
+            raise BadInput(f"{path}: no such file", where=option)
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(cert, key)
+    except (ssl.SSLError, OSError, ValueError) as exc:
+        raise BadInput(f"{cert} with {key}: not a PEM certificate and its private key ({exc})",
+                       where="--tls-cert") from None
+    return cert, key
 
 
 def serve_cmd(args: argparse.Namespace) -> int:
     host, port = parse_bind(args.bind)
+    if ipaddress.ip_address(host if host != "localhost" else "127.0.0.1").is_unspecified:
+        raise BadInput(f"{host} is every address at once, and the console answers only requests that name the one it "
+                       "listens on: bind the address the browsers will use (e.g. 192.168.1.20:8765)", where="--bind")
+    tls = tls_files(args.tls_cert, args.tls_key)
+    if tls is None and not is_loopback(host) and not args.insecure_http:
+        raise BadInput(f"{host} is reachable from the network, and over plain HTTP the login token and the patients' "
+                       "pages would cross it in clear: give --tls-cert and --tls-key (a certificate naming "
+                       f"{host}), or --insecure-http on a network no one else can reach", where="--bind")
     axes = parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None
     rig = RigSpec(args.rig, axes, config=args.rig_config, state_dir=args.state_dir)
     absent = None
@@ -62,21 +98,22 @@ def serve_cmd(args: argparse.Namespace) -> int:
     loopback = is_loopback(host)
     sock = _listen(host, port)
     config = ConsoleConfig(host=host, port=sock.getsockname()[1], rig=rig, work=work, token=new_token(),
-                           login_required=not loopback, db=args.db)
+                           login_required=not loopback, db=args.db, tls=tls is not None)
     console = Console(config)
     app = build_app(console)
     shown = f"[{host}]" if ":" in host else host
-    url = f"http://{shown}:{config.port}/"
+    url = f"{'https' if tls else 'http'}://{shown}:{config.port}/"
     if loopback:
         print(f"ankle-ocp serve: the console is at {url} (this computer only; rig {args.rig}; visits in {work})",
               flush=True)
     else:
         print(f"ankle-ocp serve: the console is at {url}login?token={config.token}\n"
-              f"  listening on {host}: every page needs this token (give it once per browser); rig {args.rig}",
+              f"  listening on {host}: every page needs this token (give it once per browser); rig {args.rig}"
+              + ("" if tls else "\n  plain HTTP (--insecure-http): the token and the pages cross the network in clear"),
               flush=True)
     if absent:
         print(f"ankle-ocp serve: the rig is absent for now: {absent}", file=sys.stderr, flush=True)
-    _run(app, sock)
+    _run(app, sock, tls)
     return 0
 
 
@@ -95,10 +132,11 @@ def _listen(host: str, port: int) -> socket.socket:
     return sock
 
 
-def _run(app, sock: socket.socket) -> None:
+def _run(app, sock: socket.socket, tls: tuple[str, str] | None) -> None:
     import uvicorn  # local import: the ASGI server, needed by this command only
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     config = uvicorn.Config(app, log_level="warning", access_log=False, ws="websockets-sansio", lifespan="on",
-                            timeout_graceful_shutdown=3)
+                            timeout_graceful_shutdown=3, ssl_certfile=tls[0] if tls else None,
+                            ssl_keyfile=tls[1] if tls else None)
     uvicorn.Server(config).run(sockets=[sock])
 

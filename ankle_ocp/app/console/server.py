@@ -77,6 +77,7 @@ class ConsoleConfig:
     login_required: bool
     db: str | None = None            #: the record's URL (None: $ANKLE_OCP_DB, else SQLite in the state folder)
     db_store: str | None = None      #: the record's file store (None: the record's default)
+    tls: bool = False                #: served over HTTPS: the session cookie is marked Secure
 
 
 #: what a page offers after a run the record (or the pipeline's checks) refused before the rig opened
@@ -243,13 +244,14 @@ class Guard:
         async def with_cookie(message):
             if message["type"] == "http.response.start":
                 message.setdefault("headers", [])
-                message["headers"] = list(message["headers"]) + [(b"set-cookie", _cookie(cookie))]
+                secure = self.console.config.tls
+                message["headers"] = list(message["headers"]) + [(b"set-cookie", _cookie(cookie, secure))]
             await send(message)
         await self.app(scope, receive, with_cookie)
 
     async def _send(self, scope, receive, send, response: Response, cookie):
         if cookie is not None:
-            response.raw_headers.append((b"set-cookie", _cookie(cookie)))
+            response.raw_headers.append((b"set-cookie", _cookie(cookie, self.console.config.tls)))
         await response(scope, receive, send)
 
     async def _refuse(self, scope, receive, send, status: int, message: str, cookie=None):
@@ -261,8 +263,8 @@ class Guard:
         await self._send(scope, receive, send, _error(self.console, request, status, message), cookie)
 
 
-def _cookie(sid: str) -> bytes:
-    return f"{COOKIE}={sid}; Path=/; HttpOnly; SameSite=Strict".encode()
+def _cookie(sid: str, secure: bool) -> bytes:
+    return f"{COOKIE}={sid}; Path=/; HttpOnly; SameSite=Strict{'; Secure' if secure else ''}".encode()
 
 
 # ------------------------------------------------------------------------------------------------

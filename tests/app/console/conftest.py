@@ -57,9 +57,10 @@ def start_server(tmp: Path, rig: str = "sim", bind: str = "127.0.0.1:0", extra: 
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         text = out.read_text()
-        if "http://" in text:
-            url = text.split("http://", 1)[1].split()[0]
-            return Server(proc, "http://" + url.split("/", 1)[0] + "/", work, state, db, err)
+        if "://" in text:
+            scheme, rest = text.split("://", 1)
+            scheme = scheme.split()[-1]
+            return Server(proc, f"{scheme}://" + rest.split()[0].split("/", 1)[0] + "/", work, state, db, err)
         if proc.poll() is not None:
             break
         time.sleep(0.1)

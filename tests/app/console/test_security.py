@@ -116,6 +116,77 @@ def test_the_serve_command_prints_the_token_only_beyond_loopback(tmp_path):
     assert r.returncode == 2 and "--sim-axes" in r.stderr and "Traceback" not in r.stderr
 
 
+def _serve_refused(tmp_path, *args) -> str:
+    import subprocess, sys                                    # noqa: E401 - a short subprocess check
+    r = subprocess.run([sys.executable, "-m", "ankle_ocp", "serve", "--db", str(tmp_path / "r.sqlite"), *args],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    return r.stderr
+
+
+def _lan_address() -> str | None:
+    """This computer's address on its network (the route to a documentation address), or None."""
+    import socket
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(("192.0.2.1", 9))                       # no packet is sent
+            addr = s.getsockname()[0]
+    except OSError:
+        return None
+    return None if addr.startswith("127.") else addr
+
+
+def _self_signed(tmp_path, ip: str) -> tuple[str, str]:
+    import shutil, subprocess                                 # noqa: E401 - a short subprocess check
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl program to make a test certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+                    "-days", "1", "-subj", f"/CN={ip}", "-addext", f"subjectAltName=IP:{ip}"],
+                   check=True, capture_output=True, timeout=60)
+    return str(cert), str(key)
+
+
+def test_beyond_loopback_the_console_is_https_unless_told_otherwise(tmp_path):
+    import httpx
+    from tests.app.console.conftest import start_server
+    ip = _lan_address()
+    if ip is None:
+        pytest.skip("this computer has no network address besides loopback")
+    assert "every address at once" in _serve_refused(tmp_path, "--bind", "0.0.0.0:0")
+    err = _serve_refused(tmp_path, "--bind", f"{ip}:0")
+    assert "--bind" in err and "in clear" in err and "--tls-cert" in err and "--insecure-http" in err
+    assert "no such file" in _serve_refused(tmp_path, "--bind", f"{ip}:0", "--tls-cert", str(tmp_path / "none.pem"),
+                                            "--tls-key", str(tmp_path / "none.pem"))
+    (tmp_path / "bad.pem").write_text("not a certificate\n")
+    assert "not a PEM certificate" in _serve_refused(tmp_path, "--bind", f"{ip}:0", "--tls-cert",
+                                                     str(tmp_path / "bad.pem"), "--tls-key", str(tmp_path / "bad.pem"))
+    assert "give both" in _serve_refused(tmp_path, "--bind", f"{ip}:0", "--tls-cert", str(tmp_path / "bad.pem"))
+    cert, key = _self_signed(tmp_path, ip)
+    (tmp_path / "tls").mkdir(); (tmp_path / "plain").mkdir()
+    s = start_server(tmp_path / "tls", bind=f"{ip}:0", extra=["--tls-cert", cert, "--tls-key", key])
+    try:
+        out = (tmp_path / "tls" / "serve.out").read_text()
+        assert s.url.startswith(f"https://{ip}:") and "in clear" not in out
+        token = out.split("login?token=", 1)[1].split()[0]
+        with httpx.Client(base_url=s.url, verify=cert, follow_redirects=False) as client:
+            r = client.get("/patients")                                  # the login first, over TLS
+            assert r.status_code == 303 and "; Secure" in r.headers["set-cookie"], r.headers
+            assert client.get(f"/login?token={token}").status_code == 303
+            assert client.get("/patients").status_code == 200
+        with pytest.raises(httpx.HTTPError):                             # plain HTTP is not answered
+            httpx.get(s.url.replace("https://", "http://") + "patients", timeout=5)
+    finally:
+        s.stop()
+    s = start_server(tmp_path / "plain", bind=f"{ip}:0", extra=["--insecure-http"])
+    try:
+        assert "in clear" in (tmp_path / "plain" / "serve.out").read_text() and s.url.startswith("http://")
+        r = httpx.get(s.url + "patients", follow_redirects=False, timeout=10)
+        assert r.status_code == 303 and "Secure" not in r.headers["set-cookie"]
+    finally:
+        s.stop()
+
+
 def test_posts_need_the_csrf_token_and_this_origin_and_motion_is_never_a_get(tmp_path):
     console, client = _client(tmp_path)
     csrf, tab = _page(client)
