@@ -22,6 +22,7 @@ Any file may be missing (a stage not run yet); :meth:`SessionFolder.stages` says
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -96,6 +97,26 @@ def default_output(given: str | None, inputs, option: str = "--out") -> str:
         return str(folders[0]) + "/"
     raise BadInput("is required (or give a session folder as the input: its standard file names are used)",
                    where=option)
+
+
+#: a run log of a session folder: run_log.csv, then run_log-2.csv, run_log-3.csv, ... for the later runs
+RUN_LOG_NAME = re.compile(r"^run_log(?:-(\d{1,4}))?\.csv$")
+
+
+def run_logs(folder: Path) -> list[Path]:
+    """The run logs of a session folder, in the order they were made."""
+    logs = [p for p in folder.iterdir() if RUN_LOG_NAME.match(p.name)] if folder.is_dir() else []
+    return sorted(logs, key=lambda p: int(RUN_LOG_NAME.match(p.name).group(1) or 1))
+
+
+def next_run_log(folder: Path) -> Path:
+    """Where the next run's log goes: run_log.csv, then run_log-2.csv, run_log-3.csv, ..."""
+    if not (folder / FILES["run_log"]).exists():
+        return folder / FILES["run_log"]
+    k = 2
+    while (folder / f"run_log-{k}.csv").exists():
+        k += 1
+    return folder / f"run_log-{k}.csv"
 
 
 class SessionFolder:

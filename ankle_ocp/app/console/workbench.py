@@ -16,10 +16,9 @@ import re
 from pathlib import Path
 
 from ankle_ocp.errors import BadInput
-from ankle_ocp.app.session_folder import FILES
+from ankle_ocp.app.session_folder import next_run_log, run_logs
 
 VISIT = re.compile(r"^visit-(\d{1,5})$")
-RUN_LOG = re.compile(r"^run_log(?:-(\d{1,4}))?\.csv$")
 
 
 class Workbench:
@@ -61,18 +60,5 @@ class Workbench:
         src.rename(dst)
         return dst
 
-    @staticmethod
-    def next_log(folder: Path) -> Path:
-        """Where the next run's log goes: run_log.csv, then run_log-2.csv, run_log-3.csv, ..."""
-        if not (folder / FILES["run_log"]).exists():
-            return folder / FILES["run_log"]
-        k = 2
-        while (folder / f"run_log-{k}.csv").exists():
-            k += 1
-        return folder / f"run_log-{k}.csv"
-
-    @staticmethod
-    def run_logs(folder: Path) -> list[Path]:
-        """The run logs of a visit's folder, in the order they were made."""
-        logs = [p for p in folder.iterdir() if RUN_LOG.match(p.name)] if folder.is_dir() else []
-        return sorted(logs, key=lambda p: int(RUN_LOG.match(p.name).group(1) or 1))
+    next_log = staticmethod(next_run_log)
+    run_logs = staticmethod(run_logs)

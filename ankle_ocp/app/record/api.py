@@ -18,7 +18,7 @@ import json
 import math
 import re
 import socket
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,7 +31,7 @@ from ankle_ocp.app.record.chain import GENESIS, chain_hash
 from ankle_ocp.app.record.schema import (Acquisition, Audit, Identification, Patient, PlanRecord, ProtocolRecord,
                                          RomMeasure, RunRecord, StoredFile, Visit, VisitFile)
 from ankle_ocp.app.record.store import FileStore, sha256_bytes
-from ankle_ocp.app.session_folder import FILES, STAGED_FILES, TWO_STAGE_FILES
+from ankle_ocp.app.session_folder import FILES, STAGED_FILES, TWO_STAGE_FILES, run_logs
 from ankle_ocp.envelope import ModelEnvelope, PopulationEnvelope
 from ankle_ocp.errors import BadInput
 from ankle_ocp.formats.plan import read_plan, samples_hash, summary_path
@@ -154,14 +154,17 @@ class Registration:
     added: list[str] = field(default_factory=list)
     already: list[str] = field(default_factory=list)
     versions: dict[str, int] = field(default_factory=dict)   #: the version each added name got
+    further: list[str] = field(default_factory=list)         #: the folder's later run logs registered
 
     def line(self) -> str:
+        if self.further and not self.added:
+            return f"patient {self.pid}: visit {self.visit}: registered {', '.join(self.further)}"
         if not self.added:
             return (f"patient {self.pid}: already registered as visit {self.visit} "
                     f"({', '.join(self.already) or 'no files'}); nothing added")
         what = "new visit" if self.new_visit else "visit"
         names = [n if self.versions.get(n, 1) == 1 else f"{n} (version {self.versions[n]})" for n in self.added]
-        return f"patient {self.pid}: {what} {self.visit}: registered {', '.join(names)}"
+        return f"patient {self.pid}: {what} {self.visit}: registered {', '.join(names + self.further)}"
 
 
 @dataclass(frozen=True)
@@ -391,6 +394,8 @@ class FolderContents:
     digest: str                         #: the visit's identity: sha256 of its acquisition files (or model)
     facts: dict[str, dict]              #: the rows' figures, per file
     when: dt.datetime
+    run_model: PatientModel | None = None   #: the model a run of the folder's plan is judged about
+    plan_rom: Rom | None = None             #: the ROM of the folder's plan
 
 
 def read_folder(folder: str | Path, patient: "PatientInfo", rom: Rom | None = None,
@@ -450,10 +455,15 @@ def read_folder(folder: str | Path, patient: "PatientInfo", rom: Rom | None = No
             raise BadInput(f"the plan was made for another model than {FILES['model']} of this folder "
                            "(model_hash differs): not registered", file=str(paths[PLAN]))
     if RUN_LOG in present:
-        run_model = models.get(planned_for[0]) if PLAN in present and planned_for else models.get(FILES["model"])
-        facts[RUN_LOG] = _run_facts(paths[RUN_LOG], run_model, plan_rom)
+        facts[RUN_LOG] = _run_facts(paths[RUN_LOG], _run_model(models, planned_for, PLAN in present), plan_rom)
     when = _utc(date) if date else _folder_date(root, models)
-    return FolderContents(pid, root, present, blobs, shas, digest, facts, when)
+    return FolderContents(pid, root, present, blobs, shas, digest, facts, when,
+                          _run_model(models, planned_for, PLAN in present), plan_rom)
+
+
+def _run_model(models: dict[str, PatientModel], planned_for: list[str], planned: bool) -> PatientModel | None:
+    """The model a run of the folder is judged about: its plan's, else the folder's model.json."""
+    return models.get(planned_for[0]) if planned and planned_for else models.get(FILES["model"])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -742,7 +752,32 @@ class Record:
         :func:`read_folder`); ``names``: only these of the folder's files."""
         check_pid(pid)
         patient = self.patient(pid)
-        return self.register_contents(read_folder(folder, patient, rom, date, files, names), rom)
+        c = read_folder(folder, patient, rom, date, files, names)
+        later = [p for p in run_logs(c.root) if p.name != RUN_LOG] if RUN_LOG in names and not files else []
+        if later and PLAN not in c.present:
+            raise BadInput(f"{later[0].name} is a run log, and this folder has no {PLAN} it ran: not registered",
+                           file=str(later[0]))
+        facts = [{RUN_LOG: _run_facts(p, c.run_model, c.plan_rom)} for p in later]     # read before anything is stored
+        reg = self.register_contents(c, rom)
+        for p, f in zip(later, facts):
+            more = self._register_later_run(c, p, f)
+            reg = replace(reg, further=reg.further + ([f"{p.name} (run_log.csv version {more.versions[RUN_LOG]})"]
+                                                      if more.added else []))
+        return reg
+
+    def _register_later_run(self, c: "FolderContents", log: Path, facts: dict[str, dict]) -> Registration:
+        """A further run log of the folder ``c`` (run_log-2.csv, ...: the console names later runs so) as
+        another run of the folder's plan: the next version of its run_log.csv."""
+        def find(s: Session, p: Patient) -> Visit | None:
+            return s.execute(select(Visit).where(Visit.patient_id == p.id, Visit.digest == c.digest)).scalar()
+
+        def plan_of(s: Session) -> int | None:
+            v = find(s, self._patient(s, c.pid))
+            return None if v is None else s.execute(
+                select(PlanRecord.id).where(PlanRecord.visit_id == v.id, PlanRecord.plan_sha256 == c.shas[PLAN])
+                .order_by(PlanRecord.id.desc()).limit(1)).scalar()
+        return self._register(c.pid, find, None, {RUN_LOG: log.read_bytes()}, facts, str(log), "run",
+                              plan_id=self._read(plan_of), new_run=True, file=log.name)
 
     def register_contents(self, c: "FolderContents", rom: Rom | None = None) -> Registration:
         """Store the files of ``c`` (read and checked by :func:`read_folder`) and write its rows in

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import time
 
 import pytest
 from starlette.testclient import TestClient
 
 import hil.rig
+from ankle_ocp.app.cli import main as ankle_ocp_main
 from ankle_ocp.app.console.server import build_app
 from ankle_ocp.app.pipeline import RigSpec
 from ankle_ocp.formats.runlog import read_run_log
@@ -214,6 +216,17 @@ def test_a_run_the_record_cannot_register_is_kept_and_said_in_one_line(tmp_path,
         assert rec.visit_runs("P0001", n) == []
         html = client.get(f"/patients/P0001/visits/{n}").text
         assert 'id="unrecorded"' in html and "run_log.csv" in html                   # listed as not in the record
+        assert page.post("/api/run", pid="P0001", visit=n, plan_id=plan_id).status_code == 200
+        m = page.follow()                                     # a second run, not registered either: run_log-2.csv
+        assert m["state"] == "done" and m["result"]["log"] == "run_log-2.csv" and "db import" in m["advice"], m
+        monkeypatch.undo()                                    # the record is back: the advice's command, as typed
+        command = shlex.split(m["advice"].split("(register them with: ", 1)[1].rstrip(")"))
+        assert command[:3] == ["ankle-ocp", "db", "import"], command
+        assert ankle_ocp_main(command[1:]) == 0
+        runs = rec.visit_runs("P0001", n)
+        assert len(runs) == 2 and all(r.outcome == "completed" for r in runs), runs
+        html = client.get(f"/patients/P0001/visits/{n}").text
+        assert 'id="unrecorded"' not in html                  # both logs are in the record now
 
 
 def test_a_visit_the_record_numbered_otherwise_takes_its_number_or_says_why_not(tmp_path):

@@ -110,6 +110,33 @@ def test_a_file_made_again_is_a_new_version_and_an_edited_recording_is_refused(r
     assert c.ok and c.files == len(first.added) + 2 and c.unreferenced == 0
 
 
+def test_a_folders_later_run_logs_are_registered_as_further_runs_of_its_plan(rec, demo, tmp_path):
+    """The console names a visit's later runs run_log-2.csv, run_log-3.csv, ...: importing the folder
+    registers each as another run of the folder's plan (the next version of its run_log.csv), once;
+    a malformed one is refused before anything of the folder is stored."""
+    rec.add_patient("DEMO-001", "left", rom=Rom(20, 50, 35, 15))
+    v1 = make_visit(demo.folder.root, tmp_path / "v1", 1)
+    log = (v1 / "run_log.csv").read_text()
+    started = next(ln for ln in log.splitlines() if ln.startswith("# started: "))
+    (v1 / "run_log-2.csv").write_text(log.replace(started, "# started: 2031-01-01T10:00:00.000000+00:00"))
+    (v1 / "run_log-3.csv").write_text("t_s,psi_cmd_deg\nnot a number,1\n")
+    with pytest.raises(BadInput, match="run_log-3.csv"):
+        rec.register_session_folder("DEMO-001", v1)
+    assert rec.visits("DEMO-001") == [] and rec.check().files == 0
+    (v1 / "run_log-3.csv").unlink()
+    r = rec.register_session_folder("DEMO-001", v1)
+    assert "run_log.csv" in r.added and r.further == ["run_log-2.csv (run_log.csv version 2)"], r
+    assert "run_log-2.csv (run_log.csv version 2)" in r.line()
+    v = rec.visits("DEMO-001")[0]
+    assert v.runs == 2 and v.outcomes == ("completed", "completed")
+    again = rec.register_session_folder("DEMO-001", v1)
+    assert not again.added and not again.further and "nothing added" in again.line()
+    assert rec.visits("DEMO-001")[0].runs == 2
+    (v1 / "plan.csv").rename(tmp_path / "plan.csv")
+    with pytest.raises(BadInput, match="no plan.csv it ran"):
+        rec.register_session_folder("DEMO-001", v1)
+
+
 def test_registration_refuses_another_patients_or_foots_files_and_records_nothing(rec, demo, tmp_path):
     rec.add_patient("P0007", "left")
     rec.add_patient("P0008", "right")
