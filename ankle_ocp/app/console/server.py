@@ -20,6 +20,7 @@ import asyncio
 import base64
 import contextlib
 import dataclasses
+import datetime as dt
 import json
 import logging
 import math
@@ -526,9 +527,22 @@ def build_app(console: Console) -> Starlette:
             raise BadInput(f"patient {p.pid} has no accepted model in the record yet: run the designed session",
                            where="model")
         src = await c.db(lambda rec: rec.model_path(ref))
-        (folder / FILES["model"]).write_bytes(src.read_bytes())
-        log.info("visit %d of %s uses the model of visit %d", n, p.pid, ref.visit)
-        return RedirectResponse(f"/patients/{p.pid}/visits/{n}", 303)
+        # today's visit is a visit of its own in the record (its plans, runs and dose are today's), its
+        # model the one carried over, marked so (the axes were not identified again today)
+        model = PatientModel.load(src)
+        earlier = model.extra.get("carried_over")
+        origin = earlier.get("from_visit", ref.visit) if isinstance(earlier, dict) else ref.visit   # where identified
+        model.extra["carried_over"] = {"from_visit": origin, "at": dt.datetime.now().astimezone().isoformat()}
+        model.save(folder / FILES["model"])
+        try:
+            reg = await c.db(lambda rec: rec.register_session_folder(p.pid, folder))
+        except BaseException:
+            (folder / FILES["model"]).unlink(missing_ok=True)    # nothing half done: the visit has no model yet
+            raise
+        _recorded(c, p.pid, n, pipeline.Recorded(reg))         # the record's number for it, if another was taken
+        m = reg.visit if c.work.folder(p.pid, reg.visit) is not None else n
+        log.info("visit %d of %s uses the model identified at visit %d", m, p.pid, origin)
+        return RedirectResponse(f"/patients/{p.pid}/visits/{m}", 303)
 
     async def download(request: Request):
         """A file of a visit in the record, from the record's store (nowhere else)."""

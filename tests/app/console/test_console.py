@@ -196,6 +196,38 @@ def test_another_patients_plan_and_an_older_models_plan_are_refused_by_the_recor
         assert f"is not patient P0001's latest accepted one (model.json of visit {n2})" in why, why
 
 
+def test_a_visit_on_the_patients_latest_model_is_a_visit_of_its_own_in_the_record(tmp_path):
+    """Week 3 without a new session: the visit takes the patient's latest model, and its plan and runs
+    are that visit's in the record (its dose is today's), not the visit that identified the model."""
+    c = fast_console(tmp_path)
+    with TestClient(build_app(c), base_url=f"http://127.0.0.1:{PORT}", raise_server_exceptions=False) as client:
+        rec = c.record()
+        first = open_visit(c)                                 # visit 1: identified (the designed session's model)
+        for week in (2, 3):
+            n = open_visit(c, model=False)
+            page = Page(c, client, f"/patients/P0001/visits/{n}")
+            r = client.post(f"/patients/P0001/visits/{n}/use-latest-model", data={"csrf": page.csrf},
+                            headers={"Origin": f"http://127.0.0.1:{PORT}"}, follow_redirects=False)
+            assert r.status_code == 303 and r.headers["location"] == f"/patients/P0001/visits/{week}", r.text
+            visits = rec.visits("P0001")
+            assert [v.number for v in visits] == list(range(1, week + 1))
+            carried = PatientModel.load(c.work.folder("P0001", week) / "model.json")
+            assert carried.extra["carried_over"]["from_visit"] == first
+            assert page.post("/api/lease").status_code == 200
+            if week == 2:
+                assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=PROTOCOL).status_code == 200
+            r = page.post("/api/plan", pid="P0001", visit=week, name="pumps")
+            assert r.status_code == 200 and f"visit {week}: registered plan.csv" in r.json()["recorded"], r.text
+            assert page.post("/api/run", pid="P0001", visit=week, plan_id=r.json()["plan_id"]).status_code == 200
+            m = page.follow()
+            assert m["state"] == "done" and f"visit {week}" in m["result"]["registered"], m
+            assert page.post("/api/lease/release").status_code in (200, 404)
+        assert [len(rec.visit_runs("P0001", k)) for k in (1, 2, 3)] == [0, 1, 1]
+        r = client.post("/patients/P0001/visits/3/use-latest-model", data={"csrf": page.csrf},
+                        headers={"Origin": f"http://127.0.0.1:{PORT}"})
+        assert r.status_code == 400 and "has a model already" in r.text
+
+
 def test_a_run_the_record_cannot_register_is_kept_and_said_in_one_line(tmp_path, monkeypatch):
     from ankle_ocp.app.record.api import Record
     from ankle_ocp.app.record.db import Unreachable
