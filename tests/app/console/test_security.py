@@ -287,6 +287,9 @@ def test_one_controller_at_a_time_and_a_stale_page_is_refused(tmp_path):
         r = _post(client, "/api/plan", csrf, {"tab": tab1, "pid": "P0001", "visit": n, "name": "p1"})
         assert r.status_code == 200, r.text
         plan_id = r.json()["plan_id"]
+        # (the page's heartbeat, which a browser sends every 100 ms: a plan on a loaded machine can take longer
+        # than the lease's 5 s lapse)
+        assert _post(client, "/api/lease", csrf, {"tab": tab1}).status_code == 200
         r = _post(client, "/api/run", csrf, {"tab": tab1, "pid": "P0001", "visit": n, "plan_id": "sha256:older"})
         body = r.json()
         assert r.status_code == 409 and "older plan" in body["error"] and body["plan_id"] == plan_id
