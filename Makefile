@@ -29,13 +29,19 @@ $(STAMP): pyproject.toml $(LOCK)
 emulator:
 	$(MAKE) -C hil emulator
 
-# Debian's chromium for the console's browser tests (Playwright drives it; no browser download): installed
-# when root, else one line names the package (the browser tests are then skipped, never passed).
+# Debian's chromium for the console's browser tests (Playwright drives it; no browser download) and openssl
+# for its HTTPS test's certificate: installed when root, else one line names the package (those tests are
+# then skipped, never passed).
 browser:
 	@if [ -x /usr/bin/chromium ]; then true; \
 	elif [ "$$(id -u)" = 0 ]; then echo "installing: chromium"; \
 	  apt-get update -qq || true; DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	else echo "missing Debian package: chromium (sudo apt-get install chromium); the browser tests will be skipped" >&2; fi
+	@if command -v openssl >/dev/null; then true; \
+	elif [ "$$(id -u)" = 0 ]; then echo "installing: openssl"; \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssl || apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssl; \
+	else echo "missing Debian package: openssl (sudo apt-get install openssl); the console's HTTPS test will be skipped" >&2; fi
 
 
 # Debian's PostgreSQL server programs for the record's tests (they initdb and start a throw-away
