@@ -39,8 +39,7 @@ browser:
 	else echo "missing Debian package: chromium (sudo apt-get install chromium); the browser tests will be skipped" >&2; fi
 	@if command -v openssl >/dev/null; then true; \
 	elif [ "$$(id -u)" = 0 ]; then echo "installing: openssl"; \
-	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssl || apt-get update -qq && \
-	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssl; \
+	  apt-get update -qq || true; DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssl; \
 	else echo "missing Debian package: openssl (sudo apt-get install openssl); the console's HTTPS test will be skipped" >&2; fi
 
 
