@@ -17,6 +17,7 @@ with its integer semantics, for the twin.
   position outside the session bounds by more than 1°;
 * motor-current sensing (:func:`current_step`, the firmware's integer arithmetic bit for bit): the
   offset calibrated at ENABLE, the session's current limit (SET_BOUNDS) capping the drive, the
+  brake capping it before the limit where a moving gimbal's current rises fast towards it, the
   back-off when it held for 40 ms and then ``overload``, and the ``sense`` faults.
 
 The constants are config.h's; tests/hil/test_twin_constants.py parses the C sources and fails when
