@@ -1,12 +1,12 @@
 """Accuracy of the designed session and of its refinement by a therapy run, over a population of patients.
 
     .venv/bin/python benchmarks/accuracy.py [--patients 24] [--workers 2] [--rig sim|emulator] [--no-therapy]
-                                            [--out DIR] [--seed 31] [--scheduler tcp://HOST:PORT]
+                                            [--two-stage] [--out DIR] [--seed 31] [--scheduler tcp://HOST:PORT]
 
 The product's own path, one patient per task on the project's engine
 (:func:`ankle_ocp.app.study.engine.run_tasks`, Dask): ``ankle-ocp session --rig sim --sim-fast``
-(``--staged``: ``ankle-ocp session --staged``, called in-process for its typed stop reason; the nominal twin,
-simulated time; ``--rig emulator``: the real firmware under simavr, real time),
+(called in-process for its typed stop reason; ``--two-stage``: ``ankle-ocp session --two-stage`` as a
+subprocess; the nominal twin, simulated time; ``--rig emulator``: the real firmware under simavr, real time),
 60 s budget, default ROM, the patient's hidden axes and foot; then the first therapy run of the
 default protocol (``ankle-ocp plan DIR``, ``ankle-ocp run DIR``) and ``ankle-ocp identify`` of the
 run log together with the sessions (where ``identify`` refuses to combine them, of the run log
@@ -166,7 +166,7 @@ def _acq_seconds(sessions: list[Path]) -> float:
 
 
 def staged_session(folder: Path, rig: str, axes, side: str, state: Path) -> tuple[int, str]:
-    """``ankle-ocp session --staged`` (the pipeline's :class:`~ankle_ocp.app.pipeline.sessions.Staged`),
+    """``ankle-ocp session`` (the pipeline's :class:`~ankle_ocp.app.pipeline.sessions.Staged`),
     called in-process for its typed stop reason and decisions, written to ``stages.json`` here.
     Returns (exit code, the stop's reason)."""
     from ankle_ocp.app.pipeline import Outcome, RigSpec, SessionRequest, session
@@ -184,7 +184,7 @@ def staged_session(folder: Path, rig: str, axes, side: str, state: Path) -> tupl
     return 0, ""
 
 
-def one_patient(patient: dict, rig: str, workdir: str, therapy: bool, staged: bool = False) -> dict:
+def one_patient(patient: dict, rig: str, workdir: str, therapy: bool, staged: bool = True) -> dict:
     """Session (and therapy run, and its refinement) of one patient; a failed command is a row that says so."""
     folder = Path(workdir) / patient["key"]
     folder.mkdir(parents=True, exist_ok=True)
@@ -199,7 +199,7 @@ def one_patient(patient: dict, rig: str, workdir: str, therapy: bool, staged: bo
     if staged:
         rc, err = staged_session(sess, rig, axes, side, folder / "state")
     else:
-        rc, _, err = _cli(["session", *rig_args, "--out", str(sess), "--force"], log)
+        rc, _, err = _cli(["session", "--two-stage", *rig_args, "--out", str(sess), "--force"], log)
     row["session_wall_s"] = time.perf_counter() - t0
     if (sess / "stages.json").exists():
         row["stages_record"] = json.loads((sess / "stages.json").read_text())
@@ -348,9 +348,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT")
     ap.add_argument("--out", type=Path, default=Path("/tmp/accuracy"), help="work folder (rows kept: resumes)")
     ap.add_argument("--only", default=None, help="comma-separated patient keys (e.g. tail0,draw9)")
-    ap.add_argument("--staged", action="store_true",
-                    help="ankle-ocp session --staged (as many stages as pay, identification.stages) instead of "
-                         "the two-stage ankle-ocp session")
+    kind = ap.add_mutually_exclusive_group()
+    kind.add_argument("--two-stage", action="store_true", help="ankle-ocp session --two-stage instead of the default")
+    kind.add_argument("--staged", action="store_true", help="the default ankle-ocp session (accepted for the records)")
     args = ap.parse_args(argv)
     pop = population(args.patients, args.seed)
     if args.only:
@@ -358,7 +358,7 @@ def main(argv=None) -> int:
         pop = [p for p in pop if p["key"] in keep]
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    jobs = [(p["key"], (p, args.rig, str(args.out), not args.no_therapy, args.staged)) for p in pop]
+    jobs = [(p["key"], (p, args.rig, str(args.out), not args.no_therapy, not args.two_stage)) for p in pop]
     rows = run_tasks(one_patient, jobs, args.out / "rows", workers=args.workers, scheduler=args.scheduler,
                      label="patients")
     print_table(rows, time.perf_counter() - t0, args)

@@ -37,7 +37,7 @@ WORKFLOW = """\
 Identify a patient's ankle axes on the rig, plan therapy about them, run it. The workflow, with the
 foot strapped at neutral, into the patient's session folder DIR:
   1. ankle-ocp home --rig /dev/ttyACM0                confirm neutral, zero the rig's encoders
-  2. ankle-ocp session --rig /dev/ttyACM0 --out DIR   designed acquisition, two stages -> DIR/model.json
+  2. ankle-ocp session --rig /dev/ttyACM0 --out DIR   designed acquisition, staged     -> DIR/model.json
   3. ankle-ocp plan DIR                               therapy about the ankle's axes   -> DIR/plan.csv
   4. ankle-ocp run DIR --rig /dev/ttyACM0             on the rig                       -> DIR/run_log.csv
   5. ankle-ocp report DIR                             one page for the file            -> DIR/report.html

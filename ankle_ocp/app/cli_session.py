@@ -1,11 +1,12 @@
-"""``ankle-ocp session``: the designed acquisition in one step (two stages, or ``--staged`` as many as
-pay), into one session folder.
+"""``ankle-ocp session``: the designed acquisition in one step (as many stages as pay, or
+``--two-stage``), into one session folder.
 
     ankle-ocp session --rig sim|emulator|SERIAL_PORT --out DIR [--rom DF,PF,INV,EV] [--duration-s T]
                       [--first-s T1] [--side right|left] [--resume] [--force] ...
 
 The options become a :class:`~ankle_ocp.app.pipeline.SessionRequest`; the pipeline's session runs
-the six stages (design, acquire, identify, twice), each the pipeline's own stage, and this command
+its stages (design, acquire, identify, then a decision and design, acquire, identify per later
+stage; ``--two-stage``: six), each the pipeline's own stage, and this command
 prints each stage's result as that stage's command would. A stop keeps every file written and names
 the stage and the command that continues (``--resume``, or first the stage to redo by hand).
 """
@@ -20,7 +21,7 @@ from ankle_ocp.app.cli_rig import add_current_limit_option, confirmer
 from ankle_ocp.app.cliutil import Display, add_patient_option, non_negative, parse_axes, patient_ref, said_recorded
 from ankle_ocp.app.pipeline import (Controls, DesignRequest, DesignResult, IdentifyResult, RigSpec, SessionRequest,
                                     session)
-from ankle_ocp.app.pipeline.designs import NextStageResult
+from ankle_ocp.app.pipeline.designs import NextStageRequest, NextStageResult
 from ankle_ocp.errors import AnkleOcpError, BadInput
 from identification.stages import StopReason
 from ankle_ocp.rom import DEFAULT_ROM, Rom
@@ -45,12 +46,16 @@ def _float(text: str) -> float:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "session", help="the designed identification in one step: design, acquire, identify, twice, into DIR",
-        description="The two-stage designed acquisition in one command: a first pattern safe for 99.9 %% of the "
-                    "population prior, its acquisition and model, a second pattern designed for that model and the "
-                    "poses already measured, its acquisition, and the joint identification of both sessions; all "
-                    "files in the session folder DIR (pattern_first.csv, session_first.csv, model_first.json, "
-                    "pattern_second.csv, session_second.csv, model.json). A command of its own rather than "
+        "session", help="the designed identification in one step: design, acquire, identify, while it pays, into DIR",
+        description="The designed acquisition in one command: a first pattern safe for 99.9 %% of the population "
+                    "prior, its acquisition and model; then, while it pays, a next stage designed for the patients "
+                    "the estimate so far allows (stop-and-go while a cone is wide, a continuous sweep when it "
+                    "carries more), its acquisition and the fit of every session so far, until both 95 %% cones "
+                    "are within --target-cone-deg or the budget is spent (the command says which); the joint fit "
+                    "into model.json. All files in the session folder DIR (pattern_first.csv, session_first.csv, "
+                    "model_first.json, pattern_second.csv, session_second.csv, model_2.json, pattern_3.csv ...). "
+                    "--two-stage: one second pattern for the first model, its acquisition and the joint fit. "
+                    "A command of its own rather than "
                     "'acquire --design': acquire records one session from one pattern into one CSV, this designs "
                     "and identifies too and fills a folder. A stop (rig fault, refused fit, Ctrl-C) keeps every "
                     "file and prints the command that continues (--resume).")
@@ -63,19 +68,24 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"of it, the first, population-safe stage, in s (default {S.first_s:g})")
     p.add_argument("--side", choices=("right", "left"), default=None,
                    help="which foot is in the rig (default: the patient's in the record with --patient, else right)")
-    p.add_argument("--staged", action="store_true",
-                   help="keep going while it pays: after the first stage, each next stage designed for the patients "
-                        "the estimate so far allows (stop-and-go while a cone is wide, a continuous sweep at the end "
-                        "when it carries more), until both 95 %% cones are within --target-cone-deg or the budget is "
-                        "spent (later stages: pattern_3.csv, session_3.csv, model_2.json ...; the last fit model.json)")
+    kind = p.add_mutually_exclusive_group()
+    kind.add_argument("--two-stage", action="store_true",
+                      help="the two-stage session instead: one second pattern designed for the first model and the "
+                           "poses measured, its acquisition and the joint fit of both (pattern_first.csv, "
+                           "session_first.csv, model_first.json, pattern_second.csv, session_second.csv, model.json)")
+    kind.add_argument("--staged", action="store_true",
+                      help="as many stages as pay (the default; accepted for the scripts that give it)")
     p.add_argument("--target-cone-deg", type=_float, default=S.target_cone_deg,
-                   help=f"with --staged: stop when both 95 %% cones are within this (default {S.target_cone_deg:g} deg)")
+                   help=f"stop when both 95 %% cones are within this (default {S.target_cone_deg:g} deg; not with "
+                        "--two-stage)")
     p.add_argument("--patient-id", default=None, help="pseudonymous patient id stored in the model (no names)")
     p.add_argument("--rig-id", default=None, help="id of this rig stored in the sessions and the model")
     p.add_argument("--no-refine", action="store_true", help="design: greedy only (skip the Ipopt refinement)")
     p.add_argument("--resume", action="store_true",
-                   help="continue a stopped session in DIR: reuse each stage's file that is there and whole; a "
-                        "cut-off session is kept under a new name (session_*.stopped-N.csv) and acquired again")
+                   help="continue a stopped session in DIR as it was started (--two-stage or not): reuse each "
+                        "stage's file that is there and whole (a later stage's decision and design are made again "
+                        "from the fits reused); a cut-off session is kept under a new name "
+                        "(session_*.stopped-N.csv) and acquired again")
     p.add_argument("--rig", required=True, metavar="sim|emulator|SERIAL_PORT",
                    help="sim: in-process digital twin; emulator: the real firmware on an emulated ATmega2560; "
                         "otherwise a serial port (e.g. /dev/ttyACM0)")
@@ -121,12 +131,15 @@ def request(args: argparse.Namespace) -> SessionRequest:
     rom = Rom.parse(args.rom)                            # bad input before anything is written or moved
     if args.confirm and not args.home:
         raise BadInput("confirms neutral for homing: give it with --home", where="--confirm")
+    if args.two_stage and args.target_cone_deg != S.target_cone_deg:
+        raise BadInput("stops a session of as many stages as pay; a --two-stage session always makes two",
+                       where="--target-cone-deg")
     axes = parse_axes(args.sim_axes, "--sim-axes") if args.sim_axes is not None else None
     rig = RigSpec(args.rig, axes, args.side, args.backlash_deg, args.sim_fast, sim_seed=args.sim_seed,
                   config=args.rig_config, state_dir=args.state_dir, rig_id=args.rig_id,
                   home_first=confirmer(args) if args.home else None)
     return SessionRequest(args.out, rig, rom, args.duration_s, args.first_s, args.patient_id, not args.no_refine,
-                          args.resume, args.force, patient=patient_ref(args), staged=args.staged,
+                          args.resume, args.force, patient=patient_ref(args), staged=not args.two_stage,
                           target_cone_deg=args.target_cone_deg, current_limit_a=args.current_limit_a)
 
 
@@ -163,10 +176,13 @@ def run(args: argparse.Namespace) -> int:
         res = session(replace(req, controls=Controls(**shown.callbacks(), result=show)))
     stop = res.stop
     if stop is not None:
-        again = "--force" if req.staged else "--resume"    # a staged session's stages depend on its fits: afresh
-        resume = " ".join(shlex.quote(w) for w in ["ankle-ocp", "session", *_given_options(args), again])
+        resume = " ".join(shlex.quote(w) for w in ["ankle-ocp", "session", *_given_options(args), "--resume"])
         how = resume
-        if stop.redo is not None:
+        if stop.redo is not None and isinstance(stop.redo.request, NextStageRequest):
+            # a later stage's pattern not driven: resuming designs it again from the same fits
+            afresh = " ".join(shlex.quote(w) for w in ["ankle-ocp", "session", *_given_options(args), "--force"])
+            how = f"{afresh} with other options (e.g. a narrower --rom; resuming alone repeats the refusal)"
+        elif stop.redo is not None:
             # a refused fit or design, or a pattern not driven: resuming alone would refuse it again
             cmd = cli_design.words if isinstance(stop.redo.request, DesignRequest) else cli_identify.words
             by_hand = " ".join(shlex.quote(w) for w in ["ankle-ocp", *cmd(stop.redo.request), "--force"])

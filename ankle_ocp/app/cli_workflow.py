@@ -19,7 +19,7 @@ def register_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="the whole workflow on a synthetic patient: acquire, identify, plan, run, report",
         description="A synthetic patient with non-textbook axes on the simulated rig (default) or the emulated "
-                    "firmware: the designed two-stage acquisition and identification ('ankle-ocp session', each "
+                    "firmware: the designed acquisition and identification ('ankle-ocp session', each "
                     "acquisition inside its joint-space envelope), the default protocol planned about the "
                     "identified axes, execution with tracking, and an HTML report, all in one session folder. "
                     "No hardware.")
@@ -36,7 +36,7 @@ def register_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="replace the session files of a non-empty DIR")
     p.add_argument("--pattern", default=None, metavar="paper|grid:AMP:N|PATTERN.csv",
                    help="acquire this one pattern without a joint-space envelope (the twin's synthetic patient "
-                        "allows it) instead of the designed two-stage session (default)")
+                        "allows it) instead of the designed session (default)")
     p.add_argument("--continuous", action="store_true",
                    help="acquire continuously: sweep the pattern for --duration-s and record every telemetry row")
     p.add_argument("--duration-s", type=float, default=None, metavar="T",

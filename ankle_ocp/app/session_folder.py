@@ -10,10 +10,11 @@ Layout (fixed names, so ``ankle-ocp report FOLDER`` finds everything)::
     run_log.csv          execution (run → analysis)            docs/formats.md#run-log
     report.html          ankle-ocp report
 
-``ankle-ocp session`` (the two-stage designed acquisition) adds ``pattern_first.csv``,
-``session_first.csv``, ``model_first.json``, ``pattern_second.csv`` and ``session_second.csv``;
-its ``model.json`` is the joint fit of both sessions, and without a ``session.csv`` the two
-sessions stand for it (:meth:`SessionFolder.session_files`).
+``ankle-ocp session`` (the designed acquisition) adds ``pattern_first.csv``,
+``session_first.csv``, ``model_first.json``, ``pattern_second.csv`` and ``session_second.csv``,
+and for each later stage K ``pattern_K.csv``, ``session_K.csv`` and the fit so far ``model_K-1.json``
+(``--two-stage``: the first five only); its ``model.json`` is the joint fit of every session, and
+without a ``session.csv`` the sessions stand for it (:meth:`SessionFolder.session_files`).
 
 Any file may be missing (a stage not run yet); :meth:`SessionFolder.stages` says which. The
 ``load_*`` methods return ``None`` for a missing file and raise
@@ -43,7 +44,7 @@ FILES = {
     "model_refined": "model_refined.json",       #: a therapy run's refinement of the model (its verdict inside)
 }
 
-#: the two-stage designed acquisition of ``ankle-ocp session`` (its ``model.json`` is FILES["model"])
+#: the first two stages of ``ankle-ocp session`` (its ``model.json`` is FILES["model"])
 TWO_STAGE_FILES = {
     "pattern_first": "pattern_first.csv",
     "session_first": "session_first.csv",
@@ -52,7 +53,7 @@ TWO_STAGE_FILES = {
     "session_second": "session_second.csv",
 }
 
-#: a staged session's later stages (``ankle-ocp session --staged``): the most stages it makes, and
+#: a session's later stages (not with ``--two-stage``): the most stages it makes, and
 #: the names of their files (pattern_K.csv, session_K.csv for K >= 3; model_K.json for K >= 2)
 MAX_STAGES = 24
 STAGED_FILES = {**{f"{kind}_{k}": f"{kind}_{k}.csv" for k in range(3, MAX_STAGES + 1) for kind in ("pattern", "session")},
@@ -118,8 +119,8 @@ class SessionFolder:
                            file=str(self.root))
 
     def session_files(self) -> list[Path]:
-        """The acquisition's files: ``session.csv``, else the sessions of ``ankle-ocp session`` (two, or
-        with ``--staged`` also ``session_3.csv`` ... in order)."""
+        """The acquisition's files: ``session.csv``, else the sessions of ``ankle-ocp session``
+        (``session_first.csv``, ``session_second.csv``, ``session_3.csv`` ... in order)."""
         if self.has("session"):
             return [self.path("session")]
         later = sorted((p for p in self.root.glob("session_*.csv") if p.stem[8:].isdigit()), key=lambda p: int(p.stem[8:]))

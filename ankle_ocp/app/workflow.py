@@ -5,7 +5,7 @@ writes its own file there, exactly as the separate commands would (``ankle-ocp a
 ``identify``, ``plan``, ``run``, ``report``), so a session can be continued or redone one stage at a
 time. :func:`run_demo` strings them together for a synthetic patient on the simulated rig (or the
 emulated firmware) — what ``ankle-ocp demo`` and ``make demo`` run: by default the acquisition a
-patient would get, ``ankle-ocp session`` (designed, two stages, each guarded by its joint-space
+patient would get, ``ankle-ocp session`` (designed, stages while they pay, each guarded by its joint-space
 envelope), then plan, run and report.
 
 Where a stage loads the patient model for the rig (plan, run) it checks it against the foot in the
@@ -158,12 +158,12 @@ def stage_acquire(folder: SessionFolder, rig, pattern: str, rep: Reporter, *, co
 
 def stage_session(folder: SessionFolder, rig: str, axes, rep: Reporter, *, side: str, patient_id: str | None,
                   rig_id: str, realtime: bool = False) -> PatientModel:
-    """The designed two-stage acquisition and its identification, the session pipeline of
-    ``ankle-ocp session`` (the command it stands for is printed): a first pattern safe for 99.9 %
-    of the population, acquired inside the population envelope; its model; a second pattern for
-    that model, acquired inside the envelope of the patients the model allows; the joint fit into
-    ``model.json``. Each acquisition is a new simulated board homed at the foot's true neutral
-    (``--home --confirm``), its zero kept in a state folder of its own for the demo."""
+    """The designed acquisition and its identification, the session pipeline of ``ankle-ocp
+    session`` (the command it stands for is printed): a first pattern safe for 99.9 % of the
+    population, acquired inside the population envelope; its model; then, while it pays, a next
+    stage designed for the patients the estimate allows, acquired inside their envelope; the joint
+    fit into ``model.json``. Each acquisition is a new simulated board homed at the foot's true
+    neutral (``--home --confirm``), its zero kept in a state folder of its own for the demo."""
     fast = rig == "sim" and not realtime
     with tempfile.TemporaryDirectory(prefix="ankle-ocp-demo-rig-") as state:
         spec = RigSpec(rig, tuple(axes), side, sim_fast=fast, state_dir=state, rig_id=rig_id,
@@ -177,8 +177,9 @@ def stage_session(folder: SessionFolder, rig: str, axes, rep: Reporter, *, side:
         with rep.timed("Designed acquisition + identification"):
             res = sessions.session(req)
     if res.stop is not None:
-        raise StageFailed(f"the session stopped at stage {res.stop.index}/6 ({res.stop.stage.title}): "
+        raise StageFailed(f"the session stopped at stage {res.stop.index} ({res.stop.stage.title}): "
                           f"{res.stop.reason}", res.stop.exit_code)
+    rep.print(f"  session: {len(res.acquisitions)} acquisition(s), stopped because: {res.stopped_because.value}")
     return PatientModel.load(folder.path("model"))
 
 
@@ -307,7 +308,7 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
              quiet: bool = False, continuous_s: float | None = None) -> DemoResult:
     """Synthetic patient → acquisition on the rig → identification → plan → execution → report.
 
-    The acquisition is the designed two-stage ``ankle-ocp session`` (:func:`stage_session`), unless
+    The acquisition is the designed ``ankle-ocp session`` (:func:`stage_session`), unless
     ``pattern`` is given or ``continuous_s`` (the pattern, default ``DEMO_PATTERN``, swept for that
     long, every telemetry row recorded): one pattern acquired without an envelope, which only the
     twin's synthetic patient allows.
@@ -344,7 +345,7 @@ def run_demo(out: str | Path = "demo-output", *, rig: str = "sim", force: bool =
 
     rig_kw = {"realtime": realtime} if rig == "sim" else {}
     if pattern is None and continuous_s is None:
-        rep.rule("1-2. Designed acquisition and identification (ankle-ocp session, two stages)")
+        rep.rule("1-2. Designed acquisition and identification (ankle-ocp session, stages while they pay)")
         ident = None
         m = stage_session(folder, rig, axes, rep, side=side, patient_id=patient_id, rig_id=rig_id, realtime=realtime)
         rep.print(f"  -> {', '.join(p.name for p in folder.session_files())}, {folder.path('model').name}")

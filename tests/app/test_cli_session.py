@@ -1,6 +1,7 @@
-"""``ankle-ocp session`` on the twin (simulated clock): the two-stage designed acquisition in one step
-recovers the hidden axes; a stop in the second acquisition keeps what was written and names the
-command that continues; bad input is refused before anything moves."""
+"""``ankle-ocp session --two-stage`` on the twin (simulated clock): the two-stage designed acquisition
+in one step recovers the hidden axes; a stop in the second acquisition keeps what was written and
+names the command that continues; bad input is refused before anything moves. (The session's
+default, as many stages as pay: tests/app/test_staged_session.py.)"""
 from __future__ import annotations
 
 import contextlib
@@ -22,8 +23,8 @@ from tests.helpers import fast_sim_factory
 
 HIDDEN = (14.0, 75.0, 38.0, 26.0)
 #: short enough for a test, long enough that the first session determines both axes
-BASE = ["session", "--rig", "sim", "--sim-axes", ",".join(map(str, HIDDEN)), "--duration-s", "30", "--first-s", "15",
-        "--no-refine"]
+BASE = ["session", "--two-stage", "--rig", "sim", "--sim-axes", ",".join(map(str, HIDDEN)), "--duration-s", "30",
+        "--first-s", "15", "--no-refine"]
 FIRST_STAGES = ("pattern_first.csv", "session_first.csv", "model_first.json", "pattern_second.csv")
 
 
@@ -237,6 +238,22 @@ def test_resume_with_other_options_than_the_folders_patterns_is_refused(full, tm
         assert rc == 2 and "pattern_first.csv" in err and what in err and "--resume" in err, err
         assert len(err.strip().splitlines()) == 1
     assert sorted(p.name for p in folder.iterdir()) == before
+
+
+def test_resume_continues_a_session_as_it_was_started(full, tmp_path, capsys, fast_rig):
+    """A two-stage folder resumed without --two-stage (now the staged default) is refused, one line
+    naming its second pattern; --target-cone-deg does not apply to it."""
+    folder = tmp_path / "DIR"
+    shutil.copytree(full[0], folder)
+    (folder / "session_second.csv").unlink()
+    before = sorted(p.name for p in folder.iterdir())
+    staged = [a for a in BASE if a != "--two-stage"]
+    rc, _, err = run_cli([*staged, "--out", folder, "--resume"], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "pattern_second.csv" in err and "two-stage session" in err and "--two-stage" in err, err
+    rc, _, err = run_cli([*BASE, "--target-cone-deg", "0.1", "--out", folder, "--resume"], capsys)
+    assert rc == 2 and "--target-cone-deg" in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in folder.iterdir()) == before and not fast_rig[0]
 
 
 def test_the_session_limits_the_current_of_both_acquisitions():

@@ -18,6 +18,7 @@ from ankle_ocp.anatomy import REFERENCES, clinical_angles
 from ankle_ocp.errors import BadInput
 from ankle_ocp.model import PatientModel
 from ankle_ocp.app.report import build_report, write_report
+from ankle_ocp.app.session_folder import SessionFolder
 from tests.conftest import run_cli
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -75,7 +76,10 @@ def test_numbers_match_the_model_json(folder, report):
             assert f"{v:.2f}°" in txt, (key, v)
     assert f"{d['fit']['rms_residual']:.3f}°" in txt
     assert f"{d['fit']['residual_variance_ratio']:.2f}" in txt
-    assert f"{d['fit']['n_samples']} of {d['fit']['n_samples']} in session_first.csv + session_second.csv" in txt
+    rows = sum(a["rows_recorded"] for a in d["fit"]["acquisitions"])      # the demo's session ends with a sweep
+    files = " + ".join(p.name for p in SessionFolder(folder).session_files())
+    assert files.startswith("session_first.csv + session_second.csv + session_3.csv")
+    assert f"{d['fit']['n_samples']} of {rows} in {files}" in txt and d["fit"]["n_samples"] < rows
     for k in ("patient_id", "rig_id", "software_version", "date"):
         assert d[k] in txt
     model = PatientModel.from_dict(d)

@@ -1,6 +1,9 @@
-"""``ankle-ocp session --staged``: stages while they pay, each designed for the patients the
-estimate so far allows and gated as a second stage is, and a stop that says why (typed)."""
+"""``ankle-ocp session`` (its default, as many stages as pay): stages while they pay, each designed
+for the patients the estimate so far allows and gated as a second stage is, a stop that says why
+(typed), and ``--resume`` of a stopped one."""
 from __future__ import annotations
+
+import shlex
 
 from ankle_ocp.app.pipeline import Outcome, RigSpec, SessionRequest, session
 from ankle_ocp.formats.pattern import read_pattern
@@ -9,6 +12,8 @@ from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from identification.design_options import PATH_ROM_TOL_DEG
 from identification.stages import StopReason
 from tests.conftest import run_cli
+from tests.helpers import fast_sim_factory
+from hil import rig as rigs
 
 #: the demo's patient: a left foot far from the population mean (two stages leave its STJ cone wide)
 AXES = (14.0, 72.0, 35.0, 28.0)
@@ -20,7 +25,7 @@ def twin() -> RigSpec:
 
 def test_a_staged_session_goes_on_while_the_cones_are_wide_and_stops_at_the_target(tmp_path):
     folder = tmp_path / "DIR"
-    res = session(SessionRequest(folder, twin(), staged=True, current_limit_a=0.75))
+    res = session(SessionRequest(folder, twin(), current_limit_a=0.75))
     assert res.outcome is Outcome.COMPLETED and res.stopped_because is StopReason.TARGET
     assert len(res.acquisitions) > 2, [s.stage.key for s in res.stages]
     assert {a.request.current_limit_a for a in res.acquisitions} == {0.75}         # every stage's acquisition
@@ -45,7 +50,7 @@ def test_a_staged_session_goes_on_while_the_cones_are_wide_and_stops_at_the_targ
 
 def test_the_command_says_why_a_staged_session_stopped(tmp_path, capsys):
     base = ["session", "--rig", "sim", "--sim-fast", "--home", "--confirm", "--sim-axes", ",".join(map(str, AXES)),
-            "--side", "left", "--staged"]
+            "--side", "left"]
     # 5 s left after the first stage: too little for another (at least 8 s)
     rc, out, err = run_cli(base + ["--duration-s", "20", "--out", tmp_path / "A"], capsys)
     assert rc == 0, err
@@ -56,5 +61,36 @@ def test_the_command_says_why_a_staged_session_stopped(tmp_path, capsys):
     assert "done after 1 stage(s): target reached" in out and "both within 90 deg" in out
     rc, out, err = run_cli(base + ["--target-cone-deg", "0", "--out", tmp_path / "C"], capsys)
     assert rc == 2 and "--target-cone-deg" in err and not (tmp_path / "C").exists()
-    rc, out, err = run_cli(base + ["--resume", "--out", tmp_path / "B"], capsys)
-    assert rc == 2 and "--resume" in err and "--force" in err
+    rc, out, err = run_cli(base + ["--staged", "--two-stage", "--out", tmp_path / "D"], capsys)
+    assert rc == 2 and "--two-stage" in err and not (tmp_path / "D").exists()
+
+
+def test_a_stopped_session_is_resumed_from_the_stages_written(tmp_path, capsys, monkeypatch):
+    """The stop button in the second acquisition: the first stage and its fit are reused, the next
+    stage decided and designed again from them (the same pattern), the cut-off recording kept aside
+    and acquired again, and the session completes as one that was never stopped."""
+    made: list = []
+    stop = (3.0, lambda r: len(made) == 4 and r.set_button(True))         # in the second run's second acquisition
+    monkeypatch.setattr(rigs, "open_rig", fast_sim_factory(made, [stop]))
+    base = ["session", "--rig", "sim", "--sim-axes", "14,75,38,26", "--duration-s", "30", "--no-refine"]
+    rc, _, err = run_cli(base + ["--out", tmp_path / "A"], capsys)        # never stopped: the reference
+    assert rc == 0 and len(made) == 2, err
+    rc, _, err = run_cli(base + ["--out", tmp_path / "B"], capsys)
+    line = err.strip()
+    assert rc == 3 and len(line.splitlines()) == 1 and "stop_button" in line, err
+    assert "stopped at stage 5 (acquisition 2" in line and len(made) == 4, line
+    first = {n: (tmp_path / "B" / n).read_bytes() for n in ("session_first.csv", "model_first.json")}
+    resume = shlex.split(line.split("continue with: ", 1)[1])
+    assert resume[:2] == ["ankle-ocp", "session"] and resume[-1] == "--resume", resume
+    made.clear()
+    rc, out, err = run_cli(resume[1:], capsys)
+    assert rc == 0, err
+    assert "stage 2 first acquisition: using" in out and "was cut off; kept as session_second.stopped-1.csv" in out
+    assert len(made) == 1 and all((tmp_path / "B" / n).read_bytes() == b for n, b in first.items())
+    assert read_session(tmp_path / "B" / "session_second.stopped-1.csv").header.stopped is not None
+    a, b = tmp_path / "A", tmp_path / "B"
+    assert (b / "pattern_second.csv").read_text() == (a / "pattern_second.csv").read_text().replace(str(a), str(b))
+    ma, mb = PatientModel.load(a / "model.json"), PatientModel.load(b / "model.json")
+    used = [[(x["mode"], x["rows_recorded"]) for x in m.extra["fit"]["acquisitions"]] for m in (ma, mb)]
+    assert used[0] == used[1] and len(used[0]) >= 2, used
+    assert axis_angle_between_deg(ma.stj_axis(), mb.stj_axis()) < 0.5 * ma.stj_ci95_deg

@@ -156,20 +156,20 @@ def test_therapy_planned_from_the_estimate_and_run_on_the_true_ankle(tmp_path):
     assert 0 < row["rms_tracking_deg"] <= row["peak_tracking_deg"] < 2
 
 
-def test_the_two_stage_arm_is_the_session_a_clinician_runs(tmp_path, capsys):
+def test_the_session_arm_is_the_session_a_clinician_runs(tmp_path, capsys):
     """A study row's identified axes are those of ``ankle-ocp session --rig sim --sim-fast`` on the
     same twin (the patient's axes, foot, ROM, backlash and friction seed), to 1e-9: the arm is the
-    session pipeline, population rule, envelopes and second-stage rule included."""
+    session pipeline, population rule, envelopes and every later stage's rule included."""
     from ankle_ocp.app.study.tasks import run_task
     from ankle_ocp.model import PatientModel
 
     study = parse_study({"study": {"patients": 1, "seed": 3, "budget_s": 30},
                          "patients": {"prior": "fixed", "jitter_deg": 3.0, "left_fraction": 1.0},
                          "rig": {"backlash_deg": [0.0, 0.05]},
-                         "arm": [{"name": "two-stage", "pattern": "two-stage", "first_s": 15}]}, "arm.toml")
+                         "arm": [{"name": "product", "pattern": "session", "first_s": 15}]}, "arm.toml")
     p = draw_patient(study, 0)
     assert p.side == "left" and p.rig_seed is not None and p.backlash_deg > 0
-    row = run_task(study, 0, "two-stage")["row"]
+    row = run_task(study, 0, "product")["row"]
     assert row["error"] == "", row["error"]
     rc, out, err = run_cli(["session", "--rig", "sim", "--sim-fast", "--sim-axes", ",".join(map(repr, p.axes_deg)),
                             "--side", p.side, "--rom", p.rom.text(), "--duration-s", "30", "--first-s", "15",
@@ -179,5 +179,6 @@ def test_the_two_stage_arm_is_the_session_a_clinician_runs(tmp_path, capsys):
     m = PatientModel.load(tmp_path / "DIR" / "model.json")
     got = [float(v) for v in row["identified_axes_deg"].split(";")]
     assert got == pytest.approx([m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg], abs=1e-9, rel=0)
-    assert row["n_poses"] == sum(s["n_samples"] for s in m.extra["sessions"])
+    assert row["n_poses"] == sum(a["rows_recorded"] for a in m.extra["fit"]["acquisitions"]) > 0
+    assert len(m.extra["fit"]["acquisitions"]) >= 2                     # the stages after the first one
     assert 0 < row["ttj_err_deg"] < 1.0 and row["acq_s"] <= 30.5

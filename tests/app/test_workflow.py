@@ -25,28 +25,34 @@ from trajectories.protocol import Exercise, Protocol
 def test_sim_workflow_writes_every_stage(demo):
     sf = demo.folder
     for key in FILES:
-        # the designed session: its two sessions stand for session.csv; a run refines the model only for a patient
+        # the designed session: its sessions stand for session.csv; a run refines the model only for a patient
         if key not in ("session", "model_refined"):
             assert sf.has(key), f"{FILES[key]} missing"
     for key in TWO_STAGE_FILES:
         assert sf.has(key), f"{TWO_STAGE_FILES[key]} missing"
-    assert [p.name for p in sf.session_files()] == ["session_first.csv", "session_second.csv"]
+    names = [p.name for p in sf.session_files()]
+    # the demo's patient is far from the population mean: two stages leave a cone wide, the session goes on
+    assert names == ["session_first.csv", "session_second.csv"] + [f"session_{k}.csv" for k in range(3, len(names) + 1)]
+    assert len(names) >= 3 and all(sf.root.joinpath(f"model_{k}.json").is_file() for k in range(2, len(names)))
     assert all(s["present"] for s in sf.stages())
     assert demo.run.completed and demo.run.fault == 0
 
 
 def test_the_demo_acquires_a_designed_pattern_inside_the_envelopes(demo):
     """make demo acquires what a patient would get (docs/safety.md H6): the population-safe first
-    pattern inside the population envelope, the second inside the envelope of the patients the
-    first model allows."""
+    pattern inside the population envelope, each later one inside the envelope of the patients the
+    fit before it allows."""
     sf = demo.folder
-    heads = [[c for c in read_session(sf.path(k)).comments if c.startswith("envelope: ")]
-             for k in ("session_first", "session_second")]
+    sessions = sf.session_files()
+    heads = [[c for c in read_session(p).comments if c.startswith("envelope: ")] for p in sessions]
     assert heads[0] and heads[0][0].startswith("envelope: population") and "left foot" in heads[0][0]
-    # the second: every patient the first model's estimate allows (the second design's prior points)
-    assert heads[1] and heads[1][0].startswith("envelope: population") and "the estimate of model_first.json times the anatomy prior" in heads[1][0]
-    for k in ("pattern_first", "pattern_second"):
-        assert "99.9 % safe established" in sf.path(k).read_text()
+    # each later one: every patient the last fit's estimate allows (its design's prior points)
+    fits = ["model_first.json"] + [f"model_{k}.json" for k in range(2, len(sessions))]
+    for head, fit in zip(heads[1:], fits, strict=True):
+        assert head and head[0].startswith("envelope: population") and f"the estimate of {fit} times the anatomy prior" in head[0]
+    for p in sessions:
+        pattern = p.with_name(p.name.replace("session", "pattern"))
+        assert "99.9 % safe established" in pattern.read_text(), pattern
 
 
 def test_sim_workflow_identifies_the_hidden_axes(demo):

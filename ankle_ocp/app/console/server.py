@@ -678,7 +678,7 @@ def build_app(console: Console) -> Starlette:
         return _start("check", f"check of rig {rig.id()}", work)
 
     async def api_session(request: Request):
-        """The designed session (two designed acquisitions and the joint fit) into the visit's folder."""
+        """The designed session (``ankle-ocp session``: stages while they pay, the joint fit) into the visit's folder."""
         data = await _json(request)
         _controller(request, data)
         _refuse_while_moving()
@@ -695,7 +695,7 @@ def build_app(console: Console) -> Starlette:
             res = pipeline.session(req)
             if res.outcome is not Outcome.COMPLETED:
                 s = res.stop
-                where = f"at stage {s.index}/6 ({s.stage.title}); kept: {', '.join(s.kept)}"
+                where = f"at stage {s.index} ({s.stage.title}); kept: {', '.join(s.kept)}"
                 return {"outcome": res.outcome, "stage": s.stage.key, "detail": where,
                         "message": f"stopped {where}: {s.reason}; Continue the session resumes it"}
             said = _recorded(c, p.pid, n, res.recorded)

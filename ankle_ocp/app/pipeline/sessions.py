@@ -4,20 +4,22 @@
 own stage (:func:`~ankle_ocp.app.pipeline.designs.design`, :func:`~ankle_ocp.app.pipeline.acquisitions.
 acquire`, :func:`~ankle_ocp.app.pipeline.identifications.identify`) given its request, so its checks are
 the same as on its own. The plan is asked for the next stage after each one (a stopping rule may
-decide from the results so far); :class:`TwoStage` is the two-stage design of ``ankle-ocp
-session``: a first pattern safe for 99.9 % of the population prior, its acquisition inside the
-population envelope and its model; a second pattern designed for that model and the poses already
-measured, its acquisition inside the envelope of the patients the model allows; the joint fit.
-:class:`Staged` (``ankle-ocp session --staged``) keeps going while it pays: after the same first
-stage, each next stage is decided and designed by :func:`identification.stages.next_stage` for the
-patients the estimate so far allows (the same population rule as a second stage's; a sweep only
-when its passes retrace the designed moves), until both 95 % cones are within the target or the
-budget is spent; the result says which (:class:`~identification.stages.StopReason`).
+decide from the results so far). :class:`Staged` (``ankle-ocp session``, the default) keeps going
+while it pays: a first pattern safe for 99.9 % of the population prior, its acquisition inside the
+population envelope and its model; then each next stage decided and designed by
+:func:`identification.stages.next_stage` for the patients the estimate so far allows (the population
+rule of a second stage; a sweep only when its passes retrace the designed moves), until both 95 %
+cones are within the target or the budget is spent; the result says which
+(:class:`~identification.stages.StopReason`). :class:`TwoStage` (``ankle-ocp session --two-stage``)
+is the same first stage, one second pattern designed for its model and the poses measured, its
+acquisition inside the envelope of the patients the model allows, and the joint fit.
 
 A stage that stops keeps every file written: the result says which stage, why, the exit code of
 its cause, and which stage must be redone with other options before the session can continue
-(``resume``: each stage whose file is there and whole is reused; a cut-off recording is kept under
-a new name and acquired again; recorded data is never replaced, ``force`` included).
+(``resume``: each stage whose file is there and whole is reused, a staged session's later decisions
+and designs made again from the reused fits, the same inputs giving the same patterns; a cut-off
+recording is kept under a new name and acquired again; recorded data is never replaced, ``force``
+included).
 
 With a ``patient`` the record decides the foot (the rig's ``side``), the patient id stored in the
 models and the ROM the acquisitions are kept inside (the record's current ROM, narrowed by
@@ -65,7 +67,7 @@ class SessionRequest:
     refine: bool = True
     resume: bool = False
     force: bool = False
-    staged: bool = False                      #: :class:`Staged` instead of :class:`TwoStage`
+    staged: bool = True                       #: :class:`Staged` (False: :class:`TwoStage`)
     target_cone_deg: float = TARGET_CONE_DEG  #: staged: stop when both 95 % cones are within this
     controls: Controls = QUIET
     patient: PatientRef | None = None
@@ -89,9 +91,6 @@ class SessionRequest:
         if self.staged and most > MAX_STAGES:   # the folder's file names (which the record keeps) end there
             raise BadInput(f"a staged session of {self.duration_s:g} s may make {math.floor(most)} stages, more than "
                            f"the {MAX_STAGES} it names files for: give a shorter --duration-s", where="--duration-s")
-        if self.staged and self.resume:
-            raise BadInput("a staged session is not resumed (its stages depend on the fits so far): start it "
-                           "afresh with --force (recorded sessions are kept under new names)", where="--resume")
         folder = Path(self.out)
         if folder.exists() and not folder.is_dir():
             raise BadInput("is not a folder (expected the session folder to write)", file=str(folder), where="--out")
@@ -317,8 +316,18 @@ def set_aside(path: Path, tag: str) -> Path:
 
 def check_resumed(req: SessionRequest, stages: tuple[Stage, ...]) -> None:
     """``resume`` continues the session it finds: refuse (exit 2) when a pattern already in the
-    folder was designed for another foot, ROM or time budget than the request says (its header
-    fields; a pattern without them is left to the session's check before it is driven)."""
+    folder was designed for another foot, ROM or time budget than the request says, or its second
+    pattern by the other kind of session (staged or two-stage) (its header fields; a pattern without
+    them is left to the session's check before it is driven)."""
+    second = folder_path(Path(req.out), "pattern_second")
+    try:
+        made = read_pattern(second).header.stage if second.exists() else None
+    except BadInput:
+        made = None
+    if made is not None and made.startswith("staged") != req.staged:
+        raise BadInput(f"was designed by a {'staged' if made.startswith('staged') else 'two-stage'} session: "
+                       f"--resume continues it as it was started ({'without' if req.staged else 'with'} "
+                       "--two-stage), or --force starts afresh", file=str(second), where="--resume")
     for stage in stages:
         path = folder_path(Path(req.out), stage.output)
         if not isinstance(stage.request, DesignRequest) or not path.exists():
@@ -382,7 +391,10 @@ def session(req: SessionRequest, plan: SessionPlan | None = None) -> SessionResu
         k = len(done) + 1
         out = folder_path(folder, stage.output)
         aside = None
-        if out.exists():
+        again = isinstance(stage.request, NextStageRequest)   # a decision: made again from the reused fits
+        if out.exists() and req.resume and again:
+            stage = replace(stage, request=replace(stage.request, force=True))
+        elif out.exists():
             if req.resume and (not stage.recorded or whole(out)):
                 ctl.say(f"session: stage {k}{total} {stage.title}: using {out}")
                 done.append(StageResult(stage, None, out))
@@ -400,7 +412,7 @@ def session(req: SessionRequest, plan: SessionPlan | None = None) -> SessionResu
             kept = tuple(p.name for p in paths if p.exists())
             if not kept and not written and not isinstance(exc, OperatorStop):
                 raise                                   # nothing written yet: the stage's own message and code
-            stop = _stopped(k, stage, exc, kept, done, stages)
+            stop = _stopped(k, stage, exc, kept, done)
             return SessionResult(req, folder, stop.outcome, tuple(done), stop)
         done.append(StageResult(stage, result, out, aside))
         if ctl.result is not None:
@@ -440,8 +452,7 @@ def for_patient(req: SessionRequest) -> SessionRequest:
     return replace(req, rig=replace(req.rig, side=info.side), rom=rom, patient_id=pid)
 
 
-def _stopped(k: int, stage: Stage, exc: BaseException, kept: tuple[str, ...], done: list[StageResult],
-             stages: tuple[Stage, ...]) -> SessionStop:
+def _stopped(k: int, stage: Stage, exc: BaseException, kept: tuple[str, ...], done: list[StageResult]) -> SessionStop:
     """What a stage's exception means for the session: its code, and the stage to redo (a refused
     fit or design, or a pattern not driven: continuing alone would refuse it again)."""
     if isinstance(exc, OperatorStop):
@@ -451,8 +462,8 @@ def _stopped(k: int, stage: Stage, exc: BaseException, kept: tuple[str, ...], do
     else:
         outcome, code = Outcome.REFUSED, exc.exit_code
     redo = None
-    if isinstance(exc, PathUnsafe) and k >= 2:
-        redo = stages[k - 2] if stages else done[-1].stage
+    if isinstance(exc, PathUnsafe) and done:
+        redo = done[-1].stage                    # the design of the pattern not driven
     elif code == 3 and not stage.recorded and outcome is Outcome.REFUSED:
         redo = stage
     return SessionStop(k, stage, outcome, str(exc) or "interrupted (motors stopped)", code, kept, redo)

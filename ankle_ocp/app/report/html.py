@@ -287,7 +287,8 @@ def _fit_section(folder: SessionFolder, model, mdict: dict, session) -> str:
     fit = mdict.get("fit") or {}
     samples = mdict.get("samples") or []
     out = ['<h2 id="fit">3. Fit quality and identifiability</h2>']
-    n_rows = session.n if session is not None else None
+    acq = fit.get("acquisitions")          # a joint fit: every record's rows (a sweep's thinned to distinct readings)
+    n_rows = sum(a["rows_recorded"] for a in acq) if acq else (session.n if session is not None else None)
     ratio = fit.get("residual_variance_ratio")
     if ratio is None and fit.get("chi2") is not None and fit.get("dof"):
         ratio = fit["chi2"] / fit["dof"]

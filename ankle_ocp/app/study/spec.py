@@ -19,7 +19,7 @@ from ankle_ocp.formats.pattern import parse_pattern
 from trajectories.protocol import Protocol
 
 #: the acquisition an arm can use (``pattern``); anything else is parsed as ``grid:AMP:N``
-DESIGNED = ("paper", "one-shot", "two-stage", "continuous")
+DESIGNED = ("paper", "one-shot", "session", "two-stage", "continuous")
 PRIORS = ("anatomical", "fixed")
 ROM_KEYS = ("df", "pf", "inv", "ev")
 MAX_PATIENTS = 100_000
@@ -28,9 +28,9 @@ MAX_PATIENTS = 100_000
 @dataclass(frozen=True)
 class Arm:
     name: str
-    pattern: str                    #: paper | grid:AMP:N | one-shot | two-stage | continuous
-    first_s: float = 15.0           #: two-stage: the safe first stage
-    rom_on: str = "all"             #: one-shot / two-stage / continuous designs: ROM for all prior points or nominal
+    pattern: str                    #: paper | grid:AMP:N | one-shot | session | two-stage | continuous
+    first_s: float = 15.0           #: session / two-stage: the safe first stage
+    rom_on: str = "all"             #: one-shot / continuous designs: ROM for all prior points or nominal
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,11 @@
 """The pure per-task functions of a study: one patient × one acquisition arm, on the digital twin.
 
 Every arm is the product's pipeline (:mod:`ankle_ocp.app.pipeline`) on the twin of the patient's
-ankle, on simulated time: the ``two-stage`` arm is ``ankle-ocp session`` itself (the population-safe
-first design, both acquisitions inside their envelopes, the second design with its rule, the joint
-fit), the others one acquisition of their pattern (the ``one-shot`` and ``continuous`` arms the
-pattern of ``ankle-ocp design --one-shot``) and its identification. A task's result depends only
+ankle, on simulated time: the ``session`` arm is ``ankle-ocp session`` itself (the population-safe
+first design, then stages while they pay, each acquisition inside its envelope, each later design
+with its rule, the joint fit), the ``two-stage`` arm ``ankle-ocp session --two-stage``, the others
+one acquisition of their pattern (the ``one-shot`` and ``continuous`` arms the pattern of
+``ankle-ocp design --one-shot``) and its identification. A task's result depends only
 on its arguments (the frozen :class:`~.spec.Study`, the patient index and the arm's name): every
 random draw comes from a generator seeded by (study seed, patient, arm), the twin runs on its
 simulated clock, and wall-clock times go to ``meta``, not into the row. So a row is the same
@@ -133,14 +134,15 @@ def _errors(ident, p: Patient) -> dict:
 
 
 def _session_arm(study: Study, arm: Arm, p: Patient, work: Path):
-    """The ``two-stage`` arm: ``ankle-ocp session`` on the patient's twin."""
+    """The ``session`` arm (``ankle-ocp session``) or the ``two-stage`` arm (``--two-stage``) on the patient's
+    twin: the first pattern, the same for every patient of a ROM, from this worker's cache."""
     folder = work / "session"
     folder.mkdir()
     folder_path(folder, "pattern_first").write_text(first_pattern(p.rom, study.budget_s, arm.first_s, p.side))
     res = session(SessionRequest(folder, twin(p, str(work / "state")), p.rom, study.budget_s, arm.first_s,
-                                 resume=True))
+                                 resume=True, staged=arm.pattern == "session"))
     if res.stop is not None:
-        raise ArmStopped(f"the session stopped at stage {res.stop.index}/6 ({res.stop.stage.title}): {res.stop.reason}")
+        raise ArmStopped(f"the session stopped at stage {res.stop.index} ({res.stop.stage.title}): {res.stop.reason}")
     acq = res.acquisitions
     poses = np.vstack([np.column_stack([a.session.psi_deg, a.session.theta_deg]) for a in acq])
     stopped = next((a.session.header.stopped for a in acq if a.session.header.stopped), None)
@@ -149,7 +151,7 @@ def _session_arm(study: Study, arm: Arm, p: Patient, work: Path):
 
 def _acquire_arm(study: Study, arm: Arm, p: Patient, rng: np.random.Generator, work: Path):
     """Acquire and identify one arm; returns (identification, rig-frame poses acquired, acquisition s, notes)."""
-    if arm.pattern == "two-stage":
+    if arm.pattern in ("session", "two-stage"):
         return _session_arm(study, arm, p, work)
     if arm.pattern in ("one-shot", "continuous"):
         poses = designed_poses(p.rom, study.budget_s, arm.rom_on, p.side)

@@ -43,7 +43,7 @@ def test_only_an_accepted_refinement_becomes_the_patients_model_and_a_disagreein
     assert rec.register_session_folder(PID, visit).visit == 1
 
 
-def test_a_staged_session_with_a_patient_is_registered_with_every_stage(db_url, tmp_path, monkeypatch, capsys):
+def test_a_session_with_a_patient_is_registered_with_every_stage(db_url, tmp_path, monkeypatch, capsys):
     from ankle_ocp.app.record import open_record
     from tests.conftest import run_cli
 
@@ -53,7 +53,7 @@ def test_a_staged_session_with_a_patient_is_registered_with_every_stage(db_url, 
     assert rc == 0, err
     day = tmp_path / "day"
     rc, out, err = run_cli(["session", "--rig", "sim", "--sim-fast", "--home", "--confirm", "--sim-axes",
-                            "14,72,35,28", "--staged", "--patient", "P7", "--out", day, *db], capsys)
+                            "14,72,35,28", "--patient", "P7", "--out", day, *db], capsys)
     assert rc == 0, err
     assert "target reached" in out and (day / "session_3.csv").is_file()
     rec = open_record(db_url, store=str(tmp_path / "state" / "store"))
