@@ -110,7 +110,8 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     page.wait_for_function("window.__visitReady === true")
     with server.record() as rec:
         row = rec.visits("P0042")[0]
-        assert row.acquisitions == 2 and row.model is not None
+        sessions = [f for f in rec.visit_files("P0042", 1) if f.startswith("session_")]
+        assert row.acquisitions == len(sessions) >= 2 and row.model is not None
     assert "TTJ (DF/PF)" in page.inner_text("#model-card")
 
     # protocol design: a target beyond the recorded ROM is named and cannot be saved

@@ -89,8 +89,10 @@ def test_the_visit_is_the_pipelines_session_plan_and_run_and_the_record_holds_it
         assert m["state"] == "done" and "new visit 1: registered" in m["message"], m
         assert c.fanout.observed > 1000                        # the live view saw the acquisitions' ticks
         row = rec.visits("P0001")[0]
-        assert row.acquisitions == 2 and row.model is not None and max(row.model.ci95_deg) < 3.0
-        assert {"session_first.csv", "session_second.csv", "model.json"} <= set(rec.visit_files("P0001", 1))
+        files = set(rec.visit_files("P0001", 1))
+        assert {"session_first.csv", "session_second.csv", "model.json"} <= files      # the session's stages
+        assert row.acquisitions == len([f for f in files if f.startswith("session_")]) >= 2
+        assert row.model is not None and max(row.model.ci95_deg) < 3.0
         html = client.get(f"/patients/P0001/visits/{n}").text
         assert "TTJ (DF/PF)" in html and 'href="/files/P0001/1/model.json"' in html and 'id="design"' in html
         # a protocol of the record, planned by the pipeline, run with the stop pressed, then run whole

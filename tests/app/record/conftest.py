@@ -133,12 +133,10 @@ def make_visit(demo_folder: Path, dest: Path, k: int, patient_id: str | None = N
     for f in Path(demo_folder).iterdir():
         if f.is_file():
             shutil.copy2(f, dest / f.name)
-    for name in ("session_first.csv", "session_second.csv") + (("run_log.csv",) if unique_log else ()):
-        p = dest / name
+    for p in sorted(dest.glob("session_*.csv")) + ([dest / "run_log.csv"] if unique_log else []):
         p.write_text(f"# visit: {k}\n" + p.read_text())
     if patient_id is not None:
-        for name in ("model.json", "model_first.json"):
-            p = dest / name
+        for p in sorted(dest.glob("model*.json")):      # every stage's fit
             d = json.loads(p.read_text())
             d["patient_id"] = patient_id
             p.write_text(json.dumps(d, indent=1))

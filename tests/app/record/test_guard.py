@@ -52,11 +52,13 @@ def test_a_plan_made_for_another_patient_is_refused(rec, visit, demo, tmp_path, 
 
 
 def second_visit(rec, demo, tmp_path, capsys) -> Path:
-    """Visit 2 of DEMO-001: the axes identified again (TTJ elevation +0.4 deg), planned, registered."""
+    """Visit 2 of DEMO-001: the axes identified again (TTJ elevation +0.4 deg in every stage's fit, as
+    other data would give), planned, registered."""
     v2 = make_visit(demo.folder.root, tmp_path / "v2", 2)
-    m = json.loads((v2 / "model.json").read_text())
-    m["ttj"]["theta_z_deg"] += 0.4
-    (v2 / "model.json").write_text(json.dumps(m, indent=1))
+    for path in v2.glob("model*.json"):
+        m = json.loads(path.read_text())
+        m["ttj"]["theta_z_deg"] += 0.4
+        path.write_text(json.dumps(m, indent=1))
     _replan(v2, capsys)
     rec.register_session_folder(PID, v2)
     return v2

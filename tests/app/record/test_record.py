@@ -69,13 +69,14 @@ def test_a_session_folder_is_one_visit_registered_once(rec, demo, tmp_path):
     m = PatientModel.load(v1 / "model.json")
     assert v.model.model_hash == model_hash(m) and v.model.accepted
     assert v.model.angles_deg == pytest.approx((m.theta_z_deg, m.theta_y_deg, m.phi_z_deg, m.phi_y_deg))
-    assert v.acquisitions == 2 and v.runs == 1 and v.outcomes == ("completed",)
+    assert v.acquisitions == len(list(v1.glob("session_*.csv"))) > 2 and v.runs == 1 and v.outcomes == ("completed",)
     assert v.reps == 3 and 0.3 < v.exercise_min < 0.6                # the demo's short protocol: 3 reps, ~29 s
     assert 0.05 < v.rms_tracking_deg < 0.3 and v.closest_past_deg < 0
     assert rec.latest_model("DEMO-001").sha256 == v.model.sha256
     assert rec.store.read(v.model.sha256) == (v1 / "model.json").read_bytes()     # traceable to its bytes
     c = rec.check()
-    assert c.ok and c.files == 11 and c.unreferenced == 0 and c.audit_entries == 3 and c.revision == HEAD
+    assert c.ok and c.files == len(rec.visit_files("DEMO-001", 1)) > 11 and c.unreferenced == 0  # every stage's files
+    assert c.audit_entries == 3 and c.revision == HEAD
 
 
 def test_a_file_made_again_is_a_new_version_and_an_edited_recording_is_refused(rec, demo, tmp_path):
@@ -159,7 +160,9 @@ def test_export_then_import_into_another_record_is_the_same_patient(rec, demo, t
     report.write_text(report.read_text().replace("</body>", "<p>made again</p></body>"))
     assert rec.register_session_folder("DEMO-001", tmp_path / "v2").versions == {"report.html": 2}
     out = tmp_path / "p.tar.gz"
-    assert write_archive(rec, "DEMO-001", out) == (2, 14)            # 11 files, the second visit's sessions, a report
+    # the first visit's files, the second visit's sessions (its other files are the first's), a report
+    sessions = list((tmp_path / "v2").glob("session_*.csv"))
+    assert write_archive(rec, "DEMO-001", out) == (2, len(rec.visit_files("DEMO-001", 1)) + len(sessions) + 1)
     assert stat.S_IMODE(out.stat().st_mode) == 0o600
     other = open_record(str(tmp_path / "other" / "record.sqlite"))
     regs = import_archive(other, out)

@@ -47,7 +47,8 @@ def test_two_processes_registering_at_once_lose_nothing(rec, db_url, demo, tmp_p
         assert out.split().count("done") == 4
     rows = rec.visits(PID)
     assert sorted(v.number for v in rows) == list(range(1, 9))          # eight visits, numbered once each
-    assert all(v.model is not None and v.runs == 1 and v.acquisitions == 2 for v in rows)
+    n = len(demo.folder.session_files())                                 # the demo's acquisitions
+    assert all(v.model is not None and v.runs == 1 and v.acquisitions == n for v in rows)
     folders = {Path(v.folder).name for v in rows}
     assert folders == {f.name for f in a + b}
     c = rec.check()
@@ -86,7 +87,7 @@ def test_sigkill_at_random_points_of_a_registration_leaves_the_record_consistent
         mine = [v for v in rec.visits(PID) if v.folder and Path(v.folder).name == folder.name]
         if mine:
             v = mine[0]
-            assert v.model is not None and v.acquisitions == 2 and v.runs == 1     # whole
+            assert v.model is not None and v.acquisitions == len(demo.folder.session_files()) and v.runs == 1  # whole
             counts["whole visit"] += 1
         elif set(rec.store.names()) - files_before:
             counts["files only"] += 1
@@ -173,7 +174,7 @@ def test_on_a_real_full_tmpfs_the_import_that_does_not_fit_is_one_line(tmp_path,
     ns = _namespace()
     folders = _visits(demo, tmp_path, 4, unique_log=True)
     first = sum((folders[0] / n).stat().st_size for n in KEPT_FILES if (folders[0] / n).is_file())
-    own = sum((folders[0] / n).stat().st_size for n in ("session_first.csv", "session_second.csv", "run_log.csv"))
+    own = sum(p.stat().st_size for p in [*folders[0].glob("session_*.csv"), folders[0] / "run_log.csv"])
     size_k = (first + 3 * own // 2 + 400_000) // 1024
     disk, kept = tmp_path / "disk", tmp_path / "kept"
     disk.mkdir()
