@@ -467,7 +467,7 @@ def identify_combined(sessions: list[Session], names: list[str] | None = None, e
                          f"STJ {us.sd_deg:.3g} deg)")
     res = _report(prob, s, q, f, cv, ut, us, side, estimator, names, iters, time.perf_counter() - t0, start)
     if sg:                              # the model the records refine: the stop-and-go sessions' fit alone
-        res.refinement = refinement(start.model, res.model, nested=True)
+        res.refinement = refinement(start.model, res.model)        # its data include the sessions'
         res.model.extra["refinement"] = {**res.refinement.to_dict(), "previous": "the stop-and-go sessions alone"}
     return res
 

@@ -5,6 +5,15 @@ inside if both fits are right, and returns a typed :class:`Refinement`: accepted
 no wider: the patient's next model), disagrees (an axis moved beyond that cone: the data disagree
 with the model, for the clinician to see) or not better (consistent, but a cone got wider: keep the
 previous model). The record stores the verdict; nothing decides on its wording.
+
+The cone of the change depends on how the two fits' data relate (:class:`DataRelation`, from the
+acquisitions' sha256 each model lists, :func:`data_relation`): a refit of data that include the
+previous model's (nested) changes by the previous estimate's error less its own, a change whose
+covariance lies under the previous model's C_previous (C_previous - C_refined for one efficient
+fit; these fits are not that: sandwich covariances, each refit estimating the rest offsets and lag
+again), so the previous cone; fits that share none or only some of their data (a second run's
+refit: the sessions again, another run) change by at most both errors, the combined C_previous +
+C_refined (exact when independent, a bound when the shared data correlate the errors).
 """
 from __future__ import annotations
 
@@ -18,6 +27,26 @@ from ankle_ocp import kinematics as kin
 from ankle_ocp.errors import BadInput
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from identification import information as info
+
+
+class DataRelation(str, Enum):
+    """How the refit's data relate to the previous model's."""
+
+    NESTED = "nested"              #: the refit's data include every acquisition of the previous model
+    SHARED = "shared"              #: some of them, or not known (a model that does not list its data)
+    INDEPENDENT = "independent"    #: none of them
+
+
+def data_relation(previous: PatientModel, data: list[dict] | None) -> DataRelation:
+    """The relation of ``data`` (the refit's acquisitions, each ``{"source", "sha256"}``) to the
+    acquisitions ``previous`` lists in its ``data`` (unknown on either side: shared)."""
+    before = {d.get("sha256") for d in previous.extra.get("data") or []} - {None}
+    now = {d.get("sha256") for d in data or []} - {None}
+    if not before or not now or len(now) < len(data or []):
+        return DataRelation.SHARED
+    if before <= now:
+        return DataRelation.NESTED
+    return DataRelation.INDEPENDENT if before.isdisjoint(now) else DataRelation.SHARED
 
 
 class RefinementVerdict(str, Enum):
@@ -47,7 +76,12 @@ class Refinement:
 
     verdict: RefinementVerdict
     changes: tuple[AxisChange, ...]
-    nested: bool               #: the refined fit includes the previous model's data
+    data: DataRelation         #: how the refit's data relate to the previous model's
+
+    @property
+    def nested(self) -> bool:
+        """The refit's data include the previous model's."""
+        return self.data is DataRelation.NESTED
 
     @property
     def accepted(self) -> bool:
@@ -59,13 +93,13 @@ class Refinement:
 
     def to_dict(self) -> dict:
         return {"verdict": self.verdict.value, "accepted": self.accepted, "disagrees": self.disagrees,
-                "nested": self.nested,
+                "nested": self.nested, "data": self.data.value,
                 "axes": {c.axis: {**{k: (round(v, 6) if isinstance(v, float) else v) for k, v in asdict(c).items()
                                      if k != "axis"}, "within": c.within} for c in self.changes},
                 "rule": "an axis that moved by more than the 95 % radius of the change expected when the data agree "
-                        "with the previous model (covariance C_previous - C_refined for a refit that includes the "
-                        "previous data, C_previous + C_refined otherwise) disagrees; else accepted when both cones "
-                        "are no wider than before"}
+                        "with the previous model (covariance C_previous for a refit whose data include the previous "
+                        "model's, C_previous + C_refined for one that shares some or none of them) disagrees; else "
+                        "accepted when both cones are no wider than before"}
 
 
 def _rig_cov(model: PatientModel) -> np.ndarray | None:
@@ -73,14 +107,16 @@ def _rig_cov(model: PatientModel) -> np.ndarray | None:
     return None if cov is None else np.radians(np.radians(np.asarray(cov, float)))
 
 
-def refinement(previous: PatientModel, refined: PatientModel, nested: bool = True) -> Refinement:
-    """Is ``refined`` (a fit that adds data to what gave ``previous``, if ``nested``) consistent with
-    ``previous``, and better? Each axis' change is held against the 95 % cone of the change the two
-    fits' covariances imply when both are right (:class:`Refinement`)."""
+def refinement(previous: PatientModel, refined: PatientModel,
+               data: DataRelation = DataRelation.NESTED) -> Refinement:
+    """Is ``refined`` (a fit whose data relate to those of ``previous`` as ``data`` says) consistent
+    with ``previous``, and better? Each axis' change is held against the 95 % cone of the change
+    when both are right (module docstring): C_previous when nested, else C_previous + C_refined."""
     if previous.side != refined.side:
         raise BadInput(f"the previous model is of the {previous.side} foot, the refined one of the {refined.side} foot",
                        where="--previous")
     c0, c1 = _rig_cov(previous), _rig_cov(refined)
+    nested = data is DataRelation.NESTED
     changes = []
     for key, sl, u0, u1, cone0, cone1 in (
             ("ttj", slice(0, 2), previous.ttj_axis_rig(), refined.ttj_axis_rig(), previous.ttj_ci95_deg,
@@ -88,13 +124,12 @@ def refinement(previous: PatientModel, refined: PatientModel, nested: bool = Tru
             ("stj", slice(2, 4), previous.stj_axis_rig(), refined.stj_axis_rig(), previous.stj_ci95_deg,
              refined.stj_ci95_deg)):
         moved = axis_angle_between_deg(u0, u1)
-        allowed = float(cone0 or math.inf)
+        # without covariances: the cones' radii, combined as the covariances would be
+        allowed = float(cone0 or math.inf) if nested else math.hypot(cone0 or math.inf, cone1 or 0.0)
         if c0 is not None and c1 is not None:
-            d = c0[sl, sl] - c1[sl, sl] if nested else c0[sl, sl] + c1[sl, sl]
+            d = c0[sl, sl] if nested else c0[sl, sl] + c1[sl, sl]
             if np.all(np.linalg.eigvalsh(0.5 * (d + d.T)) > 0):
-                allowed = info.axis_uncertainty(tuple(kin.angles_from_axis(u1)), d).ci95_deg
-            elif nested:                       # the refit did not narrow this axis: its cone is the change's scale
-                allowed = float(cone1 or allowed)
+                allowed = info.axis_uncertainty(tuple(kin.angles_from_axis(u0)), d).ci95_deg
         changes.append(AxisChange(key, float(moved), float(allowed), float(cone0 or math.nan), float(cone1 or math.nan)))
     if not all(c.within for c in changes):
         verdict = RefinementVerdict.DISAGREES
@@ -102,4 +137,4 @@ def refinement(previous: PatientModel, refined: PatientModel, nested: bool = Tru
         verdict = RefinementVerdict.ACCEPTED
     else:
         verdict = RefinementVerdict.NOT_BETTER
-    return Refinement(verdict, tuple(changes), nested)
+    return Refinement(verdict, tuple(changes), data)

@@ -73,3 +73,39 @@ def test_a_run_log_is_identified_with_the_sessions_and_its_refinement_judged(tmp
     rc, _, err = run_cli(["identify", d / "session.csv", d / "run_log.csv", "--loss", "huber", "--out",
                           tmp_path / "x.json"], capsys)
     assert rc == 2 and "--loss" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_refit_is_judged_by_how_its_data_relate_to_the_previous_models(tmp_path, capsys, fast_rig):
+    """Each model lists the sha256 of what it was fitted to: a refit of the sessions and a run against
+    the sessions' model is nested (judged against the previous cone), a second run's refit against
+    the first run's (the sessions again, another run) shares data, and the run alone against the
+    sessions' model is independent (both judged against the combined cones)."""
+    d = tmp_path / "s"
+    acquire(SimRig(sim_axes=TRUTH, realtime=False), parse_pattern("grid:12:4"), d / "session.csv", echo=None)
+    assert run_cli(["identify", d], capsys)[0] == 0
+    (d / "protocol.toml").write_text(PROTOCOL)
+    assert run_cli(["plan", d, "--quiet"], capsys)[0] == 0
+    for k in (1, 2):
+        rc, _, err = run_cli(["run", d, "--rig", "sim", "--sim-axes", ",".join(map(str, TRUTH)), "--sim-seed", k,
+                              "--log", tmp_path / f"run{k}.csv"], capsys)       # another twin: other data
+        assert rc == 0, err
+    session_model = json.loads((d / "model.json").read_text())
+    assert [x["source"] for x in session_model["data"]] == [str(d / "session.csv")]
+
+    def refit(out, *inputs, previous):
+        rc, _, err = run_cli(["identify", *inputs, "--previous", previous, "--out", tmp_path / out], capsys)
+        assert rc == 0, err
+        return json.loads((tmp_path / out).read_text())["refinement"]
+
+    first = refit("first.json", d / "session.csv", tmp_path / "run1.csv", previous=d / "model.json")
+    second = refit("second.json", d / "session.csv", tmp_path / "run2.csv", previous=tmp_path / "first.json")
+    alone = refit("alone.json", tmp_path / "run2.csv", previous=d / "model.json")
+    assert (first["data"], second["data"], alone["data"]) == ("nested", "shared", "independent")
+    assert first["nested"] and not second["nested"]
+    for r in (first, second):                    # the same foot: no flag
+        assert not r["disagrees"] and r["axes"]["ttj"]["moved_deg"] > 0, r
+    # nested: the cone of the change is the previous model's; otherwise wider than either cone
+    assert all(abs(a["allowed_deg"] - a["previous_cone_deg"]) < 0.02 * a["previous_cone_deg"]
+               for a in first["axes"].values()), first
+    for r in (second, alone):
+        assert all(a["allowed_deg"] > max(a["previous_cone_deg"], a["cone_deg"]) for a in r["axes"].values()), r

@@ -18,7 +18,7 @@ from hil.sim_rig import SimRig
 from identification.combined import distinct_rows, identify_combined
 from identification.continuous import rest_directions, telemetry_from_session
 from identification.fit import identify
-from identification.refinement import RefinementVerdict, refinement
+from identification.refinement import DataRelation, RefinementVerdict, refinement
 from trajectories.planner import plan_protocol
 from trajectories.protocol import Protocol
 
@@ -94,7 +94,7 @@ def test_a_model_the_data_disagree_with_is_flagged(patient):
     # consistent but wider than before: no better, the previous model stays
     narrow = PatientModel(refined.theta_z_deg, refined.theta_y_deg, refined.phi_z_deg, refined.phi_y_deg,
                           ttj_ci95_deg=refined.ttj_ci95_deg / 2, stj_ci95_deg=refined.stj_ci95_deg / 2)
-    assert refinement(narrow, refined, nested=False).verdict is RefinementVerdict.NOT_BETTER
+    assert refinement(narrow, refined, DataRelation.INDEPENDENT).verdict is RefinementVerdict.NOT_BETTER
     with pytest.raises(BadInput):
         refinement(PatientModel(*HIDDEN, side="left"), refined)
 

@@ -12,6 +12,7 @@ into the model as its 'refinement' and warned about when the data disagree.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -32,7 +33,7 @@ from ankle_ocp.model import (STJ_NOMINAL_DEG, TTJ_NOMINAL_DEG, PatientModel, axi
 from identification.combined import identify_combined
 from identification.continuous import identify_session
 from identification.fit import identify as fit
-from identification.refinement import Refinement, refinement
+from identification.refinement import Refinement, data_relation, refinement
 from identification.robust import identify_robust
 
 #: the most rows one identify takes: the fit holds per-row arrays of about 1.5 KB per row (parameters,
@@ -182,6 +183,14 @@ def _session_axes(combined, fit_alone, name: str, n: int) -> dict:
     return entry
 
 
+def _data(resolved, names) -> list[dict] | None:
+    """Each input file's name and sha256 (None when a session came from memory, not a file)."""
+    if any(isinstance(s, Session) or not Path(s).is_file() for s in resolved):
+        return None
+    return [{"source": name, "sha256": hashlib.sha256(Path(s).read_bytes()).hexdigest()}
+            for s, name in zip(resolved, names)]
+
+
 def _load(item) -> tuple[Session, str, bool]:
     """The session, its name and whether it is a therapy run's log."""
     if isinstance(item, Session):
@@ -266,8 +275,11 @@ def identify(req: IdentifyRequest) -> IdentifyResult:
         if len(sessions) > 1:   # how the axes and their cones moved from session to session (the report shows it)
             result.model.extra["sessions"] = [_session_axes(result.model, lambda s=s: alone(s), name, s.n)
                                               for s, name in zip(sessions, names)]
-    if previous is not None:   # nested: the previous model came from the sessions given here too
-        result.refinement = refinement(previous, result.model, nested=not all(logs))
+    data = _data(resolved, names)
+    if data is not None:       # what the model was fitted to: a later refit's relation to it (data_relation)
+        result.model.extra["data"] = data
+    if previous is not None:
+        result.refinement = refinement(previous, result.model, data_relation(previous, data))
         shown_as = "the previous model" if isinstance(req.previous, PatientModel) else str(req.previous)
         result.model.extra["refinement"] = {**result.refinement.to_dict(), "previous": shown_as,
                                             "previous_model_hash": model_hash(previous)}
