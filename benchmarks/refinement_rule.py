@@ -6,11 +6,11 @@ Every refit there is genuine (the same twin, the same foot): each patient's ``se
 (the session's model) and ``session/model_run.json`` (the run log identified with the sessions,
 whose data include the session's: nested). For each axis: how far the refit moved, and the 95 %
 radius of the change under three rules: C_previous - C_refined (the efficient-fit Hausman cone, the
-rule before issue 31's item 2; its cone when that is not positive definite), C_previous (the
-rule's nested case now) and C_previous + C_refined (its shared / independent case). A flag here is
-a false alarm; whether the refit moved towards the truth is shown beside it. The table gives each
+rule before issue 31's item 2; the refit's cone when that is not positive definite), C_previous
+(the previous cone alone, considered) and C_previous + C_refined (the rule now). A flag here is a
+false alarm; whether the refit moved towards the truth is shown beside it. The table gives each
 rule's flags over patients and axes, and the verdicts of :func:`identification.refinement.refinement`
-for the relation the models' data lists give (``shared`` where a model predates them).
+(the relation the models' data lists give: ``shared`` where a model predates them).
 """
 from __future__ import annotations
 
@@ -72,13 +72,13 @@ def main(argv=None) -> int:
     print(f"{len(rows)} refits of {work} (the run log with the sessions against the session's model)\n")
     print("| rule | cone of the change | axes flagged | patients flagged |")
     print("|---|---|---|---|")
-    for rule, what in (("hausman", "C_previous - C_refined (before)"), ("previous", "C_previous (nested, now)"),
-                       ("combined", "C_previous + C_refined (shared / independent, now)")):
+    for rule, what in (("hausman", "C_previous - C_refined (before)"), ("previous", "C_previous alone (considered)"),
+                       ("combined", "C_previous + C_refined (now)")):
         axes = [r["moved"] > r[rule] for _, rs in rows for r in rs]
         pats = [any(r["moved"] > r[rule] for r in rs) for _, rs in rows]
         print(f"| {rule} | {what} | {sum(axes)} of {len(axes)} | {sum(pats)} of {len(pats)} |")
     verdicts = [rs[0]["verdict_nested"] for _, rs in rows]
-    print("\nverdicts now (nested, as these refits are): "
+    print("\nverdicts now: "
           + ", ".join(f"{v} {verdicts.count(v)}" for v in sorted(set(verdicts))))
     rels = [rs[0]["relation"] for _, rs in rows]
     print("relation the models' data lists give: " + ", ".join(f"{v} {rels.count(v)}" for v in sorted(set(rels))))

@@ -6,14 +6,14 @@ no wider: the patient's next model), disagrees (an axis moved beyond that cone: 
 with the model, for the clinician to see) or not better (consistent, but a cone got wider: keep the
 previous model). The record stores the verdict; nothing decides on its wording.
 
-The cone of the change depends on how the two fits' data relate (:class:`DataRelation`, from the
-acquisitions' sha256 each model lists, :func:`data_relation`): a refit of data that include the
-previous model's (nested) changes by the previous estimate's error less its own, a change whose
-covariance lies under the previous model's C_previous (C_previous - C_refined for one efficient
-fit; these fits are not that: sandwich covariances, each refit estimating the rest offsets and lag
-again), so the previous cone; fits that share none or only some of their data (a second run's
-refit: the sessions again, another run) change by at most both errors, the combined C_previous +
-C_refined (exact when independent, a bound when the shared data correlate the errors).
+The cone of the change is that of C_previous + C_refined, both estimates' cones combined: exact
+for fits of independent data, and a bound for fits that share data (nested: the refit's data
+include the previous model's; or a second run's refit, the sessions again with another run),
+whose errors the shared data correlate positively. The narrower C_previous - C_refined holds only
+for one efficient estimator on nested data, which these fits are not (sandwich covariances, each
+refit estimating the rest offsets and lag again): it flagged refits that moved towards the truth.
+How the data relate (:class:`DataRelation`, from the sha256 of the files each model lists,
+:func:`data_relation`) is part of the verdict.
 """
 from __future__ import annotations
 
@@ -97,9 +97,9 @@ class Refinement:
                 "axes": {c.axis: {**{k: (round(v, 6) if isinstance(v, float) else v) for k, v in asdict(c).items()
                                      if k != "axis"}, "within": c.within} for c in self.changes},
                 "rule": "an axis that moved by more than the 95 % radius of the change expected when the data agree "
-                        "with the previous model (covariance C_previous for a refit whose data include the previous "
-                        "model's, C_previous + C_refined for one that shares some or none of them) disagrees; else "
-                        "accepted when both cones are no wider than before"}
+                        "with the previous model (covariance C_previous + C_refined: exact for independent data, a "
+                        "bound for data shared or nested) disagrees; else accepted when both cones are no wider "
+                        "than before"}
 
 
 def _rig_cov(model: PatientModel) -> np.ndarray | None:
@@ -110,13 +110,12 @@ def _rig_cov(model: PatientModel) -> np.ndarray | None:
 def refinement(previous: PatientModel, refined: PatientModel,
                data: DataRelation = DataRelation.NESTED) -> Refinement:
     """Is ``refined`` (a fit whose data relate to those of ``previous`` as ``data`` says) consistent
-    with ``previous``, and better? Each axis' change is held against the 95 % cone of the change
-    when both are right (module docstring): C_previous when nested, else C_previous + C_refined."""
+    with ``previous``, and better? Each axis' change is held against the 95 % cone of C_previous +
+    C_refined (module docstring)."""
     if previous.side != refined.side:
         raise BadInput(f"the previous model is of the {previous.side} foot, the refined one of the {refined.side} foot",
                        where="--previous")
     c0, c1 = _rig_cov(previous), _rig_cov(refined)
-    nested = data is DataRelation.NESTED
     changes = []
     for key, sl, u0, u1, cone0, cone1 in (
             ("ttj", slice(0, 2), previous.ttj_axis_rig(), refined.ttj_axis_rig(), previous.ttj_ci95_deg,
@@ -124,10 +123,9 @@ def refinement(previous: PatientModel, refined: PatientModel,
             ("stj", slice(2, 4), previous.stj_axis_rig(), refined.stj_axis_rig(), previous.stj_ci95_deg,
              refined.stj_ci95_deg)):
         moved = axis_angle_between_deg(u0, u1)
-        # without covariances: the cones' radii, combined as the covariances would be
-        allowed = float(cone0 or math.inf) if nested else math.hypot(cone0 or math.inf, cone1 or 0.0)
+        allowed = math.hypot(cone0 or math.inf, cone1 or 0.0)     # without covariances: the cones combined
         if c0 is not None and c1 is not None:
-            d = c0[sl, sl] if nested else c0[sl, sl] + c1[sl, sl]
+            d = c0[sl, sl] + c1[sl, sl]
             if np.all(np.linalg.eigvalsh(0.5 * (d + d.T)) > 0):
                 allowed = info.axis_uncertainty(tuple(kin.angles_from_axis(u0)), d).ci95_deg
         changes.append(AxisChange(key, float(moved), float(allowed), float(cone0 or math.nan), float(cone1 or math.nan)))

@@ -77,9 +77,9 @@ def test_a_run_log_is_identified_with_the_sessions_and_its_refinement_judged(tmp
 
 def test_a_refit_is_judged_by_how_its_data_relate_to_the_previous_models(tmp_path, capsys, fast_rig):
     """Each model lists the sha256 of what it was fitted to: a refit of the sessions and a run against
-    the sessions' model is nested (judged against the previous cone), a second run's refit against
-    the first run's (the sessions again, another run) shares data, and the run alone against the
-    sessions' model is independent (both judged against the combined cones)."""
+    the sessions' model is nested, a second run's refit against the first run's (the sessions again,
+    another run) shares data, and the run alone against the sessions' model is independent; each
+    change is judged against both cones combined."""
     d = tmp_path / "s"
     acquire(SimRig(sim_axes=TRUTH, realtime=False), parse_pattern("grid:12:4"), d / "session.csv", echo=None)
     assert run_cli(["identify", d], capsys)[0] == 0
@@ -104,8 +104,5 @@ def test_a_refit_is_judged_by_how_its_data_relate_to_the_previous_models(tmp_pat
     assert first["nested"] and not second["nested"]
     for r in (first, second):                    # the same foot: no flag
         assert not r["disagrees"] and r["axes"]["ttj"]["moved_deg"] > 0, r
-    # nested: the cone of the change is the previous model's; otherwise wider than either cone
-    assert all(abs(a["allowed_deg"] - a["previous_cone_deg"]) < 0.02 * a["previous_cone_deg"]
-               for a in first["axes"].values()), first
-    for r in (second, alone):
+    for r in (first, second, alone):             # the cone of the change: wider than either cone alone
         assert all(a["allowed_deg"] > max(a["previous_cone_deg"], a["cone_deg"]) for a in r["axes"].values()), r

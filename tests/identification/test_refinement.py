@@ -1,5 +1,6 @@
-"""The refinement rule: a refit's change of each axis against the cone that change should stay in,
-by how the two fits' data relate (nested: the previous cone; shared or independent: both combined)."""
+"""The refinement rule: a refit's change of each axis against the cone of the change, both
+estimates' cones combined (C_previous + C_refined), whether the data are nested, shared or
+independent; the relation from the files each model lists."""
 from __future__ import annotations
 
 import numpy as np
@@ -38,18 +39,21 @@ def shifted(by_cones: float, cov_deg2: np.ndarray) -> tuple:
     return AXES[0], AXES[1], AXES[2] + by_cones * base.stj_ci95_deg / per_deg, AXES[3]
 
 
-def test_a_refit_that_moves_towards_the_truth_by_most_of_the_previous_cone_is_accepted():
-    """Nested data, the previous estimate off by 0.8 of its cone, the refit at the truth with cones
-    0.7 of the previous: the previous cone holds the change (C_previous - C_refined would not)."""
+@pytest.mark.parametrize("off, narrower", [(0.8, 0.7), (1.3, 0.95)])
+def test_a_refit_that_moves_towards_the_truth_is_accepted(off, narrower):
+    """Nested data, the previous estimate ``off`` of its cone from the truth, the refit at the truth
+    with cones ``narrower`` than the previous: C_previous - C_refined (the efficient-fit cone of the
+    change) would flag both, the previous cone alone the second (a run that adds little, benchmark
+    draw12); the combined cones hold them."""
     c0 = 0.01 * SHAPE
-    c1 = 0.49 * c0
-    previous, refined = model(shifted(0.8, c0), c0), model(AXES, c1)
+    c1 = narrower ** 2 * c0
+    previous, refined = model(shifted(off, c0), c0), model(AXES, c1)
     r = refinement(previous, refined, DataRelation.NESTED)
     stj = {c.axis: c for c in r.changes}["stj"]
-    assert stj.moved_deg == pytest.approx(0.8 * previous.stj_ci95_deg, rel=0.02)
-    assert stj.moved_deg > _cone(previous, c0 - c1, slice(2, 4))        # the efficient-fit cone of the change
+    assert stj.moved_deg == pytest.approx(off * previous.stj_ci95_deg, rel=0.02)
+    assert stj.moved_deg > _cone(previous, c0 - c1, slice(2, 4))
     assert r.verdict is RefinementVerdict.ACCEPTED and r.nested and stj.within
-    assert stj.allowed_deg == pytest.approx(previous.stj_ci95_deg, rel=1e-6)
+    assert stj.allowed_deg == pytest.approx(_cone(previous, c0 + c1, slice(2, 4)), rel=1e-6)
 
 
 def test_a_second_runs_refit_is_judged_against_both_cones():
@@ -64,7 +68,7 @@ def test_a_second_runs_refit_is_judged_against_both_cones():
     stj = {c.axis: c for c in r.changes}["stj"]
     assert stj.allowed_deg == pytest.approx(np.sqrt(2) * previous.stj_ci95_deg, rel=0.02)
     assert r.verdict is RefinementVerdict.ACCEPTED and not r.nested
-    assert refinement(previous, refined, DataRelation.NESTED).verdict is RefinementVerdict.DISAGREES
+    assert stj.moved_deg > previous.stj_ci95_deg      # judged as nested before: C0 - C1 = 0, so the refit's cone
 
 
 @pytest.mark.parametrize("relation", list(DataRelation))
