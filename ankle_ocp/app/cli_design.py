@@ -164,9 +164,10 @@ def print_next(res: DesignResult) -> None:
         opts = (f" --rom {req.rom.text()}" if req.rom != DEFAULT_ROM else "") + f" --duration-s {req.duration_s:g}" \
             + f" --first-s {req.first_s:g}" + (" --side left" if res.side == "left" else "") \
             + (f" --rig-config {req.rig_config}" if req.rig_config else "")
-        print(f"next, in one step (this design, both acquisitions, the second design and the joint identification, "
-              f"into one session folder): ankle-ocp session --rig SERIAL_PORT{opts} --out DIR  (this pattern ends at "
-              f"{used:.1f} s, back at neutral at {d.total_s:.1f} s; {rest:.1f} s remain for the second stage)")
+        print(f"next, in one step (this design and its acquisition, then stages designed for the estimate while they "
+              f"pay, and the joint identification, into one session folder): ankle-ocp session --rig SERIAL_PORT{opts} "
+              f"--out DIR  (this pattern ends at {used:.1f} s, back at neutral at {d.total_s:.1f} s; {rest:.1f} s remain "
+              "for the later stages)")
         print(f"  a continuous second stage (smaller errors; the sd is less well calibrated) is by hand: ankle-ocp acquire "
               f"--pattern {out} --out FIRST.csv; ankle-ocp identify FIRST.csv --out MODEL.json; ankle-ocp design --model "
               f"MODEL.json --session FIRST.csv --duration-s {rest:.1f} --out REST.csv; ankle-ocp acquire --pattern "
