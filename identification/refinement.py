@@ -5,6 +5,15 @@ inside if both fits are right, and returns a typed :class:`Refinement`: accepted
 no wider: the patient's next model), disagrees (an axis moved beyond that cone: the data disagree
 with the model, for the clinician to see) or not better (consistent, but a cone got wider: keep the
 previous model). The record stores the verdict; nothing decides on its wording.
+
+The cone of the change is that of C_previous + C_refined, both estimates' cones combined: exact
+for fits of independent data, and a bound for fits that share data (nested: the refit's data
+include the previous model's; or a second run's refit, the sessions again with another run),
+whose errors the shared data correlate positively. The narrower C_previous - C_refined holds only
+for one efficient estimator on nested data, which these fits are not (sandwich covariances, each
+refit estimating the rest offsets and lag again): it flagged refits that moved towards the truth.
+How the data relate (:class:`DataRelation`, from the sha256 of the files each model lists,
+:func:`data_relation`) is part of the verdict.
 """
 from __future__ import annotations
 
@@ -18,6 +27,26 @@ from ankle_ocp import kinematics as kin
 from ankle_ocp.errors import BadInput
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
 from identification import information as info
+
+
+class DataRelation(str, Enum):
+    """How the refit's data relate to the previous model's."""
+
+    NESTED = "nested"              #: the refit's data include every acquisition of the previous model
+    SHARED = "shared"              #: some of them, or not known (a model that does not list its data)
+    INDEPENDENT = "independent"    #: none of them
+
+
+def data_relation(previous: PatientModel, data: list[dict] | None) -> DataRelation:
+    """The relation of ``data`` (the refit's acquisitions, each ``{"source", "sha256"}``) to the
+    acquisitions ``previous`` lists in its ``data`` (unknown on either side: shared)."""
+    before = {d.get("sha256") for d in previous.extra.get("data") or []} - {None}
+    now = {d.get("sha256") for d in data or []} - {None}
+    if not before or not now or len(now) < len(data or []):
+        return DataRelation.SHARED
+    if before <= now:
+        return DataRelation.NESTED
+    return DataRelation.INDEPENDENT if before.isdisjoint(now) else DataRelation.SHARED
 
 
 class RefinementVerdict(str, Enum):
@@ -47,7 +76,12 @@ class Refinement:
 
     verdict: RefinementVerdict
     changes: tuple[AxisChange, ...]
-    nested: bool               #: the refined fit includes the previous model's data
+    data: DataRelation         #: how the refit's data relate to the previous model's
+
+    @property
+    def nested(self) -> bool:
+        """The refit's data include the previous model's."""
+        return self.data is DataRelation.NESTED
 
     @property
     def accepted(self) -> bool:
@@ -59,13 +93,13 @@ class Refinement:
 
     def to_dict(self) -> dict:
         return {"verdict": self.verdict.value, "accepted": self.accepted, "disagrees": self.disagrees,
-                "nested": self.nested,
+                "nested": self.nested, "data": self.data.value,
                 "axes": {c.axis: {**{k: (round(v, 6) if isinstance(v, float) else v) for k, v in asdict(c).items()
                                      if k != "axis"}, "within": c.within} for c in self.changes},
                 "rule": "an axis that moved by more than the 95 % radius of the change expected when the data agree "
-                        "with the previous model (covariance C_previous - C_refined for a refit that includes the "
-                        "previous data, C_previous + C_refined otherwise) disagrees; else accepted when both cones "
-                        "are no wider than before"}
+                        "with the previous model (covariance C_previous + C_refined: exact for independent data, a "
+                        "bound for data shared or nested) disagrees; else accepted when both cones are no wider "
+                        "than before"}
 
 
 def _rig_cov(model: PatientModel) -> np.ndarray | None:
@@ -73,10 +107,11 @@ def _rig_cov(model: PatientModel) -> np.ndarray | None:
     return None if cov is None else np.radians(np.radians(np.asarray(cov, float)))
 
 
-def refinement(previous: PatientModel, refined: PatientModel, nested: bool = True) -> Refinement:
-    """Is ``refined`` (a fit that adds data to what gave ``previous``, if ``nested``) consistent with
-    ``previous``, and better? Each axis' change is held against the 95 % cone of the change the two
-    fits' covariances imply when both are right (:class:`Refinement`)."""
+def refinement(previous: PatientModel, refined: PatientModel,
+               data: DataRelation = DataRelation.NESTED) -> Refinement:
+    """Is ``refined`` (a fit whose data relate to those of ``previous`` as ``data`` says) consistent
+    with ``previous``, and better? Each axis' change is held against the 95 % cone of C_previous +
+    C_refined (module docstring)."""
     if previous.side != refined.side:
         raise BadInput(f"the previous model is of the {previous.side} foot, the refined one of the {refined.side} foot",
                        where="--previous")
@@ -88,13 +123,11 @@ def refinement(previous: PatientModel, refined: PatientModel, nested: bool = Tru
             ("stj", slice(2, 4), previous.stj_axis_rig(), refined.stj_axis_rig(), previous.stj_ci95_deg,
              refined.stj_ci95_deg)):
         moved = axis_angle_between_deg(u0, u1)
-        allowed = float(cone0 or math.inf)
+        allowed = math.hypot(cone0 or math.inf, cone1 or 0.0)     # without covariances: the cones combined
         if c0 is not None and c1 is not None:
-            d = c0[sl, sl] - c1[sl, sl] if nested else c0[sl, sl] + c1[sl, sl]
+            d = c0[sl, sl] + c1[sl, sl]
             if np.all(np.linalg.eigvalsh(0.5 * (d + d.T)) > 0):
-                allowed = info.axis_uncertainty(tuple(kin.angles_from_axis(u1)), d).ci95_deg
-            elif nested:                       # the refit did not narrow this axis: its cone is the change's scale
-                allowed = float(cone1 or allowed)
+                allowed = info.axis_uncertainty(tuple(kin.angles_from_axis(u0)), d).ci95_deg
         changes.append(AxisChange(key, float(moved), float(allowed), float(cone0 or math.nan), float(cone1 or math.nan)))
     if not all(c.within for c in changes):
         verdict = RefinementVerdict.DISAGREES
@@ -102,4 +135,4 @@ def refinement(previous: PatientModel, refined: PatientModel, nested: bool = Tru
         verdict = RefinementVerdict.ACCEPTED
     else:
         verdict = RefinementVerdict.NOT_BETTER
-    return Refinement(verdict, tuple(changes), nested)
+    return Refinement(verdict, tuple(changes), data)
