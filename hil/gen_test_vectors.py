@@ -233,9 +233,9 @@ def current_vectors() -> list[dict]:
          + [_tick(_raw_for(700, 160), 160, still=1)] * 70)
     case("the brake, steady: at 600 mA, or rising 1 mA/ms, is not braked", 800, rest + ["cal"] + onset(600)
          + [_tick(_raw_for(600 + k, 160), 160, still=0) for k in range(100)])
-    case("the brake, accelerating: the same rise while the setpoints accelerate at 180 deg/s^2, not braked", 800,
-         rest + ["cal"] + [t + f",{18 * (k // 10)}" for k, t in enumerate(onset(300))]
-         + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) + f",{18 * ((60 + k) // 10)}" for k in range(40)])
+    case("the brake, accelerating: the same rise while the command accelerates at 180 deg/s^2, not braked", 800,
+         rest + ["cal"] + [t + f",{47 * k}" for k, t in enumerate(onset(300))]
+         + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) + f",{47 * (60 + k)}" for k in range(40)])
     case("the brake, breaking free: rising 10 mA/ms, the gimbal still, then moving: not braked", 800,
          rest + ["cal"] + [_tick(_raw_for(10 * k, 160), 160, still=1) for k in range(60)]
          + [_tick(_raw_for(600 - 10 * k, 160), 160, still=int(k % 4 != 0)) for k in range(40)])

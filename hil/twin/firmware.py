@@ -67,7 +67,7 @@ CURRENT_DUTY_MIN = 32
 CURRENT_FILTER_SHIFT = 2
 CAP_DOWN, CAP_UP = 3, 1
 BRAKE_FROM_8THS, BRAKE_SLOW_SHIFT, BRAKE_LEAD, BRAKE_DOWN, BRAKE_UP = 3, 4, 4, 16, 4
-BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL = 60, 50, 250
+BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL_Q16 = 60, 50, 600
 HALT_MS = 20
 OVERLOAD_MS = 40
 BACKOFF_COUNTS_S = 20
@@ -163,7 +163,7 @@ class CurrentState:
 
 
 def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: int, still: bool, enabled: bool,
-                 limit_ma: int, step: int = 0) -> int:
+                 limit_ma: int, vcmd: int = 0) -> int:
     """hp_current_step, bit for bit: one tick of a motor's current sensing. The mean of the last
     tick's ADC samples, the filtered bridge current and |duty| (the same filter after the RC's
     lag: the motor current is their ratio), the calibration at rest, the limiter's duty cap
@@ -190,9 +190,9 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
         s.rest_ms = 0
     s.still_ms = min(s.still_ms + 1, 60000) if still else 0     # moving: a count at most BRAKE_STILL_MS apart
     s.move_ms = 0 if s.still_ms > BRAKE_STILL_MS else min(s.move_ms + 1, 60000)
-    step = (-step if step < 0 else step) << 4           # the host's setpoints accelerating: the current rises too
-    s.vs += (step - s.vs) >> BRAKE_SLOW_SHIFT
-    s.calm_ms = 0 if step - s.vs > BRAKE_ACCEL else min(s.calm_ms + 1, 60000)
+    vcmd = -vcmd if vcmd < 0 else vcmd                  # the command accelerating: its current rises too
+    s.vs += (vcmd - s.vs) >> BRAKE_SLOW_SHIFT
+    s.calm_ms = 0 if vcmd - s.vs > BRAKE_ACCEL_Q16 else min(s.calm_ms + 1, 60000)
     if s.rest_ms == SENSE_SETTLE_MS:
         s.cal = raw
     elif s.rest_ms > SENSE_SETTLE_MS:
@@ -288,11 +288,11 @@ def pid_step(vel16: int, integ: int, e_q16: int, vcmd_q16: int, cap: int) -> tup
 class AxisState:
     """The firmware's state of one gimbal axis (axis_t), and the duty it drives the motor with."""
 
-    __slots__ = ("cmd_q16", "vel_q16", "ref_prev_q8", "ramp_start_q8", "target_q8", "sp_step_q8", "ramp_len", "ramp_k",
-                 "integ", "vel16", "last_count", "stall_ref", "stall_ms", "duty", "cur", "demand")
+    __slots__ = ("cmd_q16", "vel_q16", "ref_prev_q8", "ramp_start_q8", "target_q8", "ramp_len", "ramp_k", "integ",
+                 "vel16", "last_count", "stall_ref", "stall_ms", "duty", "cur", "demand")
 
     def __init__(self):
-        self.cmd_q16 = self.vel_q16 = self.ref_prev_q8 = self.ramp_start_q8 = self.target_q8 = self.sp_step_q8 = 0
+        self.cmd_q16 = self.vel_q16 = self.ref_prev_q8 = self.ramp_start_q8 = self.target_q8 = 0
         self.ramp_len = self.ramp_k = 0
         self.integ = self.vel16 = 0            # hp_pid_t: integral (duty x 65536), velocity (counts/s x 16)
         self.last_count = self.stall_ref = self.stall_ms = 0
@@ -505,7 +505,6 @@ class Firmware:
                 a.cmd_q16 = c[i] * 65536
                 a.vel_q16 = 0
                 a.target_q8 = a.ramp_start_q8 = a.ref_prev_q8 = c[i] * 256
-                a.sp_step_q8 = 0
                 a.ramp_len = a.ramp_k = 0
                 a.integ = 0
                 a.stall_ms = 0
@@ -562,7 +561,6 @@ class Firmware:
             tq.append(q)
         for a, q in zip(self.axes, tq):
             a.ramp_start_q8 = a.ref_prev_q8
-            a.sp_step_q8 = q - a.target_q8
             a.target_q8 = q
             a.ramp_len = dur
             a.ramp_k = 0
@@ -580,7 +578,7 @@ class Firmware:
         for i, a in enumerate(self.axes):      # current sensing: the samples taken during the last tick
             raw_sum, n = self._sense(i)
             ev[i] = current_step(a.cur, raw_sum, n, a.duty, a.demand, c[i] == a.last_count, self.enabled,
-                                 self.ilim_ma[i], a.sp_step_q8)
+                                 self.ilim_ma[i], a.vel_q16)
             if self.enabled:
                 self.peak_ma[i] = max(self.peak_ma[i], current_ma(a.cur))
         if ev[0] & I_OVER or ev[1] & I_OVER:

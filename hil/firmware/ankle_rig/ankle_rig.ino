@@ -230,7 +230,6 @@ typedef struct {
     int32_t stall_ref;
     uint16_t stall_ms;
     hp_current_t cur;       /* current sensing and limiter (hp_current_step) */
-    int32_t sp_step_q8;     /* the latest setpoint's step from the one before (the host's velocity) */
     int16_t demand;         /* the PID's demand of the last tick, before the current cap */
 } axis_t;
 static axis_t ax[2];
@@ -299,7 +298,7 @@ static void controlTick(void)
     }
     for (i = 0; i < 2; i++)            /* current sensing: the samples taken during the last tick */
         ev[i] = hp_current_step(&ax[i].cur, rs[i], rn[i], duty_out[i], ax[i].demand, c[i] == ax[i].last_count,
-                                enabled, ilim_ma[i], ax[i].sp_step_q8);
+                                enabled, ilim_ma[i], ax[i].vel_q16);
 
     /* safety checks, host independent */
     if (stopButtonOpen()) latchFault(FAULT_STOP_BUTTON);
@@ -550,7 +549,6 @@ static void handleSetpoint(const hp_msg_t *m)
         for (i = 0; i < 2; i++) {
             int32_t d = tq[i] - ax[i].ref_prev_q8;
             ax[i].ramp_start_q8 = ax[i].ramp_ref = ax[i].ref_prev_q8;   /* the reference goes on from where it is */
-            ax[i].sp_step_q8 = tq[i] - ax[i].target_q8;
             ax[i].target_q8 = tq[i];
             ax[i].ramp_len = dur;
             ax[i].ramp_k = 0;
@@ -655,7 +653,6 @@ static void handleFrame(const hp_msg_t *m)
                     ax[i].cmd_q16 = c[i] * 65536L;
                     ax[i].vel_q16 = 0;
                     ax[i].target_q8 = ax[i].ramp_start_q8 = ax[i].ref_prev_q8 = c[i] * 256L;
-                    ax[i].sp_step_q8 = 0;
                     ax[i].ramp_len = ax[i].ramp_k = 0;
                     ax[i].pid.integ = 0;
                     ax[i].stall_ms = 0;

@@ -66,8 +66,8 @@
 #define BRAKE_LEAD              4   /* e + this x (e - es) > 0 (the margin ~48 ms ahead at a steady rise), */
 #define BRAKE_STILL_MS         60   /* the gimbal moving (a count at most this many ms apart) ... */
 #define BRAKE_MOVING_MS        50   /* ... this long (a motor breaking free from rest is not braked), */
-#define BRAKE_ACCEL           250   /* ... and the host's setpoints not accelerating (|step| x 16 ahead of its */
-                                    /* es-like filter by more than this: over ~120 deg/s^2) as long: */
+#define BRAKE_ACCEL_Q16       600   /* ... and its command not accelerating (|v| over its es-like filter by */
+                                    /* more than this, counts x 65536 a tick: a steady 150 deg/s^2) as long: */
 #define BRAKE_DOWN             16   /* the brake's cap falls this much per ms, */
 #define BRAKE_UP                4   /* ... and rises back this much per ms once not braking */
 #define HALT_MS                20   /* held back: over the limit, or demanding more than the cap with no count this long, */

@@ -273,7 +273,7 @@ void hp_current_init(hp_current_t *s)
 }
 
 uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t duty_prev, int16_t demand,
-                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t step)
+                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t vcmd)
 {
     uint8_t ev = 0, over, brake;
     int16_t x, d, lim = s->lim, brk = s->brk, i = s->i, d_rc = s->d_rc, df = s->d;
@@ -304,11 +304,10 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
     else if (s->still_ms < 60000) s->still_ms++;
     if (s->still_ms > BRAKE_STILL_MS) s->move_ms = 0;
     else if (s->move_ms < 60000) s->move_ms++;
-    /* the host's setpoints accelerating (|step| x 16 ahead of its own slower filter; the plan's
-     * steps, not the command's, which jumps when a setpoint arrives late): its current rises too */
-    step = (step < 0 ? -step : step) << 4;
-    s->vs += (step - s->vs) >> BRAKE_SLOW_SHIFT;
-    if (step - s->vs > BRAKE_ACCEL) s->calm_ms = 0;
+    /* the command accelerating (|v| ahead of its own slower filter): its current rises too */
+    if (vcmd < 0) vcmd = -vcmd;
+    s->vs += (vcmd - s->vs) >> BRAKE_SLOW_SHIFT;
+    if (vcmd - s->vs > BRAKE_ACCEL_Q16) s->calm_ms = 0;
     else if (s->calm_ms < 60000) s->calm_ms++;
     if (rest == SENSE_SETTLE_MS) s->cal = raw;
     else if (rest > SENSE_SETTLE_MS) s->cal += ((int16_t)(raw - s->cal)) >> 3;

@@ -186,8 +186,8 @@ typedef struct {             /* (16-bit fixed point: the AVR's tick budget) */
     int32_t es;          /* the margin i x I_SCALE - limit x d through the brake's slower filter */
     uint16_t still_ms;   /* ms since the gimbal's count last changed */
     uint16_t move_ms;    /* ms the gimbal has been moving (no BRAKE_STILL_MS without a count) */
-    int32_t vs;          /* |setpoint step| x 16 through the brake's slower filter */
-    uint16_t calm_ms;    /* ms the setpoints have not been accelerating */
+    int32_t vs;          /* |commanded velocity| through the brake's slower filter */
+    uint16_t calm_ms;    /* ms the command has not been accelerating */
     uint16_t over_ms;    /* consecutive ms the limiter held the drive back */
     uint16_t low_ms, sat_ms, idle_ms, rest_ms;
 } hp_current_t;
@@ -195,10 +195,10 @@ typedef struct {             /* (16-bit fixed point: the AVR's tick budget) */
 void hp_current_init(hp_current_t *s);
 /* One tick. demand: the PID's demand of the previous tick (before the cap); still: the gimbal's
  * count did not change this tick; enabled: the motors may be driven (else only the filters and
- * the calibration run); step: the latest setpoint's step from the one before (counts x 256: the
- * host's velocity; accelerating setpoints draw a rising current, not braked). */
+ * the calibration run); vcmd: the command's velocity of the previous tick (counts x 65536 per
+ * tick: an accelerating command draws a rising current, not braked). */
 uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t duty_prev, int16_t demand,
-                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t step);
+                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t vcmd);
 /* ENABLE's calibration: 0 if the reading at rest is in range and was taken long enough (the
  * offset is then the one used), else HP_NACK_SENSE. */
 uint8_t hp_current_calibrate(hp_current_t *s);

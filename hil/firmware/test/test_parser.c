@@ -16,7 +16,7 @@
  *                        "raw_sum,n,duty_prev,demand,still,enabled" runs hp_current_step and prints
  *                        "I <i> <d_rc> <d> <cal> <off> <raw> <cap> <over_ms> <low_ms>
  *                        <sat_ms> <idle_ms> <rest_ms> <events> <current_ma> <es> <still_ms> <move_ms> <lim> <brk> <vs> <calm_ms>" (a tick may add
- *                        ",step", the latest setpoint's step, counts x 256; 0 if not); "cal" runs
+ *                        ",vcmd", the command's velocity; 0 if not); "cal" runs
  *                        hp_current_calibrate and prints "C <nack code, 0 = ok>"
  *   P <tick> <tick> ...  one gimbal's servo from rest: each tick "dc,e_q16,vcmd_q16,cap" runs
  *                        hp_pid_velocity(dc) then hp_pid_step and prints "P <demand> <vel16> <integ>"
