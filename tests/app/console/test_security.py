@@ -148,6 +148,7 @@ def _self_signed(tmp_path, ip: str) -> tuple[str, str]:
 
 
 def test_beyond_loopback_the_console_is_https_unless_told_otherwise(tmp_path):
+    import ssl
     import httpx
     from tests.app.console.conftest import start_server
     ip = _lan_address()
@@ -169,7 +170,8 @@ def test_beyond_loopback_the_console_is_https_unless_told_otherwise(tmp_path):
         out = (tmp_path / "tls" / "serve.out").read_text()
         assert s.url.startswith(f"https://{ip}:") and "in clear" not in out
         token = out.split("login?token=", 1)[1].split()[0]
-        with httpx.Client(base_url=s.url, verify=cert, follow_redirects=False) as client:
+        with httpx.Client(base_url=s.url, verify=ssl.create_default_context(cafile=cert),
+                          follow_redirects=False) as client:
             r = client.get("/patients")                                  # the login first, over TLS
             assert r.status_code == 303 and "; Secure" in r.headers["set-cookie"], r.headers
             assert client.get(f"/login?token={token}").status_code == 303
