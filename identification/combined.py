@@ -50,8 +50,9 @@ from identification.residuals import rotation_residual
 
 #: Levenberg-Marquardt: converged when no shared unknown moves by more than this many of its sd
 STEP_TOL_SD = 1e-4
-#: ... or, when no step descends any more, when a Gauss-Newton step would move none by more than this
-STUCK_TOL_SD = 1e-3
+#: ... or, when no step descends any more (the objective's rounding), when a Gauss-Newton step would move
+#: none by more than this: 1 % of its sd, nothing the estimate's uncertainty could tell apart
+STUCK_TOL_SD = 1e-2
 MAX_ITER = 60
 #: the search for a start on continuous records alone runs on this many spread rows
 SEARCH_ROWS = 300

@@ -65,6 +65,20 @@ def test_the_command_says_why_a_staged_session_stopped(tmp_path, capsys):
     assert rc == 2 and "--two-stage" in err and not (tmp_path / "D").exists()
 
 
+def test_a_short_budget_ends_in_a_joint_fit_of_every_stage(tmp_path, capsys):
+    """30 s for the demo's patient (a left foot far from the population mean): a continuous second
+    stage, then the joint fit of both acquisitions converges (its last step within 1 % of an sd)."""
+    truth = PatientModel(14.0, 72.0, 35.0, 28.0, side="left")
+    rc, out, err = run_cli(["session", "--rig", "sim", "--sim-fast", "--home", "--confirm", "--sim-axes", "14,72,35,28",
+                            "--side", "left", "--duration-s", "30", "--out", tmp_path / "S"], capsys)
+    assert rc == 0, err
+    assert "done after 2 stage(s): budget spent" in out, out
+    assert read_session(tmp_path / "S" / "session_second.csv").header.acquisition == CONTINUOUS
+    m = PatientModel.load(tmp_path / "S" / "model.json")
+    assert axis_angle_between_deg(m.ttj_axis(), truth.ttj_axis()) < 2 * m.ttj_ci95_deg
+    assert axis_angle_between_deg(m.stj_axis(), truth.stj_axis()) < 2 * m.stj_ci95_deg
+
+
 def test_a_stopped_session_is_resumed_from_the_stages_written(tmp_path, capsys, monkeypatch):
     """The stop button in the second acquisition: the first stage and its fit are reused, the next
     stage decided and designed again from them (the same pattern), the cut-off recording kept aside
