@@ -21,7 +21,16 @@ SLOW = {
     "tests/hil/test_acquire_uncertainty.py::test_rig_acquired_uncertainty_is_calibrated",
     "tests/identification/test_fit_anatomy.py::test_identify_over_the_anatomical_range",
     "tests/app/test_help_workflow.py::test_the_help_workflow_typed_on_the_twin_succeeds",
-    "tests/app/test_study.py::test_the_two_stage_arm_is_the_session_a_clinician_runs",
+    "tests/app/test_study.py::test_the_session_arm_is_the_session_a_clinician_runs",
+    "tests/app/test_staged_session.py::test_a_staged_session_goes_on_while_the_cones_are_wide_and_stops_at_the_target",
+    "tests/app/test_staged_session.py::test_a_short_budget_ends_in_a_joint_fit_of_every_stage",
+    "tests/app/test_staged_session.py::test_a_stopped_session_is_resumed_from_the_stages_written",
+    "tests/app/record/test_refinement_record.py::test_a_session_with_a_patient_is_registered_with_every_stage",
+    "tests/app/test_cli_session.py::test_second_stage_at_the_default_budget_is_reachable_and_driven",
+    "tests/hil/test_rom_assess.py::test_cli_rom_then_accept_then_plan_from_it",
+    "tests/app/test_study.py::test_a_worker_killed_mid_study_costs_only_its_task",
+    "tests/identification/test_sequential.py::test_cli_two_stage_adds_the_first_session",
+    "tests/app/test_workflow.py::test_demo_continuous_acquires_telemetry_and_identifies_from_it",
     "tests/app/test_pipeline.py::test_the_librarys_defaults_are_the_commands",
     "tests/app/record/test_record_pipeline.py::test_the_clinics_day_on_the_twin",
     "tests/hil/test_current_limit.py::test_free_motion_never_trips_the_limit_over_a_long_therapy",
@@ -33,11 +42,18 @@ SLOW = {
 def pytest_collection_modifyitems(config, items):
     """Mark every test that runs the real firmware under simavr (it asks for ``emulator_built``,
     directly or through another fixture) ``emulator``, and the long ones of ``SLOW`` ``slow``."""
+    seen = set()
     for item in items:
         if "emulator_built" in item.fixturenames:
             item.add_marker(pytest.mark.emulator)
         if item.nodeid.split("[")[0] in SLOW:
             item.add_marker(pytest.mark.slow)
+            seen.add(item.nodeid.split("[")[0])
+    # a renamed test would silently fall back into the fast loop: every entry must name a test
+    files = {item.nodeid.split("::")[0] for item in items}
+    stale = sorted(n for n in SLOW - seen if n.split("::")[0] in files)
+    if stale:
+        raise pytest.UsageError(f"tests/conftest.py SLOW names tests that do not exist: {', '.join(stale)}")
 
 
 #: current-limit trips (back-off, sense fault) per test, gathered over the whole run: one in a test
