@@ -662,7 +662,8 @@ class Firmware:
         """startBackoff(): gimbal ``i`` reverses from where it is, the other holds its command."""
         j = i ^ 1
         self.bo_axis = i
-        self.bo_dir = 1 if self.axes[i].duty >= 0 else -1
+        push = self.axes[i].demand or self.axes[i].duty   # the servo's demand (the duty may be capped to 0)
+        self.bo_dir = 1 if push >= 0 else -1
         a = self.axes[i]
         a.cmd_q16, a.vel_q16, a.integ = c[i] * 65536, 0, 0     # stop pushing: the command where the gimbal is
         a.ref_prev_q8 = self.bo_ref_q8[i] = c[i] * 256

@@ -196,3 +196,21 @@ def test_the_current_limit_alone_stops_it_on_the_real_firmware(emulator_built, c
     # the twin's stays under it)
     assert f["excess"] <= 2.0 and f["moment"] <= 1.3 * m_eq
     assert "back to neutral" in ei.value.report.after_stop and end["m_alpha"] == end["m_beta"] == 0.0
+
+
+@pytest.mark.trips
+@pytest.mark.parametrize("push", [-90, 90])
+def test_a_back_off_reverses_the_servos_push_even_when_the_cap_has_taken_the_duty_to_zero(push):
+    """The back-off's direction is the servo's demand: a gimbal held at the limit with its duty
+    capped to 0 is backed away from the foot, not further into it (firmware startBackoff, the same line)."""
+    from hil.twin import firmware as F
+    fw = F.Firmware(lambda i: 0)
+    fw.enabled = True
+    fw.bnd_q8 = [[-160 * 256, 160 * 256], [-160 * 256, 160 * 256]]
+    theta = fw.axes[1]
+    theta.demand, theta.duty = push, 0
+    fw._start_backoff(1, (0, 0))
+    for _ in range(200):
+        fw.control_tick()
+    moved = theta.cmd_q16 / 65536
+    assert moved * push < 0 and abs(moved) > 2, moved      # 200 ms at 5 deg/s: 4 counts away from the push

@@ -270,7 +270,8 @@ static void startBackoff(uint8_t axis, const int32_t c[2])
 {
     uint8_t j = axis ^ 1;
     bo_axis = (int8_t)axis;
-    bo_dir = duty_out[axis] >= 0 ? 1 : -1;
+    /* the way the servo pushed: its demand (the duty itself may be capped to 0 by then) */
+    bo_dir = (ax[axis].demand ? ax[axis].demand : duty_out[axis]) >= 0 ? 1 : -1;
     axis_t *a = &ax[axis];
     /* stop pushing: the command where the gimbal is (it ran ahead into the load), then reverse */
     a->cmd_q16 = c[axis] * 65536L;
