@@ -1,3 +1,6 @@
+import fcntl
+import pickle
+
 import numpy as np
 import pytest
 
@@ -31,6 +34,13 @@ SLOW = {
     "tests/app/test_study.py::test_a_worker_killed_mid_study_costs_only_its_task",
     "tests/identification/test_sequential.py::test_cli_two_stage_adds_the_first_session",
     "tests/app/test_workflow.py::test_demo_continuous_acquires_telemetry_and_identifies_from_it",
+    "tests/app/test_staged_session.py::test_the_command_says_why_a_staged_session_stopped",
+    "tests/hil/test_faultstop.py::test_acquire_on_a_real_full_tmpfs_keeps_whole_samples",
+    "tests/app/test_cli_session.py::test_force_keeps_recorded_sessions_and_ctrl_c_names_the_stage",
+    "tests/app/test_study.py::test_tiny_study_rows_summary_and_resume",
+    "tests/hil/test_envelope.py::test_decomposition_is_the_chain_and_the_envelopes_figures",
+    "tests/identification/test_revisits.py::test_identify_counts_a_revisited_pose_once",
+    "tests/identification/test_continuous.py::test_lag_estimated_and_compensated",
     "tests/app/test_pipeline.py::test_the_librarys_defaults_are_the_commands",
     "tests/app/record/test_record_pipeline.py::test_the_clinics_day_on_the_twin",
     "tests/hil/test_current_limit.py::test_free_motion_never_trips_the_limit_over_a_long_therapy",
@@ -147,9 +157,21 @@ def run_cli(args, capsys):
 
 
 @pytest.fixture(scope="session")
-def demo(tmp_path_factory):
-    """One ``ankle-ocp demo`` (sim, shortened protocol) for every test that reads a whole session folder."""
-    return run_demo(tmp_path_factory.mktemp("demo") / "session", rig="sim", short=True, quiet=True)
+def demo(tmp_path_factory, worker_id):
+    """One ``ankle-ocp demo`` (sim, shortened protocol) for every test that reads a whole session folder,
+    made once per run: the first pytest-xdist worker to ask makes it, the others wait for it and read it."""
+    if worker_id == "master":
+        return run_demo(tmp_path_factory.mktemp("demo") / "session", rig="sim", short=True, quiet=True)
+    root = tmp_path_factory.getbasetemp().parent / "demo"
+    root.mkdir(exist_ok=True)
+    made = root / "result.pickle"
+    with open(root / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if made.exists():
+            return pickle.loads(made.read_bytes())
+        result = run_demo(root / "session", rig="sim", short=True, quiet=True)
+        made.write_bytes(pickle.dumps(result))
+        return result
 
 
 @pytest.fixture(scope="session")
