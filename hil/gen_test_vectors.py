@@ -55,7 +55,7 @@ def build() -> dict:
         P.bounds_body((-2000, 1500), (-1050, 1225), (800, 1200)),
         {"psi_min": -2000, "psi_max": 1500, "theta_min": -1050, "theta_max": 1225, "limit_psi_ma": 800,
          "limit_theta_ma": 1200})
-    hr = P.HelloReply(3, "0.4.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
+    hr = P.HelloReply(3, "0.5.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
                       (180, 180), 100, TOKEN, (720, 720), 1500)
     add("HELLO_REPLY", "d2h", P.HELLO_REPLY, 1, P.build_hello_reply(hr), {"token": TOKEN}, tag=3)
     add("ACK ENABLE", "d2h", P.ACK, 0x12, bytes([P.ENABLE]), tag=3)

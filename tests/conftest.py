@@ -1,5 +1,6 @@
 import fcntl
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -60,8 +61,11 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
             seen.add(item.nodeid.split("[")[0])
     # a renamed test would silently fall back into the fast loop: every entry must name a test
+    # (one named by a test file this run collected; a test not selected this run is still in its source)
     files = {item.nodeid.split("::")[0] for item in items}
-    stale = sorted(n for n in SLOW - seen if n.split("::")[0] in files)
+    root = Path(str(config.rootpath))
+    stale = sorted(n for n in SLOW - seen if n.split("::")[0] in files
+                   and f"def {n.split('::')[-1]}(" not in (root / n.split("::")[0]).read_text(encoding="utf-8"))
     if stale:
         raise pytest.UsageError(f"tests/conftest.py SLOW names tests that do not exist: {', '.join(stale)}")
 

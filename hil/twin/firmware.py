@@ -38,7 +38,7 @@ from hil.base import Telemetry
 from hil.protocol import NACK_CODES
 
 PROTOCOL_VERSION = P.PROTOCOL_VERSION
-FIRMWARE_VERSION = "0.4.0-sim"
+FIRMWARE_VERSION = "0.5.0-sim"
 
 # ---- config.h -------------------------------------------------------------------------------
 CPR = (1440, 1440, 4096)                 #: CPR_PSI, CPR_THETA, CPR_PHI
@@ -49,6 +49,8 @@ LIMIT_MIN_COUNTS, LIMIT_MAX_COUNTS = -160, 160
 HARD_LIMIT_COUNTS = 180
 VMAX_COUNTS_S = 180
 AMAX_COUNTS_S2 = 720
+CATCHUP_GAIN_PCT = 125         # the command no faster than 125 % of the stream's own speed ...
+CATCHUP_FLOOR_COUNTS_S = 8     # ... plus 2 deg/s (catchup_cap)
 BOUNDS_TOL_COUNTS = 4
 WATCHDOG_MS = 200
 STALL_DUTY, STALL_MS = 200, 400
@@ -113,11 +115,19 @@ def stop_distance(v: int) -> int:
     return (q + 1) * v - AMAX_Q16 * (q * (q + 1) // 2)
 
 
-def command_step(cmd_q16: int, vel_q16: int, ref_q8: int, ref_prev_q8: int, lo_q8: int, hi_q8: int
-                 ) -> tuple[int, int]:
+def catchup_cap(step_q8: int, dur: int) -> int:
+    """hp_catchup_cap(): the command's speed cap (counts x 65536 per tick) for a setpoint's step
+    from the previous target over ``dur`` ms: CATCHUP_GAIN_PCT % of the stream's own speed plus
+    CATCHUP_FLOOR_COUNTS_S, so that a late or bunched stream is caught up at about its own speed."""
+    return (abs(step_q8) * 256 // dur) * CATCHUP_GAIN_PCT // 100 + CATCHUP_FLOOR_COUNTS_S * 65536 // CONTROL_RATE_HZ
+
+
+def command_step(cmd_q16: int, vel_q16: int, ref_q8: int, ref_prev_q8: int, lo_q8: int, hi_q8: int,
+                 vcap_q16: int | None = None) -> tuple[int, int]:
     """One 1 kHz step of the firmware's command limiter (controlTick), bit for bit: returns
     (cmd_q16, vel_q16). The velocity changes by -A, 0 or +A per tick (or lands on the reference),
-    |v| <= VMAX, and the command never passes the bounds (see hil/PROTOCOL.md)."""
+    |v| <= VMAX and ``vcap_q16`` (:func:`catchup_cap`; VMAX if None) unless braking from above it,
+    and the command never passes the bounds (see hil/PROTOCOL.md)."""
     A = AMAX_Q16
     vref = (ref_q8 - ref_prev_q8) * 256
     err = ref_q8 * 256 - cmd_q16
@@ -135,6 +145,9 @@ def command_step(cmd_q16: int, vel_q16: int, ref_q8: int, ref_prev_q8: int, lo_q
     vd = max(-VMAX_Q16, min(VMAX_Q16, vref + sg * wn))
     lo, hi = lo_q8 * 256, hi_q8 * 256
     v0 = vel_q16
+    if vcap_q16 is not None:                      # the stream's cap, unless braking by A from above it
+        cap = max(abs(v0) - A, vcap_q16)
+        vd = max(-cap, min(cap, vd))
     if vd > 0 and stop_distance(vd) > hi - cmd_q16:
         vd = v0 if (v0 < vd and (v0 <= 0 or stop_distance(v0) <= hi - cmd_q16)) else v0 - A
     elif vd < 0 and stop_distance(-vd) > cmd_q16 - lo:
@@ -289,11 +302,12 @@ class AxisState:
     """The firmware's state of one gimbal axis (axis_t), and the duty it drives the motor with."""
 
     __slots__ = ("cmd_q16", "vel_q16", "ref_prev_q8", "ramp_start_q8", "target_q8", "ramp_len", "ramp_k", "integ",
-                 "vel16", "last_count", "stall_ref", "stall_ms", "duty", "cur", "demand")
+                 "vel16", "last_count", "stall_ref", "stall_ms", "duty", "cur", "demand", "vcap_q16")
 
     def __init__(self):
         self.cmd_q16 = self.vel_q16 = self.ref_prev_q8 = self.ramp_start_q8 = self.target_q8 = 0
         self.ramp_len = self.ramp_k = 0
+        self.vcap_q16 = catchup_cap(0, 1)      # the command's speed cap from the stream's own speed
         self.integ = self.vel16 = 0            # hp_pid_t: integral (duty x 65536), velocity (counts/s x 16)
         self.last_count = self.stall_ref = self.stall_ms = 0
         self.duty = 0
@@ -506,6 +520,7 @@ class Firmware:
                 a.vel_q16 = 0
                 a.target_q8 = a.ramp_start_q8 = a.ref_prev_q8 = c[i] * 256
                 a.ramp_len = a.ramp_k = 0
+                a.vcap_q16 = catchup_cap(0, 1)
                 a.integ = 0
                 a.stall_ms = 0
                 a.stall_ref = c[i]
@@ -561,6 +576,7 @@ class Firmware:
             tq.append(q)
         for a, q in zip(self.axes, tq):
             a.ramp_start_q8 = a.ref_prev_q8
+            a.vcap_q16 = catchup_cap(q - a.target_q8, dur)   # the stream's own speed
             a.target_q8 = q
             a.ramp_len = dur
             a.ramp_k = 0
@@ -628,7 +644,8 @@ class Firmware:
                 a.ramp_k += 1
                 num = (a.target_q8 - a.ramp_start_q8) * a.ramp_k
                 ref = a.ramp_start_q8 + (num // a.ramp_len if num >= 0 else -((-num) // a.ramp_len))
-            a.cmd_q16, a.vel_q16 = command_step(a.cmd_q16, a.vel_q16, ref, a.ref_prev_q8, *self.bnd_q8[i])
+            a.cmd_q16, a.vel_q16 = command_step(a.cmd_q16, a.vel_q16, ref, a.ref_prev_q8, *self.bnd_q8[i],
+                                                VMAX_Q16 if self.bo_axis >= 0 else a.vcap_q16)
             a.ref_prev_q8 = ref
             e = a.cmd_q16 - c[i] * 65536
             if (a.vel_q16 == 0 and a.cmd_q16 == ref * 256 and a.ramp_k >= a.ramp_len and self.bo_axis < 0

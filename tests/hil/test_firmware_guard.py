@@ -22,6 +22,7 @@ from tests.helpers import Heartbeat, arm
 from hil.base import RigError, RigRefused, bounds_for
 from hil.serial_rig import SerialRig
 from hil.sim_rig import AMAX_COUNTS_S2, AMAX_Q16, VMAX_Q16, SimRig, command_step
+from hil.twin.firmware import VMAX_COUNTS_S, catchup_cap
 
 AMAX_DPS2 = AMAX_COUNTS_S2 * 360.0 / 1440      # 180 deg/s^2, config.h
 
@@ -284,6 +285,63 @@ def test_a_high_acceleration_stream_is_followed_at_the_compiled_limit(rig):
     assert (vel <= 45.0 * 1.01).all()
 
 
+def _late_stream(send, wait, v_dps=20.0, stall_s=0.08, burst=8):
+    """Both gimbals at 20 deg/s (reached and left at 100 deg/s^2, within the firmware's 180), streamed
+    on time, except that after 0.4 s the host is silent for ``stall_s`` (off the CPU) and then sends
+    the ``burst`` setpoints it owes back to back: the firmware's reference is that many steps behind."""
+    v = np.concatenate([np.linspace(0.0, v_dps, 21)[1:], np.full(60 + burst, v_dps), np.linspace(v_dps, 0.0, 21)[1:],
+                        np.zeros(60)])
+    x = np.cumsum(v * 0.01)
+    for k, xk in enumerate(x):
+        send(float(xk))
+        if k == 40:
+            wait(stall_s)
+        if not 40 <= k < 40 + burst:
+            wait(0.01)
+    return float(x[-1])
+
+
+def test_a_late_stream_is_caught_up_at_about_its_own_speed_on_the_real_firmware(rig):
+    """A 20 deg/s stream that stalls for 80 ms and then sends its 8 late setpoints at once: the real
+    firmware's command catches up at no more than 125 % of the stream's speed plus 2 deg/s (27 deg/s),
+    not at VMAX (45 deg/s; firmware 0.4.0 raced to ~40 deg/s here). Safety H49."""
+    arm(rig)
+    rig.drain_telemetry()
+    t0 = [time.monotonic()]
+
+    def wait(dt):
+        t0[0] += dt
+        d = t0[0] - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+    end = _late_stream(lambda x: rig.send_setpoint(x, -x), wait)
+    tms = [x for x in rig.drain_telemetry() if x.enabled]
+    assert not tms[-1].fault
+    acc, vel = _cmd_accel(tms)
+    print(f"\n[late stream] firmware command peak |v| {vel[0]:.1f}/{vel[1]:.1f} deg/s after a burst of 8 late "
+          f"setpoints of a 20 deg/s stream (allowed 1.25 x 20 + 2 = 27)")
+    assert (vel <= 1.25 * 20.0 + 2.0 + 1.5).all(), vel        # + telemetry's 10 ms differencing of 0.25 deg counts
+    assert (vel >= 21.0).all()                                # it did catch up, faster than the stream
+    assert abs(tms[-1].psi_cmd_deg - end) < 0.05 and abs(tms[-1].theta_cmd_deg + end) < 0.05
+
+
+def test_sim_a_late_stream_is_caught_up_at_about_its_own_speed(sim):
+    """The twin's firmware, the same stream: the command's peak velocity stays within 125 % of the
+    stream's speed plus 2 deg/s, the reference never passes the newest target, and it ends there."""
+    arm(sim)
+    tms = []
+
+    def wait(dt):
+        sim.advance(dt)
+        tms.extend(sim.drain_telemetry())
+    end = _late_stream(lambda x: sim.send_setpoint(x, -x), wait)
+    acc, vel = _cmd_accel([x for x in tms if x.enabled])
+    print(f"\n[late stream sim] command peak |v| {vel[0]:.1f}/{vel[1]:.1f} deg/s (allowed 27)")
+    assert (vel <= 1.25 * 20.0 + 2.0 + 0.5).all() and (vel >= 21.0).all(), vel
+    cmd = np.array([x.psi_cmd_deg for x in tms if x.enabled])
+    assert cmd.max() <= end + 0.01 and abs(cmd[-1] - end) < 0.01      # (centi-degrees to counts x 256)
+
+
 def test_the_issues_run_planned_with_1e5_deg_s2_is_carried_out_at_the_limit(emulator_built):
     """Issue #17: ``run --rig-config`` with 1e5 deg/s^2 carried out 2,870 deg/s^2. The same kind of
     plan through the executor now runs with the firmware's command at <= 180 deg/s^2."""
@@ -493,20 +551,23 @@ def test_sim_homing_and_bounds_rules(sim):
 
 
 def test_command_limiter_properties():
-    """command_step (the firmware's limiter, bit for bit): for random references, |v| <= VMAX,
-    |dv| <= AMAX every tick, never outside the bounds, and at rest on a resting reference."""
+    """command_step (the firmware's limiter, bit for bit): for random references and stream caps,
+    |v| <= VMAX and the cap (or braking by AMAX from above it), |dv| <= AMAX every tick, never outside
+    the bounds, and at rest on a resting reference."""
     rng = random.Random(5)
     lo, hi = -80 * 256, 40 * 256
     worst_a = clamps = 0
     for trial in range(40):
         cmd, vel, ref_prev = 0, 0, 0
-        ref = 0
+        ref, cap = 0, None
         for k in range(6000):
             if k % rng.choice([5, 10, 50, 200]) == 0 and k < 3000:
                 ref = rng.randint(-120 * 256, 80 * 256)      # steps, some beyond the bounds
+                cap = None if trial % 2 else catchup_cap(rng.randint(0, 461), 10)
             r = max(lo, min(hi, ref))                         # (the firmware refuses those)
-            c2, v2 = command_step(cmd, vel, r, ref_prev, lo, hi)
+            c2, v2 = command_step(cmd, vel, r, ref_prev, lo, hi, cap)
             assert abs(v2) <= VMAX_Q16 and lo * 256 <= c2 <= hi * 256
+            assert cap is None or abs(v2) <= max(cap, abs(vel) - AMAX_Q16)
             worst_a = max(worst_a, abs(v2 - vel))
             clamps += c2 in (lo * 256, hi * 256) and v2 == 0 and abs(vel) > AMAX_Q16
             cmd, vel, ref_prev = c2, v2, r
@@ -536,18 +597,23 @@ def test_c_limiter_matches_sim_bit_for_bit():
     for trial in range(20):
         lo, hi = sorted(rng.sample(range(-160 * 256, 160 * 256), 2))
         cmd, vel, ref_prev = (lo + hi) // 2 * 256, 0, (lo + hi) // 2
-        ref = ref_prev
+        ref, cap = ref_prev, None
         for k in range(2000):
             if k % rng.choice([1, 7, 10, 60, 300]) == 0:
                 ref = rng.randint(lo, hi) if rng.random() < 0.5 else max(lo, min(hi, ref + rng.randint(-300, 300)))
-            lines.append(f"M {cmd} {vel} {ref} {ref_prev} {lo} {hi}")
-            cmd, vel = command_step(cmd, vel, ref, ref_prev, lo, hi)
+                cap = None if trial % 3 == 0 else catchup_cap(rng.randint(-470, 470), rng.choice([1, 10, 10, 100]))
+            lines.append(f"M {cmd} {vel} {ref} {ref_prev} {lo} {hi}" + ("" if cap is None else f" {cap}"))
+            cmd, vel = command_step(cmd, vel, ref, ref_prev, lo, hi, cap)
             want.append(f"M {cmd} {vel}")
             ref_prev = ref
+    caps = [(rng.randint(-12000, 12000), rng.choice([1, 2, 10, 100, 1000, 60000])) for _ in range(300)]
+    caps = [(s, d) for s, d in caps if abs(s) <= VMAX_COUNTS_S * 256 * d // 1000 + 1]   # steps the firmware accepts
+    lines += [f"A {s} {d}" for s, d in caps]
+    want += [f"A {catchup_cap(s, d)}" for s, d in caps]
     out = subprocess.run([str(root / "hil" / "build" / "test" / "test_parser")], input="\n".join(lines) + "\n",
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     got = out.stdout.splitlines()
     diff = [i for i, (a, b) in enumerate(zip(got, want)) if a != b]
-    print(f"\n[guard] C limiter vs SimRig: {len(want)} ticks, {len(diff)} differ")
+    print(f"\n[guard] C limiter vs SimRig: {len(want)} ticks and caps, {len(diff)} differ")
     assert len(got) == len(want) and not diff, (lines[diff[0]], got[diff[0]], want[diff[0]]) if diff else None

@@ -76,7 +76,7 @@ def test_python_encode_decode_vectors(vec):
         assert struct.unpack("<iiH", body) == (f["psi_cdeg"], f["theta_cdeg"], f["duration_ms"])
     if vec["type"] == P.HELLO_REPLY:
         h = P.parse_hello_reply(body)
-        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.4.0"
+        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.5.0"
         assert h.token == f["token"] == VECTORS["token"] and h.amax_counts_s2 == (720, 720)
         assert h.current_ceiling_ma == 1500 and body[37:39] == bytes([0xDC, 0x05])     # u16 LE at 37
     if vec["type"] == P.TELEMETRY:

@@ -6,7 +6,8 @@
  * PID position controller per gimbal and enforces all safety checks itself:
  *   - setpoints outside the position limits, outside the session bounds (SET_BOUNDS) or faster
  *     than the velocity limit are refused; the interpolated command is limited in velocity and
- *     acceleration and brakes to stay inside the session bounds,
+ *     acceleration, to about the stream's own speed when catching up with a late stream, and
+ *     brakes to stay inside the session bounds,
  *   - frames must carry the session token drawn at HELLO and strictly increasing sequence numbers
  *     (a second sender on the port is ignored); ZERO / CLEAR_FAULT only in the homing state,
  *   - communication watchdog (200 ms without a valid frame while enabled -> motors off, latched),
@@ -231,6 +232,7 @@ typedef struct {
     uint16_t stall_ms;
     hp_current_t cur;       /* current sensing and limiter (hp_current_step) */
     int16_t demand;         /* the PID's demand of the last tick, before the current cap */
+    int32_t vcap_q16;       /* the command's speed cap from the stream's own speed (hp_catchup_cap) */
 } axis_t;
 static axis_t ax[2];
 
@@ -354,7 +356,8 @@ static void controlTick(void)
         }
         /* command: follows the reference with |v| <= VMAX, |a| <= AMAX, inside the session
          * bounds (hp_command_step in hilproto.c; hil/sim_rig.py command_step, bit for bit) */
-        hp_command_step(&a->cmd_q16, &a->vel_q16, ref, a->ref_prev_q8, bnd_q8[i][0], bnd_q8[i][1]);
+        hp_command_step(&a->cmd_q16, &a->vel_q16, ref, a->ref_prev_q8, bnd_q8[i][0], bnd_q8[i][1],
+                        bo_axis >= 0 ? hp_vmax_q16() : a->vcap_q16);   /* (the back-off is the firmware's own) */
         a->ref_prev_q8 = ref;
 
         /* PID with feed-forward, output limit and conditional-integration anti-windup */
@@ -550,6 +553,7 @@ static void handleSetpoint(const hp_msg_t *m)
         for (i = 0; i < 2; i++) {
             int32_t d = tq[i] - ax[i].ref_prev_q8;
             ax[i].ramp_start_q8 = ax[i].ramp_ref = ax[i].ref_prev_q8;   /* the reference goes on from where it is */
+            ax[i].vcap_q16 = hp_catchup_cap(tq[i] - ax[i].target_q8, dur);   /* the stream's own speed */
             ax[i].target_q8 = tq[i];
             ax[i].ramp_len = dur;
             ax[i].ramp_k = 0;
@@ -655,6 +659,7 @@ static void handleFrame(const hp_msg_t *m)
                     ax[i].vel_q16 = 0;
                     ax[i].target_q8 = ax[i].ramp_start_q8 = ax[i].ref_prev_q8 = c[i] * 256L;
                     ax[i].ramp_len = ax[i].ramp_k = 0;
+                    ax[i].vcap_q16 = hp_catchup_cap(0, 1);
                     ax[i].pid.integ = 0;
                     ax[i].stall_ms = 0;
                     ax[i].stall_ref = c[i];

@@ -219,8 +219,15 @@ uint32_t hp_stop_dist(int32_t v)
     return (uint32_t)(q + 1) * u - (uint32_t)AMAX_Q16 * (((uint32_t)q * (q + 1)) >> 1);
 }
 
+int32_t hp_catchup_cap(int32_t step_q8, uint16_t dur)
+{
+    /* |step| <= VMAX x dur + 1/256 (the SETPOINT check), so |step| x 256 / dur < 2^16 */
+    uint32_t as = (uint32_t)(step_q8 < 0 ? -step_q8 : step_q8);
+    return (int32_t)((as * 256UL / dur) * CATCHUP_GAIN_PCT / 100UL + CATCHUP_FLOOR_COUNTS_S * 65536UL / CONTROL_RATE_HZ);
+}
+
 void hp_command_step(int32_t *cmd_q16, int32_t *vel_q16, int32_t ref_q8, int32_t ref_prev_q8,
-                     int32_t lo_q8, int32_t hi_q8)
+                     int32_t lo_q8, int32_t hi_q8, int32_t vcap_q16)
 {
     const int32_t A = AMAX_Q16;
     const int32_t vref = (ref_q8 - ref_prev_q8) * 256L;
@@ -243,6 +250,13 @@ void hp_command_step(int32_t *cmd_q16, int32_t *vel_q16, int32_t ref_q8, int32_t
     /* 2. |v| <= VMAX (moves vd towards v0: still within v0 +- A) */
     if (vd > VMAX_Q16) vd = VMAX_Q16;
     if (vd < -VMAX_Q16) vd = -VMAX_Q16;
+    /* 2b. |v| <= the stream's cap, unless braking by A from above it (within v0 +- A likewise) */
+    {
+        const int32_t av0 = v0 < 0 ? -v0 : v0;
+        const int32_t cap = av0 - A > vcap_q16 ? av0 - A : vcap_q16;
+        if (vd > cap) vd = cap;
+        if (vd < -cap) vd = -cap;
+    }
     /* 3. towards a bound: if the stop distance does not fit before it, the previous velocity if
      *    that fits, else brake (which fits, by induction from rest at ENABLE) */
     if (vd > 0 && hp_stop_dist(vd) > (uint32_t)(hi - *cmd_q16))

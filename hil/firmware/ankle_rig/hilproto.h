@@ -153,9 +153,15 @@ uint8_t hp_encode(uint8_t type, uint32_t seq, uint32_t tag, const uint8_t *body,
 /* The command limiter of the 1 kHz loop (see PROTOCOL.md, "Acceleration limit of the command"):
  * one tick of the commanded position/velocity (counts x 65536, per tick) following the reference
  * (counts x 256; this tick's and the previous tick's) with |v| <= VMAX, |dv| <= AMAX per tick,
+ * |v| <= vcap unless braking by AMAX from above it (hp_catchup_cap: the stream's own speed),
  * never outside [lo, hi] (counts x 256). hil/sim_rig.py command_step is the same, bit for bit. */
 void hp_command_step(int32_t *cmd_q16, int32_t *vel_q16, int32_t ref_q8, int32_t ref_prev_q8,
-                     int32_t lo_q8, int32_t hi_q8);
+                     int32_t lo_q8, int32_t hi_q8, int32_t vcap_q16);
+/* The command's speed cap for a SETPOINT's step (new target - previous target, counts x 256) over
+ * dur ms (see PROTOCOL.md, "A late stream"): CATCHUP_GAIN_PCT % of the stream's own speed plus
+ * CATCHUP_FLOOR_COUNTS_S, counts x 65536 per tick. A late or bunched stream is caught up at about
+ * the plan's speed, not at VMAX. */
+int32_t hp_catchup_cap(int32_t step_q8, uint16_t dur);
 /* Distance moving at v this tick and then braking by AMAX per tick (0 for v <= 0). */
 uint32_t hp_stop_dist(int32_t v);
 int32_t hp_vmax_q16(void);

@@ -6,7 +6,9 @@
  *                        "F <type> <seq> <tag> <bodyhex>" or "R <reason>", then
  *                        "C <frames_ok> <bad_cobs> <truncated> <bad_crc> <unknown_type> <bad_length> <oversize>"
  *   E <type> <seq> <tag> <hex>  encode a message, print "W <hex>"
- *   M <cmd> <vel> <ref> <ref_prev> <lo> <hi>  one hp_command_step; print "M <cmd> <vel>"
+ *   M <cmd> <vel> <ref> <ref_prev> <lo> <hi> [<vcap>]  one hp_command_step (vcap: VMAX if not
+ *                        given); print "M <cmd> <vel>"
+ *   A <step_q8> <dur>    print "A <hp_catchup_cap>"
  *   S <token> <last_seq> <hex>  session checks: a session with this token and last accepted seq
  *                        (token 0 = none); per decoded frame "V hello" (HELLO: not checked),
  *                        "V ok" / "V bad_token" / "V stale_seq"; a rejected frame "R <reason>"
@@ -164,12 +166,17 @@ int main(void)
             printf("C %u %u %u %u %u %u %u\n", p.cnt.frames_ok, p.cnt.bad_cobs, p.cnt.truncated,
                    p.cnt.bad_crc, p.cnt.unknown_type, p.cnt.bad_length, p.cnt.oversize);
         } else if (line[0] == 'M') {
-            long c, v, r, rp, lo, hi;
+            long c, v, r, rp, lo, hi, cap = hp_vmax_q16();
             int32_t c32, v32;
-            if (sscanf(arg, "%ld %ld %ld %ld %ld %ld", &c, &v, &r, &rp, &lo, &hi) != 6) { printf("M ERR\n"); continue; }
+            int got = sscanf(arg, "%ld %ld %ld %ld %ld %ld %ld", &c, &v, &r, &rp, &lo, &hi, &cap);
+            if (got != 6 && got != 7) { printf("M ERR\n"); continue; }
             c32 = (int32_t)c; v32 = (int32_t)v;
-            hp_command_step(&c32, &v32, (int32_t)r, (int32_t)rp, (int32_t)lo, (int32_t)hi);
+            hp_command_step(&c32, &v32, (int32_t)r, (int32_t)rp, (int32_t)lo, (int32_t)hi, (int32_t)cap);
             printf("M %ld %ld\n", (long)c32, (long)v32);
+        } else if (line[0] == 'A') {
+            long st; unsigned dur;
+            if (sscanf(arg, "%ld %u", &st, &dur) == 2 && dur > 0) printf("A %ld\n", (long)hp_catchup_cap((int32_t)st, (uint16_t)dur));
+            else printf("A ERR\n");
         } else if (line[0] == 'S') {
             hp_parser_t p;
             hp_session_t ss;
