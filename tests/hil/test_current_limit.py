@@ -214,3 +214,23 @@ def test_a_back_off_reverses_the_servos_push_even_when_the_cap_has_taken_the_dut
         fw.control_tick()
     moved = theta.cmd_q16 / 65536
     assert moved * push < 0 and abs(moved) > 2, moved      # 200 ms at 5 deg/s: 4 counts away from the push
+
+
+@pytest.mark.trips
+@pytest.mark.parametrize("tripped", [0, 1])
+def test_at_a_back_off_the_other_gimbal_stops_where_it_is_not_at_its_command(tripped):
+    """The other gimbal's command, running 2 deg ahead of it at 20 deg/s when one gimbal trips, is set
+    where the gimbal is measured: it does not go on into the joint the tripped one backs out of
+    (firmware 0.5.0 startBackoff, the same lines; before, it went on the 8 counts to its command)."""
+    from hil.twin import firmware as F
+    fw = F.Firmware(lambda i: 0)
+    fw.enabled = True
+    fw.bnd_q8 = [[-160 * 256, 160 * 256], [-160 * 256, 160 * 256]]
+    other = fw.axes[tripped ^ 1]
+    other.cmd_q16, other.vel_q16 = 8 * 65536, 80 * 65536 // 1000     # 2 deg ahead of count 0, moving at 20 deg/s
+    other.target_q8 = other.ref_prev_q8 = 8 * 256
+    fw.axes[tripped].demand = 90
+    fw._start_backoff(tripped, (0, 0))
+    for _ in range(200):
+        fw.control_tick()
+    assert abs(other.cmd_q16) < 65536 // 2, other.cmd_q16 / 65536

@@ -280,7 +280,11 @@ static void startBackoff(uint8_t axis, const int32_t c[2])
     a->vel_q16 = 0;
     a->pid.integ = 0;
     a->ref_prev_q8 = bo_ref_q8[axis] = c[axis] * 256L;
-    bo_ref_q8[j] = (ax[j].cmd_q16 + 128) >> 8;   /* the other gimbal holds */
+    /* the other gimbal stops where it is (its command ran ahead of it, into the foot too) */
+    ax[j].cmd_q16 = c[j] * 65536L;
+    ax[j].vel_q16 = 0;
+    ax[j].pid.integ = 0;
+    ax[j].ref_prev_q8 = bo_ref_q8[j] = c[j] * 256L;
     bo_c0 = c[axis];
     bo_ms = 0;
     a->cur.cap = a->cur.lim = a->cur.brk = DUTY_MAX;   /* the reverse drive is not held back by the forward overload */
