@@ -23,3 +23,17 @@ def test_nothing_in_the_product_cites_a_file_outside_the_repository():
     for path in [*ROOT.glob("ankle_ocp/**/*.py"), *ROOT.glob("identification/*.py"), *ROOT.glob("trajectories/*.py"),
                  *ROOT.glob("hil/**/*.py"), ROOT / "README.md", *ROOT.glob("docs/*.md")]:
         assert "interfaces.md" not in path.read_text(), path
+
+
+def test_every_test_docs_safety_names_exists():
+    """A hazard's row names its tests: each ``tests/...py::name`` (and ``::name`` after it, the same
+    file) is a test function in that file, so a renamed test cannot leave a hazard pointing at nothing."""
+    text = (ROOT / "docs" / "safety.md").read_text()
+    missing = []
+    for row in text.splitlines():
+        path = None
+        for m in re.finditer(r"`(tests/[\w/]+\.py)?::(\w+)", row):
+            path = m.group(1) or path
+            if path is not None and f"def {m.group(2)}(" not in (ROOT / path).read_text():
+                missing.append(f"{path}::{m.group(2)}")
+    assert not missing, missing
