@@ -231,10 +231,6 @@ def current_vectors() -> list[dict]:
     case("the brake, rising: 10 mA/ms towards 800, the cap falls before the limit", 800, rest + ["cal"] + onset(300)
          + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) for k in range(40)]
          + [_tick(_raw_for(700, 160), 160, still=1)] * 70)
-    case("the brake, holding: braked to a halt, its cap climbs back only to 48 until a count, then to 245", 800,
-         rest + ["cal"] + onset(300) + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) for k in range(40)]
-         + [_tick(_raw_for(100, 40), 40, 40, still=1)] * 80 + [_tick(_raw_for(100, 40), 40, 40, still=0)]
-         + [_tick(_raw_for(100, 40), 40, 40, still=1)] * 60)
     case("the brake, steady: at 600 mA, or rising 1 mA/ms, is not braked", 800, rest + ["cal"] + onset(600)
          + [_tick(_raw_for(600 + k, 160), 160, still=0) for k in range(100)])
     case("the brake, accelerating: the same rise while the command accelerates at 180 deg/s^2, not braked", 800,

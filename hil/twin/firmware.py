@@ -70,7 +70,6 @@ CURRENT_FILTER_SHIFT = 2
 CAP_DOWN, CAP_UP = 3, 1
 BRAKE_FROM_8THS, BRAKE_SLOW_SHIFT, BRAKE_LEAD, BRAKE_DOWN, BRAKE_UP = 3, 4, 4, 16, 4
 BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL_Q16 = 60, 50, 600
-BRAKE_HOLD = 48     # a braked gimbal halted HALT_MS since: its brake's cap no higher (friction needs ~20)
 HALT_MS = 20
 OVERLOAD_MS = 40
 BACKOFF_COUNTS_S = 20
@@ -167,12 +166,11 @@ class CurrentState:
     fixed point as the firmware: currents in LSB × 16, duties × 32."""
 
     __slots__ = ("i", "d_rc", "d", "raw", "cal", "off", "cap", "lim", "brk", "es", "still_ms", "move_ms", "vs",
-                 "calm_ms", "braked", "over_ms", "low_ms", "sat_ms", "idle_ms", "rest_ms")
+                 "calm_ms", "over_ms", "low_ms", "sat_ms", "idle_ms", "rest_ms")
 
     def __init__(self):
         self.i = self.d_rc = self.d = self.raw = self.cal = self.off = self.es = self.still_ms = self.move_ms = 0
         self.vs = self.calm_ms = 0
-        self.braked = False                     # the brake acted and the gimbal has made no count since
         self.cap = self.lim = self.brk = DUTY_MAX
         self.over_ms = self.low_ms = self.sat_ms = self.idle_ms = self.rest_ms = 0
 
@@ -221,7 +219,6 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
         s.cap = s.lim = s.brk = DUTY_MAX
         s.es = 0
         s.over_ms = s.low_ms = s.idle_ms = 0
-        s.braked = False
         return ev
     d = df if df > _D_MIN else _D_MIN
     i_scaled = i * _I_SCALE
@@ -240,14 +237,8 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
         lim = min(DUTY_MAX, lim + CAP_UP)
     if brake:                                   # the brake's own cap, back soon after a false alarm
         brk = max(0, min(brk, ad) - BRAKE_DOWN)
-        s.braked = True
-    elif brk < DUTY_MAX:                        # back up, but at most BRAKE_HOLD while a braked gimbal stays halted
-        up = brk + BRAKE_UP
-        if not still:
-            s.braked = False
-        if s.braked and s.still_ms >= HALT_MS and up > BRAKE_HOLD:
-            up = BRAKE_HOLD
-        brk = min(DUTY_MAX, up)
+    elif brk < DUTY_MAX:
+        brk = min(DUTY_MAX, brk + BRAKE_UP)
     s.lim, s.brk = lim, brk
     s.cap = cap = min(lim, brk)
     if over or (cap < DUTY_MAX and am > cap and s.still_ms >= HALT_MS):    # held back: over, or halted
@@ -278,7 +269,6 @@ def current_calibrate(s: CurrentState) -> str | None:
         return "sense"
     s.off = s.cal
     s.i = s.d_rc = s.d = s.es = 0
-    s.braked = False
     s.cap = s.lim = s.brk = DUTY_MAX
     s.over_ms = s.low_ms = s.idle_ms = 0
     return None

@@ -137,10 +137,6 @@ def test_current_vectors_say_what_their_names_claim():
     assert 400 < int(braked[14]) < 500 and not any(int(x[13]) & 1 for x in rise)
     trip = next(k for k, x in enumerate(rise) if int(x[13]) & 2)      # halted 20 ms, then held back 40 ms
     assert trip == 40 + (20 - 1) + (40 - 1)
-    hold = [x.split() for x in by["the brake, holding"]["expect"] if x.startswith("I")][40 + 60 + 40:]
-    assert min(int(x[19]) for x in hold[:10]) < 48                  # braked, then climbing back ...
-    assert all(int(x[19]) == 48 for x in hold[20:80]) and not any(int(x[13]) & 2 for x in hold)   # halted 20 ms: held
-    assert int(hold[80 + 50][19]) == 245                            # ... a count: free again within ~50 ms
     for name in ("the brake, steady", "the brake, breaking free", "the brake, accelerating"):
         assert all(int(x.split()[7]) == 245 for x in by[name]["expect"] if x.startswith("I")), name
     for name, after in (("saturated sense", 5), ("a broken wire", 200), ("a current while the motor is off", 32)):

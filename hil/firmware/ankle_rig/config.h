@@ -73,7 +73,6 @@
                                     /* more than this, counts x 65536 a tick: a steady 150 deg/s^2) as long: */
 #define BRAKE_DOWN             16   /* the brake's cap falls this much per ms, */
 #define BRAKE_UP                4   /* ... and rises back this much per ms once not braking */
-#define BRAKE_HOLD             48   /* a braked gimbal halted HALT_MS since: its brake's cap no higher (friction needs ~20) */
 #define HALT_MS                20   /* held back: over the limit, or demanding more than the cap with no count this long, */
 #define OVERLOAD_MS            40   /* ... this long -> back-off */
 #define BACKOFF_COUNTS_S       20   /* back-off: that gimbal's command reverses at 5 deg/s ... */

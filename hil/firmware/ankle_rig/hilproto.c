@@ -337,7 +337,6 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
         s->cap = s->lim = s->brk = DUTY_MAX;
         s->es = 0;
         s->over_ms = s->low_ms = s->idle_ms = 0;
-        s->braked = 0;
         return ev;
     }
     d = df > D_MIN ? df : D_MIN;
@@ -365,12 +364,9 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
         if (brk > ad) brk = ad;
         brk -= BRAKE_DOWN;
         if (brk < 0) brk = 0;
-        s->braked = 1;
-    } else if (brk < DUTY_MAX) {           /* back up, but a braked gimbal halted since stays at BRAKE_HOLD */
-        int16_t up = brk + BRAKE_UP;       /* at most: a foot holding it keeps the servo held back (the */
-        if (!still) s->braked = 0;         /* trip, then the back-off); a count: it moves, whatever slowed it */
-        if (s->braked && s->still_ms >= HALT_MS && up > BRAKE_HOLD) up = BRAKE_HOLD;
-        brk = up > DUTY_MAX ? DUTY_MAX : up;
+    } else if (brk < DUTY_MAX) {
+        brk += BRAKE_UP;
+        if (brk > DUTY_MAX) brk = DUTY_MAX;
     }
     s->lim = lim;
     s->brk = brk;
@@ -412,7 +408,6 @@ uint8_t hp_current_calibrate(hp_current_t *s)
     s->es = 0;
     s->cap = s->lim = s->brk = DUTY_MAX;
     s->over_ms = s->low_ms = s->idle_ms = 0;
-    s->braked = 0;
     return 0;
 }
 
