@@ -304,7 +304,7 @@ def _late_stream(send, wait, v_dps=20.0, stall_s=0.08, burst=8):
 def test_a_late_stream_is_caught_up_at_about_its_own_speed_on_the_real_firmware(rig):
     """A 20 deg/s stream that stalls for 80 ms and then sends its 8 late setpoints at once: the real
     firmware's command catches up at no more than 125 % of the stream's speed plus 2 deg/s (27 deg/s),
-    not at VMAX (45 deg/s; firmware 0.4.0 raced to ~40 deg/s here). Safety H49."""
+    not at VMAX (firmware 0.4.0: 32.4 deg/s here, the twin 31.8). Safety H49."""
     arm(rig)
     rig.drain_telemetry()
     t0 = [time.monotonic()]
