@@ -55,7 +55,7 @@ def build() -> dict:
         P.bounds_body((-2000, 1500), (-1050, 1225), (800, 1200)),
         {"psi_min": -2000, "psi_max": 1500, "theta_min": -1050, "theta_max": 1225, "limit_psi_ma": 800,
          "limit_theta_ma": 1200})
-    hr = P.HelloReply(3, "0.5.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
+    hr = P.HelloReply(3, "0.6.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
                       (180, 180), 100, TOKEN, (720, 720), 1500)
     add("HELLO_REPLY", "d2h", P.HELLO_REPLY, 1, P.build_hello_reply(hr), {"token": TOKEN}, tag=3)
     add("ACK ENABLE", "d2h", P.ACK, 0x12, bytes([P.ENABLE]), tag=3)
@@ -239,6 +239,16 @@ def current_vectors() -> list[dict]:
     case("the brake, breaking free: rising 10 mA/ms, the gimbal still, then moving: not braked", 800,
          rest + ["cal"] + [_tick(_raw_for(10 * k, 160), 160, still=1) for k in range(60)]
          + [_tick(_raw_for(600 - 10 * k, 160), 160, still=int(k % 4 != 0)) for k in range(40)])
+    # held by a load: no count for 60 ms while drawing above 6/8 of the limit, the cap above the demand
+    # (the limiter's cap back up after the onset): held back, so the trip 40 ms later; under 6/8, or moving, not
+    for ma, name in ((650, "held by a load: halted at 650 of 800 mA, the cap above the demand: trip after 60 + 40 ms"),
+                     (550, "a load under 6/8: halted at 550 of 800 mA: no trip")):
+        case(name, 800, rest + ["cal"] + [_tick(_raw_for(ma, 100), 100, still=0)] * 30
+             + [_tick(_raw_for(ma, 100), 100, still=1)] * 120)
+    case("a low limit: halted at 580 of 700 mA, above 6/8 but under HELD_MIN_MA: no trip", 700, rest + ["cal"]
+         + [_tick(_raw_for(580, 100), 100, still=0)] * 30 + [_tick(_raw_for(580, 100), 100, still=1)] * 120)
+    case("moving at 750 of 800 mA: no trip", 800, rest + ["cal"] + [_tick(_raw_for(750, 100), 100, still=int(k % 10 != 0))
+                                                                    for k in range(150)])
     case("saturated sense: fault after 5 ms", 800, rest + ["cal"] + [_tick(1023, 150, still=0)] * 8)
     case("a broken wire: driven at 150, reads nothing: fault after 200 ms", 800, rest + ["cal"]
          + [_tick(2, 150, still=0)] * 205)

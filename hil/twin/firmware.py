@@ -38,7 +38,7 @@ from hil.base import Telemetry
 from hil.protocol import NACK_CODES
 
 PROTOCOL_VERSION = P.PROTOCOL_VERSION
-FIRMWARE_VERSION = "0.5.0-sim"
+FIRMWARE_VERSION = "0.6.0-sim"
 
 # ---- config.h -------------------------------------------------------------------------------
 CPR = (1440, 1440, 4096)                 #: CPR_PSI, CPR_THETA, CPR_PHI
@@ -71,6 +71,9 @@ CAP_DOWN, CAP_UP = 3, 1
 BRAKE_FROM_8THS, BRAKE_SLOW_SHIFT, BRAKE_LEAD, BRAKE_DOWN, BRAKE_UP = 3, 4, 4, 16, 4
 BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL_Q16 = 60, 50, 600
 HALT_MS = 20
+HELD_FROM_8THS = 6
+HELD_MIN_MA = 600
+HELD_STILL_MS = 60
 OVERLOAD_MS = 40
 BACKOFF_COUNTS_S = 20
 BACKOFF_MIN_COUNTS = 12
@@ -181,8 +184,9 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
     tick's ADC samples, the filtered bridge current and |duty| (the same filter after the RC's
     lag: the motor current is their ratio), the calibration at rest, the limiter's duty cap
     (over the limit it falls, and faster where the brake predicts the limit: a moving gimbal above
-    BRAKE_FROM_8THS/8 of it, rising fast; then rises back), and the events: I_OVER, I_TRIP (the cap held the drive
-    back for OVERLOAD_MS), I_SENSE (saturated, nothing while driving, a current while off)."""
+    BRAKE_FROM_8THS/8 of it, rising fast; then rises back), and the events: I_OVER, I_TRIP (the drive
+    held back for OVERLOAD_MS: over the limit, or halted and capped, or still and drawing above
+    HELD_FROM_8THS/8 of it and HELD_MIN_MA), I_SENSE (saturated, nothing while driving, a current while off)."""
     ev = 0
     ad = -duty_prev if duty_prev < 0 else duty_prev
     am = -demand if demand < 0 else demand
@@ -241,7 +245,10 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
         brk = min(DUTY_MAX, brk + BRAKE_UP)
     s.lim, s.brk = lim, brk
     s.cap = cap = min(lim, brk)
-    if over or (cap < DUTY_MAX and am > cap and s.still_ms >= HALT_MS):    # held back: over, or halted
+    # held back: over, or halted demanding more than the cap, or without a count for HELD_STILL_MS drawing
+    # above HELD_FROM_8THS/8 of the limit and HELD_MIN_MA (a free gimbal drawing that much makes a count sooner)
+    if over or (s.still_ms >= HALT_MS and cap < DUTY_MAX and am > cap) \
+            or (s.still_ms >= HELD_STILL_MS and 8 * i_scaled > HELD_FROM_8THS * ld and i_scaled > HELD_MIN_MA * d):
         s.over_ms = min(s.over_ms + 1, 60000)
         if s.over_ms >= OVERLOAD_MS:
             ev |= I_TRIP

@@ -560,7 +560,9 @@ def test_command_limiter_properties():
     for trial in range(40):
         cmd, vel, ref_prev = 0, 0, 0
         ref, cap = 0, None
-        for k in range(6000):
+        for k in range(60000):                               # (at 2 deg/s a step of 50 deg lands in 25 s)
+            if k >= 3000 and vel == 0 and cmd == ref_prev * 256:
+                break
             if k % rng.choice([5, 10, 50, 200]) == 0 and k < 3000:
                 ref = rng.randint(-120 * 256, 80 * 256)      # steps, some beyond the bounds
                 cap = None if trial % 2 else catchup_cap(rng.randint(0, 461), 10)

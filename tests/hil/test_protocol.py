@@ -76,7 +76,7 @@ def test_python_encode_decode_vectors(vec):
         assert struct.unpack("<iiH", body) == (f["psi_cdeg"], f["theta_cdeg"], f["duration_ms"])
     if vec["type"] == P.HELLO_REPLY:
         h = P.parse_hello_reply(body)
-        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.5.0"
+        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.6.0"
         assert h.token == f["token"] == VECTORS["token"] and h.amax_counts_s2 == (720, 720)
         assert h.current_ceiling_ma == 1500 and body[37:39] == bytes([0xDC, 0x05])     # u16 LE at 37
     if vec["type"] == P.TELEMETRY:
@@ -139,6 +139,13 @@ def test_current_vectors_say_what_their_names_claim():
     assert trip == 40 + (20 - 1) + (40 - 1)
     for name in ("the brake, steady", "the brake, breaking free", "the brake, accelerating"):
         assert all(int(x.split()[7]) == 245 for x in by[name]["expect"] if x.startswith("I")), name
+    # held by a load (safety H51): without a count, the cap above the demand (100: it holds nothing back),
+    # drawing above 6/8 of the limit trips 60 + 40 ms after the last count; under 6/8, or at 750 mA moving, not
+    held = [x.split() for x in by["held by a load"]["expect"] if x.startswith("I")][40 + 30:]
+    assert all(int(x[7]) > 100 for x in held) and 600 < int(held[-1][14]) < 700
+    assert next(k for k, x in enumerate(held) if int(x[13]) & 2) == (60 - 1) + (40 - 1)
+    for name in ("a load under 6/8", "a low limit", "moving at 750 of 800 mA"):
+        assert not any(int(x.split()[13]) & 2 for x in by[name]["expect"] if x.startswith("I")), name
     for name, after in (("saturated sense", 5), ("a broken wire", 200), ("a current while the motor is off", 32)):
         ev = [int(x.split()[13]) for x in by[name]["expect"] if x.startswith("I")][40:]
         assert ev.index(next(e for e in ev if e & 4)) == after - 1, name

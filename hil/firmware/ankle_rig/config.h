@@ -3,7 +3,7 @@
 #define ANKLE_RIG_CONFIG_H
 
 #define FW_VERSION_MAJOR 0
-#define FW_VERSION_MINOR 5
+#define FW_VERSION_MINOR 6
 #define FW_VERSION_PATCH 0
 
 #define HOST_BAUD 250000UL
@@ -73,7 +73,10 @@
                                     /* more than this, counts x 65536 a tick: a steady 150 deg/s^2) as long: */
 #define BRAKE_DOWN             16   /* the brake's cap falls this much per ms, */
 #define BRAKE_UP                4   /* ... and rises back this much per ms once not braking */
-#define HALT_MS                20   /* held back: over the limit, or demanding more than the cap with no count this long, */
+#define HALT_MS                20   /* held back: over the limit, or with no count this long demanding more than the cap, */
+#define HELD_STILL_MS          60   /* ... or with no count this long drawing above 6/8 of the limit and above */
+#define HELD_FROM_8THS          6   /* HELD_MIN_MA (the foot holds it: a free gimbal drawing 0.6 A accelerates */
+#define HELD_MIN_MA           600   /* at ~360 deg/s^2 and counts within ~40 ms; breaking away it draws <~0.55 A), */
 #define OVERLOAD_MS            40   /* ... this long -> back-off */
 #define BACKOFF_COUNTS_S       20   /* back-off: that gimbal's command reverses at 5 deg/s ... */
 #define BACKOFF_MIN_COUNTS     12   /* ... for at least 3 deg measured and until under the limit, */

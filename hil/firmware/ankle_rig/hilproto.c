@@ -371,9 +371,13 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
     s->lim = lim;
     s->brk = brk;
     s->cap = lim < brk ? lim : brk;
-    /* held back: over the limit, or the servo demanding more than the cap of a gimbal halted
-     * HALT_MS (a moving one was only slowed: a false alarm of the brake in free motion does not trip) */
-    if (over || (s->cap < DUTY_MAX && am > s->cap && s->still_ms >= HALT_MS)) {
+    /* held back: over the limit, or halted HALT_MS with the servo demanding more than the cap (a
+     * moving gimbal was only slowed: a false alarm of the brake in free motion does not trip), or
+     * still HELD_STILL_MS drawing above HELD_FROM_8THS/8 of the limit and HELD_MIN_MA (a foot holds
+     * it, whatever the cap: a free gimbal drawing that much makes a count sooner) */
+    if (over || (s->still_ms >= HALT_MS && s->cap < DUTY_MAX && am > s->cap)
+        || (s->still_ms >= HELD_STILL_MS && i_scaled * 8 > ld * HELD_FROM_8THS
+            && i_scaled > (int32_t)HELD_MIN_MA * d)) {
         if (s->over_ms < 60000) s->over_ms++;
         if (s->over_ms >= OVERLOAD_MS) ev |= HP_I_TRIP;
     } else {

@@ -176,7 +176,7 @@ int32_t hp_amax_q16(void);
  * The brake caps the drive too, before the limit, where the current rises fast towards it (a gimbal
  * driving into the foot: the drive's inertia would carry the foot on past the limit's moment). */
 #define HP_I_OVER  1   /* the motor-current estimate is above the limit this tick */
-#define HP_I_TRIP  2   /* the limiter held the drive back for OVERLOAD_MS: back off */
+#define HP_I_TRIP  2   /* the drive held back for OVERLOAD_MS (over, or halted capped or loaded): back off */
 #define HP_I_SENSE 4   /* the sense reads at full scale, or nothing while the motor drives, or a
                           current while the motor is off: a broken or shorted sense wire */
 typedef struct {             /* (16-bit fixed point: the AVR's tick budget) */
