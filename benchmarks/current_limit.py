@@ -3,7 +3,7 @@ model (the host's envelope and model check off), free motion over long therapies
 the issue's wrong-foot case with every check on, and the ``rom`` assessment's error against the
 twin's true ROM over simulated patients. Twin (fast) and the real firmware under simavr.
 
-    .venv/bin/python benchmarks/current_limit.py [--patients 12] [--therapies 5] [--no-emulator]
+    .venv/bin/python benchmarks/current_limit.py [--patients 12] [--therapies 5] [--late-seeds 10] [--no-emulator]
 
 Figures: the twin's and the emulator's plant truth (joint angles past the foot's own ROM, the
 tissues' moment), the firmware's own telemetry (currents, back-off). The limit's equivalent is the
@@ -122,16 +122,49 @@ def limit_alone(emulator: bool) -> None:
                 if poll is not None:
                     poll.__exit__()
                     seen = poll.seen
-            ex = np.array([_excess(t, box) for t in seen])
-            k = int(np.argmax(ex))
-            moment = max(max(abs(t["m_alpha"]), abs(t["m_beta"])) for t in seen)
-            eq = math.nan
-            if why.startswith("back-off"):
-                joint = 0 if abs(seen[k]["m_alpha"]) >= abs(seen[k]["m_beta"]) else 1
-                eq = _limit_moment(axes, side, seen[k]["psi"], seen[k]["theta"], joint, 0 if "psi" in why else 1)
+            excess, moment, eq = _contact(seen, box, why, axes, side)
             end = seen[-1]
-            print(f"{name:34s} {kind:9s} {why:26s} {t_stop:8.2f} {ex.max():12.2f} {moment:9.2f} {eq:12.2f} "
+            print(f"{name:34s} {kind:9s} {why:26s} {t_stop:8.2f} {excess:12.2f} {moment:9.2f} {eq:12.2f} "
                   f"{moment / eq:7.2f} {max(abs(end['m_alpha']), abs(end['m_beta'])):11.2f} N m")
+
+
+def _contact(seen: list[dict], box, why: str, axes, side) -> tuple[float, float, float]:
+    """From the plant's truth: the furthest past the ROM (deg), the peak joint moment and the limit's
+    equivalent at that pose for the gimbal backed off (N m; nan if none was)."""
+    ex = np.array([_excess(t, box) for t in seen])
+    k = int(np.argmax(ex))
+    moment = max(max(abs(t["m_alpha"]), abs(t["m_beta"])) for t in seen)
+    eq = math.nan
+    if why.startswith("back-off"):
+        joint = 0 if abs(seen[k]["m_alpha"]) >= abs(seen[k]["m_beta"]) else 1
+        eq = _limit_moment(axes, side, seen[k]["psi"], seen[k]["theta"], joint, 0 if "psi" in why else 1)
+    return float(ex.max()), float(moment), eq
+
+
+def late_host(seeds: int) -> None:
+    """The twin's contacts with half the host's setpoints late (SimRig.late_setpoints: 5 ms mean, at most
+    30 ms, in order): the harsher stream than the emulator's host, seed by seed."""
+    print(f"\nThe current limit alone on the twin, the host late (half the setpoints, 5 ms mean), {seeds} seeds a case:")
+    print(f"{'case':34s} {'peak/eq':>12s} {'over 1':>7s} {'past ROM deg':>12s}")
+    for name, axes, side, model, foot, start in CASES:
+        if start == (-8.0, 0.0):
+            continue                                   # moves away from the ROM: no contact
+        plan = plan_protocol(model, SHORT, RigLimits())
+        ratios, worst = [], 0.0
+        for seed in range(1, seeds + 1):
+            rig = SimRig(sim_axes=axes, side=side, realtime=False, foot_rom=foot, start_deg=start)
+            rig.late_setpoints(0.005, seed)
+            seen: list[dict] = []
+            rig.at(0.0, lambda r: (seen.append(r.truth()), r.after(0.002, lambda q: _look(q, seen))))
+            why = "completed"
+            try:
+                run_plan(rig, plan, RigLimits(), None, echo=None, zero=True)
+            except RunAborted as exc:
+                why = "back-off " + ("psi" if "psi gimbal" in str(exc) else "theta") if "backed off" in str(exc) else "other"
+            excess, moment, eq = _contact(seen, rig.plant._box, why, axes, side)
+            ratios.append(moment / eq)
+            worst = max(worst, excess)
+        print(f"{name:34s} {min(ratios):5.2f}-{max(ratios):5.2f} {sum(r > 1 for r in ratios):3d}/{seeds:<3d} {worst:12.2f}")
 
 
 def _look(rig, seen):
@@ -244,10 +277,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--patients", type=int, default=12)
     ap.add_argument("--therapies", type=int, default=5)
+    ap.add_argument("--late-seeds", type=int, default=10, help="seeds a case of the twin with the host late")
     ap.add_argument("--no-emulator", action="store_true")
     args = ap.parse_args(argv)
     emu = not args.no_emulator
     limit_alone(emu)
+    late_host(args.late_seeds)
     wrong_foot(emu)
     free_motion(args.therapies, emu)
     rom_accuracy(args.patients, emu)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import _thread
 import math
+import random
 import threading
 import time
 from typing import Callable, Sequence
@@ -115,6 +116,8 @@ class SimRig(Rig):
         self._latest: Telemetry | None = None
         self._history = TelemetryHistory(20000)
         self._refused: list[str] = []
+        self._late: tuple[random.Random, float, float] | None = None   # late_setpoints()
+        self._late_until = 0.0
 
     # ---- the firmware's state, as the tests look at it ---------------------------------------
     @property
@@ -308,6 +311,16 @@ class SimRig(Rig):
 
     def send_setpoint(self, psi_deg: float, theta_deg: float, duration_s: float | None = None,
                       wait: bool = False) -> None:
+        if self._late is not None and not wait:
+            rng, mean_s, cap_s = self._late
+            d = min(rng.expovariate(1.0 / mean_s), cap_s) if rng.random() < 0.5 else 0.0
+            when = self._late_until = max(self._late_until, self.sim_time + d)       # in order
+            if when > self.sim_time + 1e-9:
+                self.at(when, lambda r: r._send_setpoint(psi_deg, theta_deg, duration_s, False))
+                return
+        self._send_setpoint(psi_deg, theta_deg, duration_s, wait)
+
+    def _send_setpoint(self, psi_deg: float, theta_deg: float, duration_s: float | None, wait: bool) -> None:
         with self._lock:
             if self._refused:
                 code = self._refused.pop(0)
@@ -445,6 +458,14 @@ class SimRig(Rig):
         with self._lock:
             g = self._ax[0 if axis == "psi" else 1]
             g.sense, g.sense_gain = mode, float(gain)
+
+    def late_setpoints(self, mean_s: float, seed: int = 1, cap_s: float = 0.03) -> None:
+        """From now on half of the host's setpoints reach the firmware late, by an exponential delay
+        of mean ``mean_s`` (at most ``cap_s``), in order: a host that streams late and then in a burst
+        (a loaded machine; the emulator's real-time host does so). Simulated time only (test hook)."""
+        if self.realtime or not (0.0 < mean_s <= cap_s <= 1.0):
+            raise RigError(f"late_setpoints: simulated time and 0 < mean_s <= cap_s <= 1 s, got {mean_s!r}, {cap_s!r}")
+        self._late = (random.Random(seed), float(mean_s), float(cap_s))
 
     def load(self, axis: str, torque_nm: float) -> None:
         """A constant torque on the ``psi`` or ``theta`` gimbal (a known weight for the bring-up
