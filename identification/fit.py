@@ -9,7 +9,8 @@ fit statistics). Steps:
 2. Deterministic global search (the paper used MATLAB GlobalSearch): Ipopt from the closed-form
    estimate of both axes (:mod:`identification.axes_estimate`, which needs no start in the right
    basin) and from the nominal axes, each with per-sample α_i, β_i from the closed chain; the fixed
-   anatomically spread starts only if neither converges; the lowest objective wins. Large sessions
+   anatomically spread starts only if neither converges; the lowest objective wins (of minima the rows
+   cannot tell apart, within ``TIE_CHI2``, the one nearest the nominal axes). Large sessions
    are searched on a spread subset and the winner polished once on all rows
    (:mod:`identification.polish`). ``fit.converged`` / ``fit.status_note`` say whether the
    reported point is an optimum when Ipopt ended on another status.
@@ -58,6 +59,11 @@ SEARCH_SUBSET = 200
 MAX_AXIS_SD_DEG = 15.0
 #: Ipopt statuses that mean the fit converged
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: minima of the search whose objectives (a chi-square of the whitened residuals) lie within this of the
+#: lowest are ones the rows cannot tell apart (a likelihood ratio under e^2): of those, the one nearest the
+#: nominal axes wins. Rows that move one joint at a time from neutral (a run log's DF/PF, then IN/EV) fit the
+#: TTJ and STJ swapped about as well as the right way round
+TIE_CHI2 = 4.0
 log = logging.getLogger(__name__)
 
 
@@ -259,14 +265,15 @@ def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: fl
 
 def _global_search(prob: _Problem, sub: np.ndarray) -> tuple[np.ndarray, float, str, list[dict], float]:
     """Ipopt on the rows ``sub`` from each start of :func:`search_starts` (the fixed set only if
-    neither the closed-form nor the nominal start converged); the lowest converged objective wins.
+    neither the closed-form nor the nominal start converged); the lowest converged objective wins, or
+    of those within ``TIE_CHI2`` of it the one nearest the nominal axes.
     Returns (x, objective, status, the record of every start, seconds)."""
     heel = prob.heel[sub] if prob.heel is not None else None
     tried: list[dict] = []
-    best = None
+    found: list[tuple[np.ndarray, float, str]] = []
     total_time = 0.0
     for fallback in (False, True):
-        if fallback and best is not None:
+        if fallback and found:
             break
         for kind, ax0 in search_starts(prob.meas[sub], prob.side, fallback):
             label = {"kind": kind, "start_deg": anatomical_deg(ax0, prob.side)}
@@ -277,12 +284,29 @@ def _global_search(prob: _Problem, sub: np.ndarray) -> tuple[np.ndarray, float, 
                 continue
             total_time += dt
             tried.append({**label, "status": status, "objective": f})
-            if status in CONVERGED and (best is None or f < best[1] - 1e-9):
-                best = (x, f, status)
-    if best is None:
+            if status in CONVERGED:
+                found.append((x, f, status))
+    if not found:
         raise SolverFailure(f"{prob.source}: Ipopt did not converge from any of {len(tried)} starts "
                             f"({'; '.join(t['status'] for t in tried)})")
-    return (*best, tried, total_time)
+    return (*pick_minimum(found, prob.side), tried, total_time)
+
+
+def pick_minimum(found: list[tuple[np.ndarray, float, str]], side: str) -> tuple[np.ndarray, float, str]:
+    """Of the search's converged (x, objective, status): the lowest objective, or of those within
+    ``TIE_CHI2`` of it (the rows cannot tell them apart) the one nearest the nominal axes."""
+    lowest = min(f for _, f, _ in found)
+    return min((c for c in found if c[1] <= lowest + TIE_CHI2), key=lambda c: (_off_nominal(c[0], side), c[1]))
+
+
+def _off_nominal(x: np.ndarray, side: str) -> float:
+    """How far the axes of a search result lie from the nominal ones (rad, the two angles summed)."""
+    nom = rig_frame_angles(STARTS_DEG[0], side)
+    out = 0.0
+    for k in (0, 2):
+        u, v = kin.axis_from_angles(x[k], x[k + 1]), kin.axis_from_angles(nom[k], nom[k + 1])
+        out += math.acos(min(1.0, abs(float(np.dot(u, v)))))
+    return out
 
 
 def _fit_all_rows(prob: _Problem, x: np.ndarray, f: float, status: str, search_rows: int):

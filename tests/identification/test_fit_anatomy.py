@@ -119,3 +119,18 @@ def test_a_session_beyond_the_memory_bound_is_refused_up_front(tmp_path, monkeyp
     rc, out, err = run_cli(["identify", path, "--out", tmp_path / "m.json"], capsys)
     assert rc == 2 and str(path) in err and "100 rows" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "m.json").exists()
+
+
+def test_of_two_minima_the_rows_cannot_tell_apart_the_search_takes_the_anatomical_one():
+    """A run log moves one joint at a time from neutral, which the TTJ and STJ swapped fit about as well
+    (the twin's run log of tests/identification/test_combined.py once gave the swap at an objective of
+    117.9 and the right order at 118.5, with 95 % cones of 0.5 deg): within TIE_CHI2 the minimum nearest
+    the nominal axes wins; a clearly lower objective still wins whatever its axes."""
+    from identification.fit import TIE_CHI2, pick_minimum
+    for side in ("right", "left"):
+        right = rig_frame_angles((12.0, 75.0, 38.0, 26.0), side)
+        swapped = rig_frame_angles((38.0, 26.0, 12.0, 75.0), side)
+        found = [(swapped, 117.9, "Solve_Succeeded"), (right, 118.5, "Solve_Succeeded")]
+        assert pick_minimum(found, side)[0] is right
+        found = [(swapped, 117.9, "Solve_Succeeded"), (right, 117.9 + TIE_CHI2 + 0.1, "Solve_Succeeded")]
+        assert pick_minimum(found, side)[0] is swapped
