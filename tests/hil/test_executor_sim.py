@@ -254,18 +254,22 @@ def test_watchdog_estop_button_zero_and_clear_fault():
 def test_a_jammed_gimbal_is_backed_off_then_overload_and_with_an_under_reading_sense_the_stall_check_stops_it():
     """A jam draws the stall current: the current limit holds, the firmware backs off and latches
     overload_psi (before the stall check's 400 ms). A sense reading a third of the current never
-    reaches the limit: the stall check behind it still cuts the motor."""
+    reaches the limit, but a gimbal without a count drawing above 6/8 of it is held back too (safety
+    H51): backed off (against the jam the back-off cannot move either, and the stall check may end it).
+    One reading a fifth reaches neither: the stall check behind them still cuts the motor."""
+    for gain, ends in ((1.0, {("overload_psi",)}), (0.3, {("overload_psi",), ("stall_psi",)})):
+        rig = _rig()
+        rig.block("psi")
+        rig.sense("psi", gain=gain)
+        with pytest.raises(RigRefused, match="backoff|fault"):
+            for k in range(100):
+                rig.send_setpoint(min(10.0, 0.3 * k), 0.0)
+                rig.advance(0.01)
+        rig.advance(3.5)                                   # the back-off, at most 3 s
+        assert rig.telemetry().fault_names in ends and rig.firmware.overloads == 1, gain
     rig = _rig()
     rig.block("psi")
-    with pytest.raises(RigRefused, match="backoff|fault"):
-        for k in range(100):
-            rig.send_setpoint(min(10.0, 0.3 * k), 0.0)
-            rig.advance(0.01)
-    rig.advance(3.5)                                       # the back-off, at most 3 s
-    assert rig.telemetry().fault_names == ("overload_psi",) and rig.firmware.overloads == 1
-    rig = _rig()
-    rig.block("psi")
-    rig.sense("psi", gain=0.3)
+    rig.sense("psi", gain=0.2)
     with pytest.raises(RigRefused, match="fault"):
         for k in range(150):
             rig.send_setpoint(min(10.0, 0.3 * k), 0.0)
