@@ -55,7 +55,7 @@ def build() -> dict:
         P.bounds_body((-2000, 1500), (-1050, 1225), (800, 1200)),
         {"psi_min": -2000, "psi_max": 1500, "theta_min": -1050, "theta_max": 1225, "limit_psi_ma": 800,
          "limit_theta_ma": 1200})
-    hr = P.HelloReply(3, "0.6.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
+    hr = P.HelloReply(3, "0.7.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
                       (180, 180), 100, TOKEN, (720, 720), 1500)
     add("HELLO_REPLY", "d2h", P.HELLO_REPLY, 1, P.build_hello_reply(hr), {"token": TOKEN}, tag=3)
     add("ACK ENABLE", "d2h", P.ACK, 0x12, bytes([P.ENABLE]), tag=3)
@@ -194,7 +194,7 @@ def current_outputs(limit_ma: int, ticks: list[str]) -> list[str]:
             out.append(f"C {F.NACK[F.current_calibrate(s)] if F.current_calibrate(s) else 0}")
             continue
         rs, n, dp, dm, still, en, *vc = (int(x) for x in t.split(","))
-        ev = F.current_step(s, rs, n, dp, dm, bool(still), bool(en), limit_ma, vc[0] if vc else 0)
+        ev = F.current_step(s, rs, n, dp, dm, bool(still), bool(en), limit_ma, *vc)
         out.append("I " + " ".join(str(v) for v in (s.i, s.d_rc, s.d, s.cal, s.off, s.raw, s.cap,
                                                   s.over_ms, s.low_ms, s.sat_ms, s.idle_ms, s.rest_ms, ev,
                                                   F.current_ma(s), s.es, s.still_ms, s.move_ms, s.lim, s.brk, s.vs,
@@ -231,6 +231,11 @@ def current_vectors() -> list[dict]:
     case("the brake, rising: 10 mA/ms towards 800, the cap falls before the limit", 800, rest + ["cal"] + onset(300)
          + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) for k in range(40)]
          + [_tick(_raw_for(700, 160), 160, still=1)] * 70)
+    # a gimbal 3 counts behind its command is catching up: the same rise is its acceleration's, not braked
+    case("the brake, behind its command: the same rise 3 counts behind, not braked; 2 behind, braked", 800,
+         rest + ["cal"] + [t + ",0,3" for t in onset(300)] + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) + ",0,3"
+                                                              for k in range(40)]
+         + [_tick(_raw_for(700 + 3 * k, 160), 160, still=0) + ",0,2" for k in range(20)])
     case("the brake, steady: at 600 mA, or rising 1 mA/ms, is not braked", 800, rest + ["cal"] + onset(600)
          + [_tick(_raw_for(600 + k, 160), 160, still=0) for k in range(100)])
     case("the brake, accelerating: the same rise while the command accelerates at 180 deg/s^2, not braked", 800,

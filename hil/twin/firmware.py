@@ -38,7 +38,7 @@ from hil.base import Telemetry
 from hil.protocol import NACK_CODES
 
 PROTOCOL_VERSION = P.PROTOCOL_VERSION
-FIRMWARE_VERSION = "0.6.0-sim"
+FIRMWARE_VERSION = "0.7.0-sim"
 
 # ---- config.h -------------------------------------------------------------------------------
 CPR = (1440, 1440, 4096)                 #: CPR_PSI, CPR_THETA, CPR_PHI
@@ -69,7 +69,7 @@ CURRENT_DUTY_MIN = 32
 CURRENT_FILTER_SHIFT = 2
 CAP_DOWN, CAP_UP = 3, 1
 BRAKE_FROM_8THS, BRAKE_SLOW_SHIFT, BRAKE_LEAD, BRAKE_DOWN, BRAKE_UP = 3, 4, 4, 16, 4
-BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL_Q16 = 60, 50, 600
+BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL_Q16, BRAKE_LAG_COUNTS = 60, 50, 600, 2
 HALT_MS = 20
 HELD_FROM_8THS = 6
 HELD_MIN_MA = 600
@@ -179,12 +179,12 @@ class CurrentState:
 
 
 def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: int, still: bool, enabled: bool,
-                 limit_ma: int, vcmd: int = 0) -> int:
+                 limit_ma: int, vcmd: int = 0, lag: int = 0) -> int:
     """hp_current_step, bit for bit: one tick of a motor's current sensing. The mean of the last
     tick's ADC samples, the filtered bridge current and |duty| (the same filter after the RC's
     lag: the motor current is their ratio), the calibration at rest, the limiter's duty cap
     (over the limit it falls, and faster where the brake predicts the limit: a moving gimbal above
-    BRAKE_FROM_8THS/8 of it, rising fast; then rises back), and the events: I_OVER, I_TRIP (the drive
+    BRAKE_FROM_8THS/8 of it, rising fast, within BRAKE_LAG_COUNTS of its command (``lag``); then rises back), and the events: I_OVER, I_TRIP (the drive
     held back for OVERLOAD_MS: over the limit, or halted and capped, or still and drawing above
     HELD_FROM_8THS/8 of it and HELD_MIN_MA), I_SENSE (saturated, nothing while driving, a current while off)."""
     ev = 0
@@ -230,7 +230,7 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
     e = i_scaled - ld                           # the margin to the limit, and the brake's prediction of it
     s.es += (e - s.es) >> BRAKE_SLOW_SHIFT
     over = e > 0
-    brake = (not over and s.move_ms >= BRAKE_MOVING_MS and s.calm_ms >= BRAKE_MOVING_MS
+    brake = (not over and s.move_ms >= BRAKE_MOVING_MS and s.calm_ms >= BRAKE_MOVING_MS and lag <= BRAKE_LAG_COUNTS
              and s.es * 8 > -ld * (8 - BRAKE_FROM_8THS)
              and e + BRAKE_LEAD * (e - s.es) > 0)
     lim, brk = s.lim, s.brk
@@ -601,7 +601,7 @@ class Firmware:
         for i, a in enumerate(self.axes):      # current sensing: the samples taken during the last tick
             raw_sum, n = self._sense(i)
             ev[i] = current_step(a.cur, raw_sum, n, a.duty, a.demand, c[i] == a.last_count, self.enabled,
-                                 self.ilim_ma[i], a.vel_q16)
+                                 self.ilim_ma[i], a.vel_q16, min(abs(a.cmd_q16 - c[i] * 65536) >> 16, 65535))
             if self.enabled:
                 self.peak_ma[i] = max(self.peak_ma[i], current_ma(a.cur))
         if ev[0] & I_OVER or ev[1] & I_OVER:

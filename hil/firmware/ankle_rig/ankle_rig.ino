@@ -303,9 +303,13 @@ static void controlTick(void)
         c[1] = enc_count[1];
         for (i = 0; i < 2; i++) { rs[i] = adc_sum[i]; rn[i] = adc_n[i]; adc_sum[i] = 0; adc_n[i] = 0; }
     }
-    for (i = 0; i < 2; i++)            /* current sensing: the samples taken during the last tick */
+    for (i = 0; i < 2; i++) {          /* current sensing: the samples taken during the last tick */
+        int32_t lag = ax[i].cmd_q16 - c[i] * 65536L;   /* how far from its command, counts */
+        if (lag < 0) lag = -lag;
+        lag >>= 16;
         ev[i] = hp_current_step(&ax[i].cur, rs[i], rn[i], duty_out[i], ax[i].demand, c[i] == ax[i].last_count,
-                                enabled, ilim_ma[i], ax[i].vel_q16);
+                                enabled, ilim_ma[i], ax[i].vel_q16, lag > 65535L ? 65535U : (uint16_t)lag);
+    }
 
     /* safety checks, host independent */
     if (stopButtonOpen()) latchFault(FAULT_STOP_BUTTON);

@@ -287,7 +287,7 @@ void hp_current_init(hp_current_t *s)
 }
 
 uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t duty_prev, int16_t demand,
-                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t vcmd)
+                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t vcmd, uint16_t lag)
 {
     uint8_t ev = 0, over, brake;
     int16_t x, d, lim = s->lim, brk = s->brk, i = s->i, d_rc = s->d_rc, df = s->d;
@@ -344,11 +344,12 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
     ld = (int32_t)limit_ma * d;
     /* the limiter: motor current = bridge current / duty above the limit -> cap the drive; the
      * brake: a moving gimbal whose smoothed margin es says above BRAKE_FROM_8THS/8 of it (the servo's
-     * count steps swing the current +-0.3 A), the margin e predicted BRAKE_LEAD x (e - es) ahead */
+     * count steps swing the current +-0.3 A), the margin e predicted BRAKE_LEAD x (e - es) ahead, the
+     * gimbal within BRAKE_LAG_COUNTS of its command (lag: |command - count| of the last tick) */
     e = i_scaled - ld;
     s->es += (e - s->es) >> BRAKE_SLOW_SHIFT;
     over = e > 0;
-    brake = !over && s->move_ms >= BRAKE_MOVING_MS && s->calm_ms >= BRAKE_MOVING_MS
+    brake = !over && s->move_ms >= BRAKE_MOVING_MS && s->calm_ms >= BRAKE_MOVING_MS && lag <= BRAKE_LAG_COUNTS
             && s->es * 8 > -ld * (8 - BRAKE_FROM_8THS)
             && e + BRAKE_LEAD * (e - s->es) > 0;
     if (over) {

@@ -204,7 +204,7 @@ void hp_current_init(hp_current_t *s);
  * the calibration run); vcmd: the command's velocity of the previous tick (counts x 65536 per
  * tick: an accelerating command draws a rising current, not braked). */
 uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t duty_prev, int16_t demand,
-                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t vcmd);
+                        uint8_t still, uint8_t enabled, uint16_t limit_ma, int32_t vcmd, uint16_t lag);
 /* ENABLE's calibration: 0 if the reading at rest is in range and was taken long enough (the
  * offset is then the one used), else HP_NACK_SENSE. */
 uint8_t hp_current_calibrate(hp_current_t *s);

@@ -18,7 +18,8 @@
  *                        "raw_sum,n,duty_prev,demand,still,enabled" runs hp_current_step and prints
  *                        "I <i> <d_rc> <d> <cal> <off> <raw> <cap> <over_ms> <low_ms>
  *                        <sat_ms> <idle_ms> <rest_ms> <events> <current_ma> <es> <still_ms> <move_ms> <lim> <brk> <vs> <calm_ms>" (a tick may add
- *                        ",vcmd", the command's velocity; 0 if not); "cal" runs
+ *                        ",vcmd" and ",vcmd,lag", the command's velocity and the gimbal's distance from
+ *                        its command in counts; 0 if not); "cal" runs
  *                        hp_current_calibrate and prints "C <nack code, 0 = ok>"
  *   P <tick> <tick> ...  one gimbal's servo from rest: each tick "dc,e_q16,vcmd_q16,cap" runs
  *                        hp_pid_velocity(dc) then hp_pid_step and prints "P <demand> <vel16> <integ>"
@@ -225,11 +226,12 @@ int main(void)
                 unsigned rs, n, still, en;
                 int dp, dm;
                 long vc = 0;
+                unsigned lag = 0;
                 if (!strcmp(tok, "cal")) { printf("C %u\n", hp_current_calibrate(&cs)); continue; }
-                if (sscanf(tok, "%u,%u,%d,%d,%u,%u,%ld", &rs, &n, &dp, &dm, &still, &en, &vc) < 6) { printf("I ERR %s\n", tok); break; }
+                if (sscanf(tok, "%u,%u,%d,%d,%u,%u,%ld,%u", &rs, &n, &dp, &dm, &still, &en, &vc, &lag) < 6) { printf("I ERR %s\n", tok); break; }
                 {
                     uint8_t ev = hp_current_step(&cs, (uint16_t)rs, (uint8_t)n, (int16_t)dp, (int16_t)dm,
-                                                 (uint8_t)still, (uint8_t)en, (uint16_t)lim, (int32_t)vc);
+                                                 (uint8_t)still, (uint8_t)en, (uint16_t)lim, (int32_t)vc, (uint16_t)lag);
                     printf("I %d %d %d %u %u %u %d %u %u %u %u %u %u %u %ld %u %u %d %d %ld %u\n", cs.i, cs.d_rc, cs.d,
                            cs.cal, cs.off, cs.raw, cs.cap, cs.over_ms, cs.low_ms, cs.sat_ms, cs.idle_ms, cs.rest_ms, ev,
                            hp_current_ma(&cs), (long)cs.es, cs.still_ms, cs.move_ms, cs.lim, cs.brk, (long)cs.vs,
