@@ -199,13 +199,21 @@ def test_sim_platform_lag_delays_the_platform_encoder():
     assert np.max(np.abs(phis[LAG_S][50:] - phis[0.0][50:])) > 0.3
 
 
-def test_continuous_on_emulator_lag_near_zero(emulator_built, tmp_path, capsys):
+def test_continuous_on_emulator_lag_near_zero(emulator_built, tmp_path, capsys, monkeypatch):
     """Real firmware under simavr (real time, ~8 s of sweep): all three encoders are latched in the same
-    loop, so the estimated lag is ~0; the axes come out sensibly."""
+    loop, so the estimated lag is ~0; the axes come out sensibly; the gimbals follow their commands
+    (safety H53: a free gimbal behind its command is not braked)."""
+    import hil.serial_rig as S
+
     out, model = tmp_path / "session.csv", tmp_path / "model.json"
+    seen, telemetry = [], S.SerialRig.telemetry
+    monkeypatch.setattr(S.SerialRig, "telemetry", lambda self, timeout_s=1.0: seen.append(telemetry(self, timeout_s)) or seen[-1])
     rc, stdout, err = run_cli(["acquire", "--no-envelope", "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
                                "--pattern", "grid:15:3", "--continuous", "--duration-s", 8, "--out", out], capsys)
     assert rc == 0, err
+    # 0.3-1.04 deg at most in 14 runs; braked again and again, a free gimbal fell 3 deg behind (docs/notes/current-brake.md)
+    lag = max(max(abs(t.psi_deg - t.psi_cmd_deg), abs(t.theta_deg - t.theta_cmd_deg)) for t in seen if t.enabled)
+    assert lag < 1.5, lag
     s = read_session(out)
     d = np.diff(s.t_s)
     assert np.all(d > 0) and abs(np.median(d) - 0.01) < 1e-3 and s.n > 600     # every 100 Hz frame
