@@ -134,14 +134,14 @@ def test_the_model_check_stops_the_wrong_foot_within_a_second_and_the_stop_goes_
 
 
 @pytest.mark.trips
-@pytest.mark.parametrize("case,seeds", [("zero theta +8", (5, 9)), ("zero theta -8", (1, 2, 3, 4)),
+@pytest.mark.parametrize("case,seeds", [("zero theta +8", (1, 5, 9, 10)), ("zero theta -8", (1, 2, 3, 4)),
                                         ("wrong model", (1, 2, 3, 4))])
 def test_the_current_limit_alone_stops_it_on_the_twin_when_the_host_streams_late(case, seeds):
     """The same with half the host's setpoints late (5 ms mean, in order): the joint moment stays under
-    the limit's equivalent. Zero theta +8 with late seeds 5 and 9: firmware 0.5.0 reached 1.28 and 1.45
-    of it, halted by the foot after the brake, its servo pushing on with the cap back up and the current
-    under the limit (safety H51); now 0.70 and 0.64. (Seeds 1 and 10 of those ten still go over, 1.14 and
-    1.07: the rotor's energy at contact; benchmarks/README.md "firmware 0.6.0".)"""
+    the limit's equivalent. Zero theta +8 with late seeds 5 and 9: halted by the foot after the brake, its
+    servo pushed on with the cap back up and the current under the limit (safety H51); seeds 1 and 10: the
+    command caught the late stream up faster than the plan into the foot (H49; benchmarks/README.md
+    "firmware 0.7.0")."""
     axes, side, model, foot, start = _case(case)
     plan = plan_protocol(model, SHORT, RigLimits())
     worst = []

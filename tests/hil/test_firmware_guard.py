@@ -303,8 +303,8 @@ def _late_stream(send, wait, v_dps=20.0, stall_s=0.08, burst=8):
 
 def test_a_late_stream_is_caught_up_at_about_its_own_speed_on_the_real_firmware(rig):
     """A 20 deg/s stream that stalls for 80 ms and then sends its 8 late setpoints at once: the real
-    firmware's command catches up at no more than 125 % of the stream's speed plus 2 deg/s (27 deg/s),
-    not at VMAX (firmware 0.4.0: 32.4 deg/s here, the twin 31.8). Safety H49."""
+    firmware's command catches up at no more than the stream's speed plus 1 deg/s (21 deg/s), not at
+    VMAX. Safety H49."""
     arm(rig)
     rig.drain_telemetry()
     t0 = [time.monotonic()]
@@ -319,15 +319,15 @@ def test_a_late_stream_is_caught_up_at_about_its_own_speed_on_the_real_firmware(
     assert not tms[-1].fault
     acc, vel = _cmd_accel(tms)
     print(f"\n[late stream] firmware command peak |v| {vel[0]:.1f}/{vel[1]:.1f} deg/s after a burst of 8 late "
-          f"setpoints of a 20 deg/s stream (allowed 1.25 x 20 + 2 = 27)")
-    assert (vel <= 1.25 * 20.0 + 2.0 + 1.5).all(), vel        # + telemetry's 10 ms differencing of 0.25 deg counts
-    assert (vel >= 21.0).all()                                # it did catch up, faster than the stream
+          f"setpoints of a 20 deg/s stream (allowed 20 + 1 = 21)")
+    assert (vel <= 20.0 + 1.0 + 1.5).all(), vel               # + telemetry's 10 ms differencing of 0.25 deg counts
+    assert (vel >= 20.5).all()                                # it did catch up, faster than the stream
     assert abs(tms[-1].psi_cmd_deg - end) < 0.05 and abs(tms[-1].theta_cmd_deg + end) < 0.05
 
 
 def test_sim_a_late_stream_is_caught_up_at_about_its_own_speed(sim):
-    """The twin's firmware, the same stream: the command's peak velocity stays within 125 % of the
-    stream's speed plus 2 deg/s, the reference never passes the newest target, and it ends there."""
+    """The twin's firmware, the same stream: the command's peak velocity stays within the stream's
+    speed plus 1 deg/s, the reference never passes the newest target, and it ends there."""
     arm(sim)
     tms = []
 
@@ -336,8 +336,8 @@ def test_sim_a_late_stream_is_caught_up_at_about_its_own_speed(sim):
         tms.extend(sim.drain_telemetry())
     end = _late_stream(lambda x: sim.send_setpoint(x, -x), wait)
     acc, vel = _cmd_accel([x for x in tms if x.enabled])
-    print(f"\n[late stream sim] command peak |v| {vel[0]:.1f}/{vel[1]:.1f} deg/s (allowed 27)")
-    assert (vel <= 1.25 * 20.0 + 2.0 + 0.5).all() and (vel >= 21.0).all(), vel
+    print(f"\n[late stream sim] command peak |v| {vel[0]:.1f}/{vel[1]:.1f} deg/s (allowed 21)")
+    assert (vel <= 20.0 + 1.0 + 0.5).all() and (vel >= 20.5).all(), vel
     cmd = np.array([x.psi_cmd_deg for x in tms if x.enabled])
     assert cmd.max() <= end + 0.01 and abs(cmd[-1] - end) < 0.01      # (centi-degrees to counts x 256)
 

@@ -26,9 +26,9 @@
 #define HARD_LIMIT_COUNTS ( 180)  /* |measured| beyond +-45 deg latches a limit fault */
 #define VMAX_COUNTS_S      180    /* 45 deg/s: faster setpoint steps are refused; the
                                      interpolated command is also rate-limited to this */
-#define CATCHUP_GAIN_PCT   125    /* a late or bunched stream: the reference catches up at most at
-                                     125 % of the stream's own speed ... */
-#define CATCHUP_FLOOR_COUNTS_S 8  /* ... plus 2 deg/s (hp_ramp_len), not at VMAX */
+#define CATCHUP_GAIN_PCT   100    /* a late or bunched stream: the reference catches up at most at
+                                     the stream's own speed ... */
+#define CATCHUP_FLOOR_COUNTS_S 4  /* ... plus 1 deg/s (hp_ramp_len), not at VMAX */
 #define AMAX_COUNTS_S2     720    /* 180 deg/s^2: acceleration limit of the interpolated (1 kHz)
                                      command, whatever the host streams (see PROTOCOL.md).
                                      A patient-safety figure, 3x the planners' default of
