@@ -211,7 +211,7 @@ def test_continuous_on_emulator_lag_near_zero(emulator_built, tmp_path, capsys, 
     rc, stdout, err = run_cli(["acquire", "--no-envelope", "--rig", "emulator", "--home", "--confirm", "--sim-axes", ",".join(map(str, HIDDEN)),
                                "--pattern", "grid:15:3", "--continuous", "--duration-s", 8, "--out", out], capsys)
     assert rc == 0, err
-    # 0.3-1.25 deg at most in 22 runs; braked again and again, a free gimbal fell 3 deg behind (docs/notes/current-brake.md)
+    # at most 0.65-1.25 deg in 14 runs; braked again and again, a free gimbal fell 3 deg behind (docs/notes/current-brake.md)
     lag = max(max(abs(t.psi_deg - t.psi_cmd_deg), abs(t.theta_deg - t.theta_cmd_deg)) for t in seen if t.enabled)
     assert lag < 2.0, lag
     s = read_session(out)
