@@ -3,7 +3,7 @@
 #define ANKLE_RIG_CONFIG_H
 
 #define FW_VERSION_MAJOR 0
-#define FW_VERSION_MINOR 6
+#define FW_VERSION_MINOR 7
 #define FW_VERSION_PATCH 0
 
 #define HOST_BAUD 250000UL
@@ -26,9 +26,9 @@
 #define HARD_LIMIT_COUNTS ( 180)  /* |measured| beyond +-45 deg latches a limit fault */
 #define VMAX_COUNTS_S      180    /* 45 deg/s: faster setpoint steps are refused; the
                                      interpolated command is also rate-limited to this */
-#define CATCHUP_GAIN_PCT   125    /* a late or bunched stream: the reference catches up at most at
-                                     125 % of the stream's own speed ... */
-#define CATCHUP_FLOOR_COUNTS_S 8  /* ... plus 2 deg/s (hp_ramp_len), not at VMAX */
+#define CATCHUP_GAIN_PCT   100    /* a late or bunched stream: the reference catches up at most at
+                                     the stream's own speed ... */
+#define CATCHUP_FLOOR_COUNTS_S 4  /* ... plus 1 deg/s (hp_ramp_len), not at VMAX */
 #define AMAX_COUNTS_S2     720    /* 180 deg/s^2: acceleration limit of the interpolated (1 kHz)
                                      command, whatever the host streams (see PROTOCOL.md).
                                      A patient-safety figure, 3x the planners' default of
@@ -70,7 +70,10 @@
 #define BRAKE_STILL_MS         60   /* the gimbal moving (a count at most this many ms apart) ... */
 #define BRAKE_MOVING_MS        50   /* ... this long (a motor breaking free from rest is not braked), */
 #define BRAKE_ACCEL_Q16       600   /* ... and its command not accelerating (|v| over its es-like filter by */
-                                    /* more than this, counts x 65536 a tick: a steady 150 deg/s^2) as long: */
+                                    /* more than this, counts x 65536 a tick: a steady 150 deg/s^2) as long, */
+#define BRAKE_LAG_COUNTS        2   /* ... and the gimbal within this many counts of its command (one behind it
+                                       is catching up: its current is its own acceleration's, and braking it
+                                       again and again would keep it behind until the tracking check stops it): */
 #define BRAKE_DOWN             16   /* the brake's cap falls this much per ms, */
 #define BRAKE_UP                4   /* ... and rises back this much per ms once not braking */
 #define HALT_MS                20   /* held back: over the limit, or with no count this long demanding more than the cap, */
