@@ -55,7 +55,7 @@ def build() -> dict:
         P.bounds_body((-2000, 1500), (-1050, 1225), (800, 1200)),
         {"psi_min": -2000, "psi_max": 1500, "theta_min": -1050, "theta_max": 1225, "limit_psi_ma": 800,
          "limit_theta_ma": 1200})
-    hr = P.HelloReply(3, "0.7.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
+    hr = P.HelloReply(3, "0.8.0", True, (1440, 1440, 4096), 1000, 100, ((-160, 160), (-160, 160)),
                       (180, 180), 100, TOKEN, (720, 720), 1500)
     add("HELLO_REPLY", "d2h", P.HELLO_REPLY, 1, P.build_hello_reply(hr), {"token": TOKEN}, tag=3)
     add("ACK ENABLE", "d2h", P.ACK, 0x12, bytes([P.ENABLE]), tag=3)
@@ -236,6 +236,10 @@ def current_vectors() -> list[dict]:
          rest + ["cal"] + [t + ",0,3" for t in onset(300)] + [_tick(_raw_for(300 + 10 * k, 160), 160, still=0) + ",0,3"
                                                               for k in range(40)]
          + [_tick(_raw_for(700 + 3 * k, 160), 160, still=0) + ",0,2" for k in range(20)])
+    # one that stops counting while its command goes on (a foot holds it) is braked however far behind it falls
+    case("the brake, held behind its command: following, then no count while 3 to 6 counts behind, braked", 800,
+         rest + ["cal"] + [t + ",0,1" for t in onset(300)]
+         + [_tick(_raw_for(300 + 10 * k, 160), 160, still=1) + f",0,{3 + k // 10}" for k in range(40)])
     case("the brake, steady: at 600 mA, or rising 1 mA/ms, is not braked", 800, rest + ["cal"] + onset(600)
          + [_tick(_raw_for(600 + k, 160), 160, still=0) for k in range(100)])
     case("the brake, accelerating: the same rise while the command accelerates at 180 deg/s^2, not braked", 800,

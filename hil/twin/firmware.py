@@ -38,7 +38,7 @@ from hil.base import Telemetry
 from hil.protocol import NACK_CODES
 
 PROTOCOL_VERSION = P.PROTOCOL_VERSION
-FIRMWARE_VERSION = "0.7.0-sim"
+FIRMWARE_VERSION = "0.8.0-sim"
 
 # ---- config.h -------------------------------------------------------------------------------
 CPR = (1440, 1440, 4096)                 #: CPR_PSI, CPR_THETA, CPR_PHI
@@ -68,8 +68,8 @@ CURRENT_CEILING_MA = 1500
 CURRENT_DUTY_MIN = 32
 CURRENT_FILTER_SHIFT = 2
 CAP_DOWN, CAP_UP = 3, 1
-BRAKE_FROM_8THS, BRAKE_SLOW_SHIFT, BRAKE_LEAD, BRAKE_DOWN, BRAKE_UP = 3, 4, 4, 16, 4
-BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL_Q16, BRAKE_LAG_COUNTS = 60, 50, 600, 2
+BRAKE_FROM_16THS, BRAKE_SLOW_SHIFT, BRAKE_LEAD, BRAKE_DOWN, BRAKE_UP = 7, 4, 4, 16, 4
+BRAKE_STILL_MS, BRAKE_MOVING_MS, BRAKE_ACCEL_Q16, BRAKE_LAG_COUNTS, BRAKE_FREE_COUNTS = 60, 50, 600, 2, 2
 HALT_MS = 20
 HELD_FROM_8THS = 6
 HELD_MIN_MA = 600
@@ -169,11 +169,11 @@ class CurrentState:
     fixed point as the firmware: currents in LSB × 16, duties × 32."""
 
     __slots__ = ("i", "d_rc", "d", "raw", "cal", "off", "cap", "lim", "brk", "es", "still_ms", "move_ms", "vs",
-                 "calm_ms", "over_ms", "low_ms", "sat_ms", "idle_ms", "rest_ms")
+                 "calm_ms", "free_n", "over_ms", "low_ms", "sat_ms", "idle_ms", "rest_ms")
 
     def __init__(self):
         self.i = self.d_rc = self.d = self.raw = self.cal = self.off = self.es = self.still_ms = self.move_ms = 0
-        self.vs = self.calm_ms = 0
+        self.vs = self.calm_ms = self.free_n = 0
         self.cap = self.lim = self.brk = DUTY_MAX
         self.over_ms = self.low_ms = self.sat_ms = self.idle_ms = self.rest_ms = 0
 
@@ -184,7 +184,8 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
     tick's ADC samples, the filtered bridge current and |duty| (the same filter after the RC's
     lag: the motor current is their ratio), the calibration at rest, the limiter's duty cap
     (over the limit it falls, and faster where the brake predicts the limit: a moving gimbal above
-    BRAKE_FROM_8THS/8 of it, rising fast, within BRAKE_LAG_COUNTS of its command (``lag``); then rises back), and the events: I_OVER, I_TRIP (the drive
+    BRAKE_FROM_16THS/16 of it, rising fast, within BRAKE_LAG_COUNTS of its command (``lag``) or not BRAKE_FREE_COUNTS
+    counts on since; then rises back), and the events: I_OVER, I_TRIP (the drive
     held back for OVERLOAD_MS: over the limit, or halted and capped, or still and drawing above
     HELD_FROM_8THS/8 of it and HELD_MIN_MA), I_SENSE (saturated, nothing while driving, a current while off)."""
     ev = 0
@@ -210,6 +211,10 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
     vcmd = -vcmd if vcmd < 0 else vcmd                  # the command accelerating: its current rises too
     s.vs += (vcmd - s.vs) >> BRAKE_SLOW_SHIFT
     s.calm_ms = 0 if vcmd - s.vs > BRAKE_ACCEL_Q16 else min(s.calm_ms + 1, 60000)
+    if lag <= BRAKE_LAG_COUNTS:                         # behind its command and counting on: catching up
+        s.free_n = 0
+    elif not still:
+        s.free_n = min(s.free_n + 1, 255)
     if s.rest_ms == SENSE_SETTLE_MS:
         s.cal = raw
     elif s.rest_ms > SENSE_SETTLE_MS:
@@ -221,7 +226,7 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
     s.i, s.d_rc, s.d = i, d_rc, df
     if not enabled:
         s.cap = s.lim = s.brk = DUTY_MAX
-        s.es = 0
+        s.es = s.free_n = 0
         s.over_ms = s.low_ms = s.idle_ms = 0
         return ev
     d = df if df > _D_MIN else _D_MIN
@@ -230,8 +235,9 @@ def current_step(s: CurrentState, raw_sum: int, n: int, duty_prev: int, demand: 
     e = i_scaled - ld                           # the margin to the limit, and the brake's prediction of it
     s.es += (e - s.es) >> BRAKE_SLOW_SHIFT
     over = e > 0
-    brake = (not over and s.move_ms >= BRAKE_MOVING_MS and s.calm_ms >= BRAKE_MOVING_MS and lag <= BRAKE_LAG_COUNTS
-             and s.es * 8 > -ld * (8 - BRAKE_FROM_8THS)
+    brake = (not over and s.move_ms >= BRAKE_MOVING_MS and s.calm_ms >= BRAKE_MOVING_MS
+             and (lag <= BRAKE_LAG_COUNTS or s.free_n < BRAKE_FREE_COUNTS)
+             and s.es * 16 > -ld * (16 - BRAKE_FROM_16THS)
              and e + BRAKE_LEAD * (e - s.es) > 0)
     lim, brk = s.lim, s.brk
     if over:

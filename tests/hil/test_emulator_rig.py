@@ -77,7 +77,7 @@ def test_real_time_pace_and_telemetry_rate(rig):
 def test_handshake_reports_firmware(rig):
     info = rig.info
     assert info.protocol_version == P.PROTOCOL_VERSION
-    assert info.firmware_version == "0.7.0" and info.current_ceiling_a == 1.5
+    assert info.firmware_version == "0.8.0" and info.current_ceiling_a == 1.5
     assert info.counts_per_rev == (1440, 1440, 4096)
     assert info.control_rate_hz == 1000
     assert info.limit_deg == ((-40.0, 40.0), (-40.0, 40.0))
@@ -92,7 +92,7 @@ def test_version_mismatch_is_reported(emulator_built):
     with pytest.raises(RigVersionMismatch) as ei:
         r.connect()
     msg = str(ei.value)
-    assert "firmware 0.7.0 speaks protocol 3" in msg and "host speaks protocol 2" in msg
+    assert "firmware 0.8.0 speaks protocol 3" in msg and "host speaks protocol 2" in msg
     assert r.proc is None  # the emulator was shut down
 
 

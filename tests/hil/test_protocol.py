@@ -76,7 +76,7 @@ def test_python_encode_decode_vectors(vec):
         assert struct.unpack("<iiH", body) == (f["psi_cdeg"], f["theta_cdeg"], f["duration_ms"])
     if vec["type"] == P.HELLO_REPLY:
         h = P.parse_hello_reply(body)
-        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.7.0"
+        assert h.counts_per_rev == (1440, 1440, 4096) and h.firmware_version == "0.8.0"
         assert h.token == f["token"] == VECTORS["token"] and h.amax_counts_s2 == (720, 720)
         assert h.current_ceiling_ma == 1500 and body[37:39] == bytes([0xDC, 0x05])     # u16 LE at 37
     if vec["type"] == P.TELEMETRY:
@@ -141,6 +141,9 @@ def test_current_vectors_say_what_their_names_claim():
     # braked; back within 2 counts, at that current, it is at once
     behind = [x.split() for x in by["the brake, behind its command"]["expect"] if x.startswith("I")][40:]
     assert all(int(x[7]) == 245 for x in behind[:100]) and int(behind[100][7]) < 245
+    # held where it is (no count) while its command goes on: the foot holds it, and it is braked however far behind
+    held = [x.split() for x in by["the brake, held behind its command"]["expect"] if x.startswith("I")][40:]
+    assert all(int(x[7]) == 245 for x in held[:60]) and any(int(x[7]) < 245 for x in held[60:])
     for name in ("the brake, steady", "the brake, breaking free", "the brake, accelerating"):
         assert all(int(x.split()[7]) == 245 for x in by[name]["expect"] if x.startswith("I")), name
     # held by a load (safety H51): without a count, the cap above the demand (100: it holds nothing back),

@@ -3,7 +3,7 @@
 #define ANKLE_RIG_CONFIG_H
 
 #define FW_VERSION_MAJOR 0
-#define FW_VERSION_MINOR 7
+#define FW_VERSION_MINOR 8
 #define FW_VERSION_PATCH 0
 
 #define HOST_BAUD 250000UL
@@ -64,16 +64,18 @@
 /* The brake (PROTOCOL.md "Current limit" step 2): a gimbal driven into the foot sees its current
  * rise steeply, and the drive's inertia would carry the foot past the limit's moment; the brake
  * caps the drive before the limit. The margin e to the limit, also filtered slower (es): */
-#define BRAKE_FROM_8THS         3   /* es above 3/8 of the limit, */
+#define BRAKE_FROM_16THS        7   /* es above 7/16 of the limit, */
 #define BRAKE_SLOW_SHIFT        4   /* es += (e - es) >> this every ms (15.5 ms), */
 #define BRAKE_LEAD              4   /* e + this x (e - es) > 0 (the margin ~48 ms ahead at a steady rise), */
 #define BRAKE_STILL_MS         60   /* the gimbal moving (a count at most this many ms apart) ... */
 #define BRAKE_MOVING_MS        50   /* ... this long (a motor breaking free from rest is not braked), */
 #define BRAKE_ACCEL_Q16       600   /* ... and its command not accelerating (|v| over its es-like filter by */
                                     /* more than this, counts x 65536 a tick: a steady 150 deg/s^2) as long, */
-#define BRAKE_LAG_COUNTS        2   /* ... and the gimbal within this many counts of its command (one behind it
-                                       is catching up: its current is its own acceleration's, and braking it
-                                       again and again would keep it behind until the tracking check stops it): */
+#define BRAKE_LAG_COUNTS        2   /* ... and the gimbal within this many counts of its command, */
+#define BRAKE_FREE_COUNTS       2   /* ... or further behind but not yet this many counts on since it was (one that
+                                       counts on behind its command is catching up: its current is its own
+                                       acceleration's, and braking it again and again would keep it behind until
+                                       the tracking check stops it; one the foot holds makes no count): */
 #define BRAKE_DOWN             16   /* the brake's cap falls this much per ms, */
 #define BRAKE_UP                4   /* ... and rises back this much per ms once not braking */
 #define HALT_MS                20   /* held back: over the limit, or with no count this long demanding more than the cap, */

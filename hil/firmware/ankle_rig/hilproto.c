@@ -323,6 +323,9 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
     s->vs += (vcmd - s->vs) >> BRAKE_SLOW_SHIFT;
     if (vcmd - s->vs > BRAKE_ACCEL_Q16) s->calm_ms = 0;
     else if (s->calm_ms < 60000) s->calm_ms++;
+    /* behind its command and counting on: catching up, not held */
+    if (lag <= BRAKE_LAG_COUNTS) s->free_n = 0;
+    else if (!still && s->free_n < 255) s->free_n++;
     if (rest == SENSE_SETTLE_MS) s->cal = raw;
     else if (rest > SENSE_SETTLE_MS) s->cal += ((int16_t)(raw - s->cal)) >> 3;
     /* filtered bridge current and |duty|, the same digital filter after the RC's lag */
@@ -336,6 +339,7 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
     if (!enabled) {
         s->cap = s->lim = s->brk = DUTY_MAX;
         s->es = 0;
+        s->free_n = 0;
         s->over_ms = s->low_ms = s->idle_ms = 0;
         return ev;
     }
@@ -343,14 +347,16 @@ uint8_t hp_current_step(hp_current_t *s, uint16_t raw_sum, uint8_t n, int16_t du
     i_scaled = (int32_t)i * I_SCALE;
     ld = (int32_t)limit_ma * d;
     /* the limiter: motor current = bridge current / duty above the limit -> cap the drive; the
-     * brake: a moving gimbal whose smoothed margin es says above BRAKE_FROM_8THS/8 of it (the servo's
+     * brake: a moving gimbal whose smoothed margin es says above BRAKE_FROM_16THS/16 of it (the servo's
      * count steps swing the current +-0.3 A), the margin e predicted BRAKE_LEAD x (e - es) ahead, the
-     * gimbal within BRAKE_LAG_COUNTS of its command (lag: |command - count| of the last tick) */
+     * gimbal within BRAKE_LAG_COUNTS of its command (lag: |command - count| of the last tick) or, further
+     * behind, not BRAKE_FREE_COUNTS counts on since (a foot holds it) */
     e = i_scaled - ld;
     s->es += (e - s->es) >> BRAKE_SLOW_SHIFT;
     over = e > 0;
-    brake = !over && s->move_ms >= BRAKE_MOVING_MS && s->calm_ms >= BRAKE_MOVING_MS && lag <= BRAKE_LAG_COUNTS
-            && s->es * 8 > -ld * (8 - BRAKE_FROM_8THS)
+    brake = !over && s->move_ms >= BRAKE_MOVING_MS && s->calm_ms >= BRAKE_MOVING_MS
+            && (lag <= BRAKE_LAG_COUNTS || s->free_n < BRAKE_FREE_COUNTS)
+            && s->es * 16 > -ld * (16 - BRAKE_FROM_16THS)
             && e + BRAKE_LEAD * (e - s->es) > 0;
     if (over) {
         if (lim > ad) lim = ad;

@@ -194,6 +194,7 @@ typedef struct {             /* (16-bit fixed point: the AVR's tick budget) */
     uint16_t move_ms;    /* ms the gimbal has been moving (no BRAKE_STILL_MS without a count) */
     int32_t vs;          /* |commanded velocity| through the brake's slower filter */
     uint16_t calm_ms;    /* ms the command has not been accelerating */
+    uint8_t free_n;      /* counts the gimbal made while more than BRAKE_LAG_COUNTS behind its command */
     uint16_t over_ms;    /* consecutive ms the limiter held the drive back */
     uint16_t low_ms, sat_ms, idle_ms, rest_ms;
 } hp_current_t;
