@@ -114,8 +114,10 @@ def test_past_the_rom_the_real_firmware_backs_off_at_the_current_limit_and_acqui
     k_peak = int(np.argmax([-t["beta"] for t in watch.seen]))
     # the back-off: the first instant after the peak that the θ motor drives away from the foot (β up)
     k_back = next(k for k in range(k_peak, len(watch.seen)) if watch.seen[k]["duty_theta"] > 0.05)
-    unloaded = next((watch.seen[k] for k in range(k_back, len(watch.seen)) if watch.seen[k]["duty_theta"] == 0.0),
-                    watch.seen[-1])                        # where the firmware's back-off ended (motors off)
+    # where the firmware's back-off ended: the motors off, 5 samples (25 ms) at duty 0 running, not one
+    # sample of the servo's duty crossing 0 while it backs off
+    off = [k for k in range(k_back, len(watch.seen) - 4) if all(watch.seen[j]["duty_theta"] == 0.0 for j in range(k, k + 5))]
+    unloaded = watch.seen[off[0]] if off else watch.seen[-1]
     last = watch.seen[-1]                                  # then cleared in the homing state and parked
     assert "overload_theta cleared in the homing state (the foot relieved), then slowly back to neutral" in \
         out.read_text() and "back at neutral" in err, err
