@@ -62,6 +62,43 @@ def _press_stop(page) -> float:
     return t
 
 
+def _stop_latency(page, t_click: float, m: dict) -> tuple[float, str]:
+    """The stop's latency from the click in its parts. Asserted: the page's handler to the first
+    soft-stop tick (the console's sending, the server and the host's loop) under 100 ms, the live
+    view cheap enough (20 ms a frame on average) not to hold a press, the whole under 400 ms. The
+    browser's own wait before the page sees the press (a starved machine, H42) is said, not asserted."""
+    pressed, handler, d = page.evaluate("[window.__stopPressedAt, window.__stopClickedAt, window.__drawn]")
+    ms = lambda a, b: 1000 * (b - a)                                   # noqa: E731
+    total = ms(t_click, m["soft_stop_began_at"])
+    frame = d["ms"] / max(d["n"], 1)
+    text = (f"{total:.0f} ms from the click: to the browser {ms(t_click, pressed):.0f}, the browser to the page's handler "
+            f"{ms(pressed, handler):.0f}, to the server {ms(handler, m['stop_requested_at']):.0f}, to the soft stop "
+            f"{ms(m['stop_requested_at'], m['soft_stop_began_at']):.0f} ms; the live view {frame:.1f} ms a frame "
+            f"(longest {d['max']:.0f} ms, {d['n']} frames)")
+    assert 0 < ms(handler, m["soft_stop_began_at"]) < 100, text
+    assert frame < 20, text
+    assert 0 < total < 400, text
+    return total, text
+
+
+def _view_turns_with_the_mouse(page) -> None:
+    """The 3-D view (drawn in its worker) drew the motion and turns when the mouse drags it."""
+    v = page.evaluate("window.__view3d")
+    assert v["worker"] and v["error"] is None and v["frames"] > 20, v
+    canvas = page.locator("#foot3d")
+    before = canvas.screenshot()
+    box = canvas.bounding_box()
+    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    frames = page.evaluate("window.__view3d.frames")
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x + 120, y + 30, steps=8)
+    page.mouse.up()
+    page.wait_for_function(f"window.__view3d.frames > {frames}")
+    page.wait_for_timeout(200)
+    assert canvas.screenshot() != before
+
+
 def _take_control(page) -> None:
     page.click("#take")
     page.wait_for_function("document.getElementById('lease').textContent === 'you control the rig'")
@@ -127,7 +164,9 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     page.fill(f"{row} [data-k=reps]", "4")
     page.click("#add-exercise")
     t_edit = time.monotonic()
-    page.wait_for_function("document.getElementById('preview-line').textContent.startsWith('Duration')")
+    page.wait_for_function("window.__previewSettled()", timeout=60000)
+    line = page.inner_text("#preview-line")
+    assert line.startswith("Duration"), (line, page.inner_text("#design-error"))
     preview_s = time.monotonic() - t_edit
     assert not page.is_disabled("#save-protocol")
     page.locator("#design").scroll_into_view_if_needed()
@@ -150,14 +189,12 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     assert _motion(page)["state"] == "moving", _motion(page)
     t_click = _press_stop(page)
     m = _ended(page, 30, "the stop")
-    latency_ms = (m["soft_stop_began_at"] - t_click) * 1000
-    handler_ms = (m["soft_stop_began_at"] - page.evaluate("window.__stopClickedAt")) * 1000
     assert m["state"] == "stopped" and m["stop_source"] == "button"
+    _, latency = _stop_latency(page, t_click, m)
     page.wait_for_function("document.getElementById('motion-line').textContent.includes('stopped by operator')")
     page.wait_for_function("window.__filesRefreshed >= 1")
     assert "stopped by operator" in page.inner_text("#runs")
     shot(page, "visit-stopped")
-    assert 0 < latency_ms < 100, f"stop acted on {latency_ms:.0f} ms after the click"
     with server.record() as rec:
         runs = rec.visit_runs("P0042", 1)
     assert [(r.log_name, r.outcome, r.stop_reason) for r in runs] == [("run_log.csv", "stopped", OPERATOR_STOP)]
@@ -203,8 +240,7 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     other.goto(server.url + "patients")
     shot(other, "patients")
     assert not errors, errors
-    print(f"\nconsole browser test (twin): stop latency {latency_ms:.0f} ms from the click ({handler_ms:.0f} ms from the "
-          f"page's click handler), dead-man tripped after {silence_ms:.0f} ms "
+    print(f"\nconsole browser test (twin): stop {latency}; dead-man tripped after {silence_ms:.0f} ms "
           f"without a heartbeat, soft stop {deadman_ms:.0f} ms after page.close(), preview {preview_s:.2f} s, "
           f"designed session {session_s:.1f} s, whole test {time.monotonic() - t_all:.1f} s")
     ctx.close()

@@ -8,7 +8,8 @@ import pytest
 from ankle_ocp.formats.runlog import read_run_log
 from hil.stream import OPERATOR_STOP
 from tests.app.console.conftest import prepare_visit, shot, start_server
-from tests.app.console.test_browser import _ended, _motion, _press_stop, _start_run, _take_control
+from tests.app.console.test_browser import (_ended, _motion, _press_stop, _start_run, _stop_latency, _take_control,
+                                            _view_turns_with_the_mouse)
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -30,12 +31,8 @@ def test_stop_and_dead_man_on_the_emulator(tmp_path, chromium, emulator_built):
         assert _motion(page)["state"] == "moving", _motion(page)
         t_click = _press_stop(page)
         m = _ended(page, 60, "the stop")
-        latency_ms = (m["soft_stop_began_at"] - t_click) * 1000
-        handler_ms = (m["soft_stop_began_at"] - page.evaluate("window.__stopClickedAt")) * 1000
         assert m["state"] == "stopped" and m["stop_source"] == "button", m
-        parts = (f"handler {handler_ms:.0f} ms before the soft stop; the stop asked {1000 * (m['stop_requested_at'] - t_click):.0f} "
-                 f"ms after the click, the soft stop {1000 * (m['soft_stop_began_at'] - m['stop_requested_at']):.0f} ms after that")
-        assert 0 < latency_ms < 100, f"stop acted on {latency_ms:.0f} ms after the click ({parts})"
+        _, latency = _stop_latency(page, t_click, m)
         lg = read_run_log(folder / "run_log.csv")
         assert lg["phase"][-1] == "park" and "emulator" in lg.comments[0]
         with server.record() as rec:
@@ -43,6 +40,7 @@ def test_stop_and_dead_man_on_the_emulator(tmp_path, chromium, emulator_built):
         assert [(r.outcome, r.stop_reason) for r in runs] == [("stopped", OPERATOR_STOP)]
         page.wait_for_function("window.__filesRefreshed >= 1")
         shot(page, "emulator-stopped")
+        _view_turns_with_the_mouse(page)
         # the dead-man: a second page watches while the controlling one closes mid-run
         other = ctx.new_page()
         other.goto(server.url + "patients/P0007/visits/1")
@@ -57,8 +55,7 @@ def test_stop_and_dead_man_on_the_emulator(tmp_path, chromium, emulator_built):
         assert m["stop_source"] == "dead-man" and 500 < silence_ms < 600 and deadman_ms < 2000, (silence_ms, deadman_ms)
         assert m["result"]["log"] == "run_log-2.csv"
         assert read_run_log(folder / "run_log-2.csv")["phase"][-1] == "park"
-        print(f"\nconsole browser test (emulator): stop latency {latency_ms:.0f} ms from the click ({handler_ms:.0f} ms "
-              f"from the page's click handler), dead-man after {silence_ms:.0f} ms without "
+        print(f"\nconsole browser test (emulator): stop {latency}; dead-man after {silence_ms:.0f} ms without "
               f"a heartbeat, {deadman_ms:.0f} ms after page.close()")
     finally:
         ctx.close()

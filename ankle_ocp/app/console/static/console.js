@@ -54,17 +54,18 @@ function showMotion(m) {
 // The stop acts on the press (not the release): over the open WebSocket at once, and by POST too
 // (whichever arrives first stops; stopping is never refused).
 let live = null;
-async function stop() {
+async function stop(e) {
   const clicked = Date.now();
   window.__stopClickedAt = clicked / 1000;
+  window.__stopPressedAt = (performance.timeOrigin + e.timeStamp) / 1000;   // the browser's press, before the page saw it
   if (live && live.readyState === 1) live.send('stop');
   document.getElementById('stopbar-text').textContent = 'stopping…';
   const r = await post('/api/stop', {clicked_at: clicked / 1000});
   window.__stopAnswer = r.data;
 }
 const stopButton = document.getElementById('stop');
-stopButton.addEventListener('pointerdown', (e) => { if (e.button === 0) stop(); });
-stopButton.addEventListener('keydown', (e) => { if (e.key === 'Enter' || e.key === ' ') stop(); });
+stopButton.addEventListener('pointerdown', (e) => { if (e.button === 0) stop(e); });
+stopButton.addEventListener('keydown', (e) => { if (e.key === 'Enter' || e.key === ' ') stop(e); });
 
 function connect() {
   const ws = live = new WebSocket(`${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws?tab=${tab}`);

@@ -4,126 +4,38 @@
 import * as THREE from 'three';
 import {OrbitControls} from 'three/addons/OrbitControls.js';
 import {post, bus, tab, state} from '/static/console.js';
+import {CAMERA, footView} from '/static/foot3d.js';
 
 const V = JSON.parse(document.getElementById('visit-data').textContent);
 const $ = (id) => document.getElementById(id);
 let planId = V.plan_id;
 
-// ---------------------------------------------------------------- 3-D: frame A, X anterior, Y up, Z lateral
+// ---------------------------------------------------------------- 3-D (foot3d.js), turned by the mouse here
+const hasModel = !!(V.model && !V.model.error);
 const canvas = $('foot3d');
-const renderer = new THREE.WebGLRenderer({canvas, antialias: false, preserveDrawingBuffer: true});   // (software GL here: no MSAA)
-renderer.setPixelRatio(1);
-const scene = new THREE.Scene();
-scene.background = new THREE.Color(0xf4f6f8);
-const camera = new THREE.PerspectiveCamera(40, canvas.width / canvas.height, 0.01, 10);
-camera.position.set(0.42, 0.34, 0.6);
+const camera = new THREE.PerspectiveCamera(CAMERA.fov, canvas.width / canvas.height, 0.01, 10);
+camera.position.fromArray(CAMERA.at);
 const orbit = new OrbitControls(camera, canvas);
-orbit.target.set(0.02, 0.06, 0);
+orbit.target.fromArray(CAMERA.target);
 orbit.update();
-scene.add(new THREE.HemisphereLight(0xffffff, 0x8899aa, 2.2));
-const sun = new THREE.DirectionalLight(0xffffff, 1.5);
-sun.position.set(1, 2, 1.5);
-scene.add(sun);
-const mat = (c, o = {}) => new THREE.MeshStandardMaterial({color: c, roughness: 0.6, metalness: 0.1, ...o});
-
-const base = new THREE.Mesh(new THREE.BoxGeometry(0.5, 0.02, 0.5), mat(0x9aa5b1));
-base.position.y = -0.2;
-scene.add(base);
-for (const z of [-0.2, 0.2]) {            // the posts that carry the outer gimbal's pivots (about Z)
-  const post_ = new THREE.Mesh(new THREE.BoxGeometry(0.03, 0.2, 0.03), mat(0x9aa5b1));
-  post_.position.set(0, -0.1, z);
-  scene.add(post_);
+const model3d = hasModel ? {ttj: V.model.ttj, stj: V.model.stj, signs: V.model.signs} : null;
+window.__view3d = {frames: 0, worker: false, error: null};
+let view;
+if (canvas.transferControlToOffscreen && window.Worker) {
+  const off = canvas.transferControlToOffscreen();
+  const w = new Worker('/static/foot3d.js', {type: 'module'});
+  w.onmessage = (e) => { window.__view3d.frames = e.data.frames; };
+  w.onerror = (e) => { window.__view3d.error = e.message || 'the 3-D view failed'; console.error(window.__view3d.error); };
+  w.postMessage({canvas: off, model: model3d}, [off]);
+  window.__view3d.worker = true;
+  view = {pose: (...a) => w.postMessage({pose: a}), look: (at) => w.postMessage({look: at})};
+} else {
+  view = footView(canvas, model3d);
 }
-const outer = new THREE.Group();           // ψ about Z
-scene.add(outer);
-const outerRing = new THREE.Mesh(new THREE.TorusGeometry(0.19, 0.008, 12, 96), mat(0x3b82f6));
-outerRing.rotation.x = Math.PI / 2;        // horizontal ring
-outer.add(outerRing);
-const inner = new THREE.Group();           // θ about X, inside the outer gimbal
-outer.add(inner);
-const innerRing = new THREE.Mesh(new THREE.TorusGeometry(0.165, 0.008, 12, 96), mat(0x10b981));
-innerRing.rotation.x = Math.PI / 2;
-inner.add(innerRing);
-for (const x of [-0.18, 0.18]) {           // the inner gimbal's pivots on the outer ring
-  const pin = new THREE.Mesh(new THREE.CylinderGeometry(0.008, 0.008, 0.04), mat(0x374151));
-  pin.rotation.z = Math.PI / 2;
-  pin.position.x = x;
-  outer.add(pin);
-}
-const platform = new THREE.Group();        // φ about Y (passive yaw), carries the foot
-inner.add(platform);
-const plate = new THREE.Mesh(new THREE.CylinderGeometry(0.14, 0.14, 0.012, 48), mat(0xd1d5db));
-plate.position.y = -0.006;
-platform.add(plate);
-// the foot: sole, heel, forefoot and the top of the foot, in flesh tone (right foot: toes to +X)
-const skin = mat(0xe8b896, {roughness: 0.8});
-const sole = new THREE.Mesh(new THREE.BoxGeometry(0.24, 0.025, 0.085), skin);
-sole.position.set(0.02, 0.0125, 0);
-platform.add(sole);
-const heel = new THREE.Mesh(new THREE.SphereGeometry(0.045, 24, 16), skin);
-heel.scale.set(1, 0.9, 0.85);
-heel.position.set(-0.075, 0.04, 0);
-platform.add(heel);
-const fore = new THREE.Mesh(new THREE.CapsuleGeometry(0.035, 0.12, 8, 16), skin);
-fore.rotation.z = Math.PI / 2 - 0.25;
-fore.position.set(0.04, 0.04, 0);
-fore.scale.set(1, 1, 1.25);
-platform.add(fore);
-const toes = new THREE.Mesh(new THREE.SphereGeometry(0.042, 24, 16), skin);
-toes.scale.set(0.8, 0.45, 1.1);
-toes.position.set(0.125, 0.022, 0);
-platform.add(toes);
-for (const [len, y] of [[0.06, 0.035]]) {
-  const strap = new THREE.Mesh(new THREE.BoxGeometry(0.035, 0.075, 0.1), mat(0x1f2937, {transparent: true, opacity: 0.75}));
-  strap.position.set(0.035, y, 0);
-  platform.add(strap);
-}
-// the shank stays fixed (frame A): the ankle at (−0.06, 0.09, 0)
-const ANKLE = new THREE.Vector3(-0.06, 0.09, 0);
-const shank = new THREE.Mesh(new THREE.CylinderGeometry(0.03, 0.036, 0.3, 24), mat(0xe8b896, {transparent: true, opacity: 0.55}));
-shank.position.set(ANKLE.x, ANKLE.y + 0.16, 0);
-scene.add(shank);
-
-function axisLine(color) {                 // a rod with an arrow head: lines are one pixel wide in WebGL
-  const m = new THREE.MeshStandardMaterial({color, emissive: color, emissiveIntensity: 0.35});
-  const line = new THREE.Mesh(new THREE.CylinderGeometry(0.004, 0.004, 1, 10), m);
-  const tip = new THREE.Mesh(new THREE.ConeGeometry(0.012, 0.035, 14), m);
-  scene.add(line, tip);
-  return {line, tip, color};
-}
-const ttjLine = axisLine(0xdc2626), stjLine = axisLine(0x7c3aed);
-function setAxis(a, origin, dir, len = 0.24) {
-  const d = dir.clone().normalize();
-  const up = new THREE.Vector3(0, 1, 0);
-  a.line.position.copy(origin);
-  a.line.scale.set(1, 2 * len, 1);
-  a.line.quaternion.setFromUnitVectors(up, d);
-  a.tip.position.copy(origin.clone().addScaledVector(d, len));
-  a.tip.quaternion.setFromUnitVectors(up, d);
-}
-const hasModel = !!(V.model && !V.model.error);   // (three.js hides an object only for visible === false)
-const T = hasModel ? new THREE.Vector3(...V.model.ttj) : new THREE.Vector3(0, 0, 1);
-const S0 = hasModel ? new THREE.Vector3(...V.model.stj) : new THREE.Vector3(1, 0.7, 0.3);
-const sDF = hasModel ? V.model.signs[0] : 1;
-ttjLine.line.visible = ttjLine.tip.visible = stjLine.line.visible = stjLine.tip.visible = hasModel;
-const STJ_AT = new THREE.Vector3(-0.075, 0.055, 0);
-function pose(psi, theta, phi, df) {
-  const r = Math.PI / 180;
-  outer.rotation.set(0, 0, psi * r);
-  inner.rotation.set(theta * r, 0, 0);
-  platform.rotation.set(0, phi * r, 0);
-  if (hasModel) {
-    setAxis(ttjLine, ANKLE, T);
-    // the STJ turns with the talus: its neutral direction rotated about the TTJ by alpha
-    const alpha = (df ?? 0) * sDF * r;
-    const q = new THREE.Quaternion().setFromAxisAngle(T.clone().normalize(), alpha);
-    const at = STJ_AT.clone().sub(ANKLE).applyQuaternion(q).add(ANKLE);
-    setAxis(stjLine, at, S0.clone().applyQuaternion(q));
-  }
-  renderer.render(scene, camera);
-}
-pose(0, 0, 0, 0);
-orbit.addEventListener('change', () => renderer.render(scene, camera));
+const pose = view.pose;
+const look = () => view.look([...camera.position.toArray(), ...camera.quaternion.toArray()]);
+orbit.addEventListener('change', look);
+look();
 
 // ---------------------------------------------------------------- strip charts (last 20 s)
 const WINDOW_S = 20;
@@ -147,7 +59,9 @@ function redraw() {
   cIN.setData([rows.t, rows.inv, up(ROM.inv), up(-ROM.ev)]);
 }
 let lastT = null, ticksSeen = 0, drawing = false;
+const drawn = window.__drawn = {n: 0, ms: 0, max: 0};   // the live view's cost per frame
 function draw() {
+  const t0 = performance.now();
   drawing = false;
   const r = window.__lastRow;
   $('charts-note').hidden = r.df_deg !== null && r.df_deg !== undefined;
@@ -160,6 +74,10 @@ function draw() {
   $('r-joint').textContent = `${f(r.df_deg)} / ${f(r.inv_deg)}`;
   $('r-margin').textContent = r.envelope_limit ? `${r.envelope_limit}: ${f(r.envelope_inside_deg)} inside` : '—';
   $('r-margin').className = r.envelope_inside_deg !== null && r.envelope_inside_deg < 2 ? 'warn' : '';
+  queueMicrotask(() => {                    // after the charts' own drawing (uPlot commits in a microtask)
+    const dt = performance.now() - t0;
+    drawn.n += 1; drawn.ms += dt; drawn.max = Math.max(drawn.max, dt);
+  });
 }
 bus.addEventListener('ticks', (e) => {
   for (const r of e.detail) {
@@ -354,18 +272,21 @@ const pg = new uPlot({width: 900, height: 160, title: 'Preview: gimbal angles (d
   axes: [{label: 's'}, {label: 'deg'}],
   series: [{label: 't'}, {label: 'outer ψ', stroke: '#3b82f6', width: 2}, {label: 'inner θ', stroke: '#10b981', width: 2}]},
   [[0], [null], [null]], $('preview-gimbal'));
-let seq = 0, timer = null, lastGood = false;
+let seq = 0, timer = null, answered = 0, lastGood = false;
+window.__previewSettled = () => timer === null && answered === seq;   // no edit waiting for its preview
 function edited() {
   $('save-protocol').disabled = true;
   clearTimeout(timer);
   timer = setTimeout(previewNow, 350);
 }
 async function previewNow() {
+  timer = null;
   if (!hasModel) return;
   const my = ++seq;
   $('preview-line').textContent = 'planning the preview…';
   const r = await post('/api/preview', {pid: V.pid, visit: V.visit, protocol: protocol(), seq: my});
-  if (my !== seq) return;                    // a newer edit is on its way
+  if (my !== seq || timer !== null) return;  // a newer edit is on its way
+  answered = my;
   if (!r.ok) {
     lastGood = false;
     $('design-error').textContent = r.data.error;
