@@ -35,6 +35,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp.chain import ChainModel, decompose_orientations
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
 from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
@@ -413,6 +414,7 @@ def _covariance(prob: _Joint, s: np.ndarray, q: np.ndarray) -> dict:
             "min_axis_information": float(np.linalg.eigvalsh(np.linalg.inv(Sa))[0]) if np.all(np.isfinite(Sa)) else 0.0}
 
 
+@casadi_serial
 def identify_combined(sessions: list[Session], names: list[str] | None = None, encoders: EncoderModel | None = None,
                       *, side: str = "right", estimator: str = "ml", lag: bool = True, all_rows: bool = False,
                       episode_sd_counts: float = EPISODE_SD_COUNTS) -> Identification:

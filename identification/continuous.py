@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp import kinematics as kin
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import BadInput, SolverFailure
@@ -484,6 +485,7 @@ def telemetry_from_session(session: Session) -> Telemetry:
                      np.asarray(session.phi_deg, float))
 
 
+@casadi_serial
 def identify_session(session: Session, encoders=None, **kw):
     """:func:`identify_continuous` on a continuous session read from CSV (checked first); returns
     the :class:`~identification.fit.Identification` with ``fit.acquisition`` filled in."""

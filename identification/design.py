@@ -50,6 +50,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp.chain import ChainError, solve_path
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import BadInput, Degenerate, SolverFailure
@@ -146,6 +147,7 @@ def prior_set(prior: AxisPrior, kind: str) -> tuple[np.ndarray, np.ndarray]:
     return pts, w
 
 
+@casadi_serial
 def design(rom: Rom | None = None, limits: RigLimits | None = None, duration_s: float = 60.0,
            options: DesignOptions | None = None, *, progress=None, **overrides) -> Design:
     """Choose and order the poses of a stop-and-go acquisition that fits ``duration_s``.

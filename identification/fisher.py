@@ -49,6 +49,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp.anatomy import AXIS_PRIOR_MEAN_DEG, AXIS_PRIOR_SD_DEG
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import ChainError, ChainModel, solve_path
@@ -266,6 +267,7 @@ class Bound:
     n: int
 
 
+@casadi_serial
 def crb(axes_deg, pattern_deg: np.ndarray, encoders: EncoderModel | None = None,
         rest_prior_sd_counts: float | str | None = REST_PRIOR) -> Bound:
     """Cramér-Rao bound of the TTJ and STJ directions (RMS angle, degrees) for ``pattern_deg``.

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import initial_joint_angles
 from ankle_ocp.encoders import EDGE_SPREAD_FLOOR_COUNTS, EDGE_SPREAD_START_COUNTS, EncoderModel
@@ -203,6 +204,7 @@ class _Problem:
         return _solve_once(meas, heel, self.sigma_rad, self.sigma_p, self.d_mm, self.estimator, x0, constrained)
 
 
+@casadi_serial
 def identify(session: Session, encoders: EncoderModel | None = None, *, d_mm: float = 75.0, side: str = "right",
              estimator: str = "ml", heel_sigma_mm: float | None = None) -> Identification:
     """Identify the patient's axes from ``session`` (see module docstring): check the excitation,

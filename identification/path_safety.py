@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import solve_chains_batch
 from ankle_ocp.encoders import outward_route
@@ -71,12 +72,14 @@ def joint_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "rig
     return np.maximum(excess_matrix(axes_deg, poses_deg, rom, side, min_conditioning).max(axis=1), 0.0)
 
 
+@casadi_serial
 def rom_excess_deg(axes_deg, poses_deg: np.ndarray, rom: Rom, side: str = "right") -> float:
     """Largest excursion (deg) beyond the ROM at ``poses_deg`` (rig frame) for a patient with these
     anatomical axes (0 = inside; inf = some pose unreachable: the rig would force the foot)."""
     return float(joint_excess_deg(np.asarray(axes_deg, float)[None], poses_deg, rom, side)[0])
 
 
+@casadi_serial
 def tour_path(poses_deg: np.ndarray, limits: RigLimits, start_deg=(0.0, 0.0), every: int = 5,
               approach: str = "sweep", legs: bool = False, mirrored: bool = False):
     """The gimbal path (N, 2) deg along which a pattern is executed: the jerk-limited moves
@@ -149,6 +152,7 @@ def sample_patients(prior: AxisPrior, n: int, seed) -> np.ndarray:
     return np.asarray(prior.mean_deg) + rng.standard_normal((n, 4)) * np.asarray(prior.sd_deg)
 
 
+@casadi_serial
 def population_rom_excess(poses_deg: np.ndarray, rom: Rom, prior: AxisPrior = DEFAULT_PRIOR, n: int = 1000,
                           seed: int = 0, side: str = "right") -> dict:
     """How far beyond the ROM the poses take a plausible population: ``n`` patients drawn from the

@@ -23,6 +23,7 @@ from enum import Enum
 
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp import kinematics as kin
 from ankle_ocp.errors import BadInput
 from ankle_ocp.model import PatientModel, axis_angle_between_deg
@@ -107,6 +108,7 @@ def _rig_cov(model: PatientModel) -> np.ndarray | None:
     return None if cov is None else np.radians(np.radians(np.asarray(cov, float)))
 
 
+@casadi_serial
 def refinement(previous: PatientModel, refined: PatientModel,
                data: DataRelation = DataRelation.NESTED) -> Refinement:
     """Is ``refined`` (a fit whose data relate to those of ``previous`` as ``data`` says) consistent

@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 from casadi.tools import entry, struct_symMX
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp import kinematics as kin
 from ankle_ocp.chain import initial_joint_angles
 from ankle_ocp.encoders import EDGE_SPREAD_START_COUNTS, EncoderModel
@@ -127,6 +128,7 @@ def approach_directions(session: Session, min_step_deg: float = 0.1) -> np.ndarr
     return out
 
 
+@casadi_serial
 def identify_robust(session: Session, encoders: EncoderModel | None = None, *, estimator: str = "ml",
                     loss: str = "huber", scale: float = DEFAULT_SCALE, play: bool = False, side: str = "right",
                     outlier_threshold: float | None = None, starts_deg=None, directions=None):

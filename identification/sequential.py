@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel
@@ -54,6 +55,7 @@ def prior_from_model(model: PatientModel, inflation: float = SD_INFLATION, floor
     return _prior((model.theta_z_deg, model.theta_y_deg, model.phi_z_deg, model.phi_y_deg), sd, inflation, floor)
 
 
+@casadi_serial
 def estimate_population(prior: AxisPrior, anatomy: AxisPrior = DEFAULT_PRIOR) -> AxisPrior:
     """The patients an estimate allows: its prior (mean = estimate, inflated sd) times the anatomy
     prior the patient comes from, axis by axis (the Gaussian posterior of a tempered likelihood).
@@ -116,6 +118,7 @@ def redesign(ident, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | N
                               prior_kind=prior_kind, side=ident.model.side, **kw)
 
 
+@casadi_serial
 def redesign_for_prior(prior: AxisPrior, done_poses_deg: np.ndarray, remaining_s: float, rom: Rom | None = None,
                        limits: RigLimits | None = None, encoders: EncoderModel | None = None, *,
                        prior_kind: str = "cubature+mean", side: str = "right", start_deg=None,

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp.chain import ChainError
 from ankle_ocp.encoders import EncoderModel
 from ankle_ocp.errors import SolverFailure
@@ -204,6 +205,7 @@ def stop_reason(cones_deg: dict, remaining_s: float, policy: StagePolicy | None 
     return None
 
 
+@casadi_serial
 def next_stage(prior: AxisPrior, cones_deg: dict, done_poses_deg: np.ndarray, remaining_s: float, index: int,
                rom: Rom | None = None, limits: RigLimits | None = None, encoders: EncoderModel | None = None, *,
                side: str = "right", policy: StagePolicy | None = None, progress=None, **design_kw) -> NextStage:

@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 from numpy.polynomial import chebyshev as C
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp import kinematics as kin
 from ankle_ocp.model import PatientModel
 
@@ -115,6 +116,7 @@ class GimbalMap:
     def clinical_of_joint(self, joint: np.ndarray) -> np.ndarray:
         return np.asarray(joint, dtype=float) * self.signs
 
+    @casadi_serial
     def gimbal(self, joint_deg: np.ndarray) -> np.ndarray:
         j = np.radians(np.atleast_2d(np.asarray(joint_deg, dtype=float)))
         n = j.shape[0]

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ankle_ocp.concurrency import casadi_serial
 from ankle_ocp import checks
 from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.plan import Plan, samples_hash
@@ -257,6 +258,7 @@ class Planner:
     _protocol_source = "protocol"
 
 
+@casadi_serial
 def plan_protocol(model: PatientModel, protocol: Protocol, limits: RigLimits | None = None, *,
                   N: int = DEFAULT_N) -> Plan:
     """Plan every exercise of ``protocol`` for ``model`` on a rig with ``limits`` (defaults if None)."""
