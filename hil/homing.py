@@ -35,6 +35,7 @@ from ankle_ocp.errors import BadInput
 from ankle_ocp.state import state_dir
 from hil.base import BOUNDS_MARGIN_DEG, Rig, RigError, Telemetry, bounds_for
 from hil.executor import rig_clock
+from hil.stream import quiet_gc
 
 STATE_FORMAT = "ankle-ocp rig zero state 1"
 #: the reading may differ from the last pose the host saw by this much (ψ, θ, φ; deg): just over
@@ -230,28 +231,29 @@ def _jog(rig: Rig, tm: Telemetry, d: Sequence[float]) -> Telemetry:
             rig.clear_fault()
     rig.set_bounds(*bounds_for([[tm.psi_deg, tm.theta_deg], list(target)], BOUNDS_MARGIN_DEG,
                                clip=getattr(rig.info, "limit_deg", None)))
-    rig.enable()
-    try:
-        # 20 Hz setpoints, each ramped over two periods: a lost or late frame only holds the
-        # command, and the next step stays far inside the firmware's velocity limit
-        clock = rig_clock(rig)
-        start = np.array([tm.psi_deg, tm.theta_deg])
-        n = max(1, int(np.ceil(np.max(np.abs(np.subtract(target, start))) / (JOG_SPEED_DPS * JOG_DT_S))))
-        t0 = clock.now()
-        for k in range(1, n + 1):
-            clock.sleep_until(t0 + k * JOG_DT_S)
-            p = start + (np.asarray(target) - start) * (k / n)
-            rig.send_setpoint(float(p[0]), float(p[1]), 2 * JOG_DT_S)
-        steady, last = 0, None
-        for _ in range(int(SETTLE_MAX_S * 100)):       # held by the servo until the counts stay put
-            rig.heartbeat()
-            tm = rig.next_telemetry(timeout_s=1.0)
-            steady = steady + 1 if tm.counts[:2] == last else 0
-            last = tm.counts[:2]
-            if steady >= 20:
-                break
-    finally:
-        rig.disable()
+    with quiet_gc():                               # H46: no full collection past the watchdog mid-jog
+        rig.enable()
+        try:
+            # 20 Hz setpoints, each ramped over two periods: a lost or late frame only holds the
+            # command, and the next step stays far inside the firmware's velocity limit
+            clock = rig_clock(rig)
+            start = np.array([tm.psi_deg, tm.theta_deg])
+            n = max(1, int(np.ceil(np.max(np.abs(np.subtract(target, start))) / (JOG_SPEED_DPS * JOG_DT_S))))
+            t0 = clock.now()
+            for k in range(1, n + 1):
+                clock.sleep_until(t0 + k * JOG_DT_S)
+                p = start + (np.asarray(target) - start) * (k / n)
+                rig.send_setpoint(float(p[0]), float(p[1]), 2 * JOG_DT_S)
+            steady, last = 0, None
+            for _ in range(int(SETTLE_MAX_S * 100)):       # held by the servo until the counts stay put
+                rig.heartbeat()
+                tm = rig.next_telemetry(timeout_s=1.0)
+                steady = steady + 1 if tm.counts[:2] == last else 0
+                last = tm.counts[:2]
+                if steady >= 20:
+                    break
+        finally:
+            rig.disable()
     return rig.next_telemetry(timeout_s=1.0)
 
 

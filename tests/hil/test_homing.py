@@ -2,6 +2,7 @@
 and ``run``/``acquire`` refused (exit 2, before anything moves) after a reset, another program's
 session or a move since the last confirmed zero. The twin with its simulated clock, and the real
 firmware under simavr, where a power cycle is a new emulator started where the old plant stood."""
+import gc
 import json
 
 import numpy as np
@@ -73,6 +74,23 @@ def test_home_zeros_a_twin_at_neutral_and_run_then_passes(store):
     assert s2["confirmed"] and s2["last"]["by"] == "run" and s2["last"]["session"] == s["last"]["session"] + 1
     check_zero(rig, store, "rig-1", "run")            # the pose stored at the end is the one read now
     rig.close()
+
+
+def test_the_jog_moves_with_the_collector_kept_off_what_existed_before_it(store):
+    """H46 for the homing jog as for run and acquire: every setpoint is sent with the objects from
+    before the motion frozen out of the cyclic collector (hil.stream.quiet_gc), unfrozen after."""
+    rig = homed_twin(store)
+    frozen: list[int] = []
+    send = rig.send_setpoint
+
+    def watched(*a, **kw):
+        frozen.append(gc.get_freeze_count())
+        return send(*a, **kw)
+
+    rig.send_setpoint = watched
+    home(rig, store, "rig-1", YES, jog=(0.3, -0.3), echo=None)
+    assert len(frozen) >= 2 and min(frozen) > 0 and gc.get_freeze_count() == 0
+    assert abs(rig.truth()["psi"] - 0.3) < 0.2
 
 
 def test_off_neutral_start_is_refused_before_any_motion_then_runs_after_home_at_true_neutral(
