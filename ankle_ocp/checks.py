@@ -34,10 +34,12 @@ class Peaks:
     acceleration: np.ndarray
     jerk: np.ndarray
     joint_speed: float = 0.0
+    end_range: float = 0.0   #: speed toward a ROM end / the end-range speed there (ankle_ocp.rom.EndRange)
 
     @property
     def worst(self) -> float:
-        return float(max(self.velocity.max(), self.acceleration.max(), self.jerk.max(), self.joint_speed))
+        return float(max(self.velocity.max(), self.acceleration.max(), self.jerk.max(), self.joint_speed,
+                         self.end_range))
 
     def to_dict(self) -> dict:
         return {
@@ -45,12 +47,14 @@ class Peaks:
             "acceleration": [round(float(x), 4) for x in self.acceleration],
             "jerk": [round(float(x), 4) for x in self.jerk],
             "joint_speed": round(float(self.joint_speed), 4),
+            "end_range": round(float(self.end_range), 4),
         }
 
 
 def peaks(gimbal_deg: np.ndarray, limits: RigLimits, dt: float | None = None, joint_deg: np.ndarray | None = None,
-          speed_cap_dps: float | None = None, pad_rest: bool = True) -> Peaks:
-    """Peaks of ψ, θ samples (columns 0, 1 of ``gimbal_deg``) relative to ``limits``."""
+          speed_cap_dps: float | None = None, pad_rest: bool = True, end_range=None) -> Peaks:
+    """Peaks of ψ, θ samples (columns 0, 1 of ``gimbal_deg``) relative to ``limits``; with
+    ``end_range`` = (EndRange, joint bounds) also the joint's speed toward its ROM's ends."""
     dt = limits.dt if dt is None else dt
     g = np.asarray(gimbal_deg, dtype=float)[:, :2]
     if len(g) < 2:
@@ -61,5 +65,8 @@ def peaks(gimbal_deg: np.ndarray, limits: RigLimits, dt: float | None = None, jo
     if joint_deg is not None and speed_cap_dps:
         jv = np.diff(np.asarray(joint_deg, dtype=float), axis=0) / dt
         js = float(np.max(np.abs(jv)) / speed_cap_dps) if len(jv) else 0.0
+    er = 0.0
+    if joint_deg is not None and end_range is not None:
+        er = end_range[0].excess(joint_deg, dt, end_range[1])
     return Peaks(np.max(np.abs(v), axis=0) / limits.vmax, np.max(np.abs(a), axis=0) / limits.amax,
-                 np.max(np.abs(j), axis=0) / limits.jmax, js)
+                 np.max(np.abs(j), axis=0) / limits.jmax, js, er)

@@ -63,5 +63,40 @@ class Rom:
         return np.radians([a[0], b[0]]), np.radians([a[1], b[1]])
 
 
+@dataclass(frozen=True)
+class EndRange:
+    """How fast a plan may take a joint toward an end of its ROM: ``floor + gain × the distance
+    left`` (deg/s), on top of the exercise's own speed cap.
+
+    A wrong zero or a wrong model meets the foot's real end before the plan's end, at whatever speed
+    the plan has there; the motor's current cannot rise before the contact, so the drive's inertia
+    (about 0.6 kg·m² at a gimbal through the worm) carries the foot on by its speed. Slowing in
+    proportion to the distance left keeps a contact up to ``(v − floor)/gain`` degrees early as slow
+    as ``v``: with the defaults, a zero 8° off meets the foot at 13°/s or less, whatever the
+    protocol's speed (docs/safety.md H56).
+    """
+
+    floor_dps: float = 5.0
+    gain_per_s: float = 1.0
+
+    def cap_dps(self, distance_deg) -> np.ndarray:
+        """The speed allowed toward an end ``distance_deg`` away (deg/s)."""
+        return self.floor_dps + self.gain_per_s * np.maximum(np.asarray(distance_deg, dtype=float), 0.0)
+
+    def excess(self, joint_deg: np.ndarray, dt: float, bounds) -> float:
+        """Worst ratio, over the steps of sampled joint angles, of the speed toward an end to the speed
+        allowed at the step's midpoint (``bounds``: ((lo, hi) of α, (lo, hi) of β), degrees)."""
+        q = np.asarray(joint_deg, dtype=float)[:, :2]
+        if len(q) < 2:
+            return 0.0
+        v, mid = np.diff(q, axis=0) / dt, 0.5 * (q[1:] + q[:-1])
+        lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+        ratio = np.maximum(v / self.cap_dps(hi - mid), -v / self.cap_dps(mid - lo))
+        return float(max(ratio.max(), 0.0))
+
+
+#: the planner's end-range speed (the protocol's ROM, every exercise)
+END_RANGE = EndRange()
+
 #: the project's one default ROM (design, plan, protocol, the population envelope, simulate)
 DEFAULT_ROM = Rom()

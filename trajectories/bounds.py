@@ -37,8 +37,10 @@ class ToppraProfile:
         return np.interp(times, self.t, self.s), np.interp(times, self.t, self.sd)
 
 
-def toppra_profile(fit: PathFit, limits: RigLimits, speed_cap_dps: float, n_grid: int = 200) -> ToppraProfile:
-    """TOPP-RA rest-to-rest profile of the fitted path under velocity and acceleration limits."""
+def toppra_profile(fit: PathFit, limits: RigLimits, speed_cap_dps: float, n_grid: int = 200,
+                   end_range=None) -> ToppraProfile:
+    """TOPP-RA rest-to-rest profile of the fitted path under velocity and acceleration limits
+    (``end_range`` = (EndRange, joint bounds): α, β slower toward their ROM's ends, as in the OCP)."""
     import toppra  # local import: toppra loads matplotlib (~0.9 s), which every command would pay at start
     import toppra.algorithm as talgo  # local import: toppra, as above
     import toppra.constraint as tcon  # local import: toppra, as above
@@ -48,8 +50,22 @@ def toppra_profile(fit: PathFit, limits: RigLimits, speed_cap_dps: float, n_grid
     path = toppra.SplineInterpolator(ss, way)
     vlim = np.array([limits.vmax[0], limits.vmax[1], speed_cap_dps, speed_cap_dps])
     alim = np.array([limits.amax[0], limits.amax[1], _BIG, _BIG])
+    if end_range is None:
+        velocity = tcon.JointVelocityConstraint(np.column_stack([-vlim, vlim]))
+    else:
+        er, bounds = end_range
+        lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+
+        def vlim_at(s: float) -> np.ndarray:
+            q = fit.eval(np.array([s]))[0, 2:]
+            out = np.column_stack([-vlim, vlim])
+            out[2:, 0] = -np.minimum(speed_cap_dps, er.cap_dps(q - lo))
+            out[2:, 1] = np.minimum(speed_cap_dps, er.cap_dps(hi - q))
+            return out
+
+        velocity = tcon.JointVelocityConstraintVarying(vlim_at)
     constraints = [
-        tcon.JointVelocityConstraint(np.column_stack([-vlim, vlim])),
+        velocity,
         tcon.JointAccelerationConstraint(np.column_stack([-alim, alim]),
                                          discretization_scheme=tcon.DiscretizationType.Interpolation),
     ]

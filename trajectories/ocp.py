@@ -8,9 +8,10 @@ h = T/N; the dynamics are integrated exactly. Minimise T subject to, at every no
 * gimbal acceleration ``q''(s) ṡ² + q'(s) s̈``                   ∈ ±a_max
 * gimbal jerk         ``q'''(s) ṡ³ + 3 q''(s) ṡ s̈ + q'(s) s⃛``   ∈ ±j_max (both ends of each interval)
 * joint speed         ``(α', β')(s) ṡ``                          ∈ ±cap
+* end-range speed     ``±(α', β')(s) ṡ ≤ floor + gain·(distance to the ROM's end ahead)``
 * rest at both ends, ṡ ≥ 0.
 
-The path enters only through Chebyshev coefficients of q', q'', q''' (parameters of the NLP), so a
+The path enters only through Chebyshev coefficients of α, β and q', q'', q''' (parameters of the NLP), so a
 single solver per (N, degree) is built once per process and reused by every stroke, every
 exercise and every patient; identical strokes are solved once by the planner, and a re-solve
 (tightened margin) is warm-started from the previous primal-dual solution.
@@ -28,6 +29,7 @@ from casadi.tools import entry, struct_symMX
 
 from ankle_ocp.errors import SolverFailure
 from ankle_ocp.limits import RigLimits
+from ankle_ocp.rom import EndRange
 from trajectories.bounds import ToppraProfile
 from trajectories.paths import PathFit
 
@@ -64,32 +66,39 @@ class StrokeProfile:
 
 
 def _node_function(D: int) -> ca.Function:
-    """Path constraints at one node, scaled to [−1, 1]: velocity, joint speed, acceleration, and jerk
-    with the jerk of the interval before (jb) and after (ja) the node."""
+    """Path constraints at one node, scaled: velocity, joint speed, acceleration, and jerk with the
+    jerk of the interval before (jb) and after (ja) the node in [−1, 1]; then the end-range speed
+    toward each joint's upper and lower end, ≤ 1."""
     nb = D + 1
     s, v, a, jb, ja = (ca.SX.sym(n) for n in ("s", "v", "a", "jb", "ja"))
-    C1, C2, C3 = ca.SX.sym("C1", 4, nb), ca.SX.sym("C2", 2, nb), ca.SX.sym("C3", 2, nb)
-    lim = ca.SX.sym("lim", 7)  # vmax(2), amax(2), jmax(2), cap
+    C0, C1 = ca.SX.sym("C0", 2, nb), ca.SX.sym("C1", 4, nb)
+    C2, C3 = ca.SX.sym("C2", 2, nb), ca.SX.sym("C3", 2, nb)
+    lim = ca.SX.sym("lim", 13)  # vmax(2), amax(2), jmax(2), cap, lo(2), hi(2), floor, gain
     x = 2 * s - 1
     b = [ca.SX(1), x]
     for _ in range(2, nb):
         b.append(2 * x * b[-1] - b[-2])
     B = ca.vertcat(*b[:nb])
-    d1, d2, d3 = ca.mtimes(C1, B), ca.mtimes(C2, B), ca.mtimes(C3, B)
+    d0, d1, d2, d3 = ca.mtimes(C0, B), ca.mtimes(C1, B), ca.mtimes(C2, B), ca.mtimes(C3, B)
     q1 = d1[:2]
     vmax, amax, jmax, cap = lim[0:2], lim[2:4], lim[4:6], lim[6]
+    lo, hi, floor, gain = lim[7:9], lim[9:11], lim[11], lim[12]
     base = d3 * v ** 3 + 3 * d2 * v * a
+    jv = d1[2:] * v
     out = ca.vertcat(
         q1 * v / vmax,
-        d1[2:] * v / cap,
+        jv / cap,
         (d2 * v ** 2 + q1 * a) / amax,
         (base + q1 * jb) / jmax,
         (base + q1 * ja) / jmax,
+        (jv - gain * (hi - d0)) / floor,
+        (-jv - gain * (d0 - lo)) / floor,
     )
-    return ca.Function("node", [s, v, a, jb, ja, ca.vec(C1), ca.vec(C2), ca.vec(C3), lim], [out])
+    return ca.Function("node", [s, v, a, jb, ja, ca.vec(C0), ca.vec(C1), ca.vec(C2), ca.vec(C3), lim], [out])
 
 
-N_NODE_G = 10
+N_NODE_G = 10     #: two-sided rows per node
+N_NODE_END = 4    #: one-sided (≤ 1) end-range rows per node
 
 
 @lru_cache(maxsize=None)
@@ -103,8 +112,10 @@ def _variables(N: int) -> struct_symMX:
 def _parameters(D: int) -> struct_symMX:
     """The parameters by name: Chebyshev coefficients of the path's first three derivatives, and the limits."""
     nb = D + 1
-    return struct_symMX([entry("C1", shape=4 * nb), entry("C2", shape=2 * nb), entry("C3", shape=2 * nb),
-                         entry("vmax", shape=2), entry("amax", shape=2), entry("jmax", shape=2), entry("cap")])
+    return struct_symMX([entry("C0", shape=2 * nb), entry("C1", shape=4 * nb), entry("C2", shape=2 * nb),
+                         entry("C3", shape=2 * nb), entry("vmax", shape=2), entry("amax", shape=2),
+                         entry("jmax", shape=2), entry("cap"), entry("lo", shape=2), entry("hi", shape=2),
+                         entry("floor"), entry("gain")])
 
 
 @lru_cache(maxsize=None)
@@ -121,16 +132,17 @@ def _solver(N: int, D: int) -> tuple[ca.Function, dict]:
     node = _node_function(D).map(N + 1, "serial")
     jb = ca.vertcat(j[0], j)      # interval before each node (node 0: its own first interval)
     ja = ca.vertcat(j, j[N - 1])  # interval after each node (node N: the last interval)
-    lim = ca.vertcat(p["vmax"], p["amax"], p["jmax"], p["cap"])
-    G = node(s.T, v.T, a.T, jb.T, ja.T, p["C1"], p["C2"], p["C3"], lim)
+    lim = ca.vertcat(p["vmax"], p["amax"], p["jmax"], p["cap"], p["lo"], p["hi"], p["floor"], p["gain"])
+    G = node(s.T, v.T, a.T, jb.T, ja.T, p["C0"], p["C1"], p["C2"], p["C3"], lim)
     g = ca.vertcat(dyn, ca.vec(G))
     f = T + JERK_REG * h * ca.sumsqr(j)
     nlp = {"x": w.cat, "p": p.cat, "f": f, "g": g}
     opts = {"expand": True, "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": 500,
             "ipopt.tol": 1e-9, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive"}
     solver = ca.nlpsol("stroke_ocp", "ipopt", nlp, opts)
-    lbg = np.concatenate([np.zeros(3 * N), -np.ones(N_NODE_G * (N + 1))])
-    ubg = np.concatenate([np.zeros(3 * N), np.ones(N_NODE_G * (N + 1))])
+    node_lb = np.tile(np.r_[-np.ones(N_NODE_G), np.full(N_NODE_END, -np.inf)], N + 1)
+    lbg = np.concatenate([np.zeros(3 * N), node_lb])
+    ubg = np.concatenate([np.zeros(3 * N), np.ones((N_NODE_G + N_NODE_END) * (N + 1))])
     lbx, ubx = w(-np.inf), w(np.inf)
     lbx["T"], ubx["T"] = 1e-3, 1e4
     lbx["s"], ubx["s"] = 0.0, 1.0
@@ -168,10 +180,16 @@ def _pack(N: int, **values) -> np.ndarray:
 
 
 def solve_stroke(fit: PathFit, limits: RigLimits, speed_cap_dps: float, guess: ToppraProfile | StrokeProfile,
-                 *, N: int = DEFAULT_N, scale: float = 1.0, what: str = "stroke") -> StrokeProfile:
-    """Minimum-time jerk-limited profile of one rest-to-rest stroke (limits multiplied by ``scale``)."""
+                 *, N: int = DEFAULT_N, scale: float = 1.0, what: str = "stroke",
+                 end_range: tuple[EndRange, tuple] | None = None) -> StrokeProfile:
+    """Minimum-time jerk-limited profile of one rest-to-rest stroke (limits multiplied by ``scale``);
+    ``end_range`` = (EndRange, ((lo, hi) of α, (lo, hi) of β)) slows it toward the ROM's ends."""
     solver, b = solver_for(N, fit.degree)
     p = _parameters(fit.degree)(0)
+    er, bounds = end_range if end_range is not None else (EndRange(1e3, 0.0), ((-1e3, 1e3), (-1e3, 1e3)))
+    p["C0"] = fit.derivative_coefs(0)[2:].ravel(order="F")
+    p["lo"], p["hi"] = [bd[0] for bd in bounds], [bd[1] for bd in bounds]
+    p["floor"], p["gain"] = er.floor_dps * scale, er.gain_per_s * scale
     p["C1"] = fit.derivative_coefs(1).ravel(order="F")
     p["C2"] = fit.derivative_coefs(2)[:2].ravel(order="F")
     p["C3"] = fit.derivative_coefs(3)[:2].ravel(order="F")

@@ -31,7 +31,7 @@ from ankle_ocp.errors import BadInput, SolverFailure
 from ankle_ocp.formats.plan import Plan, samples_hash
 from ankle_ocp.limits import GIMBALS, RigLimits
 from ankle_ocp.model import PatientModel, model_hash
-from ankle_ocp.rom import Rom
+from ankle_ocp.rom import END_RANGE, EndRange, Rom
 from trajectories.bounds import toppra_profile
 from trajectories.ocp import DEFAULT_N, solve_stroke
 from trajectories.paced import RepSpec, minimum_period, solve_rep
@@ -97,10 +97,13 @@ class _Builder:
 class Planner:
     """Plans strokes for one model and rig, caching solved strokes (and their reverses)."""
 
-    def __init__(self, model: PatientModel, limits: RigLimits, *, N: int = DEFAULT_N):
+    def __init__(self, model: PatientModel, limits: RigLimits, *, N: int = DEFAULT_N, rom: Rom | None = None,
+                 end_range: EndRange = END_RANGE):
         self.model = model
         self.limits = limits
         self.gmap = GimbalMap(model)
+        #: every stroke slows toward the ends of the ROM (safety H56)
+        self.end_range = None if rom is None else (end_range, rom.joint_limits_deg(model))
         self.N = N
         self._cache: dict[tuple, Stroke] = {}
         self.ocp_solves = 0
@@ -132,7 +135,7 @@ class Planner:
         if key in self._cache:
             st = self._cache[key]
             return Stroke(st.path, st.joint, st.gimbal, st.duration, st.toppra_s, st.ocp_s, 0)
-        if rkey in self._cache:
+        if rkey in self._cache and self.end_range is None:   # the end-range speed is not time-symmetric
             return self._cache[rkey].reversed()
         st = self._solve(path, cap, what)
         self._cache[key] = st
@@ -141,18 +144,18 @@ class Planner:
     def _solve(self, path: Path, cap: float, what: str) -> Stroke:
         L, dt = self.limits, self.limits.dt
         fit = fit_path(self.gmap, path)
-        prof = toppra_profile(fit, L, cap)
+        prof = toppra_profile(fit, L, cap, end_range=self.end_range)
         scale = 1.0 - MARGIN
         guess = prof
         solves = 0
         for attempt in range(6):
-            sol = solve_stroke(fit, L, cap, guess, N=self.N, scale=scale, what=what)
+            sol = solve_stroke(fit, L, cap, guess, N=self.N, scale=scale, what=what, end_range=self.end_range)
             solves += 1
             n = max(1, math.ceil(sol.T / dt - 1e-9))
             s = sol.at_times(np.arange(n + 1) * dt, n * dt)
             s[0], s[-1] = 0.0, 1.0
             joint, gim = self.gmap.sample(path, s)
-            pk = checks.peaks(gim, L, dt, joint, cap)
+            pk = checks.peaks(gim, L, dt, joint, cap, end_range=self.end_range)
             if pk.worst <= 1.0 - 1e-6:
                 break
             scale *= (1.0 - MARGIN) / pk.worst
@@ -243,7 +246,7 @@ class Planner:
             if x is None:
                 return None
             joint, gim = self.gmap.sample(path, x)
-            if checks.peaks(gim, L, dt, joint, cap).worst > 1.0:
+            if checks.peaks(gim, L, dt, joint, cap, end_range=self.end_range).worst > 1.0:
                 return None
             return joint, gim
 
@@ -264,7 +267,7 @@ def plan_protocol(model: PatientModel, protocol: Protocol, limits: RigLimits | N
     """Plan every exercise of ``protocol`` for ``model`` on a rig with ``limits`` (defaults if None)."""
     limits = limits or RigLimits()
     t0 = time.perf_counter()
-    planner = Planner(model, limits, N=N)
+    planner = Planner(model, limits, N=N, rom=protocol.rom)
     planner._protocol_source = protocol.source
     b = _Builder(planner.gmap)
     n_rest = int(round(protocol.rest_s / limits.dt))
@@ -298,7 +301,7 @@ def summarize(plan: Plan, planner: Planner, protocol: Protocol, exercises: list[
     out_ex = []
     for e in exercises:
         sl = slice(max(e["start_index"] - 1, 0), e["start_index"] + e["n_samples"])
-        pk = checks.peaks(plan.gimbal[sl], L, dt, plan.joint[sl], caps[e["label"]])
+        pk = checks.peaks(plan.gimbal[sl], L, dt, plan.joint[sl], caps[e["label"]], end_range=planner.end_range)
         d = {k: v for k, v in e.items() if k not in ("start_index", "n_samples")}
         d["ratio_to_toppra"] = round(e["duration_s"] / e["toppra_bound_s"], 4) if e["toppra_bound_s"] > 0 else None
         d["peak_fraction"] = pk.to_dict()
