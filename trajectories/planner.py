@@ -10,9 +10,10 @@ motions between two rest points along a path in clinical coordinates (see :mod:`
   DF, INV, PF, EV end points (one stroke, or four arcs with a hold at each end when hold_s > 0);
   then → neutral.
 
-A stroke's time law comes from the OCP (:mod:`.ocp`) warm-started with toppra (:mod:`.bounds`),
-solved once per distinct stroke (a stroke and its reverse share one solution: the time-reversed
-motion meets the same symmetric limits); with ``period_s`` the repetitions come from the
+Every stroke slows toward the ends of the protocol's ROM (:class:`ankle_ocp.rom.EndRange`: a wrong
+zero or model then meets the foot slowly, safety H56). A stroke's time law comes from the OCP
+(:mod:`.ocp`) warm-started with toppra (:mod:`.bounds`), solved once per distinct stroke (the
+end-range speed is not time-symmetric, so a stroke and its reverse are solved apart); with ``period_s`` the repetitions come from the
 minimum-jerk QP of :mod:`.paced`. Every stroke is resampled at the control rate (duration rounded
 up to whole periods by a slight time stretch) and checked by finite differences; a stroke that
 would overshoot a limit between OCP nodes is re-solved with limits tightened by the overshoot.
@@ -98,12 +99,12 @@ class Planner:
     """Plans strokes for one model and rig, caching solved strokes (and their reverses)."""
 
     def __init__(self, model: PatientModel, limits: RigLimits, *, N: int = DEFAULT_N, rom: Rom | None = None,
-                 end_range: EndRange = END_RANGE):
+                 end_range: EndRange | None = END_RANGE):
         self.model = model
         self.limits = limits
         self.gmap = GimbalMap(model)
         #: every stroke slows toward the ends of the ROM (safety H56)
-        self.end_range = None if rom is None else (end_range, rom.joint_limits_deg(model))
+        self.end_range = None if rom is None or end_range is None else (end_range, rom.joint_limits_deg(model))
         self.N = N
         self._cache: dict[tuple, Stroke] = {}
         self.ocp_solves = 0
@@ -263,11 +264,12 @@ class Planner:
 
 @casadi_serial
 def plan_protocol(model: PatientModel, protocol: Protocol, limits: RigLimits | None = None, *,
-                  N: int = DEFAULT_N) -> Plan:
-    """Plan every exercise of ``protocol`` for ``model`` on a rig with ``limits`` (defaults if None)."""
+                  N: int = DEFAULT_N, end_range: EndRange | None = END_RANGE) -> Plan:
+    """Plan every exercise of ``protocol`` for ``model`` on a rig with ``limits`` (defaults if None),
+    slowing toward the ends of the protocol's ROM by ``end_range`` (None: not, for comparisons)."""
     limits = limits or RigLimits()
     t0 = time.perf_counter()
-    planner = Planner(model, limits, N=N, rom=protocol.rom)
+    planner = Planner(model, limits, N=N, rom=protocol.rom, end_range=end_range)
     planner._protocol_source = protocol.source
     b = _Builder(planner.gmap)
     n_rest = int(round(protocol.rest_s / limits.dt))

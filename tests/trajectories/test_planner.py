@@ -175,3 +175,43 @@ def test_a_protocol_within_a_patients_rom_is_written_and_read_back_equal(tmp_pat
     back = Protocol.load(path)
     assert replace(back, source=within.source) == within and path.read_text().startswith("# for patient P0042\n")
     assert given.within(given.rom) == (given, [])
+
+
+def _toward_end_ratio(plan, rom, signs, floor=5.0, gain=1.0):
+    """Speed toward a ROM end over floor + gain x the distance left, per step (written apart from EndRange)."""
+    c = plan.joint * np.asarray(signs)                      # clinical: DF and INV positive
+    v, mid = np.diff(c, axis=0) / plan.dt, 0.5 * (c[1:] + c[:-1])
+    hi, lo = np.array([rom.df, rom.inv]), -np.array([rom.pf, rom.ev])
+    up = v / (floor + gain * np.maximum(hi - mid, 0))
+    down = -v / (floor + gain * np.maximum(mid - lo, 0))
+    return np.maximum(up, down).max(axis=1), hi - mid, mid - lo, v
+
+
+def test_every_sample_slows_toward_the_ends_of_the_rom(planned):
+    """A wrong zero or model meets the foot before the plan's end: the plan is slow there (safety H56)."""
+    _, plan, proto = planned
+    ratio, _, _, _ = _toward_end_ratio(plan, proto.rom, PatientModel(*AXES).clinical_signs())
+    assert ratio.max() <= 1.01
+
+
+def test_a_fast_protocol_meets_a_foot_8_deg_early_at_13_deg_s_or_less(tmp_path):
+    """Whatever the exercise's speed (here 60 deg/s, the rig's 30 binding), within 8 deg of an end the
+    joint moves toward it at most 5 + 8 deg/s; far from the ends the plan still runs at the rig's speed,
+    and the whole protocol (its ends near the ROM's) costs under 15 % more time than without the slowing."""
+    from trajectories.planner import plan_protocol
+    proto = Protocol.from_dict({"rest_s": 0.5, "rom_deg": {"df": 20, "pf": 40, "inv": 30, "ev": 15},
+                                "exercise": [{"kind": "dfpf", "df_deg": 18, "pf_deg": 35, "reps": 2, "max_speed_dps": 60},
+                                             {"kind": "inev", "inv_deg": 25, "ev_deg": 12, "reps": 2, "max_speed_dps": 60},
+                                             {"kind": "circumduction", "df_deg": 15, "pf_deg": 30, "inv_deg": 20,
+                                              "ev_deg": 10, "reps": 1, "max_speed_dps": 60},
+                                             {"kind": "dfpf", "df_deg": 18, "pf_deg": 35, "reps": 2,
+                                              "max_speed_dps": 60, "period_s": 12}]})
+    model = PatientModel(*AXES, side="left")
+    plan = plan_protocol(model, proto, L)
+    ratio, d_hi, d_lo, v = _toward_end_ratio(plan, proto.rom, model.clinical_signs())
+    assert ratio.max() <= 1.01
+    toward = np.where(v > 0, np.where(d_hi <= 8.0, v, 0.0), np.where(d_lo <= 8.0, -v, 0.0))
+    assert toward.max() <= 13.0 * 1.01
+    assert np.abs(v).max() > 25.0                               # still fast in the middle of the range
+    free = plan_protocol(model, proto, L, end_range=None)
+    assert plan.duration <= 1.15 * free.duration

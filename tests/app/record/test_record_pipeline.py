@@ -127,8 +127,8 @@ def test_run_refuses_a_plan_wider_than_a_rom_narrowed_in_the_record_then_plan_pa
     _refused(rc, err, opened, log, "the plan's recorded ROM DF 20 deg is wider than patient DEMO-001's current ROM in "
                                    "the record (DF 15 deg", "re-plan with 'ankle-ocp plan --patient DEMO-001'")
     rc, out, err = run_cli(["plan", visit, "--patient", PID, "--force", "--quiet", *db], capsys)
-    assert rc == 0 and "registered plan.summary.json (version 2), protocol.toml (version 2)" in out, err
-    assert "plan.csv" not in out.split("registered")[1]         # inside 15/30/20/10 already: the same samples
+    # the exercises lie inside 15/30/20/10 already, but the ends are nearer: the plan slows toward them sooner
+    assert rc == 0 and "registered plan.csv (version 2), plan.summary.json (version 2), protocol.toml (version 2)" in out, err
     assert "exercise[2].inv_deg 20 deg" not in err and "exercise[3].pf_deg" not in err  # inside: left as written
     summary = json.loads((visit / "plan.summary.json").read_text())
     assert summary["rom_deg"] == {"df": 15, "pf": 30, "inv": 20, "ev": 10}
