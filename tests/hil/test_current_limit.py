@@ -78,12 +78,21 @@ def _case(case: str):
     return axes, side, model, foot, start
 
 
+#: SHORT at the rig's own speed (30 deg/s binds): the plan's end-range speed, not the exercise's, meets the foot
+FAST = Protocol.from_dict({"rest_s": 0.5, "rom_deg": {"df": 20, "pf": 50, "inv": 35, "ev": 15},
+                           "exercise": [{"kind": "dfpf", "df_deg": 15, "pf_deg": 30, "reps": 2, "max_speed_dps": 60},
+                                        {"kind": "inev", "inv_deg": 20, "ev_deg": 10, "reps": 2, "max_speed_dps": 60}]})
+
+
 @pytest.mark.trips
-@pytest.mark.parametrize("case", ["zero psi +8", "zero theta -8", "wrong model", "wrong foot"])
-def test_the_current_limit_alone_stops_a_motion_into_the_real_rom_on_the_twin(case):
+@pytest.mark.parametrize("case,protocol", [("zero psi +8", SHORT), ("zero theta -8", SHORT), ("wrong model", SHORT),
+                                           ("wrong foot", SHORT), ("zero psi +8", FAST), ("wrong foot", FAST)],
+                         ids=["zero psi +8", "zero theta -8", "wrong model", "wrong foot", "zero psi +8, fast",
+                              "wrong foot, fast"])
+def test_the_current_limit_alone_stops_a_motion_into_the_real_rom_on_the_twin(case, protocol):
     """Envelope and model check off: only the firmware's current limit and the foot remain."""
     axes, side, model, foot, start = _case(case)
-    plan = plan_protocol(model, SHORT, RigLimits())
+    plan = plan_protocol(model, protocol, RigLimits())
     rig = SimRig(sim_axes=axes, side=side, realtime=False, foot_rom=foot, start_deg=start)
     seen = track_truth(rig, 0.002)
     with pytest.raises(RunAborted, match="backed off the (psi|theta) gimbal") as ei:
@@ -135,13 +144,13 @@ def test_the_model_check_stops_the_wrong_foot_within_a_second_and_the_stop_goes_
 
 @pytest.mark.trips
 @pytest.mark.parametrize("case,seeds", [("zero theta +8", (1, 5, 9, 10)), ("zero theta -8", (1, 2, 3, 4)),
-                                        ("wrong model", (1, 2, 3, 4))])
+                                        ("wrong model", (1, 2, 3, 4)), ("zero psi +8", (2, 5, 7, 10))])
 def test_the_current_limit_alone_stops_it_on_the_twin_when_the_host_streams_late(case, seeds):
     """The same with half the host's setpoints late (5 ms mean, in order): the joint moment stays under
     the limit's equivalent. Zero theta +8 with late seeds 5 and 9: halted by the foot after the brake, its
     servo pushed on with the cap back up and the current under the limit (safety H51); seeds 1 and 10: the
-    command caught the late stream up faster than the plan into the foot (H49; benchmarks/README.md
-    "firmware 0.7.0")."""
+    command caught the late stream up faster than the plan into the foot (H49). Zero psi +8: the seeds
+    that went over before the plan slowed toward the ROM's ends (H56; benchmarks/README.md)."""
     axes, side, model, foot, start = _case(case)
     plan = plan_protocol(model, SHORT, RigLimits())
     worst = []
