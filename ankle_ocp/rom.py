@@ -83,16 +83,23 @@ class EndRange:
         """The speed allowed toward an end ``distance_deg`` away (deg/s)."""
         return self.floor_dps + self.gain_per_s * np.maximum(np.asarray(distance_deg, dtype=float), 0.0)
 
-    def excess(self, joint_deg: np.ndarray, dt: float, bounds) -> float:
-        """Worst ratio, over the steps of sampled joint angles, of the speed toward an end to the speed
-        allowed at the step's midpoint (``bounds``: ((lo, hi) of α, (lo, hi) of β), degrees)."""
+    def worst_step(self, joint_deg: np.ndarray, dt: float, bounds) -> tuple[float, int, int, float, float]:
+        """Over the steps of sampled joint angles, the worst ratio of the speed toward an end to the
+        speed allowed at the step's midpoint (``bounds``: ((lo, hi) of α, (lo, hi) of β), degrees):
+        (ratio, step, joint, signed speed deg/s, distance left deg); ratio 0 when nothing moves."""
         q = np.asarray(joint_deg, dtype=float)[:, :2]
         if len(q) < 2:
-            return 0.0
+            return 0.0, 0, 0, 0.0, 0.0
         v, mid = np.diff(q, axis=0) / dt, 0.5 * (q[1:] + q[:-1])
         lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
-        ratio = np.maximum(v / self.cap_dps(hi - mid), -v / self.cap_dps(mid - lo))
-        return float(max(ratio.max(), 0.0))
+        left = np.where(v >= 0, hi - mid, mid - lo)
+        ratio = np.abs(v) / self.cap_dps(left)
+        k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+        return float(ratio[k, j]), int(k), int(j), float(v[k, j]), float(left[k, j])
+
+    def excess(self, joint_deg: np.ndarray, dt: float, bounds) -> float:
+        """The worst ratio of :meth:`worst_step`."""
+        return self.worst_step(joint_deg, dt, bounds)[0]
 
 
 #: the planner's end-range speed (the protocol's ROM, every exercise)

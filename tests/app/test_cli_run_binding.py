@@ -210,3 +210,19 @@ def test_the_twin_simulates_the_plans_foot_unless_side_is_given(tmp_path, capsys
     rc, _, err = run_cli(["run", tmp_path / "plan.csv", "--rig", "sim", "--sim-axes", "9,76,55,20", "--side", "right",
                           "--log", tmp_path / "log2.csv"], capsys)
     assert made[-1].side == "right" and "the right foot is in the rig" in err, err
+
+
+def test_a_plan_that_does_not_slow_toward_the_roms_ends_is_refused(bound, tmp_path, capsys, moved):
+    """A plan made without the end-range speed (an older planner, or a file written by hand with a
+    consistent summary): every other binding holds, the host still refuses it (safety H56)."""
+    from trajectories.planner import plan_protocol
+
+    plan = plan_protocol(PatientModel(*AXES), Protocol.load(bound / "protocol.toml"), RigLimits(), end_range=None)
+    plan.summary["model"] = str(bound / "model.json")
+    p = tmp_path / "old.csv"
+    write_plan(plan, p)
+    write_summary(plan, summary_path(p))
+    rc, _, err = run_cli(["run", p, "--rig", "sim", "--model", bound / "model.json", "--log", tmp_path / "l.csv"],
+                         capsys)
+    _refused(rc, err, "old.csv", "the plan moves toward PF at", "left to the summary's ROM", "re-plan")
+    assert not moved and not (tmp_path / "l.csv").exists()

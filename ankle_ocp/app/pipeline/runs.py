@@ -33,7 +33,7 @@ from ankle_ocp.errors import AnkleOcpError, BadInput
 from ankle_ocp.formats.plan import Plan, read_plan, samples_hash, summary_path
 from ankle_ocp.limits import RigLimits
 from ankle_ocp.model import PatientModel, check_compatibility, check_physical, model_hash
-from ankle_ocp.rom import Rom
+from ankle_ocp.rom import END_RANGE, Rom
 from hil.base import Rig
 from hil.executor import DEFAULT_TRACKING_LIMIT_DEG, RunAborted, RunReport, run_plan, stop_message
 from hil.stream import OperatorStop
@@ -44,6 +44,8 @@ MAX_TRACKING_LIMIT_DEG = 10.0
 #: how far (deg) the CSV's alpha/beta may be from the joint angles its psi/theta imply, and
 #: beyond the summary's ROM: the CSV's 9 decimals are far finer; an edit of 0.05 deg is not a plan
 JOINT_TOL_DEG = 0.05
+#: the end-range speed a plan file may reach (its samples' first differences; the planner's are within 1.0)
+END_RANGE_TOL = 1.02
 SUMMARY_KEYS = ("plan_samples_hash", "model_hash", "limits", "rom_deg")
 
 
@@ -182,6 +184,19 @@ def check_binding(plan_path: Path, plan: Plan, summary: dict, limits: RigLimits,
         word, lim = (("DF", df), ("PF", pf), ("INV", inv), ("EV", ev))[i]
         raise BadInput(f"the joint angles reach {word} {lim + over[k, i]:.2f} deg at t = {plan.t[k]:.2f} s, beyond the "
                        f"summary's ROM {word} {lim:g} deg", file=str(plan_path))
+    check_end_range(plan_path, plan, Rom(df, pf, inv, ev), model)
+
+
+def check_end_range(plan_path: Path, plan: Plan, rom: Rom, model: PatientModel) -> None:
+    """Refuse a plan that moves toward an end of ``rom`` faster than the planner's end-range speed
+    allows (safety H56): the file is not trusted for it because it parsed."""
+    ratio, k, j, v, left = END_RANGE.worst_step(plan.joint, plan.dt, rom.joint_limits_deg(model))
+    if ratio > END_RANGE_TOL:
+        sign = model.clinical_signs()[j] * (1 if v > 0 else -1)
+        word = (("DF", "PF"), ("INV", "EV"))[j][0 if sign > 0 else 1]
+        raise BadInput(f"the plan moves toward {word} at {abs(v):.1f} deg/s at t = {plan.t[k]:.2f} s with {left:.1f} deg "
+                       f"left to the summary's ROM, faster than the {END_RANGE.cap_dps(left):.1f} deg/s allowed there "
+                       "(slower toward the ROM's ends: planned by an older ankle-ocp?): re-plan", file=str(plan_path))
 
 
 def run_envelope(model: PatientModel | None, summary: dict, side: str | None) -> Envelope:
