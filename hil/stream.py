@@ -464,12 +464,17 @@ class Stream:
         return out.stop is None
 
 
+#: how long the start of a motion waits for telemetry showing the motors on after the ENABLE's ACK
+ENABLE_WAIT_S = 0.5
+
+
 def start_motion(rig: Rig, clock, dt: float, zero: bool, poses_deg: np.ndarray,
                  current_limit_a=(DEFAULT_CURRENT_LIMIT_A, DEFAULT_CURRENT_LIMIT_A)) -> Telemetry:
     """The start of every motion: in the homing state clear a stale fault (if possible) and zero
     the encoders at the current (neutral) pose if asked; send the session bounds (the box of
     ``poses_deg`` and the start pose + :data:`hil.base.BOUNDS_MARGIN_DEG`) with each motor's
-    current limit; enable. Returns the telemetry once the motors are on."""
+    current limit; enable. Returns the first telemetry that shows the motors on (or a fault; or the
+    latest after :data:`ENABLE_WAIT_S`, which the caller's checks then stop on)."""
     tm0 = rig.telemetry()
     if tm0.fault or zero:
         rig.disable()
@@ -487,6 +492,12 @@ def start_motion(rig: Rig, clock, dt: float, zero: bool, poses_deg: np.ndarray,
     rig.set_bounds(*bounds_for(np.vstack([np.asarray(poses_deg, float)[:, :2], [here0]]), BOUNDS_MARGIN_DEG,
                                clip=getattr(rig.info, "limit_deg", None)), current_limit_a=current_limit_a)
     rig.enable()
-    clock.sleep(2 * dt)                    # let telemetry catch up with the enable
-    rig.heartbeat()
-    return rig.telemetry()
+    # the ENABLE's ACK can overtake the telemetry: wait for a frame that shows the motors on (or a fault)
+    t_end = clock.now() + ENABLE_WAIT_S
+    clock.sleep(2 * dt)
+    while True:
+        rig.heartbeat()
+        tm = rig.telemetry()
+        if tm.enabled or tm.fault or clock.now() >= t_end:
+            return tm
+        clock.sleep(dt)

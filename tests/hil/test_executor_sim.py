@@ -364,3 +364,43 @@ def test_real_sigint_on_the_realtime_twin_exit_130(plan_files, tmp_path):
     phase = np.array(lg["phase"])
     assert (phase == "plan").sum() >= 100 and (phase == "stop").sum() > 5
     assert np.abs(np.diff(lg["psi_cmd_deg"][phase == "stop"][-3:])).max() < 1e-3   # came to rest
+
+
+@pytest.mark.parametrize("stale", [3, 30, 80])
+def test_the_start_waits_for_telemetry_that_shows_the_motors_on(stale):
+    """The ENABLE's ACK can overtake the telemetry (seen under simavr at the board's start: the first
+    frame after it still said disabled, and the run stopped with 'the motors were disabled by the
+    rig'): the start waits for a frame showing them on, up to ENABLE_WAIT_S, and stops only then."""
+    import types
+
+    from hil.stream import ENABLE_WAIT_S, rig_clock, start_motion
+
+    rig = SimRig(realtime=False)
+    rig.connect()
+    real = rig.telemetry
+    calls = {"n": None}
+
+    def lagging(self, timeout_s=1.0):
+        tm = real(timeout_s)
+        if calls["n"] is not None and calls["n"] < stale:       # the frames from before the ENABLE
+            calls["n"] += 1
+            from dataclasses import replace
+            return replace(tm, enabled=False)
+        return tm
+
+    enable = rig.enable
+
+    def enable_then_lag(self):
+        enable()
+        calls["n"], calls["t"] = 0, clock.now()
+
+    rig.telemetry = types.MethodType(lagging, rig)
+    rig.enable = types.MethodType(enable_then_lag, rig)
+    clock = rig_clock(rig)
+    with rig:
+        tm = start_motion(rig, clock, 0.01, True, np.zeros((5, 2)))
+        waited = clock.now() - calls["t"]
+    if stale * 0.01 < ENABLE_WAIT_S:
+        assert tm.enabled and waited < stale * 0.01 + 0.05
+    else:
+        assert not tm.enabled and ENABLE_WAIT_S <= waited < ENABLE_WAIT_S + 0.05
