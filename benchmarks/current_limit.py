@@ -4,6 +4,7 @@ the issue's wrong-foot case with every check on, and the ``rom`` assessment's er
 twin's true ROM over simulated patients. Twin (fast) and the real firmware under simavr.
 
     .venv/bin/python benchmarks/current_limit.py [--patients 12] [--therapies 5] [--late-seeds 10] [--no-emulator]
+                                                 [--end-range-only]
 
 Figures: the twin's and the emulator's plant truth (joint angles past the foot's own ROM, the
 tissues' moment), the firmware's own telemetry (currents, back-off). The limit's equivalent is the
@@ -126,6 +127,44 @@ def limit_alone(emulator: bool) -> None:
             end = seen[-1]
             print(f"{name:34s} {kind:9s} {why:26s} {t_stop:8.2f} {excess:12.2f} {moment:9.2f} {eq:12.2f} "
                   f"{moment / eq:7.2f} {max(abs(end['m_alpha']), abs(end['m_beta'])):11.2f} N m")
+
+
+FAST = Protocol.from_dict({"rest_s": 0.5, "rom_deg": {"df": 20, "pf": 50, "inv": 35, "ev": 15},
+                           "exercise": [{"kind": "dfpf", "df_deg": 15, "pf_deg": 30, "reps": 2, "max_speed_dps": 60},
+                                        {"kind": "inev", "inv_deg": 20, "ev_deg": 10, "reps": 2, "max_speed_dps": 60}]})
+
+
+def end_range_peer() -> None:
+    """The planner's end-range speed (safety H56) against the same plans without it, on the twin:
+    the contacts' peak moment, the short therapy and the same at the rig's own speed; the cost in time."""
+    print("\nThe end-range speed (plans slow toward the ROM's ends) against plans without it, the twin, "
+          "the current limit alone, peak / the limit's equivalent:")
+    print(f"{'case':34s} {'short':>6s} {'no slowing':>10s} {'fast':>6s} {'no slowing':>10s}")
+    for name, axes, side, model, foot, start in CASES:
+        if start == (-8.0, 0.0):
+            continue                                   # moves away from the ROM: no contact
+        row = []
+        for proto in (SHORT, FAST):
+            for er in ("on", None):
+                plan = plan_protocol(model, proto, RigLimits(), **({} if er == "on" else {"end_range": None}))
+                rig = SimRig(sim_axes=axes, side=side, realtime=False, foot_rom=foot, start_deg=start)
+                seen: list[dict] = []
+                rig.at(0.0, lambda r: (seen.append(r.truth()), r.after(0.002, lambda q: _look(q, seen))))
+                why = "completed"
+                try:
+                    run_plan(rig, plan, RigLimits(), None, echo=None, zero=True)
+                except RunAborted as exc:
+                    why = "back-off " + ("psi" if "psi gimbal" in str(exc) else "theta") if "backed off" in str(exc) \
+                        else "other"
+                _, moment, eq = _contact(seen, rig.plant._box, why, axes, side)
+                row.append(moment / eq)
+        print(f"{name:34s} {row[0]:6.2f} {row[1]:10.2f} {row[2]:6.2f} {row[3]:10.2f}")
+    print(f"{'protocol':34s} {'s':>6s} {'no slowing':>10s} {'ratio':>6s}")
+    for label, proto in (("the default protocol", Protocol.load(None)), ("the short therapy", SHORT),
+                         ("the short therapy, fast", FAST)):
+        on = plan_protocol(PatientModel(*TRUE), proto, RigLimits())
+        off = plan_protocol(PatientModel(*TRUE), proto, RigLimits(), end_range=None)
+        print(f"{label:34s} {on.duration:6.1f} {off.duration:10.1f} {on.duration / off.duration:6.3f}")
 
 
 def _contact(seen: list[dict], box, why: str, axes, side) -> tuple[float, float, float]:
@@ -279,8 +318,12 @@ def main(argv=None) -> int:
     ap.add_argument("--therapies", type=int, default=5)
     ap.add_argument("--late-seeds", type=int, default=10, help="seeds a case of the twin with the host late")
     ap.add_argument("--no-emulator", action="store_true")
+    ap.add_argument("--end-range-only", action="store_true", help="only the end-range speed against its peer")
     args = ap.parse_args(argv)
     emu = not args.no_emulator
+    end_range_peer()
+    if args.end_range_only:
+        return 0
     limit_alone(emu)
     late_host(args.late_seeds)
     wrong_foot(emu)

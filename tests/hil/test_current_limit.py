@@ -231,10 +231,10 @@ def test_the_current_limit_alone_stops_it_on_the_real_firmware(emulator_built, c
     print(f"\n[limit] emulator, {case}: {f['excess']:.2f} deg past the ROM, peak moment {f['moment']:.2f} N m (the "
           f"limit's equivalent there {m_eq:.2f} N m); {ei.value.report.after_stop}; at the end "
           f"{max(abs(end['m_alpha']), abs(end['m_beta'])):.2f} N m")
-    # the brake holds the peak near the limit's equivalent on the real firmware too: measured 0.50-1.13
-    # of it over runs in these two cases, 1.44-1.50 before it (benchmarks/README.md "current limit";
-    # the twin's stays under it)
-    assert f["excess"] <= 2.0 and f["moment"] <= 1.3 * m_eq
+    # under the limit's equivalent on the real firmware too: the plan meets the foot slowly (H56) and the
+    # brake caps the drive (H30); measured 0.60-0.82 of it in these two cases (benchmarks/README.md
+    # "end-range speed"; 0.87-1.03 for zero psi +8 with plans that do not slow toward the ends)
+    assert f["excess"] <= 2.0 and f["moment"] < m_eq
     assert "back to neutral" in ei.value.report.after_stop and end["m_alpha"] == end["m_beta"] == 0.0
 
 
