@@ -216,7 +216,10 @@ def test_continuous_on_emulator_lag_near_zero(emulator_built, tmp_path, capsys, 
     assert lag < 2.0, lag
     s = read_session(out)
     d = np.diff(s.t_s)
-    assert np.all(d > 0) and abs(np.median(d) - 0.01) < 1e-3 and s.n > 600     # every 100 Hz frame
+    # every 100 Hz frame of the firmware's clock (a loaded machine slows the emulator below real time, so
+    # the 8 s of the host's clock hold fewer of them: counted against the firmware's own span)
+    span = s.t_s[-1] - s.t_s[0]
+    assert np.all(d > 0) and abs(np.median(d) - 0.01) < 1e-3 and s.n >= 0.97 * span / 0.01 and s.n > 400, (s.n, span)
     assert out.read_text().startswith("# rig_id: emulator\n")
     rc, stdout, err = run_cli(["identify", out, "--out", model], capsys)
     assert rc == 0, err
