@@ -84,9 +84,9 @@ def main(argv=None) -> int:
             target = 0.2 if k % 2 == 0 else 0.0
             old = rig.telemetry().psi_cmd_deg
             rig.drain_telemetry()
-            t_send = time.monotonic()
+            t_send = rig.clock.now()                 # (telemetry is stamped on the board's clock)
             rig.send_setpoint(target, 0.0, duration_s=0.01)
-            deadline = t_send + 0.2
+            deadline = time.monotonic() + 0.2
             while time.monotonic() < deadline:
                 tm = rig.next_telemetry()
                 if abs(tm.psi_cmd_deg - old) > 1e-3:

@@ -116,7 +116,7 @@ class Telemetry:
     enabled: bool            #: motors enabled (and no fault)
     loop_count: int = 0      #: firmware control-loop iterations (1 kHz), wraps at 2**32
     counts: tuple[int, int, int] = (0, 0, 0)   #: raw encoder counts ψ, θ, φ
-    host_time_s: float = 0.0 #: time.monotonic() when the host received it
+    host_time_s: float = 0.0 #: when the host received it, on its scheduling clock (hil.stream.rig_clock)
     fault_names: tuple[str, ...] = field(default=())
     zeroed: bool = False     #: a ZERO was accepted since the board's last reset (else the counts are the power-up ones)
     current_a: tuple[float, float] = (0.0, 0.0)   #: each motor's current (the firmware's estimate, A, ≥ 0)
@@ -313,11 +313,12 @@ class Rig(abc.ABC):
         p0, t0 = tm.psi_cmd_deg, tm.theta_cmd_deg
         dist = max(abs(psi_deg - p0), abs(theta_deg - t0))
         n = max(1, int(math.ceil(dist / max(speed_dps, 1e-3) / dt)))
-        start = time.monotonic()
+        clock = getattr(self, "clock", None)
+        start = clock.now() if clock else time.monotonic()
         for k in range(1, n + 1):
             s = k / n
             self.send_setpoint(p0 + s * (psi_deg - p0), t0 + s * (theta_deg - t0), dt)
-            _sleep_until(start + k * dt)
+            (clock.sleep_until if clock else _sleep_until)(start + k * dt)
         deadline = time.monotonic() + timeout_s
         while True:
             tm = self.telemetry()

@@ -18,9 +18,11 @@ sets which way is inversion and dorsiflexion). ``None`` (default) models no ROM.
 """
 from __future__ import annotations
 
+import mmap
 import os
 import queue
 import select
+import struct
 import subprocess
 import tempfile
 import threading
@@ -59,6 +61,67 @@ def build_emulator(force: bool = False) -> None:
         _built = True
 
 
+class EmulatorClock:
+    """The emulated board's own time, for the host to schedule on (``rig.clock``, see
+    :func:`hil.stream.rig_clock`); telemetry is stamped on it too.
+
+    simavr does not always keep real time: a slow or loaded machine runs the firmware at 0.6-0.9x.
+    A host pacing its 100 Hz setpoints on the wall clock then sends them faster than the firmware's
+    time, so a plan runs faster than planned there (steps refused as too fast, a foot met faster,
+    tracking off by the difference). On this clock the host follows the board instead. Where the
+    board's time stops for longer than :attr:`STALL_S` (the emulator stopped, or gone) it goes on
+    at the wall clock's rate, so the host never waits for a board that froze."""
+
+    realtime = True
+    STALL_S = 0.25
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._mm: mmap.mmap | None = None
+        self._t = 0.0                       # the last time returned
+        self._sim: float | None = None      # the board's time at the last advance
+        self._wall = time.monotonic()       # the wall time of the last call
+        self._adv = self._wall              # the wall time of the board's last advance
+
+    def attach(self, path: str) -> None:
+        """Follow the time a (new) emulator process writes to ``path``."""
+        with open(path, "rb") as f:
+            mm = mmap.mmap(f.fileno(), struct.calcsize("d"), access=mmap.ACCESS_READ)
+        with self._lock:
+            self._detach()
+            self._mm, self._sim = mm, None
+
+    def detach(self) -> None:
+        with self._lock:
+            self._detach()
+
+    def _detach(self) -> None:
+        if self._mm is not None:
+            self._mm.close()
+            self._mm = None
+
+    def now(self) -> float:
+        with self._lock:
+            wall = time.monotonic()
+            sim = struct.unpack_from("d", self._mm, 0)[0] if self._mm is not None else None
+            if sim is not None and self._sim is not None and sim > self._sim:
+                self._t += sim - self._sim
+                self._adv = wall
+            elif wall - self._adv > self.STALL_S:
+                self._t += wall - max(self._wall, self._adv + self.STALL_S)
+            if sim is not None:
+                self._sim = sim
+            self._wall = wall
+            return self._t
+
+    def sleep_until(self, t: float) -> None:
+        while (d := t - self.now()) > 0:
+            time.sleep(d)                   # the board's time never runs ahead of the wall clock's
+
+    def sleep(self, dt: float) -> None:
+        self.sleep_until(self.now() + max(0.0, dt))
+
+
 class EmulatorRig(SerialRig):
     """Rig back-end: firmware under simavr + simulated plant and patient."""
 
@@ -87,6 +150,11 @@ class EmulatorRig(SerialRig):
         self._lines: queue.Queue[str] = queue.Queue()
         self._stderr = None
         self._out_thread: threading.Thread | None = None
+        self.clock = EmulatorClock()
+        self._clock_file: str | None = None
+
+    def _stamp(self) -> float:
+        return self.clock.now()
 
     # ---- process -------------------------------------------------------------------------
     def start(self) -> str:
@@ -102,6 +170,9 @@ class EmulatorRig(SerialRig):
                "--sim-axes", ",".join(f"{a:g}" for a in self.sim_axes),
                "--backlash-deg", f"{self.backlash_deg:g}", "--speed", f"{self.speed:g}",
                "--start-deg", f"{self.start_deg[0]!r},{self.start_deg[1]!r}"]
+        fd, self._clock_file = tempfile.mkstemp(prefix="ankle_emu_clock_")
+        os.close(fd)
+        cmd += ["--clock-file", self._clock_file]
         if self.foot_rom is not None:
             r = self.foot_rom
             cmd += ["--foot-rom", f"{r.df!r},{r.pf!r},{r.inv!r},{r.ev!r}", "--side", self.side]
@@ -123,6 +194,7 @@ class EmulatorRig(SerialRig):
             raise RigError(f"emulator did not start ({' '.join(cmd)}): "
                            f"{first.strip() or 'no output'} {err}")
         self.port = first.split(None, 1)[1].strip()
+        self.clock.attach(self._clock_file)
         self._out_thread = threading.Thread(target=self._out_loop, name="emu-stdout", daemon=True)
         self._out_thread.start()
         return self.port
@@ -160,6 +232,13 @@ class EmulatorRig(SerialRig):
                     self.proc.wait(timeout=2.0)
         finally:
             self.proc = None
+            self.clock.detach()
+            if self._clock_file is not None:
+                try:
+                    os.unlink(self._clock_file)
+                except OSError:
+                    pass
+                self._clock_file = None
 
     def close(self) -> None:
         super().close()

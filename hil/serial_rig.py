@@ -33,6 +33,12 @@ class SerialRig(Rig):
     """Rig back-end over a serial port (real Mega2560 or the emulator's pty)."""
 
     backend_name = "serial"
+    clock = None          #: a board with its own time to schedule on (the emulator's); None: the wall clock
+
+    @staticmethod
+    def _stamp() -> float:
+        """When a frame arrived, on the host's scheduling clock (:func:`hil.stream.rig_clock`)."""
+        return time.monotonic()
 
     def __init__(self, port: str, baudrate: int = DEFAULT_BAUD, reply_timeout_s: float = 0.5,
                  connect_timeout_s: float = 4.0, protocol_version: int = P.PROTOCOL_VERSION,
@@ -273,7 +279,7 @@ class SerialRig(Rig):
                 return
             if not data:
                 continue
-            now = time.monotonic()
+            now = self._stamp()
             self.bytes_rx += len(data)
             for res in self.decoder.feed(data):
                 if isinstance(res, P.Rejected):
@@ -323,7 +329,7 @@ class SerialRig(Rig):
     # ---- commands -----------------------------------------------------------------------
     def enable(self) -> None:
         self._refused.clear()
-        wait_calibrated(lambda: self._request(P.ENABLE, what="ENABLE"), time.sleep)
+        wait_calibrated(lambda: self._request(P.ENABLE, what="ENABLE"), self.clock.sleep if self.clock else time.sleep)
 
     def disable(self) -> None:
         self._request(P.DISABLE, what="DISABLE", retries=2)

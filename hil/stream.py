@@ -23,7 +23,9 @@ foot came by (``out.trail``, the commanded setpoints) instead of taking a new on
 :meth:`Stream.follow` streams a whole trajectory through :meth:`update`, and checks its setpoints
 against the envelope once, vectorised, before the first is sent: a setpoint past the envelope is
 never sent, the stream stops at the sample before it. Time goes through a clock
-(:func:`rig_clock`): the wall clock, or the simulated clock of a non-real-time sim rig.
+(:func:`rig_clock`): the wall clock, the simulated clock of a non-real-time sim rig, or the
+emulated board's own time (:class:`hil.emulator_rig.EmulatorClock`: simavr runs slower than real
+time on a slow machine, and a host on the wall clock would then stream a plan faster than planned).
 
 A front end that runs the motion in a worker thread (a console) gives the stream
 :class:`Controls`: a stop request (a :class:`threading.Event`), checked at every tick that runs

@@ -40,6 +40,7 @@
 #include <termios.h>
 #include <time.h>
 #include <unistd.h>
+#include <sys/mman.h>
 
 #include <sim_avr.h>
 #include <sim_elf.h>
@@ -166,6 +167,9 @@ static double speed_meas = 0.0;
 static struct timespec t_win;
 static uint64_t cyc_win;
 static unsigned long lag_resets;
+/* --clock-file: the simulated seconds, written every poll, for the host to schedule on (simavr
+ * does not keep real time on a slow or loaded machine; the host then follows the board's time) */
+static volatile double *clock_shm;
 
 /* per-port external pull state (trap 2: keep simavr's pull value = plant value) */
 typedef struct { char name; uint8_t mask, value; } ext_port_t;
@@ -535,6 +539,7 @@ static avr_cycle_count_t poll_cb(avr_t *a, avr_cycle_count_t when, void *param)
 {
     (void)a; (void)param;
     struct timespec now;
+    if (clock_shm) *clock_shm = (double)avr->cycle / F_CPU;
     pty_io();
     stdin_io();
     if (stream_hz > 0 && avr->cycle >= stream_next_cycle) {
@@ -584,8 +589,27 @@ static void usage(void)
 {
     fprintf(stderr, "usage: ankle_emu FIRMWARE.elf [--sim-axes TZ,TY,PZ,PY] [--backlash-deg B] "
                     "[--speed X (0 = free run)] [--start-deg PSI,THETA] [--foot-rom DF,PF,INV,EV] [--side right|left]\n"
+                    "       [--clock-file PATH]\n"
                     "       ankle_emu --selftest-kinematics [--sim-axes ...]\n");
     exit(2);
+}
+
+static void open_clock_file(const char *path)
+{
+    int fd = open(path, O_RDWR | O_CREAT, 0600);
+    void *m;
+    if (fd < 0 || ftruncate(fd, sizeof(double)) != 0) {
+        fprintf(stderr, "ankle_emu: --clock-file %s: %s\n", path, strerror(errno));
+        exit(2);
+    }
+    m = mmap(NULL, sizeof(double), PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+    close(fd);
+    if (m == MAP_FAILED) {
+        fprintf(stderr, "ankle_emu: --clock-file %s: mmap: %s\n", path, strerror(errno));
+        exit(2);
+    }
+    clock_shm = m;
+    *clock_shm = 0.0;
 }
 
 static void parse_rom(const char *s, double rom[4])
@@ -625,6 +649,7 @@ int main(int argc, char **argv)
             if (strcmp(argv[i], "right") && strcmp(argv[i], "left")) usage();
             left = !strcmp(argv[i], "left");
         }
+        else if (!strcmp(argv[i], "--clock-file") && i + 1 < argc) open_clock_file(argv[++i]);
         else if (!strcmp(argv[i], "--selftest-kinematics")) selftest = 1;
         else if (argv[i][0] == '-') usage();
         else elf = argv[i];

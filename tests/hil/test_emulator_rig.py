@@ -118,16 +118,15 @@ def test_sine_tracking(rig):
     rig.drain_telemetry()
     f, amp, dt = 0.5, 5.0, 0.01
     ref_t, ref = [], []
-    t0 = time.monotonic()
+    clock = rig.clock                       # the board's time: telemetry's host_time_s is on it too
+    t0 = clock.now()
     for k in range(301):
         t = k * dt
         p, q = amp * math.sin(2 * math.pi * f * t), -amp * math.sin(2 * math.pi * f * t)
         rig.send_setpoint(p, q)
-        ref_t.append(time.monotonic())
+        ref_t.append(clock.now())
         ref.append((p, q))
-        d = t0 + (k + 1) * dt - time.monotonic()
-        if d > 0:
-            time.sleep(d)
+        clock.sleep_until(t0 + (k + 1) * dt)
     tms = rig.drain_telemetry()
     truth = rig.truth()
     tm = tms[-1]

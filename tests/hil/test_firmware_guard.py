@@ -257,15 +257,14 @@ def test_a_high_acceleration_stream_is_followed_at_the_compiled_limit(rig):
     asked_a = np.abs(np.diff(asked_v, axis=0)).max() / 0.01
     arm(rig)
     rig.drain_telemetry()
-    t0 = time.monotonic()
+    clock = rig.clock                       # the board's time (simavr is slower than real time on a slow machine)
+    t0 = clock.now()
     for k, (p, q) in enumerate(pos):
         rig.send_setpoint(float(p), float(q))
-        d = t0 + (k + 1) * 0.01 - time.monotonic()
-        if d > 0:
-            time.sleep(d)
+        clock.sleep_until(t0 + (k + 1) * 0.01)
     for _ in range(40):
         rig.heartbeat()
-        time.sleep(0.01)
+        clock.sleep(0.01)
     tms = rig.drain_telemetry()
     st = rig.status()
     assert not tms[-1].fault and tms[-1].enabled
@@ -307,13 +306,11 @@ def test_a_late_stream_is_caught_up_at_about_its_own_speed_on_the_real_firmware(
     VMAX. Safety H49."""
     arm(rig)
     rig.drain_telemetry()
-    t0 = [time.monotonic()]
+    t0 = [rig.clock.now()]
 
     def wait(dt):
         t0[0] += dt
-        d = t0[0] - time.monotonic()
-        if d > 0:
-            time.sleep(d)
+        rig.clock.sleep_until(t0[0])
     end = _late_stream(lambda x: rig.send_setpoint(x, -x), wait)
     tms = [x for x in rig.drain_telemetry() if x.enabled]
     assert not tms[-1].fault
