@@ -262,15 +262,16 @@ def test_corrupted_truncated_random_frames_rejected_counted_no_motion(rig):
 
     arm(rig)
     before = rig.status()
-    # whole frames only, with valid heartbeats in between (they must survive the garbage)
+    # whole frames only, with valid heartbeats in between (they must survive the garbage); paced on
+    # the board's time, so an emulator the OS stalls does not get the garbage in one burst (H59)
     for i, c in enumerate(chunks):
         rig.send_raw(c)
         if i % 4 == 3:
             rig.heartbeat()
-            time.sleep(0.01)
+            rig.clock.sleep(0.01)
     for _ in range(5):
         rig.heartbeat()
-        time.sleep(0.03)
+        rig.clock.sleep(0.03)
     after = rig.status()
     for k in ("bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length", "oversize"):
         assert getattr(after, k) - getattr(before, k) == expect.counters[k], k

@@ -25,6 +25,8 @@ from hil.sim_rig import AMAX_COUNTS_S2, AMAX_Q16, VMAX_Q16, SimRig, command_step
 from hil.twin.firmware import VMAX_COUNTS_S, catchup_cap
 
 AMAX_DPS2 = AMAX_COUNTS_S2 * 360.0 / 1440      # 180 deg/s^2, config.h
+#: the firmware parser's counters of frames it could not read
+ERRORS = ("bad_crc", "bad_cobs", "truncated", "unknown_type", "bad_length", "oversize")
 
 
 
@@ -92,17 +94,18 @@ def test_forged_frames_from_a_second_sender_are_refused_and_nothing_moves(rig):
         with Heartbeat(rig):
             for f in frames:
                 intruder.send(f)
-                time.sleep(0.01)
-            time.sleep(0.5)
+                rig.clock.sleep(0.01)            # the board's time: no burst to an emulator the OS stalled (H59)
+            rig.clock.sleep(0.5)
             after = rig.status()
             tm = rig.next_telemetry()
             s = rig.truth()
     finally:
         intruder.close()
     refused = after.bad_token - before.bad_token
-    print(f"\n[guard] forged frames sent {len(frames)}, refused (bad_token) {refused}; "
+    broken = sum(getattr(after, k) - getattr(before, k) for k in ERRORS)    # a byte lost on the way (H59)
+    print(f"\n[guard] forged frames sent {len(frames)}, refused (bad_token) {refused}, broken on the way {broken}; "
           f"psi {s['psi']:.3f} theta {s['theta']:.3f} deg (true), cmd {tm.psi_cmd_deg:.3f}/{tm.theta_cmd_deg:.3f}")
-    assert refused == len(frames)
+    assert broken <= 1 and refused <= len(frames) and refused + broken >= len(frames)    # none accepted
     assert after.nacks == before.nacks                    # not answered
     assert tm.enabled and not tm.fault and tm.psi_cmd_deg == 0 and tm.theta_cmd_deg == 0
     assert abs(s["psi"]) < 0.2 and abs(s["theta"]) < 0.2
@@ -320,6 +323,26 @@ def test_a_late_stream_is_caught_up_at_about_its_own_speed_on_the_real_firmware(
     assert (vel <= 20.0 + 1.0 + 1.5).all(), vel               # + telemetry's 10 ms differencing of 0.25 deg counts
     assert (vel >= 20.5).all()                                # it did catch up, faster than the stream
     assert abs(tms[-1].psi_cmd_deg - end) < 0.05 and abs(tms[-1].theta_cmd_deg + end) < 0.05
+
+
+def test_a_catch_up_burst_of_8_setpoints_reaches_the_real_firmware_whole(rig):
+    """After an 80 ms stall the host sends the 8 setpoints it owes back to back (H49): the firmware
+    parses every one (none broken in its receive ring) and its command reaches the last. Safety H59:
+    bursts of 16 and more lost frames in a measurement (the firmware reads the line slower than
+    250 kbaud fills it)."""
+    arm(rig)
+    with Heartbeat(rig):
+        for burst in range(3):
+            rig.clock.sleep(0.3)
+            before = rig.status()
+            for k in range(8):
+                rig.send_setpoint(0.1 * (burst * 8 + k + 1), 0.0)
+            rig.clock.sleep(0.3)
+            after = rig.status()
+            lost = {k: getattr(after, k) - getattr(before, k) for k in ERRORS if getattr(after, k) != getattr(before, k)}
+            assert not lost and after.setpoints_refused == before.setpoints_refused, (burst, lost)
+        tm = rig.next_telemetry()
+    assert not tm.fault and abs(tm.psi_cmd_deg - 2.4) < 0.01, tm
 
 
 def test_sim_a_late_stream_is_caught_up_at_about_its_own_speed(sim):

@@ -142,7 +142,8 @@ def test_console_in_the_browser_on_the_twin(server, chromium):
     _confirm_neutral(page, 180)                               # the second acquisition's board
     m = _ended(page, 300, "the designed session")
     session_s = time.monotonic() - t_session
-    assert m["kind"] == "session" and m["state"] == "done" and "new visit 1: registered" in m["message"], m
+    assert m["kind"] == "session" and m["state"] == "done" and "new visit 1: registered" in m["message"], \
+        (m["state"], m.get("message"), m.get("lines"))
     page.wait_for_selector("#design", timeout=30000)          # the page reloaded: the model, the designer
     page.wait_for_function("window.__visitReady === true")
     with server.record() as rec:
