@@ -315,6 +315,12 @@ def test_a_late_stream_is_caught_up_at_about_its_own_speed_on_the_real_firmware(
         t0[0] += dt
         rig.clock.sleep_until(t0[0])
     end = _late_stream(lambda x: rig.send_setpoint(x, -x), wait)
+    for _ in range(300):                 # a host the OS held longer than the stall owes more: it ends later
+        if abs(rig.telemetry().psi_cmd_deg - end) < 0.01:
+            break
+        rig.heartbeat()
+        rig.clock.sleep(0.01)
+    rig.clock.sleep(0.05)
     tms = [x for x in rig.drain_telemetry() if x.enabled]
     assert not tms[-1].fault
     acc, vel = _cmd_accel(tms)
