@@ -395,8 +395,9 @@ def test_the_console_and_a_command_line_run_cannot_drive_one_rig(tmp_path, emula
             m = page.follow(60)
             assert m["kind"] == "home" and m["state"] == "done", m
             assert len(list(state.glob("*.json"))) == 1                # the confirmed zero, where `run` looks for it
-            # long enough (~30 s) that the console still drives when the command line has started on a slow machine
-            longer = {**PROTOCOL, "exercise": [{**PROTOCOL["exercise"][0], "reps": "8"}]}
+            # long enough (~30 s) that the console still drives when the command line has started on a slow machine,
+            # and slow: a plain serial rig paces on the wall clock, faster than a slowed emulator's time (H58)
+            longer = {**PROTOCOL, "exercise": [{**PROTOCOL["exercise"][0], "reps": "4", "max_speed_dps": "10"}]}
             assert page.post("/api/protocol", pid="P0001", name="pumps", protocol=longer).status_code == 200
             r = page.post("/api/plan", pid="P0001", visit=n, name="pumps")
             plan_id = r.json()["plan_id"]
