@@ -8,11 +8,11 @@ number (device → host). :class:`Session` mirrors the firmware's session checks
 """
 from __future__ import annotations
 
+import binascii
 import struct
 from dataclasses import dataclass, field
 
 from cobs import cobs
-from crc import Calculator, Crc16
 
 PROTOCOL_VERSION = 3
 MAX_ENCODED = 64          # longest encoded frame (without delimiter) a receiver accepts
@@ -87,11 +87,10 @@ SESSION_VERDICTS = ("ok", "bad_token", "stale_seq")
 #: rejection reasons, same order of checks as the C parser
 REASONS = ("bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length", "oversize")
 
-_CRC = Calculator(Crc16.XMODEM)
-
-
 def crc16(data: bytes) -> int:
-    return _CRC.checksum(bytes(data))
+    """CRC-16/XMODEM (poly 0x1021, init 0), the firmware's hp_crc16. Stateless, so the reader thread
+    and the senders can run it at once (a shared calculator object is not: H59)."""
+    return binascii.crc_hqx(bytes(data), 0)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ HARNESS = ROOT / "hil" / "build" / "test" / "test_parser"
 
 
 def _crc_bitwise(data: bytes) -> int:
-    """Independent CRC-16/XMODEM (poly 0x1021, init 0), not the `crc` package."""
+    """Independent CRC-16/XMODEM (poly 0x1021, init 0), not the one under test."""
     crc = 0
     for b in data:
         crc ^= b << 8
@@ -33,6 +33,28 @@ def _crc_bitwise(data: bytes) -> int:
 
 
 # ---------------------------------------------------------------- Python codec
+def test_the_crc_is_right_while_other_threads_compute_theirs():
+    """The reader thread decodes telemetry while the senders encode frames: a CRC object shared
+    between them gave wrong checksums, and the firmware dropped those frames as bad_crc (H59)."""
+    import os
+    import threading
+
+    data = [os.urandom(n) for n in range(8, 72)]
+    want = [_crc_bitwise(d) for d in data]
+    wrong: list[int] = []
+
+    def work():
+        for _ in range(300):
+            wrong.extend(i for i, d in enumerate(data) if P.crc16(d) != want[i])
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not wrong
+
+
 def test_crc_check_value():
     assert P.crc16(b"123456789") == 0x31C3
     assert _crc_bitwise(b"123456789") == 0x31C3
