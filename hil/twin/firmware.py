@@ -38,7 +38,7 @@ from hil.base import Telemetry
 from hil.protocol import NACK_CODES
 
 PROTOCOL_VERSION = P.PROTOCOL_VERSION
-FIRMWARE_VERSION = "0.8.0-sim"
+FIRMWARE_VERSION = "0.8.1-sim"
 
 # ---- config.h -------------------------------------------------------------------------------
 CPR = (1440, 1440, 4096)                 #: CPR_PSI, CPR_THETA, CPR_PHI

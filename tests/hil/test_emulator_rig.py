@@ -77,7 +77,7 @@ def test_real_time_pace_and_telemetry_rate(rig):
 def test_handshake_reports_firmware(rig):
     info = rig.info
     assert info.protocol_version == P.PROTOCOL_VERSION
-    assert info.firmware_version == "0.8.0" and info.current_ceiling_a == 1.5
+    assert info.firmware_version == "0.8.1" and info.current_ceiling_a == 1.5
     assert info.counts_per_rev == (1440, 1440, 4096)
     assert info.control_rate_hz == 1000
     assert info.limit_deg == ((-40.0, 40.0), (-40.0, 40.0))
@@ -92,7 +92,7 @@ def test_version_mismatch_is_reported(emulator_built):
     with pytest.raises(RigVersionMismatch) as ei:
         r.connect()
     msg = str(ei.value)
-    assert "firmware 0.8.0 speaks protocol 3" in msg and "host speaks protocol 2" in msg
+    assert "firmware 0.8.1 speaks protocol 3" in msg and "host speaks protocol 2" in msg
     assert r.proc is None  # the emulator was shut down
 
 
@@ -263,15 +263,16 @@ def test_corrupted_truncated_random_frames_rejected_counted_no_motion(rig):
     arm(rig)
     before = rig.status()
     # whole frames only, with valid heartbeats in between (they must survive the garbage); paced on
-    # the board's time, so an emulator the OS stalls does not get the garbage in one burst (H59)
+    # the board's own time, so an emulator the OS stalls, even for long, does not get the garbage in
+    # one burst faster than the firmware reads it (H59)
     for i, c in enumerate(chunks):
         rig.send_raw(c)
         if i % 4 == 3:
             rig.heartbeat()
-            rig.clock.sleep(0.01)
+            rig.clock.board_sleep(0.01)
     for _ in range(5):
         rig.heartbeat()
-        rig.clock.sleep(0.03)
+        rig.clock.board_sleep(0.03)
     after = rig.status()
     for k in ("bad_cobs", "truncated", "bad_crc", "unknown_type", "bad_length", "oversize"):
         assert getattr(after, k) - getattr(before, k) == expect.counters[k], k

@@ -51,14 +51,14 @@ def test_core_source_list_is_read_after_deps():
 
 def test_the_arduino_ide_build_has_the_tested_serial_rings_and_runs(emulator_built):
     """Built as Arduino users build it (Debian's arduino-builder, the IDE's builder, with its own core
-    build): the sketch keeps its own 128-byte serial rings (uart0.c, not the core's 64-byte
+    build): the sketch keeps its own serial rings, 256 bytes in and 128 out (uart0.c, not the core's 64-byte
     HardwareSerial), and that firmware answers the handshake and follows a move on the emulator."""
     proc = subprocess.run(["make", "-C", str(HIL), "arduino-build"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     elf = HIL / "build" / "arduino-builder" / "ankle_rig.ino.elf"
     syms = subprocess.run(["avr-nm", "-S", "-C", str(elf)], capture_output=True, text=True, check=True).stdout
     sizes = {ln.split()[3].split(".")[0]: int(ln.split()[1], 16) for ln in syms.splitlines() if len(ln.split()) == 4}
-    assert sizes.get("rx_buf") == 128 and sizes.get("tx_buf") == 128, sizes
+    assert sizes.get("rx_buf") == 256 and sizes.get("tx_buf") == 128, sizes
     assert not any("HardwareSerial" in ln or ln.endswith(" Serial") for ln in syms.splitlines())
     rig = EmulatorRig(sim_axes=(10, 79, 42, 22), firmware=elf)
     info = rig.connect()

@@ -19,7 +19,7 @@
  *     a sense that saturates, reads nothing while driving or a current while off latches sense.
  * Host protocol: hil/PROTOCOL.md (COBS frames, CRC-16/XMODEM), parser in hilproto.c.
  * Serial output is never blocking: frames go to a software queue that is drained into the UART's
- * transmit ring as it has room (uart0.c, its own 128-byte rings), so the loop keeps its rate.
+ * transmit ring as it has room (uart0.c, its own rings), so the loop keeps its rate.
  */
 #include <Arduino.h>
 #include <avr/interrupt.h>
@@ -196,7 +196,8 @@ static uint32_t tele_seq;
 /* session (protocol 2): token + last accepted seq, homing state, per-session gimbal bounds */
 static hp_session_t session;
 static uint32_t session_no;       /* number of sessions since reset: the tag of device frames */
-static uint32_t entropy;          /* timer / ADC noise, mixed at every received byte */
+static uint32_t entropy;          /* timer / ADC noise, mixed at every received frame */
+static uint16_t jitter;           /* every byte's arrival (timer 0) folded in cheaply: see serviceRx */
 static uint8_t homing;
 static uint8_t bounds_set;
 static uint8_t zeroed;            /* a ZERO was accepted since reset: the counts are not the power-up ones */
@@ -748,7 +749,10 @@ static void serviceRx(void)
     while (n++ < 32 && uart0_available() > 0) {
         uint8_t byte = uart0_read();
         int r;
-        entropy = hp_mix32(entropy, micros() ^ ((uint32_t)byte << 24));   /* arrival jitter */
+        /* arrival jitter: a 16-bit fold per byte, one 32-bit mix per frame (a mix per byte cost
+         * the time to read the line at 250 kbaud: bursts overflowed the receive ring, H59) */
+        jitter = (uint16_t)((jitter << 3) | (jitter >> 13)) ^ (uint16_t)(((uint16_t)byte << 8) | TCNT0);
+        if (byte == 0) entropy = hp_mix32(entropy, micros() ^ ((uint32_t)jitter << 16));
         r = hp_feed(&parser, byte, &m, &reason);
         if (r == HP_FRAME) {
             handleFrame(&m);

@@ -4,7 +4,7 @@
 
 #define FW_VERSION_MAJOR 0
 #define FW_VERSION_MINOR 8
-#define FW_VERSION_PATCH 0
+#define FW_VERSION_PATCH 1
 
 #define HOST_BAUD 250000UL
 

@@ -1,4 +1,4 @@
-/* uart0.c -- interrupt-driven USART0 with 128-byte rings (see uart0.h). */
+/* uart0.c -- interrupt-driven USART0 with receive and transmit rings (see uart0.h). */
 #include <avr/io.h>
 #include <avr/interrupt.h>
 #include <util/atomic.h>

@@ -3,7 +3,8 @@
  * The firmware does not use the Arduino core's HardwareSerial: its buffer sizes are fixed when the
  * core is compiled (64 B in a stock IDE or arduino-builder build), so the sketch could not be sure
  * of them. With this driver every build (hil/Makefile, arduino-builder, the IDE) has the same
- * 128-byte receive and transmit rings, the ones the emulator tests run.
+ * 256-byte receive ring (a burst of 40 setpoints at 250 kbaud arrives whole) and 128-byte transmit
+ * ring, the ones the emulator tests run.
  */
 #ifndef ANKLE_RIG_UART0_H
 #define ANKLE_RIG_UART0_H
@@ -14,7 +15,7 @@
 extern "C" {
 #endif
 
-#define UART0_RX_SIZE 128   /* power of two, at most 256 */
+#define UART0_RX_SIZE 256   /* power of two, at most 256 */
 #define UART0_TX_SIZE 128
 
 void uart0_begin(uint32_t baud);   /* 8N1, double speed (as Serial.begin does) */
