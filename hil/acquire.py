@@ -226,6 +226,8 @@ def acquire(rig: Rig, pattern_deg, out_path: str | Path | None = None, *, limits
                          settle_timeout_s)
         try:
             try:
+                if progress is not None:    # the front end's first report (a display to start) while the motors are off
+                    progress(0, len(pattern))
                 # session bounds: the pattern's box, the start pose and neutral (where it ends)
                 tm = start_motion(rig, clock, dt, zero, np.vstack([pattern, [(0.0, 0.0)]]), cfg.current_limit_a)
                 out.telemetry = tm

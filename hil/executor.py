@@ -291,6 +291,8 @@ def run_plan(rig: Rig, plan, limits, log_path: str | Path | None, *, model=None,
         t_start = clock.now()
         try:
             try:
+                if progress is not None:    # the front end's first report (a display to start) while the motors are off
+                    progress(0.0, (n - 1) * dt)
                 out.telemetry = start_motion(rig, clock, dt, zero, g, cfg.current_limit_a)
                 t_start = clock.now()
                 if not _stream_plan(stream, inp, out, g, segments, stats, on_sample, progress):

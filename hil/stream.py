@@ -59,6 +59,9 @@ from hil.base import BOUNDS_MARGIN_DEG, DEFAULT_CURRENT_LIMIT_A, Rig, RigError, 
 
 DEFAULT_TRACKING_LIMIT_DEG = 3.0
 DEFAULT_TELEMETRY_TIMEOUT_S = 0.3
+#: a sample older than the timeout is read again once, up to this long (wall s), before the link
+#: counts as lost: a host the OS held has the rig's newer samples unread in its serial buffer
+LINK_GRACE_S = 0.05
 #: measured angles may exceed the rig range by this much before the stream is stopped
 RANGE_MARGIN_DEG = 2.0
 #: the model-consistency check runs at most this often (s): its disagreement must last ~1 s
@@ -291,6 +294,9 @@ class Stream:
         """Read the telemetry, log one row and run the checks (the second half of a tick)."""
         clock, rig, cfg = self.clock, self.rig, self.config
         tm = rig.telemetry(timeout_s=1.0)
+        if getattr(clock, "realtime", False) and clock.now() - tm.host_time_s > cfg.telemetry_timeout_s:
+            with contextlib.suppress(RigError):
+                tm = rig.next_telemetry(timeout_s=LINK_GRACE_S)
         out.telemetry, out.ticks = tm, out.ticks + 1
         out.recent.append(tm)
         out.age_s = clock.now() - tm.host_time_s

@@ -66,10 +66,12 @@ class HostClock:
 class WallClockDriver:
     """Runs ``step()`` once per due tick of ``clock`` in a background thread, against the wall
     clock (``wall0`` = the wall time of simulated time 0), holding ``lock`` and notifying ``cv``
-    after each batch. A twin that fell far behind (over 200 ticks) drops the time it lost rather
-    than racing to catch up. An exception in the thread is kept in :attr:`error` for the host."""
+    after each batch. A twin that fell behind by over 50 ticks drops the time it lost rather than
+    racing to catch up: the host in the same process was held as long, so a catch-up would
+    run the firmware's 200 ms watchdog on time in which no host could send. An exception in the
+    thread is kept in :attr:`error` for the host."""
 
-    MAX_BEHIND_TICKS = 200
+    MAX_BEHIND_TICKS = 50
 
     def __init__(self, clock: Clock, lock, cv: threading.Condition, step: Callable[[], None]):
         self.clock, self._lock, self._cv, self._step = clock, lock, cv, step

@@ -168,19 +168,24 @@ def test_watched_conditions_stop_the_run(plan_files, tmp_path, hook, words):
     assert ei.value.report.n_streamed < len(plan)
 
 
-def test_realtime_sim_runs_on_the_wall_clock(tmp_path):
-    """A 1.5 s hand-made plan on the real-time twin (background thread)."""
-    import time
-
-    from ankle_ocp.moves import GimbalState, move_to
+def _short_plan():
+    """A 1.8 s hand-made plan: to (6, -4) deg and back."""
     from ankle_ocp.formats.plan import Plan
+    from ankle_ocp.moves import GimbalState, move_to
 
     limits = RigLimits()
     a = move_to(GimbalState.at_rest([0, 0]), GimbalState.at_rest([6, -4]), limits).pos
     b = move_to(GimbalState.at_rest([6, -4]), GimbalState.at_rest([0, 0]), limits).pos
     g = np.vstack([[[0, 0]] * 3, a, b[1:], [[0, 0]] * 3])
     n = len(g)
-    plan = Plan(np.arange(n) * 0.01, np.column_stack([g, np.zeros(n)]), np.zeros((n, 2)), ["rest"] * n, 0.01)
+    return Plan(np.arange(n) * 0.01, np.column_stack([g, np.zeros(n)]), np.zeros((n, 2)), ["rest"] * n, 0.01), limits
+
+
+def test_realtime_sim_runs_on_the_wall_clock(tmp_path):
+    """A 1.8 s hand-made plan on the real-time twin (background thread)."""
+    import time
+
+    plan, limits = _short_plan()
     rig = SimRig(sim_axes=AXES, realtime=True)
     t0 = time.monotonic()
     rep = run_plan(rig, plan, limits, tmp_path / "log.csv", echo=None)
@@ -191,6 +196,86 @@ def test_realtime_sim_runs_on_the_wall_clock(tmp_path):
     # quiet machine (a few ms) is a benchmark figure (benchmarks/hil.py), not a timed test, since a
     # loaded 2-core CI machine stalls the thread for 100 ms at times.
     assert 0.0 <= rep.max_schedule_lag_s < 0.5
+
+
+class _HeldReader(SimRig):
+    """A real-time twin whose host reads one sample 0.4 s late once, at its 60th reading (its
+    reader held by the OS while the rig's newer samples wait unread)."""
+
+    reads = 0
+
+    def telemetry(self, timeout_s: float = 1.0):
+        import dataclasses
+
+        tm = super().telemetry(timeout_s)
+        self.reads += 1
+        return dataclasses.replace(tm, host_time_s=tm.host_time_s - 0.4) if self.reads == 60 else tm
+
+
+def test_a_host_that_read_one_sample_late_reads_again_before_it_calls_the_link_lost(tmp_path):
+    plan, limits = _short_plan()
+    rig = _HeldReader(sim_axes=AXES, realtime=True)
+    rep = run_plan(rig, plan, limits, tmp_path / "log.csv", echo=None)
+    assert rig.reads > 60 and rep.completed
+
+
+def test_a_realtime_link_that_is_lost_still_stops_the_run(tmp_path):
+    plan, limits = _short_plan()
+    rig = SimRig(sim_axes=AXES, realtime=True)
+
+    def cut(k, tm):
+        if k == 40:
+            rig.link(False)
+
+    with pytest.raises(RunAborted) as ei:
+        run_plan(rig, plan, limits, tmp_path / "log.csv", echo=None, on_sample=cut)
+    assert "link lost" in str(ei.value) or "watchdog" in str(ei.value), str(ei.value)
+
+
+def test_the_front_ends_first_report_comes_while_the_motors_are_off(tmp_path):
+    """A display that takes 300 ms to start (rich's import and thread on a loaded machine) on its
+    first progress report: made before ENABLE, so not in the first tick of the motion, past the
+    firmware's 200 ms watchdog (H60: the CI stopped a run on the twin after 2 samples so)."""
+    import time
+
+    plan, limits = _short_plan()
+    rig = SimRig(sim_axes=AXES, realtime=True)
+    calls = []
+
+    def progress(done, total):
+        if not calls:
+            calls.append(rig.telemetry().enabled if rig.info is not None else False)
+            time.sleep(0.3)
+        calls.append(done)
+
+    rep = run_plan(rig, plan, limits, tmp_path / "log.csv", echo=None, progress=progress)
+    assert rep.completed and calls[0] is False and calls[1] == 0.0
+
+
+def test_a_stalled_realtime_twin_does_not_trip_its_watchdog_on_time_it_made_up():
+    """The real-time twin held for 400 ms (the OS, a long C call: its host is held as long) goes on
+    without running its 200 ms watchdog over time in which no host could send (H60)."""
+    import time
+
+    rig = SimRig(sim_axes=AXES, realtime=True)
+    rig.connect()
+    try:
+        _arm(rig)
+        for _ in range(5):
+            rig.heartbeat()
+            time.sleep(0.02)
+        t_sim = rig.sim_time
+        with rig._lock:                              # the twin's thread cannot step meanwhile
+            time.sleep(0.4)
+        rig.heartbeat()
+        for _ in range(10):
+            time.sleep(0.02)
+            rig.heartbeat()
+        tm = rig.telemetry()
+        assert not tm.fault & FAULT_WATCHDOG and tm.enabled, tm.fault_names
+        assert rig.sim_time - t_sim < 0.4            # the time it lost was dropped, not raced through
+    finally:
+        rig.close()
 
 
 # ---- SimRig firmware semantics -----------------------------------------------------------------
