@@ -121,6 +121,22 @@ class EmulatorClock:
     def sleep(self, dt: float) -> None:
         self.sleep_until(self.now() + max(0.0, dt))
 
+    def board_sleep(self, dt: float, timeout_s: float = 30.0) -> None:
+        """Wait until the board itself has run ``dt`` s, however long the OS stalls it (no wall-clock
+        fallback; at most ``timeout_s`` of wall time): for a test whose bytes must reach the
+        firmware no faster than it runs."""
+        def board() -> float:
+            with self._lock:
+                if self._mm is None:
+                    raise RuntimeError("the emulator clock is not attached")
+                return struct.unpack_from("d", self._mm, 0)[0]
+
+        end, deadline = board() + dt, time.monotonic() + timeout_s
+        while board() < end:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the emulated board did not run {dt:g} s within {timeout_s:g} s")
+            time.sleep(0.001)
+
 
 class EmulatorRig(SerialRig):
     """Rig back-end: firmware under simavr + simulated plant and patient."""

@@ -94,18 +94,18 @@ def test_forged_frames_from_a_second_sender_are_refused_and_nothing_moves(rig):
         with Heartbeat(rig):
             for f in frames:
                 intruder.send(f)
-                rig.clock.sleep(0.01)            # the board's time: no burst to an emulator the OS stalled (H59)
-            rig.clock.sleep(0.5)
+                rig.clock.board_sleep(0.01)      # the board's own time: no burst to an emulator the OS stalled (H59)
+            rig.clock.board_sleep(0.5)
             after = rig.status()
             tm = rig.next_telemetry()
             s = rig.truth()
     finally:
         intruder.close()
     refused = after.bad_token - before.bad_token
-    broken = sum(getattr(after, k) - getattr(before, k) for k in ERRORS)    # a byte lost on the way (H59)
+    broken = sum(getattr(after, k) - getattr(before, k) for k in ERRORS)
     print(f"\n[guard] forged frames sent {len(frames)}, refused (bad_token) {refused}, broken on the way {broken}; "
           f"psi {s['psi']:.3f} theta {s['theta']:.3f} deg (true), cmd {tm.psi_cmd_deg:.3f}/{tm.theta_cmd_deg:.3f}")
-    assert broken <= 1 and refused <= len(frames) and refused + broken >= len(frames)    # none accepted
+    assert broken == 0 and refused == len(frames)         # each one whole, and each one refused
     assert after.nacks == before.nacks                    # not answered
     assert tm.enabled and not tm.fault and tm.psi_cmd_deg == 0 and tm.theta_cmd_deg == 0
     assert abs(s["psi"]) < 0.2 and abs(s["theta"]) < 0.2
@@ -334,16 +334,15 @@ def test_a_late_stream_is_caught_up_at_about_its_own_speed_on_the_real_firmware(
 def test_a_catch_up_burst_of_8_setpoints_reaches_the_real_firmware_whole(rig):
     """After an 80 ms stall the host sends the 8 setpoints it owes back to back (H49): the firmware
     parses every one (none broken in its receive ring) and its command reaches the last. Safety H59:
-    bursts of 16 and more lost frames in a measurement (the firmware reads the line slower than
-    250 kbaud fills it)."""
+    firmware 0.8.0 lost frames in bursts of 12 and more (benchmarks/receive_throughput.py)."""
     arm(rig)
     with Heartbeat(rig):
         for burst in range(3):
-            rig.clock.sleep(0.3)
+            rig.clock.board_sleep(0.3)              # the board's own time: it has read the burst, however stalled
             before = rig.status()
             for k in range(8):
                 rig.send_setpoint(0.1 * (burst * 8 + k + 1), 0.0)
-            rig.clock.sleep(0.3)
+            rig.clock.board_sleep(0.3)
             after = rig.status()
             lost = {k: getattr(after, k) - getattr(before, k) for k in ERRORS if getattr(after, k) != getattr(before, k)}
             assert not lost and after.setpoints_refused == before.setpoints_refused, (burst, lost)
