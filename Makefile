@@ -59,8 +59,14 @@ postgres:
 	fi
 
 
+# Every test: first all but the real-time emulator tests on every core (pytest-xdist), then the emulator
+# tests one at a time (the firmware runs in simavr in real time and needs a core of its own). Both
+# parts always run; the target fails when either does.
 test: setup emulator postgres browser
-	$(BIN)/python -m pytest -q
+	@status=0; \
+	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not emulator" || status=$$?; \
+	$(BIN)/python -m pytest -q -m emulator || status=$$?; \
+	exit $$status
 
 # The everyday loop: everything but the real-time emulator tests, the few long fits and the browser tests,
 # on every core (pytest-xdist; a test file stays on one worker, so its module fixtures are made once).

@@ -109,15 +109,16 @@ def count_current_limit_trips(request, monkeypatch):
     if seen:
         meant = request.node.get_closest_marker("trips") is not None
         TRIPS[request.node.nodeid + (" [trips]" if meant else "")] = seen
-        if not meant:       # failed here too: under pytest-xdist (make test-fast) each worker has its own TRIPS
+        if not meant:
             pytest.fail(f"false current-limit trip in free motion: {', '.join(seen)}")
 
 
+def pytest_testnodedown(node, error):
+    """Under pytest-xdist each worker hands its trips to the controller, which reports the totals."""
+    TRIPS.update(getattr(node, "workeroutput", {}).get("current_limit_trips", {}))
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
-    if getattr(config.option, "numprocesses", None):
-        terminalreporter.write_line("current-limit trips: counted in each pytest-xdist worker (a false trip fails its "
-                                    "test); the totals are counted by a run without -n (make test)")
-        return
     expected = {k: v for k, v in TRIPS.items() if k.endswith("[trips]")}
     false = {k: v for k, v in TRIPS.items() if not k.endswith("[trips]")}
     terminalreporter.write_line(f"current-limit trips: {sum(map(len, expected.values()))} in {len(expected)} tests meant "
@@ -127,6 +128,8 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
 
 
 def pytest_sessionfinish(session, exitstatus):
+    if hasattr(session.config, "workeroutput"):
+        session.config.workeroutput["current_limit_trips"] = TRIPS
     if any(not k.endswith("[trips]") for k in TRIPS) and exitstatus == 0:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
