@@ -331,8 +331,10 @@ def test_stop_button_cuts_motors_within_50ms(rig):
     rig.send_setpoint(15.0, 10.0, duration_s=1.5, wait=True)
     with Heartbeat(rig):
         time.sleep(0.4)
-        moving = rig.truth()
-        assert abs(moving["v_psi"]) > 1.0 and abs(moving["v_theta"]) > 1.0, moving
+        # both motors driven (the voltage on each ripples under the position loop: 0.7-2.8 V on θ here)
+        moving = _wait_for(lambda: (lambda s: s if abs(s["v_psi"]) > 1.0 and abs(s["v_theta"]) > 1.0 else None)(
+            rig.truth()), timeout=0.3, period=0.005)
+        assert moving is not None, rig.truth()
         t_open = rig.set_button(True)
         s = _wait_for(lambda: (lambda s: s if s["v_psi"] == 0 and s["v_theta"] == 0 else None)(
             rig.truth()), timeout=1.0, period=0.001)
