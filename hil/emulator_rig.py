@@ -114,6 +114,12 @@ class EmulatorClock:
             self._wall = wall
             return self._t
 
+    def observe(self, board_s: float, wall: float | None = None) -> None:
+        """A telemetry frame's stamp: nothing to learn, this clock reads the board's time itself."""
+
+    def settle(self, timeout_s: float) -> None:
+        """Nothing to measure first (see :meth:`observe`)."""
+
     def sleep_until(self, t: float) -> None:
         while (d := t - self.now()) > 0:
             time.sleep(d)                   # the board's time never runs ahead of the wall clock's
@@ -168,9 +174,6 @@ class EmulatorRig(SerialRig):
         self._out_thread: threading.Thread | None = None
         self.clock = EmulatorClock()
         self._clock_file: str | None = None
-
-    def _stamp(self) -> float:
-        return self.clock.now()
 
     # ---- process -------------------------------------------------------------------------
     def start(self) -> str:

@@ -15,6 +15,7 @@ thread send one every 50 ms when nothing else was sent (masks a hung main thread
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import threading
@@ -29,16 +30,100 @@ from hil.base import (FirmwareInfo, Rig, RigBusy, RigError, RigRefused, RigStatu
 DEFAULT_BAUD = 250000
 
 
+class BoardClock:
+    """The board's own time, as its telemetry stamps it, for the host to schedule on (``rig.clock``,
+    see :func:`hil.stream.rig_clock`).
+
+    A real board keeps real time and this clock runs with the wall clock. The firmware under a
+    simulator on a slow machine (simavr at 0.6-0.9x) lives slower, and a host pacing its setpoints on
+    the wall clock would stream a plan faster than planned in the firmware's time. The clock runs at
+    the board's rate: the slope of its stamps against their arrival, taken from the least-delayed
+    frame of each :attr:`BIN_S` (serial latency only ever adds), never faster than the wall clock.
+    With no telemetry for :attr:`STALL_S` it runs at the wall clock's rate, so a lost board is noticed
+    in time; a board that restarts (its time goes back) is measured afresh."""
+
+    realtime = True
+    BIN_S = 0.1                 #: one lowest-delay frame per bin
+    BINS = 20                   #: the rate is measured over the last BINS bins (2 s) ...
+    MIN_BINS = 4                #: ... once there are MIN_BINS (0.4 s of telemetry)
+    STALL_S = 0.25
+    MIN_RATE = 0.2
+
+    def __init__(self, wall: Callable[[], float] = time.monotonic):
+        self._wall_fn = wall
+        self._lock = threading.Lock()
+        self._bins: collections.deque[tuple[float, float]] = collections.deque(maxlen=self.BINS)
+        self._bin: tuple[float, float, float] | None = None    # (start, wall, wall - board) of the open bin
+        self._board: float | None = None     # the board's last stamp
+        self._frame = -float("inf")          # the wall time of the last frame
+        self.rate = 1.0                      #: the board's time per wall-clock second
+        self._wall = wall()
+        self._t = self._wall
+
+    def observe(self, board_s: float, wall: float | None = None) -> None:
+        """A telemetry frame stamped ``board_s`` by the board arrived at wall time ``wall``."""
+        wall = self._wall_fn() if wall is None else wall
+        with self._lock:
+            if self._board is not None and board_s < self._board:      # the board restarted
+                self._bins.clear()
+                self._bin = None
+                self.rate = 1.0
+            self._board, self._frame, off = board_s, wall, wall - board_s
+            if self._bin is None or wall - self._bin[0] >= self.BIN_S:
+                if self._bin is not None:
+                    self._bins.append(self._bin[1:])
+                    self._rate_from_bins()
+                self._bin = (wall, wall, off)
+            elif off < self._bin[2]:
+                self._bin = (self._bin[0], wall, off)
+
+    def _rate_from_bins(self) -> None:
+        if len(self._bins) < self.MIN_BINS:
+            return
+        n = len(self._bins)
+        mw = sum(w for w, _ in self._bins) / n
+        mo = sum(o for _, o in self._bins) / n
+        sww = sum((w - mw) ** 2 for w, _ in self._bins)
+        if sww > 0:
+            slope = sum((w - mw) * (o - mo) for w, o in self._bins) / sww      # the delay's growth per second
+            self.rate = min(1.0, max(self.MIN_RATE, 1.0 - slope))
+
+    @property
+    def measured(self) -> bool:
+        """Whether the board's rate is measured (until then the clock runs at the wall clock's)."""
+        return len(self._bins) >= self.MIN_BINS
+
+    def settle(self, timeout_s: float) -> None:
+        """Wait (at most ``timeout_s``) until the board's rate is measured: a host that moved at once
+        would move at the wall clock's rate."""
+        deadline = time.monotonic() + timeout_s
+        while not self.measured and time.monotonic() < deadline:
+            time.sleep(0.02)
+
+    def now(self) -> float:
+        with self._lock:
+            wall = self._wall_fn()
+            rate = self.rate if wall - self._frame <= self.STALL_S else 1.0
+            self._t += (wall - self._wall) * rate
+            self._wall = wall
+            return self._t
+
+    def sleep_until(self, t: float) -> None:
+        while (d := t - self.now()) > 0:
+            time.sleep(d)                   # the board's time never runs ahead of the wall clock's
+
+    def sleep(self, dt: float) -> None:
+        self.sleep_until(self.now() + max(0.0, dt))
+
+
 class SerialRig(Rig):
     """Rig back-end over a serial port (real Mega2560 or the emulator's pty)."""
 
     backend_name = "serial"
-    clock = None          #: a board with its own time to schedule on (the emulator's); None: the wall clock
 
-    @staticmethod
-    def _stamp() -> float:
+    def _stamp(self) -> float:
         """When a frame arrived, on the host's scheduling clock (:func:`hil.stream.rig_clock`)."""
-        return time.monotonic()
+        return self.clock.now()
 
     def __init__(self, port: str, baudrate: int = DEFAULT_BAUD, reply_timeout_s: float = 0.5,
                  connect_timeout_s: float = 4.0, protocol_version: int = P.PROTOCOL_VERSION,
@@ -49,6 +134,7 @@ class SerialRig(Rig):
         self.connect_timeout_s = connect_timeout_s
         self.protocol_version = protocol_version
         self.auto_heartbeat = auto_heartbeat
+        self.clock = BoardClock()        #: the host schedules on the board's time
         self.info: FirmwareInfo | None = None
         self.hello: P.HelloReply | None = None
         self._ser = None
@@ -109,7 +195,9 @@ class SerialRig(Rig):
         self._reader = threading.Thread(target=self._read_loop, name="rig-reader", daemon=True)
         self._reader.start()
         self._write(b"\x00")                       # terminate any partial frame in the firmware
-        return self.handshake(self.connect_timeout_s)
+        info = self.handshake(self.connect_timeout_s)
+        self.clock.settle(self.connect_timeout_s)
+        return info
 
     def handshake(self, timeout_s: float | None = None) -> FirmwareInfo:
         """HELLO on the open link: a new session (new token, seq from 1, bounds and homing
@@ -302,6 +390,7 @@ class SerialRig(Rig):
 
     def _on_telemetry(self, msg: P.Message, now: float) -> None:
         f = P.parse_telemetry(msg.body)
+        self.clock.observe(f.millis / 1000.0)
         c = self._cpr
         tm = Telemetry(
             seq=msg.seq, t_s=f.millis / 1000.0,
@@ -329,7 +418,7 @@ class SerialRig(Rig):
     # ---- commands -----------------------------------------------------------------------
     def enable(self) -> None:
         self._refused.clear()
-        wait_calibrated(lambda: self._request(P.ENABLE, what="ENABLE"), self.clock.sleep if self.clock else time.sleep)
+        wait_calibrated(lambda: self._request(P.ENABLE, what="ENABLE"), self.clock.sleep)
 
     def disable(self) -> None:
         self._request(P.DISABLE, what="DISABLE", retries=2)
