@@ -64,8 +64,8 @@ postgres:
 # parts always run; the target fails when either does.
 test: setup emulator postgres browser
 	@status=0; \
-	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not emulator" || status=$$?; \
-	$(BIN)/python -m pytest -q -m emulator || status=$$?; \
+	$(BIN)/python -m pytest -q --durations=15 -n auto --dist loadfile -m "not emulator" || status=$$?; \
+	$(BIN)/python -m pytest -q --durations=10 -m emulator || status=$$?; \
 	exit $$status
 
 # The everyday loop: everything but the real-time emulator tests, the few long fits and the browser tests,
